@@ -1,0 +1,68 @@
+"""The controller interface shared by every control law (ADP-1/2/3, NMPC, fixed voltage)."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from daemon.model import Equilibrium
+
+__all__ = ["Command", "Controller", "FixedVoltage"]
+
+
+@dataclass(frozen=True)
+class Command:
+    """A controller's output for one cycle.
+
+    Attributes:
+        u: the commanded pump voltage (V) *before* the loop's clamp to the control range.
+        diagnostics: what replay and the log need to explain the choice (chosen candidate,
+            cost, matrix index, solver status, ...): JSON-able scalars only.
+    """
+
+    u: float
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+
+
+class Controller(ABC):
+    """One control law. Pure computation: no I/O, no clocks, deterministic for its inputs.
+
+    ``prepare(ref)`` does the slow per-set-point work (loading or computing a design,
+    building a solver); it may take long and is safe to call from a worker thread while
+    ``update`` keeps serving the current set point. ``update(h, ref)`` must then be fast
+    for that ``ref``.
+    """
+
+    #: short name used in configuration, logs and tables (``ADP-2``, ``NMPC-sqp``, ...)
+    name: str = "controller"
+
+    def prepare(self, ref: Equilibrium) -> None:  # noqa: B027 - optional hook
+        """Make ``update(h, ref)`` fast for set point ``ref`` (default: nothing to do)."""
+
+    def is_prepared(self, ref: Equilibrium) -> bool:
+        """Whether ``update(h, ref)`` can run now without slow work."""
+        return True
+
+    @abstractmethod
+    def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
+        """Compute the command for measured levels ``h`` (m, shape (3,)) and set point ``ref``."""
+
+    def reset(self) -> None:  # noqa: B027 - optional hook
+        """Forget internal state (warm starts, previous command) before a new run."""
+
+
+class FixedVoltage(Controller):
+    """Open loop: always command the same voltage (tests, commissioning)."""
+
+    name = "fixed"
+
+    def __init__(self, volts: float) -> None:
+        self.volts = float(volts)
+
+    def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
+        return Command(u=self.volts)

@@ -1,0 +1,134 @@
+"""The driver lifecycle and the one exception family for plant faults.
+
+A driver knows bytes and units, nothing of control. Its lifecycle follows ros2_control's
+hardware interface: ``open`` (configure and activate), then per cycle exactly one
+``read()`` followed by exactly one of ``write(u)`` or ``stop()``, and ``close`` at the end.
+
+Cycle semantics (shared by every driver, so that runs are comparable bit for bit):
+
+- ``read()`` returns the measurement for the current cycle.
+- ``write(u)`` applies ``u`` volts for the coming period; ``stop()`` puts the pump in
+  its safe state (off) for the coming period. Both end the cycle: a simulated plant
+  advances by one period there, and a board that combines set and read in one round
+  trip may do that round trip there and hand its reply to the next ``read()``.
+- Faults raise a :class:`PlantFault` subclass; the loop decides what to do.
+"""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "Status",
+    "Reading",
+    "PlantFault",
+    "PlantTimeout",
+    "SensorFault",
+    "LinkLost",
+    "ProtocolError",
+    "Driver",
+]
+
+
+class Status(enum.IntFlag):
+    """Plant status bits (the serial board's status byte; simulation drivers set the same)."""
+
+    NONE = 0
+    PUMP_ENABLED = 1
+    WATCHDOG_TRIPPED = 2
+    OVERFLOW = 4
+    SENSOR_FAULT = 8
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One measurement.
+
+    Attributes:
+        t: time of the sample (s): plant time for simulations, monotonic time for hardware.
+        h: the three levels (m), top tank first; never contains a dead sensor's value.
+        status: status bits.
+        seq: the driver's sample counter (the board's DATA sequence, or the cycle index).
+    """
+
+    t: float
+    h: NDArray[np.float64]
+    status: Status = Status.NONE
+    seq: int = 0
+
+
+class PlantFault(Exception):
+    """Base of every fault of the plant or its link; the loop's interlocks catch this."""
+
+    kind: str = "fault"
+
+
+class PlantTimeout(PlantFault):
+    """The plant did not answer in time."""
+
+    kind = "timeout"
+
+
+class SensorFault(PlantFault):
+    """A level sensor is dead or invalid; ``channels`` (1-based) name which.
+
+    ``reading`` carries the rest of the sample (with the dead channels as NaN) for the log.
+    """
+
+    kind = "sensor_fault"
+
+    def __init__(self, message: str, channels: tuple[int, ...] = (), reading: Reading | None = None) -> None:
+        super().__init__(message)
+        self.channels = channels
+        self.reading = reading
+
+
+class LinkLost(PlantFault):
+    """The link to the plant is gone (port unplugged, FMU crashed)."""
+
+    kind = "link_lost"
+
+
+class ProtocolError(PlantFault):
+    """The plant answered something the protocol does not allow."""
+
+    kind = "protocol_error"
+
+
+class Driver(ABC):
+    """A plant behind the read/write lifecycle described in the module docstring."""
+
+    #: name used in configuration and logs (``fmu``, ``serial``)
+    name: str = "driver"
+
+    @abstractmethod
+    def open(self) -> None:
+        """Connect and configure; after this, the pump is stopped until the first ``write``."""
+
+    @abstractmethod
+    def read(self) -> Reading:
+        """The measurement for this cycle; raises :class:`PlantFault` on faults."""
+
+    @abstractmethod
+    def write(self, u: float) -> None:
+        """Apply ``u`` volts for the coming period (the caller has clamped it)."""
+
+    @abstractmethod
+    def stop(self) -> None:
+        """Put the pump in its safe state (off) for the coming period."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Stop the pump and release the plant; safe to call twice."""
+
+    def __enter__(self) -> Driver:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
