@@ -27,7 +27,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
     "status": ("daemon.client", "ask a running daemon for its status"),
     "setpoint": ("daemon.client", "change a running daemon's set point"),
-    "simulate": ("daemon.simulate_cli", "simulate a scenario on the FMU plant, open loop, and print levels"),
 }
 
 
