@@ -54,12 +54,15 @@ class Reading:
         h: the three levels (m), top tank first; never contains a dead sensor's value.
         status: status bits.
         seq: the driver's sample counter (the board's DATA sequence, or the cycle index).
+        h_true: the plant's true levels (m) where the driver knows them (a simulation with
+            measurement noise), else None; metrics use them, controllers never see them.
     """
 
     t: float
     h: NDArray[np.float64]
     status: Status = Status.NONE
     seq: int = 0
+    h_true: NDArray[np.float64] | None = None
 
 
 class PlantFault(Exception):
