@@ -109,6 +109,10 @@ class Driver(ABC):
     #: name used in configuration and logs (``fmu``, ``serial``)
     name: str = "driver"
 
+    #: the loop period (s), set by the loop before ``open``: a simulated plant advances by
+    #: exactly this much per cycle; hardware may use it for its own watchdog
+    period: float = 0.01
+
     @abstractmethod
     def open(self) -> None:
         """Connect and configure; after this, the pump is stopped until the first ``write``."""

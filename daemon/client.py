@@ -1,0 +1,126 @@
+"""The control socket protocol's client side, and the ``tankd status`` / ``tankd setpoint`` commands.
+
+Protocol: newline-delimited JSON over a Unix stream socket. A request is an object with
+``cmd`` (``status``, ``setpoint``, ``controller`` or ``stop``) and its arguments
+(``spec`` for ``setpoint``, ``name`` for ``controller``); the reply is one object with
+``ok`` (true or false) and either the result or ``error``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+from daemon.settings import default_socket_path
+
+__all__ = [
+    "MAX_REQUEST_BYTES",
+    "ClientError",
+    "request",
+    "add_status_arguments",
+    "status_main",
+    "add_setpoint_arguments",
+    "setpoint_main",
+]
+
+#: the longest request line the daemon reads; longer ones get an error reply
+MAX_REQUEST_BYTES = 4096
+
+
+class ClientError(RuntimeError):
+    """The daemon could not be reached or answered garbage."""
+
+
+def request(path: Path, message: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
+    """Send one request to the daemon at socket ``path`` and return its reply."""
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+            sock.settimeout(timeout)
+            sock.connect(str(path))
+            sock.sendall(json.dumps(message).encode() + b"\n")
+            buf = b""
+            while not buf.endswith(b"\n"):
+                chunk = sock.recv(65536)
+                if not chunk:
+                    break
+                buf += chunk
+    except FileNotFoundError:
+        raise ClientError(f"no tankd is running at {path} (no such socket); start one with 'tankd run' "
+                          "or give its socket with --socket") from None
+    except ConnectionRefusedError:
+        raise ClientError(f"no tankd is listening on {path} (a stale socket?)") from None
+    except OSError as exc:
+        raise ClientError(f"cannot talk to tankd at {path}: {exc}") from None
+    try:
+        reply = json.loads(buf)
+    except json.JSONDecodeError:
+        raise ClientError(f"tankd at {path} answered something that is not JSON: {buf[:200]!r}") from None
+    if not isinstance(reply, dict):
+        raise ClientError(f"tankd at {path} answered {reply!r}, not a JSON object")
+    return reply
+
+
+def _add_common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--socket", type=Path, default=None,
+                        help=f"the daemon's control socket (default {default_socket_path()})")
+    parser.add_argument("--json", action="store_true", help="print the raw JSON reply")
+
+
+def _run(args: argparse.Namespace, message: dict[str, Any]) -> tuple[int, dict[str, Any] | None]:
+    try:
+        reply = request(args.socket or default_socket_path(), message)
+    except ClientError as exc:
+        print(f"tankd {message['cmd']}: error: {exc}", file=sys.stderr)
+        return 1, None
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    if not reply.get("ok"):
+        print(f"tankd {message['cmd']}: error: {reply.get('error', 'unknown error')}", file=sys.stderr)
+        return 2 if reply.get("code") == "bad_request" else 1, None
+    return 0, reply
+
+
+def add_status_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``tankd status``."""
+    _add_common(parser)
+
+
+def _levels(values: Any) -> str:
+    if not values:
+        return "-"
+    return " ".join("  -   " if v is None else f"{v:.4f}" for v in values)
+
+
+def status_main(args: argparse.Namespace) -> int:
+    """Print a running daemon's status."""
+    code, reply = _run(args, {"cmd": "status"})
+    if reply is None or args.json:
+        return code
+    u = reply.get("u")
+    print(f"k={reply['k']}  t={reply['t']:.2f} s  controller={reply['controller']}  interlock={reply['interlock']}")
+    print(f"h     = {_levels(reply.get('h'))} m")
+    print(f"h_ref = {_levels(reply.get('h_ref'))} m   ({reply.get('setpoint') or 'scenario schedule'})")
+    print(f"u     = {'stopped' if u is None else f'{u:.4f} V'}")
+    print(f"overruns={reply['overruns']}  lateness p50={reply['lateness_us_p50']:.0f} µs "
+          f"p99={reply['lateness_us_p99']:.0f} µs  dropped={reply['dropped_records']}")
+    print(f"log: {reply['log']}")
+    return 0
+
+
+def add_setpoint_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``tankd setpoint``."""
+    parser.add_argument("spec", help="one tank's level, e.g. H3=0.20, or a full equilibrium 'H1,H2,H3' (m)")
+    _add_common(parser)
+
+
+def setpoint_main(args: argparse.Namespace) -> int:
+    """Change a running daemon's set point; returns once the loop uses it."""
+    code, reply = _run(args, {"cmd": "setpoint", "spec": args.spec})
+    if reply is not None and not args.json:
+        print(f"set point {args.spec} applied at cycle {reply['applied_k']}: "
+              f"h_ref = {_levels(reply['h_ref'])} m, u_ref = {reply['u_ref']:.4f} V")
+    return code

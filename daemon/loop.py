@@ -1,0 +1,626 @@
+"""The fixed-period control loop: read, check, compute, clamp, write, record; with interlocks.
+
+Timing. Cycle ``n`` is due at the absolute deadline ``t0 + n*Ts`` on the monotonic clock.
+asyncio's own timers wake 0.6-1.3 ms late at 100 Hz (epoll takes millisecond timeouts),
+so the real-time cycle runs in a dedicated thread that sleeps to each deadline with
+``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` (timer slack lowered to 1 ns for that
+thread) and spins the last ``spin_us``. The service's asyncio loop keeps the control
+socket, signals, supervision and shutdown; the two sides talk through a thread-safe
+command queue (into the loop) and callbacks that the service marshals with
+``call_soon_threadsafe`` (out of it). A cycle that ends after the next deadline is an
+overrun: it is counted and logged, and the missed ticks are skipped keeping the phase
+(never a burst of catch-up cycles). ``tick = "asyncio"`` runs the same cycle on the event
+loop with ``asyncio.sleep`` (the naive tick, kept to measure against); ``fast`` runs
+without sleeping on virtual time.
+
+Interlocks (each logged as an ``interlock``/``fault``/``recovered`` event):
+
+- a level at or above ``high_limit`` (or the driver's overflow flag) stops the pump
+  (``driver.stop()``; a stop is not a command, ``u`` is logged as null) until every level
+  is below ``high_limit - hysteresis``; then control resumes;
+- a bad reading (sensor fault or other plant fault, NaN, out of ``[level_min, level_max]``,
+  stale: no new sample, or, when ``stuck_cycles`` > 0, a channel frozen that long) holds
+  the last valid command for at most ``hold_cycles`` cycles, then stops the pump and
+  keeps trying; a failed write counts the same;
+- bad cycles that persist ``fault_timeout_s`` end the run: pump stopped, log finished,
+  exit code :data:`EXIT_FAULT` (so that systemd restarts the service).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import ctypes
+import ctypes.util
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from daemon.config import check
+from daemon.control.base import Controller
+from daemon.metrics import tracking_metrics
+from daemon.model import Equilibrium, PlantParams, clamp_command
+from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
+
+__all__ = [
+    "LoopSettings",
+    "LatencyStats",
+    "AbsoluteSleeper",
+    "ControlLoop",
+    "RunResult",
+    "EXIT_OK",
+    "EXIT_ERROR",
+    "EXIT_FAULT",
+    "start_thread",
+]
+
+log = logging.getLogger(__name__)
+
+EXIT_OK = 0
+#: an unexpected error in the loop (a controller or driver bug): pump stopped, log finished
+EXIT_ERROR = 1
+#: a plant fault that persisted past ``fault_timeout_s``: pump stopped, log finished
+EXIT_FAULT = 3
+
+_OVERFLOW = int(Status.OVERFLOW)
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """The ``[loop]`` table.
+
+    Attributes:
+        period: loop period Ts (s), default 0.01 (100 Hz); 0.0001 .. 1.
+        fast: run without sleeping on virtual time (FMU plant only), default false.
+        tick: ``"thread"`` (default: precise absolute sleeps in a real-time thread) or
+            ``"asyncio"`` (``asyncio.sleep`` on the event loop; imprecise, for comparison).
+        spin_us: the thread sleeps until this long before a deadline, then spins (µs),
+            default 50; 0 .. period.
+        realtime_priority: SCHED_FIFO priority of the loop thread, 1..99, or 0 (default)
+            for the normal scheduler; needs CAP_SYS_NICE (the systemd unit grants it).
+        high_limit: level (m) at or above which the pump is stopped, default 0.34.
+        hysteresis: control resumes once every level is below ``high_limit - hysteresis``
+            (m), default 0.01.
+        hold_cycles: bad readings during which the last valid command is held, default 10;
+            then the pump is stopped.
+        fault_timeout_s: bad cycles lasting this long (s) end the run with exit code 3,
+            default 5.
+        level_min, level_max: readings outside this range (m) are invalid, default
+            -0.01 .. 0.40.
+        stuck_cycles: a channel that repeats the same value this many cycles is faulty;
+            0 (default) turns the check off (a quantised sensor may legitimately repeat).
+        summary_steps: the end-of-run metrics cover at most the last this many steps,
+            default 1_000_000.
+    """
+
+    period: float = 0.01
+    fast: bool = False
+    tick: Literal["thread", "asyncio"] = "thread"
+    spin_us: float = 50.0
+    realtime_priority: int = 0
+    high_limit: float = 0.34
+    hysteresis: float = 0.01
+    hold_cycles: int = 10
+    fault_timeout_s: float = 5.0
+    level_min: float = -0.01
+    level_max: float = 0.40
+    stuck_cycles: int = 0
+    summary_steps: int = 1_000_000
+
+    def __post_init__(self) -> None:
+        check(1e-4 <= self.period <= 1.0, "loop.period", self.period, "a period in seconds in [0.0001, 1]")
+        check(0.0 <= self.spin_us <= self.period * 1e6, "loop.spin_us", self.spin_us, "0 .. the period in µs")
+        check(0 <= self.realtime_priority <= 99, "loop.realtime_priority", self.realtime_priority, "0 (off) or 1..99")
+        check(self.high_limit > 0, "loop.high_limit", self.high_limit, "a level in metres > 0")
+        check(0 <= self.hysteresis < self.high_limit, "loop.hysteresis", self.hysteresis, "0 <= hysteresis < high_limit (m)")
+        check(self.hold_cycles >= 0, "loop.hold_cycles", self.hold_cycles, "a whole number of cycles >= 0")
+        check(self.fault_timeout_s > 0, "loop.fault_timeout_s", self.fault_timeout_s, "a time in seconds > 0")
+        check(self.level_min < self.level_max, "loop.level_min", self.level_min, "below loop.level_max")
+        check(self.level_max >= self.high_limit, "loop.level_max", self.level_max, "at or above loop.high_limit")
+        check(self.stuck_cycles >= 0, "loop.stuck_cycles", self.stuck_cycles, "0 (off) or a number of cycles")
+        check(self.summary_steps >= 1, "loop.summary_steps", self.summary_steps, "a whole number >= 1")
+
+
+class LatencyStats:
+    """A histogram of durations in whole microseconds (bounded memory for a service that runs for days).
+
+    Values from 0 to ``limit_us`` land in 1 µs bins, larger ones in the last bin; the
+    exact maximum is kept apart.
+    """
+
+    def __init__(self, limit_us: int = 100_000) -> None:
+        self._bins = [0] * (limit_us + 1)
+        self._limit = limit_us
+        self.count = 0
+        self.max_us = 0.0
+
+    def add(self, us: float) -> None:
+        """Record one duration (µs); negative values count as 0."""
+        i = int(us) if us > 0 else 0
+        self._bins[i if i < self._limit else self._limit] += 1
+        self.count += 1
+        if us > self.max_us:
+            self.max_us = us
+
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile (0..100) in µs, to the bin; NaN when empty."""
+        if self.count == 0:
+            return math.nan
+        rank = max(1, math.ceil(q / 100.0 * self.count))
+        i = int(np.searchsorted(np.cumsum(self._bins), rank))
+        return float(min(i, self.max_us) if i >= self._limit else i)
+
+    def summary(self, prefix: str) -> dict[str, float]:
+        """p50, p99, p99.9 and max under ``<prefix>_p50`` etc."""
+        return {
+            f"{prefix}_p50": self.percentile(50),
+            f"{prefix}_p99": self.percentile(99),
+            f"{prefix}_p99_9": self.percentile(99.9),
+            f"{prefix}_max": float(self.max_us) if self.count else math.nan,
+        }
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class AbsoluteSleeper:
+    """Sleeps to absolute monotonic deadlines: ``clock_nanosleep(TIMER_ABSTIME)``, then a short spin.
+
+    Call :meth:`enter_thread` once in the thread that sleeps: it lowers that thread's timer
+    slack (default 50 µs on Linux) to 1 ns. Without libc's ``clock_nanosleep`` it falls back
+    to ``time.sleep`` of the remaining time, which the spin then corrects.
+    """
+
+    _CLOCK_MONOTONIC = 1
+    _TIMER_ABSTIME = 1
+    _PR_SET_TIMERSLACK = 29
+
+    def __init__(self, spin_ns: int) -> None:
+        self.spin_ns = int(spin_ns)
+        self._libc: Any = None
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+            fn = libc.clock_nanosleep
+            fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.POINTER(_Timespec)]
+            fn.restype = ctypes.c_int
+            self._libc = libc
+            self._sleep_abs = fn
+        except (OSError, AttributeError):
+            self._libc = None
+        self._ts = _Timespec()
+
+    def enter_thread(self, priority: int = 0) -> str | None:
+        """Prepare the calling thread; returns a warning text when ``priority`` could not be set."""
+        if self._libc is not None:
+            try:
+                self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
+            except AttributeError:
+                pass
+        if priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except (PermissionError, OSError, AttributeError) as exc:
+                return f"SCHED_FIFO priority {priority} not granted ({exc}); running with the normal scheduler"
+        return None
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        """Return at (just after) monotonic time ``deadline_ns``."""
+        target = deadline_ns - self.spin_ns
+        now = time.monotonic_ns()
+        if target > now:
+            if self._libc is not None:
+                ts = self._ts
+                ts.tv_sec, ts.tv_nsec = divmod(target, 1_000_000_000)
+                while self._sleep_abs(self._CLOCK_MONOTONIC, self._TIMER_ABSTIME, ts, None) == 4:  # EINTR
+                    pass
+            else:
+                time.sleep((target - now) / 1e9)
+        while time.monotonic_ns() < deadline_ns:
+            pass
+
+
+@dataclass
+class RunResult:
+    """What a run did: its end, the statistics and the metrics for the summary."""
+
+    exit_code: int
+    reason: str
+    steps: int
+    overruns: int
+    skipped_ticks: int
+    lateness: dict[str, float]
+    compute: dict[str, float]
+    metrics: dict[str, Any]
+    wall_s: float
+    plant_s: float
+
+
+#: a step of the summary trajectory: (levels for the metrics, set point, applied u or NaN)
+_Row = tuple[tuple[float, float, float], tuple[float, float, float], float]
+
+EventSink = Callable[..., Any]
+
+
+class ControlLoop:
+    """One run of the control cycle against a driver, with interlocks and recording.
+
+    ``record`` takes each step record (non-blocking, returns False when dropped),
+    ``event(kind, message, **fields)`` each event; both are the recorder's methods in the
+    service. ``setpoints`` is the schedule ``[(t_from, Equilibrium), ...]`` (ascending,
+    first at 0), already prepared on the controller. ``on_event`` (optional) is called
+    with every event from the loop's thread as well (the service logs them).
+    """
+
+    def __init__(
+        self,
+        driver: Driver,
+        controller: Controller,
+        params: PlantParams,
+        settings: LoopSettings,
+        setpoints: list[tuple[float, Equilibrium]],
+        record: Callable[[dict[str, Any]], bool],
+        event: EventSink,
+        duration: float | None = None,
+        on_event: EventSink | None = None,
+    ) -> None:
+        if not setpoints:
+            raise ValueError("the loop needs at least one set point")
+        self.driver = driver
+        self.controller = controller
+        self.params = params
+        self.settings = settings
+        self._schedule = list(setpoints)
+        self._record = record
+        self._event = event
+        self._on_event = on_event
+        self.period = settings.period
+        self.end_tick = None if not duration else max(1, round(duration / settings.period))
+        self.commands: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.k = 0
+        self.tick = 0
+        self.ref = setpoints[0][1]
+        self.setpoint_spec = ""
+        self.interlock = "ok"
+        self.overruns = 0
+        self.skipped_ticks = 0
+        self.dropped_records = 0
+        self.last_record: dict[str, Any] | None = None
+        self.lateness = LatencyStats()
+        self.compute = LatencyStats()
+        self._rows: collections.deque[_Row] = collections.deque(maxlen=settings.summary_steps)
+        self._stop_reason: str | None = None
+        self._last_u: float | None = None
+        self._bad_cycles = 0
+        self._bad_since: float | None = None
+        self._fatal: str | None = None
+        self._last_seq: int | None = None
+        self._same = [0, 0, 0]
+        self._prev_h: list[float] | None = None
+        self._pump_stopped = True
+
+    # ---------------------------------------------------------------- the service's side
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to finish its cycle, stop the pump and end (thread-safe)."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    def submit_setpoint(self, ref: Equilibrium, spec: str, done: Callable[[int], None] | None = None) -> None:
+        """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names that cycle.
+
+        A manual set point replaces the scenario's schedule for the rest of the run.
+        """
+        self.commands.put(("setpoint", ref, spec, done))
+
+    def submit_controller(self, controller: Controller, done: Callable[[int], None] | None = None) -> None:
+        """Swap in another controller (already prepared for the current set point) next cycle."""
+        self.commands.put(("controller", controller, done))
+
+    # ---------------------------------------------------------------- events
+
+    def _emit(self, kind: str, message: str, **fields: Any) -> None:
+        fields.setdefault("t", self.tick * self.period)
+        fields.setdefault("k", self.k)
+        self._event(kind, message, **fields)
+        if self._on_event is not None:
+            self._on_event(kind, message, **fields)
+
+    # ---------------------------------------------------------------- one cycle
+
+    def _apply_commands(self) -> None:
+        while not self.commands.empty():
+            cmd = self.commands.get_nowait()
+            if cmd[0] == "setpoint":
+                _, ref, spec, done = cmd
+                self._schedule = [(0.0, ref)]
+                self.ref, self.setpoint_spec = ref, spec
+                self._emit("setpoint", f"set point {spec} applied: {ref.describe()}", phase="applied",
+                           spec=spec, h_ref=list(ref.h), u_ref=ref.u)
+            else:
+                _, controller, done = cmd
+                old = self.controller.name
+                self.controller = controller
+                self._emit("controller", f"controller {old} -> {controller.name}", phase="applied",
+                           name=controller.name, previous=old)
+            if done is not None:
+                done(self.k)
+
+    def _ref_at(self, t: float) -> Equilibrium:
+        ref = self._schedule[0][1]
+        for t_from, eq in self._schedule:
+            if t + 1e-9 >= t_from:
+                ref = eq
+            else:
+                break
+        if ref is not self.ref:
+            self.ref = ref
+            self._emit("setpoint", f"scheduled set point: {ref.describe()}", phase="applied",
+                       spec="schedule", h_ref=list(ref.h), u_ref=ref.u)
+        return ref
+
+    def _check(self, reading: Reading, h: list[float]) -> str | None:
+        """Why the reading (levels ``h``) is not valid, or None."""
+        s = self.settings
+        if self._last_seq is not None and reading.seq == self._last_seq:
+            return f"stale: no new sample since seq {reading.seq}"
+        self._last_seq = reading.seq
+        for i, v in enumerate(h):
+            if v != v:
+                return f"nan: level sensor H{i + 1} reads NaN"
+            if not s.level_min <= v <= s.level_max:
+                return f"out_of_range: H{i + 1} = {v:.4f} m is outside [{s.level_min}, {s.level_max}] m"
+        if s.stuck_cycles:
+            prev = self._prev_h
+            self._prev_h = h
+            if prev is not None:
+                for i in range(3):
+                    self._same[i] = self._same[i] + 1 if h[i] == prev[i] else 0
+                    if self._same[i] >= s.stuck_cycles:
+                        return f"stuck: H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles"
+        return None
+
+    def _bad(self, problem: str, t: float) -> tuple[float | None, str]:
+        """Book one bad cycle; returns the voltage to apply (None: stop) and the interlock state."""
+        s = self.settings
+        self._bad_cycles += 1
+        if self._bad_since is None:
+            self._bad_since = t
+            self._emit("fault", problem, problem=problem.split(":", 1)[0])
+        if t - self._bad_since >= s.fault_timeout_s - 1e-9:
+            self._fatal = f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): {problem}"
+            return None, "fault"
+        if self.interlock != "overflow" and self._last_u is not None and self._bad_cycles <= s.hold_cycles:
+            if self.interlock != "hold":
+                self._emit("interlock", f"holding the last command {self._last_u:.4f} V for at most "
+                           f"{s.hold_cycles} cycles: {problem}", state="hold", u=self._last_u)
+            return self._last_u, "hold"
+        if self.interlock not in ("fault", "overflow"):
+            self._emit("interlock", f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {problem}",
+                       state="fault")
+        return None, "fault" if self.interlock != "overflow" else "overflow"
+
+    def cycle(self, lateness_us: float) -> None:
+        """One cycle at tick ``self.tick``: read, check, compute, clamp, write, record."""
+        s = self.settings
+        t = self.tick * self.period
+        if not self.commands.empty():
+            self._apply_commands()
+        ref = self._ref_at(t)
+        problem: str | None = None
+        reading: Reading | None
+        try:
+            reading = self.driver.read()
+        except SensorFault as exc:
+            reading, problem = exc.reading, f"{exc.kind}: {exc}"
+        except PlantFault as exc:
+            reading, problem = None, f"{exc.kind}: {exc}"
+        h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
+        if problem is None and reading is not None:
+            problem = self._check(reading, h)
+        u_cmd: float | None = None
+        u: float | None = None
+        diag: Any = {}
+        compute_us = 0.0
+        if problem is None:
+            assert reading is not None
+            if self._bad_since is not None:
+                self._emit("recovered", f"readings valid again after {self._bad_cycles} bad cycle(s)",
+                           cycles=self._bad_cycles)
+                self._bad_since, self._bad_cycles = None, 0
+                if self.interlock in ("hold", "fault"):
+                    self.interlock = "ok"
+            hmax = max(h)
+            if self.interlock == "overflow":
+                if hmax < s.high_limit - s.hysteresis and not int(reading.status) & _OVERFLOW:
+                    self.interlock = "ok"
+                    self._emit("interlock", f"levels below {s.high_limit - s.hysteresis:.3f} m again: control "
+                               "resumes", state="ok")
+            elif hmax >= s.high_limit or int(reading.status) & _OVERFLOW:
+                self.interlock = "overflow"
+                self._emit("interlock", f"level {hmax:.4f} m at or above the high limit {s.high_limit} m: "
+                           "pump stopped", state="overflow", level=hmax)
+            if self.interlock == "ok":
+                c0 = time.perf_counter_ns()
+                cmd = self.controller.update(reading.h, ref)
+                compute_us = (time.perf_counter_ns() - c0) / 1000.0
+                self.compute.add(compute_us)
+                u_cmd = float(cmd.u)
+                u = clamp_command(u_cmd, self.params)
+                diag = dict(cmd.diagnostics)
+                self._last_u = u
+        else:
+            u, self.interlock = self._bad(problem, t)
+        try:
+            if u is None:
+                self.driver.stop()
+            else:
+                self.driver.write(u)
+        except PlantFault as exc:
+            if problem is None:
+                u, self.interlock = self._bad(f"{exc.kind}: write failed: {exc}", t)
+            u = None
+        self._pump_stopped = u is None
+        h_true = reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
+        rec = {
+            "k": self.k,
+            "t": t,
+            "h": h,
+            "h_true": h_true,
+            "h_ref": list(ref.h),
+            "u": u,
+            "u_cmd": u_cmd,
+            "controller": self.controller.name,
+            "compute_us": compute_us,
+            "lateness_us": lateness_us,
+            "interlock": self.interlock,
+            "status": int(reading.status) if reading is not None else int(Status.NONE),
+            "diag": diag,
+        }
+        if not self._record(rec):
+            self.dropped_records += 1
+        self.last_record = rec
+        self.lateness.add(lateness_us)
+        level_src = h_true if h_true is not None else h
+        if None not in level_src:
+            self._rows.append((tuple(level_src), ref.h, math.nan if u is None else u))  # type: ignore[arg-type]
+        self.k += 1
+
+    # ---------------------------------------------------------------- runners
+
+    def _done(self) -> bool:
+        return (
+            self._stop_reason is not None
+            or self._fatal is not None
+            or (self.end_tick is not None and self.tick >= self.end_tick)
+        )
+
+    def _overrun(self, t0_ns: int, end_ns: int) -> None:
+        """After a cycle: when it ended past the next deadline, skip the missed ticks keeping the phase."""
+        period_ns = round(self.period * 1e9)
+        if end_ns > t0_ns + self.tick * period_ns:
+            next_tick = (end_ns - t0_ns) // period_ns + 1
+            missed = next_tick - self.tick
+            self.overruns += 1
+            self.skipped_ticks += missed
+            self._emit("overrun", f"cycle {self.k - 1} ended {(end_ns - t0_ns - self.tick * period_ns) / 1e3:.0f} µs "
+                       f"past the next deadline: {missed} tick(s) skipped", skipped=missed)
+            self.tick = next_tick
+
+    def run_thread(self) -> RunResult:
+        """Real time in the calling thread (the service starts a dedicated one)."""
+        s = self.settings
+        sleeper = AbsoluteSleeper(round(s.spin_us * 1000))
+        warning = sleeper.enter_thread(s.realtime_priority)
+        if warning:
+            log.warning(warning)
+        period_ns = round(self.period * 1e9)
+        return self._run(lambda: self._thread_ticks(sleeper, period_ns))
+
+    def _thread_ticks(self, sleeper: AbsoluteSleeper, period_ns: int) -> None:
+        t0 = time.monotonic_ns() + period_ns
+        while not self._done():
+            deadline = t0 + self.tick * period_ns
+            sleeper.sleep_until(deadline)
+            self.cycle((time.monotonic_ns() - deadline) / 1000.0)
+            self.tick += 1
+            self._overrun(t0, time.monotonic_ns())
+
+    def run_fast(self) -> RunResult:
+        """Virtual time: no sleeping, lateness 0 (each tick advances a simulated plant by Ts)."""
+
+        def ticks() -> None:
+            while not self._done():
+                self.cycle(0.0)
+                self.tick += 1
+
+        return self._run(ticks)
+
+    async def run_asyncio(self) -> RunResult:
+        """Real time on the event loop with ``asyncio.sleep`` to each deadline (the naive tick)."""
+        period_ns = round(self.period * 1e9)
+        t0 = time.monotonic_ns() + period_ns
+        wall0 = time.perf_counter()
+        try:
+            self._begin()
+            while not self._done():
+                deadline = t0 + self.tick * period_ns
+                await asyncio.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+                self.cycle((time.monotonic_ns() - deadline) / 1000.0)
+                self.tick += 1
+                self._overrun(t0, time.monotonic_ns())
+        except BaseException as exc:
+            return self._end(exc, wall0)
+        return self._end(None, wall0)
+
+    def _begin(self) -> None:
+        self.driver.period = self.period
+        self._emit("start", f"loop started: Ts={self.period} s, controller {self.controller.name}, "
+                   f"set point {self.ref.describe()}", period=self.period, controller=self.controller.name)
+
+    def _run(self, ticks: Callable[[], None]) -> RunResult:
+        wall0 = time.perf_counter()
+        try:
+            self._begin()
+            ticks()
+        except BaseException as exc:  # noqa: BLE001 - stop the pump whatever happened
+            return self._end(exc, wall0)
+        return self._end(None, wall0)
+
+    def _end(self, error: BaseException | None, wall0: float) -> RunResult:
+        """Stop the pump, log the stop and build the result."""
+        try:
+            self.driver.stop()
+            pump = "stopped"
+        except PlantFault as exc:
+            pump = f"stop failed: {exc}"
+        if error is not None:
+            code, reason = EXIT_ERROR, f"error: {type(error).__name__}: {error}"
+            log.error("control loop failed", exc_info=error)
+            self._emit("fault", reason, problem="error")
+        elif self._fatal is not None:
+            code, reason = EXIT_FAULT, self._fatal
+            self._emit("fault", reason, problem="timeout")
+        elif self._stop_reason is not None:
+            code, reason = EXIT_OK, self._stop_reason
+        else:
+            code, reason = EXIT_OK, "duration reached"
+        self._emit("stop", f"loop stopped ({reason}); pump {pump}", reason=reason, pump=pump,
+                   exit_code=code, steps=self.k, overruns=self.overruns)
+        return RunResult(
+            exit_code=code,
+            reason=reason,
+            steps=self.k,
+            overruns=self.overruns,
+            skipped_ticks=self.skipped_ticks,
+            lateness=self.lateness.summary("lateness_us"),
+            compute=self.compute.summary("compute_us"),
+            metrics=self._metrics(),
+            wall_s=time.perf_counter() - wall0,
+            plant_s=self.tick * self.period,
+        )
+
+    def _metrics(self) -> dict[str, Any]:
+        if not self._rows:
+            return {}
+        h, ref, u = zip(*self._rows)
+        return tracking_metrics(np.array(h), np.array(ref), np.array(u))
+
+
+def start_thread(loop: ControlLoop, done: Callable[[RunResult], None]) -> threading.Thread:
+    """Run ``loop`` (real time or fast, per its settings) in a dedicated thread; ``done(result)`` at the end."""
+
+    def main() -> None:
+        done(loop.run_fast() if loop.settings.fast else loop.run_thread())
+
+    th = threading.Thread(target=main, name="tankd-loop", daemon=True)
+    th.start()
+    return th

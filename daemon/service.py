@@ -1,0 +1,396 @@
+"""``tankd run``: the service around the control loop.
+
+Lifecycle: configure (settings, controller, set points prepared, driver built) -> activate
+(recorder opened, driver opened, control socket listening, READY=1) -> run (the loop in
+its real-time thread, or on virtual time with ``--fast``) -> deactivate (pump stopped,
+STOPPING=1) -> stop (log finished, summary printed). The asyncio event loop owns the
+control socket, signals (SIGTERM/SIGINT: stop; SIGHUP: rotate the log), the systemd
+watchdog and the status line; the control cycle never runs on it (except with the naive
+``loop.tick = "asyncio"``, kept for comparison).
+
+Exit codes: 0 after the duration or a stop request, 2 for bad configuration, 3 when a
+plant fault persisted (systemd restarts the service), 1 for any other failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+from daemon.client import MAX_REQUEST_BYTES
+from daemon.config import ConfigError
+from daemon.control.base import Controller
+from daemon.control.registry import CONTROLLERS, make_controller
+from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
+from daemon.model import SetpointError, setpoint_from_spec
+from daemon.notify import Notifier
+from daemon.recorder import Recorder
+from daemon.logschema import software_versions
+from daemon.scenarios import SCENARIOS
+from daemon.settings import Settings, load_settings
+from drivers.base import Driver, PlantFault
+from drivers.registry import DRIVERS, make_driver
+
+__all__ = ["add_arguments", "main", "Service"]
+
+log = logging.getLogger("tankd")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``tankd run`` (each overrides the configuration file)."""
+    parser.add_argument("--config", type=Path, help="TOML configuration file (see deploy/tankd.toml)")
+    parser.add_argument("--plant", choices=sorted(DRIVERS), help="plant driver (default fmu)")
+    parser.add_argument("--port", help="serial device of the board (--plant serial)")
+    parser.add_argument("--controller", help=f"controller: {', '.join(CONTROLLERS)}")
+    parser.add_argument("--scenario", choices=sorted(SCENARIOS), type=str.upper, help="scenario (default S1)")
+    parser.add_argument("--setpoint", help="fixed set point instead of the scenario's: H3=0.20 or H1,H2,H3")
+    parser.add_argument("--duration", type=float, help="run length in s (0: until stopped; default the scenario's)")
+    parser.add_argument("--fast", action="store_true", help="no sleeping: virtual time (FMU plant)")
+    parser.add_argument("--log-dir", type=Path, help="folder of the MCAP logs (default logs)")
+    parser.add_argument("--socket", help="control socket path")
+
+
+def _under_systemd() -> bool:
+    return bool(os.environ.get("INVOCATION_ID") or os.environ.get("NOTIFY_SOCKET") or os.environ.get("JOURNAL_STREAM"))
+
+
+class Service:
+    """One configured run: owns the loop, the driver, the recorder, the socket and notifications."""
+
+    def __init__(self, settings: Settings, controller: Controller, driver: Driver, recorder: Recorder) -> None:
+        self.settings = settings
+        self.controller = controller
+        self.driver = driver
+        self.recorder = recorder
+        self.notifier = Notifier(settings.service.notify)
+        self.loop: ControlLoop | None = None
+        self._aio: asyncio.AbstractEventLoop | None = None
+        self._server: asyncio.AbstractServer | None = None
+        self._switching = asyncio.Lock()
+
+    # ------------------------------------------------------------------ events
+
+    def _log_event(self, kind: str, message: str, **fields: Any) -> None:
+        """Called from the loop thread: log on the event loop (the loop thread never writes to stderr)."""
+        aio = self._aio
+        if aio is not None and not aio.is_closed():
+            level = logging.WARNING if kind in ("fault", "interlock", "overrun", "dropped") else logging.INFO
+            try:
+                aio.call_soon_threadsafe(log.log, level, "%s: %s", kind, message)
+            except RuntimeError:  # the event loop closed meanwhile
+                pass
+
+    def _event(self, kind: str, message: str, **fields: Any) -> None:
+        """An event from the service side, on the loop's clock."""
+        loop = self.loop
+        if loop is not None:
+            fields.setdefault("t", loop.tick * loop.period)
+            fields.setdefault("k", loop.k)
+        self.recorder.event(kind, message, **fields)
+        log.info("%s: %s", kind, message)
+
+    # ------------------------------------------------------------------ socket
+
+    async def _start_socket(self) -> Path:
+        path = self.settings.service.socket_path
+        if path.exists():
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                probe.connect(str(path))
+            except OSError:
+                path.unlink()  # stale socket of a dead daemon
+            else:
+                raise ConfigError(f"service.socket = {str(path)!r} is in use by a running tankd; stop it or "
+                                  "choose another path (--socket)")
+            finally:
+                probe.close()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        old = os.umask(0o777 & ~self.settings.service.mode)
+        try:
+            self._server = await asyncio.start_unix_server(self._client, path=str(path), limit=MAX_REQUEST_BYTES)
+        finally:
+            os.umask(old)
+        os.chmod(path, self.settings.service.mode)
+        return path
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                try:
+                    line = await reader.readline()
+                except (ValueError, asyncio.LimitOverrunError):
+                    await self._reply(writer, {"ok": False, "code": "bad_request",
+                                               "error": f"request longer than {MAX_REQUEST_BYTES} bytes"})
+                    break
+                if not line:
+                    break
+                await self._reply(writer, await self._handle(line))
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            writer.close()
+
+    @staticmethod
+    async def _reply(writer: asyncio.StreamWriter, reply: dict[str, Any]) -> None:
+        writer.write(json.dumps(reply).encode() + b"\n")
+        await writer.drain()
+
+    async def _handle(self, line: bytes) -> dict[str, Any]:
+        """Answer one request line; every failure becomes an error reply."""
+
+        def bad(msg: str) -> dict[str, Any]:
+            return {"ok": False, "code": "bad_request", "error": msg}
+
+        try:
+            req = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return bad("the request is not JSON; send one object per line, e.g. {\"cmd\": \"status\"}")
+        if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
+            return bad("the request must be a JSON object with a string 'cmd': status, setpoint, controller or stop")
+        cmd = req["cmd"]
+        try:
+            if cmd == "status":
+                return self.status()
+            if cmd == "setpoint":
+                spec = req.get("spec")
+                if not isinstance(spec, str):
+                    return bad("setpoint needs 'spec': a string such as 'H3=0.20' or '0.10,0.173,0.182'")
+                return await self._setpoint(spec)
+            if cmd == "controller":
+                name = req.get("name")
+                if name not in CONTROLLERS:
+                    return bad(f"controller needs 'name', one of {', '.join(CONTROLLERS)}; got {name!r}")
+                return await self._controller(name)
+            if cmd == "stop":
+                assert self.loop is not None
+                self.loop.request_stop("stop request on the control socket")
+                return {"ok": True, "k": self.loop.k}
+        except (SetpointError, ConfigError) as exc:
+            return bad(str(exc))
+        except Exception as exc:  # noqa: BLE001 - a request must never take the service down
+            log.exception("request %r failed", cmd)
+            return {"ok": False, "code": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        return bad(f"unknown cmd {cmd!r}; choose status, setpoint, controller or stop")
+
+    def status(self) -> dict[str, Any]:
+        """The status reply: the last step and the run's statistics."""
+        loop = self.loop
+        assert loop is not None
+        rec = loop.last_record or {}
+        return {
+            "ok": True,
+            "k": loop.k,
+            "t": loop.tick * loop.period,
+            "h": rec.get("h"),
+            "h_true": rec.get("h_true"),
+            "h_ref": list(loop.ref.h),
+            "u_ref": loop.ref.u,
+            "setpoint": loop.setpoint_spec,
+            "u": rec.get("u"),
+            "controller": loop.controller.name,
+            "interlock": loop.interlock,
+            "overruns": loop.overruns,
+            "lateness_us_p50": loop.lateness.percentile(50),
+            "lateness_us_p99": loop.lateness.percentile(99),
+            "dropped_records": self.recorder.dropped,
+            "log": str(self.recorder.path),
+            "period": loop.period,
+            "fast": self.settings.loop.fast,
+        }
+
+    async def _wait_applied(self, submit: Any) -> int:
+        aio = asyncio.get_running_loop()
+        fut: asyncio.Future[int] = aio.create_future()
+        submit(lambda k: aio.call_soon_threadsafe(fut.set_result, k))
+        return await fut
+
+    async def _setpoint(self, spec: str) -> dict[str, Any]:
+        loop = self.loop
+        assert loop is not None
+        aio = asyncio.get_running_loop()
+        ref = setpoint_from_spec(spec, self.settings.plant, h_limit=self.settings.loop.high_limit)
+        async with self._switching:
+            requested_k = loop.k
+            self._event("setpoint", f"set point {spec} requested: {ref.describe()}", phase="requested", spec=spec,
+                        h_ref=list(ref.h), u_ref=ref.u)
+            controller = loop.controller
+            if not controller.is_prepared(ref):
+                await aio.run_in_executor(None, controller.prepare, ref)
+            applied_k = await self._wait_applied(lambda done: loop.submit_setpoint(ref, spec, done))
+        return {"ok": True, "spec": spec, "requested_k": requested_k, "applied_k": applied_k,
+                "h_ref": list(ref.h), "u_ref": ref.u}
+
+    async def _controller(self, name: str) -> dict[str, Any]:
+        loop = self.loop
+        assert loop is not None
+        aio = asyncio.get_running_loop()
+        s = self.settings
+        async with self._switching:
+            self._event("controller", f"controller {name} requested", phase="requested", name=name)
+            new = await aio.run_in_executor(None, make_controller, name, s.controller_table, s.plant)
+            for _, ref in [*s.setpoints, (0.0, loop.ref)]:
+                await aio.run_in_executor(None, new.prepare, ref)
+            new.reset()
+            applied_k = await self._wait_applied(lambda done: loop.submit_controller(new, done))
+        return {"ok": True, "name": name, "applied_k": applied_k}
+
+    # ------------------------------------------------------------------ supervision
+
+    async def _watchdog(self) -> None:
+        """Ping systemd's watchdog while the loop makes progress (a stuck loop gets restarted)."""
+        assert self.loop is not None and self.notifier.watchdog_s
+        last = -1
+        while True:
+            await asyncio.sleep(self.notifier.watchdog_s / 3)
+            if self.loop.k != last:
+                last = self.loop.k
+                self.notifier.send(watchdog=1, status=self._status_text())
+
+    def _status_text(self) -> str:
+        loop = self.loop
+        assert loop is not None
+        rec = loop.last_record
+        if rec is None:
+            return "starting"
+        h = " ".join("  -   " if v is None else f"{v:.4f}" for v in rec["h"])
+        u = "stopped" if rec["u"] is None else f"{rec['u']:.3f}V"
+        return (f"t={rec['t']:8.2f}s h=[{h}] ref H3={loop.ref.h[2]:.4f} u={u} "
+                f"late={rec['lateness_us']:5.0f}us {loop.interlock}")
+
+    async def _status_line(self) -> None:
+        try:
+            while True:
+                await asyncio.sleep(self.settings.service.status_interval_s)
+                sys.stderr.write("\r" + self._status_text() + "\x1b[K")
+                sys.stderr.flush()
+        finally:
+            sys.stderr.write("\n")
+
+    def _want_status_line(self) -> bool:
+        mode = self.settings.service.status_line
+        return mode == "on" or (mode == "auto" and sys.stderr.isatty() and not _under_systemd())
+
+    def _rotate(self) -> None:
+        path = self.recorder.rotate()
+        log.info("rotate: logging continues in %s", path)
+
+    # ------------------------------------------------------------------ run
+
+    async def run(self) -> tuple[int, RunResult | None]:
+        """Activate, run until the end or a stop, deactivate; returns the exit code and the result."""
+        s = self.settings
+        self._aio = aio = asyncio.get_running_loop()
+        self.driver.period = s.loop.period
+        try:
+            self.driver.open()
+        except PlantFault as exc:
+            print(f"tankd run: error: the {s.service.plant} plant cannot be opened: {exc}", file=sys.stderr)
+            return EXIT_FAULT, None
+        tasks: list[asyncio.Task[Any]] = []
+        result: RunResult | None = None
+        try:
+            self.loop = loop = ControlLoop(
+                self.driver, self.controller, s.plant, s.loop, s.setpoints,
+                record=self.recorder.step, event=self.recorder.event, duration=s.duration, on_event=self._log_event,
+            )
+            if s.service.setpoint:
+                loop.setpoint_spec = s.service.setpoint
+            socket_path = await self._start_socket()
+            path = self.recorder.open()
+            log.info("logging to %s; control socket %s", path, socket_path)
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                aio.add_signal_handler(sig, loop.request_stop, f"signal {sig.name}")
+            aio.add_signal_handler(signal.SIGHUP, self._rotate)
+            if s.loop.tick == "asyncio" and not s.loop.fast:
+                done_fut: asyncio.Future[RunResult] = aio.create_task(loop.run_asyncio())
+            else:
+                done_fut = aio.create_future()
+                start_thread(loop, lambda r: aio.call_soon_threadsafe(done_fut.set_result, r))
+            self.notifier.send(ready=1, status=f"running {s.scenario.name if not s.service.setpoint else s.service.setpoint}"
+                               f" with {self.controller.name}, log {path.name}")
+            if self.notifier.watchdog_s:
+                tasks.append(aio.create_task(self._watchdog()))
+            if self._want_status_line():
+                tasks.append(aio.create_task(self._status_line()))
+            result = await done_fut
+        finally:
+            self.notifier.send(stopping=1, status="stopping")
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+                aio.remove_signal_handler(sig)
+            if self._server is not None:
+                self._server.close()
+                s.service.socket_path.unlink(missing_ok=True)
+            self.driver.close()
+            if self.recorder.path != Path():
+                self.recorder.close()
+            self.notifier.close()
+        if self.recorder.error is not None:
+            print(f"tankd run: error: the log {self.recorder.path} may be incomplete: {self.recorder.error}",
+                  file=sys.stderr)
+            return max(result.exit_code, EXIT_ERROR), result
+        return result.exit_code, result
+
+
+def _fmt(value: Any, spec: str) -> str:
+    return "-" if value is None or value != value else format(value, spec)
+
+
+def summary(result: RunResult, settings: Settings, recorder: Recorder, controller: str) -> str:
+    """The end-of-run summary (text)."""
+    m = result.metrics
+    speed = result.plant_s / result.wall_s if result.wall_s > 0 else float("nan")
+    lat, comp = result.lateness, result.compute
+    lines = [
+        f"tankd: {result.steps} steps, plant time {result.plant_s:.2f} s in {result.wall_s:.2f} s "
+        f"({speed:.1f}x real time); ended: {result.reason}",
+        f"  controller {controller}; ISE {_fmt(m.get('ise'), '.4e')}  IAE {_fmt(m.get('iae'), '.4e')}  "
+        f"TV(u) {_fmt(m.get('tv_u'), '.4f')} V  input changes {m.get('input_changes', '-')}  "
+        f"max level {_fmt(m.get('max_level_m'), '.4f')} m  final offset {_fmt(m.get('final_offset_m'), '.5f')} m",
+        f"  overruns {result.overruns} ({result.skipped_ticks} ticks skipped); lateness p50 "
+        f"{_fmt(lat['lateness_us_p50'], '.0f')} µs p99 {_fmt(lat['lateness_us_p99'], '.0f')} µs max "
+        f"{_fmt(lat['lateness_us_max'], '.0f')} µs; compute p50 {_fmt(comp['compute_us_p50'], '.0f')} µs "
+        f"p99 {_fmt(comp['compute_us_p99'], '.0f')} µs; dropped records {recorder.dropped}",
+        f"  log: {', '.join(str(p) for p in recorder.files) or '-'}",
+    ]
+    return "\n".join(lines)
+
+
+def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
+    """Configure: the controller (prepared for every scheduled set point), the driver and the recorder."""
+    s = settings
+    controller = make_controller(s.controller_name, s.controller_table, s.plant)
+    for _, ref in s.setpoints:
+        controller.prepare(ref)
+    controller.reset()
+    driver = make_driver(s.service.plant, s.driver_table, s.plant)
+    metadata = {
+        "config": s.to_dict(),
+        "design_hash": getattr(controller, "design_hash", None),
+        "versions": software_versions(),
+        "scenario": s.scenario.name,
+        "controller": controller.name,
+    }
+    return controller, driver, Recorder(s.recorder, metadata)
+
+
+def main(args: argparse.Namespace) -> int:
+    """``tankd run``."""
+    logging.basicConfig(level=logging.INFO, format="tankd: %(message)s", stream=sys.stderr)
+    settings = load_settings(args)
+    controller, driver, recorder = build(settings)
+    service = Service(settings, controller, driver, recorder)
+    code, result = asyncio.run(service.run())
+    if result is not None:
+        print(summary(result, settings, recorder, service.loop.controller.name if service.loop else controller.name))
+    return code
