@@ -7,8 +7,9 @@ Model Exchange, zips it with ``modelDescription.xml`` and the sources into
 
 The FMU is rebuilt only when it is missing or stale: a build key (hash of the sources,
 the model description, the FMI headers, the compiler and its flags) is stored beside
-it. The output goes to ``plant_fmu/out/`` when the package directory is writable, else
-to ``$XDG_CACHE_HOME/tankd`` (default ``~/.cache/tankd``). Concurrent builds are
+it. The output goes to ``$TANKD_FMU_DIR`` if set, else to ``plant_fmu/out/`` when the
+package directory is writable, else to ``$XDG_CACHE_HOME/tankd`` (default
+``~/.cache/tankd``). Concurrent builds are
 serialised by a file lock and each file is replaced atomically, so a reader never sees a
 half-written FMU.
 """
@@ -94,7 +95,10 @@ def _binary_platform() -> str:
 
 
 def fmu_output_dir() -> Path:
-    """Where the FMU goes: ``plant_fmu/out/`` if writable, else the user cache directory."""
+    """Where the FMU goes: ``$TANKD_FMU_DIR``, else ``plant_fmu/out/`` if writable, else the user cache."""
+    override = os.environ.get("TANKD_FMU_DIR", "").strip()
+    if override:
+        return Path(override).expanduser().resolve()
     local = PACKAGE_DIR / "out"
     if os.access(local if local.exists() else PACKAGE_DIR, os.W_OK):
         return local
