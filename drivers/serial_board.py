@@ -1,0 +1,510 @@
+"""The serial board driver: an MT-BOARD (``BOARD_PROTOCOL.md``) behind the driver lifecycle.
+
+Configuration (``[driver.serial]``; every key but ``port`` optional)::
+
+    port = "/dev/ttyACM0"        # a device path or any pyserial URL: socket://host:port, rfc2217://...
+    baud = 115200                # ignored by pseudo-terminals, USB CDC ports and sockets
+    reply_timeout_ms = 5.0       # wait for one reply (the board answers within 2 ms)
+    retries = 1                  # further attempts per request, as far as the cycle budget allows
+    cycle_budget_ms = 0.0        # time one cycle's round trip may take; 0: 80 % of the loop period
+    open_timeout_ms = 200.0      # wait for each reply while opening (IDENT, WATCHDOG, STOP)
+    open_retries = 3
+    watchdog_ms = 500            # board watchdog (1..16383 ms, 0 = off); must exceed two loop periods
+    gains = [1.00e-6, 1.10e-6, 0.95e-6]   # level calibration H = gain * (count - bias)
+    biases = [100000, 120000, 90000]
+    reconnect_min_ms = 100.0     # background reconnect backoff: first wait, doubled up to
+    reconnect_max_ms = 2000.0
+
+Cycle (see :mod:`drivers.base`): ``write(u)`` sends SET_READ(duty, enable) and keeps the
+DATA reply for the next ``read()``; the first ``stop()`` after running sends STOP (pump off
+at once), later stopped cycles send SET_READ(0, enable cleared), which keeps the link, the
+board's watchdog and a lock-step emulator's clock going; ``read()`` returns the kept
+reply, or does a READ when there is none (the first cycle, after a STOP or a fault).
+
+Robustness: every request waits at most ``reply_timeout_ms`` and is retried while the
+cycle budget allows; stale bytes are drained before each request; replies that do not
+belong to the request (wrong type, a duty echo that differs, a repeated sequence number)
+are discarded; garbage and bad checksums are counted; a sequence jump is logged as missed
+replies. When the port disappears the driver raises :class:`~drivers.base.LinkLost` and
+reconnects in a background thread with exponential backoff; until then ``read``/``write``/
+``stop`` raise ``LinkLost`` at once, so the loop keeps its cadence with the pump in its
+safe state (the board's own watchdog stops the pump meanwhile). Every event is logged and
+kept in :meth:`SerialBoardDriver.drain_events` and :meth:`SerialBoardDriver.counters`.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import socket
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import serial
+
+from daemon.config import ConfigError, load_section
+from daemon.model import PlantParams
+from drivers import mtboard as mb
+from drivers.base import Driver, LinkLost, PlantTimeout, ProtocolError, Reading, SensorFault, Status
+
+__all__ = ["SerialSettings", "SerialBoardDriver", "DriverEvent", "IncompatibleBoard", "BoardRefused", "make"]
+
+log = logging.getLogger(__name__)
+
+
+class IncompatibleBoard(ProtocolError):
+    """The device is not an MT-BOARD, or speaks another protocol major version."""
+
+
+class BoardRefused(ProtocolError):
+    """The board answered ERROR to a request it will not accept however often it is sent."""
+
+
+@dataclass(frozen=True)
+class SerialSettings:
+    """``[driver.serial]``: see the module docstring for every key and its default."""
+
+    port: str = ""
+    baud: int = 115200
+    reply_timeout_ms: float = 5.0
+    retries: int = 1
+    cycle_budget_ms: float = 0.0
+    open_timeout_ms: float = 200.0
+    open_retries: int = 3
+    watchdog_ms: int = 500
+    gains: tuple[float, float, float] = mb.Calibration.gains
+    biases: tuple[float, float, float] = mb.Calibration.biases
+    reconnect_min_ms: float = 100.0
+    reconnect_max_ms: float = 2000.0
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, key: str, allowed: str) -> None:
+            if not ok:
+                raise ConfigError(f"driver.serial.{key} = {getattr(self, key)!r} is not allowed: {allowed}")
+
+        need(self.baud > 0, "baud", "a positive baud rate such as 115200")
+        need(0 < self.reply_timeout_ms <= 10000, "reply_timeout_ms", "a time in (0, 10000] ms")
+        need(0 <= self.retries <= 10, "retries", "a whole number in 0..10")
+        need(0 <= self.cycle_budget_ms <= 60000, "cycle_budget_ms", "0 (80 % of the loop period) or a time in ms")
+        need(0 < self.open_timeout_ms <= 60000, "open_timeout_ms", "a time in (0, 60000] ms")
+        need(0 <= self.open_retries <= 100, "open_retries", "a whole number in 0..100")
+        need(0 <= self.watchdog_ms <= mb.WATCHDOG_MAX_MS, "watchdog_ms", f"0 (off) or 1..{mb.WATCHDOG_MAX_MS} ms")
+        need(0 < self.reconnect_min_ms <= self.reconnect_max_ms, "reconnect_min_ms", "a positive time up to reconnect_max_ms")
+        try:
+            mb.Calibration(self.gains, self.biases)
+        except ValueError as exc:
+            raise ConfigError(f"driver.serial.gains/biases = {list(self.gains)}/{list(self.biases)}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class DriverEvent:
+    """Something the driver noticed: ``kind`` (``timeout``, ``link_lost``, ...), monotonic time, text."""
+
+    t: float
+    kind: str
+    message: str
+
+
+#: status bits whose rising edge is an event worth a log line
+_EDGE_BITS = {
+    Status.WATCHDOG_TRIPPED: ("watchdog_tripped", "the board's watchdog stopped the pump"),
+    Status.OVERFLOW: ("overflow", "the board's overflow switch is on (a level >= 0.345 m)"),
+    Status.SENSOR_FAULT: ("sensor_fault", "the board reports a level sensor fault"),
+}
+
+
+class _Link:
+    """One open port and its reply decoder (replaced whole on reconnect)."""
+
+    def __init__(self, port: serial.SerialBase) -> None:
+        self.port = port
+        self.decoder = mb.ReplyDecoder()
+        self.last_seq: int | None = None
+
+    def close(self) -> None:
+        try:
+            self.port.close()
+        except Exception:  # noqa: BLE001 - a vanished device may fail to close; it is gone either way
+            pass
+
+
+_CORRUPT = object()  # a reply arrived with a bad checksum: resend at once
+
+
+class SerialBoardDriver(Driver):
+    """The MT-BOARD over pyserial (see the module docstring)."""
+
+    name = "serial"
+
+    def __init__(self, settings: SerialSettings, params: PlantParams) -> None:
+        self.settings = settings
+        self.params = params
+        self.cal = mb.Calibration(settings.gains, settings.biases)
+        self.ident: mb.IdentReply | None = None
+        self._link: _Link | None = None
+        self._kept: mb.DataReply | None = None
+        self._stop_sent = True
+        self._last_status = Status.NONE
+        self._lock = threading.Lock()
+        self._closing = threading.Event()
+        self._reconnector: threading.Thread | None = None
+        self._fatal: ProtocolError | None = None
+        self._events: collections.deque[DriverEvent] = collections.deque(maxlen=1000)
+        self._counters: collections.Counter[str] = collections.Counter()
+
+    # ---------------------------------------------------------------- events
+
+    def _event(self, kind: str, message: str, level: int = logging.WARNING) -> None:
+        log.log(level, "serial %s: %s", kind, message)
+        with self._lock:
+            self._counters[kind] += 1
+            self._events.append(DriverEvent(time.monotonic(), kind, message))
+
+    def drain_events(self) -> list[DriverEvent]:
+        """The events since the last call (oldest first; at most the last 1000)."""
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+        return out
+
+    def counters(self) -> dict[str, int]:
+        """How often each event kind happened, plus requests, replies and decoder drops."""
+        with self._lock:
+            return dict(self._counters)
+
+    # ---------------------------------------------------------------- connection
+
+    @property
+    def budget_s(self) -> float:
+        """Time one cycle's round trip (with retries) may take."""
+        if self.settings.cycle_budget_ms > 0:
+            return self.settings.cycle_budget_ms / 1000.0
+        return 0.8 * self.period
+
+    def _connect(self) -> _Link:
+        """Open the port, flush, IDENT, WATCHDOG and STOP: a board ready with its pump off."""
+        s = self.settings
+        local = "://" not in s.port
+        try:
+            port = serial.serial_for_url(s.port, baudrate=s.baud, timeout=0, write_timeout=1.0, do_not_open=True)
+            if local:
+                port.exclusive = True  # two daemons must not drive one board
+            port.open()
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkLost(f"cannot open serial port {s.port!r}: {exc}; check driver.serial.port (or --port)") from exc
+        sock = getattr(port, "_socket", None)
+        if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        link = _Link(port)
+        try:
+            port.reset_input_buffer()
+            port.reset_output_buffer()
+            timeout = s.open_timeout_ms / 1000.0
+            budget = timeout * (s.open_retries + 1)
+            ident = self._transact(link, mb.IdentRequest(), mb.IdentReply, timeout, s.open_retries, budget)
+            assert isinstance(ident, mb.IdentReply)
+            self._check_ident(ident)
+            self._transact(link, mb.WatchdogRequest(s.watchdog_ms), mb.AckReply, timeout, s.open_retries, budget)
+            self._transact(link, mb.StopRequest(), mb.AckReply, timeout, s.open_retries, budget)
+        except (serial.SerialException, OSError) as exc:
+            link.close()
+            raise LinkLost(f"serial port {s.port!r} failed while opening the board: {exc}") from exc
+        except BaseException:
+            link.close()
+            raise
+        self.ident = ident
+        return link
+
+    def _check_ident(self, ident: mb.IdentReply) -> None:
+        if ident.name != mb.MAGIC:
+            raise IncompatibleBoard(
+                f"the device at {self.settings.port!r} is not an MT-BOARD (it names itself {ident.name!r}, "
+                f"expected {mb.MAGIC!r}); check driver.serial.port"
+            )
+        if ident.major != mb.PROTOCOL_MAJOR:
+            raise IncompatibleBoard(
+                f"the board at {self.settings.port!r} speaks MT-BOARD protocol {ident.major}.{ident.minor}, "
+                f"this driver speaks {mb.PROTOCOL_MAJOR}.x: use a board (firmware) of protocol {mb.PROTOCOL_MAJOR}"
+            )
+
+    def open(self) -> None:
+        """Connect: flush, IDENT (refusing another protocol major), enable the watchdog, STOP."""
+        s = self.settings
+        if s.watchdog_ms and s.watchdog_ms / 1000.0 <= 2 * self.period:
+            raise ConfigError(
+                f"driver.serial.watchdog_ms = {s.watchdog_ms} is not allowed: it must exceed two loop periods "
+                f"({2000 * self.period:g} ms), or the board stops the pump between cycles"
+            )
+        self._closing.clear()
+        self._fatal = None
+        self._link = self._connect()
+        self._kept = None
+        self._stop_sent = True
+        assert self.ident is not None
+        self._event(
+            "opened",
+            f"{s.port}: MT-BOARD protocol {self.ident.major}.{self.ident.minor}, "
+            + (f"watchdog {s.watchdog_ms} ms" if s.watchdog_ms else "watchdog OFF"),
+            logging.INFO if s.watchdog_ms else logging.WARNING,
+        )
+
+    def close(self) -> None:
+        """STOP the pump (best effort) and release the port; stops a background reconnect. Safe twice."""
+        self._closing.set()
+        worker = self._reconnector
+        if worker is not None:
+            worker.join(timeout=5.0)
+            self._reconnector = None
+        with self._lock:
+            link, self._link = self._link, None
+        if link is None:
+            return
+        try:
+            timeout = self.settings.open_timeout_ms / 1000.0
+            self._transact(link, mb.StopRequest(), mb.AckReply, timeout, 1, 2 * timeout)
+        except Exception as exc:  # noqa: BLE001 - closing must not fail; the board's watchdog is the backstop
+            log.warning("serial: STOP on close failed (%s); the board's watchdog will stop the pump", exc)
+        link.close()
+
+    def _lose(self, link: _Link, exc: BaseException) -> LinkLost:
+        """The port failed: drop it, start reconnecting in the background, return the error to raise."""
+        with self._lock:
+            if self._link is link:
+                self._link = None
+        link.close()
+        self._kept = None
+        self._event("link_lost", f"serial port {self.settings.port!r} lost ({exc}); reconnecting in the background", logging.ERROR)
+        self._start_reconnect()
+        return LinkLost(f"serial port {self.settings.port!r} lost: {exc}")
+
+    def _start_reconnect(self) -> None:
+        if self._closing.is_set() or (self._reconnector is not None and self._reconnector.is_alive()):
+            return
+        self._reconnector = threading.Thread(target=self._reconnect_worker, name="serial-reconnect", daemon=True)
+        self._reconnector.start()
+
+    def _reconnect_worker(self) -> None:
+        s = self.settings
+        delay = s.reconnect_min_ms / 1000.0
+        attempt = 0
+        while not self._closing.wait(delay):
+            attempt += 1
+            try:
+                link = self._connect()
+            except IncompatibleBoard as exc:
+                self._fatal = exc
+                self._event("incompatible_board", str(exc), logging.ERROR)
+                return
+            except Exception as exc:  # noqa: BLE001 - any failure to reconnect means: try again later
+                log.info("serial: reconnect attempt %d failed: %s (next in %.2f s)", attempt, exc, delay)
+                delay = min(2 * delay, s.reconnect_max_ms / 1000.0)
+                continue
+            if self._closing.is_set():
+                link.close()
+                return
+            self._kept = None
+            self._stop_sent = True
+            with self._lock:
+                self._link = link
+            self._event("reconnected", f"{s.port} is back after {attempt} attempt(s); the pump is stopped", logging.INFO)
+            return
+
+    def _current(self) -> _Link:
+        link = self._link
+        if link is not None:
+            return link
+        if self._fatal is not None:
+            raise self._fatal
+        if self._reconnector is not None and self._reconnector.is_alive():
+            raise LinkLost(f"serial port {self.settings.port!r} is lost; reconnecting in the background")
+        raise LinkLost(f"serial port {self.settings.port!r} is not open")
+
+    # ---------------------------------------------------------------- transactions
+
+    def _drain(self, link: _Link) -> None:
+        """Drop whatever arrived since the last reply: by the protocol it answers nothing we will send."""
+        link.port.timeout = 0
+        stale = link.port.read(4096)
+        if stale:
+            items = link.decoder.feed(stale)
+            frames = sum(1 for x in items if not isinstance(x, mb.Rejected))
+            self._event("stale_bytes", f"discarded {len(stale)} byte(s) ({frames} frame(s)) before a request", logging.INFO)
+        link.decoder.reset()
+
+    def _transact(
+        self, link: _Link, req: mb.Request, expect: type, timeout: float, retries: int, budget: float
+    ) -> mb.Reply:
+        """Send ``req`` and return its reply of type ``expect``, retrying within ``budget`` seconds.
+
+        Raises :class:`PlantTimeout` when no valid reply came, :class:`BoardRefused` for an
+        ERROR that a retry cannot fix, and lets serial errors through for the caller.
+        """
+        start = time.monotonic()
+        end = start + budget
+        raw = req.encode()
+        name = mb.RequestCode(req.code).name
+        attempt = 0
+        last_problem = "no reply"
+        while True:
+            attempt += 1
+            self._drain(link)
+            link.port.write(raw)
+            with self._lock:
+                self._counters["requests"] += 1
+            now = time.monotonic()
+            got = self._await(link, req, expect, now + min(timeout, max(end - now, 0.0)))
+            if isinstance(got, mb.ErrorReply):
+                self._event("error_reply", f"the board answered {name} with {got.describe()}")
+                if got.error == mb.ErrorCode.OUT_OF_RANGE:
+                    raise BoardRefused(f"the board refused {name} {req}: {got.describe()}")
+                last_problem = got.describe()
+            elif got is _CORRUPT:
+                last_problem = "a corrupted reply"
+            elif got is not None:
+                with self._lock:
+                    self._counters["replies"] += 1
+                if isinstance(got, (mb.AckReply, mb.DataReply)):
+                    self._note_status(Status(got.status & 0x0F), f"{mb.ReplyCode(got.code).name} to {name}")
+                return got  # type: ignore[return-value]
+            else:
+                last_problem = "no reply"
+                self._event("timeout", f"no reply to {name} within {1000 * timeout:.1f} ms (attempt {attempt})")
+            now = time.monotonic()
+            if attempt > retries or now >= end:
+                raise PlantTimeout(
+                    f"the board at {self.settings.port!r} gave no valid reply to {name} after {attempt} attempt(s) "
+                    f"in {1000 * (now - start):.1f} ms (last: {last_problem})"
+                )
+            with self._lock:
+                self._counters["retries"] += 1
+
+    def _await(self, link: _Link, req: mb.Request, expect: type, deadline: float) -> Any:
+        """Read until a reply to ``req`` arrives; None at the deadline."""
+        dec = link.decoder
+        before = (dec.stats.garbage_bytes, dec.stats.bad_checksum, dec.stats.truncated, dec.stats.unknown_codes)
+        try:
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                link.port.timeout = left
+                want = dec.bytes_wanted() or (mb.REPLY_DATA_LEN[expect.code] + 2)
+                chunk = link.port.read(want)
+                for item in dec.feed(chunk):
+                    if isinstance(item, mb.Rejected):
+                        if item.reason is mb.ErrorCode.BAD_CHECKSUM:
+                            return _CORRUPT
+                        continue
+                    if isinstance(item, mb.ErrorReply):
+                        return item
+                    if not isinstance(item, expect):
+                        self._event("stale_reply", f"discarded a {type(item).__name__} while waiting for {expect.__name__}", logging.INFO)
+                        continue
+                    if isinstance(item, mb.DataReply) and not self._accept_data(link, req, item):
+                        continue
+                    return item
+        finally:
+            after = (dec.stats.garbage_bytes, dec.stats.bad_checksum, dec.stats.truncated, dec.stats.unknown_codes)
+            g, c, t, u = (a - b for a, b in zip(after, before))
+            if c:
+                self._event("bad_checksum", f"dropped {c} reply frame(s) with a bad checksum")
+            elif g:
+                self._event("garbage", f"skipped {g} byte(s) of garbage ({t} cut-off frame(s), {u} unknown code(s))")
+
+    def _accept_data(self, link: _Link, req: mb.Request, data: mb.DataReply) -> bool:
+        """Whether a DATA reply answers ``req``: a SET_READ must be echoed; a repeated sequence is stale."""
+        if isinstance(req, mb.SetReadRequest) and data.duty != req.duty:
+            self._event("stale_reply", f"discarded DATA seq {data.seq} echoing duty {data.duty}, sent {req.duty}", logging.INFO)
+            return False
+        if link.last_seq is not None:
+            step = mb.seq_distance(link.last_seq, data.seq)
+            if step == 0:
+                self._event("duplicate_reply", f"discarded DATA with the repeated sequence {data.seq}")
+                return False
+            if step != 1:
+                self._event("seq_jump", f"sequence jumped {link.last_seq} -> {data.seq}: {step - 1} reply(ies) missed")
+        link.last_seq = data.seq
+        return True
+
+    def _cycle(self, req: mb.Request, expect: type) -> mb.Reply:
+        """One request inside the cycle budget; a failing port becomes :class:`LinkLost`."""
+        link = self._current()
+        s = self.settings
+        try:
+            return self._transact(link, req, expect, s.reply_timeout_ms / 1000.0, s.retries, self.budget_s)
+        except (serial.SerialException, OSError) as exc:
+            raise self._lose(link, exc) from exc
+
+    # ---------------------------------------------------------------- cycle
+
+    def read(self) -> Reading:
+        """The kept DATA reply of the last SET_READ, or a fresh READ; dead sensors raise :class:`SensorFault`."""
+        data = self._kept
+        self._kept = None
+        if data is None:
+            got = self._cycle(mb.ReadRequest(), mb.DataReply)
+            assert isinstance(got, mb.DataReply)
+            data = got
+        return self._reading(data)
+
+    def _note_status(self, status: Status, where: str) -> None:
+        """Log the status bits that just came on (watchdog trip, overflow, sensor fault)."""
+        rising = status & ~self._last_status
+        self._last_status = status
+        for bit, (kind, text) in _EDGE_BITS.items():
+            if rising & bit:
+                self._event(kind, f"{text} ({where})")
+
+    def _reading(self, data: mb.DataReply) -> Reading:
+        status = Status(data.status & 0x0F)
+        h = self.cal.to_metres(data.counts)
+        reading = Reading(t=time.monotonic(), h=h, status=status, seq=data.seq)
+        dead = tuple(i + 1 for i, c in enumerate(data.counts) if c == 0)
+        if dead or status & Status.SENSOR_FAULT:
+            names = ", ".join(f"H{c}" for c in dead) or "an unnamed channel"
+            raise SensorFault(
+                f"level sensor {names} is dead (count 0, DATA seq {data.seq})",
+                channels=dead,
+                reading=Reading(t=reading.t, h=h, status=status | Status.SENSOR_FAULT, seq=data.seq),
+            )
+        return reading
+
+    def write(self, u: float) -> None:
+        """SET_READ(duty of ``u``, pump enabled); keeps the DATA reply for the next ``read``."""
+        if not (math.isfinite(u) and self.params.u_min <= u <= self.params.u_max):
+            raise mb.ValueRangeError(
+                f"pump command {u!r} V is outside the control range {self.params.u_min}..{self.params.u_max} V"
+            )
+        duty = mb.volts_to_duty(u)
+        self._kept = None
+        got = self._cycle(mb.SetReadRequest(duty, mb.FLAG_PUMP_ENABLE), mb.DataReply)
+        assert isinstance(got, mb.DataReply)
+        self._kept = got
+        self._stop_sent = False
+
+    def stop(self) -> None:
+        """STOP the first time (pump off at once); then SET_READ(0, enable cleared) to keep the link alive."""
+        self._kept = None
+        if not self._stop_sent:
+            self._cycle(mb.StopRequest(), mb.AckReply)
+            self._stop_sent = True
+            return
+        got = self._cycle(mb.SetReadRequest(0, 0), mb.DataReply)
+        assert isinstance(got, mb.DataReply)
+        self._kept = got
+
+
+def make(table: Mapping[str, Any], params: PlantParams) -> SerialBoardDriver:
+    """Build the serial board driver from ``[driver.serial]`` (bad keys and values raise ``ConfigError``)."""
+    settings = load_section(SerialSettings, table, "driver.serial")
+    if not settings.port:
+        raise ConfigError(
+            "driver.serial.port is not set: give the board's device (e.g. /dev/ttyACM0) or a pyserial URL "
+            "(socket://host:port, rfc2217://host:port) in [driver.serial] or with --port"
+        )
+    return SerialBoardDriver(settings, params)
