@@ -1,0 +1,370 @@
+"""Nonlinear MPC baseline with CasADi: multiple shooting on the one plant model.
+
+The optimal control problem is the one the ADP design approximates: prediction step
+``dt`` (Δ), horizon ``N``, stage cost ``x'Qx + R (u - u_eq)^2`` in deviation coordinates
+``x = h - h_ref`` around the set point, and the ADP's terminal weight. The model is
+:func:`daemon.model.casadi_rhs`, integrated over Δ with fixed-step RK4 sub-steps inside
+the NLP; the input lies in ``[u_min, u_max]`` and every predicted level in
+``[level_min, hmax - level_margin]``.
+
+The NLP is built once (on the first ``prepare`` or ``update``) with the measured levels,
+the set point and its terminal weight as NLP parameters, so a set point change never
+rebuilds it. Each solve is warm started, primal and dual, from the previous solution
+shifted by one loop period. A failed solve (or a non-finite measurement) returns the
+previous command and says so in the diagnostics.
+
+Two solvers, as the names in the registry: ``NMPC-ipopt`` (interior point) and
+``NMPC-sqp`` (CasADi ``sqpmethod`` with the ``qrqp`` active-set QP solver).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from daemon.config import ConfigError, load_section
+from daemon.control.base import Command, Controller
+from daemon.control.design import get_design, load_settings
+from daemon.model import Equilibrium, PlantParams, casadi_rhs
+
+__all__ = ["NmpcSettings", "NmpcProblem", "NmpcController", "make", "SOLVERS"]
+
+#: controller name -> CasADi NLP solver plugin
+SOLVERS: dict[str, str] = {"NMPC-ipopt": "ipopt", "NMPC-sqp": "sqpmethod"}
+
+
+@dataclass(frozen=True)
+class NmpcSettings:
+    """The ``[controller.nmpc]`` table: solver details of the NMPC baseline.
+
+    The optimal control problem itself (prediction step, horizon, Q, R, terminal weight)
+    is the ADP design's, read from ``[controller.adp]``, so the two always solve the same
+    problem; this table only holds what is particular to the NLP.
+
+    Attributes:
+        rk4_substeps: RK4 sub-steps per prediction step Δ inside the NLP; 0 means the
+            ADP predictor's ``substeps``, so both predict with the same discretisation. Default 0.
+        level_min: lower bound of every predicted level (m). Default 0.0.
+        level_margin: the upper bound of every predicted level is ``hmax - level_margin``
+            (m). Default 0.0.
+        max_iter: iteration limit of one solve; a solve that reaches it counts as failed
+            (its command is not applied). Default 100.
+        tol: convergence tolerance (IPOPT ``tol``; SQP primal and dual tolerance). Default 1e-8.
+        loop_period: the time between two ``update`` calls (s), by which the warm start
+            is shifted along the prediction (a fraction ``loop_period / Δ`` of a step).
+            Default 0.01, the loop period of PLANT.md.
+        jit: compile the NLP's functions to C before the first solve (needs a C compiler;
+            slower start, faster solves). Default false.
+    """
+
+    rk4_substeps: int = 0
+    level_min: float = 0.0
+    level_margin: float = 0.0
+    max_iter: int = 100
+    tol: float = 1e-8
+    loop_period: float = 0.01
+    jit: bool = False
+
+    def __post_init__(self) -> None:
+        if self.rk4_substeps < 0:
+            raise ConfigError(
+                f"controller.nmpc.rk4_substeps = {self.rk4_substeps!r} is not allowed: use a whole number >= 1, "
+                "or 0 for the ADP predictor's substeps"
+            )
+        if self.level_min < 0:
+            raise ConfigError(f"controller.nmpc.level_min = {self.level_min!r} is not allowed: levels cannot be negative, use >= 0")
+        if self.level_margin < 0:
+            raise ConfigError(
+                f"controller.nmpc.level_margin = {self.level_margin!r} is not allowed: a margin below hmax is >= 0 m"
+            )
+        if self.max_iter < 0:
+            raise ConfigError(f"controller.nmpc.max_iter = {self.max_iter!r} is not allowed: use a whole number >= 0")
+        if not self.tol > 0:
+            raise ConfigError(f"controller.nmpc.tol = {self.tol!r} is not allowed: the tolerance must be > 0")
+        if not self.loop_period > 0:
+            raise ConfigError(f"controller.nmpc.loop_period = {self.loop_period!r} is not allowed: use a period > 0 s")
+
+
+@dataclass(frozen=True)
+class NmpcProblem:
+    """The optimal control problem shared with the ADP design (``[controller.adp]``).
+
+    Attributes:
+        dt: prediction step Δ (s) (``delta``).
+        horizon: number of prediction steps N (``horizon``).
+        q: diagonal of the state weight Q (1/m^2) (``q``).
+        r: input weight R (1/V^2) (``r``).
+        substeps: RK4 sub-steps over Δ, as the ADP's nonlinear predictor (``substeps``);
+            ``[controller.nmpc] rk4_substeps`` overrides it for the NLP.
+    """
+
+    dt: float
+    horizon: int
+    q: tuple[float, float, float]
+    r: float
+    substeps: int
+
+
+def _rk4(f: Any, h: Any, u: Any, dt: float, substeps: int) -> Any:
+    """Fixed-step RK4 over ``dt`` in ``substeps`` steps, symbolically (the NLP's shooting map)."""
+    hs = dt / substeps
+    for _ in range(substeps):
+        k1 = f(h, u)
+        k2 = f(h + 0.5 * hs * k1, u)
+        k3 = f(h + 0.5 * hs * k2, u)
+        k4 = f(h + hs * k3, u)
+        h = h + (hs / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return h
+
+
+class _Nlp:
+    """The multiple-shooting NLP, built once; variables ``[X0, U0, X1, U1, ..., X_N]``.
+
+    Parameters ``[h_meas (3), h_ref (3), u_ref, vec(P_N) (9)]``; constraints
+    ``[X0 - h_meas, X1 - F(X0, U0), ..., X_N - F(X_(N-1), U_(N-1))]``.
+    """
+
+    def __init__(self, solver: str, problem: NmpcProblem, settings: NmpcSettings, p: PlantParams) -> None:
+        import casadi as ca
+
+        n, N = 3, problem.horizon
+        self.N = N
+        f = casadi_rhs(p)
+        hk = ca.SX.sym("h", n)
+        uk = ca.SX.sym("u")
+        substeps = settings.rk4_substeps or problem.substeps
+        F = ca.Function("F", [hk, uk], [_rk4(f, hk, uk, problem.dt, substeps)])
+        X = [ca.SX.sym(f"X{k}", n) for k in range(N + 1)]
+        U = [ca.SX.sym(f"U{k}") for k in range(N)]
+        par = ca.SX.sym("p", 2 * n + 1 + n * n)
+        h_meas, h_ref, u_ref = par[0:n], par[n : 2 * n], par[2 * n]
+        PN = ca.reshape(par[2 * n + 1 :], n, n)
+        Q = ca.diag(ca.DM(problem.q))
+        cost = 0
+        g = [X[0] - h_meas]
+        w = []
+        for k in range(N):
+            e = X[k] - h_ref
+            cost += ca.dot(e, ca.mtimes(Q, e)) + problem.r * (U[k] - u_ref) ** 2
+            g.append(X[k + 1] - F(X[k], U[k]))
+            w += [X[k], U[k]]
+        w.append(X[N])
+        e = X[N] - h_ref
+        cost += ca.dot(e, ca.mtimes(PN, e))
+        nlp = {"x": ca.vertcat(*w), "f": cost, "g": ca.vertcat(*g), "p": par}
+        common: dict[str, Any] = {"print_time": False, "record_time": True, "error_on_fail": False}
+        if settings.jit:
+            common.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
+        if solver == "ipopt":
+            opts = {
+                **common,
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "ipopt.max_iter": settings.max_iter,
+                "ipopt.tol": settings.tol,
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.warm_start_bound_push": 1e-9,
+                "ipopt.warm_start_mult_bound_push": 1e-9,
+                "ipopt.mu_init": 1e-6,
+            }
+        else:
+            quiet_qp = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+            opts = {
+                **common,
+                "qpsol": "qrqp",
+                "qpsol_options": quiet_qp,
+                "print_header": False,
+                "print_iteration": False,
+                "print_status": False,
+                "max_iter": settings.max_iter,
+                "tol_pr": settings.tol,
+                "tol_du": settings.tol,
+            }
+        self.solver = ca.nlpsol(f"nmpc_{solver}", solver, nlp, opts)
+        inf = np.inf
+        lo_h = np.full(n, settings.level_min)
+        hi_h = np.full(n, p.hmax - settings.level_margin)
+        lbx = [np.full(n, -inf), [p.u_min]]
+        ubx = [np.full(n, inf), [p.u_max]]
+        for _ in range(1, N):
+            lbx += [lo_h, [p.u_min]]
+            ubx += [hi_h, [p.u_max]]
+        lbx.append(lo_h)
+        ubx.append(hi_h)
+        self.lbx = np.concatenate(lbx)
+        self.ubx = np.concatenate(ubx)
+        self.ng = n * (N + 1)
+
+    def split(self, w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """States ``(N+1, 3)`` and inputs ``(N,)`` of a variable vector."""
+        N = self.N
+        body = w[: 4 * N].reshape(N, 4)
+        X = np.vstack([body[:, :3], w[4 * N :].reshape(1, 3)])
+        return X, body[:, 3].copy()
+
+    def join(self, X: NDArray[np.float64], U: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Inverse of :meth:`split`."""
+        return np.concatenate([np.column_stack([X[:-1], U]).ravel(), X[-1]])
+
+
+def _shift(a: NDArray[np.float64], s: float) -> NDArray[np.float64]:
+    """Move a trajectory (rows = prediction steps) ``s`` steps ahead, linearly interpolated; the last row is held."""
+    if len(a) < 2 or s <= 0:
+        return a.copy()
+    whole = int(math.floor(s))
+    frac = s - whole
+    idx = np.minimum(np.arange(len(a)) + whole, len(a) - 1)
+    nxt = np.minimum(idx + 1, len(a) - 1)
+    return (1 - frac) * a[idx] + frac * a[nxt]
+
+
+class NmpcController(Controller):
+    """The NMPC baseline; ``update(h, ref)`` solves the NLP from the measured levels.
+
+    Diagnostics: ``status`` (the solver's return status, or ``invalid_measurement``),
+    ``success``, ``fallback`` (the previous command was returned), ``iterations``,
+    ``solve_s`` (the solver's own wall time), ``cost`` and ``u_plan_end`` (the last
+    planned input).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        problem: NmpcProblem,
+        settings: NmpcSettings,
+        params: PlantParams,
+        terminal_weight: Any,
+    ) -> None:
+        """``terminal_weight(ref) -> (3, 3) array`` gives the terminal weight P_N at a set point."""
+        if name not in SOLVERS:
+            raise ConfigError(f"controller.name = {name!r} is not an NMPC: choose one of {', '.join(SOLVERS)}")
+        if params.hmax - settings.level_margin <= settings.level_min:
+            raise ConfigError(
+                f"controller.nmpc.level_margin = {settings.level_margin!r} leaves no room: the upper level bound "
+                f"hmax - level_margin = {params.hmax - settings.level_margin} m must exceed level_min = {settings.level_min} m"
+            )
+        if settings.loop_period > problem.dt:
+            raise ConfigError(
+                f"controller.nmpc.loop_period = {settings.loop_period!r} is not allowed: it must not exceed the "
+                f"prediction step Δ = {problem.dt} s"
+            )
+        self.name = name
+        self.problem = problem
+        self.settings = settings
+        self.params = params
+        self._terminal_weight = terminal_weight
+        self._nlp: _Nlp | None = None
+        self._weights: dict[Equilibrium, NDArray[np.float64]] = {}
+        #: how many times the NLP was built (once per controller)
+        self.builds = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Drop the warm start and the previous command."""
+        self._w: NDArray[np.float64] | None = None
+        self._lam_g: NDArray[np.float64] | None = None
+        self._lam_x: NDArray[np.float64] | None = None
+        self._u_prev: float | None = None
+
+    @property
+    def plan(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The last successful solution: predicted levels ``(N+1, 3)`` and inputs ``(N,)``."""
+        if self._w is None or self._nlp is None:
+            return None
+        return self._nlp.split(self._w)
+
+    def _ensure_nlp(self) -> _Nlp:
+        if self._nlp is None:
+            self._nlp = _Nlp(SOLVERS[self.name], self.problem, self.settings, self.params)
+            self.builds += 1
+        return self._nlp
+
+    def prepare(self, ref: Equilibrium) -> None:
+        """Build the NLP (first call only) and the terminal weight of ``ref``."""
+        self._ensure_nlp()
+        if ref not in self._weights:
+            P = np.asarray(self._terminal_weight(ref), dtype=float).reshape(3, 3)
+            self._weights[ref] = P
+
+    def is_prepared(self, ref: Equilibrium) -> bool:
+        return self._nlp is not None and ref in self._weights
+
+    def _initial_guess(self, nlp: _Nlp, h: NDArray[np.float64], ref: Equilibrium) -> tuple[Any, Any, Any]:
+        if self._w is None:
+            X = np.tile(h, (nlp.N + 1, 1))
+            U = np.full(nlp.N, ref.u)
+            return nlp.join(X, U), np.zeros(nlp.ng), np.zeros(len(nlp.lbx))
+        s = self.settings.loop_period / self.problem.dt
+        X, U = nlp.split(self._w)
+        X = _shift(X, s)
+        X[0] = h
+        w0 = nlp.join(X, _shift(U, s))
+        LX, LU = nlp.split(self._lam_x)  # type: ignore[arg-type]
+        lam_x = nlp.join(_shift(LX, s), _shift(LU, s))
+        lam_g = _shift(self._lam_g.reshape(nlp.N + 1, 3), s).ravel()  # type: ignore[union-attr]
+        return w0, lam_g, lam_x
+
+    def _fallback(self, ref: Equilibrium) -> float:
+        # before any successful solve, the set point's equilibrium input is the previous command
+        return ref.u if self._u_prev is None else self._u_prev
+
+    def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
+        """Solve the NLP at measured levels ``h`` for set point ``ref``; fall back on failure."""
+        h = np.asarray(h, dtype=float).reshape(3)
+        if not np.all(np.isfinite(h)):
+            u = self._fallback(ref)
+            self._u_prev = u
+            return Command(u, {"status": "invalid_measurement", "success": False, "fallback": True, "iterations": 0,
+                               "solve_s": 0.0, "cost": float("nan"), "u_plan_end": float("nan")})
+        self.prepare(ref)
+        nlp = self._nlp
+        assert nlp is not None
+        w0, lam_g0, lam_x0 = self._initial_guess(nlp, h, ref)
+        par = np.concatenate([h, ref.h_arr, [ref.u], self._weights[ref].ravel(order="F")])
+        sol = nlp.solver(x0=w0, p=par, lbx=nlp.lbx, ubx=nlp.ubx, lbg=0.0, ubg=0.0, lam_g0=lam_g0, lam_x0=lam_x0)
+        stats = nlp.solver.stats()
+        w = np.asarray(sol["x"], dtype=float).ravel()
+        ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
+        diag = {
+            "status": str(stats.get("return_status", "unknown")),
+            "success": ok,
+            "fallback": not ok,
+            "iterations": int(stats.get("iter_count", -1)),
+            "solve_s": float(stats.get("t_wall_total", float("nan"))),
+            "cost": float(sol["f"]),
+        }
+        if not ok:
+            u = self._fallback(ref)
+            self._u_prev = u
+            diag["u_plan_end"] = float("nan")
+            return Command(u, diag)
+        self._w = w
+        self._lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+        self._lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
+        _, U = nlp.split(w)
+        u = float(U[0])
+        self._u_prev = u
+        diag["u_plan_end"] = float(U[-1])
+        return Command(u, diag)
+
+
+def make(name: str, table: Mapping[str, Any], params: PlantParams) -> Controller:
+    """Build ``NMPC-ipopt`` or ``NMPC-sqp`` from the ``[controller]`` table.
+
+    The problem (Δ, N, Q, R, terminal weight) comes from ``[controller.adp]``, the solver
+    details from ``[controller.nmpc]``.
+    """
+    settings = load_section(NmpcSettings, table.get("nmpc", {}), "controller.nmpc")
+    adp = load_settings(table)
+    problem = NmpcProblem(dt=adp.delta, horizon=adp.horizon, q=adp.q, r=adp.r, substeps=adp.substeps)
+
+    def terminal_weight(ref: Equilibrium) -> NDArray[np.float64]:
+        # the design's own terminal weight (Q, or its Lyapunov weight at ref): one definition
+        return get_design(params, ref, adp).QN
+
+    return NmpcController(name, problem, settings, params, terminal_weight)
