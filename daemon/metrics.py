@@ -2,19 +2,42 @@
 
 All sums run over control steps. ``h`` are the *true* levels (m), ``h_ref`` the set
 point in force at each step, ``u`` the applied voltage (NaN while the pump is stopped).
+A row of levels with a NaN (a failed reading in a log without true levels) is left out of
+the level sums.
+
+:func:`run_metrics` is the full set of a logged run (replay, the daemon's summary): the
+tracking metrics plus ITAE, settling time and overshoot for each set point change,
+clamped steps and the timing percentiles; :func:`event_metrics` counts a log's events.
 """
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["tracking_metrics", "steady_state_metrics", "INPUT_CHANGE_V"]
+__all__ = [
+    "tracking_metrics",
+    "steady_state_metrics",
+    "run_metrics",
+    "step_responses",
+    "itae",
+    "percentiles",
+    "event_metrics",
+    "INPUT_CHANGE_V",
+    "SETTLING_FRACTION",
+    "SETTLING_FLOOR_M",
+]
 
 #: an input change is a step with |du| above this (V)
 INPUT_CHANGE_V = 1e-3
+#: settling band: this fraction of the set point change of each tank ...
+SETTLING_FRACTION = 0.02
+#: ... but never narrower than this (m), about twice the measurement noise of PLANT.md
+SETTLING_FLOOR_M = 1e-3
 
 
 def _arrays(h: ArrayLike, h_ref: ArrayLike, u: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -40,14 +63,16 @@ def tracking_metrics(h: ArrayLike, h_ref: ArrayLike, u: ArrayLike) -> dict[str, 
     h, h_ref, u = _arrays(h, h_ref, u)
     e = h - h_ref
     tv, changes = _input_stats(u)
+    valid = np.all(np.isfinite(e), axis=1)
+    ev = e[valid]
     return {
         "steps": int(len(h)),
-        "ise": float(np.sum(e**2)),
-        "iae": float(np.sum(np.abs(e))),
+        "ise": float(np.sum(ev**2)),
+        "iae": float(np.sum(np.abs(ev))),
         "tv_u": tv,
         "input_changes": changes,
-        "max_level_m": float(np.max(h)) if len(h) else float("nan"),
-        "final_offset_m": float(np.max(np.abs(e[-1]))) if len(h) else float("nan"),
+        "max_level_m": float(np.max(h[valid])) if len(ev) else float("nan"),
+        "final_offset_m": float(np.max(np.abs(ev[-1]))) if len(ev) else float("nan"),
     }
 
 
@@ -68,4 +93,145 @@ def steady_state_metrics(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, u: ArrayL
         "mean_offset_m": float(np.max(np.abs(np.mean(e, axis=0)))),
         "ripple_m": float(np.max(np.ptp(h[sel], axis=0))),
         "input_changes_per_s": changes / span,
+    }
+
+
+def _segments(h_ref: np.ndarray) -> list[tuple[int, int]]:
+    """``[start, end)`` index ranges over which the set point is constant."""
+    if len(h_ref) == 0:
+        return []
+    change = np.flatnonzero(np.any(np.diff(h_ref, axis=0) != 0.0, axis=1)) + 1
+    bounds = [0, *change.tolist(), len(h_ref)]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+def itae(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike) -> float:
+    """Integral of time-weighted absolute error, as a sum over steps like ISE.
+
+    ``sum_k (t_k - t_c) * ||h_k - h_ref_k||_1`` where ``t_c`` is the time of the latest set
+    point change (the start of the run for the first set point): it penalises slow settling
+    after each change, whatever its time in the run.
+    """
+    t = np.asarray(t, dtype=float).reshape(-1)
+    h, h_ref, _ = _arrays(h, h_ref, np.zeros(len(t)))
+    total = 0.0
+    for i0, i1 in _segments(h_ref):
+        err = np.sum(np.abs(h[i0:i1] - h_ref[i0:i1]), axis=1)
+        total += float(np.nansum((t[i0:i1] - t[i0]) * err))
+    return total
+
+
+def step_responses(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike) -> list[dict[str, Any]]:
+    """Settling time and overshoot for each set point change (the first: from the start levels).
+
+    For a change at ``t0`` from ``r_old`` to ``r_new`` (the first segment starts from the
+    levels of its first step), each tank's band is ``max(SETTLING_FRACTION*|r_new-r_old|,
+    SETTLING_FLOOR_M)``. ``settling_time_s`` is the time from ``t0`` to the first step after
+    which every tank stays inside its band until the next change (None if the run or the
+    segment ends outside). ``overshoot_m`` is the largest excursion past ``r_new`` in the
+    direction of the change over the tanks, ``overshoot_pct`` the largest such excursion
+    as a percentage of that tank's change (tanks whose change is below the band floor count
+    in ``overshoot_m`` only).
+    """
+    t = np.asarray(t, dtype=float).reshape(-1)
+    h, h_ref, _ = _arrays(h, h_ref, np.zeros(len(t)))
+    out: list[dict[str, Any]] = []
+    for i0, i1 in _segments(h_ref):
+        r_new = h_ref[i0]
+        r_old = h_ref[i0 - 1] if i0 > 0 else h[i0]
+        delta = r_new - r_old
+        band = np.maximum(SETTLING_FRACTION * np.abs(delta), SETTLING_FLOOR_M)
+        e = h[i0:i1] - r_new
+        inside = np.all(np.abs(e) <= band, axis=1)  # NaN compares False: outside
+        outside = np.flatnonzero(~inside)
+        if len(outside) == 0:
+            settling: float | None = 0.0
+        elif outside[-1] == len(e) - 1:
+            settling = None
+        else:
+            settling = float(t[i0 + outside[-1] + 1] - t[i0])
+        past = np.nanmax(np.sign(delta) * e, axis=0) if len(e) else np.zeros(3)
+        past = np.where(delta == 0.0, 0.0, np.maximum(past, 0.0))
+        big = np.abs(delta) >= SETTLING_FLOOR_M
+        pct = float(np.max(100.0 * past[big] / np.abs(delta[big]))) if np.any(big) else 0.0
+        out.append(
+            {
+                "t": float(t[i0]),
+                "from": r_old.tolist(),
+                "to": r_new.tolist(),
+                "settling_time_s": settling,
+                "overshoot_m": float(np.max(past)),
+                "overshoot_pct": pct,
+            }
+        )
+    return out
+
+
+def percentiles(values: ArrayLike, prefix: str) -> dict[str, float]:
+    """``{prefix}_p50``, ``_p99`` and ``_max`` of ``values`` (NaN ignored; NaN when there are none)."""
+    v = np.asarray(values, dtype=float).reshape(-1)
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return {f"{prefix}_p50": float("nan"), f"{prefix}_p99": float("nan"), f"{prefix}_max": float("nan")}
+    p50, p99 = np.percentile(v, [50, 99])
+    return {f"{prefix}_p50": float(p50), f"{prefix}_p99": float(p99), f"{prefix}_max": float(np.max(v))}
+
+
+def run_metrics(
+    t: ArrayLike,
+    h: ArrayLike,
+    h_ref: ArrayLike,
+    u: ArrayLike,
+    u_cmd: ArrayLike,
+    compute_us: ArrayLike,
+    lateness_us: ArrayLike,
+    ts: float | None = None,
+) -> dict[str, Any]:
+    """Everything about a run from its per-step arrays (NaN for a missing ``u``/``u_cmd``).
+
+    :func:`tracking_metrics` plus ``duration_s`` (``t[-1] - t[0] + ts``, ``ts`` defaulting
+    to the median step), ``itae``, ``responses`` (:func:`step_responses`),
+    ``clamped_steps`` (steps whose applied u differs from the controller's u_cmd) and the
+    p50/p99/max of compute time and lateness (µs).
+    """
+    t = np.asarray(t, dtype=float).reshape(-1)
+    h, h_ref, u = _arrays(h, h_ref, u)
+    u_cmd = np.asarray(u_cmd, dtype=float).reshape(-1)
+    out = tracking_metrics(h, h_ref, u)
+    if ts is None:
+        ts = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    out["duration_s"] = float(t[-1] - t[0] + ts) if len(t) else 0.0
+    out["itae"] = itae(t, h, h_ref)
+    both = np.isfinite(u) & np.isfinite(u_cmd)
+    out["clamped_steps"] = int(np.count_nonzero(u[both] != u_cmd[both]))
+    out.update(percentiles(compute_us, "compute_us"))
+    out.update(percentiles(lateness_us, "lateness_us"))
+    out["responses"] = step_responses(t, h, h_ref)
+    return out
+
+
+def event_metrics(events: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """Counts of a log's events: overruns (and ticks they skipped), dropped records,
+    interlocks by state (``overflow``, ``hold``, ``fault``; a return to ``ok`` is not
+    counted) and faults by problem."""
+    overruns = skipped = dropped = 0
+    interlocks: Counter[str] = Counter()
+    faults: Counter[str] = Counter()
+    for ev in events:
+        kind = ev.get("kind")
+        if kind == "overrun":
+            overruns += 1
+            skipped += int(ev.get("skipped", 0) or 0)
+        elif kind == "dropped":
+            dropped += int(ev.get("count", 0) or 0)
+        elif kind == "interlock" and ev.get("state", "unknown") != "ok":
+            interlocks[str(ev.get("state", "unknown"))] += 1
+        elif kind == "fault":
+            faults[str(ev.get("problem", "unknown"))] += 1
+    return {
+        "overruns": overruns,
+        "skipped_ticks": skipped,
+        "dropped_records": dropped,
+        "interlocks": dict(sorted(interlocks.items())),
+        "faults": dict(sorted(faults.items())),
     }
