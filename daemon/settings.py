@@ -195,8 +195,10 @@ def load_settings(args: argparse.Namespace) -> Settings:
     elif getattr(args, "port", None):
         raise ConfigError(f"--port {args.port!r} is only for the serial plant; add --plant serial")
 
-    if loop.fast and service.plant != "fmu":
-        raise ConfigError(f"loop.fast = true needs the FMU plant (virtual time), not service.plant = {service.plant!r}")
+    if loop.fast and service.plant not in ("fmu", "serial"):
+        # virtual time: the FMU, or a board that steps once per SET_READ (tankd emulate --lockstep)
+        raise ConfigError(f"loop.fast = true needs the FMU plant or a lock-step board emulator (virtual time), "
+                          f"not service.plant = {service.plant!r}")
 
     rec_t = _table(data, "recorder")
     _override(rec_t, "dir", getattr(args, "log_dir", None))
