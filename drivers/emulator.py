@@ -138,7 +138,7 @@ class Fault:
             if self.wall_start is None:
                 self.wall_start = wall
             return wall - self.wall_start < self.duration
-        return t < self.start + self.duration
+        return t + 1e-9 < self.start + self.duration
 
     def fires(self, t: float, wall: float) -> bool:
         """Active and the seeded coin says yes."""

@@ -37,6 +37,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import select
 import socket
 import threading
 import time
@@ -125,6 +126,21 @@ class _Link:
         self.port = port
         self.decoder = mb.ReplyDecoder()
         self.last_seq: int | None = None
+        try:  # ports with a file descriptor are waited on with select and read without a timeout
+            self.fileno: int | None = port.fileno()
+        except Exception:  # noqa: BLE001 - rfc2217:// and other URL handlers have none
+            self.fileno = None
+        port.timeout = 0
+
+    def read(self, want: int, wait: float) -> bytes:
+        """Up to ``want`` bytes, waiting at most ``wait`` s for the first; b"" if none came."""
+        if self.fileno is None:
+            self.port.timeout = wait
+            data = self.port.read(want)
+            self.port.timeout = 0
+            return data
+        ready, _, _ = select.select([self.fileno], [], [], wait)
+        return self.port.read(want) if ready else b""
 
     def close(self) -> None:
         try:
@@ -328,7 +344,6 @@ class SerialBoardDriver(Driver):
 
     def _drain(self, link: _Link) -> None:
         """Drop whatever arrived since the last reply: by the protocol it answers nothing we will send."""
-        link.port.timeout = 0
         stale = link.port.read(4096)
         if stale:
             items = link.decoder.feed(stale)
@@ -392,9 +407,7 @@ class SerialBoardDriver(Driver):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None
-                link.port.timeout = left
-                want = dec.bytes_wanted() or (mb.REPLY_DATA_LEN[expect.code] + 2)
-                chunk = link.port.read(want)
+                chunk = link.read(dec.bytes_wanted() or (mb.REPLY_DATA_LEN[expect.code] + 2), left)
                 for item in dec.feed(chunk):
                     if isinstance(item, mb.Rejected):
                         if item.reason is mb.ErrorCode.BAD_CHECKSUM:

@@ -1,0 +1,216 @@
+"""The serial driver against the board emulator, both real: a ``tankd emulate`` process on a pty or TCP."""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hil import CLAMP_DUTIES, Emulator, assert_duties_clamped
+
+from daemon.config import ConfigError
+from daemon.model import PlantParams
+from drivers import mtboard as mb
+from drivers.base import LinkLost, PlantTimeout, SensorFault, Status
+from drivers.registry import make_driver
+from drivers.serial_board import IncompatibleBoard, SerialBoardDriver
+
+P = PlantParams()
+
+
+def driver(port: str, **table: object) -> SerialBoardDriver:
+    d = make_driver("serial", {"port": port, **table}, P)
+    assert isinstance(d, SerialBoardDriver)
+    return d
+
+
+def test_lifecycle_on_a_pty(tmp_path: Path) -> None:
+    with Emulator(tmp_path, "--lockstep") as emu:
+        d = driver(emu.port, watchdog_ms=700)
+        d.open()
+        first = d.read()
+        np.testing.assert_allclose(first.h, [0.03, 0.05, 0.05], atol=1e-6)  # the emulator's start levels, via counts
+        us = np.linspace(0.54, 1.0, 40)
+        seqs = [first.seq]
+        for u in us:
+            d.write(float(u))
+            r = d.read()
+            assert r.status & Status.PUMP_ENABLED
+            seqs.append(r.seq)
+        d.stop()  # STOP
+        assert not d.read().status & Status.PUMP_ENABLED  # a READ after the STOP
+        d.stop()  # keep-alive SET_READ(0, off)
+        d.read()
+        d.close()
+        d.close()  # twice is safe
+        reqs = emu.requests()
+    names = [r["name"] for r in reqs]
+    assert names[:3] == ["IDENT", "WATCHDOG", "STOP"] and reqs[1]["timeout_ms"] == 700
+    assert names[-1] == "STOP"
+    duties = [r["duty"] for r in reqs if r["name"] == "SET_READ" and r["enable"]]
+    assert duties == [mb.volts_to_duty(float(u)) for u in us] and duties[0] == CLAMP_DUTIES[0] and duties[-1] == CLAMP_DUTIES[1]
+    assert assert_duties_clamped(reqs) == 41
+    assert np.all(np.diff(seqs) == 1)
+    assert d.counters().get("timeout", 0) == 0
+
+
+def test_out_of_range_command_is_refused_before_the_wire(tmp_path: Path) -> None:
+    with Emulator(tmp_path, "--lockstep") as emu:
+        d = driver(emu.port)
+        d.open()
+        with pytest.raises(mb.ValueRangeError, match="control range"):
+            d.write(0.3)
+        d.close()
+        assert assert_duties_clamped(emu.requests()) == 0
+
+
+def test_a_board_of_another_protocol_major_is_refused(tmp_path: Path) -> None:
+    with Emulator(tmp_path, config="[emulator]\nprotocol_major = 2\nprotocol_minor = 3\n") as emu:
+        d = driver(emu.port)
+        with pytest.raises(IncompatibleBoard, match=r"protocol 2\.3.*speaks 1\.x"):
+            d.open()
+        assert [r["name"] for r in emu.requests()] == ["IDENT"]  # nothing else was sent to it
+
+
+def test_a_board_that_hears_nothing_times_out_on_open(tmp_path: Path) -> None:
+    with Emulator(tmp_path, "--faults", "deaf") as emu:
+        d = driver(emu.port, open_timeout_ms=50, open_retries=1)
+        with pytest.raises(PlantTimeout, match="no valid reply to IDENT after 2 attempt"):
+            d.open()
+
+
+def test_bad_configuration_names_the_key() -> None:
+    with pytest.raises(ConfigError, match="driver.serial.port is not set"):
+        make_driver("serial", {}, P)
+    with pytest.raises(ConfigError, match="driver.serial.watchdog_ms"):
+        make_driver("serial", {"port": "x", "watchdog_ms": 20000}, P)
+    with pytest.raises(ConfigError, match="unknown key"):
+        make_driver("serial", {"port": "x", "baudrate": 9600}, P)
+    d = make_driver("serial", {"port": "x", "watchdog_ms": 15}, P)
+    with pytest.raises(ConfigError, match="two loop periods"):
+        d.open()
+
+
+def test_dead_sensor_is_a_fault_never_a_level(tmp_path: Path) -> None:
+    # board time advances 10 ms per SET_READ: channel 2 is dead from cycle 20 for 10 cycles
+    with Emulator(tmp_path, "--lockstep", "--faults", "dead=2@0.2+0.1") as emu:
+        d = driver(emu.port)
+        d.open()
+        d.read()
+        faults = []
+        for k in range(40):
+            d.write(0.7)
+            try:
+                r = d.read()
+                assert np.all(np.isfinite(r.h)) and not r.status & Status.SENSOR_FAULT
+            except SensorFault as exc:
+                assert exc.channels == (2,) and "H2" in str(exc)
+                assert exc.reading is not None and np.isnan(exc.reading.h[1]) and np.isfinite(exc.reading.h[0])
+                faults.append(k)
+        d.close()
+    assert faults == list(range(19, 29))
+    assert d.counters()["sensor_fault"] == 1  # one rising edge, logged once
+
+
+@pytest.mark.parametrize("spec, kinds", [
+    ("garbage=0.3", {"garbage"}),
+    ("checksum=0.2", {"bad_checksum"}),
+    ("drop=0.1", {"timeout"}),
+    ("delay=0.1:12", {"timeout"}),
+])
+def test_link_faults_are_survived_and_counted(tmp_path: Path, spec: str, kinds: set[str]) -> None:
+    with Emulator(tmp_path, "--lockstep", "--faults", f"seed=4,{spec}") as emu:
+        d = driver(emu.port, reply_timeout_ms=5, retries=2, cycle_budget_ms=40)
+        d.open()
+        d.read()
+        ok = failed = 0
+        for _ in range(150):
+            try:
+                d.write(0.8)
+                d.read()
+                ok += 1
+            except PlantTimeout:
+                failed += 1
+        d.close()
+        reqs = emu.requests()
+    c = d.counters()
+    assert kinds <= set(c), c
+    assert ok >= 140, (ok, failed, c)
+    assert assert_duties_clamped(reqs) >= 150
+    if spec.startswith(("drop", "delay")):
+        assert c["seq_jump"] >= 1 or c.get("stale_bytes", 0) >= 1  # the missed or late replies were noticed
+
+
+def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Path) -> None:
+    with Emulator(tmp_path, "--lockstep", "--faults", "unplug@0.5+0.6") as emu:
+        d = driver(emu.port, reconnect_min_ms=50, reconnect_max_ms=200)
+        d.open()
+        d.read()
+        lost_at = None
+        for _ in range(200):
+            try:
+                d.write(0.75)
+                d.read()
+            except LinkLost:
+                lost_at = time.monotonic()
+                break
+        assert lost_at is not None
+        slowest = 0.0
+        while True:  # the loop's safe state: stop() each cycle, which must not block
+            t0 = time.monotonic()
+            try:
+                d.stop()
+                d.read()
+                break
+            except LinkLost:
+                slowest = max(slowest, time.monotonic() - t0)
+                assert time.monotonic() - lost_at < 10, "no reconnect"
+                time.sleep(0.01)
+        d.write(0.75)
+        d.read()
+        d.close()
+        reqs = emu.requests()
+    c = d.counters()
+    assert c["link_lost"] == 1 and c["reconnected"] == 1
+    assert slowest < 0.05
+    names = [r["name"] for r in reqs]
+    assert names.count("IDENT") == 2 and names.count("WATCHDOG") == 2  # reopened from scratch
+    assert assert_duties_clamped(reqs) > 50
+
+
+def test_tcp_with_nodelay(tmp_path: Path) -> None:
+    with Emulator(tmp_path, "--lockstep", where="tcp") as emu:
+        assert emu.port.startswith("socket://127.0.0.1:")
+        d = driver(emu.port)
+        d.open()
+        link = d._link
+        assert link is not None
+        assert link.port._socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1  # type: ignore[attr-defined]
+        d.read()
+        for _ in range(20):
+            d.write(0.6)
+            d.read()
+        d.close()
+        names = [r["name"] for r in emu.requests()]
+    assert names[0] == "IDENT" and names[-1] == "STOP" and names.count("SET_READ") == 20
+
+
+def test_board_watchdog_stops_the_pump_when_the_host_goes_quiet(tmp_path: Path) -> None:
+    with Emulator(tmp_path) as emu:  # real time
+        d = driver(emu.port, watchdog_ms=200)
+        d.open()
+        d.read()
+        d.write(0.9)
+        d.read()
+        t_quiet = time.monotonic()
+        trip = emu.wait_for("watchdog", timeout=5)
+        assert trip["timeout_ms"] == 200 and trip["after_ms"] >= 200
+        # the next host sees the trip and the pump off
+        d.stop()
+        assert time.monotonic() - t_quiet >= 0.2
+        r = d.read()
+        assert not r.status & Status.PUMP_ENABLED
+        d.close()
+    assert d.counters()["watchdog_tripped"] == 1
