@@ -485,6 +485,16 @@ def test_changed_flags_or_sources_rebuild(tmp_path: Path, monkeypatch: pytest.Mo
     assert sorted(p.name for p in path.parent.iterdir()) == [".ThreeTank.lock", "ThreeTank.fmu", "ThreeTank.fmu.key"]
 
 
+def test_a_read_only_package_builds_into_the_user_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("TANKD_FMU_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert build.fmu_output_dir() == build.PACKAGE_DIR / "out"
+    monkeypatch.setattr(build.os, "access", lambda path, mode: False)  # an installed, read-only package
+    assert build.fmu_output_dir() == tmp_path / "cache" / "tankd"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert build.fmu_output_dir() == Path.home() / ".cache" / "tankd"
+
+
 def test_warnings_fail_the_build(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("TANKD_FMU_DIR", str(tmp_path / "out"))
     src = tmp_path / "src"
