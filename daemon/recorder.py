@@ -48,8 +48,8 @@ log = logging.getLogger(__name__)
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 #: longest sleep of the writer thread when the queue is empty (s)
 _POLL_S = 0.02
-#: records written between two checks of the flush clock
-_BATCH = 512
+#: records written before the writer lets the loop thread have the interpreter lock again
+_BATCH = 32
 
 _STEP, _EVENT, _ROTATE = 0, 1, 2
 
@@ -300,6 +300,7 @@ class Recorder:
                             self._write_event(f, payload, ns)
                         else:
                             f = self._switch(f, payload)
+                    time.sleep(0)  # a point where the loop thread, if it waits, takes the interpreter lock
                 elif self._closing:
                     break
                 else:

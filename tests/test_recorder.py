@@ -32,6 +32,7 @@ from daemon.logschema import (
     decode_metadata,
 )
 from daemon.recorder import Recorder, RecorderSettings
+from daemon.replay import read_log
 
 CONFIG = {"plant": {}, "controller": {"name": "fixed", "fixed": {"volts": 0.7}}, "loop": {"ts": 0.01}}
 
@@ -279,6 +280,9 @@ def test_sigkill_loses_at_most_one_second(tmp_path: Path) -> None:
     assert len(steps) > 50
     assert [m["k"] for m in steps] == list(range(len(steps)))
     assert killed_at - steps[-1]["t"] <= 1.0, f"lost {killed_at - steps[-1]['t']:.3f} s of records"
+    log = read_log(path)  # replay's reader finds the same records and says where the cut is
+    assert not log.complete and log.steps == steps and log.cut_offset is not None
+    assert log.size - log.cut_offset < 64 * 1024  # at most the chunk in flight is lost
     with open(path, "rb") as fh:
         first = next(r for r in StreamReader(fh).records if isinstance(r, Metadata))
     assert first.name == METADATA_NAME and decode_metadata(first.metadata)["schema_version"] == SCHEMA_VERSION
