@@ -86,6 +86,9 @@ class LoopSettings:
             default 50; 0 .. period.
         realtime_priority: SCHED_FIFO priority of the loop thread, 1..99, or 0 (default)
             for the normal scheduler; needs CAP_SYS_NICE (the systemd unit grants it).
+        switch_interval_us: Python's thread switch interval in real time (µs), default 200:
+            the longest the woken loop thread waits for the interpreter lock while another
+            thread (recorder, event loop) holds it; 0 keeps Python's 5000.
         high_limit: level (m) at or above which the pump is stopped, default 0.34.
         hysteresis: control resumes once every level is below ``high_limit - hysteresis``
             (m), default 0.01.
@@ -106,6 +109,7 @@ class LoopSettings:
     tick: Literal["thread", "asyncio"] = "thread"
     spin_us: float = 50.0
     realtime_priority: int = 0
+    switch_interval_us: float = 200.0
     high_limit: float = 0.34
     hysteresis: float = 0.01
     hold_cycles: int = 10
@@ -119,6 +123,8 @@ class LoopSettings:
         check(1e-4 <= self.period <= 1.0, "loop.period", self.period, "a period in seconds in [0.0001, 1]")
         check(0.0 <= self.spin_us <= self.period * 1e6, "loop.spin_us", self.spin_us, "0 .. the period in µs")
         check(0 <= self.realtime_priority <= 99, "loop.realtime_priority", self.realtime_priority, "0 (off) or 1..99")
+        check(self.switch_interval_us == 0 or 10 <= self.switch_interval_us <= 100_000, "loop.switch_interval_us",
+              self.switch_interval_us, "0 (Python's default) or 10 .. 100000 µs")
         check(self.high_limit > 0, "loop.high_limit", self.high_limit, "a level in metres > 0")
         check(0 <= self.hysteresis < self.high_limit, "loop.hysteresis", self.hysteresis, "0 <= hysteresis < high_limit (m)")
         check(self.hold_cycles >= 0, "loop.hold_cycles", self.hold_cycles, "a whole number of cycles >= 0")
@@ -151,12 +157,12 @@ class LatencyStats:
             self.max_us = us
 
     def percentile(self, q: float) -> float:
-        """The ``q``-th percentile (0..100) in µs, to the bin; NaN when empty."""
+        """The ``q``-th percentile (0..100) in µs, to the bin (the maximum beyond ``limit_us``); NaN when empty."""
         if self.count == 0:
             return math.nan
         rank = max(1, math.ceil(q / 100.0 * self.count))
         i = int(np.searchsorted(np.cumsum(self._bins), rank))
-        return float(min(i, self.max_us) if i >= self._limit else i)
+        return float(self.max_us if i >= self._limit else i)
 
     def summary(self, prefix: str) -> dict[str, float]:
         """p50, p99, p99.9 and max under ``<prefix>_p50`` etc."""

@@ -22,6 +22,7 @@ import os
 import signal
 import socket
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -75,12 +76,25 @@ class Service:
         self._aio: asyncio.AbstractEventLoop | None = None
         self._server: asyncio.AbstractServer | None = None
         self._switching = asyncio.Lock()
+        self._overrun_logged = -1.0
+        self._overruns_unlogged = 0
 
     # ------------------------------------------------------------------ events
 
     def _log_event(self, kind: str, message: str, **fields: Any) -> None:
-        """Called from the loop thread: log on the event loop (the loop thread never writes to stderr)."""
+        """Called from the loop thread: log on the event loop (the loop thread never writes to stderr).
+
+        Overruns are logged at most once a second (each one is in the MCAP log regardless).
+        """
         aio = self._aio
+        if kind == "overrun":
+            now = time.monotonic()
+            self._overruns_unlogged += 1
+            if now - self._overrun_logged < 1.0:
+                return
+            if self._overruns_unlogged > 1:
+                message = f"{message} ({self._overruns_unlogged} overruns since the last report)"
+            self._overrun_logged, self._overruns_unlogged = now, 0
         if aio is not None and not aio.is_closed():
             level = logging.WARNING if kind in ("fault", "interlock", "overrun", "dropped") else logging.INFO
             try:
@@ -289,6 +303,9 @@ class Service:
         s = self.settings
         self._aio = aio = asyncio.get_running_loop()
         self.driver.period = s.loop.period
+        if s.loop.switch_interval_us and not s.loop.fast:
+            # a thread waiting for the GIL gets it within this bound instead of Python's 5 ms
+            sys.setswitchinterval(s.loop.switch_interval_us / 1e6)
         try:
             self.driver.open()
         except PlantFault as exc:

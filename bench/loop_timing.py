@@ -1,0 +1,125 @@
+"""Loop timing against the FMU with the recorder on: the precise tick thread versus a naive asyncio tick.
+
+Runs the real service (``daemon.service.Service``: FMU driver, MCAP recorder, control
+socket, asyncio supervision) in real time at each rate, once with the default tick
+source (``loop.tick = "thread"``: absolute ``clock_nanosleep`` deadlines in a dedicated
+thread) and once with ``loop.tick = "asyncio"`` (``asyncio.sleep`` to each deadline on
+the event loop), one after the other in the same process, and reports per run: wake-up
+lateness p50/p99/p99.9/max, overruns, controller compute time, CPU % of one core used by
+the whole process, and dropped records. Then S1 in fast mode (virtual time, logging on):
+its speed as a multiple of real time (median of ``--fast-repeats`` runs).
+
+    python bench/loop_timing.py                       # 60 s per run at 100 Hz and 1 kHz
+    python bench/loop_timing.py --seconds 10 --json timing.json
+
+Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
+core at 100 Hz; S1 fast >= 100x real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from daemon.service import Service, build
+from daemon.settings import load_settings
+
+
+def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool) -> Any:
+    cfg = tmp / f"{tag}.toml"
+    lines = ["[loop]"] + [f"{k} = {json.dumps(v)}" for k, v in loop.items()]
+    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', 'status_line = "off"', "notify = false"]
+    cfg.write_text("\n".join(lines) + "\n")
+    args = argparse.Namespace(config=cfg, plant="fmu", port=None, controller=None, scenario="S1", setpoint=None,
+                              duration=duration, fast=fast, log_dir=tmp / tag, socket=None)
+    return load_settings(args)
+
+
+def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False) -> dict[str, Any]:
+    """One service run; returns its timing row."""
+    settings = _settings(tmp, tag, loop, duration, fast)
+    controller, driver, recorder = build(settings)
+    service = Service(settings, controller, driver, recorder)
+    cpu0, wall0 = os.times(), time.perf_counter()
+    code, result = asyncio.run(service.run())
+    cpu1, wall1 = os.times(), time.perf_counter()
+    if result is None or code != 0:
+        raise RuntimeError(f"run {tag} failed with exit code {code}")
+    cpu = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
+    lat, comp = result.lateness, result.compute
+    return {
+        "tick": "fast" if fast else loop.get("tick", "thread"),
+        "rate_hz": round(1.0 / settings.loop.period),
+        "steps": result.steps,
+        "lateness_us_p50": lat["lateness_us_p50"],
+        "lateness_us_p99": lat["lateness_us_p99"],
+        "lateness_us_p99_9": lat["lateness_us_p99_9"],
+        "lateness_us_max": lat["lateness_us_max"],
+        "overruns": result.overruns,
+        "compute_us_p50": comp["compute_us_p50"],
+        "compute_us_p99": comp["compute_us_p99"],
+        "cpu_percent": 100.0 * cpu / (wall1 - wall0),
+        "dropped_records": recorder.dropped,
+        "speed_x": result.plant_s / result.wall_s,
+    }
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    cols = [("tick", "tick", "s"), ("rate_hz", "Hz", "d"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
+            ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+            ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("compute_us_p50", "compute µs", ".0f"),
+            ("cpu_percent", "CPU %", ".1f"), ("dropped_records", "dropped", "d")]
+    out = ["| " + " | ".join(h for _, h, _ in cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        out.append("| " + " | ".join(format(r[k], f) for k, _, f in cols) + " |")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="length of each real-time run (s), default 60")
+    ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0], help="loop rates (Hz)")
+    ap.add_argument("--spin-us", type=float, default=None, help="loop.spin_us (default: the loop's default)")
+    ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
+    ap.add_argument("--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)")
+    ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
+    args = ap.parse_args(argv)
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
+        tmp = Path(tmpname)
+        n = 0
+        for rate in args.rates:
+            for tick in ("thread", "asyncio"):
+                loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority}
+                if args.spin_us is not None:
+                    loop["spin_us"] = args.spin_us
+                n += 1
+                print(f"running {tick} tick at {rate:g} Hz for {args.seconds:g} s ...", file=sys.stderr)
+                rows.append(run_once(tmp, f"r{n}", loop, args.seconds))
+        fast = [run_once(tmp, f"f{i}", {}, 250.0, fast=True) for i in range(args.fast_repeats)]
+    rows.append({**fast[0], "speed_x": statistics.median(r["speed_x"] for r in fast),
+                 "cpu_percent": statistics.median(r["cpu_percent"] for r in fast)})
+    print(_table(rows))
+    for rate in args.rates:
+        th = next(r for r in rows if r["tick"] == "thread" and r["rate_hz"] == round(rate))
+        ai = next(r for r in rows if r["tick"] == "asyncio" and r["rate_hz"] == round(rate))
+        print(f"{rate:g} Hz: asyncio.sleep tick / thread tick lateness: p50 "
+              f"{ai['lateness_us_p50'] / max(th['lateness_us_p50'], 1):.0f}x, p99 "
+              f"{ai['lateness_us_p99'] / max(th['lateness_us_p99'], 1):.1f}x")
+    print(f"S1 fast mode with logging: {rows[-1]['speed_x']:.0f}x real time "
+          f"(median of {args.fast_repeats}, {rows[-1]['steps']} steps)")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,340 @@
+"""The control loop against the real FMU: cycle semantics, interlocks and faults injected by the FMU driver."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from daemon.config import ConfigError, load_section
+from daemon.control.base import Command, Controller, FixedVoltage
+from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LatencyStats, LoopSettings, RunResult
+from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
+from drivers.base import SensorFault
+from drivers.fmu import FmuDriver, FmuSettings, make
+
+P = PlantParams()
+REF = setpoint_from_spec("H1=0.10", P)
+
+
+class Sink:
+    """The loop's record and event outputs collected in memory."""
+
+    def __init__(self) -> None:
+        self.steps: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+
+    def record(self, rec: dict[str, Any]) -> bool:
+        self.steps.append(rec)
+        return True
+
+    def event(self, kind: str, message: str, **fields: Any) -> bool:
+        self.events.append({"kind": kind, "message": message, **fields})
+        return True
+
+    def kinds(self, kind: str) -> list[dict[str, Any]]:
+        return [e for e in self.events if e["kind"] == kind]
+
+
+def fmu_driver(fmu_path: Path, period: float = 0.01, **table: Any) -> FmuDriver:
+    drv = make({"fmu": str(fmu_path), **table}, P)
+    drv.period = period
+    drv.open()
+    return drv
+
+
+def run_fast(
+    fmu_path: Path,
+    controller: Controller,
+    duration: float,
+    loop: dict[str, Any] | None = None,
+    setpoints: list[tuple[float, Equilibrium]] | None = None,
+    **table: Any,
+) -> tuple[RunResult, Sink, FmuDriver]:
+    settings = load_section(LoopSettings, {"fast": True, **(loop or {})}, "loop")
+    drv = fmu_driver(fmu_path, settings.period, **table)
+    sink = Sink()
+    cl = ControlLoop(drv, controller, P, settings, setpoints or [(0.0, REF)], sink.record, sink.event, duration=duration)
+    try:
+        result = cl.run_fast()
+    finally:
+        drv.close()
+    return result, sink, drv
+
+
+# ------------------------------------------------------------------------ driver
+
+
+def test_fmu_driver_follows_the_cycle_semantics_and_matches_the_model(fmu_path: Path) -> None:
+    drv = fmu_driver(fmu_path, h0=[0.03, 0.05, 0.05])
+    x = np.array([0.03, 0.05, 0.05])
+    try:
+        first = drv.read()
+        assert first.seq == 0 and first.t == 0.0 and np.allclose(first.h, x)
+        assert not first.status & first.status.PUMP_ENABLED
+        for k in range(200):
+            r = drv.read()
+            assert r.seq == k and r.t == pytest.approx(k * 0.01)
+            np.testing.assert_allclose(r.h, x, atol=1e-12)
+            drv.write(0.8)
+            x = step(x, 0.8, 0.01, P, 10)
+        assert drv.read().status & first.status.PUMP_ENABLED
+        drv.stop()
+        assert not drv.read().status & first.status.PUMP_ENABLED
+    finally:
+        drv.close()
+        drv.close()  # twice is safe
+
+
+def test_fmu_driver_noise_is_seeded_and_h_true_stays_clean(fmu_path: Path) -> None:
+    runs = []
+    for _ in range(2):
+        drv = fmu_driver(fmu_path, h0=[0.1, 0.17, 0.18], noise_std=0.5e-3, noise_seed=7)
+        rows = []
+        for _ in range(50):
+            r = drv.read()
+            rows.append((r.h.copy(), r.h_true.copy()))
+            drv.write(0.745)
+        drv.close()
+        runs.append(rows)
+    noise = np.array([h - ht for h, ht in runs[0]])
+    assert 0.2e-3 < noise.std() < 1e-3
+    for (h0, t0), (h1, t1) in zip(*runs):
+        np.testing.assert_array_equal(h0, h1)
+        np.testing.assert_array_equal(t0, t1)
+
+
+def test_fmu_dead_sensor_raises_sensor_fault_naming_the_channel(fmu_path: Path) -> None:
+    drv = fmu_driver(fmu_path, faults=[{"kind": "dead", "channel": 2, "start_cycle": 3, "cycles": 2}])
+    try:
+        for k in range(7):
+            if k in (3, 4):
+                with pytest.raises(SensorFault, match="H2") as info:
+                    drv.read()
+                assert info.value.channels == (2,) and math.isnan(info.value.reading.h[1])
+            else:
+                assert np.all(np.isfinite(drv.read().h))
+            drv.write(0.7)
+    finally:
+        drv.close()
+
+
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ({"substeps": 0}, "driver.fmu.substeps"),
+        ({"faults": [{"kind": "melt"}]}, "driver.fmu.faults[0].kind"),
+        ({"faults": [{"kind": "nan", "channel": 4}]}, "faults.channel"),
+        ({"noise_std": -1.0}, "driver.fmu.noise_std"),
+        ({"fmu": "/nonexistent.fmu"}, "driver.fmu.fmu"),
+        ({"sped": 1}, "driver.fmu.sped"),
+    ],
+)
+def test_fmu_settings_reject_bad_values_by_key(table: dict[str, Any], message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_section(FmuSettings, table, "driver.fmu")
+
+
+# ------------------------------------------------------------------------ loop
+
+
+class Proportional(Controller):
+    """A small P controller on tank 3 (a control law with feedback, for the loop tests)."""
+
+    name = "P-test"
+
+    def update(self, h: np.ndarray, ref: Equilibrium) -> Command:
+        return Command(u=ref.u + 2.0 * (ref.h[2] - h[2]), diagnostics={"e3": ref.h[2] - h[2]})
+
+
+def test_fast_run_has_consecutive_steps_clamped_commands_and_a_schedule(fmu_path: Path) -> None:
+    sched = [(0.0, setpoint_from_spec("H1=0.10", P)), (5.0, setpoint_from_spec("H1=0.15", P))]
+    result, sink, _ = run_fast(fmu_path, Proportional(), 10.0, setpoints=sched, h0=[0.03, 0.05, 0.05])
+    assert result.exit_code == EXIT_OK and result.steps == 1000 == len(sink.steps)
+    assert [r["k"] for r in sink.steps] == list(range(1000))
+    assert all(P.u_min <= r["u"] <= P.u_max for r in sink.steps)
+    assert any(r["u_cmd"] > P.u_max for r in sink.steps)  # the clamp did something
+    assert sink.steps[499]["h_ref"] == list(sched[0][1].h) and sink.steps[500]["h_ref"] == list(sched[1][1].h)
+    assert [e["phase"] for e in sink.kinds("setpoint")] == ["applied"]
+    assert sink.steps[-1]["t"] == pytest.approx(9.99) and sink.steps[-1]["interlock"] == "ok"
+    assert sink.kinds("start") and sink.kinds("stop")[0]["pump"] == "stopped"
+    assert result.metrics["steps"] == 1000 and result.metrics["ise"] > 0
+
+
+def test_fast_mode_is_deterministic(fmu_path: Path) -> None:
+    runs = [run_fast(fmu_path, Proportional(), 3.0, h0=[0.03, 0.05, 0.05], noise_std=5e-4, noise_seed=3)[1]
+            for _ in range(2)]
+    assert [(r["h"], r["u"]) for r in runs[0].steps] == [(r["h"], r["u"]) for r in runs[1].steps]
+
+
+def test_overflow_interlock_stops_the_pump_and_resumes_below_the_hysteresis(fmu_path: Path) -> None:
+    result, sink, _ = run_fast(
+        fmu_path, FixedVoltage(1.0), 120.0, loop={"high_limit": 0.34, "hysteresis": 0.01}, h0=[0.25, 0.32, 0.30]
+    )
+    states = [r["interlock"] for r in sink.steps]
+    assert "overflow" in states
+    first = states.index("overflow")
+    assert "ok" in states[first:], "control never resumed"
+    for r in sink.steps:
+        if r["interlock"] == "overflow":
+            assert r["u"] is None and r["u_cmd"] is None
+        else:
+            assert r["u"] == 1.0
+    trip = sink.steps[first]
+    assert max(trip["h"]) >= 0.34 and max(sink.steps[first - 1]["h"]) < 0.34
+    resume = next(r for r in sink.steps[first:] if r["interlock"] == "ok")
+    assert max(resume["h"]) < 0.33
+    assert max(max(r["h_true"]) for r in sink.steps) < P.hmax
+    kinds = [e["state"] for e in sink.kinds("interlock")]
+    assert kinds[:2] == ["overflow", "ok"]
+    assert result.exit_code == EXIT_OK
+
+
+@pytest.mark.parametrize(
+    "fault, loop, problem",
+    [
+        ({"kind": "dead", "channel": 3}, {}, "sensor_fault"),
+        ({"kind": "nan", "channel": 1}, {}, "nan"),
+        ({"kind": "bias", "channel": 2, "value": 1.0}, {}, "out_of_range"),
+        ({"kind": "stuck", "channel": 2}, {"stuck_cycles": 20}, "stuck"),
+        ({"kind": "step_fail"}, {}, "link_lost"),
+    ],
+)
+def test_bad_readings_hold_the_last_command_then_stop_then_recover(
+    fmu_path: Path, fault: dict[str, Any], loop: dict[str, Any], problem: str
+) -> None:
+    hold = 10
+    result, sink, _ = run_fast(
+        fmu_path, Proportional(), 4.0, loop={"hold_cycles": hold, **loop}, h0=list(REF.h),
+        noise_std=5e-4, faults=[{**fault, "start_s": 1.0, "duration_s": 1.0}],
+    )
+    steps = sink.steps
+    states = [r["interlock"] for r in steps]
+    first = states.index("hold")
+    assert first == (100 + 20 if fault["kind"] == "stuck" else 100)
+    held = steps[first:first + hold]
+    assert all(r["interlock"] == "hold" for r in held)
+    if fault["kind"] == "step_fail":
+        # the read was good, the write (the FMU step) failed: nothing was applied, so u is null
+        # while the hold keeps trying the last valid command
+        assert held[0]["u_cmd"] is not None and all(r["u"] is None for r in held)
+        assert all(r["u_cmd"] is None for r in held[1:])
+    else:
+        last_good_u = steps[first - 1]["u"]
+        assert all(r["u"] == last_good_u and r["u_cmd"] is None for r in held)
+    stopped = steps[first + hold]
+    assert stopped["interlock"] == "fault" and stopped["u"] is None
+    back = next(i for i in range(first, len(steps)) if states[i] == "ok")
+    assert 200 <= back <= 203
+    assert all(s == "fault" for s in states[first + hold:back])
+    assert all(s == "ok" for s in states[back:])
+    faults = sink.kinds("fault")
+    assert len(faults) == 1 and faults[0]["problem"] == problem
+    assert [e["state"] for e in sink.kinds("interlock")] == ["hold", "fault"]
+    assert len(sink.kinds("recovered")) == 1
+    assert result.exit_code == EXIT_OK
+
+
+def test_a_fault_past_the_timeout_ends_the_run_with_exit_code_3(fmu_path: Path) -> None:
+    result, sink, _ = run_fast(
+        fmu_path, Proportional(), 100.0, loop={"fault_timeout_s": 2.0}, h0=list(REF.h),
+        faults=[{"kind": "dead", "channel": 1, "start_s": 1.0}],
+    )
+    assert result.exit_code == EXIT_FAULT and "persisted" in result.reason
+    assert len(sink.steps) == 100 + 201
+    assert sink.steps[-1]["u"] is None
+    stop = sink.kinds("stop")[-1]
+    assert stop["exit_code"] == EXIT_FAULT and stop["pump"] == "stopped"
+
+
+def test_a_run_time_setpoint_and_controller_swap_apply_at_the_next_cycle(fmu_path: Path) -> None:
+    settings = LoopSettings(fast=True)
+    drv = fmu_driver(fmu_path, h0=list(REF.h))
+    sink = Sink()
+    cl = ControlLoop(drv, Proportional(), P, settings, [(0.0, REF)], sink.record, sink.event, duration=1.0)
+    new = setpoint_from_spec("H3=0.20", P)
+    applied: list[int] = []
+    for _ in range(30):
+        cl.cycle(0.0)
+        cl.tick += 1
+    cl.submit_setpoint(new, "H3=0.20", applied.append)
+    cl.submit_controller(FixedVoltage(0.7))
+    cl.cycle(0.0)
+    drv.close()
+    assert applied == [30]
+    assert sink.steps[29]["h_ref"] == list(REF.h) and sink.steps[30]["h_ref"] == list(new.h)
+    assert sink.steps[30]["controller"] == "fixed" and sink.steps[30]["u"] == 0.7
+    assert [e["kind"] for e in sink.events[-2:]] == ["setpoint", "controller"]
+
+
+class Sleepy(Controller):
+    """Takes longer than a period on given cycles (to force overruns)."""
+
+    name = "sleepy"
+
+    def __init__(self, slow: set[int], seconds: float) -> None:
+        self.slow, self.seconds, self.k = slow, seconds, 0
+
+    def update(self, h: np.ndarray, ref: Equilibrium) -> Command:
+        if self.k in self.slow:
+            time.sleep(self.seconds)
+        self.k += 1
+        return Command(u=0.7)
+
+
+def test_real_time_overrun_skips_ticks_keeping_the_phase(fmu_path: Path) -> None:
+    settings = LoopSettings(period=0.01)
+    drv = fmu_driver(fmu_path, h0=list(REF.h))
+    sink = Sink()
+    cl = ControlLoop(drv, Sleepy({20}, 0.035), P, settings, [(0.0, REF)], sink.record, sink.event, duration=0.6)
+    out: list[RunResult] = []
+    th = threading.Thread(target=lambda: out.append(cl.run_thread()))
+    th.start()
+    th.join(10)
+    drv.close()
+    result = out[0]
+    overruns = sink.kinds("overrun")
+    assert result.overruns >= 1 and overruns[0]["k"] == 21
+    # cycle 20 took 35 ms: ticks 21..23 (and 24 if the sleep overshot by 5 ms) are gone
+    skipped = overruns[0]["skipped"]
+    assert skipped in (3, 4)
+    ts = [r["t"] for r in sink.steps]
+    assert ts[21] - ts[20] == pytest.approx(0.01 * (skipped + 1))
+    for a, b in zip(ts, ts[1:]):  # every step sits on the grid t0 + n*Ts
+        assert round((b - a) / 0.01) >= 1 and abs((b - a) / 0.01 - round((b - a) / 0.01)) < 1e-6
+    assert [r["k"] for r in sink.steps] == list(range(len(sink.steps)))
+    # no burst of catch-up cycles: every tick of the 0.6 s either ran once or was skipped
+    assert result.steps + result.skipped_ticks == 60
+
+
+def test_latency_stats_percentiles() -> None:
+    stats = LatencyStats(limit_us=1000)
+    for v in range(1, 101):
+        stats.add(float(v))
+    stats.add(5000.0)
+    assert stats.percentile(50) == 51 and stats.percentile(99) == 100
+    assert stats.max_us == 5000.0 and stats.percentile(100) == 5000.0
+    assert math.isnan(LatencyStats().percentile(50))
+
+
+@pytest.mark.parametrize(
+    "table, key",
+    [
+        ({"period": 0.0}, "loop.period"),
+        ({"period": "fast"}, "loop.period"),
+        ({"hysteresis": 0.5}, "loop.hysteresis"),
+        ({"hold_cycles": -1}, "loop.hold_cycles"),
+        ({"tick": "epoll"}, "loop.tick"),
+        ({"spin_us": 1e9}, "loop.spin_us"),
+        ({"realtime_priority": 100}, "loop.realtime_priority"),
+        ({"colour": "red"}, "loop.colour"),
+    ],
+)
+def test_loop_settings_reject_bad_values_by_key(table: dict[str, Any], key: str) -> None:
+    with pytest.raises(ConfigError, match=key):
+        load_section(LoopSettings, table, "loop")
