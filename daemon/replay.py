@@ -220,12 +220,15 @@ def read_log(path: str | Path) -> Log:
             f"Analyse it with the tankd version that wrote it ({log.metadata.get('versions', {}).get('tankd', '?')})"
         )
     topics = {c.id: c.topic for c in log.channels}
-    for m in log.messages:
-        topic = topics.get(m.channel_id)
-        if topic == STEP_TOPIC:
-            log.steps.append(json.loads(m.data))
-        elif topic == EVENT_TOPIC:
-            log.events.append(json.loads(m.data))
+    sinks = {STEP_TOPIC: log.steps, EVENT_TOPIC: log.events}
+    for i, m in enumerate(log.messages):
+        sink = sinks.get(topics.get(m.channel_id, ""))
+        if sink is not None:
+            try:
+                sink.append(json.loads(m.data))
+            except ValueError as exc:
+                raise LogError(f"{path}: message {i} on {topics[m.channel_id]} is not valid JSON ({exc}): "
+                               f"the file is damaged") from None
     return log
 
 
@@ -482,6 +485,8 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
         raise LogError("--plot needs matplotlib: install it with pip install 'tankd[plot]'") from None
     fig, axes = plt.subplots(4, 1, figsize=(9, 11), constrained_layout=True)
     ax_h, ax_u, ax_v, ax_l = axes
+    ax_u.sharex(ax_h)
+    ax_v.sharex(ax_h)
     styles = ["-", "--", ":", "-."]
     for i, log in enumerate(logs):
         a = step_arrays(log)
@@ -599,8 +604,8 @@ def format_table(results: Sequence[Mapping[str, Any]]) -> str:
 def _verify_cell(v: Mapping[str, Any] | None) -> str:
     if not v:
         return "-"
-    if v.get("reason") and not v["ok"]:
-        return "not possible" if v.get("max_abs_diff_v") is None else "FAILED"
+    if not v["steps_compared"]:
+        return "not possible"
     return f"{'ok' if v['ok'] else 'FAILED'} (max |du| {_fmt(v['max_abs_diff_v'])} V)"
 
 
