@@ -476,6 +476,9 @@ class _StreamDecoder(Generic[F]):
         """
         out: list[F | Rejected] = []
         buf = self._buf
+        if not buf and len(data) >= 2 and self._lengths.get(data[0], -1) + 2 == len(data) and max(data[1:]) < 0x80:
+            self._complete(bytes(data), out)  # the usual case: exactly one whole frame
+            return out
         for b in data:
             if b & 0x80:
                 if buf:
@@ -498,14 +501,17 @@ class _StreamDecoder(Generic[F]):
             if len(buf) == self._need:
                 frame = bytes(buf)
                 buf.clear()
-                if checksum(frame[:-1]) != frame[-1]:
-                    self.stats.bad_checksum += 1
-                    self.stats.garbage_bytes += len(frame)
-                    out.append(Rejected(ErrorCode.BAD_CHECKSUM, frame))
-                else:
-                    self.stats.frames += 1
-                    out.append(self._body(frame[0], frame[1:-1]))
+                self._complete(frame, out)
         return out
+
+    def _complete(self, frame: bytes, out: list[F | Rejected]) -> None:
+        if checksum(frame[:-1]) != frame[-1]:
+            self.stats.bad_checksum += 1
+            self.stats.garbage_bytes += len(frame)
+            out.append(Rejected(ErrorCode.BAD_CHECKSUM, frame))
+        else:
+            self.stats.frames += 1
+            out.append(self._body(frame[0], frame[1:-1]))
 
 
 class RequestDecoder(_StreamDecoder[Request]):

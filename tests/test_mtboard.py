@@ -121,6 +121,7 @@ def test_a_corrupted_checksum_drops_the_frame_and_is_counted(rep: mb.Reply, pos:
     out = dec.feed(bytes(raw) + rep.encode())
     assert out == [mb.Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw)), rep]
     assert dec.stats.bad_checksum == 1
+    assert dec.feed(bytes(raw)) == [mb.Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw))]  # alone, too
 
 
 def test_truncated_frame_is_dropped_and_the_next_code_starts_a_frame() -> None:

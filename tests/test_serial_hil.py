@@ -1,0 +1,192 @@
+"""The whole serial path in the loop: ``tankd run --plant serial`` against ``tankd emulate`` over a real pty.
+
+The comparison with the FMU driver. Over the board, the controller sees levels that went
+through 21-bit counts (about 1 µm steps) and the plant gets the duty's voltage
+``round(u*16383)/16383``, not ``u``. A plain FMU-driver run therefore differs by the
+feedback of those roundings (micrometres), which says nothing about the serial path. The
+reference is an FMU-driver run whose signals pass through the same two roundings
+(:class:`hil.QuantisedDriver`, built from the codec's own calibration helpers): then any
+difference at all comes from the serial path itself (framing, lock-step timing, the
+cycle semantics, calibration), and the logged levels must agree within 1e-9 m (they agree
+exactly). The plain FMU run is compared too, with the quantisation bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import serial
+from hil import Emulator, QuantisedDriver, assert_duties_clamped, tankd
+
+from daemon.replay import read_log, step_arrays
+from daemon.service import Service, build
+from daemon.settings import load_settings
+from drivers import mtboard as mb
+from drivers.base import Status
+
+CONTROLLER = "fixed"
+DURATION = "130"  # S1 through its set-point step at 125 s
+
+
+def _run(args: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(tankd("run", *args), capture_output=True, text=True, timeout=timeout)
+
+
+def _log(folder: Path) -> dict[str, np.ndarray]:
+    files = sorted(folder.glob("*.mcap"))
+    assert len(files) == 1, files
+    return step_arrays(read_log(files[0]))
+
+
+def _reference_run(tmp: Path, quantised: bool) -> dict[str, np.ndarray]:
+    """S1 through the daemon's own service on the FMU driver (optionally with the board's roundings)."""
+    folder = tmp / ("ref_q" if quantised else "ref")
+    args = argparse.Namespace(config=None, plant="fmu", port=None, controller=CONTROLLER, scenario="S1", setpoint=None,
+                              duration=float(DURATION), fast=True, log_dir=folder, socket=str(tmp / "ref.sock"))
+    settings = load_settings(args)
+    controller, driver, recorder = build(settings)
+    if quantised:
+        driver = QuantisedDriver(driver)
+    code, _ = asyncio.run(Service(settings, controller, driver, recorder).run())
+    assert code == 0
+    return _log(folder)
+
+
+def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
+    cfg = tmp_path / "serial.toml"
+    # virtual time has no deadline: a loaded machine must not turn a slow reply into a retry
+    cfg.write_text("[driver.serial]\nreply_timeout_ms = 2000.0\ncycle_budget_ms = 4000.0\nwatchdog_ms = 5000\n")
+    with Emulator(tmp_path, "--lockstep") as emu:
+        res = _run(["--plant", "serial", "--port", emu.port, "--scenario", "S1", "--fast", "--controller", CONTROLLER,
+                    "--duration", DURATION, "--config", str(cfg), "--log-dir", str(tmp_path / "serial"),
+                    "--socket", str(tmp_path / "serial.sock")], timeout=150)
+        assert res.returncode == 0, res.stderr[-3000:]
+        reqs = emu.requests()
+    names = [r["name"] for r in reqs]
+    assert names[:3] == ["IDENT", "WATCHDOG", "STOP"] and reqs[1]["timeout_ms"] == 5000 and names[-1] == "STOP"
+    steps = int(round(float(DURATION) / 0.01))
+    assert assert_duties_clamped(reqs) == steps
+    assert names.count("SET_READ") == steps and "timeout" not in res.stderr
+    ser = _log(tmp_path / "serial")
+    ref_q = _reference_run(tmp_path, quantised=True)
+    assert len(ser["h"]) == len(ref_q["h"]) == steps
+    np.testing.assert_array_equal(ser["u"], ref_q["u"])
+    assert np.max(np.abs(ser["h"] - ref_q["h"])) <= 1e-9
+    # the measured levels are the true ones to within half a count
+    half_count = 0.5 * np.asarray(mb.Calibration().gains) + 1e-12
+    assert np.all(np.abs(ser["h"] - ref_q["h_true"]) <= half_count)
+    # and the plain FMU run differs only by the feedback of the roundings
+    ref = _reference_run(tmp_path, quantised=False)
+    assert np.max(np.abs(ser["h"] - ref["h"])) < 1e-4
+
+
+_WINDOWS = {  # fault -> (spec, start, length) in board seconds; the run starts the loop before 5 s
+    "garbage": ("garbage=0.5", 6.0, 1.0),
+    "checksum": ("checksum=0.3", 7.5, 1.0),
+    "drop": ("drop=0.3", 9.0, 1.0),
+    "delay": ("delay=0.3:15", 10.5, 1.0),
+    "dead": ("dead=3", 12.0, 0.5),
+    "unplug": ("unplug", 13.0, 1.0),
+}
+_LOG_LINES = {
+    "garbage": "serial garbage",
+    "checksum": "serial bad_checksum",
+    "drop": "serial timeout",
+    "delay": "serial stale_bytes",
+    "dead": "sensor_fault",
+    "unplug": "serial reconnected",
+}
+
+
+def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -> None:
+    spec = ",".join(["seed=5"] + [f"{s}@{t}+{d}" for s, t, d in _WINDOWS.values()])
+    cfg = tmp_path / "faults.toml"
+    cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n")
+    with Emulator(tmp_path, "--faults", spec) as emu:  # real time: board time is wall time
+        res = _run(["--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "15", "--config", str(cfg),
+                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
+                   timeout=60)
+        reqs = emu.requests()
+        trace = emu.trace()
+    assert res.returncode == 0, res.stderr[-3000:]  # kept running to the end
+    first_set = next(r["t"] for r in reqs if r["name"] == "SET_READ")
+    assert first_set < 5.0, f"the daemon took {first_set:.1f} s to start; the fault windows start at 6 s"
+    assert assert_duties_clamped(reqs) > 500
+    assert any(e["kind"] == "unplug" for e in trace) and any(e["kind"] == "plug" for e in trace)
+    ends = sorted((t + d, name) for name, (_, t, d) in _WINDOWS.items())
+    starts = sorted(t for _, t, _ in _WINDOWS.values()) + [15.0 + first_set]
+    for name, line in _LOG_LINES.items():
+        assert line in res.stderr, f"{name}: no {line!r} in the daemon's log"
+    for (end, name), nxt in zip(ends, starts[1:]):
+        # control resumed after the window: the board got enabled SET_READs before the next fault
+        resumed = [r for r in reqs if r["name"] == "SET_READ" and r["enable"] and end <= r["t"] < nxt]
+        assert resumed, f"no control after the {name} fault window ended at board time {end}"
+    names = [r["name"] for r in reqs]
+    assert names.count("IDENT") == 2  # the replug reopened the board
+    steps = read_log(next((tmp_path / "log").glob("*.mcap")))
+    kinds = {e["kind"] for e in steps.events}
+    assert {"fault", "recovered"} <= kinds
+
+
+def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: Path) -> None:
+    cfg = tmp_path / "deaf.toml"
+    cfg.write_text("[driver.serial]\nwatchdog_ms = 300\n[loop]\nfault_timeout_s = 1.0\n")
+    with Emulator(tmp_path, "--faults", "deaf@4") as emu:  # hears nothing from board time 4 s on
+        t0 = time.monotonic()
+        res = _run(["--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0", "--config", str(cfg),
+                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=60)
+        trip = emu.wait_for("watchdog", timeout=5)
+        reqs = emu.requests()
+    assert time.monotonic() - t0 < 30
+    assert res.returncode == 3, res.stderr[-2000:]
+    assert "fault persisted" in res.stdout + res.stderr and "no valid reply" in res.stdout + res.stderr
+    assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 4.0
+    assert assert_duties_clamped(reqs) > 10
+
+
+def _read_status(port: str) -> mb.DataReply:
+    with serial.serial_for_url(port, timeout=1.0) as p:
+        p.reset_input_buffer()
+        p.write(mb.ReadRequest().encode())
+        dec = mb.ReplyDecoder()
+        end = time.monotonic() + 2
+        while time.monotonic() < end:
+            for item in dec.feed(p.read(16)):
+                if isinstance(item, mb.DataReply):
+                    return item
+    raise AssertionError("no DATA reply to READ")
+
+
+def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: Path) -> None:
+    cfg = tmp_path / "kill.toml"
+    cfg.write_text("[driver.serial]\nwatchdog_ms = 400\n")
+    with Emulator(tmp_path) as emu:
+        proc = subprocess.Popen(tankd("run", "--plant", "serial", "--port", emu.port, "--scenario", "S1",
+                                      "--duration", "0", "--config", str(cfg), "--log-dir", str(tmp_path / "log"),
+                                      "--socket", str(tmp_path / "s.sock")),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            end = time.monotonic() + 30
+            while sum(1 for r in emu.requests() if r["name"] == "SET_READ" and r["enable"]) < 50:
+                assert time.monotonic() < end and proc.poll() is None, "the daemon never ran the pump"
+                time.sleep(0.05)
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+        trip = emu.wait_for("watchdog", timeout=5)
+        before = [r for r in emu.requests() if r["wall"] < trip["wall"]]
+        status = _read_status(emu.port)
+    assert before[-1]["name"] == "SET_READ" and before[-1]["enable"]  # the daemon died without a STOP
+    last_set = before[-1]["wall"]
+    assert trip["timeout_ms"] == 400
+    assert 400 <= trip["after_ms"] < 400 + 250  # the board's reaction, measured by the board
+    assert trip["wall"] - last_set == pytest.approx(trip["after_ms"] / 1000, abs=0.01)
+    assert status.status & Status.WATCHDOG_TRIPPED and not status.status & Status.PUMP_ENABLED and status.duty == 0
