@@ -308,12 +308,19 @@ def _equilibrium_for_inflow(q: float, p: PlantParams) -> Equilibrium:
     return Equilibrium(h=_levels_for_inflow(q, p), u=float(p.u0 + q / p.kq), q=float(q))
 
 
+#: relative inflow margin kept below the level limit (about 2e-4 of the limiting level)
+_Q_MARGIN = 1e-4
+#: relative tolerance of the reachability test on the inflow
+_Q_ROUND = 1e-9
+
+
 def _q_range(p: PlantParams, h_limit: float | None) -> tuple[float, float]:
     limit = p.hmax if h_limit is None else h_limit
     q_lo = float(inflow(p.u_min, p))
     q_hi_pump = float(inflow(p.u_max, p))
-    # strictly below the limit: shave a part per million off the limiting inflow
-    q_hi_level = min(p.C[i] * limit ** p.alpha[i] for i in range(3)) * (1 - 1e-6)
+    # strictly below the limit, by a margin that survives the 4-decimal display of
+    # Equilibrium.describe(): a "nearest reachable" level typed back in must be accepted
+    q_hi_level = min(p.C[i] * limit ** p.alpha[i] for i in range(3)) * (1 - _Q_MARGIN)
     return q_lo, min(q_hi_pump, q_hi_level)
 
 
@@ -330,18 +337,17 @@ def reachable_range(p: PlantParams, h_limit: float | None = None) -> tuple[Equil
 
 def _check_reachable(eq: Equilibrium, p: PlantParams, h_limit: float | None, what: str) -> Equilibrium:
     lo, hi = reachable_range(p, h_limit)
-    if lo.q <= eq.q <= hi.q:
+    # a relative tolerance absorbs the rounding of the level <-> inflow round trip, so the
+    # ends of the reachable range are themselves reachable
+    if lo.q * (1 - _Q_ROUND) <= eq.q <= hi.q * (1 + _Q_ROUND):
         return eq
-    nearest = lo if eq.q < lo.q else hi
-    reason = (
-        f"needs u={eq.u:.4f} V, below u_min={p.u_min} V"
-        if eq.u < p.u_min
-        else (
-            f"needs u={eq.u:.4f} V, above u_max={p.u_max} V"
-            if eq.u > p.u_max
-            else f"puts a level at or above the limit {p.hmax if h_limit is None else h_limit} m"
-        )
-    )
+    if eq.q < lo.q:
+        nearest, reason = lo, f"needs u={eq.u:.4f} V, below u_min={p.u_min} V"
+    elif eq.u > p.u_max:
+        nearest, reason = hi, f"needs u={eq.u:.4f} V, above u_max={p.u_max} V"
+    else:
+        nearest = hi
+        reason = f"puts a level at or above the limit {p.hmax if h_limit is None else h_limit} m"
     raise SetpointError(
         f"set point {what} is not reachable: it {reason}. Nearest reachable set point: {nearest.describe()}"
     )

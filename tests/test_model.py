@@ -172,7 +172,7 @@ def test_a_too_low_set_point_is_not_said_to_overflow() -> None:
     """Just below the lowest reachable level the reason must be the input range, not the level limit."""
     lo = m.reachable_range(P)[0]
     with pytest.raises(SetpointError) as info:
-        m.equilibrium(P, 1, lo.h[0] * (1 - 1e-15))
+        m.equilibrium(P, 1, lo.h[0] * (1 - 1e-6))
     assert "at or above the limit" not in str(info.value)
 
 
