@@ -207,7 +207,9 @@ class SerialBoardDriver(Driver):
         s = self.settings
         local = "://" not in s.port
         try:
-            port = serial.serial_for_url(s.port, baudrate=s.baud, timeout=0, write_timeout=1.0, do_not_open=True)
+            # a board that stops reading fills the output buffer: a write must then fail within a cycle
+            write_timeout = max(self.budget_s, s.reply_timeout_ms / 1000.0)
+            port = serial.serial_for_url(s.port, baudrate=s.baud, timeout=0, write_timeout=write_timeout, do_not_open=True)
             if local:
                 port.exclusive = True  # two daemons must not drive one board
             port.open()
@@ -450,6 +452,11 @@ class SerialBoardDriver(Driver):
         s = self.settings
         try:
             return self._transact(link, req, expect, s.reply_timeout_ms / 1000.0, s.retries, self.budget_s)
+        except serial.SerialTimeoutException as exc:
+            # the board reads nothing: drop what it did not take, so that it never gets a backlog of old requests
+            link.port.reset_output_buffer()
+            self._event("timeout", f"the board takes no bytes: {exc}")
+            raise PlantTimeout(f"the board at {s.port!r} takes no bytes (output buffer full): {exc}") from exc
         except (serial.SerialException, OSError) as exc:
             raise self._lose(link, exc) from exc
 
