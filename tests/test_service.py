@@ -1,0 +1,363 @@
+"""``tankd run`` end to end in child processes: FMU plant, real MCAP logs, signals, control socket, systemd."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+
+from daemon.client import request
+from daemon.model import PlantParams, setpoint_from_spec
+
+P = PlantParams()
+
+
+def tankd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "daemon", *args]
+
+
+def read_log(path: Path) -> dict[str, Any]:
+    """A finished log read with the mcap reader: steps, events, metadata, summary."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        steps, events = [], []
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            (steps if channel.topic == "/tank/step" else events).append(json.loads(message.data))
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    return {"summary": summary, "steps": steps, "events": events, "metadata": metadata}
+
+
+def read_truncated(path: Path) -> list[tuple[int, dict[str, Any]]]:
+    """The (log_time, step) pairs of a possibly unfinished log, up to where it breaks off."""
+    topics: dict[int, str] = {}
+    out: list[tuple[int, dict[str, Any]]] = []
+    with open(path, "rb") as fh:
+        try:
+            for rec in StreamReader(fh).records:
+                if isinstance(rec, Channel):
+                    topics[rec.id] = rec.topic
+                elif isinstance(rec, Message) and topics.get(rec.channel_id) == "/tank/step":
+                    out.append((rec.log_time, json.loads(rec.data)))
+        except (McapError, EOFError, ValueError):
+            pass
+    return out
+
+
+class Daemon:
+    """``tankd run`` in real time in a child process; waits until its control socket answers."""
+
+    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None) -> None:
+        self.tmp = tmp
+        self.sock = tmp / "tankd.sock"
+        self.cmd = tankd("run", "--log-dir", str(tmp / "logs"), "--socket", str(self.sock), *args)
+        self.env = {**os.environ, **(env or {})}
+        self.proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> Daemon:
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"tankd exited early: {self.proc.communicate()}")
+            if self.sock.exists():
+                try:
+                    if self.status()["k"] > 0:
+                        return self
+                except (OSError, KeyError, RuntimeError):
+                    pass
+            time.sleep(0.05)
+        raise RuntimeError("tankd did not start")
+
+    def status(self) -> dict[str, Any]:
+        return request(self.sock, {"cmd": "status"}, timeout=5)
+
+    def wait_k(self, k: int) -> None:
+        deadline = time.monotonic() + 30
+        while self.status()["k"] < k:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+
+    def finish(self, timeout: float = 30) -> tuple[int, str, str]:
+        assert self.proc is not None
+        out, err = self.proc.communicate(timeout=timeout)
+        return self.proc.returncode, out, err
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate()
+
+
+def the_log(tmp: Path) -> Path:
+    files = sorted((tmp / "logs").glob("*.mcap"))
+    assert len(files) == 1, files
+    return files[0]
+
+
+# ------------------------------------------------------------------------ fast mode
+
+
+def test_s1_fast_end_to_end(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        tankd("run", "--plant", "fmu", "--scenario", "S1", "--fast", "--log-dir", str(tmp_path / "logs"),
+              "--socket", str(tmp_path / "s.sock")),
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    path = the_log(tmp_path)
+    assert str(path) in proc.stdout and "25000 steps" in proc.stdout and "ISE" in proc.stdout
+    log = read_log(path)
+    assert log["summary"] is not None, "the file was not finished"
+    steps = log["steps"]
+    assert len(steps) == 25000
+    assert [s["k"] for s in steps] == list(range(25000))
+    assert all(0.54 <= s["u"] <= 1.0 for s in steps)
+    assert max(max(s["h_true"]) for s in steps) < 0.35
+    assert all(s["interlock"] == "ok" for s in steps)
+    refs = {tuple(s["h_ref"]) for s in steps}
+    assert refs == {setpoint_from_spec("H1=0.10", P).h, setpoint_from_spec("H1=0.15", P).h}
+    kinds = [e["kind"] for e in log["events"]]
+    assert kinds[0] == "start" and kinds[-1] == "stop"
+    config = json.loads(log["metadata"]["tankd"]["config"])
+    assert config["service"]["scenario"] == "S1" and config["loop"]["fast"] is True
+    assert not (tmp_path / "s.sock").exists()
+
+
+def test_s3_holds_its_setpoint_within_1_mm(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        tankd("run", "--scenario", "S3", "--fast", "--log-dir", str(tmp_path / "logs"),
+              "--socket", str(tmp_path / "s.sock")),
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    log = read_log(the_log(tmp_path))
+    steps = log["steps"]
+    assert len(steps) == 25000
+    ref = setpoint_from_spec("H1=0.10", P)
+    worst = max(abs(h - r) for s in steps for h, r in zip(s["h_true"], ref.h))
+    assert worst < 1e-3
+    noisy = max(abs(h - t) for s in steps for h, t in zip(s["h"], s["h_true"]))
+    assert noisy > 1e-3  # S3 measures with 0.5 mm noise: the hold is not trivially noise-free
+
+
+def test_a_persisting_fault_exits_3_with_the_pump_stopped_and_the_log_finished(tmp_path: Path) -> None:
+    cfg = tmp_path / "fault.toml"
+    cfg.write_text(
+        "[loop]\nfault_timeout_s = 1.0\n"
+        "[[driver.fmu.faults]]\nkind = \"dead\"\nchannel = 2\nstart_s = 2.0\n"
+    )
+    proc = subprocess.run(
+        tankd("run", "--config", str(cfg), "--fast", "--log-dir", str(tmp_path / "logs"),
+              "--socket", str(tmp_path / "s.sock")),
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 3, proc.stderr
+    log = read_log(the_log(tmp_path))
+    assert log["summary"] is not None
+    assert len(log["steps"]) == 301 and log["steps"][-1]["u"] is None
+    stop = log["events"][-1]
+    assert stop["kind"] == "stop" and stop["pump"] == "stopped" and stop["exit_code"] == 3
+    assert "H2" in next(e for e in log["events"] if e["kind"] == "fault")["message"]
+
+
+def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> None:
+    addr = str(tmp_path / "notify.sock")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sd:
+        sd.bind(addr)
+        sd.settimeout(60)
+        proc = subprocess.Popen(
+            tankd("run", "--fast", "--duration", "5", "--log-dir", str(tmp_path / "logs"),
+                  "--socket", str(tmp_path / "s.sock")),
+            env={**os.environ, "NOTIFY_SOCKET": addr}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        messages = []
+        while not any("STOPPING=1" in m for m in messages):
+            messages.append(sd.recv(4096).decode())
+        assert proc.wait(60) == 0
+    assert messages[0].splitlines()[0] == "READY=1" and "STATUS=" in messages[0]
+    assert "STOPPING=1" in messages[-1]
+    assert all("READY=1" not in m for m in messages[1:])
+
+
+# ------------------------------------------------------------------------ real time
+
+
+def test_sigterm_stops_the_pump_and_finishes_the_log(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0") as d:
+        d.wait_k(50)
+        assert stat.S_IMODE(os.stat(d.sock).st_mode) == 0o600
+        d.proc.send_signal(signal.SIGTERM)
+        code, out, err = d.finish()
+    assert code == 0, err
+    log = read_log(the_log(tmp_path))
+    assert log["summary"] is not None
+    stop = log["events"][-1]
+    assert stop["kind"] == "stop" and stop["pump"] == "stopped" and "SIGTERM" in stop["reason"]
+    assert stop["steps"] == len(log["steps"]) >= 50
+    assert "lateness p50" in out
+
+
+def test_sigkill_loses_at_most_the_last_second(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0") as d:
+        d.wait_k(250)
+        killed_ns = time.time_ns()
+        d.proc.kill()
+        d.proc.wait()
+    steps = read_truncated(the_log(tmp_path))
+    assert len(steps) > 100
+    assert [s["k"] for _, s in steps] == list(range(len(steps)))
+    assert killed_ns - steps[-1][0] < 1_000_000_000
+
+
+def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0", "--scenario", "S3") as d:
+        before = d.status()
+        reply = request(d.sock, {"cmd": "setpoint", "spec": "H3=0.20"})
+        assert reply["ok"], reply
+        assert reply["applied_k"] - reply["requested_k"] <= 1
+        new = setpoint_from_spec("H3=0.20", P)
+        assert d.status()["h_ref"] == list(new.h)
+
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(d.sock))
+            f = s.makefile("rwb")
+            answers = {}
+            for garbage in (b"garbage\n", b"[1, 2]\n", b'{"cmd": 5}\n', b'{"cmd": "launch"}\n',
+                            b'{"cmd": "setpoint", "spec": "H3=0.9"}\n', b"\xff\xfe\n"):
+                f.write(garbage)
+                f.flush()
+                answers[garbage] = answer = json.loads(f.readline())
+                assert answer["ok"] is False and answer["error"], garbage
+            assert "Nearest reachable set point" in answers[b'{"cmd": "setpoint", "spec": "H3=0.9"}\n']["error"]
+            f.write(b'{"cmd": "status"}\n')
+            f.flush()
+            assert json.loads(f.readline())["ok"] is True  # the connection survives bad requests
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(d.sock))
+            s.sendall(b"x" * 10000 + b"\n")
+            answer = json.loads(s.makefile("rb").readline())
+            assert answer["ok"] is False and "longer than" in answer["error"]
+
+        cli = subprocess.run(tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30)
+        assert cli.returncode == 0 and "H3=0.20" in cli.stdout
+        cli = subprocess.run(tankd("setpoint", "H3=0.9", "--socket", str(d.sock)), capture_output=True, text=True,
+                             timeout=30)
+        assert cli.returncode == 2 and "not reachable" in cli.stderr
+        after = d.status()
+        assert after["k"] > before["k"] and after["interlock"] == "ok"
+        assert request(d.sock, {"cmd": "stop"})["ok"]
+        code, _, err = d.finish()
+    assert code == 0, err
+    log = read_log(the_log(tmp_path))
+    steps = log["steps"]
+    k = reply["applied_k"]
+    assert steps[k]["h_ref"] == list(new.h) and steps[k - 1]["h_ref"] != list(new.h)
+    assert [e["phase"] for e in log["events"] if e["kind"] == "setpoint"] == ["requested", "applied"]
+    assert not [e for e in log["events"] if e["kind"] in ("fault", "interlock")]
+
+
+def test_sighup_rotates_the_log(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0") as d:
+        d.wait_k(20)
+        d.proc.send_signal(signal.SIGHUP)
+        deadline = time.monotonic() + 20
+        while len(list((tmp_path / "logs").glob("*.mcap"))) < 2:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        k = d.status()["k"]
+        d.wait_k(k + 20)
+        d.proc.send_signal(signal.SIGINT)
+        code, _, err = d.finish()
+    assert code == 0, err
+    logs = sorted((read_log(p) for p in (tmp_path / "logs").glob("*.mcap")),
+                  key=lambda log: int(log["metadata"]["tankd"]["file_index"]))
+    first, second = logs
+    assert first["summary"] is not None and second["summary"] is not None
+    ks = [s["k"] for s in first["steps"] + second["steps"]]
+    assert ks == list(range(len(ks))) and first["steps"] and second["steps"]
+
+
+# ------------------------------------------------------------------------ configuration
+
+
+BAD_CONFIGS = [
+    ("[loop]\nperiod = \"fast\"\n", "loop.period"),
+    ("[loop]\nperiod = -0.01\n", "loop.period"),
+    ("[loop]\nhigh_limit = 0.5\nlevel_max = 0.4\n", "loop.level_max"),
+    ("[loop]\nhold_cycles = 1.5\n", "loop.hold_cycles"),
+    ("[loop]\nspeed = 3\n", "loop.speed"),
+    ("[plant]\nhmax = \"tall\"\n", "hmax"),
+    ("[plant]\nC = [1e-4, 1e-4]\n", "'C'"),
+    ("[plant]\nheight = 1\n", "height"),
+    ("[controller]\nname = \"PID\"\n", "controller.name"),
+    ("[controller]\nname = \"fixed\"\n[controller.fixed]\nvolts = \"high\"\n", "controller.fixed.volts"),
+    ("[controller.fixd]\nvolts = 0.7\n", "controller.fixd"),
+    ("[driver.fmu]\nsubsteps = 0\n", "driver.fmu.substeps"),
+    ("[driver.fmu]\nnoise_std = true\n", "driver.fmu.noise_std"),
+    ("[driver.usb]\nport = 1\n", "driver.usb"),
+    ("[recorder]\nqueue_size = 0\n", "recorder.queue_size"),
+    ("[recorder]\ncompression = \"rar\"\n", "recorder.compression"),
+    ("[service]\nscenario = \"S9\"\n", "service.scenario"),
+    ("[service]\nsetpoint = \"H3=0.9\"\n", "service.setpoint"),
+    ("[service]\nsocket_mode = \"rw\"\n", "service.socket_mode"),
+    ("[service]\nduration = -5.0\n", "service.duration"),
+    ("[service]\nplant = \"pneumatic\"\n", "service.plant"),
+    ("[servce]\nplant = \"fmu\"\n", "[servce]"),
+    ("loop = 3\n", "[loop]"),
+    ("[loop\n", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text, key", BAD_CONFIGS)
+def test_bad_configuration_exits_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
+                                                   key: str) -> None:
+    from daemon.cli import main
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    code = main(["run", "--config", str(cfg), "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert key in err, err
+    assert not (tmp_path / "logs").exists()
+
+
+def test_bad_configuration_exit_code_from_the_command_line(tmp_path: Path) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[loop]\nhysteresis = 1.0\n")
+    proc = subprocess.run(tankd("run", "--config", str(cfg)), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "loop.hysteresis = 1.0" in proc.stderr
+
+
+def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
+    import argparse
+    import dataclasses
+    import tomllib
+
+    from daemon.loop import LoopSettings
+    from daemon.recorder import RecorderSettings
+    from daemon.settings import ServiceSettings, load_settings
+    from drivers.fmu import FmuSettings
+
+    path = Path(__file__).resolve().parents[1] / "deploy" / "tankd.toml"
+    data = tomllib.loads(path.read_text())
+    settings = load_settings(argparse.Namespace(config=path, fast=False))
+    assert settings.service.plant == "fmu"
+    for table, cls in (("loop", LoopSettings), ("recorder", RecorderSettings), ("service", ServiceSettings)):
+        assert set(data[table]) == {f.name for f in dataclasses.fields(cls)}, table
+    assert set(data["driver"]["fmu"]) >= {f.name for f in dataclasses.fields(FmuSettings)} - {"faults", "fmu", "h0"}
+    assert set(data["plant"]) == {f.name for f in dataclasses.fields(PlantParams)}
