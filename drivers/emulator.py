@@ -202,8 +202,9 @@ class FaultPlan:
             if not 0.0 < f.probability <= 1.0:
                 raise bad(f"probability {f.probability} is not in (0, 1]")
             faults.append(f)
-        for i, f in enumerate(faults):
-            f.rng = random.Random(f"{seed}:{i}:{f.kind}")
+        for kind in _KINDS:  # one stream per item, keyed by kind: adding another kind changes no stream
+            for j, f in enumerate(x for x in faults if x.kind == kind):
+                f.rng = random.Random(f"{seed}:{kind}:{j}")
         return cls(faults)
 
     def of(self, kind: str) -> list[Fault]:

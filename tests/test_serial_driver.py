@@ -15,7 +15,7 @@ from daemon.model import PlantParams
 from drivers import mtboard as mb
 from drivers.base import LinkLost, PlantTimeout, SensorFault, Status
 from drivers.registry import make_driver
-from drivers.serial_board import IncompatibleBoard, SerialBoardDriver
+from drivers.serial_board import BoardRefused, IncompatibleBoard, SerialBoardDriver
 
 P = PlantParams()
 
@@ -214,3 +214,145 @@ def test_board_watchdog_stops_the_pump_when_the_host_goes_quiet(tmp_path: Path) 
         assert not r.status & Status.PUMP_ENABLED
         d.close()
     assert d.counters()["watchdog_tripped"] == 1
+
+
+class ScriptedBoard:
+    """A minimal board of someone else's making on a real pty: ``answer(request)`` gives the bytes to send."""
+
+    def __init__(self, tmp: Path, answer) -> None:  # type: ignore[no-untyped-def]
+        import os
+        import threading
+        import tty
+
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self._slave = slave
+        self.port = str(tmp / "scripted")
+        os.symlink(os.ttyname(slave), self.port)
+        self.answer = answer
+        self.seen: list[mb.Request] = []
+        self._stop = False
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        import os
+        import select
+
+        dec = mb.RequestDecoder()
+        while not self._stop:
+            ready, _, _ = select.select([self.master], [], [], 0.05)
+            if ready:
+                for req in dec.feed(os.read(self.master, 4096)):
+                    assert not isinstance(req, mb.Rejected)
+                    self.seen.append(req)
+                    os.write(self.master, self.answer(req))
+
+    def close(self) -> None:
+        import os
+
+        self._stop = True
+        self._thread.join()
+        os.close(self.master)
+        os.close(self._slave)
+
+
+def test_a_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> None:
+    # its sequence starts anywhere and wraps, it precedes replies with noise, answers
+    # one SET_READ with ERROR 1 (as if the request had been corrupted) and reports protocol 1.7
+    state = {"seq": mb.SEQ_MODULO - 2, "errors": 0}
+
+    def answer(req: mb.Request) -> bytes:
+        if isinstance(req, mb.IdentRequest):
+            return b"\x00\x13" + mb.IdentReply(b"MTANK", 1, 7).encode()
+        if isinstance(req, (mb.WatchdogRequest, mb.StopRequest, mb.SetRequest)):
+            return mb.AckReply(0).encode()
+        if isinstance(req, mb.SetReadRequest) and state["errors"] == 0:
+            state["errors"] += 1
+            return mb.ErrorReply(mb.ErrorCode.BAD_CHECKSUM).encode()
+        duty = req.duty if isinstance(req, mb.SetReadRequest) else 0
+        seq = state["seq"]
+        state["seq"] = (seq + 1) % mb.SEQ_MODULO
+        return b"\x7f" + mb.DataReply(seq, (200000, 230000, 190000), duty, 1).encode()
+
+    board = ScriptedBoard(tmp_path, answer)
+    try:
+        d = driver(board.port, reply_timeout_ms=50, cycle_budget_ms=200)
+        d.open()
+        assert d.ident == mb.IdentReply(b"MTANK", 1, 7)
+        r = d.read()
+        np.testing.assert_allclose(r.h, [0.1, 0.121, 0.095], rtol=1e-9)
+        for _ in range(4):
+            d.write(0.6)
+            r = d.read()
+        assert r.seq == 2  # wrapped: 16382, 16383, 0, 1, 2
+        d.close()
+    finally:
+        board.close()
+    c = d.counters()
+    assert c["error_reply"] == 1 and c["retries"] == 1 and "seq_jump" not in c and c["garbage"] >= 1
+    sent = [type(x).__name__ for x in board.seen]
+    assert sent[:3] == ["IdentRequest", "WatchdogRequest", "StopRequest"] and sent[-1] == "StopRequest"
+
+
+def test_a_board_that_refuses_a_value_is_a_clear_error(tmp_path: Path) -> None:
+    def answer(req: mb.Request) -> bytes:
+        if isinstance(req, mb.IdentRequest):
+            return mb.IdentReply().encode()
+        if isinstance(req, mb.WatchdogRequest):
+            return mb.ErrorReply(mb.ErrorCode.OUT_OF_RANGE).encode()
+        return mb.AckReply(0).encode()
+
+    board = ScriptedBoard(tmp_path, answer)
+    try:
+        with pytest.raises(BoardRefused, match=r"WATCHDOG.*out of range \(ERROR 3\)"):
+            driver(board.port, watchdog_ms=9000).open()
+    finally:
+        board.close()
+
+
+def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
+    import serial
+
+    with Emulator(tmp_path, "--lockstep") as emu, serial.serial_for_url(emu.port, timeout=1.0) as p:
+        dec = mb.ReplyDecoder()
+
+        def ask(raw: bytes) -> mb.Reply:
+            p.write(raw)
+            while True:
+                items = [x for x in dec.feed(p.read(1)) if not isinstance(x, mb.Rejected)]
+                if items:
+                    return items[0]  # type: ignore[return-value]
+
+        bad = bytearray(mb.SetReadRequest(9000, 1).encode())
+        bad[-1] ^= 0x01
+        assert ask(bytes(bad)) == mb.ErrorReply(mb.ErrorCode.BAD_CHECKSUM)
+        assert ask(bytes([0x86])) == mb.ErrorReply(mb.ErrorCode.UNKNOWN_CODE)
+        # a partial frame cut by a new code is dropped; the new frame is answered
+        assert isinstance(ask(mb.SetReadRequest(9000, 1).encode()[:3] + mb.IdentRequest().encode()), mb.IdentReply)
+        d1 = ask(mb.ReadRequest().encode())
+        d2 = ask(mb.SetReadRequest(9000, 1).encode())
+        assert isinstance(d1, mb.DataReply) and isinstance(d2, mb.DataReply)
+        assert d2.seq == d1.seq + 1 and d2.duty == 9000 and d2.status & Status.PUMP_ENABLED
+        assert ask(mb.StopRequest().encode()) == mb.AckReply(0)
+    names = [r["name"] for r in emu.requests()]
+    assert names == ["IDENT", "READ", "SET_READ", "STOP"]  # the corrupt and unknown frames did nothing
+
+
+def test_fault_spec_errors_name_the_item() -> None:
+    from drivers.emulator import FaultPlan
+
+    for spec, why in [("garbag=0.1", "unknown fault 'garbag'"), ("drop=2", "not in"), ("dead=4", "dead=CH"),
+                      ("unplug@-1", "window"), ("seed=x", "seed needs")]:
+        with pytest.raises(ConfigError, match=why):
+            FaultPlan.parse(spec)
+    plan = FaultPlan.parse("seed=2, garbage=0.5@1+2, dead=3@4")
+    g, dead = plan.faults
+    assert (g.probability, g.start, g.duration) == (0.5, 1.0, 2.0) and (dead.channel, dead.start) == (3, 4.0)
+    draws = [g.fires(1.5, 0) for _ in range(50)]
+    assert 10 < sum(draws) < 40 and not g.fires(3.0, 0) and not g.fires(0.5, 0)
+    # seeded: the same spec draws the same; another fault kind beside it does not change the stream
+    again = FaultPlan.parse("seed=2,drop=0.1,garbage=0.5@1+2").of("garbage")[0]
+    assert [again.fires(1.5, 0) for _ in range(50)] == draws
+    other = FaultPlan.parse("seed=3,garbage=0.5@1+2").of("garbage")[0]
+    assert [other.fires(1.5, 0) for _ in range(50)] != draws
