@@ -143,8 +143,9 @@ def test_link_faults_are_survived_and_counted(tmp_path: Path, spec: str, kinds: 
         assert c["seq_jump"] >= 1 or c.get("stale_bytes", 0) >= 1  # the missed or late replies were noticed
 
 
-def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Path) -> None:
-    with Emulator(tmp_path, "--lockstep", "--faults", "unplug@0.5+0.6") as emu:
+@pytest.mark.parametrize("where", ["pty", "tcp"])
+def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Path, where: str) -> None:
+    with Emulator(tmp_path, "--lockstep", "--faults", "unplug@0.5+0.6", where=where) as emu:
         d = driver(emu.port, reconnect_min_ms=50, reconnect_max_ms=200)
         d.open()
         d.read()
