@@ -23,7 +23,7 @@ import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -169,13 +169,13 @@ class PlantParams:
 
 
 # --------------------------------------------------------------------------------------
-# Physics, written once over a small set of math operations so that numpy (fast,
-# vectorised simulation) and CasADi (symbolic twin for NMPC and exact derivatives)
-# evaluate the same expressions.
+# Physics, written once over a small set of math operations so that numpy (vectorised
+# helpers), numba (compiled rhs and step, daemon/_model_jit.py) and CasADi (symbolic twin
+# for NMPC and exact derivatives) evaluate the same expressions. A named tuple, so that
+# compiled code can carry it.
 
 
-@dataclass(frozen=True)
-class _Ops:
+class _Ops(NamedTuple):
     sqrt: Callable[[Any], Any]
     fmax: Callable[[Any, Any], Any]
 
@@ -192,7 +192,7 @@ def _outflow(h: Any, i: int, p: PlantParams, ops: _Ops) -> Any:
 
 
 def _sections(h1: Any, h2: Any, h3: Any, p: PlantParams, ops: _Ops) -> tuple[Any, Any, Any]:
-    del h1  # the top tank has a constant section
+    # h1 is unused: the top tank has a constant section
     beta1 = p.a * p.w
     beta2 = p.c * p.w + (h2 / p.hmax) * p.b * p.w
     h3f = ops.fmax(h3, p.beta3_floor_level)
@@ -225,19 +225,29 @@ def sections(h: ArrayLike, p: PlantParams) -> FloatArray:
     return np.stack(np.broadcast_arrays(b1, b2, b3), axis=-1)
 
 
+def _batch(h: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, tuple[int, ...]]:
+    """Broadcast ``h`` (..., 3) against ``u`` (...) and flatten to (K, 3), (K,) for the kernels."""
+    h = np.asarray(h, dtype=float)
+    u = np.asarray(u, dtype=float)
+    if h.ndim == 0 or h.shape[-1] != 3:
+        raise ValueError(f"levels need a last axis of 3 (one per tank), got shape {h.shape}")
+    shape = np.broadcast_shapes(h.shape[:-1], u.shape)
+    hb = np.ascontiguousarray(np.broadcast_to(h, shape + (3,)).reshape(-1, 3))
+    ub = np.ascontiguousarray(np.broadcast_to(u, shape).reshape(-1))
+    return hb, ub, shape
+
+
 def rhs(h: ArrayLike, u: ArrayLike, p: PlantParams) -> FloatArray:
     """Level rates dH/dt (m/s) at levels ``h`` (shape ``(..., 3)``) and input ``u`` (shape ``(...)``).
 
-    Vectorised over any leading shape. Saturation is applied to the rates: a tank at
-    ``hmax`` cannot rise (the excess is lost) and an empty tank cannot fall.
+    Vectorised over any leading shape (broadcast). Saturation is applied to the rates: a
+    tank at ``hmax`` cannot rise (the excess is lost) and an empty tank cannot fall.
+    Evaluated by the compiled kernel of :mod:`daemon._model_jit` (the same expressions).
     """
-    h = np.asarray(h, dtype=float)
-    u = np.asarray(u, dtype=float)
-    d1, d2, d3 = _derivatives(h[..., 0], h[..., 1], h[..., 2], u, p, _NP)
-    d = np.stack(np.broadcast_arrays(d1, d2, d3), axis=-1)
-    full = (h >= p.hmax) & (d > 0)
-    empty = (h <= 0.0) & (d < 0)
-    return np.where(full | empty, 0.0, d)
+    from daemon import _model_jit
+
+    hb, ub, shape = _batch(h, u)
+    return _model_jit.rates_batch(hb, ub, p).reshape(shape + (3,))
 
 
 def step(h: ArrayLike, u: ArrayLike, dt: float, p: PlantParams, substeps: int = 10) -> FloatArray:
@@ -245,20 +255,15 @@ def step(h: ArrayLike, u: ArrayLike, dt: float, p: PlantParams, substeps: int = 
 
     Fixed-step classical RK4 with ``substeps`` sub-steps; after every sub-step the levels
     are clipped to ``[0, hmax]`` (overflow loses the excess, a tank cannot go negative).
-    The FMU's Co-Simulation step uses exactly this scheme.
+    The FMU's Co-Simulation step uses exactly this scheme. Vectorised like :func:`rhs`;
+    evaluated by the compiled kernel of :mod:`daemon._model_jit`.
     """
     if substeps < 1:
         raise ValueError(f"substeps must be >= 1, got {substeps}")
-    x = np.array(h, dtype=float)
-    u = np.asarray(u, dtype=float)
-    hs = dt / substeps
-    for _ in range(substeps):
-        k1 = rhs(x, u, p)
-        k2 = rhs(x + 0.5 * hs * k1, u, p)
-        k3 = rhs(x + 0.5 * hs * k2, u, p)
-        k4 = rhs(x + hs * k3, u, p)
-        x = np.clip(x + (hs / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), 0.0, p.hmax)
-    return x
+    from daemon import _model_jit
+
+    hb, ub, shape = _batch(h, u)
+    return _model_jit.step_batch(hb, ub, dt, p, substeps).reshape(shape + (3,))
 
 
 def volumes(h: ArrayLike, p: PlantParams) -> FloatArray:

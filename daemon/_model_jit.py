@@ -1,0 +1,170 @@
+"""Compiled (numba) evaluation of the plant model: the backend of :func:`daemon.model.rhs` and ``step``.
+
+The physics is not written again here: the expression functions of :mod:`daemon.model`
+(``_inflow``, ``_outflow``, ``_sections``, ``_derivatives``) are compiled as they are, with
+scalar math operations in place of numpy's and the parameters packed into a named tuple
+with the same attribute names as :class:`~daemon.model.PlantParams`. What this module adds
+is the scalar form of the saturation (a full tank cannot rise, an empty one cannot fall)
+and of the RK4 step with clipping, which are therefore written exactly once.
+
+Why compiled: a numpy evaluation of the right-hand side on one state costs about 25 µs of
+interpreter and array overhead, so one RK4 prediction over the controller's step costs
+hundreds of µs; compiled, a prediction costs well under a microsecond, which is what the
+ADP controller's online step and the stability certificate's grid need.
+
+Kernels are compiled on first use in a process (a few seconds). They are deliberately not
+cached on disk: numba keys its cache on this file alone, so an edit of the expressions in
+model.py would silently run a stale kernel.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import types
+from typing import Any, NamedTuple
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from daemon import model as _m
+
+__all__ = ["pack", "rates_batch", "step_batch", "step_point", "rates_point"]
+
+
+class _JitParams(NamedTuple):
+    """The plant parameters with the attribute names that the model's expression functions read."""
+
+    hmax: float
+    a: float
+    b: float
+    c: float
+    w: float
+    R: float
+    alpha: tuple[float, float, float]
+    C: tuple[float, float, float]
+    kq: float
+    u0: float
+    beta3_floor_level: float
+
+
+@numba.njit(inline="always")
+def _sqrt(x: float) -> float:
+    return math.sqrt(x)
+
+
+@numba.njit(inline="always")
+def _fmax(x: float, y: float) -> float:
+    return x if x > y else y
+
+
+_OPS = _m._Ops(_sqrt, _fmax)
+
+# compile the model's own expression functions, resolving their calls to each other to
+# the compiled versions
+_compiled: dict[str, Any] = {}
+for _name in ("_inflow", "_outflow", "_sections", "_derivatives"):
+    _fn = getattr(_m, _name)
+    _compiled[_name] = numba.njit(inline="always")(types.FunctionType(_fn.__code__, _compiled, _name))
+_derivatives = _compiled["_derivatives"]
+
+#: number of floats in a packed parameter vector (see :func:`pack`)
+N_PACKED = 15
+
+
+@functools.lru_cache(maxsize=64)
+def _pack_cached(p: _m.PlantParams) -> NDArray[np.float64]:
+    out = np.array(
+        [p.hmax, p.a, p.b, p.c, p.w, p.R, *p.alpha, *p.C, p.kq, p.u0, p.beta3_floor_level], dtype=np.float64
+    )
+    out.setflags(write=False)
+    return out
+
+
+def pack(p: _m.PlantParams) -> NDArray[np.float64]:
+    """The parameters as a read-only float vector, the form the compiled kernels take."""
+    return _pack_cached(p)
+
+
+@numba.njit(inline="always")
+def unpack(pp: NDArray[np.float64]) -> _JitParams:
+    """Rebuild the parameter tuple inside compiled code from :func:`pack`'s vector."""
+    return _JitParams(
+        pp[0], pp[1], pp[2], pp[3], pp[4], pp[5], (pp[6], pp[7], pp[8]), (pp[9], pp[10], pp[11]), pp[12], pp[13], pp[14]
+    )
+
+
+@numba.njit(inline="always")
+def _saturate(h: float, d: float, hmax: float) -> float:
+    if (h >= hmax and d > 0.0) or (h <= 0.0 and d < 0.0):
+        return 0.0
+    return d
+
+
+@numba.njit
+def rates_point(h1: float, h2: float, h3: float, u: float, pt: _JitParams) -> tuple[float, float, float]:
+    """Saturated level rates at one state (the semantics of :func:`daemon.model.rhs`)."""
+    d1, d2, d3 = _derivatives(h1, h2, h3, u, pt, _OPS)
+    return _saturate(h1, d1, pt.hmax), _saturate(h2, d2, pt.hmax), _saturate(h3, d3, pt.hmax)
+
+
+@numba.njit(inline="always")
+def _clip(x: float, hmax: float) -> float:
+    if x < 0.0:
+        return 0.0
+    if x > hmax:
+        return hmax
+    return x
+
+
+@numba.njit
+def step_point(
+    h1: float, h2: float, h3: float, u: float, dt: float, substeps: int, pt: _JitParams
+) -> tuple[float, float, float]:
+    """RK4 over ``dt`` with ``substeps`` sub-steps and clipping to [0, hmax] after each (see ``model.step``)."""
+    hs = dt / substeps
+    half = 0.5 * hs
+    sixth = hs / 6.0
+    x1, x2, x3 = h1, h2, h3
+    for _ in range(substeps):
+        a1, a2, a3 = rates_point(x1, x2, x3, u, pt)
+        b1, b2, b3 = rates_point(x1 + half * a1, x2 + half * a2, x3 + half * a3, u, pt)
+        c1, c2, c3 = rates_point(x1 + half * b1, x2 + half * b2, x3 + half * b3, u, pt)
+        d1, d2, d3 = rates_point(x1 + hs * c1, x2 + hs * c2, x3 + hs * c3, u, pt)
+        x1 = _clip(x1 + sixth * (a1 + 2.0 * b1 + 2.0 * c1 + d1), pt.hmax)
+        x2 = _clip(x2 + sixth * (a2 + 2.0 * b2 + 2.0 * c2 + d2), pt.hmax)
+        x3 = _clip(x3 + sixth * (a3 + 2.0 * b3 + 2.0 * c3 + d3), pt.hmax)
+    return x1, x2, x3
+
+
+@numba.njit
+def _rates_batch(h: NDArray[np.float64], u: NDArray[np.float64], pp: NDArray[np.float64]) -> NDArray[np.float64]:
+    pt = unpack(pp)
+    out = np.empty_like(h)
+    for k in range(h.shape[0]):
+        out[k, 0], out[k, 1], out[k, 2] = rates_point(h[k, 0], h[k, 1], h[k, 2], u[k], pt)
+    return out
+
+
+@numba.njit
+def _step_batch(
+    h: NDArray[np.float64], u: NDArray[np.float64], dt: float, substeps: int, pp: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    pt = unpack(pp)
+    out = np.empty_like(h)
+    for k in range(h.shape[0]):
+        out[k, 0], out[k, 1], out[k, 2] = step_point(h[k, 0], h[k, 1], h[k, 2], u[k], dt, substeps, pt)
+    return out
+
+
+def rates_batch(h: NDArray[np.float64], u: NDArray[np.float64], p: _m.PlantParams) -> NDArray[np.float64]:
+    """Saturated rates for ``h`` of shape (K, 3) and ``u`` of shape (K,) (C-contiguous float64)."""
+    return _rates_batch(h, u, pack(p))
+
+
+def step_batch(
+    h: NDArray[np.float64], u: NDArray[np.float64], dt: float, p: _m.PlantParams, substeps: int
+) -> NDArray[np.float64]:
+    """RK4 steps for ``h`` of shape (K, 3) and ``u`` of shape (K,) (C-contiguous float64)."""
+    return _step_batch(h, u, float(dt), int(substeps), pack(p))
