@@ -21,6 +21,9 @@ P = PlantParams()
 
 
 def driver(port: str, **table: object) -> SerialBoardDriver:
+    """The driver on ``port``; generous timeouts unless a test sets its own (the machine may be loaded,
+    and in lock-step a retry would advance the plant one extra period)."""
+    table = {"reply_timeout_ms": 250.0, "cycle_budget_ms": 1000.0, **table}
     d = make_driver("serial", {"port": port, **table}, P)
     assert isinstance(d, SerialBoardDriver)
     return d
@@ -118,11 +121,11 @@ def test_dead_sensor_is_a_fault_never_a_level(tmp_path: Path) -> None:
     ("garbage=0.3", {"garbage"}),
     ("checksum=0.2", {"bad_checksum"}),
     ("drop=0.1", {"timeout"}),
-    ("delay=0.1:12", {"timeout"}),
+    ("delay=0.1:60", {"timeout"}),
 ])
 def test_link_faults_are_survived_and_counted(tmp_path: Path, spec: str, kinds: set[str]) -> None:
     with Emulator(tmp_path, "--lockstep", "--faults", f"seed=4,{spec}") as emu:
-        d = driver(emu.port, reply_timeout_ms=5, retries=2, cycle_budget_ms=40)
+        d = driver(emu.port, reply_timeout_ms=20, retries=2, cycle_budget_ms=100)
         d.open()
         d.read()
         ok = failed = 0
