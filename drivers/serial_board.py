@@ -264,12 +264,8 @@ class SerialBoardDriver(Driver):
         self._kept = None
         self._stop_sent = True
         assert self.ident is not None
-        self._event(
-            "opened",
-            f"{s.port}: MT-BOARD protocol {self.ident.major}.{self.ident.minor}, "
-            + (f"watchdog {s.watchdog_ms} ms" if s.watchdog_ms else "watchdog OFF"),
-            logging.INFO if s.watchdog_ms else logging.WARNING,
-        )
+        log.log(logging.INFO if s.watchdog_ms else logging.WARNING, "serial: %s: MT-BOARD protocol %d.%d, %s", s.port,
+                self.ident.major, self.ident.minor, f"watchdog {s.watchdog_ms} ms" if s.watchdog_ms else "watchdog OFF")
 
     def close(self) -> None:
         """STOP the pump (best effort) and release the port; stops a background reconnect. Safe twice."""
