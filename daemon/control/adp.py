@@ -1,0 +1,179 @@
+"""Online ADP-MPC controllers ADP-1, ADP-2 and ADP-3 (the paper's Algorithm 1, eq. 24, section 5).
+
+Every variant minimises ``L(x, v) + V̂(x₊)`` with ``V̂(x₊) = min_i x̄₊ᵀ P̄_i x̄₊`` over
+candidate inputs ``v``, where ``x = h - h_eq`` and ``x₊`` is predicted over the design's Δ
+(nonlinear model by default, or the linear ZOH model):
+
+- **ADP-1**: single stage over ``U_v``.
+- **ADP-2**: then ``v* + q Δu`` for ``q = -W..W`` (inside [u_min, u_max]) with the stage-1
+  matrix ``i*`` kept fixed (paper eq. 24).
+- **ADP-3**: single stage with the reduced set of the design's region (the region of the
+  *predicted* levels, which is where ``V̂`` is evaluated), rejecting candidates whose
+  prediction leaves ``[0, hmax - margin]``.
+
+The online step is one compiled routine (:mod:`daemon.control._adp_jit`) shared by
+:meth:`AdpController.update` and :meth:`AdpController.evaluate_batch`, using the shared
+state block ``P`` of the design (``V̂(x) = xᵀPx + min_i (2 p_iᵀx + r_i)``).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from daemon import _model_jit
+from daemon.control import _adp_jit
+from daemon.control.base import Command, Controller
+from daemon.control.design import AdpSettings, Design, get_design, load_settings
+from daemon.model import Equilibrium, PlantParams
+
+__all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
+
+#: controller name -> (refinement stage, state constraint and reduced set)
+VARIANTS: dict[str, tuple[bool, bool]] = {"ADP-1": (False, False), "ADP-2": (True, False), "ADP-3": (False, True)}
+
+
+class NotPreparedError(RuntimeError):
+    """``update`` was called for a set point whose design was not prepared."""
+
+
+@dataclass(frozen=True, eq=False)
+class _Online:
+    """Everything the compiled step needs for one design, precomputed (read-only arrays)."""
+
+    design: Design
+    args: tuple[Any, ...]  # positional arguments of _adp_jit.solve before `out`
+
+
+class AdpController(Controller):
+    """ADP-1/2/3 on designs prepared per set point (see the module docstring).
+
+    ``prepare(ref)`` loads or computes the design (cache by hash; slow only the first
+    time, thread-safe); ``update(h, ref)`` is the fast online step and raises
+    :class:`NotPreparedError` for a set point that was not prepared.
+    """
+
+    def __init__(self, name: str, settings: AdpSettings, params: PlantParams) -> None:
+        if name not in VARIANTS:
+            raise ValueError(f"unknown ADP variant {name!r}; choose one of {', '.join(VARIANTS)}")
+        self.name = name
+        self.settings = settings
+        self.params = params
+        self._refine, self._constrained = VARIANTS[name]
+        self._online: dict[Equilibrium, _Online] = {}
+        self._lock = threading.Lock()
+        self._last: tuple[Equilibrium, _Online] | None = None
+        self._out = np.empty((1, len(_adp_jit.OUT_COLUMNS)))
+        self._h = np.empty((1, 3))
+
+    # -- preparation ------------------------------------------------------------------
+
+    def prepare(self, ref: Equilibrium) -> None:
+        """Load or compute the design for ``ref`` and precompute the online arrays."""
+        if ref in self._online:
+            return
+        design = get_design(self.params, ref, self.settings)
+        online = self._build(design)
+        with self._lock:
+            self._online = {**self._online, ref: online}  # swap: readers see old or new dict
+
+    def use_design(self, design: Design) -> None:
+        """Serve ``design.ref`` with a given design (e.g. loaded from a file by the daemon)."""
+        online = self._build(design)
+        with self._lock:
+            self._online = {**self._online, design.ref: online}
+
+    def is_prepared(self, ref: Equilibrium) -> bool:
+        return ref in self._online
+
+    def design(self, ref: Equilibrium) -> Design:
+        """The design serving ``ref`` (raises :class:`NotPreparedError` if not prepared)."""
+        return self._get(ref).design
+
+    def _build(self, d: Design) -> _Online:
+        s, p = d.settings, self.params  # online settings travel with the design
+        if d.params != p:
+            raise ValueError("the design was computed for other plant parameters than this controller's")
+        if self._constrained:
+            ptr, idx, n_axis = d.region_ptr, d.region_idx, d.settings.regions_per_axis
+        else:
+            ptr, idx, n_axis = np.array([0, d.mu], dtype=np.int64), np.arange(d.mu, dtype=np.int64), 1
+        w = s.refine_w if self._refine else 0
+        offsets = np.array([q * s.refine_du for q in range(-w, w + 1) if q != 0], dtype=float)
+        ro = lambda a: np.ascontiguousarray(a)  # noqa: E731 - local shorthand
+        args = (
+            ro(d.u_levels), offsets, ro(d.ref.h_arr), float(d.ref.u), ro(d.Q), float(d.R), ro(d.P), ro(d.p), ro(d.r),
+            ro(ptr), ro(idx), int(n_axis), s.predictor == "linear", ro(d.Ad), ro(d.Bd), float(d.settings.delta),
+            int(s.substeps), _model_jit.pack(p), self._constrained, float(p.hmax - s.margin), float(p.u_min),
+            float(p.u_max),
+        )
+        return _Online(design=d, args=args)
+
+    def _get(self, ref: Equilibrium) -> _Online:
+        last = self._last
+        if last is not None and last[0] is ref:
+            return last[1]
+        online = self._online.get(ref)
+        if online is None:
+            raise NotPreparedError(
+                f"{self.name}: set point {ref.describe()} is not prepared; call prepare(ref) first "
+                "(the daemon designs in the background before switching)"
+            )
+        self._last = (ref, online)
+        return online
+
+    # -- online -----------------------------------------------------------------------
+
+    def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
+        """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage."""
+        online = self._get(ref)
+        hb, out = self._h, self._out
+        hb[0, 0], hb[0, 1], hb[0, 2] = h[0], h[1], h[2]
+        _adp_jit.solve(hb, *online.args, out)
+        row = out[0]
+        u = float(row[0])
+        return Command(
+            u=u,
+            diagnostics={
+                "candidate": int(row[5]),
+                "v": u,
+                "cost": float(row[1]),
+                "matrix": int(row[6]),
+                "stage": int(row[7]),
+                "feasible": bool(row[8]),
+            },
+        )
+
+    def evaluate_batch(
+        self, h_batch: ArrayLike, ref: Equilibrium
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The online step on K states at once: ``(u_star (K,), J_star (K,), h_next (K, 3))``.
+
+        ``h_batch`` are levels (m), shape (K, 3); ``h_next`` is the prediction over Δ
+        under ``u_star`` (the design's predictor). For the certificate,
+        ``c(x) = (J*(h_next) - J*(h)) / ||h - h_eq||²`` is::
+
+            u, J, hn = ctl.evaluate_batch(H, ref)
+            _, Jn, _ = ctl.evaluate_batch(hn, ref)
+            c = (Jn - J) / np.sum((H - ref.h_arr) ** 2, axis=1)
+        """
+        out = self.evaluate_batch_full(h_batch, ref)
+        return out[:, 0].copy(), out[:, 1].copy(), out[:, 2:5].copy()
+
+    def evaluate_batch_full(self, h_batch: ArrayLike, ref: Equilibrium) -> NDArray[np.float64]:
+        """Like :meth:`evaluate_batch`, all columns of :data:`daemon.control._adp_jit.OUT_COLUMNS`."""
+        online = self._get(ref)
+        H = np.ascontiguousarray(np.asarray(h_batch, dtype=float).reshape(-1, 3))
+        out = np.empty((len(H), len(_adp_jit.OUT_COLUMNS)))
+        _adp_jit.solve(H, *online.args, out)
+        return out
+
+
+def make(name: str, table: Mapping[str, Any], params: PlantParams) -> Controller:
+    """Build ADP-1, ADP-2 or ADP-3 from the ``[controller]`` table (reads ``[controller.adp]``)."""
+    return AdpController(name, load_settings(table), params)

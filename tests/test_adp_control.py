@@ -1,0 +1,125 @@
+"""Online ADP-1/2/3: commands in U_v, ADP-3 in the box, batch = update, closed loops on the model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from daemon.control.adp import AdpController, NotPreparedError
+from daemon.control.design import AdpSettings
+from daemon.control.registry import make_controller
+from daemon.model import PlantParams, setpoint_from_spec, step
+from daemon.scenarios import get_scenario
+from daemon.simulate import run_closed_loop
+
+P = PlantParams()
+REF = setpoint_from_spec("H1=0.10", P)
+
+
+@pytest.fixture(scope="module")
+def settings(tmp_path_factory) -> AdpSettings:
+    return AdpSettings(cache_dir=str(tmp_path_factory.mktemp("designs")))
+
+
+@pytest.fixture(scope="module")
+def controllers(settings: AdpSettings) -> dict[str, AdpController]:
+    out = {}
+    for name in ("ADP-1", "ADP-2", "ADP-3"):
+        c = AdpController(name, settings, P)
+        c.prepare(REF)
+        out[name] = c
+    return out
+
+
+def _states(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(0.0, P.hmax, (n, 3))
+
+
+def test_commands_lie_in_the_candidate_sets_and_the_control_range(controllers, settings) -> None:
+    U = controllers["ADP-1"].design(REF).u_levels
+    assert REF.u in U and len(U) == settings.levels + 1
+    refined = np.concatenate([U + q * settings.refine_du for q in range(-settings.refine_w, settings.refine_w + 1)])
+    for name, c in controllers.items():
+        for h in _states(300, 4):
+            u = c.update(h, REF).u
+            assert P.u_min <= u <= P.u_max
+            allowed = refined if name == "ADP-2" else U
+            assert np.min(np.abs(allowed - u)) < 1e-12, (name, u)
+
+
+def test_adp3_never_predicts_a_level_outside_the_box(controllers, settings) -> None:
+    c = controllers["ADP-3"]
+    U = c.design(REF).u_levels
+    hi = P.hmax - settings.margin
+    infeasible = 0
+    for h in _states(400, 5):
+        cmd = c.update(h, REF)
+        preds = step(np.broadcast_to(h, (len(U), 3)), U, settings.delta, P, settings.substeps)
+        feasible = np.all(preds <= hi, axis=1)
+        if feasible.any():
+            assert cmd.diagnostics["feasible"]
+            nxt = step(h, cmd.u, settings.delta, P, settings.substeps)
+            assert np.all(nxt <= hi) and np.all(nxt >= 0.0)
+        else:
+            infeasible += 1
+            assert not cmd.diagnostics["feasible"]
+    # the unconstrained ADP-1 does leave the box from some of these states: the constraint is active
+    leaves = 0
+    for h in _states(400, 5):
+        nxt = step(h, controllers["ADP-1"].update(h, REF).u, settings.delta, P, settings.substeps)
+        leaves += bool(np.any(nxt > hi))
+    assert leaves > 0
+    assert infeasible < 400
+
+
+def test_batch_evaluation_matches_update(controllers) -> None:
+    H = _states(50, 6)
+    for c in controllers.values():
+        u, J, hn = c.evaluate_batch(H, REF)
+        for k, h in enumerate(H):
+            cmd = c.update(h, REF)
+            assert cmd.u == u[k] and cmd.diagnostics["cost"] == J[k]
+        assert hn.shape == (50, 3)
+
+
+def test_diagnostics_name_candidate_cost_matrix_and_stage(controllers) -> None:
+    d = controllers["ADP-2"].update(np.array([0.05, 0.1, 0.1]), REF).diagnostics
+    assert set(d) >= {"candidate", "v", "cost", "matrix", "stage"}
+    assert d["stage"] in (1, 2) and 0 <= d["matrix"] < controllers["ADP-2"].design(REF).mu
+
+
+def test_update_for_an_unprepared_set_point_is_a_clear_error(settings) -> None:
+    c = AdpController("ADP-1", settings, P)
+    assert not c.is_prepared(REF)
+    with pytest.raises(NotPreparedError, match="not prepared"):
+        c.update(REF.h_arr, REF)
+
+
+def test_registry_builds_adp_from_the_controller_table(tmp_path) -> None:
+    c = make_controller("ADP-2", {"adp": {"levels": 4, "cache_dir": str(tmp_path)}}, P)
+    assert isinstance(c, AdpController) and c.settings.levels == 4 and c.name == "ADP-2"
+
+
+@pytest.mark.parametrize("name", ["ADP-1", "ADP-2", "ADP-3"])
+def test_s1_stays_below_overflow(controllers, name) -> None:
+    res = run_closed_loop(controllers[name], get_scenario("S1"), P)
+    m = res.metrics()
+    assert m["max_level_m"] < 0.34
+    # tracking: by the set point step at 125 s the error has shrunk to less than half (tank 3's
+    # time constant is about 140 s, so it is not settled yet)
+    k = int(120 / 0.01)
+    assert np.max(np.abs(res.h[k] - res.h_ref[k])) < 0.5 * np.max(np.abs(res.h[0] - res.h_ref[0]))
+
+
+@pytest.mark.parametrize("name", ["ADP-1", "ADP-2"])
+def test_s3_holds_the_set_point_within_a_tenth_of_a_millimetre(controllers, name) -> None:
+    res = run_closed_loop(controllers[name], get_scenario("S3"), P)
+    m = res.metrics()
+    assert m["mean_offset_m"] < 1e-4
+
+
+def test_without_the_equilibrium_input_adp1_cannot_hold_s3(tmp_path) -> None:
+    c = AdpController("ADP-1", AdpSettings(add_equilibrium=False, cache_dir=str(tmp_path)), P)
+    res = run_closed_loop(c, get_scenario("S3"), P, duration=100.0)
+    # the plain levels bracket u_eq: the loop switches between them (chatter)
+    assert res.metrics()["input_changes_per_s"] > 1.0
