@@ -188,7 +188,11 @@ def _inflow(u: Any, p: PlantParams, ops: _Ops) -> Any:
 
 
 def _outflow(h: Any, i: int, p: PlantParams, ops: _Ops) -> Any:
-    return p.C[i] * ops.fmax(h, 0.0) ** p.alpha[i]
+    x = ops.fmax(h, 0.0)
+    # Torricelli's alpha = 0.5 (the default) as a square root: the same function, and in
+    # compiled code several times cheaper than a general power (the ADP step and the
+    # stability certificate spend most of their time here)
+    return p.C[i] * (ops.sqrt(x) if p.alpha[i] == 0.5 else x ** p.alpha[i])
 
 
 def _sections(h1: Any, h2: Any, h3: Any, p: PlantParams, ops: _Ops) -> tuple[Any, Any, Any]:
