@@ -69,6 +69,8 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
         "cpu_percent": 100.0 * cpu / (wall1 - wall0),
         "dropped_records": recorder.dropped,
         "speed_x": result.plant_s / result.wall_s,
+        # plant seconds per CPU second of the process: the speed on a core of its own
+        "speed_x_per_cpu": result.plant_s / cpu if cpu > 0 else float("nan"),
     }
 
 
@@ -106,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(run_once(tmp, f"r{n}", loop, args.seconds))
         fast = [run_once(tmp, f"f{i}", {}, 250.0, fast=True) for i in range(args.fast_repeats)]
     rows.append({**fast[0], "speed_x": statistics.median(r["speed_x"] for r in fast),
+                 "speed_x_per_cpu": statistics.median(r["speed_x_per_cpu"] for r in fast),
                  "cpu_percent": statistics.median(r["cpu_percent"] for r in fast)})
     print(_table(rows))
     for rate in args.rates:
@@ -114,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{rate:g} Hz: asyncio.sleep tick / thread tick lateness: p50 "
               f"{ai['lateness_us_p50'] / max(th['lateness_us_p50'], 1):.0f}x, p99 "
               f"{ai['lateness_us_p99'] / max(th['lateness_us_p99'], 1):.1f}x")
-    print(f"S1 fast mode with logging: {rows[-1]['speed_x']:.0f}x real time "
+    print(f"S1 fast mode with logging: {rows[-1]['speed_x']:.0f}x real time on the wall clock, "
+          f"{rows[-1]['speed_x_per_cpu']:.0f}x per CPU second of the process "
           f"(median of {args.fast_repeats}, {rows[-1]['steps']} steps)")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")

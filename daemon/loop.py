@@ -79,7 +79,8 @@ class LoopSettings:
 
     Attributes:
         period: loop period Ts (s), default 0.01 (100 Hz); 0.0001 .. 1.
-        fast: run without sleeping on virtual time (FMU plant only), default false.
+        fast: run without sleeping on virtual time (the FMU, or a lock-step board emulator),
+            default false.
         tick: ``"thread"`` (default: precise absolute sleeps in a real-time thread) or
             ``"asyncio"`` (``asyncio.sleep`` on the event loop; imprecise, for comparison).
         spin_us: the thread sleeps until this long before a deadline, then spins (µs),
@@ -553,6 +554,10 @@ class ControlLoop:
     async def run_asyncio(self) -> RunResult:
         """Real time on the event loop with ``asyncio.sleep`` to each deadline (the naive tick)."""
         period_ns = round(self.period * 1e9)
+        policy = os.sched_getscheduler(0), os.sched_getparam(0)
+        warning = AbsoluteSleeper(0).enter_thread(self.settings.realtime_priority)  # the same chance as the thread
+        if warning:
+            log.warning(warning)
         t0 = time.monotonic_ns() + period_ns
         wall0 = time.perf_counter()
         try:
@@ -565,6 +570,8 @@ class ControlLoop:
                 self._overrun(t0, time.monotonic_ns())
         except BaseException as exc:
             return self._end(exc, wall0)
+        finally:
+            os.sched_setscheduler(0, *policy)
         return self._end(None, wall0)
 
     def _begin(self) -> None:

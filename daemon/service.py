@@ -292,6 +292,17 @@ class Service:
         mode = self.settings.service.status_line
         return mode == "on" or (mode == "auto" and sys.stderr.isatty() and not _under_systemd())
 
+    async def _driver_events(self) -> None:
+        """Copy the driver's own events (timeouts, lost and restored links) into the log."""
+        drain = getattr(self.driver, "drain_events", None)
+        if drain is None:
+            return
+        while True:
+            await asyncio.sleep(0.5)
+            for e in drain():
+                kind = "recovered" if e.kind == "reconnected" else "fault"
+                self._event(kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind)
+
     def _rotate(self) -> None:
         path = self.recorder.rotate()
         log.info("rotate: logging continues in %s", path)
@@ -333,6 +344,7 @@ class Service:
                 start_thread(loop, lambda r: aio.call_soon_threadsafe(done_fut.set_result, r))
             self.notifier.send(ready=1, status=f"running {s.scenario.name if not s.service.setpoint else s.service.setpoint}"
                                f" with {self.controller.name}, log {path.name}")
+            tasks.append(aio.create_task(self._driver_events()))
             if self.notifier.watchdog_s:
                 tasks.append(aio.create_task(self._watchdog()))
             if self._want_status_line():

@@ -180,9 +180,9 @@ def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> N
         sd.bind(addr)
         sd.settimeout(60)
         proc = subprocess.Popen(
-            tankd("run", "--fast", "--duration", "5", "--log-dir", str(tmp_path / "logs"),
-                  "--socket", str(tmp_path / "s.sock")),
-            env={**os.environ, "NOTIFY_SOCKET": addr}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            tankd("run", "--duration", "1", "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s.sock")),
+            env={**os.environ, "NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "150000"},
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         messages = []
         while not any("STOPPING=1" in m for m in messages):
@@ -191,6 +191,8 @@ def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> N
     assert messages[0].splitlines()[0] == "READY=1" and "STATUS=" in messages[0]
     assert "STOPPING=1" in messages[-1]
     assert all("READY=1" not in m for m in messages[1:])
+    pings = [m for m in messages if m.startswith("WATCHDOG=1")]
+    assert len(pings) >= 3 and all("STATUS=t=" in m for m in pings)  # pinged while the loop advanced
 
 
 # ------------------------------------------------------------------------ real time
@@ -257,6 +259,9 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
         cli = subprocess.run(tankd("setpoint", "H3=0.9", "--socket", str(d.sock)), capture_output=True, text=True,
                              timeout=30)
         assert cli.returncode == 2 and "not reachable" in cli.stderr
+        swap = request(d.sock, {"cmd": "controller", "name": "fixed"})
+        assert swap["ok"] and swap["applied_k"] >= reply["applied_k"]
+        assert request(d.sock, {"cmd": "controller", "name": "PID"})["ok"] is False
         after = d.status()
         assert after["k"] > before["k"] and after["interlock"] == "ok"
         assert request(d.sock, {"cmd": "stop"})["ok"]
@@ -267,6 +272,7 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
     k = reply["applied_k"]
     assert steps[k]["h_ref"] == list(new.h) and steps[k - 1]["h_ref"] != list(new.h)
     assert [e["phase"] for e in log["events"] if e["kind"] == "setpoint"] == ["requested", "applied"]
+    assert [e["phase"] for e in log["events"] if e["kind"] == "controller"] == ["requested", "applied"]
     assert not [e for e in log["events"] if e["kind"] in ("fault", "interlock")]
 
 
