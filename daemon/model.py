@@ -233,6 +233,8 @@ def _batch(h: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, tuple[in
     """Broadcast ``h`` (..., 3) against ``u`` (...) and flatten to (K, 3), (K,) for the kernels."""
     h = np.asarray(h, dtype=float)
     u = np.asarray(u, dtype=float)
+    if h.shape == (3,) and u.ndim == 0:  # one state, the simulation loop's case: skip broadcasting
+        return np.ascontiguousarray(h).reshape(1, 3), u.reshape(1), ()
     if h.ndim == 0 or h.shape[-1] != 3:
         raise ValueError(f"levels need a last axis of 3 (one per tank), got shape {h.shape}")
     shape = np.broadcast_shapes(h.shape[:-1], u.shape)
