@@ -1,0 +1,328 @@
+"""A posteriori stability certificate of an ADP design (the paper's section 6), ``tankd certify``.
+
+With the design's value ``J*(x) = min_v [L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊]`` (``x₊ = f(x, v)``,
+the controller's own prediction over Δ) as the candidate Lyapunov function, evaluate on a
+grid of the state box (levels, minus the set point; ``x = 0`` excluded)::
+
+    c(x) = (J*(f(x, v*)) - J*(x)) / ||x||²
+
+and report ``max c(x) = -c2`` (negative: ``J*`` decreases along the closed loop on the
+grid, so it is a Lyapunov function there up to the grid's resolution), the worst state,
+the share of points with ``c < 0`` and the throughput. The grid is cut into chunks of
+flat indices, each chunk generated and evaluated in a worker process with the ADP's
+vectorised evaluation (the same compiled routine as the online step); results merge
+deterministically (ties go to the lowest grid index), so any number of workers gives the
+same answer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from daemon.config import ConfigError, read_toml
+from daemon.control.adp import AdpController
+from daemon.control.design import Design, get_design, load_design, load_settings
+from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
+
+__all__ = ["Grid", "CertificateResult", "certify", "evaluator", "evaluate_c", "add_arguments", "main"]
+
+#: grid points evaluated per task (per worker call)
+CHUNK = 1 << 17
+#: grid points this close to the set point (m) count as x = 0 and are excluded
+EXCLUDE_M = 1e-9
+#: set point used without --design or --setpoint
+DEFAULT_SETPOINT = "H1=0.10"
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular grid of levels: ``n`` points per axis from ``lo`` to ``hi`` (m), flat index ``(i*n + j)*n + k``."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+    n: tuple[int, int, int]
+
+    def __post_init__(self) -> None:
+        for a in range(3):
+            if self.n[a] < 1:
+                raise ConfigError(f"grid needs at least 1 point per axis, got {self.n}")
+            if not self.hi[a] >= self.lo[a]:
+                raise ConfigError(f"grid box axis {a + 1}: upper bound {self.hi[a]} is below lower bound {self.lo[a]}")
+
+    @classmethod
+    def from_step(cls, lo: tuple[float, float, float], hi: tuple[float, float, float], step: float) -> Grid:
+        """Points ``lo, lo + step, ...`` up to ``hi`` on each axis (``--step``)."""
+        if not step > 0:
+            raise ConfigError(f"--step {step!r} is not allowed: a grid step in metres > 0, e.g. 0.001")
+        n = tuple(int(math.floor((h - l) / step + 1e-9)) + 1 for l, h in zip(lo, hi))
+        hi2 = tuple(l + (k - 1) * step for l, k in zip(lo, n))
+        return cls(lo, hi2, n)  # type: ignore[arg-type]
+
+    @classmethod
+    def from_points(cls, lo: tuple[float, float, float], hi: tuple[float, float, float], points: int) -> Grid:
+        """About ``points`` in all: ``round(points^(1/3))`` per axis, ends included (``--points``)."""
+        if points < 1:
+            raise ConfigError(f"--points {points!r} is not allowed: a number of grid points >= 1")
+        k = max(1, int(round(points ** (1.0 / 3.0))))
+        return cls(lo, hi, (k, k, k))
+
+    @property
+    def size(self) -> int:
+        return self.n[0] * self.n[1] * self.n[2]
+
+    def axes(self) -> list[NDArray[np.float64]]:
+        return [np.linspace(self.lo[a], self.hi[a], self.n[a]) for a in range(3)]
+
+    def points(self, start: int, stop: int) -> NDArray[np.float64]:
+        """Levels of flat indices ``start .. stop-1``, shape (stop - start, 3)."""
+        idx = np.arange(start, stop, dtype=np.int64)
+        n1, n2 = self.n[1], self.n[2]
+        i, rem = np.divmod(idx, n1 * n2)
+        j, k = np.divmod(rem, n2)
+        ax = self.axes()
+        return np.ascontiguousarray(np.stack([ax[0][i], ax[1][j], ax[2][k]], axis=1))
+
+    def chunks(self, size: int = CHUNK) -> Iterator[tuple[int, int]]:
+        for a in range(0, self.size, size):
+            yield a, min(a + size, self.size)
+
+
+@dataclass
+class CertificateResult:
+    """The certificate over a grid. ``max_c`` is ``-c2``: negative means the value decreases everywhere."""
+
+    method: str
+    setpoint: tuple[float, float, float]
+    grid_n: tuple[int, int, int]
+    grid_lo: tuple[float, float, float]
+    grid_hi: tuple[float, float, float]
+    points: int
+    excluded: int
+    max_c: float
+    c2: float
+    worst_h: tuple[float, float, float]
+    worst_x: tuple[float, float, float]
+    worst_index: int
+    share_negative: float
+    seconds: float
+    points_per_s: float
+    workers: int
+    design_key: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# --------------------------------------------------------------------------------------
+# Evaluation
+
+
+def evaluator(design: Design, method: str = "ADP-1") -> AdpController:
+    """The ADP controller ``method`` serving ``design``: its vectorised step is the evaluation."""
+    ctl = AdpController(method, design.settings, design.params)
+    ctl.use_design(design)
+    return ctl
+
+
+def evaluate_c(ctl: AdpController, ref: Equilibrium, H: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``c(x)`` at levels ``H`` (K, 3); NaN at the set point (``||x|| <= EXCLUDE_M``, excluded)."""
+    _, J, h_next = ctl.evaluate_batch(H, ref)
+    _, J_next, _ = ctl.evaluate_batch(h_next, ref)
+    x = H - ref.h_arr
+    n2 = np.einsum("ki,ki->k", x, x)
+    at_ref = n2 <= EXCLUDE_M**2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = (J_next - J) / n2
+    c[at_ref] = np.nan
+    return c
+
+
+_worker: dict[str, Any] = {}
+
+
+def _init_worker(design: Design, grid: Grid, method: str) -> None:
+    if _worker.get("args") == (id(design), id(grid), method):
+        return  # a forked worker inherits the parent's evaluator
+    ctl = evaluator(design, method)
+    _worker.update(ctl=ctl, ref=design.ref, grid=grid, args=(id(design), id(grid), method))
+    # compile the kernels now, so that chunk times measure evaluation only
+    evaluate_c(ctl, design.ref, grid.points(0, 1))
+
+
+def _chunk(span: tuple[int, int]) -> tuple[int, int, int, float, int]:
+    """(points, excluded, negatives, max c, flat index of the max) of one chunk."""
+    ctl, ref, grid = _worker["ctl"], _worker["ref"], _worker["grid"]
+    a, b = span
+    c = evaluate_c(ctl, ref, grid.points(a, b))
+    valid = ~np.isnan(c)
+    excluded = int(np.count_nonzero(~valid))
+    if excluded == len(c):
+        return b - a, excluded, 0, -math.inf, -1
+    cv = np.where(valid, c, -np.inf)
+    j = int(np.argmax(cv))  # first maximum: the lowest index wins ties
+    return b - a, excluded, int(np.count_nonzero(c[valid] < 0.0)), float(cv[j]), a + j
+
+
+def _merge(acc: list[Any], part: tuple[int, int, int, float, int]) -> None:
+    n, ex, neg, cmax, at = part
+    acc[0] += n
+    acc[1] += ex
+    acc[2] += neg
+    if cmax > acc[3] or (cmax == acc[3] and 0 <= at < acc[4]):
+        acc[3], acc[4] = cmax, at
+
+
+class _Progress:
+    """A one-line progress bar on stderr, drawn only on a terminal."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled, self.t0, self.last = total, enabled, time.perf_counter(), 0.0
+
+    def update(self, done: int) -> None:
+        now = time.perf_counter()
+        if not self.enabled or (now - self.last < 0.2 and done < self.total):
+            return
+        self.last = now
+        el = max(now - self.t0, 1e-9)
+        rate = done / el
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        width = 30
+        fill = int(width * done / max(self.total, 1))
+        sys.stderr.write(
+            f"\r[{'#' * fill}{'.' * (width - fill)}] {100 * done / max(self.total, 1):5.1f}% "
+            f"{rate / 1e6:6.2f} M points/s  ETA {eta:6.0f} s"
+        )
+        if done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def certify(
+    design: Design,
+    grid: Grid,
+    workers: int = 1,
+    method: str = "ADP-1",
+    progress: bool = False,
+    chunk: int = CHUNK,
+) -> CertificateResult:
+    """Evaluate ``c(x)`` over ``grid`` with ``workers`` processes and reduce to the certificate."""
+    if workers < 1:
+        raise ConfigError(f"--workers {workers!r} is not allowed: use a number of processes >= 1")
+    spans = list(grid.chunks(chunk))
+    bar = _Progress(grid.size, progress)
+    acc: list[Any] = [0, 0, 0, -math.inf, -1]
+    # compile in this process first: forked workers inherit the compiled kernels
+    _init_worker(design, grid, method)
+    t0 = 0.0
+    if workers == 1:
+        t0 = time.perf_counter()
+        for span in spans:
+            _merge(acc, _chunk(span))
+            bar.update(acc[0])
+    else:
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(design, grid, method)) as pool:
+            # start the workers (and their compilation) before the clock starts
+            list(pool.map(_noop, range(workers)))
+            t0 = time.perf_counter()
+            for part in pool.map(_chunk, spans, chunksize=1):
+                _merge(acc, part)
+                bar.update(acc[0])
+    seconds = time.perf_counter() - t0
+    n, ex, neg, cmax, at = acc
+    valid = n - ex
+    worst_h = tuple(float(v) for v in grid.points(at, at + 1)[0]) if at >= 0 else (math.nan,) * 3
+    worst_x = tuple(float(v) for v in np.asarray(worst_h) - design.ref.h_arr)
+    return CertificateResult(
+        method=method,
+        setpoint=tuple(float(v) for v in design.ref.h),  # type: ignore[arg-type]
+        grid_n=grid.n,
+        grid_lo=grid.lo,
+        grid_hi=grid.hi,
+        points=int(n),
+        excluded=int(ex),
+        max_c=float(cmax),
+        c2=float(-cmax),
+        worst_h=worst_h,  # type: ignore[arg-type]
+        worst_x=worst_x,  # type: ignore[arg-type]
+        worst_index=int(at),
+        share_negative=float(neg / valid) if valid else math.nan,
+        seconds=seconds,
+        points_per_s=float(n / seconds) if seconds > 0 else math.inf,
+        workers=workers,
+        design_key=str(design.meta.get("key", "")),
+    )
+
+
+def _noop(_: int) -> None:
+    return None
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``tankd certify``."""
+    parser.add_argument("--design", type=Path, help="design file (.npz from 'tankd design'); default: design from --config")
+    parser.add_argument("--config", type=Path, help="TOML file with [plant] and [controller.adp] (used without --design)")
+    parser.add_argument("--setpoint", help=f"set point without --design, 'H1=0.10' or three levels (default {DEFAULT_SETPOINT})")
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--step", type=float, help="grid step in metres on each axis (e.g. 0.001 for the paper's grid)")
+    size.add_argument("--points", type=int, help="about this many grid points in all (default 1000000)")
+    parser.add_argument("--box", type=float, nargs=2, metavar=("LO", "HI"),
+                        help="level range of the grid on every axis in metres (default 0 .. hmax)")
+    parser.add_argument("--method", choices=("ADP-1", "ADP-3"), default="ADP-1",
+                        help="which ADP law's value is certified (default ADP-1, the paper's)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the certificate; exit code 0 if max c < 0 (certified on the grid), 1 otherwise."""
+    if args.design is not None:
+        if args.setpoint or args.config:
+            raise ConfigError("--design fixes the plant, settings and set point: give either --design or --config/--setpoint")
+        design = load_design(args.design)
+    else:
+        data = read_toml(args.config) if args.config else {}
+        params = PlantParams.from_mapping(data.get("plant", {}))
+        table = data.get("controller", {})
+        ref = setpoint_from_spec(args.setpoint or DEFAULT_SETPOINT, params)
+        design = get_design(params, ref, load_settings(table))
+    hmax = design.params.hmax
+    lo, hi = (0.0, hmax) if args.box is None else (float(args.box[0]), float(args.box[1]))
+    if not 0.0 <= lo < hi <= hmax:
+        raise ConfigError(f"--box {lo} {hi} is not allowed: need 0 <= LO < HI <= hmax = {hmax} m")
+    box_lo, box_hi = (lo, lo, lo), (hi, hi, hi)
+    if args.step is not None:
+        grid = Grid.from_step(box_lo, box_hi, args.step)
+    else:
+        grid = Grid.from_points(box_lo, box_hi, args.points if args.points is not None else 1_000_000)
+    res = certify(design, grid, workers=args.workers, method=args.method, progress=sys.stderr.isatty())
+    if args.json:
+        print(json.dumps(res.to_dict(), indent=1))
+    else:
+        print(f"design {res.design_key[:12]} at set point H = {', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})")
+        print(f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
+              f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set point excluded)")
+        print(f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = ({', '.join(f'{v:.4f}' for v in res.worst_h)}) m")
+        print(f"share of points with c < 0: {100 * res.share_negative:.4f} %")
+        print(f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), {res.seconds:.1f} s")
+        print("certified on the grid: J* decreases at every point" if res.max_c < 0 else
+              "NOT certified: J* does not decrease at the worst point")
+    return 0 if res.max_c < 0 else 1

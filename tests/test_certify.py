@@ -1,0 +1,116 @@
+"""The stability certificate: agrees with a direct evaluation of c(x), finds the worst state, any worker count."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from daemon import cli
+from daemon.config import ConfigError
+from daemon.control.certify import Grid, certify, evaluate_c, evaluator
+from daemon.control.design import AdpSettings, Design, get_design
+from daemon.model import PlantParams, setpoint_from_spec, step
+
+P = PlantParams()
+
+
+@pytest.fixture(scope="module")
+def design(tmp_path_factory: pytest.TempPathFactory) -> Design:
+    settings = AdpSettings(horizon=6, cache_dir=str(tmp_path_factory.mktemp("designs")))
+    return get_design(P, setpoint_from_spec("H1=0.10", P), settings)
+
+
+def direct_c(design: Design, h: np.ndarray) -> float:
+    """c(x) for one state from the definition, with numpy and the model's public step only."""
+    s, ref = design.settings, design.ref
+
+    def j_star(levels: np.ndarray) -> tuple[float, float]:
+        x = levels - ref.h_arr
+        best, arg = math.inf, math.nan
+        for v in design.u_levels:
+            nxt = step(levels, v, s.delta, P, s.substeps)
+            value, _ = design.value(nxt - ref.h_arr)
+            j = float(x @ design.Q @ x + design.R * (v - ref.u) ** 2 + value[0])
+            if j < best:
+                best, arg = j, float(v)
+        return best, arg
+
+    j0, v_star = j_star(h)
+    j1, _ = j_star(step(h, v_star, s.delta, P, s.substeps))
+    x = h - ref.h_arr
+    return (j1 - j0) / float(x @ x)
+
+
+@pytest.fixture(scope="module")
+def grid() -> Grid:
+    return Grid.from_points((0.02, 0.02, 0.02), (0.34, 0.34, 0.34), 6**3)
+
+
+@pytest.fixture(scope="module")
+def direct(design: Design, grid: Grid) -> np.ndarray:
+    return np.array([direct_c(design, h) for h in grid.points(0, grid.size)])
+
+
+def test_certificate_agrees_with_direct_evaluation(design: Design, grid: Grid, direct: np.ndarray) -> None:
+    res = certify(design, grid, workers=1, chunk=50)
+    assert res.points == grid.size == 216 and res.excluded == 0
+    assert res.max_c == pytest.approx(direct.max(), rel=1e-9, abs=1e-12)
+    assert res.c2 == -res.max_c
+    assert res.share_negative == pytest.approx(np.mean(direct < 0))
+    # and pointwise, through the vectorised evaluation
+    c = evaluate_c(evaluator(design), design.ref, grid.points(0, grid.size))
+    np.testing.assert_allclose(c, direct, rtol=1e-9, atol=1e-12)
+
+
+def test_worst_state_is_the_argmax(design: Design, grid: Grid, direct: np.ndarray) -> None:
+    res = certify(design, grid, workers=1, chunk=37)
+    k = int(np.argmax(direct))
+    assert res.worst_index == k
+    np.testing.assert_array_equal(res.worst_h, grid.points(k, k + 1)[0])
+    np.testing.assert_allclose(res.worst_x, np.asarray(res.worst_h) - design.ref.h_arr)
+    assert direct_c(design, np.asarray(res.worst_h)) == pytest.approx(res.max_c, rel=1e-9)
+
+
+def test_one_and_two_workers_agree(design: Design, grid: Grid) -> None:
+    one = certify(design, grid, workers=1, chunk=20)
+    two = certify(design, grid, workers=2, chunk=20)
+    assert (one.max_c, one.worst_index, one.share_negative, one.points) == (
+        two.max_c, two.worst_index, two.share_negative, two.points)
+
+
+def test_set_point_on_the_grid_is_excluded(design: Design) -> None:
+    h = design.ref.h_arr
+    g = Grid(tuple(h - 0.01), tuple(h + 0.01), (3, 3, 3))  # type: ignore[arg-type]
+    res = certify(design, g, workers=1)
+    assert res.points == 27 and res.excluded == 1
+    assert math.isfinite(res.max_c)
+
+
+def test_grid_from_step_includes_both_ends() -> None:
+    g = Grid.from_step((0.0, 0.0, 0.0), (0.35, 0.35, 0.35), 0.05)
+    assert g.n == (8, 8, 8) and g.hi[0] == pytest.approx(0.35)
+    np.testing.assert_allclose(g.axes()[0], np.arange(8) * 0.05)
+    with pytest.raises(ConfigError, match="--step"):
+        Grid.from_step((0.0,) * 3, (0.35,) * 3, 0.0)  # type: ignore[arg-type]
+
+
+def test_cli_prints_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "tankd.toml"
+    cfg.write_text(f'[controller.adp]\nhorizon = 4\ncache_dir = "{tmp_path / "designs"}"\n')
+    code = cli.main(["certify", "--config", str(cfg), "--points", "64", "--workers", "1", "--json"])
+    out: dict[str, Any] = json.loads(capsys.readouterr().out)
+    assert code == (0 if out["max_c"] < 0 else 1)
+    assert out["points"] == 64 and out["grid_n"] == [4, 4, 4]
+    assert set(out) >= {"max_c", "c2", "worst_h", "share_negative", "points_per_s"}
+
+
+def test_cli_rejects_a_bad_box(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "tankd.toml"
+    cfg.write_text(f'[controller.adp]\nhorizon = 4\ncache_dir = "{tmp_path / "designs"}"\n')
+    assert cli.main(["certify", "--config", str(cfg), "--box", "0.2", "0.5"]) == 2
+    assert "--box" in capsys.readouterr().err
