@@ -31,7 +31,7 @@ from daemon.config import ConfigError
 from daemon.control.base import Controller
 from daemon.control.registry import CONTROLLERS, make_controller
 from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
-from daemon.model import SetpointError, setpoint_from_spec
+from daemon.model import Equilibrium, SetpointError, setpoint_from_spec
 from daemon.notify import Notifier
 from daemon.recorder import Recorder
 from daemon.logschema import software_versions
@@ -250,9 +250,7 @@ class Service:
         async with self._switching:
             self._event("controller", f"controller {name} requested", phase="requested", name=name)
             new = await aio.run_in_executor(None, make_controller, name, s.controller_table, s.plant)
-            for _, ref in [*s.setpoints, (0.0, loop.ref)]:
-                await aio.run_in_executor(None, new.prepare, ref)
-            new.reset()
+            await aio.run_in_executor(None, ready_controller, new, [loop.ref])
             applied_k = await self._wait_applied(lambda done: loop.submit_controller(new, done))
         return {"ok": True, "name": name, "applied_k": applied_k}
 
@@ -395,14 +393,25 @@ def summary(result: RunResult, settings: Settings, recorder: Recorder, controlle
     return "\n".join(lines)
 
 
+def ready_controller(controller: Controller, refs: list[Equilibrium]) -> None:
+    """Prepare ``controller`` for every set point in ``refs`` and run one ``update`` at each.
+
+    The update call is a warm-up: a compiled controller compiles on its first call, and
+    that must happen before the loop runs, not in its first cycle. ``reset()`` then
+    forgets the warm-up.
+    """
+    for ref in refs:
+        controller.prepare(ref)
+        controller.update(ref.h_arr, ref)
+    controller.reset()
+
+
 def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
     """Configure: the controller (prepared for every scheduled set point), the driver and the recorder."""
     s = settings
+    driver = make_driver(s.service.plant, s.driver_table, s.plant)  # first: it checks its table at once
     controller = make_controller(s.controller_name, s.controller_table, s.plant)
-    for _, ref in s.setpoints:
-        controller.prepare(ref)
-    controller.reset()
-    driver = make_driver(s.service.plant, s.driver_table, s.plant)
+    ready_controller(controller, [ref for _, ref in s.setpoints])
     metadata = {
         "config": s.to_dict(),
         "design_hash": getattr(controller, "design_hash", None),

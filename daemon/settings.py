@@ -35,7 +35,7 @@ from drivers.registry import DRIVERS
 __all__ = ["ServiceSettings", "Settings", "load_settings", "default_socket_path", "DEFAULT_CONTROLLER"]
 
 #: the controller used when neither the file nor ``--controller`` names one
-DEFAULT_CONTROLLER = "fixed"
+DEFAULT_CONTROLLER = "ADP-2"
 
 _TABLES = ("plant", "loop", "controller", "driver", "recorder", "service")
 

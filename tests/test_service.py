@@ -63,7 +63,9 @@ class Daemon:
     def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None) -> None:
         self.tmp = tmp
         self.sock = tmp / "tankd.sock"
-        self.cmd = tankd("run", "--log-dir", str(tmp / "logs"), "--socket", str(self.sock), *args)
+        # the controller does not matter here: the fixed one starts at once
+        self.cmd = tankd("run", "--controller", "fixed", "--log-dir", str(tmp / "logs"), "--socket", str(self.sock),
+                         *args)
         self.env = {**os.environ, **(env or {})}
         self.proc: subprocess.Popen[str] | None = None
 
@@ -120,6 +122,7 @@ def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     path = the_log(tmp_path)
     assert str(path) in proc.stdout and "25000 steps" in proc.stdout and "ISE" in proc.stdout
+    assert "controller ADP-2" in proc.stdout  # the default controller
     log = read_log(path)
     assert log["summary"] is not None, "the file was not finished"
     steps = log["steps"]
@@ -137,13 +140,15 @@ def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     assert not (tmp_path / "s.sock").exists()
 
 
-def test_s3_holds_its_setpoint_within_1_mm(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        tankd("run", "--scenario", "S3", "--fast", "--log-dir", str(tmp_path / "logs"),
-              "--socket", str(tmp_path / "s.sock")),
-        capture_output=True, text=True, timeout=120,
-    )
-    assert proc.returncode == 0, proc.stderr
+def test_s3_holds_its_setpoint_within_1_mm(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # in this process (the same command line path as the child processes): the default
+    # controller's compiled code is then built once per test session, not once per run
+    from daemon.cli import main
+
+    code = main(["run", "--scenario", "S3", "--fast", "--log-dir", str(tmp_path / "logs"),
+                 "--socket", str(tmp_path / "s.sock")])
+    assert code == 0, capsys.readouterr().err
+    assert "controller ADP-2" in capsys.readouterr().out
     log = read_log(the_log(tmp_path))
     steps = log["steps"]
     assert len(steps) == 25000
@@ -161,7 +166,7 @@ def test_a_persisting_fault_exits_3_with_the_pump_stopped_and_the_log_finished(t
         "[[driver.fmu.faults]]\nkind = \"dead\"\nchannel = 2\nstart_s = 2.0\n"
     )
     proc = subprocess.run(
-        tankd("run", "--config", str(cfg), "--fast", "--log-dir", str(tmp_path / "logs"),
+        tankd("run", "--config", str(cfg), "--fast", "--controller", "fixed", "--log-dir", str(tmp_path / "logs"),
               "--socket", str(tmp_path / "s.sock")),
         capture_output=True, text=True, timeout=120,
     )
@@ -180,7 +185,8 @@ def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> N
         sd.bind(addr)
         sd.settimeout(60)
         proc = subprocess.Popen(
-            tankd("run", "--duration", "1", "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s.sock")),
+            tankd("run", "--duration", "1", "--controller", "fixed", "--log-dir", str(tmp_path / "logs"),
+                  "--socket", str(tmp_path / "s.sock")),
             env={**os.environ, "NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "150000"},
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
@@ -345,7 +351,8 @@ def test_bad_configuration_exits_2_naming_the_key(tmp_path: Path, capsys: pytest
 def test_bad_configuration_exit_code_from_the_command_line(tmp_path: Path) -> None:
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[loop]\nhysteresis = 1.0\n")
-    proc = subprocess.run(tankd("run", "--config", str(cfg)), capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(tankd("run", "--config", str(cfg), "--controller", "fixed"), capture_output=True, text=True,
+                          timeout=60)
     assert proc.returncode == 2 and "loop.hysteresis = 1.0" in proc.stderr
 
 
@@ -367,3 +374,9 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
         assert set(data[table]) == {f.name for f in dataclasses.fields(cls)}, table
     assert set(data["driver"]["fmu"]) >= {f.name for f in dataclasses.fields(FmuSettings)} - {"faults", "fmu", "h0"}
     assert set(data["plant"]) == {f.name for f in dataclasses.fields(PlantParams)}
+    from daemon.control.design import AdpSettings
+    from daemon.control.fixed import FixedSettings
+    from daemon.control.nmpc import NmpcSettings
+
+    for table, cls in (("adp", AdpSettings), ("nmpc", NmpcSettings), ("fixed", FixedSettings)):
+        assert set(data["controller"][table]) == {f.name for f in dataclasses.fields(cls)}, table
