@@ -20,12 +20,13 @@ Two solvers, as the names in the registry: ``NMPC-ipopt`` (interior point) and
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import threading
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from daemon.config import ConfigError, load_section
 from daemon.control.base import Command, Controller
@@ -238,7 +239,7 @@ class NmpcController(Controller):
         problem: NmpcProblem,
         settings: NmpcSettings,
         params: PlantParams,
-        terminal_weight: Any,
+        terminal_weight: Callable[[Equilibrium], ArrayLike],
     ) -> None:
         """``terminal_weight(ref) -> (3, 3) array`` gives the terminal weight P_N at a set point."""
         if name not in SOLVERS:
@@ -260,6 +261,7 @@ class NmpcController(Controller):
         self._terminal_weight = terminal_weight
         self._nlp: _Nlp | None = None
         self._weights: dict[Equilibrium, NDArray[np.float64]] = {}
+        self._lock = threading.Lock()
         #: how many times the NLP was built (once per controller)
         self.builds = 0
         self.reset()
@@ -269,6 +271,7 @@ class NmpcController(Controller):
         self._w: NDArray[np.float64] | None = None
         self._lam_g: NDArray[np.float64] | None = None
         self._lam_x: NDArray[np.float64] | None = None
+        self._age = 0  # update calls since the stored solution was found
         self._u_prev: float | None = None
 
     @property
@@ -279,17 +282,26 @@ class NmpcController(Controller):
         return self._nlp.split(self._w)
 
     def _ensure_nlp(self) -> _Nlp:
-        if self._nlp is None:
-            self._nlp = _Nlp(SOLVERS[self.name], self.problem, self.settings, self.params)
-            self.builds += 1
-        return self._nlp
+        nlp = self._nlp
+        if nlp is None:
+            with self._lock:
+                if self._nlp is None:
+                    self._nlp = _Nlp(SOLVERS[self.name], self.problem, self.settings, self.params)
+                    self.builds += 1
+                nlp = self._nlp
+        return nlp
 
     def prepare(self, ref: Equilibrium) -> None:
-        """Build the NLP (first call only) and the terminal weight of ``ref``."""
+        """Build the NLP (first call only) and the terminal weight of ``ref``.
+
+        Safe from a worker thread while ``update`` serves another set point: the weights
+        are swapped in as a new dictionary.
+        """
         self._ensure_nlp()
         if ref not in self._weights:
             P = np.asarray(self._terminal_weight(ref), dtype=float).reshape(3, 3)
-            self._weights[ref] = P
+            with self._lock:
+                self._weights = {**self._weights, ref: P}
 
     def is_prepared(self, ref: Equilibrium) -> bool:
         return self._nlp is not None and ref in self._weights
@@ -299,7 +311,8 @@ class NmpcController(Controller):
             X = np.tile(h, (nlp.N + 1, 1))
             U = np.full(nlp.N, ref.u)
             return nlp.join(X, U), np.zeros(nlp.ng), np.zeros(len(nlp.lbx))
-        s = self.settings.loop_period / self.problem.dt
+        # the stored solution is `_age` loop periods old (more than one after failed solves)
+        s = self._age * self.settings.loop_period / self.problem.dt
         X, U = nlp.split(self._w)
         X = _shift(X, s)
         X[0] = h
@@ -316,10 +329,9 @@ class NmpcController(Controller):
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
         """Solve the NLP at measured levels ``h`` for set point ``ref``; fall back on failure."""
         h = np.asarray(h, dtype=float).reshape(3)
+        self._age += 1
         if not np.all(np.isfinite(h)):
-            u = self._fallback(ref)
-            self._u_prev = u
-            return Command(u, {"status": "invalid_measurement", "success": False, "fallback": True, "iterations": 0,
+            return Command(self._fallback(ref), {"status": "invalid_measurement", "success": False, "fallback": True, "iterations": 0,
                                "solve_s": 0.0, "cost": float("nan"), "u_plan_end": float("nan")})
         self.prepare(ref)
         nlp = self._nlp
@@ -339,11 +351,9 @@ class NmpcController(Controller):
             "cost": float(sol["f"]),
         }
         if not ok:
-            u = self._fallback(ref)
-            self._u_prev = u
             diag["u_plan_end"] = float("nan")
-            return Command(u, diag)
-        self._w = w
+            return Command(self._fallback(ref), diag)
+        self._w, self._age = w, 0
         self._lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
         self._lam_x = np.asarray(sol["lam_x"], dtype=float).ravel()
         _, U = nlp.split(w)
