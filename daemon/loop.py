@@ -308,6 +308,7 @@ class ControlLoop:
         self._last_u: float | None = None
         self._bad_cycles = 0
         self._bad_since: float | None = None
+        self._bad_kind: str | None = None
         self._fatal: str | None = None
         self._last_seq: int | None = None
         self._same = [0, 0, 0]
@@ -399,9 +400,12 @@ class ControlLoop:
         """Book one bad cycle; returns the voltage to apply (None: stop) and the interlock state."""
         s = self.settings
         self._bad_cycles += 1
+        kind = problem.split(":", 1)[0]
         if self._bad_since is None:
             self._bad_since = t
-            self._emit("fault", problem, problem=problem.split(":", 1)[0])
+        if kind != self._bad_kind:  # one event per episode and per change of the problem
+            self._bad_kind = kind
+            self._emit("fault", problem, problem=kind)
         if t - self._bad_since >= s.fault_timeout_s - 1e-9:
             self._fatal = f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): {problem}"
             return None, "fault"
@@ -442,7 +446,7 @@ class ControlLoop:
             if self._bad_since is not None:
                 self._emit("recovered", f"readings valid again after {self._bad_cycles} bad cycle(s)",
                            cycles=self._bad_cycles)
-                self._bad_since, self._bad_cycles = None, 0
+                self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
                 if self.interlock in ("hold", "fault"):
                     self.interlock = "ok"
             hmax = max(h)

@@ -278,6 +278,9 @@ class Service:
                 f"late={rec['lateness_us']:5.0f}us {loop.interlock}")
 
     async def _status_line(self) -> None:
+        # log lines first clear the status line, which is then redrawn below them
+        for handler in logging.getLogger().handlers:
+            handler.setFormatter(logging.Formatter("\r\x1b[Ktankd: %(message)s"))
         try:
             while True:
                 await asyncio.sleep(self.settings.service.status_interval_s)

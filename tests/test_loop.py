@@ -233,8 +233,9 @@ def test_bad_readings_hold_the_last_command_then_stop_then_recover(
     assert 200 <= back <= 203
     assert all(s == "fault" for s in states[first + hold:back])
     assert all(s == "ok" for s in states[back:])
-    faults = sink.kinds("fault")
-    assert len(faults) == 1 and faults[0]["problem"] == problem
+    problems = [e["problem"] for e in sink.kinds("fault")]
+    # a failed FMU step leaves the plant where it was: the next readings are stale
+    assert problems == ([problem, "stale"] if fault["kind"] == "step_fail" else [problem])
     assert [e["state"] for e in sink.kinds("interlock")] == ["hold", "fault"]
     assert len(sink.kinds("recovered")) == 1
     assert result.exit_code == EXIT_OK
