@@ -6,8 +6,9 @@ times ``write(u)`` (one SET_READ round trip, including encoding, decoding and th
 driver's checks) ``--n`` times, alternating between the two links so that both see the
 same machine load. It reports median, p99 and max per link and the ratio of medians.
 
-Part 2 runs the real service (loop thread, MCAP recorder, control socket) in real time at
-100 Hz for ``--seconds``, once with the serial driver against a real-time emulator on a
+Part 2 runs the real service (loop thread, MCAP recorder, control socket; the fixed-voltage
+controller, so that the numbers are the loop's and the driver's) in real time at 100 Hz for
+``--seconds``, once with the serial driver against a real-time emulator on a
 pty and once with the FMU driver, one after the other, and reports the wake-up lateness
 of the cycles (p50/p99/max), overruns and the driver's timeouts and retries.
 
@@ -74,7 +75,7 @@ def loop_run(tmp: Path, plant: str, seconds: float, port: str = "") -> dict[str,
     """One real-time service run at 100 Hz; its lateness row."""
     cfg = tmp / f"{plant}.toml"
     cfg.write_text('[service]\nstatus_line = "off"\nnotify = false\n')
-    args = argparse.Namespace(config=cfg, plant=plant, port=port or None, controller=None, scenario="S1", setpoint=None,
+    args = argparse.Namespace(config=cfg, plant=plant, port=port or None, controller="fixed", scenario="S1", setpoint=None,
                               duration=seconds, fast=False, log_dir=tmp / f"log-{plant}", socket=str(tmp / f"{plant}.sock"))
     settings = load_settings(args)
     controller, driver, recorder = build(settings)

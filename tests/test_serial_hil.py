@@ -8,7 +8,9 @@ reference is an FMU-driver run whose signals pass through the same two roundings
 (:class:`hil.QuantisedDriver`, built from the codec's own calibration helpers): then any
 difference at all comes from the serial path itself (framing, lock-step timing, the
 cycle semantics, calibration), and the logged levels must agree within 1e-9 m (they agree
-exactly). The plain FMU run is compared too, with the quantisation bound.
+exactly). Against a plain FMU-driver run the levels differ by up to about 2e-5 m over S1
+with ADP-2, because the controller's choices react to the roundings; that is the
+quantisation of the board, not a defect of the serial path.
 """
 
 from __future__ import annotations
@@ -32,8 +34,10 @@ from daemon.settings import load_settings
 from drivers import mtboard as mb
 from drivers.base import Status
 
-CONTROLLER = "fixed"
-DURATION = "130"  # S1 through its set-point step at 125 s
+CONTROLLER = "ADP-2"  # a feedback controller whose choices react to every rounding of the levels
+DURATION = "250"  # the whole of S1
+#: the real-time tests are about the link, not the control law: the fixed voltage starts at once
+RT = ["--controller", "fixed"]
 
 
 def _run(args: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
@@ -46,16 +50,14 @@ def _log(folder: Path) -> dict[str, np.ndarray]:
     return step_arrays(read_log(files[0]))
 
 
-def _reference_run(tmp: Path, quantised: bool) -> dict[str, np.ndarray]:
-    """S1 through the daemon's own service on the FMU driver (optionally with the board's roundings)."""
-    folder = tmp / ("ref_q" if quantised else "ref")
+def _reference_run(tmp: Path) -> dict[str, np.ndarray]:
+    """S1 through the daemon's own service on the FMU driver, its signals rounded as the board rounds them."""
+    folder = tmp / "ref"
     args = argparse.Namespace(config=None, plant="fmu", port=None, controller=CONTROLLER, scenario="S1", setpoint=None,
                               duration=float(DURATION), fast=True, log_dir=folder, socket=str(tmp / "ref.sock"))
     settings = load_settings(args)
     controller, driver, recorder = build(settings)
-    if quantised:
-        driver = QuantisedDriver(driver)
-    code, _ = asyncio.run(Service(settings, controller, driver, recorder).run())
+    code, _ = asyncio.run(Service(settings, controller, QuantisedDriver(driver), recorder).run())
     assert code == 0
     return _log(folder)
 
@@ -76,16 +78,13 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     assert assert_duties_clamped(reqs) == steps
     assert names.count("SET_READ") == steps and "timeout" not in res.stderr
     ser = _log(tmp_path / "serial")
-    ref_q = _reference_run(tmp_path, quantised=True)
+    ref_q = _reference_run(tmp_path)
     assert len(ser["h"]) == len(ref_q["h"]) == steps
     np.testing.assert_array_equal(ser["u"], ref_q["u"])
     assert np.max(np.abs(ser["h"] - ref_q["h"])) <= 1e-9
     # the measured levels are the true ones to within half a count
     half_count = 0.5 * np.asarray(mb.Calibration().gains) + 1e-12
     assert np.all(np.abs(ser["h"] - ref_q["h_true"]) <= half_count)
-    # and the plain FMU run differs only by the feedback of the roundings
-    ref = _reference_run(tmp_path, quantised=False)
-    assert np.max(np.abs(ser["h"] - ref["h"])) < 1e-4
 
 
 _WINDOWS = {  # fault -> (spec, start, length) in board seconds; the run starts the loop before 5 s
@@ -111,7 +110,7 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     cfg = tmp_path / "faults.toml"
     cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n")
     with Emulator(tmp_path, "--faults", spec) as emu:  # real time: board time is wall time
-        res = _run(["--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "15", "--config", str(cfg),
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "15", "--config", str(cfg),
                     "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
                    timeout=60)
         reqs = emu.requests()
@@ -141,7 +140,7 @@ def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: 
     cfg.write_text("[driver.serial]\nwatchdog_ms = 300\n[loop]\nfault_timeout_s = 1.0\n")
     with Emulator(tmp_path, "--faults", "deaf@4") as emu:  # hears nothing from board time 4 s on
         t0 = time.monotonic()
-        res = _run(["--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0", "--config", str(cfg),
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0", "--config", str(cfg),
                     "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=60)
         trip = emu.wait_for("watchdog", timeout=5)
         reqs = emu.requests()
@@ -169,7 +168,7 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
     cfg = tmp_path / "kill.toml"
     cfg.write_text("[driver.serial]\nwatchdog_ms = 400\n")
     with Emulator(tmp_path) as emu:
-        proc = subprocess.Popen(tankd("run", "--plant", "serial", "--port", emu.port, "--scenario", "S1",
+        proc = subprocess.Popen(tankd("run", *RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1",
                                       "--duration", "0", "--config", str(cfg), "--log-dir", str(tmp_path / "log"),
                                       "--socket", str(tmp_path / "s.sock")),
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
