@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -313,3 +314,45 @@ def test_mcap_without_tankd_metadata_is_rejected(tmp_path: Path) -> None:
         w.finish()
     with pytest.raises(LogError, match="not a tankd log"):
         read_log(path)
+
+
+def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
+    """ADP-2 on the plant model, logged by the real recorder: replay reproduces every command bit for bit."""
+    from daemon.control.registry import make_controller
+    from daemon.model import PlantParams, clamp_command, setpoint_from_spec
+    from daemon.model import step as model_step
+
+    p = PlantParams()
+    config = {
+        "plant": p.to_dict(),
+        "loop": {"period": 0.01},
+        "controller": {"name": "ADP-2", "adp": {"cache_dir": str(tmp_path / "designs")}},
+        "service": {"scenario": "S1", "setpoint": ""},
+    }
+    ctrl = make_controller("ADP-2", config["controller"], p)
+    refs = [setpoint_from_spec("H1=0.10", p), setpoint_from_spec("H1=0.15", p)]
+    for ref in refs:
+        ctrl.prepare(ref)
+    ctrl.reset()
+    rec = Recorder(RecorderSettings(dir=tmp_path / "logs", when_full="wait"), {"config": config, "design_hash": None})
+    rec.open()
+    x = [0.03, 0.05, 0.05]
+    for k in range(400):
+        ref = refs[k >= 200]
+        if k in (0, 200):
+            rec.event("setpoint", "scheduled", t=k * 0.01, spec="schedule", h_ref=list(ref.h), u_ref=ref.u)
+        cmd = ctrl.update(np.asarray(x), ref)
+        u = clamp_command(cmd.u, p)
+        rec.step({"k": k, "t": k * 0.01, "h": list(x), "h_true": list(x), "h_ref": list(ref.h), "u": u,
+                  "u_cmd": cmd.u, "controller": "ADP-2", "compute_us": 1.0, "lateness_us": 0.0, "interlock": "ok",
+                  "status": 0, "diag": dict(cmd.diagnostics)})
+        x = model_step(x, u, 0.5, p).tolist()  # half-second steps: the levels move enough to change u
+    path = rec.close()
+    log = read_log(path)
+    assert len({s["u_cmd"] for s in log.steps}) > 5  # the commands do vary
+    v = verify_log(log)
+    assert v["ok"] is True and v["max_abs_diff_v"] == 0.0 and v["steps_compared"] == 400
+    assert v["setpoints_exact"] is True
+    log.steps[300]["u_cmd"] += 1e-6
+    v = verify_log(log)
+    assert v["ok"] is False and v["first_mismatch_k"] == 300 and v["max_abs_diff_v"] == pytest.approx(1e-6)
