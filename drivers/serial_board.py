@@ -227,7 +227,10 @@ class SerialBoardDriver(Driver):
             assert isinstance(ident, mb.IdentReply)
             self._check_ident(ident)
             self._transact(link, mb.WatchdogRequest(s.watchdog_ms), mb.AckReply, timeout, s.open_retries, budget)
-            self._transact(link, mb.StopRequest(), mb.AckReply, timeout, s.open_retries, budget)
+            ack = self._transact(link, mb.StopRequest(), mb.AckReply, timeout, s.open_retries, budget)
+            assert isinstance(ack, mb.AckReply)
+            if ack.status & Status.PUMP_ENABLED:
+                raise ProtocolError(f"the board at {s.port!r} still reports the pump enabled after STOP: refusing to run it")
         except (serial.SerialException, OSError) as exc:
             link.close()
             raise LinkLost(f"serial port {s.port!r} failed while opening the board: {exc}") from exc
@@ -506,12 +509,17 @@ class SerialBoardDriver(Driver):
         """STOP the first time (pump off at once); then SET_READ(0, enable cleared) to keep the link alive."""
         self._kept = None
         if not self._stop_sent:
-            self._cycle(mb.StopRequest(), mb.AckReply)
+            got: mb.Reply = self._cycle(mb.StopRequest(), mb.AckReply)
             self._stop_sent = True
-            return
-        got = self._cycle(mb.SetReadRequest(0, 0), mb.DataReply)
-        assert isinstance(got, mb.DataReply)
-        self._kept = got
+        else:
+            got = self._cycle(mb.SetReadRequest(0, 0), mb.DataReply)
+            assert isinstance(got, mb.DataReply)
+            self._kept = got
+        assert isinstance(got, (mb.AckReply, mb.DataReply))
+        if got.status & Status.PUMP_ENABLED:
+            self._stop_sent = False  # send STOP again next time
+            self._event("stop_ignored", "the board still reports the pump enabled after being told to stop", logging.ERROR)
+            raise ProtocolError(f"the board at {self.settings.port!r} still reports the pump enabled after a stop")
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> SerialBoardDriver:

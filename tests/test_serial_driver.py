@@ -13,7 +13,7 @@ from hil import CLAMP_DUTIES, Emulator, assert_duties_clamped
 from daemon.config import ConfigError
 from daemon.model import PlantParams
 from drivers import mtboard as mb
-from drivers.base import LinkLost, PlantTimeout, SensorFault, Status
+from drivers.base import LinkLost, PlantTimeout, ProtocolError, SensorFault, Status
 from drivers.registry import make_driver
 from drivers.serial_board import BoardRefused, IncompatibleBoard, SerialBoardDriver
 
@@ -360,3 +360,47 @@ def test_fault_spec_errors_name_the_item() -> None:
     assert [again.fires(1.5, 0) for _ in range(50)] == draws
     other = FaultPlan.parse("seed=3,garbage=0.5@1+2").of("garbage")[0]
     assert [other.fires(1.5, 0) for _ in range(50)] != draws
+
+
+def test_overflow_switch_is_reported(tmp_path: Path) -> None:
+    with Emulator(tmp_path, "--lockstep", "--levels", "0.1,0.346,0.2") as emu:
+        d = driver(emu.port)
+        d.open()
+        r = d.read()
+        assert r.status & Status.OVERFLOW and r.h[1] == pytest.approx(0.346, abs=1e-6)
+        d.close()
+    assert d.counters()["overflow"] == 1
+
+
+def test_a_board_that_ignores_stop_is_an_error(tmp_path: Path) -> None:
+    stops = []
+
+    def answer(req: mb.Request) -> bytes:
+        if isinstance(req, mb.IdentRequest):
+            return mb.IdentReply().encode()
+        if isinstance(req, mb.StopRequest):
+            stops.append(req)  # the first STOP (while opening) works, later ones leave the pump on
+            return mb.AckReply(int(Status.PUMP_ENABLED) if len(stops) > 1 else 0).encode()
+        if isinstance(req, mb.SetReadRequest):
+            return mb.DataReply(0, (1, 1, 1), req.duty, 1).encode()
+        return mb.AckReply(0).encode()
+
+    board = ScriptedBoard(tmp_path, answer)
+    try:
+        d = driver(board.port)
+        d.open()
+        d.write(0.7)
+        with pytest.raises(ProtocolError, match="still reports the pump enabled"):
+            d.stop()
+        d.close()
+    finally:
+        board.close()
+    assert d.counters()["stop_ignored"] == 1
+    stops[:] = [mb.StopRequest()]  # from now on every STOP leaves the pump on, the one of open() too
+    (tmp_path / "again").mkdir()
+    board = ScriptedBoard(tmp_path / "again", answer)
+    try:
+        with pytest.raises(ProtocolError, match="refusing to run it"):
+            driver(board.port).open()
+    finally:
+        board.close()
