@@ -10,15 +10,13 @@ stage, feasible``.
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from daemon._model_jit import step_point, unpack
 
-__all__ = ["prune_structured", "solve", "OUT_COLUMNS"]
+__all__ = ["prune_structured", "solve", "pack_fx", "OUT_COLUMNS"]
 
 OUT_COLUMNS = ("u", "J", "h1_next", "h2_next", "h3_next", "candidate", "matrix", "stage", "feasible")
 
@@ -51,28 +49,80 @@ def prune_structured(p: NDArray[np.float64], r: NDArray[np.float64], eps: float,
     return kept[:nk]
 
 
+#: layout of the packed float vector ``fx`` of :func:`solve` (offsets into it)
+FX_HEQ, FX_UEQ, FX_Q, FX_R, FX_P, FX_AD, FX_BD, FX_DELTA, FX_HI, FX_UMIN, FX_UMAX, FX_PP = (
+    0, 3, 4, 13, 14, 23, 32, 35, 36, 37, 38, 39,
+)
+#: layout of the packed int vector ``ix``: regions per axis, RK4 substeps, linear?, constrained?
+IX_NAXIS, IX_SUBSTEPS, IX_LINEAR, IX_CONSTRAINED = 0, 1, 2, 3  # IX_NAXIS: regions per axis
+
+
+def pack_fx(
+    heq: NDArray[np.float64], ueq: float, Q: NDArray[np.float64], R: float, P: NDArray[np.float64],
+    Ad: NDArray[np.float64], Bd: NDArray[np.float64], delta: float, hi: float, umin: float, umax: float,
+    pp: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Pack the fixed float data of one design into one vector (fewer arguments: cheaper calls)."""
+    return np.concatenate(
+        [heq, [ueq], Q.reshape(-1), [R], P.reshape(-1), Ad.reshape(-1), Bd, [delta, hi, umin, umax], pp]
+    ).astype(np.float64)
+
+
 @numba.njit(inline="always")
-def _predict(
-    h0: float, h1: float, h2: float, v: float, linear: bool, heq: NDArray[np.float64], ueq: float,
-    Ad: NDArray[np.float64], Bd: NDArray[np.float64], delta: float, substeps: int, pp: NDArray[np.float64],
-) -> tuple[float, float, float]:
+def _predict(h0: float, h1: float, h2: float, v: float, fx: NDArray[np.float64], linear: bool, substeps: int) -> tuple[float, float, float]:
     if linear:
-        x0, x1, x2 = h0 - heq[0], h1 - heq[1], h2 - heq[2]
-        dv = v - ueq
+        x0, x1, x2 = h0 - fx[0], h1 - fx[1], h2 - fx[2]
+        dv = v - fx[FX_UEQ]
+        A = fx[FX_AD:]
+        B = fx[FX_BD:]
         return (
-            heq[0] + Ad[0, 0] * x0 + Ad[0, 1] * x1 + Ad[0, 2] * x2 + Bd[0] * dv,
-            heq[1] + Ad[1, 0] * x0 + Ad[1, 1] * x1 + Ad[1, 2] * x2 + Bd[1] * dv,
-            heq[2] + Ad[2, 0] * x0 + Ad[2, 1] * x1 + Ad[2, 2] * x2 + Bd[2] * dv,
+            fx[0] + A[0] * x0 + A[1] * x1 + A[2] * x2 + B[0] * dv,
+            fx[1] + A[3] * x0 + A[4] * x1 + A[5] * x2 + B[1] * dv,
+            fx[2] + A[6] * x0 + A[7] * x1 + A[8] * x2 + B[2] * dv,
         )
-    return step_point(h0, h1, h2, v, delta, substeps, unpack(pp))
+    return step_point(h0, h1, h2, v, fx[FX_DELTA], substeps, unpack(fx[FX_PP:]))
 
 
 @numba.njit(inline="always")
 def _quad(M: NDArray[np.float64], x0: float, x1: float, x2: float) -> float:
+    """``xᵀ M x`` for a row-major 3x3 ``M`` stored flat."""
     return (
-        M[0, 0] * x0 * x0 + M[1, 1] * x1 * x1 + M[2, 2] * x2 * x2
-        + 2.0 * (M[0, 1] * x0 * x1 + M[0, 2] * x0 * x2 + M[1, 2] * x1 * x2)
+        M[0] * x0 * x0 + M[4] * x1 * x1 + M[8] * x2 * x2
+        + 2.0 * (M[1] * x0 * x1 + M[2] * x0 * x2 + M[5] * x1 * x2)
     )
+
+
+@numba.njit(fastmath=True)
+def _affine_min(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> float:
+    """``min_t 2 (p_t · x) + r_t`` over ``t`` in [lo, hi) (columns of ``pt``, shape (3, n)): SIMD."""
+    m = np.inf
+    for t in range(lo, hi):
+        a = 2.0 * (pt[0, t] * x0 + pt[1, t] * x1 + pt[2, t] * x2) + r[t]
+        m = min(m, a)
+    return m
+
+
+@numba.njit
+def _affine_argmin(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> tuple[float, int]:
+    m = np.inf
+    arg = lo
+    for t in range(lo, hi):
+        a = 2.0 * (pt[0, t] * x0 + pt[1, t] * x1 + pt[2, t] * x2) + r[t]
+        if a < m:
+            m = a
+            arg = t
+    return m, arg
+
+
+@numba.njit(inline="always")
+def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
+    """Region of predicted levels: ``(i0 * n + i1) * n + i2`` for bins ``i = floor(y / hmax * n)``, ``n³`` outside the box."""
+    if y0 < 0.0 or y1 < 0.0 or y2 < 0.0 or y0 > hmax or y1 > hmax or y2 > hmax:
+        return n * n * n
+    i0 = min(int(y0 / hmax * n), n - 1)
+    i1 = min(int(y1 / hmax * n), n - 1)
+    i2 = min(int(y2 / hmax * n), n - 1)
+    return (i0 * n + i1) * n + i2
 
 
 @numba.njit
@@ -80,51 +130,49 @@ def solve(
     H: NDArray[np.float64],
     cand: NDArray[np.float64],
     offsets: NDArray[np.float64],
-    heq: NDArray[np.float64],
-    ueq: float,
-    Q: NDArray[np.float64],
-    R: float,
-    P: NDArray[np.float64],
-    p: NDArray[np.float64],
+    fx: NDArray[np.float64],
+    ix: NDArray[np.int64],
+    pt: NDArray[np.float64],
     r: NDArray[np.float64],
     reg_ptr: NDArray[np.int64],
-    reg_idx: NDArray[np.int64],
-    n_axis: int,
-    linear: bool,
-    Ad: NDArray[np.float64],
-    Bd: NDArray[np.float64],
-    delta: float,
-    substeps: int,
-    pp: NDArray[np.float64],
-    constrained: bool,
-    hi: float,
-    umin: float,
-    umax: float,
+    gidx: NDArray[np.int64],
     out: NDArray[np.float64],
 ) -> None:
     """ADP step for each row of ``H`` (levels, m) into ``out`` (rows of :data:`OUT_COLUMNS`).
 
-    Stage 1: ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the matrices ``i`` taken
-    from the region of the predicted levels (``n_axis³`` regions; CSR ``reg_ptr/reg_idx``).
-    Stage 2 (``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets`` inside
-    [umin, umax], the stage-1 matrix fixed. ``constrained`` rejects predictions outside
-    [0, hi]; if no candidate is feasible, the one with the least violation is taken and
-    ``feasible`` is 0.
+    Stage 1: ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the matrices taken from
+    the region of the predicted levels (``n³`` regions, entry ``n³`` with every matrix for
+    predictions outside the box): region ``g`` owns columns ``reg_ptr[g]:reg_ptr[g+1]`` of
+    ``pt`` (``p_iᵀ``, shape (3, total)) and ``r``; ``gidx`` maps a column to the design's
+    matrix index. Stage 2 (``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
+    inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
+    outside [0, hi] are rejected; if none is feasible, the least violation is taken and
+    ``feasible`` is 0. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
     """
-    hmax = pp[0]
+    n_axis = ix[IX_NAXIS]
+    substeps = ix[IX_SUBSTEPS]
+    linear = ix[IX_LINEAR] != 0
+    constrained = ix[IX_CONSTRAINED] != 0
+    Q = fx[FX_Q:FX_R]
+    R = fx[FX_R]
+    P = fx[FX_P:FX_AD]
+    ueq = fx[FX_UEQ]
+    hi = fx[FX_HI]
+    umin = fx[FX_UMIN]
+    umax = fx[FX_UMAX]
+    hmax = fx[FX_PP]
     nc = cand.shape[0]
     for k in range(H.shape[0]):
         h0, h1, h2 = H[k, 0], H[k, 1], H[k, 2]
-        L0 = _quad(Q, h0 - heq[0], h1 - heq[1], h2 - heq[2])
-        best_J = math.inf
+        L0 = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
+        best_J = np.inf
         best_j = -1
-        best_i = -1
         bx0 = bx1 = bx2 = 0.0
-        least_viol = math.inf
+        least_viol = np.inf
         least_j = 0
         for j in range(nc):
             v = cand[j]
-            y0, y1, y2 = _predict(h0, h1, h2, v, linear, heq, ueq, Ad, Bd, delta, substeps, pp)
+            y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
             if constrained:
                 viol = max(max(y0, y1, y2) - hi, -min(y0, y1, y2))
                 if viol > 0.0:
@@ -132,62 +180,43 @@ def solve(
                         least_viol = viol
                         least_j = j
                     continue
-            x0, x1, x2 = y0 - heq[0], y1 - heq[1], y2 - heq[2]
-            # region of the predicted levels
-            if n_axis == 1:
-                reg = 0
-            else:
-                i0 = min(max(int(y0 / hmax * n_axis), 0), n_axis - 1)
-                i1 = min(max(int(y1 / hmax * n_axis), 0), n_axis - 1)
-                i2 = min(max(int(y2 / hmax * n_axis), 0), n_axis - 1)
-                reg = (i0 * n_axis + i1) * n_axis + i2
-            vmin = math.inf
-            imin = -1
-            for t in range(reg_ptr[reg], reg_ptr[reg + 1]):
-                i = reg_idx[t]
-                a = 2.0 * (p[i, 0] * x0 + p[i, 1] * x1 + p[i, 2] * x2) + r[i]
-                if a < vmin:
-                    vmin = a
-                    imin = i
+            x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
+            g = _region(y0, y1, y2, hmax, n_axis)
             dv = v - ueq
-            J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + vmin
+            J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
             if J < best_J:
-                best_J, best_j, best_i = J, j, imin
+                best_J, best_j = J, j
                 bx0, bx1, bx2 = y0, y1, y2
         feasible = 1.0
+        lo, hi_t = 0, 0
         if best_j < 0:
-            # no feasible candidate: least violation, valued with the full set of its region
+            # no feasible candidate: the least violation, valued with every matrix
             feasible = 0.0
-            v = cand[least_j]
-            y0, y1, y2 = _predict(h0, h1, h2, v, linear, heq, ueq, Ad, Bd, delta, substeps, pp)
-            x0, x1, x2 = y0 - heq[0], y1 - heq[1], y2 - heq[2]
-            vmin = math.inf
-            imin = -1
-            for t in range(reg_ptr[0], reg_ptr[reg_ptr.shape[0] - 1]):
-                i = reg_idx[t]
-                a = 2.0 * (p[i, 0] * x0 + p[i, 1] * x1 + p[i, 2] * x2) + r[i]
-                if a < vmin:
-                    vmin = a
-                    imin = i
-            dv = v - ueq
-            best_J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + vmin
-            best_j, best_i = least_j, imin
-            bx0, bx1, bx2 = y0, y1, y2
+            best_j = least_j
+            bx0, bx1, bx2 = _predict(h0, h1, h2, cand[best_j], fx, linear, substeps)
+            lo, hi_t = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
+        else:
+            g = _region(bx0, bx1, bx2, hmax, n_axis)
+            lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
+        x0, x1, x2 = bx0 - fx[0], bx1 - fx[1], bx2 - fx[2]
+        vmin, t_star = _affine_argmin(pt, r, lo, hi_t, x0, x1, x2)
         u = cand[best_j]
+        dv = u - ueq
+        best_J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + vmin
         stage = 1.0
         if offsets.shape[0] > 0 and feasible == 1.0:
-            i = best_i
-            v0 = cand[best_j]
+            p0, p1, p2, rr = pt[0, t_star], pt[1, t_star], pt[2, t_star], r[t_star]
+            v0 = u
             for t in range(offsets.shape[0]):
                 v = v0 + offsets[t]
                 if v < umin - 1e-12 or v > umax + 1e-12:
                     continue
-                y0, y1, y2 = _predict(h0, h1, h2, v, linear, heq, ueq, Ad, Bd, delta, substeps, pp)
+                y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
                 if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
                     continue
-                x0, x1, x2 = y0 - heq[0], y1 - heq[1], y2 - heq[2]
+                z0, z1, z2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
                 dv = v - ueq
-                J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + 2.0 * (p[i, 0] * x0 + p[i, 1] * x1 + p[i, 2] * x2) + r[i]
+                J = L0 + R * dv * dv + _quad(P, z0, z1, z2) + 2.0 * (p0 * z0 + p1 * z1 + p2 * z2) + rr
                 if J < best_J:
                     best_J, u, stage = J, v, 2.0
                     bx0, bx1, bx2 = y0, y1, y2
@@ -198,6 +227,6 @@ def solve(
         row[3] = bx1
         row[4] = bx2
         row[5] = best_j
-        row[6] = best_i
+        row[6] = gidx[t_star]
         row[7] = stage
         row[8] = feasible

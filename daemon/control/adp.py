@@ -99,19 +99,28 @@ class AdpController(Controller):
         s, p = d.settings, self.params  # online settings travel with the design
         if d.params != p:
             raise ValueError("the design was computed for other plant parameters than this controller's")
-        if self._constrained:
-            ptr, idx, n_axis = d.region_ptr, d.region_idx, d.settings.regions_per_axis
+        if self._constrained:  # the paper's reduced sets, one per region of the box
+            n_axis = d.settings.regions_per_axis
+            ptr, idx = d.region_ptr, d.region_idx
         else:
-            ptr, idx, n_axis = np.array([0, d.mu], dtype=np.int64), np.arange(d.mu, dtype=np.int64), 1
+            n_axis = 1
+            ptr, idx = np.array([0, d.mu], dtype=np.int64), np.arange(d.mu, dtype=np.int64)
+        # one more entry, every matrix, for predictions outside the box (linear predictor)
+        ptr = np.append(ptr, ptr[-1] + d.mu).astype(np.int64)
+        idx = np.concatenate([idx, np.arange(d.mu)]).astype(np.int64)
         w = s.refine_w if self._refine else 0
         offsets = np.array([q * s.refine_du for q in range(-w, w + 1) if q != 0], dtype=float)
-        ro = lambda a: np.ascontiguousarray(a)  # noqa: E731 - local shorthand
-        args = (
-            ro(d.u_levels), offsets, ro(d.ref.h_arr), float(d.ref.u), ro(d.Q), float(d.R), ro(d.P), ro(d.p), ro(d.r),
-            ro(ptr), ro(idx), int(n_axis), s.predictor == "linear", ro(d.Ad), ro(d.Bd), float(d.settings.delta),
-            int(s.substeps), _model_jit.pack(p), self._constrained, float(p.hmax - s.margin), float(p.u_min),
-            float(p.u_max),
+        fx = _adp_jit.pack_fx(
+            d.ref.h_arr, d.ref.u, d.Q, d.R, d.P, d.Ad, d.Bd, s.delta, p.hmax - s.margin, p.u_min, p.u_max,
+            _model_jit.pack(p),
         )
+        ix = np.array([n_axis, s.substeps, s.predictor == "linear", self._constrained], dtype=np.int64)
+        # each region's matrices contiguous, as columns (3, total), for the SIMD minimum
+        pt = np.ascontiguousarray(d.p[idx].T)
+        args = (np.ascontiguousarray(d.u_levels), offsets, fx, ix, pt, np.ascontiguousarray(d.r[idx]),
+                np.ascontiguousarray(ptr, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64))
+        for a in args:
+            a.setflags(write=False)
         return _Online(design=d, args=args)
 
     def _get(self, ref: Equilibrium) -> _Online:
@@ -133,19 +142,18 @@ class AdpController(Controller):
         """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage."""
         online = self._get(ref)
         hb, out = self._h, self._out
-        hb[0, 0], hb[0, 1], hb[0, 2] = h[0], h[1], h[2]
+        hb[0] = h
         _adp_jit.solve(hb, *online.args, out)
-        row = out[0]
-        u = float(row[0])
+        u, cost, _, _, _, cand, matrix, stage, feasible = out[0].tolist()
         return Command(
             u=u,
             diagnostics={
-                "candidate": int(row[5]),
+                "candidate": int(cand),
                 "v": u,
-                "cost": float(row[1]),
-                "matrix": int(row[6]),
-                "stage": int(row[7]),
-                "feasible": bool(row[8]),
+                "cost": cost,
+                "matrix": int(matrix),
+                "stage": int(stage),
+                "feasible": feasible == 1.0,
             },
         )
 
