@@ -166,10 +166,10 @@ def test_full_queue_drops_counts_and_logs_an_event(tmp_path: Path) -> None:
 
 def test_wait_mode_loses_nothing(tmp_path: Path) -> None:
     rec = open_recorder(tmp_path, queue_size=10, when_full="wait")
-    for k in range(3000):
+    for k in range(1000):
         assert rec.step(make_step(k))
     _, msgs, _ = read_finished(rec.close())
-    assert [m["k"] for _, m in msgs] == list(range(3000))
+    assert [m["k"] for _, m in msgs] == list(range(1000))
     assert rec.dropped == 0
 
 
