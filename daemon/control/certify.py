@@ -223,13 +223,12 @@ def certify(
     if workers < 1:
         raise ConfigError(f"--workers {workers!r} is not allowed: use a number of processes >= 1")
     spans = list(grid.chunks(chunk))
-    bar = _Progress(grid.size, progress)
     acc: list[Any] = [0, 0, 0, -math.inf, -1]
     # compile in this process first: forked workers inherit the compiled kernels
     _init_worker(design, grid, method)
-    t0 = 0.0
     if workers == 1:
         t0 = time.perf_counter()
+        bar = _Progress(grid.size, progress)
         for span in spans:
             _merge(acc, _chunk(span))
             bar.update(acc[0])
@@ -239,6 +238,7 @@ def certify(
             # start the workers (and their compilation) before the clock starts
             list(pool.map(_noop, range(workers)))
             t0 = time.perf_counter()
+            bar = _Progress(grid.size, progress)
             for part in pool.map(_chunk, spans, chunksize=1):
                 _merge(acc, part)
                 bar.update(acc[0])
@@ -286,8 +286,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     size.add_argument("--points", type=int, help="about this many grid points in all (default 1000000)")
     parser.add_argument("--box", type=float, nargs=2, metavar=("LO", "HI"),
                         help="level range of the grid on every axis in metres (default 0 .. hmax)")
-    parser.add_argument("--method", choices=("ADP-1", "ADP-3"), default="ADP-1",
-                        help="which ADP law's value is certified (default ADP-1, the paper's)")
+    parser.add_argument("--method", choices=("ADP-1", "ADP-2", "ADP-3"), default="ADP-1",
+                        help="which ADP law's value J* and closed loop are certified (default ADP-1, the paper's)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
