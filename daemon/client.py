@@ -105,8 +105,9 @@ def status_main(args: argparse.Namespace) -> int:
     print(f"h     = {_levels(reply.get('h'))} m")
     print(f"h_ref = {_levels(reply.get('h_ref'))} m   ({reply.get('setpoint') or 'scenario schedule'})")
     print(f"u     = {'stopped' if u is None else f'{u:.4f} V'}")
-    print(f"overruns={reply['overruns']}  lateness p50={reply['lateness_us_p50']:.0f} µs "
-          f"p99={reply['lateness_us_p99']:.0f} µs  dropped={reply['dropped_records']}")
+    p50, p99 = (reply.get(k) for k in ("lateness_us_p50", "lateness_us_p99"))
+    print(f"overruns={reply['overruns']}  lateness p50={'-' if p50 is None else f'{p50:.0f}'} µs "
+          f"p99={'-' if p99 is None else f'{p99:.0f}'} µs  dropped={reply['dropped_records']}")
     print(f"log: {reply['log']}")
     return 0
 

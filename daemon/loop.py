@@ -329,6 +329,11 @@ class ControlLoop:
         """
         self.commands.put(("setpoint", ref, spec, done))
 
+    @property
+    def schedule(self) -> list[tuple[float, Equilibrium]]:
+        """The set point schedule in force (a manual set point replaces it)."""
+        return list(self._schedule)
+
     def submit_controller(self, controller: Controller, done: Callable[[int], None] | None = None) -> None:
         """Swap in another controller (already prepared for the current set point) next cycle."""
         self.commands.put(("controller", controller, done))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -212,8 +213,8 @@ class Service:
             "controller": loop.controller.name,
             "interlock": loop.interlock,
             "overruns": loop.overruns,
-            "lateness_us_p50": loop.lateness.percentile(50),
-            "lateness_us_p99": loop.lateness.percentile(99),
+            "lateness_us_p50": _finite_or_none(loop.lateness.percentile(50)),
+            "lateness_us_p99": _finite_or_none(loop.lateness.percentile(99)),
             "dropped_records": self.recorder.dropped,
             "log": str(self.recorder.path),
             "period": loop.period,
@@ -250,7 +251,8 @@ class Service:
         async with self._switching:
             self._event("controller", f"controller {name} requested", phase="requested", name=name)
             new = await aio.run_in_executor(None, make_controller, name, s.controller_table, s.plant)
-            await aio.run_in_executor(None, ready_controller, new, [loop.ref])
+            refs = list(dict.fromkeys([loop.ref, *(ref for _, ref in loop.schedule)]))
+            await aio.run_in_executor(None, ready_controller, new, refs)
             applied_k = await self._wait_applied(lambda done: loop.submit_controller(new, done))
         return {"ok": True, "name": name, "applied_k": applied_k}
 
@@ -338,6 +340,10 @@ class Service:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 aio.add_signal_handler(sig, loop.request_stop, f"signal {sig.name}")
             aio.add_signal_handler(signal.SIGHUP, self._rotate)
+            # everything built so far lives for the whole run: keep it out of the collector's
+            # scans, so that a collection (which holds the interpreter lock) stays short
+            gc.collect()
+            gc.freeze()
             if s.loop.tick == "asyncio" and not s.loop.fast:
                 done_fut: asyncio.Future[RunResult] = aio.create_task(loop.run_asyncio())
             else:
@@ -370,6 +376,11 @@ class Service:
                   file=sys.stderr)
             return max(result.exit_code, EXIT_ERROR), result
         return result.exit_code, result
+
+
+def _finite_or_none(value: float) -> float | None:
+    """JSON has no NaN: an empty statistic is null."""
+    return value if value == value else None
 
 
 def _fmt(value: Any, spec: str) -> str:

@@ -3,7 +3,7 @@
 Configuration (``[driver.fmu]``, all optional)::
 
     fmu = "plant_fmu/build/ThreeTank.fmu"  # default: plant_fmu.build.ensure_built()
-    substeps = 10                          # RK4 sub-steps per period inside the FMU
+    substeps = 2                           # RK4 sub-steps per period inside the FMU
     h0 = [0.03, 0.05, 0.05]                # start levels (m); default: the scenario's
     noise_std = 0.0                        # Gaussian measurement noise (m), seeded
     noise_seed = 0
@@ -91,10 +91,14 @@ class FaultSpec:
 
 @dataclass(frozen=True)
 class FmuSettings:
-    """``[driver.fmu]``: see the module docstring for every key and its default."""
+    """``[driver.fmu]``: see the module docstring for every key and its default.
+
+    ``substeps`` defaults to 2 RK4 steps of 5 ms: the plant's time constants are 40-150 s,
+    so the levels agree with 10 sub-steps to the last printed digit at half the cost.
+    """
 
     fmu: Path | None = None
-    substeps: int = 10
+    substeps: int = 2
     h0: tuple[float, float, float] | None = None
     noise_std: float = 0.0
     noise_seed: int = 0
@@ -257,8 +261,9 @@ class FmuDriver(Driver):
         c = fmu.component
         if self._get_real(c, self._vr_h, 3, self._val_h) > _WARNING or self._get_ovf(c, self._vr_ovf, 1, self._val_ovf) > _WARNING:
             raise LinkLost(f"FMU fmi2GetReal/fmi2GetBoolean failed at t={self._t:.3f} s")
-        h_true = np.frombuffer(self._val_h, dtype=np.float64).copy()
-        h = h_true + self._noise.sample() if self._noise.std else h_true.copy()
+        levels = self._val_h[:]
+        h_true = np.array(levels)
+        h = h_true + self._noise.sample() if self._noise.std else np.array(levels)
         status = _STATUS[self._pump_on, bool(self._val_ovf[0])]
         dead: list[int] = []
         if self._windows:

@@ -71,7 +71,7 @@ def run_fast(
 
 
 def test_fmu_driver_follows_the_cycle_semantics_and_matches_the_model(fmu_path: Path) -> None:
-    drv = fmu_driver(fmu_path, h0=[0.03, 0.05, 0.05])
+    drv = fmu_driver(fmu_path, h0=[0.03, 0.05, 0.05], substeps=10)
     x = np.array([0.03, 0.05, 0.05])
     try:
         first = drv.read()
@@ -89,6 +89,18 @@ def test_fmu_driver_follows_the_cycle_semantics_and_matches_the_model(fmu_path: 
     finally:
         drv.close()
         drv.close()  # twice is safe
+
+
+def test_the_default_fmu_substeps_agree_with_ten(fmu_path: Path) -> None:
+    finals = []
+    for substeps in (FmuSettings().substeps, 10):
+        drv = fmu_driver(fmu_path, h0=[0.03, 0.05, 0.05], substeps=substeps)
+        for k in range(3000):
+            drv.read()
+            drv.write(0.95 if k < 1500 else 0.55)
+        finals.append(drv.levels)
+        drv.close()
+    np.testing.assert_allclose(finals[0], finals[1], rtol=0, atol=1e-10)
 
 
 def test_fmu_driver_noise_is_seeded_and_h_true_stays_clean(fmu_path: Path) -> None:
