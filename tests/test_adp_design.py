@@ -207,3 +207,28 @@ def test_cache_returns_the_same_design_without_recomputing(tmp_path, monkeypatch
 def test_bad_settings_are_rejected_by_key(table: dict, key: str) -> None:
     with pytest.raises(ConfigError, match=rf"controller\.adp\.{key}"):
         load_section(AdpSettings, table, "controller.adp")
+
+
+def test_design_cli_writes_a_loadable_file_and_prints_json(tmp_path, monkeypatch, capsys) -> None:
+    import json
+
+    from daemon.cli import main
+
+    monkeypatch.setenv("TANKD_DESIGN_CACHE", str(tmp_path / "cache"))
+    cfg = tmp_path / "tankd.toml"
+    cfg.write_text("[controller.adp]\nhorizon = 4\n")
+    out = tmp_path / "d.npz"
+    assert main(["design", "--config", str(cfg), "--setpoint", "H3=0.20", "-o", str(out), "--json"]) == 0
+    meta = json.loads(capsys.readouterr().out)
+    d = load_design(out)
+    assert meta["key"] == d.key and meta["mu"] == d.mu and len(meta["level_sizes"]) == 4
+    assert d.ref.h[2] == pytest.approx(0.20)
+    assert main(["design", "--config", str(cfg), "--setpoint", "H3=0.20"]) == 0
+    text = capsys.readouterr().out
+    assert "mu" in text and "design time" in text
+    cfg.write_text("[controller.adp]\nterminal = 'riccati'\n")
+    assert main(["design", "--config", str(cfg)]) == 2
+    assert "controller.adp.terminal" in capsys.readouterr().err
+    cfg.write_text("[plant]\nhmax = -1\n")
+    assert main(["design", "--config", str(cfg)]) == 2
+    assert "hmax" in capsys.readouterr().err

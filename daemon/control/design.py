@@ -95,27 +95,37 @@ class AdpSettings:
     """``[controller.adp]``: the ADP-MPC design and online settings (defaults in brackets).
 
     Attributes:
-        delta: prediction step Δ in seconds [10.0]; the tree and the predictor step over Δ,
+        delta: prediction step Δ in seconds [20.0]; the tree and the predictor step over Δ,
             the loop still calls the controller every 10 ms. The plant's time constants are
-            40-150 s: a Δ of the loop period sees almost no effect of the input.
+            40-150 s: a Δ of the loop period sees almost no effect of the input. Measured
+            (S1 ISE of ADP-2, N = 10): Δ = 2 s 398, 5 s 366, 10 s 353, 20 s 352.5; at 20 s
+            the horizon N Δ = 200 s covers the slowest tank and S3 has no chatter.
         levels: M, the number of quantised inputs, evenly spaced on [u_min, u_max] [6].
         add_equilibrium: add the set point's equilibrium input u_eq to U_v [true]; without it
             the plain levels cannot hold the set point (offset, or chatter between levels).
         q: diagonal of Q, weight of the level deviations (1/m²) [(1, 1, 1)].
-        r: R, weight of the input deviation v - u_eq (1/V²) [0.01].
+        r: R, weight of the input deviation v - u_eq (1/V²) [0.01]; Q = I weighs the levels
+            as the ISE does, and R = 0.01 makes 0.1 V of input cost as much as 1 cm of
+            level: larger R slows S1 (R = 0.1: ISE +4 %), smaller R gains nothing.
         horizon: N, prediction horizon in steps of Δ [10]; the tree has N - 1 levels.
         terminal: ``"q"`` (Q_N = Q, the paper) or ``"lyapunov"`` (Q_N solves
             Q_N = AᵀQ_N A + Q: the cost of the free response to infinity) ["q"].
-        epsilon: ε of the relaxed pruning, relative to ``state_scale`` [1e-4].
+        epsilon: ε of the relaxed pruning, relative to ``state_scale`` [1e-3]; measured at
+            Δ = 20 s: ε = 1e-4 keeps μ = 356, 3e-4 118, 1e-3 35 matrices, with S1 ISE
+            within 0.1 % of each other.
         state_scale: s (m), the scale of x in ‖[x / s; 1]‖² of the ε bound [0.1].
         prune: prune level by level [true]; false keeps all M^(N-1) matrices (small N only).
         prune_test: ``"structured"`` (shared state block, exact and fast) or ``"general"``
             (the paper's eigenvalue test; the reference) ["structured"].
-        refine_w: W, ADP-2 samples on each side of the stage-1 winner [5].
-        refine_du: Δu (V), spacing of the ADP-2 samples [0.01].
+        refine_w: W, ADP-2 samples on each side of the stage-1 winner [2].
+        refine_du: Δu (V), spacing of the ADP-2 samples [0.02]; W Δu = 0.04 V spans most of
+            half the spacing of the paper's 6 levels (0.092 V). A finer Δu = 0.01 with
+            W = 5 chatters on measurement noise in S3 (7 changes/s at Δ = 20 s).
         predictor: ``"nonlinear"`` (RK4 of the model over Δ) or ``"linear"`` (the ZOH model)
             ["nonlinear"].
-        substeps: RK4 sub-steps of the nonlinear predictor over Δ [2].
+        substeps: RK4 sub-steps of the nonlinear predictor over Δ [2]; at Δ = 20 s the
+            prediction error against 200 sub-steps is below 1.1 mm at the 99th percentile
+            of the box (largest near empty tanks); 1 or 2 give the same closed loop.
         grid: ADP-3 grid points per axis of the state box [21].
         regions_per_axis: ADP-3 region split; z = regions_per_axis³ boxes [2].
         margin: ADP-3 keeps predicted levels in [0, hmax - margin] (m) [0.005].
@@ -123,19 +133,19 @@ class AdpSettings:
             cache (``$XDG_CACHE_HOME`` or ~/.cache)/tankd/designs [""].
     """
 
-    delta: float = 10.0
+    delta: float = 20.0
     levels: int = 6
     add_equilibrium: bool = True
     q: tuple[float, float, float] = (1.0, 1.0, 1.0)
     r: float = 0.01
     horizon: int = 10
     terminal: Literal["q", "lyapunov"] = "q"
-    epsilon: float = 1e-4
+    epsilon: float = 1e-3
     state_scale: float = 0.1
     prune: bool = True
     prune_test: Literal["structured", "general"] = "structured"
-    refine_w: int = 5
-    refine_du: float = 0.01
+    refine_w: int = 2
+    refine_du: float = 0.02
     predictor: Literal["nonlinear", "linear"] = "nonlinear"
     substeps: int = 2
     grid: int = 21
@@ -156,7 +166,7 @@ class AdpSettings:
         for key in ("levels", "horizon", "refine_w", "substeps", "grid", "regions_per_axis"):
             v = getattr(self, key)
             need(isinstance(v, int) and not isinstance(v, bool), key, "a whole number")
-        need(0.0 < self.delta <= 600.0, "delta", "a prediction step in seconds, 0 < delta <= 600 (e.g. 10)")
+        need(0.0 < self.delta <= 600.0, "delta", "a prediction step in seconds, 0 < delta <= 600 (e.g. 20)")
         need(2 <= self.levels <= 64, "levels", "a number of quantised inputs from 2 to 64 (the paper uses 6)")
         need(isinstance(self.add_equilibrium, bool), "add_equilibrium", "true or false")
         q = self.q
@@ -170,12 +180,12 @@ class AdpSettings:
         need(self.r > 0, "r", "a positive weight of the input deviation (1/V^2), e.g. 0.01")
         need(1 <= self.horizon <= 200, "horizon", "a horizon from 1 to 200 steps of delta (e.g. 10)")
         need(self.terminal in ("q", "lyapunov"), "terminal", "choose one of 'q', 'lyapunov'")
-        need(self.epsilon >= 0, "epsilon", "a pruning tolerance >= 0 (relative to state_scale), e.g. 1e-4")
+        need(self.epsilon >= 0, "epsilon", "a pruning tolerance >= 0 (relative to state_scale), e.g. 1e-3")
         need(self.state_scale > 0, "state_scale", "a positive state scale in metres, e.g. 0.1")
         need(isinstance(self.prune, bool), "prune", "true or false")
         need(self.prune_test in ("structured", "general"), "prune_test", "choose one of 'structured', 'general'")
         need(0 <= self.refine_w <= 1000, "refine_w", "a number of ADP-2 samples per side from 0 to 1000")
-        need(self.refine_du > 0, "refine_du", "a positive ADP-2 sample spacing in volts, e.g. 0.01")
+        need(self.refine_du > 0, "refine_du", "a positive ADP-2 sample spacing in volts, e.g. 0.02")
         need(self.predictor in ("nonlinear", "linear"), "predictor", "choose one of 'nonlinear', 'linear'")
         need(1 <= self.substeps <= 1000, "substeps", "RK4 sub-steps over delta from 1 to 1000")
         need(2 <= self.grid <= 201, "grid", "ADP-3 grid points per axis from 2 to 201")

@@ -1,0 +1,131 @@
+"""ADP-1/2/3 side by side: online step time, closed-loop metrics on S1 and S3, design sizes and time.
+
+    python bench/adp_step.py [--config FILE] [--json FILE] [--repeat K]
+
+Step times are medians of ``update`` calls measured in this one process, the three
+variants interleaved on the same states (the states of an S1 run), so that their ratios
+are meaningful on a loaded machine; absolute microseconds are not. The closed loops run
+on the model (:func:`daemon.simulate.run_closed_loop`); metrics come from
+:meth:`SimResult.metrics`. The design (``[controller.adp]`` of ``--config``, or the
+defaults) is computed without the cache so that its time is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from daemon.config import read_toml  # noqa: E402
+from daemon.control.adp import AdpController  # noqa: E402
+from daemon.control.design import compute_design, load_settings  # noqa: E402
+from daemon.model import PlantParams  # noqa: E402
+from daemon.scenarios import get_scenario  # noqa: E402
+from daemon.simulate import run_closed_loop  # noqa: E402
+
+NAMES = ("ADP-1", "ADP-2", "ADP-3")
+METRICS = ("ise", "iae", "tv_u", "input_changes", "max_level_m", "final_offset_m", "mean_offset_m", "input_changes_per_s")
+
+
+def _step_times(ctls: dict[str, AdpController], states: np.ndarray, ref: Any, repeat: int) -> dict[str, np.ndarray]:
+    """Per-call ``update`` times (s), the variants interleaved state by state."""
+    out: dict[str, list[float]] = {n: [] for n in ctls}
+    clock = time.perf_counter
+    for _ in range(repeat):
+        for h in states:
+            for name, c in ctls.items():
+                t0 = clock()
+                c.update(h, ref)
+                out[name].append(clock() - t0)
+    return {n: np.asarray(v) for n, v in out.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="TOML with [plant] and [controller.adp] (default: built-in defaults)")
+    ap.add_argument("--json", metavar="FILE", help="write the rows and the design summary as JSON")
+    ap.add_argument("--repeat", type=int, default=3, help="passes over the timing states (default 3)")
+    args = ap.parse_args(argv)
+    cfg = read_toml(args.config) if args.config else {}
+    params = PlantParams.from_mapping(cfg.get("plant", {}))
+    settings = load_settings(cfg.get("controller", {}))
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = replace(settings, cache_dir=tmp)
+        # compile the pruning kernel first, so that the design times below are the computation's
+        compute_design(params, next(iter(get_scenario("S1").setpoints(params)))[1], replace(settings, horizon=2))
+        designs = {}
+        s1 = get_scenario("S1")
+        for _, ref in s1.setpoints(params):
+            designs[ref] = compute_design(params, ref, settings)
+        ctls = {}
+        for name in NAMES:
+            c = AdpController(name, settings, params)
+            for d in designs.values():
+                c.use_design(d)
+            ctls[name] = c
+        rows: list[dict[str, Any]] = []
+        first_ref = next(iter(designs))
+        # timing states: the trajectory of an ADP-2 run of S1, every 50th step
+        traj = run_closed_loop(ctls["ADP-2"], s1, params).h[::50]
+        times = _step_times(ctls, traj, first_ref, args.repeat)
+        base = float(np.median(times["ADP-1"]))
+        for sc in ("S1", "S3"):
+            scen = get_scenario(sc)
+            for _, ref in scen.setpoints(params):
+                if ref not in designs:
+                    designs[ref] = compute_design(params, ref, settings)
+                    for c in ctls.values():
+                        c.use_design(designs[ref])
+            for name, c in ctls.items():
+                m = run_closed_loop(c, scen, params).metrics()
+                row = {"scenario": sc, "method": name, **{k: m[k] for k in METRICS}}
+                row["step_us_median"] = float(np.median(times[name]) * 1e6)
+                row["step_us_p99"] = float(np.percentile(times[name], 99) * 1e6)
+                row["step_vs_adp1"] = float(np.median(times[name])) / base
+                rows.append(row)
+    design_rows = [
+        {
+            "setpoint": list(d.ref.h),
+            "u_eq": d.ref.u,
+            "level_sizes": d.meta["level_sizes"],
+            "level_candidates": d.meta["level_candidates"],
+            "mu": d.mu,
+            "mu_adp3": d.meta["mu_adp3"],
+            "region_sizes": d.meta["region_sizes"],
+            "design_time_s": d.meta["design_time_s"],
+        }
+        for d in designs.values()
+    ]
+    print("settings: [controller.adp]", json.dumps({k: v for k, v in settings.to_dict().items() if k != "cache_dir"}, sort_keys=True))
+    print()
+    head = f"{'scen':4s} {'method':6s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} {'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
+    print(head)
+    for r in rows:
+        print(
+            f"{r['scenario']:4s} {r['method']:6s} {r['step_us_median']:8.2f} {r['step_us_p99']:8.2f} {r['step_vs_adp1']:6.2f} "
+            f"{r['ise']:9.3f} {r['iae']:9.2f} {r['tv_u']:7.2f} {r['input_changes']:7d} {r['max_level_m']:6.3f} "
+            f"{r['mean_offset_m'] * 1e3:9.4f} {r['input_changes_per_s']:6.2f}"
+        )
+    print()
+    for d in design_rows:
+        print(
+            "design at H=({:.3f}, {:.3f}, {:.3f}) m: ".format(*d["setpoint"])
+            + f"kept per level {d['level_sizes']}, mu {d['mu']}, ADP-3 {d['mu_adp3']} "
+            f"(regions {d['region_sizes']}), {d['design_time_s']:.2f} s"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "designs": design_rows, "settings": settings.to_dict()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
