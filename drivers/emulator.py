@@ -407,6 +407,8 @@ class PtyPort:
 
     def plug(self) -> None:
         """Create the pty (raw mode, so no byte is translated) and the symlink to its slave."""
+        if not self.link.parent.is_dir():
+            raise ConfigError(f"--link {str(self.link)!r}: the folder {str(self.link.parent)!r} does not exist")
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)

@@ -49,6 +49,7 @@ def test_lifecycle_on_a_pty(tmp_path: Path) -> None:
         d.close()
         d.close()  # twice is safe
         reqs = emu.requests()
+    assert not emu.link.is_symlink()  # the emulator removes its link when it stops
     names = [r["name"] for r in reqs]
     assert names[:3] == ["IDENT", "WATCHDOG", "STOP"] and reqs[1]["timeout_ms"] == 700
     assert names[-1] == "STOP"
