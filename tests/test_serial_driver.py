@@ -405,3 +405,36 @@ def test_a_board_that_ignores_stop_is_an_error(tmp_path: Path) -> None:
             driver(board.port).open()
     finally:
         board.close()
+
+
+def test_stale_and_repeated_replies_are_discarded(tmp_path: Path) -> None:
+    n = {"set_read": 0}
+
+    def answer(req: mb.Request) -> bytes:
+        if isinstance(req, mb.IdentRequest):
+            return mb.IdentReply().encode()
+        if not isinstance(req, mb.SetReadRequest):
+            return mb.AckReply(0).encode()
+        n["set_read"] += 1
+
+        def data(seq: int, duty: int) -> bytes:
+            return mb.DataReply(seq, (200000, 230000, 190000), duty, 1).encode()
+
+        if n["set_read"] == 1:
+            return data(10, req.duty)
+        # a repeat of the last reply, a reply to some other request, then the real one
+        return data(10, req.duty) + data(11, 1234) + data(11, req.duty)
+
+    board = ScriptedBoard(tmp_path, answer)
+    try:
+        d = driver(board.port)
+        d.open()
+        d.write(0.6)
+        assert d.read().seq == 10
+        d.write(0.6)
+        assert d.read().seq == 11
+        d.close()
+    finally:
+        board.close()
+    c = d.counters()
+    assert c["duplicate_reply"] == 1 and c["stale_reply"] == 1 and "seq_jump" not in c
