@@ -123,3 +123,21 @@ def test_without_the_equilibrium_input_adp1_cannot_hold_s3(tmp_path) -> None:
     res = run_closed_loop(c, get_scenario("S3"), P, duration=100.0)
     # the plain levels bracket u_eq: the loop switches between them (chatter)
     assert res.metrics()["input_changes_per_s"] > 1.0
+
+
+def test_a_diverging_prediction_is_never_chosen(tmp_path) -> None:
+    # one RK4 step over 20 s can diverge from a nearly empty bottom tank
+    s = AdpSettings(substeps=1, cache_dir=str(tmp_path))
+    some = np.array([0.05302183, 0.17156696, 0.00149948])  # diverges under high inputs only
+    every = np.array([0.327, 0.2855, 0.00096])  # diverges under every input
+    U = np.linspace(P.u_min, P.u_max, s.levels)
+    ok = np.isfinite(step(np.broadcast_to(some, (len(U), 3)), U, s.delta, P, 1)).all(axis=1)
+    assert ok.any() and not ok.all()
+    assert not np.isfinite(step(np.broadcast_to(every, (len(U), 3)), U, s.delta, P, 1)).all(axis=1).any()
+    for name in ("ADP-1", "ADP-2", "ADP-3"):
+        c = AdpController(name, s, P)
+        c.prepare(REF)
+        cmd = c.update(some, REF)
+        assert np.all(np.isfinite(step(some, cmd.u, s.delta, P, 1))) and np.isfinite(cmd.diagnostics["cost"])
+        cmd = c.update(every, REF)  # nothing usable: a command in range, flagged
+        assert P.u_min <= cmd.u <= P.u_max and not cmd.diagnostics["feasible"]

@@ -105,7 +105,7 @@ def _affine_min(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: in
 @numba.njit
 def _affine_argmin(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> tuple[float, int]:
     m = np.inf
-    arg = lo
+    arg = -1
     for t in range(lo, hi):
         a = 2.0 * (pt[0, t] * x0 + pt[1, t] * x1 + pt[2, t] * x2) + r[t]
         if a < m:
@@ -117,7 +117,7 @@ def _affine_argmin(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi:
 @numba.njit(inline="always")
 def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
     """Region of predicted levels: ``(i0 * n + i1) * n + i2`` for bins ``i = floor(y / hmax * n)``, ``n³`` outside the box."""
-    if y0 < 0.0 or y1 < 0.0 or y2 < 0.0 or y0 > hmax or y1 > hmax or y2 > hmax:
+    if not (0.0 <= y0 <= hmax and 0.0 <= y1 <= hmax and 0.0 <= y2 <= hmax):  # also NaN
         return n * n * n
     i0 = min(int(y0 / hmax * n), n - 1)
     i1 = min(int(y1 / hmax * n), n - 1)
@@ -147,7 +147,9 @@ def solve(
     matrix index. Stage 2 (``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
     inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
     outside [0, hi] are rejected; if none is feasible, the least violation is taken and
-    ``feasible`` is 0. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
+    ``feasible`` is 0. A non-finite prediction (RK4 diverging with too few substeps) is
+    never chosen; if every candidate's is, the first candidate is returned with a NaN
+    cost and ``feasible`` 0. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
     """
     n_axis = ix[IX_NAXIS]
     substeps = ix[IX_SUBSTEPS]
@@ -173,6 +175,8 @@ def solve(
         for j in range(nc):
             v = cand[j]
             y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
+            if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
+                continue  # the predictor diverged (too few substeps for this state): no use
             if constrained:
                 viol = max(max(y0, y1, y2) - hi, -min(y0, y1, y2))
                 if viol > 0.0:
@@ -200,6 +204,9 @@ def solve(
             lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
         x0, x1, x2 = bx0 - fx[0], bx1 - fx[1], bx2 - fx[2]
         vmin, t_star = _affine_argmin(pt, r, lo, hi_t, x0, x1, x2)
+        if t_star < 0:  # non-finite prediction: report the cost as NaN, matrix of the full set
+            t_star = reg_ptr[reg_ptr.shape[0] - 2]
+            vmin = np.nan
         u = cand[best_j]
         dv = u - ueq
         best_J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + vmin

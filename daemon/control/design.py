@@ -190,6 +190,11 @@ class AdpSettings:
         need(1 <= self.substeps <= 1000, "substeps", "RK4 sub-steps over delta from 1 to 1000")
         need(2 <= self.grid <= 201, "grid", "ADP-3 grid points per axis from 2 to 201")
         need(1 <= self.regions_per_axis <= 10, "regions_per_axis", "ADP-3 regions per axis from 1 to 10 (z = n^3)")
+        need(
+            self.grid - 1 >= self.regions_per_axis,
+            "grid",
+            f"at least regions_per_axis + 1 = {self.regions_per_axis + 1} ADP-3 grid points per axis, so that every region has some",
+        )
         need(self.margin >= 0, "margin", "a level margin >= 0 in metres, e.g. 0.005")
         need(isinstance(self.cache_dir, str), "cache_dir", "a directory path string ('' for the default)")
 
