@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import stat
@@ -378,5 +379,10 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
     from daemon.control.fixed import FixedSettings
     from daemon.control.nmpc import NmpcSettings
 
-    for table, cls in (("adp", AdpSettings), ("nmpc", NmpcSettings), ("fixed", FixedSettings)):
-        assert set(data["controller"][table]) == {f.name for f in dataclasses.fields(cls)}, table
+    assert set(data["controller"]["fixed"]) == {f.name for f in dataclasses.fields(FixedSettings)}
+    # the ADP and NMPC tables are listed commented out (their defaults are the controllers' own)
+    text = path.read_text()
+    for table, cls in (("adp", AdpSettings), ("nmpc", NmpcSettings)):
+        block = text.split(f"# [controller.{table}]", 1)[1].split("\n\n", 1)[0]
+        keys = set(re.findall(r"^# (\w+) = ", block, flags=re.M))
+        assert keys == {f.name for f in dataclasses.fields(cls)}, table
