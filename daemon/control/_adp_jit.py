@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from daemon._model_jit import step_point, unpack
 
-__all__ = ["prune_structured", "solve", "pack_fx", "OUT_COLUMNS"]
+__all__ = ["prune_structured", "solve", "pack", "pack_fx", "OUT_COLUMNS"]
 
 OUT_COLUMNS = ("u", "J", "h1_next", "h2_next", "h3_next", "candidate", "matrix", "stage", "feasible")
 
@@ -55,6 +55,8 @@ FX_HEQ, FX_UEQ, FX_Q, FX_R, FX_P, FX_AD, FX_BD, FX_DELTA, FX_HI, FX_UMIN, FX_UMA
 )
 #: layout of the packed int vector ``ix``: regions per axis, RK4 substeps, linear?, constrained?
 IX_NAXIS, IX_SUBSTEPS, IX_LINEAR, IX_CONSTRAINED = 0, 1, 2, 3  # IX_NAXIS: regions per axis
+#: then: number of candidates, of stage-2 offsets, of region pointers; header length
+IX_NC, IX_NW, IX_NPTR, IX_HEADER = 4, 5, 6, 7
 
 
 def pack_fx(
@@ -126,7 +128,7 @@ def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
 
 
 @numba.njit
-def solve(
+def _solve(
     H: NDArray[np.float64],
     cand: NDArray[np.float64],
     offsets: NDArray[np.float64],
@@ -237,3 +239,30 @@ def solve(
         row[6] = gidx[t_star]
         row[7] = stage
         row[8] = feasible
+
+
+@numba.njit
+def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap call."""
+    nc = iv[IX_NC]
+    nw = iv[IX_NW]
+    nptr = iv[IX_NPTR]
+    fx = fv[: FX_PP + 15]
+    cand = fv[FX_PP + 15 : FX_PP + 15 + nc]
+    offsets = fv[FX_PP + 15 + nc : FX_PP + 15 + nc + nw]
+    reg_ptr = iv[IX_HEADER : IX_HEADER + nptr]
+    gidx = iv[IX_HEADER + nptr :]
+    _solve(H, cand, offsets, fx, iv, tab[:3], tab[3], reg_ptr, gidx, out)
+
+
+def pack(
+    fx: NDArray[np.float64], cand: NDArray[np.float64], offsets: NDArray[np.float64], n_axis: int, substeps: int,
+    linear: bool, constrained: bool, pt: NDArray[np.float64], r: NDArray[np.float64], reg_ptr: NDArray[np.int64],
+    gidx: NDArray[np.int64],
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+    """Pack one controller's data into ``(fv, iv, tab)`` for :func:`solve` (each dispatched argument costs time)."""
+    fv = np.concatenate([fx, cand, offsets]).astype(np.float64)
+    head = [n_axis, substeps, int(linear), int(constrained), len(cand), len(offsets), len(reg_ptr)]
+    iv = np.concatenate([np.asarray(head, dtype=np.int64), reg_ptr, gidx]).astype(np.int64)
+    tab = np.ascontiguousarray(np.vstack([pt, r[None, :]]), dtype=np.float64)
+    return fv, iv, tab

@@ -47,7 +47,7 @@ class _Online:
     """Everything the compiled step needs for one design, precomputed (read-only arrays)."""
 
     design: Design
-    args: tuple[Any, ...]  # positional arguments of _adp_jit.solve before `out`
+    args: tuple[Any, ...]  # (fv, iv, tab) of _adp_jit.solve, between the states and `out`
 
 
 class AdpController(Controller):
@@ -114,13 +114,11 @@ class AdpController(Controller):
             d.ref.h_arr, d.ref.u, d.Q, d.R, d.P, d.Ad, d.Bd, s.delta, p.hmax - s.margin, p.u_min, p.u_max,
             _model_jit.pack(p),
         )
-        ix = np.array([n_axis, s.substeps, s.predictor == "linear", self._constrained], dtype=np.int64)
         # each region's matrices contiguous, as columns (3, total), for the SIMD minimum
-        pt = np.ascontiguousarray(d.p[idx].T)
-        args = (np.ascontiguousarray(d.u_levels), offsets, fx, ix, pt, np.ascontiguousarray(d.r[idx]),
-                np.ascontiguousarray(ptr, dtype=np.int64), np.ascontiguousarray(idx, dtype=np.int64))
-        for a in args:
-            a.setflags(write=False)
+        args = _adp_jit.pack(
+            fx, d.u_levels, offsets, n_axis, s.substeps, s.predictor == "linear", self._constrained,
+            d.p[idx].T, d.r[idx], ptr, idx,
+        )
         return _Online(design=d, args=args)
 
     def _get(self, ref: Equilibrium) -> _Online:
