@@ -427,7 +427,7 @@ class ControlLoop:
     def cycle(self, lateness_us: float) -> None:
         """One cycle at tick ``self.tick``: read, check, compute, clamp, write, record."""
         s = self.settings
-        t = self.tick * self.period
+        t = round(self.tick * self.period, 9)  # short decimals: 0.57, not 0.5700000000000001
         if not self.commands.empty():
             self._apply_commands()
         ref = self._ref_at(t)
@@ -467,7 +467,7 @@ class ControlLoop:
             if self.interlock == "ok":
                 c0 = time.perf_counter_ns()
                 cmd = self.controller.update(reading.h, ref)
-                compute_us = (time.perf_counter_ns() - c0) / 1000.0
+                compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
                 self.compute.add(compute_us)
                 u_cmd = float(cmd.u)
                 u = clamp_command(u_cmd, self.params)
@@ -496,7 +496,7 @@ class ControlLoop:
             "u_cmd": u_cmd,
             "controller": self.controller.name,
             "compute_us": compute_us,
-            "lateness_us": lateness_us,
+            "lateness_us": round(lateness_us, 2),
             "interlock": self.interlock,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
