@@ -35,8 +35,8 @@ Every item takes an optional window ``@T+D``: active from board time T for D sec
 wall-clock time, since a lock-step board's clock stands still while nothing reaches it.
 Example: ``--faults "seed=3,garbage=0.1@2+3,dead=2@6+1,unplug@9+1.5"``.
 
-``--trace FILE`` writes one JSON line per request and per board event (for tests and
-debugging); ``--levels H1,H2,H3`` sets the start levels. The ``[emulator]`` table of
+``--trace FILE`` writes one JSON line per request, per sample (with the plant's true
+levels) and per board event (for tests and debugging); ``--levels H1,H2,H3`` sets the start levels. The ``[emulator]`` table of
 ``--config`` holds :class:`EmulatorSettings`, and ``[plant]`` the plant parameters.
 """
 
@@ -63,6 +63,7 @@ from daemon.config import ConfigError, load_section, read_toml
 from daemon.model import PlantParams
 from drivers import mtboard as mb
 from drivers.base import Status
+from drivers.fmu import FmuSettings
 
 __all__ = ["EmulatorSettings", "Fault", "FaultPlan", "Board", "PtyPort", "TcpPort", "EmulatorProcess", "add_arguments", "main"]
 
@@ -79,7 +80,8 @@ class EmulatorSettings:
         gains, biases: level calibration, default the reference board's.
         overflow_level: the overflow switch closes at any level at or above this (m), default 0.345.
         protocol_major, protocol_minor: the version the board announces, default 1.0.
-        substeps: RK4 sub-steps per period inside the FMU, default 10 (as ``[driver.fmu]``).
+        substeps: RK4 sub-steps per period inside the FMU; default that of ``[driver.fmu]``, so that
+            the emulated plant is the FMU driver's plant step for step.
         fmu: the FMU file; empty (default): the project's, built if needed.
         faults: a fault spec as for ``--faults`` (the flag replaces it).
     """
@@ -91,7 +93,7 @@ class EmulatorSettings:
     overflow_level: float = 0.345
     protocol_major: int = mb.PROTOCOL_MAJOR
     protocol_minor: int = mb.PROTOCOL_MINOR
-    substeps: int = 10
+    substeps: int = FmuSettings.substeps
     fmu: str = ""
     faults: str = ""
 
@@ -323,6 +325,7 @@ class Board:
         for ch in self._dead(wall):
             counts[ch - 1] = 0
         reply = mb.DataReply(self.seq, (counts[0], counts[1], counts[2]), self.duty, self.status(wall, h))
+        self._trace("sample", seq=self.seq, h=[float(x) for x in h], counts=counts)
         self.seq = (self.seq + 1) % mb.SEQ_MODULO
         return reply
 

@@ -8,7 +8,9 @@ reference is an FMU-driver run whose signals pass through the same two roundings
 (:class:`hil.QuantisedDriver`, built from the codec's own calibration helpers): then any
 difference at all comes from the serial path itself (framing, lock-step timing, the
 cycle semantics, calibration), and the logged levels must agree within 1e-9 m (they agree
-exactly). Against a plain FMU-driver run the levels differ by up to about 2e-5 m over S1
+exactly). The emulator's trace also gives the true levels of its plant at every sample:
+they must follow the reference's true trajectory within 1e-9 m (they do exactly), and
+the measured levels must lie within half a count of them. Against a plain FMU-driver run the levels differ by up to about 2e-5 m over S1
 with ADP-2, because the controller's choices react to the roundings; that is the
 quantisation of the board, not a defect of the serial path.
 
@@ -81,6 +83,7 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
                     "--socket", str(tmp_path / "serial.sock")], timeout=150)
         assert res.returncode == 0, res.stderr[-3000:]
         reqs = emu.requests()
+        samples = [e for e in emu.trace() if e["kind"] == "sample"]
     names = [r["name"] for r in reqs]
     assert names[:3] == ["IDENT", "WATCHDOG", "STOP"] and reqs[1]["timeout_ms"] == 5000 and names[-1] == "STOP"
     steps = int(round(float(DURATION) / 0.01))
@@ -91,9 +94,14 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     assert len(ser["h"]) == len(ref_q["h"]) == steps
     np.testing.assert_array_equal(ser["u"], ref_q["u"])
     assert np.max(np.abs(ser["h"] - ref_q["h"])) <= 1e-9
-    # the measured levels are the true ones to within half a count
+    # the plant behind the board ran the reference's true trajectory: the sample of cycle k
+    # (the first READ, then the SET_READ of cycle k-1) against the reference's true levels
+    h_board = np.array([e["h"] for e in samples[:steps]])
+    assert len(samples) == steps + 1 and [e["seq"] for e in samples[:3]] == [0, 1, 2]
+    assert np.max(np.abs(h_board - ref_q["h_true"])) <= 1e-9
+    # and the measured levels are the true ones to within half a count
     half_count = 0.5 * np.asarray(mb.Calibration().gains) + 1e-12
-    assert np.all(np.abs(ser["h"] - ref_q["h_true"]) <= half_count)
+    assert np.all(np.abs(ser["h"] - h_board) <= half_count)
 
 
 _WINDOWS = {  # fault -> (spec, start, length) in board seconds; the run starts the loop before 5 s
