@@ -41,11 +41,10 @@ from daemon.settings import load_settings
 from drivers import mtboard as mb
 from drivers.base import Status
 
-#: the controller of the S1 comparison. The fixed voltage keeps the test short (it needs no
-#: design and no compilation) and still catches any shift of a sample, count or duty; a
-#: feedback controller, whose choices react to every rounding of the levels, is the strict
-#: case: TANKD_HIL_CONTROLLER=ADP-2 (this run gave max |dh| = 0 over S1 as well)
-CONTROLLER = os.environ.get("TANKD_HIL_CONTROLLER", "fixed")
+#: the controller of the S1 comparison: ADP-2, a feedback controller whose choices react to
+#: every rounding of the levels (the strict case); TANKD_HIL_CONTROLLER=fixed runs it without
+#: a design, which still catches any shift of a sample, a wrong count or duty
+CONTROLLER = os.environ.get("TANKD_HIL_CONTROLLER", "ADP-2")
 DURATION = "250"  # the whole of S1
 #: the real-time tests are about the link, not the control law: the fixed voltage starts at once
 RT = ["--controller", "fixed"]
