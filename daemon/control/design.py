@@ -43,7 +43,6 @@ hash of its inputs (:func:`get_design`).
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import io
 import json
@@ -80,6 +79,7 @@ __all__ = [
     "load_design",
     "default_cache_dir",
     "get_design",
+    "clear_memory_cache",
 ]
 
 #: version of the design file layout; part of the cache key
