@@ -232,3 +232,12 @@ def test_design_cli_writes_a_loadable_file_and_prints_json(tmp_path, monkeypatch
     cfg.write_text("[plant]\nhmax = -1\n")
     assert main(["design", "--config", str(cfg)]) == 2
     assert "hmax" in capsys.readouterr().err
+
+
+def test_lyapunov_terminal_weight_is_the_infinite_free_response_cost() -> None:
+    d = compute_design(P, REF, AdpSettings(horizon=4, terminal="lyapunov"))
+    np.testing.assert_allclose(d.QN, d.Ad.T @ d.QN @ d.Ad + d.Q, rtol=1e-10, atol=1e-12)
+    # then the shared state block is the same at every level: P = Q + Aᵀ QN A = QN
+    np.testing.assert_allclose(d.P, d.QN, rtol=1e-10)
+    plain = compute_design(P, REF, AdpSettings(horizon=4))
+    np.testing.assert_array_equal(plain.QN, plain.Q)
