@@ -438,3 +438,20 @@ def test_stale_and_repeated_replies_are_discarded(tmp_path: Path) -> None:
         board.close()
     c = d.counters()
     assert c["duplicate_reply"] == 1 and c["stale_reply"] == 1 and "seq_jump" not in c
+
+
+def test_example_configurations_document_every_key() -> None:
+    import dataclasses
+    import tomllib
+
+    from daemon.config import load_section
+    from drivers.emulator import EmulatorSettings
+    from drivers.serial_board import SerialSettings
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    serial_table = tomllib.loads((deploy / "tankd.toml").read_text())["driver"]["serial"]
+    assert set(serial_table) == {f.name for f in dataclasses.fields(SerialSettings)}
+    assert load_section(SerialSettings, serial_table, "driver.serial") == SerialSettings()
+    emu_table = tomllib.loads((deploy / "emulator.toml").read_text())["emulator"]
+    assert set(emu_table) == {f.name for f in dataclasses.fields(EmulatorSettings)}
+    assert load_section(EmulatorSettings, emu_table, "emulator") == EmulatorSettings()
