@@ -36,8 +36,9 @@ wall-clock time, since a lock-step board's clock stands still while nothing reac
 Example: ``--faults "seed=3,garbage=0.1@2+3,dead=2@6+1,unplug@9+1.5"``.
 
 ``--trace FILE`` writes one JSON line per request, per sample (with the plant's true
-levels) and per board event (for tests and debugging); ``--levels H1,H2,H3`` sets the start levels. The ``[emulator]`` table of
-``--config`` holds :class:`EmulatorSettings`, and ``[plant]`` the plant parameters.
+levels) and per board event (for tests and debugging); ``--levels H1,H2,H3`` sets the
+start levels. The ``[emulator]`` table of ``--config`` holds :class:`EmulatorSettings`
+(``deploy/emulator.toml`` lists every key), and ``[plant]`` the plant parameters.
 """
 
 from __future__ import annotations
