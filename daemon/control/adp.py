@@ -34,6 +34,8 @@ from daemon.model import Equilibrium, PlantParams
 
 __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
 
+_solve = _adp_jit.solve
+
 #: controller name -> (refinement stage, state constraint and reduced set)
 VARIANTS: dict[str, tuple[bool, bool]] = {"ADP-1": (False, False), "ADP-2": (True, False), "ADP-3": (False, True)}
 
@@ -137,15 +139,21 @@ class AdpController(Controller):
     # -- online -----------------------------------------------------------------------
 
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
-        """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage."""
-        online = self._get(ref)
+        """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage.
+
+        Not re-entrant for one controller (it reuses its buffers); use one controller per
+        loop, or :meth:`evaluate_batch`, which is.
+        """
+        last = self._last
+        online = last[1] if last is not None and last[0] is ref else self._get(ref)
         hb, out = self._h, self._out
         hb[0] = h
-        _adp_jit.solve(hb, *online.args, out)
+        fv, iv, tab = online.args
+        _solve(hb, fv, iv, tab, out)
         u, cost, _, _, _, cand, matrix, stage, feasible = out[0].tolist()
         return Command(
-            u=u,
-            diagnostics={
+            u,
+            {
                 "candidate": int(cand),
                 "v": u,
                 "cost": cost,
