@@ -102,14 +102,16 @@ class AdpSettings:
             the horizon N Δ = 200 s covers the slowest tank and S3 has no chatter.
         levels: M, the number of quantised inputs, evenly spaced on [u_min, u_max] [6].
         add_equilibrium: add the set point's equilibrium input u_eq to U_v [true]; without it
-            the plain levels cannot hold the set point (offset, or chatter between levels).
+            the plain levels cannot hold the set point: S3 then has a 3.8 mm mean offset and
+            30 (ADP-1) to 59 (ADP-2) input changes per second; with it, none.
         q: diagonal of Q, weight of the level deviations (1/m²) [(1, 1, 1)].
         r: R, weight of the input deviation v - u_eq (1/V²) [0.01]; Q = I weighs the levels
             as the ISE does, and R = 0.01 makes 0.1 V of input cost as much as 1 cm of
-            level: larger R slows S1 (R = 0.1: ISE +4 %), smaller R gains nothing.
+            level: larger R slows S1 (R = 0.1: ISE +3.5 % at Δ = 20 s), smaller R gains nothing.
         horizon: N, prediction horizon in steps of Δ [10]; the tree has N - 1 levels.
         terminal: ``"q"`` (Q_N = Q, the paper) or ``"lyapunov"`` (Q_N solves
-            Q_N = AᵀQ_N A + Q: the cost of the free response to infinity) ["q"].
+            Q_N = AᵀQ_N A + Q: the cost of the free response to infinity) ["q"]; the
+            Lyapunov weight lowers S1 ISE by 0.4 % but raises TV(u) from 3 to 82 V.
         epsilon: ε of the relaxed pruning, relative to ``state_scale`` [1e-3]; measured at
             Δ = 20 s: ε = 1e-4 keeps μ = 356, 3e-4 118, 1e-3 35 matrices, with S1 ISE
             within 0.1 % of each other.
@@ -122,7 +124,8 @@ class AdpSettings:
             half the spacing of the paper's 6 levels (0.092 V). A finer Δu = 0.01 with
             W = 5 chatters on measurement noise in S3 (7 changes/s at Δ = 20 s).
         predictor: ``"nonlinear"`` (RK4 of the model over Δ) or ``"linear"`` (the ZOH model)
-            ["nonlinear"].
+            ["nonlinear"]; measured: linear gives a 0.9 % lower S1 ISE (the tree is linear
+            too) and the same S3.
         substeps: RK4 sub-steps of the nonlinear predictor over Δ [2]; at Δ = 20 s the
             prediction error against 200 sub-steps is below 1.1 mm at the 99th percentile
             of the box (largest near empty tanks); 1 or 2 give the same closed loop.
