@@ -10,8 +10,8 @@ difference at all comes from the serial path itself (framing, lock-step timing, 
 cycle semantics, calibration), and the logged levels must agree within 1e-9 m (they agree
 exactly). The emulator's trace also gives the true levels of its plant at every sample:
 they must follow the reference's true trajectory within 1e-9 m (they do exactly), and
-the measured levels must lie within half a count of them. Against a plain FMU-driver run the levels differ by up to about 2e-5 m over S1
-with ADP-2, because the controller's choices react to the roundings; that is the
+the measured levels must lie within half a count of them. Against a plain FMU-driver run the levels differ by up to about 1e-5 m over S1
+with ADP-2 (it chooses differently in about a hundred steps, reacting to the roundings); that is the
 quantisation of the board, not a defect of the serial path.
 
 The comparison is of the logged measurements, which are exactly what the controller is
