@@ -103,14 +103,15 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     assert np.all(np.abs(ser["h"] - h_board) <= half_count)
 
 
-_WINDOWS = {  # fault -> (spec, start, length) in board seconds; the run starts the loop before 5 s
-    "garbage": ("garbage=0.5", 6.0, 1.0),
-    "checksum": ("checksum=0.3", 7.5, 1.0),
-    "drop": ("drop=0.3", 9.0, 1.0),
-    "delay": ("delay=0.3:15", 10.5, 1.0),
-    "dead": ("dead=3", 12.0, 0.5),
-    "unplug": ("unplug", 13.0, 1.0),
+_WINDOWS = {  # fault -> (spec, start, length) in board seconds; the loop starts within 2 s (0.5 s here)
+    "garbage": ("garbage=0.5", 2.5, 0.8),
+    "checksum": ("checksum=0.3", 3.8, 0.8),
+    "drop": ("drop=0.3", 5.1, 0.8),
+    "delay": ("delay=0.3:15", 6.4, 0.8),
+    "dead": ("dead=3", 7.7, 0.5),
+    "unplug": ("unplug", 8.7, 0.8),
 }
+_RUN_S = 10.5
 _LOG_LINES = {
     "garbage": "serial garbage",
     "checksum": "serial bad_checksum",
@@ -126,18 +127,18 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     cfg = tmp_path / "faults.toml"
     cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n")
     with Emulator(tmp_path, "--faults", spec) as emu:  # real time: board time is wall time
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "15", "--config", str(cfg),
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", str(_RUN_S), "--config", str(cfg),
                     "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
                    timeout=60)
         reqs = emu.requests()
         trace = emu.trace()
     assert res.returncode == 0, res.stderr[-3000:]  # kept running to the end
     first_set = next(r["t"] for r in reqs if r["name"] == "SET_READ")
-    assert first_set < 5.0, f"the daemon took {first_set:.1f} s to start; the fault windows start at 6 s"
+    assert first_set < 2.0, f"the daemon took {first_set:.1f} s to start; the fault windows start at 2.5 s"
     assert assert_duties_clamped(reqs) > 500
     assert any(e["kind"] == "unplug" for e in trace) and any(e["kind"] == "plug" for e in trace)
     ends = sorted((t + d, name) for name, (_, t, d) in _WINDOWS.items())
-    starts = sorted(t for _, t, _ in _WINDOWS.values()) + [15.0 + first_set]
+    starts = sorted(t for _, t, _ in _WINDOWS.values()) + [_RUN_S + first_set]
     for name, line in _LOG_LINES.items():
         assert line in res.stderr, f"{name}: no {line!r} in the daemon's log"
     for (end, name), nxt in zip(ends, starts[1:]):
