@@ -43,6 +43,7 @@ hash of its inputs (:func:`get_design`).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -360,11 +361,26 @@ def _canonical(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
+@functools.lru_cache(maxsize=1)
+def _code_hash() -> str:
+    """Hash of the code a design comes from (this module, its kernels, the model): an edit invalidates the cache."""
+    import daemon.model
+    from daemon.control import _adp_jit
+
+    h = hashlib.sha256()
+    for mod_file in (__file__, _adp_jit.__file__, daemon.model.__file__):
+        h.update(Path(mod_file).read_bytes())
+    return h.hexdigest()
+
+
 def design_key(params: PlantParams, ref: Equilibrium, settings: AdpSettings) -> str:
-    """SHA-256 of everything a design depends on (all settings but ``cache_dir``, plant, set point)."""
+    """SHA-256 of everything a design depends on: settings but ``cache_dir``, plant, set point, code."""
     s = settings.to_dict()
     s.pop("cache_dir")
-    inputs = {"format": FORMAT_VERSION, "settings": s, "plant": params.to_dict(), "h": list(ref.h), "u": ref.u}
+    inputs = {
+        "format": FORMAT_VERSION, "code": _code_hash(), "settings": s, "plant": params.to_dict(),
+        "h": list(ref.h), "u": ref.u,
+    }
     return hashlib.sha256(_canonical(inputs)).hexdigest()
 
 
