@@ -8,8 +8,11 @@ every cycle: it is the honest baseline, and its time per step is what the table 
 On a shared machine the load changes between runs, so the step times of runs made one
 after the other are not strictly side by side. The speed ratios are therefore taken from
 an interleaved pass: fresh controllers of every method are fed the same measured levels
-(those of the first method's closed loop, noise included) step by step, in turn, for the
-first ``--interleave`` seconds of each scenario, and each ``update`` is timed.
+(those of the first method's closed loop, noise included) in blocks of one second of
+plant time, the methods taking turns block by block in shuffled order, for the first
+``--interleave`` seconds of each scenario, and each ``update`` is timed. Blocks rather than
+single steps, so that a fast method's caches are not evicted by a slow one before every
+step (which would charge it a cost it does not have when running alone).
 
     python bench/table1.py                    # S1, S2, S3, all five methods (about 10-20 min)
     python bench/table1.py --quick            # S1 only, its first 20 s, all methods (< 1 min)
@@ -19,8 +22,8 @@ The problem (Δ, N, Q, R, terminal weight, U_v) is the ``[controller.adp]`` tabl
 configuration (defaults without ``--config``), shared by the NMPC; ``[controller.nmpc]``
 holds the NLP's own settings. Printed with the table: the ratios NMPC time / ADP time and
 ADP ISE / NMPC ISE, and the goals (ADP-2 >= 100x faster than NMPC-sqp and >= 500x than
-NMPC-ipopt, ADP-2 ISE within 2 % of NMPC's, no steady offset and < 1 input change per
-second in S3).
+NMPC-ipopt, ADP-2 ISE within 2 % of NMPC's in S1 and S2, no steady offset and < 1 input
+change per second in S3, where the ISE is only measurement noise).
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ NMPCS = ("NMPC-ipopt", "NMPC-sqp")
 ADPS = ("ADP-1", "ADP-2", "ADP-3")
 QUICK_SECONDS = 20.0
 QUICK_INTERLEAVE = 10.0
+#: steps per turn of the interleaved timing pass (one second of plant time)
+BLOCK = 100
 #: "no steady offset" in S3: mean level error over the last 50 s below this (m)
 OFFSET_GOAL_M = 1e-4
 
@@ -81,12 +86,13 @@ def run_method(
 def interleaved_times(
     methods: list[str], scenario: str, table: dict[str, Any], params: PlantParams, ref: SimResult, seconds: float
 ) -> dict[str, np.ndarray]:
-    """Step times (µs) of every method on the same measurements, one ``update`` each in turn.
+    """Step times (µs) of every method on the same measurements, taking turns block by block.
 
     The measurements are ``ref``'s true levels plus the scenario's seeded noise (the
     stream ``run_closed_loop`` drew), so every controller sees exactly what the first
-    method's controller saw. The order of the methods is shuffled at every step (seeded), so
-    that no method always runs right after the same other one (and its cache footprint).
+    method's controller saw, in order (warm starts stay valid). Each block of
+    :data:`BLOCK` steps is run by every method in turn, in an order shuffled per block
+    (seeded), so slow load changes hit all methods alike.
     """
     sc = get_scenario(scenario)
     schedule = sc.setpoints(params)
@@ -97,15 +103,17 @@ def interleaved_times(
         c.reset()
     noise = MeasurementNoise(sc.noise_std, sc.seed)
     n = min(len(ref.t), int(round(seconds / 0.01)))
+    meas = np.array([ref.h[k] + noise.sample() for k in range(n)])
+    eqs = [sc.setpoint_at(ref.t[k], schedule) for k in range(n)]
     out = np.empty((len(methods), n))
     rng = np.random.default_rng(0)
-    for k in range(n):
-        meas = ref.h[k] + noise.sample()
-        eq = sc.setpoint_at(ref.t[k], schedule)
+    for a in range(0, n, BLOCK):
         for i in rng.permutation(len(methods)):
-            t0 = time.perf_counter()
-            ctls[i].update(meas, eq)
-            out[i, k] = time.perf_counter() - t0
+            ctl, row = ctls[i], out[i]
+            for k in range(a, min(a + BLOCK, n)):
+                t0 = time.perf_counter()
+                ctl.update(meas[k], eqs[k])
+                row[k] = time.perf_counter() - t0
     return {m: out[i] * 1e6 for i, m in enumerate(methods)}
 
 
@@ -145,7 +153,7 @@ def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
         print(head, file=out)
         for r in sub:
             print(
-                f"{r['method']:<11} {r['step_us_median']:>9.1f} {r['step_us_p99']:>9.1f} {r['ise']:>9.4f} "
+                f"{r['method']:<11} {r['step_us_median']:>9.1f} {r['step_us_p99']:>9.1f} {r['ise']:>9.4g} "
                 f"{r['iae']:>9.3f} {r['tv_u']:>7.3f} {r['input_changes']:>6d} {r['max_level_m']:>6.3f} "
                 f"{r['final_offset_m'] * 1e3:>7.3f}mm {r['mean_offset_m'] * 1e3:>7.3f}mm {r['input_changes_per_s']:>6.2f} "
                 f"{_fmt(r.get('speedup_vs_NMPC-sqp'), '7.0f')} {_fmt(r.get('speedup_vs_NMPC-ipopt'), '8.0f')} "
@@ -157,6 +165,11 @@ def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
             print(f"NMPC solves that failed (previous command held): {', '.join(fb)}", file=out)
         print("x sqp, x ipopt: NMPC median step time / ADP median step time"
               + (" (interleaved pass)" if "step_us_median_interleaved" in sub[0] else " (closed loops)"), file=out)
+        cl = [r for r in sub if "speedup_closed_loop_vs_NMPC-sqp" in r or "speedup_closed_loop_vs_NMPC-ipopt" in r]
+        if cl and "step_us_median_interleaved" in sub[0]:
+            print("the same from the closed loops' medians: " + ", ".join(
+                f"{r['method']} x{_fmt(r.get('speedup_closed_loop_vs_NMPC-sqp'), '.0f')} sqp, "
+                f"x{_fmt(r.get('speedup_closed_loop_vs_NMPC-ipopt'), '.0f')} ipopt" for r in cl), file=out)
         inter = [r for r in sub if "step_us_median_interleaved" in r]
         if inter:
             print(f"interleaved timing, first {inter[0]['interleaved_steps']} steps on the same measurements: "
@@ -177,7 +190,8 @@ def goals(rows: list[dict[str, Any]]) -> list[tuple[str, bool, str]]:
                 out.append((f"{sc}: ADP-2 >= {need:.0f}x faster than {n}", s >= need, f"{s:.0f}x"))
         for n in NMPCS:
             q = r.get(f"ise_ratio_vs_{n}")
-            if q is not None:
+            # S3 holds the set point: its ISE is noise (1e-5), judged by offset and chatter instead
+            if q is not None and sc != "S3":
                 out.append((f"{sc}: ADP-2 ISE within 2% of {n}", abs(q - 1.0) <= 0.02, f"{(q - 1) * 100:+.2f}%"))
         if sc == "S3":
             out.append((f"S3: ADP-2 no steady offset (< {OFFSET_GOAL_M * 1e3:.1f} mm)", r["mean_offset_m"] < OFFSET_GOAL_M,
