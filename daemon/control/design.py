@@ -187,6 +187,13 @@ class AdpSettings:
         need(self.epsilon >= 0, "epsilon", "a pruning tolerance >= 0 (relative to state_scale), e.g. 1e-3")
         need(self.state_scale > 0, "state_scale", "a positive state scale in metres, e.g. 0.1")
         need(isinstance(self.prune, bool), "prune", "true or false")
+        if not self.prune:
+            m = self.levels + int(self.add_equilibrium)
+            need(
+                m ** (self.horizon - 1) <= 2_000_000,
+                "prune",
+                f"false only for small trees: {m}^{self.horizon - 1} matrices is too many; prune, or lower horizon",
+            )
         need(self.prune_test in ("structured", "general"), "prune_test", "choose one of 'structured', 'general'")
         need(0 <= self.refine_w <= 1000, "refine_w", "a number of ADP-2 samples per side from 0 to 1000")
         need(self.refine_du > 0, "refine_du", "a positive ADP-2 sample spacing in volts, e.g. 0.02")
