@@ -341,7 +341,7 @@ class ControlLoop:
     # ---------------------------------------------------------------- events
 
     def _emit(self, kind: str, message: str, **fields: Any) -> None:
-        fields.setdefault("t", self.tick * self.period)
+        fields.setdefault("t", round(self.tick * self.period, 9))
         fields.setdefault("k", self.k)
         self._event(kind, message, **fields)
         if self._on_event is not None:

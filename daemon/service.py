@@ -107,7 +107,7 @@ class Service:
         """An event from the service side, on the loop's clock."""
         loop = self.loop
         if loop is not None:
-            fields.setdefault("t", loop.tick * loop.period)
+            fields.setdefault("t", round(loop.tick * loop.period, 9))
             fields.setdefault("k", loop.k)
         self.recorder.event(kind, message, **fields)
         log.info("%s: %s", kind, message)
@@ -203,7 +203,7 @@ class Service:
         return {
             "ok": True,
             "k": loop.k,
-            "t": loop.tick * loop.period,
+            "t": round(loop.tick * loop.period, 9),
             "h": rec.get("h"),
             "h_true": rec.get("h_true"),
             "h_ref": list(loop.ref.h),
