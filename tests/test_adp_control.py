@@ -141,3 +141,17 @@ def test_a_diverging_prediction_is_never_chosen(tmp_path) -> None:
         assert np.all(np.isfinite(step(some, cmd.u, s.delta, P, 1))) and np.isfinite(cmd.diagnostics["cost"])
         cmd = c.update(every, REF)  # nothing usable: a command in range, flagged
         assert P.u_min <= cmd.u <= P.u_max and not cmd.diagnostics["feasible"]
+
+
+def test_adp3_with_the_region_of_the_current_state(tmp_path) -> None:
+    s = AdpSettings(region_of="current", regions_per_axis=4, grid=25, cache_dir=str(tmp_path))
+    c = AdpController("ADP-3", s, P)
+    c.prepare(REF)
+    d = c.design(REF)
+    for h in _states(100, 8):
+        cmd = c.update(h, REF)
+        assert np.min(np.abs(d.u_levels - cmd.u)) < 1e-12
+        # the matrix comes from the subset of the current state's region
+        g = int(np.ravel_multi_index(tuple(np.minimum((h / P.hmax * 4).astype(int), 3)), (4, 4, 4)))
+        if cmd.diagnostics["feasible"]:
+            assert cmd.diagnostics["matrix"] in set(d.region_idx[d.region_ptr[g] : d.region_ptr[g + 1]])

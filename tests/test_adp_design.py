@@ -202,6 +202,7 @@ def test_cache_returns_the_same_design_without_recomputing(tmp_path, monkeypatch
         ({"margin": -0.1}, "margin"),
         ({"add_equilibrium": "yes"}, "add_equilibrium"),
         ({"horizn": 10}, "horizn"),
+        ({"region_of": "previous"}, "region_of"),
         ({"prune": False, "horizon": 12}, "prune"),
     ],
 )

@@ -55,8 +55,9 @@ FX_HEQ, FX_UEQ, FX_Q, FX_R, FX_P, FX_AD, FX_BD, FX_DELTA, FX_HI, FX_UMIN, FX_UMA
 )
 #: layout of the packed int vector ``ix``: regions per axis, RK4 substeps, linear?, constrained?
 IX_NAXIS, IX_SUBSTEPS, IX_LINEAR, IX_CONSTRAINED = 0, 1, 2, 3  # IX_NAXIS: regions per axis
-#: then: number of candidates, of stage-2 offsets, of region pointers; header length
-IX_NC, IX_NW, IX_NPTR, IX_HEADER = 4, 5, 6, 7
+#: then: number of candidates, of stage-2 offsets, of region pointers; region of the current
+#: state (1, the paper's literal ADP-3) or of each prediction (0); header length
+IX_NC, IX_NW, IX_NPTR, IX_REGION_CURRENT, IX_HEADER = 4, 5, 6, 7, 8
 
 
 def pack_fx(
@@ -143,8 +144,8 @@ def _solve(
     """ADP step for each row of ``H`` (levels, m) into ``out`` (rows of :data:`OUT_COLUMNS`).
 
     Stage 1: ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the matrices taken from
-    the region of the predicted levels (``n³`` regions, entry ``n³`` with every matrix for
-    predictions outside the box): region ``g`` owns columns ``reg_ptr[g]:reg_ptr[g+1]`` of
+    the region of the predicted levels, or of the current ones with ``IX_REGION_CURRENT``
+    (``n³`` regions, entry ``n³`` with every matrix for levels outside the box): region ``g`` owns columns ``reg_ptr[g]:reg_ptr[g+1]`` of
     ``pt`` (``p_iᵀ``, shape (3, total)) and ``r``; ``gidx`` maps a column to the design's
     matrix index. Stage 2 (``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
     inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
@@ -157,6 +158,7 @@ def _solve(
     substeps = ix[IX_SUBSTEPS]
     linear = ix[IX_LINEAR] != 0
     constrained = ix[IX_CONSTRAINED] != 0
+    region_current = ix[IX_REGION_CURRENT] != 0
     Q = fx[FX_Q:FX_R]
     R = fx[FX_R]
     P = fx[FX_P:FX_AD]
@@ -169,6 +171,7 @@ def _solve(
     for k in range(H.shape[0]):
         h0, h1, h2 = H[k, 0], H[k, 1], H[k, 2]
         L0 = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
+        g_now = _region(h0, h1, h2, hmax, n_axis)
         best_J = np.inf
         best_j = -1
         bx0 = bx1 = bx2 = 0.0
@@ -187,7 +190,7 @@ def _solve(
                         least_j = j
                     continue
             x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
-            g = _region(y0, y1, y2, hmax, n_axis)
+            g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
             dv = v - ueq
             J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
             if J < best_J:
@@ -202,7 +205,7 @@ def _solve(
             bx0, bx1, bx2 = _predict(h0, h1, h2, cand[best_j], fx, linear, substeps)
             lo, hi_t = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
         else:
-            g = _region(bx0, bx1, bx2, hmax, n_axis)
+            g = g_now if region_current else _region(bx0, bx1, bx2, hmax, n_axis)
             lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
         x0, x1, x2 = bx0 - fx[0], bx1 - fx[1], bx2 - fx[2]
         vmin, t_star = _affine_argmin(pt, r, lo, hi_t, x0, x1, x2)
@@ -258,11 +261,11 @@ def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64]
 def pack(
     fx: NDArray[np.float64], cand: NDArray[np.float64], offsets: NDArray[np.float64], n_axis: int, substeps: int,
     linear: bool, constrained: bool, pt: NDArray[np.float64], r: NDArray[np.float64], reg_ptr: NDArray[np.int64],
-    gidx: NDArray[np.int64],
+    gidx: NDArray[np.int64], region_current: bool = False,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Pack one controller's data into ``(fv, iv, tab)`` for :func:`solve` (each dispatched argument costs time)."""
     fv = np.concatenate([fx, cand, offsets]).astype(np.float64)
-    head = [n_axis, substeps, int(linear), int(constrained), len(cand), len(offsets), len(reg_ptr)]
+    head = [n_axis, substeps, int(linear), int(constrained), len(cand), len(offsets), len(reg_ptr), int(region_current)]
     iv = np.concatenate([np.asarray(head, dtype=np.int64), reg_ptr, gidx]).astype(np.int64)
     tab = np.ascontiguousarray(np.vstack([pt, r[None, :]]), dtype=np.float64)
     return fv, iv, tab

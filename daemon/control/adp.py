@@ -7,9 +7,11 @@ candidate inputs ``v``, where ``x = h - h_eq`` and ``x₊`` is predicted over th
 - **ADP-1**: single stage over ``U_v``.
 - **ADP-2**: then ``v* + q Δu`` for ``q = -W..W`` (inside [u_min, u_max]) with the stage-1
   matrix ``i*`` kept fixed (paper eq. 24).
-- **ADP-3**: single stage with the reduced set of the design's region (the region of the
-  *predicted* levels, which is where ``V̂`` is evaluated), rejecting candidates whose
-  prediction leaves ``[0, hmax - margin]``.
+- **ADP-3**: single stage with the reduced set of the design's region, rejecting candidates
+  whose prediction leaves ``[0, hmax - margin]``. The region is by default that of the
+  *predicted* levels, where ``V̂`` is evaluated and so where the region's subset was
+  chosen; ``region_of = "current"`` takes the region of the current levels for every
+  candidate, the paper's literal wording.
 
 The online step is one compiled routine (:mod:`daemon.control._adp_jit`) shared by
 :meth:`AdpController.update` and :meth:`AdpController.evaluate_batch`, using the shared
@@ -46,7 +48,7 @@ class NotPreparedError(RuntimeError):
 
 @dataclass(frozen=True, eq=False)
 class _Online:
-    """Everything the compiled step needs for one design, precomputed (read-only arrays)."""
+    """Everything the compiled step needs for one design, precomputed (never written after)."""
 
     design: Design
     args: tuple[Any, ...]  # (fv, iv, tab) of _adp_jit.solve, between the states and `out`
@@ -119,7 +121,7 @@ class AdpController(Controller):
         # each region's matrices contiguous, as columns (3, total), for the SIMD minimum
         args = _adp_jit.pack(
             fx, d.u_levels, offsets, n_axis, s.substeps, s.predictor == "linear", self._constrained,
-            d.p[idx].T, d.r[idx], ptr, idx,
+            d.p[idx].T, d.r[idx], ptr, idx, self._constrained and s.region_of == "current",
         )
         return _Online(design=d, args=args)
 

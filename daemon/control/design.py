@@ -132,6 +132,8 @@ class AdpSettings:
             of the box (largest near empty tanks); 1 or 2 give the same closed loop.
         grid: ADP-3 grid points per axis of the state box [21].
         regions_per_axis: ADP-3 region split; z = regions_per_axis³ boxes [2].
+        region_of: ADP-3 subset of the region of the ``"next"`` (predicted) levels, where
+            the value is evaluated, or of the ``"current"`` levels (the paper) ["next"].
         margin: ADP-3 keeps predicted levels in [0, hmax - margin] (m) [0.005].
         cache_dir: design cache directory; "" means ``$TANKD_DESIGN_CACHE`` or the user
             cache (``$XDG_CACHE_HOME`` or ~/.cache)/tankd/designs [""].
@@ -154,6 +156,7 @@ class AdpSettings:
     substeps: int = 2
     grid: int = 21
     regions_per_axis: int = 2
+    region_of: Literal["next", "current"] = "next"
     margin: float = 0.005
     cache_dir: str = ""
 
@@ -206,6 +209,7 @@ class AdpSettings:
             "grid",
             f"at least regions_per_axis + 1 = {self.regions_per_axis + 1} ADP-3 grid points per axis, so that every region has some",
         )
+        need(self.region_of in ("next", "current"), "region_of", "choose one of 'next', 'current'")
         need(self.margin >= 0, "margin", "a level margin >= 0 in metres, e.g. 0.005")
         need(isinstance(self.cache_dir, str), "cache_dir", "a directory path string ('' for the default)")
 
