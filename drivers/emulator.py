@@ -259,6 +259,10 @@ class Board:
         if self.trace is not None:
             self.trace.write(json.dumps({"wall": round(time.monotonic() - self.wall0, 6), "t": round(self.t, 6),
                                          "kind": kind, **fields}) + "\n")
+
+    def flush_trace(self) -> None:
+        """Write the buffered trace out (the serve loop does it before replying and before waiting)."""
+        if self.trace is not None:
             self.trace.flush()
 
     def _event(self, kind: str, message: str, **fields: Any) -> None:
@@ -296,9 +300,6 @@ class Board:
 
     # ---------------------------------------------------------------- status and samples
 
-    def _levels(self) -> Any:
-        return self.plant.levels
-
     def _dead(self, wall: float) -> set[int]:
         dead = {f.channel for f in self.faults.of("dead") if f.active(self.t, wall)}
         if dead != self._dead_before:
@@ -306,26 +307,28 @@ class Board:
             self._dead_before = dead
         return dead
 
-    def status(self, wall: float, h: Any | None = None) -> int:
-        """The status byte now."""
-        h = self._levels() if h is None else h
+    def status(self, wall: float, h: Any | None = None, dead: set[int] | None = None) -> int:
+        """The status byte now (``h`` the true levels and ``dead`` the dead channels, if known)."""
+        h = self.plant.levels if h is None else h
+        dead = self._dead(wall) if dead is None else dead
         st = Status.NONE
         if self.enable:
             st |= Status.PUMP_ENABLED
         if self.tripped:
             st |= Status.WATCHDOG_TRIPPED
-        if max(float(x) for x in h) >= self.s.overflow_level:
+        if float(max(h)) >= self.s.overflow_level:
             st |= Status.OVERFLOW
-        if self._dead(wall):
+        if dead:
             st |= Status.SENSOR_FAULT
         return int(st)
 
     def _data(self, wall: float) -> mb.DataReply:
-        h = self._levels()
+        h = self.plant.levels
+        dead = self._dead(wall)
         counts = list(self.cal.to_counts(h))
-        for ch in self._dead(wall):
+        for ch in dead:
             counts[ch - 1] = 0
-        reply = mb.DataReply(self.seq, (counts[0], counts[1], counts[2]), self.duty, self.status(wall, h))
+        reply = mb.DataReply(self.seq, (counts[0], counts[1], counts[2]), self.duty, self.status(wall, h, dead))
         self._trace("sample", seq=self.seq, h=[float(x) for x in h], counts=counts)
         self.seq = (self.seq + 1) % mb.SEQ_MODULO
         return reply
@@ -514,12 +517,11 @@ class _Shutdown(Exception):
     pass
 
 
-def serve(board: Board, port: PtyPort | TcpPort, stop_after: float | None = None) -> None:
-    """Run the board on ``port`` until SIGTERM/SIGINT (or ``stop_after`` seconds)."""
+def serve(board: Board, port: PtyPort | TcpPort) -> None:
+    """Run the board on ``port`` until SIGTERM/SIGINT."""
     pending: list[tuple[float, bytes]] = []
     plugged = True
-    end = math.inf if stop_after is None else time.monotonic() + stop_after
-    while time.monotonic() < end:
+    while True:
         wall = time.monotonic()
         board.tick(wall)
         if board.unplugged(wall) == plugged:
@@ -533,15 +535,18 @@ def serve(board: Board, port: PtyPort | TcpPort, stop_after: float | None = None
                 board._event("unplug", "port unplugged")
         while pending and pending[0][0] <= wall:
             port.send(pending.pop(0)[1])
-        deadline = min(board.next_deadline(), pending[0][0] if pending else math.inf, wall + 0.05, end)
+        deadline = min(board.next_deadline(), pending[0][0] if pending else math.inf, wall + 0.05)
         fds = port.fds() if plugged else []
+        board.flush_trace()
         ready, _, _ = select.select(fds, [], [], max(0.0, deadline - time.monotonic()))
         for fd in ready:
             data = port.readable(fd)
             if data:
                 now = time.monotonic()
                 board.tick(now)
-                for due, raw in board.handle(data, now):
+                replies = board.handle(data, now)
+                board.flush_trace()  # a host that has its reply finds the request in the trace
+                for due, raw in replies:
                     if due <= now and not pending:
                         port.send(raw)
                     else:
