@@ -6,7 +6,7 @@ source (``loop.tick = "thread"``: absolute ``clock_nanosleep`` deadlines in a de
 thread) and once with ``loop.tick = "asyncio"`` (``asyncio.sleep`` to each deadline on
 the event loop), one after the other in the same process, and reports per run: wake-up
 lateness p50/p99/p99.9/max, overruns, controller compute time, CPU % of one core used by
-the whole process, and dropped records. Then S1 in fast mode (virtual time, logging on):
+the whole process (all threads) while the loop ran, and dropped records. Then S1 in fast mode (virtual time, logging on):
 its speed as a multiple of real time (median of ``--fast-repeats`` runs).
 
     python bench/loop_timing.py                       # 60 s per run at 100 Hz and 1 kHz
@@ -21,11 +21,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -48,12 +46,9 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
     settings = _settings(tmp, tag, loop, duration, fast)
     controller, driver, recorder = build(settings)
     service = Service(settings, controller, driver, recorder)
-    cpu0, wall0 = os.times(), time.perf_counter()
     code, result = asyncio.run(service.run())
-    cpu1, wall1 = os.times(), time.perf_counter()
     if result is None or code != 0:
         raise RuntimeError(f"run {tag} failed with exit code {code}")
-    cpu = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
     lat, comp = result.lateness, result.compute
     return {
         "tick": "fast" if fast else loop.get("tick", "thread"),
@@ -66,11 +61,11 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
         "overruns": result.overruns,
         "compute_us_p50": comp["compute_us_p50"],
         "compute_us_p99": comp["compute_us_p99"],
-        "cpu_percent": 100.0 * cpu / (wall1 - wall0),
+        "cpu_percent": result.cpu_percent,
         "dropped_records": recorder.dropped,
         "speed_x": result.plant_s / result.wall_s,
         # plant seconds per CPU second of the process: the speed on a core of its own
-        "speed_x_per_cpu": result.plant_s / cpu if cpu > 0 else float("nan"),
+        "speed_x_per_cpu": result.plant_s / result.cpu_s if result.cpu_s > 0 else float("nan"),
     }
 
 

@@ -249,6 +249,13 @@ class RunResult:
     metrics: dict[str, Any]
     wall_s: float
     plant_s: float
+    #: CPU time of the whole process (all threads) while the loop ran (s)
+    cpu_s: float = 0.0
+
+    @property
+    def cpu_percent(self) -> float:
+        """CPU use of the process during the run, in % of one core."""
+        return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else math.nan
 
 
 #: a step of the summary trajectory: (levels for the metrics, set point, applied u or NaN)
@@ -314,6 +321,7 @@ class ControlLoop:
         self._same = [0, 0, 0]
         self._prev_h: list[float] | None = None
         self._pump_stopped = True
+        self._cpu0 = 0.0
 
     # ---------------------------------------------------------------- the service's side
 
@@ -569,6 +577,7 @@ class ControlLoop:
             log.warning(warning)
         t0 = time.monotonic_ns() + period_ns
         wall0 = time.perf_counter()
+        self._cpu0 = time.process_time()
         try:
             self._begin()
             while not self._done():
@@ -590,6 +599,7 @@ class ControlLoop:
 
     def _run(self, ticks: Callable[[], None]) -> RunResult:
         wall0 = time.perf_counter()
+        self._cpu0 = time.process_time()
         try:
             self._begin()
             ticks()
@@ -628,6 +638,7 @@ class ControlLoop:
             metrics=self._metrics(),
             wall_s=time.perf_counter() - wall0,
             plant_s=self.tick * self.period,
+            cpu_s=time.process_time() - self._cpu0,
         )
 
     def _metrics(self) -> dict[str, Any]:

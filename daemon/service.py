@@ -394,7 +394,7 @@ def summary(result: RunResult, settings: Settings, recorder: Recorder, controlle
     lat, comp = result.lateness, result.compute
     lines = [
         f"tankd: {result.steps} steps, plant time {result.plant_s:.2f} s in {result.wall_s:.2f} s "
-        f"({speed:.1f}x real time); ended: {result.reason}",
+        f"({speed:.1f}x real time, CPU {result.cpu_percent:.1f} % of one core); ended: {result.reason}",
         f"  controller {controller}; ISE {_fmt(m.get('ise'), '.4e')}  IAE {_fmt(m.get('iae'), '.4e')}  "
         f"TV(u) {_fmt(m.get('tv_u'), '.4f')} V  input changes {m.get('input_changes', '-')}  "
         f"max level {_fmt(m.get('max_level_m'), '.4f')} m  final offset {_fmt(m.get('final_offset_m'), '.5f')} m",
