@@ -76,20 +76,24 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     cfg = tmp_path / "serial.toml"
     # virtual time has no deadline: a loaded machine must not turn a slow reply into a retry
     cfg.write_text("[driver.serial]\nreply_timeout_ms = 2000.0\ncycle_budget_ms = 4000.0\nwatchdog_ms = 5000\n")
-    with Emulator(tmp_path, "--lockstep") as emu:
-        res = _run(["--plant", "serial", "--port", emu.port, "--scenario", "S1", "--fast", "--controller", CONTROLLER,
-                    "--duration", DURATION, "--config", str(cfg), "--log-dir", str(tmp_path / "serial"),
-                    "--socket", str(tmp_path / "serial.sock")], timeout=150)
-        assert res.returncode == 0, res.stderr[-3000:]
+    with Emulator(tmp_path, "--lockstep") as emu, open(tmp_path / "daemon.stderr", "w+") as errfile:
+        daemon = subprocess.Popen(
+            tankd("run", "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--fast", "--controller",
+                  CONTROLLER, "--duration", DURATION, "--config", str(cfg), "--log-dir", str(tmp_path / "serial"),
+                  "--socket", str(tmp_path / "serial.sock")),
+            stdout=subprocess.DEVNULL, stderr=errfile)
+        ref_q = _reference_run(tmp_path)  # meanwhile, on the other core
+        daemon.wait(timeout=150)
+        err = (tmp_path / "daemon.stderr").read_text()
+        assert daemon.returncode == 0, err[-3000:]
         reqs = emu.requests()
         samples = [e for e in emu.trace() if e["kind"] == "sample"]
     names = [r["name"] for r in reqs]
     assert names[:3] == ["IDENT", "WATCHDOG", "STOP"] and reqs[1]["timeout_ms"] == 5000 and names[-1] == "STOP"
     steps = int(round(float(DURATION) / 0.01))
     assert assert_duties_clamped(reqs) == steps
-    assert names.count("SET_READ") == steps and "timeout" not in res.stderr
+    assert names.count("SET_READ") == steps and "timeout" not in err
     ser = _log(tmp_path / "serial")
-    ref_q = _reference_run(tmp_path)
     assert len(ser["h"]) == len(ref_q["h"]) == steps
     np.testing.assert_array_equal(ser["u"], ref_q["u"])
     assert np.max(np.abs(ser["h"] - ref_q["h"])) <= 1e-9
