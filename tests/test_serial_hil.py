@@ -10,9 +10,10 @@ difference at all comes from the serial path itself (framing, lock-step timing, 
 cycle semantics, calibration), and the logged levels must agree within 1e-9 m (they agree
 exactly). The emulator's trace also gives the true levels of its plant at every sample:
 they must follow the reference's true trajectory within 1e-9 m (they do exactly), and
-the measured levels must lie within half a count of them. Against a plain FMU-driver run the levels differ by up to about 1e-5 m over S1
-with ADP-2 (it chooses differently in about a hundred steps, reacting to the roundings); that is the
-quantisation of the board, not a defect of the serial path.
+the measured levels must lie within half a count of them. Against a plain FMU-driver run
+the levels differ by up to about 1e-5 m over S1 with ADP-2 (it chooses differently in
+about a hundred steps, reacting to the roundings); that is the quantisation of the
+board, not a defect of the serial path.
 
 The comparison is of the logged measurements, which are exactly what the controller is
 given: equal measurements make any deterministic controller give equal commands, and a
@@ -131,8 +132,8 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     cfg = tmp_path / "faults.toml"
     cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n")
     with Emulator(tmp_path, "--faults", spec) as emu:  # real time: board time is wall time
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", str(_RUN_S), "--config", str(cfg),
-                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", str(_RUN_S),
+                    "--config", str(cfg), "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
                    timeout=60)
         reqs = emu.requests()
         trace = emu.trace()
@@ -151,24 +152,23 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
         assert resumed, f"no control after the {name} fault window ended at board time {end}"
     names = [r["name"] for r in reqs]
     assert names.count("IDENT") == 2  # the replug reopened the board
-    steps = read_log(next((tmp_path / "log").glob("*.mcap")))
-    kinds = {e["kind"] for e in steps.events}
-    assert {"fault", "recovered"} <= kinds
+    log = read_log(next((tmp_path / "log").glob("*.mcap")))
+    assert {"fault", "recovered"} <= {e["kind"] for e in log.events}
 
 
 def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: Path) -> None:
     cfg = tmp_path / "deaf.toml"
     cfg.write_text("[driver.serial]\nwatchdog_ms = 300\n[loop]\nfault_timeout_s = 1.0\n")
-    with Emulator(tmp_path, "--faults", "deaf@4") as emu:  # hears nothing from board time 4 s on
-        t0 = time.monotonic()
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0", "--config", str(cfg),
-                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=60)
+    with Emulator(tmp_path, "--faults", "deaf@2") as emu:  # hears nothing from board time 2 s on
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0",
+                    "--config", str(cfg), "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
+                   timeout=60)
         trip = emu.wait_for("watchdog", timeout=5)
         reqs = emu.requests()
-    assert time.monotonic() - t0 < 30
-    assert res.returncode == 3, res.stderr[-2000:]
+    assert res.returncode == 3, res.stderr[-2000:]  # the loop's fault timeout ended the run
     assert "fault persisted" in res.stdout + res.stderr and "no valid reply" in res.stdout + res.stderr
-    assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 4.0
+    assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 2.0
+    assert max(r["t"] for r in reqs) < 2.0 + 0.05  # nothing reached the board after it went deaf
     assert assert_duties_clamped(reqs) > 10
 
 
