@@ -77,6 +77,7 @@ class Service:
         self._aio: asyncio.AbstractEventLoop | None = None
         self._server: asyncio.AbstractServer | None = None
         self._switching = asyncio.Lock()
+        self._stopping_sent = False
         self._overrun_logged = -1.0
         self._overruns_unlogged = 0
 
@@ -186,7 +187,7 @@ class Service:
                 return await self._controller(name)
             if cmd == "stop":
                 assert self.loop is not None
-                self.loop.request_stop("stop request on the control socket")
+                self._stop("stop request on the control socket")
                 return {"ok": True, "k": self.loop.k}
         except (SetpointError, ConfigError) as exc:
             return bad(str(exc))
@@ -306,6 +307,17 @@ class Service:
                 kind = "recovered" if e.kind == "reconnected" else "fault"
                 self._event(kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind)
 
+    def _stop(self, reason: str) -> None:
+        """SIGTERM/SIGINT: the loop finishes its cycle, stops the pump and ends."""
+        assert self.loop is not None
+        self.loop.request_stop(reason)
+        self._notify_stopping()
+
+    def _notify_stopping(self) -> None:
+        if not self._stopping_sent:
+            self._stopping_sent = True
+            self.notifier.send(stopping=1, status="stopping")
+
     def _rotate(self) -> None:
         path = self.recorder.rotate()
         log.info("rotate: logging continues in %s", path)
@@ -338,7 +350,7 @@ class Service:
             path = self.recorder.open()
             log.info("logging to %s; control socket %s", path, socket_path)
             for sig in (signal.SIGTERM, signal.SIGINT):
-                aio.add_signal_handler(sig, loop.request_stop, f"signal {sig.name}")
+                aio.add_signal_handler(sig, self._stop, f"signal {sig.name}")
             aio.add_signal_handler(signal.SIGHUP, self._rotate)
             # everything built so far lives for the whole run: keep it out of the collector's
             # scans, so that a collection (which holds the interpreter lock) stays short
@@ -358,7 +370,8 @@ class Service:
                 tasks.append(aio.create_task(self._status_line()))
             result = await done_fut
         finally:
-            self.notifier.send(stopping=1, status="stopping")
+            self._notify_stopping()
+            gc.unfreeze()
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -387,7 +400,7 @@ def _fmt(value: Any, spec: str) -> str:
     return "-" if value is None or value != value else format(value, spec)
 
 
-def summary(result: RunResult, settings: Settings, recorder: Recorder, controller: str) -> str:
+def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
     """The end-of-run summary (text)."""
     m = result.metrics
     speed = result.plant_s / result.wall_s if result.wall_s > 0 else float("nan")
@@ -444,5 +457,5 @@ def main(args: argparse.Namespace) -> int:
     service = Service(settings, controller, driver, recorder)
     code, result = asyncio.run(service.run())
     if result is not None:
-        print(summary(result, settings, recorder, service.loop.controller.name if service.loop else controller.name))
+        print(summary(result, recorder, service.loop.controller.name if service.loop else controller.name))
     return code
