@@ -351,3 +351,18 @@ def test_latency_stats_percentiles() -> None:
 def test_loop_settings_reject_bad_values_by_key(table: dict[str, Any], key: str) -> None:
     with pytest.raises(ConfigError, match=key):
         load_section(LoopSettings, table, "loop")
+
+
+def test_the_naive_asyncio_tick_runs_the_same_cycle(fmu_path: Path) -> None:
+    import asyncio
+
+    settings = LoopSettings(tick="asyncio")
+    drv = fmu_driver(fmu_path, h0=list(REF.h))
+    sink = Sink()
+    cl = ControlLoop(drv, Proportional(), P, settings, [(0.0, REF)], sink.record, sink.event, duration=0.3)
+    result = asyncio.run(cl.run_asyncio())
+    drv.close()
+    assert result.exit_code == EXIT_OK
+    assert result.steps + result.skipped_ticks == 30
+    assert [r["k"] for r in sink.steps] == list(range(result.steps))
+    assert sink.kinds("stop")[0]["pump"] == "stopped"
