@@ -94,6 +94,7 @@ def test_set_point_on_the_grid_is_excluded(design: Design) -> None:
 def test_grid_from_step_includes_both_ends() -> None:
     g = Grid.from_step((0.0, 0.0, 0.0), (0.35, 0.35, 0.35), 0.05)
     assert g.n == (8, 8, 8) and g.hi[0] == pytest.approx(0.35)
+    assert Grid.from_step((0.0,) * 3, (0.35,) * 3, 0.001).hi[0] <= 0.35  # type: ignore[arg-type]
     np.testing.assert_allclose(g.axes()[0], np.arange(8) * 0.05)
     with pytest.raises(ConfigError, match="--step"):
         Grid.from_step((0.0,) * 3, (0.35,) * 3, 0.0)  # type: ignore[arg-type]

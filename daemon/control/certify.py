@@ -69,7 +69,7 @@ class Grid:
         if not step > 0:
             raise ConfigError(f"--step {step!r} is not allowed: a grid step in metres > 0, e.g. 0.001")
         n = tuple(int(math.floor((h - l) / step + 1e-9)) + 1 for l, h in zip(lo, hi))
-        hi2 = tuple(l + (k - 1) * step for l, k in zip(lo, n))
+        hi2 = tuple(min(h, l + (k - 1) * step) for l, h, k in zip(lo, hi, n))  # no rounding past hi
         return cls(lo, hi2, n)  # type: ignore[arg-type]
 
     @classmethod
