@@ -15,7 +15,7 @@ single steps, so that a fast method's caches are not evicted by a slow one befor
 step (which would charge it a cost it does not have when running alone).
 
     python bench/table1.py                    # S1, S2, S3, all five methods (about 10-20 min)
-    python bench/table1.py --quick            # S1 only, its first 20 s, all methods (< 1 min)
+    python bench/table1.py --quick            # S1 only, its first 40 s, all methods (< 1 min)
     python bench/table1.py --json table1.json --config deploy/tankd.toml
 
 The problem (Δ, N, Q, R, terminal weight, U_v) is the ``[controller.adp]`` table of the
@@ -48,7 +48,7 @@ from daemon.simulate import SimResult, run_closed_loop
 METHODS = ("NMPC-ipopt", "NMPC-sqp", "ADP-1", "ADP-2", "ADP-3")
 NMPCS = ("NMPC-ipopt", "NMPC-sqp")
 ADPS = ("ADP-1", "ADP-2", "ADP-3")
-QUICK_SECONDS = 20.0
+QUICK_SECONDS = 40.0
 QUICK_INTERLEAVE = 10.0
 #: steps per turn of the interleaved timing pass (one second of plant time)
 BLOCK = 100
