@@ -82,9 +82,11 @@ class Grid:
 
     @property
     def size(self) -> int:
+        """Number of grid points."""
         return self.n[0] * self.n[1] * self.n[2]
 
     def axes(self) -> list[NDArray[np.float64]]:
+        """The grid's levels on each axis."""
         return [np.linspace(self.lo[a], self.hi[a], self.n[a]) for a in range(3)]
 
     def points(self, start: int, stop: int) -> NDArray[np.float64]:
@@ -97,6 +99,7 @@ class Grid:
         return np.ascontiguousarray(np.stack([ax[0][i], ax[1][j], ax[2][k]], axis=1))
 
     def chunks(self, size: int = CHUNK) -> Iterator[tuple[int, int]]:
+        """Consecutive ``(start, stop)`` ranges of flat indices covering the grid."""
         for a in range(0, self.size, size):
             yield a, min(a + size, self.size)
 
@@ -124,6 +127,7 @@ class CertificateResult:
     design_key: str
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain data for ``--json``."""
         return asdict(self)
 
 
