@@ -27,6 +27,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from common import markdown_table
 from daemon.service import Service, build
 from daemon.settings import load_settings
 
@@ -74,10 +75,7 @@ def _table(rows: list[dict[str, Any]]) -> str:
             ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
             ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("compute_us_p50", "compute µs", ".0f"),
             ("cpu_percent", "CPU %", ".1f"), ("dropped_records", "dropped", "d")]
-    out = ["| " + " | ".join(h for _, h, _ in cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        out.append("| " + " | ".join(format(r[k], f) for k, _, f in cols) + " |")
-    return "\n".join(out)
+    return markdown_table(rows, cols)
 
 
 def main(argv: list[str] | None = None) -> int:

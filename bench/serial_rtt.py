@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from common import markdown_table
 from daemon.model import PlantParams
 from daemon.service import Service, build
 from daemon.settings import load_settings
@@ -89,13 +90,6 @@ def loop_run(tmp: Path, plant: str, seconds: float, port: str = "") -> dict[str,
             "overruns": result.overruns, "timeouts": counters.get("timeout", 0), "retries": counters.get("retries", 0)}
 
 
-def _table(rows: list[dict[str, Any]], cols: list[tuple[str, str, str]]) -> str:
-    out = ["| " + " | ".join(h for _, h, _ in cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        out.append("| " + " | ".join(format(r[k], f) for k, _, f in cols) + " |")
-    return "\n".join(out)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10000, help="round trips per link (default 10000)")
@@ -111,12 +105,12 @@ def main(argv: list[str] | None = None) -> int:
             loops = [loop_run(tmp, "serial", args.seconds, emu.port)]
         loops.append(loop_run(tmp, "fmu", args.seconds))
     print("SET_READ round trip (driver.write), interleaved:")
-    print(_table(rtt, [("link", "link", "s"), ("n", "n", "d"), ("median_us", "median µs", ".0f"),
+    print(markdown_table(rtt, [("link", "link", "s"), ("n", "n", "d"), ("median_us", "median µs", ".0f"),
                        ("p99_us", "p99 µs", ".0f"), ("max_us", "max µs", ".0f"), ("timeouts", "timeouts", "d")]))
     ratio = rtt[1]["median_us"] / rtt[0]["median_us"]
     print(f"tcp / pty median: {ratio:.2f}")
     print("\nloop lateness at 100 Hz (real time, recorder on):")
-    print(_table(loops, [("plant", "driver", "s"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
+    print(markdown_table(loops, [("plant", "driver", "s"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
                          ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_max", "max µs", ".0f"),
                          ("overruns", "overruns", "d"), ("timeouts", "timeouts", "d"), ("retries", "retries", "d")]))
     if args.json:
