@@ -98,7 +98,10 @@ STEP_SCHEMA: dict[str, Any] = {
         "controller": {"type": "string", "description": "controller name"},
         "compute_us": {"type": "number", "minimum": 0, "description": "time in controller.update (us)"},
         "lateness_us": {"type": "number", "description": "wake-up time after the deadline (us)"},
-        "interlock": {"type": "string", "description": "interlock state ('none' when controlling)"},
+        "interlock": {
+            "type": "string",
+            "description": "interlock state: 'ok' while controlling, else 'hold', 'fault' or 'overflow'",
+        },
         "status": {"type": "integer", "description": "driver status of the reading"},
         "diag": {"type": "object", "description": "controller diagnostics (candidate, cost, matrix index, ...)"},
     },
