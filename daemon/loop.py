@@ -365,7 +365,7 @@ class ControlLoop:
                 self._schedule = [(0.0, ref)]
                 self.ref, self.setpoint_spec = ref, spec
                 self._emit("setpoint", f"set point {spec} applied: {ref.describe()}", phase="applied",
-                           spec=spec, h_ref=list(ref.h), u_ref=ref.u)
+                           spec=spec, h_ref=list(ref.h), u_ref=ref.u, design_key=self.controller.design_key(ref))
             else:
                 _, controller, done = cmd
                 old = self.controller.name
@@ -385,7 +385,7 @@ class ControlLoop:
         if ref is not self.ref:
             self.ref = ref
             self._emit("setpoint", f"scheduled set point: {ref.describe()}", phase="applied",
-                       spec="schedule", h_ref=list(ref.h), u_ref=ref.u)
+                       spec="schedule", h_ref=list(ref.h), u_ref=ref.u, design_key=self.controller.design_key(ref))
         return ref
 
     def _check(self, reading: Reading, h: list[float]) -> str | None:

@@ -369,12 +369,20 @@ def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
     except Exception as exc:  # any failure to rebuild is the answer, with its reason
         result["reason"] = f"the design cannot be rebuilt from the log's configuration: {type(exc).__name__}: {exc}"
         return result
-    logged_hash = log.metadata.get("design_hash")
-    for name, ctrl in controllers.items():
-        rebuilt = getattr(ctrl, "design_hash", None)
-        if logged_hash and rebuilt is not None and rebuilt != logged_hash:
-            result["reason"] = f"design hash of {name} differs: the log has {logged_hash}, the rebuilt design {rebuilt}"
-            return result
+    for ev in log.events:
+        logged_key = ev.get("design_key") if ev.get("kind") == "setpoint" else None
+        ref = refs.get(tuple(ev.get("h_ref") or ()))
+        if not logged_key or ref is None:
+            continue
+        for name, ctrl in controllers.items():
+            rebuilt = ctrl.design_key(ref)
+            if rebuilt is not None and rebuilt != logged_key:
+                result["reason"] = (
+                    f"the design of {name} for set point {ref.describe()} differs from the logged run's "
+                    f"(log {logged_key[:16]}, rebuilt {rebuilt[:16]}): the design code or its settings changed "
+                    "since the run, so its commands cannot be reproduced"
+                )
+                return result
     result["setpoints_exact"] = exact
     worst = 0.0
     current: str | None = None

@@ -29,7 +29,7 @@ from typing import Any
 
 from daemon.client import MAX_REQUEST_BYTES
 from daemon.config import ConfigError
-from daemon.control.base import Controller
+from daemon.control.base import Controller, design_hash
 from daemon.control.registry import CONTROLLERS, make_controller
 from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
 from daemon.model import Equilibrium, SetpointError, setpoint_from_spec
@@ -441,7 +441,7 @@ def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
     ready_controller(controller, [ref for _, ref in s.setpoints])
     metadata = {
         "config": s.to_dict(),
-        "design_hash": getattr(controller, "design_hash", None),
+        "design_hash": design_hash(controller, [ref for _, ref in s.setpoints]),
         "versions": software_versions(),
         "scenario": s.scenario.name,
         "controller": controller.name,

@@ -340,7 +340,8 @@ def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
     for k in range(400):
         ref = refs[k >= 200]
         if k in (0, 200):
-            rec.event("setpoint", "scheduled", t=k * 0.01, spec="schedule", h_ref=list(ref.h), u_ref=ref.u)
+            rec.event("setpoint", "scheduled", t=k * 0.01, spec="schedule", h_ref=list(ref.h), u_ref=ref.u,
+                      design_key=ctrl.design_key(ref))
         cmd = ctrl.update(np.asarray(x), ref)
         u = clamp_command(cmd.u, p)
         rec.step({"k": k, "t": k * 0.01, "h": list(x), "h_true": list(x), "h_ref": list(ref.h), "u": u,
@@ -356,3 +357,11 @@ def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
     log.steps[300]["u_cmd"] += 1e-6
     v = verify_log(log)
     assert v["ok"] is False and v["first_mismatch_k"] == 300 and v["max_abs_diff_v"] == pytest.approx(1e-6)
+    log.steps[300]["u_cmd"] -= 1e-6
+    # a run made by another design (other code or settings) is refused with the reason, not compared
+    ev = next(e for e in log.events if e.get("kind") == "setpoint")
+    assert ev["design_key"] == ctrl.design_key(refs[0]) and len(ev["design_key"]) == 64
+    ev["design_key"] = "0" * 64
+    v = verify_log(log)
+    assert v["ok"] is False and v["steps_compared"] == 0 and "design of ADP-2" in v["reason"]
+    assert "differs from the logged run" in v["reason"]

@@ -99,6 +99,11 @@ class AdpController(Controller):
         """The design serving ``ref`` (raises :class:`NotPreparedError` if not prepared)."""
         return self._get(ref).design
 
+    def design_key(self, ref: Equilibrium) -> str | None:
+        """The cache key (hash of settings, plant, set point and design code) of ``ref``'s design."""
+        online = self._online.get(ref)
+        return None if online is None else online.design.key
+
     def _build(self, d: Design) -> _Online:
         s, p = d.settings, self.params  # online settings travel with the design
         if d.params != p:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+import hashlib
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -12,7 +13,7 @@ from numpy.typing import NDArray
 
 from daemon.model import Equilibrium
 
-__all__ = ["Command", "Controller", "FixedVoltage"]
+__all__ = ["Command", "Controller", "FixedVoltage", "design_hash"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,14 @@ class Controller(ABC):
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
         """Compute the command for measured levels ``h`` (m, shape (3,)) and set point ``ref``."""
 
+    def design_key(self, ref: Equilibrium) -> str | None:
+        """The hash identifying the offline design that serves ``ref`` (None: no design).
+
+        Logged with every set point, so that replay can tell whether a rebuilt controller
+        runs the same design as the logged run.
+        """
+        return None
+
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget internal state (warm starts, previous command) before a new run."""
 
@@ -66,3 +75,14 @@ class FixedVoltage(Controller):
 
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
         return Command(u=self.volts)
+
+
+def design_hash(controller: Controller, refs: Iterable[Equilibrium]) -> str | None:
+    """One hash of the designs that serve ``refs`` (the run's scheduled set points), or None.
+
+    The log's metadata carries it; each set point event also carries its own design key.
+    """
+    keys = sorted({k for k in (controller.design_key(ref) for ref in refs) if k is not None})
+    if not keys:
+        return None
+    return keys[0] if len(keys) == 1 else hashlib.sha256("\n".join(keys).encode()).hexdigest()
