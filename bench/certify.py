@@ -36,6 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--setpoint", default="H1=0.10", help="set point (default H1=0.10)")
     ap.add_argument("--points", type=int, default=4_000_000, help="grid points per run (default 4 M)")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
+    ap.add_argument("--method", choices=("ADP-1", "ADP-2", "ADP-3"), default="ADP-1",
+                    help="which ADP law is certified (default ADP-1, as tankd certify)")
     ap.add_argument("--full", action="store_true", help="also run the paper's 1000^3 grid with the most workers")
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
     args = ap.parse_args(argv)
@@ -46,11 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     counts = [int(w) for w in args.workers.split(",") if w.strip()]
     print(f"command: {' '.join(sys.argv)}")
     print(f"design mu={design.mu}, M={len(design.u_levels)}, N={design.settings.horizon}, "
-          f"delta={design.settings.delta} s, predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)")
+          f"delta={design.settings.delta} s, method={args.method}, predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)")
     rows = []
     grid = Grid.from_points(*box, args.points)  # type: ignore[arg-type]
     for w in counts:
-        res = certify(design, grid, workers=w, progress=sys.stderr.isatty())
+        res = certify(design, grid, workers=w, method=args.method, progress=sys.stderr.isatty())
         row = {**res.to_dict(), "paper_grid_s": PAPER_POINTS / res.points_per_s}
         rows.append(row)
         print(f"workers={w}: {res.points} points in {res.seconds:.1f} s = {res.points_per_s / 1e6:.3f} M points/s; "
@@ -64,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
             print("WARNING: worker counts disagree on max c", file=sys.stderr)
     if args.full:
         full = Grid.from_points(*box, PAPER_POINTS)  # type: ignore[arg-type]
-        res = certify(design, full, workers=max(counts), progress=sys.stderr.isatty())
+        res = certify(design, full, workers=max(counts), method=args.method, progress=sys.stderr.isatty())
         rows.append({**res.to_dict(), "paper_grid_s": res.seconds})
         print(f"paper grid {full.n}: {res.seconds / 60:.1f} min, {res.points_per_s / 1e6:.3f} M points/s, "
               f"max c = {res.max_c:.6g} (c2 = {res.c2:.6g}), share c < 0 = {100 * res.share_negative:.4f} %")

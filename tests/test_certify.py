@@ -115,3 +115,30 @@ def test_cli_rejects_a_bad_box(tmp_path: Path, capsys: pytest.CaptureFixture[str
     cfg.write_text(f'[controller.adp]\nhorizon = 4\ncache_dir = "{tmp_path / "designs"}"\n')
     assert cli.main(["certify", "--config", str(cfg), "--box", "0.2", "0.5"]) == 2
     assert "--box" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("method", ["ADP-1", "ADP-2"])
+def test_block_kernel_equals_the_online_step(design: Design, method: str) -> None:
+    from daemon.control import _adp_jit, _certify_jit
+
+    args = evaluator(design, method)._get(design.ref).args
+    assert _certify_jit.supports(args[1])
+    rng = np.random.default_rng(7)
+    # random states in and around the box, a length that leaves a partial last block
+    H = rng.uniform(-0.02, P.hmax + 0.02, (3 * _certify_jit.BLOCK + 17, 3))
+    H[:5] = design.ref.h_arr  # the set point itself
+    one, block = np.empty((len(H), 9)), np.empty((len(H), 9))
+    _adp_jit.solve(H, *args, one)
+    _certify_jit.solve_block(H, *args, block)
+    np.testing.assert_array_equal(block, one)
+    if method == "ADP-2":
+        assert np.any(one[:, 7] == 2.0)  # the refinement stage did win somewhere
+
+
+def test_block_kernel_refuses_adp3(design: Design) -> None:
+    from daemon.control import _certify_jit
+
+    args = evaluator(design, "ADP-3")._get(design.ref).args
+    assert not _certify_jit.supports(args[1])
+    with pytest.raises(ValueError, match="ADP-1, ADP-2"):
+        _certify_jit.solve_block(np.zeros((1, 3)), *args, np.empty((1, 9)))
