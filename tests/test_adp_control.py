@@ -80,6 +80,23 @@ def test_batch_evaluation_matches_update(controllers) -> None:
             cmd = c.update(h, REF)
             assert cmd.u == u[k] and cmd.diagnostics["cost"] == J[k]
         assert hn.shape == (50, 3)
+        full = c.evaluate_batch_full(H, REF)
+        for k, h in enumerate(H):
+            d = c.update(h, REF).diagnostics
+            assert (d["candidate"], d["matrix"], d["stage"], d["feasible"]) == (
+                int(full[k, 5]), int(full[k, 6]), int(full[k, 7]), bool(full[k, 8])
+            )
+            assert type(d["candidate"]) is int and type(d["feasible"]) is bool
+
+
+def test_update_takes_lists_and_strided_levels_and_rejects_a_wrong_shape(controllers) -> None:
+    c = controllers["ADP-2"]
+    H = np.asfortranarray(_states(5, 7))  # rows of a Fortran array are strided views
+    for h in H:
+        want = c.update(np.ascontiguousarray(h), REF)
+        assert c.update(h, REF) == want and c.update(list(h), REF) == want
+    with pytest.raises(ValueError):
+        c.update(np.zeros(4), REF)
 
 
 def test_diagnostics_name_candidate_cost_matrix_and_stage(controllers) -> None:

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from daemon._model_jit import step_point, unpack
 
-__all__ = ["prune_structured", "solve", "pack", "pack_fx", "OUT_COLUMNS"]
+__all__ = ["prune_structured", "solve", "solve_point", "pack", "pack_point", "pack_fx", "OUT_COLUMNS"]
 
 OUT_COLUMNS = ("u", "J", "h1_next", "h2_next", "h3_next", "candidate", "matrix", "stage", "feasible")
 
@@ -129,8 +129,10 @@ def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
 
 
 @numba.njit
-def _solve(
-    H: NDArray[np.float64],
+def _solve_state(
+    h0: float,
+    h1: float,
+    h2: float,
     cand: NDArray[np.float64],
     offsets: NDArray[np.float64],
     fx: NDArray[np.float64],
@@ -139,9 +141,8 @@ def _solve(
     r: NDArray[np.float64],
     reg_ptr: NDArray[np.int64],
     gidx: NDArray[np.int64],
-    out: NDArray[np.float64],
-) -> None:
-    """ADP step for each row of ``H`` (levels, m) into ``out`` (rows of :data:`OUT_COLUMNS`).
+) -> tuple[float, float, float, float, float, int, int, int, bool]:
+    """ADP step for levels ``(h0, h1, h2)`` (m): ``u, J, h+ (3), candidate, matrix, stage, feasible``.
 
     Stage 1: ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the matrices taken from
     the region of the predicted levels, or of the current ones with ``IX_REGION_CURRENT``
@@ -150,9 +151,9 @@ def _solve(
     matrix index. Stage 2 (``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
     inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
     outside [0, hi] are rejected; if none is feasible, the least violation is taken and
-    ``feasible`` is 0. A non-finite prediction (RK4 diverging with too few substeps) is
+    ``feasible`` is false. A non-finite prediction (RK4 diverging with too few substeps) is
     never chosen; if every candidate's is, the first candidate is returned with a NaN
-    cost and ``feasible`` 0. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
+    cost and ``feasible`` false. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
     """
     n_axis = ix[IX_NAXIS]
     substeps = ix[IX_SUBSTEPS]
@@ -168,85 +169,95 @@ def _solve(
     umax = fx[FX_UMAX]
     hmax = fx[FX_PP]
     nc = cand.shape[0]
-    for k in range(H.shape[0]):
-        h0, h1, h2 = H[k, 0], H[k, 1], H[k, 2]
-        L0 = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
-        g_now = _region(h0, h1, h2, hmax, n_axis)
-        best_J = np.inf
-        best_j = -1
-        bx0 = bx1 = bx2 = 0.0
-        least_viol = np.inf
-        least_j = 0
-        for j in range(nc):
-            v = cand[j]
+    L0 = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
+    g_now = _region(h0, h1, h2, hmax, n_axis)
+    best_J = np.inf
+    best_j = -1
+    bx0 = bx1 = bx2 = 0.0
+    least_viol = np.inf
+    least_j = 0
+    for j in range(nc):
+        v = cand[j]
+        y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
+        if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
+            continue  # the predictor diverged (too few substeps for this state): no use
+        if constrained:
+            viol = max(max(y0, y1, y2) - hi, -min(y0, y1, y2))
+            if viol > 0.0:
+                if viol < least_viol:
+                    least_viol = viol
+                    least_j = j
+                continue
+        x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
+        g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
+        dv = v - ueq
+        J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
+        if J < best_J:
+            best_J, best_j = J, j
+            bx0, bx1, bx2 = y0, y1, y2
+    feasible = True
+    lo, hi_t = 0, 0
+    if best_j < 0:
+        # no feasible candidate: the least violation, valued with every matrix
+        feasible = False
+        best_j = least_j
+        bx0, bx1, bx2 = _predict(h0, h1, h2, cand[best_j], fx, linear, substeps)
+        lo, hi_t = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
+    else:
+        g = g_now if region_current else _region(bx0, bx1, bx2, hmax, n_axis)
+        lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
+    x0, x1, x2 = bx0 - fx[0], bx1 - fx[1], bx2 - fx[2]
+    vmin, t_star = _affine_argmin(pt, r, lo, hi_t, x0, x1, x2)
+    if t_star < 0:  # non-finite prediction: report the cost as NaN, matrix of the full set
+        t_star = reg_ptr[reg_ptr.shape[0] - 2]
+        vmin = np.nan
+    u = cand[best_j]
+    dv = u - ueq
+    best_J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + vmin
+    stage = 1
+    if offsets.shape[0] > 0 and feasible:
+        p0, p1, p2, rr = pt[0, t_star], pt[1, t_star], pt[2, t_star], r[t_star]
+        v0 = u
+        for t in range(offsets.shape[0]):
+            v = v0 + offsets[t]
+            if v < umin - 1e-12 or v > umax + 1e-12:
+                continue
             y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
-            if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
-                continue  # the predictor diverged (too few substeps for this state): no use
-            if constrained:
-                viol = max(max(y0, y1, y2) - hi, -min(y0, y1, y2))
-                if viol > 0.0:
-                    if viol < least_viol:
-                        least_viol = viol
-                        least_j = j
-                    continue
-            x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
-            g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
+            if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
+                continue
+            z0, z1, z2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
             dv = v - ueq
-            J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
+            J = L0 + R * dv * dv + _quad(P, z0, z1, z2) + 2.0 * (p0 * z0 + p1 * z1 + p2 * z2) + rr
             if J < best_J:
-                best_J, best_j = J, j
+                best_J, u, stage = J, v, 2
                 bx0, bx1, bx2 = y0, y1, y2
-        feasible = 1.0
-        lo, hi_t = 0, 0
-        if best_j < 0:
-            # no feasible candidate: the least violation, valued with every matrix
-            feasible = 0.0
-            best_j = least_j
-            bx0, bx1, bx2 = _predict(h0, h1, h2, cand[best_j], fx, linear, substeps)
-            lo, hi_t = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
-        else:
-            g = g_now if region_current else _region(bx0, bx1, bx2, hmax, n_axis)
-            lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
-        x0, x1, x2 = bx0 - fx[0], bx1 - fx[1], bx2 - fx[2]
-        vmin, t_star = _affine_argmin(pt, r, lo, hi_t, x0, x1, x2)
-        if t_star < 0:  # non-finite prediction: report the cost as NaN, matrix of the full set
-            t_star = reg_ptr[reg_ptr.shape[0] - 2]
-            vmin = np.nan
-        u = cand[best_j]
-        dv = u - ueq
-        best_J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + vmin
-        stage = 1.0
-        if offsets.shape[0] > 0 and feasible == 1.0:
-            p0, p1, p2, rr = pt[0, t_star], pt[1, t_star], pt[2, t_star], r[t_star]
-            v0 = u
-            for t in range(offsets.shape[0]):
-                v = v0 + offsets[t]
-                if v < umin - 1e-12 or v > umax + 1e-12:
-                    continue
-                y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
-                if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
-                    continue
-                z0, z1, z2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
-                dv = v - ueq
-                J = L0 + R * dv * dv + _quad(P, z0, z1, z2) + 2.0 * (p0 * z0 + p1 * z1 + p2 * z2) + rr
-                if J < best_J:
-                    best_J, u, stage = J, v, 2.0
-                    bx0, bx1, bx2 = y0, y1, y2
-        row = out[k]
-        row[0] = u
-        row[1] = best_J
-        row[2] = bx0
-        row[3] = bx1
-        row[4] = bx2
-        row[5] = best_j
-        row[6] = gidx[t_star]
-        row[7] = stage
-        row[8] = feasible
+    return u, best_J, bx0, bx1, bx2, best_j, gidx[t_star], stage, feasible
 
 
 @numba.njit
-def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64], out: NDArray[np.float64]) -> None:
-    """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap call."""
+def _solve(
+    H: NDArray[np.float64],
+    cand: NDArray[np.float64],
+    offsets: NDArray[np.float64],
+    fx: NDArray[np.float64],
+    ix: NDArray[np.int64],
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    reg_ptr: NDArray[np.int64],
+    gidx: NDArray[np.int64],
+    out: NDArray[np.float64],
+) -> None:
+    """:func:`_solve_state` for each row of ``H`` (levels, m) into ``out`` (rows of :data:`OUT_COLUMNS`)."""
+    for k in range(H.shape[0]):
+        res = _solve_state(H[k, 0], H[k, 1], H[k, 2], cand, offsets, fx, ix, pt, r, reg_ptr, gidx)
+        row = out[k]
+        row[0], row[1], row[2], row[3], row[4] = res[0], res[1], res[2], res[3], res[4]
+        row[5], row[6], row[7], row[8] = res[5], res[6], res[7], 1.0 if res[8] else 0.0
+
+
+@numba.njit(inline="always")
+def _unpack_args(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]) -> tuple:
+    """The arrays of :func:`_solve_state` from the three vectors of :func:`pack`."""
     nc = iv[IX_NC]
     nw = iv[IX_NW]
     nptr = iv[IX_NPTR]
@@ -255,8 +266,40 @@ def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64]
     offsets = fv[FX_PP + 15 + nc : FX_PP + 15 + nc + nw]
     reg_ptr = iv[IX_HEADER : IX_HEADER + nptr]
     gidx = iv[IX_HEADER + nptr :]
-    _solve(H, cand, offsets, fx, iv, tab[:3], tab[3], reg_ptr, gidx, out)
+    return cand, offsets, fx, iv, tab[:3], tab[3], reg_ptr, gidx
 
+
+@numba.njit
+def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap call."""
+    cand, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
+    _solve(H, cand, offsets, fx, ix, pt, r, reg_ptr, gidx, out)
+
+
+@numba.njit
+def solve_point(h: NDArray[np.float64], buf: NDArray[np.float64]) -> tuple[float, float, int, int, int, bool]:
+    """The ADP step for one state ``h`` (shape (3,)): ``u, J, candidate, matrix, stage, feasible``.
+
+    The same computation as one row of :func:`solve` (:func:`_solve_state`), on the one
+    vector of :func:`pack_point` and returned as a tuple: two array arguments and no
+    buffers to fill or read, the cheapest call for ``update``.
+    """
+    if h.shape[0] != 3:
+        raise ValueError("levels need shape (3,), one per tank")
+    nf, ni, nt = int(buf[0]), int(buf[1]), int(buf[2])
+    fv = buf[3 : 3 + nf]
+    iv = buf[3 + nf : 3 + nf + ni].view(np.int64)
+    tab = buf[3 + nf + ni : 3 + nf + ni + 4 * nt].reshape((4, nt))
+    cand, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
+    res = _solve_state(h[0], h[1], h[2], cand, offsets, fx, ix, pt, r, reg_ptr, gidx)
+    return res[0], res[1], res[5], res[6], res[7], res[8]
+
+
+def pack_point(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(fv, iv, tab)`` of :func:`pack` as one float vector for :func:`solve_point` (the ints by their bits)."""
+    head = np.array([len(fv), len(iv), tab.shape[1]], dtype=np.float64)
+    iv = np.ascontiguousarray(iv, dtype=np.int64)
+    return np.concatenate([head, fv, iv.view(np.float64), np.ascontiguousarray(tab).reshape(-1)])
 
 def pack(
     fx: NDArray[np.float64], cand: NDArray[np.float64], offsets: NDArray[np.float64], n_axis: int, substeps: int,

@@ -36,7 +36,9 @@ from daemon.model import Equilibrium, PlantParams
 
 __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
 
-_solve = _adp_jit.solve
+_solve_point = _adp_jit.solve_point
+_ndarray = np.ndarray
+_F64 = np.dtype(np.float64)
 
 #: controller name -> (refinement stage, state constraint and reduced set)
 VARIANTS: dict[str, tuple[bool, bool]] = {"ADP-1": (False, False), "ADP-2": (True, False), "ADP-3": (False, True)}
@@ -52,6 +54,7 @@ class _Online:
 
     design: Design
     args: tuple[Any, ...]  # (fv, iv, tab) of _adp_jit.solve, between the states and `out`
+    point: NDArray[np.float64]  # the same as one vector, for _adp_jit.solve_point
 
 
 class AdpController(Controller):
@@ -72,8 +75,6 @@ class AdpController(Controller):
         self._online: dict[Equilibrium, _Online] = {}
         self._lock = threading.Lock()
         self._last: tuple[Equilibrium, _Online] | None = None
-        self._out = np.empty((1, len(_adp_jit.OUT_COLUMNS)))
-        self._h = np.empty((1, 3))
 
     # -- preparation ------------------------------------------------------------------
 
@@ -128,7 +129,7 @@ class AdpController(Controller):
             fx, d.u_levels, offsets, n_axis, s.substeps, s.predictor == "linear", self._constrained,
             d.p[idx].T, d.r[idx], ptr, idx, self._constrained and s.region_of == "current",
         )
-        return _Online(design=d, args=args)
+        return _Online(design=d, args=args, point=_adp_jit.pack_point(*args))
 
     def _get(self, ref: Equilibrium) -> _Online:
         last = self._last
@@ -148,26 +149,16 @@ class AdpController(Controller):
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
         """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage.
 
-        Not re-entrant for one controller (it reuses its buffers); use one controller per
-        loop, or :meth:`evaluate_batch`, which is.
+        The compiled call takes ``h`` itself and returns the result as a tuple (no buffers,
+        no conversions): at a few microseconds per step, every interpreter operation counts.
         """
         last = self._last
-        online = last[1] if last is not None and last[0] is ref else self._get(ref)
-        hb, out = self._h, self._out
-        hb[0] = h
-        fv, iv, tab = online.args
-        _solve(hb, fv, iv, tab, out)
-        u, cost, _, _, _, cand, matrix, stage, feasible = out[0].tolist()
+        buf = (last[1] if last is not None and last[0] is ref else self._get(ref)).point
+        if type(h) is not _ndarray or h.dtype is not _F64 or h.ndim != 1:
+            h = np.asarray(h, dtype=np.float64).reshape(3)
+        u, cost, cand, matrix, stage, feasible = _solve_point(h, buf)
         return Command(
-            u,
-            {
-                "candidate": int(cand),
-                "v": u,
-                "cost": cost,
-                "matrix": int(matrix),
-                "stage": int(stage),
-                "feasible": feasible == 1.0,
-            },
+            u, {"candidate": cand, "v": u, "cost": cost, "matrix": matrix, "stage": stage, "feasible": feasible}
         )
 
     def evaluate_batch(
