@@ -99,6 +99,18 @@ def test_update_takes_lists_and_strided_levels_and_rejects_a_wrong_shape(control
         c.update(np.zeros(4), REF)
 
 
+def test_update_returns_a_genuine_frozen_command(controllers) -> None:
+    import dataclasses
+
+    from daemon.control.base import Command
+
+    cmd = controllers["ADP-2"].update(REF.h_arr, REF)
+    assert isinstance(cmd, Command) and cmd == Command(cmd.u, dict(cmd.diagnostics))
+    assert dataclasses.asdict(cmd)["u"] == cmd.u
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cmd.u = 0.0  # type: ignore[misc]
+
+
 def test_diagnostics_name_candidate_cost_matrix_and_stage(controllers) -> None:
     d = controllers["ADP-2"].update(np.array([0.05, 0.1, 0.1]), REF).diagnostics
     assert set(d) >= {"candidate", "v", "cost", "matrix", "stage"}
