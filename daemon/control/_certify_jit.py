@@ -7,8 +7,11 @@ of the time) run one double at a time. :func:`solve_block` takes the states in b
 one entry per state), so that every RK4 stage is a loop over the states of the block that
 the compiler turns into SIMD instructions. Each prediction performs the same floating-point
 operations in the same order as ``step_point`` (the model's own compiled expressions, no
-reassociation), and the choice among candidates is the scalar one of ``solve`` with the same
-helpers, so the output is bit-identical (the test suite checks it on random states).
+reassociation); the first stage's rates of levels 2 and 3, which do not depend on the input,
+are computed once per state for all candidates. The minimum over the affine parts runs with
+the states innermost, with the expression and fast-math flags of ``_adp_jit._affine_min``;
+the rest of the choice among candidates is the scalar one of ``solve`` with the same helpers.
+The output is bit-identical to ``solve`` (the test suite checks it on random states).
 
 Covered: the nonlinear predictor without state constraint (ADP-1, ADP-2). The other cases
 (``predictor = "linear"``, ADP-3) are served by ``solve`` itself (:func:`supports`).
@@ -26,13 +29,13 @@ from numpy.typing import NDArray
 from daemon._model_jit import _OPS, N_PACKED, _JitParams, _clip, _derivatives, _saturate
 from daemon.control._adp_jit import (
     FX_AD, FX_DELTA, FX_P, FX_PP, FX_Q, FX_R, FX_UEQ, FX_UMAX, FX_UMIN, IX_CONSTRAINED, IX_HEADER, IX_LINEAR,
-    IX_NAXIS, IX_NC, IX_NPTR, IX_NW, IX_SUBSTEPS, _affine_argmin, _affine_min, _predict, _quad, _region,
+    IX_NAXIS, IX_NC, IX_NPTR, IX_NW, IX_SUBSTEPS, _affine_argmin, _predict, _quad, _region,
 )
 
 __all__ = ["solve_block", "supports", "BLOCK"]
 
 #: states per block: the SoA arrays of one block stay in the L1 cache
-BLOCK = 128
+BLOCK = 256
 
 
 def supports(iv: NDArray[np.int64]) -> bool:
@@ -68,11 +71,24 @@ def _kernel(pp: tuple[float, ...]) -> Any:
             o1[i], o2[i], o3[i] = _rates(x1[i] + c * p1[i], x2[i] + c * p2[i], x3[i] + c * p3[i], u[i], PT)
 
     @numba.njit(error_model="numpy")
+    def _stage_u(
+        x1: NDArray[np.float64], x2: NDArray[np.float64], x3: NDArray[np.float64], u: NDArray[np.float64], n: int,
+        o1: NDArray[np.float64],
+    ) -> None:
+        """The first level's rate only: the others do not depend on the input (the compiler drops them)."""
+        for i in range(n):
+            o1[i] = _rates(x1[i], x2[i], x3[i], u[i], PT)[0]
+
+    @numba.njit(error_model="numpy")
     def _predict_block(
         h: NDArray[np.float64], u: NDArray[np.float64], n: int, dt: float, substeps: int,
         y: NDArray[np.float64], k: NDArray[np.float64],
     ) -> None:
-        """``y[:, i] = step_point(h[:, i], u[i])`` for lanes ``i < n``; ``k`` is (12, BLOCK) scratch."""
+        """``y[:, i] = step_point(h[:, i], u[i])`` for lanes ``i < n``; ``k`` is (14, BLOCK) scratch.
+
+        ``k[12:14]`` hold the rates of levels 2 and 3 at ``h`` (:func:`_shared_rates`): they
+        do not depend on the input, so the first stage of every candidate reuses them.
+        """
         hs = dt / substeps
         half = 0.5 * hs
         sixth = hs / 6.0
@@ -82,17 +98,41 @@ def _kernel(pp: tuple[float, ...]) -> Any:
         y1[:n] = h[0, :n]
         y2[:n] = h[1, :n]
         y3[:n] = h[2, :n]
-        for _ in range(substeps):
-            # a = rates(y) as rates(y + 0 * y): x + 0.0 * x == x for finite x, and the rates of a
-            # non-finite state are non-finite either way
-            _stage(y1, y2, y3, 0.0, y1, y2, y3, u, n, a1, a2, a3)
-            _stage(y1, y2, y3, half, a1, a2, a3, u, n, b1, b2, b3)
+        for s in range(substeps):
+            if s == 0:
+                _stage_u(y1, y2, y3, u, n, a1)
+                A2, A3 = k[12], k[13]
+            else:
+                # a = rates(y) as rates(y + 0 * y): x + 0.0 * x == x for finite x, and the
+                # rates of a non-finite state are non-finite either way
+                _stage(y1, y2, y3, 0.0, y1, y2, y3, u, n, a1, a2, a3)
+                A2, A3 = a2, a3
+            _stage(y1, y2, y3, half, a1, A2, A3, u, n, b1, b2, b3)
             _stage(y1, y2, y3, half, b1, b2, b3, u, n, c1, c2, c3)
             _stage(y1, y2, y3, hs, c1, c2, c3, u, n, d1, d2, d3)
             for i in range(n):
                 y1[i] = _clip(y1[i] + sixth * (a1[i] + 2.0 * b1[i] + 2.0 * c1[i] + d1[i]), hmax)
-                y2[i] = _clip(y2[i] + sixth * (a2[i] + 2.0 * b2[i] + 2.0 * c2[i] + d2[i]), hmax)
-                y3[i] = _clip(y3[i] + sixth * (a3[i] + 2.0 * b3[i] + 2.0 * c3[i] + d3[i]), hmax)
+                y2[i] = _clip(y2[i] + sixth * (A2[i] + 2.0 * b2[i] + 2.0 * c2[i] + d2[i]), hmax)
+                y3[i] = _clip(y3[i] + sixth * (A3[i] + 2.0 * b3[i] + 2.0 * c3[i] + d3[i]), hmax)
+
+    @numba.njit(error_model="numpy")
+    def _shared_rates(h: NDArray[np.float64], u: NDArray[np.float64], n: int, k: NDArray[np.float64]) -> None:
+        """``k[12:14]``: the rates of levels 2 and 3 at ``h`` (any input ``u``) for :func:`_predict_block`."""
+        _stage(h[0], h[1], h[2], 0.0, h[0], h[1], h[2], u, n, k[0], k[12], k[13])
+
+    @numba.njit(fastmath=True)
+    def _affine_min_lanes(
+        pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x: NDArray[np.float64], n: int,
+        m: NDArray[np.float64],
+    ) -> None:
+        """``m[i] = _affine_min(pt, r, lo, hi, x[:, i])`` for lanes ``i < n``, the lanes innermost (SIMD)."""
+        x0, x1, x2 = x[0], x[1], x[2]
+        for i in range(n):
+            m[i] = np.inf
+        for t in range(lo, hi):
+            p0, p1, p2, rt = pt[0, t], pt[1, t], pt[2, t], r[t]
+            for i in range(n):
+                m[i] = min(m[i], 2.0 * (p0 * x0[i] + p1 * x1[i] + p2 * x2[i]) + rt)
 
     @numba.njit
     def _solve_block(
@@ -123,8 +163,10 @@ def _kernel(pp: tuple[float, ...]) -> Any:
         B = BLOCK
         h = np.empty((3, B))
         y = np.empty((3, B))
-        kk = np.empty((12, B))
+        kk = np.empty((14, B))
         uu = np.empty(B)
+        xs = np.empty((3, B))
+        mins = np.empty(B)
         L0 = np.empty(B)
         best_J = np.empty(B)
         best_j = np.empty(B, dtype=np.int64)
@@ -140,6 +182,8 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                 best_J[i] = np.inf
                 best_j[i] = -1
                 bx[0, i] = bx[1, i] = bx[2, i] = 0.0
+            uu[:n] = cand[0]
+            _shared_rates(h, uu, n, kk)
             # stage 1: every candidate for every state of the block
             for j in range(nc):
                 v = cand[j]
@@ -147,12 +191,15 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                 _predict_block(h, uu, n, dt, substeps, y, kk)
                 dv = v - ueq
                 for i in range(n):
+                    xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
+                # unconstrained: every region entry holds every matrix, so region 0's columns
+                _affine_min_lanes(pt, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
+                for i in range(n):
                     y0, y1, y2 = y[0, i], y[1, i], y[2, i]
                     if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
                         continue
-                    x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
-                    g = _region(y0, y1, y2, hmax, n_axis)
-                    J = L0[i] + R * dv * dv + _quad(P, x0, x1, x2) + _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
+                    x0, x1, x2 = xs[0, i], xs[1, i], xs[2, i]
+                    J = L0[i] + R * dv * dv + _quad(P, x0, x1, x2) + mins[i]
                     if J < best_J[i]:
                         best_J[i], best_j[i] = J, j
                         bx[0, i], bx[1, i], bx[2, i] = y0, y1, y2
