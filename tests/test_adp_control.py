@@ -99,15 +99,13 @@ def test_update_takes_lists_and_strided_levels_and_rejects_a_wrong_shape(control
         c.update(np.zeros(4), REF)
 
 
-def test_update_returns_a_genuine_frozen_command(controllers) -> None:
-    import dataclasses
-
+def test_update_returns_a_genuine_immutable_command(controllers) -> None:
     from daemon.control.base import Command
 
     cmd = controllers["ADP-2"].update(REF.h_arr, REF)
     assert isinstance(cmd, Command) and cmd == Command(cmd.u, dict(cmd.diagnostics))
-    assert dataclasses.asdict(cmd)["u"] == cmd.u
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    assert cmd._asdict()["u"] == cmd.u
+    with pytest.raises(AttributeError):
         cmd.u = 0.0  # type: ignore[misc]
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,12 +39,6 @@ __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
 _solve_point = _adp_jit.solve_point
 _ndarray = np.ndarray
 _F64 = np.dtype(np.float64)
-# a Command is built in update without its generated __init__ (a frozen dataclass's costs
-# a microsecond here, a sixth of the step): its instance dict is set in one go instead
-_new_object = object.__new__
-_set_attribute = object.__setattr__
-if [f.name for f in fields(Command)] != ["u", "diagnostics"] or hasattr(Command, "__post_init__"):
-    raise ImportError("daemon.control.adp builds Command(u, diagnostics) directly: update it for the new fields")
 
 #: controller name -> (refinement stage, state constraint and reduced set)
 VARIANTS: dict[str, tuple[bool, bool]] = {"ADP-1": (False, False), "ADP-2": (True, False), "ADP-3": (False, True)}
@@ -163,11 +157,9 @@ class AdpController(Controller):
         if type(h) is not _ndarray or h.dtype is not _F64 or h.ndim != 1:
             h = np.asarray(h, dtype=np.float64).reshape(3)
         u, cost, cand, matrix, stage, feasible = _solve_point(h, buf)
-        cmd = _new_object(Command)
-        _set_attribute(cmd, "__dict__", {"u": u, "diagnostics": {
+        return Command(u, {
             "candidate": cand, "v": u, "cost": cost, "matrix": matrix, "stage": stage, "feasible": feasible,
-        }})
-        return cmd
+        })
 
     def evaluate_batch(
         self, h_batch: ArrayLike, ref: Equilibrium

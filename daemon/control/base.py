@@ -5,8 +5,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 import hashlib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
-from typing import Any
+from types import MappingProxyType
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,9 +16,11 @@ from daemon.model import Equilibrium
 __all__ = ["Command", "Controller", "FixedVoltage", "design_hash"]
 
 
-@dataclass(frozen=True)
-class Command:
-    """A controller's output for one cycle.
+class Command(NamedTuple):
+    """A controller's output for one cycle (immutable).
+
+    A named tuple rather than a frozen dataclass: it is built every cycle, and a frozen
+    dataclass's ``__init__`` costs about a microsecond, a fifth of the ADP step.
 
     Attributes:
         u: the commanded pump voltage (V) *before* the loop's clamp to the control range.
@@ -27,7 +29,7 @@ class Command:
     """
 
     u: float
-    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+    diagnostics: Mapping[str, Any] = MappingProxyType({})
 
 
 class Controller(ABC):
