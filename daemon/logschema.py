@@ -17,13 +17,13 @@ over; the plant (or wall) time of the step is the ``t`` field.
 from __future__ import annotations
 
 import json
-import math
 import platform
 from collections.abc import Mapping
 from importlib import metadata as importlib_metadata
 from typing import Any
 
 import numpy as np
+import orjson
 
 from daemon import __version__
 
@@ -129,40 +129,26 @@ JSON_METADATA_KEYS = ("config", "versions", "schema_version")
 
 
 def _plain(obj: Any) -> Any:
-    """``default`` hook of the JSON encoder: numpy arrays and scalars become Python values."""
-    if isinstance(obj, np.ndarray):
+    """``default`` hook of the JSON encoder: what orjson does not know natively becomes plain data."""
+    if isinstance(obj, Mapping):
+        return dict(obj)
+    if isinstance(obj, (set, frozenset)):
+        return list(obj)
+    if isinstance(obj, np.ndarray):  # non-contiguous or of a dtype orjson does not take
         return obj.tolist()
     if isinstance(obj, np.generic):
         return obj.item()
-    if isinstance(obj, (set, frozenset, tuple)):
-        return list(obj)
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable: log plain numbers, strings, lists and dicts")
 
 
-def _finite(obj: Any) -> Any:
-    """Replace NaN and infinities (not JSON) by null, recursively."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _finite(obj.item())
-    return obj
-
-
-_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, check_circular=False, default=_plain)
-
-
 def encode_json(obj: Any) -> bytes:
-    """Compact JSON bytes of a record; NaN and infinities become ``null`` (JSON has neither)."""
-    try:
-        return _ENCODER.encode(obj).encode()
-    except ValueError:  # a non-finite float somewhere: the slow path, only then
-        return _ENCODER.encode(_finite(obj)).encode()
+    """Compact JSON bytes of a record; NaN and infinities become ``null`` (JSON has neither).
+
+    orjson: the writer thread encodes one record per control step while holding the
+    interpreter lock the loop needs, and orjson does it about ten times faster than the
+    standard library, with the same shortest round-trip form of every float.
+    """
+    return orjson.dumps(obj, default=_plain, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def software_versions() -> dict[str, str]:
