@@ -163,6 +163,7 @@ def test_corrupt_design_file_is_a_clear_error(tmp_path) -> None:
 
 def test_cache_returns_the_same_design_without_recomputing(tmp_path, monkeypatch) -> None:
     s = AdpSettings(horizon=4, cache_dir=str(tmp_path))
+    dsg.clear_memory_cache()  # an earlier test in this process may hold the same design in memory
     first = get_design(P, REF, s)
     assert (tmp_path / f"{first.key}.npz").exists()
     assert get_design(P, REF, s) is first  # memory
