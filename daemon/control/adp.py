@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from daemon import _model_jit
-from daemon.control import _adp_jit
+from daemon.control import _adp_jit, _certify_jit
 from daemon.control.base import Command, Controller
 from daemon.control.design import AdpSettings, Design, get_design, load_settings
 from daemon.model import Equilibrium, PlantParams
@@ -178,11 +178,17 @@ class AdpController(Controller):
         return out[:, 0].copy(), out[:, 1].copy(), out[:, 2:5].copy()
 
     def evaluate_batch_full(self, h_batch: ArrayLike, ref: Equilibrium) -> NDArray[np.float64]:
-        """Like :meth:`evaluate_batch`, all columns of :data:`daemon.control._adp_jit.OUT_COLUMNS`."""
+        """Like :meth:`evaluate_batch`, all columns of :data:`daemon.control._adp_jit.OUT_COLUMNS`.
+
+        Where it applies (ADP-1, ADP-2 with the nonlinear predictor) the block kernel of
+        :mod:`daemon.control._certify_jit` runs: bit-identical to the online step and about
+        twice as fast on many states; otherwise the online step's own ``solve``.
+        """
         online = self._get(ref)
         H = np.ascontiguousarray(np.asarray(h_batch, dtype=float).reshape(-1, 3))
         out = np.empty((len(H), len(_adp_jit.OUT_COLUMNS)))
-        _adp_jit.solve(H, *online.args, out)
+        kernel = _certify_jit.solve_block if _certify_jit.supports(online.args[1]) else _adp_jit.solve
+        kernel(H, *online.args, out)
         return out
 
 

@@ -34,7 +34,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon.config import ConfigError, read_toml
-from daemon.control import _adp_jit, _certify_jit
 from daemon.control.adp import AdpController
 from daemon.control.design import Design, get_design, load_design, load_settings
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
@@ -146,17 +145,10 @@ def evaluator(design: Design, method: str = "ADP-1") -> AdpController:
 def evaluate_c(ctl: AdpController, ref: Equilibrium, H: NDArray[np.float64]) -> NDArray[np.float64]:
     """``c(x)`` at levels ``H`` (K, 3); NaN at the set point (``||x|| <= EXCLUDE_M``, excluded).
 
-    The ADP step is the block kernel :func:`daemon.control._certify_jit.solve_block` where it
-    applies (ADP-1, ADP-2 with the nonlinear predictor: bit-identical to the online step and
-    about twice as fast), else the online step's own ``solve``.
+    The ADP step is the controller's own batch evaluation (its block kernel where it applies).
     """
-    args = ctl._get(ref).args  # the packed design the online step runs on
-    kernel = _certify_jit.solve_block if _certify_jit.supports(args[1]) else _adp_jit.solve
-    H = np.ascontiguousarray(H, dtype=np.float64)
-    now = np.empty((len(H), len(_adp_jit.OUT_COLUMNS)))
-    kernel(H, *args, now)
-    nxt = np.empty_like(now)
-    kernel(np.ascontiguousarray(now[:, 2:5]), *args, nxt)
+    now = ctl.evaluate_batch_full(H, ref)
+    nxt = ctl.evaluate_batch_full(now[:, 2:5], ref)
     x = H - ref.h_arr
     n2 = np.einsum("ki,ki->k", x, x)
     at_ref = n2 <= EXCLUDE_M**2
