@@ -12,9 +12,9 @@ interpreter and array overhead, so one RK4 prediction over the controller's step
 hundreds of µs; compiled, a prediction costs well under a microsecond, which is what the
 ADP controller's online step and the stability certificate's grid need.
 
-Kernels are compiled on first use in a process (a few seconds). They are deliberately not
-cached on disk: numba keys its cache on this file alone, so an edit of the expressions in
-model.py would silently run a stale kernel.
+Kernels are compiled on first use and cached on disk in a directory named by a hash of
+the package's sources (:mod:`daemon._jitcache`): numba alone keys its cache on this file,
+so an edit of the expressions in model.py would otherwise run a stale kernel.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon import model as _m
+from daemon._jitcache import ENABLED as JIT_CACHE
 
 __all__ = ["pack", "rates_batch", "step_batch", "step_point", "rates_point"]
 
@@ -102,7 +103,7 @@ def _saturate(h: float, d: float, hmax: float) -> float:
     return d
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def rates_point(h1: float, h2: float, h3: float, u: float, pt: _JitParams) -> tuple[float, float, float]:
     """Saturated level rates at one state (the semantics of :func:`daemon.model.rhs`)."""
     d1, d2, d3 = _derivatives(h1, h2, h3, u, pt, _OPS)
@@ -118,7 +119,7 @@ def _clip(x: float, hmax: float) -> float:
     return x
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def step_point(
     h1: float, h2: float, h3: float, u: float, dt: float, substeps: int, pt: _JitParams
 ) -> tuple[float, float, float]:
@@ -138,7 +139,7 @@ def step_point(
     return x1, x2, x3
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def _rates_batch(h: NDArray[np.float64], u: NDArray[np.float64], pp: NDArray[np.float64]) -> NDArray[np.float64]:
     pt = unpack(pp)
     out = np.empty_like(h)
@@ -147,7 +148,7 @@ def _rates_batch(h: NDArray[np.float64], u: NDArray[np.float64], pp: NDArray[np.
     return out
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def _step_batch(
     h: NDArray[np.float64], u: NDArray[np.float64], dt: float, substeps: int, pp: NDArray[np.float64]
 ) -> NDArray[np.float64]:

@@ -14,6 +14,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import step_point, unpack
 
 __all__ = ["prune_structured", "solve", "solve_point", "pack", "pack_point", "pack_fx", "OUT_COLUMNS"]
@@ -21,7 +22,7 @@ __all__ = ["prune_structured", "solve", "solve_point", "pack", "pack_point", "pa
 OUT_COLUMNS = ("u", "J", "h1_next", "h2_next", "h3_next", "candidate", "matrix", "stage", "feasible")
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def prune_structured(p: NDArray[np.float64], r: NDArray[np.float64], eps: float, scale: float) -> NDArray[np.int64]:
     """Greedy relaxed pruning of matrices sharing their state block (positions kept, in visiting order).
 
@@ -95,7 +96,7 @@ def _quad(M: NDArray[np.float64], x0: float, x1: float, x2: float) -> float:
     )
 
 
-@numba.njit(fastmath=True)
+@numba.njit(fastmath=True, cache=JIT_CACHE)
 def _affine_min(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> float:
     """``min_t 2 (p_t · x) + r_t`` over ``t`` in [lo, hi) (columns of ``pt``, shape (3, n)): SIMD."""
     m = np.inf
@@ -105,7 +106,7 @@ def _affine_min(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: in
     return m
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def _affine_argmin(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> tuple[float, int]:
     m = np.inf
     arg = -1
@@ -128,7 +129,7 @@ def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
     return (i0 * n + i1) * n + i2
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def _solve_state(
     h0: float,
     h1: float,
@@ -234,7 +235,7 @@ def _solve_state(
     return u, best_J, bx0, bx1, bx2, best_j, gidx[t_star], stage, feasible
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def _solve(
     H: NDArray[np.float64],
     cand: NDArray[np.float64],
@@ -269,14 +270,14 @@ def _unpack_args(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np
     return cand, offsets, fx, iv, tab[:3], tab[3], reg_ptr, gidx
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64], out: NDArray[np.float64]) -> None:
     """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap call."""
     cand, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
     _solve(H, cand, offsets, fx, ix, pt, r, reg_ptr, gidx, out)
 
 
-@numba.njit
+@numba.njit(cache=JIT_CACHE)
 def solve_point(h: NDArray[np.float64], buf: NDArray[np.float64]) -> tuple[float, float, int, int, int, bool]:
     """The ADP step for one state ``h`` (shape (3,)): ``u, J, candidate, matrix, stage, feasible``.
 

@@ -26,6 +26,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import _OPS, N_PACKED, _JitParams, _clip, _derivatives, _saturate
 from daemon.control._adp_jit import (
     FX_AD, FX_DELTA, FX_P, FX_PP, FX_Q, FX_R, FX_UEQ, FX_UMAX, FX_UMIN, IX_CONSTRAINED, IX_HEADER, IX_LINEAR,
@@ -50,91 +51,98 @@ def _rates(h1: float, h2: float, h3: float, u: float, pt: _JitParams) -> tuple[f
     return _saturate(h1, d1, pt.hmax), _saturate(h2, d2, pt.hmax), _saturate(h3, d3, pt.hmax)
 
 
+@numba.njit(inline="always")
+def _stage(
+    x1: NDArray[np.float64], x2: NDArray[np.float64], x3: NDArray[np.float64], c: float,
+    p1: NDArray[np.float64], p2: NDArray[np.float64], p3: NDArray[np.float64], u: NDArray[np.float64], n: int,
+    o1: NDArray[np.float64], o2: NDArray[np.float64], o3: NDArray[np.float64], pt: _JitParams,
+) -> None:
+    """One RK4 stage on the lanes: ``o = rates(x + c p, u)``."""
+    for i in range(n):
+        o1[i], o2[i], o3[i] = _rates(x1[i] + c * p1[i], x2[i] + c * p2[i], x3[i] + c * p3[i], u[i], pt)
+
+
+@numba.njit(inline="always")
+def _stage_u(
+    x1: NDArray[np.float64], x2: NDArray[np.float64], x3: NDArray[np.float64], u: NDArray[np.float64], n: int,
+    o1: NDArray[np.float64], pt: _JitParams,
+) -> None:
+    """The first level's rate only: the others do not depend on the input (the compiler drops them)."""
+    for i in range(n):
+        o1[i] = _rates(x1[i], x2[i], x3[i], u[i], pt)[0]
+
+
+@numba.njit(inline="always")
+def _predict_block(
+    h: NDArray[np.float64], u: NDArray[np.float64], n: int, dt: float, substeps: int,
+    y: NDArray[np.float64], k: NDArray[np.float64], pt: _JitParams,
+) -> None:
+    """``y[:, i] = step_point(h[:, i], u[i])`` for lanes ``i < n``; ``k`` is (14, BLOCK) scratch.
+
+    ``k[12:14]`` hold the rates of levels 2 and 3 at ``h`` (:func:`_shared_rates`): they
+    do not depend on the input, so the first stage of every candidate reuses them.
+    """
+    hs = dt / substeps
+    half = 0.5 * hs
+    sixth = hs / 6.0
+    hmax = pt.hmax
+    y1, y2, y3 = y[0], y[1], y[2]
+    a1, a2, a3, b1, b2, b3, c1, c2, c3, d1, d2, d3 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8], k[9], k[10], k[11]
+    y1[:n] = h[0, :n]
+    y2[:n] = h[1, :n]
+    y3[:n] = h[2, :n]
+    for s in range(substeps):
+        if s == 0:
+            _stage_u(y1, y2, y3, u, n, a1, pt)
+            A2, A3 = k[12], k[13]
+        else:
+            # a = rates(y) as rates(y + 0 * y): x + 0.0 * x == x for finite x, and the
+            # rates of a non-finite state are non-finite either way
+            _stage(y1, y2, y3, 0.0, y1, y2, y3, u, n, a1, a2, a3, pt)
+            A2, A3 = a2, a3
+        _stage(y1, y2, y3, half, a1, A2, A3, u, n, b1, b2, b3, pt)
+        _stage(y1, y2, y3, half, b1, b2, b3, u, n, c1, c2, c3, pt)
+        _stage(y1, y2, y3, hs, c1, c2, c3, u, n, d1, d2, d3, pt)
+        for i in range(n):
+            y1[i] = _clip(y1[i] + sixth * (a1[i] + 2.0 * b1[i] + 2.0 * c1[i] + d1[i]), hmax)
+            y2[i] = _clip(y2[i] + sixth * (A2[i] + 2.0 * b2[i] + 2.0 * c2[i] + d2[i]), hmax)
+            y3[i] = _clip(y3[i] + sixth * (A3[i] + 2.0 * b3[i] + 2.0 * c3[i] + d3[i]), hmax)
+
+
+@numba.njit(inline="always")
+def _shared_rates(h: NDArray[np.float64], u: NDArray[np.float64], n: int, k: NDArray[np.float64], pt: _JitParams) -> None:
+    """``k[12:14]``: the rates of levels 2 and 3 at ``h`` (any input ``u``) for :func:`_predict_block`."""
+    _stage(h[0], h[1], h[2], 0.0, h[0], h[1], h[2], u, n, k[0], k[12], k[13], pt)
+
+
+@numba.njit(fastmath=True, cache=JIT_CACHE)
+def _affine_min_lanes(
+    pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x: NDArray[np.float64], n: int,
+    m: NDArray[np.float64],
+) -> None:
+    """``m[i] = _affine_min(pt, r, lo, hi, x[:, i])`` for lanes ``i < n``, the lanes innermost (SIMD)."""
+    x0, x1, x2 = x[0], x[1], x[2]
+    for i in range(n):
+        m[i] = np.inf
+    for t in range(lo, hi):
+        p0, p1, p2, rt = pt[0, t], pt[1, t], pt[2, t], r[t]
+        for i in range(n):
+            m[i] = min(m[i], 2.0 * (p0 * x0[i] + p1 * x1[i] + p2 * x2[i]) + rt)
+
+
 @functools.lru_cache(maxsize=8)
 def _kernel(pp: tuple[float, ...]) -> Any:
     """The block kernel compiled for the plant parameters ``pp`` (:func:`daemon._model_jit.pack`).
 
-    The parameters are compile-time constants of the kernel: the model's choice between a
-    square root and a general power (``alpha == 0.5``) is then decided by the compiler,
-    and the vectorised loops do not compute the power they do not need.
+    The parameters are compile-time constants of the kernel (its one closure variable; the
+    helpers it calls take them as an argument and are inlined): the model's choice between
+    a square root and a general power (``alpha == 0.5``) is then decided by the compiler,
+    and the vectorised loops do not compute the power they do not need. With only plain
+    numbers in its closure, the kernel is cached on disk like the module-level ones.
     """
     PT = _JitParams(pp[0], pp[1], pp[2], pp[3], pp[4], pp[5], tuple(pp[6:9]), tuple(pp[9:12]), pp[12], pp[13], pp[14])
 
-    @numba.njit(error_model="numpy")
-    def _stage(
-        x1: NDArray[np.float64], x2: NDArray[np.float64], x3: NDArray[np.float64], c: float,
-        p1: NDArray[np.float64], p2: NDArray[np.float64], p3: NDArray[np.float64], u: NDArray[np.float64], n: int,
-        o1: NDArray[np.float64], o2: NDArray[np.float64], o3: NDArray[np.float64],
-    ) -> None:
-        """One RK4 stage on the lanes: ``o = rates(x + c p, u)``."""
-        for i in range(n):
-            o1[i], o2[i], o3[i] = _rates(x1[i] + c * p1[i], x2[i] + c * p2[i], x3[i] + c * p3[i], u[i], PT)
-
-    @numba.njit(error_model="numpy")
-    def _stage_u(
-        x1: NDArray[np.float64], x2: NDArray[np.float64], x3: NDArray[np.float64], u: NDArray[np.float64], n: int,
-        o1: NDArray[np.float64],
-    ) -> None:
-        """The first level's rate only: the others do not depend on the input (the compiler drops them)."""
-        for i in range(n):
-            o1[i] = _rates(x1[i], x2[i], x3[i], u[i], PT)[0]
-
-    @numba.njit(error_model="numpy")
-    def _predict_block(
-        h: NDArray[np.float64], u: NDArray[np.float64], n: int, dt: float, substeps: int,
-        y: NDArray[np.float64], k: NDArray[np.float64],
-    ) -> None:
-        """``y[:, i] = step_point(h[:, i], u[i])`` for lanes ``i < n``; ``k`` is (14, BLOCK) scratch.
-
-        ``k[12:14]`` hold the rates of levels 2 and 3 at ``h`` (:func:`_shared_rates`): they
-        do not depend on the input, so the first stage of every candidate reuses them.
-        """
-        hs = dt / substeps
-        half = 0.5 * hs
-        sixth = hs / 6.0
-        hmax = PT.hmax
-        y1, y2, y3 = y[0], y[1], y[2]
-        a1, a2, a3, b1, b2, b3, c1, c2, c3, d1, d2, d3 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8], k[9], k[10], k[11]
-        y1[:n] = h[0, :n]
-        y2[:n] = h[1, :n]
-        y3[:n] = h[2, :n]
-        for s in range(substeps):
-            if s == 0:
-                _stage_u(y1, y2, y3, u, n, a1)
-                A2, A3 = k[12], k[13]
-            else:
-                # a = rates(y) as rates(y + 0 * y): x + 0.0 * x == x for finite x, and the
-                # rates of a non-finite state are non-finite either way
-                _stage(y1, y2, y3, 0.0, y1, y2, y3, u, n, a1, a2, a3)
-                A2, A3 = a2, a3
-            _stage(y1, y2, y3, half, a1, A2, A3, u, n, b1, b2, b3)
-            _stage(y1, y2, y3, half, b1, b2, b3, u, n, c1, c2, c3)
-            _stage(y1, y2, y3, hs, c1, c2, c3, u, n, d1, d2, d3)
-            for i in range(n):
-                y1[i] = _clip(y1[i] + sixth * (a1[i] + 2.0 * b1[i] + 2.0 * c1[i] + d1[i]), hmax)
-                y2[i] = _clip(y2[i] + sixth * (A2[i] + 2.0 * b2[i] + 2.0 * c2[i] + d2[i]), hmax)
-                y3[i] = _clip(y3[i] + sixth * (A3[i] + 2.0 * b3[i] + 2.0 * c3[i] + d3[i]), hmax)
-
-    @numba.njit(error_model="numpy")
-    def _shared_rates(h: NDArray[np.float64], u: NDArray[np.float64], n: int, k: NDArray[np.float64]) -> None:
-        """``k[12:14]``: the rates of levels 2 and 3 at ``h`` (any input ``u``) for :func:`_predict_block`."""
-        _stage(h[0], h[1], h[2], 0.0, h[0], h[1], h[2], u, n, k[0], k[12], k[13])
-
-    @numba.njit(fastmath=True)
-    def _affine_min_lanes(
-        pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x: NDArray[np.float64], n: int,
-        m: NDArray[np.float64],
-    ) -> None:
-        """``m[i] = _affine_min(pt, r, lo, hi, x[:, i])`` for lanes ``i < n``, the lanes innermost (SIMD)."""
-        x0, x1, x2 = x[0], x[1], x[2]
-        for i in range(n):
-            m[i] = np.inf
-        for t in range(lo, hi):
-            p0, p1, p2, rt = pt[0, t], pt[1, t], pt[2, t], r[t]
-            for i in range(n):
-                m[i] = min(m[i], 2.0 * (p0 * x0[i] + p1 * x1[i] + p2 * x2[i]) + rt)
-
-    @numba.njit
+    @numba.njit(error_model="numpy", cache=JIT_CACHE)
     def _solve_block(
         H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64],
         out: NDArray[np.float64],
@@ -183,12 +191,12 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                 best_j[i] = -1
                 bx[0, i] = bx[1, i] = bx[2, i] = 0.0
             uu[:n] = cand[0]
-            _shared_rates(h, uu, n, kk)
+            _shared_rates(h, uu, n, kk, PT)
             # stage 1: every candidate for every state of the block
             for j in range(nc):
                 v = cand[j]
                 uu[:n] = v
-                _predict_block(h, uu, n, dt, substeps, y, kk)
+                _predict_block(h, uu, n, dt, substeps, y, kk, PT)
                 dv = v - ueq
                 for i in range(n):
                     xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
@@ -234,7 +242,7 @@ def _kernel(pp: tuple[float, ...]) -> Any:
             for t in range(nw):
                 for i in range(n):
                     uu[i] = cand[best_j[i]] + offsets[t]
-                _predict_block(h, uu, n, dt, substeps, y, kk)
+                _predict_block(h, uu, n, dt, substeps, y, kk, PT)
                 for i in range(n):
                     v = uu[i]
                     if not ok[i] or v < umin - 1e-12 or v > umax + 1e-12:
