@@ -96,12 +96,24 @@ def _quad(M: NDArray[np.float64], x0: float, x1: float, x2: float) -> float:
     )
 
 
+@numba.njit(inline="always")
+def _affine(pt: NDArray[np.float64], r: NDArray[np.float64], t: int, x0: float, x1: float, x2: float) -> float:
+    """``2 p_tᵀ x + r_t``: the affine part of matrix ``t`` (column ``t`` of ``pt``) at ``x``."""
+    return 2.0 * (pt[0, t] * x0 + pt[1, t] * x1 + pt[2, t] * x2) + r[t]
+
+
+@numba.njit(inline="always")
+def _cost(L0: float, R: float, dv: float, P: NDArray[np.float64], x0: float, x1: float, x2: float, vhat: float) -> float:
+    """``L(x, v) + V̂(x₊)``: stage cost ``L0 + R dv²`` (``L0 = xᵀQx``), then ``x₊ᵀPx₊`` plus the affine part ``vhat``."""
+    return L0 + R * dv * dv + _quad(P, x0, x1, x2) + vhat
+
+
 @numba.njit(fastmath=True, cache=JIT_CACHE)
 def _affine_min(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> float:
     """``min_t 2 (p_t · x) + r_t`` over ``t`` in [lo, hi) (columns of ``pt``, shape (3, n)): SIMD."""
     m = np.inf
     for t in range(lo, hi):
-        a = 2.0 * (pt[0, t] * x0 + pt[1, t] * x1 + pt[2, t] * x2) + r[t]
+        a = _affine(pt, r, t, x0, x1, x2)
         m = min(m, a)
     return m
 
@@ -111,11 +123,24 @@ def _affine_argmin(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi:
     m = np.inf
     arg = -1
     for t in range(lo, hi):
-        a = 2.0 * (pt[0, t] * x0 + pt[1, t] * x1 + pt[2, t] * x2) + r[t]
+        a = _affine(pt, r, t, x0, x1, x2)
         if a < m:
             m = a
             arg = t
     return m, arg
+
+
+@numba.njit(inline="always")
+def _winner_matrix(
+    pt: NDArray[np.float64], r: NDArray[np.float64], reg_ptr: NDArray[np.int64], lo: int, hi: int,
+    x0: float, x1: float, x2: float,
+) -> tuple[float, int]:
+    """The stage-1 winner's matrix in columns [lo, hi) and its affine part; for a non-finite
+    prediction a NaN value and the first column of the full set (the last region entry)."""
+    vmin, t_star = _affine_argmin(pt, r, lo, hi, x0, x1, x2)
+    if t_star < 0:
+        return np.nan, reg_ptr[reg_ptr.shape[0] - 2]
+    return vmin, t_star
 
 
 @numba.njit(inline="always")
@@ -192,7 +217,7 @@ def _solve_state(
         x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
         g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
         dv = v - ueq
-        J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
+        J = _cost(L0, R, dv, P, x0, x1, x2, _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2))
         if J < best_J:
             best_J, best_j = J, j
             bx0, bx1, bx2 = y0, y1, y2
@@ -208,16 +233,11 @@ def _solve_state(
         g = g_now if region_current else _region(bx0, bx1, bx2, hmax, n_axis)
         lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
     x0, x1, x2 = bx0 - fx[0], bx1 - fx[1], bx2 - fx[2]
-    vmin, t_star = _affine_argmin(pt, r, lo, hi_t, x0, x1, x2)
-    if t_star < 0:  # non-finite prediction: report the cost as NaN, matrix of the full set
-        t_star = reg_ptr[reg_ptr.shape[0] - 2]
-        vmin = np.nan
+    vmin, t_star = _winner_matrix(pt, r, reg_ptr, lo, hi_t, x0, x1, x2)
     u = cand[best_j]
-    dv = u - ueq
-    best_J = L0 + R * dv * dv + _quad(P, x0, x1, x2) + vmin
+    best_J = _cost(L0, R, u - ueq, P, x0, x1, x2, vmin)
     stage = 1
     if offsets.shape[0] > 0 and feasible:
-        p0, p1, p2, rr = pt[0, t_star], pt[1, t_star], pt[2, t_star], r[t_star]
         v0 = u
         for t in range(offsets.shape[0]):
             v = v0 + offsets[t]
@@ -227,8 +247,7 @@ def _solve_state(
             if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
                 continue
             z0, z1, z2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
-            dv = v - ueq
-            J = L0 + R * dv * dv + _quad(P, z0, z1, z2) + 2.0 * (p0 * z0 + p1 * z1 + p2 * z2) + rr
+            J = _cost(L0, R, v - ueq, P, z0, z1, z2, _affine(pt, r, t_star, z0, z1, z2))
             if J < best_J:
                 best_J, u, stage = J, v, 2
                 bx0, bx1, bx2 = y0, y1, y2

@@ -9,8 +9,10 @@ the compiler turns into SIMD instructions. Each prediction performs the same flo
 operations in the same order as ``step_point`` (the model's own compiled expressions, no
 reassociation); the first stage's rates of levels 2 and 3, which do not depend on the input,
 are computed once per state for all candidates. The minimum over the affine parts runs with
-the states innermost, with the expression and fast-math flags of ``_adp_jit._affine_min``;
-the rest of the choice among candidates is the scalar one of ``solve`` with the same helpers.
+the states innermost, with the expression and fast-math flags of ``_adp_jit._affine_min``.
+The choice among candidates is ``solve``'s, made of the same compiled pieces (the unpacking,
+the cost ``_cost``, the affine part ``_affine``, the winner's matrix ``_winner_matrix``), so
+that only the loop order differs.
 The output is bit-identical to ``solve`` (the test suite checks it on random states).
 
 Covered: the nonlinear predictor without state constraint (ADP-1, ADP-2). The other cases
@@ -29,8 +31,9 @@ from numpy.typing import NDArray
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import _OPS, N_PACKED, _JitParams, _clip, _derivatives, _saturate
 from daemon.control._adp_jit import (
-    FX_AD, FX_DELTA, FX_P, FX_PP, FX_Q, FX_R, FX_UEQ, FX_UMAX, FX_UMIN, IX_CONSTRAINED, IX_HEADER, IX_LINEAR,
-    IX_NAXIS, IX_NC, IX_NPTR, IX_NW, IX_SUBSTEPS, _affine_argmin, _predict, _quad, _region,
+    FX_AD, FX_DELTA, FX_P, FX_PP, FX_Q, FX_R, FX_UEQ, FX_UMAX, FX_UMIN, IX_CONSTRAINED, IX_LINEAR,
+    IX_NAXIS, IX_SUBSTEPS, _affine, _cost, _predict, _quad, _region, _unpack_args,
+    _winner_matrix,
 )
 
 __all__ = ["solve_block", "supports", "BLOCK"]
@@ -125,9 +128,8 @@ def _affine_min_lanes(
     for i in range(n):
         m[i] = np.inf
     for t in range(lo, hi):
-        p0, p1, p2, rt = pt[0, t], pt[1, t], pt[2, t], r[t]
         for i in range(n):
-            m[i] = min(m[i], 2.0 * (p0 * x0[i] + p1 * x1[i] + p2 * x2[i]) + rt)
+            m[i] = min(m[i], _affine(pt, r, t, x0[i], x1[i], x2[i]))
 
 
 @functools.lru_cache(maxsize=8)
@@ -147,16 +149,8 @@ def _kernel(pp: tuple[float, ...]) -> Any:
         H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        nc = iv[IX_NC]
-        nw = iv[IX_NW]
-        nptr = iv[IX_NPTR]
-        fx = fv[: FX_PP + 15]
-        cand = fv[FX_PP + 15 : FX_PP + 15 + nc]
-        offsets = fv[FX_PP + 15 + nc : FX_PP + 15 + nc + nw]
-        reg_ptr = iv[IX_HEADER : IX_HEADER + nptr]
-        gidx = iv[IX_HEADER + nptr :]
-        pt = tab[:3]
-        r = tab[3]
+        cand, offsets, fx, _, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
+        nc, nw = cand.shape[0], offsets.shape[0]
         n_axis = iv[IX_NAXIS]
         substeps = iv[IX_SUBSTEPS]
         Q = fx[FX_Q:FX_R]
@@ -207,7 +201,7 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                     if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
                         continue
                     x0, x1, x2 = xs[0, i], xs[1, i], xs[2, i]
-                    J = L0[i] + R * dv * dv + _quad(P, x0, x1, x2) + mins[i]
+                    J = _cost(L0[i], R, dv, P, x0, x1, x2, mins[i])
                     if J < best_J[i]:
                         best_J[i], best_j[i] = J, j
                         bx[0, i], bx[1, i], bx[2, i] = y0, y1, y2
@@ -224,13 +218,9 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                     g = _region(bx[0, i], bx[1, i], bx[2, i], hmax, n_axis)
                     lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
                 x0, x1, x2 = bx[0, i] - fx[0], bx[1, i] - fx[1], bx[2, i] - fx[2]
-                vmin, t_star = _affine_argmin(pt, r, lo, hi_t, x0, x1, x2)
-                if t_star < 0:
-                    t_star = last_lo
-                    vmin = np.nan
+                vmin, t_star = _winner_matrix(pt, r, reg_ptr, lo, hi_t, x0, x1, x2)
                 u = cand[best_j[i]]
-                dv = u - ueq
-                best_J[i] = L0[i] + R * dv * dv + _quad(P, x0, x1, x2) + vmin
+                best_J[i] = _cost(L0[i], R, u - ueq, P, x0, x1, x2, vmin)
                 ts[i] = t_star
                 ok[i] = feasible == 1.0
                 row[0] = u
@@ -251,7 +241,7 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                     z0, z1, z2 = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
                     q = ts[i]
                     dv = v - ueq
-                    J = L0[i] + R * dv * dv + _quad(P, z0, z1, z2) + 2.0 * (pt[0, q] * z0 + pt[1, q] * z1 + pt[2, q] * z2) + r[q]
+                    J = _cost(L0[i], R, dv, P, z0, z1, z2, _affine(pt, r, q, z0, z1, z2))
                     if J < best_J[i]:
                         best_J[i] = J
                         row[0] = v

@@ -39,6 +39,8 @@ __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
 _solve_point = _adp_jit.solve_point
 _ndarray = np.ndarray
 _F64 = np.dtype(np.float64)
+#: builds a Command without the named tuple's ``__new__`` (its keyword handling costs 0.3 µs)
+_new_command = tuple.__new__
 
 #: controller name -> (refinement stage, state constraint and reduced set)
 VARIANTS: dict[str, tuple[bool, bool]] = {"ADP-1": (False, False), "ADP-2": (True, False), "ADP-3": (False, True)}
@@ -157,9 +159,9 @@ class AdpController(Controller):
         if type(h) is not _ndarray or h.dtype is not _F64 or h.ndim != 1:
             h = np.asarray(h, dtype=np.float64).reshape(3)
         u, cost, cand, matrix, stage, feasible = _solve_point(h, buf)
-        return Command(u, {
+        return _new_command(Command, (u, {
             "candidate": cand, "v": u, "cost": cost, "matrix": matrix, "stage": stage, "feasible": feasible,
-        })
+        }))
 
     def evaluate_batch(
         self, h_batch: ArrayLike, ref: Equilibrium
