@@ -84,7 +84,9 @@ class LoopSettings:
         tick: ``"thread"`` (default: precise absolute sleeps in a real-time thread) or
             ``"asyncio"`` (``asyncio.sleep`` on the event loop; imprecise, for comparison).
         spin_us: the thread sleeps until this long before a deadline, then spins (µs),
-            default 50; 0 .. period.
+            default 150; 0 .. period. The spin covers the wake-up latency of the sleep:
+            on a VM whose host deschedules an idle vCPU it reaches 100–350 µs, and at
+            100 Hz each 100 µs of spin costs 1 % of a core (bench/loop_timing.py --spin-us).
         realtime_priority: SCHED_FIFO priority of the loop thread, 1..99, or 0 (default)
             for the normal scheduler; needs CAP_SYS_NICE (the systemd unit grants it).
         switch_interval_us: Python's thread switch interval in real time (µs), default 200:
@@ -108,7 +110,7 @@ class LoopSettings:
     period: float = 0.01
     fast: bool = False
     tick: Literal["thread", "asyncio"] = "thread"
-    spin_us: float = 50.0
+    spin_us: float = 150.0
     realtime_priority: int = 0
     switch_interval_us: float = 200.0
     high_limit: float = 0.34
