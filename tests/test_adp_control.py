@@ -77,8 +77,9 @@ def test_batch_evaluation_matches_update(controllers) -> None:
     for c in controllers.values():
         u, J, hn = c.evaluate_batch(H, REF)
         for k, h in enumerate(H):
-            cmd = c.update(h, REF)
-            assert cmd.u == u[k] and cmd.diagnostics["cost"] == J[k]
+            cmd = c.update(h, REF)  # the batch is the memoryless law: update's "v"
+            assert cmd.diagnostics["v"] == u[k] and cmd.diagnostics["cost"] == J[k]
+            assert cmd.u == u[k] or cmd.diagnostics["held"]
         assert hn.shape == (50, 3)
         full = c.evaluate_batch_full(H, REF)
         for k, h in enumerate(H):
@@ -182,3 +183,54 @@ def test_adp3_with_the_region_of_the_current_state(tmp_path) -> None:
         g = int(np.ravel_multi_index(tuple(np.minimum((h / P.hmax * 4).astype(int), 3)), (4, 4, 4)))
         if cmd.diagnostics["feasible"]:
             assert cmd.diagnostics["matrix"] in set(d.region_idx[d.region_ptr[g] : d.region_ptr[g + 1]])
+
+
+def _value(design, h: np.ndarray, v: float) -> float:
+    """``L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` in numpy from the design's arrays (the unconstrained stage-1 value)."""
+    x, xn = h - REF.h_arr, step(h, v, design.settings.delta, P, design.settings.substeps) - REF.h_arr
+    return float(x @ design.Q @ x + design.R * (v - REF.u) ** 2 + xn @ design.P @ xn + np.min(2.0 * design.p @ xn + design.r))
+
+
+def test_the_hold_keeps_the_previous_command_only_within_its_margin(settings) -> None:
+    c = AdpController("ADP-2", settings, P)
+    c.prepare(REF)
+    m = settings.hold_margin
+    assert m > 0
+    # a slow drift with noise, so that the best choice changes now and then and flips on the noise
+    rng = np.random.default_rng(11)
+    H = np.linspace([0.08, 0.15, 0.16], [0.12, 0.20, 0.20], 600) + rng.normal(0.0, 5e-4, (600, 3))
+    prev, held = None, 0
+    for h in H:
+        cmd = c.update(h, REF)
+        d = cmd.diagnostics
+        if d["held"]:
+            held += 1
+            assert prev is not None and cmd.u == prev != d["v"]
+            assert _value(c.design(REF), h, prev) <= d["cost"] + m * abs(d["cost"]) + 1e-12
+        else:
+            assert cmd.u == d["v"]
+            if prev is not None and d["v"] != prev:  # the previous command was not good enough
+                assert _value(c.design(REF), h, prev) > d["cost"] + m * abs(d["cost"]) - 1e-12
+        prev = cmd.u
+    assert held > 0
+    c.reset()  # forgets the previous command: the first step is the memoryless choice
+    first = c.update(H[0], REF)
+    assert not first.diagnostics["held"] and first.u == first.diagnostics["v"]
+
+
+def test_without_the_hold_update_is_the_memoryless_law(tmp_path) -> None:
+    c = AdpController("ADP-2", AdpSettings(cache_dir=str(tmp_path), hold_margin=0.0), P)
+    c.prepare(REF)
+    H = np.linspace([0.08, 0.15, 0.16], [0.12, 0.20, 0.20], 300)
+    u = c.evaluate_batch(H, REF)[0]
+    assert [c.update(h, REF).u for h in H] == list(u)
+
+
+def test_the_hold_stops_adp2_chattering_on_noise_in_s2(tmp_path) -> None:
+    changes = {}
+    for m in (0.0, 0.01):
+        c = AdpController("ADP-2", AdpSettings(cache_dir=str(tmp_path), hold_margin=m), P)
+        met = run_closed_loop(c, get_scenario("S2"), P).metrics()
+        changes[m] = (met["input_changes"], met["ise"])
+    assert changes[0.0][0] > 1000 and changes[0.01][0] < 50
+    assert changes[0.01][1] <= changes[0.0][1] * 1.02  # and the ISE is no worse than 2 %

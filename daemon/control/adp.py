@@ -37,6 +37,7 @@ from daemon.model import Equilibrium, PlantParams
 __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
 
 _solve_point = _adp_jit.solve_point
+_cost_point = _adp_jit.cost_point
 _ndarray = np.ndarray
 _F64 = np.dtype(np.float64)
 #: builds a Command without the named tuple's ``__new__`` (its keyword handling costs 0.3 µs)
@@ -77,6 +78,8 @@ class AdpController(Controller):
         self._online: dict[Equilibrium, _Online] = {}
         self._lock = threading.Lock()
         self._last: tuple[Equilibrium, _Online] | None = None
+        self._hold = settings.hold_margin
+        self._prev: float | None = None  # the previous command, for the switching hysteresis
 
     # -- preparation ------------------------------------------------------------------
 
@@ -94,6 +97,10 @@ class AdpController(Controller):
         online = self._build(design)
         with self._lock:
             self._online = {**self._online, design.ref: online}
+
+    def reset(self) -> None:
+        """Forget the previous command (the switching hysteresis starts afresh)."""
+        self._prev = None
 
     def is_prepared(self, ref: Equilibrium) -> bool:
         return ref in self._online
@@ -149,24 +156,37 @@ class AdpController(Controller):
     # -- online -----------------------------------------------------------------------
 
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
-        """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage.
+        """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage, held.
 
         The compiled call takes ``h`` itself and returns the result as a tuple (no buffers,
         no conversions): at a few microseconds per step, every interpreter operation counts.
+        With ``hold_margin`` > 0 a new choice replaces the previous command only if that
+        one's value at ``h`` is worse than the best by more than ``hold_margin`` x |J*|
+        (one more prediction, only on the cycles where the choice differs); ``v`` is then
+        still the memoryless law's choice and ``held`` is true.
         """
         last = self._last
         buf = (last[1] if last is not None and last[0] is ref else self._get(ref)).point
         if type(h) is not _ndarray or h.dtype is not _F64 or h.ndim != 1:
             h = np.asarray(h, dtype=np.float64).reshape(3)
-        u, cost, cand, matrix, stage, feasible = _solve_point(h, buf)
+        v, cost, cand, matrix, stage, feasible = _solve_point(h, buf)
+        u, held, prev = v, False, self._prev
+        if prev is not None and v != prev and self._hold > 0.0 and feasible:
+            if _cost_point(h, prev, buf) <= cost + self._hold * abs(cost):
+                u, held = prev, True
+        self._prev = u
         return _new_command(Command, (u, {
-            "candidate": cand, "v": u, "cost": cost, "matrix": matrix, "stage": stage, "feasible": feasible,
+            "candidate": cand, "v": v, "cost": cost, "matrix": matrix, "stage": stage, "feasible": feasible,
+            "held": held,
         }))
 
     def evaluate_batch(
         self, h_batch: ArrayLike, ref: Equilibrium
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """The online step on K states at once: ``(u_star (K,), J_star (K,), h_next (K, 3))``.
+
+        The memoryless law (no switching hysteresis, whatever ``hold_margin``): each row is
+        what :meth:`update` chooses as ``v``, the law the stability certificate evaluates.
 
         ``h_batch`` are levels (m), shape (K, 3); ``h_next`` is the prediction over Δ
         under ``u_star`` (the design's predictor). For the certificate,

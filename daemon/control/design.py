@@ -135,6 +135,13 @@ class AdpSettings:
         region_of: ADP-3 subset of the region of the ``"next"`` (predicted) levels, where
             the value is evaluated, or of the ``"current"`` levels (the paper) ["next"].
         margin: ADP-3 keeps predicted levels in [0, hmax - margin] (m) [0.005].
+        hold_margin: switching hysteresis, relative [0.01]: the command stays at the
+            previous one while that one's cost ``L(x, v) + V̂(f(x, v))`` at the current
+            state is within ``hold_margin`` x |J*| of the best; 0 is the paper's memoryless
+            law. Measured (ADP-2): S2 goes from 3162 input changes (20.7/s over the last
+            50 s, flipping between u_eq and u_eq + Δu on the noise) to 8, S1 from 122 to 7,
+            with ISE 1.0–1.2 % lower; S3 is unchanged (no change, no offset). The stability
+            certificate evaluates the memoryless law.
         cache_dir: design cache directory; "" means ``$TANKD_DESIGN_CACHE`` or the user
             cache (``$XDG_CACHE_HOME`` or ~/.cache)/tankd/designs [""].
     """
@@ -158,6 +165,7 @@ class AdpSettings:
     regions_per_axis: int = 2
     region_of: Literal["next", "current"] = "next"
     margin: float = 0.005
+    hold_margin: float = 0.01
     cache_dir: str = ""
 
     def __post_init__(self) -> None:
@@ -166,7 +174,7 @@ class AdpSettings:
                 raise ConfigError(f"controller.adp.{key} = {getattr(self, key)!r} is not allowed: {allowed}")
 
         # frozen dataclass built directly (not only through load_section): coerce and check
-        for key in ("delta", "r", "epsilon", "state_scale", "refine_du", "margin"):
+        for key in ("delta", "r", "epsilon", "state_scale", "refine_du", "margin", "hold_margin"):
             v = getattr(self, key)
             need(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), key, "a finite number")
             object.__setattr__(self, key, float(v))
@@ -211,6 +219,7 @@ class AdpSettings:
         )
         need(self.region_of in ("next", "current"), "region_of", "choose one of 'next', 'current'")
         need(self.margin >= 0, "margin", "a level margin >= 0 in metres, e.g. 0.005")
+        need(0.0 <= self.hold_margin <= 1.0, "hold_margin", "a relative cost margin from 0 (no hysteresis) to 1, e.g. 0.01")
         need(isinstance(self.cache_dir, str), "cache_dir", "a directory path string ('' for the default)")
 
     def to_dict(self) -> dict[str, Any]:
