@@ -154,31 +154,6 @@ def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
     return (i0 * n + i1) * n + i2
 
 
-@numba.njit(inline="always")
-def _candidate(
-    h0: float, h1: float, h2: float, v: float, L0: float, g_now: int, fx: NDArray[np.float64],
-    ix: NDArray[np.int64], pt: NDArray[np.float64], r: NDArray[np.float64], reg_ptr: NDArray[np.int64],
-) -> tuple[float, float, float, float, float]:
-    """Stage-1 value of one candidate ``v``: ``(J, y0, y1, y2, violation)``.
-
-    ``J = L(x, v) + V̂(f(x, v))`` with the matrices of the prediction's region (or of the
-    current one, ``g_now``, with ``IX_REGION_CURRENT``); ``inf`` for a non-finite
-    prediction (violation 0: never chosen) and, with ``IX_CONSTRAINED``, for a prediction
-    outside [0, hi] (violation > 0: its distance to the box).
-    """
-    y0, y1, y2 = _predict(h0, h1, h2, v, fx, ix[IX_LINEAR] != 0, ix[IX_SUBSTEPS])
-    if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
-        return np.inf, y0, y1, y2, 0.0  # the predictor diverged (too few substeps for this state): no use
-    if ix[IX_CONSTRAINED] != 0:
-        viol = max(max(y0, y1, y2) - fx[FX_HI], -min(y0, y1, y2))
-        if viol > 0.0:
-            return np.inf, y0, y1, y2, viol
-    x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
-    g = g_now if ix[IX_REGION_CURRENT] != 0 else _region(y0, y1, y2, fx[FX_PP], ix[IX_NAXIS])
-    vhat = _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
-    return _cost(L0, fx[FX_R], v - fx[FX_UEQ], fx[FX_P:FX_AD], x0, x1, x2, vhat), y0, y1, y2, 0.0
-
-
 @numba.njit(cache=JIT_CACHE)
 def _solve_state(
     h0: float,
@@ -228,12 +203,22 @@ def _solve_state(
     least_viol = np.inf
     least_j = 0
     for j in range(nc):
-        J, y0, y1, y2, viol = _candidate(h0, h1, h2, cand[j], L0, g_now, fx, ix, pt, r, reg_ptr)
-        if viol > 0.0:
-            if viol < least_viol:
-                least_viol = viol
-                least_j = j
-        elif J < best_J:
+        v = cand[j]
+        y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
+        if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
+            continue  # the predictor diverged (too few substeps for this state): no use
+        if constrained:
+            viol = max(max(y0, y1, y2) - hi, -min(y0, y1, y2))
+            if viol > 0.0:
+                if viol < least_viol:
+                    least_viol = viol
+                    least_j = j
+                continue
+        x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
+        g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
+        dv = v - ueq
+        J = _cost(L0, R, dv, P, x0, x1, x2, _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2))
+        if J < best_J:
             best_J, best_j = J, j
             bx0, bx1, bx2 = y0, y1, y2
     feasible = True
@@ -334,8 +319,9 @@ def solve_point(h: NDArray[np.float64], buf: NDArray[np.float64]) -> tuple[float
 def cost_point(h: NDArray[np.float64], v: float, buf: NDArray[np.float64]) -> float:
     """Stage-1 value ``L(x, v) + V̂(f(x, v))`` of the input ``v`` at levels ``h`` (the hold test of ``update``).
 
-    The value :func:`solve_point` gives a stage-1 candidate; ``inf`` if ``v``'s prediction
-    is not finite or, for a constrained controller, leaves the box.
+    :func:`_solve_state` with ``v`` as the only candidate and no refinement, so the value
+    is the one :func:`solve_point` reports for a stage-1 choice of ``v``; ``inf`` if ``v``
+    is not feasible there (a non-finite prediction or, constrained, one outside the box).
     """
     if h.shape[0] != 3:
         raise ValueError("levels need shape (3,), one per tank")
@@ -343,11 +329,11 @@ def cost_point(h: NDArray[np.float64], v: float, buf: NDArray[np.float64]) -> fl
     fv = buf[3 : 3 + nf]
     iv = buf[3 + nf : 3 + nf + ni].view(np.int64)
     tab = buf[3 + nf + ni : 3 + nf + ni + 4 * nt].reshape((4, nt))
-    _, _, fx, ix, pt, r, reg_ptr, _ = _unpack_args(fv, iv, tab)
-    h0, h1, h2 = h[0], h[1], h[2]
-    L0 = _quad(fx[FX_Q:FX_R], h0 - fx[0], h1 - fx[1], h2 - fx[2])
-    g_now = _region(h0, h1, h2, fx[FX_PP], ix[IX_NAXIS])
-    return _candidate(h0, h1, h2, v, L0, g_now, fx, ix, pt, r, reg_ptr)[0]
+    _, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
+    one = np.empty(1)
+    one[0] = v
+    res = _solve_state(h[0], h[1], h[2], one, offsets[:0], fx, ix, pt, r, reg_ptr, gidx)
+    return res[1] if res[8] else np.inf
 
 
 def pack_point(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]) -> NDArray[np.float64]:
