@@ -296,44 +296,43 @@ def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64]
     _solve(H, cand, offsets, fx, ix, pt, r, reg_ptr, gidx, out)
 
 
-@numba.njit(cache=JIT_CACHE)
-def solve_point(h: NDArray[np.float64], buf: NDArray[np.float64]) -> tuple[float, float, int, int, int, bool]:
-    """The ADP step for one state ``h`` (shape (3,)): ``u, J, candidate, matrix, stage, feasible``.
-
-    The same computation as one row of :func:`solve` (:func:`_solve_state`), on the one
-    vector of :func:`pack_point` and returned as a tuple: two array arguments and no
-    buffers to fill or read, the cheapest call for ``update``.
-    """
-    if h.shape[0] != 3:
-        raise ValueError("levels need shape (3,), one per tank")
+@numba.njit(inline="always")
+def _point_args(buf: NDArray[np.float64]) -> tuple:
+    """The arrays of :func:`_solve_state` from the one vector of :func:`pack_point`."""
     nf, ni, nt = int(buf[0]), int(buf[1]), int(buf[2])
     fv = buf[3 : 3 + nf]
     iv = buf[3 + nf : 3 + nf + ni].view(np.int64)
     tab = buf[3 + nf + ni : 3 + nf + ni + 4 * nt].reshape((4, nt))
-    cand, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
-    res = _solve_state(h[0], h[1], h[2], cand, offsets, fx, ix, pt, r, reg_ptr, gidx)
-    return res[0], res[1], res[5], res[6], res[7], res[8]
+    return _unpack_args(fv, iv, tab)
 
 
 @numba.njit(cache=JIT_CACHE)
-def cost_point(h: NDArray[np.float64], v: float, buf: NDArray[np.float64]) -> float:
-    """Stage-1 value ``L(x, v) + V̂(f(x, v))`` of the input ``v`` at levels ``h`` (the hold test of ``update``).
+def solve_point(
+    h: NDArray[np.float64], buf: NDArray[np.float64], prev: float, hold: float,
+) -> tuple[float, float, float, int, int, int, bool, bool]:
+    """The ADP step for one state ``h`` (shape (3,)) with the switching hysteresis.
 
-    :func:`_solve_state` with ``v`` as the only candidate and no refinement, so the value
-    is the one :func:`solve_point` reports for a stage-1 choice of ``v``; ``inf`` if ``v``
-    is not feasible there (a non-finite prediction or, constrained, one outside the box).
+    Returns ``u, v, J, candidate, matrix, stage, feasible, held``: ``v`` and the rest are
+    one row of :func:`solve` (:func:`_solve_state`, the memoryless law); ``u`` is ``v``,
+    or the previous command ``prev`` (NaN: none) when ``v`` differs from it and ``prev``'s
+    stage-1 value at ``h`` (:func:`_solve_state` with ``prev`` as the only candidate) is
+    within ``hold`` x |J| of ``J`` (``held``). Two array arguments, no buffers to fill or
+    read, the hold test in the same call: the cheapest form for ``update``.
     """
     if h.shape[0] != 3:
         raise ValueError("levels need shape (3,), one per tank")
-    nf, ni, nt = int(buf[0]), int(buf[1]), int(buf[2])
-    fv = buf[3 : 3 + nf]
-    iv = buf[3 + nf : 3 + nf + ni].view(np.int64)
-    tab = buf[3 + nf + ni : 3 + nf + ni + 4 * nt].reshape((4, nt))
-    _, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
-    one = np.empty(1)
-    one[0] = v
-    res = _solve_state(h[0], h[1], h[2], one, offsets[:0], fx, ix, pt, r, reg_ptr, gidx)
-    return res[1] if res[8] else np.inf
+    cand, offsets, fx, ix, pt, r, reg_ptr, gidx = _point_args(buf)
+    h0, h1, h2 = h[0], h[1], h[2]
+    res = _solve_state(h0, h1, h2, cand, offsets, fx, ix, pt, r, reg_ptr, gidx)
+    v, J, feasible = res[0], res[1], res[8]
+    u, held = v, False
+    if hold > 0.0 and feasible and v != prev and not np.isnan(prev):
+        one = np.empty(1)
+        one[0] = prev
+        alt = _solve_state(h0, h1, h2, one, offsets[:0], fx, ix, pt, r, reg_ptr, gidx)
+        if alt[8] and alt[1] <= J + hold * abs(J):
+            u, held = prev, True
+    return u, v, J, res[5], res[6], res[7], feasible, held
 
 
 def pack_point(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -37,7 +37,6 @@ from daemon.model import Equilibrium, PlantParams
 __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
 
 _solve_point = _adp_jit.solve_point
-_cost_point = _adp_jit.cost_point
 _ndarray = np.ndarray
 _F64 = np.dtype(np.float64)
 #: builds a Command without the named tuple's ``__new__`` (its keyword handling costs 0.3 µs)
@@ -79,7 +78,7 @@ class AdpController(Controller):
         self._lock = threading.Lock()
         self._last: tuple[Equilibrium, _Online] | None = None
         self._hold = settings.hold_margin
-        self._prev: float | None = None  # the previous command, for the switching hysteresis
+        self._prev = np.nan  # the previous command (NaN: none), for the switching hysteresis
 
     # -- preparation ------------------------------------------------------------------
 
@@ -100,7 +99,7 @@ class AdpController(Controller):
 
     def reset(self) -> None:
         """Forget the previous command (the switching hysteresis starts afresh)."""
-        self._prev = None
+        self._prev = np.nan
 
     def is_prepared(self, ref: Equilibrium) -> bool:
         return ref in self._online
@@ -162,18 +161,14 @@ class AdpController(Controller):
         no conversions): at a few microseconds per step, every interpreter operation counts.
         With ``hold_margin`` > 0 a new choice replaces the previous command only if that
         one's value at ``h`` is worse than the best by more than ``hold_margin`` x |J*|
-        (one more prediction, only on the cycles where the choice differs); ``v`` is then
-        still the memoryless law's choice and ``held`` is true.
+        (one more prediction in the same compiled call, only on the cycles where the choice
+        differs); ``v`` is then still the memoryless law's choice and ``held`` is true.
         """
         last = self._last
         buf = (last[1] if last is not None and last[0] is ref else self._get(ref)).point
         if type(h) is not _ndarray or h.dtype is not _F64 or h.ndim != 1:
             h = np.asarray(h, dtype=np.float64).reshape(3)
-        v, cost, cand, matrix, stage, feasible = _solve_point(h, buf)
-        u, held, prev = v, False, self._prev
-        if prev is not None and v != prev and self._hold > 0.0 and feasible:
-            if _cost_point(h, prev, buf) <= cost + self._hold * abs(cost):
-                u, held = prev, True
+        u, v, cost, cand, matrix, stage, feasible, held = _solve_point(h, buf, self._prev, self._hold)
         self._prev = u
         return _new_command(Command, (u, {
             "candidate": cand, "v": v, "cost": cost, "matrix": matrix, "stage": stage, "feasible": feasible,
