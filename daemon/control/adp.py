@@ -13,6 +13,10 @@ candidate inputs ``v``, where ``x = h - h_eq`` and ``x₊`` is predicted over th
   chosen; ``region_of = "current"`` takes the region of the current levels for every
   candidate, the paper's literal wording.
 
+All three keep their previous command while its value at the current state is within
+``hold_margin`` x |J*| of the best (switching hysteresis; 0: the memoryless law above,
+which :meth:`AdpController.evaluate_batch` and so the certificate evaluate).
+
 The online step is one compiled routine (:mod:`daemon.control._adp_jit`) shared by
 :meth:`AdpController.update` and :meth:`AdpController.evaluate_batch`, using the shared
 state block ``P`` of the design (``V̂(x) = xᵀPx + min_i (2 p_iᵀx + r_i)``).
