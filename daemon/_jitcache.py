@@ -47,7 +47,7 @@ def code_hash() -> str:
 
 
 def base_dir() -> Path | None:
-    """The configured base directory of the cache, or None when ``TANKD_JIT_CACHE=off``."""
+    """The configured base directory of the cache, or None (``TANKD_JIT_CACHE=off``, or no home directory)."""
     env = os.environ.get("TANKD_JIT_CACHE", "").strip()
     if env.lower() == "off":
         return None
@@ -56,7 +56,12 @@ def base_dir() -> Path | None:
     if os.environ.get("CACHE_DIRECTORY"):  # systemd CacheDirectory=; the first if several
         return Path(os.environ["CACHE_DIRECTORY"].split(":")[0]) / "jit"
     xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "tankd" / "jit"
+    if xdg:
+        return Path(xdg) / "tankd" / "jit"
+    try:
+        return Path.home() / ".cache" / "tankd" / "jit"
+    except RuntimeError:  # no HOME and no password entry: nowhere to cache
+        return None
 
 
 def _prepare(base: Path, key: str) -> Path | None:

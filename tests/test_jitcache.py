@@ -92,3 +92,11 @@ def test_default_location_follows_systemd_and_xdg(monkeypatch: pytest.MonkeyPatc
     assert _jitcache.base_dir() == tmp_path / "xdg" / "tankd" / "jit"
     monkeypatch.setenv("TANKD_JIT_CACHE", "OFF")
     assert _jitcache.base_dir() is None
+    monkeypatch.delenv("TANKD_JIT_CACHE")
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.delenv("HOME", raising=False)
+    def no_home(cls: type) -> Path:
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(Path, "home", classmethod(no_home))
+    assert _jitcache.base_dir() is None
