@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -34,6 +35,8 @@ __all__ = ["ENABLED", "CACHE_DIR", "code_hash", "base_dir"]
 KEEP = 4
 
 _PACKAGE = Path(__file__).resolve().parent
+#: the name of one code version's directory (:func:`code_hash`); nothing else is pruned
+_VERSION_NAME = re.compile(r"[0-9a-f]{16}")
 
 
 def code_hash() -> str:
@@ -65,7 +68,11 @@ def base_dir() -> Path | None:
 
 
 def _prepare(base: Path, key: str) -> Path | None:
-    """Create ``base/key`` (writable) and drop the oldest sibling versions; None if that fails."""
+    """Create ``base/key`` (writable) and drop the oldest sibling versions; None if that fails.
+
+    Only directories named like a version are pruned: ``TANKD_JIT_CACHE`` may point into a
+    directory that holds other things.
+    """
     target = base / key
     try:
         target.mkdir(parents=True, exist_ok=True)
@@ -76,7 +83,8 @@ def _prepare(base: Path, key: str) -> Path | None:
     except OSError:
         return None
     try:
-        versions = sorted((p for p in base.iterdir() if p.is_dir() and p != target),
+        versions = sorted((p for p in base.iterdir()
+                           if p.is_dir() and p != target and _VERSION_NAME.fullmatch(p.name)),
                           key=lambda p: p.stat().st_mtime, reverse=True)
         for old in versions[KEEP - 1:]:
             shutil.rmtree(old, ignore_errors=True)

@@ -72,15 +72,20 @@ def test_the_key_changes_with_any_source_of_the_package(tmp_path: Path, monkeypa
     assert _jitcache.code_hash() != before
 
 
-def test_old_code_versions_are_pruned(tmp_path: Path) -> None:
-    for i in range(_jitcache.KEEP + 2):
-        old = tmp_path / f"old{i}"
+def test_old_code_versions_are_pruned_and_nothing_else(tmp_path: Path) -> None:
+    olds = [f"{i:016x}" for i in range(_jitcache.KEEP + 2)]
+    for i, name in enumerate(olds):
+        old = tmp_path / name
         old.mkdir()
         os.utime(old, (1_000_000 + i, 1_000_000 + i))
-    target = _jitcache._prepare(tmp_path, "current")
-    assert target == tmp_path / "current"
+    other = tmp_path / "not-a-version"
+    other.mkdir()
+    os.utime(other, (1, 1))  # the oldest of all: still not ours to remove
+    current = "c" * 16
+    target = _jitcache._prepare(tmp_path, current)
+    assert target == tmp_path / current
     kept = sorted(p.name for p in tmp_path.iterdir())
-    assert kept == sorted(["current"] + [f"old{i}" for i in range(_jitcache.KEEP + 2)][-(_jitcache.KEEP - 1):])
+    assert kept == sorted([current, "not-a-version"] + olds[-(_jitcache.KEEP - 1):])
 
 
 def test_default_location_follows_systemd_and_xdg(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
