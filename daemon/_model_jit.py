@@ -1,7 +1,7 @@
 """Compiled (numba) evaluation of the plant model: the backend of :func:`daemon.model.rhs` and ``step``.
 
 The physics is not written again here: the expression functions of :mod:`daemon.model`
-(``_inflow``, ``_outflow``, ``_sections``, ``_derivatives``) are compiled as they are, with
+(``_inflow``, ``_outflow``, ``_section``, ``_balance``, ``_derivatives``) are compiled as they are, with
 scalar math operations in place of numpy's and the parameters packed into a named tuple
 with the same attribute names as :class:`~daemon.model.PlantParams`. What this module adds
 is the scalar form of the saturation (a full tank cannot rise, an empty one cannot fall)
@@ -65,10 +65,11 @@ _OPS = _m._Ops(_sqrt, _fmax)
 # compile the model's own expression functions, resolving their calls to each other to
 # the compiled versions
 _compiled: dict[str, Any] = {}
-for _name in ("_inflow", "_outflow", "_sections", "_derivatives"):
+for _name in ("_inflow", "_outflow", "_section", "_sections", "_balance", "_derivatives"):
     _fn = getattr(_m, _name)
     _compiled[_name] = numba.njit(inline="always")(types.FunctionType(_fn.__code__, _compiled, _name))
 _derivatives = _compiled["_derivatives"]
+_inflow, _outflow, _section, _balance = (_compiled[n] for n in ("_inflow", "_outflow", "_section", "_balance"))
 
 #: number of floats in a packed parameter vector (see :func:`pack`)
 N_PACKED = 15

@@ -195,20 +195,29 @@ def _outflow(h: Any, i: int, p: PlantParams, ops: _Ops) -> Any:
     return p.C[i] * (ops.sqrt(x) if p.alpha[i] == 0.5 else x ** p.alpha[i])
 
 
+def _section(h: Any, i: int, p: PlantParams, ops: _Ops) -> Any:
+    if i == 0:
+        return p.a * p.w  # the top tank has a constant section (h unused)
+    if i == 1:
+        return p.c * p.w + (h / p.hmax) * p.b * p.w
+    hf = ops.fmax(h, p.beta3_floor_level)
+    return p.w * ops.sqrt(p.R**2 - (p.R - hf) ** 2)
+
+
 def _sections(h1: Any, h2: Any, h3: Any, p: PlantParams, ops: _Ops) -> tuple[Any, Any, Any]:
-    # h1 is unused: the top tank has a constant section
-    beta1 = p.a * p.w
-    beta2 = p.c * p.w + (h2 / p.hmax) * p.b * p.w
-    h3f = ops.fmax(h3, p.beta3_floor_level)
-    beta3 = p.w * ops.sqrt(p.R**2 - (p.R - h3f) ** 2)
-    return beta1, beta2, beta3
+    return _section(h1, 0, p, ops), _section(h2, 1, p, ops), _section(h3, 2, p, ops)
+
+
+def _balance(q_in: Any, q_out: Any, section: Any) -> Any:
+    # a tank's level rate: the net inflow over its section (each tank drains into the next)
+    return (q_in - q_out) / section
 
 
 def _derivatives(h1: Any, h2: Any, h3: Any, u: Any, p: PlantParams, ops: _Ops) -> tuple[Any, Any, Any]:
     q = _inflow(u, p, ops)
     o1, o2, o3 = _outflow(h1, 0, p, ops), _outflow(h2, 1, p, ops), _outflow(h3, 2, p, ops)
     b1, b2, b3 = _sections(h1, h2, h3, p, ops)
-    return (q - o1) / b1, (o1 - o2) / b2, (o2 - o3) / b3
+    return _balance(q, o1, b1), _balance(o1, o2, b2), _balance(o2, o3, b3)
 
 
 def inflow(u: ArrayLike, p: PlantParams) -> FloatArray:
