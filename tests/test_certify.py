@@ -127,12 +127,42 @@ def test_block_kernel_equals_the_online_step(design: Design, method: str) -> Non
     # random states in and around the box, a length that leaves a partial last block
     H = rng.uniform(-0.02, P.hmax + 0.02, (3 * _certify_jit.BLOCK + 17, 3))
     H[:5] = design.ref.h_arr  # the set point itself
+    # then grid rows (states sharing levels 1 and 2: the row path), of several lengths
+    g = Grid((0.0, 0.0, 0.0), (P.hmax,) * 3, (3, 4, _certify_jit.BLOCK + 40))
+    H = np.concatenate([H, g.points(0, g.size), g.points(7, 7 + _certify_jit.ROW_MIN + 3)])
     one, block = np.empty((len(H), 9)), np.empty((len(H), 9))
     _adp_jit.solve(H, *args, one)
     _certify_jit.solve_block(H, *args, block)
     np.testing.assert_array_equal(block, one)
     if method == "ADP-2":
         assert np.any(one[:, 7] == 2.0)  # the refinement stage did win somewhere
+    # the stage-1 value of the chosen candidate: J* itself for ADP-1, an upper bound for ADP-2
+    value = np.empty(len(H))
+    _certify_jit.value_block(H, design.u_levels[one[:, 5].astype(np.int64)], *args, value)
+    if method == "ADP-1":
+        np.testing.assert_allclose(value, one[:, 1], rtol=1e-13)
+    else:
+        assert np.all(value >= one[:, 1] - 1e-12 * np.abs(one[:, 1]))
+        assert np.any(value > one[:, 1] * (1 + 1e-9))  # where the refinement won
+
+
+@pytest.mark.parametrize("method", ["ADP-1", "ADP-2"])
+def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(design: Design, method: str) -> None:
+    from daemon.control import certify as cert
+
+    ctl = evaluator(design, method)
+    g = Grid((0.0, 0.0, 0.0), (P.hmax,) * 3, (12, 12, 150))
+    H = g.points(0, g.size)
+    c = evaluate_c(ctl, design.ref, H)
+    reached = cert._reached(ctl, design.ref, g)
+    steps: list[int] = []
+    full_step = ctl.evaluate_batch_full
+    ctl.evaluate_batch_full = lambda h, ref: (steps.append(len(h)), full_step(h, ref))[1]  # type: ignore[method-assign]
+    excluded, negatives, cmax, at = cert.reduce_c(ctl, design.ref, H, cert._bound_slack(design), reached)
+    assert excluded == int(np.isnan(c).sum()) and negatives == int(np.sum(c < 0))
+    assert cmax == np.nanmax(c) and at == int(np.nanargmax(c))
+    # the states, then successors: of the top states and of the few whose bound reaches the maximum
+    assert steps[0] == len(H) and sum(steps[1:]) < 0.1 * len(H)
 
 
 def test_block_kernel_refuses_adp3(design: Design) -> None:

@@ -1,19 +1,29 @@
-"""Block kernel of the ADP step for the stability certificate: the results of ``_adp_jit.solve``, faster.
+"""Block kernels of the ADP step for the stability certificate: the results of ``_adp_jit.solve``, faster.
 
 The certificate evaluates the ADP step on 10^9 states. :func:`daemon.control._adp_jit.solve`
 does one state after the other, so its RK4 predictions (square roots and divisions, most
 of the time) run one double at a time. :func:`solve_block` takes the states in blocks of
-:data:`BLOCK` and keeps each block's predictions structure-of-arrays (one array per level,
-one entry per state), so that every RK4 stage is a loop over the states of the block that
-the compiler turns into SIMD instructions. Each prediction performs the same floating-point
-operations in the same order as ``step_point`` (the model's own compiled expressions, no
-reassociation); the first stage's rates of levels 2 and 3, which do not depend on the input,
-are computed once per state for all candidates. The minimum over the affine parts runs with
-the states innermost, with the expression and fast-math flags of ``_adp_jit._affine_min``.
-The choice among candidates is ``solve``'s, made of the same compiled pieces (the unpacking,
-the cost ``_cost``, the affine part ``_affine``, the winner's matrix ``_winner_matrix``), so
-that only the loop order differs.
-The output is bit-identical to ``solve`` (the test suite checks it on random states).
+up to :data:`BLOCK` and keeps each block's predictions structure-of-arrays (one array per
+level, one entry per state), so that every RK4 stage is a loop over the states of the
+block that the compiler turns into SIMD instructions.
+
+The tanks form a cascade (tank 1 drains into tank 2, tank 2 into tank 3), so RK4 runs tank
+by tank: each tank's four stages, given its inflow at each stage, which is the outflow of
+the tank above at that stage. These are the operations of ``step_point`` (the model's own
+compiled expressions, ``_outflow``, ``_section``, ``_balance``, in the same order, no
+reassociation), only grouped differently. It pays on the grid: the states of a grid row
+share levels 1 and 2, so for a block of one row (a run of at least :data:`ROW_MIN`
+states) the upper two tanks are integrated once per input and only the bottom tank on
+every state. Stage 0 of tanks 2 and 3, which does not depend on the input, is computed
+once per block for all candidates.
+
+The minimum over the affine parts runs with the states innermost, with the expression and
+fast-math flags of ``_adp_jit._affine_min``. The choice among candidates is ``solve``'s,
+made of the same compiled pieces (the unpacking, the cost ``_cost``, the affine part
+``_affine``, the winner's matrix ``_winner_matrix``), so that only the loop order differs.
+The output is bit-identical to ``solve`` (the test suite checks it on random states and
+on grid rows). :func:`value_block` is the stage-1 cost of one given input per state, the
+certificate's cheap upper bound of ``J*``.
 
 Covered: the nonlinear predictor without state constraint (ADP-1, ADP-2). The other cases
 (``predictor = "linear"``, ADP-3) are served by ``solve`` itself (:func:`supports`).
@@ -29,17 +39,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
-from daemon._model_jit import _OPS, N_PACKED, _JitParams, _clip, _derivatives, _saturate
+from daemon._model_jit import _OPS, N_PACKED, _JitParams, _balance, _clip, _inflow, _outflow, _saturate, _section
 from daemon.control._adp_jit import (
     FX_AD, FX_DELTA, FX_P, FX_PP, FX_Q, FX_R, FX_UEQ, FX_UMAX, FX_UMIN, IX_CONSTRAINED, IX_LINEAR,
     IX_NAXIS, IX_SUBSTEPS, _affine, _cost, _predict, _quad, _region, _unpack_args,
     _winner_matrix,
 )
 
-__all__ = ["solve_block", "supports", "BLOCK"]
+__all__ = ["solve_block", "value_block", "supports", "BLOCK"]
 
 #: states per block: the SoA arrays of one block stay in the L1 cache
 BLOCK = 256
+#: a run of at least this many states sharing levels 1 and 2 is evaluated as a grid row
+ROW_MIN = 16
 
 
 def supports(iv: NDArray[np.int64]) -> bool:
@@ -47,75 +59,125 @@ def supports(iv: NDArray[np.int64]) -> bool:
     return int(iv[IX_LINEAR]) == 0 and int(iv[IX_CONSTRAINED]) == 0
 
 
-@numba.njit(inline="always")
-def _rates(h1: float, h2: float, h3: float, u: float, pt: _JitParams) -> tuple[float, float, float]:
-    # the expressions of _model_jit.rates_point, inlined so that the lane loops vectorise
-    d1, d2, d3 = _derivatives(h1, h2, h3, u, pt, _OPS)
-    return _saturate(h1, d1, pt.hmax), _saturate(h2, d2, pt.hmax), _saturate(h3, d3, pt.hmax)
+#: rows of the scratch array of :func:`_predict_block`: the first level's inflow; outflows
+#: and rates of levels 1 and 2 at the four RK4 stages; rates of level 3; a row for level 3's
+#: outflows, which nothing reads; stage 0 of sub-step 0 of levels 2 and 3 (:func:`_first_stage`)
+K_Q, K_O1, K_R1, K_O2, K_R2, K_R3, K_SINK, K_FO2, K_FR2, K_FR3, K_ROWS = 0, 1, 5, 9, 13, 17, 21, 22, 23, 24, 25
 
 
 @numba.njit(inline="always")
-def _stage(
-    x1: NDArray[np.float64], x2: NDArray[np.float64], x3: NDArray[np.float64], c: float,
-    p1: NDArray[np.float64], p2: NDArray[np.float64], p3: NDArray[np.float64], u: NDArray[np.float64], n: int,
-    o1: NDArray[np.float64], o2: NDArray[np.float64], o3: NDArray[np.float64], pt: _JitParams,
+def _level_stage(
+    y: NDArray[np.float64], c: float, prev: NDArray[np.float64], q_in: NDArray[np.float64], n: int, i: int,
+    o: NDArray[np.float64], r: NDArray[np.float64], pt: _JitParams,
 ) -> None:
-    """One RK4 stage on the lanes: ``o = rates(x + c p, u)``."""
-    for i in range(n):
-        o1[i], o2[i], o3[i] = _rates(x1[i] + c * p1[i], x2[i] + c * p2[i], x3[i] + c * p3[i], u[i], pt)
+    """One RK4 stage of tank ``i`` on lanes ``< n``: at ``x = y + c prev``, its outflow ``o`` and saturated rate ``r`` for inflow ``q_in``."""
+    for l in range(n):
+        x = y[l] + c * prev[l]
+        ol = _outflow(x, i, pt, _OPS)
+        o[l] = ol
+        r[l] = _saturate(x, _balance(q_in[l], ol, _section(x, i, pt, _OPS)), pt.hmax)
 
 
 @numba.njit(inline="always")
-def _stage_u(
-    x1: NDArray[np.float64], x2: NDArray[np.float64], x3: NDArray[np.float64], u: NDArray[np.float64], n: int,
-    o1: NDArray[np.float64], pt: _JitParams,
+def _level_substep(
+    y: NDArray[np.float64], q0: NDArray[np.float64], q1: NDArray[np.float64], q2: NDArray[np.float64],
+    q3: NDArray[np.float64], n: int, hs: float, i: int, o0: NDArray[np.float64], o1: NDArray[np.float64],
+    o2: NDArray[np.float64], o3: NDArray[np.float64], r0: NDArray[np.float64], r1: NDArray[np.float64],
+    r2: NDArray[np.float64], r3: NDArray[np.float64], first: bool, pt: _JitParams,
 ) -> None:
-    """The first level's rate only: the others do not depend on the input (the compiler drops them)."""
-    for i in range(n):
-        o1[i] = _rates(x1[i], x2[i], x3[i], u[i], pt)[0]
+    """One RK4 sub-step of tank ``i`` on lanes ``< n``, given its inflows ``q0 .. q3`` at the four stages.
+
+    Stage ``j``'s outflow and rate go to ``oj`` and ``rj``; stage 0's are computed if
+    ``first`` and given otherwise. The update is ``step_point``'s:
+    ``y + hs/6 (r0 + 2 r1 + 2 r2 + r3)``, clipped.
+    """
+    half = 0.5 * hs
+    sixth = hs / 6.0
+    if first:
+        # at y itself, as y + 0 * y: equal for finite y, and non-finite either way otherwise
+        _level_stage(y, 0.0, y, q0, n, i, o0, r0, pt)
+    _level_stage(y, half, r0, q1, n, i, o1, r1, pt)
+    _level_stage(y, half, r1, q2, n, i, o2, r2, pt)
+    _level_stage(y, hs, r2, q3, n, i, o3, r3, pt)
+    hmax = pt.hmax
+    for l in range(n):
+        y[l] = _clip(y[l] + sixth * (r0[l] + 2.0 * r1[l] + 2.0 * r2[l] + r3[l]), hmax)
+
+
+@numba.njit(inline="always")
+def _spread(a: NDArray[np.float64], n: int) -> None:
+    """Lane 0's value to lanes ``1 .. n-1`` (a row of states shares the upper tanks' predictions)."""
+    v = a[0]
+    for l in range(1, n):
+        a[l] = v
+
+
+@numba.njit(inline="always")
+def _first_stage(h: NDArray[np.float64], n: int, row: bool, k: NDArray[np.float64], pt: _JitParams) -> None:
+    """Stage 0 of sub-step 0 of tanks 2 and 3 at ``h`` into ``k[K_FO2]``, ``k[K_FR2]``, ``k[K_FR3]``.
+
+    It does not depend on the input, so every candidate of a block reuses it.
+    """
+    m = 1 if row else n
+    o1 = k[K_O1]
+    for l in range(m):
+        o1[l] = _outflow(h[0, l], 0, pt, _OPS)
+    _level_stage(h[1], 0.0, h[1], o1, m, 1, k[K_FO2], k[K_FR2], pt)
+    if row:  # for every lane: a block of a row runs its stage-2 predictions lane by lane
+        _spread(k[K_FO2], n)
+        _spread(k[K_FR2], n)
+    _level_stage(h[2], 0.0, h[2], k[K_FO2], n, 2, k[K_SINK], k[K_FR3], pt)
 
 
 @numba.njit(inline="always")
 def _predict_block(
-    h: NDArray[np.float64], u: NDArray[np.float64], n: int, dt: float, substeps: int,
+    h: NDArray[np.float64], u: NDArray[np.float64], n: int, row: bool, dt: float, substeps: int,
     y: NDArray[np.float64], k: NDArray[np.float64], pt: _JitParams,
 ) -> None:
-    """``y[:, i] = step_point(h[:, i], u[i])`` for lanes ``i < n``; ``k`` is (14, BLOCK) scratch.
+    """``y[:, i] = step_point(h[:, i], u[i])`` for lanes ``i < n``; ``k`` is (K_ROWS, BLOCK) scratch after :func:`_first_stage`.
 
-    ``k[12:14]`` hold the rates of levels 2 and 3 at ``h`` (:func:`_shared_rates`): they
-    do not depend on the input, so the first stage of every candidate reuses them.
+    The tanks form a cascade (each drains into the next), so RK4 runs tank by tank: the
+    same operations as ``step_point``'s, with each tank's outflow at a stage handed to the
+    next tank as its inflow at that stage. With ``row`` the lanes share the upper two
+    levels and the input (a row of the grid, stage 1): those two tanks are integrated
+    once, on lane 0, and only the bottom tank on every lane.
     """
+    m = 1 if row else n
     hs = dt / substeps
-    half = 0.5 * hs
-    sixth = hs / 6.0
-    hmax = pt.hmax
     y1, y2, y3 = y[0], y[1], y[2]
-    a1, a2, a3, b1, b2, b3, c1, c2, c3, d1, d2, d3 = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8], k[9], k[10], k[11]
-    y1[:n] = h[0, :n]
-    y2[:n] = h[1, :n]
-    y3[:n] = h[2, :n]
+    q = k[K_Q]
+    for l in range(m):
+        y1[l] = h[0, l]
+        y2[l] = h[1, l]
+        q[l] = _inflow(u[l], pt, _OPS)
+    for l in range(n):
+        y3[l] = h[2, l]
+    O1, R1, O2, R2, R3, sink = k[K_O1 : K_O1 + 4], k[K_R1 : K_R1 + 4], k[K_O2 : K_O2 + 4], k[K_R2 : K_R2 + 4], k[K_R3 : K_R3 + 4], k[K_SINK]
     for s in range(substeps):
-        if s == 0:
-            _stage_u(y1, y2, y3, u, n, a1, pt)
-            A2, A3 = k[12], k[13]
-        else:
-            # a = rates(y) as rates(y + 0 * y): x + 0.0 * x == x for finite x, and the
-            # rates of a non-finite state are non-finite either way
-            _stage(y1, y2, y3, 0.0, y1, y2, y3, u, n, a1, a2, a3, pt)
-            A2, A3 = a2, a3
-        _stage(y1, y2, y3, half, a1, A2, A3, u, n, b1, b2, b3, pt)
-        _stage(y1, y2, y3, half, b1, b2, b3, u, n, c1, c2, c3, pt)
-        _stage(y1, y2, y3, hs, c1, c2, c3, u, n, d1, d2, d3, pt)
-        for i in range(n):
-            y1[i] = _clip(y1[i] + sixth * (a1[i] + 2.0 * b1[i] + 2.0 * c1[i] + d1[i]), hmax)
-            y2[i] = _clip(y2[i] + sixth * (A2[i] + 2.0 * b2[i] + 2.0 * c2[i] + d2[i]), hmax)
-            y3[i] = _clip(y3[i] + sixth * (A3[i] + 2.0 * b3[i] + 2.0 * c3[i] + d3[i]), hmax)
+        _level_substep(y1, q, q, q, q, m, hs, 0, O1[0], O1[1], O1[2], O1[3], R1[0], R1[1], R1[2], R1[3], True, pt)
+        o20 = k[K_FO2] if s == 0 else O2[0]
+        r20 = k[K_FR2] if s == 0 else R2[0]
+        _level_substep(y2, O1[0], O1[1], O1[2], O1[3], m, hs, 1, o20, O2[1], O2[2], O2[3], r20, R2[1], R2[2], R2[3], s > 0, pt)
+        if row:
+            if s > 0:
+                _spread(o20, n)
+            for t in range(1, 4):
+                _spread(O2[t], n)
+        r30 = k[K_FR3] if s == 0 else R3[0]
+        _level_substep(y3, o20, O2[1], O2[2], O2[3], n, hs, 2, sink, sink, sink, sink, r30, R3[1], R3[2], R3[3], s > 0, pt)
+    if row:
+        _spread(y1, n)
+        _spread(y2, n)
 
 
 @numba.njit(inline="always")
-def _shared_rates(h: NDArray[np.float64], u: NDArray[np.float64], n: int, k: NDArray[np.float64], pt: _JitParams) -> None:
-    """``k[12:14]``: the rates of levels 2 and 3 at ``h`` (any input ``u``) for :func:`_predict_block`."""
-    _stage(h[0], h[1], h[2], 0.0, h[0], h[1], h[2], u, n, k[0], k[12], k[13], pt)
+def _row_run(H: NDArray[np.float64], a: int, cap: int) -> int:
+    """How many states from ``H[a]`` on (at most ``cap``) share its levels 1 and 2."""
+    h0, h1 = H[a, 0], H[a, 1]
+    n = 1
+    while n < cap and a + n < H.shape[0] and H[a + n, 0] == h0 and H[a + n, 1] == h1:
+        n += 1
+    return n
 
 
 @numba.njit(fastmath=True, cache=JIT_CACHE)
@@ -133,14 +195,14 @@ def _affine_min_lanes(
 
 
 @functools.lru_cache(maxsize=8)
-def _kernel(pp: tuple[float, ...]) -> Any:
-    """The block kernel compiled for the plant parameters ``pp`` (:func:`daemon._model_jit.pack`).
+def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
+    """The block kernels (solve, value) compiled for the plant parameters ``pp`` (:func:`daemon._model_jit.pack`).
 
-    The parameters are compile-time constants of the kernel (its one closure variable; the
-    helpers it calls take them as an argument and are inlined): the model's choice between
+    The parameters are compile-time constants of the kernels (their one closure variable; the
+    helpers they call take them as an argument and are inlined): the model's choice between
     a square root and a general power (``alpha == 0.5``) is then decided by the compiler,
     and the vectorised loops do not compute the power they do not need. With only plain
-    numbers in its closure, the kernel is cached on disk like the module-level ones.
+    numbers in their closure, the kernels are cached on disk like the module-level ones.
     """
     PT = _JitParams(pp[0], pp[1], pp[2], pp[3], pp[4], pp[5], tuple(pp[6:9]), tuple(pp[9:12]), pp[12], pp[13], pp[14])
 
@@ -165,7 +227,7 @@ def _kernel(pp: tuple[float, ...]) -> Any:
         B = BLOCK
         h = np.empty((3, B))
         y = np.empty((3, B))
-        kk = np.empty((14, B))
+        kk = np.empty((K_ROWS, B))
         uu = np.empty(B)
         xs = np.empty((3, B))
         mins = np.empty(B)
@@ -175,8 +237,12 @@ def _kernel(pp: tuple[float, ...]) -> Any:
         bx = np.empty((3, B))
         ts = np.empty(B, dtype=np.int64)
         ok = np.empty(B, dtype=np.bool_)
-        for a in range(0, H.shape[0], B):
-            n = min(B, H.shape[0] - a)
+        a = 0
+        while a < H.shape[0]:
+            n = _row_run(H, a, B)
+            in_row = n >= ROW_MIN
+            if not in_row:
+                n = min(B, H.shape[0] - a)
             for i in range(n):
                 h0, h1, h2 = H[a + i, 0], H[a + i, 1], H[a + i, 2]
                 h[0, i], h[1, i], h[2, i] = h0, h1, h2
@@ -184,13 +250,12 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                 best_J[i] = np.inf
                 best_j[i] = -1
                 bx[0, i] = bx[1, i] = bx[2, i] = 0.0
-            uu[:n] = cand[0]
-            _shared_rates(h, uu, n, kk, PT)
+            _first_stage(h, n, in_row, kk, PT)
             # stage 1: every candidate for every state of the block
             for j in range(nc):
                 v = cand[j]
                 uu[:n] = v
-                _predict_block(h, uu, n, dt, substeps, y, kk, PT)
+                _predict_block(h, uu, n, in_row, dt, substeps, y, kk, PT)
                 dv = v - ueq
                 for i in range(n):
                     xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
@@ -232,7 +297,7 @@ def _kernel(pp: tuple[float, ...]) -> Any:
             for t in range(nw):
                 for i in range(n):
                     uu[i] = cand[best_j[i]] + offsets[t]
-                _predict_block(h, uu, n, dt, substeps, y, kk, PT)
+                _predict_block(h, uu, n, False, dt, substeps, y, kk, PT)
                 for i in range(n):
                     v = uu[i]
                     if not ok[i] or v < umin - 1e-12 or v > umax + 1e-12:
@@ -253,8 +318,72 @@ def _kernel(pp: tuple[float, ...]) -> Any:
                 row[2] = bx[0, i]
                 row[3] = bx[1, i]
                 row[4] = bx[2, i]
+            a += n
 
-    return _solve_block
+    @numba.njit(error_model="numpy", cache=JIT_CACHE)
+    def _value_block(
+        H: NDArray[np.float64], U: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64],
+        tab: NDArray[np.float64], out: NDArray[np.float64],
+    ) -> None:
+        _, _, fx, _, pt, r, reg_ptr, _ = _unpack_args(fv, iv, tab)
+        substeps = iv[IX_SUBSTEPS]
+        Q = fx[FX_Q:FX_R]
+        R = fx[FX_R]
+        P = fx[FX_P:FX_AD]
+        ueq = fx[FX_UEQ]
+        dt = fx[FX_DELTA]
+        B = BLOCK
+        h = np.empty((3, B))
+        y = np.empty((3, B))
+        kk = np.empty((K_ROWS, B))
+        uu = np.empty(B)
+        xs = np.empty((3, B))
+        mins = np.empty(B)
+        L0 = np.empty(B)
+        for a in range(0, H.shape[0], B):
+            n = min(B, H.shape[0] - a)
+            for i in range(n):
+                h0, h1, h2 = H[a + i, 0], H[a + i, 1], H[a + i, 2]
+                h[0, i], h[1, i], h[2, i] = h0, h1, h2
+                L0[i] = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
+                uu[i] = U[a + i]
+            _first_stage(h, n, False, kk, PT)
+            _predict_block(h, uu, n, False, dt, substeps, y, kk, PT)
+            for i in range(n):
+                xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
+            _affine_min_lanes(pt, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
+            for i in range(n):
+                if not (np.isfinite(y[0, i]) and np.isfinite(y[1, i]) and np.isfinite(y[2, i])):
+                    out[a + i] = np.inf
+                else:
+                    out[a + i] = _cost(L0[i], R, uu[i] - ueq, P, xs[0, i], xs[1, i], xs[2, i], mins[i])
+
+    return _solve_block, _value_block
+
+
+def _pp(fv: NDArray[np.float64]) -> tuple[float, ...]:
+    return tuple(float(v) for v in fv[FX_PP : FX_PP + N_PACKED])
+
+
+def _check(iv: NDArray[np.int64]) -> None:
+    if not supports(iv):
+        raise ValueError("the block kernels serve the nonlinear predictor without state constraint (ADP-1, ADP-2) only")
+
+
+def value_block(
+    H: NDArray[np.float64], U: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64],
+    tab: NDArray[np.float64], out: NDArray[np.float64],
+) -> None:
+    """``out[i] = L(x_i, U[i]) + V̂(f(x_i, U[i]))``: the stage-1 value of input ``U[i]`` at levels ``H[i]``.
+
+    The same floating-point operations as the candidate costs of :func:`solve_block` (``+inf``
+    where the prediction is not finite, which the step never chooses), so for ``U[i]`` one of
+    the design's candidates it bounds the step's ``J*`` from above up to rounding of the
+    minimum (the step's minimum over matrices is the ``fastmath`` one, its final cost the
+    strict one). The certificate prunes its grid with this bound.
+    """
+    _check(iv)
+    _kernels(_pp(fv))[1](H, U, fv, iv, tab, out)
 
 
 def solve_block(
@@ -262,6 +391,5 @@ def solve_block(
     out: NDArray[np.float64],
 ) -> None:
     """:func:`daemon.control._adp_jit.solve` (same arguments, same output) for a controller that :func:`supports` accepts."""
-    if not supports(iv):
-        raise ValueError("solve_block serves the nonlinear predictor without state constraint (ADP-1, ADP-2) only")
-    _kernel(tuple(float(v) for v in fv[FX_PP : FX_PP + N_PACKED]))(H, fv, iv, tab, out)
+    _check(iv)
+    _kernels(_pp(fv))[0](H, fv, iv, tab, out)

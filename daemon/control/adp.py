@@ -212,6 +212,27 @@ class AdpController(Controller):
         kernel(H, *online.args, out)
         return out
 
+    def has_value_bound(self, ref: Equilibrium) -> bool:
+        """Whether :meth:`stage1_values` serves ``ref``'s design (ADP-1, ADP-2 with the nonlinear predictor)."""
+        return _certify_jit.supports(self._get(ref).args[1])
+
+    def stage1_values(self, h_batch: ArrayLike, u: ArrayLike, ref: Equilibrium) -> NDArray[np.float64]:
+        """``L(x, u) + V̂(f(x, u))`` at K states for K given inputs (``+inf`` where the prediction diverges).
+
+        With ``u`` among the design's levels this is the stage-1 cost of that candidate,
+        so it bounds :meth:`evaluate_batch`'s ``J*`` from above (to rounding) with one
+        prediction instead of one per candidate: the stability certificate uses it to skip states that cannot be the
+        worst. Raises ``ValueError`` unless :meth:`has_value_bound`.
+        """
+        online = self._get(ref)
+        H = np.ascontiguousarray(np.asarray(h_batch, dtype=float).reshape(-1, 3))
+        U = np.ascontiguousarray(np.asarray(u, dtype=float).reshape(-1))
+        if len(U) != len(H):
+            raise ValueError(f"stage1_values needs one input per state, got {len(U)} inputs for {len(H)} states")
+        out = np.empty(len(H))
+        _certify_jit.value_block(H, U, *online.args, out)
+        return out
+
 
 def make(name: str, table: Mapping[str, Any], params: PlantParams) -> Controller:
     """Build ADP-1, ADP-2 or ADP-3 from the ``[controller]`` table (reads ``[controller.adp]``)."""
