@@ -10,9 +10,15 @@ and report ``max c(x) = -c2`` (negative: ``J*`` decreases along the closed loop 
 grid, so it is a Lyapunov function there up to the grid's resolution), the worst state,
 the share of points with ``c < 0`` and the throughput. The grid is cut into chunks of
 flat indices, each chunk generated and evaluated in a worker process with the ADP's
-vectorised evaluation (the same compiled routine as the online step); results merge
+vectorised evaluation (bit-identical to the online step); results merge
 deterministically (ties go to the lowest grid index), so any number of workers gives the
 same answer.
+
+The step at the successor ``f(x, v*)`` is half the work of ``c(x)``, and it is needed
+only near the maximum: an upper bound of ``J*(f(x, v*))`` (one candidate's cost, one
+prediction) settles every other state as negative and below the maximum
+(:func:`reduce_c`). The counts and the maximum are exactly those of evaluating ``c``
+everywhere.
 """
 
 from __future__ import annotations
@@ -38,10 +44,14 @@ from daemon.control.adp import AdpController
 from daemon.control.design import Design, get_design, load_design, load_settings
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
 
-__all__ = ["Grid", "CertificateResult", "certify", "evaluator", "evaluate_c", "add_arguments", "main"]
+__all__ = ["Grid", "CertificateResult", "certify", "evaluator", "evaluate_c", "reduce_c", "add_arguments", "main"]
 
 #: grid points evaluated per task (per worker call)
 CHUNK = 1 << 17
+#: states of a chunk whose c is computed first, to set the level below which bounds skip a state
+TOP = 64
+#: points per axis of the sub-grid whose maximum of c starts the certificate (:func:`_reached`)
+SUBGRID = 24
 #: grid points this close to the set point (m) count as x = 0 and are excluded
 EXCLUDE_M = 1e-9
 #: set point used without --design or --setpoint
@@ -91,7 +101,10 @@ class Grid:
 
     def points(self, start: int, stop: int) -> NDArray[np.float64]:
         """Levels of flat indices ``start .. stop-1``, shape (stop - start, 3)."""
-        idx = np.arange(start, stop, dtype=np.int64)
+        return self.at(np.arange(start, stop, dtype=np.int64))
+
+    def at(self, idx: NDArray[np.int64]) -> NDArray[np.float64]:
+        """Levels of the flat indices ``idx``, shape (len(idx), 3)."""
         n1, n2 = self.n[1], self.n[2]
         i, rem = np.divmod(idx, n1 * n2)
         j, k = np.divmod(rem, n2)
@@ -147,15 +160,96 @@ def evaluate_c(ctl: AdpController, ref: Equilibrium, H: NDArray[np.float64]) -> 
 
     The ADP step is the controller's own batch evaluation (its block kernel where it applies).
     """
-    now = ctl.evaluate_batch_full(H, ref)
-    nxt = ctl.evaluate_batch_full(now[:, 2:5], ref)
+    return _c_after(ctl, ref, ctl.evaluate_batch_full(H, ref), _norm2(H, ref))
+
+
+def _norm2(H: NDArray[np.float64], ref: Equilibrium) -> NDArray[np.float64]:
     x = H - ref.h_arr
-    n2 = np.einsum("ki,ki->k", x, x)
-    at_ref = n2 <= EXCLUDE_M**2
+    return np.einsum("ki,ki->k", x, x)
+
+
+def _c_after(ctl: AdpController, ref: Equilibrium, now: NDArray[np.float64], n2: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``c`` from the step's rows ``now`` at the states and their ``||x||²`` ``n2``: the step at the successors."""
+    nxt = ctl.evaluate_batch_full(now[:, 2:5], ref)
     with np.errstate(invalid="ignore", divide="ignore"):
         c = (nxt[:, 1] - now[:, 1]) / n2
-    c[at_ref] = np.nan
+    c[n2 <= EXCLUDE_M**2] = np.nan
     return c
+
+
+def _bound_slack(design: Design) -> float:
+    """Slack for rounding in the upper bound of ``J*`` (:meth:`AdpController.stage1_values`).
+
+    The bound and the step's own value differ by the rounding of sums of the cost's terms
+    (``xᵀQx``, ``R dv²``, ``xᵀPx``, ``2 pᵀx``, ``r``), which is a few units in the last place
+    of the largest term anywhere in the box; 1e-12 of this bound on the terms is a thousand
+    times that.
+    """
+    hmax = design.params.hmax
+    span = 3.0 * hmax * hmax
+    terms = (
+        (np.abs(design.Q).sum() + np.abs(design.P).sum()) * span
+        + design.R * (design.params.u_max - design.params.u_min) ** 2
+        + 2.0 * float(np.abs(design.p).sum(axis=1).max()) * hmax
+        + float(np.abs(design.r).max())
+    )
+    return 1e-12 * terms
+
+
+def reduce_c(
+    ctl: AdpController, ref: Equilibrium, H: NDArray[np.float64], slack: float, reached: float = -math.inf,
+) -> tuple[int, int, float, int]:
+    """``(excluded, negatives, max c, position of the max in H)`` of ``c`` over ``H``, doing less work.
+
+    ``J*(f(x, v*))`` is the expensive half of ``c(x)`` (the step at a state off the grid),
+    and it is at most the stage-1 cost, at the successor, of the candidate chosen at ``x``
+    (:meth:`AdpController.stage1_values`, one prediction): that bounds ``c(x)`` from
+    above. ``reached`` is a value that the maximum over the whole grid is known to reach
+    (an exact ``c`` at one of its points); ``c`` is also computed exactly at the
+    :data:`TOP` largest bounds of ``H``, and ``L`` is the larger of the two. Then ``c`` is
+    computed exactly at every state whose bound (plus ``slack``) is not below ``min(0, L)``;
+    any other state has ``c < min(0, L)``: negative, and not the maximum. So the counts
+    are exact, and the maximum is exact wherever it is at least ``reached`` (it is ``-inf``
+    with position -1 when every state of ``H`` was skipped). The tests check the result
+    against :func:`evaluate_c` on every state. Without a bound (ADP-3, the linear
+    predictor) every state is computed.
+    """
+    now = ctl.evaluate_batch_full(H, ref)
+    n2 = _norm2(H, ref)
+    at_ref = n2 <= EXCLUDE_M**2
+    if ctl.has_value_bound(ref):
+        u_stage1 = ctl.design(ref).u_levels[now[:, 5].astype(np.int64)]
+        up = ctl.stage1_values(now[:, 2:5], u_stage1, ref)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c_up = (up - now[:, 1] + slack) / n2
+        c_up[np.isnan(c_up)] = np.inf
+        c_up[at_ref] = -np.inf
+        k = min(TOP, len(H))
+        top = np.argpartition(c_up, len(H) - k)[len(H) - k :]
+        c_top = _c_after(ctl, ref, now[top], n2[top])
+        level = min(0.0, max(reached, float(np.max(c_top, initial=-np.inf, where=~np.isnan(c_top)))))
+        exact = np.flatnonzero(~(c_up < level) & ~at_ref)
+    else:
+        exact = np.flatnonzero(~at_ref)
+    c = _c_after(ctl, ref, now[exact], n2[exact])
+    valid = ~np.isnan(c)
+    skipped = len(H) - int(np.count_nonzero(at_ref)) - len(exact)
+    excluded = len(H) - skipped - int(np.count_nonzero(valid))
+    negatives = skipped + int(np.count_nonzero(c[valid] < 0.0))
+    if not valid.any():
+        return excluded, negatives, -math.inf, -1
+    cv = np.where(valid, c, -np.inf)
+    j = int(np.argmax(cv))  # first maximum: the lowest index wins ties
+    return excluded, negatives, float(cv[j]), int(exact[j])
+
+
+def _reached(ctl: AdpController, ref: Equilibrium, grid: Grid) -> float:
+    """The exact maximum of ``c`` over a sub-grid of ``grid`` (every s-th point per axis, about
+    :data:`SUBGRID` per axis): a value the maximum over ``grid`` reaches, for :func:`reduce_c`."""
+    idx = [np.arange(0, n, max(1, n // SUBGRID)) for n in grid.n]
+    i, j, k = np.meshgrid(*idx, indexing="ij")
+    c = evaluate_c(ctl, ref, grid.at((i * grid.n[1] + j).ravel() * grid.n[2] + k.ravel()))
+    return float(np.max(c, initial=-np.inf, where=~np.isnan(c)))
 
 
 _worker: dict[str, Any] = {}
@@ -165,23 +259,18 @@ def _init_worker(design: Design, grid: Grid, method: str) -> None:
     if _worker.get("args") == (id(design), id(grid), method):
         return  # a forked worker inherits the parent's evaluator
     ctl = evaluator(design, method)
-    _worker.update(ctl=ctl, ref=design.ref, grid=grid, args=(id(design), id(grid), method))
+    slack = _bound_slack(design)
+    _worker.update(ctl=ctl, ref=design.ref, grid=grid, slack=slack, args=(id(design), id(grid), method))
     # compile the kernels now, so that chunk times measure evaluation only
-    evaluate_c(ctl, design.ref, grid.points(0, 1))
+    reduce_c(ctl, design.ref, grid.points(0, 1), slack)
 
 
-def _chunk(span: tuple[int, int]) -> tuple[int, int, int, float, int]:
-    """(points, excluded, negatives, max c, flat index of the max) of one chunk."""
-    ctl, ref, grid = _worker["ctl"], _worker["ref"], _worker["grid"]
-    a, b = span
-    c = evaluate_c(ctl, ref, grid.points(a, b))
-    valid = ~np.isnan(c)
-    excluded = int(np.count_nonzero(~valid))
-    if excluded == len(c):
-        return b - a, excluded, 0, -math.inf, -1
-    cv = np.where(valid, c, -np.inf)
-    j = int(np.argmax(cv))  # first maximum: the lowest index wins ties
-    return b - a, excluded, int(np.count_nonzero(c[valid] < 0.0)), float(cv[j]), a + j
+def _chunk(task: tuple[int, int, float]) -> tuple[int, int, int, float, int]:
+    """(points, excluded, negatives, max c, flat index of the max) of the chunk ``a .. b-1``; see :func:`reduce_c`."""
+    a, b, reached = task
+    excluded, negatives, cmax, at = reduce_c(
+        _worker["ctl"], _worker["ref"], _worker["grid"].points(a, b), _worker["slack"], reached)
+    return b - a, excluded, negatives, cmax, (a + at if at >= 0 else -1)
 
 
 def _merge(acc: list[Any], part: tuple[int, int, int, float, int]) -> None:
@@ -226,7 +315,11 @@ def certify(
     progress: bool = False,
     chunk: int = CHUNK,
 ) -> CertificateResult:
-    """Evaluate ``c(x)`` over ``grid`` with ``workers`` processes and reduce to the certificate."""
+    """Evaluate ``c(x)`` over ``grid`` with ``workers`` processes and reduce to the certificate.
+
+    First the exact maximum over a sub-grid (:func:`_reached`), then every chunk through
+    :func:`reduce_c` with it, so that most states need no step at their successor.
+    """
     if workers < 1:
         raise ConfigError(f"--workers {workers!r} is not allowed: use a number of processes >= 1")
     spans = list(grid.chunks(chunk))
@@ -236,8 +329,9 @@ def certify(
     if workers == 1:
         t0 = time.perf_counter()
         bar = _Progress(grid.size, progress)
-        for span in spans:
-            _merge(acc, _chunk(span))
+        reached = _reached(_worker["ctl"], design.ref, grid)
+        for a, b in spans:
+            _merge(acc, _chunk((a, b, reached)))
             bar.update(acc[0])
     else:
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
@@ -246,7 +340,8 @@ def certify(
             list(pool.map(_noop, range(workers)))
             t0 = time.perf_counter()
             bar = _Progress(grid.size, progress)
-            for part in pool.map(_chunk, spans, chunksize=1):
+            reached = _reached(_worker["ctl"], design.ref, grid)
+            for part in pool.map(_chunk, [(a, b, reached) for a, b in spans], chunksize=1):
                 _merge(acc, part)
                 bar.update(acc[0])
     seconds = time.perf_counter() - t0
