@@ -3,9 +3,11 @@
 Runs the certificate of the default design (or ``--config``) at the set point H1=0.10
 on a grid of about ``--points`` points over [0, hmax]^3 with each worker count of
 ``--workers``, one after the other in one process, and reports points per second, the
-speed-up of more workers, and the time 10^9 points would take at that rate. ``--full``
-then runs the paper's grid itself (1000 points per axis, 10^9 in all) with the largest
-worker count.
+speed-up of more workers, and the time 10^9 points would take at that rate. The grid has
+the rows of the paper's: 1000 points along h3, as on the 1000^3 grid, and k x k such rows
+spread over the box (the kernel integrates the upper two tanks once per row, so the row
+length matters to the rate). ``--full`` then runs the paper's grid itself (10^9 points)
+with the largest worker count.
 
     python bench/certify.py                         # 4 M points with 1 and 2 workers
     python bench/certify.py --points 20000000 --json certify.json
@@ -27,6 +29,7 @@ from daemon.control.design import get_design, load_settings
 from daemon.model import PlantParams, setpoint_from_spec
 
 PAPER_POINTS = 10**9
+PAPER_ROW = 1000  # points per axis of the paper's grid
 GOAL_S = 600.0
 
 
@@ -50,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"design mu={design.mu}, M={len(design.u_levels)}, N={design.settings.horizon}, "
           f"delta={design.settings.delta} s, method={args.method}, predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)")
     rows = []
-    grid = Grid.from_points(*box, args.points)  # type: ignore[arg-type]
+    k = max(1, round((args.points / PAPER_ROW) ** 0.5))
+    grid = Grid(*box, (k, k, PAPER_ROW))  # type: ignore[arg-type]
+    print(f"grid {k}x{k}x{PAPER_ROW} over [0, {params.hmax}] m per axis")
     for w in counts:
         res = certify(design, grid, workers=w, method=args.method, progress=sys.stderr.isatty())
         row = {**res.to_dict(), "paper_grid_s": PAPER_POINTS / res.points_per_s}
