@@ -90,6 +90,34 @@ def test_batch_evaluation_matches_update(controllers) -> None:
             assert type(d["candidate"]) is int and type(d["feasible"]) is bool
 
 
+def test_a_candidates_cost_is_at_least_its_stage_cost(controllers) -> None:
+    # the premise of skipping candidates: V̂ >= 0, so J(v) >= x'Qx + R (v - u_eq)^2
+    c = controllers["ADP-1"]
+    d = c.design(REF)
+    assert d.value_nonnegative()
+    H = np.concatenate([_states(300, 11), REF.h_arr + np.random.default_rng(12).normal(0, 1e-3, (300, 3))])
+    x = H - REF.h_arr
+    for v in d.u_levels:
+        J = c.stage1_values(H, np.full(len(H), v), REF)
+        lower = np.einsum("ki,ij,kj->k", x, d.Q, x) + d.R * (v - REF.u) ** 2
+        assert np.all(J >= lower - d.rounding_slack())
+
+
+@pytest.mark.parametrize("name", ["ADP-1", "ADP-2", "ADP-3"])
+def test_skipping_candidates_by_that_bound_changes_no_step(controllers, name) -> None:
+    from daemon.control import _adp_jit
+
+    fv, iv, tab = controllers[name]._get(REF).args
+    exhaustive = fv.copy()
+    exhaustive[_adp_jit.FX_SLACK] = np.inf  # never skip
+    # near the set point, where most candidates are skipped, and across the box
+    H = np.concatenate([REF.h_arr + np.random.default_rng(13).normal(0, 2e-3, (500, 3)), _states(500, 14)])
+    skip, every = np.empty((len(H), 9)), np.empty((len(H), 9))
+    _adp_jit.solve(H, fv, iv, tab, skip)
+    _adp_jit.solve(H, exhaustive, iv, tab, every)
+    np.testing.assert_array_equal(skip, every)
+
+
 def test_update_takes_lists_and_strided_levels_and_rejects_a_wrong_shape(controllers) -> None:
     c = controllers["ADP-2"]
     H = np.asfortranarray(_states(5, 7))  # rows of a Fortran array are strided views

@@ -158,7 +158,7 @@ def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(design:
     steps: list[int] = []
     full_step = ctl.evaluate_batch_full
     ctl.evaluate_batch_full = lambda h, ref: (steps.append(len(h)), full_step(h, ref))[1]  # type: ignore[method-assign]
-    excluded, negatives, cmax, at = cert.reduce_c(ctl, design.ref, H, cert._bound_slack(design), reached)
+    excluded, negatives, cmax, at = cert.reduce_c(ctl, design.ref, H, design.rounding_slack(), reached)
     assert excluded == int(np.isnan(c).sum()) and negatives == int(np.sum(c < 0))
     assert cmax == np.nanmax(c) and at == int(np.nanargmax(c))
     # the states, then successors: of the top states and of the few whose bound reaches the maximum

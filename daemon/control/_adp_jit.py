@@ -51,24 +51,29 @@ def prune_structured(p: NDArray[np.float64], r: NDArray[np.float64], eps: float,
 
 
 #: layout of the packed float vector ``fx`` of :func:`solve` (offsets into it)
-FX_HEQ, FX_UEQ, FX_Q, FX_R, FX_P, FX_AD, FX_BD, FX_DELTA, FX_HI, FX_UMIN, FX_UMAX, FX_PP = (
-    0, 3, 4, 13, 14, 23, 32, 35, 36, 37, 38, 39,
+FX_HEQ, FX_UEQ, FX_Q, FX_R, FX_P, FX_AD, FX_BD, FX_DELTA, FX_HI, FX_UMIN, FX_UMAX, FX_SLACK, FX_PP = (
+    0, 3, 4, 13, 14, 23, 32, 35, 36, 37, 38, 39, 40,
 )
 #: layout of the packed int vector ``ix``: regions per axis, RK4 substeps, linear?, constrained?
 IX_NAXIS, IX_SUBSTEPS, IX_LINEAR, IX_CONSTRAINED = 0, 1, 2, 3  # IX_NAXIS: regions per axis
 #: then: number of candidates, of stage-2 offsets, of region pointers; region of the current
-#: state (1, the paper's literal ADP-3) or of each prediction (0); header length
+#: state (1, the paper's literal ADP-3) or of each prediction (0); header length. After the
+#: header: the candidates' visiting order (by |v - u_eq|), the region pointers, the column map
 IX_NC, IX_NW, IX_NPTR, IX_REGION_CURRENT, IX_HEADER = 4, 5, 6, 7, 8
 
 
 def pack_fx(
     heq: NDArray[np.float64], ueq: float, Q: NDArray[np.float64], R: float, P: NDArray[np.float64],
     Ad: NDArray[np.float64], Bd: NDArray[np.float64], delta: float, hi: float, umin: float, umax: float,
-    pp: NDArray[np.float64],
+    slack: float, pp: NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """Pack the fixed float data of one design into one vector (fewer arguments: cheaper calls)."""
+    """Pack the fixed float data of one design into one vector (fewer arguments: cheaper calls).
+
+    ``slack``: how far a candidate's lower bound ``L(x, v)`` must pass the best cost before
+    the step skips it (:meth:`~daemon.control.design.Design.rounding_slack`; ``inf``: never).
+    """
     return np.concatenate(
-        [heq, [ueq], Q.reshape(-1), [R], P.reshape(-1), Ad.reshape(-1), Bd, [delta, hi, umin, umax], pp]
+        [heq, [ueq], Q.reshape(-1), [R], P.reshape(-1), Ad.reshape(-1), Bd, [delta, hi, umin, umax, slack], pp]
     ).astype(np.float64)
 
 
@@ -160,6 +165,7 @@ def _solve_state(
     h1: float,
     h2: float,
     cand: NDArray[np.float64],
+    order: NDArray[np.int64],
     offsets: NDArray[np.float64],
     fx: NDArray[np.float64],
     ix: NDArray[np.int64],
@@ -180,6 +186,13 @@ def _solve_state(
     ``feasible`` is false. A non-finite prediction (RK4 diverging with too few substeps) is
     never chosen; if every candidate's is, the first candidate is returned with a NaN
     cost and ``feasible`` false. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
+
+    Candidates are visited in ``order`` (by ``|v - u_eq|``). ``V̂ >= 0`` (every ``P̄_i`` is
+    PSD), so ``L(x, v) = xᵀQx + R (v - u_eq)²`` bounds a candidate's cost from below: once it
+    passes the best cost by ``fx[FX_SLACK]`` (rounding), neither that candidate nor any later
+    one can win, and the loop stops; stage 2 skips an offset the same way. The choice is
+    that of visiting every candidate (the lowest index wins a tie), which is what
+    the certificate's block kernel does.
     """
     n_axis = ix[IX_NAXIS]
     substeps = ix[IX_SUBSTEPS]
@@ -202,8 +215,13 @@ def _solve_state(
     bx0 = bx1 = bx2 = 0.0
     least_viol = np.inf
     least_j = 0
-    for j in range(nc):
+    slack = fx[FX_SLACK]
+    for jj in range(nc):
+        j = order[jj]
         v = cand[j]
+        dv = v - ueq
+        if L0 + R * dv * dv >= best_J + slack:
+            break  # this lower bound grows along the order: no later candidate can win
         y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
         if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
             continue  # the predictor diverged (too few substeps for this state): no use
@@ -216,9 +234,8 @@ def _solve_state(
                 continue
         x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
         g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
-        dv = v - ueq
         J = _cost(L0, R, dv, P, x0, x1, x2, _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2))
-        if J < best_J:
+        if J < best_J or (J == best_J and j < best_j):
             best_J, best_j = J, j
             bx0, bx1, bx2 = y0, y1, y2
     feasible = True
@@ -243,11 +260,14 @@ def _solve_state(
             v = v0 + offsets[t]
             if v < umin - 1e-12 or v > umax + 1e-12:
                 continue
+            dv = v - ueq
+            if L0 + R * dv * dv >= best_J + slack:
+                continue
             y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
             if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
                 continue
             z0, z1, z2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
-            J = _cost(L0, R, v - ueq, P, z0, z1, z2, _affine(pt, r, t_star, z0, z1, z2))
+            J = _cost(L0, R, dv, P, z0, z1, z2, _affine(pt, r, t_star, z0, z1, z2))
             if J < best_J:
                 best_J, u, stage = J, v, 2
                 bx0, bx1, bx2 = y0, y1, y2
@@ -258,6 +278,7 @@ def _solve_state(
 def _solve(
     H: NDArray[np.float64],
     cand: NDArray[np.float64],
+    order: NDArray[np.int64],
     offsets: NDArray[np.float64],
     fx: NDArray[np.float64],
     ix: NDArray[np.int64],
@@ -269,7 +290,7 @@ def _solve(
 ) -> None:
     """:func:`_solve_state` for each row of ``H`` (levels, m) into ``out`` (rows of :data:`OUT_COLUMNS`)."""
     for k in range(H.shape[0]):
-        res = _solve_state(H[k, 0], H[k, 1], H[k, 2], cand, offsets, fx, ix, pt, r, reg_ptr, gidx)
+        res = _solve_state(H[k, 0], H[k, 1], H[k, 2], cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx)
         row = out[k]
         row[0], row[1], row[2], row[3], row[4] = res[0], res[1], res[2], res[3], res[4]
         row[5], row[6], row[7], row[8] = res[5], res[6], res[7], 1.0 if res[8] else 0.0
@@ -284,16 +305,17 @@ def _unpack_args(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np
     fx = fv[: FX_PP + 15]
     cand = fv[FX_PP + 15 : FX_PP + 15 + nc]
     offsets = fv[FX_PP + 15 + nc : FX_PP + 15 + nc + nw]
-    reg_ptr = iv[IX_HEADER : IX_HEADER + nptr]
-    gidx = iv[IX_HEADER + nptr :]
-    return cand, offsets, fx, iv, tab[:3], tab[3], reg_ptr, gidx
+    order = iv[IX_HEADER : IX_HEADER + nc]
+    reg_ptr = iv[IX_HEADER + nc : IX_HEADER + nc + nptr]
+    gidx = iv[IX_HEADER + nc + nptr :]
+    return cand, order, offsets, fx, iv, tab[:3], tab[3], reg_ptr, gidx
 
 
 @numba.njit(cache=JIT_CACHE)
 def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64], out: NDArray[np.float64]) -> None:
     """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap call."""
-    cand, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
-    _solve(H, cand, offsets, fx, ix, pt, r, reg_ptr, gidx, out)
+    cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
+    _solve(H, cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx, out)
 
 
 @numba.njit(inline="always")
@@ -321,15 +343,15 @@ def solve_point(
     """
     if h.shape[0] != 3:
         raise ValueError("levels need shape (3,), one per tank")
-    cand, offsets, fx, ix, pt, r, reg_ptr, gidx = _point_args(buf)
+    cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx = _point_args(buf)
     h0, h1, h2 = h[0], h[1], h[2]
-    res = _solve_state(h0, h1, h2, cand, offsets, fx, ix, pt, r, reg_ptr, gidx)
+    res = _solve_state(h0, h1, h2, cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx)
     v, J, feasible = res[0], res[1], res[8]
     u, held = v, False
     if hold > 0.0 and feasible and v != prev and not np.isnan(prev):
         one = np.empty(1)
         one[0] = prev
-        alt = _solve_state(h0, h1, h2, one, offsets[:0], fx, ix, pt, r, reg_ptr, gidx)
+        alt = _solve_state(h0, h1, h2, one, np.zeros(1, dtype=np.int64), offsets[:0], fx, ix, pt, r, reg_ptr, gidx)
         if alt[8] and alt[1] <= J + hold * abs(J):
             u, held = prev, True
     return u, v, J, res[5], res[6], res[7], feasible, held
@@ -349,6 +371,7 @@ def pack(
     """Pack one controller's data into ``(fv, iv, tab)`` for :func:`solve` (each dispatched argument costs time)."""
     fv = np.concatenate([fx, cand, offsets]).astype(np.float64)
     head = [n_axis, substeps, int(linear), int(constrained), len(cand), len(offsets), len(reg_ptr), int(region_current)]
-    iv = np.concatenate([np.asarray(head, dtype=np.int64), reg_ptr, gidx]).astype(np.int64)
+    order = np.argsort(np.abs(np.asarray(cand) - fx[FX_UEQ]), kind="stable")
+    iv = np.concatenate([np.asarray(head, dtype=np.int64), order, reg_ptr, gidx]).astype(np.int64)
     tab = np.ascontiguousarray(np.vstack([pt, r[None, :]]), dtype=np.float64)
     return fv, iv, tab

@@ -211,7 +211,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        cand, offsets, fx, _, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
+        cand, _, offsets, fx, _, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
         nc, nw = cand.shape[0], offsets.shape[0]
         n_axis = iv[IX_NAXIS]
         substeps = iv[IX_SUBSTEPS]
@@ -325,7 +325,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         H: NDArray[np.float64], U: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64],
         tab: NDArray[np.float64], out: NDArray[np.float64],
     ) -> None:
-        _, _, fx, _, pt, r, reg_ptr, _ = _unpack_args(fv, iv, tab)
+        _, _, _, fx, _, pt, r, reg_ptr, _ = _unpack_args(fv, iv, tab)
         substeps = iv[IX_SUBSTEPS]
         Q = fx[FX_Q:FX_R]
         R = fx[FX_R]

@@ -134,7 +134,7 @@ class AdpController(Controller):
         offsets = np.array([q * s.refine_du for q in range(-w, w + 1) if q != 0], dtype=float)
         fx = _adp_jit.pack_fx(
             d.ref.h_arr, d.ref.u, d.Q, d.R, d.P, d.Ad, d.Bd, s.delta, p.hmax - s.margin, p.u_min, p.u_max,
-            _model_jit.pack(p),
+            d.rounding_slack() if d.value_nonnegative() else np.inf, _model_jit.pack(p),
         )
         # each region's matrices contiguous, as columns (3, total), for the SIMD minimum
         args = _adp_jit.pack(

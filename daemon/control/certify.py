@@ -177,25 +177,6 @@ def _c_after(ctl: AdpController, ref: Equilibrium, now: NDArray[np.float64], n2:
     return c
 
 
-def _bound_slack(design: Design) -> float:
-    """Slack for rounding in the upper bound of ``J*`` (:meth:`AdpController.stage1_values`).
-
-    The bound and the step's own value differ by the rounding of sums of the cost's terms
-    (``xᵀQx``, ``R dv²``, ``xᵀPx``, ``2 pᵀx``, ``r``), which is a few units in the last place
-    of the largest term anywhere in the box; 1e-12 of this bound on the terms is a thousand
-    times that.
-    """
-    hmax = design.params.hmax
-    span = 3.0 * hmax * hmax
-    terms = (
-        (np.abs(design.Q).sum() + np.abs(design.P).sum()) * span
-        + design.R * (design.params.u_max - design.params.u_min) ** 2
-        + 2.0 * float(np.abs(design.p).sum(axis=1).max()) * hmax
-        + float(np.abs(design.r).max())
-    )
-    return 1e-12 * terms
-
-
 def reduce_c(
     ctl: AdpController, ref: Equilibrium, H: NDArray[np.float64], slack: float, reached: float = -math.inf,
 ) -> tuple[int, int, float, int]:
@@ -259,7 +240,7 @@ def _init_worker(design: Design, grid: Grid, method: str) -> None:
     if _worker.get("args") == (id(design), id(grid), method):
         return  # a forked worker inherits the parent's evaluator
     ctl = evaluator(design, method)
-    slack = _bound_slack(design)
+    slack = design.rounding_slack()
     _worker.update(ctl=ctl, ref=design.ref, grid=grid, slack=slack, args=(id(design), id(grid), method))
     # compile the kernels now, so that chunk times measure evaluation only
     reduce_c(ctl, design.ref, grid.points(0, 1), slack)

@@ -366,6 +366,31 @@ class Design:
         quad = np.einsum("ki,ij,kj->k", x, self.P, x)
         return quad + aff[np.arange(len(x)), j], idx[j]
 
+    def rounding_slack(self) -> float:
+        """Slack for rounding when two sums of the ADP cost's terms are compared: 1e-12 of a bound on the terms.
+
+        The terms (``xᵀQx``, ``R dv²``, ``xᵀPx``, ``2 pᵀx``, ``r``, levels anywhere in the
+        box) round by a few units in the last place of the largest; a thousand times that.
+        Used where a bound lets work be skipped without changing the result.
+        """
+        hmax = self.params.hmax
+        span = 3.0 * hmax * hmax
+        terms = (
+            (np.abs(self.Q).sum() + np.abs(self.P).sum()) * span
+            + self.R * (self.params.u_max - self.params.u_min) ** 2
+            + 2.0 * float(np.abs(self.p).sum(axis=1).max()) * hmax
+            + float(np.abs(self.r).max())
+        )
+        return 1e-12 * float(terms)
+
+    def value_nonnegative(self) -> bool:
+        """Whether every ``P̄_i`` is positive semidefinite (to :meth:`rounding_slack`), so that ``V̂ >= 0``."""
+        lam = min(
+            float(np.linalg.eigvalsh(np.block([[self.P, self.p[i, :, None]], [self.p[i, None, :], self.r[i, None, None]]]))[0])
+            for i in range(self.mu)
+        )
+        return lam >= -self.rounding_slack()
+
     def arrays(self) -> dict[str, np.ndarray]:
         """The numeric content by name (what the ``.npz`` holds)."""
         return {
