@@ -3,8 +3,11 @@
     python bench/adp_step.py [--config FILE] [--json FILE] [--repeat K]
 
 Step times are medians of ``update`` calls measured in this one process, the three
-variants interleaved on the same states (the states of an S1 run), so that their ratios
-are meaningful on a loaded machine; absolute microseconds are not. The closed loops run
+variants interleaved on the same states (every 50th state of an ADP-2 run of the
+scenario, with the set point of that moment), so that their ratios are meaningful on a
+loaded machine; absolute microseconds are not. ``ADP-2 all`` is ADP-2 with the skip of
+candidates by their stage cost disabled (every candidate predicted), timed in the same
+interleaving: the skip's gain, side by side. The closed loops run
 on the model (:func:`daemon.simulate.run_closed_loop`); metrics come from
 :meth:`SimResult.metrics`. The design (``[controller.adp]`` of ``--config``, or the
 defaults) is computed without the cache so that its time is measured.
@@ -26,6 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from daemon.config import read_toml  # noqa: E402
+from daemon.control import _adp_jit  # noqa: E402
 from daemon.control.adp import AdpController  # noqa: E402
 from daemon.control.design import compute_design, load_settings  # noqa: E402
 from daemon.model import PlantParams  # noqa: E402
@@ -36,17 +40,23 @@ NAMES = ("ADP-1", "ADP-2", "ADP-3")
 METRICS = ("ise", "iae", "tv_u", "input_changes", "max_level_m", "final_offset_m", "mean_offset_m", "input_changes_per_s")
 
 
-def _step_times(ctls: dict[str, AdpController], states: np.ndarray, ref: Any, repeat: int) -> dict[str, np.ndarray]:
+def _step_times(ctls: dict[str, AdpController], states: np.ndarray, refs: list[Any], repeat: int) -> dict[str, np.ndarray]:
     """Per-call ``update`` times (s), the variants interleaved state by state."""
     out: dict[str, list[float]] = {n: [] for n in ctls}
     clock = time.perf_counter
     for _ in range(repeat):
-        for h in states:
+        for h, ref in zip(states, refs):
             for name, c in ctls.items():
                 t0 = clock()
                 c.update(h, ref)
                 out[name].append(clock() - t0)
     return {n: np.asarray(v) for n, v in out.items()}
+
+
+def _visit_every_candidate(c: AdpController) -> None:
+    """Disable the step's skip of candidates by their stage cost (slack ``inf`` in its packed data)."""
+    for online in c._online.values():
+        online.point[3 + _adp_jit.FX_SLACK] = np.inf
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,29 +73,25 @@ def main(argv: list[str] | None = None) -> int:
         # compile the pruning kernel first, so that the design times below are the computation's
         compute_design(params, next(iter(get_scenario("S1").setpoints(params)))[1], replace(settings, horizon=2))
         designs = {}
-        s1 = get_scenario("S1")
-        for _, ref in s1.setpoints(params):
-            designs[ref] = compute_design(params, ref, settings)
-        ctls = {}
-        for name in NAMES:
-            c = AdpController(name, settings, params)
-            for d in designs.values():
-                c.use_design(d)
-            ctls[name] = c
+        ctls = {name: AdpController(name, settings, params) for name in NAMES}
         rows: list[dict[str, Any]] = []
-        first_ref = next(iter(designs))
-        # timing states: the trajectory of an ADP-2 run of S1, every 50th step
-        traj = run_closed_loop(ctls["ADP-2"], s1, params).h[::50]
-        times = _step_times(ctls, traj, first_ref, args.repeat)
-        base = float(np.median(times["ADP-1"]))
         for sc in ("S1", "S3"):
             scen = get_scenario(sc)
-            for _, ref in scen.setpoints(params):
+            schedule = scen.setpoints(params)
+            for _, ref in schedule:
                 if ref not in designs:
                     designs[ref] = compute_design(params, ref, settings)
-                    for c in ctls.values():
-                        c.use_design(designs[ref])
-            for name, c in ctls.items():
+            every = AdpController("ADP-2", settings, params)
+            for c in (*ctls.values(), every):
+                for d in designs.values():
+                    c.use_design(d)
+            _visit_every_candidate(every)
+            # timing states: the trajectory of an ADP-2 run of the scenario, every 50th step
+            run = run_closed_loop(ctls["ADP-2"], scen, params)
+            refs = [scen.setpoint_at(t, schedule) for t in run.t[::50]]
+            times = _step_times({**ctls, "ADP-2 all": every}, run.h[::50], refs, args.repeat)
+            base = float(np.median(times["ADP-1"]))
+            for name, c in {**ctls, "ADP-2 all": every}.items():
                 m = run_closed_loop(c, scen, params).metrics()
                 row = {"scenario": sc, "method": name, **{k: m[k] for k in METRICS}}
                 row["step_us_median"] = float(np.median(times[name]) * 1e6)
@@ -107,11 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print("settings: [controller.adp]", json.dumps({k: v for k, v in settings.to_dict().items() if k != "cache_dir"}, sort_keys=True))
     print()
-    head = f"{'scen':4s} {'method':6s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} {'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
+    head = f"{'scen':4s} {'method':9s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} {'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
     print(head)
     for r in rows:
         print(
-            f"{r['scenario']:4s} {r['method']:6s} {r['step_us_median']:8.2f} {r['step_us_p99']:8.2f} {r['step_vs_adp1']:6.2f} "
+            f"{r['scenario']:4s} {r['method']:9s} {r['step_us_median']:8.2f} {r['step_us_p99']:8.2f} {r['step_vs_adp1']:6.2f} "
             f"{r['ise']:9.3f} {r['iae']:9.2f} {r['tv_u']:7.2f} {r['input_changes']:7d} {r['max_level_m']:6.3f} "
             f"{r['mean_offset_m'] * 1e3:9.4f} {r['input_changes_per_s']:6.2f}"
         )
