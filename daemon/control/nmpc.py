@@ -60,7 +60,9 @@ class NmpcSettings:
             is shifted along the prediction (a fraction ``loop_period / Δ`` of a step).
             Default 0.01, the loop period of PLANT.md.
         jit: compile the NLP's functions to C before the first solve (needs a C compiler;
-            slower start, faster solves). Default false.
+            slower start, faster solves). CasADi writes the generated C source and the
+            library to the working directory and deletes them with the solver (at exit),
+            so run from a writable directory; a killed process leaves them. Default false.
     """
 
     rk4_substeps: int = 0
