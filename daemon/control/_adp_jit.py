@@ -93,6 +93,12 @@ def _predict(h0: float, h1: float, h2: float, v: float, fx: NDArray[np.float64],
 
 
 @numba.njit(inline="always")
+def _design(fx: NDArray[np.float64]) -> tuple:
+    """The design's numbers from ``fx``: ``Q`` (flat 3x3), ``R``, ``P`` (flat 3x3), u_eq, u_min, u_max, hmax, Δ."""
+    return fx[FX_Q:FX_R], fx[FX_R], fx[FX_P:FX_AD], fx[FX_UEQ], fx[FX_UMIN], fx[FX_UMAX], fx[FX_PP], fx[FX_DELTA]
+
+
+@numba.njit(inline="always")
 def _quad(M: NDArray[np.float64], x0: float, x1: float, x2: float) -> float:
     """``xᵀ M x`` for a row-major 3x3 ``M`` stored flat."""
     return (
@@ -199,14 +205,8 @@ def _solve_state(
     linear = ix[IX_LINEAR] != 0
     constrained = ix[IX_CONSTRAINED] != 0
     region_current = ix[IX_REGION_CURRENT] != 0
-    Q = fx[FX_Q:FX_R]
-    R = fx[FX_R]
-    P = fx[FX_P:FX_AD]
-    ueq = fx[FX_UEQ]
+    Q, R, P, ueq, umin, umax, hmax, _ = _design(fx)
     hi = fx[FX_HI]
-    umin = fx[FX_UMIN]
-    umax = fx[FX_UMAX]
-    hmax = fx[FX_PP]
     nc = cand.shape[0]
     L0 = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
     g_now = _region(h0, h1, h2, hmax, n_axis)

@@ -41,9 +41,8 @@ from numpy.typing import NDArray
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import _OPS, N_PACKED, _JitParams, _balance, _clip, _inflow, _outflow, _saturate, _section
 from daemon.control._adp_jit import (
-    FX_AD, FX_DELTA, FX_P, FX_PP, FX_Q, FX_R, FX_UEQ, FX_UMAX, FX_UMIN, IX_CONSTRAINED, IX_LINEAR,
-    IX_NAXIS, IX_SUBSTEPS, _affine, _cost, _predict, _quad, _region, _unpack_args,
-    _winner_matrix,
+    FX_PP, IX_CONSTRAINED, IX_LINEAR, IX_NAXIS, IX_SUBSTEPS, _affine, _cost, _design, _predict, _quad, _region,
+    _unpack_args, _winner_matrix,
 )
 
 __all__ = ["solve_block", "value_block", "supports", "BLOCK"]
@@ -180,6 +179,26 @@ def _row_run(H: NDArray[np.float64], a: int, cap: int) -> int:
     return n
 
 
+@numba.njit(inline="always")
+def _scratch() -> tuple:
+    """A block's arrays: levels, predictions, RK4 scratch (:data:`K_ROWS` rows), inputs, deviations, minima, ``xᵀQx``."""
+    B = BLOCK
+    return (np.empty((3, B)), np.empty((3, B)), np.empty((K_ROWS, B)), np.empty(B), np.empty((3, B)), np.empty(B),
+            np.empty(B))
+
+
+@numba.njit(inline="always")
+def _load(
+    H: NDArray[np.float64], a: int, n: int, Q: NDArray[np.float64], fx: NDArray[np.float64], h: NDArray[np.float64],
+    L0: NDArray[np.float64],
+) -> None:
+    """States ``a .. a+n-1`` of ``H`` into the block's levels ``h`` (one row per level) and their ``xᵀQx`` into ``L0``."""
+    for i in range(n):
+        h0, h1, h2 = H[a + i, 0], H[a + i, 1], H[a + i, 2]
+        h[0, i], h[1, i], h[2, i] = h0, h1, h2
+        L0[i] = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
+
+
 @numba.njit(fastmath=True, cache=JIT_CACHE)
 def _affine_min_lanes(
     pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x: NDArray[np.float64], n: int,
@@ -215,23 +234,10 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         nc, nw = cand.shape[0], offsets.shape[0]
         n_axis = iv[IX_NAXIS]
         substeps = iv[IX_SUBSTEPS]
-        Q = fx[FX_Q:FX_R]
-        R = fx[FX_R]
-        P = fx[FX_P:FX_AD]
-        ueq = fx[FX_UEQ]
-        umin = fx[FX_UMIN]
-        umax = fx[FX_UMAX]
-        hmax = fx[FX_PP]
-        dt = fx[FX_DELTA]
+        Q, R, P, ueq, umin, umax, hmax, dt = _design(fx)
         last_lo, last_hi = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
         B = BLOCK
-        h = np.empty((3, B))
-        y = np.empty((3, B))
-        kk = np.empty((K_ROWS, B))
-        uu = np.empty(B)
-        xs = np.empty((3, B))
-        mins = np.empty(B)
-        L0 = np.empty(B)
+        h, y, kk, uu, xs, mins, L0 = _scratch()
         best_J = np.empty(B)
         best_j = np.empty(B, dtype=np.int64)
         bx = np.empty((3, B))
@@ -243,10 +249,8 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
             in_row = n >= ROW_MIN
             if not in_row:
                 n = min(B, H.shape[0] - a)
+            _load(H, a, n, Q, fx, h, L0)
             for i in range(n):
-                h0, h1, h2 = H[a + i, 0], H[a + i, 1], H[a + i, 2]
-                h[0, i], h[1, i], h[2, i] = h0, h1, h2
-                L0[i] = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
                 best_J[i] = np.inf
                 best_j[i] = -1
                 bx[0, i] = bx[1, i] = bx[2, i] = 0.0
@@ -327,25 +331,13 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
     ) -> None:
         _, _, _, fx, _, pt, r, reg_ptr, _ = _unpack_args(fv, iv, tab)
         substeps = iv[IX_SUBSTEPS]
-        Q = fx[FX_Q:FX_R]
-        R = fx[FX_R]
-        P = fx[FX_P:FX_AD]
-        ueq = fx[FX_UEQ]
-        dt = fx[FX_DELTA]
+        Q, R, P, ueq, _, _, _, dt = _design(fx)
         B = BLOCK
-        h = np.empty((3, B))
-        y = np.empty((3, B))
-        kk = np.empty((K_ROWS, B))
-        uu = np.empty(B)
-        xs = np.empty((3, B))
-        mins = np.empty(B)
-        L0 = np.empty(B)
+        h, y, kk, uu, xs, mins, L0 = _scratch()
         for a in range(0, H.shape[0], B):
             n = min(B, H.shape[0] - a)
+            _load(H, a, n, Q, fx, h, L0)
             for i in range(n):
-                h0, h1, h2 = H[a + i, 0], H[a + i, 1], H[a + i, 2]
-                h[0, i], h[1, i], h[2, i] = h0, h1, h2
-                L0[i] = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
                 uu[i] = U[a + i]
             _first_stage(h, n, False, kk, PT)
             _predict_block(h, uu, n, False, dt, substeps, y, kk, PT)
