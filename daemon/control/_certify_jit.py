@@ -58,10 +58,13 @@ def supports(iv: NDArray[np.int64]) -> bool:
     return int(iv[IX_LINEAR]) == 0 and int(iv[IX_CONSTRAINED]) == 0
 
 
-#: rows of the scratch array of :func:`_predict_block`: the first level's inflow; outflows
-#: and rates of levels 1 and 2 at the four RK4 stages; rates of level 3; a row for level 3's
-#: outflows, which nothing reads; stage 0 of sub-step 0 of levels 2 and 3 (:func:`_first_stage`)
-K_Q, K_O1, K_R1, K_O2, K_R2, K_R3, K_SINK, K_FO2, K_FR2, K_FR3, K_ROWS = 0, 1, 5, 9, 13, 17, 21, 22, 23, 24, 25
+#: rows of the scratch array of :func:`_predict_lanes`: the first tank's inflow; outflows
+#: and rates of tanks 1 and 2 at the four RK4 stages; rates of tank 3; a row for tank 3's
+#: outflows, which nothing reads; stage 0 of sub-step 0 of tanks 2 and 3 per state
+#: (:func:`_first_stage`); per group, levels 1 and 2 and tank 2's stage 0; per state,
+#: tank 3's inflows at the four stages and its stage 0
+K_Q, K_O1, K_R1, K_O2, K_R2, K_R3, K_SINK, K_FO2, K_FR2, K_FR3 = 0, 1, 5, 9, 13, 17, 21, 22, 23, 24
+K_Y1G, K_Y2G, K_GO2, K_GR2, K_Q3, K_R30, K_ROWS = 25, 26, 27, 28, 29, 33, 34
 
 
 @numba.njit(inline="always")
@@ -129,44 +132,52 @@ def _first_stage(h: NDArray[np.float64], n: int, row: bool, k: NDArray[np.float6
 
 
 @numba.njit(inline="always")
-def _predict_block(
-    h: NDArray[np.float64], u: NDArray[np.float64], n: int, row: bool, dt: float, substeps: int,
-    y: NDArray[np.float64], k: NDArray[np.float64], pt: _JitParams,
+def _predict_lanes(
+    h: NDArray[np.float64], src: NDArray[np.int64], ug: NDArray[np.float64], G: int, act: NDArray[np.int64],
+    grp: NDArray[np.int64], m: int, dt: float, substeps: int, y: NDArray[np.float64], k: NDArray[np.float64],
+    pt: _JitParams,
 ) -> None:
-    """``y[:, i] = step_point(h[:, i], u[i])`` for lanes ``i < n``; ``k`` is (K_ROWS, BLOCK) scratch after :func:`_first_stage`.
+    """``y[:, l] = step_point(h[:, act[l]], ug[grp[l]])`` for ``l < m``; ``k``: (K_ROWS, BLOCK) scratch after :func:`_first_stage`.
 
     The tanks form a cascade (each drains into the next), so RK4 runs tank by tank: the
     same operations as ``step_point``'s, with each tank's outflow at a stage handed to the
-    next tank as its inflow at that stage. With ``row`` the lanes share the upper two
-    levels and the input (a row of the grid, stage 1): those two tanks are integrated
-    once, on lane 0, and only the bottom tank on every lane.
+    next tank as its inflow at that stage. The states are in ``G`` groups: the states of
+    group ``g`` share levels 1 and 2 with state ``src[g]`` and the input ``ug[g]``, so tanks
+    1 and 2 are integrated once per group and tank 3 once per state. On a grid row all
+    states share levels 1 and 2 (one group per input); otherwise each state is a group.
     """
-    m = 1 if row else n
     hs = dt / substeps
-    y1, y2, y3 = y[0], y[1], y[2]
-    q = k[K_Q]
+    y1, y2, q, go2, gr2 = k[K_Y1G], k[K_Y2G], k[K_Q], k[K_GO2], k[K_GR2]
+    fo2, fr2, fr3, r30 = k[K_FO2], k[K_FR2], k[K_FR3], k[K_R30]
+    for g in range(G):
+        j = src[g]
+        y1[g] = h[0, j]
+        y2[g] = h[1, j]
+        q[g] = _inflow(ug[g], pt, _OPS)
+        go2[g] = fo2[j]
+        gr2[g] = fr2[j]
+    y3 = y[2]
     for l in range(m):
-        y1[l] = h[0, l]
-        y2[l] = h[1, l]
-        q[l] = _inflow(u[l], pt, _OPS)
-    for l in range(n):
-        y3[l] = h[2, l]
-    O1, R1, O2, R2, R3, sink = k[K_O1 : K_O1 + 4], k[K_R1 : K_R1 + 4], k[K_O2 : K_O2 + 4], k[K_R2 : K_R2 + 4], k[K_R3 : K_R3 + 4], k[K_SINK]
+        y3[l] = h[2, act[l]]
+        r30[l] = fr3[act[l]]
+    O1, R1, O2, R2, R3, Q3, sink = (
+        k[K_O1 : K_O1 + 4], k[K_R1 : K_R1 + 4], k[K_O2 : K_O2 + 4], k[K_R2 : K_R2 + 4], k[K_R3 : K_R3 + 4],
+        k[K_Q3 : K_Q3 + 4], k[K_SINK],
+    )
     for s in range(substeps):
-        _level_substep(y1, q, q, q, q, m, hs, 0, O1[0], O1[1], O1[2], O1[3], R1[0], R1[1], R1[2], R1[3], True, pt)
-        o20 = k[K_FO2] if s == 0 else O2[0]
-        r20 = k[K_FR2] if s == 0 else R2[0]
-        _level_substep(y2, O1[0], O1[1], O1[2], O1[3], m, hs, 1, o20, O2[1], O2[2], O2[3], r20, R2[1], R2[2], R2[3], s > 0, pt)
-        if row:
-            if s > 0:
-                _spread(o20, n)
-            for t in range(1, 4):
-                _spread(O2[t], n)
-        r30 = k[K_FR3] if s == 0 else R3[0]
-        _level_substep(y3, o20, O2[1], O2[2], O2[3], n, hs, 2, sink, sink, sink, sink, r30, R3[1], R3[2], R3[3], s > 0, pt)
-    if row:
-        _spread(y1, n)
-        _spread(y2, n)
+        _level_substep(y1, q, q, q, q, G, hs, 0, O1[0], O1[1], O1[2], O1[3], R1[0], R1[1], R1[2], R1[3], True, pt)
+        o20 = go2 if s == 0 else O2[0]
+        r20 = gr2 if s == 0 else R2[0]
+        _level_substep(y2, O1[0], O1[1], O1[2], O1[3], G, hs, 1, o20, O2[1], O2[2], O2[3], r20, R2[1], R2[2], R2[3], s > 0, pt)
+        for l in range(m):
+            g = grp[l]
+            Q3[0, l], Q3[1, l], Q3[2, l], Q3[3, l] = o20[g], O2[1, g], O2[2, g], O2[3, g]
+        r3 = r30 if s == 0 else R3[0]
+        _level_substep(y3, Q3[0], Q3[1], Q3[2], Q3[3], m, hs, 2, sink, sink, sink, sink, r3, R3[1], R3[2], R3[3], s > 0, pt)
+    for l in range(m):
+        g = grp[l]
+        y[0, l] = y1[g]
+        y[1, l] = y2[g]
 
 
 @numba.njit(inline="always")
@@ -243,6 +254,11 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         bx = np.empty((3, B))
         ts = np.empty(B, dtype=np.int64)
         ok = np.empty(B, dtype=np.bool_)
+        ident, zeros = np.arange(B), np.zeros(B, dtype=np.int64)
+        src, act = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+        grp, lane_g = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+        gj, gmap = np.empty(nc, dtype=np.int64), np.empty(nc, dtype=np.int64)
+        uv = np.empty(B)
         a = 0
         while a < H.shape[0]:
             n = _row_run(H, a, B)
@@ -259,7 +275,8 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
             for j in range(nc):
                 v = cand[j]
                 uu[:n] = v
-                _predict_block(h, uu, n, in_row, dt, substeps, y, kk, PT)
+                # a row: one group (lane 0's levels 1 and 2); else a group per state
+                _predict_lanes(h, ident, uu, 1 if in_row else n, ident, zeros if in_row else ident, n, dt, substeps, y, kk, PT)
                 dv = v - ueq
                 for i in range(n):
                     xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
@@ -297,17 +314,43 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                 row[6] = gidx[t_star]
                 row[7] = 1.0
                 row[8] = feasible
-            # stage 2 (ADP-2): v* + w with the stage-1 matrix fixed
+            # stage 2 (ADP-2): v* + w with the stage-1 matrix fixed, for the states where
+            # it is an input; on a row the states with the same stage-1 winner form a group
+            G = 0
+            if in_row and nw > 0:
+                gmap[:] = -1
+                for i in range(n):
+                    j = best_j[i]
+                    if gmap[j] < 0:
+                        gmap[j] = G
+                        gj[G] = j
+                        src[G] = 0
+                        G += 1
+                    lane_g[i] = gmap[j]
             for t in range(nw):
+                m = 0
                 for i in range(n):
-                    uu[i] = cand[best_j[i]] + offsets[t]
-                _predict_block(h, uu, n, False, dt, substeps, y, kk, PT)
-                for i in range(n):
-                    v = uu[i]
-                    if not ok[i] or v < umin - 1e-12 or v > umax + 1e-12:
-                        continue
+                    v = cand[best_j[i]] + offsets[t]
+                    if ok[i] and umin - 1e-12 <= v <= umax + 1e-12:
+                        act[m] = i
+                        uv[m] = v
+                        m += 1
+                if m == 0:
+                    continue
+                if in_row:
+                    for g in range(G):
+                        uu[g] = cand[gj[g]] + offsets[t]
+                    for l in range(m):
+                        grp[l] = lane_g[act[l]]
+                    gsrc, gu, ng, lgrp = src, uu, G, grp
+                else:  # a group per state
+                    gsrc, gu, ng, lgrp = act, uv, m, ident
+                _predict_lanes(h, gsrc, gu, ng, act, lgrp, m, dt, substeps, y, kk, PT)  # one call site: compile time
+                for l in range(m):
+                    i = act[l]
+                    v = uv[l]
                     row = out[a + i]
-                    z0, z1, z2 = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
+                    z0, z1, z2 = y[0, l] - fx[0], y[1, l] - fx[1], y[2, l] - fx[2]
                     q = ts[i]
                     dv = v - ueq
                     J = _cost(L0[i], R, dv, P, z0, z1, z2, _affine(pt, r, q, z0, z1, z2))
@@ -315,7 +358,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                         best_J[i] = J
                         row[0] = v
                         row[7] = 2.0
-                        bx[0, i], bx[1, i], bx[2, i] = y[0, i], y[1, i], y[2, i]
+                        bx[0, i], bx[1, i], bx[2, i] = y[0, l], y[1, l], y[2, l]
             for i in range(n):
                 row = out[a + i]
                 row[1] = best_J[i]
@@ -334,13 +377,14 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         Q, R, P, ueq, _, _, _, dt = _design(fx)
         B = BLOCK
         h, y, kk, uu, xs, mins, L0 = _scratch()
+        ident = np.arange(B)
         for a in range(0, H.shape[0], B):
             n = min(B, H.shape[0] - a)
             _load(H, a, n, Q, fx, h, L0)
             for i in range(n):
                 uu[i] = U[a + i]
             _first_stage(h, n, False, kk, PT)
-            _predict_block(h, uu, n, False, dt, substeps, y, kk, PT)
+            _predict_lanes(h, ident, uu, n, ident, ident, n, dt, substeps, y, kk, PT)
             for i in range(n):
                 xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
             _affine_min_lanes(pt, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
