@@ -14,8 +14,9 @@ compiled expressions, ``_outflow``, ``_section``, ``_balance``, in the same orde
 reassociation), only grouped differently. It pays on the grid: the states of a grid row
 share levels 1 and 2, so for a block of one row (a run of at least :data:`ROW_MIN`
 states) the upper two tanks are integrated once per input and only the bottom tank on
-every state. Stage 0 of tanks 2 and 3, which does not depend on the input, is computed
-once per block for all candidates.
+every state (ADP-2's refinement: once per stage-1 winner and offset, and only on the
+states where the refined input lies in [u_min, u_max]). Stage 0 of tanks 2 and 3, which
+does not depend on the input, is computed once per block for all candidates.
 
 The minimum over the affine parts runs with the states innermost, with the expression and
 fast-math flags of ``_adp_jit._affine_min``. The choice among candidates is ``solve``'s,
@@ -125,9 +126,8 @@ def _first_stage(h: NDArray[np.float64], n: int, row: bool, k: NDArray[np.float6
     for l in range(m):
         o1[l] = _outflow(h[0, l], 0, pt, _OPS)
     _level_stage(h[1], 0.0, h[1], o1, m, 1, k[K_FO2], k[K_FR2], pt)
-    if row:  # for every lane: a block of a row runs its stage-2 predictions lane by lane
+    if row:  # tank 3's inflow, on every state of the row
         _spread(k[K_FO2], n)
-        _spread(k[K_FR2], n)
     _level_stage(h[2], 0.0, h[2], k[K_FO2], n, 2, k[K_SINK], k[K_FR3], pt)
 
 
