@@ -202,8 +202,8 @@ class AdpController(Controller):
         """Like :meth:`evaluate_batch`, all columns of :data:`daemon.control._adp_jit.OUT_COLUMNS`.
 
         Where it applies (ADP-1, ADP-2 with the nonlinear predictor) the block kernel of
-        :mod:`daemon.control._certify_jit` runs: bit-identical to the online step and about
-        twice as fast on many states; otherwise the online step's own ``solve``.
+        :mod:`daemon.control._certify_jit` runs: bit-identical to the online step, in SIMD
+        lanes, and faster still on grid rows; otherwise the online step's own ``solve``.
         """
         online = self._get(ref)
         H = np.ascontiguousarray(np.asarray(h_batch, dtype=float).reshape(-1, 3))
