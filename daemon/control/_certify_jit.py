@@ -255,8 +255,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         ts = np.empty(B, dtype=np.int64)
         ok = np.empty(B, dtype=np.bool_)
         ident, zeros = np.arange(B), np.zeros(B, dtype=np.int64)
-        src, act = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
-        grp, lane_g = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+        act, grp, lane_g = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
         gj, gmap = np.empty(nc, dtype=np.int64), np.empty(nc, dtype=np.int64)
         uv = np.empty(B)
         a = 0
@@ -324,7 +323,6 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                     if gmap[j] < 0:
                         gmap[j] = G
                         gj[G] = j
-                        src[G] = 0
                         G += 1
                     lane_g[i] = gmap[j]
             for t in range(nw):
@@ -342,7 +340,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                         uu[g] = cand[gj[g]] + offsets[t]
                     for l in range(m):
                         grp[l] = lane_g[act[l]]
-                    gsrc, gu, ng, lgrp = src, uu, G, grp
+                    gsrc, gu, ng, lgrp = zeros, uu, G, grp  # every group's levels 1, 2 are state 0's
                 else:  # a group per state
                     gsrc, gu, ng, lgrp = act, uv, m, ident
                 _predict_lanes(h, gsrc, gu, ng, act, lgrp, m, dt, substeps, y, kk, PT)  # one call site: compile time
