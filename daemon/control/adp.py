@@ -221,8 +221,8 @@ class AdpController(Controller):
 
         With ``u`` among the design's levels this is the stage-1 cost of that candidate,
         so it bounds :meth:`evaluate_batch`'s ``J*`` from above (to rounding) with one
-        prediction instead of one per candidate: the stability certificate uses it to skip states that cannot be the
-        worst. Raises ``ValueError`` unless :meth:`has_value_bound`.
+        prediction instead of one per candidate: the stability certificate uses it to skip
+        states that cannot be the worst. Raises ``ValueError`` unless :meth:`has_value_bound`.
         """
         online = self._get(ref)
         H = np.ascontiguousarray(np.asarray(h_batch, dtype=float).reshape(-1, 3))
