@@ -56,7 +56,9 @@ def _step_times(ctls: dict[str, AdpController], states: np.ndarray, refs: list[A
 def _visit_every_candidate(c: AdpController) -> None:
     """Disable the step's skip of candidates by their stage cost (slack ``inf`` in its packed data)."""
     for online in c._online.values():
-        online.point[3 + _adp_jit.FX_SLACK] = np.inf
+        fv = online.args[0]
+        fv[_adp_jit.FX_SLACK] = np.inf
+        online.point[:] = _adp_jit.pack_point(*online.args)  # the one-vector form, repacked
 
 
 def main(argv: list[str] | None = None) -> int:
