@@ -306,11 +306,17 @@ def volumes(h: ArrayLike, p: PlantParams) -> FloatArray:
 
 @dataclass(frozen=True)
 class Equilibrium:
-    """A reachable set point: the three levels (m), the input (V) and inflow (m^3/s) that hold them."""
+    """A reachable set point: the three levels (m), the input (V) and inflow (m^3/s) that hold them.
+
+    ``tank`` is the level the set point names (1..3, as in ``H3=0.20``), or 0 when it
+    names all three (a full equilibrium): an offset-free controller holds the named level
+    exactly, or the nearest equilibrium to all three in the least-squares sense.
+    """
 
     h: tuple[float, float, float]
     u: float
     q: float
+    tank: int = 0
 
     @property
     def h_arr(self) -> FloatArray:
@@ -324,8 +330,8 @@ def _levels_for_inflow(q: float, p: PlantParams) -> tuple[float, float, float]:
     return tuple(float((q / p.C[i]) ** (1.0 / p.alpha[i])) for i in range(3))  # type: ignore[return-value]
 
 
-def _equilibrium_for_inflow(q: float, p: PlantParams) -> Equilibrium:
-    return Equilibrium(h=_levels_for_inflow(q, p), u=float(p.u0 + q / p.kq), q=float(q))
+def _equilibrium_for_inflow(q: float, p: PlantParams, tank: int = 0) -> Equilibrium:
+    return Equilibrium(h=_levels_for_inflow(q, p), u=float(p.u0 + q / p.kq), q=float(q), tank=tank)
 
 
 #: relative inflow margin kept below the level limit (about 2e-4 of the limiting level)
@@ -386,7 +392,7 @@ def equilibrium(p: PlantParams, tank: int, level: float, h_limit: float | None =
         raise SetpointError(f"set point level of tank {tank} must be a positive number of metres, got {level!r}")
     i = tank - 1
     q = p.C[i] * float(level) ** p.alpha[i]
-    return _check_reachable(_equilibrium_for_inflow(q, p), p, h_limit, f"H{tank}={level}")
+    return _check_reachable(_equilibrium_for_inflow(q, p, tank), p, h_limit, f"H{tank}={level}")
 
 
 def equilibrium_from_levels(

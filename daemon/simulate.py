@@ -49,12 +49,17 @@ def run_closed_loop(
     substeps: int = 1,
     duration: float | None = None,
     keep_diagnostics: bool = False,
+    plant: PlantParams | None = None,
 ) -> SimResult:
-    """Run ``controller`` on the model through ``scenario`` with loop period ``ts``.
+    """Run ``controller`` (designed on the model ``p``) through ``scenario`` with loop period ``ts``.
 
     Each step: measure (true levels plus the scenario's seeded noise), look up the set
-    point, ``update``, clamp to the control range, advance the model by ``ts``.
+    point, ``update``, clamp to the control range, report the applied input to the
+    controller, advance the plant by ``ts``. The plant is the model with ``plant``'s
+    parameters (default ``p``: no mismatch); set points and their equilibria are ``p``'s,
+    as in the daemon.
     """
+    true = p if plant is None else plant
     n = int(round((scenario.duration if duration is None else duration) / ts))
     schedule = scenario.setpoints(p)
     for _, ref in schedule:
@@ -76,8 +81,9 @@ def run_closed_loop(
         cmd = controller.update(meas, ref)
         CS[k] = time.perf_counter() - t0
         u = clamp_command(cmd.u, p)
+        controller.applied(u)
         H[k], R[k], U[k], UC[k] = x, ref.h, u, cmd.u
         if keep_diagnostics:
             diags.append(dict(cmd.diagnostics))
-        x = step(x, u, ts, p, substeps)
+        x = step(x, u, ts, true, substeps)
     return SimResult(t=t, h=H, h_ref=R, u=U, u_cmd=UC, compute_s=CS, diagnostics=diags)

@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from daemon import _model_jit
 from daemon.control import _adp_jit, _certify_jit
 from daemon.control.base import Command, Controller
-from daemon.control.design import AdpSettings, Design, get_design, load_settings
+from daemon.control.design import AdpSettings, Design, compute_design, get_design, load_settings
 from daemon.model import Equilibrium, PlantParams
 
 __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
@@ -71,6 +71,8 @@ class AdpController(Controller):
     :class:`NotPreparedError` for a set point that was not prepared.
     """
 
+    supports_redesign = True
+
     def __init__(self, name: str, settings: AdpSettings, params: PlantParams) -> None:
         if name not in VARIANTS:
             raise ValueError(f"unknown ADP variant {name!r}; choose one of {', '.join(VARIANTS)}")
@@ -97,6 +99,25 @@ class AdpController(Controller):
 
     def use_design(self, design: Design) -> None:
         """Serve ``design.ref`` with a given design (e.g. loaded from a file by the daemon)."""
+        if design.params != self.params:
+            raise ValueError("the design was computed for other plant parameters than this controller's")
+        self._serve(design)
+
+    def prepare_adapted(self, params: PlantParams, ref: Equilibrium) -> None:
+        """Compute the design at ``ref`` on the model ``params`` (an estimated model) and serve ``ref`` with it.
+
+        Neither cache is used: an estimated model is seen once, and a service that
+        re-designs for months must not fill memory or the disk with designs.
+        """
+        self._serve(compute_design(params, ref, self.settings))
+
+    def forget(self, ref: Equilibrium) -> None:
+        """Stop serving ``ref`` (its design is released)."""
+        with self._lock:
+            self._online = {k: v for k, v in self._online.items() if k != ref}
+        self._last = None
+
+    def _serve(self, design: Design) -> None:
         online = self._build(design)
         with self._lock:
             self._online = {**self._online, design.ref: online}
@@ -118,9 +139,7 @@ class AdpController(Controller):
         return None if online is None else online.design.key
 
     def _build(self, d: Design) -> _Online:
-        s, p = d.settings, self.params  # online settings travel with the design
-        if d.params != p:
-            raise ValueError("the design was computed for other plant parameters than this controller's")
+        s, p = d.settings, d.params  # online settings and the predictor's model travel with the design
         if self._constrained:  # the paper's reduced sets, one per region of the box
             n_axis = d.settings.regions_per_axis
             ptr, idx = d.region_ptr, d.region_idx

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 import hashlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from types import MappingProxyType
 from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon.model import Equilibrium
+from daemon.model import Equilibrium, PlantParams
 
-__all__ = ["Command", "Controller", "FixedVoltage", "design_hash"]
+__all__ = ["Command", "Controller", "Estimate", "EventSink", "FixedVoltage", "design_hash"]
 
 
 class Command(NamedTuple):
@@ -43,6 +43,8 @@ class Controller(ABC):
 
     #: short name used in configuration, logs and tables (``ADP-2``, ``NMPC-sqp``, ...)
     name: str = "controller"
+    #: whether :meth:`prepare_adapted` can serve a design on other model parameters
+    supports_redesign: bool = False
 
     def prepare(self, ref: Equilibrium) -> None:  # noqa: B027 - optional hook
         """Make ``update(h, ref)`` fast for set point ``ref`` (default: nothing to do)."""
@@ -65,6 +67,52 @@ class Controller(ABC):
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget internal state (warm starts, previous command) before a new run."""
+
+    def prepare_adapted(self, params: PlantParams, ref: Equilibrium) -> None:
+        """Make ``update(h, ref)`` fast for ``ref``, an equilibrium of the model ``params`` (slow; a worker).
+
+        An offset-free controller re-designs around its moving target on the estimated
+        model this way. Only controllers with :attr:`supports_redesign` implement it.
+        """
+        raise NotImplementedError(f"{self.name} cannot be re-designed on another model")
+
+    def forget(self, ref: Equilibrium) -> None:  # noqa: B027 - optional hook
+        """Drop what ``prepare``/``prepare_adapted`` kept for ``ref`` (a replaced re-design)."""
+
+    def applied(self, u: float | None) -> None:  # noqa: B027 - optional hook
+        """The loop applied ``u`` (V) this cycle, or stopped the pump (None): for estimators.
+
+        Called once per cycle after the write, whether or not ``update`` ran (a held
+        command, a stopped pump), so that a model-based estimator predicts with what the
+        plant really received.
+        """
+
+    def estimate(self) -> Estimate | None:
+        """The state estimate and steady-state target of the last ``update`` (None: no estimator)."""
+        return None
+
+    def bind_events(self, sink: EventSink | None) -> None:  # noqa: B027 - optional hook
+        """Where to report events of the controller's own (e.g. a re-design swapped in); None: nowhere."""
+
+
+class Estimate(NamedTuple):
+    """What an offset-free controller estimated in one cycle (logged in ``/tank/step``).
+
+    Attributes:
+        h: the estimated levels (m).
+        d: the estimated disturbances (their meaning depends on the estimator kind).
+        h_target: the steady-state target levels of the estimated model (m).
+        u_target: the input (V) that holds the target in the estimated model.
+    """
+
+    h: list[float]
+    d: list[float]
+    h_target: list[float]
+    u_target: float
+
+
+#: ``sink(kind, message, **fields)``: the loop's event callable
+EventSink = Callable[..., Any]
 
 
 class FixedVoltage(Controller):

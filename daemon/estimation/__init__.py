@@ -1,0 +1,1 @@
+"""Estimation: offset-free estimators and targets (:mod:`.estimator`, :mod:`.offset_free`)."""

@@ -1,0 +1,206 @@
+"""Offset-free control: any controller run on the estimated state towards the estimated model's target.
+
+Each cycle (:meth:`OffsetFreeController.update`):
+
+1. a design finished since the last cycle is swapped in (the cycle boundary);
+2. the estimator corrects its state with the measured levels;
+3. the steady-state target ``(x_s, u_s)`` of the estimated model at the set point's named
+   level is computed;
+4. the inner controller, prepared around an equilibrium ``(x_d, u_d)`` (its *design
+   point*), gets the estimated levels shifted by ``x_d - x_s`` and its command is shifted
+   by ``u_s - u_d``: at steady state it sees its own equilibrium and returns ``u_d``, so
+   the plant gets ``u_s`` and the named level is where the target puts it, whatever the
+   mismatch the estimator absorbed;
+5. when the target has moved from the design point by more than the band
+   (``redesign_du``, ``redesign_dh``), a design at the target on the estimated model is
+   requested: on a worker thread in real time, at once on virtual time (``--fast``,
+   simulations: deterministic), and swapped in at the start of the next cycle after it
+   is ready. The band is the hysteresis: measurement noise moves the target far less than
+   the band, and between re-designs the shift carries the rest.
+
+The loop reports the applied voltage after each write (:meth:`applied`): the estimator
+predicts with what the plant really got, a held command or a stopped pump included.
+Controllers that cannot be re-designed (the NMPC: its model is built once) keep the set
+point's design and run on the shift alone.
+"""
+
+from __future__ import annotations
+
+import enum
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from daemon.control.base import Command, Controller, Estimate, EventSink, FixedVoltage
+from daemon.estimation.estimator import Estimator, EstimatorSettings, make_estimator
+from daemon.model import Equilibrium, PlantParams
+
+__all__ = ["DesignMode", "OffsetFreeController", "with_estimator"]
+
+
+class DesignMode(enum.Enum):
+    """Where a re-design is computed."""
+
+    #: at once, in the cycle that asks for it (virtual time: deterministic)
+    NOW = "now"
+    #: on a worker thread, swapped in at the first cycle boundary after it is ready (real time)
+    THREAD = "thread"
+    #: never asked for: the caller installs logged designs (replay)
+    SCRIPTED = "scripted"
+
+
+class OffsetFreeController(Controller):
+    """``inner`` run on ``estimator``'s state and target (see the module docstring)."""
+
+    def __init__(
+        self, inner: Controller, estimator: Estimator, settings: EstimatorSettings, h_limit: float,
+        mode: DesignMode = DesignMode.NOW,
+    ) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.estimator = estimator
+        self.settings = settings
+        self.h_limit = float(h_limit)
+        self.mode = mode
+        self._redesign = settings.redesign and inner.supports_redesign and mode is not DesignMode.SCRIPTED
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="tankd-design") if mode is DesignMode.THREAD else None
+        self._sink: EventSink | None = None
+        self._hf = np.zeros(3)
+        self._interval = round(settings.redesign_interval_s / estimator.period)
+        self.reset()
+
+    # -- the controller interface --------------------------------------------------------
+
+    def prepare(self, ref: Equilibrium) -> None:
+        self.inner.prepare(ref)
+
+    def is_prepared(self, ref: Equilibrium) -> bool:
+        return self.inner.is_prepared(ref)
+
+    def design_key(self, ref: Equilibrium) -> str | None:
+        return self.inner.design_key(ref)
+
+    def bind_events(self, sink: EventSink | None) -> None:
+        self._sink = sink
+
+    def reset(self) -> None:
+        """A new run: no estimate, no adapted design, the set point's own design point."""
+        self.inner.reset()
+        self.estimator.reset()
+        self._ref: Equilibrium | None = None
+        self._point: Equilibrium | None = None
+        self._adapted: Equilibrium | None = None
+        self._pending: tuple[PlantParams, Equilibrium, Any] | None = None
+        self._estimate: Estimate | None = None
+        self._wait = 0  # cycles before the next re-design may be asked for
+
+    def estimate(self) -> Estimate | None:
+        return self._estimate
+
+    def applied(self, u: float | None) -> None:
+        self.estimator.predict(0.0 if u is None else u)
+        self.inner.applied(u)
+
+    def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
+        if ref is not self._ref:
+            self._new_setpoint(ref)
+        if self._pending is not None:
+            self._swap_if_ready()
+        est = self.estimator
+        est.correct(h)
+        x1, x2, x3 = est.levels()
+        s1, s2, s3, us, qs = est.target(ref, self.h_limit)
+        point = self._point
+        assert point is not None
+        d = point.h
+        hf = self._hf
+        hf[0], hf[1], hf[2] = x1 - s1 + d[0], x2 - s2 + d[1], x3 - s3 + d[2]
+        cmd = self.inner.update(hf, point)
+        self._estimate = Estimate([x1, x2, x3], list(est.disturbances()), [s1, s2, s3], us)
+        self._wait -= 1
+        if self._redesign and self._pending is None and self._wait <= 0 and (
+            abs(us - point.u) > self.settings.redesign_du
+            or max(abs(s1 - d[0]), abs(s2 - d[1]), abs(s3 - d[2])) > self.settings.redesign_dh
+        ):
+            self._request(Equilibrium(h=(s1, s2, s3), u=us, q=qs, tank=ref.tank))
+        return Command(cmd.u - point.u + us, cmd.diagnostics)
+
+    # -- re-design --------------------------------------------------------------------------
+
+    def _new_setpoint(self, ref: Equilibrium) -> None:
+        """A new set point: its own (prepared) design serves until a re-design is swapped in."""
+        self._ref = ref
+        self._drop_adapted()
+        self._point = ref
+        self._pending = None  # a design for the previous set point is of no use now
+
+    def _drop_adapted(self) -> None:
+        if self._adapted is not None:
+            self.inner.forget(self._adapted)
+            self._adapted = None
+
+    def _request(self, target: Equilibrium) -> None:
+        params = self.estimator.model_params()
+        self._emit("redesign", f"target moved to {target.describe()}: re-design requested", phase="requested",
+                   h_target=list(target.h), u_target=target.u)
+        if self._executor is not None:
+            job: Any = self._executor.submit(self.inner.prepare_adapted, params, target)
+        else:
+            self.inner.prepare_adapted(params, target)
+            job = None
+        self._pending = (params, target, job)
+
+    def _swap_if_ready(self) -> None:
+        assert self._pending is not None
+        params, target, job = self._pending
+        if isinstance(job, Future):
+            if not job.done():
+                return
+            error = job.exception()
+            if error is not None:
+                self._pending = None
+                self._emit("fault", f"re-design failed, the design in force stays: {type(error).__name__}: {error}",
+                           problem="redesign")
+                return
+        self._pending = None
+        self._install(params, target)
+
+    def _install(self, params: PlantParams, target: Equilibrium) -> None:
+        self._drop_adapted()
+        self._wait = self._interval
+        self._adapted = self._point = target
+        self._emit("redesign", f"design at {target.describe()} swapped in", phase="applied",
+                   h_target=list(target.h), u_target=target.u, q_target=target.q, tank=target.tank,
+                   params=params.to_dict(), design_key=self.inner.design_key(target))
+
+    def install(self, params: PlantParams, target: Equilibrium) -> None:
+        """Compute and swap in the design at ``target`` on ``params`` now (replay of a logged re-design)."""
+        self.inner.prepare_adapted(params, target)
+        self._install(params, target)
+
+    def _emit(self, kind: str, message: str, **fields: Any) -> None:
+        if self._sink is not None:
+            self._sink(kind, message, **fields)
+
+    def close(self) -> None:
+        """Stop the design worker (a design under way is finished and dropped)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+def with_estimator(
+    inner: Controller, settings: EstimatorSettings, params: PlantParams, period: float, h_limit: float,
+    mode: DesignMode = DesignMode.NOW,
+) -> Controller:
+    """``inner`` made offset-free by the estimator of ``settings`` (``inner`` itself for ``kind = "none"``).
+
+    An open-loop controller (``fixed``) has no target to hold and is returned as it is.
+    """
+    if isinstance(inner, FixedVoltage):
+        return inner
+    estimator = make_estimator(settings, params, period)
+    if estimator is None:
+        return inner
+    return OffsetFreeController(inner, estimator, settings, h_limit, mode)
