@@ -65,6 +65,7 @@ EVENT_KINDS = (
     "recovered",
     "dropped",
     "rotate",
+    "redesign",
 )
 
 _LEVEL = {"type": ["number", "null"], "description": "level (m); null when the reading was not a number"}
@@ -104,6 +105,15 @@ STEP_SCHEMA: dict[str, Any] = {
         },
         "status": {"type": "integer", "description": "driver status of the reading"},
         "diag": {"type": "object", "description": "controller diagnostics (candidate, cost, matrix index, ...)"},
+        "h_est": {**_TRIPLE_OR_NULL, "type": ["array", "null"],
+                  "description": "estimated levels (m); null without an estimator or when the controller did not run"},
+        "d_est": {**_TRIPLE_OR_NULL, "type": ["array", "null"],
+                  "description": "estimated disturbances: relative errors of kq, C2, C3 (ekf) or output "
+                                 "disturbances in m (lowpass); null as h_est"},
+        "h_target": {**_TRIPLE_OR_NULL, "type": ["array", "null"],
+                     "description": "steady-state target levels of the estimated model (m); null as h_est"},
+        "u_target": {"type": ["number", "null"],
+                     "description": "input holding the target in the estimated model (V); null as h_est"},
     },
     "required": [
         "k", "t", "h", "h_true", "h_ref", "u", "u_cmd", "controller",

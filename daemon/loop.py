@@ -45,7 +45,7 @@ from typing import Any, Literal
 import numpy as np
 
 from daemon.config import check
-from daemon.control.base import Controller
+from daemon.control.base import Controller, Estimate
 from daemon.metrics import tracking_metrics
 from daemon.model import Equilibrium, PlantParams, clamp_command
 from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
@@ -367,11 +367,14 @@ class ControlLoop:
                 self._schedule = [(0.0, ref)]
                 self.ref, self.setpoint_spec = ref, spec
                 self._emit("setpoint", f"set point {spec} applied: {ref.describe()}", phase="applied",
-                           spec=spec, h_ref=list(ref.h), u_ref=ref.u, design_key=self.controller.design_key(ref))
+                           spec=spec, h_ref=list(ref.h), u_ref=ref.u, tank=ref.tank,
+                           design_key=self.controller.design_key(ref))
             else:
                 _, controller, done = cmd
                 old = self.controller.name
+                self.controller.bind_events(None)
                 self.controller = controller
+                controller.bind_events(self._emit)
                 self._emit("controller", f"controller {old} -> {controller.name}", phase="applied",
                            name=controller.name, previous=old)
             if done is not None:
@@ -387,7 +390,8 @@ class ControlLoop:
         if ref is not self.ref:
             self.ref = ref
             self._emit("setpoint", f"scheduled set point: {ref.describe()}", phase="applied",
-                       spec="schedule", h_ref=list(ref.h), u_ref=ref.u, design_key=self.controller.design_key(ref))
+                       spec="schedule", h_ref=list(ref.h), u_ref=ref.u, tank=ref.tank,
+                       design_key=self.controller.design_key(ref))
         return ref
 
     def _check(self, reading: Reading, h: list[float]) -> str | None:
@@ -455,6 +459,7 @@ class ControlLoop:
         u_cmd: float | None = None
         u: float | None = None
         diag: Any = {}
+        est: Estimate | None = None
         compute_us = 0.0
         if problem is None:
             assert reading is not None
@@ -482,6 +487,7 @@ class ControlLoop:
                 u_cmd = float(cmd.u)
                 u = clamp_command(u_cmd, self.params)
                 diag = dict(cmd.diagnostics)
+                est = self.controller.estimate()
                 self._last_u = u
         else:
             u, self.interlock = self._bad(problem, t)
@@ -494,6 +500,7 @@ class ControlLoop:
             if problem is None:
                 u, self.interlock = self._bad(f"{exc.kind}: write failed: {exc}", t)
             u = None
+        self.controller.applied(u)
         self._pump_stopped = u is None
         h_true = reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         rec = {
@@ -510,6 +517,10 @@ class ControlLoop:
             "interlock": self.interlock,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
+            "h_est": None if est is None else est.h,
+            "d_est": None if est is None else est.d,
+            "h_target": None if est is None else est.h_target,
+            "u_target": None if est is None else est.u_target,
         }
         if not self._record(rec):
             self.dropped_records += 1
@@ -596,6 +607,7 @@ class ControlLoop:
 
     def _begin(self) -> None:
         self.driver.period = self.period
+        self.controller.bind_events(self._emit)
         self._emit("start", f"loop started: Ts={self.period} s, controller {self.controller.name}, "
                    f"set point {self.ref.describe()}", period=self.period, controller=self.controller.name)
 

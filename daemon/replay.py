@@ -36,7 +36,7 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from daemon.config import ConfigError
+from daemon.config import ConfigError, load_section
 from daemon.logschema import EVENT_TOPIC, METADATA_NAME, SCHEMA_VERSION, STEP_TOPIC, decode_metadata
 from daemon.metrics import event_metrics, run_metrics
 
@@ -341,6 +341,18 @@ def _rebuild_setpoints(log: Log, params: Any) -> tuple[dict[tuple[float, ...], A
     return out, exact
 
 
+def _logged_redesigns(log: Log) -> dict[int, list[tuple[Any, Any]]]:
+    """The re-designs the run swapped in, by cycle: ``k -> [(estimated model, target), ...]``."""
+    from daemon.model import Equilibrium, PlantParams
+
+    out: dict[int, list[tuple[Any, Any]]] = {}
+    for ev in log.events:
+        if ev.get("kind") == "redesign" and ev.get("phase") == "applied":
+            target = Equilibrium(h=tuple(ev["h_target"]), u=ev["u_target"], q=ev["q_target"], tank=ev["tank"])
+            out.setdefault(int(ev["k"]), []).append((PlantParams.from_mapping(ev["params"]), target))
+    return out
+
+
 def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
     """Re-run the logged controller(s) on the logged measurements; compare with the logged ``u_cmd``.
 
@@ -349,6 +361,8 @@ def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
     cannot be rebuilt, ``reason`` (``ok`` false).
     """
     from daemon.control.registry import make_controller
+    from daemon.estimation.estimator import EstimatorSettings
+    from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
     from daemon.model import PlantParams
 
     result: dict[str, Any] = {"ok": False, "max_abs_diff_v": None, "steps_compared": 0, "first_mismatch_k": None}
@@ -360,7 +374,15 @@ def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
     try:
         params = PlantParams.from_mapping(config["plant"])
         names = sorted({r["controller"] for r in log.steps if r.get("u_cmd") is not None})
-        controllers = {name: make_controller(name, config["controller"], params) for name in names}
+        est = load_section(EstimatorSettings, config.get("estimator", {"kind": "none"}), "estimator")
+        loop_t = config.get("loop", {})
+        period, h_limit = float(loop_t.get("period", 0.01)), float(loop_t.get("high_limit", 0.34))
+        controllers = {
+            name: with_estimator(make_controller(name, config["controller"], params), est, params, period, h_limit,
+                                 DesignMode.SCRIPTED)
+            for name in names
+        }
+        redesigns = _logged_redesigns(log)
         refs, exact = _rebuild_setpoints(log, params)
         for ctrl in controllers.values():
             for ref in refs.values():
@@ -387,13 +409,20 @@ def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
     worst = 0.0
     current: str | None = None
     for r in log.steps:
-        if r.get("u_cmd") is None:
+        ctrl = controllers.get(r["controller"])
+        if ctrl is None:
             continue
-        ctrl = controllers[r["controller"]]
         if r["controller"] != current and current is not None:
             ctrl.reset()
         current = r["controller"]
+        for p_est, target in redesigns.get(r["k"], ()):
+            assert isinstance(ctrl, OffsetFreeController)
+            ctrl.install(p_est, target)
+        if r.get("u_cmd") is None:
+            ctrl.applied(r.get("u"))
+            continue
         cmd = ctrl.update(np.asarray(r["h"], dtype=float), refs[tuple(r["h_ref"])])
+        ctrl.applied(r.get("u"))
         diff = abs(float(cmd.u) - float(r["u_cmd"]))
         if not math.isfinite(diff):
             diff = math.inf

@@ -31,6 +31,7 @@ from daemon.client import MAX_REQUEST_BYTES
 from daemon.config import ConfigError
 from daemon.control.base import Controller, design_hash
 from daemon.control.registry import CONTROLLERS, make_controller
+from daemon.estimation.offset_free import DesignMode, with_estimator
 from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
 from daemon.model import Equilibrium, SetpointError, setpoint_from_spec
 from daemon.notify import Notifier
@@ -52,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plant", choices=sorted(DRIVERS), help="plant driver (default fmu)")
     parser.add_argument("--port", help="serial device of the board (--plant serial)")
     parser.add_argument("--controller", help=f"controller: {', '.join(CONTROLLERS)}")
+    parser.add_argument("--estimator", help="offset-free estimator: ekf (default), lowpass or none")
     parser.add_argument("--scenario", choices=sorted(SCENARIOS), type=str.upper, help="scenario (default S1)")
     parser.add_argument("--setpoint", help="fixed set point instead of the scenario's: H3=0.20 or H1,H2,H3")
     parser.add_argument("--duration", type=float, help="run length in s (0: until stopped; default the scenario's)")
@@ -251,7 +253,7 @@ class Service:
         s = self.settings
         async with self._switching:
             self._event("controller", f"controller {name} requested", phase="requested", name=name)
-            new = await aio.run_in_executor(None, make_controller, name, s.controller_table, s.plant)
+            new = await aio.run_in_executor(None, make_run_controller, name, s)
             refs = list(dict.fromkeys([loop.ref, *(ref for _, ref in loop.schedule)]))
             await aio.run_in_executor(None, ready_controller, new, refs)
             applied_k = await self._wait_applied(lambda done: loop.submit_controller(new, done))
@@ -430,14 +432,27 @@ def ready_controller(controller: Controller, refs: list[Equilibrium]) -> None:
     for ref in refs:
         controller.prepare(ref)
         controller.update(ref.h_arr, ref)
+        controller.applied(ref.u)
     controller.reset()
+
+
+def make_run_controller(name: str, settings: Settings) -> Controller:
+    """Controller ``name`` of the configuration, made offset-free by its ``[estimator]``.
+
+    Re-designs are computed at once on virtual time (deterministic) and on a worker thread
+    in real time.
+    """
+    s = settings
+    inner = make_controller(name, s.controller_table, s.plant)
+    mode = DesignMode.NOW if s.loop.fast else DesignMode.THREAD
+    return with_estimator(inner, s.estimator, s.plant, s.loop.period, s.loop.high_limit, mode)
 
 
 def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
     """Configure: the controller (prepared for every scheduled set point), the driver and the recorder."""
     s = settings
     driver = make_driver(s.service.plant, s.driver_table, s.plant)  # first: it checks its table at once
-    controller = make_controller(s.controller_name, s.controller_table, s.plant)
+    controller = make_run_controller(s.controller_name, s)
     ready_controller(controller, [ref for _, ref in s.setpoints])
     metadata = {
         "config": s.to_dict(),

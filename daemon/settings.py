@@ -7,6 +7,7 @@ Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
 - ``[controller]``: ``name`` plus one sub-table per controller module (``[controller.adp]``,
   ``[controller.fixed]``, ...), handed to :func:`daemon.control.registry.make_controller`;
 - ``[driver.fmu]`` / ``[driver.serial]``: handed to :func:`drivers.registry.make_driver`;
+- ``[estimator]``: :class:`daemon.estimation.estimator.EstimatorSettings` (offset-free estimation);
 - ``[recorder]``: :class:`daemon.recorder.RecorderSettings`;
 - ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line).
 
@@ -26,6 +27,7 @@ from typing import Any, Literal
 
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import CONTROLLERS
+from daemon.estimation.estimator import EstimatorSettings
 from daemon.loop import LoopSettings
 from daemon.model import Equilibrium, PlantParams, SetpointError, setpoint_from_spec
 from daemon.recorder import RecorderSettings
@@ -37,7 +39,7 @@ __all__ = ["ServiceSettings", "Settings", "load_settings", "default_socket_path"
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
 
-_TABLES = ("plant", "loop", "controller", "driver", "recorder", "service")
+_TABLES = ("plant", "loop", "controller", "estimator", "driver", "recorder", "service")
 
 
 def default_socket_path() -> Path:
@@ -110,6 +112,7 @@ class Settings:
     loop: LoopSettings
     controller_name: str
     controller_table: Mapping[str, Any]
+    estimator: EstimatorSettings
     driver_table: Mapping[str, Any]
     recorder: RecorderSettings
     service: ServiceSettings
@@ -123,6 +126,7 @@ class Settings:
             "plant": self.plant.to_dict(),
             "loop": section_to_dict(self.loop),
             "controller": {"name": self.controller_name, **section_to_dict(dict(self.controller_table))},
+            "estimator": section_to_dict(self.estimator),
             "driver": {self.service.plant: section_to_dict(dict(self.driver_table))},
             "recorder": section_to_dict(self.recorder),
             "service": section_to_dict(self.service),
@@ -184,6 +188,10 @@ def load_settings(args: argparse.Namespace) -> Settings:
                               f"{', '.join(f'[controller.{s}]' for s in sorted(subtables))}")
     ctl_t.pop("name", None)
 
+    est_t = _table(data, "estimator")
+    _override(est_t, "kind", getattr(args, "estimator", None))
+    estimator = load_section(EstimatorSettings, est_t, "estimator")
+
     drv_all = _table(data, "driver")
     unknown = sorted(set(drv_all) - set(DRIVERS))
     if unknown:
@@ -229,6 +237,7 @@ def load_settings(args: argparse.Namespace) -> Settings:
         loop=loop,
         controller_name=name,
         controller_table=ctl_t,
+        estimator=estimator,
         driver_table=drv_t,
         recorder=recorder,
         service=service,

@@ -8,6 +8,7 @@ that controllers can be compared in one process without any of that.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,17 +50,17 @@ def run_closed_loop(
     substeps: int = 1,
     duration: float | None = None,
     keep_diagnostics: bool = False,
-    plant: PlantParams | None = None,
+    plant: PlantParams | Callable[[float], PlantParams] | None = None,
 ) -> SimResult:
     """Run ``controller`` (designed on the model ``p``) through ``scenario`` with loop period ``ts``.
 
     Each step: measure (true levels plus the scenario's seeded noise), look up the set
     point, ``update``, clamp to the control range, report the applied input to the
     controller, advance the plant by ``ts``. The plant is the model with ``plant``'s
-    parameters (default ``p``: no mismatch); set points and their equilibria are ``p``'s,
-    as in the daemon.
+    parameters (default ``p``: no mismatch), or with ``plant(t)``'s at time ``t`` (a
+    drift); set points and their equilibria are ``p``'s, as in the daemon.
     """
-    true = p if plant is None else plant
+    true: Callable[[float], PlantParams] = plant if callable(plant) else (lambda t, q=plant or p: q)
     n = int(round((scenario.duration if duration is None else duration) / ts))
     schedule = scenario.setpoints(p)
     for _, ref in schedule:
@@ -85,5 +86,5 @@ def run_closed_loop(
         H[k], R[k], U[k], UC[k] = x, ref.h, u, cmd.u
         if keep_diagnostics:
             diags.append(dict(cmd.diagnostics))
-        x = step(x, u, ts, true, substeps)
+        x = step(x, u, ts, true(t[k]), substeps)
     return SimResult(t=t, h=H, h_ref=R, u=U, u_cmd=UC, compute_s=CS, diagnostics=diags)

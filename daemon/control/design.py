@@ -537,7 +537,7 @@ def compute_design(
         "key": design_key(params, ref, settings),
         "settings": settings.to_dict(),
         "plant": params.to_dict(),
-        "setpoint": {"h": list(ref.h), "u": ref.u, "q": ref.q},
+        "setpoint": {"h": list(ref.h), "u": ref.u, "q": ref.q, "tank": ref.tank},
         "u_levels": [float(v) for v in u_levels],
         "level_sizes": [int(v) for v in sizes],
         "level_candidates": [int(v) for v in cands],
@@ -603,7 +603,8 @@ def load_design(path: str | Path) -> Design:
     except (TypeError, ValueError) as exc:
         raise DesignError(f"design file {str(path)!r} has unusable metadata: {exc}") from None
     sp = meta["setpoint"]
-    ref = Equilibrium(h=tuple(float(v) for v in sp["h"]), u=float(sp["u"]), q=float(sp["q"]))  # type: ignore[arg-type]
+    ref = Equilibrium(h=tuple(float(v) for v in sp["h"]), u=float(sp["u"]), q=float(sp["q"]),  # type: ignore[arg-type]
+                      tank=int(sp.get("tank", 0)))
     return Design(
         settings=settings, params=params, ref=ref, meta=meta, R=float(arrays.pop("R")[0]),
         **arrays,  # type: ignore[arg-type]

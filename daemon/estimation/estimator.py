@@ -162,11 +162,11 @@ class EkfEstimator(Estimator):
         self._correct(self.buf, y1, y2, y3)
 
     def _initialise(self, y1: float, y2: float, y3: float) -> None:
+        """The levels as measured, no parameter error, the configured uncertainties."""
         s = self.settings
-        buf = self.buf
-        buf[0:3] = (y1, y2, y3)  # the parameter errors learnt before a reset are kept
+        self.buf[0:6] = (y1, y2, y3, 0.0, 0.0, 0.0)
         P = np.diag([s.r_std ** 2] * 3 + [s.p0_param ** 2] * 3)
-        buf[jit.EKF_P:jit.EKF_P + 36] = P.ravel()
+        self.buf[jit.EKF_P:jit.EKF_P + 36] = P.ravel()
         self.ready = True
 
     def predict(self, u: float) -> None:

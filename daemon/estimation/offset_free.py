@@ -184,11 +184,6 @@ class OffsetFreeController(Controller):
         if self._sink is not None:
             self._sink(kind, message, **fields)
 
-    def close(self) -> None:
-        """Stop the design worker (a design under way is finished and dropped)."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-
 
 def with_estimator(
     inner: Controller, settings: EstimatorSettings, params: PlantParams, period: float, h_limit: float,
