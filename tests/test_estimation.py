@@ -15,7 +15,7 @@ from scipy.optimize import minimize_scalar
 from daemon.config import ConfigError, load_section
 from daemon.control.registry import make_controller
 from daemon.estimation import _estimator_jit as jit
-from daemon.estimation.estimator import EkfEstimator, EstimatorKind, EstimatorSettings, LowpassEstimator
+from daemon.estimation.estimator import EkfEstimator, EstimatorKind, EstimatorSettings, LowpassEstimator, cycle_config
 from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
 from daemon.model import PlantParams, equilibrium, setpoint_from_spec, step
 from daemon.scenarios import Scenario
@@ -122,9 +122,11 @@ def test_ekf_recovers_known_parameter_errors_from_an_open_loop_experiment() -> N
     est = EkfEstimator(P, TS, EstimatorSettings())
     rng = np.random.default_rng(7)
     x = np.array(equilibrium(true, 1, 0.10).h)
+    ref = setpoint_from_spec("H1=0.10", P)
+    cfg, out = cycle_config(ref, P, 0.34, ref, 1.0, 1.0), np.zeros(jit.N_OUT)
     for k in range(40_000):  # 400 s, the input stepping between three levels every 50 s
         u = (0.70, 0.80, 0.75, 0.85)[(k // 5000) % 4]
-        est.correct(x + rng.normal(0.0, 0.5e-3, 3))
+        est.cycle(cfg, x + rng.normal(0.0, 0.5e-3, 3), out)
         est.predict(u)
         x = step(x, u, TS, true, 1)
     np.testing.assert_allclose(est.disturbances(), (-0.05, -0.10, 0.0), atol=4e-3)
@@ -137,12 +139,16 @@ def test_lowpass_tracks_the_output_disturbance() -> None:
     est = LowpassEstimator(P, TS, EstimatorSettings(tau_s=5.0))
     x = np.array(equilibrium(P, 1, 0.10).h)
     offset = np.array([0.002, -0.001, 0.003])  # a sensor bias from the second sample on
-    est.correct(x)
+    ref = setpoint_from_spec("H1=0.10", P)
+    cfg, out = cycle_config(ref, P, 0.34, ref, 1.0, 1.0), np.zeros(jit.N_OUT)
+    est.cycle(cfg, x, out)
     est.predict(equilibrium(P, 1, 0.10).u)
     for _ in range(6000):
-        est.correct(x + offset)
+        est.cycle(cfg, x + offset, out)
         est.predict(equilibrium(P, 1, 0.10).u)
     np.testing.assert_allclose(est.disturbances(), offset, atol=1e-6)
+    # the target moves the named level by the disturbance: H1 + d1 = 0.10
+    np.testing.assert_allclose(out[jit.OUT_S:jit.OUT_S + 3], equilibrium(P, 1, 0.10 - 0.002).h, rtol=1e-6)
 
 
 # ------------------------------------------------------------------------------ closed loops

@@ -2,11 +2,13 @@
 
 The physics is the model's own compiled code (:mod:`daemon._model_jit`): the estimators
 predict with its RK4 step and differentiate its rate function, so there is no second copy
-of the equations. One cycle of an estimator is two calls: :func:`ekf_correct` (or
-:func:`lowpass_correct`) with the measured levels, then :func:`ekf_predict` (or
-:func:`lowpass_predict`) with the voltage the loop applied. Both work in place on one
+of the equations. One cycle of an estimator is two calls: :func:`ekf_cycle` (or
+:func:`lowpass_cycle`: the correction with the measured levels, the target and the
+shift of the levels for the controller) and
+:func:`ekf_predict` (or :func:`lowpass_predict`) with the voltage the loop applied. Both work in place on one
 float buffer, the estimator's whole state, so that a cycle allocates nothing but a few
-small temporaries.
+small temporaries. The tiny matrix products are written out: at this size a BLAS call
+costs more than the arithmetic.
 
 EKF buffer layout (:data:`N_EKF`): ``z`` (6: three levels and three relative parameter
 errors ``theta``), ``P`` (36, row-major), then the settings ``r_var``, ``q_level``,
@@ -30,8 +32,8 @@ from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import _JitParams, rates_point, step_point, unpack
 
 __all__ = [
-    "N_EKF", "N_LOWPASS", "EKF_SETTINGS", "ekf_correct", "ekf_predict", "lowpass_correct", "lowpass_predict",
-    "scaled", "target",
+    "N_EKF", "N_LOWPASS", "EKF_SETTINGS", "ekf_correct", "ekf_cycle", "ekf_predict", "lowpass_correct",
+    "lowpass_cycle", "lowpass_predict", "scaled", "target", "N_CFG", "N_OUT",
 ]
 
 N_Z = 6
@@ -56,6 +58,20 @@ def scaled(pt: _JitParams, t1: float, t2: float, t3: float) -> _JitParams:
     )
 
 
+@numba.njit(inline="always")
+def _inv3(S: NDArray[np.float64]) -> NDArray[np.float64]:
+    a, b, c = S[0, 0], S[0, 1], S[0, 2]
+    d, e, f = S[1, 0], S[1, 1], S[1, 2]
+    g, h, i = S[2, 0], S[2, 1], S[2, 2]
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * C
+    out = np.empty((3, 3))
+    out[0, 0], out[1, 0], out[2, 0] = A / det, B / det, C / det
+    out[0, 1], out[1, 1], out[2, 1] = -(b * i - c * h) / det, (a * i - c * g) / det, -(a * h - b * g) / det
+    out[0, 2], out[1, 2], out[2, 2] = (b * f - c * e) / det, -(a * f - c * d) / det, (a * e - b * d) / det
+    return out
+
+
 @numba.njit(cache=JIT_CACHE)
 def ekf_correct(buf: NDArray[np.float64], y1: float, y2: float, y3: float) -> None:
     """Measurement update with the levels ``y`` (m): ``z += K (y - z[:3])``, ``P -= K S K'``."""
@@ -65,7 +81,7 @@ def ekf_correct(buf: NDArray[np.float64], y1: float, y2: float, y3: float) -> No
     for i in range(3):
         for j in range(3):
             S[i, j] = P[i, j] + (r_var if i == j else 0.0)
-    Si = np.linalg.inv(S)
+    Si = _inv3(S)
     K = np.empty((N_Z, 3))
     for i in range(N_Z):
         for j in range(3):
@@ -116,7 +132,21 @@ def ekf_predict(buf: NDArray[np.float64], u: float, dt: float, pp: NDArray[np.fl
     x1, x2, x3 = step_point(h1, h2, h3, u, dt, 1, p0)
     buf[0], buf[1], buf[2] = x1, x2, x3
     P = buf[EKF_P:EKF_P + 36].reshape(6, 6)
-    Pn = F @ P @ F.T
+    FP = np.zeros((N_Z, N_Z))
+    for i in range(N_Z):
+        for m in range(N_Z):
+            f = F[i, m]
+            if f != 0.0:
+                for j in range(N_Z):
+                    FP[i, j] += f * P[m, j]
+    Pn = np.zeros((N_Z, N_Z))
+    for i in range(N_Z):
+        for j in range(i, N_Z):
+            acc = 0.0
+            for m in range(N_Z):
+                acc += FP[i, m] * F[j, m]
+            Pn[i, j] = acc
+            Pn[j, i] = acc
     ql, qp = buf[EKF_SETTINGS + 1] * dt, buf[EKF_SETTINGS + 2] * dt
     for i in range(N_Z):
         Pn[i, i] += ql if i < 3 else qp
@@ -158,8 +188,8 @@ def _q_bounds(pt: _JitParams, u_min: float, u_max: float, h_limit: float) -> tup
     return q_lo, max(q_hi, q_lo)
 
 
-@numba.njit(cache=JIT_CACHE)
-def target(
+@numba.njit(inline="always")
+def _target(
     pp: NDArray[np.float64], t1: float, t2: float, t3: float, tank: int, r1: float, r2: float, r3: float,
     d1: float, d2: float, d3: float, u_min: float, u_max: float, h_limit: float,
 ) -> tuple[float, float, float, float, float]:
@@ -198,3 +228,60 @@ def target(
     q = min(max(q, q_lo), q_hi)
     x1, x2, x3 = _levels(q, pt)
     return x1, x2, x3, pt.u0 + q / pt.kq, q
+
+
+@numba.njit(cache=JIT_CACHE)
+def target(
+    pp: NDArray[np.float64], t1: float, t2: float, t3: float, tank: int, r1: float, r2: float, r3: float,
+    d1: float, d2: float, d3: float, u_min: float, u_max: float, h_limit: float,
+) -> tuple[float, float, float, float, float]:
+    """The target alone (see :func:`ekf_cycle`): ``(x1, x2, x3, u, q)``."""
+    return _target(pp, t1, t2, t3, tank, r1, r2, r3, d1, d2, d3, u_min, u_max, h_limit)
+
+
+#: layout of the cycle's settings vector ``cfg``: the set point (named tank, levels), the
+#: control range and level limit, the inner controller's design point and the re-design band
+CFG_TANK, CFG_R, CFG_UMIN, CFG_UMAX, CFG_HLIM, CFG_D, CFG_UD, CFG_BAND_U, CFG_BAND_H = 0, 1, 4, 5, 6, 7, 10, 11, 12
+N_CFG = 13
+#: layout of the cycle's output vector: the shifted levels for the inner controller, the
+#: target levels, its input and inflow
+OUT_HF, OUT_S, OUT_US, OUT_QS = 0, 3, 6, 7
+N_OUT = 8
+
+
+@numba.njit(inline="always")
+def _shift(
+    pp: NDArray[np.float64], t1: float, t2: float, t3: float, d1: float, d2: float, d3: float,
+    x1: float, x2: float, x3: float, cfg: NDArray[np.float64], out: NDArray[np.float64],
+) -> bool:
+    """Target, shifted levels and the band test of one cycle (see :func:`ekf_cycle`)."""
+    s1, s2, s3, us, qs = _target(pp, t1, t2, t3, int(cfg[CFG_TANK]), cfg[CFG_R], cfg[CFG_R + 1], cfg[CFG_R + 2],
+                                 d1, d2, d3, cfg[CFG_UMIN], cfg[CFG_UMAX], cfg[CFG_HLIM])
+    e1, e2, e3 = cfg[CFG_D], cfg[CFG_D + 1], cfg[CFG_D + 2]
+    out[OUT_HF], out[OUT_HF + 1], out[OUT_HF + 2] = x1 - s1 + e1, x2 - s2 + e2, x3 - s3 + e3
+    out[OUT_S], out[OUT_S + 1], out[OUT_S + 2] = s1, s2, s3
+    out[OUT_US], out[OUT_QS] = us, qs
+    dh = max(abs(s1 - e1), abs(s2 - e2), abs(s3 - e3))
+    return abs(us - cfg[CFG_UD]) > cfg[CFG_BAND_U] or dh > cfg[CFG_BAND_H]
+
+
+@numba.njit(cache=JIT_CACHE)
+def ekf_cycle(buf: NDArray[np.float64], pp: NDArray[np.float64], cfg: NDArray[np.float64], h: NDArray[np.float64],
+              out: NDArray[np.float64]) -> bool:
+    """One cycle's correction with the measured levels ``h``, target and shift, in one call.
+
+    Writes into ``out`` the estimated levels shifted from the target to the design point
+    ``cfg[CFG_D:]``, the target of the model scaled by the corrected ``theta`` at the set
+    point of ``cfg``, its input and inflow; returns whether the target has left the
+    re-design band around the design point.
+    """
+    ekf_correct(buf, h[0], h[1], h[2])
+    return _shift(pp, buf[3], buf[4], buf[5], 0.0, 0.0, 0.0, buf[0], buf[1], buf[2], cfg, out)
+
+
+@numba.njit(cache=JIT_CACHE)
+def lowpass_cycle(buf: NDArray[np.float64], pp: NDArray[np.float64], cfg: NDArray[np.float64], h: NDArray[np.float64],
+                  out: NDArray[np.float64]) -> bool:
+    """The ``lowpass`` kind's :func:`ekf_cycle`: the model's levels, the target at ``r - d``."""
+    lowpass_correct(buf, h[0], h[1], h[2])
+    return _shift(pp, 0.0, 0.0, 0.0, buf[3], buf[4], buf[5], buf[0], buf[1], buf[2], cfg, out)

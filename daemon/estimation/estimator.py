@@ -25,6 +25,7 @@ from __future__ import annotations
 import enum
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,7 +35,9 @@ from daemon.config import check
 from daemon.estimation import _estimator_jit as jit
 from daemon.model import Equilibrium, PlantParams
 
-__all__ = ["EstimatorKind", "EstimatorSettings", "Estimator", "EkfEstimator", "LowpassEstimator", "make_estimator"]
+__all__ = [
+    "EstimatorKind", "EstimatorSettings", "Estimator", "EkfEstimator", "LowpassEstimator", "cycle_config", "make_estimator",
+]
 
 
 class EstimatorKind(enum.Enum):
@@ -100,40 +103,55 @@ class EstimatorSettings:
 class Estimator(ABC):
     """An estimator of the levels and of integrating disturbances, run once per loop cycle.
 
-    ``correct(y)`` with each valid measurement (the first one initialises the state),
-    ``predict(u)`` with the voltage applied over the following period (0 for a stopped
-    pump). All state lives in one float buffer worked on by compiled kernels.
+    ``cycle(cfg, y, out)`` with each valid measurement (the first one initialises the
+    state) corrects it and computes the target; ``predict(u)`` follows with the voltage
+    applied over the next period (0 for a stopped pump). All state lives in one
+    float buffer worked on by compiled kernels (:mod:`._estimator_jit`), two calls a cycle.
     """
 
-    def __init__(self, params: PlantParams, period: float) -> None:
+    def __init__(self, params: PlantParams, period: float, size: int) -> None:
         self.params = params
         self.period = float(period)
         self.pp = _model_jit.pack(params)
+        self.buf = np.zeros(size)
+        self.ready = False
+        self._cycle: Any = None
+        self._predict: Any = None
+
+    def reset(self) -> None:
+        """Forget the estimate; the next ``update`` initialises it from the measurement."""
         self.ready = False
 
     @abstractmethod
-    def reset(self) -> None:
-        """Forget the estimate; the next ``correct`` initialises it from the measurement."""
+    def _initialise(self, y1: float, y2: float, y3: float) -> None:
+        """The state at the first measurement."""
 
-    @abstractmethod
-    def correct(self, y: NDArray[np.float64]) -> None:
-        """Measurement update with the measured levels ``y`` (m)."""
+    def cycle(self, cfg: NDArray[np.float64], y: NDArray[np.float64], out: NDArray[np.float64]) -> bool:
+        """Correct with the measured levels ``y`` (m), then target and shift (:func:`._estimator_jit.ekf_cycle`).
 
-    @abstractmethod
+        ``cfg`` comes from :func:`cycle_config`; ``out`` (:data:`._estimator_jit.N_OUT`
+        floats) receives the levels for the controller, the target and its input. Returns
+        whether the target left the re-design band.
+        """
+        if not self.ready:
+            self._initialise(float(y[0]), float(y[1]), float(y[2]))
+            self.ready = True
+        return self._cycle(self.buf, self.pp, cfg, y, out)
+
     def predict(self, u: float) -> None:
         """Time update over one period under the applied voltage ``u`` (V)."""
+        if self.ready:
+            self._predict(self.buf, u, self.period, self.pp)
 
-    @abstractmethod
     def levels(self) -> tuple[float, float, float]:
         """The estimated levels of the model (m)."""
+        b = self.buf
+        return float(b[0]), float(b[1]), float(b[2])
 
-    @abstractmethod
     def disturbances(self) -> tuple[float, float, float]:
         """The estimated disturbances (the kind's own units; see the module docstring)."""
-
-    @abstractmethod
-    def target(self, ref: Equilibrium, h_limit: float) -> tuple[float, float, float, float, float]:
-        """Steady-state target ``(x1, x2, x3, u, q)`` of the estimated model at ``ref``'s named level(s)."""
+        b = self.buf
+        return float(b[3]), float(b[4]), float(b[5])
 
     def model_params(self) -> PlantParams:
         """The estimated model's parameters (the design model of a re-design)."""
@@ -144,47 +162,16 @@ class EkfEstimator(Estimator):
     """The EKF on the levels and the relative errors of ``kq``, ``C2`` and ``C3`` (module docstring)."""
 
     def __init__(self, params: PlantParams, period: float, settings: EstimatorSettings) -> None:
-        super().__init__(params, period)
-        self.settings = settings
-        self.buf = np.zeros(jit.N_EKF)
-        s = settings
+        super().__init__(params, period, jit.N_EKF)
+        self.settings = s = settings
         self.buf[jit.EKF_SETTINGS:] = (s.r_std ** 2, s.q_level ** 2, s.q_param ** 2, -s.theta_limit, s.theta_limit)
-        self._correct, self._predict, self._target = jit.ekf_correct, jit.ekf_predict, jit.target
-
-    def reset(self) -> None:
-        self.ready = False
-
-    def correct(self, y: NDArray[np.float64]) -> None:
-        y1, y2, y3 = float(y[0]), float(y[1]), float(y[2])
-        if not self.ready:
-            self._initialise(y1, y2, y3)
-            return
-        self._correct(self.buf, y1, y2, y3)
+        self._cycle, self._predict = jit.ekf_cycle, jit.ekf_predict
 
     def _initialise(self, y1: float, y2: float, y3: float) -> None:
         """The levels as measured, no parameter error, the configured uncertainties."""
         s = self.settings
         self.buf[0:6] = (y1, y2, y3, 0.0, 0.0, 0.0)
-        P = np.diag([s.r_std ** 2] * 3 + [s.p0_param ** 2] * 3)
-        self.buf[jit.EKF_P:jit.EKF_P + 36] = P.ravel()
-        self.ready = True
-
-    def predict(self, u: float) -> None:
-        if self.ready:
-            self._predict(self.buf, u, self.period, self.pp)
-
-    def levels(self) -> tuple[float, float, float]:
-        b = self.buf
-        return float(b[0]), float(b[1]), float(b[2])
-
-    def disturbances(self) -> tuple[float, float, float]:
-        b = self.buf
-        return float(b[3]), float(b[4]), float(b[5])
-
-    def target(self, ref: Equilibrium, h_limit: float) -> tuple[float, float, float, float, float]:
-        b, p, r = self.buf, self.params, ref.h
-        return self._target(self.pp, b[3], b[4], b[5], ref.tank, r[0], r[1], r[2], 0.0, 0.0, 0.0,
-                            p.u_min, p.u_max, h_limit)
+        self.buf[jit.EKF_P:jit.EKF_P + 36] = np.diag([s.r_std ** 2] * 3 + [s.p0_param ** 2] * 3).ravel()
 
     def model_params(self) -> PlantParams:
         t1, t2, t3 = self.disturbances()
@@ -197,38 +184,26 @@ class LowpassEstimator(Estimator):
     """The open-loop model with low-passed output disturbances (module docstring)."""
 
     def __init__(self, params: PlantParams, period: float, settings: EstimatorSettings) -> None:
-        super().__init__(params, period)
-        self.buf = np.zeros(jit.N_LOWPASS)
+        super().__init__(params, period, jit.N_LOWPASS)
         self.buf[jit.LP_GAIN] = min(1.0, self.period / settings.tau_s)
-        self._correct, self._predict, self._target = jit.lowpass_correct, jit.lowpass_predict, jit.target
+        self._cycle, self._predict = jit.lowpass_cycle, jit.lowpass_predict
 
-    def reset(self) -> None:
-        self.ready = False
+    def _initialise(self, y1: float, y2: float, y3: float) -> None:
+        """The model starts at the measured levels, with no disturbance."""
+        self.buf[0:6] = (y1, y2, y3, 0.0, 0.0, 0.0)
 
-    def correct(self, y: NDArray[np.float64]) -> None:
-        y1, y2, y3 = float(y[0]), float(y[1]), float(y[2])
-        if not self.ready:
-            self.buf[0:6] = (y1, y2, y3, 0.0, 0.0, 0.0)
-            self.ready = True
-            return
-        self._correct(self.buf, y1, y2, y3)
 
-    def predict(self, u: float) -> None:
-        if self.ready:
-            self._predict(self.buf, u, self.period, self.pp)
-
-    def levels(self) -> tuple[float, float, float]:
-        b = self.buf
-        return float(b[0]), float(b[1]), float(b[2])
-
-    def disturbances(self) -> tuple[float, float, float]:
-        b = self.buf
-        return float(b[3]), float(b[4]), float(b[5])
-
-    def target(self, ref: Equilibrium, h_limit: float) -> tuple[float, float, float, float, float]:
-        b, p, r = self.buf, self.params, ref.h
-        return self._target(self.pp, 0.0, 0.0, 0.0, ref.tank, r[0], r[1], r[2], b[3], b[4], b[5],
-                            p.u_min, p.u_max, h_limit)
+def cycle_config(
+    ref: Equilibrium, params: PlantParams, h_limit: float, point: Equilibrium, band_u: float, band_h: float
+) -> NDArray[np.float64]:
+    """The settings vector of :meth:`Estimator.cycle`: set point ``ref``, limits, design point ``point``, band."""
+    cfg = np.empty(jit.N_CFG)
+    cfg[jit.CFG_TANK] = ref.tank
+    cfg[jit.CFG_R:jit.CFG_R + 3] = ref.h
+    cfg[jit.CFG_UMIN], cfg[jit.CFG_UMAX], cfg[jit.CFG_HLIM] = params.u_min, params.u_max, h_limit
+    cfg[jit.CFG_D:jit.CFG_D + 3] = point.h
+    cfg[jit.CFG_UD], cfg[jit.CFG_BAND_U], cfg[jit.CFG_BAND_H] = point.u, band_u, band_h
+    return cfg
 
 
 def make_estimator(settings: EstimatorSettings, params: PlantParams, period: float) -> Estimator | None:

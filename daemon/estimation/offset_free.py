@@ -34,10 +34,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon.control.base import Command, Controller, Estimate, EventSink, FixedVoltage
-from daemon.estimation.estimator import Estimator, EstimatorSettings, make_estimator
+from daemon.estimation import _estimator_jit as jit
+from daemon.estimation.estimator import Estimator, EstimatorSettings, cycle_config, make_estimator
 from daemon.model import Equilibrium, PlantParams
 
 __all__ = ["DesignMode", "OffsetFreeController", "with_estimator"]
+
+_US = jit.OUT_US
+#: builds a Command without the named tuple's keyword handling (see daemon.control.adp)
+_new_command = tuple.__new__
 
 
 class DesignMode(enum.Enum):
@@ -67,7 +72,9 @@ class OffsetFreeController(Controller):
         self._redesign = settings.redesign and inner.supports_redesign and mode is not DesignMode.SCRIPTED
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="tankd-design") if mode is DesignMode.THREAD else None
         self._sink: EventSink | None = None
-        self._hf = np.zeros(3)
+        self._out = np.zeros(jit.N_OUT)
+        self._hf = self._out[jit.OUT_HF:jit.OUT_HF + 3]  # a view: the levels the inner controller gets
+        self._cfg = np.zeros(jit.N_CFG)
         self._interval = round(settings.redesign_interval_s / estimator.period)
         self.reset()
 
@@ -93,11 +100,14 @@ class OffsetFreeController(Controller):
         self._point: Equilibrium | None = None
         self._adapted: Equilibrium | None = None
         self._pending: tuple[PlantParams, Equilibrium, Any] | None = None
-        self._estimate: Estimate | None = None
         self._wait = 0  # cycles before the next re-design may be asked for
 
     def estimate(self) -> Estimate | None:
-        return self._estimate
+        if self._point is None or not self.estimator.ready:
+            return None
+        o = self._out.tolist()
+        s = jit.OUT_S
+        return Estimate(list(self.estimator.levels()), list(self.estimator.disturbances()), o[s:s + 3], o[_US])
 
     def applied(self, u: float | None) -> None:
         self.estimator.predict(0.0 if u is None else u)
@@ -108,24 +118,14 @@ class OffsetFreeController(Controller):
             self._new_setpoint(ref)
         if self._pending is not None:
             self._swap_if_ready()
-        est = self.estimator
-        est.correct(h)
-        x1, x2, x3 = est.levels()
-        s1, s2, s3, us, qs = est.target(ref, self.h_limit)
+        out = self._out
+        moved = self.estimator.cycle(self._cfg, h, out)
         point = self._point
-        assert point is not None
-        d = point.h
-        hf = self._hf
-        hf[0], hf[1], hf[2] = x1 - s1 + d[0], x2 - s2 + d[1], x3 - s3 + d[2]
-        cmd = self.inner.update(hf, point)
-        self._estimate = Estimate([x1, x2, x3], list(est.disturbances()), [s1, s2, s3], us)
+        cmd = self.inner.update(self._hf, point)
         self._wait -= 1
-        if self._redesign and self._pending is None and self._wait <= 0 and (
-            abs(us - point.u) > self.settings.redesign_du
-            or max(abs(s1 - d[0]), abs(s2 - d[1]), abs(s3 - d[2])) > self.settings.redesign_dh
-        ):
-            self._request(Equilibrium(h=(s1, s2, s3), u=us, q=qs, tank=ref.tank))
-        return Command(cmd.u - point.u + us, cmd.diagnostics)
+        if moved and self._redesign and self._pending is None and self._wait <= 0:
+            self._request(ref)
+        return _new_command(Command, (cmd[0] - point.u + out[_US], cmd[1]))
 
     # -- re-design --------------------------------------------------------------------------
 
@@ -133,15 +133,25 @@ class OffsetFreeController(Controller):
         """A new set point: its own (prepared) design serves until a re-design is swapped in."""
         self._ref = ref
         self._drop_adapted()
-        self._point = ref
         self._pending = None  # a design for the previous set point is of no use now
+        self._use_point(ref)
+
+    def _use_point(self, point: Equilibrium) -> None:
+        """The inner controller serves ``point`` from now on."""
+        assert self._ref is not None
+        s = self.settings
+        self._point = point
+        self._cfg = cycle_config(self._ref, self.estimator.params, self.h_limit, point, s.redesign_du, s.redesign_dh)
 
     def _drop_adapted(self) -> None:
         if self._adapted is not None:
             self.inner.forget(self._adapted)
             self._adapted = None
 
-    def _request(self, target: Equilibrium) -> None:
+    def _request(self, ref: Equilibrium) -> None:
+        o = self._out.tolist()
+        s = jit.OUT_S
+        target = Equilibrium(h=(o[s], o[s + 1], o[s + 2]), u=o[_US], q=o[jit.OUT_QS], tank=ref.tank)
         params = self.estimator.model_params()
         self._emit("redesign", f"target moved to {target.describe()}: re-design requested", phase="requested",
                    h_target=list(target.h), u_target=target.u)
@@ -170,7 +180,8 @@ class OffsetFreeController(Controller):
     def _install(self, params: PlantParams, target: Equilibrium) -> None:
         self._drop_adapted()
         self._wait = self._interval
-        self._adapted = self._point = target
+        self._adapted = target
+        self._use_point(target)
         self._emit("redesign", f"design at {target.describe()} swapped in", phase="applied",
                    h_target=list(target.h), u_target=target.u, q_target=target.q, tank=target.tank,
                    params=params.to_dict(), design_key=self.inner.design_key(target))
