@@ -85,6 +85,13 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         inner = args[0] if args else Any
         items = [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
+    if isinstance(tp, type) and hasattr(tp, "from_table"):
+        # a section whose keys are open-ended (e.g. any plant parameter) parses itself
+        return tp.from_table(value, key)
+    if origin is Mapping:
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{key} = {value!r} has the wrong type: expected a table")
+        return {k: _coerce(v, args[1], f"{key}.{k}") for k, v in value.items()} if args else dict(value)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key} = {value!r} has the wrong type: expected a table")

@@ -6,9 +6,11 @@ drift apart. Messages are JSON (message encoding ``json``) described by JSON sch
 
 - ``/tank/step``: one message per control step (:data:`STEP_SCHEMA`).
 - ``/tank/event``: start, stop, set point and mode changes, interlocks, overruns, faults,
-  dropped records, rotation (:data:`EVENT_SCHEMA`).
+  dropped records, rotation, a simulated plant's parameter changes (:data:`EVENT_SCHEMA`).
 - Metadata record ``tankd``: the full configuration, the controller design hash, the
-  software versions and :data:`SCHEMA_VERSION` (:func:`encode_metadata`).
+  software versions, the plant behind the driver (``driver``: for a simulated plant its
+  own parameters, which may differ from the controller's ``[plant]``) and
+  :data:`SCHEMA_VERSION` (:func:`encode_metadata`).
 
 Message log times are wall-clock nanoseconds at the moment the loop handed the record
 over; the plant (or wall) time of the step is the ``t`` field.
@@ -65,6 +67,7 @@ EVENT_KINDS = (
     "recovered",
     "dropped",
     "rotate",
+    "plant_change",
 )
 
 _LEVEL = {"type": ["number", "null"], "description": "level (m); null when the reading was not a number"}
@@ -125,7 +128,7 @@ EVENT_SCHEMA: dict[str, Any] = {
 }
 
 #: metadata keys whose values are stored as JSON text (the others are plain strings)
-JSON_METADATA_KEYS = ("config", "versions", "schema_version")
+JSON_METADATA_KEYS = ("config", "versions", "schema_version", "driver")
 
 
 def _plain(obj: Any) -> Any:

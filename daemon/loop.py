@@ -299,6 +299,7 @@ class ControlLoop:
         self._event = event
         self._on_event = on_event
         self.period = settings.period
+        driver.event_sink = self._emit  # e.g. a simulated plant's parameter changes, on this loop's clock
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
         self.commands: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self.k = 0

@@ -445,6 +445,7 @@ def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
         "versions": software_versions(),
         "scenario": s.scenario.name,
         "controller": controller.name,
+        "driver": driver.describe(),  # the plant behind the driver ([plant] in config is the controller's model)
     }
     return controller, driver, Recorder(s.recorder, metadata)
 

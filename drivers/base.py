@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import enum
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -112,6 +114,15 @@ class Driver(ABC):
     #: the loop period (s), set by the loop before ``open``: a simulated plant advances by
     #: exactly this much per cycle; hardware may use it for its own watchdog
     period: float = 0.01
+
+    #: where a driver reports events of its own that belong on the loop's clock (a simulated
+    #: plant's parameter changes): ``sink(kind, message, t=..., k=..., **fields)``, called on
+    #: the loop's thread; set by the loop, None (the default) drops them
+    event_sink: Callable[..., Any] | None = None
+
+    def describe(self) -> dict[str, Any]:
+        """What the log's metadata records about the plant behind this driver (``name`` at least)."""
+        return {"name": self.name}
 
     @abstractmethod
     def open(self) -> None:

@@ -38,7 +38,13 @@ Example: ``--faults "seed=3,garbage=0.1@2+3,dead=2@6+1,unplug@9+1.5"``.
 ``--trace FILE`` writes one JSON line per request, per sample (with the plant's true
 levels) and per board event (for tests and debugging); ``--levels H1,H2,H3`` sets the
 start levels. The ``[emulator]`` table of ``--config`` holds :class:`EmulatorSettings`
-(``deploy/emulator.toml`` lists every key), and ``[plant]`` the plant parameters.
+(``deploy/emulator.toml`` lists every key), and ``[plant]`` the plant parameters. As in
+``tankd run``, ``[driver.fmu.plant]`` overrides ``[plant]`` for the emulated plant and
+``[[driver.fmu.changes]]`` changes it during the run (board time), so that one file can
+give the daemon its model and the emulator a plant that differs from it; the other keys
+of ``[driver.fmu]`` (measurement noise, sensor faults, start levels, FMU file, sub-steps)
+are the FMU driver's own and not used here (``[emulator]`` and ``--faults`` have theirs).
+Each change is a ``plant_change`` line in the trace.
 """
 
 from __future__ import annotations
@@ -249,6 +255,7 @@ class Board:
         self.last_set = self.wall0
         self.next_step = self.wall0 + settings.period
         self._dead_before: set[int] = set()
+        plant.event_sink = self._event  # the plant's parameter changes, on the board's clock
 
     @property
     def t(self) -> float:
@@ -570,7 +577,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trace", type=Path, help="write every request and board event as JSON lines here")
 
 
-def _settings(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams]:
+#: the keys of ``[driver.fmu]`` that describe the simulated plant, which the emulator takes too
+PLANT_KEYS = ("plant", "changes")
+
+
+def _settings(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams, dict[str, Any]]:
     data = read_toml(args.config) if args.config else {}
     table: dict[str, Any] = dict(data.get("emulator", {}))
     if args.levels:
@@ -585,14 +596,21 @@ def _settings(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams]:
         params = PlantParams.from_mapping(data.get("plant", {}))
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"[plant] {exc}") from None
-    return settings, params
+    driver_t = data.get("driver", {})
+    fmu_t = driver_t.get("fmu", {}) if isinstance(driver_t, dict) else {}
+    if not isinstance(fmu_t, dict):
+        raise ConfigError(f"[driver.fmu] must be a table, got {fmu_t!r}")
+    return settings, params, {k: fmu_t[k] for k in PLANT_KEYS if k in fmu_t}
 
 
-def make_plant(settings: EmulatorSettings, params: PlantParams) -> Any:
-    """The FMU plant (through the FMU driver), opened at the start levels."""
+def make_plant(settings: EmulatorSettings, params: PlantParams, plant_table: dict[str, Any] | None = None) -> Any:
+    """The FMU plant (through the FMU driver), opened at the start levels.
+
+    ``plant_table`` holds the :data:`PLANT_KEYS` of ``[driver.fmu]`` (the plant's own parameters and changes).
+    """
     from drivers.fmu import make as make_fmu
 
-    table: dict[str, Any] = {"h0": list(settings.initial_levels), "substeps": settings.substeps}
+    table: dict[str, Any] = {**(plant_table or {}), "h0": list(settings.initial_levels), "substeps": settings.substeps}
     if settings.fmu:
         table["fmu"] = settings.fmu
     plant = make_fmu(table, params)
@@ -604,9 +622,9 @@ def make_plant(settings: EmulatorSettings, params: PlantParams) -> Any:
 def main(args: argparse.Namespace) -> int:
     """``tankd emulate``: serve until SIGTERM or SIGINT."""
     logging.basicConfig(level=logging.INFO, format="tankd emulate: %(message)s", stream=sys.stderr)
-    settings, params = _settings(args)
+    settings, params, plant_table = _settings(args)
     faults = FaultPlan.parse(settings.faults)
-    plant = make_plant(settings, params)
+    plant = make_plant(settings, params, plant_table)
     trace = open(args.trace, "a", encoding="utf-8") if args.trace else None
     port: PtyPort | TcpPort = PtyPort(args.link) if args.link is not None else TcpPort(args.tcp)
 

@@ -15,10 +15,19 @@ Configuration (``[driver.fmu]``, all optional)::
     duration_s = 1.0                       # or cycles = 100; neither: until the end
     probability = 1.0                      # chance per cycle while active (seeded)
     value = 0.0                            # the offset (m) of a ``bias`` fault
+    [driver.fmu.plant]                     # the simulated plant's own parameters (any PlantParams
+    kq = 9.4e-5                            # field), over [plant], which stays the controller's model
+    [[driver.fmu.changes]]                 # parameter changes during the run (any number)
+    at_s = 150.0                           # from this plant time on ...
+    ramp_s = 0.0                           # ... over this long, linearly (0: at once)
+    C = [1.1081e-4, 7.6e-5, 8.2107e-5]     # any PlantParams fields with their new values
 
 The loop period comes from :attr:`drivers.base.Driver.period`, set by the loop before
-``open``. Every :class:`daemon.model.PlantParams` field is set as an FMU parameter by name,
-so the FMU runs exactly the configured plant.
+``open``. Every :class:`daemon.model.PlantParams` field of the simulated plant (``[plant]``
+with ``[driver.fmu.plant]`` over it) is set as an FMU parameter by name, so the FMU runs
+exactly that plant; changes go through the FMU's tunable parameters at the start of the
+cycle they are due in, and each is reported as a ``plant_change`` event on
+:attr:`drivers.base.Driver.event_sink` (see :mod:`drivers.plant_changes`).
 """
 
 from __future__ import annotations
@@ -38,6 +47,7 @@ from daemon.config import load_section
 from daemon.model import PlantParams
 from daemon.scenarios import MeasurementNoise
 from drivers.base import Driver, LinkLost, PlantFault, Reading, SensorFault, Status
+from drivers.plant_changes import ChangeSchedule, PlantChange, fmu_values, override_plant
 
 __all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
 
@@ -104,6 +114,8 @@ class FmuSettings:
     noise_seed: int = 0
     fault_seed: int = 0
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
+    plant: Mapping[str, Any] = field(default_factory=dict)
+    changes: tuple[PlantChange, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 10000:
@@ -133,8 +145,16 @@ class FmuDriver(Driver):
     name = "fmu"
 
     def __init__(self, settings: FmuSettings, params: PlantParams) -> None:
+        """``params`` is ``[plant]`` (the controller's model); ``settings.plant`` overrides it for the plant.
+
+        Raises ``ConfigError`` naming the key for a bad ``[driver.fmu.plant]`` or change.
+        """
         self.settings = settings
-        self.params = params
+        self.model_params = params
+        #: the simulated plant at time 0 (``[plant]`` with ``[driver.fmu.plant]`` over it)
+        self.params = override_plant(params, settings.plant, "driver.fmu.plant")
+        #: the plant's parameters over the run
+        self.schedule = ChangeSchedule(self.params, settings.changes)
         self._fmu: Any = None
         self._unzipdir: str | None = None
         self._cycle = 0  # cycles attempted (the fault schedule's clock)
@@ -148,13 +168,10 @@ class FmuDriver(Driver):
     def _parameters(self) -> dict[str, float]:
         p = self.params
         h0 = self.settings.h0 if self.settings.h0 is not None else (0.0, 0.0, 0.0)
-        values: dict[str, float] = {
-            name: getattr(p, name)
-            for name in ("hmax", "a", "b", "c", "w", "R", "kq", "u0", "u_min", "u_max", "beta3_floor_level")
-        }
+        values: dict[str, float] = {}
+        for name, value in p.to_dict().items():
+            values.update(fmu_values(name, value))
         for i in range(3):
-            values[f"alpha{i + 1}"] = p.alpha[i]
-            values[f"C{i + 1}"] = p.C[i]
             values[f"H{i + 1}_start"] = h0[i]
         values["nSubsteps"] = self.settings.substeps
         return values
@@ -207,6 +224,7 @@ class FmuDriver(Driver):
         self._vr_ovf = (ctypes.c_uint * 1)(variables["overflow"].valueReference)
         self._val_ovf: Any = (ctypes.c_int * 1)() if self._overflow_type in ("Boolean", "Integer") else (ctypes.c_double * 1)()
         self._vr_u = (ctypes.c_uint * 1)(variables["u"].valueReference)
+        self._vr_param = {n: variables[n].valueReference for n in self._parameters() if variables[n].type == "Real"}
         self._val_u = (ctypes.c_double * 1)()
         # the raw FMI functions (status checked here): fmpy's wrappers cost more than the model step
         functions = fmu._functions
@@ -222,7 +240,19 @@ class FmuDriver(Driver):
         self._t = 0.0
         self._pump_on = False
         self._stuck = {}
+        self._changes_done = not self.schedule
+        self._started: set[int] = set()
+        self._ended: set[int] = set()
+        self._in_force: dict[str, float] = {}
         self._write_u(0.0)
+
+    def describe(self) -> dict[str, Any]:
+        """The simulated plant for the log's metadata: its parameters at time 0 and its changes."""
+        return {
+            "name": self.name,
+            "plant": self.params.to_dict(),
+            "changes": [c.describe() for c in self.settings.changes],
+        }
 
     def close(self) -> None:
         """Terminate and free the FMU instance; safe to call twice."""
@@ -296,9 +326,52 @@ class FmuDriver(Driver):
         if self._set_real(fmu.component, self._vr_u, 1, self._val_u) > _WARNING:
             raise LinkLost(f"FMU fmi2SetReal(u={u}) failed at t={self._t:.3f} s")
 
+    # ---------------------------------------------------------------- parameter changes
+
+    def _apply_changes(self) -> None:
+        """Set the plant's parameters in force at this cycle's start and report the changes due now."""
+        t = self._t
+        values: dict[str, float] = {}
+        for name, value in self.schedule.values_at(t).items():
+            values.update(fmu_values(name, value))
+        new = {n: v for n, v in values.items() if self._in_force.get(n) != v}
+        if new:
+            self._set_parameters(new)
+            self._in_force.update(new)
+        for i, ch in enumerate(self.schedule.changes):
+            if i not in self._started and t + 1e-9 >= ch.at_s:
+                self._started.add(i)
+                what = ", ".join(f"{n} = {_fmt(v)}" for n, v in ch.values.items())
+                how = f"over {ch.ramp_s:g} s" if ch.ramp_s else "at once"
+                self._report(f"plant change {i}: {what} from t = {t:.3f} s, {how}", i, ch, "ramp" if ch.ramp_s else "step")
+            if ch.ramp_s and i in self._started and i not in self._ended and t + 1e-9 >= ch.end_s:
+                self._ended.add(i)
+                self._report(f"plant change {i}: ramp complete at t = {t:.3f} s", i, ch, "ramp_end")
+        ramps = sum(1 for c in self.schedule.changes if c.ramp_s)
+        self._changes_done = len(self._started) == len(self.schedule.changes) and len(self._ended) == ramps
+
+    def _report(self, message: str, index: int, change: PlantChange, phase: str) -> None:
+        sink = self.event_sink
+        if sink is not None:
+            sink("plant_change", message, t=round(self._t, 9), k=self._cycle, index=index, phase=phase,
+                 at_s=change.at_s, ramp_s=change.ramp_s, values=change.describe()["values"],
+                 previous=self.schedule.previous[index])
+
+    def _set_parameters(self, values: Mapping[str, float]) -> None:
+        fmu = self._require()
+        vrs = [self._vr_param[n] for n in values]
+        try:
+            fmu.setReal(vrs, [float(v) for v in values.values()])
+        except Exception as exc:  # noqa: BLE001 - fmpy raises its own FMICallException
+            raise LinkLost(f"FMU refused the plant change {dict(values)} at t={self._t:.3f} s: {exc}") from exc
+
+    # ---------------------------------------------------------------- cycle (continued)
+
     def _advance(self, u: float, pump_on: bool) -> None:
         fmu = self._require()
         failing = bool(self._windows and self._active(("step_fail",)))
+        if not self._changes_done:
+            self._apply_changes()
         self._cycle += 1
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
@@ -323,6 +396,10 @@ class FmuDriver(Driver):
         fmu = self._require()
         self._get_real(fmu.component, self._vr_h, 3, self._val_h)
         return np.frombuffer(self._val_h, dtype=np.float64).copy()
+
+
+def _fmt(value: Any) -> str:
+    return "[" + ", ".join(f"{v:g}" for v in value) + "]" if isinstance(value, (list, tuple)) else f"{value:g}"
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> FmuDriver:

@@ -373,7 +373,7 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
     assert settings.service.plant == "fmu"
     for table, cls in (("loop", LoopSettings), ("recorder", RecorderSettings), ("service", ServiceSettings)):
         assert set(data[table]) == {f.name for f in dataclasses.fields(cls)}, table
-    assert set(data["driver"]["fmu"]) >= {f.name for f in dataclasses.fields(FmuSettings)} - {"faults", "fmu", "h0"}
+    assert set(data["driver"]["fmu"]) >= {f.name for f in dataclasses.fields(FmuSettings)} - {"faults", "changes", "fmu", "h0"}
     assert set(data["plant"]) == {f.name for f in dataclasses.fields(PlantParams)}
     from daemon.control.design import AdpSettings
     from daemon.control.fixed import FixedSettings
