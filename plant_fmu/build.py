@@ -7,7 +7,8 @@ Model Exchange, zips it with ``modelDescription.xml`` and the sources into
 
 The FMU is rebuilt only when it is missing or stale: a build key (hash of the sources,
 the model description, the FMI headers, the compiler and its flags) is stored beside
-it. The output goes to ``$TANKD_FMU_DIR`` if set, else to ``plant_fmu/out/`` when the
+it. :func:`build_fmu` builds any FMU described by an :class:`FmuSource` the same way
+(the tests and benchmarks build a second, foreign FMU with it: :func:`foreign_source`). The output goes to ``$TANKD_FMU_DIR`` if set, else to ``plant_fmu/out/`` when the
 package directory is writable, else to ``$XDG_CACHE_HOME/tankd`` (default
 ``~/.cache/tankd``). Concurrent builds are
 serialised by a file lock and each file is replaced atomically, so a reader never sees a
@@ -30,9 +31,22 @@ import sys
 import tempfile
 import zipfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["BuildError", "MODEL_IDENTIFIER", "CFLAGS", "ensure_built", "fmu_output_dir", "find_compiler", "main"]
+__all__ = [
+    "BuildError",
+    "MODEL_IDENTIFIER",
+    "CFLAGS",
+    "FmuSource",
+    "project_source",
+    "foreign_source",
+    "build_fmu",
+    "ensure_built",
+    "fmu_output_dir",
+    "find_compiler",
+    "main",
+]
 
 MODEL_IDENTIFIER = "ThreeTank"
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -58,6 +72,44 @@ LIBS = ("-lm",)
 
 class BuildError(RuntimeError):
     """The FMU cannot be built (no compiler, compiler error, unsupported platform)."""
+
+
+@dataclass(frozen=True)
+class FmuSource:
+    """What one FMU is built from: C sources and headers in ``src_dir`` and a model description.
+
+    ``name`` is the file's stem (``NAME.fmu``; default the model identifier), so that two
+    FMUs of one binary (e.g. with and without Co-Simulation) can share a folder.
+    """
+
+    model_identifier: str
+    src_dir: Path
+    model_description: Path
+    c_sources: tuple[str, ...]
+    headers: tuple[str, ...]
+    name: str = ""
+
+    @property
+    def stem(self) -> str:
+        return self.name or self.model_identifier
+
+
+def project_source() -> FmuSource:
+    """The project's plant FMU (read at call time, so a patched ``SRC_DIR`` or description counts)."""
+    return FmuSource(MODEL_IDENTIFIER, SRC_DIR, MODEL_DESCRIPTION, C_SOURCES, HEADERS)
+
+
+#: a second FMU of the same three tanks with its own names, units and integrator (``foreign/``)
+FOREIGN_DIR = PACKAGE_DIR / "foreign"
+
+
+def foreign_source(me_only: bool = False) -> FmuSource:
+    """The foreign FMU ``TankRig``: levels in cm, input as a 0-100 % duty, a tunable ``gain``.
+
+    With ``me_only`` its model description offers Model Exchange only (file ``TankRigME.fmu``).
+    """
+    md = FOREIGN_DIR / ("modelDescriptionME.xml" if me_only else "modelDescription.xml")
+    return FmuSource("TankRig", FOREIGN_DIR, md, ("tankrig.c",), (), name="TankRigME" if me_only else "")
 
 
 def find_compiler() -> list[str]:
@@ -106,7 +158,7 @@ def fmu_output_dir() -> Path:
     return Path(cache) / "tankd"
 
 
-def _build_key(cc: list[str]) -> str:
+def _build_key(cc: list[str], source: FmuSource) -> str:
     """Hash of everything the FMU is made from; a different key means a stale FMU."""
     digest = hashlib.sha256()
 
@@ -114,9 +166,9 @@ def _build_key(cc: list[str]) -> str:
         digest.update(f"{label}\0{len(data)}\0".encode())
         digest.update(data)
 
-    for name in (*C_SOURCES, *HEADERS):
-        add(name, (SRC_DIR / name).read_bytes())
-    add("modelDescription.xml", MODEL_DESCRIPTION.read_bytes())
+    for name in (*source.c_sources, *source.headers):
+        add(name, (source.src_dir / name).read_bytes())
+    add("modelDescription.xml", source.model_description.read_bytes())
     headers = _fmi_headers_dir()
     for header in sorted(headers.glob("fmi2*.h")):
         add(header.name, header.read_bytes())
@@ -125,12 +177,14 @@ def _build_key(cc: list[str]) -> str:
     return digest.hexdigest()
 
 
-def _check_guid() -> None:
+def _check_guid(source: FmuSource) -> None:
     """The binary refuses a model description with another GUID: catch that at build time."""
-    token = re.search(r'#define\s+INSTANTIATION_TOKEN\s+"([^"]+)"', (SRC_DIR / "config.h").read_text())
-    guid = re.search(r'\bguid="([^"]+)"', MODEL_DESCRIPTION.read_text())
-    if token is None or guid is None or token.group(1) != guid.group(1):
-        raise BuildError("the guid of modelDescription.xml differs from INSTANTIATION_TOKEN in src/config.h")
+    texts = [(source.src_dir / n).read_text() for n in (*source.headers, *source.c_sources)]
+    tokens = [m.group(1) for t in texts for m in re.finditer(r'#define\s+INSTANTIATION_TOKEN\s+"([^"]+)"', t)]
+    guid = re.search(r'\bguid="([^"]+)"', source.model_description.read_text())
+    if len(tokens) != 1 or guid is None or tokens[0] != guid.group(1):
+        raise BuildError(f"the guid of {source.model_description.name} differs from INSTANTIATION_TOKEN in "
+                         f"the sources of {source.src_dir}")
 
 
 @contextlib.contextmanager
@@ -143,21 +197,21 @@ def _locked(path: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def _compile_and_zip(cc: list[str], out: Path, target: Path) -> None:
-    binary = f"binaries/{_binary_platform()}/{MODEL_IDENTIFIER}.so"
-    with tempfile.TemporaryDirectory(prefix=".build-", dir=out) as tmp:
-        lib = Path(tmp) / f"{MODEL_IDENTIFIER}.so"
-        cmd = [*cc, *CFLAGS, "-I", str(SRC_DIR), "-I", str(_fmi_headers_dir()), "-o", str(lib)]
-        cmd += [str(SRC_DIR / name) for name in C_SOURCES] + list(LIBS)
+def _compile_and_zip(cc: list[str], source: FmuSource, target: Path) -> None:
+    binary = f"binaries/{_binary_platform()}/{source.model_identifier}.so"
+    with tempfile.TemporaryDirectory(prefix=".build-", dir=target.parent) as tmp:
+        lib = Path(tmp) / f"{source.model_identifier}.so"
+        cmd = [*cc, *CFLAGS, "-I", str(source.src_dir), "-I", str(_fmi_headers_dir()), "-o", str(lib)]
+        cmd += [str(source.src_dir / name) for name in source.c_sources] + list(LIBS)
         result = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if result.returncode != 0:
-            raise BuildError(f"compiling the plant FMU failed:\n$ {shlex.join(cmd)}\n{result.stderr.strip()}")
+            raise BuildError(f"compiling the FMU {source.stem} failed:\n$ {shlex.join(cmd)}\n{result.stderr.strip()}")
         staged = Path(tmp) / target.name
         with zipfile.ZipFile(staged, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-            zf.write(MODEL_DESCRIPTION, "modelDescription.xml")
+            zf.write(source.model_description, "modelDescription.xml")
             zf.write(lib, binary)
-            for name in (*C_SOURCES, *HEADERS):
-                zf.write(SRC_DIR / name, f"sources/{name}")
+            for name in (*source.c_sources, *source.headers):
+                zf.write(source.src_dir / name, f"sources/{name}")
         os.replace(staged, target)
 
 
@@ -179,17 +233,25 @@ def ensure_built(force: bool = False) -> Path:
     Raises:
         BuildError: no C compiler, the compiler failed, or the platform is not 64-bit Linux.
     """
-    _check_guid()
+    return build_fmu(project_source(), fmu_output_dir(), force)
+
+
+def build_fmu(source: FmuSource, out: Path, force: bool = False) -> Path:
+    """Build ``source`` into ``out/STEM.fmu`` if it is missing or stale (or always, with ``force``).
+
+    The same checks, flags, build key, lock and atomic replacement as :func:`ensure_built`.
+    Returns the absolute path of the FMU; raises :class:`BuildError` as :func:`ensure_built` does.
+    """
+    _check_guid(source)
     cc = find_compiler()
-    key = _build_key(cc)
-    out = fmu_output_dir()
+    key = _build_key(cc, source)
     out.mkdir(parents=True, exist_ok=True)
-    fmu = out / f"{MODEL_IDENTIFIER}.fmu"
-    stamp = out / f"{MODEL_IDENTIFIER}.fmu.key"
-    with _locked(out / f".{MODEL_IDENTIFIER}.lock"):
+    fmu = out / f"{source.stem}.fmu"
+    stamp = out / f"{source.stem}.fmu.key"
+    with _locked(out / f".{source.stem}.lock"):
         fresh = fmu.is_file() and stamp.is_file() and stamp.read_text().strip() == key
         if force or not fresh:
-            _compile_and_zip(cc, out, fmu)
+            _compile_and_zip(cc, source, fmu)
             _write_atomic(stamp, key + "\n")
     return fmu.resolve()
 
