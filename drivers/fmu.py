@@ -35,7 +35,7 @@ from __future__ import annotations
 import ctypes
 import math
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -43,11 +43,15 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon.config import load_section
+from fmpy.model_description import ModelDescription, ScalarVariable
+
+from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
 from daemon.scenarios import MeasurementNoise
-from drivers.base import Driver, LinkLost, PlantFault, Reading, SensorFault, Status
-from drivers.plant_changes import ChangeSchedule, PlantChange, fmu_values, override_plant
+from drivers.base import Driver, LinkLost, Reading, SensorFault, Status
+from drivers.fmi import CoSimulation, Fmi2, FmiError, Interface, MeSolver, ModelExchange, Simulation
+from drivers.fmu_mapping import VariableSettings, bind
+from drivers.plant_changes import PLANT_FIELDS, ChangeSchedule, PlantChange, fmu_values, override_plant
 
 __all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
 
@@ -116,6 +120,11 @@ class FmuSettings:
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
     plant: Mapping[str, Any] = field(default_factory=dict)
     changes: tuple[PlantChange, ...] = field(default_factory=tuple)
+    interface: Interface = Interface.AUTO
+    me_solver: MeSolver = MeSolver.CVODE
+    me_rtol: float = 1e-6
+    variables: VariableSettings = field(default_factory=VariableSettings)
+    parameters: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 10000:
@@ -126,17 +135,54 @@ class FmuSettings:
             raise ValueError(f"driver.fmu.h0 = {list(self.h0)!r} is not allowed: levels must be >= 0 m")
         if self.fmu is not None and not self.fmu.is_file():
             raise ValueError(f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to build the project's FMU")
+        if not 1e-12 <= self.me_rtol <= 0.1:
+            raise ValueError(f"driver.fmu.me_rtol = {self.me_rtol!r} is not allowed: a relative tolerance in [1e-12, 0.1]")
 
 
-_OUTPUTS = ("H1", "H2", "H3", "overflow")
 #: (pump on, overflow) -> status bits, precomputed: IntFlag arithmetic is slow on the hot path
 _STATUS = {
     (pump, ovf): (Status.PUMP_ENABLED if pump else Status.NONE) | (Status.OVERFLOW if ovf else Status.NONE)
     for pump in (False, True)
     for ovf in (False, True)
 }
-#: fmi2Status values above this (discard, error, fatal) are failures
-_WARNING = 1
+#: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
+_START_TOL = 1e-9
+
+
+def _read_description(path: Path) -> ModelDescription:
+    from fmpy import read_model_description
+
+    try:
+        return read_model_description(str(path))
+    except Exception as exc:  # noqa: BLE001 - fmpy raises plain exceptions for a bad archive or XML
+        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is not an FMU one can read: {exc}") from None
+
+
+def _choose_interface(md: ModelDescription, path: Path, wanted: Interface) -> Interface:
+    """FMI 2.0, the requested interface present and its binary for this platform in the archive."""
+    import zipfile
+
+    from fmpy import platform, sharedLibraryExtension
+
+    if md.fmiVersion != "2.0":
+        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is an FMI {md.fmiVersion} FMU; tankd runs FMI 2.0 FMUs only")
+    offered = {Interface.CO_SIMULATION: md.coSimulation, Interface.MODEL_EXCHANGE: md.modelExchange}
+    if wanted is Interface.AUTO:
+        chosen = Interface.CO_SIMULATION if md.coSimulation is not None else Interface.MODEL_EXCHANGE
+    else:
+        chosen = wanted
+    part = offered[chosen]
+    if part is None:
+        have = [i.value for i, p in offered.items() if p is not None]
+        raise ConfigError(f"driver.fmu.interface = {wanted.value!r}: {path.name} offers {' and '.join(have) or 'neither'}"
+                          f" (FMI 2.0 Co-Simulation or Model Exchange); choose one of those or 'auto'")
+    binary = f"binaries/{platform}/{part.modelIdentifier}{sharedLibraryExtension}"
+    with zipfile.ZipFile(path) as zf:
+        binaries = sorted(n for n in zf.namelist() if n.startswith("binaries/") and not n.endswith("/"))
+    if binary not in binaries:
+        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} has no binary for this platform ({binary}); it holds "
+                          f"{', '.join(binaries) or 'no binaries'}: export it for {platform} or compile its sources")
+    return chosen
 
 
 class FmuDriver(Driver):
@@ -147,15 +193,27 @@ class FmuDriver(Driver):
     def __init__(self, settings: FmuSettings, params: PlantParams) -> None:
         """``params`` is ``[plant]`` (the controller's model); ``settings.plant`` overrides it for the plant.
 
-        Raises ``ConfigError`` naming the key for a bad ``[driver.fmu.plant]`` or change.
+        Reads the FMU's model description and checks the whole table against it: raises
+        ``ConfigError`` naming the key for anything the FMU cannot take.
         """
         self.settings = settings
         self.model_params = params
         #: the simulated plant at time 0 (``[plant]`` with ``[driver.fmu.plant]`` over it)
         self.params = override_plant(params, settings.plant, "driver.fmu.plant")
+        if settings.fmu is None:
+            from plant_fmu.build import ensure_built
+
+            self.path = ensure_built()
+        else:
+            self.path = settings.fmu
+        self.md = _read_description(self.path)
+        self.interface = _choose_interface(self.md, self.path, settings.interface)
+        self.binding = bind(self.md, self.path.name, settings.variables, settings.parameters, settings.plant,
+                            settings.changes)
         #: the plant's parameters over the run
-        self.schedule = ChangeSchedule(self.params, settings.changes)
-        self._fmu: Any = None
+        self.schedule = ChangeSchedule(self.params, settings.changes, fmu_base=self._tunable_base())
+        self._fmi: Fmi2 | None = None
+        self._sim: Simulation | None = None
         self._unzipdir: str | None = None
         self._cycle = 0  # cycles attempted (the fault schedule's clock)
         self._steps = 0  # periods the plant advanced (the sample sequence)
@@ -163,75 +221,66 @@ class FmuDriver(Driver):
         self._pump_on = False
         self._stuck: dict[int, float] = {}
 
+    def _tunable_base(self) -> dict[str, float]:
+        """Values at time 0 of the FMU parameters that changes name directly."""
+        named = {n for c in self.settings.changes for n in c.values if n in self.binding.tunable}
+        out = {}
+        for name in named:
+            var = self.binding.tunable[name]
+            value = self.binding.parameters.get(var, var.start)
+            if value is None:
+                raise ConfigError(f"driver.fmu.parameters.{name}: {self.path.name} gives {name} no start value, so a "
+                                  "change cannot ramp from it: set it in [driver.fmu.parameters]")
+            out[name] = float(value)
+        return out
+
     # ---------------------------------------------------------------- lifecycle
 
-    def _parameters(self) -> dict[str, float]:
-        p = self.params
-        h0 = self.settings.h0 if self.settings.h0 is not None else (0.0, 0.0, 0.0)
-        values: dict[str, float] = {}
-        for name, value in p.to_dict().items():
-            values.update(fmu_values(name, value))
-        for i in range(3):
-            values[f"H{i + 1}_start"] = h0[i]
-        values["nSubsteps"] = self.settings.substeps
-        return values
+    def _start_values(self) -> dict[ScalarVariable, Any]:
+        return self.binding.start_values(self.params, self.settings.h0, self.settings.substeps)
+
+    def _check_step_size(self) -> None:
+        cs = self.md.coSimulation
+        if self.interface is not Interface.CO_SIMULATION or cs.canHandleVariableCommunicationStepSize:
+            return
+        step = self.md.defaultExperiment.stepSize if self.md.defaultExperiment is not None else None
+        if step and abs(self.period / float(step) - round(self.period / float(step))) > 1e-9:
+            raise ConfigError(f"loop.period = {self.period} s does not suit {self.path.name}: it cannot handle a variable "
+                              f"communication step and its step size is {step} s; choose a whole multiple of it")
 
     def open(self) -> None:
-        """Load (building if needed) and initialise the FMU with the plant parameters and start levels."""
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave
+        """Load and initialise the FMU with the plant's parameters, the FMU parameters and the start levels."""
+        from fmpy import extract
 
         if not (self.period > 0 and math.isfinite(self.period)):
             raise ValueError(f"loop period {self.period!r} s is not a positive number")
-        path = self.settings.fmu
-        if path is None:
-            from plant_fmu.build import ensure_built
-
-            path = ensure_built()
-        md = read_model_description(str(path))
-        if md.coSimulation is None:
-            raise PlantFault(f"{path} is not a Co-Simulation FMU")
-        variables = {v.name: v for v in md.modelVariables}
-        needed = [*self._parameters(), *_OUTPUTS, "u"]
-        missing = [n for n in needed if n not in variables]
-        if missing:
-            raise PlantFault(f"FMU {path} lacks the variable(s) {', '.join(missing)}; rebuild plant_fmu")
-        self._unzipdir = extract(str(path))
-        fmu = FMU2Slave(
-            guid=md.guid,
-            unzipDirectory=self._unzipdir,
-            modelIdentifier=md.coSimulation.modelIdentifier,
-            instanceName="plant",
-        )
-        try:
-            fmu.instantiate()
-            fmu.setupExperiment(startTime=0.0)
-            for name, value in self._parameters().items():
-                var = variables[name]
-                if var.type == "Integer":
-                    fmu.setInteger([var.valueReference], [int(value)])
-                else:
-                    fmu.setReal([var.valueReference], [float(value)])
-            fmu.enterInitializationMode()
-            fmu.exitInitializationMode()
-        except Exception as exc:
-            raise LinkLost(f"FMU {path} failed to initialise: {exc}") from exc
-        self._fmu = fmu
-        self._overflow_type = variables["overflow"].type
-        vr_real = [variables[n].valueReference for n in ("H1", "H2", "H3")]
-        self._vr_h = (ctypes.c_uint * 3)(*vr_real)
+        self._check_step_size()
+        self._unzipdir = extract(str(self.path))
+        fmi = Fmi2(self.md, self._unzipdir, self.interface)
+        s = self.settings
+        sim: Simulation = (CoSimulation(fmi) if self.interface is Interface.CO_SIMULATION
+                           else ModelExchange(fmi, self.md, s.me_solver, s.me_rtol, s.substeps, self.period))
+        self._fmi, self._sim = fmi, sim
+        b = self.binding
+        self._vr_h = (ctypes.c_uint * 3)(*(v.valueReference for v in b.levels))
         self._val_h = (ctypes.c_double * 3)()
-        self._vr_ovf = (ctypes.c_uint * 1)(variables["overflow"].valueReference)
-        self._val_ovf: Any = (ctypes.c_int * 1)() if self._overflow_type in ("Boolean", "Integer") else (ctypes.c_double * 1)()
-        self._vr_u = (ctypes.c_uint * 1)(variables["u"].valueReference)
-        self._vr_param = {n: variables[n].valueReference for n in self._parameters() if variables[n].type == "Real"}
+        self._scale = [sig.scale for sig in b.level_signals]
+        self._offset = [sig.offset for sig in b.level_signals]
+        self._unit = all(sc == 1.0 for sc in self._scale) and not any(self._offset)
+        self._ovf: Callable[[], bool] | None = None if b.overflow is None else fmi.flag_reader(b.overflow)
+        self._vr_u = (ctypes.c_uint * 1)(b.input.valueReference)
         self._val_u = (ctypes.c_double * 1)()
-        # the raw FMI functions (status checked here): fmpy's wrappers cost more than the model step
-        functions = fmu._functions
-        self._get_real = functions["fmi2GetReal"]
-        self._get_ovf = functions[{"Real": "fmi2GetReal", "Integer": "fmi2GetInteger"}.get(self._overflow_type, "fmi2GetBoolean")]
-        self._set_real = functions["fmi2SetReal"]
-        self._do_step = functions["fmi2DoStep"]
+        self._vr_param = {**{n: v.valueReference for n, v in b.plant_vars.items()},
+                          **{n: v.valueReference for n, v in b.tunable.items()}}
+        try:
+            sim.start(self._start_values())
+            self._check_start()
+        except FmiError as exc:
+            self.close()
+            raise LinkLost(f"FMU {self.path} failed to initialise: {exc}") from exc
+        except ConfigError:
+            self.close()
+            raise
         self._noise = MeasurementNoise(self.settings.noise_std, self.settings.noise_seed)
         self._fault_rng = np.random.default_rng(self.settings.fault_seed)
         self._windows = [(f, *f.window(self.period)) for f in self.settings.faults]
@@ -246,24 +295,42 @@ class FmuDriver(Driver):
         self._in_force: dict[str, float] = {}
         self._write_u(0.0)
 
+    def _check_start(self) -> None:
+        """Start levels the FMU cannot take (no mapped start variables) must be its own initial levels."""
+        h0 = self.settings.h0
+        if h0 is None or self.binding.start is not None:
+            return
+        own = self.levels
+        if np.max(np.abs(own - np.asarray(h0))) > _START_TOL:
+            raise ConfigError(
+                f"driver.fmu.h0 = {list(h0)} (or the scenario's start): {self.path.name} has no start-level variables "
+                f"mapped and starts at {[round(float(x), 6) for x in own]} m; map its start values in "
+                "[driver.fmu.variables] start_levels = [...], or start where it starts (driver.fmu.h0)")
+
     def describe(self) -> dict[str, Any]:
-        """The simulated plant for the log's metadata: its parameters at time 0 and its changes."""
+        """The plant for the log's metadata: the FMU, the values set on it, its plant parameters and changes."""
+        plant = self.params.to_dict()
+        md = self.md
         return {
             "name": self.name,
-            "plant": self.params.to_dict(),
+            "plant": {f: plant[f] for f in self.binding.plant_fields},
             "changes": [c.describe() for c in self.settings.changes],
+            "fmu": {
+                "path": str(self.path),
+                "model_name": md.modelName,
+                "guid": md.guid,
+                "generation_tool": md.generationTool,
+                "fmi_version": md.fmiVersion,
+                "interface": self.interface.value,
+                "values_set": {v.name: val for v, val in self._start_values().items()},
+            },
         }
 
     def close(self) -> None:
         """Terminate and free the FMU instance; safe to call twice."""
-        fmu, self._fmu = self._fmu, None
-        if fmu is None:
-            return
-        try:
-            fmu.terminate()
-        except Exception:  # noqa: BLE001 - an FMU in error state may refuse terminate; free it anyway
-            pass
-        fmu.freeInstance()
+        fmi, self._fmi, self._sim = self._fmi, None, None
+        if fmi is not None:
+            fmi.free()
         if self._unzipdir:
             shutil.rmtree(self._unzipdir, ignore_errors=True)
             self._unzipdir = None
@@ -280,21 +347,25 @@ class FmuDriver(Driver):
 
     # ---------------------------------------------------------------- cycle
 
-    def _require(self) -> Any:
-        if self._fmu is None:
+    def _require(self) -> Fmi2:
+        if self._fmi is None:
             raise LinkLost("the FMU is not open (open() was not called or close() was)")
-        return self._fmu
+        return self._fmi
+
+    def _levels_now(self) -> list[float]:
+        self._require().get_real(self._vr_h, 3, self._val_h)
+        raw = self._val_h[:]
+        if self._unit:
+            return raw
+        return [x * sc + off for x, sc, off in zip(raw, self._scale, self._offset)]
 
     def read(self) -> Reading:
         """Levels at the current plant time, with noise and the injected sensor faults applied."""
-        fmu = self._require()
-        c = fmu.component
-        if self._get_real(c, self._vr_h, 3, self._val_h) > _WARNING or self._get_ovf(c, self._vr_ovf, 1, self._val_ovf) > _WARNING:
-            raise LinkLost(f"FMU fmi2GetReal/fmi2GetBoolean failed at t={self._t:.3f} s")
-        levels = self._val_h[:]
+        levels = self._levels_now()
+        overflow = self._ovf() if self._ovf is not None else False
         h_true = np.array(levels)
         h = h_true + self._noise.sample() if self._noise.std else np.array(levels)
-        status = _STATUS[self._pump_on, bool(self._val_ovf[0])]
+        status = _STATUS[self._pump_on, overflow]
         dead: list[int] = []
         if self._windows:
             active_stuck = set()
@@ -321,10 +392,10 @@ class FmuDriver(Driver):
         return reading
 
     def _write_u(self, u: float) -> None:
-        fmu = self._require()
-        self._val_u[0] = u
-        if self._set_real(fmu.component, self._vr_u, 1, self._val_u) > _WARNING:
-            raise LinkLost(f"FMU fmi2SetReal(u={u}) failed at t={self._t:.3f} s")
+        self._require()
+        assert self._sim is not None
+        self._val_u[0] = self.binding.input_signal.to_fmu(u)
+        self._sim.set_input(self._vr_u, self._val_u)
 
     # ---------------------------------------------------------------- parameter changes
 
@@ -333,7 +404,7 @@ class FmuDriver(Driver):
         t = self._t
         values: dict[str, float] = {}
         for name, value in self.schedule.values_at(t).items():
-            values.update(fmu_values(name, value))
+            values.update(fmu_values(name, value) if name in PLANT_FIELDS else {name: float(value)})
         new = {n: v for n, v in values.items() if self._in_force.get(n) != v}
         if new:
             self._set_parameters(new)
@@ -358,17 +429,20 @@ class FmuDriver(Driver):
                  previous=self.schedule.previous[index])
 
     def _set_parameters(self, values: Mapping[str, float]) -> None:
-        fmu = self._require()
-        vrs = [self._vr_param[n] for n in values]
+        self._require()
+        assert self._sim is not None
+        n = len(values)
+        vr = (ctypes.c_uint * n)(*(self._vr_param[name] for name in values))
         try:
-            fmu.setReal(vrs, [float(v) for v in values.values()])
-        except Exception as exc:  # noqa: BLE001 - fmpy raises its own FMICallException
+            self._sim.set_tunables(vr, n, (ctypes.c_double * n)(*values.values()))
+        except FmiError as exc:
             raise LinkLost(f"FMU refused the plant change {dict(values)} at t={self._t:.3f} s: {exc}") from exc
 
     # ---------------------------------------------------------------- cycle (continued)
 
     def _advance(self, u: float, pump_on: bool) -> None:
-        fmu = self._require()
+        self._require()
+        assert self._sim is not None
         failing = bool(self._windows and self._active(("step_fail",)))
         if not self._changes_done:
             self._apply_changes()
@@ -376,8 +450,7 @@ class FmuDriver(Driver):
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
         self._write_u(u)
-        if self._do_step(fmu.component, self._t, self.period, 1) > _WARNING:
-            raise LinkLost(f"FMU fmi2DoStep failed at t={self._t:.3f} s")
+        self._sim.step(self._t, self.period)
         self._pump_on = pump_on
         self._steps += 1
         self._t = self._steps * self.period
@@ -393,9 +466,7 @@ class FmuDriver(Driver):
     @property
     def levels(self) -> NDArray[np.float64]:
         """The true levels now (m), without noise or faults (for tests and diagnostics)."""
-        fmu = self._require()
-        self._get_real(fmu.component, self._vr_h, 3, self._val_h)
-        return np.frombuffer(self._val_h, dtype=np.float64).copy()
+        return np.array(self._levels_now())
 
 
 def _fmt(value: Any) -> str:

@@ -19,7 +19,10 @@ seconds linearly from the value in force to the new one (a drift, set anew each 
 
 Changes of one field must not overlap (the next starts at or after the previous one's
 end); changes of different fields may. Every parameter set the schedule passes through
-is checked by :class:`~daemon.model.PlantParams` when the configuration is loaded.
+is checked by :class:`~daemon.model.PlantParams` when the configuration is loaded. An FMU
+that tankd did not build may lack the PlantParams names; a change then names the FMU's
+own tunable parameters (``gain = 6.8e-5``), which the FMU driver checks against its model
+description (:mod:`drivers.fmu_mapping`).
 """
 
 from __future__ import annotations
@@ -82,19 +85,22 @@ class PlantChange:
 
     @classmethod
     def from_table(cls, table: Any, key: str) -> PlantChange:
-        """Parse one entry (``key`` names it in errors, e.g. ``driver.fmu.changes[0]``)."""
+        """Parse one entry (``key`` names it in errors, e.g. ``driver.fmu.changes[0]``).
+
+        Keys other than ``at_s``, ``ramp_s`` and the PlantParams fields are FMU parameter
+        names: numbers here, checked against the FMU by the driver.
+        """
         if not isinstance(table, Mapping):
             raise ConfigError(f"{key} = {table!r} has the wrong type: expected a table with at_s and plant parameters")
-        allowed = ("at_s", "ramp_s", *PLANT_FIELDS)
-        unknown = sorted(set(table) - set(allowed))
-        if unknown:
-            raise ConfigError(f"unknown key(s) {', '.join(f'{key}.{k}' for k in unknown)}; allowed in {key}: "
-                              f"{', '.join(allowed)}")
         if "at_s" not in table:
             raise ConfigError(f"{key} has no at_s: give the plant time (s) from which the change applies")
-        values = {k: v for k, v in table.items() if k in PLANT_FIELDS}
+        values = {k: v for k, v in table.items() if k not in ("at_s", "ramp_s")}
         if not values:
             raise ConfigError(f"{key} changes nothing: give at least one plant parameter ({', '.join(PLANT_FIELDS)})")
+        for name, value in values.items():
+            if name not in PLANT_FIELDS and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                             or not math.isfinite(value)):
+                raise ConfigError(f"{key}.{name} = {value!r} is not allowed: an FMU parameter's new value, a finite number")
         timing = load_section(_Timing, {k: v for k, v in table.items() if k in ("at_s", "ramp_s")}, key)
         return cls(timing.at_s, timing.ramp_s, values)
 
@@ -138,14 +144,17 @@ class ChangeSchedule:
     """The simulated plant's parameters as a function of plant time, checked at construction.
 
     ``base`` is the plant at time 0 (``[plant]`` with ``[driver.fmu.plant]``), ``changes``
-    the entries of ``[[driver.fmu.changes]]`` (``key`` names them in errors).
+    the entries of ``[[driver.fmu.changes]]`` (``key`` names them in errors), ``fmu_base``
+    the values at time 0 of the FMU parameters that changes name directly.
     """
 
-    def __init__(self, base: PlantParams, changes: tuple[PlantChange, ...], key: str = "driver.fmu.changes") -> None:
+    def __init__(self, base: PlantParams, changes: tuple[PlantChange, ...], key: str = "driver.fmu.changes",
+                 fmu_base: Mapping[str, float] | None = None) -> None:
         self.base = base
         self.changes = changes
         order = sorted(range(len(changes)), key=lambda i: changes[i].at_s)
         current = base
+        raw = dict(fmu_base or {})  # FMU parameters named directly: the value in force
         busy: dict[str, tuple[float, int]] = {}  # field -> (end of its last change, that change's index)
         segments: list[_Segment] = []
         #: per change, the values in force just before it (its fields only)
@@ -158,9 +167,16 @@ class ChangeSchedule:
                     raise ConfigError(f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still ramps "
                                       f"it until {end} s: start it at or after {end} s")
                 busy[name] = (ch.end_s, i)
-            target = override_plant(current, ch.values, f"{key}[{i}]")
-            self.previous[i] = {n: _plain(getattr(current, n)) for n in ch.values}
-            segments += [_Segment(n, ch.at_s, ch.end_s, getattr(current, n), getattr(target, n)) for n in ch.values]
+            plant = {n: v for n, v in ch.values.items() if n in PLANT_FIELDS}
+            target = override_plant(current, plant, f"{key}[{i}]")
+            for n, v in ch.values.items():
+                if n not in plant and n not in raw:
+                    raise ConfigError(f"unknown key {key}[{i}].{n}: not a plant parameter ({', '.join(PLANT_FIELDS)})")
+                v0, v1 = (getattr(current, n), getattr(target, n)) if n in plant else (raw[n], float(v))
+                self.previous[i][n] = _plain(v0)
+                segments.append(_Segment(n, ch.at_s, ch.end_s, v0, v1))
+                if n not in plant:
+                    raw[n] = float(v)
             current = target
         self._segments = sorted(segments, key=lambda s: s.t0)
         self.end_s = max((c.end_s for c in changes), default=0.0)
@@ -175,7 +191,7 @@ class ChangeSchedule:
         return bool(self.changes)
 
     def values_at(self, t: float) -> dict[str, Any]:
-        """The fields that differ from ``base`` at plant time ``t``, with their values."""
+        """The fields (and FMU parameters) that changes have moved by plant time ``t``, with their values."""
         out: dict[str, Any] = {}
         for seg in self._segments:
             if t + _EPS < seg.t0:
@@ -185,7 +201,7 @@ class ChangeSchedule:
 
     def params_at(self, t: float) -> PlantParams:
         """The whole plant at plant time ``t``."""
-        return dataclasses.replace(self.base, **self.values_at(t))
+        return dataclasses.replace(self.base, **{n: v for n, v in self.values_at(t).items() if n in PLANT_FIELDS})
 
 
 def fmu_values(name: str, value: Any) -> dict[str, float]:
