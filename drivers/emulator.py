@@ -2,7 +2,8 @@
 
 ``tankd emulate [--link PATH | --tcp PORT] [--lockstep] [--faults SPEC] [--config FILE]``
 
-The plant is the project's FMU behind :class:`drivers.fmu.FmuDriver`; the protocol is
+The plant is an FMU behind :class:`drivers.fmu.FmuDriver` (the project's, or any FMI 2.0
+FMU mapped as for ``tankd run``: ``[emulator] fmu`` and ``[driver.fmu.variables]``); the protocol is
 :mod:`drivers.mtboard`, the same codec the serial driver uses. The emulator implements the
 whole board: IDENT, SET, READ, SET_READ, STOP, WATCHDOG, ERROR replies (bad checksum,
 unknown code), the DATA sequence counter, the status bits (pump enabled, watchdog
@@ -41,8 +42,10 @@ start levels. The ``[emulator]`` table of ``--config`` holds :class:`EmulatorSet
 (``deploy/emulator.toml`` lists every key), and ``[plant]`` the plant parameters. As in
 ``tankd run``, ``[driver.fmu.plant]`` overrides ``[plant]`` for the emulated plant and
 ``[[driver.fmu.changes]]`` changes it during the run (board time), so that one file can
-give the daemon its model and the emulator a plant that differs from it; the other keys
-of ``[driver.fmu]`` (measurement noise, sensor faults, start levels, FMU file, sub-steps)
+give the daemon its model and the emulator a plant that differs from it. The FMU's
+mapping comes from the same tables as well (:data:`PLANT_KEYS`: ``variables``,
+``parameters``, ``interface``, ``me_solver``, ``me_rtol``); the other keys of
+``[driver.fmu]`` (measurement noise, sensor faults, start levels, FMU file, sub-steps)
 are the FMU driver's own and not used here (``[emulator]`` and ``--faults`` have theirs).
 Each change is a ``plant_change`` line in the trace.
 """
@@ -578,7 +581,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 #: the keys of ``[driver.fmu]`` that describe the simulated plant, which the emulator takes too
-PLANT_KEYS = ("plant", "changes")
+PLANT_KEYS = ("plant", "changes", "variables", "parameters", "interface", "me_solver", "me_rtol")
 
 
 def _settings(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams, dict[str, Any]]:

@@ -279,6 +279,7 @@ class ModelExchange(Simulation):
         self._solver: Any = None
         self._next_event: float = math.inf
         self._restart = True
+        self._last_input = math.nan
 
     def start(self, values: Mapping[ScalarVariable, Any]) -> None:
         super().start(values)
@@ -301,8 +302,10 @@ class ModelExchange(Simulation):
         self.fmi.raise_deferred()
 
     def set_input(self, vr: Any, values: Any) -> None:
-        super().set_input(vr, values)
-        self._restart = True  # the input steps here: CVode restarts rather than carry its history across
+        if values[0] != self._last_input:
+            super().set_input(vr, values)
+            self._last_input = values[0]
+            self._restart = True  # the input steps here: CVode restarts rather than carry its history across
 
     def set_tunables(self, vr: Any, n: int, values: Any) -> None:
         fmi = self.fmi

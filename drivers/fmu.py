@@ -122,7 +122,7 @@ class FmuSettings:
     changes: tuple[PlantChange, ...] = field(default_factory=tuple)
     interface: Interface = Interface.AUTO
     me_solver: MeSolver = MeSolver.CVODE
-    me_rtol: float = 1e-6
+    me_rtol: float = 1e-8
     variables: VariableSettings = field(default_factory=VariableSettings)
     parameters: Mapping[str, Any] = field(default_factory=dict)
 
@@ -150,22 +150,31 @@ _START_TOL = 1e-9
 
 
 def _read_description(path: Path) -> ModelDescription:
+    """The model description, checked by fmpy against the FMI 2.0 schema (its version first: fmpy
+    would check another version's description against that version's schema)."""
+    import xml.etree.ElementTree as ET
+    import zipfile
+
     from fmpy import read_model_description
 
     try:
+        with zipfile.ZipFile(path) as zf:
+            version = ET.fromstring(zf.read("modelDescription.xml")).get("fmiVersion")
+        if version != "2.0":
+            raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is an FMI {version} FMU; tankd runs FMI 2.0 FMUs only")
         return read_model_description(str(path))
-    except Exception as exc:  # noqa: BLE001 - fmpy raises plain exceptions for a bad archive or XML
+    except ConfigError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a bad archive or XML: zipfile, ElementTree and fmpy raise their own
         raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is not an FMU one can read: {exc}") from None
 
 
 def _choose_interface(md: ModelDescription, path: Path, wanted: Interface) -> Interface:
-    """FMI 2.0, the requested interface present and its binary for this platform in the archive."""
+    """The requested interface present and its binary for this platform in the archive."""
     import zipfile
 
     from fmpy import platform, sharedLibraryExtension
 
-    if md.fmiVersion != "2.0":
-        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is an FMI {md.fmiVersion} FMU; tankd runs FMI 2.0 FMUs only")
     offered = {Interface.CO_SIMULATION: md.coSimulation, Interface.MODEL_EXCHANGE: md.modelExchange}
     if wanted is Interface.AUTO:
         chosen = Interface.CO_SIMULATION if md.coSimulation is not None else Interface.MODEL_EXCHANGE
