@@ -1,13 +1,17 @@
-"""The FMU plant driver: the project's FMI 2.0 Co-Simulation FMU stepped by fmpy, one period per cycle.
+"""The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one) stepped by fmpy, one period per cycle.
 
 Configuration (``[driver.fmu]``, all optional)::
 
     fmu = "plant_fmu/build/ThreeTank.fmu"  # default: plant_fmu.build.ensure_built()
-    substeps = 2                           # RK4 sub-steps per period inside the FMU
+    substeps = 2                           # RK4 sub-steps per period inside the project FMU (its
+                                           # nSubsteps); Euler steps per period of an ME run
     h0 = [0.03, 0.05, 0.05]                # start levels (m); default: the scenario's
     noise_std = 0.0                        # Gaussian measurement noise (m), seeded
     noise_seed = 0
     fault_seed = 0                         # seeds the random draws of faults with probability < 1
+    interface = "auto"                     # auto | co-simulation | model-exchange
+    me_solver = "cvode"                    # cvode | euler: fmpy's integrators for Model Exchange
+    me_rtol = 1e-8                         # CVode's relative tolerance
     [[driver.fmu.faults]]                  # fault injection for tests (any number)
     kind = "dead"                          # stuck | dead | nan | bias | step_fail
     channel = 3                            # level sensor 1..3 (not used by step_fail)
@@ -15,19 +19,25 @@ Configuration (``[driver.fmu]``, all optional)::
     duration_s = 1.0                       # or cycles = 100; neither: until the end
     probability = 1.0                      # chance per cycle while active (seeded)
     value = 0.0                            # the offset (m) of a ``bias`` fault
+    [driver.fmu.variables]                 # the FMU's signals (drivers.fmu_mapping); defaults:
+    levels = ["H1", "H2", "H3"]            # the project FMU's names; each a name or
+    input = "u"                            # {name, scale, offset}; optional overflow, start_levels
+    [driver.fmu.parameters]                # the FMU's own parameters, set before initialisation
+    gain = 9.78e-5
     [driver.fmu.plant]                     # the simulated plant's own parameters (any PlantParams
     kq = 9.4e-5                            # field), over [plant], which stays the controller's model
     [[driver.fmu.changes]]                 # parameter changes during the run (any number)
     at_s = 150.0                           # from this plant time on ...
     ramp_s = 0.0                           # ... over this long, linearly (0: at once)
-    C = [1.1081e-4, 7.6e-5, 8.2107e-5]     # any PlantParams fields with their new values
+    C = [1.1081e-4, 7.6e-5, 8.2107e-5]     # PlantParams fields (or the FMU's tunable parameters)
 
 The loop period comes from :attr:`drivers.base.Driver.period`, set by the loop before
-``open``. Every :class:`daemon.model.PlantParams` field of the simulated plant (``[plant]``
-with ``[driver.fmu.plant]`` over it) is set as an FMU parameter by name, so the FMU runs
-exactly that plant; changes go through the FMU's tunable parameters at the start of the
-cycle they are due in, and each is reported as a ``plant_change`` event on
-:attr:`drivers.base.Driver.event_sink` (see :mod:`drivers.plant_changes`).
+``open``. The :class:`daemon.model.PlantParams` fields of the simulated plant (``[plant]``
+with ``[driver.fmu.plant]`` over it) are set as FMU parameters by name where the FMU has
+them (the project's has them all), so the FMU runs exactly that plant; changes go
+through the FMU's tunable parameters at the start of the cycle they are due in, and each
+is reported as a ``plant_change`` event on :attr:`drivers.base.Driver.event_sink` (see
+:mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`.
 """
 
 from __future__ import annotations
