@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import enum
+from abc import ABC, abstractmethod
 import math
 import pathlib
 from collections import deque
@@ -152,15 +153,6 @@ class Fmi2:
 
         return read
 
-    def get_value(self, var: ScalarVariable) -> Any:
-        """One variable's value, by its type."""
-        vr = (ctypes.c_uint * 1)(var.valueReference)
-        kind, ctype = _TYPES[var.type]
-        out = (ctype * 1)()
-        self.call(f"fmi2Get{kind}", vr, 1, out)
-        value = out[0]
-        return bool(value) if kind == "Boolean" else value.decode() if kind == "String" else value
-
     def set_values(self, values: Mapping[ScalarVariable, Any]) -> None:
         """Set variables of any type (parameters, start values, inputs)."""
         for var, value in values.items():
@@ -222,7 +214,7 @@ _TYPES: dict[str, tuple[str, Any]] = {
 }
 
 
-class Simulation:
+class Simulation(ABC):
     """An initialised FMU that advances by one period at a time (Co-Simulation or Model Exchange)."""
 
     def __init__(self, fmi: Fmi2) -> None:
@@ -245,9 +237,9 @@ class Simulation:
         """Change tunable parameters between two periods."""
         self.fmi.set_real(vr, n, values)
 
+    @abstractmethod
     def step(self, t: float, h: float) -> None:
         """Advance from ``t`` by ``h`` seconds."""
-        raise NotImplementedError
 
 
 class CoSimulation(Simulation):

@@ -275,7 +275,11 @@ class FmuDriver(Driver):
             raise ValueError(f"loop period {self.period!r} s is not a positive number")
         self._check_step_size()
         self._unzipdir = extract(str(self.path))
-        fmi = Fmi2(self.md, self._unzipdir, self.interface)
+        try:
+            fmi = Fmi2(self.md, self._unzipdir, self.interface)
+        except (OSError, AttributeError) as exc:  # the binary does not load, or lacks an FMI 2.0 function
+            self.close()
+            raise LinkLost(f"FMU {self.path}: its binary does not load as FMI 2.0: {exc}") from exc
         s = self.settings
         sim: Simulation = (CoSimulation(fmi) if self.interface is Interface.CO_SIMULATION
                            else ModelExchange(fmi, self.md, s.me_solver, s.me_rtol, s.substeps, self.period))
