@@ -1,13 +1,17 @@
-"""The FMU plant driver: the project's FMI 2.0 Co-Simulation FMU stepped by fmpy, one period per cycle.
+"""The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one) stepped by fmpy, one period per cycle.
 
 Configuration (``[driver.fmu]``, all optional)::
 
     fmu = "plant_fmu/build/ThreeTank.fmu"  # default: plant_fmu.build.ensure_built()
-    substeps = 2                           # RK4 sub-steps per period inside the FMU
+    substeps = 2                           # RK4 sub-steps per period inside the project FMU (its
+                                           # nSubsteps); Euler steps per period of an ME run
     h0 = [0.03, 0.05, 0.05]                # start levels (m); default: the scenario's
     noise_std = 0.0                        # Gaussian measurement noise (m), seeded
     noise_seed = 0
     fault_seed = 0                         # seeds the random draws of faults with probability < 1
+    interface = "auto"                     # auto | co-simulation | model-exchange
+    me_solver = "cvode"                    # cvode | euler: fmpy's integrators for Model Exchange
+    me_rtol = 1e-8                         # CVode's relative tolerance
     [[driver.fmu.faults]]                  # fault injection for tests (any number)
     kind = "dead"                          # stuck | dead | nan | bias | step_fail
     channel = 3                            # level sensor 1..3 (not used by step_fail)
@@ -15,10 +19,25 @@ Configuration (``[driver.fmu]``, all optional)::
     duration_s = 1.0                       # or cycles = 100; neither: until the end
     probability = 1.0                      # chance per cycle while active (seeded)
     value = 0.0                            # the offset (m) of a ``bias`` fault
+    [driver.fmu.variables]                 # the FMU's signals (drivers.fmu_mapping); defaults:
+    levels = ["H1", "H2", "H3"]            # the project FMU's names; each a name or
+    input = "u"                            # {name, scale, offset}; optional overflow, start_levels
+    [driver.fmu.parameters]                # the FMU's own parameters, set before initialisation
+    gain = 9.78e-5
+    [driver.fmu.plant]                     # the simulated plant's own parameters (any PlantParams
+    kq = 9.4e-5                            # field), over [plant], which stays the controller's model
+    [[driver.fmu.changes]]                 # parameter changes during the run (any number)
+    at_s = 150.0                           # from this plant time on ...
+    ramp_s = 0.0                           # ... over this long, linearly (0: at once)
+    C = [1.1081e-4, 7.6e-5, 8.2107e-5]     # PlantParams fields (or the FMU's tunable parameters)
 
 The loop period comes from :attr:`drivers.base.Driver.period`, set by the loop before
-``open``. Every :class:`daemon.model.PlantParams` field is set as an FMU parameter by name,
-so the FMU runs exactly the configured plant.
+``open``. The :class:`daemon.model.PlantParams` fields of the simulated plant (``[plant]``
+with ``[driver.fmu.plant]`` over it) are set as FMU parameters by name where the FMU has
+them (the project's has them all), so the FMU runs exactly that plant; changes go
+through the FMU's tunable parameters at the start of the cycle they are due in, and each
+is reported as a ``plant_change`` event on :attr:`drivers.base.Driver.event_sink` (see
+:mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`.
 """
 
 from __future__ import annotations
@@ -26,7 +45,7 @@ from __future__ import annotations
 import ctypes
 import math
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -34,10 +53,15 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon.config import load_section
+from fmpy.model_description import ModelDescription, ScalarVariable
+
+from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
 from daemon.scenarios import MeasurementNoise
-from drivers.base import Driver, LinkLost, PlantFault, Reading, SensorFault, Status
+from drivers.base import Driver, LinkLost, Reading, SensorFault, Status
+from drivers.fmi import CoSimulation, Fmi2, FmiError, Interface, MeSolver, ModelExchange, Simulation
+from drivers.fmu_mapping import VariableSettings, bind
+from drivers.plant_changes import PLANT_FIELDS, ChangeSchedule, PlantChange, fmu_values, override_plant
 
 __all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
 
@@ -104,6 +128,13 @@ class FmuSettings:
     noise_seed: int = 0
     fault_seed: int = 0
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
+    plant: Mapping[str, Any] = field(default_factory=dict)
+    changes: tuple[PlantChange, ...] = field(default_factory=tuple)
+    interface: Interface = Interface.AUTO
+    me_solver: MeSolver = MeSolver.CVODE
+    me_rtol: float = 1e-8
+    variables: VariableSettings = field(default_factory=VariableSettings)
+    parameters: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 10000:
@@ -114,17 +145,63 @@ class FmuSettings:
             raise ValueError(f"driver.fmu.h0 = {list(self.h0)!r} is not allowed: levels must be >= 0 m")
         if self.fmu is not None and not self.fmu.is_file():
             raise ValueError(f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to build the project's FMU")
+        if not 1e-12 <= self.me_rtol <= 0.1:
+            raise ValueError(f"driver.fmu.me_rtol = {self.me_rtol!r} is not allowed: a relative tolerance in [1e-12, 0.1]")
 
 
-_OUTPUTS = ("H1", "H2", "H3", "overflow")
 #: (pump on, overflow) -> status bits, precomputed: IntFlag arithmetic is slow on the hot path
 _STATUS = {
     (pump, ovf): (Status.PUMP_ENABLED if pump else Status.NONE) | (Status.OVERFLOW if ovf else Status.NONE)
     for pump in (False, True)
     for ovf in (False, True)
 }
-#: fmi2Status values above this (discard, error, fatal) are failures
-_WARNING = 1
+#: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
+_START_TOL = 1e-9
+
+
+def _read_description(path: Path) -> ModelDescription:
+    """The model description, checked by fmpy against the FMI 2.0 schema (its version first: fmpy
+    would check another version's description against that version's schema)."""
+    import xml.etree.ElementTree as ET
+    import zipfile
+
+    from fmpy import read_model_description
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            version = ET.fromstring(zf.read("modelDescription.xml")).get("fmiVersion")
+        if version != "2.0":
+            raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is an FMI {version} FMU; tankd runs FMI 2.0 FMUs only")
+        return read_model_description(str(path))
+    except ConfigError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a bad archive or XML: zipfile, ElementTree and fmpy raise their own
+        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is not an FMU one can read: {exc}") from None
+
+
+def _choose_interface(md: ModelDescription, path: Path, wanted: Interface) -> Interface:
+    """The requested interface present and its binary for this platform in the archive."""
+    import zipfile
+
+    from fmpy import platform, sharedLibraryExtension
+
+    offered = {Interface.CO_SIMULATION: md.coSimulation, Interface.MODEL_EXCHANGE: md.modelExchange}
+    if wanted is Interface.AUTO:
+        chosen = Interface.CO_SIMULATION if md.coSimulation is not None else Interface.MODEL_EXCHANGE
+    else:
+        chosen = wanted
+    part = offered[chosen]
+    if part is None:
+        have = [i.value for i, p in offered.items() if p is not None]
+        raise ConfigError(f"driver.fmu.interface = {wanted.value!r}: {path.name} offers {' and '.join(have) or 'neither'}"
+                          f" (FMI 2.0 Co-Simulation or Model Exchange); choose one of those or 'auto'")
+    binary = f"binaries/{platform}/{part.modelIdentifier}{sharedLibraryExtension}"
+    with zipfile.ZipFile(path) as zf:
+        binaries = sorted(n for n in zf.namelist() if n.startswith("binaries/") and not n.endswith("/"))
+    if binary not in binaries:
+        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} has no binary for this platform ({binary}); it holds "
+                          f"{', '.join(binaries) or 'no binaries'}: export it for {platform} or compile its sources")
+    return chosen
 
 
 class FmuDriver(Driver):
@@ -133,9 +210,29 @@ class FmuDriver(Driver):
     name = "fmu"
 
     def __init__(self, settings: FmuSettings, params: PlantParams) -> None:
+        """``params`` is ``[plant]`` (the controller's model); ``settings.plant`` overrides it for the plant.
+
+        Reads the FMU's model description and checks the whole table against it: raises
+        ``ConfigError`` naming the key for anything the FMU cannot take.
+        """
         self.settings = settings
-        self.params = params
-        self._fmu: Any = None
+        self.model_params = params
+        #: the simulated plant at time 0 (``[plant]`` with ``[driver.fmu.plant]`` over it)
+        self.params = override_plant(params, settings.plant, "driver.fmu.plant")
+        if settings.fmu is None:
+            from plant_fmu.build import ensure_built
+
+            self.path = ensure_built()
+        else:
+            self.path = settings.fmu
+        self.md = _read_description(self.path)
+        self.interface = _choose_interface(self.md, self.path, settings.interface)
+        self.binding = bind(self.md, self.path.name, settings.variables, settings.parameters, settings.plant,
+                            settings.changes)
+        #: the plant's parameters over the run
+        self.schedule = ChangeSchedule(self.params, settings.changes, fmu_base=self._tunable_base())
+        self._fmi: Fmi2 | None = None
+        self._sim: Simulation | None = None
         self._unzipdir: str | None = None
         self._cycle = 0  # cycles attempted (the fault schedule's clock)
         self._steps = 0  # periods the plant advanced (the sample sequence)
@@ -143,77 +240,70 @@ class FmuDriver(Driver):
         self._pump_on = False
         self._stuck: dict[int, float] = {}
 
+    def _tunable_base(self) -> dict[str, float]:
+        """Values at time 0 of the FMU parameters that changes name directly."""
+        named = {n for c in self.settings.changes for n in c.values if n in self.binding.tunable}
+        out = {}
+        for name in named:
+            var = self.binding.tunable[name]
+            value = self.binding.parameters.get(var, var.start)
+            if value is None:
+                raise ConfigError(f"driver.fmu.parameters.{name}: {self.path.name} gives {name} no start value, so a "
+                                  "change cannot ramp from it: set it in [driver.fmu.parameters]")
+            out[name] = float(value)
+        return out
+
     # ---------------------------------------------------------------- lifecycle
 
-    def _parameters(self) -> dict[str, float]:
-        p = self.params
-        h0 = self.settings.h0 if self.settings.h0 is not None else (0.0, 0.0, 0.0)
-        values: dict[str, float] = {
-            name: getattr(p, name)
-            for name in ("hmax", "a", "b", "c", "w", "R", "kq", "u0", "u_min", "u_max", "beta3_floor_level")
-        }
-        for i in range(3):
-            values[f"alpha{i + 1}"] = p.alpha[i]
-            values[f"C{i + 1}"] = p.C[i]
-            values[f"H{i + 1}_start"] = h0[i]
-        values["nSubsteps"] = self.settings.substeps
-        return values
+    def _start_values(self) -> dict[ScalarVariable, Any]:
+        return self.binding.start_values(self.params, self.settings.h0, self.settings.substeps)
+
+    def _check_step_size(self) -> None:
+        cs = self.md.coSimulation
+        if self.interface is not Interface.CO_SIMULATION or cs.canHandleVariableCommunicationStepSize:
+            return
+        step = self.md.defaultExperiment.stepSize if self.md.defaultExperiment is not None else None
+        if step and abs(self.period / float(step) - round(self.period / float(step))) > 1e-9:
+            raise ConfigError(f"loop.period = {self.period} s does not suit {self.path.name}: it cannot handle a variable "
+                              f"communication step and its step size is {step} s; choose a whole multiple of it")
 
     def open(self) -> None:
-        """Load (building if needed) and initialise the FMU with the plant parameters and start levels."""
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave
+        """Load and initialise the FMU with the plant's parameters, the FMU parameters and the start levels."""
+        from fmpy import extract
 
         if not (self.period > 0 and math.isfinite(self.period)):
             raise ValueError(f"loop period {self.period!r} s is not a positive number")
-        path = self.settings.fmu
-        if path is None:
-            from plant_fmu.build import ensure_built
-
-            path = ensure_built()
-        md = read_model_description(str(path))
-        if md.coSimulation is None:
-            raise PlantFault(f"{path} is not a Co-Simulation FMU")
-        variables = {v.name: v for v in md.modelVariables}
-        needed = [*self._parameters(), *_OUTPUTS, "u"]
-        missing = [n for n in needed if n not in variables]
-        if missing:
-            raise PlantFault(f"FMU {path} lacks the variable(s) {', '.join(missing)}; rebuild plant_fmu")
-        self._unzipdir = extract(str(path))
-        fmu = FMU2Slave(
-            guid=md.guid,
-            unzipDirectory=self._unzipdir,
-            modelIdentifier=md.coSimulation.modelIdentifier,
-            instanceName="plant",
-        )
+        self._check_step_size()
+        self._unzipdir = extract(str(self.path))
         try:
-            fmu.instantiate()
-            fmu.setupExperiment(startTime=0.0)
-            for name, value in self._parameters().items():
-                var = variables[name]
-                if var.type == "Integer":
-                    fmu.setInteger([var.valueReference], [int(value)])
-                else:
-                    fmu.setReal([var.valueReference], [float(value)])
-            fmu.enterInitializationMode()
-            fmu.exitInitializationMode()
-        except Exception as exc:
-            raise LinkLost(f"FMU {path} failed to initialise: {exc}") from exc
-        self._fmu = fmu
-        self._overflow_type = variables["overflow"].type
-        vr_real = [variables[n].valueReference for n in ("H1", "H2", "H3")]
-        self._vr_h = (ctypes.c_uint * 3)(*vr_real)
+            fmi = Fmi2(self.md, self._unzipdir, self.interface)
+        except (OSError, AttributeError) as exc:  # the binary does not load, or lacks an FMI 2.0 function
+            self.close()
+            raise LinkLost(f"FMU {self.path}: its binary does not load as FMI 2.0: {exc}") from exc
+        s = self.settings
+        sim: Simulation = (CoSimulation(fmi) if self.interface is Interface.CO_SIMULATION
+                           else ModelExchange(fmi, self.md, s.me_solver, s.me_rtol, s.substeps, self.period))
+        self._fmi, self._sim = fmi, sim
+        b = self.binding
+        self._vr_h = (ctypes.c_uint * 3)(*(v.valueReference for v in b.levels))
         self._val_h = (ctypes.c_double * 3)()
-        self._vr_ovf = (ctypes.c_uint * 1)(variables["overflow"].valueReference)
-        self._val_ovf: Any = (ctypes.c_int * 1)() if self._overflow_type in ("Boolean", "Integer") else (ctypes.c_double * 1)()
-        self._vr_u = (ctypes.c_uint * 1)(variables["u"].valueReference)
+        self._scale = [sig.scale for sig in b.level_signals]
+        self._offset = [sig.offset for sig in b.level_signals]
+        self._unit = all(sc == 1.0 for sc in self._scale) and not any(self._offset)
+        self._ovf: Callable[[], bool] | None = None if b.overflow is None else fmi.flag_reader(b.overflow)
+        self._vr_u = (ctypes.c_uint * 1)(b.input.valueReference)
         self._val_u = (ctypes.c_double * 1)()
-        # the raw FMI functions (status checked here): fmpy's wrappers cost more than the model step
-        functions = fmu._functions
-        self._get_real = functions["fmi2GetReal"]
-        self._get_ovf = functions[{"Real": "fmi2GetReal", "Integer": "fmi2GetInteger"}.get(self._overflow_type, "fmi2GetBoolean")]
-        self._set_real = functions["fmi2SetReal"]
-        self._do_step = functions["fmi2DoStep"]
+        self._vr_param = {**{n: v.valueReference for n, v in b.plant_vars.items()},
+                          **{n: v.valueReference for n, v in b.tunable.items()}}
+        try:
+            sim.start(self._start_values())
+            self._check_start()
+        except FmiError as exc:
+            self.close()
+            raise LinkLost(f"FMU {self.path} failed to initialise: {exc}") from exc
+        except ConfigError:
+            self.close()
+            raise
         self._noise = MeasurementNoise(self.settings.noise_std, self.settings.noise_seed)
         self._fault_rng = np.random.default_rng(self.settings.fault_seed)
         self._windows = [(f, *f.window(self.period)) for f in self.settings.faults]
@@ -222,18 +312,48 @@ class FmuDriver(Driver):
         self._t = 0.0
         self._pump_on = False
         self._stuck = {}
+        self._changes_done = not self.schedule
+        self._started: set[int] = set()
+        self._ended: set[int] = set()
+        self._in_force: dict[str, float] = {}
         self._write_u(0.0)
+
+    def _check_start(self) -> None:
+        """Start levels the FMU cannot take (no mapped start variables) must be its own initial levels."""
+        h0 = self.settings.h0
+        if h0 is None or self.binding.start is not None:
+            return
+        own = self.levels
+        if np.max(np.abs(own - np.asarray(h0))) > _START_TOL:
+            raise ConfigError(
+                f"driver.fmu.h0 = {list(h0)} (or the scenario's start): {self.path.name} has no start-level variables "
+                f"mapped and starts at {[round(float(x), 6) for x in own]} m; map its start values in "
+                "[driver.fmu.variables] start_levels = [...], or start where it starts (driver.fmu.h0)")
+
+    def describe(self) -> dict[str, Any]:
+        """The plant for the log's metadata: the FMU, the values set on it, its plant parameters and changes."""
+        plant = self.params.to_dict()
+        md = self.md
+        return {
+            "name": self.name,
+            "plant": {f: plant[f] for f in self.binding.plant_fields},
+            "changes": [c.describe() for c in self.settings.changes],
+            "fmu": {
+                "path": str(self.path),
+                "model_name": md.modelName,
+                "guid": md.guid,
+                "generation_tool": md.generationTool,
+                "fmi_version": md.fmiVersion,
+                "interface": self.interface.value,
+                "values_set": {v.name: val for v, val in self._start_values().items()},
+            },
+        }
 
     def close(self) -> None:
         """Terminate and free the FMU instance; safe to call twice."""
-        fmu, self._fmu = self._fmu, None
-        if fmu is None:
-            return
-        try:
-            fmu.terminate()
-        except Exception:  # noqa: BLE001 - an FMU in error state may refuse terminate; free it anyway
-            pass
-        fmu.freeInstance()
+        fmi, self._fmi, self._sim = self._fmi, None, None
+        if fmi is not None:
+            fmi.free()
         if self._unzipdir:
             shutil.rmtree(self._unzipdir, ignore_errors=True)
             self._unzipdir = None
@@ -250,21 +370,25 @@ class FmuDriver(Driver):
 
     # ---------------------------------------------------------------- cycle
 
-    def _require(self) -> Any:
-        if self._fmu is None:
+    def _require(self) -> Fmi2:
+        if self._fmi is None:
             raise LinkLost("the FMU is not open (open() was not called or close() was)")
-        return self._fmu
+        return self._fmi
+
+    def _levels_now(self) -> list[float]:
+        self._require().get_real(self._vr_h, 3, self._val_h)
+        raw = self._val_h[:]
+        if self._unit:
+            return raw
+        return [x * sc + off for x, sc, off in zip(raw, self._scale, self._offset)]
 
     def read(self) -> Reading:
         """Levels at the current plant time, with noise and the injected sensor faults applied."""
-        fmu = self._require()
-        c = fmu.component
-        if self._get_real(c, self._vr_h, 3, self._val_h) > _WARNING or self._get_ovf(c, self._vr_ovf, 1, self._val_ovf) > _WARNING:
-            raise LinkLost(f"FMU fmi2GetReal/fmi2GetBoolean failed at t={self._t:.3f} s")
-        levels = self._val_h[:]
+        levels = self._levels_now()
+        overflow = self._ovf() if self._ovf is not None else False
         h_true = np.array(levels)
         h = h_true + self._noise.sample() if self._noise.std else np.array(levels)
-        status = _STATUS[self._pump_on, bool(self._val_ovf[0])]
+        status = _STATUS[self._pump_on, overflow]
         dead: list[int] = []
         if self._windows:
             active_stuck = set()
@@ -291,20 +415,65 @@ class FmuDriver(Driver):
         return reading
 
     def _write_u(self, u: float) -> None:
-        fmu = self._require()
-        self._val_u[0] = u
-        if self._set_real(fmu.component, self._vr_u, 1, self._val_u) > _WARNING:
-            raise LinkLost(f"FMU fmi2SetReal(u={u}) failed at t={self._t:.3f} s")
+        self._require()
+        assert self._sim is not None
+        self._val_u[0] = self.binding.input_signal.to_fmu(u)
+        self._sim.set_input(self._vr_u, self._val_u)
+
+    # ---------------------------------------------------------------- parameter changes
+
+    def _apply_changes(self) -> None:
+        """Set the plant's parameters in force at this cycle's start and report the changes due now."""
+        t = self._t
+        values: dict[str, float] = {}
+        for name, value in self.schedule.values_at(t).items():
+            values.update(fmu_values(name, value) if name in PLANT_FIELDS else {name: float(value)})
+        new = {n: v for n, v in values.items() if self._in_force.get(n) != v}
+        if new:
+            self._set_parameters(new)
+            self._in_force.update(new)
+        for i, ch in enumerate(self.schedule.changes):
+            if i not in self._started and t + 1e-9 >= ch.at_s:
+                self._started.add(i)
+                what = ", ".join(f"{n} = {_fmt(v)}" for n, v in ch.values.items())
+                how = f"over {ch.ramp_s:g} s" if ch.ramp_s else "at once"
+                self._report(f"plant change {i}: {what} from t = {t:.3f} s, {how}", i, ch, "ramp" if ch.ramp_s else "step")
+            if ch.ramp_s and i in self._started and i not in self._ended and t + 1e-9 >= ch.end_s:
+                self._ended.add(i)
+                self._report(f"plant change {i}: ramp complete at t = {t:.3f} s", i, ch, "ramp_end")
+        ramps = sum(1 for c in self.schedule.changes if c.ramp_s)
+        self._changes_done = len(self._started) == len(self.schedule.changes) and len(self._ended) == ramps
+
+    def _report(self, message: str, index: int, change: PlantChange, phase: str) -> None:
+        sink = self.event_sink
+        if sink is not None:
+            sink("plant_change", message, t=round(self._t, 9), k=self._cycle, index=index, phase=phase,
+                 at_s=change.at_s, ramp_s=change.ramp_s, values=change.describe()["values"],
+                 previous=self.schedule.previous[index])
+
+    def _set_parameters(self, values: Mapping[str, float]) -> None:
+        self._require()
+        assert self._sim is not None
+        n = len(values)
+        vr = (ctypes.c_uint * n)(*(self._vr_param[name] for name in values))
+        try:
+            self._sim.set_tunables(vr, n, (ctypes.c_double * n)(*values.values()))
+        except FmiError as exc:
+            raise LinkLost(f"FMU refused the plant change {dict(values)} at t={self._t:.3f} s: {exc}") from exc
+
+    # ---------------------------------------------------------------- cycle (continued)
 
     def _advance(self, u: float, pump_on: bool) -> None:
-        fmu = self._require()
+        self._require()
+        assert self._sim is not None
         failing = bool(self._windows and self._active(("step_fail",)))
+        if not self._changes_done:
+            self._apply_changes()
         self._cycle += 1
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
         self._write_u(u)
-        if self._do_step(fmu.component, self._t, self.period, 1) > _WARNING:
-            raise LinkLost(f"FMU fmi2DoStep failed at t={self._t:.3f} s")
+        self._sim.step(self._t, self.period)
         self._pump_on = pump_on
         self._steps += 1
         self._t = self._steps * self.period
@@ -320,9 +489,11 @@ class FmuDriver(Driver):
     @property
     def levels(self) -> NDArray[np.float64]:
         """The true levels now (m), without noise or faults (for tests and diagnostics)."""
-        fmu = self._require()
-        self._get_real(fmu.component, self._vr_h, 3, self._val_h)
-        return np.frombuffer(self._val_h, dtype=np.float64).copy()
+        return np.array(self._levels_now())
+
+
+def _fmt(value: Any) -> str:
+    return "[" + ", ".join(f"{v:g}" for v in value) + "]" if isinstance(value, (list, tuple)) else f"{value:g}"
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> FmuDriver:
