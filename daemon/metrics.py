@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike
 __all__ = [
     "tracking_metrics",
     "steady_state_metrics",
+    "named_offset",
     "run_metrics",
     "step_responses",
     "itae",
@@ -94,6 +95,24 @@ def steady_state_metrics(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, u: ArrayL
         "ripple_m": float(np.max(np.ptp(h[sel], axis=0))),
         "input_changes_per_s": changes / span,
     }
+
+
+def named_offset(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, tank: int, window_s: float = 100.0) -> float:
+    """Mean error (m) of the level the set point names over the last ``window_s`` seconds of the last set point.
+
+    ``tank`` 1..3 is the named level (what an offset-free controller holds exactly; the
+    other two follow the plant); 0, a full equilibrium, gives the largest mean error over
+    the tanks, signed. Only the steps of the last set point are averaged.
+    """
+    t = np.asarray(t, dtype=float).reshape(-1)
+    h, h_ref, _ = _arrays(h, h_ref, np.zeros(len(t)))
+    start = _segments(h_ref)[-1][0] if len(h_ref) else 0
+    sel = np.arange(len(t)) >= start
+    sel &= t >= t[-1] - window_s
+    e = np.nanmean(h[sel] - h_ref[sel], axis=0)
+    if tank in (1, 2, 3):
+        return float(e[tank - 1])
+    return float(e[np.argmax(np.abs(e))])
 
 
 def _segments(h_ref: np.ndarray) -> list[tuple[int, int]]:

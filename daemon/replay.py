@@ -38,7 +38,7 @@ from mcap.writer import CompressionType, Writer
 
 from daemon.config import ConfigError, load_section
 from daemon.logschema import EVENT_TOPIC, METADATA_NAME, SCHEMA_VERSION, STEP_TOPIC, decode_metadata
-from daemon.metrics import event_metrics, run_metrics
+from daemon.metrics import event_metrics, named_offset, run_metrics
 
 __all__ = [
     "LogError",
@@ -278,6 +278,9 @@ def log_metrics(log: Log) -> dict[str, Any]:
             run_metrics(a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], a["u"], a["u_cmd"],
                         a["compute_us"], a["lateness_us"], ts=ts)
         )
+        tanks = [ev.get("tank", 0) for ev in log.events if ev.get("kind") == "setpoint" and ev.get("phase") == "applied"]
+        out["named_tank"] = tanks[-1] if tanks else 0
+        out["named_offset_m"] = named_offset(a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], out["named_tank"])
     else:
         out.update({"steps": 0, "ise": math.nan, "iae": math.nan, "tv_u": 0.0, "final_offset_m": math.nan,
                     "duration_s": 0.0, "lateness_us_p99": math.nan, "compute_us_p50": math.nan, "responses": []})
@@ -594,6 +597,8 @@ _ROWS = [
     ("iae", "IAE (m)"),
     ("itae", "ITAE (m s)"),
     ("final_offset_m", "final offset (m)"),
+    ("named_tank", "named tank (0: all)"),
+    ("named_offset_m", "named tank offset, last 100 s (m)"),
     ("max_level_m", "highest level (m)"),
     ("tv_u", "TV(u) (V)"),
     ("input_changes", "input changes"),

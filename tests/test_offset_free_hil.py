@@ -93,3 +93,15 @@ def test_replay_verifies_an_estimator_run_with_redesigns(runs: dict[str, Path]) 
     # a re-design left out of the log is missed: the commands after it differ
     log.events = [e for e in log.events if not (e["kind"] == "redesign" and e.get("phase") == "applied")][:]
     assert verify_log(log)["ok"] is False
+
+
+def test_replay_reports_the_named_tanks_offset(runs: dict[str, Path]) -> None:
+    from daemon.replay import log_metrics
+
+    for name, bound in (("ekf", 1e-4), ("none", None)):
+        log = read_log(runs[name])
+        m = log_metrics(log)
+        h1 = np.array([r["h_true"][0] for r in log.steps if r["t"] >= HOLD_S - 100.0])
+        assert m["named_tank"] == 1 and m["named_offset_m"] == pytest.approx(np.mean(h1) - 0.10, abs=1e-12)
+        if bound is not None:
+            assert abs(m["named_offset_m"]) < bound

@@ -96,8 +96,10 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     assert names.count("SET_READ") == steps and "timeout" not in err
     ser = _log(tmp_path / "serial")
     assert len(ser["h"]) == len(ref_q["h"]) == steps
-    np.testing.assert_array_equal(ser["u"], ref_q["u"])
     assert np.max(np.abs(ser["h"] - ref_q["h"])) <= 1e-9
+    # the estimator's command is continuous in the levels: their last-digit rounding moves it by
+    # far less than the board's duty step of 0.061 mV
+    np.testing.assert_allclose(ser["u"], ref_q["u"], rtol=0, atol=1e-6)
     # the plant behind the board ran the reference's true trajectory: the sample of cycle k
     # (the first READ, then the SET_READ of cycle k-1) against the reference's true levels
     h_board = np.array([e["h"] for e in samples[:steps]])
