@@ -20,7 +20,8 @@ step (which would charge it a cost it does not have when running alone).
 
 The problem (Δ, N, Q, R, terminal weight, U_v) is the ``[controller.adp]`` table of the
 configuration (defaults without ``--config``), shared by the NMPC; ``[controller.nmpc]``
-holds the NLP's own settings. Printed with the table: the ratios NMPC time / ADP time and
+holds the NLP's own settings. Every method runs with the same estimator and target, the
+daemon's default (``ekf``) unless ``--estimator`` or the file's ``[estimator]`` says otherwise. Printed with the table: the ratios NMPC time / ADP time and
 ADP ISE / NMPC ISE, and the goals (ADP-2 >= 100x faster than NMPC-sqp and >= 500x than
 NMPC-ipopt, ADP-2 ISE within 2 % of NMPC's in S1 and S2, no steady offset and < 1 input
 change per second in S3, where the ISE is only measurement noise).
@@ -41,7 +42,10 @@ from daemon.config import load_section, read_toml, section_to_dict
 from daemon.control.design import load_settings as load_adp_settings
 from daemon.control.nmpc import NmpcSettings
 from daemon.control.registry import make_controller
-from daemon.model import PlantParams
+from daemon.control.base import Controller
+from daemon.estimation.estimator import EstimatorSettings
+from daemon.estimation.offset_free import with_estimator
+from daemon.model import PlantParams, clamp_command
 from daemon.scenarios import MeasurementNoise, get_scenario
 from daemon.simulate import SimResult, run_closed_loop
 
@@ -54,13 +58,21 @@ QUICK_INTERLEAVE = 10.0
 BLOCK = 100
 #: "no steady offset" in S3: mean level error over the last 50 s below this (m)
 OFFSET_GOAL_M = 1e-4
+#: the level limit of the offset-free target (the daemon's loop.high_limit)
+H_LIMIT = 0.34
+
+
+def make(method: str, table: dict[str, Any], params: PlantParams) -> Controller:
+    """``method`` with the estimator of ``table["estimator"]`` (the daemon's default: offset-free)."""
+    est = load_section(EstimatorSettings, table.get("estimator", {}), "estimator")
+    return with_estimator(make_controller(method, table, params), est, params, 0.01, H_LIMIT)
 
 
 def run_method(
     method: str, scenario: str, table: dict[str, Any], params: PlantParams, duration: float | None
 ) -> tuple[dict[str, Any], SimResult]:
     """One closed-loop run; the row of the table and the trajectory."""
-    controller = make_controller(method, table, params)
+    controller = make(method, table, params)
     sc = get_scenario(scenario)
     t0 = time.perf_counter()
     res = run_closed_loop(controller, sc, params, ts=0.01, duration=duration, keep_diagnostics=True)
@@ -96,7 +108,7 @@ def interleaved_times(
     """
     sc = get_scenario(scenario)
     schedule = sc.setpoints(params)
-    ctls = [make_controller(m, table, params) for m in methods]
+    ctls = [make(m, table, params) for m in methods]
     for c in ctls:
         for _, eq in schedule:
             c.prepare(eq)
@@ -112,7 +124,8 @@ def interleaved_times(
             ctl, row = ctls[i], out[i]
             for k in range(a, min(a + BLOCK, n)):
                 t0 = time.perf_counter()
-                ctl.update(meas[k], eqs[k])
+                cmd = ctl.update(meas[k], eqs[k])
+                ctl.applied(clamp_command(cmd.u, params))
                 row[k] = time.perf_counter() - t0
     return {m: out[i] * 1e6 for i, m in enumerate(methods)}
 
@@ -210,11 +223,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, help="shorten every scenario to this many seconds")
     ap.add_argument("--interleave", type=float, default=None,
                     help=f"seconds of each scenario for the interleaved timing pass (default 30, --quick {QUICK_INTERLEAVE:.0f}; 0: off)")
+    ap.add_argument("--estimator", help="estimator kind: ekf (the daemon's default), lowpass or none")
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     args = ap.parse_args(argv)
     data = read_toml(args.config) if args.config else {}
     params = PlantParams.from_mapping(data.get("plant", {}))
     table = {k: v for k, v in data.get("controller", {}).items() if k != "name"}
+    table["estimator"] = {**data.get("estimator", {}), **({"kind": args.estimator} if args.estimator else {})}
     scenarios = ["S1"] if args.quick else [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = sorted(set(methods) - set(METHODS))
@@ -226,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     nmpc = load_section(NmpcSettings, table.get("nmpc", {}), "controller.nmpc")
     print("settings: [controller.adp]", json.dumps(adp.to_dict(), sort_keys=True))
     print("          [controller.nmpc]", json.dumps(section_to_dict(nmpc), sort_keys=True))
+    print("          [estimator]", json.dumps(table["estimator"] or {"kind": "ekf"}, sort_keys=True))
     print(f"command: {' '.join(sys.argv)}")
     rows: list[dict[str, Any]] = []
     for sc in scenarios:
