@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -203,36 +202,48 @@ def test_nominal_plant_keeps_its_s1_tracking() -> None:
 
 
 def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary() -> None:
-    """A design that takes 50 ms: the cycles go on with the design in force until it is ready."""
+    """A design that does not finish: the cycles go on with the design in force until it is released."""
     inner = make_controller("ADP-2", {}, P)
     threads: list[int] = []
-    slow = inner.prepare_adapted
+    release = threading.Event()
+    prepare = inner.prepare_adapted
 
-    def prepare_slowly(params: PlantParams, ref) -> None:  # noqa: ANN001
+    def prepare_when_released(params: PlantParams, ref) -> None:  # noqa: ANN001
         threads.append(threading.get_ident())
-        time.sleep(0.05)
-        slow(params, ref)
+        release.wait()
+        prepare(params, ref)
 
-    inner.prepare_adapted = prepare_slowly  # type: ignore[method-assign]
+    inner.prepare_adapted = prepare_when_released  # type: ignore[method-assign]
     ctl = OffsetFreeController(inner, EkfEstimator(P, TS, EstimatorSettings()), EstimatorSettings(), 0.34,
                                DesignMode.THREAD)
-    events: list[tuple[str, str | None, int]] = []
-    k = [0]
-    ctl.bind_events(lambda kind, msg, **f: events.append((kind, f.get("phase"), k[0])))
+    events: list[tuple[str | None, int]] = []
+    k = 0
+    ctl.bind_events(lambda kind, msg, **f: events.append((f.get("phase"), k)))
     ref = setpoint_from_spec("H1=0.10", P)
     ctl.prepare(ref)
     true = _scaled(P, 0.0, -0.10, 0.0)
     x = np.array(equilibrium(true, 1, 0.10).h)
-    while not any(ph == "applied" for _, ph, _ in events) and k[0] < 20_000:
+
+    def cycle() -> None:
+        nonlocal x, k
         cmd = ctl.update(x, ref)
         ctl.applied(cmd.u)
         x = step(x, cmd.u, TS, true, 1)
-        k[0] += 1
-    requested = next(kk for kind, ph, kk in events if ph == "requested")
-    applied = next(kk for kind, ph, kk in events if ph == "applied")
+        k += 1
+
+    while not events:
+        cycle()
+    assert events == [("requested", k - 1)]
+    for _ in range(500):  # five seconds of cycles while the design is held up
+        cycle()
+    assert [ph for ph, _ in events] == ["requested"] and ctl._point is ref
+    release.set()
+    job = ctl._pending[2]
+    job.result(timeout=60)
+    cycle()
+    assert events[-1] == ("applied", k - 1)  # swapped in at the start of the first cycle after it was ready
     assert threads and threads[0] != threading.get_ident()  # never on the caller's (the loop's) thread
-    assert applied > requested  # the loop went on while the design was computed
-    assert ctl._point is not ref and ctl._point.tank == 1
+    assert ctl._point is not ref and ctl._point.tank == 1 and ctl.design_key(ctl._point) is not None
 
 
 def test_redesign_now_is_deterministic() -> None:

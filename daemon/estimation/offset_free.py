@@ -68,7 +68,6 @@ class OffsetFreeController(Controller):
         self.estimator = estimator
         self.settings = settings
         self.h_limit = float(h_limit)
-        self.mode = mode
         self._redesign = settings.redesign and inner.supports_redesign and mode is not DesignMode.SCRIPTED
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="tankd-design") if mode is DesignMode.THREAD else None
         self._sink: EventSink | None = None
@@ -76,6 +75,7 @@ class OffsetFreeController(Controller):
         self._hf = self._out[jit.OUT_HF:jit.OUT_HF + 3]  # a view: the levels the inner controller gets
         self._cfg = np.zeros(jit.N_CFG)
         self._interval = round(settings.redesign_interval_s / estimator.period)
+        self._pending: tuple[PlantParams, Equilibrium, Any] | None = None
         self.reset()
 
     # -- the controller interface --------------------------------------------------------
@@ -96,10 +96,11 @@ class OffsetFreeController(Controller):
         """A new run: no estimate, no adapted design, the set point's own design point."""
         self.inner.reset()
         self.estimator.reset()
+        if self._pending is not None:
+            self._drop_pending()
         self._ref: Equilibrium | None = None
         self._point: Equilibrium | None = None
         self._adapted: Equilibrium | None = None
-        self._pending: tuple[PlantParams, Equilibrium, Any] | None = None
         self._wait = 0  # cycles before the next re-design may be asked for
 
     def estimate(self) -> Estimate | None:
@@ -133,8 +134,19 @@ class OffsetFreeController(Controller):
         """A new set point: its own (prepared) design serves until a re-design is swapped in."""
         self._ref = ref
         self._drop_adapted()
-        self._pending = None  # a design for the previous set point is of no use now
+        if self._pending is not None:
+            self._drop_pending()  # a design for the previous set point is of no use now
         self._use_point(ref)
+
+    def _drop_pending(self) -> None:
+        """Give up the design under way; whatever it prepares is forgotten once it is done."""
+        assert self._pending is not None
+        _, target, job = self._pending
+        self._pending = None
+        if isinstance(job, Future):
+            job.add_done_callback(lambda _f: self.inner.forget(target))
+        else:
+            self.inner.forget(target)
 
     def _use_point(self, point: Equilibrium) -> None:
         """The inner controller serves ``point`` from now on."""
