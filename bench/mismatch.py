@@ -165,6 +165,8 @@ def main() -> int:
                 for est in args.estimators.split(","):
                     if est == "oracle" and plant in ("nominal", "drift kq-30"):
                         continue  # the nominal oracle is `none`; a drifting plant has no one design
+                    if sc_name == "S1" and plant == "drift kq-30":
+                        continue  # the drift is a hold case: S1's H1 = 0.15 is out of the weakened pump's reach
                     row = _run(method, est, plant, scenarios[sc_name])
                     rows.append(row)
                     print(markdown_table([row], COLS).splitlines()[-1], flush=True)
