@@ -14,7 +14,8 @@ Estimators: ``none`` (the controllers of today), ``lowpass`` (the baseline: the 
 open loop, output disturbances low-passed with tau = 20 s, target re-designed) and ``ekf``
 (the default: the levels and the errors of kq, C2, C3). The oracle is the same controller
 designed on the true plant's parameters, without an estimator. The drift case ramps the
-pump gain down by 30 % over 60 s from t = 100 s.
+pump gain down by 30 % over 60 s from t = 100 s, in the hold only (the weakened pump cannot
+reach S1's H1 = 0.15).
 
     python bench/mismatch.py                       # every case (tens of minutes: the NMPC solves every cycle)
     python bench/mismatch.py --quick               # ADP-2 only, hold and S1, every plant
