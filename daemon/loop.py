@@ -4,7 +4,7 @@ Timing. Cycle ``n`` is due at the absolute deadline ``t0 + n*Ts`` on the monoton
 asyncio's own timers wake 0.6-1.3 ms late at 100 Hz (epoll takes millisecond timeouts),
 so the real-time cycle runs in a dedicated thread that sleeps to each deadline with
 ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` (timer slack lowered to 1 ns for that
-thread) and spins the last ``spin_us``. The service's asyncio loop keeps the control
+thread) and spins the last ``spin_us`` (adaptive by default: see :class:`AbsoluteSleeper`). The service's asyncio loop keeps the control
 socket, signals, supervision and shutdown; the two sides talk through a thread-safe
 command queue (into the loop) and callbacks that the service marshals with
 ``call_soon_threadsafe`` (out of it). A cycle that ends after the next deadline is an
@@ -24,12 +24,17 @@ Interlocks (each logged as an ``interlock``/``fault``/``recovered`` event):
   keeps trying; a failed write counts the same;
 - bad cycles that persist ``fault_timeout_s`` end the run: pump stopped, log finished,
   exit code :data:`EXIT_FAULT` (so that systemd restarts the service).
+
+What the loop publishes. After every cycle the loop swaps in one :class:`LoopSnapshot`, a
+small immutable object (the last step, the counters, the learned spin and a reference to
+the run's :class:`LoopStats`); readers on other threads (the status reply, the status
+line, exporters) take ``loop.snapshot`` and format it on their own side, so that nothing a
+client asks costs the loop's thread more than that one reference swap.
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
 import ctypes
 import ctypes.util
 import logging
@@ -40,19 +45,21 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
 from daemon.config import check
 from daemon.control.base import Controller
-from daemon.metrics import tracking_metrics
+from daemon.metrics import Histogram, TrackingSums
 from daemon.model import Equilibrium, PlantParams, clamp_command
 from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
 
 __all__ = [
     "LoopSettings",
-    "LatencyStats",
+    "LoopStats",
+    "LoopCounters",
+    "LoopSnapshot",
     "AbsoluteSleeper",
     "ControlLoop",
     "RunResult",
@@ -83,10 +90,13 @@ class LoopSettings:
             default false.
         tick: ``"thread"`` (default: precise absolute sleeps in a real-time thread) or
             ``"asyncio"`` (``asyncio.sleep`` on the event loop; imprecise, for comparison).
-        spin_us: the thread sleeps until this long before a deadline, then spins (µs),
-            default 150; 0 .. period. The spin covers the wake-up latency of the sleep:
-            on a VM whose host deschedules an idle vCPU it reaches 100–350 µs, and at
-            100 Hz each 100 µs of spin costs 1 % of a core (bench/loop_timing.py --spin-us).
+        spin_us: the thread sleeps until this long before a deadline, then spins (µs);
+            0 .. period fixes it; -1 (default) learns it: the loop measures its own
+            wake-up latency and spins just enough to meet ``lateness_target_us``. The
+            spin covers the wake-up latency of the sleep, and at 100 Hz each 100 µs of
+            spin costs 1 % of a core.
+        lateness_target_us: with the adaptive spin, the p99 wake-up lateness (µs) it
+            aims at, default 100; 1 .. period.
         realtime_priority: SCHED_FIFO priority of the loop thread, 1..99, or 0 (default)
             for the normal scheduler; needs CAP_SYS_NICE (the systemd unit grants it).
         switch_interval_us: Python's thread switch interval in real time (µs), default 200:
@@ -103,14 +113,13 @@ class LoopSettings:
             -0.01 .. 0.40.
         stuck_cycles: a channel that repeats the same value this many cycles is faulty;
             0 (default) turns the check off (a quantised sensor may legitimately repeat).
-        summary_steps: the end-of-run metrics cover at most the last this many steps,
-            default 1_000_000.
     """
 
     period: float = 0.01
     fast: bool = False
     tick: Literal["thread", "asyncio"] = "thread"
-    spin_us: float = 150.0
+    spin_us: float = -1.0
+    lateness_target_us: float = 100.0
     realtime_priority: int = 0
     switch_interval_us: float = 200.0
     high_limit: float = 0.34
@@ -120,11 +129,13 @@ class LoopSettings:
     level_min: float = -0.01
     level_max: float = 0.40
     stuck_cycles: int = 0
-    summary_steps: int = 1_000_000
 
     def __post_init__(self) -> None:
         check(1e-4 <= self.period <= 1.0, "loop.period", self.period, "a period in seconds in [0.0001, 1]")
-        check(0.0 <= self.spin_us <= self.period * 1e6, "loop.spin_us", self.spin_us, "0 .. the period in µs")
+        check(self.spin_us == -1.0 or 0.0 <= self.spin_us <= self.period * 1e6, "loop.spin_us", self.spin_us,
+              "-1 (adaptive) or a fixed spin of 0 .. the period in µs")
+        check(1.0 <= self.lateness_target_us <= self.period * 1e6, "loop.lateness_target_us",
+              self.lateness_target_us, "a lateness in µs from 1 to the period")
         check(0 <= self.realtime_priority <= 99, "loop.realtime_priority", self.realtime_priority, "0 (off) or 1..99")
         check(self.switch_interval_us == 0 or 10 <= self.switch_interval_us <= 100_000, "loop.switch_interval_us",
               self.switch_interval_us, "0 (Python's default) or 10 .. 100000 µs")
@@ -135,46 +146,66 @@ class LoopSettings:
         check(self.level_min < self.level_max, "loop.level_min", self.level_min, "below loop.level_max")
         check(self.level_max >= self.high_limit, "loop.level_max", self.level_max, "at or above loop.high_limit")
         check(self.stuck_cycles >= 0, "loop.stuck_cycles", self.stuck_cycles, "0 (off) or a number of cycles")
-        check(self.summary_steps >= 1, "loop.summary_steps", self.summary_steps, "a whole number >= 1")
 
 
-class LatencyStats:
-    """A histogram of durations in whole microseconds (bounded memory for a service that runs for days).
+class LoopStats:
+    """The run's statistics, updated by the loop's thread only, readable from any thread.
 
-    Values from 0 to ``limit_us`` land in 1 µs bins, larger ones in the last bin; the
-    exact maximum is kept apart.
+    Attributes:
+        lateness: wake-up lateness of each cycle past its deadline (µs).
+        compute: the controller's ``update`` (µs), for the cycles that computed.
+        io: the driver's read plus write (or stop) of each cycle (µs).
+        tracking: the running ISE/IAE/TV(u) sums of :func:`daemon.metrics.tracking_metrics`.
     """
 
-    def __init__(self, limit_us: int = 100_000) -> None:
-        self._bins = [0] * (limit_us + 1)
-        self._limit = limit_us
-        self.count = 0
-        self.max_us = 0.0
+    __slots__ = ("lateness", "compute", "io", "tracking")
 
-    def add(self, us: float) -> None:
-        """Record one duration (µs); negative values count as 0."""
-        i = int(us) if us > 0 else 0
-        self._bins[i if i < self._limit else self._limit] += 1
-        self.count += 1
-        if us > self.max_us:
-            self.max_us = us
+    def __init__(self) -> None:
+        self.lateness = Histogram()
+        self.compute = Histogram()
+        self.io = Histogram()
+        self.tracking = TrackingSums()
 
-    def percentile(self, q: float) -> float:
-        """The ``q``-th percentile (0..100) in µs, to the bin (the maximum beyond ``limit_us``); NaN when empty."""
-        if self.count == 0:
-            return math.nan
-        rank = max(1, math.ceil(q / 100.0 * self.count))
-        i = int(np.searchsorted(np.cumsum(self._bins), rank))
-        return float(self.max_us if i >= self._limit else i)
 
-    def summary(self, prefix: str) -> dict[str, float]:
-        """p50, p99, p99.9 and max under ``<prefix>_p50`` etc."""
-        return {
-            f"{prefix}_p50": self.percentile(50),
-            f"{prefix}_p99": self.percentile(99),
-            f"{prefix}_p99_9": self.percentile(99.9),
-            f"{prefix}_max": float(self.max_us) if self.count else math.nan,
-        }
+class LoopCounters(NamedTuple):
+    """The loop's event counters (a new tuple each time one changes)."""
+
+    overruns: int = 0
+    skipped_ticks: int = 0
+    dropped_records: int = 0
+
+
+class LoopSnapshot(NamedTuple):
+    """What the loop publishes after each cycle (immutable; ``loop.snapshot`` swaps it whole).
+
+    Attributes:
+        k: steps done (the index of the next step).
+        t: plant time of the last step (s).
+        h, h_true: measured and true levels of the last step (m; None where missing).
+        u: the applied voltage (None: pump stopped).
+        ref: the set point in force; ``setpoint`` its spec ("" for the schedule's).
+        controller: the controller's name.
+        interlock: the interlock state (``ok``, ``hold``, ``fault``, ``overflow``).
+        lateness_us, compute_us: the last cycle's.
+        counters: overruns, skipped ticks and records the recorder refused.
+        spin_us: the spin in force (learned or fixed; None off the real-time thread).
+        stats: the run's live :class:`LoopStats` (histograms and running sums).
+    """
+
+    k: int
+    t: float
+    h: list[float | None]
+    h_true: list[float] | None
+    u: float | None
+    ref: Equilibrium
+    setpoint: str
+    controller: str
+    interlock: str
+    lateness_us: float
+    compute_us: float
+    counters: LoopCounters
+    spin_us: float | None
+    stats: LoopStats
 
 
 class _Timespec(ctypes.Structure):
@@ -187,14 +218,28 @@ class AbsoluteSleeper:
     Call :meth:`enter_thread` once in the thread that sleeps: it lowers that thread's timer
     slack (default 50 µs on Linux) to 1 ns. Without libc's ``clock_nanosleep`` it falls back
     to ``time.sleep`` of the remaining time, which the spin then corrects.
+
+    Adaptive spin (``target_ns`` given): every sleep measures its wake-up latency (from the
+    time it asked to wake, with the interpreter lock taken back); after each
+    :data:`LEARN_WINDOW` sleeps the spin becomes the window's 99th percentile of that
+    latency minus ``target_ns`` (never below 0, never above ``max_spin_ns``): the least
+    spin, hence the least CPU, for which 99 % of the cycles start within ``target_ns`` of
+    their deadline on the host as it is now.
     """
+
+    #: sleeps per adaptation of the spin (10 s at 100 Hz)
+    LEARN_WINDOW = 1000
 
     _CLOCK_MONOTONIC = 1
     _TIMER_ABSTIME = 1
     _PR_SET_TIMERSLACK = 29
 
-    def __init__(self, spin_ns: int) -> None:
+    def __init__(self, spin_ns: int, target_ns: int | None = None, max_spin_ns: int = 0) -> None:
         self.spin_ns = int(spin_ns)
+        self.target_ns = target_ns
+        self.max_spin_ns = int(max_spin_ns) if max_spin_ns else self.spin_ns
+        self._wake: list[int] = [0] * self.LEARN_WINDOW
+        self._n = 0
         self._libc: Any = None
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
@@ -233,8 +278,19 @@ class AbsoluteSleeper:
                     pass
             else:
                 time.sleep((target - now) / 1e9)
+            if self.target_ns is not None:
+                self._learn(time.monotonic_ns() - target)
         while time.monotonic_ns() < deadline_ns:
             pass
+
+    def _learn(self, wake_ns: int) -> None:
+        n = self._n
+        self._wake[n % self.LEARN_WINDOW] = wake_ns
+        self._n = n + 1
+        if self._n % self.LEARN_WINDOW == 0:
+            assert self.target_ns is not None
+            p99 = float(np.percentile(self._wake, 99))
+            self.spin_ns = int(min(max(0.0, p99 - self.target_ns), self.max_spin_ns))
 
 
 @dataclass
@@ -253,15 +309,16 @@ class RunResult:
     plant_s: float
     #: CPU time of the whole process (all threads) while the loop ran (s)
     cpu_s: float = 0.0
+    #: the driver's read plus write per cycle (µs percentiles)
+    io: dict[str, float] | None = None
+    #: the spin at the end of the run (µs; learned unless ``loop.spin_us`` fixes it), None off the thread tick
+    spin_us: float | None = None
 
     @property
     def cpu_percent(self) -> float:
         """CPU use of the process during the run, in % of one core."""
         return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else math.nan
 
-
-#: a step of the summary trajectory: (levels for the metrics, set point, applied u or NaN)
-_Row = tuple[tuple[float, float, float], tuple[float, float, float], float]
 
 EventSink = Callable[..., Any]
 
@@ -309,10 +366,11 @@ class ControlLoop:
         self.overruns = 0
         self.skipped_ticks = 0
         self.dropped_records = 0
-        self.last_record: dict[str, Any] | None = None
-        self.lateness = LatencyStats()
-        self.compute = LatencyStats()
-        self._rows: collections.deque[_Row] = collections.deque(maxlen=settings.summary_steps)
+        self.stats = LoopStats()
+        self.counters = LoopCounters()
+        self.spin_us: float | None = None
+        #: the last published :class:`LoopSnapshot` (None before the first cycle)
+        self.snapshot: LoopSnapshot | None = None
         self._stop_reason: str | None = None
         self._last_u: float | None = None
         self._bad_cycles = 0
@@ -443,12 +501,14 @@ class ControlLoop:
         ref = self._ref_at(t)
         problem: str | None = None
         reading: Reading | None
+        io0 = time.perf_counter_ns()
         try:
             reading = self.driver.read()
         except SensorFault as exc:
             reading, problem = exc.reading, f"{exc.kind}: {exc}"
         except PlantFault as exc:
             reading, problem = None, f"{exc.kind}: {exc}"
+        io_ns = time.perf_counter_ns() - io0
         h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
         if problem is None and reading is not None:
             problem = self._check(reading, h)
@@ -478,13 +538,14 @@ class ControlLoop:
                 c0 = time.perf_counter_ns()
                 cmd = self.controller.update(reading.h, ref)
                 compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
-                self.compute.add(compute_us)
+                self.stats.compute.add(compute_us)
                 u_cmd = float(cmd.u)
                 u = clamp_command(u_cmd, self.params)
                 diag = dict(cmd.diagnostics)
                 self._last_u = u
         else:
             u, self.interlock = self._bad(problem, t)
+        io1 = time.perf_counter_ns()
         try:
             if u is None:
                 self.driver.stop()
@@ -494,6 +555,7 @@ class ControlLoop:
             if problem is None:
                 u, self.interlock = self._bad(f"{exc.kind}: write failed: {exc}", t)
             u = None
+        io_ns += time.perf_counter_ns() - io1
         self._pump_stopped = u is None
         h_true = reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         rec = {
@@ -513,12 +575,17 @@ class ControlLoop:
         }
         if not self._record(rec):
             self.dropped_records += 1
-        self.last_record = rec
-        self.lateness.add(lateness_us)
+            self.counters = self.counters._replace(dropped_records=self.dropped_records)
+        stats = self.stats
+        stats.lateness.add(lateness_us)
+        stats.io.add(io_ns / 1000.0)
         level_src = h_true if h_true is not None else h
         if None not in level_src:
-            self._rows.append((tuple(level_src), ref.h, math.nan if u is None else u))  # type: ignore[arg-type]
+            stats.tracking.add(level_src, ref.h, math.nan if u is None else u)
         self.k += 1
+        self.snapshot = LoopSnapshot(self.k, t, h, h_true, u, ref, self.setpoint_spec, self.controller.name,
+                                     self.interlock, rec["lateness_us"], compute_us, self.counters, self.spin_us,
+                                     stats)
 
     # ---------------------------------------------------------------- runners
 
@@ -537,6 +604,7 @@ class ControlLoop:
             missed = next_tick - self.tick
             self.overruns += 1
             self.skipped_ticks += missed
+            self.counters = self.counters._replace(overruns=self.overruns, skipped_ticks=self.skipped_ticks)
             self._emit("overrun", f"cycle {self.k - 1} ended {(end_ns - t0_ns - self.tick * period_ns) / 1e3:.0f} µs "
                        f"past the next deadline: {missed} tick(s) skipped", skipped=missed)
             self.tick = next_tick
@@ -544,7 +612,12 @@ class ControlLoop:
     def run_thread(self) -> RunResult:
         """Real time in the calling thread (the service starts a dedicated one)."""
         s = self.settings
-        sleeper = AbsoluteSleeper(round(s.spin_us * 1000))
+        if s.spin_us < 0:  # adaptive: start at the earlier fixed default, learn from there
+            sleeper = AbsoluteSleeper(150_000, target_ns=round(s.lateness_target_us * 1000),
+                                      max_spin_ns=round(self.period * 1e9 / 2))
+        else:
+            sleeper = AbsoluteSleeper(round(s.spin_us * 1000))
+        self.spin_us = sleeper.spin_ns / 1000.0
         warning = sleeper.enter_thread(s.realtime_priority)
         if warning:
             log.warning(warning)
@@ -557,6 +630,7 @@ class ControlLoop:
             deadline = t0 + self.tick * period_ns
             sleeper.sleep_until(deadline)
             self.cycle((time.monotonic_ns() - deadline) / 1000.0)
+            self.spin_us = sleeper.spin_ns / 1000.0
             self.tick += 1
             self._overrun(t0, time.monotonic_ns())
 
@@ -635,19 +709,15 @@ class ControlLoop:
             steps=self.k,
             overruns=self.overruns,
             skipped_ticks=self.skipped_ticks,
-            lateness=self.lateness.summary("lateness_us"),
-            compute=self.compute.summary("compute_us"),
-            metrics=self._metrics(),
+            lateness=self.stats.lateness.summary("lateness_us"),
+            compute=self.stats.compute.summary("compute_us"),
+            metrics=self.stats.tracking.metrics(),
             wall_s=time.perf_counter() - wall0,
             plant_s=self.tick * self.period,
             cpu_s=time.process_time() - self._cpu0,
+            io=self.stats.io.summary("io_us"),
+            spin_us=self.spin_us,
         )
-
-    def _metrics(self) -> dict[str, Any]:
-        if not self._rows:
-            return {}
-        h, ref, u = zip(*self._rows)
-        return tracking_metrics(np.array(h), np.array(ref), np.array(u))
 
 
 def start_thread(loop: ControlLoop, done: Callable[[RunResult], None]) -> threading.Thread:

@@ -8,10 +8,16 @@ the level sums.
 :func:`run_metrics` is the full set of a logged run (replay, the daemon's summary): the
 tracking metrics plus ITAE, settling time and overshoot for each set point change,
 clamped steps and the timing percentiles; :func:`event_metrics` counts a log's events.
+
+Streaming forms for a service that runs for months (memory independent of the run's
+length): :class:`TrackingSums` keeps the sums of :func:`tracking_metrics` step by step and
+gives the same numbers; :class:`Histogram` holds durations in fixed log-linear bins
+(HDR-style) whose percentiles are exact to the bin width.
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -21,6 +27,8 @@ from numpy.typing import ArrayLike
 
 __all__ = [
     "tracking_metrics",
+    "TrackingSums",
+    "Histogram",
     "steady_state_metrics",
     "run_metrics",
     "step_responses",
@@ -235,3 +243,152 @@ def event_metrics(events: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
         "interlocks": dict(sorted(interlocks.items())),
         "faults": dict(sorted(faults.items())),
     }
+
+
+class TrackingSums:
+    """:func:`tracking_metrics` as running sums: one :meth:`add` per step, constant memory.
+
+    :meth:`metrics` gives what :func:`tracking_metrics` gives on the same rows (up to the
+    order of the floating-point additions). Only the loop's thread may call :meth:`add`.
+    """
+
+    __slots__ = ("steps", "ise", "iae", "tv_u", "input_changes", "max_level_m", "_last_err", "_u_prev")
+
+    def __init__(self) -> None:
+        self.steps = 0
+        self.ise = 0.0
+        self.iae = 0.0
+        self.tv_u = 0.0
+        self.input_changes = 0
+        self.max_level_m = -math.inf
+        self._last_err: float = math.nan
+        self._u_prev: float | None = None
+
+    def add(self, h: tuple[float, float, float] | list[float], h_ref: tuple[float, ...], u: float) -> None:
+        """One step: true levels ``h`` (NaN allowed), set point ``h_ref``, applied ``u`` (NaN: stopped)."""
+        self.steps += 1
+        u0 = 0.0 if u != u else u  # a stopped pump counts as 0 V, as in tracking_metrics
+        if self._u_prev is not None:
+            du = abs(u0 - self._u_prev)
+            self.tv_u += du
+            if du > INPUT_CHANGE_V:
+                self.input_changes += 1
+        self._u_prev = u0
+        e0, e1, e2 = h[0] - h_ref[0], h[1] - h_ref[1], h[2] - h_ref[2]
+        if math.isfinite(e0) and math.isfinite(e1) and math.isfinite(e2):
+            self.ise += e0 * e0 + e1 * e1 + e2 * e2
+            a0, a1, a2 = abs(e0), abs(e1), abs(e2)
+            self.iae += a0 + a1 + a2
+            self._last_err = max(a0, a1, a2)
+            hm = max(h[0], h[1], h[2])
+            if hm > self.max_level_m:
+                self.max_level_m = hm
+
+    def metrics(self) -> dict[str, Any]:
+        """The :func:`tracking_metrics` keys; ``{}`` before the first step."""
+        if not self.steps:
+            return {}
+        valid = self.max_level_m != -math.inf
+        return {
+            "steps": self.steps,
+            "ise": self.ise,
+            "iae": self.iae,
+            "tv_u": self.tv_u,
+            "input_changes": self.input_changes,
+            "max_level_m": self.max_level_m if valid else math.nan,
+            "final_offset_m": self._last_err,
+        }
+
+
+class Histogram:
+    """Durations in microseconds in fixed log-linear bins (HDR-style), with the exact maximum.
+
+    Values below ``2**sub_bits`` µs get 1 µs bins; above, each power of two is split into
+    ``2**(sub_bits - 1)`` equal bins, so a bin is never wider than ``2**(1 - sub_bits)`` of
+    its value. Values at or above ``limit_us`` share the last bin. A percentile is the
+    lower edge of the bin that holds it (the exact maximum when that is the last non-empty
+    bin), so it is exact to the bin width. :meth:`add` is a few integer operations;
+    the percentiles read a copy of the bins, so another thread may read while the loop
+    records (at worst one value behind).
+    """
+
+    def __init__(self, limit_us: int = 100_000_000, sub_bits: int = 10) -> None:
+        self.sub_bits = sub_bits
+        self._lin = 1 << sub_bits
+        self._half = 1 << (sub_bits - 1)
+        self.limit_us = int(limit_us)
+        self._nbins = self._index(self.limit_us) + 1
+        self.bins = np.zeros(self._nbins, dtype=np.int64)
+        self.count = 0
+        self.max_us = 0.0
+        self.total_us = 0.0
+
+    def _index(self, v: int) -> int:
+        if v < self._lin:
+            return v
+        m = v.bit_length() - self.sub_bits
+        return self._lin + (m - 1) * self._half + ((v >> m) - self._half)
+
+    def lower_edge(self, i: int | np.ndarray) -> np.ndarray:
+        """The smallest value (µs) that lands in bin ``i``."""
+        i = np.asarray(i, dtype=np.int64)
+        j = i - self._lin
+        m = np.maximum(j // self._half + 1, 1)
+        high = (j % self._half + self._half) << m
+        return np.where(i < self._lin, i, high)
+
+    def add(self, us: float) -> None:
+        """Record one duration (µs); negative values count as 0."""
+        v = int(us) if us > 0 else 0
+        self.bins[self._index(v) if v < self.limit_us else self._nbins - 1] += 1
+        self.count += 1
+        self.total_us += us if us > 0 else 0.0
+        if us > self.max_us:
+            self.max_us = us
+
+    def copy(self) -> Histogram:
+        """A frozen copy (for windows: ``later.since(earlier)``)."""
+        h = Histogram.__new__(Histogram)
+        h.__dict__.update(self.__dict__)
+        h.bins = self.bins.copy()
+        h.count = int(h.bins.sum())
+        return h
+
+    def since(self, earlier: Histogram) -> Histogram:
+        """The values recorded after ``earlier`` (a :meth:`copy` of this histogram); max is the bin's edge."""
+        h = self.copy()
+        h.bins -= earlier.bins
+        h.count = int(h.bins.sum())
+        h.total_us = self.total_us - earlier.total_us
+        nz = np.flatnonzero(h.bins)
+        h.max_us = float(self.max_us if self.max_us > earlier.max_us or not len(nz) else self.lower_edge(nz[-1]))
+        return h
+
+    def percentiles(self, qs: Iterable[float]) -> list[float]:
+        """The ``q``-th percentiles (0..100) in µs, to the bin; NaN when empty."""
+        bins = self.bins.copy()
+        n = int(bins.sum())
+        qs = list(qs)
+        if n == 0:
+            return [math.nan] * len(qs)
+        cum = np.cumsum(bins)
+        last = int(np.flatnonzero(bins)[-1])
+        out = []
+        for q in qs:
+            i = int(np.searchsorted(cum, max(1, math.ceil(q / 100.0 * n))))
+            out.append(float(self.max_us) if i >= last else float(self.lower_edge(i)))
+        return out
+
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile (0..100) in µs, to the bin; NaN when empty."""
+        return self.percentiles([q])[0]
+
+    def summary(self, prefix: str) -> dict[str, float]:
+        """p50, p99, p99.9 and max under ``<prefix>_p50`` etc."""
+        p50, p99, p999 = self.percentiles([50, 99, 99.9])
+        return {
+            f"{prefix}_p50": p50,
+            f"{prefix}_p99": p99,
+            f"{prefix}_p99_9": p999,
+            f"{prefix}_max": float(self.max_us) if self.count else math.nan,
+        }

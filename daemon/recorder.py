@@ -10,18 +10,29 @@ the writer logs a ``dropped`` event saying how many. :meth:`Recorder.close` drai
 queue and ``finish()``\\ es the file, which gives it its summary and index.
 
 A handed-over record belongs to the recorder: the caller must not mutate it afterwards.
+
+Write errors (a full disk, ENOSPC; a failing one, EIO). The file is written through
+:class:`_DiskStream`, which knows the offset of the last complete record on disk. When a
+write fails the file is cut back to that offset (a valid MCAP prefix: ``tankd replay``
+reads it, ``--recover`` makes a finished copy), the records of the chunk that did not
+reach the disk and every record that arrives while the disk stays unusable are counted in
+``lost`` (part of ``dropped``), the failure goes to the journal, and the writer retries
+every ``retry_interval_s`` to open a new file. The first event of that file is a
+``dropped`` event saying how many records were lost, between which plant times, and why.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import Any, Literal
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
@@ -41,7 +52,7 @@ from daemon.logschema import (
     encode_metadata,
 )
 
-__all__ = ["RecorderSettings", "Recorder", "log_file_name"]
+__all__ = ["RecorderSettings", "Recorder", "RecorderState", "log_file_name"]
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +83,8 @@ class RecorderSettings:
         fsync: also ``fsync`` the file at every flush, so that a power loss (not only a
             crashed or killed process, which the flush alone covers) keeps what was flushed;
             default false, since a slow disk then delays the writer.
+        retry_interval_s: after a write error (disk full, I/O error), try to open a new
+            file this often (s), default 5.
     """
 
     dir: Path = Path("logs")
@@ -83,6 +96,7 @@ class RecorderSettings:
     chunk_size: int = 256 * 1024
     when_full: Literal["drop", "wait"] = "drop"
     fsync: bool = False
+    retry_interval_s: float = 5.0
 
     def __post_init__(self) -> None:
         check(self.queue_size >= 1, "recorder.queue_size", self.queue_size, "a whole number >= 1")
@@ -97,6 +111,7 @@ class RecorderSettings:
         check(self.compression in _COMPRESSION, "recorder.compression", self.compression, "'zstd', 'lz4' or 'none'")
         check(self.chunk_size >= 1024, "recorder.chunk_size", self.chunk_size, "a size in bytes >= 1024")
         check(self.when_full in ("drop", "wait"), "recorder.when_full", self.when_full, "'drop' or 'wait'")
+        check(self.retry_interval_s > 0, "recorder.retry_interval_s", self.retry_interval_s, "a time in seconds > 0")
 
 
 def log_file_name(when: float, pid: int, n: int = 0) -> str:
@@ -105,12 +120,81 @@ def log_file_name(when: float, pid: int, n: int = 0) -> str:
     return f"tankd-{stamp}-{pid}{f'-{n}' if n else ''}.mcap"
 
 
+class RecorderState(Enum):
+    """Whether the recorder is writing."""
+
+    OK = "ok"
+    #: a write failed: records are being counted as lost until a new file opens
+    FAILED = "failed"
+
+
+class _DiskStream:
+    """The file under the MCAP writer: unbuffered ``os.write`` calls that each end on a record boundary.
+
+    The MCAP writer hands over whole records (a header, a chunk, its message indexes) in
+    each ``write``; ``good`` is the offset after the last one that reached the file
+    entirely, and ``writes`` counts them, so that after an error the recorder knows what
+    is on disk and can cut a partial record off.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self.good = 0
+        self.writes = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self.fd, view)
+            view = view[n:]
+        if data:
+            self.good += len(data)
+            self.writes += 1
+        return len(data)
+
+    def tell(self) -> int:
+        return self.good
+
+    def flush(self) -> None:
+        """Nothing is buffered here."""
+
+    def fileno(self) -> int:
+        return self.fd
+
+    def cut(self) -> None:
+        """After a failed write: drop the partial record (best effort) and close."""
+        try:
+            os.ftruncate(self.fd, self.good)
+        except OSError:
+            pass
+        self.close()
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
 class _File:
     """One open MCAP file with its channels."""
 
     def __init__(self, path: Path, settings: RecorderSettings, metadata: dict[str, str]) -> None:
         self.path = path
-        self.stream: IO[bytes] = open(path, "xb")
+        self.stream = _DiskStream(path)
+        try:
+            self._start(settings, metadata)
+        except BaseException:
+            self.stream.close()
+            raise
+        self.opened = time.monotonic()
+        #: records handed to the writer that are not yet in a chunk on disk, the steps among
+        #: them, and the plant time of the first of those steps
+        self.pending = 0
+        self.pending_steps = 0
+        self.pending_t_first: Any = None
+        self.flush(fsync=False)
+
+    def _start(self, settings: RecorderSettings, metadata: dict[str, str]) -> None:
         self.writer = Writer(
             self.stream, chunk_size=settings.chunk_size, compression=_COMPRESSION[settings.compression]
         )
@@ -122,22 +206,57 @@ class _File:
         )
         self.step_channel = self.writer.register_channel(STEP_TOPIC, MessageEncoding.JSON, step_schema)
         self.event_channel = self.writer.register_channel(EVENT_TOPIC, MessageEncoding.JSON, event_schema)
-        self.opened = time.monotonic()
-        self.unflushed = False
-        self.flush(fsync=False)
+
+    def add(self, channel: int, ns: int, data: bytes, sequence: int = 0, step: bool = False) -> None:
+        """Add one message; once a chunk containing it is on disk, nothing is pending."""
+        self.pending += 1
+        self.pending_steps += step
+        w0 = self.stream.writes
+        self.writer.add_message(channel, log_time=ns, data=data, publish_time=ns, sequence=sequence)
+        if self.stream.writes != w0:
+            self._committed()
+
+    def _committed(self) -> None:
+        self.pending = self.pending_steps = 0
+
+    def written_after_error(self, writes_before: int) -> None:
+        """A write failed: the chunk (the first write of a chunk's flush) may still have made it."""
+        if self.stream.writes > writes_before:
+            self._committed()
+
+    @property
+    def unflushed(self) -> bool:
+        return self.pending > 0
 
     def flush(self, fsync: bool) -> None:
         self.writer.flush()
+        self._committed()
         if fsync:
             os.fsync(self.stream.fileno())
-        self.unflushed = False
 
     def finish(self, fsync: bool) -> None:
         self.writer.finish()
-        self.stream.flush()
+        self._committed()
         if fsync:
             os.fsync(self.stream.fileno())
         self.stream.close()
+
+
+@dataclass
+class _Outage:
+    """A period in which the disk refused the log."""
+
+    error: str
+    since: float
+    next_retry: float
+    steps: int = 0
+    events: int = 0
+    t_first: Any = None
+    t_last: Any = None
+
+    @property
+    def lost(self) -> int:
+        return self.steps + self.events
 
 
 class Recorder:
@@ -150,8 +269,11 @@ class Recorder:
     Attributes:
         path: the file being written (the newest one after a rotation).
         files: every file this recorder has opened, oldest first.
-        dropped: records (steps and events) dropped because the queue was full.
-        steps_written, events_written: records the writer thread has written.
+        dropped: records (steps and events) not in the log: the queue was full, or a write
+            error lost them (``lost``).
+        steps_written, events_written: records the writer thread has handed to the file
+            (those of a chunk that a write error then lost are taken back off).
+        state: :class:`RecorderState`; ``last_error`` the latest write error's text.
         error: the exception that stopped the writer thread, if one did.
     """
 
@@ -176,12 +298,29 @@ class Recorder:
         self.dropped_events = 0
         self.steps_written = 0
         self.events_written = 0
+        self.lost_steps = 0
+        self.lost_events = 0
+        self.state = RecorderState.OK
+        self.last_error: str | None = None
+        self._outage: _Outage | None = None
         self.error: BaseException | None = None
 
     @property
     def dropped(self) -> int:
-        """Records (steps and events) dropped so far because the queue was full."""
-        return self.dropped_steps + self.dropped_events
+        """Records (steps and events) not in the log so far: queue full or lost to write errors."""
+        return self.dropped_steps + self.dropped_events + self.lost_steps + self.lost_events
+
+    @property
+    def lost(self) -> int:
+        """Records lost to write errors (disk full, I/O error) so far."""
+        return self.lost_steps + self.lost_events
+
+    def health(self) -> dict[str, Any]:
+        """The recorder's state for the status reply (plain JSON types)."""
+        out = self._outage
+        return {"state": self.state.value, "lost": self.lost, "queue_full_drops": self.dropped_steps + self.dropped_events,
+                "last_error": self.last_error, "failing_since_s": None if out is None else
+                round(time.monotonic() - out.since, 3)}
 
     # -- the loop's side -------------------------------------------------------------
 
@@ -247,6 +386,8 @@ class Recorder:
         self._running = False
         if self.error is not None:
             log.error("the recorder failed; %s may be unfinished: %s", self.path, self.error)
+        if self.lost:
+            log.error("the recorder lost %d record(s) to write errors (last: %s)", self.lost, self.last_error)
         return self.path
 
     def _wait_for_room(self) -> bool:
@@ -267,25 +408,27 @@ class Recorder:
     # -- the writer thread -----------------------------------------------------------
 
     def _open_file(self, path: Path) -> _File:
-        md = dict(self._metadata)
-        md["file_index"] = self._file_index
-        md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            f = _File(path, self.settings, encode_metadata(md))
+            return self._open_raw(path)
         except OSError as exc:
             raise ConfigError(
                 f"recorder.dir = {str(self.settings.dir)!r} cannot hold the log {path.name}: {exc.strerror or exc}; "
                 f"choose a writable folder (--log-dir)"
             ) from None
+
+    def _open_raw(self, path: Path) -> _File:
+        """Create ``path`` with its header, metadata and channels (OSError when the disk refuses)."""
+        md = dict(self._metadata)
+        md["file_index"] = self._file_index
+        md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        f = _File(path, self.settings, encode_metadata(md))
         self._file_index += 1
         self.files.append(path)
         self.path = path
         return f
 
     def _run(self) -> None:
-        f = self._file
-        assert f is not None
         q = self._queue
         interval = self.settings.flush_interval_s
         next_flush = time.monotonic() + interval
@@ -293,58 +436,146 @@ class Recorder:
             while True:
                 if q:
                     for _ in range(min(len(q), _BATCH)):
-                        kind, payload, ns = q.popleft()
-                        if kind == _STEP:
-                            self._write_step(f, payload, ns)
-                        elif kind == _EVENT:
-                            self._write_event(f, payload, ns)
-                        else:
-                            f = self._switch(f, payload)
+                        self._take(*q.popleft())
                     time.sleep(0)  # a point where the loop thread, if it waits, takes the interpreter lock
                 elif self._closing:
                     break
                 else:
                     time.sleep(max(0.0, min(_POLL_S, next_flush - time.monotonic())))
-                if self.dropped > self._reported_drops and len(q) <= self._size // 2:
-                    self._report_drops(f)
                 now = time.monotonic()
+                if self._outage is not None:
+                    if now >= self._outage.next_retry:
+                        self._resume(now)
+                    continue
+                if self.dropped_steps + self.dropped_events > self._reported_drops and len(q) <= self._size // 2:
+                    self._guard(self._report_drops)
                 if now >= next_flush:
-                    if f.unflushed:
-                        f.flush(self.settings.fsync)
+                    f = self._file
+                    if f is not None and f.unflushed:
+                        self._guard(lambda: f.flush(self.settings.fsync))
                     next_flush = now + interval
-                if self._rotation_due(f, now):
-                    f = self._switch(f, self._new_path())
-            if self.dropped > self._reported_drops:
-                self._report_drops(f)
-            f.finish(self.settings.fsync)
+                f = self._file
+                if f is not None and self._outage is None and self._rotation_due(f, now):
+                    self._guard(lambda: self._switch(self._new_path()))
+            if self._outage is not None:
+                self._resume(time.monotonic())  # one last try, so that the log says what it lost
+            if self._outage is None:
+                if self.dropped_steps + self.dropped_events > self._reported_drops:
+                    self._guard(self._report_drops)
+                f = self._file
+                if f is not None and self._outage is None:
+                    self._guard(lambda: f.finish(self.settings.fsync))
         except BaseException as exc:  # keep the loop alive: it sees step() fail and can read .error
             self.error = exc
             log.exception("the recorder's writer thread stopped")
         finally:
             self._running = False
-            self._file = f
 
-    def _write_step(self, f: _File, record: dict[str, Any], ns: int) -> None:
+    def _take(self, kind: int, payload: Any, ns: int) -> None:
+        """One record off the queue: written, or counted as lost while the disk refuses it."""
+        out = self._outage
+        if out is not None:
+            if kind == _STEP:
+                out.steps += 1
+                self.lost_steps += 1
+                t = payload.get("t")
+                out.t_first = t if out.t_first is None else out.t_first
+                out.t_last = t
+            elif kind == _EVENT:
+                out.events += 1
+                self.lost_events += 1
+            return
+        if kind == _STEP:
+            self._guard(lambda: self._write_step(payload, ns))
+        elif kind == _EVENT:
+            self._guard(lambda: self._write_event(payload, ns))
+        else:
+            self._guard(lambda: self._switch(payload))
+
+    def _guard(self, op: Any) -> None:
+        """Run a write; an OSError starts an outage (the file cut back to its last complete record)."""
+        f = self._file
+        writes = f.stream.writes if f is not None else 0
+        try:
+            op()
+        except OSError as exc:
+            if f is not None and f is self._file:
+                f.written_after_error(writes)
+            self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        f = self._file
+        pending_steps = pending_events = 0
+        if f is not None:
+            pending_steps, pending_events = f.pending_steps, f.pending - f.pending_steps
+            f.stream.cut()
+            self._file = None
+        self.steps_written -= pending_steps
+        self.events_written -= pending_events
+        self.lost_steps += pending_steps
+        self.lost_events += pending_events
+        name = errno.errorcode.get(exc.errno or 0, "OSError")
+        self.last_error = f"{name}: {exc.strerror or exc}"
+        now = time.monotonic()
+        self._outage = _Outage(error=self.last_error, since=now, next_retry=now + self.settings.retry_interval_s,
+                               steps=pending_steps, events=pending_events,
+                               t_first=f.pending_t_first if f is not None and pending_steps else None,
+                               t_last=self._last_t if pending_steps else None)
+        self.state = RecorderState.FAILED
+        log.error("recorder: cannot write %s (%s): %d record(s) of its last chunk lost; the part written stays "
+                  "readable; counting lost records and retrying every %g s", self.path, self.last_error,
+                  pending_steps + pending_events, self.settings.retry_interval_s)
+
+    def _resume(self, now: float) -> None:
+        """Try a new file; on success its first event says what the outage lost."""
+        out = self._outage
+        assert out is not None
+        path = self._new_path()
+        try:
+            f = self._open_raw(path)
+        except OSError as exc:
+            path.unlink(missing_ok=True)
+            self.last_error = f"{errno.errorcode.get(exc.errno or 0, 'OSError')}: {exc.strerror or exc}"
+            out.next_retry = now + self.settings.retry_interval_s
+            return
+        self._file, self._outage = f, None
+        self.state = RecorderState.OK
+        lost = out.lost
+        self._guard(lambda: self._write_event({
+            "kind": "dropped", "t": out.t_first,
+            "message": f"{lost} record(s) lost to a write error ({out.error}) between t={out.t_first} and "
+                       f"t={out.t_last} s; logging resumed in {path.name}",
+            "count": lost, "total": self.dropped, "steps": out.steps, "events": out.events, "cause": out.error,
+            "t_first": out.t_first, "t_last": out.t_last, "outage_s": round(now - out.since, 3)}, time.time_ns()))
+        if self._outage is None:
+            self._guard(lambda: f.flush(self.settings.fsync))
+        if self._outage is None:
+            log.warning("recorder: logging resumed in %s after losing %d record(s) (%s)", path, lost, out.error)
+
+    def _write_step(self, record: dict[str, Any], ns: int) -> None:
+        f = self._file
+        assert f is not None
         k = record.get("k", 0)
-        f.writer.add_message(f.step_channel, log_time=ns, data=encode_json(record), publish_time=ns,
-                             sequence=k & 0xFFFFFFFF if isinstance(k, int) else 0)
-        self._last_t = record.get("t")
+        t = record.get("t")
+        if f.pending_steps == 0:
+            f.pending_t_first = t
         self.steps_written += 1
-        f.unflushed = True
+        self._last_t = t
+        f.add(f.step_channel, ns, encode_json(record), k & 0xFFFFFFFF if isinstance(k, int) else 0, step=True)
 
-    def _write_event(self, f: _File, payload: dict[str, Any], ns: int) -> None:
+    def _write_event(self, payload: dict[str, Any], ns: int) -> None:
+        f = self._file
+        assert f is not None
         if payload.get("t") is None:
             payload["t"] = self._last_t
-        f.writer.add_message(f.event_channel, log_time=ns, data=encode_json(payload), publish_time=ns)
         self.events_written += 1
-        f.unflushed = True
+        f.add(f.event_channel, ns, encode_json(payload))
 
-    def _report_drops(self, f: _File) -> None:
-        total = self.dropped
+    def _report_drops(self) -> None:
+        total = self.dropped_steps + self.dropped_events
         count = total - self._reported_drops
         self._reported_drops = total
         self._write_event(
-            f,
             {
                 "kind": "dropped",
                 "message": f"the recorder queue was full: {count} record(s) dropped ({total} in all)",
@@ -363,12 +594,13 @@ class Recorder:
             return True
         return bool(s.rotate_bytes) and f.stream.tell() >= s.rotate_bytes
 
-    def _switch(self, f: _File, path: Path) -> _File:
-        self._write_event(f, {"kind": "rotate", "message": f"continued in {path.name}", "t": None, "next": path.name},
+    def _switch(self, path: Path) -> None:
+        f = self._file
+        assert f is not None
+        self._write_event({"kind": "rotate", "message": f"continued in {path.name}", "t": None, "next": path.name},
                           time.time_ns())
         f.finish(self.settings.fsync)
-        new = self._open_file(path)
-        self._file = new
-        self._write_event(new, {"kind": "rotate", "message": f"continues {f.path.name}", "t": None,
-                                "previous": f.path.name}, time.time_ns())
-        return new
+        self._file = None
+        self._file = self._open_raw(path)
+        self._write_event({"kind": "rotate", "message": f"continues {f.path.name}", "t": None,
+                           "previous": f.path.name}, time.time_ns())

@@ -8,6 +8,12 @@ control socket, signals (SIGTERM/SIGINT: stop; SIGHUP: rotate the log), the syst
 watchdog and the status line; the control cycle never runs on it (except with the naive
 ``loop.tick = "asyncio"``, kept for comparison).
 
+The status reply and the status line are built here, on the event loop, from the
+snapshot the loop publishes after each cycle (:class:`daemon.loop.LoopSnapshot`): a
+request never touches the loop's own state. Requests are rate-limited by token buckets,
+per connection and over all connections (``service.request_rate_hz``,
+``service.total_request_rate_hz``).
+
 Exit codes: 0 after the duration or a stop request, 2 for bad configuration, 3 when a
 plant fault persisted (systemd restarts the service), 1 for any other failure.
 """
@@ -41,7 +47,7 @@ from daemon.settings import Settings, load_settings
 from drivers.base import Driver, PlantFault
 from drivers.registry import DRIVERS, make_driver
 
-__all__ = ["add_arguments", "main", "Service"]
+__all__ = ["add_arguments", "main", "Service", "TokenBucket"]
 
 log = logging.getLogger("tankd")
 
@@ -58,6 +64,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fast", action="store_true", help="no sleeping: virtual time (FMU plant)")
     parser.add_argument("--log-dir", type=Path, help="folder of the MCAP logs (default logs)")
     parser.add_argument("--socket", help="control socket path")
+
+
+class TokenBucket:
+    """A token bucket: ``rate`` tokens per second, at most ``burst`` saved up; one request takes one.
+
+    ``clock`` is the monotonic time source (s), replaceable in tests.
+    """
+
+    def __init__(self, rate: float, burst: int, clock: Any = time.monotonic) -> None:
+        self.rate = rate
+        self.burst = float(burst)
+        self._clock = clock
+        self._tokens = float(burst)
+        self._last = clock()
+
+    def take(self) -> float:
+        """Take a token: 0.0 when granted, else the seconds until one is due (nothing taken)."""
+        now = self._clock()
+        self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate)
+        self._last = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return 0.0
+        return (1.0 - self._tokens) / self.rate
 
 
 def _under_systemd() -> bool:
@@ -80,6 +110,8 @@ class Service:
         self._stopping_sent = False
         self._overrun_logged = -1.0
         self._overruns_unlogged = 0
+        srv = settings.service
+        self._all_requests = TokenBucket(srv.total_request_rate_hz, 4 * srv.request_burst)
 
     # ------------------------------------------------------------------ events
 
@@ -138,6 +170,8 @@ class Service:
         return path
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        srv = self.settings.service
+        bucket = TokenBucket(srv.request_rate_hz, srv.request_burst)
         try:
             while True:
                 try:
@@ -148,6 +182,13 @@ class Service:
                     break
                 if not line:
                     break
+                wait = bucket.take() or self._all_requests.take()
+                if wait:
+                    await self._reply(writer, {"ok": False, "code": "rate_limited", "retry_after_s": round(wait, 4),
+                                               "error": f"more than {srv.request_rate_hz:g} requests/s on this "
+                                               f"connection or {srv.total_request_rate_hz:g}/s in all "
+                                               "(service.request_rate_hz, service.total_request_rate_hz); retry later"})
+                    continue
                 await self._reply(writer, await self._handle(line))
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
@@ -197,29 +238,38 @@ class Service:
         return bad(f"unknown cmd {cmd!r}; choose status, setpoint, controller or stop")
 
     def status(self) -> dict[str, Any]:
-        """The status reply: the last step and the run's statistics."""
+        """The status reply, from the loop's last published snapshot and the recorder's counters."""
         loop = self.loop
         assert loop is not None
-        rec = loop.last_record or {}
+        snap = loop.snapshot
+        rec = self.recorder
+        out: dict[str, Any] = {"ok": True, "period": loop.period, "fast": self.settings.loop.fast,
+                               "dropped_records": rec.dropped, "log": str(rec.path), "recorder": rec.health()}
+        if snap is None:  # before the first cycle
+            return {**out, "k": 0, "t": 0.0, "h": None, "h_true": None, "h_ref": list(loop.ref.h),
+                    "u_ref": loop.ref.u, "setpoint": loop.setpoint_spec, "u": None,
+                    "controller": loop.controller.name, "interlock": loop.interlock, "overruns": 0,
+                    "lateness_us_p50": None, "lateness_us_p99": None, "spin_us": loop.spin_us}
+        p50, p99, p999 = snap.stats.lateness.percentiles([50, 99, 99.9])
         return {
-            "ok": True,
-            "k": loop.k,
-            "t": round(loop.tick * loop.period, 9),
-            "h": rec.get("h"),
-            "h_true": rec.get("h_true"),
-            "h_ref": list(loop.ref.h),
-            "u_ref": loop.ref.u,
-            "setpoint": loop.setpoint_spec,
-            "u": rec.get("u"),
-            "controller": loop.controller.name,
-            "interlock": loop.interlock,
-            "overruns": loop.overruns,
-            "lateness_us_p50": _finite_or_none(loop.lateness.percentile(50)),
-            "lateness_us_p99": _finite_or_none(loop.lateness.percentile(99)),
-            "dropped_records": self.recorder.dropped,
-            "log": str(self.recorder.path),
-            "period": loop.period,
-            "fast": self.settings.loop.fast,
+            **out,
+            "k": snap.k,
+            "t": snap.t,
+            "h": snap.h,
+            "h_true": snap.h_true,
+            "h_ref": list(snap.ref.h),
+            "u_ref": snap.ref.u,
+            "setpoint": snap.setpoint,
+            "u": snap.u,
+            "controller": snap.controller,
+            "interlock": snap.interlock,
+            "overruns": snap.counters.overruns,
+            "skipped_ticks": snap.counters.skipped_ticks,
+            "lateness_us_p50": _finite_or_none(p50),
+            "lateness_us_p99": _finite_or_none(p99),
+            "lateness_us_p99_9": _finite_or_none(p999),
+            "lateness_us_max": _finite_or_none(snap.stats.lateness.max_us) if snap.stats.lateness.count else None,
+            "spin_us": snap.spin_us,
         }
 
     async def _wait_applied(self, submit: Any) -> int:
@@ -272,13 +322,13 @@ class Service:
     def _status_text(self) -> str:
         loop = self.loop
         assert loop is not None
-        rec = loop.last_record
-        if rec is None:
+        snap = loop.snapshot
+        if snap is None:
             return "starting"
-        h = " ".join("  -   " if v is None else f"{v:.4f}" for v in rec["h"])
-        u = "stopped" if rec["u"] is None else f"{rec['u']:.3f}V"
-        return (f"t={rec['t']:8.2f}s h=[{h}] ref H3={loop.ref.h[2]:.4f} u={u} "
-                f"late={rec['lateness_us']:5.0f}us {loop.interlock}")
+        h = " ".join("  -   " if v is None else f"{v:.4f}" for v in snap.h)
+        u = "stopped" if snap.u is None else f"{snap.u:.3f}V"
+        return (f"t={snap.t:8.2f}s h=[{h}] ref H3={snap.ref.h[2]:.4f} u={u} "
+                f"late={snap.lateness_us:5.0f}us {snap.interlock}")
 
     async def _status_line(self) -> None:
         # log lines first clear the status line, which is then redrawn below them
@@ -405,6 +455,7 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
     m = result.metrics
     speed = result.plant_s / result.wall_s if result.wall_s > 0 else float("nan")
     lat, comp = result.lateness, result.compute
+    spin = "-" if result.spin_us is None else f"{result.spin_us:.0f} µs"
     lines = [
         f"tankd: {result.steps} steps, plant time {result.plant_s:.2f} s in {result.wall_s:.2f} s "
         f"({speed:.1f}x real time, CPU {result.cpu_percent:.1f} % of one core); ended: {result.reason}",
@@ -414,7 +465,8 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
         f"  overruns {result.overruns} ({result.skipped_ticks} ticks skipped); lateness p50 "
         f"{_fmt(lat['lateness_us_p50'], '.0f')} µs p99 {_fmt(lat['lateness_us_p99'], '.0f')} µs max "
         f"{_fmt(lat['lateness_us_max'], '.0f')} µs; compute p50 {_fmt(comp['compute_us_p50'], '.0f')} µs "
-        f"p99 {_fmt(comp['compute_us_p99'], '.0f')} µs; dropped records {recorder.dropped}",
+        f"p99 {_fmt(comp['compute_us_p99'], '.0f')} µs; spin {spin}; dropped records {recorder.dropped}"
+        + (f" ({recorder.lost} lost to write errors)" if recorder.lost else ""),
         f"  log: {', '.join(str(p) for p in recorder.files) or '-'}",
     ]
     return "\n".join(lines)

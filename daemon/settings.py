@@ -65,6 +65,11 @@ class ServiceSettings:
         notify: send systemd notifications when ``NOTIFY_SOCKET`` is set, default true.
         status_line: ``"auto"`` (default: on a terminal, off under systemd), ``"on"``, ``"off"``.
         status_interval_s: refresh period of the status line (s), default 0.25.
+        request_rate_hz: requests per second one control-socket connection may make
+            (a token bucket holding ``request_burst``), default 50; more are answered with
+            ``code: "rate_limited"``.
+        total_request_rate_hz: the same bound over all connections together, default 200.
+        request_burst: requests a connection (and, ×4, all of them) may make at once, default 10.
     """
 
     plant: str = "fmu"
@@ -76,6 +81,9 @@ class ServiceSettings:
     notify: bool = True
     status_line: Literal["auto", "on", "off"] = "auto"
     status_interval_s: float = 0.25
+    request_rate_hz: float = 50.0
+    total_request_rate_hz: float = 200.0
+    request_burst: int = 10
 
     def __post_init__(self) -> None:
         check(self.plant in DRIVERS, "service.plant", self.plant, f"one of {', '.join(map(repr, DRIVERS))}")
@@ -90,6 +98,10 @@ class ServiceSettings:
             mode = -1
         check(0 <= mode <= 0o777, "service.socket_mode", self.socket_mode, "an octal permission string such as '0600'")
         check(self.status_interval_s > 0, "service.status_interval_s", self.status_interval_s, "a time in seconds > 0")
+        check(self.request_rate_hz > 0, "service.request_rate_hz", self.request_rate_hz, "a rate in requests/s > 0")
+        check(self.total_request_rate_hz >= self.request_rate_hz, "service.total_request_rate_hz",
+              self.total_request_rate_hz, "a rate in requests/s >= service.request_rate_hz")
+        check(self.request_burst >= 1, "service.request_burst", self.request_burst, "a whole number >= 1")
 
     @property
     def socket_path(self) -> Path:

@@ -13,7 +13,7 @@ import pytest
 
 from daemon.config import ConfigError, load_section
 from daemon.control.base import Command, Controller, FixedVoltage
-from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LatencyStats, LoopSettings, RunResult
+from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LoopSettings, RunResult
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
 from drivers.base import SensorFault
 from drivers.fmu import FmuDriver, FmuSettings, make
@@ -323,16 +323,6 @@ def test_real_time_overrun_skips_ticks_keeping_the_phase(fmu_path: Path) -> None
     assert [r["k"] for r in sink.steps] == list(range(len(sink.steps)))
     # no burst of catch-up cycles: every tick of the 0.6 s either ran once or was skipped
     assert result.steps + result.skipped_ticks == 60
-
-
-def test_latency_stats_percentiles() -> None:
-    stats = LatencyStats(limit_us=1000)
-    for v in range(1, 101):
-        stats.add(float(v))
-    stats.add(5000.0)
-    assert stats.percentile(50) == 51 and stats.percentile(99) == 100
-    assert stats.max_us == 5000.0 and stats.percentile(100) == 5000.0
-    assert math.isnan(LatencyStats().percentile(50))
 
 
 @pytest.mark.parametrize(

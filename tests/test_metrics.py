@@ -1,0 +1,122 @@
+"""The streaming statistics against independent references: brute-force percentiles and the batch metrics."""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon.control.registry import make_controller
+from daemon.metrics import Histogram, TrackingSums, tracking_metrics
+from daemon.model import PlantParams, setpoint_from_spec
+from test_loop import run_fast
+
+P = PlantParams()
+
+
+def brute_percentile(values: list[float], q: float) -> float:
+    """The nearest-rank percentile of the sorted values (the definition the histogram approximates)."""
+    v = sorted(values)
+    return v[max(1, math.ceil(q / 100.0 * len(v))) - 1]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_histogram_percentiles_are_exact_to_the_bin_width(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    # a body of small values, a long tail over five decades, and some beyond the limit
+    values = np.concatenate([rng.exponential(30.0, 20_000), rng.lognormal(8.0, 2.0, 2_000), [2e8, 5e8]]).tolist()
+    h = Histogram(limit_us=100_000_000)
+    for v in values:
+        h.add(v)
+    assert h.count == len(values) and h.max_us == max(values)
+    for q in (1, 25, 50, 90, 99, 99.9, 99.99, 100):
+        exact = brute_percentile(values, q)
+        got = h.percentile(q)
+        if exact >= h.limit_us:  # the last bin: the histogram answers with the exact maximum
+            assert got == max(values)
+            continue
+        # the bin's lower edge: at most one bin width (1 µs below 1024, 2^-9 of the value above) under
+        width = max(1.0, exact / 2 ** (h.sub_bits - 1))
+        assert exact - width <= got <= exact, (q, exact, got)
+
+
+def test_histogram_bins_partition_the_integers() -> None:
+    h = Histogram(limit_us=1 << 20)
+    idx = [h._index(v) for v in range(1 << 20)]
+    assert idx[0] == 0 and all(b - a in (0, 1) for a, b in zip(idx, idx[1:]))  # monotone, no gaps
+    edges = h.lower_edge(np.arange(idx[-1] + 1))
+    first = {i: v for v, i in reversed(list(enumerate(idx)))}  # the smallest value of each bin
+    assert edges.tolist() == [first[i] for i in range(idx[-1] + 1)]
+
+
+def test_histogram_windows_and_empty() -> None:
+    h = Histogram()
+    assert math.isnan(h.percentile(50)) and math.isnan(h.summary("x")["x_max"])
+    for v in range(100):
+        h.add(float(v))
+    mark = h.copy()
+    for v in range(500, 600):
+        h.add(float(v))
+    win = h.since(mark)
+    assert win.count == 100 and win.percentile(50) == brute_percentile(list(range(500, 600)), 50)
+    assert win.max_us == 599.0 and h.count == 200
+
+
+def test_histogram_read_while_another_thread_records() -> None:
+    h = Histogram()
+    stop = threading.Event()
+
+    def writer() -> None:
+        v = 0
+        while not stop.is_set():
+            h.add(float(v % 5000))
+            v += 1
+
+    th = threading.Thread(target=writer)
+    th.start()
+    try:
+        for _ in range(200):
+            p50, p99 = h.percentiles([50, 99])
+            assert (math.isnan(p50) and math.isnan(p99)) or 0 <= p50 <= p99 <= 5000
+    finally:
+        stop.set()
+        th.join()
+
+
+def test_tracking_sums_equal_the_batch_metrics_on_random_rows() -> None:
+    rng = np.random.default_rng(7)
+    n = 5000
+    h = rng.uniform(0.0, 0.3, (n, 3))
+    h[rng.integers(0, n, 40), rng.integers(0, 3, 40)] = np.nan  # failed readings
+    ref = np.repeat(rng.uniform(0.05, 0.25, (5, 3)), n // 5, axis=0)
+    u = rng.uniform(0.54, 1.0, n)
+    u[rng.integers(0, n, 100)] = np.nan  # pump stopped
+    u[1000:1200] = 0.75  # a stretch without input changes
+    sums = TrackingSums()
+    for i in range(n):
+        sums.add(tuple(h[i]), tuple(ref[i]), float(u[i]))
+    batch, stream = tracking_metrics(h, ref, u), sums.metrics()
+    assert stream.keys() == batch.keys()
+    for key in batch:
+        assert stream[key] == pytest.approx(batch[key], rel=1e-9, abs=1e-15), key
+    assert TrackingSums().metrics() == {}
+
+
+def test_the_loops_summary_equals_the_batch_metrics_of_its_records(fmu_path: Path) -> None:
+    """A real FMU run with a set point change: the summary's running sums against the records' batch metrics."""
+    ctrl = make_controller("ADP-2", {}, P)
+    first, second = setpoint_from_spec("H1=0.10", P), setpoint_from_spec("H3=0.20", P)
+    for ref in (first, second):
+        ctrl.prepare(ref)
+    result, sink, _ = run_fast(fmu_path, ctrl, 30.0, setpoints=[(0.0, first), (15.0, second)], noise_std=0.001)
+    steps = sink.steps
+    h = np.array([r["h_true"] for r in steps], dtype=float)
+    ref = np.array([r["h_ref"] for r in steps], dtype=float)
+    u = np.array([math.nan if r["u"] is None else r["u"] for r in steps])
+    batch = tracking_metrics(h, ref, u)
+    assert batch["steps"] == 3000 and batch["ise"] > 0 and batch["tv_u"] > 0
+    for key, value in batch.items():
+        assert result.metrics[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
