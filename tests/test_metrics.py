@@ -108,10 +108,11 @@ def test_tracking_sums_equal_the_batch_metrics_on_random_rows() -> None:
 def test_the_loops_summary_equals_the_batch_metrics_of_its_records(fmu_path: Path) -> None:
     """A real FMU run with a set point change: the summary's running sums against the records' batch metrics."""
     ctrl = make_controller("ADP-2", {}, P)
-    first, second = setpoint_from_spec("H1=0.10", P), setpoint_from_spec("H3=0.20", P)
+    first, second = setpoint_from_spec("H1=0.10", P), setpoint_from_spec("H1=0.11", P)
     for ref in (first, second):
         ctrl.prepare(ref)
-    result, sink, _ = run_fast(fmu_path, ctrl, 30.0, setpoints=[(0.0, first), (15.0, second)], noise_std=0.001)
+    result, sink, _ = run_fast(fmu_path, ctrl, 30.0, setpoints=[(0.0, first), (10.0, second)],
+                            noise_std=0.001, h0=list(first.h))
     steps = sink.steps
     h = np.array([r["h_true"] for r in steps], dtype=float)
     ref = np.array([r["h_ref"] for r in steps], dtype=float)
