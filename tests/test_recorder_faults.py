@@ -1,0 +1,197 @@
+"""The recorder under write errors: a full disk (a small tmpfs when one can be mounted, else a
+fault-injected file) and a failing one (EIO, injected), read back with the replay's reader."""
+
+from __future__ import annotations
+
+import errno
+import os
+import subprocess
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import daemon.recorder as recorder_mod
+from daemon.metrics import event_metrics
+from daemon.recorder import Recorder, RecorderSettings, RecorderState
+from daemon.replay import read_log
+from test_recorder import CONFIG, make_step
+
+
+class _Budget:
+    """Bytes the injected disk still takes (None: unlimited) and the error it raises then."""
+
+    def __init__(self) -> None:
+        self.left: int | None = None
+        self.code = errno.ENOSPC
+
+
+class Disk:
+    """A small disk that can be made full and given space back.
+
+    A tmpfs of ``size`` mounted at ``root`` (filled with a filler file) when mounting works
+    here, else the recorder's file layer with a byte budget injected (``kind`` says which).
+    """
+
+    def __init__(self, root: Path, monkeypatch: pytest.MonkeyPatch, size: str = "2m") -> None:
+        self.root = root
+        root.mkdir()
+        self.budget = _Budget()
+        try:
+            subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(root)], check=True,
+                           capture_output=True, timeout=20)
+            self.kind = "tmpfs"
+        except (OSError, subprocess.SubprocessError):
+            self.kind = "injected"
+            self._inject(monkeypatch)
+        print(f"disk: {self.kind}")  # visible with -s / in the report of a failure
+
+    def _inject(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        budget = self.budget
+
+        class BudgetStream(recorder_mod._DiskStream):
+            def write(self, data: bytes) -> int:
+                if budget.left is not None and len(data) > budget.left:
+                    if budget.left:  # a partial write, as a disk that fills mid-record does
+                        os.write(self.fd, bytes(data[: budget.left]))
+                        budget.left = 0
+                    raise OSError(budget.code, os.strerror(budget.code))
+                if budget.left is not None:
+                    budget.left -= len(data)
+                return super().write(data)
+
+        monkeypatch.setattr(recorder_mod, "_DiskStream", BudgetStream)
+
+    def fill(self, code: int = errno.ENOSPC) -> None:
+        """No space left from now on (``code``: the error an injected disk raises)."""
+        if self.kind == "injected":
+            self.budget.left, self.budget.code = 0, code
+            return
+        with open(self.root / "filler", "wb") as fh:
+            try:
+                while True:
+                    fh.write(b"\0" * 65536)
+                    fh.flush()
+            except OSError as exc:
+                assert exc.errno == errno.ENOSPC
+
+    def free(self) -> None:
+        if self.kind == "injected":
+            self.budget.left = None
+        else:
+            (self.root / "filler").unlink()
+
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    def close(self) -> None:
+        if self.kind == "tmpfs":
+            subprocess.run(["umount", "-l", str(self.root)], check=False, capture_output=True, timeout=20)
+
+
+@pytest.fixture
+def disk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Disk]:
+    d = Disk(tmp_path / f"disk-{uuid.uuid4().hex[:6]}", monkeypatch)
+    try:
+        yield d
+    finally:
+        d.close()
+
+
+@pytest.fixture
+def injected(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Disk:
+    """Always the fault-injected file layer (for errors a tmpfs cannot produce, such as EIO)."""
+    d = Disk.__new__(Disk)
+    d.root, d.budget, d.kind = tmp_path / "eio", _Budget(), "injected"
+    d.root.mkdir()
+    d._inject(monkeypatch)
+    return d
+
+
+def wait_for(cond: Any, what: str, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.01)
+
+
+def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int]]:
+    """Steps 0..2999: the disk fills after 1000 and gets space back after 2000 (the recorder has failed by then)."""
+    settings = RecorderSettings(dir=disk.logs(), chunk_size=2048, flush_interval_s=0.05, retry_interval_s=0.1,
+                                compression="none", queue_size=100_000)
+    rec = Recorder(settings, {"config": CONFIG, "design_hash": None})
+    rec.open()
+    sent = []
+    for k in range(3000):
+        if k == 1000:
+            wait_for(lambda: not rec._queue, "the queue to drain")
+            time.sleep(0.1)  # a flush: steps 0..999 are on disk
+            disk.fill(code)
+        if k == 2000:
+            wait_for(lambda: rec.state is RecorderState.FAILED, "the write error")
+            health = rec.health()
+            assert health["state"] == "failed" and health["last_error"].startswith(errno.errorcode[code])
+            disk.free()
+            wait_for(lambda: rec.state is RecorderState.OK, "the recorder to resume")
+        assert rec.step(make_step(k))
+        sent.append(k)
+        if k % 50 == 0:
+            time.sleep(0.002)
+    rec.close()
+    return rec, sent
+
+
+def check_outage(rec: Recorder, sent: list[int]) -> None:
+    """The logs and the counts against the steps sent: what is missing is exactly what was counted lost."""
+    logs = [read_log(p) for p in rec.files]
+    assert len(logs) == 2, rec.files
+    broken, resumed = logs
+    assert not broken.complete and resumed.complete
+    read = [s["k"] for log in logs for s in log.steps]
+    assert read == sorted(set(read))  # in order, nothing twice
+    missing = sorted(set(sent) - set(read))
+    assert missing == list(range(missing[0], missing[-1] + 1))  # one interval
+    assert [s["k"] for s in broken.steps] == list(range(missing[0]))  # the cut file: a readable prefix
+    assert 1000 <= missing[-1] + 1 <= 2000 + 1 and missing[0] <= 1000 + 64
+    assert rec.lost_steps == len(missing) and rec.lost_events == 0 and rec.dropped == len(missing)
+    assert rec.steps_written == len(read)
+    first = resumed.events[0]
+    assert first["kind"] == "dropped" and first["count"] == len(missing) and first["steps"] == len(missing)
+    assert first["t_first"] == make_step(missing[0])["t"] and first["t_last"] == make_step(missing[-1])["t"]
+    assert event_metrics([e for log in logs for e in log.events])["dropped_records"] == len(missing)
+
+
+def test_a_full_disk_loses_one_counted_interval_and_resumes_in_a_new_file(disk: Disk) -> None:
+    rec, sent = run_outage(disk)
+    check_outage(rec, sent)
+    assert "ENOSPC" in (rec.last_error or "")
+
+
+def test_an_io_error_is_survived_the_same_way(injected: Disk) -> None:
+    rec, sent = run_outage(injected, errno.EIO)
+    check_outage(rec, sent)
+    assert rec.last_error is not None and rec.last_error.startswith("EIO")
+
+
+def test_a_disk_full_to_the_end_counts_every_record_in_the_summary(disk: Disk) -> None:
+    settings = RecorderSettings(dir=disk.logs(), chunk_size=2048, flush_interval_s=0.05, retry_interval_s=0.1,
+                                compression="none")
+    rec = Recorder(settings, {"config": CONFIG, "design_hash": None})
+    rec.open()
+    for k in range(500):
+        rec.step(make_step(k))
+    wait_for(lambda: not rec._queue, "the queue to drain")
+    time.sleep(0.1)
+    disk.fill()
+    for k in range(500, 1500):
+        rec.step(make_step(k))
+        if k % 50 == 0:
+            time.sleep(0.002)
+    rec.close()
+    assert rec.error is None and rec.state is RecorderState.FAILED
+    read = [s["k"] for s in read_log(rec.files[0]).steps]
+    assert read == list(range(len(read))) and rec.dropped == 1500 - len(read) > 1000 - 64
+    assert len(rec.files) == 1 and not list(disk.logs().glob("*-1.mcap"))  # failed retries leave no files
