@@ -195,3 +195,62 @@ def test_a_disk_full_to_the_end_counts_every_record_in_the_summary(disk: Disk) -
     read = [s["k"] for s in read_log(rec.files[0]).steps]
     assert read == list(range(len(read))) and rec.dropped == 1500 - len(read) > 1000 - 64
     assert len(rec.files) == 1 and not list(disk.logs().glob("*-1.mcap"))  # failed retries leave no files
+
+
+def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
+    disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The real service in real time on the FMU: the disk fills mid-run and gets space back."""
+    import argparse
+    import asyncio
+    import threading
+
+    from daemon.client import request
+    from daemon.service import Service, build, summary
+    from daemon.settings import load_settings
+
+    cfg = tmp_path / "full.toml"
+    sock = tmp_path / "full.sock"
+    cfg.write_text("[recorder]\nchunk_size = 2048\nflush_interval_s = 0.05\nretry_interval_s = 0.2\n"
+                   f'compression = "none"\n[service]\nsocket = "{sock}"\nstatus_line = "off"\nnotify = false\n')
+    args = argparse.Namespace(config=cfg, plant="fmu", port=None, controller="fixed", scenario="S1", setpoint=None,
+                              duration=5.0, fast=False, log_dir=disk.logs(), socket=None)
+    settings = load_settings(args)
+    controller, driver, recorder = build(settings)
+    service = Service(settings, controller, driver, recorder)
+    seen: dict[str, Any] = {}
+
+    def outside() -> None:
+        try:
+            time.sleep(1.5)
+            disk.fill()
+            wait_for(lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "failed", "status: failed")
+            seen["failed"] = request(sock, {"cmd": "status"})
+            time.sleep(0.5)
+            disk.free()
+            wait_for(lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "ok", "status: ok again")
+            seen["resumed"] = request(sock, {"cmd": "status"})
+        except BaseException as exc:  # noqa: BLE001 - reported by the assertions below
+            seen["error"] = exc
+
+    helper = threading.Thread(target=outside)
+    helper.start()
+    code, result = asyncio.run(service.run())
+    helper.join()
+    assert "error" not in seen, seen.get("error")
+    assert code == 0 and result is not None and result.steps >= 490 and result.reason == "duration reached"
+    text = summary(result, recorder, controller.name)
+    logs = [read_log(p) for p in recorder.files]
+    read = [s["k"] for log in logs for s in log.steps]
+    missing = sorted(set(range(result.steps)) - set(read))
+    assert len(logs) == 2 and not logs[0].complete and logs[1].complete
+    assert missing and missing == list(range(missing[0], missing[-1] + 1))
+    dropped = event_metrics([e for log in logs for e in log.events])["dropped_records"]
+    # events lost in the outage count too; the steps missing from the logs are exactly the lost steps
+    assert recorder.lost_steps == len(missing) and dropped == recorder.dropped == recorder.lost
+    assert f"dropped records {recorder.dropped} ({recorder.lost} lost to write errors)" in text
+    assert seen["failed"]["dropped_records"] > 0 and seen["failed"]["recorder"]["last_error"].startswith("ENOSPC")
+    assert not [r for r in caplog.records if r.exc_info]  # no traceback anywhere
+    journal = [r.getMessage() for r in caplog.records]
+    assert any("cannot write" in m and "ENOSPC" in m for m in journal)
+    assert any("logging resumed" in m for m in journal)
