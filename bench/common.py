@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 
@@ -11,3 +14,46 @@ def markdown_table(rows: list[dict[str, Any]], cols: list[tuple[str, str, str]])
     for r in rows:
         out.append("| " + " | ".join(format(r[k], f) for k, _, f in cols) + " |")
     return "\n".join(out)
+
+
+def status_client(sock: Path, hz: float) -> subprocess.Popen[str]:
+    """A process that asks ``status`` at ``hz`` over one connection to ``sock`` until it is terminated.
+
+    A process of its own, so that its interpreter is not the daemon's: what the daemon pays
+    is its own side of the requests. It prints ``<ok> <limited> <errors>`` when terminated.
+    """
+    code = f"""
+import json, signal, socket, sys, time
+counts = [0, 0, 0]
+def done(*_):
+    print(*counts, flush=True)
+    sys.exit(0)
+signal.signal(signal.SIGTERM, done)
+period = 1.0 / {hz!r}
+s = None
+next_t = time.monotonic()
+while True:
+    try:
+        if s is None:
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.connect({str(sock)!r})
+            f = s.makefile("rwb")
+        f.write(b'{{"cmd": "status"}}\\n')
+        f.flush()
+        reply = json.loads(f.readline())
+        counts[0 if reply.get("ok") else 1] += 1
+    except (OSError, ValueError):
+        counts[2] += 1
+        s = None
+    next_t += period
+    time.sleep(max(0.0, next_t - time.monotonic()))
+"""
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+
+
+def stop_client(proc: subprocess.Popen[str]) -> tuple[int, int, int]:
+    """Terminate a :func:`status_client`; its (ok, rate-limited, failed) request counts."""
+    proc.terminate()
+    out, _ = proc.communicate(timeout=10)
+    ok, limited, failed = (int(x) for x in (out.split() or ["0", "0", "0"]))
+    return ok, limited, failed

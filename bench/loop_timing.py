@@ -9,8 +9,17 @@ lateness p50/p99/p99.9/max, overruns, controller compute time, CPU % of one core
 the whole process (all threads) while the loop ran, and dropped records. Then S1 in fast mode (virtual time, logging on):
 its speed as a multiple of real time (median of ``--fast-repeats`` runs).
 
+The thread tick runs once per ``--spins`` entry: ``adaptive`` (the default ``spin_us = -1``,
+learned against ``loop.lateness_target_us``) and fixed spins in µs, side by side.
+``--tail`` adds, at the first rate, one run per condition with one source of work taken
+away or added, to find where the lateness tail comes from: ``no-recorder`` (no writer
+thread, records discarded), ``status-line`` (the terminal status line on), ``client``
+(a status client at ``--client-hz`` in a process of its own), against ``base`` (recorder
+on, socket idle, status line off).
+
     python bench/loop_timing.py                       # 60 s per run at 100 Hz and 1 kHz
     python bench/loop_timing.py --seconds 10 --json timing.json
+    python bench/loop_timing.py --rates 100 --seconds 30 --priority 10 --tail
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
 core at 100 Hz; S1 fast >= 100x real time.
@@ -27,32 +36,61 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from common import markdown_table
+from common import markdown_table, status_client, stop_client
+from daemon.recorder import Recorder
 from daemon.service import Service, build
 from daemon.settings import load_settings
 
+CONDITIONS = ("base", "no-recorder", "status-line", "client")
 
-def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool) -> Any:
+
+class NoRecorder(Recorder):
+    """The recorder taken out: no file, no writer thread; records are accepted and discarded."""
+
+    def open(self) -> Path:
+        return self.path
+
+    def step(self, record: dict[str, Any]) -> bool:
+        return True
+
+    def event(self, kind: str, message: str, **fields: Any) -> bool:
+        return True
+
+
+def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool,
+              status_line: str = "off") -> Any:
     cfg = tmp / f"{tag}.toml"
     lines = ["[loop]"] + [f"{k} = {json.dumps(v)}" for k, v in loop.items()]
-    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', 'status_line = "off"', "notify = false"]
+    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', f'status_line = "{status_line}"', "notify = false"]
     cfg.write_text("\n".join(lines) + "\n")
     args = argparse.Namespace(config=cfg, plant="fmu", port=None, controller=None, scenario="S1", setpoint=None,
                               duration=duration, fast=fast, log_dir=tmp / tag, socket=None)
     return load_settings(args)
 
 
-def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False) -> dict[str, Any]:
-    """One service run; returns its timing row."""
-    settings = _settings(tmp, tag, loop, duration, fast)
+def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False,
+             condition: str = "base", client_hz: float = 20.0) -> dict[str, Any]:
+    """One service run under ``condition`` (one of :data:`CONDITIONS`); returns its timing row."""
+    settings = _settings(tmp, tag, loop, duration, fast, "on" if condition == "status-line" else "off")
     controller, driver, recorder = build(settings)
+    if condition == "no-recorder":
+        recorder = NoRecorder(settings.recorder, {})
     service = Service(settings, controller, driver, recorder)
-    code, result = asyncio.run(service.run())
+    client = status_client(settings.service.socket_path, client_hz) if condition == "client" else None
+    try:
+        code, result = asyncio.run(service.run())
+    finally:
+        requests = stop_client(client) if client is not None else (0, 0, 0)
     if result is None or code != 0:
         raise RuntimeError(f"run {tag} failed with exit code {code}")
     lat, comp = result.lateness, result.compute
+    spin = loop.get("spin_us", -1.0)
     return {
         "tick": "fast" if fast else loop.get("tick", "thread"),
+        "spin": "-" if fast or loop.get("tick") == "asyncio" else ("adaptive" if spin < 0 else f"{spin:g}"),
+        "condition": condition,
+        "status_replies": requests[0],
+        "spin_us_end": result.spin_us if result.spin_us is not None else float("nan"),
         "rate_hz": round(1.0 / settings.loop.period),
         "steps": result.steps,
         "lateness_us_p50": lat["lateness_us_p50"],
@@ -62,6 +100,7 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
         "overruns": result.overruns,
         "compute_us_p50": comp["compute_us_p50"],
         "compute_us_p99": comp["compute_us_p99"],
+        "io_us_p50": (result.io or {}).get("io_us_p50", float("nan")),
         "cpu_percent": result.cpu_percent,
         "dropped_records": recorder.dropped,
         "speed_x": result.plant_s / result.wall_s,
@@ -71,9 +110,11 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
-    cols = [("tick", "tick", "s"), ("rate_hz", "Hz", "d"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
+    cols = [("tick", "tick", "s"), ("spin", "spin", "s"), ("condition", "condition", "s"), ("rate_hz", "Hz", "d"),
+            ("spin_us_end", "spin µs (end)", ".0f"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
             ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
             ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("compute_us_p50", "compute µs", ".0f"),
+            ("io_us_p50", "I/O µs", ".0f"),
             ("cpu_percent", "CPU %", ".1f"), ("dropped_records", "dropped", "d")]
     return markdown_table(rows, cols)
 
@@ -82,7 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each real-time run (s), default 60")
     ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0], help="loop rates (Hz)")
-    ap.add_argument("--spin-us", type=float, default=None, help="loop.spin_us (default: the loop's default)")
+    ap.add_argument("--spins", nargs="+", default=["adaptive", "150"],
+                    help="thread tick spins side by side: 'adaptive' and/or fixed µs (default: adaptive 150)")
+    ap.add_argument("--ticks", nargs="+", choices=["thread", "asyncio"], default=["thread", "asyncio"])
+    ap.add_argument("--tail", action="store_true", help="also the runs of each condition at the first rate")
+    ap.add_argument("--client-hz", type=float, default=20.0, help="status requests/s of the 'client' condition")
     ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
     ap.add_argument("--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)")
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
@@ -91,20 +136,28 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         tmp = Path(tmpname)
         n = 0
+        plan: list[tuple[float, str, str, str]] = []
         for rate in args.rates:
-            for tick in ("thread", "asyncio"):
-                loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority}
-                if args.spin_us is not None:
-                    loop["spin_us"] = args.spin_us
-                n += 1
-                print(f"running {tick} tick at {rate:g} Hz for {args.seconds:g} s ...", file=sys.stderr)
-                rows.append(run_once(tmp, f"r{n}", loop, args.seconds))
+            for tick in args.ticks:
+                for spin in (args.spins if tick == "thread" else ["-"]):
+                    plan.append((rate, tick, spin, "base"))
+        if args.tail:
+            spin = args.spins[0]
+            plan += [(args.rates[0], "thread", spin, c) for c in CONDITIONS if c != "base"]
+        for rate, tick, spin, condition in plan:
+            loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority}
+            if spin not in ("-", "adaptive"):
+                loop["spin_us"] = float(spin)
+            n += 1
+            print(f"running {tick} tick ({spin}, {condition}) at {rate:g} Hz for {args.seconds:g} s ...",
+                  file=sys.stderr)
+            rows.append(run_once(tmp, f"r{n}", loop, args.seconds, condition=condition, client_hz=args.client_hz))
         fast = [run_once(tmp, f"f{i}", {}, 250.0, fast=True) for i in range(args.fast_repeats)]
     rows.append({**fast[0], "speed_x": statistics.median(r["speed_x"] for r in fast),
                  "speed_x_per_cpu": statistics.median(r["speed_x_per_cpu"] for r in fast),
                  "cpu_percent": statistics.median(r["cpu_percent"] for r in fast)})
     print(_table(rows))
-    for rate in args.rates:
+    for rate in args.rates if "asyncio" in args.ticks and "thread" in args.ticks else []:
         th = next(r for r in rows if r["tick"] == "thread" and r["rate_hz"] == round(rate))
         ai = next(r for r in rows if r["tick"] == "asyncio" and r["rate_hz"] == round(rate))
         print(f"{rate:g} Hz: asyncio.sleep tick / thread tick lateness: p50 "

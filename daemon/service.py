@@ -112,6 +112,7 @@ class Service:
         self._overruns_unlogged = 0
         srv = settings.service
         self._all_requests = TokenBucket(srv.total_request_rate_hz, 4 * srv.request_burst)
+        self._connections: dict[asyncio.Task[Any], asyncio.StreamWriter] = {}
 
     # ------------------------------------------------------------------ events
 
@@ -172,6 +173,9 @@ class Service:
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         srv = self.settings.service
         bucket = TokenBucket(srv.request_rate_hz, srv.request_burst)
+        task = asyncio.current_task()
+        assert task is not None
+        self._connections[task] = writer
         try:
             while True:
                 try:
@@ -193,7 +197,15 @@ class Service:
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
         finally:
+            self._connections.pop(task, None)
             writer.close()
+
+    async def _close_connections(self) -> None:
+        """At the end: close the clients' connections so that their handlers end (not cancelled mid-read)."""
+        for writer in list(self._connections.values()):
+            writer.close()
+        if self._connections:
+            await asyncio.wait(list(self._connections), timeout=2.0)
 
     @staticmethod
     async def _reply(writer: asyncio.StreamWriter, reply: dict[str, Any]) -> None:
@@ -429,6 +441,7 @@ class Service:
                 aio.remove_signal_handler(sig)
             if self._server is not None:
                 self._server.close()
+                await self._close_connections()
                 s.service.socket_path.unlink(missing_ok=True)
             self.driver.close()
             if self.recorder.path != Path():
