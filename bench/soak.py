@@ -1,0 +1,177 @@
+"""Soak: the daemon in real time on the FMU for hours, with logging, a status client and set point changes.
+
+Starts ``tankd run`` (FMU plant, ADP-2, MCAP logging, ``--duration 0``) as a process of its
+own, a status client at ``--client-hz`` in another process, and changes the set point every
+``--setpoint-every-s`` over the control socket. Samples the daemon's RSS (``/proc/PID/status``)
+every ``--sample-s``; at the end stops it over the socket and reads its log back. Reports:
+
+- RSS over time and its slope (least squares, bytes per hour) after the first
+  ``--warmup-min`` minutes (at most half the run);
+- wake-up lateness p50/p99/p99.9/max per ``--window-min`` window (the logged
+  ``lateness_us`` of each step, through :class:`daemon.metrics.Histogram`);
+- overruns, dropped records, and the log's completeness (steps logged against steps run,
+  gaps in ``k``, whether the file was finished).
+
+    python bench/soak.py                     # one hour
+    python bench/soak.py --hours 0.1 --json soak.json
+
+Goals: RSS slope < 1 MB/h, 0 dropped records, 0 overruns, a complete log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common import markdown_table, status_client, stop_client
+from daemon.client import ClientError, request
+from daemon.metrics import Histogram, event_metrics
+from daemon.replay import read_log
+
+SETPOINTS = ("H3=0.18", "H3=0.20")
+
+
+def rss_bytes(pid: int) -> int:
+    """Resident set size of process ``pid`` (bytes)."""
+    text = Path(f"/proc/{pid}/status").read_text()
+    m = re.search(r"^VmRSS:\s+(\d+) kB", text, re.M)
+    return int(m.group(1)) * 1024 if m else 0
+
+
+def slope_per_hour(t_s: list[float], values: list[int]) -> float:
+    """Least-squares slope of ``values`` over ``t_s`` (units per hour); NaN with fewer than 3 points."""
+    if len(t_s) < 3:
+        return float("nan")
+    return float(np.polyfit(np.asarray(t_s) / 3600.0, np.asarray(values, dtype=float), 1)[0])
+
+
+def wait_socket(sock: Path, proc: subprocess.Popen[str], timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"tankd exited early: {proc.communicate()}")
+        try:
+            if request(sock, {"cmd": "status"}, timeout=5).get("k", 0) > 0:
+                return
+        except ClientError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError("tankd did not start")
+
+
+def windows(steps: list[dict[str, Any]], window_s: float) -> list[dict[str, Any]]:
+    """Lateness percentiles of the steps in each window of plant time."""
+    out: list[dict[str, Any]] = []
+    h, start = Histogram(), 0.0
+    for r in steps:
+        while r["t"] >= start + window_s:
+            if h.count:
+                out.append({"window_min": start / 60.0, "steps": h.count, **h.summary("lateness_us")})
+            h, start = Histogram(), start + window_s
+        h.add(r["lateness_us"])
+    if h.count:
+        out.append({"window_min": start / 60.0, "steps": h.count, **h.summary("lateness_us")})
+    return out
+
+
+def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    sock = tmp / "soak.sock"
+    cfg = tmp / "soak.toml"
+    cfg.write_text(f"[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = \"off\"\nnotify = false\n")
+    cmd = [sys.executable, "-m", "daemon", "run", "--config", str(cfg), "--plant", "fmu", "--controller", "ADP-2",
+           "--duration", "0", "--setpoint", SETPOINTS[0], "--log-dir", str(tmp / "logs"), "--socket", str(sock)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    client = None
+    try:
+        wait_socket(sock, proc)
+        client = status_client(sock, args.client_hz)
+        t0 = time.monotonic()
+        total = args.hours * 3600.0
+        samples: list[tuple[float, int]] = []
+        changes, next_change, n = 0, args.setpoint_every_s, 1
+        while (now := time.monotonic() - t0) < total:
+            samples.append((now, rss_bytes(proc.pid)))
+            if now >= next_change:
+                reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
+                changes += bool(reply.get("ok"))
+                n, next_change = n + 1, next_change + args.setpoint_every_s
+            time.sleep(min(args.sample_s, max(0.05, total - now)))
+        samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
+        final_status = request(sock, {"cmd": "status"}, timeout=10)
+        request(sock, {"cmd": "stop"}, timeout=10)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        requests = stop_client(client) if client is not None else (0, 0, 0)
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"tankd exited with {proc.returncode}: {err[-2000:]}")
+    m = re.search(r"tankd: (\d+) steps", out)
+    steps_run = int(m.group(1)) if m else -1
+    logs = [read_log(p) for p in sorted((tmp / "logs").glob("*.mcap"))]
+    steps = [s for log in logs for s in log.steps]
+    ks = [s["k"] for s in steps]
+    ev = event_metrics([e for log in logs for e in log.events])
+    warm = min(args.warmup_min * 60.0, total / 2)
+    late = [(t, v) for t, v in samples if t >= warm]
+    return {
+        "hours": args.hours,
+        "steps_run": steps_run,
+        "steps_logged": len(steps),
+        "k_gaps": int(np.count_nonzero(np.diff(ks) != 1)) if len(ks) > 1 else 0,
+        "logs_finished": all(log.complete for log in logs),
+        "overruns": ev["overruns"],
+        "dropped_records": ev["dropped_records"],
+        "status_dropped_records": final_status.get("dropped_records"),
+        "setpoint_changes": changes,
+        "status_replies": requests[0], "status_rate_limited": requests[1], "status_failed": requests[2],
+        "rss_warmup_min": warm / 60.0,
+        "rss_start_mb": samples[0][1] / 2**20,
+        "rss_end_mb": samples[-1][1] / 2**20,
+        "rss_slope_bytes_per_h": slope_per_hour([t for t, _ in late], [v for _, v in late]),
+        "rss_samples": [{"t_s": round(t, 1), "rss_bytes": v} for t, v in samples],
+        "windows": windows(steps, args.window_min * 60.0),
+        "summary": out.strip(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--hours", type=float, default=1.0, help="length of the soak (h), default 1")
+    ap.add_argument("--client-hz", type=float, default=10.0, help="status requests per second, default 10")
+    ap.add_argument("--setpoint-every-s", type=float, default=60.0, help="a set point change this often (s)")
+    ap.add_argument("--window-min", type=float, default=10.0, help="lateness percentile windows (min), default 10")
+    ap.add_argument("--warmup-min", type=float, default=5.0, help="RSS samples before this are left out of the slope")
+    ap.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period (s)")
+    ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
+    ap.add_argument("--json", type=Path, help="write the result as JSON to this file")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="tankd-soak-") as tmpname:
+        r = soak(args, Path(tmpname))
+    print(markdown_table(r["windows"], [("window_min", "from min", ".0f"), ("steps", "steps", "d"),
+                                        ("lateness_us_p50", "p50 µs", ".0f"), ("lateness_us_p99", "p99 µs", ".0f"),
+                                        ("lateness_us_p99_9", "p99.9 µs", ".0f"), ("lateness_us_max", "max µs", ".0f")]))
+    print(f"RSS {r['rss_start_mb']:.1f} -> {r['rss_end_mb']:.1f} MB; slope after {r['rss_warmup_min']:.1f} min: "
+          f"{r['rss_slope_bytes_per_h'] / 2**20:+.3f} MB/h ({len(r['rss_samples'])} samples)")
+    print(f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files finished "
+          f"{r['logs_finished']}); overruns {r['overruns']}; dropped records {r['dropped_records']} "
+          f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; status replies "
+          f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} failed)")
+    if args.json:
+        args.json.write_text(json.dumps(r, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
