@@ -89,6 +89,7 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
         "tick": "fast" if fast else loop.get("tick", "thread"),
         "spin": "-" if fast or loop.get("tick") == "asyncio" else ("adaptive" if spin < 0 else f"{spin:g}"),
         "condition": condition,
+        "quiet_us": loop.get("quiet_us", 2000.0),
         "status_replies": requests[0],
         "spin_us_end": result.spin_us if result.spin_us is not None else float("nan"),
         "rate_hz": round(1.0 / settings.loop.period),
@@ -110,7 +111,8 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
-    cols = [("tick", "tick", "s"), ("spin", "spin", "s"), ("condition", "condition", "s"), ("rate_hz", "Hz", "d"),
+    cols = [("tick", "tick", "s"), ("spin", "spin", "s"), ("condition", "condition", "s"), ("quiet_us", "quiet µs", ".0f"),
+            ("rate_hz", "Hz", "d"),
             ("spin_us_end", "spin µs (end)", ".0f"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
             ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
             ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("compute_us_p50", "compute µs", ".0f"),
@@ -125,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0], help="loop rates (Hz)")
     ap.add_argument("--spins", nargs="+", default=["adaptive", "150"],
                     help="thread tick spins side by side: 'adaptive' and/or fixed µs (default: adaptive 150)")
+    ap.add_argument("--quiets", type=float, nargs="+", default=[2000.0],
+                    help="loop.quiet_us values side by side for the thread tick (0: the gate off), default 2000")
     ap.add_argument("--ticks", nargs="+", choices=["thread", "asyncio"], default=["thread", "asyncio"])
     ap.add_argument("--tail", action="store_true", help="also the runs of each condition at the first rate")
     ap.add_argument("--client-hz", type=float, default=20.0, help="status requests/s of the 'client' condition")
@@ -136,16 +140,18 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         tmp = Path(tmpname)
         n = 0
-        plan: list[tuple[float, str, str, str]] = []
+        plan: list[tuple[float, str, str, float, str]] = []
         for rate in args.rates:
             for tick in args.ticks:
                 for spin in (args.spins if tick == "thread" else ["-"]):
-                    plan.append((rate, tick, spin, "base"))
+                    for quiet in (args.quiets if tick == "thread" else [args.quiets[0]]):
+                        plan.append((rate, tick, spin, quiet, "base"))
         if args.tail:
-            spin = args.spins[0]
-            plan += [(args.rates[0], "thread", spin, c) for c in CONDITIONS if c != "base"]
-        for rate, tick, spin, condition in plan:
-            loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority}
+            for quiet in args.quiets:
+                plan += [(args.rates[0], "thread", args.spins[0], quiet, c) for c in CONDITIONS if c != "base"]
+        for rate, tick, spin, quiet, condition in plan:
+            loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority,
+                                    "quiet_us": quiet}
             if spin not in ("-", "adaptive"):
                 loop["spin_us"] = float(spin)
             n += 1

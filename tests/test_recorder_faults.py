@@ -238,7 +238,8 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
     code, result = asyncio.run(service.run())
     helper.join()
     assert "error" not in seen, seen.get("error")
-    assert code == 0 and result is not None and result.steps >= 490 and result.reason == "duration reached"
+    assert code == 0 and result is not None and result.reason == "duration reached"
+    assert result.steps + result.skipped_ticks == 500  # every tick of the 5 s ran or was skipped (a loaded host)
     text = summary(result, recorder, controller.name)
     logs = [read_log(p) for p in recorder.files]
     read = [s["k"] for log in logs for s in log.steps]
