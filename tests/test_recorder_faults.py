@@ -17,7 +17,7 @@ import pytest
 import daemon.recorder as recorder_mod
 from daemon.metrics import event_metrics
 from daemon.recorder import Recorder, RecorderSettings, RecorderState
-from daemon.replay import read_log
+from daemon.replay import read_log, recover_log
 from test_recorder import CONFIG, make_step
 
 
@@ -144,7 +144,7 @@ def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int
     return rec, sent
 
 
-def check_outage(rec: Recorder, sent: list[int]) -> None:
+def check_outage(rec: Recorder, sent: list[int], tmp: Path) -> None:
     """The logs and the counts against the steps sent: what is missing is exactly what was counted lost."""
     logs = [read_log(p) for p in rec.files]
     assert len(logs) == 2, rec.files
@@ -162,17 +162,19 @@ def check_outage(rec: Recorder, sent: list[int]) -> None:
     assert first["kind"] == "dropped" and first["count"] == len(missing) and first["steps"] == len(missing)
     assert first["t_first"] == make_step(missing[0])["t"] and first["t_last"] == make_step(missing[-1])["t"]
     assert event_metrics([e for log in logs for e in log.events])["dropped_records"] == len(missing)
+    fixed = read_log(recover_log(broken, tmp / "recovered.mcap"))  # tankd replay --recover
+    assert fixed.complete and fixed.steps == broken.steps
 
 
-def test_a_full_disk_loses_one_counted_interval_and_resumes_in_a_new_file(disk: Disk) -> None:
+def test_a_full_disk_loses_one_counted_interval_and_resumes_in_a_new_file(disk: Disk, tmp_path: Path) -> None:
     rec, sent = run_outage(disk)
-    check_outage(rec, sent)
+    check_outage(rec, sent, tmp_path)
     assert "ENOSPC" in (rec.last_error or "")
 
 
-def test_an_io_error_is_survived_the_same_way(injected: Disk) -> None:
+def test_an_io_error_is_survived_the_same_way(injected: Disk, tmp_path: Path) -> None:
     rec, sent = run_outage(injected, errno.EIO)
-    check_outage(rec, sent)
+    check_outage(rec, sent, tmp_path)
     assert rec.last_error is not None and rec.last_error.startswith("EIO")
 
 
