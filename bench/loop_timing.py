@@ -15,11 +15,17 @@ learned against ``loop.lateness_target_us``) and fixed spins in µs, side by sid
 away or added, to find where the lateness tail comes from: ``no-recorder`` (no writer
 thread, records discarded), ``status-line`` (the terminal status line on), ``client``
 (a status client at ``--client-hz`` in a process of its own), against ``base`` (recorder
-on, socket idle, status line off).
+on, socket idle, status line off), and ``bare``: only the sleeper, in this process with no
+other thread, no driver and no controller (the floor the host gives a sleeping thread).
 
     python bench/loop_timing.py                       # 60 s per run at 100 Hz and 1 kHz
     python bench/loop_timing.py --seconds 10 --json timing.json
-    python bench/loop_timing.py --rates 100 --seconds 30 --priority 10 --tail
+    python bench/loop_timing.py --rates 100 --seconds 30 --priority 10 --tail --split
+
+``--split`` times each wake-up in two parts with a small C helper (built with the plant's
+compiler): the kernel's (from the time asked to the return of ``clock_nanosleep``, stamped
+in C) and the interpreter lock's (from that return until Python runs again): a tail in the
+first is the host's scheduling, in the second another thread of the daemon.
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
 core at 100 Hz; S1 fast >= 100x real time.
@@ -30,18 +36,23 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 from common import markdown_table, status_client, stop_client
+import daemon.loop as daemon_loop
+from daemon.loop import AbsoluteSleeper, LoopSettings
+from daemon.metrics import Histogram
 from daemon.recorder import Recorder
 from daemon.service import Service, build
 from daemon.settings import load_settings
 
-CONDITIONS = ("base", "no-recorder", "status-line", "client")
+CONDITIONS = ("base", "no-recorder", "status-line", "client", "bare")
 
 
 class NoRecorder(Recorder):
@@ -68,24 +79,108 @@ def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: 
     return load_settings(args)
 
 
+_SPLIT_C = r"""
+#include <errno.h>
+#include <time.h>
+long long sleep_abs_stamp(long long target_ns) {
+    struct timespec ts = {target_ns / 1000000000LL, target_ns % 1000000000LL}, now;
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {}
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    return now.tv_sec * 1000000000LL + now.tv_nsec;
+}
+"""
+
+
+def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
+    """An :class:`AbsoluteSleeper` whose wake-ups are stamped in C: kernel and interpreter-lock parts apart."""
+    import ctypes
+    import subprocess
+
+    from plant_fmu.build import find_compiler
+
+    src, lib = tmp / "split.c", tmp / "split.so"
+    src.write_text(_SPLIT_C)
+    subprocess.run([*find_compiler(), "-O2", "-shared", "-fPIC", "-o", str(lib), str(src)], check=True)
+    fn = ctypes.CDLL(str(lib)).sleep_abs_stamp
+    fn.argtypes, fn.restype = [ctypes.c_longlong], ctypes.c_longlong
+
+    class SplitSleeper(AbsoluteSleeper):
+        kernel = Histogram()
+        lock = Histogram()
+
+        def sleep_until(self, deadline_ns: int) -> None:
+            target = deadline_ns - self.spin_ns
+            if target > time.monotonic_ns():
+                woke = fn(target)  # the GIL is released during the call and taken back after it
+                back = time.monotonic_ns()
+                self.kernel.add((woke - target) / 1000.0)
+                self.lock.add((back - woke) / 1000.0)
+                if self.target_ns is not None:
+                    self._learn(back - target)
+            while time.monotonic_ns() < deadline_ns:
+                pass
+
+    return SplitSleeper
+
+
+def run_bare(loop: dict[str, Any], duration: float) -> dict[str, Any]:
+    """The sleeper alone in the calling thread at the loop's period, spin and priority: wake-up lateness only."""
+    settings = LoopSettings(**{k: v for k, v in loop.items() if k != "tick"})
+    spin_ns = 150_000 if settings.spin_us < 0 else round(settings.spin_us * 1000)
+    sleeper = AbsoluteSleeper(spin_ns)
+    policy = os.sched_getscheduler(0), os.sched_getparam(0)
+    sleeper.enter_thread(settings.realtime_priority)
+    period_ns = round(settings.period * 1e9)
+    late = Histogram()
+    n = round(duration / settings.period)
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    try:
+        t0 = time.monotonic_ns() + period_ns
+        for k in range(n):
+            deadline = t0 + k * period_ns
+            sleeper.sleep_until(deadline)
+            late.add((time.monotonic_ns() - deadline) / 1000.0)
+    finally:
+        os.sched_setscheduler(0, *policy)
+    cpu = 100.0 * (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    nan = float("nan")
+    return {"tick": "bare", "spin": f"{spin_ns / 1000:g}", "condition": "bare", "quiet_us": nan, "status_replies": 0,
+            "kernel_us_p99": nan, "kernel_us_p99_9": nan, "lock_us_p99": nan, "lock_us_p99_9": nan, "lock_us_max": nan,
+            "spin_us_end": spin_ns / 1000, "rate_hz": round(1.0 / settings.period), "steps": n,
+            **late.summary("lateness_us"), "overruns": 0, "compute_us_p50": nan, "compute_us_p99": nan,
+            "io_us_p50": nan, "cpu_percent": cpu, "dropped_records": 0, "speed_x": nan, "speed_x_per_cpu": nan}
+
+
 def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False,
-             condition: str = "base", client_hz: float = 20.0) -> dict[str, Any]:
+             condition: str = "base", client_hz: float = 20.0, split: bool = False) -> dict[str, Any]:
     """One service run under ``condition`` (one of :data:`CONDITIONS`); returns its timing row."""
+    if condition == "bare":
+        return run_bare(loop, duration)
     settings = _settings(tmp, tag, loop, duration, fast, "on" if condition == "status-line" else "off")
     controller, driver, recorder = build(settings)
     if condition == "no-recorder":
         recorder = NoRecorder(settings.recorder, {})
     service = Service(settings, controller, driver, recorder)
     client = status_client(settings.service.socket_path, client_hz) if condition == "client" else None
+    sleeper = split_sleeper_class(tmp) if split else None
     try:
+        if sleeper is not None:
+            daemon_loop.AbsoluteSleeper = sleeper  # type: ignore[misc]
         code, result = asyncio.run(service.run())
     finally:
+        daemon_loop.AbsoluteSleeper = AbsoluteSleeper  # type: ignore[misc]
         requests = stop_client(client) if client is not None else (0, 0, 0)
     if result is None or code != 0:
         raise RuntimeError(f"run {tag} failed with exit code {code}")
     lat, comp = result.lateness, result.compute
     spin = loop.get("spin_us", -1.0)
+    nan = float("nan")
+    parts = {"kernel_us_p99": sleeper.kernel.percentile(99), "kernel_us_p99_9": sleeper.kernel.percentile(99.9),
+             "lock_us_p99": sleeper.lock.percentile(99), "lock_us_p99_9": sleeper.lock.percentile(99.9),
+             "lock_us_max": sleeper.lock.max_us} if sleeper is not None else {
+        "kernel_us_p99": nan, "kernel_us_p99_9": nan, "lock_us_p99": nan, "lock_us_p99_9": nan, "lock_us_max": nan}
     return {
+        **parts,
         "tick": "fast" if fast else loop.get("tick", "thread"),
         "spin": "-" if fast or loop.get("tick") == "asyncio" else ("adaptive" if spin < 0 else f"{spin:g}"),
         "condition": condition,
@@ -118,6 +213,10 @@ def _table(rows: list[dict[str, Any]]) -> str:
             ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("compute_us_p50", "compute µs", ".0f"),
             ("io_us_p50", "I/O µs", ".0f"),
             ("cpu_percent", "CPU %", ".1f"), ("dropped_records", "dropped", "d")]
+    if any(r.get("kernel_us_p99") == r.get("kernel_us_p99") for r in rows):  # --split: not NaN
+        cols += [("kernel_us_p99", "kernel p99 µs", ".0f"), ("kernel_us_p99_9", "kernel p99.9 µs", ".0f"),
+                 ("lock_us_p99", "GIL p99 µs", ".0f"), ("lock_us_p99_9", "GIL p99.9 µs", ".0f"),
+                 ("lock_us_max", "GIL max µs", ".0f")]
     return markdown_table(rows, cols)
 
 
@@ -131,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="loop.quiet_us values side by side for the thread tick (0: the gate off), default 2000")
     ap.add_argument("--ticks", nargs="+", choices=["thread", "asyncio"], default=["thread", "asyncio"])
     ap.add_argument("--tail", action="store_true", help="also the runs of each condition at the first rate")
+    ap.add_argument("--split", action="store_true", help="time the kernel's and the interpreter lock's part "
+                    "of each wake-up apart (builds a small C helper)")
     ap.add_argument("--client-hz", type=float, default=20.0, help="status requests/s of the 'client' condition")
     ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
     ap.add_argument("--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)")
@@ -148,7 +249,9 @@ def main(argv: list[str] | None = None) -> int:
                         plan.append((rate, tick, spin, quiet, "base"))
         if args.tail:
             for quiet in args.quiets:
-                plan += [(args.rates[0], "thread", args.spins[0], quiet, c) for c in CONDITIONS if c != "base"]
+                plan += [(args.rates[0], "thread", args.spins[0], quiet, c) for c in CONDITIONS
+                         if c not in ("base", "bare")]
+            plan.append((args.rates[0], "thread", args.spins[-1], args.quiets[0], "bare"))
         for rate, tick, spin, quiet, condition in plan:
             loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority,
                                     "quiet_us": quiet}
@@ -157,7 +260,8 @@ def main(argv: list[str] | None = None) -> int:
             n += 1
             print(f"running {tick} tick ({spin}, {condition}) at {rate:g} Hz for {args.seconds:g} s ...",
                   file=sys.stderr)
-            rows.append(run_once(tmp, f"r{n}", loop, args.seconds, condition=condition, client_hz=args.client_hz))
+            rows.append(run_once(tmp, f"r{n}", loop, args.seconds, condition=condition, client_hz=args.client_hz,
+                                 split=args.split))
         fast = [run_once(tmp, f"f{i}", {}, 250.0, fast=True) for i in range(args.fast_repeats)]
     rows.append({**fast[0], "speed_x": statistics.median(r["speed_x"] for r in fast),
                  "speed_x_per_cpu": statistics.median(r["speed_x_per_cpu"] for r in fast),

@@ -108,6 +108,10 @@ def status_main(args: argparse.Namespace) -> int:
     p50, p99 = (reply.get(k) for k in ("lateness_us_p50", "lateness_us_p99"))
     print(f"overruns={reply['overruns']}  lateness p50={'-' if p50 is None else f'{p50:.0f}'} µs "
           f"p99={'-' if p99 is None else f'{p99:.0f}'} µs  dropped={reply['dropped_records']}")
+    spin = reply.get("spin_us")
+    rec = reply.get("recorder") or {}
+    print(f"spin={'-' if spin is None else f'{spin:.0f}'} µs  recorder={rec.get('state', '-')}"
+          + (f" (lost {rec.get('lost')}: {rec.get('last_error')})" if rec.get("lost") or rec.get("last_error") else ""))
     print(f"log: {reply['log']}")
     return 0
 
