@@ -144,7 +144,7 @@ def run_bare(loop: dict[str, Any], duration: float) -> dict[str, Any]:
         os.sched_setscheduler(0, *policy)
     cpu = 100.0 * (time.process_time() - cpu0) / (time.perf_counter() - wall0)
     nan = float("nan")
-    return {"tick": "bare", "spin": f"{spin_ns / 1000:g}", "condition": "bare", "quiet_us": nan, "status_replies": 0,
+    return {"tick": "bare", "spin": f"{spin_ns / 1000:g}", "condition": "bare", "status_replies": 0,
             "kernel_us_p99": nan, "kernel_us_p99_9": nan, "lock_us_p99": nan, "lock_us_p99_9": nan, "lock_us_max": nan,
             "spin_us_end": spin_ns / 1000, "rate_hz": round(1.0 / settings.period), "steps": n,
             **late.summary("lateness_us"), "overruns": 0, "compute_us_p50": nan, "compute_us_p99": nan,
@@ -184,7 +184,6 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
         "tick": "fast" if fast else loop.get("tick", "thread"),
         "spin": "-" if fast or loop.get("tick") == "asyncio" else ("adaptive" if spin < 0 else f"{spin:g}"),
         "condition": condition,
-        "quiet_us": loop.get("quiet_us", 2000.0),
         "status_replies": requests[0],
         "spin_us_end": result.spin_us if result.spin_us is not None else float("nan"),
         "rate_hz": round(1.0 / settings.loop.period),
@@ -206,8 +205,7 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
-    cols = [("tick", "tick", "s"), ("spin", "spin", "s"), ("condition", "condition", "s"), ("quiet_us", "quiet µs", ".0f"),
-            ("rate_hz", "Hz", "d"),
+    cols = [("tick", "tick", "s"), ("spin", "spin", "s"), ("condition", "condition", "s"), ("rate_hz", "Hz", "d"),
             ("spin_us_end", "spin µs (end)", ".0f"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
             ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
             ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("compute_us_p50", "compute µs", ".0f"),
@@ -226,8 +224,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0], help="loop rates (Hz)")
     ap.add_argument("--spins", nargs="+", default=["adaptive", "150"],
                     help="thread tick spins side by side: 'adaptive' and/or fixed µs (default: adaptive 150)")
-    ap.add_argument("--quiets", type=float, nargs="+", default=[2000.0],
-                    help="loop.quiet_us values side by side for the thread tick (0: the gate off), default 2000")
     ap.add_argument("--ticks", nargs="+", choices=["thread", "asyncio"], default=["thread", "asyncio"])
     ap.add_argument("--tail", action="store_true", help="also the runs of each condition at the first rate")
     ap.add_argument("--split", action="store_true", help="time the kernel's and the interpreter lock's part "
@@ -241,20 +237,16 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         tmp = Path(tmpname)
         n = 0
-        plan: list[tuple[float, str, str, float, str]] = []
+        plan: list[tuple[float, str, str, str]] = []
         for rate in args.rates:
             for tick in args.ticks:
                 for spin in (args.spins if tick == "thread" else ["-"]):
-                    for quiet in (args.quiets if tick == "thread" else [args.quiets[0]]):
-                        plan.append((rate, tick, spin, quiet, "base"))
+                    plan.append((rate, tick, spin, "base"))
         if args.tail:
-            for quiet in args.quiets:
-                plan += [(args.rates[0], "thread", args.spins[0], quiet, c) for c in CONDITIONS
-                         if c not in ("base", "bare")]
-            plan.append((args.rates[0], "thread", args.spins[-1], args.quiets[0], "bare"))
-        for rate, tick, spin, quiet, condition in plan:
-            loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority,
-                                    "quiet_us": quiet}
+            plan += [(args.rates[0], "thread", args.spins[0], c) for c in CONDITIONS if c not in ("base", "bare")]
+            plan.append((args.rates[0], "thread", args.spins[-1], "bare"))
+        for rate, tick, spin, condition in plan:
+            loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority}
             if spin not in ("-", "adaptive"):
                 loop["spin_us"] = float(spin)
             n += 1

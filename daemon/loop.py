@@ -97,10 +97,6 @@ class LoopSettings:
             spin costs 1 % of a core.
         lateness_target_us: with the adaptive spin, the p99 wake-up lateness (µs) it
             aims at, default 100; 1 .. period.
-        quiet_us: other threads of the daemon (the recorder's writer, the status reply)
-            start work on the interpreter lock only while the loop's next wake-up is at
-            least this far away (µs, at most 40 % of the period), default 2000; 0 turns
-            the gate off. See :meth:`ControlLoop.quiet_delay`.
         realtime_priority: SCHED_FIFO priority of the loop thread, 1..99, or 0 (default)
             for the normal scheduler; needs CAP_SYS_NICE (the systemd unit grants it).
         switch_interval_us: Python's thread switch interval in real time (µs), default 200:
@@ -124,7 +120,6 @@ class LoopSettings:
     tick: Literal["thread", "asyncio"] = "thread"
     spin_us: float = -1.0
     lateness_target_us: float = 100.0
-    quiet_us: float = 2000.0
     realtime_priority: int = 0
     switch_interval_us: float = 200.0
     high_limit: float = 0.34
@@ -141,7 +136,6 @@ class LoopSettings:
               "-1 (adaptive) or a fixed spin of 0 .. the period in µs")
         check(1.0 <= self.lateness_target_us <= self.period * 1e6, "loop.lateness_target_us",
               self.lateness_target_us, "a lateness in µs from 1 to the period")
-        check(0.0 <= self.quiet_us <= 1e6, "loop.quiet_us", self.quiet_us, "0 (off) .. 1000000 µs")
         check(0 <= self.realtime_priority <= 99, "loop.realtime_priority", self.realtime_priority, "0 (off) or 1..99")
         check(self.switch_interval_us == 0 or 10 <= self.switch_interval_us <= 100_000, "loop.switch_interval_us",
               self.switch_interval_us, "0 (Python's default) or 10 .. 100000 µs")
@@ -382,8 +376,6 @@ class ControlLoop:
         self.spin_us: float | None = None
         #: the last published :class:`LoopSnapshot` (None before the first cycle)
         self.snapshot: LoopSnapshot | None = None
-        self._wake_ns = 0  # when the real-time thread wakes next (0: not sleeping to deadlines)
-        self._quiet_ns = round(min(settings.quiet_us, 0.4 * settings.period * 1e6) * 1000)
         self._stop_reason: str | None = None
         self._last_u: float | None = None
         self._bad_cycles = 0
@@ -418,22 +410,6 @@ class ControlLoop:
     def submit_controller(self, controller: Controller, done: Callable[[int], None] | None = None) -> None:
         """Swap in another controller (already prepared for the current set point) next cycle."""
         self.commands.put(("controller", controller, done))
-
-    def quiet_delay(self) -> float:
-        """Seconds another thread should wait before work that holds the interpreter lock (0: go now).
-
-        The loop's thread needs the interpreter lock the moment it wakes; a thread that holds
-        it then (or is descheduled while holding it) makes the cycle late. Work started
-        while the next wake-up is at least ``loop.quiet_us`` away ends before it. Thread-safe
-        (reads one integer); always 0 off the real-time thread tick.
-        """
-        wake = self._wake_ns
-        if not wake or not self._quiet_ns:
-            return 0.0
-        now = time.monotonic_ns()
-        if now < wake - self._quiet_ns:
-            return 0.0
-        return max(0.0, wake - now) / 1e9 + 0.0005  # past the wake-up and (about) the cycle
 
     # ---------------------------------------------------------------- events
 
@@ -657,7 +633,6 @@ class ControlLoop:
         t0 = time.monotonic_ns() + period_ns
         while not self._done():
             deadline = t0 + self.tick * period_ns
-            self._wake_ns = deadline - sleeper.spin_ns
             sleeper.sleep_until(deadline)
             self.cycle((time.monotonic_ns() - deadline) / 1000.0)
             self.spin_us = sleeper.spin_ns / 1000.0
@@ -715,7 +690,6 @@ class ControlLoop:
 
     def _end(self, error: BaseException | None, wall0: float) -> RunResult:
         """Stop the pump, log the stop and build the result."""
-        self._wake_ns = 0
         try:
             self.driver.stop()
             pump = "stopped"

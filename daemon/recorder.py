@@ -32,7 +32,6 @@ from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any, Literal
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -305,8 +304,6 @@ class Recorder:
         self.last_error: str | None = None
         self._outage: _Outage | None = None
         self.error: BaseException | None = None
-        #: seconds to wait before writing the next record (the loop's quiet gate), or None
-        self.gate: Callable[[], float] | None = None
 
     @property
     def dropped(self) -> int:
@@ -438,10 +435,7 @@ class Recorder:
         try:
             while True:
                 if q:
-                    gate = self.gate
                     for _ in range(min(len(q), _BATCH)):
-                        if gate is not None and (wait := gate()):
-                            time.sleep(wait)
                         self._take(*q.popleft())
                     time.sleep(0)  # a point where the loop thread, if it waits, takes the interpreter lock
                 elif self._closing:

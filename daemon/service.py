@@ -227,8 +227,6 @@ class Service:
         cmd = req["cmd"]
         try:
             if cmd == "status":
-                if self.loop is not None and (wait := self.loop.quiet_delay()):
-                    await asyncio.sleep(wait)  # build the reply in the loop's slack
                 return self.status()
             if cmd == "setpoint":
                 spec = req.get("spec")
@@ -410,7 +408,6 @@ class Service:
             )
             if s.service.setpoint:
                 loop.setpoint_spec = s.service.setpoint
-            self.recorder.gate = loop.quiet_delay
             socket_path = await self._start_socket()
             path = self.recorder.open()
             log.info("logging to %s; control socket %s", path, socket_path)

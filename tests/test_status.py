@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import bisect
 import json
 import socket
 import threading
@@ -122,32 +121,3 @@ def test_the_socket_rate_limits_each_connection(tmp_path: Path) -> None:
         code, _, err = d.finish()
     assert code == 0, err
 
-
-def test_the_quiet_gate_opens_only_far_from_the_next_wake_up(fmu_path: Path) -> None:
-    """Real time at 100 Hz: every 'go' the gate gave came at least quiet_us before the next cycle ran."""
-    settings = load_section(LoopSettings, {"quiet_us": 3000.0}, "loop")
-    drv = fmu_driver(fmu_path, settings.period)
-    ends: list[int] = []
-
-    def record(rec: dict[str, Any]) -> bool:
-        ends.append(time.monotonic_ns())  # at the end of the cycle: after its wake-up
-        return True
-
-    cl = ControlLoop(drv, FixedVoltage(0.7), P, settings, [(0.0, REF)], record, lambda *a, **k: True, duration=1.0)
-    calls: list[tuple[int, float]] = []
-    th = threading.Thread(target=cl.run_thread)
-    th.start()
-    try:
-        while th.is_alive():
-            calls.append((time.monotonic_ns(), cl.quiet_delay()))
-            time.sleep(0.0003)
-    finally:
-        th.join()
-        drv.close()
-    gos = [t for t, d in calls if d == 0.0]
-    assert len(gos) > 100 and any(d > 0 for _, d in calls)
-    for t in gos:
-        i = bisect.bisect_right(ends, t)
-        if 0 < i < len(ends):  # between two cycles: the next one ends after its wake-up, >= 3 ms away
-            assert ends[i] - t >= 3_000_000 - 50_000, (ends[i] - t)  # 50 µs: the spin ends at the deadline
-    assert cl.quiet_delay() == 0.0  # the run is over: the gate is open
