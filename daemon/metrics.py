@@ -312,7 +312,7 @@ class Histogram:
     records (at worst one value behind).
     """
 
-    def __init__(self, limit_us: int = 100_000_000, sub_bits: int = 10) -> None:
+    def __init__(self, limit_us: int = 100_000_000, sub_bits: int = 9) -> None:
         self.sub_bits = sub_bits
         self._lin = 1 << sub_bits
         self._half = 1 << (sub_bits - 1)
@@ -365,19 +365,21 @@ class Histogram:
         return h
 
     def percentiles(self, qs: Iterable[float]) -> list[float]:
-        """The ``q``-th percentiles (0..100) in µs, to the bin; NaN when empty."""
-        bins = self.bins.copy()
-        n = int(bins.sum())
+        """The ``q``-th percentiles (0..100) in µs, to the bin; NaN when empty.
+
+        One pass over the bins (their running sum), so that a reader on another thread
+        holds the interpreter lock briefly.
+        """
         qs = list(qs)
+        cum = np.cumsum(self.bins)  # a consistent copy: the writer may add meanwhile
+        n = int(cum[-1])
         if n == 0:
             return [math.nan] * len(qs)
-        cum = np.cumsum(bins)
-        last = int(np.flatnonzero(bins)[-1])
-        out = []
-        for q in qs:
-            i = int(np.searchsorted(cum, max(1, math.ceil(q / 100.0 * n))))
-            out.append(float(self.max_us) if i >= last else float(self.lower_edge(i)))
-        return out
+        ranks = [max(1, math.ceil(q / 100.0 * n)) for q in qs]
+        idx = np.searchsorted(cum, ranks)
+        last = int(np.searchsorted(cum, n))  # the last non-empty bin
+        edges = self.lower_edge(idx).tolist()
+        return [float(self.max_us) if i >= last else float(e) for i, e in zip(idx.tolist(), edges)]
 
     def percentile(self, q: float) -> float:
         """The ``q``-th percentile (0..100) in µs, to the bin; NaN when empty."""

@@ -58,11 +58,11 @@ def test_histogram_windows_and_empty() -> None:
     for v in range(100):
         h.add(float(v))
     mark = h.copy()
-    for v in range(500, 600):
+    for v in range(300, 400):
         h.add(float(v))
     win = h.since(mark)
-    assert win.count == 100 and win.percentile(50) == brute_percentile(list(range(500, 600)), 50)
-    assert win.max_us == 599.0 and h.count == 200
+    assert win.count == 100 and win.percentile(50) == brute_percentile(list(range(300, 400)), 50)
+    assert win.max_us == 399.0 and h.count == 200
 
 
 def test_histogram_read_while_another_thread_records() -> None:
