@@ -356,3 +356,24 @@ def test_the_naive_asyncio_tick_runs_the_same_cycle(fmu_path: Path) -> None:
     assert result.steps + result.skipped_ticks == 30
     assert [r["k"] for r in sink.steps] == list(range(result.steps))
     assert sink.kinds("stop")[0]["pump"] == "stopped"
+
+
+def test_the_adaptive_spin_covers_the_measured_wake_up_latency_less_the_target() -> None:
+    from daemon.loop import AbsoluteSleeper
+
+    sleeper = AbsoluteSleeper(150_000, target_ns=100_000, max_spin_ns=300_000)
+    window = AbsoluteSleeper.LEARN_WINDOW
+    for _ in range(window - 1):
+        sleeper._learn(250_000)  # every wake-up 250 µs late
+    assert sleeper.spin_ns == 150_000  # nothing learned before a full window
+    sleeper._learn(250_000)
+    assert sleeper.spin_ns == 150_000  # 250 µs late, 100 µs allowed: spin 150 µs
+    for _ in range(window):
+        sleeper._learn(40_000)  # a quiet host: the target is met without spinning
+    assert sleeper.spin_ns == 0
+    for i in range(window):
+        sleeper._learn(5_000_000 if i % 50 == 0 else 200_000)  # 2 % of the wake-ups 5 ms late: beyond the cap
+    assert sleeper.spin_ns == 300_000
+    fixed = AbsoluteSleeper(150_000)
+    fixed.sleep_until(time.monotonic_ns() + 1_000_000)
+    assert fixed.spin_ns == 150_000 and fixed._n == 0  # a fixed spin learns nothing
