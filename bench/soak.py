@@ -10,7 +10,8 @@ every ``--sample-s``; at the end stops it over the socket and reads its log back
 - wake-up lateness p50/p99/p99.9/max per ``--window-min`` window (the logged
   ``lateness_us`` of each step, through :class:`daemon.metrics.Histogram`);
 - overruns, dropped records, and the log's completeness (steps logged against steps run,
-  gaps in ``k``, whether the file was finished).
+  gaps in ``k``, whether every file was finished), over all the files of the run (the
+  recorder starts a new one every ``recorder.rotate_s``).
 
     python bench/soak.py                     # one hour
     python bench/soak.py --hours 0.1 --json soak.json
@@ -92,6 +93,7 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
            "--duration", "0", "--setpoint", SETPOINTS[0], "--log-dir", str(tmp / "logs"), "--socket", str(sock)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     client = None
+    requests = (0, 0, 0)
     try:
         wait_socket(sock, proc)
         client = status_client(sock, args.client_hz)
@@ -108,10 +110,13 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             time.sleep(min(args.sample_s, max(0.05, total - now)))
         samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
         final_status = request(sock, {"cmd": "status"}, timeout=10)
+        requests = stop_client(client)  # before the stop: a client of a stopped daemon only fails
+        client = None
         request(sock, {"cmd": "stop"}, timeout=10)
         out, err = proc.communicate(timeout=120)
     finally:
-        requests = stop_client(client) if client is not None else (0, 0, 0)
+        if client is not None:
+            stop_client(client)
         if proc.poll() is None:
             proc.kill()
             proc.communicate()

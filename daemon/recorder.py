@@ -75,7 +75,11 @@ class RecorderSettings:
         flush_interval_s: a chunk is closed and written at least this often (s), at most 1.0,
             default 0.5: the bound on what a crash loses.
         rotate_bytes: start a new file once the current one reaches this size (0: never).
-        rotate_s: start a new file once the current one is this old (s, 0: never).
+        rotate_s: start a new file once the current one is this old (s, 0: never), default
+            3600. The MCAP writer keeps one index entry per chunk in memory until the file
+            is finished (for the file's summary), and a chunk is closed every
+            ``flush_interval_s``: a file per hour bounds that memory in a service that
+            runs for months.
         compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
         chunk_size: a chunk is also closed when it reaches this many bytes (default 256 KiB).
         when_full: ``"drop"`` (default: the loop never waits) or ``"wait"`` (the caller
@@ -91,7 +95,7 @@ class RecorderSettings:
     queue_size: int = 8192
     flush_interval_s: float = 0.5
     rotate_bytes: int = 0
-    rotate_s: float = 0.0
+    rotate_s: float = 3600.0
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     chunk_size: int = 256 * 1024
     when_full: Literal["drop", "wait"] = "drop"
