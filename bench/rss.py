@@ -3,7 +3,8 @@
 Runs ``tankd run --fast`` (FMU plant, ADP-2, logging on) for ``--steps`` and for ten times
 as many steps, each in a process of its own, ``--repeats`` times alternately, and reports
 each run's peak resident set size (``ru_maxrss`` from ``wait4``) and the median of the
-differences. A daemon whose memory does not grow with the run's length shows the same
+differences, after one uncounted warm-up run (the first run on a machine fills the design
+and compile caches, which takes memory of its own). A daemon whose memory does not grow with the run's length shows the same
 peak for both.
 
     python bench/rss.py                          # 30 000 and 300 000 steps
@@ -46,12 +47,14 @@ def run(steps: int, tmp: Path, tag: str) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=30_000, help="steps of the short run (the long one: 10x)")
-    ap.add_argument("--repeats", type=int, default=2, help="pairs of runs (the median difference is reported)")
+    ap.add_argument("--repeats", type=int, default=3, help="pairs of runs (the median difference is reported)")
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
     args = ap.parse_args(argv)
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-rss-") as tmpname:
         tmp = Path(tmpname)
+        print("warm-up run (not counted: the first run fills the design and compile caches) ...", file=sys.stderr)
+        run(1000, tmp, "warmup")
         for i in range(args.repeats):
             for n in (args.steps, 10 * args.steps):
                 print(f"fast run of {n} steps ({i + 1}/{args.repeats}) ...", file=sys.stderr)
