@@ -70,13 +70,15 @@ class Disk:
         if self.kind == "injected":
             self.budget.left, self.budget.code = 0, code
             return
-        with open(self.root / "filler", "wb") as fh:
-            try:
-                while True:
-                    fh.write(b"\0" * 65536)
-                    fh.flush()
-            except OSError as exc:
-                assert exc.errno == errno.ENOSPC
+        fd = os.open(self.root / "filler", os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+        try:
+            block = b"\0" * 4096
+            while True:  # unbuffered: nothing is left to flush (and fail) at close
+                os.write(fd, block)
+        except OSError as exc:
+            assert exc.errno == errno.ENOSPC
+        finally:
+            os.close(fd)
 
     def free(self) -> None:
         if self.kind == "injected":
