@@ -29,9 +29,14 @@ from typing import Any
 from common import markdown_table
 
 
-def run(steps: int, tmp: Path, tag: str) -> dict[str, Any]:
+def run(steps: int, tmp: Path, tag: str, queue_size: int | None = None) -> dict[str, Any]:
     """One fast run of ``steps`` steps at 100 Hz; its steps and peak RSS (MB)."""
-    cmd = [sys.executable, "-m", "daemon", "run", "--plant", "fmu", "--controller", "ADP-2", "--fast",
+    extra: list[str] = []
+    if queue_size is not None:
+        cfg = tmp / f"{tag}.toml"
+        cfg.write_text(f"[recorder]\nqueue_size = {queue_size}\n")
+        extra = ["--config", str(cfg)]
+    cmd = [sys.executable, "-m", "daemon", "run", *extra, "--plant", "fmu", "--controller", "ADP-2", "--fast",
            "--duration", str(steps * 0.01), "--log-dir", str(tmp / tag), "--socket", str(tmp / f"{tag}.sock")]
     out_path, err_path = tmp / f"{tag}.out", tmp / f"{tag}.err"
     with open(out_path, "w") as out, open(err_path, "w") as err:
@@ -48,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=30_000, help="steps of the short run (the long one: 10x)")
     ap.add_argument("--repeats", type=int, default=3, help="pairs of runs (the median difference is reported)")
+    ap.add_argument("--queue-size", type=int, help="recorder.queue_size (default: the recorder's): in fast mode "
+                    "the loop outruns the writer and the queue's depth sets the peak")
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
     args = ap.parse_args(argv)
     rows: list[dict[str, Any]] = []
@@ -58,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(args.repeats):
             for n in (args.steps, 10 * args.steps):
                 print(f"fast run of {n} steps ({i + 1}/{args.repeats}) ...", file=sys.stderr)
-                rows.append({"pair": i + 1, **run(n, tmp, f"r{i}-{n}")})
+                rows.append({"pair": i + 1, **run(n, tmp, f"r{i}-{n}", args.queue_size)})
     short = [r["peak_rss_mb"] for r in rows if r["steps"] == args.steps]
     long = [r["peak_rss_mb"] for r in rows if r["steps"] == 10 * args.steps]
     diff = statistics.median(b - a for a, b in zip(short, long))
