@@ -689,7 +689,8 @@ class ControlLoop:
         self.driver.period = self.period
         self.controller.bind_events(self._emit)
         self._emit("start", f"loop started: Ts={self.period} s, controller {self.controller.name}, "
-                   f"set point {self.ref.describe()}", period=self.period, controller=self.controller.name)
+                   f"set point {self.ref.describe()}", period=self.period, controller=self.controller.name,
+                   h_ref=list(self.ref.h), tank=self.ref.tank)
 
     def _run(self, ticks: Callable[[], None]) -> RunResult:
         wall0 = time.perf_counter()

@@ -278,7 +278,8 @@ def log_metrics(log: Log) -> dict[str, Any]:
             run_metrics(a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], a["u"], a["u_cmd"],
                         a["compute_us"], a["lateness_us"], ts=ts)
         )
-        tanks = [ev.get("tank", 0) for ev in log.events if ev.get("kind") == "setpoint" and ev.get("phase") == "applied"]
+        tanks = [ev.get("tank", 0) for ev in log.events
+                 if ev.get("kind") == "start" or (ev.get("kind") == "setpoint" and ev.get("phase") == "applied")]
         out["named_tank"] = tanks[-1] if tanks else 0
         out["named_offset_m"] = named_offset(a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], out["named_tank"])
     else:

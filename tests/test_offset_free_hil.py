@@ -101,7 +101,8 @@ def test_replay_reports_the_named_tanks_offset(runs: dict[str, Path]) -> None:
     for name, bound in (("ekf", 1e-4), ("none", None)):
         log = read_log(runs[name])
         m = log_metrics(log)
-        h1 = np.array([r["h_true"][0] for r in log.steps if r["t"] >= HOLD_S - 100.0])
+        end = log.steps[-1]["t"]
+        h1 = np.array([r["h_true"][0] for r in log.steps if r["t"] >= end - 100.0])
         assert m["named_tank"] == 1 and m["named_offset_m"] == pytest.approx(np.mean(h1) - 0.10, abs=1e-12)
         if bound is not None:
             assert abs(m["named_offset_m"]) < bound
