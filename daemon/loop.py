@@ -312,6 +312,8 @@ class ControlLoop:
         self.last_record: dict[str, Any] | None = None
         self.lateness = LatencyStats()
         self.compute = LatencyStats()
+        #: time in the driver's read and write of each cycle (µs), for the metrics
+        self.io = LatencyStats()
         self._rows: collections.deque[_Row] = collections.deque(maxlen=settings.summary_steps)
         self._stop_reason: str | None = None
         self._last_u: float | None = None
@@ -443,12 +445,14 @@ class ControlLoop:
         ref = self._ref_at(t)
         problem: str | None = None
         reading: Reading | None
+        io0 = time.perf_counter_ns()
         try:
             reading = self.driver.read()
         except SensorFault as exc:
             reading, problem = exc.reading, f"{exc.kind}: {exc}"
         except PlantFault as exc:
             reading, problem = None, f"{exc.kind}: {exc}"
+        io_ns = time.perf_counter_ns() - io0
         h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
         if problem is None and reading is not None:
             problem = self._check(reading, h)
@@ -485,6 +489,7 @@ class ControlLoop:
                 self._last_u = u
         else:
             u, self.interlock = self._bad(problem, t)
+        io0 = time.perf_counter_ns()
         try:
             if u is None:
                 self.driver.stop()
@@ -494,6 +499,7 @@ class ControlLoop:
             if problem is None:
                 u, self.interlock = self._bad(f"{exc.kind}: write failed: {exc}", t)
             u = None
+        self.io.add((io_ns + time.perf_counter_ns() - io0) / 1000.0)
         self._pump_stopped = u is None
         h_true = reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         rec = {

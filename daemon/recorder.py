@@ -10,6 +10,11 @@ the writer logs a ``dropped`` event saying how many. :meth:`Recorder.close` drai
 queue and ``finish()``\\ es the file, which gives it its summary and index.
 
 A handed-over record belongs to the recorder: the caller must not mutate it afterwards.
+
+Taps (:attr:`Recorder.taps`) see each message the writer thread has just written, as
+``tap(topic, data, log_time_ns, record)`` with the very bytes of the file (the live view
+sends them on; the metrics count events). A tap runs on the writer thread: it must return
+at once and never raise.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Callable
 from typing import IO, Any, Literal
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -153,6 +159,7 @@ class Recorder:
         dropped: records (steps and events) dropped because the queue was full.
         steps_written, events_written: records the writer thread has written.
         error: the exception that stopped the writer thread, if one did.
+        taps: callables given each written message (see the module's docstring).
     """
 
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
@@ -177,6 +184,7 @@ class Recorder:
         self.steps_written = 0
         self.events_written = 0
         self.error: BaseException | None = None
+        self.taps: list[Callable[[str, bytes, int, dict[str, Any]], None]] = []
 
     @property
     def dropped(self) -> int:
@@ -326,8 +334,11 @@ class Recorder:
 
     def _write_step(self, f: _File, record: dict[str, Any], ns: int) -> None:
         k = record.get("k", 0)
-        f.writer.add_message(f.step_channel, log_time=ns, data=encode_json(record), publish_time=ns,
+        data = encode_json(record)
+        f.writer.add_message(f.step_channel, log_time=ns, data=data, publish_time=ns,
                              sequence=k & 0xFFFFFFFF if isinstance(k, int) else 0)
+        for tap in self.taps:
+            tap(STEP_TOPIC, data, ns, record)
         self._last_t = record.get("t")
         self.steps_written += 1
         f.unflushed = True
@@ -335,7 +346,10 @@ class Recorder:
     def _write_event(self, f: _File, payload: dict[str, Any], ns: int) -> None:
         if payload.get("t") is None:
             payload["t"] = self._last_t
-        f.writer.add_message(f.event_channel, log_time=ns, data=encode_json(payload), publish_time=ns)
+        data = encode_json(payload)
+        f.writer.add_message(f.event_channel, log_time=ns, data=data, publish_time=ns)
+        for tap in self.taps:
+            tap(EVENT_TOPIC, data, ns, payload)
         self.events_written += 1
         f.unflushed = True
 

@@ -33,6 +33,7 @@ from daemon.control.base import Controller, design_hash
 from daemon.control.registry import CONTROLLERS, make_controller
 from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
 from daemon.model import Equilibrium, SetpointError, setpoint_from_spec
+from daemon.monitor import Monitoring
 from daemon.notify import Notifier
 from daemon.recorder import Recorder
 from daemon.logschema import software_versions
@@ -58,6 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fast", action="store_true", help="no sleeping: virtual time (FMU plant)")
     parser.add_argument("--log-dir", type=Path, help="folder of the MCAP logs (default logs)")
     parser.add_argument("--socket", help="control socket path")
+    parser.add_argument("--live", metavar="[HOST:]PORT", help="serve the live view to Foxglove there ([live])")
 
 
 def _under_systemd() -> bool:
@@ -73,6 +75,7 @@ class Service:
         self.driver = driver
         self.recorder = recorder
         self.notifier = Notifier(settings.service.notify)
+        self.monitoring = Monitoring(self)
         self.loop: ControlLoop | None = None
         self._aio: asyncio.AbstractEventLoop | None = None
         self._server: asyncio.AbstractServer | None = None
@@ -347,6 +350,7 @@ class Service:
             if s.service.setpoint:
                 loop.setpoint_spec = s.service.setpoint
             socket_path = await self._start_socket()
+            self.monitoring.start(aio)
             path = self.recorder.open()
             log.info("logging to %s; control socket %s", path, socket_path)
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -383,6 +387,7 @@ class Service:
             self.driver.close()
             if self.recorder.path != Path():
                 self.recorder.close()
+            self.monitoring.stop()
             self.notifier.close()
         if self.recorder.error is not None:
             print(f"tankd run: error: the log {self.recorder.path} may be incomplete: {self.recorder.error}",

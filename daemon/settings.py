@@ -8,7 +8,9 @@ Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
   ``[controller.fixed]``, ...), handed to :func:`daemon.control.registry.make_controller`;
 - ``[driver.fmu]`` / ``[driver.serial]``: handed to :func:`drivers.registry.make_driver`;
 - ``[recorder]``: :class:`daemon.recorder.RecorderSettings`;
-- ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line).
+- ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line);
+- ``[live]``: :class:`daemon.live.LiveSettings` (Foxglove live view; ``--live [HOST:]PORT``);
+- ``[metrics]``: :class:`daemon.prom.MetricsSettings` (Prometheus ``/metrics``).
 
 Unknown tables and keys are rejected by name; every value error is a
 :class:`daemon.config.ConfigError` naming key, value and what is allowed (exit code 2).
@@ -20,14 +22,16 @@ import argparse
 import dataclasses
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import CONTROLLERS
+from daemon.live import LiveSettings, apply_live_flag
 from daemon.loop import LoopSettings
 from daemon.model import Equilibrium, PlantParams, SetpointError, setpoint_from_spec
+from daemon.prom import MetricsSettings
 from daemon.recorder import RecorderSettings
 from daemon.scenarios import SCENARIOS, Scenario
 from drivers.registry import DRIVERS
@@ -37,7 +41,7 @@ __all__ = ["ServiceSettings", "Settings", "load_settings", "default_socket_path"
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
 
-_TABLES = ("plant", "loop", "controller", "driver", "recorder", "service")
+_TABLES = ("plant", "loop", "controller", "driver", "recorder", "service", "live", "metrics")
 
 
 def default_socket_path() -> Path:
@@ -116,6 +120,8 @@ class Settings:
     scenario: Scenario
     setpoints: list[tuple[float, Equilibrium]]
     duration: float | None
+    live: LiveSettings = field(default_factory=LiveSettings)
+    metrics: MetricsSettings = field(default_factory=MetricsSettings)
 
     def to_dict(self) -> dict[str, Any]:
         """The full resolved configuration (the log's metadata)."""
@@ -127,6 +133,8 @@ class Settings:
             "recorder": section_to_dict(self.recorder),
             "service": section_to_dict(self.service),
             "duration": self.duration,
+            "live": section_to_dict(self.live),
+            "metrics": section_to_dict(self.metrics),
         }
 
 
@@ -207,6 +215,11 @@ def load_settings(args: argparse.Namespace) -> Settings:
         # virtual time: nothing is late, so the loop may wait for the disk instead of dropping
         recorder = dataclasses.replace(recorder, when_full="wait")
 
+    live_t = _table(data, "live")
+    apply_live_flag(live_t, getattr(args, "live", None))
+    live = load_section(LiveSettings, live_t, "live")
+    metrics = load_section(MetricsSettings, _table(data, "metrics"), "metrics")
+
     scenario = SCENARIOS[service.scenario]
     if service.plant == "fmu":
         # the FMU starts at the scenario's levels and measures with its noise unless told otherwise
@@ -235,4 +248,6 @@ def load_settings(args: argparse.Namespace) -> Settings:
         scenario=scenario,
         setpoints=setpoints,
         duration=duration,
+        live=live,
+        metrics=metrics,
     )

@@ -1,0 +1,225 @@
+"""Live view: the running loop in Foxglove, over the Foxglove WebSocket protocol (``foxglove-sdk``).
+
+The server offers exactly the log's channels, ``/tank/step`` and ``/tank/event`` with the
+log's JSON schemas (:mod:`daemon.logschema`), and sends the very bytes the recorder writes
+to the MCAP file, with the same log time: :meth:`LiveServer.publish` is one of the
+recorder's taps, called on the recorder's writer thread with each message it has just
+encoded. So a Foxglove layout made for a log works live, and the loop never waits for a
+client: the writer thread hands each message to the SDK, which queues it per client in a
+bounded backlog (``backlog`` messages); a client that reads too slowly or not at all loses
+its oldest queued messages, never the loop's time or the log's records.
+
+``max_rate_hz`` thins ``/tank/step`` for every client (events always pass) on the
+messages' log times. With ``allow_commands`` a client may change the set point through the
+``/tank/setpoint`` service (request ``{"spec": "H3=0.20"}``), which goes through the
+control socket's own request handling; without it the service refuses every call.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from typing import Any
+
+from daemon.config import ConfigError, check
+from daemon.logschema import EVENT_SCHEMA, EVENT_SCHEMA_NAME, EVENT_TOPIC, STEP_SCHEMA, STEP_SCHEMA_NAME, STEP_TOPIC, encode_json
+
+__all__ = ["LiveSettings", "LiveServer", "Decimator", "CommandRefused", "apply_live_flag", "SETPOINT_SERVICE",
+           "SETPOINT_REQUEST_SCHEMA"]
+
+log = logging.getLogger("tankd")
+
+#: the service through which a Foxglove client changes the set point (with ``allow_commands``)
+SETPOINT_SERVICE = "/tank/setpoint"
+SETPOINT_REQUEST_SCHEMA: dict[str, Any] = {
+    "title": "tankd.SetpointRequest",
+    "type": "object",
+    "properties": {"spec": {"type": "string", "description": "one level (H3=0.20) or a full equilibrium "
+                                                               "(0.10,0.173,0.182), as for tankd setpoint"}},
+    "required": ["spec"],
+}
+#: how long a set point call may take (the design runs on a worker thread first)
+_CALL_TIMEOUT_S = 300.0
+
+
+@dataclass(frozen=True)
+class LiveSettings:
+    """The ``[live]`` table.
+
+    Attributes:
+        enabled: serve the live view, default false (``--live [HOST:]PORT`` turns it on).
+        host: address to listen on, default ``"127.0.0.1"`` (this host only; another
+            address is logged as a warning at start).
+        port: TCP port, default 8765 (0: any free port, logged at start).
+        max_rate_hz: at most this many ``/tank/step`` messages per second to the clients;
+            0 (default) sends every step. Events are never thinned.
+        allow_commands: let clients change the set point through the ``/tank/setpoint``
+            service, default false (the service then refuses every call).
+        backlog: messages queued per client before its oldest are dropped, default 1024:
+            the bound on what a slow or stalled client costs in memory.
+    """
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = 8765
+    max_rate_hz: float = 0.0
+    allow_commands: bool = False
+    backlog: int = 1024
+
+    def __post_init__(self) -> None:
+        check(bool(self.host), "live.host", self.host, "an address of this host, e.g. '127.0.0.1'")
+        check(0 <= self.port <= 65535, "live.port", self.port, "a TCP port 1..65535 (0: any free port)")
+        check(self.max_rate_hz >= 0, "live.max_rate_hz", self.max_rate_hz, "0 (every step) or a rate in Hz > 0")
+        check(self.backlog >= 1, "live.backlog", self.backlog, "a number of messages >= 1")
+
+
+def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
+    """``--live [HOST:]PORT``: turn the live view on in ``table`` (the ``[live]`` table) at that address.
+
+    Raises :class:`ConfigError` for anything but ``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT``.
+    """
+    if value is None:
+        return
+    host, sep, port = value.rpartition(":")
+    if not port.isdigit() or (sep and not host):
+        raise ConfigError(f"--live {value!r} is not allowed: give PORT or HOST:PORT, e.g. --live 8765 or "
+                          f"--live 127.0.0.1:8765")
+    table["enabled"] = True
+    table["port"] = int(port)
+    if host:
+        table["host"] = host.strip("[]")
+
+
+class CommandRefused(Exception):
+    """A service call that is not carried out; the SDK answers it with a call failure naming the reason."""
+
+
+class Decimator:
+    """Keeps at most ``rate_hz`` of a stream of time stamps (ns) per second, on a fixed grid.
+
+    A stamp passes when it reaches the next grid point; the grid then advances by one
+    interval, so the kept stamps average exactly the rate. A stamp a whole interval past
+    the grid point (after a pause) restarts the grid at itself, so a burst never follows.
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        self.interval_ns = round(1e9 / rate_hz) if rate_hz > 0 else 0
+        self._next_ns = 0
+        self.dropped = 0
+
+    def keep(self, ns: int) -> bool:
+        """True when the message stamped ``ns`` is to be sent."""
+        iv = self.interval_ns
+        if not iv:
+            return True
+        if ns < self._next_ns:
+            self.dropped += 1
+            return False
+        self._next_ns = (ns if ns - self._next_ns >= iv else self._next_ns) + iv
+        return True
+
+
+class LiveServer:
+    """A Foxglove WebSocket server with the log's channels and the set point service.
+
+    ``handle`` is the control socket's request handler (one JSON request line in, the reply
+    out), run on the service's event loop ``aio``.
+    """
+
+    def __init__(self, settings: LiveSettings, handle: Callable[[bytes], Awaitable[dict[str, Any]]],
+                 aio: asyncio.AbstractEventLoop) -> None:
+        self.settings = settings
+        self._handle = handle
+        self._aio = aio
+        self._decimator = Decimator(settings.max_rate_hz)
+        self._server: Any = None
+        self._ctx: Any = None
+        self._step: Any = None
+        self._event: Any = None
+        self.host = settings.host
+        self.port = settings.port
+        self.sent = {STEP_TOPIC: 0, EVENT_TOPIC: 0}
+        self.failures = 0
+
+    @property
+    def url(self) -> str:
+        """The address to give Foxglove (``ws://HOST:PORT``)."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    @property
+    def downsampled(self) -> int:
+        """``/tank/step`` messages left out by ``max_rate_hz``."""
+        return self._decimator.dropped
+
+    def start(self) -> None:
+        """Listen; raises :class:`ConfigError` when the address cannot be bound."""
+        import foxglove
+        from foxglove.websocket import Capability
+
+        from daemon.monitor import listen_error
+
+        # a context of its own: these channels go to this server only (and close when it is dropped)
+        self._ctx = ctx = foxglove.Context()
+        self._step = foxglove.Channel(STEP_TOPIC, message_encoding="json", context=ctx, schema=foxglove.Schema(
+            name=STEP_SCHEMA_NAME, encoding="jsonschema", data=encode_json(STEP_SCHEMA)))
+        self._event = foxglove.Channel(EVENT_TOPIC, message_encoding="json", context=ctx, schema=foxglove.Schema(
+            name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=encode_json(EVENT_SCHEMA)))
+        request = foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
+            name="tankd.SetpointRequest", encoding="jsonschema", data=encode_json(SETPOINT_REQUEST_SCHEMA)))
+        service = foxglove.Service(SETPOINT_SERVICE, schema=foxglove.ServiceSchema("tankd.Setpoint", request=request),
+                                   handler=self._call)
+        try:
+            self._server = foxglove.start_server(
+                name="tankd", host=self.settings.host, port=self.settings.port, context=ctx,
+                capabilities=[Capability.Services], supported_encodings=["json"], services=[service],
+                message_backlog_size=self.settings.backlog)
+        except RuntimeError as exc:
+            reason = str(exc).split("FoxgloveError: ", 1)[-1]
+            raise listen_error("live", self.settings.host, self.settings.port, reason, " or --live HOST:PORT") from None
+        self.port = self._server.port
+
+    def publish(self, topic: str, data: bytes, ns: int, payload: Any) -> None:
+        """Recorder tap: send one encoded log message (on the recorder's thread; never raises, never waits)."""
+        try:
+            if topic == STEP_TOPIC:
+                if not self._decimator.keep(ns):
+                    return
+                self._step.log(data, log_time=ns)
+            else:
+                self._event.log(data, log_time=ns)
+            self.sent[topic] += 1
+        except Exception:  # noqa: BLE001 - the live view must never stop the log
+            self.failures += 1
+            if self.failures == 1:
+                log.exception("live view: a message could not be sent (further failures are only counted)")
+
+    def _call(self, request: Any) -> bytes:
+        """``/tank/setpoint`` (on an SDK thread): the control socket's set point request, or a refusal."""
+        if not self.settings.allow_commands:
+            raise CommandRefused("set point changes from the live view are off: set [live] allow_commands = true "
+                                 "in the configuration to allow them")
+        try:
+            body = json.loads(request.payload)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise CommandRefused('the request is not JSON; send {"spec": "H3=0.20"}') from None
+        spec = body.get("spec") if isinstance(body, dict) else None
+        line = encode_json({"cmd": "setpoint", "spec": spec})
+        try:
+            reply = asyncio.run_coroutine_threadsafe(self._handle(line), self._aio).result(_CALL_TIMEOUT_S)
+        except TimeoutError:
+            raise CommandRefused(f"the set point was not applied within {_CALL_TIMEOUT_S:.0f} s") from None
+        except RuntimeError:  # the event loop closed: the run is ending
+            raise CommandRefused("the daemon is stopping") from None
+        if not reply.get("ok"):
+            raise CommandRefused(str(reply.get("error")))
+        return encode_json(reply)
+
+    def stop(self) -> None:
+        """Close the server and its connections."""
+        if self._server is not None:
+            self._server.stop()
+            self._server = None

@@ -1,0 +1,302 @@
+"""Prometheus metrics of the running daemon: ``/metrics`` in the text format (``prometheus-client``).
+
+Every metric is named ``tankd_*``. Nothing is computed per cycle for them: a custom
+collector reads, at scrape time, the loop's own statistics (its counters, its last record
+and its latency histograms) through one function, :func:`read_snapshot`, and the event
+counts that :class:`EventCounts` keeps from the events the recorder writes (a tap on the
+recorder's writer thread; events are rare). The counters belong to the run, not to a log
+file, so they keep growing across log rotations; a restart of the daemon starts them
+again from zero, which Prometheus takes as a counter reset.
+
+Histograms come from the loop's 1 µs bins: a bucket ``le`` counts the values below it to
+the microsecond, and ``_sum`` takes each value at the centre of its bin.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+import time
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from daemon.config import check
+from daemon.logschema import EVENT_TOPIC
+
+if TYPE_CHECKING:
+    from daemon.loop import LatencyStats
+    from daemon.service import Service
+
+__all__ = ["MetricsSettings", "MetricsServer", "EventCounts", "Snapshot", "read_snapshot", "TankdCollector",
+           "LATENESS_BUCKETS_US", "DURATION_BUCKETS_US"]
+
+#: bucket bounds (µs) of ``tankd_lateness_seconds``
+LATENESS_BUCKETS_US = (10, 25, 50, 100, 150, 250, 500, 1000, 2500, 5000, 10000, 25000, 100000)
+#: bucket bounds (µs) of the compute and I/O time histograms
+DURATION_BUCKETS_US = (5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 100000)
+#: bins summed in one call: the scrape thread lets the loop thread in between
+_CHUNK = 2048
+
+
+@dataclass(frozen=True)
+class MetricsSettings:
+    """The ``[metrics]`` table.
+
+    Attributes:
+        enabled: serve ``/metrics``, default false.
+        host: address to listen on, default ``"127.0.0.1"`` (this host only; another
+            address is logged as a warning at start).
+        port: TCP port, default 9108 (0: any free port, logged at start).
+    """
+
+    enabled: bool = False
+    host: str = "127.0.0.1"
+    port: int = 9108
+
+    def __post_init__(self) -> None:
+        check(bool(self.host), "metrics.host", self.host, "an address of this host, e.g. '127.0.0.1'")
+        check(0 <= self.port <= 65535, "metrics.port", self.port, "a TCP port 1..65535 (0: any free port)")
+
+
+class EventCounts:
+    """Counts of the run's events by kind, interlocks by state, faults by problem, reconnects and design swaps."""
+
+    def __init__(self) -> None:
+        self.events: Counter[str] = Counter()
+        self.interlocks: Counter[str] = Counter()
+        self.faults: Counter[str] = Counter()
+        self.swaps: Counter[str] = Counter()
+        self.reconnects = 0
+
+    def tap(self, topic: str, data: bytes, ns: int, payload: Any) -> None:
+        """Recorder tap: count one written event (steps are ignored)."""
+        if topic != EVENT_TOPIC:
+            return
+        kind = payload.get("kind")
+        self.events[kind] += 1
+        if kind == "interlock" and payload.get("state") != "ok":
+            self.interlocks[str(payload.get("state"))] += 1
+        elif kind == "fault":
+            self.faults[str(payload.get("problem", "unknown"))] += 1
+        elif kind == "recovered" and payload.get("problem") == "reconnected":
+            self.reconnects += 1
+        elif kind in ("setpoint", "controller") and payload.get("phase") == "applied":
+            self.swaps[kind] += 1
+
+
+@dataclass(frozen=True)
+class Histogram:
+    """Cumulative bucket counts ``[(le in s, count), ..., ("+Inf", count)]`` and the sum (s)."""
+
+    buckets: list[tuple[str, float]]
+    sum_s: float
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What one scrape reports of the loop and the recorder."""
+
+    steps: int
+    overruns: int
+    skipped_ticks: int
+    dropped_steps: int
+    dropped_events: int
+    period_s: float
+    h: Sequence[float | None]
+    h_true: Sequence[float | None] | None
+    h_ref: Sequence[float]
+    u_ref: float
+    u: float | None
+    interlock: str
+    controller: str
+    lateness: Histogram
+    compute: Histogram
+    io: Histogram
+
+
+def _histogram(stats: LatencyStats, bounds_us: Sequence[int]) -> Histogram:
+    """Buckets of a :class:`~daemon.loop.LatencyStats` (1 µs bins, the last one open-ended), read in chunks.
+
+    Only the bins up to the largest value seen can be non-zero (and the open-ended one),
+    so the work grows with the largest value, not with the number of bins.
+    """
+    bins, limit = stats._bins, stats._limit  # noqa: SLF001 - the one reader of the loop's bins
+    top = min(int(stats.max_us) + 1, limit)
+    cumulative = [0] * len(bounds_us)
+    total = 0
+    weighted = 0.0
+    edges = [min(b, top) for b in bounds_us]
+    start = 0
+    for i, edge in enumerate(edges):
+        for a in range(start, edge, _CHUNK):
+            b = min(a + _CHUNK, edge)
+            chunk = bins[a:b]
+            total += sum(chunk)
+            weighted += sum(map(operator.mul, range(a, b), chunk))
+        start = max(start, edge)
+        cumulative[i] = total
+    for a in range(start, top, _CHUNK):
+        chunk = bins[a:min(a + _CHUNK, top)]
+        total += sum(chunk)
+        weighted += sum(map(operator.mul, range(a, a + len(chunk)), chunk))
+    beyond = bins[limit]
+    in_bins = total
+    total += beyond
+    sum_us = weighted + 0.5 * in_bins + beyond * stats.max_us
+    buckets = [(repr(b / 1e6), float(c)) for b, c in zip(bounds_us, cumulative)] + [("+Inf", float(total))]
+    return Histogram(buckets, sum_us / 1e6)
+
+
+def read_snapshot(service: Service) -> Snapshot | None:
+    """The loop's and the recorder's statistics now (None before the loop exists).
+
+    The one place that reads the running loop for the metrics: plain attribute reads, each
+    atomic, and the histograms in short chunks, so a scrape never holds the loop up.
+    """
+    loop = service.loop
+    if loop is None:
+        return None
+    rec = loop.last_record or {}
+    ref = loop.ref
+    recorder = service.recorder
+    return Snapshot(
+        steps=loop.k,
+        overruns=loop.overruns,
+        skipped_ticks=loop.skipped_ticks,
+        dropped_steps=recorder.dropped_steps,
+        dropped_events=recorder.dropped_events,
+        period_s=loop.period,
+        h=rec.get("h") or (None, None, None),
+        h_true=rec.get("h_true"),
+        h_ref=tuple(ref.h),
+        u_ref=float(ref.u),
+        u=rec.get("u"),
+        interlock=loop.interlock,
+        controller=loop.controller.name,
+        lateness=_histogram(loop.lateness, LATENESS_BUCKETS_US),
+        compute=_histogram(loop.compute, DURATION_BUCKETS_US),
+        io=_histogram(loop.io, DURATION_BUCKETS_US),
+    )
+
+
+def _num(v: float | None) -> float:
+    return math.nan if v is None else float(v)
+
+
+#: the interlock states of the loop (``/tank/step`` field ``interlock``)
+_INTERLOCK_STATES = ("ok", "hold", "fault", "overflow")
+
+
+class TankdCollector:
+    """A ``prometheus_client`` collector: the families of one scrape, built from :func:`read_snapshot`."""
+
+    def __init__(self, service: Service, events: EventCounts) -> None:
+        self.service = service
+        self.events = events
+        self.started = time.monotonic()
+
+    def collect(self) -> Iterator[Any]:
+        """Yield the metric families (called by the HTTP thread at each scrape)."""
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+
+        yield GaugeMetricFamily("tankd_uptime_seconds", "time since the service activated (s)",
+                                value=time.monotonic() - self.started)
+        s = read_snapshot(self.service)
+        if s is None:
+            return
+        counters = (
+            ("tankd_steps", "control cycles run", s.steps),
+            ("tankd_overruns", "cycles that ended past the next deadline", s.overruns),
+            ("tankd_skipped_ticks", "ticks skipped after overruns", s.skipped_ticks),
+            ("tankd_reconnects", "links to the plant restored by the driver", self.events.reconnects),
+        )
+        for name, doc, value in counters:
+            yield CounterMetricFamily(name, doc, value=value)
+        dropped = CounterMetricFamily("tankd_dropped_records", "records the recorder dropped (queue full)",
+                                      labels=["kind"])
+        dropped.add_metric(["step"], s.dropped_steps)
+        dropped.add_metric(["event"], s.dropped_events)
+        yield dropped
+        for name, doc, label, counts in (
+            ("tankd_events", "events written to the log, by kind", "kind", self.events.events),
+            ("tankd_interlocks", "interlocks entered, by state", "state", self.events.interlocks),
+            ("tankd_faults", "faults, by problem", "problem", self.events.faults),
+            ("tankd_design_swaps", "set points and controllers swapped in, by kind", "kind", self.events.swaps),
+        ):
+            family = CounterMetricFamily(name, doc, labels=[label])
+            for key, value in sorted(dict(counts).items()):
+                family.add_metric([key], value)
+            yield family
+        levels = GaugeMetricFamily("tankd_level_meters", "measured levels (m); NaN when not a number", labels=["tank"])
+        setpoint = GaugeMetricFamily("tankd_setpoint_meters", "set point in force (m)", labels=["tank"])
+        for i in range(3):
+            levels.add_metric([str(i + 1)], _num(s.h[i]))
+            setpoint.add_metric([str(i + 1)], s.h_ref[i])
+        yield levels
+        yield setpoint
+        if s.h_true is not None:
+            true = GaugeMetricFamily("tankd_true_level_meters", "true levels (m), when the plant knows them (FMU)",
+                                     labels=["tank"])
+            for i in range(3):
+                true.add_metric([str(i + 1)], _num(s.h_true[i]))
+            yield true
+        yield GaugeMetricFamily("tankd_setpoint_volts", "equilibrium pump voltage of the set point (V)", value=s.u_ref)
+        yield GaugeMetricFamily("tankd_pump_volts", "applied pump voltage (V); NaN while the pump is stopped",
+                                value=_num(s.u))
+        yield GaugeMetricFamily("tankd_period_seconds", "loop period (s)", value=s.period_s)
+        state = GaugeMetricFamily("tankd_interlock_state", "1 for the interlock state in force", labels=["state"])
+        for name in _INTERLOCK_STATES:
+            state.add_metric([name], 1.0 if s.interlock == name else 0.0)
+        yield state
+        info = GaugeMetricFamily("tankd_controller_info", "the controller in force", labels=["controller"])
+        info.add_metric([s.controller], 1.0)
+        yield info
+        for name, doc, hist in (
+            ("tankd_lateness_seconds", "wake-up time after the cycle's deadline (s)", s.lateness),
+            ("tankd_compute_seconds", "time in the controller's update (s)", s.compute),
+            ("tankd_io_seconds", "time in the driver's read and write of a cycle (s)", s.io),
+        ):
+            family = HistogramMetricFamily(name, doc)
+            family.add_metric([], hist.buckets, hist.sum_s)
+            yield family
+
+
+class MetricsServer:
+    """``/metrics`` over HTTP on a thread of ``prometheus_client``'s own, from a registry of its own."""
+
+    def __init__(self, settings: MetricsSettings, service: Service) -> None:
+        self.settings = settings
+        self.service = service
+        self.events = EventCounts()
+        self.host = settings.host
+        self.port = settings.port
+        self._httpd: Any = None
+
+    @property
+    def url(self) -> str:
+        """The scrape address."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/metrics"
+
+    def start(self) -> None:
+        """Listen; raises :class:`~daemon.config.ConfigError` when the address cannot be bound."""
+        from prometheus_client import CollectorRegistry, start_http_server
+
+        from daemon.monitor import listen_error
+
+        registry = CollectorRegistry(auto_describe=False)
+        registry.register(TankdCollector(self.service, self.events))  # type: ignore[arg-type]
+        try:
+            self._httpd, _ = start_http_server(self.settings.port, addr=self.settings.host, registry=registry)
+        except OSError as exc:
+            raise listen_error("metrics", self.settings.host, self.settings.port, exc.strerror or str(exc), "") from None
+        self.port = self._httpd.server_port
+
+    def stop(self) -> None:
+        """Stop serving and close the socket."""
+        if self._httpd is not None:
+            self._httpd.shutdown()
+            self._httpd.server_close()
+            self._httpd = None
