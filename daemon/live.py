@@ -27,7 +27,7 @@ from typing import Any
 from daemon.config import ConfigError, check
 from daemon.logschema import EVENT_SCHEMA, EVENT_SCHEMA_NAME, EVENT_TOPIC, STEP_SCHEMA, STEP_SCHEMA_NAME, STEP_TOPIC, encode_json
 
-__all__ = ["LiveSettings", "LiveServer", "Decimator", "CommandRefused", "apply_live_flag", "SETPOINT_SERVICE",
+__all__ = ["LiveSettings", "LiveServer", "Decimator", "SetpointRefused", "apply_live_flag", "SETPOINT_SERVICE",
            "SETPOINT_REQUEST_SCHEMA"]
 
 log = logging.getLogger("tankd")
@@ -93,8 +93,8 @@ def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
         table["host"] = host.strip("[]")
 
 
-class CommandRefused(Exception):
-    """A service call that is not carried out; the SDK answers it with a call failure naming the reason."""
+class SetpointRefused(Exception):
+    """A set point call not carried out: the client gets a call failure ``SetpointRefused: <reason>``."""
 
 
 class Decimator:
@@ -200,22 +200,22 @@ class LiveServer:
     def _call(self, request: Any) -> bytes:
         """``/tank/setpoint`` (on an SDK thread): the control socket's set point request, or a refusal."""
         if not self.settings.allow_commands:
-            raise CommandRefused("set point changes from the live view are off: set [live] allow_commands = true "
+            raise SetpointRefused("set point changes from the live view are off: set [live] allow_commands = true "
                                  "in the configuration to allow them")
         try:
             body = json.loads(request.payload)
         except (json.JSONDecodeError, UnicodeDecodeError):
-            raise CommandRefused('the request is not JSON; send {"spec": "H3=0.20"}') from None
+            raise SetpointRefused('the request is not JSON; send {"spec": "H3=0.20"}') from None
         spec = body.get("spec") if isinstance(body, dict) else None
         line = encode_json({"cmd": "setpoint", "spec": spec})
         try:
             reply = asyncio.run_coroutine_threadsafe(self._handle(line), self._aio).result(_CALL_TIMEOUT_S)
         except TimeoutError:
-            raise CommandRefused(f"the set point was not applied within {_CALL_TIMEOUT_S:.0f} s") from None
+            raise SetpointRefused(f"the set point was not applied within {_CALL_TIMEOUT_S:.0f} s") from None
         except RuntimeError:  # the event loop closed: the run is ending
-            raise CommandRefused("the daemon is stopping") from None
+            raise SetpointRefused("the daemon is stopping") from None
         if not reply.get("ok"):
-            raise CommandRefused(str(reply.get("error")))
+            raise SetpointRefused(str(reply.get("error")))
         return encode_json(reply)
 
     def stop(self) -> None:

@@ -162,8 +162,10 @@ def test_a_stalled_client_is_bounded_by_its_backlog_and_costs_the_log_nothing(tm
             await client.subscribe("/tank/step")
             k_sub = d.status()["k"]
             k_resume = d.wait_k(k_sub + 40000, timeout=120)  # the client reads nothing meanwhile
-            while await client.receive(2):
-                pass
+            # read again: what was queued during the stall, until the first step after it
+            while not client.messages or json.loads(client.messages[-1].data)["k"] <= k_resume:
+                assert await client.receive(10), "the stalled client gets nothing once it reads again"
+            await client.close()
             return k_sub, k_resume, client
 
         k_sub, k_resume, client = asyncio.run(stall())
@@ -227,8 +229,8 @@ def test_live_commands_when_allowed_go_through_the_control_sockets_validation(tm
     assert status["setpoint"] == "H3=0.20"
     assert status["h_ref"] == pytest.approx(list(expected.h), abs=1e-12)
     # the same refusal, word for word, as the control socket's
-    assert bad == {"failure": socket_bad["error"]} and socket_bad["ok"] is False
-    assert malformed == {"failure": socket_malformed["error"]}
+    assert bad == {"failure": f"SetpointRefused: {socket_bad['error']}"} and socket_bad["ok"] is False
+    assert malformed == {"failure": f"SetpointRefused: {socket_malformed['error']}"}
 
 
 def test_max_rate_hz_thins_the_steps_on_their_log_times(tmp_path: Path) -> None:
