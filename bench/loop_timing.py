@@ -11,6 +11,14 @@ its speed as a multiple of real time (median of ``--fast-repeats`` runs).
 
     python bench/loop_timing.py                       # 60 s per run at 100 Hz and 1 kHz
     python bench/loop_timing.py --seconds 10 --json timing.json
+    python bench/loop_timing.py --live --seconds 30   # live view and metrics on, side by side with off
+
+With ``--live`` the runs are at 100 Hz, thread tick, one after the other: live view and
+metrics off; both on with one Foxglove client subscribed and reading and ``/metrics``
+scraped every second (bench/live_client.py, in a process of its own, as a remote client
+would be); both on with a client that subscribes and then stops reading for the whole
+run. Each row adds the daemon's resident memory growth during the run and what the
+client received.
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
 core at 100 Hz; S1 fast >= 100x real time.
@@ -21,7 +29,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
+import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -32,19 +43,20 @@ from daemon.service import Service, build
 from daemon.settings import load_settings
 
 
-def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool) -> Any:
+def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool, extra: str = "") -> Any:
     cfg = tmp / f"{tag}.toml"
     lines = ["[loop]"] + [f"{k} = {json.dumps(v)}" for k, v in loop.items()]
-    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', 'status_line = "off"', "notify = false"]
+    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', 'status_line = "off"', "notify = false", extra]
     cfg.write_text("\n".join(lines) + "\n")
     args = argparse.Namespace(config=cfg, plant="fmu", port=None, controller=None, scenario="S1", setpoint=None,
                               duration=duration, fast=fast, log_dir=tmp / tag, socket=None)
     return load_settings(args)
 
 
-def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False) -> dict[str, Any]:
-    """One service run; returns its timing row."""
-    settings = _settings(tmp, tag, loop, duration, fast)
+def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False,
+             extra: str = "") -> dict[str, Any]:
+    """One service run (``extra``: more TOML tables); returns its timing row."""
+    settings = _settings(tmp, tag, loop, duration, fast, extra)
     controller, driver, recorder = build(settings)
     service = Service(settings, controller, driver, recorder)
     code, result = asyncio.run(service.run())
@@ -78,6 +90,49 @@ def _table(rows: list[dict[str, Any]]) -> str:
     return markdown_table(rows, cols)
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def live_rows(tmp: Path, seconds: float, priority: int) -> list[dict[str, Any]]:
+    """The ``--live`` comparison: off, on with a reading client, on with a stalled client."""
+    rows = []
+    loop: dict[str, Any] = {"period": 0.01, "realtime_priority": priority}
+    for n, mode in enumerate(("off", "reading client", "stalled client")):
+        print(f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr)
+        if mode == "off":
+            rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
+            continue
+        live, metrics = _free_port(), _free_port()
+        extra = f"[live]\nenabled = true\nport = {live}\n[metrics]\nenabled = true\nport = {metrics}\n"
+        client = subprocess.Popen(
+            [sys.executable, str(Path(__file__).with_name("live_client.py")), "--url", f"ws://127.0.0.1:{live}",
+             "--metrics", f"http://127.0.0.1:{metrics}/metrics", "--pid", str(os.getpid()),
+             "--seconds", str(seconds - 3), *(["--stall"] if mode == "stalled client" else [])],
+            stdout=subprocess.PIPE, text=True)
+        row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
+        out, _ = client.communicate(timeout=60)
+        seen = json.loads(out)
+        rows.append({**row, "mode": mode, "client_messages": seen["messages"], "scrapes": seen["scrapes"],
+                     "rss_growth_mb": (seen["rss_end_kb"] - seen["rss_start_kb"]) / 1024})
+    return rows
+
+
+def _live_table(rows: list[dict[str, Any]]) -> str:
+    for r in rows:
+        r.setdefault("client_messages", 0)
+        r.setdefault("scrapes", 0)
+        r.setdefault("rss_growth_mb", float("nan"))
+    cols = [("mode", "live view and metrics", "s"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
+            ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+            ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("dropped_records", "dropped", "d"),
+            ("cpu_percent", "CPU %", ".1f"), ("client_messages", "client msgs", "d"), ("scrapes", "scrapes", "d"),
+            ("rss_growth_mb", "RSS growth MB", ".1f")]
+    return markdown_table(rows, cols)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each real-time run (s), default 60")
@@ -86,7 +141,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
     ap.add_argument("--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)")
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
+    ap.add_argument("--live", action="store_true", help="compare live view and metrics on and off instead")
     args = ap.parse_args(argv)
+    if args.live:
+        with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
+            rows = live_rows(Path(tmpname), args.seconds, args.priority)
+        print(_live_table(rows))
+        off = rows[0]
+        for r in rows[1:]:
+            print(f"{r['mode']}: p99 lateness {r['lateness_us_p99'] - off['lateness_us_p99']:+.0f} µs against off")
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        return 0
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         tmp = Path(tmpname)

@@ -150,12 +150,15 @@ class LatencyStats:
         self._limit = limit_us
         self.count = 0
         self.max_us = 0.0
+        #: the sum of the durations (µs), for the metrics' histogram sums
+        self.sum_us = 0.0
 
     def add(self, us: float) -> None:
         """Record one duration (µs); negative values count as 0."""
         i = int(us) if us > 0 else 0
         self._bins[i if i < self._limit else self._limit] += 1
         self.count += 1
+        self.sum_us += us
         if us > self.max_us:
             self.max_us = us
 

@@ -9,13 +9,12 @@ file, so they keep growing across log rotations; a restart of the daemon starts 
 again from zero, which Prometheus takes as a counter reset.
 
 Histograms come from the loop's 1 µs bins: a bucket ``le`` counts the values below it to
-the microsecond, and ``_sum`` takes each value at the centre of its bin.
+the microsecond; ``_sum`` is the loop's own sum.
 """
 
 from __future__ import annotations
 
 import math
-import operator
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -122,29 +121,21 @@ def _histogram(stats: LatencyStats, bounds_us: Sequence[int]) -> Histogram:
     Only the bins up to the largest value seen can be non-zero (and the open-ended one),
     so the work grows with the largest value, not with the number of bins.
     """
+    sum_us = stats.sum_us
     bins, limit = stats._bins, stats._limit  # noqa: SLF001 - the one reader of the loop's bins
     top = min(int(stats.max_us) + 1, limit)
-    cumulative = [0] * len(bounds_us)
+    cumulative = []
     total = 0
-    weighted = 0.0
-    edges = [min(b, top) for b in bounds_us]
     start = 0
-    for i, edge in enumerate(edges):
+    for bound in bounds_us:
+        edge = min(bound, top)
         for a in range(start, edge, _CHUNK):
-            b = min(a + _CHUNK, edge)
-            chunk = bins[a:b]
-            total += sum(chunk)
-            weighted += sum(map(operator.mul, range(a, b), chunk))
+            total += sum(bins[a:min(a + _CHUNK, edge)])
         start = max(start, edge)
-        cumulative[i] = total
+        cumulative.append(total)
     for a in range(start, top, _CHUNK):
-        chunk = bins[a:min(a + _CHUNK, top)]
-        total += sum(chunk)
-        weighted += sum(map(operator.mul, range(a, a + len(chunk)), chunk))
-    beyond = bins[limit]
-    in_bins = total
-    total += beyond
-    sum_us = weighted + 0.5 * in_bins + beyond * stats.max_us
+        total += sum(bins[a:min(a + _CHUNK, top)])
+    total += bins[limit]
     buckets = [(repr(b / 1e6), float(c)) for b, c in zip(bounds_us, cumulative)] + [("+Inf", float(total))]
     return Histogram(buckets, sum_us / 1e6)
 
