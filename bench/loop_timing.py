@@ -17,8 +17,8 @@ With ``--live`` the runs are at 100 Hz, thread tick, one after the other: live v
 metrics off; both on with one Foxglove client subscribed and reading and ``/metrics``
 scraped every second (bench/live_client.py, in a process of its own, as a remote client
 would be); both on with a client that subscribes and then stops reading for the whole
-run. Each row adds the daemon's resident memory growth during the run and what the
-client received.
+run; off again (the two off runs bracket the drift of a shared machine's load). Each row
+adds the daemon's resident memory growth during the run and what the client received.
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
 core at 100 Hz; S1 fast >= 100x real time.
@@ -100,7 +100,7 @@ def live_rows(tmp: Path, seconds: float, priority: int) -> list[dict[str, Any]]:
     """The ``--live`` comparison: off, on with a reading client, on with a stalled client."""
     rows = []
     loop: dict[str, Any] = {"period": 0.01, "realtime_priority": priority}
-    for n, mode in enumerate(("off", "reading client", "stalled client")):
+    for n, mode in enumerate(("off", "reading client", "stalled client", "off")):
         print(f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr)
         if mode == "off":
             rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
@@ -147,9 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
             rows = live_rows(Path(tmpname), args.seconds, args.priority)
         print(_live_table(rows))
-        off = rows[0]
-        for r in rows[1:]:
-            print(f"{r['mode']}: p99 lateness {r['lateness_us_p99'] - off['lateness_us_p99']:+.0f} µs against off")
+        off = statistics.mean(r["lateness_us_p99"] for r in rows if r["mode"] == "off")
+        for r in rows:
+            if r["mode"] != "off":
+                print(f"{r['mode']}: p99 lateness {r['lateness_us_p99'] - off:+.0f} µs against the mean of the off runs")
         if args.json:
             args.json.write_text(json.dumps(rows, indent=2) + "\n")
         return 0

@@ -419,6 +419,11 @@ def test_the_example_configuration_documents_live_and_metrics() -> None:
     for table, cls in (("live", LiveSettings), ("metrics", MetricsSettings)):
         assert set(data[table]) == {f.name for f in dataclasses.fields(cls)}, table
         assert data[table]["enabled"] is False and data[table]["host"] == "127.0.0.1"
-    unit = (ROOT / "deploy" / "tankd.service").read_text()
-    for directive in ("IPAddressDeny", "RestrictAddressFamilies", "PrivateNetwork"):
-        assert directive not in unit or "AF_INET" in unit
+    # the unit's sandboxing lets the service listen on localhost: no private network, no
+    # address deny without localhost allowed, no address families without AF_INET
+    directives = [line.split("=", 1) for line in (ROOT / "deploy" / "tankd.service").read_text().splitlines()
+                  if "=" in line and not line.startswith("#")]
+    unit = {key.strip(): value.strip() for key, value in directives}
+    assert unit.get("PrivateNetwork", "no") == "no"
+    assert "IPAddressDeny" not in unit or "localhost" in unit.get("IPAddressAllow", "")
+    assert "RestrictAddressFamilies" not in unit or "AF_INET" in unit["RestrictAddressFamilies"]
