@@ -17,8 +17,9 @@ With ``--live`` the runs are at 100 Hz, thread tick, one after the other: live v
 metrics off; both on with one Foxglove client subscribed and reading and ``/metrics``
 scraped every second (bench/live_client.py, in a process of its own, as a remote client
 would be); both on with a client that subscribes and then stops reading for the whole
-run; off again (the two off runs bracket the drift of a shared machine's load). Each row
-adds the daemon's resident memory growth during the run and what the client received.
+run; ``--repeats`` times in turn, so that the drift of a shared machine's load falls on
+all three alike; the medians per mode are compared. Each row adds the daemon's resident
+memory growth during the run and what the client received.
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
 core at 100 Hz; S1 fast >= 100x real time.
@@ -96,11 +97,14 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def live_rows(tmp: Path, seconds: float, priority: int) -> list[dict[str, Any]]:
-    """The ``--live`` comparison: off, on with a reading client, on with a stalled client."""
+LIVE_MODES = ("off", "reading client", "stalled client")
+
+
+def live_rows(tmp: Path, seconds: float, priority: int, repeats: int) -> list[dict[str, Any]]:
+    """The ``--live`` comparison: off, on with a reading client, on with a stalled client, ``repeats`` times."""
     rows = []
     loop: dict[str, Any] = {"period": 0.01, "realtime_priority": priority}
-    for n, mode in enumerate(("off", "reading client", "stalled client", "off")):
+    for n, mode in enumerate(LIVE_MODES * repeats):
         print(f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr)
         if mode == "off":
             rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
@@ -110,7 +114,7 @@ def live_rows(tmp: Path, seconds: float, priority: int) -> list[dict[str, Any]]:
         client = subprocess.Popen(
             [sys.executable, str(Path(__file__).with_name("live_client.py")), "--url", f"ws://127.0.0.1:{live}",
              "--metrics", f"http://127.0.0.1:{metrics}/metrics", "--pid", str(os.getpid()),
-             "--seconds", str(seconds - 3), *(["--stall"] if mode == "stalled client" else [])],
+             "--seconds", str(seconds - 2), *(["--stall"] if mode == "stalled client" else [])],
             stdout=subprocess.PIPE, text=True)
         row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
         out, _ = client.communicate(timeout=60)
@@ -142,15 +146,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)")
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     ap.add_argument("--live", action="store_true", help="compare live view and metrics on and off instead")
+    ap.add_argument("--repeats", type=int, default=1, help="--live: rounds of the three runs (default 1)")
     args = ap.parse_args(argv)
     if args.live:
         with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
-            rows = live_rows(Path(tmpname), args.seconds, args.priority)
+            rows = live_rows(Path(tmpname), args.seconds, args.priority, args.repeats)
         print(_live_table(rows))
-        off = statistics.mean(r["lateness_us_p99"] for r in rows if r["mode"] == "off")
-        for r in rows:
-            if r["mode"] != "off":
-                print(f"{r['mode']}: p99 lateness {r['lateness_us_p99'] - off:+.0f} µs against the mean of the off runs")
+        p99 = {m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m) for m in LIVE_MODES}
+        for mode in LIVE_MODES[1:]:
+            print(f"{mode}: median p99 lateness {p99[mode]:.0f} µs, {p99[mode] - p99['off']:+.0f} µs against off "
+                  f"({p99['off']:.0f} µs), over {args.repeats} run(s) each")
         if args.json:
             args.json.write_text(json.dumps(rows, indent=2) + "\n")
         return 0

@@ -162,6 +162,7 @@ class LiveServer:
 
         from daemon.monitor import listen_error
 
+        foxglove.set_log_level("WARNING")  # its warnings (a client's outbox full) join the daemon's log
         # a context of its own: these channels go to this server only (and close when it is dropped)
         self._ctx = ctx = foxglove.Context()
         self._step = foxglove.Channel(STEP_TOPIC, message_encoding="json", context=ctx, schema=foxglove.Schema(

@@ -24,9 +24,9 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 from typing import IO, Any, Literal
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
