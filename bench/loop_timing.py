@@ -100,8 +100,12 @@ def _free_port() -> int:
 LIVE_MODES = ("off", "reading client", "stalled client")
 
 
-def live_rows(tmp: Path, seconds: float, priority: int, repeats: int) -> list[dict[str, Any]]:
-    """The ``--live`` comparison: off, on with a reading client, on with a stalled client, ``repeats`` times."""
+def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nice: int) -> list[dict[str, Any]]:
+    """The ``--live`` comparison: off, on with a reading client, on with a stalled client, ``repeats`` times.
+
+    ``client_nice``: the client process's nice value (it shares this machine's cores with
+    the daemon, which a client on another machine does not).
+    """
     rows = []
     loop: dict[str, Any] = {"period": 0.01, "realtime_priority": priority}
     for n, mode in enumerate(LIVE_MODES * repeats):
@@ -115,7 +119,7 @@ def live_rows(tmp: Path, seconds: float, priority: int, repeats: int) -> list[di
             [sys.executable, str(Path(__file__).with_name("live_client.py")), "--url", f"ws://127.0.0.1:{live}",
              "--metrics", f"http://127.0.0.1:{metrics}/metrics", "--pid", str(os.getpid()),
              "--seconds", str(seconds - 2), *(["--stall"] if mode == "stalled client" else [])],
-            stdout=subprocess.PIPE, text=True)
+            stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(client_nice))
         row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
         out, _ = client.communicate(timeout=60)
         seen = json.loads(out)
@@ -147,10 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     ap.add_argument("--live", action="store_true", help="compare live view and metrics on and off instead")
     ap.add_argument("--repeats", type=int, default=1, help="--live: rounds of the three runs (default 1)")
+    ap.add_argument("--client-nice", type=int, default=0, help="--live: nice value of the client process (default 0)")
     args = ap.parse_args(argv)
     if args.live:
         with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
-            rows = live_rows(Path(tmpname), args.seconds, args.priority, args.repeats)
+            rows = live_rows(Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice)
         print(_live_table(rows))
         p99 = {m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m) for m in LIVE_MODES}
         for mode in LIVE_MODES[1:]:

@@ -18,6 +18,7 @@ control socket's own request handling; without it the service refuses every call
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
 import logging
 from collections.abc import Awaitable, Callable
@@ -143,6 +144,7 @@ class LiveServer:
         self.port = settings.port
         self.sent = {STEP_TOPIC: 0, EVENT_TOPIC: 0}
         self.failures = 0
+        self._pending: set[concurrent.futures.Future[dict[str, Any]]] = set()
 
     @property
     def url(self) -> str:
@@ -210,17 +212,26 @@ class LiveServer:
         spec = body.get("spec") if isinstance(body, dict) else None
         line = encode_json({"cmd": "setpoint", "spec": spec})
         try:
-            reply = asyncio.run_coroutine_threadsafe(self._handle(line), self._aio).result(_CALL_TIMEOUT_S)
-        except TimeoutError:
-            raise SetpointRefused(f"the set point was not applied within {_CALL_TIMEOUT_S:.0f} s") from None
+            pending = asyncio.run_coroutine_threadsafe(self._handle(line), self._aio)
         except RuntimeError:  # the event loop closed: the run is ending
             raise SetpointRefused("the daemon is stopping") from None
+        self._pending.add(pending)
+        try:
+            reply = pending.result(_CALL_TIMEOUT_S)
+        except TimeoutError:
+            raise SetpointRefused(f"the set point was not applied within {_CALL_TIMEOUT_S:.0f} s") from None
+        except concurrent.futures.CancelledError:  # stop() while the call waited
+            raise SetpointRefused("the daemon is stopping") from None
+        finally:
+            self._pending.discard(pending)
         if not reply.get("ok"):
             raise SetpointRefused(str(reply.get("error")))
         return encode_json(reply)
 
     def stop(self) -> None:
-        """Close the server and its connections."""
+        """Close the server and its connections; a set point call still waiting is refused."""
+        for pending in list(self._pending):
+            pending.cancel()
         if self._server is not None:
             self._server.stop()
             self._server = None
