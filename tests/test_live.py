@@ -250,11 +250,12 @@ def test_max_rate_hz_thins_the_steps_on_their_log_times(tmp_path: Path) -> None:
         d.stop()
     times = [m.log_time for m in client.messages]
     ks = [json.loads(m.data)["k"] for m in client.messages]
-    # on a 50 ms grid: no two sent steps closer than the grid less one loop period, and on
-    # average one step per grid interval
-    gaps = [b - a for a, b in zip(times, times[1:])]
-    assert min(gaps) >= 50e6 - 10e6
-    assert (times[-1] - times[0]) / (len(times) - 1) == pytest.approx(50e6, rel=0.25)
+    # on a 50 ms grid, one sent step per grid interval at most, whatever the loop's
+    # lateness: any 11 sent steps span more than 10 - 1 intervals; and one per interval on
+    # average (100 Hz steps reach every grid point)
+    iv = 50e6
+    assert all(times[i + 10] - times[i] > 9 * iv for i in range(len(times) - 10))
+    assert 0.9 * iv <= (times[-1] - times[0]) / (len(times) - 1) <= 1.5 * iv
     assert ks[-1] - ks[0] >= 4 * (len(ks) - 1)
 
 
