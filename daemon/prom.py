@@ -244,6 +244,17 @@ class TankdCollector:
         info = GaugeMetricFamily("tankd_controller_info", "the controller in force", labels=["controller"])
         info.add_metric([s.controller], 1.0)
         yield info
+        live = self.service.monitoring.live
+        if live is not None:
+            sent = CounterMetricFamily("tankd_live_messages", "messages handed to the live view's clients, by topic",
+                                       labels=["topic"])
+            for topic, count in dict(live.sent).items():
+                sent.add_metric([topic], count)
+            yield sent
+            yield CounterMetricFamily("tankd_live_downsampled", "/tank/step messages left out by live.max_rate_hz",
+                                      value=live.downsampled)
+            yield CounterMetricFamily("tankd_live_failures", "messages the live view failed to send",
+                                      value=live.failures)
         for name, doc, hist in (
             ("tankd_lateness_seconds", "wake-up time after the cycle's deadline (s)", s.lateness),
             ("tankd_compute_seconds", "time in the controller's update (s)", s.compute),

@@ -235,7 +235,8 @@ def test_live_commands_when_allowed_go_through_the_control_sockets_validation(tm
 
 def test_max_rate_hz_thins_the_steps_on_their_log_times(tmp_path: Path) -> None:
     port = free_port()
-    cfg = f"[live]\nenabled = true\nport = {port}\nmax_rate_hz = 20.0\n"
+    mport = free_port()
+    cfg = f"[live]\nenabled = true\nport = {port}\nmax_rate_hz = 20.0\n[metrics]\nenabled = true\nport = {mport}\n"
     with Daemon(tmp_path, "--duration", "0", config=cfg) as d:
 
         async def watch() -> FoxgloveClient:
@@ -247,7 +248,13 @@ def test_max_rate_hz_thins_the_steps_on_their_log_times(tmp_path: Path) -> None:
             return client
 
         client = asyncio.run(watch())
+        metrics = scrape(mport)
         d.stop()
+    # the live view's own counters: about four steps of five left out
+    sent = metrics["tankd_live_messages_total", (("topic", "/tank/step"),)]
+    left_out = metrics["tankd_live_downsampled_total", ()]
+    assert sent >= len(client.messages) and 3 * sent <= left_out <= 5 * sent + 10
+    assert metrics["tankd_live_failures_total", ()] == 0
     times = [m.log_time for m in client.messages]
     ks = [json.loads(m.data)["k"] for m in client.messages]
     # on a 50 ms grid, one sent step per grid interval at most, whatever the loop's
