@@ -56,6 +56,13 @@ async def _scrape(url: str, until: float, pid: int, out: dict[str, Any]) -> None
 
 
 async def main_async(args: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {"messages": 0, "scrapes": 0, "scrape_errors": 0, "scrape_bytes": 0,
+                           "rss_start_kb": rss_kb(args.pid), "rss_max_kb": 0}
+    until = time.monotonic() + args.seconds
+    if args.no_live:
+        await _scrape(args.metrics, until, args.pid, out)
+        out["rss_end_kb"] = rss_kb(args.pid)
+        return out
     ws = await _connect(args.url, 60)
     channels: dict[str, int] = {}
     while len(channels) < 2:
@@ -64,10 +71,9 @@ async def main_async(args: argparse.Namespace) -> dict[str, Any]:
             channels.update({c["topic"]: c["id"] for c in op["channels"]})
     await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
         {"id": 1, "channelId": channels["/tank/step"]}, {"id": 2, "channelId": channels["/tank/event"]}]}))
-    out: dict[str, Any] = {"messages": 0, "scrapes": 0, "scrape_errors": 0, "scrape_bytes": 0,
-                           "rss_start_kb": rss_kb(args.pid), "rss_max_kb": 0}
+    out["rss_start_kb"] = rss_kb(args.pid)
     until = time.monotonic() + args.seconds
-    scraper = asyncio.create_task(_scrape(args.metrics, until, args.pid, out))
+    scraper = asyncio.create_task(_scrape(args.metrics, until if not args.no_scrape else 0.0, args.pid, out))
     if args.stall:
         await scraper  # subscribed, and never reads
     else:
@@ -90,6 +96,8 @@ def main() -> int:
     ap.add_argument("--pid", type=int, required=True, help="the daemon's process id (memory samples)")
     ap.add_argument("--seconds", type=float, required=True, help="how long to watch and scrape")
     ap.add_argument("--stall", action="store_true", help="subscribe, then never read")
+    ap.add_argument("--no-scrape", action="store_true", help="watch only, do not scrape")
+    ap.add_argument("--no-live", action="store_true", help="scrape only, do not connect to the live view")
     ap.add_argument("--json", type=Path, help="also write the result to this file")
     args = ap.parse_args()
     result = json.dumps(asyncio.run(main_async(args)))

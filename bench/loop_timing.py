@@ -18,7 +18,9 @@ metrics off; both on with one Foxglove client subscribed and reading and ``/metr
 scraped every second (bench/live_client.py, in a process of its own, as a remote client
 would be); both on with a client that subscribes and then stops reading for the whole
 run; ``--repeats`` times in turn, so that the drift of a shared machine's load falls on
-all three alike; the medians per mode are compared. Each row adds the daemon's resident
+all three alike; the medians per mode are compared. ``--attribute`` runs the reading
+client's two parts apart instead: the client reading without scrapes, and the scrapes
+alone (live view on, no client). Each row adds the daemon's resident
 memory growth during the run and what the client received.
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
@@ -98,9 +100,13 @@ def _free_port() -> int:
 
 
 LIVE_MODES = ("off", "reading client", "stalled client")
+#: ``--attribute``: the reading client's two parts on their own
+ATTRIBUTE_MODES = ("off", "reading, no scrape", "scrape only")
+_CLIENT_FLAGS = {"stalled client": ["--stall"], "reading, no scrape": ["--no-scrape"], "scrape only": ["--no-live"]}
 
 
-def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nice: int) -> list[dict[str, Any]]:
+def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nice: int,
+              modes: tuple[str, ...] = LIVE_MODES) -> list[dict[str, Any]]:
     """The ``--live`` comparison: off, on with a reading client, on with a stalled client, ``repeats`` times.
 
     ``client_nice``: the client process's nice value (it shares this machine's cores with
@@ -108,7 +114,7 @@ def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nic
     """
     rows = []
     loop: dict[str, Any] = {"period": 0.01, "realtime_priority": priority}
-    for n, mode in enumerate(LIVE_MODES * repeats):
+    for n, mode in enumerate(modes * repeats):
         print(f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr)
         if mode == "off":
             rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
@@ -118,7 +124,7 @@ def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nic
         client = subprocess.Popen(
             [sys.executable, str(Path(__file__).with_name("live_client.py")), "--url", f"ws://127.0.0.1:{live}",
              "--metrics", f"http://127.0.0.1:{metrics}/metrics", "--pid", str(os.getpid()),
-             "--seconds", str(seconds - 2), *(["--stall"] if mode == "stalled client" else [])],
+             "--seconds", str(seconds - 2), *_CLIENT_FLAGS.get(mode, [])],
             stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(client_nice))
         row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
         out, _ = client.communicate(timeout=60)
@@ -151,14 +157,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     ap.add_argument("--live", action="store_true", help="compare live view and metrics on and off instead")
     ap.add_argument("--repeats", type=int, default=1, help="--live: rounds of the three runs (default 1)")
+    ap.add_argument("--attribute", action="store_true",
+                    help="--live: run the reading client without scrapes and the scrapes alone instead")
     ap.add_argument("--client-nice", type=int, default=0, help="--live: nice value of the client process (default 0)")
     args = ap.parse_args(argv)
     if args.live:
         with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
-            rows = live_rows(Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice)
+            modes = ATTRIBUTE_MODES if args.attribute else LIVE_MODES
+            rows = live_rows(Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice, modes)
         print(_live_table(rows))
-        p99 = {m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m) for m in LIVE_MODES}
-        for mode in LIVE_MODES[1:]:
+        p99 = {m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m) for m in modes}
+        for mode in modes[1:]:
             print(f"{mode}: median p99 lateness {p99[mode]:.0f} µs, {p99[mode] - p99['off']:+.0f} µs against off "
                   f"({p99['off']:.0f} µs), over {args.repeats} run(s) each")
         if args.json:
