@@ -26,6 +26,17 @@ other thread, no driver and no controller (the floor the host gives a sleeping t
 compiler): the kernel's (from the time asked to the return of ``clock_nanosleep``, stamped
 in C) and the interpreter lock's (from that return until Python runs again): a tail in the
 first is the host's scheduling, in the second another thread of the daemon.
+    python bench/loop_timing.py --live --seconds 30   # live view and metrics on, side by side with off
+
+With ``--live`` the runs are at 100 Hz, thread tick, one after the other: live view and
+metrics off; both on with one Foxglove client subscribed and reading and ``/metrics``
+scraped every second (bench/live_client.py, in a process of its own, as a remote client
+would be); both on with a client that subscribes and then stops reading for the whole
+run; ``--repeats`` times in turn, so that the drift of a shared machine's load falls on
+all three alike; the medians per mode are compared. ``--attribute`` runs the reading
+client's two parts apart instead: the client reading without scrapes, and the scrapes
+alone (live view on, no client). Each row adds the daemon's resident
+memory growth during the run and what the client received.
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
 core at 100 Hz; S1 fast >= 100x real time.
@@ -37,7 +48,9 @@ import argparse
 import asyncio
 import json
 import os
+import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -69,10 +82,10 @@ class NoRecorder(Recorder):
 
 
 def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool,
-              status_line: str = "off") -> Any:
+              status_line: str = "off", extra: str = "") -> Any:
     cfg = tmp / f"{tag}.toml"
     lines = ["[loop]"] + [f"{k} = {json.dumps(v)}" for k, v in loop.items()]
-    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', f'status_line = "{status_line}"', "notify = false"]
+    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', f'status_line = "{status_line}"', "notify = false", extra]
     cfg.write_text("\n".join(lines) + "\n")
     args = argparse.Namespace(config=cfg, plant="fmu", port=None, controller=None, scenario="S1", setpoint=None,
                               duration=duration, fast=fast, log_dir=tmp / tag, socket=None)
@@ -94,7 +107,6 @@ long long sleep_abs_stamp(long long target_ns) {
 def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
     """An :class:`AbsoluteSleeper` whose wake-ups are stamped in C: kernel and interpreter-lock parts apart."""
     import ctypes
-    import subprocess
 
     from plant_fmu.build import find_compiler
 
@@ -152,11 +164,11 @@ def run_bare(loop: dict[str, Any], duration: float) -> dict[str, Any]:
 
 
 def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False,
-             condition: str = "base", client_hz: float = 20.0, split: bool = False) -> dict[str, Any]:
-    """One service run under ``condition`` (one of :data:`CONDITIONS`); returns its timing row."""
+             condition: str = "base", client_hz: float = 20.0, split: bool = False, extra: str = "") -> dict[str, Any]:
+    """One service run under ``condition`` (one of :data:`CONDITIONS`; ``extra``: more TOML tables); its timing row."""
     if condition == "bare":
         return run_bare(loop, duration)
-    settings = _settings(tmp, tag, loop, duration, fast, "on" if condition == "status-line" else "off")
+    settings = _settings(tmp, tag, loop, duration, fast, "on" if condition == "status-line" else "off", extra)
     controller, driver, recorder = build(settings)
     if condition == "no-recorder":
         recorder = NoRecorder(settings.recorder, {})
@@ -218,6 +230,60 @@ def _table(rows: list[dict[str, Any]]) -> str:
     return markdown_table(rows, cols)
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+LIVE_MODES = ("off", "reading client", "stalled client")
+#: ``--attribute``: the reading client's two parts on their own
+ATTRIBUTE_MODES = ("off", "reading, no scrape", "scrape only")
+_CLIENT_FLAGS = {"stalled client": ["--stall"], "reading, no scrape": ["--no-scrape"], "scrape only": ["--no-live"]}
+
+
+def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nice: int,
+              modes: tuple[str, ...] = LIVE_MODES) -> list[dict[str, Any]]:
+    """The ``--live`` comparison: off, on with a reading client, on with a stalled client, ``repeats`` times.
+
+    ``client_nice``: the client process's nice value (it shares this machine's cores with
+    the daemon, which a client on another machine does not).
+    """
+    rows = []
+    loop: dict[str, Any] = {"period": 0.01, "realtime_priority": priority}
+    for n, mode in enumerate(modes * repeats):
+        print(f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr)
+        if mode == "off":
+            rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
+            continue
+        live, metrics = _free_port(), _free_port()
+        extra = f"[live]\nenabled = true\nport = {live}\n[metrics]\nenabled = true\nport = {metrics}\n"
+        client = subprocess.Popen(
+            [sys.executable, str(Path(__file__).with_name("live_client.py")), "--url", f"ws://127.0.0.1:{live}",
+             "--metrics", f"http://127.0.0.1:{metrics}/metrics", "--pid", str(os.getpid()),
+             "--seconds", str(seconds - 2), *_CLIENT_FLAGS.get(mode, [])],
+            stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(client_nice))
+        row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
+        out, _ = client.communicate(timeout=60)
+        seen = json.loads(out)
+        rows.append({**row, "mode": mode, "client_messages": seen["messages"], "scrapes": seen["scrapes"],
+                     "rss_growth_mb": (seen["rss_end_kb"] - seen["rss_start_kb"]) / 1024})
+    return rows
+
+
+def _live_table(rows: list[dict[str, Any]]) -> str:
+    for r in rows:
+        r.setdefault("client_messages", 0)
+        r.setdefault("scrapes", 0)
+        r.setdefault("rss_growth_mb", float("nan"))
+    cols = [("mode", "live view and metrics", "s"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
+            ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+            ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("dropped_records", "dropped", "d"),
+            ("cpu_percent", "CPU %", ".1f"), ("client_messages", "client msgs", "d"), ("scrapes", "scrapes", "d"),
+            ("rss_growth_mb", "RSS growth MB", ".1f")]
+    return markdown_table(rows, cols)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="length of each real-time run (s), default 60")
@@ -232,7 +298,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
     ap.add_argument("--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)")
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
+    ap.add_argument("--live", action="store_true", help="compare live view and metrics on and off instead")
+    ap.add_argument("--repeats", type=int, default=1, help="--live: rounds of the three runs (default 1)")
+    ap.add_argument("--attribute", action="store_true",
+                    help="--live: run the reading client without scrapes and the scrapes alone instead")
+    ap.add_argument("--client-nice", type=int, default=0, help="--live: nice value of the client process (default 0)")
     args = ap.parse_args(argv)
+    if args.live:
+        with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
+            modes = ATTRIBUTE_MODES if args.attribute else LIVE_MODES
+            rows = live_rows(Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice, modes)
+        print(_live_table(rows))
+        p99 = {m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m) for m in modes}
+        for mode in modes[1:]:
+            print(f"{mode}: median p99 lateness {p99[mode]:.0f} µs, {p99[mode] - p99['off']:+.0f} µs against off "
+                  f"({p99['off']:.0f} µs), over {args.repeats} run(s) each")
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        return 0
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         tmp = Path(tmpname)

@@ -19,6 +19,11 @@ reach the disk and every record that arrives while the disk stays unusable are c
 ``lost`` (part of ``dropped``), the failure goes to the journal, and the writer retries
 every ``retry_interval_s`` to open a new file. The first event of that file is a
 ``dropped`` event saying how many records were lost, between which plant times, and why.
+
+Taps (:attr:`Recorder.taps`) see each message the writer thread has just written, as
+``tap(topic, data, log_time_ns, record)`` with the very bytes of the file (the live view
+sends them on; the metrics count events). A tap runs on the writer thread: it must return
+at once and never raise.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -279,6 +285,7 @@ class Recorder:
             (those of a chunk that a write error then lost are taken back off).
         state: :class:`RecorderState`; ``last_error`` the latest write error's text.
         error: the exception that stopped the writer thread, if one did.
+        taps: callables given each written message (see the module's docstring).
     """
 
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
@@ -308,6 +315,7 @@ class Recorder:
         self.last_error: str | None = None
         self._outage: _Outage | None = None
         self.error: BaseException | None = None
+        self.taps: list[Callable[[str, bytes, int, dict[str, Any]], None]] = []
 
     @property
     def dropped(self) -> int:
@@ -565,7 +573,10 @@ class Recorder:
             f.pending_t_first = t
         self.steps_written += 1
         self._last_t = t
-        f.add(f.step_channel, ns, encode_json(record), k & 0xFFFFFFFF if isinstance(k, int) else 0, step=True)
+        data = encode_json(record)
+        f.add(f.step_channel, ns, data, k & 0xFFFFFFFF if isinstance(k, int) else 0, step=True)
+        for tap in self.taps:
+            tap(STEP_TOPIC, data, ns, record)
 
     def _write_event(self, payload: dict[str, Any], ns: int) -> None:
         f = self._file
@@ -573,7 +584,10 @@ class Recorder:
         if payload.get("t") is None:
             payload["t"] = self._last_t
         self.events_written += 1
-        f.add(f.event_channel, ns, encode_json(payload))
+        data = encode_json(payload)
+        f.add(f.event_channel, ns, data)
+        for tap in self.taps:
+            tap(EVENT_TOPIC, data, ns, payload)
 
     def _report_drops(self) -> None:
         total = self.dropped_steps + self.dropped_events
