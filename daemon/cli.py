@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("daemon.service", "run the control loop against a plant (FMU or serial board)"),
     "design": ("daemon.control.design_cli", "compute an ADP controller design offline and save it"),
     "certify": ("daemon.control.certify", "a posteriori stability certificate of an ADP design"),
+    "campaign": ("daemon.campaign", "robustness campaign: many fast closed-loop runs on a Dask cluster"),
     "emulate": ("drivers.emulator", "serve the FMU plant as an MT-BOARD over a pty or TCP"),
     "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
     "status": ("daemon.client", "ask a running daemon for its status"),

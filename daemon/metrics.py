@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike
 __all__ = [
     "tracking_metrics",
     "steady_state_metrics",
+    "tank_offset",
     "run_metrics",
     "step_responses",
     "itae",
@@ -94,6 +95,20 @@ def steady_state_metrics(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, u: ArrayL
         "ripple_m": float(np.max(np.ptp(h[sel], axis=0))),
         "input_changes_per_s": changes / span,
     }
+
+
+def tank_offset(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, tank: int, window_s: float = 50.0) -> float:
+    """Mean signed error ``h - h_ref`` (m) of tank ``tank`` (1..3) over the last ``window_s`` seconds.
+
+    The steady-state offset of the tank a set point names (``H1=0.10``): the sign tells
+    whether a plant unlike the controller's model leaves that level above or below.
+    """
+    if tank not in (1, 2, 3):
+        raise ValueError(f"tank must be 1, 2 or 3, got {tank!r}")
+    t = np.asarray(t, dtype=float).reshape(-1)
+    h, h_ref, _ = _arrays(h, h_ref, np.zeros(len(t)))
+    sel = t >= t[-1] - window_s
+    return float(np.nanmean(h[sel, tank - 1] - h_ref[sel, tank - 1]))
 
 
 def _segments(h_ref: np.ndarray) -> list[tuple[int, int]]:

@@ -8,7 +8,9 @@ Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
   ``[controller.fixed]``, ...), handed to :func:`daemon.control.registry.make_controller`;
 - ``[driver.fmu]`` / ``[driver.serial]``: handed to :func:`drivers.registry.make_driver`;
 - ``[recorder]``: :class:`daemon.recorder.RecorderSettings`;
-- ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line).
+- ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line);
+- ``[cluster]``: :class:`daemon.cluster.ClusterSettings`, the Dask cluster of ``tankd campaign``
+  and ``tankd certify`` (a run does not use it).
 
 Unknown tables and keys are rejected by name; every value error is a
 :class:`daemon.config.ConfigError` naming key, value and what is allowed (exit code 2).
@@ -24,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from daemon.cluster import ClusterSettings
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import CONTROLLERS
 from daemon.loop import LoopSettings
@@ -37,7 +40,7 @@ __all__ = ["ServiceSettings", "Settings", "load_settings", "default_socket_path"
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
 
-_TABLES = ("plant", "loop", "controller", "driver", "recorder", "service")
+_TABLES = ("plant", "loop", "controller", "driver", "recorder", "service", "cluster")
 
 
 def default_socket_path() -> Path:
@@ -116,6 +119,7 @@ class Settings:
     scenario: Scenario
     setpoints: list[tuple[float, Equilibrium]]
     duration: float | None
+    cluster: ClusterSettings = ClusterSettings()
 
     def to_dict(self) -> dict[str, Any]:
         """The full resolved configuration (the log's metadata)."""
@@ -142,13 +146,15 @@ def _override(table: dict[str, Any], key: str, value: Any) -> None:
         table[key] = value
 
 
-def load_settings(args: argparse.Namespace) -> Settings:
+def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = None) -> Settings:
     """Read ``args.config`` (if given), apply the flags of ``tankd run`` and check everything.
 
+    ``data`` replaces the file's tables when given (a campaign's per-run configuration).
     Raises :class:`ConfigError` (or :class:`SetpointError`) naming the key, the value and
     what is allowed.
     """
-    data: dict[str, Any] = read_toml(args.config) if getattr(args, "config", None) else {}
+    if data is None:
+        data = read_toml(args.config) if getattr(args, "config", None) else {}
     unknown = sorted(set(data) - set(_TABLES))
     if unknown:
         raise ConfigError(f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}; allowed: "
@@ -235,4 +241,5 @@ def load_settings(args: argparse.Namespace) -> Settings:
         scenario=scenario,
         setpoints=setpoints,
         duration=duration,
+        cluster=load_section(ClusterSettings, _table(data, "cluster"), "cluster"),
     )

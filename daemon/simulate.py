@@ -49,12 +49,16 @@ def run_closed_loop(
     substeps: int = 1,
     duration: float | None = None,
     keep_diagnostics: bool = False,
+    plant: PlantParams | None = None,
 ) -> SimResult:
     """Run ``controller`` on the model through ``scenario`` with loop period ``ts``.
 
     Each step: measure (true levels plus the scenario's seeded noise), look up the set
-    point, ``update``, clamp to the control range, advance the model by ``ts``.
+    point, ``update``, clamp to the control range, advance the model by ``ts``. ``p`` is
+    the controller's model (set points, start levels, clamp); ``plant`` (default ``p``)
+    is the simulated plant, a different one for a robustness run.
     """
+    true_plant = p if plant is None else plant
     n = int(round((scenario.duration if duration is None else duration) / ts))
     schedule = scenario.setpoints(p)
     for _, ref in schedule:
@@ -79,5 +83,5 @@ def run_closed_loop(
         H[k], R[k], U[k], UC[k] = x, ref.h, u, cmd.u
         if keep_diagnostics:
             diags.append(dict(cmd.diagnostics))
-        x = step(x, u, ts, p, substeps)
+        x = step(x, u, ts, true_plant, substeps)
     return SimResult(t=t, h=H, h_ref=R, u=U, u_cmd=UC, compute_s=CS, diagnostics=diags)

@@ -1,0 +1,132 @@
+"""The Dask engine of ``tankd campaign`` and ``tankd certify``: a local cluster or an existing one.
+
+By default a :class:`distributed.LocalCluster` with one single-threaded worker process
+per core (or ``--workers K``); ``--scheduler ADDRESS`` (or ``[cluster] scheduler``)
+connects to a running ``dask scheduler`` whose ``dask worker`` processes have the same
+tankd installed. Tasks are plain functions of plain data, so Dask re-runs the tasks of a
+worker that dies on another worker, and a result does not depend on where it ran.
+
+Dask is imported only when a cluster is opened, so that the daemon starts without it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from daemon.config import ConfigError, check
+
+__all__ = ["ClusterSettings", "ClusterUnreachable", "open_client", "Progress", "resolve"]
+
+
+@dataclass(frozen=True)
+class ClusterSettings:
+    """The ``[cluster]`` table (also read from a campaign file).
+
+    Attributes:
+        scheduler: address of a running Dask scheduler (``tcp://host:8786``); empty
+            (default) starts a local cluster.
+        workers: worker processes of the local cluster; 0 (default) is one per core.
+        timeout_s: how long to try to reach the scheduler before giving up (s), default 10.
+        dashboard: address of the local cluster's dashboard, default ``":0"`` (a free port;
+            ``":8787"`` is Dask's usual one); ``""`` turns it off.
+    """
+
+    scheduler: str = ""
+    workers: int = 0
+    timeout_s: float = 10.0
+    dashboard: str = ":0"
+
+    def __post_init__(self) -> None:
+        check(self.workers >= 0, "cluster.workers", self.workers, "0 (one per core) or a number of processes >= 1")
+        check(self.timeout_s > 0, "cluster.timeout_s", self.timeout_s, "a time in seconds > 0")
+        check(not self.scheduler or "://" in self.scheduler or ":" in self.scheduler, "cluster.scheduler",
+              self.scheduler, "an address such as 'tcp://host:8786', or empty for a local cluster")
+
+
+class ClusterUnreachable(ConfigError):
+    """The scheduler named by ``--scheduler`` / ``cluster.scheduler`` did not answer in time (exit code 2)."""
+
+
+def resolve(settings: ClusterSettings, scheduler: str | None, workers: int | None) -> ClusterSettings:
+    """``settings`` with the command line's ``--scheduler`` / ``--workers`` on top (they exclude each other)."""
+    if scheduler and workers:
+        raise ConfigError(f"--scheduler {scheduler!r} and --workers {workers!r} exclude each other: an existing "
+                          "cluster has its own workers; give one of them")
+    if workers is not None:
+        check(workers >= 1, "--workers", workers, "a number of worker processes >= 1")
+    return ClusterSettings(
+        scheduler=scheduler if scheduler is not None else ("" if workers else settings.scheduler),
+        workers=workers if workers is not None else settings.workers,
+        timeout_s=settings.timeout_s,
+        dashboard=settings.dashboard,
+    )
+
+
+@contextmanager
+def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[Any]:
+    """A :class:`distributed.Client` on the configured cluster, closed (with its local cluster) at the end.
+
+    ``announce`` prints the cluster and its dashboard's address on stderr.
+    Raises :class:`ClusterUnreachable` when the scheduler cannot be reached within
+    ``settings.timeout_s``.
+    """
+    from distributed import Client, LocalCluster
+
+    if settings.scheduler:
+        try:
+            client = Client(settings.scheduler, timeout=f"{settings.timeout_s}s", set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise ClusterUnreachable(
+                f"cluster.scheduler = {settings.scheduler!r}: no Dask scheduler answered within {settings.timeout_s:g} s "
+                f"({type(exc).__name__}: {exc}); start one with 'dask scheduler' and workers with "
+                f"'dask worker {settings.scheduler}', or omit --scheduler for a local cluster") from None
+        cluster = None
+    else:
+        n = settings.workers or os.cpu_count() or 1
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=settings.dashboard or None, silence_logs=logging.ERROR)
+        client = Client(cluster, set_as_default=False)
+    try:
+        if announce:
+            workers = len(client.scheduler_info().get("workers", {}))
+            where = settings.scheduler or f"a local cluster of {workers} worker process(es)"
+            dash = client.dashboard_link if (settings.scheduler or settings.dashboard) else "off"
+            print(f"tankd: Dask {where} ({workers} worker(s)); dashboard {dash}", file=sys.stderr)
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+class Progress:
+    """A one-line progress bar on stderr, drawn only when ``enabled`` (a terminal)."""
+
+    def __init__(self, total: int, unit: str, enabled: bool | None = None) -> None:
+        self.total, self.unit = total, unit
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+
+    def update(self, done: int) -> None:
+        """Redraw for ``done`` of ``total`` finished (at most five times a second, and at the end)."""
+        now = time.perf_counter()
+        if not self.enabled or (now - self.last < 0.2 and done < self.total):
+            return
+        self.last = now
+        rate = done / max(now - self.t0, 1e-9)
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        width = 30
+        fill = int(width * done / max(self.total, 1))
+        sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} {self.unit}  "
+                         f"{rate:7.2f}/s  ETA {eta:6.0f} s")
+        if done >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
