@@ -12,7 +12,10 @@ the share of points with ``c < 0`` and the throughput. The grid is cut into chun
 flat indices, each chunk generated and evaluated in a worker process with the ADP's
 vectorised evaluation (bit-identical to the online step); results merge
 deterministically (ties go to the lowest grid index), so any number of workers gives the
-same answer.
+same answer. The chunks run in local worker processes (multiprocessing) or as tasks of a
+Dask cluster (``--scheduler``; :mod:`daemon.cluster`): one chunking, two executors.
+``--setpoints`` certifies the design of every set point of a range, the designs computed
+by tasks as well on a cluster.
 
 The step at the successor ``f(x, v*)`` is half the work of ``c(x)``, and it is needed
 only near the maximum: an upper bound of ``J*(f(x, v*))`` (one candidate's cost, one
@@ -44,7 +47,10 @@ from daemon.control.adp import AdpController
 from daemon.control.design import Design, get_design, load_design, load_settings
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
 
-__all__ = ["Grid", "CertificateResult", "certify", "evaluator", "evaluate_c", "reduce_c", "add_arguments", "main"]
+__all__ = [
+    "Grid", "CertificateResult", "certify", "certify_envelope", "setpoint_range", "evaluator", "evaluate_c", "reduce_c",
+    "add_arguments", "main",
+]
 
 #: grid points evaluated per task (per worker call)
 CHUNK = 1 << 17
@@ -237,11 +243,12 @@ _worker: dict[str, Any] = {}
 
 
 def _init_worker(design: Design, grid: Grid, method: str) -> None:
-    if _worker.get("args") == (id(design), id(grid), method):
-        return  # a forked worker inherits the parent's evaluator
+    """Set this process up to evaluate chunks of ``grid`` for ``design`` (once per design, grid and method)."""
+    if _worker.get("args") == (design.key, grid, method):
+        return  # a forked worker inherits the parent's evaluator; a Dask worker keeps it between tasks
     ctl = evaluator(design, method)
     slack = design.rounding_slack()
-    _worker.update(ctl=ctl, ref=design.ref, grid=grid, slack=slack, args=(id(design), id(grid), method))
+    _worker.update(ctl=ctl, ref=design.ref, grid=grid, slack=slack, args=(design.key, grid, method))
     # compile the kernels now, so that chunk times measure evaluation only
     reduce_c(ctl, design.ref, grid.points(0, 1), slack)
 
@@ -295,12 +302,17 @@ def certify(
     method: str = "ADP-1",
     progress: bool = False,
     chunk: int = CHUNK,
+    client: Any = None,
 ) -> CertificateResult:
-    """Evaluate ``c(x)`` over ``grid`` with ``workers`` processes and reduce to the certificate.
+    """Evaluate ``c(x)`` over ``grid`` and reduce to the certificate.
 
     First the exact maximum over a sub-grid (:func:`_reached`), then every chunk through
-    :func:`reduce_c` with it, so that most states need no step at their successor.
+    :func:`reduce_c` with it, so that most states need no step at their successor. The
+    chunks run in ``workers`` local processes, or as tasks of the Dask ``client``'s
+    cluster: the same chunks and the same merge, so the same result.
     """
+    if client is not None:
+        return _certify_dask(client, design, grid, method, progress, chunk)
     if workers < 1:
         raise ConfigError(f"--workers {workers!r} is not allowed: use a number of processes >= 1")
     spans = list(grid.chunks(chunk))
@@ -325,7 +337,11 @@ def certify(
             for part in pool.map(_chunk, [(a, b, reached) for a, b in spans], chunksize=1):
                 _merge(acc, part)
                 bar.update(acc[0])
-    seconds = time.perf_counter() - t0
+    return _result(design, grid, method, acc, time.perf_counter() - t0, workers)
+
+
+def _result(design: Design, grid: Grid, method: str, acc: list[Any], seconds: float, workers: int) -> CertificateResult:
+    """The certificate from the merged chunks ``acc``."""
     n, ex, neg, cmax, at = acc
     valid = n - ex
     worst_h = tuple(float(v) for v in grid.points(at, at + 1)[0]) if at >= 0 else (math.nan,) * 3
@@ -356,14 +372,108 @@ def _noop(_: int) -> None:
 
 
 # --------------------------------------------------------------------------------------
+# The Dask executor: the same chunks as tasks, the design (and its sub-grid maximum) as data
+
+
+def _design_task(params: PlantParams, spec: str, table: dict[str, Any]) -> Design:
+    """A design on a worker (``tankd certify --setpoints``): the cache there, or computed there."""
+    return get_design(params, setpoint_from_spec(spec, params), load_settings(table))
+
+
+def _reached_task(design: Design, grid: Grid, method: str) -> float:
+    _init_worker(design, grid, method)
+    return _reached(_worker["ctl"], design.ref, grid)
+
+
+def _chunk_task(span: tuple[int, int], design: Design, grid: Grid, method: str, reached: float) -> tuple[int, int, int, float, int]:
+    _init_worker(design, grid, method)
+    return _chunk((span[0], span[1], reached))
+
+
+def _submit(client: Any, design: Any, grid: Grid, method: str, chunk: int) -> list[Any]:
+    """The futures of one certificate's chunks; ``design`` is a Design or the future of one."""
+    reached = client.submit(_reached_task, design, grid, method, pure=False)
+    return client.map(_chunk_task, list(grid.chunks(chunk)), design=design, grid=grid, method=method, reached=reached,
+                      pure=False)
+
+
+def _certify_dask(client: Any, design: Design, grid: Grid, method: str, progress: bool, chunk: int) -> CertificateResult:
+    from distributed import as_completed, wait
+
+    workers = list(client.scheduler_info()["workers"])
+    remote = client.scatter(design, broadcast=True)
+    # set every worker up (compilation included) before the clock starts, as the local path does
+    wait([client.submit(_reached_task, remote, Grid(grid.lo, grid.hi, (1, 1, 1)), method, workers=[w], pure=False)
+          for w in workers])
+    t0 = time.perf_counter()
+    bar = _Progress(grid.size, progress)
+    acc: list[Any] = [0, 0, 0, -math.inf, -1]
+    for fut in as_completed(_submit(client, remote, grid, method, chunk)):
+        _merge(acc, fut.result())
+        bar.update(acc[0])
+    return _result(design, grid, method, acc, time.perf_counter() - t0, len(workers))
+
+
+def certify_envelope(
+    client: Any, params: PlantParams, specs: list[str], table: dict[str, Any], grid: Grid, method: str = "ADP-1",
+    progress: bool = False, chunk: int = CHUNK,
+) -> list[CertificateResult]:
+    """The certificate of every set point of ``specs`` on the Dask ``client``'s cluster.
+
+    Each design is computed by a task (on a worker), then its chunks are tasks like
+    :func:`certify`'s; all set points are submitted at once, so the cluster is busy until
+    the last chunk. A result's ``seconds`` is the time from the submission to its last chunk.
+    """
+    from distributed import as_completed
+
+    t0 = time.perf_counter()
+    designs = [client.submit(_design_task, params, spec, table, pure=False) for spec in specs]
+    owner: dict[str, int] = {}
+    futures: list[Any] = []
+    for i, d in enumerate(designs):
+        chunks = _submit(client, d, grid, method, chunk)
+        futures += chunks
+        owner.update({f.key: i for f in chunks})
+    accs: list[list[Any]] = [[0, 0, 0, -math.inf, -1] for _ in specs]
+    ends = [0.0] * len(specs)
+    bar = _Progress(grid.size * len(specs), progress)
+    done = 0
+    for fut in as_completed(futures):
+        i, part = owner[fut.key], fut.result()
+        _merge(accs[i], part)
+        ends[i] = time.perf_counter() - t0
+        done += part[0]
+        bar.update(done)
+    workers = len(client.scheduler_info()["workers"])
+    return [_result(d.result(), grid, method, acc, end, workers) for d, acc, end in zip(designs, accs, ends)]
+
+
+def setpoint_range(spec: str) -> list[str]:
+    """``H1=0.05:0.18:0.005`` -> ``["H1=0.05", "H1=0.055", ..., "H1=0.18"]`` (both ends included)."""
+    allowed = "a tank and a range 'Hk=FROM:TO:STEP' in metres, e.g. H1=0.05:0.18:0.005"
+    try:
+        name, rng = spec.split("=", 1)
+        lo, hi, step = (float(v) for v in rng.split(":"))
+    except ValueError:
+        raise ConfigError(f"--setpoints {spec!r} is not allowed: {allowed}") from None
+    if name.strip().upper() not in ("H1", "H2", "H3") or not (step > 0 and lo <= hi and lo > 0):
+        raise ConfigError(f"--setpoints {spec!r} is not allowed: {allowed} (FROM > 0, FROM <= TO, STEP > 0)")
+    n = int(math.floor((hi - lo) / step + 1e-9)) + 1
+    return [f"{name.strip().upper()}={round(lo + k * step, 9)!r}" for k in range(n)]
+
+
+# --------------------------------------------------------------------------------------
 # Command line
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd certify``."""
     parser.add_argument("--design", type=Path, help="design file (.npz from 'tankd design'); default: design from --config")
-    parser.add_argument("--config", type=Path, help="TOML file with [plant] and [controller.adp] (used without --design)")
-    parser.add_argument("--setpoint", help=f"set point without --design, 'H1=0.10' or three levels (default {DEFAULT_SETPOINT})")
+    parser.add_argument("--config", type=Path, help="TOML file with [plant], [controller.adp] and [cluster] (used without --design)")
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--setpoint", help=f"set point without --design, 'H1=0.10' or three levels (default {DEFAULT_SETPOINT})")
+    which.add_argument("--setpoints", metavar="Hk=FROM:TO:STEP",
+                       help="certify the design of every set point of a range, e.g. H1=0.05:0.18:0.005")
     size = parser.add_mutually_exclusive_group()
     size.add_argument("--step", type=float, help="grid step in metres on each axis (e.g. 0.001 for the paper's grid)")
     size.add_argument("--points", type=int, help="about this many grid points in all (default 1000000)")
@@ -372,31 +482,88 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=("ADP-1", "ADP-2", "ADP-3"), default="ADP-1",
                         help="which ADP law's value J* and closed loop are certified (default ADP-1, the paper's)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
+    parser.add_argument("--scheduler", metavar="ADDR",
+                        help="run the chunks (and with --setpoints the designs) on this Dask scheduler's workers")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
-def main(args: argparse.Namespace) -> int:
-    """Run the certificate; exit code 0 if max c < 0 (certified on the grid), 1 otherwise."""
-    if args.design is not None:
-        if args.setpoint or args.config:
-            raise ConfigError("--design fixes the plant, settings and set point: give either --design or --config/--setpoint")
-        design = load_design(args.design)
-    else:
-        data = read_toml(args.config) if args.config else {}
-        params = PlantParams.from_mapping(data.get("plant", {}))
-        table = data.get("controller", {})
-        ref = setpoint_from_spec(args.setpoint or DEFAULT_SETPOINT, params)
-        design = get_design(params, ref, load_settings(table))
-    hmax = design.params.hmax
+def _grid(args: argparse.Namespace, hmax: float) -> Grid:
     lo, hi = (0.0, hmax) if args.box is None else (float(args.box[0]), float(args.box[1]))
     if not 0.0 <= lo < hi <= hmax:
         raise ConfigError(f"--box {lo} {hi} is not allowed: need 0 <= LO < HI <= hmax = {hmax} m")
     box_lo, box_hi = (lo, lo, lo), (hi, hi, hi)
     if args.step is not None:
-        grid = Grid.from_step(box_lo, box_hi, args.step)
+        return Grid.from_step(box_lo, box_hi, args.step)
+    return Grid.from_points(box_lo, box_hi, args.points if args.points is not None else 1_000_000)
+
+
+def _cluster(data: dict[str, Any], args: argparse.Namespace) -> Any:
+    """The cluster settings when the chunks go to Dask (``--scheduler`` or ``[cluster] scheduler``), else None."""
+    from daemon.cluster import ClusterSettings
+    from daemon.config import load_section
+
+    settings = load_section(ClusterSettings, data.get("cluster", {}), "cluster")
+    scheduler = args.scheduler or settings.scheduler
+    return ClusterSettings(scheduler, settings.workers, settings.timeout_s, settings.dashboard) if scheduler else None
+
+
+def _envelope(args: argparse.Namespace, data: dict[str, Any], params: PlantParams, cluster: Any) -> int:
+    """``--setpoints``: a certificate per set point of the range, a table (or --json) of them all."""
+    specs = setpoint_range(args.setpoints)
+    table = data.get("controller", {})
+    settings = load_settings(table)
+    for spec in specs:
+        setpoint_from_spec(spec, params)  # an unreachable set point is an error before any work
+    grid = _grid(args, params.hmax)
+    bar = sys.stderr.isatty()
+    if cluster is not None:
+        from daemon.cluster import open_client
+
+        with open_client(cluster) as client:
+            results = certify_envelope(client, params, specs, table, grid, args.method, progress=bar)
     else:
-        grid = Grid.from_points(box_lo, box_hi, args.points if args.points is not None else 1_000_000)
-    res = certify(design, grid, workers=args.workers, method=args.method, progress=sys.stderr.isatty())
+        results = [certify(get_design(params, setpoint_from_spec(spec, params), settings), grid, workers=args.workers,
+                           method=args.method, progress=bar) for spec in specs]
+    rows = [{"spec": spec, **r.to_dict()} for spec, r in zip(specs, results)]
+    if args.json:
+        print(json.dumps({"setpoints": rows}, indent=1))
+    else:
+        print(f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point ({args.method})")
+        print(f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} {'c < 0':>9}")
+        for r in rows:
+            h = ", ".join(f"{v:.4f}" for v in r["worst_h"])
+            print(f"{r['spec']:<14} {r['setpoint'][0]:7.4f} {r['setpoint'][1]:7.4f} {r['setpoint'][2]:7.4f} "
+                  f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%")
+        bad = [r["spec"] for r in rows if not r["max_c"] < 0]
+        print("certified on the grid at every set point" if not bad else f"NOT certified at {', '.join(bad)}")
+    return 0 if all(r.max_c < 0 for r in results) else 1
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the certificate; exit code 0 if max c < 0 (certified on the grid), 1 otherwise."""
+    data = read_toml(args.config) if args.config else {}
+    cluster = _cluster(data, args)
+    if args.setpoints:
+        if args.design is not None:
+            raise ConfigError("--setpoints computes a design per set point: give --config (or nothing), not --design")
+        return _envelope(args, data, PlantParams.from_mapping(data.get("plant", {})), cluster)
+    if args.design is not None:
+        if args.setpoint or args.config:
+            raise ConfigError("--design fixes the plant, settings and set point: give either --design or --config/--setpoint")
+        design = load_design(args.design)
+    else:
+        params = PlantParams.from_mapping(data.get("plant", {}))
+        table = data.get("controller", {})
+        ref = setpoint_from_spec(args.setpoint or DEFAULT_SETPOINT, params)
+        design = get_design(params, ref, load_settings(table))
+    grid = _grid(args, design.params.hmax)
+    if cluster is not None:
+        from daemon.cluster import open_client
+
+        with open_client(cluster) as client:
+            res = certify(design, grid, method=args.method, progress=sys.stderr.isatty(), client=client)
+    else:
+        res = certify(design, grid, workers=args.workers, method=args.method, progress=sys.stderr.isatty())
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))
     else:

@@ -1,0 +1,188 @@
+"""Campaigns on a real Dask cluster: the same rows as the runs one after the other, a killed worker, bad files.
+
+The cluster is a real ``LocalCluster`` of two single-threaded worker processes; the
+reference is the sequential path (the same runs in this process) and, for one run, a
+hand replay through ``tankd run --fast`` with ``[driver.fmu.plant]``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from daemon import cli
+from daemon.campaign import Campaign, load_campaign, run_on_cluster, run_sequential
+from daemon.cluster import ClusterSettings, open_client
+from daemon.model import PlantParams
+from tests.hil import tankd
+
+#: a 6-run campaign of 20 s runs: two controllers, three drawn plants
+CAMPAIGN = """
+[campaign]
+runs = 3
+seed = 7
+scenarios = ["S1"]
+controllers = ["ADP-2", "ADP-1"]
+plant = "fmu"
+duration = 20.0
+window_s = 5.0
+[campaign.perturb]
+kq = { rel_std = 0.03 }
+C = { rel_std = 0.05 }
+u0 = { abs_std = 0.01 }
+"""
+
+
+def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows without ``wall_s``, the one value that depends on where and when a run ran."""
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def campaign_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("campaign") / "c.toml"
+    path.write_text(CAMPAIGN)
+    return path
+
+
+@pytest.fixture(scope="module")
+def campaign(campaign_file: Path) -> Campaign:
+    return load_campaign(campaign_file)
+
+
+@pytest.fixture(scope="module")
+def sequential(campaign: Campaign) -> list[dict[str, Any]]:
+    return run_sequential(campaign)
+
+
+@pytest.fixture(scope="module")
+def client() -> Any:
+    with open_client(ClusterSettings(workers=2, dashboard=""), announce=False) as c:
+        yield c
+
+
+def test_runs_are_the_product_and_draws_are_paired(campaign: Campaign, sequential: list[dict[str, Any]]) -> None:
+    assert [(r["index"], r["controller"], r["draw"]) for r in sequential] == [
+        (i, c, j) for i, (c, j) in enumerate((c, j) for c in ("ADP-2", "ADP-1") for j in range(3))]
+    # the same three plants for both controllers, each unlike the nominal one
+    assert [r["params"] for r in sequential[:3]] == [r["params"] for r in sequential[3:]]
+    nominal = PlantParams().to_dict()
+    for r in sequential[:3]:
+        assert r["params"]["kq"] != nominal["kq"] and r["params"]["C"] != nominal["C"]
+        assert r["params"]["a"] == nominal["a"]  # not perturbed
+    # the plant shows in the result, and every run went the whole way
+    assert len({r["ise"] for r in sequential[:3]}) == 3
+    assert all(r["exit_code"] == 0 and r["steps"] == 2000 for r in sequential)
+
+
+def test_two_workers_give_the_sequential_rows(client: Any, campaign: Campaign, sequential: list[dict[str, Any]]) -> None:
+    assert len(client.scheduler_info()["workers"]) == 2
+    rows = run_on_cluster(client, campaign)
+    assert _strip(rows) == _strip(sequential)
+
+
+def test_a_killed_worker_loses_nothing(client: Any, campaign: Campaign, sequential: list[dict[str, Any]]) -> None:
+    pids = client.run(os.getpid)
+    killed: list[str] = []
+
+    class KillOnFirst:
+        def update(self, done: int) -> None:
+            if killed:
+                return
+            busy = [w for w, keys in client.processing().items() if keys]
+            if busy:  # kill the process of a worker that is running a run
+                killed.append(busy[0])
+                os.kill(pids[busy[0]], signal.SIGKILL)
+
+    rows = run_on_cluster(client, campaign, progress=KillOnFirst())  # type: ignore[arg-type]
+    assert killed, "no worker was busy when the first run finished"
+    assert _strip(rows) == _strip(sequential)
+    client.wait_for_workers(2, timeout=120)
+    assert killed[0] not in client.scheduler_info()["workers"]  # the nanny started a new process
+
+
+def test_hand_replay_of_a_run_gives_its_ise(tmp_path: Path, sequential: list[dict[str, Any]]) -> None:
+    run = sequential[1]
+    p = run["params"]
+    body = "\n".join(f"{k} = {json.dumps(v)}" for k, v in p.items())
+    cfg = tmp_path / "replay.toml"
+    cfg.write_text(f"[controller]\nname = \"{run['controller']}\"\n[driver.fmu.plant]\n{body}\n"
+                   f"[service]\nsocket = \"{tmp_path / 's.sock'}\"\nstatus_line = \"off\"\nnotify = false\n")
+    out = subprocess.run(tankd("run", "--config", str(cfg), "--fast", "--duration", "20", "--log-dir", str(tmp_path)),
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    ise = float(re.search(r"ISE (\S+)", out.stdout).group(1))  # type: ignore[union-attr]
+    assert ise == pytest.approx(run["ise"], rel=1e-4)  # the summary prints 5 digits
+
+
+def test_cli_writes_json_csv_and_plot(tmp_path: Path, campaign_file: Path, sequential: list[dict[str, Any]]) -> None:
+    small = tmp_path / "c.toml"
+    small.write_text(campaign_file.read_text().replace("runs = 3", "runs = 1"))
+    out = tmp_path / "out.json"
+    code = cli.main(["campaign", str(small), "--workers", "1", "--json", str(out), "--csv", str(tmp_path / "o.csv"),
+                     "--plot", str(tmp_path / "o.png"), "--logs", str(tmp_path / "logs")])
+    assert code == 0
+    data = json.loads(out.read_text())
+    assert [r["index"] for r in data["runs"]] == [0, 1]
+    # draw 0 of the same seed is the same plant and run as in the 3-draw campaign
+    assert _strip([data["runs"][0]]) == [dict(_strip([sequential[0]])[0], log=data["runs"][0]["log"])]
+    assert set(data["runs"][0]["params"]) == set(PlantParams().to_dict())
+    assert set(data["summary"]) == {"ADP-2", "ADP-1"}
+    assert data["summary"]["ADP-2"]["worst"]["index"] == 0
+    assert (tmp_path / "o.png").stat().st_size > 10_000
+    lines = (tmp_path / "o.csv").read_text().splitlines()
+    assert len(lines) == 3 and "C3" in lines[0].split(",")
+    logs = sorted((tmp_path / "logs").rglob("*.mcap"))
+    assert len(logs) == 2 and [str(p) for p in logs] == sorted(data["runs"][0]["log"] + data["runs"][1]["log"])
+
+
+@pytest.mark.parametrize(
+    ("edit", "key"),
+    [
+        (("runs = 3", "runz = 3"), "campaign.runz"),
+        (("kq = { rel_std = 0.03 }", "kqq = { rel_std = 0.03 }"), "campaign.perturb.kqq"),
+        (("kq = { rel_std = 0.03 }", "kq = { rel_std = 0.03, abs_std = 1e-6 }"), "campaign.perturb.kq"),
+        (('"ADP-1"]', '"ADP-9"]'), "campaign.controllers[1]"),
+        (('plant = "fmu"', 'plant = "sim"'), "campaign.plant"),
+        (("duration = 20.0", "duration = 0.0"), "campaign.duration"),
+        (('scenarios = ["S1"]', 'scenarios = ["S7"]'), "campaign.scenarios[0]"),
+        (("[campaign]", "[plnt]\n[campaign]"), "[plnt]"),
+        (("[campaign]", "[loop]\nperiod = 5.0\n[campaign]"), "loop.period"),
+        (("[campaign]\n", ""), "[campaign]"),
+    ],
+)
+def test_a_bad_campaign_file_exits_2_naming_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], edit: tuple[str, str], key: str,
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(CAMPAIGN.replace(*edit))
+    assert cli.main(["campaign", str(path)]) == 2
+    assert key in capsys.readouterr().err
+
+
+def test_faults_are_for_the_fmu_plant(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(CAMPAIGN.replace('plant = "fmu"', 'plant = "model"').replace(
+        "[campaign.perturb]", 'faults = [{ name = "bias", faults = [{ kind = "bias", channel = 3, value = 0.002 }] }]\n'
+                              "[campaign.perturb]"))
+    assert cli.main(["campaign", str(path)]) == 2
+    assert "campaign.faults" in capsys.readouterr().err
+
+
+def test_an_unreachable_scheduler_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = tmp_path / "c.toml"
+    path.write_text(CAMPAIGN + "[cluster]\ntimeout_s = 2.0\n")
+    assert cli.main(["campaign", str(path), "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err
+    assert "cluster.scheduler" in err and "dask scheduler" in err
