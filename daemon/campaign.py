@@ -3,7 +3,7 @@
 A campaign file is a daemon configuration (``[plant]``, ``[controller.adp]``, ``[loop]``,
 ``[driver.fmu]``, ...: the base of every run; ``[plant]`` is the controllers' model) plus
 ``[campaign]`` (:class:`CampaignSettings`) and optionally ``[cluster]``. The runs are the
-product scenarios x controllers x noise seeds x fault cases x plants, the plants being the
+product scenarios x controllers x estimators x noise seeds x fault cases x plants, the plants being the
 explicit ``cases`` and then ``runs`` Monte Carlo draws of ``[campaign.perturb]``. Draw
 ``j`` is seeded by ``(seed, j)`` alone, so every scenario and controller meets the same
 plants (a paired comparison), and each run is a deterministic function of its
@@ -24,6 +24,7 @@ import copy
 import csv
 import dataclasses
 import enum
+import itertools
 import json
 import math
 import sys
@@ -38,6 +39,7 @@ import numpy as np
 from daemon.cluster import ClusterSettings, Progress, open_client, resolve
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import CONTROLLERS
+from daemon.estimation.estimator import EstimatorKind
 from daemon.metrics import event_metrics, steady_state_metrics, tank_offset
 from daemon.model import PlantParams
 from daemon.scenarios import SCENARIOS
@@ -102,6 +104,8 @@ class CampaignSettings:
         seed: seed of the draws, default 1.
         scenarios: scenario names, default ``["S1"]``.
         controllers: controller names, default ``["ADP-2"]``.
+        estimators: ``[estimator] kind`` of the runs (``"none"``, ``"ekf"``, ``"lowpass"``);
+            empty (default) keeps the file's ``[estimator]`` (the daemon's default without one).
         plant: ``"fmu"`` (default: the FMU driver on virtual time, the daemon's loop) or
             ``"model"`` (the Python model, without the loop's interlocks and faults).
         duration: plant seconds per run; -1 (default) is each scenario's length.
@@ -123,6 +127,7 @@ class CampaignSettings:
     seed: int = 1
     scenarios: tuple[str, ...] = ("S1",)
     controllers: tuple[str, ...] = ("ADP-2",)
+    estimators: tuple[EstimatorKind, ...] = ()
     plant: PlantKind = PlantKind.FMU
     duration: float = -1.0
     seeds: tuple[int, ...] = ()
@@ -162,6 +167,7 @@ class Run:
     index: int
     scenario: str
     controller: str
+    estimator: str  # the [estimator] kind, "" for the file's
     case: str
     draw: int  # the Monte Carlo draw, -1 for an explicit case
     params: PlantParams
@@ -246,18 +252,14 @@ class Campaign:
     cluster: ClusterSettings
 
     def runs(self) -> list[Run]:
-        """Every run, in index order: scenario, controller, seed, fault case, then plant vary fastest."""
+        """Every run, in index order: scenario, controller, estimator, seed, fault case, plant (fastest)."""
         s = self.settings
         seeds: Sequence[int | None] = s.seeds or (None,)
         faults = [f.name for f in s.faults] or ["none"]
-        out: list[Run] = []
-        for scenario in s.scenarios:
-            for controller in s.controllers:
-                for seed in seeds:
-                    for fault in faults:
-                        for case, draw, params in self.plants:
-                            out.append(Run(len(out), scenario.upper(), controller, case, draw, params, seed, fault))
-        return out
+        estimators = [e.value for e in s.estimators] or [""]
+        combos = itertools.product(s.scenarios, s.controllers, estimators, seeds, faults, self.plants)
+        return [Run(i, scenario.upper(), controller, estimator, case, draw, params, seed, fault)
+                for i, (scenario, controller, estimator, seed, fault, (case, draw, params)) in enumerate(combos)]
 
     def tables(self, run: Run, log_dir: Path | None = None) -> dict[str, Any]:
         """The full daemon configuration of ``run``: the base with the run's tables overridden."""
@@ -273,6 +275,8 @@ class Campaign:
             fmu["faults"] = [section_to_dict(f) for f in case.faults]
         over: dict[str, Any] = {"service": service, "controller": {"name": run.controller}, "loop": {"fast": True},
                                 "driver": {"fmu": fmu}}
+        if run.estimator:
+            over["estimator"] = {"kind": run.estimator}
         if log_dir is not None:
             over["recorder"] = {"dir": str(log_dir / f"run-{run.index:05d}")}
         return _deep_merge(self.base, over)
@@ -302,9 +306,9 @@ def load_campaign(path: str | Path) -> Campaign:
     campaign = Campaign(settings, base, nominal, perturb, plants, first.cluster)
     # check every combination's configuration here, before a cluster starts (the plant varies only in
     # [driver.fmu.plant], checked by the draws above)
-    seen: set[tuple[str, str, int | None, str]] = set()
+    seen: set[tuple[str, str, str, int | None, str]] = set()
     for run in campaign.runs():
-        combo = (run.scenario, run.controller, run.noise_seed, run.fault)
+        combo = (run.scenario, run.controller, run.estimator, run.noise_seed, run.fault)
         if combo not in seen:
             seen.add(combo)
             load_settings(argparse.Namespace(), data=campaign.tables(run))
@@ -361,7 +365,7 @@ def _run_fmu(task: Task) -> dict[str, Any]:
         driver.close()
         if task.log:
             recorder.close()
-    m = dict(result.metrics)
+    m = {"estimator": s.estimator.kind.value, **result.metrics}
     m.update(steady_state_metrics(sink.t, sink.h, sink.h_ref, sink.u, task.window_s))
     ev = event_metrics(sink.events)
     m["offset_m"] = tank_offset(sink.t, sink.h, sink.h_ref, task.offset_tank, task.window_s)
@@ -377,19 +381,20 @@ def _run_fmu(task: Task) -> dict[str, Any]:
 
 def _run_model(task: Task) -> dict[str, Any]:
     """The Python model as the plant: the same settings, controller and scenario, no loop."""
-    from daemon.control.registry import make_controller
+    from daemon.service import make_run_controller
     from daemon.settings import load_settings
     from daemon.simulate import run_closed_loop
     from drivers.fmu import FmuSettings
+    from drivers.plant_changes import override_plant
 
     s = load_settings(argparse.Namespace(), data=task.tables)
     fmu = load_section(FmuSettings, s.driver_table, "driver.fmu")
-    controller = make_controller(s.controller_name, s.controller_table, s.plant)
+    controller = make_run_controller(s.controller_name, s)
     scenario = dataclasses.replace(s.scenario, noise_std=fmu.noise_std, seed=fmu.noise_seed)
     duration = s.duration if s.duration is not None else scenario.duration
     res = run_closed_loop(controller, scenario, s.plant, ts=s.loop.period, substeps=fmu.substeps, duration=duration,
-                          plant=task.run.params)
-    m = res.metrics(task.window_s)
+                          plant=override_plant(s.plant, fmu.plant, "driver.fmu.plant"))
+    m = {"estimator": s.estimator.kind.value, **res.metrics(task.window_s)}
     m["offset_m"] = tank_offset(res.t, res.h, res.h_ref, task.offset_tank, task.window_s)
     m.update(interlocks=0, faults=0, overruns=0, exit_code=0, reason="duration reached",
              plant_s=float(len(res.t) * s.loop.period), log=[])
@@ -436,7 +441,7 @@ def run_on_cluster(client: Any, campaign: Campaign, log_dir: Path | None = None,
     where = {f.key: i for i, f in enumerate(futures)}
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
     done = 0
-    for fut in as_completed(futures):
+    for fut in as_completed(futures, loop=client.loop):
         i = where[fut.key]
         try:
             rows[i] = fut.result()
@@ -464,11 +469,19 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
     return {"mean": float(np.mean(v)), "p5": float(p5), "p50": float(p50), "p95": float(p95)}
 
 
+def _group(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
+    """Rows per controller, or per controller and estimator (``ADP-2/ekf``) when the estimators differ."""
+    several = len({r["estimator"] for r in rows}) > 1
+    out: dict[str, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        out.setdefault(f"{r['controller']}/{r['estimator']}" if several else r["controller"], []).append(r)
+    return out
+
+
 def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Per controller: the statistics of each of :data:`METRICS` and the worst run (largest ISE)."""
+    """Per controller (and estimator): the statistics of each of :data:`METRICS` and the worst run (largest ISE)."""
     out: dict[str, Any] = {}
-    for name in dict.fromkeys(r["controller"] for r in rows):
-        mine = [r for r in rows if r["controller"] == name]
+    for name, mine in _group(rows).items():
         entry: dict[str, Any] = {"runs": len(mine), "failed_runs": [r["index"] for r in mine if r["exit_code"] != 0]}
         for key in METRICS:
             entry[key] = _stats([r[key] for r in mine])
@@ -490,7 +503,7 @@ def _flat_params(params: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
-_CSV_KEYS = ("index", "scenario", "controller", "case", "draw", "seed", "fault", "ise", "iae", "tv_u", "input_changes",
+_CSV_KEYS = ("index", "scenario", "controller", "estimator", "case", "draw", "seed", "fault", "ise", "iae", "tv_u", "input_changes",
              "max_level_m", "final_offset_m", "mean_offset_m", "ripple_m", "offset_m", "interlocks", "faults",
              "overruns", "exit_code", "plant_s", "wall_s")
 
@@ -516,10 +529,8 @@ def write_plot(rows: Sequence[Mapping[str, Any]], campaign: Campaign, path: Path
     drawn = [k for k in nominal if any(k == f or (k[:-1] == f and k[-1] in "123") for f in campaign.perturb)]
     ncols = 2 + len(drawn)
     fig, axes = plt.subplots(1, ncols, figsize=(4.0 * ncols, 3.6), squeeze=False)
-    controllers = list(dict.fromkeys(r["controller"] for r in rows))
     tank = campaign.settings.offset_tank
-    for name in controllers:
-        mine = [r for r in rows if r["controller"] == name]
+    for name, mine in _group(rows).items():
         axes[0][0].hist([r["ise"] for r in mine], bins=20, alpha=0.6, label=name)
         axes[0][1].hist([1e3 * r["offset_m"] for r in mine], bins=20, alpha=0.6, label=name)
         for ax, key in zip(axes[0][2:], drawn):

@@ -156,7 +156,7 @@ def test_cli_writes_json_csv_and_plot(tmp_path: Path, campaign_file: Path, seque
         (('scenarios = ["S1"]', 'scenarios = ["S7"]'), "campaign.scenarios[0]"),
         (("[campaign]", "[plnt]\n[campaign]"), "[plnt]"),
         (("[campaign]", "[loop]\nperiod = 5.0\n[campaign]"), "loop.period"),
-        (("[campaign]\n", ""), "[campaign]"),
+        (("[campaign]\n", "[campaing]\n"), "[campaing]"),
     ],
 )
 def test_a_bad_campaign_file_exits_2_naming_the_key(

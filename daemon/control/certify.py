@@ -398,17 +398,17 @@ def _submit(client: Any, design: Any, grid: Grid, method: str, chunk: int) -> li
 
 
 def _certify_dask(client: Any, design: Design, grid: Grid, method: str, progress: bool, chunk: int) -> CertificateResult:
-    from distributed import as_completed, wait
+    from distributed import as_completed
 
     workers = list(client.scheduler_info()["workers"])
     remote = client.scatter(design, broadcast=True)
     # set every worker up (compilation included) before the clock starts, as the local path does
-    wait([client.submit(_reached_task, remote, Grid(grid.lo, grid.hi, (1, 1, 1)), method, workers=[w], pure=False)
+    client.gather([client.submit(_reached_task, remote, Grid(grid.lo, grid.hi, (1, 1, 1)), method, workers=[w], pure=False)
           for w in workers])
     t0 = time.perf_counter()
     bar = _Progress(grid.size, progress)
     acc: list[Any] = [0, 0, 0, -math.inf, -1]
-    for fut in as_completed(_submit(client, remote, grid, method, chunk)):
+    for fut in as_completed(_submit(client, remote, grid, method, chunk), loop=client.loop):
         _merge(acc, fut.result())
         bar.update(acc[0])
     return _result(design, grid, method, acc, time.perf_counter() - t0, len(workers))
@@ -438,7 +438,7 @@ def certify_envelope(
     ends = [0.0] * len(specs)
     bar = _Progress(grid.size * len(specs), progress)
     done = 0
-    for fut in as_completed(futures):
+    for fut in as_completed(futures, loop=client.loop):
         i, part = owner[fut.key], fut.result()
         _merge(accs[i], part)
         ends[i] = time.perf_counter() - t0
