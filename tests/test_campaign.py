@@ -31,6 +31,7 @@ runs = 3
 seed = 7
 scenarios = ["S1"]
 controllers = ["ADP-2", "ADP-1"]
+estimators = ["none"]
 plant = "fmu"
 duration = 20.0
 window_s = 5.0
@@ -80,7 +81,7 @@ def test_runs_are_the_product_and_draws_are_paired(campaign: Campaign, sequentia
         assert r["params"]["a"] == nominal["a"]  # not perturbed
     # the plant shows in the result, and every run went the whole way
     assert len({r["ise"] for r in sequential[:3]}) == 3
-    assert all(r["exit_code"] == 0 and r["steps"] == 2000 for r in sequential)
+    assert all(r["exit_code"] == 0 and r["steps"] == 2000 and r["estimator"] == "none" for r in sequential)
 
 
 def test_two_workers_give_the_sequential_rows(client: Any, campaign: Campaign, sequential: list[dict[str, Any]]) -> None:
@@ -114,7 +115,8 @@ def test_hand_replay_of_a_run_gives_its_ise(tmp_path: Path, sequential: list[dic
     p = run["params"]
     body = "\n".join(f"{k} = {json.dumps(v)}" for k, v in p.items())
     cfg = tmp_path / "replay.toml"
-    cfg.write_text(f"[controller]\nname = \"{run['controller']}\"\n[driver.fmu.plant]\n{body}\n"
+    cfg.write_text(f"[controller]\nname = \"{run['controller']}\"\n[estimator]\nkind = \"none\"\n"
+                   f"[driver.fmu.plant]\n{body}\n"
                    f"[service]\nsocket = \"{tmp_path / 's.sock'}\"\nstatus_line = \"off\"\nnotify = false\n")
     out = subprocess.run(tankd("run", "--config", str(cfg), "--fast", "--duration", "20", "--log-dir", str(tmp_path)),
                          capture_output=True, text=True, timeout=300)

@@ -371,7 +371,10 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
     data = tomllib.loads(path.read_text())
     settings = load_settings(argparse.Namespace(config=path, fast=False))
     assert settings.service.plant == "fmu"
-    for table, cls in (("loop", LoopSettings), ("recorder", RecorderSettings), ("service", ServiceSettings)):
+    from daemon.cluster import ClusterSettings
+
+    for table, cls in (("loop", LoopSettings), ("recorder", RecorderSettings), ("service", ServiceSettings),
+                       ("cluster", ClusterSettings)):
         assert set(data[table]) == {f.name for f in dataclasses.fields(cls)}, table
     assert set(data["driver"]["fmu"]) >= {f.name for f in dataclasses.fields(FmuSettings)} - {"faults", "changes", "fmu", "h0"}
     assert set(data["plant"]) == {f.name for f in dataclasses.fields(PlantParams)}
