@@ -172,3 +172,67 @@ def test_block_kernel_refuses_adp3(design: Design) -> None:
     assert not _certify_jit.supports(args[1])
     with pytest.raises(ValueError, match="ADP-1, ADP-2"):
         _certify_jit.solve_block(np.zeros((1, 3)), *args, np.empty((1, 9)))
+
+
+# --------------------------------------------------------------------------------------
+# On a real Dask cluster of two worker processes
+
+#: what depends on where and how fast the certificate ran
+_TIMING = {"seconds", "points_per_s", "workers"}
+
+
+def _values(res: Any) -> dict[str, Any]:
+    d = res if isinstance(res, dict) else res.to_dict()
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items() if k not in _TIMING}
+
+
+@pytest.fixture(scope="module")
+def dask_client() -> Any:
+    from daemon.cluster import ClusterSettings, open_client
+
+    with open_client(ClusterSettings(workers=2, dashboard=""), announce=False) as c:
+        yield c
+
+
+def test_dask_chunks_equal_the_local_path(design: Design, grid: Grid, dask_client: Any) -> None:
+    local = certify(design, grid, workers=1, chunk=50)
+    remote = certify(design, grid, chunk=50, client=dask_client)
+    assert remote.workers == 2
+    assert _values(remote) == _values(local)
+
+
+def test_envelope_on_dask_equals_certify_per_set_point(
+    tmp_path: Path, grid: Grid, dask_client: Any, capsys: pytest.CaptureFixture[str],
+) -> None:
+    from daemon.control.certify import certify_envelope, setpoint_range
+
+    specs = setpoint_range("H1=0.09:0.10:0.01")
+    assert specs == ["H1=0.09", "H1=0.1"]
+    table = {"adp": {"horizon": 4, "cache_dir": str(tmp_path / "designs")}}
+    settings = AdpSettings(horizon=4, cache_dir=str(tmp_path / "designs-local"))  # designs computed here, apart
+    single = [certify(get_design(P, setpoint_from_spec(s, P), settings), grid, workers=1, chunk=50) for s in specs]
+    envelope = certify_envelope(dask_client, P, specs, table, grid, chunk=50)
+    assert [_values(r) for r in envelope] == [_values(r) for r in single]
+    assert single[0].design_key != single[1].design_key
+    # the command line: one entry per set point with a single certificate's keys
+    cfg = tmp_path / "tankd.toml"
+    cfg.write_text(f'[controller.adp]\nhorizon = 4\ncache_dir = "{tmp_path / "designs-cli"}"\n')
+    code = cli.main(["certify", "--config", str(cfg), "--setpoints", "H1=0.09:0.10:0.01", "--points", "216",
+                     "--box", "0.02", "0.34", "--scheduler", dask_client.scheduler.address, "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == (0 if all(s.max_c < 0 for s in single) else 1)
+    assert [e["spec"] for e in out["setpoints"]] == specs
+    for entry, ref in zip(out["setpoints"], single):
+        assert set(entry) == set(ref.to_dict()) | {"spec"}
+        assert {k: v for k, v in _values(entry).items() if k != "spec"} == _values(ref)
+
+
+def test_setpoint_range_rejects_bad_ranges(capsys: pytest.CaptureFixture[str]) -> None:
+    from daemon.control.certify import setpoint_range
+
+    assert setpoint_range("H2=0.10:0.12:0.01") == ["H2=0.1", "H2=0.11", "H2=0.12"]
+    for bad in ("H1=0.05:0.18", "H4=0.05:0.18:0.005", "H1=0.18:0.05:0.005", "H1=0.05:0.18:0"):
+        with pytest.raises(ConfigError, match="--setpoints"):
+            setpoint_range(bad)
+    assert cli.main(["certify", "--setpoints", "H1=0.05:0.18:-1"]) == 2
+    assert "--setpoints" in capsys.readouterr().err
