@@ -320,28 +320,36 @@ def load_campaign(path: str | Path) -> Campaign:
 
 
 class _Sink:
-    """The loop's record and event sink of a run: the trajectory for the metrics, the events counted."""
+    """The loop's record and event sink of a run: its records kept for the metrics, its events counted.
+
+    A step only keeps a reference to the record (the loop builds it anyway); the arrays are
+    made once at the end (:meth:`arrays`), off the cycle.
+    """
 
     def __init__(self, recorder: Any = None) -> None:
-        self.t: list[float] = []
-        self.h: list[Any] = []
-        self.h_ref: list[Any] = []
-        self.u: list[float] = []
+        self.records: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
         self.recorder = recorder
 
     def step(self, rec: dict[str, Any]) -> bool:
-        h = rec["h_true"] if rec["h_true"] is not None else rec["h"]
-        if None not in h:
-            self.t.append(rec["t"])
-            self.h.append(h)
-            self.h_ref.append(rec["h_ref"])
-            self.u.append(math.nan if rec["u"] is None else rec["u"])
+        self.records.append(rec)
         return self.recorder.step(rec) if self.recorder is not None else True
 
     def event(self, kind: str, message: str, **fields: Any) -> bool:
         self.events.append({"kind": kind, **fields})
         return self.recorder.event(kind, message, **fields) if self.recorder is not None else True
+
+    def arrays(self) -> tuple[list[float], list[Any], list[Any], list[float]]:
+        """``t``, levels (true where known), set point and applied ``u`` (NaN: pump stopped) of the valid steps."""
+        t, h, h_ref, u = [], [], [], []
+        for rec in self.records:
+            levels = rec["h_true"] if rec["h_true"] is not None else rec["h"]
+            if None not in levels:
+                t.append(rec["t"])
+                h.append(levels)
+                h_ref.append(rec["h_ref"])
+                u.append(math.nan if rec["u"] is None else rec["u"])
+        return t, h, h_ref, u
 
 
 def _run_fmu(task: Task) -> dict[str, Any]:
@@ -366,9 +374,10 @@ def _run_fmu(task: Task) -> dict[str, Any]:
         if task.log:
             recorder.close()
     m = {"estimator": s.estimator.kind.value, **result.metrics}
-    m.update(steady_state_metrics(sink.t, sink.h, sink.h_ref, sink.u, task.window_s))
+    t, h, h_ref, u = sink.arrays()
+    m.update(steady_state_metrics(t, h, h_ref, u, task.window_s))
     ev = event_metrics(sink.events)
-    m["offset_m"] = tank_offset(sink.t, sink.h, sink.h_ref, task.offset_tank, task.window_s)
+    m["offset_m"] = tank_offset(t, h, h_ref, task.offset_tank, task.window_s)
     m["interlocks"] = int(sum(ev["interlocks"].values()))
     m["faults"] = int(sum(ev["faults"].values()))
     m["overruns"] = result.overruns
