@@ -14,7 +14,7 @@ base with a few tables overridden (:meth:`Campaign.tables`), checked by
 :func:`daemon.settings.load_settings`, built by :func:`daemon.service.build` and run by
 :class:`daemon.loop.ControlLoop` on virtual time (``plant = "fmu"``); ``plant = "model"``
 steps the Python model instead (:func:`daemon.simulate.run_closed_loop`: no interlocks,
-no faults). The drawn plant goes into ``[driver.fmu.plant]``, the simulated plant only.
+no faults, no plant changes). The drawn plant goes into ``[driver.fmu.plant]``, the simulated plant only.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ from daemon.metrics import event_metrics, steady_state_metrics, tank_offset
 from daemon.model import PlantParams
 from daemon.scenarios import SCENARIOS
 from drivers.fmu import FaultSpec
+from drivers.plant_changes import override_plant
 
 __all__ = [
     "PlantKind", "Perturbation", "FaultCase", "CampaignSettings", "Run", "Campaign", "CampaignError",
@@ -107,7 +108,8 @@ class CampaignSettings:
         estimators: ``[estimator] kind`` of the runs (``"none"``, ``"ekf"``, ``"lowpass"``);
             empty (default) keeps the file's ``[estimator]`` (the daemon's default without one).
         plant: ``"fmu"`` (default: the FMU driver on virtual time, the daemon's loop) or
-            ``"model"`` (the Python model, without the loop's interlocks and faults).
+            ``"model"`` (the Python model, without the loop's interlocks, faults and plant
+            changes).
         duration: plant seconds per run; -1 (default) is each scenario's length.
         seeds: measurement noise seeds (``[driver.fmu] noise_seed``); empty (default) keeps
             each scenario's own; a scenario without noise gives the same run for each.
@@ -117,7 +119,8 @@ class CampaignSettings:
         perturb: ``{field = {rel_std = ...} | {abs_std = ...}}`` per PlantParams field; the
             three entries of ``C`` and ``alpha`` are drawn independently.
         cases: explicit plants, each a table of PlantParams fields replacing the nominal
-            ones, with an optional ``name``; they come before the draws.
+            ones, with an optional ``name``; they come before the draws. The nominal plant
+            is ``[plant]`` with the file's ``[driver.fmu.plant]`` over it.
         faults: fault cases ``{name = "...", faults = [{kind = "bias", channel = 3, ...}]}``
             (the keys of ``[[driver.fmu.faults]]``); empty (default) is one case without
             faults. FMU plant only.
@@ -300,9 +303,13 @@ def load_campaign(path: str | Path) -> Campaign:
     perturb = _perturbations(settings.perturb)
     base = data
     first = load_settings(argparse.Namespace(), data=base)
-    nominal = first.plant
+    # the draws and cases are around the simulated plant: [plant] with the file's [driver.fmu.plant] over it
+    nominal = override_plant(first.plant, base.get("driver", {}).get("fmu", {}).get("plant", {}), "driver.fmu.plant")
     plants = [(name, -1, p) for name, p in (_case(nominal, t, i) for i, t in enumerate(settings.cases))]
     plants += [(f"draw {j}", j, _draw(nominal, perturb, settings.seed, j)) for j in range(settings.runs)]
+    fmu_table = base.get("driver", {}).get("fmu", {})
+    check(settings.plant is PlantKind.FMU or not fmu_table.get("changes"), "campaign.plant", settings.plant.value,
+          "\"fmu\" with [[driver.fmu.changes]] (the model plant does not change its parameters during a run)")
     campaign = Campaign(settings, base, nominal, perturb, plants, first.cluster)
     # check every combination's configuration here, before a cluster starts (the plant varies only in
     # [driver.fmu.plant], checked by the draws above)
@@ -394,7 +401,6 @@ def _run_model(task: Task) -> dict[str, Any]:
     from daemon.settings import load_settings
     from daemon.simulate import run_closed_loop
     from drivers.fmu import FmuSettings
-    from drivers.plant_changes import override_plant
 
     s = load_settings(argparse.Namespace(), data=task.tables)
     fmu = load_section(FmuSettings, s.driver_table, "driver.fmu")

@@ -46,7 +46,7 @@ class ClusterSettings:
     def __post_init__(self) -> None:
         check(self.workers >= 0, "cluster.workers", self.workers, "0 (one per core) or a number of processes >= 1")
         check(self.timeout_s > 0, "cluster.timeout_s", self.timeout_s, "a time in seconds > 0")
-        check(not self.scheduler or "://" in self.scheduler or ":" in self.scheduler, "cluster.scheduler",
+        check(not self.scheduler or ":" in self.scheduler, "cluster.scheduler",
               self.scheduler, "an address such as 'tcp://host:8786', or empty for a local cluster")
 
 

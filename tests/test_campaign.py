@@ -188,3 +188,16 @@ def test_an_unreachable_scheduler_is_a_clear_error(tmp_path: Path, capsys: pytes
     assert cli.main(["campaign", str(path), "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
     err = capsys.readouterr().err
     assert "cluster.scheduler" in err and "dask scheduler" in err
+
+
+def test_the_readme_campaign_file_is_valid(tmp_path: Path) -> None:
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = text.split("### Campaigns (`tankd campaign`)", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    path = tmp_path / "readme.toml"
+    path.write_text(block)
+    runs = load_campaign(path).runs()
+    # 1 scenario x 2 controllers x 2 estimators x 3 seeds x 1 fault case x (1 case + 200 draws)
+    assert len(runs) == 2 * 2 * 3 * 201
+    assert runs[0].case == "C3 low" and runs[1].draw == 0 and runs[-1].draw == 199
+    assert {(r.controller, r.estimator, r.noise_seed, r.fault) for r in runs} == {
+        (c, e, s, "H3 bias") for c in ("ADP-2", "NMPC-sqp") for e in ("none", "ekf") for s in (1, 2, 3)}
