@@ -61,7 +61,7 @@ PAPER_WORKERS = 64
 
 
 def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in rows]
 
 
 def _warm(client: Any, task: Task) -> None:
@@ -81,6 +81,7 @@ def _campaign_on(workers: int, campaign: Campaign, warm: Task) -> dict[str, Any]
     overhead = (wall * workers - sum(run_s)) / len(rows)
     plant_s = sum(r["plant_s"] for r in rows)
     return {"workers": workers, "runs": len(rows), "wall_s": wall, "run_s_mean": per_run,
+            "run_cpu_s_mean": statistics.mean(r["cpu_s"] for r in rows),
             "overhead_s_per_run": overhead, "overhead_pct": 100.0 * overhead / per_run,
             "x_real_time": plant_s / wall, "rows": rows}
 
@@ -89,8 +90,8 @@ def _fast_run(task: Task, logs: Path | None) -> dict[str, Any]:
     t = Task(task.run, {**task.tables, "recorder": {"dir": str(logs)}} if logs else task.tables, task.plant,
              task.offset_tank, task.window_s, logs is not None)
     row = execute(t)
-    return {"log": logs is not None, "plant_s": row["plant_s"], "wall_s": row["wall_s"],
-            "x_real_time": row["plant_s"] / row["wall_s"]}
+    return {"log": logs is not None, "plant_s": row["plant_s"], "wall_s": row["wall_s"], "cpu_s": row["cpu_s"],
+            "x_real_time": row["plant_s"] / row["wall_s"], "x_real_time_cpu": row["plant_s"] / row["cpu_s"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -122,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, {args.controller}, "
           f"estimator {args.estimator}, FMU plant\n")
     cols = [("workers", "workers", "d"), ("wall_s", "wall (s)", ".2f"), ("run_s_mean", "run (s, mean)", ".3f"),
+            ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
             ("overhead_s_per_run", "engine overhead (s/run)", ".4f"), ("overhead_pct", "overhead (% of a run)", ".2f"),
             ("x_real_time", "campaign x real time", ".0f")]
     print(markdown_table([one, two], cols))
@@ -129,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print("\n## One fast S1 run in this process\n")
     print(markdown_table(fast, [("log", "MCAP log", ""), ("plant_s", "plant (s)", ".0f"), ("wall_s", "wall (s)", ".3f"),
-                                ("x_real_time", "x real time", ".0f")]))
+                                ("cpu_s", "CPU (s)", ".3f"), ("x_real_time", "x real time", ".0f"),
+                                ("x_real_time_cpu", "x real time per CPU second", ".0f")]))
 
     params = PlantParams()
     design = get_design(params, setpoint_from_spec("H1=0.10", params), AdpSettings())
@@ -151,18 +154,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nDask / multiprocessing: {100 * ratio:.1f} % (goal >= 95 %); results identical: {same}")
 
     # on paper: per-worker costs measured above, spread over 64 workers
-    run_cost = one["wall_s"] / one["runs"] * (250.0 / args.duration)  # one worker's seconds per 250 s run
+    scale = 250.0 / args.duration  # per 250 s S1 run
+    run_cost = one["wall_s"] / one["runs"] * scale  # one worker's wall seconds per run, on this host as it is
+    run_cpu = one["run_cpu_s_mean"] * scale  # ... and its CPU seconds: the wall time on a core of its own
     efficiency = speedup / 2.0
     campaign_s = PAPER_RUNS * run_cost / PAPER_WORKERS / efficiency
+    campaign_cpu_s = PAPER_RUNS * run_cpu / PAPER_WORKERS
     per_worker_pps = dask_res.points_per_s / 2.0
     design_s = float(design.meta.get("design_time_s", 0.0))
     envelope_s = (ENVELOPE_SETPOINTS * ENVELOPE_POINTS / (per_worker_pps * PAPER_WORKERS) / efficiency
                   + design_s)  # the 27 designs run side by side on 27 of the workers
-    paper = {"run_cost_s": run_cost, "two_worker_efficiency": efficiency, "campaign_10000_s": campaign_s,
+    paper = {"run_cost_s": run_cost, "run_cpu_s": run_cpu, "campaign_10000_cpu_s": campaign_cpu_s, "two_worker_efficiency": efficiency, "campaign_10000_s": campaign_s,
              "per_worker_points_per_s": per_worker_pps, "design_s": design_s, "envelope_s": envelope_s,
              "chunks_per_setpoint": -(-ENVELOPE_POINTS // (1 << 17))}
     print(f"\n## On paper: {PAPER_WORKERS} workers\n")
-    print(f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = {campaign_s / 60:.1f} min")
+    print(f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = {campaign_s / 60:.1f} min"
+          f" (with this host's load); {run_cpu:.3f} CPU s per run x 10 000 / 64 = {campaign_cpu_s / 60:.1f} min on "
+          "64 dedicated cores")
     print(f"27-set-point envelope: 2.7e10 points / ({per_worker_pps / 1e6:.3f} M points/s x 64) / {efficiency:.2f} "
           f"+ one design ({design_s:.1f} s) = {envelope_s / 60:.1f} min")
     if args.json:

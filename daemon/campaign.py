@@ -419,9 +419,10 @@ def _run_model(task: Task) -> dict[str, Any]:
 def execute(task: Task) -> dict[str, Any]:
     """Carry out one run (on a worker, or in this process) and return its row.
 
-    Every value but ``wall_s`` (this run's own time) is a function of the task alone.
+    Every value but ``wall_s`` and ``cpu_s`` (this run's own wall and CPU time, the CPU
+    time of the whole process) is a function of the task alone.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     metrics = _run_fmu(task) if task.plant is PlantKind.FMU else _run_model(task)
     r = task.run
     row: dict[str, Any] = {
@@ -430,6 +431,7 @@ def execute(task: Task) -> dict[str, Any]:
     }
     row.update(metrics)
     row["wall_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0
     return row
 
 
@@ -520,7 +522,7 @@ def _flat_params(params: Mapping[str, Any]) -> dict[str, float]:
 
 _CSV_KEYS = ("index", "scenario", "controller", "estimator", "case", "draw", "seed", "fault", "ise", "iae", "tv_u", "input_changes",
              "max_level_m", "final_offset_m", "mean_offset_m", "ripple_m", "offset_m", "interlocks", "faults",
-             "overruns", "exit_code", "plant_s", "wall_s")
+             "overruns", "exit_code", "plant_s", "wall_s", "cpu_s")
 
 
 def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:

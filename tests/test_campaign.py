@@ -43,8 +43,8 @@ u0 = { abs_std = 0.01 }
 
 
 def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Rows without ``wall_s``, the one value that depends on where and when a run ran."""
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+    """Rows without ``wall_s`` and ``cpu_s``, the values that depend on where and when a run ran."""
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in rows]
 
 
 @pytest.fixture(scope="module")
