@@ -609,7 +609,7 @@ def main(args: argparse.Namespace) -> int:
     summary = summarise(rows)
     print(_table(summary))
     plant_s = sum(r["plant_s"] for r in rows)
-    print(f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.0f}x real time)")
+    print(f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.1f}x real time)")
     if args.json:
         args.json.write_text(json.dumps({"runs": rows, "summary": summary}, indent=1))
     if args.csv:

@@ -96,9 +96,9 @@ def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[An
     try:
         if announce:
             workers = len(client.scheduler_info().get("workers", {}))
-            where = settings.scheduler or f"a local cluster of {workers} worker process(es)"
+            where = f"scheduler {settings.scheduler}" if settings.scheduler else "local cluster"
             dash = client.dashboard_link if (settings.scheduler or settings.dashboard) else "off"
-            print(f"tankd: Dask {where} ({workers} worker(s)); dashboard {dash}", file=sys.stderr)
+            print(f"tankd: Dask {where}, {workers} worker process(es); dashboard {dash}", file=sys.stderr)
         yield client
     finally:
         client.close()
