@@ -40,7 +40,7 @@ from daemon.cluster import ClusterSettings, Progress, open_client, resolve
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import CONTROLLERS
 from daemon.estimation.estimator import EstimatorKind
-from daemon.metrics import event_metrics, steady_state_metrics, tank_offset
+from daemon.metrics import event_metrics, named_offset, steady_state_metrics
 from daemon.model import PlantParams
 from daemon.scenarios import SCENARIOS
 from drivers.fmu import FaultSpec
@@ -384,7 +384,7 @@ def _run_fmu(task: Task) -> dict[str, Any]:
     t, h, h_ref, u = sink.arrays()
     m.update(steady_state_metrics(t, h, h_ref, u, task.window_s))
     ev = event_metrics(sink.events)
-    m["offset_m"] = tank_offset(t, h, h_ref, task.offset_tank, task.window_s)
+    m["offset_m"] = named_offset(t, h, h_ref, task.offset_tank, task.window_s)
     m["interlocks"] = int(sum(ev["interlocks"].values()))
     m["faults"] = int(sum(ev["faults"].values()))
     m["overruns"] = result.overruns
@@ -410,7 +410,7 @@ def _run_model(task: Task) -> dict[str, Any]:
     res = run_closed_loop(controller, scenario, s.plant, ts=s.loop.period, substeps=fmu.substeps, duration=duration,
                           plant=override_plant(s.plant, fmu.plant, "driver.fmu.plant"))
     m = {"estimator": s.estimator.kind.value, **res.metrics(task.window_s)}
-    m["offset_m"] = tank_offset(res.t, res.h, res.h_ref, task.offset_tank, task.window_s)
+    m["offset_m"] = named_offset(res.t, res.h, res.h_ref, task.offset_tank, task.window_s)
     m.update(interlocks=0, faults=0, overruns=0, exit_code=0, reason="duration reached",
              plant_s=float(len(res.t) * s.loop.period), log=[])
     return m

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,7 @@ from scipy.optimize import minimize_scalar
 from daemon.config import ConfigError, load_section
 from daemon.control.registry import make_controller
 from daemon.estimation import _estimator_jit as jit
-from daemon.estimation.estimator import EkfEstimator, EstimatorKind, EstimatorSettings, LowpassEstimator
+from daemon.estimation.estimator import EkfEstimator, EstimatorKind, EstimatorSettings, LowpassEstimator, cycle_config
 from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
 from daemon.model import PlantParams, equilibrium, setpoint_from_spec, step
 from daemon.scenarios import Scenario
@@ -122,9 +121,11 @@ def test_ekf_recovers_known_parameter_errors_from_an_open_loop_experiment() -> N
     est = EkfEstimator(P, TS, EstimatorSettings())
     rng = np.random.default_rng(7)
     x = np.array(equilibrium(true, 1, 0.10).h)
+    ref = setpoint_from_spec("H1=0.10", P)
+    cfg, out = cycle_config(ref, P, 0.34, ref, 1.0, 1.0), np.zeros(jit.N_OUT)
     for k in range(40_000):  # 400 s, the input stepping between three levels every 50 s
         u = (0.70, 0.80, 0.75, 0.85)[(k // 5000) % 4]
-        est.correct(x + rng.normal(0.0, 0.5e-3, 3))
+        est.cycle(cfg, x + rng.normal(0.0, 0.5e-3, 3), out)
         est.predict(u)
         x = step(x, u, TS, true, 1)
     np.testing.assert_allclose(est.disturbances(), (-0.05, -0.10, 0.0), atol=4e-3)
@@ -137,12 +138,16 @@ def test_lowpass_tracks_the_output_disturbance() -> None:
     est = LowpassEstimator(P, TS, EstimatorSettings(tau_s=5.0))
     x = np.array(equilibrium(P, 1, 0.10).h)
     offset = np.array([0.002, -0.001, 0.003])  # a sensor bias from the second sample on
-    est.correct(x)
+    ref = setpoint_from_spec("H1=0.10", P)
+    cfg, out = cycle_config(ref, P, 0.34, ref, 1.0, 1.0), np.zeros(jit.N_OUT)
+    est.cycle(cfg, x, out)
     est.predict(equilibrium(P, 1, 0.10).u)
     for _ in range(6000):
-        est.correct(x + offset)
+        est.cycle(cfg, x + offset, out)
         est.predict(equilibrium(P, 1, 0.10).u)
     np.testing.assert_allclose(est.disturbances(), offset, atol=1e-6)
+    # the target moves the named level by the disturbance: H1 + d1 = 0.10
+    np.testing.assert_allclose(out[jit.OUT_S:jit.OUT_S + 3], equilibrium(P, 1, 0.10 - 0.002).h, rtol=1e-6)
 
 
 # ------------------------------------------------------------------------------ closed loops
@@ -197,36 +202,48 @@ def test_nominal_plant_keeps_its_s1_tracking() -> None:
 
 
 def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary() -> None:
-    """A design that takes 50 ms: the cycles go on with the design in force until it is ready."""
+    """A design that does not finish: the cycles go on with the design in force until it is released."""
     inner = make_controller("ADP-2", {}, P)
     threads: list[int] = []
-    slow = inner.prepare_adapted
+    release = threading.Event()
+    prepare = inner.prepare_adapted
 
-    def prepare_slowly(params: PlantParams, ref) -> None:  # noqa: ANN001
+    def prepare_when_released(params: PlantParams, ref) -> None:  # noqa: ANN001
         threads.append(threading.get_ident())
-        time.sleep(0.05)
-        slow(params, ref)
+        release.wait()
+        prepare(params, ref)
 
-    inner.prepare_adapted = prepare_slowly  # type: ignore[method-assign]
+    inner.prepare_adapted = prepare_when_released  # type: ignore[method-assign]
     ctl = OffsetFreeController(inner, EkfEstimator(P, TS, EstimatorSettings()), EstimatorSettings(), 0.34,
                                DesignMode.THREAD)
-    events: list[tuple[str, str | None, int]] = []
-    k = [0]
-    ctl.bind_events(lambda kind, msg, **f: events.append((kind, f.get("phase"), k[0])))
+    events: list[tuple[str | None, int]] = []
+    k = 0
+    ctl.bind_events(lambda kind, msg, **f: events.append((f.get("phase"), k)))
     ref = setpoint_from_spec("H1=0.10", P)
     ctl.prepare(ref)
     true = _scaled(P, 0.0, -0.10, 0.0)
     x = np.array(equilibrium(true, 1, 0.10).h)
-    while not any(ph == "applied" for _, ph, _ in events) and k[0] < 20_000:
+
+    def cycle() -> None:
+        nonlocal x, k
         cmd = ctl.update(x, ref)
         ctl.applied(cmd.u)
         x = step(x, cmd.u, TS, true, 1)
-        k[0] += 1
-    requested = next(kk for kind, ph, kk in events if ph == "requested")
-    applied = next(kk for kind, ph, kk in events if ph == "applied")
+        k += 1
+
+    while not events:
+        cycle()
+    assert events == [("requested", k - 1)]
+    for _ in range(500):  # five seconds of cycles while the design is held up
+        cycle()
+    assert [ph for ph, _ in events] == ["requested"] and ctl._point is ref
+    release.set()
+    job = ctl._pending[2]
+    job.result(timeout=60)
+    cycle()
+    assert events[-1] == ("applied", k - 1)  # swapped in at the start of the first cycle after it was ready
     assert threads and threads[0] != threading.get_ident()  # never on the caller's (the loop's) thread
-    assert applied > requested  # the loop went on while the design was computed
-    assert ctl._point is not ref and ctl._point.tank == 1
+    assert ctl._point is not ref and ctl._point.tank == 1 and ctl.design_key(ctl._point) is not None
 
 
 def test_redesign_now_is_deterministic() -> None:
