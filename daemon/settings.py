@@ -11,7 +11,9 @@ Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
 - ``[recorder]``: :class:`daemon.recorder.RecorderSettings`;
 - ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line);
 - ``[live]``: :class:`daemon.live.LiveSettings` (Foxglove live view; ``--live [HOST:]PORT``);
-- ``[metrics]``: :class:`daemon.prom.MetricsSettings` (Prometheus ``/metrics``).
+- ``[metrics]``: :class:`daemon.prom.MetricsSettings` (Prometheus ``/metrics``);
+- ``[cluster]``: :class:`daemon.cluster.ClusterSettings`, the Dask cluster of ``tankd campaign``
+  and ``tankd certify`` (a run does not use it).
 
 Unknown tables and keys are rejected by name; every value error is a
 :class:`daemon.config.ConfigError` naming key, value and what is allowed (exit code 2).
@@ -27,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from daemon.cluster import ClusterSettings
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import CONTROLLERS
 from daemon.estimation.estimator import EstimatorSettings
@@ -43,7 +46,8 @@ __all__ = ["ServiceSettings", "Settings", "load_settings", "default_socket_path"
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
 
-_TABLES = ("plant", "loop", "controller", "estimator", "driver", "recorder", "service", "live", "metrics")
+_TABLES = ("plant", "loop", "controller", "estimator", "driver", "recorder", "service", "live", "metrics",
+           "cluster")
 
 
 def default_socket_path() -> Path:
@@ -137,6 +141,7 @@ class Settings:
     duration: float | None
     live: LiveSettings = field(default_factory=LiveSettings)
     metrics: MetricsSettings = field(default_factory=MetricsSettings)
+    cluster: ClusterSettings = field(default_factory=ClusterSettings)
 
     def to_dict(self) -> dict[str, Any]:
         """The full resolved configuration (the log's metadata)."""
@@ -166,13 +171,15 @@ def _override(table: dict[str, Any], key: str, value: Any) -> None:
         table[key] = value
 
 
-def load_settings(args: argparse.Namespace) -> Settings:
+def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = None) -> Settings:
     """Read ``args.config`` (if given), apply the flags of ``tankd run`` and check everything.
 
+    ``data`` replaces the file's tables when given (a campaign's per-run configuration).
     Raises :class:`ConfigError` (or :class:`SetpointError`) naming the key, the value and
     what is allowed.
     """
-    data: dict[str, Any] = read_toml(args.config) if getattr(args, "config", None) else {}
+    if data is None:
+        data = read_toml(args.config) if getattr(args, "config", None) else {}
     unknown = sorted(set(data) - set(_TABLES))
     if unknown:
         raise ConfigError(f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}; allowed: "
@@ -271,4 +278,5 @@ def load_settings(args: argparse.Namespace) -> Settings:
         duration=duration,
         live=live,
         metrics=metrics,
+        cluster=load_section(ClusterSettings, _table(data, "cluster"), "cluster"),
     )
