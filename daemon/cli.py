@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "certify": ("daemon.control.certify", "a posteriori stability certificate of an ADP design"),
     "emulate": ("drivers.emulator", "serve the FMU plant as an MT-BOARD over a pty or TCP"),
     "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
+    "identify": ("daemon.estimation.identify", "fit the plant model's parameters to MCAP logs"),
     "status": ("daemon.client", "ask a running daemon for its status"),
     "setpoint": ("daemon.client", "change a running daemon's set point"),
 }
