@@ -8,7 +8,8 @@ relative error of C1..C3, kq and u0 against the true plant, the error of each, t
 reported relative standard errors, the residual RMS, the fit's condition number, the
 kq/u0 correlation and the time: the whole ``tankd identify`` command (a new process:
 start, reading the log, fit) and the fit alone (``time_s`` of its JSON), medians of
-``--repeats`` runs.
+``--repeats`` runs with the compiled simulation kernel cached (the first run, which
+compiles it, is timed on its own).
 
     python bench/identify.py [--repeats 3] [--json FILE] [--keep DIR]
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -50,27 +52,28 @@ def _config(path: Path, p: PlantParams) -> Path:
     return path
 
 
-def _tankd(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "daemon", *args], capture_output=True, text=True, timeout=900)
+def _tankd(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "daemon", *args], capture_output=True, text=True, timeout=900,
+                          env=env)
 
 
-def make_log(folder: Path, scenario: str, true: PlantParams) -> Path:
+def make_log(folder: Path, scenario: str, true: PlantParams, env: dict[str, str]) -> Path:
     """One 250 s fast run of the daemon on the FMU with ``true`` as its plant; returns the log."""
     folder.mkdir(parents=True, exist_ok=True)
     out = _tankd("run", "--plant", "fmu", "--scenario", scenario, "--fast", "--log-dir", str(folder),
-                 "--socket", str(folder / "tankd.sock"), "--config", str(_config(folder / "true.toml", true)))
+                 "--socket", str(folder / "tankd.sock"), "--config", str(_config(folder / "true.toml", true)), env=env)
     if out.returncode != 0:
         raise SystemExit(f"tankd run failed ({out.returncode}): {out.stderr[-2000:]}")
     return next(folder.glob("*.mcap"))
 
 
-def fit(logs: list[Path], start: Path, repeats: int) -> tuple[dict[str, Any], float, float]:
+def fit(logs: list[Path], start: Path, repeats: int, env: dict[str, str]) -> tuple[dict[str, Any], float, float]:
     """``tankd identify --json`` ``repeats`` times; the last document and the median command and fit times."""
     walls, fits = [], []
     doc: dict[str, Any] = {}
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = _tankd("identify", *map(str, logs), "--config", str(start), "--json")
+        out = _tankd("identify", *map(str, logs), "--config", str(start), "--json", env=env)
         walls.append(time.perf_counter() - t0)
         if out.returncode != 0:
             raise SystemExit(f"tankd identify failed ({out.returncode}): {out.stderr[-2000:]}")
@@ -99,12 +102,19 @@ def main() -> None:
     args = parser.parse_args()
     work = args.keep or Path(tempfile.mkdtemp(prefix="tankd-identify-"))
     work.mkdir(parents=True, exist_ok=True)
-    rows = []
+    # a compiled-kernel cache of this benchmark's own: a shared one may be pruned by other
+    # code versions between the runs, and the timings would then include compiling
+    env = {**os.environ, "TANKD_JIT_CACHE": os.environ.get("TANKD_JIT_CACHE") or str(work / "jit")}
+    rows: list[dict[str, Any]] = []
+    cold: float | None = None
     for name, true, start in PLANTS:
         start_cfg = _config(work / f"start-{name}.toml", start)
-        logs = {sc: make_log(work / f"{name}-{sc}", sc, true) for sc in ("S1", "S2")}
+        logs = {sc: make_log(work / f"{name}-{sc}", sc, true, env) for sc in ("S1", "S2")}
+        if cold is None:  # the first identify compiles the simulation kernel into the cache
+            cold = fit([logs["S1"]], start_cfg, 1, env)[1]
+            print(f"first tankd identify (compiling the simulation kernel): {cold:.1f} s", file=sys.stderr)
         for scenario, paths in (("S1", [logs["S1"]]), ("S2", [logs["S2"]]), ("S1+S2", [logs["S1"], logs["S2"]])):
-            doc, wall, fit_s = fit(paths, start_cfg, args.repeats)
+            doc, wall, fit_s = fit(paths, start_cfg, args.repeats, env)
             rows.append(row(name, scenario, true, doc, wall, fit_s))
             print(f"{name} {scenario}: max error {rows[-1]['max_err_pct']:.3g} % in {wall:.1f} s", file=sys.stderr)
     cols = [("plant", "true plant", "s"), ("log", "log", "s"), ("max_err_pct", "max error %", ".3g"),
@@ -113,8 +123,11 @@ def main() -> None:
             ("condition", "cond.", ".3g"), ("corr_kq_u0", "corr kq/u0", "+.3f"),
             ("command_s", "command s", ".1f"), ("fit_s", "fit s", ".2f")]
     print(markdown_table(rows, cols))
+    print(f"\nfirst run, compiling the simulation kernel: {cold:.1f} s; command and fit times are medians of "
+          f"{args.repeats} run(s) with the kernel cached")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        args.json.write_text(json.dumps({"rows": rows, "first_command_s": cold, "repeats": args.repeats}, indent=2)
+                             + "\n")
 
 
 if __name__ == "__main__":

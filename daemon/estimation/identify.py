@@ -103,10 +103,14 @@ REL_SD_LIMIT = 0.1
 #: not determine it: the dead zone and the exponents before the gain, the gain before the
 #: outflow coefficients
 _DROP_ORDER = ("u0", "alpha3", "alpha2", "alpha1", "kq", "C3", "C2", "C1")
+#: length of the blocks of samples whose sums are the residuals (s): the levels move over
+#: tens of seconds, the inputs may change at every cycle (they are simulated sample by sample)
+BLOCK_S = 0.1
 #: scale of the fitted start levels in the optimiser's variables (m)
 _LEVEL_SCALE = 0.1
-#: integration sub-step of the simulation (s), the FMU's default (2 RK4 steps per 10 ms)
-_SUBSTEP_S = 0.005
+#: longest RK4 step of the simulation (s): one per 10 ms cycle; the levels' time constants
+#: are tens of seconds, so it agrees with the FMU's two sub-steps to rounding
+_SUBSTEP_S = 0.01
 #: interlock states whose sample is a valid reading followed by a real plant step
 _VALID_INTERLOCKS = frozenset({"ok", "overflow"})
 #: smallest change of the input (V) counted as a new input value
@@ -375,13 +379,48 @@ class Fit:
     message: str
 
 
+@dataclass(frozen=True)
+class _Blocks:
+    """Consecutive samples summed into blocks of about :data:`BLOCK_S`, within each segment.
+
+    A residual is a block's summed simulated-minus-measured levels over the square root
+    of its sample count: the same sum of squares for the slowly moving levels as sample
+    by sample, white measurement noise keeps its per-sample variance, and there are
+    fewer rows for the solver.
+    """
+
+    idx: NDArray[np.int64]  # first sample of each block (into the stacked samples)
+    weight: FloatArray  # 1 / sqrt(samples in the block), shape (B, 1)
+    measured: FloatArray  # the blocks' weighted sums of the measured levels, shape (B, 3)
+
+    @classmethod
+    def of(cls, st: _Stacked) -> _Blocks:
+        idx = []
+        for a, b in zip(st.starts[:-1], st.starts[1:]):
+            dt = float(np.median(np.diff(st.t[a:b]))) if b - a > 1 else BLOCK_S
+            idx.append(np.arange(a, b, max(1, int(round(BLOCK_S / dt)))))
+        first = np.concatenate(idx).astype(np.int64)
+        weight = 1.0 / np.sqrt(np.diff(np.append(first, st.t.size)).astype(float))[:, None]
+        return cls(first, weight, np.add.reduceat(st.h, first, axis=0) * weight)
+
+    def outputs(self, levels: FloatArray) -> FloatArray:
+        return np.add.reduceat(levels, self.idx, axis=0) * self.weight
+
+    def part(self, a: int, b: int) -> tuple[_Blocks, slice]:
+        """The blocks of samples ``a:b`` (one segment), re-indexed, and their rows in the residual vector."""
+        i, j = np.searchsorted(self.idx, [a, b])
+        return _Blocks(self.idx[i:j] - a, self.weight[i:j], self.measured[i:j]), slice(3 * int(i), 3 * int(j))
+
+
 class _Problem:
     """The least-squares problem in the optimiser's variables: parameters over their scale, start levels."""
 
     def __init__(self, logs: Sequence[LogData], names: Sequence[str], start: PlantParams) -> None:
         self.segments = [s for d in logs for s in d.segments]
         self.st = _Stacked.of(self.segments)
-        self.parts = [self.st.part(s) for s in range(len(self.segments))]
+        self.blocks = _Blocks.of(self.st)
+        self.parts = [(self.st.part(s), *self.blocks.part(int(a), int(b)))
+                      for s, (a, b) in enumerate(zip(self.st.starts[:-1], self.st.starts[1:]))]
         self.names = tuple(names)
         self.start = start
         v0 = np.array([_get(start, n) for n in names])
@@ -389,61 +428,58 @@ class _Problem:
         self.scale = np.where(np.abs(v0) > 0, np.abs(v0), fallback)
         self.p = len(names)
         h0 = np.array([s.h[0] for s in self.segments]).clip(0.0, start.hmax)
-        self.z0 = np.concatenate([v0 / self.scale, h0.ravel() / _LEVEL_SCALE])
         lo, hi = zip(*(_bounds(n, start, sc) for n, sc in zip(names, self.scale)))
-        n_h = h0.size
-        self.lower = np.concatenate([lo, np.zeros(n_h)])
-        self.upper = np.concatenate([hi, np.full(n_h, start.hmax / _LEVEL_SCALE)])
-        self.z0 = np.clip(self.z0, self.lower, self.upper)
+        self.lower = np.concatenate([lo, np.zeros(h0.size)])
+        self.upper = np.concatenate([hi, np.full(h0.size, start.hmax / _LEVEL_SCALE)])
+        self.z0 = np.clip(np.concatenate([v0 / self.scale, h0.ravel() / _LEVEL_SCALE]), self.lower, self.upper)
 
     def plant(self, z: FloatArray) -> PlantParams:
         return _with(self.start, self.names, z[: self.p] * self.scale)
 
-    def _h0(self, z: FloatArray) -> FloatArray:
+    def h0(self, z: FloatArray) -> FloatArray:
         return np.ascontiguousarray(z[self.p :].reshape(-1, 3) * _LEVEL_SCALE)
 
-    def _sim(self, st: _Stacked, h0: FloatArray, p: PlantParams) -> FloatArray:
-        return _simulate(h0, st.starts, st.t, st.u, _SUBSTEP_S, _model_jit.pack(p))
+    def levels(self, z: FloatArray, st: _Stacked | None = None, h0: FloatArray | None = None) -> FloatArray:
+        """Simulated levels at every sample (of ``st``, default all segments)."""
+        st = self.st if st is None else st
+        h0 = self.h0(z) if h0 is None else h0
+        return _simulate(h0, st.starts, st.t, st.u, _SUBSTEP_S, _model_jit.pack(self.plant(z)))
+
+    def sample_residuals(self, z: FloatArray) -> FloatArray:
+        """Simulated minus measured levels at every sample, shape (N, 3)."""
+        return self.levels(z) - self.st.h
 
     def residuals(self, z: FloatArray) -> FloatArray:
-        return (self._sim(self.st, self._h0(z), self.plant(z)) - self.st.h).ravel()
+        return (self.blocks.outputs(self.levels(z)) - self.blocks.measured).ravel()
 
-    def _column_step(self, z: FloatArray, i: int, rel: float) -> float:
+    def _step(self, z: FloatArray, i: int, rel: float) -> float:
         step = rel * max(1.0, abs(z[i]))
         return -step if z[i] + step > self.upper[i] else step
 
+    def _diff(self, z: FloatArray, i: int, f: Any, base: FloatArray, central: bool) -> FloatArray:
+        step = self._step(z, i, 1e-5 if central else 1e-7)
+        zz = z.copy()
+        zz[i] += step
+        if central and z[i] - step >= self.lower[i]:
+            zm = z.copy()
+            zm[i] -= step
+            return (f(zz) - f(zm)) / (2 * step)
+        return (f(zz) - base) / step
+
     def jacobian(self, z: FloatArray, central: bool = False) -> FloatArray:
         """Finite-difference Jacobian; a start-level column simulates only its own segment."""
-        rel = 1e-5 if central else 1e-7
-        r0 = self.residuals(z)
-        J = np.zeros((r0.size, z.size))
-        p0 = self.plant(z)
-        h0 = self._h0(z)
-
-        def diff(i: int, f: Any) -> FloatArray:
-            step = self._column_step(z, i, rel)
-            if central and z[i] - step >= self.lower[i]:
-                return (f(step) - f(-step)) / (2 * step)
-            return (f(step) - f(0.0)) / step
-
+        full = lambda zz: self.blocks.outputs(self.levels(zz)).ravel()  # noqa: E731
+        base = full(z)
+        J = np.zeros((base.size, z.size))
         for i in range(self.p):
-            def f_param(d: float, i: int = i) -> FloatArray:
-                zz = z.copy()
-                zz[i] += d
-                return self._sim(self.st, h0, self.plant(zz)).ravel()
+            J[:, i] = self._diff(z, i, full, base, central)
+        for s, (st, blocks, rows) in enumerate(self.parts):
+            def seg(zz: FloatArray, s: int = s, st: _Stacked = st, blocks: _Blocks = blocks) -> FloatArray:
+                return blocks.outputs(self.levels(zz, st, self.h0(zz)[s : s + 1])).ravel()
 
-            J[:, i] = diff(i, f_param)
-        for s, part in enumerate(self.parts):
-            rows = slice(3 * int(self.st.starts[s]), 3 * int(self.st.starts[s + 1]))
             for c in range(3):
                 i = self.p + 3 * s + c
-
-                def f_level(d: float, s: int = s, c: int = c, part: _Stacked = part) -> FloatArray:
-                    hh = h0[s : s + 1].copy()
-                    hh[0, c] += d * _LEVEL_SCALE
-                    return self._sim(part, hh, p0).ravel()
-
-                J[rows, i] = diff(i, f_level)
+                J[rows, i] = self._diff(z, i, seg, base[rows], central)
         return J
 
 
@@ -571,9 +607,14 @@ def identify(
         )
     t0 = time.perf_counter()
     prob = _Problem(logs, names, start)
-    _refuse(prob.jacobian(prob.z0), prob.z0, prob.names, logs, NOISE_FLOOR_M, "start")
-    r_start = prob.residuals(prob.z0)
-    res = least_squares(prob.residuals, prob.z0, jac=prob.jacobian, bounds=(prob.lower, prob.upper),
+    J0 = prob.jacobian(prob.z0)
+    _refuse(J0, prob.z0, prob.names, logs, NOISE_FLOOR_M, "start")
+    r_start = prob.sample_residuals(prob.z0)
+
+    def jac(z: FloatArray) -> FloatArray:  # the solver's first Jacobian is the one just checked
+        return J0 if np.array_equal(z, prob.z0) else prob.jacobian(z)
+
+    res = least_squares(prob.residuals, prob.z0, jac=jac, bounds=(prob.lower, prob.upper),
                         method="trf", x_scale=1.0, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
     z = res.x
     r = prob.residuals(z)
@@ -596,7 +637,7 @@ def identify(
         correlation=corr,
         singular_values=sv,
         condition=float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf,
-        residual_rms_m=float(np.sqrt(np.mean(r**2))),
+        residual_rms_m=float(np.sqrt(np.mean(prob.sample_residuals(z) ** 2))),
         residual_rms_start_m=float(np.sqrt(np.mean(r_start**2))),
         n_samples=int(prob.st.t.size),
         n_segments=len(prob.segments),
@@ -605,7 +646,7 @@ def identify(
         plant=prob.plant(z),
         start_plant=start,
         start_source=start_source,
-        h0=prob._h0(z),
+        h0=prob.h0(z),
         logs=tuple(logs),
         message=str(res.message),
     )
