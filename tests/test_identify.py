@@ -60,6 +60,8 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         # a constant 0.7 V from S1's start levels
         "const": _run(base / "const", "--scenario", "S1", "--duration", "30", "--controller", "fixed",
                       config='[controller.fixed]\nvolts = 0.7\n'),
+        # S3: at the equilibrium of H1 = 0.10 with 0.5 mm of noise, one input value
+        "steady": _run(base / "steady", "--scenario", "S3", "--duration", "20"),
         # full pump until the (lowered) high limit stops it, draining, refilling; a dead sensor in between
         "gaps": _run(base / "gaps", "--scenario", "S1", "--duration", "90", "--controller", "fixed",
                      "--setpoint", "H3=0.06",
@@ -179,6 +181,15 @@ def test_a_constant_input_is_refused_naming_kq_and_u0(logs: dict[str, Path], cap
         assert doc["params"][name]["value"] == pytest.approx(_value(TRUE, name), rel=1e-3), name
 
 
+def test_a_log_at_one_steady_state_is_refused_naming_every_parameter(logs: dict[str, Path],
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    code, doc, err = identify(capsys, str(logs["steady"]), "--json")
+    assert code == 2 and doc["unidentifiable"] == list(DEFAULT_FIT)
+    assert "of one steady state: record a transient" in doc["error"]
+    # at one equilibrium with the pump's gain and dead zone given, the levels fix each C
+    assert doc["suggested_fit"] == ["C1", "C2", "C3"]
+
+
 def test_segmentation_rules_on_a_hand_written_log(tmp_path: Path) -> None:
     def rec(k: int, u: float | None, interlock: str = "ok", h: list[float | None] | None = None) -> dict[str, Any]:
         return {"k": k, "t": round(k * 0.01, 9), "h": h or [0.1, 0.1, 0.1], "h_true": None, "h_ref": [0.1] * 3,
@@ -216,13 +227,17 @@ def test_bad_options_exit_2_with_a_clear_message(logs: dict[str, Path], tmp_path
     assert err.startswith("tankd identify: error: ") and message in err
 
 
-def test_not_a_log_and_bad_flags_exit_2_without_a_traceback(tmp_path: Path) -> None:
+def test_not_a_log_and_bad_flags_exit_2_without_a_traceback(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
     text = tmp_path / "notes.mcap"
     text.write_text("levels, not a log\n")
-    for args, message in (([str(text)], "is not an MCAP file"),
-                          ([str(tmp_path / "none.mcap")], "cannot read"),
-                          ([str(text), "--bogus"], "unrecognized arguments: --bogus"),
-                          ([], "the following arguments are required")):
-        proc = subprocess.run(tankd("identify", *args), capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2, (args, proc.stderr)
-        assert message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    proc = subprocess.run(tankd("identify", str(text)), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert f"tankd identify: error: {text} is not an MCAP file" in proc.stderr
+    assert cli_main(["identify", str(tmp_path / "none.mcap")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    for args, message in (([str(text), "--bogus"], "unrecognized arguments: --bogus"),
+                          ([], "the following arguments are required: LOG.mcap")):
+        with pytest.raises(SystemExit) as exc:
+            cli_main(["identify", *args])
+        assert exc.value.code == 2 and message in capsys.readouterr().err

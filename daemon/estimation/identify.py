@@ -115,7 +115,7 @@ _SUBSTEP_S = 0.01
 _VALID_INTERLOCKS = frozenset({"ok", "overflow"})
 #: smallest change of the input (V) counted as a new input value
 _INPUT_RESOLUTION_V = 1e-3
-#: a level range (m) below which a log is taken to sit at one steady state
+#: a level range (m, 1st to 99th percentile) below which a log is taken to sit at one steady state
 _STEADY_RANGE_M = 5e-3
 
 
@@ -146,12 +146,15 @@ class Segment:
         t: sample times (s), shape (n,).
         h: measured levels (m), shape (n, 3).
         u: input held from each sample to the next (V; 0 for a stopped pump), shape (n,).
+        h_true: the true levels where the plant knows them (FMU), else NaN, shape (n, 3);
+            not fitted, only compared with the fitted model's levels.
     """
 
     log: int
     t: FloatArray
     h: FloatArray
     u: FloatArray
+    h_true: FloatArray
 
     @property
     def n(self) -> int:
@@ -215,7 +218,8 @@ def log_data(log: Log, index: int = 0) -> LogData:
             continue
         h = np.array([r["h"] for r in recs], dtype=float)
         u = np.array([0.0 if r["u"] is None else float(r["u"]) for r in recs], dtype=float)
-        segments.append(Segment(log=index, t=t, h=h, u=u))
+        h_true = np.array([r.get("h_true") or [math.nan] * 3 for r in recs], dtype=float)
+        segments.append(Segment(log=index, t=t, h=h, u=u, h_true=h_true))
         used += len(recs)
     return LogData(
         path=log.path,
@@ -367,9 +371,11 @@ class Fit:
     condition: float
     residual_rms_m: float
     residual_rms_start_m: float
+    true_levels_rms_m: float | None
     n_samples: int
     n_segments: int
     iterations: int
+    jacobians: int
     time_s: float
     plant: PlantParams
     start_plant: PlantParams
@@ -449,6 +455,13 @@ class _Problem:
         """Simulated minus measured levels at every sample, shape (N, 3)."""
         return self.levels(z) - self.st.h
 
+    def true_levels_rms(self, z: FloatArray) -> float | None:
+        """RMS of the simulated minus the true levels, when every sample has its true levels."""
+        h_true = np.concatenate([s.h_true for s in self.segments])
+        if not np.all(np.isfinite(h_true)):
+            return None
+        return float(np.sqrt(np.mean((self.levels(z) - h_true) ** 2)))
+
     def residuals(self, z: FloatArray) -> FloatArray:
         return (self.blocks.outputs(self.levels(z)) - self.blocks.measured).ravel()
 
@@ -504,12 +517,19 @@ class _Identifiability:
 
 
 def _identifiability(Jrel: FloatArray, noise: float) -> _Identifiability:
+    """Relative standard errors at residual noise ``noise`` (m) from the singular value decomposition.
+
+    A parameter's variance is the sum over the directions of its share of each direction
+    over that direction's squared singular value; a direction without sensitivity (a
+    singular value at rounding level) makes every parameter in it undetermined.
+    """
     _, sv, vt = np.linalg.svd(Jrel, full_matrices=False)
-    inv = np.where(sv > sv[0] * 1e-14, 1.0 / np.maximum(sv, 1e-300), np.inf) if sv.size else sv
-    with np.errstate(invalid="ignore"):
-        var = (vt.T**2) @ (inv**2)
-    rel_sd = noise * np.sqrt(np.nan_to_num(var, nan=np.inf))
-    return _Identifiability(rel_sd=rel_sd, sv=sv, vt=vt, noise=noise)
+    live = sv > (sv[0] if sv.size else 0.0) * 1e-14
+    share = vt.T**2  # share[i, j]: parameter i's part of direction j
+    with np.errstate(divide="ignore"):
+        var = share[:, live] @ (1.0 / sv[live] ** 2)
+    var = np.where(np.any(share[:, ~live] > 1e-12, axis=1), np.inf, var)
+    return _Identifiability(rel_sd=noise * np.sqrt(var), sv=sv, vt=vt, noise=noise)
 
 
 def _suggest(Jrel: FloatArray, names: Sequence[str], noise: float) -> list[str]:
@@ -520,11 +540,7 @@ def _suggest(Jrel: FloatArray, names: Sequence[str], noise: float) -> list[str]:
         weak = ident.weak()
         if not weak:
             return [names[i] for i in keep]
-        # the weakest direction names the parameters that trade off against each other
-        j = int(np.argmin(ident.sv)) if ident.sv.size == len(keep) else len(keep) - 1
-        involved = [keep[i] for i in range(len(keep)) if abs(ident.vt[j, i]) >= 0.3 or i in weak]
-        drop = min(involved, key=lambda i: _DROP_ORDER.index(names[i]))
-        keep.remove(drop)
+        keep.remove(min((keep[i] for i in weak), key=lambda i: _DROP_ORDER.index(names[i])))
     return []
 
 
@@ -534,7 +550,8 @@ def _experiment_hint(logs: Sequence[LogData], weak: Sequence[str]) -> str:
     running = np.concatenate([s.u[s.u > 0] for s in segs]) if segs else np.zeros(0)
     values = np.unique(np.round(running / _INPUT_RESOLUTION_V)) * _INPUT_RESOLUTION_V if running.size else running
     h = np.concatenate([s.h for s in segs]) if segs else np.zeros((0, 3))
-    spread = float(np.max(h.max(axis=0) - h.min(axis=0))) if h.size else 0.0
+    # the 1-99 % range: measurement noise alone does not make a transient
+    spread = float(np.max(np.diff(np.percentile(h, [1, 99], axis=0), axis=0))) if h.size else 0.0
     hints = []
     if {"kq", "u0"} & set(weak) and values.size <= 1:
         u_text = f"u = {values[0]:.4f} V" if values.size else "no running pump"
@@ -638,10 +655,12 @@ def identify(
         singular_values=sv,
         condition=float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf,
         residual_rms_m=float(np.sqrt(np.mean(prob.sample_residuals(z) ** 2))),
+        true_levels_rms_m=prob.true_levels_rms(z),
         residual_rms_start_m=float(np.sqrt(np.mean(r_start**2))),
         n_samples=int(prob.st.t.size),
         n_segments=len(prob.segments),
         iterations=int(res.nfev),
+        jacobians=int(res.njev),
         time_s=time.perf_counter() - t0,
         plant=prob.plant(z),
         start_plant=start,
@@ -665,7 +684,9 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
     ``params`` maps each fitted name to its ``value``, ``stderr`` (the same unit), the
     ``start`` value and the relative standard error; ``correlation`` maps pairs of names
     to the parameters' correlation; ``plant`` is the full ``[plant]`` table written by
-    ``--toml``.
+    ``--toml``. ``residual_rms_m`` is over every sample used; ``true_levels_rms_m``
+    compares the fitted model's levels with the plant's true ones (FMU logs; null when
+    a log has none); ``iterations`` counts the solver's residual evaluations.
     """
     params = {
         n: {"value": float(v), "stderr": float(s), "start": float(v0), "rel_stderr": _finite(s / abs(v)) if v else None}
@@ -675,6 +696,7 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
         "params": params,
         "residual_rms_m": fit.residual_rms_m,
         "residual_rms_start_m": fit.residual_rms_start_m,
+        "true_levels_rms_m": fit.true_levels_rms_m,
         "condition": _finite(fit.condition),
         "singular_values": [float(x) for x in fit.singular_values],
         "correlation": {a: {b: float(fit.correlation[i, j]) for j, b in enumerate(fit.names)}
@@ -682,6 +704,7 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
         "n_samples": fit.n_samples,
         "n_segments": fit.n_segments,
         "iterations": fit.iterations,
+        "jacobians": fit.jacobians,
         "time_s": fit.time_s,
         "start_source": fit.start_source,
         "solver": fit.message,
@@ -751,14 +774,17 @@ def plot_fit(fit: Fit, path: Path) -> Path:
     for li, d in enumerate(fit.logs):
         ax_h, ax_u = axes[2 * li, 0], axes[2 * li + 1, 0]
         ax_u.sharex(ax_h)
-        for s, seg in enumerate(segments):
+        labelled = False
+        for seg, lf, ls in zip(segments, fitted, started):
             if seg.log != li:
                 continue
             for c in range(3):
-                label = (lambda what: f"H{c + 1} {what}") if s == next(i for i, g in enumerate(segments) if g.log == li) else (lambda what: None)
-                ax_h.plot(seg.t, seg.h[:, c], color=colours[c], lw=0.6, alpha=0.6, label=label("measured"))
-                ax_h.plot(seg.t, fitted[s][:, c], color=colours[c], lw=1.2, ls="--", label=label("fitted"))
-                ax_h.plot(seg.t, started[s][:, c], color=colours[c], lw=0.8, ls=":", label=label("start"))
+                for levels, style, what in ((seg.h, {"lw": 0.6, "alpha": 0.6}, "measured"),
+                                            (lf, {"lw": 1.2, "ls": "--"}, "fitted"),
+                                            (ls, {"lw": 0.8, "ls": ":"}, "start")):
+                    ax_h.plot(seg.t, levels[:, c], color=colours[c], label=None if labelled else f"H{c + 1} {what}",
+                              **style)
+            labelled = True
             ax_u.step(seg.t, seg.u, where="post", color="k", lw=0.8)
         ax_h.set(ylabel="level (m)", title=f"{d.path.name}: measured, fitted (--) and start (:) parameters")
         ax_u.set(ylabel="pump (V)", xlabel="t (s)")
