@@ -1,3 +1,2 @@
-"""Estimation of the plant from data: the model's parameters fitted to logged runs
-(:mod:`daemon.estimation.identify`, ``tankd identify``) and the online state and
-disturbance estimation of the offset-free controllers."""
+"""Estimation: offset-free estimators and targets (:mod:`.estimator`, :mod:`.offset_free`), and the
+model's parameters fitted to logged runs (:mod:`.identify`, ``tankd identify``)."""
