@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from daemon.cli import main as cli_main
 from daemon.estimation.identify import DEFAULT_FIT, MIN_SEGMENT_S, log_data
-from daemon.model import PlantParams
+from daemon.model import PlantParams, equilibrium
 from daemon.recorder import Recorder, RecorderSettings
 from daemon.replay import read_log
 from hil import tankd
@@ -29,14 +29,18 @@ def _value(p: PlantParams, name: str) -> float:
     return p.C[int(name[1]) - 1] if name[0] == "C" else float(getattr(p, name))
 
 
-def _plant_toml(p: PlantParams) -> str:
-    return f"[plant]\nC = [{', '.join(repr(c) for c in p.C)}]\nkq = {p.kq!r}\nu0 = {p.u0!r}\n"
+def _plant_toml(p: PlantParams, table: str = "plant") -> str:
+    return f"[{table}]\nC = [{', '.join(repr(c) for c in p.C)}]\nkq = {p.kq!r}\nu0 = {p.u0!r}\n"
 
 
-def _run(folder: Path, *args: str, config: str = "") -> Path:
-    """A fast run of the daemon on the FMU (a child process); returns its log."""
+def _run(folder: Path, *args: str, config: str = "", table: str = "driver.fmu.plant") -> Path:
+    """A fast run of the daemon on the FMU whose plant is TRUE (a child process); returns its log.
+
+    ``table``: where TRUE goes; ``[driver.fmu.plant]`` (the default) keeps the
+    controller's ``[plant]`` at the default, ``[plant]`` makes it the controller's too.
+    """
     folder.mkdir(parents=True)
-    (folder / "run.toml").write_text(_plant_toml(TRUE) + config)
+    (folder / "run.toml").write_text(_plant_toml(TRUE, table) + config)
     proc = subprocess.run(
         tankd("run", "--plant", "fmu", "--fast", "--log-dir", str(folder), "--socket", str(folder / "s.sock"),
               "--config", str(folder / "run.toml"), *args),
@@ -52,22 +56,27 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     base = tmp_path_factory.mktemp("identify")
     (base / "default.toml").write_text("[plant]\n")
     (base / "start-u0.toml").write_text(f"[plant]\nu0 = {TRUE.u0!r}\n")
+    u_steady = equilibrium(TRUE, 1, 0.10).u
     return {
         "default": base / "default.toml",
         "start-u0": base / "start-u0.toml",
-        # S1's first 80 s under ADP-2: a transient and four input values
+        # S1's first 80 s under ADP-2 designed on the default [plant]: a transient, several input values
         "s1": _run(base / "s1", "--scenario", "S1", "--duration", "80"),
         # a constant 0.7 V from S1's start levels
         "const": _run(base / "const", "--scenario", "S1", "--duration", "30", "--controller", "fixed",
-                      config='[controller.fixed]\nvolts = 0.7\n'),
-        # S3: at the equilibrium of H1 = 0.10 with 0.5 mm of noise, one input value
-        "steady": _run(base / "steady", "--scenario", "S3", "--duration", "20"),
+                      config="[controller.fixed]\nvolts = 0.7\n"),
+        # S3 (0.5 mm of noise) starting at the plant's equilibrium of H1 = 0.10, held by its constant input
+        "steady": _run(base / "steady", "--scenario", "S3", "--duration", "20", "--controller", "fixed",
+                       config=f"[controller.fixed]\nvolts = {u_steady!r}\n", table="plant"),
         # full pump until the (lowered) high limit stops it, draining, refilling; a dead sensor in between
         "gaps": _run(base / "gaps", "--scenario", "S1", "--duration", "90", "--controller", "fixed",
                      "--setpoint", "H3=0.06",
-                     config='[controller.fixed]\nvolts = 1.0\n[loop]\nhigh_limit = 0.15\nhysteresis = 0.03\n'
+                     config="[controller.fixed]\nvolts = 1.0\n[loop]\nhigh_limit = 0.15\nhysteresis = 0.03\n"
                             '[[driver.fmu.faults]]\nkind = "dead"\nchannel = 2\nstart_s = 12.0\n'
-                            'duration_s = 0.5\n'),
+                            "duration_s = 0.5\n"),
+        # S1's first 40 s with the pump's gain dropping by 10 % at 20 s
+        "change": _run(base / "change", "--scenario", "S1", "--duration", "40",
+                       config=f"[[driver.fmu.changes]]\nat_s = 20.0\nkq = {TRUE.kq * 0.9!r}\n"),
     }
 
 
@@ -96,10 +105,13 @@ def _steps(path: Path) -> list[dict[str, Any]]:
 def test_recovers_the_fmus_plant_from_the_default_start(logs: dict[str, Path], tmp_path: Path,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "fitted.toml"
-    code, doc, err = identify(capsys, str(logs["s1"]), "--config", str(logs["default"]), "--json", "--toml", str(out))
+    # the start is the controller's [plant] in the log's metadata: the default
+    code, doc, err = identify(capsys, str(logs["s1"]), "--json", "--toml", str(out))
     assert code == 0, err
     assert isinstance(doc, dict)
-    assert set(doc["params"]) == set(DEFAULT_FIT)
+    assert set(doc["params"]) == set(DEFAULT_FIT) and "metadata" in doc["start_source"]
+    simulated = PlantParams.from_mapping(doc["logs"][0]["simulated_plant"])  # what the FMU ran
+    assert (simulated.C, simulated.kq, simulated.u0) == (TRUE.C, TRUE.kq, TRUE.u0)
     for name, entry in doc["params"].items():
         assert entry["start"] == pytest.approx(_value(NOMINAL, name), rel=1e-12)
         assert entry["value"] == pytest.approx(_value(TRUE, name), rel=1e-3), name
@@ -122,17 +134,18 @@ def test_recovers_the_fmus_plant_from_the_default_start(logs: dict[str, Path], t
     assert again["residual_rms_start_m"] < 1e-6
 
 
-def test_the_logs_own_plant_is_the_default_start_and_the_table_reads_for_people(
-        logs: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
-    code, text, err = identify(capsys, str(logs["s1"]), "--fit", "C1,C3")
+def test_a_config_files_plant_is_the_start_and_the_table_reads_for_people(
+        logs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "true.toml").write_text(_plant_toml(TRUE))
+    code, text, err = identify(capsys, str(logs["s1"]), "--fit", "C1,C3", "--config", str(tmp_path / "true.toml"))
     assert code == 0, err
     assert isinstance(text, str)
     lines = text.splitlines()
     assert lines[0].split()[:3] == ["parameter", "start", "fitted"]
     assert [line.split()[0] for line in lines[2:4]] == ["C1", "C3"]
-    # the log's metadata holds the FMU's plant: the start is the answer, no change
+    # the file holds the FMU's plant: the start is the answer, no change
     assert all(line.split()[-2] in ("+0.000", "-0.000") for line in lines[2:4])
-    assert "metadata" in text
+    assert f"start: [plant] of {tmp_path / 'true.toml'}" in text
 
 
 def test_pump_stops_and_sensor_gaps_split_the_log_and_the_fit_still_recovers_the_plant(
@@ -157,7 +170,7 @@ def test_pump_stops_and_sensor_gaps_split_the_log_and_the_fit_still_recovers_the
 
 
 def test_several_logs_are_fitted_jointly(logs: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
-    code, doc, err = identify(capsys, str(logs["s1"]), str(logs["gaps"]), "--config", str(logs["default"]), "--json")
+    code, doc, err = identify(capsys, str(logs["s1"]), str(logs["gaps"]), "--json")
     assert code == 0, err
     assert doc["n_segments"] == 3 and [d["segments"] for d in doc["logs"]] == [1, 2]
     assert doc["n_samples"] == sum(d["samples"] for d in doc["logs"])
@@ -185,9 +198,17 @@ def test_a_log_at_one_steady_state_is_refused_naming_every_parameter(logs: dict[
                                                                     capsys: pytest.CaptureFixture[str]) -> None:
     code, doc, err = identify(capsys, str(logs["steady"]), "--json")
     assert code == 2 and doc["unidentifiable"] == list(DEFAULT_FIT)
-    assert "of one steady state: record a transient" in doc["error"]
+    assert "of one steady state: record a transient" in doc["error"] and "input takes one value" in doc["error"]
     # at one equilibrium with the pump's gain and dead zone given, the levels fix each C
     assert doc["suggested_fit"] == ["C1", "C2", "C3"]
+
+
+def test_a_plant_change_during_the_log_is_warned_about(logs: dict[str, Path],
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    code, doc, err = identify(capsys, str(logs["change"]), "--fit", "C1,C2,C3,kq", "--json")
+    assert code == 0, err
+    assert "warning: the simulated plant's parameters change during this log (at t = 20 s)" in err
+    assert doc["logs"][0]["plant_changes_t"] == [20.0]
 
 
 def test_segmentation_rules_on_a_hand_written_log(tmp_path: Path) -> None:

@@ -163,7 +163,14 @@ class Segment:
 
 @dataclass(frozen=True)
 class LogData:
-    """One log prepared for the fit: its segments and what was left out of it."""
+    """One log prepared for the fit: its segments and what was left out of it.
+
+    ``plant`` is the controller's ``[plant]`` of the log's configuration (the default
+    start); ``simulated_plant`` the parameters of a simulated plant behind the driver
+    when the metadata records them (the FMU's, which ``[driver.fmu.plant]`` may set apart
+    from ``[plant]``), else None; ``plant_changes`` the times (s) at which that plant's
+    parameters changed during the run (``plant_change`` events).
+    """
 
     path: Path
     plant: dict[str, Any]
@@ -171,6 +178,8 @@ class LogData:
     samples: int
     skipped_invalid: int
     skipped_short: int
+    simulated_plant: dict[str, Any] | None = None
+    plant_changes: tuple[float, ...] = ()
 
 
 def _valid(rec: Mapping[str, Any]) -> bool:
@@ -221,6 +230,8 @@ def log_data(log: Log, index: int = 0) -> LogData:
         h_true = np.array([r.get("h_true") or [math.nan] * 3 for r in recs], dtype=float)
         segments.append(Segment(log=index, t=t, h=h, u=u, h_true=h_true))
         used += len(recs)
+    driver = log.metadata.get("driver")
+    simulated = driver.get("plant") if isinstance(driver, Mapping) else None
     return LogData(
         path=log.path,
         plant=dict((log.metadata.get("config") or {}).get("plant") or {}),
@@ -228,6 +239,8 @@ def log_data(log: Log, index: int = 0) -> LogData:
         samples=used,
         skipped_invalid=len(steps) - used - short,
         skipped_short=short,
+        simulated_plant=dict(simulated) if isinstance(simulated, Mapping) else None,
+        plant_changes=tuple(float(ev["t"]) for ev in log.events if ev.get("kind") == "plant_change"),
     )
 
 
@@ -684,7 +697,9 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
     ``params`` maps each fitted name to its ``value``, ``stderr`` (the same unit), the
     ``start`` value and the relative standard error; ``correlation`` maps pairs of names
     to the parameters' correlation; ``plant`` is the full ``[plant]`` table written by
-    ``--toml``. ``residual_rms_m`` is over every sample used; ``true_levels_rms_m``
+    ``--toml``. ``logs`` lists per log the samples and segments used, what was left out,
+    and a simulated plant's own parameters and changes when the metadata has them.
+    ``residual_rms_m`` is over every sample used; ``true_levels_rms_m``
     compares the fitted model's levels with the plant's true ones (FMU logs; null when
     a log has none); ``iterations`` counts the solver's residual evaluations.
     """
@@ -710,7 +725,8 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
         "solver": fit.message,
         "logs": [
             {"path": str(d.path), "samples": d.samples, "segments": len(d.segments),
-             "skipped_invalid": d.skipped_invalid, "skipped_short": d.skipped_short}
+             "skipped_invalid": d.skipped_invalid, "skipped_short": d.skipped_short,
+             "simulated_plant": d.simulated_plant, "plant_changes_t": list(d.plant_changes)}
             for d in fit.logs
         ],
         "plant": fit.plant.to_dict(),
@@ -825,6 +841,11 @@ def main(args: argparse.Namespace) -> int:
         if not log.complete:
             print(log.describe_cut(), file=sys.stderr)
     data = [log_data(log, i) for i, log in enumerate(read)]
+    for d in data:
+        if d.plant_changes:
+            times = ", ".join(f"{t:g}" for t in d.plant_changes)
+            print(f"{d.path}: warning: the simulated plant's parameters change during this log (at t = {times} s): "
+                  "the fit finds one parameter set for the whole log", file=sys.stderr)
     start, source = start_plant(args.config, data)
     try:
         fit = identify(data, names, start, source)
