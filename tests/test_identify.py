@@ -149,7 +149,7 @@ def test_a_config_files_plant_is_the_start_and_the_table_reads_for_people(
 
 
 def test_pump_stops_and_sensor_gaps_split_the_log_and_the_fit_still_recovers_the_plant(
-        logs: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+        logs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     steps = _steps(logs["gaps"])
     stopped_valid = [s for s in steps if s["u"] is None and s["interlock"] == "overflow"]
     bad = [s for s in steps if s["interlock"] in ("hold", "fault")]
@@ -160,9 +160,11 @@ def test_pump_stops_and_sensor_gaps_split_the_log_and_the_fit_still_recovers_the
     # the pump's stops stay inside the segments as zero input
     assert sum(int(np.count_nonzero(s.u == 0.0)) for s in data.segments) == len(stopped_valid)
     # one running input value: kq and u0 are not told apart, so u0 is given (the start) and kq fitted
+    png = tmp_path / "fit.png"
     code, doc, err = identify(capsys, str(logs["gaps"]), "--config", str(logs["start-u0"]),
-                              "--fit", "C1,C2,C3,kq", "--json")
+                              "--fit", "C1,C2,C3,kq", "--json", "--plot", str(png))
     assert code == 0, err
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"wrote the figure {png}" in err
     assert doc["n_segments"] == 2 and doc["logs"][0]["skipped_invalid"] == len(bad)
     for name in ("C1", "C2", "C3", "kq"):
         assert doc["params"][name]["value"] == pytest.approx(_value(TRUE, name), rel=1e-3), name
@@ -178,7 +180,8 @@ def test_several_logs_are_fitted_jointly(logs: dict[str, Path], capsys: pytest.C
         assert doc["params"][name]["value"] == pytest.approx(_value(TRUE, name), rel=1e-3), name
 
 
-def test_a_constant_input_is_refused_naming_kq_and_u0(logs: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_constant_input_is_refused_naming_kq_and_u0(logs: dict[str, Path],
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
     code = cli_main(["identify", str(logs["const"]), "--config", str(logs["default"])])
     err = capsys.readouterr().err
     assert code == 2

@@ -65,6 +65,7 @@ __all__ = [
     "FIT_NAMES",
     "DEFAULT_FIT",
     "MIN_SEGMENT_S",
+    "BLOCK_S",
     "NOISE_FLOOR_M",
     "REL_SD_LIMIT",
     "NotIdentifiable",
