@@ -13,7 +13,7 @@ import pytest
 
 from daemon.config import ConfigError, load_section
 from daemon.control.base import Command, Controller, FixedVoltage
-from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LatencyStats, LoopSettings, RunResult
+from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LoopSettings, RunResult
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
 from drivers.base import SensorFault
 from drivers.fmu import FmuDriver, FmuSettings, make
@@ -325,16 +325,6 @@ def test_real_time_overrun_skips_ticks_keeping_the_phase(fmu_path: Path) -> None
     assert result.steps + result.skipped_ticks == 60
 
 
-def test_latency_stats_percentiles() -> None:
-    stats = LatencyStats(limit_us=1000)
-    for v in range(1, 101):
-        stats.add(float(v))
-    stats.add(5000.0)
-    assert stats.percentile(50) == 51 and stats.percentile(99) == 100
-    assert stats.max_us == 5000.0 and stats.percentile(100) == 5000.0
-    assert math.isnan(LatencyStats().percentile(50))
-
-
 @pytest.mark.parametrize(
     "table, key",
     [
@@ -366,3 +356,24 @@ def test_the_naive_asyncio_tick_runs_the_same_cycle(fmu_path: Path) -> None:
     assert result.steps + result.skipped_ticks == 30
     assert [r["k"] for r in sink.steps] == list(range(result.steps))
     assert sink.kinds("stop")[0]["pump"] == "stopped"
+
+
+def test_the_adaptive_spin_covers_the_measured_wake_up_latency_less_the_target() -> None:
+    from daemon.loop import AbsoluteSleeper
+
+    sleeper = AbsoluteSleeper(150_000, target_ns=100_000, max_spin_ns=300_000)
+    window = AbsoluteSleeper.LEARN_WINDOW
+    for _ in range(window - 1):
+        sleeper._learn(250_000)  # every wake-up 250 µs late
+    assert sleeper.spin_ns == 150_000  # nothing learned before a full window
+    sleeper._learn(250_000)
+    assert sleeper.spin_ns == 150_000  # 250 µs late, 100 µs allowed: spin 150 µs
+    for _ in range(window):
+        sleeper._learn(40_000)  # a quiet host: the target is met without spinning
+    assert sleeper.spin_ns == 0
+    for i in range(window):
+        sleeper._learn(5_000_000 if i % 50 == 0 else 200_000)  # 2 % of the wake-ups 5 ms late: beyond the cap
+    assert sleeper.spin_ns == 300_000
+    fixed = AbsoluteSleeper(150_000)
+    fixed.sleep_until(time.monotonic_ns() + 1_000_000)
+    assert fixed.spin_ns == 150_000 and fixed._n == 0  # a fixed spin learns nothing
