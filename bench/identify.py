@@ -1,15 +1,15 @@
 """Identification from logs: the plant's parameters recovered by ``tankd identify`` from S1/S2 logs.
 
 Each log is a real run of the daemon on the FMU (``tankd run --plant fmu --scenario S1|S2
---fast``, 250 s, ADP-2) whose plant is the "true" one of the row, given as ``[plant]`` in
-a ``--config`` file; the fit starts from another plant given by a second ``--config``. S2
-is S1 with 0.5 mm of measurement noise. For every row the table gives the largest
-relative error of C1..C3, kq and u0 against the true plant, the error of each, the
-reported relative standard errors, the residual RMS, the fit's condition number, the
-kq/u0 correlation and the time: the whole ``tankd identify`` command (a new process:
-start, reading the log, fit) and the fit alone (``time_s`` of its JSON), medians of
-``--repeats`` runs with the compiled simulation kernel cached (the first run, which
-compiles it, is timed on its own).
+--fast``, 250 s, ADP-2 with the default estimator) whose plant is the "true" one of the
+row, given as ``[plant]`` in a ``--config`` file; the fit starts from another plant given
+by a second ``--config``. S2 is S1 with 0.5 mm of measurement noise. For every row the
+table gives the largest relative error of C1..C3, kq and u0 against the true plant, the
+error of each, u0's reported relative standard error, the residual RMS, the fit's
+condition number, the kq/u0 correlation and the time: the whole ``tankd identify``
+command (a new process: start, reading the log, fit) and the fit alone (``time_s`` of
+its JSON), medians of ``--repeats`` runs with the compiled simulation kernel cached (the
+first run, which compiles it, is timed on its own).
 
     python bench/identify.py [--repeats 3] [--json FILE] [--keep DIR]
 
