@@ -5,7 +5,8 @@ segments of consecutive valid samples; each segment is simulated from its own st
 levels with the logged input held over each cycle (the loop applies ``u`` of step ``k``
 from ``t_k`` to ``t_{k+1}``), by the compiled RK4 step of :mod:`daemon._model_jit` (the
 model's own functions, so the fitted parameters mean exactly what ``[plant]`` means),
-and the residuals are simulated minus measured levels at every sample.
+and the residuals are simulated minus measured levels, summed over blocks of
+:data:`BLOCK_S` (the simulation itself runs sample by sample).
 
 Samples and gaps:
 
