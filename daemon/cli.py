@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "campaign": ("daemon.campaign", "robustness campaign: many fast closed-loop runs on a Dask cluster"),
     "emulate": ("drivers.emulator", "serve the FMU plant as an MT-BOARD over a pty or TCP"),
     "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
+    "identify": ("daemon.estimation.identify", "fit the plant model's parameters to MCAP logs"),
     "status": ("daemon.client", "ask a running daemon for its status"),
     "setpoint": ("daemon.client", "change a running daemon's set point"),
 }
