@@ -35,8 +35,16 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"configuration file {str(path)!r} does not exist; give an existing file with --config") from None
+    except IsADirectoryError:
+        raise ConfigError(f"configuration file {str(path)!r} is a directory; give a TOML file with --config") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"configuration file {str(path)!r} is not a text file (byte {exc.start} is not UTF-8); "
+                          "give a TOML file with --config") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"configuration file {str(path)!r} is not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"configuration file {str(path)!r} cannot be read ({exc.strerror or exc}); "
+                          "give a readable TOML file with --config") from None
 
 
 def check(condition: bool, key: str, value: Any, allowed: str) -> None:

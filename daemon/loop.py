@@ -21,7 +21,8 @@ Interlocks (each logged as an ``interlock``/``fault``/``recovered`` event):
 - a bad reading (sensor fault or other plant fault, NaN, out of ``[level_min, level_max]``,
   stale: no new sample, or, when ``stuck_cycles`` > 0, a channel frozen that long) holds
   the last valid command for at most ``hold_cycles`` cycles, then stops the pump and
-  keeps trying; a failed write counts the same;
+  keeps trying; a failed write counts the same; a lost link (``LinkLost``) can carry no
+  command, so it stops the pump at once (``u`` null) until readings are valid again;
 - bad cycles that persist ``fault_timeout_s`` end the run: pump stopped, log finished,
   exit code :data:`EXIT_FAULT` (so that systemd restarts the service).
 """
@@ -48,7 +49,7 @@ from daemon.config import check
 from daemon.control.base import Controller
 from daemon.metrics import tracking_metrics
 from daemon.model import Equilibrium, PlantParams, clamp_command
-from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
+from drivers.base import Driver, LinkLost, PlantFault, Reading, SensorFault, Status
 
 __all__ = [
     "LoopSettings",
@@ -411,6 +412,12 @@ class ControlLoop:
                         return f"stuck: H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles"
         return None
 
+    def _driver_events(self) -> None:
+        """Log the driver's own events (timeouts, a lost and a restored link) at this cycle's (t, k)."""
+        for e in self.driver.drain_events():
+            kind = "recovered" if e.kind == "reconnected" else "fault"
+            self._emit(kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind)
+
     def _bad(self, problem: str, t: float) -> tuple[float | None, str]:
         """Book one bad cycle; returns the voltage to apply (None: stop) and the interlock state."""
         s = self.settings
@@ -424,14 +431,20 @@ class ControlLoop:
         if t - self._bad_since >= s.fault_timeout_s - 1e-9:
             self._fatal = f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): {problem}"
             return None, "fault"
-        if self.interlock != "overflow" and self._last_u is not None and self._bad_cycles <= s.hold_cycles:
+        link_lost = kind == LinkLost.kind  # no command can reach the plant: nothing to hold
+        if (self.interlock != "overflow" and self._last_u is not None and self._bad_cycles <= s.hold_cycles
+                and not link_lost):
             if self.interlock != "hold":
                 self._emit("interlock", f"holding the last command {self._last_u:.4f} V for at most "
                            f"{s.hold_cycles} cycles: {problem}", state="hold", u=self._last_u)
             return self._last_u, "hold"
         if self.interlock not in ("fault", "overflow"):
-            self._emit("interlock", f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {problem}",
-                       state="fault")
+            if link_lost:
+                message = (f"pump stopped (u null): {problem}; a lost link carries no command, control "
+                           "resumes once readings are valid again")
+            else:
+                message = f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {problem}"
+            self._emit("interlock", message, state="fault")
         return None, "fault" if self.interlock != "overflow" else "overflow"
 
     def cycle(self, lateness_us: float) -> None:
@@ -495,6 +508,7 @@ class ControlLoop:
                 u, self.interlock = self._bad(f"{exc.kind}: write failed: {exc}", t)
             u = None
         self._pump_stopped = u is None
+        self._driver_events()
         h_true = reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         rec = {
             "k": self.k,
@@ -616,6 +630,7 @@ class ControlLoop:
             pump = "stopped"
         except PlantFault as exc:
             pump = f"stop failed: {exc}"
+        self._driver_events()
         if error is not None:
             code, reason = EXIT_ERROR, f"error: {type(error).__name__}: {error}"
             log.error("control loop failed", exc_info=error)

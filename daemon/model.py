@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -57,12 +58,14 @@ class SetpointError(ValueError):
 
 
 def _triple(value: Any, name: str) -> tuple[float, float, float]:
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
+    def number(v: Any) -> bool:
+        return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+    if number(value):
         value = (value, value, value)
-    try:
-        out = tuple(float(v) for v in value)
-    except TypeError as exc:
-        raise ValueError(f"plant parameter {name!r} must be a number or a list of 3 numbers, got {value!r}") from exc
+    if not isinstance(value, (list, tuple, np.ndarray)) or not all(number(v) for v in value):
+        raise ValueError(f"plant parameter {name!r} must be a number or a list of 3 numbers, got {value!r}")
+    out = tuple(float(v) for v in value)
     if len(out) != 3:
         raise ValueError(f"plant parameter {name!r} needs exactly 3 values (one per tank), got {len(out)}")
     return out  # type: ignore[return-value]

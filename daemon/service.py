@@ -45,6 +45,10 @@ __all__ = ["add_arguments", "main", "Service"]
 
 log = logging.getLogger("tankd")
 
+#: connections the control socket queues before accepting them: many ``tankd status`` at once
+#: must all be answered, not refused with EAGAIN (the kernel caps it at net.core.somaxconn)
+SOCKET_BACKLOG = 1024
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd run`` (each overrides the configuration file)."""
@@ -128,10 +132,13 @@ class Service:
                                   "choose another path (--socket)")
             finally:
                 probe.close()
-        path.parent.mkdir(parents=True, exist_ok=True)
         old = os.umask(0o777 & ~self.settings.service.mode)
         try:
-            self._server = await asyncio.start_unix_server(self._client, path=str(path), limit=MAX_REQUEST_BYTES)
+            self._server = await asyncio.start_unix_server(self._client, path=str(path), limit=MAX_REQUEST_BYTES,
+                                                           backlog=SOCKET_BACKLOG)
+        except OSError as exc:
+            raise ConfigError(f"service.socket = {str(path)!r} cannot be created ({exc.strerror or exc}); choose "
+                              "another path (--socket)") from None
         finally:
             os.umask(old)
         os.chmod(path, self.settings.service.mode)
@@ -169,6 +176,8 @@ class Service:
             req = json.loads(line)
         except (json.JSONDecodeError, UnicodeDecodeError):
             return bad("the request is not JSON; send one object per line, e.g. {\"cmd\": \"status\"}")
+        except RecursionError:
+            return bad("the request nests too deeply to parse; send one flat object, e.g. {\"cmd\": \"status\"}")
         if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
             return bad("the request must be a JSON object with a string 'cmd': status, setpoint, controller or stop")
         cmd = req["cmd"]
@@ -296,17 +305,6 @@ class Service:
         mode = self.settings.service.status_line
         return mode == "on" or (mode == "auto" and sys.stderr.isatty() and not _under_systemd())
 
-    async def _driver_events(self) -> None:
-        """Copy the driver's own events (timeouts, lost and restored links) into the log."""
-        drain = getattr(self.driver, "drain_events", None)
-        if drain is None:
-            return
-        while True:
-            await asyncio.sleep(0.5)
-            for e in drain():
-                kind = "recovered" if e.kind == "reconnected" else "fault"
-                self._event(kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind)
-
     def _stop(self, reason: str) -> None:
         """SIGTERM/SIGINT: the loop finishes its cycle, stops the pump and ends."""
         assert self.loop is not None
@@ -329,6 +327,7 @@ class Service:
         s = self.settings
         self._aio = aio = asyncio.get_running_loop()
         self.driver.period = s.loop.period
+        self.driver.virtual_time = s.loop.fast  # a driver that cannot follow virtual time refuses in open
         if s.loop.switch_interval_us and not s.loop.fast:
             # a thread waiting for the GIL gets it within this bound instead of Python's 5 ms
             sys.setswitchinterval(s.loop.switch_interval_us / 1e6)
@@ -363,7 +362,6 @@ class Service:
                 start_thread(loop, lambda r: aio.call_soon_threadsafe(done_fut.set_result, r))
             self.notifier.send(ready=1, status=f"running {s.scenario.name if not s.service.setpoint else s.service.setpoint}"
                                f" with {self.controller.name}, log {path.name}")
-            tasks.append(aio.create_task(self._driver_events()))
             if self.notifier.watchdog_s:
                 tasks.append(aio.create_task(self._watchdog()))
             if self._want_status_line():

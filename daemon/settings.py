@@ -30,7 +30,7 @@ from daemon.loop import LoopSettings
 from daemon.model import Equilibrium, PlantParams, SetpointError, setpoint_from_spec
 from daemon.recorder import RecorderSettings
 from daemon.scenarios import SCENARIOS, Scenario
-from drivers.registry import DRIVERS
+from drivers.registry import DRIVERS, check_table
 
 __all__ = ["ServiceSettings", "Settings", "load_settings", "default_socket_path", "DEFAULT_CONTROLLER"]
 
@@ -162,6 +162,8 @@ def load_settings(args: argparse.Namespace) -> Settings:
     if getattr(args, "fast", False):
         loop_t["fast"] = True
     loop = load_section(LoopSettings, loop_t, "loop")
+    check(loop.high_limit < plant.hmax, "loop.high_limit", loop.high_limit,
+          f"a level below plant.hmax = {plant.hmax} m (the tanks' height): the pump must stop before a tank overflows")
 
     svc_t = _table(data, "service")
     _override(svc_t, "plant", getattr(args, "plant", None))
@@ -170,6 +172,10 @@ def load_settings(args: argparse.Namespace) -> Settings:
     _override(svc_t, "duration", getattr(args, "duration", None))
     _override(svc_t, "socket", getattr(args, "socket", None))
     service = load_section(ServiceSettings, svc_t, "service")
+    # the socket's folder must exist: creating a tree of folders for a mistyped path would hide the mistake
+    folder = service.socket_path.parent
+    check(folder.is_dir(), "service.socket", str(service.socket_path),
+          f"a path in an existing folder, and {str(folder)!r} is not one; create it or choose another path (--socket)")
 
     ctl_t = _table(data, "controller")
     name = getattr(args, "controller", None) or ctl_t.get("name", DEFAULT_CONTROLLER)
@@ -189,16 +195,16 @@ def load_settings(args: argparse.Namespace) -> Settings:
     if unknown:
         raise ConfigError(f"unknown table(s) {', '.join(f'[driver.{u}]' for u in unknown)}; allowed: "
                           f"{', '.join(f'[driver.{d}]' for d in DRIVERS)}")
+    for other in sorted(set(drv_all) - {service.plant}):  # the table in use is checked when the driver is built
+        check_table(other, _table(drv_all, other))
     drv_t = _table(drv_all, service.plant) if service.plant in drv_all else {}
     if service.plant == "serial":
         _override(drv_t, "port", getattr(args, "port", None))
     elif getattr(args, "port", None):
         raise ConfigError(f"--port {args.port!r} is only for the serial plant; add --plant serial")
 
-    if loop.fast and service.plant not in ("fmu", "serial"):
-        # virtual time: the FMU, or a board that steps once per SET_READ (tankd emulate --lockstep)
-        raise ConfigError(f"loop.fast = true needs the FMU plant or a lock-step board emulator (virtual time), "
-                          f"not service.plant = {service.plant!r}")
+    # loop.fast (virtual time) is the driver's to accept: the FMU always can; the serial driver
+    # asks the board (INFO) when it opens it and refuses a board that is not lock-step at loop.period
 
     rec_t = _table(data, "recorder")
     _override(rec_t, "dir", getattr(args, "log_dir", None))

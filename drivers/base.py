@@ -31,6 +31,7 @@ __all__ = [
     "SensorFault",
     "LinkLost",
     "ProtocolError",
+    "DriverEvent",
     "Driver",
 ]
 
@@ -103,6 +104,15 @@ class ProtocolError(PlantFault):
     kind = "protocol_error"
 
 
+@dataclass(frozen=True)
+class DriverEvent:
+    """Something a driver noticed on its own: ``kind`` (``timeout``, ``link_lost``, ...), monotonic time, text."""
+
+    t: float
+    kind: str
+    message: str
+
+
 class Driver(ABC):
     """A plant behind the read/write lifecycle described in the module docstring."""
 
@@ -112,6 +122,12 @@ class Driver(ABC):
     #: the loop period (s), set by the loop before ``open``: a simulated plant advances by
     #: exactly this much per cycle; hardware may use it for its own watchdog
     period: float = 0.01
+
+    #: set by the service before ``open`` when the loop runs on virtual time (``loop.fast``):
+    #: without sleeping, one period of plant time per cycle. A driver whose plant cannot
+    #: follow that (a board on the wall clock) must refuse in ``open`` with a
+    #: :class:`~daemon.config.ConfigError`, before it enables the pump
+    virtual_time: bool = False
 
     @abstractmethod
     def open(self) -> None:
@@ -132,6 +148,14 @@ class Driver(ABC):
     @abstractmethod
     def close(self) -> None:
         """Stop the pump and release the plant; safe to call twice."""
+
+    def drain_events(self) -> list[DriverEvent]:
+        """The driver's own events since the last call, oldest first (none by default).
+
+        The loop drains them after every cycle, so that each is logged at the cycle in
+        which it happened.
+        """
+        return []
 
     def __enter__(self) -> Driver:
         self.open()

@@ -4,7 +4,9 @@
 
 The plant is the project's FMU behind :class:`drivers.fmu.FmuDriver`; the protocol is
 :mod:`drivers.mtboard`, the same codec the serial driver uses. The emulator implements the
-whole board: IDENT, SET, READ, SET_READ, STOP, WATCHDOG, ERROR replies (bad checksum,
+whole board: IDENT, SET, READ, SET_READ, STOP, WATCHDOG, INFO (protocol 1.1: lock-step
+with its period under ``--lockstep``, else a plant on the wall clock; a board configured
+as protocol 1.0 answers it with ERROR 2), ERROR replies (bad checksum,
 unknown code), the DATA sequence counter, the status bits (pump enabled, watchdog
 tripped, overflow switch at any level >= ``overflow_level``, sensor fault), the
 calibration counts of the reference board, and the watchdog on the wall clock.
@@ -27,7 +29,7 @@ Fault injection (``--faults``, comma-separated; each item switchable and seeded)
     drop=P            lose a reply with probability P (the request is still carried out)
     delay=P:MS        send a reply MS ms late with probability P
     dead=CH           level sensor CH (1-3) reads count 0 (status bit 3)
-    deaf              the board hears nothing (requests are lost; its watchdog trips)
+    deaf              the board hears nothing (requests are lost, traced as ``unheard``; its watchdog trips)
     unplug            the port disappears (pty closed, link removed; TCP closed) and returns
 
 Every item takes an optional window ``@T+D``: active from board time T for D seconds
@@ -338,6 +340,7 @@ class Board:
     def handle(self, data: bytes, wall: float) -> list[tuple[float, bytes]]:
         """Bytes from the host -> ``(due time, bytes)`` to send (after the reply faults)."""
         if self.faults.any_fires("deaf", self.t, wall):
+            self._trace("unheard", raw=data.hex())  # recorded, so that a test can see what the board ignored
             return []
         out: list[tuple[float, bytes]] = []
         for item in self.decoder.feed(data):
@@ -369,6 +372,12 @@ class Board:
         self._trace("request", name=name)
         if isinstance(item, mb.IdentRequest):
             return mb.IdentReply(mb.MAGIC, self.s.protocol_major, self.s.protocol_minor)
+        if isinstance(item, mb.InfoRequest):
+            if (self.s.protocol_major, self.s.protocol_minor) < (1, 1):
+                return mb.ErrorReply(mb.ErrorCode.UNKNOWN_CODE)  # a 1.0 board does not know INFO
+            if self.lockstep:
+                return mb.InfoReply(mb.INFO_LOCKSTEP, round(self.s.period * 1e6))
+            return mb.InfoReply(0, 0)  # the plant runs on the wall clock
         if isinstance(item, mb.ReadRequest):
             return self._data(wall)
         self.duty, self.enable = 0, False  # STOP

@@ -1,4 +1,4 @@
-"""The MT-BOARD serial protocol, version 1.0 (``BOARD_PROTOCOL.md``): one codec for both ends.
+"""The MT-BOARD serial protocol, version 1.1 (``BOARD_PROTOCOL.md``): one codec for both ends.
 
 The serial driver (host) and the board emulator use this module and nothing else to turn
 frames into bytes and back, so that the two cannot drift apart. It holds:
@@ -11,9 +11,10 @@ frames into bytes and back, so that the two cannot drift apart. It holds:
   wrong length, a bad checksum or an unknown code);
 - a streaming decoder per direction (:class:`RequestDecoder`, :class:`ReplyDecoder`):
   request and reply codes overlap (0x80-0x82 are IDENT/SET/READ one way and
-  IDENT/ACK/DATA the other), so a decoder must know which side it listens to. It takes
-  any chunk of bytes, resynchronises on code bytes, never raises, and reports what it
-  dropped both as :class:`Rejected` items (so a board can answer ERROR) and as counters;
+  IDENT/ACK/DATA the other; 0x86 is INFO both ways), so a decoder must know which side
+  it listens to. It takes any chunk of bytes, resynchronises on code bytes, never
+  raises, and reports what it dropped both as :class:`Rejected` items (so a board can
+  answer ERROR) and as counters;
 - the calibration of the level sensors (counts <-> metres) and of the pump (duty <-> volts).
 """
 
@@ -39,6 +40,8 @@ __all__ = [
     "SEQ_MODULO",
     "WATCHDOG_MAX_MS",
     "FLAG_PUMP_ENABLE",
+    "INFO_LOCKSTEP",
+    "PERIOD_MAX_US",
     "RequestCode",
     "ReplyCode",
     "ErrorCode",
@@ -54,10 +57,12 @@ __all__ = [
     "SetReadRequest",
     "StopRequest",
     "WatchdogRequest",
+    "InfoRequest",
     "IdentReply",
     "AckReply",
     "DataReply",
     "ErrorReply",
+    "InfoReply",
     "Request",
     "Reply",
     "parse_request",
@@ -73,7 +78,8 @@ __all__ = [
 ]
 
 PROTOCOL_MAJOR = 1
-PROTOCOL_MINOR = 0
+#: the minor version this codec speaks: 1.1 adds INFO; a 1.0 board answers INFO with ERROR 2
+PROTOCOL_MINOR = 1
 #: the five ASCII bytes an MT-BOARD names itself with in its IDENT reply
 MAGIC = b"MTANK"
 #: the largest 14-bit number: pump duty for 1.0 V
@@ -86,6 +92,10 @@ SEQ_MODULO = 1 << 14
 WATCHDOG_MAX_MS = (1 << 14) - 1
 #: bit 0 of the SET / SET_READ flags byte
 FLAG_PUMP_ENABLE = 0x01
+#: bit 0 of the INFO reply's flags: the board is a lock-step simulator
+INFO_LOCKSTEP = 0x01
+#: the largest period (µs) an INFO reply can carry: a 21-bit number
+PERIOD_MAX_US = (1 << 21) - 1
 
 
 class RequestCode(enum.IntEnum):
@@ -97,6 +107,7 @@ class RequestCode(enum.IntEnum):
     SET_READ = 0x83
     STOP = 0x84
     WATCHDOG = 0x85
+    INFO = 0x86
 
 
 class ReplyCode(enum.IntEnum):
@@ -105,6 +116,7 @@ class ReplyCode(enum.IntEnum):
     IDENT = 0x80
     ACK = 0x81
     DATA = 0x82
+    INFO = 0x86
     ERROR = 0xFF
 
 
@@ -124,12 +136,14 @@ REQUEST_DATA_LEN: Mapping[int, int] = {
     RequestCode.SET_READ: 3,
     RequestCode.STOP: 0,
     RequestCode.WATCHDOG: 2,
+    RequestCode.INFO: 0,
 }
-#: data bytes per reply code (without code and checksum): frames of 9, 3, 16 and 3 bytes
+#: data bytes per reply code (without code and checksum): frames of 9, 3, 16, 6 and 3 bytes
 REPLY_DATA_LEN: Mapping[int, int] = {
     ReplyCode.IDENT: 7,
     ReplyCode.ACK: 1,
     ReplyCode.DATA: 14,
+    ReplyCode.INFO: 4,
     ReplyCode.ERROR: 1,
 }
 
@@ -263,7 +277,17 @@ class WatchdogRequest:
         return _frame(self.code, _u7(self.timeout_ms, 2))
 
 
-Request = Union[IdentRequest, SetRequest, ReadRequest, SetReadRequest, StopRequest, WatchdogRequest]
+@dataclass(frozen=True)
+class InfoRequest:
+    """Ask how the board's plant advances (protocol 1.1; reply: :class:`InfoReply`, or ERROR 2 from a 1.0 board)."""
+
+    code: ClassVar[int] = RequestCode.INFO
+
+    def encode(self) -> bytes:
+        return _frame(self.code, [])
+
+
+Request = Union[IdentRequest, SetRequest, ReadRequest, SetReadRequest, StopRequest, WatchdogRequest, InfoRequest]
 
 # --------------------------------------------------------------------------------------
 # Replies (board to host)
@@ -352,7 +376,33 @@ class ErrorReply:
         return _frame(self.code, [self.error])
 
 
-Reply = Union[IdentReply, AckReply, DataReply, ErrorReply]
+@dataclass(frozen=True)
+class InfoReply:
+    """How the board's plant advances (protocol 1.1): ``flags`` (bit 0 lock-step) and ``period_us``.
+
+    A lock-step board's plant advances by exactly ``period_us`` µs at each SET_READ and
+    does not move in between; a real board runs on the wall clock, clears bit 0 and reports
+    period 0. Bits 1-6 are reserved: they are carried, and :attr:`lockstep` reads bit 0 only.
+    """
+
+    flags: int
+    period_us: int
+    code: ClassVar[int] = ReplyCode.INFO
+
+    def __post_init__(self) -> None:
+        _check_range("INFO flags", self.flags, 0, 0x7F)
+        _check_range("INFO period (µs)", self.period_us, 0, PERIOD_MAX_US)
+
+    @property
+    def lockstep(self) -> bool:
+        """Whether the lock-step flag (bit 0) is set."""
+        return bool(self.flags & INFO_LOCKSTEP)
+
+    def encode(self) -> bytes:
+        return _frame(self.code, [self.flags, *_u7(self.period_us, 3)])
+
+
+Reply = Union[IdentReply, AckReply, DataReply, ErrorReply, InfoReply]
 
 
 def _parse_request_body(code: int, d: bytes) -> Request:
@@ -366,6 +416,8 @@ def _parse_request_body(code: int, d: bytes) -> Request:
         return SetReadRequest(_from_u7(d[0:2]), d[2])
     if code == RequestCode.STOP:
         return StopRequest()
+    if code == RequestCode.INFO:
+        return InfoRequest()
     return WatchdogRequest(_from_u7(d[0:2]))
 
 
@@ -377,6 +429,8 @@ def _parse_reply_body(code: int, d: bytes) -> Reply:
     if code == ReplyCode.DATA:
         counts = (_from_u7(d[2:5]), _from_u7(d[5:8]), _from_u7(d[8:11]))
         return DataReply(_from_u7(d[0:2]), counts, _from_u7(d[11:13]), d[13])
+    if code == ReplyCode.INFO:
+        return InfoReply(d[0], _from_u7(d[1:4]))
     return ErrorReply(d[0])
 
 

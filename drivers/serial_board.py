@@ -6,14 +6,20 @@ Configuration (``[driver.serial]``; every key but ``port`` optional)::
     baud = 115200                # ignored by pseudo-terminals, USB CDC ports and sockets
     reply_timeout_ms = 5.0       # wait for one reply (the board answers within 2 ms)
     retries = 1                  # further attempts per request, as far as the cycle budget allows
-    cycle_budget_ms = 0.0        # time one cycle's round trip may take; 0: 80 % of the loop period
-    open_timeout_ms = 200.0      # wait for each reply while opening (IDENT, WATCHDOG, STOP)
+    cycle_budget_ms = 0.0        # time all requests of one cycle may take together; 0: 80 % of the loop period
+    open_timeout_ms = 200.0      # wait for each reply while opening (IDENT, INFO, WATCHDOG, STOP)
     open_retries = 3
     watchdog_ms = 500            # board watchdog (1..16383 ms, 0 = off); must exceed two loop periods
     gains = [1.00e-6, 1.10e-6, 0.95e-6]   # level calibration H = gain * (count - bias)
     biases = [100000, 120000, 90000]
     reconnect_min_ms = 100.0     # background reconnect backoff: first wait, doubled up to
     reconnect_max_ms = 2000.0
+
+Opening: flush, IDENT (another protocol major is refused), INFO (protocol 1.1: whether the
+board simulates its plant in lock-step, and with which period; a 1.0 board answers ERROR 2
+and is a real-time board), WATCHDOG, STOP. On virtual time (``loop.fast``) the driver
+refuses, right after INFO and before anything that could enable the pump, any board but a
+lock-step one whose period equals the loop's (:class:`VirtualTimeRefused`, exit code 2).
 
 Cycle (see :mod:`drivers.base`): ``write(u)`` sends SET_READ(duty, enable) and keeps the
 DATA reply for the next ``read()``; the first ``stop()`` after running sends STOP (pump off
@@ -22,7 +28,10 @@ board's watchdog and a lock-step emulator's clock going; ``read()`` returns the 
 reply, or does a READ when there is none (the first cycle, after a STOP or a fault).
 
 Robustness: every request waits at most ``reply_timeout_ms`` and is retried while the
-cycle budget allows; stale bytes are drained before each request; replies that do not
+cycle budget allows; all requests of one cycle (``read`` then ``write``/``stop``) share that
+one budget, which ``read`` starts. A stop whose cycle has no time left is sent without
+waiting for its reply (the pump-off request must get its chance); a ``write`` is then not
+sent at all (a command the driver cannot confirm would make the log lie); stale bytes are drained before each request; replies that do not
 belong to the request (wrong type, a duty echo that differs, a repeated sequence number)
 are discarded; garbage and bad checksums are counted; a sequence jump is logged as missed
 replies. When the port disappears the driver raises :class:`~drivers.base.LinkLost` and
@@ -50,9 +59,10 @@ import serial
 from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
 from drivers import mtboard as mb
-from drivers.base import Driver, LinkLost, PlantTimeout, ProtocolError, Reading, SensorFault, Status
+from drivers.base import Driver, DriverEvent, LinkLost, PlantTimeout, ProtocolError, Reading, SensorFault, Status
 
-__all__ = ["SerialSettings", "SerialBoardDriver", "DriverEvent", "IncompatibleBoard", "BoardRefused", "make"]
+__all__ = ["SerialSettings", "SerialBoardDriver", "DriverEvent", "IncompatibleBoard", "BoardRefused",
+           "VirtualTimeRefused", "make"]
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +73,10 @@ class IncompatibleBoard(ProtocolError):
 
 class BoardRefused(ProtocolError):
     """The board answered ERROR to a request it will not accept however often it is sent."""
+
+
+class VirtualTimeRefused(ConfigError):
+    """Virtual time (``loop.fast``) over a board whose plant does not advance in lock-step with the loop."""
 
 
 @dataclass(frozen=True)
@@ -99,15 +113,6 @@ class SerialSettings:
             mb.Calibration(self.gains, self.biases)
         except ValueError as exc:
             raise ConfigError(f"driver.serial.gains/biases = {list(self.gains)}/{list(self.biases)}: {exc}") from None
-
-
-@dataclass(frozen=True)
-class DriverEvent:
-    """Something the driver noticed: ``kind`` (``timeout``, ``link_lost``, ...), monotonic time, text."""
-
-    t: float
-    kind: str
-    message: str
 
 
 #: status bits whose rising edge is an event worth a log line
@@ -161,6 +166,9 @@ class SerialBoardDriver(Driver):
         self.params = params
         self.cal = mb.Calibration(settings.gains, settings.biases)
         self.ident: mb.IdentReply | None = None
+        #: the board's INFO reply; None for a 1.0 board (ERROR 2 to INFO): a real-time board
+        self.info: mb.InfoReply | None = None
+        self._cycle_end: float | None = None
         self._link: _Link | None = None
         self._kept: mb.DataReply | None = None
         self._stop_sent = True
@@ -196,7 +204,7 @@ class SerialBoardDriver(Driver):
 
     @property
     def budget_s(self) -> float:
-        """Time one cycle's round trip (with retries) may take."""
+        """Time all requests of one cycle (with retries) may take together."""
         if self.settings.cycle_budget_ms > 0:
             return self.settings.cycle_budget_ms / 1000.0
         return 0.8 * self.period
@@ -226,6 +234,10 @@ class SerialBoardDriver(Driver):
             ident = self._transact(link, mb.IdentRequest(), mb.IdentReply, timeout, s.open_retries, budget)
             assert isinstance(ident, mb.IdentReply)
             self._check_ident(ident)
+            info = self._transact(link, mb.InfoRequest(), mb.InfoReply, timeout, s.open_retries, budget,
+                                  accept_error=mb.ErrorCode.UNKNOWN_CODE)
+            info = info if isinstance(info, mb.InfoReply) else None
+            self._check_virtual_time(info)
             self._transact(link, mb.WatchdogRequest(s.watchdog_ms), mb.AckReply, timeout, s.open_retries, budget)
             ack = self._transact(link, mb.StopRequest(), mb.AckReply, timeout, s.open_retries, budget)
             assert isinstance(ack, mb.AckReply)
@@ -237,7 +249,7 @@ class SerialBoardDriver(Driver):
         except BaseException:
             link.close()
             raise
-        self.ident = ident
+        self.ident, self.info = ident, info
         return link
 
     def _check_ident(self, ident: mb.IdentReply) -> None:
@@ -252,8 +264,28 @@ class SerialBoardDriver(Driver):
                 f"this driver speaks {mb.PROTOCOL_MAJOR}.x: use a board (firmware) of protocol {mb.PROTOCOL_MAJOR}"
             )
 
+    def _check_virtual_time(self, info: mb.InfoReply | None) -> None:
+        """On virtual time, refuse any board but a lock-step one whose period is the loop's."""
+        if not self.virtual_time:
+            return
+        want_us = round(self.period * 1e6)
+        if info is None:
+            why = "it is a real-time board (protocol 1.0: it answers INFO with ERROR 2)"
+        elif not info.lockstep:
+            why = "it reports a plant that runs on the wall clock (INFO: lock-step flag clear)"
+        elif info.period_us != want_us:
+            why = f"its lock-step period is {info.period_us} µs, the loop's (loop.period) {want_us} µs"
+        else:
+            return
+        raise VirtualTimeRefused(
+            f"loop.fast = true (--fast) is refused for the board at {self.settings.port!r}: {why}. Virtual time "
+            "needs a lock-step board whose period equals loop.period (tankd emulate --lockstep with "
+            "emulator.period = loop.period); on a real-time board run without --fast"
+        )
+
     def open(self) -> None:
-        """Connect: flush, IDENT (refusing another protocol major), enable the watchdog, STOP."""
+        """Connect: flush, IDENT (refusing another protocol major), INFO (refusing a board that cannot
+        follow virtual time), enable the watchdog, STOP."""
         s = self.settings
         if s.watchdog_ms and s.watchdog_ms / 1000.0 <= 2 * self.period:
             raise ConfigError(
@@ -266,8 +298,10 @@ class SerialBoardDriver(Driver):
         self._kept = None
         self._stop_sent = True
         assert self.ident is not None
-        log.log(logging.INFO if s.watchdog_ms else logging.WARNING, "serial: %s: MT-BOARD protocol %d.%d, %s", s.port,
-                self.ident.major, self.ident.minor, f"watchdog {s.watchdog_ms} ms" if s.watchdog_ms else "watchdog OFF")
+        clock = "real time" if self.info is None or not self.info.lockstep else f"lock-step {self.info.period_us} µs"
+        log.log(logging.INFO if s.watchdog_ms else logging.WARNING, "serial: %s: MT-BOARD protocol %d.%d, %s, %s",
+                s.port, self.ident.major, self.ident.minor, clock,
+                f"watchdog {s.watchdog_ms} ms" if s.watchdog_ms else "watchdog OFF")
 
     def close(self) -> None:
         """STOP the pump (best effort) and release the port; stops a background reconnect. Safe twice."""
@@ -312,8 +346,8 @@ class SerialBoardDriver(Driver):
             attempt += 1
             try:
                 link = self._connect()
-            except IncompatibleBoard as exc:
-                self._fatal = exc
+            except (IncompatibleBoard, VirtualTimeRefused) as exc:
+                self._fatal = exc if isinstance(exc, IncompatibleBoard) else IncompatibleBoard(str(exc))
                 self._event("incompatible_board", str(exc), logging.ERROR)
                 return
             except Exception as exc:  # noqa: BLE001 - any failure to reconnect means: try again later
@@ -352,12 +386,15 @@ class SerialBoardDriver(Driver):
         link.decoder.reset()
 
     def _transact(
-        self, link: _Link, req: mb.Request, expect: type, timeout: float, retries: int, budget: float
+        self, link: _Link, req: mb.Request, expect: type, timeout: float, retries: int, budget: float,
+        accept_error: mb.ErrorCode | None = None,
     ) -> mb.Reply:
         """Send ``req`` and return its reply of type ``expect``, retrying within ``budget`` seconds.
 
-        Raises :class:`PlantTimeout` when no valid reply came, :class:`BoardRefused` for an
-        ERROR that a retry cannot fix, and lets serial errors through for the caller.
+        An ERROR reply with code ``accept_error`` is an answer (returned, not retried: a 1.0
+        board's ERROR 2 to INFO). Raises :class:`PlantTimeout` when no valid reply came,
+        :class:`BoardRefused` for an ERROR that a retry cannot fix, and lets serial errors
+        through for the caller.
         """
         start = time.monotonic()
         end = start + budget
@@ -373,6 +410,8 @@ class SerialBoardDriver(Driver):
                 self._counters["requests"] += 1
             now = time.monotonic()
             got = self._await(link, req, expect, now + min(timeout, max(end - now, 0.0)))
+            if isinstance(got, mb.ErrorReply) and got.error == accept_error:
+                return got
             if isinstance(got, mb.ErrorReply):
                 self._event("error_reply", f"the board answered {name} with {got.describe()}")
                 if got.error == mb.ErrorCode.OUT_OF_RANGE:
@@ -445,11 +484,31 @@ class SerialBoardDriver(Driver):
         return True
 
     def _cycle(self, req: mb.Request, expect: type) -> mb.Reply:
-        """One request inside the cycle budget; a failing port becomes :class:`LinkLost`."""
+        """One request inside what is left of the cycle's budget; a failing port becomes :class:`LinkLost`.
+
+        With no time left, a stop (STOP, or SET_READ with the pump disabled) is sent without
+        waiting for its reply and anything else is not sent; both raise :class:`PlantTimeout`.
+        """
         link = self._current()
         s = self.settings
+        now = time.monotonic()
+        left = (self._cycle_end if self._cycle_end is not None else now + self.budget_s) - now
+        name = mb.RequestCode(req.code).name
         try:
-            return self._transact(link, req, expect, s.reply_timeout_ms / 1000.0, s.retries, self.budget_s)
+            if left <= 0:
+                with self._lock:
+                    self._counters["budget_spent"] += 1
+                stopping = isinstance(req, mb.StopRequest) or (isinstance(req, mb.SetReadRequest) and not req.enable)
+                if stopping:
+                    self._drain(link)
+                    link.port.write(req.encode())
+                    with self._lock:
+                        self._counters["requests"] += 1
+                raise PlantTimeout(
+                    f"the cycle's budget of {1000 * self.budget_s:.1f} ms was spent before {name}: "
+                    + ("sent without waiting for its reply" if stopping else "not sent")
+                )
+            return self._transact(link, req, expect, s.reply_timeout_ms / 1000.0, s.retries, left)
         except serial.SerialTimeoutException as exc:
             # the board reads nothing: drop what it did not take, so that it never gets a backlog of old requests
             link.port.reset_output_buffer()
@@ -462,6 +521,7 @@ class SerialBoardDriver(Driver):
 
     def read(self) -> Reading:
         """The kept DATA reply of the last SET_READ, or a fresh READ; dead sensors raise :class:`SensorFault`."""
+        self._cycle_end = time.monotonic() + self.budget_s  # the cycle's one budget starts here
         data = self._kept
         self._kept = None
         if data is None:
@@ -500,7 +560,10 @@ class SerialBoardDriver(Driver):
             )
         duty = mb.volts_to_duty(u)
         self._kept = None
-        got = self._cycle(mb.SetReadRequest(duty, mb.FLAG_PUMP_ENABLE), mb.DataReply)
+        try:
+            got = self._cycle(mb.SetReadRequest(duty, mb.FLAG_PUMP_ENABLE), mb.DataReply)
+        finally:
+            self._cycle_end = None
         assert isinstance(got, mb.DataReply)
         self._kept = got
         self._stop_sent = False
@@ -508,13 +571,16 @@ class SerialBoardDriver(Driver):
     def stop(self) -> None:
         """STOP the first time (pump off at once); then SET_READ(0, enable cleared) to keep the link alive."""
         self._kept = None
-        if not self._stop_sent:
-            got: mb.Reply = self._cycle(mb.StopRequest(), mb.AckReply)
-            self._stop_sent = True
-        else:
-            got = self._cycle(mb.SetReadRequest(0, 0), mb.DataReply)
-            assert isinstance(got, mb.DataReply)
-            self._kept = got
+        try:
+            if not self._stop_sent:
+                got: mb.Reply = self._cycle(mb.StopRequest(), mb.AckReply)
+                self._stop_sent = True
+            else:
+                got = self._cycle(mb.SetReadRequest(0, 0), mb.DataReply)
+                assert isinstance(got, mb.DataReply)
+                self._kept = got
+        finally:
+            self._cycle_end = None
         assert isinstance(got, (mb.AckReply, mb.DataReply))
         if got.status & Status.PUMP_ENABLED:
             self._stop_sent = False  # send STOP again next time
