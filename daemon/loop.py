@@ -485,8 +485,9 @@ class ControlLoop:
                                "resumes", state="ok")
             elif hmax >= s.high_limit or int(reading.status) & _OVERFLOW:
                 self.interlock = "overflow"
-                self._emit("interlock", f"level {hmax:.4f} m at or above the high limit {s.high_limit} m: "
-                           "pump stopped", state="overflow", level=hmax)
+                why = (f"level {hmax:.4f} m at or above the high limit {s.high_limit} m" if hmax >= s.high_limit
+                       else f"the plant's overflow switch is on (highest level read {hmax:.4f} m)")
+                self._emit("interlock", f"{why}: pump stopped", state="overflow", level=hmax)
             if self.interlock == "ok":
                 c0 = time.perf_counter_ns()
                 cmd = self.controller.update(reading.h, ref)

@@ -118,7 +118,7 @@ class SerialSettings:
 #: status bits whose rising edge is an event worth a log line
 _EDGE_BITS = {
     Status.WATCHDOG_TRIPPED: ("watchdog_tripped", "the board's watchdog stopped the pump"),
-    Status.OVERFLOW: ("overflow", "the board's overflow switch is on (a level >= 0.345 m)"),
+    Status.OVERFLOW: ("overflow", "the board's overflow switch is on (a level at or above its switching level)"),
     Status.SENSOR_FAULT: ("sensor_fault", "the board reports a level sensor fault"),
 }
 

@@ -24,12 +24,14 @@ requests = st.one_of(
     st.builds(mb.SetReadRequest, duty, flags),
     st.just(mb.StopRequest()),
     st.builds(mb.WatchdogRequest, st.integers(0, mb.WATCHDOG_MAX_MS)),
+    st.just(mb.InfoRequest()),
 )
 replies = st.one_of(
     st.builds(mb.IdentReply, st.binary(min_size=5, max_size=5).map(lambda b: bytes(x & 0x7F for x in b)), byte7, byte7),
     st.builds(mb.AckReply, byte7),
     st.builds(mb.DataReply, st.integers(0, mb.SEQ_MODULO - 1), st.tuples(count, count, count), duty, byte7),
     st.builds(mb.ErrorReply, byte7),
+    st.builds(mb.InfoReply, byte7, st.integers(0, mb.PERIOD_MAX_US)),
 )
 
 
@@ -45,9 +47,25 @@ def test_spec_layout_of_a_data_reply() -> None:
     assert all(b < 0x80 for b in frame[1:])
 
 
+def test_spec_layout_of_info() -> None:
+    # BOARD_PROTOCOL.md 1.1: INFO request 0x86 alone; reply 0x86, flags, period 21-bit (µs), checksum: 6 bytes.
+    # 10000 µs = 0 * 2^14 + 78 * 2^7 + 16
+    assert mb.InfoRequest().encode() == bytes([0x86, 0x86 & 0x7F])
+    frame = mb.InfoReply(0x01, 10000).encode()
+    assert frame == bytes([0x86, 0x01, 0x00, 0x4E, 0x10, (0x86 + 0x01 + 0x4E + 0x10) & 0x7F])
+    info = mb.parse_reply(frame)
+    assert isinstance(info, mb.InfoReply) and info.lockstep and info.period_us == 10000
+    real = mb.parse_reply(bytes([0x86, 0x00, 0x00, 0x00, 0x00, 0x06]))
+    assert isinstance(real, mb.InfoReply) and not real.lockstep and real.period_us == 0
+    # reserved flag bits are carried but do not make a board lock-step
+    assert not mb.InfoReply(0x7E, 10000).lockstep
+    assert mb.parse_request(bytes([0x86, 0x06])) == mb.InfoRequest()
+    assert mb.RequestCode.INFO == 0x86 and (mb.PROTOCOL_MAJOR, mb.PROTOCOL_MINOR) == (1, 1)
+
+
 @pytest.mark.parametrize(
     "frame, length",
-    [(mb.IdentReply(), 9), (mb.AckReply(0), 3), (mb.DataReply(0, (1, 2, 3), 0, 0), 16), (mb.ErrorReply(1), 3)],
+    [(mb.IdentReply(), 9), (mb.InfoReply(1, 10000), 6), (mb.AckReply(0), 3), (mb.DataReply(0, (1, 2, 3), 0, 0), 16), (mb.ErrorReply(1), 3)],
 )
 def test_reply_lengths_follow_the_spec(frame: mb.Reply, length: int) -> None:
     assert len(frame.encode()) == length
@@ -56,7 +74,7 @@ def test_reply_lengths_follow_the_spec(frame: mb.Reply, length: int) -> None:
 @pytest.mark.parametrize(
     "frame, length",
     [(mb.IdentRequest(), 2), (mb.SetRequest(1, 1), 5), (mb.ReadRequest(), 2), (mb.SetReadRequest(1, 1), 5),
-     (mb.StopRequest(), 2), (mb.WatchdogRequest(500), 4)],
+     (mb.StopRequest(), 2), (mb.WatchdogRequest(500), 4), (mb.InfoRequest(), 2)],
 )
 def test_request_lengths_follow_the_spec(frame: mb.Request, length: int) -> None:
     assert len(frame.encode()) == length
@@ -158,6 +176,7 @@ def test_typed_errors_for_whole_frames() -> None:
     [lambda: mb.SetReadRequest(mb.DUTY_MAX + 1, 1), lambda: mb.SetRequest(-1, 1), lambda: mb.SetRequest(0, 0x80),
      lambda: mb.WatchdogRequest(16384), lambda: mb.DataReply(0, (mb.COUNT_MAX + 1, 0, 0), 0, 0),
      lambda: mb.DataReply(mb.SEQ_MODULO, (0, 0, 0), 0, 0), lambda: mb.IdentReply(b"MTAN"),
+     lambda: mb.InfoReply(0x80, 0), lambda: mb.InfoReply(1, mb.PERIOD_MAX_US + 1),
      lambda: mb.volts_to_duty(1.01), lambda: mb.volts_to_duty(-0.1), lambda: mb.volts_to_duty(math.nan)],
 )
 def test_out_of_range_values_are_rejected(build) -> None:  # type: ignore[no-untyped-def]

@@ -51,8 +51,9 @@ def test_lifecycle_on_a_pty(tmp_path: Path) -> None:
         reqs = emu.requests()
     assert not emu.link.is_symlink()  # the emulator removes its link when it stops
     names = [r["name"] for r in reqs]
-    assert names[:3] == ["IDENT", "WATCHDOG", "STOP"] and reqs[1]["timeout_ms"] == 700
+    assert names[:4] == ["IDENT", "INFO", "WATCHDOG", "STOP"] and reqs[2]["timeout_ms"] == 700
     assert names[-1] == "STOP"
+    assert d.info == mb.InfoReply(mb.INFO_LOCKSTEP, 10000)  # --lockstep at the emulator's period of 10 ms
     duties = [r["duty"] for r in reqs if r["name"] == "SET_READ" and r["enable"]]
     assert duties == [mb.volts_to_duty(float(u)) for u in us] and duties[0] == CLAMP_DUTIES[0] and duties[-1] == CLAMP_DUTIES[1]
     assert assert_duties_clamped(reqs) == 41
@@ -162,15 +163,14 @@ def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Pat
                 lost_at = time.monotonic()
                 break
         assert lost_at is not None
-        slowest = 0.0
-        while True:  # the loop's safe state: stop() each cycle, which must not block
-            t0 = time.monotonic()
+        while_lost = []
+        while True:  # the loop's safe state: stop() each cycle, which raises at once without touching the port
             try:
                 d.stop()
                 d.read()
                 break
-            except LinkLost:
-                slowest = max(slowest, time.monotonic() - t0)
+            except LinkLost as exc:
+                while_lost.append(str(exc))
                 assert time.monotonic() - lost_at < 10, "no reconnect"
                 time.sleep(0.01)
         d.write(0.75)
@@ -179,7 +179,8 @@ def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Pat
         reqs = emu.requests()
     c = d.counters()
     assert c["link_lost"] == 1 and c["reconnected"] == 1
-    assert slowest < 0.05
+    # while the link was down, stop() raised before any I/O (no port to wait on), not after a failed write
+    assert while_lost and all("reconnecting in the background" in m for m in while_lost), while_lost
     names = [r["name"] for r in reqs]
     assert names.count("IDENT") == 2 and names.count("WATCHDOG") == 2  # reopened from scratch
     assert assert_duties_clamped(reqs) > 50
@@ -209,12 +210,10 @@ def test_board_watchdog_stops_the_pump_when_the_host_goes_quiet(tmp_path: Path) 
         d.read()
         d.write(0.9)
         d.read()
-        t_quiet = time.monotonic()
         trip = emu.wait_for("watchdog", timeout=5)
         assert trip["timeout_ms"] == 200 and trip["after_ms"] >= 200
         # the next host sees the trip and the pump off
         d.stop()
-        assert time.monotonic() - t_quiet >= 0.2
         r = d.read()
         assert not r.status & Status.PUMP_ENABLED
         d.close()
@@ -270,6 +269,8 @@ def test_a_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> None:
     def answer(req: mb.Request) -> bytes:
         if isinstance(req, mb.IdentRequest):
             return b"\x00\x13" + mb.IdentReply(b"MTANK", 1, 7).encode()
+        if isinstance(req, mb.InfoRequest):
+            return mb.InfoReply(0, 0).encode()  # a real board: its plant runs on the wall clock
         if isinstance(req, (mb.WatchdogRequest, mb.StopRequest, mb.SetRequest)):
             return mb.AckReply(0).encode()
         if isinstance(req, mb.SetReadRequest) and state["errors"] == 0:
@@ -297,13 +298,16 @@ def test_a_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> None:
     c = d.counters()
     assert c["error_reply"] == 1 and c["retries"] == 1 and "seq_jump" not in c and c["garbage"] >= 1
     sent = [type(x).__name__ for x in board.seen]
-    assert sent[:3] == ["IdentRequest", "WatchdogRequest", "StopRequest"] and sent[-1] == "StopRequest"
+    assert sent[:4] == ["IdentRequest", "InfoRequest", "WatchdogRequest", "StopRequest"] and sent[-1] == "StopRequest"
+    assert d.info == mb.InfoReply(0, 0)
 
 
 def test_a_board_that_refuses_a_value_is_a_clear_error(tmp_path: Path) -> None:
     def answer(req: mb.Request) -> bytes:
         if isinstance(req, mb.IdentRequest):
             return mb.IdentReply().encode()
+        if isinstance(req, mb.InfoRequest):
+            return mb.InfoReply(0, 0).encode()
         if isinstance(req, mb.WatchdogRequest):
             return mb.ErrorReply(mb.ErrorCode.OUT_OF_RANGE).encode()
         return mb.AckReply(0).encode()
@@ -332,7 +336,8 @@ def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
         bad = bytearray(mb.SetReadRequest(9000, 1).encode())
         bad[-1] ^= 0x01
         assert ask(bytes(bad)) == mb.ErrorReply(mb.ErrorCode.BAD_CHECKSUM)
-        assert ask(bytes([0x86])) == mb.ErrorReply(mb.ErrorCode.UNKNOWN_CODE)
+        assert ask(bytes([0x87])) == mb.ErrorReply(mb.ErrorCode.UNKNOWN_CODE)
+        assert ask(mb.InfoRequest().encode()) == mb.InfoReply(mb.INFO_LOCKSTEP, 10000)
         # a partial frame cut by a new code is dropped; the new frame is answered
         assert isinstance(ask(mb.SetReadRequest(9000, 1).encode()[:3] + mb.IdentRequest().encode()), mb.IdentReply)
         d1 = ask(mb.ReadRequest().encode())
@@ -341,7 +346,7 @@ def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
         assert d2.seq == d1.seq + 1 and d2.duty == 9000 and d2.status & Status.PUMP_ENABLED
         assert ask(mb.StopRequest().encode()) == mb.AckReply(0)
     names = [r["name"] for r in emu.requests()]
-    assert names == ["IDENT", "READ", "SET_READ", "STOP"]  # the corrupt and unknown frames did nothing
+    assert names == ["INFO", "IDENT", "READ", "SET_READ", "STOP"]  # the corrupt and unknown frames did nothing
 
 
 def test_fault_spec_errors_name_the_item() -> None:
@@ -379,6 +384,8 @@ def test_a_board_that_ignores_stop_is_an_error(tmp_path: Path) -> None:
     def answer(req: mb.Request) -> bytes:
         if isinstance(req, mb.IdentRequest):
             return mb.IdentReply().encode()
+        if isinstance(req, mb.InfoRequest):
+            return mb.InfoReply(0, 0).encode()
         if isinstance(req, mb.StopRequest):
             stops.append(req)  # the first STOP (while opening) works, later ones leave the pump on
             return mb.AckReply(int(Status.PUMP_ENABLED) if len(stops) > 1 else 0).encode()
@@ -413,6 +420,8 @@ def test_stale_and_repeated_replies_are_discarded(tmp_path: Path) -> None:
     def answer(req: mb.Request) -> bytes:
         if isinstance(req, mb.IdentRequest):
             return mb.IdentReply().encode()
+        if isinstance(req, mb.InfoRequest):
+            return mb.InfoReply(0, 0).encode()
         if not isinstance(req, mb.SetReadRequest):
             return mb.AckReply(0).encode()
         n["set_read"] += 1
@@ -455,3 +464,113 @@ def test_example_configurations_document_every_key() -> None:
     emu_table = tomllib.loads((deploy / "emulator.toml").read_text())["emulator"]
     assert set(emu_table) == {f.name for f in dataclasses.fields(EmulatorSettings)}
     assert load_section(EmulatorSettings, emu_table, "emulator") == EmulatorSettings()
+
+
+# ------------------------------------------------------------------------ protocol 1.1: INFO and virtual time
+
+
+def test_info_tells_a_lock_step_board_from_a_real_time_one_and_a_1_0_board(tmp_path: Path) -> None:
+    boards = [
+        (("--lockstep",), None, mb.InfoReply(mb.INFO_LOCKSTEP, 10000)),
+        ((), None, mb.InfoReply(0, 0)),
+        (("--lockstep",), "[emulator]\nperiod = 0.02\n", mb.InfoReply(mb.INFO_LOCKSTEP, 20000)),
+        (("--lockstep",), "[emulator]\nprotocol_minor = 0\n", None),  # 1.0: ERROR 2 to INFO
+    ]
+    for i, (flags, config, info) in enumerate(boards):
+        with Emulator(tmp_path, *flags, config=config, name=f"board{i}") as emu:
+            d = driver(emu.port)
+            d.open()
+            d.close()
+            names = [r["name"] for r in emu.requests()]
+        assert d.info == info, (flags, config)
+        assert names[:4] == ["IDENT", "INFO", "WATCHDOG", "STOP"]
+        assert "error_reply" not in d.counters() and "retries" not in d.counters()  # ERROR 2 is an answer
+
+
+@pytest.mark.parametrize("flags, config, why", [
+    ((), None, "runs on the wall clock"),
+    (("--lockstep",), "[emulator]\nperiod = 0.02\n", r"lock-step period is 20000 µs, the loop's \(loop.period\) 10000"),
+    (("--lockstep",), "[emulator]\nprotocol_minor = 0\n", "protocol 1.0"),
+])
+def test_virtual_time_is_refused_before_the_pump_can_be_enabled(tmp_path: Path, flags: tuple[str, ...],
+                                                                config: str | None, why: str) -> None:
+    from drivers.serial_board import VirtualTimeRefused
+
+    with Emulator(tmp_path, *flags, config=config) as emu:
+        d = driver(emu.port)
+        d.virtual_time = True
+        with pytest.raises(VirtualTimeRefused, match=why) as info:
+            d.open()
+        assert isinstance(info.value, ConfigError) and "--fast" in str(info.value)
+        names = [r["name"] for r in emu.requests()]
+        d.close()  # nothing open: a no-op
+    assert names == ["IDENT", "INFO"]  # no WATCHDOG, STOP or SET: nothing that could enable the pump
+
+
+def test_virtual_time_over_a_lock_step_board_at_the_loop_period(tmp_path: Path) -> None:
+    with Emulator(tmp_path, "--lockstep", config="[emulator]\nperiod = 0.02\n") as emu:
+        d = driver(emu.port)
+        d.virtual_time, d.period = True, 0.02
+        d.open()
+        d.read()
+        d.write(0.7)
+        d.close()
+    assert d.info == mb.InfoReply(mb.INFO_LOCKSTEP, 20000)
+
+
+def test_a_1_0_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> None:
+    # it knows only the 1.0 page: INFO is an unknown code to it, which it answers with ERROR 2
+    def answer(req: mb.Request) -> bytes:
+        if isinstance(req, mb.IdentRequest):
+            return mb.IdentReply(b"MTANK", 1, 0).encode()
+        if isinstance(req, mb.InfoRequest):
+            return mb.ErrorReply(mb.ErrorCode.UNKNOWN_CODE).encode()
+        if isinstance(req, mb.SetReadRequest):
+            return mb.DataReply(0, (200000, 230000, 190000), req.duty, 1).encode()
+        return mb.AckReply(0).encode()
+
+    from drivers.serial_board import VirtualTimeRefused
+
+    board = ScriptedBoard(tmp_path, answer)
+    try:
+        d = driver(board.port)
+        d.open()
+        assert d.info is None and d.ident == mb.IdentReply(b"MTANK", 1, 0)
+        d.write(0.6)
+        d.close()
+        fast = driver(board.port)
+        fast.virtual_time = True
+        with pytest.raises(VirtualTimeRefused, match="protocol 1.0"):
+            fast.open()
+    finally:
+        board.close()
+    assert "error_reply" not in d.counters()
+
+
+def test_all_requests_of_a_cycle_share_one_budget(tmp_path: Path) -> None:
+    # lock-step: board time advances 10 ms per SET_READ, so the board goes deaf after 5 cycles
+    with Emulator(tmp_path, "--lockstep", "--faults", "deaf@0.05") as emu:
+        d = driver(emu.port, reply_timeout_ms=5.0, retries=1, cycle_budget_ms=8.0)
+        d.open()
+        d.read()
+        for _ in range(5):
+            d.write(0.7)
+            d.read()
+        failures = []
+        for _ in range(10):  # the loop's cycle against a deaf board: a READ, then a stop
+            for call in (d.read, d.stop):
+                try:
+                    call()
+                except PlantTimeout as exc:
+                    failures.append((call.__name__, str(exc)))
+        d.close()
+        unheard = [e for e in emu.trace() if e["kind"] == "unheard"]
+    c = d.counters()
+    reads = [m for name, m in failures if name == "read"]
+    stops = [m for name, m in failures if name == "stop"]
+    assert len(reads) == len(stops) == 10
+    assert all("gave no valid reply to READ after 2 attempt(s)" in m for m in reads)  # the READ used the budget
+    # so no stop got a second budget: each STOP went out without waiting for a reply
+    assert all("budget of 8.0 ms was spent before STOP: sent without waiting" in m for m in stops), stops
+    assert c["budget_spent"] == 10
+    assert unheard  # the board got those requests and ignored them

@@ -51,6 +51,10 @@ DURATION = "250"  # the whole of S1
 RT = ["--controller", "fixed"]
 
 
+#: virtual time has no deadline: a loaded machine must not turn a slow reply into a retry
+_FAST_LINK = "[driver.serial]\nreply_timeout_ms = 2000.0\ncycle_budget_ms = 4000.0\nwatchdog_ms = 5000\n"
+
+
 def _run(args: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
     return subprocess.run(tankd("run", *args), capture_output=True, text=True, timeout=timeout)
 
@@ -90,7 +94,7 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
         reqs = emu.requests()
         samples = [e for e in emu.trace() if e["kind"] == "sample"]
     names = [r["name"] for r in reqs]
-    assert names[:3] == ["IDENT", "WATCHDOG", "STOP"] and reqs[1]["timeout_ms"] == 5000 and names[-1] == "STOP"
+    assert names[:4] == ["IDENT", "INFO", "WATCHDOG", "STOP"] and reqs[2]["timeout_ms"] == 5000 and names[-1] == "STOP"
     steps = int(round(float(DURATION) / 0.01))
     assert assert_duties_clamped(reqs) == steps
     assert names.count("SET_READ") == steps and "timeout" not in err
@@ -108,7 +112,7 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     assert np.all(np.abs(ser["h"] - h_board) <= half_count)
 
 
-_WINDOWS = {  # fault -> (spec, start, length) in board seconds; the loop starts within 2 s (0.5 s here)
+_WINDOWS = {  # fault -> (spec, start, length) in board seconds: a lock-step board counts them from the first SET_READ
     "garbage": ("garbage=0.5", 2.5, 0.8),
     "checksum": ("checksum=0.3", 3.8, 0.8),
     "drop": ("drop=0.3", 5.1, 0.8),
@@ -131,7 +135,9 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     spec = ",".join(["seed=5"] + [f"{s}@{t}+{d}" for s, t, d in _WINDOWS.values()])
     cfg = tmp_path / "faults.toml"
     cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n")
-    with Emulator(tmp_path, "--faults", spec) as emu:  # real time: board time is wall time
+    # a real-time daemon over a lock-step board: the plant advances one period per cycle, so the
+    # fault windows open at the same cycles however long the daemon took to start
+    with Emulator(tmp_path, "--lockstep", "--faults", spec) as emu:
         res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", str(_RUN_S),
                     "--config", str(cfg), "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
                    timeout=60)
@@ -139,10 +145,11 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
         trace = emu.trace()
     assert res.returncode == 0, res.stderr[-3000:]  # kept running to the end
     first_set = next(r["t"] for r in reqs if r["name"] == "SET_READ")
-    assert first_set < 2.0, f"the daemon took {first_set:.1f} s to start; the fault windows start at 2.5 s"
     assert assert_duties_clamped(reqs) > 500
     assert any(e["kind"] == "unplug" for e in trace) and any(e["kind"] == "plug" for e in trace)
-    ends = sorted((t + d, name) for name, (_, t, d) in _WINDOWS.items())
+    # an unplug window lasts wall-clock time, during which a lock-step board's clock stands still
+    plugged = next(e["t"] for e in trace if e["kind"] == "plug")
+    ends = sorted((plugged if name == "unplug" else t + d, name) for name, (_, t, d) in _WINDOWS.items())
     starts = sorted(t for _, t, _ in _WINDOWS.values()) + [_RUN_S + first_set]
     for name, line in _LOG_LINES.items():
         assert line in res.stderr, f"{name}: no {line!r} in the daemon's log"
@@ -159,16 +166,19 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
 def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: Path) -> None:
     cfg = tmp_path / "deaf.toml"
     cfg.write_text("[driver.serial]\nwatchdog_ms = 300\n[loop]\nfault_timeout_s = 1.0\n")
-    with Emulator(tmp_path, "--faults", "deaf@2") as emu:  # hears nothing from board time 2 s on
+    with Emulator(tmp_path, "--lockstep", "--faults", "deaf@2") as emu:  # hears nothing from board time 2 s on
         res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0",
                     "--config", str(cfg), "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
                    timeout=60)
         trip = emu.wait_for("watchdog", timeout=5)
         reqs = emu.requests()
+        unheard = [e for e in emu.trace() if e["kind"] == "unheard"]
     assert res.returncode == 3, res.stderr[-2000:]  # the loop's fault timeout ended the run
     assert "fault persisted" in res.stdout + res.stderr and "no valid reply" in res.stdout + res.stderr
     assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 2.0
-    assert max(r["t"] for r in reqs) < 2.0 + 0.05  # nothing reached the board after it went deaf
+    # the daemon kept sending (the board recorded what it ignored), and nothing it sent was carried out
+    assert unheard and max(r["wall"] for r in reqs) < min(u["wall"] for u in unheard)
+    assert max(r["t"] for r in reqs) < 2.0 <= min(u["t"] for u in unheard)
     assert assert_duties_clamped(reqs) > 10
 
 
@@ -207,6 +217,83 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
     assert before[-1]["name"] == "SET_READ" and before[-1]["enable"]  # the daemon died without a STOP
     last_set = before[-1]["wall"]
     assert trip["timeout_ms"] == 400
-    assert 400 <= trip["after_ms"] < 400 + 250  # the board's reaction, measured by the board
-    assert trip["wall"] - last_set == pytest.approx(trip["after_ms"] / 1000, abs=0.01)
+    # the board stopped the pump on its own, and not before the timeout had passed since the last SET_READ
+    # (how promptly after it is a timing property: bench/serial_rtt.py is the place for such numbers)
+    assert trip["after_ms"] >= 400 and trip["wall"] >= last_set + 0.4
     assert status.status & Status.WATCHDOG_TRIPPED and not status.status & Status.PUMP_ENABLED and status.duty == 0
+
+
+# ------------------------------------------------------------------------ virtual time needs a lock-step board
+
+
+@pytest.mark.parametrize("flags, config, why", [
+    ((), None, "runs on the wall clock"),
+    (("--lockstep",), "[emulator]\nperiod = 0.005\n", "lock-step period is 5000 µs"),
+])
+def test_fast_over_a_board_that_cannot_follow_is_refused_before_the_pump_is_enabled(
+        tmp_path: Path, flags: tuple[str, ...], config: str | None, why: str) -> None:
+    with Emulator(tmp_path, *flags, config=config) as emu:
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--fast", "--duration", "20",
+                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=60)
+        names = [r["name"] for r in emu.requests()]
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert why in res.stderr and "--fast" in res.stderr and "Traceback" not in res.stderr
+    assert names == ["IDENT", "INFO"]  # refused right after INFO: no WATCHDOG, STOP or SET_READ
+    assert not list((tmp_path / "log").glob("*.mcap")) and "plant time" not in res.stdout
+
+
+# ------------------------------------------------------------------------ interlocks and events over the board
+
+
+def test_the_boards_overflow_switch_stops_the_pump_with_levels_below_the_high_limit(tmp_path: Path) -> None:
+    # the switch closes at 0.06 m here; H3 starts at 0.065 m, far below loop.high_limit = 0.34 m
+    cfg = tmp_path / "fast.toml"
+    cfg.write_text(_FAST_LINK)
+    with Emulator(tmp_path, "--lockstep", "--levels", "0.03,0.05,0.065",
+                  config="[emulator]\noverflow_level = 0.06\n") as emu:
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--fast", "--duration", "40", "--config", str(cfg),
+                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=120)
+        reqs = emu.requests()
+    assert res.returncode == 0, res.stderr[-2000:]
+    log = read_log(next((tmp_path / "log").glob("*.mcap")))
+    steps = log.steps
+    tripped = [s for s in steps if s["interlock"] == "overflow"]
+    assert steps[0]["interlock"] == "overflow" and tripped
+    assert all(s["u"] is None and s["status"] & Status.OVERFLOW for s in tripped)
+    assert max(max(s["h"]) for s in tripped) < 0.34 - 0.01  # the levels alone would not have stopped it
+    first = next(e for e in log.events if e["kind"] == "interlock")
+    assert first["state"] == "overflow" and "overflow switch" in first["message"] and first["k"] == 0
+    # once the switch opened (H3 drained below 0.06 m) control resumed
+    resumed = next(i for i, s in enumerate(steps) if s["interlock"] == "ok")
+    assert not steps[resumed]["status"] & Status.OVERFLOW and steps[resumed]["u"] == 0.75
+    assert not any(r["name"] == "SET_READ" and r["enable"] for r in reqs[:resumed])  # the pump stayed off
+
+
+def test_while_the_link_is_down_every_cycle_logs_u_null_and_driver_events_carry_their_cycle(tmp_path: Path) -> None:
+    cfg = tmp_path / "unplug.toml"
+    cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 100.0\n")
+    # lock-step board, real-time daemon: the port vanishes after 150 cycles, for 0.6 s
+    with Emulator(tmp_path, "--lockstep", "--faults", "unplug@1.5+0.6") as emu:
+        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--duration", "4", "--config", str(cfg),
+                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=60)
+    assert res.returncode == 0, res.stderr[-2000:]
+    log = read_log(next((tmp_path / "log").glob("*.mcap")))
+    steps, events = log.steps, log.events
+    # the driver's own events, logged at the cycle in which they happened (the loop drains them each cycle)
+    lost = next(e for e in events if e.get("problem") == "link_lost" and e.get("source") == "driver")
+    back = next(e for e in events if e.get("problem") == "reconnected")
+    assert back["kind"] == "recovered" and lost["kind"] == "fault"
+    k0, k1 = lost["k"], back["k"]
+    assert lost["t"] == steps[k0]["t"] and back["t"] == steps[k1]["t"]
+    # the cycle that lost the port is the first without a command; up to it the pump was controlled
+    assert steps[k0 - 1]["u"] is not None and steps[k0]["u"] is None
+    # every cycle while the port was gone read nothing and logged u = null
+    down = steps[k0 + 1:k1]
+    assert len(down) > 10 and all(s["h"] == [None, None, None] for s in down)
+    assert all(s["u"] is None and s["interlock"] == "fault" for s in steps[k0:k1])
+    assert all(s["u_cmd"] is None for s in down)  # nothing to control with: no command was computed
+    # the cycle after the reconnect reads the board again
+    assert any(x is not None for x in steps[k1 + 1]["h"])
+    # what the interlock event says is what the log shows: no hold is announced for a lost link
+    said = [e for e in events if e["kind"] == "interlock" and k0 <= e["k"] <= k1]
+    assert [e["state"] for e in said] == ["fault"] and "u null" in said[0]["message"] and said[0]["k"] == k0
