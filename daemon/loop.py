@@ -432,8 +432,9 @@ class ControlLoop:
             self._fatal = f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): {problem}"
             return None, "fault"
         link_lost = kind == LinkLost.kind  # no command can reach the plant: nothing to hold
-        if (self.interlock != "overflow" and self._last_u is not None and self._bad_cycles <= s.hold_cycles
-                and not link_lost):
+        # once stopped in this episode (a lost link, or the hold ran out) the pump stays off until readings are valid
+        if (self.interlock not in ("overflow", "fault") and self._last_u is not None
+                and self._bad_cycles <= s.hold_cycles and not link_lost):
             if self.interlock != "hold":
                 self._emit("interlock", f"holding the last command {self._last_u:.4f} V for at most "
                            f"{s.hold_cycles} cycles: {problem}", state="hold", u=self._last_u)

@@ -214,7 +214,6 @@ def test_overflow_interlock_stops_the_pump_and_resumes_below_the_hysteresis(fmu_
         ({"kind": "nan", "channel": 1}, {}, "nan"),
         ({"kind": "bias", "channel": 2, "value": 1.0}, {}, "out_of_range"),
         ({"kind": "stuck", "channel": 2}, {"stuck_cycles": 20}, "stuck"),
-        ({"kind": "step_fail"}, {}, "link_lost"),
     ],
 )
 def test_bad_readings_hold_the_last_command_then_stop_then_recover(
@@ -231,14 +230,8 @@ def test_bad_readings_hold_the_last_command_then_stop_then_recover(
     assert first == (100 + 20 if fault["kind"] == "stuck" else 100)
     held = steps[first:first + hold]
     assert all(r["interlock"] == "hold" for r in held)
-    if fault["kind"] == "step_fail":
-        # the read was good, the write (the FMU step) failed: nothing was applied, so u is null
-        # while the hold keeps trying the last valid command
-        assert held[0]["u_cmd"] is not None and all(r["u"] is None for r in held)
-        assert all(r["u_cmd"] is None for r in held[1:])
-    else:
-        last_good_u = steps[first - 1]["u"]
-        assert all(r["u"] == last_good_u and r["u_cmd"] is None for r in held)
+    last_good_u = steps[first - 1]["u"]
+    assert all(r["u"] == last_good_u and r["u_cmd"] is None for r in held)
     stopped = steps[first + hold]
     assert stopped["interlock"] == "fault" and stopped["u"] is None
     back = next(i for i in range(first, len(steps)) if states[i] == "ok")
@@ -246,11 +239,32 @@ def test_bad_readings_hold_the_last_command_then_stop_then_recover(
     assert all(s == "fault" for s in states[first + hold:back])
     assert all(s == "ok" for s in states[back:])
     problems = [e["problem"] for e in sink.kinds("fault")]
-    # a failed FMU step leaves the plant where it was: the next readings are stale
-    assert problems == ([problem, "stale"] if fault["kind"] == "step_fail" else [problem])
+    assert problems == [problem]
     assert [e["state"] for e in sink.kinds("interlock")] == ["hold", "fault"]
+    hold_event = sink.kinds("interlock")[0]
+    assert "holding the last command" in hold_event["message"] and hold_event["u"] == last_good_u
     assert len(sink.kinds("recovered")) == 1
     assert result.exit_code == EXIT_OK
+
+
+def test_a_lost_link_stops_the_pump_at_once_and_says_so(fmu_path: Path) -> None:
+    # a failing FMU step is a lost link: no command can reach the plant, so there is nothing to hold
+    result, sink, _ = run_fast(
+        fmu_path, Proportional(), 4.0, loop={"hold_cycles": 10}, h0=list(REF.h),
+        faults=[{"kind": "step_fail", "start_s": 1.0, "duration_s": 1.0}],
+    )
+    steps = sink.steps
+    first = next(i for i, r in enumerate(steps) if r["interlock"] != "ok")
+    assert first == 100 and steps[first]["interlock"] == "fault"
+    assert "hold" not in {r["interlock"] for r in steps}
+    back = next(i for i in range(first, len(steps)) if steps[i]["interlock"] == "ok")
+    assert all(r["u"] is None for r in steps[first:back])  # what the log shows ...
+    said = sink.kinds("interlock")
+    assert [e["state"] for e in said] == ["fault"] and said[0]["k"] == first  # ... is what the event says
+    assert "pump stopped (u null)" in said[0]["message"] and "holding" not in said[0]["message"]
+    # a failed FMU step leaves the plant where it was: the next readings are stale
+    assert [e["problem"] for e in sink.kinds("fault")] == ["link_lost", "stale"]
+    assert len(sink.kinds("recovered")) == 1 and result.exit_code == EXIT_OK
 
 
 def test_a_fault_past_the_timeout_ends_the_run_with_exit_code_3(fmu_path: Path) -> None:
@@ -311,18 +325,19 @@ def test_real_time_overrun_skips_ticks_keeping_the_phase(fmu_path: Path) -> None
     th.join(10)
     drv.close()
     result = out[0]
-    overruns = sink.kinds("overrun")
-    assert result.overruns >= 1 and overruns[0]["k"] == 21
-    # cycle 20 took 35 ms: ticks 21..23 (and 24 if the sleep overshot by 5 ms) are gone
-    skipped = overruns[0]["skipped"]
-    assert skipped in (3, 4)
-    ts = [r["t"] for r in sink.steps]
-    assert ts[21] - ts[20] == pytest.approx(0.01 * (skipped + 1))
-    for a, b in zip(ts, ts[1:]):  # every step sits on the grid t0 + n*Ts
-        assert round((b - a) / 0.01) >= 1 and abs((b - a) / 0.01 - round((b - a) / 0.01)) < 1e-6
+    # what the loop decided, whatever the machine's load did to the other cycles: cycle 20 took
+    # 35 ms, so it ended at least three deadlines late, which must be an overrun after it
+    # (event k = 21) that skipped at least ticks 21..23; other cycles may overrun on a loaded host
+    overruns = {e["k"]: e["skipped"] for e in sink.kinds("overrun")}
+    assert overruns.get(21, 0) >= 3
+    assert result.overruns == len(overruns) and result.skipped_ticks == sum(overruns.values())
+    # each step sits on the tick grid: one tick after the last, plus the ticks skipped in between
+    ticks = [round(r["t"] / 0.01) for r in sink.steps]
     assert [r["k"] for r in sink.steps] == list(range(len(sink.steps)))
-    # no burst of catch-up cycles: every tick of the 0.6 s either ran once or was skipped
-    assert result.steps + result.skipped_ticks == 60
+    assert ticks[0] == 0 and all(abs(r["t"] / 0.01 - n) < 1e-6 for r, n in zip(sink.steps, ticks))
+    assert [b - a for a, b in zip(ticks, ticks[1:])] == [1 + overruns.get(k, 0) for k in range(1, len(ticks))]
+    # no burst of catch-up cycles: every tick up to the end ran once or was skipped
+    assert result.steps + result.skipped_ticks == ticks[-1] + 1 + overruns.get(len(ticks), 0) >= 60
 
 
 def test_latency_stats_percentiles() -> None:

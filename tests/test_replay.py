@@ -234,9 +234,9 @@ def _run_fast(folder: Path, *extra: str) -> Path:
 
 @pytest.fixture(scope="module")
 def s1_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real S1 run of the daemon (fast mode, shortened past the set point change)."""
+    """A real S1 run of the daemon with its default controller, ADP-2 (fast mode, shortened past the set point change)."""
     folder = tmp_path_factory.mktemp("s1")
-    return _run_fast(folder, "--scenario", "S1", "--duration", "130", "--controller", "fixed")
+    return _run_fast(folder, "--scenario", "S1", "--duration", "130")
 
 
 def test_verify_passes_on_a_real_run(s1_log: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -245,6 +245,7 @@ def test_verify_passes_on_a_real_run(s1_log: Path, capsys: pytest.CaptureFixture
     assert doc["steps"] == 13000 and doc["complete"] is True
     v = doc["verify"]
     assert v["ok"] is True and v["max_abs_diff_v"] == 0.0 and v["steps_compared"] == 13000
+    assert doc["controllers"] == ["ADP-2"] and doc["input_changes"] > 1  # a feedback law whose commands vary
     assert v["setpoints_exact"] is True
     assert len(doc["responses"]) == 2 and doc["responses"][1]["t"] == pytest.approx(125.0)
 

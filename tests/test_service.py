@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -61,11 +62,11 @@ def read_truncated(path: Path) -> list[tuple[int, dict[str, Any]]]:
 class Daemon:
     """``tankd run`` in real time in a child process; waits until its control socket answers."""
 
-    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None) -> None:
+    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None, controller: str = "fixed") -> None:
         self.tmp = tmp
         self.sock = tmp / "tankd.sock"
-        # the controller does not matter here: the fixed one starts at once
-        self.cmd = tankd("run", "--controller", "fixed", "--log-dir", str(tmp / "logs"), "--socket", str(self.sock),
+        # where the controller does not matter, the fixed one starts at once
+        self.cmd = tankd("run", "--controller", controller, "--log-dir", str(tmp / "logs"), "--socket", str(self.sock),
                          *args)
         self.env = {**os.environ, **(env or {})}
         self.proc: subprocess.Popen[str] | None = None
@@ -139,25 +140,71 @@ def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     config = json.loads(log["metadata"]["tankd"]["config"])
     assert config["service"]["scenario"] == "S1" and config["loop"]["fast"] is True
     assert not (tmp_path / "s.sock").exists()
+    # tracking, against an independent reference: the same controller closed around the Python
+    # model by daemon.simulate (no driver, loop, FMU or recorder), and README's Table 1. A
+    # controller stuck at u_min, or a loop that applied the commands a cycle late, fails both
+    from daemon.control.registry import make_controller
+    from daemon.scenarios import SCENARIOS
+    from daemon.simulate import run_closed_loop
+
+    h_true = np.array([s["h_true"] for s in steps])
+    h_ref = np.array([s["h_ref"] for s in steps])
+    ise = float(np.sum((h_true - h_ref) ** 2))
+    model = run_closed_loop(make_controller("ADP-2", {}, P), SCENARIOS["S1"], P, substeps=2)
+    assert ise == pytest.approx(float(np.sum((model.h - model.h_ref) ** 2)), rel=1e-3)
+    assert ise == pytest.approx(348.6, rel=0.01)  # README, Table 1: S1, ADP-2
+    assert np.max(np.abs(h_true - model.h)) < 1e-3  # the same trajectory, step for step
+    assert abs(h_true[12499, 0] - 0.10) < 0.02  # H1 reached its first set point before the step at 125 s
 
 
-def test_s3_holds_its_setpoint_within_1_mm(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    # in this process (the same command line path as the child processes): the default
-    # controller's compiled code is then built once per test session, not once per run
+def _s3_run(tmp: Path, capsys: pytest.CaptureFixture[str], controller: str, *extra: str) -> list[dict[str, Any]]:
+    # in this process (the same command line path as the child processes): the ADP's compiled
+    # code is then built once per test session, not once per run
     from daemon.cli import main
 
-    code = main(["run", "--scenario", "S3", "--fast", "--log-dir", str(tmp_path / "logs"),
-                 "--socket", str(tmp_path / "s.sock")])
+    code = main(["run", "--scenario", "S3", "--fast", "--controller", controller, "--log-dir", str(tmp / "logs"),
+                 "--socket", str(tmp / "s.sock"), *extra])
     assert code == 0, capsys.readouterr().err
-    assert "controller ADP-2" in capsys.readouterr().out
-    log = read_log(the_log(tmp_path))
-    steps = log["steps"]
+    assert f"controller {controller}" in capsys.readouterr().out
+    steps = read_log(the_log(tmp))["steps"]
     assert len(steps) == 25000
+    return steps
+
+
+@pytest.mark.parametrize("controller", ["ADP-2", "ADP-3"])
+def test_s3_holds_its_setpoint_within_1_mm(tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str) -> None:
+    steps = _s3_run(tmp_path, capsys, controller)
     ref = setpoint_from_spec("H1=0.10", P)
     worst = max(abs(h - r) for s in steps for h, r in zip(s["h_true"], ref.h))
     assert worst < 1e-3
     noisy = max(abs(h - t) for s in steps for h, t in zip(s["h"], s["h_true"]))
     assert noisy > 1e-3  # S3 measures with 0.5 mm noise: the hold is not trivially noise-free
+
+
+@pytest.mark.parametrize("controller", ["ADP-2", "ADP-3"])
+def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str) -> None:
+    # S3 starts at its equilibrium, where the constant u_eq holds it as well as any controller;
+    # from levels away from it, u_eq (the open loop) drifts back slowly and a controller must do better
+    from dataclasses import replace
+
+    from daemon.control.base import FixedVoltage
+    from daemon.scenarios import SCENARIOS
+    from daemon.simulate import run_closed_loop
+
+    start = (0.13, 0.20, 0.16)
+    cfg = tmp_path / "start.toml"
+    cfg.write_text(f"[driver.fmu]\nh0 = {list(start)}\n")
+    steps = _s3_run(tmp_path, capsys, controller, "--config", str(cfg))
+    ref = setpoint_from_spec("H1=0.10", P)
+    assert steps[0]["h_true"] == pytest.approx(list(start))
+    e = np.array([s["h_true"] for s in steps]) - np.array(ref.h)
+    # the reference: the constant equilibrium input from the same start on the model, with the same noise
+    open_loop = run_closed_loop(FixedVoltage(ref.u), replace(SCENARIOS["S3"], start=start), P, substeps=2)
+    e_open = open_loop.h - open_loop.h_ref
+    assert float(np.sum(e**2)) < 0.5 * float(np.sum(e_open**2))
+    assert np.max(np.abs(e[-1])) < 0.5 * np.max(np.abs(e_open[-1]))
+    assert np.max(np.abs(e[-1])) < 3e-3  # and it ends near the set point
 
 
 def test_a_persisting_fault_exits_3_with_the_pump_stopped_and_the_log_finished(tmp_path: Path) -> None:
