@@ -158,6 +158,10 @@ class Service:
                 await self._reply(writer, await self._handle(line))
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
+        except asyncio.CancelledError:
+            # the service is shutting down with this client connected: end quietly (Python 3.11's
+            # stream protocol would otherwise print the cancelled task's traceback on stderr)
+            pass
         finally:
             writer.close()
 

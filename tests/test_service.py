@@ -299,6 +299,10 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
                 answers[garbage] = answer = json.loads(f.readline())
                 assert answer["ok"] is False and answer["error"], garbage
             assert "Nearest reachable set point" in answers[b'{"cmd": "setpoint", "spec": "H3=0.9"}\n']["error"]
+            f.write(b"[" * 4000 + b"\n")  # nests deeper than the JSON parser's recursion
+            f.flush()
+            deep = json.loads(f.readline())
+            assert deep["ok"] is False and "nests too deeply" in deep["error"]
             f.write(b'{"cmd": "status"}\n')
             f.flush()
             assert json.loads(f.readline())["ok"] is True  # the connection survives bad requests
@@ -313,16 +317,21 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
         cli = subprocess.run(tankd("setpoint", "H3=0.9", "--socket", str(d.sock)), capture_output=True, text=True,
                              timeout=30)
         assert cli.returncode == 2 and "not reachable" in cli.stderr
-        swap = request(d.sock, {"cmd": "controller", "name": "fixed"})
+        swap = request(d.sock, {"cmd": "controller", "name": "ADP-1"})
         assert swap["ok"] and swap["applied_k"] >= reply["applied_k"]
+        assert d.status()["controller"] == "ADP-1"
         assert request(d.sock, {"cmd": "controller", "name": "PID"})["ok"] is False
         after = d.status()
         assert after["k"] > before["k"] and after["interlock"] == "ok"
         assert request(d.sock, {"cmd": "stop"})["ok"]
         code, _, err = d.finish()
     assert code == 0, err
+    assert "Traceback" not in err and "Unhandled exception" not in err and "RecursionError" not in err, err
     log = read_log(the_log(tmp_path))
     steps = log["steps"]
+    s = swap["applied_k"]  # the swap changed the controller at that cycle boundary
+    assert {x["controller"] for x in steps[:s]} == {"fixed"} and {x["controller"] for x in steps[s:]} == {"ADP-1"}
+    assert all(x["u"] == 0.75 for x in steps[:s]) and len({x["u"] for x in steps[s:]}) >= 1
     k = reply["applied_k"]
     assert steps[k]["h_ref"] == list(new.h) and steps[k - 1]["h_ref"] != list(new.h)
     assert [e["phase"] for e in log["events"] if e["kind"] == "setpoint"] == ["requested", "applied"]
@@ -433,3 +442,180 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
         block = text.split(f"# [controller.{table}]", 1)[1].split("\n\n", 1)[0]
         keys = set(re.findall(r"^# (\w+) = ", block, flags=re.M))
         assert keys == {f.name for f in dataclasses.fields(cls)}, table
+
+
+BAD_CONFIGS_2 = [
+    ("[plant]\nalpha = \"half\"\n", "'alpha'"),
+    ("[plant]\nC = [1e-4, true, 1e-4]\n", "'C'"),
+    ("[loop]\nhigh_limit = 0.36\n", "loop.high_limit = 0.36"),
+    ("[loop]\nhigh_limit = 0.35\n", "plant.hmax"),
+    ("[driver.serial]\nbogus = 1\n", "driver.serial.bogus"),  # the FMU plant is in use, not this table
+    ("[driver.serial]\nwatchdog_ms = \"long\"\n", "driver.serial.watchdog_ms"),
+    ("[service]\nplant = \"serial\"\n[driver.serial]\nport = \"/dev/null\"\n[driver.fmu]\nsubsteps = 0\n",
+     "driver.fmu.substeps"),
+]
+
+
+@pytest.mark.parametrize("text, key", BAD_CONFIGS_2)
+def test_bad_values_everywhere_in_the_file_exit_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                                 text: str, key: str) -> None:
+    from daemon.cli import main
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    code = main(["run", "--config", str(cfg), "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s")])
+    err = capsys.readouterr().err
+    assert code == 2 and key in err, err
+    assert not (tmp_path / "logs").exists()
+
+
+def test_a_config_that_is_not_a_text_file_exits_2(tmp_path: Path) -> None:
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(Path(sys.executable).read_bytes()[:4096])
+    for path, why in ((binary, "is not a text file"), (tmp_path, "is a directory")):
+        proc = subprocess.run(tankd("run", "--config", str(path), "--controller", "fixed"), capture_output=True,
+                              text=True, timeout=60)
+        assert proc.returncode == 2 and why in proc.stderr and "--config" in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+
+
+def test_a_socket_in_a_folder_that_does_not_exist_is_refused(tmp_path: Path) -> None:
+    # the socket's folder is not created: a mistyped path must not silently grow a tree of folders
+    sock = tmp_path / "no" / "such" / "dir" / "x.sock"
+    proc = subprocess.run(tankd("run", "--controller", "fixed", "--fast", "--duration", "1", "--socket", str(sock),
+                                "--log-dir", str(tmp_path / "logs")), capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "service.socket" in proc.stderr and "does not exist" not in proc.stdout
+    assert str(sock.parent) in proc.stderr and "--socket" in proc.stderr
+    assert not (tmp_path / "no").exists() and not (tmp_path / "logs").exists()
+
+
+def test_two_hundred_clients_at_once_are_all_answered(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0") as d:
+        assert d.proc is not None
+        # stopped, the daemon accepts nothing: every connection waits in the listen backlog
+        os.kill(d.proc.pid, signal.SIGSTOP)
+        clients = []
+        try:
+            for _ in range(200):
+                c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                c.setblocking(False)
+                c.connect(str(d.sock))  # BlockingIOError (EAGAIN) once the backlog is full
+                clients.append(c)
+        finally:
+            os.kill(d.proc.pid, signal.SIGCONT)
+        answers = []
+        for c in clients:
+            c.setblocking(True)
+            c.settimeout(30)
+            c.sendall(b'{"cmd": "status"}\n')
+        for c in clients:
+            answers.append(json.loads(c.makefile("rb").readline()))
+            c.close()
+        assert len(answers) == 200 and all(a["ok"] for a in answers)
+        cli = subprocess.run(tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30)
+        assert cli.returncode == 0
+        d.proc.send_signal(signal.SIGTERM)
+        code, _, err = d.finish()
+    assert code == 0, err
+
+
+def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_the_run(tmp_path: Path,
+                                                                                       capsys: pytest.CaptureFixture[str]
+                                                                                       ) -> None:
+    # the default controller in real time, with measurement noise (S3), a dead sensor (a hold, then
+    # a stop), a bias pushing H1's reading above high_limit (the overflow interlock), a set point
+    # over the socket whose design nobody has computed yet, and a controller swap
+    from daemon.cli import main as cli_main
+    from daemon.control.design import AdpSettings, design_key
+
+    cfg = tmp_path / "faults.toml"
+    cfg.write_text(
+        "[[driver.fmu.faults]]\nkind = \"dead\"\nchannel = 2\nstart_s = 1.0\nduration_s = 0.3\n"
+        "[[driver.fmu.faults]]\nkind = \"bias\"\nchannel = 1\nvalue = 0.25\nstart_s = 2.0\nduration_s = 0.5\n"
+    )
+    env = {"TANKD_DESIGN_CACHE": str(tmp_path / "designs")}
+    with Daemon(tmp_path, "--duration", "0", "--scenario", "S3", "--config", str(cfg), controller="ADP-2",
+                env=env) as d:
+        d.wait_k(300)
+        assert d.status()["controller"] == "ADP-2"
+        reply = request(d.sock, {"cmd": "setpoint", "spec": "H3=0.20"})
+        assert reply["ok"], reply
+        d.wait_k(reply["applied_k"] + 50)
+        swap = request(d.sock, {"cmd": "controller", "name": "ADP-1"})
+        assert swap["ok"], swap
+        d.wait_k(swap["applied_k"] + 50)
+        assert request(d.sock, {"cmd": "stop"})["ok"]
+        code, _, err = d.finish()
+    assert code == 0, err
+    path = the_log(tmp_path)
+    log = read_log(path)
+    steps, events = log["steps"], log["events"]
+    new = setpoint_from_spec("H3=0.20", P)
+    # the set point was designed off the loop and swapped in at a cycle boundary
+    asked = [e for e in events if e["kind"] == "setpoint" and e.get("spec") == "H3=0.20"]
+    assert [e["phase"] for e in asked] == ["requested", "applied"]
+    requested, applied = asked
+    assert requested["k"] == reply["requested_k"] and applied["k"] == reply["applied_k"] > reply["requested_k"]
+    assert applied["design_key"] == design_key(P, new, AdpSettings())  # the design of this set point
+    k = reply["applied_k"]
+    assert steps[k - 1]["h_ref"] != list(new.h) and all(s["h_ref"] == list(new.h) for s in steps[k:])
+    # while the design was computed the loop went on cycling under the old set point: the design
+    # (tens of ms) ran beside the loop, not in one of its 10 ms cycles. (Whether a cycle overran
+    # meanwhile depends on the host's load, which overruns cycles on its own: not asserted here)
+    between = steps[requested["k"]:k]
+    assert len(between) >= 2 and all(s["h_ref"] != list(new.h) and s["controller"] == "ADP-2" for s in between)
+    # the swap changed the controller at its cycle
+    s = swap["applied_k"]
+    assert {x["controller"] for x in steps[:s]} == {"ADP-2"} and {x["controller"] for x in steps[s:]} == {"ADP-1"}
+    # the faults happened as planned
+    states = {x["interlock"] for x in steps}
+    assert {"hold", "fault", "overflow", "ok"} <= states
+    assert any(abs(a - b) > 1e-3 for x in steps for a, b in zip(x["h"][::2], x["h_true"][::2]) if a is not None)
+    # and replay re-runs both controllers on the logged measurements to the same commands
+    assert cli_main(["replay", str(path), "--verify", "--json"]) == 0
+    v = json.loads(capsys.readouterr().out)["verify"]
+    assert v["ok"] is True and v["max_abs_diff_v"] == 0.0
+    assert v["steps_compared"] == sum(1 for x in steps if x["u_cmd"] is not None) > 200
+
+
+def test_the_systemd_watchdog_stops_when_the_loop_stalls(tmp_path: Path) -> None:
+    # a board that goes deaf with a reply timeout of seconds: the loop thread blocks in the driver
+    # while the event loop (socket, watchdog task) runs on
+    from hil import Emulator
+
+    cfg = tmp_path / "stall.toml"
+    cfg.write_text("[driver.serial]\nreply_timeout_ms = 3000.0\nretries = 0\ncycle_budget_ms = 6000.0\n"
+                   "watchdog_ms = 8000\n")
+    addr = str(tmp_path / "notify.sock")
+    with Emulator(tmp_path, "--lockstep", "--faults", "deaf@1") as emu, \
+            socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sd:
+        sd.bind(addr)
+        d = Daemon(tmp_path, "--plant", "serial", "--port", emu.port, "--duration", "0", "--config", str(cfg),
+                   env={"NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "150000"})
+        sd.setblocking(False)
+        messages: list[str] = []
+
+        def receive() -> None:  # keep the datagram queue empty, so that no ping is lost
+            while True:
+                try:
+                    messages.append(sd.recv(4096).decode())
+                except BlockingIOError:
+                    return
+
+        with d:
+            # stalled: the socket answers, k stands still over many watchdog intervals (50 ms here)
+            seen: list[int] = []
+            deadline = time.monotonic() + 60
+            while len(seen) < 20 or len(set(seen[-20:])) != 1:
+                assert time.monotonic() < deadline and d.proc.poll() is None
+                receive()
+                seen.append(d.status()["k"])
+                time.sleep(0.05)
+            stalled_at = seen[-1]
+            receive()
+    pings = [m for m in messages if m.startswith("WATCHDOG=1")]
+    times = [float(m.split("STATUS=t=", 1)[1].split("s", 1)[0]) for m in pings]
+    assert len(pings) >= 3  # pinged while the loop ran ...
+    # ... and only when it had advanced: over the stall (20 and more intervals with k at stalled_at)
+    # a watchdog that pinged regardless would repeat the last cycle's time
+    assert times == sorted(set(times)) and stalled_at > 0
