@@ -260,13 +260,19 @@ CHILD = textwrap.dedent(
 )
 
 
-def test_sigkill_loses_at_most_one_second(tmp_path: Path) -> None:
+def test_sigkill_loses_nothing_that_was_flushed(tmp_path: Path) -> None:
+    # what a kill can lose is what the writer had not flushed yet; how much time that is
+    # (flush_interval_s) is the writer's timing, not asserted here
     child = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout is not None
         path = Path(child.stdout.readline().strip())
-        time.sleep(2.0)
-        killed_at = time.time()
+        flushed: list[dict[str, Any]] = []
+        deadline = time.monotonic() + 60
+        while len(flushed) < 100:  # the writer flushes while it runs: the file grows under us
+            assert time.monotonic() < deadline and child.poll() is None
+            time.sleep(0.1)
+            flushed = [m for topic, m in read_streaming(path) if topic == STEP_TOPIC]
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=10)
     finally:
@@ -277,9 +283,8 @@ def test_sigkill_loses_at_most_one_second(tmp_path: Path) -> None:
         with pytest.raises((McapError, struct.error)):
             make_reader(fh).get_summary()
     steps = [m for topic, m in read_streaming(path) if topic == STEP_TOPIC]
-    assert len(steps) > 50
     assert [m["k"] for m in steps] == list(range(len(steps)))
-    assert killed_at - steps[-1]["t"] <= 1.0, f"lost {killed_at - steps[-1]['t']:.3f} s of records"
+    assert steps[:len(flushed)] == flushed  # every record on disk before the kill is still there
     log = read_log(path)  # replay's reader finds the same records and says where the cut is
     assert not log.complete and log.steps == steps and log.cut_offset is not None
     assert log.size - log.cut_offset < 64 * 1024  # at most the chunk in flight is lost

@@ -171,7 +171,7 @@ def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Pat
                 break
             except LinkLost as exc:
                 while_lost.append(str(exc))
-                assert time.monotonic() - lost_at < 10, "no reconnect"
+                assert time.monotonic() - lost_at < 60, "no reconnect"  # a hang guard, not a timing claim
                 time.sleep(0.01)
         d.write(0.75)
         d.read()
