@@ -262,3 +262,78 @@ def test_the_hold_stops_adp2_chattering_on_noise_in_s2(tmp_path) -> None:
         changes[m] = (met["input_changes"], met["ise"])
     assert changes[0.0][0] > 1000 and changes[0.01][0] < 50
     assert changes[0.01][1] <= changes[0.0][1] * 1.02  # and the ISE is no worse than 2 %
+
+
+def _brute_force(c: AdpController, h: np.ndarray) -> tuple[float, int, bool]:
+    """The best cost over every candidate of ``c``'s law at ``h``, in numpy from the design and the model.
+
+    Returns the cost (inf when ADP-3 has no feasible candidate), the stage that attains it, and
+    whether ADP-3's constraints mattered: the box rejected the candidate that would be best
+    without it, or the region's reduced set raised the winner's value.
+    Stage 1 values each candidate ``v`` of U_v with ``L(x, v) + x₊ᵀPx₊ + min_i (2 p_iᵀx₊ + r_i)``;
+    ADP-3 only candidates predicted inside ``[0, hmax - margin]``, with the matrices of the
+    predicted levels' region; ADP-2 then tries ``v* + q Δu`` with the stage-1 matrix fixed.
+    """
+    d = c.design(REF)
+    s = d.settings
+    x = h - REF.h_arr
+    L0 = float(x @ d.Q @ x)
+
+    def parts(v: float) -> tuple[np.ndarray, float, np.ndarray]:
+        y = step(h, v, s.delta, P, s.substeps)
+        xn = y - REF.h_arr
+        return y, L0 + d.R * (v - REF.u) ** 2 + float(xn @ d.P @ xn), 2.0 * d.p @ xn + d.r
+
+    costs, free = [], []
+    for v in d.u_levels:
+        y, base, affine = parts(float(v))
+        free.append(base + float(np.min(affine)))
+        if c.name == "ADP-3":
+            n = s.regions_per_axis
+            if y.max() > P.hmax - s.margin or y.min() < 0.0:
+                costs.append(np.inf)
+                continue
+            at = h if s.region_of == "current" else y  # whose region's reduced set values the candidate
+            g = int(np.ravel_multi_index(tuple(np.minimum((at / P.hmax * n).astype(int), n - 1)), (n, n, n)))
+            affine = affine[d.region_idx[d.region_ptr[g]:d.region_ptr[g + 1]]]
+        costs.append(base + float(np.min(affine)))
+    j = int(np.argmin(costs))
+    best, stage = costs[j], 1
+    binding = not np.isfinite(costs[int(np.argmin(free))]) or best > free[j] + 1e-12
+    if c.name == "ADP-2":
+        v_star = float(d.u_levels[j])
+        i_star = int(np.argmin(parts(v_star)[2]))
+        for q in range(-s.refine_w, s.refine_w + 1):
+            v = v_star + q * s.refine_du
+            if q == 0 or not P.u_min - 1e-12 <= v <= P.u_max + 1e-12:
+                continue
+            _, base, affine = parts(v)
+            if base + float(affine[i_star]) < best:
+                best, stage = base + float(affine[i_star]), 2
+    return best, stage, binding
+
+
+@pytest.mark.parametrize("name, variant", [("ADP-1", None), ("ADP-2", None), ("ADP-3", None), ("ADP-3", "current")])
+def test_the_choice_is_the_best_candidate_by_brute_force(controllers, settings, name, variant) -> None:
+    if variant is None:
+        c = controllers[name]
+    else:  # the reduced sets of the current levels' region, 4 per axis: there they often decide
+        c = AdpController(name, AdpSettings(region_of="current", regions_per_axis=4, grid=25,
+                                            cache_dir=settings.cache_dir), P)
+        c.prepare(REF)
+    H = np.concatenate([_states(1000, 21), REF.h_arr + np.random.default_rng(22).normal(0, 5e-3, (100, 3))])
+    refined = constrained = 0
+    for h in H:
+        d = c.update(h, REF).diagnostics  # "v" and "cost": the memoryless law's choice
+        best, stage, binding = _brute_force(c, h)
+        if not np.isfinite(best):  # ADP-3 with no feasible candidate: its own fallback, tested above
+            assert name == "ADP-3" and not d["feasible"]
+            continue
+        assert d["cost"] == pytest.approx(best, rel=1e-9, abs=1e-12), (name, h, d)
+        assert d["stage"] == stage
+        refined += stage == 2
+        constrained += binding
+    if name == "ADP-2":
+        assert refined > 10  # the refinement did win, so it was checked
+    if variant is not None:
+        assert constrained >= 20  # the box or the reduced sets did change the choice, so that was checked
