@@ -292,6 +292,7 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
         assert d.status()["h_ref"] == list(new.h)
 
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(30)  # a request that gets no answer fails the test instead of hanging it
             s.connect(str(d.sock))
             f = s.makefile("rwb")
             answers = {}
