@@ -12,7 +12,13 @@ controller, so that the numbers are the loop's and the driver's) in real time at
 pty and once with the FMU driver, one after the other, and reports the wake-up lateness
 of the cycles (p50/p99/max), overruns and the driver's timeouts and retries.
 
-    python bench/serial_rtt.py [--n 10000] [--seconds 20] [--json FILE]
+Part 3 times the driver's cycle (``read()`` then ``stop()``, the loop's cycle with the pump
+stopped) against a board that hears nothing (a lock-step emulator gone deaf), with the
+default settings: every request of the cycle shares one budget (80 % of the 10 ms
+period), so the cycle must end within the period; it reports median and max cycle time
+and how many cycles took longer than the period.
+
+    python bench/serial_rtt.py [--n 10000] [--seconds 20] [--deaf-cycles 200] [--json FILE]
 
 Absolute times depend on the machine and its load; compare the ratios.
 """
@@ -35,6 +41,7 @@ from common import markdown_table
 from daemon.model import PlantParams
 from daemon.service import Service, build
 from daemon.settings import load_settings
+from drivers.base import PlantTimeout
 from drivers.emulator import EmulatorProcess
 from drivers.serial_board import SerialBoardDriver, make
 
@@ -72,6 +79,30 @@ def round_trips(tmp: Path, n: int) -> list[dict[str, Any]]:
     return rows
 
 
+def deaf_cycles(tmp: Path, n: int) -> dict[str, Any]:
+    """Time ``n`` cycles (read, then stop) of the default driver against a deaf board."""
+    with EmulatorProcess(tmp, "--lockstep", "--faults", "deaf@0.05", name="deaf", trace=False) as emu:
+        d = make({"port": emu.port}, PlantParams())
+        d.open()
+        d.read()
+        for _ in range(5):  # board time 0.05 s: deaf from now on
+            d.write(0.7)
+            d.read()
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter_ns()
+            for call in (d.read, d.stop):
+                try:
+                    call()
+                except PlantTimeout:
+                    pass
+            times.append((time.perf_counter_ns() - t0) / 1000.0)
+        d.close()
+    period_us = 1e6 * d.period
+    return {**_stats(times), "budget_us": 1e6 * d.budget_s, "period_us": period_us,
+            "over_period": int(sum(t > period_us for t in times)), "budget_spent": d.counters().get("budget_spent", 0)}
+
+
 def loop_run(tmp: Path, plant: str, seconds: float, port: str = "") -> dict[str, Any]:
     """One real-time service run at 100 Hz; its lateness row."""
     cfg = tmp / f"{plant}.toml"
@@ -94,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10000, help="round trips per link (default 10000)")
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each 100 Hz loop run (s), default 20")
+    ap.add_argument("--deaf-cycles", type=int, default=200, help="driver cycles against a deaf board (default 200)")
     ap.add_argument("--json", type=Path, help="write the results as JSON to this file")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="tankd-serial-bench-") as name:
@@ -104,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         with EmulatorProcess(tmp, name="loop", trace=False) as emu:
             loops = [loop_run(tmp, "serial", args.seconds, emu.port)]
         loops.append(loop_run(tmp, "fmu", args.seconds))
+        print(f"timing {args.deaf_cycles} driver cycles against a deaf board ...", file=sys.stderr)
+        deaf = deaf_cycles(tmp, args.deaf_cycles)
     print("SET_READ round trip (driver.write), interleaved:")
     print(markdown_table(rtt, [("link", "link", "s"), ("n", "n", "d"), ("median_us", "median µs", ".0f"),
                        ("p99_us", "p99 µs", ".0f"), ("max_us", "max µs", ".0f"), ("timeouts", "timeouts", "d")]))
@@ -113,8 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown_table(loops, [("plant", "driver", "s"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
                          ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_max", "max µs", ".0f"),
                          ("overruns", "overruns", "d"), ("timeouts", "timeouts", "d"), ("retries", "retries", "d")]))
+    print("\ndriver cycle (read, stop) against a deaf board, one budget per cycle:")
+    print(markdown_table([deaf], [("n", "cycles", "d"), ("budget_us", "budget µs", ".0f"), ("median_us", "median µs", ".0f"),
+                         ("p99_us", "p99 µs", ".0f"), ("max_us", "max µs", ".0f"), ("over_period", "> period", "d")]))
     if args.json:
-        args.json.write_text(json.dumps({"round_trip": rtt, "tcp_over_pty_median": ratio, "loop": loops,
+        args.json.write_text(json.dumps({"round_trip": rtt, "tcp_over_pty_median": ratio, "loop": loops, "deaf": deaf,
                                          "machine": platform.platform(), "python": sys.version.split()[0]}, indent=2) + "\n")
     return 0
 
