@@ -59,7 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=sorted(SCENARIOS), type=str.upper, help="scenario (default S1)")
     parser.add_argument("--setpoint", help="fixed set point instead of the scenario's: H3=0.20 or H1,H2,H3")
     parser.add_argument("--duration", type=float, help="run length in s (0: until stopped; default the scenario's)")
-    parser.add_argument("--fast", action="store_true", help="no sleeping: virtual time (FMU plant)")
+    parser.add_argument("--fast", action="store_true",
+                        help="no sleeping: virtual time (the FMU plant, or a lock-step board at loop.period)")
     parser.add_argument("--log-dir", type=Path, help="folder of the MCAP logs (default logs)")
     parser.add_argument("--socket", help="control socket path")
 

@@ -31,7 +31,8 @@ Robustness: every request waits at most ``reply_timeout_ms`` and is retried whil
 cycle budget allows; all requests of one cycle (``read`` then ``write``/``stop``) share that
 one budget, which ``read`` starts. A stop whose cycle has no time left is sent without
 waiting for its reply (the pump-off request must get its chance); a ``write`` is then not
-sent at all (a command the driver cannot confirm would make the log lie); stale bytes are drained before each request; replies that do not
+sent at all (a command the driver cannot confirm would make the log lie); stale bytes are
+drained before each request; replies that do not
 belong to the request (wrong type, a duty echo that differs, a repeated sequence number)
 are discarded; garbage and bad checksums are counted; a sequence jump is logged as missed
 replies. When the port disappears the driver raises :class:`~drivers.base.LinkLost` and
@@ -52,7 +53,7 @@ import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 import serial
 
@@ -493,21 +494,9 @@ class SerialBoardDriver(Driver):
         s = self.settings
         now = time.monotonic()
         left = (self._cycle_end if self._cycle_end is not None else now + self.budget_s) - now
-        name = mb.RequestCode(req.code).name
         try:
             if left <= 0:
-                with self._lock:
-                    self._counters["budget_spent"] += 1
-                stopping = isinstance(req, mb.StopRequest) or (isinstance(req, mb.SetReadRequest) and not req.enable)
-                if stopping:
-                    self._drain(link)
-                    link.port.write(req.encode())
-                    with self._lock:
-                        self._counters["requests"] += 1
-                raise PlantTimeout(
-                    f"the cycle's budget of {1000 * self.budget_s:.1f} ms was spent before {name}: "
-                    + ("sent without waiting for its reply" if stopping else "not sent")
-                )
+                self._budget_spent(link, req)
             return self._transact(link, req, expect, s.reply_timeout_ms / 1000.0, s.retries, left)
         except serial.SerialTimeoutException as exc:
             # the board reads nothing: drop what it did not take, so that it never gets a backlog of old requests
@@ -516,6 +505,21 @@ class SerialBoardDriver(Driver):
             raise PlantTimeout(f"the board at {s.port!r} takes no bytes (output buffer full): {exc}") from exc
         except (serial.SerialException, OSError) as exc:
             raise self._lose(link, exc) from exc
+
+    def _budget_spent(self, link: _Link, req: mb.Request) -> NoReturn:
+        """No time left in this cycle for ``req``: send it unawaited if it stops the pump; raise PlantTimeout."""
+        with self._lock:
+            self._counters["budget_spent"] += 1
+        stopping = isinstance(req, mb.StopRequest) or (isinstance(req, mb.SetReadRequest) and not req.enable)
+        if stopping:
+            self._drain(link)
+            link.port.write(req.encode())
+            with self._lock:
+                self._counters["requests"] += 1
+        raise PlantTimeout(
+            f"the cycle's budget of {1000 * self.budget_s:.1f} ms was spent before {mb.RequestCode(req.code).name}: "
+            + ("sent without waiting for its reply" if stopping else "not sent")
+        )
 
     # ---------------------------------------------------------------- cycle
 

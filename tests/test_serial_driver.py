@@ -550,7 +550,8 @@ def test_a_1_0_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> No
 def test_all_requests_of_a_cycle_share_one_budget(tmp_path: Path) -> None:
     # lock-step: board time advances 10 ms per SET_READ, so the board goes deaf after 5 cycles
     with Emulator(tmp_path, "--lockstep", "--faults", "deaf@0.05") as emu:
-        d = driver(emu.port, reply_timeout_ms=5.0, retries=1, cycle_budget_ms=8.0)
+        # times far above a loaded machine's scheduling delays: the budget runs out by the rules alone
+        d = driver(emu.port, reply_timeout_ms=50.0, retries=1, cycle_budget_ms=80.0)
         d.open()
         d.read()
         for _ in range(5):
@@ -571,6 +572,6 @@ def test_all_requests_of_a_cycle_share_one_budget(tmp_path: Path) -> None:
     assert len(reads) == len(stops) == 10
     assert all("gave no valid reply to READ after 2 attempt(s)" in m for m in reads)  # the READ used the budget
     # so no stop got a second budget: each STOP went out without waiting for a reply
-    assert all("budget of 8.0 ms was spent before STOP: sent without waiting" in m for m in stops), stops
+    assert all("budget of 80.0 ms was spent before STOP: sent without waiting" in m for m in stops), stops
     assert c["budget_spent"] == 10
     assert unheard  # the board got those requests and ignored them
