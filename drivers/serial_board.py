@@ -231,6 +231,9 @@ class SerialBoardDriver(Driver):
             port.reset_input_buffer()
             port.reset_output_buffer()
             timeout = s.open_timeout_ms / 1000.0
+            # opening has no cycle to keep: pyserial reports a write that a loaded host delayed past
+            # write_timeout as failed, so the open sequence writes with the open timeout
+            port.write_timeout = max(write_timeout, timeout)
             budget = timeout * (s.open_retries + 1)
             ident = self._transact(link, mb.IdentRequest(), mb.IdentReply, timeout, s.open_retries, budget)
             assert isinstance(ident, mb.IdentReply)
@@ -244,6 +247,7 @@ class SerialBoardDriver(Driver):
             assert isinstance(ack, mb.AckReply)
             if ack.status & Status.PUMP_ENABLED:
                 raise ProtocolError(f"the board at {s.port!r} still reports the pump enabled after STOP: refusing to run it")
+            port.write_timeout = write_timeout
         except (serial.SerialException, OSError) as exc:
             link.close()
             raise LinkLost(f"serial port {s.port!r} failed while opening the board: {exc}") from exc

@@ -170,12 +170,18 @@ def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: 
         res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0",
                     "--config", str(cfg), "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
                    timeout=60)
-        trip = emu.wait_for("watchdog", timeout=5)
         reqs = emu.requests()
+        # the board's watchdog trips if the last request it heard left the pump running (on a loaded
+        # host the loop may have stopped it before, after timeouts of its own)
+        running = reqs[-1]["name"] in ("SET", "SET_READ") and reqs[-1]["enable"]
+        trip = emu.wait_for("watchdog", timeout=10) if running else None
         unheard = [e for e in emu.trace() if e["kind"] == "unheard"]
     assert res.returncode == 3, res.stderr[-2000:]  # the loop's fault timeout ended the run
     assert "fault persisted" in res.stdout + res.stderr and "no valid reply" in res.stdout + res.stderr
-    assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 2.0
+    if trip is not None:
+        assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 2.0
+    else:
+        assert not any(e["kind"] == "watchdog" for e in emu.trace())
     # the daemon kept sending (the board recorded what it ignored), and nothing it sent was carried out
     assert unheard and max(r["wall"] for r in reqs) < min(u["wall"] for u in unheard)
     assert max(r["t"] for r in reqs) < 2.0 <= min(u["t"] for u in unheard)
