@@ -12,6 +12,7 @@ import argparse
 import json
 import socket
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -70,9 +71,18 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the raw JSON reply")
 
 
+#: how often a request the daemon rate-limited is sent again (after the wait it names)
+RATE_LIMIT_RETRIES = 20
+
+
 def _run(args: argparse.Namespace, message: dict[str, Any]) -> tuple[int, dict[str, Any] | None]:
     try:
         reply = request(args.socket or default_socket_path(), message)
+        for _ in range(RATE_LIMIT_RETRIES):
+            if reply.get("code") != "rate_limited":
+                break
+            time.sleep(float(reply.get("retry_after_s", 0.05)))  # many clients at once: wait for a token
+            reply = request(args.socket or default_socket_path(), message)
     except ClientError as exc:
         print(f"tankd {message['cmd']}: error: {exc}", file=sys.stderr)
         return 1, None

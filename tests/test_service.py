@@ -511,15 +511,26 @@ def test_two_hundred_clients_at_once_are_all_answered(tmp_path: Path) -> None:
                 clients.append(c)
         finally:
             os.kill(d.proc.pid, signal.SIGCONT)
-        answers = []
+        answers, limited = [], 0
         for c in clients:
             c.setblocking(True)
             c.settimeout(30)
             c.sendall(b'{"cmd": "status"}\n')
         for c in clients:
-            answers.append(json.loads(c.makefile("rb").readline()))
+            f = c.makefile("rb")
+            a = json.loads(f.readline())
+            for _ in range(50):  # over the socket's rate limit: answered, told when to ask again
+                if a["ok"]:
+                    break
+                assert a["code"] == "rate_limited" and a["retry_after_s"] > 0, a
+                limited += 1
+                time.sleep(a["retry_after_s"])
+                c.sendall(b'{"cmd": "status"}\n')
+                a = json.loads(f.readline())
+            answers.append(a)
             c.close()
         assert len(answers) == 200 and all(a["ok"] for a in answers)
+        assert limited > 0  # 200 at once is more than the limit's burst: the limit answered too
         cli = subprocess.run(tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30)
         assert cli.returncode == 0
         d.proc.send_signal(signal.SIGTERM)
