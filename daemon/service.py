@@ -25,6 +25,7 @@ import asyncio
 import gc
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -201,7 +202,7 @@ class Service:
                     break
                 wait = bucket.take() or self._all_requests.take()
                 if wait:
-                    await self._reply(writer, {"ok": False, "code": "rate_limited", "retry_after_s": round(wait, 4),
+                    await self._reply(writer, {"ok": False, "code": "rate_limited", "retry_after_s": math.ceil(wait * 1e4) / 1e4,
                                                "error": f"more than {srv.request_rate_hz:g} requests/s on this "
                                                f"connection or {srv.total_request_rate_hz:g}/s in all "
                                                "(service.request_rate_hz, service.total_request_rate_hz); retry later"})
