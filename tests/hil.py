@@ -1,18 +1,23 @@
-"""Helpers of the hardware-in-the-loop tests: a real ``tankd emulate`` process on a real pty or TCP port."""
+"""Helpers of the hardware-in-the-loop tests: a real ``tankd emulate`` process on a real pty or TCP port, a real ``tankd run``."""
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
+import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon.client import request
 from drivers import mtboard as mb
 from drivers.base import Driver, Reading
 from drivers.emulator import EmulatorProcess
 
-__all__ = ["Emulator", "tankd", "QuantisedDriver", "CLAMP_DUTIES", "assert_duties_clamped"]
+__all__ = ["Daemon", "Emulator", "tankd", "QuantisedDriver", "CLAMP_DUTIES", "assert_duties_clamped"]
 
 #: a real ``tankd emulate`` process
 Emulator = EmulatorProcess
@@ -68,3 +73,74 @@ class QuantisedDriver(Driver):
     def close(self) -> None:
         self.inner.close()
 
+
+
+class Daemon:
+    """``tankd run`` (real time unless ``--fast``) in a child process; entered once its loop answers with k > 0.
+
+    ``controller`` defaults to ``fixed``, which starts at once where the control law does not
+    matter; ``config`` is TOML text written to a file and passed with ``--config``; ``env``
+    is added to the environment.
+    """
+
+    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None, controller: str = "fixed",
+                 config: str = "") -> None:
+        self.tmp = tmp
+        self.sock = tmp / "tankd.sock"
+        extra: list[str] = []
+        if config:
+            cfg = tmp / "daemon.toml"
+            cfg.write_text(config)
+            extra = ["--config", str(cfg)]
+        self.cmd = tankd("run", "--controller", controller, "--log-dir", str(tmp / "logs"), "--socket", str(self.sock),
+                         *extra, *args)
+        self.env = {**os.environ, **(env or {})}
+        self.proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> Daemon:
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"tankd exited early: {self.proc.communicate()}")
+            if self.sock.exists():
+                try:
+                    if self.status()["k"] > 0:
+                        return self
+                except (OSError, KeyError, RuntimeError):
+                    pass
+            time.sleep(0.05)
+        raise RuntimeError("tankd did not start")
+
+    def status(self) -> dict[str, Any]:
+        return request(self.sock, {"cmd": "status"}, timeout=10)
+
+    def wait_k(self, k: int, timeout: float = 60) -> int:
+        """Wait until the loop has run ``k`` cycles; the cycle count then."""
+        deadline = time.monotonic() + timeout
+        while (now := self.status()["k"]) < k:
+            assert time.monotonic() < deadline, f"the loop did not reach k = {k}"
+            time.sleep(0.02)
+        return int(now)
+
+    def finish(self, timeout: float = 60) -> tuple[int, str, str]:
+        """Wait for the daemon to end by itself: exit code, stdout, stderr."""
+        assert self.proc is not None
+        out, err = self.proc.communicate(timeout=timeout)
+        return self.proc.returncode, out, err
+
+    def stop(self, timeout: float = 60) -> tuple[int, str, str]:
+        """Ask the daemon to stop over its socket, then :meth:`finish`."""
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            request(self.sock, {"cmd": "stop"}, timeout=10)
+        return self.finish(timeout)
+
+    def logs(self) -> list[Path]:
+        """The run's MCAP files, oldest first."""
+        return sorted((self.tmp / "logs").glob("*.mcap"), key=lambda p: p.stat().st_mtime_ns)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.communicate()

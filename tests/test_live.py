@@ -22,7 +22,7 @@ from typing import Any
 import jsonschema
 import pytest
 from foxglove_client import FoxgloveClient
-from hil import tankd
+from hil import Daemon, tankd
 from mcap.reader import make_reader
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -48,62 +48,6 @@ def mcap_messages(paths: list[Path]) -> dict[str, list[tuple[int, bytes]]]:
                 out[channel.topic].append((message.log_time, message.data))
                 out.setdefault(f"schema {channel.topic}", [(0, schema.data)])
     return out
-
-
-class Daemon:
-    """``tankd run`` (fixed controller, real time unless ``--fast``) in a child process, until its loop runs."""
-
-    def __init__(self, tmp: Path, *args: str, config: str = "") -> None:
-        self.tmp = tmp
-        self.sock = tmp / "tankd.sock"
-        extra: list[str] = []
-        if config:
-            cfg = tmp / "live.toml"
-            cfg.write_text(config)
-            extra = ["--config", str(cfg)]
-        self.cmd = tankd("run", "--controller", "fixed", "--log-dir", str(tmp / "logs"), "--socket", str(self.sock),
-                         *extra, *args)
-        self.proc: subprocess.Popen[str] | None = None
-
-    def __enter__(self) -> Daemon:
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"tankd exited early: {self.proc.communicate()}")
-            if self.sock.exists():
-                try:
-                    if self.status()["k"] > 0:
-                        return self
-                except (OSError, KeyError, RuntimeError):
-                    pass
-            time.sleep(0.05)
-        raise RuntimeError("tankd did not start")
-
-    def status(self) -> dict[str, Any]:
-        return request(self.sock, {"cmd": "status"}, timeout=10)
-
-    def wait_k(self, k: int, timeout: float = 60) -> int:
-        deadline = time.monotonic() + timeout
-        while (now := self.status()["k"]) < k:
-            assert time.monotonic() < deadline, f"the loop did not reach k = {k}"
-            time.sleep(0.02)
-        return int(now)
-
-    def stop(self, timeout: float = 60) -> tuple[int, str, str]:
-        assert self.proc is not None
-        if self.proc.poll() is None:
-            request(self.sock, {"cmd": "stop"}, timeout=10)
-        out, err = self.proc.communicate(timeout=timeout)
-        return self.proc.returncode, out, err
-
-    def logs(self) -> list[Path]:
-        return sorted((self.tmp / "logs").glob("*.mcap"), key=lambda p: p.stat().st_mtime_ns)
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.communicate()
 
 
 # ------------------------------------------------------------------------ live view

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hil import Daemon, tankd
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
@@ -25,10 +26,6 @@ from daemon.client import request
 from daemon.model import PlantParams, setpoint_from_spec
 
 P = PlantParams()
-
-
-def tankd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "daemon", *args]
 
 
 def read_log(path: Path) -> dict[str, Any]:
@@ -57,53 +54,6 @@ def read_truncated(path: Path) -> list[tuple[int, dict[str, Any]]]:
         except (McapError, EOFError, ValueError):
             pass
     return out
-
-
-class Daemon:
-    """``tankd run`` in real time in a child process; waits until its control socket answers."""
-
-    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None, controller: str = "fixed") -> None:
-        self.tmp = tmp
-        self.sock = tmp / "tankd.sock"
-        # where the controller does not matter, the fixed one starts at once
-        self.cmd = tankd("run", "--controller", controller, "--log-dir", str(tmp / "logs"), "--socket", str(self.sock),
-                         *args)
-        self.env = {**os.environ, **(env or {})}
-        self.proc: subprocess.Popen[str] | None = None
-
-    def __enter__(self) -> Daemon:
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env)
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"tankd exited early: {self.proc.communicate()}")
-            if self.sock.exists():
-                try:
-                    if self.status()["k"] > 0:
-                        return self
-                except (OSError, KeyError, RuntimeError):
-                    pass
-            time.sleep(0.05)
-        raise RuntimeError("tankd did not start")
-
-    def status(self) -> dict[str, Any]:
-        return request(self.sock, {"cmd": "status"}, timeout=5)
-
-    def wait_k(self, k: int) -> None:
-        deadline = time.monotonic() + 30
-        while self.status()["k"] < k:
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
-
-    def finish(self, timeout: float = 30) -> tuple[int, str, str]:
-        assert self.proc is not None
-        out, err = self.proc.communicate(timeout=timeout)
-        return self.proc.returncode, out, err
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.communicate()
 
 
 def the_log(tmp: Path) -> Path:
