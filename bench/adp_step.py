@@ -28,19 +28,30 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from daemon.config import read_toml  # noqa: E402
-from daemon.control import _adp_jit  # noqa: E402
-from daemon.control.adp import AdpController  # noqa: E402
-from daemon.control.design import compute_design, load_settings  # noqa: E402
-from daemon.model import PlantParams  # noqa: E402
-from daemon.scenarios import get_scenario  # noqa: E402
-from daemon.simulate import run_closed_loop  # noqa: E402
+from daemon.config import read_toml
+from daemon.control import _adp_jit
+from daemon.control.adp import AdpController
+from daemon.control.design import compute_design, load_settings
+from daemon.model import PlantParams
+from daemon.scenarios import get_scenario
+from daemon.simulate import run_closed_loop
 
 NAMES = ("ADP-1", "ADP-2", "ADP-3")
-METRICS = ("ise", "iae", "tv_u", "input_changes", "max_level_m", "final_offset_m", "mean_offset_m", "input_changes_per_s")
+METRICS = (
+    "ise",
+    "iae",
+    "tv_u",
+    "input_changes",
+    "max_level_m",
+    "final_offset_m",
+    "mean_offset_m",
+    "input_changes_per_s",
+)
 
 
-def _step_times(ctls: dict[str, AdpController], states: np.ndarray, refs: list[Any], repeat: int) -> dict[str, np.ndarray]:
+def _step_times(
+    ctls: dict[str, AdpController], states: np.ndarray, refs: list[Any], repeat: int
+) -> dict[str, np.ndarray]:
     """Per-call ``update`` times (s), the variants interleaved state by state."""
     out: dict[str, list[float]] = {n: [] for n in ctls}
     clock = time.perf_counter
@@ -63,9 +74,13 @@ def _visit_every_candidate(c: AdpController) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="TOML with [plant] and [controller.adp] (default: built-in defaults)")
+    ap.add_argument(
+        "--config", help="TOML with [plant] and [controller.adp] (default: built-in defaults)"
+    )
     ap.add_argument("--json", metavar="FILE", help="write the rows and the design summary as JSON")
-    ap.add_argument("--repeat", type=int, default=3, help="passes over the timing states (default 3)")
+    ap.add_argument(
+        "--repeat", type=int, default=3, help="passes over the timing states (default 3)"
+    )
     args = ap.parse_args(argv)
     cfg = read_toml(args.config) if args.config else {}
     params = PlantParams.from_mapping(cfg.get("plant", {}))
@@ -73,7 +88,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         settings = replace(settings, cache_dir=tmp)
         # compile the pruning kernel first, so that the design times below are the computation's
-        compute_design(params, next(iter(get_scenario("S1").setpoints(params)))[1], replace(settings, horizon=2))
+        compute_design(
+            params,
+            next(iter(get_scenario("S1").setpoints(params)))[1],
+            replace(settings, horizon=2),
+        )
         designs = {}
         ctls = {name: AdpController(name, settings, params) for name in NAMES}
         rows: list[dict[str, Any]] = []
@@ -113,7 +132,12 @@ def main(argv: list[str] | None = None) -> int:
         }
         for d in designs.values()
     ]
-    print("settings: [controller.adp]", json.dumps({k: v for k, v in settings.to_dict().items() if k != "cache_dir"}, sort_keys=True))
+    print(
+        "settings: [controller.adp]",
+        json.dumps(
+            {k: v for k, v in settings.to_dict().items() if k != "cache_dir"}, sort_keys=True
+        ),
+    )
     print()
     head = f"{'scen':4s} {'method':9s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} {'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
     print(head)
@@ -131,7 +155,11 @@ def main(argv: list[str] | None = None) -> int:
             f"(regions {d['region_sizes']}), {d['design_time_s']:.2f} s"
         )
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "designs": design_rows, "settings": settings.to_dict()}, indent=1))
+        Path(args.json).write_text(
+            json.dumps(
+                {"rows": rows, "designs": design_rows, "settings": settings.to_dict()}, indent=1
+            )
+        )
     return 0
 
 

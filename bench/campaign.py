@@ -31,13 +31,13 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import markdown_table  # noqa: E402
+from common import markdown_table
 
-from daemon.campaign import Campaign, Task, execute, load_campaign, run_on_cluster  # noqa: E402
-from daemon.cluster import ClusterSettings, open_client  # noqa: E402
-from daemon.control.certify import Grid, certify  # noqa: E402
-from daemon.control.design import AdpSettings, get_design  # noqa: E402
-from daemon.model import PlantParams, setpoint_from_spec  # noqa: E402
+from daemon.campaign import Campaign, Task, execute, load_campaign, run_on_cluster
+from daemon.cluster import ClusterSettings, open_client
+from daemon.control.certify import Grid, certify
+from daemon.control.design import AdpSettings, get_design
+from daemon.model import PlantParams, setpoint_from_spec
 
 CAMPAIGN = """
 [campaign]
@@ -80,59 +80,118 @@ def _campaign_on(workers: int, campaign: Campaign, warm: Task) -> dict[str, Any]
     per_run = statistics.mean(run_s)
     overhead = (wall * workers - sum(run_s)) / len(rows)
     plant_s = sum(r["plant_s"] for r in rows)
-    return {"workers": workers, "runs": len(rows), "wall_s": wall, "run_s_mean": per_run,
-            "run_cpu_s_mean": statistics.mean(r["cpu_s"] for r in rows),
-            "overhead_s_per_run": overhead, "overhead_pct": 100.0 * overhead / per_run,
-            "x_real_time": plant_s / wall, "rows": rows}
+    return {
+        "workers": workers,
+        "runs": len(rows),
+        "wall_s": wall,
+        "run_s_mean": per_run,
+        "run_cpu_s_mean": statistics.mean(r["cpu_s"] for r in rows),
+        "overhead_s_per_run": overhead,
+        "overhead_pct": 100.0 * overhead / per_run,
+        "x_real_time": plant_s / wall,
+        "rows": rows,
+    }
 
 
 def _fast_run(task: Task, logs: Path | None) -> dict[str, Any]:
-    t = Task(task.run, {**task.tables, "recorder": {"dir": str(logs)}} if logs else task.tables, task.plant,
-             task.offset_tank, task.window_s, logs is not None)
+    t = Task(
+        task.run,
+        {**task.tables, "recorder": {"dir": str(logs)}} if logs else task.tables,
+        task.plant,
+        task.offset_tank,
+        task.window_s,
+        logs is not None,
+    )
     row = execute(t)
-    return {"log": logs is not None, "plant_s": row["plant_s"], "wall_s": row["wall_s"], "cpu_s": row["cpu_s"],
-            "x_real_time": row["plant_s"] / row["wall_s"], "x_real_time_cpu": row["plant_s"] / row["cpu_s"]}
+    return {
+        "log": logs is not None,
+        "plant_s": row["plant_s"],
+        "wall_s": row["wall_s"],
+        "cpu_s": row["cpu_s"],
+        "x_real_time": row["plant_s"] / row["wall_s"],
+        "x_real_time_cpu": row["plant_s"] / row["cpu_s"],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", type=int, default=16, help="Monte Carlo draws of the campaign (default 16)")
-    ap.add_argument("--duration", type=float, default=250.0, help="plant seconds per run (default 250, S1's)")
-    ap.add_argument("--controller", default="ADP-2", help="controller of the campaign (default ADP-2)")
-    ap.add_argument("--estimator", default="none", help="[estimator] kind of the runs (default none)")
-    ap.add_argument("--cert-points", type=int, default=2_000_000, help="certificate grid points (default 2 M)")
+    ap.add_argument(
+        "--runs", type=int, default=16, help="Monte Carlo draws of the campaign (default 16)"
+    )
+    ap.add_argument(
+        "--duration", type=float, default=250.0, help="plant seconds per run (default 250, S1's)"
+    )
+    ap.add_argument(
+        "--controller", default="ADP-2", help="controller of the campaign (default ADP-2)"
+    )
+    ap.add_argument(
+        "--estimator", default="none", help="[estimator] kind of the runs (default none)"
+    )
+    ap.add_argument(
+        "--cert-points", type=int, default=2_000_000, help="certificate grid points (default 2 M)"
+    )
     ap.add_argument("--json", type=Path, help="write the results as JSON to this file")
     args = ap.parse_args(argv)
     print(f"command: {' '.join(sys.argv)}")
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "c.toml"
-        path.write_text(CAMPAIGN.format(runs=args.runs, controller=args.controller, estimator=args.estimator,
-                                        duration=args.duration))
+        path.write_text(
+            CAMPAIGN.format(
+                runs=args.runs,
+                controller=args.controller,
+                estimator=args.estimator,
+                duration=args.duration,
+            )
+        )
         campaign = load_campaign(path)
         warm_path = Path(tmp) / "w.toml"
-        warm_path.write_text(CAMPAIGN.format(runs=1, controller=args.controller, estimator=args.estimator, duration=1.0))
+        warm_path.write_text(
+            CAMPAIGN.format(
+                runs=1, controller=args.controller, estimator=args.estimator, duration=1.0
+            )
+        )
         warm = load_campaign(warm_path).tasks()[0]
         execute(warm)
-        fast = [_fast_run(campaign.tasks()[0], None), _fast_run(campaign.tasks()[0], Path(tmp) / "logs")]
+        fast = [
+            _fast_run(campaign.tasks()[0], None),
+            _fast_run(campaign.tasks()[0], Path(tmp) / "logs"),
+        ]
     one = _campaign_on(1, campaign, warm)
     two = _campaign_on(2, campaign, warm)
     identical = _strip(one["rows"]) == _strip(two["rows"])
     speedup = one["wall_s"] / two["wall_s"]
 
-    print(f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, {args.controller}, "
-          f"estimator {args.estimator}, FMU plant\n")
-    cols = [("workers", "workers", "d"), ("wall_s", "wall (s)", ".2f"), ("run_s_mean", "run (s, mean)", ".3f"),
-            ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
-            ("overhead_s_per_run", "engine overhead (s/run)", ".4f"), ("overhead_pct", "overhead (% of a run)", ".2f"),
-            ("x_real_time", "campaign x real time", ".0f")]
+    print(
+        f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, {args.controller}, "
+        f"estimator {args.estimator}, FMU plant\n"
+    )
+    cols = [
+        ("workers", "workers", "d"),
+        ("wall_s", "wall (s)", ".2f"),
+        ("run_s_mean", "run (s, mean)", ".3f"),
+        ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
+        ("overhead_s_per_run", "engine overhead (s/run)", ".4f"),
+        ("overhead_pct", "overhead (% of a run)", ".2f"),
+        ("x_real_time", "campaign x real time", ".0f"),
+    ]
     print(markdown_table([one, two], cols))
     print(f"\nspeed-up of 2 workers: {speedup:.2f}x (goal >= 1.8x); rows identical: {identical}")
 
     print("\n## One fast S1 run in this process\n")
-    print(markdown_table(fast, [("log", "MCAP log", ""), ("plant_s", "plant (s)", ".0f"), ("wall_s", "wall (s)", ".3f"),
-                                ("cpu_s", "CPU (s)", ".3f"), ("x_real_time", "x real time", ".0f"),
-                                ("x_real_time_cpu", "x real time per CPU second", ".0f")]))
+    print(
+        markdown_table(
+            fast,
+            [
+                ("log", "MCAP log", ""),
+                ("plant_s", "plant (s)", ".0f"),
+                ("wall_s", "wall (s)", ".3f"),
+                ("cpu_s", "CPU (s)", ".3f"),
+                ("x_real_time", "x real time", ".0f"),
+                ("x_real_time_cpu", "x real time per CPU second", ".0f"),
+            ],
+        )
+    )
 
     params = PlantParams()
     design = get_design(params, setpoint_from_spec("H1=0.10", params), AdpSettings())
@@ -141,45 +200,102 @@ def main(argv: list[str] | None = None) -> int:
     mp_res = certify(design, grid, workers=2)
     with open_client(ClusterSettings(workers=2, dashboard=""), announce=False) as client:
         dask_res = certify(design, grid, client=client)
-    same = {k: v for k, v in mp_res.to_dict().items() if k not in ("seconds", "points_per_s", "workers")} == {
-        k: v for k, v in dask_res.to_dict().items() if k not in ("seconds", "points_per_s", "workers")}
-    cert = [{"path": "multiprocessing, 2 processes", "points": mp_res.points, "seconds": mp_res.seconds,
-             "mpps": mp_res.points_per_s / 1e6},
-            {"path": "Dask, 2 worker processes", "points": dask_res.points, "seconds": dask_res.seconds,
-             "mpps": dask_res.points_per_s / 1e6}]
+    same = {
+        k: v for k, v in mp_res.to_dict().items() if k not in ("seconds", "points_per_s", "workers")
+    } == {
+        k: v
+        for k, v in dask_res.to_dict().items()
+        if k not in ("seconds", "points_per_s", "workers")
+    }
+    cert = [
+        {
+            "path": "multiprocessing, 2 processes",
+            "points": mp_res.points,
+            "seconds": mp_res.seconds,
+            "mpps": mp_res.points_per_s / 1e6,
+        },
+        {
+            "path": "Dask, 2 worker processes",
+            "points": dask_res.points,
+            "seconds": dask_res.seconds,
+            "mpps": dask_res.points_per_s / 1e6,
+        },
+    ]
     ratio = dask_res.points_per_s / mp_res.points_per_s
     print(f"\n## Certificate of H1=0.10 on a {k}x{k}x1000 grid\n")
-    print(markdown_table(cert, [("path", "path", ""), ("points", "points", "d"), ("seconds", "s", ".2f"),
-                                ("mpps", "M points/s", ".3f")]))
-    print(f"\nDask / multiprocessing: {100 * ratio:.1f} % (goal >= 95 %); results identical: {same}")
+    print(
+        markdown_table(
+            cert,
+            [
+                ("path", "path", ""),
+                ("points", "points", "d"),
+                ("seconds", "s", ".2f"),
+                ("mpps", "M points/s", ".3f"),
+            ],
+        )
+    )
+    print(
+        f"\nDask / multiprocessing: {100 * ratio:.1f} % (goal >= 95 %); results identical: {same}"
+    )
 
     # on paper: per-worker costs measured above, spread over 64 workers
     scale = 250.0 / args.duration  # per 250 s S1 run
-    run_cost = one["wall_s"] / one["runs"] * scale  # one worker's wall seconds per run, on this host as it is
-    run_cpu = one["run_cpu_s_mean"] * scale  # ... and its CPU seconds: the wall time on a core of its own
+    run_cost = (
+        one["wall_s"] / one["runs"] * scale
+    )  # one worker's wall seconds per run, on this host as it is
+    run_cpu = (
+        one["run_cpu_s_mean"] * scale
+    )  # ... and its CPU seconds: the wall time on a core of its own
     efficiency = speedup / 2.0
     campaign_s = PAPER_RUNS * run_cost / PAPER_WORKERS / efficiency
     campaign_cpu_s = PAPER_RUNS * run_cpu / PAPER_WORKERS
     per_worker_pps = dask_res.points_per_s / 2.0
     design_s = float(design.meta.get("design_time_s", 0.0))
-    envelope_s = (ENVELOPE_SETPOINTS * ENVELOPE_POINTS / (per_worker_pps * PAPER_WORKERS) / efficiency
-                  + design_s)  # the 27 designs run side by side on 27 of the workers
-    paper = {"run_cost_s": run_cost, "run_cpu_s": run_cpu, "campaign_10000_cpu_s": campaign_cpu_s, "two_worker_efficiency": efficiency, "campaign_10000_s": campaign_s,
-             "per_worker_points_per_s": per_worker_pps, "design_s": design_s, "envelope_s": envelope_s,
-             "chunks_per_setpoint": -(-ENVELOPE_POINTS // (1 << 17))}
+    envelope_s = (
+        ENVELOPE_SETPOINTS * ENVELOPE_POINTS / (per_worker_pps * PAPER_WORKERS) / efficiency
+        + design_s
+    )  # the 27 designs run side by side on 27 of the workers
+    paper = {
+        "run_cost_s": run_cost,
+        "run_cpu_s": run_cpu,
+        "campaign_10000_cpu_s": campaign_cpu_s,
+        "two_worker_efficiency": efficiency,
+        "campaign_10000_s": campaign_s,
+        "per_worker_points_per_s": per_worker_pps,
+        "design_s": design_s,
+        "envelope_s": envelope_s,
+        "chunks_per_setpoint": -(-ENVELOPE_POINTS // (1 << 17)),
+    }
     print(f"\n## On paper: {PAPER_WORKERS} workers\n")
-    print(f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = {campaign_s / 60:.1f} min"
-          f" (with this host's load); {run_cpu:.3f} CPU s per run x 10 000 / 64 = {campaign_cpu_s / 60:.1f} min on "
-          "64 dedicated cores")
-    print(f"27-set-point envelope: 2.7e10 points / ({per_worker_pps / 1e6:.3f} M points/s x 64) / {efficiency:.2f} "
-          f"+ one design ({design_s:.1f} s) = {envelope_s / 60:.1f} min")
+    print(
+        f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = {campaign_s / 60:.1f} min"
+        f" (with this host's load); {run_cpu:.3f} CPU s per run x 10 000 / 64 = {campaign_cpu_s / 60:.1f} min on "
+        "64 dedicated cores"
+    )
+    print(
+        f"27-set-point envelope: 2.7e10 points / ({per_worker_pps / 1e6:.3f} M points/s x 64) / {efficiency:.2f} "
+        f"+ one design ({design_s:.1f} s) = {envelope_s / 60:.1f} min"
+    )
     if args.json:
         for r in (one, two):
             r.pop("rows")
-        args.json.write_text(json.dumps({"campaign": [one, two], "speedup": speedup, "identical": identical,
-                                         "fast_run": fast, "certificate": cert, "dask_over_mp": ratio,
-                                         "certificate_identical": same, "paper": paper, "args": vars(args)},
-                                        indent=1, default=str))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "campaign": [one, two],
+                    "speedup": speedup,
+                    "identical": identical,
+                    "fast_run": fast,
+                    "certificate": cert,
+                    "dask_over_mp": ratio,
+                    "certificate_identical": same,
+                    "paper": paper,
+                    "args": vars(args),
+                },
+                indent=1,
+                default=str,
+            )
+        )
     return 0
 
 

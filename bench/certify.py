@@ -37,21 +37,33 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", type=Path, help="TOML file with [plant] and [controller.adp]")
     ap.add_argument("--setpoint", default="H1=0.10", help="set point (default H1=0.10)")
-    ap.add_argument("--points", type=int, default=4_000_000, help="grid points per run (default 4 M)")
+    ap.add_argument(
+        "--points", type=int, default=4_000_000, help="grid points per run (default 4 M)"
+    )
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
-    ap.add_argument("--method", choices=("ADP-1", "ADP-2", "ADP-3"), default="ADP-1",
-                    help="which ADP law is certified (default ADP-1, as tankd certify)")
-    ap.add_argument("--full", action="store_true", help="also run the paper's 1000^3 grid with the most workers")
+    ap.add_argument(
+        "--method",
+        choices=("ADP-1", "ADP-2", "ADP-3"),
+        default="ADP-1",
+        help="which ADP law is certified (default ADP-1, as tankd certify)",
+    )
+    ap.add_argument(
+        "--full", action="store_true", help="also run the paper's 1000^3 grid with the most workers"
+    )
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
     args = ap.parse_args(argv)
     data = read_toml(args.config) if args.config else {}
     params = PlantParams.from_mapping(data.get("plant", {}))
-    design = get_design(params, setpoint_from_spec(args.setpoint, params), load_settings(data.get("controller", {})))
+    design = get_design(
+        params, setpoint_from_spec(args.setpoint, params), load_settings(data.get("controller", {}))
+    )
     box = ((0.0,) * 3, (params.hmax,) * 3)
     counts = [int(w) for w in args.workers.split(",") if w.strip()]
     print(f"command: {' '.join(sys.argv)}")
-    print(f"design mu={design.mu}, M={len(design.u_levels)}, N={design.settings.horizon}, "
-          f"delta={design.settings.delta} s, method={args.method}, predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)")
+    print(
+        f"design mu={design.mu}, M={len(design.u_levels)}, N={design.settings.horizon}, "
+        f"delta={design.settings.delta} s, method={args.method}, predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)"
+    )
     rows = []
     k = max(1, round((args.points / PAPER_ROW) ** 0.5))
     grid = Grid(*box, (k, k, PAPER_ROW))  # type: ignore[arg-type]
@@ -60,24 +72,34 @@ def main(argv: list[str] | None = None) -> int:
         res = certify(design, grid, workers=w, method=args.method, progress=sys.stderr.isatty())
         row = {**res.to_dict(), "paper_grid_s": PAPER_POINTS / res.points_per_s}
         rows.append(row)
-        print(f"workers={w}: {res.points} points in {res.seconds:.1f} s = {res.points_per_s / 1e6:.3f} M points/s; "
-              f"10^9 points would take {row['paper_grid_s'] / 60:.1f} min (goal {GOAL_S / 60:.0f} min); "
-              f"max c = {res.max_c:.6g} at h = {tuple(round(v, 4) for v in res.worst_h)}")
+        print(
+            f"workers={w}: {res.points} points in {res.seconds:.1f} s = {res.points_per_s / 1e6:.3f} M points/s; "
+            f"10^9 points would take {row['paper_grid_s'] / 60:.1f} min (goal {GOAL_S / 60:.0f} min); "
+            f"max c = {res.max_c:.6g} at h = {tuple(round(v, 4) for v in res.worst_h)}"
+        )
     if len(rows) > 1:
         base = rows[0]["points_per_s"]
         for r in rows[1:]:
-            print(f"speed-up {r['workers']} vs {rows[0]['workers']} worker(s): {r['points_per_s'] / base:.2f}x")
+            print(
+                f"speed-up {r['workers']} vs {rows[0]['workers']} worker(s): {r['points_per_s'] / base:.2f}x"
+            )
         if len({r["max_c"] for r in rows}) != 1:
             print("WARNING: worker counts disagree on max c", file=sys.stderr)
     if args.full:
         full = Grid.from_points(*box, PAPER_POINTS)  # type: ignore[arg-type]
-        res = certify(design, full, workers=max(counts), method=args.method, progress=sys.stderr.isatty())
+        res = certify(
+            design, full, workers=max(counts), method=args.method, progress=sys.stderr.isatty()
+        )
         rows.append({**res.to_dict(), "paper_grid_s": res.seconds})
-        print(f"paper grid {full.n}: {res.seconds / 60:.1f} min, {res.points_per_s / 1e6:.3f} M points/s, "
-              f"max c = {res.max_c:.6g} (c2 = {res.c2:.6g}), share c < 0 = {100 * res.share_negative:.4f} %")
+        print(
+            f"paper grid {full.n}: {res.seconds / 60:.1f} min, {res.points_per_s / 1e6:.3f} M points/s, "
+            f"max c = {res.max_c:.6g} (c2 = {res.c2:.6g}), share c < 0 = {100 * res.share_negative:.4f} %"
+        )
     best = max(r["points_per_s"] for r in rows)
-    print(f"goal >= {PAPER_POINTS / GOAL_S / 1e6:.2f} M points/s: {'met' if best >= PAPER_POINTS / GOAL_S else 'MISSED'} "
-          f"(best {best / 1e6:.3f} M points/s)")
+    print(
+        f"goal >= {PAPER_POINTS / GOAL_S / 1e6:.2f} M points/s: {'met' if best >= PAPER_POINTS / GOAL_S else 'MISSED'} "
+        f"(best {best / 1e6:.3f} M points/s)"
+    )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

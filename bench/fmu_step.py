@@ -63,7 +63,10 @@ def _open_fmu(path: Path, substeps: int) -> tuple[FMU2Slave, dict[str, int]]:
     md = read_model_description(str(path))
     vr = {v.name: v.valueReference for v in md.modelVariables}
     fmu = FMU2Slave(
-        guid=md.guid, unzipDirectory=extract(str(path)), modelIdentifier=md.coSimulation.modelIdentifier, instanceName="bench"
+        guid=md.guid,
+        unzipDirectory=extract(str(path)),
+        modelIdentifier=md.coSimulation.modelIdentifier,
+        instanceName="bench",
     )
     fmu.instantiate()
     fmu.setupExperiment(startTime=0.0)
@@ -77,12 +80,18 @@ def _open_fmu(path: Path, substeps: int) -> tuple[FMU2Slave, dict[str, int]]:
 def _open_rig(path: Path, ts: float, substeps: int) -> tuple[FMU2Slave, int]:
     md = read_model_description(str(path))
     vr = {v.name: v.valueReference for v in md.modelVariables}
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(path)), modelIdentifier=md.coSimulation.modelIdentifier,
-                    instanceName="bench-rig")
+    fmu = FMU2Slave(
+        guid=md.guid,
+        unzipDirectory=extract(str(path)),
+        modelIdentifier=md.coSimulation.modelIdentifier,
+        instanceName="bench-rig",
+    )
     fmu.instantiate()
     fmu.setupExperiment(startTime=0.0)
-    fmu.setReal([vr["level_top_start"], vr["level_mid_start"], vr["level_bottom_start"], vr["max_step"]],
-                [100 * h for h in H0] + [ts / substeps])
+    fmu.setReal(
+        [vr["level_top_start"], vr["level_mid_start"], vr["level_bottom_start"], vr["max_step"]],
+        [100 * h for h in H0] + [ts / substeps],
+    )
     fmu.enterInitializationMode()
     fmu.exitInitializationMode()
     fmu.setReal([vr["duty"]], [80.0])
@@ -90,7 +99,10 @@ def _open_rig(path: Path, ts: float, substeps: int) -> tuple[FMU2Slave, int]:
 
 
 def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
-    rig, rig_me = build_fmu(foreign_source(), folder), build_fmu(foreign_source(me_only=True), folder)
+    rig, rig_me = (
+        build_fmu(foreign_source(), folder),
+        build_fmu(foreign_source(me_only=True), folder),
+    )
     rig_cs = {"fmu": str(rig), "variables": RIG, "parameters": {"max_step": ts / substeps}}
     tables = {
         "driver, project CS": {"fmu": str(ensure_built())},
@@ -168,25 +180,46 @@ def run(n: int, ts: float, substeps: int, hold: int = 50) -> dict[str, dict[str,
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--n", type=int, default=20000, help="calls of each kind (default 20000)")
-    parser.add_argument("--ts", type=float, default=0.01, help="step length in seconds (default 0.01, the loop period)")
-    parser.add_argument("--substeps", type=int, default=10, help="RK4 sub-steps per step (default 10, the FMU's default)")
-    parser.add_argument("--hold", type=int, default=50, help="cycles each input is held in the driver rows (default 50)")
+    parser.add_argument(
+        "--ts",
+        type=float,
+        default=0.01,
+        help="step length in seconds (default 0.01, the loop period)",
+    )
+    parser.add_argument(
+        "--substeps",
+        type=int,
+        default=10,
+        help="RK4 sub-steps per step (default 10, the FMU's default)",
+    )
+    parser.add_argument(
+        "--hold",
+        type=int,
+        default=50,
+        help="cycles each input is held in the driver rows (default 50)",
+    )
     parser.add_argument("--json", type=Path, help="also write the summary to this file")
     args = parser.parse_args(argv)
     if args.n < 100 or not args.ts > 0 or args.substeps < 1 or args.hold < 1:
         parser.error("--n must be >= 100, --ts > 0, --substeps >= 1 and --hold >= 1")
     stats = run(args.n, args.ts, args.substeps, args.hold)
     ref = stats["fmu doStep"]["median_us"]
-    print(f"plant step, Ts={args.ts} s, {args.substeps} RK4 sub-steps, {args.n} calls each (interleaved)")
+    print(
+        f"plant step, Ts={args.ts} s, {args.substeps} RK4 sub-steps, {args.n} calls each (interleaved)"
+    )
     print(f"{'call':<30} {'median [us]':>12} {'p99 [us]':>10} {'median / doStep':>16}")
     for name, s in stats.items():
-        print(f"{name:<30} {s['median_us']:>12.2f} {s['p99_us']:>10.2f} {s['median_us'] / ref:>16.2f}")
+        print(
+            f"{name:<30} {s['median_us']:>12.2f} {s['p99_us']:>10.2f} {s['median_us'] / ref:>16.2f}"
+        )
     overhead = {
         "project": stats["driver, project CS"]["median_us"] - ref,
         "rig": stats["driver, rig CS"]["median_us"] - stats["rig doStep"]["median_us"],
     }
-    print(f"driver cycle minus the FMU's own doStep (medians): project {overhead['project']:.2f} us, "
-          f"rig {overhead['rig']:.2f} us")
+    print(
+        f"driver cycle minus the FMU's own doStep (medians): project {overhead['project']:.2f} us, "
+        f"rig {overhead['rig']:.2f} us"
+    )
     if args.json is not None:
         summary = {
             "benchmark": "fmu_step",

@@ -36,7 +36,9 @@ async def _connect(url: str, timeout: float) -> Any:
     end = time.monotonic() + timeout
     while True:
         try:
-            return await websockets.connect(url, subprotocols=SUBPROTOCOLS, max_queue=1, compression=None)
+            return await websockets.connect(
+                url, subprotocols=SUBPROTOCOLS, max_queue=1, compression=None
+            )
         except OSError:
             if time.monotonic() > end:
                 raise
@@ -56,8 +58,14 @@ async def _scrape(url: str, until: float, pid: int, out: dict[str, Any]) -> None
 
 
 async def main_async(args: argparse.Namespace) -> dict[str, Any]:
-    out: dict[str, Any] = {"messages": 0, "scrapes": 0, "scrape_errors": 0, "scrape_bytes": 0,
-                           "rss_start_kb": rss_kb(args.pid), "rss_max_kb": 0}
+    out: dict[str, Any] = {
+        "messages": 0,
+        "scrapes": 0,
+        "scrape_errors": 0,
+        "scrape_bytes": 0,
+        "rss_start_kb": rss_kb(args.pid),
+        "rss_max_kb": 0,
+    }
     until = time.monotonic() + args.seconds
     if args.no_live:
         await _scrape(args.metrics, until, args.pid, out)
@@ -69,18 +77,29 @@ async def main_async(args: argparse.Namespace) -> dict[str, Any]:
         op = json.loads(await ws.recv())
         if op["op"] == "advertise":
             channels.update({c["topic"]: c["id"] for c in op["channels"]})
-    await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-        {"id": 1, "channelId": channels["/tank/step"]}, {"id": 2, "channelId": channels["/tank/event"]}]}))
+    await ws.send(
+        json.dumps(
+            {
+                "op": "subscribe",
+                "subscriptions": [
+                    {"id": 1, "channelId": channels["/tank/step"]},
+                    {"id": 2, "channelId": channels["/tank/event"]},
+                ],
+            }
+        )
+    )
     out["rss_start_kb"] = rss_kb(args.pid)
     until = time.monotonic() + args.seconds
-    scraper = asyncio.create_task(_scrape(args.metrics, until if not args.no_scrape else 0.0, args.pid, out))
+    scraper = asyncio.create_task(
+        _scrape(args.metrics, until if not args.no_scrape else 0.0, args.pid, out)
+    )
     if args.stall:
         await scraper  # subscribed, and never reads
     else:
         while time.monotonic() < until:
             try:
                 frame = await asyncio.wait_for(ws.recv(), max(0.01, until - time.monotonic()))
-            except (asyncio.TimeoutError, websockets.ConnectionClosed):
+            except (TimeoutError, websockets.ConnectionClosed):
                 break
             out["messages"] += isinstance(frame, bytes) and frame[0] == 1
         await scraper
@@ -93,11 +112,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--url", required=True, help="live view, ws://HOST:PORT")
     ap.add_argument("--metrics", required=True, help="metrics, http://HOST:PORT/metrics")
-    ap.add_argument("--pid", type=int, required=True, help="the daemon's process id (memory samples)")
+    ap.add_argument(
+        "--pid", type=int, required=True, help="the daemon's process id (memory samples)"
+    )
     ap.add_argument("--seconds", type=float, required=True, help="how long to watch and scrape")
     ap.add_argument("--stall", action="store_true", help="subscribe, then never read")
     ap.add_argument("--no-scrape", action="store_true", help="watch only, do not scrape")
-    ap.add_argument("--no-live", action="store_true", help="scrape only, do not connect to the live view")
+    ap.add_argument(
+        "--no-live", action="store_true", help="scrape only, do not connect to the live view"
+    )
     ap.add_argument("--json", type=Path, help="also write the result to this file")
     args = ap.parse_args()
     result = json.dumps(asyncio.run(main_async(args)))

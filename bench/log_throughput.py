@@ -41,17 +41,28 @@ H_REF = [0.1, 0.17272700617850998, 0.18213870891496217]
 
 def _record(k: int) -> dict[str, Any]:
     return {
-        "k": k, "t": k * 0.01, "h": [0.1 + 1e-7 * (k % 97), 0.1727, 0.1821], "h_true": [0.1, 0.1727, 0.1821],
-        "h_ref": H_REF, "u": 0.745, "u_cmd": 0.745, "controller": "fixed", "compute_us": 3.2 + (k % 5),
-        "lateness_us": 41.0 + (k % 13), "interlock": "ok", "status": 1,
+        "k": k,
+        "t": k * 0.01,
+        "h": [0.1 + 1e-7 * (k % 97), 0.1727, 0.1821],
+        "h_true": [0.1, 0.1727, 0.1821],
+        "h_ref": H_REF,
+        "u": 0.745,
+        "u_cmd": 0.745,
+        "controller": "fixed",
+        "compute_us": 3.2 + (k % 5),
+        "lateness_us": 41.0 + (k % 13),
+        "interlock": "ok",
+        "status": 1,
         "diag": {"candidate": k % 4, "cost": 1e-4 * (k % 11), "matrix": k % 8},
     }
 
 
 def _write(folder: Path, n: int, compression: str) -> tuple[float, Path]:
     records = [_record(k) for k in range(n)]
-    rec = Recorder(RecorderSettings(dir=folder, compression=compression, when_full="wait"),
-                   {"config": CONFIG, "design_hash": None})
+    rec = Recorder(
+        RecorderSettings(dir=folder, compression=compression, when_full="wait"),
+        {"config": CONFIG, "design_hash": None},
+    )
     rec.open()
     t0 = time.perf_counter()
     rec.event("start", "bench", t=0.0)
@@ -82,8 +93,13 @@ def run(n: int, repeats: int) -> list[dict[str, Any]]:
                 times.append(dt)
                 paths[comp] = path
             size = paths[comp].stat().st_size
-            rows.append({"what": f"recorder, {comp} chunks", "records_per_s": n / statistics.median(times),
-                         "bytes_per_record": size / n})
+            rows.append(
+                {
+                    "what": f"recorder, {comp} chunks",
+                    "records_per_s": n / statistics.median(times),
+                    "bytes_per_record": size / n,
+                }
+            )
         finished = paths["zstd"]
         cut = base / "cut.mcap"
         cut.write_bytes(finished.read_bytes()[: int(finished.stat().st_size * 0.9)])
@@ -91,18 +107,32 @@ def run(n: int, repeats: int) -> list[dict[str, Any]]:
         partial = read_log(cut)
         for what, fn, count in (
             ("replay read, finished (seeking reader)", lambda: read_log(finished), n),
-            ("replay read, unfinished (streamed to the cut)", lambda: read_log(cut), len(partial.steps)),
+            (
+                "replay read, unfinished (streamed to the cut)",
+                lambda: read_log(cut),
+                len(partial.steps),
+            ),
             ("replay metrics", lambda: log_metrics(log), n),
             ("replay --verify (fixed controller)", lambda: verify_log(log), n),
         ):
-            rows.append({"what": what, "records_per_s": count / _median_time(fn, repeats), "bytes_per_record": None})
+            rows.append(
+                {
+                    "what": what,
+                    "records_per_s": count / _median_time(fn, repeats),
+                    "bytes_per_record": None,
+                }
+            )
     return rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--records", type=int, default=25000, help="step records per run (default 25000: S1)")
-    parser.add_argument("--repeats", type=int, default=5, help="runs per figure; the median is reported")
+    parser.add_argument(
+        "--records", type=int, default=25000, help="step records per run (default 25000: S1)"
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=5, help="runs per figure; the median is reported"
+    )
     parser.add_argument("--json", type=Path, help="also write the rows as JSON to this file")
     args = parser.parse_args()
     rows = run(args.records, args.repeats)

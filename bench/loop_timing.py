@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from common import markdown_table, status_client, stop_client
+
 import daemon.loop as daemon_loop
 from daemon.loop import AbsoluteSleeper, LoopSettings
 from daemon.metrics import Histogram
@@ -81,14 +82,37 @@ class NoRecorder(Recorder):
         return True
 
 
-def _settings(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool,
-              status_line: str = "off", extra: str = "") -> Any:
+def _settings(
+    tmp: Path,
+    tag: str,
+    loop: dict[str, Any],
+    duration: float,
+    fast: bool,
+    status_line: str = "off",
+    extra: str = "",
+) -> Any:
     cfg = tmp / f"{tag}.toml"
     lines = ["[loop]"] + [f"{k} = {json.dumps(v)}" for k, v in loop.items()]
-    lines += ["[service]", f'socket = "{tmp / (tag + ".sock")}"', f'status_line = "{status_line}"', "notify = false", extra]
+    lines += [
+        "[service]",
+        f'socket = "{tmp / (tag + ".sock")}"',
+        f'status_line = "{status_line}"',
+        "notify = false",
+        extra,
+    ]
     cfg.write_text("\n".join(lines) + "\n")
-    args = argparse.Namespace(config=cfg, plant="fmu", port=None, controller=None, scenario="S1", setpoint=None,
-                              duration=duration, fast=fast, log_dir=tmp / tag, socket=None)
+    args = argparse.Namespace(
+        config=cfg,
+        plant="fmu",
+        port=None,
+        controller=None,
+        scenario="S1",
+        setpoint=None,
+        duration=duration,
+        fast=fast,
+        log_dir=tmp / tag,
+        socket=None,
+    )
     return load_settings(args)
 
 
@@ -112,7 +136,9 @@ def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
 
     src, lib = tmp / "split.c", tmp / "split.so"
     src.write_text(_SPLIT_C)
-    subprocess.run([*find_compiler(), "-O2", "-shared", "-fPIC", "-o", str(lib), str(src)], check=True)
+    subprocess.run(
+        [*find_compiler(), "-O2", "-shared", "-fPIC", "-o", str(lib), str(src)], check=True
+    )
     fn = ctypes.CDLL(str(lib)).sleep_abs_stamp
     fn.argtypes, fn.restype = [ctypes.c_longlong], ctypes.c_longlong
 
@@ -156,24 +182,55 @@ def run_bare(loop: dict[str, Any], duration: float) -> dict[str, Any]:
         os.sched_setscheduler(0, *policy)
     cpu = 100.0 * (time.process_time() - cpu0) / (time.perf_counter() - wall0)
     nan = float("nan")
-    return {"tick": "bare", "spin": f"{spin_ns / 1000:g}", "condition": "bare", "status_replies": 0,
-            "kernel_us_p99": nan, "kernel_us_p99_9": nan, "lock_us_p99": nan, "lock_us_p99_9": nan, "lock_us_max": nan,
-            "spin_us_end": spin_ns / 1000, "rate_hz": round(1.0 / settings.period), "steps": n,
-            **late.summary("lateness_us"), "overruns": 0, "compute_us_p50": nan, "compute_us_p99": nan,
-            "io_us_p50": nan, "cpu_percent": cpu, "dropped_records": 0, "speed_x": nan, "speed_x_per_cpu": nan}
+    return {
+        "tick": "bare",
+        "spin": f"{spin_ns / 1000:g}",
+        "condition": "bare",
+        "status_replies": 0,
+        "kernel_us_p99": nan,
+        "kernel_us_p99_9": nan,
+        "lock_us_p99": nan,
+        "lock_us_p99_9": nan,
+        "lock_us_max": nan,
+        "spin_us_end": spin_ns / 1000,
+        "rate_hz": round(1.0 / settings.period),
+        "steps": n,
+        **late.summary("lateness_us"),
+        "overruns": 0,
+        "compute_us_p50": nan,
+        "compute_us_p99": nan,
+        "io_us_p50": nan,
+        "cpu_percent": cpu,
+        "dropped_records": 0,
+        "speed_x": nan,
+        "speed_x_per_cpu": nan,
+    }
 
 
-def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: bool = False,
-             condition: str = "base", client_hz: float = 20.0, split: bool = False, extra: str = "") -> dict[str, Any]:
+def run_once(
+    tmp: Path,
+    tag: str,
+    loop: dict[str, Any],
+    duration: float,
+    fast: bool = False,
+    condition: str = "base",
+    client_hz: float = 20.0,
+    split: bool = False,
+    extra: str = "",
+) -> dict[str, Any]:
     """One service run under ``condition`` (one of :data:`CONDITIONS`; ``extra``: more TOML tables); its timing row."""
     if condition == "bare":
         return run_bare(loop, duration)
-    settings = _settings(tmp, tag, loop, duration, fast, "on" if condition == "status-line" else "off", extra)
+    settings = _settings(
+        tmp, tag, loop, duration, fast, "on" if condition == "status-line" else "off", extra
+    )
     controller, driver, recorder = build(settings)
     if condition == "no-recorder":
         recorder = NoRecorder(settings.recorder, {})
     service = Service(settings, controller, driver, recorder)
-    client = status_client(settings.service.socket_path, client_hz) if condition == "client" else None
+    client = (
+        status_client(settings.service.socket_path, client_hz) if condition == "client" else None
+    )
     sleeper = split_sleeper_class(tmp) if split else None
     try:
         if sleeper is not None:
@@ -187,14 +244,29 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
     lat, comp = result.lateness, result.compute
     spin = loop.get("spin_us", -1.0)
     nan = float("nan")
-    parts = {"kernel_us_p99": sleeper.kernel.percentile(99), "kernel_us_p99_9": sleeper.kernel.percentile(99.9),
-             "lock_us_p99": sleeper.lock.percentile(99), "lock_us_p99_9": sleeper.lock.percentile(99.9),
-             "lock_us_max": sleeper.lock.max_us} if sleeper is not None else {
-        "kernel_us_p99": nan, "kernel_us_p99_9": nan, "lock_us_p99": nan, "lock_us_p99_9": nan, "lock_us_max": nan}
+    parts = (
+        {
+            "kernel_us_p99": sleeper.kernel.percentile(99),
+            "kernel_us_p99_9": sleeper.kernel.percentile(99.9),
+            "lock_us_p99": sleeper.lock.percentile(99),
+            "lock_us_p99_9": sleeper.lock.percentile(99.9),
+            "lock_us_max": sleeper.lock.max_us,
+        }
+        if sleeper is not None
+        else {
+            "kernel_us_p99": nan,
+            "kernel_us_p99_9": nan,
+            "lock_us_p99": nan,
+            "lock_us_p99_9": nan,
+            "lock_us_max": nan,
+        }
+    )
     return {
         **parts,
         "tick": "fast" if fast else loop.get("tick", "thread"),
-        "spin": "-" if fast or loop.get("tick") == "asyncio" else ("adaptive" if spin < 0 else f"{spin:g}"),
+        "spin": "-"
+        if fast or loop.get("tick") == "asyncio"
+        else ("adaptive" if spin < 0 else f"{spin:g}"),
         "condition": condition,
         "status_replies": requests[0],
         "spin_us_end": result.spin_us if result.spin_us is not None else float("nan"),
@@ -217,16 +289,31 @@ def run_once(tmp: Path, tag: str, loop: dict[str, Any], duration: float, fast: b
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
-    cols = [("tick", "tick", "s"), ("spin", "spin", "s"), ("condition", "condition", "s"), ("rate_hz", "Hz", "d"),
-            ("spin_us_end", "spin µs (end)", ".0f"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
-            ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
-            ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("compute_us_p50", "compute µs", ".0f"),
-            ("io_us_p50", "I/O µs", ".0f"),
-            ("cpu_percent", "CPU %", ".1f"), ("dropped_records", "dropped", "d")]
+    cols = [
+        ("tick", "tick", "s"),
+        ("spin", "spin", "s"),
+        ("condition", "condition", "s"),
+        ("rate_hz", "Hz", "d"),
+        ("spin_us_end", "spin µs (end)", ".0f"),
+        ("steps", "steps", "d"),
+        ("lateness_us_p50", "p50 µs", ".0f"),
+        ("lateness_us_p99", "p99 µs", ".0f"),
+        ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+        ("lateness_us_max", "max µs", ".0f"),
+        ("overruns", "overruns", "d"),
+        ("compute_us_p50", "compute µs", ".0f"),
+        ("io_us_p50", "I/O µs", ".0f"),
+        ("cpu_percent", "CPU %", ".1f"),
+        ("dropped_records", "dropped", "d"),
+    ]
     if any(r.get("kernel_us_p99") == r.get("kernel_us_p99") for r in rows):  # --split: not NaN
-        cols += [("kernel_us_p99", "kernel p99 µs", ".0f"), ("kernel_us_p99_9", "kernel p99.9 µs", ".0f"),
-                 ("lock_us_p99", "GIL p99 µs", ".0f"), ("lock_us_p99_9", "GIL p99.9 µs", ".0f"),
-                 ("lock_us_max", "GIL max µs", ".0f")]
+        cols += [
+            ("kernel_us_p99", "kernel p99 µs", ".0f"),
+            ("kernel_us_p99_9", "kernel p99.9 µs", ".0f"),
+            ("lock_us_p99", "GIL p99 µs", ".0f"),
+            ("lock_us_p99_9", "GIL p99.9 µs", ".0f"),
+            ("lock_us_max", "GIL max µs", ".0f"),
+        ]
     return markdown_table(rows, cols)
 
 
@@ -239,11 +326,21 @@ def _free_port() -> int:
 LIVE_MODES = ("off", "reading client", "stalled client")
 #: ``--attribute``: the reading client's two parts on their own
 ATTRIBUTE_MODES = ("off", "reading, no scrape", "scrape only")
-_CLIENT_FLAGS = {"stalled client": ["--stall"], "reading, no scrape": ["--no-scrape"], "scrape only": ["--no-live"]}
+_CLIENT_FLAGS = {
+    "stalled client": ["--stall"],
+    "reading, no scrape": ["--no-scrape"],
+    "scrape only": ["--no-live"],
+}
 
 
-def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nice: int,
-              modes: tuple[str, ...] = LIVE_MODES) -> list[dict[str, Any]]:
+def live_rows(
+    tmp: Path,
+    seconds: float,
+    priority: int,
+    repeats: int,
+    client_nice: int,
+    modes: tuple[str, ...] = LIVE_MODES,
+) -> list[dict[str, Any]]:
     """The ``--live`` comparison: off, on with a reading client, on with a stalled client, ``repeats`` times.
 
     ``client_nice``: the client process's nice value (it shares this machine's cores with
@@ -252,22 +349,46 @@ def live_rows(tmp: Path, seconds: float, priority: int, repeats: int, client_nic
     rows = []
     loop: dict[str, Any] = {"period": 0.01, "realtime_priority": priority}
     for n, mode in enumerate(modes * repeats):
-        print(f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr)
+        print(
+            f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr
+        )
         if mode == "off":
             rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
             continue
         live, metrics = _free_port(), _free_port()
-        extra = f"[live]\nenabled = true\nport = {live}\n[metrics]\nenabled = true\nport = {metrics}\n"
+        extra = (
+            f"[live]\nenabled = true\nport = {live}\n[metrics]\nenabled = true\nport = {metrics}\n"
+        )
         client = subprocess.Popen(
-            [sys.executable, str(Path(__file__).with_name("live_client.py")), "--url", f"ws://127.0.0.1:{live}",
-             "--metrics", f"http://127.0.0.1:{metrics}/metrics", "--pid", str(os.getpid()),
-             "--seconds", str(seconds - 2), *_CLIENT_FLAGS.get(mode, [])],
-            stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(client_nice))
+            [
+                sys.executable,
+                str(Path(__file__).with_name("live_client.py")),
+                "--url",
+                f"ws://127.0.0.1:{live}",
+                "--metrics",
+                f"http://127.0.0.1:{metrics}/metrics",
+                "--pid",
+                str(os.getpid()),
+                "--seconds",
+                str(seconds - 2),
+                *_CLIENT_FLAGS.get(mode, []),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+            preexec_fn=lambda: os.nice(client_nice),
+        )
         row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
         out, _ = client.communicate(timeout=60)
         seen = json.loads(out)
-        rows.append({**row, "mode": mode, "client_messages": seen["messages"], "scrapes": seen["scrapes"],
-                     "rss_growth_mb": (seen["rss_end_kb"] - seen["rss_start_kb"]) / 1024})
+        rows.append(
+            {
+                **row,
+                "mode": mode,
+                "client_messages": seen["messages"],
+                "scrapes": seen["scrapes"],
+                "rss_growth_mb": (seen["rss_end_kb"] - seen["rss_start_kb"]) / 1024,
+            }
+        )
     return rows
 
 
@@ -276,43 +397,93 @@ def _live_table(rows: list[dict[str, Any]]) -> str:
         r.setdefault("client_messages", 0)
         r.setdefault("scrapes", 0)
         r.setdefault("rss_growth_mb", float("nan"))
-    cols = [("mode", "live view and metrics", "s"), ("steps", "steps", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
-            ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
-            ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"), ("dropped_records", "dropped", "d"),
-            ("cpu_percent", "CPU %", ".1f"), ("client_messages", "client msgs", "d"), ("scrapes", "scrapes", "d"),
-            ("rss_growth_mb", "RSS growth MB", ".1f")]
+    cols = [
+        ("mode", "live view and metrics", "s"),
+        ("steps", "steps", "d"),
+        ("lateness_us_p50", "p50 µs", ".0f"),
+        ("lateness_us_p99", "p99 µs", ".0f"),
+        ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+        ("lateness_us_max", "max µs", ".0f"),
+        ("overruns", "overruns", "d"),
+        ("dropped_records", "dropped", "d"),
+        ("cpu_percent", "CPU %", ".1f"),
+        ("client_messages", "client msgs", "d"),
+        ("scrapes", "scrapes", "d"),
+        ("rss_growth_mb", "RSS growth MB", ".1f"),
+    ]
     return markdown_table(rows, cols)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="length of each real-time run (s), default 60")
-    ap.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0], help="loop rates (Hz)")
-    ap.add_argument("--spins", nargs="+", default=["adaptive", "150"],
-                    help="thread tick spins side by side: 'adaptive' and/or fixed µs (default: adaptive 150)")
-    ap.add_argument("--ticks", nargs="+", choices=["thread", "asyncio"], default=["thread", "asyncio"])
-    ap.add_argument("--tail", action="store_true", help="also the runs of each condition at the first rate")
-    ap.add_argument("--split", action="store_true", help="time the kernel's and the interpreter lock's part "
-                    "of each wake-up apart (builds a small C helper)")
-    ap.add_argument("--client-hz", type=float, default=20.0, help="status requests/s of the 'client' condition")
-    ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
-    ap.add_argument("--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)")
+    ap.add_argument(
+        "--seconds", type=float, default=60.0, help="length of each real-time run (s), default 60"
+    )
+    ap.add_argument(
+        "--rates", type=float, nargs="+", default=[100.0, 1000.0], help="loop rates (Hz)"
+    )
+    ap.add_argument(
+        "--spins",
+        nargs="+",
+        default=["adaptive", "150"],
+        help="thread tick spins side by side: 'adaptive' and/or fixed µs (default: adaptive 150)",
+    )
+    ap.add_argument(
+        "--ticks", nargs="+", choices=["thread", "asyncio"], default=["thread", "asyncio"]
+    )
+    ap.add_argument(
+        "--tail", action="store_true", help="also the runs of each condition at the first rate"
+    )
+    ap.add_argument(
+        "--split",
+        action="store_true",
+        help="time the kernel's and the interpreter lock's part "
+        "of each wake-up apart (builds a small C helper)",
+    )
+    ap.add_argument(
+        "--client-hz", type=float, default=20.0, help="status requests/s of the 'client' condition"
+    )
+    ap.add_argument(
+        "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
+    )
+    ap.add_argument(
+        "--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)"
+    )
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
-    ap.add_argument("--live", action="store_true", help="compare live view and metrics on and off instead")
-    ap.add_argument("--repeats", type=int, default=1, help="--live: rounds of the three runs (default 1)")
-    ap.add_argument("--attribute", action="store_true",
-                    help="--live: run the reading client without scrapes and the scrapes alone instead")
-    ap.add_argument("--client-nice", type=int, default=0, help="--live: nice value of the client process (default 0)")
+    ap.add_argument(
+        "--live", action="store_true", help="compare live view and metrics on and off instead"
+    )
+    ap.add_argument(
+        "--repeats", type=int, default=1, help="--live: rounds of the three runs (default 1)"
+    )
+    ap.add_argument(
+        "--attribute",
+        action="store_true",
+        help="--live: run the reading client without scrapes and the scrapes alone instead",
+    )
+    ap.add_argument(
+        "--client-nice",
+        type=int,
+        default=0,
+        help="--live: nice value of the client process (default 0)",
+    )
     args = ap.parse_args(argv)
     if args.live:
         with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
             modes = ATTRIBUTE_MODES if args.attribute else LIVE_MODES
-            rows = live_rows(Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice, modes)
+            rows = live_rows(
+                Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice, modes
+            )
         print(_live_table(rows))
-        p99 = {m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m) for m in modes}
+        p99 = {
+            m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m)
+            for m in modes
+        }
         for mode in modes[1:]:
-            print(f"{mode}: median p99 lateness {p99[mode]:.0f} µs, {p99[mode] - p99['off']:+.0f} µs against off "
-                  f"({p99['off']:.0f} µs), over {args.repeats} run(s) each")
+            print(
+                f"{mode}: median p99 lateness {p99[mode]:.0f} µs, {p99[mode] - p99['off']:+.0f} µs against off "
+                f"({p99['off']:.0f} µs), over {args.repeats} run(s) each"
+            )
         if args.json:
             args.json.write_text(json.dumps(rows, indent=2) + "\n")
         return 0
@@ -323,34 +494,62 @@ def main(argv: list[str] | None = None) -> int:
         plan: list[tuple[float, str, str, str]] = []
         for rate in args.rates:
             for tick in args.ticks:
-                for spin in (args.spins if tick == "thread" else ["-"]):
+                for spin in args.spins if tick == "thread" else ["-"]:
                     plan.append((rate, tick, spin, "base"))
         if args.tail:
-            plan += [(args.rates[0], "thread", args.spins[0], c) for c in CONDITIONS if c not in ("base", "bare")]
+            plan += [
+                (args.rates[0], "thread", args.spins[0], c)
+                for c in CONDITIONS
+                if c not in ("base", "bare")
+            ]
             plan.append((args.rates[0], "thread", args.spins[-1], "bare"))
         for rate, tick, spin, condition in plan:
-            loop: dict[str, Any] = {"period": 1.0 / rate, "tick": tick, "realtime_priority": args.priority}
+            loop: dict[str, Any] = {
+                "period": 1.0 / rate,
+                "tick": tick,
+                "realtime_priority": args.priority,
+            }
             if spin not in ("-", "adaptive"):
                 loop["spin_us"] = float(spin)
             n += 1
-            print(f"running {tick} tick ({spin}, {condition}) at {rate:g} Hz for {args.seconds:g} s ...",
-                  file=sys.stderr)
-            rows.append(run_once(tmp, f"r{n}", loop, args.seconds, condition=condition, client_hz=args.client_hz,
-                                 split=args.split))
+            print(
+                f"running {tick} tick ({spin}, {condition}) at {rate:g} Hz for {args.seconds:g} s ...",
+                file=sys.stderr,
+            )
+            rows.append(
+                run_once(
+                    tmp,
+                    f"r{n}",
+                    loop,
+                    args.seconds,
+                    condition=condition,
+                    client_hz=args.client_hz,
+                    split=args.split,
+                )
+            )
         fast = [run_once(tmp, f"f{i}", {}, 250.0, fast=True) for i in range(args.fast_repeats)]
-    rows.append({**fast[0], "speed_x": statistics.median(r["speed_x"] for r in fast),
-                 "speed_x_per_cpu": statistics.median(r["speed_x_per_cpu"] for r in fast),
-                 "cpu_percent": statistics.median(r["cpu_percent"] for r in fast)})
+    rows.append(
+        {
+            **fast[0],
+            "speed_x": statistics.median(r["speed_x"] for r in fast),
+            "speed_x_per_cpu": statistics.median(r["speed_x_per_cpu"] for r in fast),
+            "cpu_percent": statistics.median(r["cpu_percent"] for r in fast),
+        }
+    )
     print(_table(rows))
     for rate in args.rates if "asyncio" in args.ticks and "thread" in args.ticks else []:
         th = next(r for r in rows if r["tick"] == "thread" and r["rate_hz"] == round(rate))
         ai = next(r for r in rows if r["tick"] == "asyncio" and r["rate_hz"] == round(rate))
-        print(f"{rate:g} Hz: asyncio.sleep tick / thread tick lateness: p50 "
-              f"{ai['lateness_us_p50'] / max(th['lateness_us_p50'], 1):.0f}x, p99 "
-              f"{ai['lateness_us_p99'] / max(th['lateness_us_p99'], 1):.1f}x")
-    print(f"S1 fast mode with logging: {rows[-1]['speed_x']:.0f}x real time on the wall clock, "
-          f"{rows[-1]['speed_x_per_cpu']:.0f}x per CPU second of the process "
-          f"(median of {args.fast_repeats}, {rows[-1]['steps']} steps)")
+        print(
+            f"{rate:g} Hz: asyncio.sleep tick / thread tick lateness: p50 "
+            f"{ai['lateness_us_p50'] / max(th['lateness_us_p50'], 1):.0f}x, p99 "
+            f"{ai['lateness_us_p99'] / max(th['lateness_us_p99'], 1):.1f}x"
+        )
+    print(
+        f"S1 fast mode with logging: {rows[-1]['speed_x']:.0f}x real time on the wall clock, "
+        f"{rows[-1]['speed_x_per_cpu']:.0f}x per CPU second of the process "
+        f"(median of {args.fast_repeats}, {rows[-1]['steps']} steps)"
+    )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
     return 0

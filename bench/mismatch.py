@@ -36,16 +36,16 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import markdown_table  # noqa: E402
+from common import markdown_table
 
-from daemon.control.base import Controller  # noqa: E402
-from daemon.control.registry import make_controller  # noqa: E402
-from daemon.estimation.estimator import EstimatorKind, EstimatorSettings  # noqa: E402
-from daemon.estimation.offset_free import with_estimator  # noqa: E402
-from daemon.metrics import INPUT_CHANGE_V, tracking_metrics  # noqa: E402
-from daemon.model import PlantParams, equilibrium  # noqa: E402
-from daemon.scenarios import Scenario, get_scenario  # noqa: E402
-from daemon.simulate import SimResult, run_closed_loop  # noqa: E402
+from daemon.control.base import Controller
+from daemon.control.registry import make_controller
+from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
+from daemon.estimation.offset_free import with_estimator
+from daemon.metrics import INPUT_CHANGE_V, tracking_metrics
+from daemon.model import PlantParams, equilibrium
+from daemon.scenarios import Scenario, get_scenario
+from daemon.simulate import SimResult, run_closed_loop
 
 TS = 0.01
 H_LIMIT = 0.34
@@ -89,28 +89,38 @@ def _plant_of(name: str) -> PlantParams | Callable[[float], PlantParams]:
         frac = min(max((t - t0) / length, 0.0), 1.0)
         key = round(frac * 600)  # the ramp in 600 steps of 0.1 s
         if key not in memo:
-            memo[key] = dataclasses.replace(NOMINAL, kq=NOMINAL.kq * (1.0 - (1.0 - factor) * key / 600))
+            memo[key] = dataclasses.replace(
+                NOMINAL, kq=NOMINAL.kq * (1.0 - (1.0 - factor) * key / 600)
+            )
         return memo[key]
 
     return at
 
 
 def _true_final(name: str) -> PlantParams:
-    return dataclasses.replace(NOMINAL, kq=NOMINAL.kq * DRIFT[2]) if name == "drift kq-30" else PLANTS[name]
+    return (
+        dataclasses.replace(NOMINAL, kq=NOMINAL.kq * DRIFT[2])
+        if name == "drift kq-30"
+        else PLANTS[name]
+    )
 
 
 def _controller(method: str, estimator: str, model: PlantParams) -> Controller:
     inner = make_controller(method, {}, model)
     if estimator in ("none", "oracle"):
         return inner
-    return with_estimator(inner, EstimatorSettings(kind=EstimatorKind(estimator)), model, TS, H_LIMIT)
+    return with_estimator(
+        inner, EstimatorSettings(kind=EstimatorKind(estimator)), model, TS, H_LIMIT
+    )
 
 
 def _run(method: str, estimator: str, plant: str, scenario: Scenario) -> dict[str, Any]:
     model = _true_final(plant) if estimator == "oracle" else NOMINAL
     ctl = _controller(method, estimator, model)
     redesigns = []
-    ctl.bind_events(lambda kind, msg, **f: redesigns.append(1) if f.get("phase") == "applied" else None)
+    ctl.bind_events(
+        lambda kind, msg, **f: redesigns.append(1) if f.get("phase") == "applied" else None
+    )
     t0 = time.perf_counter()
     res = run_closed_loop(ctl, scenario, model, ts=TS, plant=_plant_of(plant))
     wall = time.perf_counter() - t0
@@ -127,24 +137,40 @@ def _true_refs(res: SimResult, scenario: Scenario, plant: str) -> np.ndarray:
     return out
 
 
-def _row(method: str, est: str, plant: str, sc: Scenario, res: SimResult, redesigns: int, wall: float) -> dict[str, Any]:
+def _row(
+    method: str, est: str, plant: str, sc: Scenario, res: SimResult, redesigns: int, wall: float
+) -> dict[str, Any]:
     refs = _true_refs(res, sc, plant)
     last = res.t >= sc.duration - WINDOW_S - 1e-9
     offset = float(np.mean(res.h[last, 0] - refs[last, 0]))
     du = np.abs(np.diff(res.u[last]))
     m = tracking_metrics(res.h, refs, res.u)
     return {
-        "scenario": sc.name, "plant": plant, "controller": method, "estimator": est,
-        "offset_mm": offset * 1e3, "changes_per_s": float(np.count_nonzero(du > INPUT_CHANGE_V)) / WINDOW_S,
-        "ise": m["ise"], "tv_u": m["tv_u"], "max_level": m["max_level_m"], "redesigns": redesigns,
-        "step_us": float(np.median(res.compute_s)) * 1e6, "wall_s": wall,
+        "scenario": sc.name,
+        "plant": plant,
+        "controller": method,
+        "estimator": est,
+        "offset_mm": offset * 1e3,
+        "changes_per_s": float(np.count_nonzero(du > INPUT_CHANGE_V)) / WINDOW_S,
+        "ise": m["ise"],
+        "tv_u": m["tv_u"],
+        "max_level": m["max_level_m"],
+        "redesigns": redesigns,
+        "step_us": float(np.median(res.compute_s)) * 1e6,
+        "wall_s": wall,
     }
 
 
 COLS = [
-    ("scenario", "scen", "s"), ("plant", "plant", "s"), ("controller", "controller", "s"), ("estimator", "estimator", "s"),
-    ("offset_mm", "H1 offset mm", "+.4f"), ("changes_per_s", "changes/s", ".2f"), ("ise", "ISE", ".1f"),
-    ("redesigns", "re-designs", "d"), ("step_us", "step µs", ".1f"),
+    ("scenario", "scen", "s"),
+    ("plant", "plant", "s"),
+    ("controller", "controller", "s"),
+    ("estimator", "estimator", "s"),
+    ("offset_mm", "H1 offset mm", "+.4f"),
+    ("changes_per_s", "changes/s", ".2f"),
+    ("ise", "ISE", ".1f"),
+    ("redesigns", "re-designs", "d"),
+    ("step_us", "step µs", ".1f"),
 ]
 
 

@@ -36,8 +36,24 @@ def run(steps: int, tmp: Path, tag: str, queue_size: int | None = None) -> dict[
         cfg = tmp / f"{tag}.toml"
         cfg.write_text(f"[recorder]\nqueue_size = {queue_size}\n")
         extra = ["--config", str(cfg)]
-    cmd = [sys.executable, "-m", "daemon", "run", *extra, "--plant", "fmu", "--controller", "ADP-2", "--fast",
-           "--duration", str(steps * 0.01), "--log-dir", str(tmp / tag), "--socket", str(tmp / f"{tag}.sock")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "daemon",
+        "run",
+        *extra,
+        "--plant",
+        "fmu",
+        "--controller",
+        "ADP-2",
+        "--fast",
+        "--duration",
+        str(steps * 0.01),
+        "--log-dir",
+        str(tmp / tag),
+        "--socket",
+        str(tmp / f"{tag}.sock"),
+    ]
     out_path, err_path = tmp / f"{tag}.out", tmp / f"{tag}.err"
     with open(out_path, "w") as out, open(err_path, "w") as err:
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True)
@@ -51,16 +67,27 @@ def run(steps: int, tmp: Path, tag: str, queue_size: int | None = None) -> dict[
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=30_000, help="steps of the short run (the long one: 10x)")
-    ap.add_argument("--repeats", type=int, default=3, help="pairs of runs (the median difference is reported)")
-    ap.add_argument("--queue-size", type=int, help="recorder.queue_size (default: the recorder's): in fast mode "
-                    "the loop outruns the writer and the queue's depth sets the peak")
+    ap.add_argument(
+        "--steps", type=int, default=30_000, help="steps of the short run (the long one: 10x)"
+    )
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="pairs of runs (the median difference is reported)"
+    )
+    ap.add_argument(
+        "--queue-size",
+        type=int,
+        help="recorder.queue_size (default: the recorder's): in fast mode "
+        "the loop outruns the writer and the queue's depth sets the peak",
+    )
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
     args = ap.parse_args(argv)
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-rss-") as tmpname:
         tmp = Path(tmpname)
-        print("warm-up run (not counted: the first run fills the design and compile caches) ...", file=sys.stderr)
+        print(
+            "warm-up run (not counted: the first run fills the design and compile caches) ...",
+            file=sys.stderr,
+        )
         run(1000, tmp, "warmup")
         for i in range(args.repeats):
             for n in (args.steps, 10 * args.steps):
@@ -69,11 +96,20 @@ def main(argv: list[str] | None = None) -> int:
     short = [r["peak_rss_mb"] for r in rows if r["steps"] == args.steps]
     long = [r["peak_rss_mb"] for r in rows if r["steps"] == 10 * args.steps]
     diff = statistics.median(b - a for a, b in zip(short, long))
-    print(markdown_table(rows, [("pair", "pair", "d"), ("steps", "steps", "d"), ("peak_rss_mb", "peak RSS MB", ".1f")]))
-    print(f"peak RSS, {10 * args.steps} steps minus {args.steps} steps: median {diff:+.1f} MB "
-          f"over {args.repeats} pair(s) (goal: within 8 MB)")
+    print(
+        markdown_table(
+            rows,
+            [("pair", "pair", "d"), ("steps", "steps", "d"), ("peak_rss_mb", "peak RSS MB", ".1f")],
+        )
+    )
+    print(
+        f"peak RSS, {10 * args.steps} steps minus {args.steps} steps: median {diff:+.1f} MB "
+        f"over {args.repeats} pair(s) (goal: within 8 MB)"
+    )
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "median_difference_mb": diff}, indent=2) + "\n")
+        args.json.write_text(
+            json.dumps({"rows": rows, "median_difference_mb": diff}, indent=2) + "\n"
+        )
     return 0
 
 

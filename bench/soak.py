@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import subprocess
 import sys
@@ -33,8 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from common import markdown_table, status_client, stop_client
+
 from daemon.client import ClientError, request
 from daemon.metrics import Histogram, event_metrics
 from daemon.replay import read_log
@@ -77,7 +76,9 @@ def windows(steps: list[dict[str, Any]], window_s: float) -> list[dict[str, Any]
     for r in steps:
         while r["t"] >= start + window_s:
             if h.count:
-                out.append({"window_min": start / 60.0, "steps": h.count, **h.summary("lateness_us")})
+                out.append(
+                    {"window_min": start / 60.0, "steps": h.count, **h.summary("lateness_us")}
+                )
             h, start = Histogram(), start + window_s
         h.add(r["lateness_us"])
     if h.count:
@@ -88,9 +89,29 @@ def windows(steps: list[dict[str, Any]], window_s: float) -> list[dict[str, Any]
 def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     sock = tmp / "soak.sock"
     cfg = tmp / "soak.toml"
-    cfg.write_text(f"[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = \"off\"\nnotify = false\n")
-    cmd = [sys.executable, "-m", "daemon", "run", "--config", str(cfg), "--plant", "fmu", "--controller", "ADP-2",
-           "--duration", "0", "--setpoint", SETPOINTS[0], "--log-dir", str(tmp / "logs"), "--socket", str(sock)]
+    cfg.write_text(
+        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = false\n'
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "daemon",
+        "run",
+        "--config",
+        str(cfg),
+        "--plant",
+        "fmu",
+        "--controller",
+        "ADP-2",
+        "--duration",
+        "0",
+        "--setpoint",
+        SETPOINTS[0],
+        "--log-dir",
+        str(tmp / "logs"),
+        "--socket",
+        str(sock),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     client = None
     requests = (0, 0, 0)
@@ -140,7 +161,9 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "dropped_records": ev["dropped_records"],
         "status_dropped_records": final_status.get("dropped_records"),
         "setpoint_changes": changes,
-        "status_replies": requests[0], "status_rate_limited": requests[1], "status_failed": requests[2],
+        "status_replies": requests[0],
+        "status_rate_limited": requests[1],
+        "status_failed": requests[2],
         "rss_warmup_min": warm / 60.0,
         "rss_start_mb": samples[0][1] / 2**20,
         "rss_end_mb": samples[-1][1] / 2**20,
@@ -154,25 +177,55 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--hours", type=float, default=1.0, help="length of the soak (h), default 1")
-    ap.add_argument("--client-hz", type=float, default=10.0, help="status requests per second, default 10")
-    ap.add_argument("--setpoint-every-s", type=float, default=60.0, help="a set point change this often (s)")
-    ap.add_argument("--window-min", type=float, default=10.0, help="lateness percentile windows (min), default 10")
-    ap.add_argument("--warmup-min", type=float, default=5.0, help="RSS samples before this are left out of the slope")
+    ap.add_argument(
+        "--client-hz", type=float, default=10.0, help="status requests per second, default 10"
+    )
+    ap.add_argument(
+        "--setpoint-every-s", type=float, default=60.0, help="a set point change this often (s)"
+    )
+    ap.add_argument(
+        "--window-min",
+        type=float,
+        default=10.0,
+        help="lateness percentile windows (min), default 10",
+    )
+    ap.add_argument(
+        "--warmup-min",
+        type=float,
+        default=5.0,
+        help="RSS samples before this are left out of the slope",
+    )
     ap.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period (s)")
-    ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
+    ap.add_argument(
+        "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
+    )
     ap.add_argument("--json", type=Path, help="write the result as JSON to this file")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="tankd-soak-") as tmpname:
         r = soak(args, Path(tmpname))
-    print(markdown_table(r["windows"], [("window_min", "from min", ".0f"), ("steps", "steps", "d"),
-                                        ("lateness_us_p50", "p50 µs", ".0f"), ("lateness_us_p99", "p99 µs", ".0f"),
-                                        ("lateness_us_p99_9", "p99.9 µs", ".0f"), ("lateness_us_max", "max µs", ".0f")]))
-    print(f"RSS {r['rss_start_mb']:.1f} -> {r['rss_end_mb']:.1f} MB; slope after {r['rss_warmup_min']:.1f} min: "
-          f"{r['rss_slope_bytes_per_h'] / 2**20:+.3f} MB/h ({len(r['rss_samples'])} samples)")
-    print(f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files finished "
-          f"{r['logs_finished']}); overruns {r['overruns']}; dropped records {r['dropped_records']} "
-          f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; status replies "
-          f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} failed)")
+    print(
+        markdown_table(
+            r["windows"],
+            [
+                ("window_min", "from min", ".0f"),
+                ("steps", "steps", "d"),
+                ("lateness_us_p50", "p50 µs", ".0f"),
+                ("lateness_us_p99", "p99 µs", ".0f"),
+                ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+                ("lateness_us_max", "max µs", ".0f"),
+            ],
+        )
+    )
+    print(
+        f"RSS {r['rss_start_mb']:.1f} -> {r['rss_end_mb']:.1f} MB; slope after {r['rss_warmup_min']:.1f} min: "
+        f"{r['rss_slope_bytes_per_h'] / 2**20:+.3f} MB/h ({len(r['rss_samples'])} samples)"
+    )
+    print(
+        f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files finished "
+        f"{r['logs_finished']}); overruns {r['overruns']}; dropped records {r['dropped_records']} "
+        f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; status replies "
+        f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} failed)"
+    )
     if args.json:
         args.json.write_text(json.dumps(r, indent=2) + "\n")
     return 0

@@ -27,10 +27,16 @@ from loop_timing import run_once
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=30.0, help="length of each run (s), default 30")
+    ap.add_argument(
+        "--seconds", type=float, default=30.0, help="length of each run (s), default 30"
+    )
     ap.add_argument("--repeats", type=int, default=3, help="runs per condition, default 3")
-    ap.add_argument("--client-hz", type=float, default=20.0, help="status requests per second, default 20")
-    ap.add_argument("--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0")
+    ap.add_argument(
+        "--client-hz", type=float, default=20.0, help="status requests per second, default 20"
+    )
+    ap.add_argument(
+        "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
+    )
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
     args = ap.parse_args(argv)
     rows: list[dict[str, Any]] = []
@@ -38,19 +44,46 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmpname)
         for i in range(args.repeats):
             for condition in ("base", "client"):
-                print(f"run {i + 1}/{args.repeats}: {condition} for {args.seconds:g} s ...", file=sys.stderr)
+                print(
+                    f"run {i + 1}/{args.repeats}: {condition} for {args.seconds:g} s ...",
+                    file=sys.stderr,
+                )
                 loop = {"period": 0.01, "realtime_priority": args.priority}
-                rows.append(run_once(tmp, f"{condition}{i}", loop, args.seconds, condition=condition,
-                                     client_hz=args.client_hz))
-    print(markdown_table(rows, [("condition", "condition", "s"), ("steps", "steps", "d"),
-                                ("status_replies", "status replies", "d"), ("lateness_us_p50", "p50 µs", ".0f"),
-                                ("lateness_us_p99", "p99 µs", ".0f"), ("lateness_us_p99_9", "p99.9 µs", ".0f"),
-                                ("lateness_us_max", "max µs", ".0f"), ("overruns", "overruns", "d"),
-                                ("cpu_percent", "CPU %", ".1f")]))
-    med = {c: statistics.median(r["lateness_us_p99"] for r in rows if r["condition"] == c) for c in ("base", "client")}
-    print(f"p99 lateness, median of {args.repeats}: {med['base']:.0f} µs without, {med['client']:.0f} µs with a "
-          f"status client at {args.client_hz:g}/s: {med['client'] / max(med['base'], 1.0):.2f}x, "
-          f"{med['client'] - med['base']:+.0f} µs")
+                rows.append(
+                    run_once(
+                        tmp,
+                        f"{condition}{i}",
+                        loop,
+                        args.seconds,
+                        condition=condition,
+                        client_hz=args.client_hz,
+                    )
+                )
+    print(
+        markdown_table(
+            rows,
+            [
+                ("condition", "condition", "s"),
+                ("steps", "steps", "d"),
+                ("status_replies", "status replies", "d"),
+                ("lateness_us_p50", "p50 µs", ".0f"),
+                ("lateness_us_p99", "p99 µs", ".0f"),
+                ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+                ("lateness_us_max", "max µs", ".0f"),
+                ("overruns", "overruns", "d"),
+                ("cpu_percent", "CPU %", ".1f"),
+            ],
+        )
+    )
+    med = {
+        c: statistics.median(r["lateness_us_p99"] for r in rows if r["condition"] == c)
+        for c in ("base", "client")
+    }
+    print(
+        f"p99 lateness, median of {args.repeats}: {med['base']:.0f} µs without, {med['client']:.0f} µs with a "
+        f"status client at {args.client_hz:g}/s: {med['client'] / max(med['base'], 1.0):.2f}x, "
+        f"{med['client'] - med['base']:+.0f} µs"
+    )
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "p99_median_us": med}, indent=2) + "\n")
     return 0

@@ -39,10 +39,10 @@ from typing import Any
 import numpy as np
 
 from daemon.config import load_section, read_toml, section_to_dict
+from daemon.control.base import Controller
 from daemon.control.design import load_settings as load_adp_settings
 from daemon.control.nmpc import NmpcSettings
 from daemon.control.registry import make_controller
-from daemon.control.base import Controller
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.estimation.offset_free import with_estimator
 from daemon.model import PlantParams, clamp_command
@@ -91,12 +91,19 @@ def run_method(
     }
     if method in NMPCS:
         row["fallbacks"] = int(sum(1 for d in res.diagnostics if d.get("fallback")))
-        row["solver_iterations_median"] = float(np.median([d.get("iterations", 0) for d in res.diagnostics]))
+        row["solver_iterations_median"] = float(
+            np.median([d.get("iterations", 0) for d in res.diagnostics])
+        )
     return row, res
 
 
 def interleaved_times(
-    methods: list[str], scenario: str, table: dict[str, Any], params: PlantParams, ref: SimResult, seconds: float
+    methods: list[str],
+    scenario: str,
+    table: dict[str, Any],
+    params: PlantParams,
+    ref: SimResult,
+    seconds: float,
 ) -> dict[str, np.ndarray]:
     """Step times (µs) of every method on the same measurements, taking turns block by block.
 
@@ -144,7 +151,11 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
             ref = by.get((r["scenario"], n))
             if ref is None:
                 continue
-            key = "step_us_median_interleaved" if "step_us_median_interleaved" in r else "step_us_median"
+            key = (
+                "step_us_median_interleaved"
+                if "step_us_median_interleaved" in r
+                else "step_us_median"
+            )
             r[f"speedup_vs_{n}"] = ref[key] / r[key]
             r[f"speedup_closed_loop_vs_{n}"] = ref["step_us_median"] / r["step_us_median"]
             r[f"ise_ratio_vs_{n}"] = r["ise"] / ref["ise"] if ref["ise"] > 0 else float("nan")
@@ -176,18 +187,41 @@ def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
         fb = [f"{r['method']}: {r['fallbacks']}" for r in sub if r.get("fallbacks")]
         if fb:
             print(f"NMPC solves that failed (previous command held): {', '.join(fb)}", file=out)
-        print("x sqp, x ipopt: NMPC median step time / ADP median step time"
-              + (" (interleaved pass)" if "step_us_median_interleaved" in sub[0] else " (closed loops)"), file=out)
-        cl = [r for r in sub if "speedup_closed_loop_vs_NMPC-sqp" in r or "speedup_closed_loop_vs_NMPC-ipopt" in r]
+        print(
+            "x sqp, x ipopt: NMPC median step time / ADP median step time"
+            + (
+                " (interleaved pass)"
+                if "step_us_median_interleaved" in sub[0]
+                else " (closed loops)"
+            ),
+            file=out,
+        )
+        cl = [
+            r
+            for r in sub
+            if "speedup_closed_loop_vs_NMPC-sqp" in r or "speedup_closed_loop_vs_NMPC-ipopt" in r
+        ]
         if cl and "step_us_median_interleaved" in sub[0]:
-            print("the same from the closed loops' medians: " + ", ".join(
-                f"{r['method']} x{_fmt(r.get('speedup_closed_loop_vs_NMPC-sqp'), '.0f')} sqp, "
-                f"x{_fmt(r.get('speedup_closed_loop_vs_NMPC-ipopt'), '.0f')} ipopt" for r in cl), file=out)
+            print(
+                "the same from the closed loops' medians: "
+                + ", ".join(
+                    f"{r['method']} x{_fmt(r.get('speedup_closed_loop_vs_NMPC-sqp'), '.0f')} sqp, "
+                    f"x{_fmt(r.get('speedup_closed_loop_vs_NMPC-ipopt'), '.0f')} ipopt"
+                    for r in cl
+                ),
+                file=out,
+            )
         inter = [r for r in sub if "step_us_median_interleaved" in r]
         if inter:
-            print(f"interleaved timing, first {inter[0]['interleaved_steps']} steps on the same measurements: "
-                  + ", ".join(f"{r['method']} {r['step_us_median_interleaved']:.1f} µs "
-                              f"(p99 {r['step_us_p99_interleaved']:.1f})" for r in inter), file=out)
+            print(
+                f"interleaved timing, first {inter[0]['interleaved_steps']} steps on the same measurements: "
+                + ", ".join(
+                    f"{r['method']} {r['step_us_median_interleaved']:.1f} µs "
+                    f"(p99 {r['step_us_p99_interleaved']:.1f})"
+                    for r in inter
+                ),
+                file=out,
+            )
 
 
 def goals(rows: list[dict[str, Any]]) -> list[tuple[str, bool, str]]:
@@ -205,43 +239,88 @@ def goals(rows: list[dict[str, Any]]) -> list[tuple[str, bool, str]]:
             q = r.get(f"ise_ratio_vs_{n}")
             # S3 holds the set point: its ISE is noise (1e-5), judged by offset and chatter instead
             if q is not None and sc != "S3":
-                out.append((f"{sc}: ADP-2 ISE within 2% of {n}", abs(q - 1.0) <= 0.02, f"{(q - 1) * 100:+.2f}%"))
+                out.append(
+                    (
+                        f"{sc}: ADP-2 ISE within 2% of {n}",
+                        abs(q - 1.0) <= 0.02,
+                        f"{(q - 1) * 100:+.2f}%",
+                    )
+                )
         if sc == "S3":
-            out.append((f"S3: ADP-2 no steady offset (< {OFFSET_GOAL_M * 1e3:.1f} mm)", r["mean_offset_m"] < OFFSET_GOAL_M,
-                        f"{r['mean_offset_m'] * 1e3:.4f} mm"))
-            out.append(("S3: ADP-2 < 1 input change per second", r["input_changes_per_s"] < 1.0,
-                        f"{r['input_changes_per_s']:.2f}/s"))
+            out.append(
+                (
+                    f"S3: ADP-2 no steady offset (< {OFFSET_GOAL_M * 1e3:.1f} mm)",
+                    r["mean_offset_m"] < OFFSET_GOAL_M,
+                    f"{r['mean_offset_m'] * 1e3:.4f} mm",
+                )
+            )
+            out.append(
+                (
+                    "S3: ADP-2 < 1 input change per second",
+                    r["input_changes_per_s"] < 1.0,
+                    f"{r['input_changes_per_s']:.2f}/s",
+                )
+            )
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", type=Path, help="TOML file with [plant] and [controller] tables (default: defaults)")
-    ap.add_argument("--quick", action="store_true", help=f"S1 only, its first {QUICK_SECONDS:.0f} s")
-    ap.add_argument("--scenarios", default="S1,S2,S3", help="comma-separated scenarios (default S1,S2,S3)")
-    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods (default: all five)")
+    ap.add_argument(
+        "--config",
+        type=Path,
+        help="TOML file with [plant] and [controller] tables (default: defaults)",
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help=f"S1 only, its first {QUICK_SECONDS:.0f} s"
+    )
+    ap.add_argument(
+        "--scenarios", default="S1,S2,S3", help="comma-separated scenarios (default S1,S2,S3)"
+    )
+    ap.add_argument(
+        "--methods", default=",".join(METHODS), help="comma-separated methods (default: all five)"
+    )
     ap.add_argument("--duration", type=float, help="shorten every scenario to this many seconds")
-    ap.add_argument("--interleave", type=float, default=None,
-                    help=f"seconds of each scenario for the interleaved timing pass (default 30, --quick {QUICK_INTERLEAVE:.0f}; 0: off)")
-    ap.add_argument("--estimator", help="estimator kind: ekf (the daemon's default), lowpass or none")
+    ap.add_argument(
+        "--interleave",
+        type=float,
+        default=None,
+        help=f"seconds of each scenario for the interleaved timing pass (default 30, --quick {QUICK_INTERLEAVE:.0f}; 0: off)",
+    )
+    ap.add_argument(
+        "--estimator", help="estimator kind: ekf (the daemon's default), lowpass or none"
+    )
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     args = ap.parse_args(argv)
     data = read_toml(args.config) if args.config else {}
     params = PlantParams.from_mapping(data.get("plant", {}))
     table = {k: v for k, v in data.get("controller", {}).items() if k != "name"}
-    table["estimator"] = {**data.get("estimator", {}), **({"kind": args.estimator} if args.estimator else {})}
-    scenarios = ["S1"] if args.quick else [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
+    table["estimator"] = {
+        **data.get("estimator", {}),
+        **({"kind": args.estimator} if args.estimator else {}),
+    }
+    scenarios = (
+        ["S1"]
+        if args.quick
+        else [s.strip().upper() for s in args.scenarios.split(",") if s.strip()]
+    )
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         ap.error(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}")
     duration = QUICK_SECONDS if args.quick else args.duration
-    interleave = args.interleave if args.interleave is not None else (QUICK_INTERLEAVE if args.quick else 30.0)
+    interleave = (
+        args.interleave
+        if args.interleave is not None
+        else (QUICK_INTERLEAVE if args.quick else 30.0)
+    )
     adp = load_adp_settings(table)
     nmpc = load_section(NmpcSettings, table.get("nmpc", {}), "controller.nmpc")
     print("settings: [controller.adp]", json.dumps(adp.to_dict(), sort_keys=True))
     print("          [controller.nmpc]", json.dumps(section_to_dict(nmpc), sort_keys=True))
-    print("          [estimator]", json.dumps(table["estimator"] or {"kind": "ekf"}, sort_keys=True))
+    print(
+        "          [estimator]", json.dumps(table["estimator"] or {"kind": "ekf"}, sort_keys=True)
+    )
     print(f"command: {' '.join(sys.argv)}")
     rows: list[dict[str, Any]] = []
     for sc in scenarios:
@@ -250,10 +329,14 @@ def main(argv: list[str] | None = None) -> int:
             row, res = run_method(m, sc, table, params, duration)
             first = first or res
             rows.append(row)
-            print(f"  {sc} {m}: {row['wall_s']:.1f} s wall, median {row['step_us_median']:.1f} µs", file=sys.stderr, flush=True)
+            print(
+                f"  {sc} {m}: {row['wall_s']:.1f} s wall, median {row['step_us_median']:.1f} µs",
+                file=sys.stderr,
+                flush=True,
+            )
         if interleave > 0 and first is not None:
             times = interleaved_times(methods, sc, table, params, first, interleave)
-            for row in rows[-len(methods):]:
+            for row in rows[-len(methods) :]:
                 t = times[row["method"]]
                 row["step_us_median_interleaved"] = float(np.median(t))
                 row["step_us_p99_interleaved"] = float(np.percentile(t, 99))

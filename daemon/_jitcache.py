@@ -83,10 +83,16 @@ def _prepare(base: Path, key: str) -> Path | None:
     except OSError:
         return None
     try:
-        versions = sorted((p for p in base.iterdir()
-                           if p.is_dir() and p != target and _VERSION_NAME.fullmatch(p.name)),
-                          key=lambda p: p.stat().st_mtime, reverse=True)
-        for old in versions[KEEP - 1:]:
+        versions = sorted(
+            (
+                p
+                for p in base.iterdir()
+                if p.is_dir() and p != target and _VERSION_NAME.fullmatch(p.name)
+            ),
+            key=lambda p: p.stat().st_mtime,
+            reverse=True,
+        )
+        for old in versions[KEEP - 1 :]:
             shutil.rmtree(old, ignore_errors=True)
     except OSError:
         pass  # pruning is housekeeping: a failure must not stop the caching

@@ -67,9 +67,13 @@ _OPS = _m._Ops(_sqrt, _fmax)
 _compiled: dict[str, Any] = {}
 for _name in ("_inflow", "_outflow", "_section", "_sections", "_balance", "_derivatives"):
     _fn = getattr(_m, _name)
-    _compiled[_name] = numba.njit(inline="always")(types.FunctionType(_fn.__code__, _compiled, _name))
+    _compiled[_name] = numba.njit(inline="always")(
+        types.FunctionType(_fn.__code__, _compiled, _name)
+    )
 _derivatives = _compiled["_derivatives"]
-_inflow, _outflow, _section, _balance = (_compiled[n] for n in ("_inflow", "_outflow", "_section", "_balance"))
+_inflow, _outflow, _section, _balance = (
+    _compiled[n] for n in ("_inflow", "_outflow", "_section", "_balance")
+)
 
 #: number of floats in a packed parameter vector (see :func:`pack`)
 N_PACKED = 15
@@ -78,7 +82,8 @@ N_PACKED = 15
 @functools.lru_cache(maxsize=64)
 def _pack_cached(p: _m.PlantParams) -> NDArray[np.float64]:
     out = np.array(
-        [p.hmax, p.a, p.b, p.c, p.w, p.R, *p.alpha, *p.C, p.kq, p.u0, p.beta3_floor_level], dtype=np.float64
+        [p.hmax, p.a, p.b, p.c, p.w, p.R, *p.alpha, *p.C, p.kq, p.u0, p.beta3_floor_level],
+        dtype=np.float64,
     )
     out.setflags(write=False)
     return out
@@ -93,7 +98,17 @@ def pack(p: _m.PlantParams) -> NDArray[np.float64]:
 def unpack(pp: NDArray[np.float64]) -> _JitParams:
     """Rebuild the parameter tuple inside compiled code from :func:`pack`'s vector."""
     return _JitParams(
-        pp[0], pp[1], pp[2], pp[3], pp[4], pp[5], (pp[6], pp[7], pp[8]), (pp[9], pp[10], pp[11]), pp[12], pp[13], pp[14]
+        pp[0],
+        pp[1],
+        pp[2],
+        pp[3],
+        pp[4],
+        pp[5],
+        (pp[6], pp[7], pp[8]),
+        (pp[9], pp[10], pp[11]),
+        pp[12],
+        pp[13],
+        pp[14],
     )
 
 
@@ -105,7 +120,9 @@ def _saturate(h: float, d: float, hmax: float) -> float:
 
 
 @numba.njit(cache=JIT_CACHE)
-def rates_point(h1: float, h2: float, h3: float, u: float, pt: _JitParams) -> tuple[float, float, float]:
+def rates_point(
+    h1: float, h2: float, h3: float, u: float, pt: _JitParams
+) -> tuple[float, float, float]:
     """Saturated level rates at one state (the semantics of :func:`daemon.model.rhs`)."""
     d1, d2, d3 = _derivatives(h1, h2, h3, u, pt, _OPS)
     return _saturate(h1, d1, pt.hmax), _saturate(h2, d2, pt.hmax), _saturate(h3, d3, pt.hmax)
@@ -141,7 +158,9 @@ def step_point(
 
 
 @numba.njit(cache=JIT_CACHE)
-def _rates_batch(h: NDArray[np.float64], u: NDArray[np.float64], pp: NDArray[np.float64]) -> NDArray[np.float64]:
+def _rates_batch(
+    h: NDArray[np.float64], u: NDArray[np.float64], pp: NDArray[np.float64]
+) -> NDArray[np.float64]:
     pt = unpack(pp)
     out = np.empty_like(h)
     for k in range(h.shape[0]):
@@ -151,16 +170,24 @@ def _rates_batch(h: NDArray[np.float64], u: NDArray[np.float64], pp: NDArray[np.
 
 @numba.njit(cache=JIT_CACHE)
 def _step_batch(
-    h: NDArray[np.float64], u: NDArray[np.float64], dt: float, substeps: int, pp: NDArray[np.float64]
+    h: NDArray[np.float64],
+    u: NDArray[np.float64],
+    dt: float,
+    substeps: int,
+    pp: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     pt = unpack(pp)
     out = np.empty_like(h)
     for k in range(h.shape[0]):
-        out[k, 0], out[k, 1], out[k, 2] = step_point(h[k, 0], h[k, 1], h[k, 2], u[k], dt, substeps, pt)
+        out[k, 0], out[k, 1], out[k, 2] = step_point(
+            h[k, 0], h[k, 1], h[k, 2], u[k], dt, substeps, pt
+        )
     return out
 
 
-def rates_batch(h: NDArray[np.float64], u: NDArray[np.float64], p: _m.PlantParams) -> NDArray[np.float64]:
+def rates_batch(
+    h: NDArray[np.float64], u: NDArray[np.float64], p: _m.PlantParams
+) -> NDArray[np.float64]:
     """Saturated rates for ``h`` of shape (K, 3) and ``u`` of shape (K,) (C-contiguous float64)."""
     return _rates_batch(h, u, pack(p))
 

@@ -47,13 +47,36 @@ from drivers.fmu import FaultSpec
 from drivers.plant_changes import override_plant
 
 __all__ = [
-    "PlantKind", "Perturbation", "FaultCase", "CampaignSettings", "Run", "Campaign", "CampaignError",
-    "load_campaign", "execute", "run_sequential", "run_on_cluster", "summarise", "write_csv", "write_plot",
-    "add_arguments", "main", "METRICS",
+    "PlantKind",
+    "Perturbation",
+    "FaultCase",
+    "CampaignSettings",
+    "Run",
+    "Campaign",
+    "CampaignError",
+    "load_campaign",
+    "execute",
+    "run_sequential",
+    "run_on_cluster",
+    "summarise",
+    "write_csv",
+    "write_plot",
+    "add_arguments",
+    "main",
+    "METRICS",
 ]
 
 #: the per-run metrics that the summary, the CSV and the plot cover
-METRICS = ("ise", "iae", "tv_u", "input_changes", "max_level_m", "offset_m", "interlocks", "overruns")
+METRICS = (
+    "ise",
+    "iae",
+    "tv_u",
+    "input_changes",
+    "max_level_m",
+    "offset_m",
+    "interlocks",
+    "overruns",
+)
 
 
 class PlantKind(enum.Enum):
@@ -76,10 +99,14 @@ class Perturbation:
 
     def __post_init__(self) -> None:
         if self.rel_std < 0 or self.abs_std < 0:
-            raise ValueError(f"standard deviations must be >= 0, got rel_std = {self.rel_std}, abs_std = {self.abs_std}")
+            raise ValueError(
+                f"standard deviations must be >= 0, got rel_std = {self.rel_std}, abs_std = {self.abs_std}"
+            )
         if (self.rel_std > 0) == (self.abs_std > 0):
-            raise ValueError("give exactly one of rel_std (relative, e.g. 0.03) and abs_std (absolute, in the "
-                             "field's unit) > 0")
+            raise ValueError(
+                "give exactly one of rel_std (relative, e.g. 0.03) and abs_std (absolute, in the "
+                "field's unit) > 0"
+            )
 
     def draw(self, nominal: float, z: float) -> float:
         """The drawn value for a standard normal ``z``."""
@@ -142,25 +169,69 @@ class CampaignSettings:
 
     def __post_init__(self) -> None:
         check(self.runs >= 0, "campaign.runs", self.runs, "a number of draws >= 0")
-        check(self.duration == -1.0 or self.duration > 0, "campaign.duration", self.duration,
-              "-1 (each scenario's length) or plant seconds > 0")
-        check(self.offset_tank in (1, 2, 3), "campaign.offset_tank", self.offset_tank, "tank 1, 2 or 3")
+        check(
+            self.duration == -1.0 or self.duration > 0,
+            "campaign.duration",
+            self.duration,
+            "-1 (each scenario's length) or plant seconds > 0",
+        )
+        check(
+            self.offset_tank in (1, 2, 3),
+            "campaign.offset_tank",
+            self.offset_tank,
+            "tank 1, 2 or 3",
+        )
         check(self.window_s > 0, "campaign.window_s", self.window_s, "a time in seconds > 0")
-        check(len(self.scenarios) > 0, "campaign.scenarios", list(self.scenarios), f"a list of {', '.join(SCENARIOS)}")
+        check(
+            len(self.scenarios) > 0,
+            "campaign.scenarios",
+            list(self.scenarios),
+            f"a list of {', '.join(SCENARIOS)}",
+        )
         for i, name in enumerate(self.scenarios):
-            check(name.upper() in SCENARIOS, f"campaign.scenarios[{i}]", name, f"one of {', '.join(SCENARIOS)}")
-        check(len(self.controllers) > 0, "campaign.controllers", list(self.controllers),
-              f"a list of {', '.join(CONTROLLERS)}")
+            check(
+                name.upper() in SCENARIOS,
+                f"campaign.scenarios[{i}]",
+                name,
+                f"one of {', '.join(SCENARIOS)}",
+            )
+        check(
+            len(self.controllers) > 0,
+            "campaign.controllers",
+            list(self.controllers),
+            f"a list of {', '.join(CONTROLLERS)}",
+        )
         for i, name in enumerate(self.controllers):
-            check(name in CONTROLLERS, f"campaign.controllers[{i}]", name, f"one of {', '.join(CONTROLLERS)}")
-        check(isinstance(self.perturb, Mapping), "campaign.perturb", self.perturb,
-              "a table {field = {rel_std = ...}} of PlantParams fields")
-        check(self.runs > 0 or len(self.cases) > 0, "campaign.runs", self.runs,
-              "at least 1 draw, or explicit campaign.cases: the campaign has no plant to run")
-        check(not self.faults or self.plant is PlantKind.FMU, "campaign.faults", [f.name for f in self.faults],
-              "only with plant = \"fmu\" (the model has no sensors to fault)")
-        check(len({f.name for f in self.faults}) == len(self.faults), "campaign.faults",
-              [f.name for f in self.faults], "distinct names")
+            check(
+                name in CONTROLLERS,
+                f"campaign.controllers[{i}]",
+                name,
+                f"one of {', '.join(CONTROLLERS)}",
+            )
+        check(
+            isinstance(self.perturb, Mapping),
+            "campaign.perturb",
+            self.perturb,
+            "a table {field = {rel_std = ...}} of PlantParams fields",
+        )
+        check(
+            self.runs > 0 or len(self.cases) > 0,
+            "campaign.runs",
+            self.runs,
+            "at least 1 draw, or explicit campaign.cases: the campaign has no plant to run",
+        )
+        check(
+            not self.faults or self.plant is PlantKind.FMU,
+            "campaign.faults",
+            [f.name for f in self.faults],
+            'only with plant = "fmu" (the model has no sensors to fault)',
+        )
+        check(
+            len({f.name for f in self.faults}) == len(self.faults),
+            "campaign.faults",
+            [f.name for f in self.faults],
+            "distinct names",
+        )
 
 
 @dataclass(frozen=True)
@@ -207,12 +278,21 @@ def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, A
 def _perturbations(table: Mapping[str, Any]) -> dict[str, Perturbation]:
     out = {}
     for name, spec in table.items():
-        check(name in _PLANT_FIELDS, f"campaign.perturb.{name}", spec, f"a PlantParams field: {', '.join(_PLANT_FIELDS)}")
+        check(
+            name in _PLANT_FIELDS,
+            f"campaign.perturb.{name}",
+            spec,
+            f"a PlantParams field: {', '.join(_PLANT_FIELDS)}",
+        )
         out[name] = load_section(Perturbation, spec, f"campaign.perturb.{name}")
-    return {name: out[name] for name in _PLANT_FIELDS if name in out}  # the draw order is the field order
+    return {
+        name: out[name] for name in _PLANT_FIELDS if name in out
+    }  # the draw order is the field order
 
 
-def _draw(nominal: PlantParams, perturb: Mapping[str, Perturbation], seed: int, j: int) -> PlantParams:
+def _draw(
+    nominal: PlantParams, perturb: Mapping[str, Perturbation], seed: int, j: int
+) -> PlantParams:
     """Draw ``j`` of the campaign seeded ``seed``: a function of ``(seed, j)`` alone."""
     rng = np.random.default_rng([seed, j])
     values = nominal.to_dict()
@@ -225,18 +305,30 @@ def _draw(nominal: PlantParams, perturb: Mapping[str, Perturbation], seed: int, 
     try:
         return PlantParams.from_mapping(values)
     except ValueError as exc:
-        raise ConfigError(f"campaign.perturb: draw {j} of seed {seed} is not a valid plant ({exc}); "
-                          "lower the standard deviations") from None
+        raise ConfigError(
+            f"campaign.perturb: draw {j} of seed {seed} is not a valid plant ({exc}); "
+            "lower the standard deviations"
+        ) from None
 
 
 def _case(nominal: PlantParams, table: Any, i: int) -> tuple[str, PlantParams]:
     key = f"campaign.cases[{i}]"
-    check(isinstance(table, Mapping), key, table, "a table of PlantParams fields with an optional name")
+    check(
+        isinstance(table, Mapping),
+        key,
+        table,
+        "a table of PlantParams fields with an optional name",
+    )
     values = dict(table)
     name = values.pop("name", f"case {i}")
     check(isinstance(name, str), f"{key}.name", name, "a string")
     for k in values:
-        check(k in _PLANT_FIELDS, f"{key}.{k}", values[k], f"a PlantParams field: {', '.join(_PLANT_FIELDS)}")
+        check(
+            k in _PLANT_FIELDS,
+            f"{key}.{k}",
+            values[k],
+            f"a PlantParams field: {', '.join(_PLANT_FIELDS)}",
+        )
     try:
         return name, PlantParams.from_mapping({**nominal.to_dict(), **values})
     except (ValueError, TypeError) as exc:
@@ -260,9 +352,20 @@ class Campaign:
         seeds: Sequence[int | None] = s.seeds or (None,)
         faults = [f.name for f in s.faults] or ["none"]
         estimators = [e.value for e in s.estimators] or [""]
-        combos = itertools.product(s.scenarios, s.controllers, estimators, seeds, faults, self.plants)
-        return [Run(i, scenario.upper(), controller, estimator, case, draw, params, seed, fault)
-                for i, (scenario, controller, estimator, seed, fault, (case, draw, params)) in enumerate(combos)]
+        combos = itertools.product(
+            s.scenarios, s.controllers, estimators, seeds, faults, self.plants
+        )
+        return [
+            Run(i, scenario.upper(), controller, estimator, case, draw, params, seed, fault)
+            for i, (
+                scenario,
+                controller,
+                estimator,
+                seed,
+                fault,
+                (case, draw, params),
+            ) in enumerate(combos)
+        ]
 
     def tables(self, run: Run, log_dir: Path | None = None) -> dict[str, Any]:
         """The full daemon configuration of ``run``: the base with the run's tables overridden."""
@@ -276,8 +379,12 @@ class Campaign:
         if s.faults:
             case = next(f for f in s.faults if f.name == run.fault)
             fmu["faults"] = [section_to_dict(f) for f in case.faults]
-        over: dict[str, Any] = {"service": service, "controller": {"name": run.controller}, "loop": {"fast": True},
-                                "driver": {"fmu": fmu}}
+        over: dict[str, Any] = {
+            "service": service,
+            "controller": {"name": run.controller},
+            "loop": {"fast": True},
+            "driver": {"fmu": fmu},
+        }
         if run.estimator:
             over["estimator"] = {"kind": run.estimator}
         if log_dir is not None:
@@ -287,8 +394,12 @@ class Campaign:
     def tasks(self, log_dir: Path | None = None) -> list[Task]:
         """One :class:`Task` per run."""
         s = self.settings
-        return [Task(r, self.tables(r, log_dir), s.plant, s.offset_tank, s.window_s, log_dir is not None)
-                for r in self.runs()]
+        return [
+            Task(
+                r, self.tables(r, log_dir), s.plant, s.offset_tank, s.window_s, log_dir is not None
+            )
+            for r in self.runs()
+        ]
 
 
 def load_campaign(path: str | Path) -> Campaign:
@@ -297,19 +408,31 @@ def load_campaign(path: str | Path) -> Campaign:
 
     data = read_toml(path)
     if "campaign" not in data:
-        raise ConfigError(f"campaign file {str(path)!r} has no [campaign] table; see the README's campaign section")
+        raise ConfigError(
+            f"campaign file {str(path)!r} has no [campaign] table; see the README's campaign section"
+        )
     table = data.pop("campaign")
     settings = load_section(CampaignSettings, table, "campaign")
     perturb = _perturbations(settings.perturb)
     base = data
     first = load_settings(argparse.Namespace(), data=base)
     # the draws and cases are around the simulated plant: [plant] with the file's [driver.fmu.plant] over it
-    nominal = override_plant(first.plant, base.get("driver", {}).get("fmu", {}).get("plant", {}), "driver.fmu.plant")
-    plants = [(name, -1, p) for name, p in (_case(nominal, t, i) for i, t in enumerate(settings.cases))]
-    plants += [(f"draw {j}", j, _draw(nominal, perturb, settings.seed, j)) for j in range(settings.runs)]
+    nominal = override_plant(
+        first.plant, base.get("driver", {}).get("fmu", {}).get("plant", {}), "driver.fmu.plant"
+    )
+    plants = [
+        (name, -1, p) for name, p in (_case(nominal, t, i) for i, t in enumerate(settings.cases))
+    ]
+    plants += [
+        (f"draw {j}", j, _draw(nominal, perturb, settings.seed, j)) for j in range(settings.runs)
+    ]
     fmu_table = base.get("driver", {}).get("fmu", {})
-    check(settings.plant is PlantKind.FMU or not fmu_table.get("changes"), "campaign.plant", settings.plant.value,
-          "\"fmu\" with [[driver.fmu.changes]] (the model plant does not change its parameters during a run)")
+    check(
+        settings.plant is PlantKind.FMU or not fmu_table.get("changes"),
+        "campaign.plant",
+        settings.plant.value,
+        '"fmu" with [[driver.fmu.changes]] (the model plant does not change its parameters during a run)',
+    )
     campaign = Campaign(settings, base, nominal, perturb, plants, first.cluster)
     # check every combination's configuration here, before a cluster starts (the plant varies only in
     # [driver.fmu.plant], checked by the draws above)
@@ -373,8 +496,16 @@ def _run_fmu(task: Task) -> dict[str, Any]:
     try:
         if task.log:
             recorder.open()
-        loop = ControlLoop(driver, controller, s.plant, s.loop, s.setpoints, record=sink.step, event=sink.event,
-                           duration=s.duration)
+        loop = ControlLoop(
+            driver,
+            controller,
+            s.plant,
+            s.loop,
+            s.setpoints,
+            record=sink.step,
+            event=sink.event,
+            duration=s.duration,
+        )
         result = loop.run_fast()
     finally:
         driver.close()
@@ -407,12 +538,26 @@ def _run_model(task: Task) -> dict[str, Any]:
     controller = make_run_controller(s.controller_name, s)
     scenario = dataclasses.replace(s.scenario, noise_std=fmu.noise_std, seed=fmu.noise_seed)
     duration = s.duration if s.duration is not None else scenario.duration
-    res = run_closed_loop(controller, scenario, s.plant, ts=s.loop.period, substeps=fmu.substeps, duration=duration,
-                          plant=override_plant(s.plant, fmu.plant, "driver.fmu.plant"))
+    res = run_closed_loop(
+        controller,
+        scenario,
+        s.plant,
+        ts=s.loop.period,
+        substeps=fmu.substeps,
+        duration=duration,
+        plant=override_plant(s.plant, fmu.plant, "driver.fmu.plant"),
+    )
     m = {"estimator": s.estimator.kind.value, **res.metrics(task.window_s)}
     m["offset_m"] = named_offset(res.t, res.h, res.h_ref, task.offset_tank, task.window_s)
-    m.update(interlocks=0, faults=0, overruns=0, exit_code=0, reason="duration reached",
-             plant_s=float(len(res.t) * s.loop.period), log=[])
+    m.update(
+        interlocks=0,
+        faults=0,
+        overruns=0,
+        exit_code=0,
+        reason="duration reached",
+        plant_s=float(len(res.t) * s.loop.period),
+        log=[],
+    )
     return m
 
 
@@ -426,8 +571,14 @@ def execute(task: Task) -> dict[str, Any]:
     metrics = _run_fmu(task) if task.plant is PlantKind.FMU else _run_model(task)
     r = task.run
     row: dict[str, Any] = {
-        "index": r.index, "scenario": r.scenario, "controller": r.controller, "case": r.case, "draw": r.draw,
-        "seed": r.noise_seed, "fault": r.fault, "params": r.params.to_dict(),
+        "index": r.index,
+        "scenario": r.scenario,
+        "controller": r.controller,
+        "case": r.case,
+        "draw": r.draw,
+        "seed": r.noise_seed,
+        "fault": r.fault,
+        "params": r.params.to_dict(),
     }
     row.update(metrics)
     row["wall_s"] = time.perf_counter() - t0
@@ -444,8 +595,9 @@ def run_sequential(campaign: Campaign, log_dir: Path | None = None) -> list[dict
     return [execute(t) for t in campaign.tasks(log_dir)]
 
 
-def run_on_cluster(client: Any, campaign: Campaign, log_dir: Path | None = None,
-                   progress: Progress | None = None) -> list[dict[str, Any]]:
+def run_on_cluster(
+    client: Any, campaign: Campaign, log_dir: Path | None = None, progress: Progress | None = None
+) -> list[dict[str, Any]]:
     """Every run as one Dask task on ``client``'s cluster; rows in index order.
 
     A worker that dies takes its running task with it: the scheduler re-runs it on
@@ -462,11 +614,13 @@ def run_on_cluster(client: Any, campaign: Campaign, log_dir: Path | None = None,
         i = where[fut.key]
         try:
             rows[i] = fut.result()
-        except Exception as exc:  # noqa: BLE001 - a task's failure names its run
+        except Exception as exc:
             for f in futures:
                 f.cancel()
-            raise CampaignError(f"run {i} ({tasks[i].run.scenario}, {tasks[i].run.controller}, {tasks[i].run.case}) "
-                                f"failed on the cluster: {type(exc).__name__}: {exc}") from exc
+            raise CampaignError(
+                f"run {i} ({tasks[i].run.scenario}, {tasks[i].run.controller}, {tasks[i].run.case}) "
+                f"failed on the cluster: {type(exc).__name__}: {exc}"
+            ) from exc
         done += 1
         if progress is not None:
             progress.update(done)
@@ -491,7 +645,9 @@ def _group(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any
     several = len({r["estimator"] for r in rows}) > 1
     out: dict[str, list[Mapping[str, Any]]] = {}
     for r in rows:
-        out.setdefault(f"{r['controller']}/{r['estimator']}" if several else r["controller"], []).append(r)
+        out.setdefault(
+            f"{r['controller']}/{r['estimator']}" if several else r["controller"], []
+        ).append(r)
     return out
 
 
@@ -499,13 +655,22 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Per controller (and estimator): the statistics of each of :data:`METRICS` and the worst run (largest ISE)."""
     out: dict[str, Any] = {}
     for name, mine in _group(rows).items():
-        entry: dict[str, Any] = {"runs": len(mine), "failed_runs": [r["index"] for r in mine if r["exit_code"] != 0]}
+        entry: dict[str, Any] = {
+            "runs": len(mine),
+            "failed_runs": [r["index"] for r in mine if r["exit_code"] != 0],
+        }
         for key in METRICS:
             entry[key] = _stats([r[key] for r in mine])
         finite = [r for r in mine if math.isfinite(r["ise"])]
         worst = max(finite, key=lambda r: (r["ise"], -r["index"])) if finite else mine[0]
-        entry["worst"] = {"index": worst["index"], "scenario": worst["scenario"], "case": worst["case"],
-                          "ise": worst["ise"], "offset_m": worst["offset_m"], "params": worst["params"]}
+        entry["worst"] = {
+            "index": worst["index"],
+            "scenario": worst["scenario"],
+            "case": worst["case"],
+            "ise": worst["ise"],
+            "offset_m": worst["offset_m"],
+            "params": worst["params"],
+        }
         out[name] = entry
     return out
 
@@ -520,9 +685,32 @@ def _flat_params(params: Mapping[str, Any]) -> dict[str, float]:
     return out
 
 
-_CSV_KEYS = ("index", "scenario", "controller", "estimator", "case", "draw", "seed", "fault", "ise", "iae", "tv_u", "input_changes",
-             "max_level_m", "final_offset_m", "mean_offset_m", "ripple_m", "offset_m", "interlocks", "faults",
-             "overruns", "exit_code", "plant_s", "wall_s", "cpu_s")
+_CSV_KEYS = (
+    "index",
+    "scenario",
+    "controller",
+    "estimator",
+    "case",
+    "draw",
+    "seed",
+    "fault",
+    "ise",
+    "iae",
+    "tv_u",
+    "input_changes",
+    "max_level_m",
+    "final_offset_m",
+    "mean_offset_m",
+    "ripple_m",
+    "offset_m",
+    "interlocks",
+    "faults",
+    "overruns",
+    "exit_code",
+    "plant_s",
+    "wall_s",
+    "cpu_s",
+)
 
 
 def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
@@ -543,7 +731,11 @@ def write_plot(rows: Sequence[Mapping[str, Any]], campaign: Campaign, path: Path
     import matplotlib.pyplot as plt
 
     nominal = _flat_params(campaign.nominal.to_dict())
-    drawn = [k for k in nominal if any(k == f or (k[:-1] == f and k[-1] in "123") for f in campaign.perturb)]
+    drawn = [
+        k
+        for k in nominal
+        if any(k == f or (k[:-1] == f and k[-1] in "123") for f in campaign.perturb)
+    ]
     ncols = 2 + len(drawn)
     fig, axes = plt.subplots(1, ncols, figsize=(4.0 * ncols, 3.6), squeeze=False)
     tank = campaign.settings.offset_tank
@@ -551,13 +743,21 @@ def write_plot(rows: Sequence[Mapping[str, Any]], campaign: Campaign, path: Path
         axes[0][0].hist([r["ise"] for r in mine], bins=20, alpha=0.6, label=name)
         axes[0][1].hist([1e3 * r["offset_m"] for r in mine], bins=20, alpha=0.6, label=name)
         for ax, key in zip(axes[0][2:], drawn):
-            err = [100.0 * (_flat_params(r["params"])[key] / nominal[key] - 1.0) if nominal[key] else
-                   _flat_params(r["params"])[key] for r in mine]
+            err = [
+                100.0 * (_flat_params(r["params"])[key] / nominal[key] - 1.0)
+                if nominal[key]
+                else _flat_params(r["params"])[key]
+                for r in mine
+            ]
             ax.scatter(err, [1e3 * r["offset_m"] for r in mine], s=10, alpha=0.7, label=name)
     axes[0][0].set(title="ISE", xlabel="ISE (m² steps)", ylabel="runs")
     axes[0][1].set(title=f"offset of tank {tank}", xlabel="offset (mm)", ylabel="runs")
     for ax, key in zip(axes[0][2:], drawn):
-        ax.set(title=f"offset vs {key}", xlabel=f"{key} error (% of nominal)", ylabel=f"offset H{tank} (mm)")
+        ax.set(
+            title=f"offset vs {key}",
+            xlabel=f"{key} error (% of nominal)",
+            ylabel=f"offset H{tank} (mm)",
+        )
         ax.axhline(0.0, color="0.6", lw=0.8)
     axes[0][0].legend()
     fig.tight_layout()
@@ -566,13 +766,17 @@ def write_plot(rows: Sequence[Mapping[str, Any]], campaign: Campaign, path: Path
 
 
 def _table(summary: Mapping[str, Any]) -> str:
-    lines = [f"{'controller':<10} {'runs':>5} {'ISE p50':>10} {'ISE p95':>10} {'offset p5':>10} {'offset p95':>10} "
-             f"{'interlocks':>10}  worst run"]
+    lines = [
+        f"{'controller':<10} {'runs':>5} {'ISE p50':>10} {'ISE p95':>10} {'offset p5':>10} {'offset p95':>10} "
+        f"{'interlocks':>10}  worst run"
+    ]
     for name, e in summary.items():
         w = e["worst"]
-        lines.append(f"{name:<10} {e['runs']:>5} {e['ise']['p50']:>10.4g} {e['ise']['p95']:>10.4g} "
-                     f"{e['offset_m']['p5']:>10.3g} {e['offset_m']['p95']:>10.3g} {e['interlocks']['mean']:>10.3g}  "
-                     f"#{w['index']} ({w['scenario']}, {w['case']}) ISE {w['ise']:.4g}")
+        lines.append(
+            f"{name:<10} {e['runs']:>5} {e['ise']['p50']:>10.4g} {e['ise']['p95']:>10.4g} "
+            f"{e['offset_m']['p5']:>10.3g} {e['offset_m']['p95']:>10.3g} {e['interlocks']['mean']:>10.3g}  "
+            f"#{w['index']} ({w['scenario']}, {w['case']}) ISE {w['ise']:.4g}"
+        )
     return "\n".join(lines)
 
 
@@ -582,14 +786,29 @@ def _table(summary: Mapping[str, Any]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd campaign``."""
-    parser.add_argument("file", type=Path, metavar="FILE.toml", help="campaign file: [campaign] plus daemon tables")
+    parser.add_argument(
+        "file", type=Path, metavar="FILE.toml", help="campaign file: [campaign] plus daemon tables"
+    )
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--scheduler", metavar="ADDR", help="address of a running Dask scheduler (tcp://host:8786)")
-    where.add_argument("--workers", type=int, metavar="K", help="worker processes of a local cluster (default: one per core)")
-    parser.add_argument("--json", type=Path, metavar="OUT", help="write {runs: [...], summary: {...}} here")
+    where.add_argument(
+        "--scheduler", metavar="ADDR", help="address of a running Dask scheduler (tcp://host:8786)"
+    )
+    where.add_argument(
+        "--workers",
+        type=int,
+        metavar="K",
+        help="worker processes of a local cluster (default: one per core)",
+    )
+    parser.add_argument(
+        "--json", type=Path, metavar="OUT", help="write {runs: [...], summary: {...}} here"
+    )
     parser.add_argument("--csv", type=Path, metavar="OUT", help="write one line per run here")
-    parser.add_argument("--plot", type=Path, metavar="OUT.png", help="histograms and offset vs parameter error")
-    parser.add_argument("--logs", type=Path, metavar="DIR", help="an MCAP log per run in DIR/run-NNNNN/")
+    parser.add_argument(
+        "--plot", type=Path, metavar="OUT.png", help="histograms and offset vs parameter error"
+    )
+    parser.add_argument(
+        "--logs", type=Path, metavar="DIR", help="an MCAP log per run in DIR/run-NNNNN/"
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -609,7 +828,9 @@ def main(args: argparse.Namespace) -> int:
     summary = summarise(rows)
     print(_table(summary))
     plant_s = sum(r["plant_s"] for r in rows)
-    print(f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.1f}x real time)")
+    print(
+        f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.1f}x real time)"
+    )
     if args.json:
         args.json.write_text(json.dumps({"runs": rows, "summary": summary}, indent=1))
     if args.csv:

@@ -23,7 +23,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("daemon.service", "run the control loop against a plant (FMU or serial board)"),
     "design": ("daemon.control.design_cli", "compute an ADP controller design offline and save it"),
     "certify": ("daemon.control.certify", "a posteriori stability certificate of an ADP design"),
-    "campaign": ("daemon.campaign", "robustness campaign: many fast closed-loop runs on a Dask cluster"),
+    "campaign": (
+        "daemon.campaign",
+        "robustness campaign: many fast closed-loop runs on a Dask cluster",
+    ),
     "emulate": ("drivers.emulator", "serve the FMU plant as an MT-BOARD over a pty or TCP"),
     "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
     "identify": ("daemon.estimation.identify", "fit the plant model's parameters to MCAP logs"),
@@ -32,7 +35,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _build_parser(argv: Sequence[str]) -> tuple[argparse.ArgumentParser, argparse.ArgumentParser | None]:
+def _build_parser(
+    argv: Sequence[str],
+) -> tuple[argparse.ArgumentParser, argparse.ArgumentParser | None]:
     parser = argparse.ArgumentParser(
         prog="tankd",
         description="Hardware-in-the-loop control daemon for a three-tank process rig (ADP-MPC).",
@@ -58,7 +63,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser, _ = _build_parser(argv)
     except ModuleNotFoundError as exc:
-        print(f"tankd: this installation lacks a part of tankd ({exc.name}); reinstall with pip install -e .", file=sys.stderr)
+        print(
+            f"tankd: this installation lacks a part of tankd ({exc.name}); reinstall with pip install -e .",
+            file=sys.stderr,
+        )
         return 2
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):

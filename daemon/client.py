@@ -50,8 +50,10 @@ def request(path: Path, message: dict[str, Any], timeout: float = 30.0) -> dict[
                     break
                 buf += chunk
     except FileNotFoundError:
-        raise ClientError(f"no tankd is running at {path} (no such socket); start one with 'tankd run' "
-                          "or give its socket with --socket") from None
+        raise ClientError(
+            f"no tankd is running at {path} (no such socket); start one with 'tankd run' "
+            "or give its socket with --socket"
+        ) from None
     except ConnectionRefusedError:
         raise ClientError(f"no tankd is listening on {path} (a stale socket?)") from None
     except OSError as exc:
@@ -59,15 +61,21 @@ def request(path: Path, message: dict[str, Any], timeout: float = 30.0) -> dict[
     try:
         reply = json.loads(buf)
     except json.JSONDecodeError:
-        raise ClientError(f"tankd at {path} answered something that is not JSON: {buf[:200]!r}") from None
+        raise ClientError(
+            f"tankd at {path} answered something that is not JSON: {buf[:200]!r}"
+        ) from None
     if not isinstance(reply, dict):
         raise ClientError(f"tankd at {path} answered {reply!r}, not a JSON object")
     return reply
 
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--socket", type=Path, default=None,
-                        help=f"the daemon's control socket (default {default_socket_path()})")
+    parser.add_argument(
+        "--socket",
+        type=Path,
+        default=None,
+        help=f"the daemon's control socket (default {default_socket_path()})",
+    )
     parser.add_argument("--json", action="store_true", help="print the raw JSON reply")
 
 
@@ -81,7 +89,9 @@ def _run(args: argparse.Namespace, message: dict[str, Any]) -> tuple[int, dict[s
         for _ in range(RATE_LIMIT_RETRIES):
             if reply.get("code") != "rate_limited":
                 break
-            time.sleep(float(reply.get("retry_after_s", 0.05)))  # many clients at once: wait for a token
+            time.sleep(
+                float(reply.get("retry_after_s", 0.05))
+            )  # many clients at once: wait for a token
             reply = request(args.socket or default_socket_path(), message)
     except ClientError as exc:
         print(f"tankd {message['cmd']}: error: {exc}", file=sys.stderr)
@@ -89,7 +99,9 @@ def _run(args: argparse.Namespace, message: dict[str, Any]) -> tuple[int, dict[s
     if args.json:
         print(json.dumps(reply, indent=2))
     if not reply.get("ok"):
-        print(f"tankd {message['cmd']}: error: {reply.get('error', 'unknown error')}", file=sys.stderr)
+        print(
+            f"tankd {message['cmd']}: error: {reply.get('error', 'unknown error')}", file=sys.stderr
+        )
         return 2 if reply.get("code") == "bad_request" else 1, None
     return 0, reply
 
@@ -111,24 +123,38 @@ def status_main(args: argparse.Namespace) -> int:
     if reply is None or args.json:
         return code
     u = reply.get("u")
-    print(f"k={reply['k']}  t={reply['t']:.2f} s  controller={reply['controller']}  interlock={reply['interlock']}")
+    print(
+        f"k={reply['k']}  t={reply['t']:.2f} s  controller={reply['controller']}  interlock={reply['interlock']}"
+    )
     print(f"h     = {_levels(reply.get('h'))} m")
-    print(f"h_ref = {_levels(reply.get('h_ref'))} m   ({reply.get('setpoint') or 'scenario schedule'})")
+    print(
+        f"h_ref = {_levels(reply.get('h_ref'))} m   ({reply.get('setpoint') or 'scenario schedule'})"
+    )
     print(f"u     = {'stopped' if u is None else f'{u:.4f} V'}")
     p50, p99 = (reply.get(k) for k in ("lateness_us_p50", "lateness_us_p99"))
-    print(f"overruns={reply['overruns']}  lateness p50={'-' if p50 is None else f'{p50:.0f}'} µs "
-          f"p99={'-' if p99 is None else f'{p99:.0f}'} µs  dropped={reply['dropped_records']}")
+    print(
+        f"overruns={reply['overruns']}  lateness p50={'-' if p50 is None else f'{p50:.0f}'} µs "
+        f"p99={'-' if p99 is None else f'{p99:.0f}'} µs  dropped={reply['dropped_records']}"
+    )
     spin = reply.get("spin_us")
     rec = reply.get("recorder") or {}
-    print(f"spin={'-' if spin is None else f'{spin:.0f}'} µs  recorder={rec.get('state', '-')}"
-          + (f" (lost {rec.get('lost')}: {rec.get('last_error')})" if rec.get("lost") or rec.get("last_error") else ""))
+    print(
+        f"spin={'-' if spin is None else f'{spin:.0f}'} µs  recorder={rec.get('state', '-')}"
+        + (
+            f" (lost {rec.get('lost')}: {rec.get('last_error')})"
+            if rec.get("lost") or rec.get("last_error")
+            else ""
+        )
+    )
     print(f"log: {reply['log']}")
     return 0
 
 
 def add_setpoint_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd setpoint``."""
-    parser.add_argument("spec", help="one tank's level, e.g. H3=0.20, or a full equilibrium 'H1,H2,H3' (m)")
+    parser.add_argument(
+        "spec", help="one tank's level, e.g. H3=0.20, or a full equilibrium 'H1,H2,H3' (m)"
+    )
     _add_common(parser)
 
 
@@ -136,6 +162,8 @@ def setpoint_main(args: argparse.Namespace) -> int:
     """Change a running daemon's set point; returns once the loop uses it."""
     code, reply = _run(args, {"cmd": "setpoint", "spec": args.spec})
     if reply is not None and not args.json:
-        print(f"set point {args.spec} applied at cycle {reply['applied_k']}: "
-              f"h_ref = {_levels(reply['h_ref'])} m, u_ref = {reply['u_ref']:.4f} V")
+        print(
+            f"set point {args.spec} applied at cycle {reply['applied_k']}: "
+            f"h_ref = {_levels(reply['h_ref'])} m, u_ref = {reply['u_ref']:.4f} V"
+        )
     return code

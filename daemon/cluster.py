@@ -44,21 +44,34 @@ class ClusterSettings:
     dashboard: str = ":0"
 
     def __post_init__(self) -> None:
-        check(self.workers >= 0, "cluster.workers", self.workers, "0 (one per core) or a number of processes >= 1")
+        check(
+            self.workers >= 0,
+            "cluster.workers",
+            self.workers,
+            "0 (one per core) or a number of processes >= 1",
+        )
         check(self.timeout_s > 0, "cluster.timeout_s", self.timeout_s, "a time in seconds > 0")
-        check(not self.scheduler or ":" in self.scheduler, "cluster.scheduler",
-              self.scheduler, "an address such as 'tcp://host:8786', or empty for a local cluster")
+        check(
+            not self.scheduler or ":" in self.scheduler,
+            "cluster.scheduler",
+            self.scheduler,
+            "an address such as 'tcp://host:8786', or empty for a local cluster",
+        )
 
 
 class ClusterUnreachable(ConfigError):
     """The scheduler named by ``--scheduler`` / ``cluster.scheduler`` did not answer in time (exit code 2)."""
 
 
-def resolve(settings: ClusterSettings, scheduler: str | None, workers: int | None) -> ClusterSettings:
+def resolve(
+    settings: ClusterSettings, scheduler: str | None, workers: int | None
+) -> ClusterSettings:
     """``settings`` with the command line's ``--scheduler`` / ``--workers`` on top (they exclude each other)."""
     if scheduler and workers:
-        raise ConfigError(f"--scheduler {scheduler!r} and --workers {workers!r} exclude each other: an existing "
-                          "cluster has its own workers; give one of them")
+        raise ConfigError(
+            f"--scheduler {scheduler!r} and --workers {workers!r} exclude each other: an existing "
+            "cluster has its own workers; give one of them"
+        )
     if workers is not None:
         check(workers >= 1, "--workers", workers, "a number of worker processes >= 1")
     return ClusterSettings(
@@ -81,24 +94,35 @@ def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[An
 
     if settings.scheduler:
         try:
-            client = Client(settings.scheduler, timeout=f"{settings.timeout_s}s", set_as_default=False)
+            client = Client(
+                settings.scheduler, timeout=f"{settings.timeout_s}s", set_as_default=False
+            )
         except (OSError, TimeoutError) as exc:
             raise ClusterUnreachable(
                 f"cluster.scheduler = {settings.scheduler!r}: no Dask scheduler answered within {settings.timeout_s:g} s "
                 f"({type(exc).__name__}: {exc}); start one with 'dask scheduler' and workers with "
-                f"'dask worker {settings.scheduler}', or omit --scheduler for a local cluster") from None
+                f"'dask worker {settings.scheduler}', or omit --scheduler for a local cluster"
+            ) from None
         cluster = None
     else:
         n = settings.workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=settings.dashboard or None, silence_logs=logging.ERROR)
+        cluster = LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=settings.dashboard or None,
+            silence_logs=logging.ERROR,
+        )
         client = Client(cluster, set_as_default=False)
     try:
         if announce:
             workers = len(client.scheduler_info().get("workers", {}))
             where = f"scheduler {settings.scheduler}" if settings.scheduler else "local cluster"
             dash = client.dashboard_link if (settings.scheduler or settings.dashboard) else "off"
-            print(f"tankd: Dask {where}, {workers} worker process(es); dashboard {dash}", file=sys.stderr)
+            print(
+                f"tankd: Dask {where}, {workers} worker process(es); dashboard {dash}",
+                file=sys.stderr,
+            )
         yield client
     finally:
         client.close()
@@ -125,8 +149,10 @@ class Progress:
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         width = 30
         fill = int(width * done / max(self.total, 1))
-        sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} {self.unit}  "
-                         f"{rate:7.2f}/s  ETA {eta:6.0f} s")
+        sys.stderr.write(
+            f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{self.total} {self.unit}  "
+            f"{rate:7.2f}/s  ETA {eta:6.0f} s"
+        )
         if done >= self.total:
             sys.stderr.write("\n")
         sys.stderr.flush()

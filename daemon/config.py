@@ -34,17 +34,25 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         with open(path, "rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
-        raise ConfigError(f"configuration file {str(path)!r} does not exist; give an existing file with --config") from None
+        raise ConfigError(
+            f"configuration file {str(path)!r} does not exist; give an existing file with --config"
+        ) from None
     except IsADirectoryError:
-        raise ConfigError(f"configuration file {str(path)!r} is a directory; give a TOML file with --config") from None
+        raise ConfigError(
+            f"configuration file {str(path)!r} is a directory; give a TOML file with --config"
+        ) from None
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"configuration file {str(path)!r} is not a text file (byte {exc.start} is not UTF-8); "
-                          "give a TOML file with --config") from None
+        raise ConfigError(
+            f"configuration file {str(path)!r} is not a text file (byte {exc.start} is not UTF-8); "
+            "give a TOML file with --config"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"configuration file {str(path)!r} is not valid TOML: {exc}") from None
     except OSError as exc:
-        raise ConfigError(f"configuration file {str(path)!r} cannot be read ({exc.strerror or exc}); "
-                          "give a readable TOML file with --config") from None
+        raise ConfigError(
+            f"configuration file {str(path)!r} cannot be read ({exc.strerror or exc}); "
+            "give a readable TOML file with --config"
+        ) from None
 
 
 def check(condition: bool, key: str, value: Any, allowed: str) -> None:
@@ -71,11 +79,15 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
                 return _coerce(value, arg, key)
             except ConfigError as exc:
                 errors.append(str(exc))
-        raise ConfigError(f"{key} = {value!r} has the wrong type: expected {' or '.join(_type_name(a) for a in args)}")
+        raise ConfigError(
+            f"{key} = {value!r} has the wrong type: expected {' or '.join(_type_name(a) for a in args)}"
+        )
     if origin is typing.Literal:
         if value in args:
             return value
-        raise ConfigError(f"{key} = {value!r} is not allowed: choose one of {', '.join(repr(a) for a in args)}")
+        raise ConfigError(
+            f"{key} = {value!r} is not allowed: choose one of {', '.join(repr(a) for a in args)}"
+        )
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         try:
             return tp(value)
@@ -88,7 +100,9 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             raise ConfigError(f"{key} = {value!r} has the wrong type: expected a list")
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(value) != len(args):
-                raise ConfigError(f"{key} = {value!r} needs exactly {len(args)} values, got {len(value)}")
+                raise ConfigError(
+                    f"{key} = {value!r} needs exactly {len(args)} values, got {len(value)}"
+                )
             return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
         inner = args[0] if args else Any
         items = [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
@@ -99,7 +113,11 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     if origin is Mapping:
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key} = {value!r} has the wrong type: expected a table")
-        return {k: _coerce(v, args[1], f"{key}.{k}") for k, v in value.items()} if args else dict(value)
+        return (
+            {k: _coerce(v, args[1], f"{key}.{k}") for k, v in value.items()}
+            if args
+            else dict(value)
+        )
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
             raise ConfigError(f"{key} = {value!r} has the wrong type: expected a table")

@@ -26,10 +26,25 @@ from dataclasses import dataclass
 from typing import Any
 
 from daemon.config import ConfigError, check
-from daemon.logschema import EVENT_SCHEMA, EVENT_SCHEMA_NAME, EVENT_TOPIC, STEP_SCHEMA, STEP_SCHEMA_NAME, STEP_TOPIC, encode_json
+from daemon.logschema import (
+    EVENT_SCHEMA,
+    EVENT_SCHEMA_NAME,
+    EVENT_TOPIC,
+    STEP_SCHEMA,
+    STEP_SCHEMA_NAME,
+    STEP_TOPIC,
+    encode_json,
+)
 
-__all__ = ["LiveSettings", "LiveServer", "Decimator", "SetpointRefused", "apply_live_flag", "SETPOINT_SERVICE",
-           "SETPOINT_REQUEST_SCHEMA"]
+__all__ = [
+    "LiveSettings",
+    "LiveServer",
+    "Decimator",
+    "SetpointRefused",
+    "apply_live_flag",
+    "SETPOINT_SERVICE",
+    "SETPOINT_REQUEST_SCHEMA",
+]
 
 log = logging.getLogger("tankd")
 
@@ -38,8 +53,13 @@ SETPOINT_SERVICE = "/tank/setpoint"
 SETPOINT_REQUEST_SCHEMA: dict[str, Any] = {
     "title": "tankd.SetpointRequest",
     "type": "object",
-    "properties": {"spec": {"type": "string", "description": "one level (H3=0.20) or a full equilibrium "
-                                                               "(0.10,0.173,0.182), as for tankd setpoint"}},
+    "properties": {
+        "spec": {
+            "type": "string",
+            "description": "one level (H3=0.20) or a full equilibrium "
+            "(0.10,0.173,0.182), as for tankd setpoint",
+        }
+    },
     "required": ["spec"],
 }
 #: how long a set point call may take (the design runs on a worker thread first)
@@ -72,8 +92,18 @@ class LiveSettings:
 
     def __post_init__(self) -> None:
         check(bool(self.host), "live.host", self.host, "an address of this host, e.g. '127.0.0.1'")
-        check(0 <= self.port <= 65535, "live.port", self.port, "a TCP port 1..65535 (0: any free port)")
-        check(self.max_rate_hz >= 0, "live.max_rate_hz", self.max_rate_hz, "0 (every step) or a rate in Hz > 0")
+        check(
+            0 <= self.port <= 65535,
+            "live.port",
+            self.port,
+            "a TCP port 1..65535 (0: any free port)",
+        )
+        check(
+            self.max_rate_hz >= 0,
+            "live.max_rate_hz",
+            self.max_rate_hz,
+            "0 (every step) or a rate in Hz > 0",
+        )
         check(self.backlog >= 1, "live.backlog", self.backlog, "a number of messages >= 1")
 
 
@@ -86,8 +116,10 @@ def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
         return
     host, sep, port = value.rpartition(":")
     if not port.isdigit() or (sep and not host):
-        raise ConfigError(f"--live {value!r} is not allowed: give PORT or HOST:PORT, e.g. --live 8765 or "
-                          f"--live 127.0.0.1:8765")
+        raise ConfigError(
+            f"--live {value!r} is not allowed: give PORT or HOST:PORT, e.g. --live 8765 or "
+            f"--live 127.0.0.1:8765"
+        )
     table["enabled"] = True
     table["port"] = int(port)
     if host:
@@ -130,8 +162,12 @@ class LiveServer:
     out), run on the service's event loop ``aio``.
     """
 
-    def __init__(self, settings: LiveSettings, handle: Callable[[bytes], Awaitable[dict[str, Any]]],
-                 aio: asyncio.AbstractEventLoop) -> None:
+    def __init__(
+        self,
+        settings: LiveSettings,
+        handle: Callable[[bytes], Awaitable[dict[str, Any]]],
+        aio: asyncio.AbstractEventLoop,
+    ) -> None:
         self.settings = settings
         self._handle = handle
         self._aio = aio
@@ -164,25 +200,56 @@ class LiveServer:
 
         from daemon.monitor import listen_error
 
-        foxglove.set_log_level("WARNING")  # its warnings (a client's outbox full) join the daemon's log
+        foxglove.set_log_level(
+            "WARNING"
+        )  # its warnings (a client's outbox full) join the daemon's log
         # a context of its own: these channels go to this server only (and close when it is dropped)
         self._ctx = ctx = foxglove.Context()
-        self._step = foxglove.Channel(STEP_TOPIC, message_encoding="json", context=ctx, schema=foxglove.Schema(
-            name=STEP_SCHEMA_NAME, encoding="jsonschema", data=encode_json(STEP_SCHEMA)))
-        self._event = foxglove.Channel(EVENT_TOPIC, message_encoding="json", context=ctx, schema=foxglove.Schema(
-            name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=encode_json(EVENT_SCHEMA)))
-        request = foxglove.MessageSchema(encoding="json", schema=foxglove.Schema(
-            name="tankd.SetpointRequest", encoding="jsonschema", data=encode_json(SETPOINT_REQUEST_SCHEMA)))
-        service = foxglove.Service(SETPOINT_SERVICE, schema=foxglove.ServiceSchema("tankd.Setpoint", request=request),
-                                   handler=self._call)
+        self._step = foxglove.Channel(
+            STEP_TOPIC,
+            message_encoding="json",
+            context=ctx,
+            schema=foxglove.Schema(
+                name=STEP_SCHEMA_NAME, encoding="jsonschema", data=encode_json(STEP_SCHEMA)
+            ),
+        )
+        self._event = foxglove.Channel(
+            EVENT_TOPIC,
+            message_encoding="json",
+            context=ctx,
+            schema=foxglove.Schema(
+                name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=encode_json(EVENT_SCHEMA)
+            ),
+        )
+        request = foxglove.MessageSchema(
+            encoding="json",
+            schema=foxglove.Schema(
+                name="tankd.SetpointRequest",
+                encoding="jsonschema",
+                data=encode_json(SETPOINT_REQUEST_SCHEMA),
+            ),
+        )
+        service = foxglove.Service(
+            SETPOINT_SERVICE,
+            schema=foxglove.ServiceSchema("tankd.Setpoint", request=request),
+            handler=self._call,
+        )
         try:
             self._server = foxglove.start_server(
-                name="tankd", host=self.settings.host, port=self.settings.port, context=ctx,
-                capabilities=[Capability.Services], supported_encodings=["json"], services=[service],
-                message_backlog_size=self.settings.backlog)
+                name="tankd",
+                host=self.settings.host,
+                port=self.settings.port,
+                context=ctx,
+                capabilities=[Capability.Services],
+                supported_encodings=["json"],
+                services=[service],
+                message_backlog_size=self.settings.backlog,
+            )
         except RuntimeError as exc:
             reason = str(exc).split("FoxgloveError: ", 1)[-1]
-            raise listen_error("live", self.settings.host, self.settings.port, reason, " or --live HOST:PORT") from None
+            raise listen_error(
+                "live", self.settings.host, self.settings.port, reason, " or --live HOST:PORT"
+            ) from None
         self.port = self._server.port
 
     def publish(self, topic: str, data: bytes, ns: int, payload: Any) -> None:
@@ -195,16 +262,20 @@ class LiveServer:
             else:
                 self._event.log(data, log_time=ns)
             self.sent[topic] += 1
-        except Exception:  # noqa: BLE001 - the live view must never stop the log
+        except Exception:
             self.failures += 1
             if self.failures == 1:
-                log.exception("live view: a message could not be sent (further failures are only counted)")
+                log.exception(
+                    "live view: a message could not be sent (further failures are only counted)"
+                )
 
     def _call(self, request: Any) -> bytes:
         """``/tank/setpoint`` (on an SDK thread): the control socket's set point request, or a refusal."""
         if not self.settings.allow_commands:
-            raise SetpointRefused("set point changes from the live view are off: set [live] allow_commands = true "
-                                 "in the configuration to allow them")
+            raise SetpointRefused(
+                "set point changes from the live view are off: set [live] allow_commands = true "
+                "in the configuration to allow them"
+            )
         try:
             body = json.loads(request.payload)
         except (json.JSONDecodeError, UnicodeDecodeError):
@@ -219,7 +290,9 @@ class LiveServer:
         try:
             reply = pending.result(_CALL_TIMEOUT_S)
         except TimeoutError:
-            raise SetpointRefused(f"the set point was not applied within {_CALL_TIMEOUT_S:.0f} s") from None
+            raise SetpointRefused(
+                f"the set point was not applied within {_CALL_TIMEOUT_S:.0f} s"
+            ) from None
         except concurrent.futures.CancelledError:  # stop() while the call waited
             raise SetpointRefused("the daemon is stopping") from None
         finally:

@@ -71,7 +71,10 @@ EVENT_KINDS = (
     "plant_change",
 )
 
-_LEVEL = {"type": ["number", "null"], "description": "level (m); null when the reading was not a number"}
+_LEVEL = {
+    "type": ["number", "null"],
+    "description": "level (m); null when the reading was not a number",
+}
 _TRIPLE_OR_NULL = {"type": "array", "items": _LEVEL, "minItems": 3, "maxItems": 3}
 
 STEP_SCHEMA: dict[str, Any] = {
@@ -97,30 +100,65 @@ STEP_SCHEMA: dict[str, Any] = {
             "maxItems": 3,
             "description": "set point in force (m)",
         },
-        "u": {"type": ["number", "null"], "description": "applied pump voltage (V); null while stopped"},
-        "u_cmd": {"type": ["number", "null"], "description": "controller output before the clamp (V)"},
+        "u": {
+            "type": ["number", "null"],
+            "description": "applied pump voltage (V); null while stopped",
+        },
+        "u_cmd": {
+            "type": ["number", "null"],
+            "description": "controller output before the clamp (V)",
+        },
         "controller": {"type": "string", "description": "controller name"},
-        "compute_us": {"type": "number", "minimum": 0, "description": "time in controller.update (us)"},
+        "compute_us": {
+            "type": "number",
+            "minimum": 0,
+            "description": "time in controller.update (us)",
+        },
         "lateness_us": {"type": "number", "description": "wake-up time after the deadline (us)"},
         "interlock": {
             "type": "string",
             "description": "interlock state: 'ok' while controlling, else 'hold', 'fault' or 'overflow'",
         },
         "status": {"type": "integer", "description": "driver status of the reading"},
-        "diag": {"type": "object", "description": "controller diagnostics (candidate, cost, matrix index, ...)"},
-        "h_est": {**_TRIPLE_OR_NULL, "type": ["array", "null"],
-                  "description": "estimated levels (m); null without an estimator or when the controller did not run"},
-        "d_est": {**_TRIPLE_OR_NULL, "type": ["array", "null"],
-                  "description": "estimated disturbances: relative errors of kq, C2, C3 (ekf) or output "
-                                 "disturbances in m (lowpass); null as h_est"},
-        "h_target": {**_TRIPLE_OR_NULL, "type": ["array", "null"],
-                     "description": "steady-state target levels of the estimated model (m); null as h_est"},
-        "u_target": {"type": ["number", "null"],
-                     "description": "input holding the target in the estimated model (V); null as h_est"},
+        "diag": {
+            "type": "object",
+            "description": "controller diagnostics (candidate, cost, matrix index, ...)",
+        },
+        "h_est": {
+            **_TRIPLE_OR_NULL,
+            "type": ["array", "null"],
+            "description": "estimated levels (m); null without an estimator or when the controller did not run",
+        },
+        "d_est": {
+            **_TRIPLE_OR_NULL,
+            "type": ["array", "null"],
+            "description": "estimated disturbances: relative errors of kq, C2, C3 (ekf) or output "
+            "disturbances in m (lowpass); null as h_est",
+        },
+        "h_target": {
+            **_TRIPLE_OR_NULL,
+            "type": ["array", "null"],
+            "description": "steady-state target levels of the estimated model (m); null as h_est",
+        },
+        "u_target": {
+            "type": ["number", "null"],
+            "description": "input holding the target in the estimated model (V); null as h_est",
+        },
     },
     "required": [
-        "k", "t", "h", "h_true", "h_ref", "u", "u_cmd", "controller",
-        "compute_us", "lateness_us", "interlock", "status", "diag",
+        "k",
+        "t",
+        "h",
+        "h_true",
+        "h_ref",
+        "u",
+        "u_cmd",
+        "controller",
+        "compute_us",
+        "lateness_us",
+        "interlock",
+        "status",
+        "diag",
     ],
 }
 
@@ -151,7 +189,9 @@ def _plain(obj: Any) -> Any:
         return obj.tolist()
     if isinstance(obj, np.generic):
         return obj.item()
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable: log plain numbers, strings, lists and dicts")
+    raise TypeError(
+        f"{type(obj).__name__} is not JSON serialisable: log plain numbers, strings, lists and dicts"
+    )
 
 
 def encode_json(obj: Any) -> bytes:

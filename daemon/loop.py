@@ -132,21 +132,73 @@ class LoopSettings:
     stuck_cycles: int = 0
 
     def __post_init__(self) -> None:
-        check(1e-4 <= self.period <= 1.0, "loop.period", self.period, "a period in seconds in [0.0001, 1]")
-        check(self.spin_us == -1.0 or 0.0 <= self.spin_us <= self.period * 1e6, "loop.spin_us", self.spin_us,
-              "-1 (adaptive) or a fixed spin of 0 .. the period in µs")
-        check(1.0 <= self.lateness_target_us <= self.period * 1e6, "loop.lateness_target_us",
-              self.lateness_target_us, "a lateness in µs from 1 to the period")
-        check(0 <= self.realtime_priority <= 99, "loop.realtime_priority", self.realtime_priority, "0 (off) or 1..99")
-        check(self.switch_interval_us == 0 or 10 <= self.switch_interval_us <= 100_000, "loop.switch_interval_us",
-              self.switch_interval_us, "0 (Python's default) or 10 .. 100000 µs")
+        check(
+            1e-4 <= self.period <= 1.0,
+            "loop.period",
+            self.period,
+            "a period in seconds in [0.0001, 1]",
+        )
+        check(
+            self.spin_us == -1.0 or 0.0 <= self.spin_us <= self.period * 1e6,
+            "loop.spin_us",
+            self.spin_us,
+            "-1 (adaptive) or a fixed spin of 0 .. the period in µs",
+        )
+        check(
+            1.0 <= self.lateness_target_us <= self.period * 1e6,
+            "loop.lateness_target_us",
+            self.lateness_target_us,
+            "a lateness in µs from 1 to the period",
+        )
+        check(
+            0 <= self.realtime_priority <= 99,
+            "loop.realtime_priority",
+            self.realtime_priority,
+            "0 (off) or 1..99",
+        )
+        check(
+            self.switch_interval_us == 0 or 10 <= self.switch_interval_us <= 100_000,
+            "loop.switch_interval_us",
+            self.switch_interval_us,
+            "0 (Python's default) or 10 .. 100000 µs",
+        )
         check(self.high_limit > 0, "loop.high_limit", self.high_limit, "a level in metres > 0")
-        check(0 <= self.hysteresis < self.high_limit, "loop.hysteresis", self.hysteresis, "0 <= hysteresis < high_limit (m)")
-        check(self.hold_cycles >= 0, "loop.hold_cycles", self.hold_cycles, "a whole number of cycles >= 0")
-        check(self.fault_timeout_s > 0, "loop.fault_timeout_s", self.fault_timeout_s, "a time in seconds > 0")
-        check(self.level_min < self.level_max, "loop.level_min", self.level_min, "below loop.level_max")
-        check(self.level_max >= self.high_limit, "loop.level_max", self.level_max, "at or above loop.high_limit")
-        check(self.stuck_cycles >= 0, "loop.stuck_cycles", self.stuck_cycles, "0 (off) or a number of cycles")
+        check(
+            0 <= self.hysteresis < self.high_limit,
+            "loop.hysteresis",
+            self.hysteresis,
+            "0 <= hysteresis < high_limit (m)",
+        )
+        check(
+            self.hold_cycles >= 0,
+            "loop.hold_cycles",
+            self.hold_cycles,
+            "a whole number of cycles >= 0",
+        )
+        check(
+            self.fault_timeout_s > 0,
+            "loop.fault_timeout_s",
+            self.fault_timeout_s,
+            "a time in seconds > 0",
+        )
+        check(
+            self.level_min < self.level_max,
+            "loop.level_min",
+            self.level_min,
+            "below loop.level_max",
+        )
+        check(
+            self.level_max >= self.high_limit,
+            "loop.level_max",
+            self.level_max,
+            "at or above loop.high_limit",
+        )
+        check(
+            self.stuck_cycles >= 0,
+            "loop.stuck_cycles",
+            self.stuck_cycles,
+            "0 (off) or a number of cycles",
+        )
 
 
 #: the most spin the adaptive tick learns: a wake-up later than this is a descheduled thread
@@ -164,7 +216,7 @@ class LoopStats:
         tracking: the running ISE/IAE/TV(u) sums of :func:`daemon.metrics.tracking_metrics`.
     """
 
-    __slots__ = ("lateness", "compute", "io", "tracking")
+    __slots__ = ("compute", "io", "lateness", "tracking")
 
     def __init__(self) -> None:
         self.lateness = Histogram()
@@ -250,7 +302,12 @@ class AbsoluteSleeper:
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
             fn = libc.clock_nanosleep
-            fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.POINTER(_Timespec)]
+            fn.argtypes = [
+                ctypes.c_int,
+                ctypes.c_int,
+                ctypes.POINTER(_Timespec),
+                ctypes.POINTER(_Timespec),
+            ]
             fn.restype = ctypes.c_int
             self._libc = libc
             self._sleep_abs = fn
@@ -280,7 +337,9 @@ class AbsoluteSleeper:
             if self._libc is not None:
                 ts = self._ts
                 ts.tv_sec, ts.tv_nsec = divmod(target, 1_000_000_000)
-                while self._sleep_abs(self._CLOCK_MONOTONIC, self._TIMER_ABSTIME, ts, None) == 4:  # EINTR
+                while (
+                    self._sleep_abs(self._CLOCK_MONOTONIC, self._TIMER_ABSTIME, ts, None) == 4
+                ):  # EINTR
                     pass
             else:
                 time.sleep((target - now) / 1e9)
@@ -362,7 +421,9 @@ class ControlLoop:
         self._event = event
         self._on_event = on_event
         self.period = settings.period
-        driver.event_sink = self._emit  # e.g. a simulated plant's parameter changes, on this loop's clock
+        driver.event_sink = (
+            self._emit
+        )  # e.g. a simulated plant's parameter changes, on this loop's clock
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
         self.commands: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
         self.k = 0
@@ -397,7 +458,9 @@ class ControlLoop:
         if self._stop_reason is None:
             self._stop_reason = reason
 
-    def submit_setpoint(self, ref: Equilibrium, spec: str, done: Callable[[int], None] | None = None) -> None:
+    def submit_setpoint(
+        self, ref: Equilibrium, spec: str, done: Callable[[int], None] | None = None
+    ) -> None:
         """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names that cycle.
 
         A manual set point replaces the scenario's schedule for the rest of the run.
@@ -409,7 +472,9 @@ class ControlLoop:
         """The set point schedule in force (a manual set point replaces it)."""
         return list(self._schedule)
 
-    def submit_controller(self, controller: Controller, done: Callable[[int], None] | None = None) -> None:
+    def submit_controller(
+        self, controller: Controller, done: Callable[[int], None] | None = None
+    ) -> None:
         """Swap in another controller (already prepared for the current set point) next cycle."""
         self.commands.put(("controller", controller, done))
 
@@ -431,17 +496,29 @@ class ControlLoop:
                 _, ref, spec, done = cmd
                 self._schedule = [(0.0, ref)]
                 self.ref, self.setpoint_spec = ref, spec
-                self._emit("setpoint", f"set point {spec} applied: {ref.describe()}", phase="applied",
-                           spec=spec, h_ref=list(ref.h), u_ref=ref.u, tank=ref.tank,
-                           design_key=self.controller.design_key(ref))
+                self._emit(
+                    "setpoint",
+                    f"set point {spec} applied: {ref.describe()}",
+                    phase="applied",
+                    spec=spec,
+                    h_ref=list(ref.h),
+                    u_ref=ref.u,
+                    tank=ref.tank,
+                    design_key=self.controller.design_key(ref),
+                )
             else:
                 _, controller, done = cmd
                 old = self.controller.name
                 self.controller.bind_events(None)
                 self.controller = controller
                 controller.bind_events(self._emit)
-                self._emit("controller", f"controller {old} -> {controller.name}", phase="applied",
-                           name=controller.name, previous=old)
+                self._emit(
+                    "controller",
+                    f"controller {old} -> {controller.name}",
+                    phase="applied",
+                    name=controller.name,
+                    previous=old,
+                )
             if done is not None:
                 done(self.k)
 
@@ -454,9 +531,16 @@ class ControlLoop:
                 break
         if ref is not self.ref:
             self.ref = ref
-            self._emit("setpoint", f"scheduled set point: {ref.describe()}", phase="applied",
-                       spec="schedule", h_ref=list(ref.h), u_ref=ref.u, tank=ref.tank,
-                       design_key=self.controller.design_key(ref))
+            self._emit(
+                "setpoint",
+                f"scheduled set point: {ref.describe()}",
+                phase="applied",
+                spec="schedule",
+                h_ref=list(ref.h),
+                u_ref=ref.u,
+                tank=ref.tank,
+                design_key=self.controller.design_key(ref),
+            )
         return ref
 
     def _check(self, reading: Reading, h: list[float]) -> str | None:
@@ -484,7 +568,9 @@ class ControlLoop:
         """Log the driver's own events (timeouts, a lost and a restored link) at this cycle's (t, k)."""
         for e in self.driver.drain_events():
             kind = "recovered" if e.kind == "reconnected" else "fault"
-            self._emit(kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind)
+            self._emit(
+                kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind
+            )
 
     def _bad(self, problem: str, t: float) -> tuple[float | None, str]:
         """Book one bad cycle; returns the voltage to apply (None: stop) and the interlock state."""
@@ -501,16 +587,27 @@ class ControlLoop:
             return None, "fault"
         link_lost = kind == LinkLost.kind  # no command can reach the plant: nothing to hold
         # once stopped in this episode (a lost link, or the hold ran out) the pump stays off until readings are valid
-        if (self.interlock not in ("overflow", "fault") and self._last_u is not None
-                and self._bad_cycles <= s.hold_cycles and not link_lost):
+        if (
+            self.interlock not in ("overflow", "fault")
+            and self._last_u is not None
+            and self._bad_cycles <= s.hold_cycles
+            and not link_lost
+        ):
             if self.interlock != "hold":
-                self._emit("interlock", f"holding the last command {self._last_u:.4f} V for at most "
-                           f"{s.hold_cycles} cycles: {problem}", state="hold", u=self._last_u)
+                self._emit(
+                    "interlock",
+                    f"holding the last command {self._last_u:.4f} V for at most "
+                    f"{s.hold_cycles} cycles: {problem}",
+                    state="hold",
+                    u=self._last_u,
+                )
             return self._last_u, "hold"
         if self.interlock not in ("fault", "overflow"):
             if link_lost:
-                message = (f"pump stopped (u null): {problem}; a lost link carries no command, control "
-                           "resumes once readings are valid again")
+                message = (
+                    f"pump stopped (u null): {problem}; a lost link carries no command, control "
+                    "resumes once readings are valid again"
+                )
             else:
                 message = f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {problem}"
             self._emit("interlock", message, state="fault")
@@ -544,8 +641,11 @@ class ControlLoop:
         if problem is None:
             assert reading is not None
             if self._bad_since is not None:
-                self._emit("recovered", f"readings valid again after {self._bad_cycles} bad cycle(s)",
-                           cycles=self._bad_cycles)
+                self._emit(
+                    "recovered",
+                    f"readings valid again after {self._bad_cycles} bad cycle(s)",
+                    cycles=self._bad_cycles,
+                )
                 self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
                 if self.interlock in ("hold", "fault"):
                     self.interlock = "ok"
@@ -553,12 +653,18 @@ class ControlLoop:
             if self.interlock == "overflow":
                 if hmax < s.high_limit - s.hysteresis and not int(reading.status) & _OVERFLOW:
                     self.interlock = "ok"
-                    self._emit("interlock", f"levels below {s.high_limit - s.hysteresis:.3f} m again: control "
-                               "resumes", state="ok")
+                    self._emit(
+                        "interlock",
+                        f"levels below {s.high_limit - s.hysteresis:.3f} m again: control resumes",
+                        state="ok",
+                    )
             elif hmax >= s.high_limit or int(reading.status) & _OVERFLOW:
                 self.interlock = "overflow"
-                why = (f"level {hmax:.4f} m at or above the high limit {s.high_limit} m" if hmax >= s.high_limit
-                       else f"the plant's overflow switch is on (highest level read {hmax:.4f} m)")
+                why = (
+                    f"level {hmax:.4f} m at or above the high limit {s.high_limit} m"
+                    if hmax >= s.high_limit
+                    else f"the plant's overflow switch is on (highest level read {hmax:.4f} m)"
+                )
                 self._emit("interlock", f"{why}: pump stopped", state="overflow", level=hmax)
             if self.interlock == "ok":
                 c0 = time.perf_counter_ns()
@@ -586,7 +692,9 @@ class ControlLoop:
         self.controller.applied(u)
         self._pump_stopped = u is None
         self._driver_events()
-        h_true = reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
+        h_true = (
+            reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
+        )
         rec = {
             "k": self.k,
             "t": t,
@@ -616,9 +724,22 @@ class ControlLoop:
         if None not in level_src:
             stats.tracking.add(level_src, ref.h, math.nan if u is None else u)
         self.k += 1
-        self.snapshot = LoopSnapshot(self.k, t, h, h_true, u, ref, self.setpoint_spec, self.controller.name,
-                                     self.interlock, rec["lateness_us"], compute_us, self.counters, self.spin_us,
-                                     stats)
+        self.snapshot = LoopSnapshot(
+            self.k,
+            t,
+            h,
+            h_true,
+            u,
+            ref,
+            self.setpoint_spec,
+            self.controller.name,
+            self.interlock,
+            rec["lateness_us"],
+            compute_us,
+            self.counters,
+            self.spin_us,
+            stats,
+        )
 
     # ---------------------------------------------------------------- runners
 
@@ -637,17 +758,26 @@ class ControlLoop:
             missed = next_tick - self.tick
             self.overruns += 1
             self.skipped_ticks += missed
-            self.counters = self.counters._replace(overruns=self.overruns, skipped_ticks=self.skipped_ticks)
-            self._emit("overrun", f"cycle {self.k - 1} ended {(end_ns - t0_ns - self.tick * period_ns) / 1e3:.0f} µs "
-                       f"past the next deadline: {missed} tick(s) skipped", skipped=missed)
+            self.counters = self.counters._replace(
+                overruns=self.overruns, skipped_ticks=self.skipped_ticks
+            )
+            self._emit(
+                "overrun",
+                f"cycle {self.k - 1} ended {(end_ns - t0_ns - self.tick * period_ns) / 1e3:.0f} µs "
+                f"past the next deadline: {missed} tick(s) skipped",
+                skipped=missed,
+            )
             self.tick = next_tick
 
     def run_thread(self) -> RunResult:
         """Real time in the calling thread (the service starts a dedicated one)."""
         s = self.settings
         if s.spin_us < 0:  # adaptive: start at the earlier fixed default, learn from there
-            sleeper = AbsoluteSleeper(150_000, target_ns=round(s.lateness_target_us * 1000),
-                                      max_spin_ns=min(round(self.period * 1e9 / 2), MAX_LEARNED_SPIN_NS))
+            sleeper = AbsoluteSleeper(
+                150_000,
+                target_ns=round(s.lateness_target_us * 1000),
+                max_spin_ns=min(round(self.period * 1e9 / 2), MAX_LEARNED_SPIN_NS),
+            )
         else:
             sleeper = AbsoluteSleeper(round(s.spin_us * 1000))
         self.spin_us = sleeper.spin_ns / 1000.0
@@ -681,7 +811,9 @@ class ControlLoop:
         """Real time on the event loop with ``asyncio.sleep`` to each deadline (the naive tick)."""
         period_ns = round(self.period * 1e9)
         policy = os.sched_getscheduler(0), os.sched_getparam(0)
-        warning = AbsoluteSleeper(0).enter_thread(self.settings.realtime_priority)  # the same chance as the thread
+        warning = AbsoluteSleeper(0).enter_thread(
+            self.settings.realtime_priority
+        )  # the same chance as the thread
         if warning:
             log.warning(warning)
         t0 = time.monotonic_ns() + period_ns
@@ -704,9 +836,15 @@ class ControlLoop:
     def _begin(self) -> None:
         self.driver.period = self.period
         self.controller.bind_events(self._emit)
-        self._emit("start", f"loop started: Ts={self.period} s, controller {self.controller.name}, "
-                   f"set point {self.ref.describe()}", period=self.period, controller=self.controller.name,
-                   h_ref=list(self.ref.h), tank=self.ref.tank)
+        self._emit(
+            "start",
+            f"loop started: Ts={self.period} s, controller {self.controller.name}, "
+            f"set point {self.ref.describe()}",
+            period=self.period,
+            controller=self.controller.name,
+            h_ref=list(self.ref.h),
+            tank=self.ref.tank,
+        )
 
     def _run(self, ticks: Callable[[], None]) -> RunResult:
         wall0 = time.perf_counter()
@@ -714,7 +852,7 @@ class ControlLoop:
         try:
             self._begin()
             ticks()
-        except BaseException as exc:  # noqa: BLE001 - stop the pump whatever happened
+        except BaseException as exc:
             return self._end(exc, wall0)
         return self._end(None, wall0)
 
@@ -737,8 +875,15 @@ class ControlLoop:
             code, reason = EXIT_OK, self._stop_reason
         else:
             code, reason = EXIT_OK, "duration reached"
-        self._emit("stop", f"loop stopped ({reason}); pump {pump}", reason=reason, pump=pump,
-                   exit_code=code, steps=self.k, overruns=self.overruns)
+        self._emit(
+            "stop",
+            f"loop stopped ({reason}); pump {pump}",
+            reason=reason,
+            pump=pump,
+            exit_code=code,
+            steps=self.k,
+            overruns=self.overruns,
+        )
         return RunResult(
             exit_code=code,
             reason=reason,

@@ -49,12 +49,16 @@ SETTLING_FRACTION = 0.02
 SETTLING_FLOOR_M = 1e-3
 
 
-def _arrays(h: ArrayLike, h_ref: ArrayLike, u: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _arrays(
+    h: ArrayLike, h_ref: ArrayLike, u: ArrayLike
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     h = np.asarray(h, dtype=float).reshape(-1, 3)
     h_ref = np.asarray(h_ref, dtype=float).reshape(-1, 3)
     u = np.asarray(u, dtype=float).reshape(-1)
     if not (len(h) == len(h_ref) == len(u)):
-        raise ValueError(f"h, h_ref and u need one row per step, got {len(h)}, {len(h_ref)}, {len(u)}")
+        raise ValueError(
+            f"h, h_ref and u need one row per step, got {len(h)}, {len(h_ref)}, {len(u)}"
+        )
     return h, h_ref, u
 
 
@@ -85,7 +89,9 @@ def tracking_metrics(h: ArrayLike, h_ref: ArrayLike, u: ArrayLike) -> dict[str, 
     }
 
 
-def steady_state_metrics(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, u: ArrayLike, window_s: float = 50.0) -> dict[str, Any]:
+def steady_state_metrics(
+    t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, u: ArrayLike, window_s: float = 50.0
+) -> dict[str, Any]:
     """Steady state over the last ``window_s`` seconds: mean offset and ripple per tank, chatter.
 
     ``mean_offset_m`` is the largest over the tanks of the mean error, ``ripple_m`` the
@@ -105,7 +111,9 @@ def steady_state_metrics(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, u: ArrayL
     }
 
 
-def named_offset(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, tank: int, window_s: float = 100.0) -> float:
+def named_offset(
+    t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, tank: int, window_s: float = 100.0
+) -> float:
     """Mean error (m) of the level the set point names over the last ``window_s`` seconds of the last set point.
 
     ``tank`` 1..3 is the named level (what an offset-free controller holds exactly; the
@@ -199,9 +207,17 @@ def percentiles(values: ArrayLike, prefix: str) -> dict[str, float]:
     v = np.asarray(values, dtype=float).reshape(-1)
     v = v[np.isfinite(v)]
     if len(v) == 0:
-        return {f"{prefix}_p50": float("nan"), f"{prefix}_p99": float("nan"), f"{prefix}_max": float("nan")}
+        return {
+            f"{prefix}_p50": float("nan"),
+            f"{prefix}_p99": float("nan"),
+            f"{prefix}_max": float("nan"),
+        }
     p50, p99 = np.percentile(v, [50, 99])
-    return {f"{prefix}_p50": float(p50), f"{prefix}_p99": float(p99), f"{prefix}_max": float(np.max(v))}
+    return {
+        f"{prefix}_p50": float(p50),
+        f"{prefix}_p99": float(p99),
+        f"{prefix}_max": float(np.max(v)),
+    }
 
 
 def run_metrics(
@@ -271,7 +287,16 @@ class TrackingSums:
     order of the floating-point additions). Only the loop's thread may call :meth:`add`.
     """
 
-    __slots__ = ("steps", "ise", "iae", "tv_u", "input_changes", "max_level_m", "_last_err", "_u_prev")
+    __slots__ = (
+        "_last_err",
+        "_u_prev",
+        "iae",
+        "input_changes",
+        "ise",
+        "max_level_m",
+        "steps",
+        "tv_u",
+    )
 
     def __init__(self) -> None:
         self.steps = 0
@@ -283,7 +308,9 @@ class TrackingSums:
         self._last_err: float = math.nan
         self._u_prev: float | None = None
 
-    def add(self, h: tuple[float, float, float] | list[float], h_ref: tuple[float, ...], u: float) -> None:
+    def add(
+        self, h: tuple[float, float, float] | list[float], h_ref: tuple[float, ...], u: float
+    ) -> None:
         """One step: true levels ``h`` (NaN allowed), set point ``h_ref``, applied ``u`` (NaN: stopped)."""
         self.steps += 1
         u0 = 0.0 if u != u else u  # a stopped pump counts as 0 V, as in tracking_metrics
@@ -380,7 +407,9 @@ class Histogram:
         h.count = int(h.bins.sum())
         h.total_us = self.total_us - earlier.total_us
         nz = np.flatnonzero(h.bins)
-        h.max_us = float(self.max_us if self.max_us > earlier.max_us or not len(nz) else self.lower_edge(nz[-1]))
+        h.max_us = float(
+            self.max_us if self.max_us > earlier.max_us or not len(nz) else self.lower_edge(nz[-1])
+        )
         return h
 
     def percentiles(self, qs: Iterable[float]) -> list[float]:

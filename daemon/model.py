@@ -64,10 +64,14 @@ def _triple(value: Any, name: str) -> tuple[float, float, float]:
     if number(value):
         value = (value, value, value)
     if not isinstance(value, (list, tuple, np.ndarray)) or not all(number(v) for v in value):
-        raise ValueError(f"plant parameter {name!r} must be a number or a list of 3 numbers, got {value!r}")
+        raise ValueError(
+            f"plant parameter {name!r} must be a number or a list of 3 numbers, got {value!r}"
+        )
     out = tuple(float(v) for v in value)
     if len(out) != 3:
-        raise ValueError(f"plant parameter {name!r} needs exactly 3 values (one per tank), got {len(out)}")
+        raise ValueError(
+            f"plant parameter {name!r} needs exactly 3 values (one per tank), got {len(out)}"
+        )
     return out  # type: ignore[return-value]
 
 
@@ -108,7 +112,19 @@ class PlantParams:
     def __post_init__(self) -> None:
         object.__setattr__(self, "alpha", _triple(self.alpha, "alpha"))
         object.__setattr__(self, "C", _triple(self.C, "C"))
-        for name in ("hmax", "a", "b", "c", "w", "R", "kq", "u0", "u_min", "u_max", "beta3_floor_level"):
+        for name in (
+            "hmax",
+            "a",
+            "b",
+            "c",
+            "w",
+            "R",
+            "kq",
+            "u0",
+            "u_min",
+            "u_max",
+            "beta3_floor_level",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"plant parameter {name!r} must be a number, got {value!r}")
@@ -117,12 +133,18 @@ class PlantParams:
             object.__setattr__(self, name, float(value))
         for name in ("hmax", "a", "c", "w", "R", "kq", "beta3_floor_level"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"plant parameter {name!r} must be positive, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"plant parameter {name!r} must be positive, got {getattr(self, name)!r}"
+                )
         if self.b < 0:
-            raise ValueError(f"plant parameter 'b' must be >= 0 (a negative section widening), got {self.b!r}")
+            raise ValueError(
+                f"plant parameter 'b' must be >= 0 (a negative section widening), got {self.b!r}"
+            )
         for i, (al, ci) in enumerate(zip(self.alpha, self.C), start=1):
             if not (0 < al <= 1):
-                raise ValueError(f"plant parameter 'alpha' of tank {i} must lie in (0, 1], got {al!r}")
+                raise ValueError(
+                    f"plant parameter 'alpha' of tank {i} must lie in (0, 1], got {al!r}"
+                )
             if not (ci > 0 and math.isfinite(ci)):
                 raise ValueError(f"plant parameter 'C' of tank {i} must be positive, got {ci!r}")
         if self.u0 < 0:
@@ -133,9 +155,13 @@ class PlantParams:
                 "the control range needs u_min < u_max"
             )
         if self.u_max <= self.u0:
-            raise ValueError(f"plant parameter 'u_max' ({self.u_max}) must exceed the dead zone u0 ({self.u0})")
+            raise ValueError(
+                f"plant parameter 'u_max' ({self.u_max}) must exceed the dead zone u0 ({self.u0})"
+            )
         if self.hmax >= 2 * self.R:
-            raise ValueError(f"plant parameter 'hmax' ({self.hmax}) must be below the bottom tank's diameter 2R")
+            raise ValueError(
+                f"plant parameter 'hmax' ({self.hmax}) must be below the bottom tank's diameter 2R"
+            )
         if self.beta3_floor_level >= self.hmax:
             raise ValueError("plant parameter 'beta3_floor_level' must be below 'hmax'")
 
@@ -216,7 +242,9 @@ def _balance(q_in: Any, q_out: Any, section: Any) -> Any:
     return (q_in - q_out) / section
 
 
-def _derivatives(h1: Any, h2: Any, h3: Any, u: Any, p: PlantParams, ops: _Ops) -> tuple[Any, Any, Any]:
+def _derivatives(
+    h1: Any, h2: Any, h3: Any, u: Any, p: PlantParams, ops: _Ops
+) -> tuple[Any, Any, Any]:
     q = _inflow(u, p, ops)
     o1, o2, o3 = _outflow(h1, 0, p, ops), _outflow(h2, 1, p, ops), _outflow(h3, 2, p, ops)
     b1, b2, b3 = _sections(h1, h2, h3, p, ops)
@@ -294,12 +322,16 @@ def volumes(h: ArrayLike, p: PlantParams) -> FloatArray:
     def circ(x: FloatArray) -> FloatArray:
         # integral_0^x sqrt(R^2 - (R - s)^2) ds, with t = R - s
         t = p.R - x
-        prim = lambda t_: 0.5 * (t_ * np.sqrt(np.maximum(p.R**2 - t_**2, 0.0)) + p.R**2 * np.arcsin(t_ / p.R))
+        prim = lambda t_: (
+            0.5 * (t_ * np.sqrt(np.maximum(p.R**2 - t_**2, 0.0)) + p.R**2 * np.arcsin(t_ / p.R))
+        )
         return prim(p.R) - prim(t)
 
     h3 = h[..., 2]
     b3f = math.sqrt(p.R**2 - (p.R - hf) ** 2)
-    v3 = p.w * np.where(h3 <= hf, b3f * h3, b3f * hf + circ(np.maximum(h3, hf)) - circ(np.asarray(hf)))
+    v3 = p.w * np.where(
+        h3 <= hf, b3f * h3, b3f * hf + circ(np.maximum(h3, hf)) - circ(np.asarray(hf))
+    )
     return np.stack(np.broadcast_arrays(v1, v2, v3), axis=-1)
 
 
@@ -353,7 +385,9 @@ def _q_range(p: PlantParams, h_limit: float | None) -> tuple[float, float]:
     return q_lo, min(q_hi_pump, q_hi_level)
 
 
-def reachable_range(p: PlantParams, h_limit: float | None = None) -> tuple[Equilibrium, Equilibrium]:
+def reachable_range(
+    p: PlantParams, h_limit: float | None = None
+) -> tuple[Equilibrium, Equilibrium]:
     """The lowest and highest reachable equilibria (input in range, every level below ``h_limit``)."""
     q_lo, q_hi = _q_range(p, h_limit)
     if q_lo > q_hi:
@@ -364,7 +398,9 @@ def reachable_range(p: PlantParams, h_limit: float | None = None) -> tuple[Equil
     return _equilibrium_for_inflow(q_lo, p), _equilibrium_for_inflow(q_hi, p)
 
 
-def _check_reachable(eq: Equilibrium, p: PlantParams, h_limit: float | None, what: str) -> Equilibrium:
+def _check_reachable(
+    eq: Equilibrium, p: PlantParams, h_limit: float | None, what: str
+) -> Equilibrium:
     lo, hi = reachable_range(p, h_limit)
     # a relative tolerance absorbs the rounding of the level <-> inflow round trip, so the
     # ends of the reachable range are themselves reachable
@@ -382,7 +418,9 @@ def _check_reachable(eq: Equilibrium, p: PlantParams, h_limit: float | None, wha
     )
 
 
-def equilibrium(p: PlantParams, tank: int, level: float, h_limit: float | None = None) -> Equilibrium:
+def equilibrium(
+    p: PlantParams, tank: int, level: float, h_limit: float | None = None
+) -> Equilibrium:
     """The equilibrium with tank ``tank`` (1, 2 or 3) at ``level`` metres.
 
     With one pump, choosing one level fixes the inflow and so the other two levels.
@@ -392,7 +430,9 @@ def equilibrium(p: PlantParams, tank: int, level: float, h_limit: float | None =
     if tank not in (1, 2, 3):
         raise SetpointError(f"set point tank must be 1, 2 or 3, got {tank!r}")
     if not (isinstance(level, (int, float)) and math.isfinite(level) and level > 0):
-        raise SetpointError(f"set point level of tank {tank} must be a positive number of metres, got {level!r}")
+        raise SetpointError(
+            f"set point level of tank {tank} must be a positive number of metres, got {level!r}"
+        )
     i = tank - 1
     q = p.C[i] * float(level) ** p.alpha[i]
     return _check_reachable(_equilibrium_for_inflow(q, p, tank), p, h_limit, f"H{tank}={level}")
@@ -418,7 +458,9 @@ def equilibrium_from_levels(
 
     # widen the search beyond the reachable range so that "not an equilibrium" and
     # "out of range" are told apart
-    q_fit = minimize_scalar(err, bounds=(1e-12, 4 * hi.q), method="bounded", options={"xatol": 1e-14}).x
+    q_fit = minimize_scalar(
+        err, bounds=(1e-12, 4 * hi.q), method="bounded", options={"xatol": 1e-14}
+    ).x
     fit = _equilibrium_for_inflow(float(q_fit), p)
     what = "H=({:.4f}, {:.4f}, {:.4f})".format(*target)
     if np.max(np.abs(np.asarray(fit.h) - target)) > tol:
@@ -431,18 +473,24 @@ def equilibrium_from_levels(
     return _check_reachable(fit, p, h_limit, what)
 
 
-def setpoint_from_spec(spec: str, p: PlantParams, h_limit: float | None = None, tol: float = 1e-3) -> Equilibrium:
+def setpoint_from_spec(
+    spec: str, p: PlantParams, h_limit: float | None = None, tol: float = 1e-3
+) -> Equilibrium:
     """Parse a set point: ``"H3=0.20"`` (one tank's level) or ``"0.10,0.173,0.182"`` (a full equilibrium)."""
     text = spec.strip()
     if "=" in text:
         key, _, val = text.partition("=")
         key = key.strip().upper()
         if key not in ("H1", "H2", "H3"):
-            raise SetpointError(f"set point {spec!r}: the tank must be H1, H2 or H3, e.g. 'H3=0.20'")
+            raise SetpointError(
+                f"set point {spec!r}: the tank must be H1, H2 or H3, e.g. 'H3=0.20'"
+            )
         try:
             level = float(val)
         except ValueError:
-            raise SetpointError(f"set point {spec!r}: {val.strip()!r} is not a number of metres") from None
+            raise SetpointError(
+                f"set point {spec!r}: {val.strip()!r} is not a number of metres"
+            ) from None
         return equilibrium(p, int(key[1]), level, h_limit)
     parts = [s for s in text.replace(";", ",").split(",") if s.strip()]
     try:
@@ -452,7 +500,9 @@ def setpoint_from_spec(spec: str, p: PlantParams, h_limit: float | None = None, 
             f"set point {spec!r} is neither 'H<i>=<level>' nor three comma-separated levels in metres"
         ) from None
     if len(values) != 3:
-        raise SetpointError(f"set point {spec!r}: a full set point needs 3 levels, got {len(values)}")
+        raise SetpointError(
+            f"set point {spec!r}: a full set point needs 3 levels, got {len(values)}"
+        )
     return equilibrium_from_levels(p, values, tol=tol, h_limit=h_limit)
 
 
@@ -502,13 +552,17 @@ def linearize(p: PlantParams, h0: ArrayLike, u0: float) -> Linearization:
     f = casadi_rhs(p)
     h = ca.SX.sym("h", 3)
     u = ca.SX.sym("u")
-    jac = ca.Function("linearization", [h, u], [ca.jacobian(f(h, u), h), ca.jacobian(f(h, u), u), f(h, u)])
+    jac = ca.Function(
+        "linearization", [h, u], [ca.jacobian(f(h, u), h), ca.jacobian(f(h, u), u), f(h, u)]
+    )
     h0 = np.asarray(h0, dtype=float).reshape(3)
     A, B, f0 = (np.array(m, dtype=float) for m in jac(h0, float(u0)))
     return Linearization(A=A, B=B.reshape(3, 1), f0=f0.reshape(3), h0=h0, u0=float(u0))
 
 
-def discretize(A: ArrayLike, B: ArrayLike, dt: float, f0: ArrayLike | None = None) -> tuple[FloatArray, FloatArray, FloatArray]:
+def discretize(
+    A: ArrayLike, B: ArrayLike, dt: float, f0: ArrayLike | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Zero-order-hold discretisation over ``dt``: ``x+ = Ad x + Bd du + cd``.
 
     Exact for the linear system (matrix exponential of the augmented matrix).

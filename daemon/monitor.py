@@ -42,15 +42,19 @@ def exposure_warning(table: str, host: str, port: int) -> str | None:
     """The start-up warning for a listener on an address that other machines reach, or None."""
     if is_local(host):
         return None
-    return (f"[{table}] listens on {host}:{port}, which other machines can reach (no authentication); "
-            f"set {table}.host = \"127.0.0.1\" and connect through an SSH tunnel or a reverse proxy (README)")
+    return (
+        f"[{table}] listens on {host}:{port}, which other machines can reach (no authentication); "
+        f'set {table}.host = "127.0.0.1" and connect through an SSH tunnel or a reverse proxy (README)'
+    )
 
 
 def listen_error(table: str, host: str, port: int, reason: str, flag: str) -> ConfigError:
     """The configuration error of a listener that cannot bind (port in use, address not on this host)."""
-    return ConfigError(f"{table}.host = {host!r}, {table}.port = {port}: cannot listen there ({reason}); "
-                       f"choose a free port or an address of this host ([{table}] host/port{flag}), or stop the "
-                       f"program that holds the port")
+    return ConfigError(
+        f"{table}.host = {host!r}, {table}.port = {port}: cannot listen there ({reason}); "
+        f"choose a free port or an address of this host ([{table}] host/port{flag}), or stop the "
+        f"program that holds the port"
+    )
 
 
 class Monitoring:
@@ -78,12 +82,16 @@ class Monitoring:
                 self.live = LiveServer(s.live, self.service._handle, aio)
                 self.live.start()
                 self.service.recorder.taps.append(self.live.publish)
-                log.info("live view on %s (Foxglove: Open connection, Foxglove WebSocket)", self.live.url)
+                log.info(
+                    "live view on %s (Foxglove: Open connection, Foxglove WebSocket)", self.live.url
+                )
         except ConfigError:
             self.stop()
             raise
         for table, server in (("metrics", self.metrics), ("live", self.live)):
-            if server is not None and (warning := exposure_warning(table, server.host, server.port)):
+            if server is not None and (
+                warning := exposure_warning(table, server.host, server.port)
+            ):
                 log.warning(warning)
 
     def stop(self) -> None:

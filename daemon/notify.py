@@ -30,7 +30,9 @@ class Notifier:
         pid = env.get("WATCHDOG_PID", "")
         mine = not pid or pid == str(os.getpid())
         #: the watchdog timeout systemd expects pings within (s), or None
-        self.watchdog_s = int(usec) / 1e6 if enabled and usec.isdigit() and int(usec) > 0 and mine else None
+        self.watchdog_s = (
+            int(usec) / 1e6 if enabled and usec.isdigit() and int(usec) > 0 and mine else None
+        )
 
     @property
     def active(self) -> bool:

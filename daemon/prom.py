@@ -30,8 +30,16 @@ if TYPE_CHECKING:
     from daemon.metrics import Histogram as LoopHistogram
     from daemon.service import Service
 
-__all__ = ["MetricsSettings", "MetricsServer", "EventCounts", "Snapshot", "read_snapshot", "TankdCollector",
-           "LATENESS_BUCKETS_US", "DURATION_BUCKETS_US"]
+__all__ = [
+    "MetricsSettings",
+    "MetricsServer",
+    "EventCounts",
+    "Snapshot",
+    "read_snapshot",
+    "TankdCollector",
+    "LATENESS_BUCKETS_US",
+    "DURATION_BUCKETS_US",
+]
 
 #: bucket bounds (µs) of ``tankd_lateness_seconds``
 LATENESS_BUCKETS_US = (10, 25, 50, 100, 150, 250, 500, 1000, 2500, 5000, 10000, 25000, 100000)
@@ -56,8 +64,15 @@ class MetricsSettings:
     port: int = 9108
 
     def __post_init__(self) -> None:
-        check(bool(self.host), "metrics.host", self.host, "an address of this host, e.g. '127.0.0.1'")
-        check(0 <= self.port <= 65535, "metrics.port", self.port, "a TCP port 1..65535 (0: any free port)")
+        check(
+            bool(self.host), "metrics.host", self.host, "an address of this host, e.g. '127.0.0.1'"
+        )
+        check(
+            0 <= self.port <= 65535,
+            "metrics.port",
+            self.port,
+            "a TCP port 1..65535 (0: any free port)",
+        )
 
 
 class EventCounts:
@@ -124,8 +139,10 @@ def _histogram(stats: LoopHistogram, bounds_us: Sequence[int]) -> Histogram:
     """
     cum = np.cumsum(stats.bins)
     total = int(cum[-1])
-    counts = [int(cum[stats._index(b) - 1]) if b > 0 else 0 for b in bounds_us]  # noqa: SLF001 - the bin layout
-    buckets = [(repr(b / 1e6), float(c)) for b, c in zip(bounds_us, counts)] + [("+Inf", float(total))]
+    counts = [int(cum[stats._index(b) - 1]) if b > 0 else 0 for b in bounds_us]
+    buckets = [(repr(b / 1e6), float(c)) for b, c in zip(bounds_us, counts)] + [
+        ("+Inf", float(total))
+    ]
     return Histogram(buckets, stats.total_us / 1e6)
 
 
@@ -180,10 +197,17 @@ class TankdCollector:
 
     def collect(self) -> Iterator[Any]:
         """Yield the metric families (called by the HTTP thread at each scrape)."""
-        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+        from prometheus_client.core import (
+            CounterMetricFamily,
+            GaugeMetricFamily,
+            HistogramMetricFamily,
+        )
 
-        yield GaugeMetricFamily("tankd_uptime_seconds", "time since the service activated (s)",
-                                value=time.monotonic() - self.started)
+        yield GaugeMetricFamily(
+            "tankd_uptime_seconds",
+            "time since the service activated (s)",
+            value=time.monotonic() - self.started,
+        )
         s = read_snapshot(self.service)
         if s is None:
             return
@@ -191,12 +215,17 @@ class TankdCollector:
             ("tankd_steps", "control cycles run", s.steps),
             ("tankd_overruns", "cycles that ended past the next deadline", s.overruns),
             ("tankd_skipped_ticks", "ticks skipped after overruns", s.skipped_ticks),
-            ("tankd_reconnects", "links to the plant restored by the driver", self.events.reconnects),
+            (
+                "tankd_reconnects",
+                "links to the plant restored by the driver",
+                self.events.reconnects,
+            ),
         )
         for name, doc, value in counters:
             yield CounterMetricFamily(name, doc, value=value)
-        dropped = CounterMetricFamily("tankd_dropped_records", "records the recorder dropped (queue full)",
-                                      labels=["kind"])
+        dropped = CounterMetricFamily(
+            "tankd_dropped_records", "records the recorder dropped (queue full)", labels=["kind"]
+        )
         dropped.add_metric(["step"], s.dropped_steps)
         dropped.add_metric(["event"], s.dropped_events)
         yield dropped
@@ -204,47 +233,75 @@ class TankdCollector:
             ("tankd_events", "events written to the log, by kind", "kind", self.events.events),
             ("tankd_interlocks", "interlocks entered, by state", "state", self.events.interlocks),
             ("tankd_faults", "faults, by problem", "problem", self.events.faults),
-            ("tankd_design_swaps", "set points and controllers swapped in, by kind", "kind", self.events.swaps),
+            (
+                "tankd_design_swaps",
+                "set points and controllers swapped in, by kind",
+                "kind",
+                self.events.swaps,
+            ),
         ):
             family = CounterMetricFamily(name, doc, labels=[label])
             for key, value in sorted(dict(counts).items()):
                 family.add_metric([key], value)
             yield family
-        levels = GaugeMetricFamily("tankd_level_meters", "measured levels (m); NaN when not a number", labels=["tank"])
-        setpoint = GaugeMetricFamily("tankd_setpoint_meters", "set point in force (m)", labels=["tank"])
+        levels = GaugeMetricFamily(
+            "tankd_level_meters", "measured levels (m); NaN when not a number", labels=["tank"]
+        )
+        setpoint = GaugeMetricFamily(
+            "tankd_setpoint_meters", "set point in force (m)", labels=["tank"]
+        )
         for i in range(3):
             levels.add_metric([str(i + 1)], _num(s.h[i]))
             setpoint.add_metric([str(i + 1)], s.h_ref[i])
         yield levels
         yield setpoint
         if s.h_true is not None:
-            true = GaugeMetricFamily("tankd_true_level_meters", "true levels (m), when the plant knows them (FMU)",
-                                     labels=["tank"])
+            true = GaugeMetricFamily(
+                "tankd_true_level_meters",
+                "true levels (m), when the plant knows them (FMU)",
+                labels=["tank"],
+            )
             for i in range(3):
                 true.add_metric([str(i + 1)], _num(s.h_true[i]))
             yield true
-        yield GaugeMetricFamily("tankd_setpoint_volts", "equilibrium pump voltage of the set point (V)", value=s.u_ref)
-        yield GaugeMetricFamily("tankd_pump_volts", "applied pump voltage (V); NaN while the pump is stopped",
-                                value=_num(s.u))
+        yield GaugeMetricFamily(
+            "tankd_setpoint_volts", "equilibrium pump voltage of the set point (V)", value=s.u_ref
+        )
+        yield GaugeMetricFamily(
+            "tankd_pump_volts",
+            "applied pump voltage (V); NaN while the pump is stopped",
+            value=_num(s.u),
+        )
         yield GaugeMetricFamily("tankd_period_seconds", "loop period (s)", value=s.period_s)
-        state = GaugeMetricFamily("tankd_interlock_state", "1 for the interlock state in force", labels=["state"])
+        state = GaugeMetricFamily(
+            "tankd_interlock_state", "1 for the interlock state in force", labels=["state"]
+        )
         for name in _INTERLOCK_STATES:
             state.add_metric([name], 1.0 if s.interlock == name else 0.0)
         yield state
-        info = GaugeMetricFamily("tankd_controller_info", "the controller in force", labels=["controller"])
+        info = GaugeMetricFamily(
+            "tankd_controller_info", "the controller in force", labels=["controller"]
+        )
         info.add_metric([s.controller], 1.0)
         yield info
         live = self.service.monitoring.live
         if live is not None:
-            sent = CounterMetricFamily("tankd_live_messages", "messages handed to the live view's clients, by topic",
-                                       labels=["topic"])
+            sent = CounterMetricFamily(
+                "tankd_live_messages",
+                "messages handed to the live view's clients, by topic",
+                labels=["topic"],
+            )
             for topic, count in dict(live.sent).items():
                 sent.add_metric([topic], count)
             yield sent
-            yield CounterMetricFamily("tankd_live_downsampled", "/tank/step messages left out by live.max_rate_hz",
-                                      value=live.downsampled)
-            yield CounterMetricFamily("tankd_live_failures", "messages the live view failed to send",
-                                      value=live.failures)
+            yield CounterMetricFamily(
+                "tankd_live_downsampled",
+                "/tank/step messages left out by live.max_rate_hz",
+                value=live.downsampled,
+            )
+            yield CounterMetricFamily(
+                "tankd_live_failures", "messages the live view failed to send", value=live.failures
+            )
         for name, doc, hist in (
             ("tankd_lateness_seconds", "wake-up time after the cycle's deadline (s)", s.lateness),
             ("tankd_compute_seconds", "time in the controller's update (s)", s.compute),
@@ -281,9 +338,13 @@ class MetricsServer:
         registry = CollectorRegistry(auto_describe=False)
         registry.register(TankdCollector(self.service, self.events))  # type: ignore[arg-type]
         try:
-            self._httpd, _ = start_http_server(self.settings.port, addr=self.settings.host, registry=registry)
+            self._httpd, _ = start_http_server(
+                self.settings.port, addr=self.settings.host, registry=registry
+            )
         except OSError as exc:
-            raise listen_error("metrics", self.settings.host, self.settings.port, exc.strerror or str(exc), "") from None
+            raise listen_error(
+                "metrics", self.settings.host, self.settings.port, exc.strerror or str(exc), ""
+            ) from None
         self.port = self._httpd.server_port
 
     def stop(self) -> None:

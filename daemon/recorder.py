@@ -62,7 +62,11 @@ __all__ = ["RecorderSettings", "Recorder", "RecorderState", "log_file_name"]
 
 log = logging.getLogger(__name__)
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 #: longest sleep of the writer thread when the queue is empty (s)
 _POLL_S = 0.02
 #: records written before the writer lets the loop thread have the interpreter lock again
@@ -116,12 +120,42 @@ class RecorderSettings:
             self.flush_interval_s,
             "a number of seconds in (0, 1.0]: a crash must lose at most 1 s of records",
         )
-        check(self.rotate_bytes >= 0, "recorder.rotate_bytes", self.rotate_bytes, "0 (off) or a size in bytes > 0")
-        check(self.rotate_s >= 0.0, "recorder.rotate_s", self.rotate_s, "0 (off) or an age in seconds > 0")
-        check(self.compression in _COMPRESSION, "recorder.compression", self.compression, "'zstd', 'lz4' or 'none'")
-        check(self.chunk_size >= 1024, "recorder.chunk_size", self.chunk_size, "a size in bytes >= 1024")
-        check(self.when_full in ("drop", "wait"), "recorder.when_full", self.when_full, "'drop' or 'wait'")
-        check(self.retry_interval_s > 0, "recorder.retry_interval_s", self.retry_interval_s, "a time in seconds > 0")
+        check(
+            self.rotate_bytes >= 0,
+            "recorder.rotate_bytes",
+            self.rotate_bytes,
+            "0 (off) or a size in bytes > 0",
+        )
+        check(
+            self.rotate_s >= 0.0,
+            "recorder.rotate_s",
+            self.rotate_s,
+            "0 (off) or an age in seconds > 0",
+        )
+        check(
+            self.compression in _COMPRESSION,
+            "recorder.compression",
+            self.compression,
+            "'zstd', 'lz4' or 'none'",
+        )
+        check(
+            self.chunk_size >= 1024,
+            "recorder.chunk_size",
+            self.chunk_size,
+            "a size in bytes >= 1024",
+        )
+        check(
+            self.when_full in ("drop", "wait"),
+            "recorder.when_full",
+            self.when_full,
+            "'drop' or 'wait'",
+        )
+        check(
+            self.retry_interval_s > 0,
+            "recorder.retry_interval_s",
+            self.retry_interval_s,
+            "a time in seconds > 0",
+        )
 
 
 def log_file_name(when: float, pid: int, n: int = 0) -> str:
@@ -206,18 +240,28 @@ class _File:
 
     def _start(self, settings: RecorderSettings, metadata: dict[str, str]) -> None:
         self.writer = Writer(
-            self.stream, chunk_size=settings.chunk_size, compression=_COMPRESSION[settings.compression]
+            self.stream,
+            chunk_size=settings.chunk_size,
+            compression=_COMPRESSION[settings.compression],
         )
         self.writer.start(profile="", library=f"tankd {__version__}; {LIBRARY_IDENTIFIER}")
         self.writer.add_metadata(METADATA_NAME, metadata)
-        step_schema = self.writer.register_schema(STEP_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(STEP_SCHEMA))
+        step_schema = self.writer.register_schema(
+            STEP_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(STEP_SCHEMA)
+        )
         event_schema = self.writer.register_schema(
             EVENT_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(EVENT_SCHEMA)
         )
-        self.step_channel = self.writer.register_channel(STEP_TOPIC, MessageEncoding.JSON, step_schema)
-        self.event_channel = self.writer.register_channel(EVENT_TOPIC, MessageEncoding.JSON, event_schema)
+        self.step_channel = self.writer.register_channel(
+            STEP_TOPIC, MessageEncoding.JSON, step_schema
+        )
+        self.event_channel = self.writer.register_channel(
+            EVENT_TOPIC, MessageEncoding.JSON, event_schema
+        )
 
-    def add(self, channel: int, ns: int, data: bytes, sequence: int = 0, step: bool = False) -> None:
+    def add(
+        self, channel: int, ns: int, data: bytes, sequence: int = 0, step: bool = False
+    ) -> None:
         """Add one message; once a chunk containing it is on disk, nothing is pending."""
         self.pending += 1
         self.pending_steps += step
@@ -330,9 +374,13 @@ class Recorder:
     def health(self) -> dict[str, Any]:
         """The recorder's state for the status reply (plain JSON types)."""
         out = self._outage
-        return {"state": self.state.value, "lost": self.lost, "queue_full_drops": self.dropped_steps + self.dropped_events,
-                "last_error": self.last_error, "failing_since_s": None if out is None else
-                round(time.monotonic() - out.since, 3)}
+        return {
+            "state": self.state.value,
+            "lost": self.lost,
+            "queue_full_drops": self.dropped_steps + self.dropped_events,
+            "last_error": self.last_error,
+            "failing_since_s": None if out is None else round(time.monotonic() - out.since, 3),
+        }
 
     # -- the loop's side -------------------------------------------------------------
 
@@ -383,7 +431,9 @@ class Recorder:
         if not self._running:
             raise RuntimeError("the recorder is not open")
         path = self._new_path()
-        self._queue.append((_ROTATE, path, time.time_ns()))  # past the bound: a rotation is never dropped
+        self._queue.append(
+            (_ROTATE, path, time.time_ns())
+        )  # past the bound: a rotation is never dropped
         return path
 
     def close(self) -> Path:
@@ -399,7 +449,11 @@ class Recorder:
         if self.error is not None:
             log.error("the recorder failed; %s may be unfinished: %s", self.path, self.error)
         if self.lost:
-            log.error("the recorder lost %d record(s) to write errors (last: %s)", self.lost, self.last_error)
+            log.error(
+                "the recorder lost %d record(s) to write errors (last: %s)",
+                self.lost,
+                self.last_error,
+            )
         return self.path
 
     def _wait_for_room(self) -> bool:
@@ -449,7 +503,9 @@ class Recorder:
                 if q:
                     for _ in range(min(len(q), _BATCH)):
                         self._take(*q.popleft())
-                    time.sleep(0)  # a point where the loop thread, if it waits, takes the interpreter lock
+                    time.sleep(
+                        0
+                    )  # a point where the loop thread, if it waits, takes the interpreter lock
                 elif self._closing:
                     break
                 else:
@@ -459,7 +515,10 @@ class Recorder:
                     if now >= self._outage.next_retry:
                         self._resume(now)
                     continue
-                if self.dropped_steps + self.dropped_events > self._reported_drops and len(q) <= self._size // 2:
+                if (
+                    self.dropped_steps + self.dropped_events > self._reported_drops
+                    and len(q) <= self._size // 2
+                ):
                     self._guard(self._report_drops)
                 if now >= next_flush:
                     f = self._file
@@ -529,14 +588,24 @@ class Recorder:
         name = errno.errorcode.get(exc.errno or 0, "OSError")
         self.last_error = f"{name}: {exc.strerror or exc}"
         now = time.monotonic()
-        self._outage = _Outage(error=self.last_error, since=now, next_retry=now + self.settings.retry_interval_s,
-                               steps=pending_steps, events=pending_events,
-                               t_first=f.pending_t_first if f is not None and pending_steps else None,
-                               t_last=self._last_t if pending_steps else None)
+        self._outage = _Outage(
+            error=self.last_error,
+            since=now,
+            next_retry=now + self.settings.retry_interval_s,
+            steps=pending_steps,
+            events=pending_events,
+            t_first=f.pending_t_first if f is not None and pending_steps else None,
+            t_last=self._last_t if pending_steps else None,
+        )
         self.state = RecorderState.FAILED
-        log.error("recorder: cannot write %s (%s): %d record(s) of its last chunk lost; the part written stays "
-                  "readable; counting lost records and retrying every %g s", self.path, self.last_error,
-                  pending_steps + pending_events, self.settings.retry_interval_s)
+        log.error(
+            "recorder: cannot write %s (%s): %d record(s) of its last chunk lost; the part written stays "
+            "readable; counting lost records and retrying every %g s",
+            self.path,
+            self.last_error,
+            pending_steps + pending_events,
+            self.settings.retry_interval_s,
+        )
 
     def _resume(self, now: float) -> None:
         """Try a new file; on success its first event says what the outage lost."""
@@ -547,22 +616,42 @@ class Recorder:
             f = self._open_raw(path)
         except OSError as exc:
             path.unlink(missing_ok=True)
-            self.last_error = f"{errno.errorcode.get(exc.errno or 0, 'OSError')}: {exc.strerror or exc}"
+            self.last_error = (
+                f"{errno.errorcode.get(exc.errno or 0, 'OSError')}: {exc.strerror or exc}"
+            )
             out.next_retry = now + self.settings.retry_interval_s
             return
         self._file, self._outage = f, None
         self.state = RecorderState.OK
         lost = out.lost
-        self._guard(lambda: self._write_event({
-            "kind": "dropped", "t": out.t_first,
-            "message": f"{lost} record(s) lost to a write error ({out.error}) between t={out.t_first} and "
-                       f"t={out.t_last} s; logging resumed in {path.name}",
-            "count": lost, "total": self.dropped, "steps": out.steps, "events": out.events, "cause": out.error,
-            "t_first": out.t_first, "t_last": out.t_last, "outage_s": round(now - out.since, 3)}, time.time_ns()))
+        self._guard(
+            lambda: self._write_event(
+                {
+                    "kind": "dropped",
+                    "t": out.t_first,
+                    "message": f"{lost} record(s) lost to a write error ({out.error}) between t={out.t_first} and "
+                    f"t={out.t_last} s; logging resumed in {path.name}",
+                    "count": lost,
+                    "total": self.dropped,
+                    "steps": out.steps,
+                    "events": out.events,
+                    "cause": out.error,
+                    "t_first": out.t_first,
+                    "t_last": out.t_last,
+                    "outage_s": round(now - out.since, 3),
+                },
+                time.time_ns(),
+            )
+        )
         if self._outage is None:
             self._guard(lambda: f.flush(self.settings.fsync))
         if self._outage is None:
-            log.warning("recorder: logging resumed in %s after losing %d record(s) (%s)", path, lost, out.error)
+            log.warning(
+                "recorder: logging resumed in %s after losing %d record(s) (%s)",
+                path,
+                lost,
+                out.error,
+            )
 
     def _write_step(self, record: dict[str, Any], ns: int) -> None:
         f = self._file
@@ -615,10 +704,24 @@ class Recorder:
     def _switch(self, path: Path) -> None:
         f = self._file
         assert f is not None
-        self._write_event({"kind": "rotate", "message": f"continued in {path.name}", "t": None, "next": path.name},
-                          time.time_ns())
+        self._write_event(
+            {
+                "kind": "rotate",
+                "message": f"continued in {path.name}",
+                "t": None,
+                "next": path.name,
+            },
+            time.time_ns(),
+        )
         f.finish(self.settings.fsync)
         self._file = None
         self._file = self._open_raw(path)
-        self._write_event({"kind": "rotate", "message": f"continues {f.path.name}", "t": None,
-                           "previous": f.path.name}, time.time_ns())
+        self._write_event(
+            {
+                "kind": "rotate",
+                "message": f"continues {f.path.name}",
+                "t": None,
+                "previous": f.path.name,
+            },
+            time.time_ns(),
+        )

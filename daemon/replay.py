@@ -129,7 +129,9 @@ def _stream_records(data: bytes) -> tuple[list[Any], int]:
     cut = MAGIC_SIZE
     for start, end in _scan_complete_records(data):
         try:
-            record = next(StreamReader(io.BytesIO(data[start:end]), skip_magic=True, emit_chunks=True).records)
+            record = next(
+                StreamReader(io.BytesIO(data[start:end]), skip_magic=True, emit_chunks=True).records
+            )
             records = breakup_chunk(record) if isinstance(record, Chunk) else [record]
         except (McapError, struct.error, ValueError, EOFError):
             break
@@ -144,9 +146,13 @@ def _stream_records(data: bytes) -> tuple[list[Any], int]:
 
 def _check_header(path: Path, data_head: bytes, size: int) -> None:
     if size == 0:
-        raise LogError(f"{path} is empty (0 bytes): not a tankd log; give an MCAP file written by tankd run")
+        raise LogError(
+            f"{path} is empty (0 bytes): not a tankd log; give an MCAP file written by tankd run"
+        )
     if not data_head.startswith(_MAGIC):
-        raise LogError(f"{path} is not an MCAP file (it does not start with the MCAP magic); give a tankd .mcap log")
+        raise LogError(
+            f"{path} is not an MCAP file (it does not start with the MCAP magic); give a tankd .mcap log"
+        )
 
 
 def _read_finished(fh: Any) -> list[Any] | None:
@@ -169,7 +175,9 @@ def _read_finished(fh: Any) -> list[Any] | None:
         records += [m for _, _, m in reader.iter_messages(log_time_order=False)]
     else:  # finished without a summary: the reader scans the data section
         fh.seek(0)
-        records += [r for r in StreamReader(fh).records if isinstance(r, (Schema, Channel, Message))]
+        records += [
+            r for r in StreamReader(fh).records if isinstance(r, (Schema, Channel, Message))
+        ]
     return records
 
 
@@ -186,7 +194,9 @@ def read_log(path: str | Path) -> Log:
             _check_header(path, fh.read(len(_MAGIC)), size)
             fh.seek(0)
             records = _read_finished(fh)
-            log = Log(path=path, metadata={}, steps=[], events=[], complete=records is not None, size=size)
+            log = Log(
+                path=path, metadata={}, steps=[], events=[], complete=records is not None, size=size
+            )
             if records is None:
                 fh.seek(0)
                 records, log.cut_offset = _stream_records(fh.read())
@@ -204,10 +214,14 @@ def read_log(path: str | Path) -> Log:
         elif isinstance(rec, Message):
             log.messages.append(rec)
     if not raw and not log.complete:
-        raise LogError(f"{path} is cut before its '{METADATA_NAME}' metadata record ({size} bytes readable up to "
-                       f"offset {log.cut_offset}): nothing to recover")
+        raise LogError(
+            f"{path} is cut before its '{METADATA_NAME}' metadata record ({size} bytes readable up to "
+            f"offset {log.cut_offset}): nothing to recover"
+        )
     if not raw:
-        raise LogError(f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file but not a tankd log")
+        raise LogError(
+            f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file but not a tankd log"
+        )
     log.raw_metadata = raw
     try:
         log.metadata = decode_metadata(raw)
@@ -227,8 +241,10 @@ def read_log(path: str | Path) -> Log:
             try:
                 sink.append(json.loads(m.data))
             except ValueError as exc:
-                raise LogError(f"{path}: message {i} on {topics[m.channel_id]} is not valid JSON ({exc}): "
-                               f"the file is damaged") from None
+                raise LogError(
+                    f"{path}: message {i} on {topics[m.channel_id]} is not valid JSON ({exc}): "
+                    f"the file is damaged"
+                ) from None
     return log
 
 
@@ -240,7 +256,9 @@ def _num(v: Any) -> float:
 
 
 def _triples(rows: Sequence[Any]) -> np.ndarray:
-    return np.array([[_num(x) for x in r] if r is not None else [math.nan] * 3 for r in rows], dtype=float).reshape(-1, 3)
+    return np.array(
+        [[_num(x) for x in r] if r is not None else [math.nan] * 3 for r in rows], dtype=float
+    ).reshape(-1, 3)
 
 
 def step_arrays(log: Log) -> dict[str, np.ndarray]:
@@ -275,16 +293,41 @@ def log_metrics(log: Log) -> dict[str, Any]:
     ts = (log.metadata.get("config") or {}).get("loop", {}).get("period")
     if len(log.steps):
         out.update(
-            run_metrics(a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], a["u"], a["u_cmd"],
-                        a["compute_us"], a["lateness_us"], ts=ts)
+            run_metrics(
+                a["t"],
+                a["h_true"] if has_true else a["h"],
+                a["h_ref"],
+                a["u"],
+                a["u_cmd"],
+                a["compute_us"],
+                a["lateness_us"],
+                ts=ts,
+            )
         )
-        tanks = [ev.get("tank", 0) for ev in log.events
-                 if ev.get("kind") == "start" or (ev.get("kind") == "setpoint" and ev.get("phase") == "applied")]
+        tanks = [
+            ev.get("tank", 0)
+            for ev in log.events
+            if ev.get("kind") == "start"
+            or (ev.get("kind") == "setpoint" and ev.get("phase") == "applied")
+        ]
         out["named_tank"] = tanks[-1] if tanks else 0
-        out["named_offset_m"] = named_offset(a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], out["named_tank"])
+        out["named_offset_m"] = named_offset(
+            a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], out["named_tank"]
+        )
     else:
-        out.update({"steps": 0, "ise": math.nan, "iae": math.nan, "tv_u": 0.0, "final_offset_m": math.nan,
-                    "duration_s": 0.0, "lateness_us_p99": math.nan, "compute_us_p50": math.nan, "responses": []})
+        out.update(
+            {
+                "steps": 0,
+                "ise": math.nan,
+                "iae": math.nan,
+                "tv_u": 0.0,
+                "final_offset_m": math.nan,
+                "duration_s": 0.0,
+                "lateness_us_p99": math.nan,
+                "compute_us_p50": math.nan,
+                "responses": [],
+            }
+        )
     k = a["k"]
     out["k_gaps"] = int(np.count_nonzero(np.diff(k) != 1)) if len(k) > 1 else 0
     out.update(event_metrics(log.events))
@@ -304,13 +347,23 @@ def _rebuild_setpoints(log: Log, params: Any) -> tuple[dict[tuple[float, ...], A
     candidate is exact when its levels (and the event's ``u_ref``, when logged) equal the
     logged ones bit for bit.
     """
-    from daemon.model import Equilibrium, equilibrium, equilibrium_from_levels, inflow, setpoint_from_spec
+    from daemon.model import (
+        Equilibrium,
+        equilibrium,
+        equilibrium_from_levels,
+        inflow,
+        setpoint_from_spec,
+    )
     from daemon.scenarios import get_scenario
 
     service = (log.metadata.get("config") or {}).get("service", {})
     specs = [ev.get("spec") for ev in log.events if ev.get("kind") == "setpoint"]
     specs.append(service.get("setpoint"))
-    u_refs = {tuple(ev["h_ref"]): ev.get("u_ref") for ev in log.events if ev.get("kind") == "setpoint" and "h_ref" in ev}
+    u_refs = {
+        tuple(ev["h_ref"]): ev.get("u_ref")
+        for ev in log.events
+        if ev.get("kind") == "setpoint" and "h_ref" in ev
+    }
     candidates: list[Any] = []
     if service.get("scenario"):
         try:
@@ -334,7 +387,9 @@ def _rebuild_setpoints(log: Log, params: Any) -> tuple[dict[tuple[float, ...], A
                 local.append(equilibrium(params, tank, h_ref[tank - 1]))
             except ValueError:
                 pass
-        match = next((eq for eq in local if eq.h == h_ref and (u_ref is None or eq.u == u_ref)), None)
+        match = next(
+            (eq for eq in local if eq.h == h_ref and (u_ref is None or eq.u == u_ref)), None
+        )
         if match is None:
             exact = False
             if u_ref is not None:
@@ -352,8 +407,12 @@ def _logged_redesigns(log: Log) -> dict[int, list[tuple[Any, Any]]]:
     out: dict[int, list[tuple[Any, Any]]] = {}
     for ev in log.events:
         if ev.get("kind") == "redesign" and ev.get("phase") == "applied":
-            target = Equilibrium(h=tuple(ev["h_target"]), u=ev["u_target"], q=ev["q_target"], tank=ev["tank"])
-            out.setdefault(int(ev["k"]), []).append((PlantParams.from_mapping(ev["params"]), target))
+            target = Equilibrium(
+                h=tuple(ev["h_target"]), u=ev["u_target"], q=ev["q_target"], tank=ev["tank"]
+            )
+            out.setdefault(int(ev["k"]), []).append(
+                (PlantParams.from_mapping(ev["params"]), target)
+            )
     return out
 
 
@@ -369,21 +428,36 @@ def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
     from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
     from daemon.model import PlantParams
 
-    result: dict[str, Any] = {"ok": False, "max_abs_diff_v": None, "steps_compared": 0, "first_mismatch_k": None}
+    result: dict[str, Any] = {
+        "ok": False,
+        "max_abs_diff_v": None,
+        "steps_compared": 0,
+        "first_mismatch_k": None,
+    }
     config = log.metadata.get("config") or {}
     if "controller" not in config or "plant" not in config:
-        result["reason"] = "the log's metadata has no [controller] or [plant] configuration to rebuild the controller from"
+        result["reason"] = (
+            "the log's metadata has no [controller] or [plant] configuration to rebuild the controller from"
+        )
         return result
     t0 = time.perf_counter()
     try:
         params = PlantParams.from_mapping(config["plant"])
         names = sorted({r["controller"] for r in log.steps if r.get("u_cmd") is not None})
-        est = load_section(EstimatorSettings, config.get("estimator", {"kind": "none"}), "estimator")
+        est = load_section(
+            EstimatorSettings, config.get("estimator", {"kind": "none"}), "estimator"
+        )
         loop_t = config.get("loop", {})
         period, h_limit = float(loop_t.get("period", 0.01)), float(loop_t.get("high_limit", 0.34))
         controllers = {
-            name: with_estimator(make_controller(name, config["controller"], params), est, params, period, h_limit,
-                                 DesignMode.SCRIPTED)
+            name: with_estimator(
+                make_controller(name, config["controller"], params),
+                est,
+                params,
+                period,
+                h_limit,
+                DesignMode.SCRIPTED,
+            )
             for name in names
         }
         redesigns = _logged_redesigns(log)
@@ -393,7 +467,9 @@ def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
                 ctrl.prepare(ref)
             ctrl.reset()
     except Exception as exc:  # any failure to rebuild is the answer, with its reason
-        result["reason"] = f"the design cannot be rebuilt from the log's configuration: {type(exc).__name__}: {exc}"
+        result["reason"] = (
+            f"the design cannot be rebuilt from the log's configuration: {type(exc).__name__}: {exc}"
+        )
         return result
     for ev in log.events:
         logged_key = ev.get("design_key") if ev.get("kind") == "setpoint" else None
@@ -459,17 +535,28 @@ def recover_log(log: Log, out: Path) -> Path:
         w.add_metadata(METADATA_NAME, log.raw_metadata)
         w.add_metadata(
             "tankd.recovery",
-            {"source": log.path.name, "cut_offset": str(log.cut_offset), "source_size": str(log.size),
-             "records": str(log.records)},
+            {
+                "source": log.path.name,
+                "cut_offset": str(log.cut_offset),
+                "source_size": str(log.size),
+                "records": str(log.records),
+            },
         )
         schema_ids = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in log.schemas}
         channel_ids = {
-            c.id: w.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata))
+            c.id: w.register_channel(
+                c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
+            )
             for c in log.channels
         }
         for m in log.messages:
-            w.add_message(channel_ids[m.channel_id], log_time=m.log_time, data=m.data,
-                          publish_time=m.publish_time, sequence=m.sequence)
+            w.add_message(
+                channel_ids[m.channel_id],
+                log_time=m.log_time,
+                data=m.data,
+                publish_time=m.publish_time,
+                sequence=m.sequence,
+            )
         w.finish()
     return out
 
@@ -523,7 +610,9 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise LogError("--plot needs matplotlib: install it with pip install 'tankd[plot]'") from None
+        raise LogError(
+            "--plot needs matplotlib: install it with pip install 'tankd[plot]'"
+        ) from None
     fig, axes = plt.subplots(4, 1, figsize=(9, 11), constrained_layout=True)
     ax_h, ax_u, ax_v, ax_l = axes
     ax_u.sharex(ax_h)
@@ -535,7 +624,7 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
         tag = f" ({log.path.stem})" if len(logs) > 1 else ""
         levels = a["h_true"] if np.all(np.isfinite(a["h_true"])) and len(a["t"]) else a["h"]
         for j in range(3):
-            line, = ax_h.plot(a["t"], levels[:, j], ls, lw=1.2, label=f"H{j + 1}{tag}")
+            (line,) = ax_h.plot(a["t"], levels[:, j], ls, lw=1.2, label=f"H{j + 1}{tag}")
             ax_h.plot(a["t"], a["h_ref"][:, j], ":", lw=0.9, color=line.get_color())
         ax_u.plot(a["t"], a["u"], ls, lw=1.0, label=f"u applied{tag}")
         ax_u.plot(a["t"], a["u_cmd"], ls, lw=0.6, alpha=0.6, label=f"u_cmd{tag}")
@@ -549,8 +638,14 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
     ax_u.set(ylabel="pump (V)", title="control signal")
     ax_v.set(ylabel="cost", xlabel="t (s)", title="value function along the trajectory")
     if not ax_v.lines:
-        ax_v.text(0.5, 0.5, "no 'cost' in the controller diagnostics", ha="center", va="center",
-                  transform=ax_v.transAxes)
+        ax_v.text(
+            0.5,
+            0.5,
+            "no 'cost' in the controller diagnostics",
+            ha="center",
+            va="center",
+            transform=ax_v.transAxes,
+        )
     ax_l.set(xlabel="lateness (µs)", ylabel="cycles", title="wake-up lateness")
     for ax in axes:
         if ax.get_legend_handles_labels()[0]:
@@ -578,7 +673,11 @@ def _fmt(v: Any, digits: int = 4) -> str:
     if isinstance(v, float):
         if math.isnan(v):
             return "-"
-        return f"{v:.{digits}g}" if abs(v) < 1e-3 or abs(v) >= 1e5 else f"{v:.{digits}f}".rstrip("0").rstrip(".")
+        return (
+            f"{v:.{digits}g}"
+            if abs(v) < 1e-3 or abs(v) >= 1e5
+            else f"{v:.{digits}f}".rstrip("0").rstrip(".")
+        )
     if isinstance(v, dict):
         return ", ".join(f"{k} {n}" for k, n in v.items()) or "none"
     if isinstance(v, list):
@@ -627,19 +726,26 @@ def format_table(results: Sequence[Mapping[str, Any]]) -> str:
             rows.append([label, *(_fmt(r.get(key)) for r in results)])
     n_resp = max((len(r.get("responses", [])) for r in results), default=0)
     for i in range(n_resp):
+
         def resp(r: Mapping[str, Any], what: str) -> str:
             rs = r.get("responses", [])
             return _fmt(rs[i][what]) if i < len(rs) else ""
+
         rows.append([f"set point {i + 1} at t (s)", *(resp(r, "t") for r in results)])
-        rows.append([f"  settling time (s)", *(resp(r, "settling_time_s") for r in results)])
-        rows.append([f"  overshoot (%)", *(resp(r, "overshoot_pct") for r in results)])
+        rows.append(["  settling time (s)", *(resp(r, "settling_time_s") for r in results)])
+        rows.append(["  overshoot (%)", *(resp(r, "overshoot_pct") for r in results)])
     for r in results:
         if "verify" in r:
             rows.append(["verify", *(_verify_cell(x.get("verify")) for x in results)])
             break
     widths = [max(len(row[c]) for row in rows) for c in range(len(header))]
-    lines = ["  ".join(cell.ljust(w) if c == 0 else cell.rjust(w) for c, (cell, w) in enumerate(zip(row, widths)))
-             for row in rows]
+    lines = [
+        "  ".join(
+            cell.ljust(w) if c == 0 else cell.rjust(w)
+            for c, (cell, w) in enumerate(zip(row, widths))
+        )
+        for row in rows
+    ]
     lines.insert(1, "-" * len(lines[0]))
     return "\n".join(lines)
 
@@ -658,14 +764,33 @@ def _verify_cell(v: Mapping[str, Any] | None) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``tankd replay``."""
     parser.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="tankd MCAP log(s)")
-    parser.add_argument("--json", action="store_true", help="print JSON (one object per log, a list for several)")
-    parser.add_argument("--plot", type=Path, metavar="FILE.png", help="save a figure (needs matplotlib)")
-    parser.add_argument("--csv", type=Path, metavar="FILE", help="write the step records as a flat CSV table")
-    parser.add_argument("--verify", action="store_true",
-                        help="re-run the logged controller on the logged measurements and compare the commands")
-    parser.add_argument("--tolerance", type=float, default=1e-9, metavar="V",
-                        help="largest command difference --verify accepts (V), default 1e-9")
-    parser.add_argument("--recover", type=Path, metavar="OUT.mcap", help="write a finished copy of an unfinished log")
+    parser.add_argument(
+        "--json", action="store_true", help="print JSON (one object per log, a list for several)"
+    )
+    parser.add_argument(
+        "--plot", type=Path, metavar="FILE.png", help="save a figure (needs matplotlib)"
+    )
+    parser.add_argument(
+        "--csv", type=Path, metavar="FILE", help="write the step records as a flat CSV table"
+    )
+    parser.add_argument(
+        "--verify",
+        action="store_true",
+        help="re-run the logged controller on the logged measurements and compare the commands",
+    )
+    parser.add_argument(
+        "--tolerance",
+        type=float,
+        default=1e-9,
+        metavar="V",
+        help="largest command difference --verify accepts (V), default 1e-9",
+    )
+    parser.add_argument(
+        "--recover",
+        type=Path,
+        metavar="OUT.mcap",
+        help="write a finished copy of an unfinished log",
+    )
 
 
 def _jsonable(obj: Any) -> Any:
@@ -683,7 +808,9 @@ def main(args: argparse.Namespace) -> int:
     if args.recover is not None and len(args.logs) != 1:
         raise LogError(f"--recover takes exactly one log, got {len(args.logs)}")
     if not (args.tolerance >= 0):
-        raise LogError(f"--tolerance {args.tolerance} is not allowed: give a difference in volts >= 0")
+        raise LogError(
+            f"--tolerance {args.tolerance} is not allowed: give a difference in volts >= 0"
+        )
     logs = [read_log(p) for p in args.logs]
     for log in logs:
         if not log.complete:
@@ -695,9 +822,12 @@ def main(args: argparse.Namespace) -> int:
             res["verify"] = verify_log(log, args.tolerance)
             if not res["verify"]["ok"]:
                 code = 1
-                print(f"{log.path}: verify: {res['verify'].get('reason') or 'commands differ'}"
-                      f" (largest difference {res['verify']['max_abs_diff_v']} V, first at k="
-                      f"{res['verify']['first_mismatch_k']})", file=sys.stderr)
+                print(
+                    f"{log.path}: verify: {res['verify'].get('reason') or 'commands differ'}"
+                    f" (largest difference {res['verify']['max_abs_diff_v']} V, first at k="
+                    f"{res['verify']['first_mismatch_k']})",
+                    file=sys.stderr,
+                )
     if args.recover is not None:
         out = recover_log(logs[0], args.recover)
         print(f"wrote a finished copy of {logs[0].records} records to {out}", file=sys.stderr)

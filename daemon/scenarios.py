@@ -66,7 +66,9 @@ def get_scenario(name: str) -> Scenario:
     try:
         return SCENARIOS[name.upper()]
     except KeyError:
-        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}") from None
+        raise ValueError(
+            f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}"
+        ) from None
 
 
 class MeasurementNoise:

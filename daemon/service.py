@@ -39,12 +39,12 @@ from daemon.config import ConfigError
 from daemon.control.base import Controller, design_hash
 from daemon.control.registry import CONTROLLERS, make_controller
 from daemon.estimation.offset_free import DesignMode, with_estimator
+from daemon.logschema import software_versions
 from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
 from daemon.model import Equilibrium, SetpointError, setpoint_from_spec
 from daemon.monitor import Monitoring
 from daemon.notify import Notifier
 from daemon.recorder import Recorder
-from daemon.logschema import software_versions
 from daemon.scenarios import SCENARIOS
 from daemon.settings import Settings, load_settings
 from drivers.base import Driver, PlantFault
@@ -61,19 +61,32 @@ SOCKET_BACKLOG = 1024
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd run`` (each overrides the configuration file)."""
-    parser.add_argument("--config", type=Path, help="TOML configuration file (see deploy/tankd.toml)")
+    parser.add_argument(
+        "--config", type=Path, help="TOML configuration file (see deploy/tankd.toml)"
+    )
     parser.add_argument("--plant", choices=sorted(DRIVERS), help="plant driver (default fmu)")
     parser.add_argument("--port", help="serial device of the board (--plant serial)")
     parser.add_argument("--controller", help=f"controller: {', '.join(CONTROLLERS)}")
     parser.add_argument("--estimator", help="offset-free estimator: ekf (default), lowpass or none")
-    parser.add_argument("--scenario", choices=sorted(SCENARIOS), type=str.upper, help="scenario (default S1)")
-    parser.add_argument("--setpoint", help="fixed set point instead of the scenario's: H3=0.20 or H1,H2,H3")
-    parser.add_argument("--duration", type=float, help="run length in s (0: until stopped; default the scenario's)")
-    parser.add_argument("--fast", action="store_true",
-                        help="no sleeping: virtual time (the FMU plant, or a lock-step board at loop.period)")
+    parser.add_argument(
+        "--scenario", choices=sorted(SCENARIOS), type=str.upper, help="scenario (default S1)"
+    )
+    parser.add_argument(
+        "--setpoint", help="fixed set point instead of the scenario's: H3=0.20 or H1,H2,H3"
+    )
+    parser.add_argument(
+        "--duration", type=float, help="run length in s (0: until stopped; default the scenario's)"
+    )
+    parser.add_argument(
+        "--fast",
+        action="store_true",
+        help="no sleeping: virtual time (the FMU plant, or a lock-step board at loop.period)",
+    )
     parser.add_argument("--log-dir", type=Path, help="folder of the MCAP logs (default logs)")
     parser.add_argument("--socket", help="control socket path")
-    parser.add_argument("--live", metavar="[HOST:]PORT", help="serve the live view to Foxglove there ([live])")
+    parser.add_argument(
+        "--live", metavar="[HOST:]PORT", help="serve the live view to Foxglove there ([live])"
+    )
 
 
 class TokenBucket:
@@ -101,13 +114,19 @@ class TokenBucket:
 
 
 def _under_systemd() -> bool:
-    return bool(os.environ.get("INVOCATION_ID") or os.environ.get("NOTIFY_SOCKET") or os.environ.get("JOURNAL_STREAM"))
+    return bool(
+        os.environ.get("INVOCATION_ID")
+        or os.environ.get("NOTIFY_SOCKET")
+        or os.environ.get("JOURNAL_STREAM")
+    )
 
 
 class Service:
     """One configured run: owns the loop, the driver, the recorder, the socket and notifications."""
 
-    def __init__(self, settings: Settings, controller: Controller, driver: Driver, recorder: Recorder) -> None:
+    def __init__(
+        self, settings: Settings, controller: Controller, driver: Driver, recorder: Recorder
+    ) -> None:
         self.settings = settings
         self.controller = controller
         self.driver = driver
@@ -142,7 +161,11 @@ class Service:
                 message = f"{message} ({self._overruns_unlogged} overruns since the last report)"
             self._overrun_logged, self._overruns_unlogged = now, 0
         if aio is not None and not aio.is_closed():
-            level = logging.WARNING if kind in ("fault", "interlock", "overrun", "dropped") else logging.INFO
+            level = (
+                logging.WARNING
+                if kind in ("fault", "interlock", "overrun", "dropped")
+                else logging.INFO
+            )
             try:
                 aio.call_soon_threadsafe(log.log, level, "%s: %s", kind, message)
             except RuntimeError:  # the event loop closed meanwhile
@@ -168,17 +191,22 @@ class Service:
             except OSError:
                 path.unlink()  # stale socket of a dead daemon
             else:
-                raise ConfigError(f"service.socket = {str(path)!r} is in use by a running tankd; stop it or "
-                                  "choose another path (--socket)")
+                raise ConfigError(
+                    f"service.socket = {str(path)!r} is in use by a running tankd; stop it or "
+                    "choose another path (--socket)"
+                )
             finally:
                 probe.close()
         old = os.umask(0o777 & ~self.settings.service.mode)
         try:
-            self._server = await asyncio.start_unix_server(self._client, path=str(path), limit=MAX_REQUEST_BYTES,
-                                                           backlog=SOCKET_BACKLOG)
+            self._server = await asyncio.start_unix_server(
+                self._client, path=str(path), limit=MAX_REQUEST_BYTES, backlog=SOCKET_BACKLOG
+            )
         except OSError as exc:
-            raise ConfigError(f"service.socket = {str(path)!r} cannot be created ({exc.strerror or exc}); choose "
-                              "another path (--socket)") from None
+            raise ConfigError(
+                f"service.socket = {str(path)!r} cannot be created ({exc.strerror or exc}); choose "
+                "another path (--socket)"
+            ) from None
         finally:
             os.umask(old)
         os.chmod(path, self.settings.service.mode)
@@ -195,17 +223,30 @@ class Service:
                 try:
                     line = await reader.readline()
                 except (ValueError, asyncio.LimitOverrunError):
-                    await self._reply(writer, {"ok": False, "code": "bad_request",
-                                               "error": f"request longer than {MAX_REQUEST_BYTES} bytes"})
+                    await self._reply(
+                        writer,
+                        {
+                            "ok": False,
+                            "code": "bad_request",
+                            "error": f"request longer than {MAX_REQUEST_BYTES} bytes",
+                        },
+                    )
                     break
                 if not line:
                     break
                 wait = bucket.take() or self._all_requests.take()
                 if wait:
-                    await self._reply(writer, {"ok": False, "code": "rate_limited", "retry_after_s": math.ceil(wait * 1e4) / 1e4,
-                                               "error": f"more than {srv.request_rate_hz:g} requests/s on this "
-                                               f"connection or {srv.total_request_rate_hz:g}/s in all "
-                                               "(service.request_rate_hz, service.total_request_rate_hz); retry later"})
+                    await self._reply(
+                        writer,
+                        {
+                            "ok": False,
+                            "code": "rate_limited",
+                            "retry_after_s": math.ceil(wait * 1e4) / 1e4,
+                            "error": f"more than {srv.request_rate_hz:g} requests/s on this "
+                            f"connection or {srv.total_request_rate_hz:g}/s in all "
+                            "(service.request_rate_hz, service.total_request_rate_hz); retry later",
+                        },
+                    )
                     continue
                 await self._reply(writer, await self._handle(line))
         except (ConnectionError, asyncio.IncompleteReadError):
@@ -239,11 +280,15 @@ class Service:
         try:
             req = json.loads(line)
         except (json.JSONDecodeError, UnicodeDecodeError):
-            return bad("the request is not JSON; send one object per line, e.g. {\"cmd\": \"status\"}")
+            return bad('the request is not JSON; send one object per line, e.g. {"cmd": "status"}')
         except RecursionError:
-            return bad("the request nests too deeply to parse; send one flat object, e.g. {\"cmd\": \"status\"}")
+            return bad(
+                'the request nests too deeply to parse; send one flat object, e.g. {"cmd": "status"}'
+            )
         if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
-            return bad("the request must be a JSON object with a string 'cmd': status, setpoint, controller or stop")
+            return bad(
+                "the request must be a JSON object with a string 'cmd': status, setpoint, controller or stop"
+            )
         cmd = req["cmd"]
         try:
             if cmd == "status":
@@ -251,12 +296,16 @@ class Service:
             if cmd == "setpoint":
                 spec = req.get("spec")
                 if not isinstance(spec, str):
-                    return bad("setpoint needs 'spec': a string such as 'H3=0.20' or '0.10,0.173,0.182'")
+                    return bad(
+                        "setpoint needs 'spec': a string such as 'H3=0.20' or '0.10,0.173,0.182'"
+                    )
                 return await self._setpoint(spec)
             if cmd == "controller":
                 name = req.get("name")
                 if name not in CONTROLLERS:
-                    return bad(f"controller needs 'name', one of {', '.join(CONTROLLERS)}; got {name!r}")
+                    return bad(
+                        f"controller needs 'name', one of {', '.join(CONTROLLERS)}; got {name!r}"
+                    )
                 return await self._controller(name)
             if cmd == "stop":
                 assert self.loop is not None
@@ -264,7 +313,7 @@ class Service:
                 return {"ok": True, "k": self.loop.k}
         except (SetpointError, ConfigError) as exc:
             return bad(str(exc))
-        except Exception as exc:  # noqa: BLE001 - a request must never take the service down
+        except Exception as exc:
             log.exception("request %r failed", cmd)
             return {"ok": False, "code": "failed", "error": f"{type(exc).__name__}: {exc}"}
         return bad(f"unknown cmd {cmd!r}; choose status, setpoint, controller or stop")
@@ -275,13 +324,32 @@ class Service:
         assert loop is not None
         snap = loop.snapshot
         rec = self.recorder
-        out: dict[str, Any] = {"ok": True, "period": loop.period, "fast": self.settings.loop.fast,
-                               "dropped_records": rec.dropped, "log": str(rec.path), "recorder": rec.health()}
+        out: dict[str, Any] = {
+            "ok": True,
+            "period": loop.period,
+            "fast": self.settings.loop.fast,
+            "dropped_records": rec.dropped,
+            "log": str(rec.path),
+            "recorder": rec.health(),
+        }
         if snap is None:  # before the first cycle
-            return {**out, "k": 0, "t": 0.0, "h": None, "h_true": None, "h_ref": list(loop.ref.h),
-                    "u_ref": loop.ref.u, "setpoint": loop.setpoint_spec, "u": None,
-                    "controller": loop.controller.name, "interlock": loop.interlock, "overruns": 0,
-                    "lateness_us_p50": None, "lateness_us_p99": None, "spin_us": loop.spin_us}
+            return {
+                **out,
+                "k": 0,
+                "t": 0.0,
+                "h": None,
+                "h_true": None,
+                "h_ref": list(loop.ref.h),
+                "u_ref": loop.ref.u,
+                "setpoint": loop.setpoint_spec,
+                "u": None,
+                "controller": loop.controller.name,
+                "interlock": loop.interlock,
+                "overruns": 0,
+                "lateness_us_p50": None,
+                "lateness_us_p99": None,
+                "spin_us": loop.spin_us,
+            }
         p50, p99, p999 = snap.stats.lateness.percentiles([50, 99, 99.9])
         return {
             **out,
@@ -300,7 +368,9 @@ class Service:
             "lateness_us_p50": _finite_or_none(p50),
             "lateness_us_p99": _finite_or_none(p99),
             "lateness_us_p99_9": _finite_or_none(p999),
-            "lateness_us_max": _finite_or_none(snap.stats.lateness.max_us) if snap.stats.lateness.count else None,
+            "lateness_us_max": _finite_or_none(snap.stats.lateness.max_us)
+            if snap.stats.lateness.count
+            else None,
             "spin_us": snap.spin_us,
         }
 
@@ -317,14 +387,26 @@ class Service:
         ref = setpoint_from_spec(spec, self.settings.plant, h_limit=self.settings.loop.high_limit)
         async with self._switching:
             requested_k = loop.k
-            self._event("setpoint", f"set point {spec} requested: {ref.describe()}", phase="requested", spec=spec,
-                        h_ref=list(ref.h), u_ref=ref.u)
+            self._event(
+                "setpoint",
+                f"set point {spec} requested: {ref.describe()}",
+                phase="requested",
+                spec=spec,
+                h_ref=list(ref.h),
+                u_ref=ref.u,
+            )
             controller = loop.controller
             if not controller.is_prepared(ref):
                 await aio.run_in_executor(None, controller.prepare, ref)
             applied_k = await self._wait_applied(lambda done: loop.submit_setpoint(ref, spec, done))
-        return {"ok": True, "spec": spec, "requested_k": requested_k, "applied_k": applied_k,
-                "h_ref": list(ref.h), "u_ref": ref.u}
+        return {
+            "ok": True,
+            "spec": spec,
+            "requested_k": requested_k,
+            "applied_k": applied_k,
+            "h_ref": list(ref.h),
+            "u_ref": ref.u,
+        }
 
     async def _controller(self, name: str) -> dict[str, Any]:
         loop = self.loop
@@ -359,8 +441,10 @@ class Service:
             return "starting"
         h = " ".join("  -   " if v is None else f"{v:.4f}" for v in snap.h)
         u = "stopped" if snap.u is None else f"{snap.u:.3f}V"
-        return (f"t={snap.t:8.2f}s h=[{h}] ref H3={snap.ref.h[2]:.4f} u={u} "
-                f"late={snap.lateness_us:5.0f}us {snap.interlock}")
+        return (
+            f"t={snap.t:8.2f}s h=[{h}] ref H3={snap.ref.h[2]:.4f} u={u} "
+            f"late={snap.lateness_us:5.0f}us {snap.interlock}"
+        )
 
     async def _status_line(self) -> None:
         # log lines first clear the status line, which is then redrawn below them
@@ -400,21 +484,33 @@ class Service:
         s = self.settings
         self._aio = aio = asyncio.get_running_loop()
         self.driver.period = s.loop.period
-        self.driver.virtual_time = s.loop.fast  # a driver that cannot follow virtual time refuses in open
+        self.driver.virtual_time = (
+            s.loop.fast
+        )  # a driver that cannot follow virtual time refuses in open
         if s.loop.switch_interval_us and not s.loop.fast:
             # a thread waiting for the GIL gets it within this bound instead of Python's 5 ms
             sys.setswitchinterval(s.loop.switch_interval_us / 1e6)
         try:
             self.driver.open()
         except PlantFault as exc:
-            print(f"tankd run: error: the {s.service.plant} plant cannot be opened: {exc}", file=sys.stderr)
+            print(
+                f"tankd run: error: the {s.service.plant} plant cannot be opened: {exc}",
+                file=sys.stderr,
+            )
             return EXIT_FAULT, None
         tasks: list[asyncio.Task[Any]] = []
         result: RunResult | None = None
         try:
             self.loop = loop = ControlLoop(
-                self.driver, self.controller, s.plant, s.loop, s.setpoints,
-                record=self.recorder.step, event=self.recorder.event, duration=s.duration, on_event=self._log_event,
+                self.driver,
+                self.controller,
+                s.plant,
+                s.loop,
+                s.setpoints,
+                record=self.recorder.step,
+                event=self.recorder.event,
+                duration=s.duration,
+                on_event=self._log_event,
             )
             if s.service.setpoint:
                 loop.setpoint_spec = s.service.setpoint
@@ -434,8 +530,11 @@ class Service:
             else:
                 done_fut = aio.create_future()
                 start_thread(loop, lambda r: aio.call_soon_threadsafe(done_fut.set_result, r))
-            self.notifier.send(ready=1, status=f"running {s.scenario.name if not s.service.setpoint else s.service.setpoint}"
-                               f" with {self.controller.name}, log {path.name}")
+            self.notifier.send(
+                ready=1,
+                status=f"running {s.scenario.name if not s.service.setpoint else s.service.setpoint}"
+                f" with {self.controller.name}, log {path.name}",
+            )
             if self.notifier.watchdog_s:
                 tasks.append(aio.create_task(self._watchdog()))
             if self._want_status_line():
@@ -459,8 +558,10 @@ class Service:
             self.monitoring.stop()
             self.notifier.close()
         if self.recorder.error is not None:
-            print(f"tankd run: error: the log {self.recorder.path} may be incomplete: {self.recorder.error}",
-                  file=sys.stderr)
+            print(
+                f"tankd run: error: the log {self.recorder.path} may be incomplete: {self.recorder.error}",
+                file=sys.stderr,
+            )
             return max(result.exit_code, EXIT_ERROR), result
         return result.exit_code, result
 
@@ -525,7 +626,9 @@ def make_run_controller(name: str, settings: Settings) -> Controller:
 def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
     """Configure: the controller (prepared for every scheduled set point), the driver and the recorder."""
     s = settings
-    driver = make_driver(s.service.plant, s.driver_table, s.plant)  # first: it checks its table at once
+    driver = make_driver(
+        s.service.plant, s.driver_table, s.plant
+    )  # first: it checks its table at once
     controller = make_run_controller(s.controller_name, s)
     ready_controller(controller, [ref for _, ref in s.setpoints])
     metadata = {
@@ -547,5 +650,9 @@ def main(args: argparse.Namespace) -> int:
     service = Service(settings, controller, driver, recorder)
     code, result = asyncio.run(service.run())
     if result is not None:
-        print(summary(result, recorder, service.loop.controller.name if service.loop else controller.name))
+        print(
+            summary(
+                result, recorder, service.loop.controller.name if service.loop else controller.name
+            )
+        )
     return code

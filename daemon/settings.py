@@ -41,13 +41,29 @@ from daemon.recorder import RecorderSettings
 from daemon.scenarios import SCENARIOS, Scenario
 from drivers.registry import DRIVERS, check_table
 
-__all__ = ["ServiceSettings", "Settings", "load_settings", "default_socket_path", "DEFAULT_CONTROLLER"]
+__all__ = [
+    "ServiceSettings",
+    "Settings",
+    "load_settings",
+    "default_socket_path",
+    "DEFAULT_CONTROLLER",
+]
 
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
 
-_TABLES = ("plant", "loop", "controller", "estimator", "driver", "recorder", "service", "live", "metrics",
-           "cluster")
+_TABLES = (
+    "plant",
+    "loop",
+    "controller",
+    "estimator",
+    "driver",
+    "recorder",
+    "service",
+    "live",
+    "metrics",
+    "cluster",
+)
 
 
 def default_socket_path() -> Path:
@@ -96,22 +112,59 @@ class ServiceSettings:
     request_burst: int = 10
 
     def __post_init__(self) -> None:
-        check(self.plant in DRIVERS, "service.plant", self.plant, f"one of {', '.join(map(repr, DRIVERS))}")
-        check(self.scenario.upper() in SCENARIOS, "service.scenario", self.scenario,
-              f"one of {', '.join(map(repr, SCENARIOS))}")
+        check(
+            self.plant in DRIVERS,
+            "service.plant",
+            self.plant,
+            f"one of {', '.join(map(repr, DRIVERS))}",
+        )
+        check(
+            self.scenario.upper() in SCENARIOS,
+            "service.scenario",
+            self.scenario,
+            f"one of {', '.join(map(repr, SCENARIOS))}",
+        )
         object.__setattr__(self, "scenario", self.scenario.upper())
-        check(self.duration == -1.0 or self.duration >= 0, "service.duration", self.duration,
-              "-1 (the scenario's length), 0 (until stopped) or a length in seconds > 0")
+        check(
+            self.duration == -1.0 or self.duration >= 0,
+            "service.duration",
+            self.duration,
+            "-1 (the scenario's length), 0 (until stopped) or a length in seconds > 0",
+        )
         try:
             mode = int(self.socket_mode, 8)
         except ValueError:
             mode = -1
-        check(0 <= mode <= 0o777, "service.socket_mode", self.socket_mode, "an octal permission string such as '0600'")
-        check(self.status_interval_s > 0, "service.status_interval_s", self.status_interval_s, "a time in seconds > 0")
-        check(self.request_rate_hz > 0, "service.request_rate_hz", self.request_rate_hz, "a rate in requests/s > 0")
-        check(self.total_request_rate_hz >= self.request_rate_hz, "service.total_request_rate_hz",
-              self.total_request_rate_hz, "a rate in requests/s >= service.request_rate_hz")
-        check(self.request_burst >= 1, "service.request_burst", self.request_burst, "a whole number >= 1")
+        check(
+            0 <= mode <= 0o777,
+            "service.socket_mode",
+            self.socket_mode,
+            "an octal permission string such as '0600'",
+        )
+        check(
+            self.status_interval_s > 0,
+            "service.status_interval_s",
+            self.status_interval_s,
+            "a time in seconds > 0",
+        )
+        check(
+            self.request_rate_hz > 0,
+            "service.request_rate_hz",
+            self.request_rate_hz,
+            "a rate in requests/s > 0",
+        )
+        check(
+            self.total_request_rate_hz >= self.request_rate_hz,
+            "service.total_request_rate_hz",
+            self.total_request_rate_hz,
+            "a rate in requests/s >= service.request_rate_hz",
+        )
+        check(
+            self.request_burst >= 1,
+            "service.request_burst",
+            self.request_burst,
+            "a whole number >= 1",
+        )
 
     @property
     def socket_path(self) -> Path:
@@ -148,7 +201,10 @@ class Settings:
         return {
             "plant": self.plant.to_dict(),
             "loop": section_to_dict(self.loop),
-            "controller": {"name": self.controller_name, **section_to_dict(dict(self.controller_table))},
+            "controller": {
+                "name": self.controller_name,
+                **section_to_dict(dict(self.controller_table)),
+            },
             "estimator": section_to_dict(self.estimator),
             "driver": {self.service.plant: section_to_dict(dict(self.driver_table))},
             "recorder": section_to_dict(self.recorder),
@@ -182,8 +238,10 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
         data = read_toml(args.config) if getattr(args, "config", None) else {}
     unknown = sorted(set(data) - set(_TABLES))
     if unknown:
-        raise ConfigError(f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}; allowed: "
-                          f"{', '.join(f'[{t}]' for t in _TABLES)}")
+        raise ConfigError(
+            f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}; allowed: "
+            f"{', '.join(f'[{t}]' for t in _TABLES)}"
+        )
     try:
         plant = PlantParams.from_mapping(_table(data, "plant"))
     except (TypeError, ValueError) as exc:
@@ -193,8 +251,12 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
     if getattr(args, "fast", False):
         loop_t["fast"] = True
     loop = load_section(LoopSettings, loop_t, "loop")
-    check(loop.high_limit < plant.hmax, "loop.high_limit", loop.high_limit,
-          f"a level below plant.hmax = {plant.hmax} m (the tanks' height): the pump must stop before a tank overflows")
+    check(
+        loop.high_limit < plant.hmax,
+        "loop.high_limit",
+        loop.high_limit,
+        f"a level below plant.hmax = {plant.hmax} m (the tanks' height): the pump must stop before a tank overflows",
+    )
 
     svc_t = _table(data, "service")
     _override(svc_t, "plant", getattr(args, "plant", None))
@@ -205,20 +267,30 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
     service = load_section(ServiceSettings, svc_t, "service")
     # the socket's folder must exist: creating a tree of folders for a mistyped path would hide the mistake
     folder = service.socket_path.parent
-    check(folder.is_dir(), "service.socket", str(service.socket_path),
-          f"a path in an existing folder, and {str(folder)!r} is not one; create it or choose another path (--socket)")
+    check(
+        folder.is_dir(),
+        "service.socket",
+        str(service.socket_path),
+        f"a path in an existing folder, and {str(folder)!r} is not one; create it or choose another path (--socket)",
+    )
 
     ctl_t = _table(data, "controller")
     name = getattr(args, "controller", None) or ctl_t.get("name", DEFAULT_CONTROLLER)
-    check(isinstance(name, str) and name in CONTROLLERS, "controller.name", name,
-          f"one of {', '.join(map(repr, CONTROLLERS))}")
+    check(
+        isinstance(name, str) and name in CONTROLLERS,
+        "controller.name",
+        name,
+        f"one of {', '.join(map(repr, CONTROLLERS))}",
+    )
     subtables = {module.rsplit(".", 1)[-1] for module in CONTROLLERS.values()}
     for key, value in ctl_t.items():
         if key == "name":
             continue
         if key not in subtables or not isinstance(value, Mapping):
-            raise ConfigError(f"unknown key controller.{key}; allowed in [controller]: name and the tables "
-                              f"{', '.join(f'[controller.{s}]' for s in sorted(subtables))}")
+            raise ConfigError(
+                f"unknown key controller.{key}; allowed in [controller]: name and the tables "
+                f"{', '.join(f'[controller.{s}]' for s in sorted(subtables))}"
+            )
     ctl_t.pop("name", None)
 
     est_t = _table(data, "estimator")
@@ -228,9 +300,13 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
     drv_all = _table(data, "driver")
     unknown = sorted(set(drv_all) - set(DRIVERS))
     if unknown:
-        raise ConfigError(f"unknown table(s) {', '.join(f'[driver.{u}]' for u in unknown)}; allowed: "
-                          f"{', '.join(f'[driver.{d}]' for d in DRIVERS)}")
-    for other in sorted(set(drv_all) - {service.plant}):  # the table in use is checked when the driver is built
+        raise ConfigError(
+            f"unknown table(s) {', '.join(f'[driver.{u}]' for u in unknown)}; allowed: "
+            f"{', '.join(f'[driver.{d}]' for d in DRIVERS)}"
+        )
+    for other in sorted(
+        set(drv_all) - {service.plant}
+    ):  # the table in use is checked when the driver is built
         check_table(other, _table(drv_all, other))
     drv_t = _table(drv_all, service.plant) if service.plant in drv_all else {}
     if service.plant == "serial":
@@ -261,9 +337,14 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
         drv_t.setdefault("noise_seed", scenario.seed)
     try:
         if service.setpoint:
-            setpoints = [(0.0, setpoint_from_spec(service.setpoint, plant, h_limit=loop.high_limit))]
+            setpoints = [
+                (0.0, setpoint_from_spec(service.setpoint, plant, h_limit=loop.high_limit))
+            ]
         else:
-            setpoints = [(t, setpoint_from_spec(spec, plant, h_limit=loop.high_limit)) for t, spec in scenario.schedule]
+            setpoints = [
+                (t, setpoint_from_spec(spec, plant, h_limit=loop.high_limit))
+                for t, spec in scenario.schedule
+            ]
     except SetpointError as exc:
         raise SetpointError(f"service.setpoint: {exc}") from None
     if service.duration == -1.0:

@@ -11,4 +11,13 @@ from drivers.base import (
     Status,
 )
 
-__all__ = ["Driver", "LinkLost", "PlantFault", "PlantTimeout", "ProtocolError", "Reading", "SensorFault", "Status"]
+__all__ = [
+    "Driver",
+    "LinkLost",
+    "PlantFault",
+    "PlantTimeout",
+    "ProtocolError",
+    "Reading",
+    "SensorFault",
+    "Status",
+]

@@ -88,7 +88,9 @@ class SensorFault(PlantFault):
 
     kind = "sensor_fault"
 
-    def __init__(self, message: str, channels: tuple[int, ...] = (), reading: Reading | None = None) -> None:
+    def __init__(
+        self, message: str, channels: tuple[int, ...] = (), reading: Reading | None = None
+    ) -> None:
         super().__init__(message)
         self.channels = channels
         self.reading = reading

@@ -77,7 +77,17 @@ from drivers import mtboard as mb
 from drivers.base import Status
 from drivers.fmu import FmuSettings
 
-__all__ = ["EmulatorSettings", "Fault", "FaultPlan", "Board", "PtyPort", "TcpPort", "EmulatorProcess", "add_arguments", "main"]
+__all__ = [
+    "EmulatorSettings",
+    "Fault",
+    "FaultPlan",
+    "Board",
+    "PtyPort",
+    "TcpPort",
+    "EmulatorProcess",
+    "add_arguments",
+    "main",
+]
 
 log = logging.getLogger(__name__)
 
@@ -112,10 +122,16 @@ class EmulatorSettings:
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, allowed: str) -> None:
             if not ok:
-                raise ConfigError(f"emulator.{key} = {getattr(self, key)!r} is not allowed: {allowed}")
+                raise ConfigError(
+                    f"emulator.{key} = {getattr(self, key)!r} is not allowed: {allowed}"
+                )
 
         need(1e-4 <= self.period <= 1.0, "period", "a period in seconds in [0.0001, 1]")
-        need(all(0.0 <= h <= 1.0 for h in self.initial_levels), "initial_levels", "three levels in metres, 0..1")
+        need(
+            all(0.0 <= h <= 1.0 for h in self.initial_levels),
+            "initial_levels",
+            "three levels in metres, 0..1",
+        )
         need(self.overflow_level > 0, "overflow_level", "a level in metres > 0")
         need(0 <= self.protocol_major <= 0x7F, "protocol_major", "0..127")
         need(0 <= self.protocol_minor <= 0x7F, "protocol_minor", "0..127")
@@ -157,7 +173,9 @@ class Fault:
 
     def fires(self, t: float, wall: float) -> bool:
         """Active and the seeded coin says yes."""
-        return self.active(t, wall) and (self.probability >= 1.0 or self.rng.random() < self.probability)
+        return self.active(t, wall) and (
+            self.probability >= 1.0 or self.rng.random() < self.probability
+        )
 
 
 class FaultPlan:
@@ -173,6 +191,7 @@ class FaultPlan:
         items = [s.strip() for s in spec.split(",") if s.strip()]
         faults: list[Fault] = []
         for item in items:
+
             def bad(why: str, item: str = item) -> ConfigError:
                 return ConfigError(f"--faults item {item!r}: {why}")
 
@@ -216,7 +235,9 @@ class FaultPlan:
             if not 0.0 < f.probability <= 1.0:
                 raise bad(f"probability {f.probability} is not in (0, 1]")
             faults.append(f)
-        for kind in _KINDS:  # one stream per item, keyed by kind: adding another kind changes no stream
+        for (
+            kind
+        ) in _KINDS:  # one stream per item, keyed by kind: adding another kind changes no stream
             for j, f in enumerate(x for x in faults if x.kind == kind):
                 f.rng = random.Random(f"{seed}:{kind}:{j}")
         return cls(faults)
@@ -241,8 +262,14 @@ class Board:
     ``write(u)`` / ``stop()`` and samples its true levels.
     """
 
-    def __init__(self, plant: Any, settings: EmulatorSettings, faults: FaultPlan, lockstep: bool,
-                 trace: IO[str] | None = None) -> None:
+    def __init__(
+        self,
+        plant: Any,
+        settings: EmulatorSettings,
+        faults: FaultPlan,
+        lockstep: bool,
+        trace: IO[str] | None = None,
+    ) -> None:
         self.plant = plant
         self.s = settings
         self.faults = faults
@@ -269,8 +296,17 @@ class Board:
 
     def _trace(self, kind: str, **fields: Any) -> None:
         if self.trace is not None:
-            self.trace.write(json.dumps({"wall": round(time.monotonic() - self.wall0, 6), "t": round(self.t, 6),
-                                         "kind": kind, **fields}) + "\n")
+            self.trace.write(
+                json.dumps(
+                    {
+                        "wall": round(time.monotonic() - self.wall0, 6),
+                        "t": round(self.t, 6),
+                        "kind": kind,
+                        **fields,
+                    }
+                )
+                + "\n"
+            )
 
     def flush_trace(self) -> None:
         """Write the buffered trace out (the serve loop does it before replying and before waiting)."""
@@ -295,9 +331,13 @@ class Board:
         if self.watchdog_ms and self.enable and (wall - self.last_set) * 1000.0 > self.watchdog_ms:
             late = (wall - self.last_set) * 1000.0
             self.enable, self.duty, self.tripped = False, 0, True
-            self._event("watchdog", f"watchdog tripped: {late:.0f} ms without SET or SET_READ "
-                        f"(timeout {self.watchdog_ms} ms): pump stopped", after_ms=round(late, 1),
-                        timeout_ms=self.watchdog_ms)
+            self._event(
+                "watchdog",
+                f"watchdog tripped: {late:.0f} ms without SET or SET_READ "
+                f"(timeout {self.watchdog_ms} ms): pump stopped",
+                after_ms=round(late, 1),
+                timeout_ms=self.watchdog_ms,
+            )
         if not self.lockstep:
             while self.next_step <= wall:
                 self._step()
@@ -315,7 +355,9 @@ class Board:
     def _dead(self, wall: float) -> set[int]:
         dead = {f.channel for f in self.faults.of("dead") if f.active(self.t, wall)}
         if dead != self._dead_before:
-            self._event("sensor", f"dead level sensor(s): {sorted(dead) or 'none'}", dead=sorted(dead))
+            self._event(
+                "sensor", f"dead level sensor(s): {sorted(dead) or 'none'}", dead=sorted(dead)
+            )
             self._dead_before = dead
         return dead
 
@@ -340,7 +382,9 @@ class Board:
         counts = list(self.cal.to_counts(h))
         for ch in dead:
             counts[ch - 1] = 0
-        reply = mb.DataReply(self.seq, (counts[0], counts[1], counts[2]), self.duty, self.status(wall, h, dead))
+        reply = mb.DataReply(
+            self.seq, (counts[0], counts[1], counts[2]), self.duty, self.status(wall, h, dead)
+        )
         self._trace("sample", seq=self.seq, h=[float(x) for x in h], counts=counts)
         self.seq = (self.seq + 1) % mb.SEQ_MODULO
         return reply
@@ -350,7 +394,9 @@ class Board:
     def handle(self, data: bytes, wall: float) -> list[tuple[float, bytes]]:
         """Bytes from the host -> ``(due time, bytes)`` to send (after the reply faults)."""
         if self.faults.any_fires("deaf", self.t, wall):
-            self._trace("unheard", raw=data.hex())  # recorded, so that a test can see what the board ignored
+            self._trace(
+                "unheard", raw=data.hex()
+            )  # recorded, so that a test can see what the board ignored
             return []
         out: list[tuple[float, bytes]] = []
         for item in self.decoder.feed(data):
@@ -434,7 +480,9 @@ class PtyPort:
     def plug(self) -> None:
         """Create the pty (raw mode, so no byte is translated) and the symlink to its slave."""
         if not self.link.parent.is_dir():
-            raise ConfigError(f"--link {str(self.link)!r}: the folder {str(self.link.parent)!r} does not exist")
+            raise ConfigError(
+                f"--link {str(self.link)!r}: the folder {str(self.link.parent)!r} does not exist"
+            )
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
@@ -443,7 +491,9 @@ class PtyPort:
         if self.link.is_symlink():
             self.link.unlink()
         elif self.link.exists():
-            raise ConfigError(f"--link {str(self.link)!r} exists and is not a symlink: choose another path")
+            raise ConfigError(
+                f"--link {str(self.link)!r} exists and is not a symlink: choose another path"
+            )
         self.link.symlink_to(self.device)
 
     def unplug(self) -> None:
@@ -580,13 +630,25 @@ def serve(board: Board, port: PtyPort | TcpPort) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``tankd emulate``."""
     where = parser.add_mutually_exclusive_group(required=True)
-    where.add_argument("--link", type=Path, help="symlink to create to the pty's device (removed at exit)")
-    where.add_argument("--tcp", type=int, metavar="PORT", help="serve on 127.0.0.1:PORT (0: any free port)")
-    parser.add_argument("--lockstep", action="store_true", help="advance the plant one period per SET_READ")
-    parser.add_argument("--faults", help="fault injection spec, e.g. 'seed=1,garbage=0.05,unplug@5+1'")
-    parser.add_argument("--levels", help="start levels H1,H2,H3 in m (default emulator.initial_levels)")
+    where.add_argument(
+        "--link", type=Path, help="symlink to create to the pty's device (removed at exit)"
+    )
+    where.add_argument(
+        "--tcp", type=int, metavar="PORT", help="serve on 127.0.0.1:PORT (0: any free port)"
+    )
+    parser.add_argument(
+        "--lockstep", action="store_true", help="advance the plant one period per SET_READ"
+    )
+    parser.add_argument(
+        "--faults", help="fault injection spec, e.g. 'seed=1,garbage=0.05,unplug@5+1'"
+    )
+    parser.add_argument(
+        "--levels", help="start levels H1,H2,H3 in m (default emulator.initial_levels)"
+    )
     parser.add_argument("--config", type=Path, help="TOML file with [emulator] and [plant]")
-    parser.add_argument("--trace", type=Path, help="write every request and board event as JSON lines here")
+    parser.add_argument(
+        "--trace", type=Path, help="write every request and board event as JSON lines here"
+    )
 
 
 #: the keys of ``[driver.fmu]`` that describe the simulated plant, which the emulator takes too
@@ -600,7 +662,9 @@ def _settings(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams, 
         try:
             table["initial_levels"] = [float(x) for x in args.levels.split(",")]
         except ValueError:
-            raise ConfigError(f"--levels {args.levels!r}: expected three levels in metres, e.g. 0.03,0.05,0.05") from None
+            raise ConfigError(
+                f"--levels {args.levels!r}: expected three levels in metres, e.g. 0.03,0.05,0.05"
+            ) from None
     if args.faults is not None:
         table["faults"] = args.faults
     settings = load_section(EmulatorSettings, table, "emulator")
@@ -615,14 +679,20 @@ def _settings(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams, 
     return settings, params, {k: fmu_t[k] for k in PLANT_KEYS if k in fmu_t}
 
 
-def make_plant(settings: EmulatorSettings, params: PlantParams, plant_table: dict[str, Any] | None = None) -> Any:
+def make_plant(
+    settings: EmulatorSettings, params: PlantParams, plant_table: dict[str, Any] | None = None
+) -> Any:
     """The FMU plant (through the FMU driver), opened at the start levels.
 
     ``plant_table`` holds the :data:`PLANT_KEYS` of ``[driver.fmu]`` (the plant's own parameters and changes).
     """
     from drivers.fmu import make as make_fmu
 
-    table: dict[str, Any] = {**(plant_table or {}), "h0": list(settings.initial_levels), "substeps": settings.substeps}
+    table: dict[str, Any] = {
+        **(plant_table or {}),
+        "h0": list(settings.initial_levels),
+        "substeps": settings.substeps,
+    }
     if settings.fmu:
         table["fmu"] = settings.fmu
     plant = make_fmu(table, params)
@@ -649,8 +719,12 @@ def main(args: argparse.Namespace) -> int:
     try:
         port.plug()
         mode = "lockstep" if args.lockstep else "real time"
-        board._event("ready", f"serving MT-BOARD {settings.protocol_major}.{settings.protocol_minor} ({mode}) on "
-                     f"{port.describe()}", port=port.describe())
+        board._event(
+            "ready",
+            f"serving MT-BOARD {settings.protocol_major}.{settings.protocol_minor} ({mode}) on "
+            f"{port.describe()}",
+            port=port.describe(),
+        )
         print(f"ready {port.describe()}", flush=True)
         serve(board, port)
     except _Shutdown as exc:
@@ -663,7 +737,6 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-
 class EmulatorProcess:
     """``tankd emulate`` in a child process (tests, benchmarks); a context manager.
 
@@ -674,13 +747,26 @@ class EmulatorProcess:
     event is written to ``NAME.trace.jsonl``, read back by :meth:`trace`.
     """
 
-    def __init__(self, folder: Path, *args: str, where: str = "pty", config: str | None = None,
-                 name: str = "board", trace: bool = True) -> None:
+    def __init__(
+        self,
+        folder: Path,
+        *args: str,
+        where: str = "pty",
+        config: str | None = None,
+        name: str = "board",
+        trace: bool = True,
+    ) -> None:
         self.link = folder / name
         self.trace_path = folder / f"{name}.trace.jsonl"
         self.log_path = folder / f"{name}.stderr"
-        cmd = [sys.executable, "-m", "daemon", "emulate",
-               *(["--link", str(self.link)] if where == "pty" else ["--tcp", "0"]), *args]
+        cmd = [
+            sys.executable,
+            "-m",
+            "daemon",
+            "emulate",
+            *(["--link", str(self.link)] if where == "pty" else ["--tcp", "0"]),
+            *args,
+        ]
         if trace:
             cmd += ["--trace", str(self.trace_path)]
         if config is not None:
@@ -693,13 +779,17 @@ class EmulatorProcess:
 
     def __enter__(self) -> EmulatorProcess:
         self._stderr = open(self.log_path, "w")
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True)
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True
+        )
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
         if not line.startswith("ready "):
             self.proc.kill()
             self.proc.wait()
-            raise RuntimeError(f"tankd emulate did not start: {line!r}; its stderr: {self.log_path.read_text()}")
+            raise RuntimeError(
+                f"tankd emulate did not start: {line!r}; its stderr: {self.log_path.read_text()}"
+            )
         fields = dict(kv.split("=", 1) for kv in line.split()[1:])
         self.port = str(self.link) if "link" in fields else f"socket://{fields['tcp']}"
         return self

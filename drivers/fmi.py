@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import ctypes
 import enum
-from abc import ABC, abstractmethod
 import math
 import pathlib
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -38,7 +38,15 @@ from fmpy.model_description import ModelDescription, ScalarVariable
 
 from drivers.base import LinkLost
 
-__all__ = ["Interface", "MeSolver", "FmiError", "Fmi2", "CoSimulation", "ModelExchange", "Simulation"]
+__all__ = [
+    "Interface",
+    "MeSolver",
+    "FmiError",
+    "Fmi2",
+    "CoSimulation",
+    "ModelExchange",
+    "Simulation",
+]
 
 #: fmi2Status values above this (discard, error, fatal, pending) are failures
 _WARNING = 1
@@ -63,11 +71,17 @@ class MeSolver(enum.Enum):
 class FmiError(LinkLost):
     """An FMI call failed: ``function``, ``status`` (None: no instance) and the FMU's messages."""
 
-    def __init__(self, function: str, status: int | None, messages: list[str] | None = None) -> None:
+    def __init__(
+        self, function: str, status: int | None, messages: list[str] | None = None
+    ) -> None:
         self.function = function
         self.status = status
         self.messages = list(messages or [])
-        what = "returned no instance" if status is None else f"returned {_STATUS[status] if 0 <= status < 6 else status}"
+        what = (
+            "returned no instance"
+            if status is None
+            else f"returned {_STATUS[status] if 0 <= status < 6 else status}"
+        )
         detail = f": {' / '.join(self.messages[-3:])}" if self.messages else ""
         super().__init__(f"FMU call {function} {what}{detail}")
 
@@ -75,12 +89,22 @@ class FmiError(LinkLost):
 class Fmi2:
     """One FMU instance; every FMI call goes through here (see the module docstring)."""
 
-    def __init__(self, md: ModelDescription, unzipdir: str, interface: Interface, instance_name: str = "plant") -> None:
+    def __init__(
+        self,
+        md: ModelDescription,
+        unzipdir: str,
+        interface: Interface,
+        instance_name: str = "plant",
+    ) -> None:
         me = interface is Interface.MODEL_EXCHANGE
         part = md.modelExchange if me else md.coSimulation
         cls = FMU2Model if me else FMU2Slave
-        self._lib = cls(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=part.modelIdentifier,
-                        instanceName=instance_name)
+        self._lib = cls(
+            guid=md.guid,
+            unzipDirectory=unzipdir,
+            modelIdentifier=part.modelIdentifier,
+            instanceName=instance_name,
+        )
         self._fn: dict[str, Any] = self._lib._functions
         self.interface = interface
         self.messages: deque[str] = deque(maxlen=20)
@@ -115,8 +139,9 @@ class Fmi2:
     def instantiate(self) -> None:
         """fmi2Instantiate (Co-Simulation or Model Exchange, as chosen)."""
         kind = 0 if self.interface is Interface.MODEL_EXCHANGE else 1
-        self.component = self._fn["fmi2Instantiate"](self._name, kind, self._guid, self._resources,
-                                                     ctypes.byref(self._callbacks), 0, 0)
+        self.component = self._fn["fmi2Instantiate"](
+            self._name, kind, self._guid, self._resources, ctypes.byref(self._callbacks), 0, 0
+        )
         if not self.component:
             self.component = None
             raise self.error("fmi2Instantiate", None)
@@ -158,7 +183,9 @@ class Fmi2:
         for var, value in values.items():
             kind, ctype = _TYPES[var.type]
             raw = value.encode() if kind == "String" else value
-            self.call(f"fmi2Set{kind}", (ctypes.c_uint * 1)(var.valueReference), 1, (ctype * 1)(raw))
+            self.call(
+                f"fmi2Set{kind}", (ctypes.c_uint * 1)(var.valueReference), 1, (ctype * 1)(raw)
+            )
 
     def new_discrete_states(self) -> fmi2EventInfo:
         """fmi2NewDiscreteStates until the FMU needs no more (the event iteration)."""
@@ -259,7 +286,15 @@ class _NoInput:
 class ModelExchange(Simulation):
     """An ME FMU integrated by fmpy's solvers (CVode or forward Euler), events handled as fmpy does."""
 
-    def __init__(self, fmi: Fmi2, md: ModelDescription, solver: MeSolver, rtol: float, substeps: int, period: float) -> None:
+    def __init__(
+        self,
+        fmi: Fmi2,
+        md: ModelDescription,
+        solver: MeSolver,
+        rtol: float,
+        substeps: int,
+        period: float,
+    ) -> None:
         super().__init__(fmi)
         self.nx = md.numberOfContinuousStates
         self.nz = md.numberOfEventIndicators
@@ -279,14 +314,26 @@ class ModelExchange(Simulation):
         self._next_event = info.nextEventTime if info.nextEventTimeDefined else math.inf
         self.fmi.call("fmi2EnterContinuousTimeMode")
         f = self.fmi.solver_callback
-        args = {"nx": self.nx, "nz": self.nz, "get_x": f("fmi2GetContinuousStates"),
-                "set_x": f("fmi2SetContinuousStates"), "get_dx": f("fmi2GetDerivatives"),
-                "get_z": f("fmi2GetEventIndicators"), "input": _NoInput()}
+        args = {
+            "nx": self.nx,
+            "nz": self.nz,
+            "get_x": f("fmi2GetContinuousStates"),
+            "set_x": f("fmi2SetContinuousStates"),
+            "get_dx": f("fmi2GetDerivatives"),
+            "get_z": f("fmi2GetEventIndicators"),
+            "input": _NoInput(),
+        }
         if self.kind is MeSolver.CVODE:
             from fmpy.sundials import CVodeSolver
 
-            self._solver = CVodeSolver(get_nominals=f("fmi2GetNominalsOfContinuousStates"), set_time=f("fmi2SetTime"),
-                                       startTime=0.0, maxStep=self.period, relativeTolerance=self.rtol, **args)
+            self._solver = CVodeSolver(
+                get_nominals=f("fmi2GetNominalsOfContinuousStates"),
+                set_time=f("fmi2SetTime"),
+                startTime=0.0,
+                maxStep=self.period,
+                relativeTolerance=self.rtol,
+                **args,
+            )
         else:
             from fmpy.simulation import ForwardEuler
 
@@ -297,7 +344,9 @@ class ModelExchange(Simulation):
         if values[0] != self._last_input:
             super().set_input(vr, values)
             self._last_input = values[0]
-            self._restart = True  # the input steps here: CVode restarts rather than carry its history across
+            self._restart = (
+                True  # the input steps here: CVode restarts rather than carry its history across
+            )
 
     def set_tunables(self, vr: Any, n: int, values: Any) -> None:
         fmi = self.fmi

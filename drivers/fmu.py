@@ -51,9 +51,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
-
 from fmpy.model_description import ModelDescription, ScalarVariable
+from numpy.typing import NDArray
 
 from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
@@ -61,7 +60,13 @@ from daemon.scenarios import MeasurementNoise
 from drivers.base import Driver, LinkLost, Reading, SensorFault, Status
 from drivers.fmi import CoSimulation, Fmi2, FmiError, Interface, MeSolver, ModelExchange, Simulation
 from drivers.fmu_mapping import VariableSettings, bind
-from drivers.plant_changes import PLANT_FIELDS, ChangeSchedule, PlantChange, fmu_values, override_plant
+from drivers.plant_changes import (
+    PLANT_FIELDS,
+    ChangeSchedule,
+    PlantChange,
+    fmu_values,
+    override_plant,
+)
 
 __all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
 
@@ -89,7 +94,9 @@ class FaultSpec:
 
     def __post_init__(self) -> None:
         if not 1 <= self.channel <= 3:
-            raise ValueError(f"faults.channel = {self.channel!r} is not allowed: a level sensor 1, 2 or 3")
+            raise ValueError(
+                f"faults.channel = {self.channel!r} is not allowed: a level sensor 1, 2 or 3"
+            )
         if self.start_cycle is not None and self.start_s is not None:
             raise ValueError("a fault takes start_cycle or start_s, not both")
         if self.cycles is not None and self.duration_s is not None:
@@ -99,11 +106,17 @@ class FaultSpec:
             if v is not None and v < 0:
                 raise ValueError(f"faults.{name} = {v!r} is not allowed: must be >= 0")
         if not 0.0 < self.probability <= 1.0:
-            raise ValueError(f"faults.probability = {self.probability!r} is not allowed: must lie in (0, 1]")
+            raise ValueError(
+                f"faults.probability = {self.probability!r} is not allowed: must lie in (0, 1]"
+            )
 
     def window(self, period: float) -> tuple[int, float]:
         """First cycle and number of cycles (may be infinite) for loop period ``period``."""
-        first = self.start_cycle if self.start_cycle is not None else round((self.start_s or 0.0) / period)
+        first = (
+            self.start_cycle
+            if self.start_cycle is not None
+            else round((self.start_s or 0.0) / period)
+        )
         if self.cycles is not None:
             n: float = self.cycles
         elif self.duration_s is not None:
@@ -138,20 +151,31 @@ class FmuSettings:
 
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 10000:
-            raise ValueError(f"driver.fmu.substeps = {self.substeps!r} is not allowed: a whole number in 1..10000")
+            raise ValueError(
+                f"driver.fmu.substeps = {self.substeps!r} is not allowed: a whole number in 1..10000"
+            )
         if self.noise_std < 0:
-            raise ValueError(f"driver.fmu.noise_std = {self.noise_std!r} is not allowed: must be >= 0 (metres)")
-        if self.h0 is not None and any(not (0.0 <= h) for h in self.h0):
-            raise ValueError(f"driver.fmu.h0 = {list(self.h0)!r} is not allowed: levels must be >= 0 m")
+            raise ValueError(
+                f"driver.fmu.noise_std = {self.noise_std!r} is not allowed: must be >= 0 (metres)"
+            )
+        if self.h0 is not None and any(not (h >= 0.0) for h in self.h0):
+            raise ValueError(
+                f"driver.fmu.h0 = {list(self.h0)!r} is not allowed: levels must be >= 0 m"
+            )
         if self.fmu is not None and not self.fmu.is_file():
-            raise ValueError(f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to build the project's FMU")
+            raise ValueError(
+                f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to build the project's FMU"
+            )
         if not 1e-12 <= self.me_rtol <= 0.1:
-            raise ValueError(f"driver.fmu.me_rtol = {self.me_rtol!r} is not allowed: a relative tolerance in [1e-12, 0.1]")
+            raise ValueError(
+                f"driver.fmu.me_rtol = {self.me_rtol!r} is not allowed: a relative tolerance in [1e-12, 0.1]"
+            )
 
 
 #: (pump on, overflow) -> status bits, precomputed: IntFlag arithmetic is slow on the hot path
 _STATUS = {
-    (pump, ovf): (Status.PUMP_ENABLED if pump else Status.NONE) | (Status.OVERFLOW if ovf else Status.NONE)
+    (pump, ovf): (Status.PUMP_ENABLED if pump else Status.NONE)
+    | (Status.OVERFLOW if ovf else Status.NONE)
     for pump in (False, True)
     for ovf in (False, True)
 }
@@ -171,12 +195,16 @@ def _read_description(path: Path) -> ModelDescription:
         with zipfile.ZipFile(path) as zf:
             version = ET.fromstring(zf.read("modelDescription.xml")).get("fmiVersion")
         if version != "2.0":
-            raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is an FMI {version} FMU; tankd runs FMI 2.0 FMUs only")
+            raise ConfigError(
+                f"driver.fmu.fmu = {str(path)!r} is an FMI {version} FMU; tankd runs FMI 2.0 FMUs only"
+            )
         return read_model_description(str(path))
     except ConfigError:
         raise
-    except Exception as exc:  # noqa: BLE001 - a bad archive or XML: zipfile, ElementTree and fmpy raise their own
-        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} is not an FMU one can read: {exc}") from None
+    except Exception as exc:
+        raise ConfigError(
+            f"driver.fmu.fmu = {str(path)!r} is not an FMU one can read: {exc}"
+        ) from None
 
 
 def _choose_interface(md: ModelDescription, path: Path, wanted: Interface) -> Interface:
@@ -187,20 +215,28 @@ def _choose_interface(md: ModelDescription, path: Path, wanted: Interface) -> In
 
     offered = {Interface.CO_SIMULATION: md.coSimulation, Interface.MODEL_EXCHANGE: md.modelExchange}
     if wanted is Interface.AUTO:
-        chosen = Interface.CO_SIMULATION if md.coSimulation is not None else Interface.MODEL_EXCHANGE
+        chosen = (
+            Interface.CO_SIMULATION if md.coSimulation is not None else Interface.MODEL_EXCHANGE
+        )
     else:
         chosen = wanted
     part = offered[chosen]
     if part is None:
         have = [i.value for i, p in offered.items() if p is not None]
-        raise ConfigError(f"driver.fmu.interface = {wanted.value!r}: {path.name} offers {' and '.join(have) or 'neither'}"
-                          f" (FMI 2.0 Co-Simulation or Model Exchange); choose one of those or 'auto'")
+        raise ConfigError(
+            f"driver.fmu.interface = {wanted.value!r}: {path.name} offers {' and '.join(have) or 'neither'}"
+            f" (FMI 2.0 Co-Simulation or Model Exchange); choose one of those or 'auto'"
+        )
     binary = f"binaries/{platform}/{part.modelIdentifier}{sharedLibraryExtension}"
     with zipfile.ZipFile(path) as zf:
-        binaries = sorted(n for n in zf.namelist() if n.startswith("binaries/") and not n.endswith("/"))
+        binaries = sorted(
+            n for n in zf.namelist() if n.startswith("binaries/") and not n.endswith("/")
+        )
     if binary not in binaries:
-        raise ConfigError(f"driver.fmu.fmu = {str(path)!r} has no binary for this platform ({binary}); it holds "
-                          f"{', '.join(binaries) or 'no binaries'}: export it for {platform} or compile its sources")
+        raise ConfigError(
+            f"driver.fmu.fmu = {str(path)!r} has no binary for this platform ({binary}); it holds "
+            f"{', '.join(binaries) or 'no binaries'}: export it for {platform} or compile its sources"
+        )
     return chosen
 
 
@@ -227,8 +263,14 @@ class FmuDriver(Driver):
             self.path = settings.fmu
         self.md = _read_description(self.path)
         self.interface = _choose_interface(self.md, self.path, settings.interface)
-        self.binding = bind(self.md, self.path.name, settings.variables, settings.parameters, settings.plant,
-                            settings.changes)
+        self.binding = bind(
+            self.md,
+            self.path.name,
+            settings.variables,
+            settings.parameters,
+            settings.plant,
+            settings.changes,
+        )
         #: the plant's parameters over the run
         self.schedule = ChangeSchedule(self.params, settings.changes, fmu_base=self._tunable_base())
         self._fmi: Fmi2 | None = None
@@ -248,8 +290,10 @@ class FmuDriver(Driver):
             var = self.binding.tunable[name]
             value = self.binding.parameters.get(var, var.start)
             if value is None:
-                raise ConfigError(f"driver.fmu.parameters.{name}: {self.path.name} gives {name} no start value, so a "
-                                  "change cannot ramp from it: set it in [driver.fmu.parameters]")
+                raise ConfigError(
+                    f"driver.fmu.parameters.{name}: {self.path.name} gives {name} no start value, so a "
+                    "change cannot ramp from it: set it in [driver.fmu.parameters]"
+                )
             out[name] = float(value)
         return out
 
@@ -260,12 +304,17 @@ class FmuDriver(Driver):
 
     def _check_step_size(self) -> None:
         cs = self.md.coSimulation
-        if self.interface is not Interface.CO_SIMULATION or cs.canHandleVariableCommunicationStepSize:
+        if (
+            self.interface is not Interface.CO_SIMULATION
+            or cs.canHandleVariableCommunicationStepSize
+        ):
             return
         step = self.md.defaultExperiment.stepSize if self.md.defaultExperiment is not None else None
         if step and abs(self.period / float(step) - round(self.period / float(step))) > 1e-9:
-            raise ConfigError(f"loop.period = {self.period} s does not suit {self.path.name}: it cannot handle a variable "
-                              f"communication step and its step size is {step} s; choose a whole multiple of it")
+            raise ConfigError(
+                f"loop.period = {self.period} s does not suit {self.path.name}: it cannot handle a variable "
+                f"communication step and its step size is {step} s; choose a whole multiple of it"
+            )
 
     def open(self) -> None:
         """Load and initialise the FMU with the plant's parameters, the FMU parameters and the start levels."""
@@ -277,12 +326,18 @@ class FmuDriver(Driver):
         self._unzipdir = extract(str(self.path))
         try:
             fmi = Fmi2(self.md, self._unzipdir, self.interface)
-        except (OSError, AttributeError) as exc:  # the binary does not load, or lacks an FMI 2.0 function
+        except (
+            OSError,
+            AttributeError,
+        ) as exc:  # the binary does not load, or lacks an FMI 2.0 function
             self.close()
             raise LinkLost(f"FMU {self.path}: its binary does not load as FMI 2.0: {exc}") from exc
         s = self.settings
-        sim: Simulation = (CoSimulation(fmi) if self.interface is Interface.CO_SIMULATION
-                           else ModelExchange(fmi, self.md, s.me_solver, s.me_rtol, s.substeps, self.period))
+        sim: Simulation = (
+            CoSimulation(fmi)
+            if self.interface is Interface.CO_SIMULATION
+            else ModelExchange(fmi, self.md, s.me_solver, s.me_rtol, s.substeps, self.period)
+        )
         self._fmi, self._sim = fmi, sim
         b = self.binding
         self._vr_h = (ctypes.c_uint * 3)(*(v.valueReference for v in b.levels))
@@ -290,11 +345,15 @@ class FmuDriver(Driver):
         self._scale = [sig.scale for sig in b.level_signals]
         self._offset = [sig.offset for sig in b.level_signals]
         self._unit = all(sc == 1.0 for sc in self._scale) and not any(self._offset)
-        self._ovf: Callable[[], bool] | None = None if b.overflow is None else fmi.flag_reader(b.overflow)
+        self._ovf: Callable[[], bool] | None = (
+            None if b.overflow is None else fmi.flag_reader(b.overflow)
+        )
         self._vr_u = (ctypes.c_uint * 1)(b.input.valueReference)
         self._val_u = (ctypes.c_double * 1)()
-        self._vr_param = {**{n: v.valueReference for n, v in b.plant_vars.items()},
-                          **{n: v.valueReference for n, v in b.tunable.items()}}
+        self._vr_param = {
+            **{n: v.valueReference for n, v in b.plant_vars.items()},
+            **{n: v.valueReference for n, v in b.tunable.items()},
+        }
         try:
             sim.start(self._start_values())
             self._check_start()
@@ -328,7 +387,8 @@ class FmuDriver(Driver):
             raise ConfigError(
                 f"driver.fmu.h0 = {list(h0)} (or the scenario's start): {self.path.name} has no start-level variables "
                 f"mapped and starts at {[round(float(x), 6) for x in own]} m; map its start values in "
-                "[driver.fmu.variables] start_levels = [...], or start where it starts (driver.fmu.h0)")
+                "[driver.fmu.variables] start_levels = [...], or start where it starts (driver.fmu.h0)"
+            )
 
     def describe(self) -> dict[str, Any]:
         """The plant for the log's metadata: the FMU, the values set on it, its plant parameters and changes."""
@@ -410,7 +470,13 @@ class FmuDriver(Driver):
             raise SensorFault(
                 f"level sensor {names} is dead at t={self._t:.3f} s",
                 channels=tuple(dead),
-                reading=Reading(t=self._t, h=h, status=status | Status.SENSOR_FAULT, seq=self._steps, h_true=h_true),
+                reading=Reading(
+                    t=self._t,
+                    h=h,
+                    status=status | Status.SENSOR_FAULT,
+                    seq=self._steps,
+                    h_true=h_true,
+                ),
             )
         return reading
 
@@ -437,19 +503,35 @@ class FmuDriver(Driver):
                 self._started.add(i)
                 what = ", ".join(f"{n} = {_fmt(v)}" for n, v in ch.values.items())
                 how = f"over {ch.ramp_s:g} s" if ch.ramp_s else "at once"
-                self._report(f"plant change {i}: {what} from t = {t:.3f} s, {how}", i, ch, "ramp" if ch.ramp_s else "step")
+                self._report(
+                    f"plant change {i}: {what} from t = {t:.3f} s, {how}",
+                    i,
+                    ch,
+                    "ramp" if ch.ramp_s else "step",
+                )
             if ch.ramp_s and i in self._started and i not in self._ended and t + 1e-9 >= ch.end_s:
                 self._ended.add(i)
                 self._report(f"plant change {i}: ramp complete at t = {t:.3f} s", i, ch, "ramp_end")
         ramps = sum(1 for c in self.schedule.changes if c.ramp_s)
-        self._changes_done = len(self._started) == len(self.schedule.changes) and len(self._ended) == ramps
+        self._changes_done = (
+            len(self._started) == len(self.schedule.changes) and len(self._ended) == ramps
+        )
 
     def _report(self, message: str, index: int, change: PlantChange, phase: str) -> None:
         sink = self.event_sink
         if sink is not None:
-            sink("plant_change", message, t=round(self._t, 9), k=self._cycle, index=index, phase=phase,
-                 at_s=change.at_s, ramp_s=change.ramp_s, values=change.describe()["values"],
-                 previous=self.schedule.previous[index])
+            sink(
+                "plant_change",
+                message,
+                t=round(self._t, 9),
+                k=self._cycle,
+                index=index,
+                phase=phase,
+                at_s=change.at_s,
+                ramp_s=change.ramp_s,
+                values=change.describe()["values"],
+                previous=self.schedule.previous[index],
+            )
 
     def _set_parameters(self, values: Mapping[str, float]) -> None:
         self._require()
@@ -459,7 +541,9 @@ class FmuDriver(Driver):
         try:
             self._sim.set_tunables(vr, n, (ctypes.c_double * n)(*values.values()))
         except FmiError as exc:
-            raise LinkLost(f"FMU refused the plant change {dict(values)} at t={self._t:.3f} s: {exc}") from exc
+            raise LinkLost(
+                f"FMU refused the plant change {dict(values)} at t={self._t:.3f} s: {exc}"
+            ) from exc
 
     # ---------------------------------------------------------------- cycle (continued)
 
@@ -493,7 +577,11 @@ class FmuDriver(Driver):
 
 
 def _fmt(value: Any) -> str:
-    return "[" + ", ".join(f"{v:g}" for v in value) + "]" if isinstance(value, (list, tuple)) else f"{value:g}"
+    return (
+        "[" + ", ".join(f"{v:g}" for v in value) + "]"
+        if isinstance(value, (list, tuple))
+        else f"{value:g}"
+    )
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> FmuDriver:

@@ -52,8 +52,10 @@ class Signal:
             return load_section(cls, {"name": value}, key)
         if isinstance(value, Mapping):
             return load_section(cls, value, key)
-        raise ConfigError(f"{key} = {value!r} has the wrong type: expected a variable name or a table "
-                          "{name = ..., scale = ..., offset = ...}")
+        raise ConfigError(
+            f"{key} = {value!r} has the wrong type: expected a variable name or a table "
+            "{name = ..., scale = ..., offset = ...}"
+        )
 
     def to_fmu(self, x: float) -> float:
         """The FMU's value for tankd value ``x``."""
@@ -99,8 +101,9 @@ class Binding:
     #: every tunable Real parameter by name (for changes)
     tunable: dict[str, ScalarVariable] = field(default_factory=dict)
 
-    def start_values(self, plant: PlantParams, h0: tuple[float, float, float] | None,
-                     substeps: int) -> dict[ScalarVariable, Any]:
+    def start_values(
+        self, plant: PlantParams, h0: tuple[float, float, float] | None, substeps: int
+    ) -> dict[ScalarVariable, Any]:
         """What to set before initialisation: plant fields the FMU has, parameters, sub-steps, start levels."""
         out: dict[ScalarVariable, Any] = {}
         for name in self.plant_fields:
@@ -117,7 +120,10 @@ class Binding:
 
 def _listing(variables: list[ScalarVariable], limit: int = 12) -> str:
     names = [v.name for v in variables]
-    return ", ".join(names[:limit]) + (f", ... ({len(names)} in all)" if len(names) > limit else "") or "none"
+    return (
+        ", ".join(names[:limit]) + (f", ... ({len(names)} in all)" if len(names) > limit else "")
+        or "none"
+    )
 
 
 class _Checker:
@@ -129,32 +135,56 @@ class _Checker:
     def of(self, causality: str) -> list[ScalarVariable]:
         return [v for v in self.md.modelVariables if v.causality == causality]
 
-    def get(self, name: str, key: str, default: bool, causality: str, types: tuple[str, ...]) -> ScalarVariable:
+    def get(
+        self, name: str, key: str, default: bool, causality: str, types: tuple[str, ...]
+    ) -> ScalarVariable:
         var = self.vars.get(name)
         if var is None:
-            hint = (f"the FMU's {causality}s: {_listing(self.of(causality))}" if causality != "parameter"
-                    else f"its parameters: {_listing(self.of('parameter'))}")
-            how = f" (the default of {key}): name the FMU's own in [driver.fmu.variables]" if default else ""
-            raise ConfigError(f"{key} = {name!r}: {self.where} has no variable {name!r}{how}; {hint}")
+            hint = (
+                f"the FMU's {causality}s: {_listing(self.of(causality))}"
+                if causality != "parameter"
+                else f"its parameters: {_listing(self.of('parameter'))}"
+            )
+            how = (
+                f" (the default of {key}): name the FMU's own in [driver.fmu.variables]"
+                if default
+                else ""
+            )
+            raise ConfigError(
+                f"{key} = {name!r}: {self.where} has no variable {name!r}{how}; {hint}"
+            )
         if var.type not in types:
-            raise ConfigError(f"{key} = {name!r}: {self.where}'s {name} is of type {var.type}, not {' or '.join(types)}")
+            raise ConfigError(
+                f"{key} = {name!r}: {self.where}'s {name} is of type {var.type}, not {' or '.join(types)}"
+            )
         return var
 
     def output(self, sig: Signal, key: str, default: bool) -> ScalarVariable:
         var = self.get(sig.name, key, default, "output", ("Real",))
         if var.causality != "output":
-            raise ConfigError(f"{key} = {sig.name!r}: {self.where}'s {sig.name} has causality {var.causality!r}, "
-                              f"not 'output'; its outputs: {_listing(self.of('output'))}")
+            raise ConfigError(
+                f"{key} = {sig.name!r}: {self.where}'s {sig.name} has causality {var.causality!r}, "
+                f"not 'output'; its outputs: {_listing(self.of('output'))}"
+            )
         return var
 
 
 def _settable_start(var: ScalarVariable) -> bool:
     return (var.causality == "parameter" and var.variability in ("fixed", "tunable")) or (
-        var.initial in ("exact", "approx") and var.variability != "constant" and var.causality != "independent")
+        var.initial in ("exact", "approx")
+        and var.variability != "constant"
+        and var.causality != "independent"
+    )
 
 
-def bind(md: ModelDescription, where: str, variables: VariableSettings, parameters: Mapping[str, Any],
-         plant_overrides: Mapping[str, Any], changes: tuple[PlantChange, ...]) -> Binding:
+def bind(
+    md: ModelDescription,
+    where: str,
+    variables: VariableSettings,
+    parameters: Mapping[str, Any],
+    plant_overrides: Mapping[str, Any],
+    changes: tuple[PlantChange, ...],
+) -> Binding:
     """Resolve ``[driver.fmu.variables]`` and ``[driver.fmu.parameters]`` against ``md``.
 
     ``where`` names the FMU in messages. ``plant_overrides`` and ``changes`` are checked to
@@ -162,52 +192,94 @@ def bind(md: ModelDescription, where: str, variables: VariableSettings, paramete
     """
     ck = _Checker(md, where)
     defaults = VariableSettings()
-    levels = tuple(ck.output(sig, f"driver.fmu.variables.levels[{i}]", variables.levels == defaults.levels)
-                   for i, sig in enumerate(variables.levels))
-    inp = ck.get(variables.input.name, "driver.fmu.variables.input", variables.input == defaults.input, "input",
-                 ("Real",))
+    levels = tuple(
+        ck.output(sig, f"driver.fmu.variables.levels[{i}]", variables.levels == defaults.levels)
+        for i, sig in enumerate(variables.levels)
+    )
+    inp = ck.get(
+        variables.input.name,
+        "driver.fmu.variables.input",
+        variables.input == defaults.input,
+        "input",
+        ("Real",),
+    )
     if inp.causality != "input":
-        raise ConfigError(f"driver.fmu.variables.input = {inp.name!r}: {where}'s {inp.name} has causality "
-                          f"{inp.causality!r}, not 'input'; its inputs: {_listing(ck.of('input'))}")
+        raise ConfigError(
+            f"driver.fmu.variables.input = {inp.name!r}: {where}'s {inp.name} has causality "
+            f"{inp.causality!r}, not 'input'; its inputs: {_listing(ck.of('input'))}"
+        )
     overflow = None
     if variables.overflow is None:
         candidate = ck.vars.get("overflow")
         overflow = candidate if candidate is not None and candidate.causality == "output" else None
     elif variables.overflow:
-        overflow = ck.get(variables.overflow, "driver.fmu.variables.overflow", False, "output",
-                          ("Boolean", "Integer", "Real"))
+        overflow = ck.get(
+            variables.overflow,
+            "driver.fmu.variables.overflow",
+            False,
+            "output",
+            ("Boolean", "Integer", "Real"),
+        )
         if overflow.causality != "output":
-            raise ConfigError(f"driver.fmu.variables.overflow = {overflow.name!r}: causality {overflow.causality!r}, "
-                              "not 'output'")
+            raise ConfigError(
+                f"driver.fmu.variables.overflow = {overflow.name!r}: causality {overflow.causality!r}, "
+                "not 'output'"
+            )
     start = _start(ck, variables.start_levels)
-    plant_vars = {n: v for n, v in ck.vars.items() if v.causality == "parameter" and _is_plant_name(n)}
-    plant_fields = tuple(f for f in PLANT_FIELDS
-                         if all(n in plant_vars for n in fmu_values(f, getattr(PlantParams(), f))))
+    plant_vars = {
+        n: v for n, v in ck.vars.items() if v.causality == "parameter" and _is_plant_name(n)
+    }
+    plant_fields = tuple(
+        f
+        for f in PLANT_FIELDS
+        if all(n in plant_vars for n in fmu_values(f, getattr(PlantParams(), f)))
+    )
     for name in plant_overrides:
         if name in PLANT_FIELDS and name not in plant_fields:
-            raise ConfigError(f"driver.fmu.plant.{name}: {where} has no parameter for the plant's {name}, so the "
-                              "simulated plant cannot take it; set the FMU's own parameters in [driver.fmu.parameters]"
-                              f" ({_listing(ck.of('parameter'))})")
+            raise ConfigError(
+                f"driver.fmu.plant.{name}: {where} has no parameter for the plant's {name}, so the "
+                "simulated plant cannot take it; set the FMU's own parameters in [driver.fmu.parameters]"
+                f" ({_listing(ck.of('parameter'))})"
+            )
     substeps = ck.vars.get(SUBSTEPS_VARIABLE)
     substeps = substeps if substeps is not None and substeps.causality == "parameter" else None
-    reserved = {**{n: "[driver.fmu.plant]" for n in plant_vars},
-                **({SUBSTEPS_VARIABLE: "driver.fmu.substeps"} if substeps is not None else {}),
-                **{v.name: "driver.fmu.h0 (through the mapped start levels)" for v, _ in (start or ())},
-                inp.name: "the loop (the mapped input)"}
+    reserved = {
+        **{n: "[driver.fmu.plant]" for n in plant_vars},
+        **({SUBSTEPS_VARIABLE: "driver.fmu.substeps"} if substeps is not None else {}),
+        **{v.name: "driver.fmu.h0 (through the mapped start levels)" for v, _ in (start or ())},
+        inp.name: "the loop (the mapped input)",
+    }
     params = {_param(ck, name, value, reserved): value for name, value in parameters.items()}
-    params = {var: _checked_value(var, value, f"driver.fmu.parameters.{var.name}") for var, value in params.items()}
-    tunable = {v.name: v for v in ck.of("parameter") if v.variability == "tunable" and v.type == "Real"}
+    params = {
+        var: _checked_value(var, value, f"driver.fmu.parameters.{var.name}")
+        for var, value in params.items()
+    }
+    tunable = {
+        v.name: v for v in ck.of("parameter") if v.variability == "tunable" and v.type == "Real"
+    }
     _check_changes(changes, plant_fields, plant_vars, tunable, where)
-    return Binding(levels=levels, level_signals=variables.levels, input=inp,  # type: ignore[arg-type]
-                   input_signal=variables.input, overflow=overflow, start=start, plant_vars=plant_vars,
-                   plant_fields=plant_fields, parameters=params, substeps=substeps, tunable=tunable)
+    return Binding(
+        levels=levels,
+        level_signals=variables.levels,
+        input=inp,  # type: ignore[arg-type]
+        input_signal=variables.input,
+        overflow=overflow,
+        start=start,
+        plant_vars=plant_vars,
+        plant_fields=plant_fields,
+        parameters=params,
+        substeps=substeps,
+        tunable=tunable,
+    )
 
 
 def _is_plant_name(name: str) -> bool:
     return name in PLANT_FIELDS or (name[:-1] in ("alpha", "C") and name[-1:] in ("1", "2", "3"))
 
 
-def _start(ck: _Checker, mapped: tuple[Signal, Signal, Signal] | None) -> tuple[tuple[ScalarVariable, Signal], ...] | None:
+def _start(
+    ck: _Checker, mapped: tuple[Signal, Signal, Signal] | None
+) -> tuple[tuple[ScalarVariable, Signal], ...] | None:
     if mapped is None:
         if all(n in ck.vars for n in _PROJECT_START):
             return tuple((ck.vars[n], Signal(n)) for n in _PROJECT_START)
@@ -217,8 +289,10 @@ def _start(ck: _Checker, mapped: tuple[Signal, Signal, Signal] | None) -> tuple[
         key = f"driver.fmu.variables.start_levels[{i}]"
         var = ck.get(sig.name, key, False, "parameter", ("Real",))
         if not _settable_start(var):
-            raise ConfigError(f"{key} = {sig.name!r}: {ck.where}'s {sig.name} has no settable start value "
-                              f"(causality {var.causality!r}, variability {var.variability!r}, initial {var.initial!r})")
+            raise ConfigError(
+                f"{key} = {sig.name!r}: {ck.where}'s {sig.name} has no settable start value "
+                f"(causality {var.causality!r}, variability {var.variability!r}, initial {var.initial!r})"
+            )
         out.append((var, sig))
     return tuple(out)
 
@@ -227,48 +301,76 @@ def _param(ck: _Checker, name: str, value: Any, reserved: Mapping[str, str]) -> 
     """The FMU parameter ``name`` of ``[driver.fmu.parameters]``, checked."""
     key = f"driver.fmu.parameters.{name}"
     if name in reserved:
-        raise ConfigError(f"{key}: {ck.where}'s {name} is set by tankd from {reserved[name]}; set it there")
+        raise ConfigError(
+            f"{key}: {ck.where}'s {name} is set by tankd from {reserved[name]}; set it there"
+        )
     var = ck.vars.get(name)
     if var is None:
-        raise ConfigError(f"{key}: {ck.where} has no variable {name!r}; its parameters: {_listing(ck.of('parameter'))}")
+        raise ConfigError(
+            f"{key}: {ck.where} has no variable {name!r}; its parameters: {_listing(ck.of('parameter'))}"
+        )
     if var.causality != "parameter" or var.variability not in ("fixed", "tunable"):
-        raise ConfigError(f"{key}: {ck.where}'s {name} is not a parameter one may set (causality {var.causality!r}, "
-                          f"variability {var.variability!r}); its parameters: {_listing(ck.of('parameter'))}")
+        raise ConfigError(
+            f"{key}: {ck.where}'s {name} is not a parameter one may set (causality {var.causality!r}, "
+            f"variability {var.variability!r}); its parameters: {_listing(ck.of('parameter'))}"
+        )
     return var
 
 
 def _checked_value(var: ScalarVariable, value: Any, key: str) -> Any:
     kind = var.type
     ok = {
-        "Real": isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value),
+        "Real": isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(value),
         "Integer": isinstance(value, int) and not isinstance(value, bool),
         "Enumeration": isinstance(value, int) and not isinstance(value, bool),
         "Boolean": isinstance(value, bool),
         "String": isinstance(value, str),
     }.get(kind, False)
     if not ok:
-        want = {"Real": "a finite number", "Integer": "a whole number", "Enumeration": "a whole number (the item)",
-                "Boolean": "true or false", "String": "a string"}.get(kind, f"a value of type {kind}")
-        raise ConfigError(f"{key} = {value!r} is not allowed: the FMU's {var.name} is of type {kind}: give {want}")
+        want = {
+            "Real": "a finite number",
+            "Integer": "a whole number",
+            "Enumeration": "a whole number (the item)",
+            "Boolean": "true or false",
+            "String": "a string",
+        }.get(kind, f"a value of type {kind}")
+        raise ConfigError(
+            f"{key} = {value!r} is not allowed: the FMU's {var.name} is of type {kind}: give {want}"
+        )
     return float(value) if kind == "Real" else value
 
 
-def _check_changes(changes: tuple[PlantChange, ...], plant_fields: tuple[str, ...], plant_vars: Mapping[str, Any],
-                   tunable: Mapping[str, ScalarVariable], where: str) -> None:
+def _check_changes(
+    changes: tuple[PlantChange, ...],
+    plant_fields: tuple[str, ...],
+    plant_vars: Mapping[str, Any],
+    tunable: Mapping[str, ScalarVariable],
+    where: str,
+) -> None:
     for i, ch in enumerate(changes):
         for name in ch.values:
             key = f"driver.fmu.changes[{i}].{name}"
             if name in PLANT_FIELDS:
                 if name not in plant_fields:
-                    raise ConfigError(f"{key}: {where} has no parameter for the plant's {name}; change its own tunable "
-                                      f"parameters instead ({', '.join(tunable) or 'it has none'})")
+                    raise ConfigError(
+                        f"{key}: {where} has no parameter for the plant's {name}; change its own tunable "
+                        f"parameters instead ({', '.join(tunable) or 'it has none'})"
+                    )
                 lacking = [n for n in fmu_values(name, ch.values[name]) if n not in tunable]
                 if lacking:
-                    raise ConfigError(f"{key}: {where}'s {', '.join(lacking)} cannot change during a run (not tunable)")
+                    raise ConfigError(
+                        f"{key}: {where}'s {', '.join(lacking)} cannot change during a run (not tunable)"
+                    )
             elif name in plant_vars:
-                raise ConfigError(f"{key}: {name} is the plant parameter behind [driver.fmu.plant]; change that "
-                                  f"(e.g. C = [...] for C1..C3)")
+                raise ConfigError(
+                    f"{key}: {name} is the plant parameter behind [driver.fmu.plant]; change that "
+                    f"(e.g. C = [...] for C1..C3)"
+                )
             elif name not in tunable:
-                raise ConfigError(f"unknown key {key}; allowed in driver.fmu.changes[{i}]: at_s, ramp_s, the plant "
-                                  f"parameters the FMU has ({', '.join(plant_fields) or 'none'}) and its tunable Real "
-                                  f"parameters ({', '.join(n for n in tunable if n not in plant_vars) or 'none'})")
+                raise ConfigError(
+                    f"unknown key {key}; allowed in driver.fmu.changes[{i}]: at_s, ramp_s, the plant "
+                    f"parameters the FMU has ({', '.join(plant_fields) or 'none'}) and its tunable Real "
+                    f"parameters ({', '.join(n for n in tunable if n not in plant_vars) or 'none'})"
+                )

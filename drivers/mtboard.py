@@ -287,7 +287,9 @@ class InfoRequest:
         return _frame(self.code, [])
 
 
-Request = Union[IdentRequest, SetRequest, ReadRequest, SetReadRequest, StopRequest, WatchdogRequest, InfoRequest]
+Request = Union[
+    IdentRequest, SetRequest, ReadRequest, SetReadRequest, StopRequest, WatchdogRequest, InfoRequest
+]
 
 # --------------------------------------------------------------------------------------
 # Replies (board to host)
@@ -437,7 +439,9 @@ def _parse_reply_body(code: int, d: bytes) -> Reply:
 F = TypeVar("F")
 
 
-def _parse(frame: bytes, lengths: Mapping[int, int], body: Callable[[int, bytes], F], what: str) -> F:
+def _parse(
+    frame: bytes, lengths: Mapping[int, int], body: Callable[[int, bytes], F], what: str
+) -> F:
     if not frame:
         raise FrameLengthError(f"empty {what} frame")
     code = frame[0]
@@ -445,11 +449,15 @@ def _parse(frame: bytes, lengths: Mapping[int, int], body: Callable[[int, bytes]
         raise UnknownCodeError(f"0x{code:02X} is not a {what} code")
     want = lengths[code] + 2
     if len(frame) != want:
-        raise FrameLengthError(f"{what} 0x{code:02X} is {want} bytes with code and checksum, got {len(frame)}")
+        raise FrameLengthError(
+            f"{what} 0x{code:02X} is {want} bytes with code and checksum, got {len(frame)}"
+        )
     if any(b & 0x80 for b in frame[1:]):
         raise CodecError(f"{what} 0x{code:02X} has a code byte (bit 7 set) among its data bytes")
     if checksum(frame[:-1]) != frame[-1]:
-        raise ChecksumError(f"{what} 0x{code:02X}: checksum 0x{frame[-1]:02X}, expected 0x{checksum(frame[:-1]):02X}")
+        raise ChecksumError(
+            f"{what} 0x{code:02X}: checksum 0x{frame[-1]:02X}, expected 0x{checksum(frame[:-1]):02X}"
+        )
     return body(code, frame[1:-1])
 
 
@@ -530,7 +538,12 @@ class _StreamDecoder(Generic[F]):
         """
         out: list[F | Rejected] = []
         buf = self._buf
-        if not buf and len(data) >= 2 and self._lengths.get(data[0], -1) + 2 == len(data) and max(data[1:]) < 0x80:
+        if (
+            not buf
+            and len(data) >= 2
+            and self._lengths.get(data[0], -1) + 2 == len(data)
+            and max(data[1:]) < 0x80
+        ):
             self._complete(bytes(data), out)  # the usual case: exactly one whole frame
             return out
         for b in data:
@@ -610,13 +623,19 @@ class Calibration:
 
     def __post_init__(self) -> None:
         if len(self.gains) != 3 or len(self.biases) != 3:
-            raise ValueError(f"calibration needs 3 gains and 3 biases, got {len(self.gains)} and {len(self.biases)}")
+            raise ValueError(
+                f"calibration needs 3 gains and 3 biases, got {len(self.gains)} and {len(self.biases)}"
+            )
         for i, g in enumerate(self.gains, start=1):
             if not (math.isfinite(g) and g > 0):
-                raise ValueError(f"gain of channel {i} must be a positive number of metres per count, got {g!r}")
+                raise ValueError(
+                    f"gain of channel {i} must be a positive number of metres per count, got {g!r}"
+                )
         for i, b in enumerate(self.biases, start=1):
             if not (math.isfinite(b) and 0 <= b <= COUNT_MAX):
-                raise ValueError(f"bias of channel {i} must lie in 0..{COUNT_MAX} counts, got {b!r}")
+                raise ValueError(
+                    f"bias of channel {i} must lie in 0..{COUNT_MAX} counts, got {b!r}"
+                )
         object.__setattr__(self, "_g", np.asarray(self.gains, dtype=float))
         object.__setattr__(self, "_b", np.asarray(self.biases, dtype=float))
 

@@ -55,8 +55,10 @@ def override_plant(base: PlantParams, values: Mapping[str, Any], key: str) -> Pl
         raise ConfigError(f"[{key}] must be a table of plant parameters, got {values!r}")
     unknown = sorted(set(values) - set(PLANT_FIELDS))
     if unknown:
-        raise ConfigError(f"unknown key(s) {', '.join(f'{key}.{k}' for k in unknown)}; allowed in [{key}]: "
-                          f"the plant parameters {', '.join(PLANT_FIELDS)}")
+        raise ConfigError(
+            f"unknown key(s) {', '.join(f'{key}.{k}' for k in unknown)}; allowed in [{key}]: "
+            f"the plant parameters {', '.join(PLANT_FIELDS)}"
+        )
     try:
         return dataclasses.replace(base, **dict(values))
     except (TypeError, ValueError) as exc:
@@ -72,7 +74,9 @@ class _Timing:
         if not self.at_s >= 0:
             raise ValueError(f"at_s = {self.at_s!r} is not allowed: a plant time in seconds >= 0")
         if not self.ramp_s >= 0:
-            raise ValueError(f"ramp_s = {self.ramp_s!r} is not allowed: a ramp length in seconds >= 0 (0: at once)")
+            raise ValueError(
+                f"ramp_s = {self.ramp_s!r} is not allowed: a ramp length in seconds >= 0 (0: at once)"
+            )
 
 
 @dataclass(frozen=True)
@@ -91,17 +95,30 @@ class PlantChange:
         names: numbers here, checked against the FMU by the driver.
         """
         if not isinstance(table, Mapping):
-            raise ConfigError(f"{key} = {table!r} has the wrong type: expected a table with at_s and plant parameters")
+            raise ConfigError(
+                f"{key} = {table!r} has the wrong type: expected a table with at_s and plant parameters"
+            )
         if "at_s" not in table:
-            raise ConfigError(f"{key} has no at_s: give the plant time (s) from which the change applies")
+            raise ConfigError(
+                f"{key} has no at_s: give the plant time (s) from which the change applies"
+            )
         values = {k: v for k, v in table.items() if k not in ("at_s", "ramp_s")}
         if not values:
-            raise ConfigError(f"{key} changes nothing: give at least one plant parameter ({', '.join(PLANT_FIELDS)})")
+            raise ConfigError(
+                f"{key} changes nothing: give at least one plant parameter ({', '.join(PLANT_FIELDS)})"
+            )
         for name, value in values.items():
-            if name not in PLANT_FIELDS and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                             or not math.isfinite(value)):
-                raise ConfigError(f"{key}.{name} = {value!r} is not allowed: an FMU parameter's new value, a finite number")
-        timing = load_section(_Timing, {k: v for k, v in table.items() if k in ("at_s", "ramp_s")}, key)
+            if name not in PLANT_FIELDS and (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not math.isfinite(value)
+            ):
+                raise ConfigError(
+                    f"{key}.{name} = {value!r} is not allowed: an FMU parameter's new value, a finite number"
+                )
+        timing = load_section(
+            _Timing, {k: v for k, v in table.items() if k in ("at_s", "ramp_s")}, key
+        )
         return cls(timing.at_s, timing.ramp_s, values)
 
     @property
@@ -111,7 +128,11 @@ class PlantChange:
 
     def describe(self) -> dict[str, Any]:
         """Plain data for the log's metadata."""
-        return {"at_s": self.at_s, "ramp_s": self.ramp_s, "values": {k: _plain(v) for k, v in self.values.items()}}
+        return {
+            "at_s": self.at_s,
+            "ramp_s": self.ramp_s,
+            "values": {k: _plain(v) for k, v in self.values.items()},
+        }
 
 
 def _plain(value: Any) -> Any:
@@ -148,14 +169,21 @@ class ChangeSchedule:
     the values at time 0 of the FMU parameters that changes name directly.
     """
 
-    def __init__(self, base: PlantParams, changes: tuple[PlantChange, ...], key: str = "driver.fmu.changes",
-                 fmu_base: Mapping[str, float] | None = None) -> None:
+    def __init__(
+        self,
+        base: PlantParams,
+        changes: tuple[PlantChange, ...],
+        key: str = "driver.fmu.changes",
+        fmu_base: Mapping[str, float] | None = None,
+    ) -> None:
         self.base = base
         self.changes = changes
         order = sorted(range(len(changes)), key=lambda i: changes[i].at_s)
         current = base
         raw = dict(fmu_base or {})  # FMU parameters named directly: the value in force
-        busy: dict[str, tuple[float, int]] = {}  # field -> (end of its last change, that change's index)
+        busy: dict[
+            str, tuple[float, int]
+        ] = {}  # field -> (end of its last change, that change's index)
         segments: list[_Segment] = []
         #: per change, the values in force just before it (its fields only)
         self.previous: list[dict[str, Any]] = [{} for _ in changes]
@@ -164,15 +192,21 @@ class ChangeSchedule:
             for name in ch.values:
                 end, j = busy.get(name, (-math.inf, -1))
                 if ch.at_s + _EPS < end:
-                    raise ConfigError(f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still ramps "
-                                      f"it until {end} s: start it at or after {end} s")
+                    raise ConfigError(
+                        f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still ramps "
+                        f"it until {end} s: start it at or after {end} s"
+                    )
                 busy[name] = (ch.end_s, i)
             plant = {n: v for n, v in ch.values.items() if n in PLANT_FIELDS}
             target = override_plant(current, plant, f"{key}[{i}]")
             for n, v in ch.values.items():
                 if n not in plant and n not in raw:
-                    raise ConfigError(f"unknown key {key}[{i}].{n}: not a plant parameter ({', '.join(PLANT_FIELDS)})")
-                v0, v1 = (getattr(current, n), getattr(target, n)) if n in plant else (raw[n], float(v))
+                    raise ConfigError(
+                        f"unknown key {key}[{i}].{n}: not a plant parameter ({', '.join(PLANT_FIELDS)})"
+                    )
+                v0, v1 = (
+                    (getattr(current, n), getattr(target, n)) if n in plant else (raw[n], float(v))
+                )
                 self.previous[i][n] = _plain(v0)
                 segments.append(_Segment(n, ch.at_s, ch.end_s, v0, v1))
                 if n not in plant:
@@ -201,7 +235,9 @@ class ChangeSchedule:
 
     def params_at(self, t: float) -> PlantParams:
         """The whole plant at plant time ``t``."""
-        return dataclasses.replace(self.base, **{n: v for n, v in self.values_at(t).items() if n in PLANT_FIELDS})
+        return dataclasses.replace(
+            self.base, **{n: v for n, v in self.values_at(t).items() if n in PLANT_FIELDS}
+        )
 
 
 def fmu_values(name: str, value: Any) -> dict[str, float]:

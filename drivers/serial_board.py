@@ -60,10 +60,26 @@ import serial
 from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
 from drivers import mtboard as mb
-from drivers.base import Driver, DriverEvent, LinkLost, PlantTimeout, ProtocolError, Reading, SensorFault, Status
+from drivers.base import (
+    Driver,
+    DriverEvent,
+    LinkLost,
+    PlantTimeout,
+    ProtocolError,
+    Reading,
+    SensorFault,
+    Status,
+)
 
-__all__ = ["SerialSettings", "SerialBoardDriver", "DriverEvent", "IncompatibleBoard", "BoardRefused",
-           "VirtualTimeRefused", "make"]
+__all__ = [
+    "SerialSettings",
+    "SerialBoardDriver",
+    "DriverEvent",
+    "IncompatibleBoard",
+    "BoardRefused",
+    "VirtualTimeRefused",
+    "make",
+]
 
 log = logging.getLogger(__name__)
 
@@ -100,26 +116,45 @@ class SerialSettings:
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, allowed: str) -> None:
             if not ok:
-                raise ConfigError(f"driver.serial.{key} = {getattr(self, key)!r} is not allowed: {allowed}")
+                raise ConfigError(
+                    f"driver.serial.{key} = {getattr(self, key)!r} is not allowed: {allowed}"
+                )
 
         need(self.baud > 0, "baud", "a positive baud rate such as 115200")
         need(0 < self.reply_timeout_ms <= 10000, "reply_timeout_ms", "a time in (0, 10000] ms")
         need(0 <= self.retries <= 10, "retries", "a whole number in 0..10")
-        need(0 <= self.cycle_budget_ms <= 60000, "cycle_budget_ms", "0 (80 % of the loop period) or a time in ms")
+        need(
+            0 <= self.cycle_budget_ms <= 60000,
+            "cycle_budget_ms",
+            "0 (80 % of the loop period) or a time in ms",
+        )
         need(0 < self.open_timeout_ms <= 60000, "open_timeout_ms", "a time in (0, 60000] ms")
         need(0 <= self.open_retries <= 100, "open_retries", "a whole number in 0..100")
-        need(0 <= self.watchdog_ms <= mb.WATCHDOG_MAX_MS, "watchdog_ms", f"0 (off) or 1..{mb.WATCHDOG_MAX_MS} ms")
-        need(0 < self.reconnect_min_ms <= self.reconnect_max_ms, "reconnect_min_ms", "a positive time up to reconnect_max_ms")
+        need(
+            0 <= self.watchdog_ms <= mb.WATCHDOG_MAX_MS,
+            "watchdog_ms",
+            f"0 (off) or 1..{mb.WATCHDOG_MAX_MS} ms",
+        )
+        need(
+            0 < self.reconnect_min_ms <= self.reconnect_max_ms,
+            "reconnect_min_ms",
+            "a positive time up to reconnect_max_ms",
+        )
         try:
             mb.Calibration(self.gains, self.biases)
         except ValueError as exc:
-            raise ConfigError(f"driver.serial.gains/biases = {list(self.gains)}/{list(self.biases)}: {exc}") from None
+            raise ConfigError(
+                f"driver.serial.gains/biases = {list(self.gains)}/{list(self.biases)}: {exc}"
+            ) from None
 
 
 #: status bits whose rising edge is an event worth a log line
 _EDGE_BITS = {
     Status.WATCHDOG_TRIPPED: ("watchdog_tripped", "the board's watchdog stopped the pump"),
-    Status.OVERFLOW: ("overflow", "the board's overflow switch is on (a level at or above its switching level)"),
+    Status.OVERFLOW: (
+        "overflow",
+        "the board's overflow switch is on (a level at or above its switching level)",
+    ),
     Status.SENSOR_FAULT: ("sensor_fault", "the board reports a level sensor fault"),
 }
 
@@ -133,7 +168,7 @@ class _Link:
         self.last_seq: int | None = None
         try:  # ports with a file descriptor are waited on with select and read without a timeout
             self.fileno: int | None = port.fileno()
-        except Exception:  # noqa: BLE001 - rfc2217:// and other URL handlers have none
+        except Exception:
             self.fileno = None
         port.timeout = 0
 
@@ -150,7 +185,7 @@ class _Link:
     def close(self) -> None:
         try:
             self.port.close()
-        except Exception:  # noqa: BLE001 - a vanished device may fail to close; it is gone either way
+        except Exception:
             pass
 
 
@@ -217,12 +252,16 @@ class SerialBoardDriver(Driver):
         try:
             # a board that stops reading fills the output buffer: a write must then fail within a cycle
             write_timeout = max(self.budget_s, s.reply_timeout_ms / 1000.0)
-            port = serial.serial_for_url(s.port, baudrate=s.baud, timeout=0, write_timeout=write_timeout, do_not_open=True)
+            port = serial.serial_for_url(
+                s.port, baudrate=s.baud, timeout=0, write_timeout=write_timeout, do_not_open=True
+            )
             if local:
                 port.exclusive = True  # two daemons must not drive one board
             port.open()
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise LinkLost(f"cannot open serial port {s.port!r}: {exc}; check driver.serial.port (or --port)") from exc
+            raise LinkLost(
+                f"cannot open serial port {s.port!r}: {exc}; check driver.serial.port (or --port)"
+            ) from exc
         sock = getattr(port, "_socket", None)
         if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -235,18 +274,38 @@ class SerialBoardDriver(Driver):
             # write_timeout as failed, so the open sequence writes with the open timeout
             port.write_timeout = max(write_timeout, timeout)
             budget = timeout * (s.open_retries + 1)
-            ident = self._transact(link, mb.IdentRequest(), mb.IdentReply, timeout, s.open_retries, budget)
+            ident = self._transact(
+                link, mb.IdentRequest(), mb.IdentReply, timeout, s.open_retries, budget
+            )
             assert isinstance(ident, mb.IdentReply)
             self._check_ident(ident)
-            info = self._transact(link, mb.InfoRequest(), mb.InfoReply, timeout, s.open_retries, budget,
-                                  accept_error=mb.ErrorCode.UNKNOWN_CODE)
+            info = self._transact(
+                link,
+                mb.InfoRequest(),
+                mb.InfoReply,
+                timeout,
+                s.open_retries,
+                budget,
+                accept_error=mb.ErrorCode.UNKNOWN_CODE,
+            )
             info = info if isinstance(info, mb.InfoReply) else None
             self._check_virtual_time(info)
-            self._transact(link, mb.WatchdogRequest(s.watchdog_ms), mb.AckReply, timeout, s.open_retries, budget)
-            ack = self._transact(link, mb.StopRequest(), mb.AckReply, timeout, s.open_retries, budget)
+            self._transact(
+                link,
+                mb.WatchdogRequest(s.watchdog_ms),
+                mb.AckReply,
+                timeout,
+                s.open_retries,
+                budget,
+            )
+            ack = self._transact(
+                link, mb.StopRequest(), mb.AckReply, timeout, s.open_retries, budget
+            )
             assert isinstance(ack, mb.AckReply)
             if ack.status & Status.PUMP_ENABLED:
-                raise ProtocolError(f"the board at {s.port!r} still reports the pump enabled after STOP: refusing to run it")
+                raise ProtocolError(
+                    f"the board at {s.port!r} still reports the pump enabled after STOP: refusing to run it"
+                )
             port.write_timeout = write_timeout
         except (serial.SerialException, OSError) as exc:
             link.close()
@@ -303,10 +362,20 @@ class SerialBoardDriver(Driver):
         self._kept = None
         self._stop_sent = True
         assert self.ident is not None
-        clock = "real time" if self.info is None or not self.info.lockstep else f"lock-step {self.info.period_us} µs"
-        log.log(logging.INFO if s.watchdog_ms else logging.WARNING, "serial: %s: MT-BOARD protocol %d.%d, %s, %s",
-                s.port, self.ident.major, self.ident.minor, clock,
-                f"watchdog {s.watchdog_ms} ms" if s.watchdog_ms else "watchdog OFF")
+        clock = (
+            "real time"
+            if self.info is None or not self.info.lockstep
+            else f"lock-step {self.info.period_us} µs"
+        )
+        log.log(
+            logging.INFO if s.watchdog_ms else logging.WARNING,
+            "serial: %s: MT-BOARD protocol %d.%d, %s, %s",
+            s.port,
+            self.ident.major,
+            self.ident.minor,
+            clock,
+            f"watchdog {s.watchdog_ms} ms" if s.watchdog_ms else "watchdog OFF",
+        )
 
     def close(self) -> None:
         """STOP the pump (best effort) and release the port; stops a background reconnect. Safe twice."""
@@ -322,8 +391,10 @@ class SerialBoardDriver(Driver):
         try:
             timeout = self.settings.open_timeout_ms / 1000.0
             self._transact(link, mb.StopRequest(), mb.AckReply, timeout, 1, 2 * timeout)
-        except Exception as exc:  # noqa: BLE001 - closing must not fail; the board's watchdog is the backstop
-            log.warning("serial: STOP on close failed (%s); the board's watchdog will stop the pump", exc)
+        except Exception as exc:
+            log.warning(
+                "serial: STOP on close failed (%s); the board's watchdog will stop the pump", exc
+            )
         link.close()
 
     def _lose(self, link: _Link, exc: BaseException) -> LinkLost:
@@ -333,14 +404,22 @@ class SerialBoardDriver(Driver):
                 self._link = None
         link.close()
         self._kept = None
-        self._event("link_lost", f"serial port {self.settings.port!r} lost ({exc}); reconnecting in the background", logging.ERROR)
+        self._event(
+            "link_lost",
+            f"serial port {self.settings.port!r} lost ({exc}); reconnecting in the background",
+            logging.ERROR,
+        )
         self._start_reconnect()
         return LinkLost(f"serial port {self.settings.port!r} lost: {exc}")
 
     def _start_reconnect(self) -> None:
-        if self._closing.is_set() or (self._reconnector is not None and self._reconnector.is_alive()):
+        if self._closing.is_set() or (
+            self._reconnector is not None and self._reconnector.is_alive()
+        ):
             return
-        self._reconnector = threading.Thread(target=self._reconnect_worker, name="serial-reconnect", daemon=True)
+        self._reconnector = threading.Thread(
+            target=self._reconnect_worker, name="serial-reconnect", daemon=True
+        )
         self._reconnector.start()
 
     def _reconnect_worker(self) -> None:
@@ -352,11 +431,15 @@ class SerialBoardDriver(Driver):
             try:
                 link = self._connect()
             except (IncompatibleBoard, VirtualTimeRefused) as exc:
-                self._fatal = exc if isinstance(exc, IncompatibleBoard) else IncompatibleBoard(str(exc))
+                self._fatal = (
+                    exc if isinstance(exc, IncompatibleBoard) else IncompatibleBoard(str(exc))
+                )
                 self._event("incompatible_board", str(exc), logging.ERROR)
                 return
-            except Exception as exc:  # noqa: BLE001 - any failure to reconnect means: try again later
-                log.info("serial: reconnect attempt %d failed: %s (next in %.2f s)", attempt, exc, delay)
+            except Exception as exc:
+                log.info(
+                    "serial: reconnect attempt %d failed: %s (next in %.2f s)", attempt, exc, delay
+                )
                 delay = min(2 * delay, s.reconnect_max_ms / 1000.0)
                 continue
             if self._closing.is_set():
@@ -366,7 +449,11 @@ class SerialBoardDriver(Driver):
             self._stop_sent = True
             with self._lock:
                 self._link = link
-            self._event("reconnected", f"{s.port} is back after {attempt} attempt(s); the pump is stopped", logging.INFO)
+            self._event(
+                "reconnected",
+                f"{s.port} is back after {attempt} attempt(s); the pump is stopped",
+                logging.INFO,
+            )
             return
 
     def _current(self) -> _Link:
@@ -376,7 +463,9 @@ class SerialBoardDriver(Driver):
         if self._fatal is not None:
             raise self._fatal
         if self._reconnector is not None and self._reconnector.is_alive():
-            raise LinkLost(f"serial port {self.settings.port!r} is lost; reconnecting in the background")
+            raise LinkLost(
+                f"serial port {self.settings.port!r} is lost; reconnecting in the background"
+            )
         raise LinkLost(f"serial port {self.settings.port!r} is not open")
 
     # ---------------------------------------------------------------- transactions
@@ -387,11 +476,21 @@ class SerialBoardDriver(Driver):
         if stale:
             items = link.decoder.feed(stale)
             frames = sum(1 for x in items if not isinstance(x, mb.Rejected))
-            self._event("stale_bytes", f"discarded {len(stale)} byte(s) ({frames} frame(s)) before a request", logging.INFO)
+            self._event(
+                "stale_bytes",
+                f"discarded {len(stale)} byte(s) ({frames} frame(s)) before a request",
+                logging.INFO,
+            )
         link.decoder.reset()
 
     def _transact(
-        self, link: _Link, req: mb.Request, expect: type, timeout: float, retries: int, budget: float,
+        self,
+        link: _Link,
+        req: mb.Request,
+        expect: type,
+        timeout: float,
+        retries: int,
+        budget: float,
         accept_error: mb.ErrorCode | None = None,
     ) -> mb.Reply:
         """Send ``req`` and return its reply of type ``expect``, retrying within ``budget`` seconds.
@@ -428,11 +527,16 @@ class SerialBoardDriver(Driver):
                 with self._lock:
                     self._counters["replies"] += 1
                 if isinstance(got, (mb.AckReply, mb.DataReply)):
-                    self._note_status(Status(got.status & 0x0F), f"{mb.ReplyCode(got.code).name} to {name}")
+                    self._note_status(
+                        Status(got.status & 0x0F), f"{mb.ReplyCode(got.code).name} to {name}"
+                    )
                 return got  # type: ignore[return-value]
             else:
                 last_problem = "no reply"
-                self._event("timeout", f"no reply to {name} within {1000 * timeout:.1f} ms (attempt {attempt})")
+                self._event(
+                    "timeout",
+                    f"no reply to {name} within {1000 * timeout:.1f} ms (attempt {attempt})",
+                )
             now = time.monotonic()
             if attempt > retries or now >= end:
                 raise PlantTimeout(
@@ -445,7 +549,12 @@ class SerialBoardDriver(Driver):
     def _await(self, link: _Link, req: mb.Request, expect: type, deadline: float) -> Any:
         """Read until a reply to ``req`` arrives; None at the deadline."""
         dec = link.decoder
-        before = (dec.stats.garbage_bytes, dec.stats.bad_checksum, dec.stats.truncated, dec.stats.unknown_codes)
+        before = (
+            dec.stats.garbage_bytes,
+            dec.stats.bad_checksum,
+            dec.stats.truncated,
+            dec.stats.unknown_codes,
+        )
         try:
             while True:
                 left = deadline - time.monotonic()
@@ -460,31 +569,52 @@ class SerialBoardDriver(Driver):
                     if isinstance(item, mb.ErrorReply):
                         return item
                     if not isinstance(item, expect):
-                        self._event("stale_reply", f"discarded a {type(item).__name__} while waiting for {expect.__name__}", logging.INFO)
+                        self._event(
+                            "stale_reply",
+                            f"discarded a {type(item).__name__} while waiting for {expect.__name__}",
+                            logging.INFO,
+                        )
                         continue
                     if isinstance(item, mb.DataReply) and not self._accept_data(link, req, item):
                         continue
                     return item
         finally:
-            after = (dec.stats.garbage_bytes, dec.stats.bad_checksum, dec.stats.truncated, dec.stats.unknown_codes)
+            after = (
+                dec.stats.garbage_bytes,
+                dec.stats.bad_checksum,
+                dec.stats.truncated,
+                dec.stats.unknown_codes,
+            )
             g, c, t, u = (a - b for a, b in zip(after, before))
             if c:
                 self._event("bad_checksum", f"dropped {c} reply frame(s) with a bad checksum")
             elif g:
-                self._event("garbage", f"skipped {g} byte(s) of garbage ({t} cut-off frame(s), {u} unknown code(s))")
+                self._event(
+                    "garbage",
+                    f"skipped {g} byte(s) of garbage ({t} cut-off frame(s), {u} unknown code(s))",
+                )
 
     def _accept_data(self, link: _Link, req: mb.Request, data: mb.DataReply) -> bool:
         """Whether a DATA reply answers ``req``: a SET_READ must be echoed; a repeated sequence is stale."""
         if isinstance(req, mb.SetReadRequest) and data.duty != req.duty:
-            self._event("stale_reply", f"discarded DATA seq {data.seq} echoing duty {data.duty}, sent {req.duty}", logging.INFO)
+            self._event(
+                "stale_reply",
+                f"discarded DATA seq {data.seq} echoing duty {data.duty}, sent {req.duty}",
+                logging.INFO,
+            )
             return False
         if link.last_seq is not None:
             step = mb.seq_distance(link.last_seq, data.seq)
             if step == 0:
-                self._event("duplicate_reply", f"discarded DATA with the repeated sequence {data.seq}")
+                self._event(
+                    "duplicate_reply", f"discarded DATA with the repeated sequence {data.seq}"
+                )
                 return False
             if step != 1:
-                self._event("seq_jump", f"sequence jumped {link.last_seq} -> {data.seq}: {step - 1} reply(ies) missed")
+                self._event(
+                    "seq_jump",
+                    f"sequence jumped {link.last_seq} -> {data.seq}: {step - 1} reply(ies) missed",
+                )
         link.last_seq = data.seq
         return True
 
@@ -506,7 +636,9 @@ class SerialBoardDriver(Driver):
             # the board reads nothing: drop what it did not take, so that it never gets a backlog of old requests
             link.port.reset_output_buffer()
             self._event("timeout", f"the board takes no bytes: {exc}")
-            raise PlantTimeout(f"the board at {s.port!r} takes no bytes (output buffer full): {exc}") from exc
+            raise PlantTimeout(
+                f"the board at {s.port!r} takes no bytes (output buffer full): {exc}"
+            ) from exc
         except (serial.SerialException, OSError) as exc:
             raise self._lose(link, exc) from exc
 
@@ -514,7 +646,9 @@ class SerialBoardDriver(Driver):
         """No time left in this cycle for ``req``: send it unawaited if it stops the pump; raise PlantTimeout."""
         with self._lock:
             self._counters["budget_spent"] += 1
-        stopping = isinstance(req, mb.StopRequest) or (isinstance(req, mb.SetReadRequest) and not req.enable)
+        stopping = isinstance(req, mb.StopRequest) or (
+            isinstance(req, mb.SetReadRequest) and not req.enable
+        )
         if stopping:
             self._drain(link)
             link.port.write(req.encode())
@@ -556,7 +690,9 @@ class SerialBoardDriver(Driver):
             raise SensorFault(
                 f"level sensor {names} is dead (count 0, DATA seq {data.seq})",
                 channels=dead,
-                reading=Reading(t=reading.t, h=h, status=status | Status.SENSOR_FAULT, seq=data.seq),
+                reading=Reading(
+                    t=reading.t, h=h, status=status | Status.SENSOR_FAULT, seq=data.seq
+                ),
             )
         return reading
 
@@ -592,8 +728,14 @@ class SerialBoardDriver(Driver):
         assert isinstance(got, (mb.AckReply, mb.DataReply))
         if got.status & Status.PUMP_ENABLED:
             self._stop_sent = False  # send STOP again next time
-            self._event("stop_ignored", "the board still reports the pump enabled after being told to stop", logging.ERROR)
-            raise ProtocolError(f"the board at {self.settings.port!r} still reports the pump enabled after a stop")
+            self._event(
+                "stop_ignored",
+                "the board still reports the pump enabled after being told to stop",
+                logging.ERROR,
+            )
+            raise ProtocolError(
+                f"the board at {self.settings.port!r} still reports the pump enabled after a stop"
+            )
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> SerialBoardDriver:

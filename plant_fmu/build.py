@@ -109,7 +109,9 @@ def foreign_source(me_only: bool = False) -> FmuSource:
     With ``me_only`` its model description offers Model Exchange only (file ``TankRigME.fmu``).
     """
     md = FOREIGN_DIR / ("modelDescriptionME.xml" if me_only else "modelDescription.xml")
-    return FmuSource("TankRig", FOREIGN_DIR, md, ("tankrig.c",), (), name="TankRigME" if me_only else "")
+    return FmuSource(
+        "TankRig", FOREIGN_DIR, md, ("tankrig.c",), (), name="TankRigME" if me_only else ""
+    )
 
 
 def find_compiler() -> list[str]:
@@ -118,7 +120,9 @@ def find_compiler() -> list[str]:
     if env:
         cmd = shlex.split(env)
         if shutil.which(cmd[0]) is None:
-            raise BuildError(f"the C compiler CC={env!r} was not found; set CC to an installed C compiler or unset it")
+            raise BuildError(
+                f"the C compiler CC={env!r} was not found; set CC to an installed C compiler or unset it"
+            )
         return cmd
     for name in ("gcc", "cc"):
         path = shutil.which(name)
@@ -136,13 +140,17 @@ def _fmi_headers_dir() -> Path:
 
     path = Path(fmpy.__file__).resolve().parent / "c-code"
     if not (path / "fmi2Functions.h").is_file():
-        raise BuildError(f"the FMI 2.0 headers are missing from fmpy (expected {path}/fmi2Functions.h); reinstall fmpy")
+        raise BuildError(
+            f"the FMI 2.0 headers are missing from fmpy (expected {path}/fmi2Functions.h); reinstall fmpy"
+        )
     return path
 
 
 def _binary_platform() -> str:
     if platform.system() != "Linux" or sys.maxsize <= 2**32:
-        raise BuildError(f"the plant FMU is built for 64-bit Linux (binaries/linux64) only, not {platform.system()}")
+        raise BuildError(
+            f"the plant FMU is built for 64-bit Linux (binaries/linux64) only, not {platform.system()}"
+        )
     return "linux64"
 
 
@@ -180,11 +188,17 @@ def _build_key(cc: list[str], source: FmuSource) -> str:
 def _check_guid(source: FmuSource) -> None:
     """The binary refuses a model description with another GUID: catch that at build time."""
     texts = [(source.src_dir / n).read_text() for n in (*source.headers, *source.c_sources)]
-    tokens = [m.group(1) for t in texts for m in re.finditer(r'#define\s+INSTANTIATION_TOKEN\s+"([^"]+)"', t)]
+    tokens = [
+        m.group(1)
+        for t in texts
+        for m in re.finditer(r'#define\s+INSTANTIATION_TOKEN\s+"([^"]+)"', t)
+    ]
     guid = re.search(r'\bguid="([^"]+)"', source.model_description.read_text())
     if len(tokens) != 1 or guid is None or tokens[0] != guid.group(1):
-        raise BuildError(f"the guid of {source.model_description.name} differs from INSTANTIATION_TOKEN in "
-                         f"the sources of {source.src_dir}")
+        raise BuildError(
+            f"the guid of {source.model_description.name} differs from INSTANTIATION_TOKEN in "
+            f"the sources of {source.src_dir}"
+        )
 
 
 @contextlib.contextmanager
@@ -201,11 +215,22 @@ def _compile_and_zip(cc: list[str], source: FmuSource, target: Path) -> None:
     binary = f"binaries/{_binary_platform()}/{source.model_identifier}.so"
     with tempfile.TemporaryDirectory(prefix=".build-", dir=target.parent) as tmp:
         lib = Path(tmp) / f"{source.model_identifier}.so"
-        cmd = [*cc, *CFLAGS, "-I", str(source.src_dir), "-I", str(_fmi_headers_dir()), "-o", str(lib)]
+        cmd = [
+            *cc,
+            *CFLAGS,
+            "-I",
+            str(source.src_dir),
+            "-I",
+            str(_fmi_headers_dir()),
+            "-o",
+            str(lib),
+        ]
         cmd += [str(source.src_dir / name) for name in source.c_sources] + list(LIBS)
         result = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if result.returncode != 0:
-            raise BuildError(f"compiling the FMU {source.stem} failed:\n$ {shlex.join(cmd)}\n{result.stderr.strip()}")
+            raise BuildError(
+                f"compiling the FMU {source.stem} failed:\n$ {shlex.join(cmd)}\n{result.stderr.strip()}"
+            )
         staged = Path(tmp) / target.name
         with zipfile.ZipFile(staged, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             zf.write(source.model_description, "modelDescription.xml")
@@ -258,8 +283,12 @@ def build_fmu(source: FmuSource, out: Path, force: bool = False) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """Command line: build if needed, print the FMU's absolute path last."""
-    parser = argparse.ArgumentParser(prog="python -m plant_fmu.build", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--force", action="store_true", help="rebuild even if the FMU is up to date")
+    parser = argparse.ArgumentParser(
+        prog="python -m plant_fmu.build", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="rebuild even if the FMU is up to date"
+    )
     args = parser.parse_args(argv)
     try:
         path = ensure_built(force=args.force)

@@ -44,7 +44,9 @@ class FoxgloveClient:
     texts: list[dict[str, Any]] = field(default_factory=list)
 
     @classmethod
-    async def connect(cls, url: str, rcvbuf: int | None = None, max_queue: int = 16) -> FoxgloveClient:
+    async def connect(
+        cls, url: str, rcvbuf: int | None = None, max_queue: int = 16
+    ) -> FoxgloveClient:
         """Connect and read the server's greeting (its info, channels and services)."""
         sock = None
         if rcvbuf is not None:
@@ -52,12 +54,20 @@ class FoxgloveClient:
             sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
             sock.connect((host, int(port)))
-        ws = await websockets.connect(url, subprotocols=SUBPROTOCOLS, sock=sock, max_queue=max_queue,
-                                      compression=None, open_timeout=10)
+        ws = await websockets.connect(
+            url,
+            subprotocols=SUBPROTOCOLS,
+            sock=sock,
+            max_queue=max_queue,
+            compression=None,
+            open_timeout=10,
+        )
         info = json.loads(await asyncio.wait_for(ws.recv(), 10))
         assert info["op"] == "serverInfo", info
         client = cls(ws, info)
-        while "/tank/step" not in client.channels or ("services" in info["capabilities"] and not client.services):
+        while "/tank/step" not in client.channels or (
+            "services" in info["capabilities"] and not client.services
+        ):
             client._take(await asyncio.wait_for(ws.recv(), 10))
         return client
 
@@ -89,7 +99,7 @@ class FoxgloveClient:
         """Take one frame; False on timeout or when the server closed the connection."""
         try:
             self._take(await asyncio.wait_for(self.ws.recv(), timeout))
-        except (asyncio.TimeoutError, websockets.ConnectionClosed):
+        except (TimeoutError, websockets.ConnectionClosed):
             return False
         return True
 
@@ -104,12 +114,15 @@ class FoxgloveClient:
                 return
         raise AssertionError("the server did not close the connection")
 
-    async def call(self, service: str, request: dict[str, Any], call_id: int = 1,
-                   timeout: float = 60) -> dict[str, Any]:
+    async def call(
+        self, service: str, request: dict[str, Any], call_id: int = 1, timeout: float = 60
+    ) -> dict[str, Any]:
         """Call ``service`` with a JSON request: ``{"ok": reply}`` or ``{"failure": message}``."""
         enc = b"json"
         sid = self.services[service]["id"]
-        await self.ws.send(struct.pack("<BIII", 2, sid, call_id, len(enc)) + enc + json.dumps(request).encode())
+        await self.ws.send(
+            struct.pack("<BIII", 2, sid, call_id, len(enc)) + enc + json.dumps(request).encode()
+        )
         loop = asyncio.get_running_loop()
         end = loop.time() + timeout
         while loop.time() < end:
@@ -117,7 +130,7 @@ class FoxgloveClient:
             if isinstance(frame, bytes) and frame[0] == 3:
                 _, got_call, n = struct.unpack_from("<III", frame, 1)
                 if got_call == call_id:
-                    return {"ok": json.loads(frame[13 + n:])}
+                    return {"ok": json.loads(frame[13 + n :])}
             elif isinstance(frame, str) and json.loads(frame).get("op") == "serviceCallFailure":
                 op = json.loads(frame)
                 if op["callId"] == call_id:

@@ -17,7 +17,14 @@ from drivers import mtboard as mb
 from drivers.base import Driver, Reading
 from drivers.emulator import EmulatorProcess
 
-__all__ = ["Daemon", "Emulator", "tankd", "QuantisedDriver", "CLAMP_DUTIES", "assert_duties_clamped"]
+__all__ = [
+    "Daemon",
+    "Emulator",
+    "tankd",
+    "QuantisedDriver",
+    "CLAMP_DUTIES",
+    "assert_duties_clamped",
+]
 
 #: a real ``tankd emulate`` process
 Emulator = EmulatorProcess
@@ -38,7 +45,9 @@ def assert_duties_clamped(requests: list[dict[str, Any]]) -> int:
     for r in requests:
         if r["name"] in ("SET", "SET_READ"):
             n += 1
-            assert (r["enable"] and lo <= r["duty"] <= hi) or (not r["enable"] and r["duty"] == 0), r
+            assert (r["enable"] and lo <= r["duty"] <= hi) or (
+                not r["enable"] and r["duty"] == 0
+            ), r
     return n
 
 
@@ -74,7 +83,6 @@ class QuantisedDriver(Driver):
         self.inner.close()
 
 
-
 class Daemon:
     """``tankd run`` (real time unless ``--fast``) in a child process; entered once its loop answers with k > 0.
 
@@ -83,8 +91,14 @@ class Daemon:
     is added to the environment.
     """
 
-    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None, controller: str = "fixed",
-                 config: str = "") -> None:
+    def __init__(
+        self,
+        tmp: Path,
+        *args: str,
+        env: dict[str, str] | None = None,
+        controller: str = "fixed",
+        config: str = "",
+    ) -> None:
         self.tmp = tmp
         self.sock = tmp / "tankd.sock"
         extra: list[str] = []
@@ -92,13 +106,24 @@ class Daemon:
             cfg = tmp / "daemon.toml"
             cfg.write_text(config)
             extra = ["--config", str(cfg)]
-        self.cmd = tankd("run", "--controller", controller, "--log-dir", str(tmp / "logs"), "--socket", str(self.sock),
-                         *extra, *args)
+        self.cmd = tankd(
+            "run",
+            "--controller",
+            controller,
+            "--log-dir",
+            str(tmp / "logs"),
+            "--socket",
+            str(self.sock),
+            *extra,
+            *args,
+        )
         self.env = {**os.environ, **(env or {})}
         self.proc: subprocess.Popen[str] | None = None
 
     def __enter__(self) -> Daemon:
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env)
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env
+        )
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -38,7 +38,9 @@ def _states(n: int, seed: int) -> np.ndarray:
 def test_commands_lie_in_the_candidate_sets_and_the_control_range(controllers, settings) -> None:
     U = controllers["ADP-1"].design(REF).u_levels
     assert REF.u in U and len(U) == settings.levels + 1
-    refined = np.concatenate([U + q * settings.refine_du for q in range(-settings.refine_w, settings.refine_w + 1)])
+    refined = np.concatenate(
+        [U + q * settings.refine_du for q in range(-settings.refine_w, settings.refine_w + 1)]
+    )
     for name, c in controllers.items():
         for h in _states(300, 4):
             u = c.update(h, REF).u
@@ -85,7 +87,10 @@ def test_batch_evaluation_matches_update(controllers) -> None:
         for k, h in enumerate(H):
             d = c.update(h, REF).diagnostics
             assert (d["candidate"], d["matrix"], d["stage"], d["feasible"]) == (
-                int(full[k, 5]), int(full[k, 6]), int(full[k, 7]), bool(full[k, 8])
+                int(full[k, 5]),
+                int(full[k, 6]),
+                int(full[k, 7]),
+                bool(full[k, 8]),
             )
             assert type(d["candidate"]) is int and type(d["feasible"]) is bool
 
@@ -95,12 +100,14 @@ def test_a_candidates_cost_is_at_least_its_stage_cost(controllers) -> None:
     c = controllers["ADP-1"]
     d = c.design(REF)
     assert d.value_nonnegative()
-    H = np.concatenate([_states(300, 11), REF.h_arr + np.random.default_rng(12).normal(0, 1e-3, (300, 3))])
+    H = np.concatenate(
+        [_states(300, 11), REF.h_arr + np.random.default_rng(12).normal(0, 1e-3, (300, 3))]
+    )
     x = H - REF.h_arr
     for v in d.u_levels:
         J = c.stage1_values(H, np.full(len(H), v), REF)
         lower = np.einsum("ki,ij,kj->k", x, d.Q, x) + d.R * (v - REF.u) ** 2
-        assert np.all(J >= lower - d.rounding_slack())
+        assert np.all(lower - d.rounding_slack() <= J)
 
 
 @pytest.mark.parametrize("name", ["ADP-1", "ADP-2", "ADP-3"])
@@ -111,7 +118,9 @@ def test_skipping_candidates_by_that_bound_changes_no_step(controllers, name) ->
     exhaustive = fv.copy()
     exhaustive[_adp_jit.FX_SLACK] = np.inf  # never skip
     # near the set point, where most candidates are skipped, and across the box
-    H = np.concatenate([REF.h_arr + np.random.default_rng(13).normal(0, 2e-3, (500, 3)), _states(500, 14)])
+    H = np.concatenate(
+        [REF.h_arr + np.random.default_rng(13).normal(0, 2e-3, (500, 3)), _states(500, 14)]
+    )
     skip, every = np.empty((len(H), 9)), np.empty((len(H), 9))
     _adp_jit.solve(H, fv, iv, tab, skip)
     _adp_jit.solve(H, exhaustive, iv, tab, every)
@@ -189,12 +198,18 @@ def test_a_diverging_prediction_is_never_chosen(tmp_path) -> None:
     U = np.linspace(P.u_min, P.u_max, s.levels)
     ok = np.isfinite(step(np.broadcast_to(some, (len(U), 3)), U, s.delta, P, 1)).all(axis=1)
     assert ok.any() and not ok.all()
-    assert not np.isfinite(step(np.broadcast_to(every, (len(U), 3)), U, s.delta, P, 1)).all(axis=1).any()
+    assert (
+        not np.isfinite(step(np.broadcast_to(every, (len(U), 3)), U, s.delta, P, 1))
+        .all(axis=1)
+        .any()
+    )
     for name in ("ADP-1", "ADP-2", "ADP-3"):
         c = AdpController(name, s, P)
         c.prepare(REF)
         cmd = c.update(some, REF)
-        assert np.all(np.isfinite(step(some, cmd.u, s.delta, P, 1))) and np.isfinite(cmd.diagnostics["cost"])
+        assert np.all(np.isfinite(step(some, cmd.u, s.delta, P, 1))) and np.isfinite(
+            cmd.diagnostics["cost"]
+        )
         cmd = c.update(every, REF)  # nothing usable: a command in range, flagged
         assert P.u_min <= cmd.u <= P.u_max and not cmd.diagnostics["feasible"]
 
@@ -210,13 +225,23 @@ def test_adp3_with_the_region_of_the_current_state(tmp_path) -> None:
         # the matrix comes from the subset of the current state's region
         g = int(np.ravel_multi_index(tuple(np.minimum((h / P.hmax * 4).astype(int), 3)), (4, 4, 4)))
         if cmd.diagnostics["feasible"]:
-            assert cmd.diagnostics["matrix"] in set(d.region_idx[d.region_ptr[g] : d.region_ptr[g + 1]])
+            assert cmd.diagnostics["matrix"] in set(
+                d.region_idx[d.region_ptr[g] : d.region_ptr[g + 1]]
+            )
 
 
 def _value(design, h: np.ndarray, v: float) -> float:
     """``L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` in numpy from the design's arrays (the unconstrained stage-1 value)."""
-    x, xn = h - REF.h_arr, step(h, v, design.settings.delta, P, design.settings.substeps) - REF.h_arr
-    return float(x @ design.Q @ x + design.R * (v - REF.u) ** 2 + xn @ design.P @ xn + np.min(2.0 * design.p @ xn + design.r))
+    x, xn = (
+        h - REF.h_arr,
+        step(h, v, design.settings.delta, P, design.settings.substeps) - REF.h_arr,
+    )
+    return float(
+        x @ design.Q @ x
+        + design.R * (v - REF.u) ** 2
+        + xn @ design.P @ xn
+        + np.min(2.0 * design.p @ xn + design.r)
+    )
 
 
 def test_the_hold_keeps_the_previous_command_only_within_its_margin(settings) -> None:
@@ -293,9 +318,15 @@ def _brute_force(c: AdpController, h: np.ndarray) -> tuple[float, int, bool]:
             if y.max() > P.hmax - s.margin or y.min() < 0.0:
                 costs.append(np.inf)
                 continue
-            at = h if s.region_of == "current" else y  # whose region's reduced set values the candidate
-            g = int(np.ravel_multi_index(tuple(np.minimum((at / P.hmax * n).astype(int), n - 1)), (n, n, n)))
-            affine = affine[d.region_idx[d.region_ptr[g]:d.region_ptr[g + 1]]]
+            at = (
+                h if s.region_of == "current" else y
+            )  # whose region's reduced set values the candidate
+            g = int(
+                np.ravel_multi_index(
+                    tuple(np.minimum((at / P.hmax * n).astype(int), n - 1)), (n, n, n)
+                )
+            )
+            affine = affine[d.region_idx[d.region_ptr[g] : d.region_ptr[g + 1]]]
         costs.append(base + float(np.min(affine)))
     j = int(np.argmin(costs))
     best, stage = costs[j], 1
@@ -313,20 +344,33 @@ def _brute_force(c: AdpController, h: np.ndarray) -> tuple[float, int, bool]:
     return best, stage, binding
 
 
-@pytest.mark.parametrize("name, variant", [("ADP-1", None), ("ADP-2", None), ("ADP-3", None), ("ADP-3", "current")])
-def test_the_choice_is_the_best_candidate_by_brute_force(controllers, settings, name, variant) -> None:
+@pytest.mark.parametrize(
+    "name, variant", [("ADP-1", None), ("ADP-2", None), ("ADP-3", None), ("ADP-3", "current")]
+)
+def test_the_choice_is_the_best_candidate_by_brute_force(
+    controllers, settings, name, variant
+) -> None:
     if variant is None:
         c = controllers[name]
     else:  # the reduced sets of the current levels' region, 4 per axis: there they often decide
-        c = AdpController(name, AdpSettings(region_of="current", regions_per_axis=4, grid=25,
-                                            cache_dir=settings.cache_dir), P)
+        c = AdpController(
+            name,
+            AdpSettings(
+                region_of="current", regions_per_axis=4, grid=25, cache_dir=settings.cache_dir
+            ),
+            P,
+        )
         c.prepare(REF)
-    H = np.concatenate([_states(1000, 21), REF.h_arr + np.random.default_rng(22).normal(0, 5e-3, (100, 3))])
+    H = np.concatenate(
+        [_states(1000, 21), REF.h_arr + np.random.default_rng(22).normal(0, 5e-3, (100, 3))]
+    )
     refined = constrained = 0
     for h in H:
         d = c.update(h, REF).diagnostics  # "v" and "cost": the memoryless law's choice
         best, stage, binding = _brute_force(c, h)
-        if not np.isfinite(best):  # ADP-3 with no feasible candidate: its own fallback, tested above
+        if not np.isfinite(
+            best
+        ):  # ADP-3 with no feasible candidate: its own fallback, tested above
             assert name == "ADP-3" and not d["feasible"]
             continue
         assert d["cost"] == pytest.approx(best, rel=1e-9, abs=1e-12), (name, h, d)
@@ -336,4 +380,6 @@ def test_the_choice_is_the_best_candidate_by_brute_force(controllers, settings, 
     if name == "ADP-2":
         assert refined > 10  # the refinement did win, so it was checked
     if variant is not None:
-        assert constrained >= 20  # the box or the reduced sets did change the choice, so that was checked
+        assert (
+            constrained >= 20
+        )  # the box or the reduced sets did change the choice, so that was checked

@@ -22,7 +22,9 @@ def _random_deviations(rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.uniform(0.0, P.hmax, (n, 3)) - REF.h_arr
 
 
-def _sequence_cost(d: dsg.Design, x: np.ndarray, seq: tuple[int, ...], terminal: np.ndarray) -> float:
+def _sequence_cost(
+    d: dsg.Design, x: np.ndarray, seq: tuple[int, ...], terminal: np.ndarray
+) -> float:
     """J of one input sequence on the linear model, summed step by step (the definition, no tree)."""
     J = 0.0
     for s in seq:
@@ -43,22 +45,34 @@ def test_unpruned_tree_equals_brute_force(small_unpruned: dsg.Design) -> None:
     assert d.mu == 3**3 and list(d.level_sizes) == [1, 3, 9, 27]
     rng = np.random.default_rng(1)
     for x in _random_deviations(rng, 25):
-        brute = min(_sequence_cost(d, x, seq, d.QN) for seq in itertools.product(range(3), repeat=3))
+        brute = min(
+            _sequence_cost(d, x, seq, d.QN) for seq in itertools.product(range(3), repeat=3)
+        )
         value, i = d.value(x[None])
         assert value[0] == pytest.approx(brute, rel=1e-10, abs=1e-15)
         # the stored sequence of the minimising matrix reproduces its cost
-        assert _sequence_cost(d, x, tuple(d.sequences[i[0]]), d.QN) == pytest.approx(brute, rel=1e-10)
+        assert _sequence_cost(d, x, tuple(d.sequences[i[0]]), d.QN) == pytest.approx(
+            brute, rel=1e-10
+        )
 
 
-def test_online_cost_with_linear_predictor_equals_brute_force_over_all_m_power_n(small_unpruned: dsg.Design) -> None:
+def test_online_cost_with_linear_predictor_equals_brute_force_over_all_m_power_n(
+    small_unpruned: dsg.Design,
+) -> None:
     d = small_unpruned
-    ctl = AdpController("ADP-1", dsg.AdpSettings(**{**d.settings.to_dict(), "q": d.settings.q, "predictor": "linear"}), P)
+    ctl = AdpController(
+        "ADP-1",
+        dsg.AdpSettings(**{**d.settings.to_dict(), "q": d.settings.q, "predictor": "linear"}),
+        P,
+    )
     ctl.use_design(compute_design(P, REF, ctl.settings))
     rng = np.random.default_rng(2)
     X = _random_deviations(rng, 20)
     u, J, _ = ctl.evaluate_batch(X + REF.h_arr, REF)
     for x, uk, Jk in zip(X, u, J):
-        costs = {seq: _sequence_cost(d, x, seq, d.QN) for seq in itertools.product(range(3), repeat=4)}
+        costs = {
+            seq: _sequence_cost(d, x, seq, d.QN) for seq in itertools.product(range(3), repeat=4)
+        }
         best = min(costs, key=costs.get)
         assert Jk == pytest.approx(costs[best], rel=1e-10)
         assert uk == d.u_levels[best[0]]
@@ -127,7 +141,12 @@ def test_design_file_round_trips_bit_for_bit(tmp_path) -> None:
         other = back.arrays()[name]
         assert other.dtype == np.asarray(arr).dtype
         assert np.asarray(arr).tobytes() == other.tobytes(), name
-    assert back.meta == d.meta and back.settings == d.settings and back.params == d.params and back.ref == d.ref
+    assert (
+        back.meta == d.meta
+        and back.settings == d.settings
+        and back.params == d.params
+        and back.ref == d.ref
+    )
     again = save_design(back, tmp_path / "b.npz")
     assert again.read_bytes() == path.read_bytes()
     # np.load reads it too (a plain npz)
@@ -221,7 +240,10 @@ def test_design_cli_writes_a_loadable_file_and_prints_json(tmp_path, monkeypatch
     cfg = tmp_path / "tankd.toml"
     cfg.write_text("[controller.adp]\nhorizon = 4\n")
     out = tmp_path / "d.npz"
-    assert main(["design", "--config", str(cfg), "--setpoint", "H3=0.20", "-o", str(out), "--json"]) == 0
+    assert (
+        main(["design", "--config", str(cfg), "--setpoint", "H3=0.20", "-o", str(out), "--json"])
+        == 0
+    )
     meta = json.loads(capsys.readouterr().out)
     d = load_design(out)
     assert meta["key"] == d.key and meta["mu"] == d.mu and len(meta["level_sizes"]) == 4

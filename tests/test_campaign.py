@@ -70,9 +70,12 @@ def client() -> Any:
         yield c
 
 
-def test_runs_are_the_product_and_draws_are_paired(campaign: Campaign, sequential: list[dict[str, Any]]) -> None:
+def test_runs_are_the_product_and_draws_are_paired(
+    campaign: Campaign, sequential: list[dict[str, Any]]
+) -> None:
     assert [(r["index"], r["controller"], r["draw"]) for r in sequential] == [
-        (i, c, j) for i, (c, j) in enumerate((c, j) for c in ("ADP-2", "ADP-1") for j in range(3))]
+        (i, c, j) for i, (c, j) in enumerate((c, j) for c in ("ADP-2", "ADP-1") for j in range(3))
+    ]
     # the same three plants for both controllers, each unlike the nominal one
     assert [r["params"] for r in sequential[:3]] == [r["params"] for r in sequential[3:]]
     nominal = PlantParams().to_dict()
@@ -81,16 +84,22 @@ def test_runs_are_the_product_and_draws_are_paired(campaign: Campaign, sequentia
         assert r["params"]["a"] == nominal["a"]  # not perturbed
     # the plant shows in the result, and every run went the whole way
     assert len({r["ise"] for r in sequential[:3]}) == 3
-    assert all(r["exit_code"] == 0 and r["steps"] == 2000 and r["estimator"] == "none" for r in sequential)
+    assert all(
+        r["exit_code"] == 0 and r["steps"] == 2000 and r["estimator"] == "none" for r in sequential
+    )
 
 
-def test_two_workers_give_the_sequential_rows(client: Any, campaign: Campaign, sequential: list[dict[str, Any]]) -> None:
+def test_two_workers_give_the_sequential_rows(
+    client: Any, campaign: Campaign, sequential: list[dict[str, Any]]
+) -> None:
     assert len(client.scheduler_info()["workers"]) == 2
     rows = run_on_cluster(client, campaign)
     assert _strip(rows) == _strip(sequential)
 
 
-def test_a_killed_worker_loses_nothing(client: Any, campaign: Campaign, sequential: list[dict[str, Any]]) -> None:
+def test_a_killed_worker_loses_nothing(
+    client: Any, campaign: Campaign, sequential: list[dict[str, Any]]
+) -> None:
     pids = client.run(os.getpid)
     killed: list[str] = []
 
@@ -110,32 +119,60 @@ def test_a_killed_worker_loses_nothing(client: Any, campaign: Campaign, sequenti
     assert killed[0] not in client.scheduler_info()["workers"]  # the nanny started a new process
 
 
-def test_hand_replay_of_a_run_gives_its_ise(tmp_path: Path, sequential: list[dict[str, Any]]) -> None:
+def test_hand_replay_of_a_run_gives_its_ise(
+    tmp_path: Path, sequential: list[dict[str, Any]]
+) -> None:
     run = sequential[1]
     p = run["params"]
     body = "\n".join(f"{k} = {json.dumps(v)}" for k, v in p.items())
     cfg = tmp_path / "replay.toml"
-    cfg.write_text(f"[controller]\nname = \"{run['controller']}\"\n[estimator]\nkind = \"none\"\n"
-                   f"[driver.fmu.plant]\n{body}\n"
-                   f"[service]\nsocket = \"{tmp_path / 's.sock'}\"\nstatus_line = \"off\"\nnotify = false\n")
-    out = subprocess.run(tankd("run", "--config", str(cfg), "--fast", "--duration", "20", "--log-dir", str(tmp_path)),
-                         capture_output=True, text=True, timeout=300)
+    cfg.write_text(
+        f'[controller]\nname = "{run["controller"]}"\n[estimator]\nkind = "none"\n'
+        f"[driver.fmu.plant]\n{body}\n"
+        f'[service]\nsocket = "{tmp_path / "s.sock"}"\nstatus_line = "off"\nnotify = false\n'
+    )
+    out = subprocess.run(
+        tankd(
+            "run", "--config", str(cfg), "--fast", "--duration", "20", "--log-dir", str(tmp_path)
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     ise = float(re.search(r"ISE (\S+)", out.stdout).group(1))  # type: ignore[union-attr]
     assert ise == pytest.approx(run["ise"], rel=1e-4)  # the summary prints 5 digits
 
 
-def test_cli_writes_json_csv_and_plot(tmp_path: Path, campaign_file: Path, sequential: list[dict[str, Any]]) -> None:
+def test_cli_writes_json_csv_and_plot(
+    tmp_path: Path, campaign_file: Path, sequential: list[dict[str, Any]]
+) -> None:
     small = tmp_path / "c.toml"
     small.write_text(campaign_file.read_text().replace("runs = 3", "runs = 1"))
     out = tmp_path / "out.json"
-    code = cli.main(["campaign", str(small), "--workers", "1", "--json", str(out), "--csv", str(tmp_path / "o.csv"),
-                     "--plot", str(tmp_path / "o.png"), "--logs", str(tmp_path / "logs")])
+    code = cli.main(
+        [
+            "campaign",
+            str(small),
+            "--workers",
+            "1",
+            "--json",
+            str(out),
+            "--csv",
+            str(tmp_path / "o.csv"),
+            "--plot",
+            str(tmp_path / "o.png"),
+            "--logs",
+            str(tmp_path / "logs"),
+        ]
+    )
     assert code == 0
     data = json.loads(out.read_text())
     assert [r["index"] for r in data["runs"]] == [0, 1]
     # draw 0 of the same seed is the same plant and run as in the 3-draw campaign
-    assert _strip([data["runs"][0]]) == [dict(_strip([sequential[0]])[0], log=data["runs"][0]["log"])]
+    assert _strip([data["runs"][0]]) == [
+        dict(_strip([sequential[0]])[0], log=data["runs"][0]["log"])
+    ]
     assert set(data["runs"][0]["params"]) == set(PlantParams().to_dict())
     assert set(data["summary"]) == {"ADP-2", "ADP-1"}
     assert data["summary"]["ADP-2"]["worst"]["index"] == 0
@@ -143,7 +180,9 @@ def test_cli_writes_json_csv_and_plot(tmp_path: Path, campaign_file: Path, seque
     lines = (tmp_path / "o.csv").read_text().splitlines()
     assert len(lines) == 3 and "C3" in lines[0].split(",")
     logs = sorted((tmp_path / "logs").rglob("*.mcap"))
-    assert len(logs) == 2 and [str(p) for p in logs] == sorted(data["runs"][0]["log"] + data["runs"][1]["log"])
+    assert len(logs) == 2 and [str(p) for p in logs] == sorted(
+        data["runs"][0]["log"] + data["runs"][1]["log"]
+    )
 
 
 @pytest.mark.parametrize(
@@ -151,7 +190,10 @@ def test_cli_writes_json_csv_and_plot(tmp_path: Path, campaign_file: Path, seque
     [
         (("runs = 3", "runz = 3"), "campaign.runz"),
         (("kq = { rel_std = 0.03 }", "kqq = { rel_std = 0.03 }"), "campaign.perturb.kqq"),
-        (("kq = { rel_std = 0.03 }", "kq = { rel_std = 0.03, abs_std = 1e-6 }"), "campaign.perturb.kq"),
+        (
+            ("kq = { rel_std = 0.03 }", "kq = { rel_std = 0.03, abs_std = 1e-6 }"),
+            "campaign.perturb.kq",
+        ),
         (('"ADP-1"]', '"ADP-9"]'), "campaign.controllers[1]"),
         (('plant = "fmu"', 'plant = "sim"'), "campaign.plant"),
         (("duration = 20.0", "duration = 0.0"), "campaign.duration"),
@@ -162,7 +204,10 @@ def test_cli_writes_json_csv_and_plot(tmp_path: Path, campaign_file: Path, seque
     ],
 )
 def test_a_bad_campaign_file_exits_2_naming_the_key(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], edit: tuple[str, str], key: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    edit: tuple[str, str],
+    key: str,
 ) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(CAMPAIGN.replace(*edit))
@@ -172,14 +217,20 @@ def test_a_bad_campaign_file_exits_2_naming_the_key(
 
 def test_faults_are_for_the_fmu_plant(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "bad.toml"
-    path.write_text(CAMPAIGN.replace('plant = "fmu"', 'plant = "model"').replace(
-        "[campaign.perturb]", 'faults = [{ name = "bias", faults = [{ kind = "bias", channel = 3, value = 0.002 }] }]\n'
-                              "[campaign.perturb]"))
+    path.write_text(
+        CAMPAIGN.replace('plant = "fmu"', 'plant = "model"').replace(
+            "[campaign.perturb]",
+            'faults = [{ name = "bias", faults = [{ kind = "bias", channel = 3, value = 0.002 }] }]\n'
+            "[campaign.perturb]",
+        )
+    )
     assert cli.main(["campaign", str(path)]) == 2
     assert "campaign.faults" in capsys.readouterr().err
 
 
-def test_an_unreachable_scheduler_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_an_unreachable_scheduler_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -192,7 +243,11 @@ def test_an_unreachable_scheduler_is_a_clear_error(tmp_path: Path, capsys: pytes
 
 def test_the_readme_campaign_file_is_valid(tmp_path: Path) -> None:
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = text.split("### Campaigns (`tankd campaign`)", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    block = (
+        text.split("### Campaigns (`tankd campaign`)", 1)[1]
+        .split("```toml", 1)[1]
+        .split("```", 1)[0]
+    )
     path = tmp_path / "readme.toml"
     path.write_text(block)
     runs = load_campaign(path).runs()
@@ -200,4 +255,8 @@ def test_the_readme_campaign_file_is_valid(tmp_path: Path) -> None:
     assert len(runs) == 2 * 2 * 3 * 201
     assert runs[0].case == "C3 low" and runs[1].draw == 0 and runs[-1].draw == 199
     assert {(r.controller, r.estimator, r.noise_seed, r.fault) for r in runs} == {
-        (c, e, s, "H3 bias") for c in ("ADP-2", "NMPC-sqp") for e in ("none", "ekf") for s in (1, 2, 3)}
+        (c, e, s, "H3 bias")
+        for c in ("ADP-2", "NMPC-sqp")
+        for e in ("none", "ekf")
+        for s in (1, 2, 3)
+    }

@@ -56,7 +56,9 @@ def direct(design: Design, grid: Grid) -> np.ndarray:
     return np.array([direct_c(design, h) for h in grid.points(0, grid.size)])
 
 
-def test_certificate_agrees_with_direct_evaluation(design: Design, grid: Grid, direct: np.ndarray) -> None:
+def test_certificate_agrees_with_direct_evaluation(
+    design: Design, grid: Grid, direct: np.ndarray
+) -> None:
     res = certify(design, grid, workers=1, chunk=50)
     assert res.points == grid.size == 216 and res.excluded == 0
     assert res.max_c == pytest.approx(direct.max(), rel=1e-9, abs=1e-12)
@@ -80,7 +82,11 @@ def test_one_and_two_workers_agree(design: Design, grid: Grid) -> None:
     one = certify(design, grid, workers=1, chunk=20)
     two = certify(design, grid, workers=2, chunk=20)
     assert (one.max_c, one.worst_index, one.share_negative, one.points) == (
-        two.max_c, two.worst_index, two.share_negative, two.points)
+        two.max_c,
+        two.worst_index,
+        two.share_negative,
+        two.points,
+    )
 
 
 def test_set_point_on_the_grid_is_excluded(design: Design) -> None:
@@ -147,7 +153,9 @@ def test_block_kernel_equals_the_online_step(design: Design, method: str) -> Non
 
 
 @pytest.mark.parametrize("method", ["ADP-1", "ADP-2"])
-def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(design: Design, method: str) -> None:
+def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(
+    design: Design, method: str
+) -> None:
     from daemon.control import certify as cert
 
     ctl = evaluator(design, method)
@@ -158,7 +166,9 @@ def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(design:
     steps: list[int] = []
     full_step = ctl.evaluate_batch_full
     ctl.evaluate_batch_full = lambda h, ref: (steps.append(len(h)), full_step(h, ref))[1]  # type: ignore[method-assign]
-    excluded, negatives, cmax, at = cert.reduce_c(ctl, design.ref, H, design.rounding_slack(), reached)
+    excluded, negatives, cmax, at = cert.reduce_c(
+        ctl, design.ref, H, design.rounding_slack(), reached
+    )
     assert excluded == int(np.isnan(c).sum()) and negatives == int(np.sum(c < 0))
     assert cmax == np.nanmax(c) and at == int(np.nanargmax(c))
     # the states, then successors: of the top states and of the few whose bound reaches the maximum
@@ -202,23 +212,46 @@ def test_dask_chunks_equal_the_local_path(design: Design, grid: Grid, dask_clien
 
 
 def test_envelope_on_dask_equals_certify_per_set_point(
-    tmp_path: Path, grid: Grid, dask_client: Any, capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    grid: Grid,
+    dask_client: Any,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     from daemon.control.certify import certify_envelope, setpoint_range
 
     specs = setpoint_range("H1=0.09:0.10:0.01")
     assert specs == ["H1=0.09", "H1=0.1"]
     table = {"adp": {"horizon": 4, "cache_dir": str(tmp_path / "designs")}}
-    settings = AdpSettings(horizon=4, cache_dir=str(tmp_path / "designs-local"))  # designs computed here, apart
-    single = [certify(get_design(P, setpoint_from_spec(s, P), settings), grid, workers=1, chunk=50) for s in specs]
+    settings = AdpSettings(
+        horizon=4, cache_dir=str(tmp_path / "designs-local")
+    )  # designs computed here, apart
+    single = [
+        certify(get_design(P, setpoint_from_spec(s, P), settings), grid, workers=1, chunk=50)
+        for s in specs
+    ]
     envelope = certify_envelope(dask_client, P, specs, table, grid, chunk=50)
     assert [_values(r) for r in envelope] == [_values(r) for r in single]
     assert single[0].design_key != single[1].design_key
     # the command line: one entry per set point with a single certificate's keys
     cfg = tmp_path / "tankd.toml"
     cfg.write_text(f'[controller.adp]\nhorizon = 4\ncache_dir = "{tmp_path / "designs-cli"}"\n')
-    code = cli.main(["certify", "--config", str(cfg), "--setpoints", "H1=0.09:0.10:0.01", "--points", "216",
-                     "--box", "0.02", "0.34", "--scheduler", dask_client.scheduler.address, "--json"])
+    code = cli.main(
+        [
+            "certify",
+            "--config",
+            str(cfg),
+            "--setpoints",
+            "H1=0.09:0.10:0.01",
+            "--points",
+            "216",
+            "--box",
+            "0.02",
+            "0.34",
+            "--scheduler",
+            dask_client.scheduler.address,
+            "--json",
+        ]
+    )
     out = json.loads(capsys.readouterr().out)
     assert code == (0 if all(s.max_c < 0 for s in single) else 1)
     assert [e["spec"] for e in out["setpoints"]] == specs

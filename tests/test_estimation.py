@@ -14,7 +14,13 @@ from scipy.optimize import minimize_scalar
 from daemon.config import ConfigError, load_section
 from daemon.control.registry import make_controller
 from daemon.estimation import _estimator_jit as jit
-from daemon.estimation.estimator import EkfEstimator, EstimatorKind, EstimatorSettings, LowpassEstimator, cycle_config
+from daemon.estimation.estimator import (
+    EkfEstimator,
+    EstimatorKind,
+    EstimatorSettings,
+    LowpassEstimator,
+    cycle_config,
+)
 from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
 from daemon.model import PlantParams, equilibrium, setpoint_from_spec, step
 from daemon.scenarios import Scenario
@@ -25,21 +31,26 @@ TS = 0.01
 
 
 def _scaled(p: PlantParams, t1: float, t2: float, t3: float) -> PlantParams:
-    return dataclasses.replace(p, kq=p.kq * (1 + t1), C=(p.C[0], p.C[1] * (1 + t2), p.C[2] * (1 + t3)))
+    return dataclasses.replace(
+        p, kq=p.kq * (1 + t1), C=(p.C[0], p.C[1] * (1 + t2), p.C[2] * (1 + t3))
+    )
 
 
 # ------------------------------------------------------------------------------ settings
 
 
-@pytest.mark.parametrize(("table", "match"), [
-    ({"r_std": -1.0}, "estimator.r_std"),
-    ({"q_param": -1e-4}, "estimator.q_param"),
-    ({"p0_param": 0.0}, "estimator.p0_param"),
-    ({"theta_limit": 1.5}, "estimator.theta_limit"),
-    ({"kind": "kalman"}, "'ekf', 'lowpass', 'none'"),
-    ({"r_std": "small"}, "estimator.r_std"),
-    ({"bogus": 1}, "estimator.bogus"),
-])
+@pytest.mark.parametrize(
+    ("table", "match"),
+    [
+        ({"r_std": -1.0}, "estimator.r_std"),
+        ({"q_param": -1e-4}, "estimator.q_param"),
+        ({"p0_param": 0.0}, "estimator.p0_param"),
+        ({"theta_limit": 1.5}, "estimator.theta_limit"),
+        ({"kind": "kalman"}, "'ekf', 'lowpass', 'none'"),
+        ({"r_std": "small"}, "estimator.r_std"),
+        ({"bogus": 1}, "estimator.bogus"),
+    ],
+)
 def test_bad_estimator_settings_are_rejected_by_name(table: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         load_section(EstimatorSettings, table, "estimator")
@@ -60,7 +71,9 @@ def test_estimator_flag_and_table(tmp_path: Path) -> None:
     assert s.to_dict()["estimator"]["kind"] == "lowpass"
     s = load_settings(ap.parse_args(["--config", str(cfg), "--estimator", "none"]))
     assert s.estimator.kind is EstimatorKind.NONE
-    assert load_settings(ap.parse_args([])).estimator.kind is EstimatorKind.EKF  # offset-free by default
+    assert (
+        load_settings(ap.parse_args([])).estimator.kind is EstimatorKind.EKF
+    )  # offset-free by default
     with pytest.raises(ConfigError, match="estimator.kind"):
         load_settings(ap.parse_args(["--estimator", "magic"]))
 
@@ -70,12 +83,18 @@ def test_estimator_flag_and_table(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("tank", [1, 2, 3])
 @pytest.mark.parametrize("theta", [(0.0, 0.0, 0.0), (-0.05, -0.1, 0.04), (0.2, 0.1, -0.2)])
-def test_target_is_the_scaled_models_equilibrium(tank: int, theta: tuple[float, float, float]) -> None:
+def test_target_is_the_scaled_models_equilibrium(
+    tank: int, theta: tuple[float, float, float]
+) -> None:
     level = {1: 0.10, 2: 0.15, 3: 0.20}[tank]
     r = [0.0, 0.0, 0.0]
     r[tank - 1] = level
-    x1, x2, x3, u, q = jit.target(jit_pp(P), *theta, tank, *r, 0.0, 0.0, 0.0, P.u_min, P.u_max, 0.34)
-    ref = equilibrium(_scaled(P, *theta), tank, level)  # the model module's own equilibrium: a second implementation
+    x1, x2, x3, u, q = jit.target(
+        jit_pp(P), *theta, tank, *r, 0.0, 0.0, 0.0, P.u_min, P.u_max, 0.34
+    )
+    ref = equilibrium(
+        _scaled(P, *theta), tank, level
+    )  # the model module's own equilibrium: a second implementation
     np.testing.assert_allclose([x1, x2, x3, u, q], [*ref.h, ref.u, ref.q], rtol=1e-12)
 
 
@@ -95,13 +114,17 @@ def test_target_of_a_full_set_point_is_the_least_squares_equilibrium() -> None:
 
 def test_an_unreachable_target_is_the_nearest_reachable_one() -> None:
     # with the pump 40 % weaker, H1 = 0.19 needs more than u_max: the target is u_max's equilibrium
-    x1, _, _, u, q = jit.target(jit_pp(P), -0.4, 0.0, 0.0, 1, 0.19, 0, 0, 0, 0, 0, P.u_min, P.u_max, 0.34)
+    x1, _, _, u, q = jit.target(
+        jit_pp(P), -0.4, 0.0, 0.0, 1, 0.19, 0, 0, 0, 0, 0, P.u_min, P.u_max, 0.34
+    )
     assert u == pytest.approx(P.u_max) and x1 < 0.19
     assert q == pytest.approx(0.6 * P.kq * (P.u_max - P.u0))
 
 
 def test_lowpass_target_moves_the_named_level_by_the_disturbance() -> None:
-    x1, x2, x3, u, _ = jit.target(jit_pp(P), 0, 0, 0, 3, 0, 0, 0.20, 0.0, 0.0, 0.004, P.u_min, P.u_max, 0.34)
+    x1, x2, x3, u, _ = jit.target(
+        jit_pp(P), 0, 0, 0, 3, 0, 0, 0.20, 0.0, 0.0, 0.004, P.u_min, P.u_max, 0.34
+    )
     ref = equilibrium(P, 3, 0.196)
     np.testing.assert_allclose([x1, x2, x3, u], [*ref.h, ref.u], rtol=1e-12)
 
@@ -131,7 +154,9 @@ def test_ekf_recovers_known_parameter_errors_from_an_open_loop_experiment() -> N
     np.testing.assert_allclose(est.disturbances(), (-0.05, -0.10, 0.0), atol=4e-3)
     np.testing.assert_allclose(est.levels(), x, atol=5e-4)
     p_hat = est.model_params()
-    assert p_hat.kq == pytest.approx(true.kq, rel=5e-3) and p_hat.C[1] == pytest.approx(true.C[1], rel=5e-3)
+    assert p_hat.kq == pytest.approx(true.kq, rel=5e-3) and p_hat.C[1] == pytest.approx(
+        true.C[1], rel=5e-3
+    )
 
 
 def test_lowpass_tracks_the_output_disturbance() -> None:
@@ -147,7 +172,9 @@ def test_lowpass_tracks_the_output_disturbance() -> None:
         est.predict(equilibrium(P, 1, 0.10).u)
     np.testing.assert_allclose(est.disturbances(), offset, atol=1e-6)
     # the target moves the named level by the disturbance: H1 + d1 = 0.10
-    np.testing.assert_allclose(out[jit.OUT_S:jit.OUT_S + 3], equilibrium(P, 1, 0.10 - 0.002).h, rtol=1e-6)
+    np.testing.assert_allclose(
+        out[jit.OUT_S : jit.OUT_S + 3], equilibrium(P, 1, 0.10 - 0.002).h, rtol=1e-6
+    )
 
 
 # ------------------------------------------------------------------------------ closed loops
@@ -208,14 +235,19 @@ def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary(
     release = threading.Event()
     prepare = inner.prepare_adapted
 
-    def prepare_when_released(params: PlantParams, ref) -> None:  # noqa: ANN001
+    def prepare_when_released(params: PlantParams, ref) -> None:
         threads.append(threading.get_ident())
         release.wait()
         prepare(params, ref)
 
     inner.prepare_adapted = prepare_when_released  # type: ignore[method-assign]
-    ctl = OffsetFreeController(inner, EkfEstimator(P, TS, EstimatorSettings()), EstimatorSettings(), 0.34,
-                               DesignMode.THREAD)
+    ctl = OffsetFreeController(
+        inner,
+        EkfEstimator(P, TS, EstimatorSettings()),
+        EstimatorSettings(),
+        0.34,
+        DesignMode.THREAD,
+    )
     events: list[tuple[str | None, int]] = []
     k = 0
     ctl.bind_events(lambda kind, msg, **f: events.append((f.get("phase"), k)))
@@ -241,15 +273,22 @@ def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary(
     job = ctl._pending[2]
     job.result(timeout=60)
     cycle()
-    assert events[-1] == ("applied", k - 1)  # swapped in at the start of the first cycle after it was ready
-    assert threads and threads[0] != threading.get_ident()  # never on the caller's (the loop's) thread
+    assert events[-1] == (
+        "applied",
+        k - 1,
+    )  # swapped in at the start of the first cycle after it was ready
+    assert (
+        threads and threads[0] != threading.get_ident()
+    )  # never on the caller's (the loop's) thread
     assert ctl._point is not ref and ctl._point.tank == 1 and ctl.design_key(ctl._point) is not None
 
 
 def test_redesign_now_is_deterministic() -> None:
     def run() -> list[float]:
         ctl = with_estimator(make_controller("ADP-2", {}, P), EstimatorSettings(), P, TS, 0.34)
-        res = run_closed_loop(ctl, dataclasses.replace(HOLD, duration=60.0), P, plant=_scaled(P, 0, -0.1, 0))
+        res = run_closed_loop(
+            ctl, dataclasses.replace(HOLD, duration=60.0), P, plant=_scaled(P, 0, -0.1, 0)
+        )
         return res.u.tolist()
 
     assert run() == run()

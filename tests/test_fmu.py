@@ -68,7 +68,9 @@ EXPECTED_VARIABLES = {
 }
 
 
-def fmu_parameters(p: PlantParams, h0: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> dict[str, float]:
+def fmu_parameters(
+    p: PlantParams, h0: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> dict[str, float]:
     """FMU parameter values for ``p``: a tuple field ``C`` becomes ``C1``, ``C2``, ``C3``."""
     out: dict[str, float] = {}
     for name, value in p.to_dict().items():
@@ -80,7 +82,9 @@ def fmu_parameters(p: PlantParams, h0: tuple[float, float, float] = (0.0, 0.0, 0
     return out
 
 
-def python_run(h0: tuple[float, float, float], u: np.ndarray, dt: float, p: PlantParams = P, substeps: int = 10) -> np.ndarray:
+def python_run(
+    h0: tuple[float, float, float], u: np.ndarray, dt: float, p: PlantParams = P, substeps: int = 10
+) -> np.ndarray:
     out = [np.asarray(h0, dtype=float)]
     for uk in u:
         out.append(m.step(out[-1], float(uk), dt, p, substeps=substeps))
@@ -107,7 +111,13 @@ def me_input(edges: np.ndarray, values: np.ndarray) -> np.ndarray:
     return np.array(rows, dtype=[("time", np.float64), ("u", np.float64)])
 
 
-def simulate_me(fmu_path: Path, stop: float, interval: float, start: Mapping[str, float], signal: np.ndarray | None = None) -> np.ndarray:
+def simulate_me(
+    fmu_path: Path,
+    stop: float,
+    interval: float,
+    start: Mapping[str, float],
+    signal: np.ndarray | None = None,
+) -> np.ndarray:
     """Model Exchange through fmpy's CVode with tight tolerances, sampled on the regular grid only."""
     return simulate_fmu(
         str(fmu_path),
@@ -140,7 +150,10 @@ class CoSim:
         self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         self.fmu = FMU2Slave(
-            guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plant"
+            guid=md.guid,
+            unzipDirectory=unzipdir,
+            modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName="plant",
         )
         self.fmu.instantiate(callbacks=self._callbacks)
         self.fmu.setupExperiment(startTime=0.0)
@@ -212,7 +225,9 @@ def test_fmu_validates_without_problems(fmu_path: Path) -> None:
     assert validate_fmu(str(fmu_path)) == []
 
 
-def test_fmu_archive_holds_binary_description_and_sources(fmu_path: Path, md: ModelDescription) -> None:
+def test_fmu_archive_holds_binary_description_and_sources(
+    fmu_path: Path, md: ModelDescription
+) -> None:
     with zipfile.ZipFile(fmu_path) as zf:
         names = set(zf.namelist())
         assert zf.testzip() is None
@@ -220,18 +235,29 @@ def test_fmu_archive_holds_binary_description_and_sources(fmu_path: Path, md: Mo
     for interface in (md.coSimulation, md.modelExchange):
         assert interface is not None and interface.modelIdentifier == "ThreeTank"
         assert interface.canGetAndSetFMUstate
-    listed = {f for config in md.buildConfigurations for files in config.sourceFileSets for f in files.sourceFiles}
+    listed = {
+        f
+        for config in md.buildConfigurations
+        for files in config.sourceFileSets
+        for f in files.sourceFiles
+    }
     assert listed == {"model.c", "fmi2Functions.c"}
     assert {f"sources/{f}" for f in (*listed, "config.h", "model.h")} <= names
 
 
-def test_variables_have_the_documented_references_causality_and_variability(md: ModelDescription) -> None:
-    actual = {v.name: (v.valueReference, v.type, v.causality, v.variability) for v in md.modelVariables}
+def test_variables_have_the_documented_references_causality_and_variability(
+    md: ModelDescription,
+) -> None:
+    actual = {
+        v.name: (v.valueReference, v.type, v.causality, v.variability) for v in md.modelVariables
+    }
     assert actual == EXPECTED_VARIABLES
     assert md.numberOfContinuousStates == 3 and md.numberOfEventIndicators == 0
 
 
-def test_every_plant_parameter_is_an_fmu_parameter_with_the_same_default(md: ModelDescription, cosim: Callable[[], CoSim]) -> None:
+def test_every_plant_parameter_is_an_fmu_parameter_with_the_same_default(
+    md: ModelDescription, cosim: Callable[[], CoSim]
+) -> None:
     """Names, start values in the XML, and the binary's own start values all equal PlantParams."""
     expected = fmu_parameters(P)
     variables = {v.name: v for v in md.modelVariables}
@@ -247,10 +273,18 @@ def test_every_plant_parameter_is_an_fmu_parameter_with_the_same_default(md: Mod
 def test_simulate_fmu_runs_as_co_simulation_and_model_exchange(fmu_path: Path) -> None:
     start = {"H1_start": S1_START[0], "H2_start": S1_START[1], "H3_start": S1_START[2], "u": 0.8}
     for fmi_type in ("CoSimulation", "ModelExchange"):
-        result = simulate_fmu(str(fmu_path), fmi_type=fmi_type, stop_time=50.0, output_interval=1.0, start_values=start)
+        result = simulate_fmu(
+            str(fmu_path),
+            fmi_type=fmi_type,
+            stop_time=50.0,
+            output_interval=1.0,
+            start_values=start,
+        )
         assert result["time"][-1] == pytest.approx(50.0)
         h = levels_of(result)
-        assert np.all(np.isfinite(h)) and np.all(np.diff(h[:, 0]) > 0), fmi_type  # tank 1 fills at 0.8 V
+        assert np.all(np.isfinite(h)) and np.all(np.diff(h[:, 0]) > 0), (
+            fmi_type
+        )  # tank 1 fills at 0.8 V
         np.testing.assert_allclose(result["q"], float(m.inflow(0.8, P)), rtol=1e-12)
 
 
@@ -284,7 +318,9 @@ def test_model_exchange_agrees_with_the_python_model(fmu_path: Path) -> None:
     assert not result["overflow"].any()
 
 
-def test_both_interfaces_settle_at_the_plant_md_steady_state_at_0_85_volt(fmu_path: Path, cosim: Callable[[], CoSim]) -> None:
+def test_both_interfaces_settle_at_the_plant_md_steady_state_at_0_85_volt(
+    fmu_path: Path, cosim: Callable[[], CoSim]
+) -> None:
     plant_md = [0.167, 0.289, 0.305]
     exact = m.equilibrium(P, 1, (float(m.inflow(0.85, P)) / P.C[0]) ** 2).h
     u = np.full(300, 0.85)
@@ -332,14 +368,18 @@ def test_empty_start_and_hours_at_the_lowest_input_stay_finite_and_non_negative(
     fmu_path: Path, cosim: Callable[[], CoSim]
 ) -> None:
     low = m.reachable_range(P)[0].h  # the equilibrium at u_min
-    cs = cosim().initialize(fmu_parameters(P)).run(np.full(1440, P.u_min), 10.0)  # four hours from empty
+    cs = (
+        cosim().initialize(fmu_parameters(P)).run(np.full(1440, P.u_min), 10.0)
+    )  # four hours from empty
     me = levels_of(simulate_me(fmu_path, 14400.0, 60.0, {**fmu_parameters(P), "u": P.u_min}))
     for h in (cs, me):
         assert np.all(np.isfinite(h)) and np.all(h >= 0)
         np.testing.assert_allclose(h[-1], low, rtol=1e-5)
 
 
-def test_pump_off_drains_without_negative_levels(fmu_path: Path, cosim: Callable[[], CoSim]) -> None:
+def test_pump_off_drains_without_negative_levels(
+    fmu_path: Path, cosim: Callable[[], CoSim]
+) -> None:
     full = (0.2, 0.2, 0.2)
     cs = cosim().initialize(fmu_parameters(P, full)).run(np.full(600, 0.0), 10.0)
     me = levels_of(simulate_me(fmu_path, 6000.0, 10.0, {**fmu_parameters(P, full), "u": 0.0}))
@@ -348,7 +388,9 @@ def test_pump_off_drains_without_negative_levels(fmu_path: Path, cosim: Callable
     np.testing.assert_allclose(me[-1], 0.0, atol=1e-9)
 
 
-def test_overflow_saturates_at_hmax_and_raises_the_flag_until_it_ends(fmu_path: Path, cosim: Callable[[], CoSim]) -> None:
+def test_overflow_saturates_at_hmax_and_raises_the_flag_until_it_ends(
+    fmu_path: Path, cosim: Callable[[], CoSim]
+) -> None:
     sim = cosim().initialize(fmu_parameters(P, S1_START))
     assert not sim.overflow()
     trajectory, flags = [], []
@@ -366,7 +408,10 @@ def test_overflow_saturates_at_hmax_and_raises_the_flag_until_it_ends(fmu_path: 
         sim.step(0.6, 10.0)
     assert not sim.overflow() and np.all(sim.levels() < P.hmax)
 
-    signal = np.array([(0.0, P.u_max), (2000.0, P.u_max), (2000.0, 0.6), (4000.0, 0.6)], dtype=[("time", float), ("u", float)])
+    signal = np.array(
+        [(0.0, P.u_max), (2000.0, P.u_max), (2000.0, 0.6), (4000.0, 0.6)],
+        dtype=[("time", float), ("u", float)],
+    )
     me = simulate_me(fmu_path, 4000.0, 100.0, fmu_parameters(P, S1_START), signal)
     at_2000 = int(np.argmin(np.abs(me["time"] - 2000.0)))
     assert me["overflow"][at_2000] and not me["overflow"][0] and not me["overflow"][-1]
@@ -377,7 +422,9 @@ def test_overflow_saturates_at_hmax_and_raises_the_flag_until_it_ends(fmu_path: 
 # ---------------------------------------------------------------- parameters
 
 
-def test_non_default_parameters_change_the_fmu_as_they_change_the_model(fmu_path: Path, cosim: Callable[[], CoSim]) -> None:
+def test_non_default_parameters_change_the_fmu_as_they_change_the_model(
+    fmu_path: Path, cosim: Callable[[], CoSim]
+) -> None:
     p = PlantParams(C=(1.5e-4, P.C[1], P.C[2]), alpha=(0.5, 0.6, 0.5), kq=9.0e-5)
     u = np.full(60, 0.8)
     cs = cosim().initialize(fmu_parameters(p, S1_START)).run(u, 5.0)
@@ -395,7 +442,9 @@ def test_a_tunable_parameter_changed_mid_run_acts_from_then_on(cosim: Callable[[
     sim.set({"C3": 6e-5, "nSubsteps": 4})
     h = sim.run(u, 5.0)[-1]
     first = python_run(S1_START, u, 5.0)[-1]
-    expected = python_run(tuple(first), u, 5.0, PlantParams(C=(P.C[0], P.C[1], 6e-5)), substeps=4)[-1]
+    expected = python_run(tuple(first), u, 5.0, PlantParams(C=(P.C[0], P.C[1], 6e-5)), substeps=4)[
+        -1
+    ]
     np.testing.assert_allclose(h, expected, rtol=1e-10)
 
 
@@ -411,7 +460,9 @@ def test_a_tunable_parameter_changed_mid_run_acts_from_then_on(cosim: Callable[[
         ({"nSubsteps": 0}, ["'nSubsteps'"]),
     ],
 )
-def test_bad_parameters_are_rejected_by_name(cosim: Callable[[], CoSim], values: dict[str, float], names: list[str]) -> None:
+def test_bad_parameters_are_rejected_by_name(
+    cosim: Callable[[], CoSim], values: dict[str, float], names: list[str]
+) -> None:
     sim = cosim()
     with pytest.raises(FMICallException, match="fmi2ExitInitializationMode"):
         sim.initialize(values)
@@ -482,14 +533,22 @@ def test_changed_flags_or_sources_rebuild(tmp_path: Path, monkeypatch: pytest.Mo
     monkeypatch.setattr(build, "SRC_DIR", src)
     build.ensure_built()
     assert path.with_name("ThreeTank.fmu.key").read_text() not in (key, key_flags)
-    assert sorted(p.name for p in path.parent.iterdir()) == [".ThreeTank.lock", "ThreeTank.fmu", "ThreeTank.fmu.key"]
+    assert sorted(p.name for p in path.parent.iterdir()) == [
+        ".ThreeTank.lock",
+        "ThreeTank.fmu",
+        "ThreeTank.fmu.key",
+    ]
 
 
-def test_a_read_only_package_builds_into_the_user_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_read_only_package_builds_into_the_user_cache(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.delenv("TANKD_FMU_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     assert build.fmu_output_dir() == build.PACKAGE_DIR / "out"
-    monkeypatch.setattr(build.os, "access", lambda path, mode: False)  # an installed, read-only package
+    monkeypatch.setattr(
+        build.os, "access", lambda path, mode: False
+    )  # an installed, read-only package
     assert build.fmu_output_dir() == tmp_path / "cache" / "tankd"
     monkeypatch.delenv("XDG_CACHE_HOME")
     assert build.fmu_output_dir() == Path.home() / ".cache" / "tankd"
@@ -507,12 +566,18 @@ def test_warnings_fail_the_build(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert not (tmp_path / "out" / "ThreeTank.fmu").exists()
 
 
-def test_missing_compiler_says_how_to_get_one(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_missing_compiler_says_how_to_get_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.delenv("CC", raising=False)
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(build.BuildError) as info:
         build.ensure_built()
-    assert "no C compiler" in str(info.value) and "apt-get install gcc" in str(info.value) and "CC" in str(info.value)
+    assert (
+        "no C compiler" in str(info.value)
+        and "apt-get install gcc" in str(info.value)
+        and "CC" in str(info.value)
+    )
     monkeypatch.setenv("CC", "no-such-compiler")
     with pytest.raises(build.BuildError, match="CC='no-such-compiler'"):
         build.ensure_built()
@@ -535,4 +600,8 @@ def test_concurrent_builds_from_the_command_line_are_safe(tmp_path: Path) -> Non
     last_lines = {out.strip().splitlines()[-1] for out, _ in outputs}
     assert last_lines == {str(tmp_path / "ThreeTank.fmu")}
     assert validate_fmu(str(tmp_path / "ThreeTank.fmu")) == []
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".ThreeTank.lock", "ThreeTank.fmu", "ThreeTank.fmu.key"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".ThreeTank.lock",
+        "ThreeTank.fmu",
+        "ThreeTank.fmu.key",
+    ]

@@ -36,8 +36,15 @@ print(json.dumps({"dir": str(_jitcache.CACHE_DIR), "enabled": _jitcache.ENABLED,
 
 def _probe(env_cache: str, design_dir: Path) -> dict:
     env = {**os.environ, "TANKD_JIT_CACHE": env_cache}
-    out = subprocess.run([sys.executable, "-c", _PROBE % str(design_dir)], env=env, cwd=ROOT,
-                         capture_output=True, text=True, timeout=600, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE % str(design_dir)],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -61,7 +68,9 @@ def test_off_and_unwritable_directories_compile_without_caching(tmp_path: Path) 
     assert not list(Path(daemon.__file__).parent.rglob("*.nbi"))
 
 
-def test_the_key_changes_with_any_source_of_the_package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_key_changes_with_any_source_of_the_package(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pkg = tmp_path / "daemon"
     shutil.copytree(Path(daemon.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__"))
     monkeypatch.setattr(_jitcache, "_PACKAGE", pkg)
@@ -85,10 +94,12 @@ def test_old_code_versions_are_pruned_and_nothing_else(tmp_path: Path) -> None:
     target = _jitcache._prepare(tmp_path, current)
     assert target == tmp_path / current
     kept = sorted(p.name for p in tmp_path.iterdir())
-    assert kept == sorted([current, "not-a-version"] + olds[-(_jitcache.KEEP - 1):])
+    assert kept == sorted([current, "not-a-version"] + olds[-(_jitcache.KEEP - 1) :])
 
 
-def test_default_location_follows_systemd_and_xdg(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+def test_default_location_follows_systemd_and_xdg(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     monkeypatch.delenv("TANKD_JIT_CACHE", raising=False)
     monkeypatch.setenv("CACHE_DIRECTORY", str(tmp_path / "sd"))
     assert _jitcache.base_dir() == tmp_path / "sd" / "jit"
@@ -100,6 +111,7 @@ def test_default_location_follows_systemd_and_xdg(monkeypatch: pytest.MonkeyPatc
     monkeypatch.delenv("TANKD_JIT_CACHE")
     monkeypatch.delenv("XDG_CACHE_HOME")
     monkeypatch.delenv("HOME", raising=False)
+
     def no_home(cls: type) -> Path:
         raise RuntimeError("Could not determine home directory.")
 

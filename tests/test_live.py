@@ -62,7 +62,9 @@ def test_live_messages_are_the_logs_bytes_and_match_the_advertised_schema(tmp_pa
             await client.subscribe("/tank/step", "/tank/event")
             while sum(m.topic == "/tank/step" for m in client.messages) < 150:
                 assert await client.receive(10), "no live message for 10 s"
-            request(d.sock, {"cmd": "setpoint", "spec": "H3=0.20"}, timeout=30)  # an event while watching
+            request(
+                d.sock, {"cmd": "setpoint", "spec": "H3=0.20"}, timeout=30
+            )  # an event while watching
             d.stop()
             await client.until_closed()
             return client
@@ -78,14 +80,18 @@ def test_live_messages_are_the_logs_bytes_and_match_the_advertised_schema(tmp_pa
         assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
         # the schema the log carries, byte for byte
         assert channel["schema"].encode() == logged[f"schema {topic}"][0][1]
-    validators = {t: jsonschema.Draft7Validator(json.loads(c["schema"])) for t, c in advertised.items()}
+    validators = {
+        t: jsonschema.Draft7Validator(json.loads(c["schema"])) for t, c in advertised.items()
+    }
     by_time = {topic: dict(logged[topic]) for topic in ("/tank/step", "/tank/event")}
     steps = [m for m in client.messages if m.topic == "/tank/step"]
     events = [m for m in client.messages if m.topic == "/tank/event"]
     assert len(steps) >= 150
     for m in client.messages:
         validators[m.topic].validate(json.loads(m.data))
-        assert by_time[m.topic].get(m.log_time) == m.data, "a live message differs from the log's record"
+        assert by_time[m.topic].get(m.log_time) == m.data, (
+            "a live message differs from the log's record"
+        )
     ks = [json.loads(m.data)["k"] for m in steps]
     assert ks == list(range(ks[0], ks[0] + len(ks))), "a client that reads lost steps"
     kinds = [json.loads(m.data)["kind"] for m in events]
@@ -95,20 +101,26 @@ def test_live_messages_are_the_logs_bytes_and_match_the_advertised_schema(tmp_pa
     assert ks[-1] == logged_ks[-1]
 
 
-def test_a_stalled_client_is_bounded_by_its_backlog_and_costs_the_log_nothing(tmp_path: Path) -> None:
+def test_a_stalled_client_is_bounded_by_its_backlog_and_costs_the_log_nothing(
+    tmp_path: Path,
+) -> None:
     backlog, rcvbuf = 64, 16384
     port = free_port()
-    cfg = f'[live]\nenabled = true\nport = {port}\nbacklog = {backlog}\n'
+    cfg = f"[live]\nenabled = true\nport = {port}\nbacklog = {backlog}\n"
     with Daemon(tmp_path, "--fast", "--duration", "0", config=cfg) as d:
 
         async def stall() -> tuple[int, int, FoxgloveClient]:
-            client = await FoxgloveClient.connect(f"ws://127.0.0.1:{port}", rcvbuf=rcvbuf, max_queue=1)
+            client = await FoxgloveClient.connect(
+                f"ws://127.0.0.1:{port}", rcvbuf=rcvbuf, max_queue=1
+            )
             await client.subscribe("/tank/step")
             k_sub = d.status()["k"]
             k_resume = d.wait_k(k_sub + 40000, timeout=120)  # the client reads nothing meanwhile
             # read again: what was queued during the stall, until the first step after it
             while not client.messages or json.loads(client.messages[-1].data)["k"] <= k_resume:
-                assert await client.receive(10), "the stalled client gets nothing once it reads again"
+                assert await client.receive(10), (
+                    "the stalled client gets nothing once it reads again"
+                )
             await client.close()
             return k_sub, k_resume, client
 
@@ -147,10 +159,14 @@ def test_live_commands_are_refused_unless_allowed(tmp_path: Path) -> None:
         d.stop()
     assert "allow_commands" in reply.get("failure", ""), reply
     assert status["setpoint"] != "H3=0.20"
-    assert status["h_ref"] == pytest.approx(list(setpoint_from_spec("H1=0.10", PlantParams()).h), abs=1e-12)
+    assert status["h_ref"] == pytest.approx(
+        list(setpoint_from_spec("H1=0.10", PlantParams()).h), abs=1e-12
+    )
 
 
-def test_live_commands_when_allowed_go_through_the_control_sockets_validation(tmp_path: Path) -> None:
+def test_live_commands_when_allowed_go_through_the_control_sockets_validation(
+    tmp_path: Path,
+) -> None:
     port = free_port()
     cfg = f"[live]\nenabled = true\nport = {port}\nallow_commands = true\n"
     with Daemon(tmp_path, "--duration", "0", config=cfg) as d:
@@ -173,7 +189,9 @@ def test_live_commands_when_allowed_go_through_the_control_sockets_validation(tm
     assert status["setpoint"] == "H3=0.20"
     assert status["h_ref"] == pytest.approx(list(expected.h), abs=1e-12)
     # the same refusal, word for word, as the control socket's
-    assert bad == {"failure": f"SetpointRefused: {socket_bad['error']}"} and socket_bad["ok"] is False
+    assert (
+        bad == {"failure": f"SetpointRefused: {socket_bad['error']}"} and socket_bad["ok"] is False
+    )
     assert malformed == {"failure": f"SetpointRefused: {socket_malformed['error']}"}
 
 
@@ -260,7 +278,7 @@ def test_metrics_counters_move_and_survive_a_log_rotation(tmp_path: Path) -> Non
     assert [r["k"] for r in logged] == list(range(len(logged))) and len(logged) >= steps[2]
     k = int(steps[2])
     scraped = [third["tankd_level_meters", (("tank", str(i)),)] for i in (1, 2, 3)]
-    assert any(r["h"] == scraped for r in logged[max(0, k - 5):k + 5])
+    assert any(r["h"] == scraped for r in logged[max(0, k - 5) : k + 5])
     assert len(logs) == 2
 
 
@@ -275,42 +293,77 @@ def test_a_port_in_use_is_refused_before_the_loop_starts(tmp_path: Path, table: 
         port = holder.getsockname()[1]
         cfg = tmp_path / "c.toml"
         cfg.write_text(f"[{table}]\nenabled = true\nport = {port}\n")
-        proc = subprocess.run(tankd("run", "--controller", "fixed", "--fast", "--config", str(cfg), "--log-dir",
-                                    str(tmp_path / "logs"), "--socket", str(tmp_path / "s.sock")),
-                              capture_output=True, text=True, timeout=120)
+        proc = subprocess.run(
+            tankd(
+                "run",
+                "--controller",
+                "fixed",
+                "--fast",
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / "logs"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ),
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert proc.returncode == 2, proc.stderr
     assert f"{table}.port = {port}" in proc.stderr and "in use" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
     assert not list((tmp_path / "logs").glob("*.mcap"))  # refused before the log and the loop
 
 
-@pytest.mark.parametrize("args, key", [
-    (["--live", "localhost"], "--live 'localhost'"),
-    (["--live", ":8765"], "--live ':8765'"),
-])
-def test_bad_live_flag_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], key: str) -> None:
+@pytest.mark.parametrize(
+    "args, key",
+    [
+        (["--live", "localhost"], "--live 'localhost'"),
+        (["--live", ":8765"], "--live ':8765'"),
+    ],
+)
+def test_bad_live_flag_exits_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], key: str
+) -> None:
     from daemon.cli import main
 
-    code = main(["run", *args, "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s")])
+    code = main(
+        ["run", *args, "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s")]
+    )
     assert code == 2
     assert key in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("text, key", [
-    ("[live]\nport = 70000\n", "live.port"),
-    ("[live]\nmax_rate_hz = -1.0\n", "live.max_rate_hz"),
-    ("[live]\nallow_commands = \"yes\"\n", "live.allow_commands"),
-    ("[live]\nbacklog = 0\n", "live.backlog"),
-    ("[metrics]\nport = -1\n", "metrics.port"),
-    ("[metrics]\nenable = true\n", "metrics.enable"),
-])
-def test_bad_live_and_metrics_keys_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
-                                          key: str) -> None:
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[live]\nport = 70000\n", "live.port"),
+        ("[live]\nmax_rate_hz = -1.0\n", "live.max_rate_hz"),
+        ('[live]\nallow_commands = "yes"\n', "live.allow_commands"),
+        ("[live]\nbacklog = 0\n", "live.backlog"),
+        ("[metrics]\nport = -1\n", "metrics.port"),
+        ("[metrics]\nenable = true\n", "metrics.enable"),
+    ],
+)
+def test_bad_live_and_metrics_keys_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
+) -> None:
     from daemon.cli import main
 
     cfg = tmp_path / "bad.toml"
     cfg.write_text(text)
-    code = main(["run", "--config", str(cfg), "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s")])
+    code = main(
+        [
+            "run",
+            "--config",
+            str(cfg),
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--socket",
+            str(tmp_path / "s"),
+        ]
+    )
     assert code == 2
     assert key in capsys.readouterr().err
 
@@ -318,8 +371,12 @@ def test_bad_live_and_metrics_keys_exit_2(tmp_path: Path, capsys: pytest.Capture
 def test_live_flag_addresses() -> None:
     from daemon.live import apply_live_flag
 
-    cases = {"8765": ("127.0.0.1", 8765), "0.0.0.0:9000": ("0.0.0.0", 9000), "[::1]:8765": ("::1", 8765),
-             "localhost:1234": ("localhost", 1234)}
+    cases = {
+        "8765": ("127.0.0.1", 8765),
+        "0.0.0.0:9000": ("0.0.0.0", 9000),
+        "[::1]:8765": ("::1", 8765),
+        "localhost:1234": ("localhost", 1234),
+    }
     for flag, (host, port) in cases.items():
         table: dict[str, Any] = {"host": "127.0.0.1"}
         apply_live_flag(table, flag)
@@ -351,7 +408,9 @@ def test_decimator_keeps_one_stamp_per_interval_and_no_burst_after_a_pause() -> 
             t += period + rng.randint(-jitter, jitter) + (pause if i == 1500 else 0)
             stamps.append(t)
         kept = [s for s in stamps if dec.keep(s)]
-        assert kept[0] == stamps[0] and stamps[1500] in kept  # the first stamp, and the first after the pause
+        assert (
+            kept[0] == stamps[0] and stamps[1500] in kept
+        )  # the first stamp, and the first after the pause
         assert dec.dropped == len(stamps) - len(kept)
         for a, b in zip(kept, kept[1:]):
             # never two within an interval less one jittered period, never a gap an interval and a period wide
@@ -373,8 +432,11 @@ def test_the_example_configuration_documents_live_and_metrics() -> None:
         assert data[table]["enabled"] is False and data[table]["host"] == "127.0.0.1"
     # the unit's sandboxing lets the service listen on localhost: no private network, no
     # address deny without localhost allowed, no address families without AF_INET
-    directives = [line.split("=", 1) for line in (ROOT / "deploy" / "tankd.service").read_text().splitlines()
-                  if "=" in line and not line.startswith("#")]
+    directives = [
+        line.split("=", 1)
+        for line in (ROOT / "deploy" / "tankd.service").read_text().splitlines()
+        if "=" in line and not line.startswith("#")
+    ]
     unit = {key.strip(): value.strip() for key, value in directives}
     assert unit.get("PrivateNetwork", "no") == "no"
     assert "IPAddressDeny" not in unit or "localhost" in unit.get("IPAddressAllow", "")

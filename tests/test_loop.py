@@ -59,7 +59,16 @@ def run_fast(
     settings = load_section(LoopSettings, {"fast": True, **(loop or {})}, "loop")
     drv = fmu_driver(fmu_path, settings.period, **table)
     sink = Sink()
-    cl = ControlLoop(drv, controller, P, settings, setpoints or [(0.0, REF)], sink.record, sink.event, duration=duration)
+    cl = ControlLoop(
+        drv,
+        controller,
+        P,
+        settings,
+        setpoints or [(0.0, REF)],
+        sink.record,
+        sink.event,
+        duration=duration,
+    )
     try:
         result = cl.run_fast()
     finally:
@@ -122,7 +131,9 @@ def test_fmu_driver_noise_is_seeded_and_h_true_stays_clean(fmu_path: Path) -> No
 
 
 def test_fmu_dead_sensor_raises_sensor_fault_naming_the_channel(fmu_path: Path) -> None:
-    drv = fmu_driver(fmu_path, faults=[{"kind": "dead", "channel": 2, "start_cycle": 3, "cycles": 2}])
+    drv = fmu_driver(
+        fmu_path, faults=[{"kind": "dead", "channel": 2, "start_cycle": 3, "cycles": 2}]
+    )
     try:
         for k in range(7):
             if k in (3, 4):
@@ -166,12 +177,16 @@ class Proportional(Controller):
 
 def test_fast_run_has_consecutive_steps_clamped_commands_and_a_schedule(fmu_path: Path) -> None:
     sched = [(0.0, setpoint_from_spec("H1=0.10", P)), (5.0, setpoint_from_spec("H1=0.15", P))]
-    result, sink, _ = run_fast(fmu_path, Proportional(), 10.0, setpoints=sched, h0=[0.03, 0.05, 0.05])
+    result, sink, _ = run_fast(
+        fmu_path, Proportional(), 10.0, setpoints=sched, h0=[0.03, 0.05, 0.05]
+    )
     assert result.exit_code == EXIT_OK and result.steps == 1000 == len(sink.steps)
     assert [r["k"] for r in sink.steps] == list(range(1000))
     assert all(P.u_min <= r["u"] <= P.u_max for r in sink.steps)
     assert any(r["u_cmd"] > P.u_max for r in sink.steps)  # the clamp did something
-    assert sink.steps[499]["h_ref"] == list(sched[0][1].h) and sink.steps[500]["h_ref"] == list(sched[1][1].h)
+    assert sink.steps[499]["h_ref"] == list(sched[0][1].h) and sink.steps[500]["h_ref"] == list(
+        sched[1][1].h
+    )
     assert [e["phase"] for e in sink.kinds("setpoint")] == ["applied"]
     assert sink.steps[-1]["t"] == pytest.approx(9.99) and sink.steps[-1]["interlock"] == "ok"
     assert sink.kinds("start") and sink.kinds("stop")[0]["pump"] == "stopped"
@@ -179,14 +194,22 @@ def test_fast_run_has_consecutive_steps_clamped_commands_and_a_schedule(fmu_path
 
 
 def test_fast_mode_is_deterministic(fmu_path: Path) -> None:
-    runs = [run_fast(fmu_path, Proportional(), 3.0, h0=[0.03, 0.05, 0.05], noise_std=5e-4, noise_seed=3)[1]
-            for _ in range(2)]
+    runs = [
+        run_fast(
+            fmu_path, Proportional(), 3.0, h0=[0.03, 0.05, 0.05], noise_std=5e-4, noise_seed=3
+        )[1]
+        for _ in range(2)
+    ]
     assert [(r["h"], r["u"]) for r in runs[0].steps] == [(r["h"], r["u"]) for r in runs[1].steps]
 
 
 def test_overflow_interlock_stops_the_pump_and_resumes_below_the_hysteresis(fmu_path: Path) -> None:
     result, sink, _ = run_fast(
-        fmu_path, FixedVoltage(1.0), 120.0, loop={"high_limit": 0.34, "hysteresis": 0.01}, h0=[0.25, 0.32, 0.30]
+        fmu_path,
+        FixedVoltage(1.0),
+        120.0,
+        loop={"high_limit": 0.34, "hysteresis": 0.01},
+        h0=[0.25, 0.32, 0.30],
     )
     states = [r["interlock"] for r in sink.steps]
     assert "overflow" in states
@@ -221,14 +244,19 @@ def test_bad_readings_hold_the_last_command_then_stop_then_recover(
 ) -> None:
     hold = 10
     result, sink, _ = run_fast(
-        fmu_path, Proportional(), 4.0, loop={"hold_cycles": hold, **loop}, h0=list(REF.h),
-        noise_std=5e-4, faults=[{**fault, "start_s": 1.0, "duration_s": 1.0}],
+        fmu_path,
+        Proportional(),
+        4.0,
+        loop={"hold_cycles": hold, **loop},
+        h0=list(REF.h),
+        noise_std=5e-4,
+        faults=[{**fault, "start_s": 1.0, "duration_s": 1.0}],
     )
     steps = sink.steps
     states = [r["interlock"] for r in steps]
     first = states.index("hold")
     assert first == (100 + 20 if fault["kind"] == "stuck" else 100)
-    held = steps[first:first + hold]
+    held = steps[first : first + hold]
     assert all(r["interlock"] == "hold" for r in held)
     last_good_u = steps[first - 1]["u"]
     assert all(r["u"] == last_good_u and r["u_cmd"] is None for r in held)
@@ -236,7 +264,7 @@ def test_bad_readings_hold_the_last_command_then_stop_then_recover(
     assert stopped["interlock"] == "fault" and stopped["u"] is None
     back = next(i for i in range(first, len(steps)) if states[i] == "ok")
     assert 200 <= back <= 203
-    assert all(s == "fault" for s in states[first + hold:back])
+    assert all(s == "fault" for s in states[first + hold : back])
     assert all(s == "ok" for s in states[back:])
     problems = [e["problem"] for e in sink.kinds("fault")]
     assert problems == [problem]
@@ -250,7 +278,11 @@ def test_bad_readings_hold_the_last_command_then_stop_then_recover(
 def test_a_lost_link_stops_the_pump_at_once_and_says_so(fmu_path: Path) -> None:
     # a failing FMU step is a lost link: no command can reach the plant, so there is nothing to hold
     result, sink, _ = run_fast(
-        fmu_path, Proportional(), 4.0, loop={"hold_cycles": 10}, h0=list(REF.h),
+        fmu_path,
+        Proportional(),
+        4.0,
+        loop={"hold_cycles": 10},
+        h0=list(REF.h),
         faults=[{"kind": "step_fail", "start_s": 1.0, "duration_s": 1.0}],
     )
     steps = sink.steps
@@ -260,7 +292,9 @@ def test_a_lost_link_stops_the_pump_at_once_and_says_so(fmu_path: Path) -> None:
     back = next(i for i in range(first, len(steps)) if steps[i]["interlock"] == "ok")
     assert all(r["u"] is None for r in steps[first:back])  # what the log shows ...
     said = sink.kinds("interlock")
-    assert [e["state"] for e in said] == ["fault"] and said[0]["k"] == first  # ... is what the event says
+    assert [e["state"] for e in said] == ["fault"] and said[0][
+        "k"
+    ] == first  # ... is what the event says
     assert "pump stopped (u null)" in said[0]["message"] and "holding" not in said[0]["message"]
     # a failed FMU step leaves the plant where it was: the next readings are stale
     assert [e["problem"] for e in sink.kinds("fault")] == ["link_lost", "stale"]
@@ -269,7 +303,11 @@ def test_a_lost_link_stops_the_pump_at_once_and_says_so(fmu_path: Path) -> None:
 
 def test_a_fault_past_the_timeout_ends_the_run_with_exit_code_3(fmu_path: Path) -> None:
     result, sink, _ = run_fast(
-        fmu_path, Proportional(), 100.0, loop={"fault_timeout_s": 2.0}, h0=list(REF.h),
+        fmu_path,
+        Proportional(),
+        100.0,
+        loop={"fault_timeout_s": 2.0},
+        h0=list(REF.h),
         faults=[{"kind": "dead", "channel": 1, "start_s": 1.0}],
     )
     assert result.exit_code == EXIT_FAULT and "persisted" in result.reason
@@ -283,7 +321,9 @@ def test_a_run_time_setpoint_and_controller_swap_apply_at_the_next_cycle(fmu_pat
     settings = LoopSettings(fast=True)
     drv = fmu_driver(fmu_path, h0=list(REF.h))
     sink = Sink()
-    cl = ControlLoop(drv, Proportional(), P, settings, [(0.0, REF)], sink.record, sink.event, duration=1.0)
+    cl = ControlLoop(
+        drv, Proportional(), P, settings, [(0.0, REF)], sink.record, sink.event, duration=1.0
+    )
     new = setpoint_from_spec("H3=0.20", P)
     applied: list[int] = []
     for _ in range(30):
@@ -318,7 +358,9 @@ def test_real_time_overrun_skips_ticks_keeping_the_phase(fmu_path: Path) -> None
     settings = LoopSettings(period=0.01)
     drv = fmu_driver(fmu_path, h0=list(REF.h))
     sink = Sink()
-    cl = ControlLoop(drv, Sleepy({20}, 0.035), P, settings, [(0.0, REF)], sink.record, sink.event, duration=0.6)
+    cl = ControlLoop(
+        drv, Sleepy({20}, 0.035), P, settings, [(0.0, REF)], sink.record, sink.event, duration=0.6
+    )
     out: list[RunResult] = []
     th = threading.Thread(target=lambda: out.append(cl.run_thread()))
     th.start()
@@ -335,7 +377,9 @@ def test_real_time_overrun_skips_ticks_keeping_the_phase(fmu_path: Path) -> None
     ticks = [round(r["t"] / 0.01) for r in sink.steps]
     assert [r["k"] for r in sink.steps] == list(range(len(sink.steps)))
     assert ticks[0] == 0 and all(abs(r["t"] / 0.01 - n) < 1e-6 for r, n in zip(sink.steps, ticks))
-    assert [b - a for a, b in zip(ticks, ticks[1:])] == [1 + overruns.get(k, 0) for k in range(1, len(ticks))]
+    assert [b - a for a, b in zip(ticks, ticks[1:])] == [
+        1 + overruns.get(k, 0) for k in range(1, len(ticks))
+    ]
     # no burst of catch-up cycles: every tick up to the end ran once or was skipped
     assert result.steps + result.skipped_ticks == round(result.plant_s / 0.01) >= 60
 
@@ -364,11 +408,15 @@ def test_the_naive_asyncio_tick_runs_the_same_cycle(fmu_path: Path) -> None:
     settings = LoopSettings(tick="asyncio")
     drv = fmu_driver(fmu_path, h0=list(REF.h))
     sink = Sink()
-    cl = ControlLoop(drv, Proportional(), P, settings, [(0.0, REF)], sink.record, sink.event, duration=0.3)
+    cl = ControlLoop(
+        drv, Proportional(), P, settings, [(0.0, REF)], sink.record, sink.event, duration=0.3
+    )
     result = asyncio.run(cl.run_asyncio())
     drv.close()
     assert result.exit_code == EXIT_OK
-    assert result.steps + result.skipped_ticks == round(result.plant_s / 0.01) >= 30  # each tick ran or was skipped
+    assert (
+        result.steps + result.skipped_ticks == round(result.plant_s / 0.01) >= 30
+    )  # each tick ran or was skipped
     assert [r["k"] for r in sink.steps] == list(range(result.steps))
     assert sink.kinds("stop")[0]["pump"] == "stopped"
 
@@ -387,7 +435,9 @@ def test_the_adaptive_spin_covers_the_measured_wake_up_latency_less_the_target()
         sleeper._learn(40_000)  # a quiet host: the target is met without spinning
     assert sleeper.spin_ns == 0
     for i in range(window):
-        sleeper._learn(5_000_000 if i % 50 == 0 else 200_000)  # 2 % of the wake-ups 5 ms late: beyond the cap
+        sleeper._learn(
+            5_000_000 if i % 50 == 0 else 200_000
+        )  # 2 % of the wake-ups 5 ms late: beyond the cap
     assert sleeper.spin_ns == 300_000
     fixed = AbsoluteSleeper(150_000)
     fixed.sleep_until(time.monotonic_ns() + 1_000_000)

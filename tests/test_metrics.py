@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_loop import run_fast
 
 from daemon.control.registry import make_controller
 from daemon.metrics import Histogram, TrackingSums, tracking_metrics
 from daemon.model import PlantParams, setpoint_from_spec
-from test_loop import run_fast
 
 P = PlantParams()
 
@@ -27,7 +27,9 @@ def brute_percentile(values: list[float], q: float) -> float:
 def test_histogram_percentiles_are_exact_to_the_bin_width(seed: int) -> None:
     rng = np.random.default_rng(seed)
     # a body of small values, a long tail over five decades, and some beyond the limit
-    values = np.concatenate([rng.exponential(30.0, 20_000), rng.lognormal(8.0, 2.0, 2_000), [2e8, 5e8]]).tolist()
+    values = np.concatenate(
+        [rng.exponential(30.0, 20_000), rng.lognormal(8.0, 2.0, 2_000), [2e8, 5e8]]
+    ).tolist()
     h = Histogram(limit_us=100_000_000)
     for v in values:
         h.add(v)
@@ -111,8 +113,14 @@ def test_the_loops_summary_equals_the_batch_metrics_of_its_records(fmu_path: Pat
     first, second = setpoint_from_spec("H1=0.10", P), setpoint_from_spec("H1=0.11", P)
     for ref in (first, second):
         ctrl.prepare(ref)
-    result, sink, _ = run_fast(fmu_path, ctrl, 30.0, setpoints=[(0.0, first), (10.0, second)],
-                            noise_std=0.001, h0=list(first.h))
+    result, sink, _ = run_fast(
+        fmu_path,
+        ctrl,
+        30.0,
+        setpoints=[(0.0, first), (10.0, second)],
+        noise_std=0.001,
+        h0=list(first.h),
+    )
     steps = sink.steps
     h = np.array([r["h_true"] for r in steps], dtype=float)
     ref = np.array([r["h_ref"] for r in steps], dtype=float)

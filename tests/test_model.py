@@ -16,7 +16,9 @@ P = PlantParams()
 S1_START = np.array([0.03, 0.05, 0.05])
 
 
-def simulate(h0: np.ndarray, u: np.ndarray, dt: float, p: PlantParams = P, substeps: int = 10) -> np.ndarray:
+def simulate(
+    h0: np.ndarray, u: np.ndarray, dt: float, p: PlantParams = P, substeps: int = 10
+) -> np.ndarray:
     """Levels at t = 0, dt, ..., len(u)*dt under the zero-order-hold inputs ``u``."""
     out = [np.asarray(h0, dtype=float)]
     for uk in u:
@@ -70,7 +72,9 @@ def test_low_input_for_hours_settles_without_nan_or_negative_level() -> None:
     h = simulate(np.zeros(3), np.full(1440, P.u_min), 10.0)  # four hours
     assert np.all(np.isfinite(h)) and np.all(h >= 0)
     np.testing.assert_allclose(h[-1], [0.018, 0.032, 0.033], atol=1e-3)  # PLANT.md, u = 0.54 V
-    np.testing.assert_allclose(h[-1], m.reachable_range(P)[0].h, rtol=1e-6)  # the equilibrium at u_min
+    np.testing.assert_allclose(
+        h[-1], m.reachable_range(P)[0].h, rtol=1e-6
+    )  # the equilibrium at u_min
 
 
 def test_pump_off_drains_to_exactly_empty_never_negative() -> None:
@@ -125,7 +129,9 @@ def test_equilibria_of_plant_md(h1: float, levels: tuple[float, float, float], u
     assert eq.u == pytest.approx(u, abs=5e-4)
     np.testing.assert_allclose(m.rhs(eq.h_arr, eq.u, P), 0.0, atol=1e-12)
     assert m.setpoint_from_spec(f"H1={h1}", P).h == eq.h
-    assert m.setpoint_from_spec("{:.6f},{:.6f},{:.6f}".format(*eq.h), P).u == pytest.approx(eq.u, abs=1e-6)
+    assert m.setpoint_from_spec("{:.6f},{:.6f},{:.6f}".format(*eq.h), P).u == pytest.approx(
+        eq.u, abs=1e-6
+    )
 
 
 def _nearest_in_message(exc: SetpointError) -> tuple[float, float, float, float]:
@@ -186,9 +192,12 @@ def test_malformed_set_points_are_rejected(spec: str) -> None:
 
 
 @pytest.mark.parametrize(
-    ("h0", "u0"), [(m.equilibrium(P, 1, 0.10).h, m.equilibrium(P, 1, 0.10).u), ((0.12, 0.2, 0.08), 0.9)]
+    ("h0", "u0"),
+    [(m.equilibrium(P, 1, 0.10).h, m.equilibrium(P, 1, 0.10).u), ((0.12, 0.2, 0.08), 0.9)],
 )
-def test_linearisation_matches_finite_differences_of_rhs(h0: tuple[float, float, float], u0: float) -> None:
+def test_linearisation_matches_finite_differences_of_rhs(
+    h0: tuple[float, float, float], u0: float
+) -> None:
     lin = m.linearize(P, h0, u0)
     x0 = np.asarray(h0)
     eps = 1e-7
@@ -210,7 +219,12 @@ def test_discretisation_matches_fine_simulation_of_linear_system() -> None:
     ad, bd, cd = m.discretize(lin.A, lin.B, dt, lin.f0)
     x0, du = np.array([0.01, -0.02, 0.005]), 0.03
     sol = solve_ivp(
-        lambda _t, x: lin.A @ x + lin.B[:, 0] * du + lin.f0, (0.0, dt), x0, method="DOP853", rtol=1e-12, atol=1e-15
+        lambda _t, x: lin.A @ x + lin.B[:, 0] * du + lin.f0,
+        (0.0, dt),
+        x0,
+        method="DOP853",
+        rtol=1e-12,
+        atol=1e-15,
     )
     np.testing.assert_allclose(ad @ x0 + bd[:, 0] * du + cd, sol.y[:, -1], rtol=1e-9, atol=1e-14)
 
@@ -221,7 +235,9 @@ def test_casadi_twin_equals_rhs_away_from_saturation() -> None:
     for _ in range(50):
         h = rng.uniform(0.005, P.hmax - 0.005, size=3)
         u = rng.uniform(P.u_min, P.u_max)
-        np.testing.assert_allclose(np.array(f(h, u)).ravel(), m.rhs(h, u, P), rtol=1e-13, atol=1e-18)
+        np.testing.assert_allclose(
+            np.array(f(h, u)).ravel(), m.rhs(h, u, P), rtol=1e-13, atol=1e-18
+        )
 
 
 # ---------------------------------------------------------------- parameters

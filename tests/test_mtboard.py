@@ -27,9 +27,16 @@ requests = st.one_of(
     st.just(mb.InfoRequest()),
 )
 replies = st.one_of(
-    st.builds(mb.IdentReply, st.binary(min_size=5, max_size=5).map(lambda b: bytes(x & 0x7F for x in b)), byte7, byte7),
+    st.builds(
+        mb.IdentReply,
+        st.binary(min_size=5, max_size=5).map(lambda b: bytes(x & 0x7F for x in b)),
+        byte7,
+        byte7,
+    ),
     st.builds(mb.AckReply, byte7),
-    st.builds(mb.DataReply, st.integers(0, mb.SEQ_MODULO - 1), st.tuples(count, count, count), duty, byte7),
+    st.builds(
+        mb.DataReply, st.integers(0, mb.SEQ_MODULO - 1), st.tuples(count, count, count), duty, byte7
+    ),
     st.builds(mb.ErrorReply, byte7),
     st.builds(mb.InfoReply, byte7, st.integers(0, mb.PERIOD_MAX_US)),
 )
@@ -65,7 +72,13 @@ def test_spec_layout_of_info() -> None:
 
 @pytest.mark.parametrize(
     "frame, length",
-    [(mb.IdentReply(), 9), (mb.InfoReply(1, 10000), 6), (mb.AckReply(0), 3), (mb.DataReply(0, (1, 2, 3), 0, 0), 16), (mb.ErrorReply(1), 3)],
+    [
+        (mb.IdentReply(), 9),
+        (mb.InfoReply(1, 10000), 6),
+        (mb.AckReply(0), 3),
+        (mb.DataReply(0, (1, 2, 3), 0, 0), 16),
+        (mb.ErrorReply(1), 3),
+    ],
 )
 def test_reply_lengths_follow_the_spec(frame: mb.Reply, length: int) -> None:
     assert len(frame.encode()) == length
@@ -73,8 +86,15 @@ def test_reply_lengths_follow_the_spec(frame: mb.Reply, length: int) -> None:
 
 @pytest.mark.parametrize(
     "frame, length",
-    [(mb.IdentRequest(), 2), (mb.SetRequest(1, 1), 5), (mb.ReadRequest(), 2), (mb.SetReadRequest(1, 1), 5),
-     (mb.StopRequest(), 2), (mb.WatchdogRequest(500), 4), (mb.InfoRequest(), 2)],
+    [
+        (mb.IdentRequest(), 2),
+        (mb.SetRequest(1, 1), 5),
+        (mb.ReadRequest(), 2),
+        (mb.SetReadRequest(1, 1), 5),
+        (mb.StopRequest(), 2),
+        (mb.WatchdogRequest(500), 4),
+        (mb.InfoRequest(), 2),
+    ],
 )
 def test_request_lengths_follow_the_spec(frame: mb.Request, length: int) -> None:
     assert len(frame.encode()) == length
@@ -132,14 +152,18 @@ def test_valid_frames_after_garbage_are_found(chunks: list[tuple[bytes, mb.Reply
 
 
 @given(replies, st.integers(0, 15), st.integers(1, 0x7F))
-def test_a_corrupted_checksum_drops_the_frame_and_is_counted(rep: mb.Reply, pos: int, delta: int) -> None:
+def test_a_corrupted_checksum_drops_the_frame_and_is_counted(
+    rep: mb.Reply, pos: int, delta: int
+) -> None:
     raw = bytearray(rep.encode())
     raw[-1] = (raw[-1] + delta) & 0x7F
     dec = mb.ReplyDecoder()
     out = dec.feed(bytes(raw) + rep.encode())
     assert out == [mb.Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw)), rep]
     assert dec.stats.bad_checksum == 1
-    assert dec.feed(bytes(raw)) == [mb.Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw))]  # alone, too
+    assert dec.feed(bytes(raw)) == [
+        mb.Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw))
+    ]  # alone, too
 
 
 def test_truncated_frame_is_dropped_and_the_next_code_starts_a_frame() -> None:
@@ -155,7 +179,9 @@ def test_direction_matters() -> None:
     assert mb.ReplyDecoder().feed(ack) == [mb.AckReply(1)]
     dec = mb.RequestDecoder()
     assert dec.feed(ack) == [] and dec.pending == 3
-    assert mb.RequestDecoder().feed(bytes([0xFF])) == [mb.Rejected(mb.ErrorCode.UNKNOWN_CODE, b"\xff")]
+    assert mb.RequestDecoder().feed(bytes([0xFF])) == [
+        mb.Rejected(mb.ErrorCode.UNKNOWN_CODE, b"\xff")
+    ]
 
 
 def test_typed_errors_for_whole_frames() -> None:
@@ -173,11 +199,20 @@ def test_typed_errors_for_whole_frames() -> None:
 
 @pytest.mark.parametrize(
     "build",
-    [lambda: mb.SetReadRequest(mb.DUTY_MAX + 1, 1), lambda: mb.SetRequest(-1, 1), lambda: mb.SetRequest(0, 0x80),
-     lambda: mb.WatchdogRequest(16384), lambda: mb.DataReply(0, (mb.COUNT_MAX + 1, 0, 0), 0, 0),
-     lambda: mb.DataReply(mb.SEQ_MODULO, (0, 0, 0), 0, 0), lambda: mb.IdentReply(b"MTAN"),
-     lambda: mb.InfoReply(0x80, 0), lambda: mb.InfoReply(1, mb.PERIOD_MAX_US + 1),
-     lambda: mb.volts_to_duty(1.01), lambda: mb.volts_to_duty(-0.1), lambda: mb.volts_to_duty(math.nan)],
+    [
+        lambda: mb.SetReadRequest(mb.DUTY_MAX + 1, 1),
+        lambda: mb.SetRequest(-1, 1),
+        lambda: mb.SetRequest(0, 0x80),
+        lambda: mb.WatchdogRequest(16384),
+        lambda: mb.DataReply(0, (mb.COUNT_MAX + 1, 0, 0), 0, 0),
+        lambda: mb.DataReply(mb.SEQ_MODULO, (0, 0, 0), 0, 0),
+        lambda: mb.IdentReply(b"MTAN"),
+        lambda: mb.InfoReply(0x80, 0),
+        lambda: mb.InfoReply(1, mb.PERIOD_MAX_US + 1),
+        lambda: mb.volts_to_duty(1.01),
+        lambda: mb.volts_to_duty(-0.1),
+        lambda: mb.volts_to_duty(math.nan),
+    ],
 )
 def test_out_of_range_values_are_rejected(build) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(mb.ValueRangeError):

@@ -49,7 +49,7 @@ def test_closed_loop_s1_respects_input_and_level_bounds(name: str, table: dict[s
     assert res.u_cmd[0] == pytest.approx(P.u_max, abs=1e-4)
     X, U = c.plan  # type: ignore[misc]
     assert np.all(X[1:] >= -TOL) and np.all(X[1:] <= P.hmax + TOL)
-    assert np.all((U >= P.u_min - TOL) & (U <= P.u_max + TOL))
+    assert np.all((P.u_min - TOL <= U) & (P.u_max + TOL >= U))
 
 
 @pytest.mark.parametrize("name", SOLVERS)
@@ -130,7 +130,9 @@ def test_nan_measurement_returns_the_previous_command(table: dict[str, Any]) -> 
     assert good.diagnostics["success"] and good.u != ref.u
     bad = c.update(np.array([0.03, np.nan, 0.05]), ref)
     assert bad.u == good.u
-    assert bad.diagnostics["status"] == "invalid_measurement" and bad.diagnostics["fallback"] is True
+    assert (
+        bad.diagnostics["status"] == "invalid_measurement" and bad.diagnostics["fallback"] is True
+    )
     # the controller recovers on the next finite measurement
     assert c.update(np.array([0.03, 0.05, 0.05]), ref).diagnostics["success"]
 
@@ -148,13 +150,17 @@ def test_nan_measurement_returns_the_previous_command(table: dict[str, Any]) -> 
         ({"solver": "ipopt"}, "controller.nmpc.solver"),
     ],
 )
-def test_bad_settings_are_rejected_by_key(nmpc: dict[str, Any], key: str, table: dict[str, Any]) -> None:
+def test_bad_settings_are_rejected_by_key(
+    nmpc: dict[str, Any], key: str, table: dict[str, Any]
+) -> None:
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         make("NMPC-sqp", {**table, "nmpc": nmpc}, P)
 
 
 def test_problem_comes_from_the_adp_settings(table: dict[str, Any], tmp_path: Path) -> None:
-    c = _nmpc("NMPC-sqp", {"adp": {"delta": 4.0, "horizon": 6, "r": 0.5, "cache_dir": str(tmp_path)}})
+    c = _nmpc(
+        "NMPC-sqp", {"adp": {"delta": 4.0, "horizon": 6, "r": 0.5, "cache_dir": str(tmp_path)}}
+    )
     assert (c.problem.dt, c.problem.horizon, c.problem.r) == (4.0, 6, 0.5)
     c.update(np.array([0.05, 0.08, 0.08]), setpoint_from_spec("H1=0.10", P))
     X, U = c.plan  # type: ignore[misc]

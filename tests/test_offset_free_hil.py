@@ -27,9 +27,28 @@ def _run(folder: Path, toml: str, *extra: str) -> Path:
     cfg = folder / "tankd.toml"
     cfg.write_text(toml)
     proc = subprocess.run(
-        [sys.executable, "-m", "daemon", "run", "--fast", "--config", str(cfg), "--scenario", "S3", "--duration",
-         str(HOLD_S), "--log-dir", str(folder), "--socket", str(folder / "tankd.sock"), *extra],
-        capture_output=True, text=True, timeout=600, env={**os.environ, "NOTIFY_SOCKET": ""},
+        [
+            sys.executable,
+            "-m",
+            "daemon",
+            "run",
+            "--fast",
+            "--config",
+            str(cfg),
+            "--scenario",
+            "S3",
+            "--duration",
+            str(HOLD_S),
+            "--log-dir",
+            str(folder),
+            "--socket",
+            str(folder / "tankd.sock"),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "NOTIFY_SOCKET": ""},
     )
     assert proc.returncode == 0, proc.stderr
     (path,) = folder.glob("*.mcap")
@@ -91,7 +110,9 @@ def test_replay_verifies_an_estimator_run_with_redesigns(runs: dict[str, Path]) 
     v = verify_log(log)
     assert v["ok"] is True and v["max_abs_diff_v"] == 0.0 and v["steps_compared"] == len(log.steps)
     # a re-design left out of the log is missed: the commands after it differ
-    log.events = [e for e in log.events if not (e["kind"] == "redesign" and e.get("phase") == "applied")][:]
+    log.events = [
+        e for e in log.events if not (e["kind"] == "redesign" and e.get("phase") == "applied")
+    ][:]
     assert verify_log(log)["ok"] is False
 
 
@@ -103,6 +124,8 @@ def test_replay_reports_the_named_tanks_offset(runs: dict[str, Path]) -> None:
         m = log_metrics(log)
         end = log.steps[-1]["t"]
         h1 = np.array([r["h_true"][0] for r in log.steps if r["t"] >= end - 100.0])
-        assert m["named_tank"] == 1 and m["named_offset_m"] == pytest.approx(np.mean(h1) - 0.10, abs=1e-12)
+        assert m["named_tank"] == 1 and m["named_offset_m"] == pytest.approx(
+            np.mean(h1) - 0.10, abs=1e-12
+        )
         if bound is not None:
             assert abs(m["named_offset_m"]) < bound

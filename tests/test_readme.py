@@ -8,7 +8,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def _commands() -> list[str]:
     text = (ROOT / "README.md").read_text()
     block = text.split("```sh", 1)[1].split("```", 1)[0]
-    return [line.strip() for line in block.splitlines() if line.strip() and not line.strip().startswith("#")]
+    return [
+        line.strip()
+        for line in block.splitlines()
+        if line.strip() and not line.strip().startswith("#")
+    ]
 
 
 def test_readme_starts_with_two_commands() -> None:

@@ -18,8 +18,8 @@ import jsonschema
 import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.stream_reader import StreamReader
 from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
 
 from daemon.config import ConfigError, load_section
 from daemon.logschema import (
@@ -34,7 +34,11 @@ from daemon.logschema import (
 from daemon.recorder import Recorder, RecorderSettings
 from daemon.replay import read_log
 
-CONFIG = {"plant": {}, "controller": {"name": "fixed", "fixed": {"volts": 0.7}}, "loop": {"ts": 0.01}}
+CONFIG = {
+    "plant": {},
+    "controller": {"name": "fixed", "fixed": {"volts": 0.7}},
+    "loop": {"ts": 0.01},
+}
 
 
 def make_step(k: int, **over: Any) -> dict[str, Any]:
@@ -65,7 +69,10 @@ def read_finished(path: Path) -> tuple[dict[str, Any], list[tuple[str, dict[str,
         summary = reader.get_summary()
         assert summary is not None, f"{path} has no summary: not finished"
         md = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
-        msgs = [(ch.topic, json.loads(m.data)) for _, ch, m in reader.iter_messages(log_time_order=False)]
+        msgs = [
+            (ch.topic, json.loads(m.data))
+            for _, ch, m in reader.iter_messages(log_time_order=False)
+        ]
     assert len(md) == 1
     return decode_metadata(md[0].metadata), msgs, summary
 
@@ -87,7 +94,9 @@ def read_streaming(path: Path) -> list[tuple[str, dict[str, Any]]]:
 
 
 def open_recorder(tmp_path: Path, **settings: Any) -> Recorder:
-    rec = Recorder(RecorderSettings(dir=tmp_path, **settings), {"config": CONFIG, "design_hash": "abc123"})
+    rec = Recorder(
+        RecorderSettings(dir=tmp_path, **settings), {"config": CONFIG, "design_hash": "abc123"}
+    )
     rec.open()
     return rec
 
@@ -122,7 +131,9 @@ def test_records_validate_against_the_schemas(tmp_path: Path) -> None:
     rec = open_recorder(tmp_path)
     rec.event("start", "go", t=0.0)
     rec.step(make_step(0))
-    rec.step(make_step(1, h=[float("nan"), 0.17, math.inf], u=None, interlock="overflow"))  # stopped, bad sensor
+    rec.step(
+        make_step(1, h=[float("nan"), 0.17, math.inf], u=None, interlock="overflow")
+    )  # stopped, bad sensor
     rec.step(make_step(2, h_true=None))
     rec.event("fault", "sensor 1 NaN", sensor=1)
     _, msgs, summary = read_finished(rec.close())
@@ -134,7 +145,11 @@ def test_records_validate_against_the_schemas(tmp_path: Path) -> None:
         (step_v if topic == STEP_TOPIC else event_v).validate(m)
     assert msgs[2][1]["h"] == [None, 0.17, None]  # NaN is not JSON: logged as null
     # the schema does reject what the replay could not use
-    for bad in (make_step(3, h=[0.1, 0.2]), {**make_step(3), "k": -1}, {k: v for k, v in make_step(3).items() if k != "u"}):
+    for bad in (
+        make_step(3, h=[0.1, 0.2]),
+        {**make_step(3), "k": -1},
+        {k: v for k, v in make_step(3).items() if k != "u"},
+    ):
         assert not step_v.is_valid(bad)
     assert not event_v.is_valid({"kind": "explosion", "message": "", "t": 0})
 
@@ -231,7 +246,9 @@ def test_settings_reject_bad_values() -> None:
         load_section(RecorderSettings, {"queue_size": 0}, "recorder")
     with pytest.raises(ConfigError, match="recorder.colour"):
         load_section(RecorderSettings, {"colour": "red"}, "recorder")
-    s = load_section(RecorderSettings, {"dir": "/var/log/tankd", "rotate_bytes": 1 << 26}, "recorder")
+    s = load_section(
+        RecorderSettings, {"dir": "/var/log/tankd", "rotate_bytes": 1 << 26}, "recorder"
+    )
     assert s.dir == Path("/var/log/tankd") and s.rotate_bytes == 1 << 26
 
 
@@ -263,7 +280,9 @@ CHILD = textwrap.dedent(
 def test_sigkill_loses_nothing_that_was_flushed(tmp_path: Path) -> None:
     # what a kill can lose is what the writer had not flushed yet; how much time that is
     # (flush_interval_s) is the writer's timing, not asserted here
-    child = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert child.stdout is not None
         path = Path(child.stdout.readline().strip())
@@ -284,10 +303,13 @@ def test_sigkill_loses_nothing_that_was_flushed(tmp_path: Path) -> None:
             make_reader(fh).get_summary()
     steps = [m for topic, m in read_streaming(path) if topic == STEP_TOPIC]
     assert [m["k"] for m in steps] == list(range(len(steps)))
-    assert steps[:len(flushed)] == flushed  # every record on disk before the kill is still there
+    assert steps[: len(flushed)] == flushed  # every record on disk before the kill is still there
     log = read_log(path)  # replay's reader finds the same records and says where the cut is
     assert not log.complete and log.steps == steps and log.cut_offset is not None
     assert log.size - log.cut_offset < 64 * 1024  # at most the chunk in flight is lost
     with open(path, "rb") as fh:
         first = next(r for r in StreamReader(fh).records if isinstance(r, Metadata))
-    assert first.name == METADATA_NAME and decode_metadata(first.metadata)["schema_version"] == SCHEMA_VERSION
+    assert (
+        first.name == METADATA_NAME
+        and decode_metadata(first.metadata)["schema_version"] == SCHEMA_VERSION
+    )

@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from test_recorder import CONFIG, make_step
 
 import daemon.recorder as recorder_mod
 from daemon.metrics import event_metrics
 from daemon.recorder import Recorder, RecorderSettings, RecorderState
 from daemon.replay import read_log, recover_log
-from test_recorder import CONFIG, make_step
 
 
 class _Budget:
@@ -41,8 +41,12 @@ class Disk:
         root.mkdir()
         self.budget = _Budget()
         try:
-            subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(root)], check=True,
-                           capture_output=True, timeout=20)
+            subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(root)],
+                check=True,
+                capture_output=True,
+                timeout=20,
+            )
             self.kind = "tmpfs"
         except (OSError, subprocess.SubprocessError):
             self.kind = "injected"
@@ -91,7 +95,9 @@ class Disk:
 
     def close(self) -> None:
         if self.kind == "tmpfs":
-            subprocess.run(["umount", "-l", str(self.root)], check=False, capture_output=True, timeout=20)
+            subprocess.run(
+                ["umount", "-l", str(self.root)], check=False, capture_output=True, timeout=20
+            )
 
 
 @pytest.fixture
@@ -122,8 +128,14 @@ def wait_for(cond: Any, what: str, timeout: float = 20.0) -> None:
 
 def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int]]:
     """Steps 0..2999: the disk fills after 1000 and gets space back after 2000 (the recorder has failed by then)."""
-    settings = RecorderSettings(dir=disk.logs(), chunk_size=2048, flush_interval_s=0.05, retry_interval_s=0.1,
-                                compression="none", queue_size=100_000)
+    settings = RecorderSettings(
+        dir=disk.logs(),
+        chunk_size=2048,
+        flush_interval_s=0.05,
+        retry_interval_s=0.1,
+        compression="none",
+        queue_size=100_000,
+    )
     rec = Recorder(settings, {"config": CONFIG, "design_hash": None})
     rec.open()
     sent = []
@@ -135,7 +147,9 @@ def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int
         if k == 2000:
             wait_for(lambda: rec.state is RecorderState.FAILED, "the write error")
             health = rec.health()
-            assert health["state"] == "failed" and health["last_error"].startswith(errno.errorcode[code])
+            assert health["state"] == "failed" and health["last_error"].startswith(
+                errno.errorcode[code]
+            )
             disk.free()
             wait_for(lambda: rec.state is RecorderState.OK, "the recorder to resume")
         assert rec.step(make_step(k))
@@ -156,19 +170,30 @@ def check_outage(rec: Recorder, sent: list[int], tmp: Path) -> None:
     assert read == sorted(set(read))  # in order, nothing twice
     missing = sorted(set(sent) - set(read))
     assert missing == list(range(missing[0], missing[-1] + 1))  # one interval
-    assert [s["k"] for s in broken.steps] == list(range(missing[0]))  # the cut file: a readable prefix
+    assert [s["k"] for s in broken.steps] == list(
+        range(missing[0])
+    )  # the cut file: a readable prefix
     assert 1000 <= missing[-1] + 1 <= 2000 + 1 and missing[0] <= 1000 + 64
     assert rec.lost_steps == len(missing) and rec.lost_events == 0 and rec.dropped == len(missing)
     assert rec.steps_written == len(read)
     first = resumed.events[0]
-    assert first["kind"] == "dropped" and first["count"] == len(missing) and first["steps"] == len(missing)
-    assert first["t_first"] == make_step(missing[0])["t"] and first["t_last"] == make_step(missing[-1])["t"]
+    assert (
+        first["kind"] == "dropped"
+        and first["count"] == len(missing)
+        and first["steps"] == len(missing)
+    )
+    assert (
+        first["t_first"] == make_step(missing[0])["t"]
+        and first["t_last"] == make_step(missing[-1])["t"]
+    )
     assert event_metrics([e for log in logs for e in log.events])["dropped_records"] == len(missing)
     fixed = read_log(recover_log(broken, tmp / "recovered.mcap"))  # tankd replay --recover
     assert fixed.complete and fixed.steps == broken.steps
 
 
-def test_a_full_disk_loses_one_counted_interval_and_resumes_in_a_new_file(disk: Disk, tmp_path: Path) -> None:
+def test_a_full_disk_loses_one_counted_interval_and_resumes_in_a_new_file(
+    disk: Disk, tmp_path: Path
+) -> None:
     rec, sent = run_outage(disk)
     check_outage(rec, sent, tmp_path)
     assert "ENOSPC" in (rec.last_error or "")
@@ -181,8 +206,13 @@ def test_an_io_error_is_survived_the_same_way(injected: Disk, tmp_path: Path) ->
 
 
 def test_a_disk_full_to_the_end_counts_every_record_in_the_summary(disk: Disk) -> None:
-    settings = RecorderSettings(dir=disk.logs(), chunk_size=2048, flush_interval_s=0.05, retry_interval_s=0.1,
-                                compression="none")
+    settings = RecorderSettings(
+        dir=disk.logs(),
+        chunk_size=2048,
+        flush_interval_s=0.05,
+        retry_interval_s=0.1,
+        compression="none",
+    )
     rec = Recorder(settings, {"config": CONFIG, "design_hash": None})
     rec.open()
     for k in range(500):
@@ -198,7 +228,9 @@ def test_a_disk_full_to_the_end_counts_every_record_in_the_summary(disk: Disk) -
     assert rec.error is None and rec.state is RecorderState.FAILED
     read = [s["k"] for s in read_log(rec.files[0]).steps]
     assert read == list(range(len(read))) and rec.dropped == 1500 - len(read) > 1000 - 64
-    assert len(rec.files) == 1 and not list(disk.logs().glob("*-1.mcap"))  # failed retries leave no files
+    assert len(rec.files) == 1 and not list(
+        disk.logs().glob("*-1.mcap")
+    )  # failed retries leave no files
 
 
 def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
@@ -215,10 +247,22 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
 
     cfg = tmp_path / "full.toml"
     sock = tmp_path / "full.sock"
-    cfg.write_text("[recorder]\nchunk_size = 2048\nflush_interval_s = 0.05\nretry_interval_s = 0.2\n"
-                   f'compression = "none"\n[service]\nsocket = "{sock}"\nstatus_line = "off"\nnotify = false\n')
-    args = argparse.Namespace(config=cfg, plant="fmu", port=None, controller="fixed", scenario="S1", setpoint=None,
-                              duration=5.0, fast=False, log_dir=disk.logs(), socket=None)
+    cfg.write_text(
+        "[recorder]\nchunk_size = 2048\nflush_interval_s = 0.05\nretry_interval_s = 0.2\n"
+        f'compression = "none"\n[service]\nsocket = "{sock}"\nstatus_line = "off"\nnotify = false\n'
+    )
+    args = argparse.Namespace(
+        config=cfg,
+        plant="fmu",
+        port=None,
+        controller="fixed",
+        scenario="S1",
+        setpoint=None,
+        duration=5.0,
+        fast=False,
+        log_dir=disk.logs(),
+        socket=None,
+    )
     settings = load_settings(args)
     controller, driver, recorder = build(settings)
     service = Service(settings, controller, driver, recorder)
@@ -228,13 +272,19 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
         try:
             time.sleep(1.5)
             disk.fill()
-            wait_for(lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "failed", "status: failed")
+            wait_for(
+                lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "failed",
+                "status: failed",
+            )
             seen["failed"] = request(sock, {"cmd": "status"})
             time.sleep(0.5)
             disk.free()
-            wait_for(lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "ok", "status: ok again")
+            wait_for(
+                lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "ok",
+                "status: ok again",
+            )
             seen["resumed"] = request(sock, {"cmd": "status"})
-        except BaseException as exc:  # noqa: BLE001 - reported by the assertions below
+        except BaseException as exc:
             seen["error"] = exc
 
     helper = threading.Thread(target=outside)
@@ -243,7 +293,9 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
     helper.join()
     assert "error" not in seen, seen.get("error")
     assert code == 0 and result is not None and result.reason == "duration reached"
-    assert result.steps + result.skipped_ticks == 500  # every tick of the 5 s ran or was skipped (a loaded host)
+    assert (
+        result.steps + result.skipped_ticks == 500
+    )  # every tick of the 5 s ran or was skipped (a loaded host)
     text = summary(result, recorder, controller.name)
     logs = [read_log(p) for p in recorder.files]
     read = [s["k"] for log in logs for s in log.steps]
@@ -254,7 +306,9 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
     # events lost in the outage count too; the steps missing from the logs are exactly the lost steps
     assert recorder.lost_steps == len(missing) and dropped == recorder.dropped == recorder.lost
     assert f"dropped records {recorder.dropped} ({recorder.lost} lost to write errors)" in text
-    assert seen["failed"]["dropped_records"] > 0 and seen["failed"]["recorder"]["last_error"].startswith("ENOSPC")
+    assert seen["failed"]["dropped_records"] > 0 and seen["failed"]["recorder"][
+        "last_error"
+    ].startswith("ENOSPC")
     assert not [r for r in caplog.records if r.exc_info]  # no traceback anywhere
     journal = [r.getMessage() for r in caplog.records]
     assert any("cannot write" in m and "ENOSPC" in m for m in journal)

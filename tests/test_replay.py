@@ -30,11 +30,18 @@ FIXED_CONFIG = {
 }
 
 
-def write_log(folder: Path, steps: list[dict[str, Any]], events: list[tuple[str, str, dict[str, Any]]] = (),
-              config: dict[str, Any] | None = None, **settings: Any) -> Path:
+def write_log(
+    folder: Path,
+    steps: list[dict[str, Any]],
+    events: list[tuple[str, str, dict[str, Any]]] = (),
+    config: dict[str, Any] | None = None,
+    **settings: Any,
+) -> Path:
     """A log written by the real recorder."""
-    rec = Recorder(RecorderSettings(dir=folder, when_full="wait", **settings),
-                   {"config": FIXED_CONFIG if config is None else config, "design_hash": None})
+    rec = Recorder(
+        RecorderSettings(dir=folder, when_full="wait", **settings),
+        {"config": FIXED_CONFIG if config is None else config, "design_hash": None},
+    )
     rec.open()
     for kind, message, fields in events:
         rec.event(kind, message, **fields)
@@ -43,12 +50,32 @@ def write_log(folder: Path, steps: list[dict[str, Any]], events: list[tuple[str,
     return rec.close()
 
 
-def step(k: int, h_true: list[float] | None, h_ref: list[float], u: float | None, u_cmd: float | None,
-         compute: float = 1.0, lateness: float = 0.0, h: list[float] | None = None) -> dict[str, Any]:
+def step(
+    k: int,
+    h_true: list[float] | None,
+    h_ref: list[float],
+    u: float | None,
+    u_cmd: float | None,
+    compute: float = 1.0,
+    lateness: float = 0.0,
+    h: list[float] | None = None,
+) -> dict[str, Any]:
     measured = h if h is not None else [x + 0.1 for x in (h_true or [0.0, 0.0, 0.0])]
-    return {"k": k, "t": float(k), "h": measured, "h_true": h_true, "h_ref": h_ref, "u": u, "u_cmd": u_cmd,
-            "controller": "fixed", "compute_us": compute, "lateness_us": lateness,
-            "interlock": "ok" if u is not None else "overflow", "status": 0, "diag": {"cost": float(k)}}
+    return {
+        "k": k,
+        "t": float(k),
+        "h": measured,
+        "h_true": h_true,
+        "h_ref": h_ref,
+        "u": u,
+        "u_cmd": u_cmd,
+        "controller": "fixed",
+        "compute_us": compute,
+        "lateness_us": lateness,
+        "interlock": "ok" if u is not None else "overflow",
+        "status": 0,
+        "diag": {"cost": float(k)},
+    }
 
 
 def hand_log(folder: Path) -> Path:
@@ -87,13 +114,19 @@ def test_metrics_of_a_small_log_match_the_hand_computation(tmp_path: Path) -> No
     assert m["input_changes"] == 3
     assert m["clamped_steps"] == 1
     assert m["final_offset_m"] == 0.0 and m["max_level_m"] == 2.5
-    assert (m["compute_us_p50"], m["compute_us_p99"], m["compute_us_max"]) == pytest.approx((3.5, 5.95, 6))
-    assert (m["lateness_us_p50"], m["lateness_us_p99"], m["lateness_us_max"]) == pytest.approx((0, 95, 100))
+    assert (m["compute_us_p50"], m["compute_us_p99"], m["compute_us_max"]) == pytest.approx(
+        (3.5, 5.95, 6)
+    )
+    assert (m["lateness_us_p50"], m["lateness_us_p99"], m["lateness_us_max"]) == pytest.approx(
+        (0, 95, 100)
+    )
     first, second = m["responses"]
     assert first["from"] == [0.0, 0.0, 0.0] and first["to"] == [1.0, 1.0, 1.0]
     assert first["settling_time_s"] == 2.0 and first["overshoot_pct"] == 0.0
     assert second["t"] == 3.0 and second["settling_time_s"] == 2.0
-    assert second["overshoot_m"] == pytest.approx(0.5) and second["overshoot_pct"] == pytest.approx(50.0)
+    assert second["overshoot_m"] == pytest.approx(0.5) and second["overshoot_pct"] == pytest.approx(
+        50.0
+    )
     assert (m["overruns"], m["skipped_ticks"], m["dropped_records"]) == (2, 4, 4)
     assert m["interlocks"] == {"overflow": 1}
     assert m["faults"] == {"nan": 2, "timeout": 1}
@@ -102,8 +135,13 @@ def test_metrics_of_a_small_log_match_the_hand_computation(tmp_path: Path) -> No
 
 def test_measured_levels_when_the_log_has_no_true_levels(tmp_path: Path) -> None:
     one = [1.0, 1.0, 1.0]
-    path = write_log(tmp_path, [step(0, None, one, 0.7, 0.7, h=[0.5, 1.0, 1.0]),
-                                step(1, None, one, 0.7, 0.7, h=[1.0, 1.0, 1.0])])
+    path = write_log(
+        tmp_path,
+        [
+            step(0, None, one, 0.7, 0.7, h=[0.5, 1.0, 1.0]),
+            step(1, None, one, 0.7, 0.7, h=[1.0, 1.0, 1.0]),
+        ],
+    )
     m = log_metrics(read_log(path))
     assert m["levels"] == "measured"
     assert m["ise"] == pytest.approx(0.25) and m["iae"] == pytest.approx(0.5)
@@ -114,8 +152,17 @@ def test_json_and_table_output(tmp_path: Path, capsys: pytest.CaptureFixture[str
     b = hand_log(tmp_path / "b")
     assert cli_main(["replay", str(a), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    for key in ("steps", "ise", "iae", "tv_u", "final_offset_m", "overruns", "lateness_us_p99", "compute_us_p50",
-                "complete"):
+    for key in (
+        "steps",
+        "ise",
+        "iae",
+        "tv_u",
+        "final_offset_m",
+        "overruns",
+        "lateness_us_p99",
+        "compute_us_p50",
+        "complete",
+    ):
         assert key in doc
     assert doc["complete"] is True and doc["steps"] == 6
     assert cli_main(["replay", str(a), str(b), "--json"]) == 0
@@ -149,9 +196,15 @@ def _chunks_with_steps(path: Path) -> list[tuple[int, list[int]]]:
     out = []
     for opcode, pos, end in _records(data):
         if opcode == 0x06:  # chunk
-            chunk = next(StreamReader(io.BytesIO(data[pos:end]), skip_magic=True, emit_chunks=True).records)
+            chunk = next(
+                StreamReader(io.BytesIO(data[pos:end]), skip_magic=True, emit_chunks=True).records
+            )
             assert isinstance(chunk, Chunk)
-            ks = [json.loads(r.data)["k"] for r in breakup_chunk(chunk) if isinstance(r, Message) and r.channel_id == 1]
+            ks = [
+                json.loads(r.data)["k"]
+                for r in breakup_chunk(chunk)
+                if isinstance(r, Message) and r.channel_id == 1
+            ]
             out.append((end, ks))
     return out
 
@@ -166,10 +219,17 @@ def test_truncated_log_reads_every_record_before_the_cut_and_none_after(tmp_path
     for cut in (0, 5, 20, meta_end - 1):
         cut_file = tmp_path / f"early-{cut}.mcap"
         cut_file.write_bytes(data[:cut])
-        with pytest.raises(LogError, match="empty|not an MCAP file|cut before its 'tankd' metadata"):
+        with pytest.raises(
+            LogError, match="empty|not an MCAP file|cut before its 'tankd' metadata"
+        ):
             read_log(cut_file)
-    cuts = sorted({*range(meta_end, len(data), max(1, len(data) // 41)),
-                   *(end + d for end, _ in chunks for d in (-1, 0, 1)), len(data) - 1})
+    cuts = sorted(
+        {
+            *range(meta_end, len(data), max(1, len(data) // 41)),
+            *(end + d for end, _ in chunks for d in (-1, 0, 1)),
+            len(data) - 1,
+        }
+    )
     cut_file = tmp_path / "cut.mcap"
     for cut in cuts:
         cut_file.write_bytes(data[:cut])
@@ -180,7 +240,9 @@ def test_truncated_log_reads_every_record_before_the_cut_and_none_after(tmp_path
     assert read_log(full).complete is True
 
 
-def test_unfinished_log_is_reported_and_recovered(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_unfinished_log_is_reported_and_recovered(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     steps = [step(k, [0.1, 0.2, 0.3], [0.1, 0.2, 0.3], 0.7, 0.7) for k in range(300)]
     full = write_log(tmp_path / "full", steps, chunk_size=2048)
     data = full.read_bytes()
@@ -193,7 +255,10 @@ def test_unfinished_log_is_reported_and_recovered(tmp_path: Path, capsys: pytest
     doc = json.loads(captured.out)
     assert doc["complete"] is False and 0 < doc["steps"] < 300
     assert doc["cut_offset"] <= cut_at and doc["recovered_records"] == doc["steps"]
-    assert f"recovered {doc['steps']} records" in captured.err and f"byte offset {doc['cut_offset']}" in captured.err
+    assert (
+        f"recovered {doc['steps']} records" in captured.err
+        and f"byte offset {doc['cut_offset']}" in captured.err
+    )
     again = read_log(out)
     assert again.complete is True
     assert again.steps == steps[: doc["steps"]]
@@ -213,8 +278,9 @@ def test_csv_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_plot_without_matplotlib_is_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_plot_without_matplotlib_is_a_clear_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     path = hand_log(tmp_path)
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     assert cli_main(["replay", str(path), "--plot", str(tmp_path / "x.png")]) == 2
@@ -223,9 +289,22 @@ def test_plot_without_matplotlib_is_a_clear_error(tmp_path: Path, monkeypatch: p
 
 def _run_fast(folder: Path, *extra: str) -> Path:
     proc = subprocess.run(
-        [sys.executable, "-m", "daemon", "run", "--fast", "--log-dir", str(folder), "--socket",
-         str(folder / "tankd.sock"), *extra],
-        capture_output=True, text=True, timeout=300, env={**os.environ, "NOTIFY_SOCKET": ""},
+        [
+            sys.executable,
+            "-m",
+            "daemon",
+            "run",
+            "--fast",
+            "--log-dir",
+            str(folder),
+            "--socket",
+            str(folder / "tankd.sock"),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "NOTIFY_SOCKET": ""},
     )
     assert proc.returncode == 0, proc.stderr
     (path,) = folder.glob("*.mcap")
@@ -245,12 +324,16 @@ def test_verify_passes_on_a_real_run(s1_log: Path, capsys: pytest.CaptureFixture
     assert doc["steps"] == 13000 and doc["complete"] is True
     v = doc["verify"]
     assert v["ok"] is True and v["max_abs_diff_v"] == 0.0 and v["steps_compared"] == 13000
-    assert doc["controllers"] == ["ADP-2"] and doc["input_changes"] > 1  # a feedback law whose commands vary
+    assert (
+        doc["controllers"] == ["ADP-2"] and doc["input_changes"] > 1
+    )  # a feedback law whose commands vary
     assert v["setpoints_exact"] is True
     assert len(doc["responses"]) == 2 and doc["responses"][1]["t"] == pytest.approx(125.0)
 
 
-def test_verify_fails_on_altered_commands(s1_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_verify_fails_on_altered_commands(
+    s1_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     log = read_log(s1_log)
     step_channel = next(c.id for c in log.channels if c.topic == STEP_TOPIC)
     altered_k = 5000
@@ -259,8 +342,13 @@ def test_verify_fails_on_altered_commands(s1_log: Path, tmp_path: Path, capsys: 
             rec = json.loads(m.data)
             if rec["k"] == altered_k:
                 rec["u_cmd"] += 0.01
-                log.messages[i] = Message(channel_id=m.channel_id, sequence=m.sequence, log_time=m.log_time,
-                                          publish_time=m.publish_time, data=json.dumps(rec).encode())
+                log.messages[i] = Message(
+                    channel_id=m.channel_id,
+                    sequence=m.sequence,
+                    log_time=m.log_time,
+                    publish_time=m.publish_time,
+                    data=json.dumps(rec).encode(),
+                )
     out = recover_log(log, tmp_path / "altered.mcap")
     assert cli_main(["replay", str(out), "--verify", "--json"]) == 1
     captured = capsys.readouterr()
@@ -272,9 +360,15 @@ def test_verify_fails_on_altered_commands(s1_log: Path, tmp_path: Path, capsys: 
 
 def test_verify_says_why_a_design_cannot_be_rebuilt(tmp_path: Path) -> None:
     bad = {**FIXED_CONFIG, "controller": {"name": "fixed", "fixed": {"volts": "high"}}}
-    path = write_log(tmp_path, [step(0, [0.1] * 3, [0.1] * 3, 0.7, 0.7)], config=bad)  # not even an equilibrium
+    path = write_log(
+        tmp_path, [step(0, [0.1] * 3, [0.1] * 3, 0.7, 0.7)], config=bad
+    )  # not even an equilibrium
     v = verify_log(read_log(path))
-    assert v["ok"] is False and "cannot be rebuilt" in v["reason"] and "controller.fixed.volts" in v["reason"]
+    assert (
+        v["ok"] is False
+        and "cannot be rebuilt" in v["reason"]
+        and "controller.fixed.volts" in v["reason"]
+    )
     path2 = write_log(tmp_path / "no-config", [step(0, [0.1] * 3, [0.1] * 3, 0.7, 0.7)], config={})
     assert "no [controller] or [plant]" in verify_log(read_log(path2))["reason"]
 
@@ -283,7 +377,9 @@ def _other_version_log(path: Path) -> Path:
     with open(path, "wb") as fh:
         w = Writer(fh)
         w.start()
-        w.add_metadata("tankd", {"config": "{}", "design_hash": "", "versions": "{}", "schema_version": "99"})
+        w.add_metadata(
+            "tankd", {"config": "{}", "design_hash": "", "versions": "{}", "schema_version": "99"}
+        )
         w.finish()
     return path
 
@@ -298,8 +394,9 @@ def _other_version_log(path: Path) -> Path:
     ],
     ids=["empty", "not-mcap", "other-version", "missing"],
 )
-def test_unreadable_inputs_exit_with_code_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], make: Any,
-                                            message: str) -> None:
+def test_unreadable_inputs_exit_with_code_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], make: Any, message: str
+) -> None:
     path = tmp_path / "log.mcap"
     make(path)
     assert cli_main(["replay", str(path)]) == 2
@@ -335,20 +432,46 @@ def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
     for ref in refs:
         ctrl.prepare(ref)
     ctrl.reset()
-    rec = Recorder(RecorderSettings(dir=tmp_path / "logs", when_full="wait"), {"config": config, "design_hash": None})
+    rec = Recorder(
+        RecorderSettings(dir=tmp_path / "logs", when_full="wait"),
+        {"config": config, "design_hash": None},
+    )
     rec.open()
     x = [0.03, 0.05, 0.05]
     for k in range(400):
         ref = refs[k >= 200]
         if k in (0, 200):
-            rec.event("setpoint", "scheduled", t=k * 0.01, spec="schedule", h_ref=list(ref.h), u_ref=ref.u,
-                      design_key=ctrl.design_key(ref))
+            rec.event(
+                "setpoint",
+                "scheduled",
+                t=k * 0.01,
+                spec="schedule",
+                h_ref=list(ref.h),
+                u_ref=ref.u,
+                design_key=ctrl.design_key(ref),
+            )
         cmd = ctrl.update(np.asarray(x), ref)
         u = clamp_command(cmd.u, p)
-        rec.step({"k": k, "t": k * 0.01, "h": list(x), "h_true": list(x), "h_ref": list(ref.h), "u": u,
-                  "u_cmd": cmd.u, "controller": "ADP-2", "compute_us": 1.0, "lateness_us": 0.0, "interlock": "ok",
-                  "status": 0, "diag": dict(cmd.diagnostics)})
-        x = model_step(x, u, 0.5, p).tolist()  # half-second steps: the levels move enough to change u
+        rec.step(
+            {
+                "k": k,
+                "t": k * 0.01,
+                "h": list(x),
+                "h_true": list(x),
+                "h_ref": list(ref.h),
+                "u": u,
+                "u_cmd": cmd.u,
+                "controller": "ADP-2",
+                "compute_us": 1.0,
+                "lateness_us": 0.0,
+                "interlock": "ok",
+                "status": 0,
+                "diag": dict(cmd.diagnostics),
+            }
+        )
+        x = model_step(
+            x, u, 0.5, p
+        ).tolist()  # half-second steps: the levels move enough to change u
     path = rec.close()
     log = read_log(path)
     assert len({s["u_cmd"] for s in log.steps}) > 5  # the commands do vary
@@ -357,7 +480,11 @@ def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
     assert v["setpoints_exact"] is True
     log.steps[300]["u_cmd"] += 1e-6
     v = verify_log(log)
-    assert v["ok"] is False and v["first_mismatch_k"] == 300 and v["max_abs_diff_v"] == pytest.approx(1e-6)
+    assert (
+        v["ok"] is False
+        and v["first_mismatch_k"] == 300
+        and v["max_abs_diff_v"] == pytest.approx(1e-6)
+    )
     log.steps[300]["u_cmd"] -= 1e-6
     # a run made by another design (other code or settings) is refused with the reason, not compared
     ev = next(e for e in log.events if e.get("kind") == "setpoint")

@@ -34,7 +34,9 @@ def test_lifecycle_on_a_pty(tmp_path: Path) -> None:
         d = driver(emu.port, watchdog_ms=700)
         d.open()
         first = d.read()
-        np.testing.assert_allclose(first.h, [0.03, 0.05, 0.05], atol=1e-6)  # the emulator's start levels, via counts
+        np.testing.assert_allclose(
+            first.h, [0.03, 0.05, 0.05], atol=1e-6
+        )  # the emulator's start levels, via counts
         us = np.linspace(0.54, 1.0, 40)
         seqs = [first.seq]
         for u in us:
@@ -53,9 +55,15 @@ def test_lifecycle_on_a_pty(tmp_path: Path) -> None:
     names = [r["name"] for r in reqs]
     assert names[:4] == ["IDENT", "INFO", "WATCHDOG", "STOP"] and reqs[2]["timeout_ms"] == 700
     assert names[-1] == "STOP"
-    assert d.info == mb.InfoReply(mb.INFO_LOCKSTEP, 10000)  # --lockstep at the emulator's period of 10 ms
+    assert d.info == mb.InfoReply(
+        mb.INFO_LOCKSTEP, 10000
+    )  # --lockstep at the emulator's period of 10 ms
     duties = [r["duty"] for r in reqs if r["name"] == "SET_READ" and r["enable"]]
-    assert duties == [mb.volts_to_duty(float(u)) for u in us] and duties[0] == CLAMP_DUTIES[0] and duties[-1] == CLAMP_DUTIES[1]
+    assert (
+        duties == [mb.volts_to_duty(float(u)) for u in us]
+        and duties[0] == CLAMP_DUTIES[0]
+        and duties[-1] == CLAMP_DUTIES[1]
+    )
     assert assert_duties_clamped(reqs) == 41
     assert np.all(np.diff(seqs) == 1)
     assert d.counters().get("timeout", 0) == 0
@@ -112,19 +120,26 @@ def test_dead_sensor_is_a_fault_never_a_level(tmp_path: Path) -> None:
                 assert np.all(np.isfinite(r.h)) and not r.status & Status.SENSOR_FAULT
             except SensorFault as exc:
                 assert exc.channels == (2,) and "H2" in str(exc)
-                assert exc.reading is not None and np.isnan(exc.reading.h[1]) and np.isfinite(exc.reading.h[0])
+                assert (
+                    exc.reading is not None
+                    and np.isnan(exc.reading.h[1])
+                    and np.isfinite(exc.reading.h[0])
+                )
                 faults.append(k)
         d.close()
     assert faults == list(range(19, 29))
     assert d.counters()["sensor_fault"] == 1  # one rising edge, logged once
 
 
-@pytest.mark.parametrize("spec, kinds", [
-    ("garbage=0.3", {"garbage"}),
-    ("checksum=0.2", {"bad_checksum"}),
-    ("drop=0.1", {"timeout"}),
-    ("delay=0.1:60", {"timeout"}),
-])
+@pytest.mark.parametrize(
+    "spec, kinds",
+    [
+        ("garbage=0.3", {"garbage"}),
+        ("checksum=0.2", {"bad_checksum"}),
+        ("drop=0.1", {"timeout"}),
+        ("delay=0.1:60", {"timeout"}),
+    ],
+)
 def test_link_faults_are_survived_and_counted(tmp_path: Path, spec: str, kinds: set[str]) -> None:
     with Emulator(tmp_path, "--lockstep", "--faults", f"seed=4,{spec}") as emu:
         d = driver(emu.port, reply_timeout_ms=20, retries=2, cycle_budget_ms=100)
@@ -145,11 +160,15 @@ def test_link_faults_are_survived_and_counted(tmp_path: Path, spec: str, kinds: 
     assert ok >= 140, (ok, failed, c)
     assert assert_duties_clamped(reqs) >= 150
     if spec.startswith(("drop", "delay")):
-        assert c["seq_jump"] >= 1 or c.get("stale_bytes", 0) >= 1  # the missed or late replies were noticed
+        assert (
+            c["seq_jump"] >= 1 or c.get("stale_bytes", 0) >= 1
+        )  # the missed or late replies were noticed
 
 
 @pytest.mark.parametrize("where", ["pty", "tcp"])
-def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Path, where: str) -> None:
+def test_unplug_raises_link_lost_then_reconnects_in_the_background(
+    tmp_path: Path, where: str
+) -> None:
     with Emulator(tmp_path, "--lockstep", "--faults", "unplug@0.5+0.6", where=where) as emu:
         d = driver(emu.port, reconnect_min_ms=50, reconnect_max_ms=200)
         d.open()
@@ -171,7 +190,9 @@ def test_unplug_raises_link_lost_then_reconnects_in_the_background(tmp_path: Pat
                 break
             except LinkLost as exc:
                 while_lost.append(str(exc))
-                assert time.monotonic() - lost_at < 60, "no reconnect"  # a hang guard, not a timing claim
+                assert time.monotonic() - lost_at < 60, (
+                    "no reconnect"
+                )  # a hang guard, not a timing claim
                 time.sleep(0.01)
         d.write(0.75)
         d.read()
@@ -298,7 +319,10 @@ def test_a_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> None:
     c = d.counters()
     assert c["error_reply"] == 1 and c["retries"] == 1 and "seq_jump" not in c and c["garbage"] >= 1
     sent = [type(x).__name__ for x in board.seen]
-    assert sent[:4] == ["IdentRequest", "InfoRequest", "WatchdogRequest", "StopRequest"] and sent[-1] == "StopRequest"
+    assert (
+        sent[:4] == ["IdentRequest", "InfoRequest", "WatchdogRequest", "StopRequest"]
+        and sent[-1] == "StopRequest"
+    )
     assert d.info == mb.InfoReply(0, 0)
 
 
@@ -339,26 +363,42 @@ def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
         assert ask(bytes([0x87])) == mb.ErrorReply(mb.ErrorCode.UNKNOWN_CODE)
         assert ask(mb.InfoRequest().encode()) == mb.InfoReply(mb.INFO_LOCKSTEP, 10000)
         # a partial frame cut by a new code is dropped; the new frame is answered
-        assert isinstance(ask(mb.SetReadRequest(9000, 1).encode()[:3] + mb.IdentRequest().encode()), mb.IdentReply)
+        assert isinstance(
+            ask(mb.SetReadRequest(9000, 1).encode()[:3] + mb.IdentRequest().encode()), mb.IdentReply
+        )
         d1 = ask(mb.ReadRequest().encode())
         d2 = ask(mb.SetReadRequest(9000, 1).encode())
         assert isinstance(d1, mb.DataReply) and isinstance(d2, mb.DataReply)
         assert d2.seq == d1.seq + 1 and d2.duty == 9000 and d2.status & Status.PUMP_ENABLED
         assert ask(mb.StopRequest().encode()) == mb.AckReply(0)
     names = [r["name"] for r in emu.requests()]
-    assert names == ["INFO", "IDENT", "READ", "SET_READ", "STOP"]  # the corrupt and unknown frames did nothing
+    assert names == [
+        "INFO",
+        "IDENT",
+        "READ",
+        "SET_READ",
+        "STOP",
+    ]  # the corrupt and unknown frames did nothing
 
 
 def test_fault_spec_errors_name_the_item() -> None:
     from drivers.emulator import FaultPlan
 
-    for spec, why in [("garbag=0.1", "unknown fault 'garbag'"), ("drop=2", "not in"), ("dead=4", "dead=CH"),
-                      ("unplug@-1", "window"), ("seed=x", "seed needs")]:
+    for spec, why in [
+        ("garbag=0.1", "unknown fault 'garbag'"),
+        ("drop=2", "not in"),
+        ("dead=4", "dead=CH"),
+        ("unplug@-1", "window"),
+        ("seed=x", "seed needs"),
+    ]:
         with pytest.raises(ConfigError, match=why):
             FaultPlan.parse(spec)
     plan = FaultPlan.parse("seed=2, garbage=0.5@1+2, dead=3@4")
     g, dead = plan.faults
-    assert (g.probability, g.start, g.duration) == (0.5, 1.0, 2.0) and (dead.channel, dead.start) == (3, 4.0)
+    assert (g.probability, g.start, g.duration) == (0.5, 1.0, 2.0) and (
+        dead.channel,
+        dead.start,
+    ) == (3, 4.0)
     draws = [g.fires(1.5, 0) for _ in range(50)]
     assert 10 < sum(draws) < 40 and not g.fires(3.0, 0) and not g.fires(0.5, 0)
     # seeded: the same spec draws the same; another fault kind beside it does not change the stream
@@ -404,7 +444,9 @@ def test_a_board_that_ignores_stop_is_an_error(tmp_path: Path) -> None:
     finally:
         board.close()
     assert d.counters()["stop_ignored"] == 1
-    stops[:] = [mb.StopRequest()]  # from now on every STOP leaves the pump on, the one of open() too
+    stops[:] = [
+        mb.StopRequest()
+    ]  # from now on every STOP leaves the pump on, the one of open() too
     (tmp_path / "again").mkdir()
     board = ScriptedBoard(tmp_path / "again", answer)
     try:
@@ -484,16 +526,26 @@ def test_info_tells_a_lock_step_board_from_a_real_time_one_and_a_1_0_board(tmp_p
             names = [r["name"] for r in emu.requests()]
         assert d.info == info, (flags, config)
         assert names[:4] == ["IDENT", "INFO", "WATCHDOG", "STOP"]
-        assert "error_reply" not in d.counters() and "retries" not in d.counters()  # ERROR 2 is an answer
+        assert (
+            "error_reply" not in d.counters() and "retries" not in d.counters()
+        )  # ERROR 2 is an answer
 
 
-@pytest.mark.parametrize("flags, config, why", [
-    ((), None, "runs on the wall clock"),
-    (("--lockstep",), "[emulator]\nperiod = 0.02\n", r"lock-step period is 20000 µs, the loop's \(loop.period\) 10000"),
-    (("--lockstep",), "[emulator]\nprotocol_minor = 0\n", "protocol 1.0"),
-])
-def test_virtual_time_is_refused_before_the_pump_can_be_enabled(tmp_path: Path, flags: tuple[str, ...],
-                                                                config: str | None, why: str) -> None:
+@pytest.mark.parametrize(
+    "flags, config, why",
+    [
+        ((), None, "runs on the wall clock"),
+        (
+            ("--lockstep",),
+            "[emulator]\nperiod = 0.02\n",
+            r"lock-step period is 20000 µs, the loop's \(loop.period\) 10000",
+        ),
+        (("--lockstep",), "[emulator]\nprotocol_minor = 0\n", "protocol 1.0"),
+    ],
+)
+def test_virtual_time_is_refused_before_the_pump_can_be_enabled(
+    tmp_path: Path, flags: tuple[str, ...], config: str | None, why: str
+) -> None:
     from drivers.serial_board import VirtualTimeRefused
 
     with Emulator(tmp_path, *flags, config=config) as emu:
@@ -504,7 +556,10 @@ def test_virtual_time_is_refused_before_the_pump_can_be_enabled(tmp_path: Path, 
         assert isinstance(info.value, ConfigError) and "--fast" in str(info.value)
         names = [r["name"] for r in emu.requests()]
         d.close()  # nothing open: a no-op
-    assert names == ["IDENT", "INFO"]  # no WATCHDOG, STOP or SET: nothing that could enable the pump
+    assert names == [
+        "IDENT",
+        "INFO",
+    ]  # no WATCHDOG, STOP or SET: nothing that could enable the pump
 
 
 def test_virtual_time_over_a_lock_step_board_at_the_loop_period(tmp_path: Path) -> None:
@@ -570,8 +625,12 @@ def test_all_requests_of_a_cycle_share_one_budget(tmp_path: Path) -> None:
     reads = [m for name, m in failures if name == "read"]
     stops = [m for name, m in failures if name == "stop"]
     assert len(reads) == len(stops) == 10
-    assert all("gave no valid reply to READ after 2 attempt(s)" in m for m in reads)  # the READ used the budget
+    assert all(
+        "gave no valid reply to READ after 2 attempt(s)" in m for m in reads
+    )  # the READ used the budget
     # so no stop got a second budget: each STOP went out without waiting for a reply
-    assert all("budget of 80.0 ms was spent before STOP: sent without waiting" in m for m in stops), stops
+    assert all(
+        "budget of 80.0 ms was spent before STOP: sent without waiting" in m for m in stops
+    ), stops
     assert c["budget_spent"] == 10
     assert unheard  # the board got those requests and ignored them

@@ -52,7 +52,9 @@ RT = ["--controller", "fixed"]
 
 
 #: virtual time has no deadline: a loaded machine must not turn a slow reply into a retry
-_FAST_LINK = "[driver.serial]\nreply_timeout_ms = 2000.0\ncycle_budget_ms = 4000.0\nwatchdog_ms = 5000\n"
+_FAST_LINK = (
+    "[driver.serial]\nreply_timeout_ms = 2000.0\ncycle_budget_ms = 4000.0\nwatchdog_ms = 5000\n"
+)
 
 
 def _run(args: list[str], timeout: float) -> subprocess.CompletedProcess[str]:
@@ -68,8 +70,18 @@ def _log(folder: Path) -> dict[str, np.ndarray]:
 def _reference_run(tmp: Path) -> dict[str, np.ndarray]:
     """S1 through the daemon's own service on the FMU driver, its signals rounded as the board rounds them."""
     folder = tmp / "ref"
-    args = argparse.Namespace(config=None, plant="fmu", port=None, controller=CONTROLLER, scenario="S1", setpoint=None,
-                              duration=float(DURATION), fast=True, log_dir=folder, socket=str(tmp / "ref.sock"))
+    args = argparse.Namespace(
+        config=None,
+        plant="fmu",
+        port=None,
+        controller=CONTROLLER,
+        scenario="S1",
+        setpoint=None,
+        duration=float(DURATION),
+        fast=True,
+        log_dir=folder,
+        socket=str(tmp / "ref.sock"),
+    )
     settings = load_settings(args)
     controller, driver, recorder = build(settings)
     code, _ = asyncio.run(Service(settings, controller, QuantisedDriver(driver), recorder).run())
@@ -80,13 +92,34 @@ def _reference_run(tmp: Path) -> dict[str, np.ndarray]:
 def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     cfg = tmp_path / "serial.toml"
     # virtual time has no deadline: a loaded machine must not turn a slow reply into a retry
-    cfg.write_text("[driver.serial]\nreply_timeout_ms = 2000.0\ncycle_budget_ms = 4000.0\nwatchdog_ms = 5000\n")
+    cfg.write_text(
+        "[driver.serial]\nreply_timeout_ms = 2000.0\ncycle_budget_ms = 4000.0\nwatchdog_ms = 5000\n"
+    )
     with Emulator(tmp_path, "--lockstep") as emu, open(tmp_path / "daemon.stderr", "w+") as errfile:
         daemon = subprocess.Popen(
-            tankd("run", "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--fast", "--controller",
-                  CONTROLLER, "--duration", DURATION, "--config", str(cfg), "--log-dir", str(tmp_path / "serial"),
-                  "--socket", str(tmp_path / "serial.sock")),
-            stdout=subprocess.DEVNULL, stderr=errfile)
+            tankd(
+                "run",
+                "--plant",
+                "serial",
+                "--port",
+                emu.port,
+                "--scenario",
+                "S1",
+                "--fast",
+                "--controller",
+                CONTROLLER,
+                "--duration",
+                DURATION,
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / "serial"),
+                "--socket",
+                str(tmp_path / "serial.sock"),
+            ),
+            stdout=subprocess.DEVNULL,
+            stderr=errfile,
+        )
         ref_q = _reference_run(tmp_path)  # meanwhile, on the other core
         daemon.wait(timeout=150)
         err = (tmp_path / "daemon.stderr").read_text()
@@ -94,7 +127,11 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
         reqs = emu.requests()
         samples = [e for e in emu.trace() if e["kind"] == "sample"]
     names = [r["name"] for r in reqs]
-    assert names[:4] == ["IDENT", "INFO", "WATCHDOG", "STOP"] and reqs[2]["timeout_ms"] == 5000 and names[-1] == "STOP"
+    assert (
+        names[:4] == ["IDENT", "INFO", "WATCHDOG", "STOP"]
+        and reqs[2]["timeout_ms"] == 5000
+        and names[-1] == "STOP"
+    )
     steps = int(round(float(DURATION) / 0.01))
     assert assert_duties_clamped(reqs) == steps
     assert names.count("SET_READ") == steps and "timeout" not in err
@@ -136,13 +173,32 @@ _LOG_LINES = {
 def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -> None:
     spec = ",".join(["seed=5"] + [f"{s}@{t}+{d}" for s, t, d in _WINDOWS.values()])
     cfg = tmp_path / "faults.toml"
-    cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n")
+    cfg.write_text(
+        "[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n"
+    )
     # a real-time daemon over a lock-step board: the plant advances one period per cycle, so the
     # fault windows open at the same cycles however long the daemon took to start
     with Emulator(tmp_path, "--lockstep", "--faults", spec) as emu:
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", str(_RUN_S),
-                    "--config", str(cfg), "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
-                   timeout=60)
+        res = _run(
+            [
+                *RT,
+                "--plant",
+                "serial",
+                "--port",
+                emu.port,
+                "--scenario",
+                "S1",
+                "--duration",
+                str(_RUN_S),
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / "log"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ],
+            timeout=60,
+        )
         reqs = emu.requests()
         trace = emu.trace()
     assert res.returncode == 0, res.stderr[-3000:]  # kept running to the end
@@ -151,13 +207,17 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     assert any(e["kind"] == "unplug" for e in trace) and any(e["kind"] == "plug" for e in trace)
     # an unplug window lasts wall-clock time, during which a lock-step board's clock stands still
     plugged = next(e["t"] for e in trace if e["kind"] == "plug")
-    ends = sorted((plugged if name == "unplug" else t + d, name) for name, (_, t, d) in _WINDOWS.items())
+    ends = sorted(
+        (plugged if name == "unplug" else t + d, name) for name, (_, t, d) in _WINDOWS.items()
+    )
     starts = sorted(t for _, t, _ in _WINDOWS.values()) + [_RUN_S + first_set]
     for name, line in _LOG_LINES.items():
         assert line in res.stderr, f"{name}: no {line!r} in the daemon's log"
     for (end, name), nxt in zip(ends, starts[1:]):
         # control resumed after the window: the board got enabled SET_READs before the next fault
-        resumed = [r for r in reqs if r["name"] == "SET_READ" and r["enable"] and end <= r["t"] < nxt]
+        resumed = [
+            r for r in reqs if r["name"] == "SET_READ" and r["enable"] and end <= r["t"] < nxt
+        ]
         assert resumed, f"no control after the {name} fault window ended at board time {end}"
     names = [r["name"] for r in reqs]
     assert names.count("IDENT") == 2  # the replug reopened the board
@@ -168,10 +228,29 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
 def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: Path) -> None:
     cfg = tmp_path / "deaf.toml"
     cfg.write_text("[driver.serial]\nwatchdog_ms = 300\n[loop]\nfault_timeout_s = 1.0\n")
-    with Emulator(tmp_path, "--lockstep", "--faults", "deaf@2") as emu:  # hears nothing from board time 2 s on
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1", "--duration", "0",
-                    "--config", str(cfg), "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")],
-                   timeout=60)
+    with Emulator(
+        tmp_path, "--lockstep", "--faults", "deaf@2"
+    ) as emu:  # hears nothing from board time 2 s on
+        res = _run(
+            [
+                *RT,
+                "--plant",
+                "serial",
+                "--port",
+                emu.port,
+                "--scenario",
+                "S1",
+                "--duration",
+                "0",
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / "log"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ],
+            timeout=60,
+        )
         reqs = emu.requests()
         # the board's watchdog trips if the last request it heard left the pump running (on a loaded
         # host the loop may have stopped it before, after timeouts of its own)
@@ -179,7 +258,9 @@ def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: 
         trip = emu.wait_for("watchdog", timeout=10) if running else None
         unheard = [e for e in emu.trace() if e["kind"] == "unheard"]
     assert res.returncode == 3, res.stderr[-2000:]  # the loop's fault timeout ended the run
-    assert "fault persisted" in res.stdout + res.stderr and "no valid reply" in res.stdout + res.stderr
+    assert (
+        "fault persisted" in res.stdout + res.stderr and "no valid reply" in res.stdout + res.stderr
+    )
     if trip is not None:
         assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 2.0
     else:
@@ -207,14 +288,34 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
     cfg = tmp_path / "kill.toml"
     cfg.write_text("[driver.serial]\nwatchdog_ms = 400\n")
     with Emulator(tmp_path) as emu:
-        proc = subprocess.Popen(tankd("run", *RT, "--plant", "serial", "--port", emu.port, "--scenario", "S1",
-                                      "--duration", "0", "--config", str(cfg), "--log-dir", str(tmp_path / "log"),
-                                      "--socket", str(tmp_path / "s.sock")),
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            tankd(
+                "run",
+                *RT,
+                "--plant",
+                "serial",
+                "--port",
+                emu.port,
+                "--scenario",
+                "S1",
+                "--duration",
+                "0",
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / "log"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             end = time.monotonic() + 30
             while sum(1 for r in emu.requests() if r["name"] == "SET_READ" and r["enable"]) < 50:
-                assert time.monotonic() < end and proc.poll() is None, "the daemon never ran the pump"
+                assert time.monotonic() < end and proc.poll() is None, (
+                    "the daemon never ran the pump"
+                )
                 time.sleep(0.05)
         finally:
             os.kill(proc.pid, signal.SIGKILL)
@@ -222,27 +323,52 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
         trip = emu.wait_for("watchdog", timeout=5)
         before = [r for r in emu.requests() if r["wall"] < trip["wall"]]
         status = _read_status(emu.port)
-    assert before[-1]["name"] == "SET_READ" and before[-1]["enable"]  # the daemon died without a STOP
+    assert (
+        before[-1]["name"] == "SET_READ" and before[-1]["enable"]
+    )  # the daemon died without a STOP
     last_set = before[-1]["wall"]
     assert trip["timeout_ms"] == 400
     # the board stopped the pump on its own, and not before the timeout had passed since the last SET_READ
     # (how promptly after it is a timing property: bench/serial_rtt.py is the place for such numbers)
     assert trip["after_ms"] >= 400 and trip["wall"] >= last_set + 0.4
-    assert status.status & Status.WATCHDOG_TRIPPED and not status.status & Status.PUMP_ENABLED and status.duty == 0
+    assert (
+        status.status & Status.WATCHDOG_TRIPPED
+        and not status.status & Status.PUMP_ENABLED
+        and status.duty == 0
+    )
 
 
 # ------------------------------------------------------------------------ virtual time needs a lock-step board
 
 
-@pytest.mark.parametrize("flags, config, why", [
-    ((), None, "runs on the wall clock"),
-    (("--lockstep",), "[emulator]\nperiod = 0.005\n", "lock-step period is 5000 µs"),
-])
+@pytest.mark.parametrize(
+    "flags, config, why",
+    [
+        ((), None, "runs on the wall clock"),
+        (("--lockstep",), "[emulator]\nperiod = 0.005\n", "lock-step period is 5000 µs"),
+    ],
+)
 def test_fast_over_a_board_that_cannot_follow_is_refused_before_the_pump_is_enabled(
-        tmp_path: Path, flags: tuple[str, ...], config: str | None, why: str) -> None:
+    tmp_path: Path, flags: tuple[str, ...], config: str | None, why: str
+) -> None:
     with Emulator(tmp_path, *flags, config=config) as emu:
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--fast", "--duration", "20",
-                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=60)
+        res = _run(
+            [
+                *RT,
+                "--plant",
+                "serial",
+                "--port",
+                emu.port,
+                "--fast",
+                "--duration",
+                "20",
+                "--log-dir",
+                str(tmp_path / "log"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ],
+            timeout=60,
+        )
         names = [r["name"] for r in emu.requests()]
     assert res.returncode == 2, res.stderr[-2000:]
     assert why in res.stderr and "--fast" in res.stderr and "Traceback" not in res.stderr
@@ -253,14 +379,38 @@ def test_fast_over_a_board_that_cannot_follow_is_refused_before_the_pump_is_enab
 # ------------------------------------------------------------------------ interlocks and events over the board
 
 
-def test_the_boards_overflow_switch_stops_the_pump_with_levels_below_the_high_limit(tmp_path: Path) -> None:
+def test_the_boards_overflow_switch_stops_the_pump_with_levels_below_the_high_limit(
+    tmp_path: Path,
+) -> None:
     # the switch closes at 0.06 m here; H3 starts at 0.065 m, far below loop.high_limit = 0.34 m
     cfg = tmp_path / "fast.toml"
     cfg.write_text(_FAST_LINK)
-    with Emulator(tmp_path, "--lockstep", "--levels", "0.03,0.05,0.065",
-                  config="[emulator]\noverflow_level = 0.06\n") as emu:
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--fast", "--duration", "40", "--config", str(cfg),
-                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=120)
+    with Emulator(
+        tmp_path,
+        "--lockstep",
+        "--levels",
+        "0.03,0.05,0.065",
+        config="[emulator]\noverflow_level = 0.06\n",
+    ) as emu:
+        res = _run(
+            [
+                *RT,
+                "--plant",
+                "serial",
+                "--port",
+                emu.port,
+                "--fast",
+                "--duration",
+                "40",
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / "log"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ],
+            timeout=120,
+        )
         reqs = emu.requests()
     assert res.returncode == 0, res.stderr[-2000:]
     log = read_log(next((tmp_path / "log").glob("*.mcap")))
@@ -268,27 +418,53 @@ def test_the_boards_overflow_switch_stops_the_pump_with_levels_below_the_high_li
     tripped = [s for s in steps if s["interlock"] == "overflow"]
     assert steps[0]["interlock"] == "overflow" and tripped
     assert all(s["u"] is None and s["status"] & Status.OVERFLOW for s in tripped)
-    assert max(max(s["h"]) for s in tripped) < 0.34 - 0.01  # the levels alone would not have stopped it
+    assert (
+        max(max(s["h"]) for s in tripped) < 0.34 - 0.01
+    )  # the levels alone would not have stopped it
     first = next(e for e in log.events if e["kind"] == "interlock")
-    assert first["state"] == "overflow" and "overflow switch" in first["message"] and first["k"] == 0
+    assert (
+        first["state"] == "overflow" and "overflow switch" in first["message"] and first["k"] == 0
+    )
     # once the switch opened (H3 drained below 0.06 m) control resumed
     resumed = next(i for i, s in enumerate(steps) if s["interlock"] == "ok")
     assert not steps[resumed]["status"] & Status.OVERFLOW and steps[resumed]["u"] == 0.75
-    assert not any(r["name"] == "SET_READ" and r["enable"] for r in reqs[:resumed])  # the pump stayed off
+    assert not any(
+        r["name"] == "SET_READ" and r["enable"] for r in reqs[:resumed]
+    )  # the pump stayed off
 
 
-def test_while_the_link_is_down_every_cycle_logs_u_null_and_driver_events_carry_their_cycle(tmp_path: Path) -> None:
+def test_while_the_link_is_down_every_cycle_logs_u_null_and_driver_events_carry_their_cycle(
+    tmp_path: Path,
+) -> None:
     cfg = tmp_path / "unplug.toml"
     cfg.write_text("[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 100.0\n")
     # lock-step board, real-time daemon: the port vanishes after 150 cycles, for 0.6 s
     with Emulator(tmp_path, "--lockstep", "--faults", "unplug@1.5+0.6") as emu:
-        res = _run([*RT, "--plant", "serial", "--port", emu.port, "--duration", "4", "--config", str(cfg),
-                    "--log-dir", str(tmp_path / "log"), "--socket", str(tmp_path / "s.sock")], timeout=60)
+        res = _run(
+            [
+                *RT,
+                "--plant",
+                "serial",
+                "--port",
+                emu.port,
+                "--duration",
+                "4",
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / "log"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ],
+            timeout=60,
+        )
     assert res.returncode == 0, res.stderr[-2000:]
     log = read_log(next((tmp_path / "log").glob("*.mcap")))
     steps, events = log.steps, log.events
     # the driver's own events, logged at the cycle in which they happened (the loop drains them each cycle)
-    lost = next(e for e in events if e.get("problem") == "link_lost" and e.get("source") == "driver")
+    lost = next(
+        e for e in events if e.get("problem") == "link_lost" and e.get("source") == "driver"
+    )
     back = next(e for e in events if e.get("problem") == "reconnected")
     assert back["kind"] == "recovered" and lost["kind"] == "fault"
     k0, k1 = lost["k"], back["k"]
@@ -296,7 +472,7 @@ def test_while_the_link_is_down_every_cycle_logs_u_null_and_driver_events_carry_
     # the cycle that lost the port is the first without a command; up to it the pump was controlled
     assert steps[k0 - 1]["u"] is not None and steps[k0]["u"] is None
     # every cycle while the port was gone read nothing and logged u = null
-    down = steps[k0 + 1:k1]
+    down = steps[k0 + 1 : k1]
     assert len(down) > 10 and all(s["h"] == [None, None, None] for s in down)
     assert all(s["u"] is None and s["interlock"] == "fault" for s in steps[k0:k1])
     assert all(s["u_cmd"] is None for s in down)  # nothing to control with: no command was computed
@@ -304,4 +480,8 @@ def test_while_the_link_is_down_every_cycle_logs_u_null_and_driver_events_carry_
     assert any(x is not None for x in steps[k1 + 1]["h"])
     # what the interlock event says is what the log shows: no hold is announced for a lost link
     said = [e for e in events if e["kind"] == "interlock" and k0 <= e["k"] <= k1]
-    assert [e["state"] for e in said] == ["fault"] and "u null" in said[0]["message"] and said[0]["k"] == k0
+    assert (
+        [e["state"] for e in said] == ["fault"]
+        and "u null" in said[0]["message"]
+        and said[0]["k"] == k0
+    )

@@ -67,9 +67,21 @@ def the_log(tmp: Path) -> Path:
 
 def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     proc = subprocess.run(
-        tankd("run", "--plant", "fmu", "--scenario", "S1", "--fast", "--log-dir", str(tmp_path / "logs"),
-              "--socket", str(tmp_path / "s.sock")),
-        capture_output=True, text=True, timeout=120,
+        tankd(
+            "run",
+            "--plant",
+            "fmu",
+            "--scenario",
+            "S1",
+            "--fast",
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--socket",
+            str(tmp_path / "s.sock"),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 0, proc.stderr
     path = the_log(tmp_path)
@@ -104,16 +116,33 @@ def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     assert ise == pytest.approx(float(np.sum((model.h - model.h_ref) ** 2)), rel=1e-3)
     assert ise == pytest.approx(348.6, rel=0.01)  # README, Table 1: S1, ADP-2
     assert np.max(np.abs(h_true - model.h)) < 1e-3  # the same trajectory, step for step
-    assert abs(h_true[12499, 0] - 0.10) < 0.02  # H1 reached its first set point before the step at 125 s
+    assert (
+        abs(h_true[12499, 0] - 0.10) < 0.02
+    )  # H1 reached its first set point before the step at 125 s
 
 
-def _s3_run(tmp: Path, capsys: pytest.CaptureFixture[str], controller: str, *extra: str) -> list[dict[str, Any]]:
+def _s3_run(
+    tmp: Path, capsys: pytest.CaptureFixture[str], controller: str, *extra: str
+) -> list[dict[str, Any]]:
     # in this process (the same command line path as the child processes): the ADP's compiled
     # code is then built once per test session, not once per run
     from daemon.cli import main
 
-    code = main(["run", "--scenario", "S3", "--fast", "--controller", controller, "--log-dir", str(tmp / "logs"),
-                 "--socket", str(tmp / "s.sock"), *extra])
+    code = main(
+        [
+            "run",
+            "--scenario",
+            "S3",
+            "--fast",
+            "--controller",
+            controller,
+            "--log-dir",
+            str(tmp / "logs"),
+            "--socket",
+            str(tmp / "s.sock"),
+            *extra,
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     assert f"controller {controller}" in capsys.readouterr().out
     steps = read_log(the_log(tmp))["steps"]
@@ -122,7 +151,9 @@ def _s3_run(tmp: Path, capsys: pytest.CaptureFixture[str], controller: str, *ext
 
 
 @pytest.mark.parametrize("controller", ["ADP-2", "ADP-3"])
-def test_s3_holds_its_setpoint_within_1_mm(tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str) -> None:
+def test_s3_holds_its_setpoint_within_1_mm(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str
+) -> None:
     steps = _s3_run(tmp_path, capsys, controller)
     ref = setpoint_from_spec("H1=0.10", P)
     worst = max(abs(h - r) for s in steps for h, r in zip(s["h_true"], ref.h))
@@ -133,7 +164,8 @@ def test_s3_holds_its_setpoint_within_1_mm(tmp_path: Path, capsys: pytest.Captur
 
 @pytest.mark.parametrize("controller", ["ADP-2", "ADP-3"])
 def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str
+) -> None:
     # S3 starts at its equilibrium, where the constant u_eq holds it as well as any controller;
     # from levels away from it, u_eq (the open loop) drifts back slowly and a controller must do better
     from dataclasses import replace
@@ -150,23 +182,39 @@ def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
     assert steps[0]["h_true"] == pytest.approx(list(start))
     e = np.array([s["h_true"] for s in steps]) - np.array(ref.h)
     # the reference: the constant equilibrium input from the same start on the model, with the same noise
-    open_loop = run_closed_loop(FixedVoltage(ref.u), replace(SCENARIOS["S3"], start=start), P, substeps=2)
+    open_loop = run_closed_loop(
+        FixedVoltage(ref.u), replace(SCENARIOS["S3"], start=start), P, substeps=2
+    )
     e_open = open_loop.h - open_loop.h_ref
     assert float(np.sum(e**2)) < 0.5 * float(np.sum(e_open**2))
     assert np.max(np.abs(e[-1])) < 0.5 * np.max(np.abs(e_open[-1]))
     assert np.max(np.abs(e[-1])) < 3e-3  # and it ends near the set point
 
 
-def test_a_persisting_fault_exits_3_with_the_pump_stopped_and_the_log_finished(tmp_path: Path) -> None:
+def test_a_persisting_fault_exits_3_with_the_pump_stopped_and_the_log_finished(
+    tmp_path: Path,
+) -> None:
     cfg = tmp_path / "fault.toml"
     cfg.write_text(
         "[loop]\nfault_timeout_s = 1.0\n"
-        "[[driver.fmu.faults]]\nkind = \"dead\"\nchannel = 2\nstart_s = 2.0\n"
+        '[[driver.fmu.faults]]\nkind = "dead"\nchannel = 2\nstart_s = 2.0\n'
     )
     proc = subprocess.run(
-        tankd("run", "--config", str(cfg), "--fast", "--controller", "fixed", "--log-dir", str(tmp_path / "logs"),
-              "--socket", str(tmp_path / "s.sock")),
-        capture_output=True, text=True, timeout=120,
+        tankd(
+            "run",
+            "--config",
+            str(cfg),
+            "--fast",
+            "--controller",
+            "fixed",
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--socket",
+            str(tmp_path / "s.sock"),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 3, proc.stderr
     log = read_log(the_log(tmp_path))
@@ -183,10 +231,21 @@ def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> N
         sd.bind(addr)
         sd.settimeout(60)
         proc = subprocess.Popen(
-            tankd("run", "--duration", "1", "--controller", "fixed", "--log-dir", str(tmp_path / "logs"),
-                  "--socket", str(tmp_path / "s.sock")),
+            tankd(
+                "run",
+                "--duration",
+                "1",
+                "--controller",
+                "fixed",
+                "--log-dir",
+                str(tmp_path / "logs"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ),
             env={**os.environ, "NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "150000"},
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         messages = []
         while not any("STOPPING=1" in m for m in messages):
@@ -196,7 +255,9 @@ def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> N
     assert "STOPPING=1" in messages[-1]
     assert all("READY=1" not in m for m in messages[1:])
     pings = [m for m in messages if m.startswith("WATCHDOG=1")]
-    assert len(pings) >= 3 and all("STATUS=t=" in m for m in pings)  # pinged while the loop advanced
+    assert len(pings) >= 3 and all(
+        "STATUS=t=" in m for m in pings
+    )  # pinged while the loop advanced
 
 
 # ------------------------------------------------------------------------ real time
@@ -229,7 +290,7 @@ def test_sigkill_loses_nothing_the_log_had_flushed(tmp_path: Path) -> None:
         d.proc.wait()
     steps = read_truncated(the_log(tmp_path))
     assert [s["k"] for _, s in steps] == list(range(len(steps)))
-    assert steps[:len(flushed)] == flushed  # a kill takes at most what was not yet written
+    assert steps[: len(flushed)] == flushed  # a kill takes at most what was not yet written
 
 
 def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_path: Path) -> None:
@@ -246,13 +307,22 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
             s.connect(str(d.sock))
             f = s.makefile("rwb")
             answers = {}
-            for garbage in (b"garbage\n", b"[1, 2]\n", b'{"cmd": 5}\n', b'{"cmd": "launch"}\n',
-                            b'{"cmd": "setpoint", "spec": "H3=0.9"}\n', b"\xff\xfe\n"):
+            for garbage in (
+                b"garbage\n",
+                b"[1, 2]\n",
+                b'{"cmd": 5}\n',
+                b'{"cmd": "launch"}\n',
+                b'{"cmd": "setpoint", "spec": "H3=0.9"}\n',
+                b"\xff\xfe\n",
+            ):
                 f.write(garbage)
                 f.flush()
                 answers[garbage] = answer = json.loads(f.readline())
                 assert answer["ok"] is False and answer["error"], garbage
-            assert "Nearest reachable set point" in answers[b'{"cmd": "setpoint", "spec": "H3=0.9"}\n']["error"]
+            assert (
+                "Nearest reachable set point"
+                in answers[b'{"cmd": "setpoint", "spec": "H3=0.9"}\n']["error"]
+            )
             f.write(b"[" * 4000 + b"\n")  # nests deeper than the JSON parser's recursion
             f.flush()
             deep = json.loads(f.readline())
@@ -266,10 +336,16 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
             answer = json.loads(s.makefile("rb").readline())
             assert answer["ok"] is False and "longer than" in answer["error"]
 
-        cli = subprocess.run(tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30)
+        cli = subprocess.run(
+            tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30
+        )
         assert cli.returncode == 0 and "H3=0.20" in cli.stdout
-        cli = subprocess.run(tankd("setpoint", "H3=0.9", "--socket", str(d.sock)), capture_output=True, text=True,
-                             timeout=30)
+        cli = subprocess.run(
+            tankd("setpoint", "H3=0.9", "--socket", str(d.sock)),
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert cli.returncode == 2 and "not reachable" in cli.stderr
         swap = request(d.sock, {"cmd": "controller", "name": "ADP-1"})
         assert swap["ok"] and swap["applied_k"] >= reply["applied_k"]
@@ -280,16 +356,26 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
         assert request(d.sock, {"cmd": "stop"})["ok"]
         code, _, err = d.finish()
     assert code == 0, err
-    assert "Traceback" not in err and "Unhandled exception" not in err and "RecursionError" not in err, err
+    assert (
+        "Traceback" not in err and "Unhandled exception" not in err and "RecursionError" not in err
+    ), err
     log = read_log(the_log(tmp_path))
     steps = log["steps"]
     s = swap["applied_k"]  # the swap changed the controller at that cycle boundary
-    assert {x["controller"] for x in steps[:s]} == {"fixed"} and {x["controller"] for x in steps[s:]} == {"ADP-1"}
+    assert {x["controller"] for x in steps[:s]} == {"fixed"} and {
+        x["controller"] for x in steps[s:]
+    } == {"ADP-1"}
     assert all(x["u"] == 0.75 for x in steps[:s]) and len({x["u"] for x in steps[s:]}) >= 1
     k = reply["applied_k"]
     assert steps[k]["h_ref"] == list(new.h) and steps[k - 1]["h_ref"] != list(new.h)
-    assert [e["phase"] for e in log["events"] if e["kind"] == "setpoint"] == ["requested", "applied"]
-    assert [e["phase"] for e in log["events"] if e["kind"] == "controller"] == ["requested", "applied"]
+    assert [e["phase"] for e in log["events"] if e["kind"] == "setpoint"] == [
+        "requested",
+        "applied",
+    ]
+    assert [e["phase"] for e in log["events"] if e["kind"] == "controller"] == [
+        "requested",
+        "applied",
+    ]
     assert not [e for e in log["events"] if e["kind"] in ("fault", "interlock")]
 
 
@@ -306,8 +392,10 @@ def test_sighup_rotates_the_log(tmp_path: Path) -> None:
         d.proc.send_signal(signal.SIGINT)
         code, _, err = d.finish()
     assert code == 0, err
-    logs = sorted((read_log(p) for p in (tmp_path / "logs").glob("*.mcap")),
-                  key=lambda log: int(log["metadata"]["tankd"]["file_index"]))
+    logs = sorted(
+        (read_log(p) for p in (tmp_path / "logs").glob("*.mcap")),
+        key=lambda log: int(log["metadata"]["tankd"]["file_index"]),
+    )
     first, second = logs
     assert first["summary"] is not None and second["summary"] is not None
     ks = [s["k"] for s in first["steps"] + second["steps"]]
@@ -318,41 +406,55 @@ def test_sighup_rotates_the_log(tmp_path: Path) -> None:
 
 
 BAD_CONFIGS = [
-    ("[loop]\nperiod = \"fast\"\n", "loop.period"),
+    ('[loop]\nperiod = "fast"\n', "loop.period"),
     ("[loop]\nperiod = -0.01\n", "loop.period"),
     ("[loop]\nhigh_limit = 0.5\nlevel_max = 0.4\n", "loop.level_max"),
     ("[loop]\nhold_cycles = 1.5\n", "loop.hold_cycles"),
     ("[loop]\nspeed = 3\n", "loop.speed"),
-    ("[plant]\nhmax = \"tall\"\n", "hmax"),
+    ('[plant]\nhmax = "tall"\n', "hmax"),
     ("[plant]\nC = [1e-4, 1e-4]\n", "'C'"),
     ("[plant]\nheight = 1\n", "height"),
-    ("[controller]\nname = \"PID\"\n", "controller.name"),
-    ("[controller]\nname = \"fixed\"\n[controller.fixed]\nvolts = \"high\"\n", "controller.fixed.volts"),
+    ('[controller]\nname = "PID"\n', "controller.name"),
+    (
+        '[controller]\nname = "fixed"\n[controller.fixed]\nvolts = "high"\n',
+        "controller.fixed.volts",
+    ),
     ("[controller.fixd]\nvolts = 0.7\n", "controller.fixd"),
     ("[driver.fmu]\nsubsteps = 0\n", "driver.fmu.substeps"),
     ("[driver.fmu]\nnoise_std = true\n", "driver.fmu.noise_std"),
     ("[driver.usb]\nport = 1\n", "driver.usb"),
     ("[recorder]\nqueue_size = 0\n", "recorder.queue_size"),
-    ("[recorder]\ncompression = \"rar\"\n", "recorder.compression"),
-    ("[service]\nscenario = \"S9\"\n", "service.scenario"),
-    ("[service]\nsetpoint = \"H3=0.9\"\n", "service.setpoint"),
-    ("[service]\nsocket_mode = \"rw\"\n", "service.socket_mode"),
+    ('[recorder]\ncompression = "rar"\n', "recorder.compression"),
+    ('[service]\nscenario = "S9"\n', "service.scenario"),
+    ('[service]\nsetpoint = "H3=0.9"\n', "service.setpoint"),
+    ('[service]\nsocket_mode = "rw"\n', "service.socket_mode"),
     ("[service]\nduration = -5.0\n", "service.duration"),
-    ("[service]\nplant = \"pneumatic\"\n", "service.plant"),
-    ("[servce]\nplant = \"fmu\"\n", "[servce]"),
+    ('[service]\nplant = "pneumatic"\n', "service.plant"),
+    ('[servce]\nplant = "fmu"\n', "[servce]"),
     ("loop = 3\n", "[loop]"),
     ("[loop\n", "not valid TOML"),
 ]
 
 
 @pytest.mark.parametrize("text, key", BAD_CONFIGS)
-def test_bad_configuration_exits_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
-                                                   key: str) -> None:
+def test_bad_configuration_exits_2_naming_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
+) -> None:
     from daemon.cli import main
 
     cfg = tmp_path / "bad.toml"
     cfg.write_text(text)
-    code = main(["run", "--config", str(cfg), "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s")])
+    code = main(
+        [
+            "run",
+            "--config",
+            str(cfg),
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--socket",
+            str(tmp_path / "s"),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2
     assert key in err, err
@@ -362,8 +464,12 @@ def test_bad_configuration_exits_2_naming_the_key(tmp_path: Path, capsys: pytest
 def test_bad_configuration_exit_code_from_the_command_line(tmp_path: Path) -> None:
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[loop]\nhysteresis = 1.0\n")
-    proc = subprocess.run(tankd("run", "--config", str(cfg), "--controller", "fixed"), capture_output=True, text=True,
-                          timeout=60)
+    proc = subprocess.run(
+        tankd("run", "--config", str(cfg), "--controller", "fixed"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "loop.hysteresis = 1.0" in proc.stderr
 
 
@@ -384,10 +490,20 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
     assert settings.service.plant == "fmu"
     from daemon.cluster import ClusterSettings
 
-    for table, cls in (("loop", LoopSettings), ("recorder", RecorderSettings), ("service", ServiceSettings),
-                       ("estimator", EstimatorSettings), ("cluster", ClusterSettings)):
+    for table, cls in (
+        ("loop", LoopSettings),
+        ("recorder", RecorderSettings),
+        ("service", ServiceSettings),
+        ("estimator", EstimatorSettings),
+        ("cluster", ClusterSettings),
+    ):
         assert set(data[table]) == {f.name for f in dataclasses.fields(cls)}, table
-    assert set(data["driver"]["fmu"]) >= {f.name for f in dataclasses.fields(FmuSettings)} - {"faults", "changes", "fmu", "h0"}
+    assert set(data["driver"]["fmu"]) >= {f.name for f in dataclasses.fields(FmuSettings)} - {
+        "faults",
+        "changes",
+        "fmu",
+        "h0",
+    }
     assert set(data["plant"]) == {f.name for f in dataclasses.fields(PlantParams)}
     from daemon.control.design import AdpSettings
     from daemon.control.fixed import FixedSettings
@@ -403,25 +519,41 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
 
 
 BAD_CONFIGS_2 = [
-    ("[plant]\nalpha = \"half\"\n", "'alpha'"),
+    ('[plant]\nalpha = "half"\n', "'alpha'"),
     ("[plant]\nC = [1e-4, true, 1e-4]\n", "'C'"),
     ("[loop]\nhigh_limit = 0.36\n", "loop.high_limit = 0.36"),
     ("[loop]\nhigh_limit = 0.35\n", "plant.hmax"),
-    ("[driver.serial]\nbogus = 1\n", "driver.serial.bogus"),  # the FMU plant is in use, not this table
-    ("[driver.serial]\nwatchdog_ms = \"long\"\n", "driver.serial.watchdog_ms"),
-    ("[service]\nplant = \"serial\"\n[driver.serial]\nport = \"/dev/null\"\n[driver.fmu]\nsubsteps = 0\n",
-     "driver.fmu.substeps"),
+    (
+        "[driver.serial]\nbogus = 1\n",
+        "driver.serial.bogus",
+    ),  # the FMU plant is in use, not this table
+    ('[driver.serial]\nwatchdog_ms = "long"\n', "driver.serial.watchdog_ms"),
+    (
+        '[service]\nplant = "serial"\n[driver.serial]\nport = "/dev/null"\n[driver.fmu]\nsubsteps = 0\n',
+        "driver.fmu.substeps",
+    ),
 ]
 
 
 @pytest.mark.parametrize("text, key", BAD_CONFIGS_2)
-def test_bad_values_everywhere_in_the_file_exit_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                                 text: str, key: str) -> None:
+def test_bad_values_everywhere_in_the_file_exit_2_naming_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
+) -> None:
     from daemon.cli import main
 
     cfg = tmp_path / "bad.toml"
     cfg.write_text(text)
-    code = main(["run", "--config", str(cfg), "--log-dir", str(tmp_path / "logs"), "--socket", str(tmp_path / "s")])
+    code = main(
+        [
+            "run",
+            "--config",
+            str(cfg),
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--socket",
+            str(tmp_path / "s"),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2 and key in err, err
     assert not (tmp_path / "logs").exists()
@@ -431,18 +563,43 @@ def test_a_config_that_is_not_a_text_file_exits_2(tmp_path: Path) -> None:
     binary = tmp_path / "binary.toml"
     binary.write_bytes(Path(sys.executable).read_bytes()[:4096])
     for path, why in ((binary, "is not a text file"), (tmp_path, "is a directory")):
-        proc = subprocess.run(tankd("run", "--config", str(path), "--controller", "fixed"), capture_output=True,
-                              text=True, timeout=60)
-        assert proc.returncode == 2 and why in proc.stderr and "--config" in proc.stderr, proc.stderr
+        proc = subprocess.run(
+            tankd("run", "--config", str(path), "--controller", "fixed"),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 2 and why in proc.stderr and "--config" in proc.stderr, (
+            proc.stderr
+        )
         assert "Traceback" not in proc.stderr
 
 
 def test_a_socket_in_a_folder_that_does_not_exist_is_refused(tmp_path: Path) -> None:
     # the socket's folder is not created: a mistyped path must not silently grow a tree of folders
     sock = tmp_path / "no" / "such" / "dir" / "x.sock"
-    proc = subprocess.run(tankd("run", "--controller", "fixed", "--fast", "--duration", "1", "--socket", str(sock),
-                                "--log-dir", str(tmp_path / "logs")), capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 2 and "service.socket" in proc.stderr and "does not exist" not in proc.stdout
+    proc = subprocess.run(
+        tankd(
+            "run",
+            "--controller",
+            "fixed",
+            "--fast",
+            "--duration",
+            "1",
+            "--socket",
+            str(sock),
+            "--log-dir",
+            str(tmp_path / "logs"),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert (
+        proc.returncode == 2
+        and "service.socket" in proc.stderr
+        and "does not exist" not in proc.stdout
+    )
     assert str(sock.parent) in proc.stderr and "--socket" in proc.stderr
     assert not (tmp_path / "no").exists() and not (tmp_path / "logs").exists()
 
@@ -481,16 +638,18 @@ def test_two_hundred_clients_at_once_are_all_answered(tmp_path: Path) -> None:
             c.close()
         assert len(answers) == 200 and all(a["ok"] for a in answers)
         assert limited > 0  # 200 at once is more than the limit's burst: the limit answered too
-        cli = subprocess.run(tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30)
+        cli = subprocess.run(
+            tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30
+        )
         assert cli.returncode == 0
         d.proc.send_signal(signal.SIGTERM)
         code, _, err = d.finish()
     assert code == 0, err
 
 
-def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_the_run(tmp_path: Path,
-                                                                                       capsys: pytest.CaptureFixture[str]
-                                                                                       ) -> None:
+def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     # the default controller in real time, with measurement noise (S3), a dead sensor (a hold, then
     # a stop), a bias pushing H1's reading above high_limit (the overflow interlock), a set point
     # over the socket whose design nobody has computed yet, and a controller swap
@@ -499,12 +658,21 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
 
     cfg = tmp_path / "faults.toml"
     cfg.write_text(
-        "[[driver.fmu.faults]]\nkind = \"dead\"\nchannel = 2\nstart_s = 1.0\nduration_s = 0.3\n"
-        "[[driver.fmu.faults]]\nkind = \"bias\"\nchannel = 1\nvalue = 0.25\nstart_s = 2.0\nduration_s = 0.5\n"
+        '[[driver.fmu.faults]]\nkind = "dead"\nchannel = 2\nstart_s = 1.0\nduration_s = 0.3\n'
+        '[[driver.fmu.faults]]\nkind = "bias"\nchannel = 1\nvalue = 0.25\nstart_s = 2.0\nduration_s = 0.5\n'
     )
     env = {"TANKD_DESIGN_CACHE": str(tmp_path / "designs")}
-    with Daemon(tmp_path, "--duration", "0", "--scenario", "S3", "--config", str(cfg), controller="ADP-2",
-                env=env) as d:
+    with Daemon(
+        tmp_path,
+        "--duration",
+        "0",
+        "--scenario",
+        "S3",
+        "--config",
+        str(cfg),
+        controller="ADP-2",
+        env=env,
+    ) as d:
         d.wait_k(300)
         assert d.status()["controller"] == "ADP-2"
         reply = request(d.sock, {"cmd": "setpoint", "spec": "H3=0.20"})
@@ -524,22 +692,38 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
     asked = [e for e in events if e["kind"] == "setpoint" and e.get("spec") == "H3=0.20"]
     assert [e["phase"] for e in asked] == ["requested", "applied"]
     requested, applied = asked
-    assert requested["k"] == reply["requested_k"] and applied["k"] == reply["applied_k"] > reply["requested_k"]
-    assert applied["design_key"] == design_key(P, new, AdpSettings())  # the design of this set point
+    assert (
+        requested["k"] == reply["requested_k"]
+        and applied["k"] == reply["applied_k"] > reply["requested_k"]
+    )
+    assert applied["design_key"] == design_key(
+        P, new, AdpSettings()
+    )  # the design of this set point
     k = reply["applied_k"]
-    assert steps[k - 1]["h_ref"] != list(new.h) and all(s["h_ref"] == list(new.h) for s in steps[k:])
+    assert steps[k - 1]["h_ref"] != list(new.h) and all(
+        s["h_ref"] == list(new.h) for s in steps[k:]
+    )
     # while the design was computed the loop went on cycling under the old set point: the design
     # (tens of ms) ran beside the loop, not in one of its 10 ms cycles. (Whether a cycle overran
     # meanwhile depends on the host's load, which overruns cycles on its own: not asserted here)
-    between = steps[requested["k"]:k]
-    assert len(between) >= 2 and all(s["h_ref"] != list(new.h) and s["controller"] == "ADP-2" for s in between)
+    between = steps[requested["k"] : k]
+    assert len(between) >= 2 and all(
+        s["h_ref"] != list(new.h) and s["controller"] == "ADP-2" for s in between
+    )
     # the swap changed the controller at its cycle
     s = swap["applied_k"]
-    assert {x["controller"] for x in steps[:s]} == {"ADP-2"} and {x["controller"] for x in steps[s:]} == {"ADP-1"}
+    assert {x["controller"] for x in steps[:s]} == {"ADP-2"} and {
+        x["controller"] for x in steps[s:]
+    } == {"ADP-1"}
     # the faults happened as planned
     states = {x["interlock"] for x in steps}
     assert {"hold", "fault", "overflow", "ok"} <= states
-    assert any(abs(a - b) > 1e-3 for x in steps for a, b in zip(x["h"][::2], x["h_true"][::2]) if a is not None)
+    assert any(
+        abs(a - b) > 1e-3
+        for x in steps
+        for a, b in zip(x["h"][::2], x["h_true"][::2])
+        if a is not None
+    )
     # and replay re-runs both controllers on the logged measurements to the same commands
     assert cli_main(["replay", str(path), "--verify", "--json"]) == 0
     v = json.loads(capsys.readouterr().out)["verify"]
@@ -553,14 +737,28 @@ def test_the_systemd_watchdog_stops_when_the_loop_stalls(tmp_path: Path) -> None
     from hil import Emulator
 
     cfg = tmp_path / "stall.toml"
-    cfg.write_text("[driver.serial]\nreply_timeout_ms = 3000.0\nretries = 0\ncycle_budget_ms = 6000.0\n"
-                   "watchdog_ms = 8000\n")
+    cfg.write_text(
+        "[driver.serial]\nreply_timeout_ms = 3000.0\nretries = 0\ncycle_budget_ms = 6000.0\n"
+        "watchdog_ms = 8000\n"
+    )
     addr = str(tmp_path / "notify.sock")
-    with Emulator(tmp_path, "--lockstep", "--faults", "deaf@1") as emu, \
-            socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sd:
+    with (
+        Emulator(tmp_path, "--lockstep", "--faults", "deaf@1") as emu,
+        socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sd,
+    ):
         sd.bind(addr)
-        d = Daemon(tmp_path, "--plant", "serial", "--port", emu.port, "--duration", "0", "--config", str(cfg),
-                   env={"NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "150000"})
+        d = Daemon(
+            tmp_path,
+            "--plant",
+            "serial",
+            "--port",
+            emu.port,
+            "--duration",
+            "0",
+            "--config",
+            str(cfg),
+            env={"NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "150000"},
+        )
         sd.setblocking(False)
         messages: list[str] = []
 

@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from test_loop import Sink, fmu_driver
+from test_service import Daemon, read_log, the_log
 
 from daemon.client import request
 from daemon.config import load_section
@@ -17,8 +19,6 @@ from daemon.control.base import FixedVoltage
 from daemon.loop import ControlLoop, LoopSettings, LoopSnapshot
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.service import TokenBucket
-from test_loop import Sink, fmu_driver
-from test_service import Daemon, read_log, the_log
 
 P = PlantParams()
 REF = setpoint_from_spec("H1=0.10", P)
@@ -27,8 +27,23 @@ REF = setpoint_from_spec("H1=0.10", P)
 def assert_matches_record(snap: LoopSnapshot, rec: dict[str, Any]) -> None:
     """Every field of a snapshot belongs to the one step it names (k - 1)."""
     assert rec["k"] == snap.k - 1
-    assert (snap.t, snap.h, snap.h_true, snap.u, snap.interlock, snap.lateness_us, snap.compute_us) == (
-        rec["t"], rec["h"], rec["h_true"], rec["u"], rec["interlock"], rec["lateness_us"], rec["compute_us"])
+    assert (
+        snap.t,
+        snap.h,
+        snap.h_true,
+        snap.u,
+        snap.interlock,
+        snap.lateness_us,
+        snap.compute_us,
+    ) == (
+        rec["t"],
+        rec["h"],
+        rec["h_true"],
+        rec["u"],
+        rec["interlock"],
+        rec["lateness_us"],
+        rec["compute_us"],
+    )
     assert list(snap.ref.h) == rec["h_ref"] and snap.controller == rec["controller"]
 
 
@@ -36,8 +51,16 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
     settings = load_section(LoopSettings, {"fast": True}, "loop")
     drv = fmu_driver(fmu_path, settings.period, noise_std=0.001)
     sink = Sink()
-    cl = ControlLoop(drv, FixedVoltage(0.7), P, settings, [(0.0, REF), (5.0, setpoint_from_spec("H1=0.12", P))],
-                     sink.record, sink.event, duration=10.0)
+    cl = ControlLoop(
+        drv,
+        FixedVoltage(0.7),
+        P,
+        settings,
+        [(0.0, REF), (5.0, setpoint_from_spec("H1=0.12", P))],
+        sink.record,
+        sink.event,
+        duration=10.0,
+    )
     seen: list[LoopSnapshot] = []
     th = threading.Thread(target=cl.run_fast)
     th.start()
@@ -73,8 +96,18 @@ def test_status_replies_are_steps_of_the_log(tmp_path: Path) -> None:
     for r in replies:
         rec = steps[r["k"] - 1]
         assert (r["t"], r["h"], r["h_true"], r["u"], r["interlock"], r["h_ref"]) == (
-            rec["t"], rec["h"], rec["h_true"], rec["u"], rec["interlock"], rec["h_ref"])
-        assert r["recorder"]["state"] == "ok" and r["spin_us"] is not None and r["lateness_us_p99"] is not None
+            rec["t"],
+            rec["h"],
+            rec["h_true"],
+            rec["u"],
+            rec["interlock"],
+            rec["h_ref"],
+        )
+        assert (
+            r["recorder"]["state"] == "ok"
+            and r["spin_us"] is not None
+            and r["lateness_us_p99"] is not None
+        )
     assert len({r["k"] for r in replies}) > 5
 
 
@@ -106,18 +139,21 @@ def _burst(sock_path: Path, n: int) -> tuple[list[dict[str, Any]], float]:
 
 def test_the_socket_rate_limits_each_connection(tmp_path: Path) -> None:
     cfg = tmp_path / "rate.toml"
-    cfg.write_text("[service]\nrequest_rate_hz = 5.0\nrequest_burst = 3\ntotal_request_rate_hz = 100.0\n")
+    cfg.write_text(
+        "[service]\nrequest_rate_hz = 5.0\nrequest_burst = 3\ntotal_request_rate_hz = 100.0\n"
+    )
     with Daemon(tmp_path, "--duration", "0", "--config", str(cfg)) as d:
         time.sleep(1.0)  # the start-up polls' bucket refills
         replies, elapsed = _burst(d.sock, 40)
         ok = sum(r["ok"] for r in replies)
         limited = [r for r in replies if not r["ok"]]
         assert 3 <= ok <= 3 + 5.0 * elapsed + 1, (ok, elapsed)
-        assert limited and all(r["code"] == "rate_limited" and r["retry_after_s"] > 0 for r in limited)
+        assert limited and all(
+            r["code"] == "rate_limited" and r["retry_after_s"] > 0 for r in limited
+        )
         assert "service.request_rate_hz" in limited[0]["error"]
         other, _ = _burst(d.sock, 3)  # another connection has its own bucket
         assert all(r["ok"] for r in other)
         d.proc.terminate()
         code, _, err = d.finish()
     assert code == 0, err
-

@@ -17,13 +17,33 @@ from numpy.typing import NDArray
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import step_point, unpack
 
-__all__ = ["prune_structured", "solve", "solve_point", "pack", "pack_point", "pack_fx", "OUT_COLUMNS"]
+__all__ = [
+    "prune_structured",
+    "solve",
+    "solve_point",
+    "pack",
+    "pack_point",
+    "pack_fx",
+    "OUT_COLUMNS",
+]
 
-OUT_COLUMNS = ("u", "J", "h1_next", "h2_next", "h3_next", "candidate", "matrix", "stage", "feasible")
+OUT_COLUMNS = (
+    "u",
+    "J",
+    "h1_next",
+    "h2_next",
+    "h3_next",
+    "candidate",
+    "matrix",
+    "stage",
+    "feasible",
+)
 
 
 @numba.njit(cache=JIT_CACHE)
-def prune_structured(p: NDArray[np.float64], r: NDArray[np.float64], eps: float, scale: float) -> NDArray[np.int64]:
+def prune_structured(
+    p: NDArray[np.float64], r: NDArray[np.float64], eps: float, scale: float
+) -> NDArray[np.int64]:
     """Greedy relaxed pruning of matrices sharing their state block (positions kept, in visiting order).
 
     Candidate j is ε-redundant w.r.t. kept i iff ``ε + δr ≥ 0`` and ``ε (ε + δr) ≥ s² ‖p_j - p_i‖²``.
@@ -51,8 +71,34 @@ def prune_structured(p: NDArray[np.float64], r: NDArray[np.float64], eps: float,
 
 
 #: layout of the packed float vector ``fx`` of :func:`solve` (offsets into it)
-FX_HEQ, FX_UEQ, FX_Q, FX_R, FX_P, FX_AD, FX_BD, FX_DELTA, FX_HI, FX_UMIN, FX_UMAX, FX_SLACK, FX_PP = (
-    0, 3, 4, 13, 14, 23, 32, 35, 36, 37, 38, 39, 40,
+(
+    FX_HEQ,
+    FX_UEQ,
+    FX_Q,
+    FX_R,
+    FX_P,
+    FX_AD,
+    FX_BD,
+    FX_DELTA,
+    FX_HI,
+    FX_UMIN,
+    FX_UMAX,
+    FX_SLACK,
+    FX_PP,
+) = (
+    0,
+    3,
+    4,
+    13,
+    14,
+    23,
+    32,
+    35,
+    36,
+    37,
+    38,
+    39,
+    40,
 )
 #: layout of the packed int vector ``ix``: regions per axis, RK4 substeps, linear?, constrained?
 IX_NAXIS, IX_SUBSTEPS, IX_LINEAR, IX_CONSTRAINED = 0, 1, 2, 3  # IX_NAXIS: regions per axis
@@ -63,9 +109,19 @@ IX_NC, IX_NW, IX_NPTR, IX_REGION_CURRENT, IX_HEADER = 4, 5, 6, 7, 8
 
 
 def pack_fx(
-    heq: NDArray[np.float64], ueq: float, Q: NDArray[np.float64], R: float, P: NDArray[np.float64],
-    Ad: NDArray[np.float64], Bd: NDArray[np.float64], delta: float, hi: float, umin: float, umax: float,
-    slack: float, pp: NDArray[np.float64],
+    heq: NDArray[np.float64],
+    ueq: float,
+    Q: NDArray[np.float64],
+    R: float,
+    P: NDArray[np.float64],
+    Ad: NDArray[np.float64],
+    Bd: NDArray[np.float64],
+    delta: float,
+    hi: float,
+    umin: float,
+    umax: float,
+    slack: float,
+    pp: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     """Pack the fixed float data of one design into one vector (fewer arguments: cheaper calls).
 
@@ -73,12 +129,24 @@ def pack_fx(
     the step skips it (:meth:`~daemon.control.design.Design.rounding_slack`; ``inf``: never).
     """
     return np.concatenate(
-        [heq, [ueq], Q.reshape(-1), [R], P.reshape(-1), Ad.reshape(-1), Bd, [delta, hi, umin, umax, slack], pp]
+        [
+            heq,
+            [ueq],
+            Q.reshape(-1),
+            [R],
+            P.reshape(-1),
+            Ad.reshape(-1),
+            Bd,
+            [delta, hi, umin, umax, slack],
+            pp,
+        ]
     ).astype(np.float64)
 
 
 @numba.njit(inline="always")
-def _predict(h0: float, h1: float, h2: float, v: float, fx: NDArray[np.float64], linear: bool, substeps: int) -> tuple[float, float, float]:
+def _predict(
+    h0: float, h1: float, h2: float, v: float, fx: NDArray[np.float64], linear: bool, substeps: int
+) -> tuple[float, float, float]:
     if linear:
         x0, x1, x2 = h0 - fx[0], h1 - fx[1], h2 - fx[2]
         dv = v - fx[FX_UEQ]
@@ -95,32 +163,62 @@ def _predict(h0: float, h1: float, h2: float, v: float, fx: NDArray[np.float64],
 @numba.njit(inline="always")
 def _design(fx: NDArray[np.float64]) -> tuple:
     """The design's numbers from ``fx``: ``Q`` (flat 3x3), ``R``, ``P`` (flat 3x3), u_eq, u_min, u_max, hmax, Δ."""
-    return fx[FX_Q:FX_R], fx[FX_R], fx[FX_P:FX_AD], fx[FX_UEQ], fx[FX_UMIN], fx[FX_UMAX], fx[FX_PP], fx[FX_DELTA]
+    return (
+        fx[FX_Q:FX_R],
+        fx[FX_R],
+        fx[FX_P:FX_AD],
+        fx[FX_UEQ],
+        fx[FX_UMIN],
+        fx[FX_UMAX],
+        fx[FX_PP],
+        fx[FX_DELTA],
+    )
 
 
 @numba.njit(inline="always")
 def _quad(M: NDArray[np.float64], x0: float, x1: float, x2: float) -> float:
     """``xᵀ M x`` for a row-major 3x3 ``M`` stored flat."""
     return (
-        M[0] * x0 * x0 + M[4] * x1 * x1 + M[8] * x2 * x2
+        M[0] * x0 * x0
+        + M[4] * x1 * x1
+        + M[8] * x2 * x2
         + 2.0 * (M[1] * x0 * x1 + M[2] * x0 * x2 + M[5] * x1 * x2)
     )
 
 
 @numba.njit(inline="always")
-def _affine(pt: NDArray[np.float64], r: NDArray[np.float64], t: int, x0: float, x1: float, x2: float) -> float:
+def _affine(
+    pt: NDArray[np.float64], r: NDArray[np.float64], t: int, x0: float, x1: float, x2: float
+) -> float:
     """``2 p_tᵀ x + r_t``: the affine part of matrix ``t`` (column ``t`` of ``pt``) at ``x``."""
     return 2.0 * (pt[0, t] * x0 + pt[1, t] * x1 + pt[2, t] * x2) + r[t]
 
 
 @numba.njit(inline="always")
-def _cost(L0: float, R: float, dv: float, P: NDArray[np.float64], x0: float, x1: float, x2: float, vhat: float) -> float:
+def _cost(
+    L0: float,
+    R: float,
+    dv: float,
+    P: NDArray[np.float64],
+    x0: float,
+    x1: float,
+    x2: float,
+    vhat: float,
+) -> float:
     """``L(x, v) + V̂(x₊)``: stage cost ``L0 + R dv²`` (``L0 = xᵀQx``), then ``x₊ᵀPx₊`` plus the affine part ``vhat``."""
     return L0 + R * dv * dv + _quad(P, x0, x1, x2) + vhat
 
 
 @numba.njit(fastmath=True, cache=JIT_CACHE)
-def _affine_min(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> float:
+def _affine_min(
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    lo: int,
+    hi: int,
+    x0: float,
+    x1: float,
+    x2: float,
+) -> float:
     """``min_t 2 (p_t · x) + r_t`` over ``t`` in [lo, hi) (columns of ``pt``, shape (3, n)): SIMD."""
     m = np.inf
     for t in range(lo, hi):
@@ -130,7 +228,15 @@ def _affine_min(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: in
 
 
 @numba.njit(cache=JIT_CACHE)
-def _affine_argmin(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x0: float, x1: float, x2: float) -> tuple[float, int]:
+def _affine_argmin(
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    lo: int,
+    hi: int,
+    x0: float,
+    x1: float,
+    x2: float,
+) -> tuple[float, int]:
     m = np.inf
     arg = -1
     for t in range(lo, hi):
@@ -143,8 +249,14 @@ def _affine_argmin(pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi:
 
 @numba.njit(inline="always")
 def _winner_matrix(
-    pt: NDArray[np.float64], r: NDArray[np.float64], reg_ptr: NDArray[np.int64], lo: int, hi: int,
-    x0: float, x1: float, x2: float,
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    reg_ptr: NDArray[np.int64],
+    lo: int,
+    hi: int,
+    x0: float,
+    x1: float,
+    x2: float,
 ) -> tuple[float, int]:
     """The stage-1 winner's matrix in columns [lo, hi) and its affine part; for a non-finite
     prediction a NaN value and the first column of the full set (the last region entry)."""
@@ -234,8 +346,10 @@ def _solve_state(
                 continue
         x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
         g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
-        J = _cost(L0, R, dv, P, x0, x1, x2, _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2))
-        if J < best_J or (J == best_J and j < best_j):
+        J = _cost(
+            L0, R, dv, P, x0, x1, x2, _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
+        )
+        if best_J > J or (best_J == J and j < best_j):
             best_J, best_j = J, j
             bx0, bx1, bx2 = y0, y1, y2
     feasible = True
@@ -268,7 +382,7 @@ def _solve_state(
                 continue
             z0, z1, z2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
             J = _cost(L0, R, dv, P, z0, z1, z2, _affine(pt, r, t_star, z0, z1, z2))
-            if J < best_J:
+            if best_J > J:
                 best_J, u, stage = J, v, 2
                 bx0, bx1, bx2 = y0, y1, y2
     return u, best_J, bx0, bx1, bx2, best_j, gidx[t_star], stage, feasible
@@ -290,7 +404,9 @@ def _solve(
 ) -> None:
     """:func:`_solve_state` for each row of ``H`` (levels, m) into ``out`` (rows of :data:`OUT_COLUMNS`)."""
     for k in range(H.shape[0]):
-        res = _solve_state(H[k, 0], H[k, 1], H[k, 2], cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx)
+        res = _solve_state(
+            H[k, 0], H[k, 1], H[k, 2], cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx
+        )
         row = out[k]
         row[0], row[1], row[2], row[3], row[4] = res[0], res[1], res[2], res[3], res[4]
         row[5], row[6], row[7], row[8] = res[5], res[6], res[7], 1.0 if res[8] else 0.0
@@ -312,7 +428,13 @@ def _unpack_args(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np
 
 
 @numba.njit(cache=JIT_CACHE)
-def solve(H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+def solve(
+    H: NDArray[np.float64],
+    fv: NDArray[np.float64],
+    iv: NDArray[np.int64],
+    tab: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
     """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap call."""
     cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
     _solve(H, cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx, out)
@@ -330,7 +452,10 @@ def _point_args(buf: NDArray[np.float64]) -> tuple:
 
 @numba.njit(cache=JIT_CACHE)
 def solve_point(
-    h: NDArray[np.float64], buf: NDArray[np.float64], prev: float, hold: float,
+    h: NDArray[np.float64],
+    buf: NDArray[np.float64],
+    prev: float,
+    hold: float,
 ) -> tuple[float, float, float, int, int, int, bool, bool]:
     """The ADP step for one state ``h`` (shape (3,)) with the switching hysteresis.
 
@@ -351,26 +476,49 @@ def solve_point(
     if hold > 0.0 and feasible and v != prev and not np.isnan(prev):
         one = np.empty(1)
         one[0] = prev
-        alt = _solve_state(h0, h1, h2, one, np.zeros(1, dtype=np.int64), offsets[:0], fx, ix, pt, r, reg_ptr, gidx)
+        alt = _solve_state(
+            h0, h1, h2, one, np.zeros(1, dtype=np.int64), offsets[:0], fx, ix, pt, r, reg_ptr, gidx
+        )
         if alt[8] and alt[1] <= J + hold * abs(J):
             u, held = prev, True
     return u, v, J, res[5], res[6], res[7], feasible, held
 
 
-def pack_point(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]) -> NDArray[np.float64]:
+def pack_point(
+    fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """``(fv, iv, tab)`` of :func:`pack` as one float vector for :func:`solve_point` (the ints by their bits)."""
     head = np.array([len(fv), len(iv), tab.shape[1]], dtype=np.float64)
     iv = np.ascontiguousarray(iv, dtype=np.int64)
     return np.concatenate([head, fv, iv.view(np.float64), np.ascontiguousarray(tab).reshape(-1)])
 
+
 def pack(
-    fx: NDArray[np.float64], cand: NDArray[np.float64], offsets: NDArray[np.float64], n_axis: int, substeps: int,
-    linear: bool, constrained: bool, pt: NDArray[np.float64], r: NDArray[np.float64], reg_ptr: NDArray[np.int64],
-    gidx: NDArray[np.int64], region_current: bool = False,
+    fx: NDArray[np.float64],
+    cand: NDArray[np.float64],
+    offsets: NDArray[np.float64],
+    n_axis: int,
+    substeps: int,
+    linear: bool,
+    constrained: bool,
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    reg_ptr: NDArray[np.int64],
+    gidx: NDArray[np.int64],
+    region_current: bool = False,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Pack one controller's data into ``(fv, iv, tab)`` for :func:`solve` (each dispatched argument costs time)."""
     fv = np.concatenate([fx, cand, offsets]).astype(np.float64)
-    head = [n_axis, substeps, int(linear), int(constrained), len(cand), len(offsets), len(reg_ptr), int(region_current)]
+    head = [
+        n_axis,
+        substeps,
+        int(linear),
+        int(constrained),
+        len(cand),
+        len(offsets),
+        len(reg_ptr),
+        int(region_current),
+    ]
     order = np.argsort(np.abs(np.asarray(cand) - fx[FX_UEQ]), kind="stable")
     iv = np.concatenate([np.asarray(head, dtype=np.int64), order, reg_ptr, gidx]).astype(np.int64)
     tab = np.ascontiguousarray(np.vstack([pt, r[None, :]]), dtype=np.float64)

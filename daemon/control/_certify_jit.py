@@ -40,10 +40,31 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
-from daemon._model_jit import _OPS, N_PACKED, _JitParams, _balance, _clip, _inflow, _outflow, _saturate, _section
+from daemon._model_jit import (
+    _OPS,
+    N_PACKED,
+    _balance,
+    _clip,
+    _inflow,
+    _JitParams,
+    _outflow,
+    _saturate,
+    _section,
+)
 from daemon.control._adp_jit import (
-    FX_PP, IX_CONSTRAINED, IX_LINEAR, IX_NAXIS, IX_SUBSTEPS, _affine, _cost, _design, _predict, _quad, _region,
-    _unpack_args, _winner_matrix,
+    FX_PP,
+    IX_CONSTRAINED,
+    IX_LINEAR,
+    IX_NAXIS,
+    IX_SUBSTEPS,
+    _affine,
+    _cost,
+    _design,
+    _predict,
+    _quad,
+    _region,
+    _unpack_args,
+    _winner_matrix,
 )
 
 __all__ = ["solve_block", "value_block", "supports", "BLOCK"]
@@ -70,8 +91,15 @@ K_Y1G, K_Y2G, K_GO2, K_GR2, K_Q3, K_R30, K_ROWS = 25, 26, 27, 28, 29, 33, 34
 
 @numba.njit(inline="always")
 def _level_stage(
-    y: NDArray[np.float64], c: float, prev: NDArray[np.float64], q_in: NDArray[np.float64], n: int, i: int,
-    o: NDArray[np.float64], r: NDArray[np.float64], pt: _JitParams,
+    y: NDArray[np.float64],
+    c: float,
+    prev: NDArray[np.float64],
+    q_in: NDArray[np.float64],
+    n: int,
+    i: int,
+    o: NDArray[np.float64],
+    r: NDArray[np.float64],
+    pt: _JitParams,
 ) -> None:
     """One RK4 stage of tank ``i`` on lanes ``< n``: at ``x = y + c prev``, its outflow ``o`` and saturated rate ``r`` for inflow ``q_in``."""
     for l in range(n):
@@ -83,10 +111,24 @@ def _level_stage(
 
 @numba.njit(inline="always")
 def _level_substep(
-    y: NDArray[np.float64], q0: NDArray[np.float64], q1: NDArray[np.float64], q2: NDArray[np.float64],
-    q3: NDArray[np.float64], n: int, hs: float, i: int, o0: NDArray[np.float64], o1: NDArray[np.float64],
-    o2: NDArray[np.float64], o3: NDArray[np.float64], r0: NDArray[np.float64], r1: NDArray[np.float64],
-    r2: NDArray[np.float64], r3: NDArray[np.float64], first: bool, pt: _JitParams,
+    y: NDArray[np.float64],
+    q0: NDArray[np.float64],
+    q1: NDArray[np.float64],
+    q2: NDArray[np.float64],
+    q3: NDArray[np.float64],
+    n: int,
+    hs: float,
+    i: int,
+    o0: NDArray[np.float64],
+    o1: NDArray[np.float64],
+    o2: NDArray[np.float64],
+    o3: NDArray[np.float64],
+    r0: NDArray[np.float64],
+    r1: NDArray[np.float64],
+    r2: NDArray[np.float64],
+    r3: NDArray[np.float64],
+    first: bool,
+    pt: _JitParams,
 ) -> None:
     """One RK4 sub-step of tank ``i`` on lanes ``< n``, given its inflows ``q0 .. q3`` at the four stages.
 
@@ -116,7 +158,9 @@ def _spread(a: NDArray[np.float64], n: int) -> None:
 
 
 @numba.njit(inline="always")
-def _first_stage(h: NDArray[np.float64], n: int, row: bool, k: NDArray[np.float64], pt: _JitParams) -> None:
+def _first_stage(
+    h: NDArray[np.float64], n: int, row: bool, k: NDArray[np.float64], pt: _JitParams
+) -> None:
     """Stage 0 of sub-step 0 of tanks 2 and 3 at ``h`` into ``k[K_FO2]``, ``k[K_FR2]``, ``k[K_FR3]``.
 
     It does not depend on the input, so every candidate of a block reuses it.
@@ -133,8 +177,17 @@ def _first_stage(h: NDArray[np.float64], n: int, row: bool, k: NDArray[np.float6
 
 @numba.njit(inline="always")
 def _predict_lanes(
-    h: NDArray[np.float64], src: NDArray[np.int64], ug: NDArray[np.float64], G: int, act: NDArray[np.int64],
-    grp: NDArray[np.int64], m: int, dt: float, substeps: int, y: NDArray[np.float64], k: NDArray[np.float64],
+    h: NDArray[np.float64],
+    src: NDArray[np.int64],
+    ug: NDArray[np.float64],
+    G: int,
+    act: NDArray[np.int64],
+    grp: NDArray[np.int64],
+    m: int,
+    dt: float,
+    substeps: int,
+    y: NDArray[np.float64],
+    k: NDArray[np.float64],
     pt: _JitParams,
 ) -> None:
     """``y[:, l] = step_point(h[:, act[l]], ug[grp[l]])`` for ``l < m``; ``k``: (K_ROWS, BLOCK) scratch after :func:`_first_stage`.
@@ -161,19 +214,81 @@ def _predict_lanes(
         y3[l] = h[2, act[l]]
         r30[l] = fr3[act[l]]
     O1, R1, O2, R2, R3, Q3, sink = (
-        k[K_O1 : K_O1 + 4], k[K_R1 : K_R1 + 4], k[K_O2 : K_O2 + 4], k[K_R2 : K_R2 + 4], k[K_R3 : K_R3 + 4],
-        k[K_Q3 : K_Q3 + 4], k[K_SINK],
+        k[K_O1 : K_O1 + 4],
+        k[K_R1 : K_R1 + 4],
+        k[K_O2 : K_O2 + 4],
+        k[K_R2 : K_R2 + 4],
+        k[K_R3 : K_R3 + 4],
+        k[K_Q3 : K_Q3 + 4],
+        k[K_SINK],
     )
     for s in range(substeps):
-        _level_substep(y1, q, q, q, q, G, hs, 0, O1[0], O1[1], O1[2], O1[3], R1[0], R1[1], R1[2], R1[3], True, pt)
+        _level_substep(
+            y1,
+            q,
+            q,
+            q,
+            q,
+            G,
+            hs,
+            0,
+            O1[0],
+            O1[1],
+            O1[2],
+            O1[3],
+            R1[0],
+            R1[1],
+            R1[2],
+            R1[3],
+            True,
+            pt,
+        )
         o20 = go2 if s == 0 else O2[0]
         r20 = gr2 if s == 0 else R2[0]
-        _level_substep(y2, O1[0], O1[1], O1[2], O1[3], G, hs, 1, o20, O2[1], O2[2], O2[3], r20, R2[1], R2[2], R2[3], s > 0, pt)
+        _level_substep(
+            y2,
+            O1[0],
+            O1[1],
+            O1[2],
+            O1[3],
+            G,
+            hs,
+            1,
+            o20,
+            O2[1],
+            O2[2],
+            O2[3],
+            r20,
+            R2[1],
+            R2[2],
+            R2[3],
+            s > 0,
+            pt,
+        )
         for l in range(m):
             g = grp[l]
             Q3[0, l], Q3[1, l], Q3[2, l], Q3[3, l] = o20[g], O2[1, g], O2[2, g], O2[3, g]
         r3 = r30 if s == 0 else R3[0]
-        _level_substep(y3, Q3[0], Q3[1], Q3[2], Q3[3], m, hs, 2, sink, sink, sink, sink, r3, R3[1], R3[2], R3[3], s > 0, pt)
+        _level_substep(
+            y3,
+            Q3[0],
+            Q3[1],
+            Q3[2],
+            Q3[3],
+            m,
+            hs,
+            2,
+            sink,
+            sink,
+            sink,
+            sink,
+            r3,
+            R3[1],
+            R3[2],
+            R3[3],
+            s > 0,
+            pt,
+        )
     for l in range(m):
         g = grp[l]
         y[0, l] = y1[g]
@@ -194,13 +309,25 @@ def _row_run(H: NDArray[np.float64], a: int, cap: int) -> int:
 def _scratch() -> tuple:
     """A block's arrays: levels, predictions, RK4 scratch (:data:`K_ROWS` rows), inputs, deviations, minima, ``xᵀQx``."""
     B = BLOCK
-    return (np.empty((3, B)), np.empty((3, B)), np.empty((K_ROWS, B)), np.empty(B), np.empty((3, B)), np.empty(B),
-            np.empty(B))
+    return (
+        np.empty((3, B)),
+        np.empty((3, B)),
+        np.empty((K_ROWS, B)),
+        np.empty(B),
+        np.empty((3, B)),
+        np.empty(B),
+        np.empty(B),
+    )
 
 
 @numba.njit(inline="always")
 def _load(
-    H: NDArray[np.float64], a: int, n: int, Q: NDArray[np.float64], fx: NDArray[np.float64], h: NDArray[np.float64],
+    H: NDArray[np.float64],
+    a: int,
+    n: int,
+    Q: NDArray[np.float64],
+    fx: NDArray[np.float64],
+    h: NDArray[np.float64],
     L0: NDArray[np.float64],
 ) -> None:
     """States ``a .. a+n-1`` of ``H`` into the block's levels ``h`` (one row per level) and their ``xᵀQx`` into ``L0``."""
@@ -212,7 +339,12 @@ def _load(
 
 @numba.njit(fastmath=True, cache=JIT_CACHE)
 def _affine_min_lanes(
-    pt: NDArray[np.float64], r: NDArray[np.float64], lo: int, hi: int, x: NDArray[np.float64], n: int,
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    lo: int,
+    hi: int,
+    x: NDArray[np.float64],
+    n: int,
     m: NDArray[np.float64],
 ) -> None:
     """``m[i] = _affine_min(pt, r, lo, hi, x[:, i])`` for lanes ``i < n``, the lanes innermost (SIMD)."""
@@ -234,11 +366,26 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
     and the vectorised loops do not compute the power they do not need. With only plain
     numbers in their closure, the kernels are cached on disk like the module-level ones.
     """
-    PT = _JitParams(pp[0], pp[1], pp[2], pp[3], pp[4], pp[5], tuple(pp[6:9]), tuple(pp[9:12]), pp[12], pp[13], pp[14])
+    PT = _JitParams(
+        pp[0],
+        pp[1],
+        pp[2],
+        pp[3],
+        pp[4],
+        pp[5],
+        tuple(pp[6:9]),
+        tuple(pp[9:12]),
+        pp[12],
+        pp[13],
+        pp[14],
+    )
 
     @numba.njit(error_model="numpy", cache=JIT_CACHE)
     def _solve_block(
-        H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64],
+        H: NDArray[np.float64],
+        fv: NDArray[np.float64],
+        iv: NDArray[np.int64],
+        tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
         cand, _, offsets, fx, _, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
@@ -255,7 +402,11 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         ts = np.empty(B, dtype=np.int64)
         ok = np.empty(B, dtype=np.bool_)
         ident, zeros = np.arange(B), np.zeros(B, dtype=np.int64)
-        act, grp, lane_g = np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64), np.empty(B, dtype=np.int64)
+        act, grp, lane_g = (
+            np.empty(B, dtype=np.int64),
+            np.empty(B, dtype=np.int64),
+            np.empty(B, dtype=np.int64),
+        )
         gj, gmap = np.empty(nc, dtype=np.int64), np.empty(nc, dtype=np.int64)
         uv = np.empty(B)
         a = 0
@@ -275,7 +426,20 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                 v = cand[j]
                 uu[:n] = v
                 # a row: one group (lane 0's levels 1 and 2); else a group per state
-                _predict_lanes(h, ident, uu, 1 if in_row else n, ident, zeros if in_row else ident, n, dt, substeps, y, kk, PT)
+                _predict_lanes(
+                    h,
+                    ident,
+                    uu,
+                    1 if in_row else n,
+                    ident,
+                    zeros if in_row else ident,
+                    n,
+                    dt,
+                    substeps,
+                    y,
+                    kk,
+                    PT,
+                )
                 dv = v - ueq
                 for i in range(n):
                     xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
@@ -287,7 +451,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                         continue
                     x0, x1, x2 = xs[0, i], xs[1, i], xs[2, i]
                     J = _cost(L0[i], R, dv, P, x0, x1, x2, mins[i])
-                    if J < best_J[i]:
+                    if best_J[i] > J:
                         best_J[i], best_j[i] = J, j
                         bx[0, i], bx[1, i], bx[2, i] = y0, y1, y2
             # the stage-1 winner, its matrix and cost (as in solve)
@@ -297,7 +461,9 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                 if best_j[i] < 0:  # every prediction non-finite: the first candidate, every matrix
                     feasible = 0.0
                     best_j[i] = 0
-                    bx[0, i], bx[1, i], bx[2, i] = _predict(h[0, i], h[1, i], h[2, i], cand[0], fx, False, substeps)
+                    bx[0, i], bx[1, i], bx[2, i] = _predict(
+                        h[0, i], h[1, i], h[2, i], cand[0], fx, False, substeps
+                    )
                     lo, hi_t = last_lo, last_hi
                 else:
                     g = _region(bx[0, i], bx[1, i], bx[2, i], hmax, n_axis)
@@ -340,10 +506,17 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                         uu[g] = cand[gj[g]] + offsets[t]
                     for l in range(m):
                         grp[l] = lane_g[act[l]]
-                    gsrc, gu, ng, lgrp = zeros, uu, G, grp  # every group's levels 1, 2 are state 0's
+                    gsrc, gu, ng, lgrp = (
+                        zeros,
+                        uu,
+                        G,
+                        grp,
+                    )  # every group's levels 1, 2 are state 0's
                 else:  # a group per state
                     gsrc, gu, ng, lgrp = act, uv, m, ident
-                _predict_lanes(h, gsrc, gu, ng, act, lgrp, m, dt, substeps, y, kk, PT)  # one call site: compile time
+                _predict_lanes(
+                    h, gsrc, gu, ng, act, lgrp, m, dt, substeps, y, kk, PT
+                )  # one call site: compile time
                 for l in range(m):
                     i = act[l]
                     v = uv[l]
@@ -352,7 +525,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                     q = ts[i]
                     dv = v - ueq
                     J = _cost(L0[i], R, dv, P, z0, z1, z2, _affine(pt, r, q, z0, z1, z2))
-                    if J < best_J[i]:
+                    if best_J[i] > J:
                         best_J[i] = J
                         row[0] = v
                         row[7] = 2.0
@@ -367,8 +540,12 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
 
     @numba.njit(error_model="numpy", cache=JIT_CACHE)
     def _value_block(
-        H: NDArray[np.float64], U: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64],
-        tab: NDArray[np.float64], out: NDArray[np.float64],
+        H: NDArray[np.float64],
+        U: NDArray[np.float64],
+        fv: NDArray[np.float64],
+        iv: NDArray[np.int64],
+        tab: NDArray[np.float64],
+        out: NDArray[np.float64],
     ) -> None:
         _, _, _, fx, _, pt, r, reg_ptr, _ = _unpack_args(fv, iv, tab)
         substeps = iv[IX_SUBSTEPS]
@@ -390,7 +567,9 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                 if not (np.isfinite(y[0, i]) and np.isfinite(y[1, i]) and np.isfinite(y[2, i])):
                     out[a + i] = np.inf
                 else:
-                    out[a + i] = _cost(L0[i], R, uu[i] - ueq, P, xs[0, i], xs[1, i], xs[2, i], mins[i])
+                    out[a + i] = _cost(
+                        L0[i], R, uu[i] - ueq, P, xs[0, i], xs[1, i], xs[2, i], mins[i]
+                    )
 
     return _solve_block, _value_block
 
@@ -401,12 +580,18 @@ def _pp(fv: NDArray[np.float64]) -> tuple[float, ...]:
 
 def _check(iv: NDArray[np.int64]) -> None:
     if not supports(iv):
-        raise ValueError("the block kernels serve the nonlinear predictor without state constraint (ADP-1, ADP-2) only")
+        raise ValueError(
+            "the block kernels serve the nonlinear predictor without state constraint (ADP-1, ADP-2) only"
+        )
 
 
 def value_block(
-    H: NDArray[np.float64], U: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64],
-    tab: NDArray[np.float64], out: NDArray[np.float64],
+    H: NDArray[np.float64],
+    U: NDArray[np.float64],
+    fv: NDArray[np.float64],
+    iv: NDArray[np.int64],
+    tab: NDArray[np.float64],
+    out: NDArray[np.float64],
 ) -> None:
     """``out[i] = L(x_i, U[i]) + V̂(f(x_i, U[i]))``: the stage-1 value of input ``U[i]`` at levels ``H[i]``.
 
@@ -421,7 +606,10 @@ def value_block(
 
 
 def solve_block(
-    H: NDArray[np.float64], fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64],
+    H: NDArray[np.float64],
+    fv: NDArray[np.float64],
+    iv: NDArray[np.int64],
+    tab: NDArray[np.float64],
     out: NDArray[np.float64],
 ) -> None:
     """:func:`daemon.control._adp_jit.solve` (same arguments, same output) for a controller that :func:`supports` accepts."""

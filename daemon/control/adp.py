@@ -47,7 +47,11 @@ _F64 = np.dtype(np.float64)
 _new_command = tuple.__new__
 
 #: controller name -> (refinement stage, state constraint and reduced set)
-VARIANTS: dict[str, tuple[bool, bool]] = {"ADP-1": (False, False), "ADP-2": (True, False), "ADP-3": (False, True)}
+VARIANTS: dict[str, tuple[bool, bool]] = {
+    "ADP-1": (False, False),
+    "ADP-2": (True, False),
+    "ADP-3": (False, True),
+}
 
 
 class NotPreparedError(RuntimeError):
@@ -100,7 +104,9 @@ class AdpController(Controller):
     def use_design(self, design: Design) -> None:
         """Serve ``design.ref`` with a given design (e.g. loaded from a file by the daemon)."""
         if design.params != self.params:
-            raise ValueError("the design was computed for other plant parameters than this controller's")
+            raise ValueError(
+                "the design was computed for other plant parameters than this controller's"
+            )
         self._serve(design)
 
     def prepare_adapted(self, params: PlantParams, ref: Equilibrium) -> None:
@@ -139,7 +145,10 @@ class AdpController(Controller):
         return None if online is None else online.design.key
 
     def _build(self, d: Design) -> _Online:
-        s, p = d.settings, d.params  # online settings and the predictor's model travel with the design
+        s, p = (
+            d.settings,
+            d.params,
+        )  # online settings and the predictor's model travel with the design
         if self._constrained:  # the paper's reduced sets, one per region of the box
             n_axis = d.settings.regions_per_axis
             ptr, idx = d.region_ptr, d.region_idx
@@ -152,13 +161,34 @@ class AdpController(Controller):
         w = s.refine_w if self._refine else 0
         offsets = np.array([q * s.refine_du for q in range(-w, w + 1) if q != 0], dtype=float)
         fx = _adp_jit.pack_fx(
-            d.ref.h_arr, d.ref.u, d.Q, d.R, d.P, d.Ad, d.Bd, s.delta, p.hmax - s.margin, p.u_min, p.u_max,
-            d.rounding_slack() if d.value_nonnegative() else np.inf, _model_jit.pack(p),
+            d.ref.h_arr,
+            d.ref.u,
+            d.Q,
+            d.R,
+            d.P,
+            d.Ad,
+            d.Bd,
+            s.delta,
+            p.hmax - s.margin,
+            p.u_min,
+            p.u_max,
+            d.rounding_slack() if d.value_nonnegative() else np.inf,
+            _model_jit.pack(p),
         )
         # each region's matrices contiguous, as columns (3, total), for the SIMD minimum
         args = _adp_jit.pack(
-            fx, d.u_levels, offsets, n_axis, s.substeps, s.predictor == "linear", self._constrained,
-            d.p[idx].T, d.r[idx], ptr, idx, self._constrained and s.region_of == "current",
+            fx,
+            d.u_levels,
+            offsets,
+            n_axis,
+            s.substeps,
+            s.predictor == "linear",
+            self._constrained,
+            d.p[idx].T,
+            d.r[idx],
+            ptr,
+            idx,
+            self._constrained and s.region_of == "current",
         )
         return _Online(design=d, args=args, point=_adp_jit.pack_point(*args))
 
@@ -191,12 +221,25 @@ class AdpController(Controller):
         buf = (last[1] if last is not None and last[0] is ref else self._get(ref)).point
         if type(h) is not _ndarray or h.dtype is not _F64 or h.ndim != 1:
             h = np.asarray(h, dtype=np.float64).reshape(3)
-        u, v, cost, cand, matrix, stage, feasible, held = _solve_point(h, buf, self._prev, self._hold)
+        u, v, cost, cand, matrix, stage, feasible, held = _solve_point(
+            h, buf, self._prev, self._hold
+        )
         self._prev = u
-        return _new_command(Command, (u, {
-            "candidate": cand, "v": v, "cost": cost, "matrix": matrix, "stage": stage, "feasible": feasible,
-            "held": held,
-        }))
+        return _new_command(
+            Command,
+            (
+                u,
+                {
+                    "candidate": cand,
+                    "v": v,
+                    "cost": cost,
+                    "matrix": matrix,
+                    "stage": stage,
+                    "feasible": feasible,
+                    "held": held,
+                },
+            ),
+        )
 
     def evaluate_batch(
         self, h_batch: ArrayLike, ref: Equilibrium
@@ -227,7 +270,9 @@ class AdpController(Controller):
         online = self._get(ref)
         H = np.ascontiguousarray(np.asarray(h_batch, dtype=float).reshape(-1, 3))
         out = np.empty((len(H), len(_adp_jit.OUT_COLUMNS)))
-        kernel = _certify_jit.solve_block if _certify_jit.supports(online.args[1]) else _adp_jit.solve
+        kernel = (
+            _certify_jit.solve_block if _certify_jit.supports(online.args[1]) else _adp_jit.solve
+        )
         kernel(H, *online.args, out)
         return out
 
@@ -235,7 +280,9 @@ class AdpController(Controller):
         """Whether :meth:`stage1_values` serves ``ref``'s design (ADP-1, ADP-2 with the nonlinear predictor)."""
         return _certify_jit.supports(self._get(ref).args[1])
 
-    def stage1_values(self, h_batch: ArrayLike, u: ArrayLike, ref: Equilibrium) -> NDArray[np.float64]:
+    def stage1_values(
+        self, h_batch: ArrayLike, u: ArrayLike, ref: Equilibrium
+    ) -> NDArray[np.float64]:
         """``L(x, u) + V̂(f(x, u))`` at K states for K given inputs (``+inf`` where the prediction diverges).
 
         With ``u`` among the design's levels this is the stage-1 cost of that candidate,
@@ -247,7 +294,9 @@ class AdpController(Controller):
         H = np.ascontiguousarray(np.asarray(h_batch, dtype=float).reshape(-1, 3))
         U = np.ascontiguousarray(np.asarray(u, dtype=float).reshape(-1))
         if len(U) != len(H):
-            raise ValueError(f"stage1_values needs one input per state, got {len(U)} inputs for {len(H)} states")
+            raise ValueError(
+                f"stage1_values needs one input per state, got {len(U)} inputs for {len(H)} states"
+            )
         out = np.empty(len(H))
         _certify_jit.value_block(H, U, *online.args, out)
         return out

@@ -48,8 +48,16 @@ from daemon.control.design import Design, get_design, load_design, load_settings
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
 
 __all__ = [
-    "Grid", "CertificateResult", "certify", "certify_envelope", "setpoint_range", "evaluator", "evaluate_c", "reduce_c",
-    "add_arguments", "main",
+    "Grid",
+    "CertificateResult",
+    "certify",
+    "certify_envelope",
+    "setpoint_range",
+    "evaluator",
+    "evaluate_c",
+    "reduce_c",
+    "add_arguments",
+    "main",
 ]
 
 #: grid points evaluated per task (per worker call)
@@ -77,19 +85,27 @@ class Grid:
             if self.n[a] < 1:
                 raise ConfigError(f"grid needs at least 1 point per axis, got {self.n}")
             if not self.hi[a] >= self.lo[a]:
-                raise ConfigError(f"grid box axis {a + 1}: upper bound {self.hi[a]} is below lower bound {self.lo[a]}")
+                raise ConfigError(
+                    f"grid box axis {a + 1}: upper bound {self.hi[a]} is below lower bound {self.lo[a]}"
+                )
 
     @classmethod
-    def from_step(cls, lo: tuple[float, float, float], hi: tuple[float, float, float], step: float) -> Grid:
+    def from_step(
+        cls, lo: tuple[float, float, float], hi: tuple[float, float, float], step: float
+    ) -> Grid:
         """Points ``lo, lo + step, ...`` up to ``hi`` on each axis (``--step``)."""
         if not step > 0:
-            raise ConfigError(f"--step {step!r} is not allowed: a grid step in metres > 0, e.g. 0.001")
+            raise ConfigError(
+                f"--step {step!r} is not allowed: a grid step in metres > 0, e.g. 0.001"
+            )
         n = tuple(int(math.floor((h - l) / step + 1e-9)) + 1 for l, h in zip(lo, hi))
         hi2 = tuple(min(h, l + (k - 1) * step) for l, h, k in zip(lo, hi, n))  # no rounding past hi
         return cls(lo, hi2, n)  # type: ignore[arg-type]
 
     @classmethod
-    def from_points(cls, lo: tuple[float, float, float], hi: tuple[float, float, float], points: int) -> Grid:
+    def from_points(
+        cls, lo: tuple[float, float, float], hi: tuple[float, float, float], points: int
+    ) -> Grid:
         """About ``points`` in all: ``round(points^(1/3))`` per axis, ends included (``--points``)."""
         if points < 1:
             raise ConfigError(f"--points {points!r} is not allowed: a number of grid points >= 1")
@@ -174,7 +190,9 @@ def _norm2(H: NDArray[np.float64], ref: Equilibrium) -> NDArray[np.float64]:
     return np.einsum("ki,ki->k", x, x)
 
 
-def _c_after(ctl: AdpController, ref: Equilibrium, now: NDArray[np.float64], n2: NDArray[np.float64]) -> NDArray[np.float64]:
+def _c_after(
+    ctl: AdpController, ref: Equilibrium, now: NDArray[np.float64], n2: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """``c`` from the step's rows ``now`` at the states and their ``||x||²`` ``n2``: the step at the successors."""
     nxt = ctl.evaluate_batch_full(now[:, 2:5], ref)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -184,7 +202,11 @@ def _c_after(ctl: AdpController, ref: Equilibrium, now: NDArray[np.float64], n2:
 
 
 def reduce_c(
-    ctl: AdpController, ref: Equilibrium, H: NDArray[np.float64], slack: float, reached: float = -math.inf,
+    ctl: AdpController,
+    ref: Equilibrium,
+    H: NDArray[np.float64],
+    slack: float,
+    reached: float = -math.inf,
 ) -> tuple[int, int, float, int]:
     """``(excluded, negatives, max c, position of the max in H)`` of ``c`` over ``H``, doing less work.
 
@@ -214,7 +236,9 @@ def reduce_c(
         k = min(TOP, len(H))
         top = np.argpartition(c_up, len(H) - k)[len(H) - k :]
         c_top = _c_after(ctl, ref, now[top], n2[top])
-        level = min(0.0, max(reached, float(np.max(c_top, initial=-np.inf, where=~np.isnan(c_top)))))
+        level = min(
+            0.0, max(reached, float(np.max(c_top, initial=-np.inf, where=~np.isnan(c_top))))
+        )
         exact = np.flatnonzero(~(c_up < level) & ~at_ref)
     else:
         exact = np.flatnonzero(~at_ref)
@@ -257,7 +281,8 @@ def _chunk(task: tuple[int, int, float]) -> tuple[int, int, int, float, int]:
     """(points, excluded, negatives, max c, flat index of the max) of the chunk ``a .. b-1``; see :func:`reduce_c`."""
     a, b, reached = task
     excluded, negatives, cmax, at = reduce_c(
-        _worker["ctl"], _worker["ref"], _worker["grid"].points(a, b), _worker["slack"], reached)
+        _worker["ctl"], _worker["ref"], _worker["grid"].points(a, b), _worker["slack"], reached
+    )
     return b - a, excluded, negatives, cmax, (a + at if at >= 0 else -1)
 
 
@@ -328,7 +353,9 @@ def certify(
             bar.update(acc[0])
     else:
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(design, grid, method)) as pool:
+        with ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_init_worker, initargs=(design, grid, method)
+        ) as pool:
             # start the workers (and their compilation) before the clock starts
             list(pool.map(_noop, range(workers)))
             t0 = time.perf_counter()
@@ -340,7 +367,9 @@ def certify(
     return _result(design, grid, method, acc, time.perf_counter() - t0, workers)
 
 
-def _result(design: Design, grid: Grid, method: str, acc: list[Any], seconds: float, workers: int) -> CertificateResult:
+def _result(
+    design: Design, grid: Grid, method: str, acc: list[Any], seconds: float, workers: int
+) -> CertificateResult:
     """The certificate from the merged chunks ``acc``."""
     n, ex, neg, cmax, at = acc
     valid = n - ex
@@ -385,7 +414,9 @@ def _reached_task(design: Design, grid: Grid, method: str) -> float:
     return _reached(_worker["ctl"], design.ref, grid)
 
 
-def _chunk_task(span: tuple[int, int], design: Design, grid: Grid, method: str, reached: float) -> tuple[int, int, int, float, int]:
+def _chunk_task(
+    span: tuple[int, int], design: Design, grid: Grid, method: str, reached: float
+) -> tuple[int, int, int, float, int]:
     _init_worker(design, grid, method)
     return _chunk((span[0], span[1], reached))
 
@@ -393,18 +424,38 @@ def _chunk_task(span: tuple[int, int], design: Design, grid: Grid, method: str, 
 def _submit(client: Any, design: Any, grid: Grid, method: str, chunk: int) -> list[Any]:
     """The futures of one certificate's chunks; ``design`` is a Design or the future of one."""
     reached = client.submit(_reached_task, design, grid, method, pure=False)
-    return client.map(_chunk_task, list(grid.chunks(chunk)), design=design, grid=grid, method=method, reached=reached,
-                      pure=False)
+    return client.map(
+        _chunk_task,
+        list(grid.chunks(chunk)),
+        design=design,
+        grid=grid,
+        method=method,
+        reached=reached,
+        pure=False,
+    )
 
 
-def _certify_dask(client: Any, design: Design, grid: Grid, method: str, progress: bool, chunk: int) -> CertificateResult:
+def _certify_dask(
+    client: Any, design: Design, grid: Grid, method: str, progress: bool, chunk: int
+) -> CertificateResult:
     from distributed import as_completed
 
     workers = list(client.scheduler_info()["workers"])
     remote = client.scatter(design, broadcast=True)
     # set every worker up (compilation included) before the clock starts, as the local path does
-    client.gather([client.submit(_reached_task, remote, Grid(grid.lo, grid.hi, (1, 1, 1)), method, workers=[w], pure=False)
-          for w in workers])
+    client.gather(
+        [
+            client.submit(
+                _reached_task,
+                remote,
+                Grid(grid.lo, grid.hi, (1, 1, 1)),
+                method,
+                workers=[w],
+                pure=False,
+            )
+            for w in workers
+        ]
+    )
     t0 = time.perf_counter()
     bar = _Progress(grid.size, progress)
     acc: list[Any] = [0, 0, 0, -math.inf, -1]
@@ -415,8 +466,14 @@ def _certify_dask(client: Any, design: Design, grid: Grid, method: str, progress
 
 
 def certify_envelope(
-    client: Any, params: PlantParams, specs: list[str], table: dict[str, Any], grid: Grid, method: str = "ADP-1",
-    progress: bool = False, chunk: int = CHUNK,
+    client: Any,
+    params: PlantParams,
+    specs: list[str],
+    table: dict[str, Any],
+    grid: Grid,
+    method: str = "ADP-1",
+    progress: bool = False,
+    chunk: int = CHUNK,
 ) -> list[CertificateResult]:
     """The certificate of every set point of ``specs`` on the Dask ``client``'s cluster.
 
@@ -445,7 +502,10 @@ def certify_envelope(
         done += part[0]
         bar.update(done)
     workers = len(client.scheduler_info()["workers"])
-    return [_result(d.result(), grid, method, acc, end, workers) for d, acc, end in zip(designs, accs, ends)]
+    return [
+        _result(d.result(), grid, method, acc, end, workers)
+        for d, acc, end in zip(designs, accs, ends)
+    ]
 
 
 def setpoint_range(spec: str) -> list[str]:
@@ -457,7 +517,9 @@ def setpoint_range(spec: str) -> list[str]:
     except ValueError:
         raise ConfigError(f"--setpoints {spec!r} is not allowed: {allowed}") from None
     if name.strip().upper() not in ("H1", "H2", "H3") or not (step > 0 and lo <= hi and lo > 0):
-        raise ConfigError(f"--setpoints {spec!r} is not allowed: {allowed} (FROM > 0, FROM <= TO, STEP > 0)")
+        raise ConfigError(
+            f"--setpoints {spec!r} is not allowed: {allowed} (FROM > 0, FROM <= TO, STEP > 0)"
+        )
     n = int(math.floor((hi - lo) / step + 1e-9)) + 1
     return [f"{name.strip().upper()}={round(lo + k * step, 9)!r}" for k in range(n)]
 
@@ -468,22 +530,59 @@ def setpoint_range(spec: str) -> list[str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd certify``."""
-    parser.add_argument("--design", type=Path, help="design file (.npz from 'tankd design'); default: design from --config")
-    parser.add_argument("--config", type=Path, help="TOML file with [plant], [controller.adp] and [cluster] (used without --design)")
+    parser.add_argument(
+        "--design",
+        type=Path,
+        help="design file (.npz from 'tankd design'); default: design from --config",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        help="TOML file with [plant], [controller.adp] and [cluster] (used without --design)",
+    )
     which = parser.add_mutually_exclusive_group()
-    which.add_argument("--setpoint", help=f"set point without --design, 'H1=0.10' or three levels (default {DEFAULT_SETPOINT})")
-    which.add_argument("--setpoints", metavar="Hk=FROM:TO:STEP",
-                       help="certify the design of every set point of a range, e.g. H1=0.05:0.18:0.005")
+    which.add_argument(
+        "--setpoint",
+        help=f"set point without --design, 'H1=0.10' or three levels (default {DEFAULT_SETPOINT})",
+    )
+    which.add_argument(
+        "--setpoints",
+        metavar="Hk=FROM:TO:STEP",
+        help="certify the design of every set point of a range, e.g. H1=0.05:0.18:0.005",
+    )
     size = parser.add_mutually_exclusive_group()
-    size.add_argument("--step", type=float, help="grid step in metres on each axis (e.g. 0.001 for the paper's grid)")
-    size.add_argument("--points", type=int, help="about this many grid points in all (default 1000000)")
-    parser.add_argument("--box", type=float, nargs=2, metavar=("LO", "HI"),
-                        help="level range of the grid on every axis in metres (default 0 .. hmax)")
-    parser.add_argument("--method", choices=("ADP-1", "ADP-2", "ADP-3"), default="ADP-1",
-                        help="which ADP law's value J* and closed loop are certified (default ADP-1, the paper's)")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all cores)")
-    parser.add_argument("--scheduler", metavar="ADDR",
-                        help="run the chunks (and with --setpoints the designs) on this Dask scheduler's workers")
+    size.add_argument(
+        "--step",
+        type=float,
+        help="grid step in metres on each axis (e.g. 0.001 for the paper's grid)",
+    )
+    size.add_argument(
+        "--points", type=int, help="about this many grid points in all (default 1000000)"
+    )
+    parser.add_argument(
+        "--box",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="level range of the grid on every axis in metres (default 0 .. hmax)",
+    )
+    parser.add_argument(
+        "--method",
+        choices=("ADP-1", "ADP-2", "ADP-3"),
+        default="ADP-1",
+        help="which ADP law's value J* and closed loop are certified (default ADP-1, the paper's)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes (default: all cores)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDR",
+        help="run the chunks (and with --setpoints the designs) on this Dask scheduler's workers",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -504,10 +603,16 @@ def _cluster(data: dict[str, Any], args: argparse.Namespace) -> Any:
 
     settings = load_section(ClusterSettings, data.get("cluster", {}), "cluster")
     scheduler = args.scheduler or settings.scheduler
-    return ClusterSettings(scheduler, settings.workers, settings.timeout_s, settings.dashboard) if scheduler else None
+    return (
+        ClusterSettings(scheduler, settings.workers, settings.timeout_s, settings.dashboard)
+        if scheduler
+        else None
+    )
 
 
-def _envelope(args: argparse.Namespace, data: dict[str, Any], params: PlantParams, cluster: Any) -> int:
+def _envelope(
+    args: argparse.Namespace, data: dict[str, Any], params: PlantParams, cluster: Any
+) -> int:
     """``--setpoints``: a certificate per set point of the range, a table (or --json) of them all."""
     specs = setpoint_range(args.setpoints)
     table = data.get("controller", {})
@@ -520,22 +625,42 @@ def _envelope(args: argparse.Namespace, data: dict[str, Any], params: PlantParam
         from daemon.cluster import open_client
 
         with open_client(cluster) as client:
-            results = certify_envelope(client, params, specs, table, grid, args.method, progress=bar)
+            results = certify_envelope(
+                client, params, specs, table, grid, args.method, progress=bar
+            )
     else:
-        results = [certify(get_design(params, setpoint_from_spec(spec, params), settings), grid, workers=args.workers,
-                           method=args.method, progress=bar) for spec in specs]
+        results = [
+            certify(
+                get_design(params, setpoint_from_spec(spec, params), settings),
+                grid,
+                workers=args.workers,
+                method=args.method,
+                progress=bar,
+            )
+            for spec in specs
+        ]
     rows = [{"spec": spec, **r.to_dict()} for spec, r in zip(specs, results)]
     if args.json:
         print(json.dumps({"setpoints": rows}, indent=1))
     else:
-        print(f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point ({args.method})")
-        print(f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} {'c < 0':>9}")
+        print(
+            f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point ({args.method})"
+        )
+        print(
+            f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} {'c < 0':>9}"
+        )
         for r in rows:
             h = ", ".join(f"{v:.4f}" for v in r["worst_h"])
-            print(f"{r['spec']:<14} {r['setpoint'][0]:7.4f} {r['setpoint'][1]:7.4f} {r['setpoint'][2]:7.4f} "
-                  f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%")
+            print(
+                f"{r['spec']:<14} {r['setpoint'][0]:7.4f} {r['setpoint'][1]:7.4f} {r['setpoint'][2]:7.4f} "
+                f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%"
+            )
         bad = [r["spec"] for r in rows if not r["max_c"] < 0]
-        print("certified on the grid at every set point" if not bad else f"NOT certified at {', '.join(bad)}")
+        print(
+            "certified on the grid at every set point"
+            if not bad
+            else f"NOT certified at {', '.join(bad)}"
+        )
     return 0 if all(r.max_c < 0 for r in results) else 1
 
 
@@ -545,11 +670,15 @@ def main(args: argparse.Namespace) -> int:
     cluster = _cluster(data, args)
     if args.setpoints:
         if args.design is not None:
-            raise ConfigError("--setpoints computes a design per set point: give --config (or nothing), not --design")
+            raise ConfigError(
+                "--setpoints computes a design per set point: give --config (or nothing), not --design"
+            )
         return _envelope(args, data, PlantParams.from_mapping(data.get("plant", {})), cluster)
     if args.design is not None:
         if args.setpoint or args.config:
-            raise ConfigError("--design fixes the plant, settings and set point: give either --design or --config/--setpoint")
+            raise ConfigError(
+                "--design fixes the plant, settings and set point: give either --design or --config/--setpoint"
+            )
         design = load_design(args.design)
     else:
         params = PlantParams.from_mapping(data.get("plant", {}))
@@ -561,18 +690,33 @@ def main(args: argparse.Namespace) -> int:
         from daemon.cluster import open_client
 
         with open_client(cluster) as client:
-            res = certify(design, grid, method=args.method, progress=sys.stderr.isatty(), client=client)
+            res = certify(
+                design, grid, method=args.method, progress=sys.stderr.isatty(), client=client
+            )
     else:
-        res = certify(design, grid, workers=args.workers, method=args.method, progress=sys.stderr.isatty())
+        res = certify(
+            design, grid, workers=args.workers, method=args.method, progress=sys.stderr.isatty()
+        )
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))
     else:
-        print(f"design {res.design_key[:12]} at set point H = {', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})")
-        print(f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
-              f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set point excluded)")
-        print(f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = ({', '.join(f'{v:.4f}' for v in res.worst_h)}) m")
+        print(
+            f"design {res.design_key[:12]} at set point H = {', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})"
+        )
+        print(
+            f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
+            f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set point excluded)"
+        )
+        print(
+            f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = ({', '.join(f'{v:.4f}' for v in res.worst_h)}) m"
+        )
         print(f"share of points with c < 0: {100 * res.share_negative:.4f} %")
-        print(f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), {res.seconds:.1f} s")
-        print("certified on the grid: J* decreases at every point" if res.max_c < 0 else
-              "NOT certified: J* does not decrease at the worst point")
+        print(
+            f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), {res.seconds:.1f} s"
+        )
+        print(
+            "certified on the grid: J* decreases at every point"
+            if res.max_c < 0
+            else "NOT certified: J* does not decrease at the worst point"
+        )
     return 0 if res.max_c < 0 else 1

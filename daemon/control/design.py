@@ -171,31 +171,57 @@ class AdpSettings:
     def __post_init__(self) -> None:
         def need(ok: bool, key: str, allowed: str) -> None:
             if not ok:
-                raise ConfigError(f"controller.adp.{key} = {getattr(self, key)!r} is not allowed: {allowed}")
+                raise ConfigError(
+                    f"controller.adp.{key} = {getattr(self, key)!r} is not allowed: {allowed}"
+                )
 
         # frozen dataclass built directly (not only through load_section): coerce and check
         for key in ("delta", "r", "epsilon", "state_scale", "refine_du", "margin", "hold_margin"):
             v = getattr(self, key)
-            need(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), key, "a finite number")
+            need(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+                key,
+                "a finite number",
+            )
             object.__setattr__(self, key, float(v))
         for key in ("levels", "horizon", "refine_w", "substeps", "grid", "regions_per_axis"):
             v = getattr(self, key)
             need(isinstance(v, int) and not isinstance(v, bool), key, "a whole number")
-        need(0.0 < self.delta <= 600.0, "delta", "a prediction step in seconds, 0 < delta <= 600 (e.g. 20)")
-        need(2 <= self.levels <= 64, "levels", "a number of quantised inputs from 2 to 64 (the paper uses 6)")
+        need(
+            0.0 < self.delta <= 600.0,
+            "delta",
+            "a prediction step in seconds, 0 < delta <= 600 (e.g. 20)",
+        )
+        need(
+            2 <= self.levels <= 64,
+            "levels",
+            "a number of quantised inputs from 2 to 64 (the paper uses 6)",
+        )
         need(isinstance(self.add_equilibrium, bool), "add_equilibrium", "true or false")
         q = self.q
         need(
-            isinstance(q, (tuple, list)) and len(q) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in q),
+            isinstance(q, (tuple, list))
+            and len(q) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in q),
             "q",
             "three numbers, the diagonal of Q (1/m^2)",
         )
         object.__setattr__(self, "q", tuple(float(v) for v in q))
-        need(all(math.isfinite(v) and v >= 0 for v in self.q) and max(self.q) > 0, "q", "three weights >= 0, not all zero")
+        need(
+            all(math.isfinite(v) and v >= 0 for v in self.q) and max(self.q) > 0,
+            "q",
+            "three weights >= 0, not all zero",
+        )
         need(self.r > 0, "r", "a positive weight of the input deviation (1/V^2), e.g. 0.01")
-        need(1 <= self.horizon <= 200, "horizon", "a horizon from 1 to 200 steps of delta (e.g. 10)")
+        need(
+            1 <= self.horizon <= 200, "horizon", "a horizon from 1 to 200 steps of delta (e.g. 10)"
+        )
         need(self.terminal in ("q", "lyapunov"), "terminal", "choose one of 'q', 'lyapunov'")
-        need(self.epsilon >= 0, "epsilon", "a pruning tolerance >= 0 (relative to state_scale), e.g. 1e-3")
+        need(
+            self.epsilon >= 0,
+            "epsilon",
+            "a pruning tolerance >= 0 (relative to state_scale), e.g. 1e-3",
+        )
         need(self.state_scale > 0, "state_scale", "a positive state scale in metres, e.g. 0.1")
         need(isinstance(self.prune, bool), "prune", "true or false")
         if not self.prune:
@@ -205,13 +231,29 @@ class AdpSettings:
                 "prune",
                 f"false only for small trees: {m}^{self.horizon - 1} matrices is too many; prune, or lower horizon",
             )
-        need(self.prune_test in ("structured", "general"), "prune_test", "choose one of 'structured', 'general'")
-        need(0 <= self.refine_w <= 1000, "refine_w", "a number of ADP-2 samples per side from 0 to 1000")
+        need(
+            self.prune_test in ("structured", "general"),
+            "prune_test",
+            "choose one of 'structured', 'general'",
+        )
+        need(
+            0 <= self.refine_w <= 1000,
+            "refine_w",
+            "a number of ADP-2 samples per side from 0 to 1000",
+        )
         need(self.refine_du > 0, "refine_du", "a positive ADP-2 sample spacing in volts, e.g. 0.02")
-        need(self.predictor in ("nonlinear", "linear"), "predictor", "choose one of 'nonlinear', 'linear'")
+        need(
+            self.predictor in ("nonlinear", "linear"),
+            "predictor",
+            "choose one of 'nonlinear', 'linear'",
+        )
         need(1 <= self.substeps <= 1000, "substeps", "RK4 sub-steps over delta from 1 to 1000")
         need(2 <= self.grid <= 201, "grid", "ADP-3 grid points per axis from 2 to 201")
-        need(1 <= self.regions_per_axis <= 10, "regions_per_axis", "ADP-3 regions per axis from 1 to 10 (z = n^3)")
+        need(
+            1 <= self.regions_per_axis <= 10,
+            "regions_per_axis",
+            "ADP-3 regions per axis from 1 to 10 (z = n^3)",
+        )
         need(
             self.grid - 1 >= self.regions_per_axis,
             "grid",
@@ -219,8 +261,16 @@ class AdpSettings:
         )
         need(self.region_of in ("next", "current"), "region_of", "choose one of 'next', 'current'")
         need(self.margin >= 0, "margin", "a level margin >= 0 in metres, e.g. 0.005")
-        need(0.0 <= self.hold_margin <= 1.0, "hold_margin", "a relative cost margin from 0 (no hysteresis) to 1, e.g. 0.01")
-        need(isinstance(self.cache_dir, str), "cache_dir", "a directory path string ('' for the default)")
+        need(
+            0.0 <= self.hold_margin <= 1.0,
+            "hold_margin",
+            "a relative cost margin from 0 (no hysteresis) to 1, e.g. 0.01",
+        )
+        need(
+            isinstance(self.cache_dir, str),
+            "cache_dir",
+            "a directory path string ('' for the default)",
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (design metadata, hashing)."""
@@ -354,7 +404,9 @@ class Design:
         """The hash of the design's inputs (the cache key)."""
         return str(self.meta["key"])
 
-    def value(self, x: ArrayLike, subset: ArrayLike | None = None) -> tuple[FloatArray, NDArray[np.intp]]:
+    def value(
+        self, x: ArrayLike, subset: ArrayLike | None = None
+    ) -> tuple[FloatArray, NDArray[np.intp]]:
         """``V̂(x) = min_i x̄ᵀ P̄_i x̄`` and the minimising ``i`` for deviations ``x`` of shape (K, 3).
 
         ``subset`` restricts ``i`` to those indices (e.g. ``self.adp3``). Vectorised numpy.
@@ -386,7 +438,13 @@ class Design:
     def value_nonnegative(self) -> bool:
         """Whether every ``P̄_i`` is positive semidefinite (to :meth:`rounding_slack`), so that ``V̂ >= 0``."""
         lam = min(
-            float(np.linalg.eigvalsh(np.block([[self.P, self.p[i, :, None]], [self.p[i, None, :], self.r[i, None, None]]]))[0])
+            float(
+                np.linalg.eigvalsh(
+                    np.block(
+                        [[self.P, self.p[i, :, None]], [self.p[i, None, :], self.r[i, None, None]]]
+                    )
+                )[0]
+            )
             for i in range(self.mu)
         )
         return lam >= -self.rounding_slack()
@@ -394,11 +452,23 @@ class Design:
     def arrays(self) -> dict[str, np.ndarray]:
         """The numeric content by name (what the ``.npz`` holds)."""
         return {
-            "u_levels": self.u_levels, "A": self.A, "B": self.B, "Ad": self.Ad, "Bd": self.Bd,
-            "Q": self.Q, "QN": self.QN, "R": np.array([self.R]), "P": self.P, "p": self.p, "r": self.r,
-            "sequences": self.sequences, "level_sizes": self.level_sizes,
-            "level_candidates": self.level_candidates, "adp3": self.adp3,
-            "region_ptr": self.region_ptr, "region_idx": self.region_idx,
+            "u_levels": self.u_levels,
+            "A": self.A,
+            "B": self.B,
+            "Ad": self.Ad,
+            "Bd": self.Bd,
+            "Q": self.Q,
+            "QN": self.QN,
+            "R": np.array([self.R]),
+            "P": self.P,
+            "p": self.p,
+            "r": self.r,
+            "sequences": self.sequences,
+            "level_sizes": self.level_sizes,
+            "level_candidates": self.level_candidates,
+            "adp3": self.adp3,
+            "region_ptr": self.region_ptr,
+            "region_idx": self.region_idx,
         }
 
 
@@ -423,8 +493,12 @@ def design_key(params: PlantParams, ref: Equilibrium, settings: AdpSettings) -> 
     s = settings.to_dict()
     s.pop("cache_dir")
     inputs = {
-        "format": FORMAT_VERSION, "code": _code_hash(), "settings": s, "plant": params.to_dict(),
-        "h": list(ref.h), "u": ref.u,
+        "format": FORMAT_VERSION,
+        "code": _code_hash(),
+        "settings": s,
+        "plant": params.to_dict(),
+        "h": list(ref.h),
+        "u": ref.u,
     }
     return hashlib.sha256(_canonical(inputs)).hexdigest()
 
@@ -508,8 +582,10 @@ def compute_design(
         p_new = (p[:, None, :] + Pb[None, :, :]) @ Ad  # Aᵀ (P' b_σ + p'), rows
         r_new = r[:, None] + (R * dv**2 + np.sum(Pb * b, axis=1))[None, :] + 2.0 * (p @ b.T)
         seq_new = np.concatenate(
-            [np.broadcast_to(np.arange(m, dtype=np.int16)[None, :, None], (len(r), m, 1)),
-             np.broadcast_to(seq[:, None, :], (len(r), m, seq.shape[1]))],
+            [
+                np.broadcast_to(np.arange(m, dtype=np.int16)[None, :, None], (len(r), m, 1)),
+                np.broadcast_to(seq[:, None, :], (len(r), m, seq.shape[1])),
+            ],
             axis=2,
         )
         P = Q + Ad.T @ P @ Ad
@@ -526,10 +602,26 @@ def compute_design(
     adp3, rptr, ridx = _region_subsets(p, r, params, ref, settings.grid, settings.regions_per_axis)
     elapsed = time.perf_counter() - t0
     design = Design(
-        settings=settings, params=params, ref=ref, u_levels=u_levels, A=lin.A, B=lin.B, Ad=Ad, Bd=Bd,
-        Q=Q, QN=QN, R=R, P=P, p=p, r=r, sequences=seq,
-        level_sizes=np.asarray(sizes, dtype=np.int64), level_candidates=np.asarray(cands, dtype=np.int64),
-        adp3=adp3, region_ptr=rptr, region_idx=ridx,
+        settings=settings,
+        params=params,
+        ref=ref,
+        u_levels=u_levels,
+        A=lin.A,
+        B=lin.B,
+        Ad=Ad,
+        Bd=Bd,
+        Q=Q,
+        QN=QN,
+        R=R,
+        P=P,
+        p=p,
+        r=r,
+        sequences=seq,
+        level_sizes=np.asarray(sizes, dtype=np.int64),
+        level_candidates=np.asarray(cands, dtype=np.int64),
+        adp3=adp3,
+        region_ptr=rptr,
+        region_idx=ridx,
     )
     region_sizes = np.diff(rptr)
     meta = {
@@ -567,7 +659,10 @@ def save_design(design: Design, path: str | Path) -> Path:
             data = io.BytesIO()
             np.lib.format.write_array(data, np.ascontiguousarray(arr), allow_pickle=False)
             zf.writestr(zipfile.ZipInfo(f"{name}.npy", _ZIP_TIME), data.getvalue())
-        zf.writestr(zipfile.ZipInfo("meta.json", _ZIP_TIME), json.dumps(design.meta, sort_keys=True, indent=1))
+        zf.writestr(
+            zipfile.ZipInfo("meta.json", _ZIP_TIME),
+            json.dumps(design.meta, sort_keys=True, indent=1),
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     tmp.write_bytes(buf.getvalue())
@@ -587,26 +682,40 @@ def load_design(path: str | Path) -> Design:
                 if n.endswith(".npy")
             }
     except FileNotFoundError:
-        raise DesignError(f"design file {str(path)!r} does not exist; create it with 'tankd design -o {path}'") from None
+        raise DesignError(
+            f"design file {str(path)!r} does not exist; create it with 'tankd design -o {path}'"
+        ) from None
     except (zipfile.BadZipFile, KeyError, ValueError, OSError) as exc:
-        raise DesignError(f"design file {str(path)!r} is not a tankd design ({exc}); recreate it with 'tankd design'") from None
+        raise DesignError(
+            f"design file {str(path)!r} is not a tankd design ({exc}); recreate it with 'tankd design'"
+        ) from None
     if meta.get("format") != FORMAT_VERSION:
         raise DesignError(
             f"design file {str(path)!r} has format {meta.get('format')!r}, this tankd reads format {FORMAT_VERSION}; "
             "recreate it with 'tankd design'"
         )
     if _content_hash(arrays) != meta.get("content_sha256"):
-        raise DesignError(f"design file {str(path)!r} is corrupt (content hash mismatch); recreate it with 'tankd design'")
+        raise DesignError(
+            f"design file {str(path)!r} is corrupt (content hash mismatch); recreate it with 'tankd design'"
+        )
     try:
         settings = AdpSettings(**{**meta["settings"], "q": tuple(meta["settings"]["q"])})
         params = PlantParams.from_mapping(meta["plant"])
     except (TypeError, ValueError) as exc:
         raise DesignError(f"design file {str(path)!r} has unusable metadata: {exc}") from None
     sp = meta["setpoint"]
-    ref = Equilibrium(h=tuple(float(v) for v in sp["h"]), u=float(sp["u"]), q=float(sp["q"]),  # type: ignore[arg-type]
-                      tank=int(sp.get("tank", 0)))
+    ref = Equilibrium(
+        h=tuple(float(v) for v in sp["h"]),
+        u=float(sp["u"]),
+        q=float(sp["q"]),  # type: ignore[arg-type]
+        tank=int(sp.get("tank", 0)),
+    )
     return Design(
-        settings=settings, params=params, ref=ref, meta=meta, R=float(arrays.pop("R")[0]),
+        settings=settings,
+        params=params,
+        ref=ref,
+        meta=meta,
+        R=float(arrays.pop("R")[0]),
         **arrays,  # type: ignore[arg-type]
     )
 

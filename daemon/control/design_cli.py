@@ -24,13 +24,21 @@ __all__ = ["add_arguments", "main"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``tankd design``."""
-    parser.add_argument("--config", metavar="FILE", help="TOML file with [plant] and [controller.adp] (default: built-in defaults)")
     parser.add_argument(
-        "--setpoint", default="H1=0.10", metavar="SPEC",
+        "--config",
+        metavar="FILE",
+        help="TOML file with [plant] and [controller.adp] (default: built-in defaults)",
+    )
+    parser.add_argument(
+        "--setpoint",
+        default="H1=0.10",
+        metavar="SPEC",
         help="set point: one tank's level 'H3=0.18' or a full equilibrium 'H1,H2,H3' in metres (default H1=0.10)",
     )
     parser.add_argument("-o", "--output", metavar="FILE", help="write the design file (.npz) here")
-    parser.add_argument("--json", action="store_true", help="print the design's metadata as JSON instead of a table")
+    parser.add_argument(
+        "--json", action="store_true", help="print the design's metadata as JSON instead of a table"
+    )
 
 
 class _Progress:
@@ -44,7 +52,9 @@ class _Progress:
             return
         width = 30
         filled = int(width * level / max(levels, 1))
-        sys.stderr.write(f"\rtree level {level}/{levels} [{'#' * filled}{'.' * (width - filled)}] {size} matrices")
+        sys.stderr.write(
+            f"\rtree level {level}/{levels} [{'#' * filled}{'.' * (width - filled)}] {size} matrices"
+        )
         if level == levels:
             sys.stderr.write("\n")
         sys.stderr.flush()

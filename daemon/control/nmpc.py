@@ -80,17 +80,25 @@ class NmpcSettings:
                 "or 0 for the ADP predictor's substeps"
             )
         if self.level_min < 0:
-            raise ConfigError(f"controller.nmpc.level_min = {self.level_min!r} is not allowed: levels cannot be negative, use >= 0")
+            raise ConfigError(
+                f"controller.nmpc.level_min = {self.level_min!r} is not allowed: levels cannot be negative, use >= 0"
+            )
         if self.level_margin < 0:
             raise ConfigError(
                 f"controller.nmpc.level_margin = {self.level_margin!r} is not allowed: a margin below hmax is >= 0 m"
             )
         if self.max_iter < 0:
-            raise ConfigError(f"controller.nmpc.max_iter = {self.max_iter!r} is not allowed: use a whole number >= 0")
+            raise ConfigError(
+                f"controller.nmpc.max_iter = {self.max_iter!r} is not allowed: use a whole number >= 0"
+            )
         if not self.tol > 0:
-            raise ConfigError(f"controller.nmpc.tol = {self.tol!r} is not allowed: the tolerance must be > 0")
+            raise ConfigError(
+                f"controller.nmpc.tol = {self.tol!r} is not allowed: the tolerance must be > 0"
+            )
         if not self.loop_period > 0:
-            raise ConfigError(f"controller.nmpc.loop_period = {self.loop_period!r} is not allowed: use a period > 0 s")
+            raise ConfigError(
+                f"controller.nmpc.loop_period = {self.loop_period!r} is not allowed: use a period > 0 s"
+            )
 
 
 @dataclass(frozen=True)
@@ -132,7 +140,9 @@ class _Nlp:
     ``[X0 - h_meas, X1 - F(X0, U0), ..., X_N - F(X_(N-1), U_(N-1))]``.
     """
 
-    def __init__(self, solver: str, problem: NmpcProblem, settings: NmpcSettings, p: PlantParams) -> None:
+    def __init__(
+        self, solver: str, problem: NmpcProblem, settings: NmpcSettings, p: PlantParams
+    ) -> None:
         import casadi as ca
 
         n, N = 3, problem.horizon
@@ -162,7 +172,13 @@ class _Nlp:
         nlp = {"x": ca.vertcat(*w), "f": cost, "g": ca.vertcat(*g), "p": par}
         common: dict[str, Any] = {"print_time": False, "record_time": True, "error_on_fail": False}
         if settings.jit:
-            common.update({"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
+            common.update(
+                {
+                    "jit": True,
+                    "compiler": "shell",
+                    "jit_options": {"flags": ["-O2"], "verbose": False},
+                }
+            )
         if solver == "ipopt":
             opts = {
                 **common,
@@ -176,7 +192,12 @@ class _Nlp:
                 "ipopt.mu_init": 1e-6,
             }
         else:
-            quiet_qp = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+            quiet_qp = {
+                "print_iter": False,
+                "print_header": False,
+                "print_info": False,
+                "error_on_fail": False,
+            }
             opts = {
                 **common,
                 "qpsol": "qrqp",
@@ -245,7 +266,9 @@ class NmpcController(Controller):
     ) -> None:
         """``terminal_weight(ref) -> (3, 3) array`` gives the terminal weight P_N at a set point."""
         if name not in SOLVERS:
-            raise ConfigError(f"controller.name = {name!r} is not an NMPC: choose one of {', '.join(SOLVERS)}")
+            raise ConfigError(
+                f"controller.name = {name!r} is not an NMPC: choose one of {', '.join(SOLVERS)}"
+            )
         if params.hmax - settings.level_margin <= settings.level_min:
             raise ConfigError(
                 f"controller.nmpc.level_margin = {settings.level_margin!r} leaves no room: the upper level bound "
@@ -308,7 +331,9 @@ class NmpcController(Controller):
     def is_prepared(self, ref: Equilibrium) -> bool:
         return self._nlp is not None and ref in self._weights
 
-    def _initial_guess(self, nlp: _Nlp, h: NDArray[np.float64], ref: Equilibrium) -> tuple[Any, Any, Any]:
+    def _initial_guess(
+        self, nlp: _Nlp, h: NDArray[np.float64], ref: Equilibrium
+    ) -> tuple[Any, Any, Any]:
         if self._w is None:
             X = np.tile(h, (nlp.N + 1, 1))
             U = np.full(nlp.N, ref.u)
@@ -333,14 +358,26 @@ class NmpcController(Controller):
         h = np.asarray(h, dtype=float).reshape(3)
         self._age += 1
         if not np.all(np.isfinite(h)):
-            return Command(self._fallback(ref), {"status": "invalid_measurement", "success": False, "fallback": True, "iterations": 0,
-                               "solve_s": 0.0, "cost": float("nan"), "u_plan_end": float("nan")})
+            return Command(
+                self._fallback(ref),
+                {
+                    "status": "invalid_measurement",
+                    "success": False,
+                    "fallback": True,
+                    "iterations": 0,
+                    "solve_s": 0.0,
+                    "cost": float("nan"),
+                    "u_plan_end": float("nan"),
+                },
+            )
         self.prepare(ref)
         nlp = self._nlp
         assert nlp is not None
         w0, lam_g0, lam_x0 = self._initial_guess(nlp, h, ref)
         par = np.concatenate([h, ref.h_arr, [ref.u], self._weights[ref].ravel(order="F")])
-        sol = nlp.solver(x0=w0, p=par, lbx=nlp.lbx, ubx=nlp.ubx, lbg=0.0, ubg=0.0, lam_g0=lam_g0, lam_x0=lam_x0)
+        sol = nlp.solver(
+            x0=w0, p=par, lbx=nlp.lbx, ubx=nlp.ubx, lbg=0.0, ubg=0.0, lam_g0=lam_g0, lam_x0=lam_x0
+        )
         stats = nlp.solver.stats()
         w = np.asarray(sol["x"], dtype=float).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(w)))
@@ -373,7 +410,9 @@ def make(name: str, table: Mapping[str, Any], params: PlantParams) -> Controller
     """
     settings = load_section(NmpcSettings, table.get("nmpc", {}), "controller.nmpc")
     adp = load_settings(table)
-    problem = NmpcProblem(dt=adp.delta, horizon=adp.horizon, q=adp.q, r=adp.r, substeps=adp.substeps)
+    problem = NmpcProblem(
+        dt=adp.delta, horizon=adp.horizon, q=adp.q, r=adp.r, substeps=adp.substeps
+    )
 
     def terminal_weight(ref: Equilibrium) -> NDArray[np.float64]:
         # the design's own terminal weight (Q, or its Lyapunov weight at ref): one definition

@@ -30,6 +30,8 @@ def make_controller(name: str, table: Mapping[str, Any], params: PlantParams) ->
     ``[controller.nmpc]``, ``[controller.fixed]``) and rejects bad values by key.
     """
     if name not in CONTROLLERS:
-        raise ConfigError(f"controller.name = {name!r} is not allowed: choose one of {', '.join(CONTROLLERS)}")
+        raise ConfigError(
+            f"controller.name = {name!r} is not allowed: choose one of {', '.join(CONTROLLERS)}"
+        )
     module = importlib.import_module(CONTROLLERS[name])
     return module.make(name, table, params)

@@ -32,8 +32,19 @@ from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import _JitParams, rates_point, step_point, unpack
 
 __all__ = [
-    "N_EKF", "N_LOWPASS", "EKF_SETTINGS", "ekf_correct", "ekf_cycle", "ekf_predict", "lowpass_correct",
-    "lowpass_cycle", "lowpass_predict", "scaled", "target", "N_CFG", "N_OUT",
+    "N_EKF",
+    "N_LOWPASS",
+    "EKF_SETTINGS",
+    "ekf_correct",
+    "ekf_cycle",
+    "ekf_predict",
+    "lowpass_correct",
+    "lowpass_cycle",
+    "lowpass_predict",
+    "scaled",
+    "target",
+    "N_CFG",
+    "N_OUT",
 ]
 
 N_Z = 6
@@ -53,8 +64,17 @@ def scaled(pt: _JitParams, t1: float, t2: float, t3: float) -> _JitParams:
     """The parameters with the pump gain and ``C2``, ``C3`` scaled by ``1 + theta``."""
     c = pt.C
     return _JitParams(
-        pt.hmax, pt.a, pt.b, pt.c, pt.w, pt.R, pt.alpha, (c[0], c[1] * (1.0 + t2), c[2] * (1.0 + t3)),
-        pt.kq * (1.0 + t1), pt.u0, pt.beta3_floor_level,
+        pt.hmax,
+        pt.a,
+        pt.b,
+        pt.c,
+        pt.w,
+        pt.R,
+        pt.alpha,
+        (c[0], c[1] * (1.0 + t2), c[2] * (1.0 + t3)),
+        pt.kq * (1.0 + t1),
+        pt.u0,
+        pt.beta3_floor_level,
     )
 
 
@@ -67,15 +87,23 @@ def _inv3(S: NDArray[np.float64]) -> NDArray[np.float64]:
     det = a * A + b * B + c * C
     out = np.empty((3, 3))
     out[0, 0], out[1, 0], out[2, 0] = A / det, B / det, C / det
-    out[0, 1], out[1, 1], out[2, 1] = -(b * i - c * h) / det, (a * i - c * g) / det, -(a * h - b * g) / det
-    out[0, 2], out[1, 2], out[2, 2] = (b * f - c * e) / det, -(a * f - c * d) / det, (a * e - b * d) / det
+    out[0, 1], out[1, 1], out[2, 1] = (
+        -(b * i - c * h) / det,
+        (a * i - c * g) / det,
+        -(a * h - b * g) / det,
+    )
+    out[0, 2], out[1, 2], out[2, 2] = (
+        (b * f - c * e) / det,
+        -(a * f - c * d) / det,
+        (a * e - b * d) / det,
+    )
     return out
 
 
 @numba.njit(cache=JIT_CACHE)
 def ekf_correct(buf: NDArray[np.float64], y1: float, y2: float, y3: float) -> None:
     """Measurement update with the levels ``y`` (m): ``z += K (y - z[:3])``, ``P -= K S K'``."""
-    P = buf[EKF_P:EKF_P + 36].reshape(6, 6)
+    P = buf[EKF_P : EKF_P + 36].reshape(6, 6)
     r_var = buf[EKF_SETTINGS]
     S = np.empty((3, 3))
     for i in range(3):
@@ -121,17 +149,27 @@ def ekf_predict(buf: NDArray[np.float64], u: float, dt: float, pp: NDArray[np.fl
     for j in range(N_Z):
         if j < 3:
             eps = _EPS_H
-            fj = rates_point(h1 + (eps if j == 0 else 0.0), h2 + (eps if j == 1 else 0.0),
-                             h3 + (eps if j == 2 else 0.0), u, p0)
+            fj = rates_point(
+                h1 + (eps if j == 0 else 0.0),
+                h2 + (eps if j == 1 else 0.0),
+                h3 + (eps if j == 2 else 0.0),
+                u,
+                p0,
+            )
         else:
             eps = _EPS_THETA
-            pj = scaled(pt, t1 + (eps if j == 3 else 0.0), t2 + (eps if j == 4 else 0.0), t3 + (eps if j == 5 else 0.0))
+            pj = scaled(
+                pt,
+                t1 + (eps if j == 3 else 0.0),
+                t2 + (eps if j == 4 else 0.0),
+                t3 + (eps if j == 5 else 0.0),
+            )
             fj = rates_point(h1, h2, h3, u, pj)
         for i in range(3):
             F[i, j] += dt * (fj[i] - f0[i]) / eps
     x1, x2, x3 = step_point(h1, h2, h3, u, dt, 1, p0)
     buf[0], buf[1], buf[2] = x1, x2, x3
-    P = buf[EKF_P:EKF_P + 36].reshape(6, 6)
+    P = buf[EKF_P : EKF_P + 36].reshape(6, 6)
     FP = np.zeros((N_Z, N_Z))
     for i in range(N_Z):
         for m in range(N_Z):
@@ -190,8 +228,20 @@ def _q_bounds(pt: _JitParams, u_min: float, u_max: float, h_limit: float) -> tup
 
 @numba.njit(inline="always")
 def _target(
-    pp: NDArray[np.float64], t1: float, t2: float, t3: float, tank: int, r1: float, r2: float, r3: float,
-    d1: float, d2: float, d3: float, u_min: float, u_max: float, h_limit: float,
+    pp: NDArray[np.float64],
+    t1: float,
+    t2: float,
+    t3: float,
+    tank: int,
+    r1: float,
+    r2: float,
+    r3: float,
+    d1: float,
+    d2: float,
+    d3: float,
+    u_min: float,
+    u_max: float,
+    h_limit: float,
 ) -> tuple[float, float, float, float, float]:
     """Steady-state target ``(x1, x2, x3, u, q)`` of the estimated model at the named level(s).
 
@@ -232,8 +282,20 @@ def _target(
 
 @numba.njit(cache=JIT_CACHE)
 def target(
-    pp: NDArray[np.float64], t1: float, t2: float, t3: float, tank: int, r1: float, r2: float, r3: float,
-    d1: float, d2: float, d3: float, u_min: float, u_max: float, h_limit: float,
+    pp: NDArray[np.float64],
+    t1: float,
+    t2: float,
+    t3: float,
+    tank: int,
+    r1: float,
+    r2: float,
+    r3: float,
+    d1: float,
+    d2: float,
+    d3: float,
+    u_min: float,
+    u_max: float,
+    h_limit: float,
 ) -> tuple[float, float, float, float, float]:
     """The target alone (see :func:`ekf_cycle`): ``(x1, x2, x3, u, q)``."""
     return _target(pp, t1, t2, t3, tank, r1, r2, r3, d1, d2, d3, u_min, u_max, h_limit)
@@ -241,7 +303,17 @@ def target(
 
 #: layout of the cycle's settings vector ``cfg``: the set point (named tank, levels), the
 #: control range and level limit, the inner controller's design point and the re-design band
-CFG_TANK, CFG_R, CFG_UMIN, CFG_UMAX, CFG_HLIM, CFG_D, CFG_UD, CFG_BAND_U, CFG_BAND_H = 0, 1, 4, 5, 6, 7, 10, 11, 12
+CFG_TANK, CFG_R, CFG_UMIN, CFG_UMAX, CFG_HLIM, CFG_D, CFG_UD, CFG_BAND_U, CFG_BAND_H = (
+    0,
+    1,
+    4,
+    5,
+    6,
+    7,
+    10,
+    11,
+    12,
+)
 N_CFG = 13
 #: layout of the cycle's output vector: the shifted levels for the inner controller, the
 #: target levels, its input and inflow
@@ -251,12 +323,36 @@ N_OUT = 8
 
 @numba.njit(inline="always")
 def _shift(
-    pp: NDArray[np.float64], t1: float, t2: float, t3: float, d1: float, d2: float, d3: float,
-    x1: float, x2: float, x3: float, cfg: NDArray[np.float64], out: NDArray[np.float64],
+    pp: NDArray[np.float64],
+    t1: float,
+    t2: float,
+    t3: float,
+    d1: float,
+    d2: float,
+    d3: float,
+    x1: float,
+    x2: float,
+    x3: float,
+    cfg: NDArray[np.float64],
+    out: NDArray[np.float64],
 ) -> bool:
     """Target, shifted levels and the band test of one cycle (see :func:`ekf_cycle`)."""
-    s1, s2, s3, us, qs = _target(pp, t1, t2, t3, int(cfg[CFG_TANK]), cfg[CFG_R], cfg[CFG_R + 1], cfg[CFG_R + 2],
-                                 d1, d2, d3, cfg[CFG_UMIN], cfg[CFG_UMAX], cfg[CFG_HLIM])
+    s1, s2, s3, us, qs = _target(
+        pp,
+        t1,
+        t2,
+        t3,
+        int(cfg[CFG_TANK]),
+        cfg[CFG_R],
+        cfg[CFG_R + 1],
+        cfg[CFG_R + 2],
+        d1,
+        d2,
+        d3,
+        cfg[CFG_UMIN],
+        cfg[CFG_UMAX],
+        cfg[CFG_HLIM],
+    )
     e1, e2, e3 = cfg[CFG_D], cfg[CFG_D + 1], cfg[CFG_D + 2]
     out[OUT_HF], out[OUT_HF + 1], out[OUT_HF + 2] = x1 - s1 + e1, x2 - s2 + e2, x3 - s3 + e3
     out[OUT_S], out[OUT_S + 1], out[OUT_S + 2] = s1, s2, s3
@@ -266,8 +362,13 @@ def _shift(
 
 
 @numba.njit(cache=JIT_CACHE)
-def ekf_cycle(buf: NDArray[np.float64], pp: NDArray[np.float64], cfg: NDArray[np.float64], h: NDArray[np.float64],
-              out: NDArray[np.float64]) -> bool:
+def ekf_cycle(
+    buf: NDArray[np.float64],
+    pp: NDArray[np.float64],
+    cfg: NDArray[np.float64],
+    h: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> bool:
     """One cycle's correction with the measured levels ``h``, target and shift, in one call.
 
     Writes into ``out`` the estimated levels shifted from the target to the design point
@@ -280,8 +381,13 @@ def ekf_cycle(buf: NDArray[np.float64], pp: NDArray[np.float64], cfg: NDArray[np
 
 
 @numba.njit(cache=JIT_CACHE)
-def lowpass_cycle(buf: NDArray[np.float64], pp: NDArray[np.float64], cfg: NDArray[np.float64], h: NDArray[np.float64],
-                  out: NDArray[np.float64]) -> bool:
+def lowpass_cycle(
+    buf: NDArray[np.float64],
+    pp: NDArray[np.float64],
+    cfg: NDArray[np.float64],
+    h: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> bool:
     """The ``lowpass`` kind's :func:`ekf_cycle`: the model's levels, the target at ``r - d``."""
     lowpass_correct(buf, h[0], h[1], h[2])
     return _shift(pp, 0.0, 0.0, 0.0, buf[3], buf[4], buf[5], buf[0], buf[1], buf[2], cfg, out)

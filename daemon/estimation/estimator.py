@@ -36,7 +36,13 @@ from daemon.estimation import _estimator_jit as jit
 from daemon.model import Equilibrium, PlantParams
 
 __all__ = [
-    "EstimatorKind", "EstimatorSettings", "Estimator", "EkfEstimator", "LowpassEstimator", "cycle_config", "make_estimator",
+    "EstimatorKind",
+    "EstimatorSettings",
+    "Estimator",
+    "EkfEstimator",
+    "LowpassEstimator",
+    "cycle_config",
+    "make_estimator",
 ]
 
 
@@ -87,17 +93,46 @@ class EstimatorSettings:
     redesign_interval_s: float = 2.0
 
     def __post_init__(self) -> None:
-        check(self.r_std > 0, "estimator.r_std", self.r_std, "a noise standard deviation in metres > 0")
-        check(self.q_level >= 0, "estimator.q_level", self.q_level, "an intensity in m/sqrt(s) >= 0")
-        check(self.q_param >= 0, "estimator.q_param", self.q_param, "an intensity in 1/sqrt(s) >= 0")
-        check(self.p0_param > 0, "estimator.p0_param", self.p0_param, "a relative standard deviation > 0")
-        check(0 < self.theta_limit < 1, "estimator.theta_limit", self.theta_limit,
-              "a relative bound in (0, 1): a parameter must stay positive")
+        check(
+            self.r_std > 0,
+            "estimator.r_std",
+            self.r_std,
+            "a noise standard deviation in metres > 0",
+        )
+        check(
+            self.q_level >= 0, "estimator.q_level", self.q_level, "an intensity in m/sqrt(s) >= 0"
+        )
+        check(
+            self.q_param >= 0, "estimator.q_param", self.q_param, "an intensity in 1/sqrt(s) >= 0"
+        )
+        check(
+            self.p0_param > 0,
+            "estimator.p0_param",
+            self.p0_param,
+            "a relative standard deviation > 0",
+        )
+        check(
+            0 < self.theta_limit < 1,
+            "estimator.theta_limit",
+            self.theta_limit,
+            "a relative bound in (0, 1): a parameter must stay positive",
+        )
         check(self.tau_s > 0, "estimator.tau_s", self.tau_s, "a time constant in seconds > 0")
-        check(self.redesign_du > 0, "estimator.redesign_du", self.redesign_du, "a voltage band in V > 0")
-        check(self.redesign_dh > 0, "estimator.redesign_dh", self.redesign_dh, "a level band in m > 0")
-        check(self.redesign_interval_s >= 0, "estimator.redesign_interval_s", self.redesign_interval_s,
-              "a time in seconds >= 0")
+        check(
+            self.redesign_du > 0,
+            "estimator.redesign_du",
+            self.redesign_du,
+            "a voltage band in V > 0",
+        )
+        check(
+            self.redesign_dh > 0, "estimator.redesign_dh", self.redesign_dh, "a level band in m > 0"
+        )
+        check(
+            self.redesign_interval_s >= 0,
+            "estimator.redesign_interval_s",
+            self.redesign_interval_s,
+            "a time in seconds >= 0",
+        )
 
 
 class Estimator(ABC):
@@ -126,7 +161,9 @@ class Estimator(ABC):
     def _initialise(self, y1: float, y2: float, y3: float) -> None:
         """The state at the first measurement."""
 
-    def cycle(self, cfg: NDArray[np.float64], y: NDArray[np.float64], out: NDArray[np.float64]) -> bool:
+    def cycle(
+        self, cfg: NDArray[np.float64], y: NDArray[np.float64], out: NDArray[np.float64]
+    ) -> bool:
         """Correct with the measured levels ``y`` (m), then target and shift (:func:`._estimator_jit.ekf_cycle`).
 
         ``cfg`` comes from :func:`cycle_config`; ``out`` (:data:`._estimator_jit.N_OUT`
@@ -164,20 +201,33 @@ class EkfEstimator(Estimator):
     def __init__(self, params: PlantParams, period: float, settings: EstimatorSettings) -> None:
         super().__init__(params, period, jit.N_EKF)
         self.settings = s = settings
-        self.buf[jit.EKF_SETTINGS:] = (s.r_std ** 2, s.q_level ** 2, s.q_param ** 2, -s.theta_limit, s.theta_limit)
+        self.buf[jit.EKF_SETTINGS :] = (
+            s.r_std**2,
+            s.q_level**2,
+            s.q_param**2,
+            -s.theta_limit,
+            s.theta_limit,
+        )
         self._cycle, self._predict = jit.ekf_cycle, jit.ekf_predict
 
     def _initialise(self, y1: float, y2: float, y3: float) -> None:
         """The levels as measured, no parameter error, the configured uncertainties."""
         s = self.settings
         self.buf[0:6] = (y1, y2, y3, 0.0, 0.0, 0.0)
-        self.buf[jit.EKF_P:jit.EKF_P + 36] = np.diag([s.r_std ** 2] * 3 + [s.p0_param ** 2] * 3).ravel()
+        self.buf[jit.EKF_P : jit.EKF_P + 36] = np.diag(
+            [s.r_std**2] * 3 + [s.p0_param**2] * 3
+        ).ravel()
 
     def model_params(self) -> PlantParams:
         t1, t2, t3 = self.disturbances()
         p = self.params
-        return PlantParams(**{**p.to_dict(), "kq": p.kq * (1.0 + t1),
-                              "C": [p.C[0], p.C[1] * (1.0 + t2), p.C[2] * (1.0 + t3)]})
+        return PlantParams(
+            **{
+                **p.to_dict(),
+                "kq": p.kq * (1.0 + t1),
+                "C": [p.C[0], p.C[1] * (1.0 + t2), p.C[2] * (1.0 + t3)],
+            }
+        )
 
 
 class LowpassEstimator(Estimator):
@@ -194,19 +244,26 @@ class LowpassEstimator(Estimator):
 
 
 def cycle_config(
-    ref: Equilibrium, params: PlantParams, h_limit: float, point: Equilibrium, band_u: float, band_h: float
+    ref: Equilibrium,
+    params: PlantParams,
+    h_limit: float,
+    point: Equilibrium,
+    band_u: float,
+    band_h: float,
 ) -> NDArray[np.float64]:
     """The settings vector of :meth:`Estimator.cycle`: set point ``ref``, limits, design point ``point``, band."""
     cfg = np.empty(jit.N_CFG)
     cfg[jit.CFG_TANK] = ref.tank
-    cfg[jit.CFG_R:jit.CFG_R + 3] = ref.h
+    cfg[jit.CFG_R : jit.CFG_R + 3] = ref.h
     cfg[jit.CFG_UMIN], cfg[jit.CFG_UMAX], cfg[jit.CFG_HLIM] = params.u_min, params.u_max, h_limit
-    cfg[jit.CFG_D:jit.CFG_D + 3] = point.h
+    cfg[jit.CFG_D : jit.CFG_D + 3] = point.h
     cfg[jit.CFG_UD], cfg[jit.CFG_BAND_U], cfg[jit.CFG_BAND_H] = point.u, band_u, band_h
     return cfg
 
 
-def make_estimator(settings: EstimatorSettings, params: PlantParams, period: float) -> Estimator | None:
+def make_estimator(
+    settings: EstimatorSettings, params: PlantParams, period: float
+) -> Estimator | None:
     """The estimator of ``settings.kind`` on the model ``params`` at loop period ``period`` (None for ``none``)."""
     if settings.kind is EstimatorKind.EKF:
         return EkfEstimator(params, period, settings)

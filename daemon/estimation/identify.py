@@ -242,7 +242,9 @@ def log_data(log: Log, index: int = 0) -> LogData:
         skipped_invalid=len(steps) - used - short,
         skipped_short=short,
         simulated_plant=dict(simulated) if isinstance(simulated, Mapping) else None,
-        plant_changes=tuple(float(ev["t"]) for ev in log.events if ev.get("kind") == "plant_change"),
+        plant_changes=tuple(
+            float(ev["t"]) for ev in log.events if ev.get("kind") == "plant_change"
+        ),
     )
 
 
@@ -251,14 +253,20 @@ def parse_fit(text: str) -> tuple[str, ...]:
     names = tuple(s.strip() for s in text.split(",") if s.strip())
     allowed = ", ".join(FIT_NAMES)
     if not names:
-        raise ConfigError(f"--fit {text!r} names no parameter; give some of {allowed}, e.g. --fit C1,C2,C3,kq")
+        raise ConfigError(
+            f"--fit {text!r} names no parameter; give some of {allowed}, e.g. --fit C1,C2,C3,kq"
+        )
     unknown = [n for n in names if n not in FIT_NAMES]
     if unknown:
-        raise ConfigError(f"--fit {text!r}: unknown parameter(s) {', '.join(map(repr, unknown))}; "
-                          f"choose from {allowed} (names are case-sensitive)")
+        raise ConfigError(
+            f"--fit {text!r}: unknown parameter(s) {', '.join(map(repr, unknown))}; "
+            f"choose from {allowed} (names are case-sensitive)"
+        )
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
-        raise ConfigError(f"--fit {text!r} names {', '.join(repeated)} more than once; name each parameter once")
+        raise ConfigError(
+            f"--fit {text!r} names {', '.join(repeated)} more than once; name each parameter once"
+        )
     return names
 
 
@@ -285,7 +293,12 @@ def start_plant(config: Path | None, logs: Sequence[LogData]) -> tuple[PlantPara
 
 @numba.njit(cache=JIT_CACHE)
 def _simulate(
-    h0: FloatArray, starts: NDArray[np.int64], t: FloatArray, u: FloatArray, substep: float, pp: FloatArray
+    h0: FloatArray,
+    starts: NDArray[np.int64],
+    t: FloatArray,
+    u: FloatArray,
+    substep: float,
+    pp: FloatArray,
 ) -> FloatArray:
     """Levels of every segment (rows ``starts[s]:starts[s+1]``), each from its start ``h0[s]``."""
     pt = _model_jit.unpack(pp)
@@ -325,11 +338,15 @@ class _Stacked:
         return _Stacked(np.array([0, b - a], dtype=np.int64), self.t[a:b], self.u[a:b], self.h[a:b])
 
 
-def simulate(p: PlantParams, segments: Sequence[Segment], h0: FloatArray | None = None) -> list[FloatArray]:
+def simulate(
+    p: PlantParams, segments: Sequence[Segment], h0: FloatArray | None = None
+) -> list[FloatArray]:
     """Simulated levels of each segment under ``p``, from ``h0`` (shape (S, 3); default the measured starts)."""
     st = _Stacked.of(segments)
     starts = np.array([s.h[0] for s in segments]) if h0 is None else np.asarray(h0, dtype=float)
-    out = _simulate(np.ascontiguousarray(starts), st.starts, st.t, st.u, _SUBSTEP_S, _model_jit.pack(p))
+    out = _simulate(
+        np.ascontiguousarray(starts), st.starts, st.t, st.u, _SUBSTEP_S, _model_jit.pack(p)
+    )
     return [out[a:b] for a, b in zip(st.starts[:-1], st.starts[1:])]
 
 
@@ -430,7 +447,9 @@ class _Blocks:
     def part(self, a: int, b: int) -> tuple[_Blocks, slice]:
         """The blocks of samples ``a:b`` (one segment), re-indexed, and their rows in the residual vector."""
         i, j = np.searchsorted(self.idx, [a, b])
-        return _Blocks(self.idx[i:j] - a, self.weight[i:j], self.measured[i:j]), slice(3 * int(i), 3 * int(j))
+        return _Blocks(self.idx[i:j] - a, self.weight[i:j], self.measured[i:j]), slice(
+            3 * int(i), 3 * int(j)
+        )
 
 
 class _Problem:
@@ -440,19 +459,25 @@ class _Problem:
         self.segments = [s for d in logs for s in d.segments]
         self.st = _Stacked.of(self.segments)
         self.blocks = _Blocks.of(self.st)
-        self.parts = [(self.st.part(s), *self.blocks.part(int(a), int(b)))
-                      for s, (a, b) in enumerate(zip(self.st.starts[:-1], self.st.starts[1:]))]
+        self.parts = [
+            (self.st.part(s), *self.blocks.part(int(a), int(b)))
+            for s, (a, b) in enumerate(zip(self.st.starts[:-1], self.st.starts[1:]))
+        ]
         self.names = tuple(names)
         self.start = start
         v0 = np.array([_get(start, n) for n in names])
-        fallback = np.array([0.1 if n == "u0" else 0.5 if n.startswith("alpha") else 1e-4 for n in names])
+        fallback = np.array(
+            [0.1 if n == "u0" else 0.5 if n.startswith("alpha") else 1e-4 for n in names]
+        )
         self.scale = np.where(np.abs(v0) > 0, np.abs(v0), fallback)
         self.p = len(names)
         h0 = np.array([s.h[0] for s in self.segments]).clip(0.0, start.hmax)
         lo, hi = zip(*(_bounds(n, start, sc) for n, sc in zip(names, self.scale)))
         self.lower = np.concatenate([lo, np.zeros(h0.size)])
         self.upper = np.concatenate([hi, np.full(h0.size, start.hmax / _LEVEL_SCALE)])
-        self.z0 = np.clip(np.concatenate([v0 / self.scale, h0.ravel() / _LEVEL_SCALE]), self.lower, self.upper)
+        self.z0 = np.clip(
+            np.concatenate([v0 / self.scale, h0.ravel() / _LEVEL_SCALE]), self.lower, self.upper
+        )
 
     def plant(self, z: FloatArray) -> PlantParams:
         return _with(self.start, self.names, z[: self.p] * self.scale)
@@ -460,7 +485,9 @@ class _Problem:
     def h0(self, z: FloatArray) -> FloatArray:
         return np.ascontiguousarray(z[self.p :].reshape(-1, 3) * _LEVEL_SCALE)
 
-    def levels(self, z: FloatArray, st: _Stacked | None = None, h0: FloatArray | None = None) -> FloatArray:
+    def levels(
+        self, z: FloatArray, st: _Stacked | None = None, h0: FloatArray | None = None
+    ) -> FloatArray:
         """Simulated levels at every sample (of ``st``, default all segments)."""
         st = self.st if st is None else st
         h0 = self.h0(z) if h0 is None else h0
@@ -502,7 +529,10 @@ class _Problem:
         for i in range(self.p):
             J[:, i] = self._diff(z, i, full, base, central)
         for s, (st, blocks, rows) in enumerate(self.parts):
-            def seg(zz: FloatArray, s: int = s, st: _Stacked = st, blocks: _Blocks = blocks) -> FloatArray:
+
+            def seg(
+                zz: FloatArray, s: int = s, st: _Stacked = st, blocks: _Blocks = blocks
+            ) -> FloatArray:
                 return blocks.outputs(self.levels(zz, st, self.h0(zz)[s : s + 1])).ravel()
 
             for c in range(3):
@@ -563,28 +593,42 @@ def _experiment_hint(logs: Sequence[LogData], weak: Sequence[str]) -> str:
     """What kind of log would excite the weak parameters, judged from the logs' inputs and levels."""
     segs = [s for d in logs for s in d.segments]
     running = np.concatenate([s.u[s.u > 0] for s in segs]) if segs else np.zeros(0)
-    values = np.unique(np.round(running / _INPUT_RESOLUTION_V)) * _INPUT_RESOLUTION_V if running.size else running
+    values = (
+        np.unique(np.round(running / _INPUT_RESOLUTION_V)) * _INPUT_RESOLUTION_V
+        if running.size
+        else running
+    )
     h = np.concatenate([s.h for s in segs]) if segs else np.zeros((0, 3))
     # the 1-99 % range: measurement noise alone does not make a transient
     spread = float(np.max(np.diff(np.percentile(h, [1, 99], axis=0), axis=0))) if h.size else 0.0
     hints = []
     if {"kq", "u0"} & set(weak) and values.size <= 1:
         u_text = f"u = {values[0]:.4f} V" if values.size else "no running pump"
-        hints.append(f"the input takes one value ({u_text}), so kq and u0 enter only as the inflow kq*(u - u0): "
-                     "record a run whose input takes several values (set point steps, as in scenario S1)")
+        hints.append(
+            f"the input takes one value ({u_text}), so kq and u0 enter only as the inflow kq*(u - u0): "
+            "record a run whose input takes several values (set point steps, as in scenario S1)"
+        )
     if spread < _STEADY_RANGE_M:
-        hints.append(f"the levels stay within {spread * 1e3:.1f} mm of one steady state: record a transient "
-                     "(a set point step, or a start away from the equilibrium, as in scenario S1)")
+        hints.append(
+            f"the levels stay within {spread * 1e3:.1f} mm of one steady state: record a transient "
+            "(a set point step, or a start away from the equilibrium, as in scenario S1)"
+        )
     if not hints:
-        hints.append("record a longer run with larger set point steps (several input values, levels moving "
-                     "over a wider range), or fit several logs jointly")
+        hints.append(
+            "record a longer run with larger set point steps (several input values, levels moving "
+            "over a wider range), or fit several logs jointly"
+        )
     return "; ".join(hints)
 
 
 def _combination(ident: _Identifiability, names: Sequence[str]) -> str:
     """The least determined combination of relative parameter changes, as text."""
     v = ident.vt[-1]
-    terms = [f"{c:+.2f}*d{n}/{n}" for c, n in sorted(zip(v, names), key=lambda cn: -abs(cn[0])) if abs(c) >= 0.1]
+    terms = [
+        f"{c:+.2f}*d{n}/{n}"
+        for c, n in sorted(zip(v, names), key=lambda cn: -abs(cn[0]))
+        if abs(c) >= 0.1
+    ]
     sd = ident.noise / ident.sv[-1] if ident.sv[-1] > 0 else math.inf
     return f"{' '.join(terms)} (relative standard error {_pct(sd)})"
 
@@ -593,8 +637,14 @@ def _pct(x: float) -> str:
     return "unbounded" if not math.isfinite(x) or x > 1e4 else f"{100 * x:.3g} %"
 
 
-def _refuse(J: FloatArray, z: FloatArray, names: Sequence[str], logs: Sequence[LogData], noise: float,
-            when: str) -> None:
+def _refuse(
+    J: FloatArray,
+    z: FloatArray,
+    names: Sequence[str],
+    logs: Sequence[LogData],
+    noise: float,
+    when: str,
+) -> None:
     """Raise :class:`NotIdentifiable` if some fitted parameter is not determined by the data.
 
     ``J`` is the Jacobian in the optimiser's variables ``z`` (parameters first); its
@@ -609,8 +659,11 @@ def _refuse(J: FloatArray, z: FloatArray, names: Sequence[str], logs: Sequence[L
         return
     suggest = _suggest(Jrel, names, noise)
     sds = ", ".join(f"{names[i]} {_pct(ident.rel_sd[i])}" for i in ident.weak())
-    fit_text = (f"fit only what they determine: --fit {','.join(suggest)} (the others stay at their start values)"
-                if suggest else "none of the requested parameters is determined")
+    fit_text = (
+        f"fit only what they determine: --fit {','.join(suggest)} (the others stay at their start values)"
+        if suggest
+        else "none of the requested parameters is determined"
+    )
     raise NotIdentifiable(
         f"the log(s) do not excite {', '.join(weak)} enough to identify {'it' if len(weak) == 1 else 'them'} "
         f"(at the {when} point): relative standard error {sds} at a residual noise of {noise * 1e3:.2g} mm "
@@ -646,8 +699,18 @@ def identify(
     def jac(z: FloatArray) -> FloatArray:  # the solver's first Jacobian is the one just checked
         return J0 if np.array_equal(z, prob.z0) else prob.jacobian(z)
 
-    res = least_squares(prob.residuals, prob.z0, jac=jac, bounds=(prob.lower, prob.upper),
-                        method="trf", x_scale=1.0, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+    res = least_squares(
+        prob.residuals,
+        prob.z0,
+        jac=jac,
+        bounds=(prob.lower, prob.upper),
+        method="trf",
+        x_scale=1.0,
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
+        max_nfev=200,
+    )
     z = res.x
     r = prob.residuals(z)
     J = prob.jacobian(z, central=True)
@@ -706,7 +769,12 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
     a log has none); ``iterations`` counts the solver's residual evaluations.
     """
     params = {
-        n: {"value": float(v), "stderr": float(s), "start": float(v0), "rel_stderr": _finite(s / abs(v)) if v else None}
+        n: {
+            "value": float(v),
+            "stderr": float(s),
+            "start": float(v0),
+            "rel_stderr": _finite(s / abs(v)) if v else None,
+        }
         for n, v, s, v0 in zip(fit.names, fit.values, fit.stderr, fit.start)
     }
     return {
@@ -716,8 +784,10 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
         "true_levels_rms_m": fit.true_levels_rms_m,
         "condition": _finite(fit.condition),
         "singular_values": [float(x) for x in fit.singular_values],
-        "correlation": {a: {b: float(fit.correlation[i, j]) for j, b in enumerate(fit.names)}
-                        for i, a in enumerate(fit.names)},
+        "correlation": {
+            a: {b: float(fit.correlation[i, j]) for j, b in enumerate(fit.names)}
+            for i, a in enumerate(fit.names)
+        },
         "n_samples": fit.n_samples,
         "n_segments": fit.n_segments,
         "iterations": fit.iterations,
@@ -726,9 +796,15 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
         "start_source": fit.start_source,
         "solver": fit.message,
         "logs": [
-            {"path": str(d.path), "samples": d.samples, "segments": len(d.segments),
-             "skipped_invalid": d.skipped_invalid, "skipped_short": d.skipped_short,
-             "simulated_plant": d.simulated_plant, "plant_changes_t": list(d.plant_changes)}
+            {
+                "path": str(d.path),
+                "samples": d.samples,
+                "segments": len(d.segments),
+                "skipped_invalid": d.skipped_invalid,
+                "skipped_short": d.skipped_short,
+                "simulated_plant": d.simulated_plant,
+                "plant_changes_t": list(d.plant_changes),
+            }
             for d in fit.logs
         ],
         "plant": fit.plant.to_dict(),
@@ -743,10 +819,12 @@ def _toml_value(v: Any) -> str:
 
 def plant_toml(fit: Fit) -> str:
     """A ``[plant]`` table with the fitted values (the rest from the start), for a configuration file."""
-    lines = [f"# fitted by tankd identify from {', '.join(d.path.name for d in fit.logs)}",
-             f"# start: {fit.start_source}; residual RMS {fit.residual_rms_m * 1e3:.4g} mm",
-             "# standard errors: " + ", ".join(f"{n} {s:.3g}" for n, s in zip(fit.names, fit.stderr)),
-             "[plant]"]
+    lines = [
+        f"# fitted by tankd identify from {', '.join(d.path.name for d in fit.logs)}",
+        f"# start: {fit.start_source}; residual RMS {fit.residual_rms_m * 1e3:.4g} mm",
+        "# standard errors: " + ", ".join(f"{n} {s:.3g}" for n, s in zip(fit.names, fit.stderr)),
+        "[plant]",
+    ]
     lines += [f"{k} = {_toml_value(v)}" for k, v in fit.plant.to_dict().items()]
     return "\n".join(lines) + "\n"
 
@@ -755,10 +833,21 @@ def format_report(fit: Fit) -> str:
     """The fit for people: one row per parameter, then the fit's figures."""
     rows = [("parameter", "start", "fitted", "std. error", "rel. error", "change")]
     for n, v0, v, s in zip(fit.names, fit.start, fit.values, fit.stderr):
-        rows.append((n, f"{v0:.6g}", f"{v:.6g}", f"{s:.3g}", f"{100 * s / abs(v):.3g} %" if v else "-",
-                     f"{100 * (v / v0 - 1):+.3f} %" if v0 else "-"))
+        rows.append(
+            (
+                n,
+                f"{v0:.6g}",
+                f"{v:.6g}",
+                f"{s:.3g}",
+                f"{100 * s / abs(v):.3g} %" if v else "-",
+                f"{100 * (v / v0 - 1):+.3f} %" if v0 else "-",
+            )
+        )
     widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in rows]
+    lines = [
+        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+        for r in rows
+    ]
     lines.insert(1, "-" * len(lines[0]))
     corr = np.abs(fit.correlation - np.eye(len(fit.names)))
     i, j = np.unravel_index(int(np.argmax(corr)), corr.shape) if corr.size > 1 else (0, 0)
@@ -770,7 +859,9 @@ def format_report(fit: Fit) -> str:
         f"{fit.iterations} evaluations in {fit.time_s:.2f} s; start: {fit.start_source}",
     ]
     if corr.size > 1:
-        lines.append(f"strongest correlation: {fit.names[i]} / {fit.names[j]} {fit.correlation[i, j]:+.3f}")
+        lines.append(
+            f"strongest correlation: {fit.names[i]} / {fit.names[j]} {fit.correlation[i, j]:+.3f}"
+        )
     return "\n".join(lines)
 
 
@@ -782,12 +873,16 @@ def plot_fit(fit: Fit, path: Path) -> Path:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ConfigError("--plot needs matplotlib: install it with pip install 'tankd[plot]'") from None
+        raise ConfigError(
+            "--plot needs matplotlib: install it with pip install 'tankd[plot]'"
+        ) from None
     segments = [s for d in fit.logs for s in d.segments]
     fitted = simulate(fit.plant, segments, fit.h0)
     started = simulate(fit.start_plant, segments, fit.h0)
     n_logs = len(fit.logs)
-    fig, axes = plt.subplots(2 * n_logs, 1, figsize=(9, 5.5 * n_logs), constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(
+        2 * n_logs, 1, figsize=(9, 5.5 * n_logs), constrained_layout=True, squeeze=False
+    )
     colours = ["tab:blue", "tab:orange", "tab:green"]
     for li, d in enumerate(fit.logs):
         ax_h, ax_u = axes[2 * li, 0], axes[2 * li + 1, 0]
@@ -797,14 +892,24 @@ def plot_fit(fit: Fit, path: Path) -> Path:
             if seg.log != li:
                 continue
             for c in range(3):
-                for levels, style, what in ((seg.h, {"lw": 0.6, "alpha": 0.6}, "measured"),
-                                            (lf, {"lw": 1.2, "ls": "--"}, "fitted"),
-                                            (ls, {"lw": 0.8, "ls": ":"}, "start")):
-                    ax_h.plot(seg.t, levels[:, c], color=colours[c], label=None if labelled else f"H{c + 1} {what}",
-                              **style)
+                for levels, style, what in (
+                    (seg.h, {"lw": 0.6, "alpha": 0.6}, "measured"),
+                    (lf, {"lw": 1.2, "ls": "--"}, "fitted"),
+                    (ls, {"lw": 0.8, "ls": ":"}, "start"),
+                ):
+                    ax_h.plot(
+                        seg.t,
+                        levels[:, c],
+                        color=colours[c],
+                        label=None if labelled else f"H{c + 1} {what}",
+                        **style,
+                    )
             labelled = True
             ax_u.step(seg.t, seg.u, where="post", color="k", lw=0.8)
-        ax_h.set(ylabel="level (m)", title=f"{d.path.name}: measured, fitted (--) and start (:) parameters")
+        ax_h.set(
+            ylabel="level (m)",
+            title=f"{d.path.name}: measured, fitted (--) and start (:) parameters",
+        )
         ax_u.set(ylabel="pump (V)", xlabel="t (s)")
         ax_h.legend(fontsize=7, ncol=3)
         for ax in (ax_h, ax_u):
@@ -823,16 +928,32 @@ def plot_fit(fit: Fit, path: Path) -> Path:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``tankd identify``."""
-    parser.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap", help="tankd MCAP log(s), fitted jointly")
-    parser.add_argument("--fit", default=",".join(DEFAULT_FIT), metavar="NAMES",
-                        help=f"comma-separated parameters to fit, from {', '.join(FIT_NAMES)} "
-                             f"(default {','.join(DEFAULT_FIT)}); the others stay at their start values")
-    parser.add_argument("--config", type=Path, metavar="FILE",
-                        help="take the starting guess from this file's [plant] (default: the first log's plant)")
+    parser.add_argument(
+        "logs", nargs="+", type=Path, metavar="LOG.mcap", help="tankd MCAP log(s), fitted jointly"
+    )
+    parser.add_argument(
+        "--fit",
+        default=",".join(DEFAULT_FIT),
+        metavar="NAMES",
+        help=f"comma-separated parameters to fit, from {', '.join(FIT_NAMES)} "
+        f"(default {','.join(DEFAULT_FIT)}); the others stay at their start values",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="take the starting guess from this file's [plant] (default: the first log's plant)",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.add_argument("--toml", type=Path, metavar="OUT", help="write the fitted [plant] table to OUT")
-    parser.add_argument("--plot", type=Path, metavar="FILE.png",
-                        help="save measured against simulated levels (needs matplotlib)")
+    parser.add_argument(
+        "--toml", type=Path, metavar="OUT", help="write the fitted [plant] table to OUT"
+    )
+    parser.add_argument(
+        "--plot",
+        type=Path,
+        metavar="FILE.png",
+        help="save measured against simulated levels (needs matplotlib)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -846,15 +967,26 @@ def main(args: argparse.Namespace) -> int:
     for d in data:
         if d.plant_changes:
             times = ", ".join(f"{t:g}" for t in d.plant_changes)
-            print(f"{d.path}: warning: the simulated plant's parameters change during this log (at t = {times} s): "
-                  "the fit finds one parameter set for the whole log", file=sys.stderr)
+            print(
+                f"{d.path}: warning: the simulated plant's parameters change during this log (at t = {times} s): "
+                "the fit finds one parameter set for the whole log",
+                file=sys.stderr,
+            )
     start, source = start_plant(args.config, data)
     try:
         fit = identify(data, names, start, source)
     except NotIdentifiable as exc:
         if args.json:
-            print(json.dumps({"error": str(exc), "unidentifiable": list(exc.names),
-                              "suggested_fit": list(exc.suggested_fit)}, indent=2))
+            print(
+                json.dumps(
+                    {
+                        "error": str(exc),
+                        "unidentifiable": list(exc.names),
+                        "suggested_fit": list(exc.suggested_fit),
+                    },
+                    indent=2,
+                )
+            )
         raise
     if args.toml is not None:
         try:

@@ -60,7 +60,11 @@ class OffsetFreeController(Controller):
     """``inner`` run on ``estimator``'s state and target (see the module docstring)."""
 
     def __init__(
-        self, inner: Controller, estimator: Estimator, settings: EstimatorSettings, h_limit: float,
+        self,
+        inner: Controller,
+        estimator: Estimator,
+        settings: EstimatorSettings,
+        h_limit: float,
         mode: DesignMode = DesignMode.NOW,
     ) -> None:
         self.inner = inner
@@ -68,11 +72,19 @@ class OffsetFreeController(Controller):
         self.estimator = estimator
         self.settings = settings
         self.h_limit = float(h_limit)
-        self._redesign = settings.redesign and inner.supports_redesign and mode is not DesignMode.SCRIPTED
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="tankd-design") if mode is DesignMode.THREAD else None
+        self._redesign = (
+            settings.redesign and inner.supports_redesign and mode is not DesignMode.SCRIPTED
+        )
+        self._executor = (
+            ThreadPoolExecutor(1, thread_name_prefix="tankd-design")
+            if mode is DesignMode.THREAD
+            else None
+        )
         self._sink: EventSink | None = None
         self._out = np.zeros(jit.N_OUT)
-        self._hf = self._out[jit.OUT_HF:jit.OUT_HF + 3]  # a view: the levels the inner controller gets
+        self._hf = self._out[
+            jit.OUT_HF : jit.OUT_HF + 3
+        ]  # a view: the levels the inner controller gets
         self._cfg = np.zeros(jit.N_CFG)
         self._interval = round(settings.redesign_interval_s / estimator.period)
         self._pending: tuple[PlantParams, Equilibrium, Any] | None = None
@@ -108,7 +120,9 @@ class OffsetFreeController(Controller):
             return None
         o = self._out.tolist()
         s = jit.OUT_S
-        return Estimate(list(self.estimator.levels()), list(self.estimator.disturbances()), o[s:s + 3], o[_US])
+        return Estimate(
+            list(self.estimator.levels()), list(self.estimator.disturbances()), o[s : s + 3], o[_US]
+        )
 
     def applied(self, u: float | None) -> None:
         self.estimator.predict(0.0 if u is None else u)
@@ -153,7 +167,9 @@ class OffsetFreeController(Controller):
         assert self._ref is not None
         s = self.settings
         self._point = point
-        self._cfg = cycle_config(self._ref, self.estimator.params, self.h_limit, point, s.redesign_du, s.redesign_dh)
+        self._cfg = cycle_config(
+            self._ref, self.estimator.params, self.h_limit, point, s.redesign_du, s.redesign_dh
+        )
 
     def _drop_adapted(self) -> None:
         if self._adapted is not None:
@@ -165,8 +181,13 @@ class OffsetFreeController(Controller):
         s = jit.OUT_S
         target = Equilibrium(h=(o[s], o[s + 1], o[s + 2]), u=o[_US], q=o[jit.OUT_QS], tank=ref.tank)
         params = self.estimator.model_params()
-        self._emit("redesign", f"target moved to {target.describe()}: re-design requested", phase="requested",
-                   h_target=list(target.h), u_target=target.u)
+        self._emit(
+            "redesign",
+            f"target moved to {target.describe()}: re-design requested",
+            phase="requested",
+            h_target=list(target.h),
+            u_target=target.u,
+        )
         if self._executor is not None:
             job: Any = self._executor.submit(self.inner.prepare_adapted, params, target)
         else:
@@ -183,8 +204,11 @@ class OffsetFreeController(Controller):
             error = job.exception()
             if error is not None:
                 self._pending = None
-                self._emit("fault", f"re-design failed, the design in force stays: {type(error).__name__}: {error}",
-                           problem="redesign")
+                self._emit(
+                    "fault",
+                    f"re-design failed, the design in force stays: {type(error).__name__}: {error}",
+                    problem="redesign",
+                )
                 return
         self._pending = None
         self._install(params, target)
@@ -194,9 +218,17 @@ class OffsetFreeController(Controller):
         self._wait = self._interval
         self._adapted = target
         self._use_point(target)
-        self._emit("redesign", f"design at {target.describe()} swapped in", phase="applied",
-                   h_target=list(target.h), u_target=target.u, q_target=target.q, tank=target.tank,
-                   params=params.to_dict(), design_key=self.inner.design_key(target))
+        self._emit(
+            "redesign",
+            f"design at {target.describe()} swapped in",
+            phase="applied",
+            h_target=list(target.h),
+            u_target=target.u,
+            q_target=target.q,
+            tank=target.tank,
+            params=params.to_dict(),
+            design_key=self.inner.design_key(target),
+        )
 
     def install(self, params: PlantParams, target: Equilibrium) -> None:
         """Compute and swap in the design at ``target`` on ``params`` now (replay of a logged re-design)."""
@@ -209,7 +241,11 @@ class OffsetFreeController(Controller):
 
 
 def with_estimator(
-    inner: Controller, settings: EstimatorSettings, params: PlantParams, period: float, h_limit: float,
+    inner: Controller,
+    settings: EstimatorSettings,
+    params: PlantParams,
+    period: float,
+    h_limit: float,
     mode: DesignMode = DesignMode.NOW,
 ) -> Controller:
     """``inner`` made offset-free by the estimator of ``settings`` (``inner`` itself for ``kind = "none"``).
