@@ -20,37 +20,45 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from daemon.config import ConfigError, check
+from daemon.config import ConfigError, Section, check, setting
 
 __all__ = ["ClusterSettings", "ClusterUnreachable", "open_client", "Progress", "resolve"]
 
 
 @dataclass(frozen=True)
-class ClusterSettings:
-    """The ``[cluster]`` table (also read from a campaign file).
+class ClusterSettings(Section):
+    """The ``[cluster]`` table (also read from a campaign file; one declaration per key
+    below)."""
 
-    Attributes:
-        scheduler: address of a running Dask scheduler (``tcp://host:8786``); empty
-            (default) starts a local cluster.
-        workers: worker processes of the local cluster; 0 (default) is one per core.
-        timeout_s: how long to try to reach the scheduler before giving up (s), default 10.
-        dashboard: address of the local cluster's dashboard, default ``":0"`` (a free port;
-            ``":8787"`` is Dask's usual one); ``""`` turns it off.
-    """
+    SECTION = "cluster"
 
-    scheduler: str = ""
-    workers: int = 0
-    timeout_s: float = 10.0
-    dashboard: str = ":0"
+    scheduler: str = setting(
+        "",
+        flag="--scheduler",
+        allowed="an address such as 'tcp://host:8786', or empty for a local cluster",
+        doc='a running scheduler, "tcp://host:8786"; "" = a local cluster',
+    )
+    workers: int = setting(
+        0,
+        lo=0,
+        flag="--workers",
+        allowed="0 (one per core) or a number of processes >= 1",
+        doc="worker processes of the local cluster, 0 = one per core",
+    )
+    timeout_s: float = setting(
+        10.0,
+        lo=0,
+        lo_open=True,
+        unit="s",
+        allowed="a time in seconds > 0",
+        doc="give up reaching the scheduler after this long (exit 2)",
+    )
+    dashboard: str = setting(
+        ":0", doc='the local cluster\'s dashboard: ":0" a free port, ":8787" Dask\'s usual, "" off'
+    )
 
-    def __post_init__(self) -> None:
-        check(
-            self.workers >= 0,
-            "cluster.workers",
-            self.workers,
-            "0 (one per core) or a number of processes >= 1",
-        )
-        check(self.timeout_s > 0, "cluster.timeout_s", self.timeout_s, "a time in seconds > 0")
+    def validate(self) -> None:
+        """A scheduler address names its port."""
         check(
             not self.scheduler or ":" in self.scheduler,
             "cluster.scheduler",

@@ -25,7 +25,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
-from daemon.config import ConfigError, check
+from daemon.config import ConfigError, Section, check, setting
 from daemon.logschema import (
     EVENT_SCHEMA,
     EVENT_SCHEMA_NAME,
@@ -67,44 +67,46 @@ _CALL_TIMEOUT_S = 300.0
 
 
 @dataclass(frozen=True)
-class LiveSettings:
-    """The ``[live]`` table.
+class LiveSettings(Section):
+    """The ``[live]`` table: the Foxglove live view over WebSocket (one declaration per key
+    below)."""
 
-    Attributes:
-        enabled: serve the live view, default false (``--live [HOST:]PORT`` turns it on).
-        host: address to listen on, default ``"127.0.0.1"`` (this host only; another
-            address is logged as a warning at start).
-        port: TCP port, default 8765 (0: any free port, logged at start).
-        max_rate_hz: at most this many ``/tank/step`` messages per second to the clients;
-            0 (default) sends every step. Events are never thinned.
-        allow_commands: let clients change the set point through the ``/tank/setpoint``
-            service, default false (the service then refuses every call).
-        backlog: messages queued per client before its oldest are dropped, default 1024:
-            the bound on what a slow or stalled client costs in memory.
-    """
+    SECTION = "live"
 
-    enabled: bool = False
-    host: str = "127.0.0.1"
-    port: int = 8765
-    max_rate_hz: float = 0.0
-    allow_commands: bool = False
-    backlog: int = 1024
+    enabled: bool = setting(False, doc="serve it; --live [HOST:]PORT turns it on there")
+    host: str = setting(
+        "127.0.0.1",
+        allowed="an address of this host, e.g. '127.0.0.1'",
+        doc="listen address: this host only; any other is logged as a warning (no authentication)",
+    )
+    port: int = setting(
+        8765,
+        lo=0,
+        hi=65535,
+        allowed="a TCP port 1..65535 (0: any free port)",
+        doc="TCP port (0 = any free port, logged at start); Foxglove: ws://HOST:PORT",
+    )
+    max_rate_hz: float = setting(
+        0.0,
+        lo=0,
+        unit="Hz",
+        allowed="0 (every step) or a rate in Hz > 0",
+        doc="at most this many /tank/step messages per second to the clients; 0 = every "
+        "step (events are never thinned)",
+    )
+    allow_commands: bool = setting(
+        False, doc="let clients change the set point through the /tank/setpoint service"
+    )
+    backlog: int = setting(
+        1024,
+        lo=1,
+        allowed="a number of messages >= 1",
+        doc="messages queued per client; a slow client loses its oldest beyond this",
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
+        """An empty address is no address."""
         check(bool(self.host), "live.host", self.host, "an address of this host, e.g. '127.0.0.1'")
-        check(
-            0 <= self.port <= 65535,
-            "live.port",
-            self.port,
-            "a TCP port 1..65535 (0: any free port)",
-        )
-        check(
-            self.max_rate_hz >= 0,
-            "live.max_rate_hz",
-            self.max_rate_hz,
-            "0 (every step) or a rate in Hz > 0",
-        )
-        check(self.backlog >= 1, "live.backlog", self.backlog, "a number of messages >= 1")
 
 
 def apply_live_flag(table: dict[str, Any], value: str | None) -> None:

@@ -50,7 +50,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
-from daemon.config import check
+from daemon.config import Section, check, setting
 from daemon.control.base import Controller, Estimate
 from daemon.metrics import Histogram, TrackingSums
 from daemon.model import Equilibrium, PlantParams, clamp_command
@@ -82,62 +82,97 @@ _OVERFLOW = int(Status.OVERFLOW)
 
 
 @dataclass(frozen=True)
-class LoopSettings:
-    """The ``[loop]`` table.
+class LoopSettings(Section):
+    """The ``[loop]`` table: the period, the tick source and the interlocks (one declaration
+    per key below: its default, bounds, unit and description)."""
 
-    Attributes:
-        period: loop period Ts (s), default 0.01 (100 Hz); 0.0001 .. 1.
-        fast: run without sleeping on virtual time (the FMU, or a lock-step board emulator),
-            default false.
-        tick: ``"thread"`` (default: precise absolute sleeps in a real-time thread) or
-            ``"asyncio"`` (``asyncio.sleep`` on the event loop; imprecise, for comparison).
-        spin_us: the thread sleeps until this long before a deadline, then spins (µs);
-            0 .. period fixes it; -1 (default) learns it: the loop measures its own
-            wake-up latency and spins just enough to meet ``lateness_target_us``. The
-            spin covers the wake-up latency of the sleep, and at 100 Hz each 100 µs of
-            spin costs 1 % of a core.
-        lateness_target_us: with the adaptive spin, the p99 wake-up lateness (µs) it
-            aims at, default 100; 1 .. period.
-        realtime_priority: SCHED_FIFO priority of the loop thread, 1..99, or 0 (default)
-            for the normal scheduler; needs CAP_SYS_NICE (the systemd unit grants it).
-        switch_interval_us: Python's thread switch interval in real time (µs), default 200:
-            the longest the woken loop thread waits for the interpreter lock while another
-            thread (recorder, event loop) holds it; 0 keeps Python's 5000.
-        high_limit: level (m) at or above which the pump is stopped, default 0.34.
-        hysteresis: control resumes once every level is below ``high_limit - hysteresis``
-            (m), default 0.01.
-        hold_cycles: bad readings during which the last valid command is held, default 10;
-            then the pump is stopped.
-        fault_timeout_s: bad cycles lasting this long (s) end the run with exit code 3,
-            default 5.
-        level_min, level_max: readings outside this range (m) are invalid, default
-            -0.01 .. 0.40.
-        stuck_cycles: a channel that repeats the same value this many cycles is faulty;
-            0 (default) turns the check off (a quantised sensor may legitimately repeat).
-    """
+    SECTION = "loop"
 
-    period: float = 0.01
-    fast: bool = False
-    tick: Literal["thread", "asyncio"] = "thread"
-    spin_us: float = -1.0
-    lateness_target_us: float = 100.0
-    realtime_priority: int = 0
-    switch_interval_us: float = 200.0
-    high_limit: float = 0.34
-    hysteresis: float = 0.01
-    hold_cycles: int = 10
-    fault_timeout_s: float = 5.0
-    level_min: float = -0.01
-    level_max: float = 0.40
-    stuck_cycles: int = 0
+    period: float = setting(
+        0.01,
+        lo=1e-4,
+        hi=1.0,
+        unit="s",
+        doc="Ts (s), 0.0001 .. 1",
+        allowed="a period in seconds in [0.0001, 1]",
+    )
+    fast: bool = setting(
+        False,
+        flag="--fast",
+        doc="no sleeping, virtual time: the FMU, or a lock-step board at loop.period (INFO)",
+    )
+    tick: Literal["thread", "asyncio"] = setting(
+        "thread",
+        doc='"thread": absolute clock_nanosleep deadlines in a real-time thread; "asyncio": '
+        "naive, for comparison",
+    )
+    spin_us: float = setting(
+        -1.0,
+        unit="µs",
+        doc="spin before each deadline (µs): -1 = learned from the measured wake-up latency, "
+        "or fixed 0 .. period; each 100 µs of spin at 100 Hz costs 1 % of a core",
+    )
+    lateness_target_us: float = setting(
+        100.0, unit="µs", doc="the learned spin aims at this p99 wake-up lateness (µs)"
+    )
+    realtime_priority: int = setting(
+        0,
+        lo=0,
+        hi=99,
+        allowed="0 (off) or 1..99",
+        doc="SCHED_FIFO priority of the loop thread (1..99), 0 = normal scheduler (the "
+        "default); needs CAP_SYS_NICE, which deploy/tankd.service grants; without it: a "
+        "warning, normal scheduler",
+    )
+    switch_interval_us: float = setting(
+        200.0,
+        lo=10,
+        hi=100_000,
+        also=(0,),
+        unit="µs",
+        allowed="0 (Python's default) or 10 .. 100000 µs",
+        doc="Python's thread switch interval in real time (µs): the longest the woken loop "
+        "thread waits for the interpreter lock; 0 = Python's 5000",
+    )
+    high_limit: float = setting(
+        0.34,
+        lo=0,
+        lo_open=True,
+        unit="m",
+        allowed="a level in metres > 0",
+        doc="any level at or above this (m) stops the pump ...",
+    )
+    hysteresis: float = setting(
+        0.01, unit="m", doc="... until every level is below high_limit - hysteresis (m)"
+    )
+    hold_cycles: int = setting(
+        10,
+        lo=0,
+        allowed="a whole number of cycles >= 0",
+        doc="bad readings during which the last valid command is held, then the pump stops",
+    )
+    fault_timeout_s: float = setting(
+        5.0,
+        lo=0,
+        lo_open=True,
+        unit="s",
+        allowed="a time in seconds > 0",
+        doc="bad cycles for this long (s) end the run with exit code 3 (systemd restarts)",
+    )
+    level_min: float = setting(
+        -0.01, unit="m", doc="readings outside [level_min, level_max] (m) are invalid"
+    )
+    level_max: float = setting(0.40, unit="m", doc="the upper end of the valid readings (m)")
+    stuck_cycles: int = setting(
+        0,
+        lo=0,
+        allowed="0 (off) or a number of cycles",
+        doc="a channel repeating one value this many cycles is faulty; 0 = off (a quantised "
+        "sensor may legitimately repeat)",
+    )
 
-    def __post_init__(self) -> None:
-        check(
-            1e-4 <= self.period <= 1.0,
-            "loop.period",
-            self.period,
-            "a period in seconds in [0.0001, 1]",
-        )
+    def validate(self) -> None:
+        """The bounds that depend on the period, the high limit and the level range."""
         check(
             self.spin_us == -1.0 or 0.0 <= self.spin_us <= self.period * 1e6,
             "loop.spin_us",
@@ -151,35 +186,10 @@ class LoopSettings:
             "a lateness in µs from 1 to the period",
         )
         check(
-            0 <= self.realtime_priority <= 99,
-            "loop.realtime_priority",
-            self.realtime_priority,
-            "0 (off) or 1..99",
-        )
-        check(
-            self.switch_interval_us == 0 or 10 <= self.switch_interval_us <= 100_000,
-            "loop.switch_interval_us",
-            self.switch_interval_us,
-            "0 (Python's default) or 10 .. 100000 µs",
-        )
-        check(self.high_limit > 0, "loop.high_limit", self.high_limit, "a level in metres > 0")
-        check(
             0 <= self.hysteresis < self.high_limit,
             "loop.hysteresis",
             self.hysteresis,
             "0 <= hysteresis < high_limit (m)",
-        )
-        check(
-            self.hold_cycles >= 0,
-            "loop.hold_cycles",
-            self.hold_cycles,
-            "a whole number of cycles >= 0",
-        )
-        check(
-            self.fault_timeout_s > 0,
-            "loop.fault_timeout_s",
-            self.fault_timeout_s,
-            "a time in seconds > 0",
         )
         check(
             self.level_min < self.level_max,
@@ -192,12 +202,6 @@ class LoopSettings:
             "loop.level_max",
             self.level_max,
             "at or above loop.high_limit",
-        )
-        check(
-            self.stuck_cycles >= 0,
-            "loop.stuck_cycles",
-            self.stuck_cycles,
-            "0 (off) or a number of cycles",
         )
 
 

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from daemon.config import check
+from daemon.config import Section, check, setting
 from daemon.logschema import EVENT_TOPIC
 
 if TYPE_CHECKING:
@@ -49,29 +49,28 @@ DURATION_BUCKETS_US = (5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 10
 
 
 @dataclass(frozen=True)
-class MetricsSettings:
-    """The ``[metrics]`` table.
+class MetricsSettings(Section):
+    """The ``[metrics]`` table: Prometheus ``/metrics`` (one declaration per key below)."""
 
-    Attributes:
-        enabled: serve ``/metrics``, default false.
-        host: address to listen on, default ``"127.0.0.1"`` (this host only; another
-            address is logged as a warning at start).
-        port: TCP port, default 9108 (0: any free port, logged at start).
-    """
+    SECTION = "metrics"
 
-    enabled: bool = False
-    host: str = "127.0.0.1"
-    port: int = 9108
+    enabled: bool = setting(False, doc="serve them")
+    host: str = setting(
+        "127.0.0.1",
+        doc="listen address: this host only; any other is logged as a warning (no authentication)",
+    )
+    port: int = setting(
+        9108,
+        lo=0,
+        hi=65535,
+        allowed="a TCP port 1..65535 (0: any free port)",
+        doc="TCP port (0 = any free port, logged at start)",
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
+        """An empty address is no address."""
         check(
             bool(self.host), "metrics.host", self.host, "an address of this host, e.g. '127.0.0.1'"
-        )
-        check(
-            0 <= self.port <= 65535,
-            "metrics.port",
-            self.port,
-            "a TCP port 1..65535 (0: any free port)",
         )
 
 

@@ -44,7 +44,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from daemon import __version__
-from daemon.config import ConfigError, check
+from daemon.config import ConfigError, Section, setting
 from daemon.logschema import (
     EVENT_KINDS,
     EVENT_SCHEMA,
@@ -76,86 +76,72 @@ _STEP, _EVENT, _ROTATE = 0, 1, 2
 
 
 @dataclass(frozen=True)
-class RecorderSettings:
-    """The ``[recorder]`` table.
+class RecorderSettings(Section):
+    """The ``[recorder]`` table: where and how the MCAP logs are written (one declaration per
+    key below).
 
-    Attributes:
-        dir: folder of the log files (created if missing), default ``logs``.
-        queue_size: records the queue holds before it drops (default 8192: 80 s at 100 Hz).
-        flush_interval_s: a chunk is closed and written at least this often (s), at most 1.0,
-            default 0.5: the bound on what a crash loses.
-        rotate_bytes: start a new file once the current one reaches this size (0: never).
-        rotate_s: start a new file once the current one is this old (s, 0: never), default
-            3600. The MCAP writer keeps one index entry per chunk in memory until the file
-            is finished (for the file's summary), and a chunk is closed every
-            ``flush_interval_s``: a file per hour bounds that memory in a service that
-            runs for months.
-        compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
-        chunk_size: a chunk is also closed when it reaches this many bytes (default 256 KiB).
-        when_full: ``"drop"`` (default: the loop never waits) or ``"wait"`` (the caller
-            waits for room: for fast mode on virtual time, where nothing is late).
-        fsync: also ``fsync`` the file at every flush, so that a power loss (not only a
-            crashed or killed process, which the flush alone covers) keeps what was flushed;
-            default false, since a slow disk then delays the writer.
-        retry_interval_s: after a write error (disk full, I/O error), try to open a new
-            file this often (s), default 5.
+    ``rotate_s`` bounds memory: the MCAP writer keeps one index entry per chunk until the file
+    is finished, and a chunk is closed every ``flush_interval_s``, so a file per hour bounds
+    that memory in a service that runs for months.
     """
 
-    dir: Path = Path("logs")
-    queue_size: int = 8192
-    flush_interval_s: float = 0.5
-    rotate_bytes: int = 0
-    rotate_s: float = 3600.0
-    compression: Literal["zstd", "lz4", "none"] = "zstd"
-    chunk_size: int = 256 * 1024
-    when_full: Literal["drop", "wait"] = "drop"
-    fsync: bool = False
-    retry_interval_s: float = 5.0
+    SECTION = "recorder"
 
-    def __post_init__(self) -> None:
-        check(self.queue_size >= 1, "recorder.queue_size", self.queue_size, "a whole number >= 1")
-        check(
-            0.0 < self.flush_interval_s <= 1.0,
-            "recorder.flush_interval_s",
-            self.flush_interval_s,
-            "a number of seconds in (0, 1.0]: a crash must lose at most 1 s of records",
-        )
-        check(
-            self.rotate_bytes >= 0,
-            "recorder.rotate_bytes",
-            self.rotate_bytes,
-            "0 (off) or a size in bytes > 0",
-        )
-        check(
-            self.rotate_s >= 0.0,
-            "recorder.rotate_s",
-            self.rotate_s,
-            "0 (off) or an age in seconds > 0",
-        )
-        check(
-            self.compression in _COMPRESSION,
-            "recorder.compression",
-            self.compression,
-            "'zstd', 'lz4' or 'none'",
-        )
-        check(
-            self.chunk_size >= 1024,
-            "recorder.chunk_size",
-            self.chunk_size,
-            "a size in bytes >= 1024",
-        )
-        check(
-            self.when_full in ("drop", "wait"),
-            "recorder.when_full",
-            self.when_full,
-            "'drop' or 'wait'",
-        )
-        check(
-            self.retry_interval_s > 0,
-            "recorder.retry_interval_s",
-            self.retry_interval_s,
-            "a time in seconds > 0",
-        )
+    dir: Path = setting(
+        Path("logs"), flag="--log-dir", doc="folder of the MCAP logs (created if missing)"
+    )
+    queue_size: int = setting(
+        8192,
+        lo=1,
+        allowed="a whole number >= 1",
+        doc="records queued before the recorder drops (and counts) them",
+    )
+    flush_interval_s: float = setting(
+        0.5,
+        lo=0.0,
+        lo_open=True,
+        hi=1.0,
+        unit="s",
+        allowed="a number of seconds in (0, 1.0]: a crash must lose at most 1 s of records",
+        doc="a chunk is written at least this often: what a crash can lose (<= 1 s)",
+    )
+    rotate_bytes: int = setting(
+        0,
+        lo=0,
+        allowed="0 (off) or a size in bytes > 0",
+        doc="start a new file at this size (0 = never); SIGHUP rotates too",
+    )
+    rotate_s: float = setting(
+        3600.0,
+        lo=0.0,
+        unit="s",
+        allowed="0 (off) or an age in seconds > 0",
+        doc="start a new file at this age in s (0 = never): bounds the MCAP index kept in memory",
+    )
+    compression: Literal["zstd", "lz4", "none"] = setting("zstd", doc='"zstd", "lz4" or "none"')
+    chunk_size: int = setting(
+        256 * 1024,
+        lo=1024,
+        allowed="a size in bytes >= 1024",
+        doc="a chunk is also closed at this many bytes",
+    )
+    when_full: Literal["drop", "wait"] = setting(
+        "drop", doc='"drop" (the loop never waits) or "wait"; fast mode waits unless set here'
+    )
+    fsync: bool = setting(
+        False,
+        doc="fsync at every flush so a power loss keeps what was flushed (a slow disk then "
+        "delays the writer)",
+    )
+    retry_interval_s: float = setting(
+        5.0,
+        lo=0,
+        lo_open=True,
+        unit="s",
+        allowed="a time in seconds > 0",
+        doc="after a write error (disk full, EIO): lost records are counted, a new file tried "
+        "this often (s)",
+    )
 
 
 def log_file_name(when: float, pid: int, n: int = 0) -> str:

@@ -27,10 +27,19 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from daemon.cluster import ClusterSettings
-from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
+from daemon.config import (
+    ConfigError,
+    Section,
+    check,
+    declaration,
+    load_section,
+    read_toml,
+    section_to_dict,
+    setting,
+)
 from daemon.control.registry import CONTROLLERS
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.live import LiveSettings, apply_live_flag
@@ -48,6 +57,8 @@ __all__ = [
     "default_socket_path",
     "DEFAULT_CONTROLLER",
 ]
+
+T = TypeVar("T")
 
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
@@ -67,7 +78,11 @@ _TABLES = (
 
 
 def default_socket_path() -> Path:
-    """``$RUNTIME_DIRECTORY/tankd.sock`` under systemd, else ``$XDG_RUNTIME_DIR/tankd.sock``, else ``/tmp/tankd-<uid>.sock``."""
+    """The control socket's default path.
+
+    ``$RUNTIME_DIRECTORY/tankd.sock`` under systemd, else ``$XDG_RUNTIME_DIR/tankd.sock``,
+    else ``/tmp/tankd-<uid>.sock``.
+    """
     for var in ("RUNTIME_DIRECTORY", "XDG_RUNTIME_DIR"):
         base = os.environ.get(var, "").split(":")[0]
         if base and os.path.isdir(base):
@@ -76,42 +91,82 @@ def default_socket_path() -> Path:
 
 
 @dataclass(frozen=True)
-class ServiceSettings:
-    """The ``[service]`` table.
+class ServiceSettings(Section):
+    """The ``[service]`` table: plant, scenario, control socket, notification, status line
+    (one declaration per key below)."""
 
-    Attributes:
-        plant: driver, ``"fmu"`` (default) or ``"serial"``.
-        scenario: ``"S1"`` (default), ``"S2"`` or ``"S3"``: start levels (FMU), set point
-            schedule and measurement noise (FMU, unless ``[driver.fmu]`` sets its own).
-        setpoint: a fixed set point (``"H3=0.20"`` or three levels) replacing the
-            scenario's schedule; empty (default) keeps the schedule.
-        duration: run length (s); -1 (default) takes the scenario's length, 0 runs until stopped.
-        socket: control socket path; empty (default) picks :func:`default_socket_path`.
-        socket_mode: permission bits of the socket as an octal string, default ``"0600"``.
-        notify: send systemd notifications when ``NOTIFY_SOCKET`` is set, default true.
-        status_line: ``"auto"`` (default: on a terminal, off under systemd), ``"on"``, ``"off"``.
-        status_interval_s: refresh period of the status line (s), default 0.25.
-        request_rate_hz: requests per second one control-socket connection may make
-            (a token bucket holding ``request_burst``), default 50; more are answered with
-            ``code: "rate_limited"``.
-        total_request_rate_hz: the same bound over all connections together, default 200.
-        request_burst: requests a connection (and, ×4, all of them) may make at once, default 10.
-    """
+    SECTION = "service"
 
-    plant: str = "fmu"
-    scenario: str = "S1"
-    setpoint: str = ""
-    duration: float = -1.0
-    socket: str = ""
-    socket_mode: str = "0600"
-    notify: bool = True
-    status_line: Literal["auto", "on", "off"] = "auto"
-    status_interval_s: float = 0.25
-    request_rate_hz: float = 50.0
-    total_request_rate_hz: float = 200.0
-    request_burst: int = 10
+    plant: str = setting(
+        "fmu",
+        flag="--plant",
+        doc='plant driver: "fmu" (simulated, FMI 2.0) or "serial" (MT-BOARD)',
+    )
+    scenario: str = setting(
+        "S1",
+        flag="--scenario",
+        doc="S1 step, S2 noisy step, S3 hold: start levels (FMU), schedule, noise (FMU, unless "
+        "[driver.fmu] sets its own)",
+    )
+    setpoint: str = setting(
+        "",
+        flag="--setpoint",
+        doc='a fixed set point ("H3=0.20" or "0.10,0.173,0.182") replacing the schedule',
+    )
+    duration: float = setting(
+        -1.0,
+        lo=0,
+        also=(-1.0,),
+        unit="s",
+        flag="--duration",
+        allowed="-1 (the scenario's length), 0 (until stopped) or a length in seconds > 0",
+        doc="run length in s: -1 = the scenario's (250 s), 0 = until stopped",
+    )
+    socket: str = setting(
+        "",
+        flag="--socket",
+        doc='control socket; "" = $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR or /tmp/tankd-<uid>.sock',
+    )
+    socket_mode: str = setting(
+        "0600",
+        allowed="an octal permission string such as '0600'",
+        doc="permission bits of the control socket (octal string)",
+    )
+    notify: bool = setting(
+        True,
+        doc="systemd notifications (READY, WATCHDOG, STATUS, STOPPING) when NOTIFY_SOCKET is set",
+    )
+    status_line: Literal["auto", "on", "off"] = setting(
+        "auto", doc='live status line: "auto" (a terminal, not under systemd), "on", "off"'
+    )
+    status_interval_s: float = setting(
+        0.25,
+        lo=0,
+        lo_open=True,
+        unit="s",
+        allowed="a time in seconds > 0",
+        doc="status line refresh period (s)",
+    )
+    request_rate_hz: float = setting(
+        50.0,
+        lo=0,
+        lo_open=True,
+        unit="requests/s",
+        allowed="a rate in requests/s > 0",
+        doc="control-socket requests/s per connection (token bucket of request_burst); more: "
+        '"rate_limited"',
+    )
+    total_request_rate_hz: float = setting(
+        200.0,
+        unit="requests/s",
+        doc="the same bound over all connections together (bucket of 4 x request_burst)",
+    )
+    request_burst: int = setting(
+        10, lo=1, allowed="a whole number >= 1", doc="requests a connection may make at once"
+    )
 
-    def __post_init__(self) -> None:
+    def validate(self) -> None:
+        """Names that must exist, the scenario's case, the socket mode, the rates' order."""
         check(
             self.plant in DRIVERS,
             "service.plant",
@@ -125,12 +180,6 @@ class ServiceSettings:
             f"one of {', '.join(map(repr, SCENARIOS))}",
         )
         object.__setattr__(self, "scenario", self.scenario.upper())
-        check(
-            self.duration == -1.0 or self.duration >= 0,
-            "service.duration",
-            self.duration,
-            "-1 (the scenario's length), 0 (until stopped) or a length in seconds > 0",
-        )
         try:
             mode = int(self.socket_mode, 8)
         except ValueError:
@@ -142,28 +191,10 @@ class ServiceSettings:
             "an octal permission string such as '0600'",
         )
         check(
-            self.status_interval_s > 0,
-            "service.status_interval_s",
-            self.status_interval_s,
-            "a time in seconds > 0",
-        )
-        check(
-            self.request_rate_hz > 0,
-            "service.request_rate_hz",
-            self.request_rate_hz,
-            "a rate in requests/s > 0",
-        )
-        check(
             self.total_request_rate_hz >= self.request_rate_hz,
             "service.total_request_rate_hz",
             self.total_request_rate_hz,
             "a rate in requests/s >= service.request_rate_hz",
-        )
-        check(
-            self.request_burst >= 1,
-            "service.request_burst",
-            self.request_burst,
-            "a whole number >= 1",
         )
 
     @property
@@ -222,9 +253,146 @@ def _table(data: Mapping[str, Any], name: str) -> dict[str, Any]:
     return dict(value)
 
 
-def _override(table: dict[str, Any], key: str, value: Any) -> None:
-    if value is not None:
-        table[key] = value
+def _flags(table: dict[str, Any], cls: type, args: argparse.Namespace) -> dict[str, Any]:
+    """``table`` with the ``tankd run`` flags declared for ``cls``'s keys on top.
+
+    A flag not given (None, or False for a switch such as ``--fast``) leaves the file's value.
+    """
+    for f in dataclasses.fields(cls):
+        decl = declaration(f)
+        if decl is None or not decl.flag:
+            continue
+        value = getattr(args, decl.flag.lstrip("-").replace("-", "_"), None)
+        if value is not None and value is not False:
+            table[f.name] = value
+    return table
+
+
+def _section(data: Mapping[str, Any], args: argparse.Namespace, name: str, cls: type[T]) -> T:
+    """Table ``name`` of ``data`` with its flags, loaded as ``cls``."""
+    return load_section(cls, _flags(_table(data, name), cls, args), name)
+
+
+def _check_tables(data: Mapping[str, Any]) -> None:
+    unknown = sorted(set(data) - set(_TABLES))
+    if unknown:
+        raise ConfigError(
+            f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}; allowed: "
+            f"{', '.join(f'[{t}]' for t in _TABLES)}"
+        )
+
+
+def _plant(data: Mapping[str, Any]) -> PlantParams:
+    try:
+        return PlantParams.from_mapping(_table(data, "plant"))
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"[plant] {exc}") from None
+
+
+def _loop(data: Mapping[str, Any], args: argparse.Namespace, plant: PlantParams) -> LoopSettings:
+    loop = _section(data, args, "loop", LoopSettings)
+    check(
+        loop.high_limit < plant.hmax,
+        "loop.high_limit",
+        loop.high_limit,
+        f"a level below plant.hmax = {plant.hmax} m (the tanks' height): the pump must stop "
+        "before a tank overflows",
+    )
+    return loop
+
+
+def _service(data: Mapping[str, Any], args: argparse.Namespace) -> ServiceSettings:
+    service = _section(data, args, "service", ServiceSettings)
+    # the socket's folder must exist: creating folders for a mistyped path would hide the mistake
+    folder = service.socket_path.parent
+    check(
+        folder.is_dir(),
+        "service.socket",
+        str(service.socket_path),
+        f"a path in an existing folder, and {str(folder)!r} is not one; create it or choose "
+        "another path (--socket)",
+    )
+    return service
+
+
+def _controller(data: Mapping[str, Any], args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
+    """The controller's name and the ``[controller.*]`` tables (checked by the controllers)."""
+    ctl_t = _table(data, "controller")
+    name = getattr(args, "controller", None) or ctl_t.pop("name", DEFAULT_CONTROLLER)
+    ctl_t.pop("name", None)
+    check(
+        isinstance(name, str) and name in CONTROLLERS,
+        "controller.name",
+        name,
+        f"one of {', '.join(map(repr, CONTROLLERS))}",
+    )
+    subtables = {module.rsplit(".", 1)[-1] for module in CONTROLLERS.values()}
+    for key, value in ctl_t.items():
+        if key not in subtables or not isinstance(value, Mapping):
+            raise ConfigError(
+                f"unknown key controller.{key}; allowed in [controller]: name and the tables "
+                f"{', '.join(f'[controller.{s}]' for s in sorted(subtables))}"
+            )
+    return name, ctl_t
+
+
+def _driver(
+    data: Mapping[str, Any], args: argparse.Namespace, service: ServiceSettings
+) -> dict[str, Any]:
+    """The table of the driver in use (checked when it is built); the others are checked here."""
+    drv_all = _table(data, "driver")
+    unknown = sorted(set(drv_all) - set(DRIVERS))
+    if unknown:
+        raise ConfigError(
+            f"unknown table(s) {', '.join(f'[driver.{u}]' for u in unknown)}; allowed: "
+            f"{', '.join(f'[driver.{d}]' for d in DRIVERS)}"
+        )
+    for other in sorted(set(drv_all) - {service.plant}):
+        check_table(other, _table(drv_all, other))
+    drv_t = _table(drv_all, service.plant)
+    port = getattr(args, "port", None)
+    if service.plant == "serial":
+        drv_t.update({"port": port} if port is not None else {})
+    elif port:
+        raise ConfigError(f"--port {port!r} is only for the serial plant; add --plant serial")
+    # loop.fast (virtual time) is the driver's to accept: the FMU always can; the serial driver
+    # asks the board (INFO) when it opens it and refuses a board that is not lock-step
+    return drv_t
+
+
+def _recorder(data: Mapping[str, Any], args: argparse.Namespace, fast: bool) -> RecorderSettings:
+    recorder = _section(data, args, "recorder", RecorderSettings)
+    if fast and "when_full" not in _table(data, "recorder"):
+        # virtual time: nothing is late, so the loop may wait for the disk instead of dropping
+        recorder = dataclasses.replace(recorder, when_full="wait")
+    return recorder
+
+
+def _live(data: Mapping[str, Any], args: argparse.Namespace) -> LiveSettings:
+    live_t = _table(data, "live")
+    apply_live_flag(live_t, getattr(args, "live", None))
+    return load_section(LiveSettings, live_t, "live")
+
+
+def _setpoints(
+    service: ServiceSettings, scenario: Scenario, plant: PlantParams, loop: LoopSettings
+) -> list[tuple[float, Equilibrium]]:
+    """The fixed set point, or the scenario's schedule, each checked against the plant."""
+    specs = [(0.0, service.setpoint)] if service.setpoint else scenario.schedule
+    try:
+        return [(t, setpoint_from_spec(spec, plant, h_limit=loop.high_limit)) for t, spec in specs]
+    except SetpointError as exc:
+        raise SetpointError(f"service.setpoint: {exc}") from None
+
+
+def _scenario_driver(
+    drv_t: dict[str, Any], service: ServiceSettings, scenario: Scenario, plant: PlantParams
+) -> None:
+    """The FMU starts at the scenario's levels and measures with its noise unless told otherwise."""
+    if service.plant == "fmu":
+        drv_t.setdefault("h0", [float(v) for v in scenario.initial_levels(plant)])
+        drv_t.setdefault("noise_std", scenario.noise_std)
+        drv_t.setdefault("noise_seed", scenario.seed)
 
 
 def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = None) -> Settings:
@@ -236,121 +404,20 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
     """
     if data is None:
         data = read_toml(args.config) if getattr(args, "config", None) else {}
-    unknown = sorted(set(data) - set(_TABLES))
-    if unknown:
-        raise ConfigError(
-            f"unknown table(s) {', '.join(f'[{u}]' for u in unknown)}; allowed: "
-            f"{', '.join(f'[{t}]' for t in _TABLES)}"
-        )
-    try:
-        plant = PlantParams.from_mapping(_table(data, "plant"))
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"[plant] {exc}") from None
-
-    loop_t = _table(data, "loop")
-    if getattr(args, "fast", False):
-        loop_t["fast"] = True
-    loop = load_section(LoopSettings, loop_t, "loop")
-    check(
-        loop.high_limit < plant.hmax,
-        "loop.high_limit",
-        loop.high_limit,
-        f"a level below plant.hmax = {plant.hmax} m (the tanks' height): the pump must stop before a tank overflows",
-    )
-
-    svc_t = _table(data, "service")
-    _override(svc_t, "plant", getattr(args, "plant", None))
-    _override(svc_t, "scenario", getattr(args, "scenario", None))
-    _override(svc_t, "setpoint", getattr(args, "setpoint", None))
-    _override(svc_t, "duration", getattr(args, "duration", None))
-    _override(svc_t, "socket", getattr(args, "socket", None))
-    service = load_section(ServiceSettings, svc_t, "service")
-    # the socket's folder must exist: creating a tree of folders for a mistyped path would hide the mistake
-    folder = service.socket_path.parent
-    check(
-        folder.is_dir(),
-        "service.socket",
-        str(service.socket_path),
-        f"a path in an existing folder, and {str(folder)!r} is not one; create it or choose another path (--socket)",
-    )
-
-    ctl_t = _table(data, "controller")
-    name = getattr(args, "controller", None) or ctl_t.get("name", DEFAULT_CONTROLLER)
-    check(
-        isinstance(name, str) and name in CONTROLLERS,
-        "controller.name",
-        name,
-        f"one of {', '.join(map(repr, CONTROLLERS))}",
-    )
-    subtables = {module.rsplit(".", 1)[-1] for module in CONTROLLERS.values()}
-    for key, value in ctl_t.items():
-        if key == "name":
-            continue
-        if key not in subtables or not isinstance(value, Mapping):
-            raise ConfigError(
-                f"unknown key controller.{key}; allowed in [controller]: name and the tables "
-                f"{', '.join(f'[controller.{s}]' for s in sorted(subtables))}"
-            )
-    ctl_t.pop("name", None)
-
-    est_t = _table(data, "estimator")
-    _override(est_t, "kind", getattr(args, "estimator", None))
-    estimator = load_section(EstimatorSettings, est_t, "estimator")
-
-    drv_all = _table(data, "driver")
-    unknown = sorted(set(drv_all) - set(DRIVERS))
-    if unknown:
-        raise ConfigError(
-            f"unknown table(s) {', '.join(f'[driver.{u}]' for u in unknown)}; allowed: "
-            f"{', '.join(f'[driver.{d}]' for d in DRIVERS)}"
-        )
-    for other in sorted(
-        set(drv_all) - {service.plant}
-    ):  # the table in use is checked when the driver is built
-        check_table(other, _table(drv_all, other))
-    drv_t = _table(drv_all, service.plant) if service.plant in drv_all else {}
-    if service.plant == "serial":
-        _override(drv_t, "port", getattr(args, "port", None))
-    elif getattr(args, "port", None):
-        raise ConfigError(f"--port {args.port!r} is only for the serial plant; add --plant serial")
-
-    # loop.fast (virtual time) is the driver's to accept: the FMU always can; the serial driver
-    # asks the board (INFO) when it opens it and refuses a board that is not lock-step at loop.period
-
-    rec_t = _table(data, "recorder")
-    _override(rec_t, "dir", getattr(args, "log_dir", None))
-    recorder = load_section(RecorderSettings, rec_t, "recorder")
-    if loop.fast and "when_full" not in rec_t:
-        # virtual time: nothing is late, so the loop may wait for the disk instead of dropping
-        recorder = dataclasses.replace(recorder, when_full="wait")
-
-    live_t = _table(data, "live")
-    apply_live_flag(live_t, getattr(args, "live", None))
-    live = load_section(LiveSettings, live_t, "live")
+    _check_tables(data)
+    plant = _plant(data)
+    loop = _loop(data, args, plant)
+    service = _service(data, args)
+    name, ctl_t = _controller(data, args)
+    estimator = _section(data, args, "estimator", EstimatorSettings)
+    drv_t = _driver(data, args, service)
+    recorder = _recorder(data, args, loop.fast)
+    live = _live(data, args)
     metrics = load_section(MetricsSettings, _table(data, "metrics"), "metrics")
-
     scenario = SCENARIOS[service.scenario]
-    if service.plant == "fmu":
-        # the FMU starts at the scenario's levels and measures with its noise unless told otherwise
-        drv_t.setdefault("h0", [float(v) for v in scenario.initial_levels(plant)])
-        drv_t.setdefault("noise_std", scenario.noise_std)
-        drv_t.setdefault("noise_seed", scenario.seed)
-    try:
-        if service.setpoint:
-            setpoints = [
-                (0.0, setpoint_from_spec(service.setpoint, plant, h_limit=loop.high_limit))
-            ]
-        else:
-            setpoints = [
-                (t, setpoint_from_spec(spec, plant, h_limit=loop.high_limit))
-                for t, spec in scenario.schedule
-            ]
-    except SetpointError as exc:
-        raise SetpointError(f"service.setpoint: {exc}") from None
-    if service.duration == -1.0:
-        duration: float | None = scenario.duration
-    else:
-        duration = service.duration or None
+    _scenario_driver(drv_t, service, scenario, plant)
+    setpoints = _setpoints(service, scenario, plant, loop)
+    duration = scenario.duration if service.duration == -1.0 else (service.duration or None)
     return Settings(
         plant=plant,
         loop=loop,

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from daemon.config import load_section
+from daemon.config import Section, load_section, setting
 from daemon.control.base import Controller, FixedVoltage
 from daemon.model import PlantParams
 
@@ -14,10 +14,17 @@ __all__ = ["FixedSettings", "make"]
 
 
 @dataclass(frozen=True)
-class FixedSettings:
-    """``volts``: the constant command (V), default 0.75 (clamped to the control range by the loop)."""
+class FixedSettings(Section):
+    """The ``[controller.fixed]`` table."""
 
-    volts: float = 0.75
+    SECTION = "controller.fixed"
+
+    volts: float = setting(
+        0.75,
+        unit="V",
+        doc="the constant command of the fixed controller (V; the loop clamps it to the "
+        "control range)",
+    )
 
 
 def make(name: str, table: Mapping[str, Any], params: PlantParams) -> Controller:

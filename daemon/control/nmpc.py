@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from daemon.config import ConfigError, load_section
+from daemon.config import ConfigError, Section, load_section, setting
 from daemon.control.base import Command, Controller
 from daemon.control.design import get_design, load_settings
 from daemon.model import Equilibrium, PlantParams, casadi_rhs
@@ -40,65 +40,63 @@ SOLVERS: dict[str, str] = {"NMPC-ipopt": "ipopt", "NMPC-sqp": "sqpmethod"}
 
 
 @dataclass(frozen=True)
-class NmpcSettings:
+class NmpcSettings(Section):
     """The ``[controller.nmpc]`` table: solver details of the NMPC baseline.
 
     The optimal control problem itself (prediction step, horizon, Q, R, terminal weight)
     is the ADP design's, read from ``[controller.adp]``, so the two always solve the same
-    problem; this table only holds what is particular to the NLP.
-
-    Attributes:
-        rk4_substeps: RK4 sub-steps per prediction step Δ inside the NLP; 0 means the
-            ADP predictor's ``substeps``, so both predict with the same discretisation. Default 0.
-        level_min: lower bound of every predicted level (m). Default 0.0.
-        level_margin: the upper bound of every predicted level is ``hmax - level_margin``
-            (m). Default 0.0.
-        max_iter: iteration limit of one solve; a solve that reaches it counts as failed
-            (its command is not applied). Default 100.
-        tol: convergence tolerance (IPOPT ``tol``; SQP primal and dual tolerance). Default 1e-8.
-        loop_period: the time between two ``update`` calls (s), by which the warm start
-            is shifted along the prediction (a fraction ``loop_period / Δ`` of a step).
-            Default 0.01, the loop period of PLANT.md.
-        jit: compile the NLP's functions to C before the first solve (needs a C compiler;
-            slower start, faster solves). CasADi writes the generated C source and the
-            library to the working directory and deletes them with the solver (at exit),
-            so run from a writable directory; a killed process leaves them. Default false.
+    problem; this table only holds what is particular to the NLP. With ``jit``, CasADi
+    writes the generated C source and the library to the working directory and deletes
+    them with the solver (at exit), so run from a writable directory; a killed process
+    leaves them.
     """
 
-    rk4_substeps: int = 0
-    level_min: float = 0.0
-    level_margin: float = 0.0
-    max_iter: int = 100
-    tol: float = 1e-8
-    loop_period: float = 0.01
-    jit: bool = False
+    SECTION = "controller.nmpc"
 
-    def __post_init__(self) -> None:
-        if self.rk4_substeps < 0:
-            raise ConfigError(
-                f"controller.nmpc.rk4_substeps = {self.rk4_substeps!r} is not allowed: use a whole number >= 1, "
-                "or 0 for the ADP predictor's substeps"
-            )
-        if self.level_min < 0:
-            raise ConfigError(
-                f"controller.nmpc.level_min = {self.level_min!r} is not allowed: levels cannot be negative, use >= 0"
-            )
-        if self.level_margin < 0:
-            raise ConfigError(
-                f"controller.nmpc.level_margin = {self.level_margin!r} is not allowed: a margin below hmax is >= 0 m"
-            )
-        if self.max_iter < 0:
-            raise ConfigError(
-                f"controller.nmpc.max_iter = {self.max_iter!r} is not allowed: use a whole number >= 0"
-            )
-        if not self.tol > 0:
-            raise ConfigError(
-                f"controller.nmpc.tol = {self.tol!r} is not allowed: the tolerance must be > 0"
-            )
-        if not self.loop_period > 0:
-            raise ConfigError(
-                f"controller.nmpc.loop_period = {self.loop_period!r} is not allowed: use a period > 0 s"
-            )
+    rk4_substeps: int = setting(
+        0,
+        lo=0,
+        allowed="use a whole number >= 1, or 0 for the ADP predictor's substeps",
+        doc="RK4 sub-steps per prediction step in the NLP; 0 = the ADP predictor's",
+    )
+    level_min: float = setting(
+        0.0,
+        lo=0,
+        unit="m",
+        allowed="levels cannot be negative, use >= 0",
+        doc="lower bound of every predicted level (m)",
+    )
+    level_margin: float = setting(
+        0.0,
+        lo=0,
+        unit="m",
+        allowed="a margin below hmax is >= 0 m",
+        doc="upper bound of every predicted level is hmax - level_margin (m)",
+    )
+    max_iter: int = setting(
+        100,
+        lo=0,
+        allowed="use a whole number >= 0",
+        doc="iteration limit of one solve (a solve that reaches it is not applied)",
+    )
+    tol: float = setting(
+        1e-8,
+        lo=0,
+        lo_open=True,
+        allowed="the tolerance must be > 0",
+        doc="convergence tolerance (IPOPT tol; SQP primal and dual tolerance)",
+    )
+    loop_period: float = setting(
+        0.01,
+        lo=0,
+        lo_open=True,
+        unit="s",
+        allowed="use a period > 0 s",
+        doc="time between two updates (s) for the warm-start shift; keep it equal to loop.period",
+    )
+    jit: bool = setting(
+        False, doc="compile the NLP's functions to C first (slower start, faster solves)"
+    )
 
 
 @dataclass(frozen=True)

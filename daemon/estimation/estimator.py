@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon import _model_jit
-from daemon.config import check
+from daemon.config import Section, setting
 from daemon.estimation import _estimator_jit as jit
 from daemon.model import Equilibrium, PlantParams
 
@@ -55,84 +55,94 @@ class EstimatorKind(enum.Enum):
 
 
 @dataclass(frozen=True)
-class EstimatorSettings:
-    """The ``[estimator]`` table.
+class EstimatorSettings(Section):
+    """The ``[estimator]`` table (see the module docstring for the kinds; one declaration per
+    key below)."""
 
-    Attributes:
-        kind: ``"ekf"`` (default), ``"lowpass"`` or ``"none"`` (see the module docstring).
-        r_std: standard deviation of the level measurement noise (m), default 0.5e-3; the
-            EKF's measurement covariance is ``r_std**2``.
-        q_level: intensity of the level process noise (m/sqrt(s)), default 1e-5: how much
-            the EKF lets the levels move beyond the model.
-        q_param: intensity of the random walk of each relative parameter error
-            (1/sqrt(s)), default 1e-4: larger tracks drift faster and lets the measurement
-            noise move the target more.
-        p0_param: initial standard deviation of each relative parameter error, default 0.1.
-        theta_limit: the relative parameter errors are kept in ``[-theta_limit,
-            theta_limit]``, default 0.6 (a parameter never reaches zero).
-        tau_s: time constant of the ``lowpass`` kind's disturbance filter (s), default 20.
-        redesign: re-design the ADP around the moving target (default true); false keeps
-            the set point's design and only shifts it.
-        redesign_du: the target's input moves this far from the design's (V) before a
-            re-design, default 0.002.
-        redesign_dh: ... or one of its levels this far (m), default 0.002.
-        redesign_interval_s: at least this long (s) between two re-designs, default 2:
-            while the estimate is still settling the shift carries the target.
-    """
+    SECTION = "estimator"
 
-    kind: EstimatorKind = EstimatorKind.EKF
-    r_std: float = 0.5e-3
-    q_level: float = 1e-5
-    q_param: float = 1e-4
-    p0_param: float = 0.1
-    theta_limit: float = 0.6
-    tau_s: float = 20.0
-    redesign: bool = True
-    redesign_du: float = 0.002
-    redesign_dh: float = 0.002
-    redesign_interval_s: float = 2.0
-
-    def __post_init__(self) -> None:
-        check(
-            self.r_std > 0,
-            "estimator.r_std",
-            self.r_std,
-            "a noise standard deviation in metres > 0",
-        )
-        check(
-            self.q_level >= 0, "estimator.q_level", self.q_level, "an intensity in m/sqrt(s) >= 0"
-        )
-        check(
-            self.q_param >= 0, "estimator.q_param", self.q_param, "an intensity in 1/sqrt(s) >= 0"
-        )
-        check(
-            self.p0_param > 0,
-            "estimator.p0_param",
-            self.p0_param,
-            "a relative standard deviation > 0",
-        )
-        check(
-            0 < self.theta_limit < 1,
-            "estimator.theta_limit",
-            self.theta_limit,
-            "a relative bound in (0, 1): a parameter must stay positive",
-        )
-        check(self.tau_s > 0, "estimator.tau_s", self.tau_s, "a time constant in seconds > 0")
-        check(
-            self.redesign_du > 0,
-            "estimator.redesign_du",
-            self.redesign_du,
-            "a voltage band in V > 0",
-        )
-        check(
-            self.redesign_dh > 0, "estimator.redesign_dh", self.redesign_dh, "a level band in m > 0"
-        )
-        check(
-            self.redesign_interval_s >= 0,
-            "estimator.redesign_interval_s",
-            self.redesign_interval_s,
-            "a time in seconds >= 0",
-        )
+    kind: EstimatorKind = setting(
+        EstimatorKind.EKF,
+        flag="--estimator",
+        doc='"ekf": levels and the relative errors of kq, C2, C3 (every level offset-free); '
+        '"lowpass": open-loop model, low-passed output disturbances; "none"',
+    )
+    r_std: float = setting(
+        0.5e-3,
+        lo=0,
+        lo_open=True,
+        unit="m",
+        allowed="a noise standard deviation in metres > 0",
+        doc="level measurement noise (m): the EKF's measurement covariance is r_std^2",
+    )
+    q_level: float = setting(
+        1e-5,
+        lo=0,
+        unit="m/sqrt(s)",
+        allowed="an intensity in m/sqrt(s) >= 0",
+        doc="level process noise (m/sqrt(s)): how far the levels may move beyond the model",
+    )
+    q_param: float = setting(
+        1e-4,
+        lo=0,
+        unit="1/sqrt(s)",
+        allowed="an intensity in 1/sqrt(s) >= 0",
+        doc="random walk of each relative parameter error (1/sqrt(s)): faster drift tracking "
+        "against a target that the noise moves more",
+    )
+    p0_param: float = setting(
+        0.1,
+        lo=0,
+        lo_open=True,
+        allowed="a relative standard deviation > 0",
+        doc="initial standard deviation of each relative parameter error",
+    )
+    theta_limit: float = setting(
+        0.6,
+        lo=0,
+        hi=1,
+        lo_open=True,
+        hi_open=True,
+        allowed="a relative bound in (0, 1): a parameter must stay positive",
+        doc="the relative parameter errors stay within +-theta_limit (a parameter never "
+        "reaches zero)",
+    )
+    tau_s: float = setting(
+        20.0,
+        lo=0,
+        lo_open=True,
+        unit="s",
+        allowed="a time constant in seconds > 0",
+        doc='"lowpass": time constant of the disturbance filter (s)',
+    )
+    redesign: bool = setting(
+        True,
+        doc="re-design the ADP around the moving target (false: shift the set point's design)",
+    )
+    redesign_du: float = setting(
+        0.002,
+        lo=0,
+        lo_open=True,
+        unit="V",
+        allowed="a voltage band in V > 0",
+        doc="re-design once the target's input is this far from the design's (V) ...",
+    )
+    redesign_dh: float = setting(
+        0.002,
+        lo=0,
+        lo_open=True,
+        unit="m",
+        allowed="a level band in m > 0",
+        doc="... or one of its levels this far (m)",
+    )
+    redesign_interval_s: float = setting(
+        2.0,
+        lo=0,
+        unit="s",
+        allowed="a time in seconds >= 0",
+        doc="at least this long between two re-designs (s): while the estimate is still "
+        "settling the shift carries the target",
+    )
 
 
 class Estimator(ABC):
