@@ -28,9 +28,9 @@ the state blocks are equal, that matrix is ``[[ε I, s d], [s dᵀ, ε + δr]]``
 ``d = p_j - p_i`` and ``δr = r_j - r_i``, which is PSD iff ``ε + δr ≥ 0`` and
 ``ε (ε + δr) ≥ s² ‖d‖²``: a test on 4 numbers instead of an eigenvalue problem
 (``prune_level(..., test="structured")``, compiled). The general eigenvalue test
-(:func:`redundant_general`) stays as the reference. Every dropped matrix is dominated by one that is kept for good,
-so pruning one level adds at most ``ε ‖z‖²`` at that level; over the tree the pruned
-value exceeds the exact one by at most ``ε Σ_l ‖z_l‖²`` along the exact optimal
+(:func:`redundant_general`) stays as the reference. Every dropped matrix is dominated by one
+that is kept for good, so pruning one level adds at most ``ε ‖z‖²`` at that level; over the
+tree the pruned value exceeds the exact one by at most ``ε Σ_l ‖z_l‖²`` along the exact optimal
 trajectory (and is never below it).
 
 ADP-3 (paper section 5). Of the final set, keep the matrices that are optimal at some
@@ -43,11 +43,11 @@ hash of its inputs (:func:`get_design`).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import io
 import json
-import math
 import os
 import threading
 import time
@@ -60,7 +60,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from daemon.config import ConfigError, load_section, section_to_dict
+from daemon.config import Section, check, load_section, section_to_dict, setting
 from daemon.model import Equilibrium, PlantParams, discretize, linearize
 
 FloatArray = NDArray[np.float64]
@@ -92,184 +92,162 @@ class DesignError(ValueError):
 
 
 @dataclass(frozen=True)
-class AdpSettings:
-    """``[controller.adp]``: the ADP-MPC design and online settings (defaults in brackets).
+class AdpSettings(Section):
+    """``[controller.adp]``: the ADP-MPC design and its online step (one declaration per key
+    below; the README's "Design choices" gives the measured effect of each choice).
 
-    Attributes:
-        delta: prediction step Δ in seconds [20.0]; the tree and the predictor step over Δ,
-            the loop still calls the controller every 10 ms. The plant's time constants are
-            40-150 s: a Δ of the loop period sees almost no effect of the input. Measured
-            (S1 ISE of ADP-2, N = 10): Δ = 2 s 398, 5 s 366, 10 s 353, 20 s 352.5; at 20 s
-            the horizon N Δ = 200 s covers the slowest tank and S3 has no chatter.
-        levels: M, the number of quantised inputs, evenly spaced on [u_min, u_max] [6].
-        add_equilibrium: add the set point's equilibrium input u_eq to U_v [true]; without it
-            the plain levels cannot hold the set point: S3 then has a 3.8 mm mean offset and
-            30 (ADP-1) to 59 (ADP-2) input changes per second; with it, none.
-        q: diagonal of Q, weight of the level deviations (1/m²) [(1, 1, 1)].
-        r: R, weight of the input deviation v - u_eq (1/V²) [0.01]; Q = I weighs the levels
-            as the ISE does, and R = 0.01 makes 0.1 V of input cost as much as 1 cm of
-            level: larger R slows S1 (R = 0.1: ISE +3.5 % at Δ = 20 s), smaller R gains nothing.
-        horizon: N, prediction horizon in steps of Δ [10]; the tree has N - 1 levels.
-        terminal: ``"q"`` (Q_N = Q, the paper) or ``"lyapunov"`` (Q_N solves
-            Q_N = AᵀQ_N A + Q: the cost of the free response to infinity) ["q"]; the
-            Lyapunov weight lowers S1 ISE by 0.4 % but raises TV(u) from 3 to 82 V.
-        epsilon: ε of the relaxed pruning, relative to ``state_scale`` [1e-3]; measured at
-            Δ = 20 s: ε = 1e-4 keeps μ = 356, 3e-4 118, 1e-3 35 matrices, with S1 ISE
-            within 0.1 % of each other.
-        state_scale: s (m), the scale of x in ‖[x / s; 1]‖² of the ε bound [0.1].
-        prune: prune level by level [true]; false keeps all M^(N-1) matrices (small N only).
-        prune_test: ``"structured"`` (shared state block, exact and fast) or ``"general"``
-            (the paper's eigenvalue test; the reference) ["structured"].
-        refine_w: W, ADP-2 samples on each side of the stage-1 winner [2].
-        refine_du: Δu (V), spacing of the ADP-2 samples [0.02]; W Δu = 0.04 V spans most of
-            half the spacing of the paper's 6 levels (0.092 V). A finer Δu = 0.01 with
-            W = 5 chatters on measurement noise in S3 (7 changes/s at Δ = 20 s).
-        predictor: ``"nonlinear"`` (RK4 of the model over Δ) or ``"linear"`` (the ZOH model)
-            ["nonlinear"]; measured: linear gives a 0.9 % lower S1 ISE (the tree is linear
-            too) and the same S3.
-        substeps: RK4 sub-steps of the nonlinear predictor over Δ [2]; at Δ = 20 s the
-            prediction error against 200 sub-steps is below 1.1 mm at the 99th percentile
-            of the box (largest near empty tanks); 1 or 2 give the same closed loop.
-        grid: ADP-3 grid points per axis of the state box [21].
-        regions_per_axis: ADP-3 region split; z = regions_per_axis³ boxes [2].
-        region_of: ADP-3 subset of the region of the ``"next"`` (predicted) levels, where
-            the value is evaluated, or of the ``"current"`` levels (the paper) ["next"].
-        margin: ADP-3 keeps predicted levels in [0, hmax - margin] (m) [0.005].
-        hold_margin: switching hysteresis, relative [0.01]: the command stays at the
-            previous one while that one's cost ``L(x, v) + V̂(f(x, v))`` at the current
-            state is within ``hold_margin`` x |J*| of the best; 0 is the paper's memoryless
-            law. Measured (ADP-2): S2 goes from 3162 input changes (20.7/s over the last
-            50 s, flipping between u_eq and u_eq + Δu on the noise) to 8, S1 from 122 to 7,
-            with ISE 1.0–1.2 % lower; S3 is unchanged (no change, no offset). The stability
-            certificate evaluates the memoryless law.
-        cache_dir: design cache directory; "" means ``$TANKD_DESIGN_CACHE`` or the user
-            cache (``$XDG_CACHE_HOME`` or ~/.cache)/tankd/designs [""].
+    Δ is much longer than the loop period because the plant's time constants are 40-150 s:
+    over one loop period the input has almost no effect, and the horizon N Δ must cover the
+    slowest tank. ``add_equilibrium`` lets the quantised inputs hold the set point without
+    chattering between two levels. ``hold_margin`` is a switching hysteresis against
+    measurement noise; the stability certificate evaluates the memoryless law.
     """
 
-    delta: float = 20.0
-    levels: int = 6
-    add_equilibrium: bool = True
-    q: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    r: float = 0.01
-    horizon: int = 10
-    terminal: Literal["q", "lyapunov"] = "q"
-    epsilon: float = 1e-3
-    state_scale: float = 0.1
-    prune: bool = True
-    prune_test: Literal["structured", "general"] = "structured"
-    refine_w: int = 2
-    refine_du: float = 0.02
-    predictor: Literal["nonlinear", "linear"] = "nonlinear"
-    substeps: int = 2
-    grid: int = 21
-    regions_per_axis: int = 2
-    region_of: Literal["next", "current"] = "next"
-    margin: float = 0.005
-    hold_margin: float = 0.01
-    cache_dir: str = ""
+    SECTION = "controller.adp"
 
-    def __post_init__(self) -> None:
-        def need(ok: bool, key: str, allowed: str) -> None:
-            if not ok:
-                raise ConfigError(
-                    f"controller.adp.{key} = {getattr(self, key)!r} is not allowed: {allowed}"
-                )
+    delta: float = setting(
+        20.0,
+        lo=0.0,
+        lo_open=True,
+        hi=600.0,
+        unit="s",
+        allowed="a prediction step in seconds, 0 < delta <= 600 (e.g. 20)",
+        doc="prediction step (s); the loop still calls the controller every period",
+    )
+    levels: int = setting(
+        6,
+        lo=2,
+        hi=64,
+        allowed="a number of quantised inputs from 2 to 64 (the paper uses 6)",
+        doc="M quantised inputs, evenly spaced on [u_min, u_max]",
+    )
+    add_equilibrium: bool = setting(
+        True, doc="add the set point's equilibrium input to the candidates"
+    )
+    q: tuple[float, float, float] = setting(
+        (1.0, 1.0, 1.0),
+        lo=0.0,
+        unit="1/m^2",
+        allowed="three weights >= 0, not all zero",
+        doc="diagonal of Q, weight of the level deviations (1/m^2)",
+    )
+    r: float = setting(
+        0.01,
+        lo=0.0,
+        lo_open=True,
+        unit="1/V^2",
+        allowed="a positive weight of the input deviation (1/V^2), e.g. 0.01",
+        doc="R, weight of the input deviation (1/V^2)",
+    )
+    horizon: int = setting(
+        10,
+        lo=1,
+        hi=200,
+        allowed="a horizon from 1 to 200 steps of delta (e.g. 10)",
+        doc="N, prediction horizon in steps of delta",
+    )
+    terminal: Literal["q", "lyapunov"] = setting(
+        "q", doc='"q" (Q_N = Q) or "lyapunov" (the cost of the free response to infinity)'
+    )
+    epsilon: float = setting(
+        1e-3,
+        lo=0.0,
+        allowed="a pruning tolerance >= 0 (relative to state_scale), e.g. 1e-3",
+        doc="relaxed pruning tolerance, relative to state_scale",
+    )
+    state_scale: float = setting(
+        0.1,
+        lo=0.0,
+        lo_open=True,
+        unit="m",
+        allowed="a positive state scale in metres, e.g. 0.1",
+        doc="state scale (m) of the pruning bound",
+    )
+    prune: bool = setting(
+        True, doc="prune the tree level by level (false: all M^(N-1) matrices, small N only)"
+    )
+    prune_test: Literal["structured", "general"] = setting(
+        "structured", doc='"structured" or "general" (the paper\'s eigenvalue test)'
+    )
+    refine_w: int = setting(
+        2,
+        lo=0,
+        hi=1000,
+        allowed="a number of ADP-2 samples per side from 0 to 1000",
+        doc="ADP-2: samples on each side of the stage-1 winner",
+    )
+    refine_du: float = setting(
+        0.02,
+        lo=0.0,
+        lo_open=True,
+        unit="V",
+        allowed="a positive ADP-2 sample spacing in volts, e.g. 0.02",
+        doc="ADP-2: spacing of those samples (V)",
+    )
+    predictor: Literal["nonlinear", "linear"] = setting(
+        "nonlinear", doc='"nonlinear" (RK4 over delta) or "linear" (ZOH model)'
+    )
+    substeps: int = setting(
+        2,
+        lo=1,
+        hi=1000,
+        allowed="RK4 sub-steps over delta from 1 to 1000",
+        doc="RK4 sub-steps of the nonlinear predictor",
+    )
+    grid: int = setting(
+        21,
+        lo=2,
+        hi=201,
+        allowed="ADP-3 grid points per axis from 2 to 201",
+        doc="ADP-3: grid points per axis of the state box",
+    )
+    regions_per_axis: int = setting(
+        2,
+        lo=1,
+        hi=10,
+        allowed="ADP-3 regions per axis from 1 to 10 (z = n^3)",
+        doc="ADP-3: regions per axis (z = n^3)",
+    )
+    region_of: Literal["next", "current"] = setting(
+        "next",
+        doc='ADP-3: reduced set of the region of the "next" (predicted) or "current" levels',
+    )
+    margin: float = setting(
+        0.005,
+        lo=0.0,
+        unit="m",
+        allowed="a level margin >= 0 in metres, e.g. 0.005",
+        doc="ADP-3: predicted levels stay in [0, hmax - margin] (m)",
+    )
+    hold_margin: float = setting(
+        0.01,
+        lo=0.0,
+        hi=1.0,
+        allowed="a relative cost margin from 0 (no hysteresis) to 1, e.g. 0.01",
+        doc="keep the previous command while its cost is within this share of the best (0: off)",
+    )
+    cache_dir: str = setting(
+        "", doc='design cache; "" = $TANKD_DESIGN_CACHE or ~/.cache/tankd/designs'
+    )
 
-        # frozen dataclass built directly (not only through load_section): coerce and check
-        for key in ("delta", "r", "epsilon", "state_scale", "refine_du", "margin", "hold_margin"):
-            v = getattr(self, key)
-            need(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
-                key,
-                "a finite number",
-            )
-            object.__setattr__(self, key, float(v))
-        for key in ("levels", "horizon", "refine_w", "substeps", "grid", "regions_per_axis"):
-            v = getattr(self, key)
-            need(isinstance(v, int) and not isinstance(v, bool), key, "a whole number")
-        need(
-            0.0 < self.delta <= 600.0,
-            "delta",
-            "a prediction step in seconds, 0 < delta <= 600 (e.g. 20)",
-        )
-        need(
-            2 <= self.levels <= 64,
-            "levels",
-            "a number of quantised inputs from 2 to 64 (the paper uses 6)",
-        )
-        need(isinstance(self.add_equilibrium, bool), "add_equilibrium", "true or false")
-        q = self.q
-        need(
-            isinstance(q, (tuple, list))
-            and len(q) == 3
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in q),
-            "q",
-            "three numbers, the diagonal of Q (1/m^2)",
-        )
-        object.__setattr__(self, "q", tuple(float(v) for v in q))
-        need(
-            all(math.isfinite(v) and v >= 0 for v in self.q) and max(self.q) > 0,
-            "q",
-            "three weights >= 0, not all zero",
-        )
-        need(self.r > 0, "r", "a positive weight of the input deviation (1/V^2), e.g. 0.01")
-        need(
-            1 <= self.horizon <= 200, "horizon", "a horizon from 1 to 200 steps of delta (e.g. 10)"
-        )
-        need(self.terminal in ("q", "lyapunov"), "terminal", "choose one of 'q', 'lyapunov'")
-        need(
-            self.epsilon >= 0,
-            "epsilon",
-            "a pruning tolerance >= 0 (relative to state_scale), e.g. 1e-3",
-        )
-        need(self.state_scale > 0, "state_scale", "a positive state scale in metres, e.g. 0.1")
-        need(isinstance(self.prune, bool), "prune", "true or false")
+    def validate(self) -> None:
+        """The checks that relate several keys: Q not all zero, the tree size, the grid."""
+        check(max(self.q) > 0, "controller.adp.q", self.q, "three weights >= 0, not all zero")
         if not self.prune:
             m = self.levels + int(self.add_equilibrium)
-            need(
+            check(
                 m ** (self.horizon - 1) <= 2_000_000,
-                "prune",
-                f"false only for small trees: {m}^{self.horizon - 1} matrices is too many; prune, or lower horizon",
+                "controller.adp.prune",
+                self.prune,
+                f"false only for small trees: {m}^{self.horizon - 1} matrices is too many; "
+                "prune, or lower horizon",
             )
-        need(
-            self.prune_test in ("structured", "general"),
-            "prune_test",
-            "choose one of 'structured', 'general'",
-        )
-        need(
-            0 <= self.refine_w <= 1000,
-            "refine_w",
-            "a number of ADP-2 samples per side from 0 to 1000",
-        )
-        need(self.refine_du > 0, "refine_du", "a positive ADP-2 sample spacing in volts, e.g. 0.02")
-        need(
-            self.predictor in ("nonlinear", "linear"),
-            "predictor",
-            "choose one of 'nonlinear', 'linear'",
-        )
-        need(1 <= self.substeps <= 1000, "substeps", "RK4 sub-steps over delta from 1 to 1000")
-        need(2 <= self.grid <= 201, "grid", "ADP-3 grid points per axis from 2 to 201")
-        need(
-            1 <= self.regions_per_axis <= 10,
-            "regions_per_axis",
-            "ADP-3 regions per axis from 1 to 10 (z = n^3)",
-        )
-        need(
+        check(
             self.grid - 1 >= self.regions_per_axis,
-            "grid",
-            f"at least regions_per_axis + 1 = {self.regions_per_axis + 1} ADP-3 grid points per axis, so that every region has some",
-        )
-        need(self.region_of in ("next", "current"), "region_of", "choose one of 'next', 'current'")
-        need(self.margin >= 0, "margin", "a level margin >= 0 in metres, e.g. 0.005")
-        need(
-            0.0 <= self.hold_margin <= 1.0,
-            "hold_margin",
-            "a relative cost margin from 0 (no hysteresis) to 1, e.g. 0.01",
-        )
-        need(
-            isinstance(self.cache_dir, str),
-            "cache_dir",
-            "a directory path string ('' for the default)",
+            "controller.adp.grid",
+            self.grid,
+            f"at least regions_per_axis + 1 = {self.regions_per_axis + 1} ADP-3 grid points "
+            "per axis, so that every region has some",
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -306,7 +284,7 @@ def _full_matrices(P: FloatArray, p: FloatArray, r: FloatArray) -> FloatArray:
 
 
 def redundant_general(Pbar_j: FloatArray, Pbar_kept: FloatArray, eps: float, scale: float) -> bool:
-    """The paper's Lemma 2 test by eigenvalues: ``λ_min(D (P̄_j - P̄_i) D + ε I) ≥ 0`` for some kept i.
+    """The paper's Lemma 2 test by eigenvalues: ``λ_min(D (P̄_j - P̄_i) D + ε I) ≥ 0``, some kept i.
 
     Works for any symmetric matrices (no shared block assumed); the reference for
     the structured test. A relative tolerance of 1e-12 absorbs round-off.
@@ -342,7 +320,7 @@ def prune_level(
 
 
 def _prune_structured(p: FloatArray, r: FloatArray, eps: float, scale: float) -> NDArray[np.intp]:
-    """Greedy structured pruning over candidates already in visiting order; returns kept positions."""
+    """Greedy structured pruning of candidates already in visiting order; the kept positions."""
     from daemon.control import _adp_jit
 
     return _adp_jit.prune_structured(np.ascontiguousarray(p), np.ascontiguousarray(r), eps, scale)
@@ -362,7 +340,8 @@ class Design:
         A, B: continuous linearisation at the set point; ``Ad``, ``Bd`` (shape (3,)) its ZOH at Δ.
         Q, QN: stage and terminal state weights; ``R`` the input weight.
         P: the state block shared by the final level (3x3).
-        p, r: the final level's affine parts, shape (μ, 3) and (μ,): ``P̄_i = [[P, p_i], [p_iᵀ, r_i]]``.
+        p, r: the final level's affine parts, shape (μ, 3) and (μ,):
+            ``P̄_i = [[P, p_i], [p_iᵀ, r_i]]``.
         sequences: the input sequence (indices into ``u_levels``, in time order) of each P̄_i.
         level_sizes: matrices kept after each level (the terminal level first).
         level_candidates: matrices generated at each level before pruning.
@@ -419,7 +398,9 @@ class Design:
         return quad + aff[np.arange(len(x)), j], idx[j]
 
     def rounding_slack(self) -> float:
-        """Slack for rounding when two sums of the ADP cost's terms are compared: 1e-12 of a bound on the terms.
+        """Slack for rounding when two sums of the ADP cost's terms are compared.
+
+        It is 1e-12 of a bound on the terms.
 
         The terms (``xᵀQx``, ``R dv²``, ``xᵀPx``, ``2 pᵀx``, ``r``, levels anywhere in the
         box) round by a few units in the last place of the largest; a thousand times that.
@@ -436,7 +417,7 @@ class Design:
         return 1e-12 * float(terms)
 
     def value_nonnegative(self) -> bool:
-        """Whether every ``P̄_i`` is positive semidefinite (to :meth:`rounding_slack`), so that ``V̂ >= 0``."""
+        """Whether every ``P̄_i`` is PSD (to :meth:`rounding_slack`), so that ``V̂ >= 0``."""
         lam = min(
             float(
                 np.linalg.eigvalsh(
@@ -478,7 +459,10 @@ def _canonical(obj: Any) -> bytes:
 
 @functools.lru_cache(maxsize=1)
 def _code_hash() -> str:
-    """Hash of the code a design comes from (this module, its kernels, the model): an edit invalidates the cache."""
+    """Hash of the code a design comes from (this module, its kernels, the model).
+
+    An edit of that code invalidates the cache.
+    """
     import daemon.model
     from daemon.control import _adp_jit
 
@@ -489,7 +473,7 @@ def _code_hash() -> str:
 
 
 def design_key(params: PlantParams, ref: Equilibrium, settings: AdpSettings) -> str:
-    """SHA-256 of everything a design depends on: settings but ``cache_dir``, plant, set point, code."""
+    """SHA-256 of all a design depends on: settings but ``cache_dir``, plant, set point, code."""
     s = settings.to_dict()
     s.pop("cache_dir")
     inputs = {
@@ -687,27 +671,31 @@ def load_design(path: str | Path) -> Design:
         ) from None
     except (zipfile.BadZipFile, KeyError, ValueError, OSError) as exc:
         raise DesignError(
-            f"design file {str(path)!r} is not a tankd design ({exc}); recreate it with 'tankd design'"
+            f"design file {str(path)!r} is not a tankd design ({exc}); "
+            "recreate it with 'tankd design'"
         ) from None
     if meta.get("format") != FORMAT_VERSION:
         raise DesignError(
-            f"design file {str(path)!r} has format {meta.get('format')!r}, this tankd reads format {FORMAT_VERSION}; "
+            f"design file {str(path)!r} has format {meta.get('format')!r}, "
+            f"this tankd reads format {FORMAT_VERSION}; "
             "recreate it with 'tankd design'"
         )
     if _content_hash(arrays) != meta.get("content_sha256"):
         raise DesignError(
-            f"design file {str(path)!r} is corrupt (content hash mismatch); recreate it with 'tankd design'"
+            f"design file {str(path)!r} is corrupt (content hash mismatch); "
+            "recreate it with 'tankd design'"
         )
     try:
-        settings = AdpSettings(**{**meta["settings"], "q": tuple(meta["settings"]["q"])})
+        settings = load_section(AdpSettings, meta["settings"], "controller.adp")
         params = PlantParams.from_mapping(meta["plant"])
     except (TypeError, ValueError) as exc:
         raise DesignError(f"design file {str(path)!r} has unusable metadata: {exc}") from None
     sp = meta["setpoint"]
+    h1, h2, h3 = (float(v) for v in sp["h"])
     ref = Equilibrium(
-        h=tuple(float(v) for v in sp["h"]),
+        h=(h1, h2, h3),
         u=float(sp["u"]),
-        q=float(sp["q"]),  # type: ignore[arg-type]
+        q=float(sp["q"]),
         tank=int(sp.get("tank", 0)),
     )
     return Design(
@@ -716,7 +704,7 @@ def load_design(path: str | Path) -> Design:
         ref=ref,
         meta=meta,
         R=float(arrays.pop("R")[0]),
-        **arrays,  # type: ignore[arg-type]
+        **arrays,
     )
 
 
@@ -725,7 +713,10 @@ def load_design(path: str | Path) -> Design:
 
 
 def default_cache_dir() -> Path:
-    """``$TANKD_DESIGN_CACHE``, else ``$XDG_CACHE_HOME/tankd/designs``, else ``~/.cache/tankd/designs``."""
+    """The design cache folder.
+
+    ``$TANKD_DESIGN_CACHE``, else ``$XDG_CACHE_HOME/tankd/designs``, else ~/.cache/tankd/designs.
+    """
     env = os.environ.get("TANKD_DESIGN_CACHE")
     if env:
         return Path(env)
@@ -768,10 +759,8 @@ def get_design(
                 design = None
         if design is None or design.key != key:
             design = compute_design(params, ref, settings, progress)
-            try:
+            with contextlib.suppress(OSError):  # a read-only cache still gives the design
                 save_design(design, path)
-            except OSError:
-                pass
         with _memo_lock:
             _memo[key] = design
         return design
