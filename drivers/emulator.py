@@ -71,7 +71,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from daemon.config import ConfigError, load_section, read_toml
+from daemon.config import ConfigError, Section, load_section, read_toml, setting
 from daemon.model import PlantParams
 from drivers import mtboard as mb
 from drivers.base import Status
@@ -93,49 +93,78 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class EmulatorSettings:
-    """The ``[emulator]`` table.
+class EmulatorSettings(Section):
+    """The ``[emulator]`` table (one declaration per key below)."""
 
-    Attributes:
-        period: plant step Ts (s), default 0.01.
-        initial_levels: start levels (m), default (0.03, 0.05, 0.05) (scenario S1's).
-        gains, biases: level calibration, default the reference board's.
-        overflow_level: the overflow switch closes at any level at or above this (m), default 0.345.
-        protocol_major, protocol_minor: the version the board announces, default 1.0.
-        substeps: RK4 sub-steps per period inside the FMU; default that of ``[driver.fmu]``, so that
-            the emulated plant is the FMU driver's plant step for step.
-        fmu: the FMU file; empty (default): the project's, built if needed.
-        faults: a fault spec as for ``--faults`` (the flag replaces it).
-    """
+    SECTION = "emulator"
 
-    period: float = 0.01
-    initial_levels: tuple[float, float, float] = (0.03, 0.05, 0.05)
-    gains: tuple[float, float, float] = mb.Calibration.gains
-    biases: tuple[float, float, float] = mb.Calibration.biases
-    overflow_level: float = 0.345
-    protocol_major: int = mb.PROTOCOL_MAJOR
-    protocol_minor: int = mb.PROTOCOL_MINOR
-    substeps: int = FmuSettings.substeps
-    fmu: str = ""
-    faults: str = ""
+    period: float = setting(
+        0.01,
+        lo=1e-4,
+        hi=1.0,
+        unit="s",
+        allowed="a period in seconds in [0.0001, 1]",
+        doc="plant step Ts (s): real time, or one step per SET_READ with --lockstep",
+    )
+    initial_levels: tuple[float, float, float] = setting(
+        (0.03, 0.05, 0.05),
+        lo=0.0,
+        hi=1.0,
+        unit="m",
+        allowed="three levels in metres, 0..1",
+        doc="start levels (m), scenario S1's; --levels H1,H2,H3 replaces them",
+    )
+    gains: tuple[float, float, float] = setting(
+        mb.Calibration.gains,
+        unit="m",
+        doc="level calibration of the reference board: H = gain * (count - bias)",
+    )
+    biases: tuple[float, float, float] = setting(
+        mb.Calibration.biases, doc="the calibration's bias of each channel (counts)"
+    )
+    overflow_level: float = setting(
+        0.345,
+        lo=0,
+        lo_open=True,
+        unit="m",
+        allowed="a level in metres > 0",
+        doc="the overflow switch (status bit 2) closes at any level at or above this (m)",
+    )
+    protocol_major: int = setting(
+        mb.PROTOCOL_MAJOR,
+        lo=0,
+        hi=0x7F,
+        allowed="0..127",
+        doc="the protocol version the board announces in IDENT",
+    )
+    protocol_minor: int = setting(
+        mb.PROTOCOL_MINOR,
+        lo=0,
+        hi=0x7F,
+        allowed="0..127",
+        doc="1 answers INFO (lock-step and period); 0 makes a 1.0 board (ERROR 2 to INFO)",
+    )
+    substeps: int = setting(
+        FmuSettings.substeps,
+        lo=1,
+        hi=10000,
+        allowed="a whole number in 1..10000",
+        doc="RK4 sub-steps per period inside the FMU; default that of [driver.fmu], so that "
+        "the emulated plant is the FMU driver's plant step for step",
+    )
+    fmu: str = setting(
+        "",
+        doc='the FMU file; "" = the project\'s, built if needed; any FMI 2.0 FMU with its '
+        "variables mapped in [driver.fmu.variables], as in tankd.toml",
+    )
+    faults: str = setting(
+        "",
+        doc='fault injection, e.g. "seed=3,garbage=0.1@5+2,unplug@20+1.5" (see tankd emulate '
+        "--help); --faults replaces it",
+    )
 
-    def __post_init__(self) -> None:
-        def need(ok: bool, key: str, allowed: str) -> None:
-            if not ok:
-                raise ConfigError(
-                    f"emulator.{key} = {getattr(self, key)!r} is not allowed: {allowed}"
-                )
-
-        need(1e-4 <= self.period <= 1.0, "period", "a period in seconds in [0.0001, 1]")
-        need(
-            all(0.0 <= h <= 1.0 for h in self.initial_levels),
-            "initial_levels",
-            "three levels in metres, 0..1",
-        )
-        need(self.overflow_level > 0, "overflow_level", "a level in metres > 0")
-        need(0 <= self.protocol_major <= 0x7F, "protocol_major", "0..127")
-        need(0 <= self.protocol_minor <= 0x7F, "protocol_minor", "0..127")
-        need(1 <= self.substeps <= 10000, "substeps", "a whole number in 1..10000")
+    def validate(self) -> None:
+        """A calibration the codec accepts."""
         try:
             mb.Calibration(self.gains, self.biases)
         except ValueError as exc:

@@ -1,37 +1,11 @@
 """The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one) stepped by fmpy, one period per cycle.
 
-Configuration (``[driver.fmu]``, all optional)::
+Configuration: ``[driver.fmu]``, :class:`FmuSettings`, with the sub-tables ``[[driver.fmu.faults]]``
+(:class:`FaultSpec`), ``[driver.fmu.variables]`` (:mod:`drivers.fmu_mapping`),
+``[driver.fmu.parameters]``, ``[driver.fmu.plant]`` and ``[[driver.fmu.changes]]``
+(:mod:`drivers.plant_changes`); ``deploy/tankd.toml`` lists every key with its default.
 
-    fmu = "plant_fmu/build/ThreeTank.fmu"  # default: plant_fmu.build.ensure_built()
-    substeps = 2                           # RK4 sub-steps per period inside the project FMU (its
-                                           # nSubsteps); Euler steps per period of an ME run
-    h0 = [0.03, 0.05, 0.05]                # start levels (m); default: the scenario's
-    noise_std = 0.0                        # Gaussian measurement noise (m), seeded
-    noise_seed = 0
-    fault_seed = 0                         # seeds the random draws of faults with probability < 1
-    interface = "auto"                     # auto | co-simulation | model-exchange
-    me_solver = "cvode"                    # cvode | euler: fmpy's integrators for Model Exchange
-    me_rtol = 1e-8                         # CVode's relative tolerance
-    [[driver.fmu.faults]]                  # fault injection for tests (any number)
-    kind = "dead"                          # stuck | dead | nan | bias | step_fail
-    channel = 3                            # level sensor 1..3 (not used by step_fail)
-    start_s = 10.0                         # or start_cycle = 1000
-    duration_s = 1.0                       # or cycles = 100; neither: until the end
-    probability = 1.0                      # chance per cycle while active (seeded)
-    value = 0.0                            # the offset (m) of a ``bias`` fault
-    [driver.fmu.variables]                 # the FMU's signals (drivers.fmu_mapping); defaults:
-    levels = ["H1", "H2", "H3"]            # the project FMU's names; each a name or
-    input = "u"                            # {name, scale, offset}; optional overflow, start_levels
-    [driver.fmu.parameters]                # the FMU's own parameters, set before initialisation
-    gain = 9.78e-5
-    [driver.fmu.plant]                     # the simulated plant's own parameters (any PlantParams
-    kq = 9.4e-5                            # field), over [plant], which stays the controller's model
-    [[driver.fmu.changes]]                 # parameter changes during the run (any number)
-    at_s = 150.0                           # from this plant time on ...
-    ramp_s = 0.0                           # ... over this long, linearly (0: at once)
-    C = [1.1081e-4, 7.6e-5, 8.2107e-5]     # PlantParams fields (or the FMU's tunable parameters)
-
-The loop period comes from :attr:`drivers.base.Driver.period`, set by the loop before
+The loop period comes from :attr:`drivers.base.Driver.period`, set by the service before
 ``open``. The :class:`daemon.model.PlantParams` fields of the simulated plant (``[plant]``
 with ``[driver.fmu.plant]`` over it) are set as FMU parameters by name where the FMU has
 them (the project's has them all), so the FMU runs exactly that plant; changes go
@@ -46,7 +20,7 @@ import ctypes
 import math
 import shutil
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -54,7 +28,7 @@ import numpy as np
 from fmpy.model_description import ModelDescription, ScalarVariable
 from numpy.typing import NDArray
 
-from daemon.config import ConfigError, load_section
+from daemon.config import ConfigError, Section, load_section, setting
 from daemon.model import PlantParams
 from daemon.scenarios import MeasurementNoise
 from drivers.base import Driver, LinkLost, Reading, SensorFault, Status
@@ -127,48 +101,83 @@ class FaultSpec:
 
 
 @dataclass(frozen=True)
-class FmuSettings:
-    """``[driver.fmu]``: see the module docstring for every key and its default.
+class FmuSettings(Section):
+    """``[driver.fmu]``: one declaration per key below (``deploy/tankd.toml`` lists them).
 
     ``substeps`` defaults to 2 RK4 steps of 5 ms: the plant's time constants are 40-150 s,
-    so the levels agree with 10 sub-steps to the last printed digit at half the cost.
+    so finer steps change the levels by less than the printed digits.
     """
 
-    fmu: Path | None = None
-    substeps: int = 2
-    h0: tuple[float, float, float] | None = None
-    noise_std: float = 0.0
-    noise_seed: int = 0
-    fault_seed: int = 0
-    faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
-    plant: Mapping[str, Any] = field(default_factory=dict)
-    changes: tuple[PlantChange, ...] = field(default_factory=tuple)
-    interface: Interface = Interface.AUTO
-    me_solver: MeSolver = MeSolver.CVODE
-    me_rtol: float = 1e-8
-    variables: VariableSettings = field(default_factory=VariableSettings)
-    parameters: Mapping[str, Any] = field(default_factory=dict)
+    SECTION = "driver.fmu"
 
-    def __post_init__(self) -> None:
-        if not 1 <= self.substeps <= 10000:
-            raise ValueError(
-                f"driver.fmu.substeps = {self.substeps!r} is not allowed: a whole number in 1..10000"
-            )
-        if self.noise_std < 0:
-            raise ValueError(
-                f"driver.fmu.noise_std = {self.noise_std!r} is not allowed: must be >= 0 (metres)"
-            )
-        if self.h0 is not None and any(not (h >= 0.0) for h in self.h0):
-            raise ValueError(
-                f"driver.fmu.h0 = {list(self.h0)!r} is not allowed: levels must be >= 0 m"
-            )
+    fmu: Path | None = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+        None,
+        doc="any FMI 2.0 FMU (map its variables below); default: the project's, built from "
+        "plant_fmu/ when missing or stale",
+        example='fmu = "plant_fmu/out/ThreeTank.fmu"',
+    )
+    substeps: int = setting(
+        2,
+        lo=1,
+        hi=10000,
+        allowed="a whole number in 1..10000",
+        doc="RK4 sub-steps per period inside the project FMU (its nSubsteps; 5 ms steps: the "
+        "plant is slow); the Euler steps per period of a Model Exchange run with "
+        'me_solver = "euler"',
+    )
+    h0: tuple[float, float, float] | None = setting(
+        None,
+        lo=0.0,
+        unit="m",
+        allowed="levels must be >= 0 m",
+        doc="start levels (m); default: the scenario's. An FMU without mapped start_levels "
+        "must start there by itself, else: an error",
+        example="h0 = [0.03, 0.05, 0.05]",
+    )
+    noise_std: float = setting(
+        0.0,
+        lo=0.0,
+        unit="m",
+        allowed="must be >= 0 (metres)",
+        doc="measurement noise (m); default: the scenario's (0.5 mm for S2 and S3)",
+    )
+    noise_seed: int = setting(0, doc="noise seed; default: the scenario's")
+    fault_seed: int = setting(0, doc="seed of random fault draws (faults with probability < 1)")
+    faults: tuple[FaultSpec, ...] = setting(
+        factory=tuple, doc="fault injection (tests): any number of these"
+    )
+    plant: Mapping[str, Any] = setting(factory=dict, doc="the simulated plant's own parameters")
+    changes: tuple[PlantChange, ...] = setting(
+        factory=tuple,
+        doc="changes of the simulated plant during the run",
+    )
+    interface: Interface = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+        Interface.AUTO,
+        doc='"auto" (Co-Simulation if the FMU has it), "co-simulation" or "model-exchange"',
+    )
+    me_solver: MeSolver = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+        MeSolver.CVODE,
+        doc='Model Exchange through fmpy\'s solvers: "cvode" (SUNDIALS BDF) or "euler"',
+    )
+    me_rtol: float = setting(
+        1e-8,
+        lo=1e-12,
+        hi=0.1,
+        allowed="a relative tolerance in [1e-12, 0.1]",
+        doc="CVode's relative tolerance (absolute: me_rtol times each state's nominal)",
+    )
+    variables: VariableSettings = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+        factory=VariableSettings,
+        doc="which FMU variables are the plant's signals",
+    )
+    parameters: Mapping[str, Any] = setting(factory=dict, doc="the FMU's own parameters")
+
+    def validate(self) -> None:
+        """A given FMU file must exist."""
         if self.fmu is not None and not self.fmu.is_file():
-            raise ValueError(
-                f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to build the project's FMU"
-            )
-        if not 1e-12 <= self.me_rtol <= 0.1:
-            raise ValueError(
-                f"driver.fmu.me_rtol = {self.me_rtol!r} is not allowed: a relative tolerance in [1e-12, 0.1]"
+            raise ConfigError(
+                f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to "
+                "build the project's FMU"
             )
 
 

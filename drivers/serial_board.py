@@ -1,19 +1,7 @@
 """The serial board driver: an MT-BOARD (``BOARD_PROTOCOL.md``) behind the driver lifecycle.
 
-Configuration (``[driver.serial]``; every key but ``port`` optional)::
-
-    port = "/dev/ttyACM0"        # a device path or any pyserial URL: socket://host:port, rfc2217://...
-    baud = 115200                # ignored by pseudo-terminals, USB CDC ports and sockets
-    reply_timeout_ms = 5.0       # wait for one reply (the board answers within 2 ms)
-    retries = 1                  # further attempts per request, as far as the cycle budget allows
-    cycle_budget_ms = 0.0        # time all requests of one cycle may take together; 0: 80 % of the loop period
-    open_timeout_ms = 200.0      # wait for each reply while opening (IDENT, INFO, WATCHDOG, STOP)
-    open_retries = 3
-    watchdog_ms = 500            # board watchdog (1..16383 ms, 0 = off); must exceed two loop periods
-    gains = [1.00e-6, 1.10e-6, 0.95e-6]   # level calibration H = gain * (count - bias)
-    biases = [100000, 120000, 90000]
-    reconnect_min_ms = 100.0     # background reconnect backoff: first wait, doubled up to
-    reconnect_max_ms = 2000.0
+Configuration: ``[driver.serial]``, :class:`SerialSettings` (``deploy/tankd.toml`` lists every
+key with its default).
 
 Opening: flush, IDENT (another protocol major is refused), INFO (protocol 1.1: whether the
 board simulates its plant in lock-step, and with which period; a 1.0 board answers ERROR 2
@@ -57,7 +45,7 @@ from typing import Any, NoReturn
 
 import serial
 
-from daemon.config import ConfigError, load_section
+from daemon.config import ConfigError, Section, check, load_section, setting
 from daemon.model import PlantParams
 from drivers import mtboard as mb
 from drivers.base import (
@@ -97,47 +85,96 @@ class VirtualTimeRefused(ConfigError):
 
 
 @dataclass(frozen=True)
-class SerialSettings:
-    """``[driver.serial]``: see the module docstring for every key and its default."""
+class SerialSettings(Section):
+    """``[driver.serial]``: the board's port, timing, retries, watchdog and calibration (one
+    declaration per key below)."""
 
-    port: str = ""
-    baud: int = 115200
-    reply_timeout_ms: float = 5.0
-    retries: int = 1
-    cycle_budget_ms: float = 0.0
-    open_timeout_ms: float = 200.0
-    open_retries: int = 3
-    watchdog_ms: int = 500
-    gains: tuple[float, float, float] = mb.Calibration.gains
-    biases: tuple[float, float, float] = mb.Calibration.biases
-    reconnect_min_ms: float = 100.0
-    reconnect_max_ms: float = 2000.0
+    SECTION = "driver.serial"
 
-    def __post_init__(self) -> None:
-        def need(ok: bool, key: str, allowed: str) -> None:
-            if not ok:
-                raise ConfigError(
-                    f"driver.serial.{key} = {getattr(self, key)!r} is not allowed: {allowed}"
-                )
+    port: str = setting(
+        "",
+        flag="--port",
+        doc="a device path (/dev/ttyACM0) or a pyserial URL (socket://host:port)",
+    )
+    baud: int = setting(
+        115200,
+        lo=0,
+        lo_open=True,
+        allowed="a positive baud rate such as 115200",
+        doc="ignored by pseudo-terminals, USB CDC ports and sockets",
+    )
+    reply_timeout_ms: float = setting(
+        5.0,
+        lo=0,
+        lo_open=True,
+        hi=10000,
+        unit="ms",
+        allowed="a time in (0, 10000] ms",
+        doc="wait for one reply (the board answers within 2 ms)",
+    )
+    retries: int = setting(
+        1,
+        lo=0,
+        hi=10,
+        allowed="a whole number in 0..10",
+        doc="further attempts per request, as far as the cycle budget allows",
+    )
+    cycle_budget_ms: float = setting(
+        0.0,
+        lo=0,
+        hi=60000,
+        unit="ms",
+        allowed="0 (80 % of the loop period) or a time in ms",
+        doc="time all requests of one cycle may take together; 0 = 80 % of the loop period",
+    )
+    open_timeout_ms: float = setting(
+        200.0,
+        lo=0,
+        lo_open=True,
+        hi=60000,
+        unit="ms",
+        allowed="a time in (0, 60000] ms",
+        doc="wait for each reply while opening (IDENT, INFO, WATCHDOG, STOP)",
+    )
+    open_retries: int = setting(
+        3,
+        lo=0,
+        hi=100,
+        allowed="a whole number in 0..100",
+        doc="further attempts per request while opening",
+    )
+    watchdog_ms: int = setting(
+        500,
+        lo=0,
+        hi=mb.WATCHDOG_MAX_MS,
+        unit="ms",
+        allowed=f"0 (off) or 1..{mb.WATCHDOG_MAX_MS} ms",
+        doc="board watchdog (ms, 0 = off); must exceed two loop periods",
+    )
+    gains: tuple[float, float, float] = setting(
+        mb.Calibration.gains, unit="m", doc="level calibration H = gain * (count - bias) (m)"
+    )
+    biases: tuple[float, float, float] = setting(
+        mb.Calibration.biases, doc="the calibration's bias of each channel (counts)"
+    )
+    reconnect_min_ms: float = setting(
+        100.0,
+        lo=0,
+        lo_open=True,
+        unit="ms",
+        allowed="a positive time up to reconnect_max_ms",
+        doc="background reconnect back-off after a lost link: first wait, doubled up to",
+    )
+    reconnect_max_ms: float = setting(
+        2000.0, unit="ms", doc="... this longest wait between two attempts"
+    )
 
-        need(self.baud > 0, "baud", "a positive baud rate such as 115200")
-        need(0 < self.reply_timeout_ms <= 10000, "reply_timeout_ms", "a time in (0, 10000] ms")
-        need(0 <= self.retries <= 10, "retries", "a whole number in 0..10")
-        need(
-            0 <= self.cycle_budget_ms <= 60000,
-            "cycle_budget_ms",
-            "0 (80 % of the loop period) or a time in ms",
-        )
-        need(0 < self.open_timeout_ms <= 60000, "open_timeout_ms", "a time in (0, 60000] ms")
-        need(0 <= self.open_retries <= 100, "open_retries", "a whole number in 0..100")
-        need(
-            0 <= self.watchdog_ms <= mb.WATCHDOG_MAX_MS,
-            "watchdog_ms",
-            f"0 (off) or 1..{mb.WATCHDOG_MAX_MS} ms",
-        )
-        need(
-            0 < self.reconnect_min_ms <= self.reconnect_max_ms,
-            "reconnect_min_ms",
+    def validate(self) -> None:
+        """The back-off's order and a calibration the codec accepts."""
+        check(
+            self.reconnect_min_ms <= self.reconnect_max_ms,
+            "driver.serial.reconnect_min_ms",
+            self.reconnect_min_ms,
             "a positive time up to reconnect_max_ms",
         )
         try:
