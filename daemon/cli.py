@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "emulate": ("drivers.emulator", "serve the FMU plant as an MT-BOARD over a pty or TCP"),
     "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
     "identify": ("daemon.estimation.identify", "fit the plant model's parameters to MCAP logs"),
+    "config": ("daemon.example_config", "print the example configuration: every key documented"),
     "status": ("daemon.client", "ask a running daemon for its status"),
     "setpoint": ("daemon.client", "change a running daemon's set point"),
 }
@@ -64,7 +65,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser, _ = _build_parser(argv)
     except ModuleNotFoundError as exc:
         print(
-            f"tankd: this installation lacks a part of tankd ({exc.name}); reinstall with pip install -e .",
+            f"tankd: this installation lacks a part of tankd ({exc.name}); "
+            "reinstall with pip install -e .",
             file=sys.stderr,
         )
         return 2

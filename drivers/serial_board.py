@@ -163,10 +163,11 @@ class SerialSettings(Section):
         lo_open=True,
         unit="ms",
         allowed="a positive time up to reconnect_max_ms",
-        doc="background reconnect back-off after a lost link: first wait, doubled up to",
+        doc="background reconnect back-off after a lost link: the first wait, doubled up to "
+        "reconnect_max_ms",
     )
     reconnect_max_ms: float = setting(
-        2000.0, unit="ms", doc="... this longest wait between two attempts"
+        2000.0, unit="ms", doc="the longest wait between two reconnect attempts"
     )
 
     def validate(self) -> None:
