@@ -1,9 +1,12 @@
 """``tankd run``: the service around the control loop.
 
-Lifecycle: configure (settings, controller, set points prepared, driver built) -> activate
-(recorder opened, driver opened, control socket listening, READY=1) -> run (the loop in
-its real-time thread, or on virtual time with ``--fast``) -> deactivate (pump stopped,
-STOPPING=1) -> stop (log finished, summary printed). The asyncio event loop owns the
+Lifecycle (:class:`Lifecycle`, after ros2_control's hardware component states), one method
+per transition, each undone by its twin: ``_configure`` (driver told the period and the time
+base, opened; loop built) / ``_cleanup`` (driver closed), ``_activate`` (control socket,
+live view and metrics listening, log opened, signals, the loop started in its real-time
+thread or on virtual time with ``--fast``, READY=1) / ``_deactivate`` (the loop ended, which
+stops the pump; STOPPING=1; log finished; listeners closed), and ``_run`` between them. A
+failure in any step undoes the steps done. The asyncio event loop owns the
 control socket, signals (SIGTERM/SIGINT: stop; SIGHUP: rotate the log), the systemd
 watchdog and the status line; the control cycle never runs on it (except with the naive
 ``loop.tick = "asyncio"``, kept for comparison).
@@ -14,6 +17,10 @@ request never touches the loop's own state. Requests are rate-limited by token b
 per connection and over all connections (``service.request_rate_hz``,
 ``service.total_request_rate_hz``).
 
+The module is over 500 lines because the control socket's request handlers share the
+service's state (the loop, the switching lock, the notifier, the recorder) directly; they
+are the seam to split along once that state has an interface of its own.
+
 Exit codes: 0 after the duration or a stop request, 2 for bad configuration, 3 when a
 plant fault persisted (systemd restarts the service), 1 for any other failure.
 """
@@ -22,6 +29,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import enum
 import gc
 import json
 import logging
@@ -90,7 +99,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class TokenBucket:
-    """A token bucket: ``rate`` tokens per second, at most ``burst`` saved up; one request takes one.
+    """A token bucket: ``rate`` tokens per second, at most ``burst`` saved up; a request takes one.
 
     ``clock`` is the monotonic time source (s), replaceable in tests.
     """
@@ -121,6 +130,19 @@ def _under_systemd() -> bool:
     )
 
 
+class Lifecycle(enum.StrEnum):
+    """The service's states, after ros2_control's primary states of a hardware component."""
+
+    #: built, nothing opened
+    UNCONFIGURED = "unconfigured"
+    #: driver open and loop built; not controlling
+    INACTIVE = "inactive"
+    #: listeners, log and loop running
+    ACTIVE = "active"
+    #: the run is over; nothing is open
+    FINALIZED = "finalized"
+
+
 class Service:
     """One configured run: owns the loop, the driver, the recorder, the socket and notifications."""
 
@@ -134,7 +156,12 @@ class Service:
         self.notifier = Notifier(settings.service.notify)
         self.monitoring = Monitoring(self)
         self.loop: ControlLoop | None = None
+        self.state = Lifecycle.UNCONFIGURED
         self._aio: asyncio.AbstractEventLoop | None = None
+        self._driver_open = False
+        self._switch_interval: float | None = None  # Python's, while the run sets its own
+        self._done: asyncio.Future[RunResult] | None = None  # the loop's result
+        self._tasks: list[asyncio.Task[Any]] = []  # watchdog and status line
         self._server: asyncio.AbstractServer | None = None
         self._switching = asyncio.Lock()
         self._stopping_sent = False
@@ -147,7 +174,7 @@ class Service:
     # ------------------------------------------------------------------ events
 
     def _log_event(self, kind: str, message: str, **fields: Any) -> None:
-        """Called from the loop thread: log on the event loop (the loop thread never writes to stderr).
+        """Called from the loop thread: log on the event loop (the loop thread never writes stderr).
 
         Overruns are logged at most once a second (each one is in the MCAP log regardless).
         """
@@ -166,10 +193,8 @@ class Service:
                 if kind in ("fault", "interlock", "overrun", "dropped")
                 else logging.INFO
             )
-            try:
+            with contextlib.suppress(RuntimeError):  # the event loop closed meanwhile
                 aio.call_soon_threadsafe(log.log, level, "%s: %s", kind, message)
-            except RuntimeError:  # the event loop closed meanwhile
-                pass
 
     def _event(self, kind: str, message: str, **fields: Any) -> None:
         """An event from the service side, on the loop's clock."""
@@ -260,7 +285,8 @@ class Service:
             writer.close()
 
     async def _close_connections(self) -> None:
-        """At the end: close the clients' connections so that their handlers end (not cancelled mid-read)."""
+        """At the end: close the clients' connections so that their handlers end (not cancelled
+        mid-read)."""
         for writer in list(self._connections.values()):
             writer.close()
         if self._connections:
@@ -283,11 +309,13 @@ class Service:
             return bad('the request is not JSON; send one object per line, e.g. {"cmd": "status"}')
         except RecursionError:
             return bad(
-                'the request nests too deeply to parse; send one flat object, e.g. {"cmd": "status"}'
+                "the request nests too deeply to parse; send one flat object, "
+                'e.g. {"cmd": "status"}'
             )
         if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
             return bad(
-                "the request must be a JSON object with a string 'cmd': status, setpoint, controller or stop"
+                "the request must be a JSON object with a string 'cmd': status, setpoint, "
+                "controller or stop"
             )
         cmd = req["cmd"]
         try:
@@ -477,89 +505,162 @@ class Service:
         path = self.recorder.rotate()
         log.info("rotate: logging continues in %s", path)
 
-    # ------------------------------------------------------------------ run
+    # ------------------------------------------------------------------ lifecycle
 
     async def run(self) -> tuple[int, RunResult | None]:
-        """Activate, run until the end or a stop, deactivate; returns the exit code and the result."""
+        """Configure, activate, run until the end or a stop; returns the exit code and the result.
+
+        Whatever step fails, the steps done are undone in reverse (the loop stopped, which
+        puts the pump in its safe state; the log finished; the driver closed) and the
+        failure is logged before it propagates.
+        """
+        self._aio = asyncio.get_running_loop()
+        try:
+            try:
+                self._configure()
+            except PlantFault as exc:
+                print(
+                    f"tankd run: error: the {self.settings.service.plant} plant cannot be opened: "
+                    f"{exc}",
+                    file=sys.stderr,
+                )
+                return EXIT_FAULT, None
+            except Exception as exc:
+                self._failed(exc)
+                raise
+            try:
+                await self._activate()
+                result = await self._run()
+            except Exception as exc:
+                self._failed(exc)
+                raise
+            finally:
+                await self._deactivate()
+        finally:
+            self._cleanup()
+            self.state = Lifecycle.FINALIZED
+        return self._exit_code(result)
+
+    def _failed(self, exc: Exception) -> None:
+        """Log a failed step (configuration errors are reported by the command line)."""
+        if not isinstance(exc, ConfigError):
+            log.error("the run failed in state %s: %s; undoing the steps done", self.state, exc)
+
+    def _configure(self) -> None:
+        """UNCONFIGURED -> INACTIVE: the driver told the period and the time base and opened,
+        the loop built (the controller was prepared by :func:`build`)."""
         s = self.settings
-        self._aio = aio = asyncio.get_running_loop()
         self.driver.period = s.loop.period
-        self.driver.virtual_time = (
-            s.loop.fast
-        )  # a driver that cannot follow virtual time refuses in open
+        self.driver.virtual_time = s.loop.fast  # a driver that cannot follow it refuses in open
         if s.loop.switch_interval_us and not s.loop.fast:
             # a thread waiting for the GIL gets it within this bound instead of Python's 5 ms
+            self._switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(s.loop.switch_interval_us / 1e6)
-        try:
-            self.driver.open()
-        except PlantFault as exc:
-            print(
-                f"tankd run: error: the {s.service.plant} plant cannot be opened: {exc}",
-                file=sys.stderr,
-            )
-            return EXIT_FAULT, None
-        tasks: list[asyncio.Task[Any]] = []
-        result: RunResult | None = None
-        try:
-            self.loop = loop = ControlLoop(
-                self.driver,
-                self.controller,
-                s.plant,
-                s.loop,
-                s.setpoints,
-                record=self.recorder.step,
-                event=self.recorder.event,
-                duration=s.duration,
-                on_event=self._log_event,
-            )
-            if s.service.setpoint:
-                loop.setpoint_spec = s.service.setpoint
-            socket_path = await self._start_socket()
-            self.monitoring.start(aio)
-            path = self.recorder.open()
-            log.info("logging to %s; control socket %s", path, socket_path)
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                aio.add_signal_handler(sig, self._stop, f"signal {sig.name}")
-            aio.add_signal_handler(signal.SIGHUP, self._rotate)
-            # everything built so far lives for the whole run: keep it out of the collector's
-            # scans, so that a collection (which holds the interpreter lock) stays short
-            gc.collect()
-            gc.freeze()
-            if s.loop.tick == "asyncio" and not s.loop.fast:
-                done_fut: asyncio.Future[RunResult] = aio.create_task(loop.run_asyncio())
-            else:
-                done_fut = aio.create_future()
-                start_thread(loop, lambda r: aio.call_soon_threadsafe(done_fut.set_result, r))
-            self.notifier.send(
-                ready=1,
-                status=f"running {s.scenario.name if not s.service.setpoint else s.service.setpoint}"
-                f" with {self.controller.name}, log {path.name}",
-            )
-            if self.notifier.watchdog_s:
-                tasks.append(aio.create_task(self._watchdog()))
-            if self._want_status_line():
-                tasks.append(aio.create_task(self._status_line()))
-            result = await done_fut
-        finally:
-            self._notify_stopping()
-            gc.unfreeze()
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+        self.driver.open()
+        self._driver_open = True
+        self.loop = ControlLoop(
+            self.driver,
+            self.controller,
+            s.plant,
+            s.loop,
+            s.setpoints,
+            record=self.recorder.step,
+            event=self.recorder.event,
+            duration=s.duration,
+            on_event=self._log_event,
+        )
+        if s.service.setpoint:
+            self.loop.setpoint_spec = s.service.setpoint
+        self.state = Lifecycle.INACTIVE
+
+    async def _activate(self) -> None:
+        """INACTIVE -> ACTIVE: the listeners (control socket, live view, metrics), then the log,
+        the signals, the loop started, READY=1 and the supervision tasks.
+
+        The listeners come first so that a port or a socket in use is refused before a log
+        file exists.
+        """
+        s, aio, loop = self.settings, self._aio, self.loop
+        assert aio is not None and loop is not None
+        socket_path = await self._start_socket()
+        self.monitoring.start(aio)
+        path = self.recorder.open()
+        log.info("logging to %s; control socket %s", path, socket_path)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            aio.add_signal_handler(sig, self._stop, f"signal {sig.name}")
+        aio.add_signal_handler(signal.SIGHUP, self._rotate)
+        # everything built so far lives for the whole run: keep it out of the collector's
+        # scans, so that a collection (which holds the interpreter lock) stays short
+        gc.collect()
+        gc.freeze()
+        self.state = Lifecycle.ACTIVE
+        if s.loop.tick == "asyncio" and not s.loop.fast:
+            self._done = aio.create_task(loop.run_asyncio())
+        else:
+            self._done = done = aio.create_future()
+
+            def finished(result: RunResult) -> None:  # on the loop's thread
+                aio.call_soon_threadsafe(done.set_result, result)
+
+            start_thread(loop, finished)
+        what = s.scenario.name if not s.service.setpoint else s.service.setpoint
+        self.notifier.send(
+            ready=1, status=f"running {what} with {self.controller.name}, log {path.name}"
+        )
+        if self.notifier.watchdog_s:
+            self._tasks.append(aio.create_task(self._watchdog()))
+        if self._want_status_line():
+            self._tasks.append(aio.create_task(self._status_line()))
+
+    async def _run(self) -> RunResult:
+        """ACTIVE: the loop runs until its duration, a stop request or a persistent fault."""
+        assert self._done is not None
+        return await self._done
+
+    async def _deactivate(self) -> None:
+        """Undo :meth:`_activate` as far as it got: the loop ended (it stops the pump), the
+        tasks cancelled, the signals released, the log finished, the listeners closed."""
+        self._notify_stopping()
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        if self._done is not None and not self._done.done() and self.loop is not None:
+            self.loop.request_stop("the service is stopping")
+            await asyncio.gather(self._done, return_exceptions=True)
+        gc.unfreeze()
+        if self._aio is not None:
             for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-                aio.remove_signal_handler(sig)
-            if self._server is not None:
-                self._server.close()
-                await self._close_connections()
-                s.service.socket_path.unlink(missing_ok=True)
+                self._aio.remove_signal_handler(sig)
+        if self.recorder.path != Path():
+            self.recorder.close()
+        self.monitoring.stop()  # after the log's last record, so that clients see the stop
+        if self._server is not None:
+            self._server.close()
+            await self._close_connections()
+            self.settings.service.socket_path.unlink(missing_ok=True)
+            self._server = None
+        if self.state is Lifecycle.ACTIVE:
+            self.state = Lifecycle.INACTIVE
+
+    def _cleanup(self) -> None:
+        """Undo :meth:`_configure`: the driver closed, Python's switch interval restored, the
+        notification socket closed."""
+        if self._driver_open:
             self.driver.close()
-            if self.recorder.path != Path():
-                self.recorder.close()
-            self.monitoring.stop()
-            self.notifier.close()
+            self._driver_open = False
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
+        self.notifier.close()
+        self.state = Lifecycle.UNCONFIGURED
+
+    def _exit_code(self, result: RunResult) -> tuple[int, RunResult]:
+        """The loop's exit code, raised to an error when the log may be incomplete."""
         if self.recorder.error is not None:
             print(
-                f"tankd run: error: the log {self.recorder.path} may be incomplete: {self.recorder.error}",
+                f"tankd run: error: the log {self.recorder.path} may be incomplete: "
+                f"{self.recorder.error}",
                 file=sys.stderr,
             )
             return max(result.exit_code, EXIT_ERROR), result
@@ -624,7 +725,8 @@ def make_run_controller(name: str, settings: Settings) -> Controller:
 
 
 def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
-    """Configure: the controller (prepared for every scheduled set point), the driver and the recorder."""
+    """The run's parts: the controller (prepared for every scheduled set point), the driver and
+    the recorder (neither opened: :meth:`Service.run` does that)."""
     s = settings
     driver = make_driver(
         s.service.plant, s.driver_table, s.plant
@@ -637,7 +739,8 @@ def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
         "versions": software_versions(),
         "scenario": s.scenario.name,
         "controller": controller.name,
-        "driver": driver.describe(),  # the plant behind the driver ([plant] in config is the controller's model)
+        # the plant behind the driver ([plant] in config is the controller's model)
+        "driver": driver.describe(),
     }
     return controller, driver, Recorder(s.recorder, metadata)
 
