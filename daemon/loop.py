@@ -838,7 +838,6 @@ class ControlLoop:
         return self._end(None, wall0)
 
     def _begin(self) -> None:
-        self.driver.period = self.period
         self.controller.bind_events(self._emit)
         self._emit(
             "start",

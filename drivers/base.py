@@ -3,6 +3,10 @@
 A driver knows bytes and units, nothing of control. Its lifecycle follows ros2_control's
 hardware interface: ``open`` (configure and activate), then per cycle exactly one
 ``read()`` followed by exactly one of ``write(u)`` or ``stop()``, and ``close`` at the end.
+Every hook the service and the loop use is declared here with a default (as python-can's
+``BusABC`` does), so that neither reaches past this interface: ``period`` and
+``virtual_time`` (set before ``open``), ``event_sink`` (set by the loop),
+``describe()`` and ``drain_events()``.
 
 Cycle semantics (shared by every driver, so that runs are comparable bit for bit):
 
@@ -110,7 +114,10 @@ class ProtocolError(PlantFault):
 
 @dataclass(frozen=True)
 class DriverEvent:
-    """Something a driver noticed on its own: ``kind`` (``timeout``, ``link_lost``, ...), monotonic time, text."""
+    """Something a driver noticed on its own.
+
+    ``kind`` (``timeout``, ``link_lost``, ...), monotonic time ``t``, text ``message``.
+    """
 
     t: float
     kind: str
@@ -123,8 +130,9 @@ class Driver(ABC):
     #: name used in configuration and logs (``fmu``, ``serial``)
     name: str = "driver"
 
-    #: the loop period (s), set by the loop before ``open``: a simulated plant advances by
-    #: exactly this much per cycle; hardware may use it for its own watchdog
+    #: the loop period (s), set by whoever opens the driver (the service, a campaign run) before
+    #: ``open``: a simulated plant advances by exactly this much per cycle and plans its fault
+    #: windows with it at ``open``; hardware may use it for its own watchdog
     period: float = 0.01
 
     #: set by the service before ``open`` when the loop runs on virtual time (``loop.fast``):
@@ -139,7 +147,8 @@ class Driver(ABC):
     event_sink: Callable[..., Any] | None = None
 
     def describe(self) -> dict[str, Any]:
-        """What the log's metadata records about the plant behind this driver (``name`` at least)."""
+        """What the log's metadata records about the plant behind this driver (``name`` at
+        least)."""
         return {"name": self.name}
 
     @abstractmethod
