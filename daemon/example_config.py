@@ -185,6 +185,22 @@ def _default(f: dataclasses.Field[Any]) -> Any:
     return f.default_factory()
 
 
+#: the one-line description of each table that has one (its keys describe themselves)
+_TABLE_DOCS = {
+    "controller.adp": "the ADP-MPC design (computed once per set point, cached) and its online "
+    "step",
+    "controller.nmpc": "the NMPC baseline (solves the problem of [controller.adp])",
+    "estimator": 'offset-free control on a plant that differs from [plant] (README "Estimation")',
+    "driver.fmu": "the simulated plant: an FMI 2.0 FMU",
+    "driver.serial": "the MT-BOARD behind a serial port",
+    "live": 'live view in Foxglove over WebSocket (README "Live view and metrics")',
+    "metrics": "Prometheus metrics (tankd_*) in the text format at http://HOST:PORT/metrics",
+    "cluster": "the Dask cluster of 'tankd campaign' and 'tankd certify' (a run ignores it)",
+}
+#: the tables listed commented out: their defaults are the controllers' own
+_COMMENTED = ("controller.adp", "controller.nmpc")
+
+
 def tankd_tables() -> list[Table]:
     """The tables of ``deploy/tankd.toml`` in file order ([controller] and [plant] aside)."""
     from daemon.cluster import ClusterSettings
@@ -200,46 +216,21 @@ def tankd_tables() -> list[Table]:
     from drivers.fmu import FmuSettings
     from drivers.serial_board import SerialSettings
 
-    return [
-        Table("service", ServiceSettings),
-        Table("loop", LoopSettings),
-        Table(
-            "controller.adp",
-            AdpSettings,
-            "the ADP-MPC design (computed once per set point, cached) and its online step",
-            commented=True,
-        ),
-        Table(
-            "controller.nmpc",
-            NmpcSettings,
-            "the NMPC baseline (solves the problem of [controller.adp])",
-            commented=True,
-        ),
-        Table("controller.fixed", FixedSettings),
-        Table(
-            "estimator",
-            EstimatorSettings,
-            'offset-free control on a plant that differs from [plant] (README "Estimation")',
-        ),
-        Table("driver.fmu", FmuSettings, "the simulated plant: an FMI 2.0 FMU"),
-        Table("driver.serial", SerialSettings, "the MT-BOARD behind a serial port"),
-        Table("recorder", RecorderSettings),
-        Table(
-            "live",
-            LiveSettings,
-            'live view in Foxglove over WebSocket (README "Live view and metrics")',
-        ),
-        Table(
-            "metrics",
-            MetricsSettings,
-            "Prometheus metrics (tankd_*) in the text format at http://HOST:PORT/metrics",
-        ),
-        Table(
-            "cluster",
-            ClusterSettings,
-            "the Dask cluster of 'tankd campaign' and 'tankd certify' (a run ignores it)",
-        ),
+    classes: list[tuple[str, type]] = [
+        ("service", ServiceSettings),
+        ("loop", LoopSettings),
+        ("controller.adp", AdpSettings),
+        ("controller.nmpc", NmpcSettings),
+        ("controller.fixed", FixedSettings),
+        ("estimator", EstimatorSettings),
+        ("driver.fmu", FmuSettings),
+        ("driver.serial", SerialSettings),
+        ("recorder", RecorderSettings),
+        ("live", LiveSettings),
+        ("metrics", MetricsSettings),
+        ("cluster", ClusterSettings),
     ]
+    return [Table(n, c, _TABLE_DOCS.get(n, ""), n in _COMMENTED) for n, c in classes]
 
 
 def _controller_lines() -> list[str]:
