@@ -39,6 +39,11 @@ point of a grid of the state box ``[0, hmax]³`` (minus the set point), and per 
 
 The result is a :class:`Design`, saved as an ``.npz`` with JSON metadata and cached by the
 hash of its inputs (:func:`get_design`).
+
+The module is over 500 lines because the design, its file format and its cache are kept
+together: the cache key hashes this module's source (:func:`design_key`), so an edit of the
+algorithm or of the file layout invalidates every cached design. The file and cache
+functions are the seam to split along, with the key then hashing both modules.
 """
 
 from __future__ import annotations
@@ -549,40 +554,10 @@ def compute_design(
     Bd = Bd[:, 0].copy()
     u_levels = candidate_inputs(settings, params, ref)
     dv = u_levels - ref.u
-    m = len(u_levels)
     Q = np.diag(np.asarray(settings.q, dtype=float))
     R = float(settings.r)
     QN = _terminal_weight(settings, Ad, Q)
-    b = dv[:, None] * Bd[None, :]  # (m, 3): B dv_σ
-    P = QN
-    p = np.zeros((1, 3))
-    r = np.zeros(1)
-    seq = np.zeros((1, 0), dtype=np.int16)
-    sizes = [1]
-    cands = [1]
-    levels = settings.horizon - 1
-    for level in range(1, levels + 1):
-        Pb = b @ P  # (m, 3): (P b_σ)ᵀ
-        p_new = (p[:, None, :] + Pb[None, :, :]) @ Ad  # Aᵀ (P' b_σ + p'), rows
-        r_new = r[:, None] + (R * dv**2 + np.sum(Pb * b, axis=1))[None, :] + 2.0 * (p @ b.T)
-        seq_new = np.concatenate(
-            [
-                np.broadcast_to(np.arange(m, dtype=np.int16)[None, :, None], (len(r), m, 1)),
-                np.broadcast_to(seq[:, None, :], (len(r), m, seq.shape[1])),
-            ],
-            axis=2,
-        )
-        P = Q + Ad.T @ P @ Ad
-        P = 0.5 * (P + P.T)
-        p, r, seq = p_new.reshape(-1, 3), r_new.reshape(-1), seq_new.reshape(-1, level)
-        cands.append(len(r))
-        if settings.prune:
-            keep = prune_level(P, p, r, settings.epsilon, settings.state_scale, settings.prune_test)
-            p, r, seq = p[keep], r[keep], seq[keep]
-        p, r, seq = np.ascontiguousarray(p), np.ascontiguousarray(r), np.ascontiguousarray(seq)
-        sizes.append(len(r))
-        if progress is not None:
-            progress(level, levels, len(r))
+    P, p, r, seq, sizes, cands = _tree(settings, Ad, dv[:, None] * Bd[None, :], dv, Q, QN, progress)
     adp3, rptr, ridx = _region_subsets(p, r, params, ref, settings.grid, settings.regions_per_axis)
     elapsed = time.perf_counter() - t0
     design = Design(
@@ -607,25 +582,87 @@ def compute_design(
         region_ptr=rptr,
         region_idx=ridx,
     )
-    region_sizes = np.diff(rptr)
-    meta = {
+    design.meta.update(_metadata(design, sizes, cands, elapsed))
+    return design
+
+
+def _tree(
+    settings: AdpSettings,
+    Ad: FloatArray,
+    b: FloatArray,
+    dv: FloatArray,
+    Q: FloatArray,
+    QN: FloatArray,
+    progress: ProgressFn | None,
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.int16], list[int], list[int]]:
+    """The pruned tree from the terminal weight back over ``horizon - 1`` levels: the final
+    level's state block, affine parts and sequences, and each level's size after and before
+    pruning. ``b`` holds ``B dv_σ`` per input."""
+    P = QN
+    p = np.zeros((1, 3))
+    r = np.zeros(1)
+    seq = np.zeros((1, 0), dtype=np.int16)
+    sizes, cands = [1], [1]
+    levels, Rdv2 = settings.horizon - 1, float(settings.r) * dv**2
+    for level in range(1, levels + 1):
+        p, r, seq = _extend(P, p, r, seq, b, Rdv2, Ad)
+        P = Q + Ad.T @ P @ Ad
+        P = 0.5 * (P + P.T)
+        cands.append(len(r))
+        if settings.prune:
+            keep = prune_level(P, p, r, settings.epsilon, settings.state_scale, settings.prune_test)
+            p, r, seq = p[keep], r[keep], seq[keep]
+        p, r, seq = np.ascontiguousarray(p), np.ascontiguousarray(r), np.ascontiguousarray(seq)
+        sizes.append(len(r))
+        if progress is not None:
+            progress(level, levels, len(r))
+    return P, p, r, seq, sizes, cands
+
+
+def _extend(
+    P: FloatArray,
+    p: FloatArray,
+    r: FloatArray,
+    seq: NDArray[np.int16],
+    b: FloatArray,
+    Rdv2: FloatArray,
+    Ad: FloatArray,
+) -> tuple[FloatArray, FloatArray, NDArray[np.int16]]:
+    """One level deeper: every kept sequence preceded by each input (the affine parts of the
+    Riccati recursion, before pruning); ``b`` holds ``B dv_σ`` per input, ``Rdv2`` ``R dv_σ²``."""
+    n, m = len(r), len(b)
+    Pb = b @ P  # (m, 3): (P b_σ)ᵀ
+    p_new = (p[:, None, :] + Pb[None, :, :]) @ Ad  # Aᵀ (P' b_σ + p'), rows
+    r_new = r[:, None] + (Rdv2 + np.sum(Pb * b, axis=1))[None, :] + 2.0 * (p @ b.T)
+    seq_new = np.concatenate(
+        [
+            np.broadcast_to(np.arange(m, dtype=np.int16)[None, :, None], (n, m, 1)),
+            np.broadcast_to(seq[:, None, :], (n, m, seq.shape[1])),
+        ],
+        axis=2,
+    )
+    return p_new.reshape(-1, 3), r_new.reshape(-1), seq_new.reshape(-1, seq.shape[1] + 1)
+
+
+def _metadata(design: Design, sizes: list[int], cands: list[int], elapsed: float) -> dict[str, Any]:
+    """The JSON metadata saved with a design (its key, inputs, tree sizes and content hash)."""
+    settings, params, ref = design.settings, design.params, design.ref
+    return {
         "format": FORMAT_VERSION,
         "key": design_key(params, ref, settings),
         "settings": settings.to_dict(),
         "plant": params.to_dict(),
         "setpoint": {"h": list(ref.h), "u": ref.u, "q": ref.q, "tank": ref.tank},
-        "u_levels": [float(v) for v in u_levels],
+        "u_levels": [float(v) for v in design.u_levels],
         "level_sizes": [int(v) for v in sizes],
         "level_candidates": [int(v) for v in cands],
-        "mu": int(len(r)),
-        "mu_adp3": int(len(adp3)),
+        "mu": int(len(design.r)),
+        "mu_adp3": int(len(design.adp3)),
         "regions": int(settings.regions_per_axis**3),
-        "region_sizes": [int(v) for v in region_sizes],
+        "region_sizes": [int(v) for v in np.diff(design.region_ptr)],
         "design_time_s": elapsed,
+        "content_sha256": _content_hash(design.arrays()),
     }
-    meta["content_sha256"] = _content_hash(design.arrays())
-    design.meta.update(meta)
-    return design
 
 
 # --------------------------------------------------------------------------------------
@@ -657,6 +694,32 @@ def save_design(design: Design, path: str | Path) -> Path:
 def load_design(path: str | Path) -> Design:
     """Read a design file, checking its format version and content hash (:class:`DesignError`)."""
     path = Path(path)
+    meta, arrays = _read_design_file(path)
+    try:
+        settings = load_section(AdpSettings, meta["settings"], "controller.adp")
+        params = PlantParams.from_mapping(meta["plant"])
+    except (TypeError, ValueError) as exc:
+        raise DesignError(f"design file {str(path)!r} has unusable metadata: {exc}") from None
+    sp = meta["setpoint"]
+    h1, h2, h3 = (float(v) for v in sp["h"])
+    ref = Equilibrium(
+        h=(h1, h2, h3),
+        u=float(sp["u"]),
+        q=float(sp["q"]),
+        tank=int(sp.get("tank", 0)),
+    )
+    return Design(
+        settings=settings,
+        params=params,
+        ref=ref,
+        meta=meta,
+        R=float(arrays.pop("R")[0]),
+        **arrays,
+    )
+
+
+def _read_design_file(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The metadata and the arrays of a design file, its format and content hash checked."""
     try:
         with zipfile.ZipFile(path) as zf:
             meta = json.loads(zf.read("meta.json"))
@@ -685,27 +748,7 @@ def load_design(path: str | Path) -> Design:
             f"design file {str(path)!r} is corrupt (content hash mismatch); "
             "recreate it with 'tankd design'"
         )
-    try:
-        settings = load_section(AdpSettings, meta["settings"], "controller.adp")
-        params = PlantParams.from_mapping(meta["plant"])
-    except (TypeError, ValueError) as exc:
-        raise DesignError(f"design file {str(path)!r} has unusable metadata: {exc}") from None
-    sp = meta["setpoint"]
-    h1, h2, h3 = (float(v) for v in sp["h"])
-    ref = Equilibrium(
-        h=(h1, h2, h3),
-        u=float(sp["u"]),
-        q=float(sp["q"]),
-        tank=int(sp.get("tank", 0)),
-    )
-    return Design(
-        settings=settings,
-        params=params,
-        ref=ref,
-        meta=meta,
-        R=float(arrays.pop("R")[0]),
-        **arrays,
-    )
+    return meta, arrays
 
 
 # --------------------------------------------------------------------------------------
