@@ -33,6 +33,7 @@ kept in :meth:`SerialBoardDriver.drain_events` and :meth:`SerialBoardDriver.coun
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import math
 import select
@@ -81,7 +82,8 @@ class BoardRefused(ProtocolError):
 
 
 class VirtualTimeRefused(ConfigError):
-    """Virtual time (``loop.fast``) over a board whose plant does not advance in lock-step with the loop."""
+    """Virtual time (``loop.fast``) over a board whose plant does not advance in lock-step with
+    the loop."""
 
 
 @dataclass(frozen=True)
@@ -221,10 +223,8 @@ class _Link:
         return self.port.read(want) if ready else b""
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # a port that is gone is closed enough
             self.port.close()
-        except Exception:
-            pass
 
 
 _CORRUPT = object()  # a reply arrived with a bad checksum: resend at once
@@ -285,85 +285,84 @@ class SerialBoardDriver(Driver):
 
     def _connect(self) -> _Link:
         """Open the port, flush, IDENT, WATCHDOG and STOP: a board ready with its pump off."""
-        s = self.settings
-        local = "://" not in s.port
-        try:
-            # a board that stops reading fills the output buffer: a write must then fail within a cycle
-            write_timeout = max(self.budget_s, s.reply_timeout_ms / 1000.0)
-            port = serial.serial_for_url(
-                s.port, baudrate=s.baud, timeout=0, write_timeout=write_timeout, do_not_open=True
-            )
-            if local:
-                port.exclusive = True  # two daemons must not drive one board
-            port.open()
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise LinkLost(
-                f"cannot open serial port {s.port!r}: {exc}; check driver.serial.port (or --port)"
-            ) from exc
-        sock = getattr(port, "_socket", None)
-        if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        port, write_timeout = self._open_port()
         link = _Link(port)
         try:
             port.reset_input_buffer()
             port.reset_output_buffer()
-            timeout = s.open_timeout_ms / 1000.0
-            # opening has no cycle to keep: pyserial reports a write that a loaded host delayed past
-            # write_timeout as failed, so the open sequence writes with the open timeout
-            port.write_timeout = max(write_timeout, timeout)
-            budget = timeout * (s.open_retries + 1)
-            ident = self._transact(
-                link, mb.IdentRequest(), mb.IdentReply, timeout, s.open_retries, budget
-            )
-            assert isinstance(ident, mb.IdentReply)
-            self._check_ident(ident)
-            info = self._transact(
-                link,
-                mb.InfoRequest(),
-                mb.InfoReply,
-                timeout,
-                s.open_retries,
-                budget,
-                accept_error=mb.ErrorCode.UNKNOWN_CODE,
-            )
-            info = info if isinstance(info, mb.InfoReply) else None
-            self._check_virtual_time(info)
-            self._transact(
-                link,
-                mb.WatchdogRequest(s.watchdog_ms),
-                mb.AckReply,
-                timeout,
-                s.open_retries,
-                budget,
-            )
-            ack = self._transact(
-                link, mb.StopRequest(), mb.AckReply, timeout, s.open_retries, budget
-            )
-            assert isinstance(ack, mb.AckReply)
-            if ack.status & Status.PUMP_ENABLED:
-                raise ProtocolError(
-                    f"the board at {s.port!r} still reports the pump enabled after STOP: refusing to run it"
-                )
+            # opening has no cycle to keep: pyserial reports a write that a loaded host delayed
+            # past write_timeout as failed, so the open sequence writes with the open timeout
+            port.write_timeout = max(write_timeout, self.settings.open_timeout_ms / 1000.0)
+            ident, info = self._handshake(link)
             port.write_timeout = write_timeout
         except (serial.SerialException, OSError) as exc:
             link.close()
-            raise LinkLost(f"serial port {s.port!r} failed while opening the board: {exc}") from exc
+            raise LinkLost(
+                f"serial port {self.settings.port!r} failed while opening the board: {exc}"
+            ) from exc
         except BaseException:
             link.close()
             raise
         self.ident, self.info = ident, info
         return link
 
+    def _open_port(self) -> tuple[serial.SerialBase, float]:
+        """The open port (exclusive when local, no Nagle delay over TCP) and its write timeout."""
+        s = self.settings
+        # a board that stops reading fills the output buffer: a write must then fail within a cycle
+        write_timeout = max(self.budget_s, s.reply_timeout_ms / 1000.0)
+        try:
+            port = serial.serial_for_url(
+                s.port, baudrate=s.baud, timeout=0, write_timeout=write_timeout, do_not_open=True
+            )
+            if "://" not in s.port:
+                port.exclusive = True  # two daemons must not drive one board
+            port.open()
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkLost(
+                f"cannot open serial port {s.port!r}: {exc}; check driver.serial.port (or --port)"
+            ) from exc
+        sock = getattr(port, "_socket", None)  # pyserial's socket:// port keeps its socket here
+        if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return port, write_timeout
+
+    def _handshake(self, link: _Link) -> tuple[mb.IdentReply, mb.InfoReply | None]:
+        """IDENT, INFO (none from a 1.0 board), WATCHDOG and STOP, each with the open timeout."""
+        s = self.settings
+        timeout = s.open_timeout_ms / 1000.0
+        budget = timeout * (s.open_retries + 1)
+
+        def ask(request: Any, want: type, **kw: Any) -> Any:
+            return self._transact(link, request, want, timeout, s.open_retries, budget, **kw)
+
+        ident = ask(mb.IdentRequest(), mb.IdentReply)
+        assert isinstance(ident, mb.IdentReply)
+        self._check_ident(ident)
+        reply = ask(mb.InfoRequest(), mb.InfoReply, accept_error=mb.ErrorCode.UNKNOWN_CODE)
+        info = reply if isinstance(reply, mb.InfoReply) else None
+        self._check_virtual_time(info)
+        ask(mb.WatchdogRequest(s.watchdog_ms), mb.AckReply)
+        ack = ask(mb.StopRequest(), mb.AckReply)
+        assert isinstance(ack, mb.AckReply)
+        if ack.status & Status.PUMP_ENABLED:
+            raise ProtocolError(
+                f"the board at {s.port!r} still reports the pump enabled after STOP: "
+                "refusing to run it"
+            )
+        return ident, info
+
     def _check_ident(self, ident: mb.IdentReply) -> None:
         if ident.name != mb.MAGIC:
             raise IncompatibleBoard(
-                f"the device at {self.settings.port!r} is not an MT-BOARD (it names itself {ident.name!r}, "
-                f"expected {mb.MAGIC!r}); check driver.serial.port"
+                f"the device at {self.settings.port!r} is not an MT-BOARD (it names itself "
+                f"{ident.name!r}, expected {mb.MAGIC!r}); check driver.serial.port"
             )
         if ident.major != mb.PROTOCOL_MAJOR:
             raise IncompatibleBoard(
-                f"the board at {self.settings.port!r} speaks MT-BOARD protocol {ident.major}.{ident.minor}, "
-                f"this driver speaks {mb.PROTOCOL_MAJOR}.x: use a board (firmware) of protocol {mb.PROTOCOL_MAJOR}"
+                f"the board at {self.settings.port!r} speaks MT-BOARD protocol "
+                f"{ident.major}.{ident.minor}, this driver speaks {mb.PROTOCOL_MAJOR}.x: use a "
+                f"board (firmware) of protocol {mb.PROTOCOL_MAJOR}"
             )
 
     def _check_virtual_time(self, info: mb.InfoReply | None) -> None:
@@ -376,23 +375,28 @@ class SerialBoardDriver(Driver):
         elif not info.lockstep:
             why = "it reports a plant that runs on the wall clock (INFO: lock-step flag clear)"
         elif info.period_us != want_us:
-            why = f"its lock-step period is {info.period_us} µs, the loop's (loop.period) {want_us} µs"
+            why = (
+                f"its lock-step period is {info.period_us} µs, "
+                f"the loop's (loop.period) {want_us} µs"
+            )
         else:
             return
         raise VirtualTimeRefused(
-            f"loop.fast = true (--fast) is refused for the board at {self.settings.port!r}: {why}. Virtual time "
-            "needs a lock-step board whose period equals loop.period (tankd emulate --lockstep with "
-            "emulator.period = loop.period); on a real-time board run without --fast"
+            f"loop.fast = true (--fast) is refused for the board at {self.settings.port!r}: {why}. "
+            "Virtual time needs a lock-step board whose period equals loop.period (tankd emulate "
+            "--lockstep with emulator.period = loop.period); on a real-time board run without "
+            "--fast"
         )
 
     def open(self) -> None:
-        """Connect: flush, IDENT (refusing another protocol major), INFO (refusing a board that cannot
-        follow virtual time), enable the watchdog, STOP."""
+        """Connect: flush, IDENT (refusing another protocol major), INFO (refusing a board that
+        cannot follow virtual time), enable the watchdog, STOP."""
         s = self.settings
         if s.watchdog_ms and s.watchdog_ms / 1000.0 <= 2 * self.period:
             raise ConfigError(
-                f"driver.serial.watchdog_ms = {s.watchdog_ms} is not allowed: it must exceed two loop periods "
-                f"({2000 * self.period:g} ms), or the board stops the pump between cycles"
+                f"driver.serial.watchdog_ms = {s.watchdog_ms} is not allowed: it must exceed two "
+                f"loop periods ({2000 * self.period:g} ms), or the board stops the pump between "
+                "cycles"
             )
         self._closing.clear()
         self._fatal = None
@@ -416,7 +420,10 @@ class SerialBoardDriver(Driver):
         )
 
     def close(self) -> None:
-        """STOP the pump (best effort) and release the port; stops a background reconnect. Safe twice."""
+        """STOP the pump (best effort) and release the port; stops a background reconnect.
+
+        Safe to call twice.
+        """
         self._closing.set()
         worker = self._reconnector
         if worker is not None:
@@ -436,7 +443,7 @@ class SerialBoardDriver(Driver):
         link.close()
 
     def _lose(self, link: _Link, exc: BaseException) -> LinkLost:
-        """The port failed: drop it, start reconnecting in the background, return the error to raise."""
+        """The port failed: drop it, start reconnecting in the background; the error to raise."""
         with self._lock:
             if self._link is link:
                 self._link = None
@@ -509,7 +516,7 @@ class SerialBoardDriver(Driver):
     # ---------------------------------------------------------------- transactions
 
     def _drain(self, link: _Link) -> None:
-        """Drop whatever arrived since the last reply: by the protocol it answers nothing we will send."""
+        """Drop what arrived since the last reply: by the protocol it answers nothing to come."""
         stale = link.port.read(4096)
         if stale:
             items = link.decoder.feed(stale)
@@ -552,41 +559,52 @@ class SerialBoardDriver(Driver):
                 self._counters["requests"] += 1
             now = time.monotonic()
             got = self._await(link, req, expect, now + min(timeout, max(end - now, 0.0)))
-            if isinstance(got, mb.ErrorReply) and got.error == accept_error:
-                return got
-            if isinstance(got, mb.ErrorReply):
-                self._event("error_reply", f"the board answered {name} with {got.describe()}")
-                if got.error == mb.ErrorCode.OUT_OF_RANGE:
-                    raise BoardRefused(f"the board refused {name} {req}: {got.describe()}")
-                last_problem = got.describe()
-            elif got is _CORRUPT:
-                last_problem = "a corrupted reply"
-            elif got is not None:
-                with self._lock:
-                    self._counters["replies"] += 1
-                if isinstance(got, (mb.AckReply, mb.DataReply)):
-                    self._note_status(
-                        Status(got.status & 0x0F), f"{mb.ReplyCode(got.code).name} to {name}"
-                    )
-                return got  # type: ignore[return-value]
-            else:
+            if got is None:
                 last_problem = "no reply"
                 self._event(
                     "timeout",
                     f"no reply to {name} within {1000 * timeout:.1f} ms (attempt {attempt})",
                 )
+            else:
+                answer, last_problem = self._judge(got, req, name, accept_error)
+                if answer is not None:
+                    return answer
             now = time.monotonic()
             if attempt > retries or now >= end:
                 raise PlantTimeout(
-                    f"the board at {self.settings.port!r} gave no valid reply to {name} after {attempt} attempt(s) "
-                    f"in {1000 * (now - start):.1f} ms (last: {last_problem})"
+                    f"the board at {self.settings.port!r} gave no valid reply to {name} after "
+                    f"{attempt} attempt(s) in {1000 * (now - start):.1f} ms (last: {last_problem})"
                 )
             with self._lock:
                 self._counters["retries"] += 1
 
+    def _judge(
+        self, got: Any, req: mb.Request, name: str, accept_error: mb.ErrorCode | None
+    ) -> tuple[mb.Reply | None, str]:
+        """What one reply means: the answer to return (None: try again) and what was wrong.
+
+        Raises :class:`BoardRefused` for an ERROR that a retry cannot fix.
+        """
+        if isinstance(got, mb.ErrorReply) and got.error == accept_error:
+            return got, ""
+        if isinstance(got, mb.ErrorReply):
+            self._event("error_reply", f"the board answered {name} with {got.describe()}")
+            if got.error == mb.ErrorCode.OUT_OF_RANGE:
+                raise BoardRefused(f"the board refused {name} {req}: {got.describe()}")
+            return None, got.describe()
+        if got is _CORRUPT:
+            return None, "a corrupted reply"
+        with self._lock:
+            self._counters["replies"] += 1
+        if isinstance(got, (mb.AckReply, mb.DataReply)):
+            self._note_status(Status(got.status & 0x0F), f"{mb.ReplyCode(got.code).name} to {name}")
+        reply: mb.Reply = got
+        return reply, ""
+
     def _await(self, link: _Link, req: mb.Request, expect: type, deadline: float) -> Any:
         """Read until a reply to ``req`` arrives; None at the deadline."""
         dec = link.decoder
+        code: int = expect.code  # type: ignore[attr-defined]  # every reply class has its code
         before = (
             dec.stats.garbage_bytes,
             dec.stats.bad_checksum,
@@ -598,7 +616,7 @@ class SerialBoardDriver(Driver):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None
-                chunk = link.read(dec.bytes_wanted() or (mb.REPLY_DATA_LEN[expect.code] + 2), left)
+                chunk = link.read(dec.bytes_wanted() or (mb.REPLY_DATA_LEN[code] + 2), left)
                 for item in dec.feed(chunk):
                     if isinstance(item, mb.Rejected):
                         if item.reason is mb.ErrorCode.BAD_CHECKSUM:
@@ -609,7 +627,8 @@ class SerialBoardDriver(Driver):
                     if not isinstance(item, expect):
                         self._event(
                             "stale_reply",
-                            f"discarded a {type(item).__name__} while waiting for {expect.__name__}",
+                            f"discarded a {type(item).__name__} while waiting for "
+                            f"{expect.__name__}",
                             logging.INFO,
                         )
                         continue
@@ -633,7 +652,8 @@ class SerialBoardDriver(Driver):
                 )
 
     def _accept_data(self, link: _Link, req: mb.Request, data: mb.DataReply) -> bool:
-        """Whether a DATA reply answers ``req``: a SET_READ must be echoed; a repeated sequence is stale."""
+        """Whether a DATA reply answers ``req``: a SET_READ must be echoed; a repeated sequence is
+        stale."""
         if isinstance(req, mb.SetReadRequest) and data.duty != req.duty:
             self._event(
                 "stale_reply",
@@ -657,7 +677,9 @@ class SerialBoardDriver(Driver):
         return True
 
     def _cycle(self, req: mb.Request, expect: type) -> mb.Reply:
-        """One request inside what is left of the cycle's budget; a failing port becomes :class:`LinkLost`.
+        """One request inside what is left of the cycle's budget.
+
+        A failing port becomes :class:`LinkLost`.
 
         With no time left, a stop (STOP, or SET_READ with the pump disabled) is sent without
         waiting for its reply and anything else is not sent; both raise :class:`PlantTimeout`.
@@ -671,7 +693,8 @@ class SerialBoardDriver(Driver):
                 self._budget_spent(link, req)
             return self._transact(link, req, expect, s.reply_timeout_ms / 1000.0, s.retries, left)
         except serial.SerialTimeoutException as exc:
-            # the board reads nothing: drop what it did not take, so that it never gets a backlog of old requests
+            # the board reads nothing: drop what it did not take, so that it never gets a backlog
+            # of old requests
             link.port.reset_output_buffer()
             self._event("timeout", f"the board takes no bytes: {exc}")
             raise PlantTimeout(
@@ -681,7 +704,8 @@ class SerialBoardDriver(Driver):
             raise self._lose(link, exc) from exc
 
     def _budget_spent(self, link: _Link, req: mb.Request) -> NoReturn:
-        """No time left in this cycle for ``req``: send it unawaited if it stops the pump; raise PlantTimeout."""
+        """No time left in this cycle for ``req``: send it unawaited if it stops the pump, and raise
+        PlantTimeout."""
         with self._lock:
             self._counters["budget_spent"] += 1
         stopping = isinstance(req, mb.StopRequest) or (
@@ -693,14 +717,18 @@ class SerialBoardDriver(Driver):
             with self._lock:
                 self._counters["requests"] += 1
         raise PlantTimeout(
-            f"the cycle's budget of {1000 * self.budget_s:.1f} ms was spent before {mb.RequestCode(req.code).name}: "
+            f"the cycle's budget of {1000 * self.budget_s:.1f} ms was spent before "
+            f"{mb.RequestCode(req.code).name}: "
             + ("sent without waiting for its reply" if stopping else "not sent")
         )
 
     # ---------------------------------------------------------------- cycle
 
     def read(self) -> Reading:
-        """The kept DATA reply of the last SET_READ, or a fresh READ; dead sensors raise :class:`SensorFault`."""
+        """The kept DATA reply of the last SET_READ, or a fresh READ.
+
+        Dead sensors raise :class:`SensorFault`.
+        """
         self._cycle_end = time.monotonic() + self.budget_s  # the cycle's one budget starts here
         data = self._kept
         self._kept = None
@@ -738,7 +766,8 @@ class SerialBoardDriver(Driver):
         """SET_READ(duty of ``u``, pump enabled); keeps the DATA reply for the next ``read``."""
         if not (math.isfinite(u) and self.params.u_min <= u <= self.params.u_max):
             raise mb.ValueRangeError(
-                f"pump command {u!r} V is outside the control range {self.params.u_min}..{self.params.u_max} V"
+                f"pump command {u!r} V is outside the control range "
+                f"{self.params.u_min}..{self.params.u_max} V"
             )
         duty = mb.volts_to_duty(u)
         self._kept = None
@@ -751,7 +780,8 @@ class SerialBoardDriver(Driver):
         self._stop_sent = False
 
     def stop(self) -> None:
-        """STOP the first time (pump off at once); then SET_READ(0, enable cleared) to keep the link alive."""
+        """STOP the first time (pump off at once); then SET_READ(0, enable cleared), which keeps the
+        link alive."""
         self._kept = None
         try:
             if not self._stop_sent:
@@ -777,11 +807,15 @@ class SerialBoardDriver(Driver):
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> SerialBoardDriver:
-    """Build the serial board driver from ``[driver.serial]`` (bad keys and values raise ``ConfigError``)."""
+    """Build the serial board driver from ``[driver.serial]``.
+
+    Bad keys and values raise ``ConfigError``.
+    """
     settings = load_section(SerialSettings, table, "driver.serial")
     if not settings.port:
         raise ConfigError(
-            "driver.serial.port is not set: give the board's device (e.g. /dev/ttyACM0) or a pyserial URL "
-            "(socket://host:port, rfc2217://host:port) in [driver.serial] or with --port"
+            "driver.serial.port is not set: give the board's device (e.g. /dev/ttyACM0) or a "
+            "pyserial URL (socket://host:port, rfc2217://host:port) in [driver.serial] or with "
+            "--port"
         )
     return SerialBoardDriver(settings, params)
