@@ -30,7 +30,8 @@ Fault injection (``--faults``, comma-separated; each item switchable and seeded)
     drop=P            lose a reply with probability P (the request is still carried out)
     delay=P:MS        send a reply MS ms late with probability P
     dead=CH           level sensor CH (1-3) reads count 0 (status bit 3)
-    deaf              the board hears nothing (requests are lost, traced as ``unheard``; its watchdog trips)
+    deaf              the board hears nothing (requests are lost, traced as ``unheard``; its
+                      watchdog trips)
     unplug            the port disappears (pty closed, link removed; TCP closed) and returns
 
 Every item takes an optional window ``@T+D``: active from board time T for D seconds
@@ -50,6 +51,10 @@ mapping comes from the same tables as well (:data:`PLANT_KEYS`: ``variables``,
 ``[driver.fmu]`` (measurement noise, sensor faults, start levels, FMU file, sub-steps)
 are the FMU driver's own and not used here (``[emulator]`` and ``--faults`` have theirs).
 Each change is a ``plant_change`` line in the trace.
+
+The module is over 500 lines because it is a whole board (its settings, faults, protocol
+state machine, ports, serve loop and the child-process helper for tests); the fault plan and
+the ports are the seams to split along.
 """
 
 from __future__ import annotations
@@ -191,7 +196,8 @@ class Fault:
     wall_start: float | None = None  # unplug / deaf: when the window opened on the wall clock
 
     def active(self, t: float, wall: float) -> bool:
-        """Whether the window is open at board time ``t`` (wall-clock length for unplug and deaf)."""
+        """Whether the window is open at board time ``t`` (a wall-clock length for unplug and
+        deaf)."""
         if t + 1e-9 < self.start:
             return False
         if self.kind in ("unplug", "deaf"):
@@ -207,6 +213,45 @@ class Fault:
         )
 
 
+def _fault_item(item: str, name: str, arg: str, window: str) -> Fault:
+    """One ``--faults`` item but ``seed``: its kind, argument and window checked."""
+
+    def bad(why: str) -> ConfigError:
+        return ConfigError(f"--faults item {item!r}: {why}")
+
+    if name not in _KINDS:
+        raise bad(f"unknown fault {name!r}; choose one of seed, {', '.join(_KINDS)}")
+    f = Fault(name)
+    try:
+        if window:
+            start, _, dur = window.partition("+")
+            f.start = float(start)
+            f.duration = float(dur) if dur else math.inf
+            if f.start < 0 or f.duration <= 0:
+                raise ValueError
+        if name in ("garbage", "checksum", "drop"):
+            f.probability = float(arg)
+        elif name == "delay":
+            p, _, ms = arg.partition(":")
+            f.probability, f.delay_ms = float(p), float(ms)
+            if not f.delay_ms > 0:
+                raise ValueError
+        elif name == "dead":
+            f.channel = int(arg)
+            if f.channel not in (1, 2, 3):
+                raise ValueError
+        elif arg:
+            raise ValueError
+    except ValueError:
+        raise bad(
+            "expected garbage=P, checksum=P, drop=P, delay=P:MS, dead=CH (1-3), deaf or unplug, "
+            "each with an optional window @T+D (seconds)"
+        ) from None
+    if not 0.0 < f.probability <= 1.0:
+        raise bad(f"probability {f.probability} is not in (0, 1]")
+    return f
+
+
 class FaultPlan:
     """The parsed ``--faults`` spec."""
 
@@ -215,58 +260,25 @@ class FaultPlan:
 
     @classmethod
     def parse(cls, spec: str) -> FaultPlan:
-        """Parse a spec (see the module docstring); raises :class:`ConfigError` naming the bad item."""
+        """Parse a spec (see the module docstring); raises :class:`ConfigError` naming the bad
+        item."""
         seed = 0
-        items = [s.strip() for s in spec.split(",") if s.strip()]
         faults: list[Fault] = []
-        for item in items:
-
-            def bad(why: str, item: str = item) -> ConfigError:
-                return ConfigError(f"--faults item {item!r}: {why}")
-
+        for item in (s.strip() for s in spec.split(",") if s.strip()):
             body, _, window = item.partition("@")
             name, _, arg = body.partition("=")
             name = name.strip()
-            if name == "seed":
-                try:
-                    seed = int(arg)
-                except ValueError:
-                    raise bad("seed needs a whole number, e.g. seed=3") from None
+            if name != "seed":
+                faults.append(_fault_item(item, name, arg, window))
                 continue
-            if name not in _KINDS:
-                raise bad(f"unknown fault {name!r}; choose one of seed, {', '.join(_KINDS)}")
-            f = Fault(name)
             try:
-                if window:
-                    start, _, dur = window.partition("+")
-                    f.start = float(start)
-                    f.duration = float(dur) if dur else math.inf
-                    if f.start < 0 or f.duration <= 0:
-                        raise ValueError
-                if name in ("garbage", "checksum", "drop"):
-                    f.probability = float(arg)
-                elif name == "delay":
-                    p, _, ms = arg.partition(":")
-                    f.probability, f.delay_ms = float(p), float(ms)
-                    if not f.delay_ms > 0:
-                        raise ValueError
-                elif name == "dead":
-                    f.channel = int(arg)
-                    if f.channel not in (1, 2, 3):
-                        raise ValueError
-                elif arg:
-                    raise ValueError
+                seed = int(arg)
             except ValueError:
-                raise bad(
-                    "expected garbage=P, checksum=P, drop=P, delay=P:MS, dead=CH (1-3), deaf or unplug, "
-                    "each with an optional window @T+D (seconds)"
+                raise ConfigError(
+                    f"--faults item {item!r}: seed needs a whole number, e.g. seed=3"
                 ) from None
-            if not 0.0 < f.probability <= 1.0:
-                raise bad(f"probability {f.probability} is not in (0, 1]")
-            faults.append(f)
-        for (
-            kind
-        ) in _KINDS:  # one stream per item, keyed by kind: adding another kind changes no stream
+        # one stream per item, keyed by kind: adding another kind changes no stream
+        for kind in _KINDS:
             for j, f in enumerate(x for x in faults if x.kind == kind):
                 f.rng = random.Random(f"{seed}:{kind}:{j}")
         return cls(faults)
@@ -338,7 +350,8 @@ class Board:
             )
 
     def flush_trace(self) -> None:
-        """Write the buffered trace out (the serve loop does it before replying and before waiting)."""
+        """Write the buffered trace out (the serve loop does it before replying and before
+        waiting)."""
         if self.trace is not None:
             self.trace.flush()
 
@@ -713,7 +726,8 @@ def make_plant(
 ) -> Any:
     """The FMU plant (through the FMU driver), opened at the start levels.
 
-    ``plant_table`` holds the :data:`PLANT_KEYS` of ``[driver.fmu]`` (the plant's own parameters and changes).
+    ``plant_table`` holds the :data:`PLANT_KEYS` of ``[driver.fmu]`` (the plant's own parameters
+    and changes).
     """
     from drivers.fmu import make as make_fmu
 
@@ -736,7 +750,7 @@ def main(args: argparse.Namespace) -> int:
     settings, params, plant_table = _settings(args)
     faults = FaultPlan.parse(settings.faults)
     plant = make_plant(settings, params, plant_table)
-    trace = open(args.trace, "a", encoding="utf-8") if args.trace else None
+    trace = open(args.trace, "a", encoding="utf-8") if args.trace else None  # noqa: SIM115 - closed in the finally below, with the port and the plant
     port: PtyPort | TcpPort = PtyPort(args.link) if args.link is not None else TcpPort(args.tcp)
 
     def shutdown(signum: int, frame: Any) -> None:

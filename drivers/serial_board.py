@@ -28,6 +28,10 @@ reconnects in a background thread with exponential backoff; until then ``read``/
 ``stop`` raise ``LinkLost`` at once, so the loop keeps its cadence with the pump in its
 safe state (the board's own watchdog stops the pump meanwhile). Every event is logged and
 kept in :meth:`SerialBoardDriver.drain_events` and :meth:`SerialBoardDriver.counters`.
+
+The module is over 500 lines because the driver is one state machine (the open link, the
+cycle's budget, the kept reply, the reconnect thread) whose parts read and write the same
+state under one lock; the link with its decoder (``_Link``) is the seam to split along.
 """
 
 from __future__ import annotations
