@@ -361,23 +361,7 @@ class Service:
             "recorder": rec.health(),
         }
         if snap is None:  # before the first cycle
-            return {
-                **out,
-                "k": 0,
-                "t": 0.0,
-                "h": None,
-                "h_true": None,
-                "h_ref": list(loop.ref.h),
-                "u_ref": loop.ref.u,
-                "setpoint": loop.setpoint_spec,
-                "u": None,
-                "controller": loop.controller.name,
-                "interlock": loop.interlock,
-                "overruns": 0,
-                "lateness_us_p50": None,
-                "lateness_us_p99": None,
-                "spin_us": loop.spin_us,
-            }
+            return {**out, **_status_before_first_cycle(loop)}
         p50, p99, p999 = snap.stats.lateness.percentiles([50, 99, 99.9])
         return {
             **out,
@@ -667,6 +651,26 @@ class Service:
         return result.exit_code, result
 
 
+def _status_before_first_cycle(loop: ControlLoop) -> dict[str, Any]:
+    """The loop's part of the status reply while no cycle has run yet."""
+    return {
+        "k": 0,
+        "t": 0.0,
+        "h": None,
+        "h_true": None,
+        "h_ref": list(loop.ref.h),
+        "u_ref": loop.ref.u,
+        "setpoint": loop.setpoint_spec,
+        "u": None,
+        "controller": loop.controller.name,
+        "interlock": loop.interlock,
+        "overruns": 0,
+        "lateness_us_p50": None,
+        "lateness_us_p99": None,
+        "spin_us": loop.spin_us,
+    }
+
+
 def _finite_or_none(value: float) -> float | None:
     """JSON has no NaN: an empty statistic is null."""
     return value if value == value else None
@@ -682,17 +686,23 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
     speed = result.plant_s / result.wall_s if result.wall_s > 0 else float("nan")
     lat, comp = result.lateness, result.compute
     spin = "-" if result.spin_us is None else f"{result.spin_us:.0f} µs"
+    lost = f" ({recorder.lost} lost to write errors)" if recorder.lost else ""
     lines = [
-        f"tankd: {result.steps} steps, plant time {result.plant_s:.2f} s in {result.wall_s:.2f} s "
-        f"({speed:.1f}x real time, CPU {result.cpu_percent:.1f} % of one core); ended: {result.reason}",
-        f"  controller {controller}; ISE {_fmt(m.get('ise'), '.4e')}  IAE {_fmt(m.get('iae'), '.4e')}  "
-        f"TV(u) {_fmt(m.get('tv_u'), '.4f')} V  input changes {m.get('input_changes', '-')}  "
-        f"max level {_fmt(m.get('max_level_m'), '.4f')} m  final offset {_fmt(m.get('final_offset_m'), '.5f')} m",
-        f"  overruns {result.overruns} ({result.skipped_ticks} ticks skipped); lateness p50 "
-        f"{_fmt(lat['lateness_us_p50'], '.0f')} µs p99 {_fmt(lat['lateness_us_p99'], '.0f')} µs max "
-        f"{_fmt(lat['lateness_us_max'], '.0f')} µs; compute p50 {_fmt(comp['compute_us_p50'], '.0f')} µs "
-        f"p99 {_fmt(comp['compute_us_p99'], '.0f')} µs; spin {spin}; dropped records {recorder.dropped}"
-        + (f" ({recorder.lost} lost to write errors)" if recorder.lost else ""),
+        f"tankd: {result.steps} steps, plant time {result.plant_s:.2f} s in "
+        f"{result.wall_s:.2f} s ({speed:.1f}x real time, CPU {result.cpu_percent:.1f} % of one "
+        f"core); ended: {result.reason}",
+        f"  controller {controller}; ISE {_fmt(m.get('ise'), '.4e')}  "
+        f"IAE {_fmt(m.get('iae'), '.4e')}  TV(u) {_fmt(m.get('tv_u'), '.4f')} V  "
+        f"input changes {m.get('input_changes', '-')}  "
+        f"max level {_fmt(m.get('max_level_m'), '.4f')} m  "
+        f"final offset {_fmt(m.get('final_offset_m'), '.5f')} m",
+        f"  overruns {result.overruns} ({result.skipped_ticks} ticks skipped); "
+        f"lateness p50 {_fmt(lat['lateness_us_p50'], '.0f')} µs "
+        f"p99 {_fmt(lat['lateness_us_p99'], '.0f')} µs "
+        f"max {_fmt(lat['lateness_us_max'], '.0f')} µs; "
+        f"compute p50 {_fmt(comp['compute_us_p50'], '.0f')} µs "
+        f"p99 {_fmt(comp['compute_us_p99'], '.0f')} µs; spin {spin}; "
+        f"dropped records {recorder.dropped}{lost}",
         f"  log: {', '.join(str(p) for p in recorder.files) or '-'}",
     ]
     return "\n".join(lines)
