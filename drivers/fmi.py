@@ -3,8 +3,12 @@
 :class:`Fmi2` holds one instance of an FMU loaded by fmpy and makes every FMI call
 itself, on fmpy's ctypes functions: a status of discard, error or fatal (or a NULL
 instance) raises :class:`FmiError` naming the function, the status and the FMU's last
-log messages. The hot calls (``get_real``, ``set_real``, ``do_step``) take prepared
-ctypes arrays, so that a cycle costs the FMU's own work plus little more.
+log messages. The hot calls (``get_real``, ``set_real``, ``do_step`` and the flag reader)
+take value references and buffers prepared once (:class:`Refs`) and call the C functions
+without fmpy's argument conversion, and without releasing the interpreter lock: a call of
+a few microseconds that releases it lets another thread (the log's writer) take the lock
+for its own work, and the cycle then waits for it, once per FMI call. So a cycle costs
+the FMU's own work plus little more.
 
 Two ways to advance it by one period: :class:`CoSimulation` (the FMU's ``fmi2DoStep``)
 and :class:`ModelExchange`, which integrates an ME-only FMU with fmpy's own solvers
@@ -21,7 +25,7 @@ import math
 import pathlib
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 from fmpy import calloc, free
@@ -40,6 +44,7 @@ from drivers.base import LinkLost
 
 __all__ = [
     "Interface",
+    "Refs",
     "MeSolver",
     "FmiError",
     "Fmi2",
@@ -86,6 +91,27 @@ class FmiError(LinkLost):
         super().__init__(f"FMU call {function} {what}{detail}")
 
 
+class Refs:
+    """Value references prepared once for the hot calls: the C array and its length."""
+
+    __slots__ = ("n", "vr")
+
+    def __init__(self, refs: Sequence[int]) -> None:
+        self.vr = (ctypes.c_uint * len(refs))(*refs)
+        self.n = ctypes.c_size_t(len(refs))
+
+
+def _held(dll: Any, name: str) -> Any:
+    """``name`` of the loaded library ``dll`` as a function that keeps the interpreter lock.
+
+    Arguments go as they are (no ``argtypes``): the callers pass the component as a
+    ``c_void_p``, lengths as ``c_size_t``, arrays as ctypes arrays, times as floats.
+    """
+    fn = ctypes.PyDLL(dll._name, handle=dll._handle)[name]
+    fn.restype = ctypes.c_int
+    return fn
+
+
 class Fmi2:
     """One FMU instance; every FMI call goes through here (see the module docstring)."""
 
@@ -117,9 +143,12 @@ class Fmi2:
         self._resources = pathlib.Path(unzipdir, "resources").as_uri().encode()
         self.component: Any = None
         self._deferred: FmiError | None = None
-        self._get_real_fn = self._fn["fmi2GetReal"]
-        self._set_real_fn = self._fn["fmi2SetReal"]
-        self._do_step_fn = self._fn.get("fmi2DoStep")
+        dll = self._lib.dll
+        self._c = ctypes.c_void_p()  # the component, as the held calls take it
+        self._get_real_fn = _held(dll, "fmi2GetReal")
+        self._set_real_fn = _held(dll, "fmi2SetReal")
+        self._do_step_fn: Any = _held(dll, "fmi2DoStep") if "fmi2DoStep" in self._fn else None
+        self._get_flag_fn = {k: _held(dll, f"fmi2Get{k}") for k in ("Integer", "Boolean")}
 
     def _log(self, env: Any, name: bytes, status: int, category: bytes, message: bytes) -> None:
         self.messages.append(message.decode(errors="replace"))
@@ -145,36 +174,37 @@ class Fmi2:
         if not self.component:
             self.component = None
             raise self.error("fmi2Instantiate", None)
+        self._c.value = self.component
 
-    def get_real(self, vr: Any, n: int, out: Any) -> None:
-        """fmi2GetReal into a prepared ctypes array (the hot path)."""
-        status = self._get_real_fn(self.component, vr, n, out)
+    def get_real(self, refs: Refs, out: Any) -> None:
+        """fmi2GetReal of ``refs`` into a prepared buffer (the hot path)."""
+        status = self._get_real_fn(self._c, refs.vr, refs.n, out)
         if status > _WARNING:
             raise self.error("fmi2GetReal", status)
 
-    def set_real(self, vr: Any, n: int, values: Any) -> None:
-        """fmi2SetReal from a prepared ctypes array (the hot path)."""
-        status = self._set_real_fn(self.component, vr, n, values)
+    def set_real(self, refs: Refs, values: Any) -> None:
+        """fmi2SetReal of ``refs`` from a prepared ctypes array (the hot path)."""
+        status = self._set_real_fn(self._c, refs.vr, refs.n, values)
         if status > _WARNING:
             raise self.error("fmi2SetReal", status)
 
     def do_step(self, t: float, h: float) -> None:
         """fmi2DoStep from ``t`` over ``h`` seconds."""
-        status = self._do_step_fn(self.component, t, h, 1)
+        status = self._do_step_fn(self._c, ctypes.c_double(t), ctypes.c_double(h), 1)
         if status > _WARNING:
             raise self.error("fmi2DoStep", status)
 
     def flag_reader(self, var: ScalarVariable) -> Callable[[], bool]:
-        """A checked reader of a Boolean, Integer or Real flag (true when non-zero), for the hot path."""
-        kind, ctype = _TYPES[var.type]
-        fn, function = self._fn[f"fmi2Get{kind}"], f"fmi2Get{kind}"
-        vr, out = (ctypes.c_uint * 1)(var.valueReference), (ctype * 1)()
+        """A checked reader of a Boolean or Integer flag (true when non-zero), for the hot path."""
+        kind = _TYPES[var.type][0]
+        fn, function = self._get_flag_fn[kind], f"fmi2Get{kind}"
+        refs, out, c = Refs([var.valueReference]), (ctypes.c_int * 1)(), self._c
 
         def read() -> bool:
-            status = fn(self.component, vr, 1, out)
+            status = fn(c, refs.vr, refs.n, out)
             if status > _WARNING:
                 raise self.error(function, status)
-            return bool(out[0])
+            return out[0] != 0
 
         return read
 
@@ -224,11 +254,13 @@ class Fmi2:
             raise error
 
     def free(self) -> None:
-        """fmi2Terminate (a failing one is ignored: the instance may be in error), fmi2FreeInstance, unload."""
+        """fmi2Terminate (a failing one is ignored: the instance may be in error),
+        fmi2FreeInstance, unload."""
         if self.component is not None:
             self._fn["fmi2Terminate"](self.component)
             self._fn["fmi2FreeInstance"](self.component)
             self.component = None
+            self._c.value = None
         self._lib.freeLibrary()
 
 
@@ -242,7 +274,8 @@ _TYPES: dict[str, tuple[str, Any]] = {
 
 
 class Simulation(ABC):
-    """An initialised FMU that advances by one period at a time (Co-Simulation or Model Exchange)."""
+    """An initialised FMU that advances by one period at a time (Co-Simulation or Model
+    Exchange)."""
 
     def __init__(self, fmi: Fmi2) -> None:
         self.fmi = fmi
@@ -256,13 +289,13 @@ class Simulation(ABC):
         fmi.call("fmi2EnterInitializationMode")
         fmi.call("fmi2ExitInitializationMode")
 
-    def set_input(self, vr: Any, values: Any) -> None:
+    def set_input(self, refs: Refs, values: Any) -> None:
         """The input for the coming period (one Real)."""
-        self.fmi.set_real(vr, 1, values)
+        self.fmi.set_real(refs, values)
 
-    def set_tunables(self, vr: Any, n: int, values: Any) -> None:
+    def set_tunables(self, refs: Refs, values: Any) -> None:
         """Change tunable parameters between two periods."""
-        self.fmi.set_real(vr, n, values)
+        self.fmi.set_real(refs, values)
 
     @abstractmethod
     def step(self, t: float, h: float) -> None:
@@ -277,14 +310,16 @@ class CoSimulation(Simulation):
 
 
 class _NoInput:
-    """fmpy's solvers re-apply an input signal; the driver holds the input itself (zero-order hold)."""
+    """fmpy's solvers re-apply an input signal; the driver holds the input itself (zero-order
+    hold)."""
 
     def apply(self, *args: Any, **kwargs: Any) -> None:
         pass
 
 
 class ModelExchange(Simulation):
-    """An ME FMU integrated by fmpy's solvers (CVode or forward Euler), events handled as fmpy does."""
+    """An ME FMU integrated by fmpy's solvers (CVode or forward Euler), events handled as fmpy
+    does."""
 
     def __init__(
         self,
@@ -340,22 +375,22 @@ class ModelExchange(Simulation):
             self._solver = ForwardEuler(**args)
         self.fmi.raise_deferred()
 
-    def set_input(self, vr: Any, values: Any) -> None:
+    def set_input(self, refs: Refs, values: Any) -> None:
         if values[0] != self._last_input:
-            super().set_input(vr, values)
+            super().set_input(refs, values)
             self._last_input = values[0]
-            self._restart = (
-                True  # the input steps here: CVode restarts rather than carry its history across
-            )
+            # the input steps here: CVode restarts rather than carry its history across
+            self._restart = True
 
-    def set_tunables(self, vr: Any, n: int, values: Any) -> None:
+    def set_tunables(self, refs: Refs, values: Any) -> None:
         fmi = self.fmi
         fmi.call("fmi2EnterEventMode")
-        fmi.set_real(vr, n, values)
+        fmi.set_real(refs, values)
         self._event_iteration()
 
     def _event_iteration(self) -> None:
-        """From event mode: the discrete states, then continuous time again (and a solver restart)."""
+        """From event mode: the discrete states, then continuous time again (and a solver
+        restart)."""
         info = self.fmi.new_discrete_states()
         self._next_event = info.nextEventTime if info.nextEventTimeDefined else math.inf
         self.fmi.call("fmi2EnterContinuousTimeMode")

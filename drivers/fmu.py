@@ -1,4 +1,4 @@
-"""The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one) stepped by fmpy, one period per cycle.
+"""The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one), one period per cycle.
 
 Configuration (``[driver.fmu]``, all optional)::
 
@@ -24,8 +24,9 @@ Configuration (``[driver.fmu]``, all optional)::
     input = "u"                            # {name, scale, offset}; optional overflow, start_levels
     [driver.fmu.parameters]                # the FMU's own parameters, set before initialisation
     gain = 9.78e-5
-    [driver.fmu.plant]                     # the simulated plant's own parameters (any PlantParams
-    kq = 9.4e-5                            # field), over [plant], which stays the controller's model
+    [driver.fmu.plant]                     # the simulated plant's own parameters (any
+    kq = 9.4e-5                            # PlantParams field), over [plant], which stays
+                                           # the controller's model
     [[driver.fmu.changes]]                 # parameter changes during the run (any number)
     at_s = 150.0                           # from this plant time on ...
     ramp_s = 0.0                           # ... over this long, linearly (0: at once)
@@ -45,28 +46,32 @@ from __future__ import annotations
 import ctypes
 import math
 import shutil
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from fmpy.model_description import ModelDescription, ScalarVariable
+from fmpy.model_description import ScalarVariable
 from numpy.typing import NDArray
 
 from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
 from daemon.scenarios import MeasurementNoise
-from drivers.base import Driver, LinkLost, Reading, SensorFault, Status
-from drivers.fmi import CoSimulation, Fmi2, FmiError, Interface, MeSolver, ModelExchange, Simulation
-from drivers.fmu_mapping import VariableSettings, bind
-from drivers.plant_changes import (
-    PLANT_FIELDS,
-    ChangeSchedule,
-    PlantChange,
-    fmu_values,
-    override_plant,
+from drivers.base import Driver, LinkLost, Reading, Status
+from drivers.fmi import (
+    CoSimulation,
+    Fmi2,
+    FmiError,
+    Interface,
+    MeSolver,
+    ModelExchange,
+    Refs,
+    Simulation,
 )
+from drivers.fmu_faults import FaultClock
+from drivers.fmu_mapping import VariableSettings, bind, choose_interface, read_description
+from drivers.plant_changes import ChangeProgress, ChangeSchedule, Phase, PlantChange, override_plant
 
 __all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
 
@@ -152,7 +157,8 @@ class FmuSettings:
     def __post_init__(self) -> None:
         if not 1 <= self.substeps <= 10000:
             raise ValueError(
-                f"driver.fmu.substeps = {self.substeps!r} is not allowed: a whole number in 1..10000"
+                f"driver.fmu.substeps = {self.substeps!r} is not allowed: a whole number in "
+                "1..10000"
             )
         if self.noise_std < 0:
             raise ValueError(
@@ -164,11 +170,13 @@ class FmuSettings:
             )
         if self.fmu is not None and not self.fmu.is_file():
             raise ValueError(
-                f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to build the project's FMU"
+                f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to "
+                "build the project's FMU"
             )
         if not 1e-12 <= self.me_rtol <= 0.1:
             raise ValueError(
-                f"driver.fmu.me_rtol = {self.me_rtol!r} is not allowed: a relative tolerance in [1e-12, 0.1]"
+                f"driver.fmu.me_rtol = {self.me_rtol!r} is not allowed: a relative tolerance in "
+                "[1e-12, 0.1]"
             )
 
 
@@ -181,72 +189,19 @@ _STATUS = {
 }
 #: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
 _START_TOL = 1e-9
-
-
-def _read_description(path: Path) -> ModelDescription:
-    """The model description, checked by fmpy against the FMI 2.0 schema (its version first: fmpy
-    would check another version's description against that version's schema)."""
-    import xml.etree.ElementTree as ET
-    import zipfile
-
-    from fmpy import read_model_description
-
-    try:
-        with zipfile.ZipFile(path) as zf:
-            version = ET.fromstring(zf.read("modelDescription.xml")).get("fmiVersion")
-        if version != "2.0":
-            raise ConfigError(
-                f"driver.fmu.fmu = {str(path)!r} is an FMI {version} FMU; tankd runs FMI 2.0 FMUs only"
-            )
-        return read_model_description(str(path))
-    except ConfigError:
-        raise
-    except Exception as exc:
-        raise ConfigError(
-            f"driver.fmu.fmu = {str(path)!r} is not an FMU one can read: {exc}"
-        ) from None
-
-
-def _choose_interface(md: ModelDescription, path: Path, wanted: Interface) -> Interface:
-    """The requested interface present and its binary for this platform in the archive."""
-    import zipfile
-
-    from fmpy import platform, sharedLibraryExtension
-
-    offered = {Interface.CO_SIMULATION: md.coSimulation, Interface.MODEL_EXCHANGE: md.modelExchange}
-    if wanted is Interface.AUTO:
-        chosen = (
-            Interface.CO_SIMULATION if md.coSimulation is not None else Interface.MODEL_EXCHANGE
-        )
-    else:
-        chosen = wanted
-    part = offered[chosen]
-    if part is None:
-        have = [i.value for i, p in offered.items() if p is not None]
-        raise ConfigError(
-            f"driver.fmu.interface = {wanted.value!r}: {path.name} offers {' and '.join(have) or 'neither'}"
-            f" (FMI 2.0 Co-Simulation or Model Exchange); choose one of those or 'auto'"
-        )
-    binary = f"binaries/{platform}/{part.modelIdentifier}{sharedLibraryExtension}"
-    with zipfile.ZipFile(path) as zf:
-        binaries = sorted(
-            n for n in zf.namelist() if n.startswith("binaries/") and not n.endswith("/")
-        )
-    if binary not in binaries:
-        raise ConfigError(
-            f"driver.fmu.fmu = {str(path)!r} has no binary for this platform ({binary}); it holds "
-            f"{', '.join(binaries) or 'no binaries'}: export it for {platform} or compile its sources"
-        )
-    return chosen
+#: the plant time tolerance of change times (as the schedule's)
+_EPS = 1e-9
 
 
 class FmuDriver(Driver):
-    """The FMU plant behind the driver lifecycle (see :mod:`drivers.base` for the cycle semantics)."""
+    """The FMU plant behind the driver lifecycle (see :mod:`drivers.base` for the cycle
+    semantics)."""
 
     name = "fmu"
 
     def __init__(self, settings: FmuSettings, params: PlantParams) -> None:
-        """``params`` is ``[plant]`` (the controller's model); ``settings.plant`` overrides it for the plant.
+        """``params`` is ``[plant]`` (the controller's model); ``settings.plant`` overrides it
+        for the plant.
 
         Reads the FMU's model description and checks the whole table against it: raises
         ``ConfigError`` naming the key for anything the FMU cannot take.
@@ -261,8 +216,8 @@ class FmuDriver(Driver):
             self.path = ensure_built()
         else:
             self.path = settings.fmu
-        self.md = _read_description(self.path)
-        self.interface = _choose_interface(self.md, self.path, settings.interface)
+        self.md = read_description(self.path)
+        self.interface = choose_interface(self.md, self.path, settings.interface)
         self.binding = bind(
             self.md,
             self.path.name,
@@ -280,7 +235,6 @@ class FmuDriver(Driver):
         self._steps = 0  # periods the plant advanced (the sample sequence)
         self._t = 0.0
         self._pump_on = False
-        self._stuck: dict[int, float] = {}
 
     def _tunable_base(self) -> dict[str, float]:
         """Values at time 0 of the FMU parameters that changes name directly."""
@@ -291,7 +245,8 @@ class FmuDriver(Driver):
             value = self.binding.parameters.get(var, var.start)
             if value is None:
                 raise ConfigError(
-                    f"driver.fmu.parameters.{name}: {self.path.name} gives {name} no start value, so a "
+                    f"driver.fmu.parameters.{name}: {self.path.name} gives {name} no start value, "
+                    "so a "
                     "change cannot ramp from it: set it in [driver.fmu.parameters]"
                 )
             out[name] = float(value)
@@ -312,12 +267,14 @@ class FmuDriver(Driver):
         step = self.md.defaultExperiment.stepSize if self.md.defaultExperiment is not None else None
         if step and abs(self.period / float(step) - round(self.period / float(step))) > 1e-9:
             raise ConfigError(
-                f"loop.period = {self.period} s does not suit {self.path.name}: it cannot handle a variable "
+                f"loop.period = {self.period} s does not suit {self.path.name}: it cannot handle a "
+                "variable "
                 f"communication step and its step size is {step} s; choose a whole multiple of it"
             )
 
     def open(self) -> None:
-        """Load and initialise the FMU with the plant's parameters, the FMU parameters and the start levels."""
+        """Load and initialise the FMU with the plant's parameters, the FMU parameters and the
+        start levels."""
         from fmpy import extract
 
         if not (self.period > 0 and math.isfinite(self.period)):
@@ -326,10 +283,7 @@ class FmuDriver(Driver):
         self._unzipdir = extract(str(self.path))
         try:
             fmi = Fmi2(self.md, self._unzipdir, self.interface)
-        except (
-            OSError,
-            AttributeError,
-        ) as exc:  # the binary does not load, or lacks an FMI 2.0 function
+        except (OSError, AttributeError) as exc:  # no binary, or one lacking an FMI 2.0 function
             self.close()
             raise LinkLost(f"FMU {self.path}: its binary does not load as FMI 2.0: {exc}") from exc
         s = self.settings
@@ -339,21 +293,7 @@ class FmuDriver(Driver):
             else ModelExchange(fmi, self.md, s.me_solver, s.me_rtol, s.substeps, self.period)
         )
         self._fmi, self._sim = fmi, sim
-        b = self.binding
-        self._vr_h = (ctypes.c_uint * 3)(*(v.valueReference for v in b.levels))
-        self._val_h = (ctypes.c_double * 3)()
-        self._scale = [sig.scale for sig in b.level_signals]
-        self._offset = [sig.offset for sig in b.level_signals]
-        self._unit = all(sc == 1.0 for sc in self._scale) and not any(self._offset)
-        self._ovf: Callable[[], bool] | None = (
-            None if b.overflow is None else fmi.flag_reader(b.overflow)
-        )
-        self._vr_u = (ctypes.c_uint * 1)(b.input.valueReference)
-        self._val_u = (ctypes.c_double * 1)()
-        self._vr_param = {
-            **{n: v.valueReference for n, v in b.plant_vars.items()},
-            **{n: v.valueReference for n, v in b.tunable.items()},
-        }
+        self._prepare(fmi)
         try:
             sim.start(self._start_values())
             self._check_start()
@@ -363,35 +303,70 @@ class FmuDriver(Driver):
         except ConfigError:
             self.close()
             raise
+        self._reset_run()
+        self._val_u[0] = self._u_signal.to_fmu(0.0)
+        sim.set_input(self._u_refs, self._val_u)
+
+    def _prepare(self, fmi: Fmi2) -> None:
+        """The value references, buffers and scaling of the cycle's calls, made once.
+
+        The levels (and a Real overflow flag) arrive in one ``fmi2GetReal`` into a numpy
+        buffer; a Boolean or Integer flag in one more call.
+        """
+        b = self.binding
+        flag = b.overflow
+        self._real_flag = flag is not None and flag.type == "Real"
+        refs = [v.valueReference for v in b.levels]
+        if flag is not None and self._real_flag:
+            refs.append(flag.valueReference)
+        self._h_refs = Refs(refs)
+        self._h_buf = np.zeros(len(refs))
+        self._h_out = self._h_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        self._h_view = self._h_buf[:3]
+        self._scale = np.array([sig.scale for sig in b.level_signals])
+        self._offset = np.array([sig.offset for sig in b.level_signals])
+        self._unit = bool(np.all(self._scale == 1.0) and not np.any(self._offset))
+        self._flag = None if flag is None or self._real_flag else fmi.flag_reader(flag)
+        self._u_signal = b.input_signal
+        self._u_unit = b.input_signal.scale == 1.0 and not b.input_signal.offset
+        self._u_refs = Refs([b.input.valueReference])
+        self._val_u = (ctypes.c_double * 1)()
+        self._vr_param = {
+            **{n: v.valueReference for n, v in b.plant_vars.items()},
+            **{n: v.valueReference for n, v in b.tunable.items()},
+        }
+
+    def _reset_run(self) -> None:
+        """The run's counters, noise, fault clock and change schedule back at cycle 0."""
         self._noise = MeasurementNoise(self.settings.noise_std, self.settings.noise_seed)
-        self._fault_rng = np.random.default_rng(self.settings.fault_seed)
-        self._windows = [(f, *f.window(self.period)) for f in self.settings.faults]
+        self._noisy = bool(self._noise.std)
+        self._faults = FaultClock(self.settings.faults, self.period, self.settings.fault_seed)
         self._cycle = 0
         self._steps = 0
         self._t = 0.0
         self._pump_on = False
-        self._stuck = {}
-        self._changes_done = not self.schedule
-        self._started: set[int] = set()
-        self._ended: set[int] = set()
-        self._in_force: dict[str, float] = {}
-        self._write_u(0.0)
+        self._changes = ChangeProgress(self.schedule)
 
     def _check_start(self) -> None:
-        """Start levels the FMU cannot take (no mapped start variables) must be its own initial levels."""
+        """Start levels the FMU cannot take (no mapped start variables) must be its own initial
+        levels."""
         h0 = self.settings.h0
         if h0 is None or self.binding.start is not None:
             return
         own = self.levels
         if np.max(np.abs(own - np.asarray(h0))) > _START_TOL:
             raise ConfigError(
-                f"driver.fmu.h0 = {list(h0)} (or the scenario's start): {self.path.name} has no start-level variables "
-                f"mapped and starts at {[round(float(x), 6) for x in own]} m; map its start values in "
-                "[driver.fmu.variables] start_levels = [...], or start where it starts (driver.fmu.h0)"
+                f"driver.fmu.h0 = {list(h0)} (or the scenario's start): {self.path.name} has no "
+                "start-level variables "
+                f"mapped and starts at {[round(float(x), 6) for x in own]} m; map its start values "
+                "in "
+                "[driver.fmu.variables] start_levels = [...], or start where it starts "
+                "(driver.fmu.h0)"
             )
 
     def describe(self) -> dict[str, Any]:
-        """The plant for the log's metadata: the FMU, the values set on it, its plant parameters and changes."""
+        """The plant for the log's metadata: the FMU, the values set on it, its plant parameters
+        and changes."""
         plant = self.params.to_dict()
         md = self.md
         return {
@@ -418,106 +393,43 @@ class FmuDriver(Driver):
             shutil.rmtree(self._unzipdir, ignore_errors=True)
             self._unzipdir = None
 
-    # ---------------------------------------------------------------- faults
-
-    def _active(self, kinds: tuple[str, ...]) -> list[FaultSpec]:
-        out = []
-        for spec, first, n in self._windows:
-            if spec.kind in kinds and first <= self._cycle < first + n:
-                if spec.probability >= 1.0 or self._fault_rng.random() < spec.probability:
-                    out.append(spec)
-        return out
-
     # ---------------------------------------------------------------- cycle
 
-    def _require(self) -> Fmi2:
-        if self._fmi is None:
-            raise LinkLost("the FMU is not open (open() was not called or close() was)")
-        return self._fmi
-
-    def _levels_now(self) -> list[float]:
-        self._require().get_real(self._vr_h, 3, self._val_h)
-        raw = self._val_h[:]
+    def _true_levels(self) -> NDArray[np.float64]:
+        """The FMU's levels now in tankd's units (one ``fmi2GetReal``, a new array)."""
+        fmi = self._fmi
+        if fmi is None:
+            raise _not_open()
+        fmi.get_real(self._h_refs, self._h_out)
         if self._unit:
-            return raw
-        return [x * sc + off for x, sc, off in zip(raw, self._scale, self._offset)]
+            return self._h_view.copy()
+        h = self._h_view * self._scale
+        h += self._offset
+        return h
 
     def read(self) -> Reading:
         """Levels at the current plant time, with noise and the injected sensor faults applied."""
-        levels = self._levels_now()
-        overflow = self._ovf() if self._ovf is not None else False
-        h_true = np.array(levels)
-        h = h_true + self._noise.sample() if self._noise.std else np.array(levels)
+        h_true = self._true_levels()
+        if self._flag is not None:
+            overflow = self._flag()
+        else:
+            overflow = self._real_flag and bool(self._h_buf[3])
         status = _STATUS[self._pump_on, overflow]
-        dead: list[int] = []
-        if self._windows:
-            active_stuck = set()
-            for spec in self._active(("stuck", "dead", "nan", "bias")):
-                i = spec.channel - 1
-                if spec.kind == "stuck":
-                    active_stuck.add(i)
-                    h[i] = self._stuck.setdefault(i, float(h[i]))
-                elif spec.kind == "bias":
-                    h[i] += spec.value
-                else:
-                    h[i] = math.nan
-                    if spec.kind == "dead":
-                        dead.append(spec.channel)
-            self._stuck = {i: v for i, v in self._stuck.items() if i in active_stuck}
-        reading = Reading(t=self._t, h=h, status=status, seq=self._steps, h_true=h_true)
-        if dead:
-            names = ", ".join(f"H{c}" for c in dead)
-            raise SensorFault(
-                f"level sensor {names} is dead at t={self._t:.3f} s",
-                channels=tuple(dead),
-                reading=Reading(
-                    t=self._t,
-                    h=h,
-                    status=status | Status.SENSOR_FAULT,
-                    seq=self._steps,
-                    h_true=h_true,
-                ),
-            )
+        h = h_true + self._noise.sample() if self._noisy else h_true.copy()
+        reading = Reading(self._t, h, status, self._steps, h_true)
+        if self._cycle >= self._faults.due:
+            return self._faults.apply(self._cycle, h, reading)
         return reading
-
-    def _write_u(self, u: float) -> None:
-        self._require()
-        assert self._sim is not None
-        self._val_u[0] = self.binding.input_signal.to_fmu(u)
-        self._sim.set_input(self._vr_u, self._val_u)
 
     # ---------------------------------------------------------------- parameter changes
 
     def _apply_changes(self) -> None:
-        """Set the plant's parameters in force at this cycle's start and report the changes due now."""
-        t = self._t
-        values: dict[str, float] = {}
-        for name, value in self.schedule.values_at(t).items():
-            values.update(fmu_values(name, value) if name in PLANT_FIELDS else {name: float(value)})
-        new = {n: v for n, v in values.items() if self._in_force.get(n) != v}
-        if new:
-            self._set_parameters(new)
-            self._in_force.update(new)
-        for i, ch in enumerate(self.schedule.changes):
-            if i not in self._started and t + 1e-9 >= ch.at_s:
-                self._started.add(i)
-                what = ", ".join(f"{n} = {_fmt(v)}" for n, v in ch.values.items())
-                how = f"over {ch.ramp_s:g} s" if ch.ramp_s else "at once"
-                self._report(
-                    f"plant change {i}: {what} from t = {t:.3f} s, {how}",
-                    i,
-                    ch,
-                    "ramp" if ch.ramp_s else "step",
-                )
-            if ch.ramp_s and i in self._started and i not in self._ended and t + 1e-9 >= ch.end_s:
-                self._ended.add(i)
-                self._report(f"plant change {i}: ramp complete at t = {t:.3f} s", i, ch, "ramp_end")
-        ramps = sum(1 for c in self.schedule.changes if c.ramp_s)
-        self._changes_done = (
-            len(self._started) == len(self.schedule.changes) and len(self._ended) == ramps
-        )
+        """Set the plant's parameters in force at this cycle's start and report the changes due
+        now."""
+        for message, index, phase in self._changes.advance(self._t, self._set_parameters):
+            self._report(message, index, self.schedule.changes[index], phase)
 
-    def _report(self, message: str, index: int, change: PlantChange, phase: str) -> None:
+    def _report(self, message: str, index: int, change: PlantChange, phase: Phase) -> None:
         sink = self.event_sink
         if sink is not None:
             sink(
@@ -526,7 +438,7 @@ class FmuDriver(Driver):
                 t=round(self._t, 9),
                 k=self._cycle,
                 index=index,
-                phase=phase,
+                phase=phase.value,
                 at_s=change.at_s,
                 ramp_s=change.ramp_s,
                 values=change.describe()["values"],
@@ -534,12 +446,12 @@ class FmuDriver(Driver):
             )
 
     def _set_parameters(self, values: Mapping[str, float]) -> None:
-        self._require()
-        assert self._sim is not None
-        n = len(values)
-        vr = (ctypes.c_uint * n)(*(self._vr_param[name] for name in values))
+        sim = self._sim
+        if sim is None:
+            raise _not_open()
+        refs = Refs([self._vr_param[name] for name in values])
         try:
-            self._sim.set_tunables(vr, n, (ctypes.c_double * n)(*values.values()))
+            sim.set_tunables(refs, (ctypes.c_double * len(values))(*values.values()))
         except FmiError as exc:
             raise LinkLost(
                 f"FMU refused the plant change {dict(values)} at t={self._t:.3f} s: {exc}"
@@ -548,16 +460,19 @@ class FmuDriver(Driver):
     # ---------------------------------------------------------------- cycle (continued)
 
     def _advance(self, u: float, pump_on: bool) -> None:
-        self._require()
-        assert self._sim is not None
-        failing = bool(self._windows and self._active(("step_fail",)))
-        if not self._changes_done:
+        """Apply ``u`` volts for one period (after the faults and changes due, if any)."""
+        sim = self._sim
+        if sim is None:
+            raise _not_open()
+        failing = self._cycle >= self._faults.due and self._faults.step_fails(self._cycle)
+        if self._t + _EPS >= self._changes.due:
             self._apply_changes()
         self._cycle += 1
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
-        self._write_u(u)
-        self._sim.step(self._t, self.period)
+        self._val_u[0] = u if self._u_unit else self._u_signal.to_fmu(u)
+        sim.set_input(self._u_refs, self._val_u)
+        sim.step(self._t, self.period)
         self._pump_on = pump_on
         self._steps += 1
         self._t = self._steps * self.period
@@ -573,15 +488,11 @@ class FmuDriver(Driver):
     @property
     def levels(self) -> NDArray[np.float64]:
         """The true levels now (m), without noise or faults (for tests and diagnostics)."""
-        return np.array(self._levels_now())
+        return self._true_levels()
 
 
-def _fmt(value: Any) -> str:
-    return (
-        "[" + ", ".join(f"{v:g}" for v in value) + "]"
-        if isinstance(value, (list, tuple))
-        else f"{value:g}"
-    )
+def _not_open() -> LinkLost:
+    return LinkLost("the FMU is not open (open() was not called or close() was)")
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> FmuDriver:

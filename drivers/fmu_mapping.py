@@ -1,14 +1,17 @@
-"""Which FMU variables are the plant's signals and parameters: ``[driver.fmu.variables]`` and ``[driver.fmu.parameters]``.
+"""Which FMU variables are the plant's signals and parameters, and what the FMU's archive offers.
 
-Any FMI 2.0 FMU of the three tanks can be the plant once its variables are named:
-the three levels (outputs), the pump input, optionally an overflow flag and the start
-levels, each a name or ``{name, scale, offset}`` with ``tankd value = FMU value * scale +
-offset`` (levels in cm: ``scale = 0.01``; the input as a 0-100 % duty of 0-1 V:
-``scale = 0.01``). The defaults are the project FMU's names. :func:`bind` checks the
-mapping against the model description (names, types, causality, variability) and the
-FMU's own parameters (``[driver.fmu.parameters]``, set before initialisation), decides
-which :class:`~daemon.model.PlantParams` fields the FMU has (only those are set), and
-raises :class:`~daemon.config.ConfigError` naming the key for anything it cannot use.
+``[driver.fmu.variables]`` and ``[driver.fmu.parameters]``: any FMI 2.0 FMU of the three
+tanks can be the plant once its variables are named: the three levels (outputs), the pump
+input, optionally an overflow flag and the start levels, each a name or ``{name, scale,
+offset}`` with ``tankd value = FMU value * scale + offset`` (levels in cm: ``scale =
+0.01``; the input as a 0-100 % duty of 0-1 V: ``scale = 0.01``). The defaults are the
+project FMU's names. :func:`bind` checks the mapping against the model description
+(names, types, causality, variability) and the FMU's own parameters
+(``[driver.fmu.parameters]``, set before initialisation), decides which
+:class:`~daemon.model.PlantParams` fields the FMU has (only those are set), and raises
+:class:`~daemon.config.ConfigError` naming the key for anything it cannot use.
+:func:`read_description` and :func:`choose_interface` check the archive itself (FMI 2.0,
+the interface asked for, its binary for this platform).
 """
 
 from __future__ import annotations
@@ -16,15 +19,17 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from fmpy.model_description import ModelDescription, ScalarVariable
 
 from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
+from drivers.fmi import Interface
 from drivers.plant_changes import PLANT_FIELDS, PlantChange, fmu_values
 
-__all__ = ["Signal", "VariableSettings", "Binding", "bind"]
+__all__ = ["Signal", "VariableSettings", "Binding", "bind", "read_description", "choose_interface"]
 
 #: the project FMU's integrator sub-steps parameter (set from ``substeps`` where the FMU has it)
 SUBSTEPS_VARIABLE = "nSubsteps"
@@ -104,7 +109,8 @@ class Binding:
     def start_values(
         self, plant: PlantParams, h0: tuple[float, float, float] | None, substeps: int
     ) -> dict[ScalarVariable, Any]:
-        """What to set before initialisation: plant fields the FMU has, parameters, sub-steps, start levels."""
+        """What to set before initialisation: plant fields the FMU has, parameters, sub-steps,
+        start levels."""
         out: dict[ScalarVariable, Any] = {}
         for name in self.plant_fields:
             for fmu_name, value in fmu_values(name, getattr(plant, name)).items():
@@ -155,7 +161,8 @@ class _Checker:
             )
         if var.type not in types:
             raise ConfigError(
-                f"{key} = {name!r}: {self.where}'s {name} is of type {var.type}, not {' or '.join(types)}"
+                f"{key} = {name!r}: {self.where}'s {name} is of type {var.type}, not "
+                f"{' or '.join(types)}"
             )
         return var
 
@@ -222,7 +229,8 @@ def bind(
         )
         if overflow.causality != "output":
             raise ConfigError(
-                f"driver.fmu.variables.overflow = {overflow.name!r}: causality {overflow.causality!r}, "
+                f"driver.fmu.variables.overflow = {overflow.name!r}: causality "
+                f"{overflow.causality!r}, "
                 "not 'output'"
             )
     start = _start(ck, variables.start_levels)
@@ -238,7 +246,8 @@ def bind(
         if name in PLANT_FIELDS and name not in plant_fields:
             raise ConfigError(
                 f"driver.fmu.plant.{name}: {where} has no parameter for the plant's {name}, so the "
-                "simulated plant cannot take it; set the FMU's own parameters in [driver.fmu.parameters]"
+                "simulated plant cannot take it; set the FMU's own parameters in "
+                "[driver.fmu.parameters]"
                 f" ({_listing(ck.of('parameter'))})"
             )
     substeps = ck.vars.get(SUBSTEPS_VARIABLE)
@@ -261,7 +270,7 @@ def bind(
     return Binding(
         levels=levels,
         level_signals=variables.levels,
-        input=inp,  # type: ignore[arg-type]
+        input=inp,
         input_signal=variables.input,
         overflow=overflow,
         start=start,
@@ -291,7 +300,8 @@ def _start(
         if not _settable_start(var):
             raise ConfigError(
                 f"{key} = {sig.name!r}: {ck.where}'s {sig.name} has no settable start value "
-                f"(causality {var.causality!r}, variability {var.variability!r}, initial {var.initial!r})"
+                f"(causality {var.causality!r}, variability {var.variability!r}, initial "
+                f"{var.initial!r})"
             )
         out.append((var, sig))
     return tuple(out)
@@ -307,11 +317,13 @@ def _param(ck: _Checker, name: str, value: Any, reserved: Mapping[str, str]) -> 
     var = ck.vars.get(name)
     if var is None:
         raise ConfigError(
-            f"{key}: {ck.where} has no variable {name!r}; its parameters: {_listing(ck.of('parameter'))}"
+            f"{key}: {ck.where} has no variable {name!r}; its parameters: "
+            f"{_listing(ck.of('parameter'))}"
         )
     if var.causality != "parameter" or var.variability not in ("fixed", "tunable"):
         raise ConfigError(
-            f"{key}: {ck.where}'s {name} is not a parameter one may set (causality {var.causality!r}, "
+            f"{key}: {ck.where}'s {name} is not a parameter one may set (causality "
+            f"{var.causality!r}, "
             f"variability {var.variability!r}); its parameters: {_listing(ck.of('parameter'))}"
         )
     return var
@@ -355,13 +367,15 @@ def _check_changes(
             if name in PLANT_FIELDS:
                 if name not in plant_fields:
                     raise ConfigError(
-                        f"{key}: {where} has no parameter for the plant's {name}; change its own tunable "
+                        f"{key}: {where} has no parameter for the plant's {name}; change its own "
+                        "tunable "
                         f"parameters instead ({', '.join(tunable) or 'it has none'})"
                     )
                 lacking = [n for n in fmu_values(name, ch.values[name]) if n not in tunable]
                 if lacking:
                     raise ConfigError(
-                        f"{key}: {where}'s {', '.join(lacking)} cannot change during a run (not tunable)"
+                        f"{key}: {where}'s {', '.join(lacking)} cannot change during a run (not "
+                        "tunable)"
                     )
             elif name in plant_vars:
                 raise ConfigError(
@@ -370,7 +384,72 @@ def _check_changes(
                 )
             elif name not in tunable:
                 raise ConfigError(
-                    f"unknown key {key}; allowed in driver.fmu.changes[{i}]: at_s, ramp_s, the plant "
-                    f"parameters the FMU has ({', '.join(plant_fields) or 'none'}) and its tunable Real "
+                    f"unknown key {key}; allowed in driver.fmu.changes[{i}]: at_s, ramp_s, the "
+                    "plant "
+                    f"parameters the FMU has ({', '.join(plant_fields) or 'none'}) and its tunable "
+                    "Real "
                     f"parameters ({', '.join(n for n in tunable if n not in plant_vars) or 'none'})"
                 )
+
+
+# ---------------------------------------------------------------- the archive
+
+
+def read_description(path: Path) -> ModelDescription:
+    """The model description, checked by fmpy against the FMI 2.0 schema (its version first: fmpy
+    would check another version's description against that version's schema)."""
+    import xml.etree.ElementTree as ET
+    import zipfile
+
+    from fmpy import read_model_description
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            version = ET.fromstring(zf.read("modelDescription.xml")).get("fmiVersion")
+        if version != "2.0":
+            raise ConfigError(
+                f"driver.fmu.fmu = {str(path)!r} is an FMI {version} FMU; tankd runs FMI 2.0 FMUs "
+                "only"
+            )
+        return read_model_description(str(path))
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise ConfigError(
+            f"driver.fmu.fmu = {str(path)!r} is not an FMU one can read: {exc}"
+        ) from None
+
+
+def choose_interface(md: ModelDescription, path: Path, wanted: Interface) -> Interface:
+    """The requested interface present and its binary for this platform in the archive."""
+    import zipfile
+
+    from fmpy import platform, sharedLibraryExtension
+
+    offered = {Interface.CO_SIMULATION: md.coSimulation, Interface.MODEL_EXCHANGE: md.modelExchange}
+    if wanted is Interface.AUTO:
+        chosen = (
+            Interface.CO_SIMULATION if md.coSimulation is not None else Interface.MODEL_EXCHANGE
+        )
+    else:
+        chosen = wanted
+    part = offered[chosen]
+    if part is None:
+        have = [i.value for i, p in offered.items() if p is not None]
+        raise ConfigError(
+            f"driver.fmu.interface = {wanted.value!r}: {path.name} offers "
+            f"{' and '.join(have) or 'neither'}"
+            f" (FMI 2.0 Co-Simulation or Model Exchange); choose one of those or 'auto'"
+        )
+    binary = f"binaries/{platform}/{part.modelIdentifier}{sharedLibraryExtension}"
+    with zipfile.ZipFile(path) as zf:
+        binaries = sorted(
+            n for n in zf.namelist() if n.startswith("binaries/") and not n.endswith("/")
+        )
+    if binary not in binaries:
+        raise ConfigError(
+            f"driver.fmu.fmu = {str(path)!r} has no binary for this platform ({binary}); it holds "
+            f"{', '.join(binaries) or 'no binaries'}: export it for {platform} or compile its "
+            "sources"
+        )
+    return chosen

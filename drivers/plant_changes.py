@@ -28,15 +28,24 @@ description (:mod:`drivers.fmu_mapping`).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from daemon.config import ConfigError, load_section
 from daemon.model import PlantParams
 
-__all__ = ["PLANT_FIELDS", "PlantChange", "ChangeSchedule", "override_plant", "fmu_values"]
+__all__ = [
+    "PLANT_FIELDS",
+    "PlantChange",
+    "ChangeSchedule",
+    "ChangeProgress",
+    "Phase",
+    "override_plant",
+    "fmu_values",
+]
 
 #: the names a plant table may set: the fields of :class:`PlantParams`
 PLANT_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(PlantParams))
@@ -47,7 +56,8 @@ _EPS = 1e-9
 
 
 def override_plant(base: PlantParams, values: Mapping[str, Any], key: str) -> PlantParams:
-    """``base`` with the fields in ``values`` replaced; unknown names and bad values raise ``ConfigError``.
+    """``base`` with the fields in ``values`` replaced; unknown names and bad values raise
+    ``ConfigError``.
 
     ``key`` names the table in the message (``driver.fmu.plant``).
     """
@@ -75,13 +85,15 @@ class _Timing:
             raise ValueError(f"at_s = {self.at_s!r} is not allowed: a plant time in seconds >= 0")
         if not self.ramp_s >= 0:
             raise ValueError(
-                f"ramp_s = {self.ramp_s!r} is not allowed: a ramp length in seconds >= 0 (0: at once)"
+                f"ramp_s = {self.ramp_s!r} is not allowed: a ramp length in seconds >= 0 (0: at "
+                "once)"
             )
 
 
 @dataclass(frozen=True)
 class PlantChange:
-    """One ``[[driver.fmu.changes]]`` entry: from plant time ``at_s`` on, ``values`` (over ``ramp_s``)."""
+    """One ``[[driver.fmu.changes]]`` entry: from plant time ``at_s`` on, ``values`` (over
+    ``ramp_s``)."""
 
     at_s: float
     ramp_s: float
@@ -96,7 +108,8 @@ class PlantChange:
         """
         if not isinstance(table, Mapping):
             raise ConfigError(
-                f"{key} = {table!r} has the wrong type: expected a table with at_s and plant parameters"
+                f"{key} = {table!r} has the wrong type: expected a table with at_s and plant "
+                "parameters"
             )
         if "at_s" not in table:
             raise ConfigError(
@@ -105,7 +118,8 @@ class PlantChange:
         values = {k: v for k, v in table.items() if k not in ("at_s", "ramp_s")}
         if not values:
             raise ConfigError(
-                f"{key} changes nothing: give at least one plant parameter ({', '.join(PLANT_FIELDS)})"
+                f"{key} changes nothing: give at least one plant parameter "
+                f"({', '.join(PLANT_FIELDS)})"
             )
         for name, value in values.items():
             if name not in PLANT_FIELDS and (
@@ -114,7 +128,8 @@ class PlantChange:
                 or not math.isfinite(value)
             ):
                 raise ConfigError(
-                    f"{key}.{name} = {value!r} is not allowed: an FMU parameter's new value, a finite number"
+                    f"{key}.{name} = {value!r} is not allowed: an FMU parameter's new value, a "
+                    "finite number"
                 )
         timing = load_section(
             _Timing, {k: v for k, v in table.items() if k in ("at_s", "ramp_s")}, key
@@ -193,7 +208,8 @@ class ChangeSchedule:
                 end, j = busy.get(name, (-math.inf, -1))
                 if ch.at_s + _EPS < end:
                     raise ConfigError(
-                        f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still ramps "
+                        f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still "
+                        "ramps "
                         f"it until {end} s: start it at or after {end} s"
                     )
                 busy[name] = (ch.end_s, i)
@@ -202,7 +218,8 @@ class ChangeSchedule:
             for n, v in ch.values.items():
                 if n not in plant and n not in raw:
                     raise ConfigError(
-                        f"unknown key {key}[{i}].{n}: not a plant parameter ({', '.join(PLANT_FIELDS)})"
+                        f"unknown key {key}[{i}].{n}: not a plant parameter "
+                        f"({', '.join(PLANT_FIELDS)})"
                     )
                 v0, v1 = (
                     (getattr(current, n), getattr(target, n)) if n in plant else (raw[n], float(v))
@@ -214,7 +231,8 @@ class ChangeSchedule:
             current = target
         self._segments = sorted(segments, key=lambda s: s.t0)
         self.end_s = max((c.end_s for c in changes), default=0.0)
-        # every set of values the schedule passes through is a plant (linear rules: the breakpoints suffice)
+        # every set of values the schedule passes through is a plant (linear rules: the
+        # breakpoints suffice)
         for t in sorted({c.at_s for c in changes} | {c.end_s for c in changes}):
             try:
                 self.params_at(t)
@@ -225,7 +243,8 @@ class ChangeSchedule:
         return bool(self.changes)
 
     def values_at(self, t: float) -> dict[str, Any]:
-        """The fields (and FMU parameters) that changes have moved by plant time ``t``, with their values."""
+        """The fields (and FMU parameters) that changes have moved by plant time ``t``, with their
+        values."""
         out: dict[str, Any] = {}
         for seg in self._segments:
             if t + _EPS < seg.t0:
@@ -245,3 +264,70 @@ def fmu_values(name: str, value: Any) -> dict[str, float]:
     if name in _TRIPLES:
         return {f"{name}{i + 1}": float(v) for i, v in enumerate(value)}
     return {name: float(value)}
+
+
+class Phase(enum.Enum):
+    """What a ``plant_change`` event reports: a change at once, a ramp's start or its end."""
+
+    STEP = "step"
+    RAMP = "ramp"
+    RAMP_END = "ramp_end"
+
+
+class ChangeProgress:
+    """One run's way through a :class:`ChangeSchedule`: what to set and what to report, when.
+
+    :attr:`due` is the plant time of the next thing to do (``inf``: nothing more;
+    ``-inf`` while a ramp moves, i.e. every cycle): the schedule's values are constant
+    between these times, so a cycle costs one comparison (``t + 1e-9 >= due``) until then.
+    """
+
+    def __init__(self, schedule: ChangeSchedule) -> None:
+        self.schedule = schedule
+        self._started: set[int] = set()
+        self._ended: set[int] = set()
+        self._in_force: dict[str, float] = {}
+        self.due = self._next_due()
+
+    def advance(
+        self, t: float, set_values: Callable[[dict[str, float]], None]
+    ) -> list[tuple[str, int, Phase]]:
+        """At plant time ``t``: ``set_values`` the FMU values that differ from those in force,
+        and return the reports due now (message, the change's index, phase)."""
+        values: dict[str, float] = {}
+        for name, value in self.schedule.values_at(t).items():
+            values.update(fmu_values(name, value) if name in PLANT_FIELDS else {name: float(value)})
+        new = {n: v for n, v in values.items() if self._in_force.get(n) != v}
+        if new:
+            set_values(new)
+            self._in_force.update(new)
+        reports = []
+        for i, ch in enumerate(self.schedule.changes):
+            if i not in self._started and t + _EPS >= ch.at_s:
+                self._started.add(i)
+                what = ", ".join(f"{n} = {_fmt(v)}" for n, v in ch.values.items())
+                how = f"over {ch.ramp_s:g} s" if ch.ramp_s else "at once"
+                phase = Phase.RAMP if ch.ramp_s else Phase.STEP
+                reports.append((f"plant change {i}: {what} from t = {t:.3f} s, {how}", i, phase))
+            if ch.ramp_s and i in self._started and i not in self._ended and t + _EPS >= ch.end_s:
+                self._ended.add(i)
+                reports.append(
+                    (f"plant change {i}: ramp complete at t = {t:.3f} s", i, Phase.RAMP_END)
+                )
+        self.due = self._next_due()
+        return reports
+
+    def _next_due(self) -> float:
+        due = math.inf
+        for i, ch in enumerate(self.schedule.changes):
+            if i not in self._started:
+                due = min(due, ch.at_s)
+            elif ch.ramp_s and i not in self._ended:
+                return -math.inf
+        return due
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(f"{v:g}" for v in value) + "]"
+    return f"{value:g}"

@@ -8,11 +8,11 @@ Model Exchange, zips it with ``modelDescription.xml`` and the sources into
 The FMU is rebuilt only when it is missing or stale: a build key (hash of the sources,
 the model description, the FMI headers, the compiler and its flags) is stored beside
 it. :func:`build_fmu` builds any FMU described by an :class:`FmuSource` the same way
-(the tests and benchmarks build a second, foreign FMU with it: :func:`foreign_source`). The output goes to ``$TANKD_FMU_DIR`` if set, else to ``plant_fmu/out/`` when the
+(the tests and benchmarks build a second, foreign FMU with it: :func:`foreign_source`).
+The output goes to ``$TANKD_FMU_DIR`` if set, else to ``plant_fmu/out/`` when the
 package directory is writable, else to ``$XDG_CACHE_HOME/tankd`` (default
-``~/.cache/tankd``). Concurrent builds are
-serialised by a file lock and each file is replaced atomically, so a reader never sees a
-half-written FMU.
+``~/.cache/tankd``). Concurrent builds are serialised by a file lock and each file is
+replaced atomically, so a reader never sees a half-written FMU.
 """
 
 from __future__ import annotations
@@ -95,7 +95,8 @@ class FmuSource:
 
 
 def project_source() -> FmuSource:
-    """The project's plant FMU (read at call time, so a patched ``SRC_DIR`` or description counts)."""
+    """The project's plant FMU (read at call time, so a patched ``SRC_DIR`` or description
+    counts)."""
     return FmuSource(MODEL_IDENTIFIER, SRC_DIR, MODEL_DESCRIPTION, C_SOURCES, HEADERS)
 
 
@@ -121,7 +122,8 @@ def find_compiler() -> list[str]:
         cmd = shlex.split(env)
         if shutil.which(cmd[0]) is None:
             raise BuildError(
-                f"the C compiler CC={env!r} was not found; set CC to an installed C compiler or unset it"
+                f"the C compiler CC={env!r} was not found; set CC to an installed C compiler or "
+                "unset it"
             )
         return cmd
     for name in ("gcc", "cc"):
@@ -141,7 +143,8 @@ def _fmi_headers_dir() -> Path:
     path = Path(fmpy.__file__).resolve().parent / "c-code"
     if not (path / "fmi2Functions.h").is_file():
         raise BuildError(
-            f"the FMI 2.0 headers are missing from fmpy (expected {path}/fmi2Functions.h); reinstall fmpy"
+            f"the FMI 2.0 headers are missing from fmpy (expected {path}/fmi2Functions.h); "
+            "reinstall fmpy"
         )
     return path
 
@@ -149,13 +152,15 @@ def _fmi_headers_dir() -> Path:
 def _binary_platform() -> str:
     if platform.system() != "Linux" or sys.maxsize <= 2**32:
         raise BuildError(
-            f"the plant FMU is built for 64-bit Linux (binaries/linux64) only, not {platform.system()}"
+            "the plant FMU is built for 64-bit Linux (binaries/linux64) only, not "
+            f"{platform.system()}"
         )
     return "linux64"
 
 
 def fmu_output_dir() -> Path:
-    """Where the FMU goes: ``$TANKD_FMU_DIR``, else ``plant_fmu/out/`` if writable, else the user cache."""
+    """Where the FMU goes: ``$TANKD_FMU_DIR``, else ``plant_fmu/out/`` if writable, else the user
+    cache."""
     override = os.environ.get("TANKD_FMU_DIR", "").strip()
     if override:
         return Path(override).expanduser().resolve()
@@ -229,7 +234,8 @@ def _compile_and_zip(cc: list[str], source: FmuSource, target: Path) -> None:
         result = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if result.returncode != 0:
             raise BuildError(
-                f"compiling the FMU {source.stem} failed:\n$ {shlex.join(cmd)}\n{result.stderr.strip()}"
+                f"compiling the FMU {source.stem} failed:\n$ "
+                f"{shlex.join(cmd)}\n{result.stderr.strip()}"
             )
         staged = Path(tmp) / target.name
         with zipfile.ZipFile(staged, "w", compression=zipfile.ZIP_DEFLATED) as zf:
