@@ -1,32 +1,45 @@
-"""Cost of one plant step: the project's FMU and a foreign one (TankRig) side by side, and ``daemon.model.step``.
+"""Cost of one plant step: the bare ``fmi2DoStep`` against the FMU driver's whole cycle.
 
-Each call is timed on its own (``time.perf_counter_ns``) and every kind of call is
-interleaved in one loop, so that they see the same machine load; the table reports the
-median and the 99th percentile per kind and the ratio of medians. Absolute times depend
-on the machine and its load; the ratios are what to compare between runs.
+The project's FMU and a foreign one (TankRig, built from ``plant_fmu/foreign``) side by
+side, and ``daemon.model.step``. Each call is timed on its own (``time.perf_counter_ns``)
+and every kind of call is interleaved in one loop, so that they see the same machine
+load; the table reports the median and the 99th percentile per kind and the ratio of
+medians. Absolute times depend on the machine and its load; compare the ratios.
 
-    python bench/fmu_step.py [--n 20000] [--ts 0.01] [--substeps 10] [--hold 50] [--json FILE]
+    python bench/fmu_step.py [--n 20000] [--ts 0.01] [--substeps 10] [--hold 50] [--block 1]
+                             [--json FILE]
 
 Rows:
-    fmu doStep                  ``FMU2Slave.doStep`` alone (Ts, nSubsteps RK4 sub-steps in C)
-    fmu setReal+doStep+getReal  one cycle by hand: write u, step, read H1..H3
+    fmu doStep (C)              ``fmi2DoStep`` through ctypes and nothing else, on an
+                                instance of its own (Ts, nSubsteps RK4 sub-steps in C)
+    fmu fmpy set+doStep+get     one cycle by hand through fmpy's wrappers: write u, step,
+                                read H1..H3
     model.step (3,)             ``daemon.model.step`` on one state, same Ts and sub-steps
-    rig doStep                  TankRig's ``doStep`` alone (its own RK4 in cm, the same number of steps)
+    rig doStep (C)              TankRig's bare ``fmi2DoStep`` (its own RK4 in cm, the same
+                                number of steps)
     driver, project CS          one ``FmuDriver`` cycle (read + write) on the project's FMU
-    driver, rig CS              the same on TankRig through the mapping (cm, % duty, start parameters)
-    driver, rig ME cvode        TankRig Model Exchange only, integrated by fmpy's CVode (rtol 1e-8)
-    driver, rig ME euler        the same with fmpy's forward Euler, ``substeps`` steps per period
-    ... cvode, input changed    the CVode cycles in which the input changed (CVode restarts there)
+    driver, rig CS              the same on TankRig through the mapping (cm, % duty, start
+                                parameters)
+    driver, rig ME cvode        TankRig Model Exchange only, integrated by fmpy's CVode
+                                (rtol 1e-8)
+    driver, rig ME euler        the same with fmpy's forward Euler, ``substeps`` steps per
+                                period
+    ... cvode, input changed    the CVode cycles in which the input changed (CVode restarts)
     ... cvode, input held       the other CVode cycles
 
-The driver rows hold each input for ``--hold`` cycles (the controllers hold theirs for
-seconds; CVode restarts when the input changes). The foreign FMU is built with the
-project's machinery into a temporary folder.
+The overhead of the driver is its cycle's median minus the bare doStep's median, per FMU.
+With ``--block B`` each kind runs B calls in a row before the next kind (still side by
+side at the scale of a few milliseconds), so that a call finds its code and data in the
+caches as a cycle of the loop does; ``--block 1`` interleaves every call, and every kind
+then pays for the caches the others used. The driver rows hold each input for ``--hold``
+cycles (the controllers hold theirs for seconds; CVode restarts when the input changes).
+The foreign FMU is built with the project's machinery into a temporary folder.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import platform
 import sys
@@ -98,13 +111,25 @@ def _open_rig(path: Path, ts: float, substeps: int) -> tuple[FMU2Slave, int]:
     return fmu, vr["duty"]
 
 
+def _bare_do_step(fmu: FMU2Slave) -> tuple[Any, ctypes.c_void_p]:
+    """The FMU's own ``fmi2DoStep`` as a ctypes function that keeps the interpreter lock."""
+    dll = fmu.dll
+    fn = ctypes.PyDLL(dll._name, handle=dll._handle)["fmi2DoStep"]
+    fn.restype = ctypes.c_int
+    return fn, ctypes.c_void_p(fmu.component)
+
+
 def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
     rig, rig_me = (
         build_fmu(foreign_source(), folder),
         build_fmu(foreign_source(me_only=True), folder),
     )
-    rig_cs = {"fmu": str(rig), "variables": RIG, "parameters": {"max_step": ts / substeps}}
-    tables = {
+    rig_cs: dict[str, Any] = {
+        "fmu": str(rig),
+        "variables": RIG,
+        "parameters": {"max_step": ts / substeps},
+    }
+    tables: dict[str, dict[str, Any]] = {
         "driver, project CS": {"fmu": str(ensure_built())},
         "driver, rig CS": rig_cs,
         "driver, rig ME cvode": {"fmu": str(rig_me), "variables": RIG},
@@ -119,52 +144,86 @@ def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
     return out
 
 
-def run(n: int, ts: float, substeps: int, hold: int = 50) -> dict[str, dict[str, float]]:
-    """Time ``n`` calls of each kind, interleaved; returns median and p99 in microseconds per kind."""
+def _sample(k0: int, k1: int, hold: int, calls: dict[str, Any], times: dict[str, Any]) -> None:
+    """Time calls ``k0..k1-1`` of every kind, kind after kind (one block each)."""
+    clock = time.perf_counter_ns
+    u = [0.8 + 0.05 * np.sin(k * 1e-3) for k in range(k0, k1)]
+    held = [0.8 + 0.05 * np.sin((k // hold) * hold * 1e-3) for k in range(k0, k1)]
+    for name, call in calls.items():
+        out = times[name]
+        for j in range(k1 - k0):
+            t0 = clock()
+            call(u[j], held[j])
+            out[k0 + j] = clock() - t0
+
+
+def _calls(ts: float, substeps: int, folder: Path, drivers: dict[str, FmuDriver]) -> Any:
+    """The timed calls: each takes (u, held) and does one step of its kind."""
     p = m.PlantParams()
     fmu, vr = _open_fmu(ensure_built(), substeps)
+    rig_fmu, _ = _open_rig(build_fmu(foreign_source(), folder), ts, substeps)
+    bare, c = _bare_do_step(fmu)
+    rig_bare, rig_c = _bare_do_step(rig_fmu)
     vr_u, vr_h = [vr["u"]], [vr["H1"], vr["H2"], vr["H3"]]
-    h = np.asarray(H0, dtype=float)
-    m.step(h, 0.8, ts, p, substeps=substeps)  # compile / warm caches outside the timing
-    folder = Path(tempfile.mkdtemp(prefix="tankd-bench-fmu-"))
-    rig = build_fmu(foreign_source(), folder)
-    rig_fmu, _ = _open_rig(rig, ts, substeps)
-    drivers = _drivers(folder, ts, substeps)
-    kinds = ("fmu doStep", "fmu setReal+doStep+getReal", "model.step (3,)", "rig doStep", *drivers)
-    times = {name: np.empty(n, dtype=np.int64) for name in kinds}
-    t_sim = 0.0
-    clock = time.perf_counter_ns
+    state: dict[str, Any] = {"t": 0.0, "rig_t": 0.0, "h": np.asarray(H0, dtype=float)}
+    m.step(state["h"], 0.8, ts, p, substeps=substeps)  # compile / warm caches outside the timing
     fmu.setReal(vr_u, [0.8])
+    dbl = ctypes.c_double
+
+    def bare_step(u: float, held: float) -> None:
+        if bare(c, dbl(state["t"]), dbl(ts), 1) != 0:
+            raise RuntimeError("the project FMU's doStep failed")
+        state["t"] += ts
+
+    def fmpy_cycle(u: float, held: float) -> None:
+        fmu.setReal(vr_u, [u])
+        fmu.doStep(state["t"], ts)
+        fmu.getReal(vr_h)
+        state["t"] += ts
+
+    def model_step(u: float, held: float) -> None:
+        state["h"] = m.step(state["h"], u, ts, p, substeps=substeps)
+
+    def rig_step(u: float, held: float) -> None:
+        if rig_bare(rig_c, dbl(state["rig_t"]), dbl(ts), 1) != 0:
+            raise RuntimeError("TankRig's doStep failed")
+        state["rig_t"] += ts
+
+    calls: dict[str, Any] = {
+        "fmu doStep (C)": bare_step,
+        "fmu fmpy set+doStep+get": fmpy_cycle,
+        "model.step (3,)": model_step,
+        "rig doStep (C)": rig_step,
+    }
+    for name, d in drivers.items():
+        calls[name] = _driver_cycle(d)
+    return calls, (fmu, rig_fmu)
+
+
+def _driver_cycle(d: FmuDriver) -> Any:
+    def cycle(u: float, held: float) -> None:
+        d.read()
+        d.write(held)
+
+    return cycle
+
+
+def run(
+    n: int, ts: float, substeps: int, hold: int = 50, block: int = 1
+) -> dict[str, dict[str, float]]:
+    """Time ``n`` calls of each kind, interleaved in blocks of ``block`` calls of one kind;
+    median and p99 (µs) per kind."""
+    folder = Path(tempfile.mkdtemp(prefix="tankd-bench-fmu-"))
+    drivers = _drivers(folder, ts, substeps)
+    calls, fmus = _calls(ts, substeps, folder, drivers)
+    times = {name: np.empty(n, dtype=np.int64) for name in calls}
     try:
-        for k in range(n):
-            u = 0.8 + 0.05 * np.sin(k * 1e-3)
-            held = 0.8 + 0.05 * np.sin((k // hold) * hold * 1e-3)
-            t0 = clock()
-            fmu.doStep(t_sim, ts)
-            t1 = clock()
-            fmu.setReal(vr_u, [u])
-            fmu.doStep(t_sim + ts, ts)
-            fmu.getReal(vr_h)
-            t2 = clock()
-            h = m.step(h, u, ts, p, substeps=substeps)
-            t3 = clock()
-            rig_fmu.doStep(t_sim, ts)
-            t4 = clock()
-            t_sim += 2 * ts
-            times["fmu doStep"][k] = t1 - t0
-            times["fmu setReal+doStep+getReal"][k] = t2 - t1
-            times["model.step (3,)"][k] = t3 - t2
-            times["rig doStep"][k] = t4 - t3
-            for name, d in drivers.items():
-                t5 = clock()
-                d.read()
-                d.write(held)
-                times[name][k] = clock() - t5
+        for k in range(0, n, block):
+            _sample(k, min(n, k + block), hold, calls, times)
     finally:
-        fmu.terminate()
-        fmu.freeInstance()
-        rig_fmu.terminate()
-        rig_fmu.freeInstance()
+        for fmu in fmus:
+            fmu.terminate()
+            fmu.freeInstance()
         for d in drivers.values():
             d.close()
     changed = np.arange(n) % hold == 0
@@ -177,7 +236,19 @@ def run(n: int, ts: float, substeps: int, hold: int = 50) -> dict[str, dict[str,
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _overhead(stats: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per FMU: the bare doStep, the driver's cycle and their difference (medians, µs)."""
+    out = {}
+    for fmu, bare, cycle in (
+        ("project", "fmu doStep (C)", "driver, project CS"),
+        ("rig", "rig doStep (C)", "driver, rig CS"),
+    ):
+        b, c = stats[bare]["median_us"], stats[cycle]["median_us"]
+        out[fmu] = {"do_step_us": b, "cycle_us": c, "overhead_us": c - b}
+    return out
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--n", type=int, default=20000, help="calls of each kind (default 20000)")
     parser.add_argument(
@@ -198,28 +269,25 @@ def main(argv: list[str] | None = None) -> int:
         default=50,
         help="cycles each input is held in the driver rows (default 50)",
     )
+    parser.add_argument(
+        "--block",
+        type=int,
+        default=1,
+        help="consecutive calls of one kind before the next kind (default 1: every call "
+        "interleaved; more: each kind runs warm, as a cycle does in the loop)",
+    )
     parser.add_argument("--json", type=Path, help="also write the summary to this file")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _parser()
     args = parser.parse_args(argv)
-    if args.n < 100 or not args.ts > 0 or args.substeps < 1 or args.hold < 1:
-        parser.error("--n must be >= 100, --ts > 0, --substeps >= 1 and --hold >= 1")
-    stats = run(args.n, args.ts, args.substeps, args.hold)
-    ref = stats["fmu doStep"]["median_us"]
-    print(
-        f"plant step, Ts={args.ts} s, {args.substeps} RK4 sub-steps, {args.n} calls each (interleaved)"
-    )
-    print(f"{'call':<30} {'median [us]':>12} {'p99 [us]':>10} {'median / doStep':>16}")
-    for name, s in stats.items():
-        print(
-            f"{name:<30} {s['median_us']:>12.2f} {s['p99_us']:>10.2f} {s['median_us'] / ref:>16.2f}"
-        )
-    overhead = {
-        "project": stats["driver, project CS"]["median_us"] - ref,
-        "rig": stats["driver, rig CS"]["median_us"] - stats["rig doStep"]["median_us"],
-    }
-    print(
-        f"driver cycle minus the FMU's own doStep (medians): project {overhead['project']:.2f} us, "
-        f"rig {overhead['rig']:.2f} us"
-    )
+    if args.n < 100 or not args.ts > 0 or args.substeps < 1 or args.hold < 1 or args.block < 1:
+        parser.error("--n must be >= 100, --ts > 0, --substeps >= 1, --hold >= 1 and --block >= 1")
+    stats = run(args.n, args.ts, args.substeps, args.hold, args.block)
+    overhead = _overhead(stats)
+    _print(stats, overhead, args)
     if args.json is not None:
         summary = {
             "benchmark": "fmu_step",
@@ -227,14 +295,39 @@ def main(argv: list[str] | None = None) -> int:
             "ts": args.ts,
             "substeps": args.substeps,
             "hold": args.hold,
+            "block": args.block,
             "python": sys.version.split()[0],
             "machine": platform.machine(),
             "results": stats,
-            "ratio_model_step_to_fmu_doStep": stats["model.step (3,)"]["median_us"] / ref,
+            "ratio_model_step_to_fmu_doStep": (
+                stats["model.step (3,)"]["median_us"] / stats["fmu doStep (C)"]["median_us"]
+            ),
             "driver_overhead_us": overhead,
         }
         args.json.write_text(json.dumps(summary, indent=2) + "\n")
     return 0
+
+
+def _print(
+    stats: dict[str, dict[str, float]],
+    overhead: dict[str, dict[str, float]],
+    args: argparse.Namespace,
+) -> None:
+    ref = stats["fmu doStep (C)"]["median_us"]
+    print(
+        f"plant step, Ts={args.ts} s, {args.substeps} RK4 sub-steps, {args.n} calls each "
+        "(interleaved)"
+    )
+    print(f"{'call':<30} {'median [us]':>12} {'p99 [us]':>10} {'median / doStep':>16}")
+    for name, s in stats.items():
+        med, p99 = s["median_us"], s["p99_us"]
+        print(f"{name:<30} {med:>12.2f} {p99:>10.2f} {med / ref:>16.2f}")
+    print()
+    print(f"{'FMU':<10} {'doStep (C) [us]':>16} {'driver cycle [us]':>18} {'overhead [us]':>14}")
+    for fmu, o in overhead.items():
+        print(
+            f"{fmu:<10} {o['do_step_us']:>16.2f} {o['cycle_us']:>18.2f} {o['overhead_us']:>14.2f}"
+        )
 
 
 if __name__ == "__main__":
