@@ -198,58 +198,10 @@ def bind(
     be things the FMU has (a ``[driver.fmu.plant]`` field it lacks cannot be honoured).
     """
     ck = _Checker(md, where)
-    defaults = VariableSettings()
-    levels = tuple(
-        ck.output(sig, f"driver.fmu.variables.levels[{i}]", variables.levels == defaults.levels)
-        for i, sig in enumerate(variables.levels)
-    )
-    inp = ck.get(
-        variables.input.name,
-        "driver.fmu.variables.input",
-        variables.input == defaults.input,
-        "input",
-        ("Real",),
-    )
-    if inp.causality != "input":
-        raise ConfigError(
-            f"driver.fmu.variables.input = {inp.name!r}: {where}'s {inp.name} has causality "
-            f"{inp.causality!r}, not 'input'; its inputs: {_listing(ck.of('input'))}"
-        )
-    overflow = None
-    if variables.overflow is None:
-        candidate = ck.vars.get("overflow")
-        overflow = candidate if candidate is not None and candidate.causality == "output" else None
-    elif variables.overflow:
-        overflow = ck.get(
-            variables.overflow,
-            "driver.fmu.variables.overflow",
-            False,
-            "output",
-            ("Boolean", "Integer", "Real"),
-        )
-        if overflow.causality != "output":
-            raise ConfigError(
-                f"driver.fmu.variables.overflow = {overflow.name!r}: causality "
-                f"{overflow.causality!r}, "
-                "not 'output'"
-            )
+    levels, inp = _levels_and_input(ck, variables)
+    overflow = _overflow(ck, variables.overflow)
     start = _start(ck, variables.start_levels)
-    plant_vars = {
-        n: v for n, v in ck.vars.items() if v.causality == "parameter" and _is_plant_name(n)
-    }
-    plant_fields = tuple(
-        f
-        for f in PLANT_FIELDS
-        if all(n in plant_vars for n in fmu_values(f, getattr(PlantParams(), f)))
-    )
-    for name in plant_overrides:
-        if name in PLANT_FIELDS and name not in plant_fields:
-            raise ConfigError(
-                f"driver.fmu.plant.{name}: {where} has no parameter for the plant's {name}, so the "
-                "simulated plant cannot take it; set the FMU's own parameters in "
-                "[driver.fmu.parameters]"
-                f" ({_listing(ck.of('parameter'))})"
-            )
+    plant_vars, plant_fields = _plant(ck, plant_overrides)
     substeps = ck.vars.get(SUBSTEPS_VARIABLE)
     substeps = substeps if substeps is not None and substeps.causality == "parameter" else None
     reserved = {
@@ -280,6 +232,64 @@ def bind(
         substeps=substeps,
         tunable=tunable,
     )
+
+
+def _levels_and_input(
+    ck: _Checker, variables: VariableSettings
+) -> tuple[tuple[ScalarVariable, ScalarVariable, ScalarVariable], ScalarVariable]:
+    """The three level outputs and the pump input, checked."""
+    defaults = VariableSettings()
+    sigs = variables.levels
+    default = sigs == defaults.levels
+    levels = (
+        ck.output(sigs[0], "driver.fmu.variables.levels[0]", default),
+        ck.output(sigs[1], "driver.fmu.variables.levels[1]", default),
+        ck.output(sigs[2], "driver.fmu.variables.levels[2]", default),
+    )
+    key = "driver.fmu.variables.input"
+    inp = ck.get(variables.input.name, key, variables.input == defaults.input, "input", ("Real",))
+    if inp.causality != "input":
+        raise ConfigError(
+            f"{key} = {inp.name!r}: {ck.where}'s {inp.name} has causality "
+            f"{inp.causality!r}, not 'input'; its inputs: {_listing(ck.of('input'))}"
+        )
+    return levels, inp
+
+
+def _overflow(ck: _Checker, name: str | None) -> ScalarVariable | None:
+    """The overflow flag: the named output, ``overflow`` where the FMU has it (None), or none."""
+    if name is None:
+        candidate = ck.vars.get("overflow")
+        return candidate if candidate is not None and candidate.causality == "output" else None
+    if not name:
+        return None
+    key = "driver.fmu.variables.overflow"
+    var = ck.get(name, key, False, "output", ("Boolean", "Integer", "Real"))
+    if var.causality != "output":
+        raise ConfigError(f"{key} = {var.name!r}: causality {var.causality!r}, not 'output'")
+    return var
+
+
+def _plant(
+    ck: _Checker, plant_overrides: Mapping[str, Any]
+) -> tuple[dict[str, ScalarVariable], tuple[str, ...]]:
+    """The FMU's parameters of PlantParams names, and the fields it has all of."""
+    plant_vars = {
+        n: v for n, v in ck.vars.items() if v.causality == "parameter" and _is_plant_name(n)
+    }
+    plant_fields = tuple(
+        f
+        for f in PLANT_FIELDS
+        if all(n in plant_vars for n in fmu_values(f, getattr(PlantParams(), f)))
+    )
+    for name in plant_overrides:
+        if name in PLANT_FIELDS and name not in plant_fields:
+            raise ConfigError(
+                f"driver.fmu.plant.{name}: {ck.where} has no parameter for the plant's {name}, "
+                "so the simulated plant cannot take it; set the FMU's own parameters in "
+                f"[driver.fmu.parameters] ({_listing(ck.of('parameter'))})"
+            )
+    return plant_vars, plant_fields
 
 
 def _is_plant_name(name: str) -> bool:

@@ -196,23 +196,13 @@ class ChangeSchedule:
         order = sorted(range(len(changes)), key=lambda i: changes[i].at_s)
         current = base
         raw = dict(fmu_base or {})  # FMU parameters named directly: the value in force
-        busy: dict[
-            str, tuple[float, int]
-        ] = {}  # field -> (end of its last change, that change's index)
+        busy: dict[str, tuple[float, int]] = {}  # field -> (end of its last change, its index)
         segments: list[_Segment] = []
         #: per change, the values in force just before it (its fields only)
         self.previous: list[dict[str, Any]] = [{} for _ in changes]
         for i in order:
             ch = changes[i]
-            for name in ch.values:
-                end, j = busy.get(name, (-math.inf, -1))
-                if ch.at_s + _EPS < end:
-                    raise ConfigError(
-                        f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still "
-                        "ramps "
-                        f"it until {end} s: start it at or after {end} s"
-                    )
-                busy[name] = (ch.end_s, i)
+            _check_overlap(ch, i, busy, key)
             plant = {n: v for n, v in ch.values.items() if n in PLANT_FIELDS}
             target = override_plant(current, plant, f"{key}[{i}]")
             for n, v in ch.values.items():
@@ -325,6 +315,18 @@ class ChangeProgress:
             elif ch.ramp_s and i not in self._ended:
                 return -math.inf
         return due
+
+
+def _check_overlap(ch: PlantChange, i: int, busy: dict[str, tuple[float, int]], key: str) -> None:
+    """Change ``i`` must not move a field that an earlier change still ramps (``busy``)."""
+    for name in ch.values:
+        end, j = busy.get(name, (-math.inf, -1))
+        if ch.at_s + _EPS < end:
+            raise ConfigError(
+                f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still ramps "
+                f"it until {end} s: start it at or after {end} s"
+            )
+        busy[name] = (ch.end_s, i)
 
 
 def _fmt(value: Any) -> str:
