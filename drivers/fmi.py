@@ -105,7 +105,8 @@ def _held(dll: Any, name: str) -> Any:
     """``name`` of the loaded library ``dll`` as a function that keeps the interpreter lock.
 
     Arguments go as they are (no ``argtypes``): the callers pass the component as a
-    ``c_void_p``, lengths as ``c_size_t``, arrays as ctypes arrays, times as floats.
+    ``c_void_p``, lengths as ``c_size_t``, arrays as ctypes arrays or pointers, times as
+    ``c_double``.
     """
     fn = ctypes.PyDLL(dll._name, handle=dll._handle)[name]
     fn.restype = ctypes.c_int
@@ -197,6 +198,8 @@ class Fmi2:
     def flag_reader(self, var: ScalarVariable) -> Callable[[], bool]:
         """A checked reader of a Boolean or Integer flag (true when non-zero), for the hot path."""
         kind = _TYPES[var.type][0]
+        if kind not in self._get_flag_fn:
+            raise ValueError(f"{var.name} is of type {var.type}: a flag is Boolean or Integer")
         fn, function = self._get_flag_fn[kind], f"fmi2Get{kind}"
         refs, out, c = Refs([var.valueReference]), (ctypes.c_int * 1)(), self._c
 
