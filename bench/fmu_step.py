@@ -42,6 +42,7 @@ import argparse
 import ctypes
 import json
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -224,8 +225,10 @@ def run(
         for fmu in fmus:
             fmu.terminate()
             fmu.freeInstance()
+            shutil.rmtree(fmu.unzipDirectory, ignore_errors=True)
         for d in drivers.values():
             d.close()
+        shutil.rmtree(folder, ignore_errors=True)
     changed = np.arange(n) % hold == 0
     cvode = times["driver, rig ME cvode"]
     times["... cvode, input changed"] = cvode[changed]
