@@ -87,7 +87,7 @@ class RecorderSettings(Section):
 
     SECTION = "recorder"
 
-    dir: Path = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+    dir: Path = setting(
         Path("logs"), flag="--log-dir", doc="folder of the MCAP logs (created if missing)"
     )
     queue_size: int = setting(

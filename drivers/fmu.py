@@ -114,7 +114,7 @@ class FmuSettings(Section):
 
     SECTION = "driver.fmu"
 
-    fmu: Path | None = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+    fmu: Path | None = setting(
         None,
         doc="any FMI 2.0 FMU (map its variables below); default: the project's, built from "
         "plant_fmu/ when missing or stale",
@@ -155,11 +155,11 @@ class FmuSettings(Section):
         factory=tuple,
         doc="changes of the simulated plant during the run",
     )
-    interface: Interface = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+    interface: Interface = setting(
         Interface.AUTO,
         doc='"auto" (Co-Simulation if the FMU has it), "co-simulation" or "model-exchange"',
     )
-    me_solver: MeSolver = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+    me_solver: MeSolver = setting(
         MeSolver.CVODE,
         doc='Model Exchange through fmpy\'s solvers: "cvode" (SUNDIALS BDF) or "euler"',
     )
@@ -170,7 +170,7 @@ class FmuSettings(Section):
         allowed="a relative tolerance in [1e-12, 0.1]",
         doc="CVode's relative tolerance (absolute: me_rtol times each state's nominal)",
     )
-    variables: VariableSettings = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+    variables: VariableSettings = setting(
         factory=VariableSettings,
         doc="which FMU variables are the plant's signals",
     )

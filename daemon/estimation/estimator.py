@@ -61,7 +61,7 @@ class EstimatorSettings(Section):
 
     SECTION = "estimator"
 
-    kind: EstimatorKind = setting(  # noqa: RUF009 - setting() returns a dataclasses.field
+    kind: EstimatorKind = setting(
         EstimatorKind.EKF,
         flag="--estimator",
         doc='"ekf": levels and the relative errors of kq, C2, C3 (every level offset-free); '
