@@ -1,17 +1,26 @@
-"""The fixed-period control loop: read, check, compute, clamp, write, record; with interlocks.
+"""The fixed-period control loop: read, check, compute, write, record; with interlocks.
+
+One cycle (:meth:`ControlLoop.cycle`) is five stages, each with its own error path:
+``_read`` (the driver's read, timed: ``read_us``; a plant fault becomes the cycle's
+:class:`Fault`), ``_check`` (the reading's validity and the interlocks below), ``_compute``
+(the controller's update, timed: ``compute_us``, and the clamp; a controller's error ends
+the run), ``_write`` (the driver's write or stop, timed: ``write_us``; a failed write is a
+bad cycle) and ``_record`` (the step record, the run's histograms, the snapshot). So an
+operator who sees a late cycle can tell whether the driver or the controller took the time.
 
 Timing. Cycle ``n`` is due at the absolute deadline ``t0 + n*Ts`` on the monotonic clock.
-asyncio's own timers wake 0.6-1.3 ms late at 100 Hz (epoll takes millisecond timeouts),
-so the real-time cycle runs in a dedicated thread that sleeps to each deadline with
+asyncio's own timers wake too late for 100 Hz (epoll takes millisecond timeouts), so the
+real-time cycle runs in a dedicated thread that sleeps to each deadline with
 ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` (timer slack lowered to 1 ns for that
-thread) and spins the last ``spin_us`` (adaptive by default: see :class:`AbsoluteSleeper`). The service's asyncio loop keeps the control
-socket, signals, supervision and shutdown; the two sides talk through a thread-safe
-command queue (into the loop) and callbacks that the service marshals with
-``call_soon_threadsafe`` (out of it). A cycle that ends after the next deadline is an
-overrun: it is counted and logged, and the missed ticks are skipped keeping the phase
-(never a burst of catch-up cycles). ``tick = "asyncio"`` runs the same cycle on the event
-loop with ``asyncio.sleep`` (the naive tick, kept to measure against); ``fast`` runs
-without sleeping on virtual time.
+thread) and spins the last ``spin_us`` (adaptive by default: see :class:`AbsoluteSleeper`).
+The service's asyncio loop keeps the control socket, signals, supervision and shutdown;
+the two sides talk through a thread-safe queue of small frozen commands
+(:class:`SetpointCommand`, :class:`ControllerCommand`; into the loop) and callbacks that
+the service marshals with ``call_soon_threadsafe`` (out of it). A cycle that ends after
+the next deadline is an overrun: it is counted and logged, and the missed ticks are
+skipped keeping the phase (never a burst of catch-up cycles). ``tick = "asyncio"`` runs
+the same cycle on the event loop with ``asyncio.sleep`` (the naive tick, kept to measure
+against); ``fast`` runs without sleeping on virtual time.
 
 Interlocks (each logged as an ``interlock``/``fault``/``recovered`` event):
 
@@ -36,6 +45,7 @@ client asks costs the loop's thread more than that one reference swap.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ctypes
 import ctypes.util
 import logging
@@ -44,9 +54,10 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple
+from enum import StrEnum
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import numpy as np
 
@@ -54,7 +65,16 @@ from daemon.config import check
 from daemon.control.base import Controller, Estimate
 from daemon.metrics import Histogram, TrackingSums
 from daemon.model import Equilibrium, PlantParams, clamp_command
-from drivers.base import Driver, LinkLost, PlantFault, Reading, SensorFault, Status
+from drivers.base import (
+    Driver,
+    LinkLost,
+    PlantFault,
+    PlantTimeout,
+    ProtocolError,
+    Reading,
+    SensorFault,
+    Status,
+)
 
 __all__ = [
     "LoopSettings",
@@ -64,6 +84,12 @@ __all__ = [
     "AbsoluteSleeper",
     "ControlLoop",
     "RunResult",
+    "Interlock",
+    "FaultKind",
+    "Fault",
+    "LoopCommand",
+    "SetpointCommand",
+    "ControllerCommand",
     "EXIT_OK",
     "EXIT_ERROR",
     "EXIT_FAULT",
@@ -79,6 +105,84 @@ EXIT_ERROR = 1
 EXIT_FAULT = 3
 
 _OVERFLOW = int(Status.OVERFLOW)
+
+
+class Interlock(StrEnum):
+    """The interlock state of the loop (the ``/tank/step`` field ``interlock``)."""
+
+    #: controlling
+    OK = "ok"
+    #: a bad cycle: the last valid command is held for at most ``hold_cycles``
+    HOLD = "hold"
+    #: bad cycles past the hold (or a lost link): pump stopped, retrying
+    FAULT = "fault"
+    #: a level at or above ``high_limit`` (or the overflow switch): pump stopped
+    OVERFLOW = "overflow"
+
+
+class FaultKind(StrEnum):
+    """What made a cycle bad (the ``problem`` of a ``fault`` event).
+
+    The loop's own checks of a reading, the kinds of the driver's
+    :class:`~drivers.base.PlantFault` family, and the two ways a run ends in a fault.
+    """
+
+    STALE = "stale"
+    NAN = "nan"
+    OUT_OF_RANGE = "out_of_range"
+    STUCK = "stuck"
+    PLANT_FAULT = PlantFault.kind
+    TIMEOUT = PlantTimeout.kind
+    SENSOR_FAULT = SensorFault.kind
+    LINK_LOST = LinkLost.kind
+    PROTOCOL_ERROR = ProtocolError.kind
+    #: the run ended on an unexpected error (a controller or driver bug)
+    ERROR = "error"
+
+    @classmethod
+    def of(cls, exc: PlantFault) -> FaultKind:
+        """The kind of a driver's fault; a kind this loop does not know counts as a plant fault."""
+        try:
+            return cls(exc.kind)
+        except ValueError:
+            return cls.PLANT_FAULT
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Why a cycle is bad: its kind and what happened (logged as ``"kind: detail"``)."""
+
+    kind: FaultKind
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.kind}: {self.detail}"
+
+
+class LoopCommand(StrEnum):
+    """What the service asks of the running loop (also the kind of the event it logs)."""
+
+    SETPOINT = "setpoint"
+    CONTROLLER = "controller"
+
+
+@dataclass(frozen=True)
+class SetpointCommand:
+    """Swap in a prepared set point; ``done(k)`` names the cycle it took effect in."""
+
+    kind: ClassVar[LoopCommand] = LoopCommand.SETPOINT
+    ref: Equilibrium
+    spec: str
+    done: Callable[[int], None] | None = None
+
+
+@dataclass(frozen=True)
+class ControllerCommand:
+    """Swap in a prepared controller; ``done(k)`` names the cycle it took effect in."""
+
+    kind: ClassVar[LoopCommand] = LoopCommand.CONTROLLER
+    controller: Controller
+    done: Callable[[int], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -211,18 +315,35 @@ class LoopStats:
 
     Attributes:
         lateness: wake-up lateness of each cycle past its deadline (µs).
+        read: the driver's read of each cycle (µs).
         compute: the controller's ``update`` (µs), for the cycles that computed.
+        write: the driver's write (or stop) of each cycle (µs).
         io: the driver's read plus write (or stop) of each cycle (µs).
         tracking: the running ISE/IAE/TV(u) sums of :func:`daemon.metrics.tracking_metrics`.
     """
 
-    __slots__ = ("compute", "io", "lateness", "tracking")
+    __slots__ = ("compute", "io", "lateness", "read", "tracking", "write")
+
+    #: the per-stage time histograms, by the prefix their summaries and the step record use
+    STAGES = ("read_us", "compute_us", "write_us")
 
     def __init__(self) -> None:
         self.lateness = Histogram()
+        self.read = Histogram()
         self.compute = Histogram()
+        self.write = Histogram()
         self.io = Histogram()
         self.tracking = TrackingSums()
+
+    def stage_percentiles(self) -> dict[str, float | None]:
+        """p50 and p99 of the read, compute and write times (``read_us_p50``, ...; None when
+        empty): what the status reply reports of the cycle's stages."""
+        out: dict[str, float | None] = {}
+        for prefix, hist in zip(self.STAGES, (self.read, self.compute, self.write)):
+            p50, p99 = hist.percentiles([50, 99])
+            out[f"{prefix}_p50"] = p50 if p50 == p50 else None
+            out[f"{prefix}_p99"] = p99 if p99 == p99 else None
+        return out
 
 
 class LoopCounters(NamedTuple):
@@ -243,7 +364,7 @@ class LoopSnapshot(NamedTuple):
         u: the applied voltage (None: pump stopped).
         ref: the set point in force; ``setpoint`` its spec ("" for the schedule's).
         controller: the controller's name.
-        interlock: the interlock state (``ok``, ``hold``, ``fault``, ``overflow``).
+        interlock: the interlock state.
         lateness_us, compute_us: the last cycle's.
         counters: overruns, skipped ticks and records the recorder refused.
         spin_us: the spin in force (learned or fixed; None off the real-time thread).
@@ -258,12 +379,15 @@ class LoopSnapshot(NamedTuple):
     ref: Equilibrium
     setpoint: str
     controller: str
-    interlock: str
+    interlock: Interlock
     lateness_us: float
     compute_us: float
     counters: LoopCounters
     spin_us: float | None
     stats: LoopStats
+    #: the last cycle's driver read and write (or stop) times (µs)
+    read_us: float
+    write_us: float
 
 
 class _Timespec(ctypes.Structure):
@@ -271,7 +395,7 @@ class _Timespec(ctypes.Structure):
 
 
 class AbsoluteSleeper:
-    """Sleeps to absolute monotonic deadlines: ``clock_nanosleep(TIMER_ABSTIME)``, then a short spin.
+    """Sleeps to absolute monotonic deadlines (``clock_nanosleep(TIMER_ABSTIME)``), then spins.
 
     Call :meth:`enter_thread` once in the thread that sleeps: it lowers that thread's timer
     slack (default 50 µs on Linux) to 1 ns. Without libc's ``clock_nanosleep`` it falls back
@@ -318,15 +442,16 @@ class AbsoluteSleeper:
     def enter_thread(self, priority: int = 0) -> str | None:
         """Prepare the calling thread; returns a warning text when ``priority`` could not be set."""
         if self._libc is not None:
-            try:
+            with contextlib.suppress(AttributeError):  # a libc without prctl
                 self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
-            except AttributeError:
-                pass
         if priority:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             except (PermissionError, OSError, AttributeError) as exc:
-                return f"SCHED_FIFO priority {priority} not granted ({exc}); running with the normal scheduler"
+                return (
+                    f"SCHED_FIFO priority {priority} not granted ({exc}); "
+                    "running with the normal scheduler"
+                )
         return None
 
     def sleep_until(self, deadline_ns: int) -> None:
@@ -376,7 +501,11 @@ class RunResult:
     cpu_s: float = 0.0
     #: the driver's read plus write per cycle (µs percentiles)
     io: dict[str, float] | None = None
-    #: the spin at the end of the run (µs; learned unless ``loop.spin_us`` fixes it), None off the thread tick
+    #: the driver's read, and its write (or stop), per cycle (µs percentiles)
+    read: dict[str, float] | None = None
+    write: dict[str, float] | None = None
+    #: the spin at the end of the run (µs; learned unless ``loop.spin_us`` fixes it), None off
+    #: the thread tick
     spin_us: float | None = None
 
     @property
@@ -386,6 +515,40 @@ class RunResult:
 
 
 EventSink = Callable[..., Any]
+
+
+class _Cycle:
+    """One cycle's working state, handed from stage to stage (the loop's thread only)."""
+
+    __slots__ = (
+        "compute_us",
+        "diag",
+        "est",
+        "fault",
+        "h",
+        "read_ns",
+        "reading",
+        "ref",
+        "t",
+        "u",
+        "u_cmd",
+        "write_ns",
+    )
+
+    def __init__(self, t: float, ref: Equilibrium) -> None:
+        self.t = t
+        self.ref = ref
+        self.reading: Reading | None = None
+        #: the levels as logged (None where there is no reading)
+        self.h: list[Any] = [None, None, None]
+        self.fault: Fault | None = None
+        self.u: float | None = None
+        self.u_cmd: float | None = None
+        self.diag: dict[str, Any] = {}
+        self.est: Estimate | None = None
+        self.compute_us = 0.0
+        self.read_ns = 0
+        self.write_ns = 0
 
 
 class ControlLoop:
@@ -417,7 +580,7 @@ class ControlLoop:
         self.params = params
         self.settings = settings
         self._schedule = list(setpoints)
-        self._record = record
+        self._sink = record
         self._event = event
         self._on_event = on_event
         self.period = settings.period
@@ -425,12 +588,12 @@ class ControlLoop:
             self._emit
         )  # e.g. a simulated plant's parameter changes, on this loop's clock
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
-        self.commands: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.commands: queue.SimpleQueue[SetpointCommand | ControllerCommand] = queue.SimpleQueue()
         self.k = 0
         self.tick = 0
         self.ref = setpoints[0][1]
         self.setpoint_spec = ""
-        self.interlock = "ok"
+        self.interlock = Interlock.OK
         self.overruns = 0
         self.skipped_ticks = 0
         self.dropped_records = 0
@@ -443,7 +606,7 @@ class ControlLoop:
         self._last_u: float | None = None
         self._bad_cycles = 0
         self._bad_since: float | None = None
-        self._bad_kind: str | None = None
+        self._bad_kind: FaultKind | None = None
         self._fatal: str | None = None
         self._last_seq: int | None = None
         self._same = [0, 0, 0]
@@ -461,11 +624,11 @@ class ControlLoop:
     def submit_setpoint(
         self, ref: Equilibrium, spec: str, done: Callable[[int], None] | None = None
     ) -> None:
-        """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names that cycle.
+        """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names it.
 
         A manual set point replaces the scenario's schedule for the rest of the run.
         """
-        self.commands.put(("setpoint", ref, spec, done))
+        self.commands.put(SetpointCommand(ref, spec, done))
 
     @property
     def schedule(self) -> list[tuple[float, Equilibrium]]:
@@ -476,7 +639,7 @@ class ControlLoop:
         self, controller: Controller, done: Callable[[int], None] | None = None
     ) -> None:
         """Swap in another controller (already prepared for the current set point) next cycle."""
-        self.commands.put(("controller", controller, done))
+        self.commands.put(ControllerCommand(controller, done))
 
     # ---------------------------------------------------------------- events
 
@@ -492,35 +655,40 @@ class ControlLoop:
     def _apply_commands(self) -> None:
         while not self.commands.empty():
             cmd = self.commands.get_nowait()
-            if cmd[0] == "setpoint":
-                _, ref, spec, done = cmd
-                self._schedule = [(0.0, ref)]
-                self.ref, self.setpoint_spec = ref, spec
-                self._emit(
-                    "setpoint",
-                    f"set point {spec} applied: {ref.describe()}",
-                    phase="applied",
-                    spec=spec,
-                    h_ref=list(ref.h),
-                    u_ref=ref.u,
-                    tank=ref.tank,
-                    design_key=self.controller.design_key(ref),
-                )
+            if isinstance(cmd, SetpointCommand):
+                self._apply_setpoint(cmd)
             else:
-                _, controller, done = cmd
-                old = self.controller.name
-                self.controller.bind_events(None)
-                self.controller = controller
-                controller.bind_events(self._emit)
-                self._emit(
-                    "controller",
-                    f"controller {old} -> {controller.name}",
-                    phase="applied",
-                    name=controller.name,
-                    previous=old,
-                )
-            if done is not None:
-                done(self.k)
+                self._apply_controller(cmd)
+            if cmd.done is not None:
+                cmd.done(self.k)
+
+    def _apply_setpoint(self, cmd: SetpointCommand) -> None:
+        ref, spec = cmd.ref, cmd.spec
+        self._schedule = [(0.0, ref)]
+        self.ref, self.setpoint_spec = ref, spec
+        self._emit(
+            cmd.kind,
+            f"set point {spec} applied: {ref.describe()}",
+            phase="applied",
+            spec=spec,
+            h_ref=list(ref.h),
+            u_ref=ref.u,
+            tank=ref.tank,
+            design_key=self.controller.design_key(ref),
+        )
+
+    def _apply_controller(self, cmd: ControllerCommand) -> None:
+        old, controller = self.controller.name, cmd.controller
+        self.controller.bind_events(None)
+        self.controller = controller
+        controller.bind_events(self._emit)
+        self._emit(
+            cmd.kind,
+            f"controller {old} -> {controller.name}",
+            phase="applied",
+            name=controller.name,
+            previous=old,
+        )
 
     def _ref_at(self, t: float) -> Equilibrium:
         ref = self._schedule[0][1]
@@ -543,17 +711,20 @@ class ControlLoop:
             )
         return ref
 
-    def _check(self, reading: Reading, h: list[float]) -> str | None:
+    def _validate(self, reading: Reading, h: list[float]) -> Fault | None:
         """Why the reading (levels ``h``) is not valid, or None."""
         s = self.settings
         if self._last_seq is not None and reading.seq == self._last_seq:
-            return f"stale: no new sample since seq {reading.seq}"
+            return Fault(FaultKind.STALE, f"no new sample since seq {reading.seq}")
         self._last_seq = reading.seq
         for i, v in enumerate(h):
             if v != v:
-                return f"nan: level sensor H{i + 1} reads NaN"
+                return Fault(FaultKind.NAN, f"level sensor H{i + 1} reads NaN")
             if not s.level_min <= v <= s.level_max:
-                return f"out_of_range: H{i + 1} = {v:.4f} m is outside [{s.level_min}, {s.level_max}] m"
+                return Fault(
+                    FaultKind.OUT_OF_RANGE,
+                    f"H{i + 1} = {v:.4f} m is outside [{s.level_min}, {s.level_max}] m",
+                )
         if s.stuck_cycles:
             prev = self._prev_h
             self._prev_h = h
@@ -561,184 +732,238 @@ class ControlLoop:
                 for i in range(3):
                     self._same[i] = self._same[i] + 1 if h[i] == prev[i] else 0
                     if self._same[i] >= s.stuck_cycles:
-                        return f"stuck: H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles"
+                        return Fault(
+                            FaultKind.STUCK,
+                            f"H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles",
+                        )
         return None
 
     def _driver_events(self) -> None:
-        """Log the driver's own events (timeouts, a lost and a restored link) at this cycle's (t, k)."""
+        """Log the driver's own events (timeouts, a lost and a restored link) at this (t, k)."""
         for e in self.driver.drain_events():
             kind = "recovered" if e.kind == "reconnected" else "fault"
             self._emit(
                 kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind
             )
 
-    def _bad(self, problem: str, t: float) -> tuple[float | None, str]:
+    def _bad(self, fault: Fault, t: float) -> tuple[float | None, Interlock]:
         """Book one bad cycle; returns the voltage to apply (None: stop) and the interlock state."""
         s = self.settings
         self._bad_cycles += 1
-        kind = problem.split(":", 1)[0]
         if self._bad_since is None:
             self._bad_since = t
-        if kind != self._bad_kind:  # one event per episode and per change of the problem
-            self._bad_kind = kind
-            self._emit("fault", problem, problem=kind)
+        if fault.kind != self._bad_kind:  # one event per episode and per change of the problem
+            self._bad_kind = fault.kind
+            self._emit("fault", str(fault), problem=fault.kind)
         if t - self._bad_since >= s.fault_timeout_s - 1e-9:
-            self._fatal = f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): {problem}"
-            return None, "fault"
-        link_lost = kind == LinkLost.kind  # no command can reach the plant: nothing to hold
-        # once stopped in this episode (a lost link, or the hold ran out) the pump stays off until readings are valid
+            self._fatal = (
+                f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): "
+                f"{fault}"
+            )
+            return None, Interlock.FAULT
+        link_lost = fault.kind is FaultKind.LINK_LOST  # nothing reaches the plant: nothing to hold
+        # once stopped in this episode (a lost link, or the hold ran out) the pump stays off
+        # until readings are valid
+        stopped = self.interlock in (Interlock.OVERFLOW, Interlock.FAULT)
         if (
-            self.interlock not in ("overflow", "fault")
+            not stopped
+            and not link_lost
             and self._last_u is not None
             and self._bad_cycles <= s.hold_cycles
-            and not link_lost
         ):
-            if self.interlock != "hold":
-                self._emit(
-                    "interlock",
-                    f"holding the last command {self._last_u:.4f} V for at most "
-                    f"{s.hold_cycles} cycles: {problem}",
-                    state="hold",
-                    u=self._last_u,
-                )
-            return self._last_u, "hold"
-        if self.interlock not in ("fault", "overflow"):
-            if link_lost:
-                message = (
-                    f"pump stopped (u null): {problem}; a lost link carries no command, control "
-                    "resumes once readings are valid again"
-                )
-            else:
-                message = f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {problem}"
-            self._emit("interlock", message, state="fault")
-        return None, "fault" if self.interlock != "overflow" else "overflow"
+            return self._hold(fault), Interlock.HOLD
+        if not stopped:
+            self._emit("interlock", self._stop_message(fault, link_lost), state=Interlock.FAULT)
+        if self.interlock is Interlock.OVERFLOW:
+            return None, Interlock.OVERFLOW
+        return None, Interlock.FAULT
+
+    def _hold(self, fault: Fault) -> float | None:
+        """The last valid command, held; the hold is logged when it starts."""
+        if self.interlock is not Interlock.HOLD:
+            self._emit(
+                "interlock",
+                f"holding the last command {self._last_u:.4f} V for at most "
+                f"{self.settings.hold_cycles} cycles: {fault}",
+                state=Interlock.HOLD,
+                u=self._last_u,
+            )
+        return self._last_u
+
+    def _stop_message(self, fault: Fault, link_lost: bool) -> str:
+        if link_lost:
+            return (
+                f"pump stopped (u null): {fault}; a lost link carries no command, control "
+                "resumes once readings are valid again"
+            )
+        return f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {fault}"
 
     def cycle(self, lateness_us: float) -> None:
-        """One cycle at tick ``self.tick``: read, check, compute, clamp, write, record."""
-        s = self.settings
+        """One cycle at tick ``self.tick``: read, check (interlocks), compute, write, record.
+
+        Each stage has its own error path: a fault of the read or a bad reading is booked
+        by the check (hold, stop, or the end of the run); a failed write stops the pump; an
+        error of the controller ends the run (:data:`EXIT_ERROR`).
+        """
         t = round(self.tick * self.period, 9)  # short decimals: 0.57, not 0.5700000000000001
         if not self.commands.empty():
             self._apply_commands()
-        ref = self._ref_at(t)
-        problem: str | None = None
-        reading: Reading | None
-        io0 = time.perf_counter_ns()
+        c = _Cycle(t, self._ref_at(t))
+        self._read(c)
+        if self._check(c):
+            self._compute(c)
+        self._write(c)
+        self._record(c, lateness_us)
+
+    def _read(self, c: _Cycle) -> None:
+        """The driver's read, timed; a fault of the plant becomes the cycle's fault."""
+        r0 = time.perf_counter_ns()
         try:
-            reading = self.driver.read()
-        except SensorFault as exc:
-            reading, problem = exc.reading, f"{exc.kind}: {exc}"
+            c.reading = self.driver.read()
+        except SensorFault as exc:  # the rest of the sample is still logged
+            c.reading, c.fault = exc.reading, Fault(FaultKind.of(exc), str(exc))
         except PlantFault as exc:
-            reading, problem = None, f"{exc.kind}: {exc}"
-        io_ns = time.perf_counter_ns() - io0
-        h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
-        if problem is None and reading is not None:
-            problem = self._check(reading, h)
-        u_cmd: float | None = None
-        u: float | None = None
-        diag: Any = {}
-        est: Estimate | None = None
-        compute_us = 0.0
-        if problem is None:
-            assert reading is not None
-            if self._bad_since is not None:
+            c.fault = Fault(FaultKind.of(exc), str(exc))
+        c.read_ns = time.perf_counter_ns() - r0
+        if c.reading is not None:
+            c.h = c.reading.h.tolist()
+
+    def _check(self, c: _Cycle) -> bool:
+        """The interlocks: a bad cycle is booked (hold or stop), a valid one ends a bad episode
+        and is held against the high limit. True when the controller is to compute."""
+        reading = c.reading
+        if c.fault is None and reading is not None:
+            c.fault = self._validate(reading, c.h)
+        if c.fault is not None or reading is None:
+            assert c.fault is not None
+            c.u, self.interlock = self._bad(c.fault, c.t)
+            return False
+        if self._bad_since is not None:
+            self._emit(
+                "recovered",
+                f"readings valid again after {self._bad_cycles} bad cycle(s)",
+                cycles=self._bad_cycles,
+            )
+            self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
+            if self.interlock in (Interlock.HOLD, Interlock.FAULT):
+                self.interlock = Interlock.OK
+        self._high_limit(max(c.h), int(reading.status) & _OVERFLOW)
+        return self.interlock is Interlock.OK
+
+    def _high_limit(self, hmax: float, overflow: int) -> None:
+        """Enter the overflow interlock at the high limit; leave it below the hysteresis."""
+        s = self.settings
+        if self.interlock is Interlock.OVERFLOW:
+            if hmax < s.high_limit - s.hysteresis and not overflow:
+                self.interlock = Interlock.OK
                 self._emit(
-                    "recovered",
-                    f"readings valid again after {self._bad_cycles} bad cycle(s)",
-                    cycles=self._bad_cycles,
+                    "interlock",
+                    f"levels below {s.high_limit - s.hysteresis:.3f} m again: control resumes",
+                    state=Interlock.OK,
                 )
-                self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
-                if self.interlock in ("hold", "fault"):
-                    self.interlock = "ok"
-            hmax = max(h)
-            if self.interlock == "overflow":
-                if hmax < s.high_limit - s.hysteresis and not int(reading.status) & _OVERFLOW:
-                    self.interlock = "ok"
-                    self._emit(
-                        "interlock",
-                        f"levels below {s.high_limit - s.hysteresis:.3f} m again: control resumes",
-                        state="ok",
-                    )
-            elif hmax >= s.high_limit or int(reading.status) & _OVERFLOW:
-                self.interlock = "overflow"
-                why = (
-                    f"level {hmax:.4f} m at or above the high limit {s.high_limit} m"
-                    if hmax >= s.high_limit
-                    else f"the plant's overflow switch is on (highest level read {hmax:.4f} m)"
-                )
-                self._emit("interlock", f"{why}: pump stopped", state="overflow", level=hmax)
-            if self.interlock == "ok":
-                c0 = time.perf_counter_ns()
-                cmd = self.controller.update(reading.h, ref)
-                compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
-                self.stats.compute.add(compute_us)
-                u_cmd = float(cmd.u)
-                u = clamp_command(u_cmd, self.params)
-                diag = dict(cmd.diagnostics)
-                est = self.controller.estimate()
-                self._last_u = u
-        else:
-            u, self.interlock = self._bad(problem, t)
-        io1 = time.perf_counter_ns()
+        elif hmax >= s.high_limit or overflow:
+            self.interlock = Interlock.OVERFLOW
+            why = (
+                f"level {hmax:.4f} m at or above the high limit {s.high_limit} m"
+                if hmax >= s.high_limit
+                else f"the plant's overflow switch is on (highest level read {hmax:.4f} m)"
+            )
+            self._emit("interlock", f"{why}: pump stopped", state=Interlock.OVERFLOW, level=hmax)
+
+    def _compute(self, c: _Cycle) -> None:
+        """The controller's update (timed) and the clamp; a controller's error ends the run."""
+        assert c.reading is not None
+        c0 = time.perf_counter_ns()
+        cmd = self.controller.update(c.reading.h, c.ref)
+        c.compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
+        self.stats.compute.add(c.compute_us)
+        c.u_cmd = float(cmd.u)
+        c.u = clamp_command(c.u_cmd, self.params)
+        c.diag = dict(cmd.diagnostics)
+        c.est = self.controller.estimate()
+        self._last_u = c.u
+
+    def _write(self, c: _Cycle) -> None:
+        """The driver's write of ``c.u`` (a stop for None), timed; a failed write books a bad
+        cycle (unless the cycle is bad already) and counts as a stopped pump."""
+        w0 = time.perf_counter_ns()
         try:
-            if u is None:
+            if c.u is None:
                 self.driver.stop()
             else:
-                self.driver.write(u)
+                self.driver.write(c.u)
         except PlantFault as exc:
-            if problem is None:
-                u, self.interlock = self._bad(f"{exc.kind}: write failed: {exc}", t)
-            u = None
-        io_ns += time.perf_counter_ns() - io1
-        self.controller.applied(u)
-        self._pump_stopped = u is None
+            if c.fault is None:
+                failed = Fault(FaultKind.of(exc), f"write failed: {exc}")
+                c.u, self.interlock = self._bad(failed, c.t)
+            c.u = None
+        c.write_ns = time.perf_counter_ns() - w0
+        self.controller.applied(c.u)
+        self._pump_stopped = c.u is None
         self._driver_events()
+
+    def _record(self, c: _Cycle, lateness_us: float) -> None:
+        """The step record to the recorder; a refused record is counted."""
+        reading, est = c.reading, c.est
         h_true = (
             reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         )
         rec = {
             "k": self.k,
-            "t": t,
-            "h": h,
+            "t": c.t,
+            "h": c.h,
             "h_true": h_true,
-            "h_ref": list(ref.h),
-            "u": u,
-            "u_cmd": u_cmd,
+            "h_ref": list(c.ref.h),
+            "u": c.u,
+            "u_cmd": c.u_cmd,
             "controller": self.controller.name,
-            "compute_us": compute_us,
+            "compute_us": c.compute_us,
+            "read_us": round(c.read_ns / 1000.0, 2),
+            "write_us": round(c.write_ns / 1000.0, 2),
             "lateness_us": round(lateness_us, 2),
             "interlock": self.interlock,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
-            "diag": diag,
+            "diag": c.diag,
             "h_est": None if est is None else est.h,
             "d_est": None if est is None else est.d,
             "h_target": None if est is None else est.h_target,
             "u_target": None if est is None else est.u_target,
         }
-        if not self._record(rec):
+        if not self._sink(rec):
             self.dropped_records += 1
             self.counters = self.counters._replace(dropped_records=self.dropped_records)
+        self._publish(c, rec, h_true, lateness_us)
+
+    def _publish(
+        self, c: _Cycle, rec: dict[str, Any], h_true: list[float] | None, lateness_us: float
+    ) -> None:
+        """Add the cycle to the run's statistics and swap in the new :class:`LoopSnapshot`."""
         stats = self.stats
         stats.lateness.add(lateness_us)
-        stats.io.add(io_ns / 1000.0)
-        level_src = h_true if h_true is not None else h
+        stats.read.add(c.read_ns / 1000.0)
+        stats.write.add(c.write_ns / 1000.0)
+        stats.io.add((c.read_ns + c.write_ns) / 1000.0)
+        level_src = h_true if h_true is not None else c.h
         if None not in level_src:
-            stats.tracking.add(level_src, ref.h, math.nan if u is None else u)
+            stats.tracking.add(level_src, c.ref.h, math.nan if c.u is None else c.u)
         self.k += 1
         self.snapshot = LoopSnapshot(
             self.k,
-            t,
-            h,
+            c.t,
+            c.h,
             h_true,
-            u,
-            ref,
+            c.u,
+            c.ref,
             self.setpoint_spec,
             self.controller.name,
             self.interlock,
             rec["lateness_us"],
-            compute_us,
+            c.compute_us,
             self.counters,
             self.spin_us,
             stats,
+            rec["read_us"],
+            rec["write_us"],
         )
 
     # ---------------------------------------------------------------- runners
@@ -751,7 +976,8 @@ class ControlLoop:
         )
 
     def _overrun(self, t0_ns: int, end_ns: int) -> None:
-        """After a cycle: when it ended past the next deadline, skip the missed ticks keeping the phase."""
+        """After a cycle that ended past the next deadline: skip the missed ticks, keeping the
+        phase."""
         period_ns = round(self.period * 1e9)
         if end_ns > t0_ns + self.tick * period_ns:
             next_tick = (end_ns - t0_ns) // period_ns + 1
@@ -784,16 +1010,23 @@ class ControlLoop:
         warning = sleeper.enter_thread(s.realtime_priority)
         if warning:
             log.warning(warning)
-        period_ns = round(self.period * 1e9)
-        return self._run(lambda: self._thread_ticks(sleeper, period_ns))
 
-    def _thread_ticks(self, sleeper: AbsoluteSleeper, period_ns: int) -> None:
+        def ticks() -> None:
+            for deadline in self._deadlines():
+                sleeper.sleep_until(deadline)
+                self.spin_us = sleeper.spin_ns / 1000.0
+
+        return self._run(ticks)
+
+    def _deadlines(self) -> Iterator[int]:
+        """The real-time ticks: yields each cycle's deadline (monotonic ns) for the caller to
+        sleep to, then runs the cycle with its lateness and skips the ticks an overrun missed."""
+        period_ns = round(self.period * 1e9)
         t0 = time.monotonic_ns() + period_ns
         while not self._done():
             deadline = t0 + self.tick * period_ns
-            sleeper.sleep_until(deadline)
+            yield deadline
             self.cycle((time.monotonic_ns() - deadline) / 1000.0)
-            self.spin_us = sleeper.spin_ns / 1000.0
             self.tick += 1
             self._overrun(t0, time.monotonic_ns())
 
@@ -809,29 +1042,27 @@ class ControlLoop:
 
     async def run_asyncio(self) -> RunResult:
         """Real time on the event loop with ``asyncio.sleep`` to each deadline (the naive tick)."""
-        period_ns = round(self.period * 1e9)
         policy = os.sched_getscheduler(0), os.sched_getparam(0)
-        warning = AbsoluteSleeper(0).enter_thread(
-            self.settings.realtime_priority
-        )  # the same chance as the thread
+        # the same chance as the thread
+        warning = AbsoluteSleeper(0).enter_thread(self.settings.realtime_priority)
         if warning:
             log.warning(warning)
-        t0 = time.monotonic_ns() + period_ns
-        wall0 = time.perf_counter()
-        self._cpu0 = time.process_time()
+        wall0 = self._start_clock()
+        error: BaseException | None = None
         try:
             self._begin()
-            while not self._done():
-                deadline = t0 + self.tick * period_ns
+            for deadline in self._deadlines():
                 await asyncio.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
-                self.cycle((time.monotonic_ns() - deadline) / 1000.0)
-                self.tick += 1
-                self._overrun(t0, time.monotonic_ns())
         except BaseException as exc:
-            return self._end(exc, wall0)
+            error = exc
         finally:
             os.sched_setscheduler(0, *policy)
-        return self._end(None, wall0)
+        return self._end(error, wall0)
+
+    def _start_clock(self) -> float:
+        """Start the run's wall and CPU clocks; returns the wall clock's start."""
+        self._cpu0 = time.process_time()
+        return time.perf_counter()
 
     def _begin(self) -> None:
         self.driver.period = self.period
@@ -847,14 +1078,14 @@ class ControlLoop:
         )
 
     def _run(self, ticks: Callable[[], None]) -> RunResult:
-        wall0 = time.perf_counter()
-        self._cpu0 = time.process_time()
+        wall0 = self._start_clock()
+        error: BaseException | None = None
         try:
             self._begin()
             ticks()
         except BaseException as exc:
-            return self._end(exc, wall0)
-        return self._end(None, wall0)
+            error = exc
+        return self._end(error, wall0)
 
     def _end(self, error: BaseException | None, wall0: float) -> RunResult:
         """Stop the pump, log the stop and build the result."""
@@ -897,12 +1128,15 @@ class ControlLoop:
             plant_s=self.tick * self.period,
             cpu_s=time.process_time() - self._cpu0,
             io=self.stats.io.summary("io_us"),
+            read=self.stats.read.summary("read_us"),
+            write=self.stats.write.summary("write_us"),
             spin_us=self.spin_us,
         )
 
 
 def start_thread(loop: ControlLoop, done: Callable[[RunResult], None]) -> threading.Thread:
-    """Run ``loop`` (real time or fast, per its settings) in a dedicated thread; ``done(result)`` at the end."""
+    """Run ``loop`` (real time or fast, per its settings) in a dedicated thread; then call
+    ``done(result)``."""
 
     def main() -> None:
         done(loop.run_fast() if loop.settings.fast else loop.run_thread())
