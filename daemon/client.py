@@ -117,6 +117,10 @@ def _levels(values: Any) -> str:
     return " ".join("  -   " if v is None else f"{v:.4f}" for v in values)
 
 
+def _us(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
+
+
 def status_main(args: argparse.Namespace) -> int:
     """Print a running daemon's status."""
     code, reply = _run(args, {"cmd": "status"})
@@ -136,6 +140,11 @@ def status_main(args: argparse.Namespace) -> int:
         f"overruns={reply['overruns']}  lateness p50={'-' if p50 is None else f'{p50:.0f}'} µs "
         f"p99={'-' if p99 is None else f'{p99:.0f}'} µs  dropped={reply['dropped_records']}"
     )
+    stages = (
+        f"{name} p50={_us(reply.get(f'{name}_us_p50'))} p99={_us(reply.get(f'{name}_us_p99'))} µs"
+        for name in ("read", "compute", "write")
+    )
+    print("  ".join(stages))
     spin = reply.get("spin_us")
     rec = reply.get("recorder") or {}
     print(

@@ -114,6 +114,16 @@ STEP_SCHEMA: dict[str, Any] = {
             "minimum": 0,
             "description": "time in controller.update (us)",
         },
+        "read_us": {
+            "type": "number",
+            "minimum": 0,
+            "description": "time in the driver's read (us); absent in logs of an older loop",
+        },
+        "write_us": {
+            "type": "number",
+            "minimum": 0,
+            "description": "time in the driver's write or stop (us); absent as read_us",
+        },
         "lateness_us": {"type": "number", "description": "wake-up time after the deadline (us)"},
         "interlock": {
             "type": "string",

@@ -17,6 +17,7 @@ gives the same numbers; :class:`Histogram` holds durations in fixed log-linear b
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import Counter
 from collections.abc import Iterable, Mapping
@@ -114,7 +115,8 @@ def steady_state_metrics(
 def named_offset(
     t: ArrayLike, h: ArrayLike, h_ref: ArrayLike, tank: int, window_s: float = 100.0
 ) -> float:
-    """Mean error (m) of the level the set point names over the last ``window_s`` seconds of the last set point.
+    """Mean error (m) of the level the set point names, over the last ``window_s`` seconds of
+    the last set point.
 
     ``tank`` 1..3 is the named level (what an offset-free controller holds exactly; the
     other two follow the plant); 0, a full equilibrium, gives the largest mean error over
@@ -137,7 +139,7 @@ def _segments(h_ref: np.ndarray) -> list[tuple[int, int]]:
         return []
     change = np.flatnonzero(np.any(np.diff(h_ref, axis=0) != 0.0, axis=1)) + 1
     bounds = [0, *change.tolist(), len(h_ref)]
-    return list(zip(bounds[:-1], bounds[1:]))
+    return list(itertools.pairwise(bounds))
 
 
 def itae(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike) -> float:
@@ -203,7 +205,7 @@ def step_responses(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike) -> list[dict[st
 
 
 def percentiles(values: ArrayLike, prefix: str) -> dict[str, float]:
-    """``{prefix}_p50``, ``_p99`` and ``_max`` of ``values`` (NaN ignored; NaN when there are none)."""
+    """``{prefix}_p50``, ``_p99`` and ``_max`` of ``values`` (NaN ignored; NaN when none)."""
     v = np.asarray(values, dtype=float).reshape(-1)
     v = v[np.isfinite(v)]
     if len(v) == 0:
@@ -229,13 +231,16 @@ def run_metrics(
     compute_us: ArrayLike,
     lateness_us: ArrayLike,
     ts: float | None = None,
+    read_us: ArrayLike = (),
+    write_us: ArrayLike = (),
 ) -> dict[str, Any]:
     """Everything about a run from its per-step arrays (NaN for a missing ``u``/``u_cmd``).
 
     :func:`tracking_metrics` plus ``duration_s`` (``t[-1] - t[0] + ts``, ``ts`` defaulting
     to the median step), ``itae``, ``responses`` (:func:`step_responses`),
     ``clamped_steps`` (steps whose applied u differs from the controller's u_cmd) and the
-    p50/p99/max of compute time and lateness (µs).
+    p50/p99/max of compute time, the driver's read and write times (NaN where not logged:
+    logs of an older loop) and lateness (µs).
     """
     t = np.asarray(t, dtype=float).reshape(-1)
     h, h_ref, u = _arrays(h, h_ref, u)
@@ -248,6 +253,8 @@ def run_metrics(
     both = np.isfinite(u) & np.isfinite(u_cmd)
     out["clamped_steps"] = int(np.count_nonzero(u[both] != u_cmd[both]))
     out.update(percentiles(compute_us, "compute_us"))
+    out.update(percentiles(read_us, "read_us"))
+    out.update(percentiles(write_us, "write_us"))
     out.update(percentiles(lateness_us, "lateness_us"))
     out["responses"] = step_responses(t, h, h_ref)
     return out
@@ -311,7 +318,8 @@ class TrackingSums:
     def add(
         self, h: tuple[float, float, float] | list[float], h_ref: tuple[float, ...], u: float
     ) -> None:
-        """One step: true levels ``h`` (NaN allowed), set point ``h_ref``, applied ``u`` (NaN: stopped)."""
+        """One step: true levels ``h`` (NaN allowed), set point ``h_ref``, applied ``u`` (NaN:
+        stopped)."""
         self.steps += 1
         u0 = 0.0 if u != u else u  # a stopped pump counts as 0 V, as in tracking_metrics
         if self._u_prev is not None:
@@ -401,7 +409,8 @@ class Histogram:
         return h
 
     def since(self, earlier: Histogram) -> Histogram:
-        """The values recorded after ``earlier`` (a :meth:`copy` of this histogram); max is the bin's edge."""
+        """The values recorded after ``earlier`` (a :meth:`copy` of this histogram); the maximum
+        is the bin's edge."""
         h = self.copy()
         h.bins -= earlier.bins
         h.count = int(h.bins.sum())

@@ -1,4 +1,4 @@
-"""Prometheus metrics of the running daemon: ``/metrics`` in the text format (``prometheus-client``).
+"""Prometheus metrics of the running daemon: ``/metrics`` in the text format (prometheus-client).
 
 Every metric is named ``tankd_*``. Nothing is computed per cycle for them: a custom
 collector reads, at scrape time, the loop's own statistics (its counters, its last record
@@ -25,6 +25,7 @@ import numpy as np
 
 from daemon.config import check
 from daemon.logschema import EVENT_TOPIC
+from daemon.loop import Interlock
 
 if TYPE_CHECKING:
     from daemon.metrics import Histogram as LoopHistogram
@@ -43,9 +44,8 @@ __all__ = [
 
 #: bucket bounds (µs) of ``tankd_lateness_seconds``
 LATENESS_BUCKETS_US = (10, 25, 50, 100, 150, 250, 500, 1000, 2500, 5000, 10000, 25000, 100000)
-#: bucket bounds (µs) of the compute and I/O time histograms
+#: bucket bounds (µs) of the read, compute, write and I/O time histograms
 DURATION_BUCKETS_US = (5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 100000)
-#: bins summed in one call: the scrape thread lets the loop thread in between
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,8 @@ class MetricsSettings:
 
 
 class EventCounts:
-    """Counts of the run's events by kind, interlocks by state, faults by problem, reconnects and design swaps."""
+    """Counts of the run's events by kind, interlocks by state, faults by problem, reconnects
+    and design swaps."""
 
     def __init__(self) -> None:
         self.events: Counter[str] = Counter()
@@ -124,10 +125,12 @@ class Snapshot:
     h_ref: Sequence[float]
     u_ref: float
     u: float | None
-    interlock: str
+    interlock: Interlock
     controller: str
     lateness: Histogram
+    read: Histogram
     compute: Histogram
+    write: Histogram
     io: Histogram
 
 
@@ -154,7 +157,9 @@ def read_snapshot(service: Service) -> Snapshot | None:
     holds the loop up.
     """
     loop = service.loop
-    snap = loop.snapshot if loop is not None else None
+    if loop is None:
+        return None
+    snap = loop.snapshot
     if snap is None:
         return None
     recorder = service.recorder
@@ -174,7 +179,9 @@ def read_snapshot(service: Service) -> Snapshot | None:
         interlock=snap.interlock,
         controller=snap.controller,
         lateness=_histogram(stats.lateness, LATENESS_BUCKETS_US),
+        read=_histogram(stats.read, DURATION_BUCKETS_US),
         compute=_histogram(stats.compute, DURATION_BUCKETS_US),
+        write=_histogram(stats.write, DURATION_BUCKETS_US),
         io=_histogram(stats.io, DURATION_BUCKETS_US),
     )
 
@@ -183,12 +190,8 @@ def _num(v: float | None) -> float:
     return math.nan if v is None else float(v)
 
 
-#: the interlock states of the loop (``/tank/step`` field ``interlock``)
-_INTERLOCK_STATES = ("ok", "hold", "fault", "overflow")
-
-
 class TankdCollector:
-    """A ``prometheus_client`` collector: the families of one scrape, built from :func:`read_snapshot`."""
+    """A ``prometheus_client`` collector: one scrape's families, from :func:`read_snapshot`."""
 
     def __init__(self, service: Service, events: EventCounts) -> None:
         self.service = service
@@ -197,11 +200,7 @@ class TankdCollector:
 
     def collect(self) -> Iterator[Any]:
         """Yield the metric families (called by the HTTP thread at each scrape)."""
-        from prometheus_client.core import (
-            CounterMetricFamily,
-            GaugeMetricFamily,
-            HistogramMetricFamily,
-        )
+        from prometheus_client.core import GaugeMetricFamily
 
         yield GaugeMetricFamily(
             "tankd_uptime_seconds",
@@ -211,6 +210,15 @@ class TankdCollector:
         s = read_snapshot(self.service)
         if s is None:
             return
+        yield from self._counters(s)
+        yield from self._plant(s)
+        yield from self._live()
+        yield from _histograms(s)
+
+    def _counters(self, s: Snapshot) -> Iterator[Any]:
+        """The run's counters: cycles, overruns, drops, events by kind, interlocks, faults."""
+        from prometheus_client.core import CounterMetricFamily
+
         counters = (
             ("tankd_steps", "control cycles run", s.steps),
             ("tankd_overruns", "cycles that ended past the next deadline", s.overruns),
@@ -244,6 +252,11 @@ class TankdCollector:
             for key, value in sorted(dict(counts).items()):
                 family.add_metric([key], value)
             yield family
+
+    def _plant(self, s: Snapshot) -> Iterator[Any]:
+        """The gauges of the plant and the loop: levels, set point, pump, period, states."""
+        from prometheus_client.core import GaugeMetricFamily
+
         levels = GaugeMetricFamily(
             "tankd_level_meters", "measured levels (m); NaN when not a number", labels=["tank"]
         )
@@ -276,7 +289,7 @@ class TankdCollector:
         state = GaugeMetricFamily(
             "tankd_interlock_state", "1 for the interlock state in force", labels=["state"]
         )
-        for name in _INTERLOCK_STATES:
+        for name in Interlock:
             state.add_metric([name], 1.0 if s.interlock == name else 0.0)
         yield state
         info = GaugeMetricFamily(
@@ -284,36 +297,50 @@ class TankdCollector:
         )
         info.add_metric([s.controller], 1.0)
         yield info
+
+    def _live(self) -> Iterator[Any]:
+        """The live view's counters, when it is on."""
+        from prometheus_client.core import CounterMetricFamily
+
         live = self.service.monitoring.live
-        if live is not None:
-            sent = CounterMetricFamily(
-                "tankd_live_messages",
-                "messages handed to the live view's clients, by topic",
-                labels=["topic"],
-            )
-            for topic, count in dict(live.sent).items():
-                sent.add_metric([topic], count)
-            yield sent
-            yield CounterMetricFamily(
-                "tankd_live_downsampled",
-                "/tank/step messages left out by live.max_rate_hz",
-                value=live.downsampled,
-            )
-            yield CounterMetricFamily(
-                "tankd_live_failures", "messages the live view failed to send", value=live.failures
-            )
-        for name, doc, hist in (
-            ("tankd_lateness_seconds", "wake-up time after the cycle's deadline (s)", s.lateness),
-            ("tankd_compute_seconds", "time in the controller's update (s)", s.compute),
-            ("tankd_io_seconds", "time in the driver's read and write of a cycle (s)", s.io),
-        ):
-            family = HistogramMetricFamily(name, doc)
-            family.add_metric([], hist.buckets, hist.sum_s)
-            yield family
+        if live is None:
+            return
+        sent = CounterMetricFamily(
+            "tankd_live_messages",
+            "messages handed to the live view's clients, by topic",
+            labels=["topic"],
+        )
+        for topic, count in dict(live.sent).items():
+            sent.add_metric([topic], count)
+        yield sent
+        yield CounterMetricFamily(
+            "tankd_live_downsampled",
+            "/tank/step messages left out by live.max_rate_hz",
+            value=live.downsampled,
+        )
+        yield CounterMetricFamily(
+            "tankd_live_failures", "messages the live view failed to send", value=live.failures
+        )
+
+
+def _histograms(s: Snapshot) -> Iterator[Any]:
+    """The loop's time histograms: lateness and each stage of the cycle."""
+    from prometheus_client.core import HistogramMetricFamily
+
+    for name, doc, hist in (
+        ("tankd_lateness_seconds", "wake-up time after the cycle's deadline (s)", s.lateness),
+        ("tankd_read_seconds", "time in the driver's read of a cycle (s)", s.read),
+        ("tankd_compute_seconds", "time in the controller's update (s)", s.compute),
+        ("tankd_write_seconds", "time in the driver's write (or stop) of a cycle (s)", s.write),
+        ("tankd_io_seconds", "time in the driver's read and write of a cycle (s)", s.io),
+    ):
+        family = HistogramMetricFamily(name, doc)
+        family.add_metric([], hist.buckets, hist.sum_s)
+        yield family
 
 
 class MetricsServer:
-    """``/metrics`` over HTTP on a thread of ``prometheus_client``'s own, from a registry of its own."""
+    """``/metrics`` over HTTP on a thread of ``prometheus_client``'s own, from its own registry."""
 
     def __init__(self, settings: MetricsSettings, service: Service) -> None:
         self.settings = settings
@@ -336,7 +363,7 @@ class MetricsServer:
         from daemon.monitor import listen_error
 
         registry = CollectorRegistry(auto_describe=False)
-        registry.register(TankdCollector(self.service, self.events))  # type: ignore[arg-type]
+        registry.register(TankdCollector(self.service, self.events))
         try:
             self._httpd, _ = start_http_server(
                 self.settings.port, addr=self.settings.host, registry=registry

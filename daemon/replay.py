@@ -262,7 +262,8 @@ def _triples(rows: Sequence[Any]) -> np.ndarray:
 
 
 def step_arrays(log: Log) -> dict[str, np.ndarray]:
-    """The step records as arrays (NaN for null): t, h, h_true, h_ref, u, u_cmd, compute_us, lateness_us, k."""
+    """The step records as arrays (NaN for null or absent): k, t, h, h_true, h_ref, u, u_cmd and
+    the times compute_us, read_us, write_us, lateness_us."""
     s = log.steps
     return {
         "k": np.array([r["k"] for r in s], dtype=np.int64),
@@ -273,6 +274,8 @@ def step_arrays(log: Log) -> dict[str, np.ndarray]:
         "u": np.array([_num(r["u"]) for r in s], dtype=float),
         "u_cmd": np.array([_num(r["u_cmd"]) for r in s], dtype=float),
         "compute_us": np.array([_num(r["compute_us"]) for r in s], dtype=float),
+        "read_us": np.array([_num(r.get("read_us")) for r in s], dtype=float),
+        "write_us": np.array([_num(r.get("write_us")) for r in s], dtype=float),
         "lateness_us": np.array([_num(r["lateness_us"]) for r in s], dtype=float),
     }
 
@@ -302,6 +305,8 @@ def log_metrics(log: Log) -> dict[str, Any]:
                 a["compute_us"],
                 a["lateness_us"],
                 ts=ts,
+                read_us=a["read_us"],
+                write_us=a["write_us"],
             )
         )
         tanks = [
@@ -561,13 +566,27 @@ def recover_log(log: Log, out: Path) -> Path:
     return out
 
 
+#: the scalar step fields of a CSV row (``read_us`` and ``write_us`` empty in older logs)
+_FLAT_FIELDS = (
+    "u",
+    "u_cmd",
+    "controller",
+    "compute_us",
+    "read_us",
+    "write_us",
+    "lateness_us",
+    "interlock",
+    "status",
+)
+
+
 def _flat(rec: Mapping[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"k": rec["k"], "t": rec["t"]}
     for name in ("h", "h_true", "h_ref"):
         vals = rec.get(name) or [None] * 3
         for i, v in enumerate(vals, 1):
             row[f"{name}{i}"] = v
-    for name in ("u", "u_cmd", "controller", "compute_us", "lateness_us", "interlock", "status"):
+    for name in _FLAT_FIELDS:
         row[name] = rec.get(name)
     for key, v in (rec.get("diag") or {}).items():
         row[f"diag.{key}"] = json.dumps(v) if isinstance(v, (list, dict)) else v
@@ -663,7 +682,7 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
 # ----------------------------------------------------------------------------- table
 
 
-def _fmt(v: Any, digits: int = 4) -> str:
+def _cell(v: Any, digits: int = 4) -> str:
     if v is None:
         return "-"
     if isinstance(v, bool):
@@ -706,6 +725,12 @@ _ROWS = [
     ("compute_us_p50", "compute p50 (us)"),
     ("compute_us_p99", "compute p99 (us)"),
     ("compute_us_max", "compute max (us)"),
+    ("read_us_p50", "driver read p50 (us)"),
+    ("read_us_p99", "driver read p99 (us)"),
+    ("read_us_max", "driver read max (us)"),
+    ("write_us_p50", "driver write p50 (us)"),
+    ("write_us_p99", "driver write p99 (us)"),
+    ("write_us_max", "driver write max (us)"),
     ("lateness_us_p50", "lateness p50 (us)"),
     ("lateness_us_p99", "lateness p99 (us)"),
     ("lateness_us_max", "lateness max (us)"),
@@ -723,13 +748,13 @@ def format_table(results: Sequence[Mapping[str, Any]]) -> str:
     rows = [header]
     for key, label in _ROWS:
         if any(key in r for r in results):
-            rows.append([label, *(_fmt(r.get(key)) for r in results)])
+            rows.append([label, *(_cell(r.get(key)) for r in results)])
     n_resp = max((len(r.get("responses", [])) for r in results), default=0)
     for i in range(n_resp):
 
         def resp(r: Mapping[str, Any], what: str) -> str:
             rs = r.get("responses", [])
-            return _fmt(rs[i][what]) if i < len(rs) else ""
+            return _cell(rs[i][what]) if i < len(rs) else ""
 
         rows.append([f"set point {i + 1} at t (s)", *(resp(r, "t") for r in results)])
         rows.append(["  settling time (s)", *(resp(r, "settling_time_s") for r in results)])
@@ -755,7 +780,7 @@ def _verify_cell(v: Mapping[str, Any] | None) -> str:
         return "-"
     if not v["steps_compared"]:
         return "not possible"
-    return f"{'ok' if v['ok'] else 'FAILED'} (max |du| {_fmt(v['max_abs_diff_v'])} V)"
+    return f"{'ok' if v['ok'] else 'FAILED'} (max |du| {_cell(v['max_abs_diff_v'])} V)"
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -331,6 +331,7 @@ class Service:
             "dropped_records": rec.dropped,
             "log": str(rec.path),
             "recorder": rec.health(),
+            **loop.stats.stage_percentiles(),
         }
         if snap is None:  # before the first cycle
             return {
@@ -580,6 +581,7 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
     m = result.metrics
     speed = result.plant_s / result.wall_s if result.wall_s > 0 else float("nan")
     lat, comp = result.lateness, result.compute
+    rd, wr = result.read or {}, result.write or {}
     spin = "-" if result.spin_us is None else f"{result.spin_us:.0f} µs"
     lines = [
         f"tankd: {result.steps} steps, plant time {result.plant_s:.2f} s in {result.wall_s:.2f} s "
@@ -592,6 +594,10 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
         f"{_fmt(lat['lateness_us_max'], '.0f')} µs; compute p50 {_fmt(comp['compute_us_p50'], '.0f')} µs "
         f"p99 {_fmt(comp['compute_us_p99'], '.0f')} µs; spin {spin}; dropped records {recorder.dropped}"
         + (f" ({recorder.lost} lost to write errors)" if recorder.lost else ""),
+        f"  driver read p50 {_fmt(rd.get('read_us_p50'), '.0f')} µs "
+        f"p99 {_fmt(rd.get('read_us_p99'), '.0f')} µs; "
+        f"write p50 {_fmt(wr.get('write_us_p50'), '.0f')} µs "
+        f"p99 {_fmt(wr.get('write_us_p99'), '.0f')} µs",
         f"  log: {', '.join(str(p) for p in recorder.files) or '-'}",
     ]
     return "\n".join(lines)
