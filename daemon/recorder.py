@@ -28,7 +28,9 @@ at once and never raise.
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import functools
 import logging
 import os
 import threading
@@ -38,7 +40,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import Any, Literal
+from typing import IO, Any, Literal, cast
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
@@ -173,7 +175,8 @@ class RecorderState(Enum):
 
 
 class _DiskStream:
-    """The file under the MCAP writer: unbuffered ``os.write`` calls that each end on a record boundary.
+    """The file under the MCAP writer: unbuffered ``os.write`` calls, each ending on a record
+    boundary.
 
     The MCAP writer hands over whole records (a header, a chunk, its message indexes) in
     each ``write``; ``good`` is the offset after the last one that reached the file
@@ -207,10 +210,8 @@ class _DiskStream:
 
     def cut(self) -> None:
         """After a failed write: drop the partial record (best effort) and close."""
-        try:
+        with contextlib.suppress(OSError):  # best effort: the disk refused already
             os.ftruncate(self.fd, self.good)
-        except OSError:
-            pass
         self.close()
 
     def close(self) -> None:
@@ -240,7 +241,7 @@ class _File:
 
     def _start(self, settings: RecorderSettings, metadata: dict[str, str]) -> None:
         self.writer = Writer(
-            self.stream,
+            cast("IO[bytes]", self.stream),  # a file as far as the writer looks: write and tell
             chunk_size=settings.chunk_size,
             compression=_COMPRESSION[settings.compression],
         )
@@ -385,7 +386,8 @@ class Recorder:
     # -- the loop's side -------------------------------------------------------------
 
     def open(self) -> Path:
-        """Create the first file (in the calling thread, so errors surface at start) and start the writer.
+        """Create the first file (in the calling thread, so errors surface at start) and start
+        the writer.
 
         Raises :class:`ConfigError` when the log folder cannot be created or written.
         """
@@ -398,11 +400,10 @@ class Recorder:
         return self.path
 
     def step(self, record: dict[str, Any]) -> bool:
-        """Queue one ``/tank/step`` record; False (and counted in ``dropped``) if the queue is full."""
-        if len(self._queue) >= self._size or not self._running:
-            if not (self._wait and self._wait_for_room()):
-                self.dropped_steps += 1
-                return False
+        """Queue one ``/tank/step`` record; False (counted in ``dropped``) if the queue is full."""
+        if not self._room():
+            self.dropped_steps += 1
+            return False
         self._queue.append((_STEP, record, time.time_ns()))
         return True
 
@@ -414,10 +415,9 @@ class Recorder:
         """
         if kind not in EVENT_KINDS:
             raise ValueError(f"unknown event kind {kind!r}; choose one of {', '.join(EVENT_KINDS)}")
-        if len(self._queue) >= self._size or not self._running:
-            if not (self._wait and self._wait_for_room()):
-                self.dropped_events += 1
-                return False
+        if not self._room():
+            self.dropped_events += 1
+            return False
         payload = {"kind": kind, "message": message, "t": fields.pop("t", None), **fields}
         self._queue.append((_EVENT, payload, time.time_ns()))
         return True
@@ -456,6 +456,13 @@ class Recorder:
             )
         return self.path
 
+    def _room(self) -> bool:
+        """Whether the queue takes one more record now (after waiting for room, when the
+        recorder is set to wait rather than drop)."""
+        if len(self._queue) < self._size and self._running:
+            return True
+        return self._wait and self._wait_for_room()
+
     def _wait_for_room(self) -> bool:
         while self._running and len(self._queue) >= self._size:
             time.sleep(0.0005)
@@ -479,12 +486,13 @@ class Recorder:
             return self._open_raw(path)
         except OSError as exc:
             raise ConfigError(
-                f"recorder.dir = {str(self.settings.dir)!r} cannot hold the log {path.name}: {exc.strerror or exc}; "
+                f"recorder.dir = {str(self.settings.dir)!r} cannot hold the log {path.name}: "
+                f"{exc.strerror or exc}; "
                 f"choose a writable folder (--log-dir)"
             ) from None
 
     def _open_raw(self, path: Path) -> _File:
-        """Create ``path`` with its header, metadata and channels (OSError when the disk refuses)."""
+        """Create ``path`` with its header, metadata and channels (OSError: the disk refuses)."""
         md = dict(self._metadata)
         md["file_index"] = self._file_index
         md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
@@ -523,7 +531,7 @@ class Recorder:
                 if now >= next_flush:
                     f = self._file
                     if f is not None and f.unflushed:
-                        self._guard(lambda: f.flush(self.settings.fsync))
+                        self._guard(functools.partial(f.flush, self.settings.fsync))
                     next_flush = now + interval
                 f = self._file
                 if f is not None and self._outage is None and self._rotation_due(f, now):
@@ -564,7 +572,8 @@ class Recorder:
             self._guard(lambda: self._switch(payload))
 
     def _guard(self, op: Any) -> None:
-        """Run a write; an OSError starts an outage (the file cut back to its last complete record)."""
+        """Run a write; an OSError starts an outage (the file cut back to its last complete
+        record)."""
         f = self._file
         writes = f.stream.writes if f is not None else 0
         try:
@@ -599,7 +608,8 @@ class Recorder:
         )
         self.state = RecorderState.FAILED
         log.error(
-            "recorder: cannot write %s (%s): %d record(s) of its last chunk lost; the part written stays "
+            "recorder: cannot write %s (%s): %d record(s) of its last chunk lost; "
+            "the part written stays "
             "readable; counting lost records and retrying every %g s",
             self.path,
             self.last_error,
@@ -629,7 +639,8 @@ class Recorder:
                 {
                     "kind": "dropped",
                     "t": out.t_first,
-                    "message": f"{lost} record(s) lost to a write error ({out.error}) between t={out.t_first} and "
+                    "message": f"{lost} record(s) lost to a write error ({out.error}) "
+                    f"between t={out.t_first} and "
                     f"t={out.t_last} s; logging resumed in {path.name}",
                     "count": lost,
                     "total": self.dropped,
@@ -685,7 +696,8 @@ class Recorder:
         self._write_event(
             {
                 "kind": "dropped",
-                "message": f"the recorder queue was full: {count} record(s) dropped ({total} in all)",
+                "message": f"the recorder queue was full: {count} record(s) dropped "
+                f"({total} in all)",
                 "t": None,
                 "count": count,
                 "total": total,

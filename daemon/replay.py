@@ -1,14 +1,14 @@
 """``tankd replay``: read MCAP logs (finished or cut by a crash), compute metrics, plot, verify.
 
-A finished log is read with mcap's seeking reader (summary and index). An unfinished one
-(the process was killed, the disk filled up) has no summary: it is streamed record by
-record up to the cut, the end of the last complete record, and replay says how many
-records it recovered and at which byte offset the cut is. ``--recover`` writes a finished
-copy of what was recovered.
+Reading (:mod:`daemon.logread`): a finished log through its summary and index, an
+unfinished one record by record up to the cut; replay says how many records it recovered
+and at which byte offset the cut is. ``--recover`` writes a finished copy of what was
+recovered.
 
-``--verify`` rebuilds the controller from the configuration in the log's metadata, feeds
-it the logged measurements with the logged set points, and reports the largest difference
-between its commands and the logged ``u_cmd``: a deterministic controller (ADP) gives 0.
+``--verify`` (:mod:`daemon.verify`) rebuilds the controller from the configuration in the
+log's metadata, feeds it the logged measurements with the logged set points, and reports
+the largest difference between its commands and the logged ``u_cmd``: a deterministic
+controller (ADP) gives 0.
 
 Exit codes: 0 done; 1 a verification failed or could not be done; 2 bad input (not an
 MCAP file, an empty file, a log of another format version, bad options).
@@ -18,235 +18,25 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
 import math
-import struct
 import sys
-import time
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.reader import FOOTER_SIZE, make_reader
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
-from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from daemon.config import ConfigError, load_section
-from daemon.logschema import EVENT_TOPIC, METADATA_NAME, SCHEMA_VERSION, STEP_TOPIC, decode_metadata
+from daemon.logread import Log, LogError, read_log
+from daemon.logschema import METADATA_NAME
 from daemon.metrics import event_metrics, named_offset, run_metrics
+from daemon.verify import verify_log
 
-__all__ = [
-    "LogError",
-    "Log",
-    "read_log",
-    "log_metrics",
-    "verify_log",
-    "recover_log",
-    "write_csv",
-    "plot_logs",
-    "format_table",
-    "add_arguments",
-    "main",
-]
-
-_MAGIC = b"\x89MCAP0\r\n"
-_RECORD_HEADER = struct.Struct("<BQ")
-
-
-class LogError(ConfigError):
-    """A file that replay cannot read as a tankd log (exit code 2); the message says why."""
-
-
-@dataclass
-class Log:
-    """One log read back.
-
-    Attributes:
-        path: the file.
-        metadata: the decoded ``tankd`` metadata (``config``, ``design_hash``, ``versions``, ...).
-        steps: the ``/tank/step`` records in file order.
-        events: the ``/tank/event`` records in file order.
-        complete: whether the file was finished (has its summary).
-        size: file size in bytes.
-        cut_offset: for an unfinished file, the byte offset where the readable part ends.
-        schemas, channels: the MCAP schema and channel records (for ``--recover``).
-        messages: the raw messages (channel id, log time, publish time, sequence, data).
-    """
-
-    path: Path
-    metadata: dict[str, Any]
-    steps: list[dict[str, Any]]
-    events: list[dict[str, Any]]
-    complete: bool
-    size: int
-    cut_offset: int | None = None
-    schemas: list[Schema] = field(default_factory=list)
-    channels: list[Channel] = field(default_factory=list)
-    messages: list[Message] = field(default_factory=list)
-    raw_metadata: dict[str, str] = field(default_factory=dict)
-
-    @property
-    def records(self) -> int:
-        """Messages read (steps and events)."""
-        return len(self.steps) + len(self.events)
-
-    def describe_cut(self) -> str:
-        """One line on an unfinished log: what was recovered and where the cut is."""
-        return (
-            f"{self.path}: unfinished log (no summary): recovered {self.records} records "
-            f"({len(self.steps)} steps, {len(self.events)} events) up to byte offset {self.cut_offset} "
-            f"of {self.size} (the cut; {self.size - (self.cut_offset or 0)} bytes after it unreadable)"
-        )
-
-
-# ----------------------------------------------------------------------------- reading
-
-
-def _scan_complete_records(data: bytes) -> Iterator[tuple[int, int]]:
-    """``(offset, end)`` of each complete top-level record after the magic, in order."""
-    pos = MAGIC_SIZE
-    while pos + _RECORD_HEADER.size <= len(data):
-        _, length = _RECORD_HEADER.unpack_from(data, pos)
-        end = pos + _RECORD_HEADER.size + length
-        if end > len(data):
-            return
-        yield pos, end
-        pos = end
-
-
-def _stream_records(data: bytes) -> tuple[list[Any], int]:
-    """Every record of an unfinished file up to the cut, and the cut's byte offset.
-
-    Each top-level record is parsed on its own, so a record that was only partly written
-    (or whose chunk does not decompress) ends the readable part at its own offset.
-    """
-    out: list[Any] = []
-    cut = MAGIC_SIZE
-    for start, end in _scan_complete_records(data):
-        try:
-            record = next(
-                StreamReader(io.BytesIO(data[start:end]), skip_magic=True, emit_chunks=True).records
-            )
-            records = breakup_chunk(record) if isinstance(record, Chunk) else [record]
-        except (McapError, struct.error, ValueError, EOFError):
-            break
-        except Exception as exc:  # a chunk's decompressor names its own errors
-            if type(exc).__module__.split(".")[0] not in ("zstandard", "lz4", "zstd"):
-                raise
-            break
-        out.extend(records)
-        cut = end
-    return out, cut
-
-
-def _check_header(path: Path, data_head: bytes, size: int) -> None:
-    if size == 0:
-        raise LogError(
-            f"{path} is empty (0 bytes): not a tankd log; give an MCAP file written by tankd run"
-        )
-    if not data_head.startswith(_MAGIC):
-        raise LogError(
-            f"{path} is not an MCAP file (it does not start with the MCAP magic); give a tankd .mcap log"
-        )
-
-
-def _read_finished(fh: Any) -> list[Any] | None:
-    """Metadata, schemas, channels and messages through the seeking reader; None without a footer."""
-    fh.seek(0, io.SEEK_END)
-    if fh.tell() < 2 * MAGIC_SIZE + FOOTER_SIZE:
-        return None
-    fh.seek(-MAGIC_SIZE, io.SEEK_END)
-    if fh.read(MAGIC_SIZE) != _MAGIC:
-        return None
-    fh.seek(0)
-    reader = make_reader(fh)
-    try:
-        summary = reader.get_summary()
-    except (McapError, struct.error, ValueError, EOFError):
-        return None
-    records: list[Any] = list(reader.iter_metadata())
-    if summary is not None:
-        records += [*summary.schemas.values(), *summary.channels.values()]
-        records += [m for _, _, m in reader.iter_messages(log_time_order=False)]
-    else:  # finished without a summary: the reader scans the data section
-        fh.seek(0)
-        records += [
-            r for r in StreamReader(fh).records if isinstance(r, (Schema, Channel, Message))
-        ]
-    return records
-
-
-def read_log(path: str | Path) -> Log:
-    """Read one tankd log, finished or unfinished.
-
-    Raises :class:`LogError` for a missing, empty or non-MCAP file, a file without tankd
-    metadata, or a log of another format version than :data:`~daemon.logschema.SCHEMA_VERSION`.
-    """
-    path = Path(path)
-    try:
-        size = path.stat().st_size
-        with open(path, "rb") as fh:
-            _check_header(path, fh.read(len(_MAGIC)), size)
-            fh.seek(0)
-            records = _read_finished(fh)
-            log = Log(
-                path=path, metadata={}, steps=[], events=[], complete=records is not None, size=size
-            )
-            if records is None:
-                fh.seek(0)
-                records, log.cut_offset = _stream_records(fh.read())
-    except OSError as exc:
-        raise LogError(f"cannot read {path}: {exc.strerror or exc}") from None
-    raw: dict[str, str] = {}
-    for rec in records:
-        if isinstance(rec, Metadata):
-            if rec.name == METADATA_NAME:
-                raw = dict(rec.metadata)
-        elif isinstance(rec, Schema):
-            log.schemas.append(rec)
-        elif isinstance(rec, Channel):
-            log.channels.append(rec)
-        elif isinstance(rec, Message):
-            log.messages.append(rec)
-    if not raw and not log.complete:
-        raise LogError(
-            f"{path} is cut before its '{METADATA_NAME}' metadata record ({size} bytes readable up to "
-            f"offset {log.cut_offset}): nothing to recover"
-        )
-    if not raw:
-        raise LogError(
-            f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file but not a tankd log"
-        )
-    log.raw_metadata = raw
-    try:
-        log.metadata = decode_metadata(raw)
-    except ValueError as exc:
-        raise LogError(f"{path}: {exc}") from None
-    version = log.metadata.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise LogError(
-            f"{path} is a log of format version {version!r}; this tankd reads version {SCHEMA_VERSION}. "
-            f"Analyse it with the tankd version that wrote it ({log.metadata.get('versions', {}).get('tankd', '?')})"
-        )
-    topics = {c.id: c.topic for c in log.channels}
-    sinks = {STEP_TOPIC: log.steps, EVENT_TOPIC: log.events}
-    for i, m in enumerate(log.messages):
-        sink = sinks.get(topics.get(m.channel_id, ""))
-        if sink is not None:
-            try:
-                sink.append(json.loads(m.data))
-            except ValueError as exc:
-                raise LogError(
-                    f"{path}: message {i} on {topics[m.channel_id]} is not valid JSON ({exc}): "
-                    f"the file is damaged"
-                ) from None
-    return log
-
+#: the log reading and verification live in daemon.logread and daemon.verify; replay's own
+#: part is the metrics, the copies (CSV, --recover), the figure, the table and the CLI
+__all__ = ["LogError", "Log", "read_log", "log_metrics", "verify_log", "step_arrays"]
+__all__ += ["recover_log", "write_csv", "plot_logs", "format_table", "add_arguments", "main"]
 
 # ----------------------------------------------------------------------------- metrics
 
@@ -280,8 +70,22 @@ def step_arrays(log: Log) -> dict[str, np.ndarray]:
     }
 
 
+#: the metrics of a log without steps
+_NO_STEPS: dict[str, Any] = {
+    "steps": 0,
+    "ise": math.nan,
+    "iae": math.nan,
+    "tv_u": 0.0,
+    "final_offset_m": math.nan,
+    "duration_s": 0.0,
+    "lateness_us_p99": math.nan,
+    "compute_us_p50": math.nan,
+}
+
+
 def log_metrics(log: Log) -> dict[str, Any]:
-    """The metrics of one log (:func:`daemon.metrics.run_metrics` and :func:`~daemon.metrics.event_metrics`).
+    """The metrics of one log (:func:`daemon.metrics.run_metrics` and
+    :func:`~daemon.metrics.event_metrics`).
 
     ISE, IAE, ITAE and the step responses use the true levels when every step has them
     (``levels: "true"``), else the measured ones (``levels: "measured"``), as PLANT.md asks.
@@ -320,19 +124,7 @@ def log_metrics(log: Log) -> dict[str, Any]:
             a["t"], a["h_true"] if has_true else a["h"], a["h_ref"], out["named_tank"]
         )
     else:
-        out.update(
-            {
-                "steps": 0,
-                "ise": math.nan,
-                "iae": math.nan,
-                "tv_u": 0.0,
-                "final_offset_m": math.nan,
-                "duration_s": 0.0,
-                "lateness_us_p99": math.nan,
-                "compute_us_p50": math.nan,
-                "responses": [],
-            }
-        )
+        out.update({**_NO_STEPS, "responses": []})
     k = a["k"]
     out["k_gaps"] = int(np.count_nonzero(np.diff(k) != 1)) if len(k) > 1 else 0
     out.update(event_metrics(log.events))
@@ -341,195 +133,13 @@ def log_metrics(log: Log) -> dict[str, Any]:
     return out
 
 
-# ----------------------------------------------------------------------------- verify
-
-
-def _rebuild_setpoints(log: Log, params: Any) -> tuple[dict[tuple[float, ...], Any], bool]:
-    """The Equilibrium behind every logged set point, and whether each was rebuilt exactly.
-
-    Candidates: the scenario schedule and fixed set point of the configuration, the set
-    point specs of the events and an equilibrium through each tank's logged level; a
-    candidate is exact when its levels (and the event's ``u_ref``, when logged) equal the
-    logged ones bit for bit.
-    """
-    from daemon.model import (
-        Equilibrium,
-        equilibrium,
-        equilibrium_from_levels,
-        inflow,
-        setpoint_from_spec,
-    )
-    from daemon.scenarios import get_scenario
-
-    service = (log.metadata.get("config") or {}).get("service", {})
-    specs = [ev.get("spec") for ev in log.events if ev.get("kind") == "setpoint"]
-    specs.append(service.get("setpoint"))
-    u_refs = {
-        tuple(ev["h_ref"]): ev.get("u_ref")
-        for ev in log.events
-        if ev.get("kind") == "setpoint" and "h_ref" in ev
-    }
-    candidates: list[Any] = []
-    if service.get("scenario"):
-        try:
-            candidates += [eq for _, eq in get_scenario(service["scenario"]).setpoints(params)]
-        except ValueError:
-            pass
-    for spec in specs:
-        if spec and spec != "schedule":
-            try:
-                candidates.append(setpoint_from_spec(spec, params))
-            except ValueError:
-                pass
-    wanted = {tuple(r["h_ref"]) for r in log.steps}
-    out: dict[tuple[float, ...], Any] = {}
-    exact = True
-    for h_ref in wanted:
-        u_ref = u_refs.get(h_ref)
-        local = list(candidates)
-        for tank in (1, 2, 3):
-            try:
-                local.append(equilibrium(params, tank, h_ref[tank - 1]))
-            except ValueError:
-                pass
-        match = next(
-            (eq for eq in local if eq.h == h_ref and (u_ref is None or eq.u == u_ref)), None
-        )
-        if match is None:
-            exact = False
-            if u_ref is not None:
-                match = Equilibrium(h=h_ref, u=u_ref, q=float(inflow(u_ref, params)))  # type: ignore[arg-type]
-            else:
-                match = equilibrium_from_levels(params, h_ref)
-        out[h_ref] = match
-    return out, exact
-
-
-def _logged_redesigns(log: Log) -> dict[int, list[tuple[Any, Any]]]:
-    """The re-designs the run swapped in, by cycle: ``k -> [(estimated model, target), ...]``."""
-    from daemon.model import Equilibrium, PlantParams
-
-    out: dict[int, list[tuple[Any, Any]]] = {}
-    for ev in log.events:
-        if ev.get("kind") == "redesign" and ev.get("phase") == "applied":
-            target = Equilibrium(
-                h=tuple(ev["h_target"]), u=ev["u_target"], q=ev["q_target"], tank=ev["tank"]
-            )
-            out.setdefault(int(ev["k"]), []).append(
-                (PlantParams.from_mapping(ev["params"]), target)
-            )
-    return out
-
-
-def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
-    """Re-run the logged controller(s) on the logged measurements; compare with the logged ``u_cmd``.
-
-    Returns ``ok`` (largest difference within ``tolerance`` V), ``max_abs_diff_v``,
-    ``steps_compared``, ``first_mismatch_k``, ``setpoints_exact`` and, when the design
-    cannot be rebuilt, ``reason`` (``ok`` false).
-    """
-    from daemon.control.registry import make_controller
-    from daemon.estimation.estimator import EstimatorSettings
-    from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
-    from daemon.model import PlantParams
-
-    result: dict[str, Any] = {
-        "ok": False,
-        "max_abs_diff_v": None,
-        "steps_compared": 0,
-        "first_mismatch_k": None,
-    }
-    config = log.metadata.get("config") or {}
-    if "controller" not in config or "plant" not in config:
-        result["reason"] = (
-            "the log's metadata has no [controller] or [plant] configuration to rebuild the controller from"
-        )
-        return result
-    t0 = time.perf_counter()
-    try:
-        params = PlantParams.from_mapping(config["plant"])
-        names = sorted({r["controller"] for r in log.steps if r.get("u_cmd") is not None})
-        est = load_section(
-            EstimatorSettings, config.get("estimator", {"kind": "none"}), "estimator"
-        )
-        loop_t = config.get("loop", {})
-        period, h_limit = float(loop_t.get("period", 0.01)), float(loop_t.get("high_limit", 0.34))
-        controllers = {
-            name: with_estimator(
-                make_controller(name, config["controller"], params),
-                est,
-                params,
-                period,
-                h_limit,
-                DesignMode.SCRIPTED,
-            )
-            for name in names
-        }
-        redesigns = _logged_redesigns(log)
-        refs, exact = _rebuild_setpoints(log, params)
-        for ctrl in controllers.values():
-            for ref in refs.values():
-                ctrl.prepare(ref)
-            ctrl.reset()
-    except Exception as exc:  # any failure to rebuild is the answer, with its reason
-        result["reason"] = (
-            f"the design cannot be rebuilt from the log's configuration: {type(exc).__name__}: {exc}"
-        )
-        return result
-    for ev in log.events:
-        logged_key = ev.get("design_key") if ev.get("kind") == "setpoint" else None
-        ref = refs.get(tuple(ev.get("h_ref") or ()))
-        if not logged_key or ref is None:
-            continue
-        for name, ctrl in controllers.items():
-            rebuilt = ctrl.design_key(ref)
-            if rebuilt is not None and rebuilt != logged_key:
-                result["reason"] = (
-                    f"the design of {name} for set point {ref.describe()} differs from the logged run's "
-                    f"(log {logged_key[:16]}, rebuilt {rebuilt[:16]}): the design code or its settings changed "
-                    "since the run, so its commands cannot be reproduced"
-                )
-                return result
-    result["setpoints_exact"] = exact
-    worst = 0.0
-    current: str | None = None
-    for r in log.steps:
-        ctrl = controllers.get(r["controller"])
-        if ctrl is None:
-            continue
-        if r["controller"] != current and current is not None:
-            ctrl.reset()
-        current = r["controller"]
-        for p_est, target in redesigns.get(r["k"], ()):
-            assert isinstance(ctrl, OffsetFreeController)
-            ctrl.install(p_est, target)
-        if r.get("u_cmd") is None:
-            ctrl.applied(r.get("u"))
-            continue
-        cmd = ctrl.update(np.asarray(r["h"], dtype=float), refs[tuple(r["h_ref"])])
-        ctrl.applied(r.get("u"))
-        diff = abs(float(cmd.u) - float(r["u_cmd"]))
-        if not math.isfinite(diff):
-            diff = math.inf
-        if diff > tolerance and result["first_mismatch_k"] is None:
-            result["first_mismatch_k"] = r["k"]
-        worst = max(worst, diff)
-        result["steps_compared"] += 1
-    result["max_abs_diff_v"] = worst
-    result["ok"] = result["steps_compared"] > 0 and worst <= tolerance
-    result["seconds"] = time.perf_counter() - t0
-    if result["steps_compared"] == 0:
-        result["reason"] = "no step of the log has a controller command to compare"
-    return result
-
-
 # ----------------------------------------------------------------------------- recover, csv
 
 
 def recover_log(log: Log, out: Path) -> Path:
     """Write a finished copy (summary, index) of ``log``'s readable records to ``out``."""
     try:
-        fh = open(out, "xb")
+        fh = open(out, "xb")  # noqa: SIM115  # closed by the with below; open's errors named apart
     except FileExistsError:
         raise LogError(f"--recover {out}: the file exists; give a new file name") from None
     except OSError as exc:
@@ -633,26 +243,42 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
             "--plot needs matplotlib: install it with pip install 'tankd[plot]'"
         ) from None
     fig, axes = plt.subplots(4, 1, figsize=(9, 11), constrained_layout=True)
-    ax_h, ax_u, ax_v, ax_l = axes
-    ax_u.sharex(ax_h)
-    ax_v.sharex(ax_h)
-    styles = ["-", "--", ":", "-."]
+    axes[1].sharex(axes[0])
+    axes[2].sharex(axes[0])
     for i, log in enumerate(logs):
-        a = step_arrays(log)
-        ls = styles[i % len(styles)]
-        tag = f" ({log.path.stem})" if len(logs) > 1 else ""
-        levels = a["h_true"] if np.all(np.isfinite(a["h_true"])) and len(a["t"]) else a["h"]
-        for j in range(3):
-            (line,) = ax_h.plot(a["t"], levels[:, j], ls, lw=1.2, label=f"H{j + 1}{tag}")
-            ax_h.plot(a["t"], a["h_ref"][:, j], ":", lw=0.9, color=line.get_color())
-        ax_u.plot(a["t"], a["u"], ls, lw=1.0, label=f"u applied{tag}")
-        ax_u.plot(a["t"], a["u_cmd"], ls, lw=0.6, alpha=0.6, label=f"u_cmd{tag}")
-        cost = np.array([_num((r.get("diag") or {}).get("cost")) for r in log.steps], dtype=float)
-        if np.any(np.isfinite(cost)):
-            ax_v.plot(a["t"], cost, ls, lw=1.0, label=f"V(x){tag}")
-        lat = a["lateness_us"][np.isfinite(a["lateness_us"])]
-        if len(lat):
-            ax_l.hist(lat, bins=60, histtype="step", label=f"{log.path.stem}", log=True)
+        _plot_log(
+            axes, log, ["-", "--", ":", "-."][i % 4], f" ({log.path.stem})" if len(logs) > 1 else ""
+        )
+    _label_axes(axes)
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise LogError(f"--plot {path}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _plot_log(axes: Any, log: Log, ls: str, tag: str) -> None:
+    """One log's curves: levels and set points, u, the value function, lateness."""
+    ax_h, ax_u, ax_v, ax_l = axes
+    a = step_arrays(log)
+    levels = a["h_true"] if np.all(np.isfinite(a["h_true"])) and len(a["t"]) else a["h"]
+    for j in range(3):
+        (line,) = ax_h.plot(a["t"], levels[:, j], ls, lw=1.2, label=f"H{j + 1}{tag}")
+        ax_h.plot(a["t"], a["h_ref"][:, j], ":", lw=0.9, color=line.get_color())
+    ax_u.plot(a["t"], a["u"], ls, lw=1.0, label=f"u applied{tag}")
+    ax_u.plot(a["t"], a["u_cmd"], ls, lw=0.6, alpha=0.6, label=f"u_cmd{tag}")
+    cost = np.array([_num((r.get("diag") or {}).get("cost")) for r in log.steps], dtype=float)
+    if np.any(np.isfinite(cost)):
+        ax_v.plot(a["t"], cost, ls, lw=1.0, label=f"V(x){tag}")
+    lat = a["lateness_us"][np.isfinite(a["lateness_us"])]
+    if len(lat):
+        ax_l.hist(lat, bins=60, histtype="step", label=f"{log.path.stem}", log=True)
+
+
+def _label_axes(axes: Any) -> None:
+    ax_h, ax_u, ax_v, ax_l = axes
     ax_h.set(ylabel="level (m)", title="levels (solid) and set points (dotted)")
     ax_u.set(ylabel="pump (V)", title="control signal")
     ax_v.set(ylabel="cost", xlabel="t (s)", title="value function along the trajectory")
@@ -670,13 +296,6 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, ncol=3)
         ax.grid(alpha=0.3)
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise LogError(f"--plot {path}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
-    return path
 
 
 # ----------------------------------------------------------------------------- table
@@ -751,14 +370,12 @@ def format_table(results: Sequence[Mapping[str, Any]]) -> str:
             rows.append([label, *(_cell(r.get(key)) for r in results)])
     n_resp = max((len(r.get("responses", [])) for r in results), default=0)
     for i in range(n_resp):
-
-        def resp(r: Mapping[str, Any], what: str) -> str:
-            rs = r.get("responses", [])
-            return _cell(rs[i][what]) if i < len(rs) else ""
-
-        rows.append([f"set point {i + 1} at t (s)", *(resp(r, "t") for r in results)])
-        rows.append(["  settling time (s)", *(resp(r, "settling_time_s") for r in results)])
-        rows.append(["  overshoot (%)", *(resp(r, "overshoot_pct") for r in results)])
+        for label, what in (
+            (f"set point {i + 1} at t (s)", "t"),
+            ("  settling time (s)", "settling_time_s"),
+            ("  overshoot (%)", "overshoot_pct"),
+        ):
+            rows.append([label, *(_response_cell(r, i, what) for r in results)])
     for r in results:
         if "verify" in r:
             rows.append(["verify", *(_verify_cell(x.get("verify")) for x in results)])
@@ -773,6 +390,12 @@ def format_table(results: Sequence[Mapping[str, Any]]) -> str:
     ]
     lines.insert(1, "-" * len(lines[0]))
     return "\n".join(lines)
+
+
+def _response_cell(r: Mapping[str, Any], i: int, what: str) -> str:
+    """Field ``what`` of the ``i``-th set point response of one log ("" when it has fewer)."""
+    rs = r.get("responses", [])
+    return _cell(rs[i][what]) if i < len(rs) else ""
 
 
 def _verify_cell(v: Mapping[str, Any] | None) -> str:
