@@ -267,6 +267,11 @@ def test_metrics_counters_move_and_survive_a_log_rotation(tmp_path: Path) -> Non
     lateness = [m["tankd_lateness_seconds_count", ()] for m in (first, second, third)]
     assert lateness[0] < lateness[1] < lateness[2]
     assert third["tankd_lateness_seconds_bucket", (("le", "+Inf"),)] == lateness[2]
+    # each cycle reads and writes once, and computes while no interlock holds the pump (a
+    # scrape may fall between one histogram's update and the next)
+    count = {n: third[f"tankd_{n}_seconds_count", ()] for n in ("read", "compute", "write", "io")}
+    assert abs(count["read"] - lateness[2]) <= 1 and abs(count["write"] - lateness[2]) <= 1
+    assert abs(count["io"] - lateness[2]) <= 1 and 0 < count["compute"] <= count["read"] + 1
     assert third["tankd_events_total", (("kind", "rotate"),)] == 2  # "continued in" and "continues"
     assert third["tankd_design_swaps_total", (("kind", "setpoint"),)] == 1
     assert third["tankd_overruns_total", ()] >= 0 and ("tankd_overruns_total", ()) in first

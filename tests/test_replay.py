@@ -20,7 +20,14 @@ from mcap.writer import Writer
 from daemon.cli import main as cli_main
 from daemon.logschema import STEP_TOPIC
 from daemon.recorder import Recorder, RecorderSettings
-from daemon.replay import LogError, log_metrics, read_log, recover_log, verify_log
+from daemon.replay import (
+    LogError,
+    format_table,
+    log_metrics,
+    read_log,
+    recover_log,
+    verify_log,
+)
 
 FIXED_CONFIG = {
     "plant": {},
@@ -59,9 +66,15 @@ def step(
     compute: float = 1.0,
     lateness: float = 0.0,
     h: list[float] | None = None,
+    read: float | None = None,
+    write: float | None = None,
 ) -> dict[str, Any]:
+    """One step record; without ``read`` and ``write`` as the loop wrote it before it timed
+    the driver's read and write apart."""
     measured = h if h is not None else [x + 0.1 for x in (h_true or [0.0, 0.0, 0.0])]
+    times = {} if read is None else {"read_us": read, "write_us": write}
     return {
+        **times,
         "k": k,
         "t": float(k),
         "h": measured,
@@ -82,12 +95,12 @@ def hand_log(folder: Path) -> Path:
     """Six steps with unit period whose metrics are worked out by hand in the test below."""
     one, two = [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]
     steps = [
-        step(0, [0.0, 0.0, 0.0], one, 0.6, 0.6, compute=1, lateness=0),
-        step(1, [0.5, 0.5, 0.5], one, 1.0, 1.2, compute=2, lateness=0),  # clamped
-        step(2, [1.0, 1.0, 1.0], one, 1.0, 1.0, compute=3, lateness=0),
-        step(3, [1.0, 1.0, 1.0], two, None, None, compute=4, lateness=0),  # pump stopped
-        step(4, [2.5, 2.0, 2.0], two, 0.8, 0.8, compute=5, lateness=0),
-        step(5, [2.0, 2.0, 2.0], two, 0.8, 0.8, compute=6, lateness=100),
+        step(0, [0.0, 0.0, 0.0], one, 0.6, 0.6, compute=1, lateness=0, read=10, write=1),
+        step(1, [0.5, 0.5, 0.5], one, 1.0, 1.2, compute=2, lateness=0, read=20, write=1),
+        step(2, [1.0, 1.0, 1.0], one, 1.0, 1.0, compute=3, lateness=0, read=30, write=1),
+        step(3, [1.0, 1.0, 1.0], two, None, None, compute=4, lateness=0, read=40, write=1),
+        step(4, [2.5, 2.0, 2.0], two, 0.8, 0.8, compute=5, lateness=0, read=50, write=1),
+        step(5, [2.0, 2.0, 2.0], two, 0.8, 0.8, compute=6, lateness=100, read=60, write=9),
     ]
     events = [
         ("overrun", "late", {"skipped": 1}),
@@ -120,6 +133,9 @@ def test_metrics_of_a_small_log_match_the_hand_computation(tmp_path: Path) -> No
     assert (m["lateness_us_p50"], m["lateness_us_p99"], m["lateness_us_max"]) == pytest.approx(
         (0, 95, 100)
     )
+    # the driver's read and write times: linear interpolation between the order statistics
+    assert (m["read_us_p50"], m["read_us_p99"], m["read_us_max"]) == pytest.approx((35, 59.5, 60))
+    assert (m["write_us_p50"], m["write_us_p99"], m["write_us_max"]) == pytest.approx((1, 8.6, 9))
     first, second = m["responses"]
     assert first["from"] == [0.0, 0.0, 0.0] and first["to"] == [1.0, 1.0, 1.0]
     assert first["settling_time_s"] == 2.0 and first["overshoot_pct"] == 0.0
@@ -493,3 +509,21 @@ def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
     v = verify_log(log)
     assert v["ok"] is False and v["steps_compared"] == 0 and "design of ADP-2" in v["reason"]
     assert "differs from the logged run" in v["reason"]
+
+
+def test_a_log_without_read_and_write_times_reports_them_as_missing(tmp_path: Path) -> None:
+    # the loop wrote no read_us/write_us before it timed the driver's read and write apart
+    one = [1.0, 1.0, 1.0]
+    old = write_log(tmp_path / "old", [step(k, one, one, 0.7, 0.7) for k in range(4)])
+    new = write_log(
+        tmp_path / "new", [step(k, one, one, 0.7, 0.7, read=5.0, write=7.0) for k in range(4)]
+    )
+    m_old, m_new = log_metrics(read_log(old)), log_metrics(read_log(new))
+    assert np.isnan(m_old["read_us_p50"]) and np.isnan(m_old["write_us_max"])
+    assert (m_new["read_us_p50"], m_new["write_us_max"]) == (5.0, 7.0)
+    table = format_table([m_old, m_new]).splitlines()
+    row = next(line for line in table if line.startswith("driver read p50 (us)"))
+    assert row.split()[-2:] == ["-", "5"]
+    assert cli_main(["replay", str(old), "--csv", str(tmp_path / "old.csv")]) == 0
+    header = (tmp_path / "old.csv").read_text().splitlines()[0].split(",")
+    assert header.index("compute_us") + 1 == header.index("read_us")

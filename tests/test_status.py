@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import socket
+import subprocess
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hil import tankd
 from test_loop import Sink, fmu_driver
 from test_service import Daemon, read_log, the_log
 
@@ -35,6 +37,8 @@ def assert_matches_record(snap: LoopSnapshot, rec: dict[str, Any]) -> None:
         snap.interlock,
         snap.lateness_us,
         snap.compute_us,
+        snap.read_us,
+        snap.write_us,
     ) == (
         rec["t"],
         rec["h"],
@@ -43,6 +47,8 @@ def assert_matches_record(snap: LoopSnapshot, rec: dict[str, Any]) -> None:
         rec["interlock"],
         rec["lateness_us"],
         rec["compute_us"],
+        rec["read_us"],
+        rec["write_us"],
     )
     assert list(snap.ref.h) == rec["h_ref"] and snap.controller == rec["controller"]
 
@@ -81,6 +87,7 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
     with pytest.raises(AttributeError):
         seen[0].k = 5  # type: ignore[misc]
     assert cl.stats.lateness.count == cl.stats.io.count == 1000
+    assert cl.stats.read.count == cl.stats.write.count == cl.stats.compute.count == 1000
 
 
 def test_status_replies_are_steps_of_the_log(tmp_path: Path) -> None:
@@ -89,6 +96,9 @@ def test_status_replies_are_steps_of_the_log(tmp_path: Path) -> None:
         for _ in range(15):
             replies.append(d.status())
             time.sleep(0.03)
+        printed = subprocess.run(
+            tankd("status", "--socket", str(d.sock)), capture_output=True, text=True, timeout=30
+        ).stdout
         assert request(d.sock, {"cmd": "stop"})["ok"]
         code, _, err = d.finish()
     assert code == 0, err
@@ -108,7 +118,18 @@ def test_status_replies_are_steps_of_the_log(tmp_path: Path) -> None:
             and r["spin_us"] is not None
             and r["lateness_us_p99"] is not None
         )
+        # the stages' times from the loop's histograms: within what the log's steps so far hold
+        logged = steps[: r["k"] + 5]
+        for stage in ("read", "compute", "write"):
+            values = [s[f"{stage}_us"] for s in logged]
+            assert (
+                min(values) - 1
+                <= r[f"{stage}_us_p50"]
+                <= r[f"{stage}_us_p99"]
+                <= max(values) + 0.01
+            )
     assert len({r["k"] for r in replies}) > 5
+    assert "read p50=" in printed and "compute p50=" in printed and "write p50=" in printed
 
 
 def test_token_bucket_against_its_arithmetic() -> None:
