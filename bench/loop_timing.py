@@ -1,13 +1,14 @@
-"""Loop timing against the FMU with the recorder on: the precise tick thread versus a naive asyncio tick.
+"""Loop timing against the FMU with the recorder on: the precise tick thread versus asyncio.
 
 Runs the real service (``daemon.service.Service``: FMU driver, MCAP recorder, control
 socket, asyncio supervision) in real time at each rate, once with the default tick
 source (``loop.tick = "thread"``: absolute ``clock_nanosleep`` deadlines in a dedicated
 thread) and once with ``loop.tick = "asyncio"`` (``asyncio.sleep`` to each deadline on
 the event loop), one after the other in the same process, and reports per run: wake-up
-lateness p50/p99/p99.9/max, overruns, controller compute time, CPU % of one core used by
-the whole process (all threads) while the loop ran, and dropped records. Then S1 in fast mode (virtual time, logging on):
-its speed as a multiple of real time (median of ``--fast-repeats`` runs).
+lateness p50/p99/p99.9/max, overruns, controller compute time, the driver's read and
+write times, CPU % of one core used by the whole process (all threads) while the loop ran,
+and dropped records. Then S1 in fast mode (virtual time, logging on): its speed as a
+multiple of real time (median of ``--fast-repeats`` runs).
 
 The thread tick runs once per ``--spins`` entry: ``adaptive`` (the default ``spin_us = -1``,
 learned against ``loop.lateness_target_us``) and fixed spins in µs, side by side.
@@ -26,7 +27,7 @@ other thread, no driver and no controller (the floor the host gives a sleeping t
 compiler): the kernel's (from the time asked to the return of ``clock_nanosleep``, stamped
 in C) and the interpreter lock's (from that return until Python runs again): a tail in the
 first is the host's scheduling, in the second another thread of the daemon.
-    python bench/loop_timing.py --live --seconds 30   # live view and metrics on, side by side with off
+    python bench/loop_timing.py --live --seconds 30   # live view and metrics on and off
 
 With ``--live`` the runs are at 100 Hz, thread tick, one after the other: live view and
 metrics off; both on with one Foxglove client subscribed and reading and ``/metrics``
@@ -37,6 +38,16 @@ all three alike; the medians per mode are compared. ``--attribute`` runs the rea
 client's two parts apart instead: the client reading without scrapes, and the scrapes
 alone (live view on, no client). Each row adds the daemon's resident
 memory growth during the run and what the client received.
+
+``--compare TREE`` sets this tree's loop beside another source tree's (a checkout of main,
+say): per round one S1 fast run and one ``--seconds`` run at 100 Hz (thread tick, recorder
+on) for each tree, each in a process of its own whose ``daemon`` package is that tree's,
+the trees alternating; then the medians per tree and their ratios:
+
+    python bench/loop_timing.py --compare /tmp/main --seconds 20 --repeats 5 --json cmp.json
+
+(The script is longer than 500 lines: one command line for the loop's timing runs, whose
+modes share :func:`run_once` and its rows.)
 
 Goals: p99 lateness <= 100 µs and no overrun at 100 Hz; 1 kHz sustained; < 3 % of one
 core at 100 Hz; S1 fast >= 100x real time.
@@ -129,7 +140,8 @@ long long sleep_abs_stamp(long long target_ns) {
 
 
 def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
-    """An :class:`AbsoluteSleeper` whose wake-ups are stamped in C: kernel and interpreter-lock parts apart."""
+    """An :class:`AbsoluteSleeper` whose wake-ups are stamped in C: the kernel's and the
+    interpreter lock's parts apart."""
     import ctypes
 
     from plant_fmu.build import find_compiler
@@ -162,7 +174,8 @@ def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
 
 
 def run_bare(loop: dict[str, Any], duration: float) -> dict[str, Any]:
-    """The sleeper alone in the calling thread at the loop's period, spin and priority: wake-up lateness only."""
+    """The sleeper alone in the calling thread at the loop's period, spin and priority:
+    wake-up lateness only."""
     settings = LoopSettings(**{k: v for k, v in loop.items() if k != "tick"})
     spin_ns = 150_000 if settings.spin_us < 0 else round(settings.spin_us * 1000)
     sleeper = AbsoluteSleeper(spin_ns)
@@ -200,11 +213,16 @@ def run_bare(loop: dict[str, Any], duration: float) -> dict[str, Any]:
         "compute_us_p50": nan,
         "compute_us_p99": nan,
         "io_us_p50": nan,
+        "read_us_p50": nan,
+        "write_us_p50": nan,
         "cpu_percent": cpu,
         "dropped_records": 0,
         "speed_x": nan,
         "speed_x_per_cpu": nan,
     }
+
+
+_NO_SPLIT = ("kernel_us_p99", "kernel_us_p99_9", "lock_us_p99", "lock_us_p99_9", "lock_us_max")
 
 
 def run_once(
@@ -218,7 +236,8 @@ def run_once(
     split: bool = False,
     extra: str = "",
 ) -> dict[str, Any]:
-    """One service run under ``condition`` (one of :data:`CONDITIONS`; ``extra``: more TOML tables); its timing row."""
+    """One service run under ``condition`` (one of :data:`CONDITIONS`; ``extra``: more TOML
+    tables); its timing row."""
     if condition == "bare":
         return run_bare(loop, duration)
     settings = _settings(
@@ -234,43 +253,49 @@ def run_once(
     sleeper = split_sleeper_class(tmp) if split else None
     try:
         if sleeper is not None:
-            daemon_loop.AbsoluteSleeper = sleeper  # type: ignore[misc]
+            daemon_loop.AbsoluteSleeper = sleeper  # type: ignore[misc]  # the C-stamped sleeper
         code, result = asyncio.run(service.run())
     finally:
-        daemon_loop.AbsoluteSleeper = AbsoluteSleeper  # type: ignore[misc]
+        daemon_loop.AbsoluteSleeper = AbsoluteSleeper  # type: ignore[misc]  # put back
         requests = stop_client(client) if client is not None else (0, 0, 0)
     if result is None or code != 0:
         raise RuntimeError(f"run {tag} failed with exit code {code}")
-    lat, comp = result.lateness, result.compute
     spin = loop.get("spin_us", -1.0)
-    nan = float("nan")
-    parts = (
-        {
-            "kernel_us_p99": sleeper.kernel.percentile(99),
-            "kernel_us_p99_9": sleeper.kernel.percentile(99.9),
-            "lock_us_p99": sleeper.lock.percentile(99),
-            "lock_us_p99_9": sleeper.lock.percentile(99.9),
-            "lock_us_max": sleeper.lock.max_us,
-        }
-        if sleeper is not None
-        else {
-            "kernel_us_p99": nan,
-            "kernel_us_p99_9": nan,
-            "lock_us_p99": nan,
-            "lock_us_p99_9": nan,
-            "lock_us_max": nan,
-        }
-    )
     return {
-        **parts,
+        **_split_parts(sleeper),
         "tick": "fast" if fast else loop.get("tick", "thread"),
         "spin": "-"
         if fast or loop.get("tick") == "asyncio"
         else ("adaptive" if spin < 0 else f"{spin:g}"),
         "condition": condition,
         "status_replies": requests[0],
-        "spin_us_end": result.spin_us if result.spin_us is not None else float("nan"),
         "rate_hz": round(1.0 / settings.loop.period),
+        "dropped_records": recorder.dropped,
+        **_result_row(result),
+    }
+
+
+def _split_parts(sleeper: Any) -> dict[str, float]:
+    """``--split``: the kernel's and the interpreter lock's parts of the wake-ups (else NaN)."""
+    if sleeper is None:
+        return dict.fromkeys(_NO_SPLIT, float("nan"))
+    return {
+        "kernel_us_p99": sleeper.kernel.percentile(99),
+        "kernel_us_p99_9": sleeper.kernel.percentile(99.9),
+        "lock_us_p99": sleeper.lock.percentile(99),
+        "lock_us_p99_9": sleeper.lock.percentile(99.9),
+        "lock_us_max": sleeper.lock.max_us,
+    }
+
+
+def _result_row(result: Any) -> dict[str, Any]:
+    """The timing columns of one run's :class:`~daemon.loop.RunResult` (a tree from before the
+    read and write were timed apart has no ``read``/``write``: NaN)."""
+    nan = float("nan")
+    lat, comp = result.lateness, result.compute
+    read, write = getattr(result, "read", None) or {}, getattr(result, "write", None) or {}
+    return {
+        "spin_us_end": result.spin_us if result.spin_us is not None else nan,
         "steps": result.steps,
         "lateness_us_p50": lat["lateness_us_p50"],
         "lateness_us_p99": lat["lateness_us_p99"],
@@ -279,12 +304,13 @@ def run_once(
         "overruns": result.overruns,
         "compute_us_p50": comp["compute_us_p50"],
         "compute_us_p99": comp["compute_us_p99"],
-        "io_us_p50": (result.io or {}).get("io_us_p50", float("nan")),
+        "io_us_p50": (result.io or {}).get("io_us_p50", nan),
+        "read_us_p50": read.get("read_us_p50", nan),
+        "write_us_p50": write.get("write_us_p50", nan),
         "cpu_percent": result.cpu_percent,
-        "dropped_records": recorder.dropped,
         "speed_x": result.plant_s / result.wall_s,
         # plant seconds per CPU second of the process: the speed on a core of its own
-        "speed_x_per_cpu": result.plant_s / result.cpu_s if result.cpu_s > 0 else float("nan"),
+        "speed_x_per_cpu": result.plant_s / result.cpu_s if result.cpu_s > 0 else nan,
     }
 
 
@@ -302,6 +328,8 @@ def _table(rows: list[dict[str, Any]]) -> str:
         ("lateness_us_max", "max µs", ".0f"),
         ("overruns", "overruns", "d"),
         ("compute_us_p50", "compute µs", ".0f"),
+        ("read_us_p50", "read µs", ".0f"),
+        ("write_us_p50", "write µs", ".0f"),
         ("io_us_p50", "I/O µs", ".0f"),
         ("cpu_percent", "CPU %", ".1f"),
         ("dropped_records", "dropped", "d"),
@@ -341,7 +369,8 @@ def live_rows(
     client_nice: int,
     modes: tuple[str, ...] = LIVE_MODES,
 ) -> list[dict[str, Any]]:
-    """The ``--live`` comparison: off, on with a reading client, on with a stalled client, ``repeats`` times.
+    """The ``--live`` comparison: off, on with a reading client, on with a stalled client,
+    ``repeats`` times.
 
     ``client_nice``: the client process's nice value (it shares this machine's cores with
     the daemon, which a client on another machine does not).
@@ -359,24 +388,7 @@ def live_rows(
         extra = (
             f"[live]\nenabled = true\nport = {live}\n[metrics]\nenabled = true\nport = {metrics}\n"
         )
-        client = subprocess.Popen(
-            [
-                sys.executable,
-                str(Path(__file__).with_name("live_client.py")),
-                "--url",
-                f"ws://127.0.0.1:{live}",
-                "--metrics",
-                f"http://127.0.0.1:{metrics}/metrics",
-                "--pid",
-                str(os.getpid()),
-                "--seconds",
-                str(seconds - 2),
-                *_CLIENT_FLAGS.get(mode, []),
-            ],
-            stdout=subprocess.PIPE,
-            text=True,
-            preexec_fn=lambda: os.nice(client_nice),
-        )
+        client = _live_client(mode, live, metrics, seconds, client_nice)
         row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
         out, _ = client.communicate(timeout=60)
         seen = json.loads(out)
@@ -390,6 +402,25 @@ def live_rows(
             }
         )
     return rows
+
+
+def _live_client(
+    mode: str, live: int, metrics: int, seconds: float, nice: int
+) -> subprocess.Popen[str]:
+    """bench/live_client.py in a process of its own, as a remote client would be."""
+    return subprocess.Popen(
+        [
+            sys.executable,
+            str(Path(__file__).with_name("live_client.py")),
+            *("--url", f"ws://127.0.0.1:{live}"),
+            *("--metrics", f"http://127.0.0.1:{metrics}/metrics"),
+            *("--pid", str(os.getpid()), "--seconds", str(seconds - 2)),
+            *_CLIENT_FLAGS.get(mode, []),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: os.nice(nice),
+    )
 
 
 def _live_table(rows: list[dict[str, Any]]) -> str:
@@ -414,7 +445,7 @@ def _live_table(rows: list[dict[str, Any]]) -> str:
     return markdown_table(rows, cols)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--seconds", type=float, default=60.0, help="length of each real-time run (s), default 60"
@@ -450,11 +481,20 @@ def main(argv: list[str] | None = None) -> int:
         "--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)"
     )
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
+    _mode_arguments(ap)
+    return ap
+
+
+def _mode_arguments(ap: argparse.ArgumentParser) -> None:
+    """The options of the other modes: ``--live`` and ``--compare``."""
     ap.add_argument(
         "--live", action="store_true", help="compare live view and metrics on and off instead"
     )
     ap.add_argument(
-        "--repeats", type=int, default=1, help="--live: rounds of the three runs (default 1)"
+        "--repeats",
+        type=int,
+        default=1,
+        help="--live: rounds of the three runs; --compare: rounds of the pairs (default 1)",
     )
     ap.add_argument(
         "--attribute",
@@ -467,43 +507,72 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="--live: nice value of the client process (default 0)",
     )
-    args = ap.parse_args(argv)
-    if args.live:
-        with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
-            modes = ATTRIBUTE_MODES if args.attribute else LIVE_MODES
-            rows = live_rows(
-                Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice, modes
-            )
-        print(_live_table(rows))
-        p99 = {
-            m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m)
-            for m in modes
-        }
-        for mode in modes[1:]:
-            print(
-                f"{mode}: median p99 lateness {p99[mode]:.0f} µs, {p99[mode] - p99['off']:+.0f} µs against off "
-                f"({p99['off']:.0f} µs), over {args.repeats} run(s) each"
-            )
-        if args.json:
-            args.json.write_text(json.dumps(rows, indent=2) + "\n")
-        return 0
+    ap.add_argument(
+        "--compare",
+        type=Path,
+        metavar="TREE",
+        help="compare this tree's loop with the one of another source tree (e.g. a checkout "
+        "of main): S1 fast and --seconds at 100 Hz, alternating, --repeats rounds",
+    )
+    ap.add_argument("--worker", choices=["fast", "realtime"], help=argparse.SUPPRESS)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.worker:
+        return _worker(args)
+    if args.compare:
+        rows = compare_rows(args.compare, args.seconds, args.priority, args.repeats)
+    elif args.live:
+        rows = _live_main(args)
+    else:
+        rows = _timing_main(args)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+def _live_main(args: argparse.Namespace) -> list[dict[str, Any]]:
+    with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
+        modes = ATTRIBUTE_MODES if args.attribute else LIVE_MODES
+        rows = live_rows(
+            Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice, modes
+        )
+    print(_live_table(rows))
+    p99 = {
+        m: statistics.median(r["lateness_us_p99"] for r in rows if r["mode"] == m) for m in modes
+    }
+    for mode in modes[1:]:
+        print(
+            f"{mode}: median p99 lateness {p99[mode]:.0f} µs, "
+            f"{p99[mode] - p99['off']:+.0f} µs against off "
+            f"({p99['off']:.0f} µs), over {args.repeats} run(s) each"
+        )
+    return rows
+
+
+def _plan(args: argparse.Namespace) -> list[tuple[float, str, str, str]]:
+    """The real-time runs: (rate, tick, spin, condition)."""
+    plan: list[tuple[float, str, str, str]] = []
+    for rate in args.rates:
+        for tick in args.ticks:
+            for spin in args.spins if tick == "thread" else ["-"]:
+                plan.append((rate, tick, spin, "base"))
+    if args.tail:
+        plan += [
+            (args.rates[0], "thread", args.spins[0], c)
+            for c in CONDITIONS
+            if c not in ("base", "bare")
+        ]
+        plan.append((args.rates[0], "thread", args.spins[-1], "bare"))
+    return plan
+
+
+def _timing_main(args: argparse.Namespace) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         tmp = Path(tmpname)
-        n = 0
-        plan: list[tuple[float, str, str, str]] = []
-        for rate in args.rates:
-            for tick in args.ticks:
-                for spin in args.spins if tick == "thread" else ["-"]:
-                    plan.append((rate, tick, spin, "base"))
-        if args.tail:
-            plan += [
-                (args.rates[0], "thread", args.spins[0], c)
-                for c in CONDITIONS
-                if c not in ("base", "bare")
-            ]
-            plan.append((args.rates[0], "thread", args.spins[-1], "bare"))
-        for rate, tick, spin, condition in plan:
+        for n, (rate, tick, spin, condition) in enumerate(_plan(args), 1):
             loop: dict[str, Any] = {
                 "period": 1.0 / rate,
                 "tick": tick,
@@ -511,9 +580,9 @@ def main(argv: list[str] | None = None) -> int:
             }
             if spin not in ("-", "adaptive"):
                 loop["spin_us"] = float(spin)
-            n += 1
             print(
-                f"running {tick} tick ({spin}, {condition}) at {rate:g} Hz for {args.seconds:g} s ...",
+                f"running {tick} tick ({spin}, {condition}) at {rate:g} Hz "
+                f"for {args.seconds:g} s ...",
                 file=sys.stderr,
             )
             rows.append(
@@ -528,15 +597,23 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
         fast = [run_once(tmp, f"f{i}", {}, 250.0, fast=True) for i in range(args.fast_repeats)]
-    rows.append(
-        {
-            **fast[0],
-            "speed_x": statistics.median(r["speed_x"] for r in fast),
-            "speed_x_per_cpu": statistics.median(r["speed_x_per_cpu"] for r in fast),
-            "cpu_percent": statistics.median(r["cpu_percent"] for r in fast),
-        }
-    )
+    rows.append(_median_fast(fast))
     print(_table(rows))
+    _print_ratios(rows, args)
+    return rows
+
+
+def _median_fast(fast: list[dict[str, Any]]) -> dict[str, Any]:
+    """The first fast run's row with the medians of the speeds and the CPU of all."""
+    return {
+        **fast[0],
+        "speed_x": statistics.median(r["speed_x"] for r in fast),
+        "speed_x_per_cpu": statistics.median(r["speed_x_per_cpu"] for r in fast),
+        "cpu_percent": statistics.median(r["cpu_percent"] for r in fast),
+    }
+
+
+def _print_ratios(rows: list[dict[str, Any]], args: argparse.Namespace) -> None:
     for rate in args.rates if "asyncio" in args.ticks and "thread" in args.ticks else []:
         th = next(r for r in rows if r["tick"] == "thread" and r["rate_hz"] == round(rate))
         ai = next(r for r in rows if r["tick"] == "asyncio" and r["rate_hz"] == round(rate))
@@ -550,9 +627,92 @@ def main(argv: list[str] | None = None) -> int:
         f"{rows[-1]['speed_x_per_cpu']:.0f}x per CPU second of the process "
         f"(median of {args.fast_repeats}, {rows[-1]['steps']} steps)"
     )
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+
+
+# ------------------------------------------------------------------ --compare: two trees
+
+
+def _worker(args: argparse.Namespace) -> int:
+    """One run of ``--compare`` in a process whose ``daemon`` package is the tree under test:
+    its row as JSON on stdout."""
+    with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
+        if args.worker == "fast":
+            row = run_once(Path(tmpname), "f", {}, 250.0, fast=True)
+        else:
+            loop = {"period": 0.01, "tick": "thread", "realtime_priority": args.priority}
+            row = run_once(Path(tmpname), "r", loop, args.seconds)
+    print(json.dumps(row))
     return 0
+
+
+def _run_worker(tree: Path, mode: str, seconds: float, priority: int) -> dict[str, Any]:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    cmd = [sys.executable, __file__, "--worker", mode, "--seconds", str(seconds)]
+    proc = subprocess.run(
+        [*cmd, "--priority", str(priority)], env=env, capture_output=True, text=True, check=False
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"the {mode} run of {tree} failed: {proc.stderr[-2000:]}")
+    return dict(json.loads(proc.stdout.splitlines()[-1]))
+
+
+def compare_rows(other: Path, seconds: float, priority: int, repeats: int) -> list[dict[str, Any]]:
+    """This tree's loop against ``other``'s: one S1 fast run and one real-time run at 100 Hz
+    (thread tick, recorder on) per tree and round, the trees alternating (the first of a
+    round changes every round), so that the drift of a shared machine's load falls on both
+    alike. Prints each run, the medians per tree and their ratios (this / other)."""
+    trees = {"this": Path(__file__).resolve().parents[1], "other": other.resolve()}
+    rows: list[dict[str, Any]] = []
+    for r in range(repeats):
+        order = ["this", "other"] if r % 2 == 0 else ["other", "this"]
+        for name in order:
+            for mode in ("fast", "realtime"):
+                print(f"round {r + 1}: {name} tree ({trees[name]}), {mode} ...", file=sys.stderr)
+                row = _run_worker(trees[name], mode, seconds, priority)
+                rows.append({**row, "tree": name, "round": r + 1})
+    _print_compare(rows, repeats)
+    return rows
+
+
+#: what ``--compare`` sets side by side: (row key, which runs, label)
+_COMPARED = (
+    ("speed_x", "fast", "S1 fast: x real time (wall)"),
+    ("speed_x_per_cpu", "fast", "S1 fast: x real time per CPU second"),
+    ("lateness_us_p50", "thread", "100 Hz: lateness p50 µs"),
+    ("lateness_us_p99", "thread", "100 Hz: lateness p99 µs"),
+    ("compute_us_p50", "thread", "100 Hz: compute p50 µs"),
+    ("io_us_p50", "thread", "100 Hz: read + write p50 µs"),
+    ("cpu_percent", "thread", "100 Hz: CPU % of one core"),
+)
+
+
+def _print_compare(rows: list[dict[str, Any]], repeats: int) -> None:
+    cols = [
+        ("round", "round", "d"),
+        ("tree", "tree", "s"),
+        ("tick", "tick", "s"),
+        ("steps", "steps", "d"),
+        ("speed_x", "x real time", ".1f"),
+        ("lateness_us_p50", "p50 µs", ".0f"),
+        ("lateness_us_p99", "p99 µs", ".0f"),
+        ("overruns", "overruns", "d"),
+        ("compute_us_p50", "compute µs", ".0f"),
+        ("read_us_p50", "read µs", ".0f"),
+        ("write_us_p50", "write µs", ".0f"),
+        ("cpu_percent", "CPU %", ".1f"),
+    ]
+    print(markdown_table(rows, cols))
+    print()
+    summary = []
+    for key, tick, label in _COMPARED:
+        med = {
+            t: statistics.median(r[key] for r in rows if r["tree"] == t and r["tick"] == tick)
+            for t in ("this", "other")
+        }
+        ratio = med["this"] / med["other"] if med["other"] else float("nan")
+        summary.append({"what": label, "this": med["this"], "other": med["other"], "r": ratio})
+    cols = [("what", f"median of {repeats}", "s"), ("this", "this tree", ".1f")]
+    print(markdown_table(summary, [*cols, ("other", "other tree", ".1f"), ("r", "ratio", ".3f")]))
 
 
 if __name__ == "__main__":

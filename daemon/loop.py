@@ -120,6 +120,11 @@ class Interlock(StrEnum):
     OVERFLOW = "overflow"
 
 
+#: the states the cycle compares every time, as module constants (a global is found faster
+#: than an enum's member)
+_OK, _OVERFLOWING = Interlock.OK, Interlock.OVERFLOW
+
+
 class FaultKind(StrEnum):
     """What made a cycle bad (the ``problem`` of a ``fault`` event).
 
@@ -517,38 +522,9 @@ class RunResult:
 EventSink = Callable[..., Any]
 
 
-class _Cycle:
-    """One cycle's working state, handed from stage to stage (the loop's thread only)."""
-
-    __slots__ = (
-        "compute_us",
-        "diag",
-        "est",
-        "fault",
-        "h",
-        "read_ns",
-        "reading",
-        "ref",
-        "t",
-        "u",
-        "u_cmd",
-        "write_ns",
-    )
-
-    def __init__(self, t: float, ref: Equilibrium) -> None:
-        self.t = t
-        self.ref = ref
-        self.reading: Reading | None = None
-        #: the levels as logged (None where there is no reading)
-        self.h: list[Any] = [None, None, None]
-        self.fault: Fault | None = None
-        self.u: float | None = None
-        self.u_cmd: float | None = None
-        self.diag: dict[str, Any] = {}
-        self.est: Estimate | None = None
-        self.compute_us = 0.0
-        self.read_ns = 0
-        self.write_ns = 0
+#: what the compute stage hands on: (u_cmd, u, diagnostics, estimate, compute_us); a plain
+#: tuple, the cheapest object to hand from stage to stage at every cycle
+Computed = tuple[float | None, float | None, dict[str, Any], Estimate | None, float]
 
 
 class ControlLoop:
@@ -808,36 +784,42 @@ class ControlLoop:
         t = round(self.tick * self.period, 9)  # short decimals: 0.57, not 0.5700000000000001
         if not self.commands.empty():
             self._apply_commands()
-        c = _Cycle(t, self._ref_at(t))
-        self._read(c)
-        if self._check(c):
-            self._compute(c)
-        self._write(c)
-        self._record(c, lateness_us)
+        ref = self._ref_at(t)
+        reading, fault, read_ns = self._read()
+        h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
+        fault, u = self._check(reading, h, fault, t)
+        computed: Computed = (None, None, {}, None, 0.0)
+        if fault is None and self.interlock is _OK:
+            assert reading is not None
+            computed = self._compute(reading, ref)
+            u = computed[1]
+        u, write_ns = self._write(u, fault is not None, t)
+        self._record(t, ref, reading, h, u, computed, read_ns, write_ns, lateness_us)
 
-    def _read(self, c: _Cycle) -> None:
-        """The driver's read, timed; a fault of the plant becomes the cycle's fault."""
+    def _read(self) -> tuple[Reading | None, Fault | None, int]:
+        """The driver's read, timed (ns); a fault of the plant becomes the cycle's fault."""
         r0 = time.perf_counter_ns()
         try:
-            c.reading = self.driver.read()
+            reading: Reading | None = self.driver.read()
+            fault = None
         except SensorFault as exc:  # the rest of the sample is still logged
-            c.reading, c.fault = exc.reading, Fault(FaultKind.of(exc), str(exc))
+            reading, fault = exc.reading, Fault(FaultKind.of(exc), str(exc))
         except PlantFault as exc:
-            c.fault = Fault(FaultKind.of(exc), str(exc))
-        c.read_ns = time.perf_counter_ns() - r0
-        if c.reading is not None:
-            c.h = c.reading.h.tolist()
+            reading, fault = None, Fault(FaultKind.of(exc), str(exc))
+        return reading, fault, time.perf_counter_ns() - r0
 
-    def _check(self, c: _Cycle) -> bool:
-        """The interlocks: a bad cycle is booked (hold or stop), a valid one ends a bad episode
-        and is held against the high limit. True when the controller is to compute."""
-        reading = c.reading
-        if c.fault is None and reading is not None:
-            c.fault = self._validate(reading, c.h)
-        if c.fault is not None or reading is None:
-            assert c.fault is not None
-            c.u, self.interlock = self._bad(c.fault, c.t)
-            return False
+    def _check(
+        self, reading: Reading | None, h: list[Any], fault: Fault | None, t: float
+    ) -> tuple[Fault | None, float | None]:
+        """The interlocks: a bad cycle is booked (hold or stop: returns its fault and the
+        voltage to apply, None to stop); a valid one ends a bad episode and is held against
+        the high limit. The controller computes when no fault and no interlock hold it."""
+        if fault is None and reading is not None:
+            fault = self._validate(reading, h)
+        if fault is not None or reading is None:
+            assert fault is not None
+            u, self.interlock = self._bad(fault, t)
+            return fault, u
         if self._bad_since is not None:
             self._emit(
                 "recovered",
@@ -847,8 +829,10 @@ class ControlLoop:
             self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
             if self.interlock in (Interlock.HOLD, Interlock.FAULT):
                 self.interlock = Interlock.OK
-        self._high_limit(max(c.h), int(reading.status) & _OVERFLOW)
-        return self.interlock is Interlock.OK
+        hmax, overflow = max(h), int(reading.status) & _OVERFLOW
+        if self.interlock is _OVERFLOWING or hmax >= self.settings.high_limit or overflow:
+            self._high_limit(hmax, overflow)
+        return None, None
 
     def _high_limit(self, hmax: float, overflow: int) -> None:
         """Enter the overflow interlock at the high limit; leave it below the hysteresis."""
@@ -870,60 +854,71 @@ class ControlLoop:
             )
             self._emit("interlock", f"{why}: pump stopped", state=Interlock.OVERFLOW, level=hmax)
 
-    def _compute(self, c: _Cycle) -> None:
+    def _compute(self, reading: Reading, ref: Equilibrium) -> Computed:
         """The controller's update (timed) and the clamp; a controller's error ends the run."""
-        assert c.reading is not None
         c0 = time.perf_counter_ns()
-        cmd = self.controller.update(c.reading.h, c.ref)
-        c.compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
-        self.stats.compute.add(c.compute_us)
-        c.u_cmd = float(cmd.u)
-        c.u = clamp_command(c.u_cmd, self.params)
-        c.diag = dict(cmd.diagnostics)
-        c.est = self.controller.estimate()
-        self._last_u = c.u
+        cmd = self.controller.update(reading.h, ref)
+        compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
+        self.stats.compute.add(compute_us)
+        u_cmd = float(cmd.u)
+        u = clamp_command(u_cmd, self.params)
+        self._last_u = u
+        return u_cmd, u, dict(cmd.diagnostics), self.controller.estimate(), compute_us
 
-    def _write(self, c: _Cycle) -> None:
-        """The driver's write of ``c.u`` (a stop for None), timed; a failed write books a bad
-        cycle (unless the cycle is bad already) and counts as a stopped pump."""
+    def _write(self, u: float | None, bad: bool, t: float) -> tuple[float | None, int]:
+        """The driver's write of ``u`` (a stop for None), timed (ns); a failed write books a
+        bad cycle (unless the cycle is ``bad`` already) and counts as a stopped pump. Returns
+        the voltage applied (None: stopped) and the time."""
         w0 = time.perf_counter_ns()
         try:
-            if c.u is None:
+            if u is None:
                 self.driver.stop()
             else:
-                self.driver.write(c.u)
+                self.driver.write(u)
         except PlantFault as exc:
-            if c.fault is None:
-                failed = Fault(FaultKind.of(exc), f"write failed: {exc}")
-                c.u, self.interlock = self._bad(failed, c.t)
-            c.u = None
-        c.write_ns = time.perf_counter_ns() - w0
-        self.controller.applied(c.u)
-        self._pump_stopped = c.u is None
+            if not bad:
+                _, self.interlock = self._bad(Fault(FaultKind.of(exc), f"write failed: {exc}"), t)
+            u = None
+        write_ns = time.perf_counter_ns() - w0
+        self.controller.applied(u)
+        self._pump_stopped = u is None
         self._driver_events()
+        return u, write_ns
 
-    def _record(self, c: _Cycle, lateness_us: float) -> None:
-        """The step record to the recorder; a refused record is counted."""
-        reading, est = c.reading, c.est
+    def _record(
+        self,
+        t: float,
+        ref: Equilibrium,
+        reading: Reading | None,
+        h: list[Any],
+        u: float | None,
+        computed: Computed,
+        read_ns: int,
+        write_ns: int,
+        lateness_us: float,
+    ) -> None:
+        """The step record to the recorder (a refused record is counted), then the run's
+        statistics and the snapshot."""
+        u_cmd, _, diag, est, compute_us = computed
         h_true = (
             reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         )
         rec = {
             "k": self.k,
-            "t": c.t,
-            "h": c.h,
+            "t": t,
+            "h": h,
             "h_true": h_true,
-            "h_ref": list(c.ref.h),
-            "u": c.u,
-            "u_cmd": c.u_cmd,
+            "h_ref": list(ref.h),
+            "u": u,
+            "u_cmd": u_cmd,
             "controller": self.controller.name,
-            "compute_us": c.compute_us,
-            "read_us": round(c.read_ns / 1000.0, 2),
-            "write_us": round(c.write_ns / 1000.0, 2),
+            "compute_us": compute_us,
+            "read_us": (read_ns + 5) // 10 / 100,  # µs to 0.01, as round(x, 2) but faster
+            "write_us": (write_ns + 5) // 10 / 100,
             "lateness_us": round(lateness_us, 2),
             "interlock": self.interlock,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
-            "diag": c.diag,
+            "diag": diag,
             "h_est": None if est is None else est.h,
             "d_est": None if est is None else est.d,
             "h_target": None if est is None else est.h_target,
@@ -932,33 +927,34 @@ class ControlLoop:
         if not self._sink(rec):
             self.dropped_records += 1
             self.counters = self.counters._replace(dropped_records=self.dropped_records)
-        self._publish(c, rec, h_true, lateness_us)
+        self._publish(rec, ref, read_ns, write_ns, lateness_us)
 
     def _publish(
-        self, c: _Cycle, rec: dict[str, Any], h_true: list[float] | None, lateness_us: float
+        self, rec: dict[str, Any], ref: Equilibrium, read_ns: int, write_ns: int, lateness_us: float
     ) -> None:
         """Add the cycle to the run's statistics and swap in the new :class:`LoopSnapshot`."""
         stats = self.stats
         stats.lateness.add(lateness_us)
-        stats.read.add(c.read_ns / 1000.0)
-        stats.write.add(c.write_ns / 1000.0)
-        stats.io.add((c.read_ns + c.write_ns) / 1000.0)
-        level_src = h_true if h_true is not None else c.h
+        stats.read.add(read_ns / 1000.0)
+        stats.write.add(write_ns / 1000.0)
+        stats.io.add((read_ns + write_ns) / 1000.0)
+        h, h_true, u = rec["h"], rec["h_true"], rec["u"]
+        level_src = h_true if h_true is not None else h
         if None not in level_src:
-            stats.tracking.add(level_src, c.ref.h, math.nan if c.u is None else c.u)
+            stats.tracking.add(level_src, ref.h, math.nan if u is None else u)
         self.k += 1
         self.snapshot = LoopSnapshot(
             self.k,
-            c.t,
-            c.h,
+            rec["t"],
+            h,
             h_true,
-            c.u,
-            c.ref,
+            u,
+            ref,
             self.setpoint_spec,
             self.controller.name,
             self.interlock,
             rec["lateness_us"],
-            c.compute_us,
+            rec["compute_us"],
             self.counters,
             self.spin_us,
             stats,

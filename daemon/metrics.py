@@ -373,6 +373,9 @@ class Histogram:
         self.limit_us = int(limit_us)
         self._nbins = self._index(self.limit_us) + 1
         self.bins = np.zeros(self._nbins, dtype=np.int64)
+        #: the same counts as a memoryview: :meth:`add` increments through it, about twice
+        #: as fast as through numpy's indexing
+        self._counts = self.bins.data
         self.count = 0
         self.max_us = 0.0
         self.total_us = 0.0
@@ -392,19 +395,32 @@ class Histogram:
         return np.where(i < self._lin, i, high)
 
     def add(self, us: float) -> None:
-        """Record one duration (µs); negative values count as 0."""
-        v = int(us) if us > 0 else 0
-        self.bins[self._index(v) if v < self.limit_us else self._nbins - 1] += 1
+        """Record one duration (µs); negative values count as 0.
+
+        :meth:`_index` written out: the loop adds to four histograms per cycle.
+        """
+        v = 0
+        if us > 0:
+            v = int(us)
+            self.total_us += us
+            if us > self.max_us:
+                self.max_us = us
+        if v < self._lin:
+            i = v
+        elif v < self.limit_us:
+            m = v.bit_length() - self.sub_bits
+            i = self._lin + (m - 1) * self._half + ((v >> m) - self._half)
+        else:
+            i = self._nbins - 1
+        self._counts[i] += 1
         self.count += 1
-        self.total_us += us if us > 0 else 0.0
-        if us > self.max_us:
-            self.max_us = us
 
     def copy(self) -> Histogram:
         """A frozen copy (for windows: ``later.since(earlier)``)."""
         h = Histogram.__new__(Histogram)
         h.__dict__.update(self.__dict__)
         h.bins = self.bins.copy()
+        h._counts = h.bins.data
         h.count = int(h.bins.sum())
         return h
 
