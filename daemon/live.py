@@ -21,7 +21,7 @@ import asyncio
 import concurrent.futures
 import json
 import logging
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any
 
@@ -108,7 +108,8 @@ class LiveSettings:
 
 
 def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
-    """``--live [HOST:]PORT``: turn the live view on in ``table`` (the ``[live]`` table) at that address.
+    """``--live [HOST:]PORT``: turn the live view on in ``table`` (the ``[live]`` table) at
+    that address.
 
     Raises :class:`ConfigError` for anything but ``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT``.
     """
@@ -127,7 +128,8 @@ def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
 
 
 class SetpointRefused(Exception):
-    """A set point call not carried out: the client gets a call failure ``SetpointRefused: <reason>``."""
+    """A set point call not carried out: the client gets a call failure
+    ``SetpointRefused: <reason>``."""
 
 
 class Decimator:
@@ -165,7 +167,7 @@ class LiveServer:
     def __init__(
         self,
         settings: LiveSettings,
-        handle: Callable[[bytes], Awaitable[dict[str, Any]]],
+        handle: Callable[[bytes], Coroutine[Any, Any, dict[str, Any]]],
         aio: asyncio.AbstractEventLoop,
     ) -> None:
         self.settings = settings
@@ -200,11 +202,34 @@ class LiveServer:
 
         from daemon.monitor import listen_error
 
-        foxglove.set_log_level(
-            "WARNING"
-        )  # its warnings (a client's outbox full) join the daemon's log
-        # a context of its own: these channels go to this server only (and close when it is dropped)
+        # its warnings (a client's outbox full) join the daemon's log
+        foxglove.set_log_level("WARNING")
+        # a context of its own: these channels go to this server only (and close when it is
+        # dropped)
         self._ctx = ctx = foxglove.Context()
+        self._channels(ctx)
+        try:
+            self._server = foxglove.start_server(
+                name="tankd",
+                host=self.settings.host,
+                port=self.settings.port,
+                context=ctx,
+                capabilities=[Capability.Services],
+                supported_encodings=["json"],
+                services=[self._setpoint_service()],
+                message_backlog_size=self.settings.backlog,
+            )
+        except RuntimeError as exc:
+            reason = str(exc).split("FoxgloveError: ", 1)[-1]
+            raise listen_error(
+                "live", self.settings.host, self.settings.port, reason, " or --live HOST:PORT"
+            ) from None
+        self.port = self._server.port
+
+    def _channels(self, ctx: Any) -> None:
+        """The step and event channels, with the log's JSON schemas."""
+        import foxglove
+
         self._step = foxglove.Channel(
             STEP_TOPIC,
             message_encoding="json",
@@ -221,6 +246,11 @@ class LiveServer:
                 name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=encode_json(EVENT_SCHEMA)
             ),
         )
+
+    def _setpoint_service(self) -> Any:
+        """The ``/tank/setpoint`` service (:meth:`_call`)."""
+        import foxglove
+
         request = foxglove.MessageSchema(
             encoding="json",
             schema=foxglove.Schema(
@@ -229,31 +259,15 @@ class LiveServer:
                 data=encode_json(SETPOINT_REQUEST_SCHEMA),
             ),
         )
-        service = foxglove.Service(
+        return foxglove.Service(
             SETPOINT_SERVICE,
             schema=foxglove.ServiceSchema("tankd.Setpoint", request=request),
             handler=self._call,
         )
-        try:
-            self._server = foxglove.start_server(
-                name="tankd",
-                host=self.settings.host,
-                port=self.settings.port,
-                context=ctx,
-                capabilities=[Capability.Services],
-                supported_encodings=["json"],
-                services=[service],
-                message_backlog_size=self.settings.backlog,
-            )
-        except RuntimeError as exc:
-            reason = str(exc).split("FoxgloveError: ", 1)[-1]
-            raise listen_error(
-                "live", self.settings.host, self.settings.port, reason, " or --live HOST:PORT"
-            ) from None
-        self.port = self._server.port
 
     def publish(self, topic: str, data: bytes, ns: int, payload: Any) -> None:
-        """Recorder tap: send one encoded log message (on the recorder's thread; never raises, never waits)."""
+        """Recorder tap: send one encoded log message (on the recorder's thread; never raises,
+        never waits)."""
         try:
             if topic == STEP_TOPIC:
                 if not self._decimator.keep(ns):
@@ -270,7 +284,8 @@ class LiveServer:
                 )
 
     def _call(self, request: Any) -> bytes:
-        """``/tank/setpoint`` (on an SDK thread): the control socket's set point request, or a refusal."""
+        """``/tank/setpoint`` (on an SDK thread): the control socket's set point request, or a
+        refusal."""
         if not self.settings.allow_commands:
             raise SetpointRefused(
                 "set point changes from the live view are off: set [live] allow_commands = true "
@@ -283,7 +298,9 @@ class LiveServer:
         spec = body.get("spec") if isinstance(body, dict) else None
         line = encode_json({"cmd": "setpoint", "spec": spec})
         try:
-            pending = asyncio.run_coroutine_threadsafe(self._handle(line), self._aio)
+            pending: concurrent.futures.Future[dict[str, Any]] = asyncio.run_coroutine_threadsafe(
+                self._handle(line), self._aio
+            )
         except RuntimeError:  # the event loop closed: the run is ending
             raise SetpointRefused("the daemon is stopping") from None
         self._pending.add(pending)

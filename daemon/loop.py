@@ -22,32 +22,26 @@ skipped keeping the phase (never a burst of catch-up cycles). ``tick = "asyncio"
 the same cycle on the event loop with ``asyncio.sleep`` (the naive tick, kept to measure
 against); ``fast`` runs without sleeping on virtual time.
 
-Interlocks (each logged as an ``interlock``/``fault``/``recovered`` event):
-
-- a level at or above ``high_limit`` (or the driver's overflow flag) stops the pump
-  (``driver.stop()``; a stop is not a command, ``u`` is logged as null) until every level
-  is below ``high_limit - hysteresis``; then control resumes;
-- a bad reading (sensor fault or other plant fault, NaN, out of ``[level_min, level_max]``,
-  stale: no new sample, or, when ``stuck_cycles`` > 0, a channel frozen that long) holds
-  the last valid command for at most ``hold_cycles`` cycles, then stops the pump and
-  keeps trying; a failed write counts the same; a lost link (``LinkLost``) can carry no
-  command, so it stops the pump at once (``u`` null) until readings are valid again;
-- bad cycles that persist ``fault_timeout_s`` end the run: pump stopped, log finished,
-  exit code :data:`EXIT_FAULT` (so that systemd restarts the service).
+Interlocks (:mod:`daemon.interlocks`): a level at the high limit stops the pump until the
+levels are below it again; a bad reading or a failed write holds the last command for a
+few cycles, then stops the pump; a fault that persists ``fault_timeout_s`` ends the run
+with exit code :data:`EXIT_FAULT` (so that systemd restarts the service).
 
 What the loop publishes. After every cycle the loop swaps in one :class:`LoopSnapshot`, a
 small immutable object (the last step, the counters, the learned spin and a reference to
 the run's :class:`LoopStats`); readers on other threads (the status reply, the status
 line, exporters) take ``loop.snapshot`` and format it on their own side, so that nothing a
 client asks costs the loop's thread more than that one reference swap.
+
+The module is longer than 500 lines: the ``[loop]`` settings and one class whose parts (the
+stages, the service's side, the runners) share the run's state; the states and commands
+(:mod:`daemon.loopstate`), the interlocks (:mod:`daemon.interlocks`) and the sleeper
+(:mod:`daemon.rtsleep`) live in modules of their own.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import ctypes
-import ctypes.util
 import logging
 import math
 import os
@@ -56,26 +50,26 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from enum import StrEnum
-from typing import Any, ClassVar, Literal, NamedTuple
-
-import numpy as np
+from typing import Any, Literal
 
 from daemon.config import check
 from daemon.control.base import Controller, Estimate
-from daemon.metrics import Histogram, TrackingSums
-from daemon.model import Equilibrium, PlantParams, clamp_command
-from drivers.base import (
-    Driver,
-    LinkLost,
-    PlantFault,
-    PlantTimeout,
-    ProtocolError,
-    Reading,
-    SensorFault,
-    Status,
+from daemon.interlocks import Fault, FaultKind, Interlock, Interlocks
+from daemon.loopstate import (
+    ControllerCommand,
+    LoopCommand,
+    LoopCounters,
+    LoopSnapshot,
+    LoopStats,
+    RunResult,
+    SetpointCommand,
 )
+from daemon.model import Equilibrium, PlantParams, clamp_command
+from daemon.rtsleep import MAX_LEARNED_SPIN_NS, AbsoluteSleeper
+from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
 
+# the loop's types live in daemon.loopstate, daemon.interlocks and daemon.rtsleep; they are
+# importable from here as before
 __all__ = [
     "LoopSettings",
     "LoopStats",
@@ -103,91 +97,6 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 #: a plant fault that persisted past ``fault_timeout_s``: pump stopped, log finished
 EXIT_FAULT = 3
-
-_OVERFLOW = int(Status.OVERFLOW)
-
-
-class Interlock(StrEnum):
-    """The interlock state of the loop (the ``/tank/step`` field ``interlock``)."""
-
-    #: controlling
-    OK = "ok"
-    #: a bad cycle: the last valid command is held for at most ``hold_cycles``
-    HOLD = "hold"
-    #: bad cycles past the hold (or a lost link): pump stopped, retrying
-    FAULT = "fault"
-    #: a level at or above ``high_limit`` (or the overflow switch): pump stopped
-    OVERFLOW = "overflow"
-
-
-#: the states the cycle compares every time, as module constants (a global is found faster
-#: than an enum's member)
-_OK, _OVERFLOWING = Interlock.OK, Interlock.OVERFLOW
-
-
-class FaultKind(StrEnum):
-    """What made a cycle bad (the ``problem`` of a ``fault`` event).
-
-    The loop's own checks of a reading, the kinds of the driver's
-    :class:`~drivers.base.PlantFault` family, and the two ways a run ends in a fault.
-    """
-
-    STALE = "stale"
-    NAN = "nan"
-    OUT_OF_RANGE = "out_of_range"
-    STUCK = "stuck"
-    PLANT_FAULT = PlantFault.kind
-    TIMEOUT = PlantTimeout.kind
-    SENSOR_FAULT = SensorFault.kind
-    LINK_LOST = LinkLost.kind
-    PROTOCOL_ERROR = ProtocolError.kind
-    #: the run ended on an unexpected error (a controller or driver bug)
-    ERROR = "error"
-
-    @classmethod
-    def of(cls, exc: PlantFault) -> FaultKind:
-        """The kind of a driver's fault; a kind this loop does not know counts as a plant fault."""
-        try:
-            return cls(exc.kind)
-        except ValueError:
-            return cls.PLANT_FAULT
-
-
-@dataclass(frozen=True)
-class Fault:
-    """Why a cycle is bad: its kind and what happened (logged as ``"kind: detail"``)."""
-
-    kind: FaultKind
-    detail: str
-
-    def __str__(self) -> str:
-        return f"{self.kind}: {self.detail}"
-
-
-class LoopCommand(StrEnum):
-    """What the service asks of the running loop (also the kind of the event it logs)."""
-
-    SETPOINT = "setpoint"
-    CONTROLLER = "controller"
-
-
-@dataclass(frozen=True)
-class SetpointCommand:
-    """Swap in a prepared set point; ``done(k)`` names the cycle it took effect in."""
-
-    kind: ClassVar[LoopCommand] = LoopCommand.SETPOINT
-    ref: Equilibrium
-    spec: str
-    done: Callable[[int], None] | None = None
-
-
-@dataclass(frozen=True)
-class ControllerCommand:
-    """Swap in a prepared controller; ``done(k)`` names the cycle it took effect in."""
-
-    kind: ClassVar[LoopCommand] = LoopCommand.CONTROLLER
-    controller: Controller
-    done: Callable[[int], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -310,215 +219,6 @@ class LoopSettings:
         )
 
 
-#: the most spin the adaptive tick learns: a wake-up later than this is a descheduled thread
-#: or a held interpreter lock, which a longer spin does not cure (bench/loop_timing.py)
-MAX_LEARNED_SPIN_NS = 300_000
-
-
-class LoopStats:
-    """The run's statistics, updated by the loop's thread only, readable from any thread.
-
-    Attributes:
-        lateness: wake-up lateness of each cycle past its deadline (µs).
-        read: the driver's read of each cycle (µs).
-        compute: the controller's ``update`` (µs), for the cycles that computed.
-        write: the driver's write (or stop) of each cycle (µs).
-        io: the driver's read plus write (or stop) of each cycle (µs).
-        tracking: the running ISE/IAE/TV(u) sums of :func:`daemon.metrics.tracking_metrics`.
-    """
-
-    __slots__ = ("compute", "io", "lateness", "read", "tracking", "write")
-
-    #: the per-stage time histograms, by the prefix their summaries and the step record use
-    STAGES = ("read_us", "compute_us", "write_us")
-
-    def __init__(self) -> None:
-        self.lateness = Histogram()
-        self.read = Histogram()
-        self.compute = Histogram()
-        self.write = Histogram()
-        self.io = Histogram()
-        self.tracking = TrackingSums()
-
-    def stage_percentiles(self) -> dict[str, float | None]:
-        """p50 and p99 of the read, compute and write times (``read_us_p50``, ...; None when
-        empty): what the status reply reports of the cycle's stages."""
-        out: dict[str, float | None] = {}
-        for prefix, hist in zip(self.STAGES, (self.read, self.compute, self.write)):
-            p50, p99 = hist.percentiles([50, 99])
-            out[f"{prefix}_p50"] = p50 if p50 == p50 else None
-            out[f"{prefix}_p99"] = p99 if p99 == p99 else None
-        return out
-
-
-class LoopCounters(NamedTuple):
-    """The loop's event counters (a new tuple each time one changes)."""
-
-    overruns: int = 0
-    skipped_ticks: int = 0
-    dropped_records: int = 0
-
-
-class LoopSnapshot(NamedTuple):
-    """What the loop publishes after each cycle (immutable; ``loop.snapshot`` swaps it whole).
-
-    Attributes:
-        k: steps done (the index of the next step).
-        t: plant time of the last step (s).
-        h, h_true: measured and true levels of the last step (m; None where missing).
-        u: the applied voltage (None: pump stopped).
-        ref: the set point in force; ``setpoint`` its spec ("" for the schedule's).
-        controller: the controller's name.
-        interlock: the interlock state.
-        lateness_us, compute_us: the last cycle's.
-        counters: overruns, skipped ticks and records the recorder refused.
-        spin_us: the spin in force (learned or fixed; None off the real-time thread).
-        stats: the run's live :class:`LoopStats` (histograms and running sums).
-    """
-
-    k: int
-    t: float
-    h: list[float | None]
-    h_true: list[float] | None
-    u: float | None
-    ref: Equilibrium
-    setpoint: str
-    controller: str
-    interlock: Interlock
-    lateness_us: float
-    compute_us: float
-    counters: LoopCounters
-    spin_us: float | None
-    stats: LoopStats
-    #: the last cycle's driver read and write (or stop) times (µs)
-    read_us: float
-    write_us: float
-
-
-class _Timespec(ctypes.Structure):
-    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
-
-
-class AbsoluteSleeper:
-    """Sleeps to absolute monotonic deadlines (``clock_nanosleep(TIMER_ABSTIME)``), then spins.
-
-    Call :meth:`enter_thread` once in the thread that sleeps: it lowers that thread's timer
-    slack (default 50 µs on Linux) to 1 ns. Without libc's ``clock_nanosleep`` it falls back
-    to ``time.sleep`` of the remaining time, which the spin then corrects.
-
-    Adaptive spin (``target_ns`` given): every sleep measures its wake-up latency (from the
-    time it asked to wake, with the interpreter lock taken back); after each
-    :data:`LEARN_WINDOW` sleeps the spin becomes the window's 99th percentile of that
-    latency minus ``target_ns`` (never below 0, never above ``max_spin_ns``): the least
-    spin, hence the least CPU, for which 99 % of the cycles start within ``target_ns`` of
-    their deadline on the host as it is now.
-    """
-
-    #: sleeps per adaptation of the spin (10 s at 100 Hz)
-    LEARN_WINDOW = 1000
-
-    _CLOCK_MONOTONIC = 1
-    _TIMER_ABSTIME = 1
-    _PR_SET_TIMERSLACK = 29
-
-    def __init__(self, spin_ns: int, target_ns: int | None = None, max_spin_ns: int = 0) -> None:
-        self.spin_ns = int(spin_ns)
-        self.target_ns = target_ns
-        self.max_spin_ns = int(max_spin_ns) if max_spin_ns else self.spin_ns
-        self._wake: list[int] = [0] * self.LEARN_WINDOW
-        self._n = 0
-        self._libc: Any = None
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-            fn = libc.clock_nanosleep
-            fn.argtypes = [
-                ctypes.c_int,
-                ctypes.c_int,
-                ctypes.POINTER(_Timespec),
-                ctypes.POINTER(_Timespec),
-            ]
-            fn.restype = ctypes.c_int
-            self._libc = libc
-            self._sleep_abs = fn
-        except (OSError, AttributeError):
-            self._libc = None
-        self._ts = _Timespec()
-
-    def enter_thread(self, priority: int = 0) -> str | None:
-        """Prepare the calling thread; returns a warning text when ``priority`` could not be set."""
-        if self._libc is not None:
-            with contextlib.suppress(AttributeError):  # a libc without prctl
-                self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
-        if priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            except (PermissionError, OSError, AttributeError) as exc:
-                return (
-                    f"SCHED_FIFO priority {priority} not granted ({exc}); "
-                    "running with the normal scheduler"
-                )
-        return None
-
-    def sleep_until(self, deadline_ns: int) -> None:
-        """Return at (just after) monotonic time ``deadline_ns``."""
-        target = deadline_ns - self.spin_ns
-        now = time.monotonic_ns()
-        if target > now:
-            if self._libc is not None:
-                ts = self._ts
-                ts.tv_sec, ts.tv_nsec = divmod(target, 1_000_000_000)
-                while (
-                    self._sleep_abs(self._CLOCK_MONOTONIC, self._TIMER_ABSTIME, ts, None) == 4
-                ):  # EINTR
-                    pass
-            else:
-                time.sleep((target - now) / 1e9)
-            if self.target_ns is not None:
-                self._learn(time.monotonic_ns() - target)
-        while time.monotonic_ns() < deadline_ns:
-            pass
-
-    def _learn(self, wake_ns: int) -> None:
-        n = self._n
-        self._wake[n % self.LEARN_WINDOW] = wake_ns
-        self._n = n + 1
-        if self._n % self.LEARN_WINDOW == 0:
-            assert self.target_ns is not None
-            p99 = float(np.percentile(self._wake, 99))
-            self.spin_ns = int(min(max(0.0, p99 - self.target_ns), self.max_spin_ns))
-
-
-@dataclass
-class RunResult:
-    """What a run did: its end, the statistics and the metrics for the summary."""
-
-    exit_code: int
-    reason: str
-    steps: int
-    overruns: int
-    skipped_ticks: int
-    lateness: dict[str, float]
-    compute: dict[str, float]
-    metrics: dict[str, Any]
-    wall_s: float
-    plant_s: float
-    #: CPU time of the whole process (all threads) while the loop ran (s)
-    cpu_s: float = 0.0
-    #: the driver's read plus write per cycle (µs percentiles)
-    io: dict[str, float] | None = None
-    #: the driver's read, and its write (or stop), per cycle (µs percentiles)
-    read: dict[str, float] | None = None
-    write: dict[str, float] | None = None
-    #: the spin at the end of the run (µs; learned unless ``loop.spin_us`` fixes it), None off
-    #: the thread tick
-    spin_us: float | None = None
-
-    @property
-    def cpu_percent(self) -> float:
-        """CPU use of the process during the run, in % of one core."""
-        return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else math.nan
-
-
 EventSink = Callable[..., Any]
 
 
@@ -569,7 +269,7 @@ class ControlLoop:
         self.tick = 0
         self.ref = setpoints[0][1]
         self.setpoint_spec = ""
-        self.interlock = Interlock.OK
+        self.interlocks = Interlocks(settings, self._emit)
         self.overruns = 0
         self.skipped_ticks = 0
         self.dropped_records = 0
@@ -579,15 +279,6 @@ class ControlLoop:
         #: the last published :class:`LoopSnapshot` (None before the first cycle)
         self.snapshot: LoopSnapshot | None = None
         self._stop_reason: str | None = None
-        self._last_u: float | None = None
-        self._bad_cycles = 0
-        self._bad_since: float | None = None
-        self._bad_kind: FaultKind | None = None
-        self._fatal: str | None = None
-        self._last_seq: int | None = None
-        self._same = [0, 0, 0]
-        self._prev_h: list[float] | None = None
-        self._pump_stopped = True
         self._cpu0 = 0.0
 
     # ---------------------------------------------------------------- the service's side
@@ -687,33 +378,6 @@ class ControlLoop:
             )
         return ref
 
-    def _validate(self, reading: Reading, h: list[float]) -> Fault | None:
-        """Why the reading (levels ``h``) is not valid, or None."""
-        s = self.settings
-        if self._last_seq is not None and reading.seq == self._last_seq:
-            return Fault(FaultKind.STALE, f"no new sample since seq {reading.seq}")
-        self._last_seq = reading.seq
-        for i, v in enumerate(h):
-            if v != v:
-                return Fault(FaultKind.NAN, f"level sensor H{i + 1} reads NaN")
-            if not s.level_min <= v <= s.level_max:
-                return Fault(
-                    FaultKind.OUT_OF_RANGE,
-                    f"H{i + 1} = {v:.4f} m is outside [{s.level_min}, {s.level_max}] m",
-                )
-        if s.stuck_cycles:
-            prev = self._prev_h
-            self._prev_h = h
-            if prev is not None:
-                for i in range(3):
-                    self._same[i] = self._same[i] + 1 if h[i] == prev[i] else 0
-                    if self._same[i] >= s.stuck_cycles:
-                        return Fault(
-                            FaultKind.STUCK,
-                            f"H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles",
-                        )
-        return None
-
     def _driver_events(self) -> None:
         """Log the driver's own events (timeouts, a lost and a restored link) at this (t, k)."""
         for e in self.driver.drain_events():
@@ -721,58 +385,6 @@ class ControlLoop:
             self._emit(
                 kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind
             )
-
-    def _bad(self, fault: Fault, t: float) -> tuple[float | None, Interlock]:
-        """Book one bad cycle; returns the voltage to apply (None: stop) and the interlock state."""
-        s = self.settings
-        self._bad_cycles += 1
-        if self._bad_since is None:
-            self._bad_since = t
-        if fault.kind != self._bad_kind:  # one event per episode and per change of the problem
-            self._bad_kind = fault.kind
-            self._emit("fault", str(fault), problem=fault.kind)
-        if t - self._bad_since >= s.fault_timeout_s - 1e-9:
-            self._fatal = (
-                f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): "
-                f"{fault}"
-            )
-            return None, Interlock.FAULT
-        link_lost = fault.kind is FaultKind.LINK_LOST  # nothing reaches the plant: nothing to hold
-        # once stopped in this episode (a lost link, or the hold ran out) the pump stays off
-        # until readings are valid
-        stopped = self.interlock in (Interlock.OVERFLOW, Interlock.FAULT)
-        if (
-            not stopped
-            and not link_lost
-            and self._last_u is not None
-            and self._bad_cycles <= s.hold_cycles
-        ):
-            return self._hold(fault), Interlock.HOLD
-        if not stopped:
-            self._emit("interlock", self._stop_message(fault, link_lost), state=Interlock.FAULT)
-        if self.interlock is Interlock.OVERFLOW:
-            return None, Interlock.OVERFLOW
-        return None, Interlock.FAULT
-
-    def _hold(self, fault: Fault) -> float | None:
-        """The last valid command, held; the hold is logged when it starts."""
-        if self.interlock is not Interlock.HOLD:
-            self._emit(
-                "interlock",
-                f"holding the last command {self._last_u:.4f} V for at most "
-                f"{self.settings.hold_cycles} cycles: {fault}",
-                state=Interlock.HOLD,
-                u=self._last_u,
-            )
-        return self._last_u
-
-    def _stop_message(self, fault: Fault, link_lost: bool) -> str:
-        if link_lost:
-            return (
-                f"pump stopped (u null): {fault}; a lost link carries no command, control "
-                "resumes once readings are valid again"
-            )
-        return f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {fault}"
 
     def cycle(self, lateness_us: float) -> None:
         """One cycle at tick ``self.tick``: read, check (interlocks), compute, write, record.
@@ -789,7 +401,7 @@ class ControlLoop:
         h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
         fault, u = self._check(reading, h, fault, t)
         computed: Computed = (None, None, {}, None, 0.0)
-        if fault is None and self.interlock is _OK:
+        if fault is None and self.interlocks.state is Interlock.OK:
             assert reading is not None
             computed = self._compute(reading, ref)
             u = computed[1]
@@ -811,48 +423,14 @@ class ControlLoop:
     def _check(
         self, reading: Reading | None, h: list[Any], fault: Fault | None, t: float
     ) -> tuple[Fault | None, float | None]:
-        """The interlocks: a bad cycle is booked (hold or stop: returns its fault and the
-        voltage to apply, None to stop); a valid one ends a bad episode and is held against
-        the high limit. The controller computes when no fault and no interlock hold it."""
-        if fault is None and reading is not None:
-            fault = self._validate(reading, h)
-        if fault is not None or reading is None:
-            assert fault is not None
-            u, self.interlock = self._bad(fault, t)
-            return fault, u
-        if self._bad_since is not None:
-            self._emit(
-                "recovered",
-                f"readings valid again after {self._bad_cycles} bad cycle(s)",
-                cycles=self._bad_cycles,
-            )
-            self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
-            if self.interlock in (Interlock.HOLD, Interlock.FAULT):
-                self.interlock = Interlock.OK
-        hmax, overflow = max(h), int(reading.status) & _OVERFLOW
-        if self.interlock is _OVERFLOWING or hmax >= self.settings.high_limit or overflow:
-            self._high_limit(hmax, overflow)
-        return None, None
+        """The interlocks (:meth:`Interlocks.check <daemon.interlocks.Interlocks.check>`): the
+        cycle's fault and the voltage a bad cycle applies (None: stop)."""
+        return self.interlocks.check(reading, h, fault, t)
 
-    def _high_limit(self, hmax: float, overflow: int) -> None:
-        """Enter the overflow interlock at the high limit; leave it below the hysteresis."""
-        s = self.settings
-        if self.interlock is Interlock.OVERFLOW:
-            if hmax < s.high_limit - s.hysteresis and not overflow:
-                self.interlock = Interlock.OK
-                self._emit(
-                    "interlock",
-                    f"levels below {s.high_limit - s.hysteresis:.3f} m again: control resumes",
-                    state=Interlock.OK,
-                )
-        elif hmax >= s.high_limit or overflow:
-            self.interlock = Interlock.OVERFLOW
-            why = (
-                f"level {hmax:.4f} m at or above the high limit {s.high_limit} m"
-                if hmax >= s.high_limit
-                else f"the plant's overflow switch is on (highest level read {hmax:.4f} m)"
-            )
-            self._emit("interlock", f"{why}: pump stopped", state=Interlock.OVERFLOW, level=hmax)
+    @property
+    def interlock(self) -> Interlock:
+        """The interlock state in force."""
+        return self.interlocks.state
 
     def _compute(self, reading: Reading, ref: Equilibrium) -> Computed:
         """The controller's update (timed) and the clamp; a controller's error ends the run."""
@@ -862,7 +440,7 @@ class ControlLoop:
         self.stats.compute.add(compute_us)
         u_cmd = float(cmd.u)
         u = clamp_command(u_cmd, self.params)
-        self._last_u = u
+        self.interlocks.last_u = u
         return u_cmd, u, dict(cmd.diagnostics), self.controller.estimate(), compute_us
 
     def _write(self, u: float | None, bad: bool, t: float) -> tuple[float | None, int]:
@@ -877,11 +455,10 @@ class ControlLoop:
                 self.driver.write(u)
         except PlantFault as exc:
             if not bad:
-                _, self.interlock = self._bad(Fault(FaultKind.of(exc), f"write failed: {exc}"), t)
+                self.interlocks.bad(Fault(FaultKind.of(exc), f"write failed: {exc}"), t)
             u = None
         write_ns = time.perf_counter_ns() - w0
         self.controller.applied(u)
-        self._pump_stopped = u is None
         self._driver_events()
         return u, write_ns
 
@@ -916,7 +493,7 @@ class ControlLoop:
             "read_us": (read_ns + 5) // 10 / 100,  # µs to 0.01, as round(x, 2) but faster
             "write_us": (write_ns + 5) // 10 / 100,
             "lateness_us": round(lateness_us, 2),
-            "interlock": self.interlock,
+            "interlock": self.interlocks.state,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
             "h_est": None if est is None else est.h,
@@ -952,7 +529,7 @@ class ControlLoop:
             ref,
             self.setpoint_spec,
             self.controller.name,
-            self.interlock,
+            self.interlocks.state,
             rec["lateness_us"],
             rec["compute_us"],
             self.counters,
@@ -967,7 +544,7 @@ class ControlLoop:
     def _done(self) -> bool:
         return (
             self._stop_reason is not None
-            or self._fatal is not None
+            or self.interlocks.fatal is not None
             or (self.end_tick is not None and self.tick >= self.end_tick)
         )
 
@@ -1095,8 +672,8 @@ class ControlLoop:
             code, reason = EXIT_ERROR, f"error: {type(error).__name__}: {error}"
             log.error("control loop failed", exc_info=error)
             self._emit("fault", reason, problem="error")
-        elif self._fatal is not None:
-            code, reason = EXIT_FAULT, self._fatal
+        elif self.interlocks.fatal is not None:
+            code, reason = EXIT_FAULT, self.interlocks.fatal
             self._emit("fault", reason, problem="timeout")
         elif self._stop_reason is not None:
             code, reason = EXIT_OK, self._stop_reason
@@ -1130,7 +707,7 @@ class ControlLoop:
         )
 
 
-def start_thread(loop: ControlLoop, done: Callable[[RunResult], None]) -> threading.Thread:
+def start_thread(loop: ControlLoop, done: Callable[[RunResult], object]) -> threading.Thread:
     """Run ``loop`` (real time or fast, per its settings) in a dedicated thread; then call
     ``done(result)``."""
 

@@ -29,7 +29,8 @@ log = logging.getLogger("tankd")
 
 
 def is_local(host: str) -> bool:
-    """True when ``host`` is a loopback address (or ``localhost``): nothing outside this machine reaches it."""
+    """True when ``host`` is a loopback address (or ``localhost``): nothing outside this
+    machine reaches it."""
     if host == "localhost":
         return True
     try:
@@ -44,12 +45,14 @@ def exposure_warning(table: str, host: str, port: int) -> str | None:
         return None
     return (
         f"[{table}] listens on {host}:{port}, which other machines can reach (no authentication); "
-        f'set {table}.host = "127.0.0.1" and connect through an SSH tunnel or a reverse proxy (README)'
+        f'set {table}.host = "127.0.0.1" and connect through an SSH tunnel or a reverse proxy '
+        "(README)"
     )
 
 
 def listen_error(table: str, host: str, port: int, reason: str, flag: str) -> ConfigError:
-    """The configuration error of a listener that cannot bind (port in use, address not on this host)."""
+    """The configuration error of a listener that cannot bind (port in use, address not on
+    this host)."""
     return ConfigError(
         f"{table}.host = {host!r}, {table}.port = {port}: cannot listen there ({reason}); "
         f"choose a free port or an address of this host ([{table}] host/port{flag}), or stop the "
@@ -66,7 +69,8 @@ class Monitoring:
         self.metrics: MetricsServer | None = None
 
     def start(self, aio: asyncio.AbstractEventLoop) -> None:
-        """Start the enabled listeners; raises :class:`ConfigError` when one cannot bind (none stays open)."""
+        """Start the enabled listeners; raises :class:`ConfigError` when one cannot bind (none
+        stays open)."""
         s = self.service.settings
         try:
             if s.metrics.enabled:

@@ -1,0 +1,118 @@
+"""Sleeping to absolute deadlines for the real-time loop thread: ``clock_nanosleep`` and a spin.
+
+A Python thread woken by the kernel comes back late by the kernel's wake-up latency plus
+the wait for the interpreter lock; :class:`AbsoluteSleeper` sleeps to a little before each
+deadline (``TIMER_ABSTIME`` on the monotonic clock, so that the period never drifts) and
+spins the rest, and can learn the spin that the host needs (bench/loop_timing.py measures
+it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["AbsoluteSleeper", "MAX_LEARNED_SPIN_NS"]
+
+#: the most spin the adaptive tick learns: a wake-up later than this is a descheduled thread
+#: or a held interpreter lock, which a longer spin does not cure (bench/loop_timing.py)
+MAX_LEARNED_SPIN_NS = 300_000
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class AbsoluteSleeper:
+    """Sleeps to absolute monotonic deadlines (``clock_nanosleep(TIMER_ABSTIME)``), then spins.
+
+    Call :meth:`enter_thread` once in the thread that sleeps: it lowers that thread's timer
+    slack (default 50 µs on Linux) to 1 ns. Without libc's ``clock_nanosleep`` it falls back
+    to ``time.sleep`` of the remaining time, which the spin then corrects.
+
+    Adaptive spin (``target_ns`` given): every sleep measures its wake-up latency (from the
+    time it asked to wake, with the interpreter lock taken back); after each
+    :data:`LEARN_WINDOW` sleeps the spin becomes the window's 99th percentile of that
+    latency minus ``target_ns`` (never below 0, never above ``max_spin_ns``): the least
+    spin, hence the least CPU, for which 99 % of the cycles start within ``target_ns`` of
+    their deadline on the host as it is now.
+    """
+
+    #: sleeps per adaptation of the spin (10 s at 100 Hz)
+    LEARN_WINDOW = 1000
+
+    _CLOCK_MONOTONIC = 1
+    _TIMER_ABSTIME = 1
+    _PR_SET_TIMERSLACK = 29
+
+    def __init__(self, spin_ns: int, target_ns: int | None = None, max_spin_ns: int = 0) -> None:
+        self.spin_ns = int(spin_ns)
+        self.target_ns = target_ns
+        self.max_spin_ns = int(max_spin_ns) if max_spin_ns else self.spin_ns
+        self._wake: list[int] = [0] * self.LEARN_WINDOW
+        self._n = 0
+        self._libc: Any = None
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+            fn = libc.clock_nanosleep
+            fn.argtypes = [
+                ctypes.c_int,
+                ctypes.c_int,
+                ctypes.POINTER(_Timespec),
+                ctypes.POINTER(_Timespec),
+            ]
+            fn.restype = ctypes.c_int
+            self._libc = libc
+            self._sleep_abs = fn
+        except (OSError, AttributeError):
+            self._libc = None
+        self._ts = _Timespec()
+
+    def enter_thread(self, priority: int = 0) -> str | None:
+        """Prepare the calling thread; returns a warning text when ``priority`` could not be set."""
+        if self._libc is not None:
+            with contextlib.suppress(AttributeError):  # a libc without prctl
+                self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
+        if priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except (PermissionError, OSError, AttributeError) as exc:
+                return (
+                    f"SCHED_FIFO priority {priority} not granted ({exc}); "
+                    "running with the normal scheduler"
+                )
+        return None
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        """Return at (just after) monotonic time ``deadline_ns``."""
+        target = deadline_ns - self.spin_ns
+        now = time.monotonic_ns()
+        if target > now:
+            if self._libc is not None:
+                ts = self._ts
+                ts.tv_sec, ts.tv_nsec = divmod(target, 1_000_000_000)
+                while (
+                    self._sleep_abs(self._CLOCK_MONOTONIC, self._TIMER_ABSTIME, ts, None) == 4
+                ):  # EINTR
+                    pass
+            else:
+                time.sleep((target - now) / 1e9)
+            if self.target_ns is not None:
+                self._learn(time.monotonic_ns() - target)
+        while time.monotonic_ns() < deadline_ns:
+            pass
+
+    def _learn(self, wake_ns: int) -> None:
+        n = self._n
+        self._wake[n % self.LEARN_WINDOW] = wake_ns
+        self._n = n + 1
+        if self._n % self.LEARN_WINDOW == 0:
+            assert self.target_ns is not None
+            p99 = float(np.percentile(self._wake, 99))
+            self.spin_ns = int(min(max(0.0, p99 - self.target_ns), self.max_spin_ns))
