@@ -8,6 +8,7 @@ scrapes parsed with prometheus_client's own text parser; real ports in use.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import os
 import signal
@@ -39,7 +40,8 @@ def free_port() -> int:
 
 
 def mcap_messages(paths: list[Path]) -> dict[str, list[tuple[int, bytes]]]:
-    """(log_time, data) of every message per topic, over the files of one run in order; and the schemas."""
+    """(log_time, data) of every message per topic, over the files of one run in order; and the
+    schemas."""
     out: dict[str, list[tuple[int, bytes]]] = {"/tank/step": [], "/tank/event": []}
     for path in paths:
         with open(path, "rb") as fh:
@@ -70,7 +72,7 @@ def test_live_messages_are_the_logs_bytes_and_match_the_advertised_schema(tmp_pa
             return client
 
         client = asyncio.run(watch())
-        code, out, err = d.stop()
+        code, _, err = d.stop()
         logs = d.logs()
     assert code == 0, err
     assert client.ws.subprotocol == "foxglove.sdk.v1"
@@ -198,7 +200,10 @@ def test_live_commands_when_allowed_go_through_the_control_sockets_validation(
 def test_max_rate_hz_thins_the_steps_on_their_log_times(tmp_path: Path) -> None:
     port = free_port()
     mport = free_port()
-    cfg = f"[live]\nenabled = true\nport = {port}\nmax_rate_hz = 20.0\n[metrics]\nenabled = true\nport = {mport}\n"
+    cfg = (
+        f"[live]\nenabled = true\nport = {port}\nmax_rate_hz = 20.0\n"
+        f"[metrics]\nenabled = true\nport = {mport}\n"
+    )
     with Daemon(tmp_path, "--duration", "0", config=cfg) as d:
 
         async def watch() -> FoxgloveClient:
@@ -258,7 +263,7 @@ def test_metrics_counters_move_and_survive_a_log_rotation(tmp_path: Path) -> Non
         request(d.sock, {"cmd": "setpoint", "spec": "H3=0.20"}, timeout=30)
         d.wait_k(int(second["tankd_steps_total", ()]) + 50)
         third = scrape(port)
-        code, out, err = d.stop()
+        code, _, err = d.stop()
         logs = d.logs()
     assert code == 0, err
     assert all(name.startswith("tankd_") for name, _ in third)
@@ -278,7 +283,8 @@ def test_metrics_counters_move_and_survive_a_log_rotation(tmp_path: Path) -> Non
     assert third["tankd_dropped_records_total", (("kind", "step"),)] == 0
     assert third["tankd_uptime_seconds", ()] > first["tankd_uptime_seconds", ()]
     assert third["tankd_setpoint_meters", (("tank", "3"),)] == pytest.approx(0.20, abs=1e-9)
-    # the gauges are the loop's records: the levels scraped are those of a step in the log near steps_total
+    # the gauges are the loop's records: the levels scraped are those of a step in the log near
+    # steps_total
     logged = [json.loads(data) for _, data in mcap_messages(logs)["/tank/step"]]
     assert [r["k"] for r in logged] == list(range(len(logged))) and len(logged) >= steps[2]
     k = int(steps[2])
@@ -287,7 +293,7 @@ def test_metrics_counters_move_and_survive_a_log_rotation(tmp_path: Path) -> Non
     assert len(logs) == 2
 
 
-# ------------------------------------------------------------------------ listeners and configuration
+# ------------------------------------------------------------------ listeners and configuration
 
 
 @pytest.mark.parametrize("table", ["live", "metrics"])
@@ -417,8 +423,9 @@ def test_decimator_keeps_one_stamp_per_interval_and_no_burst_after_a_pause() -> 
             kept[0] == stamps[0] and stamps[1500] in kept
         )  # the first stamp, and the first after the pause
         assert dec.dropped == len(stamps) - len(kept)
-        for a, b in zip(kept, kept[1:]):
-            # never two within an interval less one jittered period, never a gap an interval and a period wide
+        for a, b in itertools.pairwise(kept):
+            # never two within an interval less one jittered period, never a gap an interval and
+            # a period wide
             assert iv - period - 2 * jitter <= b - a < iv + period + 2 * jitter or b - a > pause
         for segment in (stamps[:1500], stamps[1500:]):  # one kept stamp per interval on average
             n = sum(segment[0] <= s <= segment[-1] for s in kept)

@@ -1,7 +1,9 @@
-"""The control loop against the real FMU: cycle semantics, interlocks and faults injected by the FMU driver."""
+"""The control loop against the real FMU: cycle semantics, interlocks and faults injected by
+the FMU driver."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 import time
@@ -377,7 +379,7 @@ def test_real_time_overrun_skips_ticks_keeping_the_phase(fmu_path: Path) -> None
     ticks = [round(r["t"] / 0.01) for r in sink.steps]
     assert [r["k"] for r in sink.steps] == list(range(len(sink.steps)))
     assert ticks[0] == 0 and all(abs(r["t"] / 0.01 - n) < 1e-6 for r, n in zip(sink.steps, ticks))
-    assert [b - a for a, b in zip(ticks, ticks[1:])] == [
+    assert [b - a for a, b in itertools.pairwise(ticks)] == [
         1 + overruns.get(k, 0) for k in range(1, len(ticks))
     ]
     # no burst of catch-up cycles: every tick up to the end ran once or was skipped

@@ -1,7 +1,9 @@
-"""The streaming statistics against independent references: brute-force percentiles and the batch metrics."""
+"""The streaming statistics against independent references: brute-force percentiles and the
+batch metrics."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from pathlib import Path
@@ -18,7 +20,8 @@ P = PlantParams()
 
 
 def brute_percentile(values: list[float], q: float) -> float:
-    """The nearest-rank percentile of the sorted values (the definition the histogram approximates)."""
+    """The nearest-rank percentile of the sorted values (the definition the histogram
+    approximates)."""
     v = sorted(values)
     return v[max(1, math.ceil(q / 100.0 * len(v))) - 1]
 
@@ -40,7 +43,8 @@ def test_histogram_percentiles_are_exact_to_the_bin_width(seed: int) -> None:
         if exact >= h.limit_us:  # the last bin: the histogram answers with the exact maximum
             assert got == max(values)
             continue
-        # the bin's lower edge: at most one bin width (1 µs below 1024, 2^-9 of the value above) under
+        # the bin's lower edge: at most one bin width (1 µs below 1024, 2^-9 of the value above)
+        # under
         width = max(1.0, exact / 2 ** (h.sub_bits - 1))
         assert exact - width <= got <= exact, (q, exact, got)
 
@@ -48,7 +52,9 @@ def test_histogram_percentiles_are_exact_to_the_bin_width(seed: int) -> None:
 def test_histogram_bins_partition_the_integers() -> None:
     h = Histogram(limit_us=1 << 20)
     idx = [h._index(v) for v in range(1 << 20)]
-    assert idx[0] == 0 and all(b - a in (0, 1) for a, b in zip(idx, idx[1:]))  # monotone, no gaps
+    assert idx[0] == 0 and all(
+        b - a in (0, 1) for a, b in itertools.pairwise(idx)
+    )  # monotone, no gaps
     edges = h.lower_edge(np.arange(idx[-1] + 1))
     first = {i: v for v, i in reversed(list(enumerate(idx)))}  # the smallest value of each bin
     assert edges.tolist() == [first[i] for i in range(idx[-1] + 1)]
@@ -108,7 +114,8 @@ def test_tracking_sums_equal_the_batch_metrics_on_random_rows() -> None:
 
 
 def test_the_loops_summary_equals_the_batch_metrics_of_its_records(fmu_path: Path) -> None:
-    """A real FMU run with a set point change: the summary's running sums against the records' batch metrics."""
+    """A real FMU run with a set point change: the summary's running sums against the records'
+    batch metrics."""
     ctrl = make_controller("ADP-2", {}, P)
     first, second = setpoint_from_spec("H1=0.10", P), setpoint_from_spec("H1=0.11", P)
     for ref in (first, second):

@@ -268,9 +268,10 @@ CHILD = textwrap.dedent(
     print(rec.open(), flush=True)
     k = 0
     while True:
-        rec.step({"k": k, "t": time.time(), "h": [0.1, 0.2, 0.3], "h_true": None, "h_ref": [0.1, 0.2, 0.3],
-                  "u": 0.7, "u_cmd": 0.7, "controller": "fixed", "compute_us": 1.0, "lateness_us": 1.0,
-                  "interlock": "none", "status": 0, "diag": {}})
+        rec.step({"k": k, "t": time.time(), "h": [0.1, 0.2, 0.3], "h_true": None,
+                  "h_ref": [0.1, 0.2, 0.3], "u": 0.7, "u_cmd": 0.7, "controller": "fixed",
+                  "compute_us": 1.0, "lateness_us": 1.0, "interlock": "none", "status": 0,
+                  "diag": {}})
         k += 1
         time.sleep(0.01)
     """
@@ -298,9 +299,9 @@ def test_sigkill_loses_nothing_that_was_flushed(tmp_path: Path) -> None:
         if child.poll() is None:
             child.kill()
     assert child.returncode == -signal.SIGKILL
-    with open(path, "rb") as fh:  # unfinished: the seeking reader finds no footer
-        with pytest.raises((McapError, struct.error)):
-            make_reader(fh).get_summary()
+    # unfinished: the seeking reader finds no footer
+    with open(path, "rb") as fh, pytest.raises((McapError, struct.error)):
+        make_reader(fh).get_summary()
     steps = [m for topic, m in read_streaming(path) if topic == STEP_TOPIC]
     assert [m["k"] for m in steps] == list(range(len(steps)))
     assert steps[: len(flushed)] == flushed  # every record on disk before the kill is still there

@@ -127,7 +127,8 @@ def wait_for(cond: Any, what: str, timeout: float = 20.0) -> None:
 
 
 def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int]]:
-    """Steps 0..2999: the disk fills after 1000 and gets space back after 2000 (the recorder has failed by then)."""
+    """Steps 0..2999: the disk fills after 1000 and gets space back after 2000 (the recorder has
+    failed by then)."""
     settings = RecorderSettings(
         dir=disk.logs(),
         chunk_size=2048,
@@ -161,7 +162,8 @@ def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int
 
 
 def check_outage(rec: Recorder, sent: list[int], tmp: Path) -> None:
-    """The logs and the counts against the steps sent: what is missing is exactly what was counted lost."""
+    """The logs and the counts against the steps sent: what is missing is exactly what was
+    counted lost."""
     logs = [read_log(p) for p in rec.files]
     assert len(logs) == 2, rec.files
     broken, resumed = logs
@@ -303,7 +305,8 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
     assert len(logs) == 2 and not logs[0].complete and logs[1].complete
     assert missing and missing == list(range(missing[0], missing[-1] + 1))
     dropped = event_metrics([e for log in logs for e in log.events])["dropped_records"]
-    # events lost in the outage count too; the steps missing from the logs are exactly the lost steps
+    # events lost in the outage count too; the steps missing from the logs are exactly the lost
+    # steps
     assert recorder.lost_steps == len(missing) and dropped == recorder.dropped == recorder.lost
     assert f"dropped records {recorder.dropped} ({recorder.lost} lost to write errors)" in text
     assert seen["failed"]["dropped_records"] > 0 and seen["failed"]["recorder"][

@@ -117,7 +117,8 @@ def hand_log(folder: Path) -> Path:
 
 def test_metrics_of_a_small_log_match_the_hand_computation(tmp_path: Path) -> None:
     m = log_metrics(read_log(hand_log(tmp_path)))
-    # true-level errors: k0 (-1,-1,-1), k1 (-.5,-.5,-.5), k2 0, k3 (-1,-1,-1) after the change, k4 (.5,0,0), k5 0
+    # true-level errors: k0 (-1,-1,-1), k1 (-.5,-.5,-.5), k2 0, k3 (-1,-1,-1) after the change,
+    # k4 (.5,0,0), k5 0
     assert m["levels"] == "true"
     assert m["steps"] == 6 and m["duration_s"] == pytest.approx(6.0)
     assert m["ise"] == pytest.approx(3 + 0.75 + 3 + 0.25)
@@ -329,7 +330,8 @@ def _run_fast(folder: Path, *extra: str) -> Path:
 
 @pytest.fixture(scope="module")
 def s1_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real S1 run of the daemon with its default controller, ADP-2 (fast mode, shortened past the set point change)."""
+    """A real S1 run of the daemon with its default controller, ADP-2 (fast mode, shortened past
+    the set point change)."""
     folder = tmp_path_factory.mktemp("s1")
     return _run_fast(folder, "--scenario", "S1", "--duration", "130")
 
@@ -431,7 +433,8 @@ def test_mcap_without_tankd_metadata_is_rejected(tmp_path: Path) -> None:
 
 
 def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
-    """ADP-2 on the plant model, logged by the real recorder: replay reproduces every command bit for bit."""
+    """ADP-2 on the plant model, logged by the real recorder: replay reproduces every command bit
+    for bit."""
     from daemon.control.registry import make_controller
     from daemon.model import PlantParams, clamp_command, setpoint_from_spec
     from daemon.model import step as model_step

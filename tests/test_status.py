@@ -1,4 +1,5 @@
-"""The loop's published snapshot and the control socket's rate limit: a real daemon, real sockets, real logs."""
+"""The loop's published snapshot and the control socket's rate limit: a real daemon, real
+sockets, real logs."""
 
 from __future__ import annotations
 
