@@ -279,6 +279,8 @@ class ControlLoop:
         #: the last published :class:`LoopSnapshot` (None before the first cycle)
         self.snapshot: LoopSnapshot | None = None
         self._stop_reason: str | None = None
+        #: when the real-time tick woke for the cycle due now (monotonic ns)
+        self._woke_ns = 0
         self._cpu0 = 0.0
 
     # ---------------------------------------------------------------- the service's side
@@ -587,19 +589,22 @@ class ControlLoop:
         def ticks() -> None:
             for deadline in self._deadlines():
                 sleeper.sleep_until(deadline)
+                self._woke_ns = time.monotonic_ns()
                 self.spin_us = sleeper.spin_ns / 1000.0
 
         return self._run(ticks)
 
     def _deadlines(self) -> Iterator[int]:
         """The real-time ticks: yields each cycle's deadline (monotonic ns) for the caller to
-        sleep to, then runs the cycle with its lateness and skips the ticks an overrun missed."""
+        sleep to; the caller stamps ``_woke_ns`` as it wakes (before anything else, so that
+        the lateness is the wake-up's alone); then runs the cycle with its lateness and skips
+        the ticks an overrun missed."""
         period_ns = round(self.period * 1e9)
         t0 = time.monotonic_ns() + period_ns
         while not self._done():
             deadline = t0 + self.tick * period_ns
             yield deadline
-            self.cycle((time.monotonic_ns() - deadline) / 1000.0)
+            self.cycle((self._woke_ns - deadline) / 1000.0)
             self.tick += 1
             self._overrun(t0, time.monotonic_ns())
 
@@ -626,6 +631,7 @@ class ControlLoop:
             self._begin()
             for deadline in self._deadlines():
                 await asyncio.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+                self._woke_ns = time.monotonic_ns()
         except BaseException as exc:
             error = exc
         finally:
