@@ -1,61 +1,75 @@
-"""The fixed-period control loop: read, check, compute, clamp, write, record; with interlocks.
+"""The fixed-period control loop: read, check, compute, write, record; with interlocks.
+
+One cycle (:meth:`ControlLoop.cycle`) is five stages, each with its own error path:
+``_read`` (the driver's read, timed: ``read_us``; a plant fault becomes the cycle's
+:class:`Fault`), ``_check`` (the reading's validity and the interlocks below), ``_compute``
+(the controller's update, timed: ``compute_us``, and the clamp; a controller's error ends
+the run), ``_write`` (the driver's write or stop, timed: ``write_us``; a failed write is a
+bad cycle) and ``_record`` (the step record, the run's histograms, the snapshot). So an
+operator who sees a late cycle can tell whether the driver or the controller took the time.
 
 Timing. Cycle ``n`` is due at the absolute deadline ``t0 + n*Ts`` on the monotonic clock.
-asyncio's own timers wake 0.6-1.3 ms late at 100 Hz (epoll takes millisecond timeouts),
-so the real-time cycle runs in a dedicated thread that sleeps to each deadline with
+asyncio's own timers wake too late for 100 Hz (epoll takes millisecond timeouts), so the
+real-time cycle runs in a dedicated thread that sleeps to each deadline with
 ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` (timer slack lowered to 1 ns for that
-thread) and spins the last ``spin_us`` (adaptive by default: see :class:`AbsoluteSleeper`). The service's asyncio loop keeps the control
-socket, signals, supervision and shutdown; the two sides talk through a thread-safe
-command queue (into the loop) and callbacks that the service marshals with
-``call_soon_threadsafe`` (out of it). A cycle that ends after the next deadline is an
-overrun: it is counted and logged, and the missed ticks are skipped keeping the phase
-(never a burst of catch-up cycles). ``tick = "asyncio"`` runs the same cycle on the event
-loop with ``asyncio.sleep`` (the naive tick, kept to measure against); ``fast`` runs
-without sleeping on virtual time.
+thread) and spins the last ``spin_us`` (adaptive by default: see :class:`AbsoluteSleeper`).
+The service's asyncio loop keeps the control socket, signals, supervision and shutdown;
+the two sides talk through a thread-safe queue of small frozen commands
+(:class:`SetpointCommand`, :class:`ControllerCommand`; into the loop) and callbacks that
+the service marshals with ``call_soon_threadsafe`` (out of it). A cycle that ends after
+the next deadline is an overrun: it is counted and logged, and the missed ticks are
+skipped keeping the phase (never a burst of catch-up cycles). ``tick = "asyncio"`` runs
+the same cycle on the event loop with ``asyncio.sleep`` (the naive tick, kept to measure
+against); ``fast`` runs without sleeping on virtual time.
 
-Interlocks (each logged as an ``interlock``/``fault``/``recovered`` event):
-
-- a level at or above ``high_limit`` (or the driver's overflow flag) stops the pump
-  (``driver.stop()``; a stop is not a command, ``u`` is logged as null) until every level
-  is below ``high_limit - hysteresis``; then control resumes;
-- a bad reading (sensor fault or other plant fault, NaN, out of ``[level_min, level_max]``,
-  stale: no new sample, or, when ``stuck_cycles`` > 0, a channel frozen that long) holds
-  the last valid command for at most ``hold_cycles`` cycles, then stops the pump and
-  keeps trying; a failed write counts the same; a lost link (``LinkLost``) can carry no
-  command, so it stops the pump at once (``u`` null) until readings are valid again;
-- bad cycles that persist ``fault_timeout_s`` end the run: pump stopped, log finished,
-  exit code :data:`EXIT_FAULT` (so that systemd restarts the service).
+Interlocks (:mod:`daemon.interlocks`): a level at the high limit stops the pump until the
+levels are below it again; a bad reading or a failed write holds the last command for a
+few cycles, then stops the pump; a fault that persists ``fault_timeout_s`` ends the run
+with exit code :data:`EXIT_FAULT` (so that systemd restarts the service).
 
 What the loop publishes. After every cycle the loop swaps in one :class:`LoopSnapshot`, a
 small immutable object (the last step, the counters, the learned spin and a reference to
 the run's :class:`LoopStats`); readers on other threads (the status reply, the status
 line, exporters) take ``loop.snapshot`` and format it on their own side, so that nothing a
 client asks costs the loop's thread more than that one reference swap.
+
+The module is longer than 500 lines: the ``[loop]`` settings and one class whose parts (the
+stages, the service's side, the runners) share the run's state; the states and commands
+(:mod:`daemon.loopstate`), the interlocks (:mod:`daemon.interlocks`) and the sleeper
+(:mod:`daemon.rtsleep`) live in modules of their own.
 """
 
 from __future__ import annotations
 
 import asyncio
-import ctypes
-import ctypes.util
 import logging
 import math
 import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple
-
-import numpy as np
+from typing import Any, Literal
 
 from daemon.config import Section, check, setting
 from daemon.control.base import Controller, Estimate
-from daemon.metrics import Histogram, TrackingSums
+from daemon.interlocks import Fault, FaultKind, Interlock, Interlocks
+from daemon.loopstate import (
+    ControllerCommand,
+    LoopCommand,
+    LoopCounters,
+    LoopSnapshot,
+    LoopStats,
+    RunResult,
+    SetpointCommand,
+)
 from daemon.model import Equilibrium, PlantParams, clamp_command
-from drivers.base import Driver, LinkLost, PlantFault, Reading, SensorFault, Status
+from daemon.rtsleep import MAX_LEARNED_SPIN_NS, AbsoluteSleeper
+from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
 
+# the loop's types live in daemon.loopstate, daemon.interlocks and daemon.rtsleep; they are
+# importable from here as before
 __all__ = [
     "LoopSettings",
     "LoopStats",
@@ -64,6 +78,12 @@ __all__ = [
     "AbsoluteSleeper",
     "ControlLoop",
     "RunResult",
+    "Interlock",
+    "FaultKind",
+    "Fault",
+    "LoopCommand",
+    "SetpointCommand",
+    "ControllerCommand",
     "EXIT_OK",
     "EXIT_ERROR",
     "EXIT_FAULT",
@@ -77,8 +97,6 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 #: a plant fault that persisted past ``fault_timeout_s``: pump stopped, log finished
 EXIT_FAULT = 3
-
-_OVERFLOW = int(Status.OVERFLOW)
 
 
 @dataclass(frozen=True)
@@ -205,191 +223,12 @@ class LoopSettings(Section):
         )
 
 
-#: the most spin the adaptive tick learns: a wake-up later than this is a descheduled thread
-#: or a held interpreter lock, which a longer spin does not cure (bench/loop_timing.py)
-MAX_LEARNED_SPIN_NS = 300_000
-
-
-class LoopStats:
-    """The run's statistics, updated by the loop's thread only, readable from any thread.
-
-    Attributes:
-        lateness: wake-up lateness of each cycle past its deadline (µs).
-        compute: the controller's ``update`` (µs), for the cycles that computed.
-        io: the driver's read plus write (or stop) of each cycle (µs).
-        tracking: the running ISE/IAE/TV(u) sums of :func:`daemon.metrics.tracking_metrics`.
-    """
-
-    __slots__ = ("compute", "io", "lateness", "tracking")
-
-    def __init__(self) -> None:
-        self.lateness = Histogram()
-        self.compute = Histogram()
-        self.io = Histogram()
-        self.tracking = TrackingSums()
-
-
-class LoopCounters(NamedTuple):
-    """The loop's event counters (a new tuple each time one changes)."""
-
-    overruns: int = 0
-    skipped_ticks: int = 0
-    dropped_records: int = 0
-
-
-class LoopSnapshot(NamedTuple):
-    """What the loop publishes after each cycle (immutable; ``loop.snapshot`` swaps it whole).
-
-    Attributes:
-        k: steps done (the index of the next step).
-        t: plant time of the last step (s).
-        h, h_true: measured and true levels of the last step (m; None where missing).
-        u: the applied voltage (None: pump stopped).
-        ref: the set point in force; ``setpoint`` its spec ("" for the schedule's).
-        controller: the controller's name.
-        interlock: the interlock state (``ok``, ``hold``, ``fault``, ``overflow``).
-        lateness_us, compute_us: the last cycle's.
-        counters: overruns, skipped ticks and records the recorder refused.
-        spin_us: the spin in force (learned or fixed; None off the real-time thread).
-        stats: the run's live :class:`LoopStats` (histograms and running sums).
-    """
-
-    k: int
-    t: float
-    h: list[float | None]
-    h_true: list[float] | None
-    u: float | None
-    ref: Equilibrium
-    setpoint: str
-    controller: str
-    interlock: str
-    lateness_us: float
-    compute_us: float
-    counters: LoopCounters
-    spin_us: float | None
-    stats: LoopStats
-
-
-class _Timespec(ctypes.Structure):
-    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
-
-
-class AbsoluteSleeper:
-    """Sleeps to absolute monotonic deadlines: ``clock_nanosleep(TIMER_ABSTIME)``, then a short spin.
-
-    Call :meth:`enter_thread` once in the thread that sleeps: it lowers that thread's timer
-    slack (default 50 µs on Linux) to 1 ns. Without libc's ``clock_nanosleep`` it falls back
-    to ``time.sleep`` of the remaining time, which the spin then corrects.
-
-    Adaptive spin (``target_ns`` given): every sleep measures its wake-up latency (from the
-    time it asked to wake, with the interpreter lock taken back); after each
-    :data:`LEARN_WINDOW` sleeps the spin becomes the window's 99th percentile of that
-    latency minus ``target_ns`` (never below 0, never above ``max_spin_ns``): the least
-    spin, hence the least CPU, for which 99 % of the cycles start within ``target_ns`` of
-    their deadline on the host as it is now.
-    """
-
-    #: sleeps per adaptation of the spin (10 s at 100 Hz)
-    LEARN_WINDOW = 1000
-
-    _CLOCK_MONOTONIC = 1
-    _TIMER_ABSTIME = 1
-    _PR_SET_TIMERSLACK = 29
-
-    def __init__(self, spin_ns: int, target_ns: int | None = None, max_spin_ns: int = 0) -> None:
-        self.spin_ns = int(spin_ns)
-        self.target_ns = target_ns
-        self.max_spin_ns = int(max_spin_ns) if max_spin_ns else self.spin_ns
-        self._wake: list[int] = [0] * self.LEARN_WINDOW
-        self._n = 0
-        self._libc: Any = None
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-            fn = libc.clock_nanosleep
-            fn.argtypes = [
-                ctypes.c_int,
-                ctypes.c_int,
-                ctypes.POINTER(_Timespec),
-                ctypes.POINTER(_Timespec),
-            ]
-            fn.restype = ctypes.c_int
-            self._libc = libc
-            self._sleep_abs = fn
-        except (OSError, AttributeError):
-            self._libc = None
-        self._ts = _Timespec()
-
-    def enter_thread(self, priority: int = 0) -> str | None:
-        """Prepare the calling thread; returns a warning text when ``priority`` could not be set."""
-        if self._libc is not None:
-            try:
-                self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
-            except AttributeError:
-                pass
-        if priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            except (PermissionError, OSError, AttributeError) as exc:
-                return f"SCHED_FIFO priority {priority} not granted ({exc}); running with the normal scheduler"
-        return None
-
-    def sleep_until(self, deadline_ns: int) -> None:
-        """Return at (just after) monotonic time ``deadline_ns``."""
-        target = deadline_ns - self.spin_ns
-        now = time.monotonic_ns()
-        if target > now:
-            if self._libc is not None:
-                ts = self._ts
-                ts.tv_sec, ts.tv_nsec = divmod(target, 1_000_000_000)
-                while (
-                    self._sleep_abs(self._CLOCK_MONOTONIC, self._TIMER_ABSTIME, ts, None) == 4
-                ):  # EINTR
-                    pass
-            else:
-                time.sleep((target - now) / 1e9)
-            if self.target_ns is not None:
-                self._learn(time.monotonic_ns() - target)
-        while time.monotonic_ns() < deadline_ns:
-            pass
-
-    def _learn(self, wake_ns: int) -> None:
-        n = self._n
-        self._wake[n % self.LEARN_WINDOW] = wake_ns
-        self._n = n + 1
-        if self._n % self.LEARN_WINDOW == 0:
-            assert self.target_ns is not None
-            p99 = float(np.percentile(self._wake, 99))
-            self.spin_ns = int(min(max(0.0, p99 - self.target_ns), self.max_spin_ns))
-
-
-@dataclass
-class RunResult:
-    """What a run did: its end, the statistics and the metrics for the summary."""
-
-    exit_code: int
-    reason: str
-    steps: int
-    overruns: int
-    skipped_ticks: int
-    lateness: dict[str, float]
-    compute: dict[str, float]
-    metrics: dict[str, Any]
-    wall_s: float
-    plant_s: float
-    #: CPU time of the whole process (all threads) while the loop ran (s)
-    cpu_s: float = 0.0
-    #: the driver's read plus write per cycle (µs percentiles)
-    io: dict[str, float] | None = None
-    #: the spin at the end of the run (µs; learned unless ``loop.spin_us`` fixes it), None off the thread tick
-    spin_us: float | None = None
-
-    @property
-    def cpu_percent(self) -> float:
-        """CPU use of the process during the run, in % of one core."""
-        return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else math.nan
-
-
 EventSink = Callable[..., Any]
+
+
+#: what the compute stage hands on: (u_cmd, u, diagnostics, estimate, compute_us); a plain
+#: tuple, the cheapest object to hand from stage to stage at every cycle
+Computed = tuple[float | None, float | None, dict[str, Any], Estimate | None, float]
 
 
 class ControlLoop:
@@ -421,7 +260,7 @@ class ControlLoop:
         self.params = params
         self.settings = settings
         self._schedule = list(setpoints)
-        self._record = record
+        self._sink = record
         self._event = event
         self._on_event = on_event
         self.period = settings.period
@@ -429,12 +268,12 @@ class ControlLoop:
             self._emit
         )  # e.g. a simulated plant's parameter changes, on this loop's clock
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
-        self.commands: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.commands: queue.SimpleQueue[SetpointCommand | ControllerCommand] = queue.SimpleQueue()
         self.k = 0
         self.tick = 0
         self.ref = setpoints[0][1]
         self.setpoint_spec = ""
-        self.interlock = "ok"
+        self.interlocks = Interlocks(settings, self._emit)
         self.overruns = 0
         self.skipped_ticks = 0
         self.dropped_records = 0
@@ -444,15 +283,8 @@ class ControlLoop:
         #: the last published :class:`LoopSnapshot` (None before the first cycle)
         self.snapshot: LoopSnapshot | None = None
         self._stop_reason: str | None = None
-        self._last_u: float | None = None
-        self._bad_cycles = 0
-        self._bad_since: float | None = None
-        self._bad_kind: str | None = None
-        self._fatal: str | None = None
-        self._last_seq: int | None = None
-        self._same = [0, 0, 0]
-        self._prev_h: list[float] | None = None
-        self._pump_stopped = True
+        #: when the real-time tick woke for the cycle due now (monotonic ns)
+        self._woke_ns = 0
         self._cpu0 = 0.0
 
     # ---------------------------------------------------------------- the service's side
@@ -465,11 +297,11 @@ class ControlLoop:
     def submit_setpoint(
         self, ref: Equilibrium, spec: str, done: Callable[[int], None] | None = None
     ) -> None:
-        """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names that cycle.
+        """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names it.
 
         A manual set point replaces the scenario's schedule for the rest of the run.
         """
-        self.commands.put(("setpoint", ref, spec, done))
+        self.commands.put(SetpointCommand(ref, spec, done))
 
     @property
     def schedule(self) -> list[tuple[float, Equilibrium]]:
@@ -480,7 +312,7 @@ class ControlLoop:
         self, controller: Controller, done: Callable[[int], None] | None = None
     ) -> None:
         """Swap in another controller (already prepared for the current set point) next cycle."""
-        self.commands.put(("controller", controller, done))
+        self.commands.put(ControllerCommand(controller, done))
 
     # ---------------------------------------------------------------- events
 
@@ -496,35 +328,40 @@ class ControlLoop:
     def _apply_commands(self) -> None:
         while not self.commands.empty():
             cmd = self.commands.get_nowait()
-            if cmd[0] == "setpoint":
-                _, ref, spec, done = cmd
-                self._schedule = [(0.0, ref)]
-                self.ref, self.setpoint_spec = ref, spec
-                self._emit(
-                    "setpoint",
-                    f"set point {spec} applied: {ref.describe()}",
-                    phase="applied",
-                    spec=spec,
-                    h_ref=list(ref.h),
-                    u_ref=ref.u,
-                    tank=ref.tank,
-                    design_key=self.controller.design_key(ref),
-                )
+            if isinstance(cmd, SetpointCommand):
+                self._apply_setpoint(cmd)
             else:
-                _, controller, done = cmd
-                old = self.controller.name
-                self.controller.bind_events(None)
-                self.controller = controller
-                controller.bind_events(self._emit)
-                self._emit(
-                    "controller",
-                    f"controller {old} -> {controller.name}",
-                    phase="applied",
-                    name=controller.name,
-                    previous=old,
-                )
-            if done is not None:
-                done(self.k)
+                self._apply_controller(cmd)
+            if cmd.done is not None:
+                cmd.done(self.k)
+
+    def _apply_setpoint(self, cmd: SetpointCommand) -> None:
+        ref, spec = cmd.ref, cmd.spec
+        self._schedule = [(0.0, ref)]
+        self.ref, self.setpoint_spec = ref, spec
+        self._emit(
+            cmd.kind,
+            f"set point {spec} applied: {ref.describe()}",
+            phase="applied",
+            spec=spec,
+            h_ref=list(ref.h),
+            u_ref=ref.u,
+            tank=ref.tank,
+            design_key=self.controller.design_key(ref),
+        )
+
+    def _apply_controller(self, cmd: ControllerCommand) -> None:
+        old, controller = self.controller.name, cmd.controller
+        self.controller.bind_events(None)
+        self.controller = controller
+        controller.bind_events(self._emit)
+        self._emit(
+            cmd.kind,
+            f"controller {old} -> {controller.name}",
+            phase="applied",
+            name=controller.name,
+            previous=old,
+        )
 
     def _ref_at(self, t: float) -> Equilibrium:
         ref = self._schedule[0][1]
@@ -547,155 +384,105 @@ class ControlLoop:
             )
         return ref
 
-    def _check(self, reading: Reading, h: list[float]) -> str | None:
-        """Why the reading (levels ``h``) is not valid, or None."""
-        s = self.settings
-        if self._last_seq is not None and reading.seq == self._last_seq:
-            return f"stale: no new sample since seq {reading.seq}"
-        self._last_seq = reading.seq
-        for i, v in enumerate(h):
-            if v != v:
-                return f"nan: level sensor H{i + 1} reads NaN"
-            if not s.level_min <= v <= s.level_max:
-                return f"out_of_range: H{i + 1} = {v:.4f} m is outside [{s.level_min}, {s.level_max}] m"
-        if s.stuck_cycles:
-            prev = self._prev_h
-            self._prev_h = h
-            if prev is not None:
-                for i in range(3):
-                    self._same[i] = self._same[i] + 1 if h[i] == prev[i] else 0
-                    if self._same[i] >= s.stuck_cycles:
-                        return f"stuck: H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles"
-        return None
-
     def _driver_events(self) -> None:
-        """Log the driver's own events (timeouts, a lost and a restored link) at this cycle's (t, k)."""
+        """Log the driver's own events (timeouts, a lost and a restored link) at this (t, k)."""
         for e in self.driver.drain_events():
             kind = "recovered" if e.kind == "reconnected" else "fault"
             self._emit(
                 kind, f"{self.driver.name} driver: {e.message}", source="driver", problem=e.kind
             )
 
-    def _bad(self, problem: str, t: float) -> tuple[float | None, str]:
-        """Book one bad cycle; returns the voltage to apply (None: stop) and the interlock state."""
-        s = self.settings
-        self._bad_cycles += 1
-        kind = problem.split(":", 1)[0]
-        if self._bad_since is None:
-            self._bad_since = t
-        if kind != self._bad_kind:  # one event per episode and per change of the problem
-            self._bad_kind = kind
-            self._emit("fault", problem, problem=kind)
-        if t - self._bad_since >= s.fault_timeout_s - 1e-9:
-            self._fatal = f"fault persisted {t - self._bad_since:.2f} s (timeout {s.fault_timeout_s} s): {problem}"
-            return None, "fault"
-        link_lost = kind == LinkLost.kind  # no command can reach the plant: nothing to hold
-        # once stopped in this episode (a lost link, or the hold ran out) the pump stays off until readings are valid
-        if (
-            self.interlock not in ("overflow", "fault")
-            and self._last_u is not None
-            and self._bad_cycles <= s.hold_cycles
-            and not link_lost
-        ):
-            if self.interlock != "hold":
-                self._emit(
-                    "interlock",
-                    f"holding the last command {self._last_u:.4f} V for at most "
-                    f"{s.hold_cycles} cycles: {problem}",
-                    state="hold",
-                    u=self._last_u,
-                )
-            return self._last_u, "hold"
-        if self.interlock not in ("fault", "overflow"):
-            if link_lost:
-                message = (
-                    f"pump stopped (u null): {problem}; a lost link carries no command, control "
-                    "resumes once readings are valid again"
-                )
-            else:
-                message = f"pump stopped after {self._bad_cycles} bad cycle(s), retrying: {problem}"
-            self._emit("interlock", message, state="fault")
-        return None, "fault" if self.interlock != "overflow" else "overflow"
-
     def cycle(self, lateness_us: float) -> None:
-        """One cycle at tick ``self.tick``: read, check, compute, clamp, write, record."""
-        s = self.settings
+        """One cycle at tick ``self.tick``: read, check (interlocks), compute, write, record.
+
+        Each stage has its own error path: a fault of the read or a bad reading is booked
+        by the check (hold, stop, or the end of the run); a failed write stops the pump; an
+        error of the controller ends the run (:data:`EXIT_ERROR`).
+        """
         t = round(self.tick * self.period, 9)  # short decimals: 0.57, not 0.5700000000000001
         if not self.commands.empty():
             self._apply_commands()
         ref = self._ref_at(t)
-        problem: str | None = None
-        reading: Reading | None
-        io0 = time.perf_counter_ns()
-        try:
-            reading = self.driver.read()
-        except SensorFault as exc:
-            reading, problem = exc.reading, f"{exc.kind}: {exc}"
-        except PlantFault as exc:
-            reading, problem = None, f"{exc.kind}: {exc}"
-        io_ns = time.perf_counter_ns() - io0
+        reading, fault, read_ns = self._read()
         h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
-        if problem is None and reading is not None:
-            problem = self._check(reading, h)
-        u_cmd: float | None = None
-        u: float | None = None
-        diag: Any = {}
-        est: Estimate | None = None
-        compute_us = 0.0
-        if problem is None:
+        fault, u = self._check(reading, h, fault, t)
+        computed: Computed = (None, None, {}, None, 0.0)
+        if fault is None and self.interlocks.state is Interlock.OK:
             assert reading is not None
-            if self._bad_since is not None:
-                self._emit(
-                    "recovered",
-                    f"readings valid again after {self._bad_cycles} bad cycle(s)",
-                    cycles=self._bad_cycles,
-                )
-                self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
-                if self.interlock in ("hold", "fault"):
-                    self.interlock = "ok"
-            hmax = max(h)
-            if self.interlock == "overflow":
-                if hmax < s.high_limit - s.hysteresis and not int(reading.status) & _OVERFLOW:
-                    self.interlock = "ok"
-                    self._emit(
-                        "interlock",
-                        f"levels below {s.high_limit - s.hysteresis:.3f} m again: control resumes",
-                        state="ok",
-                    )
-            elif hmax >= s.high_limit or int(reading.status) & _OVERFLOW:
-                self.interlock = "overflow"
-                why = (
-                    f"level {hmax:.4f} m at or above the high limit {s.high_limit} m"
-                    if hmax >= s.high_limit
-                    else f"the plant's overflow switch is on (highest level read {hmax:.4f} m)"
-                )
-                self._emit("interlock", f"{why}: pump stopped", state="overflow", level=hmax)
-            if self.interlock == "ok":
-                c0 = time.perf_counter_ns()
-                cmd = self.controller.update(reading.h, ref)
-                compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
-                self.stats.compute.add(compute_us)
-                u_cmd = float(cmd.u)
-                u = clamp_command(u_cmd, self.params)
-                diag = dict(cmd.diagnostics)
-                est = self.controller.estimate()
-                self._last_u = u
-        else:
-            u, self.interlock = self._bad(problem, t)
-        io1 = time.perf_counter_ns()
+            computed = self._compute(reading, ref)
+            u = computed[1]
+        u, write_ns = self._write(u, fault is not None, t)
+        self._record(t, ref, reading, h, u, computed, read_ns, write_ns, lateness_us)
+
+    def _read(self) -> tuple[Reading | None, Fault | None, int]:
+        """The driver's read, timed (ns); a fault of the plant becomes the cycle's fault."""
+        r0 = time.perf_counter_ns()
+        try:
+            reading: Reading | None = self.driver.read()
+            fault = None
+        except SensorFault as exc:  # the rest of the sample is still logged
+            reading, fault = exc.reading, Fault(FaultKind.of(exc), str(exc))
+        except PlantFault as exc:
+            reading, fault = None, Fault(FaultKind.of(exc), str(exc))
+        return reading, fault, time.perf_counter_ns() - r0
+
+    def _check(
+        self, reading: Reading | None, h: list[Any], fault: Fault | None, t: float
+    ) -> tuple[Fault | None, float | None]:
+        """The interlocks (:meth:`Interlocks.check <daemon.interlocks.Interlocks.check>`): the
+        cycle's fault and the voltage a bad cycle applies (None: stop)."""
+        return self.interlocks.check(reading, h, fault, t)
+
+    @property
+    def interlock(self) -> Interlock:
+        """The interlock state in force."""
+        return self.interlocks.state
+
+    def _compute(self, reading: Reading, ref: Equilibrium) -> Computed:
+        """The controller's update (timed) and the clamp; a controller's error ends the run."""
+        c0 = time.perf_counter_ns()
+        cmd = self.controller.update(reading.h, ref)
+        compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
+        self.stats.compute.add(compute_us)
+        u_cmd = float(cmd.u)
+        u = clamp_command(u_cmd, self.params)
+        self.interlocks.last_u = u
+        return u_cmd, u, dict(cmd.diagnostics), self.controller.estimate(), compute_us
+
+    def _write(self, u: float | None, bad: bool, t: float) -> tuple[float | None, int]:
+        """The driver's write of ``u`` (a stop for None), timed (ns); a failed write books a
+        bad cycle (unless the cycle is ``bad`` already) and counts as a stopped pump. Returns
+        the voltage applied (None: stopped) and the time."""
+        w0 = time.perf_counter_ns()
         try:
             if u is None:
                 self.driver.stop()
             else:
                 self.driver.write(u)
         except PlantFault as exc:
-            if problem is None:
-                u, self.interlock = self._bad(f"{exc.kind}: write failed: {exc}", t)
+            if not bad:
+                self.interlocks.bad(Fault(FaultKind.of(exc), f"write failed: {exc}"), t)
             u = None
-        io_ns += time.perf_counter_ns() - io1
+        write_ns = time.perf_counter_ns() - w0
         self.controller.applied(u)
-        self._pump_stopped = u is None
         self._driver_events()
+        return u, write_ns
+
+    def _record(
+        self,
+        t: float,
+        ref: Equilibrium,
+        reading: Reading | None,
+        h: list[Any],
+        u: float | None,
+        computed: Computed,
+        read_ns: int,
+        write_ns: int,
+        lateness_us: float,
+    ) -> None:
+        """The step record to the recorder (a refused record is counted), then the run's
+        statistics and the snapshot."""
+        u_cmd, _, diag, est, compute_us = computed
         h_true = (
             reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         )
@@ -709,8 +496,10 @@ class ControlLoop:
             "u_cmd": u_cmd,
             "controller": self.controller.name,
             "compute_us": compute_us,
+            "read_us": (read_ns + 5) // 10 / 100,  # µs to 0.01, as round(x, 2) but faster
+            "write_us": (write_ns + 5) // 10 / 100,
             "lateness_us": round(lateness_us, 2),
-            "interlock": self.interlock,
+            "interlock": self.interlocks.state,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
             "h_est": None if est is None else est.h,
@@ -718,31 +507,42 @@ class ControlLoop:
             "h_target": None if est is None else est.h_target,
             "u_target": None if est is None else est.u_target,
         }
-        if not self._record(rec):
+        if not self._sink(rec):
             self.dropped_records += 1
             self.counters = self.counters._replace(dropped_records=self.dropped_records)
+        self._publish(rec, ref, read_ns, write_ns, lateness_us)
+
+    def _publish(
+        self, rec: dict[str, Any], ref: Equilibrium, read_ns: int, write_ns: int, lateness_us: float
+    ) -> None:
+        """Add the cycle to the run's statistics and swap in the new :class:`LoopSnapshot`."""
         stats = self.stats
         stats.lateness.add(lateness_us)
-        stats.io.add(io_ns / 1000.0)
+        stats.read.add(read_ns / 1000.0)
+        stats.write.add(write_ns / 1000.0)
+        stats.io.add((read_ns + write_ns) / 1000.0)
+        h, h_true, u = rec["h"], rec["h_true"], rec["u"]
         level_src = h_true if h_true is not None else h
         if None not in level_src:
             stats.tracking.add(level_src, ref.h, math.nan if u is None else u)
         self.k += 1
         self.snapshot = LoopSnapshot(
             self.k,
-            t,
+            rec["t"],
             h,
             h_true,
             u,
             ref,
             self.setpoint_spec,
             self.controller.name,
-            self.interlock,
+            self.interlocks.state,
             rec["lateness_us"],
-            compute_us,
+            rec["compute_us"],
             self.counters,
             self.spin_us,
             stats,
+            rec["read_us"],
+            rec["write_us"],
         )
 
     # ---------------------------------------------------------------- runners
@@ -750,12 +550,13 @@ class ControlLoop:
     def _done(self) -> bool:
         return (
             self._stop_reason is not None
-            or self._fatal is not None
+            or self.interlocks.fatal is not None
             or (self.end_tick is not None and self.tick >= self.end_tick)
         )
 
     def _overrun(self, t0_ns: int, end_ns: int) -> None:
-        """After a cycle: when it ended past the next deadline, skip the missed ticks keeping the phase."""
+        """After a cycle that ended past the next deadline: skip the missed ticks, keeping the
+        phase."""
         period_ns = round(self.period * 1e9)
         if end_ns > t0_ns + self.tick * period_ns:
             next_tick = (end_ns - t0_ns) // period_ns + 1
@@ -788,16 +589,26 @@ class ControlLoop:
         warning = sleeper.enter_thread(s.realtime_priority)
         if warning:
             log.warning(warning)
-        period_ns = round(self.period * 1e9)
-        return self._run(lambda: self._thread_ticks(sleeper, period_ns))
 
-    def _thread_ticks(self, sleeper: AbsoluteSleeper, period_ns: int) -> None:
+        def ticks() -> None:
+            for deadline in self._deadlines():
+                sleeper.sleep_until(deadline)
+                self._woke_ns = time.monotonic_ns()
+                self.spin_us = sleeper.spin_ns / 1000.0
+
+        return self._run(ticks)
+
+    def _deadlines(self) -> Iterator[int]:
+        """The real-time ticks: yields each cycle's deadline (monotonic ns) for the caller to
+        sleep to; the caller stamps ``_woke_ns`` as it wakes (before anything else, so that
+        the lateness is the wake-up's alone); then runs the cycle with its lateness and skips
+        the ticks an overrun missed."""
+        period_ns = round(self.period * 1e9)
         t0 = time.monotonic_ns() + period_ns
         while not self._done():
             deadline = t0 + self.tick * period_ns
-            sleeper.sleep_until(deadline)
-            self.cycle((time.monotonic_ns() - deadline) / 1000.0)
-            self.spin_us = sleeper.spin_ns / 1000.0
+            yield deadline
+            self.cycle((self._woke_ns - deadline) / 1000.0)
             self.tick += 1
             self._overrun(t0, time.monotonic_ns())
 
@@ -813,29 +624,28 @@ class ControlLoop:
 
     async def run_asyncio(self) -> RunResult:
         """Real time on the event loop with ``asyncio.sleep`` to each deadline (the naive tick)."""
-        period_ns = round(self.period * 1e9)
         policy = os.sched_getscheduler(0), os.sched_getparam(0)
-        warning = AbsoluteSleeper(0).enter_thread(
-            self.settings.realtime_priority
-        )  # the same chance as the thread
+        # the same chance as the thread
+        warning = AbsoluteSleeper(0).enter_thread(self.settings.realtime_priority)
         if warning:
             log.warning(warning)
-        t0 = time.monotonic_ns() + period_ns
-        wall0 = time.perf_counter()
-        self._cpu0 = time.process_time()
+        wall0 = self._start_clock()
+        error: BaseException | None = None
         try:
             self._begin()
-            while not self._done():
-                deadline = t0 + self.tick * period_ns
+            for deadline in self._deadlines():
                 await asyncio.sleep(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
-                self.cycle((time.monotonic_ns() - deadline) / 1000.0)
-                self.tick += 1
-                self._overrun(t0, time.monotonic_ns())
+                self._woke_ns = time.monotonic_ns()
         except BaseException as exc:
-            return self._end(exc, wall0)
+            error = exc
         finally:
             os.sched_setscheduler(0, *policy)
-        return self._end(None, wall0)
+        return self._end(error, wall0)
+
+    def _start_clock(self) -> float:
+        """Start the run's wall and CPU clocks; returns the wall clock's start."""
+        self._cpu0 = time.process_time()
+        return time.perf_counter()
 
     def _begin(self) -> None:
         self.controller.bind_events(self._emit)
@@ -850,14 +660,14 @@ class ControlLoop:
         )
 
     def _run(self, ticks: Callable[[], None]) -> RunResult:
-        wall0 = time.perf_counter()
-        self._cpu0 = time.process_time()
+        wall0 = self._start_clock()
+        error: BaseException | None = None
         try:
             self._begin()
             ticks()
         except BaseException as exc:
-            return self._end(exc, wall0)
-        return self._end(None, wall0)
+            error = exc
+        return self._end(error, wall0)
 
     def _end(self, error: BaseException | None, wall0: float) -> RunResult:
         """Stop the pump, log the stop and build the result."""
@@ -871,8 +681,8 @@ class ControlLoop:
             code, reason = EXIT_ERROR, f"error: {type(error).__name__}: {error}"
             log.error("control loop failed", exc_info=error)
             self._emit("fault", reason, problem="error")
-        elif self._fatal is not None:
-            code, reason = EXIT_FAULT, self._fatal
+        elif self.interlocks.fatal is not None:
+            code, reason = EXIT_FAULT, self.interlocks.fatal
             self._emit("fault", reason, problem="timeout")
         elif self._stop_reason is not None:
             code, reason = EXIT_OK, self._stop_reason
@@ -900,12 +710,15 @@ class ControlLoop:
             plant_s=self.tick * self.period,
             cpu_s=time.process_time() - self._cpu0,
             io=self.stats.io.summary("io_us"),
+            read=self.stats.read.summary("read_us"),
+            write=self.stats.write.summary("write_us"),
             spin_us=self.spin_us,
         )
 
 
-def start_thread(loop: ControlLoop, done: Callable[[RunResult], None]) -> threading.Thread:
-    """Run ``loop`` (real time or fast, per its settings) in a dedicated thread; ``done(result)`` at the end."""
+def start_thread(loop: ControlLoop, done: Callable[[RunResult], object]) -> threading.Thread:
+    """Run ``loop`` (real time or fast, per its settings) in a dedicated thread; then call
+    ``done(result)``."""
 
     def main() -> None:
         done(loop.run_fast() if loop.settings.fast else loop.run_thread())

@@ -359,6 +359,7 @@ class Service:
             "dropped_records": rec.dropped,
             "log": str(rec.path),
             "recorder": rec.health(),
+            **loop.stats.stage_percentiles(),
         }
         if snap is None:  # before the first cycle
             return {**out, **_status_before_first_cycle(loop)}
@@ -685,6 +686,7 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
     m = result.metrics
     speed = result.plant_s / result.wall_s if result.wall_s > 0 else float("nan")
     lat, comp = result.lateness, result.compute
+    rd, wr = result.read or {}, result.write or {}
     spin = "-" if result.spin_us is None else f"{result.spin_us:.0f} µs"
     lost = f" ({recorder.lost} lost to write errors)" if recorder.lost else ""
     lines = [
@@ -703,6 +705,10 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
         f"compute p50 {_fmt(comp['compute_us_p50'], '.0f')} µs "
         f"p99 {_fmt(comp['compute_us_p99'], '.0f')} µs; spin {spin}; "
         f"dropped records {recorder.dropped}{lost}",
+        f"  driver read p50 {_fmt(rd.get('read_us_p50'), '.0f')} µs "
+        f"p99 {_fmt(rd.get('read_us_p99'), '.0f')} µs; "
+        f"write p50 {_fmt(wr.get('write_us_p50'), '.0f')} µs "
+        f"p99 {_fmt(wr.get('write_us_p99'), '.0f')} µs",
         f"  log: {', '.join(str(p) for p in recorder.files) or '-'}",
     ]
     return "\n".join(lines)
