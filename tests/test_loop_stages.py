@@ -70,12 +70,14 @@ def _brute_percentile(values: list[float], q: float) -> float:
     return ordered[max(1, math.ceil(q / 100.0 * len(ordered))) - 1]
 
 
-def _within_bin(histogram_value: float, exact: float) -> bool:
-    """A histogram's percentile is the lower edge of the bin holding the exact value: at most
-    one bin (1 µs, or 1/256 of the value above 512 µs) below it. The record's values are
-    rounded to 0.01 µs."""
+def _within_bin(histogram_value: float, exact: float, top: float) -> bool:
+    """A histogram's percentile is the lower edge of the bin holding the exact value (at most
+    one bin, 1 µs or 1/256 of the value above 512 µs, below it), or the exact maximum ``top``
+    when that bin is the last one. The record's values are rounded to 0.01 µs."""
     width = max(1.0, exact / 256.0)
-    return exact - width - 0.01 <= histogram_value <= exact + 0.01
+    if exact - width - 0.01 <= histogram_value <= exact + 0.01:
+        return True
+    return abs(histogram_value - top) <= 0.01 and top - exact <= width
 
 
 def test_read_compute_and_write_are_timed_apart(fmu_path: Path) -> None:
@@ -101,14 +103,14 @@ def test_read_compute_and_write_are_timed_apart(fmu_path: Path) -> None:
         values = [s[name] for s in steps]
         assert hist.total_us == pytest.approx(sum(values), abs=0.01 * len(values))
         for q in (50, 99):
-            assert _within_bin(hist.percentile(q), _brute_percentile(values, q)), (name, q)
+            exact = _brute_percentile(values, q)
+            assert _within_bin(hist.percentile(q), exact, max(values)), (name, q)
     both = [s["read_us"] + s["write_us"] for s in steps]
     assert stats.io.total_us == pytest.approx(sum(both), abs=0.02 * len(both))
     # ... and the run's result, the status reply and the snapshot report them
     assert result.read is not None and result.write is not None
-    assert _within_bin(
-        result.read["read_us_p50"], _brute_percentile([s["read_us"] for s in steps], 50)
-    )
+    reads = [s["read_us"] for s in steps]
+    assert _within_bin(result.read["read_us_p50"], _brute_percentile(reads, 50), max(reads))
     assert result.write["write_us_max"] == pytest.approx(
         max(s["write_us"] for s in steps), abs=0.01
     )

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import socket
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -70,6 +71,10 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
     )
     seen: list[LoopSnapshot] = []
     th = threading.Thread(target=cl.run_fast)
+    # the fast loop holds the interpreter lock through its FMU calls: hand it over often, so
+    # that this reader sees many steps
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(2e-5)
     th.start()
     try:
         while th.is_alive():
@@ -79,6 +84,7 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
             time.sleep(0)
     finally:
         th.join()
+        sys.setswitchinterval(interval)
         drv.close()
     seen.append(cl.snapshot)  # type: ignore[arg-type]
     assert len(seen) > 10 and seen[-1].k == len(sink.steps) == 1000
