@@ -67,6 +67,8 @@ _COMPRESSION = {
     "lz4": CompressionType.LZ4,
     "none": CompressionType.NONE,
 }
+#: the queue's length when the caller waits for room (``when_full = "wait"``, fast mode)
+WAIT_QUEUE_SIZE = 512
 #: longest sleep of the writer thread when the queue is empty (s)
 _POLL_S = 0.02
 #: records written before the writer lets the loop thread have the interpreter lock again
@@ -81,14 +83,15 @@ class RecorderSettings:
 
     Attributes:
         dir: folder of the log files (created if missing), default ``logs``.
-        queue_size: records the queue holds before it drops (default 8192: 80 s at 100 Hz).
+        queue_size: records the queue holds before it drops (default 8192: 80 s at 100 Hz);
+            with ``when_full = "wait"`` at most ``WAIT_QUEUE_SIZE``.
         flush_interval_s: a chunk is closed and written at least this often (s), at most 1.0,
             default 0.5: the bound on what a crash loses.
         rotate_bytes: start a new file once the current one reaches this size (0: never).
         rotate_s: start a new file once the current one is this old (s, 0: never), default
-            3600. The MCAP writer keeps one index entry per chunk in memory until the file
+            600. The MCAP writer keeps one index entry per chunk in memory until the file
             is finished (for the file's summary), and a chunk is closed every
-            ``flush_interval_s``: a file per hour bounds that memory in a service that
+            ``flush_interval_s``: a new file every ten minutes bounds that memory in a service that
             runs for months.
         compression: chunk compression, ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
         chunk_size: a chunk is also closed when it reaches this many bytes (default 256 KiB).
@@ -105,7 +108,7 @@ class RecorderSettings:
     queue_size: int = 8192
     flush_interval_s: float = 0.5
     rotate_bytes: int = 0
-    rotate_s: float = 3600.0
+    rotate_s: float = 600.0
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     chunk_size: int = 256 * 1024
     when_full: Literal["drop", "wait"] = "drop"
@@ -336,8 +339,12 @@ class Recorder:
         self.settings = settings
         self._metadata = dict(metadata)
         self._queue: deque[tuple[int, Any, int]] = deque()
-        self._size = settings.queue_size
         self._wait = settings.when_full == "wait"
+        # A caller that waits for room gains nothing from a long queue (it is held back to
+        # the writer's pace either way), and each queued record holds memory: keep it short.
+        self._size = (
+            min(settings.queue_size, WAIT_QUEUE_SIZE) if self._wait else settings.queue_size
+        )
         self._thread: threading.Thread | None = None
         self._closing = False
         self._running = False
