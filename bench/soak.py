@@ -121,12 +121,15 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         t0 = time.monotonic()
         total = args.hours * 3600.0
         samples: list[tuple[float, int]] = []
-        changes, next_change, n = 0, args.setpoint_every_s, 1
+        changes, changes_failed, next_change, n = 0, 0, args.setpoint_every_s, 1
         while (now := time.monotonic() - t0) < total:
             samples.append((now, rss_bytes(proc.pid)))
             if now >= next_change:
-                reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
-                changes += bool(reply.get("ok"))
+                try:
+                    reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
+                    changes += bool(reply.get("ok"))
+                except ClientError:  # a slow reply is a result of the soak, not its end
+                    changes_failed += 1
                 n, next_change = n + 1, next_change + args.setpoint_every_s
             time.sleep(min(args.sample_s, max(0.05, total - now)))
         samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
@@ -161,6 +164,7 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "dropped_records": ev["dropped_records"],
         "status_dropped_records": final_status.get("dropped_records"),
         "setpoint_changes": changes,
+        "setpoint_changes_failed": changes_failed,
         "status_replies": requests[0],
         "status_rate_limited": requests[1],
         "status_failed": requests[2],
