@@ -69,6 +69,8 @@ _COMPRESSION = {
     "lz4": CompressionType.LZ4,
     "none": CompressionType.NONE,
 }
+#: the queue's length when the caller waits for room (``when_full = "wait"``, fast mode)
+WAIT_QUEUE_SIZE = 512
 #: longest sleep of the writer thread when the queue is empty (s)
 _POLL_S = 0.02
 #: records written before the writer lets the loop thread have the interpreter lock again
@@ -83,8 +85,8 @@ class RecorderSettings(Section):
     key below).
 
     ``rotate_s`` bounds memory: the MCAP writer keeps one index entry per chunk until the file
-    is finished, and a chunk is closed every ``flush_interval_s``, so a file per hour bounds
-    that memory in a service that runs for months.
+    is finished, and a chunk is closed every ``flush_interval_s``, so a new file every ten
+    minutes bounds that memory in a service that runs for months.
     """
 
     SECTION = "recorder"
@@ -96,7 +98,8 @@ class RecorderSettings(Section):
         8192,
         lo=1,
         allowed="a whole number >= 1",
-        doc="records queued before the recorder drops (and counts) them",
+        doc="records queued before the recorder drops (and counts) them; with "
+        'when_full = "wait" (fast mode) at most 512: the caller waits anyway',
     )
     flush_interval_s: float = setting(
         0.5,
@@ -114,7 +117,7 @@ class RecorderSettings(Section):
         doc="start a new file at this size (0 = never); SIGHUP rotates too",
     )
     rotate_s: float = setting(
-        3600.0,
+        600.0,
         lo=0.0,
         unit="s",
         allowed="0 (off) or an age in seconds > 0",
@@ -323,8 +326,12 @@ class Recorder:
         self.settings = settings
         self._metadata = dict(metadata)
         self._queue: deque[tuple[int, Any, int]] = deque()
-        self._size = settings.queue_size
         self._wait = settings.when_full == "wait"
+        # A caller that waits for room gains nothing from a long queue (it is held back to
+        # the writer's pace either way), and each queued record holds memory: keep it short.
+        self._size = (
+            min(settings.queue_size, WAIT_QUEUE_SIZE) if self._wait else settings.queue_size
+        )
         self._thread: threading.Thread | None = None
         self._closing = False
         self._running = False
