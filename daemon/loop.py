@@ -142,6 +142,16 @@ class LoopSettings(Section):
         "default); needs CAP_SYS_NICE, which deploy/tankd.service grants; without it: a "
         "warning, normal scheduler",
     )
+    threads_priority: int = setting(
+        -1,
+        lo=-1,
+        hi=98,
+        allowed="-1 (one below loop.realtime_priority), 0 (normal scheduler) or 1..98, below "
+        "loop.realtime_priority",
+        doc="SCHED_FIFO priority of the daemon's other threads in real time (event loop, "
+        "recorder, listeners: holders of the interpreter lock the loop needs, see daemon.rt); "
+        "-1 = realtime_priority - 1, 0 = normal scheduler",
+    )
     switch_interval_us: float = setting(
         200.0,
         lo=10,
@@ -189,8 +199,21 @@ class LoopSettings(Section):
         "sensor may legitimately repeat)",
     )
 
+    @property
+    def others_priority(self) -> int:
+        """The SCHED_FIFO priority of the daemon's other threads (0: normal scheduler)."""
+        if self.threads_priority == -1:
+            return max(0, self.realtime_priority - 1)
+        return self.threads_priority
+
     def validate(self) -> None:
         """The bounds that depend on the period, the high limit and the level range."""
+        check(
+            self.threads_priority <= 0 or self.threads_priority < self.realtime_priority,
+            "loop.threads_priority",
+            self.threads_priority,
+            "below loop.realtime_priority (the loop thread must preempt them), or -1 or 0",
+        )
         check(
             self.spin_us == -1.0 or 0.0 <= self.spin_us <= self.period * 1e6,
             "loop.spin_us",

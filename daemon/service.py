@@ -40,9 +40,11 @@ import signal
 import socket
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from daemon import rt
 from daemon.client import MAX_REQUEST_BYTES
 from daemon.config import ConfigError
 from daemon.control.base import Controller, design_hash
@@ -160,6 +162,7 @@ class Service:
         self._aio: asyncio.AbstractEventLoop | None = None
         self._driver_open = False
         self._switch_interval: float | None = None  # Python's, while the run sets its own
+        self._scheduling: rt.Scheduling | None = None  # this thread's, while the run sets its own
         self._done: asyncio.Future[RunResult] | None = None  # the loop's result
         self._tasks: list[asyncio.Task[Any]] = []  # watchdog and status line
         self._server: asyncio.AbstractServer | None = None
@@ -531,6 +534,24 @@ class Service:
         if not isinstance(exc, ConfigError):
             log.error("the run failed in state %s: %s; undoing the steps done", self.state, exc)
 
+    def _enter_threads_priority(self) -> None:
+        """Real time: this thread, and so every thread started from it (recorder, listeners,
+        the loop before it raises itself), at ``loop.threads_priority`` (:mod:`daemon.rt`)."""
+        priority = self.settings.loop.others_priority
+        if self.settings.loop.fast or not priority:
+            return
+        self._scheduling = rt.current()
+        warning = rt.fifo(priority)
+        if warning:
+            log.warning("loop.threads_priority: %s", warning)
+            self._scheduling = None
+            return
+        # work handed to the event loop's executor (designs for a new set point) is long:
+        # it runs on the normal scheduler, so that it cannot hold a core from the host
+        asyncio.get_running_loop().set_default_executor(
+            ThreadPoolExecutor(thread_name_prefix="tankd-work", initializer=rt.ordinary)
+        )
+
     def _configure(self) -> None:
         """UNCONFIGURED -> INACTIVE: the driver told the period and the time base and opened,
         the loop built (the controller was prepared by :func:`build`)."""
@@ -541,6 +562,7 @@ class Service:
             # a thread waiting for the GIL gets it within this bound instead of Python's 5 ms
             self._switch_interval = sys.getswitchinterval()
             sys.setswitchinterval(s.loop.switch_interval_us / 1e6)
+        self._enter_threads_priority()
         self.driver.open()
         self._driver_open = True
         self.loop = ControlLoop(
@@ -637,6 +659,9 @@ class Service:
         if self._switch_interval is not None:
             sys.setswitchinterval(self._switch_interval)
             self._switch_interval = None
+        if self._scheduling is not None:
+            self._scheduling.restore()
+            self._scheduling = None
         self.notifier.close()
         self.state = Lifecycle.UNCONFIGURED
 

@@ -1,0 +1,58 @@
+"""Real-time scheduling of the daemon's threads: the loop's, and the others' below it.
+
+The loop thread runs at SCHED_FIFO ``loop.realtime_priority``, but its Python needs the
+interpreter lock, and the daemon's other Python threads take that lock too: the event loop
+answering clients, the recorder's writer handing each message to the MCAP file and to the
+live view. An ordinary (SCHED_OTHER) thread that holds the lock can be preempted by any
+process of the host for a whole time slice, and the loop then waits for the lock that long,
+whatever its own priority. At SCHED_FIFO just below the loop (``loop.threads_priority``),
+such a holder is preempted only by the loop and by other real-time work: it runs on, drops
+the lock within the switch interval, and the loop goes on.
+
+The service puts its own (main) thread there before it starts the recorder, the listeners
+and the loop, so that every thread it starts inherits the policy (POSIX threads inherit
+their creator's scheduling by default), and restores it when the run ends. Threads that do
+long computations (a re-design on the estimated model) drop back to ordinary scheduling
+with :func:`ordinary`, so that they cannot take a core from the rest of the host.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+__all__ = ["Scheduling", "current", "fifo", "ordinary"]
+
+
+@dataclass(frozen=True)
+class Scheduling:
+    """A thread's scheduling policy and priority, to restore later."""
+
+    policy: int
+    priority: int
+
+    def restore(self) -> None:
+        """Give the calling thread this policy again."""
+        os.sched_setscheduler(0, self.policy, os.sched_param(self.priority))
+
+
+def current() -> Scheduling:
+    """The calling thread's scheduling."""
+    return Scheduling(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+
+
+def fifo(priority: int) -> str | None:
+    """Put the calling thread at SCHED_FIFO ``priority``; a warning text if not granted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return (
+            f"SCHED_FIFO priority {priority} not granted ({exc}); running with the normal scheduler"
+        )
+    return None
+
+
+def ordinary() -> None:
+    """Put the calling thread back on the ordinary scheduler (a no-op where it already is)."""
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
