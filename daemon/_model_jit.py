@@ -1,7 +1,9 @@
-"""Compiled (numba) evaluation of the plant model: the backend of :func:`daemon.model.rhs` and ``step``.
+"""Compiled (numba) evaluation of the plant model: the backend of :func:`daemon.model.rhs` and
+``step``.
 
 The physics is not written again here: the expression functions of :mod:`daemon.model`
-(``_inflow``, ``_outflow``, ``_section``, ``_balance``, ``_derivatives``) are compiled as they are, with
+(``_inflow``, ``_outflow``, ``_section``, ``_balance``, ``_derivatives``) are compiled as they are,
+with
 scalar math operations in place of numpy's and the parameters packed into a named tuple
 with the same attribute names as :class:`~daemon.model.PlantParams`. What this module adds
 is the scalar form of the saturation (a full tank cannot rise, an empty one cannot fall)
@@ -22,6 +24,7 @@ from __future__ import annotations
 import functools
 import math
 import types
+import typing
 from typing import Any, NamedTuple
 
 import numba
@@ -30,8 +33,18 @@ from numpy.typing import NDArray
 
 from daemon import model as _m
 from daemon._jitcache import ENABLED as JIT_CACHE
+from daemon._layout import Layout
 
-__all__ = ["pack", "rates_batch", "step_batch", "step_point", "rates_point"]
+__all__ = [
+    "PP",
+    "N_PACKED",
+    "pack",
+    "params_tuple",
+    "rates_batch",
+    "step_batch",
+    "step_point",
+    "rates_point",
+]
 
 
 class _JitParams(NamedTuple):
@@ -75,16 +88,25 @@ _inflow, _outflow, _section, _balance = (
     _compiled[n] for n in ("_inflow", "_outflow", "_section", "_balance")
 )
 
-#: number of floats in a packed parameter vector (see :func:`pack`)
-N_PACKED = 15
+
+def _field_size(hint: Any) -> int:
+    """Entries of one parameter: 1 for a number, the length of a tuple of numbers."""
+    return len(typing.get_args(hint)) if typing.get_origin(hint) is tuple else 1
+
+
+#: layout of a packed parameter vector (:func:`pack`): the fields of :class:`_JitParams`, in
+#: their order, with their sizes; the one declaration that the offsets below come from
+PP = Layout(*((n, _field_size(t)) for n, t in typing.get_type_hints(_JitParams).items()))
+#: number of floats in a packed parameter vector
+N_PACKED = PP.size
+PP_HMAX, PP_A, PP_B, PP_C, PP_W, PP_R = (PP[n] for n in ("hmax", "a", "b", "c", "w", "R"))
+PP_ALPHA, PP_CS, PP_KQ, PP_U0 = (PP[n] for n in ("alpha", "C", "kq", "u0"))
+PP_BETA3_FLOOR = PP["beta3_floor_level"]
 
 
 @functools.lru_cache(maxsize=64)
 def _pack_cached(p: _m.PlantParams) -> NDArray[np.float64]:
-    out = np.array(
-        [p.hmax, p.a, p.b, p.c, p.w, p.R, *p.alpha, *p.C, p.kq, p.u0, p.beta3_floor_level],
-        dtype=np.float64,
-    )
+    out = PP.pack({name: getattr(p, name) for name in PP.names})
     out.setflags(write=False)
     return out
 
@@ -94,21 +116,33 @@ def pack(p: _m.PlantParams) -> NDArray[np.float64]:
     return _pack_cached(p)
 
 
+def params_tuple(pp: NDArray[np.float64]) -> _JitParams:
+    """The parameter tuple of :func:`pack`'s vector, built in Python by field name.
+
+    The block kernels of the certificate take it as a compile-time constant.
+    """
+    values: dict[str, Any] = {
+        n: tuple(float(x) for x in v) if len(v) > 1 else float(v[0])
+        for n, v in PP.unpack(pp).items()
+    }
+    return _JitParams(**values)
+
+
 @numba.njit(inline="always")
 def unpack(pp: NDArray[np.float64]) -> _JitParams:
     """Rebuild the parameter tuple inside compiled code from :func:`pack`'s vector."""
     return _JitParams(
-        pp[0],
-        pp[1],
-        pp[2],
-        pp[3],
-        pp[4],
-        pp[5],
-        (pp[6], pp[7], pp[8]),
-        (pp[9], pp[10], pp[11]),
-        pp[12],
-        pp[13],
-        pp[14],
+        pp[PP_HMAX],
+        pp[PP_A],
+        pp[PP_B],
+        pp[PP_C],
+        pp[PP_W],
+        pp[PP_R],
+        (pp[PP_ALPHA], pp[PP_ALPHA + 1], pp[PP_ALPHA + 2]),
+        (pp[PP_CS], pp[PP_CS + 1], pp[PP_CS + 2]),
+        pp[PP_KQ],
+        pp[PP_U0],
+        pp[PP_BETA3_FLOOR],
     )
 
 
@@ -141,7 +175,9 @@ def _clip(x: float, hmax: float) -> float:
 def step_point(
     h1: float, h2: float, h3: float, u: float, dt: float, substeps: int, pt: _JitParams
 ) -> tuple[float, float, float]:
-    """RK4 over ``dt`` with ``substeps`` sub-steps and clipping to [0, hmax] after each (see ``model.step``)."""
+    """RK4 over ``dt`` with ``substeps`` sub-steps and clipping to [0, hmax] after each (see
+    ``model.step``).
+    """
     hs = dt / substeps
     half = 0.5 * hs
     sixth = hs / 6.0

@@ -10,12 +10,15 @@ stage, feasible``.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
-from daemon._model_jit import step_point, unpack
+from daemon._layout import Layout, LayoutError
+from daemon._model_jit import N_PACKED, PP_HMAX, step_point, unpack
 
 __all__ = [
     "prune_structured",
@@ -25,6 +28,9 @@ __all__ = [
     "pack_point",
     "pack_fx",
     "OUT_COLUMNS",
+    "FX",
+    "IX",
+    "SolveArgs",
 ]
 
 OUT_COLUMNS = (
@@ -44,9 +50,11 @@ OUT_COLUMNS = (
 def prune_structured(
     p: NDArray[np.float64], r: NDArray[np.float64], eps: float, scale: float
 ) -> NDArray[np.int64]:
-    """Greedy relaxed pruning of matrices sharing their state block (positions kept, in visiting order).
+    """Greedy relaxed pruning of matrices sharing their state block (positions kept, in visiting
+    order).
 
-    Candidate j is ε-redundant w.r.t. kept i iff ``ε + δr ≥ 0`` and ``ε (ε + δr) ≥ s² ‖p_j - p_i‖²``.
+    Candidate j is ε-redundant w.r.t. kept i iff ``ε + δr ≥ 0`` and ``ε (ε + δr) ≥ s² ‖p_j -
+    p_i‖²``.
     """
     n = r.shape[0]
     kept = np.empty(n, dtype=np.int64)
@@ -70,42 +78,73 @@ def prune_structured(
     return kept[:nk]
 
 
-#: layout of the packed float vector ``fx`` of :func:`solve` (offsets into it)
-(
-    FX_HEQ,
-    FX_UEQ,
-    FX_Q,
-    FX_R,
-    FX_P,
-    FX_AD,
-    FX_BD,
-    FX_DELTA,
-    FX_HI,
-    FX_UMIN,
-    FX_UMAX,
-    FX_SLACK,
-    FX_PP,
-) = (
-    0,
-    3,
-    4,
-    13,
-    14,
-    23,
-    32,
-    35,
-    36,
-    37,
-    38,
-    39,
-    40,
+#: layout of the packed float vector ``fx`` of one design (:func:`pack_fx`): the set point
+#: ``heq`` and ``ueq``, the weights ``Q`` (3x3, row-major) and ``R``, the terminal ``P``
+#: (3x3), the linear model ``Ad`` (3x3) and ``Bd``, the step Δ, the level limit ``hi``,
+#: the input range, the skip's ``slack`` and the plant parameters ``pp``
+#: (:data:`daemon._model_jit.PP`)
+FX = Layout(
+    ("heq", 3),
+    ("ueq", 1),
+    ("Q", 9),
+    ("R", 1),
+    ("P", 9),
+    ("Ad", 9),
+    ("Bd", 3),
+    ("delta", 1),
+    ("hi", 1),
+    ("umin", 1),
+    ("umax", 1),
+    ("slack", 1),
+    ("pp", N_PACKED),
 )
-#: layout of the packed int vector ``ix``: regions per axis, RK4 substeps, linear?, constrained?
-IX_NAXIS, IX_SUBSTEPS, IX_LINEAR, IX_CONSTRAINED = 0, 1, 2, 3  # IX_NAXIS: regions per axis
-#: then: number of candidates, of stage-2 offsets, of region pointers; region of the current
-#: state (1, the paper's literal ADP-3) or of each prediction (0); header length. After the
-#: header: the candidates' visiting order (by |v - u_eq|), the region pointers, the column map
-IX_NC, IX_NW, IX_NPTR, IX_REGION_CURRENT, IX_HEADER = 4, 5, 6, 7, 8
+FX_HEQ, FX_UEQ, FX_Q, FX_R, FX_P = (FX[n] for n in ("heq", "ueq", "Q", "R", "P"))
+FX_AD, FX_BD, FX_DELTA, FX_HI = (FX[n] for n in ("Ad", "Bd", "delta", "hi"))
+FX_UMIN, FX_UMAX, FX_SLACK, FX_PP = (FX[n] for n in ("umin", "umax", "slack", "pp"))
+FX_Q_END, FX_P_END = FX.span("Q").stop, FX.span("P").stop
+#: the plant's level limit inside ``fx`` (the first entry of its parameters)
+FX_HMAX = FX_PP + PP_HMAX
+#: the header of the packed int vector ``ix`` of :func:`pack`: regions per axis, RK4
+#: substeps, linear?, constrained?, the number of candidates, of stage-2 offsets and of
+#: region pointers, and whether the region is that of the current state (1, the paper's
+#: literal ADP-3) or of each prediction (0). After the header: the candidates' visiting
+#: order (by |v - u_eq|), the region pointers, the column map
+IX = Layout(
+    ("naxis", 1),
+    ("substeps", 1),
+    ("linear", 1),
+    ("constrained", 1),
+    ("nc", 1),
+    ("nw", 1),
+    ("nptr", 1),
+    ("region_current", 1),
+)
+IX_NAXIS, IX_SUBSTEPS, IX_LINEAR, IX_CONSTRAINED = (
+    IX[n] for n in ("naxis", "substeps", "linear", "constrained")
+)
+IX_NC, IX_NW, IX_NPTR, IX_REGION_CURRENT = (IX[n] for n in ("nc", "nw", "nptr", "region_current"))
+#: header length of ``ix``
+IX_HEADER = IX.size
+#: the packed float vector ``fv`` of :func:`pack`: ``fx``, then the candidates, then the
+#: stage-2 offsets (their counts in ``ix``)
+FX_SIZE = FV_CAND = FX.size
+
+
+class SolveArgs(NamedTuple):
+    """The arrays of one controller that :func:`_solve_state` reads, by name.
+
+    Unpacked inside compiled code from the vectors of :func:`pack` (:func:`_unpack_args`).
+    """
+
+    cand: NDArray[np.float64]  # candidate inputs (V)
+    order: NDArray[np.int64]  # visiting order of the candidates (by |v - u_eq|)
+    offsets: NDArray[np.float64]  # stage-2 offsets (V), empty without stage 2
+    fx: NDArray[np.float64]  # the design's numbers, layout :data:`FX`
+    ix: NDArray[np.int64]  # header :data:`IX`, then order, region pointers, column map
+    pt: NDArray[np.float64]  # p_i^T of every matrix, shape (3, total)
+    r: NDArray[np.float64]  # r_i of every matrix
+    reg_ptr: NDArray[np.int64]  # region g owns columns reg_ptr[g]:reg_ptr[g+1]
+    gidx: NDArray[np.int64]  # column -> the design's matrix index
 
 
 def pack_fx(
@@ -123,24 +162,15 @@ def pack_fx(
     slack: float,
     pp: NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """Pack the fixed float data of one design into one vector (fewer arguments: cheaper calls).
+    """Pack the fixed float data of one design into one vector, layout :data:`FX`.
 
+    One vector instead of thirteen arguments: each dispatched argument costs time.
     ``slack``: how far a candidate's lower bound ``L(x, v)`` must pass the best cost before
     the step skips it (:meth:`~daemon.control.design.Design.rounding_slack`; ``inf``: never).
     """
-    return np.concatenate(
-        [
-            heq,
-            [ueq],
-            Q.reshape(-1),
-            [R],
-            P.reshape(-1),
-            Ad.reshape(-1),
-            Bd,
-            [delta, hi, umin, umax, slack],
-            pp,
-        ]
-    ).astype(np.float64)
+    values = dict(heq=heq, ueq=ueq, Q=Q, R=R, P=P, Ad=Ad, Bd=Bd, delta=delta, hi=hi)
+    values.update(umin=umin, umax=umax, slack=slack, pp=pp)
+    return FX.pack(values)
 
 
 @numba.njit(inline="always")
@@ -148,31 +178,41 @@ def _predict(
     h0: float, h1: float, h2: float, v: float, fx: NDArray[np.float64], linear: bool, substeps: int
 ) -> tuple[float, float, float]:
     if linear:
-        x0, x1, x2 = h0 - fx[0], h1 - fx[1], h2 - fx[2]
+        e0, e1, e2 = fx[FX_HEQ], fx[FX_HEQ + 1], fx[FX_HEQ + 2]
+        x0, x1, x2 = h0 - e0, h1 - e1, h2 - e2
         dv = v - fx[FX_UEQ]
         A = fx[FX_AD:]
         B = fx[FX_BD:]
         return (
-            fx[0] + A[0] * x0 + A[1] * x1 + A[2] * x2 + B[0] * dv,
-            fx[1] + A[3] * x0 + A[4] * x1 + A[5] * x2 + B[1] * dv,
-            fx[2] + A[6] * x0 + A[7] * x1 + A[8] * x2 + B[2] * dv,
+            e0 + A[0] * x0 + A[1] * x1 + A[2] * x2 + B[0] * dv,
+            e1 + A[3] * x0 + A[4] * x1 + A[5] * x2 + B[1] * dv,
+            e2 + A[6] * x0 + A[7] * x1 + A[8] * x2 + B[2] * dv,
         )
     return step_point(h0, h1, h2, v, fx[FX_DELTA], substeps, unpack(fx[FX_PP:]))
 
 
 @numba.njit(inline="always")
 def _design(fx: NDArray[np.float64]) -> tuple:
-    """The design's numbers from ``fx``: ``Q`` (flat 3x3), ``R``, ``P`` (flat 3x3), u_eq, u_min, u_max, hmax, Δ."""
+    """The design's numbers from ``fx``.
+
+    ``Q`` (flat 3x3), ``R``, ``P`` (flat 3x3), u_eq, u_min, u_max, hmax, Δ.
+    """
     return (
-        fx[FX_Q:FX_R],
+        fx[FX_Q:FX_Q_END],
         fx[FX_R],
-        fx[FX_P:FX_AD],
+        fx[FX_P:FX_P_END],
         fx[FX_UEQ],
         fx[FX_UMIN],
         fx[FX_UMAX],
-        fx[FX_PP],
+        fx[FX_HMAX],
         fx[FX_DELTA],
     )
+
+
+@numba.njit(inline="always")
+def _heq(fx: NDArray[np.float64]) -> tuple[float, float, float]:
+    """The set point's levels from ``fx``."""
+    return fx[FX_HEQ], fx[FX_HEQ + 1], fx[FX_HEQ + 2]
 
 
 @numba.njit(inline="always")
@@ -205,7 +245,9 @@ def _cost(
     x2: float,
     vhat: float,
 ) -> float:
-    """``L(x, v) + V̂(x₊)``: stage cost ``L0 + R dv²`` (``L0 = xᵀQx``), then ``x₊ᵀPx₊`` plus the affine part ``vhat``."""
+    """``L(x, v) + V̂(x₊)``: stage cost ``L0 + R dv²`` (``L0 = xᵀQx``), then ``x₊ᵀPx₊`` plus the
+    affine part ``vhat``.
+    """
     return L0 + R * dv * dv + _quad(P, x0, x1, x2) + vhat
 
 
@@ -219,7 +261,10 @@ def _affine_min(
     x1: float,
     x2: float,
 ) -> float:
-    """``min_t 2 (p_t · x) + r_t`` over ``t`` in [lo, hi) (columns of ``pt``, shape (3, n)): SIMD."""
+    """``min_t 2 (p_t · x) + r_t`` over ``t`` in [lo, hi) (columns of ``pt``, shape (3, n)).
+
+    Written for SIMD: fast-math lets the compiler vectorise the minimum.
+    """
     m = np.inf
     for t in range(lo, hi):
         a = _affine(pt, r, t, x0, x1, x2)
@@ -268,7 +313,9 @@ def _winner_matrix(
 
 @numba.njit(inline="always")
 def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
-    """Region of predicted levels: ``(i0 * n + i1) * n + i2`` for bins ``i = floor(y / hmax * n)``, ``n³`` outside the box."""
+    """Region of predicted levels: ``(i0 * n + i1) * n + i2`` for bins ``i = floor(y / hmax * n)``,
+    ``n³`` outside the box.
+    """
     if not (0.0 <= y0 <= hmax and 0.0 <= y1 <= hmax and 0.0 <= y2 <= hmax):  # also NaN
         return n * n * n
     i0 = min(int(y0 / hmax * n), n - 1)
@@ -279,24 +326,15 @@ def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
 
 @numba.njit(cache=JIT_CACHE)
 def _solve_state(
-    h0: float,
-    h1: float,
-    h2: float,
-    cand: NDArray[np.float64],
-    order: NDArray[np.int64],
-    offsets: NDArray[np.float64],
-    fx: NDArray[np.float64],
-    ix: NDArray[np.int64],
-    pt: NDArray[np.float64],
-    r: NDArray[np.float64],
-    reg_ptr: NDArray[np.int64],
-    gidx: NDArray[np.int64],
+    h0: float, h1: float, h2: float, a: SolveArgs
 ) -> tuple[float, float, float, float, float, int, int, int, bool]:
-    """ADP step for levels ``(h0, h1, h2)`` (m): ``u, J, h+ (3), candidate, matrix, stage, feasible``.
+    """ADP step for levels ``(h0, h1, h2)`` (m): ``u, J, h+ (3), candidate, matrix, stage,
+    feasible``.
 
     Stage 1: ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the matrices taken from
     the region of the predicted levels, or of the current ones with ``IX_REGION_CURRENT``
-    (``n³`` regions, entry ``n³`` with every matrix for levels outside the box): region ``g`` owns columns ``reg_ptr[g]:reg_ptr[g+1]`` of
+    (``n³`` regions, entry ``n³`` with every matrix for levels outside the box): region ``g`` owns
+    columns ``reg_ptr[g]:reg_ptr[g+1]`` of
     ``pt`` (``p_iᵀ``, shape (3, total)) and ``r``; ``gidx`` maps a column to the design's
     matrix index. Stage 2 (``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
     inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
@@ -312,15 +350,18 @@ def _solve_state(
     that of visiting every candidate (the lowest index wins a tie), which is what
     the certificate's block kernel does.
     """
+    cand, order, offsets, fx, ix = a.cand, a.order, a.offsets, a.fx, a.ix
+    pt, r, reg_ptr, gidx = a.pt, a.r, a.reg_ptr, a.gidx
     n_axis = ix[IX_NAXIS]
     substeps = ix[IX_SUBSTEPS]
     linear = ix[IX_LINEAR] != 0
     constrained = ix[IX_CONSTRAINED] != 0
     region_current = ix[IX_REGION_CURRENT] != 0
     Q, R, P, ueq, umin, umax, hmax, _ = _design(fx)
+    e0, e1, e2 = _heq(fx)
     hi = fx[FX_HI]
     nc = cand.shape[0]
-    L0 = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
+    L0 = _quad(Q, h0 - e0, h1 - e1, h2 - e2)
     g_now = _region(h0, h1, h2, hmax, n_axis)
     best_J = np.inf
     best_j = -1
@@ -344,7 +385,7 @@ def _solve_state(
                     least_viol = viol
                     least_j = j
                 continue
-        x0, x1, x2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
+        x0, x1, x2 = y0 - e0, y1 - e1, y2 - e2
         g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
         J = _cost(
             L0, R, dv, P, x0, x1, x2, _affine_min(pt, r, reg_ptr[g], reg_ptr[g + 1], x0, x1, x2)
@@ -363,7 +404,7 @@ def _solve_state(
     else:
         g = g_now if region_current else _region(bx0, bx1, bx2, hmax, n_axis)
         lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
-    x0, x1, x2 = bx0 - fx[0], bx1 - fx[1], bx2 - fx[2]
+    x0, x1, x2 = bx0 - e0, bx1 - e1, bx2 - e2
     vmin, t_star = _winner_matrix(pt, r, reg_ptr, lo, hi_t, x0, x1, x2)
     u = cand[best_j]
     best_J = _cost(L0, R, u - ueq, P, x0, x1, x2, vmin)
@@ -380,7 +421,7 @@ def _solve_state(
             y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
             if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
                 continue
-            z0, z1, z2 = y0 - fx[0], y1 - fx[1], y2 - fx[2]
+            z0, z1, z2 = y0 - e0, y1 - e1, y2 - e2
             J = _cost(L0, R, dv, P, z0, z1, z2, _affine(pt, r, t_star, z0, z1, z2))
             if best_J > J:
                 best_J, u, stage = J, v, 2
@@ -389,42 +430,37 @@ def _solve_state(
 
 
 @numba.njit(cache=JIT_CACHE)
-def _solve(
-    H: NDArray[np.float64],
-    cand: NDArray[np.float64],
-    order: NDArray[np.int64],
-    offsets: NDArray[np.float64],
-    fx: NDArray[np.float64],
-    ix: NDArray[np.int64],
-    pt: NDArray[np.float64],
-    r: NDArray[np.float64],
-    reg_ptr: NDArray[np.int64],
-    gidx: NDArray[np.int64],
-    out: NDArray[np.float64],
-) -> None:
-    """:func:`_solve_state` for each row of ``H`` (levels, m) into ``out`` (rows of :data:`OUT_COLUMNS`)."""
+def _solve(H: NDArray[np.float64], a: SolveArgs, out: NDArray[np.float64]) -> None:
+    """:func:`_solve_state` for each row of ``H`` (levels, m) into ``out``.
+
+    One row of :data:`OUT_COLUMNS` per state.
+    """
     for k in range(H.shape[0]):
-        res = _solve_state(
-            H[k, 0], H[k, 1], H[k, 2], cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx
-        )
+        res = _solve_state(H[k, 0], H[k, 1], H[k, 2], a)
         row = out[k]
         row[0], row[1], row[2], row[3], row[4] = res[0], res[1], res[2], res[3], res[4]
         row[5], row[6], row[7], row[8] = res[5], res[6], res[7], 1.0 if res[8] else 0.0
 
 
 @numba.njit(inline="always")
-def _unpack_args(fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]) -> tuple:
+def _unpack_args(
+    fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]
+) -> SolveArgs:
     """The arrays of :func:`_solve_state` from the three vectors of :func:`pack`."""
     nc = iv[IX_NC]
     nw = iv[IX_NW]
     nptr = iv[IX_NPTR]
-    fx = fv[: FX_PP + 15]
-    cand = fv[FX_PP + 15 : FX_PP + 15 + nc]
-    offsets = fv[FX_PP + 15 + nc : FX_PP + 15 + nc + nw]
-    order = iv[IX_HEADER : IX_HEADER + nc]
-    reg_ptr = iv[IX_HEADER + nc : IX_HEADER + nc + nptr]
-    gidx = iv[IX_HEADER + nc + nptr :]
-    return cand, order, offsets, fx, iv, tab[:3], tab[3], reg_ptr, gidx
+    return SolveArgs(
+        fv[FV_CAND : FV_CAND + nc],
+        iv[IX_HEADER : IX_HEADER + nc],
+        fv[FV_CAND + nc : FV_CAND + nc + nw],
+        fv[:FX_SIZE],
+        iv,
+        tab[:3],
+        tab[3],
+        iv[IX_HEADER + nc : IX_HEADER + nc + nptr],
+        iv[IX_HEADER + nc + nptr :],
+    )
 
 
 @numba.njit(cache=JIT_CACHE)
@@ -435,13 +471,14 @@ def solve(
     tab: NDArray[np.float64],
     out: NDArray[np.float64],
 ) -> None:
-    """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap call."""
-    cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
-    _solve(H, cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx, out)
+    """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap
+    call.
+    """
+    _solve(H, _unpack_args(fv, iv, tab), out)
 
 
 @numba.njit(inline="always")
-def _point_args(buf: NDArray[np.float64]) -> tuple:
+def _point_args(buf: NDArray[np.float64]) -> SolveArgs:
     """The arrays of :func:`_solve_state` from the one vector of :func:`pack_point`."""
     nf, ni, nt = int(buf[0]), int(buf[1]), int(buf[2])
     fv = buf[3 : 3 + nf]
@@ -468,17 +505,26 @@ def solve_point(
     """
     if h.shape[0] != 3:
         raise ValueError("levels need shape (3,), one per tank")
-    cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx = _point_args(buf)
+    a = _point_args(buf)
     h0, h1, h2 = h[0], h[1], h[2]
-    res = _solve_state(h0, h1, h2, cand, order, offsets, fx, ix, pt, r, reg_ptr, gidx)
+    res = _solve_state(h0, h1, h2, a)
     v, J, feasible = res[0], res[1], res[8]
     u, held = v, False
     if hold > 0.0 and feasible and v != prev and not np.isnan(prev):
         one = np.empty(1)
         one[0] = prev
-        alt = _solve_state(
-            h0, h1, h2, one, np.zeros(1, dtype=np.int64), offsets[:0], fx, ix, pt, r, reg_ptr, gidx
+        only = SolveArgs(
+            one,
+            np.zeros(1, dtype=np.int64),
+            a.offsets[:0],
+            a.fx,
+            a.ix,
+            a.pt,
+            a.r,
+            a.reg_ptr,
+            a.gidx,
         )
+        alt = _solve_state(h0, h1, h2, only)
         if alt[8] and alt[1] <= J + hold * abs(J):
             u, held = prev, True
     return u, v, J, res[5], res[6], res[7], feasible, held
@@ -487,7 +533,9 @@ def solve_point(
 def pack_point(
     fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """``(fv, iv, tab)`` of :func:`pack` as one float vector for :func:`solve_point` (the ints by their bits)."""
+    """``(fv, iv, tab)`` of :func:`pack` as one float vector for :func:`solve_point` (the ints by
+    their bits).
+    """
     head = np.array([len(fv), len(iv), tab.shape[1]], dtype=np.float64)
     iv = np.ascontiguousarray(iv, dtype=np.int64)
     return np.concatenate([head, fv, iv.view(np.float64), np.ascontiguousarray(tab).reshape(-1)])
@@ -507,19 +555,26 @@ def pack(
     gidx: NDArray[np.int64],
     region_current: bool = False,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
-    """Pack one controller's data into ``(fv, iv, tab)`` for :func:`solve` (each dispatched argument costs time)."""
+    """Pack one controller's data into ``(fv, iv, tab)`` for :func:`solve` (each dispatched argument
+    costs time).
+    """
+    if len(fx) != FX.size:
+        raise LayoutError(f"fx has {len(fx)} entries, the layout FX needs {FX.size} (pack_fx)")
     fv = np.concatenate([fx, cand, offsets]).astype(np.float64)
-    head = [
-        n_axis,
-        substeps,
-        int(linear),
-        int(constrained),
-        len(cand),
-        len(offsets),
-        len(reg_ptr),
-        int(region_current),
-    ]
+    head = IX.pack(
+        {
+            "naxis": n_axis,
+            "substeps": substeps,
+            "linear": int(linear),
+            "constrained": int(constrained),
+            "nc": len(cand),
+            "nw": len(offsets),
+            "nptr": len(reg_ptr),
+            "region_current": int(region_current),
+        },
+        dtype=np.int64,
+    )
     order = np.argsort(np.abs(np.asarray(cand) - fx[FX_UEQ]), kind="stable")
-    iv = np.concatenate([np.asarray(head, dtype=np.int64), order, reg_ptr, gidx]).astype(np.int64)
+    iv = np.concatenate([head, order, reg_ptr, gidx]).astype(np.int64)
     tab = np.ascontiguousarray(np.vstack([pt, r[None, :]]), dtype=np.float64)
     return fv, iv, tab

@@ -1,4 +1,5 @@
-"""Block kernels of the ADP step for the stability certificate: the results of ``_adp_jit.solve``, faster.
+"""Block kernels of the ADP step for the stability certificate: the results of ``_adp_jit.solve``,
+faster.
 
 The certificate evaluates the ADP step on 10^9 states. :func:`daemon.control._adp_jit.solve`
 does one state after the other, so its RK4 predictions (square roots and divisions, most
@@ -42,7 +43,6 @@ from numpy.typing import NDArray
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._model_jit import (
     _OPS,
-    N_PACKED,
     _balance,
     _clip,
     _inflow,
@@ -50,9 +50,10 @@ from daemon._model_jit import (
     _outflow,
     _saturate,
     _section,
+    params_tuple,
 )
 from daemon.control._adp_jit import (
-    FX_PP,
+    FX,
     IX_CONSTRAINED,
     IX_LINEAR,
     IX_NAXIS,
@@ -60,6 +61,7 @@ from daemon.control._adp_jit import (
     _affine,
     _cost,
     _design,
+    _heq,
     _predict,
     _quad,
     _region,
@@ -76,7 +78,9 @@ ROW_MIN = 16
 
 
 def supports(iv: NDArray[np.int64]) -> bool:
-    """Whether :func:`solve_block` serves the packed controller ``iv`` (nonlinear predictor, unconstrained)."""
+    """Whether :func:`solve_block` serves the packed controller ``iv`` (nonlinear predictor,
+    unconstrained).
+    """
     return int(iv[IX_LINEAR]) == 0 and int(iv[IX_CONSTRAINED]) == 0
 
 
@@ -101,7 +105,9 @@ def _level_stage(
     r: NDArray[np.float64],
     pt: _JitParams,
 ) -> None:
-    """One RK4 stage of tank ``i`` on lanes ``< n``: at ``x = y + c prev``, its outflow ``o`` and saturated rate ``r`` for inflow ``q_in``."""
+    """One RK4 stage of tank ``i`` on lanes ``< n``: at ``x = y + c prev``, its outflow ``o`` and
+    saturated rate ``r`` for inflow ``q_in``.
+    """
     for l in range(n):
         x = y[l] + c * prev[l]
         ol = _outflow(x, i, pt, _OPS)
@@ -130,7 +136,8 @@ def _level_substep(
     first: bool,
     pt: _JitParams,
 ) -> None:
-    """One RK4 sub-step of tank ``i`` on lanes ``< n``, given its inflows ``q0 .. q3`` at the four stages.
+    """One RK4 sub-step of tank ``i`` on lanes ``< n``, given its inflows ``q0 .. q3`` at the four
+    stages.
 
     Stage ``j``'s outflow and rate go to ``oj`` and ``rj``; stage 0's are computed if
     ``first`` and given otherwise. The update is ``step_point``'s:
@@ -151,7 +158,10 @@ def _level_substep(
 
 @numba.njit(inline="always")
 def _spread(a: NDArray[np.float64], n: int) -> None:
-    """Lane 0's value to lanes ``1 .. n-1`` (a row of states shares the upper tanks' predictions)."""
+    """Lane 0's value to lanes ``1 .. n-1``.
+
+    A row of states shares the upper tanks' predictions.
+    """
     v = a[0]
     for l in range(1, n):
         a[l] = v
@@ -161,7 +171,8 @@ def _spread(a: NDArray[np.float64], n: int) -> None:
 def _first_stage(
     h: NDArray[np.float64], n: int, row: bool, k: NDArray[np.float64], pt: _JitParams
 ) -> None:
-    """Stage 0 of sub-step 0 of tanks 2 and 3 at ``h`` into ``k[K_FO2]``, ``k[K_FR2]``, ``k[K_FR3]``.
+    """Stage 0 of sub-step 0 of tanks 2 and 3 at ``h`` into ``k[K_FO2]``, ``k[K_FR2]``,
+    ``k[K_FR3]``.
 
     It does not depend on the input, so every candidate of a block reuses it.
     """
@@ -190,7 +201,8 @@ def _predict_lanes(
     k: NDArray[np.float64],
     pt: _JitParams,
 ) -> None:
-    """``y[:, l] = step_point(h[:, act[l]], ug[grp[l]])`` for ``l < m``; ``k``: (K_ROWS, BLOCK) scratch after :func:`_first_stage`.
+    """``y[:, l] = step_point(h[:, act[l]], ug[grp[l]])`` for ``l < m``; ``k``: (K_ROWS, BLOCK)
+    scratch after :func:`_first_stage`.
 
     The tanks form a cascade (each drains into the next), so RK4 runs tank by tank: the
     same operations as ``step_point``'s, with each tank's outflow at a stage handed to the
@@ -307,7 +319,9 @@ def _row_run(H: NDArray[np.float64], a: int, cap: int) -> int:
 
 @numba.njit(inline="always")
 def _scratch() -> tuple:
-    """A block's arrays: levels, predictions, RK4 scratch (:data:`K_ROWS` rows), inputs, deviations, minima, ``xᵀQx``."""
+    """A block's arrays: levels, predictions, RK4 scratch (:data:`K_ROWS` rows), inputs, deviations,
+    minima, ``xᵀQx``.
+    """
     B = BLOCK
     return (
         np.empty((3, B)),
@@ -330,11 +344,14 @@ def _load(
     h: NDArray[np.float64],
     L0: NDArray[np.float64],
 ) -> None:
-    """States ``a .. a+n-1`` of ``H`` into the block's levels ``h`` (one row per level) and their ``xᵀQx`` into ``L0``."""
+    """States ``a .. a+n-1`` of ``H`` into the block's levels ``h`` (one row per level) and their
+    ``xᵀQx`` into ``L0``.
+    """
+    e0, e1, e2 = _heq(fx)
     for i in range(n):
         h0, h1, h2 = H[a + i, 0], H[a + i, 1], H[a + i, 2]
         h[0, i], h[1, i], h[2, i] = h0, h1, h2
-        L0[i] = _quad(Q, h0 - fx[0], h1 - fx[1], h2 - fx[2])
+        L0[i] = _quad(Q, h0 - e0, h1 - e1, h2 - e2)
 
 
 @numba.njit(fastmath=True, cache=JIT_CACHE)
@@ -347,7 +364,9 @@ def _affine_min_lanes(
     n: int,
     m: NDArray[np.float64],
 ) -> None:
-    """``m[i] = _affine_min(pt, r, lo, hi, x[:, i])`` for lanes ``i < n``, the lanes innermost (SIMD)."""
+    """``m[i] = _affine_min(pt, r, lo, hi, x[:, i])`` for lanes ``i < n``, the lanes innermost
+    (SIMD).
+    """
     x0, x1, x2 = x[0], x[1], x[2]
     for i in range(n):
         m[i] = np.inf
@@ -358,7 +377,8 @@ def _affine_min_lanes(
 
 @functools.lru_cache(maxsize=8)
 def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
-    """The block kernels (solve, value) compiled for the plant parameters ``pp`` (:func:`daemon._model_jit.pack`).
+    """The block kernels (solve, value) compiled for the plant parameters ``pp``
+    (:func:`daemon._model_jit.pack`).
 
     The parameters are compile-time constants of the kernels (their one closure variable; the
     helpers they call take them as an argument and are inlined): the model's choice between
@@ -366,19 +386,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
     and the vectorised loops do not compute the power they do not need. With only plain
     numbers in their closure, the kernels are cached on disk like the module-level ones.
     """
-    PT = _JitParams(
-        pp[0],
-        pp[1],
-        pp[2],
-        pp[3],
-        pp[4],
-        pp[5],
-        tuple(pp[6:9]),
-        tuple(pp[9:12]),
-        pp[12],
-        pp[13],
-        pp[14],
-    )
+    PT = params_tuple(np.asarray(pp))
 
     @numba.njit(error_model="numpy", cache=JIT_CACHE)
     def _solve_block(
@@ -388,7 +396,10 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        cand, _, offsets, fx, _, pt, r, reg_ptr, gidx = _unpack_args(fv, iv, tab)
+        args = _unpack_args(fv, iv, tab)
+        cand, offsets, fx = args.cand, args.offsets, args.fx
+        pt, r, reg_ptr, gidx = args.pt, args.r, args.reg_ptr, args.gidx
+        e0, e1, e2 = _heq(fx)
         nc, nw = cand.shape[0], offsets.shape[0]
         n_axis = iv[IX_NAXIS]
         substeps = iv[IX_SUBSTEPS]
@@ -442,7 +453,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                 )
                 dv = v - ueq
                 for i in range(n):
-                    xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
+                    xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
                 # unconstrained: every region entry holds every matrix, so region 0's columns
                 _affine_min_lanes(pt, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
                 for i in range(n):
@@ -468,7 +479,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                 else:
                     g = _region(bx[0, i], bx[1, i], bx[2, i], hmax, n_axis)
                     lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
-                x0, x1, x2 = bx[0, i] - fx[0], bx[1, i] - fx[1], bx[2, i] - fx[2]
+                x0, x1, x2 = bx[0, i] - e0, bx[1, i] - e1, bx[2, i] - e2
                 vmin, t_star = _winner_matrix(pt, r, reg_ptr, lo, hi_t, x0, x1, x2)
                 u = cand[best_j[i]]
                 best_J[i] = _cost(L0[i], R, u - ueq, P, x0, x1, x2, vmin)
@@ -521,7 +532,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
                     i = act[l]
                     v = uv[l]
                     row = out[a + i]
-                    z0, z1, z2 = y[0, l] - fx[0], y[1, l] - fx[1], y[2, l] - fx[2]
+                    z0, z1, z2 = y[0, l] - e0, y[1, l] - e1, y[2, l] - e2
                     q = ts[i]
                     dv = v - ueq
                     J = _cost(L0[i], R, dv, P, z0, z1, z2, _affine(pt, r, q, z0, z1, z2))
@@ -547,7 +558,9 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        _, _, _, fx, _, pt, r, reg_ptr, _ = _unpack_args(fv, iv, tab)
+        args = _unpack_args(fv, iv, tab)
+        fx, pt, r, reg_ptr = args.fx, args.pt, args.r, args.reg_ptr
+        e0, e1, e2 = _heq(fx)
         substeps = iv[IX_SUBSTEPS]
         Q, R, P, ueq, _, _, _, dt = _design(fx)
         B = BLOCK
@@ -561,7 +574,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
             _first_stage(h, n, False, kk, PT)
             _predict_lanes(h, ident, uu, n, ident, ident, n, dt, substeps, y, kk, PT)
             for i in range(n):
-                xs[0, i], xs[1, i], xs[2, i] = y[0, i] - fx[0], y[1, i] - fx[1], y[2, i] - fx[2]
+                xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
             _affine_min_lanes(pt, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
             for i in range(n):
                 if not (np.isfinite(y[0, i]) and np.isfinite(y[1, i]) and np.isfinite(y[2, i])):
@@ -575,13 +588,14 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
 
 
 def _pp(fv: NDArray[np.float64]) -> tuple[float, ...]:
-    return tuple(float(v) for v in fv[FX_PP : FX_PP + N_PACKED])
+    return tuple(float(v) for v in fv[FX.span("pp")])
 
 
 def _check(iv: NDArray[np.int64]) -> None:
     if not supports(iv):
         raise ValueError(
-            "the block kernels serve the nonlinear predictor without state constraint (ADP-1, ADP-2) only"
+            "the block kernels serve the nonlinear predictor without state constraint"
+            " (ADP-1, ADP-2) only"
         )
 
 
@@ -593,7 +607,8 @@ def value_block(
     tab: NDArray[np.float64],
     out: NDArray[np.float64],
 ) -> None:
-    """``out[i] = L(x_i, U[i]) + V̂(f(x_i, U[i]))``: the stage-1 value of input ``U[i]`` at levels ``H[i]``.
+    """``out[i] = L(x_i, U[i]) + V̂(f(x_i, U[i]))``: the stage-1 value of input ``U[i]`` at levels
+    ``H[i]``.
 
     The same floating-point operations as the candidate costs of :func:`solve_block` (``+inf``
     where the prediction is not finite, which the step never chooses), so for ``U[i]`` one of
@@ -612,6 +627,8 @@ def solve_block(
     tab: NDArray[np.float64],
     out: NDArray[np.float64],
 ) -> None:
-    """:func:`daemon.control._adp_jit.solve` (same arguments, same output) for a controller that :func:`supports` accepts."""
+    """:func:`daemon.control._adp_jit.solve` (same arguments, same output) for a controller that
+    :func:`supports` accepts.
+    """
     _check(iv)
     _kernels(_pp(fv))[0](H, fv, iv, tab, out)
