@@ -1,4 +1,5 @@
-"""ADP-1/2/3 side by side: online step time, closed-loop metrics on S1 and S3, design sizes and time.
+"""ADP-1/2/3 side by side: online step time, closed-loop metrics on S1 and S3, design sizes and
+time.
 
     python bench/adp_step.py [--config FILE] [--json FILE] [--repeat K]
 
@@ -65,7 +66,9 @@ def _step_times(
 
 
 def _visit_every_candidate(c: AdpController) -> None:
-    """Disable the step's skip of candidates by their stage cost (slack ``inf`` in its packed data)."""
+    """Disable the step's skip of candidates by their stage cost (slack ``inf`` in its packed
+    data).
+    """
     for online in c._online.values():
         fv = online.args[0]
         fv[_adp_jit.FX_SLACK] = np.inf
@@ -139,12 +142,17 @@ def main(argv: list[str] | None = None) -> int:
         ),
     )
     print()
-    head = f"{'scen':4s} {'method':9s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} {'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
+    head = (
+        f"{'scen':4s} {'method':9s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} "
+        f"{'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
+    )
     print(head)
     for r in rows:
         print(
-            f"{r['scenario']:4s} {r['method']:9s} {r['step_us_median']:8.2f} {r['step_us_p99']:8.2f} {r['step_vs_adp1']:6.2f} "
-            f"{r['ise']:9.3f} {r['iae']:9.2f} {r['tv_u']:7.2f} {r['input_changes']:7d} {r['max_level_m']:6.3f} "
+            f"{r['scenario']:4s} {r['method']:9s} {r['step_us_median']:8.2f} "
+            f"{r['step_us_p99']:8.2f} {r['step_vs_adp1']:6.2f} "
+            f"{r['ise']:9.3f} {r['iae']:9.2f} {r['tv_u']:7.2f} {r['input_changes']:7d} "
+            f"{r['max_level_m']:6.3f} "
             f"{r['mean_offset_m'] * 1e3:9.4f} {r['input_changes_per_s']:6.2f}"
         )
     print()

@@ -1,4 +1,5 @@
-"""Scale-out on Dask: a Monte Carlo S1 campaign on 1 and 2 local workers, the certificate through Dask.
+"""Scale-out on Dask: a Monte Carlo S1 campaign on 1 and 2 local workers, the certificate through
+Dask.
 
 Side by side in one run:
 
@@ -163,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     speedup = one["wall_s"] / two["wall_s"]
 
     print(
-        f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, {args.controller}, "
+        f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, "
+        f"{args.controller}, "
         f"estimator {args.estimator}, FMU plant\n"
     )
     cols = [
@@ -268,12 +270,15 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"\n## On paper: {PAPER_WORKERS} workers\n")
     print(
-        f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = {campaign_s / 60:.1f} min"
-        f" (with this host's load); {run_cpu:.3f} CPU s per run x 10 000 / 64 = {campaign_cpu_s / 60:.1f} min on "
+        f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = "
+        f"{campaign_s / 60:.1f} min"
+        f" (with this host's load); {run_cpu:.3f} CPU s per run x 10 000 / 64 = "
+        f"{campaign_cpu_s / 60:.1f} min on "
         "64 dedicated cores"
     )
     print(
-        f"27-set-point envelope: 2.7e10 points / ({per_worker_pps / 1e6:.3f} M points/s x 64) / {efficiency:.2f} "
+        f"27-set-point envelope: 2.7e10 points / ({per_worker_pps / 1e6:.3f} M points/s x 64) / "
+        f"{efficiency:.2f} "
         f"+ one design ({design_s:.1f} s) = {envelope_s / 60:.1f} min"
     )
     if args.json:

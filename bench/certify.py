@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"command: {' '.join(sys.argv)}")
     print(
         f"design mu={design.mu}, M={len(design.u_levels)}, N={design.settings.horizon}, "
-        f"delta={design.settings.delta} s, method={args.method}, predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)"
+        f"delta={design.settings.delta} s, method={args.method}, "
+        f"predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)"
     )
     rows = []
     k = max(1, round((args.points / PAPER_ROW) ** 0.5))
@@ -73,15 +74,18 @@ def main(argv: list[str] | None = None) -> int:
         row = {**res.to_dict(), "paper_grid_s": PAPER_POINTS / res.points_per_s}
         rows.append(row)
         print(
-            f"workers={w}: {res.points} points in {res.seconds:.1f} s = {res.points_per_s / 1e6:.3f} M points/s; "
-            f"10^9 points would take {row['paper_grid_s'] / 60:.1f} min (goal {GOAL_S / 60:.0f} min); "
+            f"workers={w}: {res.points} points in {res.seconds:.1f} s = "
+            f"{res.points_per_s / 1e6:.3f} M points/s; "
+            f"10^9 points would take {row['paper_grid_s'] / 60:.1f} min (goal {GOAL_S / 60:.0f} "
+            "min); "
             f"max c = {res.max_c:.6g} at h = {tuple(round(v, 4) for v in res.worst_h)}"
         )
     if len(rows) > 1:
         base = rows[0]["points_per_s"]
         for r in rows[1:]:
             print(
-                f"speed-up {r['workers']} vs {rows[0]['workers']} worker(s): {r['points_per_s'] / base:.2f}x"
+                f"speed-up {r['workers']} vs {rows[0]['workers']} worker(s): "
+                f"{r['points_per_s'] / base:.2f}x"
             )
         if len({r["max_c"] for r in rows}) != 1:
             print("WARNING: worker counts disagree on max c", file=sys.stderr)
@@ -92,12 +96,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         rows.append({**res.to_dict(), "paper_grid_s": res.seconds})
         print(
-            f"paper grid {full.n}: {res.seconds / 60:.1f} min, {res.points_per_s / 1e6:.3f} M points/s, "
-            f"max c = {res.max_c:.6g} (c2 = {res.c2:.6g}), share c < 0 = {100 * res.share_negative:.4f} %"
+            f"paper grid {full.n}: {res.seconds / 60:.1f} min, {res.points_per_s / 1e6:.3f} M "
+            "points/s, "
+            f"max c = {res.max_c:.6g} (c2 = {res.c2:.6g}), share c < 0 = "
+            f"{100 * res.share_negative:.4f} %"
         )
     best = max(r["points_per_s"] for r in rows)
     print(
-        f"goal >= {PAPER_POINTS / GOAL_S / 1e6:.2f} M points/s: {'met' if best >= PAPER_POINTS / GOAL_S else 'MISSED'} "
+        f"goal >= {PAPER_POINTS / GOAL_S / 1e6:.2f} M points/s: "
+        f"{'met' if best >= PAPER_POINTS / GOAL_S else 'MISSED'} "
         f"(best {best / 1e6:.3f} M points/s)"
     )
     if args.json:

@@ -17,7 +17,8 @@ def markdown_table(rows: list[dict[str, Any]], cols: list[tuple[str, str, str]])
 
 
 def status_client(sock: Path, hz: float) -> subprocess.Popen[str]:
-    """A process that asks ``status`` at ``hz`` over one connection to ``sock`` until it is terminated.
+    """A process that asks ``status`` at ``hz`` over one connection to ``sock`` until it is
+    terminated.
 
     A process of its own, so that its interpreter is not the daemon's: what the daemon pays
     is its own side of the requests. It prints ``<ok> <limited> <errors>`` when terminated.

@@ -93,7 +93,9 @@ def make_log(folder: Path, scenario: str, true: PlantParams, env: dict[str, str]
 def fit(
     logs: list[Path], start: Path, repeats: int, env: dict[str, str]
 ) -> tuple[dict[str, Any], float, float]:
-    """``tankd identify --json`` ``repeats`` times; the last document and the median command and fit times."""
+    """``tankd identify --json`` ``repeats`` times; the last document and the median command and fit
+    times.
+    """
     walls, fits = [], []
     doc: dict[str, Any] = {}
     for _ in range(repeats):
@@ -184,7 +186,8 @@ def main() -> None:
     ]
     print(markdown_table(rows, cols))
     print(
-        f"\nfirst run, compiling the simulation kernel: {cold:.1f} s; command and fit times are medians of "
+        f"\nfirst run, compiling the simulation kernel: {cold:.1f} s; command and fit times are "
+        "medians of "
         f"{args.repeats} run(s) with the kernel cached"
     )
     if args.json:

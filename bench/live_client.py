@@ -1,4 +1,5 @@
-"""The remote side of ``loop_timing.py --live``: one Foxglove client and a Prometheus scraper, in their own process.
+"""The remote side of ``loop_timing.py --live``: one Foxglove client and a Prometheus scraper, in
+their own process.
 
 Connects to the live view (retrying until it listens), subscribes to ``/tank/step`` and
 ``/tank/event`` and reads them, or with ``--stall`` stops reading right after

@@ -1,4 +1,5 @@
-"""Offset-free control on plants that differ from the model: every controller with and without an estimator.
+"""Offset-free control on plants that differ from the model: every controller with and without an
+estimator.
 
 Each run is a closed loop on the plant model (``daemon.simulate``, loop period 0.01 s) whose
 *true* parameters differ from the controllers' model (the default ``[plant]``):
@@ -17,7 +18,8 @@ designed on the true plant's parameters, without an estimator. The drift case ra
 pump gain down by 30 % over 60 s from t = 100 s, in the hold only (the weakened pump cannot
 reach S1's H1 = 0.15).
 
-    python bench/mismatch.py                       # every case (tens of minutes: the NMPC solves every cycle)
+    python bench/mismatch.py                       # every case (tens of minutes: the NMPC solves
+    every cycle)
     python bench/mismatch.py --quick               # ADP-2 only, hold and S1, every plant
     python bench/mismatch.py --controllers ADP-2,NMPC-sqp --plants kq-5,C2-10 --json out.json
 """
@@ -193,7 +195,9 @@ def main() -> int:
                     if est == "oracle" and plant in ("nominal", "drift kq-30"):
                         continue  # the nominal oracle is `none`; a drifting plant has no one design
                     if sc_name == "S1" and plant == "drift kq-30":
-                        continue  # the drift is a hold case: S1's H1 = 0.15 is out of the weakened pump's reach
+                        # the drift is a hold case: S1's H1 = 0.15 is out of the weakened pump's
+                        # reach
+                        continue
                     row = _run(method, est, plant, scenarios[sc_name])
                     rows.append(row)
                     print(markdown_table([row], COLS).splitlines()[-1], flush=True)

@@ -4,7 +4,8 @@ Runs ``tankd run --fast`` (FMU plant, ADP-2, logging on) for ``--steps`` and for
 as many steps, each in a process of its own, ``--repeats`` times alternately, and reports
 each run's peak resident set size (``ru_maxrss`` from ``wait4``) and the median of the
 differences, after one uncounted warm-up run (the first run on a machine fills the design
-and compile caches, which takes memory of its own). A daemon whose memory does not grow with the run's length shows the same
+and compile caches, which takes memory of its own). A daemon whose memory does not grow with the
+run's length shows the same
 peak for both.
 
     python bench/rss.py                          # 30 000 and 300 000 steps

@@ -1,4 +1,5 @@
-"""Serial path timing: SET_READ round trips over a pty and over localhost TCP, and the loop's lateness.
+"""Serial path timing: SET_READ round trips over a pty and over localhost TCP, and the loop's
+lateness.
 
 Part 1 starts two real ``tankd emulate`` processes (real time, no trace), one on a
 pseudo-terminal and one on a TCP port on 127.0.0.1, opens the serial driver on each and
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import platform
 import sys
@@ -108,10 +110,8 @@ def deaf_cycles(tmp: Path, n: int) -> dict[str, Any]:
         for _ in range(n):
             t0 = time.perf_counter_ns()
             for call in (d.read, d.stop):
-                try:
+                with contextlib.suppress(PlantTimeout):
                     call()
-                except PlantTimeout:
-                    pass
             times.append((time.perf_counter_ns() - t0) / 1000.0)
         d.close()
     period_us = 1e6 * d.period
@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"timing {args.n} SET_READ round trips per link ...", file=sys.stderr)
         rtt = round_trips(tmp, args.n)
         print(
-            f"running the 100 Hz loop for {args.seconds:g} s on the serial board, then on the FMU ...",
+            f"running the 100 Hz loop for {args.seconds:g} s on the serial board, then on the FMU "
+            "...",
             file=sys.stderr,
         )
         with EmulatorProcess(tmp, name="loop", trace=False) as emu:

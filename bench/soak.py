@@ -1,4 +1,5 @@
-"""Soak: the daemon in real time on the FMU for hours, with logging, a status client and set point changes.
+"""Soak: the daemon in real time on the FMU for hours, with logging, a status client and set point
+changes.
 
 Starts ``tankd run`` (FMU plant, ADP-2, MCAP logging, ``--duration 0``) as a process of its
 own, a status client at ``--client-hz`` in another process, and changes the set point every
@@ -49,7 +50,9 @@ def rss_bytes(pid: int) -> int:
 
 
 def slope_per_hour(t_s: list[float], values: list[int]) -> float:
-    """Least-squares slope of ``values`` over ``t_s`` (units per hour); NaN with fewer than 3 points."""
+    """Least-squares slope of ``values`` over ``t_s`` (units per hour); NaN with fewer than 3
+    points.
+    """
     if len(t_s) < 3:
         return float("nan")
     return float(np.polyfit(np.asarray(t_s) / 3600.0, np.asarray(values, dtype=float), 1)[0])
@@ -90,7 +93,8 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     sock = tmp / "soak.sock"
     cfg = tmp / "soak.toml"
     cfg.write_text(
-        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = false\n'
+        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = '
+        "false\n"
     )
     cmd = [
         sys.executable,
@@ -217,14 +221,18 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     print(
-        f"RSS {r['rss_start_mb']:.1f} -> {r['rss_end_mb']:.1f} MB; slope after {r['rss_warmup_min']:.1f} min: "
+        f"RSS {r['rss_start_mb']:.1f} -> {r['rss_end_mb']:.1f} MB; slope after "
+        f"{r['rss_warmup_min']:.1f} min: "
         f"{r['rss_slope_bytes_per_h'] / 2**20:+.3f} MB/h ({len(r['rss_samples'])} samples)"
     )
     print(
-        f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files finished "
+        f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files "
+        "finished "
         f"{r['logs_finished']}); overruns {r['overruns']}; dropped records {r['dropped_records']} "
-        f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; status replies "
-        f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} failed)"
+        f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; "
+        "status replies "
+        f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} "
+        "failed)"
     )
     if args.json:
         args.json.write_text(json.dumps(r, indent=2) + "\n")

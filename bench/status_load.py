@@ -1,4 +1,5 @@
-"""What a status client costs the loop: 100 Hz lateness with a client at 20 requests/s and without, side by side.
+"""What a status client costs the loop: 100 Hz lateness with a client at 20 requests/s and without,
+side by side.
 
 Runs the real service (FMU, ADP-2, recorder on) in real time ``--repeats`` times in each
 condition, alternating (``base``: socket idle; ``client``: a status client in a process of
@@ -80,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         for c in ("base", "client")
     }
     print(
-        f"p99 lateness, median of {args.repeats}: {med['base']:.0f} µs without, {med['client']:.0f} µs with a "
+        f"p99 lateness, median of {args.repeats}: {med['base']:.0f} µs without, "
+        f"{med['client']:.0f} µs with a "
         f"status client at {args.client_hz:g}/s: {med['client'] / max(med['base'], 1.0):.2f}x, "
         f"{med['client'] - med['base']:+.0f} µs"
     )

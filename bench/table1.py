@@ -21,7 +21,8 @@ step (which would charge it a cost it does not have when running alone).
 The problem (Δ, N, Q, R, terminal weight, U_v) is the ``[controller.adp]`` table of the
 configuration (defaults without ``--config``), shared by the NMPC; ``[controller.nmpc]``
 holds the NLP's own settings. Every method runs with the same estimator and target, the
-daemon's default (``ekf``) unless ``--estimator`` or the file's ``[estimator]`` says otherwise. Printed with the table: the ratios NMPC time / ADP time and
+daemon's default (``ekf``) unless ``--estimator`` or the file's ``[estimator]`` says otherwise.
+Printed with the table: the ratios NMPC time / ADP time and
 ADP ISE / NMPC ISE, and the goals (ADP-2 >= 100x faster than NMPC-sqp and >= 500x than
 NMPC-ipopt, ADP-2 ISE within 2 % of NMPC's in S1 and S2, no steady offset and < 1 input
 change per second in S3, where the ISE is only measurement noise).
@@ -63,7 +64,9 @@ H_LIMIT = 0.34
 
 
 def make(method: str, table: dict[str, Any], params: PlantParams) -> Controller:
-    """``method`` with the estimator of ``table["estimator"]`` (the daemon's default: offset-free)."""
+    """``method`` with the estimator of ``table["estimator"]`` (the daemon's default:
+    offset-free).
+    """
     est = load_section(EstimatorSettings, table.get("estimator", {}), "estimator")
     return with_estimator(make_controller(method, table, params), est, params, 0.01, H_LIMIT)
 
@@ -169,7 +172,8 @@ def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
     """The table per scenario, ratios on the ADP rows."""
     head = (
         f"{'method':<11} {'med µs':>9} {'p99 µs':>9} {'ISE':>9} {'IAE':>9} {'TV(u)':>7} {'chg':>6} "
-        f"{'max h':>6} {'final off':>9} {'mean off':>9} {'chg/s':>6} {'x sqp':>7} {'x ipopt':>8} {'ISE/ipopt':>9}"
+        f"{'max h':>6} {'final off':>9} {'mean off':>9} {'chg/s':>6} {'x sqp':>7} {'x ipopt':>8} "
+        f"{'ISE/ipopt':>9}"
     )
     for sc in dict.fromkeys(r["scenario"] for r in rows):
         sub = [r for r in rows if r["scenario"] == sc]
@@ -177,10 +181,14 @@ def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
         print(head, file=out)
         for r in sub:
             print(
-                f"{r['method']:<11} {r['step_us_median']:>9.1f} {r['step_us_p99']:>9.1f} {r['ise']:>9.4g} "
-                f"{r['iae']:>9.3f} {r['tv_u']:>7.3f} {r['input_changes']:>6d} {r['max_level_m']:>6.3f} "
-                f"{r['final_offset_m'] * 1e3:>7.3f}mm {r['mean_offset_m'] * 1e3:>7.3f}mm {r['input_changes_per_s']:>6.2f} "
-                f"{_fmt(r.get('speedup_vs_NMPC-sqp'), '7.0f')} {_fmt(r.get('speedup_vs_NMPC-ipopt'), '8.0f')} "
+                f"{r['method']:<11} {r['step_us_median']:>9.1f} {r['step_us_p99']:>9.1f} "
+                f"{r['ise']:>9.4g} "
+                f"{r['iae']:>9.3f} {r['tv_u']:>7.3f} {r['input_changes']:>6d} "
+                f"{r['max_level_m']:>6.3f} "
+                f"{r['final_offset_m'] * 1e3:>7.3f}mm {r['mean_offset_m'] * 1e3:>7.3f}mm "
+                f"{r['input_changes_per_s']:>6.2f} "
+                f"{_fmt(r.get('speedup_vs_NMPC-sqp'), '7.0f')} "
+                f"{_fmt(r.get('speedup_vs_NMPC-ipopt'), '8.0f')} "
                 f"{_fmt(r.get('ise_ratio_vs_NMPC-ipopt'), '9.4f')}",
                 file=out,
             )
@@ -214,7 +222,8 @@ def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
         inter = [r for r in sub if "step_us_median_interleaved" in r]
         if inter:
             print(
-                f"interleaved timing, first {inter[0]['interleaved_steps']} steps on the same measurements: "
+                f"interleaved timing, first {inter[0]['interleaved_steps']} steps on the same "
+                "measurements: "
                 + ", ".join(
                     f"{r['method']} {r['step_us_median_interleaved']:.1f} µs "
                     f"(p99 {r['step_us_p99_interleaved']:.1f})"
@@ -285,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
         "--interleave",
         type=float,
         default=None,
-        help=f"seconds of each scenario for the interleaved timing pass (default 30, --quick {QUICK_INTERLEAVE:.0f}; 0: off)",
+        help="seconds of each scenario for the interleaved timing pass (default 30, --quick "
+        f"{QUICK_INTERLEAVE:.0f}; 0: off)",
     )
     ap.add_argument(
         "--estimator", help="estimator kind: ekf (the daemon's default), lowpass or none"

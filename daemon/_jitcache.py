@@ -1,4 +1,5 @@
-"""Where compiled (numba) kernels are cached on disk, so that a process start does not recompile them.
+"""Where compiled (numba) kernels are cached on disk, so that a process start does not recompile
+them.
 
 Compiling the model and ADP kernels takes 5–20 s of CPU at each process start: it delays
 the daemon's READY and every ``tankd`` command that runs a controller. numba can cache
@@ -26,6 +27,7 @@ import re
 import shutil
 import sys
 from pathlib import Path
+from typing import Any
 
 import numba
 
@@ -50,7 +52,9 @@ def code_hash() -> str:
 
 
 def base_dir() -> Path | None:
-    """The configured base directory of the cache, or None (``TANKD_JIT_CACHE=off``, or no home directory)."""
+    """The configured base directory of the cache, or None (``TANKD_JIT_CACHE=off``, or no home
+    directory).
+    """
     env = os.environ.get("TANKD_JIT_CACHE", "").strip()
     if env.lower() == "off":
         return None
@@ -103,7 +107,8 @@ def _configure() -> Path | None:
     base = base_dir()
     target = None if base is None else _prepare(base, code_hash())
     if target is not None:
-        numba.config.CACHE_DIR = str(target)
+        config: Any = numba.config  # its settings are module attributes made at import
+        config.CACHE_DIR = str(target)
     return target
 
 

@@ -3,7 +3,8 @@
 A campaign file is a daemon configuration (``[plant]``, ``[controller.adp]``, ``[loop]``,
 ``[driver.fmu]``, ...: the base of every run; ``[plant]`` is the controllers' model) plus
 ``[campaign]`` (:class:`CampaignSettings`) and optionally ``[cluster]``. The runs are the
-product scenarios x controllers x estimators x noise seeds x fault cases x plants, the plants being the
+product scenarios x controllers x estimators x noise seeds x fault cases x plants, the plants being
+the
 explicit ``cases`` and then ``runs`` Monte Carlo draws of ``[campaign.perturb]``. Draw
 ``j`` is seeded by ``(seed, j)`` alone, so every scenario and controller meets the same
 plants (a paired comparison), and each run is a deterministic function of its
@@ -14,7 +15,8 @@ base with a few tables overridden (:meth:`Campaign.tables`), checked by
 :func:`daemon.settings.load_settings`, built by :func:`daemon.service.build` and run by
 :class:`daemon.loop.ControlLoop` on virtual time (``plant = "fmu"``); ``plant = "model"``
 steps the Python model instead (:func:`daemon.simulate.run_closed_loop`: no interlocks,
-no faults, no plant changes). The drawn plant goes into ``[driver.fmu.plant]``, the simulated plant only.
+no faults, no plant changes). The drawn plant goes into ``[driver.fmu.plant]``, the simulated plant
+only.
 """
 
 from __future__ import annotations
@@ -100,7 +102,8 @@ class Perturbation:
     def __post_init__(self) -> None:
         if self.rel_std < 0 or self.abs_std < 0:
             raise ValueError(
-                f"standard deviations must be >= 0, got rel_std = {self.rel_std}, abs_std = {self.abs_std}"
+                f"standard deviations must be >= 0, got rel_std = {self.rel_std}, abs_std = "
+                f"{self.abs_std}"
             )
         if (self.rel_std > 0) == (self.abs_std > 0):
             raise ValueError(
@@ -251,7 +254,9 @@ class Run:
 
 @dataclass(frozen=True)
 class Task:
-    """What a worker needs for one run: the run, its full configuration tables and the output options."""
+    """What a worker needs for one run: the run, its full configuration tables and the output
+    options.
+    """
 
     run: Run
     tables: dict[str, Any]
@@ -265,7 +270,9 @@ _PLANT_FIELDS = tuple(f.name for f in dataclasses.fields(PlantParams))
 
 
 def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    """``base`` with ``over`` merged in, table by table (``over``'s values win); neither is changed."""
+    """``base`` with ``over`` merged in, table by table (``over``'s values win); neither is
+    changed.
+    """
     out = copy.deepcopy(dict(base))
     for key, value in over.items():
         if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
@@ -347,7 +354,9 @@ class Campaign:
     cluster: ClusterSettings
 
     def runs(self) -> list[Run]:
-        """Every run, in index order: scenario, controller, estimator, seed, fault case, plant (fastest)."""
+        """Every run, in index order: scenario, controller, estimator, seed, fault case, plant
+        (fastest).
+        """
         s = self.settings
         seeds: Sequence[int | None] = s.seeds or (None,)
         faults = [f.name for f in s.faults] or ["none"]
@@ -409,14 +418,16 @@ def load_campaign(path: str | Path) -> Campaign:
     data = read_toml(path)
     if "campaign" not in data:
         raise ConfigError(
-            f"campaign file {str(path)!r} has no [campaign] table; see the README's campaign section"
+            f"campaign file {str(path)!r} has no [campaign] table; see the README's campaign "
+            "section"
         )
     table = data.pop("campaign")
     settings = load_section(CampaignSettings, table, "campaign")
     perturb = _perturbations(settings.perturb)
     base = data
     first = load_settings(argparse.Namespace(), data=base)
-    # the draws and cases are around the simulated plant: [plant] with the file's [driver.fmu.plant] over it
+    # the draws and cases are around the simulated plant: [plant] with the file's [driver.fmu.plant]
+    # over it
     nominal = override_plant(
         first.plant, base.get("driver", {}).get("fmu", {}).get("plant", {}), "driver.fmu.plant"
     )
@@ -431,10 +442,12 @@ def load_campaign(path: str | Path) -> Campaign:
         settings.plant is PlantKind.FMU or not fmu_table.get("changes"),
         "campaign.plant",
         settings.plant.value,
-        '"fmu" with [[driver.fmu.changes]] (the model plant does not change its parameters during a run)',
+        '"fmu" with [[driver.fmu.changes]] (the model plant does not change its parameters during '
+        "a run)",
     )
     campaign = Campaign(settings, base, nominal, perturb, plants, first.cluster)
-    # check every combination's configuration here, before a cluster starts (the plant varies only in
+    # check every combination's configuration here, before a cluster starts (the plant varies only
+    # in
     # [driver.fmu.plant], checked by the draws above)
     seen: set[tuple[str, str, str, int | None, str]] = set()
     for run in campaign.runs():
@@ -450,7 +463,8 @@ def load_campaign(path: str | Path) -> Campaign:
 
 
 class _Sink:
-    """The loop's record and event sink of a run: its records kept for the metrics, its events counted.
+    """The loop's record and event sink of a run: its records kept for the metrics, its events
+    counted.
 
     A step only keeps a reference to the record (the loop builds it anyway); the arrays are
     made once at the end (:meth:`arrays`), off the cycle.
@@ -470,7 +484,9 @@ class _Sink:
         return self.recorder.event(kind, message, **fields) if self.recorder is not None else True
 
     def arrays(self) -> tuple[list[float], list[Any], list[Any], list[float]]:
-        """``t``, levels (true where known), set point and applied ``u`` (NaN: pump stopped) of the valid steps."""
+        """``t``, levels (true where known), set point and applied ``u`` (NaN: pump stopped) of the
+        valid steps.
+        """
         t, h, h_ref, u = [], [], [], []
         for rec in self.records:
             levels = rec["h_true"] if rec["h_true"] is not None else rec["h"]
@@ -609,8 +625,7 @@ def run_on_cluster(
     futures = client.map(execute, tasks, pure=False)
     where = {f.key: i for i, f in enumerate(futures)}
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
-    done = 0
-    for fut in as_completed(futures, loop=client.loop):
+    for done, fut in enumerate(as_completed(futures, loop=client.loop), 1):
         i = where[fut.key]
         try:
             rows[i] = fut.result()
@@ -618,10 +633,9 @@ def run_on_cluster(
             for f in futures:
                 f.cancel()
             raise CampaignError(
-                f"run {i} ({tasks[i].run.scenario}, {tasks[i].run.controller}, {tasks[i].run.case}) "
-                f"failed on the cluster: {type(exc).__name__}: {exc}"
+                f"run {i} ({tasks[i].run.scenario}, {tasks[i].run.controller}, "
+                f"{tasks[i].run.case}) failed on the cluster: {type(exc).__name__}: {exc}"
             ) from exc
-        done += 1
         if progress is not None:
             progress.update(done)
     return rows  # type: ignore[return-value]
@@ -641,7 +655,9 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
 
 
 def _group(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
-    """Rows per controller, or per controller and estimator (``ADP-2/ekf``) when the estimators differ."""
+    """Rows per controller, or per controller and estimator (``ADP-2/ekf``) when the estimators
+    differ.
+    """
     several = len({r["estimator"] for r in rows}) > 1
     out: dict[str, list[Mapping[str, Any]]] = {}
     for r in rows:
@@ -652,7 +668,9 @@ def _group(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any
 
 
 def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Per controller (and estimator): the statistics of each of :data:`METRICS` and the worst run (largest ISE)."""
+    """Per controller (and estimator): the statistics of each of :data:`METRICS` and the worst run
+    (largest ISE).
+    """
     out: dict[str, Any] = {}
     for name, mine in _group(rows).items():
         entry: dict[str, Any] = {
@@ -724,7 +742,9 @@ def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
 
 
 def write_plot(rows: Sequence[Mapping[str, Any]], campaign: Campaign, path: Path) -> None:
-    """Histograms of ISE and offset per controller, and the offset against each drawn parameter's error."""
+    """Histograms of ISE and offset per controller, and the offset against each drawn parameter's
+    error.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -767,14 +787,16 @@ def write_plot(rows: Sequence[Mapping[str, Any]], campaign: Campaign, path: Path
 
 def _table(summary: Mapping[str, Any]) -> str:
     lines = [
-        f"{'controller':<10} {'runs':>5} {'ISE p50':>10} {'ISE p95':>10} {'offset p5':>10} {'offset p95':>10} "
+        f"{'controller':<10} {'runs':>5} {'ISE p50':>10} {'ISE p95':>10} {'offset p5':>10} "
+        f"{'offset p95':>10} "
         f"{'interlocks':>10}  worst run"
     ]
     for name, e in summary.items():
         w = e["worst"]
         lines.append(
             f"{name:<10} {e['runs']:>5} {e['ise']['p50']:>10.4g} {e['ise']['p95']:>10.4g} "
-            f"{e['offset_m']['p5']:>10.3g} {e['offset_m']['p95']:>10.3g} {e['interlocks']['mean']:>10.3g}  "
+            f"{e['offset_m']['p5']:>10.3g} {e['offset_m']['p95']:>10.3g} "
+            f"{e['interlocks']['mean']:>10.3g}  "
             f"#{w['index']} ({w['scenario']}, {w['case']}) ISE {w['ise']:.4g}"
         )
     return "\n".join(lines)
@@ -812,7 +834,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """``tankd campaign``: 0 when every run was carried out (a run's own faults are results), 1 otherwise."""
+    """``tankd campaign``: 0 when every run was carried out (a run's own faults are results), 1
+    otherwise.
+    """
     campaign = load_campaign(args.file)
     cluster = resolve(campaign.cluster, args.scheduler, args.workers)
     n = len(campaign.runs())
@@ -829,7 +853,8 @@ def main(args: argparse.Namespace) -> int:
     print(_table(summary))
     plant_s = sum(r["plant_s"] for r in rows)
     print(
-        f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.1f}x real time)"
+        f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.1f}x "
+        "real time)"
     )
     if args.json:
         args.json.write_text(json.dumps({"runs": rows, "summary": summary}, indent=1))

@@ -1,4 +1,5 @@
-"""The control socket protocol's client side, and the ``tankd status`` / ``tankd setpoint`` commands.
+"""The control socket protocol's client side, and the ``tankd status`` / ``tankd setpoint``
+commands.
 
 Protocol: newline-delimited JSON over a Unix stream socket. A request is an object with
 ``cmd`` (``status``, ``setpoint``, ``controller`` or ``stop``) and its arguments
@@ -124,11 +125,13 @@ def status_main(args: argparse.Namespace) -> int:
         return code
     u = reply.get("u")
     print(
-        f"k={reply['k']}  t={reply['t']:.2f} s  controller={reply['controller']}  interlock={reply['interlock']}"
+        f"k={reply['k']}  t={reply['t']:.2f} s  controller={reply['controller']}  "
+        f"interlock={reply['interlock']}"
     )
     print(f"h     = {_levels(reply.get('h'))} m")
     print(
-        f"h_ref = {_levels(reply.get('h_ref'))} m   ({reply.get('setpoint') or 'scenario schedule'})"
+        f"h_ref = {_levels(reply.get('h_ref'))} m   "
+        f"({reply.get('setpoint') or 'scenario schedule'})"
     )
     print(f"u     = {'stopped' if u is None else f'{u:.4f} V'}")
     p50, p99 = (reply.get(k) for k in ("lateness_us_p50", "lateness_us_p99"))

@@ -60,13 +60,17 @@ class ClusterSettings:
 
 
 class ClusterUnreachable(ConfigError):
-    """The scheduler named by ``--scheduler`` / ``cluster.scheduler`` did not answer in time (exit code 2)."""
+    """The scheduler named by ``--scheduler`` / ``cluster.scheduler`` did not answer in time (exit
+    code 2).
+    """
 
 
 def resolve(
     settings: ClusterSettings, scheduler: str | None, workers: int | None
 ) -> ClusterSettings:
-    """``settings`` with the command line's ``--scheduler`` / ``--workers`` on top (they exclude each other)."""
+    """``settings`` with the command line's ``--scheduler`` / ``--workers`` on top (they exclude
+    each other).
+    """
     if scheduler and workers:
         raise ConfigError(
             f"--scheduler {scheduler!r} and --workers {workers!r} exclude each other: an existing "
@@ -84,7 +88,8 @@ def resolve(
 
 @contextmanager
 def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[Any]:
-    """A :class:`distributed.Client` on the configured cluster, closed (with its local cluster) at the end.
+    """A :class:`distributed.Client` on the configured cluster, closed (with its local cluster) at
+    the end.
 
     ``announce`` prints the cluster and its dashboard's address on stderr.
     Raises :class:`ClusterUnreachable` when the scheduler cannot be reached within
@@ -99,7 +104,8 @@ def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[An
             )
         except (OSError, TimeoutError) as exc:
             raise ClusterUnreachable(
-                f"cluster.scheduler = {settings.scheduler!r}: no Dask scheduler answered within {settings.timeout_s:g} s "
+                f"cluster.scheduler = {settings.scheduler!r}: no Dask scheduler answered within "
+                f"{settings.timeout_s:g} s "
                 f"({type(exc).__name__}: {exc}); start one with 'dask scheduler' and workers with "
                 f"'dask worker {settings.scheduler}', or omit --scheduler for a local cluster"
             ) from None
@@ -140,7 +146,9 @@ class Progress:
         self.last = 0.0
 
     def update(self, done: int) -> None:
-        """Redraw for ``done`` of ``total`` finished (at most five times a second, and at the end)."""
+        """Redraw for ``done`` of ``total`` finished (at most five times a second, and at the
+        end).
+        """
         now = time.perf_counter()
         if not self.enabled or (now - self.last < 0.2 and done < self.total):
             return

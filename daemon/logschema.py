@@ -117,7 +117,9 @@ STEP_SCHEMA: dict[str, Any] = {
         "lateness_us": {"type": "number", "description": "wake-up time after the deadline (us)"},
         "interlock": {
             "type": "string",
-            "description": "interlock state: 'ok' while controlling, else 'hold', 'fault' or 'overflow'",
+            "description": (
+                "interlock state: 'ok' while controlling, else 'hold', 'fault' or 'overflow'"
+            ),
         },
         "status": {"type": "integer", "description": "driver status of the reading"},
         "diag": {
@@ -127,7 +129,9 @@ STEP_SCHEMA: dict[str, Any] = {
         "h_est": {
             **_TRIPLE_OR_NULL,
             "type": ["array", "null"],
-            "description": "estimated levels (m); null without an estimator or when the controller did not run",
+            "description": (
+                "estimated levels (m); null without an estimator or when the controller did not run"
+            ),
         },
         "d_est": {
             **_TRIPLE_OR_NULL,
@@ -165,7 +169,9 @@ STEP_SCHEMA: dict[str, Any] = {
 EVENT_SCHEMA: dict[str, Any] = {
     "$schema": "http://json-schema.org/draft-07/schema#",
     "title": EVENT_SCHEMA_NAME,
-    "description": f"a tankd event (log format {SCHEMA_VERSION}); further fields depend on the kind",
+    "description": (
+        f"a tankd event (log format {SCHEMA_VERSION}); further fields depend on the kind"
+    ),
     "type": "object",
     "properties": {
         "kind": {"type": "string", "enum": list(EVENT_KINDS)},
@@ -180,7 +186,9 @@ JSON_METADATA_KEYS = ("config", "versions", "schema_version", "driver")
 
 
 def _plain(obj: Any) -> Any:
-    """``default`` hook of the JSON encoder: what orjson does not know natively becomes plain data."""
+    """``default`` hook of the JSON encoder: what orjson does not know natively becomes plain
+    data.
+    """
     if isinstance(obj, Mapping):
         return dict(obj)
     if isinstance(obj, (set, frozenset)):
@@ -190,7 +198,8 @@ def _plain(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(
-        f"{type(obj).__name__} is not JSON serialisable: log plain numbers, strings, lists and dicts"
+        f"{type(obj).__name__} is not JSON serialisable: log plain numbers, strings, lists and "
+        "dicts"
     )
 
 

@@ -72,7 +72,7 @@ def _triple(value: Any, name: str) -> tuple[float, float, float]:
         raise ValueError(
             f"plant parameter {name!r} needs exactly 3 values (one per tank), got {len(out)}"
         )
-    return out  # type: ignore[return-value]
+    return out[0], out[1], out[2]
 
 
 @dataclass(frozen=True)
@@ -151,7 +151,8 @@ class PlantParams:
             raise ValueError(f"plant parameter 'u0' (pump dead zone) must be >= 0, got {self.u0!r}")
         if not self.u_min < self.u_max:
             raise ValueError(
-                f"plant parameters 'u_min' ({self.u_min}) and 'u_max' ({self.u_max}) are reversed or equal: "
+                f"plant parameters 'u_min' ({self.u_min}) and 'u_max' ({self.u_max}) are reversed "
+                "or equal: "
                 "the control range needs u_min < u_max"
             )
         if self.u_max <= self.u0:
@@ -176,7 +177,9 @@ class PlantParams:
 
     @classmethod
     def from_toml(cls, path: str | Path, table: str = "plant") -> PlantParams:
-        """Read the ``[plant]`` table (or ``table``) of a TOML file; a missing table means defaults."""
+        """Read the ``[plant]`` table (or ``table``) of a TOML file; a missing table means
+        defaults.
+        """
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
         return cls.from_mapping(data.get(table, {}))
@@ -278,13 +281,14 @@ def _batch(h: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, tuple[in
     if h.ndim == 0 or h.shape[-1] != 3:
         raise ValueError(f"levels need a last axis of 3 (one per tank), got shape {h.shape}")
     shape = np.broadcast_shapes(h.shape[:-1], u.shape)
-    hb = np.ascontiguousarray(np.broadcast_to(h, shape + (3,)).reshape(-1, 3))
+    hb = np.ascontiguousarray(np.broadcast_to(h, (*shape, 3)).reshape(-1, 3))
     ub = np.ascontiguousarray(np.broadcast_to(u, shape).reshape(-1))
     return hb, ub, shape
 
 
 def rhs(h: ArrayLike, u: ArrayLike, p: PlantParams) -> FloatArray:
-    """Level rates dH/dt (m/s) at levels ``h`` (shape ``(..., 3)``) and input ``u`` (shape ``(...)``).
+    """Level rates dH/dt (m/s) at levels ``h`` (shape ``(..., 3)``) and input ``u`` (shape
+    ``(...)``).
 
     Vectorised over any leading shape (broadcast). Saturation is applied to the rates: a
     tank at ``hmax`` cannot rise (the excess is lost) and an empty tank cannot fall.
@@ -293,7 +297,7 @@ def rhs(h: ArrayLike, u: ArrayLike, p: PlantParams) -> FloatArray:
     from daemon import _model_jit
 
     hb, ub, shape = _batch(h, u)
-    return _model_jit.rates_batch(hb, ub, p).reshape(shape + (3,))
+    return _model_jit.rates_batch(hb, ub, p).reshape((*shape, 3))
 
 
 def step(h: ArrayLike, u: ArrayLike, dt: float, p: PlantParams, substeps: int = 10) -> FloatArray:
@@ -309,25 +313,28 @@ def step(h: ArrayLike, u: ArrayLike, dt: float, p: PlantParams, substeps: int = 
     from daemon import _model_jit
 
     hb, ub, shape = _batch(h, u)
-    return _model_jit.step_batch(hb, ub, dt, p, substeps).reshape(shape + (3,))
+    return _model_jit.step_batch(hb, ub, dt, p, substeps).reshape((*shape, 3))
 
 
 def volumes(h: ArrayLike, p: PlantParams) -> FloatArray:
     """Stored water volume of each tank (m^3) at levels ``h``: the integral of ``beta_i``."""
-    h = np.clip(np.asarray(h, dtype=float), 0.0, p.hmax)
-    v1 = p.a * p.w * h[..., 0]
-    v2 = p.w * (p.c * h[..., 1] + p.b * h[..., 1] ** 2 / (2 * p.hmax))
+    hh: FloatArray = np.clip(np.asarray(h, dtype=float), 0.0, p.hmax)
+    v1 = p.a * p.w * hh[..., 0]
+    v2 = p.w * (p.c * hh[..., 1] + p.b * hh[..., 1] ** 2 / (2 * p.hmax))
     hf = p.beta3_floor_level
 
     def circ(x: FloatArray) -> FloatArray:
         # integral_0^x sqrt(R^2 - (R - s)^2) ds, with t = R - s
         t = p.R - x
-        prim = lambda t_: (
-            0.5 * (t_ * np.sqrt(np.maximum(p.R**2 - t_**2, 0.0)) + p.R**2 * np.arcsin(t_ / p.R))
-        )
+
+        def prim(t_: FloatArray | float) -> FloatArray:
+            return 0.5 * (
+                t_ * np.sqrt(np.maximum(p.R**2 - t_**2, 0.0)) + p.R**2 * np.arcsin(t_ / p.R)
+            )
+
         return prim(p.R) - prim(t)
 
-    h3 = h[..., 2]
+    h3 = hh[..., 2]
     b3f = math.sqrt(p.R**2 - (p.R - hf) ** 2)
     v3 = p.w * np.where(
         h3 <= hf, b3f * h3, b3f * hf + circ(np.maximum(h3, hf)) - circ(np.asarray(hf))
@@ -388,11 +395,14 @@ def _q_range(p: PlantParams, h_limit: float | None) -> tuple[float, float]:
 def reachable_range(
     p: PlantParams, h_limit: float | None = None
 ) -> tuple[Equilibrium, Equilibrium]:
-    """The lowest and highest reachable equilibria (input in range, every level below ``h_limit``)."""
+    """The lowest and highest reachable equilibria (input in range, every level below
+    ``h_limit``).
+    """
     q_lo, q_hi = _q_range(p, h_limit)
     if q_lo > q_hi:
         raise SetpointError(
-            f"no reachable set point: the lowest input u_min={p.u_min} V already fills a tank to the "
+            f"no reachable set point: the lowest input u_min={p.u_min} V already fills a tank to "
+            "the "
             f"level limit; lower u_min or raise the limit"
         )
     return _equilibrium_for_inflow(q_lo, p), _equilibrium_for_inflow(q_hi, p)
@@ -414,7 +424,8 @@ def _check_reachable(
         nearest = hi
         reason = f"puts a level at or above the limit {p.hmax if h_limit is None else h_limit} m"
     raise SetpointError(
-        f"set point {what} is not reachable: it {reason}. Nearest reachable set point: {nearest.describe()}"
+        f"set point {what} is not reachable: it {reason}. Nearest reachable set point: "
+        f"{nearest.describe()}"
     )
 
 
@@ -467,7 +478,8 @@ def equilibrium_from_levels(
         q_near = min(max(float(q_fit), lo.q), hi.q)
         nearest = _equilibrium_for_inflow(q_near, p)
         raise SetpointError(
-            f"set point {what} is not an equilibrium of the plant (off by more than {tol} m); with one pump "
+            f"set point {what} is not an equilibrium of the plant (off by more than {tol} m); with "
+            "one pump "
             f"only equilibria are reachable. Nearest reachable set point: {nearest.describe()}"
         )
     return _check_reachable(fit, p, h_limit, what)
@@ -476,7 +488,9 @@ def equilibrium_from_levels(
 def setpoint_from_spec(
     spec: str, p: PlantParams, h_limit: float | None = None, tol: float = 1e-3
 ) -> Equilibrium:
-    """Parse a set point: ``"H3=0.20"`` (one tank's level) or ``"0.10,0.173,0.182"`` (a full equilibrium)."""
+    """Parse a set point: ``"H3=0.20"`` (one tank's level) or ``"0.10,0.173,0.182"`` (a full
+    equilibrium).
+    """
     text = spec.strip()
     if "=" in text:
         key, _, val = text.partition("=")
@@ -497,7 +511,8 @@ def setpoint_from_spec(
         values = [float(s) for s in parts]
     except ValueError:
         raise SetpointError(
-            f"set point {spec!r} is neither 'H<i>=<level>' nor three comma-separated levels in metres"
+            f"set point {spec!r} is neither 'H<i>=<level>' nor three comma-separated levels in "
+            "metres"
         ) from None
     if len(values) != 3:
         raise SetpointError(
@@ -507,7 +522,9 @@ def setpoint_from_spec(
 
 
 def clamp_command(u: float, p: PlantParams) -> float:
-    """Clamp a control command to the pump's control range ``[u_min, u_max]`` (NaN maps to u_min)."""
+    """Clamp a control command to the pump's control range ``[u_min, u_max]`` (NaN maps to
+    u_min).
+    """
     if not math.isfinite(u):
         return p.u_min if math.isnan(u) else (p.u_max if u > 0 else p.u_min)
     return min(max(u, p.u_min), p.u_max)

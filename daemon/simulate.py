@@ -1,4 +1,5 @@
-"""Closed loop of a controller on the Python plant model (no I/O): for controller tests and benchmarks.
+"""Closed loop of a controller on the Python plant model (no I/O): for controller tests and
+benchmarks.
 
 The daemon's loop runs controllers against real drivers (FMU, serial board) with timing,
 interlocks and logging; this is the bare computation of the same cycle on the model, so
@@ -42,6 +43,15 @@ class SimResult:
         return out
 
 
+def _constant(params: PlantParams) -> Callable[[float], PlantParams]:
+    """The plant of a run without drift: ``params`` at every time."""
+
+    def at(_t: float) -> PlantParams:
+        return params
+
+    return at
+
+
 def run_closed_loop(
     controller: Controller,
     scenario: Scenario,
@@ -52,7 +62,8 @@ def run_closed_loop(
     keep_diagnostics: bool = False,
     plant: PlantParams | Callable[[float], PlantParams] | None = None,
 ) -> SimResult:
-    """Run ``controller`` (designed on the model ``p``) through ``scenario`` with loop period ``ts``.
+    """Run ``controller`` (designed on the model ``p``) through ``scenario`` with loop period
+    ``ts``.
 
     Each step: measure (true levels plus the scenario's seeded noise), look up the set
     point, ``update``, clamp to the control range, report the applied input to the
@@ -60,7 +71,7 @@ def run_closed_loop(
     parameters (default ``p``: no mismatch), or with ``plant(t)``'s at time ``t`` (a
     drift); set points and their equilibria are ``p``'s, as in the daemon.
     """
-    true: Callable[[float], PlantParams] = plant if callable(plant) else (lambda t, q=plant or p: q)
+    true = plant if callable(plant) else _constant(plant or p)
     n = int(round((scenario.duration if duration is None else duration) / ts))
     schedule = scenario.setpoints(p)
     for _, ref in schedule:
@@ -68,7 +79,7 @@ def run_closed_loop(
     controller.reset()
     noise = MeasurementNoise(scenario.noise_std, scenario.seed)
     x = scenario.initial_levels(p)
-    t = np.arange(n) * ts
+    t = np.arange(n, dtype=np.float64) * np.float64(ts)
     H = np.empty((n, 3))
     R = np.empty((n, 3))
     U = np.empty(n)

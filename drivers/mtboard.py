@@ -24,7 +24,7 @@ import enum
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, Generic, TypeVar, Union
+from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -279,7 +279,9 @@ class WatchdogRequest:
 
 @dataclass(frozen=True)
 class InfoRequest:
-    """Ask how the board's plant advances (protocol 1.1; reply: :class:`InfoReply`, or ERROR 2 from a 1.0 board)."""
+    """Ask how the board's plant advances (protocol 1.1; reply: :class:`InfoReply`, or ERROR 2 from
+    a 1.0 board).
+    """
 
     code: ClassVar[int] = RequestCode.INFO
 
@@ -287,9 +289,15 @@ class InfoRequest:
         return _frame(self.code, [])
 
 
-Request = Union[
-    IdentRequest, SetRequest, ReadRequest, SetReadRequest, StopRequest, WatchdogRequest, InfoRequest
-]
+Request = (
+    IdentRequest
+    | SetRequest
+    | ReadRequest
+    | SetReadRequest
+    | StopRequest
+    | WatchdogRequest
+    | InfoRequest
+)
 
 # --------------------------------------------------------------------------------------
 # Replies (board to host)
@@ -404,7 +412,7 @@ class InfoReply:
         return _frame(self.code, [self.flags, *_u7(self.period_us, 3)])
 
 
-Reply = Union[IdentReply, AckReply, DataReply, ErrorReply, InfoReply]
+Reply = IdentReply | AckReply | DataReply | ErrorReply | InfoReply
 
 
 def _parse_request_body(code: int, d: bytes) -> Request:
@@ -456,7 +464,8 @@ def _parse(
         raise CodecError(f"{what} 0x{code:02X} has a code byte (bit 7 set) among its data bytes")
     if checksum(frame[:-1]) != frame[-1]:
         raise ChecksumError(
-            f"{what} 0x{code:02X}: checksum 0x{frame[-1]:02X}, expected 0x{checksum(frame[:-1]):02X}"
+            f"{what} 0x{code:02X}: checksum 0x{frame[-1]:02X}, expected "
+            f"0x{checksum(frame[:-1]):02X}"
         )
     return body(code, frame[1:-1])
 
@@ -596,7 +605,9 @@ class ReplyDecoder(_StreamDecoder[Reply]):
 
 
 def seq_distance(prev: int, new: int) -> int:
-    """Steps from sequence ``prev`` to ``new`` modulo 16384 (1 for the next reply, 0 for a repeat)."""
+    """Steps from sequence ``prev`` to ``new`` modulo 16384 (1 for the next reply, 0 for a
+    repeat).
+    """
     return (new - prev) % SEQ_MODULO
 
 
@@ -624,7 +635,8 @@ class Calibration:
     def __post_init__(self) -> None:
         if len(self.gains) != 3 or len(self.biases) != 3:
             raise ValueError(
-                f"calibration needs 3 gains and 3 biases, got {len(self.gains)} and {len(self.biases)}"
+                f"calibration needs 3 gains and 3 biases, got {len(self.gains)} and "
+                f"{len(self.biases)}"
             )
         for i, g in enumerate(self.gains, start=1):
             if not (math.isfinite(g) and g > 0):
@@ -646,7 +658,9 @@ class Calibration:
         return np.where(c == 0, np.nan, h)
 
     def to_counts(self, h: Sequence[float] | NDArray[np.float64]) -> tuple[int, int, int]:
-        """Counts for levels ``h`` (m), rounded, kept within 1..COUNT_MAX (0 is reserved for a dead sensor)."""
+        """Counts for levels ``h`` (m), rounded, kept within 1..COUNT_MAX (0 is reserved for a dead
+        sensor).
+        """
         out = []
         for i in range(3):
             x = float(h[i])

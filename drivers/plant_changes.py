@@ -47,7 +47,8 @@ _EPS = 1e-9
 
 
 def override_plant(base: PlantParams, values: Mapping[str, Any], key: str) -> PlantParams:
-    """``base`` with the fields in ``values`` replaced; unknown names and bad values raise ``ConfigError``.
+    """``base`` with the fields in ``values`` replaced; unknown names and bad values raise
+    ``ConfigError``.
 
     ``key`` names the table in the message (``driver.fmu.plant``).
     """
@@ -75,13 +76,16 @@ class _Timing:
             raise ValueError(f"at_s = {self.at_s!r} is not allowed: a plant time in seconds >= 0")
         if not self.ramp_s >= 0:
             raise ValueError(
-                f"ramp_s = {self.ramp_s!r} is not allowed: a ramp length in seconds >= 0 (0: at once)"
+                f"ramp_s = {self.ramp_s!r} is not allowed: a ramp length in seconds >= 0 (0: at "
+                "once)"
             )
 
 
 @dataclass(frozen=True)
 class PlantChange:
-    """One ``[[driver.fmu.changes]]`` entry: from plant time ``at_s`` on, ``values`` (over ``ramp_s``)."""
+    """One ``[[driver.fmu.changes]]`` entry: from plant time ``at_s`` on, ``values`` (over
+    ``ramp_s``).
+    """
 
     at_s: float
     ramp_s: float
@@ -96,7 +100,8 @@ class PlantChange:
         """
         if not isinstance(table, Mapping):
             raise ConfigError(
-                f"{key} = {table!r} has the wrong type: expected a table with at_s and plant parameters"
+                f"{key} = {table!r} has the wrong type: expected a table with at_s and plant "
+                "parameters"
             )
         if "at_s" not in table:
             raise ConfigError(
@@ -105,7 +110,8 @@ class PlantChange:
         values = {k: v for k, v in table.items() if k not in ("at_s", "ramp_s")}
         if not values:
             raise ConfigError(
-                f"{key} changes nothing: give at least one plant parameter ({', '.join(PLANT_FIELDS)})"
+                f"{key} changes nothing: give at least one plant parameter "
+                f"({', '.join(PLANT_FIELDS)})"
             )
         for name, value in values.items():
             if name not in PLANT_FIELDS and (
@@ -114,7 +120,8 @@ class PlantChange:
                 or not math.isfinite(value)
             ):
                 raise ConfigError(
-                    f"{key}.{name} = {value!r} is not allowed: an FMU parameter's new value, a finite number"
+                    f"{key}.{name} = {value!r} is not allowed: an FMU parameter's new value, a "
+                    "finite number"
                 )
         timing = load_section(
             _Timing, {k: v for k, v in table.items() if k in ("at_s", "ramp_s")}, key
@@ -193,7 +200,8 @@ class ChangeSchedule:
                 end, j = busy.get(name, (-math.inf, -1))
                 if ch.at_s + _EPS < end:
                     raise ConfigError(
-                        f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still ramps "
+                        f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still "
+                        "ramps "
                         f"it until {end} s: start it at or after {end} s"
                     )
                 busy[name] = (ch.end_s, i)
@@ -202,7 +210,8 @@ class ChangeSchedule:
             for n, v in ch.values.items():
                 if n not in plant and n not in raw:
                     raise ConfigError(
-                        f"unknown key {key}[{i}].{n}: not a plant parameter ({', '.join(PLANT_FIELDS)})"
+                        f"unknown key {key}[{i}].{n}: not a plant parameter "
+                        f"({', '.join(PLANT_FIELDS)})"
                     )
                 v0, v1 = (
                     (getattr(current, n), getattr(target, n)) if n in plant else (raw[n], float(v))
@@ -214,7 +223,8 @@ class ChangeSchedule:
             current = target
         self._segments = sorted(segments, key=lambda s: s.t0)
         self.end_s = max((c.end_s for c in changes), default=0.0)
-        # every set of values the schedule passes through is a plant (linear rules: the breakpoints suffice)
+        # every set of values the schedule passes through is a plant (linear rules: the breakpoints
+        # suffice)
         for t in sorted({c.at_s for c in changes} | {c.end_s for c in changes}):
             try:
                 self.params_at(t)
@@ -225,7 +235,9 @@ class ChangeSchedule:
         return bool(self.changes)
 
     def values_at(self, t: float) -> dict[str, Any]:
-        """The fields (and FMU parameters) that changes have moved by plant time ``t``, with their values."""
+        """The fields (and FMU parameters) that changes have moved by plant time ``t``, with their
+        values.
+        """
         out: dict[str, Any] = {}
         for seg in self._segments:
             if t + _EPS < seg.t0:

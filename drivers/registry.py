@@ -25,14 +25,17 @@ SETTINGS: dict[str, str] = {
 
 
 def make_driver(name: str, table: Mapping[str, Any], params: PlantParams) -> Driver:
-    """Build driver ``name`` from its configuration table (``[driver.fmu]`` or ``[driver.serial]``)."""
+    """Build driver ``name`` from its configuration table (``[driver.fmu]`` or
+    ``[driver.serial]``).
+    """
     if name not in DRIVERS:
         raise ConfigError(f"plant = {name!r} is not allowed: choose one of {', '.join(DRIVERS)}")
     return importlib.import_module(DRIVERS[name]).make(table, params)
 
 
 def check_table(name: str, table: Mapping[str, Any]) -> None:
-    """Check ``[driver.<name>]`` by its settings class without building the driver (a table not in use).
+    """Check ``[driver.<name>]`` by its settings class without building the driver (a table not in
+    use).
 
     Unknown keys, wrong types and bad values raise :class:`ConfigError` as for the driver in use,
     so that a mistake in the other table is found now and not when the plant is switched.

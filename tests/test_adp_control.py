@@ -1,4 +1,6 @@
-"""Online ADP-1/2/3: commands in U_v, ADP-3 in the box, batch = update, closed loops on the model."""
+"""Online ADP-1/2/3: commands in U_v, ADP-3 in the box, batch = update, closed loops on the
+model.
+"""
 
 from __future__ import annotations
 
@@ -231,7 +233,9 @@ def test_adp3_with_the_region_of_the_current_state(tmp_path) -> None:
 
 
 def _value(design, h: np.ndarray, v: float) -> float:
-    """``L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` in numpy from the design's arrays (the unconstrained stage-1 value)."""
+    """``L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` in numpy from the design's arrays (the unconstrained
+    stage-1 value).
+    """
     x, xn = (
         h - REF.h_arr,
         step(h, v, design.settings.delta, P, design.settings.substeps) - REF.h_arr,
@@ -290,7 +294,8 @@ def test_the_hold_stops_adp2_chattering_on_noise_in_s2(tmp_path) -> None:
 
 
 def _brute_force(c: AdpController, h: np.ndarray) -> tuple[float, int, bool]:
-    """The best cost over every candidate of ``c``'s law at ``h``, in numpy from the design and the model.
+    """The best cost over every candidate of ``c``'s law at ``h``, in numpy from the design and the
+    model.
 
     Returns the cost (inf when ADP-3 has no feasible candidate), the stage that attains it, and
     whether ADP-3's constraints mattered: the box rejected the candidate that would be best

@@ -1,4 +1,5 @@
-"""Campaigns on a real Dask cluster: the same rows as the runs one after the other, a killed worker, bad files.
+"""Campaigns on a real Dask cluster: the same rows as the runs one after the other, a killed worker,
+bad files.
 
 The cluster is a real ``LocalCluster`` of two single-threaded worker processes; the
 reference is the sequential path (the same runs in this process) and, for one run, a
@@ -220,7 +221,8 @@ def test_faults_are_for_the_fmu_plant(tmp_path: Path, capsys: pytest.CaptureFixt
     path.write_text(
         CAMPAIGN.replace('plant = "fmu"', 'plant = "model"').replace(
             "[campaign.perturb]",
-            'faults = [{ name = "bias", faults = [{ kind = "bias", channel = 3, value = 0.002 }] }]\n'
+            'faults = [{ name = "bias", faults = [{ kind = "bias", channel = 3, value = 0.002 }] '
+            "}]\n"
             "[campaign.perturb]",
         )
     )

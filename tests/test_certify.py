@@ -1,4 +1,6 @@
-"""The stability certificate: agrees with a direct evaluation of c(x), finds the worst state, any worker count."""
+"""The stability certificate: agrees with a direct evaluation of c(x), finds the worst state, any
+worker count.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
 """Offset-free estimation: the target against the model's own equilibria, the EKF against known
-parameter errors, closed loops on plants that differ from the model, re-design off the loop thread."""
+parameter errors, closed loops on plants that differ from the model, re-design off the loop
+thread."""
 
 from __future__ import annotations
 
@@ -215,7 +216,9 @@ def test_ekf_absorbs_a_30_percent_pump_drift_without_an_interlock() -> None:
 
 
 def test_nominal_plant_keeps_its_s1_tracking() -> None:
-    """On the model itself the estimator must not cost tracking: S1's ISE within 1 % of the plain law's."""
+    """On the model itself the estimator must not cost tracking: S1's ISE within 1 % of the plain
+    law's.
+    """
     from daemon.scenarios import get_scenario
 
     s1 = get_scenario("S1")
@@ -229,7 +232,9 @@ def test_nominal_plant_keeps_its_s1_tracking() -> None:
 
 
 def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary() -> None:
-    """A design that does not finish: the cycles go on with the design in force until it is released."""
+    """A design that does not finish: the cycles go on with the design in force until it is
+    released.
+    """
     inner = make_controller("ADP-2", {}, P)
     threads: list[int] = []
     release = threading.Event()

@@ -1,4 +1,6 @@
-"""``tankd identify`` on logs the daemon wrote on the FMU: the known answer is the FMU's own plant."""
+"""``tankd identify`` on logs the daemon wrote on the FMU: the known answer is the FMU's own
+plant.
+"""
 
 from __future__ import annotations
 
@@ -76,7 +78,8 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {
         "default": base / "default.toml",
         "start-u0": base / "start-u0.toml",
-        # S1's first 80 s under ADP-2 designed on the default [plant]: a transient, several input values
+        # S1's first 80 s under ADP-2 designed on the default [plant]: a transient, several input
+        # values
         "s1": _run(base / "s1", "--scenario", "S1", "--duration", "80"),
         # a constant 0.7 V from S1's start levels
         "const": _run(
@@ -89,7 +92,8 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             "fixed",
             config="[controller.fixed]\nvolts = 0.7\n",
         ),
-        # S3 (0.5 mm of noise) starting at the plant's equilibrium of H1 = 0.10, held by its constant input
+        # S3 (0.5 mm of noise) starting at the plant's equilibrium of H1 = 0.10, held by its
+        # constant input
         "steady": _run(
             base / "steady",
             "--scenario",
@@ -101,7 +105,8 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             config=f"[controller.fixed]\nvolts = {u_steady!r}\n",
             table="plant",
         ),
-        # full pump until the (lowered) high limit stops it, draining, refilling; a dead sensor in between
+        # full pump until the (lowered) high limit stops it, draining, refilling; a dead sensor in
+        # between
         "gaps": _run(
             base / "gaps",
             "--scenario",
@@ -230,7 +235,8 @@ def test_pump_stops_and_sensor_gaps_split_the_log_and_the_fit_still_recovers_the
     assert sum(s.n for s in data.segments) + len(bad) == len(steps)
     # the pump's stops stay inside the segments as zero input
     assert sum(int(np.count_nonzero(s.u == 0.0)) for s in data.segments) == len(stopped_valid)
-    # one running input value: kq and u0 are not told apart, so u0 is given (the start) and kq fitted
+    # one running input value: kq and u0 are not told apart, so u0 is given (the start) and kq
+    # fitted
     png = tmp_path / "fit.png"
     code, doc, err = identify(
         capsys,
@@ -294,7 +300,7 @@ def test_a_constant_input_is_refused_naming_kq_and_u0(
 def test_a_log_at_one_steady_state_is_refused_naming_every_parameter(
     logs: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, doc, err = identify(capsys, str(logs["steady"]), "--json")
+    code, doc, _err = identify(capsys, str(logs["steady"]), "--json")
     assert code == 2 and doc["unidentifiable"] == list(DEFAULT_FIT)
     assert (
         "of one steady state: record a transient" in doc["error"]

@@ -1,4 +1,6 @@
-"""The on-disk cache of compiled kernels: keyed on the package's sources, reused by a second process."""
+"""The on-disk cache of compiled kernels: keyed on the package's sources, reused by a second
+process.
+"""
 
 from __future__ import annotations
 
@@ -94,7 +96,7 @@ def test_old_code_versions_are_pruned_and_nothing_else(tmp_path: Path) -> None:
     target = _jitcache._prepare(tmp_path, current)
     assert target == tmp_path / current
     kept = sorted(p.name for p in tmp_path.iterdir())
-    assert kept == sorted([current, "not-a-version"] + olds[-(_jitcache.KEEP - 1) :])
+    assert kept == sorted([current, "not-a-version", *olds[-(_jitcache.KEEP - 1) :]])
 
 
 def test_default_location_follows_systemd_and_xdg(

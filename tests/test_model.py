@@ -1,4 +1,6 @@
-"""The Python plant model (daemon.model): physics, saturation, equilibria, linearisation, parameters."""
+"""The Python plant model (daemon.model): physics, saturation, equilibria, linearisation,
+parameters.
+"""
 
 from __future__ import annotations
 
@@ -175,7 +177,9 @@ def test_the_reachable_range_ends_are_accepted_as_set_points(tank: int) -> None:
 
 
 def test_a_too_low_set_point_is_not_said_to_overflow() -> None:
-    """Just below the lowest reachable level the reason must be the input range, not the level limit."""
+    """Just below the lowest reachable level the reason must be the input range, not the level
+    limit.
+    """
     lo = m.reachable_range(P)[0]
     with pytest.raises(SetpointError) as info:
         m.equilibrium(P, 1, lo.h[0] * (1 - 1e-6))

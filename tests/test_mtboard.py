@@ -1,4 +1,6 @@
-"""The MT-BOARD codec: round trips, the spec's byte layout, and garbage that must never crash a decoder."""
+"""The MT-BOARD codec: round trips, the spec's byte layout, and garbage that must never crash a
+decoder.
+"""
 
 from __future__ import annotations
 
@@ -43,7 +45,8 @@ replies = st.one_of(
 
 
 def test_spec_layout_of_a_data_reply() -> None:
-    # sequence 300 = 0b10_0101100 -> 0x02 0x2C; count 100000 = 0x06 0x0D 0x20; duty 8847 -> 0x45 0x0F
+    # sequence 300 = 0b10_0101100 -> 0x02 0x2C; count 100000 = 0x06 0x0D 0x20; duty 8847 -> 0x45
+    # 0x0F
     frame = mb.DataReply(300, (100000, 120000, 1), 8847, 0b0101).encode()
     assert len(frame) == 16 and frame[0] == 0x82
     assert frame[1:3] == bytes([0x02, 0x2C])
@@ -55,7 +58,8 @@ def test_spec_layout_of_a_data_reply() -> None:
 
 
 def test_spec_layout_of_info() -> None:
-    # BOARD_PROTOCOL.md 1.1: INFO request 0x86 alone; reply 0x86, flags, period 21-bit (µs), checksum: 6 bytes.
+    # BOARD_PROTOCOL.md 1.1: INFO request 0x86 alone; reply 0x86, flags, period 21-bit (µs),
+    # checksum: 6 bytes.
     # 10000 µs = 0 * 2^14 + 78 * 2^7 + 16
     assert mb.InfoRequest().encode() == bytes([0x86, 0x86 & 0x7F])
     frame = mb.InfoReply(0x01, 10000).encode()
@@ -141,7 +145,8 @@ def test_garbage_never_raises(garbage: bytes) -> None:
 @settings(max_examples=300)
 @given(st.lists(st.tuples(st.binary(max_size=30), replies), min_size=1, max_size=6))
 def test_valid_frames_after_garbage_are_found(chunks: list[tuple[bytes, mb.Reply]]) -> None:
-    # garbage followed by a code byte interrupting it: every valid frame must still come out, in order
+    # garbage followed by a code byte interrupting it: every valid frame must still come out, in
+    # order
     dec = mb.ReplyDecoder()
     found: list[object] = []
     for garbage, rep in chunks:

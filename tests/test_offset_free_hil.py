@@ -78,7 +78,7 @@ def _last_100_s(path: Path) -> tuple[float, int, list[dict]]:
 
 
 def test_weaker_pump_is_held_without_offset_and_without_chatter(runs: dict[str, Path]) -> None:
-    offset, changes, events = _last_100_s(runs["ekf"])
+    offset, changes, _events = _last_100_s(runs["ekf"])
     assert abs(offset) < 1e-4 and changes < 100  # < 0.1 mm of the true level, < 1 change per second
     plain, _, _ = _last_100_s(runs["none"])
     assert plain < -1e-3  # the same plant without the estimator: more than a millimetre low

@@ -1,4 +1,5 @@
-"""A simulated plant that differs from the controller's model: ``[driver.fmu.plant]`` and ``[[driver.fmu.changes]]``.
+"""A simulated plant that differs from the controller's model: ``[driver.fmu.plant]`` and
+``[[driver.fmu.changes]]``.
 
 The reference of every trajectory here is :func:`daemon.model.step` with the true plant's
 parameters (in force at each cycle's start), an implementation of the physics independent
@@ -63,7 +64,9 @@ def drive(drv: FmuDriver, u: np.ndarray) -> np.ndarray:
 def reference(
     u: np.ndarray, period: float, params_at: Callable[[float], PlantParams]
 ) -> np.ndarray:
-    """daemon.model.step with the parameters in force at each cycle's start (plant time k * period)."""
+    """daemon.model.step with the parameters in force at each cycle's start (plant time k *
+    period).
+    """
     x = np.array(START)
     rows = [x]
     for k, uk in enumerate(u):

@@ -63,7 +63,8 @@ class _Online:
     """Everything the compiled step needs for one design, precomputed (never written after)."""
 
     design: Design
-    args: tuple[Any, ...]  # (fv, iv, tab) of _adp_jit.solve, between the states and `out`
+    # (fv, iv, tab) of _adp_jit.solve, between the states and `out`
+    args: tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]
     point: NDArray[np.float64]  # the same as one vector, for _adp_jit.solve_point
 
 
@@ -110,7 +111,8 @@ class AdpController(Controller):
         self._serve(design)
 
     def prepare_adapted(self, params: PlantParams, ref: Equilibrium) -> None:
-        """Compute the design at ``ref`` on the model ``params`` (an estimated model) and serve ``ref`` with it.
+        """Compute the design at ``ref`` on the model ``params`` (an estimated model) and serve
+        ``ref`` with it.
 
         Neither cache is used: an estimated model is seen once, and a service that
         re-designs for months must not fill memory or the disk with designs.
@@ -140,7 +142,9 @@ class AdpController(Controller):
         return self._get(ref).design
 
     def design_key(self, ref: Equilibrium) -> str | None:
-        """The cache key (hash of settings, plant, set point and design code) of ``ref``'s design."""
+        """The cache key (hash of settings, plant, set point and design code) of ``ref``'s
+        design.
+        """
         online = self._online.get(ref)
         return None if online is None else online.design.key
 
@@ -208,7 +212,8 @@ class AdpController(Controller):
     # -- online -----------------------------------------------------------------------
 
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
-        """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage, held.
+        """One ADP step for measured levels ``h`` (m). Diagnostics: candidate, v, J, matrix, stage,
+        held.
 
         The compiled call takes ``h`` itself and returns the result as a tuple (no buffers,
         no conversions): at a few microseconds per step, every interpreter operation counts.
@@ -277,13 +282,16 @@ class AdpController(Controller):
         return out
 
     def has_value_bound(self, ref: Equilibrium) -> bool:
-        """Whether :meth:`stage1_values` serves ``ref``'s design (ADP-1, ADP-2 with the nonlinear predictor)."""
+        """Whether :meth:`stage1_values` serves ``ref``'s design (ADP-1, ADP-2 with the nonlinear
+        predictor).
+        """
         return _certify_jit.supports(self._get(ref).args[1])
 
     def stage1_values(
         self, h_batch: ArrayLike, u: ArrayLike, ref: Equilibrium
     ) -> NDArray[np.float64]:
-        """``L(x, u) + V̂(f(x, u))`` at K states for K given inputs (``+inf`` where the prediction diverges).
+        """``L(x, u) + V̂(f(x, u))`` at K states for K given inputs (``+inf`` where the prediction
+        diverges).
 
         With ``u`` among the design's levels this is the stage-1 cost of that candidate,
         so it bounds :meth:`evaluate_batch`'s ``J*`` from above (to rounding) with one

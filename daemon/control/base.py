@@ -69,7 +69,8 @@ class Controller(ABC):
         """Forget internal state (warm starts, previous command) before a new run."""
 
     def prepare_adapted(self, params: PlantParams, ref: Equilibrium) -> None:
-        """Make ``update(h, ref)`` fast for ``ref``, an equilibrium of the model ``params`` (slow; a worker).
+        """Make ``update(h, ref)`` fast for ``ref``, an equilibrium of the model ``params`` (slow; a
+        worker).
 
         An offset-free controller re-designs around its moving target on the estimated
         model this way. Only controllers with :attr:`supports_redesign` implement it.
@@ -88,11 +89,15 @@ class Controller(ABC):
         """
 
     def estimate(self) -> Estimate | None:
-        """The state estimate and steady-state target of the last ``update`` (None: no estimator)."""
+        """The state estimate and steady-state target of the last ``update`` (None: no
+        estimator).
+        """
         return None
 
     def bind_events(self, sink: EventSink | None) -> None:  # noqa: B027 - optional hook
-        """Where to report events of the controller's own (e.g. a re-design swapped in); None: nowhere."""
+        """Where to report events of the controller's own (e.g. a re-design swapped in); None:
+        nowhere.
+        """
 
 
 class Estimate(NamedTuple):

@@ -74,7 +74,9 @@ DEFAULT_SETPOINT = "H1=0.10"
 
 @dataclass(frozen=True)
 class Grid:
-    """A regular grid of levels: ``n`` points per axis from ``lo`` to ``hi`` (m), flat index ``(i*n + j)*n + k``."""
+    """A regular grid of levels: ``n`` points per axis from ``lo`` to ``hi`` (m), flat index ``(i*n
+    + j)*n + k``.
+    """
 
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
@@ -86,7 +88,8 @@ class Grid:
                 raise ConfigError(f"grid needs at least 1 point per axis, got {self.n}")
             if not self.hi[a] >= self.lo[a]:
                 raise ConfigError(
-                    f"grid box axis {a + 1}: upper bound {self.hi[a]} is below lower bound {self.lo[a]}"
+                    f"grid box axis {a + 1}: upper bound {self.hi[a]} is below lower bound "
+                    f"{self.lo[a]}"
                 )
 
     @classmethod
@@ -106,7 +109,9 @@ class Grid:
     def from_points(
         cls, lo: tuple[float, float, float], hi: tuple[float, float, float], points: int
     ) -> Grid:
-        """About ``points`` in all: ``round(points^(1/3))`` per axis, ends included (``--points``)."""
+        """About ``points`` in all: ``round(points^(1/3))`` per axis, ends included
+        (``--points``).
+        """
         if points < 1:
             raise ConfigError(f"--points {points!r} is not allowed: a number of grid points >= 1")
         k = max(1, int(round(points ** (1.0 / 3.0))))
@@ -141,7 +146,9 @@ class Grid:
 
 @dataclass
 class CertificateResult:
-    """The certificate over a grid. ``max_c`` is ``-c2``: negative means the value decreases everywhere."""
+    """The certificate over a grid. ``max_c`` is ``-c2``: negative means the value decreases
+    everywhere.
+    """
 
     method: str
     setpoint: tuple[float, float, float]
@@ -193,7 +200,9 @@ def _norm2(H: NDArray[np.float64], ref: Equilibrium) -> NDArray[np.float64]:
 def _c_after(
     ctl: AdpController, ref: Equilibrium, now: NDArray[np.float64], n2: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """``c`` from the step's rows ``now`` at the states and their ``||x||²`` ``n2``: the step at the successors."""
+    """``c`` from the step's rows ``now`` at the states and their ``||x||²`` ``n2``: the step at the
+    successors.
+    """
     nxt = ctl.evaluate_batch_full(now[:, 2:5], ref)
     with np.errstate(invalid="ignore", divide="ignore"):
         c = (nxt[:, 1] - now[:, 1]) / n2
@@ -208,7 +217,8 @@ def reduce_c(
     slack: float,
     reached: float = -math.inf,
 ) -> tuple[int, int, float, int]:
-    """``(excluded, negatives, max c, position of the max in H)`` of ``c`` over ``H``, doing less work.
+    """``(excluded, negatives, max c, position of the max in H)`` of ``c`` over ``H``, doing less
+    work.
 
     ``J*(f(x, v*))`` is the expensive half of ``c(x)`` (the step at a state off the grid),
     and it is at most the stage-1 cost, at the successor, of the candidate chosen at ``x``
@@ -267,9 +277,12 @@ _worker: dict[str, Any] = {}
 
 
 def _init_worker(design: Design, grid: Grid, method: str) -> None:
-    """Set this process up to evaluate chunks of ``grid`` for ``design`` (once per design, grid and method)."""
+    """Set this process up to evaluate chunks of ``grid`` for ``design`` (once per design, grid and
+    method).
+    """
     if _worker.get("args") == (design.key, grid, method):
-        return  # a forked worker inherits the parent's evaluator; a Dask worker keeps it between tasks
+        # a forked worker inherits the parent's evaluator; a Dask worker keeps it between tasks
+        return
     ctl = evaluator(design, method)
     slack = design.rounding_slack()
     _worker.update(ctl=ctl, ref=design.ref, grid=grid, slack=slack, args=(design.key, grid, method))
@@ -278,7 +291,9 @@ def _init_worker(design: Design, grid: Grid, method: str) -> None:
 
 
 def _chunk(task: tuple[int, int, float]) -> tuple[int, int, int, float, int]:
-    """(points, excluded, negatives, max c, flat index of the max) of the chunk ``a .. b-1``; see :func:`reduce_c`."""
+    """(points, excluded, negatives, max c, flat index of the max) of the chunk ``a .. b-1``; see
+    :func:`reduce_c`.
+    """
     a, b, reached = task
     excluded, negatives, cmax, at = reduce_c(
         _worker["ctl"], _worker["ref"], _worker["grid"].points(a, b), _worker["slack"], reached
@@ -509,7 +524,9 @@ def certify_envelope(
 
 
 def setpoint_range(spec: str) -> list[str]:
-    """``H1=0.05:0.18:0.005`` -> ``["H1=0.05", "H1=0.055", ..., "H1=0.18"]`` (both ends included)."""
+    """``H1=0.05:0.18:0.005`` -> ``["H1=0.05", "H1=0.055", ..., "H1=0.18"]`` (both ends
+    included).
+    """
     allowed = "a tank and a range 'Hk=FROM:TO:STEP' in metres, e.g. H1=0.05:0.18:0.005"
     try:
         name, rng = spec.split("=", 1)
@@ -597,7 +614,9 @@ def _grid(args: argparse.Namespace, hmax: float) -> Grid:
 
 
 def _cluster(data: dict[str, Any], args: argparse.Namespace) -> Any:
-    """The cluster settings when the chunks go to Dask (``--scheduler`` or ``[cluster] scheduler``), else None."""
+    """The cluster settings when the chunks go to Dask (``--scheduler`` or ``[cluster] scheduler``),
+    else None.
+    """
     from daemon.cluster import ClusterSettings
     from daemon.config import load_section
 
@@ -613,7 +632,9 @@ def _cluster(data: dict[str, Any], args: argparse.Namespace) -> Any:
 def _envelope(
     args: argparse.Namespace, data: dict[str, Any], params: PlantParams, cluster: Any
 ) -> int:
-    """``--setpoints``: a certificate per set point of the range, a table (or --json) of them all."""
+    """``--setpoints``: a certificate per set point of the range, a table (or --json) of them
+    all.
+    """
     specs = setpoint_range(args.setpoints)
     table = data.get("controller", {})
     settings = load_settings(table)
@@ -644,15 +665,18 @@ def _envelope(
         print(json.dumps({"setpoints": rows}, indent=1))
     else:
         print(
-            f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point ({args.method})"
+            f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point "
+            f"({args.method})"
         )
         print(
-            f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} {'c < 0':>9}"
+            f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} "
+            f"{'c < 0':>9}"
         )
         for r in rows:
             h = ", ".join(f"{v:.4f}" for v in r["worst_h"])
             print(
-                f"{r['spec']:<14} {r['setpoint'][0]:7.4f} {r['setpoint'][1]:7.4f} {r['setpoint'][2]:7.4f} "
+                f"{r['spec']:<14} {r['setpoint'][0]:7.4f} {r['setpoint'][1]:7.4f} "
+                f"{r['setpoint'][2]:7.4f} "
                 f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%"
             )
         bad = [r["spec"] for r in rows if not r["max_c"] < 0]
@@ -671,13 +695,15 @@ def main(args: argparse.Namespace) -> int:
     if args.setpoints:
         if args.design is not None:
             raise ConfigError(
-                "--setpoints computes a design per set point: give --config (or nothing), not --design"
+                "--setpoints computes a design per set point: give --config (or nothing), not "
+                "--design"
             )
         return _envelope(args, data, PlantParams.from_mapping(data.get("plant", {})), cluster)
     if args.design is not None:
         if args.setpoint or args.config:
             raise ConfigError(
-                "--design fixes the plant, settings and set point: give either --design or --config/--setpoint"
+                "--design fixes the plant, settings and set point: give either --design or "
+                "--config/--setpoint"
             )
         design = load_design(args.design)
     else:
@@ -701,18 +727,22 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(res.to_dict(), indent=1))
     else:
         print(
-            f"design {res.design_key[:12]} at set point H = {', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})"
+            f"design {res.design_key[:12]} at set point H = "
+            f"{', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})"
         )
         print(
             f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
-            f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set point excluded)"
+            f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set "
+            "point excluded)"
         )
         print(
-            f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = ({', '.join(f'{v:.4f}' for v in res.worst_h)}) m"
+            f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = "
+            f"({', '.join(f'{v:.4f}' for v in res.worst_h)}) m"
         )
         print(f"share of points with c < 0: {100 * res.share_negative:.4f} %")
         print(
-            f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), {res.seconds:.1f} s"
+            f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), "
+            f"{res.seconds:.1f} s"
         )
         print(
             "certified on the grid: J* decreases at every point"

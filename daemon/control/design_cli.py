@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--setpoint",
         default="H1=0.10",
         metavar="SPEC",
-        help="set point: one tank's level 'H3=0.18' or a full equilibrium 'H1,H2,H3' in metres (default H1=0.10)",
+        help="set point: one tank's level 'H3=0.18' or a full equilibrium 'H1,H2,H3' in metres "
+        "(default H1=0.10)",
     )
     parser.add_argument("-o", "--output", metavar="FILE", help="write the design file (.npz) here")
     parser.add_argument(
@@ -53,7 +54,8 @@ class _Progress:
         width = 30
         filled = int(width * level / max(levels, 1))
         sys.stderr.write(
-            f"\rtree level {level}/{levels} [{'#' * filled}{'.' * (width - filled)}] {size} matrices"
+            f"\rtree level {level}/{levels} [{'#' * filled}{'.' * (width - filled)}] {size} "
+            "matrices"
         )
         if level == levels:
             sys.stderr.write("\n")
@@ -72,7 +74,8 @@ def _summary(design: Design, wall_s: float, output: str | None) -> str:
         lines.append(f"{i:5d}  {c:9d}  {k:4d}")
     lines += [
         f"mu             {m['mu']}",
-        f"ADP-3 subset   {m['mu_adp3']} (regions {m['regions']}: sizes {', '.join(map(str, m['region_sizes']))})",
+        f"ADP-3 subset   {m['mu_adp3']} (regions {m['regions']}: sizes "
+        f"{', '.join(map(str, m['region_sizes']))})",
         f"design time    {m['design_time_s']:.3f} s (this call {wall_s:.3f} s)",
         f"key            {m['key']}",
     ]
@@ -82,7 +85,9 @@ def _summary(design: Design, wall_s: float, output: str | None) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``tankd design``; configuration and set point errors propagate as ConfigError/SetpointError."""
+    """Run ``tankd design``; configuration and set point errors propagate as
+    ConfigError/SetpointError.
+    """
     cfg: dict[str, Any] = read_toml(args.config) if args.config else {}
     try:
         params = PlantParams.from_mapping(cfg.get("plant", {}))

@@ -15,7 +15,9 @@ __all__ = ["FixedSettings", "make"]
 
 @dataclass(frozen=True)
 class FixedSettings:
-    """``volts``: the constant command (V), default 0.75 (clamped to the control range by the loop)."""
+    """``volts``: the constant command (V), default 0.75 (clamped to the control range by the
+    loop).
+    """
 
     volts: float = 0.75
 

@@ -76,20 +76,24 @@ class NmpcSettings:
     def __post_init__(self) -> None:
         if self.rk4_substeps < 0:
             raise ConfigError(
-                f"controller.nmpc.rk4_substeps = {self.rk4_substeps!r} is not allowed: use a whole number >= 1, "
+                f"controller.nmpc.rk4_substeps = {self.rk4_substeps!r} is not allowed: use a whole "
+                "number >= 1, "
                 "or 0 for the ADP predictor's substeps"
             )
         if self.level_min < 0:
             raise ConfigError(
-                f"controller.nmpc.level_min = {self.level_min!r} is not allowed: levels cannot be negative, use >= 0"
+                f"controller.nmpc.level_min = {self.level_min!r} is not allowed: levels cannot be "
+                "negative, use >= 0"
             )
         if self.level_margin < 0:
             raise ConfigError(
-                f"controller.nmpc.level_margin = {self.level_margin!r} is not allowed: a margin below hmax is >= 0 m"
+                f"controller.nmpc.level_margin = {self.level_margin!r} is not allowed: a margin "
+                "below hmax is >= 0 m"
             )
         if self.max_iter < 0:
             raise ConfigError(
-                f"controller.nmpc.max_iter = {self.max_iter!r} is not allowed: use a whole number >= 0"
+                f"controller.nmpc.max_iter = {self.max_iter!r} is not allowed: use a whole number "
+                ">= 0"
             )
         if not self.tol > 0:
             raise ConfigError(
@@ -97,7 +101,8 @@ class NmpcSettings:
             )
         if not self.loop_period > 0:
             raise ConfigError(
-                f"controller.nmpc.loop_period = {self.loop_period!r} is not allowed: use a period > 0 s"
+                f"controller.nmpc.loop_period = {self.loop_period!r} is not allowed: use a period "
+                "> 0 s"
             )
 
 
@@ -158,7 +163,7 @@ class _Nlp:
         h_meas, h_ref, u_ref = par[0:n], par[n : 2 * n], par[2 * n]
         PN = ca.reshape(par[2 * n + 1 :], n, n)
         Q = ca.diag(ca.DM(problem.q))
-        cost = 0
+        cost: Any = 0
         g = [X[0] - h_meas]
         w = []
         for k in range(N):
@@ -179,6 +184,7 @@ class _Nlp:
                     "jit_options": {"flags": ["-O2"], "verbose": False},
                 }
             )
+        opts: dict[str, Any]
         if solver == "ipopt":
             opts = {
                 **common,
@@ -213,8 +219,8 @@ class _Nlp:
         inf = np.inf
         lo_h = np.full(n, settings.level_min)
         hi_h = np.full(n, p.hmax - settings.level_margin)
-        lbx = [np.full(n, -inf), [p.u_min]]
-        ubx = [np.full(n, inf), [p.u_max]]
+        lbx: list[ArrayLike] = [np.full(n, -inf), [p.u_min]]
+        ubx: list[ArrayLike] = [np.full(n, inf), [p.u_max]]
         for _ in range(1, N):
             lbx += [lo_h, [p.u_min]]
             ubx += [hi_h, [p.u_max]]
@@ -237,7 +243,9 @@ class _Nlp:
 
 
 def _shift(a: NDArray[np.float64], s: float) -> NDArray[np.float64]:
-    """Move a trajectory (rows = prediction steps) ``s`` steps ahead, linearly interpolated; the last row is held."""
+    """Move a trajectory (rows = prediction steps) ``s`` steps ahead, linearly interpolated; the
+    last row is held.
+    """
     if len(a) < 2 or s <= 0:
         return a.copy()
     whole = int(math.floor(s))
@@ -271,12 +279,15 @@ class NmpcController(Controller):
             )
         if params.hmax - settings.level_margin <= settings.level_min:
             raise ConfigError(
-                f"controller.nmpc.level_margin = {settings.level_margin!r} leaves no room: the upper level bound "
-                f"hmax - level_margin = {params.hmax - settings.level_margin} m must exceed level_min = {settings.level_min} m"
+                f"controller.nmpc.level_margin = {settings.level_margin!r} leaves no room: the "
+                "upper level bound "
+                f"hmax - level_margin = {params.hmax - settings.level_margin} m must exceed "
+                f"level_min = {settings.level_min} m"
             )
         if settings.loop_period > problem.dt:
             raise ConfigError(
-                f"controller.nmpc.loop_period = {settings.loop_period!r} is not allowed: it must not exceed the "
+                f"controller.nmpc.loop_period = {settings.loop_period!r} is not allowed: it must "
+                "not exceed the "
                 f"prediction step Δ = {problem.dt} s"
             )
         self.name = name

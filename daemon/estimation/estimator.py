@@ -164,7 +164,8 @@ class Estimator(ABC):
     def cycle(
         self, cfg: NDArray[np.float64], y: NDArray[np.float64], out: NDArray[np.float64]
     ) -> bool:
-        """Correct with the measured levels ``y`` (m), then target and shift (:func:`._estimator_jit.ekf_cycle`).
+        """Correct with the measured levels ``y`` (m), then target and shift
+        (:func:`._estimator_jit.ekf_cycle`).
 
         ``cfg`` comes from :func:`cycle_config`; ``out`` (:data:`._estimator_jit.N_OUT`
         floats) receives the levels for the controller, the target and its input. Returns
@@ -196,7 +197,9 @@ class Estimator(ABC):
 
 
 class EkfEstimator(Estimator):
-    """The EKF on the levels and the relative errors of ``kq``, ``C2`` and ``C3`` (module docstring)."""
+    """The EKF on the levels and the relative errors of ``kq``, ``C2`` and ``C3`` (module
+    docstring).
+    """
 
     def __init__(self, params: PlantParams, period: float, settings: EstimatorSettings) -> None:
         super().__init__(params, period, jit.N_EKF)
@@ -251,7 +254,9 @@ def cycle_config(
     band_u: float,
     band_h: float,
 ) -> NDArray[np.float64]:
-    """The settings vector of :meth:`Estimator.cycle`: set point ``ref``, limits, design point ``point``, band."""
+    """The settings vector of :meth:`Estimator.cycle`: set point ``ref``, limits, design point
+    ``point``, band.
+    """
     cfg = np.empty(jit.N_CFG)
     cfg[jit.CFG_TANK] = ref.tank
     cfg[jit.CFG_R : jit.CFG_R + 3] = ref.h
@@ -264,7 +269,9 @@ def cycle_config(
 def make_estimator(
     settings: EstimatorSettings, params: PlantParams, period: float
 ) -> Estimator | None:
-    """The estimator of ``settings.kind`` on the model ``params`` at loop period ``period`` (None for ``none``)."""
+    """The estimator of ``settings.kind`` on the model ``params`` at loop period ``period`` (None
+    for ``none``).
+    """
     if settings.kind is EstimatorKind.EKF:
         return EkfEstimator(params, period, settings)
     if settings.kind is EstimatorKind.LOWPASS:

@@ -195,7 +195,9 @@ def _valid(rec: Mapping[str, Any]) -> bool:
 
 
 def _runs(steps: Sequence[Mapping[str, Any]]) -> list[tuple[int, int]]:
-    """``(first, end)`` index ranges of consecutive valid samples (no gap in ``k``, time increasing)."""
+    """``(first, end)`` index ranges of consecutive valid samples (no gap in ``k``, time
+    increasing).
+    """
     runs: list[tuple[int, int]] = []
     first: int | None = None
     for i, rec in enumerate(steps):
@@ -271,7 +273,8 @@ def parse_fit(text: str) -> tuple[str, ...]:
 
 
 def start_plant(config: Path | None, logs: Sequence[LogData]) -> tuple[PlantParams, str]:
-    """The starting guess: ``[plant]`` of ``config`` if given, else the plant of the first log's metadata.
+    """The starting guess: ``[plant]`` of ``config`` if given, else the plant of the first log's
+    metadata.
 
     Returns the parameters and a description of where they come from. Only the
     ``[plant]`` table of ``config`` is read (a file for ``tankd run`` serves as it is).
@@ -341,7 +344,9 @@ class _Stacked:
 def simulate(
     p: PlantParams, segments: Sequence[Segment], h0: FloatArray | None = None
 ) -> list[FloatArray]:
-    """Simulated levels of each segment under ``p``, from ``h0`` (shape (S, 3); default the measured starts)."""
+    """Simulated levels of each segment under ``p``, from ``h0`` (shape (S, 3); default the measured
+    starts).
+    """
     st = _Stacked.of(segments)
     starts = np.array([s.h[0] for s in segments]) if h0 is None else np.asarray(h0, dtype=float)
     out = _simulate(
@@ -358,7 +363,9 @@ def _get(p: PlantParams, name: str) -> float:
     return float(getattr(p, name))
 
 
-def _with(p: PlantParams, names: Sequence[str], values: Sequence[float]) -> PlantParams:
+def _with(
+    p: PlantParams, names: Sequence[str], values: Sequence[float] | FloatArray
+) -> PlantParams:
     """``p`` with the named parameters replaced (the geometry and the rest unchanged)."""
     C, alpha = list(p.C), list(p.alpha)
     other: dict[str, float] = {}
@@ -445,7 +452,9 @@ class _Blocks:
         return np.add.reduceat(levels, self.idx, axis=0) * self.weight
 
     def part(self, a: int, b: int) -> tuple[_Blocks, slice]:
-        """The blocks of samples ``a:b`` (one segment), re-indexed, and their rows in the residual vector."""
+        """The blocks of samples ``a:b`` (one segment), re-indexed, and their rows in the residual
+        vector.
+        """
         i, j = np.searchsorted(self.idx, [a, b])
         return _Blocks(self.idx[i:j] - a, self.weight[i:j], self.measured[i:j]), slice(
             3 * int(i), 3 * int(j)
@@ -453,7 +462,9 @@ class _Blocks:
 
 
 class _Problem:
-    """The least-squares problem in the optimiser's variables: parameters over their scale, start levels."""
+    """The least-squares problem in the optimiser's variables: parameters over their scale, start
+    levels.
+    """
 
     def __init__(self, logs: Sequence[LogData], names: Sequence[str], start: PlantParams) -> None:
         self.segments = [s for d in logs for s in d.segments]
@@ -562,7 +573,8 @@ class _Identifiability:
 
 
 def _identifiability(Jrel: FloatArray, noise: float) -> _Identifiability:
-    """Relative standard errors at residual noise ``noise`` (m) from the singular value decomposition.
+    """Relative standard errors at residual noise ``noise`` (m) from the singular value
+    decomposition.
 
     A parameter's variance is the sum over the directions of its share of each direction
     over that direction's squared singular value; a direction without sensitivity (a
@@ -578,7 +590,9 @@ def _identifiability(Jrel: FloatArray, noise: float) -> _Identifiability:
 
 
 def _suggest(Jrel: FloatArray, names: Sequence[str], noise: float) -> list[str]:
-    """The largest subset of ``names`` the data determine, dropping parameters in :data:`_DROP_ORDER`."""
+    """The largest subset of ``names`` the data determine, dropping parameters in
+    :data:`_DROP_ORDER`.
+    """
     keep = list(range(len(names)))
     while keep:
         ident = _identifiability(Jrel[:, keep], noise)
@@ -590,7 +604,9 @@ def _suggest(Jrel: FloatArray, names: Sequence[str], noise: float) -> list[str]:
 
 
 def _experiment_hint(logs: Sequence[LogData], weak: Sequence[str]) -> str:
-    """What kind of log would excite the weak parameters, judged from the logs' inputs and levels."""
+    """What kind of log would excite the weak parameters, judged from the logs' inputs and
+    levels.
+    """
     segs = [s for d in logs for s in d.segments]
     running = np.concatenate([s.u[s.u > 0] for s in segs]) if segs else np.zeros(0)
     values = (
@@ -605,7 +621,8 @@ def _experiment_hint(logs: Sequence[LogData], weak: Sequence[str]) -> str:
     if {"kq", "u0"} & set(weak) and values.size <= 1:
         u_text = f"u = {values[0]:.4f} V" if values.size else "no running pump"
         hints.append(
-            f"the input takes one value ({u_text}), so kq and u0 enter only as the inflow kq*(u - u0): "
+            f"the input takes one value ({u_text}), so kq and u0 enter only as the inflow kq*(u - "
+            "u0): "
             "record a run whose input takes several values (set point steps, as in scenario S1)"
         )
     if spread < _STEADY_RANGE_M:
@@ -660,14 +677,18 @@ def _refuse(
     suggest = _suggest(Jrel, names, noise)
     sds = ", ".join(f"{names[i]} {_pct(ident.rel_sd[i])}" for i in ident.weak())
     fit_text = (
-        f"fit only what they determine: --fit {','.join(suggest)} (the others stay at their start values)"
+        f"fit only what they determine: --fit {','.join(suggest)} (the others stay at their start "
+        "values)"
         if suggest
         else "none of the requested parameters is determined"
     )
     raise NotIdentifiable(
-        f"the log(s) do not excite {', '.join(weak)} enough to identify {'it' if len(weak) == 1 else 'them'} "
-        f"(at the {when} point): relative standard error {sds} at a residual noise of {noise * 1e3:.2g} mm "
-        f"(limit {_pct(REL_SD_LIMIT)}); the least determined combination is {_combination(ident, names)}. "
+        f"the log(s) do not excite {', '.join(weak)} enough to identify "
+        f"{'it' if len(weak) == 1 else 'them'} "
+        f"(at the {when} point): relative standard error {sds} at a residual noise of "
+        f"{noise * 1e3:.2g} mm "
+        f"(limit {_pct(REL_SD_LIMIT)}); the least determined combination is "
+        f"{_combination(ident, names)}. "
         f"Either {fit_text}, or {_experiment_hint(logs, weak)}",
         weak,
         suggest,
@@ -687,7 +708,8 @@ def identify(
 
     if not any(d.segments for d in logs):
         raise ConfigError(
-            f"no segment of at least {MIN_SEGMENT_S} s of valid readings in {', '.join(str(d.path) for d in logs)}: "
+            f"no segment of at least {MIN_SEGMENT_S} s of valid readings in "
+            f"{', '.join(str(d.path) for d in logs)}: "
             "nothing to fit (every sample had a bad reading or a fault, or the log is too short)"
         )
     t0 = time.perf_counter()
@@ -818,7 +840,9 @@ def _toml_value(v: Any) -> str:
 
 
 def plant_toml(fit: Fit) -> str:
-    """A ``[plant]`` table with the fitted values (the rest from the start), for a configuration file."""
+    """A ``[plant]`` table with the fitted values (the rest from the start), for a configuration
+    file.
+    """
     lines = [
         f"# fitted by tankd identify from {', '.join(d.path.name for d in fit.logs)}",
         f"# start: {fit.start_source}; residual RMS {fit.residual_rms_m * 1e3:.4g} mm",
@@ -853,7 +877,8 @@ def format_report(fit: Fit) -> str:
     i, j = np.unravel_index(int(np.argmax(corr)), corr.shape) if corr.size > 1 else (0, 0)
     lines += [
         "",
-        f"residual RMS {fit.residual_rms_m * 1e3:.4g} mm (at the start {fit.residual_rms_start_m * 1e3:.4g} mm); "
+        f"residual RMS {fit.residual_rms_m * 1e3:.4g} mm (at the start "
+        f"{fit.residual_rms_start_m * 1e3:.4g} mm); "
         f"condition {fit.condition:.3g}",
         f"{fit.n_samples} samples in {fit.n_segments} segment(s) of {len(fit.logs)} log(s); "
         f"{fit.iterations} evaluations in {fit.time_s:.2f} s; start: {fit.start_source}",
@@ -866,7 +891,9 @@ def format_report(fit: Fit) -> str:
 
 
 def plot_fit(fit: Fit, path: Path) -> Path:
-    """Measured levels against the levels simulated with the fitted and with the start parameters, and the input."""
+    """Measured levels against the levels simulated with the fitted and with the start parameters,
+    and the input.
+    """
     try:
         import matplotlib
 
@@ -957,7 +984,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``tankd identify``; returns the exit code (bad input and unidentifiable parameters raise)."""
+    """Run ``tankd identify``; returns the exit code (bad input and unidentifiable parameters
+    raise).
+    """
     names = parse_fit(args.fit)
     read = [read_log(p) for p in args.logs]
     for log in read:
@@ -968,7 +997,8 @@ def main(args: argparse.Namespace) -> int:
         if d.plant_changes:
             times = ", ".join(f"{t:g}" for t in d.plant_changes)
             print(
-                f"{d.path}: warning: the simulated plant's parameters change during this log (at t = {times} s): "
+                f"{d.path}: warning: the simulated plant's parameters change during this log (at t "
+                f"= {times} s): "
                 "the fit finds one parameter set for the whole log",
                 file=sys.stderr,
             )

@@ -1,4 +1,5 @@
-"""Offset-free control: any controller run on the estimated state towards the estimated model's target.
+"""Offset-free control: any controller run on the estimated state towards the estimated model's
+target.
 
 Each cycle (:meth:`OffsetFreeController.update`):
 
@@ -136,6 +137,7 @@ class OffsetFreeController(Controller):
         out = self._out
         moved = self.estimator.cycle(self._cfg, h, out)
         point = self._point
+        assert point is not None  # set with the set point, before the first update
         cmd = self.inner.update(self._hf, point)
         self._wait -= 1
         if moved and self._redesign and self._pending is None and self._wait <= 0:
@@ -231,7 +233,9 @@ class OffsetFreeController(Controller):
         )
 
     def install(self, params: PlantParams, target: Equilibrium) -> None:
-        """Compute and swap in the design at ``target`` on ``params`` now (replay of a logged re-design)."""
+        """Compute and swap in the design at ``target`` on ``params`` now (replay of a logged
+        re-design).
+        """
         self.inner.prepare_adapted(params, target)
         self._install(params, target)
 
@@ -248,7 +252,8 @@ def with_estimator(
     h_limit: float,
     mode: DesignMode = DesignMode.NOW,
 ) -> Controller:
-    """``inner`` made offset-free by the estimator of ``settings`` (``inner`` itself for ``kind = "none"``).
+    """``inner`` made offset-free by the estimator of ``settings`` (``inner`` itself for ``kind =
+    "none"``).
 
     An open-loop controller (``fixed``) has no target to hold and is returned as it is.
     """
