@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     rows = []
     k = max(1, round((args.points / PAPER_ROW) ** 0.5))
-    grid = Grid(*box, (k, k, PAPER_ROW))  # type: ignore[arg-type]
+    grid = Grid(*box, (k, k, PAPER_ROW))  # type: ignore[arg-type]  # box holds two 3-tuples; mypy sees tuple[float, ...]
     print(f"grid {k}x{k}x{PAPER_ROW} over [0, {params.hmax}] m per axis")
     for w in counts:
         res = certify(design, grid, workers=w, method=args.method, progress=sys.stderr.isatty())
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         if len({r["max_c"] for r in rows}) != 1:
             print("WARNING: worker counts disagree on max c", file=sys.stderr)
     if args.full:
-        full = Grid.from_points(*box, PAPER_POINTS)  # type: ignore[arg-type]
+        full = Grid.from_points(*box, PAPER_POINTS)  # type: ignore[arg-type]  # box holds two 3-tuples; mypy sees tuple[float, ...]
         res = certify(
             design, full, workers=max(counts), method=args.method, progress=sys.stderr.isatty()
         )

@@ -34,7 +34,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -638,7 +638,7 @@ def run_on_cluster(
             ) from exc
         if progress is not None:
             progress.update(done)
-    return rows  # type: ignore[return-value]
+    return cast(list[dict[str, Any]], rows)  # every entry is set above, or the loop raised
 
 
 # --------------------------------------------------------------------------------------

@@ -369,7 +369,7 @@ class Equilibrium:
 
 
 def _levels_for_inflow(q: float, p: PlantParams) -> tuple[float, float, float]:
-    return tuple(float((q / p.C[i]) ** (1.0 / p.alpha[i])) for i in range(3))  # type: ignore[return-value]
+    return tuple(float((q / p.C[i]) ** (1.0 / p.alpha[i])) for i in range(3))  # type: ignore[return-value]  # three tanks; mypy sees tuple[float, ...]
 
 
 def _equilibrium_for_inflow(q: float, p: PlantParams, tank: int = 0) -> Equilibrium:

@@ -226,7 +226,7 @@ class _DutyRequest:
         return bool(self.flags & FLAG_PUMP_ENABLE)
 
     def encode(self) -> bytes:
-        return _frame(self.code, [*_u7(self.duty, 2), self.flags])  # type: ignore[attr-defined]
+        return _frame(self.code, [*_u7(self.duty, 2), self.flags])  # type: ignore[attr-defined]  # code is a ClassVar of each concrete frame class
 
 
 @dataclass(frozen=True)

@@ -146,7 +146,7 @@ def test_update_returns_a_genuine_immutable_command(controllers) -> None:
     assert isinstance(cmd, Command) and cmd == Command(cmd.u, dict(cmd.diagnostics))
     assert cmd._asdict()["u"] == cmd.u
     with pytest.raises(AttributeError):
-        cmd.u = 0.0  # type: ignore[misc]
+        cmd.u = 0.0  # type: ignore[misc]  # the assignment is the error under test
 
 
 def test_diagnostics_name_candidate_cost_matrix_and_stage(controllers) -> None:

@@ -113,7 +113,7 @@ def test_a_killed_worker_loses_nothing(
                 killed.append(busy[0])
                 os.kill(pids[busy[0]], signal.SIGKILL)
 
-    rows = run_on_cluster(client, campaign, progress=KillOnFirst())  # type: ignore[arg-type]
+    rows = run_on_cluster(client, campaign, progress=KillOnFirst())  # type: ignore[arg-type]  # a stand-in progress bar that stops the cluster
     assert killed, "no worker was busy when the first run finished"
     assert _strip(rows) == _strip(sequential)
     client.wait_for_workers(2, timeout=120)
@@ -141,7 +141,7 @@ def test_hand_replay_of_a_run_gives_its_ise(
         timeout=300,
     )
     assert out.returncode == 0, out.stderr
-    ise = float(re.search(r"ISE (\S+)", out.stdout).group(1))  # type: ignore[union-attr]
+    ise = float(re.search(r"ISE (\S+)", out.stdout).group(1))  # type: ignore[union-attr]  # a missing ISE line fails the test here
     assert ise == pytest.approx(run["ise"], rel=1e-4)  # the summary prints 5 digits
 
 

@@ -93,7 +93,7 @@ def test_one_and_two_workers_agree(design: Design, grid: Grid) -> None:
 
 def test_set_point_on_the_grid_is_excluded(design: Design) -> None:
     h = design.ref.h_arr
-    g = Grid(tuple(h - 0.01), tuple(h + 0.01), (3, 3, 3))  # type: ignore[arg-type]
+    g = Grid(tuple(h - 0.01), tuple(h + 0.01), (3, 3, 3))  # type: ignore[arg-type]  # three levels
     res = certify(design, g, workers=1)
     assert res.points == 27 and res.excluded == 1
     assert math.isfinite(res.max_c)
@@ -102,10 +102,10 @@ def test_set_point_on_the_grid_is_excluded(design: Design) -> None:
 def test_grid_from_step_includes_both_ends() -> None:
     g = Grid.from_step((0.0, 0.0, 0.0), (0.35, 0.35, 0.35), 0.05)
     assert g.n == (8, 8, 8) and g.hi[0] == pytest.approx(0.35)
-    assert Grid.from_step((0.0,) * 3, (0.35,) * 3, 0.001).hi[0] <= 0.35  # type: ignore[arg-type]
+    assert Grid.from_step((0.0,) * 3, (0.35,) * 3, 0.001).hi[0] <= 0.35  # type: ignore[arg-type]  # three axes
     np.testing.assert_allclose(g.axes()[0], np.arange(8) * 0.05)
     with pytest.raises(ConfigError, match="--step"):
-        Grid.from_step((0.0,) * 3, (0.35,) * 3, 0.0)  # type: ignore[arg-type]
+        Grid.from_step((0.0,) * 3, (0.35,) * 3, 0.0)  # type: ignore[arg-type]  # three axes
 
 
 def test_cli_prints_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -167,7 +167,7 @@ def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(
     reached = cert._reached(ctl, design.ref, g)
     steps: list[int] = []
     full_step = ctl.evaluate_batch_full
-    ctl.evaluate_batch_full = lambda h, ref: (steps.append(len(h)), full_step(h, ref))[1]  # type: ignore[method-assign]
+    ctl.evaluate_batch_full = lambda h, ref: (steps.append(len(h)), full_step(h, ref))[1]  # type: ignore[method-assign]  # counts the block sizes the certificate asks for
     excluded, negatives, cmax, at = cert.reduce_c(
         ctl, design.ref, H, design.rounding_slack(), reached
     )

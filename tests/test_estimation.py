@@ -245,7 +245,7 @@ def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary(
         release.wait()
         prepare(params, ref)
 
-    inner.prepare_adapted = prepare_when_released  # type: ignore[method-assign]
+    inner.prepare_adapted = prepare_when_released  # type: ignore[method-assign]  # holds the re-design until the test releases it
     ctl = OffsetFreeController(
         inner,
         EkfEstimator(P, TS, EstimatorSettings()),

@@ -3,7 +3,8 @@
 Each tool runs as a subprocess on the source tree, so that CI (``.ci/run``, the README's
 test command) checks what a developer runs by hand (the README's "Development" section);
 a failure shows the tool's own report. A suppression comment (``# noqa``, ``# type:
-ignore``) must say on its line why the rule does not apply.
+ignore``) must say on its line why the rule does not apply: ``# noqa: B027 - optional hook``,
+``# type: ignore[misc]  # set by the first solve`` (mypy takes a reason as a second comment).
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def _suppressions(source: str) -> list[tuple[int, str, str]]:
         for pattern in (_NOQA, _IGNORE):
             m = pattern.search(tok.string)
             if m:
-                found.append((tok.start[0], tok.string, m["rest"].strip(" -:;,()")))
+                found.append((tok.start[0], tok.string, m["rest"].strip(" #-:;,()")))
     return found
 
 
@@ -69,7 +70,7 @@ def test_the_suppression_scanner_tells_a_reason_from_none() -> None:
         "a = 1  # noqa: E731\n"
         "b = 2  # noqa: B027 - optional hook\n"
         "c = 3  # type: ignore[misc]\n"
-        "d = 4  # type: ignore[arg-type]  numpy's stubs take no tuple here\n"
+        "d = 4  # type: ignore[arg-type]  # numpy's stubs take no tuple here\n"
         "e = '# noqa'\n"
     )
     assert [(n, reason) for n, _, reason in _suppressions(src)] == [

@@ -263,7 +263,7 @@ def test_casadi_twin_equals_rhs_away_from_saturation() -> None:
 )
 def test_bad_parameters_are_rejected_by_name(kwargs: dict[str, object], names: list[str]) -> None:
     with pytest.raises(ValueError) as info:
-        PlantParams(**kwargs)  # type: ignore[arg-type]
+        PlantParams(**kwargs)  # type: ignore[arg-type]  # wrong types are the input under test
     for name in names:
         assert name in str(info.value)
 

@@ -219,7 +219,7 @@ def test_typed_errors_for_whole_frames() -> None:
         lambda: mb.volts_to_duty(math.nan),
     ],
 )
-def test_out_of_range_values_are_rejected(build) -> None:  # type: ignore[no-untyped-def]
+def test_out_of_range_values_are_rejected(build) -> None:  # type: ignore[no-untyped-def]  # build is a pytest fixture
     with pytest.raises(mb.ValueRangeError):
         build()
 

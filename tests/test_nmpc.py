@@ -47,7 +47,7 @@ def test_closed_loop_s1_respects_input_and_level_bounds(name: str, table: dict[s
     assert np.all(res.u_cmd >= P.u_min - TOL) and np.all(res.u_cmd <= P.u_max + TOL)
     # from low levels towards H1=0.10 the optimum is full pump: the input bound is active
     assert res.u_cmd[0] == pytest.approx(P.u_max, abs=1e-4)
-    X, U = c.plan  # type: ignore[misc]
+    X, U = c.plan  # type: ignore[misc]  # plan is set once the controller has run
     assert np.all(X[1:] >= -TOL) and np.all(X[1:] <= P.hmax + TOL)
     assert np.all((P.u_min - TOL <= U) & (P.u_max + TOL >= U))
 
@@ -63,7 +63,7 @@ def test_level_bound_holds_near_the_upper_bound(name: str, table: dict[str, Any]
     for _ in range(50):
         cmd = bounded.update(h, ref)
         assert cmd.diagnostics["success"], cmd.diagnostics
-        X, _ = bounded.plan  # type: ignore[misc]
+        X, _ = bounded.plan  # type: ignore[misc]  # plan is set once the controller has run
         highest = max(highest, float(X[1:].max()))
         h = step(h, clamp_command(cmd.u, P), 0.01, P, 1)
     assert highest <= 0.20 + TOL
@@ -71,7 +71,7 @@ def test_level_bound_holds_near_the_upper_bound(name: str, table: dict[str, Any]
     assert np.all(h <= 0.20)
     # without the bound the same problem plans far above it: the bound is what holds it
     free.update(np.array([0.15, 0.19, 0.19]), ref)
-    X, _ = free.plan  # type: ignore[misc]
+    X, _ = free.plan  # type: ignore[misc]  # plan is set once the controller has run
     assert X[1:].max() > 0.22
 
 
@@ -87,12 +87,12 @@ def test_setpoint_change_does_not_rebuild_the_solver(table: dict[str, Any]) -> N
     c = _nmpc("NMPC-sqp", table)
     lo, hi = setpoint_from_spec("H1=0.10", P), setpoint_from_spec("H1=0.15", P)
     c.prepare(lo)
-    solver = c._nlp.solver  # type: ignore[union-attr]
+    solver = c._nlp.solver  # type: ignore[union-attr]  # the NLP is built by the first update
     h = np.array([0.10, 0.17, 0.18])
     first = c.update(h, lo)
     second = c.update(h, hi)  # not prepared for hi: only its terminal weight is new
     third = c.update(h, setpoint_from_spec("H1=0.12", P))
-    assert c.builds == 1 and c._nlp.solver is solver  # type: ignore[union-attr]
+    assert c.builds == 1 and c._nlp.solver is solver  # type: ignore[union-attr]  # the NLP is built by the first update
     assert all(cmd.diagnostics["success"] for cmd in (first, second, third))
     # the parameter really changed the problem: a higher set point asks for more inflow
     assert second.u > first.u + 0.05
@@ -163,5 +163,5 @@ def test_problem_comes_from_the_adp_settings(table: dict[str, Any], tmp_path: Pa
     )
     assert (c.problem.dt, c.problem.horizon, c.problem.r) == (4.0, 6, 0.5)
     c.update(np.array([0.05, 0.08, 0.08]), setpoint_from_spec("H1=0.10", P))
-    X, U = c.plan  # type: ignore[misc]
+    X, U = c.plan  # type: ignore[misc]  # plan is set once the controller has run
     assert X.shape == (7, 3) and U.shape == (6,)

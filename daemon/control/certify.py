@@ -103,7 +103,7 @@ class Grid:
             )
         n = tuple(int(math.floor((h - l) / step + 1e-9)) + 1 for l, h in zip(lo, hi))
         hi2 = tuple(min(h, l + (k - 1) * step) for l, h, k in zip(lo, hi, n))  # no rounding past hi
-        return cls(lo, hi2, n)  # type: ignore[arg-type]
+        return cls(lo, hi2, n)  # type: ignore[arg-type]  # three axes; mypy sees tuple[..., ...]
 
     @classmethod
     def from_points(
@@ -392,7 +392,7 @@ def _result(
     worst_x = tuple(float(v) for v in np.asarray(worst_h) - design.ref.h_arr)
     return CertificateResult(
         method=method,
-        setpoint=tuple(float(v) for v in design.ref.h),  # type: ignore[arg-type]
+        setpoint=tuple(float(v) for v in design.ref.h),  # type: ignore[arg-type]  # three levels; mypy sees tuple[float, ...]
         grid_n=grid.n,
         grid_lo=grid.lo,
         grid_hi=grid.hi,
@@ -400,8 +400,8 @@ def _result(
         excluded=int(ex),
         max_c=float(cmax),
         c2=float(-cmax),
-        worst_h=worst_h,  # type: ignore[arg-type]
-        worst_x=worst_x,  # type: ignore[arg-type]
+        worst_h=worst_h,  # type: ignore[arg-type]  # three levels; mypy sees tuple[float, ...]
+        worst_x=worst_x,  # type: ignore[arg-type]  # three levels; mypy sees tuple[float, ...]
         worst_index=int(at),
         share_negative=float(neg / valid) if valid else math.nan,
         seconds=seconds,

@@ -355,9 +355,9 @@ class NmpcController(Controller):
         X = _shift(X, s)
         X[0] = h
         w0 = nlp.join(X, _shift(U, s))
-        LX, LU = nlp.split(self._lam_x)  # type: ignore[arg-type]
+        LX, LU = nlp.split(self._lam_x)  # type: ignore[arg-type]  # set by the first solve, which runs before any warm start
         lam_x = nlp.join(_shift(LX, s), _shift(LU, s))
-        lam_g = _shift(self._lam_g.reshape(nlp.N + 1, 3), s).ravel()  # type: ignore[union-attr]
+        lam_g = _shift(self._lam_g.reshape(nlp.N + 1, 3), s).ravel()  # type: ignore[union-attr]  # set by the first solve, which runs before any warm start
         return w0, lam_g, lam_x
 
     def _fallback(self, ref: Equilibrium) -> float:

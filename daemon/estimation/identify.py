@@ -376,7 +376,7 @@ def _with(
             alpha[int(name[5]) - 1] = float(v)
         else:
             other[name] = float(v)
-    return dataclasses.replace(p, C=tuple(C), alpha=tuple(alpha), **other)  # type: ignore[arg-type]
+    return dataclasses.replace(p, C=tuple(C), alpha=tuple(alpha), **other)  # type: ignore[arg-type]  # C and alpha hold three values; mypy sees tuple[float, ...]
 
 
 def _bounds(name: str, p: PlantParams, scale: float) -> tuple[float, float]:
@@ -534,7 +534,10 @@ class _Problem:
 
     def jacobian(self, z: FloatArray, central: bool = False) -> FloatArray:
         """Finite-difference Jacobian; a start-level column simulates only its own segment."""
-        full = lambda zz: self.blocks.outputs(self.levels(zz)).ravel()  # noqa: E731
+
+        def full(zz: FloatArray) -> FloatArray:
+            return self.blocks.outputs(self.levels(zz)).ravel()
+
         base = full(z)
         J = np.zeros((base.size, z.size))
         for i in range(self.p):
