@@ -59,6 +59,7 @@ from numpy.typing import NDArray
 from daemon import _model_jit
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon.config import ConfigError, read_toml
+from daemon.figures import save_figure
 from daemon.model import PlantParams
 from daemon.replay import Log, read_log
 
@@ -944,13 +945,7 @@ def plot_fit(fit: Fit, path: Path) -> Path:
         ax_h.legend(fontsize=7, ncol=3)
         for ax in (ax_h, ax_u):
             ax.grid(alpha=0.3)
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise ConfigError(f"--plot {path}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
-    return path
+    return save_figure(fig, path, ConfigError)
 
 
 # ----------------------------------------------------------------------------- CLI
