@@ -3,9 +3,9 @@
 A campaign file is a daemon configuration (``[plant]``, ``[controller.adp]``, ``[loop]``,
 ``[driver.fmu]``, ...: the base of every run; ``[plant]`` is the controllers' model) plus
 ``[campaign]`` (:class:`CampaignSettings`) and optionally ``[cluster]``. The runs are the
-product scenarios x controllers x estimators x noise seeds x fault cases x plants, the plants being
-the
-explicit ``cases`` and then ``runs`` Monte Carlo draws of ``[campaign.perturb]``. Draw
+product scenarios x controllers x estimators x noise seeds x fault cases x plants, the
+plants being the explicit ``cases`` and then ``runs`` Monte Carlo draws of
+``[campaign.perturb]``. Draw
 ``j`` is seeded by ``(seed, j)`` alone, so every scenario and controller meets the same
 plants (a paired comparison), and each run is a deterministic function of its
 description: the results are the same bits whatever the number of workers or machines.
@@ -15,34 +15,32 @@ base with a few tables overridden (:meth:`Campaign.tables`), checked by
 :func:`daemon.settings.load_settings`, built by :func:`daemon.service.build` and run by
 :class:`daemon.loop.ControlLoop` on virtual time (``plant = "fmu"``); ``plant = "model"``
 steps the Python model instead (:func:`daemon.simulate.run_closed_loop`: no interlocks,
-no faults, no plant changes). The drawn plant goes into ``[driver.fmu.plant]``, the simulated plant
-only.
+no faults, no plant changes). The drawn plant goes into ``[driver.fmu.plant]``, the
+simulated plant only.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import dataclasses
 import enum
 import itertools
 import json
-import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
+from daemon.campaign_report import METRICS, format_table, summarise, write_csv, write_plot
 from daemon.cluster import ClusterSettings, Progress, open_client, resolve
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import CONTROLLERS
 from daemon.estimation.estimator import EstimatorKind
-from daemon.metrics import event_metrics, named_offset, steady_state_metrics
 from daemon.model import PlantParams
 from daemon.scenarios import SCENARIOS
 from drivers.fmu import FaultSpec
@@ -57,9 +55,6 @@ __all__ = [
     "Campaign",
     "CampaignError",
     "load_campaign",
-    "execute",
-    "run_sequential",
-    "run_on_cluster",
     "summarise",
     "write_csv",
     "write_plot",
@@ -67,18 +62,6 @@ __all__ = [
     "main",
     "METRICS",
 ]
-
-#: the per-run metrics that the summary, the CSV and the plot cover
-METRICS = (
-    "ise",
-    "iae",
-    "tv_u",
-    "input_changes",
-    "max_level_m",
-    "offset_m",
-    "interlocks",
-    "overruns",
-)
 
 
 class PlantKind(enum.Enum):
@@ -122,6 +105,16 @@ class FaultCase:
 
     name: str
     faults: tuple[FaultSpec, ...] = ()
+
+
+def _check_names(
+    key: str, names: Sequence[str], allowed: Collection[str], norm: Callable[[str], str]
+) -> None:
+    """A non-empty list whose every entry (as ``norm`` spells it) is one of ``allowed``."""
+    listed = ", ".join(allowed)
+    check(len(names) > 0, key, list(names), f"a list of {listed}")
+    for i, name in enumerate(names):
+        check(norm(name) in allowed, f"{key}[{i}]", name, f"one of {listed}")
 
 
 @dataclass(frozen=True)
@@ -185,32 +178,8 @@ class CampaignSettings:
             "tank 1, 2 or 3",
         )
         check(self.window_s > 0, "campaign.window_s", self.window_s, "a time in seconds > 0")
-        check(
-            len(self.scenarios) > 0,
-            "campaign.scenarios",
-            list(self.scenarios),
-            f"a list of {', '.join(SCENARIOS)}",
-        )
-        for i, name in enumerate(self.scenarios):
-            check(
-                name.upper() in SCENARIOS,
-                f"campaign.scenarios[{i}]",
-                name,
-                f"one of {', '.join(SCENARIOS)}",
-            )
-        check(
-            len(self.controllers) > 0,
-            "campaign.controllers",
-            list(self.controllers),
-            f"a list of {', '.join(CONTROLLERS)}",
-        )
-        for i, name in enumerate(self.controllers):
-            check(
-                name in CONTROLLERS,
-                f"campaign.controllers[{i}]",
-                name,
-                f"one of {', '.join(CONTROLLERS)}",
-            )
+        _check_names("campaign.scenarios", self.scenarios, SCENARIOS, str.upper)
+        _check_names("campaign.controllers", self.controllers, CONTROLLERS, str)
         check(
             isinstance(self.perturb, Mapping),
             "campaign.perturb",
@@ -459,350 +428,6 @@ def load_campaign(path: str | Path) -> Campaign:
 
 
 # --------------------------------------------------------------------------------------
-# One run (on a worker)
-
-
-class _Sink:
-    """The loop's record and event sink of a run: its records kept for the metrics, its events
-    counted.
-
-    A step only keeps a reference to the record (the loop builds it anyway); the arrays are
-    made once at the end (:meth:`arrays`), off the cycle.
-    """
-
-    def __init__(self, recorder: Any = None) -> None:
-        self.records: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
-        self.recorder = recorder
-
-    def step(self, rec: dict[str, Any]) -> bool:
-        self.records.append(rec)
-        return self.recorder.step(rec) if self.recorder is not None else True
-
-    def event(self, kind: str, message: str, **fields: Any) -> bool:
-        self.events.append({"kind": kind, **fields})
-        return self.recorder.event(kind, message, **fields) if self.recorder is not None else True
-
-    def arrays(self) -> tuple[list[float], list[Any], list[Any], list[float]]:
-        """``t``, levels (true where known), set point and applied ``u`` (NaN: pump stopped) of the
-        valid steps.
-        """
-        t, h, h_ref, u = [], [], [], []
-        for rec in self.records:
-            levels = rec["h_true"] if rec["h_true"] is not None else rec["h"]
-            if None not in levels:
-                t.append(rec["t"])
-                h.append(levels)
-                h_ref.append(rec["h_ref"])
-                u.append(math.nan if rec["u"] is None else rec["u"])
-        return t, h, h_ref, u
-
-
-def _run_fmu(task: Task) -> dict[str, Any]:
-    """The daemon's path: settings, build, the ControlLoop on the FMU driver on virtual time."""
-    from daemon.loop import ControlLoop
-    from daemon.service import build
-    from daemon.settings import load_settings
-
-    s = load_settings(argparse.Namespace(), data=task.tables)
-    controller, driver, recorder = build(s)
-    sink = _Sink(recorder if task.log else None)
-    driver.period = s.loop.period
-    driver.open()
-    try:
-        if task.log:
-            recorder.open()
-        loop = ControlLoop(
-            driver,
-            controller,
-            s.plant,
-            s.loop,
-            s.setpoints,
-            record=sink.step,
-            event=sink.event,
-            duration=s.duration,
-        )
-        result = loop.run_fast()
-    finally:
-        driver.close()
-        if task.log:
-            recorder.close()
-    m = {"estimator": s.estimator.kind.value, **result.metrics}
-    t, h, h_ref, u = sink.arrays()
-    m.update(steady_state_metrics(t, h, h_ref, u, task.window_s))
-    ev = event_metrics(sink.events)
-    m["offset_m"] = named_offset(t, h, h_ref, task.offset_tank, task.window_s)
-    m["interlocks"] = int(sum(ev["interlocks"].values()))
-    m["faults"] = int(sum(ev["faults"].values()))
-    m["overruns"] = result.overruns
-    m["exit_code"] = result.exit_code
-    m["reason"] = result.reason
-    m["plant_s"] = result.plant_s
-    m["log"] = [str(p) for p in recorder.files] if task.log else []
-    return m
-
-
-def _run_model(task: Task) -> dict[str, Any]:
-    """The Python model as the plant: the same settings, controller and scenario, no loop."""
-    from daemon.service import make_run_controller
-    from daemon.settings import load_settings
-    from daemon.simulate import run_closed_loop
-    from drivers.fmu import FmuSettings
-
-    s = load_settings(argparse.Namespace(), data=task.tables)
-    fmu = load_section(FmuSettings, s.driver_table, "driver.fmu")
-    controller = make_run_controller(s.controller_name, s)
-    scenario = dataclasses.replace(s.scenario, noise_std=fmu.noise_std, seed=fmu.noise_seed)
-    duration = s.duration if s.duration is not None else scenario.duration
-    res = run_closed_loop(
-        controller,
-        scenario,
-        s.plant,
-        ts=s.loop.period,
-        substeps=fmu.substeps,
-        duration=duration,
-        plant=override_plant(s.plant, fmu.plant, "driver.fmu.plant"),
-    )
-    m = {"estimator": s.estimator.kind.value, **res.metrics(task.window_s)}
-    m["offset_m"] = named_offset(res.t, res.h, res.h_ref, task.offset_tank, task.window_s)
-    m.update(
-        interlocks=0,
-        faults=0,
-        overruns=0,
-        exit_code=0,
-        reason="duration reached",
-        plant_s=float(len(res.t) * s.loop.period),
-        log=[],
-    )
-    return m
-
-
-def execute(task: Task) -> dict[str, Any]:
-    """Carry out one run (on a worker, or in this process) and return its row.
-
-    Every value but ``wall_s`` and ``cpu_s`` (this run's own wall and CPU time, the CPU
-    time of the whole process) is a function of the task alone.
-    """
-    t0, c0 = time.perf_counter(), time.process_time()
-    metrics = _run_fmu(task) if task.plant is PlantKind.FMU else _run_model(task)
-    r = task.run
-    row: dict[str, Any] = {
-        "index": r.index,
-        "scenario": r.scenario,
-        "controller": r.controller,
-        "case": r.case,
-        "draw": r.draw,
-        "seed": r.noise_seed,
-        "fault": r.fault,
-        "params": r.params.to_dict(),
-    }
-    row.update(metrics)
-    row["wall_s"] = time.perf_counter() - t0
-    row["cpu_s"] = time.process_time() - c0
-    return row
-
-
-# --------------------------------------------------------------------------------------
-# The engine
-
-
-def run_sequential(campaign: Campaign, log_dir: Path | None = None) -> list[dict[str, Any]]:
-    """Every run in this process, one after the other (the reference of the cluster's results)."""
-    return [execute(t) for t in campaign.tasks(log_dir)]
-
-
-def run_on_cluster(
-    client: Any, campaign: Campaign, log_dir: Path | None = None, progress: Progress | None = None
-) -> list[dict[str, Any]]:
-    """Every run as one Dask task on ``client``'s cluster; rows in index order.
-
-    A worker that dies takes its running task with it: the scheduler re-runs it on
-    another worker (up to Dask's ``allowed-failures``), which gives the same row.
-    """
-    from distributed import as_completed
-
-    tasks = campaign.tasks(log_dir)
-    futures = client.map(execute, tasks, pure=False)
-    where = {f.key: i for i, f in enumerate(futures)}
-    rows: list[dict[str, Any] | None] = [None] * len(tasks)
-    for done, fut in enumerate(as_completed(futures, loop=client.loop), 1):
-        i = where[fut.key]
-        try:
-            rows[i] = fut.result()
-        except Exception as exc:
-            for f in futures:
-                f.cancel()
-            raise CampaignError(
-                f"run {i} ({tasks[i].run.scenario}, {tasks[i].run.controller}, "
-                f"{tasks[i].run.case}) failed on the cluster: {type(exc).__name__}: {exc}"
-            ) from exc
-        if progress is not None:
-            progress.update(done)
-    return cast(list[dict[str, Any]], rows)  # every entry is set above, or the loop raised
-
-
-# --------------------------------------------------------------------------------------
-# Outputs
-
-
-def _stats(values: Sequence[float]) -> dict[str, float]:
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    if len(v) == 0:
-        return {"mean": math.nan, "p5": math.nan, "p50": math.nan, "p95": math.nan}
-    p5, p50, p95 = np.percentile(v, [5, 50, 95])
-    return {"mean": float(np.mean(v)), "p5": float(p5), "p50": float(p50), "p95": float(p95)}
-
-
-def _group(rows: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
-    """Rows per controller, or per controller and estimator (``ADP-2/ekf``) when the estimators
-    differ.
-    """
-    several = len({r["estimator"] for r in rows}) > 1
-    out: dict[str, list[Mapping[str, Any]]] = {}
-    for r in rows:
-        out.setdefault(
-            f"{r['controller']}/{r['estimator']}" if several else r["controller"], []
-        ).append(r)
-    return out
-
-
-def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Per controller (and estimator): the statistics of each of :data:`METRICS` and the worst run
-    (largest ISE).
-    """
-    out: dict[str, Any] = {}
-    for name, mine in _group(rows).items():
-        entry: dict[str, Any] = {
-            "runs": len(mine),
-            "failed_runs": [r["index"] for r in mine if r["exit_code"] != 0],
-        }
-        for key in METRICS:
-            entry[key] = _stats([r[key] for r in mine])
-        finite = [r for r in mine if math.isfinite(r["ise"])]
-        worst = max(finite, key=lambda r: (r["ise"], -r["index"])) if finite else mine[0]
-        entry["worst"] = {
-            "index": worst["index"],
-            "scenario": worst["scenario"],
-            "case": worst["case"],
-            "ise": worst["ise"],
-            "offset_m": worst["offset_m"],
-            "params": worst["params"],
-        }
-        out[name] = entry
-    return out
-
-
-def _flat_params(params: Mapping[str, Any]) -> dict[str, float]:
-    out = {}
-    for name, v in params.items():
-        if isinstance(v, list):
-            out.update({f"{name}{i + 1}": x for i, x in enumerate(v)})
-        else:
-            out[name] = v
-    return out
-
-
-_CSV_KEYS = (
-    "index",
-    "scenario",
-    "controller",
-    "estimator",
-    "case",
-    "draw",
-    "seed",
-    "fault",
-    "ise",
-    "iae",
-    "tv_u",
-    "input_changes",
-    "max_level_m",
-    "final_offset_m",
-    "mean_offset_m",
-    "ripple_m",
-    "offset_m",
-    "interlocks",
-    "faults",
-    "overruns",
-    "exit_code",
-    "plant_s",
-    "wall_s",
-    "cpu_s",
-)
-
-
-def write_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
-    """One line per run: its description, metrics and every drawn parameter (C1, C2, C3, ...)."""
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        pnames = list(_flat_params(rows[0]["params"])) if rows else []
-        w.writerow([*_CSV_KEYS, *pnames])
-        for r in rows:
-            w.writerow([*(r[k] for k in _CSV_KEYS), *_flat_params(r["params"]).values()])
-
-
-def write_plot(rows: Sequence[Mapping[str, Any]], campaign: Campaign, path: Path) -> None:
-    """Histograms of ISE and offset per controller, and the offset against each drawn parameter's
-    error.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    nominal = _flat_params(campaign.nominal.to_dict())
-    drawn = [
-        k
-        for k in nominal
-        if any(k == f or (k[:-1] == f and k[-1] in "123") for f in campaign.perturb)
-    ]
-    ncols = 2 + len(drawn)
-    fig, axes = plt.subplots(1, ncols, figsize=(4.0 * ncols, 3.6), squeeze=False)
-    tank = campaign.settings.offset_tank
-    for name, mine in _group(rows).items():
-        axes[0][0].hist([r["ise"] for r in mine], bins=20, alpha=0.6, label=name)
-        axes[0][1].hist([1e3 * r["offset_m"] for r in mine], bins=20, alpha=0.6, label=name)
-        for ax, key in zip(axes[0][2:], drawn):
-            err = [
-                100.0 * (_flat_params(r["params"])[key] / nominal[key] - 1.0)
-                if nominal[key]
-                else _flat_params(r["params"])[key]
-                for r in mine
-            ]
-            ax.scatter(err, [1e3 * r["offset_m"] for r in mine], s=10, alpha=0.7, label=name)
-    axes[0][0].set(title="ISE", xlabel="ISE (m² steps)", ylabel="runs")
-    axes[0][1].set(title=f"offset of tank {tank}", xlabel="offset (mm)", ylabel="runs")
-    for ax, key in zip(axes[0][2:], drawn):
-        ax.set(
-            title=f"offset vs {key}",
-            xlabel=f"{key} error (% of nominal)",
-            ylabel=f"offset H{tank} (mm)",
-        )
-        ax.axhline(0.0, color="0.6", lw=0.8)
-    axes[0][0].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _table(summary: Mapping[str, Any]) -> str:
-    lines = [
-        f"{'controller':<10} {'runs':>5} {'ISE p50':>10} {'ISE p95':>10} {'offset p5':>10} "
-        f"{'offset p95':>10} "
-        f"{'interlocks':>10}  worst run"
-    ]
-    for name, e in summary.items():
-        w = e["worst"]
-        lines.append(
-            f"{name:<10} {e['runs']:>5} {e['ise']['p50']:>10.4g} {e['ise']['p95']:>10.4g} "
-            f"{e['offset_m']['p5']:>10.3g} {e['offset_m']['p95']:>10.3g} "
-            f"{e['interlocks']['mean']:>10.3g}  "
-            f"#{w['index']} ({w['scenario']}, {w['case']}) ISE {w['ise']:.4g}"
-        )
-    return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------------------
 # Command line
 
 
@@ -837,6 +462,8 @@ def main(args: argparse.Namespace) -> int:
     """``tankd campaign``: 0 when every run was carried out (a run's own faults are results), 1
     otherwise.
     """
+    from daemon import campaign_runs  # it imports this module: loaded when a campaign runs
+
     campaign = load_campaign(args.file)
     cluster = resolve(campaign.cluster, args.scheduler, args.workers)
     n = len(campaign.runs())
@@ -844,13 +471,13 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         with open_client(cluster) as client:
-            rows = run_on_cluster(client, campaign, args.logs, Progress(n, "runs"))
+            rows = campaign_runs.run_on_cluster(client, campaign, args.logs, Progress(n, "runs"))
     except CampaignError as exc:
         print(f"tankd campaign: error: {exc}", file=sys.stderr)
         return 1
     wall = time.perf_counter() - t0
     summary = summarise(rows)
-    print(_table(summary))
+    print(format_table(summary))
     plant_s = sum(r["plant_s"] for r in rows)
     print(
         f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.1f}x "

@@ -20,7 +20,8 @@ from typing import Any
 import pytest
 
 from daemon import cli
-from daemon.campaign import Campaign, load_campaign, run_on_cluster, run_sequential
+from daemon.campaign import Campaign, load_campaign
+from daemon.campaign_runs import run_on_cluster, run_sequential
 from daemon.cluster import ClusterSettings, open_client
 from daemon.model import PlantParams
 from tests.hil import tankd
