@@ -4,6 +4,10 @@ This module is the single source of truth for the plant physics in Python. The F
 ``plant_fmu/`` is a second implementation of the same equations in C, kept in agreement
 by the tests. Levels are in metres (top tank first), the pump input in volts.
 
+Longer than 500 lines on purpose: the project keeps one model, and the parameters, the
+expressions the compiled kernels reuse, the equilibria and the linearisation change
+together (a new parameter touches all four); their compiled form is :mod:`daemon._model_jit`.
+
     dH1/dt = ( q          - C1*H1^a1 ) / beta1(H1)
     dH2/dt = ( C1*H1^a1   - C2*H2^a2 ) / beta2(H2)
     dH3/dt = ( C2*H2^a2   - C3*H3^a3 ) / beta3(H3)

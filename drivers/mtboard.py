@@ -1,7 +1,8 @@
 """The MT-BOARD serial protocol, version 1.1 (``BOARD_PROTOCOL.md``): one codec for both ends.
 
 The serial driver (host) and the board emulator use this module and nothing else to turn
-frames into bytes and back, so that the two cannot drift apart. It holds:
+frames into bytes and back, so that the two cannot drift apart; it is longer than 500
+lines for that reason (one codec: every frame's encoder next to its decoder). It holds:
 
 - the codes, data lengths and limits of the protocol as constants;
 - one frozen dataclass per frame (requests host -> board, replies board -> host) whose
