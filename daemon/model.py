@@ -114,6 +114,12 @@ class PlantParams:
     beta3_floor_level: float = 1e-3
 
     def __post_init__(self) -> None:
+        self._coerce_numbers()
+        self._check_signs()
+        self._check_relations()
+
+    def _coerce_numbers(self) -> None:
+        """Every parameter a finite float (``alpha`` and ``C`` a triple of them)."""
         object.__setattr__(self, "alpha", _triple(self.alpha, "alpha"))
         object.__setattr__(self, "C", _triple(self.C, "C"))
         for name in (
@@ -135,6 +141,9 @@ class PlantParams:
             if not math.isfinite(value):
                 raise ValueError(f"plant parameter {name!r} must be finite, got {value!r}")
             object.__setattr__(self, name, float(value))
+
+    def _check_signs(self) -> None:
+        """Each parameter on its physical side of zero."""
         for name in ("hmax", "a", "c", "w", "R", "kq", "beta3_floor_level"):
             if getattr(self, name) <= 0:
                 raise ValueError(
@@ -151,6 +160,9 @@ class PlantParams:
                 )
             if not (ci > 0 and math.isfinite(ci)):
                 raise ValueError(f"plant parameter 'C' of tank {i} must be positive, got {ci!r}")
+
+    def _check_relations(self) -> None:
+        """The parameters consistent with each other (ranges, dead zone, geometry)."""
         if self.u0 < 0:
             raise ValueError(f"plant parameter 'u0' (pump dead zone) must be >= 0, got {self.u0!r}")
         if not self.u_min < self.u_max:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -168,6 +168,21 @@ class _Segment:
         return _blend(self.v0, self.v1, (t - self.t0) / (self.t1 - self.t0))
 
 
+def _check_overlaps(changes: Sequence[PlantChange], order: Sequence[int], key: str) -> None:
+    """No change of a field starts while an earlier change still ramps it."""
+    busy: dict[str, tuple[float, int]] = {}  # field -> (end of its last change, its index)
+    for i in order:
+        ch = changes[i]
+        for name in ch.values:
+            end, j = busy.get(name, (-math.inf, -1))
+            if ch.at_s + _EPS < end:
+                raise ConfigError(
+                    f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still "
+                    f"ramps it until {end} s: start it at or after {end} s"
+                )
+            busy[name] = (ch.end_s, i)
+
+
 class ChangeSchedule:
     """The simulated plant's parameters as a function of plant time, checked at construction.
 
@@ -188,23 +203,12 @@ class ChangeSchedule:
         order = sorted(range(len(changes)), key=lambda i: changes[i].at_s)
         current = base
         raw = dict(fmu_base or {})  # FMU parameters named directly: the value in force
-        busy: dict[
-            str, tuple[float, int]
-        ] = {}  # field -> (end of its last change, that change's index)
+        _check_overlaps(changes, order, key)
         segments: list[_Segment] = []
         #: per change, the values in force just before it (its fields only)
         self.previous: list[dict[str, Any]] = [{} for _ in changes]
         for i in order:
             ch = changes[i]
-            for name in ch.values:
-                end, j = busy.get(name, (-math.inf, -1))
-                if ch.at_s + _EPS < end:
-                    raise ConfigError(
-                        f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still "
-                        "ramps "
-                        f"it until {end} s: start it at or after {end} s"
-                    )
-                busy[name] = (ch.end_s, i)
             plant = {n: v for n, v in ch.values.items() if n in PLANT_FIELDS}
             target = override_plant(current, plant, f"{key}[{i}]")
             for n, v in ch.values.items():
@@ -223,9 +227,14 @@ class ChangeSchedule:
             current = target
         self._segments = sorted(segments, key=lambda s: s.t0)
         self.end_s = max((c.end_s for c in changes), default=0.0)
-        # every set of values the schedule passes through is a plant (linear rules: the breakpoints
-        # suffice)
-        for t in sorted({c.at_s for c in changes} | {c.end_s for c in changes}):
+        self._check_breakpoints(key)
+
+    def _check_breakpoints(self, key: str) -> None:
+        """Every set of values the schedule passes through is a plant.
+
+        The rules are linear in time, so the breakpoints suffice.
+        """
+        for t in sorted({c.at_s for c in self.changes} | {c.end_s for c in self.changes}):
             try:
                 self.params_at(t)
             except ValueError as exc:
