@@ -75,7 +75,8 @@ def _visit_every_candidate(c: AdpController) -> None:
         online.point[:] = _adp_jit.pack_point(*online.args)  # the one-vector form, repacked
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "--config", help="TOML with [plant] and [controller.adp] (default: built-in defaults)"
@@ -84,64 +85,59 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--repeat", type=int, default=3, help="passes over the timing states (default 3)"
     )
-    args = ap.parse_args(argv)
-    cfg = read_toml(args.config) if args.config else {}
-    params = PlantParams.from_mapping(cfg.get("plant", {}))
-    settings = load_settings(cfg.get("controller", {}))
-    with tempfile.TemporaryDirectory() as tmp:
-        settings = replace(settings, cache_dir=tmp)
-        # compile the pruning kernel first, so that the design times below are the computation's
-        compute_design(
-            params,
-            next(iter(get_scenario("S1").setpoints(params)))[1],
-            replace(settings, horizon=2),
-        )
-        designs = {}
-        ctls = {name: AdpController(name, settings, params) for name in NAMES}
-        rows: list[dict[str, Any]] = []
-        for sc in ("S1", "S3"):
-            scen = get_scenario(sc)
-            schedule = scen.setpoints(params)
-            for _, ref in schedule:
-                if ref not in designs:
-                    designs[ref] = compute_design(params, ref, settings)
-            every = AdpController("ADP-2", settings, params)
-            for c in (*ctls.values(), every):
-                for d in designs.values():
-                    c.use_design(d)
-            _visit_every_candidate(every)
-            # timing states: the trajectory of an ADP-2 run of the scenario, every 50th step
-            run = run_closed_loop(ctls["ADP-2"], scen, params)
-            refs = [scen.setpoint_at(t, schedule) for t in run.t[::50]]
-            times = _step_times({**ctls, "ADP-2 all": every}, run.h[::50], refs, args.repeat)
-            base = float(np.median(times["ADP-1"]))
-            for name, c in {**ctls, "ADP-2 all": every}.items():
-                m = run_closed_loop(c, scen, params).metrics()
-                row = {"scenario": sc, "method": name, **{k: m[k] for k in METRICS}}
-                row["step_us_median"] = float(np.median(times[name]) * 1e6)
-                row["step_us_p99"] = float(np.percentile(times[name], 99) * 1e6)
-                row["step_vs_adp1"] = float(np.median(times[name])) / base
-                rows.append(row)
-    design_rows = [
-        {
-            "setpoint": list(d.ref.h),
-            "u_eq": d.ref.u,
-            "level_sizes": d.meta["level_sizes"],
-            "level_candidates": d.meta["level_candidates"],
-            "mu": d.mu,
-            "mu_adp3": d.meta["mu_adp3"],
-            "region_sizes": d.meta["region_sizes"],
-            "design_time_s": d.meta["design_time_s"],
-        }
-        for d in designs.values()
-    ]
-    print(
-        "settings: [controller.adp]",
-        json.dumps(
-            {k: v for k, v in settings.to_dict().items() if k != "cache_dir"}, sort_keys=True
-        ),
-    )
-    print()
+    return ap
+
+
+def _scenario_rows(
+    sc: str,
+    params: PlantParams,
+    settings: Any,
+    designs: dict[Any, Any],
+    ctls: dict[str, AdpController],
+    repeat: int,
+) -> list[dict[str, Any]]:
+    """One row per variant on scenario ``sc``: closed-loop metrics and interleaved step times."""
+    scen = get_scenario(sc)
+    schedule = scen.setpoints(params)
+    for _, ref in schedule:
+        if ref not in designs:
+            designs[ref] = compute_design(params, ref, settings)
+    every = AdpController("ADP-2", settings, params)
+    for c in (*ctls.values(), every):
+        for d in designs.values():
+            c.use_design(d)
+    _visit_every_candidate(every)
+    # timing states: the trajectory of an ADP-2 run of the scenario, every 50th step
+    run = run_closed_loop(ctls["ADP-2"], scen, params)
+    refs = [scen.setpoint_at(t, schedule) for t in run.t[::50]]
+    times = _step_times({**ctls, "ADP-2 all": every}, run.h[::50], refs, repeat)
+    base = float(np.median(times["ADP-1"]))
+    rows = []
+    for name, c in {**ctls, "ADP-2 all": every}.items():
+        m = run_closed_loop(c, scen, params).metrics()
+        row = {"scenario": sc, "method": name, **{k: m[k] for k in METRICS}}
+        row["step_us_median"] = float(np.median(times[name]) * 1e6)
+        row["step_us_p99"] = float(np.percentile(times[name], 99) * 1e6)
+        row["step_vs_adp1"] = float(np.median(times[name])) / base
+        rows.append(row)
+    return rows
+
+
+def _design_row(d: Any) -> dict[str, Any]:
+    """The sizes and design time of one set point's design."""
+    return {
+        "setpoint": list(d.ref.h),
+        "u_eq": d.ref.u,
+        "level_sizes": d.meta["level_sizes"],
+        "level_candidates": d.meta["level_candidates"],
+        "mu": d.mu,
+        "mu_adp3": d.meta["mu_adp3"],
+        "region_sizes": d.meta["region_sizes"],
+        "design_time_s": d.meta["design_time_s"],
+    }
+
+
+def _print_tables(rows: list[dict[str, Any]], design_rows: list[dict[str, Any]]) -> None:
     head = (
         f"{'scen':4s} {'method':9s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} "
         f"{'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
@@ -162,6 +158,35 @@ def main(argv: list[str] | None = None) -> int:
             + f"kept per level {d['level_sizes']}, mu {d['mu']}, ADP-3 {d['mu_adp3']} "
             f"(regions {d['region_sizes']}), {d['design_time_s']:.2f} s"
         )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    cfg = read_toml(args.config) if args.config else {}
+    params = PlantParams.from_mapping(cfg.get("plant", {}))
+    settings = load_settings(cfg.get("controller", {}))
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = replace(settings, cache_dir=tmp)
+        # compile the pruning kernel first, so that the design times below are the computation's
+        compute_design(
+            params,
+            next(iter(get_scenario("S1").setpoints(params)))[1],
+            replace(settings, horizon=2),
+        )
+        designs: dict[Any, Any] = {}
+        ctls = {name: AdpController(name, settings, params) for name in NAMES}
+        rows: list[dict[str, Any]] = []
+        for sc in ("S1", "S3"):
+            rows += _scenario_rows(sc, params, settings, designs, ctls, args.repeat)
+    design_rows = [_design_row(d) for d in designs.values()]
+    print(
+        "settings: [controller.adp]",
+        json.dumps(
+            {k: v for k, v in settings.to_dict().items() if k != "cache_dir"}, sort_keys=True
+        ),
+    )
+    print()
+    _print_tables(rows, design_rows)
     if args.json:
         Path(args.json).write_text(
             json.dumps(

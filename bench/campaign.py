@@ -115,7 +115,8 @@ def _fast_run(task: Task, logs: Path | None) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--runs", type=int, default=16, help="Monte Carlo draws of the campaign (default 16)"
@@ -133,7 +134,11 @@ def main(argv: list[str] | None = None) -> int:
         "--cert-points", type=int, default=2_000_000, help="certificate grid points (default 2 M)"
     )
     ap.add_argument("--json", type=Path, help="write the results as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     print(f"command: {' '.join(sys.argv)}")
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -22,6 +22,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from daemon.config import read_toml
 from daemon.control.certify import Grid, certify
@@ -33,7 +34,8 @@ PAPER_ROW = 1000  # points per axis of the paper's grid
 GOAL_S = 600.0
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", type=Path, help="TOML file with [plant] and [controller.adp]")
     ap.add_argument("--setpoint", default="H1=0.10", help="set point (default H1=0.10)")
@@ -51,13 +53,17 @@ def main(argv: list[str] | None = None) -> int:
         "--full", action="store_true", help="also run the paper's 1000^3 grid with the most workers"
     )
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     data = read_toml(args.config) if args.config else {}
     params = PlantParams.from_mapping(data.get("plant", {}))
     design = get_design(
         params, setpoint_from_spec(args.setpoint, params), load_settings(data.get("controller", {}))
     )
-    box = ((0.0,) * 3, (params.hmax,) * 3)
+    lo, hi = (0.0, 0.0, 0.0), (params.hmax, params.hmax, params.hmax)
     counts = [int(w) for w in args.workers.split(",") if w.strip()]
     print(f"command: {' '.join(sys.argv)}")
     print(
@@ -65,32 +71,12 @@ def main(argv: list[str] | None = None) -> int:
         f"delta={design.settings.delta} s, method={args.method}, "
         f"predictor={design.settings.predictor} ({design.settings.substeps} RK4 sub-steps)"
     )
-    rows = []
     k = max(1, round((args.points / PAPER_ROW) ** 0.5))
-    grid = Grid(*box, (k, k, PAPER_ROW))  # type: ignore[arg-type]  # box holds two 3-tuples; mypy sees tuple[float, ...]
+    grid = Grid(lo, hi, (k, k, PAPER_ROW))
     print(f"grid {k}x{k}x{PAPER_ROW} over [0, {params.hmax}] m per axis")
-    for w in counts:
-        res = certify(design, grid, workers=w, method=args.method, progress=sys.stderr.isatty())
-        row = {**res.to_dict(), "paper_grid_s": PAPER_POINTS / res.points_per_s}
-        rows.append(row)
-        print(
-            f"workers={w}: {res.points} points in {res.seconds:.1f} s = "
-            f"{res.points_per_s / 1e6:.3f} M points/s; "
-            f"10^9 points would take {row['paper_grid_s'] / 60:.1f} min (goal {GOAL_S / 60:.0f} "
-            "min); "
-            f"max c = {res.max_c:.6g} at h = {tuple(round(v, 4) for v in res.worst_h)}"
-        )
-    if len(rows) > 1:
-        base = rows[0]["points_per_s"]
-        for r in rows[1:]:
-            print(
-                f"speed-up {r['workers']} vs {rows[0]['workers']} worker(s): "
-                f"{r['points_per_s'] / base:.2f}x"
-            )
-        if len({r["max_c"] for r in rows}) != 1:
-            print("WARNING: worker counts disagree on max c", file=sys.stderr)
+    rows = _per_worker_count(design, grid, counts, args.method)
     if args.full:
-        full = Grid.from_points(*box, PAPER_POINTS)  # type: ignore[arg-type]  # box holds two 3-tuples; mypy sees tuple[float, ...]
+        full = Grid.from_points(lo, hi, PAPER_POINTS)
         res = certify(
             design, full, workers=max(counts), method=args.method, progress=sys.stderr.isatty()
         )
@@ -110,6 +96,34 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
+
+
+def _per_worker_count(
+    design: Any, grid: Grid, counts: list[int], method: str
+) -> list[dict[str, Any]]:
+    """The certificate of ``grid`` with each worker count, one after the other, and speed-ups."""
+    rows = []
+    for w in counts:
+        res = certify(design, grid, workers=w, method=method, progress=sys.stderr.isatty())
+        row = {**res.to_dict(), "paper_grid_s": PAPER_POINTS / res.points_per_s}
+        rows.append(row)
+        print(
+            f"workers={w}: {res.points} points in {res.seconds:.1f} s = "
+            f"{res.points_per_s / 1e6:.3f} M points/s; "
+            f"10^9 points would take {row['paper_grid_s'] / 60:.1f} min (goal {GOAL_S / 60:.0f} "
+            "min); "
+            f"max c = {res.max_c:.6g} at h = {tuple(round(v, 4) for v in res.worst_h)}"
+        )
+    if len(rows) > 1:
+        base = rows[0]["points_per_s"]
+        for r in rows[1:]:
+            print(
+                f"speed-up {r['workers']} vs {rows[0]['workers']} worker(s): "
+                f"{r['points_per_s'] / base:.2f}x"
+            )
+        if len({r["max_c"] for r in rows}) != 1:
+            print("WARNING: worker counts disagree on max c", file=sys.stderr)
+    return rows
 
 
 if __name__ == "__main__":

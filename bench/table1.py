@@ -168,69 +168,77 @@ def _fmt(v: Any, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
-def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
-    """The table per scenario, ratios on the ADP rows."""
-    head = (
-        f"{'method':<11} {'med µs':>9} {'p99 µs':>9} {'ISE':>9} {'IAE':>9} {'TV(u)':>7} {'chg':>6} "
-        f"{'max h':>6} {'final off':>9} {'mean off':>9} {'chg/s':>6} {'x sqp':>7} {'x ipopt':>8} "
-        f"{'ISE/ipopt':>9}"
+_HEAD = (
+    f"{'method':<11} {'med µs':>9} {'p99 µs':>9} {'ISE':>9} {'IAE':>9} {'TV(u)':>7} {'chg':>6} "
+    f"{'max h':>6} {'final off':>9} {'mean off':>9} {'chg/s':>6} {'x sqp':>7} {'x ipopt':>8} "
+    f"{'ISE/ipopt':>9}"
+)
+
+
+def _row_line(r: dict[str, Any]) -> str:
+    """One method's line of :func:`print_table`."""
+    return (
+        f"{r['method']:<11} {r['step_us_median']:>9.1f} {r['step_us_p99']:>9.1f} "
+        f"{r['ise']:>9.4g} "
+        f"{r['iae']:>9.3f} {r['tv_u']:>7.3f} {r['input_changes']:>6d} "
+        f"{r['max_level_m']:>6.3f} "
+        f"{r['final_offset_m'] * 1e3:>7.3f}mm {r['mean_offset_m'] * 1e3:>7.3f}mm "
+        f"{r['input_changes_per_s']:>6.2f} "
+        f"{_fmt(r.get('speedup_vs_NMPC-sqp'), '7.0f')} "
+        f"{_fmt(r.get('speedup_vs_NMPC-ipopt'), '8.0f')} "
+        f"{_fmt(r.get('ise_ratio_vs_NMPC-ipopt'), '9.4f')}"
     )
-    for sc in dict.fromkeys(r["scenario"] for r in rows):
-        sub = [r for r in rows if r["scenario"] == sc]
-        print(f"\n{sc} ({sub[0]['seconds']:.0f} s, {sub[0]['steps']} steps)", file=out)
-        print(head, file=out)
-        for r in sub:
-            print(
-                f"{r['method']:<11} {r['step_us_median']:>9.1f} {r['step_us_p99']:>9.1f} "
-                f"{r['ise']:>9.4g} "
-                f"{r['iae']:>9.3f} {r['tv_u']:>7.3f} {r['input_changes']:>6d} "
-                f"{r['max_level_m']:>6.3f} "
-                f"{r['final_offset_m'] * 1e3:>7.3f}mm {r['mean_offset_m'] * 1e3:>7.3f}mm "
-                f"{r['input_changes_per_s']:>6.2f} "
-                f"{_fmt(r.get('speedup_vs_NMPC-sqp'), '7.0f')} "
-                f"{_fmt(r.get('speedup_vs_NMPC-ipopt'), '8.0f')} "
-                f"{_fmt(r.get('ise_ratio_vs_NMPC-ipopt'), '9.4f')}",
-                file=out,
-            )
-        fb = [f"{r['method']}: {r['fallbacks']}" for r in sub if r.get("fallbacks")]
-        if fb:
-            print(f"NMPC solves that failed (previous command held): {', '.join(fb)}", file=out)
+
+
+def _timing_notes(sub: list[dict[str, Any]], out: Any) -> None:
+    """Below one scenario's table: where the speed-ups come from, and the interleaved pass."""
+    interleaved = "step_us_median_interleaved" in sub[0]
+    print(
+        "x sqp, x ipopt: NMPC median step time / ADP median step time"
+        + (" (interleaved pass)" if interleaved else " (closed loops)"),
+        file=out,
+    )
+    cl = [
+        r
+        for r in sub
+        if "speedup_closed_loop_vs_NMPC-sqp" in r or "speedup_closed_loop_vs_NMPC-ipopt" in r
+    ]
+    if cl and interleaved:
         print(
-            "x sqp, x ipopt: NMPC median step time / ADP median step time"
-            + (
-                " (interleaved pass)"
-                if "step_us_median_interleaved" in sub[0]
-                else " (closed loops)"
+            "the same from the closed loops' medians: "
+            + ", ".join(
+                f"{r['method']} x{_fmt(r.get('speedup_closed_loop_vs_NMPC-sqp'), '.0f')} sqp, "
+                f"x{_fmt(r.get('speedup_closed_loop_vs_NMPC-ipopt'), '.0f')} ipopt"
+                for r in cl
             ),
             file=out,
         )
-        cl = [
-            r
-            for r in sub
-            if "speedup_closed_loop_vs_NMPC-sqp" in r or "speedup_closed_loop_vs_NMPC-ipopt" in r
-        ]
-        if cl and "step_us_median_interleaved" in sub[0]:
-            print(
-                "the same from the closed loops' medians: "
-                + ", ".join(
-                    f"{r['method']} x{_fmt(r.get('speedup_closed_loop_vs_NMPC-sqp'), '.0f')} sqp, "
-                    f"x{_fmt(r.get('speedup_closed_loop_vs_NMPC-ipopt'), '.0f')} ipopt"
-                    for r in cl
-                ),
-                file=out,
-            )
-        inter = [r for r in sub if "step_us_median_interleaved" in r]
-        if inter:
-            print(
-                f"interleaved timing, first {inter[0]['interleaved_steps']} steps on the same "
-                "measurements: "
-                + ", ".join(
-                    f"{r['method']} {r['step_us_median_interleaved']:.1f} µs "
-                    f"(p99 {r['step_us_p99_interleaved']:.1f})"
-                    for r in inter
-                ),
-                file=out,
-            )
+    inter = [r for r in sub if "step_us_median_interleaved" in r]
+    if inter:
+        print(
+            f"interleaved timing, first {inter[0]['interleaved_steps']} steps on the same "
+            "measurements: "
+            + ", ".join(
+                f"{r['method']} {r['step_us_median_interleaved']:.1f} µs "
+                f"(p99 {r['step_us_p99_interleaved']:.1f})"
+                for r in inter
+            ),
+            file=out,
+        )
+
+
+def print_table(rows: list[dict[str, Any]], out: Any = sys.stdout) -> None:
+    """The table per scenario, ratios on the ADP rows."""
+    for sc in dict.fromkeys(r["scenario"] for r in rows):
+        sub = [r for r in rows if r["scenario"] == sc]
+        print(f"\n{sc} ({sub[0]['seconds']:.0f} s, {sub[0]['steps']} steps)", file=out)
+        print(_HEAD, file=out)
+        for r in sub:
+            print(_row_line(r), file=out)
+        fb = [f"{r['method']}: {r['fallbacks']}" for r in sub if r.get("fallbacks")]
+        if fb:
+            print(f"NMPC solves that failed (previous command held): {', '.join(fb)}", file=out)
+        _timing_notes(sub, out)
 
 
 def goals(rows: list[dict[str, Any]]) -> list[tuple[str, bool, str]]:
@@ -273,7 +281,39 @@ def goals(rows: list[dict[str, Any]]) -> list[tuple[str, bool, str]]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def _scenario_rows(
+    sc: str,
+    methods: list[str],
+    table: dict[str, Any],
+    params: PlantParams,
+    duration: float | None,
+    interleave: float,
+) -> list[dict[str, Any]]:
+    """Every method's closed loop on ``sc``, then the interleaved timing pass (``interleave`` s)."""
+    rows: list[dict[str, Any]] = []
+    first: SimResult | None = None
+    for m in methods:
+        row, res = run_method(m, sc, table, params, duration)
+        first = first or res
+        rows.append(row)
+        print(
+            f"  {sc} {m}: {row['wall_s']:.1f} s wall, median {row['step_us_median']:.1f} µs",
+            file=sys.stderr,
+            flush=True,
+        )
+    if interleave > 0 and first is not None:
+        times = interleaved_times(methods, sc, table, params, first, interleave)
+        for row in rows:
+            t = times[row["method"]]
+            row["step_us_median_interleaved"] = float(np.median(t))
+            row["step_us_p99_interleaved"] = float(np.percentile(t, 99))
+            row["interleaved_steps"] = int(len(t))
+        print(f"  {sc} interleaved timing: {len(t)} steps", file=sys.stderr, flush=True)
+    return rows
+
+
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--config",
@@ -301,6 +341,11 @@ def main(argv: list[str] | None = None) -> int:
         "--estimator", help="estimator kind: ekf (the daemon's default), lowpass or none"
     )
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     args = ap.parse_args(argv)
     data = read_toml(args.config) if args.config else {}
     params = PlantParams.from_mapping(data.get("plant", {}))
@@ -334,24 +379,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"command: {' '.join(sys.argv)}")
     rows: list[dict[str, Any]] = []
     for sc in scenarios:
-        first: SimResult | None = None
-        for m in methods:
-            row, res = run_method(m, sc, table, params, duration)
-            first = first or res
-            rows.append(row)
-            print(
-                f"  {sc} {m}: {row['wall_s']:.1f} s wall, median {row['step_us_median']:.1f} µs",
-                file=sys.stderr,
-                flush=True,
-            )
-        if interleave > 0 and first is not None:
-            times = interleaved_times(methods, sc, table, params, first, interleave)
-            for row in rows[-len(methods) :]:
-                t = times[row["method"]]
-                row["step_us_median_interleaved"] = float(np.median(t))
-                row["step_us_p99_interleaved"] = float(np.percentile(t, 99))
-                row["interleaved_steps"] = int(len(t))
-            print(f"  {sc} interleaved timing: {len(t)} steps", file=sys.stderr, flush=True)
+        rows += _scenario_rows(sc, methods, table, params, duration, interleave)
     add_ratios(rows)
     print_table(rows)
     print("\ngoals:")

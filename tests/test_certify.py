@@ -219,7 +219,8 @@ def test_envelope_on_dask_equals_certify_per_set_point(
     dask_client: Any,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from daemon.control.certify import certify_envelope, setpoint_range
+    from daemon.control.certify import setpoint_range
+    from daemon.control.certify_dask import certify_envelope
 
     specs = setpoint_range("H1=0.09:0.10:0.01")
     assert specs == ["H1=0.09", "H1=0.1"]

@@ -22,6 +22,11 @@ only near the maximum: an upper bound of ``J*(f(x, v*))`` (one candidate's cost,
 prediction) settles every other state as negative and below the maximum
 (:func:`reduce_c`). The counts and the maximum are exactly those of evaluating ``c``
 everywhere.
+
+The Dask executor and the envelope are :mod:`daemon.control.certify_dask`. This module
+stays over 500 lines because it holds the command (``add_arguments``, ``main``), which
+``tankd``'s command table names here, beside the grid, the evaluation and the local
+executor it drives.
 """
 
 from __future__ import annotations
@@ -51,7 +56,6 @@ __all__ = [
     "Grid",
     "CertificateResult",
     "certify",
-    "certify_envelope",
     "setpoint_range",
     "evaluator",
     "evaluate_c",
@@ -210,6 +214,35 @@ def _c_after(
     return c
 
 
+def _exact_states(
+    ctl: AdpController,
+    ref: Equilibrium,
+    now: NDArray[np.float64],
+    n2: NDArray[np.float64],
+    at_ref: NDArray[np.bool_],
+    slack: float,
+    reached: float,
+) -> NDArray[np.intp]:
+    """Positions where :func:`reduce_c` computes ``c`` exactly: its bound not below ``min(0, L)``.
+
+    ``now`` is the step at each state (:meth:`AdpController.evaluate_batch_full`), ``n2``
+    its squared distance to the set point; every state off the set point without a bound.
+    """
+    if not ctl.has_value_bound(ref):
+        return np.flatnonzero(~at_ref)
+    u_stage1 = ctl.design(ref).u_levels[now[:, 5].astype(np.int64)]
+    up = ctl.stage1_values(now[:, 2:5], u_stage1, ref)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c_up = (up - now[:, 1] + slack) / n2
+    c_up[np.isnan(c_up)] = np.inf
+    c_up[at_ref] = -np.inf
+    k = min(TOP, len(now))
+    top = np.argpartition(c_up, len(now) - k)[len(now) - k :]
+    c_top = _c_after(ctl, ref, now[top], n2[top])
+    level = min(0.0, max(reached, float(np.max(c_top, initial=-np.inf, where=~np.isnan(c_top)))))
+    return np.flatnonzero(~(c_up < level) & ~at_ref)
+
+
 def reduce_c(
     ctl: AdpController,
     ref: Equilibrium,
@@ -236,22 +269,7 @@ def reduce_c(
     now = ctl.evaluate_batch_full(H, ref)
     n2 = _norm2(H, ref)
     at_ref = n2 <= EXCLUDE_M**2
-    if ctl.has_value_bound(ref):
-        u_stage1 = ctl.design(ref).u_levels[now[:, 5].astype(np.int64)]
-        up = ctl.stage1_values(now[:, 2:5], u_stage1, ref)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c_up = (up - now[:, 1] + slack) / n2
-        c_up[np.isnan(c_up)] = np.inf
-        c_up[at_ref] = -np.inf
-        k = min(TOP, len(H))
-        top = np.argpartition(c_up, len(H) - k)[len(H) - k :]
-        c_top = _c_after(ctl, ref, now[top], n2[top])
-        level = min(
-            0.0, max(reached, float(np.max(c_top, initial=-np.inf, where=~np.isnan(c_top))))
-        )
-        exact = np.flatnonzero(~(c_up < level) & ~at_ref)
-    else:
-        exact = np.flatnonzero(~at_ref)
+    exact = _exact_states(ctl, ref, now, n2, at_ref, slack, reached)
     c = _c_after(ctl, ref, now[exact], n2[exact])
     valid = ~np.isnan(c)
     skipped = len(H) - int(np.count_nonzero(at_ref)) - len(exact)
@@ -352,7 +370,9 @@ def certify(
     cluster: the same chunks and the same merge, so the same result.
     """
     if client is not None:
-        return _certify_dask(client, design, grid, method, progress, chunk)
+        from daemon.control.certify_dask import certify_on_cluster
+
+        return certify_on_cluster(client, design, grid, method, progress, chunk)
     if workers < 1:
         raise ConfigError(f"--workers {workers!r} is not allowed: use a number of processes >= 1")
     spans = list(grid.chunks(chunk))
@@ -415,114 +435,6 @@ def _noop(_: int) -> None:
     return None
 
 
-# --------------------------------------------------------------------------------------
-# The Dask executor: the same chunks as tasks, the design (and its sub-grid maximum) as data
-
-
-def _design_task(params: PlantParams, spec: str, table: dict[str, Any]) -> Design:
-    """A design on a worker (``tankd certify --setpoints``): the cache there, or computed there."""
-    return get_design(params, setpoint_from_spec(spec, params), load_settings(table))
-
-
-def _reached_task(design: Design, grid: Grid, method: str) -> float:
-    _init_worker(design, grid, method)
-    return _reached(_worker["ctl"], design.ref, grid)
-
-
-def _chunk_task(
-    span: tuple[int, int], design: Design, grid: Grid, method: str, reached: float
-) -> tuple[int, int, int, float, int]:
-    _init_worker(design, grid, method)
-    return _chunk((span[0], span[1], reached))
-
-
-def _submit(client: Any, design: Any, grid: Grid, method: str, chunk: int) -> list[Any]:
-    """The futures of one certificate's chunks; ``design`` is a Design or the future of one."""
-    reached = client.submit(_reached_task, design, grid, method, pure=False)
-    return client.map(
-        _chunk_task,
-        list(grid.chunks(chunk)),
-        design=design,
-        grid=grid,
-        method=method,
-        reached=reached,
-        pure=False,
-    )
-
-
-def _certify_dask(
-    client: Any, design: Design, grid: Grid, method: str, progress: bool, chunk: int
-) -> CertificateResult:
-    from distributed import as_completed
-
-    workers = list(client.scheduler_info()["workers"])
-    remote = client.scatter(design, broadcast=True)
-    # set every worker up (compilation included) before the clock starts, as the local path does
-    client.gather(
-        [
-            client.submit(
-                _reached_task,
-                remote,
-                Grid(grid.lo, grid.hi, (1, 1, 1)),
-                method,
-                workers=[w],
-                pure=False,
-            )
-            for w in workers
-        ]
-    )
-    t0 = time.perf_counter()
-    bar = _Progress(grid.size, progress)
-    acc: list[Any] = [0, 0, 0, -math.inf, -1]
-    for fut in as_completed(_submit(client, remote, grid, method, chunk), loop=client.loop):
-        _merge(acc, fut.result())
-        bar.update(acc[0])
-    return _result(design, grid, method, acc, time.perf_counter() - t0, len(workers))
-
-
-def certify_envelope(
-    client: Any,
-    params: PlantParams,
-    specs: list[str],
-    table: dict[str, Any],
-    grid: Grid,
-    method: str = "ADP-1",
-    progress: bool = False,
-    chunk: int = CHUNK,
-) -> list[CertificateResult]:
-    """The certificate of every set point of ``specs`` on the Dask ``client``'s cluster.
-
-    Each design is computed by a task (on a worker), then its chunks are tasks like
-    :func:`certify`'s; all set points are submitted at once, so the cluster is busy until
-    the last chunk. A result's ``seconds`` is the time from the submission to its last chunk.
-    """
-    from distributed import as_completed
-
-    t0 = time.perf_counter()
-    designs = [client.submit(_design_task, params, spec, table, pure=False) for spec in specs]
-    owner: dict[str, int] = {}
-    futures: list[Any] = []
-    for i, d in enumerate(designs):
-        chunks = _submit(client, d, grid, method, chunk)
-        futures += chunks
-        owner.update({f.key: i for f in chunks})
-    accs: list[list[Any]] = [[0, 0, 0, -math.inf, -1] for _ in specs]
-    ends = [0.0] * len(specs)
-    bar = _Progress(grid.size * len(specs), progress)
-    done = 0
-    for fut in as_completed(futures, loop=client.loop):
-        i, part = owner[fut.key], fut.result()
-        _merge(accs[i], part)
-        ends[i] = time.perf_counter() - t0
-        done += part[0]
-        bar.update(done)
-    workers = len(client.scheduler_info()["workers"])
-    return [
-        _result(d.result(), grid, method, acc, end, workers)
-        for d, acc, end in zip(designs, accs, ends)
-    ]
-
-
 def setpoint_range(spec: str) -> list[str]:
     """``H1=0.05:0.18:0.005`` -> ``["H1=0.05", "H1=0.055", ..., "H1=0.18"]`` (both ends
     included).
@@ -547,6 +459,30 @@ def setpoint_range(spec: str) -> list[str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd certify``."""
+    _add_design_arguments(parser)
+    _add_grid_arguments(parser)
+    parser.add_argument(
+        "--method",
+        choices=("ADP-1", "ADP-2", "ADP-3"),
+        default="ADP-1",
+        help="which ADP law's value J* and closed loop are certified (default ADP-1, the paper's)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes (default: all cores)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDR",
+        help="run the chunks (and with --setpoints the designs) on this Dask scheduler's workers",
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _add_design_arguments(parser: argparse.ArgumentParser) -> None:
+    """Which design is certified: a file, or one computed per set point from a configuration."""
     parser.add_argument(
         "--design",
         type=Path,
@@ -567,6 +503,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="Hk=FROM:TO:STEP",
         help="certify the design of every set point of a range, e.g. H1=0.05:0.18:0.005",
     )
+
+
+def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
+    """The grid of states: its step or size, and its box."""
     size = parser.add_mutually_exclusive_group()
     size.add_argument(
         "--step",
@@ -583,24 +523,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("LO", "HI"),
         help="level range of the grid on every axis in metres (default 0 .. hmax)",
     )
-    parser.add_argument(
-        "--method",
-        choices=("ADP-1", "ADP-2", "ADP-3"),
-        default="ADP-1",
-        help="which ADP law's value J* and closed loop are certified (default ADP-1, the paper's)",
-    )
-    parser.add_argument(
-        "--workers",
-        type=int,
-        default=os.cpu_count() or 1,
-        help="worker processes (default: all cores)",
-    )
-    parser.add_argument(
-        "--scheduler",
-        metavar="ADDR",
-        help="run the chunks (and with --setpoints the designs) on this Dask scheduler's workers",
-    )
-    parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
 def _grid(args: argparse.Namespace, hmax: float) -> Grid:
@@ -644,9 +566,10 @@ def _envelope(
     bar = sys.stderr.isatty()
     if cluster is not None:
         from daemon.cluster import open_client
+        from daemon.control import certify_dask
 
         with open_client(cluster) as client:
-            results = certify_envelope(
+            results = certify_dask.certify_envelope(
                 client, params, specs, table, grid, args.method, progress=bar
             )
     else:
@@ -664,28 +587,30 @@ def _envelope(
     if args.json:
         print(json.dumps({"setpoints": rows}, indent=1))
     else:
-        print(
-            f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point "
-            f"({args.method})"
-        )
-        print(
-            f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} "
-            f"{'c < 0':>9}"
-        )
-        for r in rows:
-            h = ", ".join(f"{v:.4f}" for v in r["worst_h"])
-            print(
-                f"{r['spec']:<14} {r['setpoint'][0]:7.4f} {r['setpoint'][1]:7.4f} "
-                f"{r['setpoint'][2]:7.4f} "
-                f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%"
-            )
-        bad = [r["spec"] for r in rows if not r["max_c"] < 0]
-        print(
-            "certified on the grid at every set point"
-            if not bad
-            else f"NOT certified at {', '.join(bad)}"
-        )
+        _print_envelope(rows, grid, args.method)
     return 0 if all(r.max_c < 0 for r in results) else 1
+
+
+def _print_envelope(rows: list[dict[str, Any]], grid: Grid, method: str) -> None:
+    """The ``--setpoints`` table: one line per set point, then the verdict."""
+    print(f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point ({method})")
+    print(
+        f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} "
+        f"{'c < 0':>9}"
+    )
+    for r in rows:
+        h = ", ".join(f"{v:.4f}" for v in r["worst_h"])
+        sp = r["setpoint"]
+        print(
+            f"{r['spec']:<14} {sp[0]:7.4f} {sp[1]:7.4f} {sp[2]:7.4f} "
+            f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%"
+        )
+    bad = [r["spec"] for r in rows if not r["max_c"] < 0]
+    print(
+        "certified on the grid at every set point"
+        if not bad
+        else f"NOT certified at {', '.join(bad)}"
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -726,27 +651,31 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))
     else:
-        print(
-            f"design {res.design_key[:12]} at set point H = "
-            f"{', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})"
-        )
-        print(
-            f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
-            f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set "
-            "point excluded)"
-        )
-        print(
-            f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = "
-            f"({', '.join(f'{v:.4f}' for v in res.worst_h)}) m"
-        )
-        print(f"share of points with c < 0: {100 * res.share_negative:.4f} %")
-        print(
-            f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), "
-            f"{res.seconds:.1f} s"
-        )
-        print(
-            "certified on the grid: J* decreases at every point"
-            if res.max_c < 0
-            else "NOT certified: J* does not decrease at the worst point"
-        )
+        _print_result(res)
     return 0 if res.max_c < 0 else 1
+
+
+def _print_result(res: CertificateResult) -> None:
+    """The certificate of one set point as text: design, grid, worst point, rate, verdict."""
+    print(
+        f"design {res.design_key[:12]} at set point H = "
+        f"{', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})"
+    )
+    print(
+        f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
+        f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set "
+        "point excluded)"
+    )
+    print(
+        f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = "
+        f"({', '.join(f'{v:.4f}' for v in res.worst_h)}) m"
+    )
+    print(f"share of points with c < 0: {100 * res.share_negative:.4f} %")
+    print(
+        f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), {res.seconds:.1f} s"
+    )
+    print(
+        "certified on the grid: J* decreases at every point"
+        if res.max_c < 0
+        else "NOT certified: J* does not decrease at the worst point"
+    )
