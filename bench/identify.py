@@ -133,7 +133,8 @@ def row(
     return r
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--repeats", type=int, default=1, help="identify runs per row; the median time is reported"
@@ -144,7 +145,27 @@ def main() -> None:
     parser.add_argument(
         "--keep", type=Path, metavar="DIR", help="make the logs in DIR and keep them"
     )
-    args = parser.parse_args()
+    return parser
+
+
+def _columns() -> list[tuple[str, str, str]]:
+    """The table's columns: ``(key, header, format)``."""
+    return [
+        ("plant", "true plant", "s"),
+        ("log", "log", "s"),
+        ("max_err_pct", "max error %", ".3g"),
+        *((f"err_{n}_pct", f"{n} err %", "+.3f") for n in NAMES),
+        ("sd_u0_pct", "u0 sd %", ".3f"),
+        ("residual_rms_mm", "resid. mm", ".3g"),
+        ("condition", "cond.", ".3g"),
+        ("corr_kq_u0", "corr kq/u0", "+.3f"),
+        ("command_s", "command s", ".1f"),
+        ("fit_s", "fit s", ".2f"),
+    ]
+
+
+def main() -> None:
+    args = _parser().parse_args()
     work = args.keep or Path(tempfile.mkdtemp(prefix="tankd-identify-"))
     work.mkdir(parents=True, exist_ok=True)
     # a compiled-kernel cache of this benchmark's own: a shared one may be pruned by other
@@ -172,19 +193,7 @@ def main() -> None:
                 f"{name} {scenario}: max error {rows[-1]['max_err_pct']:.3g} % in {wall:.1f} s",
                 file=sys.stderr,
             )
-    cols = [
-        ("plant", "true plant", "s"),
-        ("log", "log", "s"),
-        ("max_err_pct", "max error %", ".3g"),
-        *((f"err_{n}_pct", f"{n} err %", "+.3f") for n in NAMES),
-        ("sd_u0_pct", "u0 sd %", ".3f"),
-        ("residual_rms_mm", "resid. mm", ".3g"),
-        ("condition", "cond.", ".3g"),
-        ("corr_kq_u0", "corr kq/u0", "+.3f"),
-        ("command_s", "command s", ".1f"),
-        ("fit_s", "fit s", ".2f"),
-    ]
-    print(markdown_table(rows, cols))
+    print(markdown_table(rows, _columns()))
     print(
         f"\nfirst run, compiling the simulation kernel: {cold:.1f} s; command and fit times are "
         "medians of "

@@ -159,7 +159,8 @@ def loop_run(tmp: Path, plant: str, seconds: float, port: str = "") -> dict[str,
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10000, help="round trips per link (default 10000)")
     ap.add_argument(
@@ -172,7 +173,11 @@ def main(argv: list[str] | None = None) -> int:
         help="driver cycles against a deaf board (default 200)",
     )
     ap.add_argument("--json", type=Path, help="write the results as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="tankd-serial-bench-") as name:
         tmp = Path(name)
         print(f"timing {args.n} SET_READ round trips per link ...", file=sys.stderr)

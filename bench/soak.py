@@ -178,7 +178,8 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--hours", type=float, default=1.0, help="length of the soak (h), default 1")
     ap.add_argument(
@@ -204,7 +205,11 @@ def main(argv: list[str] | None = None) -> int:
         "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
     )
     ap.add_argument("--json", type=Path, help="write the result as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="tankd-soak-") as tmpname:
         r = soak(args, Path(tmpname))
     print(

@@ -25,8 +25,22 @@ from typing import Any
 from common import markdown_table
 from loop_timing import run_once
 
+#: the table's columns: ``(key, header, format)``
+COLUMNS = [
+    ("condition", "condition", "s"),
+    ("steps", "steps", "d"),
+    ("status_replies", "status replies", "d"),
+    ("lateness_us_p50", "p50 µs", ".0f"),
+    ("lateness_us_p99", "p99 µs", ".0f"),
+    ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+    ("lateness_us_max", "max µs", ".0f"),
+    ("overruns", "overruns", "d"),
+    ("cpu_percent", "CPU %", ".1f"),
+]
 
-def main(argv: list[str] | None = None) -> int:
+
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--seconds", type=float, default=30.0, help="length of each run (s), default 30"
@@ -39,7 +53,11 @@ def main(argv: list[str] | None = None) -> int:
         "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
     )
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-status-") as tmpname:
         tmp = Path(tmpname)
@@ -60,22 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                         client_hz=args.client_hz,
                     )
                 )
-    print(
-        markdown_table(
-            rows,
-            [
-                ("condition", "condition", "s"),
-                ("steps", "steps", "d"),
-                ("status_replies", "status replies", "d"),
-                ("lateness_us_p50", "p50 µs", ".0f"),
-                ("lateness_us_p99", "p99 µs", ".0f"),
-                ("lateness_us_p99_9", "p99.9 µs", ".0f"),
-                ("lateness_us_max", "max µs", ".0f"),
-                ("overruns", "overruns", "d"),
-                ("cpu_percent", "CPU %", ".1f"),
-            ],
-        )
-    )
+    print(markdown_table(rows, COLUMNS))
     med = {
         c: statistics.median(r["lateness_us_p99"] for r in rows if r["condition"] == c)
         for c in ("base", "client")
