@@ -159,6 +159,35 @@ def loop_run(tmp: Path, plant: str, seconds: float, port: str = "") -> dict[str,
     }
 
 
+#: the tables' columns: ``(key, header, format)``
+RTT_COLUMNS = [
+    ("link", "link", "s"),
+    ("n", "n", "d"),
+    ("median_us", "median µs", ".0f"),
+    ("p99_us", "p99 µs", ".0f"),
+    ("max_us", "max µs", ".0f"),
+    ("timeouts", "timeouts", "d"),
+]
+LOOP_COLUMNS = [
+    ("plant", "driver", "s"),
+    ("steps", "steps", "d"),
+    ("lateness_us_p50", "p50 µs", ".0f"),
+    ("lateness_us_p99", "p99 µs", ".0f"),
+    ("lateness_us_max", "max µs", ".0f"),
+    ("overruns", "overruns", "d"),
+    ("timeouts", "timeouts", "d"),
+    ("retries", "retries", "d"),
+]
+DEAF_COLUMNS = [
+    ("n", "cycles", "d"),
+    ("budget_us", "budget µs", ".0f"),
+    ("median_us", "median µs", ".0f"),
+    ("p99_us", "p99 µs", ".0f"),
+    ("max_us", "max µs", ".0f"),
+    ("over_period", "> period", "d"),
+]
+
+
 def _parser() -> argparse.ArgumentParser:
     """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -196,14 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         markdown_table(
             rtt,
-            [
-                ("link", "link", "s"),
-                ("n", "n", "d"),
-                ("median_us", "median µs", ".0f"),
-                ("p99_us", "p99 µs", ".0f"),
-                ("max_us", "max µs", ".0f"),
-                ("timeouts", "timeouts", "d"),
-            ],
+            RTT_COLUMNS,
         )
     )
     ratio = rtt[1]["median_us"] / rtt[0]["median_us"]
@@ -212,47 +234,20 @@ def main(argv: list[str] | None = None) -> int:
     print(
         markdown_table(
             loops,
-            [
-                ("plant", "driver", "s"),
-                ("steps", "steps", "d"),
-                ("lateness_us_p50", "p50 µs", ".0f"),
-                ("lateness_us_p99", "p99 µs", ".0f"),
-                ("lateness_us_max", "max µs", ".0f"),
-                ("overruns", "overruns", "d"),
-                ("timeouts", "timeouts", "d"),
-                ("retries", "retries", "d"),
-            ],
+            LOOP_COLUMNS,
         )
     )
     print("\ndriver cycle (read, stop) against a deaf board, one budget per cycle:")
     print(
         markdown_table(
             [deaf],
-            [
-                ("n", "cycles", "d"),
-                ("budget_us", "budget µs", ".0f"),
-                ("median_us", "median µs", ".0f"),
-                ("p99_us", "p99 µs", ".0f"),
-                ("max_us", "max µs", ".0f"),
-                ("over_period", "> period", "d"),
-            ],
+            DEAF_COLUMNS,
         )
     )
     if args.json:
-        args.json.write_text(
-            json.dumps(
-                {
-                    "round_trip": rtt,
-                    "tcp_over_pty_median": ratio,
-                    "loop": loops,
-                    "deaf": deaf,
-                    "machine": platform.platform(),
-                    "python": sys.version.split()[0],
-                },
-                indent=2,
-            )
-            + "\n"
-        )
+        doc = {"round_trip": rtt, "tcp_over_pty_median": ratio, "loop": loops, "deaf": deaf}
+        doc.update(machine=platform.platform(), python=sys.version.split()[0])
+        args.json.write_text(json.dumps(doc, indent=2) + "\n")
     return 0
 
 

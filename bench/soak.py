@@ -89,14 +89,9 @@ def windows(steps: list[dict[str, Any]], window_s: float) -> list[dict[str, Any]
     return out
 
 
-def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
-    sock = tmp / "soak.sock"
-    cfg = tmp / "soak.toml"
-    cfg.write_text(
-        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = '
-        "false\n"
-    )
-    cmd = [
+def _command(cfg: Path, sock: Path, tmp: Path) -> list[str]:
+    """The daemon of the soak: ADP-2 on the FMU plant in real time, until stopped."""
+    return [
         sys.executable,
         "-m",
         "daemon",
@@ -116,24 +111,60 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "--socket",
         str(sock),
     ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _sample(
+    proc: subprocess.Popen[str], sock: Path, args: argparse.Namespace, total: float
+) -> tuple[list[tuple[float, int]], int]:
+    """The daemon's RSS every ``--sample-s`` for ``total`` s, a set point change every
+    ``--setpoint-every-s``; the samples ``(t, bytes)`` and the changes accepted."""
+    t0 = time.monotonic()
+    samples: list[tuple[float, int]] = []
+    changes, next_change, n = 0, args.setpoint_every_s, 1
+    while (now := time.monotonic() - t0) < total:
+        samples.append((now, rss_bytes(proc.pid)))
+        if now >= next_change:
+            reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
+            changes += bool(reply.get("ok"))
+            n, next_change = n + 1, next_change + args.setpoint_every_s
+        time.sleep(min(args.sample_s, max(0.05, total - now)))
+    samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
+    return samples, changes
+
+
+def _log_fields(log_dir: Path, window_s: float) -> dict[str, Any]:
+    """What the soak's MCAP logs say: steps, gaps, finished files, overruns, drops, windows."""
+    logs = [read_log(p) for p in sorted(log_dir.glob("*.mcap"))]
+    steps = [s for log in logs for s in log.steps]
+    ks = [s["k"] for s in steps]
+    ev = event_metrics([e for log in logs for e in log.events])
+    return {
+        "steps_logged": len(steps),
+        "k_gaps": int(np.count_nonzero(np.diff(ks) != 1)) if len(ks) > 1 else 0,
+        "logs_finished": all(log.complete for log in logs),
+        "overruns": ev["overruns"],
+        "dropped_records": ev["dropped_records"],
+        "windows": windows(steps, window_s),
+    }
+
+
+def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    sock = tmp / "soak.sock"
+    cfg = tmp / "soak.toml"
+    cfg.write_text(
+        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = '
+        "false\n"
+    )
+    proc = subprocess.Popen(
+        _command(cfg, sock, tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     client = None
     requests = (0, 0, 0)
     try:
         wait_socket(sock, proc)
         client = status_client(sock, args.client_hz)
-        t0 = time.monotonic()
         total = args.hours * 3600.0
-        samples: list[tuple[float, int]] = []
-        changes, next_change, n = 0, args.setpoint_every_s, 1
-        while (now := time.monotonic() - t0) < total:
-            samples.append((now, rss_bytes(proc.pid)))
-            if now >= next_change:
-                reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
-                changes += bool(reply.get("ok"))
-                n, next_change = n + 1, next_change + args.setpoint_every_s
-            time.sleep(min(args.sample_s, max(0.05, total - now)))
-        samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
+        samples, changes = _sample(proc, sock, args, total)
         final_status = request(sock, {"cmd": "status"}, timeout=10)
         requests = stop_client(client)  # before the stop: a client of a stopped daemon only fails
         client = None
@@ -149,20 +180,12 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         raise RuntimeError(f"tankd exited with {proc.returncode}: {err[-2000:]}")
     m = re.search(r"tankd: (\d+) steps", out)
     steps_run = int(m.group(1)) if m else -1
-    logs = [read_log(p) for p in sorted((tmp / "logs").glob("*.mcap"))]
-    steps = [s for log in logs for s in log.steps]
-    ks = [s["k"] for s in steps]
-    ev = event_metrics([e for log in logs for e in log.events])
     warm = min(args.warmup_min * 60.0, total / 2)
     late = [(t, v) for t, v in samples if t >= warm]
     return {
         "hours": args.hours,
         "steps_run": steps_run,
-        "steps_logged": len(steps),
-        "k_gaps": int(np.count_nonzero(np.diff(ks) != 1)) if len(ks) > 1 else 0,
-        "logs_finished": all(log.complete for log in logs),
-        "overruns": ev["overruns"],
-        "dropped_records": ev["dropped_records"],
+        **_log_fields(tmp / "logs", args.window_min * 60.0),
         "status_dropped_records": final_status.get("dropped_records"),
         "setpoint_changes": changes,
         "status_replies": requests[0],
@@ -173,7 +196,6 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "rss_end_mb": samples[-1][1] / 2**20,
         "rss_slope_bytes_per_h": slope_per_hour([t for t, _ in late], [v for _, v in late]),
         "rss_samples": [{"t_s": round(t, 1), "rss_bytes": v} for t, v in samples],
-        "windows": windows(steps, args.window_min * 60.0),
         "summary": out.strip(),
     }
 
