@@ -137,10 +137,28 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    print(f"command: {' '.join(sys.argv)}")
+#: the tables' columns: ``(key, header, format)``
+CAMPAIGN_COLUMNS = [
+    ("workers", "workers", "d"),
+    ("wall_s", "wall (s)", ".2f"),
+    ("run_s_mean", "run (s, mean)", ".3f"),
+    ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
+    ("overhead_s_per_run", "engine overhead (s/run)", ".4f"),
+    ("overhead_pct", "overhead (% of a run)", ".2f"),
+    ("x_real_time", "campaign x real time", ".0f"),
+]
+FAST_COLUMNS = [
+    ("log", "MCAP log", ""),
+    ("plant_s", "plant (s)", ".0f"),
+    ("wall_s", "wall (s)", ".3f"),
+    ("cpu_s", "CPU (s)", ".3f"),
+    ("x_real_time", "x real time", ".0f"),
+    ("x_real_time_cpu", "x real time per CPU second", ".0f"),
+]
 
+
+def _campaign_rows(args: argparse.Namespace) -> dict[str, Any]:
+    """The campaign on 1 and 2 workers and one fast run in this process; printed as tables."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "c.toml"
         path.write_text(
@@ -174,33 +192,16 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.controller}, "
         f"estimator {args.estimator}, FMU plant\n"
     )
-    cols = [
-        ("workers", "workers", "d"),
-        ("wall_s", "wall (s)", ".2f"),
-        ("run_s_mean", "run (s, mean)", ".3f"),
-        ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
-        ("overhead_s_per_run", "engine overhead (s/run)", ".4f"),
-        ("overhead_pct", "overhead (% of a run)", ".2f"),
-        ("x_real_time", "campaign x real time", ".0f"),
-    ]
-    print(markdown_table([one, two], cols))
+    print(markdown_table([one, two], CAMPAIGN_COLUMNS))
     print(f"\nspeed-up of 2 workers: {speedup:.2f}x (goal >= 1.8x); rows identical: {identical}")
 
     print("\n## One fast S1 run in this process\n")
-    print(
-        markdown_table(
-            fast,
-            [
-                ("log", "MCAP log", ""),
-                ("plant_s", "plant (s)", ".0f"),
-                ("wall_s", "wall (s)", ".3f"),
-                ("cpu_s", "CPU (s)", ".3f"),
-                ("x_real_time", "x real time", ".0f"),
-                ("x_real_time_cpu", "x real time per CPU second", ".0f"),
-            ],
-        )
-    )
+    print(markdown_table(fast, FAST_COLUMNS))
+    return {"one": one, "two": two, "fast": fast, "identical": identical, "speedup": speedup}
 
+
+def _certificate_rows(args: argparse.Namespace) -> dict[str, Any]:
+    """The certificate on 2 processes and on 2 Dask workers, side by side; printed as a table."""
     params = PlantParams()
     design = get_design(params, setpoint_from_spec("H1=0.10", params), AdpSettings())
     k = max(1, round((args.cert_points / 1000) ** 0.5))
@@ -246,23 +247,27 @@ def main(argv: list[str] | None = None) -> int:
         f"\nDask / multiprocessing: {100 * ratio:.1f} % (goal >= 95 %); results identical: {same}"
     )
 
-    # on paper: per-worker costs measured above, spread over 64 workers
+    return {"cert": cert, "ratio": ratio, "same": same, "dask_res": dask_res, "design": design}
+
+
+def _on_paper(args: argparse.Namespace, c: dict[str, Any], d: dict[str, Any]) -> dict[str, Any]:
+    """The per-worker costs measured above, spread over :data:`PAPER_WORKERS` workers."""
+    one, speedup, dask_res, design = c["one"], c["speedup"], d["dask_res"], d["design"]
     scale = 250.0 / args.duration  # per 250 s S1 run
-    run_cost = (
-        one["wall_s"] / one["runs"] * scale
-    )  # one worker's wall seconds per run, on this host as it is
-    run_cpu = (
-        one["run_cpu_s_mean"] * scale
-    )  # ... and its CPU seconds: the wall time on a core of its own
+    # one worker's wall seconds per run, on this host as it is, and its CPU seconds (the
+    # wall time on a core of its own)
+    run_cost = one["wall_s"] / one["runs"] * scale
+    run_cpu = one["run_cpu_s_mean"] * scale
     efficiency = speedup / 2.0
     campaign_s = PAPER_RUNS * run_cost / PAPER_WORKERS / efficiency
     campaign_cpu_s = PAPER_RUNS * run_cpu / PAPER_WORKERS
     per_worker_pps = dask_res.points_per_s / 2.0
     design_s = float(design.meta.get("design_time_s", 0.0))
+    # the 27 designs run side by side on 27 of the workers
     envelope_s = (
         ENVELOPE_SETPOINTS * ENVELOPE_POINTS / (per_worker_pps * PAPER_WORKERS) / efficiency
         + design_s
-    )  # the 27 designs run side by side on 27 of the workers
+    )
     paper = {
         "run_cost_s": run_cost,
         "run_cpu_s": run_cpu,
@@ -287,6 +292,16 @@ def main(argv: list[str] | None = None) -> int:
         f"{efficiency:.2f} "
         f"+ one design ({design_s:.1f} s) = {envelope_s / 60:.1f} min"
     )
+    return paper
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    print(f"command: {' '.join(sys.argv)}")
+    c = _campaign_rows(args)
+    d = _certificate_rows(args)
+    paper = _on_paper(args, c, d)
+    one, two = c["one"], c["two"]
     if args.json:
         for r in (one, two):
             r.pop("rows")
@@ -294,12 +309,12 @@ def main(argv: list[str] | None = None) -> int:
             json.dumps(
                 {
                     "campaign": [one, two],
-                    "speedup": speedup,
-                    "identical": identical,
-                    "fast_run": fast,
-                    "certificate": cert,
-                    "dask_over_mp": ratio,
-                    "certificate_identical": same,
+                    "speedup": c["speedup"],
+                    "identical": c["identical"],
+                    "fast_run": c["fast"],
+                    "certificate": d["cert"],
+                    "dask_over_mp": d["ratio"],
+                    "certificate_identical": d["same"],
                     "paper": paper,
                     "args": vars(args),
                 },

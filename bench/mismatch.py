@@ -18,8 +18,7 @@ designed on the true plant's parameters, without an estimator. The drift case ra
 pump gain down by 30 % over 60 s from t = 100 s, in the hold only (the weakened pump cannot
 reach S1's H1 = 0.15).
 
-    python bench/mismatch.py                       # every case (tens of minutes: the NMPC solves
-    every cycle)
+    python bench/mismatch.py                       # every case (tens of minutes)
     python bench/mismatch.py --quick               # ADP-2 only, hold and S1, every plant
     python bench/mismatch.py --controllers ADP-2,NMPC-sqp --plants kq-5,C2-10 --json out.json
 """

@@ -3,8 +3,7 @@
 
 The physics is not written again here: the expression functions of :mod:`daemon.model`
 (``_inflow``, ``_outflow``, ``_section``, ``_balance``, ``_derivatives``) are compiled as they are,
-with
-scalar math operations in place of numpy's and the parameters packed into a named tuple
+with scalar math operations in place of numpy's and the parameters packed into a named tuple
 with the same attribute names as :class:`~daemon.model.PlantParams`. What this module adds
 is the scalar form of the saturation (a full tank cannot rise, an empty one cannot fall)
 and of the RK4 step with clipping, which are therefore written exactly once.

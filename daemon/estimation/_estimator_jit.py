@@ -4,10 +4,9 @@ The physics is the model's own compiled code (:mod:`daemon._model_jit`): the est
 predict with its RK4 step and differentiate its rate function, so there is no second copy
 of the equations. One cycle of an estimator is two calls: :func:`ekf_cycle` (or
 :func:`lowpass_cycle`: the correction with the measured levels, the target and the
-shift of the levels for the controller) and
-:func:`ekf_predict` (or :func:`lowpass_predict`) with the voltage the loop applied. Both work in
-place on one
-float buffer, the estimator's whole state, so that a cycle allocates nothing but a few
+shift of the levels for the controller) and :func:`ekf_predict` (or :func:`lowpass_predict`)
+with the voltage the loop applied. Both work in place on one float buffer, the estimator's
+whole state, so that a cycle allocates nothing but a few
 small temporaries. The tiny matrix products are written out: at this size a BLAS call
 costs more than the arithmetic.
 
