@@ -246,13 +246,8 @@ def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary(
         prepare(params, ref)
 
     inner.prepare_adapted = prepare_when_released  # type: ignore[method-assign]  # holds the re-design until the test releases it
-    ctl = OffsetFreeController(
-        inner,
-        EkfEstimator(P, TS, EstimatorSettings()),
-        EstimatorSettings(),
-        0.34,
-        DesignMode.THREAD,
-    )
+    est = EkfEstimator(P, TS, EstimatorSettings())
+    ctl = OffsetFreeController(inner, est, EstimatorSettings(), 0.34, DesignMode.THREAD)
     events: list[tuple[str | None, int]] = []
     k = 0
     ctl.bind_events(lambda kind, msg, **f: events.append((f.get("phase"), k)))
@@ -278,13 +273,10 @@ def test_redesign_runs_on_a_worker_thread_and_is_swapped_in_at_a_cycle_boundary(
     job = ctl._pending[2]
     job.result(timeout=60)
     cycle()
-    assert events[-1] == (
-        "applied",
-        k - 1,
-    )  # swapped in at the start of the first cycle after it was ready
-    assert (
-        threads and threads[0] != threading.get_ident()
-    )  # never on the caller's (the loop's) thread
+    # swapped in at the start of the first cycle after it was ready, never on the caller's
+    # (the loop's) thread
+    assert events[-1] == ("applied", k - 1)
+    assert threads and threads[0] != threading.get_ident()
     assert ctl._point is not ref and ctl._point.tank == 1 and ctl.design_key(ctl._point) is not None
 
 

@@ -80,28 +80,18 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         "start-u0": base / "start-u0.toml",
         # S1's first 80 s under ADP-2 designed on the default [plant]: a transient, several input
         # values
-        "s1": _run(base / "s1", "--scenario", "S1", "--duration", "80"),
+        "s1": _run(base / "s1", *["--scenario", "S1", "--duration", "80"]),
         # a constant 0.7 V from S1's start levels
         "const": _run(
             base / "const",
-            "--scenario",
-            "S1",
-            "--duration",
-            "30",
-            "--controller",
-            "fixed",
+            *["--scenario", "S1", "--duration", "30", "--controller", "fixed"],
             config="[controller.fixed]\nvolts = 0.7\n",
         ),
         # S3 (0.5 mm of noise) starting at the plant's equilibrium of H1 = 0.10, held by its
         # constant input
         "steady": _run(
             base / "steady",
-            "--scenario",
-            "S3",
-            "--duration",
-            "20",
-            "--controller",
-            "fixed",
+            *["--scenario", "S3", "--duration", "20", "--controller", "fixed"],
             config=f"[controller.fixed]\nvolts = {u_steady!r}\n",
             table="plant",
         ),
@@ -109,14 +99,16 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         # between
         "gaps": _run(
             base / "gaps",
-            "--scenario",
-            "S1",
-            "--duration",
-            "90",
-            "--controller",
-            "fixed",
-            "--setpoint",
-            "H3=0.06",
+            *[
+                "--scenario",
+                "S1",
+                "--duration",
+                "90",
+                "--controller",
+                "fixed",
+                "--setpoint",
+                "H3=0.06",
+            ],
             config="[controller.fixed]\nvolts = 1.0\n[loop]\nhigh_limit = 0.15\nhysteresis = 0.03\n"
             '[[driver.fmu.faults]]\nkind = "dead"\nchannel = 2\nstart_s = 12.0\n'
             "duration_s = 0.5\n",
@@ -124,10 +116,7 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         # S1's first 40 s with the pump's gain dropping by 10 % at 20 s
         "change": _run(
             base / "change",
-            "--scenario",
-            "S1",
-            "--duration",
-            "40",
+            *["--scenario", "S1", "--duration", "40"],
             config=f"[[driver.fmu.changes]]\nat_s = 20.0\nkq = {TRUE.kq * 0.9!r}\n",
         ),
     }

@@ -214,6 +214,14 @@ def test_tankd_run_exits_2_naming_the_bad_key(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- the daemon: log and controller
 
 
+def _true_plant_at(t: float) -> PlantParams:
+    """The plant of the run below at time ``t``, written out: kq ramps from 5 s to 15 s, C2
+    steps at 12 s."""
+    f = min(max((t - 5.0) / 10.0, 0.0), 1.0)
+    kq = 9.4e-5 + (7.0e-5 - 9.4e-5) * f if f < 1.0 else 7.0e-5
+    return PlantParams(kq=kq, u0=0.40, C=(P.C[0], 7.0e-5 if t >= 12.0 - 1e-9 else P.C[1], P.C[2]))
+
+
 def test_a_run_logs_both_plants_and_each_change_and_the_controller_keeps_its_model(
     tmp_path: Path,
 ) -> None:
@@ -226,20 +234,9 @@ def test_a_run_logs_both_plants_and_each_change_and_the_controller_keeps_its_mod
     )
     proc = subprocess.run(
         tankd(
-            "run",
-            "--config",
-            str(cfg),
-            "--fast",
-            "--controller",
-            "fixed",
-            "--setpoint",
-            "H1=0.10",
-            "--duration",
-            "30",
-            "--log-dir",
-            str(tmp_path / "log"),
-            "--socket",
-            str(tmp_path / "s.sock"),
+            *["run", "--config", str(cfg), "--fast", "--controller", "fixed"],
+            *["--setpoint", "H1=0.10", "--duration", "30", "--log-dir", str(tmp_path / "log")],
+            *["--socket", str(tmp_path / "s.sock")],
         ),
         capture_output=True,
         text=True,
@@ -267,16 +264,9 @@ def test_a_run_logs_both_plants_and_each_change_and_the_controller_keeps_its_mod
     # the plant the log saw is the true one, changes included, step for step
     scenario_start = a["h_true"][0]
 
-    def params_at(t: float) -> PlantParams:
-        f = min(max((t - 5.0) / 10.0, 0.0), 1.0)
-        kq = 9.4e-5 + (7.0e-5 - 9.4e-5) * f if f < 1.0 else 7.0e-5
-        return PlantParams(
-            kq=kq, u0=0.40, C=(P.C[0], 7.0e-5 if t >= 12.0 - 1e-9 else P.C[1], P.C[2])
-        )
-
     x = scenario_start
     for k in range(len(a["u"]) - 1):
-        x = step(x, float(a["u"][k]), 0.01, params_at(k * 0.01), SUBSTEPS)
+        x = step(x, float(a["u"][k]), 0.01, _true_plant_at(k * 0.01), SUBSTEPS)
         np.testing.assert_allclose(a["h_true"][k + 1], x, rtol=1e-11, atol=0, err_msg=f"k={k + 1}")
 
 
