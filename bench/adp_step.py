@@ -1,4 +1,5 @@
-"""ADP-1/2/3 side by side: online step time, closed-loop metrics on S1 and S3, design sizes and time.
+"""ADP-1/2/3 side by side: online step time, closed-loop metrics on S1 and S3, design sizes and
+time.
 
     python bench/adp_step.py [--config FILE] [--json FILE] [--repeat K]
 
@@ -65,14 +66,17 @@ def _step_times(
 
 
 def _visit_every_candidate(c: AdpController) -> None:
-    """Disable the step's skip of candidates by their stage cost (slack ``inf`` in its packed data)."""
+    """Disable the step's skip of candidates by their stage cost (slack ``inf`` in its packed
+    data).
+    """
     for online in c._online.values():
         fv = online.args[0]
         fv[_adp_jit.FX_SLACK] = np.inf
         online.point[:] = _adp_jit.pack_point(*online.args)  # the one-vector form, repacked
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
         "--config", help="TOML with [plant] and [controller.adp] (default: built-in defaults)"
@@ -81,7 +85,83 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--repeat", type=int, default=3, help="passes over the timing states (default 3)"
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _scenario_rows(
+    sc: str,
+    params: PlantParams,
+    settings: Any,
+    designs: dict[Any, Any],
+    ctls: dict[str, AdpController],
+    repeat: int,
+) -> list[dict[str, Any]]:
+    """One row per variant on scenario ``sc``: closed-loop metrics and interleaved step times."""
+    scen = get_scenario(sc)
+    schedule = scen.setpoints(params)
+    for _, ref in schedule:
+        if ref not in designs:
+            designs[ref] = compute_design(params, ref, settings)
+    every = AdpController("ADP-2", settings, params)
+    for c in (*ctls.values(), every):
+        for d in designs.values():
+            c.use_design(d)
+    _visit_every_candidate(every)
+    # timing states: the trajectory of an ADP-2 run of the scenario, every 50th step
+    run = run_closed_loop(ctls["ADP-2"], scen, params)
+    refs = [scen.setpoint_at(t, schedule) for t in run.t[::50]]
+    times = _step_times({**ctls, "ADP-2 all": every}, run.h[::50], refs, repeat)
+    base = float(np.median(times["ADP-1"]))
+    rows = []
+    for name, c in {**ctls, "ADP-2 all": every}.items():
+        m = run_closed_loop(c, scen, params).metrics()
+        row = {"scenario": sc, "method": name, **{k: m[k] for k in METRICS}}
+        row["step_us_median"] = float(np.median(times[name]) * 1e6)
+        row["step_us_p99"] = float(np.percentile(times[name], 99) * 1e6)
+        row["step_vs_adp1"] = float(np.median(times[name])) / base
+        rows.append(row)
+    return rows
+
+
+def _design_row(d: Any) -> dict[str, Any]:
+    """The sizes and design time of one set point's design."""
+    return {
+        "setpoint": list(d.ref.h),
+        "u_eq": d.ref.u,
+        "level_sizes": d.meta["level_sizes"],
+        "level_candidates": d.meta["level_candidates"],
+        "mu": d.mu,
+        "mu_adp3": d.meta["mu_adp3"],
+        "region_sizes": d.meta["region_sizes"],
+        "design_time_s": d.meta["design_time_s"],
+    }
+
+
+def _print_tables(rows: list[dict[str, Any]], design_rows: list[dict[str, Any]]) -> None:
+    head = (
+        f"{'scen':4s} {'method':9s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} "
+        f"{'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
+    )
+    print(head)
+    for r in rows:
+        print(
+            f"{r['scenario']:4s} {r['method']:9s} {r['step_us_median']:8.2f} "
+            f"{r['step_us_p99']:8.2f} {r['step_vs_adp1']:6.2f} "
+            f"{r['ise']:9.3f} {r['iae']:9.2f} {r['tv_u']:7.2f} {r['input_changes']:7d} "
+            f"{r['max_level_m']:6.3f} "
+            f"{r['mean_offset_m'] * 1e3:9.4f} {r['input_changes_per_s']:6.2f}"
+        )
+    print()
+    for d in design_rows:
+        print(
+            "design at H=({:.3f}, {:.3f}, {:.3f}) m: ".format(*d["setpoint"])
+            + f"kept per level {d['level_sizes']}, mu {d['mu']}, ADP-3 {d['mu_adp3']} "
+            f"(regions {d['region_sizes']}), {d['design_time_s']:.2f} s"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     cfg = read_toml(args.config) if args.config else {}
     params = PlantParams.from_mapping(cfg.get("plant", {}))
     settings = load_settings(cfg.get("controller", {}))
@@ -93,45 +173,12 @@ def main(argv: list[str] | None = None) -> int:
             next(iter(get_scenario("S1").setpoints(params)))[1],
             replace(settings, horizon=2),
         )
-        designs = {}
+        designs: dict[Any, Any] = {}
         ctls = {name: AdpController(name, settings, params) for name in NAMES}
         rows: list[dict[str, Any]] = []
         for sc in ("S1", "S3"):
-            scen = get_scenario(sc)
-            schedule = scen.setpoints(params)
-            for _, ref in schedule:
-                if ref not in designs:
-                    designs[ref] = compute_design(params, ref, settings)
-            every = AdpController("ADP-2", settings, params)
-            for c in (*ctls.values(), every):
-                for d in designs.values():
-                    c.use_design(d)
-            _visit_every_candidate(every)
-            # timing states: the trajectory of an ADP-2 run of the scenario, every 50th step
-            run = run_closed_loop(ctls["ADP-2"], scen, params)
-            refs = [scen.setpoint_at(t, schedule) for t in run.t[::50]]
-            times = _step_times({**ctls, "ADP-2 all": every}, run.h[::50], refs, args.repeat)
-            base = float(np.median(times["ADP-1"]))
-            for name, c in {**ctls, "ADP-2 all": every}.items():
-                m = run_closed_loop(c, scen, params).metrics()
-                row = {"scenario": sc, "method": name, **{k: m[k] for k in METRICS}}
-                row["step_us_median"] = float(np.median(times[name]) * 1e6)
-                row["step_us_p99"] = float(np.percentile(times[name], 99) * 1e6)
-                row["step_vs_adp1"] = float(np.median(times[name])) / base
-                rows.append(row)
-    design_rows = [
-        {
-            "setpoint": list(d.ref.h),
-            "u_eq": d.ref.u,
-            "level_sizes": d.meta["level_sizes"],
-            "level_candidates": d.meta["level_candidates"],
-            "mu": d.mu,
-            "mu_adp3": d.meta["mu_adp3"],
-            "region_sizes": d.meta["region_sizes"],
-            "design_time_s": d.meta["design_time_s"],
-        }
-        for d in designs.values()
-    ]
+            rows += _scenario_rows(sc, params, settings, designs, ctls, args.repeat)
+    design_rows = [_design_row(d) for d in designs.values()]
     print(
         "settings: [controller.adp]",
         json.dumps(
@@ -139,21 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         ),
     )
     print()
-    head = f"{'scen':4s} {'method':9s} {'step µs':>8s} {'p99 µs':>8s} {'/ADP-1':>6s} {'ISE':>9s} {'IAE':>9s} {'TV(u)':>7s} {'changes':>7s} {'max h':>6s} {'offset mm':>9s} {'chg/s':>6s}"
-    print(head)
-    for r in rows:
-        print(
-            f"{r['scenario']:4s} {r['method']:9s} {r['step_us_median']:8.2f} {r['step_us_p99']:8.2f} {r['step_vs_adp1']:6.2f} "
-            f"{r['ise']:9.3f} {r['iae']:9.2f} {r['tv_u']:7.2f} {r['input_changes']:7d} {r['max_level_m']:6.3f} "
-            f"{r['mean_offset_m'] * 1e3:9.4f} {r['input_changes_per_s']:6.2f}"
-        )
-    print()
-    for d in design_rows:
-        print(
-            "design at H=({:.3f}, {:.3f}, {:.3f}) m: ".format(*d["setpoint"])
-            + f"kept per level {d['level_sizes']}, mu {d['mu']}, ADP-3 {d['mu_adp3']} "
-            f"(regions {d['region_sizes']}), {d['design_time_s']:.2f} s"
-        )
+    _print_tables(rows, design_rows)
     if args.json:
         Path(args.json).write_text(
             json.dumps(

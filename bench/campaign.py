@@ -1,4 +1,5 @@
-"""Scale-out on Dask: a Monte Carlo S1 campaign on 1 and 2 local workers, the certificate through Dask.
+"""Scale-out on Dask: a Monte Carlo S1 campaign on 1 and 2 local workers, the certificate through
+Dask.
 
 Side by side in one run:
 
@@ -33,7 +34,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import markdown_table
 
-from daemon.campaign import Campaign, Task, execute, load_campaign, run_on_cluster
+from daemon.campaign import Campaign, Task, load_campaign
+from daemon.campaign_runs import execute, run_on_cluster
 from daemon.cluster import ClusterSettings, open_client
 from daemon.control.certify import Grid, certify
 from daemon.control.design import AdpSettings, get_design
@@ -113,7 +115,8 @@ def _fast_run(task: Task, logs: Path | None) -> dict[str, Any]:
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--runs", type=int, default=16, help="Monte Carlo draws of the campaign (default 16)"
@@ -131,9 +134,31 @@ def main(argv: list[str] | None = None) -> int:
         "--cert-points", type=int, default=2_000_000, help="certificate grid points (default 2 M)"
     )
     ap.add_argument("--json", type=Path, help="write the results as JSON to this file")
-    args = ap.parse_args(argv)
-    print(f"command: {' '.join(sys.argv)}")
+    return ap
 
+
+#: the tables' columns: ``(key, header, format)``
+CAMPAIGN_COLUMNS = [
+    ("workers", "workers", "d"),
+    ("wall_s", "wall (s)", ".2f"),
+    ("run_s_mean", "run (s, mean)", ".3f"),
+    ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
+    ("overhead_s_per_run", "engine overhead (s/run)", ".4f"),
+    ("overhead_pct", "overhead (% of a run)", ".2f"),
+    ("x_real_time", "campaign x real time", ".0f"),
+]
+FAST_COLUMNS = [
+    ("log", "MCAP log", ""),
+    ("plant_s", "plant (s)", ".0f"),
+    ("wall_s", "wall (s)", ".3f"),
+    ("cpu_s", "CPU (s)", ".3f"),
+    ("x_real_time", "x real time", ".0f"),
+    ("x_real_time_cpu", "x real time per CPU second", ".0f"),
+]
+
+
+def _campaign_rows(args: argparse.Namespace) -> dict[str, Any]:
+    """The campaign on 1 and 2 workers and one fast run in this process; printed as tables."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "c.toml"
         path.write_text(
@@ -163,36 +188,20 @@ def main(argv: list[str] | None = None) -> int:
     speedup = one["wall_s"] / two["wall_s"]
 
     print(
-        f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, {args.controller}, "
+        f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, "
+        f"{args.controller}, "
         f"estimator {args.estimator}, FMU plant\n"
     )
-    cols = [
-        ("workers", "workers", "d"),
-        ("wall_s", "wall (s)", ".2f"),
-        ("run_s_mean", "run (s, mean)", ".3f"),
-        ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
-        ("overhead_s_per_run", "engine overhead (s/run)", ".4f"),
-        ("overhead_pct", "overhead (% of a run)", ".2f"),
-        ("x_real_time", "campaign x real time", ".0f"),
-    ]
-    print(markdown_table([one, two], cols))
+    print(markdown_table([one, two], CAMPAIGN_COLUMNS))
     print(f"\nspeed-up of 2 workers: {speedup:.2f}x (goal >= 1.8x); rows identical: {identical}")
 
     print("\n## One fast S1 run in this process\n")
-    print(
-        markdown_table(
-            fast,
-            [
-                ("log", "MCAP log", ""),
-                ("plant_s", "plant (s)", ".0f"),
-                ("wall_s", "wall (s)", ".3f"),
-                ("cpu_s", "CPU (s)", ".3f"),
-                ("x_real_time", "x real time", ".0f"),
-                ("x_real_time_cpu", "x real time per CPU second", ".0f"),
-            ],
-        )
-    )
+    print(markdown_table(fast, FAST_COLUMNS))
+    return {"one": one, "two": two, "fast": fast, "identical": identical, "speedup": speedup}
 
+
+def _certificate_rows(args: argparse.Namespace) -> dict[str, Any]:
+    """The certificate on 2 processes and on 2 Dask workers, side by side; printed as a table."""
     params = PlantParams()
     design = get_design(params, setpoint_from_spec("H1=0.10", params), AdpSettings())
     k = max(1, round((args.cert_points / 1000) ** 0.5))
@@ -238,23 +247,27 @@ def main(argv: list[str] | None = None) -> int:
         f"\nDask / multiprocessing: {100 * ratio:.1f} % (goal >= 95 %); results identical: {same}"
     )
 
-    # on paper: per-worker costs measured above, spread over 64 workers
+    return {"cert": cert, "ratio": ratio, "same": same, "dask_res": dask_res, "design": design}
+
+
+def _on_paper(args: argparse.Namespace, c: dict[str, Any], d: dict[str, Any]) -> dict[str, Any]:
+    """The per-worker costs measured above, spread over :data:`PAPER_WORKERS` workers."""
+    one, speedup, dask_res, design = c["one"], c["speedup"], d["dask_res"], d["design"]
     scale = 250.0 / args.duration  # per 250 s S1 run
-    run_cost = (
-        one["wall_s"] / one["runs"] * scale
-    )  # one worker's wall seconds per run, on this host as it is
-    run_cpu = (
-        one["run_cpu_s_mean"] * scale
-    )  # ... and its CPU seconds: the wall time on a core of its own
+    # one worker's wall seconds per run, on this host as it is, and its CPU seconds (the
+    # wall time on a core of its own)
+    run_cost = one["wall_s"] / one["runs"] * scale
+    run_cpu = one["run_cpu_s_mean"] * scale
     efficiency = speedup / 2.0
     campaign_s = PAPER_RUNS * run_cost / PAPER_WORKERS / efficiency
     campaign_cpu_s = PAPER_RUNS * run_cpu / PAPER_WORKERS
     per_worker_pps = dask_res.points_per_s / 2.0
     design_s = float(design.meta.get("design_time_s", 0.0))
+    # the 27 designs run side by side on 27 of the workers
     envelope_s = (
         ENVELOPE_SETPOINTS * ENVELOPE_POINTS / (per_worker_pps * PAPER_WORKERS) / efficiency
         + design_s
-    )  # the 27 designs run side by side on 27 of the workers
+    )
     paper = {
         "run_cost_s": run_cost,
         "run_cpu_s": run_cpu,
@@ -268,14 +281,27 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"\n## On paper: {PAPER_WORKERS} workers\n")
     print(
-        f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = {campaign_s / 60:.1f} min"
-        f" (with this host's load); {run_cpu:.3f} CPU s per run x 10 000 / 64 = {campaign_cpu_s / 60:.1f} min on "
+        f"10 000-run S1 campaign: {run_cost:.3f} s per run x 10 000 / 64 / {efficiency:.2f} = "
+        f"{campaign_s / 60:.1f} min"
+        f" (with this host's load); {run_cpu:.3f} CPU s per run x 10 000 / 64 = "
+        f"{campaign_cpu_s / 60:.1f} min on "
         "64 dedicated cores"
     )
     print(
-        f"27-set-point envelope: 2.7e10 points / ({per_worker_pps / 1e6:.3f} M points/s x 64) / {efficiency:.2f} "
+        f"27-set-point envelope: 2.7e10 points / ({per_worker_pps / 1e6:.3f} M points/s x 64) / "
+        f"{efficiency:.2f} "
         f"+ one design ({design_s:.1f} s) = {envelope_s / 60:.1f} min"
     )
+    return paper
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    print(f"command: {' '.join(sys.argv)}")
+    c = _campaign_rows(args)
+    d = _certificate_rows(args)
+    paper = _on_paper(args, c, d)
+    one, two = c["one"], c["two"]
     if args.json:
         for r in (one, two):
             r.pop("rows")
@@ -283,12 +309,12 @@ def main(argv: list[str] | None = None) -> int:
             json.dumps(
                 {
                     "campaign": [one, two],
-                    "speedup": speedup,
-                    "identical": identical,
-                    "fast_run": fast,
-                    "certificate": cert,
-                    "dask_over_mp": ratio,
-                    "certificate_identical": same,
+                    "speedup": c["speedup"],
+                    "identical": c["identical"],
+                    "fast_run": c["fast"],
+                    "certificate": d["cert"],
+                    "dask_over_mp": d["ratio"],
+                    "certificate_identical": d["same"],
                     "paper": paper,
                     "args": vars(args),
                 },

@@ -1,4 +1,5 @@
-"""Serial path timing: SET_READ round trips over a pty and over localhost TCP, and the loop's lateness.
+"""Serial path timing: SET_READ round trips over a pty and over localhost TCP, and the loop's
+lateness.
 
 Part 1 starts two real ``tankd emulate`` processes (real time, no trace), one on a
 pseudo-terminal and one on a TCP port on 127.0.0.1, opens the serial driver on each and
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import platform
 import sys
@@ -108,10 +110,8 @@ def deaf_cycles(tmp: Path, n: int) -> dict[str, Any]:
         for _ in range(n):
             t0 = time.perf_counter_ns()
             for call in (d.read, d.stop):
-                try:
+                with contextlib.suppress(PlantTimeout):
                     call()
-                except PlantTimeout:
-                    pass
             times.append((time.perf_counter_ns() - t0) / 1000.0)
         d.close()
     period_us = 1e6 * d.period
@@ -159,7 +159,37 @@ def loop_run(tmp: Path, plant: str, seconds: float, port: str = "") -> dict[str,
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+#: the tables' columns: ``(key, header, format)``
+RTT_COLUMNS = [
+    ("link", "link", "s"),
+    ("n", "n", "d"),
+    ("median_us", "median µs", ".0f"),
+    ("p99_us", "p99 µs", ".0f"),
+    ("max_us", "max µs", ".0f"),
+    ("timeouts", "timeouts", "d"),
+]
+LOOP_COLUMNS = [
+    ("plant", "driver", "s"),
+    ("steps", "steps", "d"),
+    ("lateness_us_p50", "p50 µs", ".0f"),
+    ("lateness_us_p99", "p99 µs", ".0f"),
+    ("lateness_us_max", "max µs", ".0f"),
+    ("overruns", "overruns", "d"),
+    ("timeouts", "timeouts", "d"),
+    ("retries", "retries", "d"),
+]
+DEAF_COLUMNS = [
+    ("n", "cycles", "d"),
+    ("budget_us", "budget µs", ".0f"),
+    ("median_us", "median µs", ".0f"),
+    ("p99_us", "p99 µs", ".0f"),
+    ("max_us", "max µs", ".0f"),
+    ("over_period", "> period", "d"),
+]
+
+
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=10000, help="round trips per link (default 10000)")
     ap.add_argument(
@@ -172,13 +202,18 @@ def main(argv: list[str] | None = None) -> int:
         help="driver cycles against a deaf board (default 200)",
     )
     ap.add_argument("--json", type=Path, help="write the results as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="tankd-serial-bench-") as name:
         tmp = Path(name)
         print(f"timing {args.n} SET_READ round trips per link ...", file=sys.stderr)
         rtt = round_trips(tmp, args.n)
         print(
-            f"running the 100 Hz loop for {args.seconds:g} s on the serial board, then on the FMU ...",
+            f"running the 100 Hz loop for {args.seconds:g} s on the serial board, then on the FMU "
+            "...",
             file=sys.stderr,
         )
         with EmulatorProcess(tmp, name="loop", trace=False) as emu:
@@ -190,14 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         markdown_table(
             rtt,
-            [
-                ("link", "link", "s"),
-                ("n", "n", "d"),
-                ("median_us", "median µs", ".0f"),
-                ("p99_us", "p99 µs", ".0f"),
-                ("max_us", "max µs", ".0f"),
-                ("timeouts", "timeouts", "d"),
-            ],
+            RTT_COLUMNS,
         )
     )
     ratio = rtt[1]["median_us"] / rtt[0]["median_us"]
@@ -206,47 +234,20 @@ def main(argv: list[str] | None = None) -> int:
     print(
         markdown_table(
             loops,
-            [
-                ("plant", "driver", "s"),
-                ("steps", "steps", "d"),
-                ("lateness_us_p50", "p50 µs", ".0f"),
-                ("lateness_us_p99", "p99 µs", ".0f"),
-                ("lateness_us_max", "max µs", ".0f"),
-                ("overruns", "overruns", "d"),
-                ("timeouts", "timeouts", "d"),
-                ("retries", "retries", "d"),
-            ],
+            LOOP_COLUMNS,
         )
     )
     print("\ndriver cycle (read, stop) against a deaf board, one budget per cycle:")
     print(
         markdown_table(
             [deaf],
-            [
-                ("n", "cycles", "d"),
-                ("budget_us", "budget µs", ".0f"),
-                ("median_us", "median µs", ".0f"),
-                ("p99_us", "p99 µs", ".0f"),
-                ("max_us", "max µs", ".0f"),
-                ("over_period", "> period", "d"),
-            ],
+            DEAF_COLUMNS,
         )
     )
     if args.json:
-        args.json.write_text(
-            json.dumps(
-                {
-                    "round_trip": rtt,
-                    "tcp_over_pty_median": ratio,
-                    "loop": loops,
-                    "deaf": deaf,
-                    "machine": platform.platform(),
-                    "python": sys.version.split()[0],
-                },
-                indent=2,
-            )
-            + "\n"
-        )
+        doc = {"round_trip": rtt, "tcp_over_pty_median": ratio, "loop": loops, "deaf": deaf}
+        doc.update(machine=platform.platform(), python=sys.version.split()[0])
+        args.json.write_text(json.dumps(doc, indent=2) + "\n")
     return 0
 
 

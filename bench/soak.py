@@ -1,4 +1,5 @@
-"""Soak: the daemon in real time on the FMU for hours, with logging, a status client and set point changes.
+"""Soak: the daemon in real time on the FMU for hours, with logging, a status client and set point
+changes.
 
 Starts ``tankd run`` (FMU plant, ADP-2, MCAP logging, ``--duration 0``) as a process of its
 own, a status client at ``--client-hz`` in another process, and changes the set point every
@@ -49,7 +50,9 @@ def rss_bytes(pid: int) -> int:
 
 
 def slope_per_hour(t_s: list[float], values: list[int]) -> float:
-    """Least-squares slope of ``values`` over ``t_s`` (units per hour); NaN with fewer than 3 points."""
+    """Least-squares slope of ``values`` over ``t_s`` (units per hour); NaN with fewer than 3
+    points.
+    """
     if len(t_s) < 3:
         return float("nan")
     return float(np.polyfit(np.asarray(t_s) / 3600.0, np.asarray(values, dtype=float), 1)[0])
@@ -86,13 +89,9 @@ def windows(steps: list[dict[str, Any]], window_s: float) -> list[dict[str, Any]
     return out
 
 
-def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
-    sock = tmp / "soak.sock"
-    cfg = tmp / "soak.toml"
-    cfg.write_text(
-        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = false\n'
-    )
-    cmd = [
+def _command(cfg: Path, sock: Path, tmp: Path) -> list[str]:
+    """The daemon of the soak: ADP-2 on the FMU plant in real time, until stopped."""
+    return [
         sys.executable,
         "-m",
         "daemon",
@@ -112,27 +111,64 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "--socket",
         str(sock),
     ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _sample(
+    proc: subprocess.Popen[str], sock: Path, args: argparse.Namespace, total: float
+) -> tuple[list[tuple[float, int]], int, int]:
+    """The daemon's RSS every ``--sample-s`` for ``total`` s, a set point change every
+    ``--setpoint-every-s``; the samples ``(t, bytes)``, the changes accepted and those
+    that got no reply within 60 s."""
+    t0 = time.monotonic()
+    samples: list[tuple[float, int]] = []
+    changes, failed, next_change, n = 0, 0, args.setpoint_every_s, 1
+    while (now := time.monotonic() - t0) < total:
+        samples.append((now, rss_bytes(proc.pid)))
+        if now >= next_change:
+            try:
+                reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
+                changes += bool(reply.get("ok"))
+            except ClientError:  # a slow reply is a result of the soak, not its end
+                failed += 1
+            n, next_change = n + 1, next_change + args.setpoint_every_s
+        time.sleep(min(args.sample_s, max(0.05, total - now)))
+    samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
+    return samples, changes, failed
+
+
+def _log_fields(log_dir: Path, window_s: float) -> dict[str, Any]:
+    """What the soak's MCAP logs say: steps, gaps, finished files, overruns, drops, windows."""
+    logs = [read_log(p) for p in sorted(log_dir.glob("*.mcap"))]
+    steps = [s for log in logs for s in log.steps]
+    ks = [s["k"] for s in steps]
+    ev = event_metrics([e for log in logs for e in log.events])
+    return {
+        "steps_logged": len(steps),
+        "k_gaps": int(np.count_nonzero(np.diff(ks) != 1)) if len(ks) > 1 else 0,
+        "logs_finished": all(log.complete for log in logs),
+        "overruns": ev["overruns"],
+        "dropped_records": ev["dropped_records"],
+        "windows": windows(steps, window_s),
+    }
+
+
+def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    sock = tmp / "soak.sock"
+    cfg = tmp / "soak.toml"
+    cfg.write_text(
+        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = '
+        "false\n"
+    )
+    proc = subprocess.Popen(
+        _command(cfg, sock, tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     client = None
     requests = (0, 0, 0)
     try:
         wait_socket(sock, proc)
         client = status_client(sock, args.client_hz)
-        t0 = time.monotonic()
         total = args.hours * 3600.0
-        samples: list[tuple[float, int]] = []
-        changes, changes_failed, next_change, n = 0, 0, args.setpoint_every_s, 1
-        while (now := time.monotonic() - t0) < total:
-            samples.append((now, rss_bytes(proc.pid)))
-            if now >= next_change:
-                try:
-                    reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
-                    changes += bool(reply.get("ok"))
-                except ClientError:  # a slow reply is a result of the soak, not its end
-                    changes_failed += 1
-                n, next_change = n + 1, next_change + args.setpoint_every_s
-            time.sleep(min(args.sample_s, max(0.05, total - now)))
-        samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
+        samples, changes, failed = _sample(proc, sock, args, total)
         final_status = request(sock, {"cmd": "status"}, timeout=10)
         requests = stop_client(client)  # before the stop: a client of a stopped daemon only fails
         client = None
@@ -148,23 +184,15 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         raise RuntimeError(f"tankd exited with {proc.returncode}: {err[-2000:]}")
     m = re.search(r"tankd: (\d+) steps", out)
     steps_run = int(m.group(1)) if m else -1
-    logs = [read_log(p) for p in sorted((tmp / "logs").glob("*.mcap"))]
-    steps = [s for log in logs for s in log.steps]
-    ks = [s["k"] for s in steps]
-    ev = event_metrics([e for log in logs for e in log.events])
     warm = min(args.warmup_min * 60.0, total / 2)
     late = [(t, v) for t, v in samples if t >= warm]
     return {
         "hours": args.hours,
         "steps_run": steps_run,
-        "steps_logged": len(steps),
-        "k_gaps": int(np.count_nonzero(np.diff(ks) != 1)) if len(ks) > 1 else 0,
-        "logs_finished": all(log.complete for log in logs),
-        "overruns": ev["overruns"],
-        "dropped_records": ev["dropped_records"],
+        **_log_fields(tmp / "logs", args.window_min * 60.0),
         "status_dropped_records": final_status.get("dropped_records"),
         "setpoint_changes": changes,
-        "setpoint_changes_failed": changes_failed,
+        "setpoint_changes_failed": failed,
         "status_replies": requests[0],
         "status_rate_limited": requests[1],
         "status_failed": requests[2],
@@ -173,12 +201,12 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "rss_end_mb": samples[-1][1] / 2**20,
         "rss_slope_bytes_per_h": slope_per_hour([t for t, _ in late], [v for _, v in late]),
         "rss_samples": [{"t_s": round(t, 1), "rss_bytes": v} for t, v in samples],
-        "windows": windows(steps, args.window_min * 60.0),
         "summary": out.strip(),
     }
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--hours", type=float, default=1.0, help="length of the soak (h), default 1")
     ap.add_argument(
@@ -204,7 +232,11 @@ def main(argv: list[str] | None = None) -> int:
         "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
     )
     ap.add_argument("--json", type=Path, help="write the result as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="tankd-soak-") as tmpname:
         r = soak(args, Path(tmpname))
     print(
@@ -221,14 +253,18 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     print(
-        f"RSS {r['rss_start_mb']:.1f} -> {r['rss_end_mb']:.1f} MB; slope after {r['rss_warmup_min']:.1f} min: "
+        f"RSS {r['rss_start_mb']:.1f} -> {r['rss_end_mb']:.1f} MB; slope after "
+        f"{r['rss_warmup_min']:.1f} min: "
         f"{r['rss_slope_bytes_per_h'] / 2**20:+.3f} MB/h ({len(r['rss_samples'])} samples)"
     )
     print(
-        f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files finished "
+        f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files "
+        "finished "
         f"{r['logs_finished']}); overruns {r['overruns']}; dropped records {r['dropped_records']} "
-        f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; status replies "
-        f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} failed)"
+        f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; "
+        "status replies "
+        f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} "
+        "failed)"
     )
     if args.json:
         args.json.write_text(json.dumps(r, indent=2) + "\n")

@@ -1,4 +1,5 @@
-"""What a status client costs the loop: 100 Hz lateness with a client at 20 requests/s and without, side by side.
+"""What a status client costs the loop: 100 Hz lateness with a client at 20 requests/s and without,
+side by side.
 
 Runs the real service (FMU, ADP-2, recorder on) in real time ``--repeats`` times in each
 condition, alternating (``base``: socket idle; ``client``: a status client in a process of
@@ -24,8 +25,22 @@ from typing import Any
 from common import markdown_table
 from loop_timing import run_once
 
+#: the table's columns: ``(key, header, format)``
+COLUMNS = [
+    ("condition", "condition", "s"),
+    ("steps", "steps", "d"),
+    ("status_replies", "status replies", "d"),
+    ("lateness_us_p50", "p50 µs", ".0f"),
+    ("lateness_us_p99", "p99 µs", ".0f"),
+    ("lateness_us_p99_9", "p99.9 µs", ".0f"),
+    ("lateness_us_max", "max µs", ".0f"),
+    ("overruns", "overruns", "d"),
+    ("cpu_percent", "CPU %", ".1f"),
+]
 
-def main(argv: list[str] | None = None) -> int:
+
+def _parser() -> argparse.ArgumentParser:
+    """The command line of this benchmark."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--seconds", type=float, default=30.0, help="length of each run (s), default 30"
@@ -38,7 +53,11 @@ def main(argv: list[str] | None = None) -> int:
         "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
     )
     ap.add_argument("--json", type=Path, help="write the rows as JSON to this file")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-status-") as tmpname:
         tmp = Path(tmpname)
@@ -59,28 +78,14 @@ def main(argv: list[str] | None = None) -> int:
                         client_hz=args.client_hz,
                     )
                 )
-    print(
-        markdown_table(
-            rows,
-            [
-                ("condition", "condition", "s"),
-                ("steps", "steps", "d"),
-                ("status_replies", "status replies", "d"),
-                ("lateness_us_p50", "p50 µs", ".0f"),
-                ("lateness_us_p99", "p99 µs", ".0f"),
-                ("lateness_us_p99_9", "p99.9 µs", ".0f"),
-                ("lateness_us_max", "max µs", ".0f"),
-                ("overruns", "overruns", "d"),
-                ("cpu_percent", "CPU %", ".1f"),
-            ],
-        )
-    )
+    print(markdown_table(rows, COLUMNS))
     med = {
         c: statistics.median(r["lateness_us_p99"] for r in rows if r["condition"] == c)
         for c in ("base", "client")
     }
     print(
-        f"p99 lateness, median of {args.repeats}: {med['base']:.0f} µs without, {med['client']:.0f} µs with a "
+        f"p99 lateness, median of {args.repeats}: {med['base']:.0f} µs without, "
+        f"{med['client']:.0f} µs with a "
         f"status client at {args.client_hz:g}/s: {med['client'] / max(med['base'], 1.0):.2f}x, "
         f"{med['client'] - med['base']:+.0f} µs"
     )

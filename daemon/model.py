@@ -4,6 +4,10 @@ This module is the single source of truth for the plant physics in Python. The F
 ``plant_fmu/`` is a second implementation of the same equations in C, kept in agreement
 by the tests. Levels are in metres (top tank first), the pump input in volts.
 
+Longer than 500 lines on purpose: the project keeps one model, and the parameters, the
+expressions the compiled kernels reuse, the equilibria and the linearisation change
+together (a new parameter touches all four); their compiled form is :mod:`daemon._model_jit`.
+
     dH1/dt = ( q          - C1*H1^a1 ) / beta1(H1)
     dH2/dt = ( C1*H1^a1   - C2*H2^a2 ) / beta2(H2)
     dH3/dt = ( C2*H2^a2   - C3*H3^a3 ) / beta3(H3)
@@ -72,7 +76,7 @@ def _triple(value: Any, name: str) -> tuple[float, float, float]:
         raise ValueError(
             f"plant parameter {name!r} needs exactly 3 values (one per tank), got {len(out)}"
         )
-    return out  # type: ignore[return-value]
+    return out[0], out[1], out[2]
 
 
 @dataclass(frozen=True)
@@ -110,6 +114,12 @@ class PlantParams:
     beta3_floor_level: float = 1e-3
 
     def __post_init__(self) -> None:
+        self._coerce_numbers()
+        self._check_signs()
+        self._check_relations()
+
+    def _coerce_numbers(self) -> None:
+        """Every parameter a finite float (``alpha`` and ``C`` a triple of them)."""
         object.__setattr__(self, "alpha", _triple(self.alpha, "alpha"))
         object.__setattr__(self, "C", _triple(self.C, "C"))
         for name in (
@@ -131,6 +141,9 @@ class PlantParams:
             if not math.isfinite(value):
                 raise ValueError(f"plant parameter {name!r} must be finite, got {value!r}")
             object.__setattr__(self, name, float(value))
+
+    def _check_signs(self) -> None:
+        """Each parameter on its physical side of zero."""
         for name in ("hmax", "a", "c", "w", "R", "kq", "beta3_floor_level"):
             if getattr(self, name) <= 0:
                 raise ValueError(
@@ -147,11 +160,15 @@ class PlantParams:
                 )
             if not (ci > 0 and math.isfinite(ci)):
                 raise ValueError(f"plant parameter 'C' of tank {i} must be positive, got {ci!r}")
+
+    def _check_relations(self) -> None:
+        """The parameters consistent with each other (ranges, dead zone, geometry)."""
         if self.u0 < 0:
             raise ValueError(f"plant parameter 'u0' (pump dead zone) must be >= 0, got {self.u0!r}")
         if not self.u_min < self.u_max:
             raise ValueError(
-                f"plant parameters 'u_min' ({self.u_min}) and 'u_max' ({self.u_max}) are reversed or equal: "
+                f"plant parameters 'u_min' ({self.u_min}) and 'u_max' ({self.u_max}) are reversed "
+                "or equal: "
                 "the control range needs u_min < u_max"
             )
         if self.u_max <= self.u0:
@@ -176,7 +193,9 @@ class PlantParams:
 
     @classmethod
     def from_toml(cls, path: str | Path, table: str = "plant") -> PlantParams:
-        """Read the ``[plant]`` table (or ``table``) of a TOML file; a missing table means defaults."""
+        """Read the ``[plant]`` table (or ``table``) of a TOML file; a missing table means
+        defaults.
+        """
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
         return cls.from_mapping(data.get(table, {}))
@@ -278,13 +297,14 @@ def _batch(h: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, tuple[in
     if h.ndim == 0 or h.shape[-1] != 3:
         raise ValueError(f"levels need a last axis of 3 (one per tank), got shape {h.shape}")
     shape = np.broadcast_shapes(h.shape[:-1], u.shape)
-    hb = np.ascontiguousarray(np.broadcast_to(h, shape + (3,)).reshape(-1, 3))
+    hb = np.ascontiguousarray(np.broadcast_to(h, (*shape, 3)).reshape(-1, 3))
     ub = np.ascontiguousarray(np.broadcast_to(u, shape).reshape(-1))
     return hb, ub, shape
 
 
 def rhs(h: ArrayLike, u: ArrayLike, p: PlantParams) -> FloatArray:
-    """Level rates dH/dt (m/s) at levels ``h`` (shape ``(..., 3)``) and input ``u`` (shape ``(...)``).
+    """Level rates dH/dt (m/s) at levels ``h`` (shape ``(..., 3)``) and input ``u`` (shape
+    ``(...)``).
 
     Vectorised over any leading shape (broadcast). Saturation is applied to the rates: a
     tank at ``hmax`` cannot rise (the excess is lost) and an empty tank cannot fall.
@@ -293,7 +313,7 @@ def rhs(h: ArrayLike, u: ArrayLike, p: PlantParams) -> FloatArray:
     from daemon import _model_jit
 
     hb, ub, shape = _batch(h, u)
-    return _model_jit.rates_batch(hb, ub, p).reshape(shape + (3,))
+    return _model_jit.rates_batch(hb, ub, p).reshape((*shape, 3))
 
 
 def step(h: ArrayLike, u: ArrayLike, dt: float, p: PlantParams, substeps: int = 10) -> FloatArray:
@@ -309,25 +329,28 @@ def step(h: ArrayLike, u: ArrayLike, dt: float, p: PlantParams, substeps: int = 
     from daemon import _model_jit
 
     hb, ub, shape = _batch(h, u)
-    return _model_jit.step_batch(hb, ub, dt, p, substeps).reshape(shape + (3,))
+    return _model_jit.step_batch(hb, ub, dt, p, substeps).reshape((*shape, 3))
 
 
 def volumes(h: ArrayLike, p: PlantParams) -> FloatArray:
     """Stored water volume of each tank (m^3) at levels ``h``: the integral of ``beta_i``."""
-    h = np.clip(np.asarray(h, dtype=float), 0.0, p.hmax)
-    v1 = p.a * p.w * h[..., 0]
-    v2 = p.w * (p.c * h[..., 1] + p.b * h[..., 1] ** 2 / (2 * p.hmax))
+    hh: FloatArray = np.clip(np.asarray(h, dtype=float), 0.0, p.hmax)
+    v1 = p.a * p.w * hh[..., 0]
+    v2 = p.w * (p.c * hh[..., 1] + p.b * hh[..., 1] ** 2 / (2 * p.hmax))
     hf = p.beta3_floor_level
 
     def circ(x: FloatArray) -> FloatArray:
         # integral_0^x sqrt(R^2 - (R - s)^2) ds, with t = R - s
         t = p.R - x
-        prim = lambda t_: (
-            0.5 * (t_ * np.sqrt(np.maximum(p.R**2 - t_**2, 0.0)) + p.R**2 * np.arcsin(t_ / p.R))
-        )
+
+        def prim(t_: FloatArray | float) -> FloatArray:
+            return 0.5 * (
+                t_ * np.sqrt(np.maximum(p.R**2 - t_**2, 0.0)) + p.R**2 * np.arcsin(t_ / p.R)
+            )
+
         return prim(p.R) - prim(t)
 
-    h3 = h[..., 2]
+    h3 = hh[..., 2]
     b3f = math.sqrt(p.R**2 - (p.R - hf) ** 2)
     v3 = p.w * np.where(
         h3 <= hf, b3f * h3, b3f * hf + circ(np.maximum(h3, hf)) - circ(np.asarray(hf))
@@ -362,7 +385,7 @@ class Equilibrium:
 
 
 def _levels_for_inflow(q: float, p: PlantParams) -> tuple[float, float, float]:
-    return tuple(float((q / p.C[i]) ** (1.0 / p.alpha[i])) for i in range(3))  # type: ignore[return-value]
+    return tuple(float((q / p.C[i]) ** (1.0 / p.alpha[i])) for i in range(3))  # type: ignore[return-value]  # three tanks; mypy sees tuple[float, ...]
 
 
 def _equilibrium_for_inflow(q: float, p: PlantParams, tank: int = 0) -> Equilibrium:
@@ -388,11 +411,14 @@ def _q_range(p: PlantParams, h_limit: float | None) -> tuple[float, float]:
 def reachable_range(
     p: PlantParams, h_limit: float | None = None
 ) -> tuple[Equilibrium, Equilibrium]:
-    """The lowest and highest reachable equilibria (input in range, every level below ``h_limit``)."""
+    """The lowest and highest reachable equilibria (input in range, every level below
+    ``h_limit``).
+    """
     q_lo, q_hi = _q_range(p, h_limit)
     if q_lo > q_hi:
         raise SetpointError(
-            f"no reachable set point: the lowest input u_min={p.u_min} V already fills a tank to the "
+            f"no reachable set point: the lowest input u_min={p.u_min} V already fills a tank to "
+            "the "
             f"level limit; lower u_min or raise the limit"
         )
     return _equilibrium_for_inflow(q_lo, p), _equilibrium_for_inflow(q_hi, p)
@@ -414,7 +440,8 @@ def _check_reachable(
         nearest = hi
         reason = f"puts a level at or above the limit {p.hmax if h_limit is None else h_limit} m"
     raise SetpointError(
-        f"set point {what} is not reachable: it {reason}. Nearest reachable set point: {nearest.describe()}"
+        f"set point {what} is not reachable: it {reason}. Nearest reachable set point: "
+        f"{nearest.describe()}"
     )
 
 
@@ -467,7 +494,8 @@ def equilibrium_from_levels(
         q_near = min(max(float(q_fit), lo.q), hi.q)
         nearest = _equilibrium_for_inflow(q_near, p)
         raise SetpointError(
-            f"set point {what} is not an equilibrium of the plant (off by more than {tol} m); with one pump "
+            f"set point {what} is not an equilibrium of the plant (off by more than {tol} m); with "
+            "one pump "
             f"only equilibria are reachable. Nearest reachable set point: {nearest.describe()}"
         )
     return _check_reachable(fit, p, h_limit, what)
@@ -476,7 +504,9 @@ def equilibrium_from_levels(
 def setpoint_from_spec(
     spec: str, p: PlantParams, h_limit: float | None = None, tol: float = 1e-3
 ) -> Equilibrium:
-    """Parse a set point: ``"H3=0.20"`` (one tank's level) or ``"0.10,0.173,0.182"`` (a full equilibrium)."""
+    """Parse a set point: ``"H3=0.20"`` (one tank's level) or ``"0.10,0.173,0.182"`` (a full
+    equilibrium).
+    """
     text = spec.strip()
     if "=" in text:
         key, _, val = text.partition("=")
@@ -497,7 +527,8 @@ def setpoint_from_spec(
         values = [float(s) for s in parts]
     except ValueError:
         raise SetpointError(
-            f"set point {spec!r} is neither 'H<i>=<level>' nor three comma-separated levels in metres"
+            f"set point {spec!r} is neither 'H<i>=<level>' nor three comma-separated levels in "
+            "metres"
         ) from None
     if len(values) != 3:
         raise SetpointError(
@@ -507,7 +538,9 @@ def setpoint_from_spec(
 
 
 def clamp_command(u: float, p: PlantParams) -> float:
-    """Clamp a control command to the pump's control range ``[u_min, u_max]`` (NaN maps to u_min)."""
+    """Clamp a control command to the pump's control range ``[u_min, u_max]`` (NaN maps to
+    u_min).
+    """
     if not math.isfinite(u):
         return p.u_min if math.isnan(u) else (p.u_max if u > 0 else p.u_min)
     return min(max(u, p.u_min), p.u_max)

@@ -1,7 +1,8 @@
 """The MT-BOARD serial protocol, version 1.1 (``BOARD_PROTOCOL.md``): one codec for both ends.
 
 The serial driver (host) and the board emulator use this module and nothing else to turn
-frames into bytes and back, so that the two cannot drift apart. It holds:
+frames into bytes and back, so that the two cannot drift apart; it is longer than 500
+lines for that reason (one codec: every frame's encoder next to its decoder). It holds:
 
 - the codes, data lengths and limits of the protocol as constants;
 - one frozen dataclass per frame (requests host -> board, replies board -> host) whose
@@ -24,7 +25,7 @@ import enum
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, Generic, TypeVar, Union
+from typing import ClassVar, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -226,7 +227,7 @@ class _DutyRequest:
         return bool(self.flags & FLAG_PUMP_ENABLE)
 
     def encode(self) -> bytes:
-        return _frame(self.code, [*_u7(self.duty, 2), self.flags])  # type: ignore[attr-defined]
+        return _frame(self.code, [*_u7(self.duty, 2), self.flags])  # type: ignore[attr-defined]  # code is a ClassVar of each concrete frame class
 
 
 @dataclass(frozen=True)
@@ -279,7 +280,9 @@ class WatchdogRequest:
 
 @dataclass(frozen=True)
 class InfoRequest:
-    """Ask how the board's plant advances (protocol 1.1; reply: :class:`InfoReply`, or ERROR 2 from a 1.0 board)."""
+    """Ask how the board's plant advances (protocol 1.1; reply: :class:`InfoReply`, or ERROR 2 from
+    a 1.0 board).
+    """
 
     code: ClassVar[int] = RequestCode.INFO
 
@@ -287,9 +290,15 @@ class InfoRequest:
         return _frame(self.code, [])
 
 
-Request = Union[
-    IdentRequest, SetRequest, ReadRequest, SetReadRequest, StopRequest, WatchdogRequest, InfoRequest
-]
+Request = (
+    IdentRequest
+    | SetRequest
+    | ReadRequest
+    | SetReadRequest
+    | StopRequest
+    | WatchdogRequest
+    | InfoRequest
+)
 
 # --------------------------------------------------------------------------------------
 # Replies (board to host)
@@ -404,7 +413,7 @@ class InfoReply:
         return _frame(self.code, [self.flags, *_u7(self.period_us, 3)])
 
 
-Reply = Union[IdentReply, AckReply, DataReply, ErrorReply, InfoReply]
+Reply = IdentReply | AckReply | DataReply | ErrorReply | InfoReply
 
 
 def _parse_request_body(code: int, d: bytes) -> Request:
@@ -456,7 +465,8 @@ def _parse(
         raise CodecError(f"{what} 0x{code:02X} has a code byte (bit 7 set) among its data bytes")
     if checksum(frame[:-1]) != frame[-1]:
         raise ChecksumError(
-            f"{what} 0x{code:02X}: checksum 0x{frame[-1]:02X}, expected 0x{checksum(frame[:-1]):02X}"
+            f"{what} 0x{code:02X}: checksum 0x{frame[-1]:02X}, expected "
+            f"0x{checksum(frame[:-1]):02X}"
         )
     return body(code, frame[1:-1])
 
@@ -596,7 +606,9 @@ class ReplyDecoder(_StreamDecoder[Reply]):
 
 
 def seq_distance(prev: int, new: int) -> int:
-    """Steps from sequence ``prev`` to ``new`` modulo 16384 (1 for the next reply, 0 for a repeat)."""
+    """Steps from sequence ``prev`` to ``new`` modulo 16384 (1 for the next reply, 0 for a
+    repeat).
+    """
     return (new - prev) % SEQ_MODULO
 
 
@@ -624,7 +636,8 @@ class Calibration:
     def __post_init__(self) -> None:
         if len(self.gains) != 3 or len(self.biases) != 3:
             raise ValueError(
-                f"calibration needs 3 gains and 3 biases, got {len(self.gains)} and {len(self.biases)}"
+                f"calibration needs 3 gains and 3 biases, got {len(self.gains)} and "
+                f"{len(self.biases)}"
             )
         for i, g in enumerate(self.gains, start=1):
             if not (math.isfinite(g) and g > 0):
@@ -646,7 +659,9 @@ class Calibration:
         return np.where(c == 0, np.nan, h)
 
     def to_counts(self, h: Sequence[float] | NDArray[np.float64]) -> tuple[int, int, int]:
-        """Counts for levels ``h`` (m), rounded, kept within 1..COUNT_MAX (0 is reserved for a dead sensor)."""
+        """Counts for levels ``h`` (m), rounded, kept within 1..COUNT_MAX (0 is reserved for a dead
+        sensor).
+        """
         out = []
         for i in range(3):
             x = float(h[i])

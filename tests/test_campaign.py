@@ -1,4 +1,5 @@
-"""Campaigns on a real Dask cluster: the same rows as the runs one after the other, a killed worker, bad files.
+"""Campaigns on a real Dask cluster: the same rows as the runs one after the other, a killed worker,
+bad files.
 
 The cluster is a real ``LocalCluster`` of two single-threaded worker processes; the
 reference is the sequential path (the same runs in this process) and, for one run, a
@@ -19,7 +20,8 @@ from typing import Any
 import pytest
 
 from daemon import cli
-from daemon.campaign import Campaign, load_campaign, run_on_cluster, run_sequential
+from daemon.campaign import Campaign, load_campaign
+from daemon.campaign_runs import run_on_cluster, run_sequential
 from daemon.cluster import ClusterSettings, open_client
 from daemon.model import PlantParams
 from tests.hil import tankd
@@ -112,7 +114,7 @@ def test_a_killed_worker_loses_nothing(
                 killed.append(busy[0])
                 os.kill(pids[busy[0]], signal.SIGKILL)
 
-    rows = run_on_cluster(client, campaign, progress=KillOnFirst())  # type: ignore[arg-type]
+    rows = run_on_cluster(client, campaign, progress=KillOnFirst())  # type: ignore[arg-type]  # a stand-in progress bar that stops the cluster
     assert killed, "no worker was busy when the first run finished"
     assert _strip(rows) == _strip(sequential)
     client.wait_for_workers(2, timeout=120)
@@ -140,7 +142,7 @@ def test_hand_replay_of_a_run_gives_its_ise(
         timeout=300,
     )
     assert out.returncode == 0, out.stderr
-    ise = float(re.search(r"ISE (\S+)", out.stdout).group(1))  # type: ignore[union-attr]
+    ise = float(re.search(r"ISE (\S+)", out.stdout).group(1))  # type: ignore[union-attr]  # a missing ISE line fails the test here
     assert ise == pytest.approx(run["ise"], rel=1e-4)  # the summary prints 5 digits
 
 
@@ -220,7 +222,8 @@ def test_faults_are_for_the_fmu_plant(tmp_path: Path, capsys: pytest.CaptureFixt
     path.write_text(
         CAMPAIGN.replace('plant = "fmu"', 'plant = "model"').replace(
             "[campaign.perturb]",
-            'faults = [{ name = "bias", faults = [{ kind = "bias", channel = 3, value = 0.002 }] }]\n'
+            'faults = [{ name = "bias", faults = [{ kind = "bias", channel = 3, value = 0.002 }] '
+            "}]\n"
             "[campaign.perturb]",
         )
     )

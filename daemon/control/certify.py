@@ -22,6 +22,11 @@ only near the maximum: an upper bound of ``J*(f(x, v*))`` (one candidate's cost,
 prediction) settles every other state as negative and below the maximum
 (:func:`reduce_c`). The counts and the maximum are exactly those of evaluating ``c``
 everywhere.
+
+The Dask executor and the envelope are :mod:`daemon.control.certify_dask`. This module
+stays over 500 lines because it holds the command (``add_arguments``, ``main``), which
+``tankd``'s command table names here, beside the grid, the evaluation and the local
+executor it drives.
 """
 
 from __future__ import annotations
@@ -51,7 +56,6 @@ __all__ = [
     "Grid",
     "CertificateResult",
     "certify",
-    "certify_envelope",
     "setpoint_range",
     "evaluator",
     "evaluate_c",
@@ -74,7 +78,9 @@ DEFAULT_SETPOINT = "H1=0.10"
 
 @dataclass(frozen=True)
 class Grid:
-    """A regular grid of levels: ``n`` points per axis from ``lo`` to ``hi`` (m), flat index ``(i*n + j)*n + k``."""
+    """A regular grid of levels: ``n`` points per axis from ``lo`` to ``hi`` (m), flat index ``(i*n
+    + j)*n + k``.
+    """
 
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
@@ -86,7 +92,8 @@ class Grid:
                 raise ConfigError(f"grid needs at least 1 point per axis, got {self.n}")
             if not self.hi[a] >= self.lo[a]:
                 raise ConfigError(
-                    f"grid box axis {a + 1}: upper bound {self.hi[a]} is below lower bound {self.lo[a]}"
+                    f"grid box axis {a + 1}: upper bound {self.hi[a]} is below lower bound "
+                    f"{self.lo[a]}"
                 )
 
     @classmethod
@@ -100,13 +107,15 @@ class Grid:
             )
         n = tuple(int(math.floor((h - l) / step + 1e-9)) + 1 for l, h in zip(lo, hi))
         hi2 = tuple(min(h, l + (k - 1) * step) for l, h, k in zip(lo, hi, n))  # no rounding past hi
-        return cls(lo, hi2, n)  # type: ignore[arg-type]
+        return cls(lo, hi2, n)  # type: ignore[arg-type]  # three axes; mypy sees tuple[..., ...]
 
     @classmethod
     def from_points(
         cls, lo: tuple[float, float, float], hi: tuple[float, float, float], points: int
     ) -> Grid:
-        """About ``points`` in all: ``round(points^(1/3))`` per axis, ends included (``--points``)."""
+        """About ``points`` in all: ``round(points^(1/3))`` per axis, ends included
+        (``--points``).
+        """
         if points < 1:
             raise ConfigError(f"--points {points!r} is not allowed: a number of grid points >= 1")
         k = max(1, int(round(points ** (1.0 / 3.0))))
@@ -141,7 +150,9 @@ class Grid:
 
 @dataclass
 class CertificateResult:
-    """The certificate over a grid. ``max_c`` is ``-c2``: negative means the value decreases everywhere."""
+    """The certificate over a grid. ``max_c`` is ``-c2``: negative means the value decreases
+    everywhere.
+    """
 
     method: str
     setpoint: tuple[float, float, float]
@@ -193,12 +204,43 @@ def _norm2(H: NDArray[np.float64], ref: Equilibrium) -> NDArray[np.float64]:
 def _c_after(
     ctl: AdpController, ref: Equilibrium, now: NDArray[np.float64], n2: NDArray[np.float64]
 ) -> NDArray[np.float64]:
-    """``c`` from the step's rows ``now`` at the states and their ``||x||²`` ``n2``: the step at the successors."""
+    """``c`` from the step's rows ``now`` at the states and their ``||x||²`` ``n2``: the step at the
+    successors.
+    """
     nxt = ctl.evaluate_batch_full(now[:, 2:5], ref)
     with np.errstate(invalid="ignore", divide="ignore"):
         c = (nxt[:, 1] - now[:, 1]) / n2
     c[n2 <= EXCLUDE_M**2] = np.nan
     return c
+
+
+def _exact_states(
+    ctl: AdpController,
+    ref: Equilibrium,
+    now: NDArray[np.float64],
+    n2: NDArray[np.float64],
+    at_ref: NDArray[np.bool_],
+    slack: float,
+    reached: float,
+) -> NDArray[np.intp]:
+    """Positions where :func:`reduce_c` computes ``c`` exactly: its bound not below ``min(0, L)``.
+
+    ``now`` is the step at each state (:meth:`AdpController.evaluate_batch_full`), ``n2``
+    its squared distance to the set point; every state off the set point without a bound.
+    """
+    if not ctl.has_value_bound(ref):
+        return np.flatnonzero(~at_ref)
+    u_stage1 = ctl.design(ref).u_levels[now[:, 5].astype(np.int64)]
+    up = ctl.stage1_values(now[:, 2:5], u_stage1, ref)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c_up = (up - now[:, 1] + slack) / n2
+    c_up[np.isnan(c_up)] = np.inf
+    c_up[at_ref] = -np.inf
+    k = min(TOP, len(now))
+    top = np.argpartition(c_up, len(now) - k)[len(now) - k :]
+    c_top = _c_after(ctl, ref, now[top], n2[top])
+    level = min(0.0, max(reached, float(np.max(c_top, initial=-np.inf, where=~np.isnan(c_top)))))
+    return np.flatnonzero(~(c_up < level) & ~at_ref)
 
 
 def reduce_c(
@@ -208,7 +250,8 @@ def reduce_c(
     slack: float,
     reached: float = -math.inf,
 ) -> tuple[int, int, float, int]:
-    """``(excluded, negatives, max c, position of the max in H)`` of ``c`` over ``H``, doing less work.
+    """``(excluded, negatives, max c, position of the max in H)`` of ``c`` over ``H``, doing less
+    work.
 
     ``J*(f(x, v*))`` is the expensive half of ``c(x)`` (the step at a state off the grid),
     and it is at most the stage-1 cost, at the successor, of the candidate chosen at ``x``
@@ -226,22 +269,7 @@ def reduce_c(
     now = ctl.evaluate_batch_full(H, ref)
     n2 = _norm2(H, ref)
     at_ref = n2 <= EXCLUDE_M**2
-    if ctl.has_value_bound(ref):
-        u_stage1 = ctl.design(ref).u_levels[now[:, 5].astype(np.int64)]
-        up = ctl.stage1_values(now[:, 2:5], u_stage1, ref)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c_up = (up - now[:, 1] + slack) / n2
-        c_up[np.isnan(c_up)] = np.inf
-        c_up[at_ref] = -np.inf
-        k = min(TOP, len(H))
-        top = np.argpartition(c_up, len(H) - k)[len(H) - k :]
-        c_top = _c_after(ctl, ref, now[top], n2[top])
-        level = min(
-            0.0, max(reached, float(np.max(c_top, initial=-np.inf, where=~np.isnan(c_top))))
-        )
-        exact = np.flatnonzero(~(c_up < level) & ~at_ref)
-    else:
-        exact = np.flatnonzero(~at_ref)
+    exact = _exact_states(ctl, ref, now, n2, at_ref, slack, reached)
     c = _c_after(ctl, ref, now[exact], n2[exact])
     valid = ~np.isnan(c)
     skipped = len(H) - int(np.count_nonzero(at_ref)) - len(exact)
@@ -267,9 +295,12 @@ _worker: dict[str, Any] = {}
 
 
 def _init_worker(design: Design, grid: Grid, method: str) -> None:
-    """Set this process up to evaluate chunks of ``grid`` for ``design`` (once per design, grid and method)."""
+    """Set this process up to evaluate chunks of ``grid`` for ``design`` (once per design, grid and
+    method).
+    """
     if _worker.get("args") == (design.key, grid, method):
-        return  # a forked worker inherits the parent's evaluator; a Dask worker keeps it between tasks
+        # a forked worker inherits the parent's evaluator; a Dask worker keeps it between tasks
+        return
     ctl = evaluator(design, method)
     slack = design.rounding_slack()
     _worker.update(ctl=ctl, ref=design.ref, grid=grid, slack=slack, args=(design.key, grid, method))
@@ -278,7 +309,9 @@ def _init_worker(design: Design, grid: Grid, method: str) -> None:
 
 
 def _chunk(task: tuple[int, int, float]) -> tuple[int, int, int, float, int]:
-    """(points, excluded, negatives, max c, flat index of the max) of the chunk ``a .. b-1``; see :func:`reduce_c`."""
+    """(points, excluded, negatives, max c, flat index of the max) of the chunk ``a .. b-1``; see
+    :func:`reduce_c`.
+    """
     a, b, reached = task
     excluded, negatives, cmax, at = reduce_c(
         _worker["ctl"], _worker["ref"], _worker["grid"].points(a, b), _worker["slack"], reached
@@ -337,7 +370,9 @@ def certify(
     cluster: the same chunks and the same merge, so the same result.
     """
     if client is not None:
-        return _certify_dask(client, design, grid, method, progress, chunk)
+        from daemon.control.certify_dask import certify_on_cluster
+
+        return certify_on_cluster(client, design, grid, method, progress, chunk)
     if workers < 1:
         raise ConfigError(f"--workers {workers!r} is not allowed: use a number of processes >= 1")
     spans = list(grid.chunks(chunk))
@@ -377,7 +412,7 @@ def _result(
     worst_x = tuple(float(v) for v in np.asarray(worst_h) - design.ref.h_arr)
     return CertificateResult(
         method=method,
-        setpoint=tuple(float(v) for v in design.ref.h),  # type: ignore[arg-type]
+        setpoint=tuple(float(v) for v in design.ref.h),  # type: ignore[arg-type]  # three levels; mypy sees tuple[float, ...]
         grid_n=grid.n,
         grid_lo=grid.lo,
         grid_hi=grid.hi,
@@ -385,8 +420,8 @@ def _result(
         excluded=int(ex),
         max_c=float(cmax),
         c2=float(-cmax),
-        worst_h=worst_h,  # type: ignore[arg-type]
-        worst_x=worst_x,  # type: ignore[arg-type]
+        worst_h=worst_h,  # type: ignore[arg-type]  # three levels; mypy sees tuple[float, ...]
+        worst_x=worst_x,  # type: ignore[arg-type]  # three levels; mypy sees tuple[float, ...]
         worst_index=int(at),
         share_negative=float(neg / valid) if valid else math.nan,
         seconds=seconds,
@@ -400,116 +435,10 @@ def _noop(_: int) -> None:
     return None
 
 
-# --------------------------------------------------------------------------------------
-# The Dask executor: the same chunks as tasks, the design (and its sub-grid maximum) as data
-
-
-def _design_task(params: PlantParams, spec: str, table: dict[str, Any]) -> Design:
-    """A design on a worker (``tankd certify --setpoints``): the cache there, or computed there."""
-    return get_design(params, setpoint_from_spec(spec, params), load_settings(table))
-
-
-def _reached_task(design: Design, grid: Grid, method: str) -> float:
-    _init_worker(design, grid, method)
-    return _reached(_worker["ctl"], design.ref, grid)
-
-
-def _chunk_task(
-    span: tuple[int, int], design: Design, grid: Grid, method: str, reached: float
-) -> tuple[int, int, int, float, int]:
-    _init_worker(design, grid, method)
-    return _chunk((span[0], span[1], reached))
-
-
-def _submit(client: Any, design: Any, grid: Grid, method: str, chunk: int) -> list[Any]:
-    """The futures of one certificate's chunks; ``design`` is a Design or the future of one."""
-    reached = client.submit(_reached_task, design, grid, method, pure=False)
-    return client.map(
-        _chunk_task,
-        list(grid.chunks(chunk)),
-        design=design,
-        grid=grid,
-        method=method,
-        reached=reached,
-        pure=False,
-    )
-
-
-def _certify_dask(
-    client: Any, design: Design, grid: Grid, method: str, progress: bool, chunk: int
-) -> CertificateResult:
-    from distributed import as_completed
-
-    workers = list(client.scheduler_info()["workers"])
-    remote = client.scatter(design, broadcast=True)
-    # set every worker up (compilation included) before the clock starts, as the local path does
-    client.gather(
-        [
-            client.submit(
-                _reached_task,
-                remote,
-                Grid(grid.lo, grid.hi, (1, 1, 1)),
-                method,
-                workers=[w],
-                pure=False,
-            )
-            for w in workers
-        ]
-    )
-    t0 = time.perf_counter()
-    bar = _Progress(grid.size, progress)
-    acc: list[Any] = [0, 0, 0, -math.inf, -1]
-    for fut in as_completed(_submit(client, remote, grid, method, chunk), loop=client.loop):
-        _merge(acc, fut.result())
-        bar.update(acc[0])
-    return _result(design, grid, method, acc, time.perf_counter() - t0, len(workers))
-
-
-def certify_envelope(
-    client: Any,
-    params: PlantParams,
-    specs: list[str],
-    table: dict[str, Any],
-    grid: Grid,
-    method: str = "ADP-1",
-    progress: bool = False,
-    chunk: int = CHUNK,
-) -> list[CertificateResult]:
-    """The certificate of every set point of ``specs`` on the Dask ``client``'s cluster.
-
-    Each design is computed by a task (on a worker), then its chunks are tasks like
-    :func:`certify`'s; all set points are submitted at once, so the cluster is busy until
-    the last chunk. A result's ``seconds`` is the time from the submission to its last chunk.
-    """
-    from distributed import as_completed
-
-    t0 = time.perf_counter()
-    designs = [client.submit(_design_task, params, spec, table, pure=False) for spec in specs]
-    owner: dict[str, int] = {}
-    futures: list[Any] = []
-    for i, d in enumerate(designs):
-        chunks = _submit(client, d, grid, method, chunk)
-        futures += chunks
-        owner.update({f.key: i for f in chunks})
-    accs: list[list[Any]] = [[0, 0, 0, -math.inf, -1] for _ in specs]
-    ends = [0.0] * len(specs)
-    bar = _Progress(grid.size * len(specs), progress)
-    done = 0
-    for fut in as_completed(futures, loop=client.loop):
-        i, part = owner[fut.key], fut.result()
-        _merge(accs[i], part)
-        ends[i] = time.perf_counter() - t0
-        done += part[0]
-        bar.update(done)
-    workers = len(client.scheduler_info()["workers"])
-    return [
-        _result(d.result(), grid, method, acc, end, workers)
-        for d, acc, end in zip(designs, accs, ends)
-    ]
-
-
 def setpoint_range(spec: str) -> list[str]:
-    """``H1=0.05:0.18:0.005`` -> ``["H1=0.05", "H1=0.055", ..., "H1=0.18"]`` (both ends included)."""
+    """``H1=0.05:0.18:0.005`` -> ``["H1=0.05", "H1=0.055", ..., "H1=0.18"]`` (both ends
+    included).
+    """
     allowed = "a tank and a range 'Hk=FROM:TO:STEP' in metres, e.g. H1=0.05:0.18:0.005"
     try:
         name, rng = spec.split("=", 1)
@@ -530,42 +459,8 @@ def setpoint_range(spec: str) -> list[str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``tankd certify``."""
-    parser.add_argument(
-        "--design",
-        type=Path,
-        help="design file (.npz from 'tankd design'); default: design from --config",
-    )
-    parser.add_argument(
-        "--config",
-        type=Path,
-        help="TOML file with [plant], [controller.adp] and [cluster] (used without --design)",
-    )
-    which = parser.add_mutually_exclusive_group()
-    which.add_argument(
-        "--setpoint",
-        help=f"set point without --design, 'H1=0.10' or three levels (default {DEFAULT_SETPOINT})",
-    )
-    which.add_argument(
-        "--setpoints",
-        metavar="Hk=FROM:TO:STEP",
-        help="certify the design of every set point of a range, e.g. H1=0.05:0.18:0.005",
-    )
-    size = parser.add_mutually_exclusive_group()
-    size.add_argument(
-        "--step",
-        type=float,
-        help="grid step in metres on each axis (e.g. 0.001 for the paper's grid)",
-    )
-    size.add_argument(
-        "--points", type=int, help="about this many grid points in all (default 1000000)"
-    )
-    parser.add_argument(
-        "--box",
-        type=float,
-        nargs=2,
-        metavar=("LO", "HI"),
-        help="level range of the grid on every axis in metres (default 0 .. hmax)",
-    )
+    _add_design_arguments(parser)
+    _add_grid_arguments(parser)
     parser.add_argument(
         "--method",
         choices=("ADP-1", "ADP-2", "ADP-3"),
@@ -586,6 +481,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
+def _add_design_arguments(parser: argparse.ArgumentParser) -> None:
+    """Which design is certified: a file, or one computed per set point from a configuration."""
+    parser.add_argument(
+        "--design",
+        type=Path,
+        help="design file (.npz from 'tankd design'); default: design from --config",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        help="TOML file with [plant], [controller.adp] and [cluster] (used without --design)",
+    )
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
+        "--setpoint",
+        help=f"set point without --design, 'H1=0.10' or three levels (default {DEFAULT_SETPOINT})",
+    )
+    which.add_argument(
+        "--setpoints",
+        metavar="Hk=FROM:TO:STEP",
+        help="certify the design of every set point of a range, e.g. H1=0.05:0.18:0.005",
+    )
+
+
+def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
+    """The grid of states: its step or size, and its box."""
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument(
+        "--step",
+        type=float,
+        help="grid step in metres on each axis (e.g. 0.001 for the paper's grid)",
+    )
+    size.add_argument(
+        "--points", type=int, help="about this many grid points in all (default 1000000)"
+    )
+    parser.add_argument(
+        "--box",
+        type=float,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="level range of the grid on every axis in metres (default 0 .. hmax)",
+    )
+
+
 def _grid(args: argparse.Namespace, hmax: float) -> Grid:
     lo, hi = (0.0, hmax) if args.box is None else (float(args.box[0]), float(args.box[1]))
     if not 0.0 <= lo < hi <= hmax:
@@ -597,7 +536,9 @@ def _grid(args: argparse.Namespace, hmax: float) -> Grid:
 
 
 def _cluster(data: dict[str, Any], args: argparse.Namespace) -> Any:
-    """The cluster settings when the chunks go to Dask (``--scheduler`` or ``[cluster] scheduler``), else None."""
+    """The cluster settings when the chunks go to Dask (``--scheduler`` or ``[cluster] scheduler``),
+    else None.
+    """
     from daemon.cluster import ClusterSettings
     from daemon.config import load_section
 
@@ -613,7 +554,9 @@ def _cluster(data: dict[str, Any], args: argparse.Namespace) -> Any:
 def _envelope(
     args: argparse.Namespace, data: dict[str, Any], params: PlantParams, cluster: Any
 ) -> int:
-    """``--setpoints``: a certificate per set point of the range, a table (or --json) of them all."""
+    """``--setpoints``: a certificate per set point of the range, a table (or --json) of them
+    all.
+    """
     specs = setpoint_range(args.setpoints)
     table = data.get("controller", {})
     settings = load_settings(table)
@@ -623,9 +566,10 @@ def _envelope(
     bar = sys.stderr.isatty()
     if cluster is not None:
         from daemon.cluster import open_client
+        from daemon.control import certify_dask
 
         with open_client(cluster) as client:
-            results = certify_envelope(
+            results = certify_dask.certify_envelope(
                 client, params, specs, table, grid, args.method, progress=bar
             )
     else:
@@ -643,25 +587,30 @@ def _envelope(
     if args.json:
         print(json.dumps({"setpoints": rows}, indent=1))
     else:
-        print(
-            f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point ({args.method})"
-        )
-        print(
-            f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} {'c < 0':>9}"
-        )
-        for r in rows:
-            h = ", ".join(f"{v:.4f}" for v in r["worst_h"])
-            print(
-                f"{r['spec']:<14} {r['setpoint'][0]:7.4f} {r['setpoint'][1]:7.4f} {r['setpoint'][2]:7.4f} "
-                f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%"
-            )
-        bad = [r["spec"] for r in rows if not r["max_c"] < 0]
-        print(
-            "certified on the grid at every set point"
-            if not bad
-            else f"NOT certified at {', '.join(bad)}"
-        )
+        _print_envelope(rows, grid, args.method)
     return 0 if all(r.max_c < 0 for r in results) else 1
+
+
+def _print_envelope(rows: list[dict[str, Any]], grid: Grid, method: str) -> None:
+    """The ``--setpoints`` table: one line per set point, then the verdict."""
+    print(f"grid {grid.n[0]}x{grid.n[1]}x{grid.n[2]} = {grid.size} points per set point ({method})")
+    print(
+        f"{'set point':<14} {'H1':>7} {'H2':>7} {'H3':>7} {'c2':>12} {'worst h (m)':>26} "
+        f"{'c < 0':>9}"
+    )
+    for r in rows:
+        h = ", ".join(f"{v:.4f}" for v in r["worst_h"])
+        sp = r["setpoint"]
+        print(
+            f"{r['spec']:<14} {sp[0]:7.4f} {sp[1]:7.4f} {sp[2]:7.4f} "
+            f"{r['c2']:12.6g} {h:>26} {100 * r['share_negative']:8.4f}%"
+        )
+    bad = [r["spec"] for r in rows if not r["max_c"] < 0]
+    print(
+        "certified on the grid at every set point"
+        if not bad
+        else f"NOT certified at {', '.join(bad)}"
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -671,13 +620,15 @@ def main(args: argparse.Namespace) -> int:
     if args.setpoints:
         if args.design is not None:
             raise ConfigError(
-                "--setpoints computes a design per set point: give --config (or nothing), not --design"
+                "--setpoints computes a design per set point: give --config (or nothing), not "
+                "--design"
             )
         return _envelope(args, data, PlantParams.from_mapping(data.get("plant", {})), cluster)
     if args.design is not None:
         if args.setpoint or args.config:
             raise ConfigError(
-                "--design fixes the plant, settings and set point: give either --design or --config/--setpoint"
+                "--design fixes the plant, settings and set point: give either --design or "
+                "--config/--setpoint"
             )
         design = load_design(args.design)
     else:
@@ -700,23 +651,31 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))
     else:
-        print(
-            f"design {res.design_key[:12]} at set point H = {', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})"
-        )
-        print(
-            f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
-            f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set point excluded)"
-        )
-        print(
-            f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = ({', '.join(f'{v:.4f}' for v in res.worst_h)}) m"
-        )
-        print(f"share of points with c < 0: {100 * res.share_negative:.4f} %")
-        print(
-            f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), {res.seconds:.1f} s"
-        )
-        print(
-            "certified on the grid: J* decreases at every point"
-            if res.max_c < 0
-            else "NOT certified: J* does not decrease at the worst point"
-        )
+        _print_result(res)
     return 0 if res.max_c < 0 else 1
+
+
+def _print_result(res: CertificateResult) -> None:
+    """The certificate of one set point as text: design, grid, worst point, rate, verdict."""
+    print(
+        f"design {res.design_key[:12]} at set point H = "
+        f"{', '.join(f'{v:.4f}' for v in res.setpoint)} m ({res.method})"
+    )
+    print(
+        f"grid {res.grid_n[0]}x{res.grid_n[1]}x{res.grid_n[2]} = {res.points} points over "
+        f"[{res.grid_lo[0]:.4f}, {res.grid_hi[0]:.4f}] m per axis ({res.excluded} at the set "
+        "point excluded)"
+    )
+    print(
+        f"max c(x) = {res.max_c:.6g}  (c2 = {res.c2:.6g}) at h = "
+        f"({', '.join(f'{v:.4f}' for v in res.worst_h)}) m"
+    )
+    print(f"share of points with c < 0: {100 * res.share_negative:.4f} %")
+    print(
+        f"{res.points_per_s / 1e6:.3f} M points/s on {res.workers} worker(s), {res.seconds:.1f} s"
+    )
+    print(
+        "certified on the grid: J* decreases at every point"
+        if res.max_c < 0
+        else "NOT certified: J* does not decrease at the worst point"
+    )
