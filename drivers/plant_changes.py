@@ -30,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -93,7 +93,8 @@ class _Timing:
 @dataclass(frozen=True)
 class PlantChange:
     """One ``[[driver.fmu.changes]]`` entry: from plant time ``at_s`` on, ``values`` (over
-    ``ramp_s``)."""
+    ``ramp_s``).
+    """
 
     at_s: float
     ramp_s: float
@@ -176,6 +177,21 @@ class _Segment:
         return _blend(self.v0, self.v1, (t - self.t0) / (self.t1 - self.t0))
 
 
+def _check_overlaps(changes: Sequence[PlantChange], order: Sequence[int], key: str) -> None:
+    """No change of a field starts while an earlier change still ramps it."""
+    busy: dict[str, tuple[float, int]] = {}  # field -> (end of its last change, its index)
+    for i in order:
+        ch = changes[i]
+        for name in ch.values:
+            end, j = busy.get(name, (-math.inf, -1))
+            if ch.at_s + _EPS < end:
+                raise ConfigError(
+                    f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still "
+                    f"ramps it until {end} s: start it at or after {end} s"
+                )
+            busy[name] = (ch.end_s, i)
+
+
 class ChangeSchedule:
     """The simulated plant's parameters as a function of plant time, checked at construction.
 
@@ -196,13 +212,12 @@ class ChangeSchedule:
         order = sorted(range(len(changes)), key=lambda i: changes[i].at_s)
         current = base
         raw = dict(fmu_base or {})  # FMU parameters named directly: the value in force
-        busy: dict[str, tuple[float, int]] = {}  # field -> (end of its last change, its index)
+        _check_overlaps(changes, order, key)
         segments: list[_Segment] = []
         #: per change, the values in force just before it (its fields only)
         self.previous: list[dict[str, Any]] = [{} for _ in changes]
         for i in order:
             ch = changes[i]
-            _check_overlap(ch, i, busy, key)
             plant = {n: v for n, v in ch.values.items() if n in PLANT_FIELDS}
             target = override_plant(current, plant, f"{key}[{i}]")
             for n, v in ch.values.items():
@@ -221,9 +236,14 @@ class ChangeSchedule:
             current = target
         self._segments = sorted(segments, key=lambda s: s.t0)
         self.end_s = max((c.end_s for c in changes), default=0.0)
-        # every set of values the schedule passes through is a plant (linear rules: the
-        # breakpoints suffice)
-        for t in sorted({c.at_s for c in changes} | {c.end_s for c in changes}):
+        self._check_breakpoints(key)
+
+    def _check_breakpoints(self, key: str) -> None:
+        """Every set of values the schedule passes through is a plant.
+
+        The rules are linear in time, so the breakpoints suffice.
+        """
+        for t in sorted({c.at_s for c in self.changes} | {c.end_s for c in self.changes}):
             try:
                 self.params_at(t)
             except ValueError as exc:
@@ -234,7 +254,8 @@ class ChangeSchedule:
 
     def values_at(self, t: float) -> dict[str, Any]:
         """The fields (and FMU parameters) that changes have moved by plant time ``t``, with their
-        values."""
+        values.
+        """
         out: dict[str, Any] = {}
         for seg in self._segments:
             if t + _EPS < seg.t0:
@@ -315,18 +336,6 @@ class ChangeProgress:
             elif ch.ramp_s and i not in self._ended:
                 return -math.inf
         return due
-
-
-def _check_overlap(ch: PlantChange, i: int, busy: dict[str, tuple[float, int]], key: str) -> None:
-    """Change ``i`` must not move a field that an earlier change still ramps (``busy``)."""
-    for name in ch.values:
-        end, j = busy.get(name, (-math.inf, -1))
-        if ch.at_s + _EPS < end:
-            raise ConfigError(
-                f"{key}[{i}] changes {name} from at_s = {ch.at_s} while {key}[{j}] still ramps "
-                f"it until {end} s: start it at or after {end} s"
-            )
-        busy[name] = (ch.end_s, i)
 
 
 def _fmt(value: Any) -> str:

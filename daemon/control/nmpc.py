@@ -131,6 +131,95 @@ def _rk4(f: Any, h: Any, u: Any, dt: float, substeps: int) -> Any:
     return h
 
 
+def _transcribe(problem: NmpcProblem, settings: NmpcSettings, p: PlantParams) -> dict[str, Any]:
+    """The symbolic NLP of :class:`_Nlp` (variables, cost, shooting constraints, parameters)."""
+    import casadi as ca
+
+    n, N = 3, problem.horizon
+    f = casadi_rhs(p)
+    hk = ca.SX.sym("h", n)
+    uk = ca.SX.sym("u")
+    substeps = settings.rk4_substeps or problem.substeps
+    F = ca.Function("F", [hk, uk], [_rk4(f, hk, uk, problem.dt, substeps)])
+    X = [ca.SX.sym(f"X{k}", n) for k in range(N + 1)]
+    U = [ca.SX.sym(f"U{k}") for k in range(N)]
+    par = ca.SX.sym("p", 2 * n + 1 + n * n)
+    h_meas, h_ref, u_ref = par[0:n], par[n : 2 * n], par[2 * n]
+    PN = ca.reshape(par[2 * n + 1 :], n, n)
+    Q = ca.diag(ca.DM(problem.q))
+    cost: Any = 0
+    g = [X[0] - h_meas]
+    w = []
+    for k in range(N):
+        e = X[k] - h_ref
+        cost += ca.dot(e, ca.mtimes(Q, e)) + problem.r * (U[k] - u_ref) ** 2
+        g.append(X[k + 1] - F(X[k], U[k]))
+        w += [X[k], U[k]]
+    w.append(X[N])
+    e = X[N] - h_ref
+    cost += ca.dot(e, ca.mtimes(PN, e))
+    return {"x": ca.vertcat(*w), "f": cost, "g": ca.vertcat(*g), "p": par}
+
+
+def _solver_options(solver: str, settings: NmpcSettings) -> dict[str, Any]:
+    """CasADi options of ``solver`` (``ipopt`` or ``sqpmethod``): quiet, warm-started, bounded."""
+    common: dict[str, Any] = {"print_time": False, "record_time": True, "error_on_fail": False}
+    if settings.jit:
+        common.update(
+            {
+                "jit": True,
+                "compiler": "shell",
+                "jit_options": {"flags": ["-O2"], "verbose": False},
+            }
+        )
+    if solver == "ipopt":
+        return {
+            **common,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": settings.max_iter,
+            "ipopt.tol": settings.tol,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-9,
+            "ipopt.warm_start_mult_bound_push": 1e-9,
+            "ipopt.mu_init": 1e-6,
+        }
+    quiet_qp = {
+        "print_iter": False,
+        "print_header": False,
+        "print_info": False,
+        "error_on_fail": False,
+    }
+    return {
+        **common,
+        "qpsol": "qrqp",
+        "qpsol_options": quiet_qp,
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "max_iter": settings.max_iter,
+        "tol_pr": settings.tol,
+        "tol_du": settings.tol,
+    }
+
+
+def _variable_bounds(
+    N: int, settings: NmpcSettings, p: PlantParams
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Lower and upper bounds of ``[X0, U0, ..., X_N]``: X0 free (it equals the measurement)."""
+    n, inf = 3, np.inf
+    lo_h = np.full(n, settings.level_min)
+    hi_h = np.full(n, p.hmax - settings.level_margin)
+    lbx: list[ArrayLike] = [np.full(n, -inf), [p.u_min]]
+    ubx: list[ArrayLike] = [np.full(n, inf), [p.u_max]]
+    for _ in range(1, N):
+        lbx += [lo_h, [p.u_min]]
+        ubx += [hi_h, [p.u_max]]
+    lbx.append(lo_h)
+    ubx.append(hi_h)
+    return np.concatenate(lbx), np.concatenate(ubx)
+
+
 class _Nlp:
     """The multiple-shooting NLP, built once; variables ``[X0, U0, X1, U1, ..., X_N]``.
 
@@ -143,84 +232,12 @@ class _Nlp:
     ) -> None:
         import casadi as ca
 
-        n, N = 3, problem.horizon
-        self.N = N
-        f = casadi_rhs(p)
-        hk = ca.SX.sym("h", n)
-        uk = ca.SX.sym("u")
-        substeps = settings.rk4_substeps or problem.substeps
-        F = ca.Function("F", [hk, uk], [_rk4(f, hk, uk, problem.dt, substeps)])
-        X = [ca.SX.sym(f"X{k}", n) for k in range(N + 1)]
-        U = [ca.SX.sym(f"U{k}") for k in range(N)]
-        par = ca.SX.sym("p", 2 * n + 1 + n * n)
-        h_meas, h_ref, u_ref = par[0:n], par[n : 2 * n], par[2 * n]
-        PN = ca.reshape(par[2 * n + 1 :], n, n)
-        Q = ca.diag(ca.DM(problem.q))
-        cost = 0
-        g = [X[0] - h_meas]
-        w = []
-        for k in range(N):
-            e = X[k] - h_ref
-            cost += ca.dot(e, ca.mtimes(Q, e)) + problem.r * (U[k] - u_ref) ** 2
-            g.append(X[k + 1] - F(X[k], U[k]))
-            w += [X[k], U[k]]
-        w.append(X[N])
-        e = X[N] - h_ref
-        cost += ca.dot(e, ca.mtimes(PN, e))
-        nlp = {"x": ca.vertcat(*w), "f": cost, "g": ca.vertcat(*g), "p": par}
-        common: dict[str, Any] = {"print_time": False, "record_time": True, "error_on_fail": False}
-        if settings.jit:
-            common.update(
-                {
-                    "jit": True,
-                    "compiler": "shell",
-                    "jit_options": {"flags": ["-O2"], "verbose": False},
-                }
-            )
-        if solver == "ipopt":
-            opts = {
-                **common,
-                "ipopt.print_level": 0,
-                "ipopt.sb": "yes",
-                "ipopt.max_iter": settings.max_iter,
-                "ipopt.tol": settings.tol,
-                "ipopt.warm_start_init_point": "yes",
-                "ipopt.warm_start_bound_push": 1e-9,
-                "ipopt.warm_start_mult_bound_push": 1e-9,
-                "ipopt.mu_init": 1e-6,
-            }
-        else:
-            quiet_qp = {
-                "print_iter": False,
-                "print_header": False,
-                "print_info": False,
-                "error_on_fail": False,
-            }
-            opts = {
-                **common,
-                "qpsol": "qrqp",
-                "qpsol_options": quiet_qp,
-                "print_header": False,
-                "print_iteration": False,
-                "print_status": False,
-                "max_iter": settings.max_iter,
-                "tol_pr": settings.tol,
-                "tol_du": settings.tol,
-            }
+        self.N = problem.horizon
+        nlp = _transcribe(problem, settings, p)
+        opts = _solver_options(solver, settings)
         self.solver = ca.nlpsol(f"nmpc_{solver}", solver, nlp, opts)
-        inf = np.inf
-        lo_h = np.full(n, settings.level_min)
-        hi_h = np.full(n, p.hmax - settings.level_margin)
-        lbx = [np.full(n, -inf), [p.u_min]]
-        ubx = [np.full(n, inf), [p.u_max]]
-        for _ in range(1, N):
-            lbx += [lo_h, [p.u_min]]
-            ubx += [hi_h, [p.u_max]]
-        lbx.append(lo_h)
-        ubx.append(hi_h)
-        self.lbx = np.concatenate(lbx)
-        self.ubx = np.concatenate(ubx)
-        self.ng = n * (N + 1)
+        self.lbx, self.ubx = _variable_bounds(self.N, settings, p)
+        self.ng = 3 * (self.N + 1)
 
     def split(self, w: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """States ``(N+1, 3)`` and inputs ``(N,)`` of a variable vector."""
@@ -235,7 +252,9 @@ class _Nlp:
 
 
 def _shift(a: NDArray[np.float64], s: float) -> NDArray[np.float64]:
-    """Move a trajectory (rows = prediction steps) ``s`` steps ahead, linearly interpolated; the last row is held."""
+    """Move a trajectory (rows = prediction steps) ``s`` steps ahead, linearly interpolated; the
+    last row is held.
+    """
     if len(a) < 2 or s <= 0:
         return a.copy()
     whole = int(math.floor(s))
@@ -269,12 +288,15 @@ class NmpcController(Controller):
             )
         if params.hmax - settings.level_margin <= settings.level_min:
             raise ConfigError(
-                f"controller.nmpc.level_margin = {settings.level_margin!r} leaves no room: the upper level bound "
-                f"hmax - level_margin = {params.hmax - settings.level_margin} m must exceed level_min = {settings.level_min} m"
+                f"controller.nmpc.level_margin = {settings.level_margin!r} leaves no room: the "
+                "upper level bound "
+                f"hmax - level_margin = {params.hmax - settings.level_margin} m must exceed "
+                f"level_min = {settings.level_min} m"
             )
         if settings.loop_period > problem.dt:
             raise ConfigError(
-                f"controller.nmpc.loop_period = {settings.loop_period!r} is not allowed: it must not exceed the "
+                f"controller.nmpc.loop_period = {settings.loop_period!r} is not allowed: it must "
+                "not exceed the "
                 f"prediction step Δ = {problem.dt} s"
             )
         self.name = name
@@ -342,9 +364,9 @@ class NmpcController(Controller):
         X = _shift(X, s)
         X[0] = h
         w0 = nlp.join(X, _shift(U, s))
-        LX, LU = nlp.split(self._lam_x)  # type: ignore[arg-type]
+        LX, LU = nlp.split(self._lam_x)  # type: ignore[arg-type]  # set by the first solve, which runs before any warm start
         lam_x = nlp.join(_shift(LX, s), _shift(LU, s))
-        lam_g = _shift(self._lam_g.reshape(nlp.N + 1, 3), s).ravel()  # type: ignore[union-attr]
+        lam_g = _shift(self._lam_g.reshape(nlp.N + 1, 3), s).ravel()  # type: ignore[union-attr]  # set by the first solve, which runs before any warm start
         return w0, lam_g, lam_x
 
     def _fallback(self, ref: Equilibrium) -> float:
