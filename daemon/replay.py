@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from daemon.figures import save_figure
 from daemon.logread import Log, LogError, read_log
 from daemon.logschema import METADATA_NAME
 from daemon.metrics import event_metrics, named_offset, run_metrics
@@ -250,13 +251,7 @@ def plot_logs(logs: Sequence[Log], path: Path) -> Path:
             axes, log, ["-", "--", ":", "-."][i % 4], f" ({log.path.stem})" if len(logs) > 1 else ""
         )
     _label_axes(axes)
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise LogError(f"--plot {path}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
-    return path
+    return save_figure(fig, path, LogError)
 
 
 def _plot_log(axes: Any, log: Log, ls: str, tag: str) -> None:

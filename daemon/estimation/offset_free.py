@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon import rt
 from daemon.control.base import Command, Controller, Estimate, EventSink, FixedVoltage
 from daemon.estimation import _estimator_jit as jit
 from daemon.estimation.estimator import Estimator, EstimatorSettings, cycle_config, make_estimator
@@ -77,7 +78,7 @@ class OffsetFreeController(Controller):
             settings.redesign and inner.supports_redesign and mode is not DesignMode.SCRIPTED
         )
         self._executor = (
-            ThreadPoolExecutor(1, thread_name_prefix="tankd-design")
+            ThreadPoolExecutor(1, thread_name_prefix="tankd-design", initializer=rt.ordinary)
             if mode is DesignMode.THREAD
             else None
         )
