@@ -155,10 +155,7 @@ def _log_fields(log_dir: Path, window_s: float) -> dict[str, Any]:
 def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     sock = tmp / "soak.sock"
     cfg = tmp / "soak.toml"
-    cfg.write_text(
-        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\nnotify = '
-        "false\n"
-    )
+    cfg.write_text(f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\n')
     proc = subprocess.Popen(
         _command(cfg, sock, tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )

@@ -24,6 +24,10 @@ Taps (:attr:`Recorder.taps`) see each message the writer thread has just written
 ``tap(topic, data, log_time_ns, record)`` with the very bytes of the file (the live view
 sends them on; the metrics count events). A tap runs on the writer thread: it must return
 at once and never raise.
+
+The module is over 500 lines because the writer thread, the file layer under it and the
+recovery from write errors share one state (the open file, its last complete offset, the
+lost-record count); apart, that state would have to be passed around or exposed.
 """
 
 from __future__ import annotations
