@@ -35,6 +35,10 @@ def _decisions(record: dict[str, Any], leave_out: set[str]) -> dict[str, Any]:
     return {k: v for k, v in record.items() if k not in leave_out}
 
 
+#: settings added or given a new default since the old log was written
+SETTINGS_SINCE = (("loop", "threads_priority"), ("recorder", "rotate_s"))
+
+
 def test_replay_verify_reproduces_the_log_of_the_loop_before_the_split() -> None:
     log = read_log(OLD_LOG)
     assert "read_us" not in log.steps[0]  # written before the stages were timed apart
@@ -63,6 +67,8 @@ def test_todays_loop_logs_what_the_loop_before_the_split_logged(
     for cfg in (old_cfg, new_cfg):
         cfg["recorder"].pop("dir")
         cfg["service"].pop("socket")
+        for table, key in SETTINGS_SINCE:  # neither acts in a 4 s fast run
+            cfg[table].pop(key, None)
     assert old_cfg == new_cfg
     states = {s["interlock"] for s in old.steps}
     kinds = {e["kind"] for e in old.events}
