@@ -86,7 +86,7 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
         th.join()
         sys.setswitchinterval(interval)
         drv.close()
-    seen.append(cl.snapshot)  # type: ignore[arg-type]
+    seen.append(cl.snapshot)  # type: ignore[arg-type]  # not None once the run is over
     assert len(seen) > 10 and seen[-1].k == len(sink.steps) == 1000
     for snap in seen:
         assert_matches_record(snap, sink.steps[snap.k - 1])
