@@ -1,4 +1,5 @@
-"""A Foxglove WebSocket protocol client for the tests, framed by hand over the ``websockets`` library.
+"""A Foxglove WebSocket protocol client for the tests, framed by hand over the ``websockets``
+library.
 
 Independent of the SDK that serves the protocol: text frames are JSON operations
 (``serverInfo``, ``advertise``, ``advertiseServices``, ``subscribe``, ``serviceCallFailure``),
@@ -18,7 +19,8 @@ from typing import Any
 
 import websockets
 
-#: the subprotocols offered: the protocol's original name and the one the Foxglove SDK's server speaks
+#: the subprotocols offered: the protocol's original name and the one the Foxglove SDK's
+#: server speaks
 SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 
 

@@ -1,4 +1,6 @@
-"""Helpers of the hardware-in-the-loop tests: a real ``tankd emulate`` process on a real pty or TCP port, a real ``tankd run``."""
+"""Helpers of the hardware-in-the-loop tests: a real ``tankd emulate`` process on a real pty
+or TCP port, a real ``tankd run``.
+"""
 
 from __future__ import annotations
 
@@ -39,7 +41,10 @@ def tankd(*args: str) -> list[str]:
 
 
 def assert_duties_clamped(requests: list[dict[str, Any]]) -> int:
-    """Every SET/SET_READ is within the clamp with the pump enabled, or 0 with it disabled; returns how many."""
+    """Every SET/SET_READ is within the clamp with the pump enabled, or 0 with it disabled.
+
+    Returns how many.
+    """
     lo, hi = CLAMP_DUTIES
     n = 0
     for r in requests:
@@ -52,7 +57,8 @@ def assert_duties_clamped(requests: list[dict[str, Any]]) -> int:
 
 
 class QuantisedDriver(Driver):
-    """An FMU driver whose signals pass through the board's quantisation: levels via counts, volts via duty.
+    """An FMU driver whose signals pass through the board's quantisation: levels via counts,
+    volts via duty.
 
     The reference of the serial HIL test: the same plant and the same rounding as the
     emulator applies, without the serial path in between.
@@ -84,7 +90,8 @@ class QuantisedDriver(Driver):
 
 
 class Daemon:
-    """``tankd run`` (real time unless ``--fast``) in a child process; entered once its loop answers with k > 0.
+    """``tankd run`` (real time unless ``--fast``) in a child process; entered once its loop
+    answers with k > 0.
 
     ``controller`` defaults to ``fixed``, which starts at once where the control law does not
     matter; ``config`` is TOML text written to a file and passed with ``--config``; ``env``

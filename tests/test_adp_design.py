@@ -1,4 +1,6 @@
-"""Offline ADP design: the tree against brute force, the ε bound, the two pruning tests, files, cache, settings."""
+"""Offline ADP design: the tree against brute force, the ε bound, the two pruning tests, files,
+cache, settings.
+"""
 
 from __future__ import annotations
 
@@ -25,7 +27,8 @@ def _random_deviations(rng: np.random.Generator, n: int) -> np.ndarray:
 def _sequence_cost(
     d: dsg.Design, x: np.ndarray, seq: tuple[int, ...], terminal: np.ndarray
 ) -> float:
-    """J of one input sequence on the linear model, summed step by step (the definition, no tree)."""
+    """J of one input sequence on the linear model, summed step by step (the definition, no
+    tree)."""
     J = 0.0
     for s in seq:
         dv = d.u_levels[s] - REF.u
@@ -89,14 +92,16 @@ def test_pruned_value_stays_within_the_epsilon_bound() -> None:
     v_full, i_full = full.value(X)
     v_pr, _ = pruned.value(X)
     assert np.all(v_pr >= v_full - 1e-12 * np.abs(v_full))
-    # bound: eps * sum of ||z_l||^2 along the exact optimal trajectory, z = [x / s; 1], one term per pruned level
+    # bound: eps * sum of ||z_l||^2 along the exact optimal trajectory, z = [x / s; 1], one term
+    # per pruned level
     for x, vf, vp, i in zip(X, v_full, v_pr, i_full):
         bound, z = 0.0, x.copy()
         for s in full.sequences[i]:
             bound += eps * (np.sum((z / scale) ** 2) + 1.0)
             z = full.Ad @ z + full.Bd * (full.u_levels[s] - REF.u)
         assert vp <= vf + bound + 1e-12
-    # and the bound is not vacuous: pruning costs something somewhere but far less than the bound allows
+    # and the bound is not vacuous: pruning costs something somewhere but far less than the
+    # bound allows
     assert np.max(v_pr - v_full) > 0
 
 

@@ -1,4 +1,6 @@
-"""The plant FMU (plant_fmu/): FMI validity, agreement with daemon.model, saturation, parameters, build."""
+"""The plant FMU (plant_fmu/): FMI validity, agreement with daemon.model, saturation,
+parameters, build.
+"""
 
 from __future__ import annotations
 
@@ -118,7 +120,8 @@ def simulate_me(
     start: Mapping[str, float],
     signal: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Model Exchange through fmpy's CVode with tight tolerances, sampled on the regular grid only."""
+    """Model Exchange through fmpy's CVode with tight tolerances, sampled on the regular grid
+    only."""
     return simulate_fmu(
         str(fmu_path),
         fmi_type="ModelExchange",
@@ -292,7 +295,8 @@ def test_simulate_fmu_runs_as_co_simulation_and_model_exchange(fmu_path: Path) -
 
 
 def test_co_simulation_step_is_the_python_step(cosim: Callable[[], CoSim]) -> None:
-    """Same RK4, same clipping, same order of operations: agreement to rounding, at the loop's Ts too."""
+    """Same RK4, same clipping, same order of operations: agreement to rounding, at the loop's
+    Ts too."""
     edges, values = piecewise_input(500.0)
     dt = 0.5
     u = zoh(edges, values, np.arange(1000) * dt)

@@ -1,4 +1,5 @@
-"""Any FMI 2.0 plant: an FMU tankd did not build, mapped by ``[driver.fmu.variables]`` and ``[driver.fmu.parameters]``.
+"""Any FMI 2.0 plant: an FMU tankd did not build, mapped by ``[driver.fmu.variables]`` and
+``[driver.fmu.parameters]``.
 
 The foreign FMU is ``plant_fmu/foreign`` (TankRig), a second C implementation of the three
 tanks with its own names and units (levels in cm, the input as a 0-100 % duty, a tunable
@@ -45,7 +46,8 @@ RIG = {
 }
 RIG_TOML = """
 [driver.fmu.variables]
-levels = [{name = "level_top", scale = 0.01}, {name = "level_mid", scale = 0.01}, {name = "level_bottom", scale = 0.01}]
+levels = [{name = "level_top", scale = 0.01}, {name = "level_mid", scale = 0.01},
+          {name = "level_bottom", scale = 0.01}]
 input = {name = "duty", scale = 0.01}
 overflow = "spilling"
 start_levels = [{name = "level_top_start", scale = 0.01}, {name = "level_mid_start", scale = 0.01},
@@ -120,7 +122,8 @@ def edited(
 
 
 def test_a_foreign_co_simulation_fmu_runs_the_plant_through_the_mapping(rig: Path) -> None:
-    """TankRig's RK4 in cm with 2.5 ms steps is daemon.model.step's with 4 sub-steps of a 10 ms period."""
+    """TankRig's RK4 in cm with 2.5 ms steps is daemon.model.step's with 4 sub-steps of a 10 ms
+    period."""
     u = inputs(4000)
     d = driver(rig)
     assert d.describe()["fmu"]["interface"] == "co-simulation" and d.describe()["plant"] == {}
@@ -458,7 +461,7 @@ def test_s1_on_the_foreign_fmu_is_within_1_percent_of_the_project_fmus_ise(
         )
     ise = {}
     for name, proc in procs.items():
-        out, err = proc.communicate(timeout=600)
+        _out, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, err[-3000:]
         (path,) = sorted((tmp_path / name).glob("*.mcap"))
         log = read_log(path)

@@ -1,4 +1,6 @@
-"""The serial driver against the board emulator, both real: a ``tankd emulate`` process on a pty or TCP."""
+"""The serial driver against the board emulator, both real: a ``tankd emulate`` process on a
+pty or TCP.
+"""
 
 from __future__ import annotations
 
@@ -21,8 +23,8 @@ P = PlantParams()
 
 
 def driver(port: str, **table: object) -> SerialBoardDriver:
-    """The driver on ``port``; generous timeouts unless a test sets its own (the machine may be loaded,
-    and in lock-step a retry would advance the plant one extra period)."""
+    """The driver on ``port``; generous timeouts unless a test sets its own (the machine may be
+    loaded, and in lock-step a retry would advance the plant one extra period)."""
     table = {"reply_timeout_ms": 250.0, "cycle_budget_ms": 1000.0, **table}
     d = make_driver("serial", {"port": port, **table}, P)
     assert isinstance(d, SerialBoardDriver)
@@ -183,7 +185,8 @@ def test_unplug_raises_link_lost_then_reconnects_in_the_background(
                 break
         assert lost_at is not None
         while_lost = []
-        while True:  # the loop's safe state: stop() each cycle, which raises at once without touching the port
+        # the loop's safe state: stop() each cycle, which raises at once without touching the port
+        while True:
             try:
                 d.stop()
                 d.read()
@@ -200,7 +203,8 @@ def test_unplug_raises_link_lost_then_reconnects_in_the_background(
         reqs = emu.requests()
     c = d.counters()
     assert c["link_lost"] == 1 and c["reconnected"] == 1
-    # while the link was down, stop() raised before any I/O (no port to wait on), not after a failed write
+    # while the link was down, stop() raised before any I/O (no port to wait on), not after a
+    # failed write
     assert while_lost and all("reconnecting in the background" in m for m in while_lost), while_lost
     names = [r["name"] for r in reqs]
     assert names.count("IDENT") == 2 and names.count("WATCHDOG") == 2  # reopened from scratch
@@ -214,7 +218,8 @@ def test_tcp_with_nodelay(tmp_path: Path) -> None:
         d.open()
         link = d._link
         assert link is not None
-        assert link.port._socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1  # type: ignore[attr-defined]
+        sock = link.port._socket  # type: ignore[attr-defined]  # only socket:// ports have one
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) == 1
         d.read()
         for _ in range(20):
             d.write(0.6)
@@ -242,9 +247,10 @@ def test_board_watchdog_stops_the_pump_when_the_host_goes_quiet(tmp_path: Path) 
 
 
 class ScriptedBoard:
-    """A minimal board of someone else's making on a real pty: ``answer(request)`` gives the bytes to send."""
+    """A minimal board of someone else's making on a real pty: ``answer(request)`` gives the
+    bytes to send."""
 
-    def __init__(self, tmp: Path, answer) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, tmp: Path, answer) -> None:  # type: ignore[no-untyped-def]  # any callable
         import os
         import threading
         import tty
@@ -355,7 +361,7 @@ def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
             while True:
                 items = [x for x in dec.feed(p.read(1)) if not isinstance(x, mb.Rejected)]
                 if items:
-                    return items[0]  # type: ignore[return-value]
+                    return items[0]  # type: ignore[return-value]  # the Rejected are filtered out
 
         bad = bytearray(mb.SetReadRequest(9000, 1).encode())
         bad[-1] ^= 0x01
@@ -508,7 +514,7 @@ def test_example_configurations_document_every_key() -> None:
     assert load_section(EmulatorSettings, emu_table, "emulator") == EmulatorSettings()
 
 
-# ------------------------------------------------------------------------ protocol 1.1: INFO and virtual time
+# ------------------------------------------------------------- protocol 1.1: INFO and virtual time
 
 
 def test_info_tells_a_lock_step_board_from_a_real_time_one_and_a_1_0_board(tmp_path: Path) -> None:
@@ -605,7 +611,8 @@ def test_a_1_0_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> No
 def test_all_requests_of_a_cycle_share_one_budget(tmp_path: Path) -> None:
     # lock-step: board time advances 10 ms per SET_READ, so the board goes deaf after 5 cycles
     with Emulator(tmp_path, "--lockstep", "--faults", "deaf@0.05") as emu:
-        # times far above a loaded machine's scheduling delays: the budget runs out by the rules alone
+        # times far above a loaded machine's scheduling delays: the budget runs out by the rules
+        # alone
         d = driver(emu.port, reply_timeout_ms=50.0, retries=1, cycle_budget_ms=80.0)
         d.open()
         d.read()

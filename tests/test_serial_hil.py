@@ -1,4 +1,5 @@
-"""The whole serial path in the loop: ``tankd run --plant serial`` against ``tankd emulate`` over a real pty.
+"""The whole serial path in the loop: ``tankd run --plant serial`` against ``tankd emulate``
+over a real pty.
 
 The comparison with the FMU driver. Over the board, the controller sees levels that went
 through 21-bit counts (about 1 µm steps) and the plant gets the duty's voltage
@@ -68,7 +69,8 @@ def _log(folder: Path) -> dict[str, np.ndarray]:
 
 
 def _reference_run(tmp: Path) -> dict[str, np.ndarray]:
-    """S1 through the daemon's own service on the FMU driver, its signals rounded as the board rounds them."""
+    """S1 through the daemon's own service on the FMU driver, its signals rounded as the board
+    rounds them."""
     folder = tmp / "ref"
     args = argparse.Namespace(
         config=None,
@@ -151,7 +153,9 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     assert np.all(np.abs(ser["h"] - h_board) <= half_count)
 
 
-_WINDOWS = {  # fault -> (spec, start, length) in board seconds: a lock-step board counts them from the first SET_READ
+# fault -> (spec, start, length) in board seconds: a lock-step board counts them from the first
+# SET_READ
+_WINDOWS = {
     "garbage": ("garbage=0.5", 2.5, 0.8),
     "checksum": ("checksum=0.3", 3.8, 0.8),
     "drop": ("drop=0.3", 5.1, 0.8),
@@ -174,7 +178,8 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     spec = ",".join(["seed=5"] + [f"{s}@{t}+{d}" for s, t, d in _WINDOWS.values()])
     cfg = tmp_path / "faults.toml"
     cfg.write_text(
-        "[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n[loop]\nfault_timeout_s = 4.0\n"
+        "[driver.serial]\nreconnect_min_ms = 50.0\nreconnect_max_ms = 200.0\n"
+        "[loop]\nfault_timeout_s = 4.0\n"
     )
     # a real-time daemon over a lock-step board: the plant advances one period per cycle, so the
     # fault windows open at the same cycles however long the daemon took to start
@@ -210,7 +215,7 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     ends = sorted(
         (plugged if name == "unplug" else t + d, name) for name, (_, t, d) in _WINDOWS.items()
     )
-    starts = sorted(t for _, t, _ in _WINDOWS.values()) + [_RUN_S + first_set]
+    starts = [*sorted(t for _, t, _ in _WINDOWS.values()), _RUN_S + first_set]
     for name, line in _LOG_LINES.items():
         assert line in res.stderr, f"{name}: no {line!r} in the daemon's log"
     for (end, name), nxt in zip(ends, starts[1:]):
@@ -265,7 +270,8 @@ def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: 
         assert trip["timeout_ms"] == 300 and trip["after_ms"] >= 300 and trip["t"] >= 2.0
     else:
         assert not any(e["kind"] == "watchdog" for e in emu.trace())
-    # the daemon kept sending (the board recorded what it ignored), and nothing it sent was carried out
+    # the daemon kept sending (the board recorded what it ignored), and nothing it sent was
+    # carried out
     assert unheard and max(r["wall"] for r in reqs) < min(u["wall"] for u in unheard)
     assert max(r["t"] for r in reqs) < 2.0 <= min(u["t"] for u in unheard)
     assert assert_duties_clamped(reqs) > 10
@@ -328,8 +334,9 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
     )  # the daemon died without a STOP
     last_set = before[-1]["wall"]
     assert trip["timeout_ms"] == 400
-    # the board stopped the pump on its own, and not before the timeout had passed since the last SET_READ
-    # (how promptly after it is a timing property: bench/serial_rtt.py is the place for such numbers)
+    # the board stopped the pump on its own, and not before the timeout had passed since the
+    # last SET_READ (how promptly after it is a timing property: bench/serial_rtt.py is the
+    # place for such numbers)
     assert trip["after_ms"] >= 400 and trip["wall"] >= last_set + 0.4
     assert (
         status.status & Status.WATCHDOG_TRIPPED
@@ -338,7 +345,7 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
     )
 
 
-# ------------------------------------------------------------------------ virtual time needs a lock-step board
+# ------------------------------------------------------------- virtual time needs a lock-step board
 
 
 @pytest.mark.parametrize(
@@ -376,7 +383,7 @@ def test_fast_over_a_board_that_cannot_follow_is_refused_before_the_pump_is_enab
     assert not list((tmp_path / "log").glob("*.mcap")) and "plant time" not in res.stdout
 
 
-# ------------------------------------------------------------------------ interlocks and events over the board
+# ------------------------------------------------------------- interlocks and events over the board
 
 
 def test_the_boards_overflow_switch_stops_the_pump_with_levels_below_the_high_limit(
@@ -461,7 +468,8 @@ def test_while_the_link_is_down_every_cycle_logs_u_null_and_driver_events_carry_
     assert res.returncode == 0, res.stderr[-2000:]
     log = read_log(next((tmp_path / "log").glob("*.mcap")))
     steps, events = log.steps, log.events
-    # the driver's own events, logged at the cycle in which they happened (the loop drains them each cycle)
+    # the driver's own events, logged at the cycle in which they happened (the loop drains them
+    # each cycle)
     lost = next(
         e for e in events if e.get("problem") == "link_lost" and e.get("source") == "driver"
     )

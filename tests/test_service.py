@@ -1,4 +1,6 @@
-"""``tankd run`` end to end in child processes: FMU plant, real MCAP logs, signals, control socket, systemd."""
+"""``tankd run`` end to end in child processes: FMU plant, real MCAP logs, signals, control
+socket, systemd.
+"""
 
 from __future__ import annotations
 
@@ -167,7 +169,8 @@ def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str
 ) -> None:
     # S3 starts at its equilibrium, where the constant u_eq holds it as well as any controller;
-    # from levels away from it, u_eq (the open loop) drifts back slowly and a controller must do better
+    # from levels away from it, u_eq (the open loop) drifts back slowly and a controller must do
+    # better
     from dataclasses import replace
 
     from daemon.control.base import FixedVoltage
@@ -181,7 +184,8 @@ def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
     ref = setpoint_from_spec("H1=0.10", P)
     assert steps[0]["h_true"] == pytest.approx(list(start))
     e = np.array([s["h_true"] for s in steps]) - np.array(ref.h)
-    # the reference: the constant equilibrium input from the same start on the model, with the same noise
+    # the reference: the constant equilibrium input from the same start on the model, with the
+    # same noise
     open_loop = run_closed_loop(
         FixedVoltage(ref.u), replace(SCENARIOS["S3"], start=start), P, substeps=2
     )
@@ -529,7 +533,8 @@ BAD_CONFIGS_2 = [
     ),  # the FMU plant is in use, not this table
     ('[driver.serial]\nwatchdog_ms = "long"\n', "driver.serial.watchdog_ms"),
     (
-        '[service]\nplant = "serial"\n[driver.serial]\nport = "/dev/null"\n[driver.fmu]\nsubsteps = 0\n',
+        '[service]\nplant = "serial"\n[driver.serial]\nport = "/dev/null"\n'
+        "[driver.fmu]\nsubsteps = 0\n",
         "driver.fmu.substeps",
     ),
 ]
@@ -659,7 +664,8 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
     cfg = tmp_path / "faults.toml"
     cfg.write_text(
         '[[driver.fmu.faults]]\nkind = "dead"\nchannel = 2\nstart_s = 1.0\nduration_s = 0.3\n'
-        '[[driver.fmu.faults]]\nkind = "bias"\nchannel = 1\nvalue = 0.25\nstart_s = 2.0\nduration_s = 0.5\n'
+        '[[driver.fmu.faults]]\nkind = "bias"\nchannel = 1\nvalue = 0.25\n'
+        "start_s = 2.0\nduration_s = 0.5\n"
     )
     env = {"TANKD_DESIGN_CACHE": str(tmp_path / "designs")}
     with Daemon(
