@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from daemon.config import Setting, declaration
+from drivers.fmu_faults import FaultSpec
 
 __all__ = ["add_arguments", "main", "render_tankd", "render_emulator", "DEPLOYED"]
 
@@ -63,15 +64,6 @@ _EMULATOR_FOOTER = """
 
 #: the sub-tables of [driver.fmu] with open-ended keys, by key
 _BLOCKS: dict[str, str] = {
-    "driver.fmu.faults": """\
-# [[driver.fmu.faults]]    # fault injection (tests): any number of these
-# kind = "dead"            # stuck | dead | nan | bias | step_fail
-# channel = 3              # level sensor 1..3
-# start_s = 10.0           # or start_cycle = 1000
-# duration_s = 1.0         # or cycles = 100; neither: until the end
-# probability = 1.0        # chance per cycle while active (seeded by fault_seed)
-# value = 0.0              # offset (m) of a bias fault
-""",
     "driver.fmu.variables": """\
 [driver.fmu.variables]     # which FMU variables are the plant's signals: a name, or {name, scale,
                            # offset}: tankd value = FMU value * scale + offset (cm: scale = 0.01)
@@ -103,6 +95,19 @@ input = "u"                # the pump input (V after scaling; a 0-100 % duty of 
 #                          # outflows), or the FMU's own tunable Real parameters (gain = 6.8e-5)
 """,
 }
+
+
+def array_lines(name: str, cls: type, doc: str) -> list[str]:
+    """An array of tables, commented out: ``# [[name]]`` and each declared key of ``cls``
+    (its example, or ``key = default``)."""
+    lines = commented_line(f"[[{name}]]", doc, commented=True)
+    for f in dataclasses.fields(cls):
+        decl = declaration(f)
+        if decl is None:
+            raise TypeError(f"{name}.{f.name} has no declaration: declare it with setting()")
+        text = decl.example or f"{f.name} = {toml_value(_default(f))}"
+        lines += commented_line(text, decl.doc, commented=True)
+    return lines
 
 
 @dataclass(frozen=True)
@@ -292,3 +297,11 @@ def main(args: argparse.Namespace) -> int:
     """``tankd config``: print the example configuration."""
     print(render_emulator() if args.emulator else render_tankd(), end="")
     return 0
+
+
+#: the arrays of tables whose keys are declared: name -> (section class, description)
+ARRAY_TABLES: dict[str, tuple[type, str]] = {
+    "driver.fmu.faults": (FaultSpec, "fault injection (tests): any number of these"),
+}
+for _name, (_cls, _doc) in ARRAY_TABLES.items():
+    _BLOCKS[_name] = "\n".join(array_lines(_name, _cls, _doc))

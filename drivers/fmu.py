@@ -25,7 +25,7 @@ import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from fmpy.model_description import ScalarVariable
@@ -45,66 +45,11 @@ from drivers.fmi import (
     Refs,
     Simulation,
 )
-from drivers.fmu_faults import FaultClock
+from drivers.fmu_faults import FaultClock, FaultSpec
 from drivers.fmu_mapping import VariableSettings, bind, choose_interface, read_description
 from drivers.plant_changes import ChangeProgress, ChangeSchedule, Phase, PlantChange, override_plant
 
 __all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
-
-FaultKind = Literal["stuck", "dead", "nan", "bias", "step_fail"]
-
-
-@dataclass(frozen=True)
-class FaultSpec:
-    """One injected fault, active from its start for its length (defaults: from cycle 0, forever).
-
-    ``stuck`` freezes a sensor at its value when the fault starts; ``dead`` makes
-    ``read()`` raise :class:`SensorFault` naming the channel; ``nan`` returns NaN on the
-    channel; ``bias`` adds ``value`` metres to it; ``step_fail`` makes the FMU step fail
-    (``write``/``stop`` raise :class:`LinkLost` and the plant does not advance).
-    """
-
-    kind: FaultKind
-    channel: int = 1
-    start_cycle: int | None = None
-    start_s: float | None = None
-    cycles: int | None = None
-    duration_s: float | None = None
-    probability: float = 1.0
-    value: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.channel <= 3:
-            raise ValueError(
-                f"faults.channel = {self.channel!r} is not allowed: a level sensor 1, 2 or 3"
-            )
-        if self.start_cycle is not None and self.start_s is not None:
-            raise ValueError("a fault takes start_cycle or start_s, not both")
-        if self.cycles is not None and self.duration_s is not None:
-            raise ValueError("a fault takes cycles or duration_s, not both")
-        for name in ("start_cycle", "start_s", "cycles", "duration_s"):
-            v = getattr(self, name)
-            if v is not None and v < 0:
-                raise ValueError(f"faults.{name} = {v!r} is not allowed: must be >= 0")
-        if not 0.0 < self.probability <= 1.0:
-            raise ValueError(
-                f"faults.probability = {self.probability!r} is not allowed: must lie in (0, 1]"
-            )
-
-    def window(self, period: float) -> tuple[int, float]:
-        """First cycle and number of cycles (may be infinite) for loop period ``period``."""
-        first = (
-            self.start_cycle
-            if self.start_cycle is not None
-            else round((self.start_s or 0.0) / period)
-        )
-        if self.cycles is not None:
-            n: float = self.cycles
-        elif self.duration_s is not None:
-            n = round(self.duration_s / period)
-        else:
-            n = math.inf
-        return first, n
 
 
 @dataclass(frozen=True)

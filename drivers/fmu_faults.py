@@ -9,17 +9,111 @@ faults costs the driver one comparison.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon.config import Section, check, setting
 from drivers.base import Reading, SensorFault, Status
 
-if TYPE_CHECKING:
-    from drivers.fmu import FaultSpec
+__all__ = ["FaultClock", "FaultKind", "FaultSpec"]
 
-__all__ = ["FaultClock"]
+FaultKind = Literal["stuck", "dead", "nan", "bias", "step_fail"]
+
+
+@dataclass(frozen=True)
+class FaultSpec(Section):
+    """One injected fault, active from its start for its length (defaults: from cycle 0, forever).
+
+    ``stuck`` freezes a sensor at its value when the fault starts; ``dead`` makes
+    ``read()`` raise :class:`SensorFault` naming the channel; ``nan`` returns NaN on the
+    channel; ``bias`` adds ``value`` metres to it; ``step_fail`` makes the FMU step fail
+    (``write``/``stop`` raise :class:`LinkLost` and the plant does not advance).
+    """
+
+    SECTION = "driver.fmu.faults"
+
+    kind: FaultKind = setting(doc="stuck | dead | nan | bias | step_fail", example='kind = "dead"')
+    channel: int = setting(
+        1,
+        lo=1,
+        hi=3,
+        allowed="a level sensor 1, 2 or 3",
+        doc="level sensor 1..3",
+        example="channel = 3",
+    )
+    start_cycle: int | None = setting(
+        None,
+        lo=0,
+        allowed="must be >= 0",
+        doc="first cycle of the fault, or start_s",
+        example="start_cycle = 1000",
+    )
+    start_s: float | None = setting(
+        None,
+        lo=0,
+        unit="s",
+        allowed="must be >= 0",
+        doc="its start in plant time (s)",
+        example="start_s = 10.0",
+    )
+    cycles: int | None = setting(
+        None,
+        lo=0,
+        allowed="must be >= 0",
+        doc="its length in cycles, or duration_s",
+        example="cycles = 100",
+    )
+    duration_s: float | None = setting(
+        None,
+        lo=0,
+        unit="s",
+        allowed="must be >= 0",
+        doc="its length (s); neither: until the end",
+        example="duration_s = 1.0",
+    )
+    probability: float = setting(
+        1.0,
+        lo=0.0,
+        lo_open=True,
+        hi=1.0,
+        allowed="must lie in (0, 1]",
+        doc="chance per cycle while active (seeded by fault_seed)",
+    )
+    value: float = setting(0.0, unit="m", doc="offset (m) of a bias fault")
+
+    def validate(self) -> None:
+        """A start and a length are each given one way at most."""
+        check(
+            self.start_cycle is None or self.start_s is None,
+            f"{self.SECTION}.start_s",
+            self.start_s,
+            "start_cycle or start_s, not both",
+        )
+        check(
+            self.cycles is None or self.duration_s is None,
+            f"{self.SECTION}.duration_s",
+            self.duration_s,
+            "cycles or duration_s, not both",
+        )
+
+    def window(self, period: float) -> tuple[int, float]:
+        """First cycle and number of cycles (may be infinite) for loop period ``period``."""
+        first = (
+            self.start_cycle
+            if self.start_cycle is not None
+            else round((self.start_s or 0.0) / period)
+        )
+        if self.cycles is not None:
+            n: float = self.cycles
+        elif self.duration_s is not None:
+            n = round(self.duration_s / period)
+        else:
+            n = math.inf
+        return first, n
+
 
 _SENSOR_KINDS = ("stuck", "dead", "nan", "bias")
 _STEP_KINDS = ("step_fail",)

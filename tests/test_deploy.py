@@ -12,7 +12,13 @@ import pytest
 from hil import tankd
 
 from daemon.config import ConfigError, Section, load_section, setting
-from daemon.example_config import DEPLOYED, render_emulator, render_tankd, tankd_tables
+from daemon.example_config import (
+    ARRAY_TABLES,
+    DEPLOYED,
+    render_emulator,
+    render_tankd,
+    tankd_tables,
+)
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 
@@ -77,6 +83,7 @@ def test_every_settings_section_of_a_run_is_in_the_file() -> None:
         return found
 
     written: set[type] = {t.cls for t in tankd_tables()} | {drivers.emulator.EmulatorSettings}
+    written |= {cls for cls, _ in ARRAY_TABLES.values()}
     declared = {
         c
         for c in subclasses(Section)
