@@ -12,9 +12,6 @@ them (the project's has them all), so the FMU runs exactly that plant; changes g
 through the FMU's tunable parameters at the start of the cycle they are due in, and each
 is reported as a ``plant_change`` event on :attr:`drivers.base.Driver.event_sink` (see
 :mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`.
-
-The module is just over 500 lines because the declarations of ``[driver.fmu]`` (one per
-key) sit with the driver they configure; the mapping, faults and changes have their own.
 """
 
 from __future__ import annotations
