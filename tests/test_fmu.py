@@ -1,5 +1,7 @@
 """The plant FMU (plant_fmu/): FMI validity, agreement with daemon.model, saturation,
 parameters, build.
+
+Over 500 lines as one module: the FMU's checks share its build and fixtures.
 """
 
 from __future__ import annotations

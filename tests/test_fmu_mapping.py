@@ -5,6 +5,8 @@ The foreign FMU is ``plant_fmu/foreign`` (TankRig), a second C implementation of
 tanks with its own names and units (levels in cm, the input as a 0-100 % duty, a tunable
 ``gain``), compiled here by the project's build machinery, in a Co-Simulation and an
 ME-only variant. The reference of its trajectories is :func:`daemon.model.step`.
+
+Over 500 lines as one module: the mapping's checks share the foreign FMU's two builds.
 """
 
 from __future__ import annotations

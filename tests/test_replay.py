@@ -1,4 +1,7 @@
-"""``tankd replay``: metrics against hand-computed values, truncated logs, verification, errors."""
+"""``tankd replay``: metrics against hand-computed values, truncated logs, verification, errors.
+
+Over 500 lines as one module: replay's checks share the logs they write.
+"""
 
 from __future__ import annotations
 

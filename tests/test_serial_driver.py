@@ -1,5 +1,7 @@
 """The serial driver against the board emulator, both real: a ``tankd emulate`` process on a
 pty or TCP.
+
+Over 500 lines as one module: the driver's checks share one emulator process per test.
 """
 
 from __future__ import annotations

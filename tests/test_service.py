@@ -1,5 +1,7 @@
 """``tankd run`` end to end in child processes: FMU plant, real MCAP logs, signals, control
 socket, systemd.
+
+Over 500 lines as one module: the end-to-end checks share the daemon helpers and their logs.
 """
 
 from __future__ import annotations
