@@ -86,13 +86,13 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
         th.join()
         sys.setswitchinterval(interval)
         drv.close()
-    seen.append(cl.snapshot)  # type: ignore[arg-type]  # not None once the run is over
+    seen.append(cl.snapshot)  # type: ignore[arg-type]  # set: the loop has run its 1000 cycles
     assert len(seen) > 10 and seen[-1].k == len(sink.steps) == 1000
     for snap in seen:
         assert_matches_record(snap, sink.steps[snap.k - 1])
         assert snap.stats is cl.stats  # the live histograms, not a copy
     with pytest.raises(AttributeError):
-        seen[0].k = 5  # type: ignore[misc]
+        seen[0].k = 5  # type: ignore[misc]  # the point: a snapshot is read-only
     assert cl.stats.lateness.count == cl.stats.io.count == 1000
     assert cl.stats.read.count == cl.stats.write.count == cl.stats.compute.count == 1000
 
