@@ -44,7 +44,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import os
 import queue
 import threading
 import time
@@ -52,6 +51,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from daemon import rt
 from daemon.config import Section, check, setting
 from daemon.control.base import Controller, Estimate
 from daemon.interlocks import Fault, FaultKind, Interlock, Interlocks
@@ -647,7 +647,7 @@ class ControlLoop:
 
     async def run_asyncio(self) -> RunResult:
         """Real time on the event loop with ``asyncio.sleep`` to each deadline (the naive tick)."""
-        policy = os.sched_getscheduler(0), os.sched_getparam(0)
+        scheduling = rt.current()
         # the same chance as the thread
         warning = AbsoluteSleeper(0).enter_thread(self.settings.realtime_priority)
         if warning:
@@ -662,7 +662,7 @@ class ControlLoop:
         except BaseException as exc:
             error = exc
         finally:
-            os.sched_setscheduler(0, *policy)
+            scheduling.restore()
         return self._end(error, wall0)
 
     def _start_clock(self) -> float:

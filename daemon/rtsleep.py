@@ -12,11 +12,12 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
-import os
 import time
 from typing import Any
 
 import numpy as np
+
+from daemon import rt
 
 __all__ = ["AbsoluteSleeper", "MAX_LEARNED_SPIN_NS"]
 
@@ -79,15 +80,7 @@ class AbsoluteSleeper:
         if self._libc is not None:
             with contextlib.suppress(AttributeError):  # a libc without prctl
                 self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
-        if priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            except (PermissionError, OSError, AttributeError) as exc:
-                return (
-                    f"SCHED_FIFO priority {priority} not granted ({exc}); "
-                    "running with the normal scheduler"
-                )
-        return None
+        return rt.fifo(priority) if priority else None
 
     def sleep_until(self, deadline_ns: int) -> None:
         """Return at (just after) monotonic time ``deadline_ns``."""
