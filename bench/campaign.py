@@ -4,17 +4,23 @@ Dask.
 Side by side in one run:
 
 1. a Monte Carlo S1 campaign on the FMU plant (``--runs`` draws of kq, C and u0) on a
-   local cluster of 1 worker, then of 2: wall time, speed-up, and the engine's overhead
-   per run (the campaign's wall time times the workers, less the runs' own time, per
-   run, as a share of a run); the rows of both must be identical;
+   local cluster of 1 worker, then of 2, then of 2 with Dask's sampling profiler on (Dask's
+   default; tankd turns it off): wall time, speed-up, and the engine's overhead per run
+   (the campaign's wall time times the workers, less the runs' own time, per run, as a
+   share of a run); the rows of all must be identical;
 2. one fast S1 run in this process, with and without its MCAP log: times real time;
 3. the certificate of the H1=0.10 design on ``--cert-points`` points through today's
-   multiprocessing path and through a 2-worker Dask cluster: points per second;
+   multiprocessing path and through a 2-worker Dask cluster, with the profiler off and
+   on: points per second;
+
+``--repeats R`` runs 1 and 3 in R interleaved rounds and reports the median round and the
+median of the rounds' ratios (the host drifts; a ratio within a round does not).
 4. from those costs, on paper: a 10 000-run campaign and the 27-set-point envelope
    (27 x 10^9 points) on 64 workers.
 
     python bench/campaign.py                       # 16 runs, 2 M certificate points
     python bench/campaign.py --runs 200 --json campaign.json
+    python bench/campaign.py --runs 12 --cert-points 20000000 --repeats 3
 
 Goals (issue 14): 2 workers >= 1.8x one; engine overhead < 5 % of a run; the certificate
 through Dask >= 95 % of the multiprocessing path's points per second.
@@ -60,6 +66,8 @@ PAPER_RUNS = 10_000
 ENVELOPE_SETPOINTS = 27
 ENVELOPE_POINTS = 10**9
 PAPER_WORKERS = 64
+#: the campaign's clusters of a round: (workers, Dask's profiler on the workers)
+CAMPAIGN_CASES = ((1, False), (2, False), (2, True))
 
 
 def _strip(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -72,8 +80,9 @@ def _warm(client: Any, task: Task) -> None:
     client.gather([client.submit(execute, task, workers=[w], pure=False) for w in workers])
 
 
-def _campaign_on(workers: int, campaign: Campaign, warm: Task) -> dict[str, Any]:
-    with open_client(ClusterSettings(workers=workers, dashboard=""), announce=False) as client:
+def _campaign_on(workers: int, campaign: Campaign, warm: Task, profile: bool) -> dict[str, Any]:
+    settings = ClusterSettings(workers=workers, dashboard="", profile=profile)
+    with open_client(settings, announce=False) as client:
         _warm(client, warm)
         t0 = time.perf_counter()
         rows = run_on_cluster(client, campaign)
@@ -84,6 +93,7 @@ def _campaign_on(workers: int, campaign: Campaign, warm: Task) -> dict[str, Any]
     plant_s = sum(r["plant_s"] for r in rows)
     return {
         "workers": workers,
+        "profiler": profile,
         "runs": len(rows),
         "wall_s": wall,
         "run_s_mean": per_run,
@@ -93,6 +103,11 @@ def _campaign_on(workers: int, campaign: Campaign, warm: Task) -> dict[str, Any]
         "x_real_time": plant_s / wall,
         "rows": rows,
     }
+
+
+def _median_row(rows: list[dict[str, Any]], key: str = "wall_s") -> dict[str, Any]:
+    """The row of the round with the median ``key`` (its other columns from that round)."""
+    return sorted(rows, key=lambda r: r[key])[len(rows) // 2]
 
 
 def _fast_run(task: Task, logs: Path | None) -> dict[str, Any]:
@@ -133,6 +148,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--cert-points", type=int, default=2_000_000, help="certificate grid points (default 2 M)"
     )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="rounds of the side-by-side runs; medians and the median of the rounds' ratios",
+    )
     ap.add_argument("--json", type=Path, help="write the results as JSON to this file")
     return ap
 
@@ -140,6 +161,7 @@ def _parser() -> argparse.ArgumentParser:
 #: the tables' columns: ``(key, header, format)``
 CAMPAIGN_COLUMNS = [
     ("workers", "workers", "d"),
+    ("profiler", "Dask profiler", ""),
     ("wall_s", "wall (s)", ".2f"),
     ("run_s_mean", "run (s, mean)", ".3f"),
     ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
@@ -182,22 +204,63 @@ def _campaign_rows(args: argparse.Namespace) -> dict[str, Any]:
             _fast_run(campaign.tasks()[0], None),
             _fast_run(campaign.tasks()[0], Path(tmp) / "logs"),
         ]
-    one = _campaign_on(1, campaign, warm)
-    two = _campaign_on(2, campaign, warm)
-    identical = _strip(one["rows"]) == _strip(two["rows"])
-    speedup = one["wall_s"] / two["wall_s"]
+    rounds = []
+    for _ in range(args.repeats):  # interleaved, so that the host's drift hits each alike
+        rounds.append([_campaign_on(w, campaign, warm, p) for w, p in CAMPAIGN_CASES])
+    one, two, two_profiled = (_median_row([r[i] for r in rounds]) for i in range(3))
+    identical = all(_strip(r[0]["rows"]) == _strip(x["rows"]) for r in rounds for x in r)
+    speedup = statistics.median(r[0]["wall_s"] / r[1]["wall_s"] for r in rounds)
+    speedup_profiled = statistics.median(r[0]["wall_s"] / r[2]["wall_s"] for r in rounds)
 
     print(
         f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, "
         f"{args.controller}, "
         f"estimator {args.estimator}, FMU plant\n"
     )
-    print(markdown_table([one, two], CAMPAIGN_COLUMNS))
-    print(f"\nspeed-up of 2 workers: {speedup:.2f}x (goal >= 1.8x); rows identical: {identical}")
+    print(markdown_table([one, two, two_profiled], CAMPAIGN_COLUMNS))
+    print(
+        f"\nspeed-up of 2 workers (median of {args.repeats} round(s)): {speedup:.2f}x "
+        f"(goal >= 1.8x); with Dask's profiler on: {speedup_profiled:.2f}x; "
+        f"rows identical: {identical}"
+    )
 
     print("\n## One fast S1 run in this process\n")
     print(markdown_table(fast, FAST_COLUMNS))
-    return {"one": one, "two": two, "fast": fast, "identical": identical, "speedup": speedup}
+    return {
+        "one": one,
+        "two": two,
+        "two_profiled": two_profiled,
+        "fast": fast,
+        "identical": identical,
+        "speedup": speedup,
+        "speedup_profiled": speedup_profiled,
+    }
+
+
+def _cert_row(path: str, res: Any) -> dict[str, Any]:
+    return {
+        "path": path,
+        "points": res.points,
+        "seconds": res.seconds,
+        "mpps": res.points_per_s / 1e6,
+        "result": {
+            k: v
+            for k, v in res.to_dict().items()
+            if k not in ("seconds", "points_per_s", "workers")
+        },
+    }
+
+
+def _cert_round(design: Any, grid: Grid) -> list[dict[str, Any]]:
+    """One round: the multiprocessing path, then Dask with tankd's worker configuration
+    (profiler off), then with Dask's default (profiler on)."""
+    rows = [_cert_row("multiprocessing, 2 processes", certify(design, grid, workers=2))]
+    for profile in (False, True):
+        settings = ClusterSettings(workers=2, dashboard="", profile=profile)
+        with open_client(settings, announce=False) as client:
+            res = certify(design, grid, client=client)
+        rows.append(_cert_row(f"Dask, 2 workers, profiler {'on' if profile else 'off'}", res))
+    return rows
 
 
 def _certificate_rows(args: argparse.Namespace) -> dict[str, Any]:
@@ -206,31 +269,11 @@ def _certificate_rows(args: argparse.Namespace) -> dict[str, Any]:
     design = get_design(params, setpoint_from_spec("H1=0.10", params), AdpSettings())
     k = max(1, round((args.cert_points / 1000) ** 0.5))
     grid = Grid((0.0,) * 3, (params.hmax,) * 3, (k, k, 1000))  # the paper's rows of 1000 points
-    mp_res = certify(design, grid, workers=2)
-    with open_client(ClusterSettings(workers=2, dashboard=""), announce=False) as client:
-        dask_res = certify(design, grid, client=client)
-    same = {
-        k: v for k, v in mp_res.to_dict().items() if k not in ("seconds", "points_per_s", "workers")
-    } == {
-        k: v
-        for k, v in dask_res.to_dict().items()
-        if k not in ("seconds", "points_per_s", "workers")
-    }
-    cert = [
-        {
-            "path": "multiprocessing, 2 processes",
-            "points": mp_res.points,
-            "seconds": mp_res.seconds,
-            "mpps": mp_res.points_per_s / 1e6,
-        },
-        {
-            "path": "Dask, 2 worker processes",
-            "points": dask_res.points,
-            "seconds": dask_res.seconds,
-            "mpps": dask_res.points_per_s / 1e6,
-        },
-    ]
-    ratio = dask_res.points_per_s / mp_res.points_per_s
+    rounds = [_cert_round(design, grid) for _ in range(args.repeats)]
+    same = all(x["result"] == r[0]["result"] for r in rounds for x in r)
+    cert = [_median_row([r[i] for r in rounds], "seconds") for i in range(3)]
+    ratio = statistics.median(r[1]["mpps"] / r[0]["mpps"] for r in rounds)
+    ratio_profiled = statistics.median(r[2]["mpps"] / r[0]["mpps"] for r in rounds)
     print(f"\n## Certificate of H1=0.10 on a {k}x{k}x1000 grid\n")
     print(
         markdown_table(
@@ -244,15 +287,23 @@ def _certificate_rows(args: argparse.Namespace) -> dict[str, Any]:
         )
     )
     print(
-        f"\nDask / multiprocessing: {100 * ratio:.1f} % (goal >= 95 %); results identical: {same}"
+        f"\nDask / multiprocessing (median of {args.repeats} round(s)): {100 * ratio:.1f} % "
+        f"(goal >= 95 %); with Dask's profiler on: {100 * ratio_profiled:.1f} %; "
+        f"results identical: {same}"
     )
-
-    return {"cert": cert, "ratio": ratio, "same": same, "dask_res": dask_res, "design": design}
+    return {
+        "cert": cert,
+        "ratio": ratio,
+        "ratio_profiled": ratio_profiled,
+        "same": same,
+        "per_worker_pps": cert[1]["mpps"] * 1e6 / 2.0,
+        "design": design,
+    }
 
 
 def _on_paper(args: argparse.Namespace, c: dict[str, Any], d: dict[str, Any]) -> dict[str, Any]:
     """The per-worker costs measured above, spread over :data:`PAPER_WORKERS` workers."""
-    one, speedup, dask_res, design = c["one"], c["speedup"], d["dask_res"], d["design"]
+    one, speedup, design = c["one"], c["speedup"], d["design"]
     scale = 250.0 / args.duration  # per 250 s S1 run
     # one worker's wall seconds per run, on this host as it is, and its CPU seconds (the
     # wall time on a core of its own)
@@ -261,7 +312,7 @@ def _on_paper(args: argparse.Namespace, c: dict[str, Any], d: dict[str, Any]) ->
     efficiency = speedup / 2.0
     campaign_s = PAPER_RUNS * run_cost / PAPER_WORKERS / efficiency
     campaign_cpu_s = PAPER_RUNS * run_cpu / PAPER_WORKERS
-    per_worker_pps = dask_res.points_per_s / 2.0
+    per_worker_pps = d["per_worker_pps"]
     design_s = float(design.meta.get("design_time_s", 0.0))
     # the 27 designs run side by side on 27 of the workers
     envelope_s = (
@@ -301,19 +352,21 @@ def main(argv: list[str] | None = None) -> int:
     c = _campaign_rows(args)
     d = _certificate_rows(args)
     paper = _on_paper(args, c, d)
-    one, two = c["one"], c["two"]
+    one, two, two_profiled = c["one"], c["two"], c["two_profiled"]
     if args.json:
-        for r in (one, two):
-            r.pop("rows")
+        for r in (one, two, two_profiled):
+            r.pop("rows", None)
         args.json.write_text(
             json.dumps(
                 {
-                    "campaign": [one, two],
+                    "campaign": [one, two, two_profiled],
                     "speedup": c["speedup"],
+                    "speedup_profiled": c["speedup_profiled"],
                     "identical": c["identical"],
                     "fast_run": c["fast"],
                     "certificate": d["cert"],
                     "dask_over_mp": d["ratio"],
+                    "dask_over_mp_profiled": d["ratio_profiled"],
                     "certificate_identical": d["same"],
                     "paper": paper,
                     "args": vars(args),

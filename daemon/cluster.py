@@ -11,6 +11,7 @@ Dask is imported only when a cluster is opened, so that the daemon starts withou
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import sys
@@ -22,7 +23,14 @@ from typing import Any
 
 from daemon.config import ConfigError, Section, check, setting
 
-__all__ = ["ClusterSettings", "ClusterUnreachable", "open_client", "Progress", "resolve"]
+__all__ = [
+    "ClusterSettings",
+    "ClusterUnreachable",
+    "open_client",
+    "Progress",
+    "resolve",
+    "worker_config",
+]
 
 
 @dataclass(frozen=True)
@@ -56,6 +64,11 @@ class ClusterSettings(Section):
     dashboard: str = setting(
         ":0", doc='the local cluster\'s dashboard: ":0" a free port, ":8787" Dask\'s usual, "" off'
     )
+    profile: bool = setting(
+        False,
+        doc="Dask's sampling profiler on the local cluster's workers (the dashboard's Profile "
+        "page); off, it leaves the workers' CPU to the runs",
+    )
 
     def validate(self) -> None:
         """A scheduler address names its port."""
@@ -86,12 +99,25 @@ def resolve(
         )
     if workers is not None:
         check(workers >= 1, "--workers", workers, "a number of worker processes >= 1")
-    return ClusterSettings(
+    return dataclasses.replace(
+        settings,
         scheduler=scheduler if scheduler is not None else ("" if workers else settings.scheduler),
         workers=workers if workers is not None else settings.workers,
-        timeout_s=settings.timeout_s,
-        dashboard=settings.dashboard,
     )
+
+
+def worker_config(settings: ClusterSettings) -> dict[str, Any]:
+    """The Dask configuration tankd gives the workers of its local cluster.
+
+    Dask's workers sample their computing thread's stack every 10 ms for the dashboard's
+    Profile page; that sampling thread and its bookkeeping take the interpreter and a share
+    of a core from the task beside it, which on a worker per core is a share of the
+    campaign's or the certificate's throughput (``bench/campaign.py`` measures it). The
+    workers of an existing cluster take the same from the environment of ``dask worker``
+    (``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``, as in
+    ``deploy/tankd-worker.service``).
+    """
+    return {"distributed.worker.profile.enabled": settings.profile}
 
 
 @contextmanager
@@ -103,6 +129,7 @@ def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[An
     Raises :class:`ClusterUnreachable` when the scheduler cannot be reached within
     ``settings.timeout_s``.
     """
+    import dask
     from distributed import Client, LocalCluster
 
     if settings.scheduler:
@@ -120,13 +147,14 @@ def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[An
         cluster = None
     else:
         n = settings.workers or os.cpu_count() or 1
-        cluster = LocalCluster(
-            n_workers=n,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=settings.dashboard or None,
-            silence_logs=logging.ERROR,
-        )
+        with dask.config.set(worker_config(settings)):  # the nannies hand it to their workers
+            cluster = LocalCluster(
+                n_workers=n,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=settings.dashboard or None,
+                silence_logs=logging.ERROR,
+            )
         client = Client(cluster, set_as_default=False)
     try:
         if announce:

@@ -99,6 +99,16 @@ def test_two_workers_give_the_sequential_rows(
     assert _strip(rows) == _strip(sequential)
 
 
+def test_the_local_workers_do_not_sample_their_tasks(
+    client: Any, campaign: Campaign, sequential: list[dict[str, Any]]
+) -> None:
+    """Dask's profiler is off on tankd's local cluster: a worker that ran a campaign's runs has
+    taken no stack sample (with Dask's default, it takes one every 10 ms of a task)."""
+    run_on_cluster(client, campaign)
+    counts = client.run(lambda dask_worker: dask_worker.profile_recent["count"])
+    assert len(counts) == 2 and set(counts.values()) == {0}
+
+
 def test_a_killed_worker_loses_nothing(
     client: Any, campaign: Campaign, sequential: list[dict[str, Any]]
 ) -> None:
