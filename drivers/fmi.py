@@ -151,6 +151,10 @@ class Fmi2:
         self._do_step_fn: Any = _held(dll, "fmi2DoStep") if "fmi2DoStep" in self._fn else None
         self._get_flag_fn = {k: _held(dll, f"fmi2Get{k}") for k in ("Integer", "Boolean")}
 
+    def address(self, function: str) -> int:
+        """The address of the FMU's C function ``function`` (for :mod:`drivers.fmi_shim`)."""
+        return int(ctypes.cast(self._fn[function], ctypes.c_void_p).value or 0)
+
     def _log(self, env: Any, name: bytes, status: int, category: bytes, message: bytes) -> None:
         self.messages.append(message.decode(errors="replace"))
 

@@ -42,6 +42,7 @@ from drivers.fmi import (
     Refs,
     Simulation,
 )
+from drivers.fmi_shim import CsCycle, CycleBuffers, Failed, FlagKind, load_cycle
 from drivers.fmu_faults import FaultClock, FaultSpec
 from drivers.fmu_mapping import VariableSettings, bind, choose_interface, read_description
 from drivers.plant_changes import ChangeProgress, ChangeSchedule, Phase, PlantChange, override_plant
@@ -120,6 +121,12 @@ class FmuSettings(Section):
         doc="which FMU variables are the plant's signals",
     )
     parameters: Mapping[str, Any] = setting(factory=dict, doc="the FMU's own parameters")
+    c_cycle: bool = setting(
+        True,
+        doc="a Co-Simulation cycle's FMI calls (input, step, levels, flag) in one C call "
+        "(drivers/fmi_cycle.c, compiled at the first open; without a C compiler: a warning and "
+        "the separate calls); false: the separate calls through ctypes",
+    )
 
     def validate(self) -> None:
         """A given FMU file must exist."""
@@ -137,6 +144,16 @@ _STATUS = {
     for pump in (False, True)
     for ovf in (False, True)
 }
+#: how each type of overflow flag is read (with the levels, or by a call of its own)
+_FLAG_KINDS = {
+    "Real": FlagKind.REAL,
+    "Boolean": FlagKind.BOOLEAN,
+    "Integer": FlagKind.INTEGER,
+    "Enumeration": FlagKind.INTEGER,
+}
+_CALLED = (FlagKind.BOOLEAN, FlagKind.INTEGER)
+#: fmi2Status values above this (discard, error, fatal, pending) are failures
+_WARNING = 1
 #: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
 _START_TOL = 1e-9
 #: the plant time tolerance of change times (as the schedule's)
@@ -180,6 +197,9 @@ class FmuDriver(Driver):
         self.schedule = ChangeSchedule(self.params, settings.changes, fmu_base=self._tunable_base())
         self._fmi: Fmi2 | None = None
         self._sim: Simulation | None = None
+        self._cs: CsCycle | None = None
+        #: raised by ``read``: not open, or the levels after the last step could not be read
+        self._pending: LinkLost | None = _not_open()
         self._unzipdir: str | None = None
         self._cycle = 0  # cycles attempted (the fault schedule's clock)
         self._steps = 0  # periods the plant advanced (the sample sequence)
@@ -246,6 +266,10 @@ class FmuDriver(Driver):
         self._prepare(fmi)
         try:
             sim.start(self._start_values())
+            self._val_u[0] = self._u_signal.to_fmu(0.0)
+            sim.set_input(self._u_refs, self._val_u)
+            self._refresh(fmi)
+            self._pending = None
             self._check_start()
         except FmiError as exc:
             self.close()
@@ -254,8 +278,7 @@ class FmuDriver(Driver):
             self.close()
             raise
         self._reset_run()
-        self._val_u[0] = self._u_signal.to_fmu(0.0)
-        sim.set_input(self._u_refs, self._val_u)
+        self._cs = self._c_cycle(fmi)
 
     def _prepare(self, fmi: Fmi2) -> None:
         """The value references, buffers and scaling of the cycle's calls, made once.
@@ -265,20 +288,23 @@ class FmuDriver(Driver):
         """
         b = self.binding
         flag = b.overflow
-        self._real_flag = flag is not None and flag.type == "Real"
+        kind = _flag_kind(flag)
         refs = [v.valueReference for v in b.levels]
-        if flag is not None and self._real_flag:
+        if flag is not None and kind is FlagKind.REAL:
             refs.append(flag.valueReference)
-        self._h_refs = Refs(refs)
-        self._h_buf = np.zeros(len(refs))
-        self._h_out = self._h_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
-        self._h_view = self._h_buf[:3]
-        self._scale = np.array([sig.scale for sig in b.level_signals])
-        self._offset = np.array([sig.offset for sig in b.level_signals])
-        self._unit = bool(np.all(self._scale == 1.0) and not np.any(self._offset))
-        self._flag = None if flag is None or self._real_flag else fmi.flag_reader(flag)
+        self._buf = buf = CycleBuffers(
+            in_ref=b.input.valueReference,
+            in_scale=b.input_signal.scale,
+            in_offset=b.input_signal.offset,
+            out_refs=Refs(refs),
+            scale=np.array([sig.scale for sig in b.level_signals]),
+            offset=np.array([sig.offset for sig in b.level_signals]),
+            flag_kind=kind,
+            flag_ref=0 if flag is None else flag.valueReference,
+        )
+        self._levels, self._raw3, self._overflow = buf.levels, buf.raw[:3], buf.flag
+        self._flag = fmi.flag_reader(flag) if flag is not None and kind in _CALLED else None
         self._u_signal = b.input_signal
-        self._u_unit = b.input_signal.scale == 1.0 and not b.input_signal.offset
         self._u_refs = Refs([b.input.valueReference])
         self._val_u = (ctypes.c_double * 1)()
         self._vr_param = {
@@ -334,9 +360,22 @@ class FmuDriver(Driver):
             },
         }
 
+    def _c_cycle(self, fmi: Fmi2) -> CsCycle | None:
+        """The one-call cycle of a Co-Simulation FMU, if ``c_cycle`` and the library builds."""
+        if self.interface is not Interface.CO_SIMULATION or not self.settings.c_cycle:
+            return None
+        fn = load_cycle()
+        return None if fn is None else CsCycle(fn, fmi, self._buf)
+
+    @property
+    def one_call(self) -> bool:
+        """Whether the cycle runs as one C call (:mod:`drivers.fmi_shim`), not separate calls."""
+        return self._cs is not None
+
     def close(self) -> None:
         """Terminate and free the FMU instance; safe to call twice."""
-        fmi, self._fmi, self._sim = self._fmi, None, None
+        fmi, self._fmi, self._sim, self._cs = self._fmi, None, None, None
+        self._pending = _not_open()
         if fmi is not None:
             fmi.free()
         if self._unzipdir:
@@ -345,26 +384,30 @@ class FmuDriver(Driver):
 
     # ---------------------------------------------------------------- cycle
 
-    def _true_levels(self) -> NDArray[np.float64]:
-        """The FMU's levels now in tankd's units (one ``fmi2GetReal``, a new array)."""
-        fmi = self._fmi
-        if fmi is None:
-            raise _not_open()
-        fmi.get_real(self._h_refs, self._h_out)
-        if self._unit:
-            return self._h_view.copy()
-        h = self._h_view * self._scale
-        h += self._offset
-        return h
+    def _refresh(self, fmi: Fmi2) -> None:
+        """Read the levels and the flag into the cycle's buffers by separate FMI calls (what the
+        one-call cycle does in C after its step)."""
+        b = self._buf
+        fmi.get_real(b.out_refs, b.raw_out)
+        if b.unit:
+            self._levels[:] = self._raw3
+        else:
+            np.multiply(self._raw3, b.scale, out=self._levels)
+            self._levels += b.offset
+        if self._flag is not None:
+            self._overflow[0] = self._flag()
+        else:
+            self._overflow[0] = b.flag_kind is FlagKind.REAL and bool(b.raw[3] != 0.0)
 
     def read(self) -> Reading:
-        """Levels at the current plant time, with noise and the injected sensor faults applied."""
-        h_true = self._true_levels()
-        if self._flag is not None:
-            overflow = self._flag()
-        else:
-            overflow = self._real_flag and bool(self._h_buf[3])
-        status = _STATUS[self._pump_on, overflow]
+        """Levels at the current plant time, with noise and the injected sensor faults applied.
+
+        The FMU was read right after its last step (or at open): here no FMI call is made.
+        """
+        if self._pending is not None:
+            raise self._pending
+        h_true = self._levels.copy()
+        status = _STATUS[self._pump_on, self._overflow[0]]  # the flag buffer holds 0 or 1
         h = h_true + self._noise.sample() if self._noisy else h_true.copy()
         reading = Reading(self._t, h, status, self._steps, h_true)
         if self._cycle >= self._faults.due:
@@ -410,9 +453,9 @@ class FmuDriver(Driver):
     # ---------------------------------------------------------------- cycle (continued)
 
     def _advance(self, u: float, pump_on: bool) -> None:
-        """Apply ``u`` volts for one period (after the faults and changes due, if any)."""
-        sim = self._sim
-        if sim is None:
+        """Apply ``u`` volts for one period (after the faults and changes due, if any), then read
+        the levels the next ``read`` returns."""
+        if self._fmi is None:
             raise _not_open()
         failing = self._cycle >= self._faults.due and self._faults.step_fails(self._cycle)
         if self._t + _EPS >= self._changes.due:
@@ -420,9 +463,12 @@ class FmuDriver(Driver):
         self._cycle += 1
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
-        self._val_u[0] = u if self._u_unit else self._u_signal.to_fmu(u)
-        sim.set_input(self._u_refs, self._val_u)
-        sim.step(self._t, self.period)
+        cs = self._cs
+        if cs is None:
+            self._step_separately(self._fmi, u)
+        else:
+            status = cs.call(cs.arg, u, self._t, self.period)
+            self._pending = None if status <= _WARNING else self._failed(cs, status)
         self._pump_on = pump_on
         self._steps += 1
         self._t = self._steps * self.period
@@ -435,10 +481,44 @@ class FmuDriver(Driver):
         """Pump off (0 V, below the dead zone) and advance the plant by one period."""
         self._advance(0.0, False)
 
+    def _failed(self, cs: CsCycle, status: int) -> FmiError:
+        """The one-call cycle's failure: raised now if the input or the step failed, else (the
+        plant advanced, its levels could not be read) kept for the next ``read``."""
+        error = cs.error(status)
+        if cs.failed in (Failed.SET_REAL, Failed.DO_STEP):
+            raise error
+        return error
+
+    def _step_separately(self, fmi: Fmi2, u: float) -> None:
+        """The cycle's FMI calls one by one (Model Exchange, or without the one-call cycle)."""
+        sim = self._sim
+        if sim is None:
+            raise _not_open()
+        self._val_u[0] = u if self._buf.in_unit else self._u_signal.to_fmu(u)
+        sim.set_input(self._u_refs, self._val_u)
+        sim.step(self._t, self.period)
+        try:
+            self._refresh(fmi)
+            self._pending = None
+        except FmiError as exc:  # the plant advanced: the next read reports it
+            self._pending = exc
+
     @property
     def levels(self) -> NDArray[np.float64]:
         """The true levels now (m), without noise or faults (for tests and diagnostics)."""
-        return self._true_levels()
+        if self._pending is not None:
+            raise self._pending
+        return self._levels.copy()
+
+
+def _flag_kind(flag: ScalarVariable | None) -> FlagKind:
+    """How the overflow flag is read: with the levels (Real) or by a call of its own."""
+    if flag is None:
+        return FlagKind.NONE
+    kind = _FLAG_KINDS.get(flag.type)
+    if kind is None:  # the default ``overflow`` of an FMU is taken unchecked by the mapping
+        raise ValueError(f"{flag.name} is of type {flag.type}: a flag is Boolean, Integer or Real")
+    return kind
 
 
 def _not_open() -> LinkLost:
