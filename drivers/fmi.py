@@ -152,7 +152,7 @@ class Fmi2:
         self._get_flag_fn = {k: _held(dll, f"fmi2Get{k}") for k in ("Integer", "Boolean")}
 
     def address(self, function: str) -> int:
-        """The address of the FMU's C function ``function`` (for :mod:`drivers.fmi_shim`)."""
+        """The address of the FMU's C function ``function`` (for :mod:`drivers.fmi_cycle`)."""
         return int(ctypes.cast(self._fn[function], ctypes.c_void_p).value or 0)
 
     def _log(self, env: Any, name: bytes, status: int, category: bytes, message: bytes) -> None:

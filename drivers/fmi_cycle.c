@@ -1,6 +1,6 @@
 /* One Co-Simulation cycle of an FMI 2.0 FMU in one call: set the input, step, read back.
  *
- * The FMU driver (drivers/fmu.py, through drivers/fmi_shim.py) fills one tankd_cycle at
+ * The FMU driver (drivers/fmu.py, through drivers/fmi_cycle.py) fills one tankd_cycle at
  * open with the FMU's own function pointers, its component, the value references and the
  * buffers, and then calls tankd_cs_cycle once per loop period instead of making three or
  * four ctypes calls: fmi2SetReal of the input, fmi2DoStep, fmi2GetReal of the levels (and

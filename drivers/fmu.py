@@ -42,7 +42,7 @@ from drivers.fmi import (
     Refs,
     Simulation,
 )
-from drivers.fmi_shim import CsCycle, CycleBuffers, Failed, FlagKind, load_cycle
+from drivers.fmi_cycle import CsCycle, CycleBuffers, FlagKind, flag_kind, load_cycle
 from drivers.fmu_faults import FaultClock, FaultSpec
 from drivers.fmu_mapping import VariableSettings, bind, choose_interface, read_description
 from drivers.plant_changes import ChangeProgress, ChangeSchedule, Phase, PlantChange, override_plant
@@ -144,14 +144,6 @@ _STATUS = {
     for pump in (False, True)
     for ovf in (False, True)
 }
-#: how each type of overflow flag is read (with the levels, or by a call of its own)
-_FLAG_KINDS = {
-    "Real": FlagKind.REAL,
-    "Boolean": FlagKind.BOOLEAN,
-    "Integer": FlagKind.INTEGER,
-    "Enumeration": FlagKind.INTEGER,
-}
-_CALLED = (FlagKind.BOOLEAN, FlagKind.INTEGER)
 #: fmi2Status values above this (discard, error, fatal, pending) are failures
 _WARNING = 1
 #: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
@@ -268,7 +260,7 @@ class FmuDriver(Driver):
             sim.start(self._start_values())
             self._val_u[0] = self._u_signal.to_fmu(0.0)
             sim.set_input(self._u_refs, self._val_u)
-            self._refresh(fmi)
+            self._buf.fetch(fmi)
             self._pending = None
             self._check_start()
         except FmiError as exc:
@@ -288,7 +280,7 @@ class FmuDriver(Driver):
         """
         b = self.binding
         flag = b.overflow
-        kind = _flag_kind(flag)
+        kind = flag_kind(flag)
         refs = [v.valueReference for v in b.levels]
         if flag is not None and kind is FlagKind.REAL:
             refs.append(flag.valueReference)
@@ -302,8 +294,8 @@ class FmuDriver(Driver):
             flag_kind=kind,
             flag_ref=0 if flag is None else flag.valueReference,
         )
-        self._levels, self._raw3, self._overflow = buf.levels, buf.raw[:3], buf.flag
-        self._flag = fmi.flag_reader(flag) if flag is not None and kind in _CALLED else None
+        buf.reader = fmi.flag_reader(flag) if flag is not None and kind.called else None
+        self._levels, self._overflow = buf.levels, buf.flag
         self._u_signal = b.input_signal
         self._u_refs = Refs([b.input.valueReference])
         self._val_u = (ctypes.c_double * 1)()
@@ -369,7 +361,7 @@ class FmuDriver(Driver):
 
     @property
     def one_call(self) -> bool:
-        """Whether the cycle runs as one C call (:mod:`drivers.fmi_shim`), not separate calls."""
+        """Whether the cycle runs as one C call (:mod:`drivers.fmi_cycle`), not separate calls."""
         return self._cs is not None
 
     def close(self) -> None:
@@ -383,21 +375,6 @@ class FmuDriver(Driver):
             self._unzipdir = None
 
     # ---------------------------------------------------------------- cycle
-
-    def _refresh(self, fmi: Fmi2) -> None:
-        """Read the levels and the flag into the cycle's buffers by separate FMI calls (what the
-        one-call cycle does in C after its step)."""
-        b = self._buf
-        fmi.get_real(b.out_refs, b.raw_out)
-        if b.unit:
-            self._levels[:] = self._raw3
-        else:
-            np.multiply(self._raw3, b.scale, out=self._levels)
-            self._levels += b.offset
-        if self._flag is not None:
-            self._overflow[0] = self._flag()
-        else:
-            self._overflow[0] = b.flag_kind is FlagKind.REAL and bool(b.raw[3] != 0.0)
 
     def read(self) -> Reading:
         """Levels at the current plant time, with noise and the injected sensor faults applied.
@@ -468,7 +445,7 @@ class FmuDriver(Driver):
             self._step_separately(self._fmi, u)
         else:
             status = cs.call(cs.arg, u, self._t, self.period)
-            self._pending = None if status <= _WARNING else self._failed(cs, status)
+            self._pending = None if status <= _WARNING else cs.failure(status)
         self._pump_on = pump_on
         self._steps += 1
         self._t = self._steps * self.period
@@ -481,14 +458,6 @@ class FmuDriver(Driver):
         """Pump off (0 V, below the dead zone) and advance the plant by one period."""
         self._advance(0.0, False)
 
-    def _failed(self, cs: CsCycle, status: int) -> FmiError:
-        """The one-call cycle's failure: raised now if the input or the step failed, else (the
-        plant advanced, its levels could not be read) kept for the next ``read``."""
-        error = cs.error(status)
-        if cs.failed in (Failed.SET_REAL, Failed.DO_STEP):
-            raise error
-        return error
-
     def _step_separately(self, fmi: Fmi2, u: float) -> None:
         """The cycle's FMI calls one by one (Model Exchange, or without the one-call cycle)."""
         sim = self._sim
@@ -498,7 +467,7 @@ class FmuDriver(Driver):
         sim.set_input(self._u_refs, self._val_u)
         sim.step(self._t, self.period)
         try:
-            self._refresh(fmi)
+            self._buf.fetch(fmi)
             self._pending = None
         except FmiError as exc:  # the plant advanced: the next read reports it
             self._pending = exc
@@ -509,16 +478,6 @@ class FmuDriver(Driver):
         if self._pending is not None:
             raise self._pending
         return self._levels.copy()
-
-
-def _flag_kind(flag: ScalarVariable | None) -> FlagKind:
-    """How the overflow flag is read: with the levels (Real) or by a call of its own."""
-    if flag is None:
-        return FlagKind.NONE
-    kind = _FLAG_KINDS.get(flag.type)
-    if kind is None:  # the default ``overflow`` of an FMU is taken unchecked by the mapping
-        raise ValueError(f"{flag.name} is of type {flag.type}: a flag is Boolean, Integer or Real")
-    return kind
 
 
 def _not_open() -> LinkLost:

@@ -24,12 +24,14 @@ import logging
 import os
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import fmpy
 import numpy as np
+from fmpy.model_description import ScalarVariable
 from numpy.typing import NDArray
 
 from drivers.fmi import Fmi2, FmiError, Refs
@@ -41,6 +43,7 @@ __all__ = [
     "CycleStruct",
     "Failed",
     "FlagKind",
+    "flag_kind",
     "load_cycle",
     "build_cycle",
 ]
@@ -156,6 +159,30 @@ class FlagKind(enum.IntEnum):
     INTEGER = 2  # one more call
     REAL = 3  # with the levels, the fourth value of the same call
 
+    @property
+    def called(self) -> bool:
+        """Whether the flag is read by a call of its own."""
+        return self in (FlagKind.BOOLEAN, FlagKind.INTEGER)
+
+
+#: the kind of each FMI type a flag may have
+_FLAG_KINDS = {
+    "Real": FlagKind.REAL,
+    "Boolean": FlagKind.BOOLEAN,
+    "Integer": FlagKind.INTEGER,
+    "Enumeration": FlagKind.INTEGER,
+}
+
+
+def flag_kind(flag: ScalarVariable | None) -> FlagKind:
+    """How the overflow flag ``flag`` is read (None: there is none)."""
+    if flag is None:
+        return FlagKind.NONE
+    kind = _FLAG_KINDS.get(flag.type)
+    if kind is None:  # an FMU's own ``overflow`` is taken without the mapping's type check
+        raise ValueError(f"{flag.name} is of type {flag.type}: a flag is Boolean, Integer or Real")
+    return kind
+
 
 @dataclass
 class CycleBuffers:
@@ -177,6 +204,8 @@ class CycleBuffers:
     flag_ref: int = 0
     levels: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     flag: Any = field(default_factory=lambda: (ctypes.c_int * 1)())
+    #: the Boolean or Integer flag's reader for :meth:`fetch` (``Fmi2.flag_reader``)
+    reader: Callable[[], bool] | None = None
     raw: NDArray[np.float64] = field(init=False)
     raw_out: Any = field(init=False)  # a C pointer to ``raw``
     unit: bool = field(init=False)
@@ -187,6 +216,21 @@ class CycleBuffers:
         self.raw_out = _doubles(self.raw)
         self.unit = bool(np.all(self.scale == 1.0) and not np.any(self.offset))
         self.in_unit = self.in_scale == 1.0 and not self.in_offset
+
+    def fetch(self, fmi: Fmi2) -> None:
+        """Read the levels and the flag by separate FMI calls (what ``tankd_cs_cycle`` does in
+        C after its step); a failed call raises :class:`~drivers.fmi.FmiError`."""
+        fmi.get_real(self.out_refs, self.raw_out)
+        raw3 = self.raw[:3]
+        if self.unit:
+            self.levels[:] = raw3
+        else:
+            np.multiply(raw3, self.scale, out=self.levels)
+            self.levels += self.offset
+        if self.reader is not None:
+            self.flag[0] = self.reader()
+        else:
+            self.flag[0] = self.flag_kind is FlagKind.REAL and bool(self.raw[3] != 0.0)
 
 
 def _doubles(a: NDArray[np.float64]) -> Any:
@@ -244,3 +288,12 @@ class CsCycle:
     def error(self, status: int) -> FmiError:
         """The exception for the failed call of the last cycle (``status`` its result)."""
         return self._fmi.error(_FUNCTION.get(self.failed, self._flag_function), status)
+
+    def failure(self, status: int) -> FmiError:
+        """A failed cycle (``status`` its result): raised at once if the input or the step
+        failed; else the plant advanced but its levels could not be read, and the error is
+        returned for the next ``read`` to raise."""
+        error = self.error(status)
+        if self.failed in (Failed.SET_REAL, Failed.DO_STEP):
+            raise error
+        return error
