@@ -17,9 +17,13 @@ Rows:
     model.step (3,)             ``daemon.model.step`` on one state, same Ts and sub-steps
     rig doStep (C)              TankRig's bare ``fmi2DoStep`` (its own RK4 in cm, the same
                                 number of steps)
-    driver, project CS          one ``FmuDriver`` cycle (read + write) on the project's FMU
+    driver, project CS          one ``FmuDriver`` cycle (read + write) on the project's FMU,
+                                its FMI calls in one C call (``drivers/fmi_cycle.c``)
+    ... separate calls          the same with ``c_cycle = false``: one ctypes call per FMI
+                                function (set the input, step, the levels, the flag)
     driver, rig CS              the same on TankRig through the mapping (cm, % duty, start
-                                parameters)
+                                parameters), in one C call
+    ... separate calls          the same, one ctypes call per FMI function
     driver, rig ME cvode        TankRig Model Exchange only, integrated by fmpy's CVode
                                 (rtol 1e-8)
     driver, rig ME euler        the same with fmpy's forward Euler, ``substeps`` steps per
@@ -27,7 +31,8 @@ Rows:
     ... cvode, input changed    the CVode cycles in which the input changed (CVode restarts)
     ... cvode, input held       the other CVode cycles
 
-The overhead of the driver is its cycle's median minus the bare doStep's median, per FMU.
+The overhead of the driver is its cycle's median minus the bare doStep's median, per FMU
+and per way of making the FMI calls (one C call, or separate ctypes calls).
 With ``--block B`` each kind runs B calls in a row before the next kind (still side by
 side at the scale of a few milliseconds), so that a call finds its code and data in the
 caches as a cycle of the loop does; ``--block 1`` interleaves every call, and every kind
@@ -58,6 +63,8 @@ from drivers.fmu import FmuDriver, make
 from plant_fmu.build import build_fmu, ensure_built, foreign_source
 
 H0 = (0.03, 0.05, 0.05)
+#: the rows of the driver making its FMI calls one by one (``c_cycle = false``)
+SEPARATE = {"project": "... project, separate calls", "rig": "... rig, separate calls"}
 
 
 def _cm(name: str) -> dict[str, Any]:
@@ -130,9 +137,12 @@ def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
         "variables": RIG,
         "parameters": {"max_step": ts / substeps},
     }
+    project = {"fmu": str(ensure_built())}
     tables: dict[str, dict[str, Any]] = {
-        "driver, project CS": {"fmu": str(ensure_built())},
+        "driver, project CS": project,
+        SEPARATE["project"]: {**project, "c_cycle": False},
         "driver, rig CS": rig_cs,
+        SEPARATE["rig"]: {**rig_cs, "c_cycle": False},
         "driver, rig ME cvode": {"fmu": str(rig_me), "variables": RIG},
         "driver, rig ME euler": {"fmu": str(rig_me), "variables": RIG, "me_solver": "euler"},
     }
@@ -142,6 +152,9 @@ def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
         d.period = ts
         d.open()
         out[name] = d
+    for name in ("driver, project CS", "driver, rig CS"):
+        if not out[name].one_call:
+            raise SystemExit(f"{name}: the one-call cycle did not build (see the warning above)")
     return out
 
 
@@ -240,14 +253,22 @@ def run(
 
 
 def _overhead(stats: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
-    """Per FMU: the bare doStep, the driver's cycle and their difference (medians, µs)."""
+    """Per FMU: the bare doStep, the driver's cycle (one C call, separate calls) and the
+    differences (medians, µs)."""
     out = {}
     for fmu, bare, cycle in (
         ("project", "fmu doStep (C)", "driver, project CS"),
         ("rig", "rig doStep (C)", "driver, rig CS"),
     ):
         b, c = stats[bare]["median_us"], stats[cycle]["median_us"]
-        out[fmu] = {"do_step_us": b, "cycle_us": c, "overhead_us": c - b}
+        sep = stats[SEPARATE[fmu]]["median_us"]
+        out[fmu] = {
+            "do_step_us": b,
+            "cycle_us": c,
+            "overhead_us": c - b,
+            "separate_cycle_us": sep,
+            "separate_overhead_us": sep - b,
+        }
     return out
 
 
@@ -326,10 +347,12 @@ def _print(
         med, p99 = s["median_us"], s["p99_us"]
         print(f"{name:<30} {med:>12.2f} {p99:>10.2f} {med / ref:>16.2f}")
     print()
-    print(f"{'FMU':<10} {'doStep (C) [us]':>16} {'driver cycle [us]':>18} {'overhead [us]':>14}")
+    print("driver cycle over the bare doStep (medians, us): one C call | separate calls")
+    print(f"{'FMU':<10} {'doStep':>8} {'cycle':>8} {'overhead':>9} | {'cycle':>8} {'overhead':>9}")
     for fmu, o in overhead.items():
         print(
-            f"{fmu:<10} {o['do_step_us']:>16.2f} {o['cycle_us']:>18.2f} {o['overhead_us']:>14.2f}"
+            f"{fmu:<10} {o['do_step_us']:>8.2f} {o['cycle_us']:>8.2f} {o['overhead_us']:>9.2f} | "
+            f"{o['separate_cycle_us']:>8.2f} {o['separate_overhead_us']:>9.2f}"
         )
 
 

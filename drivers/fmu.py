@@ -137,13 +137,10 @@ class FmuSettings(Section):
             )
 
 
-#: (pump on, overflow) -> status bits, precomputed: IntFlag arithmetic is slow on the hot path
-_STATUS = {
-    (pump, ovf): (Status.PUMP_ENABLED if pump else Status.NONE)
-    | (Status.OVERFLOW if ovf else Status.NONE)
-    for pump in (False, True)
-    for ovf in (False, True)
-}
+#: the status bits without and with overflow, pump off and on, precomputed: IntFlag arithmetic
+#: is slow on the hot path
+_PUMP_OFF = (Status.NONE, Status.OVERFLOW)
+_PUMP_ON = (Status.PUMP_ENABLED, Status.PUMP_ENABLED | Status.OVERFLOW)
 #: fmi2Status values above this (discard, error, fatal, pending) are failures
 _WARNING = 1
 #: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
@@ -196,7 +193,7 @@ class FmuDriver(Driver):
         self._cycle = 0  # cycles attempted (the fault schedule's clock)
         self._steps = 0  # periods the plant advanced (the sample sequence)
         self._t = 0.0
-        self._pump_on = False
+        self._status = _PUMP_OFF
 
     def _tunable_base(self) -> dict[str, float]:
         """Values at time 0 of the FMU parameters that changes name directly."""
@@ -312,7 +309,7 @@ class FmuDriver(Driver):
         self._cycle = 0
         self._steps = 0
         self._t = 0.0
-        self._pump_on = False
+        self._status = _PUMP_OFF
         self._changes = ChangeProgress(self.schedule)
 
     def _check_start(self) -> None:
@@ -384,7 +381,7 @@ class FmuDriver(Driver):
         if self._pending is not None:
             raise self._pending
         h_true = self._levels.copy()
-        status = _STATUS[self._pump_on, self._overflow[0]]  # the flag buffer holds 0 or 1
+        status = self._status[self._overflow[0]]  # the flag buffer holds 0 or 1
         h = h_true + self._noise.sample() if self._noisy else h_true.copy()
         reading = Reading(self._t, h, status, self._steps, h_true)
         if self._cycle >= self._faults.due:
@@ -429,9 +426,10 @@ class FmuDriver(Driver):
 
     # ---------------------------------------------------------------- cycle (continued)
 
-    def _advance(self, u: float, pump_on: bool) -> None:
+    def _advance(self, u: float, bits: tuple[Status, Status]) -> None:
         """Apply ``u`` volts for one period (after the faults and changes due, if any), then read
-        the levels the next ``read`` returns."""
+        the levels the next ``read`` returns (with the status ``bits``, without and with
+        overflow)."""
         if self._fmi is None:
             raise _not_open()
         failing = self._cycle >= self._faults.due and self._faults.step_fails(self._cycle)
@@ -446,17 +444,17 @@ class FmuDriver(Driver):
         else:
             status = cs.call(cs.arg, u, self._t, self.period)
             self._pending = None if status <= _WARNING else cs.failure(status)
-        self._pump_on = pump_on
+        self._status = bits
         self._steps += 1
         self._t = self._steps * self.period
 
     def write(self, u: float) -> None:
         """Apply ``u`` volts and advance the plant by one period."""
-        self._advance(float(u), True)
+        self._advance(float(u), _PUMP_ON)
 
     def stop(self) -> None:
         """Pump off (0 V, below the dead zone) and advance the plant by one period."""
-        self._advance(0.0, False)
+        self._advance(0.0, _PUMP_OFF)
 
     def _step_separately(self, fmi: Fmi2, u: float) -> None:
         """The cycle's FMI calls one by one (Model Exchange, or without the one-call cycle)."""
