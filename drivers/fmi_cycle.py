@@ -123,7 +123,10 @@ def build_cycle() -> Path:
         cmd = [*cc, *CFLAGS, "-I", str(_headers_dir()), "-o", str(staged), str(SOURCE)]
         result = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if result.returncode != 0:
-            raise BuildError(f"compiling {SOURCE.name} failed: {result.stderr.strip()}")
+            raise BuildError(
+                f"compiling {SOURCE.name} with {cc[0]} failed (exit status {result.returncode})"
+                f"{': ' if result.stderr.strip() else ''}{result.stderr.strip()}"
+            )
         os.replace(staged, lib)
     return lib
 
@@ -138,7 +141,11 @@ def _load(cc: str) -> Any:
         # lets the log's writer thread in, and the loop then waits for it)
         fn = ctypes.PyDLL(str(lib)).tankd_cs_cycle
     except (BuildError, OSError) as exc:
-        log.warning("the FMU cycle runs as separate FMI calls: %s", " ".join(str(exc).split()))
+        log.warning(
+            "the FMU cycle runs as separate FMI calls (slower; driver.fmu.c_cycle = false "
+            "chooses them without this warning): %s",
+            " ".join(str(exc).split()),
+        )
         return None
     fn.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_double]
     fn.restype = ctypes.c_int

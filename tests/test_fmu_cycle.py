@@ -1,14 +1,19 @@
-"""The FMU driver's cycle: it keeps the interpreter lock, and its faults are checked only when due.
+"""The FMU driver's cycle: one C call or separate calls, the same bits; it keeps the interpreter
+lock, and its faults are checked only when due.
 
 The cycle calls the FMI functions without releasing the interpreter lock and looks at the
 fault schedule only in the cycles its next due cycle says. The references here are a
-second thread that can only run when the cycle lets go of the lock, and the fault
-windows written out by hand against a faultless run of the same plant.
+second thread that can only run when the cycle lets go of the lock, the fault windows
+written out by hand against a faultless run of the same plant, and for the one-call
+cycle (``drivers/fmi_cycle.c``) the driver making the same FMI calls one by one
+(``c_cycle = false``): whole S1 runs of the daemon must log the same records.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import subprocess
 import sys
 import threading
 import time
@@ -17,9 +22,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hil import tankd
 
+from daemon.logread import read_log
 from daemon.model import PlantParams
 from drivers.base import LinkLost, SensorFault, Status
+from drivers.fmi import FmiError
 from drivers.fmu import FmuDriver, make
 from plant_fmu.build import build_fmu, foreign_source
 
@@ -96,9 +104,20 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return build_fmu(foreign_source(), tmp_path_factory.mktemp("rig"))
 
 
+def open_which(which: str, fmu_path: Path, rig: Path, **table: Any) -> FmuDriver:
+    """The project's FMU or TankRig through its mapping."""
+    if which == "project":
+        return open_driver(fmu_path, **table)
+    return open_driver(rig, variables=RIG, **table)
+
+
+@pytest.mark.parametrize("c_cycle", [True, False], ids=["one-call", "separate"])
 @pytest.mark.parametrize("which", ["project", "rig"])
-def test_the_cycle_keeps_the_interpreter_lock(fmu_path: Path, rig: Path, which: str) -> None:
-    drv = open_driver(fmu_path) if which == "project" else open_driver(rig, variables=RIG)
+def test_the_cycle_keeps_the_interpreter_lock(
+    fmu_path: Path, rig: Path, which: str, c_cycle: bool
+) -> None:
+    drv = open_which(which, fmu_path, rig, c_cycle=c_cycle)
+    assert drv.one_call is c_cycle
 
     def cycle(k: int) -> None:
         drv.read()
@@ -144,10 +163,11 @@ def _expected(k: int, truth: np.ndarray, latched: dict[int, float]) -> np.ndarra
     return h
 
 
-def test_faults_act_in_their_windows_and_nowhere_else(fmu_path: Path) -> None:
+@pytest.mark.parametrize("c_cycle", [True, False], ids=["one-call", "separate"])
+def test_faults_act_in_their_windows_and_nowhere_else(fmu_path: Path, c_cycle: bool) -> None:
     n = 200
-    faulty = open_driver(fmu_path, faults=FAULTS)
-    clean = open_driver(fmu_path)
+    faulty = open_driver(fmu_path, faults=FAULTS, c_cycle=c_cycle)
+    clean = open_driver(fmu_path, c_cycle=c_cycle)
     latched: dict[int, float] = {}
     steps = 0
     try:
@@ -176,10 +196,11 @@ def test_faults_act_in_their_windows_and_nowhere_else(fmu_path: Path) -> None:
     assert steps == n - 2
 
 
-def test_a_real_overflow_flag_comes_with_the_levels(fmu_path: Path) -> None:
+@pytest.mark.parametrize("c_cycle", [True, False], ids=["one-call", "separate"])
+def test_a_real_overflow_flag_comes_with_the_levels(fmu_path: Path, c_cycle: bool) -> None:
     """A Real output as the flag (here the pump's flow ``q``): true while non-zero."""
-    drv = open_driver(fmu_path, variables={"overflow": "q"})
-    ref = open_driver(fmu_path, variables={"overflow": ""})  # no flag: levels alone
+    drv = open_driver(fmu_path, variables={"overflow": "q"}, c_cycle=c_cycle)
+    ref = open_driver(fmu_path, variables={"overflow": ""}, c_cycle=c_cycle)  # levels alone
     try:
         for k in range(60):
             got, want = drv.read(), ref.read()
@@ -195,3 +216,115 @@ def test_a_real_overflow_flag_comes_with_the_levels(fmu_path: Path) -> None:
     finally:
         drv.close()
         ref.close()
+
+
+# ---------------------------------------------------------------- one C call or separate calls
+
+RIG_TOML = """
+[driver.fmu.variables]
+levels = [{name = "level_top", scale = 0.01}, {name = "level_mid", scale = 0.01},
+          {name = "level_bottom", scale = 0.01}]
+input = {name = "duty", scale = 0.01}
+overflow = "spilling"
+start_levels = [{name = "level_top_start", scale = 0.01}, {name = "level_mid_start", scale = 0.01},
+                {name = "level_bottom_start", scale = 0.01}]
+"""
+
+
+def _s1_steps(logs: Path) -> list[dict[str, Any]]:
+    """The step records of the one log in ``logs``, without their timings (``*_us``)."""
+    (path,) = sorted(logs.glob("*.mcap"))
+    return [{k: v for k, v in r.items() if not k.endswith("_us")} for r in read_log(path).steps]
+
+
+@pytest.mark.parametrize("which", ["project", "rig"])
+def test_one_c_call_and_separate_calls_run_s1_to_the_same_bits(
+    fmu_path: Path, rig: Path, tmp_path: Path, which: str
+) -> None:
+    """Two daemons run S1 in fast mode, one per way of calling the FMU: every record the same
+    (levels, inputs, controller and estimator), to the last bit."""
+    head = "[driver.fmu]\n" if which == "project" else f'[driver.fmu]\nfmu = "{rig}"\n'
+    mapping = "" if which == "project" else RIG_TOML
+    procs = {}
+    for c_cycle in ("true", "false"):
+        cfg = tmp_path / f"{c_cycle}.toml"
+        cfg.write_text(f"{head}c_cycle = {c_cycle}\n{mapping}")
+        procs[c_cycle] = subprocess.Popen(
+            tankd(
+                "run",
+                "--scenario",
+                "S1",
+                "--fast",
+                "--config",
+                str(cfg),
+                "--log-dir",
+                str(tmp_path / c_cycle),
+                "--socket",
+                str(tmp_path / f"{c_cycle}.sock"),
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+    for proc in procs.values():
+        _out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-3000:]
+        assert "separate FMI calls" not in err  # the one-call cycle was built and used
+    one, separate = _s1_steps(tmp_path / "true"), _s1_steps(tmp_path / "false")
+    assert len(one) == len(separate) > 20000
+    assert one == separate  # floats compared exactly: the same bits
+    assert one[-1]["h"] != one[0]["h"]
+
+
+@pytest.mark.parametrize("c_cycle", [True, False], ids=["one-call", "separate"])
+@pytest.mark.parametrize("which", ["project", "rig"])
+def test_a_step_the_fmu_refuses_is_a_typed_error_naming_fmi2dostep(
+    fmu_path: Path, rig: Path, which: str, c_cycle: bool
+) -> None:
+    """Both FMUs refuse a communication step of 0 s with status error and a message."""
+    drv = open_which(which, fmu_path, rig, c_cycle=c_cycle)
+    try:
+        for k in range(5):
+            drv.read()
+            drv.write(u_at(k))
+        before = drv.read()
+        drv.period = 0.0
+        with pytest.raises(FmiError) as info:
+            drv.write(0.8)
+        assert (info.value.function, info.value.status) == ("fmi2DoStep", 3)
+        assert "must be > 0" in str(info.value), info.value
+        after = drv.read()  # the plant did not advance
+        assert after.seq == before.seq == 5
+        np.testing.assert_array_equal(after.h_true, before.h_true)
+    finally:
+        drv.close()
+
+
+@pytest.mark.parametrize("cc", ["/nonexistent/cc", "false"], ids=["no-compiler", "failing"])
+def test_without_a_working_compiler_the_cycle_makes_separate_calls_after_one_warning(
+    fmu_path: Path,
+    rig: Path,
+    cc: str,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    one = open_driver(rig, variables=RIG)
+    assert one.one_call
+    monkeypatch.setenv("CC", cc)
+    with caplog.at_level(logging.WARNING, logger="drivers.fmi_cycle"):
+        fallback = open_driver(rig, variables=RIG)
+        again = open_driver(fmu_path)
+    warnings = [r.getMessage() for r in caplog.records if r.name == "drivers.fmi_cycle"]
+    assert len(warnings) == 1, warnings  # once per process and compiler
+    assert "separate FMI calls" in warnings[0] and "\n" not in warnings[0]
+    assert not fallback.one_call and not again.one_call
+    try:
+        for k in range(300):
+            a, b = one.read(), fallback.read()
+            np.testing.assert_array_equal(a.h, b.h)
+            assert a.status == b.status
+            one.write(u_at(k))
+            fallback.write(u_at(k))
+    finally:
+        for d in (one, fallback, again):
+            d.close()
