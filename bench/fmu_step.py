@@ -21,6 +21,9 @@ Rows:
                                 its FMI calls in one C call (``drivers/fmi_cycle.c``)
     ... separate calls          the same with ``c_cycle = false``: one ctypes call per FMI
                                 function (set the input, step, the levels, the flag)
+    ... its C call alone        ``tankd_cs_cycle`` of a driver of its own called directly:
+                                the FMU's four FMI functions and one ctypes call, none of
+                                the driver's Python
     driver, rig CS              the same on TankRig through the mapping (cm, % duty, start
                                 parameters), in one C call
     ... separate calls          the same, one ctypes call per FMI function
@@ -32,12 +35,17 @@ Rows:
     ... cvode, input held       the other CVode cycles
 
 The overhead of the driver is its cycle's median minus the bare doStep's median, per FMU
-and per way of making the FMI calls (one C call, or separate ctypes calls).
+and per way of making the FMI calls (one C call, or separate ctypes calls); the C call
+alone splits the first into the FMU's other three calls (with the ctypes call) and the
+driver's Python.
 With ``--block B`` each kind runs B calls in a row before the next kind (still side by
 side at the scale of a few milliseconds), so that a call finds its code and data in the
 caches as a cycle of the loop does; ``--block 1`` interleaves every call, and every kind
-then pays for the caches the others used. The driver rows hold each input for ``--hold``
-cycles (the controllers hold theirs for seconds; CVode restarts when the input changes).
+then pays for the caches the others used. The kinds run in a new random order each round
+(seeded), so that no kind always follows the same one: a kind after its own kin (the
+same driver code) would find it in the caches, one after ``model.step`` would not. The
+driver rows hold each input for ``--hold`` cycles (the controllers hold theirs for seconds;
+CVode restarts when the input changes).
 The foreign FMU is built with the project's machinery into a temporary folder.
 """
 
@@ -65,6 +73,8 @@ from plant_fmu.build import build_fmu, ensure_built, foreign_source
 H0 = (0.03, 0.05, 0.05)
 #: the rows of the driver making its FMI calls one by one (``c_cycle = false``)
 SEPARATE = {"project": "... project, separate calls", "rig": "... rig, separate calls"}
+#: the rows of the one-call cycle's C function called directly
+C_ALONE = {"project": "... project, its C call alone", "rig": "... rig, its C call alone"}
 
 
 def _cm(name: str) -> dict[str, Any]:
@@ -141,8 +151,10 @@ def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
     tables: dict[str, dict[str, Any]] = {
         "driver, project CS": project,
         SEPARATE["project"]: {**project, "c_cycle": False},
+        C_ALONE["project"]: project,
         "driver, rig CS": rig_cs,
         SEPARATE["rig"]: {**rig_cs, "c_cycle": False},
+        C_ALONE["rig"]: rig_cs,
         "driver, rig ME cvode": {"fmu": str(rig_me), "variables": RIG},
         "driver, rig ME euler": {"fmu": str(rig_me), "variables": RIG, "me_solver": "euler"},
     }
@@ -152,19 +164,21 @@ def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
         d.period = ts
         d.open()
         out[name] = d
-    for name in ("driver, project CS", "driver, rig CS"):
+    for name in ("driver, project CS", "driver, rig CS", *C_ALONE.values()):
         if not out[name].one_call:
             raise SystemExit(f"{name}: the one-call cycle did not build (see the warning above)")
     return out
 
 
-def _sample(k0: int, k1: int, hold: int, calls: dict[str, Any], times: dict[str, Any]) -> None:
-    """Time calls ``k0..k1-1`` of every kind, kind after kind (one block each)."""
+def _sample(
+    k0: int, k1: int, hold: int, calls: dict[str, Any], times: dict[str, Any], order: list[str]
+) -> None:
+    """Time calls ``k0..k1-1`` of every kind, kind after kind in ``order`` (one block each)."""
     clock = time.perf_counter_ns
     u = [0.8 + 0.05 * np.sin(k * 1e-3) for k in range(k0, k1)]
     held = [0.8 + 0.05 * np.sin((k // hold) * hold * 1e-3) for k in range(k0, k1)]
-    for name, call in calls.items():
-        out = times[name]
+    for name in order:
+        call, out = calls[name], times[name]
         for j in range(k1 - k0):
             t0 = clock()
             call(u[j], held[j])
@@ -210,8 +224,22 @@ def _calls(ts: float, substeps: int, folder: Path, drivers: dict[str, FmuDriver]
         "rig doStep (C)": rig_step,
     }
     for name, d in drivers.items():
-        calls[name] = _driver_cycle(d)
+        calls[name] = _c_call(d, ts) if name in C_ALONE.values() else _driver_cycle(d)
     return calls, (fmu, rig_fmu)
+
+
+def _c_call(d: FmuDriver, ts: float) -> Any:
+    """The driver's ``tankd_cs_cycle`` on its own (the driver is not used otherwise)."""
+    cs = d._cs
+    assert cs is not None  # checked in _drivers
+    state = {"t": 0.0}
+
+    def call(u: float, held: float) -> None:
+        if cs.call(cs.arg, held, state["t"], ts) > 1:
+            raise RuntimeError("tankd_cs_cycle failed")
+        state["t"] += ts
+
+    return call
 
 
 def _driver_cycle(d: FmuDriver) -> Any:
@@ -225,15 +253,17 @@ def _driver_cycle(d: FmuDriver) -> Any:
 def run(
     n: int, ts: float, substeps: int, hold: int = 50, block: int = 1
 ) -> dict[str, dict[str, float]]:
-    """Time ``n`` calls of each kind, interleaved in blocks of ``block`` calls of one kind;
-    median and p99 (µs) per kind."""
+    """Time ``n`` calls of each kind, interleaved in blocks of ``block`` calls of one kind, the
+    kinds in a new (seeded) random order each round; median and p99 (µs) per kind."""
     folder = Path(tempfile.mkdtemp(prefix="tankd-bench-fmu-"))
     drivers = _drivers(folder, ts, substeps)
     calls, fmus = _calls(ts, substeps, folder, drivers)
     times = {name: np.empty(n, dtype=np.int64) for name in calls}
+    rng = np.random.default_rng(0)
     try:
         for k in range(0, n, block):
-            _sample(k, min(n, k + block), hold, calls, times)
+            order = [str(name) for name in rng.permutation(list(calls))]
+            _sample(k, min(n, k + block), hold, calls, times, order)
     finally:
         for fmu in fmus:
             fmu.terminate()
@@ -262,10 +292,14 @@ def _overhead(stats: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]
     ):
         b, c = stats[bare]["median_us"], stats[cycle]["median_us"]
         sep = stats[SEPARATE[fmu]]["median_us"]
+        alone = stats[C_ALONE[fmu]]["median_us"]
         out[fmu] = {
             "do_step_us": b,
             "cycle_us": c,
             "overhead_us": c - b,
+            "c_call_alone_us": alone,
+            "c_call_over_do_step_us": alone - b,
+            "python_us": c - alone,
             "separate_cycle_us": sep,
             "separate_overhead_us": sep - b,
         }
@@ -347,12 +381,19 @@ def _print(
         med, p99 = s["median_us"], s["p99_us"]
         print(f"{name:<30} {med:>12.2f} {p99:>10.2f} {med / ref:>16.2f}")
     print()
-    print("driver cycle over the bare doStep (medians, us): one C call | separate calls")
-    print(f"{'FMU':<10} {'doStep':>8} {'cycle':>8} {'overhead':>9} | {'cycle':>8} {'overhead':>9}")
+    print(
+        "driver cycle over the bare doStep (medians, us): one C call (of which the C call alone "
+        "over doStep, and the driver's Python) | separate calls"
+    )
+    print(
+        f"{'FMU':<8} {'doStep':>7} {'cycle':>7} {'overhead':>9} {'C':>6} {'Python':>7} | "
+        f"{'cycle':>7} {'overhead':>9}"
+    )
     for fmu, o in overhead.items():
         print(
-            f"{fmu:<10} {o['do_step_us']:>8.2f} {o['cycle_us']:>8.2f} {o['overhead_us']:>9.2f} | "
-            f"{o['separate_cycle_us']:>8.2f} {o['separate_overhead_us']:>9.2f}"
+            f"{fmu:<8} {o['do_step_us']:>7.2f} {o['cycle_us']:>7.2f} {o['overhead_us']:>9.2f} "
+            f"{o['c_call_over_do_step_us']:>6.2f} {o['python_us']:>7.2f} | "
+            f"{o['separate_cycle_us']:>7.2f} {o['separate_overhead_us']:>9.2f}"
         )
 
 

@@ -264,6 +264,7 @@ class CsCycle:
     def __init__(self, fn: Any, fmi: Fmi2, buffers: CycleBuffers) -> None:
         self.call = fn
         self._fmi = fmi
+        self._buffers = buffers  # the struct points into them
         s = CycleStruct()
         for member, name in (
             ("set_real", "fmi2SetReal"),
