@@ -328,3 +328,36 @@ def test_without_a_working_compiler_the_cycle_makes_separate_calls_after_one_war
     finally:
         for d in (one, fallback, again):
             d.close()
+
+
+@pytest.mark.parametrize("c_cycle", [True, False], ids=["one-call", "separate"])
+@pytest.mark.parametrize("which", ["project", "rig"])
+def test_levels_the_fmu_cannot_give_after_a_step_fail_the_next_read(
+    fmu_path: Path, rig: Path, which: str, c_cycle: bool
+) -> None:
+    """The step succeeded, so ``write`` returns and the plant's clock advances; ``read`` then
+    raises the typed error naming fmi2GetReal, with the FMU's message. (The FMU is made to
+    fail by a value reference it does not know, put into the cycle's prepared references.)"""
+    drv = open_which(which, fmu_path, rig, c_cycle=c_cycle)
+    try:
+        drv.read()
+        drv.write(0.8)
+        refs = drv._buf.out_refs.vr
+        good, refs[2] = refs[2], 999
+        drv.write(0.8)
+        for _ in range(2):  # it stays failed: no stale levels
+            with pytest.raises(FmiError) as info:
+                drv.read()
+            assert (info.value.function, info.value.status) == ("fmi2GetReal", 3)
+            assert "999" in str(info.value), info.value
+        with pytest.raises(FmiError, match="fmi2GetReal"):
+            drv.levels  # noqa: B018 - the property's read is the test
+        refs[2] = good
+        if which == "rig":  # TankRig is in its error state now and refuses the next input
+            with pytest.raises(FmiError, match="fmi2SetReal"):
+                drv.write(0.8)
+        else:  # the project's FMU goes on
+            drv.write(0.8)
+            assert drv.read().seq == 3  # the failed cycle's step counted
+    finally:
+        drv.close()
