@@ -235,7 +235,7 @@ def _c_call(d: FmuDriver, ts: float) -> Any:
     state = {"t": 0.0}
 
     def call(u: float, held: float) -> None:
-        if cs.call(cs.arg, held, state["t"], ts) > 1:
+        if cs.call(cs.arg, held, state["t"], ts) != 0:
             raise RuntimeError("tankd_cs_cycle failed")
         state["t"] += ts
 

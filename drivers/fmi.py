@@ -8,7 +8,10 @@ take value references and buffers prepared once (:class:`Refs`) and call the C f
 without fmpy's argument conversion, and without releasing the interpreter lock: a call of
 a few microseconds that releases it lets another thread (the log's writer) take the lock
 for its own work, and the cycle then waits for it, once per FMI call. So a cycle costs
-the FMU's own work plus little more.
+the FMU's own work plus little more. (A Co-Simulation cycle makes its calls in one C call
+of :mod:`drivers.fmi_cycle`, on the addresses :meth:`Fmi2.address` gives, its failures
+raised through :meth:`Fmi2.error`; these calls remain for Model Exchange, for the first
+read at open and for ``c_cycle = false``.)
 
 Two ways to advance it by one period: :class:`CoSimulation` (the FMU's ``fmi2DoStep``)
 and :class:`ModelExchange`, which integrates an ME-only FMU with fmpy's own solvers

@@ -9,7 +9,8 @@
  * The mapping's conversions are done here as the Python side does them, operation for
  * operation (the input (u - offset) / scale, each level raw * scale + offset), so that both
  * paths give the same bits.  The first call that returns discard, error, fatal or pending
- * stops the cycle: its status is returned and `failed` names which call it was.
+ * stops the cycle: its status is returned and `failed` names which call it was.  A cycle
+ * whose calls all succeed (warnings included) returns 0 (fmi2OK).
  */
 #include <stddef.h>
 

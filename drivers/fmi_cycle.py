@@ -137,8 +137,9 @@ def _load(cc: str) -> Any:
     and warning per process and compiler)."""
     try:
         lib = build_cycle()
-        # PyDLL: the call keeps the interpreter lock (see drivers.fmi: a release per cycle
-        # lets the log's writer thread in, and the loop then waits for it)
+        # PyDLL: the call keeps the interpreter lock. A CDLL call releases and takes it back
+        # around the cycle, which costs a little more even alone and lets a waiting thread
+        # (the log's writer) in, the loop then waiting for it (see drivers.fmi)
         fn = ctypes.PyDLL(str(lib)).tankd_cs_cycle
     except (BuildError, OSError) as exc:
         log.warning(
@@ -195,8 +196,8 @@ def flag_kind(flag: ScalarVariable | None) -> FlagKind:
 class CycleBuffers:
     """The references, conversions and buffers of one FMU's cycle, made once at open.
 
-    Both ways of making the cycle use them: the shim (:class:`CsCycle`) and the driver's
-    separate calls. ``raw`` takes what ``fmi2GetReal`` of ``out_refs`` gives (the levels,
+    Both ways of making the cycle use them: the one C call (:class:`CsCycle`) and the
+    driver's separate calls. ``raw`` takes what ``fmi2GetReal`` of ``out_refs`` gives (the levels,
     then a Real flag); ``levels`` the levels in tankd's units, ``raw * scale + offset``
     (``raw`` itself where ``unit``); ``flag[0]`` is 1 while the overflow flag is true.
     """
@@ -258,7 +259,7 @@ class CsCycle:
 
     ``call(arg, u, t, h)`` makes the cycle (``arg`` is the struct's address) and returns the
     status; :meth:`error` turns a failed one into the :class:`~drivers.fmi.FmiError` naming
-    the call. The buffers belong to the caller and must outlive this object.
+    the call. The struct points into ``buffers``: this object keeps them alive.
     """
 
     def __init__(self, fn: Any, fmi: Fmi2, buffers: CycleBuffers) -> None:

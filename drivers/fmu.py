@@ -11,7 +11,10 @@ with ``[driver.fmu.plant]`` over it) are set as FMU parameters by name where the
 them (the project's has them all), so the FMU runs exactly that plant; changes go
 through the FMU's tunable parameters at the start of the cycle they are due in, and each
 is reported as a ``plant_change`` event on :attr:`drivers.base.Driver.event_sink` (see
-:mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`.
+:mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`, but for a
+Co-Simulation FMU's cycle: its four calls are one C call (:mod:`drivers.fmi_cycle`,
+``c_cycle``), whose failure is the same :class:`~drivers.fmi.FmiError`. The levels are read
+right after each step, so ``read`` makes no FMI call.
 """
 
 from __future__ import annotations
@@ -141,8 +144,6 @@ class FmuSettings(Section):
 #: is slow on the hot path
 _PUMP_OFF = (Status.NONE, Status.OVERFLOW)
 _PUMP_ON = (Status.PUMP_ENABLED, Status.PUMP_ENABLED | Status.OVERFLOW)
-#: fmi2Status values above this (discard, error, fatal, pending) are failures
-_WARNING = 1
 #: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
 _START_TOL = 1e-9
 #: the plant time tolerance of change times (as the schedule's)
@@ -442,8 +443,8 @@ class FmuDriver(Driver):
         if cs is None:
             self._step_separately(self._fmi, u)
         else:
-            status = cs.call(cs.arg, u, self._t, self.period)
-            self._pending = None if status <= _WARNING else cs.failure(status)
+            status = cs.call(cs.arg, u, self._t, self.period)  # 0: every call succeeded
+            self._pending = cs.failure(status) if status else None
         self._status = bits
         self._steps += 1
         self._t = self._steps * self.period
