@@ -11,7 +11,10 @@ with ``[driver.fmu.plant]`` over it) are set as FMU parameters by name where the
 them (the project's has them all), so the FMU runs exactly that plant; changes go
 through the FMU's tunable parameters at the start of the cycle they are due in, and each
 is reported as a ``plant_change`` event on :attr:`drivers.base.Driver.event_sink` (see
-:mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`.
+:mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`, but for a
+Co-Simulation FMU's cycle: its four calls are one C call (:mod:`drivers.fmi_cycle`,
+``c_cycle``), whose failure is the same :class:`~drivers.fmi.FmiError`. The levels are read
+right after each step, so ``read`` makes no FMI call.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from drivers.fmi import (
     Refs,
     Simulation,
 )
+from drivers.fmi_cycle import CsCycle, CycleBuffers, FlagKind, flag_kind, load_cycle
 from drivers.fmu_faults import FaultClock, FaultSpec
 from drivers.fmu_mapping import VariableSettings, bind, choose_interface, read_description
 from drivers.plant_changes import ChangeProgress, ChangeSchedule, Phase, PlantChange, override_plant
@@ -120,6 +124,12 @@ class FmuSettings(Section):
         doc="which FMU variables are the plant's signals",
     )
     parameters: Mapping[str, Any] = setting(factory=dict, doc="the FMU's own parameters")
+    c_cycle: bool = setting(
+        True,
+        doc="a Co-Simulation cycle's FMI calls (input, step, levels, flag) in one C call "
+        "(drivers/fmi_cycle.c, compiled at the first open; without a C compiler: a warning and "
+        "the separate calls); false: the separate calls through ctypes",
+    )
 
     def validate(self) -> None:
         """A given FMU file must exist."""
@@ -130,13 +140,10 @@ class FmuSettings(Section):
             )
 
 
-#: (pump on, overflow) -> status bits, precomputed: IntFlag arithmetic is slow on the hot path
-_STATUS = {
-    (pump, ovf): (Status.PUMP_ENABLED if pump else Status.NONE)
-    | (Status.OVERFLOW if ovf else Status.NONE)
-    for pump in (False, True)
-    for ovf in (False, True)
-}
+#: the status bits without and with overflow, pump off and on, precomputed: IntFlag arithmetic
+#: is slow on the hot path
+_PUMP_OFF = (Status.NONE, Status.OVERFLOW)
+_PUMP_ON = (Status.PUMP_ENABLED, Status.PUMP_ENABLED | Status.OVERFLOW)
 #: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
 _START_TOL = 1e-9
 #: the plant time tolerance of change times (as the schedule's)
@@ -180,11 +187,14 @@ class FmuDriver(Driver):
         self.schedule = ChangeSchedule(self.params, settings.changes, fmu_base=self._tunable_base())
         self._fmi: Fmi2 | None = None
         self._sim: Simulation | None = None
+        self._cs: CsCycle | None = None
+        #: raised by ``read``: not open, or the levels after the last step could not be read
+        self._pending: LinkLost | None = _not_open()
         self._unzipdir: str | None = None
         self._cycle = 0  # cycles attempted (the fault schedule's clock)
         self._steps = 0  # periods the plant advanced (the sample sequence)
         self._t = 0.0
-        self._pump_on = False
+        self._status = _PUMP_OFF
 
     def _tunable_base(self) -> dict[str, float]:
         """Values at time 0 of the FMU parameters that changes name directly."""
@@ -246,6 +256,10 @@ class FmuDriver(Driver):
         self._prepare(fmi)
         try:
             sim.start(self._start_values())
+            self._val_u[0] = self._u_signal.to_fmu(0.0)
+            sim.set_input(self._u_refs, self._val_u)
+            self._buf.fetch(fmi)
+            self._pending = None
             self._check_start()
         except FmiError as exc:
             self.close()
@@ -254,8 +268,7 @@ class FmuDriver(Driver):
             self.close()
             raise
         self._reset_run()
-        self._val_u[0] = self._u_signal.to_fmu(0.0)
-        sim.set_input(self._u_refs, self._val_u)
+        self._cs = self._c_cycle(fmi)
 
     def _prepare(self, fmi: Fmi2) -> None:
         """The value references, buffers and scaling of the cycle's calls, made once.
@@ -265,20 +278,23 @@ class FmuDriver(Driver):
         """
         b = self.binding
         flag = b.overflow
-        self._real_flag = flag is not None and flag.type == "Real"
+        kind = flag_kind(flag)
         refs = [v.valueReference for v in b.levels]
-        if flag is not None and self._real_flag:
+        if flag is not None and kind is FlagKind.REAL:
             refs.append(flag.valueReference)
-        self._h_refs = Refs(refs)
-        self._h_buf = np.zeros(len(refs))
-        self._h_out = self._h_buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
-        self._h_view = self._h_buf[:3]
-        self._scale = np.array([sig.scale for sig in b.level_signals])
-        self._offset = np.array([sig.offset for sig in b.level_signals])
-        self._unit = bool(np.all(self._scale == 1.0) and not np.any(self._offset))
-        self._flag = None if flag is None or self._real_flag else fmi.flag_reader(flag)
+        self._buf = buf = CycleBuffers(
+            in_ref=b.input.valueReference,
+            in_scale=b.input_signal.scale,
+            in_offset=b.input_signal.offset,
+            out_refs=Refs(refs),
+            scale=np.array([sig.scale for sig in b.level_signals]),
+            offset=np.array([sig.offset for sig in b.level_signals]),
+            flag_kind=kind,
+            flag_ref=0 if flag is None else flag.valueReference,
+        )
+        buf.reader = fmi.flag_reader(flag) if flag is not None and kind.called else None
+        self._levels, self._overflow = buf.levels, buf.flag
         self._u_signal = b.input_signal
-        self._u_unit = b.input_signal.scale == 1.0 and not b.input_signal.offset
         self._u_refs = Refs([b.input.valueReference])
         self._val_u = (ctypes.c_double * 1)()
         self._vr_param = {
@@ -294,7 +310,7 @@ class FmuDriver(Driver):
         self._cycle = 0
         self._steps = 0
         self._t = 0.0
-        self._pump_on = False
+        self._status = _PUMP_OFF
         self._changes = ChangeProgress(self.schedule)
 
     def _check_start(self) -> None:
@@ -334,9 +350,22 @@ class FmuDriver(Driver):
             },
         }
 
+    def _c_cycle(self, fmi: Fmi2) -> CsCycle | None:
+        """The one-call cycle of a Co-Simulation FMU, if ``c_cycle`` and the library builds."""
+        if self.interface is not Interface.CO_SIMULATION or not self.settings.c_cycle:
+            return None
+        fn = load_cycle()
+        return None if fn is None else CsCycle(fn, fmi, self._buf)
+
+    @property
+    def one_call(self) -> bool:
+        """Whether the cycle runs as one C call (:mod:`drivers.fmi_cycle`), not separate calls."""
+        return self._cs is not None
+
     def close(self) -> None:
         """Terminate and free the FMU instance; safe to call twice."""
-        fmi, self._fmi, self._sim = self._fmi, None, None
+        fmi, self._fmi, self._sim, self._cs = self._fmi, None, None, None
+        self._pending = _not_open()
         if fmi is not None:
             fmi.free()
         if self._unzipdir:
@@ -345,26 +374,15 @@ class FmuDriver(Driver):
 
     # ---------------------------------------------------------------- cycle
 
-    def _true_levels(self) -> NDArray[np.float64]:
-        """The FMU's levels now in tankd's units (one ``fmi2GetReal``, a new array)."""
-        fmi = self._fmi
-        if fmi is None:
-            raise _not_open()
-        fmi.get_real(self._h_refs, self._h_out)
-        if self._unit:
-            return self._h_view.copy()
-        h = self._h_view * self._scale
-        h += self._offset
-        return h
-
     def read(self) -> Reading:
-        """Levels at the current plant time, with noise and the injected sensor faults applied."""
-        h_true = self._true_levels()
-        if self._flag is not None:
-            overflow = self._flag()
-        else:
-            overflow = self._real_flag and bool(self._h_buf[3])
-        status = _STATUS[self._pump_on, overflow]
+        """Levels at the current plant time, with noise and the injected sensor faults applied.
+
+        The FMU was read right after its last step (or at open): here no FMI call is made.
+        """
+        if self._pending is not None:
+            raise self._pending
+        h_true = self._levels.copy()
+        status = self._status[self._overflow[0]]  # the flag buffer holds 0 or 1
         h = h_true + self._noise.sample() if self._noisy else h_true.copy()
         reading = Reading(self._t, h, status, self._steps, h_true)
         if self._cycle >= self._faults.due:
@@ -409,10 +427,11 @@ class FmuDriver(Driver):
 
     # ---------------------------------------------------------------- cycle (continued)
 
-    def _advance(self, u: float, pump_on: bool) -> None:
-        """Apply ``u`` volts for one period (after the faults and changes due, if any)."""
-        sim = self._sim
-        if sim is None:
+    def _advance(self, u: float, bits: tuple[Status, Status]) -> None:
+        """Apply ``u`` volts for one period (after the faults and changes due, if any), then read
+        the levels the next ``read`` returns (with the status ``bits``, without and with
+        overflow)."""
+        if self._fmi is None:
             raise _not_open()
         failing = self._cycle >= self._faults.due and self._faults.step_fails(self._cycle)
         if self._t + _EPS >= self._changes.due:
@@ -420,25 +439,44 @@ class FmuDriver(Driver):
         self._cycle += 1
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
-        self._val_u[0] = u if self._u_unit else self._u_signal.to_fmu(u)
-        sim.set_input(self._u_refs, self._val_u)
-        sim.step(self._t, self.period)
-        self._pump_on = pump_on
+        cs = self._cs
+        if cs is None:
+            self._step_separately(self._fmi, u)
+        else:
+            status = cs.call(cs.arg, u, self._t, self.period)  # 0: every call succeeded
+            self._pending = cs.failure(status) if status else None
+        self._status = bits
         self._steps += 1
         self._t = self._steps * self.period
 
     def write(self, u: float) -> None:
         """Apply ``u`` volts and advance the plant by one period."""
-        self._advance(float(u), True)
+        self._advance(float(u), _PUMP_ON)
 
     def stop(self) -> None:
         """Pump off (0 V, below the dead zone) and advance the plant by one period."""
-        self._advance(0.0, False)
+        self._advance(0.0, _PUMP_OFF)
+
+    def _step_separately(self, fmi: Fmi2, u: float) -> None:
+        """The cycle's FMI calls one by one (Model Exchange, or without the one-call cycle)."""
+        sim = self._sim
+        if sim is None:
+            raise _not_open()
+        self._val_u[0] = u if self._buf.in_unit else self._u_signal.to_fmu(u)
+        sim.set_input(self._u_refs, self._val_u)
+        sim.step(self._t, self.period)
+        try:
+            self._buf.fetch(fmi)
+            self._pending = None
+        except FmiError as exc:  # the plant advanced: the next read reports it
+            self._pending = exc
 
     @property
     def levels(self) -> NDArray[np.float64]:
         """The true levels now (m), without noise or faults (for tests and diagnostics)."""
-        return self._true_levels()
+        if self._pending is not None:
+            raise self._pending
+        return self._levels.copy()
 
 
 def _not_open() -> LinkLost:
