@@ -24,7 +24,7 @@ import enum
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,9 +52,9 @@ class Status(enum.IntFlag):
     SENSOR_FAULT = 8
 
 
-@dataclass(frozen=True)
-class Reading:
-    """One measurement.
+class Reading(NamedTuple):
+    """One measurement (immutable; a named tuple, which a driver builds each cycle several
+    times faster than a frozen dataclass).
 
     Attributes:
         t: time of the sample (s): plant time for simulations, monotonic time for hardware.
