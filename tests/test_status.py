@@ -59,13 +59,18 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
     settings = load_section(LoopSettings, {"fast": True}, "loop")
     drv = fmu_driver(fmu_path, settings.period, noise_std=0.001)
     sink = Sink()
+
+    def record(rec: dict[str, Any]) -> bool:
+        time.sleep(0)  # and once a step at least, so that the reader runs whatever the host
+        return sink.record(rec)
+
     cl = ControlLoop(
         drv,
         FixedVoltage(0.7),
         P,
         settings,
         [(0.0, REF), (5.0, setpoint_from_spec("H1=0.12", P))],
-        sink.record,
+        record,
         sink.event,
         duration=10.0,
     )
