@@ -168,9 +168,7 @@ class FmuDriver(Driver):
         #: the simulated plant at time 0 (``[plant]`` with ``[driver.fmu.plant]`` over it)
         self.params = override_plant(params, settings.plant, "driver.fmu.plant")
         if settings.fmu is None:
-            from plant_fmu.build import ensure_built
-
-            self.path = ensure_built()
+            self.path = _project_fmu()
         else:
             self.path = settings.fmu
         self.md = read_description(self.path)
@@ -477,6 +475,21 @@ class FmuDriver(Driver):
         if self._pending is not None:
             raise self._pending
         return self._levels.copy()
+
+
+def _project_fmu() -> Path:
+    """The project's FMU, built from its C sources when missing or stale; a build that fails
+    is an error naming ``driver.fmu.fmu`` and the fix (a configuration error: exit 2)."""
+    from plant_fmu.build import BuildError, ensure_built
+
+    try:
+        return ensure_built()
+    except BuildError as exc:
+        raise ConfigError(
+            f"driver.fmu.fmu is not set, so tankd builds its own FMU, and that failed: {exc}\n"
+            "Install a C compiler (gcc or cc; $CC names another), or set driver.fmu.fmu to an "
+            "FMU built elsewhere"
+        ) from None
 
 
 def _not_open() -> LinkLost:

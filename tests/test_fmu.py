@@ -611,3 +611,21 @@ def test_concurrent_builds_from_the_command_line_are_safe(tmp_path: Path) -> Non
         "ThreeTank.fmu",
         "ThreeTank.fmu.key",
     ]
+
+
+def test_a_project_fmu_that_cannot_be_built_is_a_clear_error(tmp_path: Path) -> None:
+    """No working C compiler and no FMU built yet: exit 2 naming driver.fmu.fmu and the fix,
+    no traceback, and no log started."""
+    env = {**os.environ, "CC": "false", "TANKD_FMU_DIR": str(tmp_path / "fmu")}
+    proc = subprocess.run(
+        [sys.executable, "-m", "daemon", "run", "--plant", "fmu", "--fast", "--duration", "1"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "driver.fmu.fmu" in proc.stderr and "Install a C compiler" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "logs").exists()
