@@ -106,18 +106,36 @@ def resolve(
     )
 
 
+#: glibc's thresholds for the workers (bytes): a worker keeps the heap it grew to, instead of
+#: handing each freed temporary back to the kernel and faulting it in again on the next task
+MALLOC_KEEP = 1 << 28
+
+
 def worker_config(settings: ClusterSettings) -> dict[str, Any]:
     """The Dask configuration tankd gives the workers of its local cluster.
 
-    Dask's workers sample their computing thread's stack every 10 ms for the dashboard's
-    Profile page; that sampling thread and its bookkeeping take the interpreter and a share
-    of a core from the task beside it, which on a worker per core is a share of the
-    campaign's or the certificate's throughput (``bench/campaign.py`` measures it). The
-    workers of an existing cluster take the same from the environment of ``dask worker``
-    (``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``, as in
-    ``deploy/tankd-worker.service``).
+    - Dask's workers sample their computing thread's stack every 10 ms for the dashboard's
+      Profile page: off unless ``[cluster] profile``.
+    - Dask starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536``, so that glibc returns
+      freed memory to the kernel at once. A certificate chunk or a run allocates and frees
+      tens of MB of numpy temporaries, so every task faulted them in again, page by page,
+      in kernel time (``bench/campaign.py`` measures the difference). tankd's workers keep
+      their heap (:data:`MALLOC_KEEP` for both thresholds) and Dask's limits of one thread
+      for the numerical libraries.
+
+    The workers of an existing cluster take the same from ``deploy/dask/tankd-worker.yaml``
+    (``DASK_CONFIG``, as ``deploy/tankd-worker.service`` sets it).
     """
-    return {"distributed.worker.profile.enabled": settings.profile}
+    return {
+        "distributed.worker.profile.enabled": settings.profile,
+        "distributed.nanny.pre-spawn-environ": {
+            "MALLOC_TRIM_THRESHOLD_": MALLOC_KEEP,
+            "MALLOC_MMAP_THRESHOLD_": MALLOC_KEEP,
+            "OMP_NUM_THREADS": 1,
+            "MKL_NUM_THREADS": 1,
+            "OPENBLAS_NUM_THREADS": 1,
+        },
+    }
 
 
 @contextmanager

@@ -109,6 +109,31 @@ def test_the_local_workers_do_not_sample_their_tasks(
     assert len(counts) == 2 and set(counts.values()) == {0}
 
 
+def test_the_worker_machines_config_is_the_local_clusters() -> None:
+    """deploy/dask/tankd-worker.yaml gives a `dask worker` what tankd's local cluster gives its
+    workers."""
+    from dask.config import collect
+
+    from daemon.cluster import worker_config
+
+    root = Path(__file__).resolve().parents[1]
+    config = collect([str(root / "deploy" / "dask")], env={})
+    for key, value in worker_config(ClusterSettings()).items():
+        node: Any = config
+        for part in key.split("."):
+            node = node[part]
+        assert node == value, key
+    unit = (root / "deploy" / "tankd-worker.service").read_text()
+    assert "Environment=DASK_CONFIG=/opt/tankd/deploy/dask" in unit
+
+
+def test_the_local_workers_keep_their_heap(client: Any) -> None:
+    """glibc in tankd's workers keeps freed memory (Dask's default returns it at 64 kB)."""
+    env = client.run(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_",)})
+    assert len(env) == 2
+    assert {v["MALLOC_TRIM_THRESHOLD_"] for v in env.values()} == {str(1 << 28)}
+
+
 def test_a_killed_worker_loses_nothing(
     client: Any, campaign: Campaign, sequential: list[dict[str, Any]]
 ) -> None:
