@@ -22,6 +22,12 @@ other thread, no driver and no controller (the floor the host gives a sleeping t
     python bench/loop_timing.py                       # 60 s per run at 100 Hz and 1 kHz
     python bench/loop_timing.py --seconds 10 --json timing.json
     python bench/loop_timing.py --rates 100 --seconds 30 --priority 10 --tail --split
+    python bench/loop_timing.py --rates 100 --ticks thread --spins adaptive --priority 10 \
+        --seconds 15 --warm on off --repeats 3 --fast-repeats 1   # loop.warm on and off
+
+``--warm on off`` runs the thread tick with the rehearsal of the compute before each
+deadline (``loop.warm``) and without, alternating within each of ``--repeats`` rounds, and
+prints the medians per setting side by side: compute, read and write times, lateness, CPU.
 
 ``--split`` times each wake-up in two parts with a small C helper (built with the plant's
 compiler): the kernel's (from the time asked to the return of ``clock_nanosleep``, stamped
@@ -74,6 +80,7 @@ import daemon.loop as daemon_loop
 from daemon.loop import AbsoluteSleeper, LoopSettings
 from daemon.metrics import Histogram
 from daemon.recorder import Recorder
+from daemon.rtsleep import Rehearsal
 from daemon.service import Service, build
 from daemon.settings import load_settings
 
@@ -158,8 +165,9 @@ def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
         kernel = Histogram()
         lock = Histogram()
 
-        def sleep_until(self, deadline_ns: int) -> None:
-            target = deadline_ns - self.spin_ns
+        def sleep_until(self, deadline_ns: int, rehearsal: Rehearsal | None = None) -> None:
+            lead = 0 if rehearsal is None else rehearsal.budget_ns + (self.target_ns or 0)
+            target = deadline_ns - self.spin_ns - lead
             if target > time.monotonic_ns():
                 woke = fn(target)  # the GIL is released during the call and taken back after it
                 back = time.monotonic_ns()
@@ -167,6 +175,8 @@ def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
                 self.lock.add((back - woke) / 1000.0)
                 if self.target_ns is not None:
                     self._learn(back - target)
+            if rehearsal is not None:
+                rehearsal.run(deadline_ns)
             while time.monotonic_ns() < deadline_ns:
                 pass
 
@@ -296,6 +306,7 @@ def _result_row(result: Any) -> dict[str, Any]:
     read, write = getattr(result, "read", None) or {}, getattr(result, "write", None) or {}
     return {
         "spin_us_end": result.spin_us if result.spin_us is not None else nan,
+        "rehearsals_skipped": getattr(result, "rehearsals_skipped", None) or 0,
         "steps": result.steps,
         "lateness_us_p50": lat["lateness_us_p50"],
         "lateness_us_p99": lat["lateness_us_p99"],
@@ -320,6 +331,7 @@ def _table(rows: list[dict[str, Any]]) -> str:
         ("spin", "spin", "s"),
         ("condition", "condition", "s"),
         ("rate_hz", "Hz", "d"),
+        ("warm", "warm", "s"),
         ("spin_us_end", "spin µs (end)", ".0f"),
         ("steps", "steps", "d"),
         ("lateness_us_p50", "p50 µs", ".0f"),
@@ -480,6 +492,14 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--fast-repeats", type=int, default=3, help="S1 fast-mode runs (the median is reported)"
     )
+    ap.add_argument(
+        "--warm",
+        nargs="+",
+        choices=["on", "off"],
+        default=["on"],
+        help="loop.warm of the thread tick's runs; 'on off': both, interleaved per round "
+        "(--repeats rounds), and their medians side by side",
+    )
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     _mode_arguments(ap)
     return ap
@@ -494,7 +514,8 @@ def _mode_arguments(ap: argparse.ArgumentParser) -> None:
         "--repeats",
         type=int,
         default=1,
-        help="--live: rounds of the three runs; --compare: rounds of the pairs (default 1)",
+        help="--live: rounds of the three runs; --compare: rounds of the pairs; otherwise: "
+        "rounds of the base runs (default 1)",
     )
     ap.add_argument(
         "--attribute",
@@ -551,20 +572,24 @@ def _live_main(args: argparse.Namespace) -> list[dict[str, Any]]:
     return rows
 
 
-def _plan(args: argparse.Namespace) -> list[tuple[float, str, str, str]]:
-    """The real-time runs: (rate, tick, spin, condition)."""
-    plan: list[tuple[float, str, str, str]] = []
-    for rate in args.rates:
-        for tick in args.ticks:
-            for spin in args.spins if tick == "thread" else ["-"]:
-                plan.append((rate, tick, spin, "base"))
+def _plan(args: argparse.Namespace) -> list[tuple[float, str, str, str, str]]:
+    """The real-time runs: (rate, tick, spin, condition, warm); with ``--repeats`` rounds of
+    the base runs, each warm setting in turn within a round (the first changing every
+    round), so that the drift of a shared machine's load falls on all alike."""
+    plan: list[tuple[float, str, str, str, str]] = []
+    for r in range(args.repeats):
+        warms = args.warm if r % 2 == 0 else args.warm[::-1]
+        for rate in args.rates:
+            for tick in args.ticks:
+                for spin in args.spins if tick == "thread" else ["-"]:
+                    plan += [(rate, tick, spin, "base", w) for w in warms]
     if args.tail:
         plan += [
-            (args.rates[0], "thread", args.spins[0], c)
+            (args.rates[0], "thread", args.spins[0], c, args.warm[0])
             for c in CONDITIONS
             if c not in ("base", "bare")
         ]
-        plan.append((args.rates[0], "thread", args.spins[-1], "bare"))
+        plan.append((args.rates[0], "thread", args.spins[-1], "bare", "-"))
     return plan
 
 
@@ -572,7 +597,7 @@ def _timing_main(args: argparse.Namespace) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         tmp = Path(tmpname)
-        for n, (rate, tick, spin, condition) in enumerate(_plan(args), 1):
+        for n, (rate, tick, spin, condition, warm) in enumerate(_plan(args), 1):
             loop: dict[str, Any] = {
                 "period": 1.0 / rate,
                 "tick": tick,
@@ -580,27 +605,64 @@ def _timing_main(args: argparse.Namespace) -> list[dict[str, Any]]:
             }
             if spin not in ("-", "adaptive"):
                 loop["spin_us"] = float(spin)
+            if warm != "-":
+                loop["warm"] = warm == "on"
             print(
-                f"running {tick} tick ({spin}, {condition}) at {rate:g} Hz "
+                f"running {tick} tick ({spin}, {condition}, warm {warm}) at {rate:g} Hz "
                 f"for {args.seconds:g} s ...",
                 file=sys.stderr,
             )
-            rows.append(
-                run_once(
-                    tmp,
-                    f"r{n}",
-                    loop,
-                    args.seconds,
-                    condition=condition,
-                    client_hz=args.client_hz,
-                    split=args.split,
-                )
+            row = run_once(
+                tmp,
+                f"r{n}",
+                loop,
+                args.seconds,
+                condition=condition,
+                client_hz=args.client_hz,
+                split=args.split,
             )
+            rows.append({**row, "warm": warm})
         fast = [run_once(tmp, f"f{i}", {}, 250.0, fast=True) for i in range(args.fast_repeats)]
-    rows.append(_median_fast(fast))
+    rows.append({**_median_fast(fast), "warm": "-"})
     print(_table(rows))
     _print_ratios(rows, args)
+    if len(args.warm) > 1:
+        print(_warm_table(rows, args.repeats))
     return rows
+
+
+#: what the warm comparison sets side by side: (row key, label)
+_WARMED = (
+    ("compute_us_p50", "compute µs p50"),
+    ("compute_us_p99", "compute µs p99"),
+    ("read_us_p50", "read µs p50"),
+    ("write_us_p50", "write µs p50"),
+    ("lateness_us_p99", "lateness µs p99"),
+    ("lateness_us_p99_9", "lateness µs p99.9"),
+    ("cpu_percent", "CPU % of one core"),
+    ("rehearsals_skipped", "rehearsals skipped"),
+)
+
+
+def _warm_table(rows: list[dict[str, Any]], repeats: int) -> str:
+    """Medians per warm setting of the base runs (the first rate, tick and spin) and ratios."""
+    base = [r for r in rows if r["condition"] == "base" and r["warm"] in ("on", "off")]
+    first = base[0]
+    same = [
+        r
+        for r in base
+        if (r["rate_hz"], r["tick"], r["spin"]) == (first["rate_hz"], first["tick"], first["spin"])
+    ]
+    out = []
+    for key, label in _WARMED:
+        med = {
+            w: statistics.median(float(r[key]) for r in same if r["warm"] == w)
+            for w in ("on", "off")
+        }
+        ratio = med["on"] / med["off"] if med["off"] else float("nan")
+        out.append({"what": label, "on": med["on"], "off": med["off"], "r": ratio})
+    cols = [("what", f"median of {repeats}", "s"), ("on", "warm on", ".1f")]
+    return markdown_table(out, [*cols, ("off", "warm off", ".1f"), ("r", "on/off", ".3f")])
 
 
 def _median_fast(fast: list[dict[str, Any]]) -> dict[str, Any]:

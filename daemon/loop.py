@@ -65,7 +65,7 @@ from daemon.loopstate import (
     SetpointCommand,
 )
 from daemon.model import Equilibrium, PlantParams, clamp_command
-from daemon.rtsleep import MAX_LEARNED_SPIN_NS, AbsoluteSleeper
+from daemon.rtsleep import MAX_LEARNED_SPIN_NS, AbsoluteSleeper, Rehearsal
 from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
 
 # the loop's types live in daemon.loopstate, daemon.interlocks and daemon.rtsleep; they are
@@ -129,6 +129,12 @@ class LoopSettings(Section):
         unit="µs",
         doc="spin before each deadline (µs): -1 = learned from the measured wake-up latency, "
         "or fixed 0 .. period; each 100 µs of spin at 100 Hz costs 1 % of a core",
+    )
+    warm: bool = setting(
+        True,
+        doc="rehearse the controller's (and estimator's) compute on the last state just "
+        "before each deadline, without its effects, so that its code is warm when the cycle "
+        "runs; skipped when it would not end before the deadline (thread tick only)",
     )
     lateness_target_us: float = setting(
         100.0, unit="µs", doc="the learned spin aims at this p99 wake-up lateness (µs)"
@@ -309,6 +315,9 @@ class ControlLoop:
         #: when the real-time tick woke for the cycle due now (monotonic ns)
         self._woke_ns = 0
         self._cpu0 = 0.0
+        #: the last computed cycle's (levels, set point): what the rehearsal runs on
+        self._last_input: tuple[Any, Equilibrium] | None = None
+        self._rehearsal: Rehearsal | None = None
 
     # ---------------------------------------------------------------- the service's side
 
@@ -466,6 +475,7 @@ class ControlLoop:
         c0 = time.perf_counter_ns()
         cmd = self.controller.update(reading.h, ref)
         compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
+        self._last_input = (reading.h, ref)
         self.stats.compute.add(compute_us)
         u_cmd = float(cmd.u)
         u = clamp_command(u_cmd, self.params)
@@ -612,14 +622,22 @@ class ControlLoop:
         warning = sleeper.enter_thread(s.realtime_priority)
         if warning:
             log.warning(warning)
+        rehearsal = self._rehearsal = Rehearsal(self._rehearse) if s.warm else None
 
         def ticks() -> None:
             for deadline in self._deadlines():
-                sleeper.sleep_until(deadline)
+                sleeper.sleep_until(deadline, rehearsal)
                 self._woke_ns = time.monotonic_ns()
                 self.spin_us = sleeper.spin_ns / 1000.0
 
         return self._run(ticks)
+
+    def _rehearse(self) -> None:
+        """The controller's :meth:`~daemon.control.base.Controller.warm` on the last computed
+        cycle's input (nothing before the first)."""
+        last = self._last_input
+        if last is not None:
+            self.controller.warm(last[0], last[1])
 
     def _deadlines(self) -> Iterator[int]:
         """The real-time ticks: yields each cycle's deadline (monotonic ns) for the caller to
@@ -736,6 +754,8 @@ class ControlLoop:
             read=self.stats.read.summary("read_us"),
             write=self.stats.write.summary("write_us"),
             spin_us=self.spin_us,
+            rehearsals=None if self._rehearsal is None else self._rehearsal.runs,
+            rehearsals_skipped=None if self._rehearsal is None else self._rehearsal.skipped,
         )
 
 

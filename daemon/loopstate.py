@@ -161,6 +161,10 @@ class RunResult:
     #: the spin at the end of the run (µs; learned unless ``loop.spin_us`` fixes it), None off
     #: the thread tick
     spin_us: float | None = None
+    #: rehearsals of the compute run and skipped (too late for their budget) before the
+    #: deadlines (``loop.warm``); None when none were asked for
+    rehearsals: int | None = None
+    rehearsals_skipped: int | None = None
 
     @property
     def cpu_percent(self) -> float:

@@ -4,7 +4,8 @@ A Python thread woken by the kernel comes back late by the kernel's wake-up late
 the wait for the interpreter lock; :class:`AbsoluteSleeper` sleeps to a little before each
 deadline (``TIMER_ABSTIME`` on the monotonic clock, so that the period never drifts) and
 spins the rest, and can learn the spin that the host needs (bench/loop_timing.py measures
-it).
+it). A :class:`Rehearsal` runs the compute once on the last state in the last part of the
+wait: the host lets code go cold while the thread sleeps, and only running it again warms it.
 """
 
 from __future__ import annotations
@@ -13,17 +14,58 @@ import contextlib
 import ctypes
 import ctypes.util
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from daemon import rt
 
-__all__ = ["AbsoluteSleeper", "MAX_LEARNED_SPIN_NS"]
+__all__ = ["AbsoluteSleeper", "MAX_LEARNED_SPIN_NS", "Rehearsal"]
 
 #: the most spin the adaptive tick learns: a wake-up later than this is a descheduled thread
 #: or a held interpreter lock, which a longer spin does not cure (bench/loop_timing.py)
 MAX_LEARNED_SPIN_NS = 300_000
+
+
+class Rehearsal:
+    """Runs a rehearsal (the compute's warm-up) before a deadline only when it ends before it.
+
+    The sleeper wakes :attr:`budget_ns` earlier than its spin alone would have it, so that
+    the rehearsal fits. :meth:`run` times each rehearsal; the budget is the 95th percentile
+    of the last completed :data:`WINDOW` rehearsals plus a quarter (during the first window,
+    while the cost is unknown, the longest seen so far): a rehearsal that the host
+    preempted now and then does not make the thread wake milliseconds early. A wake-up too
+    late for the budget skips the rehearsal (counted in :attr:`skipped`), so that the cycle
+    does not start later for it.
+    """
+
+    #: rehearsals per update of the budget
+    WINDOW = 100
+
+    def __init__(self, action: Callable[[], object], budget_ns: int = 200_000) -> None:
+        self.action = action
+        self.budget_ns = int(budget_ns)
+        self.runs = 0
+        self.skipped = 0
+        self._costs = [0] * self.WINDOW
+
+    def run(self, deadline_ns: int) -> None:
+        """Rehearse now if the budget ends before ``deadline_ns`` (monotonic ns)."""
+        t0 = time.monotonic_ns()
+        if t0 + self.budget_ns > deadline_ns:
+            self.skipped += 1
+            return
+        self.action()
+        cost = time.monotonic_ns() - t0
+        n = self.runs
+        self.runs = n + 1
+        self._costs[n % self.WINDOW] = cost
+        if self.runs < self.WINDOW:
+            self.budget_ns = max(self.budget_ns, cost)
+        elif self.runs % self.WINDOW == 0:
+            p95 = sorted(self._costs)[(self.WINDOW * 95) // 100]
+            self.budget_ns = p95 + p95 // 4
 
 
 class _Timespec(ctypes.Structure):
@@ -82,9 +124,12 @@ class AbsoluteSleeper:
                 self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
         return rt.fifo(priority) if priority else None
 
-    def sleep_until(self, deadline_ns: int) -> None:
-        """Return at (just after) monotonic time ``deadline_ns``."""
-        target = deadline_ns - self.spin_ns
+    def sleep_until(self, deadline_ns: int, rehearsal: Rehearsal | None = None) -> None:
+        """Return at (just after) monotonic time ``deadline_ns``; with a ``rehearsal``, wake its
+        budget earlier and run it (if it fits) before the spin."""
+        # with a rehearsal, the wake-up also gets the lateness the learned spin lets pass
+        lead = 0 if rehearsal is None else rehearsal.budget_ns + (self.target_ns or 0)
+        target = deadline_ns - self.spin_ns - lead
         now = time.monotonic_ns()
         if target > now:
             if self._libc is not None:
@@ -98,6 +143,8 @@ class AbsoluteSleeper:
                 time.sleep((target - now) / 1e9)
             if self.target_ns is not None:
                 self._learn(time.monotonic_ns() - target)
+        if rehearsal is not None:
+            rehearsal.run(deadline_ns)
         while time.monotonic_ns() < deadline_ns:
             pass
 

@@ -246,6 +246,17 @@ class AdpController(Controller):
             ),
         )
 
+    def warm(self, h: NDArray[np.float64], ref: Equilibrium) -> None:
+        """The compiled step of :meth:`update` on ``h`` for the design in use, its result thrown
+        away: the previous command (the hysteresis) stays as it was. A set point other than
+        the last one served is not rehearsed (its design may not be prepared)."""
+        last = self._last
+        if last is None or last[0] is not ref:
+            return
+        prev = self._prev
+        self.update(h, ref)
+        self._prev = prev
+
     def evaluate_batch(
         self, h_batch: ArrayLike, ref: Equilibrium
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:

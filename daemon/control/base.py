@@ -57,6 +57,17 @@ class Controller(ABC):
     def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
         """Compute the command for measured levels ``h`` (m, shape (3,)) and set point ``ref``."""
 
+    def warm(self, h: NDArray[np.float64], ref: Equilibrium) -> None:  # noqa: B027 - optional hook
+        """Rehearse ``update(h, ref)`` without its effects (default: nothing to rehearse).
+
+        The real-time loop calls it just before a deadline with the last cycle's levels and
+        set point: the host lets the code of the compute go cold while the loop thread
+        sleeps, and only running that code again warms it. It must leave every state of
+        the controller as it was (the next ``update`` gives the same bits with or without
+        it), never raise, and return quickly; a controller whose step is not cheap to
+        repeat keeps this no-op.
+        """
+
     def design_key(self, ref: Equilibrium) -> str | None:
         """The hash identifying the offline design that serves ``ref`` (None: no design).
 

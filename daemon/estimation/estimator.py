@@ -162,6 +162,9 @@ class Estimator(ABC):
         self.ready = False
         self._cycle: Any = None
         self._predict: Any = None
+        #: the rehearsal's copy of the state (:meth:`warm`) and the last applied voltage
+        self._scratch = np.zeros(size)
+        self._u = 0.0
 
     def reset(self) -> None:
         """Forget the estimate; the next ``update`` initialises it from the measurement."""
@@ -188,8 +191,27 @@ class Estimator(ABC):
 
     def predict(self, u: float) -> None:
         """Time update over one period under the applied voltage ``u`` (V)."""
+        self._u = u
         if self.ready:
             self._predict(self.buf, u, self.period, self.pp)
+
+    def warm(
+        self, cfg: NDArray[np.float64], y: NDArray[np.float64], out: NDArray[np.float64]
+    ) -> None:
+        """Rehearse :meth:`cycle` and :meth:`predict` on a copy of the state: the same code
+        runs on ``y`` and the last applied voltage, ``out`` (scratch) receives the cycle's
+        outputs, and the estimator's own state stays as it was (nothing before the first
+        measurement)."""
+        if not self.ready:
+            return
+        buf, scratch = self.buf, self._scratch
+        scratch[:] = buf
+        self.buf = scratch
+        try:
+            self.cycle(cfg, y, out)
+            self.predict(self._u)
+        finally:
+            self.buf = buf
 
     def levels(self) -> tuple[float, float, float]:
         """The estimated levels of the model (m)."""

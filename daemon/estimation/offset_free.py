@@ -88,6 +88,9 @@ class OffsetFreeController(Controller):
             jit.OUT_HF : jit.OUT_HF + 3
         ]  # a view: the levels the inner controller gets
         self._cfg = np.zeros(jit.N_CFG)
+        # the rehearsal's outputs (warm), apart from the cycle's own
+        self._warm_out = np.zeros(jit.N_OUT)
+        self._warm_hf = self._warm_out[jit.OUT_HF : jit.OUT_HF + 3]
         self._interval = round(settings.redesign_interval_s / estimator.period)
         self._pending: tuple[PlantParams, Equilibrium, Any] | None = None
         self.reset()
@@ -144,6 +147,16 @@ class OffsetFreeController(Controller):
         if moved and self._redesign and self._pending is None and self._wait <= 0:
             self._request(ref)
         return _new_command(Command, (cmd[0] - point.u + out[_US], cmd[1]))
+
+    def warm(self, h: NDArray[np.float64], ref: Equilibrium) -> None:
+        """The estimator's kernels on a copy of its state into scratch outputs, then the inner
+        controller's rehearsal on the levels they give; nothing is requested or swapped in.
+        """
+        point = self._point
+        if ref is not self._ref or point is None or not self.estimator.ready:
+            return
+        self.estimator.warm(self._cfg, h, self._warm_out)
+        self.inner.warm(self._warm_hf, point)
 
     # -- re-design --------------------------------------------------------------------------
 
