@@ -254,6 +254,9 @@ class LoopSettings(Section):
 
 EventSink = Callable[..., Any]
 
+#: builds the snapshot of every cycle without the named tuple's keyword handling
+_new_snapshot = tuple.__new__
+
 
 #: what the compute stage hands on: (u_cmd, u, diagnostics, estimate, compute_us); a plain
 #: tuple, the cheapest object to hand from stage to stage at every cycle
@@ -289,6 +292,8 @@ class ControlLoop:
         self.params = params
         self.settings = settings
         self._schedule = list(setpoints)
+        #: the time of the schedule's next entry after the set point in force (-inf: look)
+        self._next_change = -math.inf
         self._sink = record
         self._event = event
         self._on_event = on_event
@@ -370,6 +375,7 @@ class ControlLoop:
     def _apply_setpoint(self, cmd: SetpointCommand) -> None:
         ref, spec = cmd.ref, cmd.spec
         self._schedule = [(0.0, ref)]
+        self._next_change = -math.inf
         self.ref, self.setpoint_spec = ref, spec
         self._emit(
             cmd.kind,
@@ -396,11 +402,15 @@ class ControlLoop:
         )
 
     def _ref_at(self, t: float) -> Equilibrium:
+        if t + 1e-9 < self._next_change:  # nothing due before the schedule's next entry
+            return self.ref
         ref = self._schedule[0][1]
+        self._next_change = math.inf
         for t_from, eq in self._schedule:
             if t + 1e-9 >= t_from:
                 ref = eq
             else:
+                self._next_change = t_from
                 break
         if ref is not self.ref:
             self.ref = ref
@@ -476,11 +486,17 @@ class ControlLoop:
         cmd = self.controller.update(reading.h, ref)
         compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
         self._last_input = (reading.h, ref)
-        self.stats.compute.add(compute_us)
         u_cmd = float(cmd.u)
         u = clamp_command(u_cmd, self.params)
         self.interlocks.last_u = u
-        return u_cmd, u, dict(cmd.diagnostics), self.controller.estimate(), compute_us
+        diag = cmd.diagnostics  # a fresh dict per update as a rule: copied only if it is not one
+        return (
+            u_cmd,
+            u,
+            diag if type(diag) is dict else dict(diag),
+            self.controller.estimate(),
+            compute_us,
+        )
 
     def _write(self, u: float | None, bad: bool, t: float) -> tuple[float | None, int]:
         """The driver's write of ``u`` (a stop for None), timed (ns); a failed write books a
@@ -543,39 +559,52 @@ class ControlLoop:
         if not self._sink(rec):
             self.dropped_records += 1
             self.counters = self.counters._replace(dropped_records=self.dropped_records)
-        self._publish(rec, ref, read_ns, write_ns, lateness_us)
+        self._publish(rec, ref, read_ns, write_ns, lateness_us, u_cmd is not None)
 
     def _publish(
-        self, rec: dict[str, Any], ref: Equilibrium, read_ns: int, write_ns: int, lateness_us: float
+        self,
+        rec: dict[str, Any],
+        ref: Equilibrium,
+        read_ns: int,
+        write_ns: int,
+        lateness_us: float,
+        computed: bool,
     ) -> None:
         """Add the cycle to the run's statistics and swap in the new :class:`LoopSnapshot`."""
         stats = self.stats
-        stats.lateness.add(lateness_us)
-        stats.read.add(read_ns / 1000.0)
-        stats.write.add(write_ns / 1000.0)
-        stats.io.add((read_ns + write_ns) / 1000.0)
+        compute_us = rec["compute_us"]
+        stats.add(
+            lateness_us,
+            read_ns / 1000.0,
+            compute_us if computed else math.nan,
+            write_ns / 1000.0,
+            (read_ns + write_ns) / 1000.0,
+        )
         h, h_true, u = rec["h"], rec["h_true"], rec["u"]
         level_src = h_true if h_true is not None else h
         if None not in level_src:
             stats.tracking.add(level_src, ref.h, math.nan if u is None else u)
         self.k += 1
-        self.snapshot = LoopSnapshot(
-            self.k,
-            rec["t"],
-            h,
-            h_true,
-            u,
-            ref,
-            self.setpoint_spec,
-            self.controller.name,
-            self.interlocks.state,
-            rec["lateness_us"],
-            rec["compute_us"],
-            self.counters,
-            self.spin_us,
-            stats,
-            rec["read_us"],
-            rec["write_us"],
+        self.snapshot = _new_snapshot(
+            LoopSnapshot,
+            (
+                self.k,
+                rec["t"],
+                h,
+                h_true,
+                u,
+                ref,
+                self.setpoint_spec,
+                self.controller.name,
+                self.interlocks.state,
+                rec["lateness_us"],
+                compute_us,
+                self.counters,
+                self.spin_us,
+                stats,
+                rec["read_us"],
+                rec["write_us"],
+            ),
         )
 
     # ---------------------------------------------------------------- runners

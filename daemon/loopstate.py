@@ -17,7 +17,7 @@ from typing import Any, ClassVar, NamedTuple
 
 from daemon.control.base import Controller
 from daemon.interlocks import Interlock
-from daemon.metrics import Histogram, TrackingSums
+from daemon.metrics import HistogramSet, TrackingSums
 from daemon.model import Equilibrium
 
 __all__ = [
@@ -69,17 +69,17 @@ class LoopStats:
         tracking: the running ISE/IAE/TV(u) sums of :func:`daemon.metrics.tracking_metrics`.
     """
 
-    __slots__ = ("compute", "io", "lateness", "read", "tracking", "write")
+    __slots__ = ("add", "compute", "io", "lateness", "read", "tracking", "write")
 
     #: the per-stage time histograms, by the prefix their summaries and the step record use
     STAGES = ("read_us", "compute_us", "write_us")
 
     def __init__(self) -> None:
-        self.lateness = Histogram()
-        self.read = Histogram()
-        self.compute = Histogram()
-        self.write = Histogram()
-        self.io = Histogram()
+        times = HistogramSet(5)
+        self.lateness, self.read, self.compute, self.write, self.io = times.hists
+        #: ``add(lateness, read, compute, write, io)``: one cycle's times (µs; compute NaN for
+        #: a cycle that did not compute) in one compiled call
+        self.add = times.add
         self.tracking = TrackingSums()
 
     def stage_percentiles(self) -> dict[str, float | None]:

@@ -12,7 +12,11 @@ clamped steps and the timing percentiles; :func:`event_metrics` counts a log's e
 Streaming forms for a service that runs for months (memory independent of the run's
 length): :class:`TrackingSums` keeps the sums of :func:`tracking_metrics` step by step and
 gives the same numbers; :class:`Histogram` holds durations in fixed log-linear bins
-(HDR-style) whose percentiles are exact to the bin width.
+(HDR-style) whose percentiles are exact to the bin width; :class:`HistogramSet` fills the
+loop's five with one compiled call per cycle (:mod:`daemon._stats_jit`).
+
+The module is longer than 500 lines: it is the project's one metrics module, and the
+streaming forms must give the numbers of the offline functions they sit beside.
 """
 
 from __future__ import annotations
@@ -26,10 +30,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from daemon import _stats_jit
+
 __all__ = [
     "tracking_metrics",
     "TrackingSums",
     "Histogram",
+    "HistogramSet",
     "steady_state_metrics",
     "named_offset",
     "run_metrics",
@@ -366,19 +373,45 @@ class Histogram:
     records (at worst one value behind).
     """
 
-    def __init__(self, limit_us: int = 100_000_000, sub_bits: int = 9) -> None:
+    def __init__(
+        self,
+        limit_us: int = 100_000_000,
+        sub_bits: int = 9,
+        bins: np.ndarray | None = None,
+        acc: np.ndarray | None = None,
+    ) -> None:
         self.sub_bits = sub_bits
         self._lin = 1 << sub_bits
         self._half = 1 << (sub_bits - 1)
         self.limit_us = int(limit_us)
         self._nbins = self._index(self.limit_us) + 1
-        self.bins = np.zeros(self._nbins, dtype=np.int64)
-        #: the same counts as a memoryview: :meth:`add` increments through it, about twice
+        #: the counts per bin; ``bins`` and ``acc`` given: rows of a :class:`HistogramSet`'s
+        #: arrays, which its compiled call fills for all its histograms at once
+        self.bins = np.zeros(self._nbins, dtype=np.int64) if bins is None else bins
+        #: the count, the maximum and the sum (µs), as floats
+        self.acc = np.zeros(3) if acc is None else acc
+        if self.bins.shape != (self._nbins,) or self.acc.shape != (3,):
+            raise ValueError(f"a histogram needs {self._nbins} bins and 3 accumulators")
+        #: the same counts as memoryviews: :meth:`add` increments through them, about twice
         #: as fast as through numpy's indexing
         self._counts = self.bins.data
-        self.count = 0
-        self.max_us = 0.0
-        self.total_us = 0.0
+        # typed Any: typeshed types a memoryview's items as int, these are float64
+        self._acc: Any = self.acc.data
+
+    @property
+    def count(self) -> int:
+        """How many values were recorded."""
+        return int(self._acc[0])
+
+    @property
+    def max_us(self) -> float:
+        """The largest value recorded (µs; 0 when none)."""
+        return float(self._acc[1])
+
+    @property
+    def total_us(self) -> float:
+        """The sum of the values recorded (µs; negative ones count as 0)."""
+        return float(self._acc[2])
 
     def _index(self, v: int) -> int:
         if v < self._lin:
@@ -397,14 +430,16 @@ class Histogram:
     def add(self, us: float) -> None:
         """Record one duration (µs); negative values count as 0.
 
-        :meth:`_index` written out: the loop adds to four histograms per cycle.
+        :meth:`_index` written out (the loop's own histograms take the compiled path of
+        :class:`HistogramSet` instead).
         """
+        acc = self._acc
         v = 0
         if us > 0:
             v = int(us)
-            self.total_us += us
-            if us > self.max_us:
-                self.max_us = us
+            acc[2] += us
+            if us > acc[1]:
+                acc[1] = us
         if v < self._lin:
             i = v
         elif v < self.limit_us:
@@ -413,15 +448,12 @@ class Histogram:
         else:
             i = self._nbins - 1
         self._counts[i] += 1
-        self.count += 1
+        acc[0] += 1.0
 
     def copy(self) -> Histogram:
         """A frozen copy (for windows: ``later.since(earlier)``)."""
-        h = Histogram.__new__(Histogram)
-        h.__dict__.update(self.__dict__)
-        h.bins = self.bins.copy()
-        h._counts = h.bins.data
-        h.count = int(h.bins.sum())
+        h = Histogram(self.limit_us, self.sub_bits, self.bins.copy(), self.acc.copy())
+        h.acc[0] = float(h.bins.sum())
         return h
 
     def since(self, earlier: Histogram) -> Histogram:
@@ -429,10 +461,10 @@ class Histogram:
         is the bin's edge."""
         h = self.copy()
         h.bins -= earlier.bins
-        h.count = int(h.bins.sum())
-        h.total_us = self.total_us - earlier.total_us
+        h.acc[0] = float(h.bins.sum())
+        h.acc[2] = self.total_us - earlier.total_us
         nz = np.flatnonzero(h.bins)
-        h.max_us = float(
+        h.acc[1] = float(
             self.max_us if self.max_us > earlier.max_us or not len(nz) else self.lower_edge(nz[-1])
         )
         return h
@@ -467,3 +499,27 @@ class Histogram:
             f"{prefix}_p99_9": p999,
             f"{prefix}_max": float(self.max_us) if self.count else math.nan,
         }
+
+
+class HistogramSet:
+    """``n`` :class:`Histogram` whose bins are the rows of one array, filled by one compiled
+    call per cycle (:meth:`add`): the loop's histograms, cheaper than ``n`` :meth:`Histogram.add`
+    calls. Each histogram in :attr:`hists` reads (percentiles, copies) as any other.
+    """
+
+    def __init__(self, n: int, limit_us: int = 100_000_000, sub_bits: int = 9) -> None:
+        if n != 5:
+            raise ValueError("the compiled add takes five histograms, one per cycle duration")
+        nbins = Histogram(limit_us, sub_bits)._nbins
+        self.bins = np.zeros((n, nbins), dtype=np.int64)
+        self.acc = np.zeros((n, 3))
+        self.hists = tuple(
+            Histogram(limit_us, sub_bits, self.bins[i], self.acc[i]) for i in range(n)
+        )
+        self._sub_bits, self._limit_us = sub_bits, int(limit_us)
+
+    def add(self, v0: float, v1: float, v2: float, v3: float, v4: float) -> None:
+        """One value (µs) into each histogram, in the order of :attr:`hists` (NaN: none)."""
+        _stats_jit.add_cycle(
+            self.bins, self.acc, self._sub_bits, self._limit_us, v0, v1, v2, v3, v4
+        )

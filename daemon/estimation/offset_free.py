@@ -45,6 +45,8 @@ __all__ = ["DesignMode", "OffsetFreeController", "with_estimator"]
 _US = jit.OUT_US
 #: builds a Command without the named tuple's keyword handling (see daemon.control.adp)
 _new_command = tuple.__new__
+#: the same for the Estimate of every cycle
+_new_estimate = tuple.__new__
 
 
 class DesignMode(enum.Enum):
@@ -124,10 +126,9 @@ class OffsetFreeController(Controller):
         if self._point is None or not self.estimator.ready:
             return None
         o = self._out.tolist()
+        b = self.estimator.buf[:6].tolist()  # the levels, then the disturbances
         s = jit.OUT_S
-        return Estimate(
-            list(self.estimator.levels()), list(self.estimator.disturbances()), o[s : s + 3], o[_US]
-        )
+        return _new_estimate(Estimate, (b[:3], b[3:], o[s : s + 3], o[_US]))
 
     def applied(self, u: float | None) -> None:
         self.estimator.predict(0.0 if u is None else u)
