@@ -13,7 +13,7 @@ import pytest
 from test_loop import run_fast
 
 from daemon.control.registry import make_controller
-from daemon.metrics import Histogram, TrackingSums, tracking_metrics
+from daemon.metrics import Histogram, HistogramSet, TrackingSums, tracking_metrics
 from daemon.model import PlantParams, setpoint_from_spec
 
 P = PlantParams()
@@ -58,6 +58,34 @@ def test_histogram_bins_partition_the_integers() -> None:
     edges = h.lower_edge(np.arange(idx[-1] + 1))
     first = {i: v for v, i in reversed(list(enumerate(idx)))}  # the smallest value of each bin
     assert edges.tolist() == [first[i] for i in range(idx[-1] + 1)]
+
+
+def test_the_compiled_set_bins_as_the_interpreted_add_and_the_brute_force() -> None:
+    rng = np.random.default_rng(5)
+    values = np.concatenate(
+        [rng.exponential(30.0, 4_997), rng.lognormal(8.0, 2.5, 1_000), [-3.0, 0.0, 2e8]]
+    )
+    rng.shuffle(values)
+    rows = values.reshape(-1, 5)
+    hs = HistogramSet(5)
+    singles = [Histogram() for _ in range(5)]
+    for row in rows.tolist():
+        row[2] = math.nan if row[2] < 5.0 else row[2]  # a cycle that did not compute
+        hs.add(*row)
+        for h, v in zip(singles, row):
+            if v == v:
+                h.add(v)
+    for j, (got, ref) in enumerate(zip(hs.hists, singles)):
+        col = [v for v in rows[:, j].tolist() if j != 2 or v >= 5.0]
+        assert got.bins.tolist() == ref.bins.tolist() and got.count == ref.count == len(col)
+        assert got.max_us == ref.max_us == max(col)
+        assert got.total_us == pytest.approx(sum(max(v, 0.0) for v in col))
+        for q in (50, 99, 99.9):
+            exact = brute_percentile(col, q)
+            width = max(1.0, exact / 2 ** (got.sub_bits - 1))
+            assert exact - width <= got.percentile(q) <= max(exact, 0.0), (j, q)
+    win = hs.hists[0].since(hs.hists[0].copy())  # a copy is frozen, the set's row is not
+    assert win.count == 0 and hs.hists[0].count == len(rows)
 
 
 def test_histogram_windows_and_empty() -> None:
