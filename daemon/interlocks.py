@@ -173,6 +173,10 @@ class Interlocks:
         if self._last_seq is not None and reading.seq == self._last_seq:
             return Fault(FaultKind.STALE, f"no new sample since seq {reading.seq}")
         self._last_seq = reading.seq
+        lo, hi = s.level_min, s.level_max
+        h0, h1, h2 = h
+        if lo <= h0 <= hi and lo <= h1 <= hi and lo <= h2 <= hi:  # valid (NaN compares False)
+            return self._stuck(h) if s.stuck_cycles else None
         for i, v in enumerate(h):
             if v != v:
                 return Fault(FaultKind.NAN, f"level sensor H{i + 1} reads NaN")
@@ -181,17 +185,20 @@ class Interlocks:
                     FaultKind.OUT_OF_RANGE,
                     f"H{i + 1} = {v:.4f} m is outside [{s.level_min}, {s.level_max}] m",
                 )
-        if s.stuck_cycles:
-            prev = self._prev_h
-            self._prev_h = h
-            if prev is not None:
-                for i in range(3):
-                    self._same[i] = self._same[i] + 1 if h[i] == prev[i] else 0
-                    if self._same[i] >= s.stuck_cycles:
-                        return Fault(
-                            FaultKind.STUCK,
-                            f"H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles",
-                        )
+        return None  # not reached: one of the levels was NaN or out of range
+
+    def _stuck(self, h: list[float]) -> Fault | None:
+        """A channel that repeated one value ``loop.stuck_cycles`` cycles, or None."""
+        prev = self._prev_h
+        self._prev_h = h
+        if prev is not None:
+            for i in range(3):
+                self._same[i] = self._same[i] + 1 if h[i] == prev[i] else 0
+                if self._same[i] >= self.settings.stuck_cycles:
+                    return Fault(
+                        FaultKind.STUCK,
+                        f"H{i + 1} repeated {h[i]:.5f} m for {self._same[i]} cycles",
+                    )
         return None
 
     def bad(self, fault: Fault, t: float) -> float | None:

@@ -484,7 +484,7 @@ class ControlLoop:
         """The controller's update (timed) and the clamp; a controller's error ends the run."""
         c0 = time.perf_counter_ns()
         cmd = self.controller.update(reading.h, ref)
-        compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
+        compute_us = (time.perf_counter_ns() - c0 + 5) // 10 / 100  # µs to 0.01 (see _record)
         self._last_input = (reading.h, ref)
         u_cmd = float(cmd.u)
         u = clamp_command(u_cmd, self.params)
@@ -547,7 +547,7 @@ class ControlLoop:
             "compute_us": compute_us,
             "read_us": (read_ns + 5) // 10 / 100,  # µs to 0.01, as round(x, 2) but faster
             "write_us": (write_ns + 5) // 10 / 100,
-            "lateness_us": round(lateness_us, 2),
+            "lateness_us": round(lateness_us, 2) if lateness_us else 0.0,  # 0: virtual time
             "interlock": self.interlocks.state,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
