@@ -166,7 +166,7 @@ def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
         lock = Histogram()
 
         def sleep_until(self, deadline_ns: int, rehearsal: Rehearsal | None = None) -> None:
-            lead = 0 if rehearsal is None else rehearsal.budget_ns + (self.target_ns or 0)
+            lead = 0 if rehearsal is None else self._lead(rehearsal.budget_ns)
             target = deadline_ns - self.spin_ns - lead
             if target > time.monotonic_ns():
                 woke = fn(target)  # the GIL is released during the call and taken back after it
@@ -307,6 +307,7 @@ def _result_row(result: Any) -> dict[str, Any]:
     return {
         "spin_us_end": result.spin_us if result.spin_us is not None else nan,
         "rehearsals_skipped": getattr(result, "rehearsals_skipped", None) or 0,
+        "rehearsal_budget_us": getattr(result, "rehearsal_budget_us", None) or 0.0,
         "steps": result.steps,
         "lateness_us_p50": lat["lateness_us_p50"],
         "lateness_us_p99": lat["lateness_us_p99"],
@@ -641,6 +642,7 @@ _WARMED = (
     ("lateness_us_p99_9", "lateness µs p99.9"),
     ("cpu_percent", "CPU % of one core"),
     ("rehearsals_skipped", "rehearsals skipped"),
+    ("rehearsal_budget_us", "rehearsal budget µs (end)"),
 )
 
 

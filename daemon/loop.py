@@ -13,6 +13,11 @@ asyncio's own timers wake too late for 100 Hz (epoll takes millisecond timeouts)
 real-time cycle runs in a dedicated thread that sleeps to each deadline with
 ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` (timer slack lowered to 1 ns for that
 thread) and spins the last ``spin_us`` (adaptive by default: see :class:`AbsoluteSleeper`).
+With ``warm`` (the default) it wakes a learned budget earlier still and rehearses the
+compute on the last cycle's input (:meth:`Controller.warm
+<daemon.control.base.Controller.warm>`; :class:`~daemon.rtsleep.Rehearsal`), skipped when
+it would not end before the deadline: the host lets that code go cold while the thread
+sleeps.
 The service's asyncio loop keeps the control socket, signals, supervision and shutdown;
 the two sides talk through a thread-safe queue of small frozen commands
 (:class:`SetpointCommand`, :class:`ControllerCommand`; into the loop) and callbacks that
@@ -785,6 +790,9 @@ class ControlLoop:
             spin_us=self.spin_us,
             rehearsals=None if self._rehearsal is None else self._rehearsal.runs,
             rehearsals_skipped=None if self._rehearsal is None else self._rehearsal.skipped,
+            rehearsal_budget_us=None
+            if self._rehearsal is None
+            else self._rehearsal.budget_ns / 1000.0,
         )
 
 

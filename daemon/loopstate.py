@@ -165,6 +165,8 @@ class RunResult:
     #: deadlines (``loop.warm``); None when none were asked for
     rehearsals: int | None = None
     rehearsals_skipped: int | None = None
+    #: the rehearsal's learned budget at the end of the run (µs), None without rehearsals
+    rehearsal_budget_us: float | None = None
 
     @property
     def cpu_percent(self) -> float:

@@ -127,8 +127,7 @@ class AbsoluteSleeper:
     def sleep_until(self, deadline_ns: int, rehearsal: Rehearsal | None = None) -> None:
         """Return at (just after) monotonic time ``deadline_ns``; with a ``rehearsal``, wake its
         budget earlier and run it (if it fits) before the spin."""
-        # with a rehearsal, the wake-up also gets the lateness the learned spin lets pass
-        lead = 0 if rehearsal is None else rehearsal.budget_ns + (self.target_ns or 0)
+        lead = 0 if rehearsal is None else self._lead(rehearsal.budget_ns)
         target = deadline_ns - self.spin_ns - lead
         now = time.monotonic_ns()
         if target > now:
@@ -147,6 +146,17 @@ class AbsoluteSleeper:
             rehearsal.run(deadline_ns)
         while time.monotonic_ns() < deadline_ns:
             pass
+
+    def _lead(self, budget_ns: int) -> int:
+        """How much earlier than the spin alone to wake for a rehearsal of ``budget_ns``.
+
+        The rehearsal runs once the thread is back, so the wake-up must leave it its
+        budget: a learned spin lets wake-ups come up to ``target_ns`` late, so the lead is
+        the budget plus that target (a fixed spin: the budget alone). A lead that shared
+        the target with the spin cost less CPU but, measured side by side, let the
+        rehearsal's own tail into the cycles' lateness.
+        """
+        return budget_ns + (self.target_ns or 0)
 
     def _learn(self, wake_ns: int) -> None:
         n = self._n
