@@ -7,10 +7,13 @@ Python. ``--repeats`` runs of S1 (25 000 steps each); the median µs per step.
 ``--compare TREE`` sets this tree's cycle beside another source tree's (a checkout of main,
 say): the trees alternate run by run, each run in a process of its own whose ``daemon``
 package is that tree's, so that the drift of a shared machine's load falls on both alike.
-``--profile`` runs S1 once under cProfile and prints the functions by their own time.
+``--profile`` runs S1 once under cProfile and prints the functions by their own time;
+``--parts`` (with ``--compare``) also times the loop's parts after each run, in a steady
+state (:func:`time_parts`), and prints their medians per tree.
 
     python bench/fast_cycle.py --repeats 5
     python bench/fast_cycle.py --compare /tmp/main --repeats 6 --json fast_cycle.json
+    python bench/fast_cycle.py --compare /tmp/main --repeats 3 --parts
     python bench/fast_cycle.py --profile
 """
 
@@ -25,6 +28,7 @@ import statistics
 import subprocess
 import sys
 import time
+import timeit
 from pathlib import Path
 from typing import Any
 
@@ -39,8 +43,9 @@ def _event(_kind: str, _message: str, **_fields: Any) -> bool:
     return True
 
 
-def run_s1(profile: bool = False) -> dict[str, Any]:
-    """One S1 run on the FMU in fast mode without a log: its steps, wall time and µs per step."""
+def run_s1(profile: bool = False, parts: bool = False) -> dict[str, Any]:
+    """One S1 run on the FMU in fast mode without a log: its steps, wall time and µs per step
+    (``parts``: then :func:`time_parts`)."""
     from daemon.loop import ControlLoop
     from daemon.service import build
     from daemon.settings import load_settings
@@ -68,31 +73,68 @@ def run_s1(profile: bool = False) -> dict[str, Any]:
         if prof is not None:
             prof.disable()
         wall = time.perf_counter() - t0
+        row: dict[str, Any] = {"steps": result.steps, "wall_s": wall}
+        row["us_per_step"] = 1e6 * wall / result.steps
+        if parts:
+            row["parts"] = time_parts(loop, driver)
     finally:
         driver.close()
     if prof is not None:
         pstats.Stats(prof).sort_stats("tottime").print_stats(25)
-    return {"steps": result.steps, "wall_s": wall, "us_per_step": 1e6 * wall / result.steps}
+    return row
 
 
-def _worker(tree: Path) -> dict[str, Any]:
+#: ``--parts``: the loop's parts timed in a steady state (µs per call)
+PARTS = ("cycle", "record", "compute", "estimate", "ref_at", "read")
+
+
+def time_parts(loop: Any, driver: Any, number: int = 20_000) -> dict[str, float]:
+    """The loop's parts after S1 (best of 5 x ``number`` calls each, µs): one whole cycle,
+    ``_record``, ``_compute``, the controller's ``estimate``, ``_ref_at`` and the driver's
+    read (for scale). The calls keep their effects (the steps count on); only their time
+    is kept."""
+    t = round(loop.tick * loop.period, 9)
+    ref = loop._ref_at(t)
+    reading = driver.read()
+    h = reading.h.tolist()
+    computed = loop._compute(reading, ref)
+
+    def cycle() -> None:
+        loop.cycle(0.0)
+        loop.tick += 1
+
+    calls = {
+        "cycle": cycle,
+        "record": lambda: loop._record(t, ref, reading, h, computed[1], computed, 12000, 4000, 0.0),
+        "compute": lambda: loop._compute(reading, ref),
+        "estimate": loop.controller.estimate,
+        "ref_at": lambda: loop._ref_at(t),
+        "read": driver.read,
+    }
+    return {
+        name: min(timeit.repeat(calls[name], number=number, repeat=5)) / number * 1e6
+        for name in PARTS
+    }
+
+
+def _worker(tree: Path, parts: bool) -> dict[str, Any]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    proc = subprocess.run(
-        [sys.executable, __file__, "--worker"], env=env, capture_output=True, text=True, check=False
-    )
+    cmd = [sys.executable, __file__, "--worker", *(["--parts"] if parts else [])]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"the run of {tree} failed: {proc.stderr[-2000:]}")
     return dict(json.loads(proc.stdout.splitlines()[-1]))
 
 
-def compare(other: Path, repeats: int) -> list[dict[str, Any]]:
-    """This tree's S1 fast cycle against ``other``'s, alternating, ``repeats`` runs each."""
+def compare(other: Path, repeats: int, parts: bool = False) -> list[dict[str, Any]]:
+    """This tree's S1 fast cycle against ``other``'s, alternating, ``repeats`` runs each
+    (``parts``: and the loop's parts after each run)."""
     trees = {"this": Path(__file__).resolve().parents[1], "other": other.resolve()}
     rows = []
     for r in range(repeats):
         for name in ("this", "other") if r % 2 == 0 else ("other", "this"):
             print(f"round {r + 1}: {name} tree ({trees[name]}) ...", file=sys.stderr)
-            rows.append({**_worker(trees[name]), "tree": name, "round": r + 1})
+            rows.append({**_worker(trees[name], parts), "tree": name, "round": r + 1})
     cols = [("round", "round", "d"), ("tree", "tree", "s"), ("steps", "steps", "d")]
     print(markdown_table(rows, [*cols, ("us_per_step", "µs/step", ".2f")]))
     med = {
@@ -103,7 +145,21 @@ def compare(other: Path, repeats: int) -> list[dict[str, Any]]:
         f"median µs per step over {repeats}: this {med['this']:.2f}, other {med['other']:.2f}, "
         f"ratio {med['this'] / med['other']:.3f}"
     )
+    if parts:
+        _print_parts(rows, repeats)
     return rows
+
+
+def _print_parts(rows: list[dict[str, Any]], repeats: int) -> None:
+    out = []
+    for name in PARTS:
+        med = {
+            t: statistics.median(x["parts"][name] for x in rows if x["tree"] == t)
+            for t in ("this", "other")
+        }
+        out.append({"part": name, **med, "r": med["this"] / med["other"]})
+    cols = [("part", f"µs per call, median of {repeats}", "s"), ("other", "other tree", ".2f")]
+    print(markdown_table(out, [*cols, ("this", "this tree", ".2f"), ("r", "ratio", ".3f")]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,16 +167,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="S1 runs (per tree), default 3")
     ap.add_argument("--compare", type=Path, metavar="TREE", help="another source tree")
     ap.add_argument("--profile", action="store_true", help="one run under cProfile")
+    ap.add_argument(
+        "--parts", action="store_true", help="--compare: also time the loop's parts after each run"
+    )
     ap.add_argument("--json", type=Path, help="write the rows as a JSON list to this file")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        print(json.dumps(run_s1()))
+        print(json.dumps(run_s1(parts=args.parts)))
         return 0
     if args.profile:
         rows = [run_s1(profile=True)]
     elif args.compare:
-        rows = compare(args.compare, args.repeats)
+        rows = compare(args.compare, args.repeats, args.parts)
     else:
         rows = [run_s1() for _ in range(args.repeats)]
         print(markdown_table(rows, [("steps", "steps", "d"), ("us_per_step", "µs/step", ".2f")]))

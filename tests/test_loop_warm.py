@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from daemon.config import load_section
+from daemon.control.adp import AdpController
 from daemon.control.base import Controller
 from daemon.control.registry import make_controller
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
@@ -126,6 +127,7 @@ def test_a_real_time_run_with_the_rehearsal_gives_the_fast_runs_commands(fmu_pat
 
 def _state(ctl: OffsetFreeController) -> tuple[Any, ...]:
     est, inner = ctl.estimator, ctl.inner
+    assert isinstance(inner, AdpController)
     return (
         est.buf.tobytes(),
         est.ready,
@@ -137,8 +139,8 @@ def _state(ctl: OffsetFreeController) -> tuple[Any, ...]:
         ctl._adapted,
         ctl._pending,
         ctl._wait,
-        inner._prev,  # type: ignore[attr-defined]  # the ADP's hysteresis state
-        inner._last,  # type: ignore[attr-defined]
+        inner._prev,  # the ADP's hysteresis state
+        inner._last,
     )
 
 
@@ -169,15 +171,16 @@ def test_warm_leaves_the_controller_and_estimator_as_they_were(kind: str) -> Non
 
 def test_adp_warm_keeps_the_previous_command_and_skips_an_unserved_set_point() -> None:
     ctl = make_controller("ADP-2", {}, P)  # hold_margin 0.01: the hysteresis is on
+    assert isinstance(ctl, AdpController)
     other = setpoint_from_spec("H1=0.13", P)
     ctl.prepare(REF)
     h = np.array([0.09, 0.07, 0.06])
     ctl.warm(h, REF)  # nothing served yet
     first = ctl.update(h, REF)
-    prev = ctl._prev  # type: ignore[attr-defined]
+    prev = ctl._prev
     ctl.warm(np.array([0.2, 0.1, 0.1]), REF)
     ctl.warm(h, other)  # not prepared: skipped, no error
-    assert ctl._prev == prev  # type: ignore[attr-defined]
+    assert ctl._prev == prev
     assert ctl.update(h, REF) == first
 
 
