@@ -36,7 +36,7 @@ def _decisions(record: dict[str, Any], leave_out: set[str]) -> dict[str, Any]:
 
 
 #: settings added or given a new default since the old log was written
-SETTINGS_SINCE = (("loop", "threads_priority"), ("recorder", "rotate_s"))
+SETTINGS_SINCE = (("loop", "threads_priority"), ("loop", "warm"), ("recorder", "rotate_s"))
 
 
 def test_replay_verify_reproduces_the_log_of_the_loop_before_the_split() -> None:
@@ -67,7 +67,7 @@ def test_todays_loop_logs_what_the_loop_before_the_split_logged(
     for cfg in (old_cfg, new_cfg):
         cfg["recorder"].pop("dir")
         cfg["service"].pop("socket")
-        for table, key in SETTINGS_SINCE:  # neither acts in a 4 s fast run
+        for table, key in SETTINGS_SINCE:  # none acts in a 4 s fast run
             cfg[table].pop(key, None)
     assert old_cfg == new_cfg
     states = {s["interlock"] for s in old.steps}
