@@ -517,6 +517,8 @@ class HistogramSet:
             Histogram(limit_us, sub_bits, self.bins[i], self.acc[i]) for i in range(n)
         )
         self._sub_bits, self._limit_us = sub_bits, int(limit_us)
+        # compile (or load) the kernel now, not in the loop's first cycle: NaN adds nothing
+        self.add(math.nan, math.nan, math.nan, math.nan, math.nan)
 
     def add(self, v0: float, v1: float, v2: float, v3: float, v4: float) -> None:
         """One value (µs) into each histogram, in the order of :attr:`hists` (NaN: none)."""
