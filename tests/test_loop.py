@@ -121,6 +121,7 @@ def test_fmu_driver_noise_is_seeded_and_h_true_stays_clean(fmu_path: Path) -> No
         rows = []
         for _ in range(50):
             r = drv.read()
+            assert r.h_true is not None  # the FMU knows its true levels
             rows.append((r.h.copy(), r.h_true.copy()))
             drv.write(0.745)
         drv.close()
@@ -141,7 +142,9 @@ def test_fmu_dead_sensor_raises_sensor_fault_naming_the_channel(fmu_path: Path) 
             if k in (3, 4):
                 with pytest.raises(SensorFault, match="H2") as info:
                     drv.read()
-                assert info.value.channels == (2,) and math.isnan(info.value.reading.h[1])
+                bad = info.value.reading
+                assert bad is not None  # a sensor fault carries the rest of the sample
+                assert info.value.channels == (2,) and math.isnan(bad.h[1])
             else:
                 assert np.all(np.isfinite(drv.read().h))
             drv.write(0.7)

@@ -158,9 +158,9 @@ def test_the_loops_summary_equals_the_batch_metrics_of_its_records(fmu_path: Pat
     )
     steps = sink.steps
     h = np.array([r["h_true"] for r in steps], dtype=float)
-    ref = np.array([r["h_ref"] for r in steps], dtype=float)
+    h_ref = np.array([r["h_ref"] for r in steps], dtype=float)
     u = np.array([math.nan if r["u"] is None else r["u"] for r in steps])
-    batch = tracking_metrics(h, ref, u)
+    batch = tracking_metrics(h, h_ref, u)
     assert batch["steps"] == 3000 and batch["ise"] > 0 and batch["tv_u"] > 0
     for key, value in batch.items():
         assert result.metrics[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
