@@ -13,6 +13,11 @@ asyncio's own timers wake too late for 100 Hz (epoll takes millisecond timeouts)
 real-time cycle runs in a dedicated thread that sleeps to each deadline with
 ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` (timer slack lowered to 1 ns for that
 thread) and spins the last ``spin_us`` (adaptive by default: see :class:`AbsoluteSleeper`).
+With ``warm`` (the default) it wakes a learned budget earlier still and rehearses the
+compute on the last cycle's input (:meth:`Controller.warm
+<daemon.control.base.Controller.warm>`; :class:`~daemon.rtsleep.Rehearsal`), skipped when
+it would not end before the deadline: the host lets that code go cold while the thread
+sleeps.
 The service's asyncio loop keeps the control socket, signals, supervision and shutdown;
 the two sides talk through a thread-safe queue of small frozen commands
 (:class:`SetpointCommand`, :class:`ControllerCommand`; into the loop) and callbacks that
@@ -65,7 +70,7 @@ from daemon.loopstate import (
     SetpointCommand,
 )
 from daemon.model import Equilibrium, PlantParams, clamp_command
-from daemon.rtsleep import MAX_LEARNED_SPIN_NS, AbsoluteSleeper
+from daemon.rtsleep import MAX_LEARNED_SPIN_NS, AbsoluteSleeper, Rehearsal
 from drivers.base import Driver, PlantFault, Reading, SensorFault, Status
 
 # the loop's types live in daemon.loopstate, daemon.interlocks and daemon.rtsleep; they are
@@ -129,6 +134,12 @@ class LoopSettings(Section):
         unit="µs",
         doc="spin before each deadline (µs): -1 = learned from the measured wake-up latency, "
         "or fixed 0 .. period; each 100 µs of spin at 100 Hz costs 1 % of a core",
+    )
+    warm: bool = setting(
+        True,
+        doc="rehearse the controller's (and estimator's) compute on the last state just "
+        "before each deadline, without its effects, so that its code is warm when the cycle "
+        "runs; skipped when it would not end before the deadline (thread tick only)",
     )
     lateness_target_us: float = setting(
         100.0, unit="µs", doc="the learned spin aims at this p99 wake-up lateness (µs)"
@@ -248,6 +259,9 @@ class LoopSettings(Section):
 
 EventSink = Callable[..., Any]
 
+#: builds the snapshot of every cycle without the named tuple's keyword handling
+_new_snapshot = tuple.__new__
+
 
 #: what the compute stage hands on: (u_cmd, u, diagnostics, estimate, compute_us); a plain
 #: tuple, the cheapest object to hand from stage to stage at every cycle
@@ -283,6 +297,8 @@ class ControlLoop:
         self.params = params
         self.settings = settings
         self._schedule = list(setpoints)
+        #: the time of the schedule's next entry after the set point in force (-inf: look)
+        self._next_change = -math.inf
         self._sink = record
         self._event = event
         self._on_event = on_event
@@ -309,6 +325,9 @@ class ControlLoop:
         #: when the real-time tick woke for the cycle due now (monotonic ns)
         self._woke_ns = 0
         self._cpu0 = 0.0
+        #: the last computed cycle's (levels, set point): what the rehearsal runs on
+        self._last_input: tuple[Any, Equilibrium] | None = None
+        self._rehearsal: Rehearsal | None = None
 
     # ---------------------------------------------------------------- the service's side
 
@@ -361,6 +380,7 @@ class ControlLoop:
     def _apply_setpoint(self, cmd: SetpointCommand) -> None:
         ref, spec = cmd.ref, cmd.spec
         self._schedule = [(0.0, ref)]
+        self._next_change = -math.inf
         self.ref, self.setpoint_spec = ref, spec
         self._emit(
             cmd.kind,
@@ -387,11 +407,15 @@ class ControlLoop:
         )
 
     def _ref_at(self, t: float) -> Equilibrium:
+        if t + 1e-9 < self._next_change:  # nothing due before the schedule's next entry
+            return self.ref
         ref = self._schedule[0][1]
+        self._next_change = math.inf
         for t_from, eq in self._schedule:
             if t + 1e-9 >= t_from:
                 ref = eq
             else:
+                self._next_change = t_from
                 break
         if ref is not self.ref:
             self.ref = ref
@@ -465,12 +489,19 @@ class ControlLoop:
         """The controller's update (timed) and the clamp; a controller's error ends the run."""
         c0 = time.perf_counter_ns()
         cmd = self.controller.update(reading.h, ref)
-        compute_us = round((time.perf_counter_ns() - c0) / 1000.0, 2)
-        self.stats.compute.add(compute_us)
+        compute_us = (time.perf_counter_ns() - c0 + 5) // 10 / 100  # µs to 0.01 (see _record)
+        self._last_input = (reading.h, ref)
         u_cmd = float(cmd.u)
         u = clamp_command(u_cmd, self.params)
         self.interlocks.last_u = u
-        return u_cmd, u, dict(cmd.diagnostics), self.controller.estimate(), compute_us
+        diag = cmd.diagnostics  # a fresh dict per update as a rule: copied only if it is not one
+        return (
+            u_cmd,
+            u,
+            diag if type(diag) is dict else dict(diag),
+            self.controller.estimate(),
+            compute_us,
+        )
 
     def _write(self, u: float | None, bad: bool, t: float) -> tuple[float | None, int]:
         """The driver's write of ``u`` (a stop for None), timed (ns); a failed write books a
@@ -521,7 +552,7 @@ class ControlLoop:
             "compute_us": compute_us,
             "read_us": (read_ns + 5) // 10 / 100,  # µs to 0.01, as round(x, 2) but faster
             "write_us": (write_ns + 5) // 10 / 100,
-            "lateness_us": round(lateness_us, 2),
+            "lateness_us": round(lateness_us, 2) if lateness_us else 0.0,  # 0: virtual time
             "interlock": self.interlocks.state,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
@@ -533,39 +564,52 @@ class ControlLoop:
         if not self._sink(rec):
             self.dropped_records += 1
             self.counters = self.counters._replace(dropped_records=self.dropped_records)
-        self._publish(rec, ref, read_ns, write_ns, lateness_us)
+        self._publish(rec, ref, read_ns, write_ns, lateness_us, u_cmd is not None)
 
     def _publish(
-        self, rec: dict[str, Any], ref: Equilibrium, read_ns: int, write_ns: int, lateness_us: float
+        self,
+        rec: dict[str, Any],
+        ref: Equilibrium,
+        read_ns: int,
+        write_ns: int,
+        lateness_us: float,
+        computed: bool,
     ) -> None:
         """Add the cycle to the run's statistics and swap in the new :class:`LoopSnapshot`."""
         stats = self.stats
-        stats.lateness.add(lateness_us)
-        stats.read.add(read_ns / 1000.0)
-        stats.write.add(write_ns / 1000.0)
-        stats.io.add((read_ns + write_ns) / 1000.0)
+        compute_us = rec["compute_us"]
+        stats.add(
+            lateness_us,
+            read_ns / 1000.0,
+            compute_us if computed else math.nan,
+            write_ns / 1000.0,
+            (read_ns + write_ns) / 1000.0,
+        )
         h, h_true, u = rec["h"], rec["h_true"], rec["u"]
         level_src = h_true if h_true is not None else h
         if None not in level_src:
             stats.tracking.add(level_src, ref.h, math.nan if u is None else u)
         self.k += 1
-        self.snapshot = LoopSnapshot(
-            self.k,
-            rec["t"],
-            h,
-            h_true,
-            u,
-            ref,
-            self.setpoint_spec,
-            self.controller.name,
-            self.interlocks.state,
-            rec["lateness_us"],
-            rec["compute_us"],
-            self.counters,
-            self.spin_us,
-            stats,
-            rec["read_us"],
-            rec["write_us"],
+        self.snapshot = _new_snapshot(
+            LoopSnapshot,
+            (
+                self.k,
+                rec["t"],
+                h,
+                h_true,
+                u,
+                ref,
+                self.setpoint_spec,
+                self.controller.name,
+                self.interlocks.state,
+                rec["lateness_us"],
+                compute_us,
+                self.counters,
+                self.spin_us,
+                stats,
+                rec["read_us"],
+                rec["write_us"],
+            ),
         )
 
     # ---------------------------------------------------------------- runners
@@ -612,14 +656,22 @@ class ControlLoop:
         warning = sleeper.enter_thread(s.realtime_priority)
         if warning:
             log.warning(warning)
+        rehearsal = self._rehearsal = Rehearsal(self._rehearse) if s.warm else None
 
         def ticks() -> None:
             for deadline in self._deadlines():
-                sleeper.sleep_until(deadline)
+                sleeper.sleep_until(deadline, rehearsal)
                 self._woke_ns = time.monotonic_ns()
                 self.spin_us = sleeper.spin_ns / 1000.0
 
         return self._run(ticks)
+
+    def _rehearse(self) -> None:
+        """The controller's :meth:`~daemon.control.base.Controller.warm` on the last computed
+        cycle's input (nothing before the first)."""
+        last = self._last_input
+        if last is not None:
+            self.controller.warm(last[0], last[1])
 
     def _deadlines(self) -> Iterator[int]:
         """The real-time ticks: yields each cycle's deadline (monotonic ns) for the caller to
@@ -736,6 +788,11 @@ class ControlLoop:
             read=self.stats.read.summary("read_us"),
             write=self.stats.write.summary("write_us"),
             spin_us=self.spin_us,
+            rehearsals=None if self._rehearsal is None else self._rehearsal.runs,
+            rehearsals_skipped=None if self._rehearsal is None else self._rehearsal.skipped,
+            rehearsal_budget_us=None
+            if self._rehearsal is None
+            else self._rehearsal.budget_ns / 1000.0,
         )
 
 

@@ -45,6 +45,8 @@ __all__ = ["DesignMode", "OffsetFreeController", "with_estimator"]
 _US = jit.OUT_US
 #: builds a Command without the named tuple's keyword handling (see daemon.control.adp)
 _new_command = tuple.__new__
+#: the same for the Estimate of every cycle
+_new_estimate = tuple.__new__
 
 
 class DesignMode(enum.Enum):
@@ -88,6 +90,9 @@ class OffsetFreeController(Controller):
             jit.OUT_HF : jit.OUT_HF + 3
         ]  # a view: the levels the inner controller gets
         self._cfg = np.zeros(jit.N_CFG)
+        # the rehearsal's outputs (warm), apart from the cycle's own
+        self._warm_out = np.zeros(jit.N_OUT)
+        self._warm_hf = self._warm_out[jit.OUT_HF : jit.OUT_HF + 3]
         self._interval = round(settings.redesign_interval_s / estimator.period)
         self._pending: tuple[PlantParams, Equilibrium, Any] | None = None
         self.reset()
@@ -121,10 +126,9 @@ class OffsetFreeController(Controller):
         if self._point is None or not self.estimator.ready:
             return None
         o = self._out.tolist()
+        b = self.estimator.buf[:6].tolist()  # the levels, then the disturbances
         s = jit.OUT_S
-        return Estimate(
-            list(self.estimator.levels()), list(self.estimator.disturbances()), o[s : s + 3], o[_US]
-        )
+        return _new_estimate(Estimate, (b[:3], b[3:], o[s : s + 3], o[_US]))
 
     def applied(self, u: float | None) -> None:
         self.estimator.predict(0.0 if u is None else u)
@@ -144,6 +148,16 @@ class OffsetFreeController(Controller):
         if moved and self._redesign and self._pending is None and self._wait <= 0:
             self._request(ref)
         return _new_command(Command, (cmd[0] - point.u + out[_US], cmd[1]))
+
+    def warm(self, h: NDArray[np.float64], ref: Equilibrium) -> None:
+        """The estimator's kernels on a copy of its state into scratch outputs, then the inner
+        controller's rehearsal on the levels they give; nothing is requested or swapped in.
+        """
+        point = self._point
+        if ref is not self._ref or point is None or not self.estimator.ready:
+            return
+        self.estimator.warm(self._cfg, h, self._warm_out)
+        self.inner.warm(self._warm_hf, point)
 
     # -- re-design --------------------------------------------------------------------------
 
