@@ -4,14 +4,15 @@ Dask.
 Side by side in one run:
 
 1. a Monte Carlo S1 campaign on the FMU plant (``--runs`` draws of kq, C and u0) on a
-   local cluster of 1 worker, then of 2, then of 2 with Dask's sampling profiler on (Dask's
-   default; tankd turns it off): wall time, speed-up, and the engine's overhead per run
+   local cluster of 1 worker, then of 2, then of 2 with Dask's own worker configuration
+   (its sampling profiler on, freed memory returned to the kernel at once): wall time,
+   speed-up, and the engine's overhead per run
    (the campaign's wall time times the workers, less the runs' own time, per run, as a
    share of a run); the rows of all must be identical;
 2. one fast S1 run in this process, with and without its MCAP log: times real time;
 3. the certificate of the H1=0.10 design on ``--cert-points`` points through today's
-   multiprocessing path and through a 2-worker Dask cluster, with the profiler off and
-   on: points per second;
+   multiprocessing path and through a 2-worker Dask cluster, with tankd's worker
+   configuration and with Dask's defaults: points per second;
 
 ``--repeats R`` runs 1 and 3 in R interleaved rounds and reports the median round and the
 median of the rounds' ratios (the host drifts; a ratio within a round does not).
@@ -30,10 +31,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -66,7 +70,7 @@ PAPER_RUNS = 10_000
 ENVELOPE_SETPOINTS = 27
 ENVELOPE_POINTS = 10**9
 PAPER_WORKERS = 64
-#: the campaign's clusters of a round: (workers, Dask's profiler on the workers)
+#: the campaign's clusters of a round: (workers, Dask's own worker configuration)
 CAMPAIGN_CASES = ((1, False), (2, False), (2, True))
 
 
@@ -80,9 +84,33 @@ def _warm(client: Any, task: Task) -> None:
     client.gather([client.submit(execute, task, workers=[w], pure=False) for w in workers])
 
 
-def _campaign_on(workers: int, campaign: Campaign, warm: Task, profile: bool) -> dict[str, Any]:
-    settings = ClusterSettings(workers=workers, dashboard="", profile=profile)
-    with open_client(settings, announce=False) as client:
+@contextmanager
+def _dask_defaults_client(workers: int) -> Iterator[Any]:
+    """A local cluster as Dask makes it, without tankd's worker configuration."""
+    from distributed import Client, LocalCluster
+
+    with (
+        LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        yield client
+
+
+def _campaign_on(
+    workers: int, campaign: Campaign, warm: Task, dask_defaults: bool
+) -> dict[str, Any]:
+    settings = ClusterSettings(workers=workers, dashboard="")
+    with (
+        _dask_defaults_client(workers)
+        if dask_defaults
+        else open_client(settings, announce=False) as client
+    ):
         _warm(client, warm)
         t0 = time.perf_counter()
         rows = run_on_cluster(client, campaign)
@@ -93,7 +121,7 @@ def _campaign_on(workers: int, campaign: Campaign, warm: Task, profile: bool) ->
     plant_s = sum(r["plant_s"] for r in rows)
     return {
         "workers": workers,
-        "profiler": profile,
+        "configuration": "Dask's defaults" if dask_defaults else "tankd's",
         "runs": len(rows),
         "wall_s": wall,
         "run_s_mean": per_run,
@@ -161,7 +189,7 @@ def _parser() -> argparse.ArgumentParser:
 #: the tables' columns: ``(key, header, format)``
 CAMPAIGN_COLUMNS = [
     ("workers", "workers", "d"),
-    ("profiler", "Dask profiler", ""),
+    ("configuration", "workers' configuration", ""),
     ("wall_s", "wall (s)", ".2f"),
     ("run_s_mean", "run (s, mean)", ".3f"),
     ("run_cpu_s_mean", "run CPU (s, mean)", ".3f"),
@@ -207,20 +235,20 @@ def _campaign_rows(args: argparse.Namespace) -> dict[str, Any]:
     rounds = []
     for _ in range(args.repeats):  # interleaved, so that the host's drift hits each alike
         rounds.append([_campaign_on(w, campaign, warm, p) for w, p in CAMPAIGN_CASES])
-    one, two, two_profiled = (_median_row([r[i] for r in rounds]) for i in range(3))
+    one, two, two_dask_defaults = (_median_row([r[i] for r in rounds]) for i in range(3))
     identical = all(_strip(r[0]["rows"]) == _strip(x["rows"]) for r in rounds for x in r)
     speedup = statistics.median(r[0]["wall_s"] / r[1]["wall_s"] for r in rounds)
-    speedup_profiled = statistics.median(r[0]["wall_s"] / r[2]["wall_s"] for r in rounds)
+    speedup_dask_defaults = statistics.median(r[0]["wall_s"] / r[2]["wall_s"] for r in rounds)
 
     print(
         f"\n## Monte Carlo S1 campaign: {args.runs} runs of {args.duration:g} s, "
         f"{args.controller}, "
         f"estimator {args.estimator}, FMU plant\n"
     )
-    print(markdown_table([one, two, two_profiled], CAMPAIGN_COLUMNS))
+    print(markdown_table([one, two, two_dask_defaults], CAMPAIGN_COLUMNS))
     print(
         f"\nspeed-up of 2 workers (median of {args.repeats} round(s)): {speedup:.2f}x "
-        f"(goal >= 1.8x); with Dask's profiler on: {speedup_profiled:.2f}x; "
+        f"(goal >= 1.8x); with Dask's defaults: {speedup_dask_defaults:.2f}x; "
         f"rows identical: {identical}"
     )
 
@@ -229,11 +257,11 @@ def _campaign_rows(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "one": one,
         "two": two,
-        "two_profiled": two_profiled,
+        "two_dask_defaults": two_dask_defaults,
         "fast": fast,
         "identical": identical,
         "speedup": speedup,
-        "speedup_profiled": speedup_profiled,
+        "speedup_dask_defaults": speedup_dask_defaults,
     }
 
 
@@ -252,14 +280,19 @@ def _cert_row(path: str, res: Any) -> dict[str, Any]:
 
 
 def _cert_round(design: Any, grid: Grid) -> list[dict[str, Any]]:
-    """One round: the multiprocessing path, then Dask with tankd's worker configuration
-    (profiler off), then with Dask's default (profiler on)."""
+    """One round: the multiprocessing path, then Dask with tankd's worker configuration, then
+    with Dask's own (the sampling profiler on, freed memory returned to the kernel at once)."""
     rows = [_cert_row("multiprocessing, 2 processes", certify(design, grid, workers=2))]
-    for profile in (False, True):
-        settings = ClusterSettings(workers=2, dashboard="", profile=profile)
-        with open_client(settings, announce=False) as client:
-            res = certify(design, grid, client=client)
-        rows.append(_cert_row(f"Dask, 2 workers, profiler {'on' if profile else 'off'}", res))
+    with open_client(ClusterSettings(workers=2, dashboard=""), announce=False) as client:
+        rows.append(
+            _cert_row(
+                "Dask, 2 workers, tankd's configuration", certify(design, grid, client=client)
+            )
+        )
+    with _dask_defaults_client(2) as client:
+        rows.append(
+            _cert_row("Dask, 2 workers, Dask's defaults", certify(design, grid, client=client))
+        )
     return rows
 
 
@@ -273,7 +306,7 @@ def _certificate_rows(args: argparse.Namespace) -> dict[str, Any]:
     same = all(x["result"] == r[0]["result"] for r in rounds for x in r)
     cert = [_median_row([r[i] for r in rounds], "seconds") for i in range(3)]
     ratio = statistics.median(r[1]["mpps"] / r[0]["mpps"] for r in rounds)
-    ratio_profiled = statistics.median(r[2]["mpps"] / r[0]["mpps"] for r in rounds)
+    ratio_dask_defaults = statistics.median(r[2]["mpps"] / r[0]["mpps"] for r in rounds)
     print(f"\n## Certificate of H1=0.10 on a {k}x{k}x1000 grid\n")
     print(
         markdown_table(
@@ -288,13 +321,13 @@ def _certificate_rows(args: argparse.Namespace) -> dict[str, Any]:
     )
     print(
         f"\nDask / multiprocessing (median of {args.repeats} round(s)): {100 * ratio:.1f} % "
-        f"(goal >= 95 %); with Dask's profiler on: {100 * ratio_profiled:.1f} %; "
+        f"(goal >= 95 %); with Dask's defaults: {100 * ratio_dask_defaults:.1f} %; "
         f"results identical: {same}"
     )
     return {
         "cert": cert,
         "ratio": ratio,
-        "ratio_profiled": ratio_profiled,
+        "ratio_dask_defaults": ratio_dask_defaults,
         "same": same,
         "per_worker_pps": cert[1]["mpps"] * 1e6 / 2.0,
         "design": design,
@@ -352,21 +385,21 @@ def main(argv: list[str] | None = None) -> int:
     c = _campaign_rows(args)
     d = _certificate_rows(args)
     paper = _on_paper(args, c, d)
-    one, two, two_profiled = c["one"], c["two"], c["two_profiled"]
+    one, two, two_dask_defaults = c["one"], c["two"], c["two_dask_defaults"]
     if args.json:
-        for r in (one, two, two_profiled):
+        for r in (one, two, two_dask_defaults):
             r.pop("rows", None)
         args.json.write_text(
             json.dumps(
                 {
-                    "campaign": [one, two, two_profiled],
+                    "campaign": [one, two, two_dask_defaults],
                     "speedup": c["speedup"],
-                    "speedup_profiled": c["speedup_profiled"],
+                    "speedup_dask_defaults": c["speedup_dask_defaults"],
                     "identical": c["identical"],
                     "fast_run": c["fast"],
                     "certificate": d["cert"],
                     "dask_over_mp": d["ratio"],
-                    "dask_over_mp_profiled": d["ratio_profiled"],
+                    "dask_over_mp_dask_defaults": d["ratio_dask_defaults"],
                     "certificate_identical": d["same"],
                     "paper": paper,
                     "args": vars(args),
