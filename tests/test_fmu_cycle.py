@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 from hil import tankd
+from test_fmu_mapping import RIG_TOML
 
 from daemon.logread import read_log
 from daemon.model import PlantParams
@@ -219,16 +220,6 @@ def test_a_real_overflow_flag_comes_with_the_levels(fmu_path: Path, c_cycle: boo
 
 
 # ---------------------------------------------------------------- one C call or separate calls
-
-RIG_TOML = """
-[driver.fmu.variables]
-levels = [{name = "level_top", scale = 0.01}, {name = "level_mid", scale = 0.01},
-          {name = "level_bottom", scale = 0.01}]
-input = {name = "duty", scale = 0.01}
-overflow = "spilling"
-start_levels = [{name = "level_top_start", scale = 0.01}, {name = "level_mid_start", scale = 0.01},
-                {name = "level_bottom_start", scale = 0.01}]
-"""
 
 
 def _s1_steps(logs: Path) -> list[dict[str, Any]]:
