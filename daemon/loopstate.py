@@ -75,7 +75,7 @@ class LoopStats:
     STAGES = ("read_us", "compute_us", "write_us")
 
     def __init__(self) -> None:
-        times = HistogramSet(5)
+        times = HistogramSet()
         self.lateness, self.read, self.compute, self.write, self.io = times.hists
         #: ``add(lateness, read, compute, write, io)``: one cycle's times (µs; compute NaN for
         #: a cycle that did not compute) in one compiled call

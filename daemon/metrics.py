@@ -502,19 +502,21 @@ class Histogram:
 
 
 class HistogramSet:
-    """``n`` :class:`Histogram` whose bins are the rows of one array, filled by one compiled
-    call per cycle (:meth:`add`): the loop's histograms, cheaper than ``n`` :meth:`Histogram.add`
-    calls. Each histogram in :attr:`hists` reads (percentiles, copies) as any other.
+    """:data:`SIZE` :class:`Histogram` whose bins are the rows of one array, filled by one
+    compiled call per cycle (:meth:`add`): the loop's histograms, cheaper than five
+    :meth:`Histogram.add` calls. Each histogram in :attr:`hists` reads (percentiles, copies)
+    as any other.
     """
 
-    def __init__(self, n: int, limit_us: int = 100_000_000, sub_bits: int = 9) -> None:
-        if n != 5:
-            raise ValueError("the compiled add takes five histograms, one per cycle duration")
+    #: the histograms of a set: one per duration of a cycle (the compiled add takes five)
+    SIZE = 5
+
+    def __init__(self, limit_us: int = 100_000_000, sub_bits: int = 9) -> None:
         nbins = Histogram(limit_us, sub_bits)._nbins
-        self.bins = np.zeros((n, nbins), dtype=np.int64)
-        self.acc = np.zeros((n, 3))
+        self.bins = np.zeros((self.SIZE, nbins), dtype=np.int64)
+        self.acc = np.zeros((self.SIZE, 3))
         self.hists = tuple(
-            Histogram(limit_us, sub_bits, self.bins[i], self.acc[i]) for i in range(n)
+            Histogram(limit_us, sub_bits, self.bins[i], self.acc[i]) for i in range(self.SIZE)
         )
         self._sub_bits, self._limit_us = sub_bits, int(limit_us)
         # compile (or load) the kernel now, not in the loop's first cycle: NaN adds nothing

@@ -67,7 +67,7 @@ def test_the_compiled_set_bins_as_the_interpreted_add_and_the_brute_force() -> N
     )
     rng.shuffle(values)
     rows = values.reshape(-1, 5)
-    hs = HistogramSet(5)
+    hs = HistogramSet()
     singles = [Histogram() for _ in range(5)]
     for row in rows.tolist():
         row[2] = math.nan if row[2] < 5.0 else row[2]  # a cycle that did not compute

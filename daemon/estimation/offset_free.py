@@ -43,10 +43,9 @@ from daemon.model import Equilibrium, PlantParams
 __all__ = ["DesignMode", "OffsetFreeController", "with_estimator"]
 
 _US = jit.OUT_US
-#: builds a Command without the named tuple's keyword handling (see daemon.control.adp)
-_new_command = tuple.__new__
-#: the same for the Estimate of every cycle
-_new_estimate = tuple.__new__
+#: builds the Command and the Estimate of every cycle without the named tuples' keyword
+#: handling (see daemon.control.adp)
+_new_tuple = tuple.__new__
 
 
 class DesignMode(enum.Enum):
@@ -128,7 +127,7 @@ class OffsetFreeController(Controller):
         o = self._out.tolist()
         b = self.estimator.buf[:6].tolist()  # the levels, then the disturbances
         s = jit.OUT_S
-        return _new_estimate(Estimate, (b[:3], b[3:], o[s : s + 3], o[_US]))
+        return _new_tuple(Estimate, (b[:3], b[3:], o[s : s + 3], o[_US]))
 
     def applied(self, u: float | None) -> None:
         self.estimator.predict(0.0 if u is None else u)
@@ -147,7 +146,7 @@ class OffsetFreeController(Controller):
         self._wait -= 1
         if moved and self._redesign and self._pending is None and self._wait <= 0:
             self._request(ref)
-        return _new_command(Command, (cmd[0] - point.u + out[_US], cmd[1]))
+        return _new_tuple(Command, (cmd[0] - point.u + out[_US], cmd[1]))
 
     def warm(self, h: NDArray[np.float64], ref: Equilibrium) -> None:
         """The estimator's kernels on a copy of its state into scratch outputs, then the inner
