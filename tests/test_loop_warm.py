@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_loop import Sink
 
 from daemon.config import load_section
 from daemon.control.adp import AdpController
@@ -30,20 +31,6 @@ SCHEDULE = [(0.0, REF), (8.0, setpoint_from_spec("H1=0.13", P))]
 H0 = [0.03, 0.05, 0.05]
 #: what every step of the log must repeat bit for bit
 KEYS = ("u", "u_cmd", "diag", "h_est", "d_est", "h_target", "u_target")
-
-
-class Sink:
-    """The loop's record and event outputs collected in memory."""
-
-    def __init__(self) -> None:
-        self.steps: list[dict[str, Any]] = []
-
-    def record(self, rec: dict[str, Any]) -> bool:
-        self.steps.append(rec)
-        return True
-
-    def event(self, kind: str, message: str, **fields: Any) -> bool:
-        return True
 
 
 class RehearsingLoop(ControlLoop):
