@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -58,3 +61,24 @@ def stop_client(proc: subprocess.Popen[str]) -> tuple[int, int, int]:
     out, _ = proc.communicate(timeout=10)
     ok, limited, failed = (int(x) for x in (out.split() or ["0", "0", "0"]))
     return ok, limited, failed
+
+
+def compared_trees(other: Path, repeats: int) -> Iterator[tuple[int, str, Path]]:
+    """``(round, "this" | "other", tree)`` for ``--compare``: this source tree and ``other``
+    in ``repeats`` rounds, the first of a round changing every round, so that the drift of a
+    shared machine's load falls on both alike."""
+    trees = {"this": Path(__file__).resolve().parents[1], "other": other.resolve()}
+    for r in range(repeats):
+        for name in ("this", "other") if r % 2 == 0 else ("other", "this"):
+            yield r + 1, name, trees[name]
+
+
+def run_in_tree(script: str, tree: Path, args: list[str]) -> dict[str, Any]:
+    """Run ``script --worker ARGS`` in a process whose ``daemon`` package is ``tree``'s; its row:
+    the JSON object on the last line of its output."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    cmd = [sys.executable, script, "--worker", *args]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the run of {tree} failed: {proc.stderr[-2000:]}")
+    return dict(json.loads(proc.stdout.splitlines()[-1]))

@@ -22,17 +22,15 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
-import os
 import pstats
 import statistics
-import subprocess
 import sys
 import time
 import timeit
 from pathlib import Path
 from typing import Any
 
-from common import markdown_table
+from common import compared_trees, markdown_table, run_in_tree
 
 
 def _discard(_rec: dict[str, Any]) -> bool:
@@ -117,24 +115,14 @@ def time_parts(loop: Any, driver: Any, number: int = 20_000) -> dict[str, float]
     }
 
 
-def _worker(tree: Path, parts: bool) -> dict[str, Any]:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    cmd = [sys.executable, __file__, "--worker", *(["--parts"] if parts else [])]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        raise RuntimeError(f"the run of {tree} failed: {proc.stderr[-2000:]}")
-    return dict(json.loads(proc.stdout.splitlines()[-1]))
-
-
 def compare(other: Path, repeats: int, parts: bool = False) -> list[dict[str, Any]]:
     """This tree's S1 fast cycle against ``other``'s, alternating, ``repeats`` runs each
     (``parts``: and the loop's parts after each run)."""
-    trees = {"this": Path(__file__).resolve().parents[1], "other": other.resolve()}
     rows = []
-    for r in range(repeats):
-        for name in ("this", "other") if r % 2 == 0 else ("other", "this"):
-            print(f"round {r + 1}: {name} tree ({trees[name]}) ...", file=sys.stderr)
-            rows.append({**_worker(trees[name], parts), "tree": name, "round": r + 1})
+    for r, name, tree in compared_trees(other, repeats):
+        print(f"round {r}: {name} tree ({tree}) ...", file=sys.stderr)
+        row = run_in_tree(__file__, tree, ["--parts"] if parts else [])
+        rows.append({**row, "tree": name, "round": r})
     cols = [("round", "round", "d"), ("tree", "tree", "s"), ("steps", "steps", "d")]
     print(markdown_table(rows, [*cols, ("us_per_step", "µs/step", ".2f")]))
     med = {

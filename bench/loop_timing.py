@@ -74,7 +74,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import markdown_table, status_client, stop_client
+from common import compared_trees, markdown_table, run_in_tree, status_client, stop_client
 
 import daemon.loop as daemon_loop
 from daemon.loop import AbsoluteSleeper, LoopSettings
@@ -709,31 +709,17 @@ def _worker(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_worker(tree: Path, mode: str, seconds: float, priority: int) -> dict[str, Any]:
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    cmd = [sys.executable, __file__, "--worker", mode, "--seconds", str(seconds)]
-    proc = subprocess.run(
-        [*cmd, "--priority", str(priority)], env=env, capture_output=True, text=True, check=False
-    )
-    if proc.returncode != 0:
-        raise RuntimeError(f"the {mode} run of {tree} failed: {proc.stderr[-2000:]}")
-    return dict(json.loads(proc.stdout.splitlines()[-1]))
-
-
 def compare_rows(other: Path, seconds: float, priority: int, repeats: int) -> list[dict[str, Any]]:
     """This tree's loop against ``other``'s: one S1 fast run and one real-time run at 100 Hz
     (thread tick, recorder on) per tree and round, the trees alternating (the first of a
     round changes every round), so that the drift of a shared machine's load falls on both
     alike. Prints each run, the medians per tree and their ratios (this / other)."""
-    trees = {"this": Path(__file__).resolve().parents[1], "other": other.resolve()}
     rows: list[dict[str, Any]] = []
-    for r in range(repeats):
-        order = ["this", "other"] if r % 2 == 0 else ["other", "this"]
-        for name in order:
-            for mode in ("fast", "realtime"):
-                print(f"round {r + 1}: {name} tree ({trees[name]}), {mode} ...", file=sys.stderr)
-                row = _run_worker(trees[name], mode, seconds, priority)
-                rows.append({**row, "tree": name, "round": r + 1})
+    for r, name, tree in compared_trees(other, repeats):
+        for mode in ("fast", "realtime"):
+            print(f"round {r}: {name} tree ({tree}), {mode} ...", file=sys.stderr)
+            args = [mode, "--seconds", str(seconds), "--priority", str(priority)]
+            rows.append({**run_in_tree(__file__, tree, args), "tree": name, "round": r})
     _print_compare(rows, repeats)
     return rows
 
