@@ -15,6 +15,7 @@ import stat
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -712,12 +713,15 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
         s["h_ref"] == list(new.h) for s in steps[k:]
     )
     # while the design was computed the loop went on cycling under the old set point: the design
-    # (tens of ms) ran beside the loop, not in one of its 10 ms cycles. (Whether a cycle overran
-    # meanwhile depends on the host's load, which overruns cycles on its own: not asserted here)
+    # ran beside the loop, not in one of its cycles. Its own time, recorded in the cache file the
+    # daemon wrote, says how many cycles that must span; half of them allows for a loaded host
+    # overrunning cycles on its own. (A host fast enough to design within a cycle or two makes
+    # the count check empty; the set point is still applied only at a later cycle, above.)
+    with zipfile.ZipFile(tmp_path / "designs" / f"{applied['design_key']}.npz") as zf:
+        design_s = json.loads(zf.read("meta.json"))["design_time_s"]
     between = steps[requested["k"] : k]
-    assert len(between) >= 2 and all(
-        s["h_ref"] != list(new.h) and s["controller"] == "ADP-2" for s in between
-    )
+    assert len(between) >= max(1, int(design_s / 0.01) // 2), (len(between), design_s)
+    assert all(s["h_ref"] != list(new.h) and s["controller"] == "ADP-2" for s in between)
     # the swap changed the controller at its cycle
     s = swap["applied_k"]
     assert {x["controller"] for x in steps[:s]} == {"ADP-2"} and {
