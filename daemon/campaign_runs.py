@@ -75,7 +75,7 @@ def _run_fmu(task: Task) -> dict[str, Any]:
     driver.open()
     try:
         if task.log:
-            recorder.open()
+            recorder.open(inline=True)
         loop = ControlLoop(
             driver,
             controller,

@@ -9,6 +9,12 @@ period. When the queue is full a record is dropped and counted; once there is ro
 the writer logs a ``dropped`` event saying how many. :meth:`Recorder.close` drains the
 queue and ``finish()``\\ es the file, which gives it its summary and index.
 
+A loop on virtual time (fast mode) opens the recorder ``inline``: it waits for the writer
+anyway (nothing may be dropped), so a thread there only adds hand-overs of the interpreter
+lock between the loop and the writer for every record. Inline, the same writer runs in the
+call that hands a record over, under a lock (events also come from the event loop's thread);
+everything below holds for both.
+
 A handed-over record belongs to the recorder: the caller must not mutate it afterwards.
 
 Write errors (a full disk, ENOSPC; a failing one, EIO). The file is written through
@@ -22,8 +28,8 @@ every ``retry_interval_s`` to open a new file. The first event of that file is a
 
 Taps (:attr:`Recorder.taps`) see each message the writer thread has just written, as
 ``tap(topic, data, log_time_ns, record)`` with the very bytes of the file (the live view
-sends them on; the metrics count events). A tap runs on the writer thread: it must return
-at once and never raise.
+sends them on; the metrics count events). A tap runs on the writer thread (inline: the
+caller's): it must return at once and never raise.
 
 The module is over 500 lines because the writer thread, the file layer under it and the
 recovery from write errors share one state (the open file, its last complete offset, the
@@ -308,7 +314,7 @@ class _Outage:
 
 
 class Recorder:
-    """Writes step records and events to MCAP files on a thread of its own.
+    """Writes step records and events to MCAP files on a thread of its own (or inline).
 
     ``metadata`` is what the ``tankd`` metadata record holds: ``config`` (the full
     configuration as a mapping), ``design_hash`` (str or None) and optionally ``versions``
@@ -337,6 +343,9 @@ class Recorder:
             min(settings.queue_size, WAIT_QUEUE_SIZE) if self._wait else settings.queue_size
         )
         self._thread: threading.Thread | None = None
+        self._inline: threading.Lock | None = None
+        self._opened = False
+        self._next_flush = 0.0
         self._closing = False
         self._running = False
         self._names_lock = threading.Lock()
@@ -382,18 +391,23 @@ class Recorder:
 
     # -- the loop's side -------------------------------------------------------------
 
-    def open(self) -> Path:
+    def open(self, inline: bool = False) -> Path:
         """Create the first file (in the calling thread, so errors surface at start) and start
-        the writer.
+        the writer: a thread, or with ``inline`` none (each record is written in the call
+        that hands it over; see the module's docstring).
 
         Raises :class:`ConfigError` when the log folder cannot be created or written.
         """
-        if self._thread is not None:
+        if self._opened:
             raise RuntimeError("the recorder is already open")
         self._file = self._open_file(self._new_path())
-        self._running = True
-        self._thread = threading.Thread(target=self._run, name="tankd-recorder", daemon=True)
-        self._thread.start()
+        self._opened = self._running = True
+        self._next_flush = time.monotonic() + self.settings.flush_interval_s
+        if inline:
+            self._inline = threading.Lock()
+        else:
+            self._thread = threading.Thread(target=self._run, name="tankd-recorder", daemon=True)
+            self._thread.start()
         return self.path
 
     def step(self, record: dict[str, Any]) -> bool:
@@ -402,6 +416,8 @@ class Recorder:
             self.dropped_steps += 1
             return False
         self._queue.append((_STEP, record, time.time_ns()))
+        if self._inline is not None:
+            self._pump()
         return True
 
     def event(self, kind: str, message: str, **fields: Any) -> bool:
@@ -417,13 +433,15 @@ class Recorder:
             return False
         payload = {"kind": kind, "message": message, "t": fields.pop("t", None), **fields}
         self._queue.append((_EVENT, payload, time.time_ns()))
+        if self._inline is not None:
+            self._pump()
         return True
 
     def rotate(self) -> Path:
         """Finish the current file and continue in a new one (SIGHUP); returns the new file's path.
 
         Does not wait: the writer thread switches files after the records queued so far,
-        which stay in the old file.
+        which stay in the old file (inline: at once).
         """
         if not self._running:
             raise RuntimeError("the recorder is not open")
@@ -431,6 +449,8 @@ class Recorder:
         self._queue.append(
             (_ROTATE, path, time.time_ns())
         )  # past the bound: a rotation is never dropped
+        if self._inline is not None:
+            self._pump()
         return path
 
     def close(self) -> Path:
@@ -438,10 +458,16 @@ class Recorder:
 
         Returns the path of the last file. A writer failure is logged and kept in ``error``.
         """
-        if self._thread is None:
+        if not self._opened:
             raise RuntimeError("the recorder was never opened")
-        self._closing = True
-        self._thread.join()
+        if self._inline is not None:
+            with self._inline:
+                if self._running:
+                    self._inline_write(self._finish)
+        else:
+            assert self._thread is not None
+            self._closing = True
+            self._thread.join()
         self._running = False
         if self.error is not None:
             log.error("the recorder failed; %s may be unfinished: %s", self.path, self.error)
@@ -501,8 +527,6 @@ class Recorder:
 
     def _run(self) -> None:
         q = self._queue
-        interval = self.settings.flush_interval_s
-        next_flush = time.monotonic() + interval
         try:
             while True:
                 if q:
@@ -514,38 +538,70 @@ class Recorder:
                 elif self._closing:
                     break
                 else:
-                    time.sleep(max(0.0, min(_POLL_S, next_flush - time.monotonic())))
-                now = time.monotonic()
-                if self._outage is not None:
-                    if now >= self._outage.next_retry:
-                        self._resume(now)
-                    continue
-                if (
-                    self.dropped_steps + self.dropped_events > self._reported_drops
-                    and len(q) <= self._size // 2
-                ):
-                    self._guard(self._report_drops)
-                if now >= next_flush:
-                    f = self._file
-                    if f is not None and f.unflushed:
-                        self._guard(functools.partial(f.flush, self.settings.fsync))
-                    next_flush = now + interval
-                f = self._file
-                if f is not None and self._outage is None and self._rotation_due(f, now):
-                    self._guard(lambda: self._switch(self._new_path()))
-            if self._outage is not None:
-                self._resume(time.monotonic())  # one last try, so that the log says what it lost
-            if self._outage is None:
-                if self.dropped_steps + self.dropped_events > self._reported_drops:
-                    self._guard(self._report_drops)
-                f = self._file
-                if f is not None and self._outage is None:
-                    self._guard(lambda: f.finish(self.settings.fsync))
+                    time.sleep(max(0.0, min(_POLL_S, self._next_flush - time.monotonic())))
+                self._tend(time.monotonic())
+            self._finish()
         except BaseException as exc:  # keep the loop alive: it sees step() fail and can read .error
-            self.error = exc
-            log.exception("the recorder's writer thread stopped")
+            self._stopped(exc)
         finally:
             self._running = False
+
+    def _pump(self) -> None:
+        """Inline: the writer's turn, on the calling thread, for what was just queued."""
+        assert self._inline is not None
+        with self._inline:
+            if self._running:
+                self._inline_write(lambda: None)
+
+    def _inline_write(self, then: Callable[[], None]) -> None:
+        """Inline: the housekeeping due, the queue written, then ``then``; a failure stops the
+        writer as it stops the thread (the loop sees step() fail and can read ``error``)."""
+        q = self._queue
+        try:
+            self._tend(time.monotonic())
+            while q:
+                self._take(*q.popleft())
+            then()
+        except Exception as exc:
+            self._stopped(exc)
+
+    def _stopped(self, exc: BaseException) -> None:
+        self.error = exc
+        self._running = False
+        log.exception("the recorder's writer stopped")
+
+    def _tend(self, now: float) -> None:
+        """The writer's housekeeping between records: a failed disk retried when due, drops
+        reported, a chunk closed every ``flush_interval_s``, the file rotated when due."""
+        if self._outage is not None:
+            if now >= self._outage.next_retry:
+                self._resume(now)
+            return
+        if (
+            self.dropped_steps + self.dropped_events > self._reported_drops
+            and len(self._queue) <= self._size // 2
+        ):
+            self._guard(self._report_drops)
+        if now >= self._next_flush:
+            f = self._file
+            if f is not None and f.unflushed:
+                self._guard(functools.partial(f.flush, self.settings.fsync))
+            self._next_flush = now + self.settings.flush_interval_s
+        f = self._file
+        if f is not None and self._outage is None and self._rotation_due(f, now):
+            self._guard(lambda: self._switch(self._new_path()))
+
+    def _finish(self) -> None:
+        """After the last record: one last try of a failed disk (so that the log says what it
+        lost), the drops reported, the file finished."""
+        if self._outage is not None:
+            self._resume(time.monotonic())
+        if self._outage is None:
+            if self.dropped_steps + self.dropped_events > self._reported_drops:
+                self._guard(self._report_drops)
+            f = self._file
+            if f is not None and self._outage is None:
+                self._guard(lambda: f.finish(self.settings.fsync))
 
     def _take(self, kind: int, payload: Any, ns: int) -> None:
         """One record off the queue: written, or counted as lost while the disk refuses it."""

@@ -591,7 +591,7 @@ class Service:
         assert aio is not None and loop is not None
         socket_path = await self._start_socket()
         self.monitoring.start(aio)
-        path = self.recorder.open()
+        path = self.recorder.open(inline=s.loop.fast)  # virtual time waits for the writer anyway
         log.info("logging to %s; control socket %s", path, socket_path)
         for sig in (signal.SIGTERM, signal.SIGINT):
             aio.add_signal_handler(sig, self._stop, f"signal {sig.name}")

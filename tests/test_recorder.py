@@ -10,6 +10,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -93,16 +94,21 @@ def read_streaming(path: Path) -> list[tuple[str, dict[str, Any]]]:
     return out
 
 
-def open_recorder(tmp_path: Path, **settings: Any) -> Recorder:
+def open_recorder(tmp_path: Path, inline: bool = False, **settings: Any) -> Recorder:
     rec = Recorder(
         RecorderSettings(dir=tmp_path, **settings), {"config": CONFIG, "design_hash": "abc123"}
     )
-    rec.open()
+    rec.open(inline=inline)
     return rec
 
 
-def test_records_round_trip(tmp_path: Path) -> None:
-    rec = open_recorder(tmp_path)
+#: the recorder's two writers: its thread (real time) and inline (virtual time)
+WRITERS = pytest.mark.parametrize("inline", [False, True], ids=["thread", "inline"])
+
+
+@WRITERS
+def test_records_round_trip(tmp_path: Path, inline: bool) -> None:
+    rec = open_recorder(tmp_path, inline)
     assert rec.event("start", "run started", t=0.0, scenario="S1")
     sent = [make_step(k) for k in range(1000)]
     for r in sent:
@@ -179,8 +185,9 @@ def test_full_queue_drops_counts_and_logs_an_event(tmp_path: Path) -> None:
     assert (dropped[0]["count"], dropped[0]["steps"], dropped[0]["events"]) == (91, 90, 1)
 
 
-def test_wait_mode_loses_nothing(tmp_path: Path) -> None:
-    rec = open_recorder(tmp_path, queue_size=10, when_full="wait")
+@WRITERS
+def test_wait_mode_loses_nothing(tmp_path: Path, inline: bool) -> None:
+    rec = open_recorder(tmp_path, inline, queue_size=10, when_full="wait")
     for k in range(1000):
         assert rec.step(make_step(k))
     _, msgs, _ = read_finished(rec.close())
@@ -196,8 +203,9 @@ def _steps_of(paths: list[Path]) -> list[int]:
     return ks
 
 
-def test_rotate_on_request(tmp_path: Path) -> None:
-    rec = open_recorder(tmp_path)
+@WRITERS
+def test_rotate_on_request(tmp_path: Path, inline: bool) -> None:
+    rec = open_recorder(tmp_path, inline)
     first = rec.path
     for k in range(50):
         rec.step(make_step(k))
@@ -217,8 +225,9 @@ def test_rotate_on_request(tmp_path: Path) -> None:
     assert md1["config"] == md2["config"] == CONFIG
 
 
-def test_rotate_by_size(tmp_path: Path) -> None:
-    rec = open_recorder(tmp_path, rotate_bytes=8000, chunk_size=2048, when_full="wait")
+@WRITERS
+def test_rotate_by_size(tmp_path: Path, inline: bool) -> None:
+    rec = open_recorder(tmp_path, inline, rotate_bytes=8000, chunk_size=2048, when_full="wait")
     for k in range(3000):
         rec.step(make_step(k))
     rec.close()
@@ -227,14 +236,39 @@ def test_rotate_by_size(tmp_path: Path) -> None:
     assert _steps_of(rec.files) == list(range(3000))
 
 
-def test_rotate_by_age(tmp_path: Path) -> None:
-    rec = open_recorder(tmp_path, rotate_s=0.05)
+@WRITERS
+def test_rotate_by_age(tmp_path: Path, inline: bool) -> None:
+    rec = open_recorder(tmp_path, inline, rotate_s=0.05)
     rec.step(make_step(0))
     time.sleep(0.3)
     rec.step(make_step(1))
     rec.close()
     assert len(rec.files) >= 2
     assert _steps_of(rec.files) == [0, 1]
+
+
+def test_inline_writes_in_the_handing_call_and_threads_do_not_interleave(tmp_path: Path) -> None:
+    # inline, a record is in the file's current chunk when step() returns (no writer thread
+    # exists), and events handed over by another thread meanwhile land whole, in order
+    rec = open_recorder(tmp_path, True, flush_interval_s=1e-6, chunk_size=1 << 20)
+    assert not any(t.name == "tankd-recorder" for t in threading.enumerate())
+    rec.step(make_step(0))
+    rec.step(make_step(1))  # the flush due after step 0 closes its chunk before step 1
+    assert [m["k"] for topic, m in read_streaming(rec.path) if topic == STEP_TOPIC] == [0]
+
+    def events() -> None:
+        for i in range(500):
+            rec.event("overrun", f"late {i}", n=i)
+
+    other = threading.Thread(target=events)
+    other.start()
+    for k in range(2, 3000):
+        rec.step(make_step(k))
+    other.join()
+    _, msgs, _ = read_finished(rec.close())
+    assert [m["k"] for topic, m in msgs if topic == STEP_TOPIC] == list(range(3000))
+    assert [m["n"] for topic, m in msgs if topic == EVENT_TOPIC] == list(range(500))
+    assert rec.dropped == 0 and rec.error is None
 
 
 def test_settings_reject_bad_values() -> None:

@@ -126,9 +126,12 @@ def wait_for(cond: Any, what: str, timeout: float = 20.0) -> None:
         time.sleep(0.01)
 
 
-def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int]]:
+def run_outage(
+    disk: Disk, code: int = errno.ENOSPC, inline: bool = False
+) -> tuple[Recorder, list[int]]:
     """Steps 0..2999: the disk fills after 1000 and gets space back after 2000 (the recorder has
-    failed by then)."""
+    failed by then). ``inline``: the writer runs in ``step()`` (virtual time), so a flush or a
+    retry that is due happens at the next step."""
     settings = RecorderSettings(
         dir=disk.logs(),
         chunk_size=2048,
@@ -138,7 +141,7 @@ def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int
         queue_size=100_000,
     )
     rec = Recorder(settings, {"config": CONFIG, "design_hash": None})
-    rec.open()
+    rec.open(inline=inline)
     sent = []
     for k in range(3000):
         if k == 1000:
@@ -152,8 +155,12 @@ def run_outage(disk: Disk, code: int = errno.ENOSPC) -> tuple[Recorder, list[int
                 errno.errorcode[code]
             )
             disk.free()
-            wait_for(lambda: rec.state is RecorderState.OK, "the recorder to resume")
+            if inline:  # the retry that is due by now resumes before step 2000 is written
+                time.sleep(2 * settings.retry_interval_s)
+            else:
+                wait_for(lambda: rec.state is RecorderState.OK, "the recorder to resume")
         assert rec.step(make_step(k))
+        assert k != 2000 or rec.state is RecorderState.OK
         sent.append(k)
         if k % 50 == 0:
             time.sleep(0.002)
@@ -193,10 +200,11 @@ def check_outage(rec: Recorder, sent: list[int], tmp: Path) -> None:
     assert fixed.complete and fixed.steps == broken.steps
 
 
+@pytest.mark.parametrize("inline", [False, True], ids=["thread", "inline"])
 def test_a_full_disk_loses_one_counted_interval_and_resumes_in_a_new_file(
-    disk: Disk, tmp_path: Path
+    disk: Disk, tmp_path: Path, inline: bool
 ) -> None:
-    rec, sent = run_outage(disk)
+    rec, sent = run_outage(disk, inline=inline)
     check_outage(rec, sent, tmp_path)
     assert "ENOSPC" in (rec.last_error or "")
 
