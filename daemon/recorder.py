@@ -415,9 +415,10 @@ class Recorder:
         if not self._room():
             self.dropped_steps += 1
             return False
-        self._queue.append((_STEP, record, time.time_ns()))
         if self._inline is not None:
-            self._pump()
+            self._write_now(_STEP, record)
+        else:
+            self._queue.append((_STEP, record, time.time_ns()))
         return True
 
     def event(self, kind: str, message: str, **fields: Any) -> bool:
@@ -432,9 +433,10 @@ class Recorder:
             self.dropped_events += 1
             return False
         payload = {"kind": kind, "message": message, "t": fields.pop("t", None), **fields}
-        self._queue.append((_EVENT, payload, time.time_ns()))
         if self._inline is not None:
-            self._pump()
+            self._write_now(_EVENT, payload)
+        else:
+            self._queue.append((_EVENT, payload, time.time_ns()))
         return True
 
     def rotate(self) -> Path:
@@ -446,11 +448,12 @@ class Recorder:
         if not self._running:
             raise RuntimeError("the recorder is not open")
         path = self._new_path()
-        self._queue.append(
-            (_ROTATE, path, time.time_ns())
-        )  # past the bound: a rotation is never dropped
         if self._inline is not None:
-            self._pump()
+            self._write_now(_ROTATE, path)
+        else:
+            self._queue.append(
+                (_ROTATE, path, time.time_ns())
+            )  # past the bound: a rotation is never dropped
         return path
 
     def close(self) -> Path:
@@ -461,9 +464,7 @@ class Recorder:
         if not self._opened:
             raise RuntimeError("the recorder was never opened")
         if self._inline is not None:
-            with self._inline:
-                if self._running:
-                    self._inline_write(self._finish)
+            self._write_now(None, None)
         else:
             assert self._thread is not None
             self._closing = True
@@ -546,24 +547,22 @@ class Recorder:
         finally:
             self._running = False
 
-    def _pump(self) -> None:
-        """Inline: the writer's turn, on the calling thread, for what was just queued."""
+    def _write_now(self, kind: int | None, payload: Any) -> None:
+        """Inline: the housekeeping due, then one record written (``kind`` None: the file
+        finished), on the calling thread under the lock. A failure stops the writer as it
+        stops the thread: the loop sees step() fail and can read ``error``."""
         assert self._inline is not None
         with self._inline:
-            if self._running:
-                self._inline_write(lambda: None)
-
-    def _inline_write(self, then: Callable[[], None]) -> None:
-        """Inline: the housekeeping due, the queue written, then ``then``; a failure stops the
-        writer as it stops the thread (the loop sees step() fail and can read ``error``)."""
-        q = self._queue
-        try:
-            self._tend(time.monotonic())
-            while q:
-                self._take(*q.popleft())
-            then()
-        except Exception as exc:
-            self._stopped(exc)
+            if not self._running:
+                return
+            try:
+                self._tend(time.monotonic())
+                if kind is None:
+                    self._finish()
+                else:
+                    self._take(kind, payload, time.time_ns())
+            except Exception as exc:
+                self._stopped(exc)
 
     def _stopped(self, exc: BaseException) -> None:
         self.error = exc
