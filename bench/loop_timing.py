@@ -40,7 +40,9 @@ metrics off; both on with one Foxglove client subscribed and reading and ``/metr
 scraped every second (bench/live_client.py, in a process of its own, as a remote client
 would be); both on with a client that subscribes and then stops reading for the whole
 run; ``--repeats`` times in turn, so that the drift of a shared machine's load falls on
-all three alike; the medians per mode are compared. ``--attribute`` runs the reading
+all alike; the medians per mode are compared. A fourth run, "off again", repeats "off":
+its difference from "off" is the comparison's noise floor on this host, measured in the same
+rounds. ``--attribute`` runs the reading
 client's two parts apart instead: the client reading without scrapes, and the scrapes
 alone (live view on, no client). Each row adds the daemon's resident
 memory growth during the run and what the client received.
@@ -364,9 +366,11 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-LIVE_MODES = ("off", "reading client", "stalled client")
+#: "off again" is the same run as "off": what the comparison reports when nothing differs
+#: (the host's own run-to-run spread), side by side with the real differences
+LIVE_MODES = ("off", "reading client", "stalled client", "off again")
 #: ``--attribute``: the reading client's two parts on their own
-ATTRIBUTE_MODES = ("off", "reading, no scrape", "scrape only")
+ATTRIBUTE_MODES = ("off", "reading, no scrape", "scrape only", "off again")
 _CLIENT_FLAGS = {
     "stalled client": ["--stall"],
     "reading, no scrape": ["--no-scrape"],
@@ -394,7 +398,7 @@ def live_rows(
         print(
             f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr
         )
-        if mode == "off":
+        if mode in ("off", "off again"):
             rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
             continue
         live, metrics = _free_port(), _free_port()
