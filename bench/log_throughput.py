@@ -3,8 +3,9 @@
 Recorder: ``--records`` step records like the loop's are handed to a real
 :class:`daemon.recorder.Recorder` (``when_full = "wait"``, as in fast mode, so nothing is
 dropped) and the clock stops when ``close()`` has finished the file: records per second
-from hand-over to a finished file, per chunk compression. The producer runs in the same
-process, as the loop does, so both share the interpreter lock as in the daemon.
+from hand-over to a finished file, per chunk compression, through the writer thread (real
+time) and, for zstd, inline (fast mode), the two alternated run by run. The producer runs
+in the same process, as the loop does, so both share the interpreter lock as in the daemon.
 
 Replay: the zstd file is read back with the seeking reader (finished), then a copy cut
 at 90 % by streaming (unfinished), then the metrics and ``--verify`` (fixed controller).
@@ -57,13 +58,13 @@ def _record(k: int) -> dict[str, Any]:
     }
 
 
-def _write(folder: Path, n: int, compression: str) -> tuple[float, Path]:
+def _write(folder: Path, n: int, compression: str, inline: bool = False) -> tuple[float, Path]:
     records = [_record(k) for k in range(n)]
     rec = Recorder(
         RecorderSettings(dir=folder, compression=compression, when_full="wait"),
         {"config": CONFIG, "design_hash": None},
     )
-    rec.open()
+    rec.open(inline=inline)
     t0 = time.perf_counter()
     rec.event("start", "bench", t=0.0)
     for r in records:
@@ -86,18 +87,21 @@ def run(n: int, repeats: int) -> list[dict[str, Any]]:
     with tempfile.TemporaryDirectory() as tmp:
         base = Path(tmp)
         paths: dict[str, Path] = {}
-        for comp in ("zstd", "lz4", "none"):
-            times = []
-            for i in range(repeats):
-                dt, path = _write(base / f"{comp}-{i}", n, comp)
-                times.append(dt)
-                paths[comp] = path
-            size = paths[comp].stat().st_size
+        # the writer thread (real time) and inline (fast mode), alternated run by run
+        writers = [("zstd", False), ("zstd", True), ("lz4", False), ("none", False)]
+        times: dict[tuple[str, bool], list[float]] = {w: [] for w in writers}
+        for i in range(repeats):
+            for comp, inline in writers:
+                name = f"{comp}{'-inline' if inline else ''}"
+                dt, paths[name] = _write(base / f"{name}-{i}", n, comp, inline)
+                times[comp, inline].append(dt)
+        for comp, inline in writers:
+            name = f"{comp}{'-inline' if inline else ''}"
             rows.append(
                 {
-                    "what": f"recorder, {comp} chunks",
-                    "records_per_s": n / statistics.median(times),
-                    "bytes_per_record": size / n,
+                    "what": f"recorder, {comp} chunks, {'inline' if inline else 'writer thread'}",
+                    "records_per_s": n / statistics.median(times[comp, inline]),
+                    "bytes_per_record": paths[name].stat().st_size / n,
                 }
             )
         finished = paths["zstd"]
