@@ -61,13 +61,15 @@ from daemon.settings import Settings, load_settings
 from drivers.base import Driver, PlantFault
 from drivers.registry import DRIVERS, make_driver
 
-__all__ = ["add_arguments", "main", "Service", "TokenBucket"]
+__all__ = ["add_arguments", "main", "NotApplied", "Service", "TokenBucket"]
 
 log = logging.getLogger("tankd")
 
 #: connections the control socket queues before accepting them: many ``tankd status`` at once
 #: must all be answered, not refused with EAGAIN (the kernel caps it at net.core.somaxconn)
 SOCKET_BACKLOG = 1024
+#: at the end, how long the requests being answered get to send their replies (s)
+REPLY_GRACE_S = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -132,6 +134,11 @@ def _under_systemd() -> bool:
     )
 
 
+class NotApplied(RuntimeError):
+    """A set point or controller request that the run ended before applying (reply code
+    ``not_applied``)."""
+
+
 class Lifecycle(enum.StrEnum):
     """The service's states, after ros2_control's primary states of a hardware component."""
 
@@ -173,6 +180,8 @@ class Service:
         srv = settings.service
         self._all_requests = TokenBucket(srv.total_request_rate_hz, 4 * srv.request_burst)
         self._connections: dict[asyncio.Task[Any], asyncio.StreamWriter] = {}
+        #: one future per request being answered now, done with its reply
+        self._answering: set[asyncio.Future[None]] = set()
 
     # ------------------------------------------------------------------ events
 
@@ -276,7 +285,13 @@ class Service:
                         },
                     )
                     continue
-                await self._reply(writer, await self._handle(line))
+                answered = asyncio.get_running_loop().create_future()
+                self._answering.add(answered)
+                try:
+                    await self._reply(writer, await self._handle(line))
+                finally:
+                    self._answering.discard(answered)
+                    answered.set_result(None)
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
         except asyncio.CancelledError:
@@ -288,8 +303,11 @@ class Service:
             writer.close()
 
     async def _close_connections(self) -> None:
-        """At the end: close the clients' connections so that their handlers end (not cancelled
-        mid-read)."""
+        """At the end: let the requests being answered get their replies (a set point or a
+        swap that the run ended before applying says so), then close the clients'
+        connections so that their handlers end (not cancelled mid-read)."""
+        if self._answering:
+            await asyncio.wait(list(self._answering), timeout=REPLY_GRACE_S)
         for writer in list(self._connections.values()):
             writer.close()
         if self._connections:
@@ -344,6 +362,8 @@ class Service:
                 return {"ok": True, "k": self.loop.k}
         except (SetpointError, ConfigError) as exc:
             return bad(str(exc))
+        except NotApplied as exc:
+            return {"ok": False, "code": "not_applied", "error": f"{cmd}: {exc}"}
         except Exception as exc:
             log.exception("request %r failed", cmd)
             return {"ok": False, "code": "failed", "error": f"{type(exc).__name__}: {exc}"}
@@ -391,10 +411,24 @@ class Service:
         }
 
     async def _wait_applied(self, submit: Any) -> int:
+        """Submit a command to the loop and wait for the cycle that applies it; raises
+        :class:`NotApplied` when the run ends first (the loop would never apply it, and the
+        client would wait out its timeout)."""
         aio = asyncio.get_running_loop()
         fut: asyncio.Future[int] = aio.create_future()
-        submit(lambda k: aio.call_soon_threadsafe(fut.set_result, k))
-        return await fut
+
+        def applied(k: int) -> None:  # on the event loop
+            if not fut.done():
+                fut.set_result(k)
+
+        submit(lambda k: aio.call_soon_threadsafe(applied, k))
+        ended = self._done
+        if ended is not None:
+            await asyncio.wait((fut, ended), return_when=asyncio.FIRST_COMPLETED)
+        if not fut.done():
+            fut.cancel()
+            raise NotApplied("the run ended before a cycle could apply it; nothing was changed")
+        return fut.result()
 
     async def _setpoint(self, spec: str) -> dict[str, Any]:
         loop = self.loop

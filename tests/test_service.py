@@ -743,6 +743,33 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
     assert v["steps_compared"] == sum(1 for x in steps if x["u_cmd"] is not None) > 200
 
 
+def test_a_request_the_run_ends_before_applying_is_answered_not_left_waiting(
+    tmp_path: Path,
+) -> None:
+    # a controller swap whose controller is still being built (NMPC-sqp: its solver is
+    # compiled for the set point, tenths of a second) when a stop ends the run: the loop will
+    # never apply it, and the reply says so instead of leaving the client to its timeout
+    with Daemon(tmp_path, "--duration", "0") as d:
+        d.wait_k(20)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as swap:
+            swap.settimeout(30)
+            swap.connect(str(d.sock))
+            swap.sendall(json.dumps({"cmd": "controller", "name": "NMPC-sqp"}).encode() + b"\n")
+            time.sleep(0.1)  # the daemon reads the swap first
+            assert request(d.sock, {"cmd": "stop"})["ok"]
+            t0 = time.monotonic()
+            reply = json.loads(swap.makefile("rb").readline())
+            waited = time.monotonic() - t0
+        code, _, err = d.finish()
+    assert code == 0, err
+    assert reply["ok"] is False and reply["code"] == "not_applied", reply
+    assert "run ended" in reply["error"] and waited < 25
+    log = read_log(the_log(tmp_path))
+    asked = [e for e in log["events"] if e["kind"] == "controller"]
+    assert [e["phase"] for e in asked] == ["requested"]  # requested, never applied
+    assert {x["controller"] for x in log["steps"]} == {"fixed"}
+
+
 def test_the_systemd_watchdog_stops_when_the_loop_stalls(tmp_path: Path) -> None:
     # a board that goes deaf with a reply timeout of seconds: the loop thread blocks in the driver
     # while the event loop (socket, watchdog task) runs on
