@@ -368,9 +368,9 @@ class Histogram:
     ``2**(sub_bits - 1)`` equal bins, so a bin is never wider than ``2**(1 - sub_bits)`` of
     its value. Values at or above ``limit_us`` share the last bin. A percentile is the
     lower edge of the bin that holds it (the exact maximum when that is the last non-empty
-    bin), so it is exact to the bin width. :meth:`add` is a few integer operations;
-    the percentiles read a copy of the bins, so another thread may read while the loop
-    records (at worst one value behind).
+    bin), so it is exact to the bin width. :meth:`add` is one compiled call (the binning
+    of :mod:`daemon._stats_jit`); the percentiles read a copy of the bins, so another thread
+    may read while the loop records (at worst one value behind).
     """
 
     def __init__(
@@ -392,11 +392,13 @@ class Histogram:
         self.acc = np.zeros(3) if acc is None else acc
         if self.bins.shape != (self._nbins,) or self.acc.shape != (3,):
             raise ValueError(f"a histogram needs {self._nbins} bins and 3 accumulators")
-        #: the same counts as memoryviews: :meth:`add` increments through them, about twice
-        #: as fast as through numpy's indexing
-        self._counts = self.bins.data
-        # typed Any: typeshed types a memoryview's items as int, these are float64
+        #: the accumulators as a memoryview: the properties read them through it, faster than
+        #: through numpy's indexing (typed Any: typeshed types its items as int, these are
+        #: float64)
         self._acc: Any = self.acc.data
+        # compile (or load) the kernel now, not at the first add (a timed thread, say): NaN
+        # adds nothing
+        self.add(math.nan)
 
     @property
     def count(self) -> int:
@@ -414,10 +416,8 @@ class Histogram:
         return float(self._acc[2])
 
     def _index(self, v: int) -> int:
-        if v < self._lin:
-            return v
-        m = v.bit_length() - self.sub_bits
-        return self._lin + (m - 1) * self._half + ((v >> m) - self._half)
+        """The bin of ``v`` µs (a whole number >= 0), ignoring the limit."""
+        return int(_stats_jit.bin_index(v, self.sub_bits))
 
     def lower_edge(self, i: int | np.ndarray) -> np.ndarray:
         """The smallest value (µs) that lands in bin ``i``."""
@@ -428,27 +428,12 @@ class Histogram:
         return np.where(i < self._lin, i, high)
 
     def add(self, us: float) -> None:
-        """Record one duration (µs); negative values count as 0.
+        """Record one duration (µs); negative values count as 0, NaN is not counted.
 
-        :meth:`_index` written out (the loop's own histograms take the compiled path of
-        :class:`HistogramSet` instead).
+        One compiled call (:func:`daemon._stats_jit.add_value`), the binning of the loop's
+        :class:`HistogramSet`.
         """
-        acc = self._acc
-        v = 0
-        if us > 0:
-            v = int(us)
-            acc[2] += us
-            if us > acc[1]:
-                acc[1] = us
-        if v < self._lin:
-            i = v
-        elif v < self.limit_us:
-            m = v.bit_length() - self.sub_bits
-            i = self._lin + (m - 1) * self._half + ((v >> m) - self._half)
-        else:
-            i = self._nbins - 1
-        self._counts[i] += 1
-        acc[0] += 1.0
+        _stats_jit.add_value(self.bins, self.acc, float(us), self.sub_bits, self.limit_us)
 
     def copy(self) -> Histogram:
         """A frozen copy (for windows: ``later.since(earlier)``)."""

@@ -3,6 +3,7 @@ batch metrics."""
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 import threading
@@ -26,6 +27,32 @@ def brute_percentile(values: list[float], q: float) -> float:
     return v[max(1, math.ceil(q / 100.0 * len(v))) - 1]
 
 
+def brute_edges(sub_bits: int, limit_us: int) -> list[int]:
+    """The lower edges of the bins up to the one that holds ``limit_us``, built from the
+    definition: 1 µs bins up to ``2**sub_bits``, then each power of two cut into
+    ``2**(sub_bits - 1)`` equal bins."""
+    edges = list(range(1 << sub_bits))
+    octave = 1 << sub_bits
+    while octave <= limit_us:  # up to the octave that holds the limit
+        width = octave >> (sub_bits - 1)
+        edges += [octave + j * width for j in range(1 << (sub_bits - 1))]
+        octave <<= 1
+    return edges
+
+
+def brute_bins(values: list[float], sub_bits: int = 9, limit_us: int = 100_000_000) -> list[int]:
+    """Counts per bin by searching the edges: negative values as 0, NaN left out, values at or
+    above the limit in the limit's bin, the last."""
+    edges = brute_edges(sub_bits, limit_us)
+    last = bisect.bisect_right(edges, limit_us) - 1
+    counts = [0] * (last + 1)
+    for v in values:
+        if v == v:
+            us = int(v) if v > 0 else 0
+            counts[last if us >= limit_us else bisect.bisect_right(edges, us) - 1] += 1
+    return counts
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_histogram_percentiles_are_exact_to_the_bin_width(seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -37,6 +64,7 @@ def test_histogram_percentiles_are_exact_to_the_bin_width(seed: int) -> None:
     for v in values:
         h.add(v)
     assert h.count == len(values) and h.max_us == max(values)
+    assert h.bins.tolist() == brute_bins(values)
     for q in (1, 25, 50, 90, 99, 99.9, 99.99, 100):
         exact = brute_percentile(values, q)
         got = h.percentile(q)
@@ -52,6 +80,8 @@ def test_histogram_percentiles_are_exact_to_the_bin_width(seed: int) -> None:
 def test_histogram_bins_partition_the_integers() -> None:
     h = Histogram(limit_us=1 << 20)
     idx = [h._index(v) for v in range(1 << 20)]
+    ref = brute_edges(h.sub_bits, h.limit_us)
+    assert idx == [bisect.bisect_right(ref, v) - 1 for v in range(1 << 20)]
     assert idx[0] == 0 and all(
         b - a in (0, 1) for a, b in itertools.pairwise(idx)
     )  # monotone, no gaps
@@ -60,7 +90,7 @@ def test_histogram_bins_partition_the_integers() -> None:
     assert edges.tolist() == [first[i] for i in range(idx[-1] + 1)]
 
 
-def test_the_compiled_set_bins_as_the_interpreted_add_and_the_brute_force() -> None:
+def test_the_compiled_set_and_the_single_add_bin_as_the_brute_force() -> None:
     rng = np.random.default_rng(5)
     values = np.concatenate(
         [rng.exponential(30.0, 4_997), rng.lognormal(8.0, 2.5, 1_000), [-3.0, 0.0, 2e8]]
@@ -73,11 +103,11 @@ def test_the_compiled_set_bins_as_the_interpreted_add_and_the_brute_force() -> N
         row[2] = math.nan if row[2] < 5.0 else row[2]  # a cycle that did not compute
         hs.add(*row)
         for h, v in zip(singles, row):
-            if v == v:
-                h.add(v)
+            h.add(v)  # NaN: not counted, as in the set
     for j, (got, ref) in enumerate(zip(hs.hists, singles)):
         col = [v for v in rows[:, j].tolist() if j != 2 or v >= 5.0]
-        assert got.bins.tolist() == ref.bins.tolist() and got.count == ref.count == len(col)
+        assert got.bins.tolist() == ref.bins.tolist() == brute_bins(col)
+        assert got.count == ref.count == len(col)
         assert got.max_us == ref.max_us == max(col)
         assert got.total_us == pytest.approx(sum(max(v, 0.0) for v in col))
         for q in (50, 99, 99.9):
