@@ -31,13 +31,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -84,33 +81,11 @@ def _warm(client: Any, task: Task) -> None:
     client.gather([client.submit(execute, task, workers=[w], pure=False) for w in workers])
 
 
-@contextmanager
-def _dask_defaults_client(workers: int) -> Iterator[Any]:
-    """A local cluster as Dask makes it, without tankd's worker configuration."""
-    from distributed import Client, LocalCluster
-
-    with (
-        LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        ) as cluster,
-        Client(cluster) as client,
-    ):
-        yield client
-
-
 def _campaign_on(
     workers: int, campaign: Campaign, warm: Task, dask_defaults: bool
 ) -> dict[str, Any]:
     settings = ClusterSettings(workers=workers, dashboard="")
-    with (
-        _dask_defaults_client(workers)
-        if dask_defaults
-        else open_client(settings, announce=False) as client
-    ):
+    with open_client(settings, announce=False, tankd_config=not dask_defaults) as client:
         _warm(client, warm)
         t0 = time.perf_counter()
         rows = run_on_cluster(client, campaign)
@@ -283,16 +258,10 @@ def _cert_round(design: Any, grid: Grid) -> list[dict[str, Any]]:
     """One round: the multiprocessing path, then Dask with tankd's worker configuration, then
     with Dask's own (the sampling profiler on, freed memory returned to the kernel at once)."""
     rows = [_cert_row("multiprocessing, 2 processes", certify(design, grid, workers=2))]
-    with open_client(ClusterSettings(workers=2, dashboard=""), announce=False) as client:
-        rows.append(
-            _cert_row(
-                "Dask, 2 workers, tankd's configuration", certify(design, grid, client=client)
-            )
-        )
-    with _dask_defaults_client(2) as client:
-        rows.append(
-            _cert_row("Dask, 2 workers, Dask's defaults", certify(design, grid, client=client))
-        )
+    settings = ClusterSettings(workers=2, dashboard="")
+    for tankd_config, name in ((True, "tankd's configuration"), (False, "Dask's defaults")):
+        with open_client(settings, announce=False, tankd_config=tankd_config) as client:
+            rows.append(_cert_row(f"Dask, 2 workers, {name}", certify(design, grid, client=client)))
     return rows
 
 

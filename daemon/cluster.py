@@ -138,17 +138,38 @@ def worker_config(settings: ClusterSettings) -> dict[str, Any]:
     }
 
 
+def _local_cluster(settings: ClusterSettings, tankd_config: bool) -> Any:
+    """A :class:`distributed.LocalCluster` of ``settings.workers`` single-threaded worker
+    processes (0: one per core), with tankd's :func:`worker_config` or, without
+    ``tankd_config``, with Dask's own."""
+    import dask
+    from distributed import LocalCluster
+
+    config = worker_config(settings) if tankd_config else {}
+    with dask.config.set(config):  # the nannies hand it to their workers
+        return LocalCluster(
+            n_workers=settings.workers or os.cpu_count() or 1,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=settings.dashboard or None,
+            silence_logs=logging.ERROR,
+        )
+
+
 @contextmanager
-def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[Any]:
+def open_client(
+    settings: ClusterSettings, announce: bool = True, tankd_config: bool = True
+) -> Iterator[Any]:
     """A :class:`distributed.Client` on the configured cluster, closed (with its local cluster) at
     the end.
 
     ``announce`` prints the cluster and its dashboard's address on stderr.
+    ``tankd_config=False`` starts a local cluster with Dask's own worker configuration
+    instead of :func:`worker_config` (what ``bench/campaign.py`` sets beside it).
     Raises :class:`ClusterUnreachable` when the scheduler cannot be reached within
     ``settings.timeout_s``.
     """
-    import dask
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if settings.scheduler:
         try:
@@ -164,15 +185,7 @@ def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[An
             ) from None
         cluster = None
     else:
-        n = settings.workers or os.cpu_count() or 1
-        with dask.config.set(worker_config(settings)):  # the nannies hand it to their workers
-            cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=settings.dashboard or None,
-                silence_logs=logging.ERROR,
-            )
+        cluster = _local_cluster(settings, tankd_config)
         client = Client(cluster, set_as_default=False)
     try:
         if announce:
