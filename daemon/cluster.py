@@ -138,6 +138,27 @@ def worker_config(settings: ClusterSettings) -> dict[str, Any]:
     }
 
 
+@contextmanager
+def _environ_kept() -> Iterator[None]:
+    """This process's environment as it was before, after the block.
+
+    A nanny writes its worker's ``pre-spawn-environ`` into the environment of the process
+    that starts it (so that the worker inherits it), and Dask then reads that environment
+    before its configuration: without the restore, a local cluster's ``MALLOC_*`` would be
+    the next one's too, and every process started later would inherit them. A nanny keeps
+    its own copy for the workers it restarts.
+    """
+    saved = dict(os.environ)
+    try:
+        yield
+    finally:
+        for key in set(os.environ) - set(saved):
+            del os.environ[key]
+        for key, value in saved.items():
+            if os.environ.get(key) != value:
+                os.environ[key] = value
+
+
 def _local_cluster(settings: ClusterSettings, tankd_config: bool) -> Any:
     """A :class:`distributed.LocalCluster` of ``settings.workers`` single-threaded worker
     processes (0: one per core), with tankd's :func:`worker_config` or, without
@@ -146,7 +167,8 @@ def _local_cluster(settings: ClusterSettings, tankd_config: bool) -> Any:
     from distributed import LocalCluster
 
     config = worker_config(settings) if tankd_config else {}
-    with dask.config.set(config):  # the nannies hand it to their workers
+    # the nannies hand the configuration to their workers
+    with dask.config.set(config), _environ_kept():
         return LocalCluster(
             n_workers=settings.workers or os.cpu_count() or 1,
             threads_per_worker=1,

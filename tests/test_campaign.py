@@ -134,6 +134,21 @@ def test_the_local_workers_keep_their_heap(client: Any) -> None:
     assert {v["MALLOC_TRIM_THRESHOLD_"] for v in env.values()} == {str(1 << 28)}
 
 
+def test_a_local_cluster_without_tankds_config_has_dasks_own(client: Any) -> None:
+    """``tankd_config=False`` (the benchmark's reference): the workers get Dask's configured
+    environment, in which glibc returns freed memory at once, though a cluster with tankd's
+    (``client``) was started in this process before."""
+    import dask
+    import distributed  # noqa: F401  (it adds its defaults to Dask's configuration)
+
+    dasks = dask.config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"]
+    settings = ClusterSettings(workers=1, dashboard="")
+    with open_client(settings, announce=False, tankd_config=False) as c:
+        env = c.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+    assert list(env.values()) == [str(dasks)] and dasks != 1 << 28
+    assert len(client.run(os.getpid)) == 2  # tankd's cluster is still there
+
+
 def test_a_killed_worker_loses_nothing(
     client: Any, campaign: Campaign, sequential: list[dict[str, Any]]
 ) -> None:
