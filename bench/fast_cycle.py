@@ -6,7 +6,8 @@ Python. ``--repeats`` runs of S1 (25 000 steps each); the median µs per step.
 
 ``--compare TREE`` sets this tree's cycle beside another source tree's (a checkout of main,
 say): the trees alternate run by run, each run in a process of its own whose ``daemon``
-package is that tree's, so that the drift of a shared machine's load falls on both alike.
+package is that tree's, so that the drift of a shared machine's load falls on both alike
+(the other tree needs :func:`daemon.campaign_runs.fast_loop`, which this script runs).
 ``--profile`` runs S1 once under cProfile and prints the functions by their own time;
 ``--parts`` (with ``--compare``) also times the loop's parts after each run, in a steady
 state (:func:`time_parts`), and prints their medians per tree.
@@ -44,25 +45,11 @@ def _event(_kind: str, _message: str, **_fields: Any) -> bool:
 def run_s1(profile: bool = False, parts: bool = False) -> dict[str, Any]:
     """One S1 run on the FMU in fast mode without a log: its steps, wall time and µs per step
     (``parts``: then :func:`time_parts`)."""
-    from daemon.loop import ControlLoop
-    from daemon.service import build
+    from daemon.campaign_runs import fast_loop
     from daemon.settings import load_settings
 
     s = load_settings(argparse.Namespace(plant="fmu", scenario="S1", fast=True))
-    controller, driver, _ = build(s)
-    driver.period = s.loop.period
-    driver.open()
-    try:
-        loop = ControlLoop(
-            driver,
-            controller,
-            s.plant,
-            s.loop,
-            s.setpoints,
-            _discard,
-            _event,
-            duration=s.duration,
-        )
+    with fast_loop(s, _discard, _event) as (loop, _):
         prof = cProfile.Profile() if profile else None
         t0 = time.perf_counter()
         if prof is not None:
@@ -74,9 +61,7 @@ def run_s1(profile: bool = False, parts: bool = False) -> dict[str, Any]:
         row: dict[str, Any] = {"steps": result.steps, "wall_s": wall}
         row["us_per_step"] = 1e6 * wall / result.steps
         if parts:
-            row["parts"] = time_parts(loop, driver)
-    finally:
-        driver.close()
+            row["parts"] = time_parts(loop, loop.driver)
     if prof is not None:
         pstats.Stats(prof).sort_stats("tottime").print_stats(25)
     return row

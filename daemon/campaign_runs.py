@@ -11,8 +11,10 @@ import argparse
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 from daemon.campaign import Campaign, CampaignError, PlantKind, Task
 from daemon.cluster import Progress
@@ -20,7 +22,12 @@ from daemon.config import load_section
 from daemon.metrics import event_metrics, named_offset, steady_state_metrics
 from drivers.plant_changes import override_plant
 
-__all__ = ["execute", "run_sequential", "run_on_cluster"]
+if TYPE_CHECKING:
+    from daemon.loop import ControlLoop, EventSink
+    from daemon.recorder import Recorder
+    from daemon.settings import Settings
+
+__all__ = ["execute", "fast_loop", "run_sequential", "run_on_cluster"]
 
 # --------------------------------------------------------------------------------------
 # One run (on a worker)
@@ -34,10 +41,11 @@ class _Sink:
     made once at the end (:meth:`arrays`), off the cycle.
     """
 
-    def __init__(self, recorder: Any = None) -> None:
+    def __init__(self) -> None:
         self.records: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
-        self.recorder = recorder
+        #: the open recorder that also takes every record and event (None: none)
+        self.recorder: Any = None
 
     def step(self, rec: dict[str, Any]) -> bool:
         self.records.append(rec)
@@ -62,35 +70,54 @@ class _Sink:
         return t, h, h_ref, u
 
 
-def _run_fmu(task: Task) -> dict[str, Any]:
-    """The daemon's path: settings, build, the ControlLoop on the FMU driver on virtual time."""
+@contextmanager
+def fast_loop(
+    settings: Settings, record: Callable[[dict[str, Any]], bool], event: EventSink
+) -> Iterator[tuple[ControlLoop, Recorder]]:
+    """The daemon's path for a fast run: ``build``, the driver opened on the loop's period, and
+    the :class:`~daemon.loop.ControlLoop` of the settings with the sinks ``record`` and
+    ``event``, ready for ``run_fast``; the driver is closed at the end.
+
+    The recorder comes back unopened: the caller opens and closes it (or not) itself.
+    """
     from daemon.loop import ControlLoop
     from daemon.service import build
-    from daemon.settings import load_settings
 
-    s = load_settings(argparse.Namespace(), data=task.tables)
+    s = settings
     controller, driver, recorder = build(s)
-    sink = _Sink(recorder if task.log else None)
     driver.period = s.loop.period
     driver.open()
     try:
-        if task.log:
-            recorder.open()
         loop = ControlLoop(
             driver,
             controller,
             s.plant,
             s.loop,
             s.setpoints,
-            record=sink.step,
-            event=sink.event,
+            record=record,
+            event=event,
             duration=s.duration,
         )
-        result = loop.run_fast()
+        yield loop, recorder
     finally:
         driver.close()
+
+
+def _run_fmu(task: Task) -> dict[str, Any]:
+    """The daemon's path: settings, build, the ControlLoop on the FMU driver on virtual time."""
+    from daemon.settings import load_settings
+
+    s = load_settings(argparse.Namespace(), data=task.tables)
+    sink = _Sink()
+    with fast_loop(s, sink.step, sink.event) as (loop, recorder):
         if task.log:
-            recorder.close()
+            sink.recorder = recorder
+            recorder.open()
+        try:
+            result = loop.run_fast()
+        finally:
+            if task.log:
+                recorder.close()
     m = {"estimator": s.estimator.kind.value, **result.metrics}
     t, h, h_ref, u = sink.arrays()
     m.update(steady_state_metrics(t, h, h_ref, u, task.window_s))
