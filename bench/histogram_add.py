@@ -3,7 +3,8 @@
 
 Both record into the log-linear bins of :mod:`daemon.metrics`; the values cover the
 1 µs bins, several octaves and the last bin. ``--repeats`` rounds of ``timeit`` (the median
-of each round's repeats). ``--compare TREE`` alternates this tree with another source tree
+of each round's repeats, and their best: the least disturbed by the other processes of a
+shared machine). ``--compare TREE`` alternates this tree with another source tree
 round by round, each round in a process whose ``daemon`` package is that tree's (any tree
 with ``Histogram`` and ``HistogramSet``), and prints the median ratio.
 
@@ -40,16 +41,19 @@ def time_adds(number: int = 20_000, repeat: int = 7) -> dict[str, Any]:
     def cycle() -> None:
         hs.add(3.0, 250.0, 1500.0, 48_000.0, 7.5e6)
 
-    per = {"single": (single, len(VALUES)), "cycle": (cycle, 1)}
-    return {
-        f"{name}_ns": statistics.median(timeit.repeat(f, number=number, repeat=repeat))
-        / (number * n)
-        * 1e9
-        for name, (f, n) in per.items()
-    }
+    row = {}
+    for name, f, n in (("single", single, len(VALUES)), ("cycle", cycle, 1)):
+        ns = [t / (number * n) * 1e9 for t in timeit.repeat(f, number=number, repeat=repeat)]
+        row[f"{name}_ns"], row[f"{name}_best_ns"] = statistics.median(ns), min(ns)
+    return row
 
 
-COLUMNS = [("single_ns", "Histogram.add (ns)", ".0f"), ("cycle_ns", "HistogramSet.add (ns)", ".0f")]
+COLUMNS = [
+    ("single_ns", "Histogram.add (ns)", ".0f"),
+    ("single_best_ns", "best", ".0f"),
+    ("cycle_ns", "HistogramSet.add (ns)", ".0f"),
+    ("cycle_best_ns", "best", ".0f"),
+]
 
 
 def compare(other: Path, repeats: int) -> list[dict[str, Any]]:
