@@ -134,6 +134,8 @@ def test_the_local_workers_keep_their_heap(client: Any) -> None:
     assert {v["MALLOC_TRIM_THRESHOLD_"] for v in env.values()} == {str(1 << 28)}
 
 
+# the scheduler of ``client`` holds Dask's usual HTTP port: the second one takes another
+@pytest.mark.filterwarnings("ignore:Port 8787 is already in use")
 def test_a_local_cluster_without_tankds_config_has_dasks_own(client: Any) -> None:
     """``tankd_config=False`` (the benchmark's reference): the workers get Dask's configured
     environment, in which glibc returns freed memory at once, though a cluster with tankd's
