@@ -146,7 +146,7 @@ def _environ_kept() -> Iterator[None]:
     that starts it (so that the worker inherits it), and Dask then reads that environment
     before its configuration: without the restore, a local cluster's ``MALLOC_*`` would be
     the next one's too, and every process started later would inherit them. A nanny keeps
-    its own copy for the workers it restarts.
+    its own copy for the workers it restarts (and writes it again when it restarts one).
     """
     saved = dict(os.environ)
     try:
