@@ -139,16 +139,59 @@ def worker_config(settings: ClusterSettings) -> dict[str, Any]:
 
 
 @contextmanager
-def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[Any]:
+def _environ_kept() -> Iterator[None]:
+    """This process's environment as it was before, after the block.
+
+    A nanny writes its worker's ``pre-spawn-environ`` into the environment of the process
+    that starts it (so that the worker inherits it), and Dask then reads that environment
+    before its configuration: without the restore, a local cluster's ``MALLOC_*`` would be
+    the next one's too, and every process started later would inherit them. A nanny keeps
+    its own copy for the workers it restarts (and writes it again when it restarts one).
+    """
+    saved = dict(os.environ)
+    try:
+        yield
+    finally:
+        for key in set(os.environ) - set(saved):
+            del os.environ[key]
+        for key, value in saved.items():
+            if os.environ.get(key) != value:
+                os.environ[key] = value
+
+
+def _local_cluster(settings: ClusterSettings, tankd_config: bool) -> Any:
+    """A :class:`distributed.LocalCluster` of ``settings.workers`` single-threaded worker
+    processes (0: one per core), with tankd's :func:`worker_config` or, without
+    ``tankd_config``, with Dask's own."""
+    import dask
+    from distributed import LocalCluster
+
+    config = worker_config(settings) if tankd_config else {}
+    # the nannies hand the configuration to their workers
+    with dask.config.set(config), _environ_kept():
+        return LocalCluster(
+            n_workers=settings.workers or os.cpu_count() or 1,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=settings.dashboard or None,
+            silence_logs=logging.ERROR,
+        )
+
+
+@contextmanager
+def open_client(
+    settings: ClusterSettings, announce: bool = True, tankd_config: bool = True
+) -> Iterator[Any]:
     """A :class:`distributed.Client` on the configured cluster, closed (with its local cluster) at
     the end.
 
     ``announce`` prints the cluster and its dashboard's address on stderr.
+    ``tankd_config=False`` starts a local cluster with Dask's own worker configuration
+    instead of :func:`worker_config` (what ``bench/campaign.py`` sets beside it).
     Raises :class:`ClusterUnreachable` when the scheduler cannot be reached within
     ``settings.timeout_s``.
     """
-    import dask
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if settings.scheduler:
         try:
@@ -164,15 +207,7 @@ def open_client(settings: ClusterSettings, announce: bool = True) -> Iterator[An
             ) from None
         cluster = None
     else:
-        n = settings.workers or os.cpu_count() or 1
-        with dask.config.set(worker_config(settings)):  # the nannies hand it to their workers
-            cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=settings.dashboard or None,
-                silence_logs=logging.ERROR,
-            )
+        cluster = _local_cluster(settings, tankd_config)
         client = Client(cluster, set_as_default=False)
     try:
         if announce:
