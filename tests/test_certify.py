@@ -211,6 +211,10 @@ def test_dask_chunks_equal_the_local_path(design: Design, grid: Grid, dask_clien
     remote = certify(design, grid, chunk=50, client=dask_client)
     assert remote.workers == 2
     assert _values(remote) == _values(local)
+    # the same design again on the same client (its first scatter released meanwhile)
+    del remote
+    again = certify(design, grid, chunk=50, client=dask_client)
+    assert _values(again) == _values(local)
 
 
 def test_envelope_on_dask_equals_certify_per_set_point(

@@ -67,7 +67,9 @@ def certify_on_cluster(
     from distributed import as_completed
 
     workers = list(client.scheduler_info()["workers"])
-    remote = client.scatter(design, broadcast=True)
+    # a key of its own (hash=False): the same design scattered by an earlier call on this client
+    # shares a content key that the release of that call's future can take away under this one
+    remote = client.scatter(design, broadcast=True, hash=False)
     # set every worker up (compilation included) before the clock starts, as the local path does
     client.gather(
         [
@@ -85,9 +87,14 @@ def certify_on_cluster(
     t0 = time.perf_counter()
     bar = _Progress(grid.size, progress)
     acc: list[Any] = [0, 0, 0, -math.inf, -1]
-    for fut in as_completed(_submit(client, remote, grid, method, chunk), loop=client.loop):
-        _merge(acc, fut.result())
-        bar.update(acc[0])
+    futures = _submit(client, remote, grid, method, chunk)
+    points = {f.key: b - a for f, (a, b) in zip(futures, grid.chunks(chunk), strict=True)}
+    done = 0
+    for fut in as_completed(futures, loop=client.loop):  # the bar only: no result fetched
+        done += points[fut.key]
+        bar.update(done)
+    for part in client.gather(futures):  # one fetch for all (one by one cost a round trip each)
+        _merge(acc, part)
     return _result(design, grid, method, acc, time.perf_counter() - t0, len(workers))
 
 
@@ -117,16 +124,18 @@ def certify_envelope(
         chunks = _submit(client, d, grid, method, chunk)
         futures += chunks
         owner.update({f.key: i for f in chunks})
-    accs: list[list[Any]] = [[0, 0, 0, -math.inf, -1] for _ in specs]
+    points = [b - a for a, b in grid.chunks(chunk)] * len(specs)
+    size = {f.key: n for f, n in zip(futures, points, strict=True)}
     ends = [0.0] * len(specs)
     bar = _Progress(grid.size * len(specs), progress)
     done = 0
-    for fut in as_completed(futures, loop=client.loop):
-        i, part = owner[fut.key], fut.result()
-        _merge(accs[i], part)
-        ends[i] = time.perf_counter() - t0
-        done += part[0]
+    for fut in as_completed(futures, loop=client.loop):  # times and the bar: no result fetched
+        ends[owner[fut.key]] = time.perf_counter() - t0
+        done += size[fut.key]
         bar.update(done)
+    accs: list[list[Any]] = [[0, 0, 0, -math.inf, -1] for _ in specs]
+    for fut, part in zip(futures, client.gather(futures), strict=True):  # one fetch for all
+        _merge(accs[owner[fut.key]], part)
     workers = len(client.scheduler_info()["workers"])
     return [
         _result(d.result(), grid, method, acc, end, workers)
