@@ -92,7 +92,7 @@ CONDITIONS = ("base", "no-recorder", "status-line", "client", "bare")
 class NoRecorder(Recorder):
     """The recorder taken out: no file, no writer thread; records are accepted and discarded."""
 
-    def open(self) -> Path:
+    def open(self, inline: bool = False) -> Path:
         return self.path
 
     def step(self, record: dict[str, Any]) -> bool:
@@ -385,6 +385,7 @@ def live_rows(
     repeats: int,
     client_nice: int,
     modes: tuple[str, ...] = LIVE_MODES,
+    split: bool = False,
 ) -> list[dict[str, Any]]:
     """The ``--live`` comparison: off, on with a reading client, on with a stalled client,
     ``repeats`` times.
@@ -399,14 +400,14 @@ def live_rows(
             f"running 100 Hz for {seconds:g} s, live view and metrics: {mode} ...", file=sys.stderr
         )
         if mode in ("off", "off again"):
-            rows.append({**run_once(tmp, f"l{n}", loop, seconds), "mode": mode})
+            rows.append({**run_once(tmp, f"l{n}", loop, seconds, split=split), "mode": mode})
             continue
         live, metrics = _free_port(), _free_port()
         extra = (
             f"[live]\nenabled = true\nport = {live}\n[metrics]\nenabled = true\nport = {metrics}\n"
         )
         client = _live_client(mode, live, metrics, seconds, client_nice)
-        row = run_once(tmp, f"l{n}", loop, seconds, extra=extra)
+        row = run_once(tmp, f"l{n}", loop, seconds, split=split, extra=extra)
         out, _ = client.communicate(timeout=60)
         seen = json.loads(out)
         rows.append(
@@ -459,6 +460,12 @@ def _live_table(rows: list[dict[str, Any]]) -> str:
         ("scrapes", "scrapes", "d"),
         ("rss_growth_mb", "RSS growth MB", ".1f"),
     ]
+    if any(r.get("kernel_us_p99") == r.get("kernel_us_p99") for r in rows):  # --split: not NaN
+        cols += [
+            ("kernel_us_p99", "kernel p99 µs", ".0f"),
+            ("lock_us_p99", "GIL p99 µs", ".0f"),
+            ("lock_us_max", "GIL max µs", ".0f"),
+        ]
     return markdown_table(rows, cols)
 
 
@@ -562,7 +569,13 @@ def _live_main(args: argparse.Namespace) -> list[dict[str, Any]]:
     with tempfile.TemporaryDirectory(prefix="tankd-bench-") as tmpname:
         modes = ATTRIBUTE_MODES if args.attribute else LIVE_MODES
         rows = live_rows(
-            Path(tmpname), args.seconds, args.priority, args.repeats, args.client_nice, modes
+            Path(tmpname),
+            args.seconds,
+            args.priority,
+            args.repeats,
+            args.client_nice,
+            modes,
+            args.split,
         )
     print(_live_table(rows))
     p99 = {
