@@ -109,6 +109,9 @@ def resolve(
 #: glibc's thresholds for the workers (bytes): a worker keeps the heap it grew to, instead of
 #: handing each freed temporary back to the kernel and faulting it in again on the next task
 MALLOC_KEEP = 1 << 28
+#: how often tankd's Dask servers measure their event loop's tick, poll memory and poll the
+#: system (Dask's defaults: 20 ms, 100 ms, 500 ms); see :func:`worker_config`
+QUIET_TICK, QUIET_MEMORY_POLL, QUIET_SYSTEM_POLL = "1s", "1s", "5s"
 
 
 def worker_config(settings: ClusterSettings) -> dict[str, Any]:
@@ -123,10 +126,20 @@ def worker_config(settings: ClusterSettings) -> dict[str, Any]:
       their heap (:data:`MALLOC_KEEP` for both thresholds) and Dask's limits of one thread
       for the numerical libraries.
 
+    - Every Dask server (scheduler, nanny, worker) wakes its event loop every 20 ms to
+      measure its own responsiveness, and nannies and workers poll memory every 100 ms and
+      the system every 500 ms. On a machine whose cores all compute, each wake-up preempts
+      a computing task and takes the interpreter lock from it. tankd's cluster measures
+      its ticks every second, memory every second (a worker over its memory limit is
+      stopped up to a second later) and the system every 5 s.
+
     The workers of an existing cluster take the same from ``deploy/dask/tankd-worker.yaml``
     (``DASK_CONFIG``, as ``deploy/tankd-worker.service`` sets it).
     """
     return {
+        "distributed.admin.tick.interval": QUIET_TICK,
+        "distributed.worker.memory.monitor-interval": QUIET_MEMORY_POLL,
+        "distributed.admin.system-monitor.interval": QUIET_SYSTEM_POLL,
         "distributed.worker.profile.enabled": settings.profile,
         "distributed.nanny.pre-spawn-environ": {
             "MALLOC_TRIM_THRESHOLD_": MALLOC_KEEP,

@@ -109,6 +109,23 @@ def test_the_local_workers_do_not_sample_their_tasks(
     assert len(counts) == 2 and set(counts.values()) == {0}
 
 
+def test_the_local_clusters_servers_wake_seldom(client: Any) -> None:
+    """tankd's workers and scheduler measure their ticks and poll memory every second and the
+    system every 5 s (Dask's own: every 20, 100 and 500 ms), in the periodic callbacks the
+    running servers have."""
+
+    def periods(dask_worker: Any = None, dask_scheduler: Any = None) -> dict[str, float]:
+        server = dask_worker or dask_scheduler
+        return {k: pc.callback_time for k, pc in server.periodic_callbacks.items()}
+
+    workers = client.run(periods)
+    assert len(workers) == 2
+    for cb in workers.values():
+        assert (cb["tick"], cb["memory_monitor"], cb["monitor"]) == (1000, 1000, 5000)
+    scheduler = client.run_on_scheduler(periods)
+    assert (scheduler["tick"], scheduler["monitor"]) == (1000, 5000)
+
+
 def test_the_worker_machines_config_is_the_local_clusters() -> None:
     """deploy/dask/tankd-worker.yaml gives a `dask worker` what tankd's local cluster gives its
     workers."""
