@@ -40,9 +40,10 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Awaitable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from daemon import rt
 from daemon.client import MAX_REQUEST_BYTES
@@ -67,9 +68,12 @@ log = logging.getLogger("tankd")
 
 #: connections the control socket queues before accepting them: many ``tankd status`` at once
 #: must all be answered, not refused with EAGAIN (the kernel caps it at net.core.somaxconn)
+T = TypeVar("T")
+
 SOCKET_BACKLOG = 1024
-#: at the end, how long the requests being answered get to send their replies (s)
-REPLY_GRACE_S = 10.0
+#: at the end, how long the requests being answered get to send their replies (s; well
+#: within deploy/tankd.service's TimeoutStopSec)
+REPLY_GRACE_S = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -411,9 +415,7 @@ class Service:
         }
 
     async def _wait_applied(self, submit: Any) -> int:
-        """Submit a command to the loop and wait for the cycle that applies it; raises
-        :class:`NotApplied` when the run ends first (the loop would never apply it, and the
-        client would wait out its timeout)."""
+        """Submit a command to the loop and wait for the cycle that applies it."""
         aio = asyncio.get_running_loop()
         fut: asyncio.Future[int] = aio.create_future()
 
@@ -422,13 +424,21 @@ class Service:
                 fut.set_result(k)
 
         submit(lambda k: aio.call_soon_threadsafe(applied, k))
+        return await self._unless_ended(fut)
+
+    async def _unless_ended(self, work: Awaitable[T]) -> T:
+        """``work``'s result, or :class:`NotApplied` as soon as the run ends first: the loop
+        would never apply what a request prepares or submits, and its client would wait out
+        its timeout. (A design already running in a worker thread runs on to its end; its
+        result is dropped.)"""
+        fut = asyncio.ensure_future(work)
         ended = self._done
         if ended is not None:
             await asyncio.wait((fut, ended), return_when=asyncio.FIRST_COMPLETED)
-        if not fut.done():
-            fut.cancel()
-            raise NotApplied("the run ended before a cycle could apply it; nothing was changed")
-        return fut.result()
+            if not fut.done():
+                fut.cancel()
+                raise NotApplied("the run ended before a cycle could apply it; nothing was changed")
+        return await fut
 
     async def _setpoint(self, spec: str) -> dict[str, Any]:
         loop = self.loop
@@ -447,7 +457,7 @@ class Service:
             )
             controller = loop.controller
             if not controller.is_prepared(ref):
-                await aio.run_in_executor(None, controller.prepare, ref)
+                await self._unless_ended(aio.run_in_executor(None, controller.prepare, ref))
             applied_k = await self._wait_applied(lambda done: loop.submit_setpoint(ref, spec, done))
         return {
             "ok": True,
@@ -465,9 +475,9 @@ class Service:
         s = self.settings
         async with self._switching:
             self._event("controller", f"controller {name} requested", phase="requested", name=name)
-            new = await aio.run_in_executor(None, make_run_controller, name, s)
+            new = await self._unless_ended(aio.run_in_executor(None, make_run_controller, name, s))
             refs = list(dict.fromkeys([loop.ref, *(ref for _, ref in loop.schedule)]))
-            await aio.run_in_executor(None, ready_controller, new, refs)
+            await self._unless_ended(aio.run_in_executor(None, ready_controller, new, refs))
             applied_k = await self._wait_applied(lambda done: loop.submit_controller(new, done))
         return {"ok": True, "name": name, "applied_k": applied_k}
 

@@ -746,24 +746,28 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
 def test_a_request_the_run_ends_before_applying_is_answered_not_left_waiting(
     tmp_path: Path,
 ) -> None:
-    # a controller swap whose controller is still being built (NMPC-sqp: its solver is
-    # compiled for the set point, tenths of a second) when a stop ends the run: the loop will
-    # never apply it, and the reply says so instead of leaving the client to its timeout
-    with Daemon(tmp_path, "--duration", "0") as d:
+    # a swap to ADP-1 whose design (an unpruned tree: about 10^4 input sequences, seconds of
+    # computing, and no cache to load it from) is still being computed when a stop ends the
+    # run: the loop will never apply it, and the reply says so instead of leaving the client
+    # to its timeout
+    slow = "[controller.adp]\nprune = false\nhorizon = 5\nlevels = 8\n"
+    env = {"TANKD_DESIGN_CACHE": str(tmp_path / "designs")}
+    with Daemon(tmp_path, "--duration", "0", config=slow, env=env) as d:
         d.wait_k(20)
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as swap:
-            swap.settimeout(30)
+            swap.settimeout(60)
             swap.connect(str(d.sock))
-            swap.sendall(json.dumps({"cmd": "controller", "name": "NMPC-sqp"}).encode() + b"\n")
-            time.sleep(0.1)  # the daemon reads the swap first
+            swap.sendall(json.dumps({"cmd": "controller", "name": "ADP-1"}).encode() + b"\n")
+            time.sleep(0.2)  # the daemon reads the swap and starts its design
             assert request(d.sock, {"cmd": "stop"})["ok"]
-            t0 = time.monotonic()
             reply = json.loads(swap.makefile("rb").readline())
-            waited = time.monotonic() - t0
+            # answered at the end of the run, not after the design: it is not in the cache yet
+            designed_before_reply = list((tmp_path / "designs").glob("*.npz"))
         code, _, err = d.finish()
     assert code == 0, err
     assert reply["ok"] is False and reply["code"] == "not_applied", reply
-    assert "run ended" in reply["error"] and waited < 25
+    assert designed_before_reply == [] and list((tmp_path / "designs").glob("*.npz"))
+    assert "run ended" in reply["error"]
     log = read_log(the_log(tmp_path))
     asked = [e for e in log["events"] if e["kind"] == "controller"]
     assert [e["phase"] for e in asked] == ["requested"]  # requested, never applied
