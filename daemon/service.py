@@ -66,10 +66,10 @@ __all__ = ["add_arguments", "main", "NotApplied", "Service", "TokenBucket"]
 
 log = logging.getLogger("tankd")
 
-#: connections the control socket queues before accepting them: many ``tankd status`` at once
-#: must all be answered, not refused with EAGAIN (the kernel caps it at net.core.somaxconn)
 T = TypeVar("T")
 
+#: connections the control socket queues before accepting them: many ``tankd status`` at once
+#: must all be answered, not refused with EAGAIN (the kernel caps it at net.core.somaxconn)
 SOCKET_BACKLOG = 1024
 #: at the end, how long the requests being answered get to send their replies (s; well
 #: within deploy/tankd.service's TimeoutStopSec)
