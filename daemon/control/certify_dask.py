@@ -47,18 +47,17 @@ def _chunk_task(
     return _chunk((span[0], span[1], reached))
 
 
-def _submit(client: Any, design: Any, grid: Grid, method: str, chunk: int) -> list[Any]:
-    """The futures of one certificate's chunks; ``design`` is a Design or the future of one."""
+def _submit(
+    client: Any, design: Any, grid: Grid, method: str, chunk: int
+) -> tuple[list[Any], dict[str, int]]:
+    """The futures of one certificate's chunks, and each one's points by its key (for the
+    progress, without fetching results); ``design`` is a Design or the future of one."""
     reached = client.submit(_reached_task, design, grid, method, pure=False)
-    return client.map(
-        _chunk_task,
-        list(grid.chunks(chunk)),
-        design=design,
-        grid=grid,
-        method=method,
-        reached=reached,
-        pure=False,
+    spans = list(grid.chunks(chunk))
+    futures = client.map(
+        _chunk_task, spans, design=design, grid=grid, method=method, reached=reached, pure=False
     )
+    return futures, {f.key: b - a for f, (a, b) in zip(futures, spans, strict=True)}
 
 
 def certify_on_cluster(
@@ -87,8 +86,7 @@ def certify_on_cluster(
     t0 = time.perf_counter()
     bar = _Progress(grid.size, progress)
     acc: list[Any] = [0, 0, 0, -math.inf, -1]
-    futures = _submit(client, remote, grid, method, chunk)
-    points = {f.key: b - a for f, (a, b) in zip(futures, grid.chunks(chunk), strict=True)}
+    futures, points = _submit(client, remote, grid, method, chunk)
     done = 0
     for fut in as_completed(futures, loop=client.loop):  # the bar only: no result fetched
         done += points[fut.key]
@@ -119,13 +117,13 @@ def certify_envelope(
     t0 = time.perf_counter()
     designs = [client.submit(_design_task, params, spec, table, pure=False) for spec in specs]
     owner: dict[str, int] = {}
+    size: dict[str, int] = {}
     futures: list[Any] = []
     for i, d in enumerate(designs):
-        chunks = _submit(client, d, grid, method, chunk)
+        chunks, points = _submit(client, d, grid, method, chunk)
         futures += chunks
+        size.update(points)
         owner.update({f.key: i for f in chunks})
-    points = [b - a for a, b in grid.chunks(chunk)] * len(specs)
-    size = {f.key: n for f, n in zip(futures, points, strict=True)}
     ends = [0.0] * len(specs)
     bar = _Progress(grid.size * len(specs), progress)
     done = 0
