@@ -403,17 +403,17 @@ class Histogram:
     @property
     def count(self) -> int:
         """How many values were recorded."""
-        return int(self._acc[0])
+        return int(self._acc[_stats_jit.ACC_COUNT])
 
     @property
     def max_us(self) -> float:
         """The largest value recorded (µs; 0 when none)."""
-        return float(self._acc[1])
+        return float(self._acc[_stats_jit.ACC_MAX])
 
     @property
     def total_us(self) -> float:
         """The sum of the values recorded (µs; negative ones count as 0)."""
-        return float(self._acc[2])
+        return float(self._acc[_stats_jit.ACC_TOTAL])
 
     def _index(self, v: int) -> int:
         """The bin of ``v`` µs (a whole number >= 0), ignoring the limit."""
@@ -438,7 +438,7 @@ class Histogram:
     def copy(self) -> Histogram:
         """A frozen copy (for windows: ``later.since(earlier)``)."""
         h = Histogram(self.limit_us, self.sub_bits, self.bins.copy(), self.acc.copy())
-        h.acc[0] = float(h.bins.sum())
+        h.acc[_stats_jit.ACC_COUNT] = float(h.bins.sum())
         return h
 
     def since(self, earlier: Histogram) -> Histogram:
@@ -446,10 +446,10 @@ class Histogram:
         is the bin's edge."""
         h = self.copy()
         h.bins -= earlier.bins
-        h.acc[0] = float(h.bins.sum())
-        h.acc[2] = self.total_us - earlier.total_us
+        h.acc[_stats_jit.ACC_COUNT] = float(h.bins.sum())
+        h.acc[_stats_jit.ACC_TOTAL] = self.total_us - earlier.total_us
         nz = np.flatnonzero(h.bins)
-        h.acc[1] = float(
+        h.acc[_stats_jit.ACC_MAX] = float(
             self.max_us if self.max_us > earlier.max_us or not len(nz) else self.lower_edge(nz[-1])
         )
         return h
