@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -71,6 +72,17 @@ def compared_trees(other: Path, repeats: int) -> Iterator[tuple[int, str, Path]]
     for r in range(repeats):
         for name in ("this", "other") if r % 2 == 0 else ("other", "this"):
             yield r + 1, name, trees[name]
+
+
+def tree_medians(rows: list[dict[str, Any]], key: str, **match: Any) -> dict[str, float]:
+    """``--compare``: the median of ``key`` over each tree's rows (``"this"``, ``"other"``),
+    among the rows whose fields equal ``match``."""
+    return {
+        t: statistics.median(
+            r[key] for r in rows if r["tree"] == t and all(r[k] == v for k, v in match.items())
+        )
+        for t in ("this", "other")
+    }
 
 
 def run_in_tree(script: str, tree: Path, args: list[str]) -> dict[str, Any]:

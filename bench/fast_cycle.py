@@ -31,7 +31,7 @@ import timeit
 from pathlib import Path
 from typing import Any
 
-from common import compared_trees, markdown_table, run_in_tree
+from common import compared_trees, markdown_table, run_in_tree, tree_medians
 
 
 def _discard(_rec: dict[str, Any]) -> bool:
@@ -110,10 +110,7 @@ def compare(other: Path, repeats: int, parts: bool = False) -> list[dict[str, An
         rows.append({**row, "tree": name, "round": r})
     cols = [("round", "round", "d"), ("tree", "tree", "s"), ("steps", "steps", "d")]
     print(markdown_table(rows, [*cols, ("us_per_step", "µs/step", ".2f")]))
-    med = {
-        t: statistics.median(x["us_per_step"] for x in rows if x["tree"] == t)
-        for t in ("this", "other")
-    }
+    med = tree_medians(rows, "us_per_step")
     print(
         f"median µs per step over {repeats}: this {med['this']:.2f}, other {med['other']:.2f}, "
         f"ratio {med['this'] / med['other']:.3f}"

@@ -22,7 +22,7 @@ import timeit
 from pathlib import Path
 from typing import Any
 
-from common import compared_trees, markdown_table, run_in_tree
+from common import compared_trees, markdown_table, run_in_tree, tree_medians
 
 #: durations (µs) recorded in turn: a 1 µs bin, two octaves, a long stall, beyond the limit
 VALUES = (3.0, 250.0, 1500.0, 48_000.0, 7.5e6, 2e8)
@@ -64,9 +64,7 @@ def compare(other: Path, repeats: int) -> list[dict[str, Any]]:
         rows.append({**run_in_tree(__file__, tree, []), "tree": name, "round": r})
     print(markdown_table(rows, [("round", "round", "d"), ("tree", "tree", "s"), *COLUMNS]))
     for key, _, _ in COLUMNS:
-        med = {
-            t: statistics.median(x[key] for x in rows if x["tree"] == t) for t in ("this", "other")
-        }
+        med = tree_medians(rows, key)
         print(
             f"{key}: median this {med['this']:.0f}, other {med['other']:.0f}, "
             f"ratio {med['this'] / med['other']:.3f}"

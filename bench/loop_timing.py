@@ -76,7 +76,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import compared_trees, markdown_table, run_in_tree, status_client, stop_client
+from common import (
+    compared_trees,
+    markdown_table,
+    run_in_tree,
+    status_client,
+    stop_client,
+    tree_medians,
+)
 
 import daemon.loop as daemon_loop
 from daemon.loop import AbsoluteSleeper, LoopSettings
@@ -772,10 +779,7 @@ def _print_compare(rows: list[dict[str, Any]], repeats: int) -> None:
     print()
     summary = []
     for key, tick, label in _COMPARED:
-        med = {
-            t: statistics.median(r[key] for r in rows if r["tree"] == t and r["tick"] == tick)
-            for t in ("this", "other")
-        }
+        med = tree_medians(rows, key, tick=tick)
         ratio = med["this"] / med["other"] if med["other"] else float("nan")
         summary.append({"what": label, "this": med["this"], "other": med["other"], "r": ratio})
     cols = [("what", f"median of {repeats}", "s"), ("this", "this tree", ".1f")]
