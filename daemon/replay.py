@@ -26,11 +26,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 
 from daemon.figures import save_figure
 from daemon.logread import Log, LogError, read_log
 from daemon.logschema import METADATA_NAME
+from daemon.mcapwrite import McapWriter
 from daemon.metrics import event_metrics, named_offset, run_metrics
 from daemon.verify import verify_log
 
@@ -146,7 +146,7 @@ def recover_log(log: Log, out: Path) -> Path:
     except OSError as exc:
         raise LogError(f"--recover {out}: {exc.strerror or exc}") from None
     with fh:
-        w = Writer(fh, compression=CompressionType.ZSTD)
+        w = McapWriter(fh, compression="zstd")
         w.start(profile="", library="tankd replay --recover")
         w.add_metadata(METADATA_NAME, log.raw_metadata)
         w.add_metadata(

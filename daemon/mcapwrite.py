@@ -1,0 +1,315 @@
+"""The MCAP writer of tankd's logs: a message costs one ``struct.pack`` and two appends.
+
+``mcap.writer.Writer`` builds each message as a record object and writes it field by field
+through a ``BytesIO``; at one message per control step that Python is most of what the log
+costs a fast run. Here the message records of a chunk are packed straight into one
+``bytearray`` and the message index is kept as flat lists; everything written once per chunk
+or once per file (chunk index, statistics, schemas, channels, metadata, summary, footer) is
+encoded by mcap's own record classes. The file is standard MCAP 0 with the same layout as
+``mcap.writer.Writer`` makes (summary with schemas, channels, statistics, chunk and metadata
+indexes, summary offsets and the footer's CRC; chunk CRCs), so every MCAP reader reads it.
+
+The stream is written in whole record groups: each ``write`` ends on a record boundary (the
+header, a metadata record, a schema or channel, a chunk with its message indexes, the
+summary with the footer). A file cut after any complete ``write`` is a readable MCAP prefix,
+which is what the recorder's recovery from a full disk relies on.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Callable
+from typing import Protocol
+
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+__all__ = ["MAGIC", "COMPRESSIONS", "Stream", "McapWriter"]
+
+MAGIC = b"\x89MCAP0\r\n"
+
+#: a Message record's opcode and length, then channel id, sequence, log and publish time
+_MESSAGE = struct.Struct("<BQHIQQ")
+#: what a Message record's length counts besides its data
+_MESSAGE_FIELDS = 2 + 4 + 8 + 8
+_OP_MESSAGE = int(Opcode.MESSAGE)
+#: a Chunk record up to its compression string: opcode, length, start, end, size, CRC
+_CHUNK = struct.Struct("<BQQQQI")
+#: a Message Index record up to its entries: opcode, length, channel id, entries' length
+_MESSAGE_INDEX = struct.Struct("<BQHI")
+
+
+def _compressor(name: str) -> Callable[[bytes], bytes]:
+    """The chunk compression ``name`` (as MCAP names it: "zstd", "lz4" or "" for none)."""
+    if name == "zstd":
+        return zstandard.ZstdCompressor(level=1).compress  # one context for every chunk
+    if name == "lz4":
+        import lz4.frame  # mcap's own dependency; imported only when chosen
+
+        return lz4.frame.compress
+    if name == "":
+        return bytes
+    raise ValueError(f"unknown MCAP chunk compression {name!r}; choose zstd, lz4 or ''")
+
+
+#: chunk compressions, by the recorder's names, as MCAP names them
+COMPRESSIONS = {"zstd": "zstd", "lz4": "lz4", "none": ""}
+
+
+class Stream(Protocol):
+    """What the writer needs of a file: ``write`` of whole record groups and ``tell``."""
+
+    def write(self, data: bytes, /) -> int: ...
+
+    def tell(self) -> int: ...
+
+
+class McapWriter:
+    """Writes one chunked, indexed MCAP file to ``stream``.
+
+    Use: :meth:`start`, then :meth:`add_metadata`, :meth:`register_schema` and
+    :meth:`register_channel`, then :meth:`add_message` (a chunk is written once it holds more
+    than ``chunk_size`` bytes, and at :meth:`flush`), and :meth:`finish` once. Schemas and
+    channels are written at the top level of the data section, where a reader of a file cut
+    short finds them before any chunk.
+    """
+
+    def __init__(self, stream: Stream, chunk_size: int = 1024 * 1024, compression: str = "zstd"):
+        self._stream = stream
+        self._chunk_size = chunk_size
+        self._compression = compression
+        self._compress = _compressor(compression)
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._metadata: list[MetadataIndex] = []
+        self._chunks: list[ChunkIndex] = []
+        self._counts: dict[int, int] = {}
+        self._messages = 0
+        self._first = self._last = 0
+        self._new_chunk()
+
+    def _new_chunk(self) -> None:
+        #: the chunk's records, and per channel its message index as (log time, offset) pairs
+        self._buf = bytearray()
+        self._index: dict[int, list[int]] = {}
+        self._t0 = 1 << 64
+        self._t1 = -1
+
+    def start(self, profile: str = "", library: str = "") -> None:
+        """The magic and the Header record."""
+        b = RecordBuilder()
+        Header(profile, library).write(b)
+        self._stream.write(MAGIC + b.end())
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A Metadata record (indexed in the summary)."""
+        offset = self._stream.tell()
+        b = RecordBuilder()
+        Metadata(name=name, metadata=data).write(b)
+        record = b.end()
+        self._stream.write(record)
+        self._metadata.append(MetadataIndex(offset=offset, length=len(record), name=name))
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """A Schema record; returns its id (1, 2, ...)."""
+        schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(schema)
+        self._write_record(schema)
+        return schema.id
+
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
+        """A Channel record; returns its id (1, 2, ...)."""
+        channel = Channel(
+            id=len(self._channels) + 1,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata or {}),
+        )
+        self._channels.append(channel)
+        self._counts[channel.id] = 0
+        self._write_record(channel)
+        return channel.id
+
+    def _write_record(self, record: Schema | Channel) -> None:
+        b = RecordBuilder()
+        record.write(b)
+        self._stream.write(b.end())
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        """One Message record into the chunk in progress (written once the chunk is full)."""
+        buf = self._buf
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = []
+        index += (log_time, len(buf))
+        buf += _MESSAGE.pack(
+            _OP_MESSAGE,
+            _MESSAGE_FIELDS + len(data),
+            channel_id,
+            sequence,
+            log_time,
+            publish_time,
+        )
+        buf += data
+        if log_time < self._t0:
+            self._t0 = log_time
+        if log_time > self._t1:
+            self._t1 = log_time
+        if len(buf) > self._chunk_size:
+            self.flush()
+
+    @property
+    def pending(self) -> bool:
+        """Whether messages wait in a chunk not yet written."""
+        return bool(self._buf)
+
+    def flush(self) -> None:
+        """Write the chunk in progress, if it holds a message: one write of the Chunk record
+        and its Message Index records."""
+        if not self._buf:
+            return
+        data = bytes(self._buf)
+        compressed = self._compress(data)
+        name = self._compression.encode()
+        chunk = b"".join(
+            (
+                _CHUNK.pack(
+                    Opcode.CHUNK,
+                    8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(compressed),
+                    self._t0,
+                    self._t1,
+                    len(data),
+                    zlib.crc32(data),
+                ),
+                struct.pack("<I", len(name)),
+                name,
+                struct.pack("<Q", len(compressed)),
+                compressed,
+            )
+        )
+        offset = self._stream.tell()
+        indexes, offsets = self._message_indexes(offset + len(chunk))
+        self._stream.write(chunk + indexes)
+        self._chunks.append(
+            ChunkIndex(
+                message_start_time=self._t0,
+                message_end_time=self._t1,
+                chunk_start_offset=offset,
+                chunk_length=len(chunk),
+                message_index_offsets=offsets,
+                message_index_length=len(indexes),
+                compression=self._compression,
+                compressed_size=len(compressed),
+                uncompressed_size=len(data),
+            )
+        )
+        self._count_chunk()
+        self._new_chunk()
+
+    def _message_indexes(self, at: int) -> tuple[bytes, dict[int, int]]:
+        """The chunk's Message Index records (one per channel, in channel order) written from
+        offset ``at``, and each one's offset."""
+        parts: list[bytes] = []
+        offsets: dict[int, int] = {}
+        pos = at
+        for channel_id in sorted(self._index):
+            entries = self._index[channel_id]
+            body = struct.pack(f"<{len(entries)}Q", *entries)
+            record = (
+                _MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(body), channel_id, len(body))
+                + body
+            )
+            offsets[channel_id] = pos
+            parts.append(record)
+            pos += len(record)
+        return b"".join(parts), offsets
+
+    def _count_chunk(self) -> None:
+        """The chunk's messages and times into the file's statistics."""
+        n = 0
+        for channel_id, entries in self._index.items():
+            self._counts[channel_id] += len(entries) // 2
+            n += len(entries) // 2
+        self._first = self._t0 if not self._messages else min(self._first, self._t0)
+        self._last = max(self._last, self._t1)
+        self._messages += n
+
+    def finish(self) -> None:
+        """The last chunk, the Data End, the summary, the summary offsets, the Footer and the
+        closing magic (one write after the chunk). The stream stays open."""
+        self.flush()
+        b = RecordBuilder()
+        DataEnd(0).write(b)
+        head = b.end()
+        start = self._stream.tell() + len(head)
+        groups: list[
+            tuple[
+                Opcode,
+                list[Schema]
+                | list[Channel]
+                | list[Statistics]
+                | list[ChunkIndex]
+                | list[MetadataIndex],
+            ]
+        ] = [
+            (Opcode.SCHEMA, self._schemas),
+            (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [self._statistics()]),
+            (Opcode.CHUNK_INDEX, self._chunks),
+            (Opcode.ATTACHMENT_INDEX, []),
+            (Opcode.METADATA_INDEX, self._metadata),
+        ]
+        b = RecordBuilder()
+        offsets = []
+        for opcode, records in groups:
+            group_start = b.count
+            for record in records:
+                record.write(b)
+            offsets.append(SummaryOffset(opcode, start + group_start, b.count - group_start))
+        offsets_start = start + b.count
+        for offset in offsets:
+            offset.write(b)
+        summary = b.end()
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, start, offsets_start),
+            zlib.crc32(summary),
+        )
+        b = RecordBuilder()
+        Footer(summary_start=start, summary_offset_start=offsets_start, summary_crc=crc).write(b)
+        self._stream.write(head + summary + b.end() + MAGIC)
+
+    def _statistics(self) -> Statistics:
+        return Statistics(
+            attachment_count=0,
+            channel_count=len(self._channels),
+            channel_message_counts={k: v for k, v in self._counts.items() if v},
+            chunk_count=len(self._chunks),
+            message_count=self._messages,
+            message_end_time=self._last,
+            message_start_time=self._first,
+            metadata_count=len(self._metadata),
+            schema_count=len(self._schemas),
+        )
