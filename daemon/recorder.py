@@ -12,8 +12,12 @@ queue and ``finish()``\\ es the file, which gives it its summary and index.
 A loop on virtual time (fast mode) opens the recorder ``inline``: it waits for the writer
 anyway (nothing may be dropped), so a thread there only adds hand-overs of the interpreter
 lock between the loop and the writer for every record. Inline, the same writer runs in the
-call that hands a record over, under a lock (events also come from the event loop's thread);
-everything below holds for both.
+calling thread, under a lock (events also come from the event loop's thread): a step is
+queued, and every ``BATCH`` steps (fewer if the queue is shorter), and at each event,
+rotation and close, the caller writes what is queued. Writing a batch at a time keeps the
+writer's code and data warm in the processor's caches, where interleaved with the loop's
+every cycle each record found them cold (a crash then also loses the steps of a batch not
+yet full). Everything below holds for both.
 
 A handed-over record belongs to the recorder: the caller must not mutate it afterwards.
 
@@ -40,8 +44,8 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import functools
 import logging
+import math
 import os
 import threading
 import time
@@ -50,10 +54,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import IO, Any, Literal, cast
+from typing import Any, Literal
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from daemon import __version__
 from daemon.config import ConfigError, Section, setting
@@ -69,22 +72,19 @@ from daemon.logschema import (
     encode_json,
     encode_metadata,
 )
+from daemon.mcapwrite import COMPRESSIONS, McapWriter
 
-__all__ = ["RecorderSettings", "Recorder", "RecorderState", "log_file_name"]
+__all__ = ["RecorderSettings", "Recorder", "RecorderState", "log_file_name", "BATCH"]
 
 log = logging.getLogger(__name__)
 
-_COMPRESSION = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-}
 #: the queue's length when the caller waits for room (``when_full = "wait"``, fast mode)
 WAIT_QUEUE_SIZE = 512
 #: longest sleep of the writer thread when the queue is empty (s)
 _POLL_S = 0.02
-#: records written before the writer lets the loop thread have the interpreter lock again
-_BATCH = 32
+#: records the writer takes at a time: the thread before it lets the loop have the
+#: interpreter lock again; inline, the steps queued before the caller writes them
+BATCH = 32
 
 _STEP, _EVENT, _ROTATE = 0, 1, 2
 
@@ -231,6 +231,9 @@ class _File:
             self.stream.close()
             raise
         self.opened = time.monotonic()
+        #: the file is rotated at this monotonic time or at this size (inf: never)
+        self.rotate_at = self.opened + settings.rotate_s if settings.rotate_s else math.inf
+        self.rotate_bytes = settings.rotate_bytes or math.inf
         #: records handed to the writer that are not yet in a chunk on disk, the steps among
         #: them, and the plant time of the first of those steps
         self.pending = 0
@@ -239,12 +242,12 @@ class _File:
         self.flush(fsync=False)
 
     def _start(self, settings: RecorderSettings, metadata: dict[str, str]) -> None:
-        self.writer = Writer(
-            cast("IO[bytes]", self.stream),  # a file as far as the writer looks: write and tell
+        self.writer = McapWriter(
+            self.stream,
             chunk_size=settings.chunk_size,
-            compression=_COMPRESSION[settings.compression],
+            compression=COMPRESSIONS[settings.compression],
         )
-        self.writer.start(profile="", library=f"tankd {__version__}; {LIBRARY_IDENTIFIER}")
+        self.writer.start(profile="", library=f"tankd {__version__}")
         self.writer.add_metadata(METADATA_NAME, metadata)
         step_schema = self.writer.register_schema(
             STEP_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(STEP_SCHEMA)
@@ -343,6 +346,8 @@ class Recorder:
             min(settings.queue_size, WAIT_QUEUE_SIZE) if self._wait else settings.queue_size
         )
         self._thread: threading.Thread | None = None
+        #: inline: the caller writes the queue once it holds this many records
+        self._batch = min(BATCH, self._size)
         self._inline: threading.Lock | None = None
         self._opened = False
         self._next_flush = 0.0
@@ -415,10 +420,9 @@ class Recorder:
         if not self._room():
             self.dropped_steps += 1
             return False
-        if self._inline is not None:
-            self._write_now(_STEP, record)
-        else:
-            self._queue.append((_STEP, record, time.time_ns()))
+        self._queue.append((_STEP, record, time.time_ns()))
+        if self._inline is not None and len(self._queue) >= self._batch:
+            self._drain()
         return True
 
     def event(self, kind: str, message: str, **fields: Any) -> bool:
@@ -433,10 +437,9 @@ class Recorder:
             self.dropped_events += 1
             return False
         payload = {"kind": kind, "message": message, "t": fields.pop("t", None), **fields}
+        self._queue.append((_EVENT, payload, time.time_ns()))
         if self._inline is not None:
-            self._write_now(_EVENT, payload)
-        else:
-            self._queue.append((_EVENT, payload, time.time_ns()))
+            self._drain()
         return True
 
     def rotate(self) -> Path:
@@ -448,12 +451,9 @@ class Recorder:
         if not self._running:
             raise RuntimeError("the recorder is not open")
         path = self._new_path()
+        self._queue.append((_ROTATE, path, time.time_ns()))  # past the bound: never dropped
         if self._inline is not None:
-            self._write_now(_ROTATE, path)
-        else:
-            self._queue.append(
-                (_ROTATE, path, time.time_ns())
-            )  # past the bound: a rotation is never dropped
+            self._drain()
         return path
 
     def close(self) -> Path:
@@ -464,7 +464,7 @@ class Recorder:
         if not self._opened:
             raise RuntimeError("the recorder was never opened")
         if self._inline is not None:
-            self._write_now(None, None)
+            self._drain(finish=True)
         else:
             assert self._thread is not None
             self._closing = True
@@ -531,7 +531,7 @@ class Recorder:
         try:
             while True:
                 if q:
-                    for _ in range(min(len(q), _BATCH)):
+                    for _ in range(min(len(q), BATCH)):
                         self._take(*q.popleft())
                     time.sleep(
                         0
@@ -547,20 +547,22 @@ class Recorder:
         finally:
             self._running = False
 
-    def _write_now(self, kind: int | None, payload: Any) -> None:
-        """Inline: the housekeeping due, then one record written (``kind`` None: the file
-        finished), on the calling thread under the lock. A failure stops the writer as it
-        stops the thread: the loop sees step() fail and can read ``error``."""
+    def _drain(self, finish: bool = False) -> None:
+        """Inline: the housekeeping due (a retry of a failed disk resumes before the records),
+        then the records queued so far written (``finish``: and the file finished), on the
+        calling thread under the lock. A failure stops the writer as it stops the thread: the
+        loop sees step() fail and can read ``error``."""
         assert self._inline is not None
+        q = self._queue
         with self._inline:
             if not self._running:
                 return
             try:
                 self._tend(time.monotonic())
-                if kind is None:
+                while q:
+                    self._take(*q.popleft())
+                if finish:
                     self._finish()
-                else:
-                    self._take(kind, payload, time.time_ns())
             except Exception as exc:
                 self._stopped(exc)
 
@@ -581,14 +583,14 @@ class Recorder:
             and len(self._queue) <= self._size // 2
         ):
             self._guard(self._report_drops)
+        f = self._file
         if now >= self._next_flush:
-            f = self._file
             if f is not None and f.unflushed:
-                self._guard(functools.partial(f.flush, self.settings.fsync))
+                self._guard(f.flush, self.settings.fsync)
             self._next_flush = now + self.settings.flush_interval_s
         f = self._file
-        if f is not None and self._outage is None and self._rotation_due(f, now):
-            self._guard(lambda: self._switch(self._new_path()))
+        if f is not None and (now >= f.rotate_at or f.stream.good >= f.rotate_bytes):
+            self._guard(self._switch, self._new_path())
 
     def _finish(self) -> None:
         """After the last record: one last try of a failed disk (so that the log says what it
@@ -600,7 +602,7 @@ class Recorder:
                 self._guard(self._report_drops)
             f = self._file
             if f is not None and self._outage is None:
-                self._guard(lambda: f.finish(self.settings.fsync))
+                self._guard(f.finish, self.settings.fsync)
 
     def _take(self, kind: int, payload: Any, ns: int) -> None:
         """One record off the queue: written, or counted as lost while the disk refuses it."""
@@ -617,19 +619,19 @@ class Recorder:
                 self.lost_events += 1
             return
         if kind == _STEP:
-            self._guard(lambda: self._write_step(payload, ns))
+            self._guard(self._write_step, payload, ns)
         elif kind == _EVENT:
-            self._guard(lambda: self._write_event(payload, ns))
+            self._guard(self._write_event, payload, ns)
         else:
-            self._guard(lambda: self._switch(payload))
+            self._guard(self._switch, payload)
 
-    def _guard(self, op: Any) -> None:
-        """Run a write; an OSError starts an outage (the file cut back to its last complete
-        record)."""
+    def _guard(self, op: Callable[..., None], *args: Any) -> None:
+        """Run a write, ``op(*args)``; an OSError starts an outage (the file cut back to its
+        last complete record)."""
         f = self._file
         writes = f.stream.writes if f is not None else 0
         try:
-            op()
+            op(*args)
         except OSError as exc:
             if f is not None and f is self._file:
                 f.written_after_error(writes)
@@ -687,27 +689,26 @@ class Recorder:
         self.state = RecorderState.OK
         lost = out.lost
         self._guard(
-            lambda: self._write_event(
-                {
-                    "kind": "dropped",
-                    "t": out.t_first,
-                    "message": f"{lost} record(s) lost to a write error ({out.error}) "
-                    f"between t={out.t_first} and "
-                    f"t={out.t_last} s; logging resumed in {path.name}",
-                    "count": lost,
-                    "total": self.dropped,
-                    "steps": out.steps,
-                    "events": out.events,
-                    "cause": out.error,
-                    "t_first": out.t_first,
-                    "t_last": out.t_last,
-                    "outage_s": round(now - out.since, 3),
-                },
-                time.time_ns(),
-            )
+            self._write_event,
+            {
+                "kind": "dropped",
+                "t": out.t_first,
+                "message": f"{lost} record(s) lost to a write error ({out.error}) "
+                f"between t={out.t_first} and "
+                f"t={out.t_last} s; logging resumed in {path.name}",
+                "count": lost,
+                "total": self.dropped,
+                "steps": out.steps,
+                "events": out.events,
+                "cause": out.error,
+                "t_first": out.t_first,
+                "t_last": out.t_last,
+                "outage_s": round(now - out.since, 3),
+            },
+            time.time_ns(),
         )
         if self._outage is None:
-            self._guard(lambda: f.flush(self.settings.fsync))
+            self._guard(f.flush, self.settings.fsync)
         if self._outage is None:
             log.warning(
                 "recorder: logging resumed in %s after losing %d record(s) (%s)",
@@ -758,12 +759,6 @@ class Recorder:
             },
             time.time_ns(),
         )
-
-    def _rotation_due(self, f: _File, now: float) -> bool:
-        s = self.settings
-        if s.rotate_s and now - f.opened >= s.rotate_s:
-            return True
-        return bool(s.rotate_bytes) and f.stream.tell() >= s.rotate_bytes
 
     def _switch(self, path: Path) -> None:
         f = self._file

@@ -32,7 +32,7 @@ from daemon.logschema import (
     STEP_TOPIC,
     decode_metadata,
 )
-from daemon.recorder import Recorder, RecorderSettings
+from daemon.recorder import BATCH, Recorder, RecorderSettings
 from daemon.replay import read_log
 
 CONFIG = {
@@ -247,14 +247,23 @@ def test_rotate_by_age(tmp_path: Path, inline: bool) -> None:
     assert _steps_of(rec.files) == [0, 1]
 
 
-def test_inline_writes_in_the_handing_call_and_threads_do_not_interleave(tmp_path: Path) -> None:
-    # inline, a record is in the file's current chunk when step() returns (no writer thread
-    # exists), and events handed over by another thread meanwhile land whole, in order
+def test_inline_writes_each_batch_in_the_handing_call_and_threads_do_not_interleave(
+    tmp_path: Path,
+) -> None:
+    # inline, no writer thread exists: the BATCH-th step handed over writes the batch in the
+    # handing call, and the next write closes its chunk (the flush is due); events handed over
+    # by another thread meanwhile land whole, in order
     rec = open_recorder(tmp_path, True, flush_interval_s=1e-6, chunk_size=1 << 20)
     assert not any(t.name == "tankd-recorder" for t in threading.enumerate())
-    rec.step(make_step(0))
-    rec.step(make_step(1))  # the flush due after step 0 closes its chunk before step 1
-    assert [m["k"] for topic, m in read_streaming(rec.path) if topic == STEP_TOPIC] == [0]
+    for k in range(BATCH - 1):
+        rec.step(make_step(k))
+    assert rec.steps_written == 0  # queued in the caller's batch
+    rec.step(make_step(BATCH - 1))
+    assert rec.steps_written == BATCH  # written, into the chunk in progress
+    rec.event("overrun", "late", n=-1)
+    assert [m["k"] for topic, m in read_streaming(rec.path) if topic == STEP_TOPIC] == list(
+        range(BATCH)
+    )
 
     def events() -> None:
         for i in range(500):
@@ -262,12 +271,12 @@ def test_inline_writes_in_the_handing_call_and_threads_do_not_interleave(tmp_pat
 
     other = threading.Thread(target=events)
     other.start()
-    for k in range(2, 3000):
+    for k in range(BATCH, 3000):
         rec.step(make_step(k))
     other.join()
     _, msgs, _ = read_finished(rec.close())
     assert [m["k"] for topic, m in msgs if topic == STEP_TOPIC] == list(range(3000))
-    assert [m["n"] for topic, m in msgs if topic == EVENT_TOPIC] == list(range(500))
+    assert [m["n"] for topic, m in msgs if topic == EVENT_TOPIC] == [-1, *range(500)]
     assert rec.dropped == 0 and rec.error is None
 
 

@@ -130,8 +130,8 @@ def run_outage(
     disk: Disk, code: int = errno.ENOSPC, inline: bool = False
 ) -> tuple[Recorder, list[int]]:
     """Steps 0..2999: the disk fills after 1000 and gets space back after 2000 (the recorder has
-    failed by then). ``inline``: the writer runs in ``step()`` (virtual time), so a flush or a
-    retry that is due happens at the next step."""
+    failed by then). ``inline``: the writer runs in ``step()`` (virtual time) every
+    ``BATCH`` steps, so a flush or a retry that is due happens at the next batch."""
     settings = RecorderSettings(
         dir=disk.logs(),
         chunk_size=2048,
@@ -145,7 +145,7 @@ def run_outage(
     sent = []
     for k in range(3000):
         if k == 1000:
-            wait_for(lambda: not rec._queue, "the queue to drain")
+            wait_for(lambda: inline or not rec._queue, "the queue to drain")
             time.sleep(0.1)  # a flush: steps 0..999 are on disk
             disk.fill(code)
         if k == 2000:
@@ -155,12 +155,13 @@ def run_outage(
                 errno.errorcode[code]
             )
             disk.free()
-            if inline:  # the retry that is due by now resumes before step 2000 is written
+            if inline:  # the retry that is due by now resumes before the next batch is written
                 time.sleep(2 * settings.retry_interval_s)
             else:
                 wait_for(lambda: rec.state is RecorderState.OK, "the recorder to resume")
         assert rec.step(make_step(k))
-        assert k != 2000 or rec.state is RecorderState.OK
+        if k >= 2000 and not rec._queue:  # written: after the resume (inline: by this batch)
+            assert rec.state is RecorderState.OK
         sent.append(k)
         if k % 50 == 0:
             time.sleep(0.002)
