@@ -259,6 +259,26 @@ class LoopSettings(Section):
 
 EventSink = Callable[..., Any]
 
+#: plant times below this (s) have a float product ``tick * period`` within half a nanosecond of
+#: ``tick * ns / 10**9``: the period's own rounding (2**-53 of it, so at most 2**-32 s over the
+#: product) and the product's (half an ulp, at most 2**-33 s) add up to less than 5e-10 s
+EXACT_CLOCK_S = 2.0**21
+
+
+def _exact_clock(period: float) -> tuple[int, int]:
+    """``(ns, ticks)``: the period in whole nanoseconds, if it is the double nearest to such a
+    whole number, and the ticks below :data:`EXACT_CLOCK_S` of plant time; else ``(0, 0)``.
+
+    For such a period and tick ``n`` below that bound, ``round(n * period, 9)`` is the double
+    nearest to the decimal ``n * ns / 10**9`` (the product is within half a nanosecond of it),
+    which is what the integer division ``n * ns / 1_000_000_000`` gives.
+    """
+    ns = round(period * 1e9)
+    if ns <= 0 or ns / 1e9 != period:
+        return 0, 0
+    return ns, math.ceil(EXACT_CLOCK_S / period)
+
+
 #: builds the snapshot of every cycle without the named tuple's keyword handling
 _new_snapshot = tuple.__new__
 
@@ -303,6 +323,9 @@ class ControlLoop:
         self._event = event
         self._on_event = on_event
         self.period = settings.period
+        #: the period in whole nanoseconds and the ticks below which :meth:`plant_time` uses it
+        #: (0: the period is not a whole number of nanoseconds)
+        self._period_ns, self._exact_ticks = _exact_clock(settings.period)
         driver.event_sink = (
             self._emit
         )  # e.g. a simulated plant's parameter changes, on this loop's clock
@@ -359,13 +382,25 @@ class ControlLoop:
     # ---------------------------------------------------------------- events
 
     def _emit(self, kind: str, message: str, **fields: Any) -> None:
-        fields.setdefault("t", round(self.tick * self.period, 9))
+        fields.setdefault("t", self.plant_time())
         fields.setdefault("k", self.k)
         self._event(kind, message, **fields)
         if self._on_event is not None:
             self._on_event(kind, message, **fields)
 
     # ---------------------------------------------------------------- one cycle
+
+    def plant_time(self) -> float:
+        """The plant time of tick ``self.tick`` (s), ``round(tick * period, 9)``: in short
+        decimals, 0.57 and not 0.5700000000000001.
+
+        Below :func:`_exact_clock`'s bound the same double comes from integers (one correctly
+        rounded division), without ``round``'s decimal conversion at every cycle.
+        """
+        tick = self.tick
+        if tick < self._exact_ticks:
+            return tick * self._period_ns / 1_000_000_000
+        return round(tick * self.period, 9)
 
     def _apply_commands(self) -> None:
         while not self.commands.empty():
@@ -446,18 +481,20 @@ class ControlLoop:
         by the check (hold, stop, or the end of the run); a failed write stops the pump; an
         error of the controller ends the run (:data:`EXIT_ERROR`).
         """
-        t = round(self.tick * self.period, 9)  # short decimals: 0.57, not 0.5700000000000001
+        t = self.plant_time()
         if not self.commands.empty():
             self._apply_commands()
         ref = self._ref_at(t)
         reading, fault, read_ns = self._read()
         h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
         fault, u = self._check(reading, h, fault, t)
-        computed: Computed = (None, None, {}, None, 0.0)
+        computed: Computed
         if fault is None and self.interlocks.state is Interlock.OK:
             assert reading is not None
             computed = self._compute(reading, ref)
             u = computed[1]
+        else:
+            computed = (None, None, {}, None, 0.0)
         u, write_ns = self._write(u, fault is not None, t)
         self._record(t, ref, reading, h, u, computed, read_ns, write_ns, lateness_us)
 
