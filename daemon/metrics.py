@@ -24,7 +24,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import Counter
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -48,6 +48,8 @@ __all__ = [
     "SETTLING_FRACTION",
     "SETTLING_FLOOR_M",
 ]
+
+_isfinite = math.isfinite
 
 #: an input change is a step with |du| above this (V)
 INPUT_CHANGE_V = 1e-3
@@ -302,7 +304,7 @@ class TrackingSums:
     """
 
     __slots__ = (
-        "_last_err",
+        "_last_abs",
         "_u_prev",
         "iae",
         "input_changes",
@@ -319,31 +321,38 @@ class TrackingSums:
         self.tv_u = 0.0
         self.input_changes = 0
         self.max_level_m = -math.inf
-        self._last_err: float = math.nan
+        #: the absolute errors of the last step with finite ones: the final offset is their
+        #: largest (taken in :meth:`metrics`, not at every step)
+        self._last_abs: tuple[float, ...] = (math.nan,)
         self._u_prev: float | None = None
 
-    def add(
-        self, h: tuple[float, float, float] | list[float], h_ref: tuple[float, ...], u: float
-    ) -> None:
-        """One step: true levels ``h`` (NaN allowed), set point ``h_ref``, applied ``u`` (NaN:
-        stopped)."""
+    def add(self, h: Sequence[float], h_ref: Sequence[float], u: float) -> None:
+        """One step: true levels ``h`` (three, NaN allowed), set point ``h_ref`` (three),
+        applied ``u`` (NaN: stopped).
+
+        The loop's thread calls it at every cycle: the levels are unpacked once and the
+        highest level is compared before it is taken, the same numbers with fewer calls.
+        """
         self.steps += 1
         u0 = 0.0 if u != u else u  # a stopped pump counts as 0 V, as in tracking_metrics
-        if self._u_prev is not None:
-            du = abs(u0 - self._u_prev)
+        prev = self._u_prev
+        if prev is not None:
+            du = abs(u0 - prev)
             self.tv_u += du
             if du > INPUT_CHANGE_V:
                 self.input_changes += 1
         self._u_prev = u0
-        e0, e1, e2 = h[0] - h_ref[0], h[1] - h_ref[1], h[2] - h_ref[2]
-        if math.isfinite(e0) and math.isfinite(e1) and math.isfinite(e2):
+        h0, h1, h2 = h
+        r0, r1, r2 = h_ref
+        e0, e1, e2 = h0 - r0, h1 - r1, h2 - r2
+        if _isfinite(e0) and _isfinite(e1) and _isfinite(e2):
             self.ise += e0 * e0 + e1 * e1 + e2 * e2
             a0, a1, a2 = abs(e0), abs(e1), abs(e2)
             self.iae += a0 + a1 + a2
-            self._last_err = max(a0, a1, a2)
-            hm = max(h[0], h[1], h[2])
-            if hm > self.max_level_m:
-                self.max_level_m = hm
+            self._last_abs = (a0, a1, a2)
+            top = self.max_level_m
+            if h0 > top or h1 > top or h2 > top:
+                self.max_level_m = max(h0, h1, h2)
 
     def metrics(self) -> dict[str, Any]:
         """The :func:`tracking_metrics` keys; ``{}`` before the first step."""
@@ -357,7 +366,7 @@ class TrackingSums:
             "tv_u": self.tv_u,
             "input_changes": self.input_changes,
             "max_level_m": self.max_level_m if valid else math.nan,
-            "final_offset_m": self._last_err,
+            "final_offset_m": max(self._last_abs),
         }
 
 
