@@ -89,6 +89,8 @@ class OffsetFreeController(Controller):
             jit.OUT_HF : jit.OUT_HF + 3
         ]  # a view: the levels the inner controller gets
         self._cfg = np.zeros(jit.N_CFG)
+        #: ``_out`` as floats after the last update's estimator cycle
+        self._outputs: list[float] = self._out.tolist()
         # the rehearsal's outputs (warm), apart from the cycle's own
         self._warm_out = np.zeros(jit.N_OUT)
         self._warm_hf = self._warm_out[jit.OUT_HF : jit.OUT_HF + 3]
@@ -124,7 +126,7 @@ class OffsetFreeController(Controller):
     def estimate(self) -> Estimate | None:
         if self._point is None or not self.estimator.ready:
             return None
-        o = self._out.tolist()
+        o = self._outputs
         b = self.estimator.buf[:6].tolist()  # the levels, then the disturbances
         s = jit.OUT_S
         return _new_tuple(Estimate, (b[:3], b[3:], o[s : s + 3], o[_US]))
@@ -138,15 +140,17 @@ class OffsetFreeController(Controller):
             self._new_setpoint(ref)
         if self._pending is not None:
             self._swap_if_ready()
-        out = self._out
-        moved = self.estimator.cycle(self._cfg, h, out)
+        moved = self.estimator.cycle(self._cfg, h, self._out)
+        # the outputs as floats, once: the command's shift here, the estimate and a re-design's
+        # target after
+        self._outputs = o = self._out.tolist()
         point = self._point
         assert point is not None  # set with the set point, before the first update
         cmd = self.inner.update(self._hf, point)
         self._wait -= 1
         if moved and self._redesign and self._pending is None and self._wait <= 0:
             self._request(ref)
-        return _new_tuple(Command, (cmd[0] - point.u + out[_US], cmd[1]))
+        return _new_tuple(Command, (cmd[0] - point.u + o[_US], cmd[1]))
 
     def warm(self, h: NDArray[np.float64], ref: Equilibrium) -> None:
         """The estimator's kernels on a copy of its state into scratch outputs, then the inner
@@ -193,7 +197,7 @@ class OffsetFreeController(Controller):
             self._adapted = None
 
     def _request(self, ref: Equilibrium) -> None:
-        o = self._out.tolist()
+        o = self._outputs
         s = jit.OUT_S
         target = Equilibrium(h=(o[s], o[s + 1], o[s + 2]), u=o[_US], q=o[jit.OUT_QS], tank=ref.tank)
         params = self.estimator.model_params()
