@@ -283,6 +283,9 @@ def _exact_clock(period: float) -> tuple[int, int]:
 _new_snapshot = tuple.__new__
 
 
+#: the step record's estimate fields of a cycle without an estimate
+_NO_ESTIMATE = (None, None, None, None)
+
 #: what the compute stage hands on: (u_cmd, u, diagnostics, estimate, compute_us); a plain
 #: tuple, the cheapest object to hand from stage to stage at every cycle
 Computed = tuple[float | None, float | None, dict[str, Any], Estimate | None, float]
@@ -329,6 +332,9 @@ class ControlLoop:
         driver.event_sink = (
             self._emit
         )  # e.g. a simulated plant's parameter changes, on this loop's clock
+        #: whether the driver has events of its own to drain after each cycle: one that keeps
+        #: the base class's drain_events (which has none) is not asked at every cycle
+        self._drains = type(driver).drain_events is not Driver.drain_events
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
         self.commands: queue.SimpleQueue[SetpointCommand | ControllerCommand] = queue.SimpleQueue()
         self.k = 0
@@ -556,7 +562,8 @@ class ControlLoop:
             u = None
         write_ns = time.perf_counter_ns() - w0
         self.controller.applied(u)
-        self._driver_events()
+        if self._drains:
+            self._driver_events()
         return u, write_ns
 
     def _record(
@@ -574,6 +581,7 @@ class ControlLoop:
         """The step record to the recorder (a refused record is counted), then the run's
         statistics and the snapshot."""
         u_cmd, _, diag, est, compute_us = computed
+        h_est, d_est, h_target, u_target = _NO_ESTIMATE if est is None else est
         h_true = (
             reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         )
@@ -593,10 +601,10 @@ class ControlLoop:
             "interlock": self.interlocks.state,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
-            "h_est": None if est is None else est.h,
-            "d_est": None if est is None else est.d,
-            "h_target": None if est is None else est.h_target,
-            "u_target": None if est is None else est.u_target,
+            "h_est": h_est,
+            "d_est": d_est,
+            "h_target": h_target,
+            "u_target": u_target,
         }
         if not self._sink(rec):
             self.dropped_records += 1
