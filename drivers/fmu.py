@@ -144,6 +144,9 @@ class FmuSettings(Section):
 #: is slow on the hot path
 _PUMP_OFF = (Status.NONE, Status.OVERFLOW)
 _PUMP_ON = (Status.PUMP_ENABLED, Status.PUMP_ENABLED | Status.OVERFLOW)
+#: builds the reading of every cycle without the named tuple's argument handling (all five
+#: fields, in their order)
+_new_reading = tuple.__new__
 #: a start level the FMU cannot take is honoured only if its own initial level is this close (m)
 _START_TOL = 1e-9
 #: the plant time tolerance of change times (as the schedule's)
@@ -382,7 +385,7 @@ class FmuDriver(Driver):
         h_true = self._levels.copy()
         status = self._status[self._overflow[0]]  # the flag buffer holds 0 or 1
         h = h_true + self._noise.sample() if self._noisy else h_true.copy()
-        reading = Reading(self._t, h, status, self._steps, h_true)
+        reading = _new_reading(Reading, (self._t, h, status, self._steps, h_true))
         if self._cycle >= self._faults.due:
             return self._faults.apply(self._cycle, h, reading)
         return reading
