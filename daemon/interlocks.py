@@ -142,9 +142,11 @@ class Interlocks:
             self._bad_since, self._bad_cycles, self._bad_kind = None, 0, None
             if self.state in (Interlock.HOLD, Interlock.FAULT):
                 self.state = Interlock.OK
-        hmax, overflow = max(h), int(reading.status) & _OVERFLOW
-        if self.state is _OVERFLOWING or hmax >= self.settings.high_limit or overflow:
-            self._high_limit(hmax, overflow)
+        overflow = int(reading.status) & _OVERFLOW
+        high = self.settings.high_limit
+        h0, h1, h2 = h  # valid: no NaN, so a level at the limit is one at or above it
+        if self.state is _OVERFLOWING or overflow or h0 >= high or h1 >= high or h2 >= high:
+            self._high_limit(max(h), overflow)
         return None, None
 
     def _high_limit(self, hmax: float, overflow: int) -> None:
@@ -170,9 +172,10 @@ class Interlocks:
     def _validate(self, reading: Reading, h: list[float]) -> Fault | None:
         """Why the reading (levels ``h``) is not valid, or None."""
         s = self.settings
-        if self._last_seq is not None and reading.seq == self._last_seq:
-            return Fault(FaultKind.STALE, f"no new sample since seq {reading.seq}")
-        self._last_seq = reading.seq
+        seq = reading.seq
+        if seq == self._last_seq:  # None before the first reading
+            return Fault(FaultKind.STALE, f"no new sample since seq {seq}")
+        self._last_seq = seq
         lo, hi = s.level_min, s.level_max
         h0, h1, h2 = h
         if lo <= h0 <= hi and lo <= h1 <= hi and lo <= h2 <= hi:  # valid (NaN compares False)
