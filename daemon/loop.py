@@ -283,6 +283,9 @@ def _exact_clock(period: float) -> tuple[int, int]:
 _new_snapshot = tuple.__new__
 
 
+#: the stages' clock (ns), looked up once
+_now_ns = time.perf_counter_ns
+
 #: the step record's estimate fields of a cycle without an estimate
 _NO_ESTIMATE = (None, None, None, None)
 
@@ -506,7 +509,7 @@ class ControlLoop:
 
     def _read(self) -> tuple[Reading | None, Fault | None, int]:
         """The driver's read, timed (ns); a fault of the plant becomes the cycle's fault."""
-        r0 = time.perf_counter_ns()
+        r0 = _now_ns()
         try:
             reading: Reading | None = self.driver.read()
             fault = None
@@ -514,7 +517,7 @@ class ControlLoop:
             reading, fault = exc.reading, Fault(FaultKind.of(exc), str(exc))
         except PlantFault as exc:
             reading, fault = None, Fault(FaultKind.of(exc), str(exc))
-        return reading, fault, time.perf_counter_ns() - r0
+        return reading, fault, _now_ns() - r0
 
     def _check(
         self, reading: Reading | None, h: list[Any], fault: Fault | None, t: float
@@ -530,9 +533,9 @@ class ControlLoop:
 
     def _compute(self, reading: Reading, ref: Equilibrium) -> Computed:
         """The controller's update (timed) and the clamp; a controller's error ends the run."""
-        c0 = time.perf_counter_ns()
+        c0 = _now_ns()
         cmd = self.controller.update(reading.h, ref)
-        compute_us = (time.perf_counter_ns() - c0 + 5) // 10 / 100  # µs to 0.01 (see _record)
+        compute_us = (_now_ns() - c0 + 5) // 10 / 100  # µs to 0.01 (see _record)
         self._last_input = (reading.h, ref)
         u_cmd = float(cmd.u)
         u = clamp_command(u_cmd, self.params)
@@ -550,7 +553,7 @@ class ControlLoop:
         """The driver's write of ``u`` (a stop for None), timed (ns); a failed write books a
         bad cycle (unless the cycle is ``bad`` already) and counts as a stopped pump. Returns
         the voltage applied (None: stopped) and the time."""
-        w0 = time.perf_counter_ns()
+        w0 = _now_ns()
         try:
             if u is None:
                 self.driver.stop()
@@ -560,7 +563,7 @@ class ControlLoop:
             if not bad:
                 self.interlocks.bad(Fault(FaultKind.of(exc), f"write failed: {exc}"), t)
             u = None
-        write_ns = time.perf_counter_ns() - w0
+        write_ns = _now_ns() - w0
         self.controller.applied(u)
         if self._drains:
             self._driver_events()
