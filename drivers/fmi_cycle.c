@@ -11,7 +11,16 @@
  * paths give the same bits.  The first call that returns discard, error, fatal or pending
  * stops the cycle: its status is returned and `failed` names which call it was.  A cycle
  * whose calls all succeed (warnings included) returns 0 (fmi2OK).
+ *
+ * Built with TANKD_PYTHON defined (and Python's headers), the library is also the extension
+ * module tankd_cycle, whose cycle(address, u, t, h) makes the same call: a Python call of
+ * a C function with a fixed argument list, without the argument conversions of a ctypes
+ * call.  Built without, it is the plain library that ctypes loads.
  */
+#ifdef TANKD_PYTHON
+#define PY_SSIZE_T_CLEAN
+#include <Python.h> /* before the standard headers, as Python's documentation asks */
+#endif
 #include <stddef.h>
 
 #include "fmi2FunctionTypes.h"
@@ -79,3 +88,40 @@ __attribute__((visibility("default"))) int tankd_cs_cycle(tankd_cycle *c, double
     c->failed = TANKD_NONE;
     return (int)fmi2OK;
 }
+
+#ifdef TANKD_PYTHON
+/* cycle(address, u, t, h) -> status: tankd_cs_cycle on the tankd_cycle at `address`, with
+ * the interpreter lock held throughout (as a PyDLL call of the plain library) */
+static PyObject *tankd_py_cycle(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 4) {
+        PyErr_Format(PyExc_TypeError, "cycle(address, u, t, h) takes 4 arguments, got %zd",
+                     nargs);
+        return NULL;
+    }
+    tankd_cycle *c = PyLong_AsVoidPtr(args[0]);
+    double u = PyFloat_AsDouble(args[1]);
+    double t = PyFloat_AsDouble(args[2]);
+    double h = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred()) return NULL;
+    if (c == NULL) {
+        PyErr_SetString(PyExc_ValueError, "cycle(address, ...): the address is 0");
+        return NULL;
+    }
+    return PyLong_FromLong(tankd_cs_cycle(c, u, t, h));
+}
+
+static PyMethodDef tankd_methods[] = {
+    {"cycle", (PyCFunction)(void (*)(void))tankd_py_cycle, METH_FASTCALL,
+     "cycle(address, u, t, h) -> status: one FMU cycle (tankd_cs_cycle)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef tankd_module = {
+    PyModuleDef_HEAD_INIT, "tankd_cycle", "One Co-Simulation cycle of an FMU in one C call.", -1,
+    tankd_methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit_tankd_cycle(void) { return PyModule_Create(&tankd_module); }
+#endif

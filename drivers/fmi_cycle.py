@@ -10,8 +10,13 @@ The library is compiled with the project's C compiler and flags (those of the pl
 :mod:`plant_fmu.build`) into the FMU's output folder (:func:`plant_fmu.build.fmu_output_dir`),
 under a name holding the hash of its source, the FMI headers, the compiler and the flags:
 a changed source gets a new file, and a file that exists is whole (it is renamed into place
-once compiled). :func:`load_cycle` returns None with a one-line warning when it cannot be
-built or loaded; the driver then makes the calls one by one.
+once compiled). It is built first as the extension module ``tankd_cycle`` (with Python's
+headers), whose ``cycle`` is called as any built-in function; where that cannot be built,
+as the plain library, called through ctypes with a one-line warning (slower: ctypes
+converts each argument through its type's converter and builds the C call at every call).
+:func:`load_cycle`
+returns None with a one-line warning when neither can be built or loaded; the driver then
+makes the calls one by one.
 """
 
 from __future__ import annotations
@@ -20,9 +25,13 @@ import ctypes
 import enum
 import functools
 import hashlib
+import importlib.machinery
+import importlib.util
 import logging
 import os
 import subprocess
+import sys
+import sysconfig
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -45,6 +54,7 @@ __all__ = [
     "FlagKind",
     "flag_kind",
     "load_cycle",
+    "load_ctypes_cycle",
     "build_cycle",
 ]
 
@@ -97,30 +107,51 @@ def _headers_dir() -> Path:
     return Path(fmpy.__file__).resolve().parent / "c-code"
 
 
-def _key(cc: list[str]) -> str:
-    """Hash of the source, the FMI headers, the compiler (and its version) and the flags."""
+def _key(cc: list[str], extra: list[str]) -> str:
+    """Hash of the source, the FMI headers, the compiler (and its version), the flags and, for
+    the extension module, the Python it is built for."""
     digest = hashlib.sha256(SOURCE.read_bytes())
     for name in _HEADERS:
         digest.update((_headers_dir() / name).read_bytes())
     version = subprocess.run([*cc, "--version"], capture_output=True, text=True, check=False)
-    digest.update("\0".join([*cc, version.stdout, *CFLAGS]).encode())
+    digest.update("\0".join([*cc, version.stdout, *CFLAGS, *extra]).encode())
+    if extra:
+        digest.update(f"{sys.version}\0{sysconfig.get_config_var('EXT_SUFFIX')}".encode())
     return digest.hexdigest()[:16]
 
 
-def build_cycle() -> Path:
-    """The compiled library (built now if this source, compiler and flags have none yet).
+#: the extension module's name (its init function is ``PyInit_tankd_cycle``)
+MODULE = "tankd_cycle"
 
-    Raises :class:`plant_fmu.build.BuildError` without a C compiler or when it fails.
+
+def _python_flags() -> list[str]:
+    """The flags that make the source the extension module: its macro and Python's headers."""
+    include = Path(sysconfig.get_paths()["include"])
+    if not (include / "Python.h").is_file():
+        raise BuildError(
+            f"Python.h is not in {include}: install this Python's development headers "
+            "(python3-dev, say)"
+        )
+    return ["-DTANKD_PYTHON", "-I", str(include)]
+
+
+def build_cycle(extension: bool = False) -> Path:
+    """The compiled library (built now if this source, compiler and flags have none yet); with
+    ``extension``, the extension module ``tankd_cycle`` for this Python.
+
+    Raises :class:`plant_fmu.build.BuildError` without a C compiler (or Python's headers, for
+    the extension) or when it fails.
     """
     cc = find_compiler()
+    extra = _python_flags() if extension else []
     out = fmu_output_dir()
-    lib = out / f"tankd_cycle-{_key(cc)}.so"
+    lib = out / f"{MODULE}{'_py' if extension else ''}-{_key(cc, extra)}.so"
     if lib.is_file():
         return lib
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=".build-", dir=out) as tmp:
         staged = Path(tmp) / lib.name
-        cmd = [*cc, *CFLAGS, "-I", str(_headers_dir()), "-o", str(staged), str(SOURCE)]
+        cmd = [*cc, *CFLAGS, *extra, "-I", str(_headers_dir()), "-o", str(staged), str(SOURCE)]
         result = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if result.returncode != 0:
             raise BuildError(
@@ -131,32 +162,75 @@ def build_cycle() -> Path:
     return lib
 
 
-@functools.cache
-def _load(cc: str) -> Any:
-    """``tankd_cs_cycle`` built with the compiler of ``$CC`` = ``cc`` (cached: one build, load
-    and warning per process and compiler)."""
-    try:
-        lib = build_cycle()
-        # PyDLL: the call keeps the interpreter lock. A CDLL call releases and takes it back
-        # around the cycle, which costs a little more even alone and lets a waiting thread
-        # (the log's writer) in, the loop then waiting for it (see drivers.fmi)
-        fn = ctypes.PyDLL(str(lib)).tankd_cs_cycle
-    except (BuildError, OSError) as exc:
-        log.warning(
-            "the FMU cycle runs as separate FMI calls (slower; driver.fmu.c_cycle = false "
-            "chooses them without this warning): %s",
-            " ".join(str(exc).split()),
-        )
-        return None
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _extension_cycle() -> Any:
+    """``cycle`` of the extension module, built (if need be) and loaded; raises
+    :class:`plant_fmu.build.BuildError`, ``OSError`` or ``ImportError`` when it cannot be."""
+    lib = build_cycle(extension=True)
+    loader = importlib.machinery.ExtensionFileLoader(MODULE, str(lib))
+    spec = importlib.util.spec_from_file_location(MODULE, lib, loader=loader)
+    if spec is None:
+        raise ImportError(f"no module spec for {lib}")
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module.cycle
+
+
+def _ctypes_cycle() -> Any:
+    """``tankd_cs_cycle`` of the plain library through ctypes; raises
+    :class:`plant_fmu.build.BuildError` or ``OSError`` when it cannot be built or loaded."""
+    # PyDLL: the call keeps the interpreter lock. A CDLL call releases and takes it back
+    # around the cycle, which costs a little more even alone and lets a waiting thread
+    # (the log's writer) in, the loop then waiting for it (see drivers.fmi)
+    fn = ctypes.PyDLL(str(build_cycle())).tankd_cs_cycle
     fn.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_double]
     fn.restype = ctypes.c_int
     return fn
 
 
+@functools.cache
+def _load(cc: str) -> Any:
+    """The cycle built with the compiler of ``$CC`` = ``cc``: the extension module's, else the
+    ctypes one, else None (cached: one build, load and warning per process and compiler)."""
+    try:
+        return _extension_cycle()
+    except (BuildError, OSError, ImportError) as exc:
+        why = _one_line(exc)
+    fn = load_ctypes_cycle()
+    if fn is not None:
+        log.warning("the FMU cycle's C call goes through ctypes (slower): %s", why)
+    return fn
+
+
+@functools.cache
+def _load_ctypes(cc: str) -> Any:
+    """:func:`_ctypes_cycle` built with the compiler of ``$CC`` = ``cc``, or None (cached)."""
+    try:
+        return _ctypes_cycle()
+    except (BuildError, OSError) as exc:
+        log.warning(
+            "the FMU cycle runs as separate FMI calls (slower; driver.fmu.c_cycle = false "
+            "chooses them without this warning): %s",
+            _one_line(exc),
+        )
+        return None
+
+
 def load_cycle() -> Any:
-    """``tankd_cs_cycle(cycle, u, t, h)`` as a ctypes function, or None (with a one-line
-    warning, once) if the library cannot be built or loaded."""
+    """The one-call cycle ``cycle(address, u, t, h) -> status``: the extension module's, or
+    ``tankd_cs_cycle`` through ctypes (with a one-line warning, once), or None (with a
+    one-line warning, once) if neither can be built or loaded."""
     return _load(os.environ.get("CC", ""))
+
+
+def load_ctypes_cycle() -> Any:
+    """``tankd_cs_cycle(cycle, u, t, h)`` as a ctypes function, or None (with a one-line
+    warning, once) if the library cannot be built or loaded: the fallback of
+    :func:`load_cycle`, the same call."""
+    return _load_ctypes(os.environ.get("CC", ""))
 
 
 class FlagKind(enum.IntEnum):

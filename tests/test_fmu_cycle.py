@@ -29,6 +29,7 @@ from daemon.logread import read_log
 from daemon.model import PlantParams
 from drivers.base import LinkLost, SensorFault, Status
 from drivers.fmi import FmiError
+from drivers.fmi_cycle import load_ctypes_cycle, load_cycle
 from drivers.fmu import FmuDriver, make
 from plant_fmu.build import build_fmu, foreign_source
 
@@ -316,6 +317,73 @@ def test_without_a_working_compiler_the_cycle_makes_separate_calls_after_one_war
             assert a.status == b.status
             one.write(u_at(k))
             fallback.write(u_at(k))
+    finally:
+        for d in (one, fallback, again):
+            d.close()
+
+
+def _cycle_in_step(a: FmuDriver, b: FmuDriver, n: int) -> None:
+    """``n`` cycles of both drivers on the same inputs: the same levels and status bits."""
+    for k in range(n):
+        ra, rb = a.read(), b.read()
+        np.testing.assert_array_equal(ra.h, rb.h)
+        assert ra.status == rb.status and ra.seq == rb.seq
+        a.write(u_at(k))
+        b.write(u_at(k))
+
+
+@pytest.mark.parametrize("which", ["project", "rig"])
+def test_the_extension_module_and_ctypes_make_the_same_cycle(
+    fmu_path: Path, rig: Path, which: str
+) -> None:
+    """The driver's one call is the extension module's (Python's headers are installed here);
+    the plain library's ctypes call on a second instance gives the same levels and status
+    bits, and the same typed error for a step the FMU refuses."""
+    assert type(load_cycle()).__name__ == "builtin_function_or_method"
+    ext, plain = open_which(which, fmu_path, rig), open_which(which, fmu_path, rig)
+    try:
+        assert ext.one_call and plain.one_call and plain._cs is not None
+        plain._cs.call = load_ctypes_cycle()
+        _cycle_in_step(ext, plain, 300)
+        for drv in (ext, plain):
+            drv.period = 0.0
+            with pytest.raises(FmiError) as info:
+                drv.write(0.8)
+            assert (info.value.function, info.value.status) == ("fmi2DoStep", 3)
+    finally:
+        ext.close()
+        plain.close()
+
+
+def test_without_the_extension_module_the_cycle_calls_through_ctypes_after_one_warning(
+    fmu_path: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A compiler that refuses the extension module's build (as one without Python's headers
+    would) and builds the plain library: one warning, and the ctypes call makes the same
+    cycle as the extension module's."""
+    cc = tmp_path / "cc-without-python"
+    cc.write_text(
+        '#!/bin/sh\ncase "$*" in *-DTANKD_PYTHON*) echo "Python.h: not here" >&2; exit 1;; esac\n'
+        'exec gcc "$@"\n'
+    )
+    cc.chmod(0o755)
+    one = open_driver(fmu_path)
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.setenv("TANKD_FMU_DIR", str(tmp_path / "out"))  # this compiler's library
+    with caplog.at_level(logging.WARNING, logger="drivers.fmi_cycle"):
+        fallback, again = open_driver(fmu_path), open_driver(fmu_path)
+    warnings = [r.getMessage() for r in caplog.records if r.name == "drivers.fmi_cycle"]
+    assert len(warnings) == 1, warnings  # once per process and compiler
+    assert "through ctypes" in warnings[0] and "Python.h: not here" in warnings[0]
+    assert (
+        fallback._cs is not None
+        and type(fallback._cs.call).__name__ != "builtin_function_or_method"
+    )
+    try:
+        _cycle_in_step(one, fallback, 300)
     finally:
         for d in (one, fallback, again):
             d.close()
