@@ -316,9 +316,10 @@ CFG_TANK, CFG_R, CFG_UMIN, CFG_UMAX, CFG_HLIM, CFG_D, CFG_UD, CFG_BAND_U, CFG_BA
 )
 N_CFG = 13
 #: layout of the cycle's output vector: the shifted levels for the inner controller, the
-#: target levels, its input and inflow
-OUT_HF, OUT_S, OUT_US, OUT_QS = 0, 3, 6, 7
-N_OUT = 8
+#: target levels, its input and inflow, then the corrected state's levels and disturbances
+#: (the estimate the loop logs, so that one conversion of the vector gives all of it)
+OUT_HF, OUT_S, OUT_US, OUT_QS, OUT_X = 0, 3, 6, 7, 8
+N_OUT = 14
 
 
 @numba.njit(inline="always")
@@ -373,11 +374,13 @@ def ekf_cycle(
 
     Writes into ``out`` the estimated levels shifted from the target to the design point
     ``cfg[CFG_D:]``, the target of the model scaled by the corrected ``theta`` at the set
-    point of ``cfg``, its input and inflow; returns whether the target has left the
-    re-design band around the design point.
+    point of ``cfg``, its input and inflow, and the corrected levels and ``theta``; returns
+    whether the target has left the re-design band around the design point.
     """
     ekf_correct(buf, h[0], h[1], h[2])
-    return _shift(pp, buf[3], buf[4], buf[5], 0.0, 0.0, 0.0, buf[0], buf[1], buf[2], cfg, out)
+    moved = _shift(pp, buf[3], buf[4], buf[5], 0.0, 0.0, 0.0, buf[0], buf[1], buf[2], cfg, out)
+    out[OUT_X : OUT_X + 6] = buf[:6]
+    return moved
 
 
 @numba.njit(cache=JIT_CACHE)
@@ -390,4 +393,6 @@ def lowpass_cycle(
 ) -> bool:
     """The ``lowpass`` kind's :func:`ekf_cycle`: the model's levels, the target at ``r - d``."""
     lowpass_correct(buf, h[0], h[1], h[2])
-    return _shift(pp, 0.0, 0.0, 0.0, buf[3], buf[4], buf[5], buf[0], buf[1], buf[2], cfg, out)
+    moved = _shift(pp, 0.0, 0.0, 0.0, buf[3], buf[4], buf[5], buf[0], buf[1], buf[2], cfg, out)
+    out[OUT_X : OUT_X + 6] = buf[:6]
+    return moved

@@ -181,8 +181,9 @@ class Estimator(ABC):
         (:func:`._estimator_jit.ekf_cycle`).
 
         ``cfg`` comes from :func:`cycle_config`; ``out`` (:data:`._estimator_jit.N_OUT`
-        floats) receives the levels for the controller, the target and its input. Returns
-        whether the target left the re-design band.
+        floats) receives the levels for the controller, the target and its input, and the
+        corrected state's levels and disturbances. Returns whether the target left the
+        re-design band.
         """
         if not self.ready:
             self._initialise(float(y[0]), float(y[1]), float(y[2]))

@@ -126,10 +126,8 @@ class OffsetFreeController(Controller):
     def estimate(self) -> Estimate | None:
         if self._point is None or not self.estimator.ready:
             return None
-        o = self._outputs
-        b = self.estimator.buf[:6].tolist()  # the levels, then the disturbances
-        s = jit.OUT_S
-        return _new_tuple(Estimate, (b[:3], b[3:], o[s : s + 3], o[_US]))
+        o, x, s = self._outputs, jit.OUT_X, jit.OUT_S  # the state: levels, then disturbances
+        return _new_tuple(Estimate, (o[x : x + 3], o[x + 3 : x + 6], o[s : s + 3], o[_US]))
 
     def applied(self, u: float | None) -> None:
         self.estimator.predict(0.0 if u is None else u)
