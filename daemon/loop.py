@@ -283,6 +283,10 @@ def _exact_clock(period: float) -> tuple[int, int]:
 _new_snapshot = tuple.__new__
 
 
+#: the interlock state in which the cycle computes, as a module constant (a global is found
+#: faster than an enum's member)
+_OK = Interlock.OK
+
 #: the stages' clock (ns), looked up once
 _now_ns = time.perf_counter_ns
 
@@ -498,7 +502,7 @@ class ControlLoop:
         h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
         fault, u = self._check(reading, h, fault, t)
         computed: Computed
-        if fault is None and self.interlocks.state is Interlock.OK:
+        if fault is None and self.interlocks.state is _OK:
             assert reading is not None
             computed = self._compute(reading, ref)
             u = computed[1]
