@@ -43,6 +43,10 @@ from daemon.model import Equilibrium, PlantParams
 __all__ = ["DesignMode", "OffsetFreeController", "with_estimator"]
 
 _US = jit.OUT_US
+#: where the estimate's levels, disturbances and target levels are in the output vector (as
+#: slices made once, read at every cycle)
+_EST_H, _EST_D = slice(jit.OUT_X, jit.OUT_X + 3), slice(jit.OUT_X + 3, jit.OUT_X + 6)
+_TARGET_H = slice(jit.OUT_S, jit.OUT_S + 3)
 #: builds the Command and the Estimate of every cycle without the named tuples' keyword
 #: handling (see daemon.control.adp)
 _new_tuple = tuple.__new__
@@ -126,8 +130,8 @@ class OffsetFreeController(Controller):
     def estimate(self) -> Estimate | None:
         if self._point is None or not self.estimator.ready:
             return None
-        o, x, s = self._outputs, jit.OUT_X, jit.OUT_S  # the state: levels, then disturbances
-        return _new_tuple(Estimate, (o[x : x + 3], o[x + 3 : x + 6], o[s : s + 3], o[_US]))
+        o = self._outputs
+        return _new_tuple(Estimate, (o[_EST_H], o[_EST_D], o[_TARGET_H], o[_US]))
 
     def applied(self, u: float | None) -> None:
         self.estimator.predict(0.0 if u is None else u)
