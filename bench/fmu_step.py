@@ -22,8 +22,10 @@ Rows:
     ... separate calls          the same with ``c_cycle = false``: one ctypes call per FMI
                                 function (set the input, step, the levels, the flag)
     ... its C call alone        ``tankd_cs_cycle`` of a driver of its own called directly:
-                                the FMU's four FMI functions and one ctypes call, none of
-                                the driver's Python
+                                the FMU's four FMI functions and one call of the extension
+                                module's ``cycle``, none of the driver's Python
+    ... C call by ctypes        the same C call through ctypes (the fallback where the
+                                extension module cannot be built), on a driver of its own
     driver, rig CS              the same on TankRig through the mapping (cm, % duty, start
                                 parameters), in one C call
     ... separate calls          the same, one ctypes call per FMI function
@@ -36,8 +38,10 @@ Rows:
 
 The overhead of the driver is its cycle's median minus the bare doStep's median, per FMU
 and per way of making the FMI calls (one C call, or separate ctypes calls); the C call
-alone splits the first into the FMU's other three calls (with the ctypes call) and the
-driver's Python.
+alone splits the first into the FMU's other three calls (with the call itself) and the
+driver's Python. The bare doStep is a ctypes call and the C call alone is the extension
+module's, which costs less than a ctypes call: the C call's part can come out below zero,
+and the ctypes row beside it shows what the extension module saves.
 With ``--block B`` each kind runs B calls in a row before the next kind (still side by
 side at the scale of a few milliseconds), so that a call finds its code and data in the
 caches as a cycle of the loop does; ``--block 1`` interleaves every call, and every kind
@@ -67,6 +71,7 @@ from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 
 from daemon import model as m
+from drivers.fmi_cycle import load_ctypes_cycle
 from drivers.fmu import FmuDriver, make
 from plant_fmu.build import build_fmu, ensure_built, foreign_source
 
@@ -75,6 +80,8 @@ H0 = (0.03, 0.05, 0.05)
 SEPARATE = {"project": "... project, separate calls", "rig": "... rig, separate calls"}
 #: the rows of the one-call cycle's C function called directly
 C_ALONE = {"project": "... project, its C call alone", "rig": "... rig, its C call alone"}
+#: the row of the project's C call through ctypes instead of the extension module
+C_CTYPES = "... project, C call by ctypes"
 
 
 def _cm(name: str) -> dict[str, Any]:
@@ -152,6 +159,7 @@ def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
         "driver, project CS": project,
         SEPARATE["project"]: {**project, "c_cycle": False},
         C_ALONE["project"]: project,
+        C_CTYPES: project,
         "driver, rig CS": rig_cs,
         SEPARATE["rig"]: {**rig_cs, "c_cycle": False},
         C_ALONE["rig"]: rig_cs,
@@ -164,9 +172,12 @@ def _drivers(folder: Path, ts: float, substeps: int) -> dict[str, FmuDriver]:
         d.period = ts
         d.open()
         out[name] = d
-    for name in ("driver, project CS", "driver, rig CS", *C_ALONE.values()):
+    for name in ("driver, project CS", "driver, rig CS", *C_ALONE.values(), C_CTYPES):
         if not out[name].one_call:
             raise SystemExit(f"{name}: the one-call cycle did not build (see the warning above)")
+    cs = out[C_CTYPES]._cs
+    assert cs is not None  # checked above
+    cs.call = load_ctypes_cycle()
     return out
 
 
@@ -224,7 +235,8 @@ def _calls(ts: float, substeps: int, folder: Path, drivers: dict[str, FmuDriver]
         "rig doStep (C)": rig_step,
     }
     for name, d in drivers.items():
-        calls[name] = _c_call(d, ts) if name in C_ALONE.values() else _driver_cycle(d)
+        alone = name in C_ALONE.values() or name == C_CTYPES
+        calls[name] = _c_call(d, ts) if alone else _driver_cycle(d)
     return calls, (fmu, rig_fmu)
 
 
@@ -303,6 +315,11 @@ def _overhead(stats: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]
             "separate_cycle_us": sep,
             "separate_overhead_us": sep - b,
         }
+    ctypes_alone = stats[C_CTYPES]["median_us"]
+    out["project"]["c_call_ctypes_us"] = ctypes_alone
+    out["project"]["c_call_ctypes_over_extension_us"] = (
+        ctypes_alone - out["project"]["c_call_alone_us"]
+    )
     return out
 
 
