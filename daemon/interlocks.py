@@ -144,7 +144,7 @@ class Interlocks:
                 self.state = Interlock.OK
         overflow = int(reading.status) & _OVERFLOW
         high = self.settings.high_limit
-        h0, h1, h2 = h  # valid: no NaN, so a level at the limit is one at or above it
+        h0, h1, h2 = h  # a valid reading has no NaN: these tests are max(h) >= high
         if self.state is _OVERFLOWING or overflow or h0 >= high or h1 >= high or h2 >= high:
             self._high_limit(max(h), overflow)
         return None, None

@@ -49,6 +49,7 @@ __all__ = [
     "SETTLING_FLOOR_M",
 ]
 
+#: math.isfinite, looked up once: TrackingSums.add calls it three times a step
 _isfinite = math.isfinite
 
 #: an input change is a step with |du| above this (V)
