@@ -14,9 +14,8 @@ once compiled). It is built first as the extension module ``tankd_cycle`` (with 
 headers), whose ``cycle`` is called as any built-in function; where that cannot be built,
 as the plain library, called through ctypes with a one-line warning (slower: ctypes
 converts each argument through its type's converter and builds the C call at every call).
-:func:`load_cycle`
-returns None with a one-line warning when neither can be built or loaded; the driver then
-makes the calls one by one.
+:func:`load_cycle` returns None with a one-line warning when neither can be built or
+loaded; the driver then makes the calls one by one.
 """
 
 from __future__ import annotations
