@@ -259,9 +259,39 @@ class LoopSettings(Section):
 
 EventSink = Callable[..., Any]
 
+#: plant times below this (s) have a float product ``tick * period`` within half a nanosecond of
+#: ``tick * ns / 10**9``: the period's own rounding (2**-53 of it, so at most 2**-32 s over the
+#: product) and the product's (half an ulp, at most 2**-33 s) add up to less than 5e-10 s
+EXACT_CLOCK_S = 2.0**21
+
+
+def _exact_clock(period: float) -> tuple[int, int]:
+    """``(ns, ticks)``: the period in whole nanoseconds, if it is the double nearest to such a
+    whole number, and the ticks below :data:`EXACT_CLOCK_S` of plant time; else ``(0, 0)``.
+
+    For such a period and tick ``n`` below that bound, ``round(n * period, 9)`` is the double
+    nearest to the decimal ``n * ns / 10**9`` (the product is within half a nanosecond of it),
+    which is what the integer division ``n * ns / 1_000_000_000`` gives.
+    """
+    ns = round(period * 1e9)
+    if ns <= 0 or ns / 1e9 != period:
+        return 0, 0
+    return ns, math.ceil(EXACT_CLOCK_S / period)
+
+
 #: builds the snapshot of every cycle without the named tuple's keyword handling
 _new_snapshot = tuple.__new__
 
+
+#: the interlock state in which the cycle computes, as a module constant (a global is found
+#: faster than an enum's member)
+_OK = Interlock.OK
+
+#: the stages' clock (ns), looked up once
+_now_ns = time.perf_counter_ns
+
+#: the step record's estimate fields of a cycle without an estimate
+_NO_ESTIMATE = (None, None, None, None)
 
 #: what the compute stage hands on: (u_cmd, u, diagnostics, estimate, compute_us); a plain
 #: tuple, the cheapest object to hand from stage to stage at every cycle
@@ -303,9 +333,15 @@ class ControlLoop:
         self._event = event
         self._on_event = on_event
         self.period = settings.period
+        #: the period in whole nanoseconds and the ticks below which :meth:`plant_time` uses it
+        #: (0: the period is not a whole number of nanoseconds)
+        self._period_ns, self._exact_ticks = _exact_clock(settings.period)
         driver.event_sink = (
             self._emit
         )  # e.g. a simulated plant's parameter changes, on this loop's clock
+        #: whether the driver has events of its own to drain after each cycle: one that keeps
+        #: the base class's drain_events (which has none) is not asked at every cycle
+        self._drains = type(driver).drain_events is not Driver.drain_events
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
         self.commands: queue.SimpleQueue[SetpointCommand | ControllerCommand] = queue.SimpleQueue()
         self.k = 0
@@ -359,13 +395,25 @@ class ControlLoop:
     # ---------------------------------------------------------------- events
 
     def _emit(self, kind: str, message: str, **fields: Any) -> None:
-        fields.setdefault("t", round(self.tick * self.period, 9))
+        fields.setdefault("t", self.plant_time())
         fields.setdefault("k", self.k)
         self._event(kind, message, **fields)
         if self._on_event is not None:
             self._on_event(kind, message, **fields)
 
     # ---------------------------------------------------------------- one cycle
+
+    def plant_time(self) -> float:
+        """The plant time of tick ``self.tick`` (s), ``round(tick * period, 9)``: in short
+        decimals, 0.57 and not 0.5700000000000001.
+
+        Below :func:`_exact_clock`'s bound the same double comes from integers (one correctly
+        rounded division), without ``round``'s decimal conversion at every cycle.
+        """
+        tick = self.tick
+        if tick < self._exact_ticks:
+            return tick * self._period_ns / 1_000_000_000
+        return round(tick * self.period, 9)
 
     def _apply_commands(self) -> None:
         while not self.commands.empty():
@@ -446,24 +494,26 @@ class ControlLoop:
         by the check (hold, stop, or the end of the run); a failed write stops the pump; an
         error of the controller ends the run (:data:`EXIT_ERROR`).
         """
-        t = round(self.tick * self.period, 9)  # short decimals: 0.57, not 0.5700000000000001
+        t = self.plant_time()
         if not self.commands.empty():
             self._apply_commands()
         ref = self._ref_at(t)
         reading, fault, read_ns = self._read()
         h: list[Any] = reading.h.tolist() if reading is not None else [None, None, None]
         fault, u = self._check(reading, h, fault, t)
-        computed: Computed = (None, None, {}, None, 0.0)
-        if fault is None and self.interlocks.state is Interlock.OK:
+        computed: Computed
+        if fault is None and self.interlocks.state is _OK:
             assert reading is not None
             computed = self._compute(reading, ref)
             u = computed[1]
+        else:
+            computed = (None, None, {}, None, 0.0)
         u, write_ns = self._write(u, fault is not None, t)
         self._record(t, ref, reading, h, u, computed, read_ns, write_ns, lateness_us)
 
     def _read(self) -> tuple[Reading | None, Fault | None, int]:
         """The driver's read, timed (ns); a fault of the plant becomes the cycle's fault."""
-        r0 = time.perf_counter_ns()
+        r0 = _now_ns()
         try:
             reading: Reading | None = self.driver.read()
             fault = None
@@ -471,7 +521,7 @@ class ControlLoop:
             reading, fault = exc.reading, Fault(FaultKind.of(exc), str(exc))
         except PlantFault as exc:
             reading, fault = None, Fault(FaultKind.of(exc), str(exc))
-        return reading, fault, time.perf_counter_ns() - r0
+        return reading, fault, _now_ns() - r0
 
     def _check(
         self, reading: Reading | None, h: list[Any], fault: Fault | None, t: float
@@ -487,9 +537,9 @@ class ControlLoop:
 
     def _compute(self, reading: Reading, ref: Equilibrium) -> Computed:
         """The controller's update (timed) and the clamp; a controller's error ends the run."""
-        c0 = time.perf_counter_ns()
+        c0 = _now_ns()
         cmd = self.controller.update(reading.h, ref)
-        compute_us = (time.perf_counter_ns() - c0 + 5) // 10 / 100  # µs to 0.01 (see _record)
+        compute_us = (_now_ns() - c0 + 5) // 10 / 100  # µs to 0.01 (see _record)
         self._last_input = (reading.h, ref)
         u_cmd = float(cmd.u)
         u = clamp_command(u_cmd, self.params)
@@ -507,7 +557,7 @@ class ControlLoop:
         """The driver's write of ``u`` (a stop for None), timed (ns); a failed write books a
         bad cycle (unless the cycle is ``bad`` already) and counts as a stopped pump. Returns
         the voltage applied (None: stopped) and the time."""
-        w0 = time.perf_counter_ns()
+        w0 = _now_ns()
         try:
             if u is None:
                 self.driver.stop()
@@ -517,9 +567,10 @@ class ControlLoop:
             if not bad:
                 self.interlocks.bad(Fault(FaultKind.of(exc), f"write failed: {exc}"), t)
             u = None
-        write_ns = time.perf_counter_ns() - w0
+        write_ns = _now_ns() - w0
         self.controller.applied(u)
-        self._driver_events()
+        if self._drains:
+            self._driver_events()
         return u, write_ns
 
     def _record(
@@ -537,6 +588,7 @@ class ControlLoop:
         """The step record to the recorder (a refused record is counted), then the run's
         statistics and the snapshot."""
         u_cmd, _, diag, est, compute_us = computed
+        h_est, d_est, h_target, u_target = _NO_ESTIMATE if est is None else est
         h_true = (
             reading.h_true.tolist() if reading is not None and reading.h_true is not None else None
         )
@@ -556,10 +608,10 @@ class ControlLoop:
             "interlock": self.interlocks.state,
             "status": int(reading.status) if reading is not None else int(Status.NONE),
             "diag": diag,
-            "h_est": None if est is None else est.h,
-            "d_est": None if est is None else est.d,
-            "h_target": None if est is None else est.h_target,
-            "u_target": None if est is None else est.u_target,
+            "h_est": h_est,
+            "d_est": d_est,
+            "h_target": h_target,
+            "u_target": u_target,
         }
         if not self._sink(rec):
             self.dropped_records += 1
