@@ -7,6 +7,10 @@ from hand-over to a finished file, per chunk compression, through the writer thr
 time) and, for zstd, inline (fast mode), the two alternated run by run. The producer runs
 in the same process, as the loop does, so both share the interpreter lock as in the daemon.
 
+Writer: the same step records, encoded once, written by mcap's ``Writer`` and by tankd's
+:class:`daemon.mcapwrite.McapWriter` into memory, chunks uncompressed (so that what differs is
+the per-message path), alternated run by run: messages per second.
+
 Replay: the zstd file is read back with the seeking reader (finished), then a copy cut
 at 90 % by streaming (unfinished), then the metrics and ``--verify`` (fixed controller).
 
@@ -28,6 +32,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from mcap.writer import CompressionType, Writer
+
+from daemon.logschema import encode_json
+from daemon.mcapwrite import McapWriter
 from daemon.recorder import Recorder, RecorderSettings
 from daemon.replay import log_metrics, read_log, verify_log
 
@@ -73,6 +81,48 @@ def _write(folder: Path, n: int, compression: str, inline: bool = False) -> tupl
     return time.perf_counter() - t0, path
 
 
+class _Null:
+    """A stream that counts bytes and keeps none."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def write(self, data: bytes) -> int:
+        self.n += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.n
+
+
+def _writer_only(make: Callable[[_Null], Any], datas: list[bytes]) -> float:
+    """Seconds for one writer to write ``datas`` as step messages and finish the file."""
+    w = make(_Null())
+    w.start(profile="", library="bench")
+    channel = w.register_channel("/tank/step", "json", w.register_schema("S", "jsonschema", b"{}"))
+    t0 = time.perf_counter()
+    for k, data in enumerate(datas):
+        w.add_message(channel, log_time=k, data=data, publish_time=k, sequence=k)
+    w.finish()
+    return time.perf_counter() - t0
+
+
+def _writers(n: int, repeats: int) -> list[dict[str, Any]]:
+    datas = [encode_json(_record(k)) for k in range(n)]
+    makers: dict[str, Callable[[_Null], Any]] = {
+        "MCAP writer only, mcap.Writer": lambda s: Writer(s, compression=CompressionType.NONE),
+        "MCAP writer only, tankd McapWriter": lambda s: McapWriter(s, compression=""),
+    }
+    times: dict[str, list[float]] = {k: [] for k in makers}
+    for _ in range(repeats):
+        for name, make in makers.items():
+            times[name].append(_writer_only(make, datas))
+    return [
+        {"what": name, "records_per_s": n / statistics.median(t), "bytes_per_record": None}
+        for name, t in times.items()
+    ]
+
+
 def _median_time(fn: Callable[[], Any], repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -104,6 +154,7 @@ def run(n: int, repeats: int) -> list[dict[str, Any]]:
                     "bytes_per_record": paths[name].stat().st_size / n,
                 }
             )
+        rows += _writers(n, repeats)
         finished = paths["zstd"]
         cut = base / "cut.mcap"
         cut.write_bytes(finished.read_bytes()[: int(finished.stat().st_size * 0.9)])
