@@ -344,6 +344,8 @@ class ControlLoop:
         self._drains = type(driver).drain_events is not Driver.drain_events
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
         self.commands: queue.SimpleQueue[SetpointCommand | ControllerCommand] = queue.SimpleQueue()
+        #: the ``done`` of commands applied this cycle, told once its snapshot is in place
+        self._applied: list[Callable[[int], None]] = []
         self.k = 0
         self.tick = 0
         self.ref = setpoints[0][1]
@@ -375,7 +377,8 @@ class ControlLoop:
     def submit_setpoint(
         self, ref: Equilibrium, spec: str, done: Callable[[int], None] | None = None
     ) -> None:
-        """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names it.
+        """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names it,
+        called once that cycle's snapshot (what a status request reads) is in place.
 
         A manual set point replaces the scenario's schedule for the rest of the run.
         """
@@ -389,7 +392,8 @@ class ControlLoop:
     def submit_controller(
         self, controller: Controller, done: Callable[[int], None] | None = None
     ) -> None:
-        """Swap in another controller (already prepared for the current set point) next cycle."""
+        """Swap in another controller (already prepared for the current set point) next cycle;
+        ``done(k)`` as for :meth:`submit_setpoint`."""
         self.commands.put(ControllerCommand(controller, done))
 
     # ---------------------------------------------------------------- events
@@ -423,7 +427,7 @@ class ControlLoop:
             else:
                 self._apply_controller(cmd)
             if cmd.done is not None:
-                cmd.done(self.k)
+                self._applied.append(cmd.done)
 
     def _apply_setpoint(self, cmd: SetpointCommand) -> None:
         ref, spec = cmd.ref, cmd.spec
@@ -663,6 +667,10 @@ class ControlLoop:
                 rec["write_us"],
             ),
         )
+        if self._applied:  # a status read after the reply sees what the reply says
+            for done in self._applied:
+                done(self.k - 1)
+            self._applied.clear()
 
     # ---------------------------------------------------------------- runners
 

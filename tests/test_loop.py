@@ -334,14 +334,22 @@ def test_a_run_time_setpoint_and_controller_swap_apply_at_the_next_cycle(fmu_pat
     )
     new = setpoint_from_spec("H3=0.20", P)
     applied: list[int] = []
+    seen: list[tuple[str, tuple[float, ...]]] = []
+
+    def swapped(k: int) -> None:  # what a status request answered after the reply would read
+        assert cl.snapshot is not None
+        applied.append(k)
+        seen.append((cl.snapshot.controller, cl.snapshot.ref.h))
+
     for _ in range(30):
         cl.cycle(0.0)
         cl.tick += 1
     cl.submit_setpoint(new, "H3=0.20", applied.append)
-    cl.submit_controller(FixedVoltage(0.7))
+    cl.submit_controller(FixedVoltage(0.7), swapped)
     cl.cycle(0.0)
     drv.close()
-    assert applied == [30]
+    assert applied == [30, 30]
+    assert seen == [("fixed", new.h)]  # the reply comes once the status says so
     assert sink.steps[29]["h_ref"] == list(REF.h) and sink.steps[30]["h_ref"] == list(new.h)
     assert sink.steps[30]["controller"] == "fixed" and sink.steps[30]["u"] == 0.7
     assert [e["kind"] for e in sink.events[-2:]] == ["setpoint", "controller"]
