@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -79,6 +80,11 @@ def fast_loop(
     ``event``, ready for ``run_fast``; the driver is closed at the end.
 
     The recorder comes back unopened: the caller opens and closes it (or not) itself.
+
+    Everything the process holds at the start is frozen out of the cyclic collector's scans
+    for the run (``gc.freeze``, as the service does): a run keeps every record for its
+    metrics, so the collector's full scans come due during the run, and without the freeze
+    each one walked the whole heap of the imported libraries again.
     """
     from daemon.loop import ControlLoop
     from daemon.service import build
@@ -87,6 +93,7 @@ def fast_loop(
     controller, driver, recorder = build(s)
     driver.period = s.loop.period
     driver.open()
+    gc.freeze()
     try:
         loop = ControlLoop(
             driver,
@@ -100,6 +107,7 @@ def fast_loop(
         )
         yield loop, recorder
     finally:
+        gc.unfreeze()
         driver.close()
 
 

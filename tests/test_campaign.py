@@ -8,6 +8,7 @@ hand replay through ``tankd run --fast`` with ``[driver.fmu.plant]``.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import re
@@ -89,6 +90,26 @@ def test_runs_are_the_product_and_draws_are_paired(
     assert all(
         r["exit_code"] == 0 and r["steps"] == 2000 and r["estimator"] == "none" for r in sequential
     )
+
+
+def test_a_run_keeps_the_heap_it_found_out_of_the_collectors_scans(campaign: Campaign) -> None:
+    import argparse
+
+    from daemon.campaign_runs import fast_loop
+    from daemon.settings import load_settings
+
+    s = load_settings(argparse.Namespace(), data=campaign.tasks()[0].tables)
+    frozen: list[int] = []
+
+    def record(rec: dict[str, Any]) -> bool:
+        frozen.append(gc.get_freeze_count())
+        return True
+
+    before = gc.get_freeze_count()
+    with fast_loop(s, record, lambda *_a, **_k: True) as (loop, _):
+        loop.run_fast()
+    assert len(frozen) == 2000 and min(frozen) > before  # 20 s at 100 Hz, every step frozen
+    assert gc.get_freeze_count() == before  # and the process given back as it was
 
 
 def test_two_workers_give_the_sequential_rows(
