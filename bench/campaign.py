@@ -14,7 +14,7 @@ Side by side in one run:
    multiprocessing path and through a 2-worker Dask cluster, with tankd's worker
    configuration and with Dask's defaults: points per second;
 
-``--repeats R`` runs 1 and 3 in R interleaved rounds and reports the median round and the
+``--repeats R`` runs 1, 2 and 3 in R interleaved rounds and reports the median round and the
 median of the rounds' ratios (the host drifts; a ratio within a round does not).
 4. from those costs, on paper: a 10 000-run campaign and the 27-set-point envelope
    (27 x 10^9 points) on 64 workers.
@@ -203,10 +203,15 @@ def _campaign_rows(args: argparse.Namespace) -> dict[str, Any]:
         )
         warm = load_campaign(warm_path).tasks()[0]
         execute(warm)
-        fast = [
-            _fast_run(campaign.tasks()[0], None),
-            _fast_run(campaign.tasks()[0], Path(tmp) / "logs"),
+        fast_rounds = [  # interleaved, as the campaign's rounds
+            [
+                _fast_run(campaign.tasks()[0], None),
+                _fast_run(campaign.tasks()[0], Path(tmp) / f"logs-{i}"),
+            ]
+            for i in range(args.repeats)
         ]
+        fast = [_median_row([r[i] for r in fast_rounds]) for i in range(2)]
+        log_cost = statistics.median(r[1]["wall_s"] / r[0]["wall_s"] for r in fast_rounds)
     rounds = []
     for _ in range(args.repeats):  # interleaved, so that the host's drift hits each alike
         rounds.append([_campaign_on(w, campaign, warm, p) for w, p in CAMPAIGN_CASES])
@@ -227,13 +232,19 @@ def _campaign_rows(args: argparse.Namespace) -> dict[str, Any]:
         f"rows identical: {identical}"
     )
 
-    print("\n## One fast S1 run in this process\n")
+    print(f"\n## One fast S1 run in this process (median of {args.repeats} round(s))\n")
     print(markdown_table(fast, FAST_COLUMNS))
+    print(
+        f"\nwith the log: {fast[1]['x_real_time']:.0f}x real time (goal >= 400x); the log "
+        f"multiplies a run's wall time by {log_cost:.2f} (median of the rounds' ratios)"
+    )
     return {
         "one": one,
         "two": two,
         "two_dask_defaults": two_dask_defaults,
         "fast": fast,
+        "fast_rounds": fast_rounds,
+        "log_cost": log_cost,
         "identical": identical,
         "speedup": speedup,
         "speedup_dask_defaults": speedup_dask_defaults,
@@ -366,6 +377,8 @@ def main(argv: list[str] | None = None) -> int:
                     "speedup_dask_defaults": c["speedup_dask_defaults"],
                     "identical": c["identical"],
                     "fast_run": c["fast"],
+                    "fast_run_rounds": c["fast_rounds"],
+                    "log_cost": c["log_cost"],
                     "certificate": d["cert"],
                     "dask_over_mp": d["ratio"],
                     "dask_over_mp_dask_defaults": d["ratio_dask_defaults"],
