@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import zstandard
@@ -31,6 +31,7 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
+    McapRecord,
     Metadata,
     MetadataIndex,
     Schema,
@@ -265,16 +266,7 @@ class McapWriter:
         DataEnd(0).write(b)
         head = b.end()
         start = self._stream.tell() + len(head)
-        groups: list[
-            tuple[
-                Opcode,
-                list[Schema]
-                | list[Channel]
-                | list[Statistics]
-                | list[ChunkIndex]
-                | list[MetadataIndex],
-            ]
-        ] = [
+        groups: list[tuple[Opcode, Sequence[McapRecord]]] = [
             (Opcode.SCHEMA, self._schemas),
             (Opcode.CHANNEL, self._channels),
             (Opcode.STATISTICS, [self._statistics()]),
