@@ -590,7 +590,7 @@ class Recorder:
             self._next_flush = now + self.settings.flush_interval_s
         f = self._file
         if f is not None and (now >= f.rotate_at or f.stream.good >= f.rotate_bytes):
-            self._guard(self._switch, self._new_path())
+            self._guard(lambda: self._switch(self._new_path()))  # naming it may fail too
 
     def _finish(self) -> None:
         """After the last record: one last try of a failed disk (so that the log says what it
