@@ -1,4 +1,4 @@
-"""The MCAP writer of tankd's logs: a message costs one ``struct.pack`` and two appends.
+"""The MCAP writer of tankd's logs: a message costs one ``struct.pack`` into the chunk.
 
 ``mcap.writer.Writer`` builds each message as a record object and writes it field by field
 through a ``BytesIO``; at one message per control step that Python is most of what the log
@@ -39,7 +39,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-__all__ = ["MAGIC", "COMPRESSIONS", "Stream", "McapWriter"]
+__all__ = ["MAGIC", "Stream", "McapWriter"]
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -54,21 +54,24 @@ _CHUNK = struct.Struct("<BQQQQI")
 _MESSAGE_INDEX = struct.Struct("<BQHI")
 
 
+def _encode(record: McapRecord) -> bytes:
+    """One record's bytes, encoded by mcap's own record class."""
+    b = RecordBuilder()
+    record.write(b)
+    return b.end()
+
+
 def _compressor(name: str) -> Callable[[bytes], bytes]:
     """The chunk compression ``name`` (as MCAP names it: "zstd", "lz4" or "" for none)."""
     if name == "zstd":
         return zstandard.ZstdCompressor(level=1).compress  # one context for every chunk
     if name == "lz4":
-        import lz4.frame  # mcap's own dependency; imported only when chosen
+        import lz4.frame  # imported only when chosen
 
         return lz4.frame.compress
     if name == "":
         return bytes
     raise ValueError(f"unknown MCAP chunk compression {name!r}; choose zstd, lz4 or ''")
-
-
-#: chunk compressions, by the recorder's names, as MCAP names them
-COMPRESSIONS = {"zstd": "zstd", "lz4": "lz4", "none": ""}
 
 
 class Stream(Protocol):
@@ -98,9 +101,8 @@ class McapWriter:
         self._channels: list[Channel] = []
         self._metadata: list[MetadataIndex] = []
         self._chunks: list[ChunkIndex] = []
+        #: messages written per channel (in chunks on the stream)
         self._counts: dict[int, int] = {}
-        self._messages = 0
-        self._first = self._last = 0
         self._new_chunk()
 
     def _new_chunk(self) -> None:
@@ -112,16 +114,12 @@ class McapWriter:
 
     def start(self, profile: str = "", library: str = "") -> None:
         """The magic and the Header record."""
-        b = RecordBuilder()
-        Header(profile, library).write(b)
-        self._stream.write(MAGIC + b.end())
+        self._stream.write(MAGIC + _encode(Header(profile, library)))
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A Metadata record (indexed in the summary)."""
         offset = self._stream.tell()
-        b = RecordBuilder()
-        Metadata(name=name, metadata=data).write(b)
-        record = b.end()
+        record = _encode(Metadata(name=name, metadata=data))
         self._stream.write(record)
         self._metadata.append(MetadataIndex(offset=offset, length=len(record), name=name))
 
@@ -129,7 +127,7 @@ class McapWriter:
         """A Schema record; returns its id (1, 2, ...)."""
         schema = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
-        self._write_record(schema)
+        self._stream.write(_encode(schema))
         return schema.id
 
     def register_channel(
@@ -149,13 +147,8 @@ class McapWriter:
         )
         self._channels.append(channel)
         self._counts[channel.id] = 0
-        self._write_record(channel)
+        self._stream.write(_encode(channel))
         return channel.id
-
-    def _write_record(self, record: Schema | Channel) -> None:
-        b = RecordBuilder()
-        record.write(b)
-        self._stream.write(b.end())
 
     def add_message(
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
@@ -181,11 +174,6 @@ class McapWriter:
             self._t1 = log_time
         if len(buf) > self._chunk_size:
             self.flush()
-
-    @property
-    def pending(self) -> bool:
-        """Whether messages wait in a chunk not yet written."""
-        return bool(self._buf)
 
     def flush(self) -> None:
         """Write the chunk in progress, if it holds a message: one write of the Chunk record
@@ -227,7 +215,8 @@ class McapWriter:
                 uncompressed_size=len(data),
             )
         )
-        self._count_chunk()
+        for channel_id, entries in self._index.items():
+            self._counts[channel_id] += len(entries) // 2  # (log time, offset) pairs
         self._new_chunk()
 
     def _message_indexes(self, at: int) -> tuple[bytes, dict[int, int]]:
@@ -248,23 +237,11 @@ class McapWriter:
             pos += len(record)
         return b"".join(parts), offsets
 
-    def _count_chunk(self) -> None:
-        """The chunk's messages and times into the file's statistics."""
-        n = 0
-        for channel_id, entries in self._index.items():
-            self._counts[channel_id] += len(entries) // 2
-            n += len(entries) // 2
-        self._first = self._t0 if not self._messages else min(self._first, self._t0)
-        self._last = max(self._last, self._t1)
-        self._messages += n
-
     def finish(self) -> None:
         """The last chunk, the Data End, the summary, the summary offsets, the Footer and the
         closing magic (one write after the chunk). The stream stays open."""
         self.flush()
-        b = RecordBuilder()
-        DataEnd(0).write(b)
-        head = b.end()
+        head = _encode(DataEnd(0))
         start = self._stream.tell() + len(head)
         groups: list[tuple[Opcode, Sequence[McapRecord]]] = [
             (Opcode.SCHEMA, self._schemas),
@@ -289,19 +266,20 @@ class McapWriter:
             struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, start, offsets_start),
             zlib.crc32(summary),
         )
-        b = RecordBuilder()
-        Footer(summary_start=start, summary_offset_start=offsets_start, summary_crc=crc).write(b)
-        self._stream.write(head + summary + b.end() + MAGIC)
+        footer = Footer(summary_start=start, summary_offset_start=offsets_start, summary_crc=crc)
+        self._stream.write(head + summary + _encode(footer) + MAGIC)
 
     def _statistics(self) -> Statistics:
+        """The file's Statistics record, from the channels' counts and the chunk indexes."""
+        chunks = self._chunks
         return Statistics(
             attachment_count=0,
             channel_count=len(self._channels),
             channel_message_counts={k: v for k, v in self._counts.items() if v},
-            chunk_count=len(self._chunks),
-            message_count=self._messages,
-            message_end_time=self._last,
-            message_start_time=self._first,
+            chunk_count=len(chunks),
+            message_count=sum(self._counts.values()),
+            message_end_time=max((c.message_end_time for c in chunks), default=0),
+            message_start_time=min((c.message_start_time for c in chunks), default=0),
             metadata_count=len(self._metadata),
             schema_count=len(self._schemas),
         )

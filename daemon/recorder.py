@@ -72,12 +72,14 @@ from daemon.logschema import (
     encode_json,
     encode_metadata,
 )
-from daemon.mcapwrite import COMPRESSIONS, McapWriter
+from daemon.mcapwrite import McapWriter
 
 __all__ = ["RecorderSettings", "Recorder", "RecorderState", "log_file_name", "BATCH"]
 
 log = logging.getLogger(__name__)
 
+#: chunk compressions, by this table's names, as MCAP names them
+_COMPRESSION = {"zstd": "zstd", "lz4": "lz4", "none": ""}
 #: the queue's length when the caller waits for room (``when_full = "wait"``, fast mode)
 WAIT_QUEUE_SIZE = 512
 #: longest sleep of the writer thread when the queue is empty (s)
@@ -230,9 +232,8 @@ class _File:
         except BaseException:
             self.stream.close()
             raise
-        self.opened = time.monotonic()
         #: the file is rotated at this monotonic time or at this size (inf: never)
-        self.rotate_at = self.opened + settings.rotate_s if settings.rotate_s else math.inf
+        self.rotate_at = time.monotonic() + settings.rotate_s if settings.rotate_s else math.inf
         self.rotate_bytes = settings.rotate_bytes or math.inf
         #: records handed to the writer that are not yet in a chunk on disk, the steps among
         #: them, and the plant time of the first of those steps
@@ -245,7 +246,7 @@ class _File:
         self.writer = McapWriter(
             self.stream,
             chunk_size=settings.chunk_size,
-            compression=COMPRESSIONS[settings.compression],
+            compression=_COMPRESSION[settings.compression],
         )
         self.writer.start(profile="", library=f"tankd {__version__}")
         self.writer.add_metadata(METADATA_NAME, metadata)
@@ -398,8 +399,8 @@ class Recorder:
 
     def open(self, inline: bool = False) -> Path:
         """Create the first file (in the calling thread, so errors surface at start) and start
-        the writer: a thread, or with ``inline`` none (each record is written in the call
-        that hands it over; see the module's docstring).
+        the writer: a thread, or with ``inline`` none (the caller writes the records it hands
+        over, a batch at a time; see the module's docstring).
 
         Raises :class:`ConfigError` when the log folder cannot be created or written.
         """
