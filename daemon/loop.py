@@ -631,7 +631,8 @@ class ControlLoop:
         lateness_us: float,
         computed: bool,
     ) -> None:
-        """Add the cycle to the run's statistics and swap in the new :class:`LoopSnapshot`."""
+        """Add the cycle to the run's statistics and swap in the new :class:`LoopSnapshot`,
+        then tell the commands applied this cycle (``done``)."""
         stats = self.stats
         compute_us = rec["compute_us"]
         stats.add(

@@ -216,7 +216,7 @@ class Service:
         """An event from the service side, on the loop's clock."""
         loop = self.loop
         if loop is not None:
-            fields.setdefault("t", round(loop.tick * loop.period, 9))
+            fields.setdefault("t", loop.plant_time())
             fields.setdefault("k", loop.k)
         self.recorder.event(kind, message, **fields)
         log.info("%s: %s", kind, message)
