@@ -387,8 +387,8 @@ def load_campaign(path: str | Path) -> Campaign:
     data = read_toml(path)
     if "campaign" not in data:
         raise ConfigError(
-            f"campaign file {str(path)!r} has no [campaign] table; see the README's campaign "
-            "section"
+            f"campaign file {str(path)!r} has no [campaign] table; see docs/tools.md, "
+            "section Campaigns"
         )
     table = data.pop("campaign")
     settings = load_section(CampaignSettings, table, "campaign")

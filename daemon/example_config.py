@@ -195,10 +195,10 @@ _TABLE_DOCS = {
     "controller.adp": "the ADP-MPC design (computed once per set point, cached) and its online "
     "step",
     "controller.nmpc": "the NMPC baseline (solves the problem of [controller.adp])",
-    "estimator": 'offset-free control on a plant that differs from [plant] (README "Estimation")',
+    "estimator": "offset-free control on a plant that differs from [plant] (docs/offset-free.md)",
     "driver.fmu": "the simulated plant: an FMI 2.0 FMU",
     "driver.serial": "the MT-BOARD behind a serial port",
-    "live": 'live view in Foxglove over WebSocket (README "Live view and metrics")',
+    "live": "live view in Foxglove over WebSocket (docs/operations.md)",
     "metrics": "Prometheus metrics (tankd_*) in the text format at http://HOST:PORT/metrics",
     "cluster": "the Dask cluster of 'tankd campaign' and 'tankd certify' (a run ignores it)",
 }
@@ -259,7 +259,7 @@ def _plant_lines() -> list[str]:
 
     lines = commented_line(
         "[plant]",
-        "the three-tank plant (PLANT.md): the controller's model; "
+        "the three-tank plant (docs/plant.md): the controller's model; "
         "the FMU runs these too, with [driver.fmu.plant] over them",
     )
     for f in dataclasses.fields(PlantParams):

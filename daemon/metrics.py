@@ -1,4 +1,4 @@
-"""Performance metrics of a run (PLANT.md): one module for the daemon, replay, tests and benchmarks.
+"""Performance metrics of a run (docs/plant.md): one module for the daemon, replay, tests, benches.
 
 All sums run over control steps. ``h`` are the *true* levels (m), ``h_ref`` the set
 point in force at each step, ``u`` the applied voltage (NaN while the pump is stopped).
@@ -56,7 +56,7 @@ _isfinite = math.isfinite
 INPUT_CHANGE_V = 1e-3
 #: settling band: this fraction of the set point change of each tank ...
 SETTLING_FRACTION = 0.02
-#: ... but never narrower than this (m), about twice the measurement noise of PLANT.md
+#: ... but never narrower than this (m), about twice the measurement noise of docs/plant.md
 SETTLING_FLOOR_M = 1e-3
 
 

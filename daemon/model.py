@@ -81,7 +81,7 @@ def _triple(value: Any, name: str) -> tuple[float, float, float]:
 
 @dataclass(frozen=True)
 class PlantParams:
-    """Physical parameters of the three-tank plant, with the defaults of PLANT.md.
+    """Physical parameters of the three-tank plant, with the defaults of docs/plant.md.
 
     Attributes:
         hmax: height of every tank (m); a level at ``hmax`` overflows. Default 0.35.

@@ -46,7 +46,7 @@ def exposure_warning(table: str, host: str, port: int) -> str | None:
     return (
         f"[{table}] listens on {host}:{port}, which other machines can reach (no authentication); "
         f'set {table}.host = "127.0.0.1" and connect through an SSH tunnel or a reverse proxy '
-        "(README)"
+        "(docs/operations.md)"
     )
 
 

@@ -89,7 +89,7 @@ def log_metrics(log: Log) -> dict[str, Any]:
     :func:`~daemon.metrics.event_metrics`).
 
     ISE, IAE, ITAE and the step responses use the true levels when every step has them
-    (``levels: "true"``), else the measured ones (``levels: "measured"``), as PLANT.md asks.
+    (``levels: "true"``), else the measured ones (``levels: "measured"``), as docs/plant.md asks.
     """
     out: dict[str, Any] = {"log": str(log.path), "complete": log.complete}
     if not log.complete:

@@ -1,4 +1,4 @@
-"""The standard scenarios S1-S3 of PLANT.md, as data shared by the daemon, tests and benchmarks."""
+"""The standard scenarios S1-S3 (docs/plant.md), as data shared by the daemon, tests and benches."""
 
 from __future__ import annotations
 

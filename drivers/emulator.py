@@ -1,4 +1,4 @@
-"""The board emulator: the FMU plant served as an MT-BOARD (``BOARD_PROTOCOL.md``) on a pty or TCP.
+"""The board emulator: the FMU plant served as an MT-BOARD (``docs/protocol.md``) on a pty or TCP.
 
 ``tankd emulate [--link PATH | --tcp PORT] [--lockstep] [--faults SPEC] [--config FILE]``
 

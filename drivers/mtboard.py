@@ -1,4 +1,4 @@
-"""The MT-BOARD serial protocol, version 1.1 (``BOARD_PROTOCOL.md``): one codec for both ends.
+"""The MT-BOARD serial protocol, version 1.1 (``docs/protocol.md``): one codec for both ends.
 
 The serial driver (host) and the board emulator use this module and nothing else to turn
 frames into bytes and back, so that the two cannot drift apart; it is longer than 500
@@ -624,7 +624,7 @@ def _round_half_up(x: float) -> int:
 class Calibration:
     """Level sensor calibration ``H_i = gain_i * (count_i - bias_i)`` (m), per channel.
 
-    Defaults are the reference board's (BOARD_PROTOCOL.md). A count of 0 means a dead
+    Defaults are the reference board's (docs/protocol.md). A count of 0 means a dead
     sensor; it maps to NaN, never to a level.
     """
 

@@ -1,4 +1,4 @@
-"""The serial board driver: an MT-BOARD (``BOARD_PROTOCOL.md``) behind the driver lifecycle.
+"""The serial board driver: an MT-BOARD (``docs/protocol.md``) behind the driver lifecycle.
 
 Configuration: ``[driver.serial]``, :class:`SerialSettings` (``deploy/tankd.toml`` lists every
 key with its default).

@@ -404,7 +404,7 @@ def test_overflow_saturates_at_hmax_and_raises_the_flag_until_it_ends(
         trajectory.append(sim.step(P.u_max, 10.0))
         flags.append(sim.overflow())
     h = trajectory[-1]
-    np.testing.assert_array_equal(h[1:], P.hmax)  # tanks 2 and 3 overflow at 1 V (PLANT.md)
+    np.testing.assert_array_equal(h[1:], P.hmax)  # tanks 2 and 3 overflow at 1 V (docs/plant.md)
     assert h[0] < P.hmax and flags[-1] and not flags[0]
     # clipped inside the step as the model is: the spill of tank 2 must not reach tank 3
     py = python_run(S1_START, np.full(200, P.u_max), 10.0)[1:]

@@ -167,7 +167,7 @@ def test_the_overflow_flag_is_mapped(rig: Path) -> None:
         flags = []
         for _ in range(400):
             flags.append(bool(d.read().status & d.read().status.OVERFLOW))
-            d.write(1.0)  # 1 V overflows tanks 2 and 3 (PLANT.md)
+            d.write(1.0)  # 1 V overflows tanks 2 and 3 (docs/plant.md)
     finally:
         d.close()
     assert not flags[0] and flags[-1]

@@ -73,7 +73,7 @@ def test_empty_start_stays_finite_and_non_negative() -> None:
 def test_low_input_for_hours_settles_without_nan_or_negative_level() -> None:
     h = simulate(np.zeros(3), np.full(1440, P.u_min), 10.0)  # four hours
     assert np.all(np.isfinite(h)) and np.all(h >= 0)
-    np.testing.assert_allclose(h[-1], [0.018, 0.032, 0.033], atol=1e-3)  # PLANT.md, u = 0.54 V
+    np.testing.assert_allclose(h[-1], [0.018, 0.032, 0.033], atol=1e-3)  # docs/plant.md, u = 0.54 V
     np.testing.assert_allclose(
         h[-1], m.reachable_range(P)[0].h, rtol=1e-6
     )  # the equilibrium at u_min
@@ -87,7 +87,7 @@ def test_pump_off_drains_to_exactly_empty_never_negative() -> None:
 
 def test_overflow_saturates_at_hmax() -> None:
     h = simulate(S1_START, np.full(300, P.u_max), 10.0)
-    np.testing.assert_array_equal(h[-1][1:], P.hmax)  # PLANT.md: tanks 2 and 3 overflow at 1 V
+    np.testing.assert_array_equal(h[-1][1:], P.hmax)  # docs/plant.md: tanks 2 and 3 overflow at 1 V
     assert h[-1][0] == pytest.approx(0.293, abs=1e-3)
     assert h.max() == P.hmax
     # a full tank's rate is zero while filling, so the state never exceeds hmax

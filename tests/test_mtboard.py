@@ -58,7 +58,7 @@ def test_spec_layout_of_a_data_reply() -> None:
 
 
 def test_spec_layout_of_info() -> None:
-    # BOARD_PROTOCOL.md 1.1: INFO request 0x86 alone; reply 0x86, flags, period 21-bit (µs),
+    # docs/protocol.md 1.1: INFO request 0x86 alone; reply 0x86, flags, period 21-bit (µs),
     # checksum: 6 bytes.
     # 10000 µs = 0 * 2^14 + 78 * 2^7 + 16
     assert mb.InfoRequest().encode() == bytes([0x86, 0x86 & 0x7F])

@@ -108,8 +108,9 @@ def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     assert config["service"]["scenario"] == "S1" and config["loop"]["fast"] is True
     assert not (tmp_path / "s.sock").exists()
     # tracking, against an independent reference: the same controller closed around the Python
-    # model by daemon.simulate (no driver, loop, FMU or recorder), and README's Table 1. A
-    # controller stuck at u_min, or a loop that applied the commands a cycle late, fails both
+    # model by daemon.simulate (no driver, loop, FMU or recorder), and Table 1
+    # (docs/benchmarks/controllers.md). A controller stuck at u_min, or a loop that applied the
+    # commands a cycle late, fails both
     from daemon.control.registry import make_controller
     from daemon.scenarios import SCENARIOS
     from daemon.simulate import run_closed_loop
@@ -119,7 +120,7 @@ def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     ise = float(np.sum((h_true - h_ref) ** 2))
     model = run_closed_loop(make_controller("ADP-2", {}, P), SCENARIOS["S1"], P, substeps=2)
     assert ise == pytest.approx(float(np.sum((model.h - model.h_ref) ** 2)), rel=1e-3)
-    assert ise == pytest.approx(348.6, rel=0.01)  # README, Table 1: S1, ADP-2
+    assert ise == pytest.approx(348.6, rel=0.01)  # docs/benchmarks/controllers.md: S1, ADP-2
     assert np.max(np.abs(h_true - model.h)) < 1e-3  # the same trajectory, step for step
     assert (
         abs(h_true[12499, 0] - 0.10) < 0.02

@@ -99,7 +99,7 @@ class DesignError(ValueError):
 @dataclass(frozen=True)
 class AdpSettings(Section):
     """``[controller.adp]``: the ADP-MPC design and its online step (one declaration per key
-    below; the README's section "The controllers" gives the measured effect of each choice).
+    below; docs/benchmarks/controllers.md gives the measured effect of each choice).
 
     Δ is much longer than the loop period because the plant's time constants are 40-150 s:
     over one loop period the input has almost no effect, and the horizon N Δ must cover the

@@ -3,7 +3,7 @@
   fmiVersion="2.0"
   modelName="TankRig"
   guid="{2b8f5d1c-7e3a-4f60-a9d2-6c1b0e4f8a37}"
-  description="Three-tank rig (PLANT.md) with its own names and units: levels in cm, the pump input as a 0-100 % duty, a tunable pump gain"
+  description="Three-tank rig (docs/plant.md) with its own names and units: levels in cm, the pump input as a 0-100 % duty, a tunable pump gain"
   generationTool="TankRig hand-written C (tankd test FMU)"
   variableNamingConvention="structured"
   numberOfEventIndicators="0">

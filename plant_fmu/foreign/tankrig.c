@@ -1,4 +1,4 @@
-/* TankRig: the three tanks of PLANT.md as a lab would export them, not as tankd does.
+/* TankRig: the three tanks of docs/plant.md as a lab would export them, not as tankd does.
  *
  * A second, independent FMI 2.0 FMU (Co-Simulation and Model Exchange in one binary) to
  * test and benchmark the FMU driver's mapping on something tankd did not build. It
