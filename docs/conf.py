@@ -31,6 +31,8 @@ root_doc = "index"
 exclude_patterns = ["_build", "_ext", "README.md"]
 
 myst_heading_anchors = 3
+# straight quotes: the configuration reference quotes TOML values
+smartquotes = False
 myst_enable_extensions = ["deflist"]
 
 autodoc_member_order = "bysource"

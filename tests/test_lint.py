@@ -1,7 +1,7 @@
 """Lint and types: ruff (rules and format) and mypy, with the configuration of pyproject.toml.
 
 Each tool runs as a subprocess on the source tree, so that CI (``.ci/run``, the README's
-test command) checks what a developer runs by hand (the README's "Development" section);
+test command) checks what a developer runs by hand (docs/development.md, "Lint and types");
 a failure shows the tool's own report. A suppression comment (``# noqa``, ``# type:
 ignore``) must say on its line why the rule does not apply: ``# noqa: B027 - optional hook``,
 ``# type: ignore[misc]  # set by the first solve`` (mypy takes a reason as a second comment).

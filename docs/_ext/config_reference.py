@@ -57,12 +57,18 @@ def _type_name(tp: Any) -> str:
 def _declared_rows(name: str, cls: type, blocks: dict[str, str]) -> Iterator[str]:
     """One row per declared key of the table ``name`` (a sub-table's keys from its example)."""
     from daemon.config import declaration
+    from daemon.example_config import ARRAY_TABLES as arrays
     from daemon.example_config import _default, toml_value
 
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         key, decl = f"{name}.{f.name}", declaration(f)
+        if key in arrays:
+            doc = f"{arrays[key][1]}: an array of tables, its keys in `[[{key}]]` below"
+            yield "| " + " | ".join([_code(key), "array of tables", "", "", "", "", doc]) + " |"
+            continue
         if key in blocks:
+            yield _table_row(key, blocks[key].splitlines())
             yield from _example_rows(key, blocks[key].splitlines(), header=True)
             continue
         if decl is None:
@@ -80,6 +86,19 @@ def _declared_rows(name: str, cls: type, blocks: dict[str, str]) -> Iterator[str
             _escape(decl.doc),
         ]
         yield "| " + " | ".join(cells) + " |"
+
+
+def _table_row(key: str, lines: list[str]) -> str:
+    """The row of a sub-table with open-ended keys: its header's comment is its description."""
+    head = re.match(r"^(?:# )?\[\[?[\w.]+\]\]?\s+# (?P<doc>.*)$", lines[0])
+    doc = [head.group("doc").strip()] if head else []
+    for line in lines[1:]:
+        more = _MORE.match(line)
+        if not more or _KEY.match(line):
+            break
+        doc.append(more.group("doc").strip())
+    cells = [_code(key), "table", "", "", "", "", _escape(" ".join(doc))]
+    return "| " + " | ".join(cells) + " |"
 
 
 def _example_rows(
