@@ -29,8 +29,10 @@ _TABLE = re.compile(r"^(?:# )?\[\[?(?P<name>[A-Za-z0-9_.]+)\]\]?(?:\s|$)")
 _KEY = re.compile(r"^(?:# )?(?P<key>[A-Za-z_][A-Za-z0-9_]*) = ")
 #: a repository path the docs cite in a code span
 _CITED = re.compile(r"`((?:daemon|drivers|plant_fmu|bench|deploy|tests|docs|\.ci)/[\w./-]*\w)`")
-#: a page of the docs the code cites
-_PAGE = re.compile(r"\bdocs/[\w/-]+\.md\b")
+#: a repository path the code cites (comments, docstrings, messages)
+_PATH = re.compile(r"\b(?:daemon|drivers|plant_fmu|bench|deploy|tests|docs|\.ci)/[\w./-]*\w")
+#: paths that are made at run time, and placeholders (``bench/NAME.py``)
+_MADE = re.compile(r"^plant_fmu/out\b|/[A-Z]+\.\w+$")
 #: design notes outside the repository, which the code must not cite
 _OUTSIDE = re.compile(r"\b(PLANT|BOARD_PROTOCOL|OFFSET_FREE|ARCHITECTURE)\.md\b")
 
@@ -101,7 +103,7 @@ def test_every_path_the_docs_cite_exists() -> None:
     assert not missing, f"cited paths that do not exist (page, path): {missing}"
 
 
-def test_the_code_cites_docs_pages_that_exist() -> None:
+def test_every_path_the_code_cites_exists() -> None:
     trees = ("daemon", "drivers", "plant_fmu", "bench", "deploy", "tests", ".ci")
     sources = [
         p
@@ -114,6 +116,10 @@ def test_the_code_cites_docs_pages_that_exist() -> None:
         text = src.read_text(errors="replace")
         where = str(src.relative_to(ROOT))
         outside += [f"{where}: {m.group(0)}" for m in _OUTSIDE.finditer(text)]
-        missing += [f"{where}: {m}" for m in _PAGE.findall(text) if not (ROOT / m).is_file()]
+        missing += [
+            f"{where}: {m}"
+            for m in _PATH.findall(text)
+            if not _MADE.search(m) and not (ROOT / m).exists()
+        ]
     assert not outside, f"citations of notes that are not in the repository: {outside}"
-    assert not missing, f"citations of docs pages that do not exist: {missing}"
+    assert not missing, f"cited paths that do not exist: {missing}"
