@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import html
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -41,13 +42,18 @@ _OUTSIDE = re.compile(r"\b(PLANT|BOARD_PROTOCOL|OFFSET_FREE|ARCHITECTURE)\.md\b"
 def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The HTML site, built once for this module's tests (warnings are errors)."""
     out = tmp_path_factory.mktemp("site")
-    proc = subprocess.run(
-        [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-b", "html",
-         "-d", str(out / ".doctrees"), str(DOCS), str(out)],
-        cwd=ROOT, capture_output=True, text=True, check=False,
-    )  # fmt: skip
+    proc = _build(DOCS, out)
     assert proc.returncode == 0, f"sphinx-build failed:\n{proc.stdout}{proc.stderr}"
     return out
+
+
+def _build(src: Path, out: Path) -> subprocess.CompletedProcess[str]:
+    """``sphinx-build -W`` of ``src`` into ``out`` in a child process."""
+    return subprocess.run(
+        [sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-b", "html",
+         "-d", str(out / ".doctrees"), str(src), str(out)],
+        cwd=ROOT, capture_output=True, text=True, check=False,
+    )  # fmt: skip
 
 
 def _text(page: Path) -> str:
@@ -88,6 +94,22 @@ def test_reference_lists_every_key_tankd_config_prints(site: Path) -> None:
     text = _text(site / "configuration.html")
     missing = [k for k in keys if k not in text]
     assert not missing, f"keys `tankd config` prints but the reference lacks: {missing}"
+
+
+@pytest.mark.slow
+def test_pages_added_later_are_in_the_contents(tmp_path: Path) -> None:
+    """Other pages and benchmark pages appear through the index's globs, without an edit of it
+    (a page in no table of contents would be a warning, so an error here)."""
+    src = tmp_path / "docs"
+    shutil.copytree(DOCS, src, ignore=shutil.ignore_patterns("_build"))
+    added = ["plugins", "operations-limits", "plant-fidelity", "benchmarks/a-new-topic"]
+    for name in added:
+        (src / f"{name}.md").write_text(f"# Added {name}\n\nA page written later.\n")
+    proc = _build(src, tmp_path / "out")
+    assert proc.returncode == 0, f"sphinx-build failed:\n{proc.stdout}{proc.stderr}"
+    index = (tmp_path / "out" / "index.html").read_text()
+    for name in added:
+        assert f'href="{name}.html"' in index, f"{name} is not in the contents"
 
 
 def test_every_path_the_docs_cite_exists() -> None:

@@ -1,4 +1,5 @@
-"""The README's two fresh-machine commands stay true: CI runs the same test command."""
+"""The README's two fresh-machine commands stay true (CI runs the same test command), and it
+stays an introduction of at most 250 lines."""
 
 from pathlib import Path
 
@@ -25,3 +26,8 @@ def test_readme_starts_with_two_commands() -> None:
 def test_ci_runs_the_readme_test_command() -> None:
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert _commands()[1] in [line.strip() for line in ci]
+
+
+def test_readme_is_short() -> None:
+    # an introduction and a tour; the reference, the concepts and the figures live in docs/
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 250
