@@ -44,3 +44,4 @@ napoleon_use_ivar = True
 
 html_theme = "alabaster"
 html_title = f"tankd {release}"
+html_theme_options = {"page_width": "1180px", "sidebar_width": "240px"}

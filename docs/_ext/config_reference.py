@@ -65,7 +65,7 @@ def _declared_rows(name: str, cls: type, blocks: dict[str, str]) -> Iterator[str
         key, decl = f"{name}.{f.name}", declaration(f)
         if key in arrays:
             doc = f"{arrays[key][1]}: an array of tables, its keys in `[[{key}]]` below"
-            yield "| " + " | ".join([_code(key), "array of tables", "", "", "", "", doc]) + " |"
+            yield _row(key, "", _escape(doc), kind="array of tables")
             continue
         if key in blocks:
             yield _table_row(key, blocks[key].splitlines())
@@ -76,16 +76,24 @@ def _declared_rows(name: str, cls: type, blocks: dict[str, str]) -> Iterator[str
         default = decl.example or toml_value(_default(f))
         bounded = decl.lo is not None or decl.hi is not None or decl.allowed or decl.also
         allowed = decl.allowed_text() if bounded else ""
-        cells = [
-            _code(key),
-            _type_name(hints.get(f.name, Any)),
-            _code(default),
-            _escape(decl.unit),
-            _escape(allowed),
-            _code(decl.flag) if decl.flag else "",
+        yield _row(
+            key,
+            default,
             _escape(decl.doc),
-        ]
-        yield "| " + " | ".join(cells) + " |"
+            kind=_type_name(hints.get(f.name, Any)),
+            unit=_escape(decl.unit),
+            allowed=_escape(allowed),
+            flag=_code(decl.flag) if decl.flag else "",
+        )
+
+
+def _row(key: str, default: str, doc: str, **details: str) -> str:
+    """One row of a table's key list: key, default, and the description followed by the
+    declaration's details (``kind``, ``unit``, ``allowed``, ``flag``: Markdown, "" for none)."""
+    labels = {"kind": "type", "unit": "unit", "allowed": "allowed:", "flag": "flag"}
+    parts = [f"{labels[k]} {v}" for k, v in details.items() if v]
+    text = f"{doc} ({'; '.join(parts)})" if parts else doc
+    return f"| {_code(key)} | {_code(default) if default else ''} | {text} |"
 
 
 def _table_row(key: str, lines: list[str]) -> str:
@@ -97,8 +105,7 @@ def _table_row(key: str, lines: list[str]) -> str:
         if not more or _KEY.match(line):
             break
         doc.append(more.group("doc").strip())
-    cells = [_code(key), "table", "", "", "", "", _escape(" ".join(doc))]
-    return "| " + " | ".join(cells) + " |"
+    return _row(key, "", _escape(" ".join(doc)), kind="table")
 
 
 def _example_rows(
@@ -122,8 +129,7 @@ def _example_rows(
             rows.append([m.group("key"), m.group("value").strip(), (m.group("doc") or "").strip()])
     for key, value, doc in rows:
         doc = doc or (docs or {}).get(key, "")
-        cells = [_code(f"{table}.{key}"), "", _code(value), "", "", "", _escape(doc)]
-        yield "| " + " | ".join(cells) + " |"
+        yield _row(f"{table}.{key}", value, _escape(doc))
 
 
 def _plant_docs() -> dict[str, str]:
@@ -145,9 +151,7 @@ def _plant_docs() -> dict[str, str]:
     return docs
 
 
-_HEAD = (
-    "| key | type | default | unit | allowed | flag | what it does |\n|---|---|---|---|---|---|---|"
-)
+_HEAD = "| key | default | what it does |\n|---|---|---|"
 
 
 def _section(title: str, doc: str, rows: Iterable[str], example: str) -> str:
