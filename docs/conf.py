@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE / "_ext"), str(HERE.parent)]
@@ -45,3 +46,17 @@ napoleon_use_ivar = True
 html_theme = "alabaster"
 html_title = f"tankd {release}"
 html_theme_options = {"page_width": "1180px", "sidebar_width": "240px"}
+
+
+def _drop_field_aliases(
+    app: object, what: str, name: str, obj: object, options: object, lines: list[str]
+) -> None:
+    """A named tuple's fields are described in its class docstring: drop the generated
+    "Alias for field number N" of each field."""
+    if lines and lines[0].startswith("Alias for field number"):
+        lines.clear()
+
+
+def setup(app: Any) -> None:
+    """Hooks of this site's own."""
+    app.connect("autodoc-process-docstring", _drop_field_aliases)

@@ -21,9 +21,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 
-pytest.importorskip("sphinx", reason="the docs need Sphinx: pip install -e '.[docs]'")
-pytest.importorskip("myst_parser", reason="the docs need myst-parser: pip install -e '.[docs]'")
-
 #: a table header of the example files, commented out or not: ``[loop]``, ``# [[a.b]]``
 _TABLE = re.compile(r"^(?:# )?\[\[?(?P<name>[A-Za-z0-9_.]+)\]\]?(?:\s|$)")
 #: a key line of the example files, commented out or not: ``period = 0.01``, ``# at_s = 150.0``
@@ -41,10 +38,17 @@ _OUTSIDE = re.compile(r"\b(PLANT|BOARD_PROTOCOL|OFFSET_FREE|ARCHITECTURE)\.md\b"
 @pytest.fixture(scope="module")
 def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The HTML site, built once for this module's tests (warnings are errors)."""
+    _need_sphinx()
     out = tmp_path_factory.mktemp("site")
     proc = _build(DOCS, out)
     assert proc.returncode == 0, f"sphinx-build failed:\n{proc.stdout}{proc.stderr}"
     return out
+
+
+def _need_sphinx() -> None:
+    """Skip, naming the extra, where the documentation tools are not installed."""
+    pytest.importorskip("sphinx", reason="the docs need Sphinx: pip install -e '.[docs]'")
+    pytest.importorskip("myst_parser", reason="the docs need myst-parser: pip install -e '.[docs]'")
 
 
 def _build(src: Path, out: Path) -> subprocess.CompletedProcess[str]:
@@ -100,6 +104,7 @@ def test_reference_lists_every_key_tankd_config_prints(site: Path) -> None:
 def test_pages_added_later_are_in_the_contents(tmp_path: Path) -> None:
     """Other pages and benchmark pages appear through the index's globs, without an edit of it
     (a page in no table of contents would be a warning, so an error here)."""
+    _need_sphinx()
     src = tmp_path / "docs"
     shutil.copytree(DOCS, src, ignore=shutil.ignore_patterns("_build"))
     added = ["plugins", "operations-limits", "plant-fidelity", "benchmarks/a-new-topic"]
