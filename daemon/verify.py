@@ -153,8 +153,8 @@ def _design_mismatch(log: Log, rebuilt: _Rebuilt) -> str | None:
             if key is not None and key != logged_key:
                 return (
                     f"the design of {name} for set point {ref.describe()} differs from the logged "
-                    f"run's (log {logged_key[:16]}, rebuilt {key[:16]}): the design code or its "
-                    "settings changed since the run, so its commands cannot be reproduced"
+                    f"run's (log {logged_key[:16]}, rebuilt {key[:16]}): the design algorithm or "
+                    "its settings changed since the run, so its commands cannot be reproduced"
                 )
     return None
 

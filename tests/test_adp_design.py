@@ -271,3 +271,48 @@ def test_lyapunov_terminal_weight_is_the_infinite_free_response_cost() -> None:
     np.testing.assert_allclose(d.P, d.QN, rtol=1e-10)
     plain = compute_design(P, REF, AdpSettings(horizon=4))
     np.testing.assert_array_equal(plain.QN, plain.Q)
+
+
+#: a small design's numbers (:func:`_numbers_digest`) by the algorithm version that made them;
+#: a change of the design's numbers needs a new ALGORITHM_VERSION and its digest recorded here
+KNOWN_DIGESTS = {1: "5a00c2391adbd2c8cd18c80906681b8803827fc37676ad49556dcb0085ecb8e7"}
+
+
+def _numbers_digest(d: dsg.Design) -> str:
+    """SHA-256 of a design's arrays written out as text: integers exactly, floats to 10
+    significant digits (so the last bits of a platform's rounding do not count)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, arr in sorted(d.arrays().items()):
+        a = np.asarray(arr)
+        if a.dtype.kind == "f":
+            text = " ".join(f"{v:.9e}" for v in a.ravel())
+        else:
+            text = " ".join(str(int(v)) for v in a.ravel())
+        h.update(f"{name}{a.shape}:{text};".encode())
+    return h.hexdigest()
+
+
+def test_a_change_of_the_designs_numbers_raises_the_algorithm_version() -> None:
+    d = compute_design(P, REF, AdpSettings(horizon=4))
+    assert list(d.level_sizes) == [1, 3, 7, 11]
+    assert dsg.ALGORITHM_VERSION in KNOWN_DIGESTS, (
+        f"ALGORITHM_VERSION {dsg.ALGORITHM_VERSION} has no known digest: record "
+        f"{_numbers_digest(d)!r} in KNOWN_DIGESTS"
+    )
+    assert _numbers_digest(d) == KNOWN_DIGESTS[dsg.ALGORITHM_VERSION], (
+        "the design's numbers changed: raise daemon.control.design.ALGORITHM_VERSION and "
+        "record the new digest"
+    )
+
+
+def test_the_design_key_hashes_the_inputs_and_the_versions_not_the_code(monkeypatch) -> None:
+    s = AdpSettings(horizon=4)
+    key = dsg.design_key(P, REF, s)
+    assert dsg.design_key(P, REF, AdpSettings(horizon=4, cache_dir="/elsewhere")) == key
+    assert dsg.design_key(P, REF, AdpSettings(horizon=5)) != key
+    assert dsg.design_key(P, setpoint_from_spec("H1=0.12", P), s) != key
+    assert dsg.design_key(PlantParams(hmax=0.7), REF, s) != key
+    monkeypatch.setattr(dsg, "ALGORITHM_VERSION", dsg.ALGORITHM_VERSION + 1)
+    assert dsg.design_key(P, REF, s) != key

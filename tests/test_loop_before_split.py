@@ -11,7 +11,8 @@ ADP-2 with the EKF over a plant that drifts (two re-designs), measurement noise,
 sensor (a hold, then a stop, then recovery) and a bias that trips the overflow interlock.
 The FMU on virtual time is deterministic, so the same run with today's loop must log the
 same steps and events, but for the clocks (the stage times, lateness) and the design keys
-(which hash the design code, so they change with any edit of it while the commands do not).
+(which, when the old log was written, hashed the design code rather than its inputs and
+algorithm version).
 """
 
 from __future__ import annotations

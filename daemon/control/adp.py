@@ -142,7 +142,7 @@ class AdpController(Controller):
         return self._get(ref).design
 
     def design_key(self, ref: Equilibrium) -> str | None:
-        """The cache key (hash of settings, plant, set point and design code) of ``ref``'s
+        """The cache key (hash of settings, plant, set point and algorithm version) of ``ref``'s
         design.
         """
         online = self._online.get(ref)

@@ -38,18 +38,16 @@ point of a grid of the state box ``[0, hmax]³`` (minus the set point), and per 
 (the box split into ``regions_per_axis³`` boxes) those optimal on that region's grid.
 
 The result is a :class:`Design`, saved as an ``.npz`` with JSON metadata and cached by the
-hash of its inputs (:func:`get_design`).
-
-The module is over 500 lines because the design, its file format and its cache are kept
-together: the cache key hashes this module's source (:func:`design_key`), so an edit of the
-algorithm or of the file layout invalidates every cached design. The file and cache
-functions are the seam to split along, with the key then hashing both modules.
+hash of its inputs (:func:`design_key`): the settings, the plant, the set point, the file
+layout (:data:`FORMAT_VERSION`) and the algorithm (:data:`ALGORITHM_VERSION`). The code
+itself is not hashed, so an edit that leaves the numbers alone keeps every key; an edit
+that changes them must raise :data:`ALGORITHM_VERSION` (a known-answer test holds a small
+design's numbers to it).
 """
 
 from __future__ import annotations
 
 import contextlib
-import functools
 import hashlib
 import io
 import json
@@ -75,6 +73,7 @@ __all__ = [
     "Design",
     "DesignError",
     "FORMAT_VERSION",
+    "ALGORITHM_VERSION",
     "load_settings",
     "candidate_inputs",
     "compute_design",
@@ -90,6 +89,11 @@ __all__ = [
 
 #: version of the design file layout; part of the cache key
 FORMAT_VERSION = 1
+
+#: version of the design's numbers: raise it by hand with any change of this module, its
+#: kernels (``_adp_jit``) or the model's linearisation that changes a design computed from
+#: the same inputs; part of the cache key, so the cached designs of older versions go unused
+ALGORITHM_VERSION = 1
 
 
 class DesignError(ValueError):
@@ -462,28 +466,14 @@ def _canonical(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
-@functools.lru_cache(maxsize=1)
-def _code_hash() -> str:
-    """Hash of the code a design comes from (this module, its kernels, the model).
-
-    An edit of that code invalidates the cache.
-    """
-    import daemon.model
-    from daemon.control import _adp_jit
-
-    h = hashlib.sha256()
-    for mod_file in (__file__, _adp_jit.__file__, daemon.model.__file__):
-        h.update(Path(mod_file).read_bytes())
-    return h.hexdigest()
-
-
 def design_key(params: PlantParams, ref: Equilibrium, settings: AdpSettings) -> str:
-    """SHA-256 of all a design depends on: settings but ``cache_dir``, plant, set point, code."""
+    """SHA-256 of all a design depends on: settings but ``cache_dir``, plant, set point, and
+    the versions of the file layout and of the algorithm."""
     s = settings.to_dict()
     s.pop("cache_dir")
     inputs = {
         "format": FORMAT_VERSION,
-        "code": _code_hash(),
+        "algorithm": ALGORITHM_VERSION,
         "settings": s,
         "plant": params.to_dict(),
         "h": list(ref.h),
@@ -649,6 +639,7 @@ def _metadata(design: Design, sizes: list[int], cands: list[int], elapsed: float
     settings, params, ref = design.settings, design.params, design.ref
     return {
         "format": FORMAT_VERSION,
+        "algorithm": ALGORITHM_VERSION,
         "key": design_key(params, ref, settings),
         "settings": settings.to_dict(),
         "plant": params.to_dict(),
