@@ -1,8 +1,15 @@
 """The ``tankd`` command line: one entry point, one module per subcommand.
 
-Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
-``main(args) -> int``. Modules are imported only when their subcommand runs, so that
-``tankd --help`` and light commands start fast.
+Each subcommand lives in its own module, which provides ``add_<name>_arguments(parser)``
+(or ``add_arguments``) and ``<name>_main(args) -> int`` (or ``main``). A new command is one
+entry of :data:`COMMANDS`; this module imports its module only when that command runs.
+
+Light commands (``--help``, ``status``, ``setpoint``, ``stop``, ``controller``) start within
+a few tenths of a second because neither this module nor their command module imports
+numpy, numba, scipy, mcap, casadi or dask at the top: heavy imports go inside the
+functions that need them, and ``tests/test_cli_startup.py`` checks ``sys.modules`` of a
+child process. Keep this module's imports to the standard library and
+:mod:`daemon.config`.
 """
 
 from __future__ import annotations
@@ -13,8 +20,7 @@ import sys
 from collections.abc import Sequence
 
 from daemon import __version__
-from daemon.config import ConfigError
-from daemon.model import SetpointError
+from daemon.config import ConfigError, SetpointError
 
 __all__ = ["main", "COMMANDS"]
 

@@ -11,16 +11,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from daemon.settings import default_socket_path
-
 __all__ = [
     "MAX_REQUEST_BYTES",
+    "default_socket_path",
     "ClientError",
     "request",
     "add_status_arguments",
@@ -31,6 +31,19 @@ __all__ = [
 
 #: the longest request line the daemon reads; longer ones get an error reply
 MAX_REQUEST_BYTES = 4096
+
+
+def default_socket_path() -> Path:
+    """The control socket's default path.
+
+    ``$RUNTIME_DIRECTORY/tankd.sock`` under systemd, else ``$XDG_RUNTIME_DIR/tankd.sock``,
+    else ``/tmp/tankd-<uid>.sock``.
+    """
+    for var in ("RUNTIME_DIRECTORY", "XDG_RUNTIME_DIR"):
+        base = os.environ.get(var, "").split(":")[0]
+        if base and os.path.isdir(base):
+            return Path(base) / "tankd.sock"
+    return Path(f"/tmp/tankd-{os.getuid()}.sock")
 
 
 class ClientError(RuntimeError):

@@ -26,6 +26,7 @@ T = TypeVar("T")
 
 __all__ = [
     "ConfigError",
+    "SetpointError",
     "Section",
     "Setting",
     "setting",
@@ -39,6 +40,14 @@ __all__ = [
 
 class ConfigError(ValueError):
     """A configuration value that cannot be used; the message names key, value and fix."""
+
+
+class SetpointError(ValueError):
+    """A set point that the plant cannot hold (not an equilibrium, or out of range).
+
+    Raised by :mod:`daemon.model`; declared here, with the other input errors that end a
+    command with exit code 2, so that the command line can catch it without the model.
+    """
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:

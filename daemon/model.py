@@ -33,6 +33,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from daemon.config import SetpointError
+
 FloatArray = NDArray[np.float64]
 
 __all__ = [
@@ -55,10 +57,6 @@ __all__ = [
     "casadi_rhs",
     "clamp_command",
 ]
-
-
-class SetpointError(ValueError):
-    """A set point that the plant cannot hold (not an equilibrium, or out of range)."""
 
 
 def _triple(value: Any, name: str) -> tuple[float, float, float]:

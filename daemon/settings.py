@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from daemon.client import default_socket_path
 from daemon.cluster import ClusterSettings
 from daemon.config import (
     ConfigError,
@@ -54,7 +54,6 @@ __all__ = [
     "ServiceSettings",
     "Settings",
     "load_settings",
-    "default_socket_path",
     "DEFAULT_CONTROLLER",
 ]
 
@@ -75,19 +74,6 @@ _TABLES = (
     "metrics",
     "cluster",
 )
-
-
-def default_socket_path() -> Path:
-    """The control socket's default path.
-
-    ``$RUNTIME_DIRECTORY/tankd.sock`` under systemd, else ``$XDG_RUNTIME_DIR/tankd.sock``,
-    else ``/tmp/tankd-<uid>.sock``.
-    """
-    for var in ("RUNTIME_DIRECTORY", "XDG_RUNTIME_DIR"):
-        base = os.environ.get(var, "").split(":")[0]
-        if base and os.path.isdir(base):
-            return Path(base) / "tankd.sock"
-    return Path(f"/tmp/tankd-{os.getuid()}.sock")
 
 
 @dataclass(frozen=True)
