@@ -11,6 +11,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+# the benchmarks share the harness of the hardware-in-the-loop tests (tests/hil.py: a real
+# ``tankd emulate`` in a child process), which is not part of the installed package
+sys.path.append(str(Path(__file__).resolve().parents[1] / "tests"))
+
 
 def markdown_table(rows: list[dict[str, Any]], cols: list[tuple[str, str, str]]) -> str:
     """Rows as a Markdown table; ``cols`` are ``(key, header, format spec)``."""

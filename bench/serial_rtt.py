@@ -39,12 +39,12 @@ from typing import Any
 
 import numpy as np
 from common import markdown_table
+from hil import Emulator
 
 from daemon.model import PlantParams
 from daemon.service import Service, build
 from daemon.settings import load_settings
 from drivers.base import PlantTimeout
-from drivers.emulator import EmulatorProcess
 from drivers.serial_board import SerialBoardDriver, make
 
 
@@ -62,8 +62,8 @@ def round_trips(tmp: Path, n: int) -> list[dict[str, Any]]:
     """Time ``n`` SET_READ round trips per link, interleaved."""
     p = PlantParams()
     with (
-        EmulatorProcess(tmp, name="pty", trace=False) as pty,
-        EmulatorProcess(tmp, where="tcp", name="tcp", trace=False) as tcp,
+        Emulator(tmp, name="pty", trace=False) as pty,
+        Emulator(tmp, where="tcp", name="tcp", trace=False) as tcp,
     ):
         drivers: dict[str, SerialBoardDriver] = {}
         for label, emu in (("pty", pty), ("tcp", tcp)):
@@ -97,9 +97,7 @@ def round_trips(tmp: Path, n: int) -> list[dict[str, Any]]:
 
 def deaf_cycles(tmp: Path, n: int) -> dict[str, Any]:
     """Time ``n`` cycles (read, then stop) of the default driver against a deaf board."""
-    with EmulatorProcess(
-        tmp, "--lockstep", "--faults", "deaf@0.05", name="deaf", trace=False
-    ) as emu:
+    with Emulator(tmp, "--lockstep", "--faults", "deaf@0.05", name="deaf", trace=False) as emu:
         d = make({"port": emu.port}, PlantParams())
         d.open()
         d.read()
@@ -216,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             "...",
             file=sys.stderr,
         )
-        with EmulatorProcess(tmp, name="loop", trace=False) as emu:
+        with Emulator(tmp, name="loop", trace=False) as emu:
             loops = [loop_run(tmp, "serial", args.seconds, emu.port)]
         loops.append(loop_run(tmp, "fmu", args.seconds))
         print(f"timing {args.deaf_cycles} driver cycles against a deaf board ...", file=sys.stderr)

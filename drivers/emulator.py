@@ -68,7 +68,6 @@ import random
 import select
 import signal
 import socket
-import subprocess
 import sys
 import time
 import tty
@@ -89,7 +88,6 @@ __all__ = [
     "Board",
     "PtyPort",
     "TcpPort",
-    "EmulatorProcess",
     "add_arguments",
     "main",
 ]
@@ -778,92 +776,3 @@ def main(args: argparse.Namespace) -> int:
         if trace is not None:
             trace.close()
     return 0
-
-
-class EmulatorProcess:
-    """``tankd emulate`` in a child process (tests, benchmarks); a context manager.
-
-    ``where`` is ``"pty"`` (a symlink ``NAME`` in ``folder``) or ``"tcp"`` (any free port);
-    ``args`` are further flags (``--lockstep``, ``--faults ...``), ``config`` the text of a
-    TOML file for ``--config``. On entry it waits for the ``ready`` line; :attr:`port` is
-    then what the driver's ``port`` takes. With ``trace`` (default) every request and board
-    event is written to ``NAME.trace.jsonl``, read back by :meth:`trace`.
-    """
-
-    def __init__(
-        self,
-        folder: Path,
-        *args: str,
-        where: str = "pty",
-        config: str | None = None,
-        name: str = "board",
-        trace: bool = True,
-    ) -> None:
-        self.link = folder / name
-        self.trace_path = folder / f"{name}.trace.jsonl"
-        self.log_path = folder / f"{name}.stderr"
-        cmd = [
-            sys.executable,
-            "-m",
-            "daemon",
-            "emulate",
-            *(["--link", str(self.link)] if where == "pty" else ["--tcp", "0"]),
-            *args,
-        ]
-        if trace:
-            cmd += ["--trace", str(self.trace_path)]
-        if config is not None:
-            cfg = folder / f"{name}.toml"
-            cfg.write_text(config)
-            cmd += ["--config", str(cfg)]
-        self.cmd = cmd
-        self.proc: subprocess.Popen[str] | None = None
-        self.port = ""
-
-    def __enter__(self) -> EmulatorProcess:
-        self._stderr = open(self.log_path, "w")
-        self.proc = subprocess.Popen(
-            self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True
-        )
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        if not line.startswith("ready "):
-            self.proc.kill()
-            self.proc.wait()
-            raise RuntimeError(
-                f"tankd emulate did not start: {line!r}; its stderr: {self.log_path.read_text()}"
-            )
-        fields = dict(kv.split("=", 1) for kv in line.split()[1:])
-        self.port = str(self.link) if "link" in fields else f"socket://{fields['tcp']}"
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._stderr.close()
-
-    def trace(self) -> list[dict[str, Any]]:
-        """Everything the board saw and did so far (one dict per trace line)."""
-        if not self.trace_path.exists():
-            return []
-        return [json.loads(x) for x in self.trace_path.read_text().splitlines() if x.strip()]
-
-    def requests(self) -> list[dict[str, Any]]:
-        """The requests the board received, in order."""
-        return [e for e in self.trace() if e["kind"] == "request"]
-
-    def wait_for(self, kind: str, timeout: float = 10.0) -> dict[str, Any]:
-        """The first trace event of ``kind``, waiting for it up to ``timeout`` s."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for e in self.trace():
-                if e["kind"] == kind:
-                    return e
-            time.sleep(0.02)
-        raise TimeoutError(f"no {kind!r} event in the emulator's trace within {timeout} s")

@@ -492,13 +492,6 @@ class Rejected:
     reason: ErrorCode
     raw: bytes
 
-    def as_error(self) -> CodecError:
-        """The typed error for this rejection (for logs and for callers that raise)."""
-        code = self.raw[0] if self.raw else 0
-        if self.reason is ErrorCode.BAD_CHECKSUM:
-            return ChecksumError(f"frame 0x{code:02X} dropped: bad checksum ({self.raw.hex(' ')})")
-        return UnknownCodeError(f"code 0x{code:02X} is unknown: dropped")
-
 
 @dataclass
 class DecoderStats:

@@ -4,7 +4,9 @@ or TCP port, a real ``tankd run``.
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -17,7 +19,6 @@ from numpy.typing import NDArray
 from daemon.client import request
 from drivers import mtboard as mb
 from drivers.base import Driver, Reading
-from drivers.emulator import EmulatorProcess
 
 __all__ = [
     "Daemon",
@@ -27,9 +28,6 @@ __all__ = [
     "CLAMP_DUTIES",
     "assert_duties_clamped",
 ]
-
-#: a real ``tankd emulate`` process
-Emulator = EmulatorProcess
 
 #: the duties a running pump may receive: the 0.54-1 V clamp in board units
 CLAMP_DUTIES = (mb.volts_to_duty(0.54), mb.DUTY_MAX)
@@ -176,3 +174,94 @@ class Daemon:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.communicate()
+
+
+class Emulator:
+    """A real ``tankd emulate`` in a child process (tests, benchmarks); a context manager.
+
+    ``where`` is ``"pty"`` (a symlink ``NAME`` in ``folder``) or ``"tcp"`` (any free port);
+    ``args`` are further flags (``--lockstep``, ``--faults ...``), ``config`` the text of a
+    TOML file for ``--config``. On entry it waits for the ``ready`` line; :attr:`port` is
+    then what the driver's ``port`` takes. With ``trace`` (default) every request and board
+    event is written to ``NAME.trace.jsonl``, read back by :meth:`trace`.
+    """
+
+    def __init__(
+        self,
+        folder: Path,
+        *args: str,
+        where: str = "pty",
+        config: str | None = None,
+        name: str = "board",
+        trace: bool = True,
+    ) -> None:
+        self.link = folder / name
+        self.trace_path = folder / f"{name}.trace.jsonl"
+        self.log_path = folder / f"{name}.stderr"
+        cmd = [
+            sys.executable,
+            "-m",
+            "daemon",
+            "emulate",
+            *(["--link", str(self.link)] if where == "pty" else ["--tcp", "0"]),
+            *args,
+        ]
+        if trace:
+            cmd += ["--trace", str(self.trace_path)]
+        if config is not None:
+            cfg = folder / f"{name}.toml"
+            cfg.write_text(config)
+            cmd += ["--config", str(cfg)]
+        self.cmd = cmd
+        self.proc: subprocess.Popen[str] | None = None
+        self.port = ""
+
+    def __enter__(self) -> Emulator:
+        self._stderr = open(self.log_path, "w")
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line.startswith("ready "):
+            self.proc.kill()
+            self.proc.wait()
+            raise RuntimeError(
+                f"tankd emulate did not start: {line!r}; its stderr: {self.log_path.read_text()}"
+            )
+        fields = dict(kv.split("=", 1) for kv in line.split()[1:])
+        self.port = str(self.link) if "link" in fields else f"socket://{fields['tcp']}"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._stderr.close()
+
+    def trace(self) -> list[dict[str, Any]]:
+        """Everything the board saw and did so far (one dict per complete trace line: the
+        emulator may be writing the last one)."""
+        if not self.trace_path.exists():
+            return []
+        *complete, _partial = self.trace_path.read_text().split("\n")
+        return [json.loads(x) for x in complete if x.strip()]
+
+    def requests(self) -> list[dict[str, Any]]:
+        """The requests the board received, in order."""
+        return [e for e in self.trace() if e["kind"] == "request"]
+
+    def wait_for(self, kind: str, timeout: float = 10.0) -> dict[str, Any]:
+        """The first trace event of ``kind``, waiting for it up to ``timeout`` s."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for e in self.trace():
+                if e["kind"] == kind:
+                    return e
+            time.sleep(0.02)
+        raise TimeoutError(f"no {kind!r} event in the emulator's trace within {timeout} s")

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from daemon.config import ConfigError, load_section
-from daemon.control.base import Command, Controller, FixedVoltage
+from daemon.control.base import Command, Controller
+from daemon.control.fixed import FixedVoltage
 from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LoopSettings, RunResult
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
 from drivers.base import SensorFault

@@ -176,7 +176,7 @@ def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
     # better
     from dataclasses import replace
 
-    from daemon.control.base import FixedVoltage
+    from daemon.control.fixed import FixedVoltage
     from daemon.scenarios import SCENARIOS
     from daemon.simulate import run_closed_loop
 

@@ -19,7 +19,7 @@ from test_service import Daemon, read_log, the_log
 
 from daemon.client import request
 from daemon.config import load_section
-from daemon.control.base import FixedVoltage
+from daemon.control.fixed import FixedVoltage
 from daemon.loop import ControlLoop, LoopSettings, LoopSnapshot
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.service import TokenBucket

@@ -1,5 +1,4 @@
-"""Controllers: pure computation behind one ``update(h, ref)`` call (no I/O, no clocks)."""
+"""Controllers: pure computation behind one ``update(h, ref)`` call (no I/O, no clocks).
 
-from daemon.control.base import Command, Controller, FixedVoltage
-
-__all__ = ["Command", "Controller", "FixedVoltage"]
+The interface is :mod:`daemon.control.base`; each control law is a module of its own.
+"""

@@ -13,14 +13,14 @@ from numpy.typing import NDArray
 
 from daemon.model import Equilibrium, PlantParams
 
-__all__ = ["Command", "Controller", "Estimate", "EventSink", "FixedVoltage", "design_hash"]
+__all__ = ["Command", "Controller", "Estimate", "EventSink", "design_hash"]
 
 
 class Command(NamedTuple):
     """A controller's output for one cycle (immutable).
 
-    A named tuple rather than a frozen dataclass: it is built every cycle, and a frozen
-    dataclass's ``__init__`` costs about a microsecond, a fifth of the ADP step.
+    A named tuple rather than a frozen dataclass: it is built every cycle, and a named tuple
+    is the cheaper immutable record to build.
 
     Attributes:
         u: the commanded pump voltage (V) *before* the loop's clamp to the control range.
@@ -129,18 +129,6 @@ class Estimate(NamedTuple):
 
 #: ``sink(kind, message, **fields)``: the loop's event callable
 EventSink = Callable[..., Any]
-
-
-class FixedVoltage(Controller):
-    """Open loop: always command the same voltage (tests, commissioning)."""
-
-    name = "fixed"
-
-    def __init__(self, volts: float) -> None:
-        self.volts = float(volts)
-
-    def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
-        return Command(u=self.volts)
 
 
 def design_hash(controller: Controller, refs: Iterable[Equilibrium]) -> str | None:

@@ -1,4 +1,4 @@
-"""Configuration entry of the fixed-voltage controller (``[controller.fixed] volts = ...``)."""
+"""The fixed-voltage controller and its configuration entry (``[controller.fixed] volts = ...``)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,26 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from daemon.config import Section, load_section, setting
-from daemon.control.base import Controller, FixedVoltage
-from daemon.model import PlantParams
+import numpy as np
+from numpy.typing import NDArray
 
-__all__ = ["FixedSettings", "make"]
+from daemon.config import Section, load_section, setting
+from daemon.control.base import Command, Controller
+from daemon.model import Equilibrium, PlantParams
+
+__all__ = ["FixedVoltage", "FixedSettings", "make"]
+
+
+class FixedVoltage(Controller):
+    """Open loop: always command the same voltage (tests, commissioning)."""
+
+    name = "fixed"
+
+    def __init__(self, volts: float) -> None:
+        self.volts = float(volts)
+
+    def update(self, h: NDArray[np.float64], ref: Equilibrium) -> Command:
+        return Command(u=self.volts)
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon import rt
-from daemon.control.base import Command, Controller, Estimate, EventSink, FixedVoltage
+from daemon.control.base import Command, Controller, Estimate, EventSink
+from daemon.control.fixed import FixedVoltage
 from daemon.estimation import _estimator_jit as jit
 from daemon.estimation.estimator import Estimator, EstimatorSettings, cycle_config, make_estimator
 from daemon.model import Equilibrium, PlantParams
