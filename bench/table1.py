@@ -46,8 +46,8 @@ from daemon.control.nmpc import NmpcSettings
 from daemon.control.registry import make_controller
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.estimation.offset_free import with_estimator
-from daemon.model import PlantParams, clamp_command
-from daemon.scenarios import MeasurementNoise, get_scenario
+from daemon.model import MeasurementNoise, PlantParams, clamp_command
+from daemon.scenarios import get_scenario
 from daemon.simulate import SimResult, run_closed_loop
 
 METHODS = ("NMPC-ipopt", "NMPC-sqp", "ADP-1", "ADP-2", "ADP-3")

@@ -1,10 +1,10 @@
 """Where compiled (numba) kernels are cached on disk, so that a process start does not recompile
 them.
 
-Compiling the model and ADP kernels takes 5–20 s of CPU at each process start: it delays
+Compiling the model and ADP kernels takes seconds of CPU at each process start: it delays
 the daemon's READY and every ``tankd`` command that runs a controller. numba can cache
 compiled code on disk, but it keys that cache on the defining file alone: the kernels
-inline the model's expressions from ``daemon/model.py``, so an edit there would silently
+inline the model's expressions from ``daemon/_plant_expr.py``, so an edit there would silently
 run a stale kernel. Here the cache lives in a directory named by a hash of every source
 file of the ``daemon`` package and of the numba and Python versions: any code change gives
 a fresh directory, and a stale kernel cannot be found.
@@ -12,7 +12,7 @@ a fresh directory, and a stale kernel cannot be found.
 ``TANKD_JIT_CACHE`` chooses the base directory (``off`` disables the cache); by default it
 is ``$CACHE_DIRECTORY`` (set by systemd's ``CacheDirectory=``), else
 ``$XDG_CACHE_HOME/tankd/jit``, else ``~/.cache/tankd/jit``. If the directory cannot be
-written, kernels are compiled at each start as before (never cached next to the sources).
+written, kernels are compiled at each start (never cached next to the sources).
 The newest :data:`KEEP` code versions are kept; older directories are removed.
 
 Import this module before any kernel is defined: :data:`ENABLED` is the ``cache=`` flag of

@@ -1,21 +1,21 @@
 """Compiled (numba) evaluation of the plant model: the backend of :func:`daemon.model.rhs` and
 ``step``.
 
-The physics is not written again here: the expression functions of :mod:`daemon.model`
+The physics is not written again here: the expression functions of :mod:`daemon._plant_expr`
 (``_inflow``, ``_outflow``, ``_section``, ``_balance``, ``_derivatives``) are compiled as they are,
 with scalar math operations in place of numpy's and the parameters packed into a named tuple
 with the same attribute names as :class:`~daemon.model.PlantParams`. What this module adds
 is the scalar form of the saturation (a full tank cannot rise, an empty one cannot fall)
 and of the RK4 step with clipping, which are therefore written exactly once.
 
-Why compiled: a numpy evaluation of the right-hand side on one state costs about 25 µs of
-interpreter and array overhead, so one RK4 prediction over the controller's step costs
-hundreds of µs; compiled, a prediction costs well under a microsecond, which is what the
-ADP controller's online step and the stability certificate's grid need.
+Why compiled: a numpy evaluation of the right-hand side on one state is mostly interpreter
+and array overhead, paid at every RK4 stage of every prediction; the ADP controller's
+online step and the stability certificate's grid make millions of predictions, which only
+compiled code makes affordable (``bench/adp_step.py`` and ``bench/certify.py`` measure them).
 
 Kernels are compiled on first use and cached on disk in a directory named by a hash of
 the package's sources (:mod:`daemon._jitcache`): numba alone keys its cache on this file,
-so an edit of the expressions in model.py would otherwise run a stale kernel.
+so an edit of the expressions in _plant_expr.py would otherwise run a stale kernel.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon import model as _m
+from daemon import _plant_expr as _m
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon._layout import Layout
 
@@ -104,13 +104,13 @@ PP_BETA3_FLOOR = PP["beta3_floor_level"]
 
 
 @functools.lru_cache(maxsize=64)
-def _pack_cached(p: _m.PlantParams) -> NDArray[np.float64]:
+def _pack_cached(p: _m.Params) -> NDArray[np.float64]:
     out = PP.pack({name: getattr(p, name) for name in PP.names})
     out.setflags(write=False)
     return out
 
 
-def pack(p: _m.PlantParams) -> NDArray[np.float64]:
+def pack(p: _m.Params) -> NDArray[np.float64]:
     """The parameters as a read-only float vector, the form the compiled kernels take."""
     return _pack_cached(p)
 
@@ -221,14 +221,14 @@ def _step_batch(
 
 
 def rates_batch(
-    h: NDArray[np.float64], u: NDArray[np.float64], p: _m.PlantParams
+    h: NDArray[np.float64], u: NDArray[np.float64], p: _m.Params
 ) -> NDArray[np.float64]:
     """Saturated rates for ``h`` of shape (K, 3) and ``u`` of shape (K,) (C-contiguous float64)."""
     return _rates_batch(h, u, pack(p))
 
 
 def step_batch(
-    h: NDArray[np.float64], u: NDArray[np.float64], dt: float, p: _m.PlantParams, substeps: int
+    h: NDArray[np.float64], u: NDArray[np.float64], dt: float, p: _m.Params, substeps: int
 ) -> NDArray[np.float64]:
     """RK4 steps for ``h`` of shape (K, 3) and ``u`` of shape (K,) (C-contiguous float64)."""
     return _step_batch(h, u, float(dt), int(substeps), pack(p))

@@ -1,12 +1,13 @@
 """The three-tank plant: parameters, physics, equilibria and linearisation.
 
-This module is the single source of truth for the plant physics in Python. The FMU in
-``plant_fmu/`` is a second implementation of the same equations in C, kept in agreement
-by the tests. Levels are in metres (top tank first), the pump input in volts.
+This module, with the expressions it shares with the compiled kernels
+(:mod:`daemon._plant_expr`), is the single source of truth for the plant physics in
+Python; their compiled form is :mod:`daemon._model_jit`. The FMU in ``plant_fmu/`` is a
+second implementation of the same equations in C, kept in agreement by the tests. Levels
+are in metres (top tank first), the pump input in volts.
 
 Longer than 500 lines on purpose: the project keeps one model, and the parameters, the
-expressions the compiled kernels reuse, the equilibria and the linearisation change
-together (a new parameter touches all four); their compiled form is :mod:`daemon._model_jit`.
+equilibria and the linearisation change together (a new parameter touches all three).
 
     dH1/dt = ( q          - C1*H1^a1 ) / beta1(H1)
     dH2/dt = ( C1*H1^a1   - C2*H2^a2 ) / beta2(H2)
@@ -24,15 +25,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from daemon._plant_expr import _derivatives, _inflow, _Ops, _outflow, _sections
 from daemon.config import SetpointError
 
 FloatArray = NDArray[np.float64]
@@ -56,6 +56,7 @@ __all__ = [
     "discretize",
     "casadi_rhs",
     "clamp_command",
+    "MeasurementNoise",
 ]
 
 
@@ -189,15 +190,6 @@ class PlantParams:
             raise ValueError(f"unknown plant parameter(s) {unknown}; allowed: {sorted(names)}")
         return cls(**dict(data))
 
-    @classmethod
-    def from_toml(cls, path: str | Path, table: str = "plant") -> PlantParams:
-        """Read the ``[plant]`` table (or ``table``) of a TOML file; a missing table means
-        defaults.
-        """
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-        return cls.from_mapping(data.get(table, {}))
-
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (for logs, design metadata and hashing)."""
         out = dataclasses.asdict(self)
@@ -205,67 +197,11 @@ class PlantParams:
         out["C"] = list(self.C)
         return out
 
-    @property
-    def alpha_arr(self) -> FloatArray:
-        return np.asarray(self.alpha, dtype=float)
-
-    @property
-    def C_arr(self) -> FloatArray:
-        return np.asarray(self.C, dtype=float)
-
 
 # --------------------------------------------------------------------------------------
-# Physics, written once over a small set of math operations so that numpy (vectorised
-# helpers), numba (compiled rhs and step, daemon/_model_jit.py) and CasADi (symbolic twin
-# for NMPC and exact derivatives) evaluate the same expressions. A named tuple, so that
-# compiled code can carry it.
-
-
-class _Ops(NamedTuple):
-    sqrt: Callable[[Any], Any]
-    fmax: Callable[[Any, Any], Any]
-
+# Physics: the expressions of daemon._plant_expr, evaluated with numpy's operations
 
 _NP = _Ops(np.sqrt, np.maximum)
-
-
-def _inflow(u: Any, p: PlantParams, ops: _Ops) -> Any:
-    return p.kq * ops.fmax(u - p.u0, 0.0)
-
-
-def _outflow(h: Any, i: int, p: PlantParams, ops: _Ops) -> Any:
-    x = ops.fmax(h, 0.0)
-    # Torricelli's alpha = 0.5 (the default) as a square root: the same function, and in
-    # compiled code several times cheaper than a general power (the ADP step and the
-    # stability certificate spend most of their time here)
-    return p.C[i] * (ops.sqrt(x) if p.alpha[i] == 0.5 else x ** p.alpha[i])
-
-
-def _section(h: Any, i: int, p: PlantParams, ops: _Ops) -> Any:
-    if i == 0:
-        return p.a * p.w  # the top tank has a constant section (h unused)
-    if i == 1:
-        return p.c * p.w + (h / p.hmax) * p.b * p.w
-    hf = ops.fmax(h, p.beta3_floor_level)
-    return p.w * ops.sqrt(p.R**2 - (p.R - hf) ** 2)
-
-
-def _sections(h1: Any, h2: Any, h3: Any, p: PlantParams, ops: _Ops) -> tuple[Any, Any, Any]:
-    return _section(h1, 0, p, ops), _section(h2, 1, p, ops), _section(h3, 2, p, ops)
-
-
-def _balance(q_in: Any, q_out: Any, section: Any) -> Any:
-    # a tank's level rate: the net inflow over its section (each tank drains into the next)
-    return (q_in - q_out) / section
-
-
-def _derivatives(
-    h1: Any, h2: Any, h3: Any, u: Any, p: PlantParams, ops: _Ops
-) -> tuple[Any, Any, Any]:
-    q = _inflow(u, p, ops)
-    o1, o2, o3 = _outflow(h1, 0, p, ops), _outflow(h2, 1, p, ops), _outflow(h3, 2, p, ops)
-    b1, b2, b3 = _sections(h1, h2, h3, p, ops)
-    return _balance(q, o1, b1), _balance(o1, o2, b2), _balance(o2, o3, b3)
 
 
 def inflow(u: ArrayLike, p: PlantParams) -> FloatArray:
@@ -533,6 +469,23 @@ def setpoint_from_spec(
             f"set point {spec!r}: a full set point needs 3 levels, got {len(values)}"
         )
     return equilibrium_from_levels(p, values, tol=tol, h_limit=h_limit)
+
+
+class MeasurementNoise:
+    """Seeded Gaussian noise on the three measured levels (the same stream wherever it is used:
+    the FMU driver's sensors, the offline simulation)."""
+
+    def __init__(self, std: float, seed: int) -> None:
+        if std < 0:
+            raise ValueError(f"noise standard deviation must be >= 0, got {std}")
+        self.std = float(std)
+        self._rng = np.random.default_rng(seed)
+
+    def sample(self) -> NDArray[np.float64]:
+        """One noise vector (m); zeros without drawing when ``std`` is 0."""
+        if self.std == 0.0:
+            return np.zeros(3)
+        return self._rng.normal(0.0, self.std, 3)
 
 
 def clamp_command(u: float, p: PlantParams) -> float:

@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
 
-__all__ = ["Scenario", "SCENARIOS", "get_scenario", "MeasurementNoise"]
+__all__ = ["Scenario", "SCENARIOS", "get_scenario"]
 
 
 @dataclass(frozen=True)
@@ -69,19 +69,3 @@ def get_scenario(name: str) -> Scenario:
         raise ValueError(
             f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}"
         ) from None
-
-
-class MeasurementNoise:
-    """Seeded Gaussian noise on the three measured levels (the same stream wherever it is used)."""
-
-    def __init__(self, std: float, seed: int) -> None:
-        if std < 0:
-            raise ValueError(f"noise standard deviation must be >= 0, got {std}")
-        self.std = float(std)
-        self._rng = np.random.default_rng(seed)
-
-    def sample(self) -> NDArray[np.float64]:
-        """One noise vector (m); zeros without drawing when ``std`` is 0."""
-        if self.std == 0.0:
-            return np.zeros(3)
-        return self._rng.normal(0.0, self.std, 3)

@@ -32,8 +32,7 @@ from fmpy.model_description import ScalarVariable
 from numpy.typing import NDArray
 
 from daemon.config import ConfigError, Section, load_section, setting
-from daemon.model import PlantParams
-from daemon.scenarios import MeasurementNoise
+from daemon.model import MeasurementNoise, PlantParams
 from drivers.base import Driver, LinkLost, Reading, Status
 from drivers.fmi import (
     CoSimulation,

@@ -12,6 +12,7 @@ import pytest
 from scipy.integrate import simpson, solve_ivp
 
 from daemon import model as m
+from daemon.config import read_toml
 from daemon.model import PlantParams, SetpointError
 
 P = PlantParams()
@@ -274,20 +275,24 @@ def test_unknown_parameter_key_is_rejected_by_name() -> None:
     assert "allowed" in str(info.value) and "hmax" in str(info.value)
 
 
-def test_from_toml_reads_the_plant_table_and_rejects_bad_values(tmp_path: Path) -> None:
+def _from_toml(path: Path) -> PlantParams:
+    return PlantParams.from_mapping(read_toml(path)["plant"])
+
+
+def test_the_plant_table_of_a_file_is_read_and_bad_values_rejected(tmp_path: Path) -> None:
     good = tmp_path / "good.toml"
     good.write_text("[plant]\nhmax = 0.4\nalpha = [0.5, 0.6, 0.7]\nC = 1e-4\n")
-    p = PlantParams.from_toml(good)
+    p = _from_toml(good)
     assert p.hmax == 0.4 and p.alpha == (0.5, 0.6, 0.7) and p.C == (1e-4, 1e-4, 1e-4)
     assert p.kq == P.kq  # unspecified keys keep their defaults
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\nu_min = 0.9\nu_max = 0.6\n")
     with pytest.raises(ValueError, match="'u_min'"):
-        PlantParams.from_toml(bad)
+        _from_toml(bad)
     unknown = tmp_path / "unknown.toml"
     unknown.write_text("[plant]\nradius = 0.3\n")
     with pytest.raises(ValueError, match="'radius'"):
-        PlantParams.from_toml(unknown)
+        _from_toml(unknown)
 
 
 def test_clamp_command_keeps_the_pump_in_range() -> None:
