@@ -1,16 +1,22 @@
-"""The recorder under write errors: a full disk (a small tmpfs when one can be mounted, else a
-fault-injected file) and a failing one (EIO, injected), read back with the replay's reader."""
+"""The recorder under write errors: a full disk (the kernel refusing every write, in a child
+process whose file-size limit is set to 0) and a failing one (EIO, injected), read back with
+the replay's reader."""
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import multiprocessing
 import os
-import subprocess
+import resource
+import signal
 import time
+import traceback
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from types import SimpleNamespace
+from typing import Any, TypeVar, cast
 
 import pytest
 from test_recorder import CONFIG, make_step
@@ -19,6 +25,8 @@ import daemon.recorder as recorder_mod
 from daemon.metrics import event_metrics
 from daemon.recorder import Recorder, RecorderSettings, RecorderState
 from daemon.replay import read_log, recover_log
+
+T = TypeVar("T")
 
 
 class _Budget:
@@ -30,30 +38,29 @@ class _Budget:
 
 
 class Disk:
-    """A small disk that can be made full and given space back.
+    """A disk that can be made full and given space back, without mounting anything.
 
-    A tmpfs of ``size`` mounted at ``root`` (filled with a filler file) when mounting works
-    here, else the recorder's file layer with a byte budget injected (``kind`` says which).
+    ``kind`` ``"rlimit"``: the kernel refuses the writes. :meth:`fill` sets this process's
+    ``RLIMIT_FSIZE`` to 0, so every write to a regular file fails with ``EFBIG`` (and
+    ``SIGXFSZ``, ignored), as a full disk fails with ``ENOSPC``; :meth:`free` restores the
+    limit. The limit covers every file of the process, so such a disk is used only in a child
+    process of its own (:func:`in_child`). ``kind`` ``"injected"``: the recorder's file layer
+    with a byte budget injected, for errors the kernel cannot be made to give here (EIO).
     """
 
-    def __init__(self, root: Path, monkeypatch: pytest.MonkeyPatch, size: str = "2m") -> None:
+    def __init__(self, root: Path, kind: str = "rlimit") -> None:
         self.root = root
         root.mkdir()
+        self.kind = kind
         self.budget = _Budget()
-        try:
-            subprocess.run(
-                ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(root)],
-                check=True,
-                capture_output=True,
-                timeout=20,
-            )
-            self.kind = "tmpfs"
-        except (OSError, subprocess.SubprocessError):
-            self.kind = "injected"
-            self._inject(monkeypatch)
-        print(f"disk: {self.kind}")  # visible with -s / in the report of a failure
+        self._limit = resource.getrlimit(resource.RLIMIT_FSIZE)
 
-    def _inject(self, monkeypatch: pytest.MonkeyPatch) -> None:
+    @property
+    def error(self) -> str:
+        """The errno name a write on the full disk fails with."""
+        return "EFBIG" if self.kind == "rlimit" else errno.errorcode[self.budget.code]
+
+    def inject(self, monkeypatch: pytest.MonkeyPatch) -> None:
         budget = self.budget
 
         class BudgetStream(recorder_mod._DiskStream):
@@ -74,48 +81,66 @@ class Disk:
         if self.kind == "injected":
             self.budget.left, self.budget.code = 0, code
             return
-        fd = os.open(self.root / "filler", os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
-        try:
-            block = b"\0" * 4096
-            while True:  # unbuffered: nothing is left to flush (and fail) at close
-                os.write(fd, block)
-        except OSError as exc:
-            assert exc.errno == errno.ENOSPC
-        finally:
-            os.close(fd)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (0, self._limit[1]))
 
     def free(self) -> None:
         if self.kind == "injected":
             self.budget.left = None
         else:
-            (self.root / "filler").unlink()
+            resource.setrlimit(resource.RLIMIT_FSIZE, self._limit)
 
     def logs(self) -> Path:
         return self.root / "logs"
 
-    def close(self) -> None:
-        if self.kind == "tmpfs":
-            subprocess.run(
-                ["umount", "-l", str(self.root)], check=False, capture_output=True, timeout=20
-            )
+
+def in_child(fn: Callable[[], T]) -> T:
+    """``fn()`` in a forked child process (its writes may be refused by :class:`Disk` without
+    touching this process); its result, or its exception's traceback as an AssertionError.
+
+    The child's standard output and error go to /dev/null (the test's capture files are
+    regular files, which the limit would refuse too) and it ends with ``os._exit``, running
+    none of this process's exit handlers.
+    """
+    ctx = multiprocessing.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child_main, args=(fn, child))
+    proc.start()
+    child.close()
+    try:
+        ok, value = parent.recv()
+    except EOFError:
+        ok, value = False, "the child process died without a result"
+    proc.join(timeout=60)
+    if not ok:
+        raise AssertionError(f"in the child process:\n{value}")
+    return cast(T, value)
+
+
+def _child_main(fn: Callable[[], Any], conn: Any) -> None:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a refused write is an error, not a kill
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    os.dup2(null, 2)
+    try:
+        result: tuple[bool, Any] = (True, fn())
+    except BaseException:
+        result = (False, traceback.format_exc())
+    try:
+        conn.send(result)
+    finally:
+        os._exit(0)
 
 
 @pytest.fixture
-def disk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Disk]:
-    d = Disk(tmp_path / f"disk-{uuid.uuid4().hex[:6]}", monkeypatch)
-    try:
-        yield d
-    finally:
-        d.close()
+def disk(tmp_path: Path) -> Disk:
+    return Disk(tmp_path / f"disk-{uuid.uuid4().hex[:6]}")
 
 
 @pytest.fixture
 def injected(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Disk:
-    """Always the fault-injected file layer (for errors a tmpfs cannot produce, such as EIO)."""
-    d = Disk.__new__(Disk)
-    d.root, d.budget, d.kind = tmp_path / "eio", _Budget(), "injected"
-    d.root.mkdir()
-    d._inject(monkeypatch)
+    """Always the fault-injected file layer (for errors the kernel does not give here: EIO)."""
+    d = Disk(tmp_path / "eio", kind="injected")
+    d.inject(monkeypatch)
     return d
 
 
@@ -126,9 +151,24 @@ def wait_for(cond: Any, what: str, timeout: float = 20.0) -> None:
         time.sleep(0.01)
 
 
+def outcome(rec: Recorder) -> SimpleNamespace:
+    """What the checks read of a recorder, in a form a child process can send back."""
+    return SimpleNamespace(
+        files=list(rec.files),
+        lost=rec.lost,
+        lost_steps=rec.lost_steps,
+        lost_events=rec.lost_events,
+        dropped=rec.dropped,
+        steps_written=rec.steps_written,
+        last_error=rec.last_error,
+        error=None if rec.error is None else repr(rec.error),
+        state=rec.state,
+    )
+
+
 def run_outage(
     disk: Disk, code: int = errno.ENOSPC, inline: bool = False
-) -> tuple[Recorder, list[int]]:
+) -> tuple[SimpleNamespace, list[int]]:
     """Steps 0..2999: the disk fills after 1000 and gets space back after 2000 (the recorder has
     failed by then). ``inline``: the writer runs in ``step()`` (virtual time) every
     ``BATCH`` steps, so a flush or a retry that is due happens at the next batch."""
@@ -151,9 +191,7 @@ def run_outage(
         if k == 2000:
             wait_for(lambda: rec.state is RecorderState.FAILED, "the write error")
             health = rec.health()
-            assert health["state"] == "failed" and health["last_error"].startswith(
-                errno.errorcode[code]
-            )
+            assert health["state"] == "failed" and health["last_error"].startswith(disk.error)
             disk.free()
             if inline:  # the retry that is due by now resumes before the next batch is written
                 time.sleep(2 * settings.retry_interval_s)
@@ -166,10 +204,10 @@ def run_outage(
         if k % 50 == 0:
             time.sleep(0.002)
     rec.close()
-    return rec, sent
+    return outcome(rec), sent
 
 
-def check_outage(rec: Recorder, sent: list[int], tmp: Path) -> None:
+def check_outage(rec: SimpleNamespace, sent: list[int], tmp: Path) -> None:
     """The logs and the counts against the steps sent: what is missing is exactly what was
     counted lost."""
     logs = [read_log(p) for p in rec.files]
@@ -205,37 +243,41 @@ def check_outage(rec: Recorder, sent: list[int], tmp: Path) -> None:
 def test_a_full_disk_loses_one_counted_interval_and_resumes_in_a_new_file(
     disk: Disk, tmp_path: Path, inline: bool
 ) -> None:
-    rec, sent = run_outage(disk, inline=inline)
+    rec, sent = in_child(lambda: run_outage(disk, inline=inline))
     check_outage(rec, sent, tmp_path)
-    assert "ENOSPC" in (rec.last_error or "")
+    assert (rec.last_error or "").startswith("EFBIG")
 
 
 def test_an_io_error_is_survived_the_same_way(injected: Disk, tmp_path: Path) -> None:
-    rec, sent = run_outage(injected, errno.EIO)
+    rec, sent = in_child(lambda: run_outage(injected, errno.EIO))
     check_outage(rec, sent, tmp_path)
     assert rec.last_error is not None and rec.last_error.startswith("EIO")
 
 
 def test_a_disk_full_to_the_end_counts_every_record_in_the_summary(disk: Disk) -> None:
-    settings = RecorderSettings(
-        dir=disk.logs(),
-        chunk_size=2048,
-        flush_interval_s=0.05,
-        retry_interval_s=0.1,
-        compression="none",
-    )
-    rec = Recorder(settings, {"config": CONFIG, "design_hash": None})
-    rec.open()
-    for k in range(500):
-        rec.step(make_step(k))
-    wait_for(lambda: not rec._queue, "the queue to drain")
-    time.sleep(0.1)
-    disk.fill()
-    for k in range(500, 1500):
-        rec.step(make_step(k))
-        if k % 50 == 0:
-            time.sleep(0.002)
-    rec.close()
+    def run() -> SimpleNamespace:
+        settings = RecorderSettings(
+            dir=disk.logs(),
+            chunk_size=2048,
+            flush_interval_s=0.05,
+            retry_interval_s=0.1,
+            compression="none",
+        )
+        rec = Recorder(settings, {"config": CONFIG, "design_hash": None})
+        rec.open()
+        for k in range(500):
+            rec.step(make_step(k))
+        wait_for(lambda: not rec._queue, "the queue to drain")
+        time.sleep(0.1)
+        disk.fill()
+        for k in range(500, 1500):
+            rec.step(make_step(k))
+            if k % 50 == 0:
+                time.sleep(0.002)
+        rec.close()
+        return outcome(rec)
+
+    rec = in_child(run)
     assert rec.error is None and rec.state is RecorderState.FAILED
     read = [s["k"] for s in read_log(rec.files[0]).steps]
     assert read == list(range(len(read))) and rec.dropped == 1500 - len(read) > 1000 - 64
@@ -244,10 +286,10 @@ def test_a_disk_full_to_the_end_counts_every_record_in_the_summary(disk: Disk) -
     )  # failed retries leave no files
 
 
-def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
-    disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
-    """The real service in real time on the FMU: the disk fills mid-run and gets space back."""
+def _run_daemon(disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> dict[str, Any]:
+    """The service on the FMU in real time; a helper fills the disk once the loop runs, gives
+    the space back once the recorder has failed and 50 cycles more were lost, and stops the
+    daemon over the socket once it logs again; each step waits on what the status reports."""
     import argparse
     import asyncio
     import threading
@@ -269,7 +311,7 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
         controller="fixed",
         scenario="S1",
         setpoint=None,
-        duration=5.0,
+        duration=600.0,  # an upper bound: the helper stops the run
         fast=False,
         log_dir=disk.logs(),
         socket=None,
@@ -279,49 +321,69 @@ def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
     service = Service(settings, controller, driver, recorder)
     seen: dict[str, Any] = {}
 
+    def status() -> dict[str, Any]:
+        return request(sock, {"cmd": "status"})
+
+    def cycles_after(k: int) -> None:
+        wait_for(lambda: status()["k"] >= k + 50, f"cycle {k + 50}", timeout=60)
+
     def outside() -> None:
         try:
-            time.sleep(1.5)
+            wait_for(sock.exists, "the control socket", timeout=60)
+            cycles_after(0)
             disk.fill()
-            wait_for(
-                lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "failed",
-                "status: failed",
-            )
-            seen["failed"] = request(sock, {"cmd": "status"})
-            time.sleep(0.5)
+            wait_for(lambda: status()["recorder"]["state"] == "failed", "status: failed")
+            seen["failed"] = status()
+            cycles_after(seen["failed"]["k"])
             disk.free()
-            wait_for(
-                lambda: request(sock, {"cmd": "status"})["recorder"]["state"] == "ok",
-                "status: ok again",
-            )
-            seen["resumed"] = request(sock, {"cmd": "status"})
+            wait_for(lambda: status()["recorder"]["state"] == "ok", "status: ok again")
+            cycles_after(status()["k"])
         except BaseException as exc:
-            seen["error"] = exc
+            seen["error"] = repr(exc)
+        finally:
+            with contextlib.suppress(Exception):
+                request(sock, {"cmd": "stop"})
 
     helper = threading.Thread(target=outside)
     helper.start()
     code, result = asyncio.run(service.run())
     helper.join()
     assert "error" not in seen, seen.get("error")
-    assert code == 0 and result is not None and result.reason == "duration reached"
-    assert (
-        result.steps + result.skipped_ticks == 500
-    )  # every tick of the 5 s ran or was skipped (a loaded host)
-    text = summary(result, recorder, controller.name)
+    assert result is not None
+    return {
+        "code": code,
+        "reason": result.reason,
+        "steps": result.steps,
+        "summary": summary(result, recorder, controller.name),
+        "recorder": outcome(recorder),
+        "failed": seen["failed"],
+        "tracebacks": len([r for r in caplog.records if r.exc_info]),
+        "journal": [r.getMessage() for r in caplog.records],
+    }
+
+
+def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
+    disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The real service in real time on the FMU: the disk fills mid-run and gets space back."""
+    run = in_child(lambda: _run_daemon(disk, tmp_path, caplog))
+    recorder = run["recorder"]
+    assert run["code"] == 0 and run["reason"] == "stop request on the control socket"
     logs = [read_log(p) for p in recorder.files]
     read = [s["k"] for log in logs for s in log.steps]
-    missing = sorted(set(range(result.steps)) - set(read))
+    missing = sorted(set(range(run["steps"])) - set(read))
     assert len(logs) == 2 and not logs[0].complete and logs[1].complete
     assert missing and missing == list(range(missing[0], missing[-1] + 1))
+    assert len(missing) >= 50  # at least the cycles the helper let pass on the full disk
     dropped = event_metrics([e for log in logs for e in log.events])["dropped_records"]
     # events lost in the outage count too; the steps missing from the logs are exactly the lost
     # steps
     assert recorder.lost_steps == len(missing) and dropped == recorder.dropped == recorder.lost
+    text = run["summary"]
     assert f"dropped records {recorder.dropped} ({recorder.lost} lost to write errors)" in text
-    assert seen["failed"]["dropped_records"] > 0 and seen["failed"]["recorder"][
-        "last_error"
-    ].startswith("ENOSPC")
-    assert not [r for r in caplog.records if r.exc_info]  # no traceback anywhere
-    journal = [r.getMessage() for r in caplog.records]
-    assert any("cannot write" in m and "ENOSPC" in m for m in journal)
+    assert run["failed"]["dropped_records"] > 0
+    assert run["failed"]["recorder"]["last_error"].startswith(disk.error)
+    assert run["tracebacks"] == 0  # no traceback anywhere
+    journal = run["journal"]
+    assert any("cannot write" in m and disk.error in m for m in journal)
     assert any("logging resumed" in m for m in journal)
