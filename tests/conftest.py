@@ -1,10 +1,36 @@
-"""Shared fixtures: the plant FMU, built once per test session from the C sources."""
+"""Shared fixtures: the plant FMU, built once per test session from the C sources.
+
+The caches that tankd keeps between runs (compiled kernels, designs, the built FMU) and
+those of the libraries it runs (Dask's scratch space, matplotlib's font cache) go to one
+folder of the system's temporary directory while the tests run, never to the user's home
+or the source tree; it outlives a session, so that the next one finds the kernels compiled.
+A variable set in the environment beforehand wins.
+"""
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import pytest
+
+#: where the tests' caches go (per user: two users of a machine do not share compiled code)
+CACHE_ROOT = Path(tempfile.gettempdir()) / f"tankd-tests-{os.getuid()}"
+
+#: variable -> the folder of CACHE_ROOT it names
+CACHE_VARIABLES = {
+    "TANKD_JIT_CACHE": "jit",
+    "TANKD_DESIGN_CACHE": "designs",
+    "TANKD_FMU_DIR": "fmu",
+    "DASK_TEMPORARY_DIRECTORY": "dask",
+    "MPLCONFIGDIR": "matplotlib",
+}
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    for variable, folder in CACHE_VARIABLES.items():
+        os.environ.setdefault(variable, str(CACHE_ROOT / folder))
 
 
 @pytest.fixture(scope="session")

@@ -27,6 +27,8 @@ from daemon.cluster import ClusterSettings, open_client
 from daemon.model import PlantParams
 from tests.hil import tankd
 
+pytestmark = pytest.mark.slow  # every test here is slow
+
 #: a 6-run campaign of 20 s runs: two controllers, three drawn plants
 CAMPAIGN = """
 [campaign]

@@ -18,6 +18,8 @@ from daemon.control.certify import Grid, certify, evaluate_c, evaluator
 from daemon.control.design import AdpSettings, Design, get_design
 from daemon.model import PlantParams, setpoint_from_spec, step
 
+pytestmark = pytest.mark.slow  # every test here is slow
+
 P = PlantParams()
 
 

@@ -589,6 +589,7 @@ def test_missing_compiler_says_how_to_get_one(
         build.ensure_built()
 
 
+@pytest.mark.slow
 def test_concurrent_builds_from_the_command_line_are_safe(tmp_path: Path) -> None:
     env = {**os.environ, "TANKD_FMU_DIR": str(tmp_path)}
     procs = [
@@ -613,6 +614,7 @@ def test_concurrent_builds_from_the_command_line_are_safe(tmp_path: Path) -> Non
     ]
 
 
+@pytest.mark.slow
 def test_a_project_fmu_that_cannot_be_built_is_a_clear_error(tmp_path: Path) -> None:
     """No working C compiler and no FMU built yet: exit 2 naming driver.fmu.fmu and the fix,
     no traceback, and no log started."""

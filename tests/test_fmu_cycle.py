@@ -229,6 +229,7 @@ def _s1_steps(logs: Path) -> list[dict[str, Any]]:
     return [{k: v for k, v in r.items() if not k.endswith("_us")} for r in read_log(path).steps]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["project", "rig"])
 def test_one_c_call_and_separate_calls_run_s1_to_the_same_bits(
     fmu_path: Path, rig: Path, tmp_path: Path, which: str

@@ -123,6 +123,7 @@ def edited(
 # ---------------------------------------------------------------- mapping, scaling, parameters
 
 
+@pytest.mark.slow
 def test_a_foreign_co_simulation_fmu_runs_the_plant_through_the_mapping(rig: Path) -> None:
     """TankRig's RK4 in cm with 2.5 ms steps is daemon.model.step's with 4 sub-steps of a 10 ms
     period."""
@@ -438,6 +439,7 @@ def test_fmu_failures_are_typed_exceptions_with_the_fmus_message(rig: Path) -> N
 # ---------------------------------------------------------------- the daemon and the emulator
 
 
+@pytest.mark.slow
 def test_s1_on_the_foreign_fmu_is_within_1_percent_of_the_project_fmus_ise(
     rig: Path, tmp_path: Path
 ) -> None:
@@ -451,6 +453,8 @@ def test_s1_on_the_foreign_fmu_is_within_1_percent_of_the_project_fmus_ise(
                 "--scenario",
                 "S1",
                 "--fast",
+                "--duration",
+                "150",  # the first set point and 25 s past the step: both FMUs' transients
                 *extra,
                 "--log-dir",
                 str(tmp_path / name),
@@ -478,6 +482,7 @@ def test_s1_on_the_foreign_fmu_is_within_1_percent_of_the_project_fmus_ise(
     assert ise["rig"] == pytest.approx(ise["project"], rel=0.01), ise
 
 
+@pytest.mark.slow
 def test_the_emulator_serves_a_foreign_fmu_as_a_board(rig: Path, tmp_path: Path) -> None:
     config = (
         f'[emulator]\nfmu = "{rig}"\nperiod = 0.05\n'

@@ -21,6 +21,8 @@ from daemon.model import PlantParams, equilibrium
 from daemon.recorder import Recorder, RecorderSettings
 from daemon.replay import read_log
 
+pytestmark = pytest.mark.slow  # every test here is slow
+
 NOMINAL = PlantParams()
 #: the FMU's plant in these tests: every fitted parameter away from the default start
 TRUE = PlantParams(

@@ -50,6 +50,7 @@ def _probe(env_cache: str, design_dir: Path) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_a_second_process_loads_the_kernels_and_computes_the_same_step(tmp_path: Path) -> None:
     first = _probe(str(tmp_path / "jit"), tmp_path / "designs")
     second = _probe(str(tmp_path / "jit"), tmp_path / "designs")
@@ -60,6 +61,7 @@ def test_a_second_process_loads_the_kernels_and_computes_the_same_step(tmp_path:
     assert any(Path(first["dir"]).rglob("*.nbi"))
 
 
+@pytest.mark.slow
 def test_off_and_unwritable_directories_compile_without_caching(tmp_path: Path) -> None:
     blocker = tmp_path / "a-file"
     blocker.write_text("")  # a directory below a regular file cannot be made, not even by root

@@ -47,6 +47,7 @@ def test_ruff_format_leaves_every_file_unchanged() -> None:
     assert proc.returncode == 0, _report(proc)
 
 
+@pytest.mark.slow
 def test_mypy_is_clean() -> None:
     proc = _run("mypy")
     assert proc.returncode == 0, _report(proc)

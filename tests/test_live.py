@@ -55,6 +55,7 @@ def mcap_messages(paths: list[Path]) -> dict[str, list[tuple[int, bytes]]]:
 # ------------------------------------------------------------------------ live view
 
 
+@pytest.mark.slow
 def test_live_messages_are_the_logs_bytes_and_match_the_advertised_schema(tmp_path: Path) -> None:
     port = free_port()
     with Daemon(tmp_path, "--duration", "0", "--live", f"127.0.0.1:{port}") as d:
@@ -103,6 +104,7 @@ def test_live_messages_are_the_logs_bytes_and_match_the_advertised_schema(tmp_pa
     assert ks[-1] == logged_ks[-1]
 
 
+@pytest.mark.slow
 def test_a_stalled_client_is_bounded_by_its_backlog_and_costs_the_log_nothing(
     tmp_path: Path,
 ) -> None:
@@ -166,6 +168,7 @@ def test_live_commands_are_refused_unless_allowed(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.slow
 def test_live_commands_when_allowed_go_through_the_control_sockets_validation(
     tmp_path: Path,
 ) -> None:
@@ -197,6 +200,7 @@ def test_live_commands_when_allowed_go_through_the_control_sockets_validation(
     assert malformed == {"failure": f"SetpointRefused: {socket_malformed['error']}"}
 
 
+@pytest.mark.slow
 def test_max_rate_hz_thins_the_steps_on_their_log_times(tmp_path: Path) -> None:
     port = free_port()
     mport = free_port()
@@ -247,6 +251,7 @@ def scrape(port: int) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
     return out
 
 
+@pytest.mark.slow
 def test_metrics_counters_move_and_survive_a_log_rotation(tmp_path: Path) -> None:
     port = free_port()
     cfg = f"[metrics]\nenabled = true\nport = {port}\n"

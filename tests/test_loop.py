@@ -419,6 +419,7 @@ def test_loop_settings_reject_bad_values_by_key(table: dict[str, Any], key: str)
         load_section(LoopSettings, table, "loop")
 
 
+@pytest.mark.slow
 def test_the_naive_asyncio_tick_runs_the_same_cycle(fmu_path: Path) -> None:
     import asyncio
 

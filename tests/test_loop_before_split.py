@@ -21,9 +21,12 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import pytest
 from hil import tankd
 
 from daemon.replay import read_log, verify_log
+
+pytestmark = pytest.mark.slow  # every test here is slow
 
 DATA = Path(__file__).with_name("data")
 OLD_LOG = DATA / "loop-before-split.mcap"

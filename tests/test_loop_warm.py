@@ -94,6 +94,7 @@ def test_a_rehearsal_before_every_cycle_changes_no_command(fmu_path: Path, kind:
         assert plain[900]["u_target"] != plain[700]["u_target"]
 
 
+@pytest.mark.slow
 def test_a_real_time_run_with_the_rehearsal_gives_the_fast_runs_commands(fmu_path: Path) -> None:
     """The FMU advances one period per write whatever the clock, so with one set point the
     real-time run (rehearsing before each deadline) must repeat the fast run bit for bit."""

@@ -18,6 +18,8 @@ import pytest
 from daemon.model import PlantParams
 from daemon.replay import read_log, verify_log
 
+pytestmark = pytest.mark.slow  # every test here is slow
+
 P = PlantParams()
 HOLD_S = 400.0
 

@@ -222,6 +222,7 @@ def _true_plant_at(t: float) -> PlantParams:
     return PlantParams(kq=kq, u0=0.40, C=(P.C[0], 7.0e-5 if t >= 12.0 - 1e-9 else P.C[1], P.C[2]))
 
 
+@pytest.mark.slow
 def test_a_run_logs_both_plants_and_each_change_and_the_controller_keeps_its_model(
     tmp_path: Path,
 ) -> None:
@@ -273,6 +274,7 @@ def test_a_run_logs_both_plants_and_each_change_and_the_controller_keeps_its_mod
 # ---------------------------------------------------------------- the emulator's plant
 
 
+@pytest.mark.slow
 def test_the_emulator_serves_the_true_plant_with_its_changes(tmp_path: Path) -> None:
     config = (
         "[emulator]\nperiod = 0.05\n"

@@ -362,6 +362,7 @@ def _run_daemon(disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture) ->
     }
 
 
+@pytest.mark.slow
 def test_the_daemon_runs_through_a_full_disk_and_its_summary_counts_exactly(
     disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -339,6 +339,7 @@ def s1_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _run_fast(folder, "--scenario", "S1", "--duration", "130")
 
 
+@pytest.mark.slow
 def test_verify_passes_on_a_real_run(s1_log: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["replay", str(s1_log), "--verify", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
@@ -352,6 +353,7 @@ def test_verify_passes_on_a_real_run(s1_log: Path, capsys: pytest.CaptureFixture
     assert len(doc["responses"]) == 2 and doc["responses"][1]["t"] == pytest.approx(125.0)
 
 
+@pytest.mark.slow
 def test_verify_fails_on_altered_commands(
     s1_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

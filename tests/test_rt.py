@@ -17,6 +17,8 @@ from hil import Daemon
 from daemon.config import ConfigError, load_section
 from daemon.loop import LoopSettings
 
+pytestmark = pytest.mark.slow  # every test here is slow
+
 SCHED_FIFO = 1
 
 

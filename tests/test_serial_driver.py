@@ -33,6 +33,7 @@ def driver(port: str, **table: object) -> SerialBoardDriver:
     return d
 
 
+@pytest.mark.slow
 def test_lifecycle_on_a_pty(tmp_path: Path) -> None:
     with Emulator(tmp_path, "--lockstep") as emu:
         d = driver(emu.port, watchdog_ms=700)
@@ -91,6 +92,7 @@ def test_a_board_of_another_protocol_major_is_refused(tmp_path: Path) -> None:
         assert [r["name"] for r in emu.requests()] == ["IDENT"]  # nothing else was sent to it
 
 
+@pytest.mark.slow
 def test_a_board_that_hears_nothing_times_out_on_open(tmp_path: Path) -> None:
     with Emulator(tmp_path, "--faults", "deaf") as emu:
         d = driver(emu.port, open_timeout_ms=50, open_retries=1)
@@ -110,6 +112,7 @@ def test_bad_configuration_names_the_key() -> None:
         d.open()
 
 
+@pytest.mark.slow
 def test_dead_sensor_is_a_fault_never_a_level(tmp_path: Path) -> None:
     # board time advances 10 ms per SET_READ: channel 2 is dead from cycle 20 for 10 cycles
     with Emulator(tmp_path, "--lockstep", "--faults", "dead=2@0.2+0.1") as emu:
@@ -135,6 +138,7 @@ def test_dead_sensor_is_a_fault_never_a_level(tmp_path: Path) -> None:
     assert d.counters()["sensor_fault"] == 1  # one rising edge, logged once
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "spec, kinds",
     [
@@ -169,6 +173,7 @@ def test_link_faults_are_survived_and_counted(tmp_path: Path, spec: str, kinds: 
         )  # the missed or late replies were noticed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["pty", "tcp"])
 def test_unplug_raises_link_lost_then_reconnects_in_the_background(
     tmp_path: Path, where: str
@@ -213,6 +218,7 @@ def test_unplug_raises_link_lost_then_reconnects_in_the_background(
     assert assert_duties_clamped(reqs) > 50
 
 
+@pytest.mark.slow
 def test_tcp_with_nodelay(tmp_path: Path) -> None:
     with Emulator(tmp_path, "--lockstep", where="tcp") as emu:
         assert emu.port.startswith("socket://127.0.0.1:")
@@ -231,6 +237,7 @@ def test_tcp_with_nodelay(tmp_path: Path) -> None:
     assert names[0] == "IDENT" and names[-1] == "STOP" and names.count("SET_READ") == 20
 
 
+@pytest.mark.slow
 def test_board_watchdog_stops_the_pump_when_the_host_goes_quiet(tmp_path: Path) -> None:
     with Emulator(tmp_path) as emu:  # real time
         d = driver(emu.port, watchdog_ms=200)
@@ -352,6 +359,7 @@ def test_a_board_that_refuses_a_value_is_a_clear_error(tmp_path: Path) -> None:
         board.close()
 
 
+@pytest.mark.slow
 def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
     import serial
 
@@ -416,6 +424,7 @@ def test_fault_spec_errors_name_the_item() -> None:
     assert [other.fires(1.5, 0) for _ in range(50)] != draws
 
 
+@pytest.mark.slow
 def test_overflow_switch_is_reported(tmp_path: Path) -> None:
     with Emulator(tmp_path, "--lockstep", "--levels", "0.1,0.346,0.2") as emu:
         d = driver(emu.port)
@@ -519,6 +528,7 @@ def test_example_configurations_document_every_key() -> None:
 # ------------------------------------------------------------- protocol 1.1: INFO and virtual time
 
 
+@pytest.mark.slow
 def test_info_tells_a_lock_step_board_from_a_real_time_one_and_a_1_0_board(tmp_path: Path) -> None:
     boards = [
         (("--lockstep",), None, mb.InfoReply(mb.INFO_LOCKSTEP, 10000)),
@@ -570,6 +580,7 @@ def test_virtual_time_is_refused_before_the_pump_can_be_enabled(
     ]  # no WATCHDOG, STOP or SET: nothing that could enable the pump
 
 
+@pytest.mark.slow
 def test_virtual_time_over_a_lock_step_board_at_the_loop_period(tmp_path: Path) -> None:
     with Emulator(tmp_path, "--lockstep", config="[emulator]\nperiod = 0.02\n") as emu:
         d = driver(emu.port)
@@ -610,6 +621,7 @@ def test_a_1_0_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> No
     assert "error_reply" not in d.counters()
 
 
+@pytest.mark.slow
 def test_all_requests_of_a_cycle_share_one_budget(tmp_path: Path) -> None:
     # lock-step: board time advances 10 ms per SET_READ, so the board goes deaf after 5 cycles
     with Emulator(tmp_path, "--lockstep", "--faults", "deaf@0.05") as emu:

@@ -43,6 +43,8 @@ from daemon.settings import load_settings
 from drivers import mtboard as mb
 from drivers.base import Status
 
+pytestmark = pytest.mark.slow  # every test here is slow
+
 #: the controller of the S1 comparison: ADP-2, a feedback controller whose choices react to
 #: every rounding of the levels (the strict case); TANKD_HIL_CONTROLLER=fixed runs it without
 #: a design, which still catches any shift of a sample, a wrong count or duty

@@ -70,6 +70,7 @@ def the_log(tmp: Path) -> Path:
 # ------------------------------------------------------------------------ fast mode
 
 
+@pytest.mark.slow
 def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     proc = subprocess.run(
         tankd(
@@ -155,6 +156,7 @@ def _s3_run(
     return steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller", ["ADP-2", "ADP-3"])
 def test_s3_holds_its_setpoint_within_1_mm(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str
@@ -167,6 +169,7 @@ def test_s3_holds_its_setpoint_within_1_mm(
     assert noisy > 1e-3  # S3 measures with 0.5 mm noise: the hold is not trivially noise-free
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller", ["ADP-2", "ADP-3"])
 def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], controller: str
@@ -198,6 +201,7 @@ def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
     assert np.max(np.abs(e[-1])) < 3e-3  # and it ends near the set point
 
 
+@pytest.mark.slow
 def test_a_persisting_fault_exits_3_with_the_pump_stopped_and_the_log_finished(
     tmp_path: Path,
 ) -> None:
@@ -232,6 +236,7 @@ def test_a_persisting_fault_exits_3_with_the_pump_stopped_and_the_log_finished(
     assert "H2" in next(e for e in log["events"] if e["kind"] == "fault")["message"]
 
 
+@pytest.mark.slow
 def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> None:
     addr = str(tmp_path / "notify.sock")
     with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sd:
@@ -270,6 +275,7 @@ def test_systemd_notifications_reach_a_real_datagram_socket(tmp_path: Path) -> N
 # ------------------------------------------------------------------------ real time
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_pump_and_finishes_the_log(tmp_path: Path) -> None:
     with Daemon(tmp_path, "--duration", "0") as d:
         d.wait_k(50)
@@ -285,6 +291,7 @@ def test_sigterm_stops_the_pump_and_finishes_the_log(tmp_path: Path) -> None:
     assert "lateness p50" in out
 
 
+@pytest.mark.slow
 def test_sigkill_loses_nothing_the_log_had_flushed(tmp_path: Path) -> None:
     with Daemon(tmp_path, "--duration", "0") as d:
         deadline = time.monotonic() + 60
@@ -300,6 +307,7 @@ def test_sigkill_loses_nothing_the_log_had_flushed(tmp_path: Path) -> None:
     assert steps[: len(flushed)] == flushed  # a kill takes at most what was not yet written
 
 
+@pytest.mark.slow
 def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_path: Path) -> None:
     with Daemon(tmp_path, "--duration", "0", "--scenario", "S3") as d:
         before = d.status()
@@ -386,6 +394,7 @@ def test_socket_setpoint_applies_within_one_cycle_and_garbage_gets_errors(tmp_pa
     assert not [e for e in log["events"] if e["kind"] in ("fault", "interlock")]
 
 
+@pytest.mark.slow
 def test_sighup_rotates_the_log(tmp_path: Path) -> None:
     with Daemon(tmp_path, "--duration", "0") as d:
         d.wait_k(20)
@@ -612,6 +621,7 @@ def test_a_socket_in_a_folder_that_does_not_exist_is_refused(tmp_path: Path) -> 
     assert not (tmp_path / "no").exists() and not (tmp_path / "logs").exists()
 
 
+@pytest.mark.slow
 def test_two_hundred_clients_at_once_are_all_answered(tmp_path: Path) -> None:
     with Daemon(tmp_path, "--duration", "0") as d:
         assert d.proc is not None
@@ -655,6 +665,7 @@ def test_two_hundred_clients_at_once_are_all_answered(tmp_path: Path) -> None:
     assert code == 0, err
 
 
+@pytest.mark.slow
 def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_the_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -743,6 +754,7 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
     assert v["steps_compared"] == sum(1 for x in steps if x["u_cmd"] is not None) > 200
 
 
+@pytest.mark.slow
 def test_a_request_the_run_ends_before_applying_is_answered_not_left_waiting(
     tmp_path: Path,
 ) -> None:
@@ -774,6 +786,7 @@ def test_a_request_the_run_ends_before_applying_is_answered_not_left_waiting(
     assert {x["controller"] for x in log["steps"]} == {"fixed"}
 
 
+@pytest.mark.slow
 def test_the_systemd_watchdog_stops_when_the_loop_stalls(tmp_path: Path) -> None:
     # a board that goes deaf with a reply timeout of seconds: the loop thread blocks in the driver
     # while the event loop (socket, watchdog task) runs on

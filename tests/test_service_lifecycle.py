@@ -45,6 +45,7 @@ def _assert_undone(service: Service, tmp_path: Path, before: float) -> None:
     assert not (tmp_path / "s.sock").exists()
 
 
+@pytest.mark.slow
 def test_a_run_goes_through_every_state_and_restores_what_it_changed(tmp_path: Path) -> None:
     service = _service(tmp_path)
     before = sys.getswitchinterval()
@@ -71,6 +72,7 @@ def test_a_socket_in_use_is_refused_after_the_driver_opened_and_the_driver_is_cl
     assert not (tmp_path / "logs").exists()  # refused before the log
 
 
+@pytest.mark.slow
 def test_a_log_that_cannot_open_closes_the_listeners_and_the_driver(tmp_path: Path) -> None:
     with socket.socket() as busy:  # the metrics port is free again once the run is undone
         busy.bind(("127.0.0.1", 0))
@@ -85,6 +87,7 @@ def test_a_log_that_cannot_open_closes_the_listeners_and_the_driver(tmp_path: Pa
         again.bind(("127.0.0.1", port))  # the metrics listener was closed
 
 
+@pytest.mark.slow
 def test_a_board_that_cannot_be_opened_exits_3_and_leaves_nothing_open(tmp_path: Path) -> None:
     service = _service(
         tmp_path, f'[driver.serial]\nport = "{tmp_path / "tty"}"\n', service='plant = "serial"\n'

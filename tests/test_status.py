@@ -55,6 +55,7 @@ def assert_matches_record(snap: LoopSnapshot, rec: dict[str, Any]) -> None:
     assert list(snap.ref.h) == rec["h_ref"] and snap.controller == rec["controller"]
 
 
+@pytest.mark.slow
 def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> None:
     settings = load_section(LoopSettings, {"fast": True}, "loop")
     drv = fmu_driver(fmu_path, settings.period, noise_std=0.001)
@@ -102,6 +103,7 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
     assert cl.stats.read.count == cl.stats.write.count == cl.stats.compute.count == 1000
 
 
+@pytest.mark.slow
 def test_status_replies_are_steps_of_the_log(tmp_path: Path) -> None:
     with Daemon(tmp_path, "--duration", "0", "--scenario", "S1") as d:
         replies = []
@@ -170,6 +172,7 @@ def _burst(sock_path: Path, n: int) -> tuple[list[dict[str, Any]], float]:
         return out, time.monotonic() - t0
 
 
+@pytest.mark.slow
 def test_the_socket_rate_limits_each_connection(tmp_path: Path) -> None:
     cfg = tmp_path / "rate.toml"
     cfg.write_text(
