@@ -171,6 +171,7 @@ def test_tracking_sums_equal_the_batch_metrics_on_random_rows() -> None:
     assert TrackingSums().metrics() == {}
 
 
+@pytest.mark.slow
 def test_the_loops_summary_equals_the_batch_metrics_of_its_records(fmu_path: Path) -> None:
     """A real FMU run with a set point change: the summary's running sums against the records'
     batch metrics."""
