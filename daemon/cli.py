@@ -27,7 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "daemon.campaign",
         "robustness campaign: many fast closed-loop runs on a Dask cluster",
     ),
-    "emulate": ("drivers.emulator", "serve the FMU plant as an MT-BOARD over a pty or TCP"),
+    "emulate": (
+        "drivers.avrsim",
+        "serve the FMU plant as an MT-BOARD over a pty or TCP, or the firmware on a simulated chip",
+    ),
     "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
     "identify": ("daemon.estimation.identify", "fit the plant model's parameters to MCAP logs"),
     "config": ("daemon.example_config", "print the example configuration: every key documented"),

@@ -15,14 +15,37 @@ switch from the levels, in real time. The configuration is the Python emulator's
 
 from __future__ import annotations
 
+import argparse
+import json
+import logging
 import re
 import shutil
+import signal
 import subprocess
+import sys
+import time
 from pathlib import Path
+from typing import Any
 
 from daemon.config import ConfigError
+from daemon.model import PlantParams
+from drivers import emulator
+from drivers.emulator import EmulatorSettings, PtyPort
+from drivers.fmu import make as make_fmu
+from drivers.plant_changes import PLANT_FIELDS, ChangeProgress, ChangeSchedule, fmu_values
 
-__all__ = ["FIRMWARE_DIR", "FRONTEND", "MissingTool", "build"]
+__all__ = [
+    "FIRMWARE_DIR",
+    "FRONTEND",
+    "MissingTool",
+    "build",
+    "add_arguments",
+    "main",
+    "plant_setup",
+    "run_firmware",
+]
+
+log = logging.getLogger(__name__)
 
 #: the firmware's source tree
 FIRMWARE_DIR = Path(__file__).resolve().parents[1] / "firmware"
@@ -94,3 +117,154 @@ def build(target: str) -> Path:
     if proc.returncode != 0:
         raise ConfigError(f"make -C {FIRMWARE_DIR} {target} failed:\n{proc.stdout}{proc.stderr}")
     return FIRMWARE_DIR / "build" / _ARTIFACT[target]
+
+
+# --------------------------------------------------------------------------------------
+# tankd emulate --firmware ELF
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of ``tankd emulate``: the Python emulator's, and ``--firmware``."""
+    emulator.add_arguments(parser)
+    parser.add_argument(
+        "--firmware",
+        type=Path,
+        metavar="ELF",
+        help="run this MT-BOARD firmware ELF (make -C firmware) on a simulated ATmega2560 "
+        "instead of the Python board; real time, over --link only",
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    """``tankd emulate``: the firmware on simavr with ``--firmware``, else the Python board."""
+    if args.firmware is None:
+        return emulator.main(args)
+    return run_firmware(args)
+
+
+def _check_args(args: argparse.Namespace) -> Path:
+    if args.link is None:
+        raise ConfigError("--firmware serves a pty: give --link PATH (not --tcp)")
+    if args.lockstep:
+        raise ConfigError(
+            "--firmware runs a real-time board (INFO says so): --lockstep does not apply; "
+            "drop it, and run the daemon without --fast"
+        )
+    if args.faults:
+        raise ConfigError(
+            "--faults is the Python board's fault injection; with --firmware, inject faults "
+            "on the rig's side (drop --faults)"
+        )
+    elf = Path(args.firmware)
+    if not elf.is_file():
+        raise ConfigError(
+            f"--firmware {str(elf)!r}: no such file; build it with make -C {FIRMWARE_DIR}"
+        )
+    return elf
+
+
+def plant_setup(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams, ChangeSchedule]:
+    """The emulator's configuration (its own loader) and the plant over the run.
+
+    The plant's parameters and changes are checked by the FMU driver's settings, exactly as
+    for the Python emulator; the harness then simulates them with the same C model.
+    """
+    settings, params, plant_table = emulator._settings(args)
+    if settings.fmu:
+        raise ConfigError(
+            f"emulator.fmu = {settings.fmu!r}: with --firmware the rig is the project's C plant "
+            "model; remove emulator.fmu"
+        )
+    table = {**plant_table, "h0": list(settings.initial_levels), "substeps": settings.substeps}
+    drv = make_fmu(table, params)
+    return settings, drv.params, drv.schedule
+
+
+def _harness_command(
+    harness: Path, elf: Path, fd: int, settings: EmulatorSettings, params: PlantParams
+) -> list[str]:
+    cmd = [str(harness), "--elf", str(elf), "--fd", str(fd)]
+    cmd += ["--period", repr(settings.period), "--substeps", str(settings.substeps)]
+    cmd += ["--overflow-level", repr(settings.overflow_level)]
+    cmd += ["--levels", ",".join(repr(float(h)) for h in settings.initial_levels)]
+    for name in PLANT_FIELDS:
+        for key, value in fmu_values(name, getattr(params, name)).items():
+            cmd += ["--param", f"{key}={value!r}"]
+    return cmd
+
+
+class _Shutdown(Exception):
+    pass
+
+
+def run_firmware(args: argparse.Namespace) -> int:
+    """Serve the firmware on the simulated chip until SIGTERM or SIGINT (or the chip stops)."""
+    logging.basicConfig(level=logging.INFO, format="tankd emulate: %(message)s", stream=sys.stderr)
+    elf = _check_args(args)
+    settings, params, schedule = plant_setup(args)
+    harness = build("sim")
+    port = PtyPort(args.link)
+    port.plug()
+    assert port.master is not None
+    cmd = _harness_command(harness, elf, port.master, settings, params)
+    if args.trace:
+        cmd += ["--trace", str(args.trace)]
+
+    def shutdown(signum: int, frame: Any) -> None:
+        raise _Shutdown(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, shutdown)
+    signal.signal(signal.SIGINT, shutdown)
+    proc = subprocess.Popen(
+        cmd, pass_fds=[port.master], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        return _serve(proc, port, schedule, args.trace)
+    except _Shutdown as exc:
+        log.info("stopping on %s", exc)
+        return 0
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait()
+        port.unplug()
+
+
+def _serve(
+    proc: subprocess.Popen[str], port: PtyPort, schedule: ChangeSchedule, trace: Path | None
+) -> int:
+    """Wait for the harness, then feed it the plant's changes at their board time."""
+    assert proc.stdout is not None and proc.stdin is not None
+    line = proc.stdout.readline()
+    if not line.startswith("ready"):
+        proc.kill()
+        proc.wait()
+        raise ConfigError(f"the simavr harness did not start: {line.strip()!r}")
+    t0 = time.monotonic()
+    log.info("serving MT-BOARD firmware on simavr (real time) on %s", port.describe())
+    print(f"ready {port.describe()}", flush=True)
+    progress = ChangeProgress(schedule)
+    stdin = proc.stdin
+
+    def send(values: dict[str, float]) -> None:
+        stdin.write("".join(f"set {k} {v!r}\n" for k, v in values.items()))
+        stdin.flush()
+
+    while proc.poll() is None:
+        t = time.monotonic() - t0
+        if t + 1e-9 >= progress.due:
+            for message, index, phase in progress.advance(t, send):
+                log.info("%s", message)
+                _trace_line(
+                    trace, t, "plant_change", message=message, index=index, phase=phase.value
+                )
+        time.sleep(0.05)
+    log.info("the simulated chip stopped (harness exit %s)", proc.returncode)
+    return 0 if proc.returncode == 0 else 3
+
+
+def _trace_line(trace: Path | None, t: float, kind: str, **fields: Any) -> None:
+    if trace is None:
+        return
+    with open(trace, "a", encoding="utf-8") as f:  # one write of one line: the harness appends too
+        f.write(json.dumps({"wall": round(t, 6), "t": round(t, 6), "kind": kind, **fields}) + "\n")

@@ -12,6 +12,8 @@ AVR_FLAGS := -mmcu=atmega2560 -DF_CPU=16000000UL -Os -std=gnu11 -Wall -Wextra -W
 HOST_CC ?= cc
 HOST_FLAGS := -O2 -std=c11 -Wall -Wextra -Werror -fPIC
 ELF := $(BUILD)/mtboard-atmega2560.elf
+# Debian's libsimavr-dev (its pkg-config file wants libelf-dev, which linking does not need)
+SIMAVR_INC ?= /usr/include/simavr
 
 .PHONY: all avr host sim clean
 all: avr host
@@ -36,9 +38,8 @@ sim: $(BUILD)/mtboard-sim
 
 $(BUILD)/mtboard-sim: sim/harness.c sim/harness.h sim/bridge.c ../plant_fmu/src/model.c | $(BUILD)
 	$(HOST_CC) -O2 -std=gnu11 -Wall -Wextra -Werror -ffp-contract=off \
-	  $$(pkg-config --cflags simavr) -I../plant_fmu/src -o $@ \
-	  sim/harness.c sim/bridge.c ../plant_fmu/src/model.c \
-	  $$(pkg-config --libs simavr) -lm
+	  -I$(SIMAVR_INC) -I../plant_fmu/src -o $@ \
+	  sim/harness.c sim/bridge.c ../plant_fmu/src/model.c -lsimavr -lm
 
 $(BUILD):
 	mkdir -p $@

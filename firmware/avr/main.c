@@ -5,11 +5,13 @@
  *   D11 (PB5, OC1A)          pump control voltage as PWM (976 Hz, 16383 steps) to the
  *                            driver stage's filter; low while the pump is off
  *   D10 (PB4)                pump driver enable, high only while the pump runs
- *   D2 (PE4)                 overflow switch, normally closed to GND (internal pull-up):
+ *   D22 (PA0)                overflow switch, normally closed to GND (internal pull-up):
  *                            open (high) = overflow or a broken wire
  *   D13 (PB7, the LED)       lit while the watchdog is tripped
- * Timer0 gives the millisecond clock, the ADC runs from its own interrupt (16 samples per
- * channel summed), the hardware watchdog resets a hung chip (the pump is off at reset).
+ * Timer0 ticks at 2 kHz: the millisecond clock, and each tick starts one ADC conversion
+ * (16 per channel summed: all three levels anew every 24 ms, which is plenty for tanks
+ * whose time constants are tens of seconds, and leaves the chip asleep most of the time).
+ * The hardware watchdog resets a hung chip (the pump is off at reset).
  */
 #include <avr/interrupt.h>
 #include <avr/io.h>
@@ -23,7 +25,7 @@
 #define PWM_TOP (MTB_DUTY_MAX - 1) /* OCR1A + 1 of TOP + 1 cycles high: duty / 16383 */
 #define RX_SIZE 64 /* a power of two */
 
-static volatile uint32_t ms_clock;
+static volatile uint32_t half_ms; /* Timer0 ticks */
 static volatile uint8_t rx_buf[RX_SIZE];
 static volatile uint8_t rx_head, rx_tail;
 static volatile uint16_t adc_sums[3];
@@ -37,7 +39,10 @@ void early_wdt_off(void) {
     wdt_disable();
 }
 
-ISR(TIMER0_COMPA_vect) { ms_clock++; }
+ISR(TIMER0_COMPA_vect) {
+    half_ms++;
+    ADCSRA |= _BV(ADSC);
+}
 
 ISR(USART0_RX_vect) {
     const uint8_t b = UDR0;
@@ -57,14 +62,13 @@ ISR(ADC_vect) {
         adc_channel = (uint8_t)((adc_channel + 1) % 3);
         ADMUX = (uint8_t)(_BV(REFS0) | adc_channel);
     }
-    ADCSRA |= _BV(ADSC);
 }
 
 void hal_read_inputs(mtb_inputs *in) {
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
         for (uint8_t i = 0; i < 3; i++) in->sum[i] = adc_sums[i];
     }
-    in->overflow = (PINE & _BV(PE4)) != 0;
+    in->overflow = (PINA & _BV(PA0)) != 0;
 }
 
 void hal_pump(uint16_t duty, bool on) {
@@ -94,17 +98,17 @@ void hal_trip_lamp(bool on) {
 static void init_io(void) {
     DDRB |= _BV(PB4) | _BV(PB5) | _BV(PB7);
     PORTB &= (uint8_t)~(_BV(PB4) | _BV(PB5) | _BV(PB7));
-    DDRE &= (uint8_t)~_BV(PE4);
-    PORTE |= _BV(PE4); /* pull-up: an open switch or a cut wire reads as overflow */
-    /* Timer0: CTC at 1 kHz */
+    DDRA &= (uint8_t)~_BV(PA0);
+    PORTA |= _BV(PA0); /* pull-up: an open switch or a cut wire reads as overflow */
+    /* Timer0: CTC at 2 kHz */
     TCCR0A = _BV(WGM01);
-    OCR0A = 249;
     TCCR0B = _BV(CS01) | _BV(CS00);
+    OCR0A = 124; /* after the mode bits: a simulator takes the compare value in the mode set */
     TIMSK0 = _BV(OCIE0A);
     /* Timer1: fast PWM, TOP = ICR1, no prescaler, OC1A disconnected until the pump runs */
-    ICR1 = PWM_TOP;
     TCCR1A = _BV(WGM11);
     TCCR1B = _BV(WGM13) | _BV(WGM12) | _BV(CS10);
+    ICR1 = PWM_TOP;
     /* UART0 115200 8N1 */
     UCSR0A = _BV(U2X0);
     UBRR0 = BAUD_UBRR;
@@ -114,13 +118,12 @@ static void init_io(void) {
     DIDR0 = _BV(ADC0D) | _BV(ADC1D) | _BV(ADC2D);
     ADMUX = _BV(REFS0);
     ADCSRA = _BV(ADEN) | _BV(ADIE) | _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0);
-    ADCSRA |= _BV(ADSC);
 }
 
 static uint32_t now_ms(void) {
     uint32_t t;
-    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = ms_clock; }
-    return t;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { t = half_ms; }
+    return t >> 1;
 }
 
 int main(void) {
