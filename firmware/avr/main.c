@@ -72,12 +72,17 @@ void hal_read_inputs(mtb_inputs *in) {
 }
 
 void hal_pump(uint16_t duty, bool on) {
-    if (on && duty > 0) {
+    if (on && duty > 0 && duty < MTB_DUTY_MAX) {
+        /* OCR1A is double-buffered in fast PWM: only the last write reaches the pin. It is
+         * written twice because simavr 1.6 misses a 16-bit write whose low byte is unchanged. */
+        OCR1A = duty;
         OCR1A = duty - 1;
         TCCR1A |= _BV(COM1A1);
     } else {
-        TCCR1A &= (uint8_t)~_BV(COM1A1); /* the pin leaves the timer and reads its PORT bit: low */
+        TCCR1A &= (uint8_t)~_BV(COM1A1); /* the pin leaves the timer and reads its PORT bit */
     }
+    if (on && duty == MTB_DUTY_MAX) PORTB |= _BV(PB5); /* 1 V: constantly high */
+    else PORTB &= (uint8_t)~_BV(PB5);
     if (on) PORTB |= _BV(PB4);
     else PORTB &= (uint8_t)~_BV(PB4);
 }
@@ -93,6 +98,23 @@ void hal_send(const uint8_t *frame, uint8_t n) {
 void hal_trip_lamp(bool on) {
     if (on) PORTB |= _BV(PB7);
     else PORTB &= (uint8_t)~_BV(PB7);
+}
+
+/* Fill every channel's sum once before the first request can come (about 5 ms), so that a
+ * board just out of reset never reports a sensor fault it does not have. */
+static void first_samples(void) {
+    ADCSRA = _BV(ADEN) | _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0);
+    for (uint8_t ch = 0; ch < 3; ch++) {
+        ADMUX = (uint8_t)(_BV(REFS0) | ch);
+        uint16_t acc = 0;
+        for (uint8_t i = 0; i < MTB_OVERSAMPLE; i++) {
+            ADCSRA |= _BV(ADSC);
+            while (ADCSRA & _BV(ADSC)) {
+            }
+            acc += ADC;
+        }
+        adc_sums[ch] = acc;
+    }
 }
 
 static void init_io(void) {
@@ -116,6 +138,7 @@ static void init_io(void) {
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
     /* ADC: AVCC reference, clock / 128, channel 0 first, digital inputs of A0-A2 off */
     DIDR0 = _BV(ADC0D) | _BV(ADC1D) | _BV(ADC2D);
+    first_samples();
     ADMUX = _BV(REFS0);
     ADCSRA = _BV(ADEN) | _BV(ADIE) | _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0);
 }

@@ -97,9 +97,11 @@ static void execute(mtb_board *b, const uint8_t *f, uint32_t now_ms) {
     if (code == MTB_REQ_SET || code == MTB_REQ_SET_READ) {
         b->duty = (uint16_t)(((uint16_t)f[1] << 7) | f[2]);
         b->enable = (f[3] & 0x01) != 0;
-        b->tripped = false;
         b->last_set_ms = now_ms;
-        hal_trip_lamp(false);
+        if (b->tripped) { /* the lamp's port is touched only when it changes */
+            b->tripped = false;
+            hal_trip_lamp(false);
+        }
     } else if (code == MTB_REQ_STOP) {
         b->duty = 0;
         b->enable = false;

@@ -37,6 +37,8 @@
 #define F_CPU 16000000UL
 #define SERVICE_US 250 /* how often the serial line and the clock are served (simulated µs) */
 #define PACE_AHEAD_S 2e-3 /* how far simulated time may run ahead of the wall clock */
+#define PACE_BUSY_S 20e-3 /* ... while a request is being answered */
+#define ANSWER_S 5e-3     /* a request's answer is awaited this long (simulated s) */
 
 static avr_t *avr;
 static sim_state S;
@@ -47,6 +49,7 @@ static uint8_t in_buf[4096], out_buf[4096];
 static int in_len, out_len;
 static avr_irq_t *uart_in, *overflow_pin;
 static bool overflow_open;
+static double answer_by; /* simulated time until which a request is being answered */
 static avr_cycle_count_t pwm_edge, pwm_high, step_start;
 static bool pwm_level;
 static uint64_t noise_state = 0x9E3779B97F4A7C15ULL;
@@ -152,6 +155,7 @@ static void uart_out(avr_irq_t *irq, uint32_t value, void *param) {
         S.sim_t = (double)avr->cycle / F_CPU;
         flush_out();
         trace_reply(&S);
+        answer_by = 0;
     }
 }
 
@@ -196,8 +200,10 @@ static struct timespec seconds(double t) {
  * comes first). Waiting only then keeps the harness's wake-ups, not its latency, low. */
 static void pace(void) {
     const double ahead = S.sim_t - (wall_now() - S.wall0);
+    /* a request is in the chip: let it answer at the chip's own pace, not the wall clock's */
+    const bool busy = S.sim_t < answer_by && ahead < PACE_BUSY_S;
     struct pollfd fds[2] = {{link_fd, POLLIN, 0}, {stdin_open ? STDIN_FILENO : -1, POLLIN, 0}};
-    const struct timespec ts = seconds(ahead > PACE_AHEAD_S ? ahead : 0);
+    const struct timespec ts = seconds(!busy && ahead > PACE_AHEAD_S ? ahead : 0);
     const int r = ppoll(fds, 2, &ts, NULL);
     if (r > 0 && (fds[0].revents & POLLIN) && in_len < (int)sizeof in_buf) {
         const ssize_t n = read(link_fd, in_buf + in_len, sizeof in_buf - (size_t)in_len);
@@ -220,6 +226,7 @@ static avr_cycle_count_t service(avr_t *a, avr_cycle_count_t when, void *param) 
     pace();
     int used = 0;
     while (used < in_len && uart_xon) avr_raise_irq(uart_in, in_buf[used++]);
+    if (used > 0) answer_by = S.sim_t + ANSWER_S;
     memmove(in_buf, in_buf + used, (size_t)(in_len - used));
     in_len -= used;
     return when + (avr_cycle_count_t)SERVICE_US * (F_CPU / 1000000);

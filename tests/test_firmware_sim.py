@@ -1,0 +1,219 @@
+"""The firmware's own ELF: built for the ATmega2560, and run on simavr with the daemon in the loop.
+
+Needs Debian's gcc-avr and avr-libc (the build) and simavr with libsimavr-dev (the
+simulated chip); each test is skipped, naming the package, where they are missing.
+
+The simulated-chip tests run the daemon in real time over a real pty against
+``tankd emulate --firmware``. What they check does not depend on the machine's speed: the
+board's trace is in simulated time (the chip's own clock), and the references are
+independent of the harness: the sensor chain against the protocol's calibration (the
+codec's), the simulated plant against the Python model (daemon.model, the C model's other
+implementation), the watchdog's trip against the page's rule.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import serial
+
+from daemon.logread import read_log
+from daemon.metrics import event_metrics
+from daemon.model import PlantParams, step
+from drivers import mtboard as mb
+from drivers.avrsim import FIRMWARE_DIR, MissingTool, build
+from drivers.base import Status
+from drivers.emulator import EmulatorProcess
+
+
+def _build(target: str) -> Path:
+    try:
+        return build(target)
+    except MissingTool as exc:
+        pytest.skip(str(exc))
+
+
+@pytest.fixture(scope="module")
+def elf() -> Path:
+    _build("sim")
+    return _build("avr")
+
+
+def trace_lines(path: Path) -> list[dict[str, Any]]:
+    """The trace's complete lines (a line still being written is left for the next read)."""
+    if not path.exists():
+        return []
+    text = path.read_text()
+    return [json.loads(x) for x in text[: text.rfind("\n") + 1].splitlines() if x.strip()]
+
+
+def wait_trace(
+    path: Path,
+    pred: Any,
+    what: str,
+    proc: subprocess.Popen[Any] | None = None,
+    timeout: float = 60.0,
+) -> list[dict[str, Any]]:
+    """Wait until some complete line satisfies ``pred``; all lines then."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        lines = trace_lines(path)
+        if any(pred(e) for e in lines):
+            return lines
+        assert proc is None or proc.poll() is None, f"the daemon exited before {what}"
+        time.sleep(0.05)
+    raise AssertionError(f"no {what} in the board's trace within {timeout} s")
+
+
+@pytest.mark.slow
+def test_make_builds_the_elf_and_hex_within_the_chips_memory() -> None:
+    _build("avr")
+    proc = subprocess.run(
+        ["make", "-C", str(FIRMWARE_DIR), "clean", "avr"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    m = re.search(
+        r"flash (\d+) bytes of 262144, RAM \(data\+bss\) (\d+) bytes of 8192", proc.stdout
+    )
+    assert m, proc.stdout
+    flash, ram = int(m.group(1)), int(m.group(2))
+    assert 0 < flash <= 256 * 1024 and 0 < ram <= 8 * 1024
+    elf_file = FIRMWARE_DIR / "build" / "mtboard-atmega2560.elf"
+    head = elf_file.read_bytes()[:20]
+    assert head[:4] == b"\x7fELF" and int.from_bytes(head[18:20], "little") == 83  # EM_AVR
+    hexfile = (FIRMWARE_DIR / "build" / "mtboard-atmega2560.hex").read_text().splitlines()
+    assert hexfile[-1] == ":00000001FF" and all(line.startswith(":") for line in hexfile)
+    assert "-Werror" in proc.stdout
+
+
+def _daemon(tmp: Path, port: str, duration: str, config: str) -> subprocess.Popen[str]:
+    cfg = tmp / "daemon.toml"
+    cfg.write_text(config)
+    cmd = [
+        sys.executable,
+        "-m",
+        "daemon",
+        "run",
+        "--controller",
+        "fixed",
+        "--plant",
+        "serial",
+        "--port",
+        port,
+        "--scenario",
+        "S1",
+        "--duration",
+        duration,
+        "--config",
+        str(cfg),
+        "--log-dir",
+        str(tmp / "logs"),
+        "--socket",
+        str(tmp / "s.sock"),
+    ]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+#: a loaded machine must not turn a slow reply into a fault: the link is what is tested here
+_LINK = "[driver.serial]\nreply_timeout_ms = 20.0\ncycle_budget_ms = 9.0\n"
+#: ... and a stall of the daemon must not trip the watchdog where the plant is checked
+_PATIENT = _LINK + "watchdog_ms = 3000\n"
+
+
+@pytest.mark.slow
+def test_the_daemon_drives_the_firmware_on_the_simulated_chip(tmp_path: Path, elf: Path) -> None:
+    with EmulatorProcess(tmp_path, "--firmware", str(elf)) as emu:
+        proc = _daemon(tmp_path, emu.port, "12", _PATIENT)
+        _, err = proc.communicate(timeout=120)
+        lines = trace_lines(emu.trace_path)
+    assert proc.returncode == 0, err
+    reqs = [e for e in lines if e["kind"] == "request"]
+    assert [r["name"] for r in reqs[:4]] == ["IDENT", "INFO", "WATCHDOG", "STOP"]
+    runs = [r for r in reqs if r["name"] == "SET_READ" and r["enable"]]
+    assert len(runs) > 300, f"only {len(runs)} SET_READ with the pump on: {err[-2000:]}"
+    samples = [e for e in lines if e["kind"] == "sample"]
+    # the sensor chain: voltages -> ADC -> 16x oversampling -> counts, read back through the
+    # protocol's calibration, within a millimetre of the plant's true levels
+    h_true = np.array([s["h"] for s in samples])
+    h_meas = np.array([mb.Calibration().to_metres(s["counts"]) for s in samples])
+    assert np.max(np.abs(h_meas - h_true)) < 1e-3
+    assert all(s["status"] & 0b1110 == 0 for s in samples)  # no trip, overflow or sensor fault
+    _check_plant_against_the_python_model(samples, runs)
+    # every cycle's fault is a logged event; the loop recovered from each (exit 0). How many
+    # replies come late is the machine's load (bench/firmware_rtt.py measures it); a board that
+    # answered wrongly would fault on every cycle
+    logs = sorted((tmp_path / "logs").glob("*.mcap"))
+    faults = sum(event_metrics(read_log(logs[0]).events)["faults"].values())
+    assert faults <= len(runs) // 4, err[-3000:]
+
+
+def _check_plant_against_the_python_model(
+    samples: list[dict[str, Any]], runs: list[dict[str, Any]]
+) -> None:
+    """From the first sample with the pump at its fixed duty, the Python model under that
+    voltage must reach the simulated plant's last sampled levels."""
+    duty = runs[-1]["duty"]
+    start = next(r["t"] for r in runs if r["duty"] == duty)
+    seg = [s for s in samples if s["t"] > start + 0.02 and s["pump_v"] > 0]
+    a, b = seg[0], seg[-1]
+    n = round((b["t"] - a["t"]) / 0.01)
+    assert n > 500
+    h = np.array(a["h"])
+    p = PlantParams()
+    for _ in range(n):
+        h = step(h, duty / mb.DUTY_MAX, 0.01, p, substeps=2)
+    np.testing.assert_allclose(h, b["h"], atol=5e-4)
+    assert abs(h[0] - a["h"][0]) > 5e-3  # the plant did move: the check has teeth
+
+
+def _read_status(port: str) -> mb.DataReply:
+    with serial.serial_for_url(port, timeout=1.0) as p:
+        p.reset_input_buffer()
+        p.write(mb.ReadRequest().encode())
+        dec = mb.ReplyDecoder()
+        end = time.monotonic() + 5
+        while time.monotonic() < end:
+            for item in dec.feed(p.read(16)):
+                if isinstance(item, mb.DataReply):
+                    return item
+    raise AssertionError("no DATA reply to READ")
+
+
+@pytest.mark.slow
+def test_sigkill_of_the_daemon_leaves_the_pump_to_the_chips_watchdog(
+    tmp_path: Path, elf: Path
+) -> None:
+    with EmulatorProcess(tmp_path, "--firmware", str(elf)) as emu:
+        proc = _daemon(tmp_path, emu.port, "0", _LINK + "watchdog_ms = 400\n")
+        try:
+            wait_trace(
+                emu.trace_path,
+                lambda e: e["kind"] == "sample" and e["seq"] >= 60 and e["pump_v"] > 0,
+                "the pump running",
+                proc,
+            )
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.communicate()
+        lines = wait_trace(emu.trace_path, lambda e: e["kind"] == "watchdog", "watchdog trip")
+        status = _read_status(emu.port)
+    trip = next(e for e in lines if e["kind"] == "watchdog")
+    before = [e for e in lines if e["kind"] == "request" and e["t"] < trip["t"]]
+    assert before[-1]["name"] == "SET_READ" and before[-1]["enable"]  # no STOP: it died
+    # in the chip's own time: not before the timeout, and within the 2 kHz tick after it
+    late_ms = (trip["t"] - before[-1]["t"]) * 1000.0
+    assert trip["timeout_ms"] == 400 and 400.0 < late_ms <= 402.0 and not trip["pump_on"]
+    pump_off = [e for e in lines if e["kind"] == "pump" and not e["on"]]
+    assert pump_off and abs(pump_off[-1]["t"] - trip["t"]) < 1e-3
+    assert status.status & Status.WATCHDOG_TRIPPED and not status.status & Status.PUMP_ENABLED
+    assert status.duty == 0
