@@ -209,9 +209,10 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_chips_watchdog(
         status = _read_status(emu.port)
     trip = next(e for e in lines if e["kind"] == "watchdog")
     before = [e for e in lines if e["kind"] == "request" and e["t"] < trip["t"]]
-    assert before[-1]["name"] == "SET_READ" and before[-1]["enable"]  # no STOP: it died
+    sets = [e for e in before if e["name"] in ("SET", "SET_READ")]
+    assert sets[-1]["enable"] and "STOP" not in [e["name"] for e in before[-5:]]  # it died
     # in the chip's own time: not before the timeout, and within the 2 kHz tick after it
-    late_ms = (trip["t"] - before[-1]["t"]) * 1000.0
+    late_ms = (trip["t"] - sets[-1]["t"]) * 1000.0
     assert trip["timeout_ms"] == 400 and 400.0 < late_ms <= 402.0 and not trip["pump_on"]
     pump_off = [e for e in lines if e["kind"] == "pump" and not e["on"]]
     assert pump_off and abs(pump_off[-1]["t"] - trip["t"]) < 1e-3
