@@ -133,6 +133,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run this MT-BOARD firmware ELF (make -C firmware) on a simulated ATmega2560 "
         "instead of the Python board; real time, over --link only",
     )
+    parser.add_argument(
+        "--priority",
+        type=int,
+        default=0,
+        metavar="P",
+        help="with --firmware: run the simulated chip at SCHED_FIFO priority P (1..99; default 0, "
+        "the normal scheduler), above the daemon's loop.realtime_priority, so that the host's "
+        "load cannot hold the board up as it cannot hold up a real one",
+    )
+    parser.add_argument(
+        "--hold-levels",
+        action="store_true",
+        help="with --firmware: the plant keeps its start levels until the pump first runs, so "
+        "that a run starts from them however long the daemon takes to start (comparisons)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -155,6 +170,8 @@ def _check_args(args: argparse.Namespace) -> Path:
             "--faults is the Python board's fault injection; with --firmware, inject faults "
             "on the rig's side (drop --faults)"
         )
+    if not 0 <= args.priority <= 99:
+        raise ConfigError(f"--priority {args.priority}: allowed 0 (normal scheduler) or 1..99")
     elf = Path(args.firmware)
     if not elf.is_file():
         raise ConfigError(
@@ -207,6 +224,7 @@ def run_firmware(args: argparse.Namespace) -> int:
     port.plug()
     assert port.master is not None
     cmd = _harness_command(harness, elf, port.master, settings, params)
+    cmd += ["--priority", str(args.priority), "--hold-levels", str(int(args.hold_levels))]
     if args.trace:
         cmd += ["--trace", str(args.trace)]
 

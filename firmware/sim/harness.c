@@ -1,7 +1,9 @@
 /* The MT-BOARD firmware's ELF on simavr's ATmega2560, wired to a simulated rig, in real time.
  *
  *   mtboard-sim --elf ELF --fd N [--trace FILE] [--period S] [--substeps N]
- *               [--overflow-level M] [--levels H1,H2,H3] [--seed N] [--param NAME=VALUE]...
+ *               [--overflow-level M] [--levels H1,H2,H3] [--seed N] [--priority P]
+ *               [--hold-levels 0|1]
+ *               [--param NAME=VALUE]...
  *
  * UART0 is bridged to file descriptor N (the master of a pty the caller made); the ADC
  * inputs A0-A2 get the sensors' voltages (firmware/core/config.h's transfer, with a little
@@ -16,6 +18,7 @@
 #include <errno.h>
 #include <fcntl.h>
 #include <poll.h>
+#include <sched.h>
 #include <signal.h>
 #include <stdarg.h>
 #include <stdlib.h>
@@ -49,7 +52,8 @@ static uint8_t in_buf[4096], out_buf[4096];
 static int in_len, out_len;
 static avr_irq_t *uart_in, *overflow_pin;
 static bool overflow_open;
-static double answer_by; /* simulated time until which a request is being answered */
+static double answer_by;
+static bool hold_levels; /* --hold-levels: the plant stands still until the pump first runs */ /* simulated time until which a request is being answered */
 static avr_cycle_count_t pwm_edge, pwm_high, step_start;
 static bool pwm_level;
 static uint64_t noise_state = 0x9E3779B97F4A7C15ULL;
@@ -131,7 +135,8 @@ static avr_cycle_count_t plant_step(avr_t *a, avr_cycle_count_t when, void *para
     S.pump_v = (S.enable && span > 0) ? (double)pwm_high / span * 1.0 : 0.0;
     pwm_high = 0;
     step_start = a->cycle;
-    model_step(&S.model.p, S.model.h, S.pump_v, S.period, S.substeps);
+    hold_levels = hold_levels && !S.enable;
+    if (!hold_levels) model_step(&S.model.p, S.model.h, S.pump_v, S.period, S.substeps);
     set_overflow();
     return when + (avr_cycle_count_t)(S.period * F_CPU + 0.5);
 }
@@ -265,6 +270,16 @@ static void parameter_command(char *line) {
         fprintf(stderr, "mtboard-sim: ignored command %s\n", line);
 }
 
+/* SCHED_FIFO at `priority` (0: the normal scheduler): the simulated board is hardware of its
+ * own, which the host's other work must not hold up. */
+static void realtime(int priority) {
+    if (priority <= 0) return;
+    const struct sched_param sp = {.sched_priority = priority};
+    if (sched_setscheduler(0, SCHED_FIFO, &sp) != 0)
+        fprintf(stderr, "mtboard-sim: SCHED_FIFO priority %d not granted (%s): normal scheduler\n",
+                priority, strerror(errno));
+}
+
 static void parse_args(int argc, char **argv, const char **elf, const char **trace) {
     for (int i = 1; i < argc; i++) {
         const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
@@ -276,6 +291,8 @@ static void parse_args(int argc, char **argv, const char **elf, const char **tra
         else if (!strcmp(a, "--period")) S.period = atof(v);
         else if (!strcmp(a, "--substeps")) S.substeps = atoi(v);
         else if (!strcmp(a, "--overflow-level")) S.overflow_level = atof(v);
+        else if (!strcmp(a, "--priority")) realtime(atoi(v));
+        else if (!strcmp(a, "--hold-levels")) hold_levels = atoi(v) != 0;
         else if (!strcmp(a, "--seed")) noise_state ^= (uint64_t)strtoull(v, NULL, 10) * 0x2545F4914F6CDD1DULL;
         else if (!strcmp(a, "--levels")) {
             if (sscanf(v, "%lf,%lf,%lf", &S.model.h[0], &S.model.h[1], &S.model.h[2]) != 3)
