@@ -9,7 +9,10 @@ load. Reports p50, p99 and max per board and the ratio of medians. The firmware'
 (16 bytes) is paced by the simulated UART at 115200 baud, 1.4 ms on the wire, as on a
 real board; the Python board writes its reply at once.
 
-    python bench/firmware_rtt.py [--n 3000] [--json FILE]
+    python bench/firmware_rtt.py [--n 3000] [--priority 30] [--json FILE]
+
+With ``--priority P`` (default 30; 0 leaves it out) a third board runs the firmware at
+SCHED_FIFO P (``tankd emulate --firmware --priority``), as independent hardware would be.
 
 Absolute times depend on the machine and its load; compare the two boards.
 """
@@ -17,6 +20,7 @@ Absolute times depend on the machine and its load; compare the two boards.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import sys
@@ -56,17 +60,29 @@ def _stats(label: str, us: list[float], timeouts: int) -> dict[str, Any]:
     }
 
 
-def round_trips(tmp: Path, n: int) -> list[dict[str, Any]]:
-    """``n`` SET_READ round trips per board at 100 Hz, the boards in turn each period."""
+def round_trips(tmp: Path, n: int, priority: int) -> list[dict[str, Any]]:
+    """``n`` SET_READ round trips per board at 100 Hz, the boards in turn each period.
+
+    With ``priority`` > 0 a third board runs the firmware with ``--priority``: the simulated
+    chip at SCHED_FIFO, out of reach of the host's other load.
+    """
     elf = build("avr")
     build("sim")
     p = PlantParams()
-    with (
-        EmulatorProcess(tmp, name="python", trace=False) as py,
-        EmulatorProcess(tmp, "--firmware", str(elf), name="firmware", trace=False) as fw,
-    ):
+    boards = {
+        "python emulator": EmulatorProcess(tmp, name="python", trace=False),
+        "firmware on simavr": EmulatorProcess(
+            tmp, "--firmware", str(elf), name="firmware", trace=False
+        ),
+    }
+    if priority:
+        boards[f"firmware, SCHED_FIFO {priority}"] = EmulatorProcess(
+            tmp, "--firmware", str(elf), "--priority", str(priority), name="fifo", trace=False
+        )
+    with contextlib.ExitStack() as stack:
         drivers: dict[str, SerialBoardDriver] = {}
-        for label, emu in (("python emulator", py), ("firmware on simavr", fw)):
+        for label, emu in boards.items():
+            stack.enter_context(emu)
             d = make(
                 {
                     "port": emu.port,
@@ -103,6 +119,12 @@ def round_trips(tmp: Path, n: int) -> list[dict[str, Any]]:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=3000, help="round trips per board (at 100 Hz)")
+    ap.add_argument(
+        "--priority",
+        type=int,
+        default=30,
+        help="also time the firmware at this SCHED_FIFO priority (0: not)",
+    )
     ap.add_argument("--json", type=Path, help="write the results here")
     return ap
 
@@ -111,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="tankd-firmware-bench-") as name:
         print(f"timing {args.n} SET_READ round trips per board at 100 Hz ...", file=sys.stderr)
-        rows = round_trips(Path(name), args.n)
+        rows = round_trips(Path(name), args.n, args.priority)
     print("SET_READ round trip (driver.write) at 100 Hz, the boards in turn:")
     print(markdown_table(rows, COLUMNS))
     ratio = rows[1]["p50_us"] / rows[0]["p50_us"]
