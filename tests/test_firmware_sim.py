@@ -79,7 +79,7 @@ def wait_trace(
 def test_make_builds_the_elf_and_hex_within_the_chips_memory() -> None:
     _build("avr")
     proc = subprocess.run(
-        ["make", "-C", str(FIRMWARE_DIR), "clean", "avr"], capture_output=True, text=True
+        ["make", "-B", "-C", str(FIRMWARE_DIR), "avr"], capture_output=True, text=True
     )
     assert proc.returncode == 0, proc.stderr
     m = re.search(
@@ -218,3 +218,39 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_chips_watchdog(
     assert pump_off and abs(pump_off[-1]["t"] - trip["t"]) < 1e-3
     assert status.status & Status.WATCHDOG_TRIPPED and not status.status & Status.PUMP_ENABLED
     assert status.duty == 0
+
+
+def _pump_until_after_the_change(
+    port: str, trace: Path
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Pump at 1 V and sample until 1.5 s of board time after the plant change."""
+    with serial.serial_for_url(port, timeout=0.05) as p:
+        p.write(mb.SetRequest(mb.DUTY_MAX, 1).encode())
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            p.write(mb.ReadRequest().encode())
+            p.read(64)
+            lines = trace_lines(trace)
+            change = [e for e in lines if e["kind"] == "plant_change"]
+            if change and lines[-1]["t"] > change[0]["t"] + 1.5:
+                return lines, change
+    raise AssertionError("no plant change in the board's trace")
+
+
+@pytest.mark.slow
+def test_a_plant_change_from_the_config_reaches_the_simulated_plant(
+    tmp_path: Path, elf: Path
+) -> None:
+    # the pump at 1 V fills the top tank; from board time 1.5 s the pump moves no water
+    # ([[driver.fmu.changes]] kq = 1e-9, as for the FMU plant): the top tank must then fall
+    config = "[emulator]\ninitial_levels = [0.05, 0.05, 0.05]\n"
+    config += "[[driver.fmu.changes]]\nat_s = 1.5\nkq = 1e-9\n"
+    with EmulatorProcess(tmp_path, "--firmware", str(elf), config=config) as emu:
+        lines, change = _pump_until_after_the_change(emu.port, emu.trace_path)
+    assert change and change[0]["index"] == 0
+    samples = [e for e in lines if e["kind"] == "sample" and e["pump_v"] > 0.99]
+    t_c = change[0]["t"]
+    before = [s["h"][0] for s in samples if t_c - 1.0 < s["t"] < t_c]
+    after = [s["h"][0] for s in samples if s["t"] > t_c + 0.2]
+    assert before[-1] > before[0] + 1e-3  # filling
+    assert after[-1] < after[0] - 1e-3  # draining with the pump still at 1 V
