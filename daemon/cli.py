@@ -33,6 +33,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("daemon.example_config", "print the example configuration: every key documented"),
     "status": ("daemon.client", "ask a running daemon for its status"),
     "setpoint": ("daemon.client", "change a running daemon's set point"),
+    "controller": ("daemon.client", "swap a running daemon's controller"),
+    "stop": ("daemon.client", "stop a running daemon (the pump stopped, the log finished)"),
 }
 
 

@@ -1,32 +1,46 @@
-"""The control socket protocol's client side, and the ``tankd status`` / ``tankd setpoint``
-commands.
+"""The control socket protocol's client side, and the operator commands ``tankd status``,
+``tankd setpoint``, ``tankd controller`` and ``tankd stop``.
 
 Protocol: newline-delimited JSON over a Unix stream socket. A request is an object with
 ``cmd`` (``status``, ``setpoint``, ``controller`` or ``stop``) and its arguments
 (``spec`` for ``setpoint``, ``name`` for ``controller``); the reply is one object with
 ``ok`` (true or false) and either the result or ``error``.
+
+:func:`status`, :func:`setpoint`, :func:`controller` and :func:`stop` are the same requests
+for programs (the HIL test fixtures use them). The module imports only the standard
+library, so that the commands start fast.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from daemon.settings import default_socket_path
-
 __all__ = [
     "MAX_REQUEST_BYTES",
     "ClientError",
+    "RequestRefused",
+    "default_socket_path",
     "request",
+    "call",
+    "status",
+    "setpoint",
+    "controller",
+    "stop",
     "add_status_arguments",
     "status_main",
     "add_setpoint_arguments",
     "setpoint_main",
+    "add_controller_arguments",
+    "controller_main",
+    "add_stop_arguments",
+    "stop_main",
 ]
 
 #: the longest request line the daemon reads; longer ones get an error reply
@@ -35,6 +49,29 @@ MAX_REQUEST_BYTES = 4096
 
 class ClientError(RuntimeError):
     """The daemon could not be reached or answered garbage."""
+
+
+class RequestRefused(ClientError):
+    """The daemon answered ``ok: false``: ``code`` is the reply's (``bad_request``,
+    ``not_applied``, ``failed``, ``rate_limited``), the message its ``error``."""
+
+    def __init__(self, cmd: str, reply: dict[str, Any]) -> None:
+        super().__init__(f"{cmd}: {reply.get('error', 'unknown error')}")
+        self.code = str(reply.get("code", ""))
+        self.reply = reply
+
+
+def default_socket_path() -> Path:
+    """The control socket's default path.
+
+    ``$RUNTIME_DIRECTORY/tankd.sock`` under systemd, else ``$XDG_RUNTIME_DIR/tankd.sock``,
+    else ``/tmp/tankd-<uid>.sock``.
+    """
+    for var in ("RUNTIME_DIRECTORY", "XDG_RUNTIME_DIR"):
+        base = os.environ.get(var, "").split(":")[0]
+        if base and os.path.isdir(base):
+            return Path(base) / "tankd.sock"
+    return Path(f"/tmp/tankd-{os.getuid()}.sock")
 
 
 def request(path: Path, message: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
@@ -84,16 +121,55 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
 RATE_LIMIT_RETRIES = 20
 
 
-def _run(args: argparse.Namespace, message: dict[str, Any]) -> tuple[int, dict[str, Any] | None]:
+def call(path: Path, message: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
+    """:func:`request`, sent again after the wait the daemon names while it rate-limits
+    (up to :data:`RATE_LIMIT_RETRIES` times); the last reply, whatever its ``ok``."""
+    reply = request(path, message, timeout)
+    for _ in range(RATE_LIMIT_RETRIES):
+        if reply.get("code") != "rate_limited":
+            break
+        # many clients at once: wait for a token
+        time.sleep(float(reply.get("retry_after_s", 0.05)))
+        reply = request(path, message, timeout)
+    return reply
+
+
+def _ok(path: Path | None, message: dict[str, Any], timeout: float) -> dict[str, Any]:
+    reply = call(path or default_socket_path(), message, timeout)
+    if not reply.get("ok"):
+        raise RequestRefused(str(message["cmd"]), reply)
+    return reply
+
+
+def status(path: Path | None = None, timeout: float = 30.0) -> dict[str, Any]:
+    """The daemon's status reply (as ``tankd status --json``); :class:`ClientError` if it
+    cannot be reached, :class:`RequestRefused` if it refuses."""
+    return _ok(path, {"cmd": "status"}, timeout)
+
+
+def setpoint(spec: str, path: Path | None = None, timeout: float = 300.0) -> dict[str, Any]:
+    """Change the set point (``H3=0.20`` or ``H1,H2,H3``); returns once a cycle applies it
+    (``applied_k``, ``h_ref``, ``u_ref``). The timeout covers a new design."""
+    return _ok(path, {"cmd": "setpoint", "spec": spec}, timeout)
+
+
+def controller(name: str, path: Path | None = None, timeout: float = 300.0) -> dict[str, Any]:
+    """Swap the running controller for ``name``; returns once a cycle applies it
+    (``applied_k``). The timeout covers its designs."""
+    return _ok(path, {"cmd": "controller", "name": name}, timeout)
+
+
+def stop(path: Path | None = None, timeout: float = 30.0) -> dict[str, Any]:
+    """Ask the daemon to stop (it finishes its cycle, stops the pump and finishes its log);
+    the reply has the cycle ``k`` of the request."""
+    return _ok(path, {"cmd": "stop"}, timeout)
+
+
+def _run(
+    args: argparse.Namespace, message: dict[str, Any], timeout: float = 30.0
+) -> tuple[int, dict[str, Any] | None]:
     try:
-        reply = request(args.socket or default_socket_path(), message)
-        for _ in range(RATE_LIMIT_RETRIES):
-            if reply.get("code") != "rate_limited":
-                break
-            time.sleep(
-                float(reply.get("retry_after_s", 0.05))
-            )  # many clients at once: wait for a token
-            reply = request(args.socket or default_socket_path(), message)
+        reply = call(args.socket or default_socket_path(), message, timeout)
     except ClientError as exc:
         print(f"tankd {message['cmd']}: error: {exc}", file=sys.stderr)
         return 1, None
@@ -178,4 +254,33 @@ def setpoint_main(args: argparse.Namespace) -> int:
             f"set point {args.spec} applied at cycle {reply['applied_k']}: "
             f"h_ref = {_levels(reply['h_ref'])} m, u_ref = {reply['u_ref']:.4f} V"
         )
+    return code
+
+
+def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``tankd controller``."""
+    parser.add_argument(
+        "name", help="the controller to swap in, e.g. ADP-1 (tankd run --help lists them)"
+    )
+    _add_common(parser)
+
+
+def controller_main(args: argparse.Namespace) -> int:
+    """Swap a running daemon's controller; returns once the loop uses it."""
+    code, reply = _run(args, {"cmd": "controller", "name": args.name}, timeout=300.0)
+    if reply is not None and not args.json:
+        print(f"controller {reply['name']} applied at cycle {reply['applied_k']}")
+    return code
+
+
+def add_stop_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``tankd stop``."""
+    _add_common(parser)
+
+
+def stop_main(args: argparse.Namespace) -> int:
+    """Ask a running daemon to stop: it finishes the cycle, stops the pump and its log."""
+    code, reply = _run(args, {"cmd": "stop"})
+    if reply is not None and not args.json:
+        print(f"stop requested at cycle {reply['k']}: the daemon stops the pump and ends")
     return code

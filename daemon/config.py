@@ -34,6 +34,7 @@ __all__ = [
     "read_toml",
     "check",
     "section_to_dict",
+    "apply_listen_flag",
 ]
 
 
@@ -63,6 +64,27 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             f"{where} cannot be read ({exc.strerror or exc}); "
             "give a readable TOML file with --config"
         ) from None
+
+
+def apply_listen_flag(table: dict[str, Any], flag: str, value: str | None, example: int) -> None:
+    """A listener's ``[HOST:]PORT`` flag (``--live``, ``--metrics``): turn the listener on in
+    its ``table`` (``enabled``, ``port`` and, when given, ``host``); None leaves the table.
+    ``example`` is the port the error message suggests (the listener's default).
+
+    Raises :class:`ConfigError` for anything but ``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT``.
+    """
+    if value is None:
+        return
+    host, sep, port = value.rpartition(":")
+    if not port.isdigit() or (sep and not host):
+        raise ConfigError(
+            f"{flag} {value!r} is not allowed: give PORT or HOST:PORT, e.g. {flag} {example} or "
+            f"{flag} 127.0.0.1:{example}"
+        )
+    table["enabled"] = True
+    table["port"] = int(port)
+    if host:
+        table["host"] = host.strip("[]")
 
 
 def check(condition: bool, key: str, value: Any, allowed: str) -> None:

@@ -25,7 +25,7 @@ from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any
 
-from daemon.config import ConfigError, Section, check, setting
+from daemon.config import Section, apply_listen_flag, check, setting
 from daemon.logschema import (
     EVENT_SCHEMA,
     EVENT_SCHEMA_NAME,
@@ -111,22 +111,8 @@ class LiveSettings(Section):
 
 def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
     """``--live [HOST:]PORT``: turn the live view on in ``table`` (the ``[live]`` table) at
-    that address.
-
-    Raises :class:`ConfigError` for anything but ``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT``.
-    """
-    if value is None:
-        return
-    host, sep, port = value.rpartition(":")
-    if not port.isdigit() or (sep and not host):
-        raise ConfigError(
-            f"--live {value!r} is not allowed: give PORT or HOST:PORT, e.g. --live 8765 or "
-            f"--live 127.0.0.1:8765"
-        )
-    table["enabled"] = True
-    table["port"] = int(port)
-    if host:
-        table["host"] = host.strip("[]")
+    that address (:func:`daemon.config.apply_listen_flag`)."""
+    apply_listen_flag(table, "--live", value, LiveSettings.port)
 
 
 class SetpointRefused(Exception):

@@ -54,7 +54,7 @@ class MetricsSettings(Section):
 
     SECTION = "metrics"
 
-    enabled: bool = setting(False, doc="serve them")
+    enabled: bool = setting(False, doc="serve them; --metrics [HOST:]PORT turns it on there")
     host: str = setting(
         "127.0.0.1",
         doc="listen address: this host only; any other is logged as a warning (no authentication)",

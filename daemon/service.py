@@ -52,7 +52,7 @@ from daemon.control.base import Controller, design_hash
 from daemon.control.registry import CONTROLLERS, make_controller
 from daemon.estimation.offset_free import DesignMode, with_estimator
 from daemon.logschema import software_versions
-from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
+from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, LoopSnapshot, RunResult, start_thread
 from daemon.model import Equilibrium, SetpointError, setpoint_from_spec
 from daemon.monitor import Monitoring
 from daemon.notify import Notifier
@@ -103,6 +103,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--socket", help="control socket path")
     parser.add_argument(
         "--live", metavar="[HOST:]PORT", help="serve the live view to Foxglove there ([live])"
+    )
+    parser.add_argument(
+        "--metrics", metavar="[HOST:]PORT", help="serve Prometheus /metrics there ([metrics])"
     )
 
 
@@ -750,8 +753,34 @@ def _fmt(value: Any, spec: str) -> str:
     return "-" if value is None or value != value else format(value, spec)
 
 
-def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
-    """The end-of-run summary (text)."""
+def setpoint_line(last: LoopSnapshot | None) -> str:
+    """The summary's line on the set point at the end: the tank it names and that tank's
+    offset (true level where the plant has one), which is what an offset-free controller
+    holds; the other tanks follow the plant and may still be settling."""
+    if last is None:
+        return ""
+    levels = last.h_true if last.h_true is not None else last.h
+    if any(v is None for v in levels):
+        return f"  set point {last.setpoint or last.ref.describe()}: no level at the last step"
+    err = [float(v) - r for v, r in zip(levels, last.ref.h)]  # type: ignore[arg-type]  # no None
+    tank = last.ref.tank
+    if tank in (1, 2, 3):
+        return (
+            f"  set point H{tank}={last.ref.h[tank - 1]:.4f} m: offset of H{tank} at the end "
+            f"{err[tank - 1]:+.5f} m (the other tanks follow the plant)"
+        )
+    worst = max(range(3), key=lambda i: abs(err[i]))
+    return (
+        f"  set point H1,H2,H3={','.join(f'{v:.4f}' for v in last.ref.h)} m: largest offset "
+        f"at the end {err[worst]:+.5f} m (H{worst + 1})"
+    )
+
+
+def summary(
+    result: RunResult, recorder: Recorder, controller: str, last: LoopSnapshot | None = None
+) -> str:
+    """The end-of-run summary (text); ``last`` is the loop's last snapshot, for the set
+    point's line."""
     m = result.metrics
     speed = result.plant_s / result.wall_s if result.wall_s > 0 else float("nan")
     lat, comp = result.lateness, result.compute
@@ -766,7 +795,8 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
         f"IAE {_fmt(m.get('iae'), '.4e')}  TV(u) {_fmt(m.get('tv_u'), '.4f')} V  "
         f"input changes {m.get('input_changes', '-')}  "
         f"max level {_fmt(m.get('max_level_m'), '.4f')} m  "
-        f"final offset {_fmt(m.get('final_offset_m'), '.5f')} m",
+        f"largest final error of the three tanks {_fmt(m.get('final_offset_m'), '.5f')} m",
+        setpoint_line(last),
         f"  overruns {result.overruns} ({result.skipped_ticks} ticks skipped); "
         f"lateness p50 {_fmt(lat['lateness_us_p50'], '.0f')} µs "
         f"p99 {_fmt(lat['lateness_us_p99'], '.0f')} µs "
@@ -780,7 +810,7 @@ def summary(result: RunResult, recorder: Recorder, controller: str) -> str:
         f"p99 {_fmt(wr.get('write_us_p99'), '.0f')} µs",
         f"  log: {', '.join(str(p) for p in recorder.files) or '-'}",
     ]
-    return "\n".join(lines)
+    return "\n".join(line for line in lines if line)
 
 
 def ready_controller(controller: Controller, refs: list[Equilibrium]) -> None:
@@ -838,9 +868,7 @@ def main(args: argparse.Namespace) -> int:
     service = Service(settings, controller, driver, recorder)
     code, result = asyncio.run(service.run())
     if result is not None:
-        print(
-            summary(
-                result, recorder, service.loop.controller.name if service.loop else controller.name
-            )
-        )
+        loop = service.loop
+        name = loop.controller.name if loop else controller.name
+        print(summary(result, recorder, name, loop.snapshot if loop else None))
     return code

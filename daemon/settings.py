@@ -11,7 +11,8 @@ Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
 - ``[recorder]``: :class:`daemon.recorder.RecorderSettings`;
 - ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line);
 - ``[live]``: :class:`daemon.live.LiveSettings` (Foxglove live view; ``--live [HOST:]PORT``);
-- ``[metrics]``: :class:`daemon.prom.MetricsSettings` (Prometheus ``/metrics``);
+- ``[metrics]``: :class:`daemon.prom.MetricsSettings` (Prometheus ``/metrics``;
+  ``--metrics [HOST:]PORT``);
 - ``[cluster]``: :class:`daemon.cluster.ClusterSettings`, the Dask cluster of ``tankd campaign``
   and ``tankd certify`` (a run does not use it).
 
@@ -23,16 +24,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from daemon.client import default_socket_path
 from daemon.cluster import ClusterSettings
 from daemon.config import (
     ConfigError,
     Section,
+    apply_listen_flag,
     check,
     declaration,
     load_section,
@@ -75,19 +77,6 @@ _TABLES = (
     "metrics",
     "cluster",
 )
-
-
-def default_socket_path() -> Path:
-    """The control socket's default path.
-
-    ``$RUNTIME_DIRECTORY/tankd.sock`` under systemd, else ``$XDG_RUNTIME_DIR/tankd.sock``,
-    else ``/tmp/tankd-<uid>.sock``.
-    """
-    for var in ("RUNTIME_DIRECTORY", "XDG_RUNTIME_DIR"):
-        base = os.environ.get(var, "").split(":")[0]
-        if base and os.path.isdir(base):
-            return Path(base) / "tankd.sock"
-    return Path(f"/tmp/tankd-{os.getuid()}.sock")
 
 
 @dataclass(frozen=True)
@@ -368,6 +357,12 @@ def _recorder(data: Mapping[str, Any], args: argparse.Namespace, fast: bool) -> 
     return recorder
 
 
+def _metrics(data: Mapping[str, Any], args: argparse.Namespace) -> MetricsSettings:
+    metrics_t = _table(data, "metrics")
+    apply_listen_flag(metrics_t, "--metrics", getattr(args, "metrics", None), MetricsSettings.port)
+    return load_section(MetricsSettings, metrics_t, "metrics")
+
+
 def _live(data: Mapping[str, Any], args: argparse.Namespace) -> LiveSettings:
     live_t = _table(data, "live")
     apply_live_flag(live_t, getattr(args, "live", None))
@@ -413,7 +408,7 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
     drv_t = _driver(data, args, service)
     recorder = _recorder(data, args, loop.fast)
     live = _live(data, args)
-    metrics = load_section(MetricsSettings, _table(data, "metrics"), "metrics")
+    metrics = _metrics(data, args)
     scenario = SCENARIOS[service.scenario]
     _scenario_driver(drv_t, service, scenario, plant)
     setpoints = _setpoints(service, scenario, plant, loop)
