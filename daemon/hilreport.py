@@ -131,6 +131,7 @@ class Report:
 
     def assert_within(self, name: str, bound: float) -> None:
         """Assert ``|figure| <= bound``; the failure names the figure, the bound and the log."""
+        __tracebackhide__ = True  # pytest shows the test's line, not this one
         value = self.figure(name)
         if not _finite(value) or abs(float(value)) > bound:
             raise AssertionError(
@@ -140,6 +141,7 @@ class Report:
 
     def assert_between(self, name: str, lo: float, hi: float) -> None:
         """Assert ``lo <= figure <= hi``; the failure names the figure, the range and the log."""
+        __tracebackhide__ = True
         value = self.figure(name)
         if not _finite(value) or not lo <= float(value) <= hi:
             raise AssertionError(

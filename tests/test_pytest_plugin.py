@@ -211,7 +211,8 @@ def test_the_example_lab_suite_runs_outside_the_repository(tmp_path: Path) -> No
     assert float(ise[1]) == pytest.approx(_independent(Path(ise[2]))["ise"], rel=1e-5)
     offset = re.search(
         r"tankd: named_offset_m = (\S+), not within 1e-09 \(\|named_offset_m\| <= 1e-09\)\n"
-        r"\s*run: scenario S3, controller ADP-2, plant fmu \(fast\); log (\S+\.mcap)",
+        r".*run: scenario S3, controller ADP-2, plant fmu \(fast\); log (\S+\.mcap)",
         out,
     )
     assert offset and Path(offset[2]).is_file(), out
+    assert "def assert_within" not in out  # the helper's own frame is hidden
