@@ -216,3 +216,35 @@ def test_the_example_lab_suite_runs_outside_the_repository(tmp_path: Path) -> No
     )
     assert offset and Path(offset[2]).is_file(), out
     assert "def assert_within" not in out  # the helper's own frame is hidden
+
+
+@pytest.mark.slow
+def test_the_same_tests_run_on_the_board_in_real_time(
+    pytester: pytest.Pytester, tmp_path: Path
+) -> None:
+    """``--tankd-plant serial --tankd-port PORT``: the fixtures on the board (here its
+    emulator, a real ``tankd emulate`` on a real pty), in real time, without true levels."""
+    from hil import Emulator
+
+    pytester.makepyfile(
+        """
+        import numpy as np
+
+        def test_run(tankd_run):
+            report = tankd_run(scenario="S3", duration=2, controller="fixed")
+            assert report.true_levels is None and report.config["loop"]["fast"] is False
+            assert report.config["service"]["plant"] == "serial"
+            assert len(report.t) == 200 and np.isfinite(report.levels).all()
+
+        def test_daemon(tankd_daemon):
+            daemon = tankd_daemon(scenario="S3", controller="fixed")
+            assert daemon.status()["h_true"] is None
+            assert daemon.stop().true_levels is None
+        """
+    )
+    with Emulator(tmp_path) as emu:
+        result = pytester.runpytest_subprocess(
+            "--tankd-plant", "serial", "--tankd-port", emu.port, "-v"
+        )
+    result.stdout.fnmatch_lines([f"tankd: plant serial on {emu.port} (real time)*"])
+    result.assert_outcomes(passed=2)
