@@ -18,6 +18,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(tankd(*args), capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_controller_and_stop_commands_drive_a_real_daemon(tmp_path: Path) -> None:
     with Daemon(tmp_path, "--duration", "0", "--scenario", "S3") as d:
         swap = _cli("controller", "ADP-1", "--socket", str(d.sock))
@@ -72,6 +73,7 @@ def test_the_light_commands_import_neither_numba_scipy_nor_mcap(
     assert not imported & {"numba", "scipy", "mcap", "casadi", "fmpy", "dask"}, imported
 
 
+@pytest.mark.slow
 def test_run_metrics_flag_serves_prometheus_at_that_port(tmp_path: Path) -> None:
     port = free_port()
     with Daemon(tmp_path, "--duration", "0", "--metrics", f"127.0.0.1:{port}") as d:
@@ -93,6 +95,7 @@ def test_a_bad_metrics_flag_exits_2(tmp_path: Path, value: str) -> None:
     assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").glob("*.mcap"))
 
 
+@pytest.mark.slow
 def test_the_summary_names_the_setpoints_tank_and_its_offset(tmp_path: Path) -> None:
     """S1 (H1=0.10, then 0.15) for 150 s: H3 is still far from its level at the end (the
     largest error), H1, the tank the set point names, is held; the line's figure is the

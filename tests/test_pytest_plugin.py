@@ -126,6 +126,35 @@ def test_the_run_configuration_is_the_base_file_the_tests_config_and_its_plant(
     }
 
 
+def test_a_failed_comparison_of_two_runs_figures_names_both_logs(
+    pytester: pytest.Pytester,
+) -> None:
+    pytester.makepyfile(
+        """
+        from daemon.hilreport import Count, Figure
+
+        def test_compare():
+            a = Figure(2.5e-4, "ise", "scenario S3, controller ADP-1; log a.mcap")
+            b = Figure(1.0e-4, "ise", "scenario S3, controller ADP-2; log b.mcap")
+            assert a < b
+
+        def test_count():
+            assert Count(3, "overruns", "scenario S1; log c.mcap") == 0
+        """
+    )
+    result = pytester.runpytest()
+    result.assert_outcomes(failed=2)
+    result.stdout.fnmatch_lines(
+        [
+            "E       assert tankd: ise = 0.00025, not < ise = 0.0001",
+            "E           run: scenario S3, controller ADP-1; log a.mcap",
+            "E           run: scenario S3, controller ADP-2; log b.mcap",
+            "E       assert tankd: overruns = 3, not == 0",
+            "E           run: scenario S1; log c.mcap",
+        ]
+    )
+
+
 # ------------------------------------------------------------------ the fixtures, real daemons
 
 
