@@ -153,6 +153,11 @@ def tankd_run(tankd_target: Target, tmp_path: Path) -> Callable[..., Report]:
     counter = itertools.count(1)
 
     def run(check: bool = True, **kw: Any) -> Report:
+        if kw.get("duration") == 0:
+            raise ValueError(
+                "tankd_run runs to the end of the run: give duration > 0 (or none, the "
+                "scenario's); for a run until stopped use tankd_daemon"
+            )
         spec = _spec(tankd_target, kw)
         return hiltest.run(tmp_path / f"tankd-run-{next(counter)}", tankd_target, spec, check)
 

@@ -88,14 +88,18 @@ def test_the_header_names_the_plant_and_a_setting_of_the_real_plant_is_skipped_o
 
         def test_typo(tankd_run):
             tankd_run(senario="S3")
+
+        def test_forever(tankd_run):
+            tankd_run(duration=0)
         """
     )
     result = pytester.runpytest("--tankd-plant", "serial", "--tankd-port", "/dev/null", "-rs")
-    result.assert_outcomes(skipped=1, failed=1)
+    result.assert_outcomes(skipped=1, failed=2)
     result.stdout.fnmatch_lines(
         [
             "tankd: plant serial on /dev/null (real time); base configuration none",
             "*TypeError: unknown keyword(s) senario; allowed: scenario, duration*",
+            "*ValueError: tankd_run runs to the end of the run: give duration > 0*",
             "*plant= sets the simulated plant's parameters; the serial plant is real*",
         ]
     )
