@@ -11,7 +11,8 @@ Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
 - ``[recorder]``: :class:`daemon.recorder.RecorderSettings`;
 - ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line);
 - ``[live]``: :class:`daemon.live.LiveSettings` (Foxglove live view; ``--live [HOST:]PORT``);
-- ``[metrics]``: :class:`daemon.prom.MetricsSettings` (Prometheus ``/metrics``);
+- ``[metrics]``: :class:`daemon.prom.MetricsSettings` (Prometheus ``/metrics``;
+  ``--metrics [HOST:]PORT``);
 - ``[cluster]``: :class:`daemon.cluster.ClusterSettings`, the Dask cluster of ``tankd campaign``
   and ``tankd certify`` (a run does not use it).
 
@@ -33,6 +34,7 @@ from daemon.cluster import ClusterSettings
 from daemon.config import (
     ConfigError,
     Section,
+    apply_listen_flag,
     check,
     declaration,
     load_section,
@@ -354,6 +356,12 @@ def _recorder(data: Mapping[str, Any], args: argparse.Namespace, fast: bool) -> 
     return recorder
 
 
+def _metrics(data: Mapping[str, Any], args: argparse.Namespace) -> MetricsSettings:
+    metrics_t = _table(data, "metrics")
+    apply_listen_flag(metrics_t, "--metrics", getattr(args, "metrics", None), MetricsSettings.port)
+    return load_section(MetricsSettings, metrics_t, "metrics")
+
+
 def _live(data: Mapping[str, Any], args: argparse.Namespace) -> LiveSettings:
     live_t = _table(data, "live")
     apply_live_flag(live_t, getattr(args, "live", None))
@@ -399,7 +407,7 @@ def load_settings(args: argparse.Namespace, data: Mapping[str, Any] | None = Non
     drv_t = _driver(data, args, service)
     recorder = _recorder(data, args, loop.fast)
     live = _live(data, args)
-    metrics = load_section(MetricsSettings, _table(data, "metrics"), "metrics")
+    metrics = _metrics(data, args)
     scenario = SCENARIOS[service.scenario]
     _scenario_driver(drv_t, service, scenario, plant)
     setpoints = _setpoints(service, scenario, plant, loop)
