@@ -27,7 +27,6 @@ __all__ = [
     "default_socket_path",
     "ClientError",
     "RequestRefused",
-    "default_socket_path",
     "request",
     "call",
     "status",
@@ -73,19 +72,6 @@ class RequestRefused(ClientError):
         super().__init__(f"{cmd}: {reply.get('error', 'unknown error')}")
         self.code = str(reply.get("code", ""))
         self.reply = reply
-
-
-def default_socket_path() -> Path:
-    """The control socket's default path.
-
-    ``$RUNTIME_DIRECTORY/tankd.sock`` under systemd, else ``$XDG_RUNTIME_DIR/tankd.sock``,
-    else ``/tmp/tankd-<uid>.sock``.
-    """
-    for var in ("RUNTIME_DIRECTORY", "XDG_RUNTIME_DIR"):
-        base = os.environ.get(var, "").split(":")[0]
-        if base and os.path.isdir(base):
-            return Path(base) / "tankd.sock"
-    return Path(f"/tmp/tankd-{os.getuid()}.sock")
 
 
 def request(path: Path, message: dict[str, Any], timeout: float = 30.0) -> dict[str, Any]:
