@@ -13,6 +13,7 @@ implementation), the watchdog's trip against the page's rule.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -28,8 +29,8 @@ import pytest
 import serial
 
 from daemon.logread import read_log
-from daemon.metrics import event_metrics
 from daemon.model import PlantParams, step
+from daemon.replay import step_arrays
 from drivers import mtboard as mb
 from drivers.avrsim import FIRMWARE_DIR, MissingTool, build
 from drivers.base import Status
@@ -149,12 +150,25 @@ def test_the_daemon_drives_the_firmware_on_the_simulated_chip(tmp_path: Path, el
     assert np.max(np.abs(h_meas - h_true)) < 1e-3
     assert all(s["status"] & 0b1110 == 0 for s in samples)  # no trip, overflow or sensor fault
     _check_plant_against_the_python_model(samples, runs)
-    # every cycle's fault is a logged event; the loop recovered from each (exit 0). How many
-    # replies come late is the machine's load (bench/firmware_rtt.py measures it); a board that
-    # answered wrongly would fault on every cycle
-    logs = sorted((tmp_path / "logs").glob("*.mcap"))
-    faults = sum(event_metrics(read_log(logs[0]).events)["faults"].values())
-    assert faults <= len(runs) // 4, err[-3000:]
+    _check_the_link(tmp_path, lines, samples)
+
+
+def _check_the_link(tmp: Path, lines: list[dict[str, Any]], samples: list[dict[str, Any]]) -> None:
+    """What does not depend on the machine's load: the chip answered every request it heard,
+    its DATA sequence never skipped, and every level the daemon logged is one the chip sent.
+
+    How many replies came too late for the daemon's timeout is the load's (the loop recovered
+    from each: exit 0); bench/firmware_rtt.py and the benchmarks page measure that.
+    """
+    asked = [e for e in lines if e["kind"] == "request" and e["name"] in ("READ", "SET_READ")]
+    assert len(samples) == len(asked)
+    assert all(b["seq"] - a["seq"] == 1 for a, b in itertools.pairwise(samples))
+    sent = {tuple(np.round(mb.Calibration().to_metres(s["counts"]), 12)) for s in samples}
+    logs = sorted((tmp / "logs").glob("*.mcap"))
+    h = step_arrays(read_log(logs[0]))["h"]
+    valid = h[np.all(np.isfinite(h), axis=1)]
+    assert len(valid) > 300
+    assert all(tuple(np.round(row, 12)) in sent for row in valid)
 
 
 def _check_plant_against_the_python_model(
