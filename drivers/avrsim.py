@@ -192,6 +192,20 @@ def plant_setup(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams
             f"emulator.fmu = {settings.fmu!r}: with --firmware the rig is the project's C plant "
             "model; remove emulator.fmu"
         )
+    if settings.faults:
+        raise ConfigError(
+            f"emulator.faults = {settings.faults!r}: fault injection is the Python board's; "
+            "with --firmware remove it"
+        )
+    ref = EmulatorSettings()
+    for key in ("gains", "biases", "protocol_major", "protocol_minor"):
+        if getattr(settings, key) != getattr(ref, key):
+            log.warning(
+                "emulator.%s is the Python board's: the firmware reports its own (%s); see "
+                "docs/firmware.md, Calibration",
+                key,
+                "calibration" if key in ("gains", "biases") else "protocol 1.1",
+            )
     table = {**plant_table, "h0": list(settings.initial_levels), "substeps": settings.substeps}
     drv = make_fmu(table, params)
     return settings, drv.params, drv.schedule
