@@ -39,7 +39,7 @@ import numpy as np
 from daemon.campaign_report import METRICS, format_table, summarise, write_csv, write_plot
 from daemon.cluster import ClusterSettings, Progress, open_client, resolve
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
-from daemon.control.registry import CONTROLLERS
+from daemon.control.registry import controllers
 from daemon.estimation.estimator import EstimatorKind
 from daemon.model import PlantParams
 from daemon.scenarios import SCENARIOS
@@ -179,7 +179,7 @@ class CampaignSettings:
         )
         check(self.window_s > 0, "campaign.window_s", self.window_s, "a time in seconds > 0")
         _check_names("campaign.scenarios", self.scenarios, SCENARIOS, str.upper)
-        _check_names("campaign.controllers", self.controllers, CONTROLLERS, str)
+        _check_names("campaign.controllers", self.controllers, controllers, str)
         check(
             isinstance(self.perturb, Mapping),
             "campaign.perturb",

@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("daemon.example_config", "print the example configuration: every key documented"),
     "status": ("daemon.client", "ask a running daemon for its status"),
     "setpoint": ("daemon.client", "change a running daemon's set point"),
+    "plugins": ("daemon.plugins", "list the controllers and drivers: built-in and installed"),
 }
 
 

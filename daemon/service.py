@@ -49,7 +49,7 @@ from daemon import rt
 from daemon.client import MAX_REQUEST_BYTES
 from daemon.config import ConfigError
 from daemon.control.base import Controller, design_hash
-from daemon.control.registry import CONTROLLERS, make_controller
+from daemon.control.registry import controllers, make_controller
 from daemon.estimation.offset_free import DesignMode, with_estimator
 from daemon.logschema import software_versions
 from daemon.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
@@ -60,7 +60,7 @@ from daemon.recorder import Recorder
 from daemon.scenarios import SCENARIOS
 from daemon.settings import Settings, load_settings
 from drivers.base import Driver, PlantFault
-from drivers.registry import DRIVERS, make_driver
+from drivers.registry import drivers, make_driver
 
 __all__ = ["add_arguments", "main", "NotApplied", "Service", "TokenBucket"]
 
@@ -81,9 +81,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", type=Path, help="TOML configuration file (see deploy/tankd.toml)"
     )
-    parser.add_argument("--plant", choices=sorted(DRIVERS), help="plant driver (default fmu)")
+    parser.add_argument(
+        "--plant", choices=drivers.names(), help=f"plant driver: {drivers.choices()} (default fmu)"
+    )
     parser.add_argument("--port", help="serial device of the board (--plant serial)")
-    parser.add_argument("--controller", help=f"controller: {', '.join(CONTROLLERS)}")
+    parser.add_argument("--controller", help=f"controller: {controllers.choices()}")
     parser.add_argument("--estimator", help="offset-free estimator: ekf (default), lowpass or none")
     parser.add_argument(
         "--scenario", choices=sorted(SCENARIOS), type=str.upper, help="scenario (default S1)"
@@ -355,9 +357,9 @@ class Service:
                 return await self._setpoint(spec)
             if cmd == "controller":
                 name = req.get("name")
-                if name not in CONTROLLERS:
+                if not controllers.knows(name):
                     return bad(
-                        f"controller needs 'name', one of {', '.join(CONTROLLERS)}; got {name!r}"
+                        f"controller needs 'name', one of {controllers.choices()}; got {name!r}"
                     )
                 return await self._controller(name)
             if cmd == "stop":

@@ -40,7 +40,7 @@ from daemon.config import (
     section_to_dict,
     setting,
 )
-from daemon.control.registry import CONTROLLERS
+from daemon.control.registry import controllers
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.live import LiveSettings, apply_live_flag
 from daemon.loop import LoopSettings
@@ -48,7 +48,7 @@ from daemon.model import Equilibrium, PlantParams, SetpointError, setpoint_from_
 from daemon.prom import MetricsSettings
 from daemon.recorder import RecorderSettings
 from daemon.scenarios import SCENARIOS, Scenario
-from drivers.registry import DRIVERS, check_table
+from drivers.registry import check_table, drivers
 
 __all__ = [
     "ServiceSettings",
@@ -100,7 +100,8 @@ class ServiceSettings(Section):
     plant: str = setting(
         "fmu",
         flag="--plant",
-        doc='plant driver: "fmu" (simulated, FMI 2.0) or "serial" (MT-BOARD)',
+        doc='plant driver: "fmu" (simulated, FMI 2.0), "serial" (MT-BOARD) or an installed '
+        "plug-in's name (tankd plugins)",
     )
     scenario: str = setting(
         "S1",
@@ -167,12 +168,7 @@ class ServiceSettings(Section):
 
     def validate(self) -> None:
         """Names that must exist, the scenario's case, the socket mode, the rates' order."""
-        check(
-            self.plant in DRIVERS,
-            "service.plant",
-            self.plant,
-            f"one of {', '.join(map(repr, DRIVERS))}",
-        )
+        check(drivers.knows(self.plant), "service.plant", self.plant, f"one of {drivers.choices()}")
         check(
             self.scenario.upper() in SCENARIOS,
             "service.scenario",
@@ -320,13 +316,8 @@ def _controller(data: Mapping[str, Any], args: argparse.Namespace) -> tuple[str,
     ctl_t = _table(data, "controller")
     name = getattr(args, "controller", None) or ctl_t.pop("name", DEFAULT_CONTROLLER)
     ctl_t.pop("name", None)
-    check(
-        isinstance(name, str) and name in CONTROLLERS,
-        "controller.name",
-        name,
-        f"one of {', '.join(map(repr, CONTROLLERS))}",
-    )
-    subtables = {module.rsplit(".", 1)[-1] for module in CONTROLLERS.values()}
+    check(controllers.knows(name), "controller.name", name, f"one of {controllers.choices()}")
+    subtables = controllers.table_keys() | {name}
     for key, value in ctl_t.items():
         if key not in subtables or not isinstance(value, Mapping):
             raise ConfigError(
@@ -341,11 +332,11 @@ def _driver(
 ) -> dict[str, Any]:
     """The table of the driver in use (checked when it is built); the others are checked here."""
     drv_all = _table(data, "driver")
-    unknown = sorted(set(drv_all) - set(DRIVERS))
+    unknown = sorted(set(drv_all) - set(drivers.names()))
     if unknown:
         raise ConfigError(
             f"unknown table(s) {', '.join(f'[driver.{u}]' for u in unknown)}; allowed: "
-            f"{', '.join(f'[driver.{d}]' for d in DRIVERS)}"
+            f"{', '.join(f'[driver.{d}]' for d in drivers.names())}"
         )
     for other in sorted(set(drv_all) - {service.plant}):
         check_table(other, _table(drv_all, other))

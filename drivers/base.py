@@ -16,6 +16,11 @@ Cycle semantics (shared by every driver, so that runs are comparable bit for bit
   advances by one period there, and a board that combines set and read in one round
   trip may do that round trip there and hand its reply to the next ``read()``.
 - Faults raise a :class:`PlantFault` subclass; the loop decides what to do.
+
+A public import path, kept stable for plug-ins (docs/plugins.md): :class:`Driver`,
+:class:`Reading`, :class:`Status`, the :class:`PlantFault` family and :class:`DriverEvent`,
+with the types a factory ``make(table, params)`` uses (:class:`~daemon.model.PlantParams`,
+and :class:`~daemon.config.ConfigError` for a bad value of its table).
 """
 
 from __future__ import annotations
@@ -29,7 +34,12 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon.config import ConfigError
+from daemon.model import PlantParams
+
 __all__ = [
+    "ConfigError",
+    "PlantParams",
     "Status",
     "Reading",
     "PlantFault",

@@ -1,4 +1,6 @@
-"""Driver names -> constructors, imported lazily (the FMU driver needs fmpy, the board pyserial)."""
+"""Driver names -> constructors: tankd's own, imported lazily (the FMU driver needs fmpy, the board
+pyserial), and the installed plug-ins (entry point group ``tankd.drivers``), through the one
+lookup of :mod:`daemon.plugins`."""
 
 from __future__ import annotations
 
@@ -6,13 +8,14 @@ import importlib
 from collections.abc import Mapping
 from typing import Any
 
-from daemon.config import ConfigError, load_section
+from daemon.config import load_section
 from daemon.model import PlantParams
+from daemon.plugins import Registry
 from drivers.base import Driver
 
-__all__ = ["DRIVERS", "make_driver", "check_table"]
+__all__ = ["DRIVERS", "drivers", "make_driver", "check_table"]
 
-#: driver name -> module providing ``make(table, params) -> Driver``
+#: tankd's own drivers: name -> module providing ``make(table, params) -> Driver``
 DRIVERS: dict[str, str] = {
     "fmu": "drivers.fmu",
     "serial": "drivers.serial_board",
@@ -23,14 +26,22 @@ SETTINGS: dict[str, str] = {
     "serial": "SerialSettings",
 }
 
+#: every driver that can be named: the built-ins and the entry points in ``tankd.drivers``
+drivers: Registry[Driver] = Registry(
+    "driver",
+    "tankd.drivers",
+    DRIVERS,
+    Driver,
+    "make(table, params) -> Driver",
+    "service.plant",
+    passes_name=False,
+    specs=False,
+)
+
 
 def make_driver(name: str, table: Mapping[str, Any], params: PlantParams) -> Driver:
-    """Build driver ``name`` from its configuration table (``[driver.fmu]`` or
-    ``[driver.serial]``).
-    """
-    if name not in DRIVERS:
-        raise ConfigError(f"plant = {name!r} is not allowed: choose one of {', '.join(DRIVERS)}")
-    return importlib.import_module(DRIVERS[name]).make(table, params)
+    """Build driver ``name`` from its configuration table (``[driver.<name>]``)."""
+    return drivers.build(name, table, params)
 
 
 def check_table(name: str, table: Mapping[str, Any]) -> None:
@@ -38,7 +49,10 @@ def check_table(name: str, table: Mapping[str, Any]) -> None:
     use).
 
     Unknown keys, wrong types and bad values raise :class:`ConfigError` as for the driver in use,
-    so that a mistake in the other table is found now and not when the plant is switched.
+    so that a mistake in the other table is found now and not when the plant is switched. A
+    plug-in's table is checked by the plug-in when it is built, not here.
     """
+    if name not in SETTINGS:
+        return
     settings_cls = getattr(importlib.import_module(DRIVERS[name]), SETTINGS[name])
     load_section(settings_cls, table, f"driver.{name}")

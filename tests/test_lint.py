@@ -20,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 #: what ruff checks; mypy checks the ``files`` of ``[tool.mypy]``
-TREES = ("daemon", "drivers", "plant_fmu", "bench", "tests")
+TREES = ("daemon", "drivers", "plant_fmu", "bench", "tests", "examples")
 
 # a suppression, its codes, then what follows on the line: that must hold a reason
 _NOQA = re.compile(r"#\s*noqa(?::\s*[A-Z]+[0-9]+(?:\s*,\s*[A-Z]+[0-9]+)*)?(?P<rest>.*)$")

@@ -1,4 +1,10 @@
-"""The controller interface shared by every control law (ADP-1/2/3, NMPC, fixed voltage)."""
+"""The controller interface shared by every control law (ADP-1/2/3, NMPC, fixed voltage).
+
+A public import path, kept stable for plug-ins (docs/plugins.md): :class:`Controller`,
+:class:`Command` and :class:`Estimate`, with the types their signatures use
+(:class:`~daemon.model.Equilibrium`, :class:`~daemon.model.PlantParams`) and the error a
+factory raises for a bad value of its table (:class:`~daemon.config.ConfigError`).
+"""
 
 from __future__ import annotations
 
@@ -11,9 +17,20 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon.config import ConfigError
 from daemon.model import Equilibrium, PlantParams
 
-__all__ = ["Command", "Controller", "Estimate", "EventSink", "FixedVoltage", "design_hash"]
+__all__ = [
+    "Command",
+    "Controller",
+    "Estimate",
+    "EventSink",
+    "FixedVoltage",
+    "design_hash",
+    "ConfigError",
+    "Equilibrium",
+    "PlantParams",
+]
 
 
 class Command(NamedTuple):
