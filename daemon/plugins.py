@@ -204,7 +204,7 @@ class Registry(Generic[T]):
             plugin = Plugin(name, target, "built-in", "tankd", _tankd_version())
             return plugin, md.EntryPoint(name, target, self.group)
         found = self._discover().get(name)
-        if found is not None:
+        if found is not None and found[0].problem is None:
             return found
         if self.specs and SPEC.match(name):
             return Plugin(name, name, "module:attr"), md.EntryPoint(name, name, self.group)

@@ -58,7 +58,6 @@ class ModbusDriver(Driver):
             "host": self.host,
             "port": self.port,
             "device_id": self.device_id,
-            "lockstep": self.lockstep,
         }
 
     def open(self) -> None:

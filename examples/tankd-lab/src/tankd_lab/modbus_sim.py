@@ -103,7 +103,8 @@ async def serve(host: str, port: int, scenario: str, period: float) -> None:
         SimDevice(1, simdata=[block], action=unit.action), address=(host, port)
     )
     await server.serve_forever(background=True)
-    bound = server.transport.sockets[0].getsockname()  # type: ignore[union-attr]
+    # the listener is up after serve_forever(background=True): its socket has the bound port
+    bound = server.transport.sockets[0].getsockname()  # type: ignore[union-attr]  # set by listen
     print(f"listening on {bound[0]}:{bound[1]}", flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
