@@ -145,6 +145,26 @@ def test_names_that_clash_are_listed_with_the_problem_and_not_used(
     assert f"already given by {first}" in rows[("shared", second)]["error"]
 
 
+def test_the_public_import_paths_hold_the_objects_the_daemon_uses() -> None:
+    import daemon.config
+    import daemon.control.base as cb
+    import daemon.model
+    import drivers.base as db
+    from daemon.estimation.offset_free import OffsetFreeController
+
+    assert {"Controller", "Command", "Estimate", "Equilibrium", "PlantParams"} <= set(cb.__all__)
+    assert {"Driver", "Reading", "Status", "PlantFault", "PlantTimeout", "SensorFault"} <= set(
+        db.__all__
+    )
+    assert {"LinkLost", "ProtocolError", "DriverEvent", "ConfigError"} <= set(db.__all__)
+    assert cb.Equilibrium is daemon.model.Equilibrium and db.PlantParams is daemon.model.PlantParams
+    assert cb.ConfigError is db.ConfigError is daemon.config.ConfigError
+    assert issubclass(PluginError, cb.ConfigError)
+    assert controllers.base is cb.Controller and drivers.base is db.Driver
+    assert issubclass(OffsetFreeController, cb.Controller)
+    assert all(issubclass(f, db.PlantFault) for f in (db.PlantTimeout, db.LinkLost))
+
+
 # ------------------------------------------------------------- the lab's installed packages
 
 
