@@ -298,25 +298,34 @@ def test_the_lab_pi_by_module_attr_removes_a_model_mismatch_by_its_own_integral(
     assert verify["ok"] and verify["steps_compared"] == 25000, verify
 
 
-@pytest.mark.slow
-def test_the_modbus_driver_runs_s1_like_the_fmu_driver(lab: LabEnv, tmp_path: Path) -> None:
+def _modbus_sim(lab: LabEnv, *args: str) -> tuple[subprocess.Popen[str], str]:
+    """The lab's Modbus server of the FMU plant, once it listens; the configuration to use it."""
     server = subprocess.Popen(
-        [str(lab.python), "-m", "tankd_lab.modbus_sim", "--port", "0", "--scenario", "S1"],
+        [str(lab.python), "-m", "tankd_lab.modbus_sim", "--port", "0", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+    assert server.stdout is not None and server.stderr is not None
+    line = server.stdout.readline()
+    assert line.startswith("listening on 127.0.0.1:"), line or server.stderr.read()
+    port = int(line.rsplit(":", 1)[1])
+    return (
+        server,
+        f"""
+        [service]
+        plant = "lab-modbus"
+        [driver.lab-modbus]
+        port = {port}
+    """,
+    )
+
+
+@pytest.mark.slow
+def test_the_modbus_driver_runs_s1_like_the_fmu_driver(lab: LabEnv, tmp_path: Path) -> None:
+    server, config = _modbus_sim(lab, "--scenario", "S1")
+    port = int(config.rsplit("=", 1)[1])
     try:
-        assert server.stdout is not None
-        line = server.stdout.readline()
-        assert line.startswith("listening on 127.0.0.1:"), line or server.stderr.read()
-        port = int(line.rsplit(":", 1)[1])
-        config = f"""
-            [service]
-            plant = "lab-modbus"
-            [driver.lab-modbus]
-            port = {port}
-        """
         log_path = _run(lab, tmp_path / "modbus", "--scenario", "S1", config=config)
     finally:
         server.terminate()
@@ -389,3 +398,35 @@ def test_the_control_socket_swaps_the_plugin_in_and_the_log_replays(
     assert set(names[:k]) == {"fixed"} and set(names[k:]) == {"lab-pi"}
     verify = _verify(lab, log_path)
     assert verify["ok"] and verify["steps_compared"] > 300, verify
+
+
+@pytest.mark.slow
+def test_a_modbus_unit_gone_mid_run_stops_the_pump_and_exits_3(lab: LabEnv, tmp_path: Path) -> None:
+    server, config = _modbus_sim(lab, "--scenario", "S1", "--stop-after", "1000")
+    try:
+        (tmp_path / "run.toml").write_text(textwrap.dedent(config))
+        proc = subprocess.run(
+            lab.tankd(
+                "run",
+                "--fast",
+                "--config",
+                str(tmp_path / "run.toml"),
+                "--log-dir",
+                str(tmp_path / "logs"),
+                "--socket",
+                str(tmp_path / "s.sock"),
+            ),
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+    finally:
+        out, _ = server.communicate(timeout=60)
+    assert "served 1000 commands" in out
+    assert proc.returncode == 3, proc.stderr
+    assert "Traceback" not in proc.stderr
+    (log_path,) = sorted((tmp_path / "logs").glob("*.mcap"))
+    log = read_log(log_path)
+    faults = [e for e in log.events if e["kind"] in ("fault", "interlock")]
+    assert faults and any("link" in json.dumps(e).lower() for e in faults), log.events
+    assert log.steps[-1]["u"] is None  # the pump in its safe state at the end

@@ -94,6 +94,8 @@ class ModbusDriver(Driver):
             raise PlantTimeout(f"{where}: no answer within {self.timeout_s} s ({exc})") from exc
         except ModbusException as exc:
             raise ProtocolError(f"{where}: {exc}") from exc
+        except OSError as exc:  # pymodbus lets the socket's own errors through (a reset)
+            raise LinkLost(f"{where}: the connection is gone ({exc})") from exc
         if rr.isError():
             raise ProtocolError(f"{where} refused the {kind}: {rr}")
         return list(rr.registers) if kind == "read" else []
@@ -126,7 +128,7 @@ class ModbusDriver(Driver):
             client.write_registers(
                 rg.COMMAND, rg.encode_command(0.0, False, self._seq + 1), device_id=self.device_id
             )
-        except ModbusException:
+        except (ModbusException, OSError):
             pass  # the unit is gone: its own watchdog stops the pump
         finally:
             client.close()

@@ -11,7 +11,8 @@ meets.
     tankd-lab-modbus-sim --port 5020 --scenario S1
 
 It prints ``listening on HOST:PORT`` once it accepts connections (``--port 0``: a free port,
-the one printed) and serves until it is terminated.
+the one printed) and serves until it is terminated, or, with ``--stop-after N``, until it has
+served N commands: then it goes away mid-run as an unplugged unit does.
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ __all__ = ["PlantUnit", "main"]
 class PlantUnit:
     """The plant behind the registers: steps it on each command, publishes each sample."""
 
-    def __init__(self, plant: Driver) -> None:
+    def __init__(self, plant: Driver, stop: asyncio.Event, stop_after: int = 0) -> None:
         self.plant = plant
         self.samples = 0
         self.commands = 0
+        self.stop, self.stop_after = stop, stop_after
 
     def publish(self, registers: list[int]) -> None:
         """The plant's current measurement into the sample registers."""
@@ -73,6 +75,8 @@ class PlantUnit:
             self.plant.stop()
         self.commands += 1
         self.publish(registers)
+        if self.commands == self.stop_after:
+            self.stop.set()
         return None
 
 
@@ -90,11 +94,12 @@ def _plant(scenario: str, period: float) -> Driver:
     return plant
 
 
-async def serve(host: str, port: int, scenario: str, period: float) -> None:
-    """Serve the plant of ``scenario`` until SIGTERM or SIGINT."""
+async def serve(host: str, port: int, scenario: str, period: float, stop_after: int = 0) -> None:
+    """Serve the plant of ``scenario`` until SIGTERM or SIGINT (or ``stop_after`` commands)."""
     plant = _plant(scenario, period)
     plant.open()
-    unit = PlantUnit(plant)
+    stop = asyncio.Event()
+    unit = PlantUnit(plant, stop, stop_after)
     # the first sample, before any command: the plant at its start levels
     registers: list[int] = [0] * rg.SIZE
     unit.publish(registers)
@@ -106,7 +111,6 @@ async def serve(host: str, port: int, scenario: str, period: float) -> None:
     # the listener is up after serve_forever(background=True): its socket has the bound port
     bound = server.transport.sockets[0].getsockname()  # type: ignore[union-attr]  # set by listen
     print(f"listening on {bound[0]}:{bound[1]}", flush=True)
-    stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
@@ -122,8 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--port", type=int, default=5020, help="TCP port (0: a free one), 5020")
     ap.add_argument("--scenario", default="S1", choices=sorted(SCENARIOS), type=str.upper)
     ap.add_argument("--period", type=float, default=0.01, help="plant time per command (s)")
+    ap.add_argument(
+        "--stop-after", type=int, default=0, help="go away after this many commands (0: never)"
+    )
     args = ap.parse_args(argv)
-    asyncio.run(serve(args.host, args.port, args.scenario, args.period))
+    asyncio.run(serve(args.host, args.port, args.scenario, args.period, args.stop_after))
     return 0
 
 
