@@ -44,6 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "setpoint": ("daemon.client", "change a running daemon's set point"),
     "controller": ("daemon.client", "swap a running daemon's controller"),
     "stop": ("daemon.client", "stop a running daemon (the pump stopped, the log finished)"),
+    "plugins": ("daemon.plugins", "list the controllers and drivers: built-in and installed"),
 }
 
 
