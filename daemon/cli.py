@@ -22,7 +22,10 @@ __all__ = ["main", "COMMANDS"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("daemon.service", "run the control loop against a plant (FMU or serial board)"),
     "design": ("daemon.control.design_cli", "compute an ADP controller design offline and save it"),
-    "certify": ("daemon.control.certify", "a posteriori stability certificate of an ADP design"),
+    "certify": (
+        "daemon.control.certify_cli",
+        "a posteriori stability certificate of an ADP design",
+    ),
     "campaign": (
         "daemon.campaign",
         "robustness campaign: many fast closed-loop runs on a Dask cluster",
