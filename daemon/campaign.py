@@ -23,10 +23,9 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import enum
-import itertools
 import json
+import math
 import sys
 import time
 from collections.abc import Callable, Collection, Mapping, Sequence
@@ -34,8 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from daemon.campaign_plants import Lazy, Perturbation, perturbations
+from daemon.campaign_plants import plants as make_plants
 from daemon.campaign_report import METRICS, format_table, summarise, write_csv, write_plot
 from daemon.cluster import ClusterSettings, Progress, open_client, resolve
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
@@ -54,6 +53,8 @@ __all__ = [
     "Run",
     "Campaign",
     "CampaignError",
+    "MAX_RUNS",
+    "MAX_RUN_DURATION_S",
     "load_campaign",
     "summarise",
     "write_csv",
@@ -62,6 +63,13 @@ __all__ = [
     "main",
     "METRICS",
 ]
+
+
+#: the most runs a campaign may have (``campaign.runs`` draws per combination, and all runs
+#: together): the draws and the tasks are made one at a time, but every run leaves a row
+MAX_RUNS = 1_000_000
+#: the longest ``campaign.duration`` (plant seconds): a run keeps its records for the metrics
+MAX_RUN_DURATION_S = 86_400.0
 
 
 class PlantKind(enum.Enum):
@@ -73,30 +81,6 @@ class PlantKind(enum.Enum):
 
 class CampaignError(RuntimeError):
     """A run could not be carried out by the cluster (exit code 1)."""
-
-
-@dataclass(frozen=True)
-class Perturbation:
-    """A normal draw of one PlantParams field: ``rel_std`` (of the nominal value) or ``abs_std``."""
-
-    rel_std: float = 0.0
-    abs_std: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.rel_std < 0 or self.abs_std < 0:
-            raise ValueError(
-                f"standard deviations must be >= 0, got rel_std = {self.rel_std}, abs_std = "
-                f"{self.abs_std}"
-            )
-        if (self.rel_std > 0) == (self.abs_std > 0):
-            raise ValueError(
-                "give exactly one of rel_std (relative, e.g. 0.03) and abs_std (absolute, in the "
-                "field's unit) > 0"
-            )
-
-    def draw(self, nominal: float, z: float) -> float:
-        """The drawn value for a standard normal ``z``."""
-        return nominal * (1.0 + self.rel_std * z) if self.rel_std else nominal + self.abs_std * z
 
 
 @dataclass(frozen=True)
@@ -124,7 +108,9 @@ class CampaignSettings:
     Attributes:
         runs: Monte Carlo draws of ``perturb`` per (scenario, controller, seed, fault case),
             default 1 (with no ``perturb``: the nominal plant once); 0 with ``cases`` runs
-            the explicit cases only.
+            the explicit cases only; at most :data:`MAX_RUNS`, which also bounds the
+            campaign's runs in all. Draws are made when a run needs them, so a long campaign
+            holds one draw at a time (and a result row per run).
         seed: seed of the draws, default 1.
         scenarios: scenario names, default ``["S1"]``.
         controllers: controller names, default ``["ADP-2"]``.
@@ -133,7 +119,8 @@ class CampaignSettings:
         plant: ``"fmu"`` (default: the FMU driver on virtual time, the daemon's loop) or
             ``"model"`` (the Python model, without the loop's interlocks, faults and plant
             changes).
-        duration: plant seconds per run; -1 (default) is each scenario's length.
+        duration: plant seconds per run; -1 (default) is each scenario's length; at most
+            :data:`MAX_RUN_DURATION_S` (a run keeps its records for the metrics).
         seeds: measurement noise seeds (``[driver.fmu] noise_seed``); empty (default) keeps
             each scenario's own; a scenario without noise gives the same run for each.
         offset_tank: the tank (1..3) whose steady-state offset is ``offset_m``, default 1
@@ -164,12 +151,17 @@ class CampaignSettings:
     faults: tuple[FaultCase, ...] = ()
 
     def __post_init__(self) -> None:
-        check(self.runs >= 0, "campaign.runs", self.runs, "a number of draws >= 0")
         check(
-            self.duration == -1.0 or self.duration > 0,
+            0 <= self.runs <= MAX_RUNS,
+            "campaign.runs",
+            self.runs,
+            f"a number of draws in [0, {MAX_RUNS}]",
+        )
+        check(
+            self.duration == -1.0 or 0 < self.duration <= MAX_RUN_DURATION_S,
             "campaign.duration",
             self.duration,
-            "-1 (each scenario's length) or plant seconds > 0",
+            f"-1 (each scenario's length) or plant seconds in (0, {MAX_RUN_DURATION_S:.0f}]",
         )
         check(
             self.offset_tank in (1, 2, 3),
@@ -235,9 +227,6 @@ class Task:
     log: bool
 
 
-_PLANT_FIELDS = tuple(f.name for f in dataclasses.fields(PlantParams))
-
-
 def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     """``base`` with ``over`` merged in, table by table (``over``'s values win); neither is
     changed.
@@ -251,66 +240,6 @@ def _deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, A
     return out
 
 
-def _perturbations(table: Mapping[str, Any]) -> dict[str, Perturbation]:
-    out = {}
-    for name, spec in table.items():
-        check(
-            name in _PLANT_FIELDS,
-            f"campaign.perturb.{name}",
-            spec,
-            f"a PlantParams field: {', '.join(_PLANT_FIELDS)}",
-        )
-        out[name] = load_section(Perturbation, spec, f"campaign.perturb.{name}")
-    return {
-        name: out[name] for name in _PLANT_FIELDS if name in out
-    }  # the draw order is the field order
-
-
-def _draw(
-    nominal: PlantParams, perturb: Mapping[str, Perturbation], seed: int, j: int
-) -> PlantParams:
-    """Draw ``j`` of the campaign seeded ``seed``: a function of ``(seed, j)`` alone."""
-    rng = np.random.default_rng([seed, j])
-    values = nominal.to_dict()
-    for name, pert in perturb.items():
-        v = values[name]
-        if isinstance(v, list):
-            values[name] = [pert.draw(x, z) for x, z in zip(v, rng.standard_normal(len(v)))]
-        else:
-            values[name] = pert.draw(v, float(rng.standard_normal()))
-    try:
-        return PlantParams.from_mapping(values)
-    except ValueError as exc:
-        raise ConfigError(
-            f"campaign.perturb: draw {j} of seed {seed} is not a valid plant ({exc}); "
-            "lower the standard deviations"
-        ) from None
-
-
-def _case(nominal: PlantParams, table: Any, i: int) -> tuple[str, PlantParams]:
-    key = f"campaign.cases[{i}]"
-    check(
-        isinstance(table, Mapping),
-        key,
-        table,
-        "a table of PlantParams fields with an optional name",
-    )
-    values = dict(table)
-    name = values.pop("name", f"case {i}")
-    check(isinstance(name, str), f"{key}.name", name, "a string")
-    for k in values:
-        check(
-            k in _PLANT_FIELDS,
-            f"{key}.{k}",
-            values[k],
-            f"a PlantParams field: {', '.join(_PLANT_FIELDS)}",
-        )
-    try:
-        return name, PlantParams.from_mapping({**nominal.to_dict(), **values})
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{key}: {exc}") from None
-
-
 @dataclass
 class Campaign:
     """A loaded, checked campaign: its settings, the base tables, the plants and the cluster."""
@@ -319,31 +248,35 @@ class Campaign:
     base: dict[str, Any]
     nominal: PlantParams
     perturb: dict[str, Perturbation]
-    plants: list[tuple[str, int, PlantParams]]
+    plants: Sequence[tuple[str, int, PlantParams]]
     cluster: ClusterSettings
 
-    def runs(self) -> list[Run]:
-        """Every run, in index order: scenario, controller, estimator, seed, fault case, plant
-        (fastest).
-        """
+    def _axes(self) -> tuple[Sequence[Any], ...]:
+        """The product's axes, slowest first: scenario, controller, estimator, seed, fault
+        case, plant."""
         s = self.settings
         seeds: Sequence[int | None] = s.seeds or (None,)
         faults = [f.name for f in s.faults] or ["none"]
         estimators = [e.value for e in s.estimators] or [""]
-        combos = itertools.product(
-            s.scenarios, s.controllers, estimators, seeds, faults, self.plants
-        )
-        return [
-            Run(i, scenario.upper(), controller, estimator, case, draw, params, seed, fault)
-            for i, (
-                scenario,
-                controller,
-                estimator,
-                seed,
-                fault,
-                (case, draw, params),
-            ) in enumerate(combos)
-        ]
+        return s.scenarios, s.controllers, estimators, seeds, faults, self.plants
+
+    def runs(self) -> Lazy[Run]:
+        """Every run, in index order: scenario, controller, estimator, seed, fault case, plant
+        (fastest); each made when it is read."""
+        axes = self._axes()
+        return Lazy(math.prod(len(a) for a in axes), lambda i: self._run(axes, i))
+
+    @staticmethod
+    def _run(axes: tuple[Sequence[Any], ...], i: int) -> Run:
+        """Run ``i``: its place on each axis, as ``itertools.product`` orders them."""
+        picks: list[Any] = []
+        rest = i
+        for axis in reversed(axes):
+            rest, j = divmod(rest, len(axis))
+            picks.append(axis[j])
+        plant, fault, seed, estimator, controller, scenario = picks
+        case, draw, params = plant
+        return Run(i, scenario.upper(), controller, estimator, case, draw, params, seed, fault)
 
     def tables(self, run: Run, log_dir: Path | None = None) -> dict[str, Any]:
         """The full daemon configuration of ``run``: the base with the run's tables overridden."""
@@ -369,15 +302,31 @@ class Campaign:
             over["recorder"] = {"dir": str(log_dir / f"run-{run.index:05d}")}
         return _deep_merge(self.base, over)
 
-    def tasks(self, log_dir: Path | None = None) -> list[Task]:
-        """One :class:`Task` per run."""
-        s = self.settings
-        return [
-            Task(
+    def tasks(self, log_dir: Path | None = None) -> Lazy[Task]:
+        """One :class:`Task` per run, each made when it is read."""
+        s, runs = self.settings, self.runs()
+
+        def task(i: int) -> Task:
+            r = runs[i]
+            return Task(
                 r, self.tables(r, log_dir), s.plant, s.offset_tank, s.window_s, log_dir is not None
             )
-            for r in self.runs()
-        ]
+
+        return Lazy(len(runs), task)
+
+
+def _check_total(s: CampaignSettings) -> None:
+    """At most :data:`MAX_RUNS` runs in all, checked before any draw is made."""
+    combos = len(s.scenarios) * len(s.controllers) * max(1, len(s.estimators))
+    combos *= max(1, len(s.seeds)) * max(1, len(s.faults))
+    total = combos * (len(s.cases) + s.runs)
+    check(
+        total <= MAX_RUNS,
+        "campaign.runs",
+        s.runs,
+        f"at most {MAX_RUNS} runs in all, and this campaign has {total} (the product of the "
+        "scenarios, controllers, estimators, seeds, fault cases and plants); fewer draws",
+    )
 
 
 def load_campaign(path: str | Path) -> Campaign:
@@ -392,7 +341,8 @@ def load_campaign(path: str | Path) -> Campaign:
         )
     table = data.pop("campaign")
     settings = load_section(CampaignSettings, table, "campaign")
-    perturb = _perturbations(settings.perturb)
+    _check_total(settings)
+    perturb = perturbations(settings.perturb)
     base = data
     first = load_settings(argparse.Namespace(), data=base)
     # the draws and cases are around the simulated plant: [plant] with the file's [driver.fmu.plant]
@@ -400,12 +350,7 @@ def load_campaign(path: str | Path) -> Campaign:
     nominal = override_plant(
         first.plant, base.get("driver", {}).get("fmu", {}).get("plant", {}), "driver.fmu.plant"
     )
-    plants = [
-        (name, -1, p) for name, p in (_case(nominal, t, i) for i, t in enumerate(settings.cases))
-    ]
-    plants += [
-        (f"draw {j}", j, _draw(nominal, perturb, settings.seed, j)) for j in range(settings.runs)
-    ]
+    plants = make_plants(nominal, perturb, settings.cases, settings.runs, settings.seed)
     fmu_table = base.get("driver", {}).get("fmu", {})
     check(
         settings.plant is PlantKind.FMU or not fmu_table.get("changes"),
@@ -418,17 +363,10 @@ def load_campaign(path: str | Path) -> Campaign:
     # check every combination's configuration here, before a cluster starts (the plant varies only
     # in
     # [driver.fmu.plant], checked by the draws above)
-    seen: set[tuple[str, str, str, int | None, str]] = set()
-    for run in campaign.runs():
-        combo = (run.scenario, run.controller, run.estimator, run.noise_seed, run.fault)
-        if combo not in seen:
-            seen.add(combo)
-            load_settings(argparse.Namespace(), data=campaign.tables(run))
+    runs = campaign.runs()
+    for i in range(0, len(runs), len(plants)):  # the first plant of each combination
+        load_settings(argparse.Namespace(), data=campaign.tables(runs[i]))
     return campaign
-
-
-# --------------------------------------------------------------------------------------
-# Command line
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gc
+import itertools
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -211,9 +212,17 @@ def run_sequential(campaign: Campaign, log_dir: Path | None = None) -> list[dict
 
 
 def run_on_cluster(
-    client: Any, campaign: Campaign, log_dir: Path | None = None, progress: Progress | None = None
+    client: Any,
+    campaign: Campaign,
+    log_dir: Path | None = None,
+    progress: Progress | None = None,
+    window: int | None = None,
 ) -> list[dict[str, Any]]:
     """Every run as one Dask task on ``client``'s cluster; rows in index order.
+
+    At most ``window`` runs (default: four per worker, at least 16) are on the cluster at a
+    time, the next submitted as one finishes: the tasks are made one at a time, so neither
+    this process nor the scheduler holds a task per run of a long campaign.
 
     A worker that dies takes its running task with it: the scheduler re-runs it on
     another worker (up to Dask's ``allowed-failures``), which gives the same row.
@@ -221,20 +230,32 @@ def run_on_cluster(
     from distributed import as_completed
 
     tasks = campaign.tasks(log_dir)
-    futures = client.map(execute, tasks, pure=False)
-    where = {f.key: i for i, f in enumerate(futures)}
+    if window is None:
+        window = max(16, 4 * len(client.scheduler_info()["workers"]))
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
-    for done, fut in enumerate(as_completed(futures, loop=client.loop), 1):
-        i = where[fut.key]
+    inflight: dict[str, tuple[int, Any]] = {}
+    todo = iter(range(len(tasks)))
+
+    def submit(i: int) -> Any:
+        fut = client.submit(execute, tasks[i], pure=False)
+        inflight[fut.key] = (i, fut)
+        return fut
+
+    pending = as_completed([submit(i) for i in itertools.islice(todo, window)], loop=client.loop)
+    for done, fut in enumerate(pending, 1):
+        i, _ = inflight.pop(fut.key)
         try:
             rows[i] = fut.result()
         except Exception as exc:
-            for f in futures:
+            for _, f in inflight.values():
                 f.cancel()
             raise CampaignError(
                 f"run {i} ({tasks[i].run.scenario}, {tasks[i].run.controller}, "
                 f"{tasks[i].run.case}) failed on the cluster: {type(exc).__name__}: {exc}"
             ) from exc
+        nxt = next(todo, None)
+        if nxt is not None:
+            pending.add(submit(nxt))
         if progress is not None:
             progress.update(done)
     return cast(list[dict[str, Any]], rows)  # every entry is set above, or the loop raised

@@ -199,11 +199,17 @@ def _wrong(key: str, value: Any, expected: str) -> ConfigError:
 
 
 def _coerce_union(value: Any, args: tuple[Any, ...], key: str) -> Any:
+    """``value`` as the first of ``args`` that takes it.
+
+    An optional value (``X | None``) that is not None is an ``X``: its own error (an element
+    that is not finite, a list of the wrong length) is the message, not "the wrong type".
+    """
     if value is None and type(None) in args:
         return None
-    for arg in args:
-        if arg is type(None):
-            continue
+    candidates = [a for a in args if a is not type(None)]
+    if len(candidates) == 1:
+        return _coerce(value, candidates[0], key)
+    for arg in candidates:
         try:
             return _coerce(value, arg, key)
         except ConfigError:

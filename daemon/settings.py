@@ -56,12 +56,15 @@ __all__ = [
     "load_settings",
     "default_socket_path",
     "DEFAULT_CONTROLLER",
+    "MAX_DURATION_S",
 ]
 
 T = TypeVar("T")
 
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
+#: the longest ``service.duration`` (s, about 31 years): a log's times are nanoseconds in 64 bits
+MAX_DURATION_S = 1e9
 
 _TABLES = (
     "plant",
@@ -116,11 +119,14 @@ class ServiceSettings(Section):
     duration: float = setting(
         -1.0,
         lo=0,
+        hi=MAX_DURATION_S,
         also=(-1.0,),
         unit="s",
         flag="--duration",
-        allowed="-1 (the scenario's length), 0 (until stopped) or a length in seconds > 0",
-        doc="run length in s: -1 = the scenario's (250 s), 0 = until stopped",
+        allowed=f"-1 (the scenario's length), 0 (until stopped) or a length in seconds in "
+        f"(0, {MAX_DURATION_S:.0e}]",
+        doc=f"run length in s: -1 = the scenario's (250 s), 0 = until stopped; at most "
+        f"{MAX_DURATION_S:.0e} s (the log's nanosecond times stay within 64 bits)",
     )
     socket: str = setting(
         "",

@@ -153,6 +153,16 @@ _START_TOL = 1e-9
 _EPS = 1e-9
 
 
+def _check_start_levels(h0: tuple[float, float, float] | None, hmax: float) -> None:
+    """Start levels inside the tanks: a level above ``hmax`` is a configuration error, found
+    before the FMU starts (not a plant fault from inside it)."""
+    if h0 is not None and not all(0.0 <= h <= hmax for h in h0):
+        raise ConfigError(
+            f"driver.fmu.h0 = {list(h0)} is not allowed: start levels in [0, {hmax:g}] m, the "
+            "simulated plant's tank height (plant.hmax, or driver.fmu.plant.hmax)"
+        )
+
+
 class FmuDriver(Driver):
     """The FMU plant behind the driver lifecycle (see :mod:`drivers.base` for the cycle
     semantics)."""
@@ -170,6 +180,7 @@ class FmuDriver(Driver):
         self.model_params = params
         #: the simulated plant at time 0 (``[plant]`` with ``[driver.fmu.plant]`` over it)
         self.params = override_plant(params, settings.plant, "driver.fmu.plant")
+        _check_start_levels(settings.h0, self.params.hmax)
         if settings.fmu is None:
             self.path = _project_fmu()
         else:
