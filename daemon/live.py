@@ -21,9 +21,11 @@ import asyncio
 import concurrent.futures
 import json
 import logging
+import math
+from collections import OrderedDict
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from daemon.config import ConfigError, Section, check, setting
 from daemon.logschema import (
@@ -35,12 +37,15 @@ from daemon.logschema import (
     STEP_TOPIC,
     encode_json,
 )
+from daemon.wsgate import Gate
 
 __all__ = [
     "LiveSettings",
     "LiveServer",
     "Decimator",
     "SetpointRefused",
+    "CallLimits",
+    "Bucket",
     "apply_live_flag",
     "SETPOINT_SERVICE",
     "SETPOINT_REQUEST_SCHEMA",
@@ -103,6 +108,22 @@ class LiveSettings(Section):
         allowed="a number of messages >= 1",
         doc="messages queued per client; a slow client loses its oldest beyond this",
     )
+    max_clients: int = setting(
+        8,
+        lo=1,
+        hi=256,
+        allowed="a number of clients in 1..256",
+        doc="clients connected at once; one more is answered 503 and closed",
+    )
+    header_timeout_s: float = setting(
+        5.0,
+        lo=0,
+        lo_open=True,
+        hi=300,
+        unit="s",
+        doc="a client's WebSocket handshake must be complete this long after it connects, else "
+        "408 and the connection closed",
+    )
 
     def validate(self) -> None:
         """An empty address is no address."""
@@ -127,6 +148,25 @@ def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
     table["port"] = int(port)
     if host:
         table["host"] = host.strip("[]")
+
+
+class Bucket(Protocol):
+    """A token bucket (:class:`daemon.service.TokenBucket`): ``take()`` is 0.0 when granted,
+    else the seconds until a token is due."""
+
+    def take(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class CallLimits:
+    """The control socket's request rate limits, applied to the set point calls: a bucket per
+    client (made by ``per_client``) and the bucket shared with the control socket's
+    connections (``total``); ``rate_hz`` and ``total_hz`` for the message."""
+
+    per_client: Callable[[], Bucket]
+    total: Bucket
+    rate_hz: float
+    total_hz: float
 
 
 class SetpointRefused(Exception):
@@ -171,10 +211,15 @@ class LiveServer:
         settings: LiveSettings,
         handle: Callable[[bytes], Coroutine[Any, Any, dict[str, Any]]],
         aio: asyncio.AbstractEventLoop,
+        limits: CallLimits,
     ) -> None:
         self.settings = settings
         self._handle = handle
         self._aio = aio
+        self._limits = limits
+        #: the buckets of the clients that called lately (the oldest forgotten first)
+        self._buckets: OrderedDict[int, Bucket] = OrderedDict()
+        self._gate: Gate | None = None
         self._decimator = Decimator(settings.max_rate_hz)
         self._server: Any = None
         self._ctx: Any = None
@@ -210,23 +255,29 @@ class LiveServer:
         # dropped)
         self._ctx = ctx = foxglove.Context()
         self._channels(ctx)
+        s = self.settings
         try:
+            # the clients' address is the gate's; the SDK serves a loopback port behind it
+            self._gate = Gate(s.host, s.port, s.max_clients, s.header_timeout_s)
             self._server = foxglove.start_server(
                 name="tankd",
-                host=self.settings.host,
-                port=self.settings.port,
+                host="127.0.0.1",
+                port=0,
                 context=ctx,
                 capabilities=[Capability.Services],
                 supported_encodings=["json"],
                 services=[self._setpoint_service()],
-                message_backlog_size=self.settings.backlog,
+                message_backlog_size=s.backlog,
             )
-        except RuntimeError as exc:
-            reason = str(exc).split("FoxgloveError: ", 1)[-1]
-            raise listen_error(
-                "live", self.settings.host, self.settings.port, reason, " or --live HOST:PORT"
-            ) from None
-        self.port = self._server.port
+        except (OSError, RuntimeError) as exc:
+            if self._gate is not None:
+                self._gate.stop()
+                self._gate = None
+            reason = exc.strerror if isinstance(exc, OSError) else None
+            reason = reason or str(exc).split("FoxgloveError: ", 1)[-1]
+            raise listen_error("live", s.host, s.port, reason, " or --live HOST:PORT") from None
+        self._gate.start(self._server.port, self._aio)
+        self.port = self._gate.port
 
     def _channels(self, ctx: Any) -> None:
         """The step and event channels, with the log's JSON schemas."""
@@ -301,7 +352,7 @@ class LiveServer:
         line = encode_json({"cmd": "setpoint", "spec": spec})
         try:
             pending: concurrent.futures.Future[dict[str, Any]] = asyncio.run_coroutine_threadsafe(
-                self._handle(line), self._aio
+                self._limited(int(request.client_id), line), self._aio
             )
         except RuntimeError:  # the event loop closed: the run is ending
             raise SetpointRefused("the daemon is stopping") from None
@@ -320,10 +371,45 @@ class LiveServer:
             raise SetpointRefused(str(reply.get("error")))
         return encode_json(reply)
 
+    async def _limited(self, client: int, line: bytes) -> dict[str, Any]:
+        """The request, unless the client or all clients together are over the control
+        socket's rate (on the event loop, where the control socket takes its tokens)."""
+        lim = self._limits
+        bucket = self._buckets.pop(client, None) or lim.per_client()
+        self._buckets[client] = bucket
+        while len(self._buckets) > 4 * self.settings.max_clients:
+            self._buckets.popitem(last=False)
+        wait = bucket.take() or lim.total.take()
+        if wait:
+            return {
+                "ok": False,
+                "code": "rate_limited",
+                "error": f"rate_limited: more than {lim.rate_hz:g} requests/s from this client "
+                f"or {lim.total_hz:g}/s in all (service.request_rate_hz, "
+                f"service.total_request_rate_hz); retry in {math.ceil(wait * 1e4) / 1e4:g} s",
+            }
+        return await self._handle(line)
+
+    @property
+    def gate(self) -> Gate | None:
+        """The clients' front door while serving (its clients and refusals)."""
+        return self._gate
+
     def stop(self) -> None:
-        """Close the server and its connections; a set point call still waiting is refused."""
+        """Close the server and its connections; a set point call still waiting is refused.
+
+        The clients get what the server still had for them: :meth:`wait_closed` lets the
+        gate relay it."""
         for pending in list(self._pending):
             pending.cancel()
         if self._server is not None:
             self._server.stop()
             self._server = None
+        if self._gate is not None:
+            self._gate.stop()
+
+    async def wait_closed(self, timeout: float = 2.0) -> None:
+        """After :meth:`stop`: the clients' connections closed (at most ``timeout`` s)."""
+        if self._gate is not None:
+            await self._gate.wait_closed(timeout)
+            self._gate = None

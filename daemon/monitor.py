@@ -77,13 +77,21 @@ class Monitoring:
                 from daemon.prom import MetricsServer
 
                 self.metrics = MetricsServer(s.metrics, self.service)
-                self.metrics.start()
+                self.metrics.start(aio)
                 self.service.recorder.taps.append(self.metrics.events.tap)
                 log.info("metrics on %s", self.metrics.url)
             if s.live.enabled:
-                from daemon.live import LiveServer
+                from daemon.live import CallLimits, LiveServer
+                from daemon.service import TokenBucket
 
-                self.live = LiveServer(s.live, self.service._handle, aio)
+                srv = s.service
+                limits = CallLimits(
+                    lambda: TokenBucket(srv.request_rate_hz, srv.request_burst),
+                    self.service._all_requests,
+                    srv.request_rate_hz,
+                    srv.total_request_rate_hz,
+                )
+                self.live = LiveServer(s.live, self.service._handle, aio, limits)
                 self.live.start()
                 self.service.recorder.taps.append(self.live.publish)
                 log.info(
@@ -104,3 +112,9 @@ class Monitoring:
             self.live.stop()
         if self.metrics is not None:
             self.metrics.stop()
+
+    async def wait_closed(self) -> None:
+        """After :meth:`stop`: the live view's clients given what was still on its way to
+        them, and their connections closed."""
+        if self.live is not None:
+            await self.live.wait_closed()

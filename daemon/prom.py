@@ -14,6 +14,7 @@ the microsecond; ``_sum`` is the loop's own sum.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from collections import Counter
@@ -24,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from daemon.config import Section, check, setting
+from daemon.httpd import HttpServer, Limits, bind
 from daemon.logschema import EVENT_TOPIC
 from daemon.loop import Interlock
 
@@ -65,6 +67,31 @@ class MetricsSettings(Section):
         hi=65535,
         allowed="a TCP port 1..65535 (0: any free port)",
         doc="TCP port (0 = any free port, logged at start)",
+    )
+
+    max_connections: int = setting(
+        16,
+        lo=1,
+        hi=1024,
+        allowed="a number of connections in 1..1024",
+        doc="scrape connections open at once; one more is answered 503 and closed",
+    )
+    header_timeout_s: float = setting(
+        5.0,
+        lo=0,
+        lo_open=True,
+        hi=300,
+        unit="s",
+        doc="a request's line and headers must be complete this long after its first byte (or "
+        "after the connection opened), else 408 and the connection closed",
+    )
+    idle_timeout_s: float = setting(
+        60.0,
+        lo=0,
+        lo_open=True,
+        hi=3600,
+        unit="s",
+        doc="a keep-alive connection without a new request this long is closed",
     )
 
     def validate(self) -> None:
@@ -198,7 +225,7 @@ class TankdCollector:
         self.started = time.monotonic()
 
     def collect(self) -> Iterator[Any]:
-        """Yield the metric families (called by the HTTP thread at each scrape)."""
+        """Yield the metric families (called on the event loop at each scrape)."""
         from prometheus_client.core import GaugeMetricFamily
 
         yield GaugeMetricFamily(
@@ -339,7 +366,9 @@ def _histograms(s: Snapshot) -> Iterator[Any]:
 
 
 class MetricsServer:
-    """``/metrics`` over HTTP on a thread of ``prometheus_client``'s own, from its own registry."""
+    """``/metrics`` over HTTP on the service's event loop (:mod:`daemon.httpd`), rendered by
+    ``prometheus_client``'s own WSGI application from a registry of its own: no thread per
+    connection, and every connection bounded by the ``[metrics]`` limits."""
 
     def __init__(self, settings: MetricsSettings, service: Service) -> None:
         self.settings = settings
@@ -347,7 +376,7 @@ class MetricsServer:
         self.events = EventCounts()
         self.host = settings.host
         self.port = settings.port
-        self._httpd: Any = None
+        self._httpd: HttpServer | None = None
 
     @property
     def url(self) -> str:
@@ -355,27 +384,32 @@ class MetricsServer:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{host}:{self.port}/metrics"
 
-    def start(self) -> None:
-        """Listen; raises :class:`~daemon.config.ConfigError` when the address cannot be bound."""
-        from prometheus_client import CollectorRegistry, start_http_server
+    @property
+    def httpd(self) -> HttpServer | None:
+        """The HTTP server while serving (its connections and refusals)."""
+        return self._httpd
+
+    def start(self, aio: asyncio.AbstractEventLoop) -> None:
+        """Listen and serve on ``aio``; raises :class:`~daemon.config.ConfigError` when the
+        address cannot be bound."""
+        from prometheus_client import CollectorRegistry, make_wsgi_app
 
         from daemon.monitor import listen_error
 
+        s = self.settings
         registry = CollectorRegistry(auto_describe=False)
         registry.register(TankdCollector(self.service, self.events))
         try:
-            self._httpd, _ = start_http_server(
-                self.settings.port, addr=self.settings.host, registry=registry
-            )
+            sock = bind(s.host, s.port)
         except OSError as exc:
-            raise listen_error(
-                "metrics", self.settings.host, self.settings.port, exc.strerror or str(exc), ""
-            ) from None
-        self.port = self._httpd.server_port
+            raise listen_error("metrics", s.host, s.port, exc.strerror or str(exc), "") from None
+        self.port = sock.getsockname()[1]
+        limits = Limits(s.max_connections, s.header_timeout_s, s.idle_timeout_s, "metrics")
+        self._httpd = HttpServer(make_wsgi_app(registry), limits)
+        self._httpd.start(sock, aio)
 
     def stop(self) -> None:
-        """Stop serving and close the socket."""
+        """Stop serving and close the socket and the connections."""
         if self._httpd is not None:
-            self._httpd.shutdown()
-            self._httpd.server_close()
+            self._httpd.stop()
             self._httpd = None

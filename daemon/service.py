@@ -444,7 +444,9 @@ class Service:
         loop = self.loop
         assert loop is not None
         aio = asyncio.get_running_loop()
-        ref = setpoint_from_spec(spec, self.settings.plant, h_limit=self.settings.loop.high_limit)
+        # a full equilibrium is a least-squares fit (scipy's import the first time): on a worker
+        s = self.settings
+        ref = await aio.run_in_executor(None, setpoint_from_spec, spec, s.plant, s.loop.high_limit)
         async with self._switching:
             requested_k = loop.k
             self._event(
@@ -686,6 +688,7 @@ class Service:
         if self.recorder.path != Path():
             self.recorder.close()
         self.monitoring.stop()  # after the log's last record, so that clients see the stop
+        await self.monitoring.wait_closed()
         if self._server is not None:
             self._server.close()
             await self._close_connections()

@@ -29,6 +29,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from daemon.client import request
 from daemon.model import PlantParams, setpoint_from_spec
+from daemon.wsgate import HELD_BYTES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -132,12 +133,12 @@ def test_a_stalled_client_is_bounded_by_its_backlog_and_costs_the_log_nothing(
     assert code == 0, err
     ks = [json.loads(m.data)["k"] for m in client.messages]
     stale = [k for k in ks if k <= k_resume]
-    # what reached the client from the stall: at most its backlog plus what the two sockets
-    # hold (the kernel's largest send buffer and the client's receive buffer), in the
-    # smallest messages of the run
+    # what reached the client from the stall: at most its backlog plus what the sockets hold
+    # (the kernel's largest send buffer, the client's receive buffer) and the live view's
+    # gate in between, in the smallest messages of the run
     wmem_max = int(Path("/proc/sys/net/ipv4/tcp_wmem").read_text().split()[2])
     smallest = min(len(m.data) for m in client.messages)
-    bound = backlog + (wmem_max + 2 * rcvbuf) // smallest
+    bound = backlog + (wmem_max + 2 * rcvbuf + HELD_BYTES) // smallest
     assert 0 < len(stale) <= bound < k_resume - k_sub
     assert ks == sorted(ks)
     # the log has every step, none dropped
