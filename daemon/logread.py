@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import json
 import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,10 @@ __all__ = ["LogError", "Log", "read_log"]
 
 _MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")
+#: the Data End record's opcode; the Footer record: opcode, length, summary start, summary
+#: offset start, summary CRC
+_DATA_END = 0x0F
+_FOOTER = struct.Struct("<BQQQI")
 
 
 class LogError(ConfigError):
@@ -61,6 +66,21 @@ class Log:
     channels: list[Channel] = field(default_factory=list)
     messages: list[Message] = field(default_factory=list)
     raw_metadata: dict[str, str] = field(default_factory=dict)
+    #: the damaged parts of the file (a chunk that fails its CRC or does not decompress,
+    #: messages the summary counts but no intact chunk holds), one line each; empty: intact
+    damage: list[str] = field(default_factory=list)
+
+    @property
+    def damaged(self) -> bool:
+        """Whether part of the file is damaged (its records there are lost, the rest read)."""
+        return bool(self.damage)
+
+    def describe_damage(self) -> str:
+        """One paragraph on a damaged log: what is lost and where."""
+        return (
+            f"{self.path}: damaged log: {'; '.join(self.damage)}; read {self.records} records "
+            f"({len(self.steps)} steps, {len(self.events)} events) from the intact parts"
+        )
 
     @property
     def records(self) -> int:
@@ -89,29 +109,53 @@ def _scan_complete_records(data: bytes) -> Iterator[tuple[int, int]]:
         pos = end
 
 
-def _stream_records(data: bytes) -> tuple[list[Any], int]:
-    """Every record of an unfinished file up to the cut, and the cut's byte offset.
+def _parse_record(data: bytes) -> list[Any]:
+    """The records of one complete top-level record (a chunk's messages, its CRC checked);
+    raises :class:`_Damaged` naming what is wrong with it."""
+    try:
+        record = next(StreamReader(io.BytesIO(data), skip_magic=True, emit_chunks=True).records)
+        return breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
+    except (McapError, struct.error, ValueError, EOFError, StopIteration) as exc:
+        raise _Damaged(str(exc) or type(exc).__name__) from None
+    except Exception as exc:  # a chunk's decompressor names its own errors
+        if type(exc).__module__.split(".")[0] not in ("zstandard", "lz4", "zstd"):
+            raise
+        raise _Damaged(f"it does not decompress ({exc})") from None
 
-    Each top-level record is parsed on its own, so a record that was only partly written
-    (or whose chunk does not decompress) ends the readable part at its own offset.
+
+class _Damaged(Exception):
+    """A record that is complete but cannot be read: its bytes were changed."""
+
+
+def _stream_records(data: bytes, finished: bool) -> tuple[list[Any], int, list[str]]:
+    """Every record of an unfinished file up to the cut, the cut's byte offset, and the
+    damaged records before it (and the last one too in a ``finished`` file).
+
+    Each top-level record is parsed on its own. A crash leaves its last record incomplete
+    (or a complete one that does not read, the end of the file not written): the cut. A
+    record that does not read with intact records after it was damaged after it was
+    written: it is reported and skipped, and reading goes on after it.
     """
     out: list[Any] = []
     cut = MAGIC_SIZE
+    bad: list[tuple[int, int, str]] = []
     for start, end in _scan_complete_records(data):
+        if data[start] == _DATA_END:  # the summary follows: its records repeat the data's
+            break
         try:
-            record = next(
-                StreamReader(io.BytesIO(data[start:end]), skip_magic=True, emit_chunks=True).records
-            )
-            records = breakup_chunk(record) if isinstance(record, Chunk) else [record]
-        except (McapError, struct.error, ValueError, EOFError):
-            break
-        except Exception as exc:  # a chunk's decompressor names its own errors
-            if type(exc).__module__.split(".")[0] not in ("zstandard", "lz4", "zstd"):
-                raise
-            break
+            records = _parse_record(data[start:end])
+        except _Damaged as exc:
+            bad.append((start, end, str(exc)))
+            continue
         out.extend(records)
         cut = end
-    return out, cut
+    if bad and bad[-1][0] >= cut and not finished:  # nothing intact after it: the cut
+        bad.pop()
+    return (
+        out,
+        cut,
+        [f"the record at byte {a} ({b - a} bytes) does not read: {r}" for a, b, r in bad],
+    )
 
 
 def _check_header(path: Path, data_head: bytes, size: int) -> None:
@@ -126,31 +170,79 @@ def _check_header(path: Path, data_head: bytes, size: int) -> None:
         )
 
 
-def _read_finished(fh: Any) -> list[Any] | None:
-    """Metadata, schemas, channels and messages through the seeking reader; None without a
-    footer."""
+def _has_footer(fh: Any) -> bool:
+    """Whether the file ends with the MCAP magic: it was finished (a cut file does not)."""
     fh.seek(0, io.SEEK_END)
     if fh.tell() < 2 * MAGIC_SIZE + FOOTER_SIZE:
-        return None
+        return False
     fh.seek(-MAGIC_SIZE, io.SEEK_END)
-    if fh.read(MAGIC_SIZE) != _MAGIC:
+    return bool(fh.read(MAGIC_SIZE) == _MAGIC)
+
+
+def _read_finished(fh: Any, damage: list[str]) -> list[Any] | None:
+    """Metadata, schemas, channels and messages of a finished file, chunk by chunk through
+    its summary's chunk index; None when the summary does not read (``damage`` says why).
+
+    Each chunk is read and checked (its CRC, its decompression) on its own: a damaged one is
+    listed in ``damage`` and skipped, and the messages the summary counts that no intact
+    chunk gave are counted there too.
+    """
+    crc_error = _summary_crc_error(fh)
+    if crc_error:
+        damage.append(crc_error)
         return None
     fh.seek(0)
     reader = make_reader(fh)
     try:
         summary = reader.get_summary()
-    except (McapError, struct.error, ValueError, EOFError):
+        metadata = list(reader.iter_metadata())
+    except (McapError, struct.error, ValueError, EOFError, KeyError) as exc:
+        damage.append(f"its summary or metadata index does not read ({exc or type(exc).__name__})")
         return None
-    records: list[Any] = list(reader.iter_metadata())
-    if summary is not None:
-        records += [*summary.schemas.values(), *summary.channels.values()]
-        records += [m for _, _, m in reader.iter_messages(log_time_order=False)]
-    else:  # finished without a summary: the reader scans the data section
-        fh.seek(0)
-        records += [
-            r for r in StreamReader(fh).records if isinstance(r, (Schema, Channel, Message))
-        ]
+    if summary is None:  # finished without a summary: the data section is all there is
+        return None
+    records: list[Any] = [*metadata, *summary.schemas.values(), *summary.channels.values()]
+    messages = 0
+    for index in summary.chunk_indexes:
+        fh.seek(index.chunk_start_offset)
+        data = fh.read(index.chunk_length)
+        try:
+            chunk = _parse_record(data) if len(data) == index.chunk_length else None
+        except _Damaged as exc:
+            chunk = None
+            damage.append(
+                f"the chunk at byte {index.chunk_start_offset} ({index.chunk_length} bytes) does "
+                f"not read: {exc}"
+            )
+        if chunk is not None:
+            found = [r for r in chunk if isinstance(r, Message)]
+            records += found
+            messages += len(found)
+    expected = summary.statistics.message_count if summary.statistics is not None else messages
+    if messages < expected:
+        damage.append(f"{expected - messages} of the {expected} messages it holds are lost")
+    elif messages > expected:
+        damage.append(f"its chunks hold {messages} messages and its summary counts {expected}")
     return records
+
+
+def _summary_crc_error(fh: Any) -> str | None:
+    """What is wrong with a finished file's summary section by its footer's CRC (None: it
+    matches, or the writer left the CRC out)."""
+    fh.seek(-(MAGIC_SIZE + _FOOTER.size), io.SEEK_END)
+    footer_at = fh.tell()
+    opcode, _, start, _, crc = _FOOTER.unpack(fh.read(_FOOTER.size))
+    if opcode != 0x02:
+        return "its footer does not read"
+    if crc == 0 or start == 0:  # no CRC, or no summary
+        return None
+    if not MAGIC_SIZE <= start <= footer_at:
+        return f"its footer places the summary at byte {start}, outside the file"
+    fh.seek(start)
+    covered = fh.read(footer_at + _FOOTER.size - 4 - start)  # up to the CRC field itself
+    if zlib.crc32(covered) != crc:
+        return f"its summary (bytes {start} to {footer_at}) fails its CRC"
+    return None
 
 
 def read_log(path: str | Path) -> Log:
@@ -184,14 +276,17 @@ def _read_records(path: Path) -> tuple[Log, list[Any]]:
         size = path.stat().st_size
         with open(path, "rb") as fh:
             _check_header(path, fh.read(len(_MAGIC)), size)
-            fh.seek(0)
-            records = _read_finished(fh)
-            log = Log(
-                path=path, metadata={}, steps=[], events=[], complete=records is not None, size=size
-            )
+            damage: list[str] = []
+            finished = _has_footer(fh)
+            records = _read_finished(fh, damage) if finished else None
+            log = Log(path=path, metadata={}, steps=[], events=[], complete=finished, size=size)
             if records is None:
                 fh.seek(0)
-                records, log.cut_offset = _stream_records(fh.read())
+                records, cut, more = _stream_records(fh.read(), finished)
+                damage += more
+                if not finished:
+                    log.cut_offset = cut
+            log.damage = damage
     except OSError as exc:
         raise LogError(f"cannot read {path}: {exc.strerror or exc}") from None
     return log, records

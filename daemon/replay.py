@@ -455,11 +455,17 @@ def main(args: argparse.Namespace) -> int:
             f"--tolerance {args.tolerance} is not allowed: give a difference in volts >= 0"
         )
     logs = [read_log(p) for p in args.logs]
+    code = 0
     for log in logs:
         if not log.complete:
             print(log.describe_cut(), file=sys.stderr)
+        if log.damaged:  # records lost inside the file: an error, whatever else is asked
+            print(log.describe_damage(), file=sys.stderr)
+            code = 1
     results = [log_metrics(log) for log in logs]
-    code = 0
+    for log, res in zip(logs, results):
+        if log.damaged:
+            res["damage"] = log.damage
     if args.verify:
         for log, res in zip(logs, results):
             res["verify"] = verify_log(log, args.tolerance)

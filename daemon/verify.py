@@ -231,4 +231,8 @@ def verify_log(log: Log, tolerance: float = 1e-9) -> dict[str, Any]:
     result["seconds"] = time.perf_counter() - t0
     if result["steps_compared"] == 0:
         result["reason"] = "no step of the log has a controller command to compare"
+    if log.damaged:  # the lost records' commands are not verified: never ok
+        result["ok"] = False
+        result["reason"] = f"the log is damaged ({'; '.join(log.damage)}): its lost records "
+        result["reason"] += "cannot be verified"
     return result
