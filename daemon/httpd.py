@@ -79,6 +79,7 @@ class HttpServer:
         self.limits = limits
         self._server: asyncio.AbstractServer | None = None
         self._starting: asyncio.Task[Any] | None = None
+        self._sock: socket.socket | None = None
         self._writers: set[asyncio.StreamWriter] = set()
         #: connections refused at the cap, requests refused for their headers or timeouts
         self.refused = {"connections": 0, "header_timeout": 0, "idle_timeout": 0, "too_large": 0}
@@ -97,6 +98,7 @@ class HttpServer:
                 self._connection, sock=sock, limit=MAX_HEADER_BYTES
             )
 
+        self._sock = sock
         self._starting = aio.create_task(serve())
 
     def stop(self) -> None:
@@ -106,6 +108,9 @@ class HttpServer:
         if self._server is not None:
             self._server.close()
             self._server = None
+        elif self._sock is not None:  # stopped before it served
+            self._sock.close()
+        self._sock = None
         for writer in list(self._writers):
             writer.close()
 
