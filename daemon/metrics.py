@@ -74,8 +74,11 @@ def _arrays(
 
 
 def _input_stats(u: np.ndarray) -> tuple[float, int]:
-    # while the pump is stopped u is NaN: count the applied commands only, as 0 V
-    du = np.diff(np.nan_to_num(u, nan=0.0))
+    """Total variation and changes of the applied commands: while the pump is stopped u is
+    NaN, a step that applied nothing (the change is from the last applied command to the
+    next one, not to and from 0 V)."""
+    applied = u[~np.isnan(u)]
+    du = np.diff(applied)
     return float(np.sum(np.abs(du))), int(np.count_nonzero(np.abs(du) > INPUT_CHANGE_V))
 
 
@@ -335,14 +338,14 @@ class TrackingSums:
         highest level is compared before it is taken, the same numbers with fewer calls.
         """
         self.steps += 1
-        u0 = 0.0 if u != u else u  # a stopped pump counts as 0 V, as in tracking_metrics
-        prev = self._u_prev
-        if prev is not None:
-            du = abs(u0 - prev)
-            self.tv_u += du
-            if du > INPUT_CHANGE_V:
-                self.input_changes += 1
-        self._u_prev = u0
+        if u == u:  # applied commands only: a stopped pump (NaN) applies none
+            prev = self._u_prev
+            if prev is not None:
+                du = abs(u - prev)
+                self.tv_u += du
+                if du > INPUT_CHANGE_V:
+                    self.input_changes += 1
+            self._u_prev = u
         h0, h1, h2 = h
         r0, r1, r2 = h_ref
         e0, e1, e2 = h0 - r0, h1 - r1, h2 - r2

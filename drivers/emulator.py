@@ -849,10 +849,16 @@ class EmulatorProcess:
         self._stderr.close()
 
     def trace(self) -> list[dict[str, Any]]:
-        """Everything the board saw and did so far (one dict per trace line)."""
+        """Everything the board saw and did so far (one dict per complete trace line).
+
+        The emulator may be writing a line as this reads: only the lines up to the last
+        newline are taken; the one in progress comes with the next call.
+        """
         if not self.trace_path.exists():
             return []
-        return [json.loads(x) for x in self.trace_path.read_text().splitlines() if x.strip()]
+        data = self.trace_path.read_bytes()
+        complete = data[: data.rfind(b"\n") + 1].decode()
+        return [json.loads(x) for x in complete.splitlines() if x.strip()]
 
     def requests(self) -> list[dict[str, Any]]:
         """The requests the board received, in order."""

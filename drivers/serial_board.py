@@ -260,8 +260,10 @@ class SerialBoardDriver(Driver):
 
     # ---------------------------------------------------------------- events
 
-    def _event(self, kind: str, message: str, level: int = logging.WARNING) -> None:
-        log.log(level, "serial %s: %s", kind, message)
+    def _event(self, kind: str, message: str) -> None:
+        """Count and keep one event for :meth:`drain_events`: the loop books it in the log
+        and the service prints it (once, and not from the loop's thread)."""
+        log.debug("serial %s: %s", kind, message)
         with self._lock:
             self._counters[kind] += 1
             self._events.append(DriverEvent(time.monotonic(), kind, message))
@@ -456,7 +458,6 @@ class SerialBoardDriver(Driver):
         self._event(
             "link_lost",
             f"serial port {self.settings.port!r} lost ({exc}); reconnecting in the background",
-            logging.ERROR,
         )
         self._start_reconnect()
         return LinkLost(f"serial port {self.settings.port!r} lost: {exc}")
@@ -483,7 +484,7 @@ class SerialBoardDriver(Driver):
                 self._fatal = (
                     exc if isinstance(exc, IncompatibleBoard) else IncompatibleBoard(str(exc))
                 )
-                self._event("incompatible_board", str(exc), logging.ERROR)
+                self._event("incompatible_board", str(exc))
                 return
             except Exception as exc:
                 log.info(
@@ -501,7 +502,6 @@ class SerialBoardDriver(Driver):
             self._event(
                 "reconnected",
                 f"{s.port} is back after {attempt} attempt(s); the pump is stopped",
-                logging.INFO,
             )
             return
 
@@ -528,7 +528,6 @@ class SerialBoardDriver(Driver):
             self._event(
                 "stale_bytes",
                 f"discarded {len(stale)} byte(s) ({frames} frame(s)) before a request",
-                logging.INFO,
             )
         link.decoder.reset()
 
@@ -633,7 +632,6 @@ class SerialBoardDriver(Driver):
                             "stale_reply",
                             f"discarded a {type(item).__name__} while waiting for "
                             f"{expect.__name__}",
-                            logging.INFO,
                         )
                         continue
                     if isinstance(item, mb.DataReply) and not self._accept_data(link, req, item):
@@ -662,7 +660,6 @@ class SerialBoardDriver(Driver):
             self._event(
                 "stale_reply",
                 f"discarded DATA seq {data.seq} echoing duty {data.duty}, sent {req.duty}",
-                logging.INFO,
             )
             return False
         if link.last_seq is not None:
@@ -803,7 +800,6 @@ class SerialBoardDriver(Driver):
             self._event(
                 "stop_ignored",
                 "the board still reports the pump enabled after being told to stop",
-                logging.ERROR,
             )
             raise ProtocolError(
                 f"the board at {self.settings.port!r} still reports the pump enabled after a stop"

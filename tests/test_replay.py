@@ -127,8 +127,9 @@ def test_metrics_of_a_small_log_match_the_hand_computation(tmp_path: Path) -> No
     assert m["ise"] == pytest.approx(3 + 0.75 + 3 + 0.25)
     assert m["iae"] == pytest.approx(3 + 1.5 + 3 + 0.5)
     assert m["itae"] == pytest.approx(1 * 1.5 + 1 * 0.5)  # time since the latest set point change
-    assert m["tv_u"] == pytest.approx(0.4 + 0 + 1.0 + 0.8 + 0)  # stopped counts as 0 V
-    assert m["input_changes"] == 3
+    # over the applied commands only: k3 (pump stopped) applies none
+    assert m["tv_u"] == pytest.approx(0.4 + 0 + 0.2 + 0)
+    assert m["input_changes"] == 2
     assert m["clamped_steps"] == 1
     assert m["final_offset_m"] == 0.0 and m["max_level_m"] == 2.5
     assert (m["compute_us_p50"], m["compute_us_p99"], m["compute_us_max"]) == pytest.approx(

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import re
 import signal
 import subprocess
 import time
@@ -164,13 +165,14 @@ _WINDOWS = {
     "unplug": ("unplug", 8.7, 0.8),
 }
 _RUN_S = 10.5
+#: what the daemon prints of each fault (the driver's events are printed by the service, once)
 _LOG_LINES = {
-    "garbage": "serial garbage",
-    "checksum": "serial bad_checksum",
-    "drop": "serial timeout",
-    "delay": "serial stale_bytes",
+    "garbage": "of garbage",
+    "checksum": "with a bad checksum",
+    "drop": "no reply to",
+    "delay": "before a request",
     "dead": "sensor_fault",
-    "unplug": "serial reconnected",
+    "unplug": "is back after",
 }
 
 
@@ -228,6 +230,11 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
     assert names.count("IDENT") == 2  # the replug reopened the board
     log = read_log(next((tmp_path / "log").glob("*.mcap")))
     assert {"fault", "recovered"} <= {e["kind"] for e in log.events}
+    # each of the driver's events printed once: a line per logged event, no second copy
+    printed = [line for line in res.stderr.splitlines() if ": serial driver: " in line]
+    logged = [e for e in log.events if e.get("source") == "driver"]
+    assert len(printed) == len(logged) > 0
+    assert not re.search(r"^tankd: serial \w+: ", res.stderr, re.MULTILINE)  # the driver's own
 
 
 def test_a_board_that_stops_answering_stops_the_pump_and_ends_the_run(tmp_path: Path) -> None:
