@@ -84,11 +84,6 @@ class HttpServer:
         #: connections refused at the cap, requests refused for their headers or timeouts
         self.refused = {"connections": 0, "header_timeout": 0, "idle_timeout": 0, "too_large": 0}
 
-    @property
-    def connections(self) -> int:
-        """Connections open now."""
-        return len(self._writers)
-
     def start(self, sock: socket.socket, aio: asyncio.AbstractEventLoop) -> None:
         """Serve on ``sock`` (already listening: clients queue in its backlog until the event
         loop takes them)."""

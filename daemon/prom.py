@@ -239,6 +239,7 @@ class TankdCollector:
         yield from self._counters(s)
         yield from self._plant(s)
         yield from self._live()
+        yield from self._refused()
         yield from _histograms(s)
 
     def _counters(self, s: Snapshot) -> Iterator[Any]:
@@ -347,6 +348,24 @@ class TankdCollector:
         yield CounterMetricFamily(
             "tankd_live_failures", "messages the live view failed to send", value=live.failures
         )
+
+    def _refused(self) -> Iterator[Any]:
+        """The connections and requests the bounded servers refused, by server and reason."""
+        from prometheus_client.core import CounterMetricFamily
+
+        monitoring = self.service.monitoring
+        family = CounterMetricFamily(
+            "tankd_refused",
+            "connections and requests refused by a server's limits, by server and reason",
+            labels=["server", "reason"],
+        )
+        httpd = monitoring.metrics.httpd if monitoring.metrics is not None else None
+        gate = monitoring.live.gate if monitoring.live is not None else None
+        for server, counts in (("metrics", httpd), ("live", gate)):
+            if counts is not None:
+                for reason, value in sorted(counts.refused.items()):
+                    family.add_metric([server, reason], value)
+        yield family
 
 
 def _histograms(s: Snapshot) -> Iterator[Any]:

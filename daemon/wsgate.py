@@ -53,11 +53,6 @@ class Gate:
         #: connections refused: beyond the cap, handshake not complete in time
         self.refused = {"max_clients": 0, "header_timeout": 0}
 
-    @property
-    def clients(self) -> int:
-        """Clients relayed now."""
-        return len(self._clients)
-
     def start(self, inner_port: int, aio: asyncio.AbstractEventLoop) -> None:
         """Serve on the bound socket (clients queue in its backlog until the loop takes them)."""
         self.inner_port = inner_port

@@ -66,6 +66,9 @@ def test_a_slow_loris_crowd_is_closed_at_the_header_timeout_without_a_thread_eac
         for s in crowd:
             s.close()
         after = threads(d.proc.pid)
+        counted = scrape(port)[
+            "tankd_refused_total", (("reason", "header_timeout"), ("server", "metrics"))
+        ]
         code, _, err = d.stop()
     assert code == 0, err
     assert metrics["tankd_steps_total", ()] > 0
@@ -74,6 +77,7 @@ def test_a_slow_loris_crowd_is_closed_at_the_header_timeout_without_a_thread_eac
     for answer in answers:
         assert answer.startswith(b"HTTP/1.1 408 "), answer[:80]
         assert b"metrics.header_timeout_s" in answer
+    assert counted == len(answers) == 100
 
 
 @pytest.mark.slow
@@ -102,6 +106,7 @@ def test_metrics_connections_beyond_the_cap_are_refused_naming_the_key(tmp_path:
     assert code == 0, err
     assert refused.value.code == 503 and "metrics.max_connections" in body
     assert metrics["tankd_steps_total", ()] > 0
+    assert metrics["tankd_refused_total", (("reason", "connections"), ("server", "metrics"))] >= 1
 
 
 #: a client that connects to the three servers, sends the first half of a request to each,
@@ -166,8 +171,12 @@ def test_a_client_killed_mid_request_costs_the_run_nothing(tmp_path: Path) -> No
 
 @pytest.mark.slow
 def test_live_view_clients_beyond_the_cap_are_refused_naming_the_key(tmp_path: Path) -> None:
-    port = free_port()
-    cfg = f"[live]\nenabled = true\nport = {port}\nmax_clients = 3\n"
+    port, mport = free_port(), free_port()
+    cfg = (
+        f"[live]\nenabled = true\nport = {port}\nmax_clients = 3\n"
+        f"[metrics]\nenabled = true\nport = {mport}\n"
+    )
+    counted: dict[tuple[str, tuple[tuple[str, str], ...]], float] = {}
     with Daemon(tmp_path, "--duration", "0", config=cfg) as d:
 
         async def crowd() -> tuple[list[int], list[bytes], int]:
@@ -186,6 +195,7 @@ def test_live_view_clients_beyond_the_cap_are_refused_naming_the_key(tmp_path: P
                     codes.append(101)
             await clients[0].subscribe("/tank/step")
             assert await clients[0].receive(30)  # the clients in are served meanwhile
+            counted.update(scrape(mport))
             for c in clients:
                 await c.close()
             return codes, bodies, len(clients[0].messages)
@@ -195,6 +205,7 @@ def test_live_view_clients_beyond_the_cap_are_refused_naming_the_key(tmp_path: P
     assert code == 0, err
     assert codes == [503] * 20 and received >= 1
     assert all(b"live.max_clients" in b for b in bodies)
+    assert counted["tankd_refused_total", (("reason", "max_clients"), ("server", "live"))] == 20
 
 
 @pytest.mark.slow
