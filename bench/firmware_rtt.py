@@ -31,11 +31,11 @@ from typing import Any
 
 import numpy as np
 from common import markdown_table
+from hil import Emulator
 
 from daemon.model import PlantParams
 from drivers.avrsim import build
 from drivers.base import PlantFault
-from drivers.emulator import EmulatorProcess
 from drivers.serial_board import SerialBoardDriver, make
 
 COLUMNS = [
@@ -70,13 +70,13 @@ def round_trips(tmp: Path, n: int, priority: int) -> list[dict[str, Any]]:
     build("sim")
     p = PlantParams()
     boards = {
-        "python emulator": EmulatorProcess(tmp, name="python", trace=False),
-        "firmware on simavr": EmulatorProcess(
+        "python emulator": Emulator(tmp, name="python", trace=False),
+        "firmware on simavr": Emulator(
             tmp, "--firmware", str(elf), name="firmware", trace=False
         ),
     }
     if priority:
-        boards[f"firmware, SCHED_FIFO {priority}"] = EmulatorProcess(
+        boards[f"firmware, SCHED_FIFO {priority}"] = Emulator(
             tmp, "--firmware", str(elf), "--priority", str(priority), name="fifo", trace=False
         )
     with contextlib.ExitStack() as stack:

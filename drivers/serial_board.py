@@ -181,7 +181,6 @@ class SerialBoardDriver(Driver):
         self._events.event(
             "link_lost",
             f"serial port {self.settings.port!r} lost ({exc}); reconnecting in the background",
-            logging.ERROR,
         )
         self._start_reconnect()
         return LinkLost(f"serial port {self.settings.port!r} lost: {exc}")
@@ -208,7 +207,7 @@ class SerialBoardDriver(Driver):
                 self._fatal = (
                     exc if isinstance(exc, IncompatibleBoard) else IncompatibleBoard(str(exc))
                 )
-                self._events.event("incompatible_board", str(exc), logging.ERROR)
+                self._events.event("incompatible_board", str(exc))
                 return
             except Exception as exc:
                 log.info(
@@ -226,7 +225,6 @@ class SerialBoardDriver(Driver):
             self._events.event(
                 "reconnected",
                 f"{s.port} is back after {attempt} attempt(s); the pump is stopped",
-                logging.INFO,
             )
             return
 
@@ -355,7 +353,6 @@ class SerialBoardDriver(Driver):
             self._events.event(
                 "stop_ignored",
                 "the board still reports the pump enabled after being told to stop",
-                logging.ERROR,
             )
             raise ProtocolError(
                 f"the board at {self.settings.port!r} still reports the pump enabled after a stop"

@@ -55,9 +55,10 @@ class EventLog:
         self._counters: collections.Counter[str] = collections.Counter()
         self._last_status = Status.NONE
 
-    def event(self, kind: str, message: str, level: int = logging.WARNING) -> None:
-        """Log ``message``, count ``kind`` and keep the event for :meth:`drain`."""
-        self.log.log(level, "serial %s: %s", kind, message)
+    def event(self, kind: str, message: str) -> None:
+        """Count ``kind`` and keep the event for :meth:`drain`: the loop books it in the log
+        and the service prints it (once, and not from the loop's thread)."""
+        self.log.debug("serial %s: %s", kind, message)
         with self.lock:
             self._counters[kind] += 1
             self._events.append(DriverEvent(time.monotonic(), kind, message))
@@ -132,7 +133,6 @@ class Link:
             self.events.event(
                 "stale_bytes",
                 f"discarded {len(stale)} byte(s) ({frames} frame(s)) before a request",
-                logging.INFO,
             )
         self.decoder.reset()
 
@@ -241,7 +241,6 @@ class Link:
             self.events.event(
                 "stale_reply",
                 f"discarded a {type(item).__name__} while waiting for {expect.__name__}",
-                logging.INFO,
             )
             return False
         return not isinstance(item, mb.DataReply) or self._accept_data(req, item)
@@ -264,7 +263,6 @@ class Link:
             self.events.event(
                 "stale_reply",
                 f"discarded DATA seq {data.seq} echoing duty {data.duty}, sent {req.duty}",
-                logging.INFO,
             )
             return False
         if self.last_seq is not None:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pytest
 import serial
+from hil import Emulator
 
 from daemon.logread import read_log
 from daemon.model import PlantParams, step
@@ -34,7 +35,6 @@ from daemon.replay import step_arrays
 from drivers import mtboard as mb
 from drivers.avrsim import FIRMWARE_DIR, MissingTool, build
 from drivers.base import Status
-from drivers.emulator import EmulatorProcess
 
 
 def _build(target: str) -> Path:
@@ -133,7 +133,7 @@ _PATIENT = _LINK + "watchdog_ms = 3000\n"
 
 @pytest.mark.slow
 def test_the_daemon_drives_the_firmware_on_the_simulated_chip(tmp_path: Path, elf: Path) -> None:
-    with EmulatorProcess(tmp_path, "--firmware", str(elf)) as emu:
+    with Emulator(tmp_path, "--firmware", str(elf)) as emu:
         proc = _daemon(tmp_path, emu.port, "12", _PATIENT)
         _, err = proc.communicate(timeout=120)
         lines = trace_lines(emu.trace_path)
@@ -207,7 +207,7 @@ def _read_status(port: str) -> mb.DataReply:
 def test_sigkill_of_the_daemon_leaves_the_pump_to_the_chips_watchdog(
     tmp_path: Path, elf: Path
 ) -> None:
-    with EmulatorProcess(tmp_path, "--firmware", str(elf)) as emu:
+    with Emulator(tmp_path, "--firmware", str(elf)) as emu:
         proc = _daemon(tmp_path, emu.port, "0", _LINK + "watchdog_ms = 400\n")
         try:
             wait_trace(
@@ -259,7 +259,7 @@ def test_a_plant_change_from_the_config_reaches_the_simulated_plant(
     # ([[driver.fmu.changes]] kq = 1e-9, as for the FMU plant): the top tank must then fall
     config = "[emulator]\ninitial_levels = [0.05, 0.05, 0.05]\n"
     config += "[[driver.fmu.changes]]\nat_s = 1.5\nkq = 1e-9\n"
-    with EmulatorProcess(tmp_path, "--firmware", str(elf), config=config) as emu:
+    with Emulator(tmp_path, "--firmware", str(elf), config=config) as emu:
         lines, change = _pump_until_after_the_change(emu.port, emu.trace_path)
     assert change and change[0]["index"] == 0
     samples = [e for e in lines if e["kind"] == "sample" and e["pump_v"] > 0.99]
