@@ -58,8 +58,11 @@ _EMULATOR_FOOTER = """
 # [[driver.fmu.changes]] (optional): changes of the emulated plant from board time at_s on (ramp_s:
 #   linearly over that long), as in tankd.toml; each is a plant_change line in the --trace file.
 # [driver.fmu.variables], [driver.fmu.parameters] and [driver.fmu] interface, me_solver, me_rtol
-#   (optional): the FMU's mapping, as in tankd.toml. The other [driver.fmu] keys (noise, sensor
-#   faults, h0, fmu, substeps) are the FMU driver's, not the board's.
+#   (optional): the FMU's mapping, as in tankd.toml.
+# [driver.fmu.sensor] and [driver.fmu.pump] (optional): the rig's level sensors (ADC bits,
+#   range_m, delay_cycles, bias_m: the board's counts convert what they show) and the pump's lag
+#   (tau_s), as in tankd.toml. The other [driver.fmu] keys (noise, sensor faults, h0, fmu,
+#   substeps) are the FMU driver's, not the board's.
 """
 
 #: the sub-tables of [driver.fmu] with open-ended keys, by key
@@ -170,6 +173,11 @@ def table_lines(table: Table) -> Iterator[str]:
             raise TypeError(f"{key} has no declaration: declare it with daemon.config.setting")
         if key in _BLOCKS:
             blocks.append(_BLOCKS[key])
+            continue
+        default = _default(f)
+        if dataclasses.is_dataclass(default) and getattr(default, "SECTION", "") == key:
+            # a sub-table of declared keys: rendered as a table of its own
+            blocks.append("\n".join(table_lines(Table(key, type(default), decl.doc))))
             continue
         value, note = DEPLOYED.get(key, (_default(f), ""))
         if decl.example:

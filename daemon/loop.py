@@ -701,6 +701,7 @@ class ControlLoop:
                 skipped=missed,
             )
             self.tick = next_tick
+            self.driver.skip_ticks(missed)  # a simulated plant passes them too
 
     def run_thread(self) -> RunResult:
         """Real time in the calling thread (the service starts a dedicated one)."""

@@ -6,7 +6,8 @@ hardware interface: ``open`` (configure and activate), then per cycle exactly on
 Every hook the service and the loop use is declared here with a default (as python-can's
 ``BusABC`` does), so that neither reaches past this interface: ``period`` and
 ``virtual_time`` (set before ``open``), ``event_sink`` (set by the loop),
-``describe()`` and ``drain_events()``.
+``describe()``, ``drain_events()`` and ``skip_ticks()`` (called by the loop after an
+overrun).
 
 Cycle semantics (shared by every driver, so that runs are comparable bit for bit):
 
@@ -170,6 +171,12 @@ class Driver(ABC):
     @abstractmethod
     def close(self) -> None:
         """Stop the pump and release the plant; safe to call twice."""
+
+    def skip_ticks(self, ticks: int) -> None:  # noqa: B027 - optional hook
+        """The loop skipped ``ticks`` ticks after the last cycle (an overrun), so no cycle
+        reads or writes in them. A rig's time passes by itself, its board holding the last
+        command (nothing to do: the default); a simulated plant passes them before its next
+        reading, with the last command held (or the pump stopped, if it was)."""
 
     def drain_events(self) -> list[DriverEvent]:
         """The driver's own events since the last call, oldest first (none by default).

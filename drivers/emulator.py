@@ -47,10 +47,12 @@ start levels. The ``[emulator]`` table of ``--config`` holds :class:`EmulatorSet
 ``[[driver.fmu.changes]]`` changes it during the run (board time), so that one file can
 give the daemon its model and the emulator a plant that differs from it. The FMU's
 mapping comes from the same tables as well (:data:`PLANT_KEYS`: ``variables``,
-``parameters``, ``interface``, ``me_solver``, ``me_rtol``); the other keys of
-``[driver.fmu]`` (measurement noise, sensor faults, start levels, FMU file, sub-steps)
-are the FMU driver's own and not used here (``[emulator]`` and ``--faults`` have theirs).
-Each change is a ``plant_change`` line in the trace.
+``parameters``, ``interface``, ``me_solver``, ``me_rtol``), and so do the rig's sensors and
+pump drive (``[driver.fmu.sensor]``: the board converts the levels they show, offset,
+quantised and delayed, into its counts; ``[driver.fmu.pump]``: the pump's lag behind the
+duty set); the other keys of ``[driver.fmu]`` (measurement noise, sensor faults, start
+levels, FMU file, sub-steps) are the FMU driver's own and not used here (``[emulator]``
+and ``--faults`` have theirs). Each change is a ``plant_change`` line in the trace.
 
 The module is over 500 lines because it is a whole board (its settings, faults, protocol
 state machine, ports, serve loop and the child-process helper for tests); the fault plan and
@@ -421,7 +423,7 @@ class Board:
     def _data(self, wall: float) -> mb.DataReply:
         h = self.plant.levels
         dead = self._dead(wall)
-        counts = list(self.cal.to_counts(h))
+        counts = list(self.cal.to_counts(self.plant.measured))
         for ch in dead:
             counts[ch - 1] = 0
         reply = mb.DataReply(
@@ -694,7 +696,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 #: the keys of ``[driver.fmu]`` that describe the simulated plant, which the emulator takes too
-PLANT_KEYS = ("plant", "changes", "variables", "parameters", "interface", "me_solver", "me_rtol")
+PLANT_KEYS = (
+    "plant",
+    "changes",
+    "variables",
+    "parameters",
+    "interface",
+    "me_solver",
+    "me_rtol",
+    "sensor",
+    "pump",
+)
 
 
 def _settings(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams, dict[str, Any]]:

@@ -1,9 +1,17 @@
-"""The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one), one period per cycle.
+"""The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one), one period per tick.
 
 Configuration: ``[driver.fmu]``, :class:`FmuSettings`, with the sub-tables ``[[driver.fmu.faults]]``
 (:class:`FaultSpec`), ``[driver.fmu.variables]`` (:mod:`drivers.fmu_mapping`),
-``[driver.fmu.parameters]``, ``[driver.fmu.plant]`` and ``[[driver.fmu.changes]]``
-(:mod:`drivers.plant_changes`); ``deploy/tankd.toml`` lists every key with its default.
+``[driver.fmu.parameters]``, ``[driver.fmu.plant]``, ``[[driver.fmu.changes]]``
+(:mod:`drivers.plant_changes`), ``[driver.fmu.sensor]`` and ``[driver.fmu.pump]`` (the
+rig's sensors and pump drive, :mod:`drivers.rig_io`); ``deploy/tankd.toml`` lists every key
+with its default.
+
+Plant time. Each cycle's ``write`` or ``stop`` advances the plant by one period. The ticks a
+real-time overrun skipped (:meth:`~drivers.base.Driver.skip_ticks`) pass too, before the
+next reading, one period each with the last command held (or the pump stopped, if it
+was) and the changes due in them applied: the plant lives on the loop's tick clock, the
+log's ``t``, as a rig does on the wall clock.
 
 The loop period comes from :attr:`drivers.base.Driver.period`, set by the service before
 ``open``. The :class:`daemon.model.PlantParams` fields of the simulated plant (``[plant]``
@@ -31,7 +39,7 @@ import numpy as np
 from fmpy.model_description import ScalarVariable
 from numpy.typing import NDArray
 
-from daemon.config import ConfigError, Section, load_section, setting
+from daemon.config import ConfigError, Section, load_section, section_to_dict, setting
 from daemon.model import PlantParams
 from daemon.scenarios import MeasurementNoise
 from drivers.base import Driver, LinkLost, Reading, Status
@@ -49,6 +57,7 @@ from drivers.fmi_cycle import CsCycle, CycleBuffers, FlagKind, flag_kind, load_c
 from drivers.fmu_faults import FaultClock, FaultSpec
 from drivers.fmu_mapping import VariableSettings, bind, choose_interface, read_description
 from drivers.plant_changes import ChangeProgress, ChangeSchedule, Phase, PlantChange, override_plant
+from drivers.rig_io import PumpLag, PumpSettings, Sensor, SensorSettings
 
 __all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
 
@@ -130,6 +139,14 @@ class FmuSettings(Section):
         "(drivers/fmi_cycle.c, compiled at the first open; without a C compiler: a warning and "
         "the separate calls); false: the separate calls through ctypes",
     )
+    sensor: SensorSettings = setting(
+        factory=SensorSettings,
+        doc="the level sensors of the rig: ADC resolution, measurement delay and offsets "
+        "(the noise above goes before the ADC); all off by default",
+    )
+    pump: PumpSettings = setting(
+        factory=PumpSettings, doc="the pump drive of the rig: its lag behind the command"
+    )
 
     def validate(self) -> None:
         """A given FMU file must exist."""
@@ -196,6 +213,10 @@ class FmuDriver(Driver):
         self._steps = 0  # periods the plant advanced (the sample sequence)
         self._t = 0.0
         self._status = _PUMP_OFF
+        self._u = 0.0  # the command of the last period (0: stopped), held over skipped ticks
+        self._behind = 0  # skipped ticks the plant has yet to pass
+        self._sensor: Sensor | None = None
+        self._lag: PumpLag | None = None
 
     def _tunable_base(self) -> dict[str, float]:
         """Values at time 0 of the FMU parameters that changes name directly."""
@@ -312,7 +333,14 @@ class FmuDriver(Driver):
         self._steps = 0
         self._t = 0.0
         self._status = _PUMP_OFF
+        self._u = 0.0
+        self._behind = 0
         self._changes = ChangeProgress(self.schedule)
+        s = self.settings
+        self._sensor = Sensor(s.sensor, self.params.hmax, self._noise) if s.sensor.active else None
+        if self._sensor is not None:
+            self._sensor.sample(self._levels)
+        self._lag = PumpLag(s.pump.tau_s, self.period) if s.pump.tau_s else None
 
     def _check_start(self) -> None:
         """Start levels the FMU cannot take (no mapped start variables) must be its own initial
@@ -340,6 +368,10 @@ class FmuDriver(Driver):
             "name": self.name,
             "plant": {f: plant[f] for f in self.binding.plant_fields},
             "changes": [c.describe() for c in self.settings.changes],
+            # the plant passes every tick of the loop, skipped ones too (identify relies on it)
+            "plant_clock": "ticks",
+            "sensor": section_to_dict(self.settings.sensor),
+            "pump": section_to_dict(self.settings.pump),
             "fmu": {
                 "path": str(self.path),
                 "model_name": md.modelName,
@@ -376,15 +408,23 @@ class FmuDriver(Driver):
     # ---------------------------------------------------------------- cycle
 
     def read(self) -> Reading:
-        """Levels at the current plant time, with noise and the injected sensor faults applied.
+        """Levels at the current plant time, through the sensors (noise, offsets, ADC, delay)
+        with the injected sensor faults applied.
 
-        The FMU was read right after its last step (or at open): here no FMI call is made.
+        The FMU was read right after its last step (or at open): here no FMI call is made,
+        unless skipped ticks are still to pass (then their steps are made first).
         """
+        if self._behind and self._pending is None:
+            self._catch_up()
         if self._pending is not None:
             raise self._pending
         h_true = self._levels.copy()
         status = self._status[self._overflow[0]]  # the flag buffer holds 0 or 1
-        h = h_true + self._noise.sample() if self._noisy else h_true.copy()
+        sensor = self._sensor
+        if sensor is not None:
+            h = sensor.reading
+        else:
+            h = h_true + self._noise.sample() if self._noisy else h_true.copy()
         reading = _new_reading(Reading, (self._t, h, status, self._steps, h_true))
         if self._cycle >= self._faults.due:
             return self._faults.apply(self._cycle, h, reading)
@@ -432,26 +472,60 @@ class FmuDriver(Driver):
         """Apply ``u`` volts for one period (after the faults and changes due, if any), then read
         the levels the next ``read`` returns (with the status ``bits``, without and with
         overflow)."""
-        if self._fmi is None:
+        fmi = self._fmi
+        if fmi is None:
             raise _not_open()
+        if self._behind:  # a stop without a reading first (the loop's last)
+            self._catch_up()
         failing = self._cycle >= self._faults.due and self._faults.step_fails(self._cycle)
         if self._t + _EPS >= self._changes.due:
             self._apply_changes()
         self._cycle += 1
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
+        self._step(fmi, u)
+        self._status = bits
+        self._u = u
+
+    def _step(self, fmi: Fmi2, u: float) -> None:
+        """One period of the plant with the command ``u`` (through the pump's lag, if any),
+        then the levels read and, with sensors, measured."""
+        lag = self._lag
+        if lag is not None:
+            u = lag.step(u)
         cs = self._cs
         if cs is None:
-            self._step_separately(self._fmi, u)
+            self._step_separately(fmi, u)
         else:
             status = cs.call(cs.arg, u, self._t, self.period)  # 0: every call succeeded
             self._pending = cs.failure(status) if status else None
-        self._status = bits
         self._steps += 1
         self._t = self._steps * self.period
+        if self._sensor is not None:
+            self._sensor.sample(self._levels)
+
+    def skip_ticks(self, ticks: int) -> None:
+        """The loop skipped ``ticks`` ticks (an overrun): they pass before the next reading,
+        each a period with the last command held (or the pump stopped, if it was)."""
+        self._behind += ticks
+
+    def _catch_up(self) -> None:
+        """Pass the skipped ticks: a period each, with the changes due in them (a failed step
+        raises :class:`~drivers.base.LinkLost`; the ticks after it are dropped)."""
+        fmi = self._fmi
+        n, self._behind = self._behind, 0
+        if fmi is None:
+            raise _not_open()
+        for _ in range(n):
+            if self._t + _EPS >= self._changes.due:
+                self._apply_changes()
+            self._step(fmi, self._u)
+            if self._pending is not None:
+                return
 
     def write(self, u: float) -> None:
-        """Apply ``u`` volts and advance the plant by one period."""
+        """Apply ``u`` volts (through the pump's lag, if any) and advance the plant by one
+        period."""
         self._advance(float(u), _PUMP_ON)
 
     def stop(self) -> None:
@@ -478,6 +552,15 @@ class FmuDriver(Driver):
         if self._pending is not None:
             raise self._pending
         return self._levels.copy()
+
+    @property
+    def measured(self) -> NDArray[np.float64]:
+        """The levels the sensors show now (m): :attr:`levels` through ``[driver.fmu.sensor]``
+        (its offsets, the noise, its ADC and delay) where it is on, else the true levels; no
+        injected faults (the board emulator's input)."""
+        if self._pending is not None:
+            raise self._pending
+        return self._levels.copy() if self._sensor is None else self._sensor.reading
 
 
 def _project_fmu() -> Path:

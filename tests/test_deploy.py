@@ -83,6 +83,13 @@ def test_every_settings_section_of_a_run_is_in_the_file() -> None:
         return found
 
     written: set[type] = {t.cls for t in tankd_tables()} | {drivers.emulator.EmulatorSettings}
+    # sub-tables of declared keys ([driver.fmu.sensor]) are written inside their table
+    written |= {
+        f.default_factory
+        for t in tankd_tables()
+        for f in dataclasses.fields(t.cls)
+        if isinstance(f.default_factory, type) and issubclass(f.default_factory, Section)
+    }
     written |= {cls for cls, _ in ARRAY_TABLES.values()}
     declared = {
         c

@@ -19,6 +19,13 @@ Samples and gaps:
   levels;
 - segments shorter than :data:`MIN_SEGMENT_S` are left out.
 
+Time. The simulation runs over the log's own times ``t``, so the ticks a real-time
+overrun skipped pass in it as they passed on the plant. Whether the log's clock supports
+that is checked per log (:mod:`daemon.estimation.timing`): the report says how many ticks
+were skipped, a log whose plant was off its clock is cut at every skip with a warning (and
+refused, naming the cause, when nothing is left), and commands that reached a rig's pump
+late are warned about.
+
 The start levels of every segment are fitted along with the parameters (three nuisance
 parameters per segment), so measurement noise on the first sample does not bias the fit.
 Several logs are fitted jointly: one parameter set, each log's segments with their own
@@ -147,10 +154,25 @@ def fit_to_json(fit: Fit) -> dict[str, Any]:
                 "skipped_short": d.skipped_short,
                 "simulated_plant": d.simulated_plant,
                 "plant_changes_t": list(d.plant_changes),
+                **_timing_json(d),
             }
             for d in fit.logs
         ],
         "plant": fit.plant.to_dict(),
+    }
+
+
+def _timing_json(d: LogData) -> dict[str, Any]:
+    """A log's clock in :func:`fit_to_json`: overruns, ticks skipped, notes and warnings."""
+    t = d.timing
+    if t is None:
+        return {}
+    return {
+        "overruns": t.overruns,
+        "skipped_ticks": t.skipped_ticks,
+        "plant_on_ticks": t.on_ticks,
+        "timing_notes": t.notes(),
+        "timing_warnings": t.warnings(),
     }
 
 
@@ -221,6 +243,10 @@ def format_report(fit: Fit) -> str:
         lines.append(
             f"strongest correlation: {fit.names[i]} / {fit.names[j]} {fit.correlation[i, j]:+.3f}"
         )
+    for d in fit.logs:
+        skipped = d.timing.skipped_ticks if d.timing is not None else 0
+        lines.append(f"{d.path.name}: {skipped} tick(s) skipped")
+        lines += [f"  {note}" for note in (d.timing.notes() if d.timing is not None else [])]
     return "\n".join(lines)
 
 
@@ -328,6 +354,8 @@ def main(args: argparse.Namespace) -> int:
             print(log.describe_cut(), file=sys.stderr)
     data = [log_data(log, i) for i, log in enumerate(read)]
     for d in data:
+        for warning in d.timing.warnings() if d.timing is not None else []:
+            print(f"{d.path}: warning: {warning}", file=sys.stderr)
         if d.plant_changes:
             times = ", ".join(f"{t:g}" for t in d.plant_changes)
             print(

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from daemon import _model_jit
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon.config import ConfigError, read_toml
+from daemon.estimation.timing import LogTiming, log_timing
 from daemon.model import PlantParams
 from daemon.replay import Log
 
@@ -97,6 +98,8 @@ class LogData:
     skipped_short: int
     simulated_plant: dict[str, Any] | None = None
     plant_changes: tuple[float, ...] = ()
+    #: the log's clock (:mod:`daemon.estimation.timing`); None for data not read from a log
+    timing: LogTiming | None = None
 
 
 def _valid(rec: Mapping[str, Any]) -> bool:
@@ -109,9 +112,9 @@ def _valid(rec: Mapping[str, Any]) -> bool:
     )
 
 
-def _runs(steps: Sequence[Mapping[str, Any]]) -> list[tuple[int, int]]:
+def _runs(steps: Sequence[Mapping[str, Any]], max_step: float = math.inf) -> list[tuple[int, int]]:
     """``(first, end)`` index ranges of consecutive valid samples (no gap in ``k``, time
-    increasing).
+    increasing by at most ``max_step``).
     """
     runs: list[tuple[int, int]] = []
     first: int | None = None
@@ -119,7 +122,7 @@ def _runs(steps: Sequence[Mapping[str, Any]]) -> list[tuple[int, int]]:
         ok = _valid(rec)
         if ok and first is not None:
             prev = steps[i - 1]
-            if rec["k"] != prev["k"] + 1 or not rec["t"] > prev["t"]:
+            if rec["k"] != prev["k"] + 1 or not prev["t"] < rec["t"] <= prev["t"] + max_step:
                 runs.append((first, i))
                 first = None
         if ok and first is None:
@@ -133,12 +136,18 @@ def _runs(steps: Sequence[Mapping[str, Any]]) -> list[tuple[int, int]]:
 
 
 def log_data(log: Log, index: int = 0) -> LogData:
-    """Cut one log into the segments the fit uses (see the module docstring for the rules)."""
+    """Cut one log into the segments the fit uses (see the module docstring for the rules).
+
+    A log whose plant was off its clock at skipped ticks is cut there too
+    (:class:`~daemon.estimation.timing.LogTiming`); one with nothing left is refused, naming
+    that cause.
+    """
     steps = log.steps
+    timing = log_timing(log)
     segments: list[Segment] = []
     short = 0
     used = 0
-    for first, end in _runs(steps):
+    for first, end in _runs(steps, timing.max_step_s):
         recs = steps[first:end]
         t = np.array([r["t"] for r in recs], dtype=float)
         if t[-1] - t[0] < MIN_SEGMENT_S:
@@ -149,6 +158,8 @@ def log_data(log: Log, index: int = 0) -> LogData:
         h_true = np.array([r.get("h_true") or [math.nan] * 3 for r in recs], dtype=float)
         segments.append(Segment(log=index, t=t, h=h, u=u, h_true=h_true))
         used += len(recs)
+    if not segments and timing.cut_at_skips:
+        raise ConfigError(f"{log.path}: {timing.refusal()}")
     driver = log.metadata.get("driver")
     simulated = driver.get("plant") if isinstance(driver, Mapping) else None
     return LogData(
@@ -162,6 +173,7 @@ def log_data(log: Log, index: int = 0) -> LogData:
         plant_changes=tuple(
             float(ev["t"]) for ev in log.events if ev.get("kind") == "plant_change"
         ),
+        timing=timing,
     )
 
 
