@@ -13,6 +13,7 @@ import json
 import subprocess
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +48,7 @@ def plant_md_rates(h: np.ndarray, u: float, p: PlantParams) -> np.ndarray:
 
 
 def integrate_over_log(
-    t: np.ndarray, u: list[float | None], h0: np.ndarray, p: PlantParams
+    t: np.ndarray, u: Sequence[float | None], h0: np.ndarray, p: PlantParams
 ) -> np.ndarray:
     """The levels at every logged time, from ``h0`` at the first, each record's ``u`` (None:
     the pump stopped, no inflow) held until the next record."""
