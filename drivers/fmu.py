@@ -340,7 +340,8 @@ class FmuDriver(Driver):
         self._sensor = Sensor(s.sensor, self.params.hmax, self._noise) if s.sensor.active else None
         if self._sensor is not None:
             self._sensor.sample(self._levels)
-        self._lag = PumpLag(s.pump.tau_s, self.period) if s.pump.tau_s else None
+        pump = s.pump
+        self._lag = PumpLag(pump.tau_s, self.period, pump.running_start) if pump.tau_s else None
 
     def _check_start(self) -> None:
         """Start levels the FMU cannot take (no mapped start variables) must be its own initial

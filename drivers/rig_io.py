@@ -101,6 +101,11 @@ class PumpSettings(Section):
         allowed="0 (no lag) or a time constant in seconds up to 60, e.g. tau_s = 0.3",
         doc="first-order lag of the pump's speed behind its command (s); 0 = none",
     )
+    running_start: bool = setting(
+        False,
+        doc="the pump runs at the first command's speed from the start, as at a held "
+        "equilibrium (S3 starts at one); false: it starts at rest and spins up",
+    )
 
 
 def quantise(h: FloatArray, bits: int, full_scale: float) -> FloatArray:
@@ -148,17 +153,21 @@ class PumpLag:
     """The pump's speed (V) behind its command, a first-order lag of ``tau`` (s).
 
     :meth:`step` holds a command for one period and returns the speed's mean over it (what
-    the plant is given); the speed starts at 0 (the pump at rest).
+    the plant is given); the speed starts at 0 (the pump at rest), or with ``running`` at
+    the first command.
     """
 
-    def __init__(self, tau: float, period: float) -> None:
+    def __init__(self, tau: float, period: float, running: bool = False) -> None:
         self._decay = math.exp(-period / tau)
         #: the mean of ``exp(-t/tau)`` over a period
         self._mean = tau / period * (1.0 - self._decay)
         self.speed = 0.0
+        self._running = running
 
     def step(self, u: float) -> float:
         """Hold ``u`` for one period; the mean speed over it (V)."""
+        if self._running:  # the first command: the pump was already running at it
+            self._running, self.speed = False, u
         v = self.speed
         self.speed = u + (v - u) * self._decay
         return u + (v - u) * self._mean

@@ -97,6 +97,14 @@ def test_the_pump_lag_pumps_what_its_ode_pumps() -> None:
     assert lag.speed == pytest.approx(v, abs=1e-10)
 
 
+def test_a_running_start_holds_the_first_command_and_lags_the_changes() -> None:
+    running, at_rest = PumpLag(0.3, TS, running=True), PumpLag(0.3, TS)
+    assert [running.step(0.75) for _ in range(3)] == [0.75] * 3
+    assert at_rest.step(0.75) < 0.75 * TS / 0.3  # spinning up from rest
+    after = running.step(0.9)
+    assert 0.75 < after < 0.9 and after == pytest.approx(PumpLag(0.3, TS).step(0.15) + 0.75)
+
+
 def _with_lag(u: list[float], tau: float) -> np.ndarray:
     """The reference: PLANT.md's balances with the pump's speed as a fourth state,
     dv/dt = (u - v) / tau, solved by scipy; the levels at the start of every period."""
