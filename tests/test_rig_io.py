@@ -178,3 +178,70 @@ def test_bad_sensor_and_pump_values_name_key_value_range_and_fix(
         make({"fmu": str(fmu_path), **table}, P)
     for word in words:
         assert word in str(exc.value), (word, str(exc.value))
+
+
+#: the rig of the goal: a 10-bit ADC, two periods of delay, a 0.3 s pump lag (S3's 0.5 mm noise)
+RIG_S3 = """\
+[driver.fmu.sensor]
+bits = 10
+delay_cycles = 2
+[driver.fmu.pump]
+tau_s = 0.3
+running_start = true
+"""
+
+
+@pytest.mark.slow
+def test_s3_holds_h1_within_half_a_millimetre_on_a_quantised_delayed_lagged_rig(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from daemon.cli import main as cli_main
+    from daemon.replay import read_log
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(RIG_S3)
+    code = cli_main(
+        [
+            "run",
+            *("--plant", "fmu", "--scenario", "S3", "--fast", "--config", str(cfg)),
+            *("--log-dir", str(tmp_path), "--socket", str(tmp_path / "s.sock")),
+        ]
+    )
+    assert code == 0, capsys.readouterr().err
+    (path,) = tmp_path.glob("*.mcap")
+    steps = read_log(path).steps
+    assert len(steps) == 25000
+    h, h_true = np.array([s["h"] for s in steps]), np.array([s["h_true"] for s in steps])
+    # the readings are the ADC's codes (0.34 mm apart), two periods late
+    lsb = P.hmax / 1024
+    assert np.allclose(h / lsb, np.rint(h / lsb), rtol=0, atol=1e-6)
+    assert np.abs(h[2:] - h_true[:-2]).max() < 4e-3
+    u = [s["u"] for s in steps]
+    assert None not in u and {s["interlock"] for s in steps} == {"ok"}  # never a stop
+    changes = int(np.count_nonzero(np.abs(np.diff(u)) > 1e-3))
+    assert changes < 250  # fewer than one a second over the 250 s
+    assert np.abs(h_true[:, 0] - steps[0]["h_ref"][0]).max() < 0.5e-3
+
+
+def test_the_emulated_board_counts_what_the_sensors_show(fmu_path: Path) -> None:
+    from drivers import mtboard as mb
+    from drivers.emulator import Board, EmulatorSettings, FaultPlan, make_plant
+
+    settings = EmulatorSettings(initial_levels=(0.10, 0.17, 0.18))
+    table = {"sensor": {"bias_m": [0.004, 0.0, -0.002], "delay_cycles": 3}, "pump": {"tau_s": 0.3}}
+    plant = make_plant(settings, P, {**table, "variables": {}})
+    board = Board(plant, settings, FaultPlan([]), lockstep=True)
+    try:
+        true_levels = []
+        for _ in range(10):
+            true_levels.append(plant.levels)
+            board.enable, board.duty = True, mb.volts_to_duty(0.9)
+            board._step()
+        reply = board._data(0.0)
+        now = plant.levels
+    finally:
+        plant.close()
+    cal = mb.Calibration(settings.gains, settings.biases)
+    # the counts of the levels three periods ago, offset: the board's input is the sensors'
+    assert reply.counts == cal.to_counts(true_levels[-3] + np.array([0.004, 0.0, -0.002]))
+    assert reply.counts != cal.to_counts(now)  # not the true levels now
