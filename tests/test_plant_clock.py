@@ -186,7 +186,7 @@ def test_identify_recovers_the_plant_from_a_real_time_log_with_stalls(
     log = read_log(path)
     steps = log.steps
     skipped = sum(int(e.get("skipped", 0)) for e in log.events if e["kind"] == "overrun")
-    assert skipped >= 4 * 50  # a stall every 150 updates of 9000 at most, each >= 4 ticks
+    assert skipped >= 4 * (len(steps) // 150)  # a stall every 150 updates, each >= 4 ticks
     t = np.array([r["t"] for r in steps])
     h_true = np.array([r["h_true"] for r in steps])
     ref_levels = integrate_over_log(t, [r["u"] for r in steps], h_true[0], TRUE)
