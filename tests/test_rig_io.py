@@ -180,7 +180,9 @@ def test_bad_sensor_and_pump_values_name_key_value_range_and_fix(
         assert word in str(exc.value), (word, str(exc.value))
 
 
-#: the rig of the goal: a 10-bit ADC, two periods of delay, a 0.3 s pump lag (S3's 0.5 mm noise)
+#: the rig of the goal: a 10-bit ADC, two periods of delay, a 0.3 s pump lag (S3's 0.5 mm noise);
+#: S3 starts at an equilibrium, so the pump is running at the start, and the estimator is told
+#: that the model's parameters are known to 1 % (they are: the FMU runs [plant]), not 10 %
 RIG_S3 = """\
 [driver.fmu.sensor]
 bits = 10
@@ -188,6 +190,8 @@ delay_cycles = 2
 [driver.fmu.pump]
 tau_s = 0.3
 running_start = true
+[estimator]
+p0_param = 0.01
 """
 
 
