@@ -1,4 +1,4 @@
-"""The MT-BOARD serial protocol, version 1.1 (``BOARD_PROTOCOL.md``): one codec for both ends.
+"""The MT-BOARD serial protocol, version 1.1 (``docs/protocol.md``): one codec for both ends.
 
 The serial driver (host) and the board emulator use this module and nothing else to turn
 frames into bytes and back, so that the two cannot drift apart; it is longer than 500
@@ -492,13 +492,6 @@ class Rejected:
     reason: ErrorCode
     raw: bytes
 
-    def as_error(self) -> CodecError:
-        """The typed error for this rejection (for logs and for callers that raise)."""
-        code = self.raw[0] if self.raw else 0
-        if self.reason is ErrorCode.BAD_CHECKSUM:
-            return ChecksumError(f"frame 0x{code:02X} dropped: bad checksum ({self.raw.hex(' ')})")
-        return UnknownCodeError(f"code 0x{code:02X} is unknown: dropped")
-
 
 @dataclass
 class DecoderStats:
@@ -624,7 +617,7 @@ def _round_half_up(x: float) -> int:
 class Calibration:
     """Level sensor calibration ``H_i = gain_i * (count_i - bias_i)`` (m), per channel.
 
-    Defaults are the reference board's (BOARD_PROTOCOL.md). A count of 0 means a dead
+    Defaults are the reference board's (docs/protocol.md). A count of 0 means a dead
     sensor; it maps to NaN, never to a level.
     """
 

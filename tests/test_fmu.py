@@ -404,7 +404,7 @@ def test_overflow_saturates_at_hmax_and_raises_the_flag_until_it_ends(
         trajectory.append(sim.step(P.u_max, 10.0))
         flags.append(sim.overflow())
     h = trajectory[-1]
-    np.testing.assert_array_equal(h[1:], P.hmax)  # tanks 2 and 3 overflow at 1 V (PLANT.md)
+    np.testing.assert_array_equal(h[1:], P.hmax)  # tanks 2 and 3 overflow at 1 V (docs/plant.md)
     assert h[0] < P.hmax and flags[-1] and not flags[0]
     # clipped inside the step as the model is: the spill of tank 2 must not reach tank 3
     py = python_run(S1_START, np.full(200, P.u_max), 10.0)[1:]
@@ -589,6 +589,7 @@ def test_missing_compiler_says_how_to_get_one(
         build.ensure_built()
 
 
+@pytest.mark.slow
 def test_concurrent_builds_from_the_command_line_are_safe(tmp_path: Path) -> None:
     env = {**os.environ, "TANKD_FMU_DIR": str(tmp_path)}
     procs = [
@@ -613,6 +614,7 @@ def test_concurrent_builds_from_the_command_line_are_safe(tmp_path: Path) -> Non
     ]
 
 
+@pytest.mark.slow
 def test_a_project_fmu_that_cannot_be_built_is_a_clear_error(tmp_path: Path) -> None:
     """No working C compiler and no FMU built yet: exit 2 naming driver.fmu.fmu and the fix,
     no traceback, and no log started."""

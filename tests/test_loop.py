@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from daemon.config import ConfigError, load_section
-from daemon.control.base import Command, Controller, FixedVoltage
+from daemon.control.base import Command, Controller
+from daemon.control.fixed import FixedVoltage
 from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LoopSettings, RunResult
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
 from drivers.base import SensorFault
@@ -418,6 +419,7 @@ def test_loop_settings_reject_bad_values_by_key(table: dict[str, Any], key: str)
         load_section(LoopSettings, table, "loop")
 
 
+@pytest.mark.slow
 def test_the_naive_asyncio_tick_runs_the_same_cycle(fmu_path: Path) -> None:
     import asyncio
 

@@ -12,6 +12,7 @@ import pytest
 from scipy.integrate import simpson, solve_ivp
 
 from daemon import model as m
+from daemon.config import read_toml
 from daemon.model import PlantParams, SetpointError
 
 P = PlantParams()
@@ -73,7 +74,7 @@ def test_empty_start_stays_finite_and_non_negative() -> None:
 def test_low_input_for_hours_settles_without_nan_or_negative_level() -> None:
     h = simulate(np.zeros(3), np.full(1440, P.u_min), 10.0)  # four hours
     assert np.all(np.isfinite(h)) and np.all(h >= 0)
-    np.testing.assert_allclose(h[-1], [0.018, 0.032, 0.033], atol=1e-3)  # PLANT.md, u = 0.54 V
+    np.testing.assert_allclose(h[-1], [0.018, 0.032, 0.033], atol=1e-3)  # docs/plant.md, u = 0.54 V
     np.testing.assert_allclose(
         h[-1], m.reachable_range(P)[0].h, rtol=1e-6
     )  # the equilibrium at u_min
@@ -87,7 +88,7 @@ def test_pump_off_drains_to_exactly_empty_never_negative() -> None:
 
 def test_overflow_saturates_at_hmax() -> None:
     h = simulate(S1_START, np.full(300, P.u_max), 10.0)
-    np.testing.assert_array_equal(h[-1][1:], P.hmax)  # PLANT.md: tanks 2 and 3 overflow at 1 V
+    np.testing.assert_array_equal(h[-1][1:], P.hmax)  # docs/plant.md: tanks 2 and 3 overflow at 1 V
     assert h[-1][0] == pytest.approx(0.293, abs=1e-3)
     assert h.max() == P.hmax
     # a full tank's rate is zero while filling, so the state never exceeds hmax
@@ -274,20 +275,24 @@ def test_unknown_parameter_key_is_rejected_by_name() -> None:
     assert "allowed" in str(info.value) and "hmax" in str(info.value)
 
 
-def test_from_toml_reads_the_plant_table_and_rejects_bad_values(tmp_path: Path) -> None:
+def _from_toml(path: Path) -> PlantParams:
+    return PlantParams.from_mapping(read_toml(path)["plant"])
+
+
+def test_the_plant_table_of_a_file_is_read_and_bad_values_rejected(tmp_path: Path) -> None:
     good = tmp_path / "good.toml"
     good.write_text("[plant]\nhmax = 0.4\nalpha = [0.5, 0.6, 0.7]\nC = 1e-4\n")
-    p = PlantParams.from_toml(good)
+    p = _from_toml(good)
     assert p.hmax == 0.4 and p.alpha == (0.5, 0.6, 0.7) and p.C == (1e-4, 1e-4, 1e-4)
     assert p.kq == P.kq  # unspecified keys keep their defaults
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\nu_min = 0.9\nu_max = 0.6\n")
     with pytest.raises(ValueError, match="'u_min'"):
-        PlantParams.from_toml(bad)
+        _from_toml(bad)
     unknown = tmp_path / "unknown.toml"
     unknown.write_text("[plant]\nradius = 0.3\n")
     with pytest.raises(ValueError, match="'radius'"):
-        PlantParams.from_toml(unknown)
+        _from_toml(unknown)
 
 
 def test_clamp_command_keeps_the_pump_in_range() -> None:

@@ -14,8 +14,7 @@ from scipy.integrate import solve_ivp
 from test_plant_clock import integrate_over_log, plant_md_rates
 
 from daemon.config import ConfigError
-from daemon.model import PlantParams
-from daemon.scenarios import MeasurementNoise
+from daemon.model import MeasurementNoise, PlantParams
 from drivers.fmu import FmuDriver, make
 from drivers.rig_io import PumpLag, quantise
 
