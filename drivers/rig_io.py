@@ -1,6 +1,6 @@
 """The rig's I/O chain around the simulated plant: level sensors and the pump drive.
 
-The plant model (PLANT.md: ``daemon.model`` and its second implementation, the C FMU of
+The plant model (docs/plant.md: ``daemon.model`` and its second implementation, the C FMU of
 ``plant_fmu/``) is the hydraulics alone. What stands between it and the controller on a
 real rig is here, applied by the FMU driver (and so by ``tankd emulate``, whose plant is
 that driver):

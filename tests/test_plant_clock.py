@@ -1,10 +1,11 @@
 """The FMU plant on the log's clock: in real time the ticks an overrun skipped pass too.
 
-The reference is an independent integration of PLANT.md's equations (written out here, solved
-by scipy's DOP853 at tight tolerances) over the log's own times, holding each record's
-applied input until the next record: what a rig does, whose board holds the last command
-while the loop skips ticks. Real-time runs assert physics, never timing: the stalls make
-overruns whatever the machine's load, and the checks hold for any number of them.
+The reference is an independent integration of the plant's equations of docs/plant.md
+(written out here, solved by scipy's DOP853 at tight tolerances) over the log's own times,
+holding each record's applied input until the next record: what a rig does, whose board
+holds the last command while the loop skips ticks. Real-time runs assert physics, never
+timing: the stalls make overruns whatever the machine's load, and the checks hold for any
+number of them.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ TS = 0.01
 
 
 def plant_md_rates(h: np.ndarray, u: float, p: PlantParams) -> np.ndarray:
-    """PLANT.md's three balances (the levels here stay above the bottom tank's section floor)."""
+    """The three balances of docs/plant.md (levels above the bottom tank's section floor)."""
     q = p.kq * max(u - p.u0, 0.0)
     out = [p.C[i] * max(h[i], 0.0) ** p.alpha[i] for i in range(3)]
     beta1 = p.a * p.w

@@ -105,7 +105,7 @@ def test_a_running_start_holds_the_first_command_and_lags_the_changes() -> None:
 
 
 def _with_lag(u: list[float], tau: float) -> np.ndarray:
-    """The reference: PLANT.md's balances with the pump's speed as a fourth state,
+    """The reference: the plant's balances with the pump's speed as a fourth state,
     dv/dt = (u - v) / tau, solved by scipy; the levels at the start of every period."""
 
     def rates(_t: float, x: np.ndarray, uk: float) -> list[float]:
