@@ -73,6 +73,12 @@ def _declared_rows(name: str, cls: type, blocks: dict[str, str]) -> Iterator[str
             continue
         if decl is None:
             raise TypeError(f"{key} has no declaration: declare it with daemon.config.setting")
+        sub = f.default_factory
+        if isinstance(sub, type) and getattr(sub, "SECTION", "") == key:
+            # a sub-table of declared keys ([driver.fmu.sensor]): its row, then its keys'
+            yield _row(key, "", _escape(decl.doc), kind="table")
+            yield from _declared_rows(key, sub, {})
+            continue
         default = decl.example or toml_value(_default(f))
         bounded = decl.lo is not None or decl.hi is not None or decl.allowed or decl.also
         allowed = decl.allowed_text() if bounded else ""
