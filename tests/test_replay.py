@@ -437,6 +437,7 @@ def test_mcap_without_tankd_metadata_is_rejected(tmp_path: Path) -> None:
         read_log(path)
 
 
+@pytest.mark.slow
 def test_verify_reproduces_adp_exactly(tmp_path: Path) -> None:
     """ADP-2 on the plant model, logged by the real recorder: replay reproduces every command bit
     for bit."""
