@@ -1,7 +1,8 @@
 """Shared fixtures: the plant FMU, built once per test session from the C sources.
 
 The caches that tankd keeps between runs (compiled kernels, designs, the built FMU) and
-those of the libraries it runs (Dask's scratch space, matplotlib's font cache) go to one
+those of the libraries it runs (Dask's scratch space, matplotlib's font cache, Hypothesis's
+examples) go to one
 folder of the system's temporary directory while the tests run, never to the user's home
 or the source tree; it outlives a session, so that the next one finds the kernels compiled.
 A variable set in the environment beforehand wins.
@@ -29,8 +30,11 @@ CACHE_VARIABLES = {
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    from hypothesis.configuration import set_hypothesis_home_dir
+
     for variable, folder in CACHE_VARIABLES.items():
         os.environ.setdefault(variable, str(CACHE_ROOT / folder))
+    set_hypothesis_home_dir(CACHE_ROOT / "hypothesis")  # else .hypothesis/ in the source tree
 
 
 @pytest.fixture(scope="session")
