@@ -148,6 +148,7 @@ def test_a_stalled_client_is_bounded_by_its_backlog_and_costs_the_log_nothing(
     assert logged_ks == list(range(len(logged_ks))) and logged_ks[-1] >= k_resume
 
 
+@pytest.mark.slow
 def test_live_commands_are_refused_unless_allowed(tmp_path: Path) -> None:
     port = free_port()
     with Daemon(tmp_path, "--duration", "0", "--live", str(port)) as d:
