@@ -29,6 +29,10 @@ __all__ = [
     "assert_duties_clamped",
 ]
 
+#: how long a daemon or an emulator may take to start (a deadline for a failure only: the
+#: harness waits on the socket or the ready line, and a loaded machine starts slowly)
+START_TIMEOUT_S = 180.0
+
 #: the duties a running pump may receive: the 0.54-1 V clamp in board units
 CLAMP_DUTIES = (mb.volts_to_duty(0.54), mb.DUTY_MAX)
 
@@ -129,7 +133,7 @@ class Daemon:
         self.proc = subprocess.Popen(
             self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=self.env
         )
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"tankd exited early: {self.proc.communicate()}")
@@ -140,7 +144,8 @@ class Daemon:
                 except (OSError, KeyError, RuntimeError):
                     pass
             time.sleep(0.05)
-        raise RuntimeError("tankd did not start")
+        self.__exit__()  # no __exit__ follows a failed __enter__: do not leave the daemon running
+        raise RuntimeError(f"tankd did not run a cycle within {START_TIMEOUT_S} s")
 
     def status(self) -> dict[str, Any]:
         return request(self.sock, {"cmd": "status"}, timeout=10)
