@@ -76,6 +76,7 @@ def test_adp3_never_predicts_a_level_outside_the_box(controllers, settings) -> N
     assert infeasible < 400
 
 
+@pytest.mark.slow
 def test_batch_evaluation_matches_update(controllers) -> None:
     H = _states(50, 6)
     for c in controllers.values():
@@ -97,6 +98,7 @@ def test_batch_evaluation_matches_update(controllers) -> None:
             assert type(d["candidate"]) is int and type(d["feasible"]) is bool
 
 
+@pytest.mark.slow
 def test_a_candidates_cost_is_at_least_its_stage_cost(controllers) -> None:
     # the premise of skipping candidates: V̂ >= 0, so J(v) >= x'Qx + R (v - u_eq)^2
     c = controllers["ADP-1"]
@@ -275,6 +277,7 @@ def test_the_hold_keeps_the_previous_command_only_within_its_margin(settings) ->
     assert not first.diagnostics["held"] and first.u == first.diagnostics["v"]
 
 
+@pytest.mark.slow
 def test_without_the_hold_update_is_the_memoryless_law(tmp_path) -> None:
     c = AdpController("ADP-2", AdpSettings(cache_dir=str(tmp_path), hold_margin=0.0), P)
     c.prepare(REF)
