@@ -135,6 +135,13 @@ class LoopSettings(Section):
         doc="spin before each deadline (µs): -1 = learned from the measured wake-up latency, "
         "or fixed 0 .. period; each 100 µs of spin at 100 Hz costs 1 % of a core",
     )
+    process: Literal["auto", "child", "inline"] = setting(
+        "auto",
+        doc='where the loop runs: "auto" = real time in a process of its own (the loop '
+        "process: driver, interlocks, estimator, controller; nothing a client reaches), "
+        'virtual time (--fast) in the service\'s; "child" = always the loop process (virtual '
+        'time in lock step with the service); "inline" = a thread of the service process',
+    )
     warm: bool = setting(
         True,
         doc="rehearse the controller's (and estimator's) compute on the last state just "
@@ -209,6 +216,14 @@ class LoopSettings(Section):
         doc="a channel repeating one value this many cycles is faulty; 0 = off (a quantised "
         "sensor may legitimately repeat)",
     )
+
+    @property
+    def in_child(self) -> bool:
+        """Whether the loop runs in a process of its own (``process``; the naive asyncio tick
+        runs on the service's event loop)."""
+        if self.process == "auto":
+            return not self.fast and self.tick == "thread"
+        return self.process == "child" and (self.fast or self.tick == "thread")
 
     @property
     def others_priority(self) -> int:
@@ -344,6 +359,9 @@ class ControlLoop:
         self._drains = type(driver).drain_events is not Driver.drain_events
         self.end_tick = None if not duration else max(1, round(duration / settings.period))
         self.commands: queue.SimpleQueue[SetpointCommand | ControllerCommand] = queue.SimpleQueue()
+        #: called at the start of every cycle, before the commands are applied (the loop
+        #: process polls the service's commands there); None: nothing to poll
+        self.boundary: Callable[[], None] | None = None
         #: the ``done`` of commands applied this cycle, told once its snapshot is in place
         self._applied: list[Callable[[int], None]] = []
         self.k = 0
@@ -499,6 +517,8 @@ class ControlLoop:
         error of the controller ends the run (:data:`EXIT_ERROR`).
         """
         t = self.plant_time()
+        if self.boundary is not None:
+            self.boundary()
         if not self.commands.empty():
             self._apply_commands()
         ref = self._ref_at(t)

@@ -1,9 +1,9 @@
 """The daemon's threads and their scheduling, read from the kernel (``/proc``), not from tankd.
 
-In real time with ``loop.realtime_priority`` set, the loop thread runs at that SCHED_FIFO
-priority and every other thread of the daemon (main/event loop, recorder, listeners) at
-``loop.threads_priority`` (default one below), so that an interpreter-lock holder is not
-preempted by ordinary processes; ``threads_priority = 0`` leaves them ordinary.
+In real time with ``loop.realtime_priority`` set, the loop process's thread runs at that
+SCHED_FIFO priority and every thread of the service process (main/event loop, recorder,
+listeners) at ``loop.threads_priority`` (default one below); ``threads_priority = 0``
+leaves them ordinary.
 """
 
 from __future__ import annotations
@@ -43,31 +43,47 @@ def threads(pid: int) -> dict[int, tuple[int, int]]:
     return out
 
 
-def _scheduling_of(tmp: Path, config: str) -> tuple[int, dict[int, tuple[int, int]]]:
+def loop_process(pid: int) -> int:
+    """The loop process among ``pid``'s children (multiprocessing's spawned one; the other
+    child is its resource tracker)."""
+    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    found = [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+    assert len(found) == 1, kids
+    return found[0]
+
+
+def _scheduling_of(
+    tmp: Path, config: str
+) -> tuple[int, dict[int, tuple[int, int]], int, dict[int, tuple[int, int]]]:
     with Daemon(tmp, "--duration", "0", config=config) as d:
         assert d.proc is not None
         d.wait_k(50)
-        seen = threads(d.proc.pid)
         pid = d.proc.pid
+        seen = threads(pid)
+        child = loop_process(pid)
+        in_loop = threads(child)
         code, _, err = d.stop()
     assert code == 0, err
-    return pid, seen
+    return pid, seen, child, in_loop
 
 
 @needs_fifo
 def test_other_threads_run_just_below_the_loop(tmp_path: Path) -> None:
-    pid, seen = _scheduling_of(tmp_path, "[loop]\nrealtime_priority = 10\n")
-    loop = [tid for tid, s in seen.items() if s == (SCHED_FIFO, 10)]
+    pid, seen, child, in_loop = _scheduling_of(tmp_path, "[loop]\nrealtime_priority = 10\n")
+    # the loop process: its one thread that runs the loop, at the loop's priority
+    assert in_loop[child] == (SCHED_FIFO, 10)
+    assert not [tid for tid, s in seen.items() if s == (SCHED_FIFO, 10)]
     below = [tid for tid, s in seen.items() if s == (SCHED_FIFO, 9)]
-    assert len(loop) == 1 and loop[0] != pid  # the loop's own thread
     assert pid in below and len(below) >= 2  # the event loop and the recorder at least
 
 
 @needs_fifo
 def test_threads_priority_zero_leaves_the_others_ordinary(tmp_path: Path) -> None:
-    pid, seen = _scheduling_of(tmp_path, "[loop]\nrealtime_priority = 10\nthreads_priority = 0\n")
-    fifo = {tid: s for tid, s in seen.items() if s[0] == SCHED_FIFO}
-    assert list(fifo.values()) == [(SCHED_FIFO, 10)]
+    pid, seen, child, in_loop = _scheduling_of(
+        tmp_path, "[loop]\nrealtime_priority = 10\nthreads_priority = 0\n"
+    )
+    fifo = {tid: s for tid, s in {**seen, **in_loop}.items() if s[0] == SCHED_FIFO}
+    assert fifo == {child: (SCHED_FIFO, 10)}
     assert seen[pid] == (0, 0)
 
 

@@ -119,6 +119,17 @@ class AdpController(Controller):
         """
         self._serve(compute_design(params, ref, self.settings))
 
+    def export_design(self, ref: Equilibrium) -> object | None:
+        """The design serving ``ref`` with its precomputed online arrays (None: not prepared)."""
+        return self._online.get(ref)
+
+    def import_design(self, ref: Equilibrium, design: object) -> None:
+        """Serve ``ref`` with an exported design (no recomputation of its arrays)."""
+        if not isinstance(design, _Online):
+            raise TypeError(f"{self.name}: not an ADP design: {type(design).__name__}")
+        with self._lock:
+            self._online = {**self._online, ref: design}
+
     def forget(self, ref: Equilibrium) -> None:
         """Stop serving ``ref`` (its design is released)."""
         with self._lock:

@@ -76,6 +76,21 @@ class Controller(ABC):
         """
         return None
 
+    def export_design(self, ref: Equilibrium) -> object | None:
+        """What :meth:`prepare` made for ``ref`` as picklable data (arrays), or None when this
+        controller has nothing to hand over (default).
+
+        The service prepares designs in its own process and sends this to the real-time loop
+        process, which serves ``ref`` with :meth:`import_design` at a cycle boundary instead
+        of computing it there.
+        """
+        return None
+
+    def import_design(self, ref: Equilibrium, design: object) -> None:
+        """Serve ``ref`` with ``design`` from :meth:`export_design` of a controller of the same
+        kind and settings (fast: no computation)."""
+        raise NotImplementedError(f"{self.name} cannot take a design computed elsewhere")
+
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget internal state (warm starts, previous command) before a new run."""
 

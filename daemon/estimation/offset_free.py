@@ -61,6 +61,9 @@ class DesignMode(enum.Enum):
     THREAD = "thread"
     #: never asked for: the caller installs logged designs (replay)
     SCRIPTED = "scripted"
+    #: handed to a designer outside the process (the real-time loop process asks the
+    #: service, which computes it and sends it back as data); swapped in as for THREAD
+    REMOTE = "remote"
 
 
 class OffsetFreeController(Controller):
@@ -73,6 +76,7 @@ class OffsetFreeController(Controller):
         settings: EstimatorSettings,
         h_limit: float,
         mode: DesignMode = DesignMode.NOW,
+        designer: Any = None,
     ) -> None:
         self.inner = inner
         self.name = inner.name
@@ -82,9 +86,12 @@ class OffsetFreeController(Controller):
         self._redesign = (
             settings.redesign and inner.supports_redesign and mode is not DesignMode.SCRIPTED
         )
-        self._executor = (
+        #: where re-designs run: an object with ``submit(fn, *args) -> Future`` (None: at once)
+        self._executor: Any = (
             ThreadPoolExecutor(1, thread_name_prefix="tankd-design", initializer=rt.ordinary)
             if mode is DesignMode.THREAD
+            else designer
+            if mode is DesignMode.REMOTE
             else None
         )
         self._sink: EventSink | None = None
@@ -112,6 +119,12 @@ class OffsetFreeController(Controller):
 
     def design_key(self, ref: Equilibrium) -> str | None:
         return self.inner.design_key(ref)
+
+    def export_design(self, ref: Equilibrium) -> object | None:
+        return self.inner.export_design(ref)
+
+    def import_design(self, ref: Equilibrium, design: object) -> None:
+        self.inner.import_design(ref, design)
 
     def bind_events(self, sink: EventSink | None) -> None:
         self._sink = sink
@@ -271,6 +284,7 @@ def with_estimator(
     period: float,
     h_limit: float,
     mode: DesignMode = DesignMode.NOW,
+    designer: Any = None,
 ) -> Controller:
     """``inner`` made offset-free by the estimator of ``settings`` (``inner`` itself for ``kind =
     "none"``).
@@ -282,4 +296,4 @@ def with_estimator(
     estimator = make_estimator(settings, params, period)
     if estimator is None:
         return inner
-    return OffsetFreeController(inner, estimator, settings, h_limit, mode)
+    return OffsetFreeController(inner, estimator, settings, h_limit, mode, designer)
