@@ -6,8 +6,8 @@ own, a status client at ``--client-hz`` in another process, and changes the set 
 ``--setpoint-every-s`` over the control socket. Samples the daemon's RSS (``/proc/PID/status``)
 every ``--sample-s``; at the end stops it over the socket and reads its log back. Reports:
 
-- RSS over time and its slope (least squares, bytes per hour) after the first
-  ``--warmup-min`` minutes (at most half the run);
+- RSS (the daemon's processes summed) over time and its slope (least squares, bytes per
+  hour) after the first ``--warmup-min`` minutes (at most half the run);
 - wake-up lateness p50/p99/p99.9/max per ``--window-min`` window (the logged
   ``lateness_us`` of each step, through :class:`daemon.metrics.Histogram`);
 - overruns, dropped records, and the log's completeness (steps logged against steps run,
@@ -43,10 +43,23 @@ SETPOINTS = ("H3=0.18", "H3=0.20")
 
 
 def rss_bytes(pid: int) -> int:
-    """Resident set size of process ``pid`` (bytes)."""
-    text = Path(f"/proc/{pid}/status").read_text()
+    """Resident set size of process ``pid`` (bytes; 0 once it is gone)."""
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return 0
     m = re.search(r"^VmRSS:\s+(\d+) kB", text, re.M)
     return int(m.group(1)) * 1024 if m else 0
+
+
+def tree_rss_bytes(pid: int) -> int:
+    """The RSS of ``pid`` and of its child processes (the loop process, multiprocessing's
+    resource tracker), summed (bytes)."""
+    try:
+        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except FileNotFoundError:
+        kids = []
+    return rss_bytes(pid) + sum(rss_bytes(int(k)) for k in kids)
 
 
 def slope_per_hour(t_s: list[float], values: list[int]) -> float:
@@ -123,7 +136,7 @@ def _sample(
     samples: list[tuple[float, int]] = []
     changes, failed, next_change, n = 0, 0, args.setpoint_every_s, 1
     while (now := time.monotonic() - t0) < total:
-        samples.append((now, rss_bytes(proc.pid)))
+        samples.append((now, tree_rss_bytes(proc.pid)))
         if now >= next_change:
             try:
                 reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
@@ -132,7 +145,7 @@ def _sample(
                 failed += 1
             n, next_change = n + 1, next_change + args.setpoint_every_s
         time.sleep(min(args.sample_s, max(0.05, total - now)))
-    samples.append((time.monotonic() - t0, rss_bytes(proc.pid)))
+    samples.append((time.monotonic() - t0, tree_rss_bytes(proc.pid)))
     return samples, changes, failed
 
 
@@ -155,7 +168,10 @@ def _log_fields(log_dir: Path, window_s: float) -> dict[str, Any]:
 def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     sock = tmp / "soak.sock"
     cfg = tmp / "soak.toml"
-    cfg.write_text(f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\n')
+    rotate = f"[recorder]\nrotate_s = {args.rotate_s}\n" if args.rotate_s else ""
+    cfg.write_text(
+        f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\n{rotate}'
+    )
     proc = subprocess.Popen(
         _command(cfg, sock, tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -227,6 +243,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period (s)")
     ap.add_argument(
         "--priority", type=int, default=0, help="loop.realtime_priority (SCHED_FIFO), default 0"
+    )
+    ap.add_argument(
+        "--rotate-s", type=float, default=0.0, help="recorder.rotate_s (0: the default)"
     )
     ap.add_argument("--json", type=Path, help="write the result as JSON to this file")
     return ap
