@@ -150,17 +150,7 @@ class ControlSocket:
                     break
                 wait = bucket.take() or self._all_requests.take()
                 if wait:
-                    await self._reply(
-                        writer,
-                        {
-                            "ok": False,
-                            "code": "rate_limited",
-                            "retry_after_s": math.ceil(wait * 1e4) / 1e4,
-                            "error": f"more than {srv.request_rate_hz:g} requests/s on this "
-                            f"connection or {srv.total_request_rate_hz:g}/s in all "
-                            "(service.request_rate_hz, service.total_request_rate_hz); retry later",
-                        },
-                    )
+                    await self._reply(writer, self._rate_limited(wait))
                     continue
                 answered = asyncio.get_running_loop().create_future()
                 self._answering.add(answered)
@@ -178,6 +168,18 @@ class ControlSocket:
         finally:
             self._connections.pop(task, None)
             writer.close()
+
+    def _rate_limited(self, wait: float) -> dict[str, Any]:
+        """The reply to a request over the rate limits, due again in ``wait`` s."""
+        srv = self.settings.service
+        return {
+            "ok": False,
+            "code": "rate_limited",
+            "retry_after_s": math.ceil(wait * 1e4) / 1e4,
+            "error": f"more than {srv.request_rate_hz:g} requests/s on this "
+            f"connection or {srv.total_request_rate_hz:g}/s in all "
+            "(service.request_rate_hz, service.total_request_rate_hz); retry later",
+        }
 
     async def _close_connections(self) -> None:
         """At the end: let the requests being answered get their replies (a set point or a
