@@ -178,7 +178,7 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     client = None
     requests = (0, 0, 0)
     try:
-        wait_socket(sock, proc)
+        wait_socket(sock, proc, timeout=900.0)  # a loaded host compiles slowly
         client = status_client(sock, args.client_hz)
         total = args.hours * 3600.0
         samples, changes, failed = _sample(proc, sock, args, total)

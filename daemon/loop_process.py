@@ -219,7 +219,7 @@ def _watch_parent(spec: LoopSpec, side: LoopSide) -> None:
 def main(spec: LoopSpec) -> None:
     """The loop process's entry point (see the module docstring)."""
     logging.basicConfig(level=logging.INFO, format="tankd: %(message)s", stream=sys.stderr)
-    ring = Ring.attach(spec.ring)
+    ring = Ring.attach(spec.ring, spec.parent)
     side = LoopSide(spec, ring)
     try:
         _watch_parent(spec, side)

@@ -20,6 +20,7 @@ a few microseconds) or :mod:`pickle` for what marshal cannot encode.
 from __future__ import annotations
 
 import marshal
+import os
 import pickle
 import time
 from collections.abc import Iterator
@@ -45,9 +46,11 @@ class Ring:
     """One ring over a shared-memory block: :meth:`create` it in the service, :meth:`attach`
     to it by name in the loop process."""
 
-    def __init__(self, shm: shared_memory.SharedMemory, owner: bool) -> None:
+    def __init__(self, shm: shared_memory.SharedMemory, owner: bool, parent: int = 0) -> None:
         self.shm = shm
         self.owner = owner
+        #: the consumer's pid, on the producer's side (a lock-step wait ends if it is gone)
+        self._parent = parent
         self.header: np.ndarray[Any, np.dtype[np.int64]] = np.ndarray(
             (HEADER_WORDS,), np.int64, shm.buf, 0
         )
@@ -69,11 +72,11 @@ class Ring:
         return cls(shm, owner=True)
 
     @classmethod
-    def attach(cls, name: str) -> Ring:
-        """The ring ``name`` created by the other process (the loop's side). The creator alone
-        unlinks it (a spawned process shares its creator's resource tracker, which unlinks
-        the block if both die)."""
-        return cls(shared_memory.SharedMemory(name=name), owner=False)
+    def attach(cls, name: str, parent: int) -> Ring:
+        """The ring ``name`` created by the other process, ``parent`` (the loop's side). The
+        creator alone unlinks it (a spawned process shares its creator's resource tracker,
+        which unlinks the block if both die)."""
+        return cls(shared_memory.SharedMemory(name=name), owner=False, parent=parent)
 
     @property
     def name(self) -> str:
@@ -87,7 +90,7 @@ class Ring:
         header = self.header
         w = int(header[W])
         while w - int(header[R]) >= self.slots:
-            if not wait or not header[ALIVE]:
+            if not wait or not header[ALIVE] or os.getppid() != self._parent:
                 header[DROPPED_STEPS if step else DROPPED_OTHER] += 1
                 return False
             time.sleep(_WAIT_S)
