@@ -1,0 +1,163 @@
+"""The loop in a process of its own, seen from outside: real child processes, real sockets,
+the kernel's own tables (``/proc``) and the MCAP logs.
+
+- the two paths (the loop in the service's process, and in the loop process driven in lock
+  step through the ring and the command pipe) log the same steps, bit for bit;
+- the loop process holds no listening socket (the service holds the control socket and the
+  metrics endpoint);
+- SIGKILL of the loop process: the service finishes the log, says why and exits 3;
+- SIGKILL of the service: the loop process stops the pump and ends, and the log is
+  readable up to where it breaks off.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hil import Daemon, tankd
+from test_service import read_log, read_truncated
+
+#: the fields of a step that are measured on the wall clock, not computed
+TIMING = ("compute_us", "read_us", "write_us", "lateness_us")
+
+
+def loop_process(pid: int) -> int:
+    """The loop process among ``pid``'s children (the spawned one, not the resource tracker)."""
+    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    found = [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+    assert len(found) == 1, kids
+    return found[0]
+
+
+def _fast_run(tmp: Path, process: str) -> dict[str, Any]:
+    tmp.mkdir()
+    cfg = tmp / "run.toml"
+    cfg.write_text(f'[loop]\nprocess = "{process}"\n')
+    proc = subprocess.run(
+        tankd(
+            "run",
+            "--fast",
+            "--scenario",
+            "S3",
+            "--duration",
+            "40",
+            "--config",
+            str(cfg),
+            "--log-dir",
+            str(tmp / "logs"),
+            "--socket",
+            str(tmp / "s.sock"),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    (path,) = sorted((tmp / "logs").glob("*.mcap"))
+    return read_log(path)
+
+
+@pytest.mark.slow
+def test_the_loop_process_logs_the_same_steps_bit_for_bit(tmp_path: Path) -> None:
+    inline = _fast_run(tmp_path / "inline", "inline")
+    child = _fast_run(tmp_path / "child", "child")
+    assert len(inline["steps"]) == len(child["steps"]) == 4000
+
+    def computed(steps: list[dict[str, Any]]) -> list[str]:
+        # each step as its JSON text without the wall-clock fields: floats compared as the
+        # log's own digits, which round-trip the doubles exactly
+        return [json.dumps({k: v for k, v in s.items() if k not in TIMING}) for s in steps]
+
+    assert computed(inline["steps"]) == computed(child["steps"])
+    # the re-designs (asked for and swapped in at the same cycles) and the stop
+    assert inline["events"] == child["events"]
+    assert any(e["kind"] == "redesign" for e in child["events"])
+
+
+def _socket_inodes(pid: int) -> set[str]:
+    out = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            out.add(target[len("socket:[") : -1])
+    return out
+
+
+def _listening_inodes(pid: int) -> set[str]:
+    """Inodes of the listening sockets in ``pid``'s network namespace: TCP in state LISTEN
+    (0A), Unix sockets accepting connections (flag __SO_ACCEPTCON)."""
+    out = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A":
+                out.add(fields[9])
+    for line in Path(f"/proc/{pid}/net/unix").read_text().splitlines()[1:]:
+        fields = line.split()
+        if int(fields[3], 16) & 0x10000:
+            out.add(fields[6])
+    return out
+
+
+def test_the_loop_process_holds_no_listening_socket(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0", config="[metrics]\nenabled = true\nport = 0\n") as d:
+        assert d.proc is not None
+        child = loop_process(d.proc.pid)
+        listening = _listening_inodes(d.proc.pid)
+        service_listens = _socket_inodes(d.proc.pid) & listening
+        loop_listens = _socket_inodes(child) & listening
+        code, _, err = d.stop()
+    assert code == 0, err
+    assert len(service_listens) >= 2  # the control socket and the metrics endpoint
+    assert not loop_listens
+
+
+def test_sigkill_of_the_loop_process_finishes_the_log_and_exits_3(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0") as d:
+        assert d.proc is not None
+        d.wait_k(30)
+        os.kill(loop_process(d.proc.pid), signal.SIGKILL)
+        code, _, err = d.finish()
+    assert code == 3, err
+    assert "the loop process died (signal 9)" in err
+    (path,) = d.logs()
+    log = read_log(path)
+    assert log["summary"] is not None  # finished
+    fault = [e for e in log["events"] if e["kind"] == "fault"]
+    assert fault and fault[-1]["problem"] == "loop_process"
+    assert [s["k"] for s in log["steps"]] == list(range(len(log["steps"])))
+    assert len(log["steps"]) >= 30
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return True
+    return state == "Z"
+
+
+def test_sigkill_of_the_service_stops_the_loop_process(tmp_path: Path) -> None:
+    with Daemon(tmp_path, "--duration", "0") as d:
+        assert d.proc is not None
+        d.wait_k(30)
+        child = loop_process(d.proc.pid)
+        d.proc.kill()
+        d.proc.wait()
+        deadline = time.monotonic() + 60
+        while not _gone(child):  # it sees its parent gone at the next cycle boundary
+            assert time.monotonic() < deadline, "the loop process outlived the service"
+            time.sleep(0.05)
+        (path,) = d.logs()
+    steps = read_truncated(path)
+    assert [s["k"] for _, s in steps] == list(range(len(steps)))
