@@ -290,7 +290,7 @@ def _read_status(port: str) -> mb.DataReply:
     raise AssertionError("no DATA reply to READ")
 
 
-def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: Path) -> None:
+def test_sigkill_of_the_service_has_the_loop_process_stop_the_pump(tmp_path: Path) -> None:
     cfg = tmp_path / "kill.toml"
     cfg.write_text("[driver.serial]\nwatchdog_ms = 400\n")
     with Emulator(tmp_path) as emu:
@@ -316,6 +316,7 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
+        stops = 0
         try:
             end = time.monotonic() + 30
             while sum(1 for r in emu.requests() if r["name"] == "SET_READ" and r["enable"]) < 50:
@@ -323,26 +324,17 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_board_watchdog(tmp_path: P
                     "the daemon never ran the pump"
                 )
                 time.sleep(0.05)
+            stops = sum(1 for r in emu.requests() if r["name"] == "STOP")
         finally:
-            os.kill(proc.pid, signal.SIGKILL)
+            os.kill(proc.pid, signal.SIGKILL)  # the service; the loop process is its child
             proc.wait()
-        trip = emu.wait_for("watchdog", timeout=5)
-        before = [r for r in emu.requests() if r["wall"] < trip["wall"]]
+        end = time.monotonic() + 30
+        # the loop process sees its parent gone at its next cycle boundary and stops the pump
+        while sum(1 for r in emu.requests() if r["name"] == "STOP") <= stops:
+            assert time.monotonic() < end, "nobody stopped the pump after the service was killed"
+            time.sleep(0.05)
         status = _read_status(emu.port)
-    assert (
-        before[-1]["name"] == "SET_READ" and before[-1]["enable"]
-    )  # the daemon died without a STOP
-    last_set = before[-1]["wall"]
-    assert trip["timeout_ms"] == 400
-    # the board stopped the pump on its own, and not before the timeout had passed since the
-    # last SET_READ (how promptly after it is a timing property: bench/serial_rtt.py is the
-    # place for such numbers)
-    assert trip["after_ms"] >= 400 and trip["wall"] >= last_set + 0.4
-    assert (
-        status.status & Status.WATCHDOG_TRIPPED
-        and not status.status & Status.PUMP_ENABLED
-        and status.duty == 0
-    )
+    assert not status.status & Status.PUMP_ENABLED and status.duty == 0
 
 
 # ------------------------------------------------------------- virtual time needs a lock-step board
