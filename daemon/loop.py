@@ -18,7 +18,10 @@ compute on the last cycle's input (:meth:`Controller.warm
 <daemon.control.base.Controller.warm>`; :class:`~daemon.rtsleep.Rehearsal`), skipped when
 it would not end before the deadline: the host lets that code go cold while the thread
 sleeps.
-The service's asyncio loop keeps the control socket, signals, supervision and shutdown;
+In real time the loop runs, by default, in a process of its own (``loop.process``;
+:mod:`daemon.loop_process`), which polls the service's commands at :attr:`ControlLoop.boundary`
+and hands its records and events to a shared-memory ring; with the loop in the service's
+process, the service's asyncio loop keeps the control socket, signals, supervision and shutdown;
 the two sides talk through a thread-safe queue of small frozen commands
 (:class:`SetpointCommand`, :class:`ControllerCommand`; into the loop) and callbacks that
 the service marshals with ``call_soon_threadsafe`` (out of it). A cycle that ends after
