@@ -71,9 +71,7 @@ def round_trips(tmp: Path, n: int, priority: int) -> list[dict[str, Any]]:
     p = PlantParams()
     boards = {
         "python emulator": Emulator(tmp, name="python", trace=False),
-        "firmware on simavr": Emulator(
-            tmp, "--firmware", str(elf), name="firmware", trace=False
-        ),
+        "firmware on simavr": Emulator(tmp, "--firmware", str(elf), name="firmware", trace=False),
     }
     if priority:
         boards[f"firmware, SCHED_FIFO {priority}"] = Emulator(
