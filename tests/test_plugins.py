@@ -22,7 +22,7 @@ from lab_env import LabEnv
 
 from daemon.client import request
 from daemon.config import ConfigError
-from daemon.control.base import FixedVoltage
+from daemon.control.fixed import FixedVoltage
 from daemon.control.registry import CONTROLLERS, controllers
 from daemon.logread import read_log
 from daemon.model import PlantParams, setpoint_from_spec
@@ -42,7 +42,8 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> LabEnv:
 # ------------------------------------------------------------------ the lookup, in process
 
 FACTORIES = """
-from daemon.control.base import ConfigError, FixedVoltage
+from daemon.config import ConfigError
+from daemon.control.fixed import FixedVoltage
 
 class Named(FixedVoltage):
     name = "something else"

@@ -5,7 +5,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from daemon.control.base import Controller, FixedVoltage, PlantParams
+from daemon.control.base import Controller, PlantParams
+from daemon.control.fixed import FixedVoltage
 
 
 def make_wrong_type(name: str, table: Mapping[str, Any], params: PlantParams) -> Any:
