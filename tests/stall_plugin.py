@@ -6,14 +6,12 @@ step every ``hold`` updates, which excites every parameter ``tankd identify`` fi
 update sleeps ``stall_s`` every ``every`` updates, as a controller that now and then takes
 too long. Its keys live in ``[controller.stall]``.
 
-Run as a script it is ``tankd`` with this controller registered under the name ``stall``
-(``python tests/stall_plugin.py run --controller stall ...``): the real daemon in a child
-process, with the controller found as the built-in ones are.
+The tests run the real daemon with it as ``--controller stall_plugin:make``, found as a lab's
+factory is found.
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -59,11 +57,3 @@ def make(name: str, table: Mapping[str, Any], params: PlantParams) -> Controller
     return StallingSteps(
         int(own.get("every", 150)), float(own.get("stall_s", 0.045)), int(own.get("hold", 1500))
     )
-
-
-if __name__ == "__main__":
-    from daemon.cli import main
-    from daemon.control import registry
-
-    registry.CONTROLLERS["stall"] = "stall_plugin"
-    sys.exit(main(sys.argv[1:]))

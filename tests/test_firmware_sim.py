@@ -122,7 +122,10 @@ def _daemon(tmp: Path, port: str, duration: str, config: str) -> subprocess.Pope
         "--socket",
         str(tmp / "s.sock"),
     ]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a session of its own, so that a test can kill the service and its loop process together
+    return subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
 
 
 #: a loaded machine must not turn a slow reply into a fault: the link is what is tested here
@@ -204,7 +207,7 @@ def _read_status(port: str) -> mb.DataReply:
 
 
 @pytest.mark.slow
-def test_sigkill_of_the_daemon_leaves_the_pump_to_the_chips_watchdog(
+def test_sigkill_of_the_whole_daemon_leaves_the_pump_to_the_chips_watchdog(
     tmp_path: Path, elf: Path
 ) -> None:
     with Emulator(tmp_path, "--firmware", str(elf)) as emu:
@@ -217,7 +220,9 @@ def test_sigkill_of_the_daemon_leaves_the_pump_to_the_chips_watchdog(
                 proc,
             )
         finally:
-            os.kill(proc.pid, signal.SIGKILL)
+            # the whole daemon at once, the loop process included (which would otherwise stop
+            # the pump itself): nothing on the host is left to stop it but the chip's watchdog
+            os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
         lines = wait_trace(emu.trace_path, lambda e: e["kind"] == "watchdog", "watchdog trip")
         status = _read_status(emu.port)

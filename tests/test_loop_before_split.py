@@ -40,7 +40,17 @@ def _decisions(record: dict[str, Any], leave_out: set[str]) -> dict[str, Any]:
 
 
 #: settings added or given a new default since the old log was written
-SETTINGS_SINCE = (("loop", "threads_priority"), ("loop", "warm"), ("recorder", "rotate_s"))
+SETTINGS_SINCE = (
+    ("loop", "threads_priority"),
+    ("loop", "warm"),
+    ("loop", "process"),
+    ("recorder", "rotate_s"),
+    ("live", "max_clients"),
+    ("live", "header_timeout_s"),
+    ("metrics", "max_connections"),
+    ("metrics", "header_timeout_s"),
+    ("metrics", "idle_timeout_s"),
+)
 
 
 def test_replay_verify_reproduces_the_log_of_the_loop_before_the_split() -> None:

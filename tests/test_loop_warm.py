@@ -96,8 +96,9 @@ def test_a_rehearsal_before_every_cycle_changes_no_command(fmu_path: Path, kind:
 
 @pytest.mark.slow
 def test_a_real_time_run_with_the_rehearsal_gives_the_fast_runs_commands(fmu_path: Path) -> None:
-    """The FMU advances one period per write whatever the clock, so with one set point the
-    real-time run (rehearsing before each deadline) must repeat the fast run bit for bit."""
+    """With one set point the real-time run (rehearsing before each deadline) must repeat the
+    fast run bit for bit, up to the first overrun: from there on the FMU plant has passed the
+    skipped ticks too, as a rig would have, and the runs part."""
     one = [(0.0, REF)]
     _, fast, _ = _run(fmu_path, "ekf", duration=1.0, schedule=one)
     out: list[tuple[RunResult, list[dict[str, Any]], ControlLoop]] = []
@@ -110,7 +111,10 @@ def test_a_real_time_run_with_the_rehearsal_gives_the_fast_runs_commands(fmu_pat
     assert result.rehearsals is not None and result.rehearsals_skipped is not None
     assert result.rehearsals + result.rehearsals_skipped >= result.steps - 1 > 0
     assert result.rehearsals > 0
-    assert _commands(real) == _commands(fast[: len(real)])
+    ts = [r["t"] for r in real]  # a record's plant time: an overrun's skipped ticks show in it
+    kept = next((i for i in range(1, len(ts)) if ts[i] - ts[i - 1] > 1.5 * TS), len(ts))
+    assert kept > 0
+    assert _commands(real[:kept]) == _commands(fast[:kept])
 
 
 def _state(ctl: OffsetFreeController) -> tuple[Any, ...]:

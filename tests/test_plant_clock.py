@@ -11,6 +11,7 @@ number of them.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import threading
@@ -160,18 +161,21 @@ def _stall_run(folder: Path, duration: float) -> Path:
         f"[driver.fmu]\nh0 = {S1_START}\n[driver.fmu.plant]\n"
         f"C = [{', '.join(repr(c) for c in TRUE.C)}]\nkq = {TRUE.kq!r}\nu0 = {TRUE.u0!r}\n"
     )
-    script = Path(__file__).with_name("stall_plugin.py")
+    # the plug-in by its module:attr, importable in the daemon and its loop process
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
     proc = subprocess.run(
         [
             sys.executable,
-            str(script),
+            "-m",
+            "daemon",
             "run",
-            *("--plant", "fmu", "--controller", "stall", "--estimator", "none"),
+            *("--plant", "fmu", "--controller", "stall_plugin:make", "--estimator", "none"),
             *("--scenario", "S1", "--duration", str(duration), "--config", str(cfg)),
             *("--log-dir", str(folder), "--socket", str(folder / "s.sock")),
         ],
         capture_output=True,
         text=True,
+        env=env,
         timeout=duration * 4 + 300,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
