@@ -102,15 +102,20 @@ def test_a_run_keeps_the_heap_it_found_out_of_the_collectors_scans(campaign: Cam
 
     s = load_settings(argparse.Namespace(), data=campaign.tasks()[0].tables)
     frozen: list[int] = []
+    steps = 0
 
     def record(rec: dict[str, Any]) -> bool:
-        frozen.append(gc.get_freeze_count())
+        nonlocal steps
+        steps += 1
+        if steps % 50 == 1:  # the count walks the whole frozen heap: sampled, not every step
+            frozen.append(gc.get_freeze_count())
         return True
 
     before = gc.get_freeze_count()
     with fast_loop(s, record, lambda *_a, **_k: True) as (loop, _):
         loop.run_fast()
-    assert len(frozen) == 2000 and min(frozen) > before  # 20 s at 100 Hz, every step frozen
+    assert steps == 2000 and len(frozen) == 40  # 20 s at 100 Hz
+    assert min(frozen) > before  # frozen from the first step to the last sampled
     assert gc.get_freeze_count() == before  # and the process given back as it was
 
 
