@@ -278,8 +278,8 @@ def test_the_hold_keeps_the_previous_command_only_within_its_margin(settings) ->
 
 
 @pytest.mark.slow
-def test_without_the_hold_update_is_the_memoryless_law(tmp_path) -> None:
-    c = AdpController("ADP-2", AdpSettings(cache_dir=str(tmp_path), hold_margin=0.0), P)
+def test_without_the_hold_update_is_the_memoryless_law() -> None:
+    c = AdpController("ADP-2", AdpSettings(hold_margin=0.0), P)  # the tests' design cache
     c.prepare(REF)
     H = np.linspace([0.08, 0.15, 0.16], [0.12, 0.20, 0.20], 300)
     u = c.evaluate_batch(H, REF)[0]
