@@ -14,7 +14,6 @@ implementation), the watchdog's trip against the page's rule.
 from __future__ import annotations
 
 import itertools
-import json
 import os
 import re
 import signal
@@ -50,16 +49,8 @@ def elf() -> Path:
     return _build("avr")
 
 
-def trace_lines(path: Path) -> list[dict[str, Any]]:
-    """The trace's complete lines (a line still being written is left for the next read)."""
-    if not path.exists():
-        return []
-    text = path.read_text()
-    return [json.loads(x) for x in text[: text.rfind("\n") + 1].splitlines() if x.strip()]
-
-
 def wait_trace(
-    path: Path,
+    emu: Emulator,
     pred: Any,
     what: str,
     proc: subprocess.Popen[Any] | None = None,
@@ -68,7 +59,7 @@ def wait_trace(
     """Wait until some complete line satisfies ``pred``; all lines then."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        lines = trace_lines(path)
+        lines = emu.trace()
         if any(pred(e) for e in lines):
             return lines
         assert proc is None or proc.poll() is None, f"the daemon exited before {what}"
@@ -139,7 +130,7 @@ def test_the_daemon_drives_the_firmware_on_the_simulated_chip(tmp_path: Path, el
     with Emulator(tmp_path, "--firmware", str(elf)) as emu:
         proc = _daemon(tmp_path, emu.port, "12", _PATIENT)
         _, err = proc.communicate(timeout=120)
-        lines = trace_lines(emu.trace_path)
+        lines = emu.trace()
     assert proc.returncode == 0, err
     reqs = [e for e in lines if e["kind"] == "request"]
     assert [r["name"] for r in reqs[:4]] == ["IDENT", "INFO", "WATCHDOG", "STOP"]
@@ -214,7 +205,7 @@ def test_sigkill_of_the_whole_daemon_leaves_the_pump_to_the_chips_watchdog(
         proc = _daemon(tmp_path, emu.port, "0", _LINK + "watchdog_ms = 400\n")
         try:
             wait_trace(
-                emu.trace_path,
+                emu,
                 lambda e: e["kind"] == "sample" and e["seq"] >= 60 and e["pump_v"] > 0,
                 "the pump running",
                 proc,
@@ -224,7 +215,7 @@ def test_sigkill_of_the_whole_daemon_leaves_the_pump_to_the_chips_watchdog(
             # the pump itself): nothing on the host is left to stop it but the chip's watchdog
             os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
-        lines = wait_trace(emu.trace_path, lambda e: e["kind"] == "watchdog", "watchdog trip")
+        lines = wait_trace(emu, lambda e: e["kind"] == "watchdog", "watchdog trip")
         status = _read_status(emu.port)
     trip = next(e for e in lines if e["kind"] == "watchdog")
     before = [e for e in lines if e["kind"] == "request" and e["t"] < trip["t"]]
@@ -240,16 +231,16 @@ def test_sigkill_of_the_whole_daemon_leaves_the_pump_to_the_chips_watchdog(
 
 
 def _pump_until_after_the_change(
-    port: str, trace: Path
+    emu: Emulator,
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Pump at 1 V and sample until 1.5 s of board time after the plant change."""
-    with serial.serial_for_url(port, timeout=0.05) as p:
+    with serial.serial_for_url(emu.port, timeout=0.05) as p:
         p.write(mb.SetRequest(mb.DUTY_MAX, 1).encode())
         end = time.monotonic() + 60
         while time.monotonic() < end:
             p.write(mb.ReadRequest().encode())
             p.read(64)
-            lines = trace_lines(trace)
+            lines = emu.trace()
             change = [e for e in lines if e["kind"] == "plant_change"]
             if change and lines[-1]["t"] > change[0]["t"] + 1.5:
                 return lines, change
@@ -265,7 +256,7 @@ def test_a_plant_change_from_the_config_reaches_the_simulated_plant(
     config = "[emulator]\ninitial_levels = [0.05, 0.05, 0.05]\n"
     config += "[[driver.fmu.changes]]\nat_s = 1.5\nkq = 1e-9\n"
     with Emulator(tmp_path, "--firmware", str(elf), config=config) as emu:
-        lines, change = _pump_until_after_the_change(emu.port, emu.trace_path)
+        lines, change = _pump_until_after_the_change(emu)
     assert change and change[0]["index"] == 0
     samples = [e for e in lines if e["kind"] == "sample" and e["pump_v"] > 0.99]
     t_c = change[0]["t"]
