@@ -137,7 +137,7 @@ def apply_live_flag(table: dict[str, Any], value: str | None) -> None:
 
 
 class Bucket(Protocol):
-    """A token bucket (:class:`daemon.service.TokenBucket`): ``take()`` is 0.0 when granted,
+    """A token bucket (:class:`daemon.control_socket.TokenBucket`): ``take()`` is 0.0 when granted,
     else the seconds until a token is due."""
 
     def take(self) -> float: ...
