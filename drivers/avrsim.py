@@ -16,6 +16,7 @@ switch from the levels, in real time. The configuration is the Python emulator's
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import logging
 import re
@@ -111,12 +112,18 @@ def build(target: str) -> Path:
                 f"building the firmware's {target} target needs {need}: install the Debian "
                 f"package {package} (apt-get install {package})"
             )
-    proc = subprocess.run(
-        ["make", "-s", "-C", str(FIRMWARE_DIR), target], capture_output=True, text=True
-    )
+    build_dir = FIRMWARE_DIR / "build"
+    build_dir.mkdir(exist_ok=True)
+    # one make at a time: two test workers or two emulators building at once would each relink
+    # an artifact the other is about to run
+    with open(build_dir / ".lock", "a+b") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        proc = subprocess.run(
+            ["make", "-s", "-C", str(FIRMWARE_DIR), target], capture_output=True, text=True
+        )
     if proc.returncode != 0:
         raise ConfigError(f"make -C {FIRMWARE_DIR} {target} failed:\n{proc.stdout}{proc.stderr}")
-    return FIRMWARE_DIR / "build" / _ARTIFACT[target]
+    return build_dir / _ARTIFACT[target]
 
 
 # --------------------------------------------------------------------------------------

@@ -68,10 +68,12 @@ def wait_trace(
 
 
 @pytest.mark.slow
-def test_make_builds_the_elf_and_hex_within_the_chips_memory() -> None:
-    _build("avr")
+def test_make_builds_the_elf_and_hex_within_the_chips_memory(tmp_path: Path) -> None:
+    _build("avr")  # skips, naming the package, where avr-gcc is missing
+    # a build folder of its own: the shared one holds the ELF other tests are running
+    out = tmp_path / "build"
     proc = subprocess.run(
-        ["make", "-B", "-C", str(FIRMWARE_DIR), "avr"], capture_output=True, text=True
+        ["make", "-C", str(FIRMWARE_DIR), f"BUILD={out}", "avr"], capture_output=True, text=True
     )
     assert proc.returncode == 0, proc.stderr
     m = re.search(
@@ -80,10 +82,10 @@ def test_make_builds_the_elf_and_hex_within_the_chips_memory() -> None:
     assert m, proc.stdout
     flash, ram = int(m.group(1)), int(m.group(2))
     assert 0 < flash <= 256 * 1024 and 0 < ram <= 8 * 1024
-    elf_file = FIRMWARE_DIR / "build" / "mtboard-atmega2560.elf"
+    elf_file = out / "mtboard-atmega2560.elf"
     head = elf_file.read_bytes()[:20]
     assert head[:4] == b"\x7fELF" and int.from_bytes(head[18:20], "little") == 83  # EM_AVR
-    hexfile = (FIRMWARE_DIR / "build" / "mtboard-atmega2560.hex").read_text().splitlines()
+    hexfile = (out / "mtboard-atmega2560.hex").read_text().splitlines()
     assert hexfile[-1] == ":00000001FF" and all(line.startswith(":") for line in hexfile)
     assert "-Werror" in proc.stdout
 
