@@ -9,7 +9,7 @@ scenario, with the set point of that moment), so that their ratios are meaningfu
 loaded machine; absolute microseconds are not. ``ADP-2 all`` is ADP-2 with the skip of
 candidates by their stage cost disabled (every candidate predicted), timed in the same
 interleaving: the skip's gain, side by side. The closed loops run
-on the model (:func:`daemon.simulate.run_closed_loop`); metrics come from
+on the model (:func:`daemon.tools.simulate.run_closed_loop`); metrics come from
 :meth:`SimResult.metrics`. The design (``[controller.adp]`` of ``--config``, or the
 defaults) is computed without the cache so that its time is measured.
 """
@@ -34,8 +34,8 @@ from daemon.control import _adp_jit
 from daemon.control.adp import AdpController
 from daemon.control.design import compute_design, load_settings
 from daemon.model import PlantParams
-from daemon.scenarios import get_scenario
-from daemon.simulate import run_closed_loop
+from daemon.model.scenarios import get_scenario
+from daemon.tools.simulate import run_closed_loop
 
 NAMES = ("ADP-1", "ADP-2", "ADP-3")
 METRICS = (

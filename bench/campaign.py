@@ -41,12 +41,12 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import markdown_table
 
-from daemon.campaign import Campaign, Task, load_campaign
-from daemon.campaign_runs import execute, run_on_cluster
 from daemon.cluster import ClusterSettings, open_client
-from daemon.control.certify import Grid, certify
 from daemon.control.design import AdpSettings, get_design
 from daemon.model import PlantParams, setpoint_from_spec
+from daemon.tools.campaign import Campaign, Task, load_campaign
+from daemon.tools.campaign_runs import execute, run_on_cluster
+from daemon.tools.certify import Grid, certify
 
 CAMPAIGN = """
 [campaign]

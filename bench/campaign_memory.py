@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import markdown_table
 
-from daemon.campaign import Campaign, load_campaign
+from daemon.tools.campaign import Campaign, load_campaign
 
 CAMPAIGN = """
 [campaign]

@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from daemon.config import read_toml
-from daemon.control.certify import Grid, certify
 from daemon.control.design import get_design, load_settings
 from daemon.model import PlantParams, setpoint_from_spec
+from daemon.tools.certify import Grid, certify
 
 PAPER_POINTS = 10**9
 PAPER_ROW = 1000  # points per axis of the paper's grid

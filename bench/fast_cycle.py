@@ -7,7 +7,7 @@ Python. ``--repeats`` runs of S1 (25 000 steps each); the median µs per step.
 ``--compare TREE`` sets this tree's cycle beside another source tree's (a checkout of main,
 say): the trees alternate run by run, each run in a process of its own whose ``daemon``
 package is that tree's, so that the drift of a shared machine's load falls on both alike
-(the other tree needs :func:`daemon.campaign_runs.fast_loop`, which this script runs).
+(the other tree needs :func:`daemon.tools.campaign_runs.fast_loop`, which this script runs).
 ``--profile`` runs S1 once under cProfile and prints the functions by their own time;
 ``--parts`` (with ``--compare``) also times the loop's parts after each run, in a steady
 state (:func:`time_parts`), and prints their medians per tree.
@@ -45,8 +45,8 @@ def _event(_kind: str, _message: str, **_fields: Any) -> bool:
 def run_s1(profile: bool = False, parts: bool = False) -> dict[str, Any]:
     """One S1 run on the FMU in fast mode without a log: its steps, wall time and µs per step
     (``parts``: then :func:`time_parts`)."""
-    from daemon.campaign_runs import fast_loop
-    from daemon.settings import load_settings
+    from daemon.service.settings import load_settings
+    from daemon.tools.campaign_runs import fast_loop
 
     s = load_settings(argparse.Namespace(plant="fmu", scenario="S1", fast=True))
     with fast_loop(s, _discard, _event) as (loop, _):

@@ -1,14 +1,14 @@
 """Throughput of the log path: the MCAP recorder's writer thread and ``tankd replay``.
 
 Recorder: ``--records`` step records like the loop's are handed to a real
-:class:`daemon.recorder.Recorder` (``when_full = "wait"``, as in fast mode, so nothing is
+:class:`daemon.logs.recorder.Recorder` (``when_full = "wait"``, as in fast mode, so nothing is
 dropped) and the clock stops when ``close()`` has finished the file: records per second
 from hand-over to a finished file, per chunk compression, through the writer thread (real
 time) and, for zstd, inline (fast mode), the two alternated run by run. The producer runs
 in the same process, as the loop does, so both share the interpreter lock as in the daemon.
 
 Writer: the same step records, encoded once, written by mcap's ``Writer`` and by tankd's
-:class:`daemon.mcapwrite.McapWriter` into memory, chunks uncompressed (so that what differs is
+:class:`daemon.logs.mcapwrite.McapWriter` into memory, chunks uncompressed (so that what differs is
 the per-message path), alternated run by run: messages per second.
 
 Replay: the zstd file is read back with the seeking reader (finished), then a copy cut
@@ -34,10 +34,10 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
-from daemon.logschema import encode_json
-from daemon.mcapwrite import McapWriter
-from daemon.recorder import Recorder, RecorderSettings
-from daemon.replay import log_metrics, read_log, verify_log
+from daemon.logs.mcapwrite import McapWriter
+from daemon.logs.recorder import Recorder, RecorderSettings
+from daemon.logs.replay import log_metrics, read_log, verify_log
+from daemon.logs.schema import encode_json
 
 CONFIG = {
     "plant": {},

@@ -1,6 +1,6 @@
 """Loop timing against the FMU with the recorder on: the precise tick thread versus asyncio.
 
-Runs the real service (``daemon.service.Service``: FMU driver, MCAP recorder, control
+Runs the real service (``daemon.service.run.Service``: FMU driver, MCAP recorder, control
 socket, asyncio supervision) in real time at each rate, once with the default tick
 source (``loop.tick = "thread"``: absolute ``clock_nanosleep`` deadlines in a dedicated
 thread) and once with ``loop.tick = "asyncio"`` (``asyncio.sleep`` to each deadline on
@@ -85,13 +85,13 @@ from common import (
     tree_medians,
 )
 
-import daemon.loop as daemon_loop
-from daemon.loop import AbsoluteSleeper, LoopSettings
+import daemon.rt.loop as daemon_loop
+from daemon.logs.recorder import Recorder
 from daemon.metrics import Histogram
-from daemon.recorder import Recorder
-from daemon.rtsleep import Rehearsal
-from daemon.service import Service, build
-from daemon.settings import load_settings
+from daemon.rt.loop import AbsoluteSleeper, LoopSettings
+from daemon.rt.sleep import Rehearsal
+from daemon.service.run import Service, build
+from daemon.service.settings import load_settings
 
 CONDITIONS = ("base", "no-recorder", "status-line", "client", "bare")
 
@@ -308,7 +308,7 @@ def _split_parts(sleeper: Any) -> dict[str, float]:
 
 
 def _result_row(result: Any) -> dict[str, Any]:
-    """The timing columns of one run's :class:`~daemon.loop.RunResult` (a tree from before the
+    """The timing columns of one run's :class:`~daemon.rt.loop.RunResult` (a tree from before the
     read and write were timed apart has no ``read``/``write``: NaN)."""
     nan = float("nan")
     lat, comp = result.lateness, result.compute

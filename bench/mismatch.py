@@ -1,7 +1,7 @@
 """Offset-free control on plants that differ from the model: every controller with and without an
 estimator.
 
-Each run is a closed loop on the plant model (``daemon.simulate``, loop period 0.01 s) whose
+Each run is a closed loop on the plant model (``daemon.tools.simulate``, loop period 0.01 s) whose
 *true* parameters differ from the controllers' model (the default ``[plant]``):
 
 - ``hold``: H1 = 0.10 held for 600 s from the model's equilibrium, 0.5 mm measurement
@@ -45,8 +45,8 @@ from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
 from daemon.estimation.offset_free import with_estimator
 from daemon.metrics import INPUT_CHANGE_V, tracking_metrics
 from daemon.model import PlantParams, equilibrium
-from daemon.scenarios import Scenario, get_scenario
-from daemon.simulate import SimResult, run_closed_loop
+from daemon.model.scenarios import Scenario, get_scenario
+from daemon.tools.simulate import SimResult, run_closed_loop
 
 TS = 0.01
 H_LIMIT = 0.34

@@ -40,9 +40,9 @@ def _discard(*_args: Any, **_fields: Any) -> bool:
 def run_s3(path: str, estimator: str) -> dict[str, Any]:
     """One S3 run with the PI reached by ``path``; steps, µs per step, µs per ``update``."""
     sys.path.insert(0, str(LAB_SRC))
-    from daemon.campaign_runs import fast_loop
     from daemon.control.registry import CONTROLLERS, controllers
-    from daemon.settings import load_settings
+    from daemon.service.settings import load_settings
+    from daemon.tools.campaign_runs import fast_loop
 
     CONTROLLERS["PI-builtin"] = "tankd_lab.pi"
     name = NAMES[path]

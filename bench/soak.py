@@ -35,9 +35,9 @@ from typing import Any
 import numpy as np
 from common import markdown_table, status_client, stop_client
 
-from daemon.client import ClientError, request
+from daemon.logs.replay import read_log
 from daemon.metrics import Histogram, event_metrics
-from daemon.replay import read_log
+from daemon.service.client import ClientError, request
 
 SETPOINTS = ("H3=0.18", "H3=0.20")
 

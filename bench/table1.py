@@ -1,8 +1,8 @@
 """The paper's Table 1 on the standard scenarios: step time and tracking of NMPC and ADP-1/2/3.
 
-Every method runs the same closed loop on the plant model (``daemon.simulate``, loop
+Every method runs the same closed loop on the plant model (``daemon.tools.simulate``, loop
 period 0.01 s, the solve or search every cycle), one after the other in one process.
-Metrics come from ``SimResult.metrics()`` (``daemon/metrics.py``). The NMPC solves its NLP
+Metrics come from ``SimResult.metrics()`` (``daemon/metrics/__init__.py``). The NMPC solves its NLP
 every cycle: it is the honest baseline, and its time per step is what the table compares.
 
 On a shared machine the load changes between runs, so the step times of runs made one
@@ -47,8 +47,8 @@ from daemon.control.registry import make_controller
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.estimation.offset_free import with_estimator
 from daemon.model import MeasurementNoise, PlantParams, clamp_command
-from daemon.scenarios import get_scenario
-from daemon.simulate import SimResult, run_closed_loop
+from daemon.model.scenarios import get_scenario
+from daemon.tools.simulate import SimResult, run_closed_loop
 
 METHODS = ("NMPC-ipopt", "NMPC-sqp", "ADP-1", "ADP-2", "ADP-3")
 NMPCS = ("NMPC-ipopt", "NMPC-sqp")

@@ -4,7 +4,7 @@ them.
 Compiling the model and ADP kernels takes seconds of CPU at each process start: it delays
 the daemon's READY and every ``tankd`` command that runs a controller. numba can cache
 compiled code on disk, but it keys that cache on the defining file alone: the kernels
-inline the model's expressions from ``daemon/_plant_expr.py``, so an edit there would silently
+inline the model's expressions from ``daemon/model/_expr.py``, so an edit there would silently
 run a stale kernel. Here the cache lives in a directory named by a hash of every source
 file of the ``daemon`` package and of the numba and Python versions: any code change gives
 a fresh directory, and a stale kernel cannot be found.

@@ -26,28 +26,34 @@ __all__ = ["main", "COMMANDS"]
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("daemon.service", "run the control loop against a plant (FMU or serial board)"),
-    "design": ("daemon.control.design_cli", "compute an ADP controller design offline and save it"),
+    "run": ("daemon.service.run", "run the control loop against a plant (FMU or serial board)"),
+    "design": ("daemon.tools.design_cli", "compute an ADP controller design offline and save it"),
     "certify": (
-        "daemon.control.certify_cli",
+        "daemon.tools.certify_cli",
         "a posteriori stability certificate of an ADP design",
     ),
     "campaign": (
-        "daemon.campaign",
+        "daemon.tools.campaign",
         "robustness campaign: many fast closed-loop runs on a Dask cluster",
     ),
     "emulate": (
         "drivers.avrsim",
         "serve the FMU plant as an MT-BOARD over a pty or TCP, or the firmware on a simulated chip",
     ),
-    "replay": ("daemon.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
-    "identify": ("daemon.estimation.identify", "fit the plant model's parameters to MCAP logs"),
-    "config": ("daemon.example_config", "print the example configuration: every key documented"),
-    "status": ("daemon.client", "ask a running daemon for its status"),
-    "setpoint": ("daemon.client", "change a running daemon's set point"),
-    "controller": ("daemon.client", "swap a running daemon's controller"),
-    "stop": ("daemon.client", "stop a running daemon (the pump stopped, the log finished)"),
-    "plugins": ("daemon.plugins", "list the controllers and drivers: built-in and installed"),
+    "replay": ("daemon.logs.replay", "analyse MCAP logs: metrics, plots, CSV, verification"),
+    "identify": ("daemon.tools.identify", "fit the plant model's parameters to MCAP logs"),
+    "config": (
+        "daemon.service.example_config",
+        "print the example configuration: every key documented",
+    ),
+    "status": ("daemon.service.client", "ask a running daemon for its status"),
+    "setpoint": ("daemon.service.client", "change a running daemon's set point"),
+    "controller": ("daemon.service.client", "swap a running daemon's controller"),
+    "stop": ("daemon.service.client", "stop a running daemon (the pump stopped, the log finished)"),
+    "plugins": (
+        "daemon.tools.plugins_cli",
+        "list the controllers and drivers: built-in and installed",
+    ),
 }
 
 

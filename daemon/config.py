@@ -4,7 +4,7 @@ Every section is a frozen dataclass derived from :class:`Section`. Each key is d
 with :func:`setting`: its type (the annotation), default, bounds, unit, command-line flag and
 description. That one declaration serves three readers: :func:`load_section` (type conversion
 and unknown keys), the bound checks of :meth:`Section.__post_init__` (which name the key, the
-value and what is allowed) and :mod:`daemon.example_config`, which writes
+value and what is allowed) and :mod:`daemon.service.example_config`, which writes
 ``deploy/tankd.toml`` from the declarations. Checks that relate several keys live in a
 section's :meth:`Section.validate`, through :func:`check`.
 """

@@ -1,4 +1,4 @@
-"""Plug-ins: the one lookup of controllers and drivers (built-in or installed); ``tankd plugins``.
+"""Plug-ins: the one lookup of controllers and drivers (built-in or installed).
 
 A controller or a driver is found by name in one :class:`Registry` per kind, in this order:
 
@@ -22,10 +22,8 @@ that name with every step, and ``replay --verify`` rebuilds the controller from 
 
 from __future__ import annotations
 
-import argparse
 import importlib.metadata as md
 import inspect
-import json
 import re
 import sys
 from collections.abc import Callable, Iterator, Mapping
@@ -34,7 +32,7 @@ from typing import Any, Generic, TypeGuard, TypeVar
 
 from daemon.config import ConfigError
 
-__all__ = ["PluginError", "Plugin", "Registry", "add_arguments", "main"]
+__all__ = ["PluginError", "Plugin", "Registry"]
 
 T = TypeVar("T")
 
@@ -303,43 +301,3 @@ class Registry(Generic[T]):
         if error is not None:
             row.update(status="broken", error=error)
         return row
-
-
-# ------------------------------------------------------------------------------ tankd plugins
-
-
-def _registries() -> Iterator[tuple[str, Registry[Any]]]:
-    from daemon.control.registry import controllers
-    from drivers.registry import drivers
-
-    yield "controllers", controllers
-    yield "drivers", drivers
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``tankd plugins``."""
-    parser.add_argument("--json", action="store_true", help="print the listing as JSON")
-
-
-def _text(listing: dict[str, list[dict[str, Any]]]) -> str:
-    lines = []
-    for kind, rows in listing.items():
-        lines.append(f"{kind}:")
-        for r in rows:
-            where = (
-                r["origin"]
-                if r["origin"] == "built-in"
-                else (f"{r['origin']} of {r['distribution']} {r['version']}")
-            )
-            lines.append(f"  {r['name']:<14} {r['status']:<7} {r['target']}  ({where})")
-            if r["status"] == "broken":
-                lines.append(f"  {'':<14} error: {r['error']}")
-    return "\n".join(lines)
-
-
-def main(args: argparse.Namespace) -> int:
-    """``tankd plugins``: the controllers and drivers found; a broken one is listed with its
-    error (exit 0: the listing itself succeeded)."""
-    listing = {kind: reg.listing() for kind, reg in _registries()}
-    print(json.dumps(listing, indent=2) if args.json else _text(listing))
-    return 0

@@ -3,7 +3,7 @@
   fmiVersion="2.0"
   modelName="ThreeTank"
   guid="{5f0c2f7e-6a7b-4d0e-9b1c-3a2d1e0f7c42}"
-  description="Three-tank plant (the equations of daemon/model.py): one pump fills tank 1, water falls through valves from tank 1 to 2, 2 to 3 and 3 to the reservoir; a tank at hmax overflows"
+  description="Three-tank plant (the equations of daemon/model/__init__.py): one pump fills tank 1, water falls through valves from tank 1 to 2, 2 to 3 and 3 to the reservoir; a tank at hmax overflows"
   generationTool="tankd plant_fmu"
   variableNamingConvention="structured"
   numberOfEventIndicators="0">

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon.client import request
+from daemon.service.client import request
 from drivers import mtboard as mb
 from drivers.base import Driver, Reading
 

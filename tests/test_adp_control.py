@@ -11,8 +11,8 @@ from daemon.control.adp import AdpController, NotPreparedError
 from daemon.control.design import AdpSettings
 from daemon.control.registry import make_controller
 from daemon.model import PlantParams, setpoint_from_spec, step
-from daemon.scenarios import get_scenario
-from daemon.simulate import run_closed_loop
+from daemon.model.scenarios import get_scenario
+from daemon.tools.simulate import run_closed_loop
 
 P = PlantParams()
 REF = setpoint_from_spec("H1=0.10", P)

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from daemon.campaign import MAX_RUNS, load_campaign
-from daemon.campaign_plants import draw
-from daemon.settings import MAX_DURATION_S
+from daemon.service.settings import MAX_DURATION_S
+from daemon.tools.campaign import MAX_RUNS, load_campaign
+from daemon.tools.campaign_plants import draw
 from tests.hil import tankd
 
 CAMPAIGN = """
@@ -103,7 +103,7 @@ def test_a_campaign_past_its_maxima_exits_2_naming_the_key(
 def test_duration_zero_is_still_until_stopped(tmp_path: Path) -> None:
     import argparse
 
-    from daemon.settings import load_settings
+    from daemon.service.settings import load_settings
 
     args = argparse.Namespace(duration=0.0, socket=str(tmp_path / "s.sock"))
     assert load_settings(args).duration is None

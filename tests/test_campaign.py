@@ -21,10 +21,10 @@ from typing import Any
 import pytest
 
 from daemon import cli
-from daemon.campaign import Campaign, load_campaign
-from daemon.campaign_runs import run_on_cluster, run_sequential
 from daemon.cluster import ClusterSettings, open_client
 from daemon.model import PlantParams
+from daemon.tools.campaign import Campaign, load_campaign
+from daemon.tools.campaign_runs import run_on_cluster, run_sequential
 from tests.hil import tankd
 
 pytestmark = pytest.mark.slow  # every test here is slow
@@ -97,8 +97,8 @@ def test_runs_are_the_product_and_draws_are_paired(
 def test_a_run_keeps_the_heap_it_found_out_of_the_collectors_scans(campaign: Campaign) -> None:
     import argparse
 
-    from daemon.campaign_runs import fast_loop
-    from daemon.settings import load_settings
+    from daemon.service.settings import load_settings
+    from daemon.tools.campaign_runs import fast_loop
 
     s = load_settings(argparse.Namespace(), data=campaign.tasks()[0].tables)
     frozen: list[int] = []

@@ -14,9 +14,9 @@ import pytest
 
 from daemon import cli
 from daemon.config import ConfigError
-from daemon.control.certify import Grid, certify, evaluate_c, evaluator
 from daemon.control.design import AdpSettings, Design, get_design
 from daemon.model import PlantParams, setpoint_from_spec, step
+from daemon.tools.certify import Grid, certify, evaluate_c, evaluator
 
 pytestmark = pytest.mark.slow  # every test here is slow
 
@@ -160,7 +160,7 @@ def test_block_kernel_equals_the_online_step(design: Design, method: str) -> Non
 def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(
     design: Design, method: str
 ) -> None:
-    from daemon.control import certify as cert
+    from daemon.tools import certify as cert
 
     ctl = evaluator(design, method)
     g = Grid((0.0, 0.0, 0.0), (P.hmax,) * 3, (12, 12, 150))
@@ -225,8 +225,8 @@ def test_envelope_on_dask_equals_certify_per_set_point(
     dask_client: Any,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from daemon.control.certify import setpoint_range
-    from daemon.control.certify_dask import certify_envelope
+    from daemon.tools.certify import setpoint_range
+    from daemon.tools.certify_dask import certify_envelope
 
     specs = setpoint_range("H1=0.09:0.10:0.01")
     assert specs == ["H1=0.09", "H1=0.1"]
@@ -270,7 +270,7 @@ def test_envelope_on_dask_equals_certify_per_set_point(
 
 
 def test_setpoint_range_rejects_bad_ranges(capsys: pytest.CaptureFixture[str]) -> None:
-    from daemon.control.certify import setpoint_range
+    from daemon.tools.certify import setpoint_range
 
     assert setpoint_range("H2=0.10:0.12:0.01") == ["H2=0.1", "H2=0.11", "H2=0.12"]
     for bad in ("H1=0.05:0.18", "H4=0.05:0.18:0.005", "H1=0.18:0.05:0.005", "H1=0.05:0.18:0"):

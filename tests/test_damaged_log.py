@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-from daemon.logread import read_log
+from daemon.logs.read import read_log
 
 
 def run_fast(folder: Path, config: str = "") -> Path:

@@ -12,7 +12,7 @@ import pytest
 from hil import tankd
 
 from daemon.config import ConfigError, Section, load_section, setting
-from daemon.example_config import (
+from daemon.service.example_config import (
     ARRAY_TABLES,
     DEPLOYED,
     render_emulator,
@@ -73,7 +73,7 @@ def test_each_description_is_written_next_to_its_key() -> None:
 
 
 def test_every_settings_section_of_a_run_is_in_the_file() -> None:
-    import daemon.settings  # noqa: F401 - imports every section a run reads
+    import daemon.service.settings  # noqa: F401 - imports every section a run reads
     import drivers.emulator
 
     def subclasses(cls: type[Section]) -> set[type[Section]]:

@@ -117,13 +117,20 @@ def test_pages_added_later_are_in_the_contents(tmp_path: Path) -> None:
         assert f'href="{name}.html"' in index, f"{name} is not in the contents"
 
 
+def _current(page: Path) -> str:
+    """The page's text; of the CHANGELOG, the unreleased part only: a released entry names
+    the files as they were on its date."""
+    text = page.read_text()
+    return text.split("\n## 2", 1)[0] if page.name == "CHANGELOG.md" else text
+
+
 def test_every_path_the_docs_cite_exists() -> None:
     pages = [ROOT / "README.md", ROOT / "CHANGELOG.md", *DOCS.rglob("*.md")]
     cited = {
         (page.relative_to(ROOT), path)
         for page in pages
         if "_build" not in page.parts
-        for path in _CITED.findall(page.read_text())
+        for path in _CITED.findall(_current(page))
     }
     assert cited, "no citation found: the pattern no longer matches the pages"
     missing = sorted((str(p), c) for p, c in cited if not (ROOT / c.rstrip("/")).exists())

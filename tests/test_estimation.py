@@ -24,8 +24,8 @@ from daemon.estimation.estimator import (
 )
 from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
 from daemon.model import PlantParams, equilibrium, setpoint_from_spec, step
-from daemon.scenarios import Scenario
-from daemon.simulate import run_closed_loop
+from daemon.model.scenarios import Scenario
+from daemon.tools.simulate import run_closed_loop
 
 P = PlantParams()
 TS = 0.01
@@ -60,8 +60,8 @@ def test_bad_estimator_settings_are_rejected_by_name(table: dict, match: str) ->
 def test_estimator_flag_and_table(tmp_path: Path) -> None:
     import argparse
 
-    from daemon.service import add_arguments
-    from daemon.settings import load_settings
+    from daemon.service.run import add_arguments
+    from daemon.service.settings import load_settings
 
     cfg = tmp_path / "t.toml"
     cfg.write_text("[estimator]\nkind = 'lowpass'\ntau_s = 10.0\n")
@@ -131,7 +131,7 @@ def test_lowpass_target_moves_the_named_level_by_the_disturbance() -> None:
 
 
 def jit_pp(p: PlantParams) -> np.ndarray:
-    from daemon import _model_jit
+    from daemon.model import _jit as _model_jit
 
     return _model_jit.pack(p)
 
@@ -219,7 +219,7 @@ def test_nominal_plant_keeps_its_s1_tracking() -> None:
     """On the model itself the estimator must not cost tracking: S1's ISE within 1 % of the plain
     law's.
     """
-    from daemon.scenarios import get_scenario
+    from daemon.model.scenarios import get_scenario
 
     s1 = get_scenario("S1")
     plain = run_closed_loop(make_controller("ADP-2", {}, P), s1, P).metrics()["ise"]

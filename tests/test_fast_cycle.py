@@ -16,8 +16,8 @@ from daemon.control.registry import make_controller
 from daemon.estimation import _estimator_jit as jit
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings, make_estimator
 from daemon.estimation.offset_free import with_estimator
-from daemon.loop import EXACT_CLOCK_S, ControlLoop, LoopSettings
 from daemon.model import PlantParams, setpoint_from_spec
+from daemon.rt.loop import EXACT_CLOCK_S, ControlLoop, LoopSettings
 
 P = PlantParams()
 

@@ -28,9 +28,9 @@ import pytest
 import serial
 from hil import Emulator
 
-from daemon.logread import read_log
+from daemon.logs.read import read_log
+from daemon.logs.replay import step_arrays
 from daemon.model import PlantParams, step
-from daemon.replay import step_arrays
 from drivers import mtboard as mb
 from drivers.avrsim import FIRMWARE_DIR, MissingTool, build
 from drivers.base import Status

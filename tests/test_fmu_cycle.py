@@ -25,7 +25,7 @@ import pytest
 from hil import tankd
 from test_fmu_mapping import RIG_TOML
 
-from daemon.logread import read_log
+from daemon.logs.read import read_log
 from daemon.model import PlantParams
 from drivers.base import LinkLost, SensorFault, Status
 from drivers.fmi import FmiError

@@ -22,8 +22,8 @@ import pytest
 from hil import Emulator, tankd
 
 from daemon.config import ConfigError
+from daemon.logs.replay import log_metrics, read_log
 from daemon.model import PlantParams, step
-from daemon.replay import log_metrics, read_log
 from drivers import mtboard as mb
 from drivers.base import LinkLost, SensorFault
 from drivers.fmi import FmiError

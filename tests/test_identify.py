@@ -16,10 +16,10 @@ from hil import tankd
 from mcap.reader import make_reader
 
 from daemon.cli import main as cli_main
-from daemon.estimation.identify import DEFAULT_FIT, MIN_SEGMENT_S, log_data
+from daemon.logs.recorder import Recorder, RecorderSettings
+from daemon.logs.replay import read_log
 from daemon.model import PlantParams, equilibrium
-from daemon.recorder import Recorder, RecorderSettings
-from daemon.replay import read_log
+from daemon.tools.identify import DEFAULT_FIT, MIN_SEGMENT_S, log_data
 
 pytestmark = pytest.mark.slow  # every test here is slow
 

@@ -16,8 +16,8 @@ import pytest
 
 from daemon import model
 from daemon.cli import main as cli_main
+from daemon.logs.recorder import Recorder, RecorderSettings
 from daemon.model import PlantParams
-from daemon.recorder import Recorder, RecorderSettings
 
 P = PlantParams()
 TS = 0.01

@@ -80,7 +80,7 @@ def test_the_key_changes_with_any_source_of_the_package(
     monkeypatch.setattr(_jitcache, "_PACKAGE", pkg)
     before = _jitcache.code_hash()
     assert _jitcache.code_hash() == before
-    model = pkg / "model.py"
+    model = pkg / "model" / "_jit.py"
     model.write_text(model.read_text() + "\n# an edit of the model's expressions\n")
     assert _jitcache.code_hash() != before
 

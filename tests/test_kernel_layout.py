@@ -1,6 +1,6 @@
 """The packed vectors of the compiled kernels: each field packed and read back by its name.
 
-Known, distinct values go in through the packers (:func:`daemon._model_jit.pack`,
+Known, distinct values go in through the packers (:func:`daemon.model._jit.pack`,
 :func:`daemon.control._adp_jit.pack_fx`, :func:`~daemon.control._adp_jit.pack`); the
 compiled readers (``unpack``, ``_design``, ``_heq``, ``_unpack_args``, ``_point_args``)
 must return each of them under its name. A field added to a layout without its reader (or
@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from daemon import _model_jit
-from daemon._layout import Layout, LayoutError
 from daemon.control import _adp_jit
 from daemon.model import PlantParams
+from daemon.model import _jit as _model_jit
+from daemon.model._layout import Layout, LayoutError
 
 # distinct values, so that a value read at a wrong offset cannot pass
 PARAMS = PlantParams(

@@ -27,9 +27,9 @@ from hil import Daemon, tankd
 from mcap.reader import make_reader
 from prometheus_client.parser import text_string_to_metric_families
 
-from daemon.client import request
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.wsgate import HELD_BYTES
+from daemon.service.client import request
+from daemon.service.wsgate import HELD_BYTES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -387,7 +387,7 @@ def test_bad_live_and_metrics_keys_exit_2(
 
 
 def test_live_flag_addresses() -> None:
-    from daemon.live import apply_live_flag
+    from daemon.service.live import apply_live_flag
 
     cases = {
         "8765": ("127.0.0.1", 8765),
@@ -402,7 +402,7 @@ def test_live_flag_addresses() -> None:
 
 
 def test_only_loopback_listeners_go_without_a_warning() -> None:
-    from daemon.monitor import exposure_warning
+    from daemon.service.monitor import exposure_warning
 
     for host in ("127.0.0.1", "127.0.0.2", "::1", "[::1]", "localhost"):
         assert exposure_warning("live", host, 8765) is None, host
@@ -414,7 +414,7 @@ def test_only_loopback_listeners_go_without_a_warning() -> None:
 def test_decimator_keeps_one_stamp_per_interval_and_no_burst_after_a_pause() -> None:
     import random
 
-    from daemon.live import Decimator
+    from daemon.service.live import Decimator
 
     rng = random.Random(3)
     period, jitter, pause = 10_000_000, 300_000, 5 * 10**9
@@ -442,8 +442,8 @@ def test_decimator_keeps_one_stamp_per_interval_and_no_burst_after_a_pause() -> 
 def test_the_example_configuration_documents_live_and_metrics() -> None:
     import dataclasses
 
-    from daemon.live import LiveSettings
-    from daemon.prom import MetricsSettings
+    from daemon.service.live import LiveSettings
+    from daemon.service.prom import MetricsSettings
 
     data = tomllib.loads((ROOT / "deploy" / "tankd.toml").read_text())
     for table, cls in (("live", LiveSettings), ("metrics", MetricsSettings)):

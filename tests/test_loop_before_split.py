@@ -24,7 +24,7 @@ from typing import Any
 import pytest
 from hil import tankd
 
-from daemon.replay import read_log, verify_log
+from daemon.logs.replay import read_log, verify_log
 
 pytestmark = pytest.mark.slow  # every test here is slow
 

@@ -13,8 +13,9 @@ import pytest
 from test_loop import REF, Proportional, Sink, fmu_driver
 
 from daemon.config import load_section
-from daemon.logschema import encode_json
-from daemon.loop import (
+from daemon.logs.schema import encode_json
+from daemon.model import PlantParams
+from daemon.rt.loop import (
     ControllerCommand,
     ControlLoop,
     Fault,
@@ -24,7 +25,6 @@ from daemon.loop import (
     LoopSettings,
     SetpointCommand,
 )
-from daemon.model import PlantParams
 from drivers.base import Driver, PlantFault, Reading
 
 P = PlantParams()
@@ -206,7 +206,7 @@ def test_every_fault_a_driver_raises_has_a_fault_kind() -> None:
 
 
 def test_the_stages_of_an_empty_run_are_none() -> None:
-    from daemon.loop import LoopStats
+    from daemon.rt.loop import LoopStats
 
     assert set(LoopStats().stage_percentiles().values()) == {None}
     assert np.isnan(LoopStats().read.percentile(50))

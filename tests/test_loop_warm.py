@@ -18,9 +18,9 @@ from daemon.control.base import Controller
 from daemon.control.registry import make_controller
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
 from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
-from daemon.loop import ControlLoop, LoopSettings, RunResult
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
-from daemon.rtsleep import AbsoluteSleeper, Rehearsal
+from daemon.rt.loop import ControlLoop, LoopSettings, RunResult
+from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
 from drivers.fmu import make
 
 P = PlantParams()

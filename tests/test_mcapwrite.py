@@ -20,7 +20,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from daemon.mcapwrite import MAGIC, McapWriter
+from daemon.logs.mcapwrite import MAGIC, McapWriter
 
 _MCAP_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "": None}
 

@@ -12,8 +12,8 @@ from daemon.config import ConfigError
 from daemon.control.nmpc import NmpcController, make
 from daemon.control.registry import make_controller
 from daemon.model import PlantParams, clamp_command, setpoint_from_spec, step
-from daemon.scenarios import get_scenario
-from daemon.simulate import run_closed_loop
+from daemon.model.scenarios import get_scenario
+from daemon.tools.simulate import run_closed_loop
 
 P = PlantParams()
 SOLVERS = ["NMPC-ipopt", "NMPC-sqp"]

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from daemon.logs.replay import read_log, verify_log
 from daemon.model import PlantParams
-from daemon.replay import read_log, verify_log
 
 pytestmark = pytest.mark.slow  # every test here is slow
 
@@ -119,7 +119,7 @@ def test_replay_verifies_an_estimator_run_with_redesigns(runs: dict[str, Path]) 
 
 
 def test_replay_reports_the_named_tanks_offset(runs: dict[str, Path]) -> None:
-    from daemon.replay import log_metrics
+    from daemon.logs.replay import log_metrics
 
     for name, bound in (("ekf", 1e-4), ("none", None)):
         log = read_log(runs[name])

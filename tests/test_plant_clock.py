@@ -26,9 +26,9 @@ from stall_plugin import StallingSteps
 
 from daemon.cli import main as cli_main
 from daemon.config import load_section
-from daemon.loop import ControlLoop, LoopSettings, RunResult
+from daemon.logs.replay import read_log
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.replay import read_log
+from daemon.rt.loop import ControlLoop, LoopSettings, RunResult
 from drivers.fmu import FmuDriver, make
 
 P = PlantParams()

@@ -19,8 +19,8 @@ import pytest
 from hil import Emulator, tankd
 
 from daemon.config import ConfigError
+from daemon.logs.replay import read_log, step_arrays
 from daemon.model import PlantParams, setpoint_from_spec, step
-from daemon.replay import read_log, step_arrays
 from drivers import mtboard as mb
 from drivers.fmu import FmuDriver, make
 from drivers.registry import make_driver

@@ -20,14 +20,14 @@ import pytest
 from hil import Daemon
 from lab_env import LabEnv
 
-from daemon.client import request
 from daemon.config import ConfigError
 from daemon.control.fixed import FixedVoltage
 from daemon.control.registry import CONTROLLERS, controllers
-from daemon.logread import read_log
+from daemon.logs.read import read_log
+from daemon.logs.replay import step_arrays
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.plugins import PluginError
-from daemon.replay import step_arrays
+from daemon.service.client import request
 from drivers.registry import drivers
 
 P = PlantParams()

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from test_service import read_log
 
-from daemon.client import RequestRefused
-from daemon.hiltest import RunSpec, Target, compose_config, toml_text
+from daemon.service.client import RequestRefused
+from daemon.testing.hiltest import RunSpec, Target, compose_config, toml_text
 
 pytest_plugins = ("pytester",)
 
@@ -58,7 +58,7 @@ def _independent(path: Path) -> dict[str, Any]:
 
 def test_the_entry_point_is_installed() -> None:
     (ep,) = [e for e in importlib.metadata.entry_points(group="pytest11") if e.name == "tankd"]
-    assert ep.value == "daemon.pytest_plugin"
+    assert ep.value == "daemon.testing.pytest_plugin"
 
 
 @pytest.mark.parametrize(
@@ -135,7 +135,7 @@ def test_a_failed_comparison_of_two_runs_figures_names_both_logs(
 ) -> None:
     pytester.makepyfile(
         """
-        from daemon.hilreport import Count, Figure
+        from daemon.testing.hilreport import Count, Figure
 
         def test_compare():
             a = Figure(2.5e-4, "ise", "scenario S3, controller ADP-1; log a.mcap")

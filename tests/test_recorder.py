@@ -23,7 +23,9 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from daemon.config import ConfigError, load_section
-from daemon.logschema import (
+from daemon.logs.recorder import BATCH, Recorder, RecorderSettings
+from daemon.logs.replay import read_log
+from daemon.logs.schema import (
     EVENT_SCHEMA,
     EVENT_TOPIC,
     METADATA_NAME,
@@ -32,8 +34,6 @@ from daemon.logschema import (
     STEP_TOPIC,
     decode_metadata,
 )
-from daemon.recorder import BATCH, Recorder, RecorderSettings
-from daemon.replay import read_log
 
 CONFIG = {
     "plant": {},
@@ -306,7 +306,7 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     from pathlib import Path
-    from daemon.recorder import Recorder, RecorderSettings
+    from daemon.logs.recorder import Recorder, RecorderSettings
     rec = Recorder(RecorderSettings(dir=Path(sys.argv[1])), {"config": {}, "design_hash": None})
     print(rec.open(), flush=True)
     k = 0

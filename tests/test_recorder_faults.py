@@ -21,10 +21,10 @@ from typing import Any, TypeVar, cast
 import pytest
 from test_recorder import CONFIG, make_step
 
-import daemon.recorder as recorder_mod
+import daemon.logs.recorder as recorder_mod
+from daemon.logs.recorder import Recorder, RecorderSettings, RecorderState
+from daemon.logs.replay import read_log, recover_log
 from daemon.metrics import event_metrics
-from daemon.recorder import Recorder, RecorderSettings, RecorderState
-from daemon.replay import read_log, recover_log
 
 T = TypeVar("T")
 
@@ -294,9 +294,9 @@ def _run_daemon(disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture) ->
     import asyncio
     import threading
 
-    from daemon.client import request
-    from daemon.service import Service, build, summary
-    from daemon.settings import load_settings
+    from daemon.service.client import request
+    from daemon.service.run import Service, build, summary
+    from daemon.service.settings import load_settings
 
     cfg = tmp_path / "full.toml"
     sock = tmp_path / "full.sock"

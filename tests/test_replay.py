@@ -21,9 +21,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
 from daemon.cli import main as cli_main
-from daemon.logschema import STEP_TOPIC
-from daemon.recorder import Recorder, RecorderSettings
-from daemon.replay import (
+from daemon.logs.recorder import Recorder, RecorderSettings
+from daemon.logs.replay import (
     LogError,
     format_table,
     log_metrics,
@@ -31,6 +30,7 @@ from daemon.replay import (
     recover_log,
     verify_log,
 )
+from daemon.logs.schema import STEP_TOPIC
 
 FIXED_CONFIG = {
     "plant": {},

@@ -9,12 +9,12 @@ import os
 import time
 from typing import Any
 
-from daemon.ring import DROPPED_OTHER, DROPPED_STEPS, Ring
+from daemon.rt.ring import DROPPED_OTHER, DROPPED_STEPS, Ring
 
 
 def _messages(n: int) -> list[tuple[Any, ...]]:
     """Steps with awkward floats, and events that marshal cannot encode (a set of enums)."""
-    from daemon.interlocks import Interlock
+    from daemon.rt.interlocks import Interlock
 
     out: list[tuple[Any, ...]] = []
     for i in range(n):

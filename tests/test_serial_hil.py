@@ -38,9 +38,9 @@ import pytest
 import serial
 from hil import Emulator, QuantisedDriver, assert_duties_clamped, tankd
 
-from daemon.replay import read_log, step_arrays
-from daemon.service import Service, build
-from daemon.settings import load_settings
+from daemon.logs.replay import read_log, step_arrays
+from daemon.service.run import Service, build
+from daemon.service.settings import load_settings
 from drivers import mtboard as mb
 from drivers.base import Status
 

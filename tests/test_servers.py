@@ -27,7 +27,7 @@ from foxglove_client import SUBPROTOCOLS, FoxgloveClient
 from hil import Daemon
 from test_live import free_port, scrape
 
-from daemon.client import request
+from daemon.service.client import request
 
 
 def threads(pid: int) -> int:

@@ -27,8 +27,8 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 
-from daemon.client import request
 from daemon.model import PlantParams, setpoint_from_spec
+from daemon.service.client import request
 
 P = PlantParams()
 
@@ -109,12 +109,12 @@ def test_s1_fast_end_to_end(tmp_path: Path) -> None:
     assert config["service"]["scenario"] == "S1" and config["loop"]["fast"] is True
     assert not (tmp_path / "s.sock").exists()
     # tracking, against an independent reference: the same controller closed around the Python
-    # model by daemon.simulate (no driver, loop, FMU or recorder), and Table 1
+    # model by daemon.tools.simulate (no driver, loop, FMU or recorder), and Table 1
     # (docs/benchmarks/controllers.md). A controller stuck at u_min, or a loop that applied the
     # commands a cycle late, fails both
     from daemon.control.registry import make_controller
-    from daemon.scenarios import SCENARIOS
-    from daemon.simulate import run_closed_loop
+    from daemon.model.scenarios import SCENARIOS
+    from daemon.tools.simulate import run_closed_loop
 
     h_true = np.array([s["h_true"] for s in steps])
     h_ref = np.array([s["h_ref"] for s in steps])
@@ -181,8 +181,8 @@ def test_s3_from_a_disturbed_start_beats_the_constant_equilibrium_input(
     from dataclasses import replace
 
     from daemon.control.fixed import FixedVoltage
-    from daemon.scenarios import SCENARIOS
-    from daemon.simulate import run_closed_loop
+    from daemon.model.scenarios import SCENARIOS
+    from daemon.tools.simulate import run_closed_loop
 
     start = (0.13, 0.20, 0.16)
     cfg = tmp_path / "start.toml"
@@ -496,9 +496,9 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
     import tomllib
 
     from daemon.estimation.estimator import EstimatorSettings
-    from daemon.loop import LoopSettings
-    from daemon.recorder import RecorderSettings
-    from daemon.settings import ServiceSettings, load_settings
+    from daemon.logs.recorder import RecorderSettings
+    from daemon.rt.loop import LoopSettings
+    from daemon.service.settings import ServiceSettings, load_settings
     from drivers.fmu import FmuSettings
 
     path = Path(__file__).resolve().parents[1] / "deploy" / "tankd.toml"

@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 from daemon.config import ConfigError
-from daemon.loop import EXIT_FAULT
-from daemon.service import Lifecycle, Service, build
-from daemon.settings import load_settings
+from daemon.rt.loop import EXIT_FAULT
+from daemon.service.run import Lifecycle, Service, build
+from daemon.service.settings import load_settings
 
 SWITCH_US = 300.0  # a switch interval no other test sets: its restoration is visible
 

@@ -10,10 +10,10 @@ import pytest
 
 from daemon.config import declaration
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
-from daemon.loop import LoopSettings
-from daemon.recorder import RecorderSettings
-from daemon.service import add_arguments
-from daemon.settings import ServiceSettings, load_settings
+from daemon.logs.recorder import RecorderSettings
+from daemon.rt.loop import LoopSettings
+from daemon.service.run import add_arguments
+from daemon.service.settings import ServiceSettings, load_settings
 
 RUN_TABLES = (ServiceSettings, LoopSettings, EstimatorSettings, RecorderSettings)
 

@@ -17,12 +17,12 @@ from hil import tankd
 from test_loop import Sink, fmu_driver
 from test_service import Daemon, read_log, the_log
 
-from daemon.client import request
 from daemon.config import load_section
 from daemon.control.fixed import FixedVoltage
-from daemon.loop import ControlLoop, LoopSettings, LoopSnapshot
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.service import TokenBucket
+from daemon.rt.loop import ControlLoop, LoopSettings, LoopSnapshot
+from daemon.service.client import request
+from daemon.service.run import TokenBucket
 
 P = PlantParams()
 REF = setpoint_from_spec("H1=0.10", P)

@@ -2,7 +2,7 @@
 
 The online solve is one scalar routine per state, used both by ``update`` (one state) and
 by ``evaluate_batch`` (K states, for the stability certificate), so the two can never
-disagree. Predictions use the model's own compiled RK4 (:mod:`daemon._model_jit`).
+disagree. Predictions use the model's own compiled RK4 (:mod:`daemon.model._jit`).
 
 Layout of one output row (:data:`OUT_COLUMNS`): ``u, J, h1+, h2+, h3+, candidate, matrix,
 stage, feasible``. The packed form of a controller (its layouts and packers) is
@@ -16,7 +16,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
-from daemon._model_jit import step_point, unpack
 from daemon.control._adp_pack import (
     FV_CAND,
     FX,
@@ -52,6 +51,7 @@ from daemon.control._adp_pack import (
     pack_fx,
     pack_point,
 )
+from daemon.model._jit import step_point, unpack
 
 __all__ = [
     "prune_structured",

@@ -14,14 +14,14 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon._layout import Layout, LayoutError
-from daemon._model_jit import N_PACKED, PP_HMAX
+from daemon.model._jit import N_PACKED, PP_HMAX
+from daemon.model._layout import Layout, LayoutError
 
 #: layout of the packed float vector ``fx`` of one design (:func:`pack_fx`): the set point
 #: ``heq`` and ``ueq``, the weights ``Q`` (3x3, row-major) and ``R``, the terminal ``P``
 #: (3x3), the linear model ``Ad`` (3x3) and ``Bd``, the step Δ, the level limit ``hi``,
 #: the input range, the skip's ``slack`` and the plant parameters ``pp``
-#: (:data:`daemon._model_jit.PP`)
+#: (:data:`daemon.model._jit.PP`)
 FX = Layout(
     ("heq", 3),
     ("ueq", 1),

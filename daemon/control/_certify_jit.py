@@ -45,17 +45,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
-from daemon._model_jit import (
-    _OPS,
-    _balance,
-    _clip,
-    _inflow,
-    _JitParams,
-    _outflow,
-    _saturate,
-    _section,
-    params_tuple,
-)
 from daemon.control._adp_jit import (
     FX,
     IX_CONSTRAINED,
@@ -71,6 +60,17 @@ from daemon.control._adp_jit import (
     _region,
     _unpack_args,
     _winner_matrix,
+)
+from daemon.model._jit import (
+    _OPS,
+    _balance,
+    _clip,
+    _inflow,
+    _JitParams,
+    _outflow,
+    _saturate,
+    _section,
+    params_tuple,
 )
 
 __all__ = ["solve_block", "value_block", "supports", "BLOCK"]
@@ -382,7 +382,7 @@ def _affine_min_lanes(
 @functools.lru_cache(maxsize=8)
 def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
     """The block kernels (solve, value) compiled for the plant parameters ``pp``
-    (:func:`daemon._model_jit.pack`).
+    (:func:`daemon.model._jit.pack`).
 
     The parameters are compile-time constants of the kernels (their one closure variable; the
     helpers they call take them as an argument and are inlined): the model's choice between

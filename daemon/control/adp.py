@@ -32,11 +32,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from daemon import _model_jit
 from daemon.control import _adp_jit, _certify_jit
 from daemon.control.base import Command, Controller
 from daemon.control.design import AdpSettings, Design, compute_design, get_design, load_settings
 from daemon.model import Equilibrium, PlantParams
+from daemon.model import _jit as _model_jit
 
 __all__ = ["AdpController", "NotPreparedError", "make", "VARIANTS"]
 

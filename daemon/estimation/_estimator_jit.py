@@ -1,6 +1,6 @@
 """Compiled (numba) kernels of the offset-free estimators and of the steady-state target.
 
-The physics is the model's own compiled code (:mod:`daemon._model_jit`): the estimators
+The physics is the model's own compiled code (:mod:`daemon.model._jit`): the estimators
 predict with its RK4 step and differentiate its rate function, so there is no second copy
 of the equations. One cycle of an estimator is two calls: :func:`ekf_cycle` (or
 :func:`lowpass_cycle`: the correction with the measured levels, the target and the
@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
-from daemon._model_jit import _JitParams, rates_point, step_point, unpack
+from daemon.model._jit import _JitParams, rates_point, step_point, unpack
 
 __all__ = [
     "N_EKF",

@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon import _model_jit
 from daemon.config import Section, setting
 from daemon.estimation import _estimator_jit as jit
 from daemon.model import Equilibrium, PlantParams
+from daemon.model import _jit as _model_jit
 
 __all__ = [
     "EstimatorKind",

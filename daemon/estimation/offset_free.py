@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from daemon import rt
+from daemon import sched
 from daemon.control.base import Command, Controller, Estimate, EventSink
 from daemon.control.fixed import FixedVoltage
 from daemon.estimation import _estimator_jit as jit
@@ -89,7 +89,7 @@ class OffsetFreeController(Controller):
         )
         #: where re-designs run: an object with ``submit(fn, *args) -> Future`` (None: at once)
         self._executor: Any = (
-            ThreadPoolExecutor(1, thread_name_prefix="tankd-design", initializer=rt.ordinary)
+            ThreadPoolExecutor(1, thread_name_prefix="tankd-design", initializer=sched.ordinary)
             if mode is DesignMode.THREAD
             else designer
             if mode is DesignMode.REMOTE

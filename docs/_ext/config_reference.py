@@ -2,7 +2,7 @@
 
 Every key of ``deploy/tankd.toml`` and ``deploy/emulator.toml`` is declared once with
 :func:`daemon.config.setting`; ``tankd config`` writes those files from the declarations
-(:mod:`daemon.example_config`). This extension writes the reference page from the same
+(:mod:`daemon.service.example_config`). This extension writes the reference page from the same
 declarations: for each table of the example file, one row per key with its type, default,
 unit, allowed values, command-line flag and description, then the table as ``tankd config``
 prints it. The few tables whose keys are not declarations (``[controller]``, ``[plant]`` and
@@ -57,8 +57,8 @@ def _type_name(tp: Any) -> str:
 def _declared_rows(name: str, cls: type, blocks: dict[str, str]) -> Iterator[str]:
     """One row per declared key of the table ``name`` (a sub-table's keys from its example)."""
     from daemon.config import declaration
-    from daemon.example_config import ARRAY_TABLES as arrays
-    from daemon.example_config import _default, toml_value
+    from daemon.service.example_config import ARRAY_TABLES as arrays
+    from daemon.service.example_config import _default, toml_value
 
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -171,7 +171,7 @@ def _section(title: str, doc: str, rows: Iterable[str], example: str) -> str:
 
 def render() -> str:
     """The generated part of the reference page (MyST Markdown)."""
-    from daemon import example_config as ec
+    from daemon.service import example_config as ec
     from drivers.emulator import EmulatorSettings
 
     blocks = ec._BLOCKS

@@ -1,6 +1,6 @@
 /* Three-tank plant FMU: model identifier, value references and model data.
  *
- * The equations are those of daemon/model.py (the Python source of truth); the tests
+ * The equations are those of daemon/model/__init__.py (the Python source of truth); the tests
  * keep both implementations in agreement. Value references are fixed: drivers and logs
  * refer to them, and modelDescription.xml must list the same numbers.
  */

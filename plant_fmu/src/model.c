@@ -1,6 +1,6 @@
 /* Three-tank plant: start values, equations, parameter checks, get/set by value reference.
  *
- * Every expression is written in the same order of operations as daemon/model.py so that
+ * Every expression is written in the same order of operations as daemon/model/__init__.py so that
  * a Co-Simulation step and daemon.model.step() agree to rounding (the build disables
  * floating-point contraction for the same reason).
  */

@@ -1,6 +1,6 @@
 /* Plant equations and variable access, independent of the FMI version.
  *
- * model.c implements what daemon/model.py does: rhs() with overflow / empty-tank
+ * model.c implements what daemon/model/__init__.py does: rhs() with overflow / empty-tank
  * saturation of the rates, step() as fixed-step RK4 with clipping to [0, hmax] after
  * every sub-step. The FMI glue (fmi2Functions.c) only adds the calling protocol.
  */

@@ -28,7 +28,7 @@ from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from daemon.model import PlantParams
-from daemon.scenarios import SCENARIOS
+from daemon.model.scenarios import SCENARIOS
 from drivers.base import Driver
 from drivers.registry import make_driver
 from tankd_lab import registers as rg
