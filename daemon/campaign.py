@@ -42,7 +42,7 @@ from daemon.control.registry import controllers
 from daemon.estimation.estimator import EstimatorKind
 from daemon.model import PlantParams
 from daemon.scenarios import SCENARIOS
-from drivers.fmu import FaultSpec
+from drivers.fmu_faults import FaultSpec
 from drivers.plant_changes import override_plant
 
 __all__ = [

@@ -147,7 +147,7 @@ def _run_model(task: Task) -> dict[str, Any]:
     from daemon.service import make_run_controller
     from daemon.settings import load_settings
     from daemon.simulate import run_closed_loop
-    from drivers.fmu import FmuSettings
+    from drivers.fmu_settings import FmuSettings
 
     s = load_settings(argparse.Namespace(), data=task.tables)
     fmu = load_section(FmuSettings, s.driver_table, "driver.fmu")

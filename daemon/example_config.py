@@ -226,7 +226,7 @@ def tankd_tables() -> list[Table]:
     from daemon.prom import MetricsSettings
     from daemon.recorder import RecorderSettings
     from daemon.settings import ServiceSettings
-    from drivers.fmu import FmuSettings
+    from drivers.fmu_settings import FmuSettings
     from drivers.serial_board import SerialSettings
 
     classes: list[tuple[str, type]] = [

@@ -81,7 +81,7 @@ from daemon.config import ConfigError, Section, load_section, read_toml, setting
 from daemon.model import PlantParams
 from drivers import mtboard as mb
 from drivers.base import Status
-from drivers.fmu import FmuSettings
+from drivers.fmu_settings import FmuSettings
 
 __all__ = [
     "EmulatorSettings",

@@ -1,11 +1,11 @@
 """The FMU plant driver: an FMI 2.0 FMU (the project's, or any mapped one), one period per tick.
 
-Configuration: ``[driver.fmu]``, :class:`FmuSettings`, with the sub-tables ``[[driver.fmu.faults]]``
-(:class:`FaultSpec`), ``[driver.fmu.variables]`` (:mod:`drivers.fmu_mapping`),
-``[driver.fmu.parameters]``, ``[driver.fmu.plant]``, ``[[driver.fmu.changes]]``
-(:mod:`drivers.plant_changes`), ``[driver.fmu.sensor]`` and ``[driver.fmu.pump]`` (the
-rig's sensors and pump drive, :mod:`drivers.rig_io`); ``deploy/tankd.toml`` lists every key
-with its default.
+Configuration: ``[driver.fmu]``, :class:`~drivers.fmu_settings.FmuSettings`, with the
+sub-tables ``[[driver.fmu.faults]]`` (:class:`~drivers.fmu_faults.FaultSpec`),
+``[driver.fmu.variables]`` (:mod:`drivers.fmu_mapping`), ``[driver.fmu.parameters]``,
+``[driver.fmu.plant]``, ``[[driver.fmu.changes]]`` (:mod:`drivers.plant_changes`),
+``[driver.fmu.sensor]`` and ``[driver.fmu.pump]`` (the rig's sensors and pump drive,
+:mod:`drivers.rig_io`); ``deploy/tankd.toml`` lists every key with its default.
 
 Plant time. Each cycle's ``write`` or ``stop`` advances the plant by one period. The ticks a
 real-time overrun skipped (:meth:`~drivers.base.Driver.skip_ticks`) pass too, before the
@@ -19,19 +19,17 @@ with ``[driver.fmu.plant]`` over it) are set as FMU parameters by name where the
 them (the project's has them all), so the FMU runs exactly that plant; changes go
 through the FMU's tunable parameters at the start of the cycle they are due in, and each
 is reported as a ``plant_change`` event on :attr:`drivers.base.Driver.event_sink` (see
-:mod:`drivers.plant_changes`). Every FMI call goes through :mod:`drivers.fmi`, but for a
-Co-Simulation FMU's cycle: its four calls are one C call (:mod:`drivers.fmi_cycle`,
+:mod:`drivers.plant_changes`). The FMI instance and its prepared calls are an
+:class:`~drivers.fmu_session.FmuSession`; every FMI call goes through :mod:`drivers.fmi`,
+but for a Co-Simulation FMU's cycle: its four calls are one C call (:mod:`drivers.fmi_cycle`,
 ``c_cycle``), whose failure is the same :class:`~drivers.fmi.FmiError`. The levels are read
 right after each step, so ``read`` makes no FMI call.
 """
 
 from __future__ import annotations
 
-import ctypes
 import math
-import shutil
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,121 +37,19 @@ import numpy as np
 from fmpy.model_description import ScalarVariable
 from numpy.typing import NDArray
 
-from daemon.config import ConfigError, Section, load_section, section_to_dict, setting
+from daemon.config import ConfigError, load_section, section_to_dict
 from daemon.model import MeasurementNoise, PlantParams
 from drivers.base import Driver, LinkLost, Reading, Status
-from drivers.fmi import (
-    CoSimulation,
-    Fmi2,
-    FmiError,
-    Interface,
-    MeSolver,
-    ModelExchange,
-    Refs,
-    Simulation,
-)
-from drivers.fmi_cycle import CsCycle, CycleBuffers, FlagKind, flag_kind, load_cycle
-from drivers.fmu_faults import FaultClock, FaultSpec
-from drivers.fmu_mapping import VariableSettings, bind, choose_interface, read_description
+from drivers.fmi import FmiError
+from drivers.fmi_cycle import CsCycle
+from drivers.fmu_faults import FaultClock
+from drivers.fmu_mapping import bind, choose_interface, read_description
+from drivers.fmu_session import FmuSession, not_open
+from drivers.fmu_settings import FmuSettings
 from drivers.plant_changes import ChangeProgress, ChangeSchedule, Phase, PlantChange, override_plant
-from drivers.rig_io import PumpLag, PumpSettings, Sensor, SensorSettings
+from drivers.rig_io import PumpLag, Sensor
 
-__all__ = ["FaultSpec", "FmuSettings", "FmuDriver", "make"]
-
-
-@dataclass(frozen=True)
-class FmuSettings(Section):
-    """``[driver.fmu]``: one declaration per key below (``deploy/tankd.toml`` lists them).
-
-    ``substeps`` defaults to 2 RK4 steps of 5 ms: the plant's time constants are 40-150 s,
-    so finer steps change the levels by less than the printed digits.
-    """
-
-    SECTION = "driver.fmu"
-
-    fmu: Path | None = setting(
-        None,
-        doc="any FMI 2.0 FMU (map its variables below); default: the project's, built from "
-        "plant_fmu/ when missing or stale",
-        example='fmu = "plant_fmu/out/ThreeTank.fmu"',
-    )
-    substeps: int = setting(
-        2,
-        lo=1,
-        hi=10000,
-        allowed="a whole number in 1..10000",
-        doc="RK4 sub-steps per period inside the project FMU (its nSubsteps; 5 ms steps: the "
-        "plant is slow); the Euler steps per period of a Model Exchange run with "
-        'me_solver = "euler"',
-    )
-    h0: tuple[float, float, float] | None = setting(
-        None,
-        lo=0.0,
-        unit="m",
-        allowed="levels must be >= 0 m",
-        doc="start levels (m); default: the scenario's. An FMU without mapped start_levels "
-        "must start there by itself, else: an error",
-        example="h0 = [0.03, 0.05, 0.05]",
-    )
-    noise_std: float = setting(
-        0.0,
-        lo=0.0,
-        unit="m",
-        allowed="must be >= 0 (metres)",
-        doc="measurement noise (m); default: the scenario's (0.5 mm for S2 and S3)",
-    )
-    noise_seed: int = setting(0, doc="noise seed; default: the scenario's")
-    fault_seed: int = setting(0, doc="seed of random fault draws (faults with probability < 1)")
-    faults: tuple[FaultSpec, ...] = setting(
-        factory=tuple, doc="fault injection (tests): any number of these"
-    )
-    plant: Mapping[str, Any] = setting(factory=dict, doc="the simulated plant's own parameters")
-    changes: tuple[PlantChange, ...] = setting(
-        factory=tuple,
-        doc="changes of the simulated plant during the run",
-    )
-    interface: Interface = setting(
-        Interface.AUTO,
-        doc='"auto" (Co-Simulation if the FMU has it), "co-simulation" or "model-exchange"',
-    )
-    me_solver: MeSolver = setting(
-        MeSolver.CVODE,
-        doc='Model Exchange through fmpy\'s solvers: "cvode" (SUNDIALS BDF) or "euler"',
-    )
-    me_rtol: float = setting(
-        1e-8,
-        lo=1e-12,
-        hi=0.1,
-        allowed="a relative tolerance in [1e-12, 0.1]",
-        doc="CVode's relative tolerance (absolute: me_rtol times each state's nominal)",
-    )
-    variables: VariableSettings = setting(
-        factory=VariableSettings,
-        doc="which FMU variables are the plant's signals",
-    )
-    parameters: Mapping[str, Any] = setting(factory=dict, doc="the FMU's own parameters")
-    c_cycle: bool = setting(
-        True,
-        doc="a Co-Simulation cycle's FMI calls (input, step, levels, flag) in one C call "
-        "(drivers/fmi_cycle.c, compiled at the first open; without a C compiler: a warning and "
-        "the separate calls); false: the separate calls through ctypes",
-    )
-    sensor: SensorSettings = setting(
-        factory=SensorSettings,
-        doc="the level sensors of the rig: ADC resolution, measurement delay and offsets "
-        "(the noise above goes before the ADC); all off by default",
-    )
-    pump: PumpSettings = setting(
-        factory=PumpSettings, doc="the pump drive of the rig: its lag behind the command"
-    )
-
-    def validate(self) -> None:
-        """A given FMU file must exist."""
-        if self.fmu is not None and not self.fmu.is_file():
-            raise ConfigError(
-                f"driver.fmu.fmu = {str(self.fmu)!r} is not allowed: no such file; omit it to "
-                "build the project's FMU"
-            )
+__all__ = ["FmuDriver", "make"]
 
 
 #: the status bits without and with overflow, pump off and on, precomputed: IntFlag arithmetic
@@ -213,12 +109,12 @@ class FmuDriver(Driver):
         )
         #: the plant's parameters over the run
         self.schedule = ChangeSchedule(self.params, settings.changes, fmu_base=self._tunable_base())
-        self._fmi: Fmi2 | None = None
-        self._sim: Simulation | None = None
+        #: the FMI instance while open
+        self._session: FmuSession | None = None
+        #: the one-call cycle of the open instance (the separate calls: None)
         self._cs: CsCycle | None = None
         #: raised by ``read``: not open, or the levels after the last step could not be read
-        self._pending: LinkLost | None = _not_open()
-        self._unzipdir: str | None = None
+        self._pending: LinkLost | None = not_open()
         self._cycle = 0  # cycles attempted (the fault schedule's clock)
         self._steps = 0  # periods the plant advanced (the sample sequence)
         self._t = 0.0
@@ -249,90 +145,23 @@ class FmuDriver(Driver):
     def _start_values(self) -> dict[ScalarVariable, Any]:
         return self.binding.start_values(self.params, self.settings.h0, self.settings.substeps)
 
-    def _check_step_size(self) -> None:
-        cs = self.md.coSimulation
-        if (
-            self.interface is not Interface.CO_SIMULATION
-            or cs.canHandleVariableCommunicationStepSize
-        ):
-            return
-        step = self.md.defaultExperiment.stepSize if self.md.defaultExperiment is not None else None
-        if step and abs(self.period / float(step) - round(self.period / float(step))) > 1e-9:
-            raise ConfigError(
-                f"loop.period = {self.period} s does not suit {self.path.name}: it cannot handle a "
-                "variable "
-                f"communication step and its step size is {step} s; choose a whole multiple of it"
-            )
-
     def open(self) -> None:
         """Load and initialise the FMU with the plant's parameters, the FMU parameters and the
         start levels."""
-        from fmpy import extract
-
         if not (self.period > 0 and math.isfinite(self.period)):
             raise ValueError(f"loop period {self.period!r} s is not a positive number")
-        self._check_step_size()
-        self._unzipdir = extract(str(self.path))
+        session = FmuSession(self.path, self.md, self.interface, self.binding)
+        self._session = session
         try:
-            fmi = Fmi2(self.md, self._unzipdir, self.interface)
-        except (OSError, AttributeError) as exc:  # no binary, or one lacking an FMI 2.0 function
-            self.close()
-            raise LinkLost(f"FMU {self.path}: its binary does not load as FMI 2.0: {exc}") from exc
-        s = self.settings
-        sim: Simulation = (
-            CoSimulation(fmi)
-            if self.interface is Interface.CO_SIMULATION
-            else ModelExchange(fmi, self.md, s.me_solver, s.me_rtol, s.substeps, self.period)
-        )
-        self._fmi, self._sim = fmi, sim
-        self._prepare(fmi)
-        try:
-            sim.start(self._start_values())
-            self._val_u[0] = self._u_signal.to_fmu(0.0)
-            sim.set_input(self._u_refs, self._val_u)
-            self._buf.fetch(fmi)
+            session.start(self.settings, self.period, self._start_values())
+            self._levels, self._overflow = session.buf.levels, session.buf.flag
             self._pending = None
             self._check_start()
-        except FmiError as exc:
-            self.close()
-            raise LinkLost(f"FMU {self.path} failed to initialise: {exc}") from exc
-        except ConfigError:
+        except (LinkLost, ConfigError):
             self.close()
             raise
         self._reset_run()
-        self._cs = self._c_cycle(fmi)
-
-    def _prepare(self, fmi: Fmi2) -> None:
-        """The value references, buffers and scaling of the cycle's calls, made once.
-
-        The levels (and a Real overflow flag) arrive in one ``fmi2GetReal`` into a numpy
-        buffer; a Boolean or Integer flag in one more call.
-        """
-        b = self.binding
-        flag = b.overflow
-        kind = flag_kind(flag)
-        refs = [v.valueReference for v in b.levels]
-        if flag is not None and kind is FlagKind.REAL:
-            refs.append(flag.valueReference)
-        self._buf = buf = CycleBuffers(
-            in_ref=b.input.valueReference,
-            in_scale=b.input_signal.scale,
-            in_offset=b.input_signal.offset,
-            out_refs=Refs(refs),
-            scale=np.array([sig.scale for sig in b.level_signals]),
-            offset=np.array([sig.offset for sig in b.level_signals]),
-            flag_kind=kind,
-            flag_ref=0 if flag is None else flag.valueReference,
-        )
-        buf.reader = fmi.flag_reader(flag) if flag is not None and kind.called else None
-        self._levels, self._overflow = buf.levels, buf.flag
-        self._u_signal = b.input_signal
-        self._u_refs = Refs([b.input.valueReference])
-        self._val_u = (ctypes.c_double * 1)()
-        self._vr_param = {
-            **{n: v.valueReference for n, v in b.plant_vars.items()},
-            **{n: v.valueReference for n, v in b.tunable.items()},
-        }
+        self._cs = session.load_cycle() if self.settings.c_cycle else None
 
     def _reset_run(self) -> None:
         """The run's counters, noise, fault clock and change schedule back at cycle 0."""
@@ -394,13 +223,6 @@ class FmuDriver(Driver):
             },
         }
 
-    def _c_cycle(self, fmi: Fmi2) -> CsCycle | None:
-        """The one-call cycle of a Co-Simulation FMU, if ``c_cycle`` and the library builds."""
-        if self.interface is not Interface.CO_SIMULATION or not self.settings.c_cycle:
-            return None
-        fn = load_cycle()
-        return None if fn is None else CsCycle(fn, fmi, self._buf)
-
     @property
     def one_call(self) -> bool:
         """Whether the cycle runs as one C call (:mod:`drivers.fmi_cycle`), not separate calls."""
@@ -408,13 +230,10 @@ class FmuDriver(Driver):
 
     def close(self) -> None:
         """Terminate and free the FMU instance; safe to call twice."""
-        fmi, self._fmi, self._sim, self._cs = self._fmi, None, None, None
-        self._pending = _not_open()
-        if fmi is not None:
-            fmi.free()
-        if self._unzipdir:
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
-            self._unzipdir = None
+        session, self._session, self._cs = self._session, None, None
+        self._pending = not_open()
+        if session is not None:
+            session.close()
 
     # ---------------------------------------------------------------- cycle
 
@@ -466,12 +285,11 @@ class FmuDriver(Driver):
             )
 
     def _set_parameters(self, values: Mapping[str, float]) -> None:
-        sim = self._sim
-        if sim is None:
-            raise _not_open()
-        refs = Refs([self._vr_param[name] for name in values])
+        session = self._session
+        if session is None:
+            raise not_open()
         try:
-            sim.set_tunables(refs, (ctypes.c_double * len(values))(*values.values()))
+            session.set_tunables(values)
         except FmiError as exc:
             raise LinkLost(
                 f"FMU refused the plant change {dict(values)} at t={self._t:.3f} s: {exc}"
@@ -483,9 +301,9 @@ class FmuDriver(Driver):
         """Apply ``u`` volts for one period (after the faults and changes due, if any), then read
         the levels the next ``read`` returns (with the status ``bits``, without and with
         overflow)."""
-        fmi = self._fmi
-        if fmi is None:
-            raise _not_open()
+        session = self._session
+        if session is None:
+            raise not_open()
         if self._behind:  # a stop without a reading first (the loop's last)
             self._catch_up()
         failing = self._cycle >= self._faults.due and self._faults.step_fails(self._cycle)
@@ -494,11 +312,11 @@ class FmuDriver(Driver):
         self._cycle += 1
         if failing:
             raise LinkLost(f"FMU doStep failed at t={self._t:.3f} s (injected fault)")
-        self._step(fmi, u)
+        self._step(session, u)
         self._status = bits
         self._u = u
 
-    def _step(self, fmi: Fmi2, u: float) -> None:
+    def _step(self, session: FmuSession, u: float) -> None:
         """One period of the plant with the command ``u`` (through the pump's lag, if any),
         then the levels read and, with sensors, measured."""
         lag = self._lag
@@ -506,7 +324,7 @@ class FmuDriver(Driver):
             u = lag.step(u)
         cs = self._cs
         if cs is None:
-            self._step_separately(fmi, u)
+            self._pending = session.step(u, self._t, self.period)
         else:
             status = cs.call(cs.arg, u, self._t, self.period)  # 0: every call succeeded
             self._pending = cs.failure(status) if status else None
@@ -523,14 +341,14 @@ class FmuDriver(Driver):
     def _catch_up(self) -> None:
         """Pass the skipped ticks: a period each, with the changes due in them (a failed step
         raises :class:`~drivers.base.LinkLost`; the ticks after it are dropped)."""
-        fmi = self._fmi
+        session = self._session
         n, self._behind = self._behind, 0
-        if fmi is None:
-            raise _not_open()
+        if session is None:
+            raise not_open()
         for _ in range(n):
             if self._t + _EPS >= self._changes.due:
                 self._apply_changes()
-            self._step(fmi, self._u)
+            self._step(session, self._u)
             if self._pending is not None:
                 return
 
@@ -542,20 +360,6 @@ class FmuDriver(Driver):
     def stop(self) -> None:
         """Pump off (0 V, below the dead zone) and advance the plant by one period."""
         self._advance(0.0, _PUMP_OFF)
-
-    def _step_separately(self, fmi: Fmi2, u: float) -> None:
-        """The cycle's FMI calls one by one (Model Exchange, or without the one-call cycle)."""
-        sim = self._sim
-        if sim is None:
-            raise _not_open()
-        self._val_u[0] = u if self._buf.in_unit else self._u_signal.to_fmu(u)
-        sim.set_input(self._u_refs, self._val_u)
-        sim.step(self._t, self.period)
-        try:
-            self._buf.fetch(fmi)
-            self._pending = None
-        except FmiError as exc:  # the plant advanced: the next read reports it
-            self._pending = exc
 
     @property
     def levels(self) -> NDArray[np.float64]:
@@ -587,10 +391,6 @@ def _project_fmu() -> Path:
             "Install a C compiler (gcc or cc; $CC names another), or set driver.fmu.fmu to an "
             "FMU built elsewhere"
         ) from None
-
-
-def _not_open() -> LinkLost:
-    return LinkLost("the FMU is not open (open() was not called or close() was)")
 
 
 def make(table: Mapping[str, Any], params: PlantParams) -> FmuDriver:

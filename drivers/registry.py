@@ -20,10 +20,10 @@ DRIVERS: dict[str, str] = {
     "fmu": "drivers.fmu",
     "serial": "drivers.serial_board",
 }
-#: driver name -> the settings dataclass of its table, in its module
-SETTINGS: dict[str, str] = {
-    "fmu": "FmuSettings",
-    "serial": "SerialSettings",
+#: driver name -> (module, name) of the settings dataclass of its table
+SETTINGS: dict[str, tuple[str, str]] = {
+    "fmu": ("drivers.fmu_settings", "FmuSettings"),
+    "serial": ("drivers.serial_settings", "SerialSettings"),
 }
 
 #: every driver that can be named: the built-ins and the entry points in ``tankd.drivers``
@@ -54,5 +54,6 @@ def check_table(name: str, table: Mapping[str, Any]) -> None:
     """
     if name not in SETTINGS:
         return
-    settings_cls = getattr(importlib.import_module(DRIVERS[name]), SETTINGS[name])
+    module, cls = SETTINGS[name]
+    settings_cls = getattr(importlib.import_module(module), cls)
     load_section(settings_cls, table, f"driver.{name}")

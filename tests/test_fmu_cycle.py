@@ -402,7 +402,7 @@ def test_levels_the_fmu_cannot_give_after_a_step_fail_the_next_read(
     try:
         drv.read()
         drv.write(0.8)
-        refs = drv._buf.out_refs.vr
+        refs = drv._session.buf.out_refs.vr
         good, refs[2] = refs[2], 999
         drv.write(0.8)
         for _ in range(2):  # it stays failed: no stale levels

@@ -19,7 +19,8 @@ from daemon.control.fixed import FixedVoltage
 from daemon.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LoopSettings, RunResult
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
 from drivers.base import SensorFault
-from drivers.fmu import FmuDriver, FmuSettings, make
+from drivers.fmu import FmuDriver, make
+from drivers.fmu_settings import FmuSettings
 
 P = PlantParams()
 REF = setpoint_from_spec("H1=0.10", P)

@@ -499,7 +499,7 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
     from daemon.loop import LoopSettings
     from daemon.recorder import RecorderSettings
     from daemon.settings import ServiceSettings, load_settings
-    from drivers.fmu import FmuSettings
+    from drivers.fmu_settings import FmuSettings
 
     path = Path(__file__).resolve().parents[1] / "deploy" / "tankd.toml"
     data = tomllib.loads(path.read_text())

@@ -41,7 +41,7 @@ def _run(service: Service) -> None:
 def _assert_undone(service: Service, tmp_path: Path, before: float) -> None:
     assert service.state is Lifecycle.FINALIZED
     assert sys.getswitchinterval() == before  # the run's own interval is gone
-    assert service.driver._fmi is None  # type: ignore[attr-defined]  # the FMU instance is freed
+    assert service.driver._session is None  # type: ignore[attr-defined]  # the FMU instance is freed
     assert not (tmp_path / "s.sock").exists()
 
 
@@ -68,7 +68,7 @@ def test_a_socket_in_use_is_refused_after_the_driver_opened_and_the_driver_is_cl
             _run(service)
         assert service.state is Lifecycle.FINALIZED
         assert sys.getswitchinterval() == before
-        assert service.driver._fmi is None  # type: ignore[attr-defined]  # freed
+        assert service.driver._session is None  # type: ignore[attr-defined]  # freed
     assert not (tmp_path / "logs").exists()  # refused before the log
 
 
