@@ -288,7 +288,7 @@ def render_tankd() -> str:
 
 def render_emulator() -> str:
     """The text of ``deploy/emulator.toml``."""
-    from drivers.emulator import EmulatorSettings
+    from drivers.emulator_settings import EmulatorSettings
 
     body = "\n".join(table_lines(Table("emulator", EmulatorSettings)))
     return f"{_EMULATOR_HEADER}\n{body}\n{_EMULATOR_FOOTER}"

@@ -6,8 +6,9 @@ builds it and runs the very ELF on simavr through the C harness ``firmware/sim/h
 ``--link``, the three ADC inputs driven by the project's C plant model (``plant_fmu/src/model.c``)
 through the sensors' transfer, the pump voltage read back from the PWM pin, the overflow
 switch from the levels, in real time. The configuration is the Python emulator's
-(:func:`drivers.emulator._settings`: ``[emulator]``, ``[plant]``, ``[driver.fmu.plant]`` and
-``[[driver.fmu.changes]]``); changes are sent to the harness at their board time.
+(:func:`drivers.emulator_settings.load_settings`: ``[emulator]``, ``[plant]``,
+``[driver.fmu.plant]`` and ``[[driver.fmu.changes]]``); changes are sent to the harness at
+their board time.
 ``--trace FILE`` gets the harness's JSON lines: ``ready``, ``request``, ``rejected``,
 ``sample``, ``watchdog`` (the board's watchdog lamp lit, with the pump's state),
 ``pump``, ``plant_change``.
@@ -31,7 +32,8 @@ from typing import Any
 from daemon.config import ConfigError
 from daemon.model import PlantParams
 from drivers import emulator
-from drivers.emulator import EmulatorSettings, PtyPort
+from drivers.emulator_ports import PtyPort
+from drivers.emulator_settings import EmulatorSettings, load_settings
 from drivers.fmu import make as make_fmu
 from drivers.plant_changes import PLANT_FIELDS, ChangeProgress, ChangeSchedule, fmu_values
 
@@ -193,7 +195,7 @@ def plant_setup(args: argparse.Namespace) -> tuple[EmulatorSettings, PlantParams
     The plant's parameters and changes are checked by the FMU driver's settings, exactly as
     for the Python emulator; the harness then simulates them with the same C model.
     """
-    settings, params, plant_table = emulator._settings(args)
+    settings, params, plant_table = load_settings(args)
     if settings.fmu:
         raise ConfigError(
             f"emulator.fmu = {settings.fmu!r}: with --firmware the rig is the project's C plant "

@@ -74,7 +74,7 @@ def test_each_description_is_written_next_to_its_key() -> None:
 
 def test_every_settings_section_of_a_run_is_in_the_file() -> None:
     import daemon.settings  # noqa: F401 - imports every section a run reads
-    import drivers.emulator
+    from drivers.emulator_settings import EmulatorSettings
 
     def subclasses(cls: type[Section]) -> set[type[Section]]:
         found: set[type[Section]] = set()
@@ -82,7 +82,7 @@ def test_every_settings_section_of_a_run_is_in_the_file() -> None:
             found |= {sub, *subclasses(sub)}
         return found
 
-    written: set[type] = {t.cls for t in tankd_tables()} | {drivers.emulator.EmulatorSettings}
+    written: set[type] = {t.cls for t in tankd_tables()} | {EmulatorSettings}
     # sub-tables of declared keys ([driver.fmu.sensor]) are written inside their table
     written |= {
         f.default_factory

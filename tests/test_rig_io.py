@@ -228,7 +228,10 @@ def test_s3_holds_h1_within_half_a_millimetre_on_a_quantised_delayed_lagged_rig(
 
 def test_the_emulated_board_counts_what_the_sensors_show(fmu_path: Path) -> None:
     from drivers import mtboard as mb
-    from drivers.emulator import Board, EmulatorSettings, FaultPlan, make_plant
+    from drivers.emulator import make_plant
+    from drivers.emulator_board import Board
+    from drivers.emulator_faults import FaultPlan
+    from drivers.emulator_settings import EmulatorSettings
 
     settings = EmulatorSettings(initial_levels=(0.10, 0.17, 0.18))
     table = {"sensor": {"bias_m": [0.004, 0.0, -0.002], "delay_cycles": 3}, "pump": {"tau_s": 0.3}}

@@ -398,7 +398,7 @@ def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
 
 
 def test_fault_spec_errors_name_the_item() -> None:
-    from drivers.emulator import FaultPlan
+    from drivers.emulator_faults import FaultPlan
 
     for spec, why in [
         ("garbag=0.1", "unknown fault 'garbag'"),
@@ -513,7 +513,7 @@ def test_example_configurations_document_every_key() -> None:
     import tomllib
 
     from daemon.config import load_section
-    from drivers.emulator import EmulatorSettings
+    from drivers.emulator_settings import EmulatorSettings
     from drivers.serial_board import SerialSettings
 
     deploy = Path(__file__).resolve().parents[1] / "deploy"

@@ -172,7 +172,7 @@ def _section(title: str, doc: str, rows: Iterable[str], example: str) -> str:
 def render() -> str:
     """The generated part of the reference page (MyST Markdown)."""
     from daemon import example_config as ec
-    from drivers.emulator import EmulatorSettings
+    from drivers.emulator_settings import EmulatorSettings
 
     blocks = ec._BLOCKS
     out = ["## The daemon's tables (`deploy/tankd.toml`)", ""]
