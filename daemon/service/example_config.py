@@ -226,7 +226,7 @@ def tankd_tables() -> list[Table]:
     from daemon.service.live import LiveSettings
     from daemon.service.prom import MetricsSettings
     from daemon.service.settings import ServiceSettings
-    from drivers.fmu import FmuSettings
+    from drivers.fmu_settings import FmuSettings
     from drivers.serial_board import SerialSettings
 
     classes: list[tuple[str, type]] = [
@@ -288,7 +288,7 @@ def render_tankd() -> str:
 
 def render_emulator() -> str:
     """The text of ``deploy/emulator.toml``."""
-    from drivers.emulator import EmulatorSettings
+    from drivers.emulator_settings import EmulatorSettings
 
     body = "\n".join(table_lines(Table("emulator", EmulatorSettings)))
     return f"{_EMULATOR_HEADER}\n{body}\n{_EMULATOR_FOOTER}"

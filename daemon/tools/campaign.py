@@ -42,7 +42,7 @@ from daemon.model.scenarios import SCENARIOS
 from daemon.tools.campaign_plants import Lazy, Perturbation, perturbations
 from daemon.tools.campaign_plants import plants as make_plants
 from daemon.tools.campaign_report import METRICS, format_table, summarise, write_csv, write_plot
-from drivers.fmu import FaultSpec
+from drivers.fmu_faults import FaultSpec
 from drivers.plant_changes import override_plant
 
 __all__ = [
