@@ -88,9 +88,10 @@ from common import (
 import daemon.rt.loop as daemon_loop
 from daemon.logs.recorder import Recorder
 from daemon.metrics import Histogram
-from daemon.rt.loop import AbsoluteSleeper, LoopSettings
-from daemon.rt.sleep import Rehearsal
-from daemon.service.run import Service, build
+from daemon.rt.settings import LoopSettings
+from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
+from daemon.service.parts import build
+from daemon.service.run import Service
 from daemon.service.settings import load_settings
 
 CONDITIONS = ("base", "no-recorder", "status-line", "client", "bare")
@@ -308,7 +309,7 @@ def _split_parts(sleeper: Any) -> dict[str, float]:
 
 
 def _result_row(result: Any) -> dict[str, Any]:
-    """The timing columns of one run's :class:`~daemon.rt.loop.RunResult` (a tree from before the
+    """The timing columns of one run's :class:`~daemon.rt.state.RunResult` (a tree from before the
     read and write were timed apart has no ``read``/``write``: NaN)."""
     nan = float("nan")
     lat, comp = result.lateness, result.compute

@@ -42,7 +42,8 @@ from common import markdown_table
 from hil import Emulator
 
 from daemon.model import PlantParams
-from daemon.service.run import Service, build
+from daemon.service.parts import build
+from daemon.service.run import Service
 from daemon.service.settings import load_settings
 from drivers.base import PlantTimeout
 from drivers.serial_board import SerialBoardDriver, make

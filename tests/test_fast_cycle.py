@@ -17,7 +17,8 @@ from daemon.estimation import _estimator_jit as jit
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings, make_estimator
 from daemon.estimation.offset_free import with_estimator
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.rt.loop import EXACT_CLOCK_S, ControlLoop, LoopSettings
+from daemon.rt.loop import EXACT_CLOCK_S, ControlLoop
+from daemon.rt.settings import LoopSettings
 
 P = PlantParams()
 

@@ -402,7 +402,7 @@ def test_live_flag_addresses() -> None:
 
 
 def test_only_loopback_listeners_go_without_a_warning() -> None:
-    from daemon.service.monitor import exposure_warning
+    from daemon.service.listen import exposure_warning
 
     for host in ("127.0.0.1", "127.0.0.2", "::1", "[::1]", "localhost"):
         assert exposure_warning("live", host, 8765) is None, host

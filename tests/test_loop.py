@@ -17,7 +17,9 @@ from daemon.config import ConfigError, load_section
 from daemon.control.base import Command, Controller
 from daemon.control.fixed import FixedVoltage
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
-from daemon.rt.loop import EXIT_FAULT, EXIT_OK, ControlLoop, LoopSettings, RunResult
+from daemon.rt.loop import EXIT_FAULT, EXIT_OK, ControlLoop
+from daemon.rt.settings import LoopSettings
+from daemon.rt.state import RunResult
 from drivers.base import SensorFault
 from drivers.fmu import FmuDriver, FmuSettings, make
 
@@ -440,7 +442,7 @@ def test_the_naive_asyncio_tick_runs_the_same_cycle(fmu_path: Path) -> None:
 
 
 def test_the_adaptive_spin_covers_the_measured_wake_up_latency_less_the_target() -> None:
-    from daemon.rt.loop import AbsoluteSleeper
+    from daemon.rt.sleep import AbsoluteSleeper
 
     sleeper = AbsoluteSleeper(150_000, target_ns=100_000, max_spin_ns=300_000)
     window = AbsoluteSleeper.LEARN_WINDOW

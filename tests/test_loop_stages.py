@@ -15,16 +15,10 @@ from test_loop import REF, Proportional, Sink, fmu_driver
 from daemon.config import load_section
 from daemon.logs.schema import encode_json
 from daemon.model import PlantParams
-from daemon.rt.loop import (
-    ControllerCommand,
-    ControlLoop,
-    Fault,
-    FaultKind,
-    Interlock,
-    LoopCommand,
-    LoopSettings,
-    SetpointCommand,
-)
+from daemon.rt.interlocks import Fault, FaultKind, Interlock
+from daemon.rt.loop import ControlLoop
+from daemon.rt.settings import LoopSettings
+from daemon.rt.state import ControllerCommand, LoopCommand, SetpointCommand
 from drivers.base import Driver, PlantFault, Reading
 
 P = PlantParams()
@@ -206,7 +200,7 @@ def test_every_fault_a_driver_raises_has_a_fault_kind() -> None:
 
 
 def test_the_stages_of_an_empty_run_are_none() -> None:
-    from daemon.rt.loop import LoopStats
+    from daemon.rt.state import LoopStats
 
     assert set(LoopStats().stage_percentiles().values()) == {None}
     assert np.isnan(LoopStats().read.percentile(50))

@@ -295,8 +295,10 @@ def _run_daemon(disk: Disk, tmp_path: Path, caplog: pytest.LogCaptureFixture) ->
     import threading
 
     from daemon.service.client import request
-    from daemon.service.run import Service, build, summary
+    from daemon.service.parts import build
+    from daemon.service.run import Service
     from daemon.service.settings import load_settings
+    from daemon.service.status_reply import summary
 
     cfg = tmp_path / "full.toml"
     sock = tmp_path / "full.sock"

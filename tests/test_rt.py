@@ -15,7 +15,7 @@ import pytest
 from hil import Daemon
 
 from daemon.config import ConfigError, load_section
-from daemon.rt.loop import LoopSettings
+from daemon.rt.settings import LoopSettings
 
 pytestmark = pytest.mark.slow  # every test here is slow
 

@@ -39,7 +39,8 @@ import serial
 from hil import Emulator, QuantisedDriver, assert_duties_clamped, tankd
 
 from daemon.logs.replay import read_log, step_arrays
-from daemon.service.run import Service, build
+from daemon.service.parts import build
+from daemon.service.run import Service
 from daemon.service.settings import load_settings
 from drivers import mtboard as mb
 from drivers.base import Status

@@ -497,7 +497,7 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
 
     from daemon.estimation.estimator import EstimatorSettings
     from daemon.logs.recorder import RecorderSettings
-    from daemon.rt.loop import LoopSettings
+    from daemon.rt.settings import LoopSettings
     from daemon.service.settings import ServiceSettings, load_settings
     from drivers.fmu import FmuSettings
 

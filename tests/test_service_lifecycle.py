@@ -16,7 +16,8 @@ import pytest
 
 from daemon.config import ConfigError
 from daemon.rt.loop import EXIT_FAULT
-from daemon.service.run import Lifecycle, Service, build
+from daemon.service.parts import build
+from daemon.service.run import Lifecycle, Service
 from daemon.service.settings import load_settings
 
 SWITCH_US = 300.0  # a switch interval no other test sets: its restoration is visible

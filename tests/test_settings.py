@@ -11,7 +11,7 @@ import pytest
 from daemon.config import declaration
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
 from daemon.logs.recorder import RecorderSettings
-from daemon.rt.loop import LoopSettings
+from daemon.rt.settings import LoopSettings
 from daemon.service.run import add_arguments
 from daemon.service.settings import ServiceSettings, load_settings
 

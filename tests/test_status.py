@@ -20,9 +20,11 @@ from test_service import Daemon, read_log, the_log
 from daemon.config import load_section
 from daemon.control.fixed import FixedVoltage
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.rt.loop import ControlLoop, LoopSettings, LoopSnapshot
+from daemon.rt.loop import ControlLoop
+from daemon.rt.settings import LoopSettings
+from daemon.rt.state import LoopSnapshot
 from daemon.service.client import request
-from daemon.service.run import TokenBucket
+from daemon.service.control_socket import TokenBucket
 
 P = PlantParams()
 REF = setpoint_from_spec("H1=0.10", P)

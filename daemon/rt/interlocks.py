@@ -20,8 +20,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from daemon.rt.settings import LoopSettings
 from drivers.base import (
     LinkLost,
     PlantFault,
@@ -31,9 +32,6 @@ from drivers.base import (
     SensorFault,
     Status,
 )
-
-if TYPE_CHECKING:
-    from daemon.rt.loop import LoopSettings
 
 __all__ = ["Interlock", "FaultKind", "Fault", "Interlocks"]
 

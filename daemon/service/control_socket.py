@@ -28,8 +28,8 @@ from daemon.service.client import MAX_REQUEST_BYTES
 from daemon.service.parts import make_run_controller, ready_controller
 
 if TYPE_CHECKING:
-    from daemon.rt.loop import ControlLoop, RunResult
-    from daemon.service.loop_link import LoopProcess
+    from daemon.rt.state import RunResult
+    from daemon.service.loop_view import LoopView
     from daemon.service.settings import Settings
 
 __all__ = ["ControlSocket", "NotApplied", "TokenBucket", "SOCKET_BACKLOG", "REPLY_GRACE_S"]
@@ -79,7 +79,7 @@ class ControlSocket:
     """The control socket's server and request handlers, a part of the service."""
 
     settings: Settings
-    loop: ControlLoop | LoopProcess | None
+    loop: LoopView | None
     _server: asyncio.AbstractServer | None
     _switching: asyncio.Lock
     _done: asyncio.Future[RunResult] | None

@@ -222,7 +222,7 @@ def tankd_tables() -> list[Table]:
     from daemon.control.nmpc import NmpcSettings
     from daemon.estimation.estimator import EstimatorSettings
     from daemon.logs.recorder import RecorderSettings
-    from daemon.rt.loop import LoopSettings
+    from daemon.rt.settings import LoopSettings
     from daemon.service.live import LiveSettings
     from daemon.service.prom import MetricsSettings
     from daemon.service.settings import ServiceSettings

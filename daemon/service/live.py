@@ -37,6 +37,7 @@ from daemon.logs.schema import (
     STEP_TOPIC,
     encode_json,
 )
+from daemon.service.listen import listen_error
 from daemon.service.wsgate import Gate
 
 __all__ = [
@@ -232,8 +233,6 @@ class LiveServer:
         """Listen; raises :class:`ConfigError` when the address cannot be bound."""
         import foxglove
         from foxglove.websocket import Capability
-
-        from daemon.service.monitor import listen_error
 
         # its warnings (a client's outbox full) join the daemon's log
         foxglove.set_log_level("WARNING")

@@ -7,97 +7,78 @@ so that a port in use ends the start with exit code 2 before the loop runs) and 
 them at the end of the run, after the recorder has written its last record. They see the
 run through the recorder's taps (the encoded messages, on the recorder's writer thread)
 and, at scrape time, the loop's own statistics: neither adds work to the control cycle.
+
+The service hands :class:`Monitoring` what the listeners use (the settings, the recorder,
+the control socket's request handler and shared rate bucket, and a way to reach the loop),
+so nothing here depends on the service itself.
 """
 
 from __future__ import annotations
 
-import ipaddress
+import asyncio
 import logging
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 from daemon.config import ConfigError
+from daemon.logs.recorder import Recorder
+from daemon.service.control_socket import TokenBucket
+from daemon.service.listen import exposure_warning
+from daemon.service.live import CallLimits, LiveServer
+from daemon.service.loop_view import LoopView
+from daemon.service.prom import MetricsServer
+from daemon.service.settings import Settings
 
-if TYPE_CHECKING:
-    import asyncio
-
-    from daemon.service.live import LiveServer
-    from daemon.service.prom import MetricsServer
-    from daemon.service.run import Service
-
-__all__ = ["Monitoring", "is_local", "exposure_warning", "listen_error"]
+__all__ = ["Monitoring"]
 
 log = logging.getLogger("tankd")
 
-
-def is_local(host: str) -> bool:
-    """True when ``host`` is a loopback address (or ``localhost``): nothing outside this
-    machine reaches it."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
-def exposure_warning(table: str, host: str, port: int) -> str | None:
-    """The start-up warning for a listener on an address that other machines reach, or None."""
-    if is_local(host):
-        return None
-    return (
-        f"[{table}] listens on {host}:{port}, which other machines can reach (no authentication); "
-        f'set {table}.host = "127.0.0.1" and connect through an SSH tunnel or a reverse proxy '
-        "(docs/operations.md)"
-    )
-
-
-def listen_error(table: str, host: str, port: int, reason: str, flag: str) -> ConfigError:
-    """The configuration error of a listener that cannot bind (port in use, address not on
-    this host)."""
-    return ConfigError(
-        f"{table}.host = {host!r}, {table}.port = {port}: cannot listen there ({reason}); "
-        f"choose a free port or an address of this host ([{table}] host/port{flag}), or stop the "
-        f"program that holds the port"
-    )
+#: the control socket's handler of one request line (the live view's set point calls go to it)
+Handler = Callable[[bytes], Coroutine[Any, Any, dict[str, Any]]]
 
 
 class Monitoring:
-    """The live view and the metrics endpoint of one :class:`~daemon.service.run.Service` run."""
+    """The live view and the metrics endpoint of one run of the service.
 
-    def __init__(self, service: Service) -> None:
-        self.service = service
+    ``handle`` is the control socket's request handler and ``all_requests`` the rate bucket
+    its connections share (the live view's calls are limited as requests are); ``loop``
+    returns the running loop, None before it is built. A scrape reads the loop and the
+    recorder through this object (:class:`daemon.service.prom.Scraped`).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        recorder: Recorder,
+        handle: Handler,
+        all_requests: TokenBucket,
+        loop: Callable[[], LoopView | None],
+    ) -> None:
+        self.settings = settings
+        self.recorder = recorder
+        self._handle = handle
+        self._all_requests = all_requests
+        self._loop = loop
         self.live: LiveServer | None = None
         self.metrics: MetricsServer | None = None
+
+    @property
+    def loop(self) -> LoopView | None:
+        """The running loop (None before it is built)."""
+        return self._loop()
 
     def start(self, aio: asyncio.AbstractEventLoop) -> None:
         """Start the enabled listeners; raises :class:`ConfigError` when one cannot bind (none
         stays open)."""
-        s = self.service.settings
+        s = self.settings
         try:
             if s.metrics.enabled:
-                from daemon.service.prom import MetricsServer
-
-                self.metrics = MetricsServer(s.metrics, self.service)
+                self.metrics = MetricsServer(s.metrics, self)
                 self.metrics.start(aio)
-                self.service.recorder.taps.append(self.metrics.events.tap)
+                self.recorder.taps.append(self.metrics.events.tap)
                 log.info("metrics on %s", self.metrics.url)
             if s.live.enabled:
-                from daemon.service.live import CallLimits, LiveServer
-                from daemon.service.run import TokenBucket
-
-                srv = s.service
-                limits = CallLimits(
-                    lambda: TokenBucket(srv.request_rate_hz, srv.request_burst),
-                    self.service._all_requests,
-                    srv.request_rate_hz,
-                    srv.total_request_rate_hz,
-                )
-                self.live = LiveServer(s.live, self.service._handle, aio, limits)
-                self.live.start()
-                self.service.recorder.taps.append(self.live.publish)
-                log.info(
-                    "live view on %s (Foxglove: Open connection, Foxglove WebSocket)", self.live.url
-                )
+                self._start_live(aio)
         except ConfigError:
             self.stop()
             raise
@@ -106,6 +87,20 @@ class Monitoring:
                 warning := exposure_warning(table, server.host, server.port)
             ):
                 log.warning(warning)
+
+    def _start_live(self, aio: asyncio.AbstractEventLoop) -> None:
+        """The live view, its set point calls limited as the control socket's requests are."""
+        srv = self.settings.service
+        limits = CallLimits(
+            lambda: TokenBucket(srv.request_rate_hz, srv.request_burst),
+            self._all_requests,
+            srv.request_rate_hz,
+            srv.total_request_rate_hz,
+        )
+        self.live = LiveServer(self.settings.live, self._handle, aio, limits)
+        self.live.start()
+        self.recorder.taps.append(self.live.publish)
+        log.info("live view on %s (Foxglove: Open connection, Foxglove WebSocket)", self.live.url)
 
     def stop(self) -> None:
         """Close the listeners (after the recorder's last record, so clients see the stop event)."""

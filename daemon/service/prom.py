@@ -20,24 +20,27 @@ import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from daemon.config import Section, check, setting
 from daemon.logs.schema import EVENT_TOPIC
-from daemon.rt.loop import Interlock
+from daemon.rt.interlocks import Interlock
 from daemon.service.httpd import HttpServer, Limits, bind
+from daemon.service.listen import listen_error
 
 if TYPE_CHECKING:
     from daemon.metrics import Histogram as LoopHistogram
-    from daemon.service.run import Service
+    from daemon.service.live import LiveServer
+    from daemon.service.loop_view import LoopView
 
 __all__ = [
     "MetricsSettings",
     "MetricsServer",
     "EventCounts",
     "Snapshot",
+    "Scraped",
     "read_snapshot",
     "TankdCollector",
     "LATENESS_BUCKETS_US",
@@ -175,20 +178,47 @@ def _histogram(stats: LoopHistogram, bounds_us: Sequence[int]) -> Histogram:
     return Histogram(buckets, stats.total_us / 1e6)
 
 
-def read_snapshot(service: Service) -> Snapshot | None:
+class Counted(Protocol):
+    """What a scrape reads of the recorder: the records it dropped."""
+
+    @property
+    def dropped_steps(self) -> int: ...
+
+    @property
+    def dropped_events(self) -> int: ...
+
+
+class Scraped(Protocol):
+    """What a scrape reads of the run: the loop, the recorder's drops and the listeners
+    (the service's :class:`~daemon.service.monitor.Monitoring` meets it)."""
+
+    @property
+    def loop(self) -> LoopView | None: ...
+
+    @property
+    def recorder(self) -> Counted: ...
+
+    @property
+    def live(self) -> LiveServer | None: ...
+
+    @property
+    def metrics(self) -> MetricsServer | None: ...
+
+
+def read_snapshot(run: Scraped) -> Snapshot | None:
     """The loop's and the recorder's statistics now (None before the loop's first cycle).
 
     The one place that reads the running loop for the metrics: the snapshot the loop
     publishes once per cycle (one reference read) and its histograms, so a scrape never
     holds the loop up.
     """
-    loop = service.loop
+    loop = run.loop
     if loop is None:
         return None
     snap = loop.snapshot
     if snap is None:
         return None
-    recorder = service.recorder
+    recorder = run.recorder
     stats = snap.stats
     return Snapshot(
         steps=snap.k,
@@ -219,8 +249,8 @@ def _num(v: float | None) -> float:
 class TankdCollector:
     """A ``prometheus_client`` collector: one scrape's families, from :func:`read_snapshot`."""
 
-    def __init__(self, service: Service, events: EventCounts) -> None:
-        self.service = service
+    def __init__(self, run: Scraped, events: EventCounts) -> None:
+        self.run = run
         self.events = events
         self.started = time.monotonic()
 
@@ -233,7 +263,7 @@ class TankdCollector:
             "time since the service activated (s)",
             value=time.monotonic() - self.started,
         )
-        s = read_snapshot(self.service)
+        s = read_snapshot(self.run)
         if s is None:
             return
         yield from self._counters(s)
@@ -329,7 +359,7 @@ class TankdCollector:
         """The live view's counters, when it is on."""
         from prometheus_client.core import CounterMetricFamily
 
-        live = self.service.monitoring.live
+        live = self.run.live
         if live is None:
             return
         sent = CounterMetricFamily(
@@ -353,14 +383,14 @@ class TankdCollector:
         """The connections and requests the bounded servers refused, by server and reason."""
         from prometheus_client.core import CounterMetricFamily
 
-        monitoring = self.service.monitoring
+        run = self.run
         family = CounterMetricFamily(
             "tankd_refused",
             "connections and requests refused by a server's limits, by server and reason",
             labels=["server", "reason"],
         )
-        httpd = monitoring.metrics.httpd if monitoring.metrics is not None else None
-        gate = monitoring.live.gate if monitoring.live is not None else None
+        httpd = run.metrics.httpd if run.metrics is not None else None
+        gate = run.live.gate if run.live is not None else None
         for server, counts in (("metrics", httpd), ("live", gate)):
             if counts is not None:
                 for reason, value in sorted(counts.refused.items()):
@@ -389,9 +419,9 @@ class MetricsServer:
     ``prometheus_client``'s own WSGI application from a registry of its own: no thread per
     connection, and every connection bounded by the ``[metrics]`` limits."""
 
-    def __init__(self, settings: MetricsSettings, service: Service) -> None:
+    def __init__(self, settings: MetricsSettings, run: Scraped) -> None:
         self.settings = settings
-        self.service = service
+        self.run = run
         self.events = EventCounts()
         self.host = settings.host
         self.port = settings.port
@@ -413,11 +443,9 @@ class MetricsServer:
         address cannot be bound."""
         from prometheus_client import CollectorRegistry, make_wsgi_app
 
-        from daemon.service.monitor import listen_error
-
         s = self.settings
         registry = CollectorRegistry(auto_describe=False)
-        registry.register(TankdCollector(self.service, self.events))
+        registry.register(TankdCollector(self.run, self.events))
         try:
             sock = bind(s.host, s.port)
         except OSError as exc:

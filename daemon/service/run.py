@@ -44,29 +44,19 @@ from daemon.control.base import Controller
 from daemon.control.registry import controllers
 from daemon.logs.recorder import Recorder
 from daemon.model.scenarios import SCENARIOS
-from daemon.rt.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, RunResult, start_thread
-from daemon.service.control_socket import ControlSocket, NotApplied, TokenBucket
+from daemon.rt.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, start_thread
+from daemon.rt.state import RunResult
+from daemon.service.control_socket import ControlSocket, TokenBucket
 from daemon.service.loop_link import LoopProcess
 from daemon.service.monitor import Monitoring
 from daemon.service.notify import Notifier
-from daemon.service.parts import build, make_run_controller, ready_controller
+from daemon.service.parts import build
 from daemon.service.settings import Settings, load_settings
-from daemon.service.status_reply import setpoint_line, status_reply, status_text, summary
+from daemon.service.status_reply import status_reply, status_text, summary
 from drivers.base import Driver, PlantFault
 from drivers.registry import drivers
 
-__all__ = [
-    "add_arguments",
-    "build",
-    "main",
-    "make_run_controller",
-    "NotApplied",
-    "ready_controller",
-    "Service",
-    "setpoint_line",
-    "summary",
-    "TokenBucket",
-]
+__all__ = ["add_arguments", "main", "Lifecycle", "Service"]
 
 log = logging.getLogger("tankd")
 
@@ -138,7 +128,6 @@ class Service(ControlSocket):
         self.driver = driver
         self.recorder = recorder
         self.notifier = Notifier(settings.service.notify)
-        self.monitoring = Monitoring(self)
         self.loop: ControlLoop | LoopProcess | None = None
         self.state = Lifecycle.UNCONFIGURED
         self._aio: asyncio.AbstractEventLoop | None = None
@@ -156,6 +145,9 @@ class Service(ControlSocket):
         self._overruns_unlogged = 0
         srv = settings.service
         self._all_requests = TokenBucket(srv.total_request_rate_hz, 4 * srv.request_burst)
+        self.monitoring = Monitoring(
+            settings, recorder, self._handle, self._all_requests, lambda: self.loop
+        )
         self._connections: dict[asyncio.Task[Any], asyncio.StreamWriter] = {}
         #: one future per request being answered now, done with its reply
         self._answering: set[asyncio.Future[None]] = set()

@@ -3,7 +3,7 @@
 Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
 
 - ``[plant]``: :class:`daemon.model.PlantParams`;
-- ``[loop]``: :class:`daemon.rt.loop.LoopSettings` (period, interlocks, tick source);
+- ``[loop]``: :class:`daemon.rt.settings.LoopSettings` (period, interlocks, tick source);
 - ``[controller]``: ``name`` plus one sub-table per controller module (``[controller.adp]``,
   ``[controller.fixed]``, ...), handed to :func:`daemon.control.registry.make_controller`;
 - ``[driver.fmu]`` / ``[driver.serial]``: handed to :func:`drivers.registry.make_driver`;
@@ -47,7 +47,7 @@ from daemon.estimation.estimator import EstimatorSettings
 from daemon.logs.recorder import RecorderSettings
 from daemon.model import Equilibrium, PlantParams, SetpointError, setpoint_from_spec
 from daemon.model.scenarios import SCENARIOS, Scenario
-from daemon.rt.loop import LoopSettings
+from daemon.rt.settings import LoopSettings
 from daemon.service.client import default_socket_path
 from daemon.service.live import LiveSettings, apply_live_flag
 from daemon.service.prom import MetricsSettings

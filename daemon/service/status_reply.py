@@ -7,14 +7,13 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from daemon.logs.recorder import Recorder
-    from daemon.rt.loop import ControlLoop, RunResult
-    from daemon.rt.state import LoopSnapshot
-    from daemon.service.loop_link import LoopProcess
+    from daemon.rt.state import LoopSnapshot, RunResult
+    from daemon.service.loop_view import LoopView
 
 __all__ = ["setpoint_line", "status_reply", "status_text", "summary"]
 
 
-def status_reply(loop: ControlLoop | LoopProcess, recorder: Recorder, fast: bool) -> dict[str, Any]:
+def status_reply(loop: LoopView, recorder: Recorder, fast: bool) -> dict[str, Any]:
     """The status reply, from the loop's last published snapshot and the recorder's counters."""
     snap = loop.snapshot
     rec = recorder
@@ -54,7 +53,7 @@ def status_reply(loop: ControlLoop | LoopProcess, recorder: Recorder, fast: bool
     }
 
 
-def status_text(loop: ControlLoop | LoopProcess) -> str:
+def status_text(loop: LoopView) -> str:
     """The one-line status (the status line, systemd's STATUS)."""
     snap = loop.snapshot
     if snap is None:
@@ -67,7 +66,7 @@ def status_text(loop: ControlLoop | LoopProcess) -> str:
     )
 
 
-def _status_before_first_cycle(loop: ControlLoop | LoopProcess) -> dict[str, Any]:
+def _status_before_first_cycle(loop: LoopView) -> dict[str, Any]:
     """The loop's part of the status reply while no cycle has run yet."""
     return {
         "k": 0,

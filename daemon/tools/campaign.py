@@ -12,8 +12,8 @@ description: the results are the same bits whatever the number of workers or mac
 
 A run is the daemon's own path, not a second implementation: its configuration is the
 base with a few tables overridden (:meth:`Campaign.tables`), checked by
-:func:`daemon.service.settings.load_settings`, built by :func:`daemon.service.run.build` and run by
-:class:`daemon.rt.loop.ControlLoop` on virtual time (``plant = "fmu"``); ``plant = "model"``
+:func:`daemon.service.settings.load_settings`, built by :func:`daemon.service.parts.build` and
+run by :class:`daemon.rt.loop.ControlLoop` on virtual time (``plant = "fmu"``); ``plant = "model"``
 steps the Python model instead (:func:`daemon.tools.simulate.run_closed_loop`: no interlocks,
 no faults, no plant changes). The drawn plant goes into ``[driver.fmu.plant]``, the
 simulated plant only.

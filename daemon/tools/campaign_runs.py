@@ -88,7 +88,7 @@ def fast_loop(
     each one walked the whole heap of the imported libraries again.
     """
     from daemon.rt.loop import ControlLoop
-    from daemon.service.run import build
+    from daemon.service.parts import build
 
     s = settings
     controller, driver, recorder = build(s)
@@ -144,7 +144,7 @@ def _run_fmu(task: Task) -> dict[str, Any]:
 
 def _run_model(task: Task) -> dict[str, Any]:
     """The Python model as the plant: the same settings, controller and scenario, no loop."""
-    from daemon.service.run import make_run_controller
+    from daemon.service.parts import make_run_controller
     from daemon.service.settings import load_settings
     from daemon.tools.simulate import run_closed_loop
     from drivers.fmu import FmuSettings
