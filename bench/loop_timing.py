@@ -85,7 +85,7 @@ from common import (
     tree_medians,
 )
 
-import daemon.rt.loop as daemon_loop
+import daemon.rt.ticks as daemon_ticks
 from daemon.logs.recorder import Recorder
 from daemon.metrics import Histogram
 from daemon.rt.settings import LoopSettings
@@ -273,10 +273,10 @@ def run_once(
     sleeper = split_sleeper_class(tmp) if split else None
     try:
         if sleeper is not None:
-            daemon_loop.AbsoluteSleeper = sleeper  # type: ignore[misc]  # the C-stamped sleeper
+            daemon_ticks.AbsoluteSleeper = sleeper  # type: ignore[misc]  # the C-stamped sleeper
         code, result = asyncio.run(service.run())
     finally:
-        daemon_loop.AbsoluteSleeper = AbsoluteSleeper  # type: ignore[misc]  # put back
+        daemon_ticks.AbsoluteSleeper = AbsoluteSleeper  # type: ignore[misc]  # put back
         requests = stop_client(client) if client is not None else (0, 0, 0)
     if result is None or code != 0:
         raise RuntimeError(f"run {tag} failed with exit code {code}")
@@ -309,7 +309,7 @@ def _split_parts(sleeper: Any) -> dict[str, float]:
 
 
 def _result_row(result: Any) -> dict[str, Any]:
-    """The timing columns of one run's :class:`~daemon.rt.state.RunResult` (a tree from before the
+    """The timing columns of one run's :class:`~daemon.rt.result.RunResult` (a tree from before the
     read and write were timed apart has no ``read``/``write``: NaN)."""
     nan = float("nan")
     lat, comp = result.lateness, result.compute

@@ -17,8 +17,9 @@ from daemon.estimation import _estimator_jit as jit
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings, make_estimator
 from daemon.estimation.offset_free import with_estimator
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.rt.loop import EXACT_CLOCK_S, ControlLoop
+from daemon.rt.loop import ControlLoop
 from daemon.rt.settings import LoopSettings
+from daemon.rt.ticks import EXACT_CLOCK_S
 
 P = PlantParams()
 

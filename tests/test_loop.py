@@ -17,9 +17,9 @@ from daemon.config import ConfigError, load_section
 from daemon.control.base import Command, Controller
 from daemon.control.fixed import FixedVoltage
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
-from daemon.rt.loop import EXIT_FAULT, EXIT_OK, ControlLoop
+from daemon.rt.loop import ControlLoop
+from daemon.rt.result import EXIT_FAULT, EXIT_OK, RunResult
 from daemon.rt.settings import LoopSettings
-from daemon.rt.state import RunResult
 from drivers.base import SensorFault
 from drivers.fmu import FmuDriver, FmuSettings, make
 

@@ -20,9 +20,9 @@ from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
 from daemon.estimation.offset_free import DesignMode, OffsetFreeController, with_estimator
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec, step
 from daemon.rt.loop import ControlLoop
+from daemon.rt.result import RunResult
 from daemon.rt.settings import LoopSettings
 from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
-from daemon.rt.state import RunResult
 from drivers.fmu import make
 
 P = PlantParams()

@@ -29,8 +29,8 @@ from daemon.config import load_section
 from daemon.logs.replay import read_log
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.rt.loop import ControlLoop
+from daemon.rt.result import RunResult
 from daemon.rt.settings import LoopSettings
-from daemon.rt.state import RunResult
 from drivers.fmu import FmuDriver, make
 
 P = PlantParams()

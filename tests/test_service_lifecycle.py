@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from daemon.config import ConfigError
-from daemon.rt.loop import EXIT_FAULT
+from daemon.rt.result import EXIT_FAULT
 from daemon.service.parts import build
 from daemon.service.run import Lifecycle, Service
 from daemon.service.settings import load_settings

@@ -1,19 +1,19 @@
-"""What the control loop takes in and gives out: its commands, statistics, snapshot and result.
+"""What the control loop takes in and gives out while it runs: its commands, statistics and
+snapshot.
 
 Commands go into the running loop through its queue as small frozen objects
 (:class:`SetpointCommand`, :class:`ControllerCommand`); out of it come the run's
 :class:`LoopStats` (streaming histograms and sums, one metrics module:
-:mod:`daemon.metrics`), the :class:`LoopSnapshot` it swaps in after each cycle for readers
-on other threads, and the :class:`RunResult` at the end.
+:mod:`daemon.metrics`) and the :class:`LoopSnapshot` it swaps in after each cycle for
+readers on other threads. What a run returns at its end is :mod:`daemon.rt.result`'s.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 from daemon.control.base import Controller
 from daemon.metrics import HistogramSet, TrackingSums
@@ -27,7 +27,6 @@ __all__ = [
     "LoopStats",
     "LoopCounters",
     "LoopSnapshot",
-    "RunResult",
 ]
 
 
@@ -135,40 +134,3 @@ class LoopSnapshot(NamedTuple):
     #: the last cycle's driver read and write (or stop) times (µs)
     read_us: float
     write_us: float
-
-
-@dataclass
-class RunResult:
-    """What a run did: its end, the statistics and the metrics for the summary."""
-
-    exit_code: int
-    reason: str
-    steps: int
-    overruns: int
-    skipped_ticks: int
-    lateness: dict[str, float]
-    compute: dict[str, float]
-    metrics: dict[str, Any]
-    wall_s: float
-    plant_s: float
-    #: CPU time of the whole process (all threads) while the loop ran (s)
-    cpu_s: float = 0.0
-    #: the driver's read plus write per cycle (µs percentiles)
-    io: dict[str, float] | None = None
-    #: the driver's read, and its write (or stop), per cycle (µs percentiles)
-    read: dict[str, float] | None = None
-    write: dict[str, float] | None = None
-    #: the spin at the end of the run (µs; learned unless ``loop.spin_us`` fixes it), None off
-    #: the thread tick
-    spin_us: float | None = None
-    #: rehearsals of the compute run and skipped (too late for their budget) before the
-    #: deadlines (``loop.warm``); None when none were asked for
-    rehearsals: int | None = None
-    rehearsals_skipped: int | None = None
-    #: the rehearsal's learned budget at the end of the run (µs), None without rehearsals
-    rehearsal_budget_us: float | None = None
-
-    @property
-    def cpu_percent(self) -> float:
-        """CPU use of the process during the run, in % of one core."""
-        return 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else math.nan

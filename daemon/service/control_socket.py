@@ -28,7 +28,7 @@ from daemon.service.client import MAX_REQUEST_BYTES
 from daemon.service.parts import make_run_controller, ready_controller
 
 if TYPE_CHECKING:
-    from daemon.rt.state import RunResult
+    from daemon.rt.result import RunResult
     from daemon.service.loop_view import LoopView
     from daemon.service.settings import Settings
 

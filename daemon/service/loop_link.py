@@ -13,7 +13,7 @@ Commands go to the loop process through a pipe that the loop polls at its cycle 
 sent from one thread of their own so that a large design never blocks the event loop. A
 re-design the loop asks for is computed here on a worker (the service's own copy of the
 controller) and sent back as data. If the loop process dies, :meth:`LoopProcess.start`'s
-future ends with exit code 3 (:data:`~daemon.rt.loop.EXIT_FAULT`) after the ring is drained.
+future ends with exit code 3 (:data:`~daemon.rt.result.EXIT_FAULT`) after the ring is drained.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from daemon.control.base import Controller
 from daemon.logs.recorder import Recorder
 from daemon.model import Equilibrium, PlantParams
 from daemon.rt.interlocks import Interlock
-from daemon.rt.loop import EXIT_FAULT
+from daemon.rt.result import EXIT_FAULT, RunResult
 from daemon.rt.ring import (
     ALIVE,
     CYCLES,
@@ -45,7 +45,7 @@ from daemon.rt.ring import (
     TICK,
     Ring,
 )
-from daemon.rt.state import LoopCounters, LoopSnapshot, LoopStats, RunResult
+from daemon.rt.state import LoopCounters, LoopSnapshot, LoopStats
 from daemon.service.loop_process import LoopSpec, main
 from daemon.service.settings import Settings
 from drivers.base import PlantFault

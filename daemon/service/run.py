@@ -44,8 +44,9 @@ from daemon.control.base import Controller
 from daemon.control.registry import controllers
 from daemon.logs.recorder import Recorder
 from daemon.model.scenarios import SCENARIOS
-from daemon.rt.loop import EXIT_ERROR, EXIT_FAULT, ControlLoop, start_thread
-from daemon.rt.state import RunResult
+from daemon.rt.loop import ControlLoop
+from daemon.rt.result import EXIT_ERROR, EXIT_FAULT, RunResult
+from daemon.rt.ticks import start_thread
 from daemon.service.control_socket import ControlSocket, TokenBucket
 from daemon.service.loop_link import LoopProcess
 from daemon.service.monitor import Monitoring

@@ -7,7 +7,8 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from daemon.logs.recorder import Recorder
-    from daemon.rt.state import LoopSnapshot, RunResult
+    from daemon.rt.result import RunResult
+    from daemon.rt.state import LoopSnapshot
     from daemon.service.loop_view import LoopView
 
 __all__ = ["setpoint_line", "status_reply", "status_text", "summary"]

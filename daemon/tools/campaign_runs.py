@@ -26,7 +26,8 @@ from drivers.plant_changes import override_plant
 
 if TYPE_CHECKING:
     from daemon.logs.recorder import Recorder
-    from daemon.rt.loop import ControlLoop, EventSink
+    from daemon.rt.loop import ControlLoop
+    from daemon.rt.stages import EventSink
     from daemon.service.settings import Settings
 
 __all__ = ["execute", "fast_loop", "run_sequential", "run_on_cluster"]
