@@ -85,12 +85,13 @@ from common import (
     tree_medians,
 )
 
-import daemon.rt.loop as daemon_loop
+import daemon.rt.ticks as daemon_ticks
 from daemon.logs.recorder import Recorder
 from daemon.metrics import Histogram
-from daemon.rt.loop import AbsoluteSleeper, LoopSettings
-from daemon.rt.sleep import Rehearsal
-from daemon.service.run import Service, build
+from daemon.rt.settings import LoopSettings
+from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
+from daemon.service.parts import build
+from daemon.service.run import Service
 from daemon.service.settings import load_settings
 
 CONDITIONS = ("base", "no-recorder", "status-line", "client", "bare")
@@ -272,10 +273,10 @@ def run_once(
     sleeper = split_sleeper_class(tmp) if split else None
     try:
         if sleeper is not None:
-            daemon_loop.AbsoluteSleeper = sleeper  # type: ignore[misc]  # the C-stamped sleeper
+            daemon_ticks.AbsoluteSleeper = sleeper  # type: ignore[misc]  # the C-stamped sleeper
         code, result = asyncio.run(service.run())
     finally:
-        daemon_loop.AbsoluteSleeper = AbsoluteSleeper  # type: ignore[misc]  # put back
+        daemon_ticks.AbsoluteSleeper = AbsoluteSleeper  # type: ignore[misc]  # put back
         requests = stop_client(client) if client is not None else (0, 0, 0)
     if result is None or code != 0:
         raise RuntimeError(f"run {tag} failed with exit code {code}")
@@ -308,7 +309,7 @@ def _split_parts(sleeper: Any) -> dict[str, float]:
 
 
 def _result_row(result: Any) -> dict[str, Any]:
-    """The timing columns of one run's :class:`~daemon.rt.loop.RunResult` (a tree from before the
+    """The timing columns of one run's :class:`~daemon.rt.result.RunResult` (a tree from before the
     read and write were timed apart has no ``read``/``write``: NaN)."""
     nan = float("nan")
     lat, comp = result.lateness, result.compute
