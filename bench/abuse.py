@@ -1,0 +1,443 @@
+"""Abuse: the real-time loop's timing while the daemon's servers are abused, beside a quiet run.
+
+Starts ``tankd run`` (FMU plant, ADP-2, real time at 100 Hz, MCAP logging, metrics and the
+live view on free ports of their own, ``loop.realtime_priority`` at SCHED_FIFO
+``--priority``) as a child process, in two conditions, ``--repeats`` rounds of both, the
+first of a round changing every round, so that the drift of a shared machine's load falls
+on both alike:
+
+- ``quiet``: nothing but the loop;
+- ``abused``: ``--burners`` busy processes beside it for the whole window, and, over and
+  over until the window ends: 100 connections to ``/metrics`` that send a request line and
+  never finish their headers, then all closed at once; 50 Foxglove WebSocket clients
+  (``websockets``, in a process of their own) connecting at once, then all closed; a
+  control-socket client killed by SIGKILL in the middle of a request.
+
+Each run measures over a window of ``--seconds`` after the first cycle, from the run's
+MCAP log: the cycles more than 2 ms late (the logged ``lateness_us``), the worst lateness,
+and the overruns and skipped ticks (the status reply's counters at the window's ends);
+from ``/proc``, sampled every 20 ms: the most threads in the daemon's processes at once
+(``/proc/PID/task`` summed over the process tree); every 0.5 s: whether the loop process
+holds a listening socket (its socket inodes against the listening entries of
+``/proc/net/tcp``, ``tcp6`` and ``unix``).
+
+    python bench/abuse.py --seconds 40 --repeats 3 --json abuse.json
+
+Goals (issue 24): abused, no more late cycles than the quiet run of the same round (noise:
+2), worst lateness within 1 ms of it, at most 40 threads in the daemon's processes, and no
+listening socket in the loop process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from common import markdown_table
+from soak import wait_socket
+
+from daemon.client import request
+from daemon.replay import read_log
+
+#: a cycle later than this is late (µs)
+LATE_US = 2000.0
+#: the goals: extra late cycles allowed (noise), extra worst lateness (µs), threads
+NOISE_LATE, WORST_MARGIN_US, MAX_THREADS = 2, 1000.0, 40
+SLOW_LORIS, WS_CLIENTS = 100, 50
+
+#: 50 Foxglove clients at once, in a process of their own: prints ``<served> <refused> <failed>``
+WS_CROWD = """
+import asyncio, sys
+import websockets
+url, n, hold = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+async def one():
+    try:
+        ws = await websockets.connect(url, subprotocols=["foxglove.websocket.v1",
+            "foxglove.sdk.v1"], compression=None, open_timeout=30)
+    except websockets.InvalidStatus as exc:
+        return ("refused" if exc.response.status_code == 503 else "failed"), None
+    except (OSError, TimeoutError, websockets.WebSocketException):
+        return "failed", None
+    try:
+        await asyncio.wait_for(ws.recv(), 10)  # the server's info
+        return "served", ws
+    except (TimeoutError, websockets.WebSocketException):
+        return "failed", ws
+async def main():
+    got = await asyncio.gather(*(one() for _ in range(n)))
+    await asyncio.sleep(hold)
+    await asyncio.gather(*(ws.close() for _, ws in got if ws is not None))
+    print(*(sum(1 for g, _ in got if g == k) for k in ("served", "refused", "failed")))
+asyncio.run(main())
+"""
+
+#: a control-socket client that sends half a request, says so and waits to be killed
+HALF_REQUEST = """
+import socket, sys, time
+s = socket.socket(socket.AF_UNIX)
+s.connect(sys.argv[1])
+s.sendall(b'{"cmd": "status", "pad": "' + b"x" * 4000)
+print("sent", flush=True)
+time.sleep(600)
+"""
+
+BURNER = "while True:\n    pass\n"
+
+
+# ------------------------------------------------------------------ the daemon's processes
+
+
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (gone ones left out)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            tasks = os.listdir(f"/proc/{p}/task")
+            kids = [
+                int(k)
+                for t in tasks
+                for k in Path(f"/proc/{p}/task/{t}/children").read_text().split()
+            ]
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        out.append(p)
+        todo += kids
+    return out
+
+
+def thread_count(pid: int) -> int:
+    """The threads of ``pid``'s process tree now (its ``/proc`` tasks, summed)."""
+    n = 0
+    for p in process_tree(pid):
+        with contextlib.suppress(FileNotFoundError):
+            n += len(os.listdir(f"/proc/{p}/task"))
+    return n
+
+
+def loop_pid(pid: int) -> int:
+    """The loop process among the service ``pid``'s children (the one multiprocessing
+    spawned, not its resource tracker)."""
+    for k in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes():
+            return int(k)
+    raise RuntimeError(f"no loop process among the children of {pid}")
+
+
+def socket_inodes(pid: int) -> set[str]:
+    """The inodes of the sockets process ``pid`` holds open."""
+    out = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            out.add(target[len("socket:[") : -1])
+    return out
+
+
+def listening_inodes(pid: int) -> set[str]:
+    """Inodes of the listening sockets in ``pid``'s network namespace: TCP in state LISTEN
+    (0A), Unix sockets accepting connections (flag ``__SO_ACCEPTCON``)."""
+    out = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A":
+                out.add(fields[9])
+    for line in Path(f"/proc/{pid}/net/unix").read_text().splitlines()[1:]:
+        fields = line.split()
+        if int(fields[3], 16) & 0x10000:
+            out.add(fields[6])
+    return out
+
+
+class Watcher(threading.Thread):
+    """Samples the daemon's thread count every 20 ms and the loop process's listening
+    sockets every 0.5 s until :meth:`stop`."""
+
+    def __init__(self, service: int, loop: int) -> None:
+        super().__init__(daemon=True)
+        self.service, self.loop = service, loop
+        self.max_threads = 0
+        self.loop_listening: set[str] = set()
+        self.socket_checks = 0
+        self._end = threading.Event()
+
+    def run(self) -> None:
+        next_check = 0.0
+        while not self._end.wait(0.02):
+            self.max_threads = max(self.max_threads, thread_count(self.service))
+            if time.monotonic() >= next_check:
+                next_check = time.monotonic() + 0.5
+                try:
+                    self.loop_listening |= socket_inodes(self.loop) & listening_inodes(self.loop)
+                    self.socket_checks += 1
+                except FileNotFoundError:
+                    pass
+
+    def stop(self) -> None:
+        self._end.set()
+        self.join()
+
+
+# ------------------------------------------------------------------ the abuse
+
+
+def slow_loris(port: int, hold_s: float) -> int:
+    """:data:`SLOW_LORIS` connections to ``/metrics`` that send a request line and never
+    finish their headers, held ``hold_s`` s and then all closed at once; how many were
+    answered (503 beyond the cap, 408 at the header timeout) meanwhile."""
+    crowd = []
+    for _ in range(SLOW_LORIS):
+        s = socket.create_connection(("127.0.0.1", port), timeout=10)
+        s.sendall(b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        crowd.append(s)
+    time.sleep(hold_s)
+    answered = 0
+    for s in crowd:
+        s.setblocking(False)
+        with contextlib.suppress(BlockingIOError, OSError):
+            answered += bool(s.recv(4096))
+    for s in crowd:
+        s.close()
+    return answered
+
+
+def ws_crowd(port: int, hold_s: float) -> tuple[int, int, int]:
+    """:data:`WS_CLIENTS` Foxglove clients connecting at once (a process of their own),
+    held ``hold_s`` s and closed; (served, refused with 503, failed)."""
+    url = f"ws://127.0.0.1:{port}"
+    out = subprocess.run(
+        [sys.executable, "-c", WS_CROWD, url, str(WS_CLIENTS), str(hold_s)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    ).stdout
+    served, refused, failed = (int(x) for x in out.split())
+    return served, refused, failed
+
+
+def killed_client(sock: Path) -> None:
+    """A control-socket client killed (SIGKILL) in the middle of its request."""
+    child = subprocess.Popen(
+        [sys.executable, "-c", HALF_REQUEST, str(sock)], stdout=subprocess.PIPE, text=True
+    )
+    assert child.stdout is not None
+    if child.stdout.readline().strip() != "sent":
+        raise RuntimeError("the half-request client did not connect")
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+
+
+def abuse(ports: dict[str, int], sock: Path, until: float) -> dict[str, int]:
+    """The abuse, round after round, until ``until`` (monotonic); what the clients saw."""
+    seen = dict.fromkeys(("rounds", "loris_answered", "ws_served", "ws_refused", "ws_failed"), 0)
+    while time.monotonic() + 12.0 < until:
+        seen["loris_answered"] += slow_loris(ports["metrics"], 3.0)
+        time.sleep(1.0)
+        served, refused, failed = ws_crowd(ports["live"], 2.0)
+        seen["ws_served"] += served
+        seen["ws_refused"] += refused
+        seen["ws_failed"] += failed
+        time.sleep(1.0)
+        killed_client(sock)
+        seen["rounds"] += 1
+        time.sleep(1.0)
+    time.sleep(max(0.0, until - time.monotonic()))
+    return seen
+
+
+# ------------------------------------------------------------------ one run
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _start(tmp: Path, priority: int) -> tuple[subprocess.Popen[str], dict[str, int]]:
+    """``tankd run``: ADP-2 on the FMU in real time until stopped, metrics and live view on."""
+    ports = {"metrics": _free_port(), "live": _free_port()}
+    cfg = tmp / "run.toml"
+    cfg.write_text(
+        f'[loop]\nrealtime_priority = {priority}\n[service]\nstatus_line = "off"\n'
+        f"[metrics]\nenabled = true\nport = {ports['metrics']}\n"
+        f"[live]\nenabled = true\nport = {ports['live']}\n"
+    )
+    cmd = [sys.executable, "-m", "daemon", "run", "--config", str(cfg), "--plant", "fmu"]
+    cmd += ["--controller", "ADP-2", "--duration", "0", "--log-dir", str(tmp / "logs")]
+    cmd += ["--socket", str(tmp / "s.sock")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, ports
+
+
+def _window_steps(log_dir: Path, k0: int, k1: int) -> list[float]:
+    """The logged lateness (µs) of the cycles ``k0 <= k < k1``."""
+    lateness = []
+    for path in sorted(log_dir.glob("*.mcap")):
+        lateness += [s["lateness_us"] for s in read_log(path).steps if k0 <= s["k"] < k1]
+    return lateness
+
+
+def run_once(tmp: Path, condition: str, args: argparse.Namespace) -> dict[str, Any]:
+    """One daemon run under ``condition`` (``quiet`` or ``abused``); its row."""
+    sock = tmp / "s.sock"
+    proc, ports = _start(tmp, args.priority)
+    burners: list[subprocess.Popen[bytes]] = []
+    seen: dict[str, int] = {}
+    try:
+        wait_socket(sock, proc, timeout=900.0)
+        watcher = Watcher(proc.pid, loop_pid(proc.pid))
+        watcher.start()
+        if condition == "abused":
+            burners = [
+                subprocess.Popen([sys.executable, "-c", BURNER]) for _ in range(args.burners)
+            ]
+        load0, s0 = os.getloadavg()[0], request(sock, {"cmd": "status"}, timeout=30)
+        until = time.monotonic() + args.seconds
+        if condition == "abused":
+            seen = abuse(ports, sock, until)
+        else:
+            time.sleep(args.seconds)
+        s1 = request(sock, {"cmd": "status"}, timeout=30)
+        for b in burners:
+            b.kill()
+        watcher.stop()
+        request(sock, {"cmd": "stop"}, timeout=30)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"tankd exited with {proc.returncode}: {err[-2000:]}")
+    late = _window_steps(tmp / "logs", s0["k"], s1["k"])
+    return {
+        "condition": condition,
+        "steps": len(late),
+        "late_2ms": sum(1 for v in late if v > LATE_US),
+        "worst_us": max(late) if late else float("nan"),
+        "p99_us": statistics.quantiles(late, n=100)[98] if len(late) > 100 else float("nan"),
+        "overruns": s1["overruns"] - s0["overruns"],
+        "skipped_ticks": s1["skipped_ticks"] - s0["skipped_ticks"],
+        "dropped_records": s1["dropped_records"],
+        "max_threads": watcher.max_threads,
+        "loop_listening": len(watcher.loop_listening),
+        "socket_checks": watcher.socket_checks,
+        "load_start": load0,
+        "load_end": os.getloadavg()[0],
+        **seen,
+    }
+
+
+# ------------------------------------------------------------------ the report
+
+
+COLS = [
+    ("round", "round", "d"),
+    ("condition", "condition", "s"),
+    ("steps", "cycles", "d"),
+    ("late_2ms", "> 2 ms late", "d"),
+    ("worst_us", "worst µs", ".0f"),
+    ("p99_us", "p99 µs", ".0f"),
+    ("overruns", "overruns", "d"),
+    ("skipped_ticks", "skipped", "d"),
+    ("max_threads", "max threads", "d"),
+    ("loop_listening", "loop listens", "d"),
+    ("load_start", "load avg", ".1f"),
+]
+
+
+def verdicts(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per round, the abused run against the quiet run beside it: the four goals."""
+    out = []
+    for r in sorted({row["round"] for row in rows}):
+        q = next(x for x in rows if x["round"] == r and x["condition"] == "quiet")
+        a = next(x for x in rows if x["round"] == r and x["condition"] == "abused")
+        out.append(
+            {
+                "round": r,
+                "late": f"{a['late_2ms']} vs {q['late_2ms']}",
+                "late_ok": a["late_2ms"] <= q["late_2ms"] + NOISE_LATE,
+                "worst": f"{a['worst_us']:.0f} vs {q['worst_us']:.0f}",
+                "worst_ok": a["worst_us"] <= q["worst_us"] + WORST_MARGIN_US,
+                "threads_ok": max(a["max_threads"], q["max_threads"]) <= MAX_THREADS,
+                "listen_ok": a["loop_listening"] == q["loop_listening"] == 0,
+            }
+        )
+    return out
+
+
+def _medians(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    keys = ("late_2ms", "worst_us", "p99_us", "overruns", "skipped_ticks", "max_threads")
+    out = []
+    for key in keys:
+        med = {
+            c: statistics.median(float(r[key]) for r in rows if r["condition"] == c)
+            for c in ("quiet", "abused")
+        }
+        ratio = med["abused"] / med["quiet"] if med["quiet"] else float("nan")
+        out.append({"what": key, **med, "ratio": ratio})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=40.0, help="measured window per run (s)")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds of quiet and abused runs")
+    ap.add_argument("--priority", type=int, default=10, help="loop.realtime_priority (FIFO)")
+    ap.add_argument("--burners", type=int, default=2, help="busy processes beside the abused runs")
+    ap.add_argument("--json", type=Path, help="write the rows and verdicts as JSON here")
+    args = ap.parse_args(argv)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="tankd-abuse-") as tmpname:
+        for r in range(args.repeats):
+            for cond in ("quiet", "abused") if r % 2 == 0 else ("abused", "quiet"):
+                print(f"round {r + 1}: {cond} for {args.seconds:g} s ...", file=sys.stderr)
+                run_dir = Path(tmpname) / f"{cond}{r}"
+                run_dir.mkdir()
+                rows.append({"round": r + 1, **run_once(run_dir, cond, args)})
+    print(markdown_table(rows, COLS))
+    print()
+    med = _medians(rows)
+    cols = [("what", f"median of {args.repeats}", "s"), ("quiet", "quiet", ".0f")]
+    print(markdown_table(med, [*cols, ("abused", "abused", ".0f"), ("ratio", "ratio", ".2f")]))
+    print()
+    ver = verdicts(rows)
+    vcols = [("round", "round", "d"), ("late", "late abused vs quiet", "s")]
+    vcols += [("late_ok", "ok", ""), ("worst", "worst µs abused vs quiet", "s")]
+    vcols += [("worst_ok", "ok", ""), ("threads_ok", "threads <= 40", "")]
+    print(markdown_table(ver, [*vcols, ("listen_ok", "loop listens on nothing", "")]))
+    abused = [r for r in rows if r["condition"] == "abused"]
+    print(
+        f"abuse per run: {abused[0].get('rounds', 0)} rounds; live view clients served "
+        f"{[r['ws_served'] for r in abused]}, refused {[r['ws_refused'] for r in abused]}, "
+        f"failed {[r['ws_failed'] for r in abused]}; slow-loris connections answered "
+        f"{[r['loris_answered'] for r in abused]}"
+    )
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "verdicts": ver}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
