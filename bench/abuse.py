@@ -45,7 +45,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import markdown_table
+from common import markdown_table, process_tree
 from soak import wait_socket
 
 from daemon.client import request
@@ -97,25 +97,6 @@ BURNER = "while True:\n    pass\n"
 
 
 # ------------------------------------------------------------------ the daemon's processes
-
-
-def process_tree(pid: int) -> list[int]:
-    """``pid`` and its descendants (gone ones left out)."""
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            tasks = os.listdir(f"/proc/{p}/task")
-            kids = [
-                int(k)
-                for t in tasks
-                for k in Path(f"/proc/{p}/task/{t}/children").read_text().split()
-            ]
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        out.append(p)
-        todo += kids
-    return out
 
 
 def thread_count(pid: int) -> int:
@@ -244,22 +225,51 @@ def killed_client(sock: Path) -> None:
     child.wait()
 
 
-def abuse(ports: dict[str, int], sock: Path, until: float) -> dict[str, int]:
-    """The abuse, round after round, until ``until`` (monotonic); what the clients saw."""
-    seen = dict.fromkeys(("rounds", "loris_answered", "ws_served", "ws_refused", "ws_failed"), 0)
-    while time.monotonic() + 12.0 < until:
-        seen["loris_answered"] += slow_loris(ports["metrics"], 3.0)
-        time.sleep(1.0)
-        served, refused, failed = ws_crowd(ports["live"], 2.0)
-        seen["ws_served"] += served
-        seen["ws_refused"] += refused
-        seen["ws_failed"] += failed
-        time.sleep(1.0)
-        killed_client(sock)
-        seen["rounds"] += 1
-        time.sleep(1.0)
-    time.sleep(max(0.0, until - time.monotonic()))
-    return seen
+class Abuse:
+    """The abuse, round after round, and when each burst of it ran (``phases``: name, start
+    and end in s after ``t0``, monotonic), to tell the late cycles in a burst from the rest."""
+
+    def __init__(self, ports: dict[str, int], sock: Path, t0: float) -> None:
+        self.ports, self.sock, self.t0 = ports, sock, t0
+        self.phases: list[tuple[str, float, float]] = []
+        keys = ("rounds", "loris_answered", "ws_served", "ws_refused", "ws_failed")
+        self.seen = dict.fromkeys(keys, 0)
+
+    def _burst(self, name: str, fn: Any, *fargs: Any) -> Any:
+        start = time.monotonic() - self.t0
+        out = fn(*fargs)
+        self.phases.append((name, start, time.monotonic() - self.t0))
+        return out
+
+    def run(self, until: float) -> None:
+        """Round after round until ``until`` (monotonic), then wait for it."""
+        seen = self.seen
+        while time.monotonic() + 12.0 < until:
+            seen["loris_answered"] += self._burst(
+                "slow-loris", slow_loris, self.ports["metrics"], 3.0
+            )
+            time.sleep(1.0)
+            served, refused, failed = self._burst("ws-crowd", ws_crowd, self.ports["live"], 2.0)
+            seen["ws_served"] += served
+            seen["ws_refused"] += refused
+            seen["ws_failed"] += failed
+            time.sleep(1.0)
+            self._burst("killed-client", killed_client, self.sock)
+            seen["rounds"] += 1
+            time.sleep(1.0)
+        time.sleep(max(0.0, until - time.monotonic()))
+
+    def in_burst(self, t: float) -> bool:
+        """Whether ``t`` (s after ``t0``) falls in a burst (from 0.2 s before it to 0.5 s
+        after it)."""
+        return any(a - 0.2 <= t <= b + 0.5 for _, a, b in self.phases)
+
+
+def steal_ticks() -> tuple[int, int]:
+    """The host's CPU time stolen by the hypervisor, and all CPU time (``/proc/stat``
+    ticks)."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return fields[7], sum(fields[:8])
 
 
 # ------------------------------------------------------------------ one run
@@ -287,65 +297,90 @@ def _start(tmp: Path, priority: int) -> tuple[subprocess.Popen[str], dict[str, i
     return proc, ports
 
 
-def _window_steps(log_dir: Path, k0: int, k1: int) -> list[float]:
-    """The logged lateness (µs) of the cycles ``k0 <= k < k1``."""
-    lateness = []
+def _window_steps(log_dir: Path, k0: int, k1: int) -> list[tuple[float, float]]:
+    """``(t, lateness_us)`` of the cycles ``k0 <= k < k1`` (plant time, s)."""
+    out = []
     for path in sorted(log_dir.glob("*.mcap")):
-        lateness += [s["lateness_us"] for s in read_log(path).steps if k0 <= s["k"] < k1]
-    return lateness
+        out += [(s["t"], s["lateness_us"]) for s in read_log(path).steps if k0 <= s["k"] < k1]
+    return out
+
+
+def _window(
+    proc: subprocess.Popen[str], sock: Path, ports: dict[str, int], condition: str, args: Any
+) -> dict[str, Any]:
+    """The measured window of a started daemon: the status at both ends, the watcher's
+    counts, the abuse (if abused) and the host's load and steal."""
+    watcher = Watcher(proc.pid, loop_pid(proc.pid))
+    watcher.start()
+    n = args.burners if condition == "abused" else 0
+    burners = [subprocess.Popen([sys.executable, "-c", BURNER]) for _ in range(n)]
+    try:
+        load0, steal0 = os.getloadavg()[0], steal_ticks()
+        s0, t0 = request(sock, {"cmd": "status"}, timeout=30), time.monotonic()
+        attack = Abuse(ports, sock, t0)
+        if condition == "abused":
+            attack.run(t0 + args.seconds)
+        else:
+            time.sleep(args.seconds)
+        s1 = request(sock, {"cmd": "status"}, timeout=30)
+        steal1 = steal_ticks()
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+        watcher.stop()
+    return {
+        "s0": s0,
+        "s1": s1,
+        "attack": attack,
+        "watcher": watcher,
+        "load_start": load0,
+        "load_end": os.getloadavg()[0],
+        "steal_percent": 100.0 * (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1]),
+    }
 
 
 def run_once(tmp: Path, condition: str, args: argparse.Namespace) -> dict[str, Any]:
     """One daemon run under ``condition`` (``quiet`` or ``abused``); its row."""
     sock = tmp / "s.sock"
     proc, ports = _start(tmp, args.priority)
-    burners: list[subprocess.Popen[bytes]] = []
-    seen: dict[str, int] = {}
     try:
         wait_socket(sock, proc, timeout=900.0)
-        watcher = Watcher(proc.pid, loop_pid(proc.pid))
-        watcher.start()
-        if condition == "abused":
-            burners = [
-                subprocess.Popen([sys.executable, "-c", BURNER]) for _ in range(args.burners)
-            ]
-        load0, s0 = os.getloadavg()[0], request(sock, {"cmd": "status"}, timeout=30)
-        until = time.monotonic() + args.seconds
-        if condition == "abused":
-            seen = abuse(ports, sock, until)
-        else:
-            time.sleep(args.seconds)
-        s1 = request(sock, {"cmd": "status"}, timeout=30)
-        for b in burners:
-            b.kill()
-        watcher.stop()
+        w = _window(proc, sock, ports, condition, args)
         request(sock, {"cmd": "stop"}, timeout=30)
         _, err = proc.communicate(timeout=120)
     finally:
-        for b in burners:
-            b.kill()
-            b.wait()
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     if proc.returncode != 0:
         raise RuntimeError(f"tankd exited with {proc.returncode}: {err[-2000:]}")
-    late = _window_steps(tmp / "logs", s0["k"], s1["k"])
+    s0, s1, attack, watcher = w["s0"], w["s1"], w["attack"], w["watcher"]
+    steps = _window_steps(tmp / "logs", s0["k"], s1["k"])
+    late = [(t - s0["t"], v) for t, v in steps if v > LATE_US]
+    lateness = [v for _, v in steps]
     return {
         "condition": condition,
-        "steps": len(late),
-        "late_2ms": sum(1 for v in late if v > LATE_US),
-        "worst_us": max(late) if late else float("nan"),
-        "p99_us": statistics.quantiles(late, n=100)[98] if len(late) > 100 else float("nan"),
+        "steps": len(steps),
+        "late_2ms": len(late),
+        "late_in_bursts": sum(1 for t, _ in late if attack.in_burst(t)),
+        "burst_s": sum(b - a + 0.7 for _, a, b in attack.phases),
+        "late_cycles": [{"t_s": round(t, 2), "lateness_us": v} for t, v in late],
+        "phases": [
+            {"what": n, "from_s": round(a, 2), "to_s": round(b, 2)} for n, a, b in attack.phases
+        ],
+        "worst_us": max(lateness) if lateness else float("nan"),
+        "p99_us": statistics.quantiles(lateness, n=100)[98]
+        if len(lateness) > 100
+        else float("nan"),
         "overruns": s1["overruns"] - s0["overruns"],
         "skipped_ticks": s1["skipped_ticks"] - s0["skipped_ticks"],
         "dropped_records": s1["dropped_records"],
         "max_threads": watcher.max_threads,
         "loop_listening": len(watcher.loop_listening),
         "socket_checks": watcher.socket_checks,
-        "load_start": load0,
-        "load_end": os.getloadavg()[0],
-        **seen,
+        **{k: w[k] for k in ("load_start", "load_end", "steal_percent")},
+        **attack.seen,
     }
 
 
@@ -363,7 +398,10 @@ COLS = [
     ("skipped_ticks", "skipped", "d"),
     ("max_threads", "max threads", "d"),
     ("loop_listening", "loop listens", "d"),
+    ("late_in_bursts", "late in bursts", "d"),
+    ("burst_s", "burst s", ".0f"),
     ("load_start", "load avg", ".1f"),
+    ("steal_percent", "steal %", ".1f"),
 ]
 
 
@@ -429,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown_table(ver, [*vcols, ("listen_ok", "loop listens on nothing", "")]))
     abused = [r for r in rows if r["condition"] == "abused"]
     print(
-        f"abuse per run: {abused[0].get('rounds', 0)} rounds; live view clients served "
+        f"abuse per run: {abused[0]['rounds']} rounds; live view clients served "
         f"{[r['ws_served'] for r in abused]}, refused {[r['ws_refused'] for r in abused]}, "
         f"failed {[r['ws_failed'] for r in abused]}; slow-loris connections answered "
         f"{[r['loris_answered'] for r in abused]}"

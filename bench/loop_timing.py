@@ -6,8 +6,10 @@ source (``loop.tick = "thread"``: absolute ``clock_nanosleep`` deadlines in a de
 thread) and once with ``loop.tick = "asyncio"`` (``asyncio.sleep`` to each deadline on
 the event loop), one after the other in the same process, and reports per run: wake-up
 lateness p50/p99/p99.9/max, overruns, controller compute time, the driver's read and
-write times, CPU % of one core used by the whole process (all threads) while the loop ran,
-and dropped records. Then S1 in fast mode (virtual time, logging on): its speed as a
+write times, CPU % of one core used by the process the loop runs in (all its threads) while
+the loop ran: in real time the loop process (``loop.process = "auto"``), with the loop in the
+service's process (fast mode, ``"inline"``, a tree from before the loop process) the whole
+daemon; and dropped records. Then S1 in fast mode (virtual time, logging on): its speed as a
 multiple of real time (median of ``--fast-repeats`` runs).
 
 The thread tick runs once per ``--spins`` entry: ``adaptive`` (the default ``spin_us = -1``,
@@ -32,7 +34,9 @@ prints the medians per setting side by side: compute, read and write times, late
 ``--split`` times each wake-up in two parts with a small C helper (built with the plant's
 compiler): the kernel's (from the time asked to the return of ``clock_nanosleep``, stamped
 in C) and the interpreter lock's (from that return until Python runs again): a tail in the
-first is the host's scheduling, in the second another thread of the daemon.
+first is the host's scheduling, in the second another thread of the daemon. The stamped
+sleeper is put in this process, so ``--split`` runs the loop here (``loop.process =
+"inline"``), beside the service's threads, as a single process did.
     python bench/loop_timing.py --live --seconds 30   # live view and metrics on and off
 
 With ``--live`` the runs are at 100 Hz, thread tick, one after the other: live view and
@@ -50,9 +54,13 @@ memory growth during the run and what the client received.
 ``--compare TREE`` sets this tree's loop beside another source tree's (a checkout of main,
 say): per round one S1 fast run and one ``--seconds`` run at 100 Hz (thread tick, recorder
 on) for each tree, each in a process of its own whose ``daemon`` package is that tree's,
-the trees alternating; then the medians per tree and their ratios:
+the trees alternating; then the medians per tree and their ratios. With ``--priority`` > 0
+each real-time run is also watched from outside (:class:`common.TreeCpu`): the CPU of the
+loop's own thread (the one at SCHED_FIFO ``--priority``) and of all the daemon's processes,
+measured alike whether the loop is a thread of the service or the loop process:
 
-    python bench/loop_timing.py --compare /tmp/main --seconds 20 --repeats 5 --json cmp.json
+    python bench/loop_timing.py --compare /tmp/main --seconds 20 --repeats 5 --priority 10 \
+        --json cmp.json
 
 (The script is longer than 500 lines: one command line for the loop's timing runs, whose
 modes share :func:`run_once` and its rows.)
@@ -77,6 +85,7 @@ from pathlib import Path
 from typing import Any
 
 from common import (
+    TreeCpu,
     compared_trees,
     markdown_table,
     run_in_tree,
@@ -259,6 +268,8 @@ def run_once(
     tables); its timing row."""
     if condition == "bare":
         return run_bare(loop, duration)
+    if split:  # the stamped sleeper is put in this process: the loop runs here
+        loop = {**loop, "process": "inline"}
     settings = _settings(
         tmp, tag, loop, duration, fast, "on" if condition == "status-line" else "off", extra
     )
@@ -743,9 +754,21 @@ def compare_rows(other: Path, seconds: float, priority: int, repeats: int) -> li
         for mode in ("fast", "realtime"):
             print(f"round {r}: {name} tree ({tree}), {mode} ...", file=sys.stderr)
             args = [mode, "--seconds", str(seconds), "--priority", str(priority)]
-            rows.append({**run_in_tree(__file__, tree, args), "tree": name, "round": r})
+            watch = _cpu_watch(priority) if mode == "realtime" else None
+            row = {**_NO_WATCH, **run_in_tree(__file__, tree, args, watch)}
+            rows.append({**row, "tree": name, "round": r})
     _print_compare(rows, repeats)
     return rows
+
+
+#: the fields of the outside CPU watch (:class:`common.TreeCpu`), NaN where there is none
+_NO_WATCH = dict.fromkeys(("loop_thread_cpu_percent", "daemon_cpu_percent"), float("nan"))
+
+
+def _cpu_watch(priority: int) -> Any:
+    """``--compare``'s real-time runs: the daemon's CPU watched from outside, when its loop's
+    thread can be told from the others by its SCHED_FIFO priority (else no watch)."""
+    return (lambda pid: TreeCpu(pid, priority)) if priority > 0 else None
 
 
 #: what ``--compare`` sets side by side: (row key, which runs, label)
@@ -754,9 +777,14 @@ _COMPARED = (
     ("speed_x_per_cpu", "fast", "S1 fast: x real time per CPU second"),
     ("lateness_us_p50", "thread", "100 Hz: lateness p50 µs"),
     ("lateness_us_p99", "thread", "100 Hz: lateness p99 µs"),
+    ("lateness_us_p99_9", "thread", "100 Hz: lateness p99.9 µs"),
+    ("lateness_us_max", "thread", "100 Hz: lateness max µs"),
+    ("overruns", "thread", "100 Hz: overruns"),
     ("compute_us_p50", "thread", "100 Hz: compute p50 µs"),
     ("io_us_p50", "thread", "100 Hz: read + write p50 µs"),
-    ("cpu_percent", "thread", "100 Hz: CPU % of one core"),
+    ("cpu_percent", "thread", "100 Hz: CPU % of the loop's process"),
+    ("loop_thread_cpu_percent", "thread", "100 Hz: CPU % of the loop's thread"),
+    ("daemon_cpu_percent", "thread", "100 Hz: CPU % of all the daemon's processes"),
 )
 
 
@@ -774,6 +802,8 @@ def _print_compare(rows: list[dict[str, Any]], repeats: int) -> None:
         ("read_us_p50", "read µs", ".0f"),
         ("write_us_p50", "write µs", ".0f"),
         ("cpu_percent", "CPU %", ".1f"),
+        ("loop_thread_cpu_percent", "loop thread CPU %", ".1f"),
+        ("daemon_cpu_percent", "daemon CPU %", ".1f"),
     ]
     print(markdown_table(rows, cols))
     print()
