@@ -2,12 +2,14 @@
 
 Starts ``tankd run`` (FMU plant, ADP-2, real time at 100 Hz, MCAP logging, metrics and the
 live view on free ports of their own, ``loop.realtime_priority`` at SCHED_FIFO
-``--priority``) as a child process, in two conditions, ``--repeats`` rounds of both, the
-first of a round changing every round, so that the drift of a shared machine's load falls
-on both alike:
+``--priority``) as a child process, in up to three conditions, ``--repeats`` rounds of
+them, the first of a round changing every round, so that the drift of a shared machine's
+load falls on all alike:
 
 - ``quiet``: nothing but the loop;
-- ``abused``: ``--burners`` busy processes beside it for the whole window, and, over and
+- ``busy``: ``--burners`` busy processes beside it for the whole window, no abuse (what
+  the busy processes alone cost the loop: the abuse's own share is ``abused`` against it);
+- ``abused``: the busy processes beside it for the whole window, and, over and
   over until the window ends: 100 connections to ``/metrics`` that send a request line and
   never finish their headers, then all closed at once; 50 Foxglove WebSocket clients
   (``websockets``, in a process of their own) connecting at once, then all closed; a
@@ -25,7 +27,8 @@ holds a listening socket (its socket inodes against the listening entries of
 
 Goals (issue 24): abused, no more late cycles than the quiet run of the same round (noise:
 2), worst lateness within 1 ms of it, at most 40 threads in the daemon's processes, and no
-listening socket in the loop process.
+listening socket in the loop process. The verdicts are printed against ``quiet`` (the goal)
+and against ``busy`` (the abuse alone).
 """
 
 from __future__ import annotations
@@ -56,6 +59,8 @@ LATE_US = 2000.0
 #: the goals: extra late cycles allowed (noise), extra worst lateness (µs), threads
 NOISE_LATE, WORST_MARGIN_US, MAX_THREADS = 2, 1000.0, 40
 SLOW_LORIS, WS_CLIENTS = 100, 50
+#: the runs of a round: nothing beside the loop; the busy processes alone; busy and abused
+CONDITIONS = ("quiet", "busy", "abused")
 
 #: 50 Foxglove clients at once, in a process of their own: prints ``<served> <refused> <failed>``
 WS_CROWD = """
@@ -312,7 +317,7 @@ def _window(
     counts, the abuse (if abused) and the host's load and steal."""
     watcher = Watcher(proc.pid, loop_pid(proc.pid))
     watcher.start()
-    n = args.burners if condition == "abused" else 0
+    n = args.burners if condition in ("busy", "abused") else 0
     burners = [subprocess.Popen([sys.executable, "-c", BURNER]) for _ in range(n)]
     try:
         load0, steal0 = os.getloadavg()[0], steal_ticks()
@@ -341,7 +346,7 @@ def _window(
 
 
 def run_once(tmp: Path, condition: str, args: argparse.Namespace) -> dict[str, Any]:
-    """One daemon run under ``condition`` (``quiet`` or ``abused``); its row."""
+    """One daemon run under ``condition`` (one of :data:`CONDITIONS`); its row."""
     sock = tmp / "s.sock"
     proc, ports = _start(tmp, args.priority)
     try:
@@ -405,15 +410,16 @@ COLS = [
 ]
 
 
-def verdicts(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per round, the abused run against the quiet run beside it: the four goals."""
+def verdicts(rows: list[dict[str, Any]], base: str) -> list[dict[str, Any]]:
+    """Per round, the abused run against the ``base`` run beside it: the four goals."""
     out = []
     for r in sorted({row["round"] for row in rows}):
-        q = next(x for x in rows if x["round"] == r and x["condition"] == "quiet")
+        q = next(x for x in rows if x["round"] == r and x["condition"] == base)
         a = next(x for x in rows if x["round"] == r and x["condition"] == "abused")
         out.append(
             {
                 "round": r,
+                "against": base,
                 "late": f"{a['late_2ms']} vs {q['late_2ms']}",
                 "late_ok": a["late_2ms"] <= q["late_2ms"] + NOISE_LATE,
                 "worst": f"{a['worst_us']:.0f} vs {q['worst_us']:.0f}",
@@ -425,53 +431,68 @@ def verdicts(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _medians(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _medians(rows: list[dict[str, Any]], conditions: list[str]) -> list[dict[str, Any]]:
     keys = ("late_2ms", "worst_us", "p99_us", "overruns", "skipped_ticks", "max_threads")
     out = []
     for key in keys:
         med = {
             c: statistics.median(float(r[key]) for r in rows if r["condition"] == c)
-            for c in ("quiet", "abused")
+            for c in conditions
         }
-        ratio = med["abused"] / med["quiet"] if med["quiet"] else float("nan")
-        out.append({"what": key, **med, "ratio": ratio})
+        out.append({"what": key, **med})
     return out
+
+
+def _report(rows: list[dict[str, Any]], conditions: list[str], repeats: int) -> list[Any]:
+    """Print the runs, the medians per condition and the verdicts; the verdicts."""
+    print(markdown_table(rows, COLS))
+    print()
+    cols = [("what", f"median of {repeats}", "s"), *((c, c, ".0f") for c in conditions)]
+    print(markdown_table(_medians(rows, conditions), cols))
+    ver: list[Any] = []
+    for base in (c for c in ("quiet", "busy") if c in conditions and "abused" in conditions):
+        ver += verdicts(rows, base)
+    vcols = [("round", "round", "d"), ("against", "abused against", "s")]
+    vcols += [("late", "late", "s"), ("late_ok", "ok", ""), ("worst", "worst µs", "s")]
+    vcols += [("worst_ok", "ok", ""), ("threads_ok", "threads <= 40", "")]
+    print()
+    print(markdown_table(ver, [*vcols, ("listen_ok", "loop listens on nothing", "")]))
+    abused = [r for r in rows if r["condition"] == "abused"]
+    if abused:
+        print(
+            f"abuse per run: {abused[0]['rounds']} rounds; live view clients served "
+            f"{[r['ws_served'] for r in abused]}, refused {[r['ws_refused'] for r in abused]}, "
+            f"failed {[r['ws_failed'] for r in abused]}; slow-loris connections answered "
+            f"{[r['loris_answered'] for r in abused]}"
+        )
+    return ver
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=40.0, help="measured window per run (s)")
-    ap.add_argument("--repeats", type=int, default=3, help="rounds of quiet and abused runs")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds of the conditions")
+    ap.add_argument(
+        "--conditions",
+        nargs="+",
+        choices=CONDITIONS,
+        default=list(CONDITIONS),
+        help="runs of a round",
+    )
     ap.add_argument("--priority", type=int, default=10, help="loop.realtime_priority (FIFO)")
-    ap.add_argument("--burners", type=int, default=2, help="busy processes beside the abused runs")
+    ap.add_argument("--burners", type=int, default=2, help="busy processes (busy, abused)")
     ap.add_argument("--json", type=Path, help="write the rows and verdicts as JSON here")
     args = ap.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory(prefix="tankd-abuse-") as tmpname:
         for r in range(args.repeats):
-            for cond in ("quiet", "abused") if r % 2 == 0 else ("abused", "quiet"):
+            n = len(args.conditions)
+            for cond in [args.conditions[(i + r) % n] for i in range(n)]:
                 print(f"round {r + 1}: {cond} for {args.seconds:g} s ...", file=sys.stderr)
                 run_dir = Path(tmpname) / f"{cond}{r}"
                 run_dir.mkdir()
                 rows.append({"round": r + 1, **run_once(run_dir, cond, args)})
-    print(markdown_table(rows, COLS))
-    print()
-    med = _medians(rows)
-    cols = [("what", f"median of {args.repeats}", "s"), ("quiet", "quiet", ".0f")]
-    print(markdown_table(med, [*cols, ("abused", "abused", ".0f"), ("ratio", "ratio", ".2f")]))
-    print()
-    ver = verdicts(rows)
-    vcols = [("round", "round", "d"), ("late", "late abused vs quiet", "s")]
-    vcols += [("late_ok", "ok", ""), ("worst", "worst µs abused vs quiet", "s")]
-    vcols += [("worst_ok", "ok", ""), ("threads_ok", "threads <= 40", "")]
-    print(markdown_table(ver, [*vcols, ("listen_ok", "loop listens on nothing", "")]))
-    abused = [r for r in rows if r["condition"] == "abused"]
-    print(
-        f"abuse per run: {abused[0]['rounds']} rounds; live view clients served "
-        f"{[r['ws_served'] for r in abused]}, refused {[r['ws_refused'] for r in abused]}, "
-        f"failed {[r['ws_failed'] for r in abused]}; slow-loris connections answered "
-        f"{[r['loris_answered'] for r in abused]}"
-    )
+    ver = _report(rows, args.conditions, args.repeats)
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "verdicts": ver}, indent=2) + "\n")
     return 0
