@@ -3,8 +3,8 @@ the kernel's own tables (``/proc``) and the MCAP logs.
 
 - the two paths (the loop in the service's process, and in the loop process driven in lock
   step through the ring and the command pipe) log the same steps, bit for bit;
-- the loop process holds no listening socket (the service holds the control socket and the
-  metrics endpoint);
+- the loop process holds no listening socket (the service holds the control socket, the
+  metrics endpoint, the live view's gate and the Foxglove server's loopback port behind it);
 - SIGKILL of the loop process: the service finishes the log, says why and exits 3;
 - SIGKILL of the service: the loop process stops the pump and ends, and the log is
   readable up to where it breaks off.
@@ -110,7 +110,8 @@ def _listening_inodes(pid: int) -> set[str]:
 
 
 def test_the_loop_process_holds_no_listening_socket(tmp_path: Path) -> None:
-    with Daemon(tmp_path, "--duration", "0", config="[metrics]\nenabled = true\nport = 0\n") as d:
+    cfg = "[metrics]\nenabled = true\nport = 0\n[live]\nenabled = true\nport = 0\n"
+    with Daemon(tmp_path, "--duration", "0", config=cfg) as d:
         assert d.proc is not None
         child = loop_process(d.proc.pid)
         listening = _listening_inodes(d.proc.pid)
@@ -118,7 +119,9 @@ def test_the_loop_process_holds_no_listening_socket(tmp_path: Path) -> None:
         loop_listens = _socket_inodes(child) & listening
         code, _, err = d.stop()
     assert code == 0, err
-    assert len(service_listens) >= 2  # the control socket and the metrics endpoint
+    # the control socket, the metrics endpoint, the live view's gate and the Foxglove
+    # server's loopback port behind the gate: all the service's
+    assert len(service_listens) >= 4
     assert not loop_listens
 
 
