@@ -25,6 +25,7 @@ import gc
 import itertools
 import logging
 import os
+import select
 import signal
 import sys
 from concurrent.futures import Future
@@ -106,6 +107,10 @@ class LoopSide:
         self.designer = RemoteDesigner(ring)
         self.loop: ControlLoop | None = None
         self._gone = False
+        # the command pipe's readiness, asked at every boundary: one poll(2) on a poller made
+        # once (Connection.poll builds a selector each call, about ten times the cost)
+        self._commands = select.poll()
+        self._commands.register(spec.commands.fileno(), select.POLLIN)
 
     def step(self, rec: dict[str, Any]) -> bool:
         rec["interlock"] = rec["interlock"].value  # a plain str: marshal's, and the log's
@@ -136,7 +141,7 @@ class LoopSide:
             return
         conn = self.spec.commands
         try:
-            while conn.poll():
+            while self._commands.poll(0):  # readable, or the service's end closed (EOF)
                 self._handle(conn.recv())
         except (EOFError, OSError):
             self._service_gone()
