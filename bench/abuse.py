@@ -51,8 +51,8 @@ from typing import Any
 from common import markdown_table, process_tree
 from soak import wait_socket
 
-from daemon.client import request
-from daemon.replay import read_log
+from daemon.logs.replay import read_log
+from daemon.service.client import request
 
 #: a cycle later than this is late (µs)
 LATE_US = 2000.0
