@@ -46,7 +46,8 @@ from daemon.control.design import AdpSettings, get_design
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.tools.campaign import Campaign, Task, load_campaign
 from daemon.tools.campaign_runs import execute, run_on_cluster
-from daemon.tools.certify import Grid, certify
+from daemon.tools.certify import certify
+from daemon.tools.certify_chunks import Grid
 
 CAMPAIGN = """
 [campaign]

@@ -27,7 +27,8 @@ from typing import Any
 from daemon.config import read_toml
 from daemon.control.design import get_design, load_settings
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.tools.certify import Grid, certify
+from daemon.tools.certify import certify
+from daemon.tools.certify_chunks import Grid
 
 PAPER_POINTS = 10**9
 PAPER_ROW = 1000  # points per axis of the paper's grid

@@ -33,7 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "a posteriori stability certificate of an ADP design",
     ),
     "campaign": (
-        "daemon.tools.campaign",
+        "daemon.tools.campaign_cli",
         "robustness campaign: many fast closed-loop runs on a Dask cluster",
     ),
     "emulate": (

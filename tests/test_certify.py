@@ -16,7 +16,8 @@ from daemon import cli
 from daemon.config import ConfigError
 from daemon.control.design import AdpSettings, Design, get_design
 from daemon.model import PlantParams, setpoint_from_spec, step
-from daemon.tools.certify import Grid, certify, evaluate_c, evaluator
+from daemon.tools.certify import certify
+from daemon.tools.certify_chunks import Grid, evaluate_c, evaluator
 
 pytestmark = pytest.mark.slow  # every test here is slow
 
@@ -160,7 +161,7 @@ def test_block_kernel_equals_the_online_step(design: Design, method: str) -> Non
 def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(
     design: Design, method: str
 ) -> None:
-    from daemon.tools import certify as cert
+    from daemon.tools import certify_chunks as cert
 
     ctl = evaluator(design, method)
     g = Grid((0.0, 0.0, 0.0), (P.hmax,) * 3, (12, 12, 150))

@@ -1,4 +1,4 @@
-"""``tankd campaign``: robustness campaigns of many fast closed-loop runs, on a Dask cluster.
+"""Robustness campaigns of many fast closed-loop runs, on a Dask cluster: what a campaign is.
 
 A campaign file is a daemon configuration (``[plant]``, ``[controller.adp]``, ``[loop]``,
 ``[driver.fmu]``, ...: the base of every run; ``[plant]`` is the controllers' model) plus
@@ -17,6 +17,10 @@ base with a few tables overridden (:meth:`Campaign.tables`), checked by
 steps the Python model instead (:func:`daemon.tools.simulate.run_closed_loop`: no interlocks,
 no faults, no plant changes). The drawn plant goes into ``[driver.fmu.plant]``, the
 simulated plant only.
+
+The runs are carried out by :mod:`daemon.tools.campaign_runs`, their outputs made by
+:mod:`daemon.tools.campaign_report`, and the command, ``tankd campaign``, is
+:mod:`daemon.tools.campaign_cli` on top of the three.
 """
 
 from __future__ import annotations
@@ -24,16 +28,13 @@ from __future__ import annotations
 import argparse
 import copy
 import enum
-import json
 import math
-import sys
-import time
 from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from daemon.cluster import ClusterSettings, Progress, open_client, resolve
+from daemon.cluster import ClusterSettings
 from daemon.config import ConfigError, check, load_section, read_toml, section_to_dict
 from daemon.control.registry import controllers
 from daemon.estimation.estimator import EstimatorKind
@@ -41,7 +42,6 @@ from daemon.model import PlantParams
 from daemon.model.scenarios import SCENARIOS
 from daemon.tools.campaign_plants import Lazy, Perturbation, perturbations
 from daemon.tools.campaign_plants import plants as make_plants
-from daemon.tools.campaign_report import METRICS, format_table, summarise, write_csv, write_plot
 from drivers.fmu import FaultSpec
 from drivers.plant_changes import override_plant
 
@@ -56,12 +56,6 @@ __all__ = [
     "MAX_RUNS",
     "MAX_RUN_DURATION_S",
     "load_campaign",
-    "summarise",
-    "write_csv",
-    "write_plot",
-    "add_arguments",
-    "main",
-    "METRICS",
 ]
 
 
@@ -367,64 +361,3 @@ def load_campaign(path: str | Path) -> Campaign:
     for i in range(0, len(runs), len(plants)):  # the first plant of each combination
         load_settings(argparse.Namespace(), data=campaign.tables(runs[i]))
     return campaign
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``tankd campaign``."""
-    parser.add_argument(
-        "file", type=Path, metavar="FILE.toml", help="campaign file: [campaign] plus daemon tables"
-    )
-    where = parser.add_mutually_exclusive_group()
-    where.add_argument(
-        "--scheduler", metavar="ADDR", help="address of a running Dask scheduler (tcp://host:8786)"
-    )
-    where.add_argument(
-        "--workers",
-        type=int,
-        metavar="K",
-        help="worker processes of a local cluster (default: one per core)",
-    )
-    parser.add_argument(
-        "--json", type=Path, metavar="OUT", help="write {runs: [...], summary: {...}} here"
-    )
-    parser.add_argument("--csv", type=Path, metavar="OUT", help="write one line per run here")
-    parser.add_argument(
-        "--plot", type=Path, metavar="OUT.png", help="histograms and offset vs parameter error"
-    )
-    parser.add_argument(
-        "--logs", type=Path, metavar="DIR", help="an MCAP log per run in DIR/run-NNNNN/"
-    )
-
-
-def main(args: argparse.Namespace) -> int:
-    """``tankd campaign``: 0 when every run was carried out (a run's own faults are results), 1
-    otherwise.
-    """
-    from daemon.tools import campaign_runs  # it imports this module: loaded when a campaign runs
-
-    campaign = load_campaign(args.file)
-    cluster = resolve(campaign.cluster, args.scheduler, args.workers)
-    n = len(campaign.runs())
-    print(f"tankd campaign: {n} runs ({campaign.settings.plant.value} plant)", file=sys.stderr)
-    t0 = time.perf_counter()
-    try:
-        with open_client(cluster) as client:
-            rows = campaign_runs.run_on_cluster(client, campaign, args.logs, Progress(n, "runs"))
-    except CampaignError as exc:
-        print(f"tankd campaign: error: {exc}", file=sys.stderr)
-        return 1
-    wall = time.perf_counter() - t0
-    summary = summarise(rows)
-    print(format_table(summary))
-    plant_s = sum(r["plant_s"] for r in rows)
-    print(
-        f"{len(rows)} runs, {plant_s:.0f} plant seconds in {wall:.1f} s ({plant_s / wall:.1f}x "
-        "real time)"
-    )
-    if args.json:
-        args.json.write_text(json.dumps({"runs": rows, "summary": summary}, indent=1))
-    if args.csv:
-        write_csv(rows, args.csv)
-    if args.plot:
-        write_plot(rows, campaign, args.plot)
-    return 0

@@ -10,12 +10,11 @@ import csv
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from daemon.tools.campaign import Campaign
+from daemon.tools.campaign import Campaign
 
 __all__ = ["METRICS", "summarise", "write_csv", "write_plot", "format_table"]
 

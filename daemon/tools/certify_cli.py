@@ -19,7 +19,8 @@ from typing import Any
 from daemon.config import ConfigError, read_toml
 from daemon.control.design import get_design, load_design, load_settings
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.tools.certify import CertificateResult, Grid, certify, setpoint_range
+from daemon.tools.certify import certify, setpoint_range
+from daemon.tools.certify_chunks import CertificateResult, Grid
 
 __all__ = ["add_arguments", "main"]
 

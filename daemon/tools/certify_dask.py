@@ -2,7 +2,7 @@
 sub-grid maximum) as data, and the envelope of many set points (``tankd certify
 --setpoints``).
 
-The chunks and their merge are :mod:`daemon.tools.certify`'s, so a cluster gives the
+The chunks and their merge are :mod:`daemon.tools.certify_chunks`'s, so a cluster gives the
 result of the local processes bit for bit; only where the chunks run differs.
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 
 from daemon.control.design import Design, get_design, load_settings
 from daemon.model import PlantParams, setpoint_from_spec
-from daemon.tools.certify import (
+from daemon.tools.certify_chunks import (
     CHUNK,
     CertificateResult,
     Grid,
@@ -108,9 +108,10 @@ def certify_envelope(
 ) -> list[CertificateResult]:
     """The certificate of every set point of ``specs`` on the Dask ``client``'s cluster.
 
-    Each design is computed by a task (on a worker), then its chunks are tasks like
-    :func:`certify`'s; all set points are submitted at once, so the cluster is busy until
-    the last chunk. A result's ``seconds`` is the time from the submission to its last chunk.
+    Each design is computed by a task (on a worker), then its chunks are tasks like those of
+    :func:`daemon.tools.certify.certify`; all set points are submitted at once, so the cluster is
+    busy until the last chunk. A result's ``seconds`` is the time from the submission to its last
+    chunk.
     """
     from distributed import as_completed
 
