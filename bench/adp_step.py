@@ -32,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from daemon.config import read_toml
 from daemon.control import _adp_jit
 from daemon.control.adp import AdpController
-from daemon.control.design import compute_design, load_settings
+from daemon.control.adp_settings import load_settings
+from daemon.control.design import compute_design
 from daemon.model import PlantParams
 from daemon.model.scenarios import get_scenario
 from daemon.tools.simulate import run_closed_loop

@@ -42,7 +42,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import markdown_table
 
 from daemon.cluster import ClusterSettings, open_client
-from daemon.control.design import AdpSettings, get_design
+from daemon.control.adp_settings import AdpSettings
+from daemon.control.design import get_design
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.tools.campaign import Campaign, Task, load_campaign
 from daemon.tools.campaign_runs import execute, run_on_cluster

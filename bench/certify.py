@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from daemon.config import read_toml
-from daemon.control.design import get_design, load_settings
+from daemon.control.adp_settings import load_settings
+from daemon.control.design import get_design
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.tools.certify import certify
 from daemon.tools.certify_chunks import Grid

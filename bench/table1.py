@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 
 from daemon.config import load_section, read_toml, section_to_dict
+from daemon.control.adp_settings import load_settings as load_adp_settings
 from daemon.control.base import Controller
-from daemon.control.design import load_settings as load_adp_settings
 from daemon.control.nmpc import NmpcSettings
 from daemon.control.registry import make_controller
 from daemon.estimation.estimator import EstimatorSettings

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from daemon.control.adp import AdpController, NotPreparedError
-from daemon.control.design import AdpSettings
+from daemon.control.adp_settings import AdpSettings
 from daemon.control.registry import make_controller
 from daemon.model import PlantParams, setpoint_from_spec, step
 from daemon.model.scenarios import get_scenario

@@ -12,7 +12,9 @@ import pytest
 from daemon.config import ConfigError, load_section
 from daemon.control import design as dsg
 from daemon.control.adp import AdpController
-from daemon.control.design import AdpSettings, compute_design, get_design, load_design, save_design
+from daemon.control.adp_settings import AdpSettings
+from daemon.control.design import compute_design, get_design
+from daemon.control.design_file import load_design, save_design
 from daemon.model import PlantParams, setpoint_from_spec
 
 P = PlantParams()

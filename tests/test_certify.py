@@ -14,7 +14,9 @@ import pytest
 
 from daemon import cli
 from daemon.config import ConfigError
-from daemon.control.design import AdpSettings, Design, get_design
+from daemon.control.adp_settings import AdpSettings
+from daemon.control.design import get_design
+from daemon.control.design_file import Design
 from daemon.model import PlantParams, setpoint_from_spec, step
 from daemon.tools.certify import certify
 from daemon.tools.certify_chunks import Grid, evaluate_c, evaluator

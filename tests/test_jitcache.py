@@ -24,7 +24,7 @@ import json, numpy as np
 from daemon import _jitcache
 from daemon.control import _adp_jit
 from daemon.control.adp import AdpController
-from daemon.control.design import load_settings
+from daemon.control.adp_settings import load_settings
 from daemon.model import PlantParams, setpoint_from_spec
 p = PlantParams(); ref = setpoint_from_spec("H1=0.10", p)
 c = AdpController("ADP-2", load_settings({"adp": {"cache_dir": %r}}), p)

@@ -522,7 +522,7 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
         "h0",
     }
     assert set(data["plant"]) == {f.name for f in dataclasses.fields(PlantParams)}
-    from daemon.control.design import AdpSettings
+    from daemon.control.adp_settings import AdpSettings
     from daemon.control.fixed import FixedSettings
     from daemon.control.nmpc import NmpcSettings
 
@@ -674,7 +674,8 @@ def test_real_time_adp2_designs_a_new_setpoint_off_the_loop_and_replay_verifies_
     # a stop), a bias pushing H1's reading above high_limit (the overflow interlock), a set point
     # over the socket whose design nobody has computed yet, and a controller swap
     from daemon.cli import main as cli_main
-    from daemon.control.design import AdpSettings, design_key
+    from daemon.control.adp_settings import AdpSettings
+    from daemon.control.design import design_key
 
     cfg = tmp_path / "faults.toml"
     cfg.write_text(

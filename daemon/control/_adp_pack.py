@@ -105,7 +105,7 @@ def pack_fx(
 
     One vector instead of thirteen arguments: each dispatched argument costs time.
     ``slack``: how far a candidate's lower bound ``L(x, v)`` must pass the best cost before
-    the step skips it (:meth:`~daemon.control.design.Design.rounding_slack`; ``inf``: never).
+    the step skips it (:meth:`~daemon.control.design_file.Design.rounding_slack`; ``inf``: never).
     """
     values = dict(heq=heq, ueq=ueq, Q=Q, R=R, P=P, Ad=Ad, Bd=Bd, delta=delta, hi=hi)
     values.update(umin=umin, umax=umax, slack=slack, pp=pp)

@@ -29,10 +29,6 @@ certificate's cheap upper bound of ``J*``.
 
 Covered: the nonlinear predictor without state constraint (ADP-1, ADP-2). The other cases
 (``predictor = "linear"``, ADP-3) are served by ``solve`` itself (:func:`supports`).
-
-Longer than 500 lines, and :func:`_kernels` longer than 50: these are compiled kernels
-that inline each other for SIMD, and the two block kernels are one closure over the plant
-parameters (compile-time constants), so they cannot be split without losing that.
 """
 
 from __future__ import annotations

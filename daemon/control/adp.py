@@ -33,8 +33,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from daemon.control import _adp_jit, _certify_jit
+from daemon.control.adp_settings import AdpSettings, load_settings
 from daemon.control.base import Command, Controller
-from daemon.control.design import AdpSettings, Design, compute_design, get_design, load_settings
+from daemon.control.design import compute_design, get_design
+from daemon.control.design_file import Design
 from daemon.model import Equilibrium, PlantParams
 from daemon.model import _jit as _model_jit
 

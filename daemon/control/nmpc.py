@@ -29,8 +29,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from daemon.config import ConfigError, Section, load_section, setting
+from daemon.control.adp_settings import load_settings
 from daemon.control.base import Command, Controller
-from daemon.control.design import get_design, load_settings
+from daemon.control.design import get_design
 from daemon.model import Equilibrium, PlantParams, casadi_rhs
 
 __all__ = ["NmpcSettings", "NmpcProblem", "NmpcController", "make", "SOLVERS"]

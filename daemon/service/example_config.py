@@ -217,7 +217,7 @@ _COMMENTED = ("controller.adp", "controller.nmpc")
 def tankd_tables() -> list[Table]:
     """The tables of ``deploy/tankd.toml`` in file order ([controller] and [plant] aside)."""
     from daemon.cluster import ClusterSettings
-    from daemon.control.design import AdpSettings
+    from daemon.control.adp_settings import AdpSettings
     from daemon.control.fixed import FixedSettings
     from daemon.control.nmpc import NmpcSettings
     from daemon.estimation.estimator import EstimatorSettings

@@ -37,7 +37,7 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 from daemon.config import ConfigError
-from daemon.control.design import Design
+from daemon.control.design_file import Design
 from daemon.tools.certify_chunks import (
     CHUNK,
     CertificateResult,

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from daemon.config import ConfigError
 from daemon.control.adp import AdpController
-from daemon.control.design import Design
+from daemon.control.design_file import Design
 from daemon.model import Equilibrium
 
 __all__ = [

@@ -17,7 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from daemon.config import ConfigError, read_toml
-from daemon.control.design import get_design, load_design, load_settings
+from daemon.control.adp_settings import load_settings
+from daemon.control.design import get_design
+from daemon.control.design_file import load_design
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.tools.certify import certify, setpoint_range
 from daemon.tools.certify_chunks import CertificateResult, Grid

@@ -12,7 +12,9 @@ import math
 import time
 from typing import Any
 
-from daemon.control.design import Design, get_design, load_settings
+from daemon.control.adp_settings import load_settings
+from daemon.control.design import get_design
+from daemon.control.design_file import Design
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.tools.certify_chunks import (
     CHUNK,

@@ -16,7 +16,9 @@ import time
 from typing import Any
 
 from daemon.config import ConfigError, read_toml
-from daemon.control.design import Design, default_cache_dir, get_design, load_settings, save_design
+from daemon.control.adp_settings import load_settings
+from daemon.control.design import default_cache_dir, get_design
+from daemon.control.design_file import Design, save_design
 from daemon.model import PlantParams, setpoint_from_spec
 
 __all__ = ["add_arguments", "main"]
