@@ -35,7 +35,8 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from daemon.logs.mcapwrite import McapWriter
-from daemon.logs.recorder import Recorder, RecorderSettings
+from daemon.logs.recorder import Recorder
+from daemon.logs.recorder_settings import RecorderSettings
 from daemon.logs.replay import log_metrics, read_log, verify_log
 from daemon.logs.schema import encode_json
 

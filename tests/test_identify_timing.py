@@ -16,7 +16,8 @@ import pytest
 
 from daemon import model
 from daemon.cli import main as cli_main
-from daemon.logs.recorder import Recorder, RecorderSettings
+from daemon.logs.recorder import Recorder
+from daemon.logs.recorder_settings import RecorderSettings
 from daemon.model import PlantParams
 
 P = PlantParams()

@@ -23,7 +23,8 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from daemon.config import ConfigError, load_section
-from daemon.logs.recorder import BATCH, Recorder, RecorderSettings
+from daemon.logs.recorder import BATCH, Recorder
+from daemon.logs.recorder_settings import RecorderSettings
 from daemon.logs.replay import read_log
 from daemon.logs.schema import (
     EVENT_SCHEMA,
@@ -306,7 +307,8 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     from pathlib import Path
-    from daemon.logs.recorder import Recorder, RecorderSettings
+    from daemon.logs.recorder import Recorder
+    from daemon.logs.recorder_settings import RecorderSettings
     rec = Recorder(RecorderSettings(dir=Path(sys.argv[1])), {"config": {}, "design_hash": None})
     print(rec.open(), flush=True)
     k = 0

@@ -21,8 +21,10 @@ from typing import Any, TypeVar, cast
 import pytest
 from test_recorder import CONFIG, make_step
 
-import daemon.logs.recorder as recorder_mod
-from daemon.logs.recorder import Recorder, RecorderSettings, RecorderState
+import daemon.logs.log_file as recorder_mod
+from daemon.logs.recorder import Recorder
+from daemon.logs.recorder_settings import RecorderSettings
+from daemon.logs.recorder_writer import RecorderState
 from daemon.logs.replay import read_log, recover_log
 from daemon.metrics import event_metrics
 

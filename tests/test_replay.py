@@ -21,7 +21,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
 from daemon.cli import main as cli_main
-from daemon.logs.recorder import Recorder, RecorderSettings
+from daemon.logs.recorder import Recorder
+from daemon.logs.recorder_settings import RecorderSettings
 from daemon.logs.replay import (
     LogError,
     format_table,

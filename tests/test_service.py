@@ -496,7 +496,7 @@ def test_the_example_configuration_is_valid_and_documents_every_key() -> None:
     import tomllib
 
     from daemon.estimation.estimator import EstimatorSettings
-    from daemon.logs.recorder import RecorderSettings
+    from daemon.logs.recorder_settings import RecorderSettings
     from daemon.rt.loop import LoopSettings
     from daemon.service.settings import ServiceSettings, load_settings
     from drivers.fmu import FmuSettings

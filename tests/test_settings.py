@@ -10,7 +10,7 @@ import pytest
 
 from daemon.config import declaration
 from daemon.estimation.estimator import EstimatorKind, EstimatorSettings
-from daemon.logs.recorder import RecorderSettings
+from daemon.logs.recorder_settings import RecorderSettings
 from daemon.rt.loop import LoopSettings
 from daemon.service.run import add_arguments
 from daemon.service.settings import ServiceSettings, load_settings

@@ -22,7 +22,7 @@ yet full). Everything below holds for both.
 A handed-over record belongs to the recorder: the caller must not mutate it afterwards.
 
 Write errors (a full disk, ENOSPC; a failing one, EIO). The file is written through
-:class:`_DiskStream`, which knows the offset of the last complete record on disk. When a
+:class:`~daemon.logs.log_file._DiskStream`, which knows the offset of the last complete record on disk. When a
 write fails the file is cut back to that offset (a valid MCAP prefix: ``tankd replay``
 reads it, ``--recover`` makes a finished copy), the records of the chunk that did not
 reach the disk and every record that arrives while the disk stays unusable are counted in
@@ -35,286 +35,34 @@ Taps (:attr:`Recorder.taps`) see each message the writer thread has just written
 sends them on; the metrics count events). A tap runs on the writer thread (inline: the
 caller's): it must return at once and never raise.
 
-The module is over 500 lines because the writer thread, the file layer under it and the
-recovery from write errors share one state (the open file, its last complete offset, the
-lost-record count); apart, that state would have to be passed around or exposed.
+The parts: the settings (:mod:`daemon.logs.recorder_settings`), the queue and the thread
+(here), the writer that takes the records off the queue (:mod:`daemon.logs.recorder_writer`),
+the file it writes (:mod:`daemon.logs.log_file`) and a write error's outage
+(:mod:`daemon.logs.recorder_outage`).
 """
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import logging
-import math
-import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass
-from enum import Enum
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from mcap.well_known import MessageEncoding, SchemaEncoding
+from daemon.logs.recorder_settings import WAIT_QUEUE_SIZE, RecorderSettings
+from daemon.logs.recorder_writer import EVENT, ROTATE, STEP, RecorderState, Tap, Writer
+from daemon.logs.schema import EVENT_KINDS
 
-from daemon import __version__
-from daemon.config import ConfigError, Section, setting
-from daemon.logs.schema import (
-    EVENT_KINDS,
-    EVENT_SCHEMA,
-    EVENT_SCHEMA_NAME,
-    EVENT_TOPIC,
-    METADATA_NAME,
-    STEP_SCHEMA,
-    STEP_SCHEMA_NAME,
-    STEP_TOPIC,
-    encode_json,
-    encode_metadata,
-)
-from daemon.logs.mcapwrite import McapWriter
-
-__all__ = ["RecorderSettings", "Recorder", "RecorderState", "log_file_name", "BATCH"]
+__all__ = ["Recorder", "BATCH"]
 
 log = logging.getLogger(__name__)
 
-#: chunk compressions, by this table's names, as MCAP names them
-_COMPRESSION = {"zstd": "zstd", "lz4": "lz4", "none": ""}
-#: the queue's length when the caller waits for room (``when_full = "wait"``, fast mode)
-WAIT_QUEUE_SIZE = 512
 #: longest sleep of the writer thread when the queue is empty (s)
 _POLL_S = 0.02
 #: records the writer takes at a time: the thread before it lets the loop have the
 #: interpreter lock again; inline, the steps queued before the caller writes them
 BATCH = 32
-
-_STEP, _EVENT, _ROTATE = 0, 1, 2
-
-
-@dataclass(frozen=True)
-class RecorderSettings(Section):
-    """The ``[recorder]`` table: where and how the MCAP logs are written (one declaration per
-    key below).
-
-    ``rotate_s`` bounds memory: the MCAP writer keeps one index entry per chunk until the file
-    is finished, and a chunk is closed every ``flush_interval_s``, so a new file every ten
-    minutes bounds that memory in a service that runs for months.
-    """
-
-    SECTION = "recorder"
-
-    dir: Path = setting(
-        Path("logs"), flag="--log-dir", doc="folder of the MCAP logs (created if missing)"
-    )
-    queue_size: int = setting(
-        8192,
-        lo=1,
-        allowed="a whole number >= 1",
-        doc="records queued before the recorder drops (and counts) them; with "
-        'when_full = "wait" (fast mode) at most 512: the caller waits anyway',
-    )
-    flush_interval_s: float = setting(
-        0.5,
-        lo=0.0,
-        lo_open=True,
-        hi=1.0,
-        unit="s",
-        allowed="a number of seconds in (0, 1.0]: a crash must lose at most 1 s of records",
-        doc="a chunk is written at least this often: what a crash can lose (<= 1 s)",
-    )
-    rotate_bytes: int = setting(
-        0,
-        lo=0,
-        allowed="0 (off) or a size in bytes > 0",
-        doc="start a new file at this size (0 = never); SIGHUP rotates too",
-    )
-    rotate_s: float = setting(
-        600.0,
-        lo=0.0,
-        unit="s",
-        allowed="0 (off) or an age in seconds > 0",
-        doc="start a new file at this age in s (0 = never): bounds the MCAP index kept in memory",
-    )
-    compression: Literal["zstd", "lz4", "none"] = setting("zstd", doc='"zstd", "lz4" or "none"')
-    chunk_size: int = setting(
-        256 * 1024,
-        lo=1024,
-        allowed="a size in bytes >= 1024",
-        doc="a chunk is also closed at this many bytes",
-    )
-    when_full: Literal["drop", "wait"] = setting(
-        "drop", doc='"drop" (the loop never waits) or "wait"; fast mode waits unless set here'
-    )
-    fsync: bool = setting(
-        False,
-        doc="fsync at every flush so a power loss keeps what was flushed (a slow disk then "
-        "delays the writer)",
-    )
-    retry_interval_s: float = setting(
-        5.0,
-        lo=0,
-        lo_open=True,
-        unit="s",
-        allowed="a time in seconds > 0",
-        doc="after a write error (disk full, EIO): lost records are counted, a new file tried "
-        "this often (s)",
-    )
-
-
-def log_file_name(when: float, pid: int, n: int = 0) -> str:
-    """``tankd-YYYYmmddTHHMMSS-<pid>[-N].mcap`` with the UTC time ``when`` (s since the epoch)."""
-    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(when))
-    return f"tankd-{stamp}-{pid}{f'-{n}' if n else ''}.mcap"
-
-
-class RecorderState(Enum):
-    """Whether the recorder is writing."""
-
-    OK = "ok"
-    #: a write failed: records are being counted as lost until a new file opens
-    FAILED = "failed"
-
-
-class _DiskStream:
-    """The file under the MCAP writer: unbuffered ``os.write`` calls, each ending on a record
-    boundary.
-
-    The MCAP writer hands over whole records (a header, a chunk, its message indexes) in
-    each ``write``; ``good`` is the offset after the last one that reached the file
-    entirely, and ``writes`` counts them, so that after an error the recorder knows what
-    is on disk and can cut a partial record off.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        self.good = 0
-        self.writes = 0
-
-    def write(self, data: bytes) -> int:
-        view = memoryview(data)
-        while view:
-            n = os.write(self.fd, view)
-            view = view[n:]
-        if data:
-            self.good += len(data)
-            self.writes += 1
-        return len(data)
-
-    def tell(self) -> int:
-        return self.good
-
-    def flush(self) -> None:
-        """Nothing is buffered here."""
-
-    def fileno(self) -> int:
-        return self.fd
-
-    def cut(self) -> None:
-        """After a failed write: drop the partial record (best effort) and close."""
-        with contextlib.suppress(OSError):  # best effort: the disk refused already
-            os.ftruncate(self.fd, self.good)
-        self.close()
-
-    def close(self) -> None:
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-
-
-class _File:
-    """One open MCAP file with its channels."""
-
-    def __init__(self, path: Path, settings: RecorderSettings, metadata: dict[str, str]) -> None:
-        self.path = path
-        self.stream = _DiskStream(path)
-        try:
-            self._start(settings, metadata)
-        except BaseException:
-            self.stream.close()
-            raise
-        #: the file is rotated at this monotonic time or at this size (inf: never)
-        self.rotate_at = time.monotonic() + settings.rotate_s if settings.rotate_s else math.inf
-        self.rotate_bytes = settings.rotate_bytes or math.inf
-        #: records handed to the writer that are not yet in a chunk on disk, the steps among
-        #: them, and the plant time of the first of those steps
-        self.pending = 0
-        self.pending_steps = 0
-        self.pending_t_first: Any = None
-        self.flush(fsync=False)
-
-    def _start(self, settings: RecorderSettings, metadata: dict[str, str]) -> None:
-        self.writer = McapWriter(
-            self.stream,
-            chunk_size=settings.chunk_size,
-            compression=_COMPRESSION[settings.compression],
-        )
-        self.writer.start(profile="", library=f"tankd {__version__}")
-        self.writer.add_metadata(METADATA_NAME, metadata)
-        step_schema = self.writer.register_schema(
-            STEP_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(STEP_SCHEMA)
-        )
-        event_schema = self.writer.register_schema(
-            EVENT_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(EVENT_SCHEMA)
-        )
-        self.step_channel = self.writer.register_channel(
-            STEP_TOPIC, MessageEncoding.JSON, step_schema
-        )
-        self.event_channel = self.writer.register_channel(
-            EVENT_TOPIC, MessageEncoding.JSON, event_schema
-        )
-
-    def add(
-        self, channel: int, ns: int, data: bytes, sequence: int = 0, step: bool = False
-    ) -> None:
-        """Add one message; once a chunk containing it is on disk, nothing is pending."""
-        self.pending += 1
-        self.pending_steps += step
-        w0 = self.stream.writes
-        self.writer.add_message(channel, log_time=ns, data=data, publish_time=ns, sequence=sequence)
-        if self.stream.writes != w0:
-            self._committed()
-
-    def _committed(self) -> None:
-        self.pending = self.pending_steps = 0
-
-    def written_after_error(self, writes_before: int) -> None:
-        """A write failed: the chunk (the first write of a chunk's flush) may still have made it."""
-        if self.stream.writes > writes_before:
-            self._committed()
-
-    @property
-    def unflushed(self) -> bool:
-        return self.pending > 0
-
-    def flush(self, fsync: bool) -> None:
-        self.writer.flush()
-        self._committed()
-        if fsync:
-            os.fsync(self.stream.fileno())
-
-    def finish(self, fsync: bool) -> None:
-        self.writer.finish()
-        self._committed()
-        if fsync:
-            os.fsync(self.stream.fileno())
-        self.stream.close()
-
-
-@dataclass
-class _Outage:
-    """A period in which the disk refused the log."""
-
-    error: str
-    since: float
-    next_retry: float
-    steps: int = 0
-    events: int = 0
-    t_first: Any = None
-    t_last: Any = None
-
-    @property
-    def lost(self) -> int:
-        return self.steps + self.events
 
 
 class Recorder:
@@ -336,9 +84,9 @@ class Recorder:
         taps: callables given each written message (see the module's docstring).
     """
 
+
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
-        self._metadata = dict(metadata)
         self._queue: deque[tuple[int, Any, int]] = deque()
         self._wait = settings.when_full == "wait"
         # A caller that waits for room gains nothing from a long queue (it is held back to
@@ -351,47 +99,84 @@ class Recorder:
         self._batch = min(BATCH, self._size)
         self._inline: threading.Lock | None = None
         self._opened = False
-        self._next_flush = 0.0
         self._closing = False
         self._running = False
-        self._names_lock = threading.Lock()
-        self._reserved: set[Path] = set()
-        self._file: _File | None = None
-        self._file_index = 0
-        self._last_t: Any = None
-        self._reported_drops = 0
-        self.path: Path = Path()
-        self.files: list[Path] = []
-        self.dropped_steps = 0
-        self.dropped_events = 0
-        self.steps_written = 0
-        self.events_written = 0
-        self.lost_steps = 0
-        self.lost_events = 0
-        self.state = RecorderState.OK
-        self.last_error: str | None = None
-        self._outage: _Outage | None = None
+        self._writer = Writer(settings, metadata)
         self.error: BaseException | None = None
-        self.taps: list[Callable[[str, bytes, int, dict[str, Any]], None]] = []
+
+    @property
+    def path(self) -> Path:
+        return self._writer.path
+
+    @property
+    def files(self) -> list[Path]:
+        return self._writer.files
+
+    @property
+    def taps(self) -> list[Tap]:
+        return self._writer.taps
+
+    @property
+    def state(self) -> RecorderState:
+        return self._writer.state
+
+    @property
+    def last_error(self) -> str | None:
+        return self._writer.last_error
+
+    @property
+    def dropped_steps(self) -> int:
+        """Steps dropped because the queue was full (the service adds the ring's to them)."""
+        return self._writer.dropped_steps
+
+    @dropped_steps.setter
+    def dropped_steps(self, n: int) -> None:
+        self._writer.dropped_steps = n
+
+    @property
+    def dropped_events(self) -> int:
+        """Events dropped because the queue was full (the service adds the ring's to them)."""
+        return self._writer.dropped_events
+
+    @dropped_events.setter
+    def dropped_events(self, n: int) -> None:
+        self._writer.dropped_events = n
+
+    @property
+    def steps_written(self) -> int:
+        return self._writer.steps_written
+
+    @property
+    def events_written(self) -> int:
+        return self._writer.events_written
+
+    @property
+    def lost_steps(self) -> int:
+        return self._writer.lost_steps
+
+    @property
+    def lost_events(self) -> int:
+        return self._writer.lost_events
 
     @property
     def dropped(self) -> int:
         """Records (steps and events) not in the log so far: queue full or lost to write errors."""
-        return self.dropped_steps + self.dropped_events + self.lost_steps + self.lost_events
+        return self._writer.dropped
 
     @property
     def lost(self) -> int:
         """Records lost to write errors (disk full, I/O error) so far."""
-        return self.lost_steps + self.lost_events
+        return self._writer.lost
 
     def health(self) -> dict[str, Any]:
         """The recorder's state for the status reply (plain JSON types)."""
-        out = self._outage
+        w = self._writer
+        out = w.outage
         return {
-            "state": self.state.value,
-            "lost": self.lost,
-            "queue_full_drops": self.dropped_steps + self.dropped_events,
-            "last_error": self.last_error,
+            "state": w.state.value,
+            "lost": w.lost,
+            "queue_full_drops": w.dropped_steps + w.dropped_events,
+            "last_error": w.last_error,
             "failing_since_s": None if out is None else round(time.monotonic() - out.since, 3),
         }
 
@@ -406,9 +191,8 @@ class Recorder:
         """
         if self._opened:
             raise RuntimeError("the recorder is already open")
-        self._file = self._open_file(self._new_path())
+        self._writer.open_first()
         self._opened = self._running = True
-        self._next_flush = time.monotonic() + self.settings.flush_interval_s
         if inline:
             self._inline = threading.Lock()
         else:
@@ -419,9 +203,9 @@ class Recorder:
     def step(self, record: dict[str, Any]) -> bool:
         """Queue one ``/tank/step`` record; False (counted in ``dropped``) if the queue is full."""
         if not self._room():
-            self.dropped_steps += 1
+            self._writer.dropped_steps += 1
             return False
-        self._queue.append((_STEP, record, time.time_ns()))
+        self._queue.append((STEP, record, time.time_ns()))
         if self._inline is not None and len(self._queue) >= self._batch:
             self._drain()
         return True
@@ -435,10 +219,10 @@ class Recorder:
         if kind not in EVENT_KINDS:
             raise ValueError(f"unknown event kind {kind!r}; choose one of {', '.join(EVENT_KINDS)}")
         if not self._room():
-            self.dropped_events += 1
+            self._writer.dropped_events += 1
             return False
         payload = {"kind": kind, "message": message, "t": fields.pop("t", None), **fields}
-        self._queue.append((_EVENT, payload, time.time_ns()))
+        self._queue.append((EVENT, payload, time.time_ns()))
         if self._inline is not None:
             self._drain()
         return True
@@ -451,8 +235,8 @@ class Recorder:
         """
         if not self._running:
             raise RuntimeError("the recorder is not open")
-        path = self._new_path()
-        self._queue.append((_ROTATE, path, time.time_ns()))  # past the bound: never dropped
+        path = self._writer.new_path()
+        self._queue.append((ROTATE, path, time.time_ns()))  # past the bound: never dropped
         if self._inline is not None:
             self._drain()
         return path
@@ -493,56 +277,24 @@ class Recorder:
             time.sleep(0.0005)
         return self._running
 
-    def _new_path(self) -> Path:
-        folder = self.settings.dir
-        now, pid = time.time(), os.getpid()
-        with self._names_lock:
-            n = 0
-            while (path := folder / log_file_name(now, pid, n)).exists() or path in self._reserved:
-                n += 1
-            self._reserved.add(path)
-        return path
-
     # -- the writer thread -----------------------------------------------------------
 
-    def _open_file(self, path: Path) -> _File:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            return self._open_raw(path)
-        except OSError as exc:
-            raise ConfigError(
-                f"recorder.dir = {str(self.settings.dir)!r} cannot hold the log {path.name}: "
-                f"{exc.strerror or exc}; "
-                f"choose a writable folder (--log-dir)"
-            ) from None
-
-    def _open_raw(self, path: Path) -> _File:
-        """Create ``path`` with its header, metadata and channels (OSError: the disk refuses)."""
-        md = dict(self._metadata)
-        md["file_index"] = self._file_index
-        md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        f = _File(path, self.settings, encode_metadata(md))
-        self._file_index += 1
-        self.files.append(path)
-        self.path = path
-        return f
-
     def _run(self) -> None:
-        q = self._queue
+        q, w = self._queue, self._writer
         try:
             while True:
                 if q:
                     for _ in range(min(len(q), BATCH)):
-                        self._take(*q.popleft())
+                        w.take(*q.popleft())
                     time.sleep(
                         0
                     )  # a point where the loop thread, if it waits, takes the interpreter lock
                 elif self._closing:
                     break
                 else:
-                    time.sleep(max(0.0, min(_POLL_S, self._next_flush - time.monotonic())))
-                self._tend(time.monotonic())
-            self._finish()
+                    time.sleep(max(0.0, min(_POLL_S, w.next_flush - time.monotonic())))
+                self._tend()
+            w.finish()
         except BaseException as exc:  # keep the loop alive: it sees step() fail and can read .error
             self._stopped(exc)
         finally:
@@ -559,11 +311,11 @@ class Recorder:
             if not self._running:
                 return
             try:
-                self._tend(time.monotonic())
+                self._tend()
                 while q:
-                    self._take(*q.popleft())
+                    self._writer.take(*q.popleft())
                 if finish:
-                    self._finish()
+                    self._writer.finish()
             except Exception as exc:
                 self._stopped(exc)
 
@@ -572,216 +324,6 @@ class Recorder:
         self._running = False
         log.exception("the recorder's writer stopped")
 
-    def _tend(self, now: float) -> None:
-        """The writer's housekeeping between records: a failed disk retried when due, drops
-        reported, a chunk closed every ``flush_interval_s``, the file rotated when due."""
-        if self._outage is not None:
-            if now >= self._outage.next_retry:
-                self._resume(now)
-            return
-        if (
-            self.dropped_steps + self.dropped_events > self._reported_drops
-            and len(self._queue) <= self._size // 2
-        ):
-            self._guard(self._report_drops)
-        f = self._file
-        if now >= self._next_flush:
-            if f is not None and f.unflushed:
-                self._guard(f.flush, self.settings.fsync)
-            self._next_flush = now + self.settings.flush_interval_s
-        f = self._file
-        if f is not None and (now >= f.rotate_at or f.stream.good >= f.rotate_bytes):
-            self._guard(lambda: self._switch(self._new_path()))  # naming it may fail too
-
-    def _finish(self) -> None:
-        """After the last record: one last try of a failed disk (so that the log says what it
-        lost), the drops reported, the file finished."""
-        if self._outage is not None:
-            self._resume(time.monotonic())
-        if self._outage is None:
-            if self.dropped_steps + self.dropped_events > self._reported_drops:
-                self._guard(self._report_drops)
-            f = self._file
-            if f is not None and self._outage is None:
-                self._guard(f.finish, self.settings.fsync)
-
-    def _take(self, kind: int, payload: Any, ns: int) -> None:
-        """One record off the queue: written, or counted as lost while the disk refuses it."""
-        out = self._outage
-        if out is not None:
-            if kind == _STEP:
-                out.steps += 1
-                self.lost_steps += 1
-                t = payload.get("t")
-                out.t_first = t if out.t_first is None else out.t_first
-                out.t_last = t
-            elif kind == _EVENT:
-                out.events += 1
-                self.lost_events += 1
-            return
-        if kind == _STEP:
-            self._guard(self._write_step, payload, ns)
-        elif kind == _EVENT:
-            self._guard(self._write_event, payload, ns)
-        else:
-            self._guard(self._switch, payload)
-
-    def _guard(self, op: Callable[..., None], *args: Any) -> None:
-        """Run a write, ``op(*args)``; an OSError starts an outage (the file cut back to its
-        last complete record)."""
-        f = self._file
-        writes = f.stream.writes if f is not None else 0
-        try:
-            op(*args)
-        except OSError as exc:
-            if f is not None and f is self._file:
-                f.written_after_error(writes)
-            self._fail(exc)
-
-    def _fail(self, exc: OSError) -> None:
-        f = self._file
-        pending_steps = pending_events = 0
-        if f is not None:
-            pending_steps, pending_events = f.pending_steps, f.pending - f.pending_steps
-            f.stream.cut()
-            self._file = None
-        self.steps_written -= pending_steps
-        self.events_written -= pending_events
-        self.lost_steps += pending_steps
-        self.lost_events += pending_events
-        name = errno.errorcode.get(exc.errno or 0, "OSError")
-        self.last_error = f"{name}: {exc.strerror or exc}"
-        now = time.monotonic()
-        self._outage = _Outage(
-            error=self.last_error,
-            since=now,
-            next_retry=now + self.settings.retry_interval_s,
-            steps=pending_steps,
-            events=pending_events,
-            t_first=f.pending_t_first if f is not None and pending_steps else None,
-            t_last=self._last_t if pending_steps else None,
-        )
-        self.state = RecorderState.FAILED
-        log.error(
-            "recorder: cannot write %s (%s): %d record(s) of its last chunk lost; "
-            "the part written stays "
-            "readable; counting lost records and retrying every %g s",
-            self.path,
-            self.last_error,
-            pending_steps + pending_events,
-            self.settings.retry_interval_s,
-        )
-
-    def _resume(self, now: float) -> None:
-        """Try a new file; on success its first event says what the outage lost."""
-        out = self._outage
-        assert out is not None
-        path = self._new_path()
-        try:
-            f = self._open_raw(path)
-        except OSError as exc:
-            path.unlink(missing_ok=True)
-            self.last_error = (
-                f"{errno.errorcode.get(exc.errno or 0, 'OSError')}: {exc.strerror or exc}"
-            )
-            out.next_retry = now + self.settings.retry_interval_s
-            return
-        self._file, self._outage = f, None
-        self.state = RecorderState.OK
-        lost = out.lost
-        self._guard(
-            self._write_event,
-            {
-                "kind": "dropped",
-                "t": out.t_first,
-                "message": f"{lost} record(s) lost to a write error ({out.error}) "
-                f"between t={out.t_first} and "
-                f"t={out.t_last} s; logging resumed in {path.name}",
-                "count": lost,
-                "total": self.dropped,
-                "steps": out.steps,
-                "events": out.events,
-                "cause": out.error,
-                "t_first": out.t_first,
-                "t_last": out.t_last,
-                "outage_s": round(now - out.since, 3),
-            },
-            time.time_ns(),
-        )
-        if self._outage is None:
-            self._guard(f.flush, self.settings.fsync)
-        if self._outage is None:
-            log.warning(
-                "recorder: logging resumed in %s after losing %d record(s) (%s)",
-                path,
-                lost,
-                out.error,
-            )
-
-    def _write_step(self, record: dict[str, Any], ns: int) -> None:
-        f = self._file
-        assert f is not None
-        k = record.get("k", 0)
-        t = record.get("t")
-        if f.pending_steps == 0:
-            f.pending_t_first = t
-        self.steps_written += 1
-        self._last_t = t
-        data = encode_json(record)
-        f.add(f.step_channel, ns, data, k & 0xFFFFFFFF if isinstance(k, int) else 0, step=True)
-        for tap in self.taps:
-            tap(STEP_TOPIC, data, ns, record)
-
-    def _write_event(self, payload: dict[str, Any], ns: int) -> None:
-        f = self._file
-        assert f is not None
-        if payload.get("t") is None:
-            payload["t"] = self._last_t
-        self.events_written += 1
-        data = encode_json(payload)
-        f.add(f.event_channel, ns, data)
-        for tap in self.taps:
-            tap(EVENT_TOPIC, data, ns, payload)
-
-    def _report_drops(self) -> None:
-        total = self.dropped_steps + self.dropped_events
-        count = total - self._reported_drops
-        self._reported_drops = total
-        self._write_event(
-            {
-                "kind": "dropped",
-                "message": f"the recorder queue was full: {count} record(s) dropped "
-                f"({total} in all)",
-                "t": None,
-                "count": count,
-                "total": total,
-                "steps": self.dropped_steps,
-                "events": self.dropped_events,
-            },
-            time.time_ns(),
-        )
-
-    def _switch(self, path: Path) -> None:
-        f = self._file
-        assert f is not None
-        self._write_event(
-            {
-                "kind": "rotate",
-                "message": f"continued in {path.name}",
-                "t": None,
-                "next": path.name,
-            },
-            time.time_ns(),
-        )
-        f.finish(self.settings.fsync)
-        self._file = None
-        self._file = self._open_raw(path)
-        self._write_event(
-            {
-                "kind": "rotate",
-                "message": f"continues {f.path.name}",
-                "t": None,
-                "previous": f.path.name,
-            },
-            time.time_ns(),
-        )
+    def _tend(self) -> None:
+        """The writer's housekeeping; drops are reported once the queue is at most half full."""
+        self._writer.tend(time.monotonic(), len(self._queue) <= self._size // 2)

@@ -221,7 +221,7 @@ def tankd_tables() -> list[Table]:
     from daemon.control.fixed import FixedSettings
     from daemon.control.nmpc import NmpcSettings
     from daemon.estimation.estimator import EstimatorSettings
-    from daemon.logs.recorder import RecorderSettings
+    from daemon.logs.recorder_settings import RecorderSettings
     from daemon.rt.loop import LoopSettings
     from daemon.service.live import LiveSettings
     from daemon.service.prom import MetricsSettings

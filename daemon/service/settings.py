@@ -8,7 +8,7 @@ Top-level tables (all optional; ``deploy/tankd.toml`` documents every key):
   ``[controller.fixed]``, ...), handed to :func:`daemon.control.registry.make_controller`;
 - ``[driver.fmu]`` / ``[driver.serial]``: handed to :func:`drivers.registry.make_driver`;
 - ``[estimator]``: :class:`daemon.estimation.estimator.EstimatorSettings` (offset-free estimation);
-- ``[recorder]``: :class:`daemon.logs.recorder.RecorderSettings`;
+- ``[recorder]``: :class:`daemon.logs.recorder_settings.RecorderSettings`;
 - ``[service]``: :class:`ServiceSettings` (plant, scenario, socket, notification, status line);
 - ``[live]``: :class:`daemon.service.live.LiveSettings` (Foxglove live view;
   ``--live [HOST:]PORT``);
@@ -44,7 +44,7 @@ from daemon.config import (
 )
 from daemon.control.registry import controllers
 from daemon.estimation.estimator import EstimatorSettings
-from daemon.logs.recorder import RecorderSettings
+from daemon.logs.recorder_settings import RecorderSettings
 from daemon.model import Equilibrium, PlantParams, SetpointError, setpoint_from_spec
 from daemon.model.scenarios import SCENARIOS, Scenario
 from daemon.rt.loop import LoopSettings
