@@ -46,7 +46,8 @@ from daemon.control.nmpc import NmpcSettings
 from daemon.control.registry import make_controller
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.estimation.offset_free import with_estimator
-from daemon.model import MeasurementNoise, PlantParams, clamp_command
+from daemon.model import PlantParams, clamp_command
+from daemon.model.noise import MeasurementNoise
 from daemon.model.scenarios import get_scenario
 from daemon.tools.simulate import SimResult, run_closed_loop
 

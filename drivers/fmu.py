@@ -40,7 +40,8 @@ from fmpy.model_description import ScalarVariable
 from numpy.typing import NDArray
 
 from daemon.config import ConfigError, Section, load_section, section_to_dict, setting
-from daemon.model import MeasurementNoise, PlantParams
+from daemon.model import PlantParams
+from daemon.model.noise import MeasurementNoise
 from drivers.base import Driver, LinkLost, Reading, Status
 from drivers.fmi import (
     CoSimulation,

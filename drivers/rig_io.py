@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from daemon.config import Section, setting
-from daemon.model import MeasurementNoise
+from daemon.model.noise import MeasurementNoise
 
 __all__ = ["SensorSettings", "PumpSettings", "Sensor", "PumpLag", "quantise"]
 

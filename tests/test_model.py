@@ -12,8 +12,8 @@ import pytest
 from scipy.integrate import simpson, solve_ivp
 
 from daemon import model as m
-from daemon.config import read_toml
-from daemon.model import PlantParams, SetpointError
+from daemon.config import SetpointError, read_toml
+from daemon.model import PlantParams
 
 P = PlantParams()
 S1_START = np.array([0.03, 0.05, 0.05])

@@ -14,7 +14,8 @@ from scipy.integrate import solve_ivp
 from test_plant_clock import integrate_over_log, plant_md_rates
 
 from daemon.config import ConfigError
-from daemon.model import MeasurementNoise, PlantParams
+from daemon.model import PlantParams
+from daemon.model.noise import MeasurementNoise
 from drivers.fmu import FmuDriver, make
 from drivers.rig_io import PumpLag, quantise
 

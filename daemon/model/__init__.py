@@ -6,9 +6,6 @@ Python; their compiled form is :mod:`daemon.model._jit`. The FMU in ``plant_fmu/
 second implementation of the same equations in C, kept in agreement by the tests. Levels
 are in metres (top tank first), the pump input in volts.
 
-Longer than 500 lines on purpose: the project keeps one model, and the parameters, the
-equilibria and the linearisation change together (a new parameter touches all three).
-
     dH1/dt = ( q          - C1*H1^a1 ) / beta1(H1)
     dH2/dt = ( C1*H1^a1   - C2*H2^a2 ) / beta2(H2)
     dH3/dt = ( C2*H2^a2   - C3*H3^a3 ) / beta3(H3)
@@ -18,13 +15,16 @@ it is evaluated at ``max(H3, beta3_floor_level)`` so the model stays finite ther
 (default floor 1 mm, where the section is about a tenth of the top tank's). A tank at
 ``hmax`` overflows: its level saturates and the excess inflow is lost. Levels never go
 below zero.
+
+Beside it: the checks of the parameters (:mod:`daemon.model.params_check`), the seeded
+measurement noise (:mod:`daemon.model.noise`) and the scenarios S1-S3
+(:mod:`daemon.model.scenarios`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from daemon.config import SetpointError
 from daemon.model._expr import _derivatives, _inflow, _Ops, _outflow, _sections
+from daemon.model.params_check import SCALARS, check_relations, check_signs, number, triple
 
 FloatArray = NDArray[np.float64]
 
@@ -41,7 +42,6 @@ __all__ = [
     "PlantParams",
     "Equilibrium",
     "Linearization",
-    "SetpointError",
     "inflow",
     "outflows",
     "sections",
@@ -56,26 +56,7 @@ __all__ = [
     "discretize",
     "casadi_rhs",
     "clamp_command",
-    "MeasurementNoise",
 ]
-
-
-def _triple(value: Any, name: str) -> tuple[float, float, float]:
-    def number(v: Any) -> bool:
-        return isinstance(v, numbers.Real) and not isinstance(v, bool)
-
-    if number(value):
-        value = (value, value, value)
-    if not isinstance(value, (list, tuple, np.ndarray)) or not all(number(v) for v in value):
-        raise ValueError(
-            f"plant parameter {name!r} must be a number or a list of 3 numbers, got {value!r}"
-        )
-    out = tuple(float(v) for v in value)
-    if len(out) != 3:
-        raise ValueError(
-            f"plant parameter {name!r} needs exactly 3 values (one per tank), got {len(out)}"
-        )
-    return out[0], out[1], out[2]
 
 
 @dataclass(frozen=True)
@@ -113,73 +94,12 @@ class PlantParams:
     beta3_floor_level: float = 1e-3
 
     def __post_init__(self) -> None:
-        self._coerce_numbers()
-        self._check_signs()
-        self._check_relations()
-
-    def _coerce_numbers(self) -> None:
-        """Every parameter a finite float (``alpha`` and ``C`` a triple of them)."""
-        object.__setattr__(self, "alpha", _triple(self.alpha, "alpha"))
-        object.__setattr__(self, "C", _triple(self.C, "C"))
-        for name in (
-            "hmax",
-            "a",
-            "b",
-            "c",
-            "w",
-            "R",
-            "kq",
-            "u0",
-            "u_min",
-            "u_max",
-            "beta3_floor_level",
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"plant parameter {name!r} must be a number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"plant parameter {name!r} must be finite, got {value!r}")
-            object.__setattr__(self, name, float(value))
-
-    def _check_signs(self) -> None:
-        """Each parameter on its physical side of zero."""
-        for name in ("hmax", "a", "c", "w", "R", "kq", "beta3_floor_level"):
-            if getattr(self, name) <= 0:
-                raise ValueError(
-                    f"plant parameter {name!r} must be positive, got {getattr(self, name)!r}"
-                )
-        if self.b < 0:
-            raise ValueError(
-                f"plant parameter 'b' must be >= 0 (a negative section widening), got {self.b!r}"
-            )
-        for i, (al, ci) in enumerate(zip(self.alpha, self.C), start=1):
-            if not (0 < al <= 1):
-                raise ValueError(
-                    f"plant parameter 'alpha' of tank {i} must lie in (0, 1], got {al!r}"
-                )
-            if not (ci > 0 and math.isfinite(ci)):
-                raise ValueError(f"plant parameter 'C' of tank {i} must be positive, got {ci!r}")
-
-    def _check_relations(self) -> None:
-        """The parameters consistent with each other (ranges, dead zone, geometry)."""
-        if self.u0 < 0:
-            raise ValueError(f"plant parameter 'u0' (pump dead zone) must be >= 0, got {self.u0!r}")
-        if not self.u_min < self.u_max:
-            raise ValueError(
-                f"plant parameters 'u_min' ({self.u_min}) and 'u_max' ({self.u_max}) are reversed "
-                "or equal: "
-                "the control range needs u_min < u_max"
-            )
-        if self.u_max <= self.u0:
-            raise ValueError(
-                f"plant parameter 'u_max' ({self.u_max}) must exceed the dead zone u0 ({self.u0})"
-            )
-        if self.hmax >= 2 * self.R:
-            raise ValueError(
-                f"plant parameter 'hmax' ({self.hmax}) must be below the bottom tank's diameter 2R"
-            )
-        if self.beta3_floor_level >= self.hmax:
-            raise ValueError("plant parameter 'beta3_floor_level' must be below 'hmax'")
+        object.__setattr__(self, "alpha", triple(self.alpha, "alpha"))
+        object.__setattr__(self, "C", triple(self.C, "C"))
+        for name in SCALARS:
+            object.__setattr__(self, name, number(getattr(self, name), name))
+        check_signs(self)
+        check_relations(self)
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> PlantParams:
@@ -469,23 +389,6 @@ def setpoint_from_spec(
             f"set point {spec!r}: a full set point needs 3 levels, got {len(values)}"
         )
     return equilibrium_from_levels(p, values, tol=tol, h_limit=h_limit)
-
-
-class MeasurementNoise:
-    """Seeded Gaussian noise on the three measured levels (the same stream wherever it is used:
-    the FMU driver's sensors, the offline simulation)."""
-
-    def __init__(self, std: float, seed: int) -> None:
-        if std < 0:
-            raise ValueError(f"noise standard deviation must be >= 0, got {std}")
-        self.std = float(std)
-        self._rng = np.random.default_rng(seed)
-
-    def sample(self) -> NDArray[np.float64]:
-        """One noise vector (m); zeros without drawing when ``std`` is 0."""
-        if self.std == 0.0:
-            return np.zeros(3)
-        return self._rng.normal(0.0, self.std, 3)
 
 
 def clamp_command(u: float, p: PlantParams) -> float:

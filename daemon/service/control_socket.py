@@ -21,9 +21,9 @@ from collections.abc import Awaitable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from daemon.config import ConfigError
+from daemon.config import ConfigError, SetpointError
 from daemon.control.registry import controllers
-from daemon.model import SetpointError, setpoint_from_spec
+from daemon.model import setpoint_from_spec
 from daemon.service.client import MAX_REQUEST_BYTES
 from daemon.service.parts import make_run_controller, ready_controller
 

@@ -34,6 +34,7 @@ from daemon.cluster import ClusterSettings
 from daemon.config import (
     ConfigError,
     Section,
+    SetpointError,
     apply_listen_flag,
     check,
     declaration,
@@ -45,7 +46,7 @@ from daemon.config import (
 from daemon.control.registry import controllers
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.logs.recorder_settings import RecorderSettings
-from daemon.model import Equilibrium, PlantParams, SetpointError, setpoint_from_spec
+from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
 from daemon.model.scenarios import SCENARIOS, Scenario
 from daemon.rt.loop import LoopSettings
 from daemon.service.client import default_socket_path

@@ -18,7 +18,8 @@ from numpy.typing import NDArray
 
 from daemon.control.base import Controller
 from daemon.metrics import steady_state_metrics, tracking_metrics
-from daemon.model import MeasurementNoise, PlantParams, clamp_command, step
+from daemon.model import PlantParams, clamp_command, step
+from daemon.model.noise import MeasurementNoise
 from daemon.model.scenarios import Scenario
 
 __all__ = ["SimResult", "run_closed_loop"]
