@@ -30,7 +30,7 @@ VALUES = (3.0, 250.0, 1500.0, 48_000.0, 7.5e6, 2e8)
 
 def time_adds(number: int = 20_000, repeat: int = 7) -> dict[str, Any]:
     """ns per ``Histogram.add`` and per ``HistogramSet.add`` (the median of ``repeat``)."""
-    from daemon.metrics import Histogram, HistogramSet
+    from daemon.metrics.histogram import Histogram, HistogramSet
 
     h, hs = Histogram(), HistogramSet()
 

@@ -87,7 +87,7 @@ from common import (
 
 import daemon.rt.loop as daemon_loop
 from daemon.logs.recorder import Recorder
-from daemon.metrics import Histogram
+from daemon.metrics.histogram import Histogram
 from daemon.rt.loop import AbsoluteSleeper, LoopSettings
 from daemon.rt.sleep import Rehearsal
 from daemon.service.run import Service, build

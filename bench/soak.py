@@ -9,7 +9,7 @@ every ``--sample-s``; at the end stops it over the socket and reads its log back
 - RSS (the daemon's processes summed) over time and its slope (least squares, bytes per
   hour) after the first ``--warmup-min`` minutes (at most half the run);
 - wake-up lateness p50/p99/p99.9/max per ``--window-min`` window (the logged
-  ``lateness_us`` of each step, through :class:`daemon.metrics.Histogram`);
+  ``lateness_us`` of each step, through :class:`daemon.metrics.histogram.Histogram`);
 - overruns, dropped records, and the log's completeness (steps logged against steps run,
   gaps in ``k``, whether every file was finished), over all the files of the run (the
   recorder starts a new one every ``recorder.rotate_s``).
@@ -36,7 +36,8 @@ import numpy as np
 from common import markdown_table, status_client, stop_client
 
 from daemon.logs.replay import read_log
-from daemon.metrics import Histogram, event_metrics
+from daemon.metrics import event_metrics
+from daemon.metrics.histogram import Histogram
 from daemon.service.client import ClientError, request
 
 SETPOINTS = ("H3=0.18", "H3=0.20")

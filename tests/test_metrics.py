@@ -14,7 +14,8 @@ import pytest
 from test_loop import run_fast
 
 from daemon.control.registry import make_controller
-from daemon.metrics import Histogram, HistogramSet, TrackingSums, tracking_metrics
+from daemon.metrics import TrackingSums, tracking_metrics
+from daemon.metrics.histogram import Histogram, HistogramSet
 from daemon.model import PlantParams, setpoint_from_spec
 
 P = PlantParams()

@@ -1,11 +1,12 @@
 """The binning of the duration histograms, compiled once for every caller.
 
-:class:`daemon.metrics.Histogram` keeps durations in log-linear bins; :func:`bin_index` is
-the one definition of which bin a value falls in. :func:`add_value` records one value in
-one histogram (what :meth:`~daemon.metrics.Histogram.add` calls), and :func:`add_cycle`
-records the loop's five durations of a cycle (lateness, read, compute, write, read +
-write) in the five rows of a :class:`~daemon.metrics.HistogramSet` in one call, which costs
-less than five calls from the interpreter.
+:class:`daemon.metrics.histogram.Histogram` keeps durations in log-linear bins;
+:func:`bin_index` is the one definition of which bin a value falls in. :func:`add_value`
+records one value in one histogram (what :meth:`~daemon.metrics.histogram.Histogram.add`
+calls), and :func:`add_cycle` records the loop's five durations of a cycle (lateness, read,
+compute, write, read + write) in the five rows of a
+:class:`~daemon.metrics.histogram.HistogramSet` in one call, which costs less than five
+calls from the interpreter.
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ from enum import StrEnum
 from typing import Any, ClassVar, NamedTuple
 
 from daemon.control.base import Controller
-from daemon.metrics import HistogramSet, TrackingSums
+from daemon.metrics import TrackingSums
+from daemon.metrics.histogram import HistogramSet
 from daemon.model import Equilibrium
 from daemon.rt.interlocks import Interlock
 

@@ -30,7 +30,7 @@ from daemon.rt.loop import Interlock
 from daemon.service.httpd import HttpServer, Limits, bind
 
 if TYPE_CHECKING:
-    from daemon.metrics import Histogram as LoopHistogram
+    from daemon.metrics.histogram import Histogram as LoopHistogram
     from daemon.service.run import Service
 
 __all__ = [
@@ -161,7 +161,8 @@ class Snapshot:
 
 
 def _histogram(stats: LoopHistogram, bounds_us: Sequence[int]) -> Histogram:
-    """Cumulative buckets of one of the loop's histograms (:class:`daemon.metrics.Histogram`).
+    """Cumulative buckets of one of the loop's histograms
+    (:class:`daemon.metrics.histogram.Histogram`).
 
     One running sum over a copy of the bins (the loop may add meanwhile); a bucket counts
     the bins below its bound, exact to the histogram's bin width.
