@@ -96,7 +96,7 @@ from common import (
 
 import daemon.rt.ticks as daemon_ticks
 from daemon.logs.recorder import Recorder
-from daemon.metrics import Histogram
+from daemon.metrics.histogram import Histogram
 from daemon.rt.settings import LoopSettings
 from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
 from daemon.service.parts import build

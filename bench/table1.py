@@ -40,13 +40,14 @@ from typing import Any
 import numpy as np
 
 from daemon.config import load_section, read_toml, section_to_dict
+from daemon.control.adp_settings import load_settings as load_adp_settings
 from daemon.control.base import Controller
-from daemon.control.design import load_settings as load_adp_settings
 from daemon.control.nmpc import NmpcSettings
 from daemon.control.registry import make_controller
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.estimation.offset_free import with_estimator
-from daemon.model import MeasurementNoise, PlantParams, clamp_command
+from daemon.model import PlantParams, clamp_command
+from daemon.model.noise import MeasurementNoise
 from daemon.model.scenarios import get_scenario
 from daemon.tools.simulate import SimResult, run_closed_loop
 

@@ -31,7 +31,7 @@ from daemon.service.httpd import HttpServer, Limits, bind
 from daemon.service.listen import listen_error
 
 if TYPE_CHECKING:
-    from daemon.metrics import Histogram as LoopHistogram
+    from daemon.metrics.histogram import Histogram as LoopHistogram
     from daemon.service.live import LiveServer
     from daemon.service.loop_view import LoopView
 
@@ -164,7 +164,8 @@ class Snapshot:
 
 
 def _histogram(stats: LoopHistogram, bounds_us: Sequence[int]) -> Histogram:
-    """Cumulative buckets of one of the loop's histograms (:class:`daemon.metrics.Histogram`).
+    """Cumulative buckets of one of the loop's histograms
+    (:class:`daemon.metrics.histogram.Histogram`).
 
     One running sum over a copy of the bins (the loop may add meanwhile); a bucket counts
     the bins below its bound, exact to the histogram's bin width.
