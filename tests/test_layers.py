@@ -148,3 +148,38 @@ def test_a_driver_that_imports_the_service_breaks_the_contracts(tmp_path: Path) 
     proc = _lint_imports(tmp_path)
     assert proc.returncode != 0, proc.stdout
     assert "drivers.base -> daemon.service.settings" in proc.stdout
+
+
+def _sizes(root: Path = ROOT) -> tuple[list[str], list[str]]:
+    """Modules over 500 lines and functions over 50, outside the compiled ``*_jit.py`` kernels
+    (a numba kernel is cut where its compiled code allows, not at a line count)."""
+    long_modules, long_functions = [], []
+    for pkg in PACKAGES:
+        for path in sorted((root / pkg).rglob("*.py")):
+            if path.name.endswith("_jit.py"):
+                continue
+            text = path.read_text()
+            rel = path.relative_to(root)
+            if len(text.splitlines()) > 500:
+                long_modules.append(f"{rel}: {len(text.splitlines())} lines")
+            for node in ast.walk(ast.parse(text)):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    n = (node.end_lineno or node.lineno) - node.lineno + 1
+                    if n > 50:
+                        long_functions.append(f"{rel}:{node.lineno} {node.name}: {n} lines")
+    return long_modules, long_functions
+
+
+def test_modules_and_functions_keep_to_their_sizes() -> None:
+    long_modules, long_functions = _sizes()
+    assert not long_modules, f"modules over 500 lines: {long_modules}"
+    assert not long_functions, f"functions over 50 lines: {long_functions}"
+
+
+def test_the_size_check_sees_a_long_function(tmp_path: Path) -> None:
+    (tmp_path / "daemon").mkdir()
+    body = "".join(f"    x{i} = {i}\n" for i in range(50))
+    (tmp_path / "daemon" / "long.py").write_text(f"def f():\n{body}")
+    for pkg in PACKAGES[1:]:
+        (tmp_path / pkg).mkdir()
+    assert _sizes(tmp_path) == ([], ["daemon/long.py:1 f: 51 lines"])
