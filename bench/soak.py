@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 import sys
@@ -44,22 +45,52 @@ SETPOINTS = ("H3=0.18", "H3=0.20")
 
 def rss_bytes(pid: int) -> int:
     """Resident set size of process ``pid`` (bytes; 0 once it is gone)."""
+    return rss_parts(pid).get("VmRSS", 0)
+
+
+def rss_parts(pid: int) -> dict[str, int]:
+    """``VmRSS`` and its parts ``RssAnon`` (heap, arenas, stacks), ``RssFile`` (mapped files:
+    libraries, compiled code) and ``RssShmem`` (shared memory: the ring) of process ``pid``
+    (bytes; empty once it is gone)."""
     try:
         text = Path(f"/proc/{pid}/status").read_text()
-    except FileNotFoundError:
-        return 0
-    m = re.search(r"^VmRSS:\s+(\d+) kB", text, re.M)
-    return int(m.group(1)) * 1024 if m else 0
+    except (FileNotFoundError, ProcessLookupError):
+        return {}
+    found = re.findall(r"^(VmRSS|RssAnon|RssFile|RssShmem):\s+(\d+) kB", text, re.M)
+    return {k: int(v) * 1024 for k, v in found}
+
+
+def process_role(pid: int) -> str:
+    """What a child of the daemon is, from its command line: ``"loop"`` (the loop process,
+    started by multiprocessing's spawn), ``"tracker"`` (multiprocessing's resource tracker),
+    else ``"child"``."""
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except (FileNotFoundError, ProcessLookupError):
+        return "child"
+    if b"resource_tracker" in cmd:
+        return "tracker"
+    return "loop" if b"spawn_main" in cmd else "child"
+
+
+def tree_rss(pid: int) -> dict[str, dict[str, int]]:
+    """The RSS parts (:func:`rss_parts`) of ``pid`` (``"service"``) and of each of its child
+    processes, by :func:`process_role`."""
+    try:
+        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except (FileNotFoundError, ProcessLookupError):
+        kids = []
+    out = {"service": rss_parts(pid)}
+    for k in kids:
+        role = process_role(int(k))
+        out[role if role not in out else f"{role}-{k}"] = rss_parts(int(k))
+    return out
 
 
 def tree_rss_bytes(pid: int) -> int:
     """The RSS of ``pid`` and of its child processes (the loop process, multiprocessing's
     resource tracker), summed (bytes)."""
-    try:
-        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    except FileNotFoundError:
-        kids = []
-    return rss_bytes(pid) + sum(rss_bytes(int(k)) for k in kids)
+    return sum(p.get("VmRSS", 0) for p in tree_rss(pid).values())
 
 
 def slope_per_hour(t_s: list[float], values: list[int]) -> float:
@@ -130,13 +161,13 @@ def _sample(
     proc: subprocess.Popen[str], sock: Path, args: argparse.Namespace, total: float
 ) -> tuple[list[tuple[float, int]], int, int]:
     """The daemon's RSS every ``--sample-s`` for ``total`` s, a set point change every
-    ``--setpoint-every-s``; the samples ``(t, bytes)``, the changes accepted and those
-    that got no reply within 60 s."""
+    ``--setpoint-every-s``; the samples ``(t, RSS parts by process)`` (:func:`tree_rss`),
+    the changes accepted and those that got no reply within 60 s."""
     t0 = time.monotonic()
-    samples: list[tuple[float, int]] = []
+    samples: list[tuple[float, dict[str, dict[str, int]]]] = []
     changes, failed, next_change, n = 0, 0, args.setpoint_every_s, 1
     while (now := time.monotonic() - t0) < total:
-        samples.append((now, tree_rss_bytes(proc.pid)))
+        samples.append((now, tree_rss(proc.pid)))
         if now >= next_change:
             try:
                 reply = request(sock, {"cmd": "setpoint", "spec": SETPOINTS[n % 2]}, timeout=60)
@@ -145,7 +176,7 @@ def _sample(
                 failed += 1
             n, next_change = n + 1, next_change + args.setpoint_every_s
         time.sleep(min(args.sample_s, max(0.05, total - now)))
-    samples.append((time.monotonic() - t0, tree_rss_bytes(proc.pid)))
+    samples.append((time.monotonic() - t0, tree_rss(proc.pid)))
     return samples, changes, failed
 
 
@@ -165,6 +196,43 @@ def _log_fields(log_dir: Path, window_s: float) -> dict[str, Any]:
     }
 
 
+def _rss_fields(
+    samples: list[tuple[float, dict[str, dict[str, int]]]], warm: float
+) -> dict[str, Any]:
+    """The RSS of the daemon's processes summed and, in ``rss_by_process``, of each process
+    (and each of its parts, :func:`rss_parts`): start, end and slope after ``warm`` s."""
+    t = [ts for ts, _ in samples]
+    late = [i for i, ts in enumerate(t) if ts >= warm]
+    total = [sum(p.get("VmRSS", 0) for p in by.values()) for _, by in samples]
+    by_process: dict[str, dict[str, float]] = {}
+    for role in dict.fromkeys(r for _, by in samples for r in by):
+        row: dict[str, float] = {}
+        for part in ("VmRSS", "RssAnon", "RssFile", "RssShmem"):
+            v = [by.get(role, {}).get(part, 0) for _, by in samples]
+            key = "rss" if part == "VmRSS" else part.lower()
+            row[f"{key}_start_mb"] = v[0] / 2**20
+            row[f"{key}_end_mb"] = v[-1] / 2**20
+            row[f"{key}_slope_bytes_per_h"] = slope_per_hour(
+                [t[i] for i in late], [v[i] for i in late]
+            )
+        by_process[role] = row
+    return {
+        "rss_warmup_min": warm / 60.0,
+        "rss_start_mb": total[0] / 2**20,
+        "rss_end_mb": total[-1] / 2**20,
+        "rss_slope_bytes_per_h": slope_per_hour([t[i] for i in late], [total[i] for i in late]),
+        "rss_by_process": by_process,
+        "rss_samples": [
+            {
+                "t_s": round(ts, 1),
+                "rss_bytes": v,
+                "by_process": {role: parts.get("VmRSS", 0) for role, parts in by.items()},
+            }
+            for (ts, by), v in zip(samples, total, strict=True)
+        ],
+    }
+
+
 def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     sock = tmp / "soak.sock"
     cfg = tmp / "soak.toml"
@@ -172,8 +240,20 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     cfg.write_text(
         f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\n{rotate}'
     )
+    env = dict(os.environ)
+    if args.trace_dir:  # every process of the daemon imports soak_trace/sitecustomize.py
+        args.trace_dir.mkdir(parents=True, exist_ok=True)
+        trace_code = str(Path(__file__).resolve().parent / "soak_trace")
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [trace_code, env.get("PYTHONPATH")]))
+        env["TANKD_SOAK_TRACE_DIR"] = str(args.trace_dir.resolve())
+        env["TANKD_SOAK_TRACE_S"] = str(args.trace_s)
+        env["TANKD_SOAK_TRACE_WARMUP_S"] = str(args.warmup_min * 60.0)
     proc = subprocess.Popen(
-        _command(cfg, sock, tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        _command(cfg, sock, tmp),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
     )
     client = None
     requests = (0, 0, 0)
@@ -182,10 +262,13 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         client = status_client(sock, args.client_hz)
         total = args.hours * 3600.0
         samples, changes, failed = _sample(proc, sock, args, total)
-        final_status = request(sock, {"cmd": "status"}, timeout=10)
+        try:  # a slow last reply (a traced daemon) costs its one field, not the soak
+            final_status = request(sock, {"cmd": "status"}, timeout=60)
+        except ClientError:
+            final_status = {}
         requests = stop_client(client)  # before the stop: a client of a stopped daemon only fails
         client = None
-        request(sock, {"cmd": "stop"}, timeout=10)
+        request(sock, {"cmd": "stop"}, timeout=60)
         out, err = proc.communicate(timeout=120)
     finally:
         if client is not None:
@@ -198,7 +281,6 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     m = re.search(r"tankd: (\d+) steps", out)
     steps_run = int(m.group(1)) if m else -1
     warm = min(args.warmup_min * 60.0, total / 2)
-    late = [(t, v) for t, v in samples if t >= warm]
     return {
         "hours": args.hours,
         "steps_run": steps_run,
@@ -209,11 +291,7 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         "status_replies": requests[0],
         "status_rate_limited": requests[1],
         "status_failed": requests[2],
-        "rss_warmup_min": warm / 60.0,
-        "rss_start_mb": samples[0][1] / 2**20,
-        "rss_end_mb": samples[-1][1] / 2**20,
-        "rss_slope_bytes_per_h": slope_per_hour([t for t, _ in late], [v for _, v in late]),
-        "rss_samples": [{"t_s": round(t, 1), "rss_bytes": v} for t, v in samples],
+        **_rss_fields(samples, warm),
         "summary": out.strip(),
     }
 
@@ -246,6 +324,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--rotate-s", type=float, default=0.0, help="recorder.rotate_s (0: the default)"
+    )
+    ap.add_argument(
+        "--trace-dir",
+        type=Path,
+        help="trace the daemon's allocations (tracemalloc, in each of its processes) and write "
+        "the tracebacks that grew since the warm-up to DIR/<pid>.txt (slows the daemon)",
+    )
+    ap.add_argument(
+        "--trace-s", type=float, default=60.0, help="with --trace-dir: a dump this often (s)"
     )
     ap.add_argument("--json", type=Path, help="write the result as JSON to this file")
     return ap
@@ -281,6 +368,20 @@ def main(argv: list[str] | None = None) -> int:
         "status replies "
         f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} "
         "failed)"
+    )
+    print(
+        markdown_table(
+            [{"process": k, **v} for k, v in r["rss_by_process"].items()],
+            [
+                ("process", "process", "s"),
+                ("rss_start_mb", "RSS start MB", ".1f"),
+                ("rss_end_mb", "RSS end MB", ".1f"),
+                ("rss_slope_bytes_per_h", "slope B/h", "+.0f"),
+                ("rssanon_slope_bytes_per_h", "anon B/h", "+.0f"),
+                ("rssfile_slope_bytes_per_h", "file B/h", "+.0f"),
+                ("rssshmem_slope_bytes_per_h", "shmem B/h", "+.0f"),
+            ],
+        )
     )
     if args.json:
         args.json.write_text(json.dumps(r, indent=2) + "\n")

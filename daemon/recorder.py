@@ -522,6 +522,8 @@ class Recorder:
         md["file_index"] = self._file_index
         md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         f = _File(path, self.settings, encode_metadata(md))
+        with self._names_lock:  # the file exists now, which reserves its name: a service
+            self._reserved.discard(path)  # that rotates for months keeps no set of them
         self._file_index += 1
         self.files.append(path)
         self.path = path

@@ -226,6 +226,21 @@ def test_rotate_on_request(tmp_path: Path, inline: bool) -> None:
 
 
 @WRITERS
+def test_rotations_keep_no_reserved_names(tmp_path: Path, inline: bool) -> None:
+    # a name is reserved from rotate() until its file exists; a service that rotates every
+    # minute for months must not keep one per file
+    rec = open_recorder(tmp_path, inline)
+    for k in range(40):
+        rec.step(make_step(k))
+        rec.rotate()
+    rec.step(make_step(40))
+    rec.close()
+    assert len(rec.files) == 41 == len(set(rec.files)) == len(list(tmp_path.iterdir()))
+    assert len(rec._reserved) == 0
+    assert _steps_of(rec.files) == list(range(41))
+
+
+@WRITERS
 def test_rotate_by_size(tmp_path: Path, inline: bool) -> None:
     rec = open_recorder(tmp_path, inline, rotate_bytes=8000, chunk_size=2048, when_full="wait")
     for k in range(3000):
