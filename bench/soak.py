@@ -7,7 +7,9 @@ own, a status client at ``--client-hz`` in another process, and changes the set 
 every ``--sample-s``; at the end stops it over the socket and reads its log back. Reports:
 
 - RSS (the daemon's processes summed) over time and its slope (least squares, bytes per
-  hour) after the first ``--warmup-min`` minutes (at most half the run);
+  hour) after the first ``--warmup-min`` minutes (at most half the run), and the same for
+  each process (the service, the loop process, multiprocessing's resource tracker) and
+  each part of its RSS (anonymous, file-backed, shared memory) in ``rss_by_process``;
 - wake-up lateness p50/p99/p99.9/max per ``--window-min`` window (the logged
   ``lateness_us`` of each step, through :class:`daemon.metrics.Histogram`);
 - overruns, dropped records, and the log's completeness (steps logged against steps run,
@@ -16,6 +18,12 @@ every ``--sample-s``; at the end stops it over the socket and reads its log back
 
     python bench/soak.py                     # one hour
     python bench/soak.py --hours 0.1 --json soak.json
+    python bench/soak.py --hours 0.2 --trace-dir trace   # where the Python heap grows
+
+``--trace-dir`` puts ``bench/soak_trace/`` on the daemon's ``PYTHONPATH``: each of its
+processes then traces its allocations after the warm-up (:mod:`tracemalloc`) and writes the
+tracebacks whose held memory grew most to ``DIR/<pid>.txt`` every ``--trace-s``. Tracing
+slows the daemon: its RSS and lateness are not the untraced daemon's.
 
 Goals: RSS slope < 1 MB/h, 0 dropped records, 0 overruns, a complete log.
 """

@@ -512,6 +512,10 @@ class HistogramSet:
     def __init__(self, limit_us: int = 100_000_000, sub_bits: int = 9) -> None:
         nbins = Histogram(limit_us, sub_bits)._nbins
         self.bins = np.zeros((self.SIZE, nbins), dtype=np.int64)
+        # written once, so that its pages are resident now: a block this large is mapped
+        # lazily, and each page would otherwise be faulted in inside the cycle whose value
+        # first lands on it (rare lateness values: an RSS that creeps for hours)
+        self.bins.fill(0)
         self.acc = np.zeros((self.SIZE, 3))
         self.hists = tuple(
             Histogram(limit_us, sub_bits, self.bins[i], self.acc[i]) for i in range(self.SIZE)

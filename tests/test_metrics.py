@@ -195,3 +195,28 @@ def test_the_loops_summary_equals_the_batch_metrics_of_its_records(fmu_path: Pat
     assert batch["steps"] == 3000 and batch["ise"] > 0 and batch["tv_u"] > 0
     for key, value in batch.items():
         assert result.metrics[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
+
+
+def _resident_pages(a: np.ndarray) -> tuple[int, int]:
+    """(resident, all) pages of ``a``'s buffer, as the kernel's page tables say (mincore)."""
+    import ctypes
+    import mmap
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    page = mmap.PAGESIZE
+    addr = a.__array_interface__["data"][0]
+    start = addr - addr % page
+    n = (addr + a.nbytes - start + page - 1) // page
+    vec = (ctypes.c_ubyte * n)()
+    libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
+    assert libc.mincore(ctypes.c_void_p(start), ctypes.c_size_t(n * page), vec) == 0
+    return sum(v & 1 for v in vec), n
+
+
+def test_histogram_set_pages_are_resident_from_the_start() -> None:
+    # the loop's histograms (200 kB, mapped lazily): every page in memory before the first
+    # cycle, so that no value faults one in later and the RSS does not creep
+    hs = HistogramSet()
+    resident, pages = _resident_pages(hs.bins)
+    assert pages >= 40
+    assert resident == pages
