@@ -276,8 +276,11 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             final_status = {}
         requests = stop_client(client)  # before the stop: a client of a stopped daemon only fails
         client = None
-        request(sock, {"cmd": "stop"}, timeout=60)
-        out, err = proc.communicate(timeout=120)
+        try:
+            request(sock, {"cmd": "stop"}, timeout=60)
+        except ClientError:  # no reply: SIGTERM stops it as documented, the samples stay
+            proc.terminate()
+        out, err = proc.communicate(timeout=300)
     finally:
         if client is not None:
             stop_client(client)
