@@ -124,6 +124,8 @@ class Writer:
         f = LogFile(
             path, encode_metadata(md), s.chunk_size, s.compression, s.rotate_s, s.rotate_bytes
         )
+        with self._names_lock:  # the file exists now, which reserves its name: a service
+            self._reserved.discard(path)  # that rotates for months keeps no set of them
         self._file_index += 1
         self.files.append(path)
         self.path = path
