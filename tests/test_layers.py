@@ -182,4 +182,4 @@ def test_the_size_check_sees_a_long_function(tmp_path: Path) -> None:
     (tmp_path / "daemon" / "long.py").write_text(f"def f():\n{body}")
     for pkg in PACKAGES[1:]:
         (tmp_path / pkg).mkdir()
-    assert _sizes(tmp_path) == ([], ["daemon/long.py:1 f: 51 lines"])
+    assert _sizes(tmp_path) == ([], [f"{Path('daemon', 'long.py')}:1 f: 51 lines"])
