@@ -14,6 +14,10 @@ from daemon.model import PlantParams, setpoint_from_spec, step
 from daemon.scenarios import get_scenario
 from daemon.simulate import run_closed_loop
 
+# one worker runs this module: its fixtures (the three designs of ``controllers``)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("adp_control")
+
 P = PlantParams()
 REF = setpoint_from_spec("H1=0.10", P)
 

@@ -27,7 +27,10 @@ from daemon.cluster import ClusterSettings, open_client
 from daemon.model import PlantParams
 from tests.hil import tankd
 
-pytestmark = pytest.mark.slow  # every test here is slow
+# every test here is slow; one worker runs this module: its fixtures
+# (the sequential runs and the Dask cluster)
+# are made once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("campaign")]
 
 #: a 6-run campaign of 20 s runs: two controllers, three drawn plants
 CAMPAIGN = """

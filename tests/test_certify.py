@@ -18,7 +18,10 @@ from daemon.control.certify import Grid, certify, evaluate_c, evaluator
 from daemon.control.design import AdpSettings, Design, get_design
 from daemon.model import PlantParams, setpoint_from_spec, step
 
-pytestmark = pytest.mark.slow  # every test here is slow
+# every test here is slow; one worker runs this module: its fixtures
+# (the design, its direct evaluation and the Dask cluster)
+# are made once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("certify")]
 
 P = PlantParams()
 

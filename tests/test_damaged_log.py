@@ -23,6 +23,10 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from daemon.logread import read_log
 
+# one worker runs this module: its fixtures (the runs of the logs)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("damaged_log")
+
 
 def run_fast(folder: Path, config: str = "") -> Path:
     """A 60 s fast run of the daemon (the fixed controller) logged in ``folder``; its log."""

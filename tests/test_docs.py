@@ -18,6 +18,10 @@ from pathlib import Path
 
 import pytest
 
+# one worker runs this module: its fixtures (the site)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("docs")
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 

@@ -33,6 +33,10 @@ from drivers.fmi_cycle import load_ctypes_cycle, load_cycle
 from drivers.fmu import FmuDriver, make
 from plant_fmu.build import build_fmu, foreign_source
 
+# one worker runs this module: its fixtures (the foreign FMU, compiled)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("fmu_cycle")
+
 P = PlantParams()
 START = [0.03, 0.05, 0.05]
 RIG = {  # TankRig's mapping (as in test_fmu_mapping.py)

@@ -31,6 +31,10 @@ from drivers.fmu import FmuDriver, make
 from drivers.registry import make_driver
 from plant_fmu.build import build_fmu, foreign_source
 
+# one worker runs this module: its fixtures (the foreign FMUs, compiled)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("fmu_mapping")
+
 P = PlantParams()
 START = (0.03, 0.05, 0.05)
 

@@ -21,7 +21,10 @@ from daemon.model import PlantParams, equilibrium
 from daemon.recorder import Recorder, RecorderSettings
 from daemon.replay import read_log
 
-pytestmark = pytest.mark.slow  # every test here is slow
+# every test here is slow; one worker runs this module: its fixtures
+# (the runs of ``logs``)
+# are made once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("identify")]
 
 NOMINAL = PlantParams()
 #: the FMU's plant in these tests: every fitted parameter away from the default start

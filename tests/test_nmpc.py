@@ -15,6 +15,10 @@ from daemon.model import PlantParams, clamp_command, setpoint_from_spec, step
 from daemon.scenarios import get_scenario
 from daemon.simulate import run_closed_loop
 
+# one worker runs this module: its fixtures (the designs of the private cache)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("nmpc")
+
 P = PlantParams()
 SOLVERS = ["NMPC-ipopt", "NMPC-sqp"]
 # IPOPT may relax bounds by up to its bound_relax_factor (1e-8 relative): allow 1e-6 m

@@ -18,7 +18,10 @@ import pytest
 from daemon.model import PlantParams
 from daemon.replay import read_log, verify_log
 
-pytestmark = pytest.mark.slow  # every test here is slow
+# every test here is slow; one worker runs this module: its fixtures
+# (the three 400 s runs of ``runs``)
+# are made once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("offset_free_hil")]
 
 P = PlantParams()
 HOLD_S = 400.0

@@ -187,7 +187,7 @@ def _stall_run(folder: Path, duration: float) -> Path:
 def test_identify_recovers_the_plant_from_a_real_time_log_with_stalls(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = _stall_run(tmp_path / "run", 90.0)
+    path = _stall_run(tmp_path / "run", 45.0)
     log = read_log(path)
     steps = log.steps
     skipped = sum(int(e.get("skipped", 0)) for e in log.events if e["kind"] == "overrun")

@@ -45,6 +45,10 @@ FACTORIES = """
 from daemon.config import ConfigError
 from daemon.control.fixed import FixedVoltage
 
+# one worker runs this module: its fixtures (the lab's environment, pip-installed)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("plugins")
+
 class Named(FixedVoltage):
     name = "something else"
 

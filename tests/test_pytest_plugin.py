@@ -267,7 +267,13 @@ def test_the_same_tests_run_on_the_board_in_real_time(
             report = tankd_run(scenario="S3", duration=2, controller="fixed")
             assert report.true_levels is None and report.config["loop"]["fast"] is False
             assert report.config["service"]["plant"] == "serial"
-            assert len(report.t) == 200 and np.isfinite(report.levels).all()
+            assert np.isfinite(report.levels).all()
+            # each of the 2 s's 200 ticks is a step, or one an overrun skipped (a loaded host;
+            # the last overrun may skip past the end)
+            ticks = np.round(report.t / 0.01).astype(int)
+            assert ticks[0] == 0 and np.all(np.diff(ticks) >= 1) and ticks[-1] < 200
+            skipped = sum(e["skipped"] for e in report.events_of("overrun"))
+            assert 200 - len(ticks) <= skipped
 
         def test_daemon(tankd_daemon):
             daemon = tankd_daemon(scenario="S3", controller="fixed")

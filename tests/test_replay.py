@@ -341,6 +341,7 @@ def s1_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("replay_s1")  # the two tests of s1_log: one run, not one per worker
 def test_verify_passes_on_a_real_run(s1_log: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["replay", str(s1_log), "--verify", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
@@ -355,6 +356,7 @@ def test_verify_passes_on_a_real_run(s1_log: Path, capsys: pytest.CaptureFixture
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("replay_s1")  # the two tests of s1_log: one run, not one per worker
 def test_verify_fails_on_altered_commands(
     s1_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -212,7 +212,10 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
         trace = emu.trace()
     assert res.returncode == 0, res.stderr[-3000:]  # kept running to the end
     first_set = next(r["t"] for r in reqs if r["name"] == "SET_READ")
-    assert assert_duties_clamped(reqs) > 500
+    log = read_log(next((tmp_path / "log").glob("*.mcap")))
+    # most cycles wrote a duty, each within the clamp (how many cycles ran in the 10.5 s is the
+    # host's: a loaded one skips ticks)
+    assert assert_duties_clamped(reqs) > len(log.steps) / 2
     assert any(e["kind"] == "unplug" for e in trace) and any(e["kind"] == "plug" for e in trace)
     # an unplug window lasts wall-clock time, during which a lock-step board's clock stands still
     plugged = next(e["t"] for e in trace if e["kind"] == "plug")
@@ -230,7 +233,6 @@ def test_every_injected_fault_is_survived_logged_and_recovered(tmp_path: Path) -
         assert resumed, f"no control after the {name} fault window ended at board time {end}"
     names = [r["name"] for r in reqs]
     assert names.count("IDENT") == 2  # the replug reopened the board
-    log = read_log(next((tmp_path / "log").glob("*.mcap")))
     assert {"fault", "recovered"} <= {e["kind"] for e in log.events}
     # each of the driver's events printed once: a line per logged event, no second copy
     printed = [line for line in res.stderr.splitlines() if ": serial driver: " in line]
