@@ -19,6 +19,7 @@ import argparse
 import fcntl
 import json
 import logging
+import os
 import re
 import shutil
 import signal
@@ -102,6 +103,9 @@ FRONTEND = _read_frontend()
 def build(target: str) -> Path:
     """Build ``target`` (``host``, ``avr`` or ``sim``) with make; the artifact's path.
 
+    The build folder is ``$TANKD_FIRMWARE_BUILD`` if set (the tests build there, not in the
+    source tree), else ``firmware/build``.
+
     Raises :class:`MissingTool` naming the Debian package when a tool is absent, and
     :class:`ConfigError` with the compiler's output when the build fails.
     """
@@ -112,14 +116,16 @@ def build(target: str) -> Path:
                 f"building the firmware's {target} target needs {need}: install the Debian "
                 f"package {package} (apt-get install {package})"
             )
-    build_dir = FIRMWARE_DIR / "build"
-    build_dir.mkdir(exist_ok=True)
+    build_dir = Path(os.environ.get("TANKD_FIRMWARE_BUILD", "").strip() or FIRMWARE_DIR / "build")
+    build_dir.mkdir(parents=True, exist_ok=True)
     # one make at a time: two test workers or two emulators building at once would each relink
     # an artifact the other is about to run
     with open(build_dir / ".lock", "a+b") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         proc = subprocess.run(
-            ["make", "-s", "-C", str(FIRMWARE_DIR), target], capture_output=True, text=True
+            ["make", "-s", "-C", str(FIRMWARE_DIR), f"BUILD={build_dir}", target],
+            capture_output=True,
+            text=True,
         )
     if proc.returncode != 0:
         raise ConfigError(f"make -C {FIRMWARE_DIR} {target} failed:\n{proc.stdout}{proc.stderr}")

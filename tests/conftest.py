@@ -1,10 +1,10 @@
 """Shared fixtures: the plant FMU, built once per test session from the C sources.
 
-The caches that tankd keeps between runs (compiled kernels, designs, the built FMU) and
-those of the libraries it runs (Dask's scratch space, matplotlib's font cache, Hypothesis's
-examples) go to one
-folder of the system's temporary directory while the tests run, never to the user's home
-or the source tree; it outlives a session, so that the next one finds the kernels compiled.
+The caches that tankd keeps between runs (compiled kernels, designs, the built FMU and
+firmware) and those of the libraries and tools it runs (Dask's scratch space, matplotlib's
+font cache, Hypothesis's examples, mypy's and ruff's caches) go to one folder of the
+system's temporary directory while the tests run, never to the user's home or the source
+tree; it outlives a session, so that the next one finds the kernels compiled.
 A variable set in the environment beforehand wins.
 """
 
@@ -26,6 +26,9 @@ CACHE_VARIABLES = {
     "TANKD_FMU_DIR": "fmu",
     "DASK_TEMPORARY_DIRECTORY": "dask",
     "MPLCONFIGDIR": "matplotlib",
+    "MYPY_CACHE_DIR": "mypy",  # else .mypy_cache/ and .ruff_cache/ in the source tree
+    "RUFF_CACHE_DIR": "ruff",
+    "TANKD_FIRMWARE_BUILD": "firmware",  # else firmware/build/ in the source tree
 }
 
 
