@@ -316,6 +316,8 @@ CHILD = textwrap.dedent(
                   "compute_us": 1.0, "lateness_us": 1.0, "interlock": "none", "status": 0,
                   "diag": {}})
         k += 1
+        if k % 10 == 0:
+            print(k, flush=True)  # the parent looks at the file after each such line
         time.sleep(0.01)
     """
 )
@@ -331,11 +333,14 @@ def test_sigkill_loses_nothing_that_was_flushed(tmp_path: Path) -> None:
         assert child.stdout is not None
         path = Path(child.stdout.readline().strip())
         flushed: list[dict[str, Any]] = []
-        deadline = time.monotonic() + 60
-        while len(flushed) < 100:  # the writer flushes while it runs: the file grows under us
-            assert time.monotonic() < deadline and child.poll() is None
-            time.sleep(0.1)
+        while len(flushed) < 100:
+            assert child.stdout.readline(), "the child ended"  # 10 more steps handed over
+            # the file is read while the child is stopped, never while its writer writes it
+            os.kill(child.pid, signal.SIGSTOP)
+            os.waitpid(child.pid, os.WUNTRACED)
             flushed = [m for topic, m in read_streaming(path) if topic == STEP_TOPIC]
+            if len(flushed) < 100:
+                os.kill(child.pid, signal.SIGCONT)
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=10)
     finally:
