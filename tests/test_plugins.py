@@ -33,6 +33,11 @@ from drivers.registry import drivers
 P = PlantParams()
 
 
+# one worker runs this module: its fixtures (the lab's environment, pip-installed)
+# are made once, not on each worker
+pytestmark = pytest.mark.xdist_group("plugins")
+
+
 @pytest.fixture(scope="session")
 def lab(tmp_path_factory: pytest.TempPathFactory) -> LabEnv:
     """A lab's environment with examples/tankd-lab and examples/tankd-broken pip-installed."""
@@ -44,10 +49,6 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> LabEnv:
 FACTORIES = """
 from daemon.config import ConfigError
 from daemon.control.fixed import FixedVoltage
-
-# one worker runs this module: its fixtures (the lab's environment, pip-installed)
-# are made once, not on each worker
-pytestmark = pytest.mark.xdist_group("plugins")
 
 class Named(FixedVoltage):
     name = "something else"
