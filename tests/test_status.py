@@ -60,9 +60,17 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
     settings = load_section(LoopSettings, {"fast": True}, "loop")
     drv = fmu_driver(fmu_path, settings.period, noise_std=0.001)
     sink = Sink()
+    # every 50 steps the loop waits until the reader has seen the snapshot published last: it
+    # sees at least 20 of them however the host schedules the two threads
+    target: list[LoopSnapshot | None] = [None]
+    caught_up = threading.Event()
 
     def record(rec: dict[str, Any]) -> bool:
         time.sleep(0)  # and once a step at least, so that the reader runs whatever the host
+        if rec["k"] % 50 == 0 and cl.snapshot is not None:
+            caught_up.clear()
+            target[0] = cl.snapshot
+            assert caught_up.wait(60), "the reader did not see the last snapshot"
         return sink.record(rec)
 
     cl = ControlLoop(
@@ -87,6 +95,8 @@ def test_snapshots_read_from_another_thread_are_whole_steps(fmu_path: Path) -> N
             snap = cl.snapshot
             if snap is not None and (not seen or snap is not seen[-1]):
                 seen.append(snap)
+            if snap is not None and snap is target[0]:
+                caught_up.set()
             time.sleep(0)
     finally:
         th.join()
