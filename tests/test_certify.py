@@ -21,7 +21,10 @@ from daemon.model import PlantParams, setpoint_from_spec, step
 from daemon.tools.certify import certify
 from daemon.tools.certify_chunks import Grid, evaluate_c, evaluator
 
-pytestmark = pytest.mark.slow  # every test here is slow
+# every test here is slow; one worker runs this module: its fixtures
+# (the design, its direct evaluation and the Dask cluster)
+# are made once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("certify")]
 
 P = PlantParams()
 

@@ -22,7 +22,10 @@ from daemon.logs.replay import read_log
 from daemon.model import PlantParams, equilibrium
 from daemon.tools.identify import DEFAULT_FIT, MIN_SEGMENT_S, log_data
 
-pytestmark = pytest.mark.slow  # every test here is slow
+# every test here is slow; one worker runs this module: its fixtures
+# (the runs of ``logs``)
+# are made once, not on each worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("identify")]
 
 NOMINAL = PlantParams()
 #: the FMU's plant in these tests: every fitted parameter away from the default start
