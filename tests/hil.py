@@ -4,11 +4,13 @@ or TCP port, a real ``tankd run``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -188,7 +190,8 @@ class Emulator:
     ``args`` are further flags (``--lockstep``, ``--faults ...``), ``config`` the text of a
     TOML file for ``--config``. On entry it waits for the ``ready`` line; :attr:`port` is
     then what the driver's ``port`` takes. With ``trace`` (default) every request and board
-    event is written to ``NAME.trace.jsonl``, read back by :meth:`trace`.
+    event is written to ``NAME.trace.jsonl``, a named pipe that a thread here drains into
+    memory, so that :meth:`trace` never reads a file the emulator is still writing.
     """
 
     def __init__(
@@ -211,6 +214,9 @@ class Emulator:
             *(["--link", str(self.link)] if where == "pty" else ["--tcp", "0"]),
             *args,
         ]
+        self._lines: list[str] = []
+        self._lines_lock = threading.Lock()
+        self._reader: threading.Thread | None = None
         if trace:
             cmd += ["--trace", str(self.trace_path)]
         if config is not None:
@@ -221,7 +227,24 @@ class Emulator:
         self.proc: subprocess.Popen[str] | None = None
         self.port = ""
 
+    def _drain(self) -> None:
+        """Read the trace pipe into memory until :meth:`__exit__`: each writer (the emulator;
+        with ``--firmware`` also the chip's harness) opens and closes it, so read it again
+        after each end of file."""
+        partial = b""
+        while not self._closing:
+            with open(self.trace_path, "rb", buffering=0) as fifo:
+                while chunk := fifo.read(65536):
+                    *complete, partial = (partial + chunk).split(b"\n")
+                    with self._lines_lock:
+                        self._lines.extend(x.decode() for x in complete if x.strip())
+
     def __enter__(self) -> Emulator:
+        self._closing = False
+        if "--trace" in self.cmd:
+            os.mkfifo(self.trace_path)
+            self._reader = threading.Thread(target=self._drain, daemon=True)
+            self._reader.start()
         self._stderr = open(self.log_path, "w")
         self.proc = subprocess.Popen(
             self.cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True
@@ -248,14 +271,20 @@ class Emulator:
                 self.proc.kill()
                 self.proc.wait()
         self._stderr.close()
+        if self._reader is not None:
+            self._closing = True
+            # an open for writing ends the reader's wait for a writer (ENXIO: it is between
+            # two opens, so try again)
+            while self._reader.is_alive():
+                with contextlib.suppress(OSError):
+                    os.close(os.open(self.trace_path, os.O_WRONLY | os.O_NONBLOCK))
+                self._reader.join(timeout=0.05)
 
     def trace(self) -> list[dict[str, Any]]:
-        """Everything the board saw and did so far (one dict per complete trace line: the
-        emulator may be writing the last one)."""
-        if not self.trace_path.exists():
-            return []
-        *complete, _partial = self.trace_path.read_text().split("\n")
-        return [json.loads(x) for x in complete if x.strip()]
+        """Everything the board saw and did so far (one dict per complete trace line)."""
+        with self._lines_lock:
+            lines = list(self._lines)
+        return [json.loads(x) for x in lines]
 
     def requests(self) -> list[dict[str, Any]]:
         """The requests the board received, in order."""
