@@ -4,9 +4,9 @@ or TCP port, a real ``tankd run``.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -227,22 +227,37 @@ class Emulator:
         self.proc: subprocess.Popen[str] | None = None
         self.port = ""
 
+    def _pump(self) -> bool:
+        """Move what the trace pipe holds into memory; False when no writer has it open."""
+        with self._lines_lock:
+            while True:
+                try:
+                    chunk = os.read(self._fifo, 65536)
+                except BlockingIOError:
+                    return True
+                if not chunk:
+                    return False
+                *complete, self._partial = (self._partial + chunk).split(b"\n")
+                self._lines.extend(x.decode() for x in complete if x.strip())
+
     def _drain(self) -> None:
-        """Read the trace pipe into memory until :meth:`__exit__`: each writer (the emulator;
-        with ``--firmware`` also the chip's harness) opens and closes it, so read it again
-        after each end of file."""
-        partial = b""
+        """Keep the pipe from filling (a full pipe would stop the emulator) until the end;
+        each writer (the emulator; with ``--firmware`` also the chip's harness) may open and
+        close it many times."""
         while not self._closing:
-            with open(self.trace_path, "rb", buffering=0) as fifo:
-                while chunk := fifo.read(65536):
-                    *complete, partial = (partial + chunk).split(b"\n")
-                    with self._lines_lock:
-                        self._lines.extend(x.decode() for x in complete if x.strip())
+            if self._pump():
+                select.select([self._fifo], [], [], 0.05)
+            else:
+                time.sleep(0.01)
 
     def __enter__(self) -> Emulator:
         self._closing = False
         if "--trace" in self.cmd:
             os.mkfifo(self.trace_path)
+            # held open by this process from the start: a writer's open never waits, and what
+            # is written before a call of trace() is in the pipe or already read when it runs
+            self._fifo = os.open(self.trace_path, os.O_RDONLY | os.O_NONBLOCK)
+            self._partial = b""
             self._reader = threading.Thread(target=self._drain, daemon=True)
             self._reader.start()
         self._stderr = open(self.log_path, "w")
@@ -254,6 +269,7 @@ class Emulator:
         if not line.startswith("ready "):
             self.proc.kill()
             self.proc.wait()
+            self._stop_reader()
             raise RuntimeError(
                 f"tankd emulate did not start: {line!r}; its stderr: {self.log_path.read_text()}"
             )
@@ -271,17 +287,19 @@ class Emulator:
                 self.proc.kill()
                 self.proc.wait()
         self._stderr.close()
-        if self._reader is not None:
+        self._stop_reader()
+
+    def _stop_reader(self) -> None:
+        if self._reader is not None and not self._closing:
             self._closing = True
-            # an open for writing ends the reader's wait for a writer (ENXIO: it is between
-            # two opens, so try again)
-            while self._reader.is_alive():
-                with contextlib.suppress(OSError):
-                    os.close(os.open(self.trace_path, os.O_WRONLY | os.O_NONBLOCK))
-                self._reader.join(timeout=0.05)
+            self._reader.join()
+            self._pump()
+            os.close(self._fifo)
 
     def trace(self) -> list[dict[str, Any]]:
         """Everything the board saw and did so far (one dict per complete trace line)."""
+        if self._reader is not None and not self._closing:
+            self._pump()
         with self._lines_lock:
             lines = list(self._lines)
         return [json.loads(x) for x in lines]
