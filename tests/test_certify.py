@@ -172,7 +172,7 @@ def test_bounded_reduction_equals_the_full_one_and_skips_most_successors(
     g = Grid((0.0, 0.0, 0.0), (P.hmax,) * 3, (12, 12, 150))
     H = g.points(0, g.size)
     c = evaluate_c(ctl, design.ref, H)
-    reached = cert._reached(ctl, design.ref, g)
+    reached = cert.subgrid_max(ctl, design.ref, g)
     steps: list[int] = []
     full_step = ctl.evaluate_batch_full
     ctl.evaluate_batch_full = lambda h, ref: (steps.append(len(h)), full_step(h, ref))[1]  # type: ignore[method-assign]  # counts the block sizes the certificate asks for

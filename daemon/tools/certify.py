@@ -42,13 +42,13 @@ from daemon.tools.certify_chunks import (
     CHUNK,
     CertificateResult,
     Grid,
-    _chunk,
-    _init_worker,
-    _merge,
-    _Progress,
-    _reached,
-    _result,
-    _worker,
+    Progress,
+    certificate_result,
+    evaluate_chunk,
+    init_worker,
+    merge_chunk,
+    new_tally,
+    worker_subgrid_max,
 )
 from daemon.tools.certify_dask import certify_on_cluster
 
@@ -66,7 +66,7 @@ def certify(
 ) -> CertificateResult:
     """Evaluate ``c(x)`` over ``grid`` and reduce to the certificate.
 
-    First the exact maximum over a sub-grid (:func:`~daemon.tools.certify_chunks._reached`), then
+    First the exact maximum over a sub-grid (:func:`~daemon.tools.certify_chunks.subgrid_max`), then
     every chunk through :func:`~daemon.tools.certify_chunks.reduce_c` with it, so that most states
     need no step at their successor. The chunks run in ``workers`` local processes, or as tasks of
     the Dask ``client``'s cluster: the same chunks and the same merge, so the same result.
@@ -76,30 +76,30 @@ def certify(
     if workers < 1:
         raise ConfigError(f"--workers {workers!r} is not allowed: use a number of processes >= 1")
     spans = list(grid.chunks(chunk))
-    acc: list[Any] = [0, 0, 0, -math.inf, -1]
+    acc: list[Any] = new_tally()
     # compile in this process first: forked workers inherit the compiled kernels
-    _init_worker(design, grid, method)
+    init_worker(design, grid, method)
     if workers == 1:
         t0 = time.perf_counter()
-        bar = _Progress(grid.size, progress)
-        reached = _reached(_worker["ctl"], design.ref, grid)
+        bar = Progress(grid.size, progress)
+        reached = worker_subgrid_max()
         for a, b in spans:
-            _merge(acc, _chunk((a, b, reached)))
+            merge_chunk(acc, evaluate_chunk((a, b, reached)))
             bar.update(acc[0])
     else:
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
         with ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_init_worker, initargs=(design, grid, method)
+            workers, mp_context=ctx, initializer=init_worker, initargs=(design, grid, method)
         ) as pool:
             # start the workers (and their compilation) before the clock starts
             list(pool.map(_noop, range(workers)))
             t0 = time.perf_counter()
-            bar = _Progress(grid.size, progress)
-            reached = _reached(_worker["ctl"], design.ref, grid)
-            for part in pool.map(_chunk, [(a, b, reached) for a, b in spans], chunksize=1):
-                _merge(acc, part)
+            bar = Progress(grid.size, progress)
+            reached = worker_subgrid_max()
+            for part in pool.map(evaluate_chunk, [(a, b, reached) for a, b in spans], chunksize=1):
+                merge_chunk(acc, part)
                 bar.update(acc[0])
-    return _result(design, grid, method, acc, time.perf_counter() - t0, workers)
+    return certificate_result(design, grid, method, acc, time.perf_counter() - t0, workers)
 
 
 def _noop(_: int) -> None:

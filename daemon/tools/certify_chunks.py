@@ -3,7 +3,7 @@
 :mod:`daemon.tools.certify_dask`).
 
 A chunk is a range of flat grid indices, evaluated in a worker set up once per design
-(:func:`_init_worker`) with the ADP's vectorised evaluation (bit-identical to the online
+(:func:`init_worker`) with the ADP's vectorised evaluation (bit-identical to the online
 step); :func:`reduce_c` computes the step at a successor only where a bound does not settle
 the state. Results merge deterministically (ties go to the lowest grid index), so any
 number of workers, local or on a cluster, gives the same answer.
@@ -33,6 +33,14 @@ __all__ = [
     "evaluator",
     "evaluate_c",
     "reduce_c",
+    "subgrid_max",
+    "init_worker",
+    "worker_subgrid_max",
+    "evaluate_chunk",
+    "new_tally",
+    "merge_chunk",
+    "Progress",
+    "certificate_result",
 ]
 
 
@@ -40,7 +48,7 @@ __all__ = [
 CHUNK = 1 << 17
 #: states of a chunk whose c is computed first, to set the level below which bounds skip a state
 TOP = 64
-#: points per axis of the sub-grid whose maximum of c starts the certificate (:func:`_reached`)
+#: points per axis of the sub-grid whose maximum of c starts the certificate (:func:`subgrid_max`)
 SUBGRID = 24
 #: grid points this close to the set point (m) count as x = 0 and are excluded
 EXCLUDE_M = 1e-9
@@ -252,35 +260,44 @@ def reduce_c(
     return excluded, negatives, float(cv[j]), int(exact[j])
 
 
-def _reached(ctl: AdpController, ref: Equilibrium, grid: Grid) -> float:
+def subgrid_max(ctl: AdpController, ref: Equilibrium, grid: Grid) -> float:
     """The exact maximum of ``c`` over a sub-grid of ``grid`` (every s-th point per axis, about
-    :data:`SUBGRID` per axis): a value the maximum over ``grid`` reaches, for :func:`reduce_c`."""
+    :data:`SUBGRID` per axis): a value the maximum over ``grid`` reaches, the ``reached`` of
+    :func:`reduce_c`, so that every chunk can skip the states its bound settles."""
     idx = [np.arange(0, n, max(1, n // SUBGRID)) for n in grid.n]
     i, j, k = np.meshgrid(*idx, indexing="ij")
     c = evaluate_c(ctl, ref, grid.at((i * grid.n[1] + j).ravel() * grid.n[2] + k.ravel()))
     return float(np.max(c, initial=-np.inf, where=~np.isnan(c)))
 
 
+#: this process's evaluator, set by :func:`init_worker`: a chunk carries only its indices
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(design: Design, grid: Grid, method: str) -> None:
-    """Set this process up to evaluate chunks of ``grid`` for ``design`` (once per design, grid and
-    method).
+def init_worker(design: Design, grid: Grid, method: str) -> None:
+    """Set this process up to evaluate chunks of ``grid`` for ``design`` with ``method``.
+
+    Idempotent per (design, grid, method): a forked worker inherits the parent's evaluator and a
+    Dask worker keeps it between tasks, so only the first call pays for the set-up, which also
+    compiles the kernels (chunk times then measure evaluation only).
     """
     if _worker.get("args") == (design.key, grid, method):
-        # a forked worker inherits the parent's evaluator; a Dask worker keeps it between tasks
         return
     ctl = evaluator(design, method)
     slack = design.rounding_slack()
     _worker.update(ctl=ctl, ref=design.ref, grid=grid, slack=slack, args=(design.key, grid, method))
-    # compile the kernels now, so that chunk times measure evaluation only
     reduce_c(ctl, design.ref, grid.points(0, 1), slack)
 
 
-def _chunk(task: tuple[int, int, float]) -> tuple[int, int, int, float, int]:
-    """(points, excluded, negatives, max c, flat index of the max) of the chunk ``a .. b-1``; see
-    :func:`reduce_c`.
+def worker_subgrid_max() -> float:
+    """:func:`subgrid_max` of the grid this process was set up for by :func:`init_worker`."""
+    return subgrid_max(_worker["ctl"], _worker["ref"], _worker["grid"])
+
+
+def evaluate_chunk(task: tuple[int, int, float]) -> tuple[int, int, int, float, int]:
+    """``(points, excluded, negatives, max c, flat index of the max)`` of the chunk ``task = (a, b,
+    reached)``, flat indices ``a .. b-1``, in this process (set up by :func:`init_worker`); see
+    :func:`reduce_c`. One picklable argument, so that a process pool can map it.
     """
     a, b, reached = task
     excluded, negatives, cmax, at = reduce_c(
@@ -289,22 +306,35 @@ def _chunk(task: tuple[int, int, float]) -> tuple[int, int, int, float, int]:
     return b - a, excluded, negatives, cmax, (a + at if at >= 0 else -1)
 
 
-def _merge(acc: list[Any], part: tuple[int, int, int, float, int]) -> None:
+def new_tally() -> list[Any]:
+    """An empty tally for :func:`merge_chunk`: points, excluded, negatives, max c, its index."""
+    return [0, 0, 0, -math.inf, -1]
+
+
+def merge_chunk(tally: list[Any], part: tuple[int, int, int, float, int]) -> None:
+    """Add the chunk result ``part`` (:func:`evaluate_chunk`) to ``tally`` in place.
+
+    The maximum keeps the lowest flat index on ties, so the result does not depend on the order
+    the chunks arrive in, nor on how many workers computed them.
+    """
     n, ex, neg, cmax, at = part
-    acc[0] += n
-    acc[1] += ex
-    acc[2] += neg
-    if cmax > acc[3] or (cmax == acc[3] and 0 <= at < acc[4]):
-        acc[3], acc[4] = cmax, at
+    tally[0] += n
+    tally[1] += ex
+    tally[2] += neg
+    if cmax > tally[3] or (cmax == tally[3] and 0 <= at < tally[4]):
+        tally[3], tally[4] = cmax, at
 
 
-class _Progress:
-    """A one-line progress bar on stderr, drawn only on a terminal."""
+class Progress:
+    """A one-line progress bar of ``total`` grid points on stderr, drawn only when ``enabled`` (on
+    a terminal).
+    """
 
     def __init__(self, total: int, enabled: bool) -> None:
         self.total, self.enabled, self.t0, self.last = total, enabled, time.perf_counter(), 0.0
 
     def update(self, done: int) -> None:
+        """Redraw for ``done`` points evaluated (at most five times a second, and at the end)."""
         now = time.perf_counter()
         if not self.enabled or (now - self.last < 0.2 and done < self.total):
             return
@@ -323,11 +353,13 @@ class _Progress:
         sys.stderr.flush()
 
 
-def _result(
-    design: Design, grid: Grid, method: str, acc: list[Any], seconds: float, workers: int
+def certificate_result(
+    design: Design, grid: Grid, method: str, tally: list[Any], seconds: float, workers: int
 ) -> CertificateResult:
-    """The certificate from the merged chunks ``acc``."""
-    n, ex, neg, cmax, at = acc
+    """The certificate of ``design`` over ``grid`` from the ``tally`` of all its chunks
+    (:func:`merge_chunk`), evaluated by ``workers`` in ``seconds``.
+    """
+    n, ex, neg, cmax, at = tally
     valid = n - ex
     worst_h = tuple(float(v) for v in grid.points(at, at + 1)[0]) if at >= 0 else (math.nan,) * 3
     worst_x = tuple(float(v) for v in np.asarray(worst_h) - design.ref.h_arr)

@@ -8,7 +8,6 @@ result of the local processes bit for bit; only where the chunks run differs.
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Any
 
@@ -20,13 +19,13 @@ from daemon.tools.certify_chunks import (
     CHUNK,
     CertificateResult,
     Grid,
-    _chunk,
-    _init_worker,
-    _merge,
-    _Progress,
-    _reached,
-    _result,
-    _worker,
+    Progress,
+    certificate_result,
+    evaluate_chunk,
+    init_worker,
+    merge_chunk,
+    new_tally,
+    worker_subgrid_max,
 )
 
 __all__ = ["certify_on_cluster", "certify_envelope"]
@@ -38,15 +37,15 @@ def _design_task(params: PlantParams, spec: str, table: dict[str, Any]) -> Desig
 
 
 def _reached_task(design: Design, grid: Grid, method: str) -> float:
-    _init_worker(design, grid, method)
-    return _reached(_worker["ctl"], design.ref, grid)
+    init_worker(design, grid, method)
+    return worker_subgrid_max()
 
 
 def _chunk_task(
     span: tuple[int, int], design: Design, grid: Grid, method: str, reached: float
 ) -> tuple[int, int, int, float, int]:
-    _init_worker(design, grid, method)
-    return _chunk((span[0], span[1], reached))
+    init_worker(design, grid, method)
+    return evaluate_chunk((span[0], span[1], reached))
 
 
 def _submit(
@@ -65,6 +64,9 @@ def _submit(
 def certify_on_cluster(
     client: Any, design: Design, grid: Grid, method: str, progress: bool, chunk: int
 ) -> CertificateResult:
+    """The certificate of ``design`` over ``grid``, its chunks of ``chunk`` points run as tasks of
+    the Dask ``client``'s cluster (:func:`daemon.tools.certify.certify` with ``client``).
+    """
     from distributed import as_completed
 
     workers = list(client.scheduler_info()["workers"])
@@ -86,16 +88,16 @@ def certify_on_cluster(
         ]
     )
     t0 = time.perf_counter()
-    bar = _Progress(grid.size, progress)
-    acc: list[Any] = [0, 0, 0, -math.inf, -1]
+    bar = Progress(grid.size, progress)
+    acc: list[Any] = new_tally()
     futures, points = _submit(client, remote, grid, method, chunk)
     done = 0
     for fut in as_completed(futures, loop=client.loop):  # the bar only: no result fetched
         done += points[fut.key]
         bar.update(done)
     for part in client.gather(futures):  # one fetch for all (one by one cost a round trip each)
-        _merge(acc, part)
-    return _result(design, grid, method, acc, time.perf_counter() - t0, len(workers))
+        merge_chunk(acc, part)
+    return certificate_result(design, grid, method, acc, time.perf_counter() - t0, len(workers))
 
 
 def certify_envelope(
@@ -128,17 +130,17 @@ def certify_envelope(
         size.update(points)
         owner.update({f.key: i for f in chunks})
     ends = [0.0] * len(specs)
-    bar = _Progress(grid.size * len(specs), progress)
+    bar = Progress(grid.size * len(specs), progress)
     done = 0
     for fut in as_completed(futures, loop=client.loop):  # times and the bar: no result fetched
         ends[owner[fut.key]] = time.perf_counter() - t0
         done += size[fut.key]
         bar.update(done)
-    accs: list[list[Any]] = [[0, 0, 0, -math.inf, -1] for _ in specs]
+    accs: list[list[Any]] = [new_tally() for _ in specs]
     for fut, part in zip(futures, client.gather(futures), strict=True):  # one fetch for all
-        _merge(accs[owner[fut.key]], part)
+        merge_chunk(accs[owner[fut.key]], part)
     workers = len(client.scheduler_info()["workers"])
     return [
-        _result(d.result(), grid, method, acc, end, workers)
+        certificate_result(d.result(), grid, method, acc, end, workers)
         for d, acc, end in zip(designs, accs, ends)
     ]
