@@ -28,6 +28,8 @@ from drivers import mtboard as mb
 from drivers.base import Status
 from drivers.emulator_faults import FaultPlan
 from drivers.emulator_settings import EmulatorSettings
+from drivers.mtboard_calibration import Calibration
+from drivers.mtboard_stream import Rejected, RequestDecoder
 
 __all__ = ["Board"]
 
@@ -53,8 +55,8 @@ class Board:
         self.s = settings
         self.faults = faults
         self.lockstep = lockstep
-        self.cal = mb.Calibration(settings.gains, settings.biases)
-        self.decoder = mb.RequestDecoder()
+        self.cal = Calibration(settings.gains, settings.biases)
+        self.decoder = RequestDecoder()
         self.trace = trace
         self.duty = 0
         self.enable = False
@@ -185,9 +187,9 @@ class Board:
             out.extend(self._inject(reply.encode(), wall))
         return out
 
-    def reply_to(self, item: mb.Request | mb.Rejected, wall: float) -> mb.Reply:
+    def reply_to(self, item: mb.Request | Rejected, wall: float) -> mb.Reply:
         """Carry out one request and return the reply (the protocol table, line by line)."""
-        if isinstance(item, mb.Rejected):
+        if isinstance(item, Rejected):
             self._trace("rejected", reason=item.reason.name, raw=item.raw.hex())
             return mb.ErrorReply(item.reason)
         name = mb.RequestCode(item.code).name

@@ -27,6 +27,7 @@ from daemon.config import ConfigError, Section, load_section, read_toml, setting
 from daemon.model import PlantParams
 from drivers import mtboard as mb
 from drivers.fmu_settings import FmuSettings
+from drivers.mtboard_calibration import Calibration
 
 __all__ = ["EmulatorSettings", "PLANT_KEYS", "load_settings"]
 
@@ -54,12 +55,12 @@ class EmulatorSettings(Section):
         doc="start levels (m), scenario S1's; --levels H1,H2,H3 replaces them",
     )
     gains: tuple[float, float, float] = setting(
-        mb.Calibration.gains,
+        Calibration.gains,
         unit="m",
         doc="level calibration of the reference board: H = gain * (count - bias)",
     )
     biases: tuple[float, float, float] = setting(
-        mb.Calibration.biases, doc="the calibration's bias of each channel (counts)"
+        Calibration.biases, doc="the calibration's bias of each channel (counts)"
     )
     overflow_level: float = setting(
         0.345,
@@ -105,7 +106,7 @@ class EmulatorSettings(Section):
     def validate(self) -> None:
         """A calibration the codec accepts."""
         try:
-            mb.Calibration(self.gains, self.biases)
+            Calibration(self.gains, self.biases)
         except ValueError as exc:
             raise ConfigError(f"emulator.gains/biases: {exc}") from None
 

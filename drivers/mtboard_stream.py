@@ -5,7 +5,8 @@ the other; 0x86 is INFO both ways), so a decoder must know which side it listens
 (:class:`RequestDecoder`, :class:`ReplyDecoder`). A decoder takes any chunk of bytes,
 resynchronises on code bytes, never raises, and reports what it dropped both as
 :class:`Rejected` items (so a board can answer ERROR) and as counters
-(:class:`DecoderStats`). Import it as :mod:`drivers.mtboard`.
+(:class:`DecoderStats`). A part of the codec, :mod:`drivers.mtboard`, whose frames it
+yields.
 """
 
 from __future__ import annotations
@@ -14,15 +15,15 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from drivers.mtboard_frames import (
+from drivers.mtboard import (
     REPLY_DATA_LEN,
     REQUEST_DATA_LEN,
     ErrorCode,
     Reply,
     Request,
-    _parse_reply_body,
-    _parse_request_body,
     checksum,
+    parse_reply_body,
+    parse_request_body,
 )
 
 __all__ = [
@@ -138,11 +139,11 @@ class RequestDecoder(_StreamDecoder[Request]):
     """Decodes what a board hears: request frames."""
 
     def __init__(self) -> None:
-        super().__init__(REQUEST_DATA_LEN, _parse_request_body)
+        super().__init__(REQUEST_DATA_LEN, parse_request_body)
 
 
 class ReplyDecoder(_StreamDecoder[Reply]):
     """Decodes what a host hears: reply frames."""
 
     def __init__(self) -> None:
-        super().__init__(REPLY_DATA_LEN, _parse_reply_body)
+        super().__init__(REPLY_DATA_LEN, parse_reply_body)

@@ -6,7 +6,7 @@ Configuration: ``[driver.serial]``, :class:`~drivers.serial_settings.SerialSetti
 Opening (:mod:`drivers.serial_open`): flush, IDENT (another protocol major is refused), INFO
 (whether the board simulates its plant in lock-step), WATCHDOG, STOP; on virtual time
 (``loop.fast``) any board but a lock-step one whose period equals the loop's is refused
-(:class:`VirtualTimeRefused`, exit code 2).
+(:class:`~drivers.serial_open.VirtualTimeRefused`, exit code 2).
 
 Cycle (see :mod:`drivers.base`): ``write(u)`` sends SET_READ(duty, enable) and keeps the
 DATA reply for the next ``read()``; the first ``stop()`` after running sends STOP (pump off
@@ -51,19 +51,12 @@ from drivers.base import (
     SensorFault,
     Status,
 )
-from drivers.serial_link import BoardRefused, EventLog, Link
+from drivers.mtboard_calibration import Calibration, volts_to_duty
+from drivers.serial_link import EventLog, Link
 from drivers.serial_open import IncompatibleBoard, VirtualTimeRefused, connect
 from drivers.serial_settings import SerialSettings
 
-__all__ = [
-    "SerialSettings",
-    "SerialBoardDriver",
-    "DriverEvent",
-    "IncompatibleBoard",
-    "BoardRefused",
-    "VirtualTimeRefused",
-    "make",
-]
+__all__ = ["SerialBoardDriver", "make"]
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +69,7 @@ class SerialBoardDriver(Driver):
     def __init__(self, settings: SerialSettings, params: PlantParams) -> None:
         self.settings = settings
         self.params = params
-        self.cal = mb.Calibration(settings.gains, settings.biases)
+        self.cal = Calibration(settings.gains, settings.biases)
         self.ident: mb.IdentReply | None = None
         #: the board's INFO reply; None for a 1.0 board (ERROR 2 to INFO): a real-time board
         self.info: mb.InfoReply | None = None
@@ -323,7 +316,7 @@ class SerialBoardDriver(Driver):
                 f"pump command {u!r} V is outside the control range "
                 f"{self.params.u_min}..{self.params.u_max} V"
             )
-        duty = mb.volts_to_duty(u)
+        duty = volts_to_duty(u)
         self._kept = None
         try:
             got = self._cycle(mb.SetReadRequest(duty, mb.FLAG_PUMP_ENABLE), mb.DataReply)

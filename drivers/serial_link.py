@@ -26,6 +26,7 @@ import serial
 
 from drivers import mtboard as mb
 from drivers.base import DriverEvent, PlantTimeout, ProtocolError, Status
+from drivers.mtboard_stream import Rejected, ReplyDecoder
 
 __all__ = ["BoardRefused", "EventLog", "Link"]
 
@@ -102,7 +103,7 @@ class Link:
         self.port = port
         self.where = where
         self.events = events
-        self.decoder = mb.ReplyDecoder()
+        self.decoder = ReplyDecoder()
         self.last_seq: int | None = None
         try:  # ports with a file descriptor are waited on with select and read without a timeout
             self.fileno: int | None = port.fileno()
@@ -129,7 +130,7 @@ class Link:
         stale = self.port.read(4096)
         if stale:
             items = self.decoder.feed(stale)
-            frames = sum(1 for x in items if not isinstance(x, mb.Rejected))
+            frames = sum(1 for x in items if not isinstance(x, Rejected))
             self.events.event(
                 "stale_bytes",
                 f"discarded {len(stale)} byte(s) ({frames} frame(s)) before a request",
@@ -224,7 +225,7 @@ class Link:
                     return None
                 chunk = self.read(dec.bytes_wanted() or (mb.REPLY_DATA_LEN[code] + 2), left)
                 for item in dec.feed(chunk):
-                    if isinstance(item, mb.Rejected):
+                    if isinstance(item, Rejected):
                         if item.reason is mb.ErrorCode.BAD_CHECKSUM:
                             return _CORRUPT
                         continue

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from daemon.config import ConfigError, Section, check, setting
 from drivers import mtboard as mb
+from drivers.mtboard_calibration import Calibration
 
 __all__ = ["SerialSettings"]
 
@@ -83,10 +84,10 @@ class SerialSettings(Section):
         doc="board watchdog (ms, 0 = off); must exceed two loop periods",
     )
     gains: tuple[float, float, float] = setting(
-        mb.Calibration.gains, unit="m", doc="level calibration H = gain * (count - bias) (m)"
+        Calibration.gains, unit="m", doc="level calibration H = gain * (count - bias) (m)"
     )
     biases: tuple[float, float, float] = setting(
-        mb.Calibration.biases, doc="the calibration's bias of each channel (counts)"
+        Calibration.biases, doc="the calibration's bias of each channel (counts)"
     )
     reconnect_min_ms: float = setting(
         100.0,
@@ -110,7 +111,7 @@ class SerialSettings(Section):
             "a positive time up to reconnect_max_ms",
         )
         try:
-            mb.Calibration(self.gains, self.biases)
+            Calibration(self.gains, self.biases)
         except ValueError as exc:
             raise ConfigError(
                 f"driver.serial.gains/biases = {list(self.gains)}/{list(self.biases)}: {exc}"

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from daemon.service.client import request
 from drivers import mtboard as mb
 from drivers.base import Driver, Reading
+from drivers.mtboard_calibration import Calibration, duty_to_volts, volts_to_duty
 
 __all__ = [
     "Daemon",
@@ -36,7 +37,7 @@ __all__ = [
 START_TIMEOUT_S = 180.0
 
 #: the duties a running pump may receive: the 0.54-1 V clamp in board units
-CLAMP_DUTIES = (mb.volts_to_duty(0.54), mb.DUTY_MAX)
+CLAMP_DUTIES = (volts_to_duty(0.54), mb.DUTY_MAX)
 
 
 def tankd(*args: str) -> list[str]:
@@ -70,9 +71,9 @@ class QuantisedDriver(Driver):
 
     name = "fmu"
 
-    def __init__(self, inner: Driver, cal: mb.Calibration | None = None) -> None:
+    def __init__(self, inner: Driver, cal: Calibration | None = None) -> None:
         self.inner = inner
-        self.cal = cal or mb.Calibration()
+        self.cal = cal or Calibration()
 
     def open(self) -> None:
         self.inner.period = self.period
@@ -84,7 +85,7 @@ class QuantisedDriver(Driver):
         return Reading(t=r.t, h=h, status=r.status, seq=r.seq, h_true=r.h_true)
 
     def write(self, u: float) -> None:
-        self.inner.write(mb.duty_to_volts(mb.volts_to_duty(u)))
+        self.inner.write(duty_to_volts(volts_to_duty(u)))
 
     def stop(self) -> None:
         self.inner.stop()

@@ -19,6 +19,8 @@ from hypothesis import strategies as st
 
 from drivers import mtboard as mb
 from drivers.avrsim import FRONTEND, build
+from drivers.mtboard_calibration import Calibration
+from drivers.mtboard_stream import Rejected, RequestDecoder
 
 requests = st.one_of(
     st.just(mb.IdentRequest()),
@@ -93,7 +95,7 @@ def expected_count(channel: int, s: int) -> int:
     if not f["v_min"] <= v <= f["v_max"]:
         return 0
     h = (v - f["v_zero"]) / f["v_per_m"]
-    cal = mb.Calibration()
+    cal = Calibration()
     return max(1, round(h / cal.gains[channel] + cal.biases[channel]))
 
 
@@ -113,8 +115,8 @@ class PageBoard:
         st |= 8 if 0 in self.counts else 0
         return st
 
-    def answer(self, item: mb.Request | mb.Rejected) -> mb.Reply:
-        if isinstance(item, mb.Rejected):
+    def answer(self, item: mb.Request | Rejected) -> mb.Reply:
+        if isinstance(item, Rejected):
             return mb.ErrorReply(item.reason)
         if isinstance(item, (mb.SetRequest, mb.SetReadRequest)):
             self.duty, self.enable = item.duty, item.enable
@@ -160,7 +162,7 @@ def test_any_stream_is_answered_as_the_page_and_the_python_codec_say(
         i += n
     counts = (fw.count(0, s[0]), fw.count(1, s[1]), fw.count(2, s[2]))
     ref = PageBoard(counts, overflow)
-    want = b"".join(ref.answer(x).encode() for x in mb.RequestDecoder().feed(stream))
+    want = b"".join(ref.answer(x).encode() for x in RequestDecoder().feed(stream))
     assert got == want
     duty, on = fw.pump()
     assert on == (ref.enable and not overflow)

@@ -34,6 +34,8 @@ from daemon.model import PlantParams, step
 from drivers import mtboard as mb
 from drivers.avrsim import FIRMWARE_DIR, MissingTool, build
 from drivers.base import Status
+from drivers.mtboard_calibration import Calibration
+from drivers.mtboard_stream import ReplyDecoder
 
 
 def _build(target: str) -> Path:
@@ -142,7 +144,7 @@ def test_the_daemon_drives_the_firmware_on_the_simulated_chip(tmp_path: Path, el
     # the sensor chain: voltages -> ADC -> 16x oversampling -> counts, read back through the
     # protocol's calibration, within a millimetre of the plant's true levels
     h_true = np.array([s["h"] for s in samples])
-    h_meas = np.array([mb.Calibration().to_metres(s["counts"]) for s in samples])
+    h_meas = np.array([Calibration().to_metres(s["counts"]) for s in samples])
     assert np.max(np.abs(h_meas - h_true)) < 1e-3
     assert all(s["status"] & 0b1110 == 0 for s in samples)  # no trip, overflow or sensor fault
     _check_plant_against_the_python_model(samples, runs)
@@ -159,7 +161,7 @@ def _check_the_link(tmp: Path, lines: list[dict[str, Any]], samples: list[dict[s
     asked = [e for e in lines if e["kind"] == "request" and e["name"] in ("READ", "SET_READ")]
     assert len(samples) == len(asked)
     assert all(b["seq"] - a["seq"] == 1 for a, b in itertools.pairwise(samples))
-    sent = {tuple(np.round(mb.Calibration().to_metres(s["counts"]), 12)) for s in samples}
+    sent = {tuple(np.round(Calibration().to_metres(s["counts"]), 12)) for s in samples}
     logs = sorted((tmp / "logs").glob("*.mcap"))
     h = step_arrays(read_log(logs[0]))["h"]
     valid = h[np.all(np.isfinite(h), axis=1)]
@@ -190,7 +192,7 @@ def _read_status(port: str) -> mb.DataReply:
     with serial.serial_for_url(port, timeout=1.0) as p:
         p.reset_input_buffer()
         p.write(mb.ReadRequest().encode())
-        dec = mb.ReplyDecoder()
+        dec = ReplyDecoder()
         end = time.monotonic() + 5
         while time.monotonic() < end:
             for item in dec.feed(p.read(16)):

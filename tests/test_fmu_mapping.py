@@ -24,10 +24,10 @@ from hil import Emulator, tankd
 from daemon.config import ConfigError
 from daemon.logs.replay import log_metrics, read_log
 from daemon.model import PlantParams, step
-from drivers import mtboard as mb
 from drivers.base import LinkLost, SensorFault
 from drivers.fmi import FmiError
 from drivers.fmu import FmuDriver, make
+from drivers.mtboard_calibration import duty_to_volts
 from drivers.registry import make_driver
 from plant_fmu.build import build_fmu, foreign_source
 
@@ -512,7 +512,7 @@ def test_the_emulator_serves_a_foreign_fmu_as_a_board(rig: Path, tmp_path: Path)
     x = np.array(START)
     expected = [x]
     for duty in duties:  # TankRig: 20 RK4 steps of 2.5 ms per 50 ms period
-        x = step(x, mb.duty_to_volts(duty), 0.05, dataclasses.replace(P, kq=9.0e-5), 20)
+        x = step(x, duty_to_volts(duty), 0.05, dataclasses.replace(P, kq=9.0e-5), 20)
         expected.append(x)
     assert len(duties) == n
     np.testing.assert_allclose(samples[: n + 1], np.array(expected), rtol=1e-9, atol=1e-12)

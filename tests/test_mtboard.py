@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 
 from drivers import mtboard as mb
 from drivers.base import ProtocolError
+from drivers.mtboard_calibration import Calibration, duty_to_volts, volts_to_duty
+from drivers.mtboard_stream import Rejected, ReplyDecoder, RequestDecoder
 
 duty = st.integers(0, mb.DUTY_MAX)
 flags = st.integers(0, 0x7F)
@@ -108,21 +110,21 @@ def test_request_lengths_follow_the_spec(frame: mb.Request, length: int) -> None
 def test_request_round_trip(req: mb.Request) -> None:
     raw = req.encode()
     assert mb.parse_request(raw) == req
-    assert mb.RequestDecoder().feed(raw) == [req]
+    assert RequestDecoder().feed(raw) == [req]
 
 
 @given(replies)
 def test_reply_round_trip(rep: mb.Reply) -> None:
     raw = rep.encode()
     assert mb.parse_reply(raw) == rep
-    assert mb.ReplyDecoder().feed(raw) == [rep]
+    assert ReplyDecoder().feed(raw) == [rep]
 
 
 @given(st.lists(replies, min_size=1, max_size=8), st.data())
 def test_reply_stream_in_arbitrary_chunks(reps: list[mb.Reply], data: st.DataObject) -> None:
     raw = b"".join(r.encode() for r in reps)
     cuts = sorted(data.draw(st.lists(st.integers(0, len(raw)), max_size=10)))
-    dec = mb.ReplyDecoder()
+    dec = ReplyDecoder()
     out: list[object] = []
     prev = 0
     for c in [*cuts, len(raw)]:
@@ -135,11 +137,11 @@ def test_reply_stream_in_arbitrary_chunks(reps: list[mb.Reply], data: st.DataObj
 @settings(max_examples=300)
 @given(st.binary(max_size=400))
 def test_garbage_never_raises(garbage: bytes) -> None:
-    for dec in (mb.ReplyDecoder(), mb.RequestDecoder()):
+    for dec in (ReplyDecoder(), RequestDecoder()):
         items = dec.feed(garbage)
         for it in items:
             # anything that comes out is either a rejection or a frame that re-encodes to its bytes
-            assert isinstance(it, mb.Rejected) or it.encode() in garbage
+            assert isinstance(it, Rejected) or it.encode() in garbage
 
 
 @settings(max_examples=300)
@@ -147,11 +149,11 @@ def test_garbage_never_raises(garbage: bytes) -> None:
 def test_valid_frames_after_garbage_are_found(chunks: list[tuple[bytes, mb.Reply]]) -> None:
     # garbage followed by a code byte interrupting it: every valid frame must still come out, in
     # order
-    dec = mb.ReplyDecoder()
+    dec = ReplyDecoder()
     found: list[object] = []
     for garbage, rep in chunks:
-        found += [x for x in dec.feed(garbage) if not isinstance(x, mb.Rejected)]
-        found += [x for x in dec.feed(rep.encode()) if not isinstance(x, mb.Rejected)]
+        found += [x for x in dec.feed(garbage) if not isinstance(x, Rejected)]
+        found += [x for x in dec.feed(rep.encode()) if not isinstance(x, Rejected)]
     it = iter(found)
     assert all(any(x == rep for x in it) for _, rep in chunks)  # a subsequence, in order
 
@@ -162,18 +164,16 @@ def test_a_corrupted_checksum_drops_the_frame_and_is_counted(
 ) -> None:
     raw = bytearray(rep.encode())
     raw[-1] = (raw[-1] + delta) & 0x7F
-    dec = mb.ReplyDecoder()
+    dec = ReplyDecoder()
     out = dec.feed(bytes(raw) + rep.encode())
-    assert out == [mb.Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw)), rep]
+    assert out == [Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw)), rep]
     assert dec.stats.bad_checksum == 1
-    assert dec.feed(bytes(raw)) == [
-        mb.Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw))
-    ]  # alone, too
+    assert dec.feed(bytes(raw)) == [Rejected(mb.ErrorCode.BAD_CHECKSUM, bytes(raw))]  # alone, too
 
 
 def test_truncated_frame_is_dropped_and_the_next_code_starts_a_frame() -> None:
     good = mb.DataReply(5, (1, 2, 3), 4, 1).encode()
-    dec = mb.ReplyDecoder()
+    dec = ReplyDecoder()
     assert dec.feed(good[:7] + good) == [mb.DataReply(5, (1, 2, 3), 4, 1)]
     assert dec.stats.truncated == 1
 
@@ -181,12 +181,10 @@ def test_truncated_frame_is_dropped_and_the_next_code_starts_a_frame() -> None:
 def test_direction_matters() -> None:
     # 0x81 is SET to a board (5 bytes) and ACK to a host (3 bytes)
     ack = mb.AckReply(1).encode()
-    assert mb.ReplyDecoder().feed(ack) == [mb.AckReply(1)]
-    dec = mb.RequestDecoder()
+    assert ReplyDecoder().feed(ack) == [mb.AckReply(1)]
+    dec = RequestDecoder()
     assert dec.feed(ack) == [] and dec.pending == 3
-    assert mb.RequestDecoder().feed(bytes([0xFF])) == [
-        mb.Rejected(mb.ErrorCode.UNKNOWN_CODE, b"\xff")
-    ]
+    assert RequestDecoder().feed(bytes([0xFF])) == [Rejected(mb.ErrorCode.UNKNOWN_CODE, b"\xff")]
 
 
 def test_typed_errors_for_whole_frames() -> None:
@@ -214,9 +212,9 @@ def test_typed_errors_for_whole_frames() -> None:
         lambda: mb.IdentReply(b"MTAN"),
         lambda: mb.InfoReply(0x80, 0),
         lambda: mb.InfoReply(1, mb.PERIOD_MAX_US + 1),
-        lambda: mb.volts_to_duty(1.01),
-        lambda: mb.volts_to_duty(-0.1),
-        lambda: mb.volts_to_duty(math.nan),
+        lambda: volts_to_duty(1.01),
+        lambda: volts_to_duty(-0.1),
+        lambda: volts_to_duty(math.nan),
     ],
 )
 def test_out_of_range_values_are_rejected(build) -> None:  # type: ignore[no-untyped-def]  # build is a pytest fixture
@@ -226,20 +224,20 @@ def test_out_of_range_values_are_rejected(build) -> None:  # type: ignore[no-unt
 
 @given(st.floats(0.0, 1.0))
 def test_duty_round_trip(u: float) -> None:
-    d = mb.volts_to_duty(u)
+    d = volts_to_duty(u)
     assert 0 <= d <= mb.DUTY_MAX
-    assert abs(mb.duty_to_volts(d) - u) <= 0.5 / mb.DUTY_MAX + 1e-15
-    assert mb.volts_to_duty(mb.duty_to_volts(d)) == d
+    assert abs(duty_to_volts(d) - u) <= 0.5 / mb.DUTY_MAX + 1e-15
+    assert volts_to_duty(duty_to_volts(d)) == d
 
 
 def test_clamp_limits_in_duty() -> None:
-    assert mb.volts_to_duty(0.54) == round(0.54 * 16383) == 8847
-    assert mb.volts_to_duty(1.0) == 16383
+    assert volts_to_duty(0.54) == round(0.54 * 16383) == 8847
+    assert volts_to_duty(1.0) == 16383
 
 
 @given(st.tuples(*[st.floats(0.0, 0.35)] * 3))
 def test_counts_round_trip(h: tuple[float, float, float]) -> None:
-    cal = mb.Calibration()
+    cal = Calibration()
     c = cal.to_counts(h)
     assert all(1 <= x <= mb.COUNT_MAX for x in c)
     back = cal.to_metres(c)
@@ -248,13 +246,13 @@ def test_counts_round_trip(h: tuple[float, float, float]) -> None:
 
 
 def test_reference_calibration_and_dead_sensor() -> None:
-    cal = mb.Calibration()
+    cal = Calibration()
     assert cal.to_counts((0.0, 0.0, 0.0)) == (100000, 120000, 90000)
     assert cal.to_metres((200000, 120000, 90000))[0] == pytest.approx(0.1)
     h = cal.to_metres((0, 130000, 90000))
     assert math.isnan(h[0]) and h[1] == pytest.approx(0.011)
     with pytest.raises(ValueError, match="gain of channel 2"):
-        mb.Calibration(gains=(1e-6, 0.0, 1e-6))
+        Calibration(gains=(1e-6, 0.0, 1e-6))
 
 
 def test_sequence_distance_wraps() -> None:

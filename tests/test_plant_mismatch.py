@@ -21,8 +21,8 @@ from hil import Emulator, tankd
 from daemon.config import ConfigError
 from daemon.logs.replay import read_log, step_arrays
 from daemon.model import PlantParams, setpoint_from_spec, step
-from drivers import mtboard as mb
 from drivers.fmu import FmuDriver, make
+from drivers.mtboard_calibration import duty_to_volts
 from drivers.registry import make_driver
 
 P = PlantParams()
@@ -308,7 +308,7 @@ def test_the_emulator_serves_the_true_plant_with_its_changes(tmp_path: Path) -> 
     x = np.array(START)
     expected = [x]
     for k, duty in enumerate(duties):
-        x = step(x, mb.duty_to_volts(duty), 0.05, params_at(k * 0.05), SUBSTEPS)
+        x = step(x, duty_to_volts(duty), 0.05, params_at(k * 0.05), SUBSTEPS)
         expected.append(x)
     np.testing.assert_allclose(samples[: n + 1], np.array(expected), rtol=1e-11, atol=0)
     changes = [e for e in trace if e["kind"] == "plant_change"]

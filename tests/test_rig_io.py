@@ -228,11 +228,11 @@ def test_s3_holds_h1_within_half_a_millimetre_on_a_quantised_delayed_lagged_rig(
 
 
 def test_the_emulated_board_counts_what_the_sensors_show(fmu_path: Path) -> None:
-    from drivers import mtboard as mb
     from drivers.emulator import make_plant
     from drivers.emulator_board import Board
     from drivers.emulator_faults import FaultPlan
     from drivers.emulator_settings import EmulatorSettings
+    from drivers.mtboard_calibration import Calibration, volts_to_duty
 
     settings = EmulatorSettings(initial_levels=(0.10, 0.17, 0.18))
     table = {"sensor": {"bias_m": [0.004, 0.0, -0.002], "delay_cycles": 3}, "pump": {"tau_s": 0.3}}
@@ -242,13 +242,13 @@ def test_the_emulated_board_counts_what_the_sensors_show(fmu_path: Path) -> None
         true_levels = []
         for _ in range(10):
             true_levels.append(plant.levels)
-            board.enable, board.duty = True, mb.volts_to_duty(0.9)
+            board.enable, board.duty = True, volts_to_duty(0.9)
             board._step()
         reply = board._data(0.0)
         now = plant.levels
     finally:
         plant.close()
-    cal = mb.Calibration(settings.gains, settings.biases)
+    cal = Calibration(settings.gains, settings.biases)
     # the counts of the levels three periods ago, offset: the board's input is the sensors'
     assert reply.counts == cal.to_counts(true_levels[-3] + np.array([0.004, 0.0, -0.002]))
     assert reply.counts != cal.to_counts(now)  # not the true levels now

@@ -18,8 +18,12 @@ from daemon.config import ConfigError
 from daemon.model import PlantParams
 from drivers import mtboard as mb
 from drivers.base import LinkLost, PlantTimeout, ProtocolError, SensorFault, Status
+from drivers.mtboard_calibration import volts_to_duty
+from drivers.mtboard_stream import Rejected, ReplyDecoder, RequestDecoder
 from drivers.registry import make_driver
-from drivers.serial_board import BoardRefused, IncompatibleBoard, SerialBoardDriver
+from drivers.serial_board import SerialBoardDriver
+from drivers.serial_link import BoardRefused
+from drivers.serial_open import IncompatibleBoard
 
 P = PlantParams()
 
@@ -65,7 +69,7 @@ def test_lifecycle_on_a_pty(tmp_path: Path) -> None:
     )  # --lockstep at the emulator's period of 10 ms
     duties = [r["duty"] for r in reqs if r["name"] == "SET_READ" and r["enable"]]
     assert (
-        duties == [mb.volts_to_duty(float(u)) for u in us]
+        duties == [volts_to_duty(float(u)) for u in us]
         and duties[0] == CLAMP_DUTIES[0]
         and duties[-1] == CLAMP_DUTIES[1]
     )
@@ -279,12 +283,12 @@ class ScriptedBoard:
         import os
         import select
 
-        dec = mb.RequestDecoder()
+        dec = RequestDecoder()
         while not self._stop:
             ready, _, _ = select.select([self.master], [], [], 0.05)
             if ready:
                 for req in dec.feed(os.read(self.master, 4096)):
-                    assert not isinstance(req, mb.Rejected)
+                    assert not isinstance(req, Rejected)
                     self.seen.append(req)
                     os.write(self.master, self.answer(req))
 
@@ -364,12 +368,12 @@ def test_emulator_answers_errors_as_the_spec_says(tmp_path: Path) -> None:
     import serial
 
     with Emulator(tmp_path, "--lockstep") as emu, serial.serial_for_url(emu.port, timeout=1.0) as p:
-        dec = mb.ReplyDecoder()
+        dec = ReplyDecoder()
 
         def ask(raw: bytes) -> mb.Reply:
             p.write(raw)
             while True:
-                items = [x for x in dec.feed(p.read(1)) if not isinstance(x, mb.Rejected)]
+                items = [x for x in dec.feed(p.read(1)) if not isinstance(x, Rejected)]
                 if items:
                     return items[0]  # type: ignore[return-value]  # the Rejected are filtered out
 
@@ -514,7 +518,7 @@ def test_example_configurations_document_every_key() -> None:
 
     from daemon.config import load_section
     from drivers.emulator_settings import EmulatorSettings
-    from drivers.serial_board import SerialSettings
+    from drivers.serial_settings import SerialSettings
 
     deploy = Path(__file__).resolve().parents[1] / "deploy"
     serial_table = tomllib.loads((deploy / "tankd.toml").read_text())["driver"]["serial"]
@@ -564,7 +568,7 @@ def test_info_tells_a_lock_step_board_from_a_real_time_one_and_a_1_0_board(tmp_p
 def test_virtual_time_is_refused_before_the_pump_can_be_enabled(
     tmp_path: Path, flags: tuple[str, ...], config: str | None, why: str
 ) -> None:
-    from drivers.serial_board import VirtualTimeRefused
+    from drivers.serial_open import VirtualTimeRefused
 
     with Emulator(tmp_path, *flags, config=config) as emu:
         d = driver(emu.port)
@@ -603,7 +607,7 @@ def test_a_1_0_board_written_from_the_spec_by_someone_else(tmp_path: Path) -> No
             return mb.DataReply(0, (200000, 230000, 190000), req.duty, 1).encode()
         return mb.AckReply(0).encode()
 
-    from drivers.serial_board import VirtualTimeRefused
+    from drivers.serial_open import VirtualTimeRefused
 
     board = ScriptedBoard(tmp_path, answer)
     try:

@@ -44,6 +44,8 @@ from daemon.service.run import Service
 from daemon.service.settings import load_settings
 from drivers import mtboard as mb
 from drivers.base import Status
+from drivers.mtboard_calibration import Calibration
+from drivers.mtboard_stream import ReplyDecoder
 
 pytestmark = pytest.mark.slow  # every test here is slow
 
@@ -153,7 +155,7 @@ def test_s1_over_a_pty_matches_the_fmu_driver(tmp_path: Path) -> None:
     assert len(samples) == steps + 1 and [e["seq"] for e in samples[:3]] == [0, 1, 2]
     assert np.max(np.abs(h_board - ref_q["h_true"])) <= 1e-9
     # and the measured levels are the true ones to within half a count
-    half_count = 0.5 * np.asarray(mb.Calibration().gains) + 1e-12
+    half_count = 0.5 * np.asarray(Calibration().gains) + 1e-12
     assert np.all(np.abs(ser["h"] - h_board) <= half_count)
 
 
@@ -293,7 +295,7 @@ def _read_status(port: str) -> mb.DataReply:
     with serial.serial_for_url(port, timeout=1.0) as p:
         p.reset_input_buffer()
         p.write(mb.ReadRequest().encode())
-        dec = mb.ReplyDecoder()
+        dec = ReplyDecoder()
         end = time.monotonic() + 2
         while time.monotonic() < end:
             for item in dec.feed(p.read(16)):

@@ -227,7 +227,7 @@ def tankd_tables() -> list[Table]:
     from daemon.service.prom import MetricsSettings
     from daemon.service.settings import ServiceSettings
     from drivers.fmu_settings import FmuSettings
-    from drivers.serial_board import SerialSettings
+    from drivers.serial_settings import SerialSettings
 
     classes: list[tuple[str, type]] = [
         ("service", ServiceSettings),
