@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from common import markdown_table, process_tree
+from proc_tables import listening_inodes, loop_process, socket_inodes
 from soak import wait_socket
 
 from daemon.logs.replay import read_log
@@ -111,44 +112,6 @@ def thread_count(pid: int) -> int:
         with contextlib.suppress(FileNotFoundError):
             n += len(os.listdir(f"/proc/{p}/task"))
     return n
-
-
-def loop_pid(pid: int) -> int:
-    """The loop process among the service ``pid``'s children (the one multiprocessing
-    spawned, not its resource tracker)."""
-    for k in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
-        if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes():
-            return int(k)
-    raise RuntimeError(f"no loop process among the children of {pid}")
-
-
-def socket_inodes(pid: int) -> set[str]:
-    """The inodes of the sockets process ``pid`` holds open."""
-    out = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            out.add(target[len("socket:[") : -1])
-    return out
-
-
-def listening_inodes(pid: int) -> set[str]:
-    """Inodes of the listening sockets in ``pid``'s network namespace: TCP in state LISTEN
-    (0A), Unix sockets accepting connections (flag ``__SO_ACCEPTCON``)."""
-    out = set()
-    for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] == "0A":
-                out.add(fields[9])
-    for line in Path(f"/proc/{pid}/net/unix").read_text().splitlines()[1:]:
-        fields = line.split()
-        if int(fields[3], 16) & 0x10000:
-            out.add(fields[6])
-    return out
 
 
 class Watcher(threading.Thread):
@@ -315,7 +278,7 @@ def _window(
 ) -> dict[str, Any]:
     """The measured window of a started daemon: the status at both ends, the watcher's
     counts, the abuse (if abused) and the host's load and steal."""
-    watcher = Watcher(proc.pid, loop_pid(proc.pid))
+    watcher = Watcher(proc.pid, loop_process(proc.pid))
     watcher.start()
     n = args.burners if condition in ("busy", "abused") else 0
     burners = [subprocess.Popen([sys.executable, "-c", BURNER]) for _ in range(n)]

@@ -22,18 +22,11 @@ from typing import Any
 
 import pytest
 from hil import Daemon, tankd
+from proc_tables import listening_inodes, loop_process, socket_inodes
 from test_service import read_log, read_truncated
 
 #: the fields of a step that are measured on the wall clock, not computed
 TIMING = ("compute_us", "read_us", "write_us", "lateness_us")
-
-
-def loop_process(pid: int) -> int:
-    """The loop process among ``pid``'s children (the spawned one, not the resource tracker)."""
-    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    found = [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
-    assert len(found) == 1, kids
-    return found[0]
 
 
 def _fast_run(tmp: Path, process: str) -> dict[str, Any]:
@@ -81,42 +74,14 @@ def test_the_loop_process_logs_the_same_steps_bit_for_bit(tmp_path: Path) -> Non
     assert any(e["kind"] == "redesign" for e in child["events"])
 
 
-def _socket_inodes(pid: int) -> set[str]:
-    out = set()
-    for fd in Path(f"/proc/{pid}/fd").iterdir():
-        try:
-            target = os.readlink(fd)
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            out.add(target[len("socket:[") : -1])
-    return out
-
-
-def _listening_inodes(pid: int) -> set[str]:
-    """Inodes of the listening sockets in ``pid``'s network namespace: TCP in state LISTEN
-    (0A), Unix sockets accepting connections (flag __SO_ACCEPTCON)."""
-    out = set()
-    for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] == "0A":
-                out.add(fields[9])
-    for line in Path(f"/proc/{pid}/net/unix").read_text().splitlines()[1:]:
-        fields = line.split()
-        if int(fields[3], 16) & 0x10000:
-            out.add(fields[6])
-    return out
-
-
 def test_the_loop_process_holds_no_listening_socket(tmp_path: Path) -> None:
     cfg = "[metrics]\nenabled = true\nport = 0\n[live]\nenabled = true\nport = 0\n"
     with Daemon(tmp_path, "--duration", "0", config=cfg) as d:
         assert d.proc is not None
         child = loop_process(d.proc.pid)
-        listening = _listening_inodes(d.proc.pid)
-        service_listens = _socket_inodes(d.proc.pid) & listening
-        loop_listens = _socket_inodes(child) & listening
+        listening = listening_inodes(d.proc.pid)
+        service_listens = socket_inodes(d.proc.pid) & listening
+        loop_listens = socket_inodes(child) & listening
         code, _, err = d.stop()
     assert code == 0, err
     # the control socket, the metrics endpoint, the live view's gate and the Foxglove

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from hil import Daemon
+from proc_tables import loop_process
 
 from daemon.config import ConfigError, load_section
 from daemon.rt.settings import LoopSettings
@@ -43,15 +44,6 @@ def threads(pid: int) -> dict[int, tuple[int, int]]:
         # after the name: field 3 (state) is fields[0]; rt_priority is 40, policy is 41
         out[int(task.name)] = (int(fields[38]), int(fields[37]))
     return out
-
-
-def loop_process(pid: int) -> int:
-    """The loop process among ``pid``'s children (multiprocessing's spawned one; the other
-    child is its resource tracker)."""
-    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    found = [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
-    assert len(found) == 1, kids
-    return found[0]
 
 
 def _scheduling_of(

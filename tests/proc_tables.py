@@ -1,0 +1,55 @@
+"""What the kernel's own tables (``/proc``) say about the daemon's processes: which child is the
+loop process, which sockets a process holds, which sockets listen.
+
+Read from the kernel rather than asked of tankd, so that a check cannot take the daemon's word
+for itself. The tests and the benchmarks (``bench/abuse.py``) share it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+__all__ = ["loop_process", "socket_inodes", "listening_inodes"]
+
+
+def loop_process(pid: int) -> int:
+    """The loop process among the service ``pid``'s children: the one multiprocessing spawned
+    (the other child is its resource tracker). Raises ``RuntimeError`` unless there is exactly
+    one.
+    """
+    kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    found = [int(k) for k in kids if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes()]
+    if len(found) != 1:
+        raise RuntimeError(f"{len(found)} loop processes among the children {kids} of {pid}")
+    return found[0]
+
+
+def socket_inodes(pid: int) -> set[str]:
+    """The inodes of the sockets process ``pid`` holds open (its ``/proc/PID/fd`` links)."""
+    out = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:  # closed since the listing
+            continue
+        if target.startswith("socket:["):
+            out.add(target[len("socket:[") : -1])
+    return out
+
+
+def listening_inodes(pid: int) -> set[str]:
+    """Inodes of the listening sockets in ``pid``'s network namespace: TCP in state LISTEN
+    (0A), Unix sockets accepting connections (flag ``__SO_ACCEPTCON``).
+    """
+    out = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == "0A":
+                out.add(fields[9])
+    for line in Path(f"/proc/{pid}/net/unix").read_text().splitlines()[1:]:
+        fields = line.split()
+        if int(fields[3], 16) & 0x10000:
+            out.add(fields[6])
+    return out
