@@ -36,13 +36,13 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
+from daemon.cluster import Progress
 from daemon.config import ConfigError
 from daemon.control.design_file import Design
 from daemon.tools.certify_chunks import (
     CHUNK,
     CertificateResult,
     Grid,
-    Progress,
     certificate_result,
     evaluate_chunk,
     init_worker,
@@ -81,7 +81,7 @@ def certify(
     init_worker(design, grid, method)
     if workers == 1:
         t0 = time.perf_counter()
-        bar = Progress(grid.size, progress)
+        bar = Progress(grid.size, "points", progress)
         reached = worker_subgrid_max()
         for a, b in spans:
             merge_chunk(acc, evaluate_chunk((a, b, reached)))
@@ -94,7 +94,7 @@ def certify(
             # start the workers (and their compilation) before the clock starts
             list(pool.map(_noop, range(workers)))
             t0 = time.perf_counter()
-            bar = Progress(grid.size, progress)
+            bar = Progress(grid.size, "points", progress)
             reached = worker_subgrid_max()
             for part in pool.map(evaluate_chunk, [(a, b, reached) for a, b in spans], chunksize=1):
                 merge_chunk(acc, part)

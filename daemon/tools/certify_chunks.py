@@ -12,8 +12,6 @@ number of workers, local or on a cluster, gives the same answer.
 from __future__ import annotations
 
 import math
-import sys
-import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -39,7 +37,6 @@ __all__ = [
     "evaluate_chunk",
     "new_tally",
     "merge_chunk",
-    "Progress",
     "certificate_result",
 ]
 
@@ -323,34 +320,6 @@ def merge_chunk(tally: list[Any], part: tuple[int, int, int, float, int]) -> Non
     tally[2] += neg
     if cmax > tally[3] or (cmax == tally[3] and 0 <= at < tally[4]):
         tally[3], tally[4] = cmax, at
-
-
-class Progress:
-    """A one-line progress bar of ``total`` grid points on stderr, drawn only when ``enabled`` (on
-    a terminal).
-    """
-
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.total, self.enabled, self.t0, self.last = total, enabled, time.perf_counter(), 0.0
-
-    def update(self, done: int) -> None:
-        """Redraw for ``done`` points evaluated (at most five times a second, and at the end)."""
-        now = time.perf_counter()
-        if not self.enabled or (now - self.last < 0.2 and done < self.total):
-            return
-        self.last = now
-        el = max(now - self.t0, 1e-9)
-        rate = done / el
-        eta = (self.total - done) / rate if rate > 0 else float("inf")
-        width = 30
-        fill = int(width * done / max(self.total, 1))
-        sys.stderr.write(
-            f"\r[{'#' * fill}{'.' * (width - fill)}] {100 * done / max(self.total, 1):5.1f}% "
-            f"{rate / 1e6:6.2f} M points/s  ETA {eta:6.0f} s"
-        )
-        if done >= self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
 
 
 def certificate_result(

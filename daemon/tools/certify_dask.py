@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+from daemon.cluster import Progress
 from daemon.control.adp_settings import load_settings
 from daemon.control.design import get_design
 from daemon.control.design_file import Design
@@ -19,7 +20,6 @@ from daemon.tools.certify_chunks import (
     CHUNK,
     CertificateResult,
     Grid,
-    Progress,
     certificate_result,
     evaluate_chunk,
     init_worker,
@@ -88,7 +88,7 @@ def certify_on_cluster(
         ]
     )
     t0 = time.perf_counter()
-    bar = Progress(grid.size, progress)
+    bar = Progress(grid.size, "points", progress)
     acc: list[Any] = new_tally()
     futures, points = _submit(client, remote, grid, method, chunk)
     done = 0
@@ -130,7 +130,7 @@ def certify_envelope(
         size.update(points)
         owner.update({f.key: i for f in chunks})
     ends = [0.0] * len(specs)
-    bar = Progress(grid.size * len(specs), progress)
+    bar = Progress(grid.size * len(specs), "points", progress)
     done = 0
     for fut in as_completed(futures, loop=client.loop):  # times and the bar: no result fetched
         ends[owner[fut.key]] = time.perf_counter() - t0
