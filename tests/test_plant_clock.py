@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 from stall_plugin import StallingSteps
+from test_loop import Sink
 
 from daemon.cli import main as cli_main
 from daemon.config import load_section
@@ -110,20 +111,6 @@ def test_skipped_ticks_pass_with_the_last_command_held(fmu_path: Path, last: str
 
 
 # ------------------------------------------------------------------------ a real-time run
-
-
-class Sink:
-    def __init__(self) -> None:
-        self.steps: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
-
-    def record(self, rec: dict[str, Any]) -> bool:
-        self.steps.append(rec)
-        return True
-
-    def event(self, kind: str, message: str, **fields: Any) -> bool:
-        self.events.append({"kind": kind, **fields})
-        return True
 
 
 def test_a_stalling_controller_in_real_time_leaves_the_plant_on_the_logs_clock(
