@@ -97,17 +97,24 @@ RIG = {
 }
 
 
-def _open_fmu(path: Path, substeps: int) -> tuple[FMU2Slave, dict[str, int]]:
+def _instance(path: Path, name: str) -> tuple[FMU2Slave, dict[str, int]]:
+    """The FMU at ``path`` instantiated as ``name`` with its experiment set up, and its value
+    references by variable name."""
     md = read_model_description(str(path))
     vr = {v.name: v.valueReference for v in md.modelVariables}
     fmu = FMU2Slave(
         guid=md.guid,
         unzipDirectory=extract(str(path)),
         modelIdentifier=md.coSimulation.modelIdentifier,
-        instanceName="bench",
+        instanceName=name,
     )
     fmu.instantiate()
     fmu.setupExperiment(startTime=0.0)
+    return fmu, vr
+
+
+def _open_fmu(path: Path, substeps: int) -> tuple[FMU2Slave, dict[str, int]]:
+    fmu, vr = _instance(path, "bench")
     fmu.setReal([vr["H1_start"], vr["H2_start"], vr["H3_start"]], list(H0))
     fmu.setInteger([vr["nSubsteps"]], [substeps])
     fmu.enterInitializationMode()
@@ -116,16 +123,7 @@ def _open_fmu(path: Path, substeps: int) -> tuple[FMU2Slave, dict[str, int]]:
 
 
 def _open_rig(path: Path, ts: float, substeps: int) -> tuple[FMU2Slave, int]:
-    md = read_model_description(str(path))
-    vr = {v.name: v.valueReference for v in md.modelVariables}
-    fmu = FMU2Slave(
-        guid=md.guid,
-        unzipDirectory=extract(str(path)),
-        modelIdentifier=md.coSimulation.modelIdentifier,
-        instanceName="bench-rig",
-    )
-    fmu.instantiate()
-    fmu.setupExperiment(startTime=0.0)
+    fmu, vr = _instance(path, "bench-rig")
     fmu.setReal(
         [vr["level_top_start"], vr["level_mid_start"], vr["level_bottom_start"], vr["max_step"]],
         [100 * h for h in H0] + [ts / substeps],
