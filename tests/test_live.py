@@ -26,6 +26,7 @@ from foxglove_client import FoxgloveClient
 from hil import Daemon, tankd
 from mcap.reader import make_reader
 from prometheus_client.parser import text_string_to_metric_families
+from test_service import run_with_config
 
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.service.client import request
@@ -367,23 +368,9 @@ def test_bad_live_flag_exits_2(
 def test_bad_live_and_metrics_keys_exit_2(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
 ) -> None:
-    from daemon.cli import main
-
-    cfg = tmp_path / "bad.toml"
-    cfg.write_text(text)
-    code = main(
-        [
-            "run",
-            "--config",
-            str(cfg),
-            "--log-dir",
-            str(tmp_path / "logs"),
-            "--socket",
-            str(tmp_path / "s"),
-        ]
-    )
+    code, err = run_with_config(tmp_path, capsys, text)
     assert code == 2
-    assert key in capsys.readouterr().err
+    assert key in err
 
 
 def test_live_flag_addresses() -> None:

@@ -453,10 +453,11 @@ BAD_CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize("text, key", BAD_CONFIGS)
-def test_bad_configuration_exits_2_naming_the_key(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
-) -> None:
+def run_with_config(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str
+) -> tuple[int, str]:
+    """``tankd run`` in this process with the configuration file ``text`` (logs and socket in
+    ``tmp_path``): its exit code and what it wrote to stderr."""
     from daemon.cli import main
 
     cfg = tmp_path / "bad.toml"
@@ -472,7 +473,14 @@ def test_bad_configuration_exits_2_naming_the_key(
             str(tmp_path / "s"),
         ]
     )
-    err = capsys.readouterr().err
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text, key", BAD_CONFIGS)
+def test_bad_configuration_exits_2_naming_the_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
+) -> None:
+    code, err = run_with_config(tmp_path, capsys, text)
     assert code == 2
     assert key in err, err
     assert not (tmp_path / "logs").exists()
@@ -557,22 +565,7 @@ BAD_CONFIGS_2 = [
 def test_bad_values_everywhere_in_the_file_exit_2_naming_the_key(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
 ) -> None:
-    from daemon.cli import main
-
-    cfg = tmp_path / "bad.toml"
-    cfg.write_text(text)
-    code = main(
-        [
-            "run",
-            "--config",
-            str(cfg),
-            "--log-dir",
-            str(tmp_path / "logs"),
-            "--socket",
-            str(tmp_path / "s"),
-        ]
-    )
-    err = capsys.readouterr().err
+    code, err = run_with_config(tmp_path, capsys, text)
     assert code == 2 and key in err, err
     assert not (tmp_path / "logs").exists()
 
