@@ -18,10 +18,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from daemon.model import PlantParams
 from daemon.service.client import request
 from drivers import mtboard as mb
 from drivers.base import Driver, Reading
 from drivers.mtboard_calibration import Calibration, duty_to_volts, volts_to_duty
+from drivers.registry import make_driver
 
 __all__ = [
     "Daemon",
@@ -30,6 +32,7 @@ __all__ = [
     "QuantisedDriver",
     "CLAMP_DUTIES",
     "assert_duties_clamped",
+    "drive_board",
 ]
 
 #: how long a daemon or an emulator may take to start (a deadline for a failure only: the
@@ -318,3 +321,25 @@ class Emulator:
                     return e
             time.sleep(0.02)
         raise TimeoutError(f"no {kind!r} event in the emulator's trace within {timeout} s")
+
+
+def drive_board(
+    emu: Emulator, u: NDArray[np.float64], params: PlantParams
+) -> tuple[list[int], NDArray[np.float64]]:
+    """Run the serial driver on the emulated board ``emu`` for the inputs ``u`` (a read and a
+    write each); the duties the board received (SET_READ) and the levels it sampled, from its
+    trace.
+    """
+    d = make_driver(
+        "serial", {"port": emu.port, "reply_timeout_ms": 250.0, "cycle_budget_ms": 1000.0}, params
+    )
+    d.open()
+    try:
+        for uk in u:
+            d.read()
+            d.write(float(uk))
+    finally:
+        d.close()
+    trace = emu.trace()
+    duties = [r["duty"] for r in trace if r["kind"] == "request" and r["name"] == "SET_READ"]
+    return duties, np.array([e["h"] for e in trace if e["kind"] == "sample"])

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hil import Emulator, tankd
+from hil import Emulator, drive_board, tankd
 
 from daemon.config import ConfigError
 from daemon.logs.replay import log_metrics, read_log
@@ -28,7 +28,6 @@ from drivers.base import LinkLost, SensorFault
 from drivers.fmi import FmiError
 from drivers.fmu import FmuDriver, make
 from drivers.mtboard_calibration import duty_to_volts
-from drivers.registry import make_driver
 from plant_fmu.build import build_fmu, foreign_source
 
 # one worker runs this module: its fixtures (the foreign FMUs, compiled)
@@ -496,19 +495,7 @@ def test_the_emulator_serves_a_foreign_fmu_as_a_board(rig: Path, tmp_path: Path)
     n = 150
     u = inputs(n)
     with Emulator(tmp_path, "--lockstep", config=config) as emu:
-        d = make_driver(
-            "serial", {"port": emu.port, "reply_timeout_ms": 250.0, "cycle_budget_ms": 1000.0}, P
-        )
-        d.open()
-        try:
-            for uk in u:
-                d.read()
-                d.write(float(uk))
-        finally:
-            d.close()
-        trace = emu.trace()
-    duties = [r["duty"] for r in trace if r["kind"] == "request" and r["name"] == "SET_READ"]
-    samples = np.array([e["h"] for e in trace if e["kind"] == "sample"])
+        duties, samples = drive_board(emu, u, P)
     x = np.array(START)
     expected = [x]
     for duty in duties:  # TankRig: 20 RK4 steps of 2.5 ms per 50 ms period

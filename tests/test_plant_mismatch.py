@@ -16,14 +16,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hil import Emulator, tankd
+from hil import Emulator, drive_board, tankd
 
 from daemon.config import ConfigError
 from daemon.logs.replay import read_log, step_arrays
 from daemon.model import PlantParams, setpoint_from_spec, step
 from drivers.fmu import FmuDriver, make
 from drivers.mtboard_calibration import duty_to_volts
-from drivers.registry import make_driver
 
 P = PlantParams()
 START = (0.03, 0.05, 0.05)
@@ -285,19 +284,8 @@ def test_the_emulator_serves_the_true_plant_with_its_changes(tmp_path: Path) -> 
     n = 200
     u = inputs(n)
     with Emulator(tmp_path, "--lockstep", config=config) as emu:
-        d = make_driver(
-            "serial", {"port": emu.port, "reply_timeout_ms": 250.0, "cycle_budget_ms": 1000.0}, P
-        )
-        d.open()
-        try:
-            for uk in u:
-                d.read()
-                d.write(float(uk))
-        finally:
-            d.close()
+        duties, samples = drive_board(emu, u, P)
         trace = emu.trace()
-    duties = [r["duty"] for r in trace if r["kind"] == "request" and r["name"] == "SET_READ"]
-    samples = np.array([e["h"] for e in trace if e["kind"] == "sample"])
     assert len(duties) == n
 
     def params_at(t: float) -> PlantParams:
