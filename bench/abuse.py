@@ -52,7 +52,7 @@ from common import markdown_table, process_tree
 from proc_tables import listening_inodes, loop_process, socket_inodes
 from soak import wait_socket
 
-from daemon.logs.replay import read_log
+from daemon.logs.read import read_log
 from daemon.service.client import request
 
 #: a cycle later than this is late (µs)

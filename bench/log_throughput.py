@@ -35,10 +35,12 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from daemon.logs.mcapwrite import McapWriter
+from daemon.logs.read import read_log
 from daemon.logs.recorder import Recorder
 from daemon.logs.recorder_settings import RecorderSettings
-from daemon.logs.replay import log_metrics, read_log, verify_log
+from daemon.logs.replay import log_metrics
 from daemon.logs.schema import encode_json
+from daemon.logs.verify import verify_log
 
 CONFIG = {
     "plant": {},

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 from common import markdown_table, status_client, stop_client
 
-from daemon.logs.replay import read_log
+from daemon.logs.read import read_log
 from daemon.metrics import event_metrics
 from daemon.metrics.histogram import Histogram
 from daemon.service.client import ClientError, request

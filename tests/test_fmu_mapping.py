@@ -22,7 +22,8 @@ import pytest
 from hil import Emulator, drive_board, tankd
 
 from daemon.config import ConfigError
-from daemon.logs.replay import log_metrics, read_log
+from daemon.logs.read import read_log
+from daemon.logs.replay import log_metrics
 from daemon.model import PlantParams, step
 from drivers.base import LinkLost, SensorFault
 from drivers.fmi import FmiError

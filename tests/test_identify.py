@@ -16,9 +16,9 @@ from hil import tankd
 from mcap.reader import make_reader
 
 from daemon.cli import main as cli_main
+from daemon.logs.read import read_log
 from daemon.logs.recorder import Recorder
 from daemon.logs.recorder_settings import RecorderSettings
-from daemon.logs.replay import read_log
 from daemon.model import PlantParams, equilibrium
 from daemon.tools.identify import DEFAULT_FIT, MIN_SEGMENT_S, log_data
 

@@ -24,7 +24,8 @@ from typing import Any
 import pytest
 from hil import tankd
 
-from daemon.logs.replay import read_log, verify_log
+from daemon.logs.read import read_log
+from daemon.logs.verify import verify_log
 
 pytestmark = pytest.mark.slow  # every test here is slow
 

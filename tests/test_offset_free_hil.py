@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.logs.replay import read_log, verify_log
+from daemon.logs.read import read_log
+from daemon.logs.verify import verify_log
 from daemon.model import PlantParams
 
 # every test here is slow; one worker runs this module: its fixtures

@@ -27,7 +27,7 @@ from test_loop import Sink
 
 from daemon.cli import main as cli_main
 from daemon.config import load_section
-from daemon.logs.replay import read_log
+from daemon.logs.read import read_log
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.rt.loop import ControlLoop
 from daemon.rt.result import RunResult

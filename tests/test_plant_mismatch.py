@@ -19,7 +19,8 @@ import pytest
 from hil import Emulator, drive_board, tankd
 
 from daemon.config import ConfigError
-from daemon.logs.replay import read_log, step_arrays
+from daemon.logs.read import read_log
+from daemon.logs.replay import step_arrays
 from daemon.model import PlantParams, setpoint_from_spec, step
 from drivers.fmu import FmuDriver, make
 from drivers.mtboard_calibration import duty_to_volts

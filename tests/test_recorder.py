@@ -23,9 +23,9 @@ from mcap.records import Channel, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from daemon.config import ConfigError, load_section
+from daemon.logs.read import read_log
 from daemon.logs.recorder import BATCH, Recorder
 from daemon.logs.recorder_settings import RecorderSettings
-from daemon.logs.replay import read_log
 from daemon.logs.schema import (
     EVENT_SCHEMA,
     EVENT_TOPIC,

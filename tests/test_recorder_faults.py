@@ -22,10 +22,11 @@ import pytest
 from test_recorder import CONFIG, make_step
 
 import daemon.logs.log_file as recorder_mod
+from daemon.logs.read import read_log
 from daemon.logs.recorder import Recorder
 from daemon.logs.recorder_settings import RecorderSettings
 from daemon.logs.recorder_writer import RecorderState
-from daemon.logs.replay import read_log, recover_log
+from daemon.logs.replay import recover_log
 from daemon.metrics import event_metrics
 
 T = TypeVar("T")

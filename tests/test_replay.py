@@ -21,17 +21,12 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
 from daemon.cli import main as cli_main
+from daemon.logs.read import LogError, read_log
 from daemon.logs.recorder import Recorder
 from daemon.logs.recorder_settings import RecorderSettings
-from daemon.logs.replay import (
-    LogError,
-    format_table,
-    log_metrics,
-    read_log,
-    recover_log,
-    verify_log,
-)
+from daemon.logs.replay import format_table, log_metrics, recover_log
 from daemon.logs.schema import STEP_TOPIC
+from daemon.logs.verify import verify_log
 
 FIXED_CONFIG = {
     "plant": {},

@@ -200,7 +200,7 @@ def test_s3_holds_h1_within_half_a_millimetre_on_a_quantised_delayed_lagged_rig(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from daemon.cli import main as cli_main
-    from daemon.logs.replay import read_log
+    from daemon.logs.read import read_log
 
     cfg = tmp_path / "rig.toml"
     cfg.write_text(RIG_S3)

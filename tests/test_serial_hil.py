@@ -38,7 +38,8 @@ import pytest
 import serial
 from hil import Emulator, QuantisedDriver, assert_duties_clamped, tankd
 
-from daemon.logs.replay import read_log, step_arrays
+from daemon.logs.read import read_log
+from daemon.logs.replay import step_arrays
 from daemon.service.parts import build
 from daemon.service.run import Service
 from daemon.service.settings import load_settings

@@ -28,16 +28,16 @@ from typing import Any
 import numpy as np
 
 from daemon.logs.figures import save_figure
+from daemon.logs.mcapwrite import McapWriter
 from daemon.logs.read import Log, LogError, read_log
 from daemon.logs.schema import METADATA_NAME
-from daemon.logs.mcapwrite import McapWriter
-from daemon.metrics import event_metrics, named_offset, run_metrics
 from daemon.logs.verify import verify_log
+from daemon.metrics import event_metrics, named_offset, run_metrics
 
 #: the log reading and verification live in daemon.logs.read and daemon.logs.verify; replay's own
 #: part is the metrics, the copies (CSV, --recover), the figure, the table and the CLI
-__all__ = ["LogError", "Log", "read_log", "log_metrics", "verify_log", "step_arrays"]
-__all__ += ["recover_log", "write_csv", "plot_logs", "format_table", "add_arguments", "main"]
+__all__ = ["log_metrics", "step_arrays", "recover_log", "write_csv", "plot_logs", "format_table"]
+__all__ += ["add_arguments", "main"]
 
 # ----------------------------------------------------------------------------- metrics
 

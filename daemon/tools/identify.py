@@ -60,7 +60,7 @@ from numpy.typing import NDArray
 
 from daemon.config import ConfigError
 from daemon.logs.figures import save_figure
-from daemon.logs.replay import read_log
+from daemon.logs.read import read_log
 from daemon.tools.identify_fit import (
     BLOCK_S,
     NOISE_FLOOR_M,

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon.config import ConfigError, read_toml
-from daemon.logs.replay import Log
+from daemon.logs.read import Log
 from daemon.model import PlantParams
 from daemon.model import _jit as _model_jit
 from daemon.tools.identify_timing import LogTiming, log_timing

@@ -24,7 +24,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from daemon.logs.replay import Log
+from daemon.logs.read import Log
 
 __all__ = ["LogTiming", "log_timing"]
 
