@@ -20,7 +20,7 @@ from daemon.logs.read import read_log
 from daemon.logs.recorder import Recorder
 from daemon.logs.recorder_settings import RecorderSettings
 from daemon.model import PlantParams, equilibrium
-from daemon.tools.identify import DEFAULT_FIT, MIN_SEGMENT_S, log_data
+from daemon.tools.identify_segments import DEFAULT_FIT, MIN_SEGMENT_S, log_data
 
 # every test here is slow; one worker runs this module: its fixtures
 # (the runs of ``logs``)

@@ -6,7 +6,7 @@ levels with the logged input held over each cycle (the loop applies ``u`` of ste
 from ``t_k`` to ``t_{k+1}``), by the compiled RK4 step of :mod:`daemon.model._jit` (the
 model's own functions, so the fitted parameters mean exactly what ``[plant]`` means),
 and the residuals are simulated minus measured levels, summed over blocks of
-:data:`BLOCK_S` (the simulation itself runs sample by sample).
+:data:`~daemon.tools.identify_fit.BLOCK_S` (the simulation itself runs sample by sample).
 
 Samples and gaps:
 
@@ -17,7 +17,7 @@ Samples and gaps:
   gap in the cycle index ``k`` (dropped records) or a non-increasing time ends the
   segment; the next valid sample starts a new one, simulated again from its measured
   levels;
-- segments shorter than :data:`MIN_SEGMENT_S` are left out.
+- segments shorter than :data:`~daemon.tools.identify_segments.MIN_SEGMENT_S` are left out.
 
 Time. The simulation runs over the log's own times ``t``, so the ticks a real-time
 overrun skipped pass in it as they passed on the plant. Whether the log's clock supports
@@ -35,8 +35,9 @@ What the data determine. Standard errors come from the Jacobian at the solution 
 residual variance, with the start levels projected out (the marginal covariance of the
 parameters). The same projected Jacobian, in relative units, gives the fit's condition
 number and its singular directions; a parameter whose relative standard error would
-exceed :data:`REL_SD_LIMIT` even at a residual noise of only :data:`NOISE_FLOOR_M` is
-not identifiable from these logs, and the fit is refused (:class:`NotIdentifiable`, exit
+exceed :data:`~daemon.tools.identify_fit.REL_SD_LIMIT` even at a residual noise of only
+:data:`~daemon.tools.identify_fit.NOISE_FLOOR_M` is not identifiable from these logs, and the
+fit is refused (:class:`~daemon.tools.identify_fit.NotIdentifiable`, exit
 code 2) naming the parameters, the combination the data leave free, the ``--fit`` that
 the data do determine, and the experiment that would excite the rest. The pump gain
 ``kq`` and dead zone ``u0`` enter only through the inflow ``kq * (u - u0)``: they are told
@@ -61,20 +62,11 @@ from numpy.typing import NDArray
 from daemon.config import ConfigError
 from daemon.logs.figures import save_figure
 from daemon.logs.read import read_log
-from daemon.tools.identify_fit import (
-    BLOCK_S,
-    NOISE_FLOOR_M,
-    REL_SD_LIMIT,
-    Fit,
-    NotIdentifiable,
-    identify,
-)
+from daemon.tools.identify_fit import Fit, NotIdentifiable, identify
 from daemon.tools.identify_segments import (
     DEFAULT_FIT,
     FIT_NAMES,
-    MIN_SEGMENT_S,
     LogData,
-    Segment,
     log_data,
     parse_fit,
     simulate,
@@ -82,21 +74,6 @@ from daemon.tools.identify_segments import (
 )
 
 __all__ = [
-    "FIT_NAMES",
-    "DEFAULT_FIT",
-    "MIN_SEGMENT_S",
-    "BLOCK_S",
-    "NOISE_FLOOR_M",
-    "REL_SD_LIMIT",
-    "NotIdentifiable",
-    "Segment",
-    "LogData",
-    "Fit",
-    "parse_fit",
-    "log_data",
-    "start_plant",
-    "simulate",
-    "identify",
     "fit_to_json",
     "plant_toml",
     "format_report",
