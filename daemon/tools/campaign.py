@@ -47,7 +47,6 @@ from drivers.plant_changes import override_plant
 
 __all__ = [
     "PlantKind",
-    "Perturbation",
     "FaultCase",
     "CampaignSettings",
     "Run",
