@@ -26,7 +26,7 @@ from typing import Any
 from daemon.service import client
 from daemon.testing.hilreport import Report, RunFailed, read_report
 
-__all__ = ["RunSpec", "Target", "RunFailed", "DaemonHandle", "run", "start", "toml_text"]
+__all__ = ["RunSpec", "Target", "DaemonHandle", "run", "start", "toml_text"]
 
 
 @dataclass(frozen=True)
