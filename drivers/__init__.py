@@ -1,23 +1,5 @@
-"""Drivers: the hardware interface of the plant (FMU simulation, serial I/O board)."""
+"""Drivers: the hardware interface of the plant (FMU simulation, serial I/O board).
 
-from drivers.base import (
-    Driver,
-    LinkLost,
-    PlantFault,
-    PlantTimeout,
-    ProtocolError,
-    Reading,
-    SensorFault,
-    Status,
-)
-
-__all__ = [
-    "Driver",
-    "LinkLost",
-    "PlantFault",
-    "PlantTimeout",
-    "ProtocolError",
-    "Reading",
-    "SensorFault",
-    "Status",
-]
+The driver contract (:class:`~drivers.base.Driver`, its readings and its faults) is
+:mod:`drivers.base`, the import path for plug-in drivers.
+"""
