@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from daemon.config import read_toml
-from daemon.control import _adp_jit
+from daemon.control import _adp_pack
 from daemon.control.adp import AdpController
 from daemon.control.adp_settings import load_settings
 from daemon.control.design import compute_design
@@ -72,8 +72,8 @@ def _visit_every_candidate(c: AdpController) -> None:
     """
     for online in c._online.values():
         fv = online.args[0]
-        fv[_adp_jit.FX_SLACK] = np.inf
-        online.point[:] = _adp_jit.pack_point(*online.args)  # the one-vector form, repacked
+        fv[_adp_pack.FX_SLACK] = np.inf
+        online.point[:] = _adp_pack.pack_point(*online.args)  # the one-vector form, repacked
 
 
 def _parser() -> argparse.ArgumentParser:

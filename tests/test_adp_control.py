@@ -120,11 +120,11 @@ def test_a_candidates_cost_is_at_least_its_stage_cost(controllers) -> None:
 
 @pytest.mark.parametrize("name", ["ADP-1", "ADP-2", "ADP-3"])
 def test_skipping_candidates_by_that_bound_changes_no_step(controllers, name) -> None:
-    from daemon.control import _adp_jit
+    from daemon.control import _adp_jit, _adp_pack
 
     fv, iv, tab = controllers[name]._get(REF).args
     exhaustive = fv.copy()
-    exhaustive[_adp_jit.FX_SLACK] = np.inf  # never skip
+    exhaustive[_adp_pack.FX_SLACK] = np.inf  # never skip
     # near the set point, where most candidates are skipped, and across the box
     H = np.concatenate(
         [REF.h_arr + np.random.default_rng(13).normal(0, 2e-3, (500, 3)), _states(500, 14)]

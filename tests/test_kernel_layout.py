@@ -1,7 +1,7 @@
 """The packed vectors of the compiled kernels: each field packed and read back by its name.
 
 Known, distinct values go in through the packers (:func:`daemon.model._jit.pack`,
-:func:`daemon.control._adp_jit.pack_fx`, :func:`~daemon.control._adp_jit.pack`); the
+:func:`daemon.control._adp_pack.pack_fx`, :func:`~daemon.control._adp_pack.pack`); the
 compiled readers (``unpack``, ``_design``, ``_heq``, ``_unpack_args``, ``_point_args``)
 must return each of them under its name. A field added to a layout without its reader (or
 the other way round) moves an offset and fails here.
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from daemon.control import _adp_jit
+from daemon.control import _adp_jit, _adp_pack
 from daemon.model import PlantParams
 from daemon.model import _jit as _model_jit
 from daemon.model._layout import Layout, LayoutError
@@ -69,9 +69,9 @@ def test_every_kernel_parameter_is_a_plant_parameter() -> None:
 
 
 def test_design_vector_reads_back_by_name() -> None:
-    fx = _adp_jit.pack_fx(**FX_VALUES)
-    assert len(fx) == _adp_jit.FX.size
-    for name, got in _adp_jit.FX.unpack(fx).items():
+    fx = _adp_pack.pack_fx(**FX_VALUES)
+    assert len(fx) == _adp_pack.FX.size
+    for name, got in _adp_pack.FX.unpack(fx).items():
         np.testing.assert_array_equal(got, np.reshape(FX_VALUES[name], -1), err_msg=name)
     Q, R, P, ueq, umin, umax, hmax, delta = _adp_jit._design(fx)
     np.testing.assert_array_equal(Q, FX_VALUES["Q"].reshape(-1))
@@ -81,11 +81,11 @@ def test_design_vector_reads_back_by_name() -> None:
     )
     assert hmax == PARAMS.hmax
     assert _adp_jit._heq(fx) == tuple(FX_VALUES["heq"])
-    scalars = {"ueq": _adp_jit.FX_UEQ, "hi": _adp_jit.FX_HI, "slack": _adp_jit.FX_SLACK}
+    scalars = {"ueq": _adp_pack.FX_UEQ, "hi": _adp_pack.FX_HI, "slack": _adp_pack.FX_SLACK}
     for name, at in scalars.items():
         assert fx[at] == FX_VALUES[name], name
-    np.testing.assert_array_equal(fx[_adp_jit.FX_AD : _adp_jit.FX_AD + 9], np.arange(21.0, 30.0))
-    np.testing.assert_array_equal(fx[_adp_jit.FX_BD : _adp_jit.FX_BD + 3], FX_VALUES["Bd"])
+    np.testing.assert_array_equal(fx[_adp_pack.FX_AD : _adp_pack.FX_AD + 9], np.arange(21.0, 30.0))
+    np.testing.assert_array_equal(fx[_adp_pack.FX_BD : _adp_pack.FX_BD + 3], FX_VALUES["Bd"])
 
 
 def _packed() -> tuple[dict[str, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -98,32 +98,32 @@ def _packed() -> tuple[dict[str, np.ndarray], tuple[np.ndarray, np.ndarray, np.n
         "reg_ptr": np.array([0, 3, 7, 14], dtype=np.int64),
         "gidx": np.array([6, 5, 4, 3, 2, 1, 0], dtype=np.int64),
     }
-    fx = _adp_jit.pack_fx(**FX_VALUES)
+    fx = _adp_pack.pack_fx(**FX_VALUES)
     a = arrays
-    packed = _adp_jit.pack(
+    packed = _adp_pack.pack(
         fx, a["cand"], a["offsets"], 5, 3, True, False, a["pt"], a["r"], a["reg_ptr"], a["gidx"]
     )
     return arrays, packed
 
 
-def _check_args(got: _adp_jit.SolveArgs, arrays: dict[str, np.ndarray]) -> None:
+def _check_args(got: _adp_pack.SolveArgs, arrays: dict[str, np.ndarray]) -> None:
     for name, want in arrays.items():
         np.testing.assert_array_equal(getattr(got, name), want, err_msg=name)
-    np.testing.assert_array_equal(got.fx, _adp_jit.pack_fx(**FX_VALUES))
+    np.testing.assert_array_equal(got.fx, _adp_pack.pack_fx(**FX_VALUES))
     # candidates visited by |v - u_eq| (u_eq = 0.77): 0.78, 0.9, 0.6, 0.55
     np.testing.assert_array_equal(got.order, [2, 0, 3, 1])
     header = {
-        _adp_jit.IX_NAXIS: 5,
-        _adp_jit.IX_SUBSTEPS: 3,
-        _adp_jit.IX_LINEAR: 1,
-        _adp_jit.IX_CONSTRAINED: 0,
-        _adp_jit.IX_NC: 4,
-        _adp_jit.IX_NW: 2,
-        _adp_jit.IX_NPTR: 4,
-        _adp_jit.IX_REGION_CURRENT: 0,
+        _adp_pack.IX_NAXIS: 5,
+        _adp_pack.IX_SUBSTEPS: 3,
+        _adp_pack.IX_LINEAR: 1,
+        _adp_pack.IX_CONSTRAINED: 0,
+        _adp_pack.IX_NC: 4,
+        _adp_pack.IX_NW: 2,
+        _adp_pack.IX_NPTR: 4,
+        _adp_pack.IX_REGION_CURRENT: 0,
     }
     for at, value in header.items():
-        assert got.ix[at] == value, _adp_jit.IX.names[at]
+        assert got.ix[at] == value, _adp_pack.IX.names[at]
 
 
 def test_controller_arrays_read_back_by_name_from_the_three_vectors() -> None:
@@ -133,7 +133,7 @@ def test_controller_arrays_read_back_by_name_from_the_three_vectors() -> None:
 
 def test_controller_arrays_read_back_by_name_from_the_one_vector() -> None:
     arrays, packed = _packed()
-    _check_args(_adp_jit._point_args(_adp_jit.pack_point(*packed)), arrays)
+    _check_args(_adp_jit._point_args(_adp_pack.pack_point(*packed)), arrays)
 
 
 def test_a_layout_refuses_missing_extra_and_wrongly_sized_fields() -> None:
@@ -151,9 +151,9 @@ def test_a_layout_refuses_missing_extra_and_wrongly_sized_fields() -> None:
 
 def test_pack_refuses_a_design_vector_of_another_layout() -> None:
     arrays, _ = _packed()
-    short = _adp_jit.pack_fx(**FX_VALUES)[:-1]
+    short = _adp_pack.pack_fx(**FX_VALUES)[:-1]
     with pytest.raises(LayoutError, match="FX"):
-        _adp_jit.pack(
+        _adp_pack.pack(
             short,
             arrays["cand"],
             arrays["offsets"],

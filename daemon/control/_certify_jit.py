@@ -42,11 +42,6 @@ from numpy.typing import NDArray
 
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon.control._adp_jit import (
-    FX,
-    IX_CONSTRAINED,
-    IX_LINEAR,
-    IX_NAXIS,
-    IX_SUBSTEPS,
     _affine,
     _cost,
     _design,
@@ -57,6 +52,7 @@ from daemon.control._adp_jit import (
     _unpack_args,
     _winner_matrix,
 )
+from daemon.control._adp_pack import FX, IX_CONSTRAINED, IX_LINEAR, IX_NAXIS, IX_SUBSTEPS
 from daemon.model._jit import (
     _OPS,
     _balance,

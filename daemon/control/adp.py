@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from daemon.control import _adp_jit, _certify_jit
+from daemon.control import _adp_jit, _adp_pack, _certify_jit
 from daemon.control.adp_settings import AdpSettings, load_settings
 from daemon.control.base import Command, Controller
 from daemon.control.design import compute_design, get_design
@@ -177,7 +177,7 @@ class AdpController(Controller):
         idx = np.concatenate([idx, np.arange(d.mu)]).astype(np.int64)
         w = s.refine_w if self._refine else 0
         offsets = np.array([q * s.refine_du for q in range(-w, w + 1) if q != 0], dtype=float)
-        fx = _adp_jit.pack_fx(
+        fx = _adp_pack.pack_fx(
             d.ref.h_arr,
             d.ref.u,
             d.Q,
@@ -193,7 +193,7 @@ class AdpController(Controller):
             _model_jit.pack(p),
         )
         # each region's matrices contiguous, as columns (3, total), for the SIMD minimum
-        args = _adp_jit.pack(
+        args = _adp_pack.pack(
             fx,
             d.u_levels,
             offsets,
@@ -207,7 +207,7 @@ class AdpController(Controller):
             idx,
             self._constrained and s.region_of == "current",
         )
-        return _Online(design=d, args=args, point=_adp_jit.pack_point(*args))
+        return _Online(design=d, args=args, point=_adp_pack.pack_point(*args))
 
     def _get(self, ref: Equilibrium) -> _Online:
         last = self._last
