@@ -14,7 +14,7 @@ from daemon.control import design as dsg
 from daemon.control.adp import AdpController
 from daemon.control.adp_settings import AdpSettings
 from daemon.control.design import compute_design, get_design
-from daemon.control.design_file import load_design, save_design
+from daemon.control.design_file import Design, DesignError, load_design, save_design
 from daemon.model import PlantParams, setpoint_from_spec
 
 P = PlantParams()
@@ -26,9 +26,7 @@ def _random_deviations(rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.uniform(0.0, P.hmax, (n, 3)) - REF.h_arr
 
 
-def _sequence_cost(
-    d: dsg.Design, x: np.ndarray, seq: tuple[int, ...], terminal: np.ndarray
-) -> float:
+def _sequence_cost(d: Design, x: np.ndarray, seq: tuple[int, ...], terminal: np.ndarray) -> float:
     """J of one input sequence on the linear model, summed step by step (the definition, no
     tree)."""
     J = 0.0
@@ -40,12 +38,12 @@ def _sequence_cost(
 
 
 @pytest.fixture(scope="module")
-def small_unpruned() -> dsg.Design:
+def small_unpruned() -> Design:
     s = AdpSettings(levels=3, add_equilibrium=False, horizon=4, prune=False, r=0.05)
     return compute_design(P, REF, s)
 
 
-def test_unpruned_tree_equals_brute_force(small_unpruned: dsg.Design) -> None:
+def test_unpruned_tree_equals_brute_force(small_unpruned: Design) -> None:
     d = small_unpruned
     assert d.mu == 3**3 and list(d.level_sizes) == [1, 3, 9, 27]
     rng = np.random.default_rng(1)
@@ -62,12 +60,12 @@ def test_unpruned_tree_equals_brute_force(small_unpruned: dsg.Design) -> None:
 
 
 def test_online_cost_with_linear_predictor_equals_brute_force_over_all_m_power_n(
-    small_unpruned: dsg.Design,
+    small_unpruned: Design,
 ) -> None:
     d = small_unpruned
     ctl = AdpController(
         "ADP-1",
-        dsg.AdpSettings(**{**d.settings.to_dict(), "q": d.settings.q, "predictor": "linear"}),
+        AdpSettings(**{**d.settings.to_dict(), "q": d.settings.q, "predictor": "linear"}),
         P,
     )
     ctl.use_design(compute_design(P, REF, ctl.settings))
@@ -170,7 +168,7 @@ def test_corrupt_design_file_is_a_clear_error(tmp_path) -> None:
     flipped = bytearray(path.read_bytes())
     flipped[flipped.find(d.r.tobytes())] ^= 0xFF
     (tmp_path / "crc.npz").write_bytes(bytes(flipped))
-    with pytest.raises(dsg.DesignError, match="recreate it"):
+    with pytest.raises(DesignError, match="recreate it"):
         load_design(tmp_path / "crc.npz")
     # a consistent zip whose array was changed: caught by the content hash
     with zipfile.ZipFile(path) as zin, zipfile.ZipFile(tmp_path / "edit.npz", "w") as zout:
@@ -181,9 +179,9 @@ def test_corrupt_design_file_is_a_clear_error(tmp_path) -> None:
                 np.lib.format.write_array(buf, d.r + 1.0)
                 data = buf.getvalue()
             zout.writestr(name, data)
-    with pytest.raises(dsg.DesignError, match="content hash"):
+    with pytest.raises(DesignError, match="content hash"):
         load_design(tmp_path / "edit.npz")
-    with pytest.raises(dsg.DesignError, match="does not exist"):
+    with pytest.raises(DesignError, match="does not exist"):
         load_design(tmp_path / "missing.npz")
 
 
@@ -280,7 +278,7 @@ def test_lyapunov_terminal_weight_is_the_infinite_free_response_cost() -> None:
 KNOWN_DIGESTS = {1: "5a00c2391adbd2c8cd18c80906681b8803827fc37676ad49556dcb0085ecb8e7"}
 
 
-def _numbers_digest(d: dsg.Design) -> str:
+def _numbers_digest(d: Design) -> str:
     """SHA-256 of a design's arrays written out as text: integers exactly, floats to 10
     significant digits (so the last bits of a platform's rounding do not count)."""
     import hashlib
