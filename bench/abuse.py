@@ -298,7 +298,8 @@ def _start(tmp: Path, priority: int) -> tuple[subprocess.Popen[str], dict[str, i
     cmd = [sys.executable, "-m", "daemon", "run", "--config", str(cfg), "--plant", "fmu"]
     cmd += ["--controller", "ADP-2", "--duration", "0", "--log-dir", str(tmp / "logs")]
     cmd += ["--socket", str(tmp / "s.sock")]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with (tmp / "tankd.err").open("w") as err:  # a file: a pipe read only at the end fills up
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
     return proc, ports
 
 
@@ -353,12 +354,13 @@ def run_once(tmp: Path, condition: str, args: argparse.Namespace) -> dict[str, A
         wait_socket(sock, proc, timeout=900.0)
         w = _window(proc, sock, ports, condition, args)
         request(sock, {"cmd": "stop"}, timeout=30)
-        _, err = proc.communicate(timeout=120)
+        proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     if proc.returncode != 0:
+        err = (tmp / "tankd.err").read_text()
         raise RuntimeError(f"tankd exited with {proc.returncode}: {err[-2000:]}")
     s0, s1, attack, watcher = w["s0"], w["s1"], w["attack"], w["watcher"]
     steps = _window_steps(tmp / "logs", s0["k"], s1["k"])

@@ -257,12 +257,10 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         env["TANKD_SOAK_TRACE_DIR"] = str(args.trace_dir.resolve())
         env["TANKD_SOAK_TRACE_S"] = str(args.trace_s)
         env["TANKD_SOAK_TRACE_WARMUP_S"] = str(args.warmup_min * 60.0)
+    # its stderr to a file: a pipe read only at the end fills within minutes of log lines
+    err_file = (tmp / "tankd.err").open("w")
     proc = subprocess.Popen(
-        _command(cfg, sock, tmp),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
+        _command(cfg, sock, tmp), stdout=subprocess.PIPE, stderr=err_file, text=True, env=env
     )
     client = None
     requests = (0, 0, 0)
@@ -281,13 +279,15 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             request(sock, {"cmd": "stop"}, timeout=60)
         except ClientError:  # no reply: SIGTERM stops it as documented, the samples stay
             proc.terminate()
-        out, err = proc.communicate(timeout=300)
+        out, _ = proc.communicate(timeout=300)
     finally:
         if client is not None:
             stop_client(client)
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+        err_file.close()
+    err = (tmp / "tankd.err").read_text()
     if proc.returncode != 0:
         raise RuntimeError(f"tankd exited with {proc.returncode}: {err[-2000:]}")
     m = re.search(r"tankd: (\d+) steps", out)

@@ -40,6 +40,7 @@ from daemon.rt.ring import ALIVE, CYCLES, OVERRUNS, SKIPPED, SPIN_NS, TICK, Ring
 from daemon.rt.state import ControllerCommand, SetpointCommand
 from daemon.service.parts import make_run_controller, ready_controller
 from daemon.service.settings import Settings
+from daemon.service.stderr_log import queued_logging
 from drivers.base import PlantFault
 from drivers.registry import make_driver
 
@@ -223,14 +224,15 @@ def _watch_parent(spec: LoopSpec, side: LoopSide) -> None:
 
 def main(spec: LoopSpec) -> None:
     """The loop process's entry point (see the module docstring)."""
-    logging.basicConfig(level=logging.INFO, format="tankd: %(message)s", stream=sys.stderr)
-    ring = Ring.attach(spec.ring, spec.parent)
-    side = LoopSide(spec, ring)
-    try:
-        _watch_parent(spec, side)
-        _run(spec, side)
-    finally:
-        ring.close()
+    # the log through a thread of its own: a stderr nobody reads must not hold the loop
+    with queued_logging("tankd: %(message)s"):
+        ring = Ring.attach(spec.ring, spec.parent)
+        side = LoopSide(spec, ring)
+        try:
+            _watch_parent(spec, side)
+            _run(spec, side)
+        finally:
+            ring.close()
 
 
 def _run(spec: LoopSpec, side: LoopSide) -> None:

@@ -34,6 +34,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,7 @@ from daemon.service.notify import Notifier
 from daemon.service.parts import build
 from daemon.service.settings import Settings, load_settings
 from daemon.service.status_reply import status_reply, status_text, summary
+from daemon.service.stderr_log import queued_logging
 from drivers.base import Driver, PlantFault
 from drivers.registry import drivers
 
@@ -97,6 +99,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _write_now(text: str) -> None:
+    sys.stderr.write(text)
+    sys.stderr.flush()
+
+
 def _under_systemd() -> bool:
     return bool(
         os.environ.get("INVOCATION_ID")
@@ -122,9 +129,19 @@ class Service(ControlSocket):
     """One configured run: owns the loop, the driver, the recorder, the socket and notifications."""
 
     def __init__(
-        self, settings: Settings, controller: Controller, driver: Driver, recorder: Recorder
+        self,
+        settings: Settings,
+        controller: Controller,
+        driver: Driver,
+        recorder: Recorder,
+        stderr: Callable[[str], None] | None = None,
     ) -> None:
+        """``stderr`` takes the text the service writes there besides its log (the status line,
+        errors): a :class:`~daemon.service.stderr_log.StderrWriter`'s ``write`` in ``tankd
+        run``, so that a stderr nobody reads never holds the event loop; default: written
+        at once."""
         self.settings = settings
+        self._stderr = stderr or _write_now
         self.controller = controller
         self.driver = driver
         self.recorder = recorder
@@ -217,10 +234,9 @@ class Service(ControlSocket):
         try:
             while True:
                 await asyncio.sleep(self.settings.service.status_interval_s)
-                sys.stderr.write("\r" + self._status_text() + "\x1b[K")
-                sys.stderr.flush()
+                self._stderr("\r" + self._status_text() + "\x1b[K")
         finally:
-            sys.stderr.write("\n")
+            self._stderr("\n")
 
     def _want_status_line(self) -> bool:
         mode = self.settings.service.status_line
@@ -255,10 +271,9 @@ class Service(ControlSocket):
             try:
                 self._configure()
             except PlantFault as exc:
-                print(
+                self._stderr(
                     f"tankd run: error: the {self.settings.service.plant} plant cannot be opened: "
-                    f"{exc}",
-                    file=sys.stderr,
+                    f"{exc}\n"
                 )
                 return EXIT_FAULT, None
             except Exception as exc:
@@ -434,10 +449,9 @@ class Service(ControlSocket):
     def _exit_code(self, result: RunResult) -> tuple[int, RunResult]:
         """The loop's exit code, raised to an error when the log may be incomplete."""
         if self.recorder.error is not None:
-            print(
+            self._stderr(
                 f"tankd run: error: the log {self.recorder.path} may be incomplete: "
-                f"{self.recorder.error}",
-                file=sys.stderr,
+                f"{self.recorder.error}\n"
             )
             return max(result.exit_code, EXIT_ERROR), result
         return result.exit_code, result
@@ -445,11 +459,12 @@ class Service(ControlSocket):
 
 def main(args: argparse.Namespace) -> int:
     """``tankd run``."""
-    logging.basicConfig(level=logging.INFO, format="tankd: %(message)s", stream=sys.stderr)
-    settings = load_settings(args)
-    controller, driver, recorder = build(settings)
-    service = Service(settings, controller, driver, recorder)
-    code, result = asyncio.run(service.run())
+    # the log through a thread of its own: a stderr nobody reads must not hold the event loop
+    with queued_logging("tankd: %(message)s") as stderr:
+        settings = load_settings(args)
+        controller, driver, recorder = build(settings)
+        service = Service(settings, controller, driver, recorder, stderr.write)
+        code, result = asyncio.run(service.run())
     if result is not None:
         loop = service.loop
         name = loop.controller.name if loop else controller.name
