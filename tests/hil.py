@@ -130,6 +130,9 @@ class Daemon:
         )
         self.env = {**os.environ, **(env or {})}
         self.proc: subprocess.Popen[str] | None = None
+        self._err: list[str] = []  # stderr's lines, once wait_stderr reads them
+        self._err_reader: threading.Thread | None = None
+        self._err_seen = threading.Condition()
 
     def __enter__(self) -> Daemon:
         self.proc = subprocess.Popen(
@@ -160,11 +163,39 @@ class Daemon:
             time.sleep(0.02)
         return int(now)
 
+    def wait_stderr(self, text: str, timeout: float = 60) -> str:
+        """Wait for a line of the daemon's stderr that contains ``text``; that line. From the
+        first call on, a thread reads stderr; :meth:`finish` returns every line."""
+        assert self.proc is not None and self.proc.stderr is not None
+        if self._err_reader is None:
+            stream = self.proc.stderr
+
+            def read() -> None:
+                for line in stream:
+                    with self._err_seen:
+                        self._err.append(line)
+                        self._err_seen.notify_all()
+
+            self._err_reader = threading.Thread(target=read, daemon=True)
+            self._err_reader.start()
+        with self._err_seen:
+            found = self._err_seen.wait_for(
+                lambda: next((x for x in self._err if text in x), None), timeout
+            )
+        assert found, f"no line with {text!r} on the daemon's stderr: {''.join(self._err)}"
+        return found
+
     def finish(self, timeout: float = 60) -> tuple[int, str, str]:
         """Wait for the daemon to end by itself: exit code, stdout, stderr."""
         assert self.proc is not None
-        out, err = self.proc.communicate(timeout=timeout)
-        return self.proc.returncode, out, err
+        if self._err_reader is None:
+            out, err = self.proc.communicate(timeout=timeout)
+            return self.proc.returncode, out, err
+        assert self.proc.stdout is not None
+        self.proc.wait(timeout)
+        out = self.proc.stdout.read()
+        self._err_reader.join(timeout)
+        return self.proc.returncode, out, "".join(self._err)
 
     def stop(self, timeout: float = 60) -> tuple[int, str, str]:
         """Ask the daemon to stop over its socket, then :meth:`finish`."""

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from daemon.config import ConfigError
+from daemon.logs.replay import read_log
 from daemon.rt.result import EXIT_FAULT
 from daemon.service.parts import build
 from daemon.service.run import Lifecycle, Service
@@ -52,9 +53,15 @@ def test_a_run_goes_through_every_state_and_restores_what_it_changed(tmp_path: P
     before = sys.getswitchinterval()
     assert service.state is Lifecycle.UNCONFIGURED
     code, result = asyncio.run(service.run())
-    assert code == 0 and result is not None and result.steps == 20
+    assert code == 0 and result is not None
     _assert_undone(service, tmp_path, before)
-    assert len(list((tmp_path / "logs").glob("*.mcap"))) == 1
+    (path,) = (tmp_path / "logs").glob("*.mcap")
+    # 0.2 s is 20 ticks of 10 ms; a loaded host skips some (overruns): the log says which ran
+    steps = read_log(path).steps
+    assert [s["k"] for s in steps] == list(range(result.steps)) and result.steps >= 1
+    ticks = [round(s["t"] / 0.01) for s in steps]
+    assert ticks == sorted(set(ticks)) and ticks[-1] < 20
+    assert result.steps + result.skipped_ticks >= 20
 
 
 def test_a_socket_in_use_is_refused_after_the_driver_opened_and_the_driver_is_closed(

@@ -313,6 +313,8 @@ class ControlSocket:
             self._event("controller", f"controller {name} requested", phase="requested", name=name)
             new = await self._unless_ended(aio.run_in_executor(None, make_run_controller, name, s))
             refs = list(dict.fromkeys([loop.ref, *(ref for _, ref in loop.schedule)]))
+            # said as the design goes to the worker (which runs it to its end, whatever follows)
+            log.info("controller: %s designing %d set point(s) on a worker", name, len(refs))
             await self._unless_ended(aio.run_in_executor(None, ready_controller, new, refs))
             applied_k = await self._wait_applied(lambda done: loop.submit_controller(new, done))
         return {"ok": True, "name": name, "applied_k": applied_k}
