@@ -238,3 +238,105 @@ def test_live_view_set_points_are_under_the_control_sockets_rate_limit(tmp_path:
     assert failure.startswith("SetpointRefused: rate_limited"), second
     assert "service.request_rate_hz" in failure
     assert status["setpoint"] == "H3=0.18" and socket_first["ok"] is True
+
+
+def listening_ports(pid: int) -> set[int]:
+    """The TCP ports process ``pid`` listens on over IPv4 (from /proc: its socket inodes
+    matched against the kernel's table)."""
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if link.startswith("socket:["):
+            inodes.add(link[8:-1])
+    ports = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        f = line.split()
+        if f[3] == "0A" and f[9] in inodes:  # LISTEN
+            ports.add(int(f[1].split(":")[1], 16))
+    return ports
+
+
+@pytest.mark.slow
+def test_the_sdks_inner_port_takes_no_client_but_the_gates(tmp_path: Path) -> None:
+    port = free_port()
+    cfg = f"[live]\nenabled = true\nport = {port}\nmax_clients = 2\n"
+    with Daemon(tmp_path, "--duration", "0", config=cfg) as d:
+        assert d.proc is not None
+        (inner,) = listening_ports(d.proc.pid) - {port}  # the SDK's server
+
+        async def attempts() -> tuple[list[str], list[int], int]:
+            clients = [await FoxgloveClient.connect(f"ws://127.0.0.1:{port}") for _ in range(2)]
+            direct = []
+            for _ in range(5):  # straight to the SDK's port: the handshake never completes
+                try:
+                    ws = await websockets.connect(
+                        f"ws://127.0.0.1:{inner}", subprotocols=SUBPROTOCOLS, open_timeout=3
+                    )
+                except (TimeoutError, OSError) as exc:
+                    direct.append(type(exc).__name__)
+                else:
+                    await ws.close()
+                    direct.append("connected")
+            codes = []
+            try:  # the cap still holds at the gate
+                extra = await websockets.connect(
+                    f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=30
+                )
+            except websockets.InvalidStatus as exc:
+                codes.append(exc.response.status_code)
+            else:
+                await extra.close()
+                codes.append(101)
+            await clients[1].close()  # a place freed: a new client through the gate is served
+            again = await FoxgloveClient.connect(f"ws://127.0.0.1:{port}")
+            await again.subscribe("/tank/step")
+            await clients[0].subscribe("/tank/step")
+            assert await again.receive(30) and await clients[0].receive(30)
+            received = len(again.messages)
+            await again.close()
+            await clients[0].close()
+            return direct, codes, received
+
+        direct, codes, received = asyncio.run(attempts())
+        with socket.socket() as raw:  # nor a plain TCP connection
+            raw.settimeout(3)
+            with pytest.raises(OSError):
+                raw.connect(("127.0.0.1", inner))
+        code, _, err = d.stop()
+    assert code == 0, err
+    assert "connected" not in direct and len(direct) == 5, direct
+    assert codes == [503] and received >= 1
+
+
+def test_the_inner_ports_filter_lets_in_only_the_guards_own_sockets() -> None:
+    from daemon.service.inner_port import InnerGuard, listening_socket
+
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(8)
+        port = srv.getsockname()[1]
+        listener = listening_socket(port)
+        assert listener is not None and listener.fileno() != srv.fileno()
+        guard = InnerGuard(listener)
+        own = guard.socket()
+        own.settimeout(10)
+        own.connect(("127.0.0.1", port))
+        conn, _ = srv.accept()
+        conn.sendall(b"both ways")
+        assert own.recv(64) == b"both ways"
+        with socket.socket() as squatter:  # the guard's port cannot be taken meanwhile
+            squatter.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            with pytest.raises(OSError):
+                squatter.bind(("127.0.0.1", own.getsockname()[1]))
+        with socket.socket() as other:
+            other.settimeout(2)  # the kernel answers a loopback SYN at once: 2 s is ample
+            with pytest.raises(OSError):  # its SYN is dropped: no connection
+                other.connect(("127.0.0.1", port))
+        own_port = own.getsockname()[1]
+        own.close()
+        conn.close()
+        guard.release(own_port)
+        guard.close()

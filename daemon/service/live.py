@@ -37,6 +37,7 @@ from daemon.logs.schema import (
     STEP_TOPIC,
     encode_json,
 )
+from daemon.service.inner_port import InnerGuard, listening_socket
 from daemon.service.listen import listen_error
 from daemon.service.wsgate import Gate
 
@@ -261,7 +262,15 @@ class LiveServer:
             reason = exc.strerror if isinstance(exc, OSError) else None
             reason = reason or str(exc).split("FoxgloveError: ", 1)[-1]
             raise listen_error("live", s.host, s.port, reason, " or --live HOST:PORT") from None
-        self._gate.start(self._server.port, self._aio)
+        listener = listening_socket(self._server.port)
+        if listener is None:
+            log.warning(
+                "live view: the SDK's loopback port %d was not found among this process's "
+                "sockets; it is reachable directly, outside live.max_clients",
+                self._server.port,
+            )
+        guard = InnerGuard(listener) if listener is not None else None
+        self._gate.start(self._server.port, guard, self._aio)
         self.port = self._gate.port
 
     def _channels(self, ctx: Any) -> None:

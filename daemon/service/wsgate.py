@@ -6,7 +6,8 @@ the live view's address is served here: a connection beyond ``live.max_clients``
 answered ``503`` naming the key and closed; one whose WebSocket handshake (the HTTP
 upgrade request) is not complete within ``live.header_timeout_s`` is answered ``408`` and
 closed; any other is relayed, handshake and then frames both ways, to the SDK's server on
-a loopback port of its own. No thread per client: each relay is two coroutines, and
+a loopback port of its own, which only the gate's sockets can reach
+(:mod:`daemon.service.inner_port`). No thread per client: each relay is two coroutines, and
 back-pressure passes through (a client that stops reading stops the relay's reads from
 the SDK, whose bounded per-client backlog then drops that client's oldest messages).
 """
@@ -19,6 +20,7 @@ import socket
 from typing import Any
 
 from daemon.service.httpd import MAX_HEADER_BYTES, bind
+from daemon.service.inner_port import InnerGuard
 
 __all__ = ["Gate", "RELAY_BUFFER_BYTES", "CLIENT_SNDBUF_BYTES", "HELD_BYTES"]
 
@@ -45,6 +47,7 @@ class Gate:
         self.sock = bind(host, port)
         self.port: int = self.sock.getsockname()[1]
         self.inner_port = 0
+        self._guard: InnerGuard | None = None
         self._server: asyncio.AbstractServer | None = None
         self._starting: asyncio.Task[Any] | None = None
         self._clients: set[asyncio.StreamWriter] = set()
@@ -53,9 +56,13 @@ class Gate:
         #: connections refused: beyond the cap, handshake not complete in time
         self.refused = {"max_clients": 0, "header_timeout": 0}
 
-    def start(self, inner_port: int, aio: asyncio.AbstractEventLoop) -> None:
-        """Serve on the bound socket (clients queue in its backlog until the loop takes them)."""
+    def start(
+        self, inner_port: int, guard: InnerGuard | None, aio: asyncio.AbstractEventLoop
+    ) -> None:
+        """Serve on the bound socket (clients queue in its backlog until the loop takes them);
+        ``guard``, if given, is the inner port's filter, whose sockets the relays use."""
         self.inner_port = inner_port
+        self._guard = guard
 
         async def serve() -> None:
             self._server = await asyncio.start_server(
@@ -83,6 +90,9 @@ class Gate:
             task.cancel()
         for writer in list(self._clients):
             writer.close()
+        if self._guard is not None:
+            self._guard.close()
+            self._guard = None
 
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
@@ -138,16 +148,36 @@ class Gate:
         self, head: bytes, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
         """Relay the client to the SDK's server until either side closes."""
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RELAY_BUFFER_BYTES)
-        sock.setblocking(False)
+        guard = self._guard
+        sock = guard.socket() if guard else socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        port = sock.getsockname()[1]
         try:
+            await self._connect_inner(sock, head, reader, writer)
+        finally:
+            if guard is not None and self._guard is guard:
+                guard.release(port)
+
+    async def _connect_inner(
+        self,
+        sock: socket.socket,
+        head: bytes,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+    ) -> None:
+        """Connect ``sock`` to the SDK's server and relay until either side closes (the
+        connection's transport owns ``sock`` from then on)."""
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RELAY_BUFFER_BYTES)
+            sock.setblocking(False)
             await asyncio.get_running_loop().sock_connect(sock, ("127.0.0.1", self.inner_port))
+            inner_r, inner_w = await asyncio.open_connection(sock=sock, limit=RELAY_BUFFER_BYTES)
         except OSError:
             sock.close()
             await _refuse(writer, "502 Bad Gateway", "the live view is not serving\n")
             return
-        inner_r, inner_w = await asyncio.open_connection(sock=sock, limit=RELAY_BUFFER_BYTES)
+        except BaseException:
+            sock.close()
+            raise
         for w in (inner_w, writer):
             w.transport.set_write_buffer_limits(high=RELAY_BUFFER_BYTES)
         inner_w.write(head)
