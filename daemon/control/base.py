@@ -120,7 +120,9 @@ class Controller(ABC):
         raise NotImplementedError(f"{self.name} cannot be re-designed on another model")
 
     def forget(self, ref: Equilibrium) -> None:  # noqa: B027 - optional hook
-        """Drop what ``prepare``/``prepare_adapted`` kept for ``ref`` (a replaced re-design)."""
+        """Drop what ``prepare``/``prepare_adapted``/``import_design`` kept for ``ref`` (a
+        replaced re-design, a set point replaced by a manual one); ``prepare(ref)`` makes it
+        servable again."""
 
     def applied(self, u: float | None) -> None:  # noqa: B027 - optional hook
         """The loop applied ``u`` (V) this cycle, or stopped the pump (None): for estimators.

@@ -55,6 +55,7 @@ import json
 import os
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,7 @@ __all__ = [
     "default_cache_dir",
     "get_design",
     "clear_memory_cache",
+    "MEMO_DESIGNS",
 ]
 
 #: version of the design's numbers: raise it by hand with any change of this module, its
@@ -364,7 +366,12 @@ def default_cache_dir() -> Path:
     return Path(base) / "tankd" / "designs"
 
 
-_memo: dict[str, Design] = {}
+#: designs kept in memory, the most recently used (each about 100 kB): a speed cache in front
+#: of the directory cache, so that a set point used again is not reloaded, bounded so that a
+#: service whose set point changes for months does not grow
+MEMO_DESIGNS = 32
+
+_memo: OrderedDict[str, Design] = OrderedDict()
 _memo_lock = threading.Lock()
 _key_locks: dict[str, threading.Lock] = {}
 
@@ -372,7 +379,8 @@ _key_locks: dict[str, threading.Lock] = {}
 def get_design(
     params: PlantParams, ref: Equilibrium, settings: AdpSettings, progress: ProgressFn | None = None
 ) -> Design:
-    """The design for ``ref``: from memory, else the cache directory, else computed and cached.
+    """The design for ``ref``: from memory (the :data:`MEMO_DESIGNS` most recently used), else
+    the cache directory, else computed and cached.
 
     Thread-safe; concurrent requests for the same key compute once. A cache file that
     cannot be read is recomputed and replaced; a cache directory that cannot be written
@@ -380,13 +388,13 @@ def get_design(
     """
     key = design_key(params, ref, settings)
     with _memo_lock:
-        hit = _memo.get(key)
+        hit = _memo_hit(key)
         if hit is not None:
             return hit
         lock = _key_locks.setdefault(key, threading.Lock())
     with lock:
         with _memo_lock:
-            hit = _memo.get(key)
+            hit = _memo_hit(key)
         if hit is not None:
             return hit
         cache = Path(settings.cache_dir) if settings.cache_dir else default_cache_dir()
@@ -403,7 +411,19 @@ def get_design(
                 save_design(design, path)
         with _memo_lock:
             _memo[key] = design
+            while len(_memo) > MEMO_DESIGNS:
+                _memo.popitem(last=False)
+            _key_locks.pop(key, None)
         return design
+
+
+def _memo_hit(key: str) -> Design | None:
+    """The memoized design of ``key``, now the most recently used (None: not in memory).
+    Called with ``_memo_lock`` held."""
+    hit = _memo.get(key)
+    if hit is not None:
+        _memo.move_to_end(key)
+    return hit
 
 
 def clear_memory_cache() -> None:

@@ -352,6 +352,11 @@ class NmpcController(Controller):
     def is_prepared(self, ref: Equilibrium) -> bool:
         return self._nlp is not None and ref in self._weights
 
+    def forget(self, ref: Equilibrium) -> None:
+        """Drop ``ref``'s terminal weight (prepared again if ``ref`` is served again)."""
+        with self._lock:
+            self._weights = {k: v for k, v in self._weights.items() if k != ref}
+
     def _initial_guess(
         self, nlp: _Nlp, h: NDArray[np.float64], ref: Equilibrium
     ) -> tuple[Any, Any, Any]:

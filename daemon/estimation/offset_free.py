@@ -127,6 +127,10 @@ class OffsetFreeController(Controller):
     def import_design(self, ref: Equilibrium, design: object) -> None:
         self.inner.import_design(ref, design)
 
+    def forget(self, ref: Equilibrium) -> None:
+        """The inner controller forgets ``ref`` (a set point no longer served)."""
+        self.inner.forget(ref)
+
     def bind_events(self, sink: EventSink | None) -> None:
         self._sink = sink
 

@@ -106,7 +106,9 @@ class ControlLoop(CycleStages):
         """Swap in a prepared set point at the start of the next cycle; ``done(k)`` names it,
         called once that cycle's snapshot (what a status request reads) is in place.
 
-        A manual set point replaces the scenario's schedule for the rest of the run.
+        A manual set point replaces the scenario's schedule for the rest of the run; the
+        controller forgets the set points replaced (:meth:`Controller.forget
+        <daemon.control.base.Controller.forget>`).
         """
         self.commands.put(SetpointCommand(ref, spec, done))
 
@@ -166,6 +168,7 @@ class ControlLoop(CycleStages):
 
     def _apply_setpoint(self, cmd: SetpointCommand) -> None:
         ref, spec = cmd.ref, cmd.spec
+        replaced = {self.ref, *(eq for _, eq in self._schedule)}
         self._schedule = [(0.0, ref)]
         self._next_change = -math.inf
         self.ref, self.setpoint_spec = ref, spec
@@ -179,6 +182,12 @@ class ControlLoop(CycleStages):
             tank=ref.tank,
             design_key=self.controller.design_key(ref),
         )
+        # the schedule and set point replaced can never be served again in this run: their
+        # designs are released (a set point asked for again is prepared again), so that a
+        # service whose set point changes for months keeps one design, not one per change
+        for old in replaced:
+            if old != ref:
+                self.controller.forget(old)
 
     def _apply_controller(self, cmd: ControllerCommand) -> None:
         old, controller = self.controller.name, cmd.controller

@@ -284,12 +284,20 @@ class LoopProcess:
     def submit_setpoint(
         self, ref: Equilibrium, spec: str, done: Callable[[int], None] | None = None
     ) -> None:
-        """Send a set point prepared here (its design as data); ``done(k)`` once applied."""
+        """Send a set point prepared here (its design as data); ``done(k)`` once applied.
+
+        The set points it replaces are forgotten here once the design is on its way, as the
+        loop forgets them once it applies it: neither process keeps a design per change.
+        """
         ident = self._expect(done)
+        replaced = {self.ref, *(eq for _, eq in self._schedule)} - {ref}
         self._schedule = [(0.0, ref)]
         self.ref, self.setpoint_spec = ref, spec
-        self._known[tuple(ref.h)] = ref
+        # the records still in the ring name a replaced set point at most
+        self._known = {tuple(eq.h): eq for eq in (*replaced, ref)}
         self._send(("setpoint", ident, ref, spec, self.controller.export_design(ref)))
+        for old in replaced:
+            self.controller.forget(old)
 
     def submit_controller(
         self, controller: Controller, done: Callable[[int], None] | None = None
