@@ -8,7 +8,11 @@ the directory cache) and serves the same design.
 
 from __future__ import annotations
 
+import argparse
+import asyncio
 import json
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +33,9 @@ from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
 from daemon.rt.loop import ControlLoop
 from daemon.rt.settings import LoopSettings
 from daemon.service.client import request
-from daemon.service.parts import ready_controller
+from daemon.service.parts import build, ready_controller
+from daemon.service.run import Service
+from daemon.service.settings import load_settings
 from drivers.fmu import make
 
 P = PlantParams()
@@ -148,7 +154,7 @@ def test_the_memo_keeps_the_most_recently_used_designs(tmp_path: Path) -> None:
     keys = [design.design_key(P, ref, s) for ref in refs]
     assert list(design._memo) == [*keys[2:MEMO_DESIGNS], keys[0], keys[MEMO_DESIGNS]]
     assert design.get_design(P, refs[1], s).key == keys[1]  # from the directory cache
-    assert len(design._memo) == MEMO_DESIGNS and not design._key_locks
+    assert len(design._memo) == MEMO_DESIGNS and not set(keys) & set(design._key_locks)
 
 
 def read_events(path: Path) -> list[dict[str, Any]]:
@@ -198,3 +204,60 @@ def test_a_daemon_through_many_setpoints_and_a_swap_replays_ok(
     assert cli_main(["replay", str(path), "--verify", "--json"]) == 0
     v = json.loads(capsys.readouterr().out)["verify"]
     assert v["ok"] is True and v["max_abs_diff_v"] == 0.0 and v["steps_compared"] > 100
+
+
+def service_copy(service: Service) -> Controller:
+    """The service's copy of the loop's controller (on which it prepares the set points)."""
+    loop = service.loop
+    assert loop is not None
+    return loop.controller
+
+
+def client(service: Service, sock: Path, specs: list[str], failures: list[BaseException]) -> None:
+    """The operator: set points and a swap over the real socket, checking after each what the
+    service's copy of the controller still serves; then a stop."""
+    try:
+        deadline = time.monotonic() + 60
+        while not (sock.exists() and request(sock, {"cmd": "status"})["k"] > 0):
+            assert time.monotonic() < deadline, "the service did not start"
+            time.sleep(0.05)
+        served: list[Equilibrium] = []
+        for spec in specs:
+            assert request(sock, {"cmd": "setpoint", "spec": spec}, timeout=60)["ok"]
+            served.append(setpoint_from_spec(spec, P))
+            ctl = service_copy(service)
+            assert [r for r in served if ctl.is_prepared(r)] == [served[-1]], spec
+        assert request(sock, {"cmd": "controller", "name": "ADP-2"}, timeout=60)["ok"]
+        assert request(sock, {"cmd": "setpoint", "spec": specs[0]}, timeout=60)["ok"]
+        ctl = service_copy(service)
+        assert ctl.name == "ADP-2" and ctl.is_prepared(served[0])
+        assert not ctl.is_prepared(served[-1])
+    except BaseException as exc:  # re-raised by the test, on its own thread
+        failures.append(exc)
+    finally:
+        if sock.exists():
+            request(sock, {"cmd": "stop"})
+
+
+@pytest.mark.slow
+def test_the_service_forgets_what_it_sent_the_loop_process(tmp_path: Path) -> None:
+    cfg = tmp_path / "tankd.toml"
+    sock = tmp_path / "s.sock"
+    cfg.write_text(
+        f'[service]\nsocket = "{sock}"\nstatus_line = "off"\nnotify = false\n'
+        f'[recorder]\ndir = "{tmp_path / "logs"}"\n'
+        f'[controller.adp]\nlevels = 4\ncache_dir = "{tmp_path / "designs"}"\n'
+    )
+    args = argparse.Namespace(config=cfg, controller="ADP-1", duration=0, fast=False)
+    settings = load_settings(args)
+    assert settings.loop.in_child
+    service = Service(settings, *build(settings))
+    failures: list[BaseException] = []
+    specs = [spec_of(i) for i in range(10)]
+    operator = threading.Thread(target=client, args=(service, sock, specs, failures))
+    operator.start()
+    code, _ = asyncio.run(service.run())
+    operator.join()
+    if failures:
+        raise failures[0]
+    assert code == 0
