@@ -136,7 +136,9 @@ class AdpController(Controller):
         """Stop serving ``ref`` (its design is released)."""
         with self._lock:
             self._online = {k: v for k, v in self._online.items() if k != ref}
-        self._last = None
+        last = self._last
+        if last is not None and last[0] == ref:  # the design in use stays at hand
+            self._last = None
 
     def _serve(self, design: Design) -> None:
         online = self._build(design)

@@ -86,6 +86,7 @@ class ControlLoop(CycleStages):
         #: process polls the service's commands there); None: nothing to poll
         self.boundary: Callable[[], None] | None = None
         #: the ``done`` of commands applied this cycle, told once its snapshot is in place
+        #: (and the release of the set points they replaced)
         self._applied: list[Callable[[int], None]] = []
         self.overruns = 0
         self.skipped_ticks = 0
@@ -184,10 +185,15 @@ class ControlLoop(CycleStages):
         )
         # the schedule and set point replaced can never be served again in this run: their
         # designs are released (a set point asked for again is prepared again), so that a
-        # service whose set point changes for months keeps one design, not one per change
-        for old in replaced:
-            if old != ref:
-                self.controller.forget(old)
+        # service whose set point changes for months keeps one design, not one per change;
+        # at the end of this cycle, after its write, with the commands' ``done``
+        replaced.discard(ref)
+        if replaced:
+            self._applied.append(lambda _k: self._forget(replaced))
+
+    def _forget(self, refs: set[Equilibrium]) -> None:
+        for old in refs:
+            self.controller.forget(old)
 
     def _apply_controller(self, cmd: ControllerCommand) -> None:
         old, controller = self.controller.name, cmd.controller
