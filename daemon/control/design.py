@@ -366,7 +366,7 @@ def default_cache_dir() -> Path:
     return Path(base) / "tankd" / "designs"
 
 
-#: designs kept in memory, the most recently used (each about 100 kB): a speed cache in front
+#: designs kept in memory, the most recently used (tens of kB each): a speed cache in front
 #: of the directory cache, so that a set point used again is not reloaded, bounded so that a
 #: service whose set point changes for months does not grow
 MEMO_DESIGNS = 32
