@@ -142,6 +142,30 @@ def swap_after_pruning(cl: ControlLoop, sink: Sink, new: Controller, then: Equil
     assert new.is_prepared(then) and not new.is_prepared(old)
 
 
+def test_a_setpoint_brought_back_in_the_same_cycle_stays_served(
+    fmu_path: Path, tmp_path: Path
+) -> None:
+    # B replaces A, and A replaces B, in one cycle: A is in force at its end and must stay
+    s = AdpSettings(levels=4, cache_dir=str(tmp_path / "designs"))
+    a, b = setpoint_from_spec("H1=0.10", P), setpoint_from_spec("H1=0.12", P)
+    ctl = controller("ADP-1", s, "none")
+    ready_controller(ctl, [a, b])
+    drv = make({"fmu": str(fmu_path)}, P)
+    drv.period = 0.01
+    drv.open()
+    sink = Sink()
+    cl = ControlLoop(drv, ctl, P, LoopSettings(fast=True), [(0.0, a)], sink.record, sink.event)
+    try:
+        cycles(cl, 3)
+        cl.submit_setpoint(b, "H1=0.12")
+        cl.submit_setpoint(a, "H1=0.10")
+        cycles(cl, 3)
+    finally:
+        drv.close()
+    assert ctl.is_prepared(a) and not ctl.is_prepared(b)
+    assert [r["h_ref"] == list(a.h) and r["u_cmd"] is not None for r in sink.steps] == [True] * 6
+
+
 def test_the_memo_keeps_the_most_recently_used_designs(tmp_path: Path) -> None:
     s = AdpSettings(levels=4, cache_dir=str(tmp_path / "designs"))
     design.clear_memory_cache()

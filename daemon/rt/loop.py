@@ -187,12 +187,13 @@ class ControlLoop(CycleStages):
         # designs are released (a set point asked for again is prepared again), so that a
         # service whose set point changes for months keeps one design, not one per change;
         # at the end of this cycle, after its write, with the commands' ``done``
-        replaced.discard(ref)
-        if replaced:
-            self._applied.append(lambda _k: self._forget(replaced))
+        self._applied.append(lambda _k: self._forget(replaced))
 
     def _forget(self, refs: set[Equilibrium]) -> None:
-        for old in refs:
+        """The controller forgets ``refs`` but for the set points in force now (a later command
+        of the same cycle may have brought one back)."""
+        reachable = {self.ref, *(eq for _, eq in self._schedule)}
+        for old in refs - reachable:
             self.controller.forget(old)
 
     def _apply_controller(self, cmd: ControllerCommand) -> None:
