@@ -94,14 +94,24 @@ from common import (
     tree_medians,
 )
 
-import daemon.rt.ticks as daemon_ticks
-from daemon.logs.recorder import Recorder
-from daemon.metrics.histogram import Histogram
-from daemon.rt.settings import LoopSettings
-from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
-from daemon.service.parts import build
-from daemon.service.run import Service
-from daemon.service.settings import load_settings
+try:
+    import daemon.rt.ticks as daemon_ticks
+    from daemon.logs.recorder import Recorder
+    from daemon.metrics.histogram import Histogram
+    from daemon.rt.settings import LoopSettings
+    from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
+    from daemon.service.parts import build
+    from daemon.service.run import Service
+    from daemon.service.settings import load_settings
+except ModuleNotFoundError:  # --compare's other tree is from before the daemon's subpackages
+    import daemon.loop as daemon_ticks
+    from daemon.loop import AbsoluteSleeper, LoopSettings
+    from daemon.recorder import Recorder
+    from daemon.rtsleep import Rehearsal
+    from daemon.settings import load_settings
+
+    from daemon.metrics import Histogram
+    from daemon.service import Service, build
 
 CONDITIONS = ("base", "no-recorder", "status-line", "client", "bare")
 

@@ -15,6 +15,14 @@ and the message. Each index is written by one side only, and a slot is written b
 index that publishes it (an aligned 8-byte store; on x86-64 stores are seen in program
 order). Messages are tuples of plain values, encoded with :mod:`marshal` (exact floats,
 a few microseconds) or :mod:`pickle` for what marshal cannot encode.
+
+The producer runs once per cycle of the real-time loop, after a sleep that leaves its
+caches cold, so :meth:`Ring.put` does the least it can: the header's words through a
+plain ``memoryview`` (not numpy's scalar indexing), marshal's format 2 (format 3 and later
+track every shared object in a table, which costs about as much again and which plain
+records do not need), the slot's length and codec byte in one ``pack_into`` and the
+message in one copy. The loop's side touches every page of the block once as it
+attaches, so that no cycle takes the page fault of a slot's first use.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from __future__ import annotations
 import marshal
 import os
 import pickle
+import struct
 import time
 from collections.abc import Iterator
 from multiprocessing import shared_memory
@@ -29,15 +38,24 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Ring", "HEADER_WORDS", "W", "R", "DROPPED_STEPS", "DROPPED_OTHER", "CYCLES"]
+__all__ = ["Ring", "HEADER_WORDS", "W", "R", "DROPPED_STEPS", "DROPPED_OTHER", "CYCLES", "SENT"]
 
-#: header words: write index, read index, drops (steps, other messages), the loop's counters
-W, R, DROPPED_STEPS, DROPPED_OTHER, CYCLES, TICK, OVERRUNS, SKIPPED, SPIN_NS, ALIVE = range(10)
+#: header words: write index, read index, drops (steps, other messages), the loop's counters,
+#: whether the service still runs, and the commands the service has sent through its pipe
+#: (counted before each is sent: the loop asks the pipe only while it has received fewer)
+W, R, DROPPED_STEPS, DROPPED_OTHER, CYCLES, TICK = range(6)
+OVERRUNS, SKIPPED, SPIN_NS, ALIVE, SENT = range(6, 11)
 HEADER_WORDS = 16
 _HEADER_BYTES = HEADER_WORDS * 8
 _LEN = 4
 #: the first byte of an encoded message: which codec wrote it
 _MARSHAL, _PICKLE = 0x6D, 0x70
+#: marshal's format: 2 has exact binary floats and no table of shared objects (see above)
+_MARSHAL_VERSION = 2
+#: a slot's start: the length of what follows (codec byte and message), the codec byte
+_SLOT_HEAD = struct.Struct("<IB")
+#: the page size the loop's side touches the block by
+_PAGE = 4096
 #: the producer's poll interval while a lock-step run waits for space (s)
 _WAIT_S = 0.0005
 
@@ -57,6 +75,9 @@ class Ring:
         self.slots = int(self.header[HEADER_WORDS - 2])
         self.slot_size = int(self.header[HEADER_WORDS - 1])
         self._buf: memoryview = shm.buf  # type: ignore[assignment]  # None only once closed
+        #: the header's words as a plain memoryview: the producer's every-cycle reads and
+        #: writes (numpy's scalar indexing costs about twice as much)
+        self.words = self._buf[:_HEADER_BYTES].cast("q")
 
     @classmethod
     def create(cls, slots: int, slot_size: int) -> Ring:
@@ -76,7 +97,16 @@ class Ring:
         """The ring ``name`` created by the other process, ``parent`` (the loop's side). The
         creator alone unlinks it (a spawned process shares its creator's resource tracker,
         which unlinks the block if both die)."""
-        return cls(shared_memory.SharedMemory(name=name), owner=False, parent=parent)
+        ring = cls(shared_memory.SharedMemory(name=name), owner=False, parent=parent)
+        ring._touch()
+        return ring
+
+    def _touch(self) -> None:
+        """Map every page of the block into this process now (a write of a byte of each, as
+        it is), so that the producer's first pass over the slots takes no page fault."""
+        buf = self._buf
+        for off in range(0, len(buf), _PAGE):
+            buf[off] = buf[off]
 
     @property
     def name(self) -> str:
@@ -87,26 +117,26 @@ class Ring:
     def put(self, message: tuple[Any, ...], step: bool = False, wait: bool = False) -> bool:
         """Append ``message``; False (and counted) when the ring is full or the message is
         larger than a slot. With ``wait`` a full ring is waited on instead (lock-step runs)."""
-        header = self.header
-        w = int(header[W])
-        while w - int(header[R]) >= self.slots:
-            if not wait or not header[ALIVE] or os.getppid() != self._parent:
-                header[DROPPED_STEPS if step else DROPPED_OTHER] += 1
+        words = self.words
+        w = words[W]
+        while w - words[R] >= self.slots:
+            if not wait or not words[ALIVE] or os.getppid() != self._parent:
+                words[DROPPED_STEPS if step else DROPPED_OTHER] += 1
                 return False
             time.sleep(_WAIT_S)
         try:
-            data = bytes((_MARSHAL,)) + marshal.dumps(message)
+            data, codec = marshal.dumps(message, _MARSHAL_VERSION), _MARSHAL
         except ValueError:  # a type marshal does not know (an enum, a dataclass)
-            data = bytes((_PICKLE,)) + pickle.dumps(message, pickle.HIGHEST_PROTOCOL)
-        n = len(data)
+            data, codec = pickle.dumps(message, pickle.HIGHEST_PROTOCOL), _PICKLE
+        n = len(data) + 1  # the codec byte and the message
         if n + _LEN > self.slot_size:
-            header[DROPPED_STEPS if step else DROPPED_OTHER] += 1
+            words[DROPPED_STEPS if step else DROPPED_OTHER] += 1
             return False
         off = _HEADER_BYTES + (w % self.slots) * self.slot_size
         buf = self._buf
-        buf[off : off + _LEN] = n.to_bytes(_LEN, "little")
-        buf[off + _LEN : off + _LEN + n] = data
-        header[W] = w + 1  # publishes the slot
+        _SLOT_HEAD.pack_into(buf, off, n, codec)
+        buf[off + _LEN + 1 : off + _LEN + n] = data
+        words[W] = w + 1  # publishes the slot
         return True
 
     # ---------------------------------------------------------------- the consumer
@@ -131,6 +161,8 @@ class Ring:
     def close(self) -> None:
         """Unmap the block (and unlink it, on the creator's side)."""
         del self.header
+        self.words.release()
+        del self.words
         del self._buf
         self.shm.close()
         if self.owner:

@@ -40,6 +40,7 @@ from daemon.rt.ring import (
     DROPPED_OTHER,
     DROPPED_STEPS,
     OVERRUNS,
+    SENT,
     SKIPPED,
     SPIN_NS,
     TICK,
@@ -310,6 +311,8 @@ class LoopProcess:
 
     def _send(self, msg: tuple[Any, ...]) -> None:
         def send() -> None:
+            # counted first: a message larger than the pipe's buffer is read while it is sent
+            self._ring.header[SENT] += 1
             with contextlib.suppress(OSError):  # the loop process is gone: its death is seen
                 self._commands.send(msg)
 

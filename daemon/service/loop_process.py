@@ -35,8 +35,9 @@ from typing import Any
 
 from daemon.control.base import Controller
 from daemon.model import Equilibrium, PlantParams
+from daemon.rt.interlocks import Interlock
 from daemon.rt.loop import ControlLoop
-from daemon.rt.ring import ALIVE, CYCLES, OVERRUNS, SKIPPED, SPIN_NS, TICK, Ring
+from daemon.rt.ring import ALIVE, CYCLES, OVERRUNS, SENT, SKIPPED, SPIN_NS, TICK, Ring
 from daemon.rt.state import ControllerCommand, SetpointCommand
 from daemon.service.parts import make_run_controller, ready_controller
 from daemon.service.settings import Settings
@@ -46,6 +47,10 @@ from drivers.registry import make_driver
 __all__ = ["LoopSpec", "main"]
 
 log = logging.getLogger("tankd")
+
+#: each interlock state's plain str, what a step record carries (marshal's type, and the
+#: log's): a lookup, cheaper than the enum's ``value`` at every cycle
+_INTERLOCK_VALUES = {state: state.value for state in Interlock}
 
 
 @dataclass
@@ -107,13 +112,16 @@ class LoopSide:
         self.designer = RemoteDesigner(ring)
         self.loop: ControlLoop | None = None
         self._gone = False
-        # the command pipe's readiness, asked at every boundary: one poll(2) on a poller made
-        # once (Connection.poll builds a selector each call, about ten times the cost)
+        #: the commands received so far; the pipe is asked only while the service's count of
+        #: those sent (the ring's ``SENT`` word) is ahead: no system call at a quiet boundary
+        self._received = 0
+        # the command pipe's readiness: one poll(2) on a poller made once (Connection.poll
+        # builds a selector each call, about ten times the cost)
         self._commands = select.poll()
         self._commands.register(spec.commands.fileno(), select.POLLIN)
 
     def step(self, rec: dict[str, Any]) -> bool:
-        rec["interlock"] = rec["interlock"].value  # a plain str: marshal's, and the log's
+        rec["interlock"] = _INTERLOCK_VALUES[rec["interlock"]]
         return self.ring.put(("s", rec), step=True, wait=self.lockstep)
 
     def event(self, kind: str, message: str, **fields: Any) -> bool:
@@ -121,13 +129,13 @@ class LoopSide:
 
     def publish_counters(self) -> None:
         """The loop's counters into the ring's header (the service's watchdog follows them)."""
-        loop, header = self.loop, self.ring.header
+        loop, words = self.loop, self.ring.words
         assert loop is not None
-        header[TICK] = loop.tick
-        header[OVERRUNS] = loop.overruns
-        header[SKIPPED] = loop.skipped_ticks
-        header[SPIN_NS] = -1 if loop.spin_us is None else round(loop.spin_us * 1000)
-        header[CYCLES] = loop.k
+        words[TICK] = loop.tick
+        words[OVERRUNS] = loop.overruns
+        words[SKIPPED] = loop.skipped_ticks
+        words[SPIN_NS] = -1 if loop.spin_us is None else round(loop.spin_us * 1000)
+        words[CYCLES] = loop.k
 
     def boundary(self) -> None:
         """At the start of each cycle: the service's commands, without waiting, and its life."""
@@ -136,13 +144,18 @@ class LoopSide:
         self.publish_counters()
         if self._gone:
             return
-        if os.getppid() != self.spec.parent or not self.ring.header[ALIVE]:
+        words = self.ring.words
+        if os.getppid() != self.spec.parent or not words[ALIVE]:
             self._service_gone()
+            return
+        if words[SENT] == self._received:
             return
         conn = self.spec.commands
         try:
             while self._commands.poll(0):  # readable, or the service's end closed (EOF)
-                self._handle(conn.recv())
+                msg = conn.recv()
+                self._received += 1
+                self._handle(msg)
         except (EOFError, OSError):
             self._service_gone()
 
@@ -186,6 +199,7 @@ class LoopSide:
             msg = self.spec.commands.recv()
         except (EOFError, OSError):
             return False
+        self._received += 1
         return bool(msg[0] == "go")
 
 
