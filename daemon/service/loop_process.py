@@ -8,9 +8,10 @@ the driver and the controller from the run's settings, serves the designs the se
 computed (as data: :meth:`~daemon.control.base.Controller.import_design`), opens the driver
 and waits for the service's go; then it runs :class:`~daemon.rt.loop.ControlLoop` (real time,
 or virtual time in lock step) with every record and event going into the shared-memory
-:class:`~daemon.rt.ring.Ring`. At each cycle boundary it polls the command pipe (set points,
-controllers, finished re-designs, stop) without waiting, and checks that the service is
-still its parent: if the service is gone, the loop stops the pump and ends.
+:class:`~daemon.rt.ring.Ring`. At each cycle boundary it reads the command pipe (set points,
+controllers, finished re-designs, stop) without waiting when the service's count of
+commands sent (the ring's ``SENT`` word) is ahead of those received, and checks that the
+service is still its parent: if the service is gone, the loop stops the pump and ends.
 
 SIGTERM, SIGINT and SIGHUP are the service's to handle (systemd signals the whole control
 group): this process ignores them and ends when the service tells it, or dies.
