@@ -10,8 +10,9 @@ run (virtual time in the loop process) may wait for space instead (:meth:`Ring.p
 
 Layout: a header of int64 words (the write and read indices, the drop counters and the
 loop's counters that the service reads without a message: cycles done, ticks, overruns,
-skipped ticks, the spin), then ``slots`` slots of ``slot_size`` bytes, each a 4-byte length
-and the message. Each index is written by one side only, and a slot is written before the
+skipped ticks, the spin; the service's: whether it still runs, the commands it has sent),
+then ``slots`` slots of ``slot_size`` bytes, each a 4-byte length, a codec byte and the
+message. Each index is written by one side only, and a slot is written before the
 index that publishes it (an aligned 8-byte store; on x86-64 stores are seen in program
 order). Messages are tuples of plain values, encoded with :mod:`marshal` (exact floats,
 a few microseconds) or :mod:`pickle` for what marshal cannot encode.
