@@ -194,7 +194,12 @@ def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
         kernel = Histogram()
         lock = Histogram()
 
-        def sleep_until(self, deadline_ns: int, rehearsal: Rehearsal | None = None) -> None:
+        def sleep_until(
+            self,
+            deadline_ns: int,
+            rehearsal: Rehearsal | None = None,
+            early: Any = None,  # --split runs the loop inline, which has no early hook
+        ) -> None:
             lead = 0 if rehearsal is None else self._lead(rehearsal.budget_ns)
             target = deadline_ns - self.spin_ns - lead
             if target > time.monotonic_ns():

@@ -194,3 +194,14 @@ def test_the_rehearsal_learns_its_cost_and_is_skipped_when_it_would_end_late() -
     deadline = time.monotonic_ns() + 20_000_000
     sleeper.sleep_until(deadline, r)
     assert r.runs + r.skipped == 3 and time.monotonic_ns() >= deadline
+
+
+def test_the_early_hook_runs_in_the_spin_before_the_deadline_and_never_after_it() -> None:
+    sleeper = AbsoluteSleeper(20_000_000)  # a fixed 20 ms spin: the hook has time to spare
+    ran: list[int] = []
+    deadline = time.monotonic_ns() + 40_000_000
+    sleeper.sleep_until(deadline, None, lambda: ran.append(time.monotonic_ns()))
+    assert len(ran) == 1 and ran[0] < deadline <= time.monotonic_ns()
+    # a deadline already past leaves no spin: the hook is left to the cycle itself
+    sleeper.sleep_until(time.monotonic_ns() - 1, None, lambda: ran.append(0))
+    assert len(ran) == 1

@@ -85,6 +85,9 @@ class ControlLoop(CycleStages):
         #: called at the start of every cycle, before the commands are applied (the loop
         #: process polls the service's commands there); None: nothing to poll
         self.boundary: Callable[[], None] | None = None
+        #: in real time, run before the deadline in the time the tick would spin (the loop
+        #: process does the part of its boundary that receives nothing there); None: nothing
+        self.early_boundary: Callable[[], None] | None = None
         #: the ``done`` of commands applied this cycle, told once its snapshot is in place
         self._applied: list[Callable[[int], None]] = []
         self.overruns = 0

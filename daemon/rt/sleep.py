@@ -21,7 +21,11 @@ import numpy as np
 
 from daemon import sched
 
-__all__ = ["AbsoluteSleeper", "MAX_LEARNED_SPIN_NS", "Rehearsal"]
+__all__ = ["AbsoluteSleeper", "EARLY_MARGIN_NS", "MAX_LEARNED_SPIN_NS", "Rehearsal"]
+
+#: the least time before the deadline for which the sleeper runs the early hook (ns): a hook
+#: that would not end well before the deadline is left to the cycle itself
+EARLY_MARGIN_NS = 50_000
 
 #: the most spin the adaptive tick learns: a wake-up later than this is a descheduled thread
 #: or a held interpreter lock, which a longer spin does not cure (bench/loop_timing.py)
@@ -124,9 +128,17 @@ class AbsoluteSleeper:
                 self._libc.prctl(self._PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
         return sched.fifo(priority) if priority else None
 
-    def sleep_until(self, deadline_ns: int, rehearsal: Rehearsal | None = None) -> None:
+    def sleep_until(
+        self,
+        deadline_ns: int,
+        rehearsal: Rehearsal | None = None,
+        early: Callable[[], object] | None = None,
+    ) -> None:
         """Return at (just after) monotonic time ``deadline_ns``; with a ``rehearsal``, wake its
-        budget earlier and run it (if it fits) before the spin."""
+        budget earlier and run it (if it fits) before the spin. ``early`` (if given) runs
+        after the rehearsal, in the time the thread would otherwise spin, when at least
+        :data:`EARLY_MARGIN_NS` are left: work the cycle would do anyway, done where it
+        costs no more CPU than the spin it replaces."""
         lead = 0 if rehearsal is None else self._lead(rehearsal.budget_ns)
         target = deadline_ns - self.spin_ns - lead
         now = time.monotonic_ns()
@@ -144,6 +156,8 @@ class AbsoluteSleeper:
                 self._learn(time.monotonic_ns() - target)
         if rehearsal is not None:
             rehearsal.run(deadline_ns)
+        if early is not None and time.monotonic_ns() + EARLY_MARGIN_NS < deadline_ns:
+            early()
         while time.monotonic_ns() < deadline_ns:
             pass
 

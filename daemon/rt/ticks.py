@@ -80,6 +80,8 @@ class Ticked(Protocol):
     tick: int
     #: the spin in force (µs), None off the real-time thread
     spin_us: float | None
+    #: run by the real-time tick in the spin before each deadline (None: nothing)
+    early_boundary: Callable[[], None] | None
 
     def cycle(self, lateness_us: float) -> None:
         """Run the cycle of tick :attr:`tick`, woken ``lateness_us`` after its deadline."""
@@ -153,7 +155,7 @@ class RealTime:
         loop, sleeper, rehearsal = self.loop, self.sleeper, self.rehearsal
         deadlines = Deadlines(loop)
         for deadline in deadlines:
-            sleeper.sleep_until(deadline, rehearsal)
+            sleeper.sleep_until(deadline, rehearsal, loop.early_boundary)
             deadlines.woke_ns = time.monotonic_ns()
             loop.spin_us = sleeper.spin_ns / 1000.0
 

@@ -116,6 +116,8 @@ class LoopSide:
         #: the commands received so far; the pipe is asked only while the service's count of
         #: those sent (the ring's ``SENT`` word) is ahead: no system call at a quiet boundary
         self._received = 0
+        #: whether the boundary's checks were done before this cycle's deadline (:meth:`early`)
+        self._checked = False
         # the command pipe's readiness: one poll(2) on a poller made once (Connection.poll
         # builds a selector each call, about ten times the cost)
         self._commands = select.poll()
@@ -138,18 +140,25 @@ class LoopSide:
         words[SPIN_NS] = -1 if loop.spin_us is None else round(loop.spin_us * 1000)
         words[CYCLES] = loop.k
 
+    def early(self) -> None:
+        """Before the deadline, in the time the tick would spin: the boundary's counters and
+        its check of the service's life (the same values as at the cycle's start: nothing
+        changes in between); what the service sent is still received at the start."""
+        self._check()
+        self._checked = True
+
+    def _check(self) -> None:
+        self.publish_counters()
+        if not self._gone and (os.getppid() != self.spec.parent or not self.ring.words[ALIVE]):
+            self._service_gone()
+
     def boundary(self) -> None:
         """At the start of each cycle: the service's commands, without waiting, and its life."""
-        loop = self.loop
-        assert loop is not None
-        self.publish_counters()
-        if self._gone:
-            return
-        words = self.ring.words
-        if os.getppid() != self.spec.parent or not words[ALIVE]:
-            self._service_gone()
-            return
-        if words[SENT] == self._received:
+        if self._checked:
+            self._checked = False
+        else:
+            self._check()
+        if self._gone or self.ring.words[SENT] == self._received:
             return
         conn = self.spec.commands
         try:
@@ -266,7 +275,7 @@ def _run(spec: LoopSpec, side: LoopSide) -> None:
             driver, controller, s.plant, s.loop, s.setpoints, side.step, side.event, s.duration
         )
         loop.setpoint_spec = s.service.setpoint or ""
-        side.loop, loop.boundary = loop, side.boundary
+        side.loop, loop.boundary, loop.early_boundary = loop, side.boundary, side.early
         results.send(("ready",))
         if not side.wait_go():
             return
