@@ -94,14 +94,24 @@ from common import (
     tree_medians,
 )
 
-import daemon.rt.ticks as daemon_ticks
-from daemon.logs.recorder import Recorder
-from daemon.metrics.histogram import Histogram
-from daemon.rt.settings import LoopSettings
-from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
-from daemon.service.parts import build
-from daemon.service.run import Service
-from daemon.service.settings import load_settings
+try:
+    import daemon.rt.ticks as daemon_ticks
+    from daemon.logs.recorder import Recorder
+    from daemon.metrics.histogram import Histogram
+    from daemon.rt.settings import LoopSettings
+    from daemon.rt.sleep import AbsoluteSleeper, Rehearsal
+    from daemon.service.parts import build
+    from daemon.service.run import Service
+    from daemon.service.settings import load_settings
+except ModuleNotFoundError:  # --compare's other tree is from before the daemon's subpackages
+    import daemon.loop as daemon_ticks
+    from daemon.loop import AbsoluteSleeper, LoopSettings
+    from daemon.recorder import Recorder
+    from daemon.rtsleep import Rehearsal
+    from daemon.settings import load_settings
+
+    from daemon.metrics import Histogram
+    from daemon.service import Service, build
 
 CONDITIONS = ("base", "no-recorder", "status-line", "client", "bare")
 
@@ -184,7 +194,12 @@ def split_sleeper_class(tmp: Path) -> type[AbsoluteSleeper]:
         kernel = Histogram()
         lock = Histogram()
 
-        def sleep_until(self, deadline_ns: int, rehearsal: Rehearsal | None = None) -> None:
+        def sleep_until(
+            self,
+            deadline_ns: int,
+            rehearsal: Rehearsal | None = None,
+            early: Any = None,  # --split runs the loop inline, which has no early hook
+        ) -> None:
             lead = 0 if rehearsal is None else self._lead(rehearsal.budget_ns)
             target = deadline_ns - self.spin_ns - lead
             if target > time.monotonic_ns():

@@ -8,9 +8,10 @@ the driver and the controller from the run's settings, serves the designs the se
 computed (as data: :meth:`~daemon.control.base.Controller.import_design`), opens the driver
 and waits for the service's go; then it runs :class:`~daemon.rt.loop.ControlLoop` (real time,
 or virtual time in lock step) with every record and event going into the shared-memory
-:class:`~daemon.rt.ring.Ring`. At each cycle boundary it polls the command pipe (set points,
-controllers, finished re-designs, stop) without waiting, and checks that the service is
-still its parent: if the service is gone, the loop stops the pump and ends.
+:class:`~daemon.rt.ring.Ring`. At each cycle boundary it reads the command pipe (set points,
+controllers, finished re-designs, stop) without waiting when the service's count of
+commands sent (the ring's ``SENT`` word) is ahead of those received, and checks that the
+service is still its parent: if the service is gone, the loop stops the pump and ends.
 
 SIGTERM, SIGINT and SIGHUP are the service's to handle (systemd signals the whole control
 group): this process ignores them and ends when the service tells it, or dies.
@@ -35,8 +36,9 @@ from typing import Any
 
 from daemon.control.base import Controller
 from daemon.model import Equilibrium, PlantParams
+from daemon.rt.interlocks import Interlock
 from daemon.rt.loop import ControlLoop
-from daemon.rt.ring import ALIVE, CYCLES, OVERRUNS, SKIPPED, SPIN_NS, TICK, Ring
+from daemon.rt.ring import ALIVE, CYCLES, OVERRUNS, SENT, SKIPPED, SPIN_NS, TICK, Ring
 from daemon.rt.state import ControllerCommand, SetpointCommand
 from daemon.service.parts import make_run_controller, ready_controller
 from daemon.service.settings import Settings
@@ -47,6 +49,10 @@ from drivers.registry import make_driver
 __all__ = ["LoopSpec", "main"]
 
 log = logging.getLogger("tankd")
+
+#: each interlock state's plain str, what a step record carries (marshal's type, and the
+#: log's): a lookup, cheaper than the enum's ``value`` at every cycle
+_INTERLOCK_VALUES = {state: state.value for state in Interlock}
 
 
 @dataclass
@@ -108,13 +114,18 @@ class LoopSide:
         self.designer = RemoteDesigner(ring)
         self.loop: ControlLoop | None = None
         self._gone = False
-        # the command pipe's readiness, asked at every boundary: one poll(2) on a poller made
-        # once (Connection.poll builds a selector each call, about ten times the cost)
+        #: the commands received so far; the pipe is asked only while the service's count of
+        #: those sent (the ring's ``SENT`` word) is ahead: no system call at a quiet boundary
+        self._received = 0
+        #: whether the boundary's checks were done before this cycle's deadline (:meth:`early`)
+        self._checked = False
+        # the command pipe's readiness: one poll(2) on a poller made once (Connection.poll
+        # builds a selector each call, about ten times the cost)
         self._commands = select.poll()
         self._commands.register(spec.commands.fileno(), select.POLLIN)
 
     def step(self, rec: dict[str, Any]) -> bool:
-        rec["interlock"] = rec["interlock"].value  # a plain str: marshal's, and the log's
+        rec["interlock"] = _INTERLOCK_VALUES[rec["interlock"]]
         return self.ring.put(("s", rec), step=True, wait=self.lockstep)
 
     def event(self, kind: str, message: str, **fields: Any) -> bool:
@@ -122,28 +133,40 @@ class LoopSide:
 
     def publish_counters(self) -> None:
         """The loop's counters into the ring's header (the service's watchdog follows them)."""
-        loop, header = self.loop, self.ring.header
+        loop, words = self.loop, self.ring.words
         assert loop is not None
-        header[TICK] = loop.tick
-        header[OVERRUNS] = loop.overruns
-        header[SKIPPED] = loop.skipped_ticks
-        header[SPIN_NS] = -1 if loop.spin_us is None else round(loop.spin_us * 1000)
-        header[CYCLES] = loop.k
+        words[TICK] = loop.tick
+        words[OVERRUNS] = loop.overruns
+        words[SKIPPED] = loop.skipped_ticks
+        words[SPIN_NS] = -1 if loop.spin_us is None else round(loop.spin_us * 1000)
+        words[CYCLES] = loop.k
+
+    def early(self) -> None:
+        """Before the deadline, in the time the tick would spin: the boundary's counters and
+        its check of the service's life (the same values as at the cycle's start: nothing
+        changes in between); what the service sent is still received at the start."""
+        self._check()
+        self._checked = True
+
+    def _check(self) -> None:
+        self.publish_counters()
+        if not self._gone and (os.getppid() != self.spec.parent or not self.ring.words[ALIVE]):
+            self._service_gone()
 
     def boundary(self) -> None:
         """At the start of each cycle: the service's commands, without waiting, and its life."""
-        loop = self.loop
-        assert loop is not None
-        self.publish_counters()
-        if self._gone:
-            return
-        if os.getppid() != self.spec.parent or not self.ring.header[ALIVE]:
-            self._service_gone()
+        if self._checked:
+            self._checked = False
+        else:
+            self._check()
+        if self._gone or self.ring.words[SENT] == self._received:
             return
         conn = self.spec.commands
         try:
             while self._commands.poll(0):  # readable, or the service's end closed (EOF)
-                self._handle(conn.recv())
+                msg = conn.recv()
+                self._received += 1
+                self._handle(msg)
         except (EOFError, OSError):
             self._service_gone()
 
@@ -187,6 +210,7 @@ class LoopSide:
             msg = self.spec.commands.recv()
         except (EOFError, OSError):
             return False
+        self._received += 1
         return bool(msg[0] == "go")
 
 
@@ -253,7 +277,7 @@ def _run(spec: LoopSpec, side: LoopSide) -> None:
             driver, controller, s.plant, s.loop, s.setpoints, side.step, side.event, s.duration
         )
         loop.setpoint_spec = s.service.setpoint or ""
-        side.loop, loop.boundary = loop, side.boundary
+        side.loop, loop.boundary, loop.early_boundary = loop, side.boundary, side.early
         results.send(("ready",))
         if not side.wait_go():
             return
