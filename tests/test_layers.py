@@ -151,16 +151,16 @@ def test_a_driver_that_imports_the_service_breaks_the_contracts(tmp_path: Path) 
 
 
 def _sizes(root: Path = ROOT) -> tuple[list[str], list[str]]:
-    """Modules over 500 lines and functions over 50, outside the compiled ``*_jit.py`` kernels
-    (a numba kernel is cut where its compiled code allows, not at a line count)."""
+    """Modules over 500 lines, outside the compiled ``*_jit.py`` kernels, and functions over 50,
+    everywhere (a kernel's module keeps its compiled helpers together; its functions are
+    inlined steps of the algorithm).
+    """
     long_modules, long_functions = [], []
     for pkg in PACKAGES:
         for path in sorted((root / pkg).rglob("*.py")):
-            if path.name.endswith("_jit.py"):
-                continue
             text = path.read_text()
             rel = path.relative_to(root)
-            if len(text.splitlines()) > 500:
+            if len(text.splitlines()) > 500 and not path.name.endswith("_jit.py"):
                 long_modules.append(f"{rel}: {len(text.splitlines())} lines")
             for node in ast.walk(ast.parse(text)):
                 if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
@@ -183,3 +183,15 @@ def test_the_size_check_sees_a_long_function(tmp_path: Path) -> None:
     for pkg in PACKAGES[1:]:
         (tmp_path / pkg).mkdir()
     assert _sizes(tmp_path) == ([], [f"{Path('daemon', 'long.py')}:1 f: 51 lines"])
+
+
+def test_the_size_check_sees_a_long_kernel_but_not_a_long_kernel_module(tmp_path: Path) -> None:
+    for pkg in PACKAGES:
+        (tmp_path / pkg).mkdir()
+    body = "".join(f"    x{i} = {i}\n" for i in range(50))
+    (tmp_path / "daemon" / "_k_jit.py").write_text(f"def f():\n{body}" + "\n" * 500)
+    (tmp_path / "daemon" / "big.py").write_text("\n" * 501)
+    assert _sizes(tmp_path) == (
+        [f"{Path('daemon', 'big.py')}: 501 lines"],
+        [f"{Path('daemon', '_k_jit.py')}:1 f: 51 lines"],
+    )

@@ -262,52 +262,40 @@ def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
     return (i0 * n + i1) * n + i2
 
 
-@numba.njit(cache=JIT_CACHE)
-def _solve_state(
-    h0: float, h1: float, h2: float, a: SolveArgs
-) -> tuple[float, float, float, float, float, int, int, int, bool]:
-    """ADP step for levels ``(h0, h1, h2)`` (m): ``u, J, h+ (3), candidate, matrix, stage,
-    feasible``.
-
-    Stage 1: ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the matrices taken from
-    the region of the predicted levels, or of the current ones with ``IX_REGION_CURRENT``
-    (``n³`` regions, entry ``n³`` with every matrix for levels outside the box): region ``g`` owns
-    columns ``reg_ptr[g]:reg_ptr[g+1]`` of
-    ``pt`` (``p_iᵀ``, shape (3, total)) and ``r``; ``gidx`` maps a column to the design's
-    matrix index. Stage 2 (``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
-    inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
-    outside [0, hi] are rejected; if none is feasible, the least violation is taken and
-    ``feasible`` is false. A non-finite prediction (RK4 diverging with too few substeps) is
-    never chosen; if every candidate's is, the first candidate is returned with a NaN
-    cost and ``feasible`` false. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
-
-    Candidates are visited in ``order`` (by ``|v - u_eq|``). ``V̂ >= 0`` (every ``P̄_i`` is
-    PSD), so ``L(x, v) = xᵀQx + R (v - u_eq)²`` bounds a candidate's cost from below: once it
-    passes the best cost by ``fx[FX_SLACK]`` (rounding), neither that candidate nor any later
-    one can win, and the loop stops; stage 2 skips an offset the same way. The choice is
-    that of visiting every candidate (the lowest index wins a tie), which is what
-    the certificate's block kernel does.
+@numba.njit(inline="always")
+def _switches(ix: NDArray[np.int64]) -> tuple[int, int, bool, bool, bool]:
+    """The header's switches: regions per axis, RK4 sub-steps, linear predictor, state
+    constraint, matrices from the current region.
     """
-    cand, order, offsets, fx, ix = a.cand, a.order, a.offsets, a.fx, a.ix
-    pt, r, reg_ptr, gidx = a.pt, a.r, a.reg_ptr, a.gidx
-    n_axis = ix[IX_NAXIS]
-    substeps = ix[IX_SUBSTEPS]
-    linear = ix[IX_LINEAR] != 0
-    constrained = ix[IX_CONSTRAINED] != 0
-    region_current = ix[IX_REGION_CURRENT] != 0
-    Q, R, P, ueq, umin, umax, hmax, _ = _design(fx)
+    return (
+        ix[IX_NAXIS],
+        ix[IX_SUBSTEPS],
+        ix[IX_LINEAR] != 0,
+        ix[IX_CONSTRAINED] != 0,
+        ix[IX_REGION_CURRENT] != 0,
+    )
+
+
+@numba.njit(inline="always")
+def _stage1(
+    h0: float, h1: float, h2: float, a: SolveArgs, L0: float, g_now: int
+) -> tuple[int, float, float, float, int]:
+    """Single-stage ADP: the best candidate and its prediction, and the least violation's.
+
+    Returns ``best_j`` (-1: none feasible and finite), its predicted levels, and the
+    candidate of least constraint violation (the fallback of :func:`_stage1_winner`).
+    """
+    cand, order, fx, pt, r, reg_ptr = a.cand, a.order, a.fx, a.pt, a.r, a.reg_ptr
+    n_axis, substeps, linear, constrained, region_current = _switches(a.ix)
+    _, R, P, ueq, _, _, hmax, _ = _design(fx)
     e0, e1, e2 = _heq(fx)
-    hi = fx[FX_HI]
-    nc = cand.shape[0]
-    L0 = _quad(Q, h0 - e0, h1 - e1, h2 - e2)
-    g_now = _region(h0, h1, h2, hmax, n_axis)
+    hi, slack = fx[FX_HI], fx[FX_SLACK]
     best_J = np.inf
     best_j = -1
     bx0 = bx1 = bx2 = 0.0
     least_viol = np.inf
     least_j = 0
-    slack = fx[FX_SLACK]
-    for jj in range(nc):
+    for jj in range(cand.shape[0]):
         j = order[jj]
         v = cand[j]
         dv = v - ueq
@@ -331,10 +319,35 @@ def _solve_state(
         if best_J > J or (best_J == J and j < best_j):
             best_J, best_j = J, j
             bx0, bx1, bx2 = y0, y1, y2
+    return best_j, bx0, bx1, bx2, least_j
+
+
+@numba.njit(inline="always")
+def _stage1_winner(
+    h0: float,
+    h1: float,
+    h2: float,
+    a: SolveArgs,
+    L0: float,
+    g_now: int,
+    best_j: int,
+    least_j: int,
+    bx: tuple[float, float, float],
+) -> tuple[float, float, float, float, float, int, int, bool]:
+    """The stage-1 winner valued with its region's matrix: ``u, J, h+ (3), candidate, column,
+    feasible``.
+
+    With no feasible candidate (``best_j < 0``), the least violation ``least_j``, valued
+    with every matrix (the last region entry), and ``feasible`` false.
+    """
+    cand, fx, reg_ptr = a.cand, a.fx, a.reg_ptr
+    n_axis, substeps, linear, _, region_current = _switches(a.ix)
+    _, R, P, ueq, _, _, hmax, _ = _design(fx)
+    e0, e1, e2 = _heq(fx)
+    bx0, bx1, bx2 = bx
     feasible = True
     lo, hi_t = 0, 0
     if best_j < 0:
-        # no feasible candidate: the least violation, valued with every matrix
         feasible = False
         best_j = least_j
         bx0, bx1, bx2 = _predict(h0, h1, h2, cand[best_j], fx, linear, substeps)
@@ -343,28 +356,91 @@ def _solve_state(
         g = g_now if region_current else _region(bx0, bx1, bx2, hmax, n_axis)
         lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
     x0, x1, x2 = bx0 - e0, bx1 - e1, bx2 - e2
-    vmin, t_star = _winner_matrix(pt, r, reg_ptr, lo, hi_t, x0, x1, x2)
+    vmin, t_star = _winner_matrix(a.pt, a.r, reg_ptr, lo, hi_t, x0, x1, x2)
     u = cand[best_j]
-    best_J = _cost(L0, R, u - ueq, P, x0, x1, x2, vmin)
+    J = _cost(L0, R, u - ueq, P, x0, x1, x2, vmin)
+    return u, J, bx0, bx1, bx2, best_j, t_star, feasible
+
+
+@numba.njit(inline="always")
+def _stage2(
+    h0: float,
+    h1: float,
+    h2: float,
+    a: SolveArgs,
+    L0: float,
+    t_star: int,
+    best: tuple[float, float, float, float, float],
+) -> tuple[float, float, int, float, float, float]:
+    """Multi-stage ADP (ADP-2): ``v* + w`` for the offsets ``w`` inside [umin, umax], the
+    stage-1 matrix ``t_star`` fixed; ``best`` is the stage-1 ``u, J, h+ (3)``.
+
+    Returns ``u, J, stage, h+ (3)``, stage 2 if an offset won.
+    """
+    offsets, fx = a.offsets, a.fx
+    _, substeps, linear, constrained, _ = _switches(a.ix)
+    _, R, P, ueq, umin, umax, _, _ = _design(fx)
+    e0, e1, e2 = _heq(fx)
+    hi, slack = fx[FX_HI], fx[FX_SLACK]
+    u, best_J, bx0, bx1, bx2 = best
     stage = 1
-    if offsets.shape[0] > 0 and feasible:
-        v0 = u
-        for t in range(offsets.shape[0]):
-            v = v0 + offsets[t]
-            if v < umin - 1e-12 or v > umax + 1e-12:
-                continue
-            dv = v - ueq
-            if L0 + R * dv * dv >= best_J + slack:
-                continue
-            y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
-            if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
-                continue
-            z0, z1, z2 = y0 - e0, y1 - e1, y2 - e2
-            J = _cost(L0, R, dv, P, z0, z1, z2, _affine(pt, r, t_star, z0, z1, z2))
-            if best_J > J:
-                best_J, u, stage = J, v, 2
-                bx0, bx1, bx2 = y0, y1, y2
-    return u, best_J, bx0, bx1, bx2, best_j, gidx[t_star], stage, feasible
+    v0 = u
+    for t in range(offsets.shape[0]):
+        v = v0 + offsets[t]
+        if v < umin - 1e-12 or v > umax + 1e-12:
+            continue
+        dv = v - ueq
+        if L0 + R * dv * dv >= best_J + slack:
+            continue
+        y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
+        if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
+            continue
+        z0, z1, z2 = y0 - e0, y1 - e1, y2 - e2
+        J = _cost(L0, R, dv, P, z0, z1, z2, _affine(a.pt, a.r, t_star, z0, z1, z2))
+        if best_J > J:
+            best_J, u, stage = J, v, 2
+            bx0, bx1, bx2 = y0, y1, y2
+    return u, best_J, stage, bx0, bx1, bx2
+
+
+@numba.njit(cache=JIT_CACHE)
+def _solve_state(
+    h0: float, h1: float, h2: float, a: SolveArgs
+) -> tuple[float, float, float, float, float, int, int, int, bool]:
+    """ADP step for levels ``(h0, h1, h2)`` (m): ``u, J, h+ (3), candidate, matrix, stage,
+    feasible``.
+
+    Stage 1 (:func:`_stage1`): ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the
+    matrices taken from the region of the predicted levels, or of the current ones with
+    ``IX_REGION_CURRENT`` (``n³`` regions, entry ``n³`` with every matrix for levels outside
+    the box): region ``g`` owns columns ``reg_ptr[g]:reg_ptr[g+1]`` of ``pt`` (``p_iᵀ``,
+    shape (3, total)) and ``r``; ``gidx`` maps a column to the design's matrix index.
+    Stage 2 (:func:`_stage2`, ``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
+    inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
+    outside [0, hi] are rejected; if none is feasible, the least violation is taken and
+    ``feasible`` is false. A non-finite prediction (RK4 diverging with too few substeps) is
+    never chosen; if every candidate's is, the first candidate is returned with a NaN
+    cost and ``feasible`` false. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
+
+    Candidates are visited in ``order`` (by ``|v - u_eq|``). ``V̂ >= 0`` (every ``P̄_i`` is
+    PSD), so ``L(x, v) = xᵀQx + R (v - u_eq)²`` bounds a candidate's cost from below: once it
+    passes the best cost by ``fx[FX_SLACK]`` (rounding), neither that candidate nor any later
+    one can win, and the loop stops; stage 2 skips an offset the same way. The choice is
+    that of visiting every candidate (the lowest index wins a tie), which is what
+    the certificate's block kernel does.
+    """
+    Q, _, _, _, _, _, hmax, _ = _design(a.fx)
+    e0, e1, e2 = _heq(a.fx)
+    L0 = _quad(Q, h0 - e0, h1 - e1, h2 - e2)
+    g_now = _region(h0, h1, h2, hmax, a.ix[IX_NAXIS])
+    best_j, bx0, bx1, bx2, least_j = _stage1(h0, h1, h2, a, L0, g_now)
+    u, J, bx0, bx1, bx2, best_j, t_star, feasible = _stage1_winner(
+        h0, h1, h2, a, L0, g_now, best_j, least_j, (bx0, bx1, bx2)
+    )
+    stage = 1
+    if a.offsets.shape[0] > 0 and feasible:
+        u, J, stage, bx0, bx1, bx2 = _stage2(h0, h1, h2, a, L0, t_star, (u, J, bx0, bx1, bx2))
+    return u, J, bx0, bx1, bx2, best_j, a.gidx[t_star], stage, feasible
 
 
 @numba.njit(cache=JIT_CACHE)

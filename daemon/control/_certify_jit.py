@@ -47,6 +47,7 @@ from daemon.control._adp_jit import (
     IX_LINEAR,
     IX_NAXIS,
     IX_SUBSTEPS,
+    SolveArgs,
     _affine,
     _cost,
     _design,
@@ -187,6 +188,137 @@ def _first_stage(
 
 
 @numba.njit(inline="always")
+def _gather(
+    h: NDArray[np.float64],
+    src: NDArray[np.int64],
+    ug: NDArray[np.float64],
+    G: int,
+    act: NDArray[np.int64],
+    m: int,
+    y: NDArray[np.float64],
+    k: NDArray[np.float64],
+    pt: _JitParams,
+) -> None:
+    """The start of :func:`_predict_lanes`: per group, levels 1 and 2 of its state ``src[g]``,
+    the pump's inflow at ``ug[g]`` and tank 2's stage 0; per state, level 3 and tank 3's
+    stage 0.
+    """
+    y1, y2, q, go2, gr2 = k[K_Y1G], k[K_Y2G], k[K_Q], k[K_GO2], k[K_GR2]
+    fo2, fr2, fr3, r30 = k[K_FO2], k[K_FR2], k[K_FR3], k[K_R30]
+    for g in range(G):
+        j = src[g]
+        y1[g] = h[0, j]
+        y2[g] = h[1, j]
+        q[g] = _inflow(ug[g], pt, _OPS)
+        go2[g] = fo2[j]
+        gr2[g] = fr2[j]
+    y3 = y[2]
+    for l in range(m):
+        y3[l] = h[2, act[l]]
+        r30[l] = fr3[act[l]]
+
+
+@numba.njit(inline="always")
+def _tank1_substep(hs: float, G: int, k: NDArray[np.float64], pt: _JitParams) -> None:
+    """One RK4 sub-step of tank 1 on the groups, under the pump's inflow (the same at every
+    stage); its outflows at the four stages go to ``k[K_O1:]``.
+    """
+    y1, q = k[K_Y1G], k[K_Q]
+    O1, R1 = k[K_O1 : K_O1 + 4], k[K_R1 : K_R1 + 4]
+    _level_substep(
+        y1,
+        q,
+        q,
+        q,
+        q,
+        G,
+        hs,
+        0,
+        O1[0],
+        O1[1],
+        O1[2],
+        O1[3],
+        R1[0],
+        R1[1],
+        R1[2],
+        R1[3],
+        True,
+        pt,
+    )
+
+
+@numba.njit(inline="always")
+def _tank2_substep(s: int, hs: float, G: int, k: NDArray[np.float64], pt: _JitParams) -> None:
+    """Sub-step ``s`` of tank 2 on the groups, its inflows tank 1's outflows; its stage 0 of
+    sub-step 0 is the groups' (:func:`_gather`), later ones are computed.
+    """
+    y2, O1, O2, R2 = k[K_Y2G], k[K_O1 : K_O1 + 4], k[K_O2 : K_O2 + 4], k[K_R2 : K_R2 + 4]
+    o20 = k[K_GO2] if s == 0 else O2[0]
+    r20 = k[K_GR2] if s == 0 else R2[0]
+    _level_substep(
+        y2,
+        O1[0],
+        O1[1],
+        O1[2],
+        O1[3],
+        G,
+        hs,
+        1,
+        o20,
+        O2[1],
+        O2[2],
+        O2[3],
+        r20,
+        R2[1],
+        R2[2],
+        R2[3],
+        s > 0,
+        pt,
+    )
+
+
+@numba.njit(inline="always")
+def _tank3_substep(
+    s: int,
+    hs: float,
+    m: int,
+    grp: NDArray[np.int64],
+    y3: NDArray[np.float64],
+    k: NDArray[np.float64],
+    pt: _JitParams,
+) -> None:
+    """Sub-step ``s`` of tank 3 on every state, its inflows the outflows of tank 2 of the
+    state's group ``grp[l]``.
+    """
+    O2, R3, Q3, sink = k[K_O2 : K_O2 + 4], k[K_R3 : K_R3 + 4], k[K_Q3 : K_Q3 + 4], k[K_SINK]
+    o20 = k[K_GO2] if s == 0 else O2[0]
+    for l in range(m):
+        g = grp[l]
+        Q3[0, l], Q3[1, l], Q3[2, l], Q3[3, l] = o20[g], O2[1, g], O2[2, g], O2[3, g]
+    r3 = k[K_R30] if s == 0 else R3[0]
+    _level_substep(
+        y3,
+        Q3[0],
+        Q3[1],
+        Q3[2],
+        Q3[3],
+        m,
+        hs,
+        2,
+        sink,
+        sink,
+        sink,
+        sink,
+        r3,
+        R3[1],
+        R3[2],
+        R3[3],
+        s > 0,
+        pt,
+    )
+
+
+@numba.njit(inline="always")
 def _predict_lanes(
     h: NDArray[np.float64],
     src: NDArray[np.int64],
@@ -212,95 +344,12 @@ def _predict_lanes(
     states share levels 1 and 2 (one group per input); otherwise each state is a group.
     """
     hs = dt / substeps
-    y1, y2, q, go2, gr2 = k[K_Y1G], k[K_Y2G], k[K_Q], k[K_GO2], k[K_GR2]
-    fo2, fr2, fr3, r30 = k[K_FO2], k[K_FR2], k[K_FR3], k[K_R30]
-    for g in range(G):
-        j = src[g]
-        y1[g] = h[0, j]
-        y2[g] = h[1, j]
-        q[g] = _inflow(ug[g], pt, _OPS)
-        go2[g] = fo2[j]
-        gr2[g] = fr2[j]
-    y3 = y[2]
-    for l in range(m):
-        y3[l] = h[2, act[l]]
-        r30[l] = fr3[act[l]]
-    O1, R1, O2, R2, R3, Q3, sink = (
-        k[K_O1 : K_O1 + 4],
-        k[K_R1 : K_R1 + 4],
-        k[K_O2 : K_O2 + 4],
-        k[K_R2 : K_R2 + 4],
-        k[K_R3 : K_R3 + 4],
-        k[K_Q3 : K_Q3 + 4],
-        k[K_SINK],
-    )
+    _gather(h, src, ug, G, act, m, y, k, pt)
     for s in range(substeps):
-        _level_substep(
-            y1,
-            q,
-            q,
-            q,
-            q,
-            G,
-            hs,
-            0,
-            O1[0],
-            O1[1],
-            O1[2],
-            O1[3],
-            R1[0],
-            R1[1],
-            R1[2],
-            R1[3],
-            True,
-            pt,
-        )
-        o20 = go2 if s == 0 else O2[0]
-        r20 = gr2 if s == 0 else R2[0]
-        _level_substep(
-            y2,
-            O1[0],
-            O1[1],
-            O1[2],
-            O1[3],
-            G,
-            hs,
-            1,
-            o20,
-            O2[1],
-            O2[2],
-            O2[3],
-            r20,
-            R2[1],
-            R2[2],
-            R2[3],
-            s > 0,
-            pt,
-        )
-        for l in range(m):
-            g = grp[l]
-            Q3[0, l], Q3[1, l], Q3[2, l], Q3[3, l] = o20[g], O2[1, g], O2[2, g], O2[3, g]
-        r3 = r30 if s == 0 else R3[0]
-        _level_substep(
-            y3,
-            Q3[0],
-            Q3[1],
-            Q3[2],
-            Q3[3],
-            m,
-            hs,
-            2,
-            sink,
-            sink,
-            sink,
-            sink,
-            r3,
-            R3[1],
-            R3[2],
-            R3[3],
-            s > 0,
-            pt,
-        )
+        _tank1_substep(hs, G, k, pt)
+        _tank2_substep(s, hs, G, k, pt)
+        _tank3_substep(s, hs, m, grp, y[2], k, pt)
+    y1, y2 = k[K_Y1G], k[K_Y2G]
     for l in range(m):
         g = grp[l]
         y[0, l] = y1[g]
@@ -375,16 +424,317 @@ def _affine_min_lanes(
             m[i] = min(m[i], _affine(pt, r, t, x0[i], x1[i], x2[i]))
 
 
+@numba.njit(inline="always")
+def _block_state(nc: int) -> tuple:
+    """The arrays of :func:`_solve_rows` besides :func:`_scratch`'s.
+
+    ``best``: per state the best cost, candidate and prediction, the stage-1 matrix column,
+    feasibility. ``lanes``: the identity, zeros, the lanes (and their groups) that stage 2
+    evaluates, each state's stage-1 group on a row, the groups' candidates, the candidate
+    to group map, the inputs of stage 2.
+    """
+    B = BLOCK
+    best = (
+        np.empty(B),
+        np.empty(B, dtype=np.int64),
+        np.empty((3, B)),
+        np.empty(B, dtype=np.int64),
+        np.empty(B, dtype=np.bool_),
+    )
+    lanes = (
+        np.arange(B),
+        np.zeros(B, dtype=np.int64),
+        np.empty(B, dtype=np.int64),
+        np.empty(B, dtype=np.int64),
+        np.empty(B, dtype=np.int64),
+        np.empty(nc, dtype=np.int64),
+        np.empty(nc, dtype=np.int64),
+        np.empty(B),
+    )
+    return best, lanes
+
+
+@numba.njit(inline="always")
+def _candidate_lanes(
+    args: SolveArgs, j: int, n: int, in_row: bool, sc: tuple, best: tuple, lanes: tuple, pt: Any
+) -> None:
+    """Stage 1 of candidate ``j`` on the block's ``n`` states: its prediction, cost, and the
+    best so far (the states whose prediction is not finite skip it).
+    """
+    fx, cols, r, reg_ptr = args.fx, args.pt, args.r, args.reg_ptr
+    e0, e1, e2 = _heq(fx)
+    _, R, P, ueq, _, _, _, dt = _design(fx)
+    h, y, kk, uu, xs, mins, L0 = sc
+    best_J, best_j, bx, _, _ = best
+    ident, zeros = lanes[0], lanes[1]
+    v = args.cand[j]
+    uu[:n] = v
+    # a row: one group (lane 0's levels 1 and 2); else a group per state
+    grp = zeros if in_row else ident
+    _predict_lanes(
+        h, ident, uu, 1 if in_row else n, ident, grp, n, dt, args.ix[IX_SUBSTEPS], y, kk, pt
+    )
+    dv = v - ueq
+    for i in range(n):
+        xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
+    # unconstrained: every region entry holds every matrix, so region 0's columns
+    _affine_min_lanes(cols, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
+    for i in range(n):
+        y0, y1, y2 = y[0, i], y[1, i], y[2, i]
+        if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
+            continue
+        x0, x1, x2 = xs[0, i], xs[1, i], xs[2, i]
+        J = _cost(L0[i], R, dv, P, x0, x1, x2, mins[i])
+        if best_J[i] > J:
+            best_J[i], best_j[i] = J, j
+            bx[0, i], bx[1, i], bx[2, i] = y0, y1, y2
+
+
+@numba.njit(inline="always")
+def _stage1_winners(
+    args: SolveArgs, a: int, n: int, sc: tuple, best: tuple, out: NDArray[np.float64]
+) -> None:
+    """The stage-1 winner of each state, its matrix and cost (as in ``solve``): ``out``'s
+    input, candidate, matrix, stage and feasibility; the cost and matrix column to ``best``.
+    """
+    cand, fx, cols, r, reg_ptr, gidx = args.cand, args.fx, args.pt, args.r, args.reg_ptr, args.gidx
+    e0, e1, e2 = _heq(fx)
+    _, R, P, ueq, _, _, hmax, _ = _design(fx)
+    n_axis, substeps = args.ix[IX_NAXIS], args.ix[IX_SUBSTEPS]
+    last_lo, last_hi = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
+    h, L0 = sc[0], sc[6]
+    best_J, best_j, bx, ts, ok = best
+    for i in range(n):
+        row = out[a + i]
+        feasible = 1.0
+        if best_j[i] < 0:  # every prediction non-finite: the first candidate, every matrix
+            feasible = 0.0
+            best_j[i] = 0
+            bx[0, i], bx[1, i], bx[2, i] = _predict(
+                h[0, i], h[1, i], h[2, i], cand[0], fx, False, substeps
+            )
+            lo, hi_t = last_lo, last_hi
+        else:
+            g = _region(bx[0, i], bx[1, i], bx[2, i], hmax, n_axis)
+            lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
+        x0, x1, x2 = bx[0, i] - e0, bx[1, i] - e1, bx[2, i] - e2
+        vmin, t_star = _winner_matrix(cols, r, reg_ptr, lo, hi_t, x0, x1, x2)
+        u = cand[best_j[i]]
+        best_J[i] = _cost(L0[i], R, u - ueq, P, x0, x1, x2, vmin)
+        ts[i] = t_star
+        ok[i] = feasible == 1.0
+        row[0] = u
+        row[5] = best_j[i]
+        row[6] = gidx[t_star]
+        row[7] = 1.0
+        row[8] = feasible
+
+
+@numba.njit(inline="always")
+def _winner_groups(n: int, best: tuple, lanes: tuple) -> int:
+    """On a grid row, the states with the same stage-1 winner as one group of stage 2: each
+    state's group to ``lane_g``, each group's candidate to ``gj``; the number of groups.
+    """
+    best_j = best[1]
+    lane_g, gj, gmap = lanes[4], lanes[5], lanes[6]
+    G = 0
+    gmap[:] = -1
+    for i in range(n):
+        j = best_j[i]
+        if gmap[j] < 0:
+            gmap[j] = G
+            gj[G] = j
+            G += 1
+        lane_g[i] = gmap[j]
+    return G
+
+
+@numba.njit(inline="always")
+def _offset_lanes(args: SolveArgs, t: int, n: int, best: tuple, lanes: tuple) -> int:
+    """The states where the stage-1 winner plus offset ``t`` is an input in [u_min, u_max]:
+    their lanes to ``act``, the inputs to ``uv``; how many.
+    """
+    cand, offsets = args.cand, args.offsets
+    _, _, _, _, umin, umax, _, _ = _design(args.fx)
+    best_j, ok = best[1], best[4]
+    act, uv = lanes[2], lanes[7]
+    m = 0
+    for i in range(n):
+        v = cand[best_j[i]] + offsets[t]
+        if ok[i] and umin - 1e-12 <= v <= umax + 1e-12:
+            act[m] = i
+            uv[m] = v
+            m += 1
+    return m
+
+
+@numba.njit(inline="always")
+def _offset_costs(
+    args: SolveArgs,
+    a: int,
+    m: int,
+    sc: tuple,
+    best: tuple,
+    lanes: tuple,
+    out: NDArray[np.float64],
+) -> None:
+    """Stage 2's costs on the lanes ``act`` of :func:`_offset_lanes`, predicted into ``y``: each
+    with its state's stage-1 matrix; a lower cost than the state's best wins (stage 2).
+    """
+    fx, cols, r = args.fx, args.pt, args.r
+    e0, e1, e2 = _heq(fx)
+    _, R, P, ueq, _, _, _, _ = _design(fx)
+    y, L0 = sc[1], sc[6]
+    best_J, _, bx, ts, _ = best
+    act, uv = lanes[2], lanes[7]
+    for l in range(m):
+        i = act[l]
+        v = uv[l]
+        row = out[a + i]
+        z0, z1, z2 = y[0, l] - e0, y[1, l] - e1, y[2, l] - e2
+        q = ts[i]
+        dv = v - ueq
+        J = _cost(L0[i], R, dv, P, z0, z1, z2, _affine(cols, r, q, z0, z1, z2))
+        if best_J[i] > J:
+            best_J[i] = J
+            row[0] = v
+            row[7] = 2.0
+            bx[0, i], bx[1, i], bx[2, i] = y[0, l], y[1, l], y[2, l]
+
+
+@numba.njit(inline="always")
+def _stage2_block(
+    args: SolveArgs,
+    a: int,
+    n: int,
+    in_row: bool,
+    sc: tuple,
+    best: tuple,
+    lanes: tuple,
+    out: NDArray[np.float64],
+    pt: _JitParams,
+) -> None:
+    """Stage 2 (ADP-2) on a block: ``v* + w`` with the stage-1 matrix fixed, for the states where
+    it is an input; on a row the states with the same stage-1 winner form a group.
+    """
+    cand, offsets = args.cand, args.offsets
+    dt, substeps = _design(args.fx)[7], args.ix[IX_SUBSTEPS]
+    h, y, kk, uu = sc[0], sc[1], sc[2], sc[3]
+    ident, zeros, act, grp, lane_g, gj, _, uv = lanes
+    G = 0
+    if in_row and offsets.shape[0] > 0:
+        G = _winner_groups(n, best, lanes)
+    for t in range(offsets.shape[0]):
+        m = _offset_lanes(args, t, n, best, lanes)
+        if m == 0:
+            continue
+        if in_row:
+            for g in range(G):
+                uu[g] = cand[gj[g]] + offsets[t]
+            for l in range(m):
+                grp[l] = lane_g[act[l]]
+            gsrc, gu, ng, lgrp = zeros, uu, G, grp  # every group's levels 1, 2 are state 0's
+        else:  # a group per state
+            gsrc, gu, ng, lgrp = act, uv, m, ident
+        # one call site: compile time
+        _predict_lanes(h, gsrc, gu, ng, act, lgrp, m, dt, substeps, y, kk, pt)
+        _offset_costs(args, a, m, sc, best, lanes, out)
+
+
+@numba.njit(inline="always")
+def _solve_rows(
+    H: NDArray[np.float64],
+    fv: NDArray[np.float64],
+    iv: NDArray[np.int64],
+    tab: NDArray[np.float64],
+    out: NDArray[np.float64],
+    pt: _JitParams,
+) -> None:
+    """The body of :func:`solve_block`'s kernel: the states in blocks (a grid row, or up to
+    :data:`BLOCK` states), each through stage 1 (every candidate), the stage-1 winners and
+    stage 2.
+    """
+    args = _unpack_args(fv, iv, tab)
+    fx = args.fx
+    Q = _design(fx)[0]
+    sc = _scratch()
+    best, lanes = _block_state(args.cand.shape[0])
+    h, kk, L0 = sc[0], sc[2], sc[6]
+    best_J, best_j, bx = best[0], best[1], best[2]
+    a = 0
+    while a < H.shape[0]:
+        n = _row_run(H, a, BLOCK)
+        in_row = n >= ROW_MIN
+        if not in_row:
+            n = min(BLOCK, H.shape[0] - a)
+        _load(H, a, n, Q, fx, h, L0)
+        for i in range(n):
+            best_J[i] = np.inf
+            best_j[i] = -1
+            bx[0, i] = bx[1, i] = bx[2, i] = 0.0
+        _first_stage(h, n, in_row, kk, pt)
+        for j in range(args.cand.shape[0]):  # stage 1: every candidate for every state
+            _candidate_lanes(args, j, n, in_row, sc, best, lanes, pt)
+        _stage1_winners(args, a, n, sc, best, out)
+        _stage2_block(args, a, n, in_row, sc, best, lanes, out, pt)
+        for i in range(n):
+            row = out[a + i]
+            row[1] = best_J[i]
+            row[2] = bx[0, i]
+            row[3] = bx[1, i]
+            row[4] = bx[2, i]
+        a += n
+
+
+@numba.njit(inline="always")
+def _value_rows(
+    H: NDArray[np.float64],
+    U: NDArray[np.float64],
+    fv: NDArray[np.float64],
+    iv: NDArray[np.int64],
+    tab: NDArray[np.float64],
+    out: NDArray[np.float64],
+    pt: _JitParams,
+) -> None:
+    """The body of :func:`value_block`'s kernel: per block of states, the prediction under
+    ``U`` and its stage-1 cost.
+    """
+    args = _unpack_args(fv, iv, tab)
+    fx, cols, r, reg_ptr = args.fx, args.pt, args.r, args.reg_ptr
+    e0, e1, e2 = _heq(fx)
+    substeps = iv[IX_SUBSTEPS]
+    Q, R, P, ueq, _, _, _, dt = _design(fx)
+    B = BLOCK
+    h, y, kk, uu, xs, mins, L0 = _scratch()
+    ident = np.arange(B)
+    for a in range(0, H.shape[0], B):
+        n = min(B, H.shape[0] - a)
+        _load(H, a, n, Q, fx, h, L0)
+        for i in range(n):
+            uu[i] = U[a + i]
+        _first_stage(h, n, False, kk, pt)
+        _predict_lanes(h, ident, uu, n, ident, ident, n, dt, substeps, y, kk, pt)
+        for i in range(n):
+            xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
+        _affine_min_lanes(cols, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
+        for i in range(n):
+            if not (np.isfinite(y[0, i]) and np.isfinite(y[1, i]) and np.isfinite(y[2, i])):
+                out[a + i] = np.inf
+            else:
+                out[a + i] = _cost(L0[i], R, uu[i] - ueq, P, xs[0, i], xs[1, i], xs[2, i], mins[i])
+
+
 @functools.lru_cache(maxsize=8)
 def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
     """The block kernels (solve, value) compiled for the plant parameters ``pp``
     (:func:`daemon.model._jit.pack`).
 
-    The parameters are compile-time constants of the kernels (their one closure variable; the
-    helpers they call take them as an argument and are inlined): the model's choice between
-    a square root and a general power (``alpha == 0.5``) is then decided by the compiler,
-    and the vectorised loops do not compute the power they do not need. With only plain
-    numbers in their closure, the kernels are cached on disk like the module-level ones.
+    The parameters are compile-time constants of the kernels (their one closure variable;
+    the functions they call, :func:`_solve_rows` and :func:`_value_rows` and theirs, take
+    them as an argument and are inlined): the model's choice between a square root and a
+    general power (``alpha == 0.5``) is then decided by the compiler, and the vectorised
+    loops do not compute the power they do not need. With only plain numbers in their
+    closure, the kernels are cached on disk like the module-level ones.
     """
     PT = params_tuple(np.asarray(pp))
 
@@ -396,158 +746,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        args = _unpack_args(fv, iv, tab)
-        cand, offsets, fx = args.cand, args.offsets, args.fx
-        pt, r, reg_ptr, gidx = args.pt, args.r, args.reg_ptr, args.gidx
-        e0, e1, e2 = _heq(fx)
-        nc, nw = cand.shape[0], offsets.shape[0]
-        n_axis = iv[IX_NAXIS]
-        substeps = iv[IX_SUBSTEPS]
-        Q, R, P, ueq, umin, umax, hmax, dt = _design(fx)
-        last_lo, last_hi = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
-        B = BLOCK
-        h, y, kk, uu, xs, mins, L0 = _scratch()
-        best_J = np.empty(B)
-        best_j = np.empty(B, dtype=np.int64)
-        bx = np.empty((3, B))
-        ts = np.empty(B, dtype=np.int64)
-        ok = np.empty(B, dtype=np.bool_)
-        ident, zeros = np.arange(B), np.zeros(B, dtype=np.int64)
-        act, grp, lane_g = (
-            np.empty(B, dtype=np.int64),
-            np.empty(B, dtype=np.int64),
-            np.empty(B, dtype=np.int64),
-        )
-        gj, gmap = np.empty(nc, dtype=np.int64), np.empty(nc, dtype=np.int64)
-        uv = np.empty(B)
-        a = 0
-        while a < H.shape[0]:
-            n = _row_run(H, a, B)
-            in_row = n >= ROW_MIN
-            if not in_row:
-                n = min(B, H.shape[0] - a)
-            _load(H, a, n, Q, fx, h, L0)
-            for i in range(n):
-                best_J[i] = np.inf
-                best_j[i] = -1
-                bx[0, i] = bx[1, i] = bx[2, i] = 0.0
-            _first_stage(h, n, in_row, kk, PT)
-            # stage 1: every candidate for every state of the block
-            for j in range(nc):
-                v = cand[j]
-                uu[:n] = v
-                # a row: one group (lane 0's levels 1 and 2); else a group per state
-                _predict_lanes(
-                    h,
-                    ident,
-                    uu,
-                    1 if in_row else n,
-                    ident,
-                    zeros if in_row else ident,
-                    n,
-                    dt,
-                    substeps,
-                    y,
-                    kk,
-                    PT,
-                )
-                dv = v - ueq
-                for i in range(n):
-                    xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
-                # unconstrained: every region entry holds every matrix, so region 0's columns
-                _affine_min_lanes(pt, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
-                for i in range(n):
-                    y0, y1, y2 = y[0, i], y[1, i], y[2, i]
-                    if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
-                        continue
-                    x0, x1, x2 = xs[0, i], xs[1, i], xs[2, i]
-                    J = _cost(L0[i], R, dv, P, x0, x1, x2, mins[i])
-                    if best_J[i] > J:
-                        best_J[i], best_j[i] = J, j
-                        bx[0, i], bx[1, i], bx[2, i] = y0, y1, y2
-            # the stage-1 winner, its matrix and cost (as in solve)
-            for i in range(n):
-                row = out[a + i]
-                feasible = 1.0
-                if best_j[i] < 0:  # every prediction non-finite: the first candidate, every matrix
-                    feasible = 0.0
-                    best_j[i] = 0
-                    bx[0, i], bx[1, i], bx[2, i] = _predict(
-                        h[0, i], h[1, i], h[2, i], cand[0], fx, False, substeps
-                    )
-                    lo, hi_t = last_lo, last_hi
-                else:
-                    g = _region(bx[0, i], bx[1, i], bx[2, i], hmax, n_axis)
-                    lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
-                x0, x1, x2 = bx[0, i] - e0, bx[1, i] - e1, bx[2, i] - e2
-                vmin, t_star = _winner_matrix(pt, r, reg_ptr, lo, hi_t, x0, x1, x2)
-                u = cand[best_j[i]]
-                best_J[i] = _cost(L0[i], R, u - ueq, P, x0, x1, x2, vmin)
-                ts[i] = t_star
-                ok[i] = feasible == 1.0
-                row[0] = u
-                row[5] = best_j[i]
-                row[6] = gidx[t_star]
-                row[7] = 1.0
-                row[8] = feasible
-            # stage 2 (ADP-2): v* + w with the stage-1 matrix fixed, for the states where
-            # it is an input; on a row the states with the same stage-1 winner form a group
-            G = 0
-            if in_row and nw > 0:
-                gmap[:] = -1
-                for i in range(n):
-                    j = best_j[i]
-                    if gmap[j] < 0:
-                        gmap[j] = G
-                        gj[G] = j
-                        G += 1
-                    lane_g[i] = gmap[j]
-            for t in range(nw):
-                m = 0
-                for i in range(n):
-                    v = cand[best_j[i]] + offsets[t]
-                    if ok[i] and umin - 1e-12 <= v <= umax + 1e-12:
-                        act[m] = i
-                        uv[m] = v
-                        m += 1
-                if m == 0:
-                    continue
-                if in_row:
-                    for g in range(G):
-                        uu[g] = cand[gj[g]] + offsets[t]
-                    for l in range(m):
-                        grp[l] = lane_g[act[l]]
-                    gsrc, gu, ng, lgrp = (
-                        zeros,
-                        uu,
-                        G,
-                        grp,
-                    )  # every group's levels 1, 2 are state 0's
-                else:  # a group per state
-                    gsrc, gu, ng, lgrp = act, uv, m, ident
-                _predict_lanes(
-                    h, gsrc, gu, ng, act, lgrp, m, dt, substeps, y, kk, PT
-                )  # one call site: compile time
-                for l in range(m):
-                    i = act[l]
-                    v = uv[l]
-                    row = out[a + i]
-                    z0, z1, z2 = y[0, l] - e0, y[1, l] - e1, y[2, l] - e2
-                    q = ts[i]
-                    dv = v - ueq
-                    J = _cost(L0[i], R, dv, P, z0, z1, z2, _affine(pt, r, q, z0, z1, z2))
-                    if best_J[i] > J:
-                        best_J[i] = J
-                        row[0] = v
-                        row[7] = 2.0
-                        bx[0, i], bx[1, i], bx[2, i] = y[0, l], y[1, l], y[2, l]
-            for i in range(n):
-                row = out[a + i]
-                row[1] = best_J[i]
-                row[2] = bx[0, i]
-                row[3] = bx[1, i]
-                row[4] = bx[2, i]
-            a += n
+        _solve_rows(H, fv, iv, tab, out, PT)
 
     @numba.njit(error_model="numpy", cache=JIT_CACHE)
     def _value_block(
@@ -558,31 +757,7 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        args = _unpack_args(fv, iv, tab)
-        fx, pt, r, reg_ptr = args.fx, args.pt, args.r, args.reg_ptr
-        e0, e1, e2 = _heq(fx)
-        substeps = iv[IX_SUBSTEPS]
-        Q, R, P, ueq, _, _, _, dt = _design(fx)
-        B = BLOCK
-        h, y, kk, uu, xs, mins, L0 = _scratch()
-        ident = np.arange(B)
-        for a in range(0, H.shape[0], B):
-            n = min(B, H.shape[0] - a)
-            _load(H, a, n, Q, fx, h, L0)
-            for i in range(n):
-                uu[i] = U[a + i]
-            _first_stage(h, n, False, kk, PT)
-            _predict_lanes(h, ident, uu, n, ident, ident, n, dt, substeps, y, kk, PT)
-            for i in range(n):
-                xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
-            _affine_min_lanes(pt, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
-            for i in range(n):
-                if not (np.isfinite(y[0, i]) and np.isfinite(y[1, i]) and np.isfinite(y[2, i])):
-                    out[a + i] = np.inf
-                else:
-                    out[a + i] = _cost(
-                        L0[i], R, uu[i] - ueq, P, xs[0, i], xs[1, i], xs[2, i], mins[i]
-                    )
+        _value_rows(H, U, fv, iv, tab, out, PT)
 
     return _solve_block, _value_block
 

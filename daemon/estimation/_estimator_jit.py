@@ -132,18 +132,22 @@ def ekf_correct(buf: NDArray[np.float64], y1: float, y2: float, y3: float) -> No
         buf[EKF_Z + i] = min(max(buf[EKF_Z + i], lo), hi)
 
 
-@numba.njit(cache=JIT_CACHE)
-def ekf_predict(buf: NDArray[np.float64], u: float, dt: float, pp: NDArray[np.float64]) -> None:
-    """Time update over ``dt`` under the applied voltage ``u`` (a stopped pump: ``u = 0``).
-
-    The state follows the model's RK4 step with the scaled parameters; the covariance
-    ``P = F P F' + Q dt`` with ``F = I + dt J``, ``J`` the Jacobian of the model's rates in
-    the levels and ``theta`` (forward differences of the compiled rate function).
+@numba.njit(inline="always")
+def _transition(
+    h1: float,
+    h2: float,
+    h3: float,
+    t1: float,
+    t2: float,
+    t3: float,
+    u: float,
+    dt: float,
+    pt: _JitParams,
+    p0: _JitParams,
+) -> NDArray[np.float64]:
+    """``F = I + dt J``: ``J`` the Jacobian of the model's rates (parameters ``p0``, scaled by
+    ``theta``) in the levels and ``theta``, by forward differences of the compiled rates.
     """
-    pt = unpack(pp)
-    h1, h2, h3 = buf[0], buf[1], buf[2]
-    t1, t2, t3 = buf[3], buf[4], buf[5]
-    p0 = scaled(pt, t1, t2, t3)
     f0 = rates_point(h1, h2, h3, u, p0)
     F = np.eye(N_Z)
     for j in range(N_Z):
@@ -167,8 +171,12 @@ def ekf_predict(buf: NDArray[np.float64], u: float, dt: float, pp: NDArray[np.fl
             fj = rates_point(h1, h2, h3, u, pj)
         for i in range(3):
             F[i, j] += dt * (fj[i] - f0[i]) / eps
-    x1, x2, x3 = step_point(h1, h2, h3, u, dt, 1, p0)
-    buf[0], buf[1], buf[2] = x1, x2, x3
+    return F
+
+
+@numba.njit(inline="always")
+def _propagate(buf: NDArray[np.float64], F: NDArray[np.float64], dt: float) -> None:
+    """The covariance in ``buf``: ``P = F P F' + Q dt``, symmetrised against rounding."""
     P = buf[EKF_P : EKF_P + 36].reshape(6, 6)
     FP = np.zeros((N_Z, N_Z))
     for i in range(N_Z):
@@ -193,6 +201,23 @@ def ekf_predict(buf: NDArray[np.float64], u: float, dt: float, pp: NDArray[np.fl
             v = 0.5 * (Pn[i, j] + Pn[j, i])
             P[i, j] = v
             P[j, i] = v
+
+
+@numba.njit(cache=JIT_CACHE)
+def ekf_predict(buf: NDArray[np.float64], u: float, dt: float, pp: NDArray[np.float64]) -> None:
+    """Time update over ``dt`` under the applied voltage ``u`` (a stopped pump: ``u = 0``).
+
+    The state follows the model's RK4 step with the scaled parameters; the covariance
+    ``P = F P F' + Q dt`` with ``F = I + dt J`` (:func:`_transition`, :func:`_propagate`).
+    """
+    pt = unpack(pp)
+    h1, h2, h3 = buf[0], buf[1], buf[2]
+    t1, t2, t3 = buf[3], buf[4], buf[5]
+    p0 = scaled(pt, t1, t2, t3)
+    F = _transition(h1, h2, h3, t1, t2, t3, u, dt, pt, p0)
+    x1, x2, x3 = step_point(h1, h2, h3, u, dt, 1, p0)
+    buf[0], buf[1], buf[2] = x1, x2, x3
+    _propagate(buf, F, dt)
 
 
 @numba.njit(cache=JIT_CACHE)
@@ -224,6 +249,36 @@ def _q_bounds(pt: _JitParams, u_min: float, u_max: float, h_limit: float) -> tup
     for i in range(3):
         q_hi = min(q_hi, c[i] * h_limit ** al[i] * (1.0 - 1e-4))
     return q_lo, max(q_hi, q_lo)
+
+
+@numba.njit(inline="always")
+def _nearest_inflow(
+    pt: _JitParams,
+    q_lo: float,
+    q_hi: float,
+    r1: float,
+    r2: float,
+    r3: float,
+    d1: float,
+    d2: float,
+    d3: float,
+) -> float:
+    """The inflow in ``[q_lo, q_hi]`` whose equilibrium is the least-squares nearest to ``r - d``:
+    golden section in ``log q``.
+    """
+    a, b = math.log(max(q_lo, 1e-12)), math.log(max(q_hi, 1e-12))
+    g = 0.5 * (math.sqrt(5.0) - 1.0)
+    for _ in range(60):
+        m1, m2 = b - g * (b - a), a + g * (b - a)
+        l1 = _levels(math.exp(m1), pt)
+        l2 = _levels(math.exp(m2), pt)
+        e1 = (l1[0] - r1 + d1) ** 2 + (l1[1] - r2 + d2) ** 2 + (l1[2] - r3 + d3) ** 2
+        e2 = (l2[0] - r1 + d1) ** 2 + (l2[1] - r2 + d2) ** 2 + (l2[2] - r3 + d3) ** 2
+        if e1 <= e2:
+            b = m2
+        else:
+            a = m1
+    return math.exp(0.5 * (a + b))
 
 
 @numba.njit(inline="always")
@@ -262,19 +317,7 @@ def _target(
     elif tank == 3:
         q = c[2] * max(r3 - d3, 1e-9) ** al[2]
     else:
-        a, b = math.log(max(q_lo, 1e-12)), math.log(max(q_hi, 1e-12))
-        g = 0.5 * (math.sqrt(5.0) - 1.0)
-        for _ in range(60):
-            m1, m2 = b - g * (b - a), a + g * (b - a)
-            l1 = _levels(math.exp(m1), pt)
-            l2 = _levels(math.exp(m2), pt)
-            e1 = (l1[0] - r1 + d1) ** 2 + (l1[1] - r2 + d2) ** 2 + (l1[2] - r3 + d3) ** 2
-            e2 = (l2[0] - r1 + d1) ** 2 + (l2[1] - r2 + d2) ** 2 + (l2[2] - r3 + d3) ** 2
-            if e1 <= e2:
-                b = m2
-            else:
-                a = m1
-        q = math.exp(0.5 * (a + b))
+        q = _nearest_inflow(pt, q_lo, q_hi, r1, r2, r3, d1, d2, d3)
     q = min(max(q, q_lo), q_hi)
     x1, x2, x3 = _levels(q, pt)
     return x1, x2, x3, pt.u0 + q / pt.kq, q
