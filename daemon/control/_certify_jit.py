@@ -119,31 +119,25 @@ def _level_stage(
 @numba.njit(inline="always")
 def _level_substep(
     y: NDArray[np.float64],
-    q0: NDArray[np.float64],
-    q1: NDArray[np.float64],
-    q2: NDArray[np.float64],
-    q3: NDArray[np.float64],
+    q: tuple,
     n: int,
     hs: float,
     i: int,
-    o0: NDArray[np.float64],
-    o1: NDArray[np.float64],
-    o2: NDArray[np.float64],
-    o3: NDArray[np.float64],
-    r0: NDArray[np.float64],
-    r1: NDArray[np.float64],
-    r2: NDArray[np.float64],
-    r3: NDArray[np.float64],
+    o: tuple,
+    r: tuple,
     first: bool,
     pt: _JitParams,
 ) -> None:
-    """One RK4 sub-step of tank ``i`` on lanes ``< n``, given its inflows ``q0 .. q3`` at the four
-    stages.
+    """One RK4 sub-step of tank ``i`` on lanes ``< n``, given its inflows ``q`` (four arrays) at
+    the four stages.
 
-    Stage ``j``'s outflow and rate go to ``oj`` and ``rj``; stage 0's are computed if
+    Stage ``j``'s outflow and rate go to ``o[j]`` and ``r[j]``; stage 0's are computed if
     ``first`` and given otherwise. The update is ``step_point``'s:
     ``y + hs/6 (r0 + 2 r1 + 2 r2 + r3)``, clipped.
     """
+    q0, q1, q2, q3 = q
+    o0, o1, o2, o3 = o
+    r0, r1, r2, r3 = r
     half = 0.5 * hs
     sixth = hs / 6.0
     if first:
@@ -219,106 +213,6 @@ def _gather(
 
 
 @numba.njit(inline="always")
-def _tank1_substep(hs: float, G: int, k: NDArray[np.float64], pt: _JitParams) -> None:
-    """One RK4 sub-step of tank 1 on the groups, under the pump's inflow (the same at every
-    stage); its outflows at the four stages go to ``k[K_O1:]``.
-    """
-    y1, q = k[K_Y1G], k[K_Q]
-    O1, R1 = k[K_O1 : K_O1 + 4], k[K_R1 : K_R1 + 4]
-    _level_substep(
-        y1,
-        q,
-        q,
-        q,
-        q,
-        G,
-        hs,
-        0,
-        O1[0],
-        O1[1],
-        O1[2],
-        O1[3],
-        R1[0],
-        R1[1],
-        R1[2],
-        R1[3],
-        True,
-        pt,
-    )
-
-
-@numba.njit(inline="always")
-def _tank2_substep(s: int, hs: float, G: int, k: NDArray[np.float64], pt: _JitParams) -> None:
-    """Sub-step ``s`` of tank 2 on the groups, its inflows tank 1's outflows; its stage 0 of
-    sub-step 0 is the groups' (:func:`_gather`), later ones are computed.
-    """
-    y2, O1, O2, R2 = k[K_Y2G], k[K_O1 : K_O1 + 4], k[K_O2 : K_O2 + 4], k[K_R2 : K_R2 + 4]
-    o20 = k[K_GO2] if s == 0 else O2[0]
-    r20 = k[K_GR2] if s == 0 else R2[0]
-    _level_substep(
-        y2,
-        O1[0],
-        O1[1],
-        O1[2],
-        O1[3],
-        G,
-        hs,
-        1,
-        o20,
-        O2[1],
-        O2[2],
-        O2[3],
-        r20,
-        R2[1],
-        R2[2],
-        R2[3],
-        s > 0,
-        pt,
-    )
-
-
-@numba.njit(inline="always")
-def _tank3_substep(
-    s: int,
-    hs: float,
-    m: int,
-    grp: NDArray[np.int64],
-    y3: NDArray[np.float64],
-    k: NDArray[np.float64],
-    pt: _JitParams,
-) -> None:
-    """Sub-step ``s`` of tank 3 on every state, its inflows the outflows of tank 2 of the
-    state's group ``grp[l]``.
-    """
-    O2, R3, Q3, sink = k[K_O2 : K_O2 + 4], k[K_R3 : K_R3 + 4], k[K_Q3 : K_Q3 + 4], k[K_SINK]
-    o20 = k[K_GO2] if s == 0 else O2[0]
-    for l in range(m):
-        g = grp[l]
-        Q3[0, l], Q3[1, l], Q3[2, l], Q3[3, l] = o20[g], O2[1, g], O2[2, g], O2[3, g]
-    r3 = k[K_R30] if s == 0 else R3[0]
-    _level_substep(
-        y3,
-        Q3[0],
-        Q3[1],
-        Q3[2],
-        Q3[3],
-        m,
-        hs,
-        2,
-        sink,
-        sink,
-        sink,
-        sink,
-        r3,
-        R3[1],
-        R3[2],
-        R3[3],
-        s > 0,
-        pt,
-    )
-
-
-@numba.njit(inline="always")
 def _predict_lanes(
     h: NDArray[np.float64],
     src: NDArray[np.int64],
@@ -345,11 +239,22 @@ def _predict_lanes(
     """
     hs = dt / substeps
     _gather(h, src, ug, G, act, m, y, k, pt)
+    y1, y2, y3, q, sink = k[K_Y1G], k[K_Y2G], y[2], k[K_Q], k[K_SINK]
+    O1, R1, O2 = k[K_O1 : K_O1 + 4], k[K_R1 : K_R1 + 4], k[K_O2 : K_O2 + 4]
+    R2, R3, Q3 = k[K_R2 : K_R2 + 4], k[K_R3 : K_R3 + 4], k[K_Q3 : K_Q3 + 4]
     for s in range(substeps):
-        _tank1_substep(hs, G, k, pt)
-        _tank2_substep(s, hs, G, k, pt)
-        _tank3_substep(s, hs, m, grp, y[2], k, pt)
-    y1, y2 = k[K_Y1G], k[K_Y2G]
+        o1 = (O1[0], O1[1], O1[2], O1[3])
+        _level_substep(y1, (q, q, q, q), G, hs, 0, o1, (R1[0], R1[1], R1[2], R1[3]), True, pt)
+        o20 = k[K_GO2] if s == 0 else O2[0]
+        r20 = k[K_GR2] if s == 0 else R2[0]
+        o2, r2 = (o20, O2[1], O2[2], O2[3]), (r20, R2[1], R2[2], R2[3])
+        _level_substep(y2, o1, G, hs, 1, o2, r2, s > 0, pt)
+        for l in range(m):
+            g = grp[l]
+            Q3[0, l], Q3[1, l], Q3[2, l], Q3[3, l] = o20[g], O2[1, g], O2[2, g], O2[3, g]
+        r3 = (k[K_R30] if s == 0 else R3[0], R3[1], R3[2], R3[3])
+        q3, o3 = (Q3[0], Q3[1], Q3[2], Q3[3]), (sink, sink, sink, sink)
+        _level_substep(y3, q3, m, hs, 2, o3, r3, s > 0, pt)
     for l in range(m):
         g = grp[l]
         y[0, l] = y1[g]
@@ -426,7 +331,7 @@ def _affine_min_lanes(
 
 @numba.njit(inline="always")
 def _block_state(nc: int) -> tuple:
-    """The arrays of :func:`_solve_rows` besides :func:`_scratch`'s.
+    """The arrays of the solve kernel (:func:`_solve_kernel`) besides :func:`_scratch`'s.
 
     ``best``: per state the best cost, candidate and prediction, the stage-1 matrix column,
     feasibility. ``lanes``: the identity, zeros, the lanes (and their groups) that stage 2
@@ -455,26 +360,37 @@ def _block_state(nc: int) -> tuple:
 
 
 @numba.njit(inline="always")
-def _candidate_lanes(
-    args: SolveArgs, j: int, n: int, in_row: bool, sc: tuple, best: tuple, lanes: tuple, pt: Any
-) -> None:
-    """Stage 1 of candidate ``j`` on the block's ``n`` states: its prediction, cost, and the
-    best so far (the states whose prediction is not finite skip it).
+def _start_block(
+    H: NDArray[np.float64], a: int, fx: NDArray[np.float64], sc: tuple, best: tuple
+) -> tuple[int, bool]:
+    """The block from ``H[a]`` on: a grid row (a run of at least :data:`ROW_MIN` states sharing
+    levels 1 and 2) or up to :data:`BLOCK` states, loaded, its best costs reset; its size
+    and whether it is a row.
+    """
+    n = _row_run(H, a, BLOCK)
+    in_row = n >= ROW_MIN
+    if not in_row:
+        n = min(BLOCK, H.shape[0] - a)
+    _load(H, a, n, _design(fx)[0], fx, sc[0], sc[6])
+    best_J, best_j, bx = best[0], best[1], best[2]
+    for i in range(n):
+        best_J[i] = np.inf
+        best_j[i] = -1
+        bx[0, i] = bx[1, i] = bx[2, i] = 0.0
+    return n, in_row
+
+
+@numba.njit(inline="always")
+def _candidate_costs(args: SolveArgs, j: int, n: int, sc: tuple, best: tuple) -> None:
+    """Stage 1 of candidate ``j`` on the block's ``n`` states, predicted into ``y``: its cost,
+    and the best so far (a state whose prediction is not finite skips it).
     """
     fx, cols, r, reg_ptr = args.fx, args.pt, args.r, args.reg_ptr
     e0, e1, e2 = _heq(fx)
-    _, R, P, ueq, _, _, _, dt = _design(fx)
-    h, y, kk, uu, xs, mins, L0 = sc
+    _, R, P, ueq, _, _, _, _ = _design(fx)
+    _, y, _, _, xs, mins, L0 = sc
     best_J, best_j, bx, _, _ = best
-    ident, zeros = lanes[0], lanes[1]
-    v = args.cand[j]
-    uu[:n] = v
-    # a row: one group (lane 0's levels 1 and 2); else a group per state
-    grp = zeros if in_row else ident
-    _predict_lanes(
-        h, ident, uu, 1 if in_row else n, ident, grp, n, dt, args.ix[IX_SUBSTEPS], y, kk, pt
-    )
-    dv = v - ueq
+    dv = args.cand[j] - ueq
     for i in range(n):
         xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
     # unconstrained: every region entry holds every matrix, so region 0's columns
@@ -642,101 +558,22 @@ def _stage2_block(
 
 
 @numba.njit(inline="always")
-def _solve_rows(
-    H: NDArray[np.float64],
-    fv: NDArray[np.float64],
-    iv: NDArray[np.int64],
-    tab: NDArray[np.float64],
-    out: NDArray[np.float64],
-    pt: _JitParams,
-) -> None:
-    """The body of :func:`solve_block`'s kernel: the states in blocks (a grid row, or up to
-    :data:`BLOCK` states), each through stage 1 (every candidate), the stage-1 winners and
+def _store(a: int, n: int, best: tuple, out: NDArray[np.float64]) -> None:
+    """The block's best costs and predictions into ``out``'s rows ``a .. a+n-1``."""
+    best_J, bx = best[0], best[2]
+    for i in range(n):
+        row = out[a + i]
+        row[1] = best_J[i]
+        row[2] = bx[0, i]
+        row[3] = bx[1, i]
+        row[4] = bx[2, i]
+
+
+def _solve_kernel(PT: _JitParams) -> Any:
+    """The compiled :func:`solve_block` for the plant parameters ``PT`` (see :func:`_kernels`):
+    the states in blocks, each through stage 1 (every candidate), the stage-1 winners and
     stage 2.
     """
-    args = _unpack_args(fv, iv, tab)
-    fx = args.fx
-    Q = _design(fx)[0]
-    sc = _scratch()
-    best, lanes = _block_state(args.cand.shape[0])
-    h, kk, L0 = sc[0], sc[2], sc[6]
-    best_J, best_j, bx = best[0], best[1], best[2]
-    a = 0
-    while a < H.shape[0]:
-        n = _row_run(H, a, BLOCK)
-        in_row = n >= ROW_MIN
-        if not in_row:
-            n = min(BLOCK, H.shape[0] - a)
-        _load(H, a, n, Q, fx, h, L0)
-        for i in range(n):
-            best_J[i] = np.inf
-            best_j[i] = -1
-            bx[0, i] = bx[1, i] = bx[2, i] = 0.0
-        _first_stage(h, n, in_row, kk, pt)
-        for j in range(args.cand.shape[0]):  # stage 1: every candidate for every state
-            _candidate_lanes(args, j, n, in_row, sc, best, lanes, pt)
-        _stage1_winners(args, a, n, sc, best, out)
-        _stage2_block(args, a, n, in_row, sc, best, lanes, out, pt)
-        for i in range(n):
-            row = out[a + i]
-            row[1] = best_J[i]
-            row[2] = bx[0, i]
-            row[3] = bx[1, i]
-            row[4] = bx[2, i]
-        a += n
-
-
-@numba.njit(inline="always")
-def _value_rows(
-    H: NDArray[np.float64],
-    U: NDArray[np.float64],
-    fv: NDArray[np.float64],
-    iv: NDArray[np.int64],
-    tab: NDArray[np.float64],
-    out: NDArray[np.float64],
-    pt: _JitParams,
-) -> None:
-    """The body of :func:`value_block`'s kernel: per block of states, the prediction under
-    ``U`` and its stage-1 cost.
-    """
-    args = _unpack_args(fv, iv, tab)
-    fx, cols, r, reg_ptr = args.fx, args.pt, args.r, args.reg_ptr
-    e0, e1, e2 = _heq(fx)
-    substeps = iv[IX_SUBSTEPS]
-    Q, R, P, ueq, _, _, _, dt = _design(fx)
-    B = BLOCK
-    h, y, kk, uu, xs, mins, L0 = _scratch()
-    ident = np.arange(B)
-    for a in range(0, H.shape[0], B):
-        n = min(B, H.shape[0] - a)
-        _load(H, a, n, Q, fx, h, L0)
-        for i in range(n):
-            uu[i] = U[a + i]
-        _first_stage(h, n, False, kk, pt)
-        _predict_lanes(h, ident, uu, n, ident, ident, n, dt, substeps, y, kk, pt)
-        for i in range(n):
-            xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
-        _affine_min_lanes(cols, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
-        for i in range(n):
-            if not (np.isfinite(y[0, i]) and np.isfinite(y[1, i]) and np.isfinite(y[2, i])):
-                out[a + i] = np.inf
-            else:
-                out[a + i] = _cost(L0[i], R, uu[i] - ueq, P, xs[0, i], xs[1, i], xs[2, i], mins[i])
-
-
-@functools.lru_cache(maxsize=8)
-def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
-    """The block kernels (solve, value) compiled for the plant parameters ``pp``
-    (:func:`daemon.model._jit.pack`).
-
-    The parameters are compile-time constants of the kernels (their one closure variable;
-    the functions they call, :func:`_solve_rows` and :func:`_value_rows` and theirs, take
-    them as an argument and are inlined): the model's choice between a square root and a
-    general power (``alpha == 0.5``) is then decided by the compiler, and the vectorised
-    loops do not compute the power they do not need. With only plain numbers in their
-    closure, the kernels are cached on disk like the module-level ones.
-    """
-    PT = params_tuple(np.asarray(pp))
 
     @numba.njit(error_model="numpy", cache=JIT_CACHE)
     def _solve_block(
@@ -746,7 +583,34 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        _solve_rows(H, fv, iv, tab, out, PT)
+        args = _unpack_args(fv, iv, tab)
+        dt, substeps = _design(args.fx)[7], iv[IX_SUBSTEPS]
+        sc = _scratch()
+        h, y, kk, uu = sc[0], sc[1], sc[2], sc[3]
+        best, lanes = _block_state(args.cand.shape[0])
+        ident, zeros = lanes[0], lanes[1]
+        a = 0
+        while a < H.shape[0]:
+            n, in_row = _start_block(H, a, args.fx, sc, best)
+            _first_stage(h, n, in_row, kk, PT)
+            # a row: one group (lane 0's levels 1 and 2); else a group per state
+            ng, grp = (1, zeros) if in_row else (n, ident)
+            for j in range(args.cand.shape[0]):  # stage 1: every candidate for every state
+                uu[:n] = args.cand[j]
+                _predict_lanes(h, ident, uu, ng, ident, grp, n, dt, substeps, y, kk, PT)
+                _candidate_costs(args, j, n, sc, best)
+            _stage1_winners(args, a, n, sc, best, out)
+            _stage2_block(args, a, n, in_row, sc, best, lanes, out, PT)
+            _store(a, n, best, out)
+            a += n
+
+    return _solve_block
+
+
+def _value_kernel(PT: _JitParams) -> Any:
+    """The compiled :func:`value_block` for the plant parameters ``PT`` (see :func:`_kernels`):
+    per block of states, the prediction under ``U`` and its stage-1 cost.
+    """
 
     @numba.njit(error_model="numpy", cache=JIT_CACHE)
     def _value_block(
@@ -757,9 +621,50 @@ def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
         tab: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        _value_rows(H, U, fv, iv, tab, out, PT)
+        args = _unpack_args(fv, iv, tab)
+        fx, cols, r, reg_ptr = args.fx, args.pt, args.r, args.reg_ptr
+        e0, e1, e2 = _heq(fx)
+        substeps = iv[IX_SUBSTEPS]
+        Q, R, P, ueq, _, _, _, dt = _design(fx)
+        B = BLOCK
+        h, y, kk, uu, xs, mins, L0 = _scratch()
+        ident = np.arange(B)
+        for a in range(0, H.shape[0], B):
+            n = min(B, H.shape[0] - a)
+            _load(H, a, n, Q, fx, h, L0)
+            for i in range(n):
+                uu[i] = U[a + i]
+            _first_stage(h, n, False, kk, PT)
+            _predict_lanes(h, ident, uu, n, ident, ident, n, dt, substeps, y, kk, PT)
+            for i in range(n):
+                xs[0, i], xs[1, i], xs[2, i] = y[0, i] - e0, y[1, i] - e1, y[2, i] - e2
+            _affine_min_lanes(cols, r, reg_ptr[0], reg_ptr[1], xs, n, mins)
+            for i in range(n):
+                if not (np.isfinite(y[0, i]) and np.isfinite(y[1, i]) and np.isfinite(y[2, i])):
+                    out[a + i] = np.inf
+                else:
+                    out[a + i] = _cost(
+                        L0[i], R, uu[i] - ueq, P, xs[0, i], xs[1, i], xs[2, i], mins[i]
+                    )
 
-    return _solve_block, _value_block
+    return _value_block
+
+
+@functools.lru_cache(maxsize=8)
+def _kernels(pp: tuple[float, ...]) -> tuple[Any, Any]:
+    """The block kernels (solve, value) compiled for the plant parameters ``pp``
+    (:func:`daemon.model._jit.pack`).
+
+    The parameters are compile-time constants of the kernels (their one closure variable;
+    the helpers they call take them as an argument and are inlined): the model's choice
+    between a square root and a general power (``alpha == 0.5``) is then decided by the
+    compiler, and the vectorised loops do not compute the power they do not need. With only
+    plain numbers in their closure, the kernels are cached on disk like the module-level
+    ones. Each inlined level copies its callees' code at compile time, so the kernels call
+    the prediction :func:`_predict_lanes` from as few levels down as they can.
+    """
+    PT = params_tuple(np.asarray(pp))
+    return _solve_kernel(PT), _value_kernel(PT)
 
 
 def _pp(fv: NDArray[np.float64]) -> tuple[float, ...]:
