@@ -263,53 +263,41 @@ def _region(y0: float, y1: float, y2: float, hmax: float, n: int) -> int:
 
 
 @numba.njit(inline="always")
-def _switches(ix: NDArray[np.int64]) -> tuple[int, int, bool, bool, bool]:
-    """The header's switches: regions per axis, RK4 sub-steps, linear predictor, state
-    constraint, matrices from the current region.
-    """
-    return (
-        ix[IX_NAXIS],
-        ix[IX_SUBSTEPS],
-        ix[IX_LINEAR] != 0,
-        ix[IX_CONSTRAINED] != 0,
-        ix[IX_REGION_CURRENT] != 0,
-    )
-
-
-@numba.njit(inline="always")
 def _stage1(
-    h0: float, h1: float, h2: float, a: SolveArgs, L0: float, g_now: int
+    h: tuple[float, float, float],
+    cand: NDArray[np.float64],
+    order: NDArray[np.int64],
+    fx: NDArray[np.float64],
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    reg_ptr: NDArray[np.int64],
+    sw: tuple[int, int, bool, bool, bool],
+    L0: float,
+    g_now: int,
 ) -> tuple[int, float, float, float, int]:
-    """Single-stage ADP: the best candidate and its prediction, and the least violation's.
-
-    Returns ``best_j`` (-1: none feasible and finite), its predicted levels, and the
-    candidate of least constraint violation (the fallback of :func:`_stage1_winner`).
+    """Stage 1: the best candidate ``best_j`` (-1: none feasible and finite), its predicted
+    levels, and the candidate of least constraint violation; ``sw``: regions per axis,
+    sub-steps, linear, constrained, matrices of the current region.
     """
-    cand, order, fx, pt, r, reg_ptr = a.cand, a.order, a.fx, a.pt, a.r, a.reg_ptr
-    n_axis, substeps, linear, constrained, region_current = _switches(a.ix)
+    n_axis, substeps, linear, constrained, region_current = sw
     _, R, P, ueq, _, _, hmax, _ = _design(fx)
     e0, e1, e2 = _heq(fx)
-    hi, slack = fx[FX_HI], fx[FX_SLACK]
-    best_J = np.inf
-    best_j = -1
-    bx0 = bx1 = bx2 = 0.0
-    least_viol = np.inf
-    least_j = 0
+    best_J, best_j, bx0, bx1, bx2 = np.inf, -1, 0.0, 0.0, 0.0
+    least_viol, least_j = np.inf, 0
     for jj in range(cand.shape[0]):
         j = order[jj]
         v = cand[j]
         dv = v - ueq
-        if L0 + R * dv * dv >= best_J + slack:
+        if L0 + R * dv * dv >= best_J + fx[FX_SLACK]:
             break  # this lower bound grows along the order: no later candidate can win
-        y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
+        y0, y1, y2 = _predict(h[0], h[1], h[2], v, fx, linear, substeps)
         if not (np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2)):
             continue  # the predictor diverged (too few substeps for this state): no use
         if constrained:
-            viol = max(max(y0, y1, y2) - hi, -min(y0, y1, y2))
+            viol = max(max(y0, y1, y2) - fx[FX_HI], -min(y0, y1, y2))
             if viol > 0.0:
                 if viol < least_viol:
-                    least_viol = viol
-                    least_j = j
+                    least_viol, least_j = viol, j
                 continue
         x0, x1, x2 = y0 - e0, y1 - e1, y2 - e2
         g = g_now if region_current else _region(y0, y1, y2, hmax, n_axis)
@@ -323,80 +311,37 @@ def _stage1(
 
 
 @numba.njit(inline="always")
-def _stage1_winner(
-    h0: float,
-    h1: float,
-    h2: float,
-    a: SolveArgs,
-    L0: float,
-    g_now: int,
-    best_j: int,
-    least_j: int,
-    bx: tuple[float, float, float],
-) -> tuple[float, float, float, float, float, int, int, bool]:
-    """The stage-1 winner valued with its region's matrix: ``u, J, h+ (3), candidate, column,
-    feasible``.
-
-    With no feasible candidate (``best_j < 0``), the least violation ``least_j``, valued
-    with every matrix (the last region entry), and ``feasible`` false.
-    """
-    cand, fx, reg_ptr = a.cand, a.fx, a.reg_ptr
-    n_axis, substeps, linear, _, region_current = _switches(a.ix)
-    _, R, P, ueq, _, _, hmax, _ = _design(fx)
-    e0, e1, e2 = _heq(fx)
-    bx0, bx1, bx2 = bx
-    feasible = True
-    lo, hi_t = 0, 0
-    if best_j < 0:
-        feasible = False
-        best_j = least_j
-        bx0, bx1, bx2 = _predict(h0, h1, h2, cand[best_j], fx, linear, substeps)
-        lo, hi_t = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
-    else:
-        g = g_now if region_current else _region(bx0, bx1, bx2, hmax, n_axis)
-        lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
-    x0, x1, x2 = bx0 - e0, bx1 - e1, bx2 - e2
-    vmin, t_star = _winner_matrix(a.pt, a.r, reg_ptr, lo, hi_t, x0, x1, x2)
-    u = cand[best_j]
-    J = _cost(L0, R, u - ueq, P, x0, x1, x2, vmin)
-    return u, J, bx0, bx1, bx2, best_j, t_star, feasible
-
-
-@numba.njit(inline="always")
 def _stage2(
-    h0: float,
-    h1: float,
-    h2: float,
-    a: SolveArgs,
+    h: tuple[float, float, float],
+    offsets: NDArray[np.float64],
+    fx: NDArray[np.float64],
+    pt: NDArray[np.float64],
+    r: NDArray[np.float64],
+    sw: tuple[int, int, bool, bool, bool],
     L0: float,
     t_star: int,
     best: tuple[float, float, float, float, float],
 ) -> tuple[float, float, int, float, float, float]:
-    """Multi-stage ADP (ADP-2): ``v* + w`` for the offsets ``w`` inside [umin, umax], the
-    stage-1 matrix ``t_star`` fixed; ``best`` is the stage-1 ``u, J, h+ (3)``.
-
-    Returns ``u, J, stage, h+ (3)``, stage 2 if an offset won.
+    """Stage 2 (ADP-2): ``v* + w`` for the offsets ``w`` inside [umin, umax], the stage-1 matrix
+    ``t_star`` fixed; ``best`` is stage 1's ``u, J, h+ (3)``. Returns ``u, J, stage, h+ (3)``.
     """
-    offsets, fx = a.offsets, a.fx
-    _, substeps, linear, constrained, _ = _switches(a.ix)
+    substeps, linear, constrained = sw[1], sw[2], sw[3]
     _, R, P, ueq, umin, umax, _, _ = _design(fx)
     e0, e1, e2 = _heq(fx)
-    hi, slack = fx[FX_HI], fx[FX_SLACK]
     u, best_J, bx0, bx1, bx2 = best
     stage = 1
-    v0 = u
     for t in range(offsets.shape[0]):
-        v = v0 + offsets[t]
+        v = best[0] + offsets[t]
         if v < umin - 1e-12 or v > umax + 1e-12:
             continue
         dv = v - ueq
-        if L0 + R * dv * dv >= best_J + slack:
+        if L0 + R * dv * dv >= best_J + fx[FX_SLACK]:
             continue
-        y0, y1, y2 = _predict(h0, h1, h2, v, fx, linear, substeps)
-        if constrained and (max(y0, y1, y2) > hi or min(y0, y1, y2) < 0.0):
+        y0, y1, y2 = _predict(h[0], h[1], h[2], v, fx, linear, substeps)
+        if constrained and (max(y0, y1, y2) > fx[FX_HI] or min(y0, y1, y2) < 0.0):
             continue
         z0, z1, z2 = y0 - e0, y1 - e1, y2 - e2
-        J = _cost(L0, R, dv, P, z0, z1, z2, _affine(a.pt, a.r, t_star, z0, z1, z2))
+        J = _cost(L0, R, dv, P, z0, z1, z2, _affine(pt, r, t_star, z0, z1, z2))
         if best_J > J:
             best_J, u, stage = J, v, 2
             bx0, bx1, bx2 = y0, y1, y2
@@ -411,35 +356,48 @@ def _solve_state(
     feasible``.
 
     Stage 1 (:func:`_stage1`): ``argmin_v L(x, v) + min_i x̄₊ᵀ P̄_i x̄₊`` over ``cand``, the
-    matrices taken from the region of the predicted levels, or of the current ones with
-    ``IX_REGION_CURRENT`` (``n³`` regions, entry ``n³`` with every matrix for levels outside
-    the box): region ``g`` owns columns ``reg_ptr[g]:reg_ptr[g+1]`` of ``pt`` (``p_iᵀ``,
-    shape (3, total)) and ``r``; ``gidx`` maps a column to the design's matrix index.
-    Stage 2 (:func:`_stage2`, ``offsets`` non-empty): ``v* + w`` for ``w`` in ``offsets``
-    inside [umin, umax], the stage-1 matrix fixed. With ``ix[IX_CONSTRAINED]`` predictions
-    outside [0, hi] are rejected; if none is feasible, the least violation is taken and
-    ``feasible`` is false. A non-finite prediction (RK4 diverging with too few substeps) is
-    never chosen; if every candidate's is, the first candidate is returned with a NaN
-    cost and ``feasible`` false. ``fx``/``ix`` are packed by :func:`pack_fx` / the layout constants.
-
-    Candidates are visited in ``order`` (by ``|v - u_eq|``). ``V̂ >= 0`` (every ``P̄_i`` is
-    PSD), so ``L(x, v) = xᵀQx + R (v - u_eq)²`` bounds a candidate's cost from below: once it
-    passes the best cost by ``fx[FX_SLACK]`` (rounding), neither that candidate nor any later
-    one can win, and the loop stops; stage 2 skips an offset the same way. The choice is
-    that of visiting every candidate (the lowest index wins a tie), which is what
-    the certificate's block kernel does.
+    matrices of the region of the predicted levels (or the current ones, ``IX_REGION_CURRENT``;
+    region ``g`` owns columns ``reg_ptr[g]:reg_ptr[g+1]`` of ``pt`` and ``r``, entry ``n³``
+    every matrix); ``gidx`` maps a column to the design's matrix. With ``IX_CONSTRAINED``,
+    predictions outside [0, hi] are rejected; if none is feasible, the least violation is
+    valued with every matrix and ``feasible`` is false. A non-finite prediction is never
+    chosen; if every one is, the first candidate comes with a NaN cost. Stage 2
+    (:func:`_stage2`, ``offsets`` non-empty): ``v* + w``, the stage-1 matrix fixed.
+    Candidates are visited by ``|v - u_eq|``; ``L(x, v)`` bounds a cost from below (``V̂ >=
+    0``), so the loop stops once it passes the best by ``fx[FX_SLACK]``: the choice is that
+    of visiting every candidate (the lowest index wins a tie), as the block kernel's.
     """
-    Q, _, _, _, _, _, hmax, _ = _design(a.fx)
-    e0, e1, e2 = _heq(a.fx)
-    L0 = _quad(Q, h0 - e0, h1 - e1, h2 - e2)
-    g_now = _region(h0, h1, h2, hmax, a.ix[IX_NAXIS])
-    best_j, bx0, bx1, bx2, least_j = _stage1(h0, h1, h2, a, L0, g_now)
-    u, J, bx0, bx1, bx2, best_j, t_star, feasible = _stage1_winner(
-        h0, h1, h2, a, L0, g_now, best_j, least_j, (bx0, bx1, bx2)
+    cand, fx, ix, pt, r, reg_ptr = a.cand, a.fx, a.ix, a.pt, a.r, a.reg_ptr
+    sw = (
+        ix[IX_NAXIS],
+        ix[IX_SUBSTEPS],
+        ix[IX_LINEAR] != 0,
+        ix[IX_CONSTRAINED] != 0,
+        ix[IX_REGION_CURRENT] != 0,
     )
+    Q, R, P, ueq, _, _, hmax, _ = _design(fx)
+    e0, e1, e2 = _heq(fx)
+    L0 = _quad(Q, h0 - e0, h1 - e1, h2 - e2)
+    g_now = _region(h0, h1, h2, hmax, sw[0])
+    h = (h0, h1, h2)
+    best_j, bx0, bx1, bx2, least_j = _stage1(h, cand, a.order, fx, pt, r, reg_ptr, sw, L0, g_now)
+    feasible = True
+    if best_j < 0:  # no feasible candidate: the least violation, valued with every matrix
+        feasible = False
+        best_j = least_j
+        bx0, bx1, bx2 = _predict(h0, h1, h2, cand[best_j], fx, sw[2], sw[1])
+        lo, hi_t = reg_ptr[reg_ptr.shape[0] - 2], reg_ptr[reg_ptr.shape[0] - 1]
+    else:
+        g = g_now if sw[4] else _region(bx0, bx1, bx2, hmax, sw[0])
+        lo, hi_t = reg_ptr[g], reg_ptr[g + 1]
+    x0, x1, x2 = bx0 - e0, bx1 - e1, bx2 - e2
+    vmin, t_star = _winner_matrix(pt, r, reg_ptr, lo, hi_t, x0, x1, x2)
+    u = cand[best_j]
+    J = _cost(L0, R, u - ueq, P, x0, x1, x2, vmin)
     stage = 1
     if a.offsets.shape[0] > 0 and feasible:
-        u, J, stage, bx0, bx1, bx2 = _stage2(h0, h1, h2, a, L0, t_star, (u, J, bx0, bx1, bx2))
+        best = (u, J, bx0, bx1, bx2)
+        u, J, stage, bx0, bx1, bx2 = _stage2(h, a.offsets, fx, pt, r, sw, L0, t_star, best)
     return u, J, bx0, bx1, bx2, best_j, a.gidx[t_star], stage, feasible
 
 
