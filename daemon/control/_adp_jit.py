@@ -6,7 +6,7 @@ disagree. Predictions use the model's own compiled RK4 (:mod:`daemon.model._jit`
 
 Layout of one output row (:data:`OUT_COLUMNS`): ``u, J, h1+, h2+, h3+, candidate, matrix,
 stage, feasible``. The packed form of a controller (its layouts and packers) is
-:mod:`._adp_pack`'s, re-exported here.
+:mod:`daemon.control._adp_pack`'s.
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from numpy.typing import NDArray
 from daemon._jitcache import ENABLED as JIT_CACHE
 from daemon.control._adp_pack import (
     FV_CAND,
-    FX,
     FX_AD,
     FX_BD,
     FX_DELTA,
@@ -36,7 +35,6 @@ from daemon.control._adp_pack import (
     FX_UEQ,
     FX_UMAX,
     FX_UMIN,
-    IX,
     IX_CONSTRAINED,
     IX_HEADER,
     IX_LINEAR,
@@ -47,9 +45,6 @@ from daemon.control._adp_pack import (
     IX_REGION_CURRENT,
     IX_SUBSTEPS,
     SolveArgs,
-    pack,
-    pack_fx,
-    pack_point,
 )
 from daemon.model._jit import step_point, unpack
 
@@ -57,13 +52,7 @@ __all__ = [
     "prune_structured",
     "solve",
     "solve_point",
-    "pack",
-    "pack_point",
-    "pack_fx",
     "OUT_COLUMNS",
-    "FX",
-    "IX",
-    "SolveArgs",
 ]
 
 OUT_COLUMNS = (
@@ -418,7 +407,7 @@ def _solve(H: NDArray[np.float64], a: SolveArgs, out: NDArray[np.float64]) -> No
 def _unpack_args(
     fv: NDArray[np.float64], iv: NDArray[np.int64], tab: NDArray[np.float64]
 ) -> SolveArgs:
-    """The arrays of :func:`_solve_state` from the three vectors of :func:`pack`."""
+    """The arrays of :func:`_solve_state` from the three vectors of ``_adp_pack.pack``."""
     nc = iv[IX_NC]
     nw = iv[IX_NW]
     nptr = iv[IX_NPTR]
@@ -443,15 +432,15 @@ def solve(
     tab: NDArray[np.float64],
     out: NDArray[np.float64],
 ) -> None:
-    """The ADP step (:func:`_solve`) on the three vectors of :func:`pack`: five arguments, a cheap
-    call.
+    """The ADP step (:func:`_solve`) on the three vectors of ``_adp_pack.pack``: five
+    arguments, a cheap call.
     """
     _solve(H, _unpack_args(fv, iv, tab), out)
 
 
 @numba.njit(inline="always")
 def _point_args(buf: NDArray[np.float64]) -> SolveArgs:
-    """The arrays of :func:`_solve_state` from the one vector of :func:`pack_point`."""
+    """The arrays of :func:`_solve_state` from the one vector of ``_adp_pack.pack_point``."""
     nf, ni, nt = int(buf[0]), int(buf[1]), int(buf[2])
     fv = buf[3 : 3 + nf]
     iv = buf[3 + nf : 3 + nf + ni].view(np.int64)
