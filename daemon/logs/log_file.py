@@ -18,7 +18,7 @@ from typing import Any
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from daemon import __version__
-from daemon.logs.mcapwrite import McapWriter
+from daemon.logs.mcapwrite import Compress, McapWriter
 from daemon.logs.schema import (
     EVENT_SCHEMA,
     EVENT_SCHEMA_NAME,
@@ -82,10 +82,10 @@ class _DiskStream:
             self.fd = -1
 
 
-
 class LogFile:
     """One open MCAP file with its channels, rotated at ``rotate_s`` of age or ``rotate_bytes``
-    (0: never)."""
+    (0: never); its chunks compressed by ``compress`` (the ``compression``'s, kept by the
+    recorder for all its files; made here when not given)."""
 
     def __init__(
         self,
@@ -95,11 +95,12 @@ class LogFile:
         compression: str,
         rotate_s: float = 0.0,
         rotate_bytes: int = 0,
+        compress: Compress | None = None,
     ) -> None:
         self.path = path
         self.stream = _DiskStream(path)
         try:
-            self._start(metadata, chunk_size, compression)
+            self._start(metadata, chunk_size, compression, compress)
         except BaseException:
             self.stream.close()
             raise
@@ -113,9 +114,18 @@ class LogFile:
         self.pending_t_first: Any = None
         self.flush(fsync=False)
 
-    def _start(self, metadata: dict[str, str], chunk_size: int, compression: str) -> None:
+    def _start(
+        self,
+        metadata: dict[str, str],
+        chunk_size: int,
+        compression: str,
+        compress: Compress | None,
+    ) -> None:
         self.writer = McapWriter(
-            self.stream, chunk_size=chunk_size, compression=COMPRESSION[compression]
+            self.stream,
+            chunk_size=chunk_size,
+            compression=COMPRESSION[compression],
+            compress=compress,
         )
         self.writer.start(profile="", library=f"tankd {__version__}")
         self.writer.add_metadata(METADATA_NAME, metadata)
@@ -167,5 +177,3 @@ class LogFile:
         if fsync:
             os.fsync(self.stream.fileno())
         self.stream.close()
-
-

@@ -39,7 +39,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-__all__ = ["MAGIC", "Stream", "McapWriter"]
+__all__ = ["MAGIC", "Stream", "McapWriter", "Compress", "compressor"]
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -61,10 +61,20 @@ def _encode(record: McapRecord) -> bytes:
     return b.end()
 
 
-def _compressor(name: str) -> Callable[[bytes], bytes]:
-    """The chunk compression ``name`` (as MCAP names it: "zstd", "lz4" or "" for none)."""
+#: a chunk compression: the chunk being built in, the compressed bytes out
+Compress = Callable[[bytearray], bytes]
+
+
+def compressor(name: str) -> Compress:
+    """The chunk compression ``name`` (as MCAP names it: "zstd", "lz4" or "" for none).
+
+    A zstd compressor holds one compression context (its work space, about a megabyte) for
+    every chunk it compresses; a caller that writes file after file (the recorder) keeps one
+    and hands it to each :class:`McapWriter`, so that the context is not freed and made
+    again at every file.
+    """
     if name == "zstd":
-        return zstandard.ZstdCompressor(level=1).compress  # one context for every chunk
+        return zstandard.ZstdCompressor(level=1).compress
     if name == "lz4":
         import lz4.frame  # imported only when chosen
 
@@ -89,14 +99,21 @@ class McapWriter:
     :meth:`register_channel`, then :meth:`add_message` (a chunk is written once it holds more
     than ``chunk_size`` bytes, and at :meth:`flush`), and :meth:`finish` once. Schemas and
     channels are written at the top level of the data section, where a reader of a file cut
-    short finds them before any chunk.
+    short finds them before any chunk. ``compress``, if given, is the ``compression``'s
+    compressor to use (:func:`compressor`), else the writer makes its own.
     """
 
-    def __init__(self, stream: Stream, chunk_size: int = 1024 * 1024, compression: str = "zstd"):
+    def __init__(
+        self,
+        stream: Stream,
+        chunk_size: int = 1024 * 1024,
+        compression: str = "zstd",
+        compress: Compress | None = None,
+    ):
         self._stream = stream
         self._chunk_size = chunk_size
         self._compression = compression
-        self._compress = _compressor(compression)
+        self._compress = compress if compress is not None else compressor(compression)
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._metadata: list[MetadataIndex] = []
@@ -178,36 +195,32 @@ class McapWriter:
     def flush(self) -> None:
         """Write the chunk in progress, if it holds a message: one write of the Chunk record
         and its Message Index records."""
-        if not self._buf:
+        data = self._buf
+        if not data:
             return
-        data = bytes(self._buf)
+        # the chunk's records are compressed and summed where they are, and the Chunk record
+        # and its indexes joined once: the writer's thread allocates no copy of the chunk
         compressed = self._compress(data)
         name = self._compression.encode()
-        chunk = b"".join(
-            (
-                _CHUNK.pack(
-                    Opcode.CHUNK,
-                    8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(compressed),
-                    self._t0,
-                    self._t1,
-                    len(data),
-                    zlib.crc32(data),
-                ),
-                struct.pack("<I", len(name)),
-                name,
-                struct.pack("<Q", len(compressed)),
-                compressed,
-            )
+        head = _CHUNK.pack(
+            Opcode.CHUNK,
+            8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(compressed),
+            self._t0,
+            self._t1,
+            len(data),
+            zlib.crc32(data),
         )
+        parts = (head, struct.pack("<I", len(name)), name, struct.pack("<Q", len(compressed)))
+        chunk_length = sum(map(len, parts)) + len(compressed)
         offset = self._stream.tell()
-        indexes, offsets = self._message_indexes(offset + len(chunk))
-        self._stream.write(chunk + indexes)
+        indexes, offsets = self._message_indexes(offset + chunk_length)
+        self._stream.write(b"".join((*parts, compressed, indexes)))
         self._chunks.append(
             ChunkIndex(
                 message_start_time=self._t0,
                 message_end_time=self._t1,
                 chunk_start_offset=offset,
-                chunk_length=len(chunk),
+                chunk_length=chunk_length,
                 message_index_offsets=offsets,
                 message_index_length=len(indexes),
                 compression=self._compression,

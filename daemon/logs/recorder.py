@@ -84,7 +84,6 @@ class Recorder:
         taps: callables given each written message (see the module's docstring).
     """
 
-
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
         self._queue: deque[tuple[int, Any, int]] = deque()
@@ -196,6 +195,7 @@ class Recorder:
         if inline:
             self._inline = threading.Lock()
         else:
+            self._writer.trim_on_switch = True
             self._thread = threading.Thread(target=self._run, name="tankd-recorder", daemon=True)
             self._thread.start()
         return self.path

@@ -20,7 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from daemon.config import ConfigError
-from daemon.logs.log_file import LogFile
+from daemon.logs.heap import release_free_memory
+from daemon.logs.log_file import COMPRESSION, LogFile
+from daemon.logs.mcapwrite import compressor
 from daemon.logs.recorder_outage import Outage
 from daemon.logs.recorder_settings import RecorderSettings, log_file_name
 from daemon.logs.schema import EVENT_TOPIC, STEP_TOPIC, encode_json, encode_metadata
@@ -55,6 +57,8 @@ class Writer:
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
         self._metadata = dict(metadata)
+        #: one chunk compressor for every file: its context is not made again per file
+        self._compress = compressor(COMPRESSION[settings.compression])
         self._names_lock = threading.Lock()
         self._reserved: set[Path] = set()
         self._file: LogFile | None = None
@@ -75,6 +79,9 @@ class Writer:
         self.last_error: str | None = None
         self.outage: Outage | None = None
         self.taps: list[Tap] = []
+        #: whether a rotation returns the C heap's free pages (set on the writer's own
+        #: thread only: inline, the caller is the loop)
+        self.trim_on_switch = False
 
     @property
     def dropped(self) -> int:
@@ -122,7 +129,13 @@ class Writer:
         md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         s = self.settings
         f = LogFile(
-            path, encode_metadata(md), s.chunk_size, s.compression, s.rotate_s, s.rotate_bytes
+            path,
+            encode_metadata(md),
+            s.chunk_size,
+            s.compression,
+            s.rotate_s,
+            s.rotate_bytes,
+            self._compress,
         )
         with self._names_lock:  # the file exists now, which reserves its name: a service
             self._reserved.discard(path)  # that rotates for months keeps no set of them
@@ -299,7 +312,9 @@ class Writer:
         )
 
     def switch(self, path: Path) -> None:
-        """Finish the current file and continue in ``path``, each file naming the other."""
+        """Finish the current file and continue in ``path``, each file naming the other; then,
+        with ``trim_on_switch``, the C heap's free pages go back to the system
+        (:mod:`daemon.logs.heap`): the finished file's index has just been freed."""
         f = self._file
         assert f is not None
         self._write_event(
@@ -323,3 +338,6 @@ class Writer:
             },
             time.time_ns(),
         )
+        del f
+        if self.trim_on_switch:
+            release_free_memory()
