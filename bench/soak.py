@@ -20,6 +20,15 @@ every ``--sample-s``; at the end stops it over the socket and reads its log back
     python bench/soak.py --hours 0.1 --json soak.json
     python bench/soak.py --hours 0.2 --trace-dir trace   # where the Python heap grows
 
+``--compare TREE`` runs this tree's daemon and another source tree's (a checkout of main,
+say) at the same time, each from its own ``daemon`` package (``PYTHONPATH``), so that the
+host's load falls on both alike; ``--repeats`` such pairs one after the other; then each
+run and the medians per tree. Start each tree once before (a tree whose kernels are
+compiled during the soak holds the compiler's memory in its heap):
+
+    python bench/soak.py --compare /tmp/main --repeats 2 --hours 0.1333 --client-hz 1 \
+        --rotate-s 60 --sample-s 5 --warmup-min 2 --json cmp.json
+
 ``--trace-dir`` puts ``bench/soak_trace/`` on the daemon's ``PYTHONPATH``: each of its
 processes then traces its allocations after the warm-up (:mod:`tracemalloc`) and writes the
 tracebacks whose held memory grew most to ``DIR/<pid>.txt`` every ``--trace-s``. Tracing
@@ -38,11 +47,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from common import markdown_table, status_client, stop_client
+from common import markdown_table, status_client, stop_client, tree_medians
 
 from daemon.logs.replay import read_log
 from daemon.metrics import event_metrics
@@ -57,15 +68,30 @@ def rss_bytes(pid: int) -> int:
     return rss_parts(pid).get("VmRSS", 0)
 
 
+#: what :func:`rss_parts` reads, by the JSON key of its figures
+PARTS = {
+    "rss": "VmRSS",
+    "rssanon": "RssAnon",
+    "rssfile": "RssFile",
+    "rssshmem": "RssShmem",
+    "private_dirty": "Private_Dirty",
+    "anonymous": "Anonymous",
+}
+
+
 def rss_parts(pid: int) -> dict[str, int]:
     """``VmRSS`` and its parts ``RssAnon`` (heap, arenas, stacks), ``RssFile`` (mapped files:
     libraries, compiled code) and ``RssShmem`` (shared memory: the ring) of process ``pid``
-    (bytes; empty once it is gone)."""
+    (``/proc/PID/status``), and from ``/proc/PID/smaps_rollup`` its ``Private_Dirty`` (pages
+    written by this process alone: its heaps, not the ring) and ``Anonymous`` (bytes; empty
+    once it is gone)."""
     try:
         text = Path(f"/proc/{pid}/status").read_text()
+        rollup = Path(f"/proc/{pid}/smaps_rollup").read_text()
     except (FileNotFoundError, ProcessLookupError):
         return {}
     found = re.findall(r"^(VmRSS|RssAnon|RssFile|RssShmem):\s+(\d+) kB", text, re.M)
+    found += re.findall(r"^(Private_Dirty|Anonymous):\s+(\d+) kB", rollup, re.M)
     return {k: int(v) * 1024 for k, v in found}
 
 
@@ -94,12 +120,6 @@ def tree_rss(pid: int) -> dict[str, dict[str, int]]:
         role = process_role(int(k))
         out[role if role not in out else f"{role}-{k}"] = rss_parts(int(k))
     return out
-
-
-def tree_rss_bytes(pid: int) -> int:
-    """The RSS of ``pid`` and of its child processes (the loop process, multiprocessing's
-    resource tracker), summed (bytes)."""
-    return sum(p.get("VmRSS", 0) for p in tree_rss(pid).values())
 
 
 def slope_per_hour(t_s: list[float], values: list[int]) -> float:
@@ -216,9 +236,8 @@ def _rss_fields(
     by_process: dict[str, dict[str, float]] = {}
     for role in dict.fromkeys(r for _, by in samples for r in by):
         row: dict[str, float] = {}
-        for part in ("VmRSS", "RssAnon", "RssFile", "RssShmem"):
+        for key, part in PARTS.items():
             v = [by.get(role, {}).get(part, 0) for _, by in samples]
-            key = "rss" if part == "VmRSS" else part.lower()
             row[f"{key}_start_mb"] = v[0] / 2**20
             row[f"{key}_end_mb"] = v[-1] / 2**20
             row[f"{key}_slope_bytes_per_h"] = slope_per_hour(
@@ -242,7 +261,8 @@ def _rss_fields(
     }
 
 
-def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+def soak(args: argparse.Namespace, tmp: Path, tree: Path | None = None) -> dict[str, Any]:
+    """One soak (see the module's docstring) of this tree's daemon, or of ``tree``'s."""
     sock = tmp / "soak.sock"
     cfg = tmp / "soak.toml"
     rotate = f"[recorder]\nrotate_s = {args.rotate_s}\n" if args.rotate_s else ""
@@ -250,6 +270,8 @@ def soak(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
         f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\n{rotate}'
     )
     env = dict(os.environ)
+    if tree is not None:  # the daemon (and its loop process, spawned) imports that tree's code
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tree), env.get("PYTHONPATH")]))
     if args.trace_dir:  # every process of the daemon imports soak_trace/sitecustomize.py
         args.trace_dir.mkdir(parents=True, exist_ok=True)
         trace_code = str(Path(__file__).resolve().parent / "soak_trace")
@@ -318,17 +340,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--setpoint-every-s", type=float, default=60.0, help="a set point change this often (s)"
     )
+    ap.add_argument("--window-min", type=float, default=10.0, help="lateness windows (min)")
     ap.add_argument(
-        "--window-min",
-        type=float,
-        default=10.0,
-        help="lateness percentile windows (min), default 10",
-    )
-    ap.add_argument(
-        "--warmup-min",
-        type=float,
-        default=5.0,
-        help="RSS samples before this are left out of the slope",
+        "--warmup-min", type=float, default=5.0, help="RSS samples before this are left out"
     )
     ap.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period (s)")
     ap.add_argument(
@@ -346,14 +360,82 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--trace-s", type=float, default=60.0, help="with --trace-dir: a dump this often (s)"
     )
+    ap.add_argument("--compare", type=Path, help="soak this tree and TREE side by side")
+    ap.add_argument(
+        "--repeats", type=int, default=2, help="--compare: pairs of runs in turn, default 2"
+    )
     ap.add_argument("--json", type=Path, help="write the result as JSON to this file")
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    with tempfile.TemporaryDirectory(prefix="tankd-soak-") as tmpname:
-        r = soak(args, Path(tmpname))
+#: what ``--compare`` sets side by side: (key of a run's row, label, format)
+_COMPARED = (
+    ("slope_mb_h", "RSS slope summed, MB/h", "+.2f"),
+    ("service_mb_h", "service RSS slope, MB/h", "+.2f"),
+    ("loop_mb_h", "loop process RSS slope, MB/h", "+.2f"),
+    ("service_dirty_mb_h", "service Private_Dirty slope, MB/h", "+.2f"),
+    ("loop_dirty_mb_h", "loop Private_Dirty slope, MB/h", "+.2f"),
+    ("dropped_records", "dropped records", ".0f"),
+    ("overruns", "overruns", ".0f"),
+)
+
+
+def _row(r: dict[str, Any]) -> dict[str, Any]:
+    """One run's figures for ``--compare`` (MB/h from the slopes after the warm-up)."""
+    by = r["rss_by_process"]
+
+    def mb_h(role: str, key: str) -> float:
+        return float(by.get(role, {}).get(f"{key}_slope_bytes_per_h", float("nan"))) / 2**20
+
+    return {
+        "slope_mb_h": r["rss_slope_bytes_per_h"] / 2**20,
+        "service_mb_h": mb_h("service", "rss"),
+        "loop_mb_h": mb_h("loop", "rss"),
+        "service_dirty_mb_h": mb_h("service", "private_dirty"),
+        "loop_dirty_mb_h": mb_h("loop", "private_dirty"),
+        **{k: r[k] for k in ("steps_run", "steps_logged", "k_gaps", "dropped_records")},
+        **{k: r[k] for k in ("overruns", "status_replies", "status_failed", "logs_finished")},
+    }
+
+
+def compare_rows(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """This tree's soak and ``--compare``'s at the same time, ``--repeats`` times (the tree
+    started first alternating); each run's row (:func:`_row`) and its full result."""
+    trees = {"this": Path(__file__).resolve().parents[1], "other": args.compare.resolve()}
+    rows: list[dict[str, Any]] = []
+    runs: list[dict[str, Any]] = []
+    for r in range(1, args.repeats + 1):
+        order = ("this", "other") if r % 2 else ("other", "this")
+        with ExitStack() as stack:
+            pool = stack.enter_context(ThreadPoolExecutor(2))
+            futures = {}
+            for name in order:
+                tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="tankd-soak-")))
+                futures[name] = pool.submit(soak, args, tmp, trees[name])
+                time.sleep(0.5)  # two socket files, two log folders: nothing shared
+            for name, fut in futures.items():
+                res = {**fut.result(), "tree": name, "round": r}
+                runs.append(res)
+                rows.append({**_row(res), "tree": name, "round": r})
+    return rows, runs
+
+
+def _print_compare(rows: list[dict[str, Any]], repeats: int) -> None:
+    cols = [("round", "round", "d"), ("tree", "tree", "s")]
+    cols += [(k, label, f) for k, label, f in _COMPARED]
+    cols += [("steps_run", "steps run", "d"), ("steps_logged", "logged", "d")]
+    print(markdown_table(rows, [*cols, ("status_failed", "status failed", "d")]))
+    print()
+    summary = []
+    for key, label, _ in _COMPARED:
+        med = tree_medians(rows, key)
+        summary.append({"what": label, "this": med["this"], "other": med["other"]})
+    cols = [("what", f"median of {repeats}", "s"), ("this", "this tree", ".2f")]
+    print(markdown_table(summary, [*cols, ("other", "other tree", ".2f")]))
+
+
+def _print_run(r: dict[str, Any]) -> None:
+    """One soak's tables: lateness per window, the RSS, the log, the RSS per process."""
     print(
         markdown_table(
             r["windows"],
@@ -374,12 +456,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"steps run {r['steps_run']}, logged {r['steps_logged']} (k gaps {r['k_gaps']}, files "
-        "finished "
-        f"{r['logs_finished']}); overruns {r['overruns']}; dropped records {r['dropped_records']} "
-        f"(status: {r['status_dropped_records']}); set point changes {r['setpoint_changes']}; "
-        "status replies "
-        f"{r['status_replies']} ({r['status_rate_limited']} rate-limited, {r['status_failed']} "
-        "failed)"
+        f"finished {r['logs_finished']}); overruns {r['overruns']}; dropped records "
+        f"{r['dropped_records']} (status: {r['status_dropped_records']}); set point changes "
+        f"{r['setpoint_changes']}; status replies {r['status_replies']} "
+        f"({r['status_rate_limited']} rate-limited, {r['status_failed']} failed)"
     )
     print(
         markdown_table(
@@ -392,11 +472,24 @@ def main(argv: list[str] | None = None) -> int:
                 ("rssanon_slope_bytes_per_h", "anon B/h", "+.0f"),
                 ("rssfile_slope_bytes_per_h", "file B/h", "+.0f"),
                 ("rssshmem_slope_bytes_per_h", "shmem B/h", "+.0f"),
+                ("private_dirty_slope_bytes_per_h", "private dirty B/h", "+.0f"),
             ],
         )
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.compare:
+        rows, runs = compare_rows(args)
+        _print_compare(rows, args.repeats)
+        result: dict[str, Any] = {"rows": rows, "runs": runs}
+    else:
+        with tempfile.TemporaryDirectory(prefix="tankd-soak-") as tmpname:
+            result = soak(args, Path(tmpname))
+        _print_run(result)
     if args.json:
-        args.json.write_text(json.dumps(r, indent=2) + "\n")
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 

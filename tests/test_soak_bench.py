@@ -58,6 +58,9 @@ def test_tree_rss_names_the_service_the_loop_and_the_tracker(tmp_path: Path) -> 
         for parts in by.values():
             assert parts["VmRSS"] > 0
             assert parts["RssAnon"] + parts["RssFile"] + parts["RssShmem"] == parts["VmRSS"]
+            # smaps_rollup's count of the same anonymous pages (its own walk of the mappings)
+            assert abs(parts["Anonymous"] - parts["RssAnon"]) <= 2**20
+            assert 0 < parts["Private_Dirty"] <= parts["VmRSS"]
         assert soak.rss_bytes(proc.pid) == by["service"]["VmRSS"]
         proc.stdin.write("\n")
         proc.stdin.flush()
