@@ -52,6 +52,8 @@ _OP_MESSAGE = int(Opcode.MESSAGE)
 _CHUNK = struct.Struct("<BQQQQI")
 #: a Message Index record up to its entries: opcode, length, channel id, entries' length
 _MESSAGE_INDEX = struct.Struct("<BQHI")
+#: room in the chunk's block past ``chunk_size`` for the record that ends a chunk
+_SPARE = 4096
 
 
 def _encode(record: McapRecord) -> bytes:
@@ -61,8 +63,8 @@ def _encode(record: McapRecord) -> bytes:
     return b.end()
 
 
-#: a chunk compression: the chunk being built in, the compressed bytes out
-Compress = Callable[[bytearray], bytes]
+#: a chunk compression: the chunk's records in, the compressed bytes out
+Compress = Callable[[memoryview], bytes]
 
 
 def compressor(name: str) -> Compress:
@@ -120,11 +122,16 @@ class McapWriter:
         self._chunks: list[ChunkIndex] = []
         #: messages written per channel (in chunks on the stream)
         self._counts: dict[int, int] = {}
+        #: the chunk's records, in one block made once and refilled for every chunk (a chunk
+        #: ends at the first record past ``chunk_size``): not a buffer grown anew from empty
+        #: at each chunk, which leaves a trail of freed blocks of every size in the heap
+        self._buf = bytearray(chunk_size + _SPARE)
         self._new_chunk()
 
     def _new_chunk(self) -> None:
-        #: the chunk's records, and per channel its message index as (log time, offset) pairs
-        self._buf = bytearray()
+        #: the chunk's length in the buffer, and per channel its message index as
+        #: (log time, offset) pairs
+        self._n = 0
         self._index: dict[int, list[int]] = {}
         self._t0 = 1 << 64
         self._t1 = -1
@@ -171,12 +178,18 @@ class McapWriter:
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
         """One Message record into the chunk in progress (written once the chunk is full)."""
-        buf = self._buf
+        buf, n = self._buf, self._n
         index = self._index.get(channel_id)
         if index is None:
             index = self._index[channel_id] = []
-        index += (log_time, len(buf))
-        buf += _MESSAGE.pack(
+        index += (log_time, n)
+        start = n + _MESSAGE.size
+        end = start + len(data)
+        if end > len(buf):  # a message larger than the spare room: the block grows for good
+            buf.extend(bytes(end - len(buf)))
+        _MESSAGE.pack_into(
+            buf,
+            n,
             _OP_MESSAGE,
             _MESSAGE_FIELDS + len(data),
             channel_id,
@@ -184,31 +197,34 @@ class McapWriter:
             log_time,
             publish_time,
         )
-        buf += data
+        buf[start:end] = data
+        self._n = end
         if log_time < self._t0:
             self._t0 = log_time
         if log_time > self._t1:
             self._t1 = log_time
-        if len(buf) > self._chunk_size:
+        if end > self._chunk_size:
             self.flush()
 
     def flush(self) -> None:
         """Write the chunk in progress, if it holds a message: one write of the Chunk record
         and its Message Index records."""
-        data = self._buf
-        if not data:
+        size = self._n
+        if not size:
             return
         # the chunk's records are compressed and summed where they are, and the Chunk record
         # and its indexes joined once: the writer's thread allocates no copy of the chunk
-        compressed = self._compress(data)
+        with memoryview(self._buf) as whole, whole[:size] as data:
+            compressed = self._compress(data)
+            crc = zlib.crc32(data)
         name = self._compression.encode()
         head = _CHUNK.pack(
             Opcode.CHUNK,
             8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(compressed),
             self._t0,
             self._t1,
-            len(data),
-            zlib.crc32(data),
+            size,
+            crc,
         )
         parts = (head, struct.pack("<I", len(name)), name, struct.pack("<Q", len(compressed)))
         chunk_length = sum(map(len, parts)) + len(compressed)
@@ -225,7 +241,7 @@ class McapWriter:
                 message_index_length=len(indexes),
                 compression=self._compression,
                 compressed_size=len(compressed),
-                uncompressed_size=len(data),
+                uncompressed_size=size,
             )
         )
         for channel_id, entries in self._index.items():

@@ -195,7 +195,6 @@ class Recorder:
         if inline:
             self._inline = threading.Lock()
         else:
-            self._writer.trim_on_switch = True
             self._thread = threading.Thread(target=self._run, name="tankd-recorder", daemon=True)
             self._thread.start()
         return self.path

@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 from daemon.config import ConfigError
-from daemon.logs.heap import release_free_memory
 from daemon.logs.log_file import COMPRESSION, LogFile
 from daemon.logs.mcapwrite import compressor
 from daemon.logs.recorder_outage import Outage
@@ -79,9 +78,6 @@ class Writer:
         self.last_error: str | None = None
         self.outage: Outage | None = None
         self.taps: list[Tap] = []
-        #: whether a rotation returns the C heap's free pages (set on the writer's own
-        #: thread only: inline, the caller is the loop)
-        self.trim_on_switch = False
 
     @property
     def dropped(self) -> int:
@@ -312,9 +308,7 @@ class Writer:
         )
 
     def switch(self, path: Path) -> None:
-        """Finish the current file and continue in ``path``, each file naming the other; then,
-        with ``trim_on_switch``, the C heap's free pages go back to the system
-        (:mod:`daemon.logs.heap`): the finished file's index has just been freed."""
+        """Finish the current file and continue in ``path``, each file naming the other."""
         f = self._file
         assert f is not None
         self._write_event(
@@ -338,6 +332,3 @@ class Writer:
             },
             time.time_ns(),
         )
-        del f
-        if self.trim_on_switch:
-            release_free_memory()
