@@ -186,3 +186,16 @@ def _prefix_records(data: bytes) -> list[Any]:
 def test_an_unknown_compression_is_refused_by_name() -> None:
     with pytest.raises(ValueError, match="'brotli'"):
         McapWriter(_Stream(), compression="brotli")
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", ""])
+def test_messages_larger_than_the_chunk_block_are_written_whole(compression: str) -> None:
+    # the chunk's block holds chunk_size and 4 KiB more: these messages overflow it (the
+    # block grows), land in it after a large one, and end chunks; mcap's reader, with the
+    # CRCs checked, must read each back as it was given
+    sizes = [10, 9000, 5, 30_000, 4100, 3, 4096, 100_000, 7]
+    messages = [(i % 2, 1000 + i, bytes([i]) * n, i) for i, n in enumerate(sizes)]
+    data = _ours(messages, compression, 1024).buf.getvalue()
+    reader = make_reader(io.BytesIO(data), validate_crcs=True)
+    got = [m for _, _, m in reader.iter_messages(log_time_order=False)]
+    assert _as_tuples(got) == [(c + 1, t, t + i, s, d) for i, (c, t, d, s) in enumerate(messages)]

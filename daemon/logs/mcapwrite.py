@@ -183,10 +183,8 @@ class McapWriter:
         if index is None:
             index = self._index[channel_id] = []
         index += (log_time, n)
-        start = n + _MESSAGE.size
+        start = n + _MESSAGE.size  # n <= chunk_size: the record's head fits in the block
         end = start + len(data)
-        if end > len(buf):  # a message larger than the spare room: the block grows for good
-            buf.extend(bytes(end - len(buf)))
         _MESSAGE.pack_into(
             buf,
             n,
@@ -197,7 +195,7 @@ class McapWriter:
             log_time,
             publish_time,
         )
-        buf[start:end] = data
+        buf[start:end] = data  # past the block's end (a large message) the block grows
         self._n = end
         if log_time < self._t0:
             self._t0 = log_time
