@@ -39,7 +39,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-__all__ = ["MAGIC", "Stream", "McapWriter"]
+__all__ = ["MAGIC", "Stream", "McapWriter", "Compress", "compressor"]
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -52,6 +52,8 @@ _OP_MESSAGE = int(Opcode.MESSAGE)
 _CHUNK = struct.Struct("<BQQQQI")
 #: a Message Index record up to its entries: opcode, length, channel id, entries' length
 _MESSAGE_INDEX = struct.Struct("<BQHI")
+#: room in the chunk's block past ``chunk_size`` for the record that ends a chunk
+_SPARE = 4096
 
 
 def _encode(record: McapRecord) -> bytes:
@@ -61,10 +63,20 @@ def _encode(record: McapRecord) -> bytes:
     return b.end()
 
 
-def _compressor(name: str) -> Callable[[bytes], bytes]:
-    """The chunk compression ``name`` (as MCAP names it: "zstd", "lz4" or "" for none)."""
+#: a chunk compression: the chunk's records in, the compressed bytes out
+Compress = Callable[[memoryview], bytes]
+
+
+def compressor(name: str) -> Compress:
+    """The chunk compression ``name`` (as MCAP names it: "zstd", "lz4" or "" for none).
+
+    A zstd compressor holds one compression context (its work space, about a megabyte) for
+    every chunk it compresses; a caller that writes file after file (the recorder) keeps one
+    and hands it to each :class:`McapWriter`, so that the context is not freed and made
+    again at every file.
+    """
     if name == "zstd":
-        return zstandard.ZstdCompressor(level=1).compress  # one context for every chunk
+        return zstandard.ZstdCompressor(level=1).compress
     if name == "lz4":
         import lz4.frame  # imported only when chosen
 
@@ -89,25 +101,37 @@ class McapWriter:
     :meth:`register_channel`, then :meth:`add_message` (a chunk is written once it holds more
     than ``chunk_size`` bytes, and at :meth:`flush`), and :meth:`finish` once. Schemas and
     channels are written at the top level of the data section, where a reader of a file cut
-    short finds them before any chunk.
+    short finds them before any chunk. ``compress``, if given, is the ``compression``'s
+    compressor to use (:func:`compressor`), else the writer makes its own.
     """
 
-    def __init__(self, stream: Stream, chunk_size: int = 1024 * 1024, compression: str = "zstd"):
+    def __init__(
+        self,
+        stream: Stream,
+        chunk_size: int = 1024 * 1024,
+        compression: str = "zstd",
+        compress: Compress | None = None,
+    ):
         self._stream = stream
         self._chunk_size = chunk_size
         self._compression = compression
-        self._compress = _compressor(compression)
+        self._compress = compress if compress is not None else compressor(compression)
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._metadata: list[MetadataIndex] = []
         self._chunks: list[ChunkIndex] = []
         #: messages written per channel (in chunks on the stream)
         self._counts: dict[int, int] = {}
+        #: the chunk's records, in one block made once and refilled for every chunk (a chunk
+        #: ends at the first record past ``chunk_size``): not a buffer grown anew from empty
+        #: at each chunk, which leaves a trail of freed blocks of every size in the heap
+        self._buf = bytearray(chunk_size + _SPARE)
         self._new_chunk()
 
     def _new_chunk(self) -> None:
-        #: the chunk's records, and per channel its message index as (log time, offset) pairs
-        self._buf = bytearray()
+        #: the chunk's length in the buffer, and per channel its message index as
+        #: (log time, offset) pairs
+        self._n = 0
         self._index: dict[int, list[int]] = {}
         self._t0 = 1 << 64
         self._t1 = -1
@@ -154,12 +178,16 @@ class McapWriter:
         self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
     ) -> None:
         """One Message record into the chunk in progress (written once the chunk is full)."""
-        buf = self._buf
+        buf, n = self._buf, self._n
         index = self._index.get(channel_id)
         if index is None:
             index = self._index[channel_id] = []
-        index += (log_time, len(buf))
-        buf += _MESSAGE.pack(
+        index += (log_time, n)
+        start = n + _MESSAGE.size  # n <= chunk_size: the record's head fits in the block
+        end = start + len(data)
+        _MESSAGE.pack_into(
+            buf,
+            n,
             _OP_MESSAGE,
             _MESSAGE_FIELDS + len(data),
             channel_id,
@@ -167,52 +195,51 @@ class McapWriter:
             log_time,
             publish_time,
         )
-        buf += data
+        buf[start:end] = data  # past the block's end (a large message) the block grows
+        self._n = end
         if log_time < self._t0:
             self._t0 = log_time
         if log_time > self._t1:
             self._t1 = log_time
-        if len(buf) > self._chunk_size:
+        if end > self._chunk_size:
             self.flush()
 
     def flush(self) -> None:
         """Write the chunk in progress, if it holds a message: one write of the Chunk record
         and its Message Index records."""
-        if not self._buf:
+        size = self._n
+        if not size:
             return
-        data = bytes(self._buf)
-        compressed = self._compress(data)
+        # the chunk's records are compressed and summed where they are, and the Chunk record
+        # and its indexes joined once: the writer's thread allocates no copy of the chunk
+        with memoryview(self._buf) as whole, whole[:size] as data:
+            compressed = self._compress(data)
+            crc = zlib.crc32(data)
         name = self._compression.encode()
-        chunk = b"".join(
-            (
-                _CHUNK.pack(
-                    Opcode.CHUNK,
-                    8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(compressed),
-                    self._t0,
-                    self._t1,
-                    len(data),
-                    zlib.crc32(data),
-                ),
-                struct.pack("<I", len(name)),
-                name,
-                struct.pack("<Q", len(compressed)),
-                compressed,
-            )
+        head = _CHUNK.pack(
+            Opcode.CHUNK,
+            8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(compressed),
+            self._t0,
+            self._t1,
+            size,
+            crc,
         )
+        parts = (head, struct.pack("<I", len(name)), name, struct.pack("<Q", len(compressed)))
+        chunk_length = sum(map(len, parts)) + len(compressed)
         offset = self._stream.tell()
-        indexes, offsets = self._message_indexes(offset + len(chunk))
-        self._stream.write(chunk + indexes)
+        indexes, offsets = self._message_indexes(offset + chunk_length)
+        self._stream.write(b"".join((*parts, compressed, indexes)))
         self._chunks.append(
             ChunkIndex(
                 message_start_time=self._t0,
                 message_end_time=self._t1,
                 chunk_start_offset=offset,
-                chunk_length=len(chunk),
+                chunk_length=chunk_length,
                 message_index_offsets=offsets,
                 message_index_length=len(indexes),
                 compression=self._compression,
                 compressed_size=len(compressed),
-                uncompressed_size=len(data),
+                uncompressed_size=size,
             )
         )
         for channel_id, entries in self._index.items():

@@ -84,7 +84,6 @@ class Recorder:
         taps: callables given each written message (see the module's docstring).
     """
 
-
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
         self._queue: deque[tuple[int, Any, int]] = deque()

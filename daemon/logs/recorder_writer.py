@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from daemon.config import ConfigError
-from daemon.logs.log_file import LogFile
+from daemon.logs.log_file import COMPRESSION, LogFile
+from daemon.logs.mcapwrite import compressor
 from daemon.logs.recorder_outage import Outage
 from daemon.logs.recorder_settings import RecorderSettings, log_file_name
 from daemon.logs.schema import EVENT_TOPIC, STEP_TOPIC, encode_json, encode_metadata
@@ -55,6 +56,8 @@ class Writer:
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
         self._metadata = dict(metadata)
+        #: one chunk compressor for every file: its context is not made again per file
+        self._compress = compressor(COMPRESSION[settings.compression])
         self._names_lock = threading.Lock()
         self._reserved: set[Path] = set()
         self._file: LogFile | None = None
@@ -122,7 +125,13 @@ class Writer:
         md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         s = self.settings
         f = LogFile(
-            path, encode_metadata(md), s.chunk_size, s.compression, s.rotate_s, s.rotate_bytes
+            path,
+            encode_metadata(md),
+            s.chunk_size,
+            s.compression,
+            s.rotate_s,
+            s.rotate_bytes,
+            self._compress,
         )
         with self._names_lock:  # the file exists now, which reserves its name: a service
             self._reserved.discard(path)  # that rotates for months keeps no set of them
