@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from hil import Daemon
 from mcap.reader import make_reader
+from test_loop import Sink
 
 from daemon.config import load_section
 from daemon.control import design
@@ -45,20 +46,6 @@ N_SETPOINTS = MEMO_DESIGNS + 8
 
 def spec_of(i: int) -> str:
     return f"H1={0.081 + 0.002 * i:.3f}"
-
-
-class Sink:
-    def __init__(self) -> None:
-        self.steps: list[dict[str, Any]] = []
-        self.events: list[dict[str, Any]] = []
-
-    def record(self, rec: dict[str, Any]) -> bool:
-        self.steps.append(rec)
-        return True
-
-    def event(self, kind: str, message: str, **fields: Any) -> bool:
-        self.events.append({"kind": kind, "message": message, **fields})
-        return True
 
 
 def controller(name: str, settings: AdpSettings, estimator: str) -> Controller:
