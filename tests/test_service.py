@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -839,5 +840,8 @@ def test_the_systemd_watchdog_stops_when_the_loop_stalls(tmp_path: Path) -> None
     times = [float(m.split("STATUS=t=", 1)[1].split("s", 1)[0]) for m in pings]
     assert len(pings) >= 3  # pinged while the loop ran ...
     # ... and only when it had advanced: over the stall (20 and more intervals with k at stalled_at)
-    # a watchdog that pinged regardless would repeat the last cycle's time
-    assert times == sorted(set(times)) and stalled_at > 0
+    # a watchdog that pinged regardless would repeat the last cycle's time at every interval. The
+    # status text is the last snapshot the service has read from the loop's ring, which on a
+    # loaded host can lag the loop's cycle count by a ping or two: a time may repeat that often.
+    assert times == sorted(times) and stalled_at > 0
+    assert max(Counter(times).values()) <= 3, Counter(times).most_common(3)

@@ -61,7 +61,8 @@ def test_tree_rss_names_the_service_the_loop_and_the_tracker(tmp_path: Path) -> 
             # smaps_rollup's count of the same anonymous pages (its own walk of the mappings)
             assert abs(parts["Anonymous"] - parts["RssAnon"]) <= 2**20
             assert 0 < parts["Private_Dirty"] <= parts["VmRSS"]
-        assert soak.rss_bytes(proc.pid) == by["service"]["VmRSS"]
+        # the same figure, read again: up to the few pages the live process touched meanwhile
+        assert abs(soak.rss_bytes(proc.pid) - by["service"]["VmRSS"]) <= 16 * 4096
         proc.stdin.write("\n")
         proc.stdin.flush()
         assert proc.wait(timeout=60) == 0
