@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["loop_process", "socket_inodes", "listening_inodes"]
+__all__ = ["loop_process", "socket_inodes", "listening_inodes", "listening_ports"]
 
 
 def loop_process(pid: int) -> int:
@@ -38,16 +38,26 @@ def socket_inodes(pid: int) -> set[str]:
     return out
 
 
+def _listening_tcp(pid: int, table: str) -> list[list[str]]:
+    """The rows of ``pid``'s ``/proc/PID/net/<table>`` (tcp or tcp6) in state LISTEN (0A)."""
+    rows = [line.split() for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()]
+    return [fields for fields in rows[1:] if fields[3] == "0A"]
+
+
+def listening_ports(pid: int) -> set[int]:
+    """The TCP ports process ``pid`` itself listens on over IPv4 (its socket inodes matched
+    against the kernel's table)."""
+    held = socket_inodes(pid)
+    return {int(f[1].split(":")[1], 16) for f in _listening_tcp(pid, "tcp") if f[9] in held}
+
+
 def listening_inodes(pid: int) -> set[str]:
     """Inodes of the listening sockets in ``pid``'s network namespace: TCP in state LISTEN
     (0A), Unix sockets accepting connections (flag ``__SO_ACCEPTCON``).
     """
     out = set()
     for table in ("tcp", "tcp6"):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            fields = line.split()
-            if fields[3] == "0A":
-                out.add(fields[9])
+        out.update(fields[9] for fields in _listening_tcp(pid, table))
     for line in Path(f"/proc/{pid}/net/unix").read_text().splitlines()[1:]:
         fields = line.split()
         if int(fields[3], 16) & 0x10000:

@@ -25,6 +25,7 @@ import pytest
 import websockets
 from foxglove_client import SUBPROTOCOLS, FoxgloveClient
 from hil import Daemon
+from proc_tables import listening_ports
 from test_live import free_port, scrape
 
 from daemon.service.client import request
@@ -238,25 +239,6 @@ def test_live_view_set_points_are_under_the_control_sockets_rate_limit(tmp_path:
     assert failure.startswith("SetpointRefused: rate_limited"), second
     assert "service.request_rate_hz" in failure
     assert status["setpoint"] == "H3=0.18" and socket_first["ok"] is True
-
-
-def listening_ports(pid: int) -> set[int]:
-    """The TCP ports process ``pid`` listens on over IPv4 (from /proc: its socket inodes
-    matched against the kernel's table)."""
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        try:
-            link = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if link.startswith("socket:["):
-            inodes.add(link[8:-1])
-    ports = set()
-    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
-        f = line.split()
-        if f[3] == "0A" and f[9] in inodes:  # LISTEN
-            ports.add(int(f[1].split(":")[1], 16))
-    return ports
 
 
 @pytest.mark.slow
