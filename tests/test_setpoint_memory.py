@@ -30,6 +30,7 @@ from daemon.control.base import Controller
 from daemon.control.design import MEMO_DESIGNS, compute_design
 from daemon.estimation.estimator import EstimatorSettings
 from daemon.estimation.offset_free import DesignMode, with_estimator
+from daemon.logs.read import read_log
 from daemon.model import Equilibrium, PlantParams, setpoint_from_spec
 from daemon.rt.loop import ControlLoop
 from daemon.rt.settings import LoopSettings
@@ -214,7 +215,11 @@ def test_a_daemon_through_many_setpoints_and_a_swap_replays_ok(
     assert applied == [*specs, spec_of(1)]
     assert cli_main(["replay", str(path), "--verify", "--json"]) == 0
     v = json.loads(capsys.readouterr().out)["verify"]
-    assert v["ok"] is True and v["max_abs_diff_v"] == 0.0 and v["steps_compared"] > 100
+    # every commanded step of the log is compared (how many, the host's pace decides: at least
+    # the cycles waited for above)
+    commanded = sum(1 for r in read_log(path).steps if r.get("u_cmd") is not None)
+    assert commanded >= 3 * len(specs) + 20
+    assert v["ok"] is True and v["max_abs_diff_v"] == 0.0 and v["steps_compared"] == commanded
 
 
 def service_copy(service: Service) -> Controller:
