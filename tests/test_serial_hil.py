@@ -493,8 +493,18 @@ def test_while_the_link_is_down_every_cycle_logs_u_null_and_driver_events_carry_
     assert all(s["u_cmd"] is None for s in down)  # nothing to control with: no command was computed
     # the cycle after the reconnect reads the board again
     assert any(x is not None for x in steps[k1 + 1]["h"])
-    # what the interlock event says is what the log shows: no hold is announced for a lost link
-    said = [e for e in events if e["kind"] == "interlock" and k0 <= e["k"] <= k1]
+    # what the interlock event says is what the log shows: no hold is announced for a lost link.
+    # The episode ends at the interlocks' own "recovered" (the first valid reading, in cycle k1
+    # or k1 + 1); what comes after it (a write that times out on the new port, say) is another
+    # episode's
+    first = next(i for i, e in enumerate(events) if e["k"] >= k0)
+    end = next(
+        i
+        for i, e in enumerate(events)
+        if i > first and e["kind"] == "recovered" and e.get("source") != "driver"
+    )
+    assert k1 <= events[end]["k"] <= k1 + 1
+    said = [e for e in events[first:end] if e["kind"] == "interlock"]
     assert (
         [e["state"] for e in said] == ["fault"]
         and "u null" in said[0]["message"]

@@ -252,10 +252,12 @@ def test_the_sdks_inner_port_takes_no_client_but_the_gates(tmp_path: Path) -> No
         async def attempts() -> tuple[list[str], list[int], int]:
             clients = [await FoxgloveClient.connect(f"ws://127.0.0.1:{port}") for _ in range(2)]
             direct = []
-            for _ in range(5):  # straight to the SDK's port: the handshake never completes
+            # straight to the SDK's port: the handshake never completes (a connection to this
+            # host's loopback that the filter let in would complete in milliseconds)
+            for _ in range(3):
                 try:
                     ws = await websockets.connect(
-                        f"ws://127.0.0.1:{inner}", subprotocols=SUBPROTOCOLS, open_timeout=3
+                        f"ws://127.0.0.1:{inner}", subprotocols=SUBPROTOCOLS, open_timeout=1
                     )
                 except (TimeoutError, OSError) as exc:
                     direct.append(type(exc).__name__)
@@ -284,12 +286,12 @@ def test_the_sdks_inner_port_takes_no_client_but_the_gates(tmp_path: Path) -> No
 
         direct, codes, received = asyncio.run(attempts())
         with socket.socket() as raw:  # nor a plain TCP connection
-            raw.settimeout(3)
+            raw.settimeout(1)
             with pytest.raises(OSError):
                 raw.connect(("127.0.0.1", inner))
         code, _, err = d.stop()
     assert code == 0, err
-    assert "connected" not in direct and len(direct) == 5, direct
+    assert "connected" not in direct and len(direct) == 3, direct
     assert codes == [503] and received >= 1
 
 

@@ -27,6 +27,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
+from proc_tables import loop_process
 
 from daemon.model import PlantParams, setpoint_from_spec
 from daemon.service.client import request
@@ -836,6 +837,9 @@ def test_the_systemd_watchdog_stops_when_the_loop_stalls(tmp_path: Path) -> None
                 time.sleep(0.05)
             stalled_at = seen[-1]
             receive()
+            # the loop process outlives a killed service until its blocked read times out: it
+            # has nothing more to show here, so it goes first
+            os.kill(loop_process(d.proc.pid), signal.SIGKILL)
     pings = [m for m in messages if m.startswith("WATCHDOG=1")]
     times = [float(m.split("STATUS=t=", 1)[1].split("s", 1)[0]) for m in pings]
     assert len(pings) >= 3  # pinged while the loop ran ...
