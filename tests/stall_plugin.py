@@ -4,7 +4,8 @@
 with a factory ``make(name, table, params)``): an open-loop staircase of pump voltages (one
 step every ``hold`` updates, which excites every parameter ``tankd identify`` fits) whose
 update sleeps ``stall_s`` every ``every`` updates, as a controller that now and then takes
-too long. Its keys live in ``[controller.stall]``.
+too long. Its keys live in its own table, ``[controller."stall_plugin:make"]`` when it is
+named by its module, as a lab's plug-in reads ``[controller.<name>]``.
 
 The tests run the real daemon with it as ``--controller stall_plugin:make``, found as a lab's
 factory is found.
@@ -52,8 +53,8 @@ class StallingSteps(Controller):
 
 
 def make(name: str, table: Mapping[str, Any], params: PlantParams) -> Controller:
-    """The factory: ``[controller.stall]`` ``every``, ``stall_s`` and ``hold``."""
-    own = dict(table.get("stall", {}))
+    """The factory: ``every``, ``stall_s`` and ``hold`` from ``[controller.<name>]``."""
+    own = dict(table.get(name, {}))
     return StallingSteps(
         int(own.get("every", 150)), float(own.get("stall_s", 0.045)), int(own.get("hold", 1500))
     )

@@ -142,11 +142,13 @@ def test_a_stalling_controller_in_real_time_leaves_the_plant_on_the_logs_clock(
 # ------------------------------------------------------------------------ the daemon and identify
 
 
-def _stall_run(folder: Path, duration: float) -> Path:
-    """The real daemon in real time on the FMU plant TRUE, driven by the stalling plug-in."""
+def _stall_run(folder: Path, duration: float, hold: int) -> Path:
+    """The real daemon in real time on the FMU plant TRUE, driven by the stalling plug-in (a
+    step of its staircase every ``hold`` updates)."""
     folder.mkdir(parents=True)
     cfg = folder / "run.toml"
     cfg.write_text(
+        f'[controller."stall_plugin:make"]\nhold = {hold}\n'
         f"[driver.fmu]\nh0 = {S1_START}\n[driver.fmu.plant]\n"
         f"C = [{', '.join(repr(c) for c in TRUE.C)}]\nkq = {TRUE.kq!r}\nu0 = {TRUE.u0!r}\n"
     )
@@ -176,10 +178,12 @@ def _stall_run(folder: Path, duration: float) -> Path:
 def test_identify_recovers_the_plant_from_a_real_time_log_with_stalls(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = _stall_run(tmp_path / "run", 45.0)
+    path = _stall_run(tmp_path / "run", 15.0, 400)
     log = read_log(path)
     steps = log.steps
     skipped = sum(int(e.get("skipped", 0)) for e in log.events if e["kind"] == "overrun")
+    # the staircase's table reached the plug-in: a step every 400 updates, three in the run
+    assert len({r["u"] for r in steps}) >= 3
     assert skipped >= 4 * (len(steps) // 150)  # a stall every 150 updates, each >= 4 ticks
     t = np.array([r["t"] for r in steps])
     h_true = np.array([r["h_true"] for r in steps])
