@@ -199,3 +199,8 @@ def test_messages_larger_than_the_chunk_block_are_written_whole(compression: str
     reader = make_reader(io.BytesIO(data), validate_crcs=True)
     got = [m for _, _, m in reader.iter_messages(log_time_order=False)]
     assert _as_tuples(got) == [(c + 1, t, t + i, s, d) for i, (c, t, d, s) in enumerate(messages)]
+
+
+def test_a_chunk_block_too_small_for_the_chunk_size_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"chunk_block\(4096\)"):
+        McapWriter(_Stream(), chunk_size=4096, block=bytearray(4096))

@@ -12,6 +12,7 @@ import sys
 import textwrap
 import threading
 import time
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -239,6 +240,32 @@ def test_rotations_keep_no_reserved_names(tmp_path: Path, inline: bool) -> None:
     assert len(rec.files) == 41 == len(set(rec.files)) == len(list(tmp_path.iterdir()))
     assert len(rec._writer._reserved) == 0
     assert _steps_of(rec.files) == list(range(41))
+
+
+@WRITERS
+def test_a_rotation_allocates_no_chunk_block(tmp_path: Path, inline: bool) -> None:
+    # the chunk's block is the recorder's, as its compressor is: a block made per file would
+    # be a chunk's size of fresh memory at every rotation, and a hole of that size left in
+    # the writer thread's heap (tracemalloc's peak sees it, whichever thread allocates)
+    chunk = 8 << 20
+    rec = open_recorder(tmp_path, inline, chunk_size=chunk, when_full="wait")
+    rec.step(make_step(0))
+    rec.rotate()  # the first rotation's one-off allocations (the file machinery's code paths)
+    rec.step(make_step(1))
+    while len(rec.files) < 2:  # the writer thread has opened the second file
+        time.sleep(0.001)
+    tracemalloc.start()  # counts from here: what the rotations below allocate
+    try:
+        for k in range(2, 6):
+            rec.step(make_step(k))
+            rec.rotate()
+        rec.step(make_step(6))
+        rec.close()  # every rotation done (the thread joined) and the last file finished
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert _steps_of(rec.files) == list(range(7))
+    assert peak < chunk // 4, (peak, chunk)
 
 
 @WRITERS

@@ -84,8 +84,9 @@ class _DiskStream:
 
 class LogFile:
     """One open MCAP file with its channels, rotated at ``rotate_s`` of age or ``rotate_bytes``
-    (0: never); its chunks compressed by ``compress`` (the ``compression``'s, kept by the
-    recorder for all its files; made here when not given)."""
+    (0: never); its chunks built in ``block`` and compressed by ``compress`` (the
+    ``compression``'s), both kept by the recorder for all its files (made here when not
+    given)."""
 
     def __init__(
         self,
@@ -96,11 +97,12 @@ class LogFile:
         rotate_s: float = 0.0,
         rotate_bytes: int = 0,
         compress: Compress | None = None,
+        block: bytearray | None = None,
     ) -> None:
         self.path = path
         self.stream = _DiskStream(path)
         try:
-            self._start(metadata, chunk_size, compression, compress)
+            self._start(metadata, chunk_size, compression, compress, block)
         except BaseException:
             self.stream.close()
             raise
@@ -120,12 +122,14 @@ class LogFile:
         chunk_size: int,
         compression: str,
         compress: Compress | None,
+        block: bytearray | None,
     ) -> None:
         self.writer = McapWriter(
             self.stream,
             chunk_size=chunk_size,
             compression=COMPRESSION[compression],
             compress=compress,
+            block=block,
         )
         self.writer.start(profile="", library=f"tankd {__version__}")
         self.writer.add_metadata(METADATA_NAME, metadata)

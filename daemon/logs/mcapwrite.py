@@ -39,7 +39,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-__all__ = ["MAGIC", "Stream", "McapWriter", "Compress", "compressor"]
+__all__ = ["MAGIC", "Stream", "McapWriter", "Compress", "compressor", "chunk_block"]
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -86,6 +86,17 @@ def compressor(name: str) -> Compress:
     raise ValueError(f"unknown MCAP chunk compression {name!r}; choose zstd, lz4 or ''")
 
 
+def chunk_block(chunk_size: int) -> bytearray:
+    """A block to build chunks of ``chunk_size`` in (:class:`McapWriter`'s ``block``).
+
+    A caller that writes file after file (the recorder) keeps one, as it keeps its
+    compressor: a block made per file is freed at each rotation while the next file's is
+    made, which leaves the allocator a hole of a chunk's size in the writer thread's heap
+    and grows it by as much at a rotation.
+    """
+    return bytearray(chunk_size + _SPARE)
+
+
 class Stream(Protocol):
     """What the writer needs of a file: ``write`` of whole record groups and ``tell``."""
 
@@ -102,7 +113,9 @@ class McapWriter:
     than ``chunk_size`` bytes, and at :meth:`flush`), and :meth:`finish` once. Schemas and
     channels are written at the top level of the data section, where a reader of a file cut
     short finds them before any chunk. ``compress``, if given, is the ``compression``'s
-    compressor to use (:func:`compressor`), else the writer makes its own.
+    compressor to use (:func:`compressor`), else the writer makes its own; ``block``, if
+    given, the block to build chunks in (:func:`chunk_block` of ``chunk_size``, used by one
+    writer at a time), else the writer makes its own.
     """
 
     def __init__(
@@ -111,6 +124,7 @@ class McapWriter:
         chunk_size: int = 1024 * 1024,
         compression: str = "zstd",
         compress: Compress | None = None,
+        block: bytearray | None = None,
     ):
         self._stream = stream
         self._chunk_size = chunk_size
@@ -125,7 +139,12 @@ class McapWriter:
         #: the chunk's records, in one block made once and refilled for every chunk (a chunk
         #: ends at the first record past ``chunk_size``): not a buffer grown anew from empty
         #: at each chunk, which leaves a trail of freed blocks of every size in the heap
-        self._buf = bytearray(chunk_size + _SPARE)
+        if block is not None and len(block) < chunk_size + _SPARE:
+            raise ValueError(
+                f"a chunk block of {len(block)} bytes is too small for chunk_size {chunk_size}: "
+                f"make it with chunk_block({chunk_size})"
+            )
+        self._buf = block if block is not None else chunk_block(chunk_size)
         self._new_chunk()
 
     def _new_chunk(self) -> None:

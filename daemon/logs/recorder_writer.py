@@ -21,7 +21,7 @@ from typing import Any
 
 from daemon.config import ConfigError
 from daemon.logs.log_file import COMPRESSION, LogFile
-from daemon.logs.mcapwrite import compressor
+from daemon.logs.mcapwrite import chunk_block, compressor
 from daemon.logs.recorder_outage import Outage
 from daemon.logs.recorder_settings import RecorderSettings, log_file_name
 from daemon.logs.schema import EVENT_TOPIC, STEP_TOPIC, encode_json, encode_metadata
@@ -56,8 +56,10 @@ class Writer:
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
         self._metadata = dict(metadata)
-        #: one chunk compressor for every file: its context is not made again per file
+        #: one chunk compressor and one chunk block for every file (one file is written at a
+        #: time): neither is made again per file
         self._compress = compressor(COMPRESSION[settings.compression])
+        self._block = chunk_block(settings.chunk_size)
         self._names_lock = threading.Lock()
         self._reserved: set[Path] = set()
         self._file: LogFile | None = None
@@ -132,6 +134,7 @@ class Writer:
             s.rotate_s,
             s.rotate_bytes,
             self._compress,
+            self._block,
         )
         with self._names_lock:  # the file exists now, which reserves its name: a service
             self._reserved.discard(path)  # that rotates for months keeps no set of them
