@@ -36,7 +36,7 @@ from daemon.rt.loop import ControlLoop
 from daemon.rt.settings import LoopSettings
 from daemon.service.client import request
 from daemon.service.parts import build, ready_controller
-from daemon.service.run import Service
+from daemon.service.run import WORK_THREADS, Service
 from daemon.service.settings import load_settings
 from drivers.fmu import make
 
@@ -277,3 +277,35 @@ def test_the_service_forgets_what_it_sent_the_loop_process(tmp_path: Path) -> No
     if failures:
         raise failures[0]
     assert code == 0
+
+
+def test_set_points_asked_for_at_once_start_no_thread_each(tmp_path: Path) -> None:
+    # each request's equilibrium and design run on the service's work pool: requests that
+    # come together queue there, and the service's threads (a stack and a heap each) grow
+    # by the pool's size at most, however many come
+    specs = [spec_of(i) for i in range(8)]
+    config = "[controller.adp]\nlevels = 4\n[service]\nrequest_burst = 20\n"
+    env = {"TANKD_DESIGN_CACHE": str(tmp_path / "designs")}
+    with Daemon(tmp_path, "--duration", "0", controller="ADP-1", env=env, config=config) as d:
+        assert d.proc is not None
+        threads = Path(f"/proc/{d.proc.pid}/task")
+        at_start = len(list(threads.iterdir()))
+        go = threading.Barrier(len(specs))
+        replies: list[dict[str, Any]] = []
+
+        def ask(spec: str) -> None:
+            go.wait()
+            replies.append(request(d.sock, {"cmd": "setpoint", "spec": spec}, timeout=120))
+
+        clients = [threading.Thread(target=ask, args=(spec,)) for spec in specs]
+        for c in clients:
+            c.start()
+        most = at_start
+        while any(c.is_alive() for c in clients):
+            most = max(most, len(list(threads.iterdir())))
+            time.sleep(0.001)
+        most = max(most, len(list(threads.iterdir())))
+        code, _, err = d.stop()
+    assert code == 0, err
+    assert len(replies) == len(specs) and all(r["ok"] for r in replies), replies
+    assert most - at_start <= WORK_THREADS, (at_start, most)

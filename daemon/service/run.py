@@ -59,9 +59,16 @@ from daemon.service.stderr_log import queued_logging
 from drivers.base import Driver, PlantFault
 from drivers.registry import drivers
 
-__all__ = ["add_arguments", "main", "Lifecycle", "Service"]
+__all__ = ["add_arguments", "main", "Lifecycle", "Service", "WORK_THREADS"]
 
 log = logging.getLogger("tankd")
+
+#: threads of the service's work pool (equilibria, designs, re-designs, a controller's
+#: start): a loop's re-design can run beside a switch's design. A fixed pool, made once:
+#: asyncio's default one grows to cores + 4 threads over a long run (it starts a thread
+#: when a job comes while the last one's thread is still finishing), each with a stack and
+#: a heap of its own
+WORK_THREADS = 2
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -299,20 +306,24 @@ class Service(ControlSocket):
 
     def _enter_threads_priority(self) -> None:
         """Real time: this thread, and so every thread started from it (recorder, listeners,
-        the loop before it raises itself), at ``loop.threads_priority`` (:mod:`daemon.sched`)."""
+        the loop before it raises itself), at ``loop.threads_priority`` (:mod:`daemon.sched`);
+        the work pool of :data:`WORK_THREADS`."""
         priority = self.settings.loop.others_priority
-        if self.settings.loop.fast or not priority:
-            return
-        self._scheduling = sched.current()
-        warning = sched.fifo(priority)
-        if warning:
-            log.warning("loop.threads_priority: %s", warning)
-            self._scheduling = None
-            return
+        if not self.settings.loop.fast and priority:
+            self._scheduling = sched.current()
+            warning = sched.fifo(priority)
+            if warning:
+                log.warning("loop.threads_priority: %s", warning)
+                self._scheduling = None
         # work handed to the event loop's executor (designs for a new set point) is long:
-        # it runs on the normal scheduler, so that it cannot hold a core from the host
+        # under raised threads it runs on the normal scheduler, so that it cannot hold a core
+        # from the host
         asyncio.get_running_loop().set_default_executor(
-            ThreadPoolExecutor(thread_name_prefix="tankd-work", initializer=sched.ordinary)
+            ThreadPoolExecutor(
+                WORK_THREADS,
+                thread_name_prefix="tankd-work",
+                initializer=sched.ordinary if self._scheduling is not None else None,
+            )
         )
 
     def _configure(self) -> None:
