@@ -70,8 +70,11 @@ def test_live_messages_are_the_logs_bytes_and_match_the_advertised_schema(tmp_pa
             request(
                 d.sock, {"cmd": "setpoint", "spec": "H3=0.20"}, timeout=30
             )  # an event while watching
-            d.stop()
+            # the client reads on while the daemon stops, as a live client does: one that reads
+            # nothing meanwhile is given what the sockets hold, and is cut after a bound
+            stopping = asyncio.create_task(asyncio.to_thread(d.stop))
             await client.until_closed()
+            await stopping
             return client
 
         client = asyncio.run(watch())
