@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common import markdown_table
+from common import markdown_table, process_tree
 
 #: a mapping's first line in smaps: its address range, then perms, offset, device, inode, path
 _MAPPING = re.compile(r"^([0-9a-f]+-[0-9a-f]+) \S+ \S+ \S+ \S+\s*(.*)$")
@@ -50,14 +50,6 @@ def find_daemon() -> int | None:
         if b"run" in argv and ("daemon" in names or "tankd" in names):
             return int(p.name)
     return None
-
-
-def children(pid: int) -> list[int]:
-    """``pid``'s child processes (the loop process, multiprocessing's resource tracker)."""
-    try:
-        return [int(k) for k in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
 
 
 def mappings(pid: int) -> dict[str, int]:
@@ -96,10 +88,11 @@ def sample(pid: int, period_s: float) -> list[dict[str, Any]]:
     while True:
         try:
             procs = {
-                str(p): {"maps": mappings(p), "faults": thread_faults(p)}
-                for p in [pid, *children(pid)]
+                str(p): {"maps": mappings(p), "faults": thread_faults(p)} for p in process_tree(pid)
             }
         except OSError:
+            return out
+        if str(pid) not in procs:
             return out
         rss = sum(procs[str(pid)]["maps"].values())
         if rss < last / 2:
