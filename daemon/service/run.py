@@ -306,18 +306,20 @@ class Service(ControlSocket):
 
     def _enter_threads_priority(self) -> None:
         """Real time: this thread, and so every thread started from it (recorder, listeners,
-        the loop before it raises itself), at ``loop.threads_priority`` (:mod:`daemon.sched`);
-        the work pool of :data:`WORK_THREADS`."""
+        the loop before it raises itself), at ``loop.threads_priority`` (:mod:`daemon.sched`)."""
         priority = self.settings.loop.others_priority
-        if not self.settings.loop.fast and priority:
-            self._scheduling = sched.current()
-            warning = sched.fifo(priority)
-            if warning:
-                log.warning("loop.threads_priority: %s", warning)
-                self._scheduling = None
-        # work handed to the event loop's executor (designs for a new set point) is long:
-        # under raised threads it runs on the normal scheduler, so that it cannot hold a core
-        # from the host
+        if self.settings.loop.fast or not priority:
+            return
+        self._scheduling = sched.current()
+        warning = sched.fifo(priority)
+        if warning:
+            log.warning("loop.threads_priority: %s", warning)
+            self._scheduling = None
+
+    def _start_work_pool(self) -> None:
+        """The event loop's executor: :data:`WORK_THREADS` threads. Work handed to it (designs
+        for a new set point) is long: under raised threads it runs on the normal scheduler,
+        so that it cannot hold a core from the host."""
         asyncio.get_running_loop().set_default_executor(
             ThreadPoolExecutor(
                 WORK_THREADS,
@@ -332,6 +334,7 @@ class Service(ControlSocket):
         loop built (the controller was prepared by :func:`build`)."""
         s = self.settings
         self._enter_threads_priority()
+        self._start_work_pool()
         if s.loop.in_child:
             self.loop = LoopProcess(s, self.controller, self.recorder, self._log_event)
             self.loop.wait_ready()
