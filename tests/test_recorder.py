@@ -248,23 +248,24 @@ def test_a_rotation_allocates_no_chunk_block(tmp_path: Path, inline: bool) -> No
     # be a chunk's size of fresh memory at every rotation, and a hole of that size left in
     # the writer thread's heap (tracemalloc's peak sees it, whichever thread allocates)
     chunk = 8 << 20
-    rec = open_recorder(tmp_path, inline, chunk_size=chunk, when_full="wait")
-    rec.step(make_step(0))
-    rec.rotate()  # the first rotation's one-off allocations (the file machinery's code paths)
-    rec.step(make_step(1))
-    while len(rec.files) < 2:  # the writer thread has opened the second file
-        time.sleep(0.001)
+    # a first rotation's one-off allocations (the file machinery's code paths), in another
+    # recorder, closed (its thread joined) before the count starts
+    warm = open_recorder(tmp_path / "warm", inline, chunk_size=1024, when_full="wait")
+    warm.step(make_step(0))
+    warm.rotate()
+    warm.close()
+    rec = open_recorder(tmp_path / "run", inline, chunk_size=chunk, when_full="wait")
     tracemalloc.start()  # counts from here: what the rotations below allocate
     try:
-        for k in range(2, 6):
+        for k in range(4):
             rec.step(make_step(k))
             rec.rotate()
-        rec.step(make_step(6))
+        rec.step(make_step(4))
         rec.close()  # every rotation done (the thread joined) and the last file finished
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert _steps_of(rec.files) == list(range(7))
+    assert len(rec.files) == 5 and _steps_of(rec.files) == list(range(5))
     assert peak < chunk // 4, (peak, chunk)
 
 

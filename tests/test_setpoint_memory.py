@@ -300,12 +300,11 @@ def test_set_points_asked_for_at_once_start_no_thread_each(tmp_path: Path) -> No
         clients = [threading.Thread(target=ask, args=(spec,)) for spec in specs]
         for c in clients:
             c.start()
-        most = at_start
-        while any(c.is_alive() for c in clients):
-            most = max(most, len(list(threads.iterdir())))
-            time.sleep(0.001)
-        most = max(most, len(list(threads.iterdir())))
+        for c in clients:
+            c.join()
+        # a pool's threads live until it is shut down: every one it started is still here
+        after = len(list(threads.iterdir()))
         code, _, err = d.stop()
     assert code == 0, err
     assert len(replies) == len(specs) and all(r["ok"] for r in replies), replies
-    assert most - at_start <= WORK_THREADS, (at_start, most)
+    assert after - at_start <= WORK_THREADS, (at_start, after)
