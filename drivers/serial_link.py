@@ -35,6 +35,10 @@ class BoardRefused(ProtocolError):
     """The board answered ERROR to a request it will not accept however often it is sent."""
 
 
+#: a DATA sequence at most this far behind the last accepted one is a late reply to an earlier
+#: request (discarded); farther behind, the board restarted its count (accepted, as a jump)
+LATE_REPLIES = 16
+
 #: status bits whose rising edge is an event worth a log line
 _EDGE_BITS = {
     Status.WATCHDOG_TRIPPED: ("watchdog_tripped", "the board's watchdog stopped the pump"),
@@ -258,8 +262,9 @@ class Link:
             )
 
     def _accept_data(self, req: mb.Request, data: mb.DataReply) -> bool:
-        """Whether a DATA reply answers ``req``: a SET_READ must be echoed; a repeated sequence is
-        stale."""
+        """Whether a DATA reply answers ``req``: a SET_READ must be echoed; a repeated sequence,
+        or one a little behind the last accepted (a late reply to an earlier request), is stale.
+        A sequence far behind is a board that restarted its count: accepted, as a jump."""
         if isinstance(req, mb.SetReadRequest) and data.duty != req.duty:
             self.events.event(
                 "stale_reply",
@@ -271,6 +276,14 @@ class Link:
             if step == 0:
                 self.events.event(
                     "duplicate_reply", f"discarded DATA with the repeated sequence {data.seq}"
+                )
+                return False
+            behind = mb.SEQ_MODULO - step
+            if behind <= LATE_REPLIES:
+                self.events.event(
+                    "stale_reply",
+                    f"discarded DATA seq {data.seq}, {behind} behind seq {self.last_seq} "
+                    "already received (a late reply)",
                 )
                 return False
             if step != 1:

@@ -512,6 +512,46 @@ def test_stale_and_repeated_replies_are_discarded(tmp_path: Path) -> None:
     assert c["duplicate_reply"] == 1 and c["stale_reply"] == 1 and "seq_jump" not in c
 
 
+def test_a_late_reply_behind_the_last_sequence_is_discarded(tmp_path: Path) -> None:
+    """A reply to an earlier request that arrives after a newer one (its sequence a few steps
+    behind) carries older levels: discarded, not taken as 16380 missed replies; a count far
+    behind (a board that restarted it) is taken, as a jump."""
+    n = {"set_read": 0}
+
+    def answer(req: mb.Request) -> bytes:
+        if isinstance(req, mb.IdentRequest):
+            return mb.IdentReply().encode()
+        if isinstance(req, mb.InfoRequest):
+            return mb.InfoReply(0, 0).encode()
+        if not isinstance(req, mb.SetReadRequest):
+            return mb.AckReply(0).encode()
+        n["set_read"] += 1
+
+        def data(seq: int, level: int) -> bytes:
+            return mb.DataReply(seq, (level, 230000, 190000), req.duty, 1).encode()
+
+        if n["set_read"] == 1:
+            return data(3000, 200000)
+        if n["set_read"] == 2:  # a late reply (2997) before the one to this request
+            return data(2997, 100000) + data(3001, 200100)
+        return data(0, 200200)  # the board restarted its count
+
+    board = ScriptedBoard(tmp_path, answer)
+    try:
+        d = driver(board.port)
+        d.open()
+        seen = []
+        for _ in range(3):
+            d.write(0.6)
+            seen.append(d.read().seq)
+        d.close()
+    finally:
+        board.close()
+    assert seen == [3000, 3001, 0]
+    c = d.counters()
+    assert c["stale_reply"] == 1 and c["seq_jump"] == 1
+
+
 def test_example_configurations_document_every_key() -> None:
     import dataclasses
     import tomllib
