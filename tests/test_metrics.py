@@ -221,3 +221,27 @@ def test_histogram_set_pages_are_resident_from_the_start() -> None:
     resident, pages = _resident_pages(hs.bins)
     assert pages >= 40
     assert resident == pages
+
+
+def test_a_failed_first_reading_leaves_the_step_response_defined() -> None:
+    """A step whose reading failed has NaN levels; the response is read from the readings there
+    are: known answer, levels 0.05 m from the second step and 0.10 m from the sixth, set point
+    0.10 m, so settled at t = 5 s, no overshoot, and no warning on the way."""
+    import warnings
+
+    from daemon.metrics import step_responses
+
+    t = np.arange(10.0)
+    h = np.full((10, 3), 0.10)
+    h[0] = np.nan
+    h[1:5] = 0.05
+    h[7, 1] = np.nan  # a failed reading counts as outside the band: settled from t = 8 s
+    h_ref = np.full((10, 3), 0.10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        settled_then_lost = step_responses(t, h, h_ref)
+        h[7, 1] = 0.10
+        (response,) = step_responses(t, h, h_ref)
+    assert response["from"] == [0.05, 0.05, 0.05] and response["settling_time_s"] == 5.0
+    assert response["overshoot_m"] == 0.0 and response["overshoot_pct"] == 0.0
+    assert settled_then_lost[0]["settling_time_s"] == 8.0

@@ -180,7 +180,7 @@ def step_responses(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike) -> list[dict[st
     out: list[dict[str, Any]] = []
     for i0, i1 in _segments(h_ref):
         r_new = h_ref[i0]
-        r_old = h_ref[i0 - 1] if i0 > 0 else h[i0]
+        r_old = h_ref[i0 - 1] if i0 > 0 else _first_reading(h[i0:i1], r_new)
         delta = r_new - r_old
         band = np.maximum(SETTLING_FRACTION * np.abs(delta), SETTLING_FLOOR_M)
         e = h[i0:i1] - r_new
@@ -192,7 +192,8 @@ def step_responses(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike) -> list[dict[st
             settling = None
         else:
             settling = float(t[i0 + outside[-1] + 1] - t[i0])
-        past = np.nanmax(np.sign(delta) * e, axis=0) if len(e) else np.zeros(3)
+        signed = np.sign(delta) * e  # NaN where a reading failed: no excursion seen
+        past = np.max(np.where(np.isnan(signed), 0.0, signed), axis=0) if len(e) else np.zeros(3)
         past = np.where(delta == 0.0, 0.0, np.maximum(past, 0.0))
         big = np.abs(delta) >= SETTLING_FLOOR_M
         pct = float(np.max(100.0 * past[big] / np.abs(delta[big]))) if np.any(big) else 0.0
@@ -207,6 +208,12 @@ def step_responses(t: ArrayLike, h: ArrayLike, h_ref: ArrayLike) -> list[dict[st
             }
         )
     return out
+
+
+def _first_reading(h: np.ndarray, default: np.ndarray) -> np.ndarray:
+    """The first row of ``h`` without NaN (a failed reading has none), else ``default``."""
+    valid = np.flatnonzero(np.all(np.isfinite(h), axis=1))
+    return h[valid[0]] if len(valid) else default
 
 
 def percentiles(values: ArrayLike, prefix: str) -> dict[str, float]:
