@@ -256,7 +256,11 @@ def test_the_same_tests_run_on_the_board_in_real_time(
     pytester: pytest.Pytester, tmp_path: Path
 ) -> None:
     """``--tankd-plant serial --tankd-port PORT``: the fixtures on the board (here its
-    emulator, a real ``tankd emulate`` on a real pty), in real time, without true levels."""
+    emulator, a real ``tankd emulate`` on a real pty), in real time, without true levels.
+
+    The board loses half its replies (its seeded ``drop`` fault; a loaded host or a noisy
+    line loses some): the report's levels are NaN exactly where a reading failed, each such
+    step is one the interlocks booked, and the log says why."""
     from hil import Emulator
 
     pytester.makepyfile(
@@ -267,7 +271,9 @@ def test_the_same_tests_run_on_the_board_in_real_time(
             report = tankd_run(scenario="S3", duration=2, controller="fixed")
             assert report.true_levels is None and report.config["loop"]["fast"] is False
             assert report.config["service"]["plant"] == "serial"
-            assert np.isfinite(report.levels).all()
+            read = np.isfinite(report.levels).all(axis=1)  # the steps whose reading came back
+            assert read.sum() > len(read) // 2 and (~read).any() and report.events_of("fault")
+            assert (report.interlock[~read] != "ok").all()  # each lost one booked as bad
             # each of the 2 s's 200 ticks is a step, or one an overrun skipped (a loaded host;
             # the last overrun may skip past the end)
             ticks = np.round(report.t / 0.01).astype(int)
@@ -281,7 +287,7 @@ def test_the_same_tests_run_on_the_board_in_real_time(
             assert daemon.stop().true_levels is None
         """
     )
-    with Emulator(tmp_path) as emu:
+    with Emulator(tmp_path, "--faults", "seed=1,drop=0.5") as emu:
         result = pytester.runpytest_subprocess(
             "--tankd-plant", "serial", "--tankd-port", emu.port, "-v"
         )

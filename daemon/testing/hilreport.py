@@ -93,6 +93,8 @@ class Report:
         true_levels: the simulated plant's true levels, N x 3, or None on hardware.
         u: the applied pump voltage, N (NaN where the pump was stopped).
         h_ref: the set point of each step, N x 3; u_cmd: the controller's command, N.
+        interlock: the interlock state of each step, N strings (``ok``, ``hold``, ``fault``,
+            ``overflow``): a step without a valid reading is never ``ok``.
         events: the ``/tank/event`` records (dicts with ``kind``, ``t``, ``message``...).
         config: the run's resolved configuration (the log's metadata).
         exit_code, stdout, stderr: the daemon's (stdout ends with its summary).
@@ -107,6 +109,7 @@ class Report:
     u: np.ndarray
     h_ref: np.ndarray
     u_cmd: np.ndarray
+    interlock: np.ndarray
     events: list[dict[str, Any]]
     config: dict[str, Any]
     exit_code: int = 0
@@ -206,6 +209,7 @@ def read_report(logs: list[Path], exit_code: int = 0, stdout: str = "", stderr: 
         u=a["u"],
         h_ref=a["h_ref"],
         u_cmd=a["u_cmd"],
+        interlock=np.array([str(s["interlock"]) for s in whole.steps], dtype=str),
         events=whole.events,
         config=whole.metadata.get("config") or {},
         exit_code=exit_code,
