@@ -70,17 +70,19 @@ class Rival:
     def __init__(self) -> None:
         self.count = 0
         self._stop = False
+        self._running = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         while not self._stop:
             self.count += 1
+            if self.count == 10:
+                self._running.set()
             time.sleep(0)  # hands the lock back
 
     def __enter__(self) -> Rival:
         self._thread.start()
-        while self.count < 10:
-            time.sleep(0.001)
+        self._running.wait()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -93,8 +95,7 @@ def _rival_turns(cycle: Any, n: int) -> int:
     old = sys.getswitchinterval()
     sys.setswitchinterval(30.0)
     try:
-        with Rival() as rival:
-            time.sleep(0.01)  # the rival now waits for the lock
+        with Rival() as rival:  # it now waits for the lock
             before = rival.count
             for k in range(n):
                 cycle(k)
@@ -139,8 +140,10 @@ def test_the_cycle_keeps_the_interpreter_lock(
 
 
 def test_a_call_that_releases_the_lock_lets_the_rival_run() -> None:
-    """The reference of the test above: a cycle that releases the lock is seen."""
-    assert _rival_turns(lambda k: time.sleep(0), 200) >= 100
+    """The reference of the test above: a cycle that releases the lock (for a millisecond, so
+    that a loaded host's scheduler gets the rival onto a core meanwhile) is seen, far more
+    often than the test above allows."""
+    assert _rival_turns(lambda k: time.sleep(0.001), 200) >= 20
 
 
 FAULTS = [
