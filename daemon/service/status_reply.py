@@ -6,6 +6,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     from daemon.logs.recorder import Recorder
     from daemon.rt.result import RunResult
     from daemon.rt.state import LoopSnapshot
@@ -119,6 +121,18 @@ def setpoint_line(last: LoopSnapshot | None) -> str:
     )
 
 
+#: the summary names every log file of a run up to this many, else the first and the last
+NAMED_FILES = 4
+
+
+def log_files(files: list[Path]) -> str:
+    """The run's log files for the summary: a service that rotates for months made thousands,
+    so past :data:`NAMED_FILES` only the first, the last and their number."""
+    if len(files) > NAMED_FILES:
+        return f"{files[0]} ... {files[-1]} ({len(files)} files)"
+    return ", ".join(str(p) for p in files) or "-"
+
+
 def summary(
     result: RunResult, recorder: Recorder, controller: str, last: LoopSnapshot | None = None
 ) -> str:
@@ -151,6 +165,6 @@ def summary(
         f"p99 {_fmt(rd.get('read_us_p99'), '.0f')} µs; "
         f"write p50 {_fmt(wr.get('write_us_p50'), '.0f')} µs "
         f"p99 {_fmt(wr.get('write_us_p99'), '.0f')} µs",
-        f"  log: {', '.join(str(p) for p in recorder.files) or '-'}",
+        f"  log: {log_files(recorder.files)}",
     ]
     return "\n".join(line for line in lines if line)
