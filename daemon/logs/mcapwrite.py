@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Callable, Sequence
+from array import array
+from collections.abc import Callable, Iterable, Iterator
 from typing import Protocol
 
 import zstandard
@@ -54,6 +55,9 @@ _CHUNK = struct.Struct("<BQQQQI")
 _MESSAGE_INDEX = struct.Struct("<BQHI")
 #: room in the chunk's block past ``chunk_size`` for the record that ends a chunk
 _SPARE = 4096
+#: the fields of a chunk's row in the flat chunk index: start and end time, offset, length,
+#: message indexes' length, compressed and uncompressed size, number of channels
+_ROW = 8
 
 
 def _encode(record: McapRecord) -> bytes:
@@ -133,7 +137,12 @@ class McapWriter:
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._metadata: list[MetadataIndex] = []
-        self._chunks: list[ChunkIndex] = []
+        #: the chunk index, kept flat until the summary makes its records: per chunk the
+        #: :data:`_ROW` fields, and its channels' message index offsets as (channel id,
+        #: offset) pairs in ``_chunk_offsets``; a file that runs for minutes holds two
+        #: growing buffers, not a record object and a dict for each of its chunks
+        self._chunk_rows = array("Q")
+        self._chunk_offsets = array("Q")
         #: messages written per channel (in chunks on the stream)
         self._counts: dict[int, int] = {}
         #: the chunk's records, in one block made once and refilled for every chunk (a chunk
@@ -248,19 +257,20 @@ class McapWriter:
         offset = self._stream.tell()
         indexes, offsets = self._message_indexes(offset + chunk_length)
         self._stream.write(b"".join((*parts, compressed, indexes)))
-        self._chunks.append(
-            ChunkIndex(
-                message_start_time=self._t0,
-                message_end_time=self._t1,
-                chunk_start_offset=offset,
-                chunk_length=chunk_length,
-                message_index_offsets=offsets,
-                message_index_length=len(indexes),
-                compression=self._compression,
-                compressed_size=len(compressed),
-                uncompressed_size=size,
+        self._chunk_rows.extend(
+            (
+                self._t0,
+                self._t1,
+                offset,
+                chunk_length,
+                len(indexes),
+                len(compressed),
+                size,
+                len(offsets),
             )
         )
+        for channel_id, at in offsets.items():
+            self._chunk_offsets.extend((channel_id, at))
         for channel_id, entries in self._index.items():
             self._counts[channel_id] += len(entries) // 2  # (log time, offset) pairs
         self._new_chunk()
@@ -289,11 +299,11 @@ class McapWriter:
         self.flush()
         head = _encode(DataEnd(0))
         start = self._stream.tell() + len(head)
-        groups: list[tuple[Opcode, Sequence[McapRecord]]] = [
+        groups: list[tuple[Opcode, Iterable[McapRecord]]] = [
             (Opcode.SCHEMA, self._schemas),
             (Opcode.CHANNEL, self._channels),
             (Opcode.STATISTICS, [self._statistics()]),
-            (Opcode.CHUNK_INDEX, self._chunks),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes()),
             (Opcode.ATTACHMENT_INDEX, []),
             (Opcode.METADATA_INDEX, self._metadata),
         ]
@@ -315,17 +325,35 @@ class McapWriter:
         footer = Footer(summary_start=start, summary_offset_start=offsets_start, summary_crc=crc)
         self._stream.write(head + summary + _encode(footer) + MAGIC)
 
+    def _chunk_indexes(self) -> Iterator[ChunkIndex]:
+        """The Chunk Index records, one at a time from the flat rows."""
+        rows, pairs, at = self._chunk_rows, self._chunk_offsets, 0
+        for i in range(0, len(rows), _ROW):
+            t0, t1, offset, length, index_length, compressed, size, n = rows[i : i + _ROW]
+            yield ChunkIndex(
+                message_start_time=t0,
+                message_end_time=t1,
+                chunk_start_offset=offset,
+                chunk_length=length,
+                message_index_offsets={pairs[j]: pairs[j + 1] for j in range(at, at + 2 * n, 2)},
+                message_index_length=index_length,
+                compression=self._compression,
+                compressed_size=compressed,
+                uncompressed_size=size,
+            )
+            at += 2 * n
+
     def _statistics(self) -> Statistics:
         """The file's Statistics record, from the channels' counts and the chunk indexes."""
-        chunks = self._chunks
+        rows = self._chunk_rows
         return Statistics(
             attachment_count=0,
             channel_count=len(self._channels),
             channel_message_counts={k: v for k, v in self._counts.items() if v},
-            chunk_count=len(chunks),
+            chunk_count=len(rows) // _ROW,
             message_count=sum(self._counts.values()),
-            message_end_time=max((c.message_end_time for c in chunks), default=0),
-            message_start_time=min((c.message_start_time for c in chunks), default=0),
+            message_end_time=max(rows[1::_ROW], default=0),
+            message_start_time=min(rows[0::_ROW], default=0),
             metadata_count=len(self._metadata),
             schema_count=len(self._schemas),
         )
