@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -477,27 +478,38 @@ def test_a_board_that_ignores_stop_is_an_error(tmp_path: Path) -> None:
         board.close()
 
 
-def test_stale_and_repeated_replies_are_discarded(tmp_path: Path) -> None:
-    n = {"set_read": 0}
+def set_read_board(
+    folder: Path, on_set_read: Callable[[mb.SetReadRequest, int], bytes]
+) -> ScriptedBoard:
+    """A scripted board that opens like a 1.1 board and answers the ``n``-th SET_READ (from 1)
+    with ``on_set_read(req, n)``."""
+    n = 0
 
     def answer(req: mb.Request) -> bytes:
+        nonlocal n
         if isinstance(req, mb.IdentRequest):
             return mb.IdentReply().encode()
         if isinstance(req, mb.InfoRequest):
             return mb.InfoReply(0, 0).encode()
         if not isinstance(req, mb.SetReadRequest):
             return mb.AckReply(0).encode()
-        n["set_read"] += 1
+        n += 1
+        return on_set_read(req, n)
 
+    return ScriptedBoard(folder, answer)
+
+
+def test_stale_and_repeated_replies_are_discarded(tmp_path: Path) -> None:
+    def on_set_read(req: mb.SetReadRequest, n: int) -> bytes:
         def data(seq: int, duty: int) -> bytes:
             return mb.DataReply(seq, (200000, 230000, 190000), duty, 1).encode()
 
-        if n["set_read"] == 1:
+        if n == 1:
             return data(10, req.duty)
         # a repeat of the last reply, a reply to some other request, then the real one
         return data(10, req.duty) + data(11, 1234) + data(11, req.duty)
 
-    board = ScriptedBoard(tmp_path, answer)
+    board = set_read_board(tmp_path, on_set_read)
     try:
         d = driver(board.port)
         d.open()
@@ -516,27 +528,18 @@ def test_a_late_reply_behind_the_last_sequence_is_discarded(tmp_path: Path) -> N
     """A reply to an earlier request that arrives after a newer one (its sequence a few steps
     behind) carries older levels: discarded, not taken as 16380 missed replies; a count far
     behind (a board that restarted it) is taken, as a jump."""
-    n = {"set_read": 0}
 
-    def answer(req: mb.Request) -> bytes:
-        if isinstance(req, mb.IdentRequest):
-            return mb.IdentReply().encode()
-        if isinstance(req, mb.InfoRequest):
-            return mb.InfoReply(0, 0).encode()
-        if not isinstance(req, mb.SetReadRequest):
-            return mb.AckReply(0).encode()
-        n["set_read"] += 1
-
+    def on_set_read(req: mb.SetReadRequest, n: int) -> bytes:
         def data(seq: int, level: int) -> bytes:
             return mb.DataReply(seq, (level, 230000, 190000), req.duty, 1).encode()
 
-        if n["set_read"] == 1:
+        if n == 1:
             return data(3000, 200000)
-        if n["set_read"] == 2:  # a late reply (2997) before the one to this request
+        if n == 2:  # a late reply (2997) before the one to this request
             return data(2997, 100000) + data(3001, 200100)
         return data(0, 200200)  # the board restarted its count
 
-    board = ScriptedBoard(tmp_path, answer)
+    board = set_read_board(tmp_path, on_set_read)
     try:
         d = driver(board.port)
         d.open()

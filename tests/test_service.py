@@ -425,37 +425,16 @@ def test_sighup_rotates_the_log(tmp_path: Path) -> None:
     assert ks == list(range(len(ks))) and first["steps"] and second["steps"]
 
 
+@pytest.mark.slow
 def test_the_summary_of_a_run_of_many_files_names_the_first_and_the_last(tmp_path: Path) -> None:
     """A service rotating for months makes thousands of files: the summary names the first,
     the last and their number (here 60 s of S1 in files of 20 kB), not every one."""
     cfg = tmp_path / "rotate.toml"
     cfg.write_text("[recorder]\nrotate_bytes = 20000\n")
     logs = tmp_path / "logs"
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "daemon",
-            "run",
-            "--plant",
-            "fmu",
-            "--scenario",
-            "S1",
-            "--fast",
-            "--duration",
-            "60",
-            "--log-dir",
-            str(logs),
-            "--config",
-            str(cfg),
-            "--socket",
-            str(tmp_path / "s.sock"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    ).stdout
+    cmd = tankd("run", "--plant", "fmu", "--scenario", "S1", "--fast", "--duration", "60")
+    cmd += ["--config", str(cfg), "--log-dir", str(logs), "--socket", str(tmp_path / "s.sock")]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=True).stdout
     files = sorted(
         logs.glob("*.mcap"), key=lambda p: int(read_log(p)["metadata"]["tankd"]["file_index"])
     )
