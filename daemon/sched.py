@@ -18,10 +18,15 @@ with :func:`ordinary`, so that they cannot take a core from the rest of the host
 
 from __future__ import annotations
 
+import contextlib
 import os
+import threading
 from dataclasses import dataclass
 
-__all__ = ["Scheduling", "current", "fifo", "ordinary"]
+__all__ = ["Scheduling", "current", "fifo", "name_thread", "ordinary", "pool_thread"]
+
+#: prctl's option that names the calling thread (Linux; at most 15 bytes)
+_PR_SET_NAME = 15
 
 
 @dataclass(frozen=True)
@@ -56,3 +61,23 @@ def ordinary() -> None:
     """Put the calling thread back on the ordinary scheduler (a no-op where it already is)."""
     if os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def name_thread() -> None:
+    """Give the calling thread's Python name (``tankd-loop``, ``tankd-recorder``...) to the
+    kernel too, cut to its 15 bytes, so that ``top -H``, ``ps -L``, ``chrt -p`` and the
+    benchmarks that read ``/proc/PID/task/TID/comm`` tell the daemon's threads apart. A
+    no-op where the C library has no ``prctl``."""
+    import ctypes
+
+    name = threading.current_thread().name.encode()[:15]
+    with contextlib.suppress(AttributeError, OSError):  # not Linux: the name stays Python's
+        ctypes.CDLL(None).prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
+
+
+def pool_thread(ordinary_scheduler: bool = False) -> None:
+    """The initializer of the daemon's thread pools: the thread's name for the kernel
+    (:func:`name_thread`), and the ordinary scheduler if asked (:func:`ordinary`)."""
+    name_thread()
+    if ordinary_scheduler:
+        ordinary()

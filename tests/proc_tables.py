@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["loop_process", "socket_inodes", "listening_inodes", "listening_ports"]
+__all__ = ["loop_process", "socket_inodes", "listening_inodes", "listening_ports", "thread_names"]
 
 
 def loop_process(pid: int) -> int:
@@ -23,6 +23,11 @@ def loop_process(pid: int) -> int:
     if len(found) != 1:
         raise RuntimeError(f"{len(found)} loop processes among the children {kids} of {pid}")
     return found[0]
+
+
+def thread_names(pid: int) -> list[str]:
+    """The names the kernel has for process ``pid``'s threads (``/proc/PID/task/TID/comm``)."""
+    return [(t / "comm").read_text().strip() for t in Path(f"/proc/{pid}/task").iterdir()]
 
 
 def socket_inodes(pid: int) -> set[str]:

@@ -22,7 +22,7 @@ from typing import Any
 
 import pytest
 from hil import Daemon, tankd
-from proc_tables import listening_inodes, loop_process, socket_inodes
+from proc_tables import listening_inodes, loop_process, socket_inodes, thread_names
 from test_service import read_log, read_truncated
 
 #: the fields of a step that are measured on the wall clock, not computed
@@ -88,6 +88,20 @@ def test_the_loop_process_holds_no_listening_socket(tmp_path: Path) -> None:
     # server's loopback port behind the gate: all the service's
     assert len(service_listens) >= 4
     assert not loop_listens
+
+
+def test_the_daemons_threads_are_named_for_the_kernel(tmp_path: Path) -> None:
+    """``top -H`` and ``ps -L`` tell the loop's thread from the recorder's: the kernel has
+    each thread's name, as its own tables show."""
+    with Daemon(tmp_path, "--duration", "0") as d:
+        assert d.proc is not None
+        d.status()  # the control socket answered: the work is under way on every thread
+        service = thread_names(d.proc.pid)
+        loop = thread_names(loop_process(d.proc.pid))
+        code, _, err = d.stop()
+    assert code == 0, err
+    assert {"tankd-recorder", "tankd-stderr"} <= set(service) and "tankd-loop" not in service
+    assert "tankd-loop" in loop and "tankd-recorder" not in loop
 
 
 def test_sigkill_of_the_loop_process_finishes_the_log_and_exits_3(tmp_path: Path) -> None:

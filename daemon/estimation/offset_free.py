@@ -89,7 +89,12 @@ class OffsetFreeController(Controller):
         )
         #: where re-designs run: an object with ``submit(fn, *args) -> Future`` (None: at once)
         self._executor: Any = (
-            ThreadPoolExecutor(1, thread_name_prefix="tankd-design", initializer=sched.ordinary)
+            ThreadPoolExecutor(
+                1,
+                thread_name_prefix="tankd-design",
+                initializer=sched.pool_thread,
+                initargs=(True,),
+            )
             if mode is DesignMode.THREAD
             else designer
             if mode is DesignMode.REMOTE

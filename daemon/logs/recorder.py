@@ -50,6 +50,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from daemon import sched
 from daemon.logs.recorder_settings import WAIT_QUEUE_SIZE, RecorderSettings
 from daemon.logs.recorder_writer import EVENT, ROTATE, STEP, RecorderState, Tap, Writer
 from daemon.logs.schema import EVENT_KINDS
@@ -279,6 +280,7 @@ class Recorder:
     # -- the writer thread -----------------------------------------------------------
 
     def _run(self) -> None:
+        sched.name_thread()
         q, w = self._queue, self._writer
         try:
             while True:

@@ -211,6 +211,7 @@ def start_thread(loop: Runs, done: Callable[[RunResult], object]) -> threading.T
     ``done(result)``."""
 
     def main() -> None:
+        sched.name_thread()
         done(loop.run_fast() if loop.settings.fast else loop.run_thread())
 
     th = threading.Thread(target=main, name="tankd-loop", daemon=True)

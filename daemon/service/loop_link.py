@@ -29,6 +29,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from daemon import sched
 from daemon.control.base import Controller
 from daemon.logs.recorder import Recorder
 from daemon.model import Equilibrium, PlantParams
@@ -91,7 +92,9 @@ class LoopProcess:
         self._applied: dict[int, Callable[[int], None]] = {}
         self._dropped = [0, 0]
         self._ring = Ring.create(RING_SLOTS, RING_SLOT_BYTES)
-        self._sender = ThreadPoolExecutor(1, thread_name_prefix="tankd-commands")
+        self._sender = ThreadPoolExecutor(
+            1, thread_name_prefix="tankd-command", initializer=sched.name_thread
+        )
         self._done: asyncio.Future[RunResult] | None = None
         self._drainer: asyncio.Task[None] | None = None
         self._proc = self._spawn()

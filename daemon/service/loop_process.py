@@ -29,11 +29,13 @@ import os
 import select
 import signal
 import sys
+import threading
 from concurrent.futures import Future
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
+from daemon import sched
 from daemon.control.base import Controller
 from daemon.model import Equilibrium, PlantParams
 from daemon.rt.interlocks import Interlock
@@ -285,6 +287,8 @@ def _run(spec: LoopSpec, side: LoopSide) -> None:
             sys.setswitchinterval(s.loop.switch_interval_us / 1e6)
         gc.collect()
         gc.freeze()  # what is built lives for the whole run: kept out of the collector's scans
+        threading.current_thread().name = "tankd-loop"  # this process's main thread runs it
+        sched.name_thread()
         result = loop.run_fast() if s.loop.fast else loop.run_thread()
         side.publish_counters()
     finally:

@@ -324,7 +324,8 @@ class Service(ControlSocket):
             ThreadPoolExecutor(
                 WORK_THREADS,
                 thread_name_prefix="tankd-work",
-                initializer=sched.ordinary if self._scheduling is not None else None,
+                initializer=sched.pool_thread,
+                initargs=(self._scheduling is not None,),
             )
         )
 

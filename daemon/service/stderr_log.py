@@ -23,6 +23,8 @@ import time
 from collections.abc import Iterator
 from typing import TextIO
 
+from daemon import sched
+
 __all__ = ["StderrWriter", "QueuedHandler", "queued_logging", "QUEUE_LINES", "FLUSH_S"]
 
 #: lines the queue holds while stderr is not read (more are dropped and counted)
@@ -66,6 +68,7 @@ class StderrWriter:
         self._thread.join(max(0.0, deadline - time.monotonic()))
 
     def _run(self) -> None:
+        sched.name_thread()
         while True:
             lost, text = self._queue.get()
             out = self._stream or sys.stderr
