@@ -20,11 +20,11 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from daemon import __version__
 from daemon.logs.mcapwrite import Compress, McapWriter
 from daemon.logs.schema import (
-    EVENT_SCHEMA,
+    EVENT_SCHEMA_JSON,
     EVENT_SCHEMA_NAME,
     EVENT_TOPIC,
     METADATA_NAME,
-    STEP_SCHEMA,
+    STEP_SCHEMA_JSON,
     STEP_SCHEMA_NAME,
     STEP_TOPIC,
     encode_json,
@@ -134,10 +134,10 @@ class LogFile:
         self.writer.start(profile="", library=f"tankd {__version__}")
         self.writer.add_metadata(METADATA_NAME, metadata)
         step_schema = self.writer.register_schema(
-            STEP_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(STEP_SCHEMA)
+            STEP_SCHEMA_NAME, SchemaEncoding.JSONSchema, STEP_SCHEMA_JSON
         )
         event_schema = self.writer.register_schema(
-            EVENT_SCHEMA_NAME, SchemaEncoding.JSONSchema, encode_json(EVENT_SCHEMA)
+            EVENT_SCHEMA_NAME, SchemaEncoding.JSONSchema, EVENT_SCHEMA_JSON
         )
         self.step_channel = self.writer.register_channel(
             STEP_TOPIC, MessageEncoding.JSON, step_schema

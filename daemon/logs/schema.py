@@ -38,6 +38,8 @@ __all__ = [
     "EVENT_SCHEMA_NAME",
     "STEP_SCHEMA",
     "EVENT_SCHEMA",
+    "STEP_SCHEMA_JSON",
+    "EVENT_SCHEMA_JSON",
     "EVENT_KINDS",
     "JSON_METADATA_KEYS",
     "encode_json",
@@ -221,6 +223,12 @@ def encode_json(obj: Any) -> bytes:
     standard library, with the same shortest round-trip form of every float.
     """
     return orjson.dumps(obj, default=_plain, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+#: the two schemas as the log stores them, encoded once: every file (and the live view) takes
+#: these bytes rather than encoding its own copy at each rotation
+STEP_SCHEMA_JSON = encode_json(STEP_SCHEMA)
+EVENT_SCHEMA_JSON = encode_json(EVENT_SCHEMA)
 
 
 def software_versions() -> dict[str, str]:

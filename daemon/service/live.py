@@ -29,10 +29,10 @@ from typing import Any, Protocol
 
 from daemon.config import Section, apply_listen_flag, check, setting
 from daemon.logs.schema import (
-    EVENT_SCHEMA,
+    EVENT_SCHEMA_JSON,
     EVENT_SCHEMA_NAME,
     EVENT_TOPIC,
-    STEP_SCHEMA,
+    STEP_SCHEMA_JSON,
     STEP_SCHEMA_NAME,
     STEP_TOPIC,
     encode_json,
@@ -282,7 +282,7 @@ class LiveServer:
             message_encoding="json",
             context=ctx,
             schema=foxglove.Schema(
-                name=STEP_SCHEMA_NAME, encoding="jsonschema", data=encode_json(STEP_SCHEMA)
+                name=STEP_SCHEMA_NAME, encoding="jsonschema", data=STEP_SCHEMA_JSON
             ),
         )
         self._event = foxglove.Channel(
@@ -290,7 +290,7 @@ class LiveServer:
             message_encoding="json",
             context=ctx,
             schema=foxglove.Schema(
-                name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=encode_json(EVENT_SCHEMA)
+                name=EVENT_SCHEMA_NAME, encoding="jsonschema", data=EVENT_SCHEMA_JSON
             ),
         )
 
