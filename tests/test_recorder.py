@@ -269,6 +269,35 @@ def test_a_rotation_allocates_no_chunk_block(tmp_path: Path, inline: bool) -> No
     assert peak < chunk // 4, (peak, chunk)
 
 
+def test_a_rotation_frees_the_old_file_before_it_makes_the_new_one(tmp_path: Path) -> None:
+    """The new file's index and records take the old file's memory again, not more of the
+    writer's heap: when the new file is made (a rotation by size, through the writer's own
+    housekeeping), nothing holds the old one any more."""
+    import weakref
+
+    from daemon.logs.recorder_writer import STEP, Writer
+
+    w = Writer(
+        RecorderSettings(dir=tmp_path, rotate_bytes=4000, chunk_size=1024),
+        {"config": CONFIG, "design_hash": "abc123"},
+    )
+    w.open_first()
+    made, old_alive = w._open_raw, []
+
+    def open_raw(path: Path) -> Any:
+        old_alive.append(old() is not None)
+        return made(path)
+
+    w._open_raw = open_raw  # type: ignore[method-assign]
+    for k in range(200):
+        old = weakref.ref(w._file)
+        w.take(STEP, make_step(k), time.time_ns())
+        w.tend(time.monotonic(), True)
+    w.finish()
+    assert len(old_alive) >= 3 and not any(old_alive)
+    assert _steps_of(w.files) == list(range(200))
+
+
 @WRITERS
 def test_rotate_by_size(tmp_path: Path, inline: bool) -> None:
     rec = open_recorder(tmp_path, inline, rotate_bytes=8000, chunk_size=2048, when_full="wait")

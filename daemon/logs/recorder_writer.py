@@ -160,7 +160,8 @@ class Writer:
             self.next_flush = now + self.settings.flush_interval_s
         f = self._file
         if f is not None and (now >= f.rotate_at or f.stream.good >= f.rotate_bytes):
-            self._guard(lambda: self.switch(self.new_path()))  # naming it may fail too
+            del f  # no reference here keeps the old file alive while the new one is made
+            self._rotate()
 
     def finish(self) -> None:
         """After the last record: one last try of a failed disk (so that the log says what it
@@ -190,7 +191,7 @@ class Writer:
         elif kind == EVENT:
             self._guard(self._write_event, payload, ns)
         else:
-            self._guard(self.switch, payload)
+            self._rotate(payload)
 
     def _guard(self, op: Callable[..., None], *args: Any) -> None:
         """Run a write, ``op(*args)``; an OSError starts an outage (the file cut back to its
@@ -201,6 +202,19 @@ class Writer:
             op(*args)
         except OSError as exc:
             if f is not None and f is self._file:
+                f.written_after_error(writes)
+            self._fail(exc)
+
+    def _rotate(self, path: Path | None = None) -> None:
+        """:meth:`switch` to ``path`` (a new name if None) under :meth:`_guard`'s handling of a
+        refused write, without holding the old file meanwhile: it is freed before the new
+        one is made."""
+        old, writes = (self._file.path, self._file.stream.writes) if self._file else (None, 0)
+        try:
+            self.switch(path if path is not None else self.new_path())  # naming may fail too
+        except OSError as exc:
+            f = self._file  # still the old file if finishing it failed
+            if f is not None and f.path == old:
                 f.written_after_error(writes)
             self._fail(exc)
 
@@ -311,7 +325,10 @@ class Writer:
         )
 
     def switch(self, path: Path) -> None:
-        """Finish the current file and continue in ``path``, each file naming the other."""
+        """Finish the current file and continue in ``path``, each file naming the other.
+
+        The old file is freed before the new one is made, so that the new file's index and
+        records take the old one's memory again instead of more of the writer's heap."""
         f = self._file
         assert f is not None
         self._write_event(
@@ -324,14 +341,15 @@ class Writer:
             time.time_ns(),
         )
         f.finish(self.settings.fsync)
-        self._file = None
+        previous = f.path.name
+        self._file = f = None
         self._file = self._open_raw(path)
         self._write_event(
             {
                 "kind": "rotate",
-                "message": f"continues {f.path.name}",
+                "message": f"continues {previous}",
                 "t": None,
-                "previous": f.path.name,
+                "previous": previous,
             },
             time.time_ns(),
         )
