@@ -288,7 +288,7 @@ def test_a_rotation_frees_the_old_file_before_it_makes_the_new_one(tmp_path: Pat
         old_alive.append(old() is not None)
         return made(path)
 
-    w._open_raw = open_raw  # type: ignore[method-assign]
+    w._open_raw = open_raw  # type: ignore[method-assign]  # watching the real method
     for k in range(200):
         old = weakref.ref(w._file)
         w.take(STEP, make_step(k), time.time_ns())
