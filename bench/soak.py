@@ -50,7 +50,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 from common import markdown_table, status_client, stop_client, tree_medians
@@ -162,6 +162,27 @@ def windows(steps: list[dict[str, Any]], window_s: float) -> list[dict[str, Any]
     return out
 
 
+#: the source tree this benchmark belongs to (its parent folder)
+THIS_TREE = Path(__file__).resolve().parents[1]
+
+
+def start_daemon(
+    cmd: list[str], tree: Path | None, folder: Path, extra: dict[str, str], stderr: IO[str] | int
+) -> subprocess.Popen[str]:
+    """Start a soak's daemon (``cmd``) on ``tree``'s ``daemon`` package (this tree's if None),
+    for the service and its spawned loop process alike: that tree first on ``PYTHONPATH``
+    (after ``extra``'s, whose other variables are added), and the process started in
+    ``folder``, outside any source tree, since ``python -m`` puts the working folder before
+    ``PYTHONPATH`` and a daemon started in this checkout would import this tree whatever
+    ``tree`` says."""
+    env = {**os.environ, **extra}
+    paths = [extra.get("PYTHONPATH"), str(tree or THIS_TREE), os.environ.get("PYTHONPATH")]
+    env["PYTHONPATH"] = os.pathsep.join(p for p in paths if p)
+    return subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, env=env, cwd=folder
+    )
+
+
 def _command(cfg: Path, sock: Path, tmp: Path) -> list[str]:
     """The daemon of the soak: ADP-2 on the FMU plant in real time, until stopped."""
     return [
@@ -269,21 +290,17 @@ def soak(args: argparse.Namespace, tmp: Path, tree: Path | None = None) -> dict[
     cfg.write_text(
         f'[loop]\nrealtime_priority = {args.priority}\n[service]\nstatus_line = "off"\n{rotate}'
     )
-    env = dict(os.environ)
-    if tree is not None:  # the daemon (and its loop process, spawned) imports that tree's code
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tree), env.get("PYTHONPATH")]))
+    env: dict[str, str] = {}
     if args.trace_dir:  # every process of the daemon imports soak_trace/sitecustomize.py
         args.trace_dir.mkdir(parents=True, exist_ok=True)
         trace_code = str(Path(__file__).resolve().parent / "soak_trace")
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [trace_code, env.get("PYTHONPATH")]))
+        env["PYTHONPATH"] = trace_code
         env["TANKD_SOAK_TRACE_DIR"] = str(args.trace_dir.resolve())
         env["TANKD_SOAK_TRACE_S"] = str(args.trace_s)
         env["TANKD_SOAK_TRACE_WARMUP_S"] = str(args.warmup_min * 60.0)
     # its stderr to a file: a pipe read only at the end fills within minutes of log lines
     err_file = (tmp / "tankd.err").open("w")
-    proc = subprocess.Popen(
-        _command(cfg, sock, tmp), stdout=subprocess.PIPE, stderr=err_file, text=True, env=env
-    )
+    proc = start_daemon(_command(cfg, sock, tmp), tree, tmp, env, err_file)
     client = None
     requests = (0, 0, 0)
     try:

@@ -136,3 +136,37 @@ def test_the_tracer_names_the_line_that_grows(tmp_path: Path) -> None:
     assert "held=" in first[0]
     assert "kept.append(bytearray(10_000))" in first[2].split("\n+")[0]
     assert int(first[1].split()[0]) > 10_000  # the top growth, in bytes, is that line's
+
+
+def test_a_compared_tree_is_the_one_its_daemon_imports(tmp_path: Path) -> None:
+    """``--compare TREE``: a process started as the soak starts its daemon imports TREE's
+    ``daemon`` (its service and a spawned child alike), not the checkout the benchmark runs
+    from; and this tree's without ``--compare``."""
+    other = tmp_path / "other"
+    (other / "daemon").mkdir(parents=True)
+    (other / "daemon" / "__init__.py").write_text("")
+    probe = (
+        "import multiprocessing as mp, daemon\n"
+        "def child(q):\n"
+        "    import daemon\n"
+        "    q.put(daemon.__file__)\n"
+        "if __name__ == '__main__':\n"
+        "    q = mp.get_context('spawn').Queue()\n"
+        "    p = mp.get_context('spawn').Process(target=child, args=(q,))\n"
+        "    p.start()\n"
+        "    print(daemon.__file__, q.get())\n"
+        "    p.join()\n"
+    )
+    (tmp_path / "probe.py").write_text(probe)
+
+    def imported(tree: Path | None) -> set[Path]:
+        # run as the soak runs its daemon: ``python -m``, from the folder it is given
+        proc = soak.start_daemon(
+            [sys.executable, "-m", "probe"], tree, tmp_path, {}, subprocess.DEVNULL
+        )
+        out, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 0
+        return {Path(p) for p in out.split()}
+
+    assert imported(other) == {other / "daemon" / "__init__.py"}
+    assert imported(None) == {BENCH.parent / "daemon" / "__init__.py"}
