@@ -161,7 +161,7 @@ class Writer:
         f = self._file
         if f is not None and (now >= f.rotate_at or f.stream.good >= f.rotate_bytes):
             del f  # no reference here keeps the old file alive while the new one is made
-            self._rotate()
+            self._guard(lambda: self.switch(self.new_path()))  # naming it may fail too
 
     def finish(self) -> None:
         """After the last record: one last try of a failed disk (so that the log says what it
@@ -191,30 +191,23 @@ class Writer:
         elif kind == EVENT:
             self._guard(self._write_event, payload, ns)
         else:
-            self._rotate(payload)
+            self._guard(self.switch, payload)
 
     def _guard(self, op: Callable[..., None], *args: Any) -> None:
         """Run a write, ``op(*args)``; an OSError starts an outage (the file cut back to its
-        last complete record)."""
+        last complete record). The file is known by its path, not held: a rotation under the
+        guard frees the old file before it makes the new one."""
         f = self._file
-        writes = f.stream.writes if f is not None else 0
+        if f is None:
+            current, writes = None, 0
+        else:
+            current, writes = f.path, f.stream.writes
+            del f
         try:
             op(*args)
         except OSError as exc:
-            if f is not None and f is self._file:
-                f.written_after_error(writes)
-            self._fail(exc)
-
-    def _rotate(self, path: Path | None = None) -> None:
-        """:meth:`switch` to ``path`` (a new name if None) under :meth:`_guard`'s handling of a
-        refused write, without holding the old file meanwhile: it is freed before the new
-        one is made."""
-        old, writes = (self._file.path, self._file.stream.writes) if self._file else (None, 0)
-        try:
-            self.switch(path if path is not None else self.new_path())  # naming may fail too
-        except OSError as exc:
-            f = self._file  # still the old file if finishing it failed
-            if f is not None and f.path == old:
+            f = self._file  # still the file the write began in (a rotation's old one)?
+            if f is not None and f.path == current:
                 f.written_after_error(writes)
             self._fail(exc)
 
