@@ -243,6 +243,26 @@ def test_rotations_keep_no_reserved_names(tmp_path: Path, inline: bool) -> None:
 
 
 @WRITERS
+def test_a_service_that_rotates_for_months_keeps_no_list_of_every_file(
+    tmp_path: Path, inline: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # half a million files a year at one a minute: the recorder names the first and the
+    # newest, counts them all, and the folder (the reference) holds every one
+    import daemon.logs.recorder_writer as recorder_writer
+
+    monkeypatch.setattr(recorder_writer, "KEPT_FILES", 3)
+    rec = open_recorder(tmp_path, inline)
+    for k in range(6):
+        rec.step(make_step(k))
+        rec.rotate()
+    rec.close()
+    on_disk = sorted(tmp_path.iterdir(), key=lambda p: int(read_finished(p)[0]["file_index"]))
+    assert len(on_disk) == 7 == rec.files_opened
+    assert rec.files == [on_disk[0], on_disk[-2], on_disk[-1]]
+    assert _steps_of(on_disk) == list(range(6))
+
+
+@WRITERS
 def test_a_rotation_allocates_no_chunk_block(tmp_path: Path, inline: bool) -> None:
     # the chunk's block is the recorder's, as its compressor is: a block made per file would
     # be a chunk's size of fresh memory at every rotation, and a hole of that size left in
@@ -267,6 +287,33 @@ def test_a_rotation_allocates_no_chunk_block(tmp_path: Path, inline: bool) -> No
         tracemalloc.stop()
     assert len(rec.files) == 5 and _steps_of(rec.files) == list(range(5))
     assert peak < chunk // 4, (peak, chunk)
+
+
+def test_the_versions_are_looked_up_once_not_at_every_rotation(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a lookup walks every folder of sys.path (about a millisecond) and grows importlib's
+    # caches: a service that rotates every minute for months does it once
+    import daemon.logs.recorder_writer as recorder_writer
+    import daemon.logs.schema as schema
+
+    real, calls = schema.software_versions, []
+
+    def counted() -> dict[str, str]:
+        calls.append(1)
+        return real()
+
+    monkeypatch.setattr(schema, "software_versions", counted)
+    monkeypatch.setattr(recorder_writer, "software_versions", counted)
+    rec = Recorder(RecorderSettings(dir=tmp_path), {"config": CONFIG, "design_hash": None})
+    rec.open(inline=True)
+    for k in range(5):
+        rec.step(make_step(k))
+        rec.rotate()
+    rec.close()
+    versions = [read_finished(p)[0]["versions"] for p in rec.files]
+    assert len(calls) == 1 and len(versions) == 6
+    assert all(v == real() for v in versions)
 
 
 def test_a_rotation_frees_the_old_file_before_it_makes_the_new_one(tmp_path: Path) -> None:

@@ -75,7 +75,9 @@ class Recorder:
 
     Attributes:
         path: the file being written (the newest one after a rotation).
-        files: every file this recorder has opened, oldest first.
+        files: the files this recorder has opened, oldest first: all of them, or past
+            :data:`~daemon.logs.recorder_writer.KEPT_FILES` the first and the newest.
+        files_opened: how many files it has opened.
         dropped: records (steps and events) not in the log: the queue was full, or a write
             error lost them (``lost``).
         steps_written, events_written: records the writer thread has handed to the file
@@ -111,6 +113,10 @@ class Recorder:
     @property
     def files(self) -> list[Path]:
         return self._writer.files
+
+    @property
+    def files_opened(self) -> int:
+        return self._writer.files_opened
 
     @property
     def taps(self) -> list[Tap]:

@@ -24,14 +24,25 @@ from daemon.logs.log_file import COMPRESSION, LogFile
 from daemon.logs.mcapwrite import chunk_block, compressor
 from daemon.logs.recorder_outage import Outage
 from daemon.logs.recorder_settings import RecorderSettings, log_file_name
-from daemon.logs.schema import EVENT_TOPIC, STEP_TOPIC, encode_json, encode_metadata
+from daemon.logs.schema import (
+    EVENT_TOPIC,
+    STEP_TOPIC,
+    encode_json,
+    encode_metadata,
+    software_versions,
+)
 
-__all__ = ["Writer", "RecorderState", "STEP", "EVENT", "ROTATE"]
+__all__ = ["Writer", "RecorderState", "STEP", "EVENT", "ROTATE", "KEPT_FILES"]
 
 log = logging.getLogger(__name__)
 
 #: the kinds of the queue's entries: a step record, an event, a rotation to a new file
 STEP, EVENT, ROTATE = 0, 1, 2
+
+#: the files a writer names in ``files``: the first and the newest (a service that rotates
+#: every minute for a year opens half a million; each file's ``rotate`` events name its
+#: neighbours, so the chain is in the files themselves)
+KEPT_FILES = 1000
 
 #: what a tap is given: topic, the message's bytes, its log time (ns) and the record
 Tap = Callable[[str, bytes, int, dict[str, Any]], None]
@@ -49,13 +60,15 @@ class Writer:
     """Writes the queue's records to MCAP files (see the module's docstring).
 
     Attributes are those the :class:`~daemon.logs.recorder.Recorder` reports: ``path``,
-    ``files``, the counts of records written, dropped (queue full) and lost (write
+    ``files`` (the first and the newest, :data:`KEPT_FILES` at most), ``files_opened``, the counts of records written, dropped (queue full) and lost (write
     errors), ``state``, ``last_error`` and ``taps``.
     """
 
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
         self._metadata = dict(metadata)
+        if self._metadata.get("versions") is None:  # looked up once, not at every rotation
+            self._metadata["versions"] = software_versions()
         #: one chunk compressor and one chunk block for every file (one file is written at a
         #: time): neither is made again per file
         self._compress = compressor(COMPRESSION[settings.compression])
@@ -63,13 +76,13 @@ class Writer:
         self._names_lock = threading.Lock()
         self._reserved: set[Path] = set()
         self._file: LogFile | None = None
-        self._file_index = 0
         self._last_t: Any = None
         self._reported_drops = 0
         #: the monotonic time by which the chunk in progress is written
         self.next_flush = 0.0
         self.path: Path = Path()
         self.files: list[Path] = []
+        self.files_opened = 0
         self.dropped_steps = 0
         self.dropped_events = 0
         self.steps_written = 0
@@ -123,7 +136,7 @@ class Writer:
     def _open_raw(self, path: Path) -> LogFile:
         """Create ``path`` with its header, metadata and channels (OSError: the disk refuses)."""
         md = dict(self._metadata)
-        md["file_index"] = self._file_index
+        md["file_index"] = self.files_opened
         md["started_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         s = self.settings
         f = LogFile(
@@ -138,8 +151,10 @@ class Writer:
         )
         with self._names_lock:  # the file exists now, which reserves its name: a service
             self._reserved.discard(path)  # that rotates for months keeps no set of them
-        self._file_index += 1
+        self.files_opened += 1
         self.files.append(path)
+        if len(self.files) > KEPT_FILES:
+            del self.files[1]
         self.path = path
         return f
 

@@ -246,12 +246,14 @@ def encode_metadata(md: Mapping[str, Any]) -> dict[str, str]:
     """The MCAP metadata map (strings only) of the ``tankd`` record.
 
     ``md`` holds at least ``config`` (the full configuration as a mapping), ``design_hash``
-    (a string or None) and ``versions``; missing versions are filled in and
+    (a string or None) and ``versions``; missing (or None) versions are filled in and
     ``schema_version`` is always :data:`SCHEMA_VERSION`. Keys in :data:`JSON_METADATA_KEYS`
     and any non-string value are stored as JSON; ``design_hash`` None is stored as ``""``.
     """
-    full: dict[str, Any] = {"config": {}, "design_hash": None, "versions": software_versions()}
+    full: dict[str, Any] = {"config": {}, "design_hash": None, "versions": None}
     full.update(md)
+    if full["versions"] is None:
+        full["versions"] = software_versions()
     full["schema_version"] = SCHEMA_VERSION
     out: dict[str, str] = {}
     for key, value in full.items():

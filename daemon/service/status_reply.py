@@ -125,11 +125,12 @@ def setpoint_line(last: LoopSnapshot | None) -> str:
 NAMED_FILES = 4
 
 
-def log_files(files: list[Path]) -> str:
-    """The run's log files for the summary: a service that rotates for months made thousands,
-    so past :data:`NAMED_FILES` only the first, the last and their number."""
-    if len(files) > NAMED_FILES:
-        return f"{files[0]} ... {files[-1]} ({len(files)} files)"
+def log_files(files: list[Path], opened: int) -> str:
+    """The run's log files for the summary (``opened`` of them, ``files`` the recorder's list
+    of them): a service that rotates for months made thousands, so past :data:`NAMED_FILES`
+    only the first, the last and their number."""
+    if opened > NAMED_FILES:
+        return f"{files[0]} ... {files[-1]} ({opened} files)"
     return ", ".join(str(p) for p in files) or "-"
 
 
@@ -165,6 +166,6 @@ def summary(
         f"p99 {_fmt(rd.get('read_us_p99'), '.0f')} µs; "
         f"write p50 {_fmt(wr.get('write_us_p50'), '.0f')} µs "
         f"p99 {_fmt(wr.get('write_us_p99'), '.0f')} µs",
-        f"  log: {log_files(recorder.files)}",
+        f"  log: {log_files(recorder.files, recorder.files_opened)}",
     ]
     return "\n".join(line for line in lines if line)
