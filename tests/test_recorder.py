@@ -294,17 +294,16 @@ def test_the_versions_are_looked_up_once_not_at_every_rotation(
 ) -> None:
     # a lookup walks every folder of sys.path (about a millisecond) and grows importlib's
     # caches: a service that rotates every minute for months does it once
-    import daemon.logs.recorder_writer as recorder_writer
     import daemon.logs.schema as schema
 
-    real, calls = schema.software_versions, []
+    real, looked_up = schema.importlib_metadata.version, []
 
-    def counted() -> dict[str, str]:
-        calls.append(1)
-        return real()
+    def counted(dist: str) -> str:
+        looked_up.append(dist)
+        return real(dist)
 
-    monkeypatch.setattr(schema, "software_versions", counted)
-    monkeypatch.setattr(recorder_writer, "software_versions", counted)
+    monkeypatch.setattr(schema.importlib_metadata, "version", counted)
+    schema.software_versions.cache_clear()  # from here: as a fresh process
     rec = Recorder(RecorderSettings(dir=tmp_path), {"config": CONFIG, "design_hash": None})
     rec.open(inline=True)
     for k in range(5):
@@ -312,8 +311,8 @@ def test_the_versions_are_looked_up_once_not_at_every_rotation(
         rec.rotate()
     rec.close()
     versions = [read_finished(p)[0]["versions"] for p in rec.files]
-    assert len(calls) == 1 and len(versions) == 6
-    assert all(v == real() for v in versions)
+    assert looked_up and len(looked_up) == len(set(looked_up)) and len(versions) == 6
+    assert all(v["numpy"] == real("numpy") and v == versions[0] for v in versions)
 
 
 def test_a_rotation_frees_the_old_file_before_it_makes_the_new_one(tmp_path: Path) -> None:

@@ -24,13 +24,7 @@ from daemon.logs.log_file import COMPRESSION, LogFile
 from daemon.logs.mcapwrite import chunk_block, compressor
 from daemon.logs.recorder_outage import Outage
 from daemon.logs.recorder_settings import RecorderSettings, log_file_name
-from daemon.logs.schema import (
-    EVENT_TOPIC,
-    STEP_TOPIC,
-    encode_json,
-    encode_metadata,
-    software_versions,
-)
+from daemon.logs.schema import EVENT_TOPIC, STEP_TOPIC, encode_json, encode_metadata
 
 __all__ = ["Writer", "RecorderState", "STEP", "EVENT", "ROTATE", "KEPT_FILES"]
 
@@ -60,15 +54,14 @@ class Writer:
     """Writes the queue's records to MCAP files (see the module's docstring).
 
     Attributes are those the :class:`~daemon.logs.recorder.Recorder` reports: ``path``,
-    ``files`` (the first and the newest, :data:`KEPT_FILES` at most), ``files_opened``, the counts of records written, dropped (queue full) and lost (write
-    errors), ``state``, ``last_error`` and ``taps``.
+    ``files`` (the first and the newest, :data:`KEPT_FILES` at most), ``files_opened``, the
+    counts of records written, dropped (queue full) and lost (write errors), ``state``,
+    ``last_error`` and ``taps``.
     """
 
     def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
         self.settings = settings
         self._metadata = dict(metadata)
-        if self._metadata.get("versions") is None:  # looked up once, not at every rotation
-            self._metadata["versions"] = software_versions()
         #: one chunk compressor and one chunk block for every file (one file is written at a
         #: time): neither is made again per file
         self._compress = compressor(COMPRESSION[settings.compression])

@@ -18,6 +18,7 @@ over; the plant (or wall) time of the step is the ``t`` field.
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 from collections.abc import Mapping
@@ -231,8 +232,13 @@ STEP_SCHEMA_JSON = encode_json(STEP_SCHEMA)
 EVENT_SCHEMA_JSON = encode_json(EVENT_SCHEMA)
 
 
+@functools.cache
 def software_versions() -> dict[str, str]:
-    """Versions of tankd, Python and the numerical packages (``"not installed"`` when absent)."""
+    """Versions of tankd, Python and the numerical packages (``"not installed"`` when absent).
+
+    Looked up once per process and the same dict returned to every caller, not to be
+    changed: a lookup walks every folder of ``sys.path`` and grows importlib's caches, and a
+    recorder that rotates every minute for months writes them into every file."""
     out = {"tankd": __version__, "python": platform.python_version()}
     for dist in ("numpy", "fmpy", "casadi", "mcap"):
         try:
@@ -246,14 +252,12 @@ def encode_metadata(md: Mapping[str, Any]) -> dict[str, str]:
     """The MCAP metadata map (strings only) of the ``tankd`` record.
 
     ``md`` holds at least ``config`` (the full configuration as a mapping), ``design_hash``
-    (a string or None) and ``versions``; missing (or None) versions are filled in and
+    (a string or None) and ``versions``; missing versions are filled in and
     ``schema_version`` is always :data:`SCHEMA_VERSION`. Keys in :data:`JSON_METADATA_KEYS`
     and any non-string value are stored as JSON; ``design_hash`` None is stored as ``""``.
     """
-    full: dict[str, Any] = {"config": {}, "design_hash": None, "versions": None}
+    full: dict[str, Any] = {"config": {}, "design_hash": None, "versions": software_versions()}
     full.update(md)
-    if full["versions"] is None:
-        full["versions"] = software_versions()
     full["schema_version"] = SCHEMA_VERSION
     out: dict[str, str] = {}
     for key, value in full.items():
