@@ -19,11 +19,13 @@ with :func:`ordinary`, so that they cannot take a core from the rest of the host
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 from dataclasses import dataclass
+from typing import Any
 
-__all__ = ["Scheduling", "current", "fifo", "name_thread", "ordinary", "pool_thread"]
+__all__ = ["Scheduling", "current", "fifo", "libc", "name_thread", "ordinary", "pool_thread"]
 
 #: prctl's option that names the calling thread (Linux; at most 15 bytes)
 _PR_SET_NAME = 15
@@ -63,6 +65,20 @@ def ordinary() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+@functools.cache
+def libc() -> Any:
+    """The C library through ctypes (``errno`` kept), loaded once for every call the daemon
+    makes into it (``prctl``, the loop's ``clock_nanosleep``); None where it cannot be
+    loaded."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+    except OSError:
+        return None
+
+
 def name_thread() -> None:
     """Give the calling thread's Python name (``tankd-loop``, ``tankd-recorder``...) to the
     kernel too, cut to its 15 bytes, so that ``top -H``, ``ps -L``, ``chrt -p`` and the
@@ -71,8 +87,8 @@ def name_thread() -> None:
     import ctypes
 
     name = threading.current_thread().name.encode()[:15]
-    with contextlib.suppress(AttributeError, OSError):  # not Linux: the name stays Python's
-        ctypes.CDLL(None).prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
+    with contextlib.suppress(AttributeError):  # not Linux: the name stays Python's
+        libc().prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
 
 
 def pool_thread(ordinary_scheduler: bool = False) -> None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import ctypes.util
 import time
 from collections.abc import Callable
 from typing import Any
@@ -106,8 +105,8 @@ class AbsoluteSleeper:
         self._n = 0
         self._libc: Any = None
         try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-            fn = libc.clock_nanosleep
+            libc = sched.libc()
+            fn = libc.clock_nanosleep  # AttributeError: no C library, or one without it
             fn.argtypes = [
                 ctypes.c_int,
                 ctypes.c_int,
@@ -117,7 +116,7 @@ class AbsoluteSleeper:
             fn.restype = ctypes.c_int
             self._libc = libc
             self._sleep_abs = fn
-        except (OSError, AttributeError):
+        except AttributeError:
             self._libc = None
         self._ts = _Timespec()
 

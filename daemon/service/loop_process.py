@@ -20,8 +20,6 @@ group): this process ignores them and ends when the service tells it, or dies.
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import ctypes.util
 import gc
 import itertools
 import logging
@@ -241,9 +239,8 @@ def _watch_parent(spec: LoopSpec, side: LoopSide) -> None:
             raise SystemExit(1)
 
     signal.signal(PARENT_DEATH_SIGNAL, parent_died)
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, int(PARENT_DEATH_SIGNAL), 0, 0, 0)
+    with contextlib.suppress(AttributeError):  # no C library, or one without prctl
+        sched.libc().prctl(_PR_SET_PDEATHSIG, int(PARENT_DEATH_SIGNAL), 0, 0, 0)
     if os.getppid() != spec.parent:  # died before the request took effect
         raise SystemExit(1)
 
