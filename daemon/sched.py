@@ -14,6 +14,9 @@ and the loop, so that every thread it starts inherits the policy (POSIX threads 
 their creator's scheduling by default), and restores it when the run ends. Threads that do
 long computations (a re-design on the estimated model) drop back to ordinary scheduling
 with :func:`ordinary`, so that they cannot take a core from the rest of the host.
+
+The service's busy threads also fault their C heap in when they start
+(:func:`reserve_heap`, ``service.heap_reserve_kb``), as a real-time process does.
 """
 
 from __future__ import annotations
@@ -25,7 +28,16 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Scheduling", "current", "fifo", "libc", "name_thread", "ordinary", "pool_thread"]
+__all__ = [
+    "Scheduling",
+    "current",
+    "fifo",
+    "libc",
+    "name_thread",
+    "ordinary",
+    "pool_thread",
+    "reserve_heap",
+]
 
 #: prctl's option that names the calling thread (Linux; at most 15 bytes)
 _PR_SET_NAME = 15
@@ -91,9 +103,51 @@ def name_thread() -> None:
         libc().prctl(_PR_SET_NAME, ctypes.c_char_p(name), 0, 0, 0)
 
 
-def pool_thread(ordinary_scheduler: bool = False) -> None:
+#: glibc's mallopt parameters: free memory at a heap's top that ``free`` leaves it (trim
+#: threshold), and what a trim keeps there and every growth adds (top pad)
+_M_TRIM_THRESHOLD, _M_TOP_PAD = -1, -2
+#: the pieces a reserve is touched in: below malloc's mmap threshold (128 KiB), so that they
+#: come from the calling thread's heap, not from mappings of their own
+_PIECE = 64 * 1024
+
+
+def reserve_heap(nbytes: int) -> None:
+    """Fault ``nbytes`` of the calling thread's C heap in and keep them (glibc; a no-op for
+    0 and where the C library has no ``mallopt``).
+
+    Each thread allocates from a heap of its own (glibc's arena), which grows a page at a
+    time towards the high-water mark of the thread's work (a rotation, a set point design,
+    a burst of records) for many minutes of a run: RSS that looks like a leak, and page
+    faults on paths the loop waits on. A real-time process faults its heap in at start
+    instead; glibc is told to keep that much at the top of every heap (``M_TOP_PAD``,
+    process-wide: the same ``nbytes`` for every thread that reserves), so that no trim hands
+    it back."""
+    if nbytes <= 0:
+        return
+    import ctypes
+
+    c = libc()
+    try:
+        mallopt, malloc, free = c.mallopt, c.malloc, c.free
+    except AttributeError:
+        return
+    malloc.restype = ctypes.c_void_p
+    free.argtypes = [ctypes.c_void_p]
+    mallopt(_M_TOP_PAD, nbytes)
+    mallopt(_M_TRIM_THRESHOLD, 2 * nbytes)
+    blocks = [malloc(_PIECE) for _ in range(-(-nbytes // _PIECE))]
+    for b in blocks:
+        if b:
+            ctypes.memset(b, 0, _PIECE)
+    for b in reversed(blocks):  # back into one free block at the heap's top, kept there
+        free(b)
+
+
+def pool_thread(ordinary_scheduler: bool = False, heap_reserve: int = 0) -> None:
     """The initializer of the daemon's thread pools: the thread's name for the kernel
-    (:func:`name_thread`), and the ordinary scheduler if asked (:func:`ordinary`)."""
+    (:func:`name_thread`), its heap reserved (:func:`reserve_heap`, bytes), and the
+    ordinary scheduler if asked (:func:`ordinary`)."""
     name_thread()
+    reserve_heap(heap_reserve)
     if ordinary_scheduler:
         ordinary()

@@ -72,6 +72,8 @@ class Recorder:
     ``metadata`` is what the ``tankd`` metadata record holds: ``config`` (the full
     configuration as a mapping), ``design_hash`` (str or None) and optionally ``versions``
     (filled in when missing); see :func:`daemon.logs.schema.encode_metadata`.
+    ``heap_reserve``: bytes of C heap the writer thread faults in when it starts
+    (:func:`daemon.sched.reserve_heap`; the service's ``service.heap_reserve_kb``).
 
     Attributes:
         path: the file being written (the newest one after a rotation).
@@ -87,8 +89,11 @@ class Recorder:
         taps: callables given each written message (see the module's docstring).
     """
 
-    def __init__(self, settings: RecorderSettings, metadata: dict[str, Any]) -> None:
+    def __init__(
+        self, settings: RecorderSettings, metadata: dict[str, Any], heap_reserve: int = 0
+    ) -> None:
         self.settings = settings
+        self.heap_reserve = heap_reserve
         self._queue: deque[tuple[int, Any, int]] = deque()
         self._wait = settings.when_full == "wait"
         # A caller that waits for room gains nothing from a long queue (it is held back to
@@ -97,6 +102,7 @@ class Recorder:
             min(settings.queue_size, WAIT_QUEUE_SIZE) if self._wait else settings.queue_size
         )
         self._thread: threading.Thread | None = None
+        self._started = threading.Event()
         #: inline: the caller writes the queue once it holds this many records
         self._batch = min(BATCH, self._size)
         self._inline: threading.Lock | None = None
@@ -204,6 +210,7 @@ class Recorder:
         else:
             self._thread = threading.Thread(target=self._run, name="tankd-recorder", daemon=True)
             self._thread.start()
+            self._started.wait()  # its heap reserved before the loop hands it a record
         return self.path
 
     def step(self, record: dict[str, Any]) -> bool:
@@ -286,9 +293,11 @@ class Recorder:
     # -- the writer thread -----------------------------------------------------------
 
     def _run(self) -> None:
-        sched.name_thread()
         q, w = self._queue, self._writer
         try:
+            sched.name_thread()
+            sched.reserve_heap(self.heap_reserve)
+            self._started.set()
             while True:
                 if q:
                     for _ in range(min(len(q), BATCH)):
@@ -306,6 +315,7 @@ class Recorder:
             self._stopped(exc)
         finally:
             self._running = False
+            self._started.set()  # open() never waits on a writer that failed to start
 
     def _drain(self, finish: bool = False) -> None:
         """Inline: the housekeeping due (a retry of a failed disk resumes before the records),

@@ -92,8 +92,11 @@ class LoopProcess:
         self._applied: dict[int, Callable[[int], None]] = {}
         self._dropped = [0, 0]
         self._ring = Ring.create(RING_SLOTS, RING_SLOT_BYTES)
-        self._sender = ThreadPoolExecutor(
-            1, thread_name_prefix="tankd-command", initializer=sched.name_thread
+        self._sender = ThreadPoolExecutor(  # it pickles designs: a heap of its own to reserve
+            1,
+            thread_name_prefix="tankd-command",
+            initializer=sched.pool_thread,
+            initargs=(False, settings.service.heap_reserve_kb * 1024),
         )
         self._done: asyncio.Future[RunResult] | None = None
         self._drainer: asyncio.Task[None] | None = None

@@ -70,4 +70,5 @@ def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
         # the plant behind the driver ([plant] in config is the controller's model)
         "driver": driver.describe(),
     }
-    return controller, driver, Recorder(s.recorder, metadata)
+    reserve = s.service.heap_reserve_kb * 1024
+    return controller, driver, Recorder(s.recorder, metadata, heap_reserve=reserve)

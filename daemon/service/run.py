@@ -33,6 +33,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -319,21 +320,28 @@ class Service(ControlSocket):
     def _start_work_pool(self) -> None:
         """The event loop's executor: :data:`WORK_THREADS` threads. Work handed to it (designs
         for a new set point) is long: under raised threads it runs on the normal scheduler,
-        so that it cannot hold a core from the host."""
-        asyncio.get_running_loop().set_default_executor(
-            ThreadPoolExecutor(
-                WORK_THREADS,
-                thread_name_prefix="tankd-work",
-                initializer=sched.pool_thread,
-                initargs=(self._scheduling is not None,),
-            )
+        so that it cannot hold a core from the host.
+
+        Every thread is started here, each with its heap reserved, not when work first
+        overlaps: a pool thread started minutes into the run makes its stack and its heap
+        then, which is RSS growth at a time nobody can tell from a leak."""
+        pool = ThreadPoolExecutor(
+            WORK_THREADS,
+            thread_name_prefix="tankd-work",
+            initializer=sched.pool_thread,
+            initargs=(self._scheduling is not None, self.settings.service.heap_reserve_kb * 1024),
         )
+        all_started = threading.Barrier(WORK_THREADS)  # each task waits for the others' threads
+        for started in [pool.submit(all_started.wait, 30.0) for _ in range(WORK_THREADS)]:
+            started.result()
+        asyncio.get_running_loop().set_default_executor(pool)
 
     def _configure(self) -> None:
         """UNCONFIGURED -> INACTIVE: the loop process started (it opens the driver, told the
         period and the time base), or, for a loop in this process, the driver opened and the
         loop built (the controller was prepared by :func:`build`)."""
         s = self.settings
+        sched.reserve_heap(s.service.heap_reserve_kb * 1024)
         self._enter_threads_priority()
         self._start_work_pool()
         if s.loop.in_child:

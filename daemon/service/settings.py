@@ -66,6 +66,8 @@ T = TypeVar("T")
 
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
+#: the largest ``service.heap_reserve_kb`` (64 MiB per thread)
+MAX_HEAP_RESERVE_KB = 65536
 #: the longest ``service.duration`` (s, about 31 years): a log's times are nanoseconds in 64 bits
 MAX_DURATION_S = 1e9
 
@@ -160,6 +162,16 @@ class ServiceSettings(Section):
     )
     request_burst: int = setting(
         10, lo=1, allowed="a whole number >= 1", doc="requests a connection may make at once"
+    )
+    heap_reserve_kb: int = setting(
+        512,
+        lo=0,
+        hi=MAX_HEAP_RESERVE_KB,
+        unit="kB",
+        allowed=f"a whole number of kB in [0, {MAX_HEAP_RESERVE_KB}]",
+        doc="C heap each busy thread of the service (event loop, recorder's writer, work "
+        "pool) faults in at start and keeps, so that its warm-up is neither RSS growth "
+        "nor page faults for minutes of the run; 0 = none",
     )
 
     def validate(self) -> None:
