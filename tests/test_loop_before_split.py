@@ -51,6 +51,7 @@ SETTINGS_SINCE = (
     ("metrics", "max_connections"),
     ("metrics", "header_timeout_s"),
     ("metrics", "idle_timeout_s"),
+    ("service", "heap_reserve_kb"),
 )
 
 
