@@ -181,6 +181,21 @@ def test_counts_follow_the_sensor_and_the_reference_calibration(
         assert abs(got - want) <= 2, (got, want)
 
 
+def test_every_sum_at_the_sensor_range_edges_is_live_or_dead_as_its_voltage_says(
+    fw: Firmware,
+) -> None:
+    """The dead-sensor verdict (count 0) of every sum of every channel, against the formula:
+    a sum just outside the voltage range is dead, one just inside is live (the edges fall
+    between two sums, 819.2 and 15564.8)."""
+    wrong = [
+        (channel, s)
+        for channel in range(3)
+        for s in range(SUM_FULL - 15)
+        if (fw.count(channel, s) == 0) != (expected_count(channel, s) == 0)
+    ]
+    assert wrong == []
+
+
 EVERY_REQUEST = [
     (mb.IdentRequest(), mb.IdentReply(mb.MAGIC, 1, 1)),
     (mb.InfoRequest(), mb.InfoReply(0, 0)),

@@ -15,8 +15,13 @@ static const int32_t BIAS[3] = {MTB_BIAS1, MTB_BIAS2, MTB_BIAS3};
 /* SUM0 * K, the product at an empty tank, rounded */
 #define OFF_OF(i) ((uint32_t)(SUM_AT(MTB_SENSOR_V_ZERO) * K_OF(MTB_GAIN##i) + 0.5))
 static const uint32_t OFF[3] = {OFF_OF(1), OFF_OF(2), OFF_OF(3)};
-static const uint16_t SUM_MIN = (uint16_t)(SUM_AT(MTB_SENSOR_V_MIN) + 0.5);
-static const uint16_t SUM_MAX = (uint16_t)(SUM_AT(MTB_SENSOR_V_MAX) + 0.5);
+/* the sums whose voltage is within SENSOR_V_MIN..SENSOR_V_MAX: the least at or above the
+ * lower bound (rounded up) and the greatest at or below the upper one (rounded down); a
+ * sum rounded to the nearest took a voltage just outside the range for a live sensor */
+#define FLOOR_U16(x) ((uint16_t)(x))
+#define CEIL_U16(x) ((uint16_t)(FLOOR_U16(x) + (FLOOR_U16(x) < (x))))
+static const uint16_t SUM_MIN = CEIL_U16(SUM_AT(MTB_SENSOR_V_MIN));
+static const uint16_t SUM_MAX = FLOOR_U16(SUM_AT(MTB_SENSOR_V_MAX));
 
 uint32_t mtb_count(uint8_t channel, uint16_t sum) {
     if (sum < SUM_MIN || sum > SUM_MAX) return 0; /* broken wire or shorted sensor */
