@@ -10,7 +10,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["loop_process", "socket_inodes", "listening_inodes", "listening_ports", "thread_names"]
+__all__ = [
+    "loop_process",
+    "socket_inodes",
+    "listening_inodes",
+    "listening_ports",
+    "thread_names",
+    "thread_minor_faults",
+]
 
 
 def loop_process(pid: int) -> int:
@@ -28,6 +35,16 @@ def loop_process(pid: int) -> int:
 def thread_names(pid: int) -> list[str]:
     """The names the kernel has for process ``pid``'s threads (``/proc/PID/task/TID/comm``)."""
     return [(t / "comm").read_text().strip() for t in Path(f"/proc/{pid}/task").iterdir()]
+
+
+def thread_minor_faults(pid: int) -> dict[str, int]:
+    """Each thread of process ``pid`` by its kernel name: the minor faults it has taken
+    (field 10 of ``/proc/PID/task/TID/stat``)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        name = (task / "comm").read_text().strip()
+        out[name] = int((task / "stat").read_text().rsplit(")", 1)[1].split()[7])
+    return out
 
 
 def socket_inodes(pid: int) -> set[str]:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from hil import Daemon
+from proc_tables import thread_minor_faults
 
 from daemon import sched
 from daemon.service.run import WORK_THREADS
@@ -78,15 +79,6 @@ def test_a_reserved_heap_takes_no_new_page_for_work_within_it() -> None:
     assert reserved < 16, (unreserved, reserved)
 
 
-def _minor_faults(pid: int) -> dict[str, int]:
-    """Each thread of ``pid`` by its kernel name: the minor faults it has taken."""
-    out = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        name = (task / "comm").read_text().strip()
-        out[name] = int((task / "stat").read_text().rsplit(")", 1)[1].split()[7])
-    return out
-
-
 def test_the_service_threads_reserve_their_heaps_before_the_run_needs_them(
     tmp_path: Path,
 ) -> None:
@@ -101,7 +93,7 @@ def test_the_service_threads_reserve_their_heaps_before_the_run_needs_them(
         # the loop has run: the sender's "go" reached it, so that thread is up; the work
         # threads and the recorder's writer were up before the service answered at all
         d.wait_k(50)
-        faults = _minor_faults(d.proc.pid)
+        faults = thread_minor_faults(d.proc.pid)
         code, _, err = d.stop()
     assert code == 0, err
     pages = reserve_kb // 4

@@ -96,7 +96,7 @@ class LoopProcess:
             1,
             thread_name_prefix="tankd-command",
             initializer=sched.pool_thread,
-            initargs=(False, settings.service.heap_reserve_kb * 1024),
+            initargs=(False, settings.service.heap_reserve),
         )
         self._done: asyncio.Future[RunResult] | None = None
         self._drainer: asyncio.Task[None] | None = None

@@ -70,5 +70,4 @@ def build(settings: Settings) -> tuple[Controller, Driver, Recorder]:
         # the plant behind the driver ([plant] in config is the controller's model)
         "driver": driver.describe(),
     }
-    reserve = s.service.heap_reserve_kb * 1024
-    return controller, driver, Recorder(s.recorder, metadata, heap_reserve=reserve)
+    return controller, driver, Recorder(s.recorder, metadata, heap_reserve=s.service.heap_reserve)

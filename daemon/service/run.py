@@ -329,7 +329,7 @@ class Service(ControlSocket):
             WORK_THREADS,
             thread_name_prefix="tankd-work",
             initializer=sched.pool_thread,
-            initargs=(self._scheduling is not None, self.settings.service.heap_reserve_kb * 1024),
+            initargs=(self._scheduling is not None, self.settings.service.heap_reserve),
         )
         all_started = threading.Barrier(WORK_THREADS)  # each task waits for the others' threads
         for started in [pool.submit(all_started.wait, 30.0) for _ in range(WORK_THREADS)]:
@@ -341,7 +341,7 @@ class Service(ControlSocket):
         period and the time base), or, for a loop in this process, the driver opened and the
         loop built (the controller was prepared by :func:`build`)."""
         s = self.settings
-        sched.reserve_heap(s.service.heap_reserve_kb * 1024)
+        sched.reserve_heap(s.service.heap_reserve)
         self._enter_threads_priority()
         self._start_work_pool()
         if s.loop.in_child:

@@ -207,6 +207,11 @@ class ServiceSettings(Section):
         return Path(self.socket) if self.socket else default_socket_path()
 
     @property
+    def heap_reserve(self) -> int:
+        """``heap_reserve_kb`` in bytes, as :func:`daemon.sched.reserve_heap` takes it."""
+        return self.heap_reserve_kb * 1024
+
+    @property
     def mode(self) -> int:
         """``socket_mode`` as an integer."""
         return int(self.socket_mode, 8)
