@@ -16,7 +16,9 @@ long computations (a re-design on the estimated model) drop back to ordinary sch
 with :func:`ordinary`, so that they cannot take a core from the rest of the host.
 
 The service's busy threads also fault their C heap in when they start
-(:func:`reserve_heap`, ``service.heap_reserve_kb``), as a real-time process does.
+(:func:`reserve_heap`, ``service.heap_reserve_kb``), as a real-time process does, and
+both of the daemon's processes touch their Python object arenas once they are built
+(:func:`reserve_objects`, ``service.object_reserve_kb``).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ __all__ = [
     "ordinary",
     "pool_thread",
     "reserve_heap",
+    "reserve_objects",
 ]
 
 #: prctl's option that names the calling thread (Linux; at most 15 bytes)
@@ -141,6 +144,33 @@ def reserve_heap(nbytes: int) -> None:
             ctypes.memset(b, 0, _PIECE)
     for b in reversed(blocks):  # back into one free block at the heap's top, kept there
         free(b)
+
+
+#: the sizes of the objects :func:`reserve_objects` fills with: every class of Python's small
+#: object allocator (16-byte steps up to 512 bytes); ``bytes(n)`` takes 33 + n bytes
+_OBJECT_SIZES = range(48, 513, 16)
+
+
+def reserve_objects(nbytes: int) -> None:
+    """Allocate about ``nbytes`` of small Python objects of every size and free them again,
+    so that every page of the object allocator's arenas is touched before the run (a no-op
+    for 0).
+
+    Python's small objects live in pools of 16 kB carved from 1 MiB arenas, and a new pool
+    comes from the fullest arena, from its untouched end if it has no free pool, even where
+    other arenas have free ones. So a process whose objects merely come and go touches new
+    pages of its arenas, a few kB a minute, for hours: growth that looks like a leak (most
+    of what was left of an 8-minute soak's RSS slope, in both processes). After one fill
+    the arenas that hold objects keep every pool carved, and of those the fill added the
+    allocator keeps one, touched, for the next need. Call it once the process has built what
+    it lives with; its cost is about 1 MiB of RSS and tens of milliseconds."""
+    if nbytes <= 0:
+        return
+    per_size = max(1, nbytes // (len(_OBJECT_SIZES) + 1))
+    filler: list[object] = [object() for _ in range(per_size // 16)]
+    for size in _OBJECT_SIZES:
+        filler.extend(bytes(size - 33) for _ in range(per_size // size))
+    del filler
 
 
 def pool_thread(ordinary_scheduler: bool = False, heap_reserve: int = 0) -> None:

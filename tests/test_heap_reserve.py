@@ -1,9 +1,12 @@
-"""The C heap a service thread faults in at start (:func:`daemon.sched.reserve_heap`).
+"""The memory the daemon touches at start so that a long run does not: the C heap of a service
+thread (:func:`daemon.sched.reserve_heap`) and the Python object arenas of each process
+(:func:`daemon.sched.reserve_objects`).
 
-A thread's heap otherwise grows a page at a time to the high-water mark of its work; with
-its heap reserved, the same work touches no new page. The reference is the kernel's count
-of the thread's minor faults (``/proc/thread-self/stat``), in a process of its own so that
-no other test's heap is in the way.
+A thread's heap otherwise grows a page at a time to the high-water mark of its work, and
+Python's object allocator carves new pools from the untouched end of an arena; with the
+reserve made, the same work touches no new page. The reference is the kernel's count of
+minor faults (``/proc/thread-self/stat``), in a process of its own so that no other test's
+memory is in the way.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from pathlib import Path
 
 import pytest
 from hil import Daemon
-from proc_tables import thread_minor_faults
+from proc_tables import loop_process, thread_minor_faults
 
 from daemon import sched
 from daemon.service.run import WORK_THREADS
@@ -28,12 +31,12 @@ def _huge_pages_always() -> bool:
     return thp.exists() and "[always]" in thp.read_text()
 
 
-pytestmark = [
-    pytest.mark.skipif(
-        not hasattr(sched.libc(), "mallopt"), reason="the C library has no mallopt (not glibc)"
-    ),
-    pytest.mark.skipif(_huge_pages_always(), reason="transparent huge pages are set to always"),
-]
+pytestmark = pytest.mark.skipif(
+    _huge_pages_always(), reason="transparent huge pages are set to always"
+)
+needs_mallopt = pytest.mark.skipif(
+    not hasattr(sched.libc(), "mallopt"), reason="the C library has no mallopt (not glibc)"
+)
 
 #: a thread, with or without a reserve, then 1 MB of C-heap blocks made and freed
 CHILD = textwrap.dedent(
@@ -65,6 +68,7 @@ CHILD = textwrap.dedent(
 )
 
 
+@needs_mallopt
 def test_a_reserved_heap_takes_no_new_page_for_work_within_it() -> None:
     out = subprocess.run(
         [sys.executable, "-c", CHILD, "0", "2048"],
@@ -79,6 +83,7 @@ def test_a_reserved_heap_takes_no_new_page_for_work_within_it() -> None:
     assert reserved < 16, (unreserved, reserved)
 
 
+@needs_mallopt
 def test_the_service_threads_reserve_their_heaps_before_the_run_needs_them(
     tmp_path: Path,
 ) -> None:
@@ -100,3 +105,71 @@ def test_the_service_threads_reserve_their_heaps_before_the_run_needs_them(
     workers = [f"tankd-work_{i}" for i in range(WORK_THREADS)]
     for name in ["tankd-recorder", "tankd-command_0", *workers]:
         assert faults.get(name, 0) >= pages, (name, faults)
+
+
+#: a process that has built something (numpy, scipy), with or without the objects reserved,
+#: then 512 kB of new small objects (the list that holds them made beforehand)
+OBJECTS_CHILD = textwrap.dedent(
+    """
+    import resource
+    import sys
+
+    import numpy
+    import scipy.optimize
+
+    from daemon import sched
+
+    sched.reserve_objects(int(sys.argv[1]) * 1024)
+    n = 512 * 1024 // 48
+    held = [None] * n
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for i in range(n):
+        held[i] = bytes(15)  # 48 bytes, from Python's object allocator
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    """
+)
+
+
+def test_reserved_object_arenas_take_no_new_page_for_new_objects() -> None:
+    faults = []
+    for reserve_kb in (0, 8192):
+        out = subprocess.run(
+            [sys.executable, "-c", OBJECTS_CHILD, str(reserve_kb)],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=120,
+        )
+        faults.append(int(out.stdout))
+    unreserved, reserved = faults
+    # 512 kB is 128 pages: new pools from an arena's untouched end fault most of them in;
+    # after the reserve they come from pools already touched
+    assert unreserved > 64, faults
+    assert reserved < 16, faults
+
+
+def _main_thread_faults(pid: int) -> int:
+    """The minor faults of process ``pid``'s main thread (its task of the same id)."""
+    stat = Path(f"/proc/{pid}/task/{pid}/stat").read_text()
+    return int(stat.rsplit(")", 1)[1].split()[7])
+
+
+@pytest.mark.slow
+def test_both_processes_reserve_their_object_arenas_in_real_time(tmp_path: Path) -> None:
+    """The service's and the loop process's main threads fault ``service.object_reserve_kb``
+    in before the run: a daemon with 64 MB reserved has taken at least 12 000 more faults in
+    each (of the 16 384 pages) than the same daemon with none, started the same way."""
+    faults: dict[int, tuple[int, int]] = {}
+    for reserve_kb in (0, 65536):
+        config = f"[service]\nobject_reserve_kb = {reserve_kb}\n"
+        folder = tmp_path / str(reserve_kb)
+        folder.mkdir()
+        with Daemon(folder, "--duration", "0", config=config) as d:
+            assert d.proc is not None
+            d.wait_k(50)  # the loop runs: both processes have made their reserve
+            service = _main_thread_faults(d.proc.pid)
+            faults[reserve_kb] = (service, _main_thread_faults(loop_process(d.proc.pid)))
+            code, _, err = d.stop()
+        assert code == 0, err
+    for i, process in enumerate(("service", "loop process")):
+        assert faults[65536][i] - faults[0][i] >= 12_000, (process, faults)

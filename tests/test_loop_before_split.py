@@ -52,6 +52,7 @@ SETTINGS_SINCE = (
     ("metrics", "header_timeout_s"),
     ("metrics", "idle_timeout_s"),
     ("service", "heap_reserve_kb"),
+    ("service", "object_reserve_kb"),
 )
 
 

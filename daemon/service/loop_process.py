@@ -277,6 +277,8 @@ def _run(spec: LoopSpec, side: LoopSide) -> None:
         )
         loop.setpoint_spec = s.service.setpoint or ""
         side.loop, loop.boundary, loop.early_boundary = loop, side.boundary, side.early
+        if not s.loop.fast:  # built: its object arenas touched now, not over hours of the run
+            sched.reserve_objects(s.service.object_reserve)
         results.send(("ready",))
         if not side.wait_go():
             return

@@ -392,6 +392,8 @@ class Service(ControlSocket):
         # scans, so that a collection (which holds the interpreter lock) stays short
         gc.collect()
         gc.freeze()
+        if not s.loop.fast:  # a run of hours: its object arenas touched now, not over them
+            sched.reserve_objects(s.service.object_reserve)
         self.state = Lifecycle.ACTIVE
         self._done = self._start_loop(aio)
         what = s.scenario.name if not s.service.setpoint else s.service.setpoint

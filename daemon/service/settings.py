@@ -66,7 +66,7 @@ T = TypeVar("T")
 
 #: the controller used when neither the file nor ``--controller`` names one
 DEFAULT_CONTROLLER = "ADP-2"
-#: the largest ``service.heap_reserve_kb`` (64 MiB per thread)
+#: the largest ``service.heap_reserve_kb`` (64 MiB per thread) and ``service.object_reserve_kb``
 MAX_HEAP_RESERVE_KB = 65536
 #: the longest ``service.duration`` (s, about 31 years): a log's times are nanoseconds in 64 bits
 MAX_DURATION_S = 1e9
@@ -173,6 +173,16 @@ class ServiceSettings(Section):
         "pool) faults in at start and keeps, so that its warm-up is neither RSS growth "
         "nor page faults for minutes of the run; 0 = none",
     )
+    object_reserve_kb: int = setting(
+        8192,
+        lo=0,
+        hi=MAX_HEAP_RESERVE_KB,
+        unit="kB",
+        allowed=f"a whole number of kB in [0, {MAX_HEAP_RESERVE_KB}]",
+        doc="Python objects the service and the loop process each make and free once they "
+        "are built (real time only), so that Python's object allocator has touched its "
+        "arenas before the run, not a few kB a minute for hours of it; 0 = none",
+    )
 
     def validate(self) -> None:
         """Names that must exist, the scenario's case, the socket mode, the rates' order."""
@@ -210,6 +220,11 @@ class ServiceSettings(Section):
     def heap_reserve(self) -> int:
         """``heap_reserve_kb`` in bytes, as :func:`daemon.sched.reserve_heap` takes it."""
         return self.heap_reserve_kb * 1024
+
+    @property
+    def object_reserve(self) -> int:
+        """``object_reserve_kb`` in bytes, as :func:`daemon.sched.reserve_objects` takes it."""
+        return self.object_reserve_kb * 1024
 
     @property
     def mode(self) -> int:
