@@ -159,11 +159,10 @@ def reserve_objects(nbytes: int) -> None:
     Python's small objects live in pools of 16 kB carved from 1 MiB arenas, and a new pool
     comes from the fullest arena, from its untouched end if it has no free pool, even where
     other arenas have free ones. So a process whose objects merely come and go touches new
-    pages of its arenas, a few kB a minute, for hours: growth that looks like a leak (most
-    of what was left of an 8-minute soak's RSS slope, in both processes). After one fill
-    the arenas that hold objects keep every pool carved, and of those the fill added the
-    allocator keeps one, touched, for the next need. Call it once the process has built what
-    it lives with; its cost is about 1 MiB of RSS and tens of milliseconds."""
+    pages of its arenas for hours: growth that looks like a leak. After one fill the arenas
+    that hold objects keep every pool carved, and of those the fill added the allocator
+    keeps one, touched, for the next need. Call it once the process has built what it lives
+    with; it costs that one arena of RSS."""
     if nbytes <= 0:
         return
     per_size = max(1, nbytes // (len(_OBJECT_SIZES) + 1))
