@@ -164,7 +164,7 @@ class ServiceSettings(Section):
         10, lo=1, allowed="a whole number >= 1", doc="requests a connection may make at once"
     )
     heap_reserve_kb: int = setting(
-        512,
+        1024,
         lo=0,
         hi=MAX_HEAP_RESERVE_KB,
         unit="kB",
