@@ -16,6 +16,7 @@ __all__ = [
     "listening_inodes",
     "listening_ports",
     "thread_names",
+    "task_minor_faults",
     "thread_minor_faults",
 ]
 
@@ -37,13 +38,18 @@ def thread_names(pid: int) -> list[str]:
     return [(t / "comm").read_text().strip() for t in Path(f"/proc/{pid}/task").iterdir()]
 
 
+def task_minor_faults(pid: int, tid: int | None = None) -> int:
+    """The minor faults thread ``tid`` of process ``pid`` has taken (its main thread by
+    default): field 10 of ``/proc/PID/task/TID/stat``."""
+    stat = Path(f"/proc/{pid}/task/{tid or pid}/stat").read_text()
+    return int(stat.rsplit(")", 1)[1].split()[7])
+
+
 def thread_minor_faults(pid: int) -> dict[str, int]:
-    """Each thread of process ``pid`` by its kernel name: the minor faults it has taken
-    (field 10 of ``/proc/PID/task/TID/stat``)."""
+    """Each thread of process ``pid`` by its kernel name: the minor faults it has taken."""
     out = {}
     for task in Path(f"/proc/{pid}/task").iterdir():
-        name = (task / "comm").read_text().strip()
-        out[name] = int((task / "stat").read_text().rsplit(")", 1)[1].split()[7])
+        out[(task / "comm").read_text().strip()] = task_minor_faults(pid, int(task.name))
     return out
 
 

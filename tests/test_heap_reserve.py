@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 from hil import Daemon
-from proc_tables import loop_process, thread_minor_faults
+from proc_tables import loop_process, task_minor_faults, thread_minor_faults
 
 from daemon import sched
 from daemon.service.run import WORK_THREADS
@@ -148,12 +148,6 @@ def test_reserved_object_arenas_take_no_new_page_for_new_objects() -> None:
     assert reserved < 16, faults
 
 
-def _main_thread_faults(pid: int) -> int:
-    """The minor faults of process ``pid``'s main thread (its task of the same id)."""
-    stat = Path(f"/proc/{pid}/task/{pid}/stat").read_text()
-    return int(stat.rsplit(")", 1)[1].split()[7])
-
-
 @pytest.mark.slow
 def test_both_processes_reserve_their_object_arenas_in_real_time(tmp_path: Path) -> None:
     """The service's and the loop process's main threads fault ``service.object_reserve_kb``
@@ -167,8 +161,8 @@ def test_both_processes_reserve_their_object_arenas_in_real_time(tmp_path: Path)
         with Daemon(folder, "--duration", "0", config=config) as d:
             assert d.proc is not None
             d.wait_k(50)  # the loop runs: both processes have made their reserve
-            service = _main_thread_faults(d.proc.pid)
-            faults[reserve_kb] = (service, _main_thread_faults(loop_process(d.proc.pid)))
+            service = task_minor_faults(d.proc.pid)
+            faults[reserve_kb] = (service, task_minor_faults(loop_process(d.proc.pid)))
             code, _, err = d.stop()
         assert code == 0, err
     for i, process in enumerate(("service", "loop process")):
