@@ -146,8 +146,9 @@ def reserve_heap(nbytes: int) -> None:
         free(b)
 
 
-#: the sizes of the objects :func:`reserve_objects` fills with: every class of Python's small
-#: object allocator (16-byte steps up to 512 bytes); ``bytes(n)`` takes 33 + n bytes
+#: the sizes of the ``bytes`` objects :func:`reserve_objects` fills with (``bytes(n)`` takes
+#: 33 + n): with ``object()`` (16 bytes) and ``float`` (24, in the 32-byte class), every class
+#: of Python's small object allocator, 16-byte steps up to 512 bytes
 _OBJECT_SIZES = range(48, 513, 16)
 
 
@@ -165,8 +166,9 @@ def reserve_objects(nbytes: int) -> None:
     with; it costs that one arena of RSS."""
     if nbytes <= 0:
         return
-    per_size = max(1, nbytes // (len(_OBJECT_SIZES) + 1))
+    per_size = max(1, nbytes // (len(_OBJECT_SIZES) + 2))
     filler: list[object] = [object() for _ in range(per_size // 16)]
+    filler.extend(float(i) for i in range(per_size // 32))
     for size in _OBJECT_SIZES:
         filler.extend(bytes(size - 33) for _ in range(per_size // size))
     del filler
