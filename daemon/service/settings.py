@@ -71,6 +71,13 @@ MAX_HEAP_RESERVE_KB = 65536
 #: the longest ``service.duration`` (s, about 31 years): a log's times are nanoseconds in 64 bits
 MAX_DURATION_S = 1e9
 
+
+def _reserve_kb(default: int, doc: str) -> Any:
+    """A key for memory touched at start, in kB: 0 (none) to :data:`MAX_HEAP_RESERVE_KB`."""
+    allowed = f"a whole number of kB in [0, {MAX_HEAP_RESERVE_KB}]"
+    return setting(default, lo=0, hi=MAX_HEAP_RESERVE_KB, unit="kB", allowed=allowed, doc=doc)
+
+
 _TABLES = (
     "plant",
     "loop",
@@ -163,23 +170,15 @@ class ServiceSettings(Section):
     request_burst: int = setting(
         10, lo=1, allowed="a whole number >= 1", doc="requests a connection may make at once"
     )
-    heap_reserve_kb: int = setting(
+    heap_reserve_kb: int = _reserve_kb(
         1024,
-        lo=0,
-        hi=MAX_HEAP_RESERVE_KB,
-        unit="kB",
-        allowed=f"a whole number of kB in [0, {MAX_HEAP_RESERVE_KB}]",
-        doc="C heap each busy thread of the service (event loop, recorder's writer, work "
+        "C heap each busy thread of the service (event loop, recorder's writer, work "
         "pool) faults in at start and keeps, so that its warm-up is neither RSS growth "
         "nor page faults for minutes of the run; 0 = none",
     )
-    object_reserve_kb: int = setting(
+    object_reserve_kb: int = _reserve_kb(
         8192,
-        lo=0,
-        hi=MAX_HEAP_RESERVE_KB,
-        unit="kB",
-        allowed=f"a whole number of kB in [0, {MAX_HEAP_RESERVE_KB}]",
-        doc="Python objects the service and the loop process each make and free once they "
+        "Python objects the service and the loop process each make and free once they "
         "are built (real time only), so that Python's object allocator has touched its "
         "arenas before the run, not a few kB a minute for hours of it; 0 = none",
     )
