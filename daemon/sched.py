@@ -163,7 +163,7 @@ def reserve_objects(nbytes: int) -> None:
     pages of its arenas for hours: growth that looks like a leak. After one fill the arenas
     that hold objects keep every pool carved, and of those the fill added the allocator
     keeps one, touched, for the next need. Call it once the process has built what it lives
-    with; it costs that one arena of RSS."""
+    with; beyond the pages the run would have touched anyway, it costs that one arena."""
     if nbytes <= 0:
         return
     per_size = max(1, nbytes // (len(_OBJECT_SIZES) + 2))
